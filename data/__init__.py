@@ -1,0 +1,1 @@
+"""Shipped robot, error-model and trajectory files, installed as ``cablepose.data``."""

@@ -1,0 +1,286 @@
+"""Per-sample direct kinematics by Gauss-Newton on GTSAM factors (paper section 3).
+
+Each sample's graph holds the factors of whatever measurements it has; GTSAM's
+``GaussNewtonOptimizer`` is stepped with ``iterate()`` and stopped by the ITCs of
+:mod:`cablepose.termination` (Algorithms 1 and 2). Degenerate samples (too few residuals,
+rank-deficient Jacobian, invalid geometry, non-finite measurements, divergence, iteration
+limit) come back as results with a status and a NaN pose, never as exceptions.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from cablepose.factors import (
+    ATTITUDE_ANGLES,
+    AttitudeFactor,
+    CableLengthFactor,
+    InvalidGeometryError,
+    PoseMeasurementFactor,
+    SwivelAngleFactor,
+)
+
+from .measurements import PoseModelCache, residuals, sensor_mask
+from .robot import Robot
+from .rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
+from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from .uncertainty import condition_number, whitened_covariance
+
+__all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask"]
+
+_NAN6 = np.full(6, np.nan)
+
+
+@dataclass(frozen=True, eq=False)
+class DKResult:
+    """One sample's solution. ``residuals`` are in measurement units (m, rad), NaN where unused."""
+
+    status: Status
+    iterations: int
+    world_T_platform: gtsam.Pose3 | None
+    xyz_rpy: np.ndarray  # [x, y, z, roll, pitch, yaw]; NaN unless ok
+    residuals: np.ndarray  # (m,) at the last iterate
+    cost: float  # f = 1/2 r^T Q^-1 r
+    grad_norm: float  # ||J^T Q^-1 r||
+    step_norm: float  # ||dzeta|| of the last step (inf before any step)
+    covariance: np.ndarray  # (6, 6) (J^T Q^-1 J)^-1 in the tangent [omega, v]; NaN unless ok
+    condition: float  # condition number of the whitened Jacobian at the last iterate
+    used: np.ndarray  # (m,) bool: channels in the problem
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status.ok
+
+
+@functools.lru_cache(maxsize=4096)
+def _noise_model(robot: Robot, channels: tuple[int, ...]) -> gtsam.noiseModel.Base:
+    """Diagonal noise model of the robot's standard deviations for these channels (shared)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(robot.channel_std[list(channels)])
+
+
+def sample_graph(
+    robot: Robot,
+    z: np.ndarray,
+    key: int,
+    cache: PoseModelCache,
+    term: Termination | None = None,
+    grouping: str = "sensor",
+) -> gtsam.NonlinearFactorGraph:
+    """Factor graph of one sample from whatever measurements it has (NaN = missing).
+
+    ``grouping="channel"``: a CableLengthFactor per length, a SwivelAngleFactor per swivel
+    angle and one AttitudeFactor for the available attitude angles. ``grouping="sensor"``
+    (default, about 3x faster per iteration in Python callbacks): one factor per sensor type
+    (all lengths, all swivel angles, the attitude). Both give the same Gauss-Newton steps.
+    """
+    n = robot.n_cables
+    thr = None if term is None else term.residual_tol
+    std = robot.channel_std
+    graph = gtsam.NonlinearFactorGraph()
+    avail = np.isfinite(z)
+    if grouping == "channel":
+        for i in np.flatnonzero(avail[:n]):
+            graph.add(CableLengthFactor(key, robot, int(i), z[i], std[i], None if thr is None else thr[i], cache))
+        for i in np.flatnonzero(avail[n : 2 * n]):
+            c = n + i
+            graph.add(SwivelAngleFactor(key, robot, int(i), z[c], std[c], None if thr is None else thr[c], cache))
+    elif grouping == "sensor":
+        for sl in (slice(0, n), slice(n, 2 * n)):
+            ch = tuple(int(c) for c in np.flatnonzero(avail[sl]) + sl.start)
+            if ch:
+                idx = list(ch)
+                graph.add(PoseMeasurementFactor(key, robot, idx, z[idx], std[idx], None if thr is None else thr[idx],
+                                                cache, noise_model=_noise_model(robot, ch)))
+    else:
+        raise ValueError(f"grouping: expected 'sensor' or 'channel', got {grouping!r}")
+    att = [a for a in range(3) if avail[2 * n + a]]
+    if att:
+        ch = [2 * n + a for a in att]
+        graph.add(
+            AttitudeFactor(
+                key, robot, z[ch], [ATTITUDE_ANGLES[a] for a in att], std[ch],
+                None if thr is None else thr[ch], cache,
+            )
+        )
+    return graph
+
+
+def _as_pose(initial) -> gtsam.Pose3:
+    if isinstance(initial, gtsam.Pose3):
+        return gtsam.Pose3(initial)
+    v = np.asarray(initial, dtype=float)
+    if v.shape != (6,):
+        raise ValueError(f"initial guess: expected a gtsam.Pose3 or [x, y, z, roll, pitch, yaw], got shape {v.shape}")
+    return pose_from_xyz_rpy(v)
+
+
+def _failed(status, k, r, cost, grad, step, cond, used, message="") -> DKResult:
+    return DKResult(status, k, None, _NAN6.copy(), r, cost, grad, step, np.full((6, 6), np.nan), cond, used, message)
+
+
+def solve_sample(
+    robot: Robot,
+    measurement,
+    initial,
+    termination: Termination,
+    *,
+    sensors: str | None = None,
+    cache: PoseModelCache | None = None,
+    covariance: bool = True,
+    grouping: str = "sensor",
+) -> DKResult:
+    """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
+
+    ``measurement``: (m,) in channel order (l_1..l_n, sigma_1..sigma_n, roll, pitch, yaw),
+    m and rad, NaN where missing. ``sensors`` (e.g. ``"li"``) drops the other channels.
+    ``initial``: gtsam.Pose3 or [x, y, z, roll, pitch, yaw]. ``grouping``: see :func:`sample_graph`.
+    """
+    m = robot.n_channels
+    z = np.array(measurement, dtype=float)  # a copy: inputs are never modified
+    if z.shape != (m,):
+        raise ValueError(f"measurement: expected {m} values in channel order {robot.channel_names}, got shape {z.shape}")
+    if sensors is not None:
+        z[~sensor_mask(robot, sensors)] = np.nan
+    used = np.isfinite(z)
+    nan_r = np.full(m, np.nan)
+    if np.isinf(z).any():
+        bad = robot.channel_names[int(np.flatnonzero(np.isinf(z))[0])]
+        return _failed(Status.NONFINITE_MEASUREMENT, 0, nan_r, np.nan, np.nan, np.inf, np.nan, used, f"{bad} is infinite")
+    if used.sum() < 6:
+        return _failed(Status.TOO_FEW_MEASUREMENTS, 0, nan_r, np.nan, np.nan, np.inf, np.nan, used,
+                       f"{int(used.sum())} residuals, need at least 6")
+    thr = termination.residual_tol
+    if thr is not None and thr.shape != (m,):
+        raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
+    cache = cache if cache is not None else PoseModelCache(robot)
+    std_used = robot.channel_std[used]
+    pose = _as_pose(initial)
+    key = 0
+    k = 0
+    step = np.inf
+    optimizer = None
+    one = np.ones(1)
+    while True:
+        h, J, valid = cache.evaluate(pose)
+        r = residuals(robot, h, z)
+        if not valid[used].all():
+            return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
+                           "an attachment point is inside a pulley circle or pitch is +-90 deg")
+        rw = r[used] / std_used
+        Jw = J[used] / std_used[:, None]
+        grad = Jw.T @ rw
+        grad_norm = float(np.sqrt(grad @ grad))
+        cost = 0.5 * float(rw @ rw)
+        cond = condition_number(Jw)
+        if not cond <= termination.max_condition:
+            return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
+                           f"whitened Jacobian condition number {cond:.3g} > {termination.max_condition:g}")
+        code = int(stop_codes(termination, k * one, step * one, grad_norm * one, r[None], used[None])[0])
+        if code:
+            status = STATUS_BY_CODE[code]
+            if not status.ok:
+                return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
+            cov = whitened_covariance(Jw) if covariance else np.full((6, 6), np.nan)
+            return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
+        try:
+            if optimizer is None:
+                values = gtsam.Values()
+                values.insert(key, pose)
+                params = gtsam.GaussNewtonParams()
+                params.setMaxIterations(termination.max_iterations + 1)
+                graph = sample_graph(robot, z, key, cache, termination, grouping)
+                optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
+            optimizer.iterate()
+            new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
+        except InvalidGeometryError as exc:  # a factor met an invalid pose inside the step
+            return _failed(Status.INVALID_GEOMETRY, k, r, cost, grad_norm, step, cond, used, str(exc))
+        except Exception as exc:  # GTSAM raised (e.g. indeterminant system): report, never crash
+            return _failed(Status.SOLVER_ERROR, k, r, cost, grad_norm, step, cond, used, f"{type(exc).__name__}: {exc}")
+        k += 1
+        step = float(np.linalg.norm(pose.localCoordinates(new_pose)))
+        p_new = new_pose.translation()
+        if not (np.all(np.isfinite(new_pose.matrix())) and np.linalg.norm(p_new) <= termination.max_position_m):
+            return _failed(Status.DIVERGED, k, r, cost, grad_norm, step, cond, used,
+                           f"position {p_new} left the {termination.max_position_m:g} m bound")
+        pose = new_pose
+
+
+def measurement_matrix_mask(robot: Robot, Z: np.ndarray, sensors: str | None) -> np.ndarray:
+    """A copy of the measurement matrix (N, m) with channels outside ``sensors`` set to NaN."""
+    Z = np.array(Z, dtype=float)
+    if Z.ndim != 2 or Z.shape[1] != robot.n_channels:
+        raise ValueError(f"measurements: expected shape (N, {robot.n_channels}) in channel order, got {Z.shape}")
+    if sensors is not None:
+        Z[:, ~sensor_mask(robot, sensors)] = np.nan
+    return Z
+
+
+@dataclass(frozen=True, eq=False)
+class DKTrajectory:
+    """Per-sample results of a trajectory, stacked (N leading)."""
+
+    xyz_rpy: np.ndarray  # (N, 6), NaN where the sample failed
+    status: np.ndarray  # (N,) object array of Status
+    iterations: np.ndarray  # (N,)
+    cost: np.ndarray
+    grad_norm: np.ndarray
+    step_norm: np.ndarray
+    condition: np.ndarray
+    covariance: np.ndarray  # (N, 6, 6) tangent [omega, v]
+    residuals: np.ndarray  # (N, m)
+    message: np.ndarray  # (N,) object: why a sample failed ("" when it did not)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return np.array([s.ok for s in self.status], dtype=bool)
+
+    @classmethod
+    def from_results(cls, results: list[DKResult]) -> "DKTrajectory":
+        return cls(
+            xyz_rpy=np.array([r.xyz_rpy for r in results]).reshape(-1, 6),
+            status=np.array([r.status for r in results], dtype=object),
+            iterations=np.array([r.iterations for r in results], dtype=int),
+            cost=np.array([r.cost for r in results]),
+            grad_norm=np.array([r.grad_norm for r in results]),
+            step_norm=np.array([r.step_norm for r in results]),
+            condition=np.array([r.condition for r in results]),
+            covariance=np.array([r.covariance for r in results]).reshape(-1, 6, 6),
+            residuals=np.array([r.residuals for r in results]).reshape(len(results), -1),
+            message=np.array([r.message for r in results], dtype=object),
+        )
+
+
+def solve_trajectory(
+    robot: Robot,
+    measurements,
+    termination: Termination,
+    initial=PAPER_INITIAL_GUESS,
+    *,
+    sensors: str | None = None,
+    progress: bool = False,
+    covariance: bool = True,
+    grouping: str = "sensor",
+) -> DKTrajectory:
+    """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
+    (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
+    their status; the run goes on. Rows out = rows in."""
+    Z = measurement_matrix_mask(robot, measurements, sensors)
+    cache = PoseModelCache(robot)
+    guess = _as_pose(initial)
+    rows = range(Z.shape[0])
+    if progress:
+        from tqdm import tqdm
+
+        rows = tqdm(rows, desc="dk", unit="sample", mininterval=0.5)
+    results = []
+    for i in rows:
+        res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping)
+        if res.ok:
+            guess = res.world_T_platform
+        results.append(res)
+    return DKTrajectory.from_results(results)

@@ -1,0 +1,127 @@
+"""The measurement function h(zeta) and residuals r = h(zeta) - z (paper eqs. 4-6).
+
+Channel order (SPEC section 3, eqs. 4-5 with theta restored): l_1..l_n, sigma_1..sigma_n,
+roll, pitch, yaw. A measurement vector uses NaN for a channel that is not available.
+Sensor sets are strings of the letters ``s`` (swivel angles), ``l`` (cable lengths) and
+``i`` (inclinometer/IMU attitude), e.g. ``"sli"``, ``"li"``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from .kinematics import CHUNK, cable_kinematics
+from .robot import Robot
+from .rotations import rpy_from_rotation, rpy_jacobian, wrap_angle
+
+__all__ = [
+    "Prediction",
+    "predict",
+    "residuals",
+    "sensor_mask",
+    "SENSOR_LETTERS",
+    "PoseModelCache",
+]
+
+SENSOR_LETTERS = {"l": "cable lengths", "s": "swivel angles", "i": "inclinometer/IMU roll, pitch, yaw"}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """h(zeta) at N poses: values (N, m), Jacobians (N, m, 6) w.r.t. [omega, v], valid (N, m)."""
+
+    h: np.ndarray
+    J: np.ndarray | None
+    valid: np.ndarray
+
+
+def predict(robot: Robot, world_R_platform, world_p_platform, jacobians: bool = True) -> Prediction:
+    """Model values of every channel (eq. 4) at N poses, with Jacobians w.r.t. [omega, v].
+
+    Cable channels are invalid where the cable model is (see ``cable_kinematics``); attitude
+    channels are invalid at pitch = +-90 deg, where roll/yaw are undefined.
+    """
+    R = np.asarray(world_R_platform, dtype=float)
+    p = np.asarray(world_p_platform, dtype=float)
+    if R.ndim == 2:
+        R, p = R[None], p.reshape(1, 3)
+    N, n = R.shape[0], robot.n_cables
+    m = 2 * n + 3
+    h = np.empty((N, m))
+    valid = np.empty((N, m), dtype=bool)
+    J = np.zeros((N, m, 6)) if jacobians else None
+    for s in range(0, N, CHUNK):
+        e = min(N, s + CHUNK)
+        kin = cable_kinematics(robot, R[s:e], p[s:e], jacobians)
+        rpy = rpy_from_rotation(R[s:e])
+        h[s:e, :n] = kin.length_m
+        h[s:e, n : 2 * n] = kin.swivel_rad
+        h[s:e, 2 * n :] = rpy
+        valid[s:e, :n] = kin.valid
+        valid[s:e, n : 2 * n] = kin.valid
+        valid[s:e, 2 * n :] = (np.abs(np.cos(rpy[:, 1])) > 1e-9)[:, None]
+        if jacobians:
+            J[s:e, :n] = kin.d_length
+            J[s:e, n : 2 * n] = kin.d_swivel
+            J[s:e, 2 * n :, :3] = rpy_jacobian(rpy)
+    return Prediction(h, J, valid)
+
+
+def residuals(robot: Robot, h: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """r = h - z (eq. 6) with angle residuals wrapped to (-pi, pi]; NaN where z is missing."""
+    r = np.asarray(h, dtype=float) - np.asarray(z, dtype=float)
+    ang = robot.angle_channels
+    r[..., ang] = wrap_angle(r[..., ang])
+    return r
+
+
+def sensor_mask(robot: Robot, sensors: str) -> np.ndarray:
+    """Boolean channel mask of a sensor set such as ``"sli"``, ``"li"``, ``"sl"``, ``"si"``."""
+    if not isinstance(sensors, str) or not sensors:
+        raise ValueError(f"sensors: expected letters from 'sli', got {sensors!r}")
+    unknown = sorted(set(sensors) - set(SENSOR_LETTERS))
+    if unknown:
+        raise ValueError(
+            f"sensors: unknown letter(s) {unknown} in {sensors!r}; use s (swivel), l (lengths), i (IMU attitude)"
+        )
+    mask = np.zeros(robot.n_channels, dtype=bool)
+    for letter, sl in robot.channel_slices().items():
+        if letter in sensors:
+            mask[sl] = True
+    return mask
+
+
+class PoseModelCache:
+    """h(T), its Jacobian and validity for single poses, cached for the last few poses.
+
+    One model evaluation (all channels at once, through :func:`predict`) serves every factor
+    of a sample that is linearized or evaluated at the same pose. The model output depends
+    only on the robot and the pose, so the cache is exact (keyed on the pose's matrix bytes).
+    """
+
+    def __init__(self, robot: Robot, size: int = 4):
+        self.robot = robot
+        self._size = size
+        self._store: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self.evaluations = 0
+
+    def evaluate(self, world_T_platform: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(h (m,), J (m, 6), valid (m,)) at one pose."""
+        M = world_T_platform.matrix()
+        key = M.tobytes()
+        hit = self._store.get(key)
+        if hit is not None:
+            return hit
+        pred = predict(self.robot, M[None, :3, :3], M[None, :3, 3])
+        out = (pred.h[0], pred.J[0], pred.valid[0])
+        for arr in out:
+            arr.setflags(write=False)
+        self._store[key] = out
+        if len(self._store) > self._size:
+            self._store.popitem(last=False)
+        self.evaluations += 1
+        return out

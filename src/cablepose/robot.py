@@ -1,0 +1,240 @@
+"""Robot description: geometry, inertia and default sensor noise of an n-cable UACDPR.
+
+Robot files are TOML (see ``data/robots/irma_4cable.toml``). Loading validates every field and
+every error names the file, the field and the cable. Inside the package everything is SI and
+radians; degrees appear only in file fields whose name ends in ``_deg``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Robot", "RobotFileError", "load_robot", "default_robot_path", "CONTROLLABLE"]
+
+CONTROLLABLE = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+class RobotFileError(ValueError):
+    """A robot file is missing a field or holds an invalid value."""
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Robot:
+    """An n-cable robot with swivel pulleys (paper section 2, Tables 1-3).
+
+    Arrays are stacked over cables (leading axis n) and read-only.
+    ``pulley_axes_world[i]`` has rows x_i, y_i, z_i (z_i is the swivel axis).
+    """
+
+    name: str
+    entry_points_m: np.ndarray  # d_i, (n, 3), world frame
+    pulley_axes_world: np.ndarray  # (n, 3, 3), rows x_i, y_i, z_i
+    radii_m: np.ndarray  # r_i, (n,)
+    attachments_m: np.ndarray  # a'_i, (n, 3), platform frame
+    mass_kg: float
+    center_of_mass_m: np.ndarray  # r_G, (3,), platform frame
+    inertia_kg_m2: np.ndarray  # (3, 3), platform frame
+    length_std_m: np.ndarray  # (n,)
+    swivel_std_rad: np.ndarray  # (n,)
+    attitude_std_rad: np.ndarray  # (3,) roll, pitch, yaw
+    controlled_coordinates: tuple[str, ...] = ("x", "y", "z", "yaw")
+    tension_min_n: float = 10.0
+    tension_max_n: float = 200.0
+    source: str = "<memory>"
+
+    @property
+    def n_cables(self) -> int:
+        return int(self.entry_points_m.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        """Measurement channels: n lengths, n swivel angles, roll, pitch, yaw."""
+        return 2 * self.n_cables + 3
+
+    @functools.cached_property
+    def channel_names(self) -> tuple[str, ...]:
+        n = self.n_cables
+        return (
+            tuple(f"l{i + 1}" for i in range(n))
+            + tuple(f"sigma{i + 1}" for i in range(n))
+            + ("roll", "pitch", "yaw")
+        )
+
+    @functools.cached_property
+    def angle_channels(self) -> np.ndarray:
+        """Boolean mask of channels that are angles (their residuals are wrapped)."""
+        n = self.n_cables
+        mask = np.ones(2 * n + 3, dtype=bool)
+        mask[:n] = False
+        mask.setflags(write=False)
+        return mask
+
+    @functools.cached_property
+    def channel_std(self) -> np.ndarray:
+        """Standard deviation of every channel, in channel order (m and rad; Table 3)."""
+        return _frozen(np.concatenate([self.length_std_m, self.swivel_std_rad, self.attitude_std_rad]))
+
+    def channel_slices(self) -> dict[str, slice]:
+        """Channel index ranges of the three sensor types: l (lengths), s (swivel), i (IMU)."""
+        n = self.n_cables
+        return {"l": slice(0, n), "s": slice(n, 2 * n), "i": slice(2 * n, 2 * n + 3)}
+
+
+def default_robot_path() -> Path:
+    """The shipped IRMA L@B 4-cable prototype file."""
+    return Path(str(resources.files("cablepose.data").joinpath("robots/irma_4cable.toml")))
+
+
+def _vector(where: str, value, size: int) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or len(value) != size:
+        raise RobotFileError(f"{where}: expected a list of {size} numbers, got {value!r}")
+    try:
+        arr = np.array([float(v) for v in value], dtype=float)
+    except (TypeError, ValueError):
+        raise RobotFileError(f"{where}: expected numbers, got {value!r}") from None
+    if not np.all(np.isfinite(arr)):
+        raise RobotFileError(f"{where}: every number must be finite, got {value!r}")
+    return arr
+
+
+def _scalar(where: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RobotFileError(f"{where}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise RobotFileError(f"{where}: must be finite, got {value!r}")
+    return float(value)
+
+
+def _require(table: dict, key: str, where: str):
+    if key not in table:
+        raise RobotFileError(f"{where}: missing field '{key}'")
+    return table[key]
+
+
+def _per_cable(where: str, value, n: int) -> np.ndarray:
+    if not isinstance(value, (list, tuple)):
+        raise RobotFileError(f"{where}: expected one number per cable ({n}), got {value!r}")
+    if len(value) != n:
+        raise RobotFileError(f"{where}: expected one entry per cable ({n} cables), got {len(value)}")
+    out = np.empty(n)
+    for i, v in enumerate(value):
+        out[i] = _scalar(f"{where}[{i}] (cable {i + 1})", v)
+    return out
+
+
+def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
+    """Build and validate a :class:`Robot` from a parsed robot-file document."""
+    name = str(doc.get("name", Path(source).stem))
+    cables = _require(doc, "cables", source)
+    if not isinstance(cables, list) or not cables:
+        raise RobotFileError(f"{source}: 'cables' must be a non-empty array of tables ([[cables]])")
+    n = len(cables)
+    d, axes, radii, att = [], [], [], []
+    for i, cable in enumerate(cables):
+        where = f"{source}: cables[{i}] (cable {i + 1})"
+        if not isinstance(cable, dict):
+            raise RobotFileError(f"{where}: expected a table")
+        d.append(_vector(f"{where}.entry_point_m", _require(cable, "entry_point_m", where), 3))
+        frame = np.stack(
+            [_vector(f"{where}.pulley_{ax}", _require(cable, f"pulley_{ax}", where), 3) for ax in "xyz"]
+        )
+        for ax, row in zip("xyz", frame):
+            if abs(np.linalg.norm(row) - 1.0) > 1e-9:
+                raise RobotFileError(f"{where}.pulley_{ax}: not a unit vector (norm {np.linalg.norm(row):.6g})")
+        gram = frame @ frame.T
+        if np.max(np.abs(gram - np.eye(3))) > 1e-9:
+            raise RobotFileError(f"{where}: pulley_x, pulley_y, pulley_z are not orthonormal")
+        if np.linalg.det(frame) < 0:
+            raise RobotFileError(f"{where}: pulley frame is left-handed (pulley_x x pulley_y must equal pulley_z)")
+        axes.append(frame)
+        r = _scalar(f"{where}.radius_m", _require(cable, "radius_m", where))
+        if r < 0:
+            raise RobotFileError(f"{where}.radius_m: must be >= 0, got {r}")
+        radii.append(r)
+        att.append(_vector(f"{where}.attachment_m", _require(cable, "attachment_m", where), 3))
+
+    platform = _require(doc, "platform", source)
+    pw = f"{source}: platform"
+    mass = _scalar(f"{pw}.mass_kg", _require(platform, "mass_kg", pw))
+    if mass <= 0:
+        raise RobotFileError(f"{pw}.mass_kg: must be > 0, got {mass}")
+    com = _vector(f"{pw}.center_of_mass_m", _require(platform, "center_of_mass_m", pw), 3)
+    inertia_rows = _require(platform, "inertia_kg_m2", pw)
+    if not isinstance(inertia_rows, list) or len(inertia_rows) != 3:
+        raise RobotFileError(f"{pw}.inertia_kg_m2: expected a 3x3 matrix (3 lists of 3 numbers)")
+    inertia = np.stack([_vector(f"{pw}.inertia_kg_m2[{k}]", row, 3) for k, row in enumerate(inertia_rows)])
+    if np.max(np.abs(inertia - inertia.T)) > 1e-12:
+        raise RobotFileError(f"{pw}.inertia_kg_m2: must be symmetric")
+
+    sensors = _require(doc, "sensors", source)
+    sw = f"{source}: sensors"
+    length_std = _per_cable(f"{sw}.length_std_m", _require(sensors, "length_std_m", sw), n)
+    swivel_std = np.deg2rad(_per_cable(f"{sw}.swivel_std_deg", _require(sensors, "swivel_std_deg", sw), n))
+    att_std = np.deg2rad(
+        [_scalar(f"{sw}.{k}", _require(sensors, k, sw)) for k in ("roll_std_deg", "pitch_std_deg", "yaw_std_deg")]
+    )
+    for field, values in (("length_std_m", length_std), ("swivel_std_deg", swivel_std), ("roll/pitch/yaw_std_deg", att_std)):
+        bad = np.flatnonzero(values <= 0)
+        if bad.size:
+            raise RobotFileError(f"{sw}.{field}: standard deviations must be > 0 (entry {bad[0]})")
+
+    controlled = tuple(doc.get("controlled_coordinates", ("x", "y", "z", "yaw")))
+    unknown = [c for c in controlled if c not in CONTROLLABLE]
+    if unknown or len(set(controlled)) != len(controlled):
+        raise RobotFileError(
+            f"{source}: controlled_coordinates: expected distinct names from {CONTROLLABLE}, got {list(controlled)}"
+        )
+    if len(controlled) != n:
+        raise RobotFileError(
+            f"{source}: controlled_coordinates: an n-cable robot controls n coordinates ({n}), got {len(controlled)}"
+        )
+    statics = doc.get("statics", {})
+    tmin = _scalar(f"{source}: statics.tension_min_n", statics.get("tension_min_n", 10.0))
+    tmax = _scalar(f"{source}: statics.tension_max_n", statics.get("tension_max_n", 200.0))
+    if not 0 <= tmin < tmax:
+        raise RobotFileError(f"{source}: statics: need 0 <= tension_min_n < tension_max_n, got {tmin}, {tmax}")
+
+    return Robot(
+        name=name,
+        entry_points_m=_frozen(np.stack(d)),
+        pulley_axes_world=_frozen(np.stack(axes)),
+        radii_m=_frozen(radii),
+        attachments_m=_frozen(np.stack(att)),
+        mass_kg=mass,
+        center_of_mass_m=_frozen(com),
+        inertia_kg_m2=_frozen(inertia),
+        length_std_m=_frozen(length_std),
+        swivel_std_rad=_frozen(swivel_std),
+        attitude_std_rad=_frozen(att_std),
+        controlled_coordinates=controlled,
+        tension_min_n=tmin,
+        tension_max_n=tmax,
+        source=source,
+    )
+
+
+def load_robot(path: str | Path | None = None) -> Robot:
+    """Load and validate a robot TOML file (default: the shipped 4-cable prototype)."""
+    path = Path(path) if path is not None else default_robot_path()
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise RobotFileError(f"{path}: cannot read robot file ({exc.strerror})") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RobotFileError(f"{path}: not valid TOML: {exc}") from None
+    return robot_from_dict(doc, source=str(path))

@@ -1,0 +1,1 @@
+"""Simulator of a UACDPR: statics, trajectories, sensor errors."""

@@ -1,0 +1,102 @@
+"""Commanded paths of the controlled coordinates: the paper's raster (eq. 18), waypoint files
+and a workspace grid.
+
+A path is sampled at constant speed along straight segments between waypoints. Every
+function returns times ``t`` (s) and the controlled coordinates ``(N, 4)`` = x, y, z, yaw
+(m, rad) for the 4-cable prototype's controlled set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid"]
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    t: np.ndarray  # (N,) s
+    controlled: np.ndarray  # (N, 4) x, y, z (m), yaw (rad)
+    description: dict
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+
+def paper_setpoints() -> np.ndarray:
+    """The 66 set-points of eq. 18 (m), (66, 3)."""
+    i = np.arange(66)
+    f22 = np.floor(i / 22)
+    x = (-1.0) ** f22 * (0.5 - 0.1 * np.floor(i / 2)) - 1.1 * f22 + 4.4 * np.floor(i / 44)
+    y = (-1.0) ** np.floor((i + 3) / 2) * 0.5
+    z = 0.25 * (1 + f22)
+    return np.stack([x, y, z], axis=1)
+
+
+def polyline(waypoints, speed_mps: float, rate_hz: float, yaw_rad=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sample straight segments between waypoints (K, 3) at constant speed, t in [0, length/speed).
+
+    ``yaw_rad``: a constant, or one value per waypoint (interpolated along the arc length).
+    """
+    W = np.asarray(waypoints, dtype=float)
+    if W.ndim != 2 or W.shape[1] != 3 or W.shape[0] < 2:
+        raise ValueError(f"waypoints: expected (K >= 2, 3), got {W.shape}")
+    if not (speed_mps > 0 and rate_hz > 0):
+        raise ValueError(f"speed_mps and rate_hz must be > 0, got {speed_mps}, {rate_hz}")
+    seg = np.linalg.norm(np.diff(W, axis=0), axis=1)
+    s_way = np.concatenate([[0.0], np.cumsum(seg)])
+    duration = s_way[-1] / speed_mps
+    t = np.arange(int(np.ceil(duration * rate_hz - 1e-9))) / rate_hz
+    s = t * speed_mps
+    xyz = np.stack([np.interp(s, s_way, W[:, k]) for k in range(3)], axis=1)
+    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (W.shape[0],))
+    return t, np.column_stack([xyz, np.interp(s, s_way, yaw)])
+
+
+def paper_trajectory(rate_hz: float = 100.0, speed_mps: float = 0.01, samples: int | None = None,
+                     yaw_rad: float = 0.0) -> Trajectory:
+    """The eq. 18 raster at ``speed_mps`` (default 1 cm/s): 36.5 m, 3650 s, 365,000 samples at
+    100 Hz. ``samples`` instead sets the rate so that the path has exactly that many samples
+    (the paper's N = 73,891 is ``samples=73891``)."""
+    W = paper_setpoints()
+    if samples is not None:
+        length = np.linalg.norm(np.diff(W, axis=0), axis=1).sum()
+        rate_hz = samples / (length / speed_mps)
+    t, c = polyline(W, speed_mps, rate_hz, yaw_rad)
+    if samples is not None:
+        t, c = t[:samples], c[:samples]
+    return Trajectory(t, c, {"kind": "paper_eq18", "rate_hz": float(rate_hz), "speed_mps": speed_mps, "yaw_rad": yaw_rad})
+
+
+def waypoints_from_csv(path, speed_mps: float = 0.01, rate_hz: float = 100.0) -> Trajectory:
+    """Waypoints from a CSV with columns x, y, z (m) and optionally yaw (rad)."""
+    path = Path(path)
+    try:
+        df = pd.read_csv(path)
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read waypoints: {exc}") from None
+    missing = [c for c in ("x", "y", "z") if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: waypoint file needs columns x, y, z (m); missing {missing}")
+    cols = ["x", "y", "z"] + (["yaw"] if "yaw" in df.columns else [])
+    vals = df[cols].apply(pd.to_numeric, errors="coerce")
+    bad = vals.isna().any(axis=1).to_numpy()
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        col = vals.columns[vals.iloc[row].isna().to_numpy()][0]
+        raise ValueError(f"{path}: line {row + 2}, column '{col}': not a number")
+    W = vals[["x", "y", "z"]].to_numpy()
+    yaw = vals["yaw"].to_numpy() if "yaw" in vals else 0.0
+    t, c = polyline(W, speed_mps, rate_hz, yaw)
+    return Trajectory(t, c, {"kind": "waypoints", "file": str(path), "rate_hz": rate_hz, "speed_mps": speed_mps})
+
+
+def workspace_grid(x_m, y_m, z_m, yaw_rad=(0.0,)) -> np.ndarray:
+    """All combinations of the given coordinate values: (N, 4) controlled coordinates."""
+    g = np.meshgrid(np.asarray(x_m, float), np.asarray(y_m, float), np.asarray(z_m, float),
+                    np.asarray(yaw_rad, float), indexing="ij")
+    return np.stack([a.ravel() for a in g], axis=1)

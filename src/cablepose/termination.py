@@ -1,0 +1,164 @@
+"""Iteration termination conditions (ITCs 1-5, paper eqs. 13-17, SPEC section 4) and statuses.
+
+Set A (Algorithm 1) = ITCs 1-4; set B (Algorithm 2) = ITCs 1-3 and 5. Thresholds are in
+physical units: m for lengths and steps along translation, rad for angles. The step and the
+gradient are taken in the Pose3 tangent [omega, v] (rad, m) the optimizer works in.
+
+One vectorized rule, :func:`stop_codes`, decides for the per-sample GTSAM path and the batch
+path alike. When several conditions hold at once the status names the most meaningful one:
+ITC 5/4 (residuals) before ITC 3 (gradient) before ITC 2 (step) before ITC 1 (iterations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from enum import Enum
+
+import numpy as np
+
+from .robot import Robot
+
+__all__ = [
+    "Status",
+    "SUCCESS",
+    "Termination",
+    "set_a",
+    "set_b",
+    "paper_setting",
+    "PAPER_SETTINGS",
+    "PAPER_INITIAL_GUESS",
+    "stop_codes",
+    "STATUS_BY_CODE",
+]
+
+#: The paper's first-sample guess zeta_0 = [x, y, z (m), roll, pitch, yaw (rad)].
+PAPER_INITIAL_GUESS = np.array([0.5037, -0.5520, 0.5155, -0.1790, -0.1758, 0.0089])
+
+
+class Status(str, Enum):
+    """Why a solve stopped. The first four are solutions; the others carry a NaN pose."""
+
+    RESIDUALS = "itc5_residuals"  # every |r_i| <= T_r,i (set B)
+    RESIDUAL_NORM = "itc4_residual_norm"  # ||r|| <= T_r (set A)
+    GRADIENT = "itc3_gradient"  # ||grad f|| <= T_grad
+    STEP = "itc2_step"  # ||dzeta|| <= T_step
+    MAX_ITERATIONS = "itc1_max_iterations"  # k >= T_k
+    TOO_FEW_MEASUREMENTS = "too_few_measurements"  # fewer than 6 residuals
+    RANK_DEFICIENT = "rank_deficient"  # whitened Jacobian condition number above the limit
+    INVALID_GEOMETRY = "invalid_geometry"  # pose outside the model's validity
+    NONFINITE_MEASUREMENT = "nonfinite_measurement"  # +-inf in a measurement
+    DIVERGED = "diverged"  # non-finite or runaway pose
+    SOLVER_ERROR = "solver_error"  # GTSAM raised
+    BRIDGED = "bridged"  # smoothers: no usable measurement; pose from the motion prior only
+
+    def __str__(self) -> str:  # pragma: no cover - trivial
+        return self.value
+
+    @property
+    def ok(self) -> bool:
+        return self in SUCCESS
+
+
+SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP})
+
+# Integer codes for the vectorized rule; 0 = keep iterating.
+_CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]
+STATUS_BY_CODE = {i: s for i, s in enumerate(_CODES) if s is not None}
+
+
+@dataclass(frozen=True, eq=False)
+class Termination:
+    """ITC thresholds. Exactly one of ``residual_norm_tol`` (set A) and ``residual_tol`` (set B)."""
+
+    name: str
+    max_iterations: int = 100  # T_k (ITC 1)
+    step_tol: float = 1e-4  # T_||dzeta|| (ITC 2)
+    grad_tol: float = 1e-4  # T_||grad f|| (ITC 3)
+    residual_norm_tol: float | None = None  # T_||r|| (ITC 4, set A)
+    residual_tol: np.ndarray | None = field(default=None)  # T_r per channel (ITC 5, set B), m / rad
+    max_condition: float = 1e8  # whitened-Jacobian condition number above which a sample is rank deficient
+    max_position_m: float = 100.0  # a position farther than this from the origin is divergence
+
+    def __post_init__(self):
+        if (self.residual_norm_tol is None) == (self.residual_tol is None):
+            raise ValueError("Termination: give exactly one of residual_norm_tol (set A) and residual_tol (set B)")
+        if self.max_iterations < 0:
+            raise ValueError(f"Termination.max_iterations: must be >= 0, got {self.max_iterations}")
+        for f in ("step_tol", "grad_tol", "max_condition", "max_position_m"):
+            v = getattr(self, f)
+            if not v >= 0:
+                raise ValueError(f"Termination.{f}: must be >= 0, got {v}")
+        if self.residual_tol is not None:
+            thr = np.array(self.residual_tol, dtype=float)
+            if thr.ndim != 1 or not np.all(thr >= 0):
+                raise ValueError("Termination.residual_tol: expected a 1-D array of non-negative thresholds")
+            thr.setflags(write=False)
+            object.__setattr__(self, "residual_tol", thr)
+        elif not self.residual_norm_tol >= 0:
+            raise ValueError(f"Termination.residual_norm_tol: must be >= 0, got {self.residual_norm_tol}")
+
+    @property
+    def set_name(self) -> str:
+        return "B" if self.residual_tol is not None else "A"
+
+    def with_options(self, **changes) -> "Termination":
+        return replace(self, **changes)
+
+
+def set_a(residual_norm_tol: float = 1e-8, **kw) -> Termination:
+    """Stopping set A (Algorithm 1): ITCs 1-4; paper value T_r = 1e-8 (m and rad)."""
+    return Termination(name=kw.pop("name", f"A(T_r={residual_norm_tol:g})"), residual_norm_tol=residual_norm_tol, **kw)
+
+
+def set_b(robot: Robot, k_sigma: float = 3.0, thresholds=None, **kw) -> Termination:
+    """Stopping set B (Algorithm 2): ITCs 1-3 and 5, with per-channel thresholds.
+
+    Default thresholds are ``k_sigma`` times the robot's channel standard deviations (the
+    paper uses 1 and 3); ``thresholds`` (m, rad, in channel order) overrides them.
+    """
+    if thresholds is None:
+        thr = k_sigma * robot.channel_std
+        name = kw.pop("name", f"B({k_sigma:g}sigma)")
+    else:
+        thr = np.asarray(thresholds, dtype=float)
+        if thr.shape != (robot.n_channels,):
+            raise ValueError(f"set_b thresholds: expected {robot.n_channels} values (channel order), got {thr.shape}")
+        name = kw.pop("name", "B(custom)")
+    return Termination(name=name, residual_tol=thr, **kw)
+
+
+PAPER_SETTINGS = ("A", "B-sigma", "B-3sigma")
+
+
+def paper_setting(name: str, robot: Robot) -> Termination:
+    """The paper's settings by name: ``A`` (T_r = 1e-8), ``B-sigma``, ``B-3sigma``."""
+    if name == "A":
+        return set_a(1e-8, name="A")
+    if name == "B-sigma":
+        return set_b(robot, 1.0, name="B-sigma")
+    if name == "B-3sigma":
+        return set_b(robot, 3.0, name="B-3sigma")
+    raise ValueError(f"unknown termination setting {name!r}; choose one of {PAPER_SETTINGS}")
+
+
+def stop_codes(term: Termination, k, step_norm, grad_norm, r, used) -> np.ndarray:
+    """Vectorized ITC check at the current iterate of N samples.
+
+    k, step_norm, grad_norm: (N,); r: residuals (N, m) in measurement units; used: (N, m)
+    bool mask of the residuals in the problem. Returns int codes (N,): 0 = go on, else a key
+    of :data:`STATUS_BY_CODE`. Before the first step, pass step_norm = inf (the paper
+    initialises dzeta to pass ITC 2).
+    """
+    k = np.asarray(k)
+    code = np.zeros(k.shape, dtype=np.int8)
+    if term.residual_tol is not None:
+        inside = np.where(used, np.abs(r) <= term.residual_tol, True).all(axis=-1)
+        res_code = 1
+    else:
+        inside = np.sqrt(np.where(used, r * r, 0.0).sum(axis=-1)) <= term.residual_norm_tol
+        res_code = 2
+    code[k >= term.max_iterations] = 5
+    code[np.asarray(step_norm) <= term.step_tol] = 4
+    code[np.asarray(grad_norm) <= term.grad_tol] = 3
+    code[inside] = res_code
+    return code

@@ -1,0 +1,43 @@
+"""Pose covariance (J^T Q^-1 J)^-1 and its conversion to x, y, z, roll, pitch, yaw std.
+
+Covariances are in the Pose3 tangent [omega, v] at the estimate (as GTSAM's marginals).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import lapack
+
+from .rotations import rotation_from_rpy, rpy_jacobian
+
+__all__ = ["condition_number", "whitened_covariance", "pose_std_from_covariance"]
+
+
+def condition_number(J_whitened: np.ndarray) -> float:
+    """s_max / s_min of one whitened Jacobian (w, 6); inf when it is rank deficient."""
+    _, s, _, info = lapack.dgesdd(J_whitened, compute_uv=0)
+    if info != 0 or s[-1] <= 0:
+        return float("inf")
+    return float(s[0] / s[-1])
+
+
+def whitened_covariance(J_whitened: np.ndarray) -> np.ndarray:
+    """(J^T Q^-1 J)^-1 from a whitened Jacobian (..., w, 6) (check its condition number first)."""
+    Jw = np.asarray(J_whitened)
+    return np.linalg.inv(np.swapaxes(Jw, -1, -2) @ Jw)
+
+
+def pose_std_from_covariance(xyz_rpy: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """Standard deviations of [x, y, z, roll, pitch, yaw] (N, 6) from tangent covariances (N, 6, 6).
+
+    To first order dp = R v and d(rpy) = E(rpy) omega, so Sigma_p = R Sigma_vv R^T and
+    Sigma_rpy = E Sigma_ww E^T.
+    """
+    xyz_rpy = np.atleast_2d(xyz_rpy)
+    cov = covariance.reshape(-1, 6, 6)
+    R = rotation_from_rpy(xyz_rpy[:, 3:])
+    E = rpy_jacobian(xyz_rpy[:, 3:])
+    cov_p = R @ cov[:, 3:, 3:] @ R.transpose(0, 2, 1)
+    cov_a = E @ cov[:, :3, :3] @ E.transpose(0, 2, 1)
+    var = np.concatenate([np.diagonal(cov_p, axis1=1, axis2=2), np.diagonal(cov_a, axis1=1, axis2=2)], axis=1)
+    return np.sqrt(np.clip(var, 0.0, None))

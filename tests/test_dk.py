@@ -1,0 +1,170 @@
+"""Per-sample direct kinematics: accuracy, ITC semantics, degenerate samples."""
+
+import gtsam
+import numpy as np
+import pytest
+from conftest import perturbed_guess, random_workspace_poses
+
+from cablepose.dk import solve_sample, solve_trajectory
+from cablepose.measurements import predict
+from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.termination import Status, Termination, paper_setting, set_a, set_b
+
+
+def _h(robot, pose_vec):
+    return predict(robot, rotation_from_rpy(pose_vec[3:]), pose_vec[:3]).h[0]
+
+
+TIGHT = set_a(1e-13, step_tol=1e-14, grad_tol=0.0, name="tight")
+
+
+@pytest.mark.parametrize("sensors", ["sli", "li"])
+def test_noise_free_dk_recovers_pose_from_10cm_20deg_off(robot, sensors):
+    rng = np.random.default_rng(20 + len(sensors))
+    poses = random_workspace_poses(rng, 50)
+    for pose_vec in poses:
+        z = _h(robot, pose_vec)
+        guess = perturbed_guess(rng, pose_vec, 0.10, 20.0)
+        res = solve_sample(robot, z, guess, TIGHT, sensors=sensors)
+        assert res.ok, (res.status, res.message)
+        truth = pose_from_xyz_rpy(pose_vec)
+        assert np.linalg.norm(res.world_T_platform.translation() - truth.translation()) < 1e-9
+        assert np.linalg.norm(gtsam.Rot3.Logmap(res.world_T_platform.rotation().between(truth.rotation()))) < 1e-9
+        assert res.iterations >= 2
+
+
+def _noisy_problem(robot, seed=30):
+    rng = np.random.default_rng(seed)
+    truth = np.array([0.25, -0.3, 0.6, 0.04, -0.05, 0.2])
+    z = _h(robot, truth) + rng.normal(size=11) * robot.channel_std
+    return truth, z, perturbed_guess(rng, truth, 0.10, 20.0)
+
+
+def test_set_b_stops_exactly_when_every_residual_is_inside_its_threshold(robot):
+    truth, z, guess = _noisy_problem(robot)
+    term = set_b(robot, 3.0, step_tol=0.0, grad_tol=0.0)
+    final = solve_sample(robot, z, guess, term)
+    assert final.status is Status.RESIDUALS
+    assert np.all(np.abs(final.residuals) <= term.residual_tol)
+    assert final.iterations >= 2
+    # every earlier iterate had at least one residual outside its threshold
+    for k in range(final.iterations):
+        early = solve_sample(robot, z, guess, term.with_options(max_iterations=k))
+        assert early.status is Status.MAX_ITERATIONS and early.iterations == k
+        assert np.any(np.abs(early.residuals) > term.residual_tol), k
+        assert np.isnan(early.xyz_rpy).all()
+
+
+def test_each_termination_condition_is_reachable(robot):
+    truth, z, guess = _noisy_problem(robot)
+    tiny = np.full(11, 1e-15)
+    # ITC 1: iteration limit
+    r1 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=0, max_iterations=1))
+    assert r1.status is Status.MAX_ITERATIONS and r1.iterations == 1 and not r1.ok
+    # ITC 2: the step is below a (large) step threshold after the first step
+    r2 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=1.0, grad_tol=0))
+    assert r2.status is Status.STEP and r2.iterations == 1 and r2.step_norm <= 1.0 and r2.ok
+    # ITC 3: gradient small (a huge threshold makes the initial guess stationary)
+    r3 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e12))
+    assert r3.status is Status.GRADIENT and r3.iterations == 0
+    # ITC 3 genuinely: noisy data, no residual threshold reachable, tiny step tolerance
+    r3b = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e-4))
+    assert r3b.status is Status.GRADIENT and r3b.grad_norm <= 1e-4
+    # ITC 4: set A on noise-free data
+    r4 = solve_sample(robot, _h(robot, truth), guess, set_a(1e-10, step_tol=0, grad_tol=0))
+    assert r4.status is Status.RESIDUAL_NORM and np.linalg.norm(r4.residuals) <= 1e-10
+    # ITC 5: set B
+    r5 = solve_sample(robot, z, guess, paper_setting("B-3sigma", robot))
+    assert r5.status is Status.RESIDUALS
+
+
+def test_paper_set_a_on_noisy_data_stops_by_step_or_gradient(robot):
+    truth, z, guess = _noisy_problem(robot)
+    res = solve_sample(robot, z, guess, paper_setting("A", robot))
+    assert res.status in (Status.STEP, Status.GRADIENT)
+    assert np.linalg.norm(res.xyz_rpy[:3] - truth[:3]) < 0.02
+
+
+def test_result_reports_covariance_condition_and_cost(robot):
+    truth, z, guess = _noisy_problem(robot)
+    res = solve_sample(robot, z, guess, paper_setting("B-sigma", robot))
+    Jw = predict(robot, res.world_T_platform.rotation().matrix(), res.world_T_platform.translation()).J[0] / robot.channel_std[:, None]
+    np.testing.assert_allclose(res.covariance, np.linalg.inv(Jw.T @ Jw), rtol=1e-9)
+    assert res.condition == pytest.approx(np.linalg.cond(Jw), rel=1e-9)
+    rw = res.residuals / robot.channel_std
+    assert res.cost == pytest.approx(0.5 * rw @ rw)
+    assert res.grad_norm == pytest.approx(np.linalg.norm(Jw.T @ rw))
+
+
+def test_degenerate_samples_are_statuses_not_exceptions(robot):
+    truth, z, guess = _noisy_problem(robot)
+    term = paper_setting("B-3sigma", robot)
+    few = z.copy()
+    few[[0, 1, 4, 5, 6, 7]] = np.nan  # 5 residuals left
+    cases = {
+        Status.TOO_FEW_MEASUREMENTS: solve_sample(robot, few, guess, term),
+        Status.RANK_DEFICIENT: solve_sample(robot, z, guess, term, sensors="si"),
+        Status.NONFINITE_MEASUREMENT: solve_sample(robot, np.where(np.arange(11) == 3, np.inf, z), guess, term),
+        Status.INVALID_GEOMETRY: solve_sample(
+            robot, z, gtsam.Pose3(gtsam.Rot3(), robot.entry_points_m[0] - robot.attachments_m[0]), term
+        ),
+        Status.DIVERGED: solve_sample(robot, z, guess, term.with_options(max_position_m=0.1)),
+        Status.MAX_ITERATIONS: solve_sample(robot, z, guess, term.with_options(max_iterations=0)),
+    }
+    for status, res in cases.items():
+        assert res.status is status, (status, res.status, res.message)
+        assert not res.ok and np.isnan(res.xyz_rpy).all() and res.world_T_platform is None
+    assert "infinite" in cases[Status.NONFINITE_MEASUREMENT].message
+    assert cases[Status.RANK_DEFICIENT].condition > 1e8
+
+
+def test_single_missing_measurement_still_solves(robot):
+    truth, z, guess = _noisy_problem(robot)
+    z2 = z.copy()
+    z2[[2, 6, 10]] = np.nan  # one length, one swivel, yaw
+    res = solve_sample(robot, z2, guess, paper_setting("B-sigma", robot))
+    assert res.ok and res.used.sum() == 8 and np.isnan(res.residuals[[2, 6, 10]]).all()
+    assert np.linalg.norm(res.xyz_rpy[:3] - truth[:3]) < 0.03
+
+
+def test_inputs_are_not_modified(robot):
+    truth, z, guess = _noisy_problem(robot)
+    z0 = z.copy()
+    g = np.concatenate([guess.translation(), [0.0, 0.0, 0.0]])
+    g0 = g.copy()
+    solve_sample(robot, z, g, paper_setting("B-sigma", robot), sensors="li")
+    np.testing.assert_array_equal(z, z0)
+    np.testing.assert_array_equal(g, g0)
+
+
+def test_bad_shapes_raise_clear_errors(robot):
+    with pytest.raises(ValueError, match="expected 11 values"):
+        solve_sample(robot, np.zeros(10), np.zeros(6), paper_setting("A", robot))
+    with pytest.raises(ValueError, match="initial guess"):
+        solve_sample(robot, np.zeros(11), np.zeros(5), paper_setting("A", robot))
+    with pytest.raises(ValueError, match="exactly one"):
+        Termination(name="x")
+
+
+def test_trajectory_runner_warm_starts_and_survives_bad_samples(robot):
+    rng = np.random.default_rng(40)
+    N = 30
+    path = np.zeros((N, 6))
+    path[:, 0] = np.linspace(-0.2, 0.2, N)
+    path[:, 2] = 0.6
+    path[:, 5] = np.linspace(0.0, 0.2, N)
+    Z = np.array([_h(robot, p) for p in path]) + rng.normal(size=(N, 11)) * robot.channel_std
+    Z[5, 3] = np.inf  # non-finite
+    Z[9, :] = np.nan  # nothing measured
+    Z0 = Z.copy()
+    traj = solve_trajectory(robot, Z, paper_setting("B-3sigma", robot), initial=path[0] + [0.05, 0, 0, 0, 0, 0.1])
+    np.testing.assert_array_equal(Z, Z0)
+    assert traj.xyz_rpy.shape == (N, 6) and traj.status.shape == (N,)
+    assert traj.status[5] is Status.NONFINITE_MEASUREMENT and traj.status[9] is Status.TOO_FEW_MEASUREMENTS
+    assert np.isnan(traj.xyz_rpy[[5, 9]]).all()
+    good = traj.ok
+    assert good.sum() == N - 2
+    err = np.linalg.norm(traj.xyz_rpy[good, :3] - path[good, :3], axis=1)
+    assert err.max() < 0.03
+    # warm start: after the first sample, most samples need few iterations
+    assert np.median(traj.iterations[1:]) <= 1
