@@ -168,3 +168,14 @@ def test_trajectory_runner_warm_starts_and_survives_bad_samples(robot):
     assert err.max() < 0.03
     # warm start: after the first sample, most samples need few iterations
     assert np.median(traj.iterations[1:]) <= 1
+
+
+def test_factor_groupings_give_identical_steps(robot):
+    truth, z, guess = _noisy_problem(robot)
+    term = paper_setting("B-sigma", robot)
+    runs = [solve_sample(robot, z, guess, term, grouping=g) for g in ("channel", "sensor", "sample")]
+    for res in runs[1:]:
+        assert res.status is runs[0].status and res.iterations == runs[0].iterations
+        np.testing.assert_allclose(res.xyz_rpy, runs[0].xyz_rpy, atol=1e-12)
+    with pytest.raises(ValueError, match="grouping"):
+        solve_sample(robot, z, guess, term, grouping="bogus")

@@ -52,9 +52,10 @@ def _initial(args) -> np.ndarray:
     return guess
 
 
-def _print_summary(robot, frame, elapsed_s, truth=None, out=sys.stdout) -> None:
+def _print_summary(robot, frame, elapsed_s, truth=None, out=None) -> None:
     from .estimates import error_summary
 
+    out = sys.stdout if out is None else out
     n = len(frame)
     counts = frame["status"].value_counts()
     print(f"{n} samples in {elapsed_s:.2f} s ({1e3 * elapsed_s / max(n, 1):.3f} ms per sample)", file=out)

@@ -10,6 +10,7 @@ limit) come back as results with a status and a NaN pose, never as exceptions.
 from __future__ import annotations
 
 import functools
+import gc
 from dataclasses import dataclass
 
 import gtsam
@@ -33,6 +34,7 @@ from .uncertainty import condition_number, whitened_covariance
 __all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask"]
 
 _NAN6 = np.full(6, np.nan)
+GROUPINGS = ("sample", "sensor", "channel")
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,14 +71,16 @@ def sample_graph(
     key: int,
     cache: PoseModelCache,
     term: Termination | None = None,
-    grouping: str = "sensor",
+    grouping: str = "sample",
 ) -> gtsam.NonlinearFactorGraph:
     """Factor graph of one sample from whatever measurements it has (NaN = missing).
 
     ``grouping="channel"``: a CableLengthFactor per length, a SwivelAngleFactor per swivel
-    angle and one AttitudeFactor for the available attitude angles. ``grouping="sensor"``
-    (default, about 3x faster per iteration in Python callbacks): one factor per sensor type
-    (all lengths, all swivel angles, the attitude). Both give the same Gauss-Newton steps.
+    angle and one AttitudeFactor for the available attitude angles. ``grouping="sensor"``:
+    one factor per sensor type (all lengths, all swivel angles, the attitude).
+    ``grouping="sample"`` (default): one PoseMeasurementFactor with every available channel.
+    All give the same Gauss-Newton steps; fewer factors mean fewer Python callbacks per
+    iteration (sample: 2, channel: 18 for sensor set sli).
     """
     n = robot.n_cables
     thr = None if term is None else term.residual_tol
@@ -89,6 +93,12 @@ def sample_graph(
         for i in np.flatnonzero(avail[n : 2 * n]):
             c = n + i
             graph.add(SwivelAngleFactor(key, robot, int(i), z[c], std[c], None if thr is None else thr[c], cache))
+    elif grouping == "sample":
+        ch = tuple(int(c) for c in np.flatnonzero(avail))
+        idx = list(ch)
+        graph.add(PoseMeasurementFactor(key, robot, idx, z[idx], std[idx], None if thr is None else thr[idx],
+                                        cache, noise_model=_noise_model(robot, ch)))
+        return graph
     elif grouping == "sensor":
         for sl in (slice(0, n), slice(n, 2 * n)):
             ch = tuple(int(c) for c in np.flatnonzero(avail[sl]) + sl.start)
@@ -97,7 +107,7 @@ def sample_graph(
                 graph.add(PoseMeasurementFactor(key, robot, idx, z[idx], std[idx], None if thr is None else thr[idx],
                                                 cache, noise_model=_noise_model(robot, ch)))
     else:
-        raise ValueError(f"grouping: expected 'sensor' or 'channel', got {grouping!r}")
+        raise ValueError(f"grouping: expected 'sample', 'sensor' or 'channel', got {grouping!r}")
     att = [a for a in range(3) if avail[2 * n + a]]
     if att:
         ch = [2 * n + a for a in att]
@@ -132,7 +142,7 @@ def solve_sample(
     sensors: str | None = None,
     cache: PoseModelCache | None = None,
     covariance: bool = True,
-    grouping: str = "sensor",
+    grouping: str = "sample",
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
@@ -140,6 +150,8 @@ def solve_sample(
     m and rad, NaN where missing. ``sensors`` (e.g. ``"li"``) drops the other channels.
     ``initial``: gtsam.Pose3 or [x, y, z, roll, pitch, yaw]. ``grouping``: see :func:`sample_graph`.
     """
+    if grouping not in GROUPINGS:
+        raise ValueError(f"grouping: expected one of {GROUPINGS}, got {grouping!r}")
     m = robot.n_channels
     z = np.array(measurement, dtype=float)  # a copy: inputs are never modified
     if z.shape != (m,):
@@ -264,7 +276,7 @@ def solve_trajectory(
     sensors: str | None = None,
     progress: bool = False,
     covariance: bool = True,
-    grouping: str = "sensor",
+    grouping: str = "sample",
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -278,9 +290,15 @@ def solve_trajectory(
 
         rows = tqdm(rows, desc="dk", unit="sample", mininterval=0.5)
     results = []
-    for i in rows:
-        res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping)
-        if res.ok:
-            guess = res.world_T_platform
-        results.append(res)
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # no collector pauses inside the loop (nothing here makes reference cycles)
+    try:
+        for i in rows:
+            res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping)
+            if res.ok:
+                guess = res.world_T_platform
+            results.append(res)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return DKTrajectory.from_results(results)

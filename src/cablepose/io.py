@@ -101,7 +101,8 @@ def _numeric(frame: pd.DataFrame, source: str, is_csv: bool) -> pd.DataFrame:
                 raise LogFormatError(f"{_where(source, True, row)}, column '{col}': cannot read {s.iloc[row]!r} as a number")
             out[col] = vals.astype(float)
         else:
-            if pd.api.types.is_bool_dtype(s) or not (pd.api.types.is_numeric_dtype(s) or s.dtype == object):
+            textual = s.dtype == object or pd.api.types.is_string_dtype(s)
+            if pd.api.types.is_bool_dtype(s) or not (pd.api.types.is_numeric_dtype(s) or textual):
                 raise LogFormatError(f"{source}: column '{col}' has type {s.dtype}, expected numbers")
             vals = pd.to_numeric(s, errors="coerce")
             bad = vals.isna() & s.notna()
@@ -139,8 +140,8 @@ def read_log(path, robot: Robot) -> Log:
     if dec.size:
         i = int(dec[0]) + 1
         raise LogFormatError(
-            f"{_where(source, is_csv, int(rows[i]))}, column 't': time {t[i]!r} is not greater than "
-            f"the previous sample's {t[i - 1]!r} (time must be strictly increasing)"
+            f"{_where(source, is_csv, int(rows[i]))}, column 't': time {float(t[i])!r} is not greater than "
+            f"the previous sample's {float(t[i - 1])!r} (time must be strictly increasing)"
         )
     names = robot.channel_names
     Z = np.full((t.size, robot.n_channels), np.nan)
@@ -234,7 +235,7 @@ def write_table(frame: pd.DataFrame, path, metadata: dict | None = None) -> Path
             table = table.replace_schema_metadata(md)
         pq.write_table(table, path)
     else:
-        frame.to_csv(path, index=False, float_format="%.17g")
+        frame.to_csv(path, index=False)  # floats as repr: exact round trip
         if metadata is not None:
             _meta_path(path).write_text(json.dumps(metadata, indent=2, sort_keys=True))
     return path

@@ -91,6 +91,12 @@ def cable_kinematics(
 
 
 def _block(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_jacobians: bool) -> CableKinematics:
+    # invalid geometry divides by zero or takes sqrt of negatives: reported through ``valid``
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _block_body(robot, R, p, jacobians, point_jacobians)
+
+
+def _block_body(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_jacobians: bool) -> CableKinematics:
     geo = _geometry(robot)
     Rc = R.transpose(1, 2, 0)  # (3, 3, N): Rc[j, k] = R[:, j, k]
     # a_i = p + R a'_i                                          (3, N, n)
@@ -102,34 +108,32 @@ def _block(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_ja
     r = geo.r
     sigma = np.arctan2(ry, rx)
     ru = np.hypot(rx, ry)  # rho_u = rho . u_i, non-negative by construction of sigma
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cs, sn = rx / ru, ry / ru
-        t = rz / ru
-        disc = t * t + 1.0 - 2.0 * r / ru
-        valid = (ru > 0) & (disc > 0) & np.isfinite(disc)
-        S = np.sqrt(np.where(valid, disc, np.nan))
-        q = t + S
-        psi = 2.0 * np.arctan(q)
-        u = cs * geo.X + sn * geo.Y  # (3, N, n)
-        cpsi, spsi = np.cos(psi), np.sin(psi)
-        k_u = r * (1.0 + cpsi)
-        b = geo.D + k_u * u + (r * spsi) * geo.Z
-        ab = a - b
-        L = np.sqrt((ab * ab).sum(axis=0))
-        length = r * (np.pi - psi) + L
+    cs, sn = rx / ru, ry / ru
+    t = rz / ru
+    disc = t * t + 1.0 - 2.0 * r / ru
+    valid = (ru > 0) & (disc > 0) & np.isfinite(disc)
+    S = np.sqrt(np.where(valid, disc, np.nan))
+    q = t + S
+    psi = 2.0 * np.arctan(q)
+    u = cs * geo.X + sn * geo.Y  # (3, N, n)
+    cpsi, spsi = np.cos(psi), np.sin(psi)
+    k_u = r * (1.0 + cpsi)
+    b = geo.D + k_u * u + (r * spsi) * geo.Z
+    ab = a - b
+    L = np.sqrt((ab * ab).sum(axis=0))
+    length = r * (np.pi - psi) + L
     sigma = np.where(valid, sigma, np.nan)
-    a_arr, b_arr = np.moveaxis(a, 0, -1), np.moveaxis(b, 0, -1)
+    a_arr, b_arr = a.transpose(1, 2, 0), b.transpose(1, 2, 0)
     if not (jacobians or point_jacobians):
         return CableKinematics(a_arr, sigma, psi, b_arr, length, valid)
 
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ru2 = ru * ru
-        G = np.empty((3,) + a.shape)  # gradients w.r.t. a_i of l_i, sigma_i, psi_i: (3, 3, N, n)
-        np.divide(ab, L, out=G[0])  # dl/da: the wrapped-arc term cancels (SPEC section 2)
-        np.divide(rx * geo.Y - ry * geo.X, ru2, out=G[1])  # dsigma/da
-        # d rho_u / da = u (rho . du/dsigma = 0), d rho_z / da = z_i
-        dt = geo.Z / ru - (rz / ru2) * u
-        np.multiply(2.0 / (1.0 + q * q), dt + (t * dt + (r / ru2) * u) / S, out=G[2])  # dpsi/da
+    ru2 = ru * ru
+    G = np.empty((3,) + a.shape)  # gradients w.r.t. a_i of l_i, sigma_i, psi_i: (3, 3, N, n)
+    np.divide(ab, L, out=G[0])  # dl/da: the wrapped-arc term cancels (SPEC section 2)
+    np.divide(rx * geo.Y - ry * geo.X, ru2, out=G[1])  # dsigma/da
+    # d rho_u / da = u (rho . du/dsigma = 0), d rho_z / da = z_i
+    dt = geo.Z / ru - (rz / ru2) * u
+    np.multiply(2.0 / (1.0 + q * q), dt + (t * dt + (r / ru2) * u) / S, out=G[2])  # dpsi/da
     # rows g^T da/dxi with da/dxi = [-R [a']x, R]: with g_b = R^T g, [a' x g_b, g_b]
     gb = (G[:, :, None] * Rc[None, :, :, :, None]).sum(axis=1)  # (3, 3, N, n)
     A = geo.A  # (3, 1, n)
@@ -146,9 +150,9 @@ def _block(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_ja
         d_a = np.empty(a_arr.shape + (6,))
         d_a[..., :3] = -np.matmul(R[:, None], skew(Am)[None])
         d_a[..., 3:] = R[:, None]
-        w = np.moveaxis(cs * geo.Y - sn * geo.X, 0, -1)  # du/dsigma, (N, n, 3)
+        w = (cs * geo.Y - sn * geo.X).transpose(1, 2, 0)  # du/dsigma, (N, n, 3)
         # db = r (1 + cos psi) w dsigma + r (-sin psi u + cos psi z) dpsi
-        e_psi = np.moveaxis(r * (cpsi * geo.Z - spsi * u), 0, -1)
+        e_psi = (r * (cpsi * geo.Z - spsi * u)).transpose(1, 2, 0)
         e_sig = k_u[..., None] * w
         d_b = e_sig[..., :, None] * d_sigma[..., None, :] + e_psi[..., :, None] * d_psi[..., None, :]
     return CableKinematics(a_arr, sigma, psi, b_arr, length, valid, d_a, d_sigma, d_psi, d_b, d_l)

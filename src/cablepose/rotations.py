@@ -62,10 +62,11 @@ def rotation_from_rpy(rpy_rad: np.ndarray) -> np.ndarray:
 def rpy_from_rotation(R: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (..., 3) of rotation matrices (..., 3, 3); pitch in [-pi/2, pi/2]."""
     R = np.asarray(R, dtype=float)
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 2, 1], R[..., 2, 2]))
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return np.stack([roll, pitch, yaw], axis=-1)
+    out = np.empty(R.shape[:-2] + (3,))
+    np.arctan2(R[..., 2, 1], R[..., 2, 2], out=out[..., 0])
+    np.arctan2(-R[..., 2, 0], np.hypot(R[..., 2, 1], R[..., 2, 2]), out=out[..., 1])
+    np.arctan2(R[..., 1, 0], R[..., 0, 0], out=out[..., 2])
+    return out
 
 
 def rpy_jacobian(rpy_rad: np.ndarray) -> np.ndarray:
@@ -77,9 +78,8 @@ def rpy_jacobian(rpy_rad: np.ndarray) -> np.ndarray:
     rpy = np.asarray(rpy_rad, dtype=float)
     cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
     cp = np.cos(rpy[..., 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tp = np.tan(rpy[..., 1])
-        inv_cp = 1.0 / cp
+    tp = np.tan(rpy[..., 1])  # cos(pitch) is never exactly 0 in floating point
+    inv_cp = 1.0 / cp
     J = np.zeros(rpy.shape[:-1] + (3, 3))
     J[..., 0, 0] = 1.0
     J[..., 0, 1] = sr * tp

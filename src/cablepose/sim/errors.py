@@ -108,10 +108,12 @@ def _per_channel(robot: Robot, entry: dict, base: str, ch: np.ndarray, where: st
     """A parameter with unit suffix _m (length channels) and _deg (angle channels), in SI per channel."""
     is_angle = robot.angle_channels[ch]
     out = np.empty(ch.size)
-    for unit, mask, conv in (("_m", ~is_angle, 1.0), ("_deg", is_angle, np.pi / 180.0)):
+    units = (("_m", ~is_angle, 1.0), ("_deg", is_angle, np.pi / 180.0))
+    for unit, mask, _ in units:
+        if not mask.any() and base + unit in entry:
+            raise ErrorConfigError(f"{where}.{base}{unit}: given, but no selected channel is measured in {unit[1:]}")
+    for unit, mask, conv in units:
         if not mask.any():
-            if base + unit in entry:
-                raise ErrorConfigError(f"{where}.{base}{unit}: given, but no selected channel is measured in {unit[1:]}")
             continue
         key = base + unit
         if key in entry:
@@ -284,6 +286,8 @@ def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=
                 lengths = rng.geometric(min(1.0, 1.0 / mean_len), size=starts.size)
                 for s, L in zip(starts, lengths):
                     Z[s : s + L, c] = np.nan
-    ang = robot.angle_channels
-    Z[:, ang] = wrap_angle(Z[:, ang])
+    A = Z[:, robot.angle_channels]
+    out_of_range = (A > np.pi) | (A <= -np.pi)
+    if out_of_range.any():
+        Z[:, robot.angle_channels] = np.where(out_of_range, wrap_angle(A), A)
     return Z

@@ -1,0 +1,52 @@
+"""Command line: simulate -> estimate, demo, and clear errors."""
+
+import numpy as np
+import pandas as pd
+
+from cablepose.cli import main
+from cablepose.io import read_table
+
+
+def test_simulate_then_estimate_rows_out_equal_rows_in(tmp_path, capsys):
+    log = tmp_path / "run.csv"
+    png = tmp_path / "run.png"
+    assert main(["simulate", "--samples", "400", "--errors", "realistic", "--seed", "1", "--out", str(log), "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "simulated 400 samples" in out and "outside 10-200 N" in out and png.exists()
+    # knock out a few cells: a missing value and a whole missing row of measurements
+    df = pd.read_csv(log)
+    df.loc[10, "l2"] = np.nan
+    df.loc[20, ["l1", "l2", "l3", "l4", "sigma1", "sigma2", "sigma3", "sigma4", "roll", "pitch", "yaw"]] = np.nan
+    df.to_csv(log, index=False)
+    est = tmp_path / "est.parquet"
+    assert main(["estimate", str(log), "--sensors", "li", "--itc", "B", "--k-sigma", "3", "--quiet", "--out", str(est)]) == 0
+    out = capsys.readouterr().out
+    assert "errors vs ground truth" in out
+    e = read_table(est)
+    assert len(e) == 400
+    np.testing.assert_array_equal(e["t"].to_numpy(), df["t"].to_numpy())
+    assert e.loc[20, "status"] == "too_few_measurements" and np.isnan(e.loc[20, "x"])
+    assert e.loc[10, "status"].startswith("itc") and np.isnan(e.loc[10, "r_l2"])
+    for col in ("x", "y", "z", "roll", "pitch", "yaw", "status", "iterations", "mode", "std_x", "std_yaw", "r_l1", "condition"):
+        assert col in e.columns
+    assert (e["mode"] == "dk").all()
+
+
+def test_estimate_errors_name_file_line_and_column(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,l1,l2,l3,l4,roll,pitch,yaw\n0,1,1,1,1,0,0,0\n0.01,1,oops,1,1,0,0,0\n")
+    assert main(["estimate", str(bad), "--sensors", "li", "--out", str(tmp_path / "e.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.csv: line 3, column 'l2'" in err
+    good = tmp_path / "good.csv"
+    good.write_text(bad.read_text().replace("oops", "1"))
+    assert main(["estimate", str(good), "--sensors", "sli", "--out", str(tmp_path / "e.csv")]) == 2
+    assert "missing: sigma1" in capsys.readouterr().err
+    assert main(["estimate", str(bad), "--sensors", "li", "--robot", str(tmp_path / "none.toml"), "--out", "x.csv"]) == 2
+    assert "none.toml: cannot read robot file" in capsys.readouterr().err
+
+
+def test_demo_runs_and_reports_errors(capsys):
+    assert main(["demo", "--samples", "300", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "300 samples" in out and "position mean" in out
