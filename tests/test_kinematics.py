@@ -189,3 +189,25 @@ def test_sensor_mask(robot):
     assert sensor_mask(robot, "s").sum() == 4
     with pytest.raises(ValueError, match="unknown letter"):
         sensor_mask(robot, "lx")
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+angles = st.floats(-1.5, 1.5, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1e3, 1e3, allow_nan=False))
+def test_wrap_angle_property(x):
+    w = float(wrap_angle(x))
+    assert -np.pi < w <= np.pi
+    k = (x - w) / (2 * np.pi)
+    assert abs(k - round(k)) < 1e-9
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
+def test_rpy_round_trip_property(roll, pitch, yaw):
+    rpy = np.array([roll, pitch, yaw])
+    np.testing.assert_allclose(rpy_from_rotation(rotation_from_rpy(rpy)), rpy, atol=1e-9)
