@@ -71,22 +71,80 @@ def _print_summary(robot, frame, elapsed_s, truth=None, out=None) -> None:
         )
 
 
+def _prior(args):
+    from .motion import MotionPrior
+
+    return MotionPrior(speed_mps=args.prior_speed, angular_rate_radps=np.deg2rad(args.prior_rate_deg),
+                       model=args.prior_model, accel_mps2=args.prior_accel,
+                       angular_accel_radps2=np.deg2rad(args.prior_angular_accel_deg))
+
+
 def run_estimate(robot, log, args, mode: str):
-    """Estimate a log in the requested mode; returns (estimate frame, seconds)."""
-    from .dk import solve_trajectory
+    """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
     from .estimates import estimate_frame
 
     term = _termination(args, robot)
+    progress = not args.quiet
     t0 = time.perf_counter()
-    if mode == "dk":
-        traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors,
-                                progress=not args.quiet)
+    note = ""
+    if mode in ("dk", "batch"):
+        if mode == "dk":
+            from .dk import solve_trajectory
+
+            traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress)
+        else:
+            from .batch import solve_batch
+
+            traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
+                               guess_stride=args.guess_stride)
         elapsed = time.perf_counter() - t0
-        frame = estimate_frame(robot, log.t, traj.xyz_rpy, traj.status, traj.iterations, "dk", cost=traj.cost,
+        frame = estimate_frame(robot, log.t, traj.xyz_rpy, traj.status, traj.iterations, mode, cost=traj.cost,
                                grad_norm=traj.grad_norm, step_norm=traj.step_norm, condition=traj.condition,
                                covariance=traj.covariance, residuals=traj.residuals, message=traj.message)
-        return frame, elapsed
-    raise ValueError(f"--mode: unknown mode {mode!r}")
+        return frame, elapsed, note
+    if mode == "smooth":
+        from .smoother import smooth_trajectory
+
+        res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
+                                init_termination=term, marginals=not args.no_marginals, progress=progress)
+        note = f"smoother: {res.stop_reason} after {int(res.iterations[0]) if len(res.iterations) else 0} iterations"
+    elif mode == "window":
+        from .window import run_window
+
+        res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
+                         initial=_initial(args), init_termination=term, progress=progress)
+        note = res.stop_reason
+        if not args.no_marginals:  # per-row uncertainty: the DK covariance at the estimate (an upper bound)
+            res = _with_dk_covariance(robot, log, res, args.sensors)
+    else:
+        raise ValueError(f"--mode: unknown mode {mode!r}")
+    elapsed = time.perf_counter() - t0
+    frame = estimate_frame(robot, log.t, res.xyz_rpy, res.status, res.iterations, mode, cost=res.cost,
+                           covariance=res.covariance, residuals=res.residuals, message=res.message)
+    return frame, elapsed, note
+
+
+def _with_dk_covariance(robot, log, res, sensors):
+    """Fill the covariance of each solved row with (J^T Q^-1 J)^-1 of its own measurements."""
+    from dataclasses import replace
+
+    from .dk import measurement_matrix_mask
+    from .measurements import predict
+    from .rotations import rotation_from_rpy
+
+    Z = measurement_matrix_mask(robot, log.measurements, sensors)
+    used = np.isfinite(Z)
+    X = res.xyz_rpy
+    ok = np.isfinite(X).all(axis=1) & (used.sum(axis=1) >= 6)
+    cov = np.full((len(X), 6, 6), np.nan)
+    if ok.any():
+        J = predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3]).J
+        Jw = np.where(used[ok][..., None], J / robot.channel_std[:, None], 0.0)
+        H = Jw.transpose(0, 2, 1) @ Jw
+        good = np.linalg.eigvalsh(H)[:, 0] > 1e-12 * np.linalg.eigvalsh(H)[:, -1]
+        idx = np.flatnonzero(ok)[good]
+        cov[idx] = np.linalg.inv(H[good])
+    return replace(res, covariance=cov)
 
 
 def cmd_estimate(args) -> int:
@@ -95,8 +153,10 @@ def cmd_estimate(args) -> int:
     robot = load_robot(args.robot)
     log = read_log(args.log, robot)
     require_sensors(log, robot, args.sensors)
-    frame, elapsed = run_estimate(robot, log, args, args.mode)
+    frame, elapsed, note = run_estimate(robot, log, args, args.mode)
     write_table(frame, args.out)
+    if note:
+        print(note)
     _print_summary(robot, frame, elapsed, log.ground_truth)
     print(f"wrote {args.out}")
     return 0
@@ -184,13 +244,32 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log", help="log file (.csv or .parquet; SPEC section 9 columns)")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
     e.add_argument("--sensors", default="sli", help="sensor set: letters s (swivel), l (lengths), i (IMU); default sli")
-    e.add_argument("--mode", default="dk", choices=["dk"], help="dk: per-sample direct kinematics")
+    e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
+                   help="dk: per-sample DK on GTSAM, warm-started (default); batch: the same estimator vectorized "
+                        "in numpy; window: sliding-window smoother (iSAM2); smooth: whole-trajectory smoother")
     e.add_argument("--out", required=True, help="estimate table to write (.csv or .parquet)")
     e.add_argument("--initial-xyz-m", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="first-sample guess position (default the paper's zeta_0)")
     e.add_argument("--initial-rpy-deg", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
                    help="first-sample guess attitude in degrees")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = e.add_argument_group("batch mode")
+    g.add_argument("--guess", choices=["decimated", "imu"], default="decimated",
+                   help="per-sample starting guesses: DK on every GUESS_STRIDE-th sample, interpolated (default), "
+                        "or the IMU attitude with a least-squares position from the lengths")
+    g.add_argument("--guess-stride", type=int, default=300)
+    g = e.add_argument_group("smoothers (window, smooth)")
+    g.add_argument("--lag", type=float, default=1.0, help="window: lag in seconds (default 1)")
+    g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk")
+    g.add_argument("--prior-speed", type=float, default=0.02,
+                   help="motion prior: translation std per second between samples, m/s (default 0.02)")
+    g.add_argument("--prior-rate-deg", type=float, default=np.rad2deg(0.02),
+                   help="motion prior: rotation std per second, deg/s (default 1.15)")
+    g.add_argument("--prior-accel", type=float, default=0.01, help="constant velocity: m/s^2 (default 0.01)")
+    g.add_argument("--prior-angular-accel-deg", type=float, default=np.rad2deg(0.01),
+                   help="constant velocity: deg/s^2 (default 0.57)")
+    g.add_argument("--no-marginals", action="store_true",
+                   help="skip the per-row pose uncertainty (smooth: GTSAM marginals; window: DK covariance)")
     _add_termination_options(e)
     e.set_defaults(func=cmd_estimate)
 

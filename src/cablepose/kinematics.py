@@ -98,13 +98,15 @@ def _block(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_ja
 
 def _block_body(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, point_jacobians: bool) -> CableKinematics:
     geo = _geometry(robot)
-    Rc = R.transpose(1, 2, 0)  # (3, 3, N): Rc[j, k] = R[:, j, k]
+    Rc = np.ascontiguousarray(R.transpose(1, 2, 0))  # (3, 3, N): Rc[j, k] = R[:, j, k]
     # a_i = p + R a'_i                                          (3, N, n)
-    a = p.T[:, :, None] + (Rc[:, :, :, None] * geo.A[None]).sum(axis=1)
+    A = geo.A  # (3, 1, n)
+    a = p.T[:, :, None] + Rc[:, 0, :, None] * A[0] + Rc[:, 1, :, None] * A[1] + Rc[:, 2, :, None] * A[2]
     rho = a - geo.D
-    rx = (rho * geo.X).sum(axis=0)
-    ry = (rho * geo.Y).sum(axis=0)
-    rz = (rho * geo.Z).sum(axis=0)
+    X, Y, Z = geo.X, geo.Y, geo.Z
+    rx = rho[0] * X[0] + rho[1] * X[1] + rho[2] * X[2]
+    ry = rho[0] * Y[0] + rho[1] * Y[1] + rho[2] * Y[2]
+    rz = rho[0] * Z[0] + rho[1] * Z[1] + rho[2] * Z[2]
     r = geo.r
     sigma = np.arctan2(ry, rx)
     ru = np.hypot(rx, ry)  # rho_u = rho . u_i, non-negative by construction of sigma
@@ -135,8 +137,7 @@ def _block_body(robot: Robot, R: np.ndarray, p: np.ndarray, jacobians: bool, poi
     dt = geo.Z / ru - (rz / ru2) * u
     np.multiply(2.0 / (1.0 + q * q), dt + (t * dt + (r / ru2) * u) / S, out=G[2])  # dpsi/da
     # rows g^T da/dxi with da/dxi = [-R [a']x, R]: with g_b = R^T g, [a' x g_b, g_b]
-    gb = (G[:, :, None] * Rc[None, :, :, :, None]).sum(axis=1)  # (3, 3, N, n)
-    A = geo.A  # (3, 1, n)
+    gb = G[:, 0, None] * Rc[0, :, :, None] + G[:, 1, None] * Rc[1, :, :, None] + G[:, 2, None] * Rc[2, :, :, None]
     rows = np.empty((3, 6) + a.shape[1:])
     rows[:, 0] = A[1] * gb[:, 2] - A[2] * gb[:, 1]
     rows[:, 1] = A[2] * gb[:, 0] - A[0] * gb[:, 2]

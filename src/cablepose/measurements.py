@@ -103,9 +103,9 @@ class PoseModelCache:
     only on the robot and the pose, so the cache is exact (keyed on the pose's matrix bytes).
     """
 
-    def __init__(self, robot: Robot, size: int = 4):
+    def __init__(self, robot: Robot, size: int | None = 4):
         self.robot = robot
-        self._size = size
+        self._size = size  # None: keep everything until clear()
         self._store: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self.evaluations = 0
 
@@ -121,7 +121,25 @@ class PoseModelCache:
         for arr in out:
             arr.setflags(write=False)
         self._store[key] = out
-        if len(self._store) > self._size:
+        if self._size is not None and len(self._store) > self._size:
             self._store.popitem(last=False)
         self.evaluations += 1
         return out
+
+    def prefill(self, world_T_platform: np.ndarray) -> None:
+        """Evaluate many poses at once (vectorized) and keep them: (N, 4, 4) pose matrices,
+        exactly as ``Pose3.matrix()`` gives them (e.g. from ``gtsam.utilities.extractPose3``)."""
+        M = np.ascontiguousarray(world_T_platform, dtype=float).reshape(-1, 4, 4)
+        pred = predict(self.robot, M[:, :3, :3], M[:, :3, 3])
+        for arr in (pred.h, pred.J, pred.valid):
+            arr.setflags(write=False)
+        store = self._store
+        for i in range(M.shape[0]):
+            store[M[i].tobytes()] = (pred.h[i], pred.J[i], pred.valid[i])
+        self.evaluations += M.shape[0]
+        if self._size is not None:
+            while len(store) > self._size:
+                store.popitem(last=False)
+
+    def clear(self) -> None:
+        self._store.clear()

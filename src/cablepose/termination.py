@@ -36,7 +36,8 @@ PAPER_INITIAL_GUESS = np.array([0.5037, -0.5520, 0.5155, -0.1790, -0.1758, 0.008
 
 
 class Status(str, Enum):
-    """Why a solve stopped. The first four are solutions; the others carry a NaN pose."""
+    """Why a solve stopped. ITCs 2-5, ``smoothed`` and ``bridged`` are solutions; the others
+    carry a NaN pose."""
 
     RESIDUALS = "itc5_residuals"  # every |r_i| <= T_r,i (set B)
     RESIDUAL_NORM = "itc4_residual_norm"  # ||r|| <= T_r (set A)
@@ -49,7 +50,9 @@ class Status(str, Enum):
     NONFINITE_MEASUREMENT = "nonfinite_measurement"  # +-inf in a measurement
     DIVERGED = "diverged"  # non-finite or runaway pose
     SOLVER_ERROR = "solver_error"  # GTSAM raised
+    SMOOTHED = "smoothed"  # smoothers: pose from the measurements and the motion prior
     BRIDGED = "bridged"  # smoothers: no usable measurement; pose from the motion prior only
+    REJECTED = "rejected"  # sliding window: late or out-of-order sample, not used
 
     def __str__(self) -> str:  # pragma: no cover - trivial
         return self.value
@@ -59,7 +62,8 @@ class Status(str, Enum):
         return self in SUCCESS
 
 
-SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP})
+SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.SMOOTHED,
+                     Status.BRIDGED})
 
 # Integer codes for the vectorized rule; 0 = keep iterating.
 _CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]

@@ -1,0 +1,254 @@
+"""Batch direct kinematics: the per-sample estimator vectorized over samples in numpy.
+
+Same model (:func:`cablepose.measurements.predict`), same Gauss-Newton step
+dxi = -(J^T Q^-1 J)^-1 J^T Q^-1 r on the Pose3 tangent with GTSAM's retract, same ITC rule
+(:func:`cablepose.termination.stop_codes`), same statuses and checks, in the same order, as
+:func:`cablepose.dk.solve_sample`. Samples that stop are frozen; the others iterate on.
+
+Every sample needs its own starting guess (:func:`initial_guesses`): a sequential warm start
+on a decimated subsequence, interpolated, or the IMU attitude with a linear least-squares
+position from the cable lengths.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import fields
+
+import numpy as np
+
+from .dk import DKTrajectory, measurement_matrix_mask, solve_trajectory
+from .lie import retract
+from .measurements import predict
+from .robot import Robot
+from .rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
+from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+
+__all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
+
+# status codes: 1-5 are stop_codes' ITC codes (1-4 solutions, 5 = iteration limit)
+_LAST_OK = 4
+_RANK, _GEOMETRY, _NONFINITE, _TOO_FEW, _DIVERGED = 6, 7, 8, 9, 10
+_STATUSES = np.array([None] + [STATUS_BY_CODE[c] for c in range(1, 6)] + [
+    Status.RANK_DEFICIENT, Status.INVALID_GEOMETRY, Status.NONFINITE_MEASUREMENT,
+    Status.TOO_FEW_MEASUREMENTS, Status.DIVERGED], dtype=object)
+
+
+def guess_from_imu_and_lengths(robot: Robot, Z: np.ndarray, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample guess with no sequential dependency: attitude from the IMU channels and the
+    position from a least-squares fit of the cable lengths.
+
+    With R known, a_i = p + R a'_i lies on a sphere about d_i of radius l_i - delta_i, where
+    delta_i (the wound arc and the pulley offset) is taken from the model at the workspace
+    centre below the pulleys; a few vectorized Gauss-Newton steps on the sphere residuals,
+    started below the pulleys' centroid, give p. Returns (xyz_rpy (N, 6), ok (N,)); ok is
+    False where an IMU angle or a length is missing or the fit did not settle.
+    """
+    n = robot.n_cables
+    Z = np.asarray(Z, dtype=float)
+    rpy = Z[:, 2 * n : 2 * n + 3]
+    L = Z[:, :n]
+    ok = np.isfinite(rpy).all(axis=1) & np.isfinite(L).all(axis=1)
+    D = robot.entry_points_m
+    centre = D.mean(axis=0) - np.array([0.0, 0.0, 0.6 * np.ptp(D[:, 0]) + 0.5])
+    ref = predict(robot, np.eye(3), centre, jacobians=False)
+    a_ref = centre + robot.attachments_m
+    delta = ref.h[0, :n] - np.linalg.norm(a_ref - D, axis=1)
+    R = rotation_from_rpy(np.where(np.isfinite(rpy), rpy, 0.0))
+    c = D[None] - np.einsum("nij,cj->nci", R, robot.attachments_m)  # sphere centres for p, (N, n, 3)
+    rad = np.where(np.isfinite(L), L, 1.0) - delta
+    p = np.tile(centre, (Z.shape[0], 1))
+    for _ in range(iterations):
+        v = p[:, None, :] - c
+        dist = np.linalg.norm(v, axis=-1)
+        J = v / dist[..., None]
+        res = dist - rad
+        step = np.linalg.solve(J.transpose(0, 2, 1) @ J + 1e-9 * np.eye(3), np.einsum("nki,nk->ni", J, res)[..., None])
+        p = p - step[..., 0]
+    ok &= np.isfinite(p).all(axis=1) & (np.abs(res).max(axis=1) < 0.05)
+    out = np.concatenate([p, rpy], axis=1)
+    out[~ok] = np.nan
+    return out, ok
+
+
+def initial_guesses(
+    robot: Robot,
+    Z: np.ndarray,
+    termination: Termination,
+    *,
+    method: str = "decimated",
+    stride: int = 300,
+    first_guess=PAPER_INITIAL_GUESS,
+    sensors: str | None = None,
+) -> np.ndarray:
+    """Starting guesses (N, 6) that do not wait for the previous sample's solution.
+
+    ``decimated``: per-sample DK (warm-started) on every ``stride``-th row and the last,
+    interpolated linearly (yaw unwrapped) to every row; rows before the first or after the
+    last good decimated solution take the nearest one. ``imu``: see
+    :func:`guess_from_imu_and_lengths` (rows it cannot serve fall back to ``decimated``).
+    """
+    Zm = measurement_matrix_mask(robot, Z, sensors)
+    N = Zm.shape[0]
+    if method not in ("decimated", "imu"):
+        raise ValueError(f"initial guess method: expected 'decimated' or 'imu', got {method!r}")
+    if method == "imu":
+        guess, ok = guess_from_imu_and_lengths(robot, Zm)
+        if ok.all():
+            return guess
+        rest = initial_guesses(robot, Zm, termination, method="decimated", stride=stride, first_guess=first_guess)
+        guess[~ok] = rest[~ok]
+        return guess
+    keys = np.unique(np.r_[np.arange(0, N, max(1, int(stride))), N - 1]) if N else np.arange(0)
+    dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False)
+    good = dec.ok
+    if not good.any():
+        return np.tile(np.asarray(first_guess, dtype=float), (N, 1))
+    kx, X = keys[good], dec.xyz_rpy[good].copy()
+    X[:, 5] = np.unwrap(X[:, 5])
+    rows = np.arange(N)
+    out = np.stack([np.interp(rows, kx, X[:, j]) for j in range(6)], axis=1)
+    out[:, 3:] = wrap_angle(out[:, 3:])
+    return out
+
+
+def solve_batch(
+    robot: Robot,
+    measurements,
+    termination: Termination,
+    initial=None,
+    *,
+    sensors: str | None = None,
+    covariance: bool = True,
+    guess_method: str = "decimated",
+    guess_stride: int = 300,
+    workers: int | None = None,
+) -> DKTrajectory:
+    """Direct kinematics of every row of ``measurements`` (N, m) at once.
+
+    ``initial``: (N, 6) guesses [x, y, z, roll, pitch, yaw], or None for
+    :func:`initial_guesses` with ``guess_method`` and ``guess_stride``.
+    ``workers``: threads over contiguous blocks of rows (numpy's LAPACK loops and large
+    array operations release the GIL); default: the number of cores, at most 4.
+    Returns the same :class:`~cablepose.dk.DKTrajectory` as the per-sample runner.
+    """
+    Z = measurement_matrix_mask(robot, measurements, sensors)
+    N, m = Z.shape
+    if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
+        raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
+                         f"the robot has {m} channels")
+    if initial is None:
+        initial = initial_guesses(robot, Z, termination, method=guess_method, stride=guess_stride)
+    X0 = np.asarray(initial, dtype=float)
+    if X0.shape != (N, 6):
+        raise ValueError(f"initial: expected ({N}, 6) guesses [x, y, z, roll, pitch, yaw], got {X0.shape}")
+    workers = min(4, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+    if workers == 1 or N < 4096:
+        return _solve_rows(robot, Z, termination, X0, covariance)
+    bounds = np.linspace(0, N, workers + 1).astype(int)
+    blocks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    with ThreadPoolExecutor(workers) as pool:
+        parts = list(pool.map(lambda sl: _solve_rows(robot, Z[sl], termination, X0[sl], covariance), blocks))
+    return DKTrajectory(*(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
+
+
+def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool) -> DKTrajectory:
+    N, m = Z.shape
+    std = robot.channel_std
+    inv_std = 1.0 / std
+    ang = robot.angle_channels
+    used = np.isfinite(Z)
+    code_out = np.zeros(N, dtype=np.int8)  # index into _STATUSES
+    iterations = np.zeros(N, dtype=int)
+    cost = np.full(N, np.nan)
+    grad_norm = np.full(N, np.nan)
+    step_norm = np.full(N, np.inf)
+    condition = np.full(N, np.nan)
+    res_out = np.full((N, m), np.nan)
+    cov_out = np.full((N, 6, 6), np.nan)
+    X_out = np.full((N, 6), np.nan)
+
+    inf_rows = np.isinf(Z).any(axis=1)
+    code_out[inf_rows] = _NONFINITE
+    few = ~inf_rows & (used.sum(axis=1) < 6)
+    code_out[few] = _TOO_FEW
+
+    act = np.flatnonzero(~inf_rows & ~few)
+    R = rotation_from_rpy(X0[act, 3:])
+    p = X0[act, :3].copy()
+    k = 0
+    while act.size:
+        pred = predict(robot, R, p)
+        u = used[act]
+        r = pred.h - Z[act]
+        r[:, ang] = wrap_angle(r[:, ang])
+        r[~u] = np.nan
+        # 1. invalid geometry (on the channels in the problem)
+        bad_geo = (~pred.valid & u).any(axis=1)
+        # 2. whitened problem; unused channels get zero rows
+        wmask = u * inv_std
+        rw = np.where(u, r, 0.0) * inv_std
+        Jw = pred.J * wmask[..., None]
+        if bad_geo.any() or not u.all():
+            Jw[~(u & pred.valid)] = 0.0
+        grad = np.einsum("nki,nk->ni", Jw, rw)
+        gn = np.sqrt((grad * grad).sum(axis=1))
+        c = 0.5 * (rw * rw).sum(axis=1)
+        H = Jw.transpose(0, 2, 1) @ Jw
+        # 3. rank: condition number of the whitened Jacobian, sqrt of that of J^T Q^-1 J
+        ev = np.linalg.eigvalsh(np.where(bad_geo[:, None, None], np.eye(6), H))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        rank_bad = ~bad_geo & ~(cond <= termination.max_condition)
+        # 4. ITCs
+        code = stop_codes(termination, np.full(act.size, k), step_norm[act], gn, r, u)
+        code[rank_bad] = _RANK
+        code[bad_geo] = _GEOMETRY
+        done = code > 0
+
+        res_out[act] = r
+        cost[act] = np.where(bad_geo, np.nan, c)
+        grad_norm[act] = np.where(bad_geo, np.nan, gn)
+        condition[act] = np.where(bad_geo, np.nan, cond)
+        iterations[act] = k
+        code_out[act[done]] = code[done]
+        g = np.flatnonzero(done & (code <= _LAST_OK))
+        if g.size:
+            X_out[act[g], :3] = p[g]
+            X_out[act[g], 3:] = rpy_from_rotation(R[g])
+            if covariance:
+                cov_out[act[g]] = np.linalg.inv(H[g])
+        keep = ~done
+        act, R, p, H, grad = act[keep], R[keep], p[keep], H[keep], grad[keep]
+        if not act.size:
+            break
+        # 5. Gauss-Newton step on the tangent, GTSAM's retract, divergence check
+        dxi = -np.linalg.solve(H, grad[..., None])[..., 0]
+        R, p = retract(R, p, dxi)
+        k += 1
+        step_norm[act] = np.sqrt((dxi * dxi).sum(axis=1))
+        div = ~(np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1)
+                & (np.linalg.norm(p, axis=1) <= termination.max_position_m))
+        if div.any():
+            code_out[act[div]] = _DIVERGED
+            iterations[act[div]] = k
+            act, R, p = act[~div], R[~div], p[~div]
+
+    status = _STATUSES[code_out]
+    message = np.full(N, "", dtype=object)
+    for i in np.flatnonzero(code_out > _LAST_OK):
+        st = status[i]
+        if st is Status.NONFINITE_MEASUREMENT:
+            message[i] = f"{robot.channel_names[int(np.flatnonzero(np.isinf(Z[i]))[0])]} is infinite"
+        elif st is Status.TOO_FEW_MEASUREMENTS:
+            message[i] = f"{int(used[i].sum())} residuals, need at least 6"
+        elif st is Status.RANK_DEFICIENT:
+            message[i] = f"whitened Jacobian condition number {condition[i]:.3g} > {termination.max_condition:g}"
+        elif st is Status.INVALID_GEOMETRY:
+            message[i] = "an attachment point is inside a pulley circle or pitch is +-90 deg"
+        elif st is Status.MAX_ITERATIONS:
+            message[i] = "iteration limit reached"
+        elif st is Status.DIVERGED:
+            message[i] = f"position left the {termination.max_position_m:g} m bound"
+    return DKTrajectory(X_out, status, iterations, cost, grad_norm, step_norm, condition, cov_out, res_out, message)

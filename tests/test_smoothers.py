@@ -1,0 +1,165 @@
+"""Whole-trajectory and sliding-window smoothers."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from cablepose.batch import solve_batch
+from cablepose.estimates import pose_errors
+from cablepose.motion import MotionPrior, constant_velocity_factor
+from cablepose.sim.errors import load_errors
+from cablepose.sim.simulate import simulate
+from cablepose.sim.trajectories import Trajectory, paper_trajectory
+from cablepose.smoother import smooth_trajectory
+from cablepose.termination import Status, paper_setting
+from cablepose.window import SlidingWindow, run_window
+
+
+def _segment(robot, n, errors, seed=1, start=0):
+    full = paper_trajectory(rate_hz=100.0)
+    tr = Trajectory(full.t[start : start + n], full.controlled[start : start + n], full.description)
+    return simulate(robot, tr, load_errors(robot, errors), seed=seed)
+
+
+@pytest.fixture(scope="module")
+def clean(robot):
+    return _segment(robot, 600, "none")
+
+
+@pytest.fixture(scope="module")
+def noisy(robot):
+    return _segment(robot, 1500, "table3_gaussian", seed=4, start=20000)
+
+
+def _max_err(X, truth):
+    pos, ang = pose_errors(X, truth)
+    return pos.max(), ang.max()
+
+
+# priors that do not contradict the true motion: a loose random walk, or constant velocity
+LOOSE = MotionPrior(speed_mps=2.0, angular_rate_radps=2.0)
+CV = MotionPrior(speed_mps=2.0, angular_rate_radps=2.0, model="constant_velocity")
+
+
+@pytest.mark.parametrize("prior", [LOOSE, CV], ids=["random_walk", "constant_velocity"])
+def test_noise_free_data_gives_the_truth(robot, clean, prior):
+    s = smooth_trajectory(robot, clean.t, clean.measurements, prior=prior)
+    assert s.stop_reason == "converged" and s.ok.all()
+    pos, ang = _max_err(s.xyz_rpy, clean.truth)
+    # the statics make roll and pitch vary non-linearly along a straight segment: CV is only nearly true
+    tol = 1e-5 if prior.model == "random_walk" else 1e-4
+    assert pos < tol and ang < tol
+    if prior.model == "random_walk":
+        w = run_window(robot, clean.t, clean.measurements, 0.5, prior=prior)
+        pos, ang = _max_err(w.xyz_rpy, clean.truth)
+        assert pos < 1e-5 and ang < 1e-5
+
+
+def test_a_tight_random_walk_biases_toward_standing_still(robot, clean):
+    """The default prior (2 cm/s) trades a small lag on noise-free data for less noise."""
+    s = smooth_trajectory(robot, clean.t, clean.measurements)
+    pos, _ = _max_err(s.xyz_rpy, clean.truth)
+    assert 1e-5 < pos < 2e-3
+
+
+def test_smoothers_beat_dk_on_noisy_data(robot, noisy):
+    dk = solve_batch(robot, noisy.measurements, paper_setting("B-3sigma", robot))
+    e_dk = pose_errors(dk.xyz_rpy, noisy.truth)[0].mean()
+    s = smooth_trajectory(robot, noisy.t, noisy.measurements)
+    w = run_window(robot, noisy.t, noisy.measurements, 1.0, initial=noisy.truth[0])
+    e_s = pose_errors(s.xyz_rpy, noisy.truth)[0].mean()
+    e_w = pose_errors(w.xyz_rpy, noisy.truth)[0].mean()
+    assert e_s < e_dk / 2 and e_w < e_dk / 2, (e_dk, e_s, e_w)
+
+
+def test_window_longer_than_the_log_gives_the_whole_trajectory_answer(robot, noisy):
+    sub = slice(0, 400)
+    s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12)
+    w = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0])
+    pos, ang = pose_errors(w.xyz_rpy, s.xyz_rpy)
+    assert pos.max() < 1e-5 and ang.max() < 1e-5
+
+
+def test_missing_measurements_and_failed_samples_break_neither_smoother(robot, noisy):
+    Z = noisy.measurements[:500].copy()
+    Z[100:110] = np.nan  # nothing measured for 0.1 s
+    Z[200, :4] = np.nan  # lengths missing
+    Z[300, 2] = np.inf  # a broken reading
+    Z[400, [0, 1, 4, 5, 6, 7, 8, 9]] = np.nan  # 3 residuals left: DK fails, smoothers bridge
+    Z0 = Z.copy()
+    t = noisy.t[:500]
+    s = smooth_trajectory(robot, t, Z)
+    w = run_window(robot, t, Z, 1.0)
+    np.testing.assert_array_equal(Z, Z0)
+    for res in (s, w):
+        assert res.xyz_rpy.shape == (500, 6) and np.isfinite(res.xyz_rpy).all()
+        assert all(res.status[i] is Status.BRIDGED for i in range(100, 110))
+        assert res.status[300] is Status.SMOOTHED and "infinite" in res.message[300]
+        pos, _ = pose_errors(res.xyz_rpy, noisy.truth[:500])
+        assert pos.max() < 0.01
+    dk = solve_batch(robot, Z, paper_setting("B-3sigma", robot))
+    assert not dk.ok[400] and s.ok[400]
+
+
+def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy, monkeypatch):
+    w = SlidingWindow(robot, 0.5, initial=noisy.truth[0])
+    ups = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(50)]
+    assert all(u.status is Status.SMOOTHED for u in ups)
+    late = w.add(noisy.t[10], noisy.measurements[10])
+    assert late.status is Status.REJECTED and "out of order" in late.message and late.key is None
+    same = w.add(noisy.t[49], noisy.measurements[49])
+    assert same.status is Status.REJECTED
+    # a fault inside GTSAM: the next update raises once
+    real = w._smoother.update
+    calls = {"n": 0}
+
+    class Boom:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def update(self, *a):
+            calls["n"] += 1
+            raise RuntimeError("map::at")
+
+    w._smoother = Boom(w._smoother)
+    up = w.add(noisy.t[50], noisy.measurements[50])
+    assert calls["n"] == 1 and w.restarts == 1 and "restarted" in up.message
+    assert up.status is Status.SMOOTHED and np.linalg.norm(up.xyz_rpy[:3] - noisy.truth[50, :3]) < 0.01
+    nxt = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(51, 120)]
+    assert all(u.status is Status.SMOOTHED for u in nxt)
+    assert np.linalg.norm(nxt[-1].xyz_rpy[:3] - noisy.truth[119, :3]) < 0.01
+    del real
+
+
+def test_constant_velocity_factor_jacobians(robot):
+    rng = np.random.default_rng(7)
+    prior = MotionPrior(model="constant_velocity")
+    for _ in range(20):
+        poses = [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.3, 3)), rng.normal(0, 0.5, 3)) for _ in range(3)]
+        f = constant_velocity_factor(0, 1, 2, 0.01, 0.012, prior)
+        values = gtsam.Values()
+        for k, T in enumerate(poses):
+            values.insert(k, T)
+        lin = f.linearize(values)
+        A, b = lin.jacobian()
+        num = np.zeros_like(A)
+        for col in range(18):
+            d = np.zeros(18)
+            d[col] = 1e-6
+            vp, vm = gtsam.VectorValues(), gtsam.VectorValues()
+            for k in range(3):
+                vp.insert(k, d[6 * k : 6 * k + 6])
+                vm.insert(k, -d[6 * k : 6 * k + 6])
+            num[:, col] = (f.whitenedError(values.retract(vp)) - f.whitenedError(values.retract(vm))) / 2e-6
+        assert np.max(np.abs(A - num) / np.maximum(1.0, np.abs(num))) < 1e-6
+
+
+def test_marginal_covariances_on_request(robot, noisy):
+    s = smooth_trajectory(robot, noisy.t[:200], noisy.measurements[:200], marginals=True)
+    assert np.isfinite(s.covariance).all()
+    dk = solve_batch(robot, noisy.measurements[:200], paper_setting("B-sigma", robot))
+    # the smoother knows more than any single sample
+    assert np.all(np.trace(s.covariance[:, 3:, 3:], axis1=1, axis2=2) < np.trace(dk.covariance[:, 3:, 3:], axis1=1, axis2=2))
