@@ -7,6 +7,8 @@ from .measurement_factors import (
     InvalidGeometryError,
     PoseMeasurementFactor,
     SwivelAngleFactor,
+    robot_noise_model,
+    sample_factor,
 )
 
 __all__ = [
@@ -16,4 +18,6 @@ __all__ = [
     "InvalidGeometryError",
     "PoseMeasurementFactor",
     "SwivelAngleFactor",
+    "robot_noise_model",
+    "sample_factor",
 ]

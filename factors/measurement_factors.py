@@ -25,6 +25,8 @@ from cablepose.rotations import wrap_angle
 
 __all__ = [
     "PoseMeasurementFactor",
+    "sample_factor",
+    "robot_noise_model",
     "CableLengthFactor",
     "SwivelAngleFactor",
     "AttitudeFactor",
@@ -195,3 +197,23 @@ class AttitudeFactor(PoseMeasurementFactor):
             thresholds_rad = k_sigma * robot.channel_std[ch]
         super().__init__(key, robot, ch, measurement_rad, std, thresholds_rad, cache)
         self.angles = angles
+
+
+@functools.lru_cache(maxsize=4096)
+def robot_noise_model(robot: Robot, channels: tuple[int, ...]) -> gtsam.noiseModel.Base:
+    """Diagonal noise model of the robot's standard deviations for these channels (shared:
+    noise models are immutable, and building one per factor costs more than the factor)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(robot.channel_std[list(channels)])
+
+
+def sample_factor(key: int, robot: Robot, z: np.ndarray, cache: PoseModelCache | None = None,
+                  thresholds: np.ndarray | None = None) -> PoseMeasurementFactor | None:
+    """One factor with every finite channel of a sample's measurement vector ``z`` (m,)
+    (NaN and inf are left out), weighted by the robot's standard deviations; None if none is finite."""
+    ch = np.flatnonzero(np.isfinite(z))
+    if ch.size == 0:
+        return None
+    chans = tuple(int(c) for c in ch)
+    return PoseMeasurementFactor(key, robot, ch, z[ch], robot.channel_std[ch],
+                                 None if thresholds is None else thresholds[ch], cache,
+                                 noise_model=robot_noise_model(robot, chans))

@@ -9,7 +9,7 @@ from cablepose.dk import solve_sample
 from cablepose.lie import retract
 from cablepose.measurements import predict
 from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
-from cablepose.termination import Status, paper_setting, set_a, set_b
+from cablepose.termination import Status, paper_setting, set_a
 
 
 def _problem(robot, count, seed, noise=True):

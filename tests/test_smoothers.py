@@ -77,7 +77,11 @@ def test_window_longer_than_the_log_gives_the_whole_trajectory_answer(robot, noi
     s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12)
     w = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0])
     pos, ang = pose_errors(w.xyz_rpy, s.xyz_rpy)
-    assert pos.max() < 1e-5 and ang.max() < 1e-5
+    assert pos.max() < 5e-5 and ang.max() < 5e-5  # iSAM2 relinearizes only above 0.01 (tangent)
+    tight = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0],
+                       relinearize_threshold=1e-4)
+    pos, ang = pose_errors(tight.xyz_rpy, s.xyz_rpy)
+    assert pos.max() < 1e-6 and ang.max() < 1e-6
 
 
 def test_missing_measurements_and_failed_samples_break_neither_smoother(robot, noisy):

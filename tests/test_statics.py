@@ -5,7 +5,6 @@ import pytest
 
 from cablepose.sim.statics import equilibrium_residual, gravity_wrench, solve_statics, wrench_matrix
 from cablepose.sim.trajectories import paper_setpoints, paper_trajectory, polyline, workspace_grid
-from cablepose.rotations import rotation_from_rpy
 
 
 def test_spec_check_values(robot):

@@ -78,16 +78,18 @@ def initial_guesses(
     termination: Termination,
     *,
     method: str = "decimated",
-    stride: int = 300,
+    stride: int = 50,
     first_guess=PAPER_INITIAL_GUESS,
     sensors: str | None = None,
 ) -> np.ndarray:
     """Starting guesses (N, 6) that do not wait for the previous sample's solution.
 
-    ``decimated``: per-sample DK (warm-started) on every ``stride``-th row and the last,
-    interpolated linearly (yaw unwrapped) to every row; rows before the first or after the
-    last good decimated solution take the nearest one. ``imu``: see
-    :func:`guess_from_imu_and_lengths` (rows it cannot serve fall back to ``decimated``).
+    ``decimated``: DK on every ``stride``-th row and the last (the key rows), interpolated
+    linearly (yaw unwrapped) to every row; rows before the first or after the last good key
+    take the nearest one. The keys are solved by batch DK from their IMU/length guesses when
+    every key has those, else by the per-sample path warm-started key to key.
+    ``imu``: see :func:`guess_from_imu_and_lengths` (rows it cannot serve fall back to
+    ``decimated``).
     """
     Zm = measurement_matrix_mask(robot, Z, sensors)
     N = Zm.shape[0]
@@ -101,7 +103,11 @@ def initial_guesses(
         guess[~ok] = rest[~ok]
         return guess
     keys = np.unique(np.r_[np.arange(0, N, max(1, int(stride))), N - 1]) if N else np.arange(0)
-    dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False)
+    key_guess, key_ok = guess_from_imu_and_lengths(robot, Zm[keys])
+    if key_ok.all():  # no sequential pass at all: batch DK on the keys from their IMU/length guesses
+        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1)
+    else:  # sequential warm start along the keys
+        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False)
     good = dec.ok
     if not good.any():
         return np.tile(np.asarray(first_guess, dtype=float), (N, 1))
@@ -122,7 +128,7 @@ def solve_batch(
     sensors: str | None = None,
     covariance: bool = True,
     guess_method: str = "decimated",
-    guess_stride: int = 300,
+    guess_stride: int = 50,
     workers: int | None = None,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.

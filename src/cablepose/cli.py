@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -257,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--guess", choices=["decimated", "imu"], default="decimated",
                    help="per-sample starting guesses: DK on every GUESS_STRIDE-th sample, interpolated (default), "
                         "or the IMU attitude with a least-squares position from the lengths")
-    g.add_argument("--guess-stride", type=int, default=300)
+    g.add_argument("--guess-stride", type=int, default=50)
     g = e.add_argument_group("smoothers (window, smooth)")
     g.add_argument("--lag", type=float, default=1.0, help="window: lag in seconds (default 1)")
     g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk")

@@ -9,7 +9,6 @@ limit) come back as results with a status and a NaN pose, never as exceptions.
 
 from __future__ import annotations
 
-import functools
 import gc
 from dataclasses import dataclass
 
@@ -23,6 +22,8 @@ from cablepose.factors import (
     InvalidGeometryError,
     PoseMeasurementFactor,
     SwivelAngleFactor,
+    robot_noise_model,
+    sample_factor,
 )
 
 from .measurements import PoseModelCache, residuals, sensor_mask
@@ -59,12 +60,6 @@ class DKResult:
         return self.status.ok
 
 
-@functools.lru_cache(maxsize=4096)
-def _noise_model(robot: Robot, channels: tuple[int, ...]) -> gtsam.noiseModel.Base:
-    """Diagonal noise model of the robot's standard deviations for these channels (shared)."""
-    return gtsam.noiseModel.Diagonal.Sigmas(robot.channel_std[list(channels)])
-
-
 def sample_graph(
     robot: Robot,
     z: np.ndarray,
@@ -94,10 +89,9 @@ def sample_graph(
             c = n + i
             graph.add(SwivelAngleFactor(key, robot, int(i), z[c], std[c], None if thr is None else thr[c], cache))
     elif grouping == "sample":
-        ch = tuple(int(c) for c in np.flatnonzero(avail))
-        idx = list(ch)
-        graph.add(PoseMeasurementFactor(key, robot, idx, z[idx], std[idx], None if thr is None else thr[idx],
-                                        cache, noise_model=_noise_model(robot, ch)))
+        f = sample_factor(key, robot, z, cache, thr)
+        if f is not None:
+            graph.add(f)
         return graph
     elif grouping == "sensor":
         for sl in (slice(0, n), slice(n, 2 * n)):
@@ -105,7 +99,7 @@ def sample_graph(
             if ch:
                 idx = list(ch)
                 graph.add(PoseMeasurementFactor(key, robot, idx, z[idx], std[idx], None if thr is None else thr[idx],
-                                                cache, noise_model=_noise_model(robot, ch)))
+                                                cache, noise_model=robot_noise_model(robot, ch)))
     else:
         raise ValueError(f"grouping: expected 'sample', 'sensor' or 'channel', got {grouping!r}")
     att = [a for a in range(3) if avail[2 * n + a]]

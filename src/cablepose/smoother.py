@@ -12,13 +12,12 @@ lookup. Started from batch DK.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
-from cablepose.factors import InvalidGeometryError, PoseMeasurementFactor
+from cablepose.factors import InvalidGeometryError, sample_factor
 
 from .dk import measurement_matrix_mask
 from .measurements import PoseModelCache, predict, residuals
@@ -47,11 +46,6 @@ class SmoothResult:
         return np.array([s.ok for s in self.status], dtype=bool)
 
 
-@functools.lru_cache(maxsize=4096)
-def _noise(robot: Robot, channels: tuple[int, ...]):
-    return gtsam.noiseModel.Diagonal.Sigmas(robot.channel_std[list(channels)])
-
-
 def measurement_factors(robot: Robot, Z: np.ndarray, cache: PoseModelCache, key0: int = 0):
     """One PoseMeasurementFactor per row with finite measurements. Returns (graph, has (N,),
     messages (N,)); infinite readings are dropped and said so."""
@@ -62,11 +56,8 @@ def measurement_factors(robot: Robot, Z: np.ndarray, cache: PoseModelCache, key0
     msg = np.full(N, "", dtype=object)
     for i in np.flatnonzero(np.isinf(Z).any(axis=1)):
         msg[i] = "infinite reading(s) dropped: " + ", ".join(np.array(robot.channel_names)[np.isinf(Z[i])])
-    std = robot.channel_std
     for i in np.flatnonzero(has):
-        ch = np.flatnonzero(finite[i])
-        key = tuple(int(c) for c in ch)
-        graph.add(PoseMeasurementFactor(key0 + int(i), robot, ch, Z[i, ch], std[ch], None, cache, noise_model=_noise(robot, key)))
+        graph.add(sample_factor(key0 + int(i), robot, Z[i], cache))
     return graph, has, msg
 
 

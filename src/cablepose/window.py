@@ -14,14 +14,13 @@ smoother raises, it is restarted from the last good pose and the run goes on.
 
 from __future__ import annotations
 
-import functools
 from collections import deque
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from cablepose.factors import PoseMeasurementFactor
+from cablepose.factors import sample_factor
 
 from .dk import solve_sample
 from .measurements import PoseModelCache, sensor_mask
@@ -45,11 +44,6 @@ class WindowUpdate:
     message: str = ""
 
 
-@functools.lru_cache(maxsize=4096)
-def _noise(robot: Robot, channels: tuple[int, ...]):
-    return gtsam.noiseModel.Diagonal.Sigmas(robot.channel_std[list(channels)])
-
-
 class SlidingWindow:
     """Fixed-lag smoother over the last ``lag_s`` seconds, fed one sample at a time."""
 
@@ -62,7 +56,7 @@ class SlidingWindow:
         sensors: str | None = None,
         initial=PAPER_INITIAL_GUESS,
         init_termination: Termination | None = None,
-        relinearize_threshold: float = 1e-3,
+        relinearize_threshold: float = 0.01,
         relinearize_skip: int = 1,
         wildfire_threshold: float = 0.0,
         anchor_sigma: float = 1.0,
@@ -159,8 +153,7 @@ class SlidingWindow:
                 has = False
                 msg = msg or "measurement dropped: the model is invalid at the predicted pose"
         if has:
-            graph.add(PoseMeasurementFactor(key, self.robot, ch, z[ch], self.robot.channel_std[ch], None, self._cache,
-                                            noise_model=_noise(self.robot, tuple(int(c) for c in ch))))
+            graph.add(sample_factor(key, self.robot, z, self._cache))
         values.insert(key, guess)
         self._smoother.update(graph, values, {key: t})
         pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(key))

@@ -280,7 +280,7 @@ def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=
             sign = rng.choice([-1.0, 1.0], size=(N, ch.size))
             Z[:, ch] += hit * sign * P["magnitude"]
         elif k == "dropouts":
-            for j, c in enumerate(ch):
+            for c in ch:
                 starts = np.flatnonzero(rng.random(N) < P["rate_hz"] * dt)
                 mean_len = max(P["mean_duration_s"] / np.median(dt), 1.0)
                 lengths = rng.geometric(min(1.0, 1.0 / mean_len), size=starts.size)
