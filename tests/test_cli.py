@@ -50,3 +50,28 @@ def test_demo_runs_and_reports_errors(capsys):
     assert main(["demo", "--samples", "300", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "300 samples" in out and "position mean" in out
+
+
+import pytest
+
+
+@pytest.mark.parametrize("mode", ["dk", "batch", "window", "smooth"])
+def test_every_mode_writes_the_same_table(tmp_path, mode, capsys):
+    log = tmp_path / "run.parquet"
+    assert main(["simulate", "--samples", "300", "--rate", "100", "--seed", "3", "--out", str(log)]) == 0
+    df = pd.read_parquet(log)
+    df.loc[50:54, ["l1", "l2", "l3", "l4", "sigma1", "sigma2", "sigma3", "sigma4", "roll", "pitch", "yaw"]] = np.nan
+    df.to_parquet(log)
+    est = tmp_path / f"{mode}.csv"
+    assert main(["estimate", str(log), "--mode", mode, "--quiet", "--out", str(est)]) == 0
+    e = read_table(est)
+    assert len(e) == 300 and (e["mode"] == mode).all()
+    assert list(e.columns[:9]) == ["t", "x", "y", "z", "roll", "pitch", "yaw", "status", "iterations"]
+    good = e["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step", "smoothed", "bridged"])
+    assert good.sum() >= 295
+    assert np.isfinite(e.loc[good, ["std_x", "std_y", "std_z", "std_roll", "std_pitch", "std_yaw"]].to_numpy()).all()
+    if mode in ("window", "smooth"):
+        assert (e.loc[50:54, "status"] == "bridged").all() and np.isfinite(e.loc[50:54, "x"]).all()
+    else:
+        assert (e.loc[50:54, "status"] == "too_few_measurements").all() and e.loc[50:54, "x"].isna().all()
+    assert "errors vs ground truth" in capsys.readouterr().out

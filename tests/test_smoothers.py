@@ -167,3 +167,22 @@ def test_marginal_covariances_on_request(robot, noisy):
     dk = solve_batch(robot, noisy.measurements[:200], paper_setting("B-sigma", robot))
     # the smoother knows more than any single sample
     assert np.all(np.trace(s.covariance[:, 3:, 3:], axis1=1, axis2=2) < np.trace(dk.covariance[:, 3:, 3:], axis1=1, axis2=2))
+
+
+def test_window_reports_marginal_covariances(robot, noisy):
+    w = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
+    assert np.isfinite(w.covariance).all()
+    std = np.sqrt(np.diagonal(w.covariance, axis1=1, axis2=2))
+    assert np.all(std[:, 3:] < 0.003)  # sub-3 mm position std with sli at 100 Hz
+    no = run_window(robot, noisy.t[:50], noisy.measurements[:50], 0.5, covariance=False)
+    assert np.isnan(no.covariance).all()
+
+
+def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
+    X0 = noisy.truth[:100].copy()
+    X0[40, :3] = robot.entry_points_m[0] - robot.attachments_m[0]  # a_1 on d_1: model invalid
+    X0[40, 3:] = 0.0
+    s = smooth_trajectory(robot, noisy.t[:100], noisy.measurements[:100], initial=X0)
+    assert s.status[40] is Status.BRIDGED and "invalid at the starting pose" in s.message[40]
+    assert s.stop_reason == "converged"
+    assert np.linalg.norm(s.xyz_rpy[40, :3] - noisy.truth[40, :3]) < 0.01

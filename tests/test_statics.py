@@ -30,7 +30,7 @@ def test_wrench_matrix_by_hand_at_the_centre(robot):
 
 def test_equilibrium_residual_along_the_whole_eq18_path(robot):
     tr = paper_trajectory(rate_hz=10.0)  # the whole 36.5 m path, every 1 mm
-    res = solve_statics(robot, tr.controlled, path_stride=50)
+    res = solve_statics(robot, tr.controlled, path_spacing_m=0.005)
     assert res.converged.all()
     resid = equilibrium_residual(robot, res.xyz_rpy, res.tensions_n)
     assert np.abs(resid).max() < 1e-9
@@ -42,9 +42,20 @@ def test_equilibrium_residual_along_the_whole_eq18_path(robot):
 
 def test_path_continuation_equals_pointwise_solution(robot):
     tr = paper_trajectory(rate_hz=2.0)
-    a = solve_statics(robot, tr.controlled[:2000], path_stride=50)
+    a = solve_statics(robot, tr.controlled[:2000], path_spacing_m=0.05)
     b = solve_statics(robot, tr.controlled[:2000])
     np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, atol=1e-9)
+    np.testing.assert_allclose(a.tensions_n, b.tensions_n, atol=1e-7)
+
+
+def test_sparse_path_stays_on_the_physical_branch(robot):
+    """300 samples over the whole 36.5 m raster: no interpolation across 12 cm gaps."""
+    tr = paper_trajectory(samples=300)
+    sparse = solve_statics(robot, tr.controlled, path_spacing_m=0.005)
+    direct = solve_statics(robot, tr.controlled)
+    assert sparse.converged.all()
+    np.testing.assert_allclose(sparse.xyz_rpy, direct.xyz_rpy, atol=1e-9)
+    assert np.abs(sparse.xyz_rpy[:, 3:5]).max() < np.deg2rad(12)
 
 
 def test_non_convergence_and_slack_are_reported(robot):

@@ -111,39 +111,15 @@ def run_estimate(robot, log, args, mode: str):
         from .window import run_window
 
         res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
-                         initial=_initial(args), init_termination=term, progress=progress)
+                         initial=_initial(args), init_termination=term, progress=progress,
+                         covariance=not args.no_marginals)
         note = res.stop_reason
-        if not args.no_marginals:  # per-row uncertainty: the DK covariance at the estimate (an upper bound)
-            res = _with_dk_covariance(robot, log, res, args.sensors)
     else:
         raise ValueError(f"--mode: unknown mode {mode!r}")
     elapsed = time.perf_counter() - t0
     frame = estimate_frame(robot, log.t, res.xyz_rpy, res.status, res.iterations, mode, cost=res.cost,
                            covariance=res.covariance, residuals=res.residuals, message=res.message)
     return frame, elapsed, note
-
-
-def _with_dk_covariance(robot, log, res, sensors):
-    """Fill the covariance of each solved row with (J^T Q^-1 J)^-1 of its own measurements."""
-    from dataclasses import replace
-
-    from .dk import measurement_matrix_mask
-    from .measurements import predict
-    from .rotations import rotation_from_rpy
-
-    Z = measurement_matrix_mask(robot, log.measurements, sensors)
-    used = np.isfinite(Z)
-    X = res.xyz_rpy
-    ok = np.isfinite(X).all(axis=1) & (used.sum(axis=1) >= 6)
-    cov = np.full((len(X), 6, 6), np.nan)
-    if ok.any():
-        J = predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3]).J
-        Jw = np.where(used[ok][..., None], J / robot.channel_std[:, None], 0.0)
-        H = Jw.transpose(0, 2, 1) @ Jw
-        good = np.linalg.eigvalsh(H)[:, 0] > 1e-12 * np.linalg.eigvalsh(H)[:, -1]
-        idx = np.flatnonzero(ok)[good]
-        cov[idx] = np.linalg.inv(H[good])
-    return replace(res, covariance=cov)
 
 
 def cmd_estimate(args) -> int:
@@ -268,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prior-angular-accel-deg", type=float, default=np.rad2deg(0.01),
                    help="constant velocity: deg/s^2 (default 0.57)")
     g.add_argument("--no-marginals", action="store_true",
-                   help="skip the per-row pose uncertainty (smooth: GTSAM marginals; window: DK covariance)")
+                   help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     _add_termination_options(e)
     e.set_defaults(func=cmd_estimate)
 

@@ -23,7 +23,7 @@ from .dk import measurement_matrix_mask
 from .measurements import PoseModelCache, predict, residuals
 from .motion import MotionPrior, motion_factors
 from .robot import Robot
-from .rotations import pose_from_xyz_rpy, rpy_from_rotation, wrap_angle
+from .rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from .termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["SmoothResult", "smooth_trajectory", "measurement_factors", "pose_matrices", "interpolate_failed"]
@@ -122,7 +122,14 @@ def smooth_trajectory(
             raise ValueError(f"initial: expected ({N}, 6), got {X0.shape}")
     cache = PoseModelCache(robot, size=None)
     Zs = np.where(np.isinf(Z), np.nan, Z)
-    graph, has, message = measurement_factors(robot, Z, cache)
+    # a sample whose model is invalid at its starting pose cannot enter the graph: bridge it
+    start_valid = predict(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], jacobians=False).valid
+    bad_start = (~start_valid & np.isfinite(Zs)).any(axis=1)
+    Zg = Z.copy()
+    Zg[bad_start] = np.nan
+    graph, has, message = measurement_factors(robot, Zg, cache)
+    for i in np.flatnonzero(bad_start):
+        message[i] = "measurement dropped: the model is invalid at the starting pose"
     graph.push_back(motion_factors(t, prior))
     # a very weak prior on the first pose fixes the gauge if no sample measures enough
     graph.add(gtsam.PriorFactorPose3(0, pose_from_xyz_rpy(X0[0]), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))

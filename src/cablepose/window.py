@@ -95,6 +95,10 @@ class SlidingWindow:
         """Current estimate [x, y, z, roll, pitch, yaw] of a key still in the window."""
         return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(key))
 
+    def covariance(self, key: int) -> np.ndarray:
+        """Marginal covariance (6, 6) of a key still in the window (tangent [omega, v])."""
+        return np.array(self._smoother.marginalCovariance(key))
+
     def window_keys(self) -> list[tuple[int, float]]:
         return list(self._window)
 
@@ -183,14 +187,17 @@ def run_window(
     sensors: str | None = None,
     initial=PAPER_INITIAL_GUESS,
     progress: bool = False,
+    covariance: bool = True,
     **window_options,
 ) -> SmoothResult:
-    """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate."""
+    """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate and
+    (with ``covariance``) the smoother's marginal covariance of that pose at the same moment."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     N, m = Z.shape
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
     X = np.full((N, 6), np.nan)
+    cov = np.full((N, 6, 6), np.nan)
     status = np.empty(N, dtype=object)
     message = np.full(N, "", dtype=object)
     row_of_key: dict[int, int] = {}
@@ -219,9 +226,13 @@ def run_window(
         while pending and pending[0][1] < t[i] + dt_next - lag_s:
             k, _ = pending.popleft()
             X[row_of_key[k]] = win.estimate(k)
+            if covariance:
+                cov[row_of_key[k]] = win.covariance(k)
     win.flush()
     for k, _ in pending:
         X[row_of_key[k]] = win.estimate(k)
+        if covariance:
+            cov[row_of_key[k]] = win.covariance(k)
     from .measurements import predict, residuals
     from .rotations import rotation_from_rpy
 
@@ -232,5 +243,5 @@ def run_window(
         Zm[np.isinf(Zm)] = np.nan
         r[ok] = residuals(robot, predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3], jacobians=False).h, Zm[ok])
     rw = np.where(np.isfinite(r), r / robot.channel_std, 0.0)
-    return SmoothResult(X, status, np.zeros(N, dtype=int), np.full((N, 6, 6), np.nan), r, 0.5 * (rw * rw).sum(axis=1),
+    return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, 0.5 * (rw * rw).sum(axis=1),
                         message, f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s)")

@@ -37,13 +37,13 @@ class Simulation:
 
 
 def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, seed: int = 0,
-             path_stride: int = 50) -> Simulation:
+             path_spacing_m: float = 0.005) -> Simulation:
     """Solve the statics along ``trajectory``, evaluate the models and add the errors.
 
     Samples whose statics did not converge (or whose geometry is invalid) carry NaN readings
     and are counted in the metadata; the run goes on.
     """
-    st = solve_statics(robot, trajectory.controlled, path_stride=path_stride)
+    st = solve_statics(robot, trajectory.controlled, path_spacing_m=path_spacing_m)
     X = st.xyz_rpy
     pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False)
     clean = pred.h.copy()

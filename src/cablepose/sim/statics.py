@@ -180,18 +180,22 @@ def solve_statics(
     tol: float = 1e-10,
     max_iterations: int = 30,
     continuation: bool = True,
-    path_stride: int | None = None,
+    path_spacing_m: float | None = None,
+    neighbour_m: float = 0.05,
 ) -> StaticsResult:
     """Inverse geometrico-static problem at N samples of the controlled coordinates.
 
     ``controlled``: (N, k) in the order of ``robot.controlled_coordinates`` (m, rad).
-    ``initial``: optional (N, 6) starting poses (default: free coordinates 0). Samples that do
-    not converge from their start are restarted from the nearest converged sample along the
-    sequence (continuation), as long as that makes progress.
+    ``initial``: optional (N, 6) starting poses (default: free coordinates 0, i.e. the
+    platform level; the step limit keeps Newton on the branch it starts on).
 
-    ``path_stride``: for samples along a continuous path, first solve every
-    ``path_stride``-th sample, then start every sample from the interpolation of those
-    solutions (far fewer Newton iterations on long paths).
+    ``path_spacing_m``: for samples along a continuous path: solve key samples about this far
+    apart along the path first, then start every other sample from the interpolation of the
+    keys (far fewer Newton iterations on dense paths); a sample whose solution lands far from
+    its interpolated start (another branch) is solved again from the default start.
+
+    Continuation: a sample that does not converge is restarted from the nearest converged
+    sample along the sequence, if that one is within ``neighbour_m`` (controlled x, y, z).
     """
     C = np.atleast_2d(np.asarray(controlled, dtype=float))
     ctrl, free = _free_indices(robot)
@@ -200,23 +204,45 @@ def solve_statics(
     N = C.shape[0]
     q = np.zeros((N, 6)) if initial is None else np.array(initial, dtype=float).reshape(N, 6)
     q[:, ctrl] = C
-    if path_stride is not None and initial is None and N > 4 * path_stride:
-        keys = np.unique(np.r_[np.arange(0, N, path_stride), N - 1])
-        key_res = solve_statics(robot, C[keys], tol=tol, max_iterations=max_iterations, continuation=continuation)
-        idx = np.arange(N)
-        for j in free:
-            q[:, j] = np.interp(idx, keys, key_res.xyz_rpy[:, j])
+    pos_cols = [k for k, c in enumerate(robot.controlled_coordinates) if c in ("x", "y", "z")]
+    P = C[:, pos_cols]
+    interpolated = None
+    if path_spacing_m is not None and initial is None and N > 2:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+        bins = np.floor(s / path_spacing_m)
+        keys = np.unique(np.r_[np.flatnonzero(np.r_[True, np.diff(bins) > 0]), N - 1])
+        if keys.size < N / 2:
+            key_res = solve_statics(robot, C[keys], tol=tol, max_iterations=max_iterations, continuation=continuation,
+                                    neighbour_m=max(neighbour_m, 2 * path_spacing_m))
+            ok = key_res.converged
+            if ok.any():
+                for j in free:
+                    q[:, j] = np.interp(s, s[keys[ok]], key_res.xyz_rpy[ok, j])
+                interpolated = q[:, free].copy()
     tau, _ = tensions_at(robot, q)
     q, tau, norm, iters, valid = _newton(robot, q, tau, free, tol, max_iterations)
+    if interpolated is not None:  # a jump to another branch: solve again from the default start
+        jumped = np.flatnonzero(np.abs(q[:, free] - interpolated).max(axis=1) > 0.05)
+        if jumped.size:
+            q0 = np.zeros((jumped.size, 6))
+            q0[:, ctrl] = C[jumped]
+            t0, _ = tensions_at(robot, q0)
+            q0, t0, n0, i0, v0 = _newton(robot, q0, t0, free, tol, max_iterations)
+            q[jumped], tau[jumped], norm[jumped], valid[jumped] = q0, t0, n0, v0
+            iters[jumped] += i0
     conv = valid & (norm <= tol)
     rounds = 0
     while continuation and not conv.all() and conv.any() and rounds < 50:
         rounds += 1
         good = np.flatnonzero(conv)
         bad = np.flatnonzero(~conv)
-        nearest = good[np.clip(np.searchsorted(good, bad), 0, good.size - 1)]
+        right = good[np.clip(np.searchsorted(good, bad), 0, good.size - 1)]
         left = good[np.clip(np.searchsorted(good, bad) - 1, 0, good.size - 1)]
-        nearest = np.where(np.abs(left - bad) < np.abs(nearest - bad), left, nearest)
+        nearest = np.where(np.abs(left - bad) < np.abs(right - bad), left, right)
+        close = np.linalg.norm(P[nearest] - P[bad], axis=1) <= neighbour_m
+        bad, nearest = bad[close], nearest[close]
+        if not bad.size:
+            break
         q2 = q[nearest].copy()
         q2[:, ctrl] = C[bad]
         t2 = tau[nearest].copy()
