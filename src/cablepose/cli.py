@@ -26,8 +26,8 @@ def _add_termination_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-iterations", type=int, default=100, help="T_k (default 100)")
     g.add_argument("--step-tol", type=float, default=1e-4, help="T_||dzeta|| (default 1e-4)")
     g.add_argument("--grad-tol", type=float, default=1e-4, help="T_||grad f|| (default 1e-4)")
-    g.add_argument("--max-condition", type=float, default=1e8,
-                   help="whitened-Jacobian condition number above which a sample is rank deficient (default 1e8)")
+    g.add_argument("--max-condition", type=float, default=1e6,
+                   help="whitened-Jacobian condition number above which a sample is rank deficient (default 1e6)")
 
 
 def _termination(args, robot):

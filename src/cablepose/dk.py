@@ -205,8 +205,12 @@ def solve_sample(
             new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
         except InvalidGeometryError as exc:  # a factor met an invalid pose inside the step
             return _failed(Status.INVALID_GEOMETRY, k, r, cost, grad_norm, step, cond, used, str(exc))
-        except Exception as exc:  # GTSAM raised (e.g. indeterminant system): report, never crash
-            return _failed(Status.SOLVER_ERROR, k, r, cost, grad_norm, step, cond, used, f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # GTSAM raised: report, never crash
+            text = " ".join(str(exc).split())
+            if "Indeterminate linear system" in text:  # GTSAM's own rank test, stricter near the limit
+                return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
+                               f"GTSAM: indeterminate linear system (condition number {cond:.3g})")
+            return _failed(Status.SOLVER_ERROR, k, r, cost, grad_norm, step, cond, used, f"{type(exc).__name__}: {text}")
         k += 1
         step = float(np.linalg.norm(pose.localCoordinates(new_pose)))
         p_new = new_pose.translation()

@@ -80,7 +80,7 @@ class Termination:
     grad_tol: float = 1e-4  # T_||grad f|| (ITC 3)
     residual_norm_tol: float | None = None  # T_||r|| (ITC 4, set A)
     residual_tol: np.ndarray | None = field(default=None)  # T_r per channel (ITC 5, set B), m / rad
-    max_condition: float = 1e8  # whitened-Jacobian condition number above which a sample is rank deficient
+    max_condition: float = 1e6  # whitened-Jacobian condition number above which a sample is rank deficient
     max_position_m: float = 100.0  # a position farther than this from the origin is divergence
 
     def __post_init__(self):
