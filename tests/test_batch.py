@@ -87,7 +87,10 @@ def test_batch_degenerate_rows_match_the_gtsam_path(robot):
     assert np.isnan(b.xyz_rpy[:3]).all()
 
 
-def test_threads_give_identical_results_and_rows_out_equal_rows_in(robot):
+def test_threads_give_identical_results_and_rows_out_equal_rows_in(robot, monkeypatch):
+    import cablepose.batch as batch
+
+    monkeypatch.setattr(batch, "_BLOCK", 700)  # several blocks over the threads
     truth, Z, G = _problem(robot, 5000, 5)
     Z0, G0 = Z.copy(), G.copy()
     term = paper_setting("B-sigma", robot)

@@ -186,3 +186,24 @@ def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
     assert s.status[40] is Status.BRIDGED and "invalid at the starting pose" in s.message[40]
     assert s.stop_reason == "converged"
     assert np.linalg.norm(s.xyz_rpy[40, :3] - noisy.truth[40, :3]) < 0.01
+
+
+def test_offline_window_survives_a_restart(robot, noisy, monkeypatch):
+    from cablepose import window as W
+
+    real_add = W.SlidingWindow._add
+    state = {"n": 0}
+
+    def flaky(self, t, z, msg):
+        state["n"] += 1
+        if state["n"] == 150:
+            raise RuntimeError("simulated fault")
+        return real_add(self, t, z, msg)
+
+    monkeypatch.setattr(W.SlidingWindow, "_add", flaky)
+    res = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
+    assert "1 restart" in res.stop_reason
+    assert "restarted" in res.message[149]
+    assert np.isfinite(res.xyz_rpy).all()
+    pos, _ = pose_errors(res.xyz_rpy, noisy.truth[:300])
+    assert pos.max() < 0.01

@@ -27,6 +27,8 @@ from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Terminatio
 
 __all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
 
+_BLOCK = 8192  # rows per block in solve_batch
+
 # status codes: 1-5 are stop_codes' ITC codes (1-4 solutions, 5 = iteration limit)
 _LAST_OK = 4
 _RANK, _GEOMETRY, _NONFINITE, _TOO_FEW, _DIVERGED = 6, 7, 8, 9, 10
@@ -150,12 +152,15 @@ def solve_batch(
     if X0.shape != (N, 6):
         raise ValueError(f"initial: expected ({N}, 6) guesses [x, y, z, roll, pitch, yaw], got {X0.shape}")
     workers = min(4, os.cpu_count() or 1) if workers is None else max(1, int(workers))
-    if workers == 1 or N < 4096:
-        return _solve_rows(robot, Z, termination, X0, covariance)
-    bounds = np.linspace(0, N, workers + 1).astype(int)
-    blocks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-    with ThreadPoolExecutor(workers) as pool:
-        parts = list(pool.map(lambda sl: _solve_rows(robot, Z[sl], termination, X0[sl], covariance), blocks))
+    # blocks of rows keep every temporary small (reused memory, no page faults on big arrays)
+    blocks = [slice(a, min(N, a + _BLOCK)) for a in range(0, N, _BLOCK)] or [slice(0, 0)]
+    if workers == 1 or len(blocks) == 1:
+        parts = [_solve_rows(robot, Z[b], termination, X0[b], covariance) for b in blocks]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance), blocks))
+    if len(parts) == 1:
+        return parts[0]
     return DKTrajectory(*(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
 
 
@@ -195,7 +200,8 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         # 2. whitened problem; unused channels get zero rows
         wmask = u * inv_std
         rw = np.where(u, r, 0.0) * inv_std
-        Jw = pred.J * wmask[..., None]
+        Jw = pred.J  # ours: whiten in place
+        Jw *= wmask[..., None]
         if bad_geo.any() or not u.all():
             Jw[~(u & pred.valid)] = 0.0
         grad = np.einsum("nki,nk->ni", Jw, rw)
@@ -203,7 +209,9 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         c = 0.5 * (rw * rw).sum(axis=1)
         H = Jw.transpose(0, 2, 1) @ Jw
         # 3. rank: condition number of the whitened Jacobian, sqrt of that of J^T Q^-1 J
-        ev = np.linalg.eigvalsh(np.where(bad_geo[:, None, None], np.eye(6), H))
+        if bad_geo.any():
+            H[bad_geo] = np.eye(6)  # placeholder: these samples stop with invalid geometry
+        ev = np.linalg.eigvalsh(H)
         with np.errstate(divide="ignore", invalid="ignore"):
             cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
         rank_bad = ~bad_geo & ~(cond <= termination.max_condition)

@@ -209,11 +209,8 @@ def run_window(
     pending: deque[tuple[int, float]] = deque()  # keys not yet finalized
     restarts_seen = 0
     for i in rows:
-        if win.restarts != restarts_seen:  # keys of the previous smoother keep their last estimates
-            pending.clear()
-            restarts_seen = win.restarts
         up = win.add(t[i], Z[i])
-        if win.restarts != restarts_seen:
+        if win.restarts != restarts_seen:  # keys of the previous smoother keep their last estimates
             pending.clear()
             restarts_seen = win.restarts
         status[i], message[i] = up.status, up.message
