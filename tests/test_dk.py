@@ -179,3 +179,12 @@ def test_factor_groupings_give_identical_steps(robot):
         np.testing.assert_allclose(res.xyz_rpy, runs[0].xyz_rpy, atol=1e-12)
     with pytest.raises(ValueError, match="grouping"):
         solve_sample(robot, z, guess, term, grouping="bogus")
+
+
+def test_spd_inverse_matches_numpy():
+    from cablepose.uncertainty import spd_inverse
+
+    rng = np.random.default_rng(9)
+    J = rng.normal(size=(200, 11, 6)) * np.logspace(0, 3, 6)  # condition numbers up to ~1e6 in J^T J
+    H = J.transpose(0, 2, 1) @ J
+    np.testing.assert_allclose(spd_inverse(H), np.linalg.inv(H), rtol=1e-8, atol=1e-14)

@@ -24,6 +24,7 @@ from .measurements import predict
 from .robot import Robot
 from .rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
 from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from .uncertainty import spd_inverse
 
 __all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
 
@@ -232,7 +233,7 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
             X_out[act[g], :3] = p[g]
             X_out[act[g], 3:] = rpy_from_rotation(R[g])
             if covariance:
-                cov_out[act[g]] = np.linalg.inv(H[g])
+                cov_out[act[g]] = spd_inverse(H[g])
         keep = ~done
         act, R, p, H, grad = act[keep], R[keep], p[keep], H[keep], grad[keep]
         if not act.size:

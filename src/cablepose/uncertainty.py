@@ -10,7 +10,23 @@ from scipy.linalg import lapack
 
 from .rotations import rotation_from_rpy, rpy_jacobian
 
-__all__ = ["condition_number", "whitened_covariance", "pose_std_from_covariance"]
+__all__ = ["condition_number", "whitened_covariance", "spd_inverse", "pose_std_from_covariance"]
+
+
+def spd_inverse(H: np.ndarray) -> np.ndarray:
+    """Inverses of many small symmetric positive-definite matrices (N, n, n) by Gauss-Jordan
+    elimination vectorized over N (no pivoting is needed for SPD matrices). For n = 6 this is
+    several times faster than numpy's per-matrix LAPACK loop."""
+    H = np.asarray(H, dtype=float)
+    N, n, _ = H.shape
+    A = np.concatenate([H, np.broadcast_to(np.eye(n), H.shape)], axis=2)  # (N, n, 2n)
+    for j in range(n):
+        A[:, j, :] /= A[:, j, j, None]
+        col = A[:, :, j].copy()
+        col[:, j] = 0.0
+        A -= col[:, :, None] * A[:, j, None, :]
+    inv = A[:, :, n:]
+    return 0.5 * (inv + inv.transpose(0, 2, 1))
 
 
 def condition_number(J_whitened: np.ndarray) -> float:
