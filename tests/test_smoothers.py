@@ -56,10 +56,10 @@ def test_noise_free_data_gives_the_truth(robot, clean, prior):
 
 
 def test_a_tight_random_walk_biases_toward_standing_still(robot, clean):
-    """The default prior (2 cm/s) trades a small lag on noise-free data for less noise."""
+    """The default prior (1 cm/s) trades a small lag on noise-free data for less noise."""
     s = smooth_trajectory(robot, clean.t, clean.measurements)
     pos, _ = _max_err(s.xyz_rpy, clean.truth)
-    assert 1e-5 < pos < 2e-3
+    assert 1e-5 < pos < 3e-3
 
 
 def test_smoothers_beat_dk_on_noisy_data(robot, noisy):

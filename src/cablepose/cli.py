@@ -236,10 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = e.add_argument_group("smoothers (window, smooth)")
     g.add_argument("--lag", type=float, default=1.0, help="window: lag in seconds (default 1)")
     g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk")
-    g.add_argument("--prior-speed", type=float, default=0.02,
-                   help="motion prior: translation std per second between samples, m/s (default 0.02)")
-    g.add_argument("--prior-rate-deg", type=float, default=np.rad2deg(0.02),
-                   help="motion prior: rotation std per second, deg/s (default 1.15)")
+    g.add_argument("--prior-speed", type=float, default=0.01,
+                   help="motion prior: translation std per second between samples, m/s (default 0.01)")
+    g.add_argument("--prior-rate-deg", type=float, default=np.rad2deg(0.01),
+                   help="motion prior: rotation std per second, deg/s (default 0.57)")
     g.add_argument("--prior-accel", type=float, default=0.01, help="constant velocity: m/s^2 (default 0.01)")
     g.add_argument("--prior-angular-accel-deg", type=float, default=np.rad2deg(0.01),
                    help="constant velocity: deg/s^2 (default 0.57)")

@@ -24,8 +24,8 @@ MODELS = ("random_walk", "constant_velocity")
 
 @dataclass(frozen=True)
 class MotionPrior:
-    speed_mps: float = 0.02
-    angular_rate_radps: float = 0.02
+    speed_mps: float = 0.01  # the paper's path speed (1 cm/s)
+    angular_rate_radps: float = 0.01
     model: str = "random_walk"
     accel_mps2: float = 0.01
     angular_accel_radps2: float = 0.01
