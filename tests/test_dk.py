@@ -188,3 +188,19 @@ def test_spd_inverse_matches_numpy():
     J = rng.normal(size=(200, 11, 6)) * np.logspace(0, 3, 6)  # condition numbers up to ~1e6 in J^T J
     H = J.transpose(0, 2, 1) @ J
     np.testing.assert_allclose(spd_inverse(H), np.linalg.inv(H), rtol=1e-8, atol=1e-14)
+
+
+def test_pose_std_from_covariance_by_hand():
+    from cablepose.estimates import error_summary, pose_errors
+    from cablepose.uncertainty import pose_std_from_covariance
+
+    cov = np.zeros((1, 6, 6))
+    cov[0, 3, 3] = 0.002**2  # body-frame v_x
+    cov[0, 0, 0] = 0.01**2  # body-frame omega_x
+    # platform yawed by 90 deg: body x is world y; at zero roll/pitch omega_x is d(roll)
+    std = pose_std_from_covariance(np.array([[0, 0, 0.5, 0, 0, np.pi / 2]]), cov)
+    np.testing.assert_allclose(std[0], [0, 0.002, 0, 0.01, 0, 0], atol=1e-15)
+    pos, ang = pose_errors([[0.03, 0.04, 0.5, 0, 0, 0.1]], [[0, 0, 0.5, 0, 0, 0]])
+    assert pos[0] == pytest.approx(0.05) and ang[0] == pytest.approx(0.1)
+    s = error_summary([[0.03, 0.04, 0.5, 0, 0, 0.1], [np.nan] * 6], [[0, 0, 0.5, 0, 0, 0]] * 2)
+    assert s["solved"] == 1 and s["mean_pos_cm"] == pytest.approx(5.0) and s["max_ori_deg"] == pytest.approx(np.rad2deg(0.1))

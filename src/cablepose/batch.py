@@ -1,6 +1,6 @@
 """Batch direct kinematics: the per-sample estimator vectorized over samples in numpy.
 
-Same model (:func:`cablepose.measurements.predict`), same Gauss-Newton step
+Same model (:func:`cablepose.measurements.predict`), same Gauss-Newton step (eq. 12)
 dxi = -(J^T Q^-1 J)^-1 J^T Q^-1 r on the Pose3 tangent with GTSAM's retract, same ITC rule
 (:func:`cablepose.termination.stop_codes`), same statuses and checks, in the same order, as
 :func:`cablepose.dk.solve_sample`. Samples that stop are frozen; the others iterate on.

@@ -47,8 +47,8 @@ class DKResult:
     world_T_platform: gtsam.Pose3 | None
     xyz_rpy: np.ndarray  # [x, y, z, roll, pitch, yaw]; NaN unless ok
     residuals: np.ndarray  # (m,) at the last iterate
-    cost: float  # f = 1/2 r^T Q^-1 r
-    grad_norm: float  # ||J^T Q^-1 r||
+    cost: float  # f = 1/2 r^T Q^-1 r (eq. 7)
+    grad_norm: float  # ||J^T Q^-1 r|| (eq. 10)
     step_norm: float  # ||dzeta|| of the last step (inf before any step)
     covariance: np.ndarray  # (6, 6) (J^T Q^-1 J)^-1 in the tangent [omega, v]; NaN unless ok
     condition: float  # condition number of the whitened Jacobian at the last iterate
