@@ -26,7 +26,8 @@ from .robot import Robot
 from .rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from .termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
-__all__ = ["SmoothResult", "smooth_trajectory", "measurement_factors", "pose_matrices", "interpolate_failed"]
+__all__ = ["SmoothResult", "smooth_trajectory", "measurement_factors", "measurement_residuals", "pose_matrices",
+           "interpolate_failed"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +70,20 @@ def pose_matrices(values: gtsam.Values) -> np.ndarray:
     M[:, :3, 3] = E[:, 9:]
     M[:, 3, 3] = 1.0
     return M
+
+
+def measurement_residuals(robot: Robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals r = h - z (N, m) at estimated poses (NaN where not measured or not solved) and
+    each row's measurement cost 1/2 r^T Q^-1 r (eq. 7)."""
+    X = np.asarray(xyz_rpy, dtype=float)
+    Zf = np.where(np.isfinite(Z), Z, np.nan)
+    r = np.full(Zf.shape, np.nan)
+    ok = np.isfinite(X).all(axis=1)
+    if ok.any():
+        h = predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3], jacobians=False).h
+        r[ok] = residuals(robot, h, Zf[ok])
+    rw = np.where(np.isfinite(r), r / robot.channel_std, 0.0)
+    return r, 0.5 * (rw * rw).sum(axis=1)
 
 
 def interpolate_failed(X: np.ndarray, good: np.ndarray, fallback=PAPER_INITIAL_GUESS) -> np.ndarray:
@@ -193,9 +208,7 @@ def smooth_trajectory(
 
     M = pose_matrices(values)
     X = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
-    r = residuals(robot, predict(robot, M[:, :3, :3], M[:, :3, 3], jacobians=False).h, Zs)
-    rw = np.where(np.isfinite(r), r / robot.channel_std, 0.0)
-    cost = 0.5 * (rw * rw).sum(axis=1)
+    r, cost = measurement_residuals(robot, X, Zs)
     cov = np.full((N, 6, 6), np.nan)
     if marginals:
         marg = gtsam.Marginals(graph, values)

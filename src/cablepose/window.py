@@ -27,7 +27,7 @@ from .measurements import PoseModelCache, sensor_mask
 from .motion import MotionPrior, between_factor
 from .robot import Robot
 from .rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from .smoother import SmoothResult
+from .smoother import SmoothResult, measurement_residuals
 from .termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window"]
@@ -230,15 +230,6 @@ def run_window(
         X[row_of_key[k]] = win.estimate(k)
         if covariance:
             cov[row_of_key[k]] = win.covariance(k)
-    from .measurements import predict, residuals
-    from .rotations import rotation_from_rpy
-
-    ok = np.isfinite(X).all(axis=1)
-    r = np.full((N, m), np.nan)
-    if ok.any():
-        Zm = Z.copy() if win.mask is None else np.where(win.mask, Z, np.nan)
-        Zm[np.isinf(Zm)] = np.nan
-        r[ok] = residuals(robot, predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3], jacobians=False).h, Zm[ok])
-    rw = np.where(np.isfinite(r), r / robot.channel_std, 0.0)
-    return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, 0.5 * (rw * rw).sum(axis=1),
-                        message, f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s)")
+    r, cost = measurement_residuals(robot, X, Z if win.mask is None else np.where(win.mask, Z, np.nan))
+    return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
+                        f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s)")
