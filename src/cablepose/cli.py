@@ -51,7 +51,7 @@ def _initial(args) -> np.ndarray:
     return guess
 
 
-def _print_summary(robot, frame, elapsed_s, truth=None, out=None) -> None:
+def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
     from .estimates import error_summary
 
     out = sys.stdout if out is None else out
@@ -132,7 +132,7 @@ def cmd_estimate(args) -> int:
     write_table(frame, args.out)
     if note:
         print(note)
-    _print_summary(robot, frame, elapsed, log.ground_truth)
+    _print_summary(frame, elapsed, log.ground_truth)
     print(f"wrote {args.out}")
     return 0
 
@@ -199,7 +199,7 @@ def cmd_demo(args) -> int:
     traj = solve_trajectory(robot, sim.measurements, term, sensors=args.sensors, progress=not args.quiet)
     elapsed = time.perf_counter() - t0
     frame = estimate_frame(robot, sim.t, traj.xyz_rpy, traj.status, traj.iterations, "dk", covariance=traj.covariance)
-    _print_summary(robot, frame, elapsed, sim.truth)
+    _print_summary(frame, elapsed, sim.truth)
     if args.out:
         from .io import write_table
 

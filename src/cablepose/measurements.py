@@ -107,7 +107,6 @@ class PoseModelCache:
         self.robot = robot
         self._size = size  # None: keep everything until clear()
         self._store: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
-        self.evaluations = 0
 
     def evaluate(self, world_T_platform: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(h (m,), J (m, 6), valid (m,)) at one pose."""
@@ -123,7 +122,6 @@ class PoseModelCache:
         self._store[key] = out
         if self._size is not None and len(self._store) > self._size:
             self._store.popitem(last=False)
-        self.evaluations += 1
         return out
 
     def prefill(self, world_T_platform: np.ndarray) -> None:
@@ -136,7 +134,6 @@ class PoseModelCache:
         store = self._store
         for i in range(M.shape[0]):
             store[M[i].tobytes()] = (pred.h[i], pred.J[i], pred.valid[i])
-        self.evaluations += M.shape[0]
         if self._size is not None:
             while len(store) > self._size:
                 store.popitem(last=False)

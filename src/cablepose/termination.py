@@ -101,10 +101,6 @@ class Termination:
         elif not self.residual_norm_tol >= 0:
             raise ValueError(f"Termination.residual_norm_tol: must be >= 0, got {self.residual_norm_tol}")
 
-    @property
-    def set_name(self) -> str:
-        return "B" if self.residual_tol is not None else "A"
-
     def with_options(self, **changes) -> "Termination":
         return replace(self, **changes)
 

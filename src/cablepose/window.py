@@ -89,7 +89,6 @@ class SlidingWindow:
             self._guess = pose_from_xyz_rpy(np.asarray(initial, dtype=float)) if not isinstance(initial, gtsam.Pose3) else initial
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
         self._prev: tuple[int, float, gtsam.Pose3] | None = None  # key, t, estimate of the newest pose
-        self._window: deque[tuple[int, float]] = deque()
 
     def estimate(self, key: int) -> np.ndarray:
         """Current estimate [x, y, z, roll, pitch, yaw] of a key still in the window."""
@@ -98,9 +97,6 @@ class SlidingWindow:
     def covariance(self, key: int) -> np.ndarray:
         """Marginal covariance (6, 6) of a key still in the window (tangent [omega, v])."""
         return np.array(self._smoother.marginalCovariance(key))
-
-    def window_keys(self) -> list[tuple[int, float]]:
-        return list(self._window)
 
     # -- one sample ------------------------------------------------------------------------
     def add(self, t: float, measurement) -> WindowUpdate:
@@ -163,9 +159,6 @@ class SlidingWindow:
         pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(key))
         self._next_key += 1
         self._prev = (key, t, pose)
-        self._window.append((key, t))
-        while self._window and self._window[0][1] < t - self.lag_s:
-            self._window.popleft()
         status = Status.SMOOTHED if has else Status.BRIDGED
         if not has and not msg:
             msg = "no measurement: pose from the motion prior"
