@@ -21,15 +21,15 @@ from collections import Counter
 import gtsam
 import numpy as np
 
-from cablepose.batch import solve_batch
-from cablepose.estimates import error_summary, pose_errors
-from cablepose.measurements import predict
-from cablepose.robot import load_robot
-from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
+from cablepose.solvers.batch import solve_batch
+from cablepose.io.estimates import error_summary, pose_errors
+from cablepose.models.measurements import predict
+from cablepose.models.robot import load_robot
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
 from cablepose.sim.errors import apply_errors, load_errors
 from cablepose.sim.statics import solve_statics
 from cablepose.sim.trajectories import workspace_grid
-from cablepose.termination import set_b
+from cablepose.solvers.termination import set_b
 
 PAPER = {"count": 85262, "mean_pos_cm": 3.84, "max_pos_cm": 25.21, "mean_ori_deg": 1.66, "max_ori_deg": 3.38}
 

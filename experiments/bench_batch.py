@@ -14,10 +14,10 @@ import time
 import numpy as np
 from common import PAPER_N, paper_log
 
-from cablepose.batch import initial_guesses, solve_batch
-from cablepose.dk import solve_trajectory
-from cablepose.estimates import error_summary
-from cablepose.termination import PAPER_INITIAL_GUESS, paper_setting
+from cablepose.solvers.batch import initial_guesses, solve_batch
+from cablepose.solvers.dk import solve_trajectory
+from cablepose.io.estimates import error_summary
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
 
 
 def main():

@@ -15,14 +15,14 @@ import time
 
 import numpy as np
 
-from cablepose.dk import solve_sample
-from cablepose.estimates import error_summary
-from cablepose.measurements import PoseModelCache
-from cablepose.robot import load_robot
+from cablepose.solvers.dk import solve_sample
+from cablepose.io.estimates import error_summary
+from cablepose.models.measurements import PoseModelCache
+from cablepose.models.robot import load_robot
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
-from cablepose.termination import PAPER_INITIAL_GUESS, paper_setting
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
 
 PAPER_MS = {"sli": (2.06, 26.8), "li": (0.966, 5.36), "sl": (0.973, 9.72), "si": (0.879, 11.5)}
 

@@ -22,10 +22,10 @@ from common import PAPER_N, paper_log
 
 
 def child(log_path: str, sensors: str, marginals: bool) -> None:
-    from cablepose.estimates import error_summary
-    from cablepose.io import read_log
-    from cablepose.robot import load_robot
-    from cablepose.smoother import smooth_trajectory
+    from cablepose.io.estimates import error_summary
+    from cablepose.io.logs import read_log
+    from cablepose.models.robot import load_robot
+    from cablepose.smoothing.smoother import smooth_trajectory
 
     robot = load_robot()
     log = read_log(log_path, robot)
@@ -48,9 +48,9 @@ def main():
     args = ap.parse_args()
     if args.child:
         return child(args.child, args.sensors, args.marginals)
-    from cablepose.batch import solve_batch
+    from cablepose.solvers.batch import solve_batch
     from cablepose.sim.simulate import save_simulation
-    from cablepose.termination import paper_setting
+    from cablepose.solvers.termination import paper_setting
 
     robot, sim = paper_log(args.samples)
     t0 = time.perf_counter()

@@ -16,11 +16,11 @@ import time
 import numpy as np
 from common import paper_log
 
-from cablepose.dk import solve_sample
-from cablepose.estimates import error_summary
-from cablepose.measurements import PoseModelCache
-from cablepose.termination import PAPER_INITIAL_GUESS, paper_setting
-from cablepose.window import SlidingWindow
+from cablepose.solvers.dk import solve_sample
+from cablepose.io.estimates import error_summary
+from cablepose.models.measurements import PoseModelCache
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
+from cablepose.smoothing.window import SlidingWindow
 
 
 def main():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from cablepose.robot import load_robot
+from cablepose.models.robot import load_robot
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory

@@ -15,13 +15,13 @@ import time
 
 from common import PAPER_N, paper_log
 
-from cablepose.batch import solve_batch
-from cablepose.dk import solve_trajectory
-from cablepose.estimates import error_summary, pose_errors
-from cablepose.motion import MotionPrior
-from cablepose.smoother import smooth_trajectory
-from cablepose.termination import paper_setting
-from cablepose.window import run_window
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.dk import solve_trajectory
+from cablepose.io.estimates import error_summary, pose_errors
+from cablepose.smoothing.motion import MotionPrior
+from cablepose.smoothing.smoother import smooth_trajectory
+from cablepose.solvers.termination import paper_setting
+from cablepose.smoothing.window import run_window
 
 
 def main():

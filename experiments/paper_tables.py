@@ -18,10 +18,10 @@ import time
 import numpy as np
 from common import PAPER_N, paper_log
 
-from cablepose.dk import solve_sample
-from cablepose.estimates import error_summary
-from cablepose.measurements import PoseModelCache
-from cablepose.termination import PAPER_INITIAL_GUESS, paper_setting
+from cablepose.solvers.dk import solve_sample
+from cablepose.io.estimates import error_summary
+from cablepose.models.measurements import PoseModelCache
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
 
 PAPER_T4 = {"A": (0.159, 0.883, 0.216, 0.924, 6.30), "B-sigma": (0.163, 0.884, 0.217, 0.921, 5.20),
             "B-3sigma": (0.215, 1.21, 0.229, 1.19, 2.10)}

@@ -1,9 +1,9 @@
 """Custom GTSAM factors on Pose3 for cable-length, swivel-angle and attitude measurements.
 
-Each factor is a thin wrapper over the numpy measurement model (:mod:`cablepose.measurements`):
+Each factor is a thin wrapper over the numpy measurement model (:mod:`cablepose.models.measurements`):
 its error is r = h(T) - z for its channels (angles wrapped to (-pi, pi]), its Jacobian the
 model's analytic Jacobian w.r.t. the Pose3 tangent [omega, v]. Factors of one sample share a
-:class:`~cablepose.measurements.PoseModelCache`, so the model runs once per pose, not once per
+:class:`~cablepose.models.measurements.PoseModelCache`, so the model runs once per pose, not once per
 factor.
 
 Follows the CustomFactor contract (GTSAM_NOTES): the callback uses ``this`` (no reference
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from cablepose.measurements import PoseModelCache
-from cablepose.robot import Robot
-from cablepose.rotations import wrap_angle
+from cablepose.models.measurements import PoseModelCache
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import wrap_angle
 
 __all__ = [
     "PoseMeasurementFactor",

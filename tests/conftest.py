@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from cablepose.robot import load_robot
-from cablepose.rotations import pose_from_xyz_rpy
+from cablepose.models.robot import load_robot
+from cablepose.models.rotations import pose_from_xyz_rpy
 
 
 @pytest.fixture(scope="session")

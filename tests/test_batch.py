@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from conftest import perturbed_guess, random_workspace_poses
 
-from cablepose.batch import guess_from_imu_and_lengths, initial_guesses, solve_batch
-from cablepose.dk import solve_sample
-from cablepose.lie import retract
-from cablepose.measurements import predict
-from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
-from cablepose.termination import Status, paper_setting, set_a
+from cablepose.solvers.batch import guess_from_imu_and_lengths, initial_guesses, solve_batch
+from cablepose.solvers.dk import solve_sample
+from cablepose.models.lie import retract
+from cablepose.models.measurements import predict
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
+from cablepose.solvers.termination import Status, paper_setting, set_a
 
 
 def _problem(robot, count, seed, noise=True):
@@ -88,7 +88,7 @@ def test_batch_degenerate_rows_match_the_gtsam_path(robot):
 
 
 def test_threads_give_identical_results_and_rows_out_equal_rows_in(robot, monkeypatch):
-    import cablepose.batch as batch
+    import cablepose.solvers.batch as batch
 
     monkeypatch.setattr(batch, "_BLOCK", 700)  # several blocks over the threads
     truth, Z, G = _problem(robot, 5000, 5)

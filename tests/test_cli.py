@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 
 from cablepose.cli import main
-from cablepose.io import read_table
+from cablepose.io.logs import read_table
 
 
 def test_simulate_then_estimate_rows_out_equal_rows_in(tmp_path, capsys):

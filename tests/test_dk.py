@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from conftest import perturbed_guess, random_workspace_poses
 
-from cablepose.dk import solve_sample, solve_trajectory
-from cablepose.measurements import predict
-from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy
-from cablepose.termination import Status, Termination, paper_setting, set_a, set_b
+from cablepose.solvers.dk import solve_sample, solve_trajectory
+from cablepose.models.measurements import predict
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.solvers.termination import Status, Termination, paper_setting, set_a, set_b
 
 
 def _h(robot, pose_vec):
@@ -182,7 +182,7 @@ def test_factor_groupings_give_identical_steps(robot):
 
 
 def test_spd_inverse_matches_numpy():
-    from cablepose.uncertainty import spd_inverse
+    from cablepose.solvers.uncertainty import spd_inverse
 
     rng = np.random.default_rng(9)
     J = rng.normal(size=(200, 11, 6)) * np.logspace(0, 3, 6)  # condition numbers up to ~1e6 in J^T J
@@ -191,8 +191,8 @@ def test_spd_inverse_matches_numpy():
 
 
 def test_pose_std_from_covariance_by_hand():
-    from cablepose.estimates import error_summary, pose_errors
-    from cablepose.uncertainty import pose_std_from_covariance
+    from cablepose.io.estimates import error_summary, pose_errors
+    from cablepose.solvers.uncertainty import pose_std_from_covariance
 
     cov = np.zeros((1, 6, 6))
     cov[0, 3, 3] = 0.002**2  # body-frame v_x

@@ -12,8 +12,8 @@ from cablepose.factors import (
     PoseMeasurementFactor,
     SwivelAngleFactor,
 )
-from cablepose.measurements import PoseModelCache, predict
-from cablepose.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.models.measurements import PoseModelCache, predict
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
 
 
 def check_factor_jacobians(factor, values: gtsam.Values, delta=1e-6):

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cablepose.io import LogFormatError, log_frame, read_log, read_table, require_sensors, write_table
+from cablepose.io.logs import LogFormatError, log_frame, read_log, read_table, require_sensors, write_table
 
 
 def _frame(robot, N=5, seed=0):

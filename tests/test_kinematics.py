@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from conftest import numerical_jacobian, random_workspace_poses
 
-from cablepose.kinematics import cable_kinematics, cable_lengths
-from cablepose.measurements import predict, residuals, sensor_mask
-from cablepose.robot import default_robot_path, robot_from_dict
-from cablepose.rotations import (
+from cablepose.models.kinematics import cable_kinematics, cable_lengths
+from cablepose.models.measurements import predict, residuals, sensor_mask
+from cablepose.models.robot import default_robot_path, robot_from_dict
+from cablepose.models.rotations import (
     pose_from_xyz_rpy,
     rotation_angle_between,
     rotation_from_rpy,

@@ -3,7 +3,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from cablepose.robot import RobotFileError, default_robot_path, load_robot, robot_from_dict
+from cablepose.models.robot import RobotFileError, default_robot_path, load_robot, robot_from_dict
 
 
 def _doc():

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from cablepose.io import read_log
-from cablepose.measurements import predict
-from cablepose.rotations import rotation_from_rpy
+from cablepose.io.logs import read_log
+from cablepose.models.measurements import predict
+from cablepose.models.rotations import rotation_from_rpy
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import save_simulation, simulate
 from cablepose.sim.statics import equilibrium_residual
@@ -54,8 +54,8 @@ def test_simulation_plot(robot, short_path, tmp_path):
 def test_dk_error_matches_covariance_theory(robot, tmp_path):
     """Mean DK position error on Table 3 Gaussian data within 30% of E||e|| from (J^T Q^-1 J)^-1."""
     from cablepose.cli import main
-    from cablepose.io import read_table
-    from cablepose.uncertainty import whitened_covariance
+    from cablepose.io.logs import read_table
+    from cablepose.solvers.uncertainty import whitened_covariance
 
     path = tmp_path / "g.parquet"
     assert main(["simulate", "--samples", "3000", "--errors", "table3_gaussian", "--seed", "2", "--out", str(path)]) == 0

@@ -4,15 +4,15 @@ import gtsam
 import numpy as np
 import pytest
 
-from cablepose.batch import solve_batch
-from cablepose.estimates import pose_errors
-from cablepose.motion import MotionPrior, constant_velocity_factor
+from cablepose.solvers.batch import solve_batch
+from cablepose.io.estimates import pose_errors
+from cablepose.smoothing.motion import MotionPrior, constant_velocity_factor
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
-from cablepose.smoother import smooth_trajectory
-from cablepose.termination import Status, paper_setting
-from cablepose.window import SlidingWindow, run_window
+from cablepose.smoothing.smoother import smooth_trajectory
+from cablepose.solvers.termination import Status, paper_setting
+from cablepose.smoothing.window import SlidingWindow, run_window
 
 
 def _segment(robot, n, errors, seed=1, start=0):
@@ -189,7 +189,7 @@ def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
 
 
 def test_offline_window_survives_a_restart(robot, noisy, monkeypatch):
-    from cablepose import window as W
+    from cablepose.smoothing import window as W
 
     real_add = W.SlidingWindow._add
     state = {"n": 0}

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..robot import Robot
-from ..rotations import wrap_angle
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import wrap_angle
 
 __all__ = ["ErrorModel", "ErrorConfigError", "load_errors", "errors_from_dict", "apply_errors", "shipped_errors",
            "KINDS"]

@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .. import __version__
-from ..io import log_frame, write_log
-from ..measurements import predict
-from ..robot import Robot
-from ..rotations import rotation_from_rpy
-from .errors import ErrorConfig, apply_errors
-from .statics import StaticsResult, solve_statics
-from .trajectories import Trajectory
+from cablepose import __version__
+from cablepose.io.logs import log_frame, write_log
+from cablepose.models.measurements import predict
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.sim.errors import ErrorConfig, apply_errors
+from cablepose.sim.statics import StaticsResult, solve_statics
+from cablepose.sim.trajectories import Trajectory
 
 __all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation"]
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kinematics import cable_kinematics
-from ..robot import CONTROLLABLE, Robot
-from ..rotations import rotation_from_rpy
+from cablepose.models.kinematics import cable_kinematics
+from cablepose.models.robot import CONTROLLABLE, Robot
+from cablepose.models.rotations import rotation_from_rpy
 
 __all__ = [
     "GRAVITY_MPS2",

@@ -2,7 +2,7 @@
 
 Each sample's graph holds the factors of whatever measurements it has; GTSAM's
 ``GaussNewtonOptimizer`` is stepped with ``iterate()`` and stopped by the ITCs of
-:mod:`cablepose.termination` (Algorithms 1 and 2). Degenerate samples (too few residuals,
+:mod:`cablepose.solvers.termination` (Algorithms 1 and 2). Degenerate samples (too few residuals,
 rank-deficient Jacobian, invalid geometry, non-finite measurements, divergence, iteration
 limit) come back as results with a status and a NaN pose, never as exceptions.
 """
@@ -26,11 +26,11 @@ from cablepose.factors import (
     sample_factor,
 )
 
-from .measurements import PoseModelCache, residuals, sensor_mask
-from .robot import Robot
-from .rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
-from .uncertainty import condition_number, whitened_covariance
+from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from cablepose.solvers.uncertainty import condition_number, whitened_covariance
 
 __all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask"]
 

@@ -1,9 +1,9 @@
 """Batch direct kinematics: the per-sample estimator vectorized over samples in numpy.
 
-Same model (:func:`cablepose.measurements.predict`), same Gauss-Newton step (eq. 12)
+Same model (:func:`cablepose.models.measurements.predict`), same Gauss-Newton step (eq. 12)
 dxi = -(J^T Q^-1 J)^-1 J^T Q^-1 r on the Pose3 tangent with GTSAM's retract, same ITC rule
-(:func:`cablepose.termination.stop_codes`), same statuses and checks, in the same order, as
-:func:`cablepose.dk.solve_sample`. Samples that stop are frozen; the others iterate on.
+(:func:`cablepose.solvers.termination.stop_codes`), same statuses and checks, in the same order, as
+:func:`cablepose.solvers.dk.solve_sample`. Samples that stop are frozen; the others iterate on.
 
 Every sample needs its own starting guess (:func:`initial_guesses`): a sequential warm start
 on a decimated subsequence, interpolated, or the IMU attitude with a linear least-squares
@@ -18,13 +18,13 @@ from dataclasses import fields
 
 import numpy as np
 
-from .dk import DKTrajectory, measurement_matrix_mask, solve_trajectory
-from .lie import retract
-from .measurements import predict
-from .robot import Robot
-from .rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from .termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
-from .uncertainty import spd_inverse
+from cablepose.solvers.dk import DKTrajectory, measurement_matrix_mask, solve_trajectory
+from cablepose.models.lie import retract
+from cablepose.models.measurements import predict
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from cablepose.solvers.uncertainty import spd_inverse
 
 __all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
 
@@ -140,7 +140,7 @@ def solve_batch(
     :func:`initial_guesses` with ``guess_method`` and ``guess_stride``.
     ``workers``: threads over contiguous blocks of rows (numpy's LAPACK loops and large
     array operations release the GIL); default: the number of cores, at most 4.
-    Returns the same :class:`~cablepose.dk.DKTrajectory` as the per-sample runner.
+    Returns the same :class:`~cablepose.solvers.dk.DKTrajectory` as the per-sample runner.
     """
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape

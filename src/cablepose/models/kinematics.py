@@ -17,8 +17,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .robot import Robot
-from .rotations import skew
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import skew
 
 __all__ = [
     "CableKinematics",

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .robot import Robot
+from cablepose.models.robot import Robot
 
 __all__ = [
     "Log",
@@ -159,7 +159,7 @@ def read_log(path, robot: Robot) -> Log:
 
 def require_sensors(log: Log, robot: Robot, sensors: str) -> None:
     """Raise if the log has no column at all for a sensor the set ``sensors`` asks for."""
-    from .measurements import sensor_mask
+    from cablepose.models.measurements import sensor_mask
 
     sensor_mask(robot, sensors)  # validates the letters
     for letter, sl in robot.channel_slices().items():

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from .robot import RobotFileError, load_robot
+from cablepose.models.robot import RobotFileError, load_robot
 
 __all__ = ["main"]
 
@@ -31,7 +31,7 @@ def _add_termination_options(p: argparse.ArgumentParser) -> None:
 
 
 def _termination(args, robot):
-    from .termination import set_a, set_b
+    from cablepose.solvers.termination import set_a, set_b
 
     common = dict(max_iterations=args.max_iterations, step_tol=args.step_tol, grad_tol=args.grad_tol,
                   max_condition=args.max_condition)
@@ -41,7 +41,7 @@ def _termination(args, robot):
 
 
 def _initial(args) -> np.ndarray:
-    from .termination import PAPER_INITIAL_GUESS
+    from cablepose.solvers.termination import PAPER_INITIAL_GUESS
 
     guess = PAPER_INITIAL_GUESS.copy()
     if args.initial_xyz_m is not None:
@@ -52,7 +52,7 @@ def _initial(args) -> np.ndarray:
 
 
 def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
-    from .estimates import error_summary
+    from cablepose.io.estimates import error_summary
 
     out = sys.stdout if out is None else out
     n = len(frame)
@@ -71,7 +71,7 @@ def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
 
 
 def _prior(args):
-    from .motion import MotionPrior
+    from cablepose.smoothing.motion import MotionPrior
 
     return MotionPrior(speed_mps=args.prior_speed, angular_rate_radps=np.deg2rad(args.prior_rate_deg),
                        model=args.prior_model, accel_mps2=args.prior_accel,
@@ -80,7 +80,7 @@ def _prior(args):
 
 def run_estimate(robot, log, args, mode: str):
     """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
-    from .estimates import estimate_frame
+    from cablepose.io.estimates import estimate_frame
 
     term = _termination(args, robot)
     progress = not args.quiet
@@ -88,11 +88,11 @@ def run_estimate(robot, log, args, mode: str):
     note = ""
     if mode in ("dk", "batch"):
         if mode == "dk":
-            from .dk import solve_trajectory
+            from cablepose.solvers.dk import solve_trajectory
 
             traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress)
         else:
-            from .batch import solve_batch
+            from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
                                guess_stride=args.guess_stride)
@@ -102,13 +102,13 @@ def run_estimate(robot, log, args, mode: str):
                                covariance=traj.covariance, residuals=traj.residuals, message=traj.message)
         return frame, elapsed, note
     if mode == "smooth":
-        from .smoother import smooth_trajectory
+        from cablepose.smoothing.smoother import smooth_trajectory
 
         res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
                                 init_termination=term, marginals=not args.no_marginals, progress=progress)
         note = f"smoother: {res.stop_reason} after {int(res.iterations[0]) if len(res.iterations) else 0} iterations"
     elif mode == "window":
-        from .window import run_window
+        from cablepose.smoothing.window import run_window
 
         res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
                          initial=_initial(args), init_termination=term, progress=progress,
@@ -123,7 +123,7 @@ def run_estimate(robot, log, args, mode: str):
 
 
 def cmd_estimate(args) -> int:
-    from .io import read_log, require_sensors, write_table
+    from cablepose.io.logs import read_log, require_sensors, write_table
 
     robot = load_robot(args.robot)
     log = read_log(args.log, robot)
@@ -138,22 +138,22 @@ def cmd_estimate(args) -> int:
 
 
 def _trajectory(args):
-    from .sim.trajectories import paper_trajectory, waypoints_from_csv
+    from cablepose.sim.trajectories import paper_trajectory, waypoints_from_csv
 
     if args.trajectory == "paper":
         return paper_trajectory(rate_hz=args.rate, speed_mps=args.speed, samples=args.samples)
     tr = waypoints_from_csv(args.trajectory, speed_mps=args.speed, rate_hz=args.rate)
     if args.samples is not None:
-        from .sim.trajectories import Trajectory
+        from cablepose.sim.trajectories import Trajectory
 
         tr = Trajectory(tr.t[: args.samples], tr.controlled[: args.samples], tr.description)
     return tr
 
 
 def cmd_simulate(args) -> int:
-    from .plots import plot_simulation
-    from .sim.errors import load_errors
-    from .sim.simulate import save_simulation, simulate
+    from cablepose.plots import plot_simulation
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import save_simulation, simulate
 
     robot = load_robot(args.robot)
     errors = load_errors(robot, args.errors)
@@ -179,16 +179,16 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .dk import solve_trajectory
-    from .estimates import estimate_frame
-    from .sim.errors import load_errors
-    from .sim.simulate import simulate
-    from .sim.trajectories import paper_trajectory
-    from .termination import paper_setting
+    from cablepose.solvers.dk import solve_trajectory
+    from cablepose.io.estimates import estimate_frame
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+    from cablepose.solvers.termination import paper_setting
 
     robot = load_robot(args.robot)
     full = paper_trajectory(rate_hz=100.0)
-    from .sim.trajectories import Trajectory
+    from cablepose.sim.trajectories import Trajectory
 
     tr = Trajectory(full.t[: args.samples], full.controlled[: args.samples], full.description)
     print(f"demo: {robot.name}, first {len(tr)} samples of the eq. 18 path at 100 Hz, Table 3 Gaussian errors "
@@ -201,7 +201,7 @@ def cmd_demo(args) -> int:
     frame = estimate_frame(robot, sim.t, traj.xyz_rpy, traj.status, traj.iterations, "dk", covariance=traj.covariance)
     _print_summary(frame, elapsed, sim.truth)
     if args.out:
-        from .io import write_table
+        from cablepose.io.logs import write_table
 
         write_table(frame, args.out)
         print(f"wrote {args.out}")
@@ -209,7 +209,7 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from cablepose import __version__
 
     p = argparse.ArgumentParser(prog="cablepose", description="Pose estimation for underactuated cable robots")
     p.add_argument("--version", action="version", version=f"cablepose {__version__}")
@@ -275,8 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .io import LogFormatError
-    from .sim.errors import ErrorConfigError
+    from cablepose.io.logs import LogFormatError
+    from cablepose.sim.errors import ErrorConfigError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from .kinematics import CHUNK, cable_kinematics
-from .robot import Robot
-from .rotations import rpy_from_rotation, rpy_jacobian, wrap_angle
+from cablepose.models.kinematics import CHUNK, cable_kinematics
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rpy_from_rotation, rpy_jacobian, wrap_angle
 
 __all__ = [
     "Prediction",

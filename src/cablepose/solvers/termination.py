@@ -16,7 +16,7 @@ from enum import Enum
 
 import numpy as np
 
-from .robot import Robot
+from cablepose.models.robot import Robot
 
 __all__ = [
     "Status",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rotations import skew
+from cablepose.models.rotations import skew
 
 __all__ = ["so3_exp", "se3_exp", "retract"]
 

@@ -2,7 +2,7 @@
 
 Each sample with measurements gets one :class:`~cablepose.factors.PoseMeasurementFactor`
 (all its available channels); consecutive poses are linked by the motion prior
-(:mod:`cablepose.motion`). Samples without usable measurements are bridged by the prior.
+(:mod:`cablepose.smoothing.motion`). Samples without usable measurements are bridged by the prior.
 Gauss-Newton is driven from Python (GTSAM's optimizers copy the whole Values for every Python
 callback, see GTSAM_NOTES): ``graph.linearize`` / ``optimize`` / ``retract``, with step
 halving when the error does not decrease. Before each linearization the model is evaluated
@@ -19,12 +19,12 @@ import numpy as np
 
 from cablepose.factors import InvalidGeometryError, sample_factor
 
-from .dk import measurement_matrix_mask
-from .measurements import PoseModelCache, predict, residuals
-from .motion import MotionPrior, motion_factors
-from .robot import Robot
-from .rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from .termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
+from cablepose.solvers.dk import measurement_matrix_mask
+from cablepose.models.measurements import PoseModelCache, predict, residuals
+from cablepose.smoothing.motion import MotionPrior, motion_factors
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["SmoothResult", "smooth_trajectory", "measurement_factors", "measurement_residuals", "pose_matrices",
            "interpolate_failed"]
@@ -118,7 +118,7 @@ def smooth_trajectory(
 ) -> SmoothResult:
     """Smooth the whole trajectory. ``initial``: (N, 6) starting poses, or None for batch DK
     (``init_termination``, default Algorithm 2 (3 sigma)) with failed rows interpolated."""
-    from .batch import solve_batch
+    from cablepose.solvers.batch import solve_batch
 
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)

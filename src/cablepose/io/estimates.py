@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .io import POSE_COLUMNS
-from .robot import Robot
-from .rotations import rotation_angle_between, rotation_from_rpy
-from .uncertainty import pose_std_from_covariance
+from cablepose.io.logs import POSE_COLUMNS
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+from cablepose.solvers.uncertainty import pose_std_from_covariance
 
 __all__ = ["estimate_frame", "pose_errors", "error_summary"]
 

@@ -22,13 +22,13 @@ import numpy as np
 
 from cablepose.factors import sample_factor
 
-from .dk import solve_sample
-from .measurements import PoseModelCache, sensor_mask
-from .motion import MotionPrior, between_factor
-from .robot import Robot
-from .rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from .smoother import SmoothResult, measurement_residuals
-from .termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
+from cablepose.solvers.dk import solve_sample
+from cablepose.models.measurements import PoseModelCache, sensor_mask
+from cablepose.smoothing.motion import MotionPrior, between_factor
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
+from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window"]
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-from .rotations import rotation_from_rpy, rpy_jacobian
+from cablepose.models.rotations import rotation_from_rpy, rpy_jacobian
 
 __all__ = ["condition_number", "whitened_covariance", "spd_inverse", "pose_std_from_covariance"]
 

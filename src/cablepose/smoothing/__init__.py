@@ -1,0 +1,1 @@
+"""Smoothers over many samples: whole-trajectory smoother, sliding window, motion priors."""

@@ -1,0 +1,1 @@
+"""Per-sample direct kinematics: GTSAM Gauss-Newton (dk), vectorized batch DK, termination rules (ITCs), uncertainty."""
