@@ -21,6 +21,7 @@ from cablepose.models.robot import Robot
 __all__ = [
     "Status",
     "SUCCESS",
+    "WITH_POSE",
     "Termination",
     "set_a",
     "set_b",
@@ -36,7 +37,9 @@ PAPER_INITIAL_GUESS = np.array([0.5037, -0.5520, 0.5155, -0.1790, -0.1758, 0.008
 
 
 class Status(str, Enum):
-    """Why a solve stopped. ITCs 2-5, ``smoothed`` and ``bridged`` are solutions; the others
+    """Why a solve stopped. ITCs 2-5 and ``smoothed`` are solutions (``ok``). ``bridged`` and
+    ``prior_only`` rows carry a pose from the smoother's motion prior (``has_pose``), with a std
+    that must cover its real error, but are not solutions of their own measurements. The others
     carry a NaN pose."""
 
     RESIDUALS = "itc5_residuals"  # every |r_i| <= T_r,i (set B)
@@ -50,7 +53,9 @@ class Status(str, Enum):
     NONFINITE_MEASUREMENT = "nonfinite_measurement"  # +-inf in a measurement
     DIVERGED = "diverged"  # non-finite or runaway pose
     SOLVER_ERROR = "solver_error"  # GTSAM raised
+    IMPLAUSIBLE = "implausible"  # converged, but physically implausible (e.g. the mirror branch above the pulleys)
     SMOOTHED = "smoothed"  # smoothers: pose from the measurements and the motion prior
+    PRIOR_ONLY = "prior_only"  # smoothers: own measurements cannot determine the pose; pose from the prior
     BRIDGED = "bridged"  # smoothers: no usable measurement; pose from the motion prior only
     REJECTED = "rejected"  # sliding window: late or out-of-order sample, not used
 
@@ -61,9 +66,14 @@ class Status(str, Enum):
     def ok(self) -> bool:
         return self in SUCCESS
 
+    @property
+    def has_pose(self) -> bool:
+        return self in WITH_POSE
 
-SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.SMOOTHED,
-                     Status.BRIDGED})
+
+SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.SMOOTHED})
+#: Statuses whose rows carry a (finite) pose: the solutions and the smoothers' prior-only rows.
+WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY}
 
 # Integer codes for the vectorized rule; 0 = keep iterating.
 _CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]
