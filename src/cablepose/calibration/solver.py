@@ -1,0 +1,478 @@
+"""Self-calibration: one Gauss-Newton over every per-sample pose and the shared calibration vector.
+
+State: the poses T_1..T_N (6 each, Pose3 tangent [omega, v], GTSAM's retract) and the active
+entries of the calibration vector c (:mod:`cablepose.calibration.params`). The normal equations
+have arrowhead structure, per-sample 6x6 blocks H_pp,k, per-sample couplings H_pc,k and one
+shared block H_cc; the poses are eliminated by the Schur complement
+
+    S = H_cc + P^-1 - sum_k H_pc,k^T H_pp,k^-1 H_pc,k,
+
+solved for the calibration step, and the pose steps are back-substituted, all vectorized in
+numpy over the samples with the package's measurement model (paper eqs. 4-6, 12). S is also
+the information matrix of c with the poses marginalized: the reported std is sqrt(diag(S^-1)).
+
+Robust loss: Huber on the whitened residual of every channel (IRLS weights, k = 3 by default,
+so clean Gaussian data is weighted 1 for 99.7 % of the residuals).
+
+Observability (:data:`cablepose.calibration.params.OBSERVABILITY_LIMIT`): after a solve, a
+parameter whose marginal std exceeds the limit is unobservable; it is fixed at its prior, the
+others are solved again, and the reported std of the others is the marginal std with the
+unobservable ones kept in the information matrix at their prior (so their uncertainty is not
+hidden). Unobservable parameters are returned with their prior value, prior std and
+``estimated = False``.
+
+Time offsets enter through stream rates from central differences of the model along the
+current pose estimates (:func:`cablepose.calibration.model.stream_rates`), held fixed within an
+iteration. The motion prior of a smoother is not used: poses are free per sample, so the bound
+computed here (:func:`calibration_crb`) is the bound of this estimator with free poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cablepose.calibration.model import (
+    apply_calibration,
+    calibrated_model,
+    retract_calibration,
+    static_model,
+    stream_rates,
+)
+from cablepose.calibration.params import (
+    DEFAULT_GROUPS,
+    OBSERVABILITY_LIMIT,
+    Calibration,
+    default_prior,
+    group_slices,
+    groups_for_sensors,
+    parameter_groups,
+    parse_groups,
+)
+from cablepose.models.lie import retract
+from cablepose.models.measurements import sensor_mask
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
+
+__all__ = ["CalibrationResult", "calibrate", "calibration_crb", "startup_calibration", "normal_equations"]
+
+_CHUNK = 4096
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """Outcome of :func:`calibrate`: the calibration and the poses solved with it."""
+
+    calibration: Calibration
+    xyz_rpy: np.ndarray  # (N, 6) poses of the joint solve, NaN for unused samples
+    used: np.ndarray  # (N,) bool: samples in the solve
+    covariance: np.ndarray  # (P, P) marginal covariance of the requested parameters (zero elsewhere)
+    iterations: int
+    stop_reason: str
+    cost: float
+    rounds: int
+
+
+def _huber(e: np.ndarray, k: float | None):
+    """(cost 0.5 rho(e), IRLS weight) of whitened residuals; k None = plain least squares."""
+    if k is None:
+        return 0.5 * e * e, np.ones_like(e)
+    a = np.abs(e)
+    small = a <= k
+    cost = np.where(small, 0.5 * e * e, k * a - 0.5 * k * k)
+    w = np.where(small, 1.0, k / np.where(small, 1.0, a))
+    return cost, w
+
+
+def _rates(robot, t, R, p, c, use, halfwidth_s):
+    hs = static_model(robot, R, p, c, jacobians=False)[0]
+    hs[~use] = np.nan
+    return stream_rates(t, hs, robot.angle_channels, halfwidth_s)
+
+
+def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
+    """Whitened residuals e (N, m) (0 where unused), data mask, and Jacobians (whitened), with
+    the stream rates held at ``rates``."""
+    ang = robot.angle_channels
+    std = robot.channel_std
+    h, valid, Jp, Jc = calibrated_model(robot, R, p, c, rates, jacobians=jacobians)
+    r = h - Z
+    r[:, ang] = wrap_angle(r[:, ang])
+    mask = valid & np.isfinite(Z) & np.isfinite(r) & use[:, None]
+    # time offsets only need rates on the delayed streams (lengths are the reference)
+    e = np.where(mask, r / std, 0.0)
+    if jacobians:
+        # whitened, every channel with a finite model (the rates use the unmasked model)
+        Jp = np.where(np.isfinite(Jp), Jp / std[:, None], 0.0)
+        Jc = np.where(mask[..., None], Jc / std[:, None], 0.0)
+    return e, mask, Jp, Jc
+
+
+def normal_equations(Jp, Jc, e, w, active):
+    """Blocks of the weighted normal equations (whitened inputs, weights w (N, m)):
+    H_pp (N, 6, 6), H_pc (N, 6, A), g_p (N, 6), H_cc (A, A), g_c (A)."""
+    N = e.shape[0]
+    A = len(active)
+    Hpp = np.empty((N, 6, 6))
+    Hpc = np.empty((N, 6, A))
+    gp = np.empty((N, 6))
+    Hcc = np.zeros((A, A))
+    gc = np.zeros(A)
+    for s in range(0, N, _CHUNK):
+        b = slice(s, min(N, s + _CHUNK))
+        Jw = Jp[b] * w[b, :, None]  # w is 0 where a channel has no data
+        Bc = Jc[b][:, :, active]
+        JwT = Jw.transpose(0, 2, 1)
+        Hpp[b] = JwT @ Jp[b]
+        Hpc[b] = JwT @ Bc
+        gp[b] = np.einsum("nmi,nm->ni", Jw, e[b])
+        Bw = Bc * w[b, :, None]
+        Hcc += np.einsum("nmi,nmj->ij", Bw, Bc)
+        gc += np.einsum("nmi,nm->i", Bw, e[b])
+    return Hpp, Hpc, gp, Hcc, gc
+
+
+def _schur(Hpp, Hpc, gp, Hcc, gc, prior_info, prior_grad):
+    """Solve the arrowhead system: returns (dc, dp (N, 6), S)."""
+    N = Hpp.shape[0]
+    tr = np.trace(Hpp, axis1=1, axis2=2)
+    # samples without data (unused) have zero blocks: an identity keeps them out of the solve
+    reg = np.where(tr[:, None, None] > 0, 1e-12 * tr[:, None, None], 1.0) * np.eye(6)
+    rhs = np.concatenate([gp[:, :, None], Hpc], axis=2)
+    X = np.linalg.solve(Hpp + reg, rhs)  # (N, 6, 1 + A)
+    S = Hcc + prior_info - np.einsum("nia,nib->ab", Hpc, X[:, :, 1:])
+    b = gc + prior_grad - np.einsum("nia,ni->a", Hpc, X[:, :, 0])
+    S = 0.5 * (S + S.T)
+    dc = -np.linalg.solve(S, b) if S.size else np.zeros(0)
+    dp = -(X[:, :, 0] + np.einsum("nia,a->ni", X[:, :, 1:], dc)) if N else np.zeros((0, 6))
+    return dc, dp, S
+
+
+def _stencil(t: np.ndarray, halfwidth_s: float):
+    """Indices (N, 4) and coefficients (N, 4) of :func:`stream_rates`' stencil per sample."""
+    N = t.size
+    dt = float(np.median(np.diff(t)))
+    m = max(1, int(round(halfwidth_s / (2.0 * dt)))) if dt > 0 else 1
+    idx = np.arange(N)
+    hi1, lo1 = np.minimum(idx + m, N - 1), np.maximum(idx - m, 0)
+    hi2, lo2 = np.minimum(idx + 2 * m, N - 1), np.maximum(idx - 2 * m, 0)
+    a1 = 1.0 / (t[hi1] - t[lo1])
+    a2 = 1.0 / (t[hi2] - t[lo2])
+    inner = (idx >= 2 * m) & (idx <= N - 1 - 2 * m)
+    ind = np.stack([hi1, lo1, hi2, lo2], axis=1)
+    coef = np.where(inner[:, None], np.stack([4 * a1 / 3, -4 * a1 / 3, -a2 / 3, a2 / 3], axis=1),
+                    np.stack([a1, -a1, 0 * a1, 0 * a1], axis=1))
+    return ind, coef
+
+
+def _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s):
+    """Errors-in-variables correction K (A, A) of the time-offset block.
+
+    The rates come from the estimated poses of the neighbours, whose noise (covariance
+    H_pp^-1 per sample) inflates the time offsets' information x^T M x by tr(M Cov(x)) in
+    expectation and biases the offsets towards zero. The corrected cost is the Gauss-Newton
+    cost minus 1/2 d^T K d, with K_ab = sum_k tr(M_k[a, b] Cov(x_k)[b, a]) over the channels of
+    delays a and b, M_k = W - W A (A^T W A)^-1 A^T W (corrected least squares).
+    """
+    n = robot.n_cables
+    sl = {2 * n + 3: slice(2 * n, 2 * n + 3), 2 * n + 4: slice(n, 2 * n)}  # imu_delay, swivel_delay channels
+    pos = [(k, int(j)) for k, j in enumerate(idx) if int(j) in sl]
+    A = len(idx)
+    K = np.zeros((A, A))
+    if not pos:
+        return K
+    N = Hpp.shape[0]
+    chans = np.concatenate([np.arange(sl[j].start, sl[j].stop) for _, j in pos])
+    Hinv = np.zeros_like(Hpp)
+    tr = np.trace(Hpp, axis1=1, axis2=2)
+    ok = use & (tr > 0)
+    Hinv[ok] = np.linalg.pinv(Hpp[ok], hermitian=True)
+    ind, coef = _stencil(t, halfwidth_s)
+    for s in range(0, N, _CHUNK):
+        b = slice(s, min(N, s + _CHUNK))
+        # Cov of the whitened rates of sample k: sum_j c_j^2 J_j Hinv_j J_j^T (delayed channels)
+        cov = np.zeros((b.stop - b.start, chans.size, chans.size))
+        for q in range(4):
+            j = ind[b, q]
+            Jj = Jp[j][:, chans]
+            cov += (coef[b, q] ** 2)[:, None, None] * (Jj @ Hinv[j] @ Jj.transpose(0, 2, 1))
+        Wb = w[b]
+        Jw = Jp[b] * Wb[:, :, None]
+        Hi = Hinv[b]
+        M = -(Jw @ Hi @ Jw.transpose(0, 2, 1))
+        M[:, np.arange(M.shape[1]), np.arange(M.shape[1])] += Wb
+        Mc = M[:, chans][:, :, chans]
+        off = 0
+        offsets = {}
+        for k, j in pos:
+            size = sl[j].stop - sl[j].start
+            offsets[k] = slice(off, off + size)
+            off += size
+        for ka, _ in pos:
+            for kb, _ in pos:
+                K[ka, kb] += np.einsum("nij,nji->", Mc[:, offsets[ka], offsets[kb]], cov[:, offsets[kb], offsets[ka]])
+    return 0.5 * (K + K.T)
+
+
+def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior_std, loss_k, eiv=True):
+    rates = _rates(robot, t, R, p, c, use, halfwidth_s)
+    e, mask, Jp, Jc = _residuals(robot, t, Z, R, p, c, use, rates, True)
+    w = _huber(e, loss_k)[1] * mask
+    Hpp, Hpc, gp, Hcc, gc = normal_equations(Jp, Jc, e, w, idx)
+    prior_info = np.diag(1.0 / prior_std[idx] ** 2)
+    if eiv:
+        prior_info = prior_info - _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s)
+    _, _, S = _schur(Hpp, Hpc, gp, Hcc, gc, prior_info, np.zeros(len(idx)))
+    return S
+
+
+def _total_cost(e, mask, c, prior, idx, loss_k, K=None):
+    data = float(_huber(e, loss_k)[0][mask].sum())
+    dz = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx]
+    out = data + 0.5 * float(dz @ dz)
+    if K is not None:
+        out -= 0.5 * float(c[idx] @ K @ c[idx])
+    return out
+
+
+def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_iterations, tol):
+    """Gauss-Newton with a backtracking line search on the robust cost.
+
+    The stream rates are recomputed from the current poses at the start of every iteration
+    and held fixed within it (the Jacobian and the line search's cost use the same rates);
+    the iteration stops when the whitened steps are below ``tol``. Returns the new state.
+    """
+    n = robot.n_cables
+    stop = f"iteration limit ({max_iterations})"
+    cost = np.nan
+    it = 0
+    pinfo = np.diag(1.0 / prior.prior_std[idx] ** 2)
+    for it in range(1, max_iterations + 1):
+        rates = _rates(robot, t, R, p, c, use, halfwidth_s)
+        e, mask, Jp, Jc = _residuals(robot, t, Z, R, p, c, use, rates, True)
+        w = _huber(e, loss_k)[1] * mask
+        Hpp, Hpc, gp, Hcc, gc = normal_equations(Jp, Jc, e, w, idx)
+        K = _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s)
+        del Jp, Jc
+        cost = _total_cost(e, mask, c, prior, idx, loss_k, K)
+        pgrad = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx] ** 2 - K @ c[idx]
+        dc, dp, _ = _schur(Hpp, Hpc, gp, Hcc, gc, pinfo - K, pgrad)
+        dp[~use] = 0.0
+        step = 1.0
+        accepted = False
+        for _ in range(12):
+            delta = np.zeros(c.size)
+            delta[idx] = step * dc
+            c_new = retract_calibration(c, n, delta)
+            R_new, p_new = retract(R, p, step * dp)
+            e_new, mask_new = _residuals(robot, t, Z, R_new, p_new, c_new, use, rates, False)[:2]
+            cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K)
+            if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            stop = "converged: no decrease of the cost along the Gauss-Newton step (at the minimum)"
+            break
+        small_c = np.max(np.abs(step * dc) * np.sqrt(np.diag(Hcc) + np.diag(pinfo)), initial=0.0)
+        small_p = np.max(np.abs(step * dp), initial=0.0)
+        c, R, p, cost = c_new, R_new, p_new, cost_new
+        if small_c < tol * 1e3 and small_p < tol * 1e-2:
+            stop = "converged: calibration step below 1e-3 of its std and pose steps below tolerance"
+            break
+    return c, R, p, cost, it, stop
+
+
+def _initial_poses(robot, Z, sensors):
+    from cablepose.solvers.batch import solve_batch
+    from cablepose.solvers.termination import set_b
+
+    method = "imu" if ("i" in sensors and "l" in sensors) else "decimated"
+    traj = solve_batch(robot, Z, set_b(robot, 3.0), sensors=sensors, covariance=False, guess_method=method)
+    return traj.xyz_rpy, traj.ok
+
+
+def calibrate(
+    robot: Robot,
+    t,
+    measurements,
+    *,
+    sensors: str = "sli",
+    groups=DEFAULT_GROUPS,
+    prior: Calibration | None = None,
+    initial_xyz_rpy=None,
+    loss: str = "huber",
+    huber_k: float = 3.0,
+    rate_halfwidth_s: float = 0.08,
+    max_iterations: int = 30,
+    tol: float = 1e-6,
+    limits: dict | None = None,
+) -> CalibrationResult:
+    """Estimate the calibration of ``groups`` (see :mod:`cablepose.calibration.params`) and every
+    sample's pose from a log: times ``t`` (N,), measurements (N, 2n+3) in channel order.
+
+    ``prior``: prior values and std (default :func:`cablepose.calibration.params.default_prior`);
+    the parameters outside ``groups`` stay at the prior value. ``initial_xyz_rpy`` (N, 6): pose
+    guesses (default: batch DK on the prior-corrected log; samples that DK cannot solve, or
+    with fewer than 7 measurements, are left out of the solve and get NaN poses).
+    ``loss``: ``huber`` (default) or ``none``. ``limits``: observability limits (default
+    :data:`~cablepose.calibration.params.OBSERVABILITY_LIMIT`).
+    """
+    n = robot.n_cables
+    t = np.asarray(t, dtype=float)
+    Z0 = np.array(measurements, dtype=float)
+    if Z0.ndim != 2 or Z0.shape != (t.size, robot.n_channels):
+        raise ValueError(f"measurements: expected shape ({t.size}, {robot.n_channels}) in channel order, got {Z0.shape}")
+    if t.size < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError("t: need at least 2 finite, strictly increasing times")
+    if loss not in ("huber", "none"):
+        raise ValueError(f"loss: expected 'huber' or 'none', got {loss!r}")
+    if not (huber_k > 0 and np.isfinite(huber_k)):
+        raise ValueError(f"huber_k: must be a positive number, got {huber_k}")
+    if not (rate_halfwidth_s > 0 and np.isfinite(rate_halfwidth_s)):
+        raise ValueError(f"rate_halfwidth_s: must be a positive number, got {rate_halfwidth_s}")
+    loss_k = huber_k if loss == "huber" else None
+    limits = dict(OBSERVABILITY_LIMIT if limits is None else limits)
+    Z = Z0.copy()
+    Z[:, ~sensor_mask(robot, sensors)] = np.nan
+    prior = default_prior(robot) if prior is None else prior
+    if prior.n_cables != n:
+        raise ValueError(f"prior: made for {prior.n_cables} cables, the robot has {n}")
+    requested = groups_for_sensors(parse_groups(groups), sensors)
+    grp = parameter_groups(n)
+    asked = np.isin(grp, requested)
+    # the parameters are solved as offsets from the prior value (also the starting point)
+    c = prior.prior_value.copy()
+
+    if initial_xyz_rpy is None:
+        X0, ok = _initial_poses(robot, apply_calibration(robot, t, Z, replace(prior, value=prior.prior_value)), sensors)
+    else:
+        X0 = np.asarray(initial_xyz_rpy, dtype=float)
+        if X0.shape != (t.size, 6):
+            raise ValueError(f"initial_xyz_rpy: expected ({t.size}, 6), got {X0.shape}")
+        ok = np.isfinite(X0).all(axis=1)
+    use = ok & (np.isfinite(Z).sum(axis=1) >= 7)
+    if use.sum() < 2:
+        raise ValueError(f"calibrate: only {int(use.sum())} samples could be solved with the prior calibration; "
+                         "nothing to calibrate from")
+    X0 = np.where(use[:, None], X0, 0.0)
+    R, p = rotation_from_rpy(X0[:, 3:]), X0[:, :3].copy()
+    R[~use], p[~use] = np.eye(3), np.array([0.0, 0.0, 0.5])
+
+    estimated = asked.copy()
+    total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
+    S_all = np.zeros((0, 0))
+    all_idx = np.flatnonzero(asked)
+    for rounds in range(1, len(all_idx) + 2):
+        idx = np.flatnonzero(estimated)
+        c_fix = c.copy()
+        c_fix[~estimated] = prior.prior_value[~estimated]
+        c, R, p, cost, it, stop = _solve(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
+                                         max_iterations, tol)
+        total_it += it
+        # marginal information of every requested parameter at the solution
+        S_all = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior.prior_std, loss_k)
+        cov = _safe_inverse(S_all)
+        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
+        observable = std <= limit
+        new = np.zeros_like(estimated)
+        new[all_idx[observable]] = True
+        if np.array_equal(new, estimated):
+            break
+        estimated = new & estimated  # never re-admit a parameter once found unobservable
+    value = prior.prior_value.copy()
+    value[estimated] = c[estimated]
+    std_out = prior.prior_std.copy()
+    cov_full = np.zeros((c.size, c.size))
+    if all_idx.size:
+        cov = _safe_inverse(S_all)
+        cov_full[np.ix_(all_idx, all_idx)] = cov
+        d = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        keep = estimated[all_idx]
+        std_out[all_idx[keep]] = d[keep]
+    X = np.full((t.size, 6), np.nan)
+    X[use, :3] = p[use]
+    X[use, 3:] = rpy_from_rotation(R[use])
+    info = {"groups": list(requested), "sensors": sensors, "samples_used": int(use.sum()),
+            "samples_total": int(t.size), "iterations": int(total_it), "stop_reason": stop, "rounds": int(rounds),
+            "loss": loss if loss_k is None else f"huber(k={huber_k:g})", "rate_halfwidth_s": rate_halfwidth_s,
+            "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate"}
+    cal = Calibration(n, value, std_out, estimated, prior.prior_value.copy(), prior.prior_std.copy(), info)
+    return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds)
+
+
+def _safe_inverse(S: np.ndarray) -> np.ndarray:
+    if S.size == 0:
+        return S
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(S)
+    Li = np.linalg.inv(L)
+    return Li.T @ Li
+
+
+def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensors: str = "sli",
+                    groups=DEFAULT_GROUPS, prior: Calibration | None = None,
+                    rate_halfwidth_s: float = 0.08) -> np.ndarray:
+    """Cramer-Rao bound (std, full vector; NaN outside the requested groups) of the calibration
+    with free per-sample poses: sqrt(diag(S^-1)) at the true poses and calibration, the robot
+    file's channel std and the prior, Gaussian noise (no robust weights). Rates are taken
+    from the true poses with the estimator's stencil."""
+    n = robot.n_cables
+    t = np.asarray(t, dtype=float)
+    X = np.asarray(truth_xyz_rpy, dtype=float)
+    prior = default_prior(robot) if prior is None else prior
+    requested = groups_for_sensors(parse_groups(groups), sensors)
+    idx = np.flatnonzero(np.isin(parameter_groups(n), requested))
+    use = np.isfinite(X).all(axis=1)
+    Xs = np.where(use[:, None], X, 0.0)
+    R, p = rotation_from_rpy(Xs[:, 3:]), Xs[:, :3]
+    Z = np.zeros((t.size, 2 * n + 3))
+    Z[:, ~sensor_mask(robot, sensors)] = np.nan
+    # residual values do not enter the information; only the masks and Jacobians do
+    h = calibrated_model(robot, R, p, calibration_value, None, jacobians=False)[0]
+    Z = np.where(np.isnan(Z), np.nan, h)
+    S = _information(robot, t, Z, R, p, np.asarray(calibration_value, float), use, rate_halfwidth_s, idx,
+                     prior.prior_std, None, eiv=False)
+    out = np.full(3 * n + 5, np.nan)
+    out[idx] = np.sqrt(np.diag(_safe_inverse(S)))
+    return out
+
+
+def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
+                        groups=("lengths", "swivels"), start_std_m: float = 0.2, start_std_deg: float = 20.0,
+                        **kwargs) -> CalibrationResult:
+    """Relative encoders: lengths and swivel angles logged as increments from an unknown start.
+
+    The unknown start values are length and swivel offsets (measured = model + offset, so the
+    start value of channel j is z_j(0) - o_j). Their prior is centred on the readings at a
+    rough guess of the first pose (``start_xyz_rpy``, e.g. the home pose), with std
+    ``start_std_m`` / ``start_std_deg``; then :func:`calibrate` solves offsets and poses
+    together. Needs a log with a few distinct static poses (the lab's power-on procedure):
+    one pose does not separate the offsets from the pose.
+    """
+    n = robot.n_cables
+    Z = np.asarray(measurements, dtype=float)
+    x0 = np.asarray(start_xyz_rpy, dtype=float)
+    if x0.shape != (6,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"start_xyz_rpy: expected 6 finite numbers [x, y, z, roll, pitch, yaw], got {x0}")
+    first = np.flatnonzero(np.isfinite(Z[:, :2 * n]).all(axis=1))
+    if first.size == 0:
+        raise ValueError("startup calibration: no row with every length and swivel reading")
+    prior = kwargs.pop("prior", None) or default_prior(robot)
+    h0 = static_model(robot, rotation_from_rpy(x0[None, 3:]), x0[None, :3], np.zeros(3 * n + 5), False)[0][0]
+    sl = group_slices(n)
+    pv, ps = prior.prior_value.copy(), prior.prior_std.copy()
+    z0 = Z[first[0]]
+    pv[sl["lengths"]] = z0[:n] - h0[:n]
+    pv[sl["swivels"]] = wrap_angle(z0[n:2 * n] - h0[n:2 * n])
+    ps[sl["lengths"]] = start_std_m
+    ps[sl["swivels"]] = np.deg2rad(start_std_deg)
+    pr = Calibration(n, pv, ps, np.zeros(pv.size, bool), pv.copy(), ps.copy(), {"source": "start-up guess"})
+    res = calibrate(robot, t, Z, sensors=sensors, groups=groups, prior=pr, **kwargs)
+    res.calibration.info["startup"] = {"start_xyz_rpy": [float(v) for v in x0], "start_std_m": start_std_m,
+                                       "start_std_deg": start_std_deg}
+    return res
