@@ -10,8 +10,9 @@ from cablepose.io.logs import LogFormatError, log_frame, read_log, read_table, r
 def _frame(robot, N=5, seed=0):
     rng = np.random.default_rng(seed)
     t = np.arange(N) * 0.01
-    Z = rng.normal(size=(N, 11))
-    return log_frame(robot, t, Z, tensions_n=rng.uniform(10, 50, (N, 4)), ground_truth=rng.normal(size=(N, 6))), Z
+    Z = np.concatenate([rng.uniform(1.0, 2.0, (N, 4)), rng.normal(scale=0.3, size=(N, 7))], axis=1)  # m, rad
+    gt = np.concatenate([rng.normal(scale=0.2, size=(N, 3)) + [0, 0, 0.8], rng.normal(scale=0.1, size=(N, 3))], axis=1)
+    return log_frame(robot, t, Z, tensions_n=rng.uniform(10, 50, (N, 4)), ground_truth=gt), Z
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".parquet"])

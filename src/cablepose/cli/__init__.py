@@ -1,41 +1,147 @@
-"""Command line: ``cablepose estimate | simulate | demo``, one module per command.
+"""Command line: ``cablepose estimate | evaluate | export | info | simulate | demo | calibrate``.
 
+One module per command. Only the module of the command being run is imported, and numpy,
+pandas and gtsam are imported after the arguments are parsed, so ``cablepose --help`` is fast.
 Inputs and outputs are SI; degrees appear only in options named ``..._deg``.
+
+Every error at this boundary is one line on stderr with an exit code (see
+:mod:`cablepose.cli.common`): 2 bad input, 3 nothing solved, 4 internal error, 130 Ctrl-C.
+``--debug`` (anywhere on the command line) also prints the traceback.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import sys
+import traceback
 
-from cablepose.models.robot import RobotFileError
+from cablepose.cli.common import (
+    EXIT_BAD_INPUT,
+    EXIT_CODES_HELP,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_NOTHING_SOLVED,
+    ConfigError,
+    NothingSolved,
+    Parser,
+)
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "COMMANDS"]
+
+#: (command, module, one-line help). The module has ``add_parser(subparsers)``.
+COMMANDS = (
+    ("estimate", "cablepose.cli.estimate", "estimate the pose of every sample of one or more logs"),
+    ("evaluate", "cablepose.cli.evaluate", "score an estimate table against ground truth (APE, RPE, per status)"),
+    ("export", "cablepose.cli.export", "write an estimate (or a log's truth) as TUM, KITTI or CSV for evo"),
+    ("info", "cablepose.cli.info", "print the provenance of a log or estimate table"),
+    ("simulate", "cablepose.cli.simulate", "simulate a log of the robot along a path"),
+    ("demo", "cablepose.cli.demo", "simulate a short noisy run of the prototype, estimate it, print the errors"),
+    ("calibrate", "cablepose.cli.calibrate", "estimate sensor offsets, AHRS bias and latencies from a log"),
+)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _available():
+    import importlib.util
+
+    return [c for c in COMMANDS if importlib.util.find_spec(c[1]) is not None]
+
+
+def _add_debug(p) -> None:
+    if not any("--debug" in a.option_strings for a in p._actions):
+        p.add_argument("--debug", action="store_true", help="on an error, also print the Python traceback")
+
+
+def build_parser(command: str | None = None) -> Parser:
+    """The parser; with ``command`` only that command's options are built (the others are
+    listed with their help). ``command=None`` builds every command (slower: imports them all)."""
     from cablepose import __version__
-    from cablepose.cli import demo, estimate, simulate
 
-    p = argparse.ArgumentParser(prog="cablepose", description="Pose estimation for underactuated cable robots")
+    p = Parser(prog="cablepose", description="Pose estimation for underactuated cable-driven parallel robots.",
+               epilog=EXIT_CODES_HELP)
     p.add_argument("--version", action="version", version=f"cablepose {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
-    for module in (estimate, simulate, demo):
-        module.add_parser(sub)
+    _add_debug(p)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
+    for name, module, help_text in _available():
+        if command is None or command == name:
+            importlib.import_module(module).add_parser(sub)
+            sp = sub.choices[name]
+            if sp.epilog is None:
+                sp.epilog = EXIT_CODES_HELP
+            _add_debug(sp)
+        else:
+            sub.add_parser(name, help=help_text)
     return p
 
 
-def main(argv=None) -> int:
-    from cablepose.io.logs import LogFormatError
-    from cablepose.sim.errors import ErrorConfigError
+def _command_of(argv) -> str | None:
+    names = {c[0] for c in COMMANDS}
+    for a in argv:
+        if a in names:
+            return a
+        if not a.startswith("-"):
+            return None
+    return None
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def _bad_input_types():
+    types = [ConfigError, FileNotFoundError, IsADirectoryError, PermissionError, NotADirectoryError, ValueError]
+    for mod, name in (("cablepose.models.robot", "RobotFileError"), ("cablepose.io.logs", "LogFormatError"),
+                      ("cablepose.sim.errors", "ErrorConfigError"), ("cablepose.io.atomic", "OutputPathError")):
+        m = sys.modules.get(mod)
+        if m is not None and hasattr(m, name):
+            types.append(getattr(m, name))
     try:
+        import tomllib
+
+        types.append(tomllib.TOMLDecodeError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(types)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        parser = build_parser(_command_of(argv))
+        args = parser.parse_args(argv)
+        cmd = argv.index(args.command) if args.command in argv else -1
+        args._argv = argv[cmd + 1:]  # the command's own arguments (for --config re-parsing, provenance)
         return int(args.func(args) or 0)
-    except (RobotFileError, LogFormatError, ErrorConfigError, ValueError, FileNotFoundError) as exc:
-        print(f"cablepose: error: {exc}", file=sys.stderr)
-        return 2
+    except SystemExit as exc:  # argparse (--help, --version, usage errors)
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else EXIT_BAD_INPUT)
+    except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
+        print("cablepose: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except NothingSolved as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"cablepose: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_NOTHING_SOLVED
+    except Exception as exc:  # noqa: BLE001 - the boundary: classify, one line, exit code
+        if debug:
+            traceback.print_exc()
+        text = _one_line(exc)
+        if "Indeterminate linear system" in text or "Indeterminant linear system" in text:
+            print("cablepose: internal error: GTSAM: indeterminate linear system (some pose or variable is not "
+                  "determined by the measurements and the prior; try --sensors with more sensors, a stronger "
+                  "prior or --mode dk)" + ("" if debug else "; --debug shows the traceback"), file=sys.stderr)
+            return EXIT_INTERNAL
+        linalg = getattr(sys.modules.get("numpy"), "linalg", None)
+        if isinstance(exc, _bad_input_types()) and not (linalg is not None and isinstance(exc, linalg.LinAlgError)):
+            print(f"cablepose: error: {text}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(f"cablepose: internal error: {type(exc).__name__}: {text}"
+              + ("" if debug else " (--debug shows the traceback)"), file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

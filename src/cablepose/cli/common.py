@@ -1,25 +1,135 @@
-"""Options and printing shared by the commands."""
+"""Options, validation, exit codes and printing shared by the commands.
+
+Nothing here imports numpy, pandas or gtsam at module level: the parser is built before any
+heavy import (``cablepose --help`` stays fast).
+
+Exit codes (documented in the README and in ``cablepose --help``):
+
+==== =====================================================================================
+0    success
+2    bad input: an option, a file, a log, a robot or configuration file (nothing was written)
+3    nothing solved: the estimate was written but no row has a solved pose
+4    internal error (a bug or a degenerate problem GTSAM refused); ``--debug`` shows why
+130  interrupted (Ctrl-C)
+==== =====================================================================================
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
-import numpy as np
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_NOTHING_SOLVED = 3
+EXIT_INTERNAL = 4
+EXIT_INTERRUPTED = 130
+
+EXIT_CODES_HELP = ("exit codes: 0 success; 2 bad input (option, file, log, robot or config); "
+                   "3 nothing solved (table written, no row solved); 4 internal error (--debug shows the "
+                   "traceback); 130 interrupted")
 
 
+class NothingSolved(RuntimeError):
+    """The run finished but no row has a solved pose (exit code 3)."""
+
+
+class ConfigError(ValueError):
+    """A run-configuration file or an option value is invalid (exit code 2)."""
+
+
+# ----------------------------------------------------------------------------- option types
+def _number(text, what: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number ({what})") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number ({what})")
+    return v
+
+
+def finite_float(text) -> float:
+    """A finite float (refuses nan, inf)."""
+    return _number(text, "expected a finite value")
+
+
+def positive_float(text) -> float:
+    """A finite float > 0."""
+    v = _number(text, "expected a finite value > 0")
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return v
+
+
+def nonnegative_float(text) -> float:
+    """A finite float >= 0."""
+    v = _number(text, "expected a finite value >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def _integer(text) -> int:
+    if isinstance(text, bool):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+    if isinstance(text, int):
+        return text
+    try:
+        return int(str(text).strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def positive_int(text) -> int:
+    """An integer >= 1."""
+    v = _integer(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
+    return v
+
+
+def nonnegative_int(text) -> int:
+    """An integer >= 0."""
+    v = _integer(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
+    return v
+
+
+def condition_limit(text) -> float:
+    """A finite condition-number limit > 1."""
+    v = _number(text, "expected a finite value > 1")
+    if v <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 1 (a condition number)")
+    return v
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr (exit code 2)."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# ----------------------------------------------------------------------------- shared groups
 def _add_termination_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("termination (SPEC section 4)")
+    g = p.add_argument_group("termination (the paper's iteration termination conditions, ITCs 1-5)")
     g.add_argument("--itc", choices=["A", "B"], default="B",
                    help="stopping set: A = ITCs 1-4 (Algorithm 1), B = ITCs 1-3 and 5 (Algorithm 2; default)")
-    g.add_argument("--k-sigma", type=float, default=3.0,
-                   help="set B: per-residual thresholds T_r,i = k * sigma_i of the robot file (default 3)")
-    g.add_argument("--residual-norm-tol", type=float, default=1e-8, help="set A: T_||r|| (m and rad; default 1e-8)")
-    g.add_argument("--max-iterations", type=int, default=100, help="T_k (default 100)")
-    g.add_argument("--step-tol", type=float, default=1e-4, help="T_||dzeta|| (default 1e-4)")
-    g.add_argument("--grad-tol", type=float, default=1e-4, help="T_||grad f|| (default 1e-4)")
-    g.add_argument("--max-condition", type=float, default=1e6,
-                   help="whitened-Jacobian condition number above which a sample is rank deficient (default 1e6)")
+    g.add_argument("--k-sigma", type=positive_float, default=3.0,
+                   help="set B: per-residual thresholds T_r,i = k * sigma_i of the robot file (> 0, default 3)")
+    g.add_argument("--residual-norm-tol", type=positive_float, default=1e-8,
+                   help="set A: T_||r||, the residual-norm threshold (m and rad; > 0, default 1e-8)")
+    g.add_argument("--max-iterations", type=positive_int, default=100,
+                   help="T_k, the iteration limit (>= 1, default 100)")
+    g.add_argument("--step-tol", type=nonnegative_float, default=1e-4,
+                   help="T_||dzeta||, the step-norm threshold (rad and m; >= 0, default 1e-4)")
+    g.add_argument("--grad-tol", type=nonnegative_float, default=1e-4,
+                   help="T_||grad f||, the gradient-norm threshold (>= 0, default 1e-4)")
+    g.add_argument("--max-condition", type=condition_limit, default=1e6,
+                   help="whitened-Jacobian condition number above which a sample is rank deficient (> 1, default 1e6)")
 
 
 def _termination(args, robot):
@@ -32,7 +142,9 @@ def _termination(args, robot):
     return set_b(robot, args.k_sigma, **common)
 
 
-def _initial(args) -> np.ndarray:
+def _initial(args):
+    import numpy as np
+
     from cablepose.solvers.termination import PAPER_INITIAL_GUESS
 
     guess = PAPER_INITIAL_GUESS.copy()
@@ -41,6 +153,14 @@ def _initial(args) -> np.ndarray:
     if args.initial_rpy_deg is not None:
         guess[3:] = np.deg2rad(args.initial_rpy_deg)
     return guess
+
+
+def solved_mask(frame):
+    """Rows whose status is a solution (``Status.ok``)."""
+    from cablepose.solvers.termination import SUCCESS
+
+    ok = {s.value for s in SUCCESS}
+    return frame["status"].astype(str).isin(ok).to_numpy()
 
 
 def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
@@ -52,8 +172,15 @@ def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
     print(f"{n} samples in {elapsed_s:.2f} s ({1e3 * elapsed_s / max(n, 1):.3f} ms per sample)", file=out)
     for status, c in counts.items():
         print(f"  {status:24s} {c}", file=out)
+    if "flags" in frame.columns:
+        flagged = int((frame["flags"].fillna("").astype(str) != "").sum())
+        if flagged:
+            print(f"  {'rows with flags':24s} {flagged}", file=out)
     if truth is not None:
-        est = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+        import numpy as np
+
+        est = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy().copy()
+        est[~solved_mask(frame)] = np.nan
         s = error_summary(est, truth)
         print(
             f"errors vs ground truth over {s['solved']} solved samples: position mean {s['mean_pos_cm']:.3f} cm, "
@@ -62,3 +189,12 @@ def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
         )
 
 
+def check_solved(frame, what: str) -> None:
+    """Raise :class:`NothingSolved` when no row is solved; warn on stderr when fewer than half are."""
+    n = len(frame)
+    k = int(solved_mask(frame).sum())
+    if n and k == 0:
+        counts = ", ".join(f"{s} {c}" for s, c in frame["status"].value_counts().items())
+        raise NothingSolved(f"{what}: no row solved ({n} rows: {counts})")
+    if n and k < 0.5 * n:
+        print(f"cablepose: warning: {what}: only {k} of {n} rows solved ({100 * k / n:.1f}%)", file=sys.stderr)

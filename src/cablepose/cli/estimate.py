@@ -1,16 +1,38 @@
-"""``cablepose estimate``: estimate the pose of every sample of a log."""
+"""``cablepose estimate``: estimate the pose of every sample of one or more logs.
+
+Everything is validated before any work: the options (finite, positive where needed), the
+output paths (suffix, folder, not a directory, writable, not an input), the robot file. Outputs
+are written atomically and carry their provenance (:mod:`cablepose.io.provenance`). Several
+logs run in a process pool (``--jobs``; GTSAM holds the GIL, so threads would not help).
+"""
 
 from __future__ import annotations
 
+import argparse
+import math
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
+from cablepose.cli.common import (
+    ConfigError,
+    _add_termination_options,
+    _initial,
+    _print_summary,
+    _termination,
+    check_solved,
+    finite_float,
+    positive_float,
+    positive_int,
+)
 
-from cablepose.cli.common import _add_termination_options, _initial, _print_summary, _termination
-from cablepose.models.robot import load_robot
+#: Options that are not part of the run configuration (never read from ``--config``).
+_NOT_CONFIG = {"log", "config", "func", "debug", "help", "command", "_argv", "version"}
 
 
 def _prior(args):
+    import numpy as np
+
     from cablepose.smoothing.motion import MotionPrior
 
     return MotionPrior(speed_mps=args.prior_speed, angular_rate_radps=np.deg2rad(args.prior_rate_deg),
@@ -20,7 +42,7 @@ def _prior(args):
 
 def run_estimate(robot, log, args, mode: str):
     """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
-    from cablepose.io.estimates import estimate_frame
+    from cablepose.io.estimates import result_frame
 
     term = _termination(args, robot)
     progress = not args.quiet
@@ -37,10 +59,7 @@ def run_estimate(robot, log, args, mode: str):
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
                                guess_stride=args.guess_stride)
         elapsed = time.perf_counter() - t0
-        frame = estimate_frame(robot, log.t, traj.xyz_rpy, traj.status, traj.iterations, mode, cost=traj.cost,
-                               grad_norm=traj.grad_norm, step_norm=traj.step_norm, condition=traj.condition,
-                               covariance=traj.covariance, residuals=traj.residuals, message=traj.message)
-        return frame, elapsed, note
+        return result_frame(robot, log.t, traj, mode), elapsed, note
     if mode == "smooth":
         from cablepose.smoothing.smoother import smooth_trajectory
 
@@ -57,58 +76,337 @@ def run_estimate(robot, log, args, mode: str):
     else:
         raise ValueError(f"--mode: unknown mode {mode!r}")
     elapsed = time.perf_counter() - t0
-    frame = estimate_frame(robot, log.t, res.xyz_rpy, res.status, res.iterations, mode, cost=res.cost,
-                           covariance=res.covariance, residuals=res.residuals, message=res.message)
+    return result_frame(robot, log.t, res, mode), elapsed, note
+
+
+def estimate_table(robot, log, args):
+    """The estimate table the CLI writes for ``log`` (range-flagged cells included), the
+    seconds the solve took and the solver's note."""
+    from cablepose.io.estimates import add_flags
+
+    if len(log) == 0:
+        raise ConfigError(f"{log.source}: the log has no samples (0 rows)")
+    frame, elapsed, note = run_estimate(robot, log, args, args.mode)
+    if log.out_of_range is not None and log.out_of_range.any():
+        frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     return frame, elapsed, note
 
 
-def cmd_estimate(args) -> int:
-    from cablepose.io.logs import read_log, require_sensors, write_table
+def effective_config(args) -> dict:
+    """The run configuration (every option but the inputs), JSON-able: what provenance records."""
+    out = {}
+    for k, v in sorted(vars(args).items()):
+        if k in _NOT_CONFIG or k.startswith("_") or callable(v):
+            continue
+        out[k] = list(v) if isinstance(v, tuple) else v
+    return out
 
+
+def read_input_log(path, robot, args):
+    from cablepose.io.logs import read_log
+
+    return read_log(path, robot, units=getattr(args, "units", None), log_format=getattr(args, "log_format", None))
+
+
+def estimate_one(log_path: str, out_path: str, opts: dict, argv: list | None = None, plot: str | None = None) -> dict:
+    """Read, estimate and write one log; returns a summary (rows, solved, seconds). Runs in a
+    worker process for ``--jobs``; the options are a plain dict (picklable)."""
+    from cablepose.io.logs import require_sensors, write_table
+    from cablepose.io.provenance import estimate_provenance
+    from cablepose.models.robot import load_robot
+
+    args = argparse.Namespace(**opts)
     robot = load_robot(args.robot)
-    log = read_log(args.log, robot)
+    log = read_input_log(log_path, robot, args)
     require_sensors(log, robot, args.sensors)
-    frame, elapsed, note = run_estimate(robot, log, args, args.mode)
-    write_table(frame, args.out)
-    if note:
-        print(note)
-    _print_summary(frame, elapsed, log.ground_truth)
-    print(f"wrote {args.out}")
+    frame, elapsed, note = estimate_table(robot, log, args)
+    meta = estimate_provenance(robot, log_path, args, frame, argv=argv, note=note, elapsed_s=elapsed)
+    write_table(frame, out_path, metadata=meta)
+    if plot:
+        from cablepose.plots import plot_estimate
+
+        plot_estimate(frame, plot, truth=log.ground_truth, title=f"{Path(log_path).name}: {args.mode}, {args.sensors}")
+    from cablepose.cli.common import solved_mask
+
+    return {"log": str(log_path), "out": str(out_path), "rows": len(frame), "solved": int(solved_mask(frame).sum()),
+            "seconds": elapsed, "note": note, "frame": frame if not getattr(args, "_pool", False) else None,
+            "truth": log.ground_truth if not getattr(args, "_pool", False) else None}
+
+
+# ----------------------------------------------------------------------------- --config
+def _convert(action, value, where: str):
+    """Convert a configuration value with the option's own type and checks."""
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    nargs = action.nargs
+    if nargs not in (None, "?"):
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list of {nargs} values, got {value!r}")
+        if isinstance(nargs, int) and len(value) != nargs:
+            raise ConfigError(f"{where}: expected {nargs} values, got {len(value)}")
+        return [_convert_one(action, v, where) for v in value]
+    return _convert_one(action, value, where)
+
+
+def _convert_one(action, value, where: str):
+    if isinstance(value, (dict, list)):
+        raise ConfigError(f"{where}: expected a single value, got {value!r}")
+    try:
+        v = action.type(value) if action.type is not None else value
+    except (argparse.ArgumentTypeError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    if action.type is None and not isinstance(v, str):
+        v = str(v)
+    if action.choices is not None and v not in action.choices:
+        raise ConfigError(f"{where}: {v!r} is not one of {', '.join(map(str, action.choices))}")
+    return v
+
+
+def load_config(path, parser) -> dict:
+    """Read a run-configuration TOML: keys are the option names (``k-sigma`` or ``k_sigma``),
+    at the top level or in tables (``[termination]``; the table name is only for grouping)."""
+    import tomllib
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"--config {p}: no such file")
+    try:
+        doc = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config {p}: invalid TOML: {exc}") from None
+    actions = {a.dest: a for a in parser._actions if a.dest not in _NOT_CONFIG}
+    flat: dict[str, tuple[str, object]] = {}
+    for key, value in doc.items():
+        items = value.items() if isinstance(value, dict) else [(key, value)]
+        prefix = f"[{key}] " if isinstance(value, dict) else ""
+        for k, v in items:
+            flat[k.replace("-", "_")] = (prefix + k, v)
+    out = {}
+    for dest, (label, value) in flat.items():
+        if dest not in actions:
+            raise ConfigError(f"--config {p}: unknown option {label!r}; valid: "
+                              f"{', '.join(sorted(d.replace('_', '-') for d in actions))}")
+        out[dest] = _convert(actions[dest], value, f"--config {p}: {label}")
+    return out
+
+
+def apply_config(args, parser) -> argparse.Namespace:
+    """Re-parse the command line over the configuration file's values (flags win)."""
+    if not getattr(args, "config", None):
+        return args
+    values = load_config(args.config, parser)
+    parser.set_defaults(**values)
+    new = parser.parse_args(args._argv)
+    new._argv = args._argv
+    return new
+
+
+# ----------------------------------------------------------------------------- validation
+def _outputs(args) -> list[tuple[str, str]]:
+    from cablepose.io.atomic import OutputPathError, check_output_path
+
+    logs = [str(p) for p in args.log]
+    for p in logs:
+        q = Path(p)
+        if not q.exists():
+            raise ConfigError(f"{p}: no such file")
+        if q.is_dir():
+            raise ConfigError(f"{p}: is a directory, expected a log file (.csv or .parquet)")
+    if args.out and args.out_dir:
+        raise ConfigError("give either --out (one log) or --out-dir (one or more logs), not both")
+    if not args.out and not args.out_dir:
+        raise ConfigError("--out FILE (one log) or --out-dir DIR (several logs) is required")
+    if args.out:
+        if len(logs) > 1:
+            raise ConfigError(f"--out names one file but {len(logs)} logs were given; use --out-dir DIR")
+        outs = [args.out]
+    else:
+        d = Path(args.out_dir)
+        if d.exists() and not d.is_dir():
+            raise OutputPathError(f"--out-dir {d}: exists and is not a directory")
+        if not d.exists():
+            if not d.parent.is_dir():
+                raise OutputPathError(f"--out-dir {d}: folder {d.parent} does not exist")
+            d.mkdir()
+        outs = [str(d / f"{Path(p).stem}.est.{args.out_format}") for p in logs]
+        seen: dict[str, str] = {}
+        for p, o in zip(logs, outs):
+            if o in seen:
+                raise ConfigError(f"--out-dir: logs {seen[o]} and {p} would both write {o}; rename one")
+            seen[o] = p
+    for o in outs:
+        check_output_path(o, inputs=logs + [args.robot, getattr(args, "log_format", None), args.config],
+                          option="--out" if args.out else "--out-dir")
+    if args.plot:
+        if len(logs) > 1:
+            raise ConfigError("--plot makes one PNG of one log; with several logs use cablepose evaluate --plot")
+        check_output_path(args.plot, suffixes=(".png",), inputs=logs, option="--plot")
+    return list(zip(logs, outs))
+
+
+def _validate(args) -> None:
+    from cablepose.io.units import parse_units
+
+    parse_units(args.units)
+    if args.units and args.log_format:
+        raise ConfigError("give the log's units either with --units or in the --log-format file, not both")
+    if args.log_format:
+        from cablepose.io.formats import load_log_format
+
+        load_log_format(args.log_format)
+    sensors = args.sensors
+    if not sensors or set(sensors) - set("sli") or len(set(sensors)) != len(sensors):
+        raise ConfigError(f"--sensors {sensors!r}: use letters s (swivel), l (lengths), i (IMU), each once, e.g. sli")
+
+
+def cmd_estimate(args) -> int:
+    from cablepose.cli.common import NothingSolved
+    from cablepose.models.robot import load_robot
+
+    args = apply_config(args, _PARSER[0]) if _PARSER else args
+    _validate(args)
+    pairs = _outputs(args)
+    load_robot(args.robot)  # a bad robot file is refused before any log is read
+    opts = {k: v for k, v in vars(args).items() if k not in ("func",) and not k.startswith("_")}
+    argv = getattr(args, "_argv", None)
+    if len(pairs) == 1:
+        (log_path, out_path), = pairs
+        s = estimate_one(log_path, out_path, opts, argv=argv, plot=args.plot)
+        if s["note"]:
+            print(s["note"])
+        _print_summary(s["frame"], s["seconds"], s["truth"])
+        print(f"wrote {out_path}")
+        if args.plot:
+            print(f"wrote {args.plot}")
+        check_solved(s["frame"], str(log_path))
+        return 0
+    return _many(pairs, opts, argv, args.jobs, NothingSolved)
+
+
+def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
+    """Several logs, one table each; a log that fails is reported and the others go on."""
+    from cablepose.cli import _bad_input_types
+
+    opts = dict(opts, quiet=True, _pool=True)
+    results, failures = [], []
+    t0 = time.perf_counter()
+
+    def report(log_path, res=None, exc=None):
+        if exc is None:
+            results.append(res)
+            frac = res["solved"] / max(res["rows"], 1)
+            print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
+                  f"{res['seconds']:.2f} s -> {res['out']}")
+            if res["rows"] and res["solved"] == 0:
+                failures.append((3, f"{log_path}: no row solved"))
+            elif res["rows"] and frac < 0.5:
+                print(f"cablepose: warning: {log_path}: only {res['solved']} of {res['rows']} rows solved", file=sys.stderr)
+        else:
+            code = 2 if isinstance(exc, _bad_input_types()) else 4
+            text = " ".join(str(exc).split()) or type(exc).__name__
+            failures.append((code, f"{log_path}: {text}"))
+            print(f"cablepose: error: {log_path}: {text}", file=sys.stderr)
+
+    if jobs <= 1:
+        for log_path, out_path in pairs:
+            try:
+                report(log_path, estimate_one(log_path, out_path, opts, argv))
+            except Exception as exc:  # noqa: BLE001 - reported per log
+                report(log_path, exc=exc)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = mp.get_context("spawn")  # no fork of a process that holds GTSAM and BLAS threads
+        with ProcessPoolExecutor(max_workers=min(jobs, len(pairs)), mp_context=ctx) as pool:
+            futures = {pool.submit(estimate_one, lp, op, opts, argv): lp for lp, op in pairs}
+            try:
+                for fut in as_completed(futures):
+                    lp = futures[fut]
+                    try:
+                        report(lp, fut.result())
+                    except Exception as exc:  # noqa: BLE001 - reported per log
+                        report(lp, exc=exc)
+            except KeyboardInterrupt:
+                for f in futures:
+                    f.cancel()
+                raise
+    total = time.perf_counter() - t0
+    print(f"{len(results)} of {len(pairs)} logs estimated in {total:.2f} s (jobs {jobs})")
+    if failures:
+        code = max(c for c, _ in failures)
+        if code == 3 and len(failures) == len(pairs):
+            raise NothingSolved("; ".join(m for _, m in failures))
+        print(f"cablepose: error: {len(failures)} of {len(pairs)} logs failed", file=sys.stderr)
+        return code
     return 0
 
 
+_PARSER: list = []
+
+
 def add_parser(sub) -> None:
-    e = sub.add_parser("estimate", help="estimate the pose of every sample of a log")
-    e.add_argument("log", help="log file (.csv or .parquet; SPEC section 9 columns)")
+    e = sub.add_parser(
+        "estimate", help="estimate the pose of every sample of one or more logs",
+        description="Estimate the platform pose of every sample of a log (one row out per row in). "
+                    "Options may also come from a TOML file (--config); flags on the command line win.")
+    _PARSER[:] = [e]
+    e.add_argument("log", nargs="+", help="log file(s) (.csv or .parquet; the columns of the README's "
+                                          "'Data files' section, or mapped by --log-format)")
+    e.add_argument("--config", default=None, metavar="TOML",
+                   help="run configuration: any option below as 'name = value' (e.g. k-sigma = 3); flags override it")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    e.add_argument("--sensors", default="sli", help="sensor set: letters s (swivel), l (lengths), i (IMU); default sli")
+    e.add_argument("--sensors", default="sli",
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
     e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
                    help="dk: per-sample DK on GTSAM, warm-started (default); batch: the same estimator vectorized "
                         "in numpy; window: sliding-window smoother (iSAM2); smooth: whole-trajectory smoother")
-    e.add_argument("--out", required=True, help="estimate table to write (.csv or .parquet)")
-    e.add_argument("--initial-xyz-m", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="first-sample guess position (default the paper's zeta_0)")
-    e.add_argument("--initial-rpy-deg", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="first-sample guess attitude in degrees")
-    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="first-sample guess position in m (default the paper's zeta_0)")
+    e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+    g = e.add_argument_group("input")
+    g.add_argument("--units", default=None, metavar="KEY=UNIT,...",
+                   help="units of the log's columns, converted to SI on reading, e.g. lengths=mm,angles=deg,time=ms. "
+                        "Keys: lengths (m|dm|cm|mm|um), angles, swivels, attitude (rad|deg|mrad), time (s|ms|us|ns), "
+                        "tensions (N|kN), truth_lengths, truth_angles. Default: all SI")
+    g.add_argument("--log-format", default=None, metavar="TOML",
+                   help="log-description file mapping a lab's own columns, units, signs, encoder counts, home values "
+                        "and AHRS mounting to cablepose's (see the README's 'Bring your own log')")
+    g = e.add_argument_group("output")
+    g.add_argument("--out", default=None, help="estimate table to write for one log (.csv or .parquet)")
+    g.add_argument("--out-dir", default=None, metavar="DIR",
+                   help="folder for one table per log, named <log stem>.est.<--out-format> (created if missing)")
+    g.add_argument("--out-format", choices=["parquet", "csv"], default="parquet",
+                   help="table format with --out-dir (default parquet)")
+    g.add_argument("--jobs", type=positive_int, default=1,
+                   help="with several logs: number of worker processes (default 1 = one after the other)")
+    g.add_argument("--plot", default=None, metavar="PNG",
+                   help="also plot the estimate (against the truth if the log has it) with +-3 std bands, "
+                        "errors, residuals and a status strip")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
     g = e.add_argument_group("batch mode")
     g.add_argument("--guess", choices=["decimated", "imu"], default="decimated",
                    help="per-sample starting guesses: DK on every GUESS_STRIDE-th sample, interpolated (default), "
                         "or the IMU attitude with a least-squares position from the lengths")
-    g.add_argument("--guess-stride", type=int, default=50)
+    g.add_argument("--guess-stride", type=positive_int, default=50,
+                   help="decimated guesses: solve every GUESS_STRIDE-th sample with DK (>= 1, default 50)")
     g = e.add_argument_group("smoothers (window, smooth)")
-    g.add_argument("--lag", type=float, default=1.0, help="window: lag in seconds (default 1)")
-    g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk")
-    g.add_argument("--prior-speed", type=float, default=0.01,
-                   help="motion prior: translation std per second between samples, m/s (default 0.01)")
-    g.add_argument("--prior-rate-deg", type=float, default=np.rad2deg(0.01),
-                   help="motion prior: rotation std per second, deg/s (default 0.57)")
-    g.add_argument("--prior-accel", type=float, default=0.01, help="constant velocity: m/s^2 (default 0.01)")
-    g.add_argument("--prior-angular-accel-deg", type=float, default=np.rad2deg(0.01),
-                   help="constant velocity: deg/s^2 (default 0.57)")
+    g.add_argument("--lag", type=positive_float, default=1.0, help="window: lag in seconds (> 0, default 1)")
+    g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk",
+                   help="motion prior between consecutive samples: random_walk (pose increments; default) or "
+                        "constant_velocity (pose and velocity states)")
+    g.add_argument("--prior-speed", type=positive_float, default=0.01,
+                   help="motion prior: translation std per second between samples, m/s (> 0, default 0.01)")
+    g.add_argument("--prior-rate-deg", type=positive_float, default=math.degrees(0.01),
+                   help="motion prior: rotation std per second, deg/s (> 0, default 0.57)")
+    g.add_argument("--prior-accel", type=positive_float, default=0.01,
+                   help="constant velocity: acceleration std, m/s^2 (> 0, default 0.01)")
+    g.add_argument("--prior-angular-accel-deg", type=positive_float, default=math.degrees(0.01),
+                   help="constant velocity: angular acceleration std, deg/s^2 (> 0, default 0.57)")
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     _add_termination_options(e)
     e.set_defaults(func=cmd_estimate)
-
-

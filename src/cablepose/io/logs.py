@@ -1,4 +1,4 @@
-"""Logs and estimate tables (SPEC section 9): CSV with a header line, or Parquet; SI units.
+"""Logs and estimate tables (the README's "Data files"): CSV with a header line, or Parquet; SI units.
 
 A log has one row per sample: ``t`` (s, strictly increasing), ``l1..ln`` (m), ``sigma1..sigman``
 (rad), ``roll``, ``pitch``, ``yaw`` (rad), optionally ``tau1..taun`` (N) and ground truth
@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,9 @@ class Log:
     ground_truth: np.ndarray | None  # (N, 6) x, y, z, roll, pitch, yaw
     source: str = "<memory>"
     metadata: dict = field(default_factory=dict)
+    #: (N, m) cells outside their physical range (set to NaN in ``measurements``); see
+    #: :mod:`cablepose.io.units`. None when not checked.
+    out_of_range: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -66,6 +69,8 @@ def _read_frame(path: Path) -> tuple[pd.DataFrame, bool]:
     suffix = path.suffix.lower()
     if not path.exists():
         raise LogFormatError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogFormatError(f"{path}: is a directory, expected a log file (.csv or .parquet)")
     if suffix == ".parquet":
         try:
             return pd.read_parquet(path), False
@@ -113,8 +118,17 @@ def _numeric(frame: pd.DataFrame, source: str, is_csv: bool) -> pd.DataFrame:
     return pd.DataFrame(out, index=frame.index)
 
 
-def read_log(path, robot: Robot) -> Log:
-    """Read and validate a log for ``robot`` (CSV or Parquet)."""
+def read_log(path, robot: Robot, units=None, log_format=None, check=True) -> Log:
+    """Read and validate a log for ``robot`` (CSV or Parquet).
+
+    ``units``: a :class:`cablepose.io.units.Units` or a ``--units`` string for a log in other
+    units; ``log_format``: a :class:`cablepose.io.formats.LogFormat` (or its TOML path) for a
+    log with its own column names and units. With ``check`` every channel is range-checked
+    (:func:`cablepose.io.units.check_ranges`): a channel in the wrong unit raises
+    :class:`cablepose.io.units.UnitError`, isolated out-of-range cells become NaN and are
+    marked in ``Log.out_of_range``."""
+    from cablepose.io.units import Units, check_ranges, parse_units
+
     path = Path(path)
     source = str(path)
     raw, is_csv = _read_frame(path)
@@ -124,6 +138,21 @@ def read_log(path, robot: Robot) -> Log:
         raw = raw.loc[~empty]
     frame = _numeric(raw, source, is_csv)
     rows = raw.index.to_numpy()  # original row numbers, for messages
+    if log_format is not None and units is not None and str(units).strip():
+        raise LogFormatError(f"{source}: give the units either in the log-format file or with --units, not both")
+    if log_format is not None:
+        from cablepose.io.formats import LogFormat, load_log_format
+
+        fmt = log_format if isinstance(log_format, LogFormat) else load_log_format(log_format)
+        frame = fmt.apply(frame, robot, source)
+        units = Units(explicit=fmt.explicit_units)
+    else:
+        units = units if isinstance(units, Units) else parse_units(units)
+        factors = units.column_factors(robot.n_cables)
+        frame = frame.copy()
+        for col in frame.columns:
+            if col in factors and factors[col] != 1.0:
+                frame[col] = frame[col] * factors[col]
     if "t" not in frame.columns:
         raise LogFormatError(f"{source}: missing column 't' (sample time, s)")
     n = robot.n_cables
@@ -150,11 +179,26 @@ def read_log(path, robot: Robot) -> Log:
         if name in frame.columns:
             Z[:, j] = frame[name].to_numpy()
             present[j] = True
+    out_of_range = None
+    if check:
+        def label(i):
+            return _where(source, is_csv, int(rows[i]))
+
+        cols = {c: frame[c].to_numpy() for c in frame.columns}
+        meta = _read_metadata(path)
+        if "cablepose_version" in meta and "time" not in units.explicit:  # written by cablepose: SI seconds
+            units = replace(units, explicit=units.explicit | {"time"})
+        report = check_ranges(cols, robot, units, source, label)
+        out_of_range = np.zeros(Z.shape, dtype=bool)
+        for k, name in enumerate(report.columns):
+            if name in names:
+                out_of_range[:, names.index(name)] = report.mask[:, k]
+        Z[out_of_range] = np.nan
     tau_cols = [f"tau{i + 1}" for i in range(n)]
     tensions = frame[tau_cols].to_numpy() if all(c in frame.columns for c in tau_cols) else None
     gt = frame[list(GT_COLUMNS)].to_numpy() if all(c in frame.columns for c in GT_COLUMNS) else None
     meta = _read_metadata(path)
-    return Log(t, Z, present, tensions, gt, source, meta)
+    return Log(t, Z, present, tensions, gt, source, meta, out_of_range)
 
 
 def require_sensors(log: Log, robot: Robot, sensors: str) -> None:
@@ -223,6 +267,8 @@ def write_table(frame: pd.DataFrame, path, metadata: dict | None = None) -> Path
     suffix = path.suffix.lower()
     if suffix not in (".csv", ".parquet"):
         raise LogFormatError(f"{path}: unknown file type {suffix!r}; use .csv or .parquet")
+    from cablepose.io.atomic import atomic_path
+
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".parquet":
         import pyarrow as pa
@@ -231,13 +277,16 @@ def write_table(frame: pd.DataFrame, path, metadata: dict | None = None) -> Path
         table = pa.Table.from_pandas(frame, preserve_index=False)
         if metadata is not None:
             md = dict(table.schema.metadata or {})
-            md[b"cablepose"] = json.dumps(metadata, sort_keys=True).encode()
+            md[b"cablepose"] = json.dumps(metadata, sort_keys=True, default=str).encode()
             table = table.replace_schema_metadata(md)
-        pq.write_table(table, path)
+        with atomic_path(path) as tmp:
+            pq.write_table(table, tmp)
     else:
-        frame.to_csv(path, index=False)  # floats as repr: exact round trip
-        if metadata is not None:
-            _meta_path(path).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+        if metadata is not None:  # the sidecar first: a table never pairs with a stale sidecar
+            with atomic_path(_meta_path(path)) as tmp:
+                tmp.write_text(json.dumps(metadata, indent=2, sort_keys=True, default=str))
+        with atomic_path(path) as tmp:
+            frame.to_csv(tmp, index=False)  # floats as repr: exact round trip
     return path
 
 
