@@ -51,9 +51,10 @@ def _add_debug(p) -> None:
         p.add_argument("--debug", action="store_true", help="on an error, also print the Python traceback")
 
 
-def build_parser(command: str | None = None) -> Parser:
-    """The parser; with ``command`` only that command's options are built (the others are
-    listed with their help). ``command=None`` builds every command (slower: imports them all)."""
+def build_parser(command: str | None = "*") -> Parser:
+    """The parser. ``command="*"`` (default) builds every command (imports them all); a command
+    name builds only that one's options and ``None`` none (the others are listed with their
+    one-line help: what ``cablepose --help`` needs, without importing any command)."""
     from cablepose import __version__
 
     p = Parser(prog="cablepose", description="Pose estimation for underactuated cable-driven parallel robots.",
@@ -62,7 +63,7 @@ def build_parser(command: str | None = None) -> Parser:
     _add_debug(p)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
     for name, module, help_text in _available():
-        if command is None or command == name:
+        if command == "*" or command == name:
             importlib.import_module(module).add_parser(sub)
             sp = sub.choices[name]
             if sp.epilog is None:
