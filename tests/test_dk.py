@@ -1,5 +1,7 @@
 """Per-sample direct kinematics: accuracy, ITC semantics, degenerate samples."""
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
@@ -8,7 +10,10 @@ from conftest import perturbed_guess, random_workspace_poses
 from cablepose.solvers.dk import solve_sample, solve_trajectory
 from cablepose.models.measurements import predict
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.solvers.plausibility import PlausibilityCheck
 from cablepose.solvers.termination import Status, Termination, paper_setting, set_a, set_b
+
+DATA = Path(__file__).parent / "data"
 
 
 def _h(robot, pose_vec):
@@ -16,6 +21,8 @@ def _h(robot, pose_vec):
 
 
 TIGHT = set_a(1e-13, step_tol=1e-14, grad_tol=0.0, name="tight")
+#: TIGHT without the std limits (the mirror test pose observes yaw poorly without the IMU yaw)
+LOOSE = TIGHT.with_options(max_position_std_m=np.inf, max_rotation_std_rad=np.inf)
 
 
 @pytest.mark.parametrize("sensors", ["sli", "li"])
@@ -65,8 +72,11 @@ def test_each_termination_condition_is_reachable(robot):
     r2 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=1.0, grad_tol=0))
     assert r2.status is Status.STEP and r2.iterations == 1 and r2.step_norm <= 1.0 and r2.ok
     # ITC 3: gradient small (a huge threshold makes the initial guess stationary)
-    r3 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e12))
+    r3 = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e12, min_iterations=0))
     assert r3.status is Status.GRADIENT and r3.iterations == 0
+    # the default minimum of one Gauss-Newton step: the same test passes only after a step
+    r3m = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e12))
+    assert r3m.status is Status.GRADIENT and r3m.iterations == 1
     # ITC 3 genuinely: noisy data, no residual threshold reachable, tiny step tolerance
     r3b = solve_sample(robot, z, guess, set_b(robot, thresholds=tiny, step_tol=0, grad_tol=1e-4))
     assert r3b.status is Status.GRADIENT and r3b.grad_norm <= 1e-4
@@ -204,3 +214,94 @@ def test_pose_std_from_covariance_by_hand():
     assert pos[0] == pytest.approx(0.05) and ang[0] == pytest.approx(0.1)
     s = error_summary([[0.03, 0.04, 0.5, 0, 0, 0.1], [np.nan] * 6], [[0, 0, 0.5, 0, 0, 0]] * 2)
     assert s["solved"] == 1 and s["mean_pos_cm"] == pytest.approx(5.0) and s["max_ori_deg"] == pytest.approx(np.rad2deg(0.1))
+
+
+def test_min_iterations_zero_is_the_paper_algorithm_and_one_always_steps(robot):
+    """A guess already inside the ITC-5 thresholds: Algorithm 2 returns it unchanged at 0
+    iterations (sample-and-hold); the default takes one step and lands nearer the optimum."""
+    truth, z, _ = _noisy_problem(robot)
+    opt = solve_sample(robot, z, truth, set_a(1e-13, step_tol=1e-12, grad_tol=0.0))
+    near = opt.xyz_rpy + np.array([0.0005, -0.0005, 0.0, 0.0, 0.0, 0.001])
+    exact = solve_sample(robot, z, near, set_b(robot, 3.0, min_iterations=0))
+    assert exact.status is Status.RESIDUALS and exact.iterations == 0
+    np.testing.assert_allclose(exact.xyz_rpy, near, atol=1e-12)
+    default = solve_sample(robot, z, near, set_b(robot, 3.0))
+    assert default.status is Status.RESIDUALS and default.iterations == 1
+    assert np.linalg.norm(default.xyz_rpy - opt.xyz_rpy) < 0.1 * np.linalg.norm(near - opt.xyz_rpy)
+    with pytest.raises(ValueError, match="min_iterations"):
+        set_b(robot, 3.0, min_iterations=-1)
+
+
+def test_poorly_determined_pose_is_not_a_solution(robot):
+    """li with yaw missing at a pose where 4 lengths + roll + pitch barely observe yaw: the
+    pose converges but its own std is far above the limits."""
+    d = np.load(DATA / "mirror_jump_li.npz")
+    res = solve_sample(robot, d["Z"][12], d["truth"][12], set_b(robot, 3.0), sensors="li")
+    assert res.status is Status.POORLY_DETERMINED and not res.ok and res.status.has_pose
+    assert np.isfinite(res.xyz_rpy).all() and "poorly determined" in res.message
+    sd = np.sqrt(np.diag(res.covariance))
+    assert np.sqrt((sd[:3] ** 2).sum()) > np.deg2rad(15) or np.sqrt((sd[3:] ** 2).sum()) > 0.05
+    loose = solve_sample(robot, d["Z"][12], d["truth"][12],
+                         set_b(robot, 3.0, max_position_std_m=np.inf, max_rotation_std_rad=np.inf), sensors="li")
+    assert loose.ok
+
+
+def _mirror_problem(robot):
+    """A pose and its mirror branch above the pulleys for sensors li without yaw (6 residuals):
+    the mirror is found by DK from a reflected guess with the plausibility check off."""
+    truth = np.array([0.1, -0.2, 0.55, 0.05, -0.03, 0.1])
+    z = _h(robot, truth)
+    z[robot.n_cables : 2 * robot.n_cables] = np.nan  # li
+    z[-1] = np.nan  # yaw dropout: 6 residuals
+    guess = truth.copy()
+    guess[2] = 2 * robot.entry_points_m[0, 2] - truth[2]
+    mirror = solve_trajectory(robot, z[None], LOOSE, guess, plausibility=None)
+    return truth, z, guess, mirror
+
+
+def test_constructed_mirror_pose_is_flagged_and_reseeded(robot):
+    from cablepose.solvers.plausibility import CABLE_ABOVE_EXIT, OUTSIDE_WORKSPACE, plausibility_codes
+
+    truth, z, guess, mirror = _mirror_problem(robot)
+    assert mirror.ok[0] and mirror.xyz_rpy[0, 2] > robot.entry_points_m[:, 2].min()  # the mirror fits the data
+    code = plausibility_codes(robot, mirror.xyz_rpy)[0]
+    assert code & CABLE_ABOVE_EXIT and code & OUTSIDE_WORKSPACE
+    assert plausibility_codes(robot, truth[None])[0] == 0
+    fixed = solve_trajectory(robot, z[None], LOOSE, guess)
+    assert fixed.ok[0] and "reseeded" in fixed.flags[0]
+    np.testing.assert_allclose(fixed.xyz_rpy[0, :3], truth[:3], atol=1e-6)
+
+
+def test_implausible_when_reseeding_cannot_help(robot):
+    """A workspace box that excludes the true pose: the warm-started and the re-seeded solutions
+    are both implausible, so the row gets ``implausible`` and a NaN pose, never a success."""
+    truth, z, guess, _ = _mirror_problem(robot)
+    box = PlausibilityCheck(box=np.array([[-1.0, -1.0, 0.0], [1.0, 1.0, 0.5]]))  # truth z = 0.55
+    traj = solve_trajectory(robot, np.tile(z, (3, 1)), LOOSE, truth, plausibility=box)
+    assert all(s is Status.IMPLAUSIBLE for s in traj.status)
+    assert np.isnan(traj.xyz_rpy).all() and np.isnan(traj.covariance).all()
+    assert all("outside the workspace box" in m and "implausible" in f for m, f in zip(traj.message, traj.flags))
+
+
+def test_mirror_jump_after_yaw_dropout_is_prevented(robot):
+    """80 rows of the README's realistic log (sensors li, seed 1, rows 197440-197519) around an
+    IMU yaw dropout: warm-started from the pose main had there, the paper's Algorithm 2 jumps to
+    the mirror branch above the pulleys (where it then stayed for 850 s)."""
+    d = np.load(DATA / "mirror_jump_li.npz")
+    Z, truth = d["Z"], d["truth"]
+    ztop = robot.entry_points_m[:, 2].min()
+    paper = paper_setting("B-3sigma", robot)
+    old = solve_trajectory(robot, Z, paper, d["initial_warm"], sensors="li", plausibility=None)
+    assert (old.ok & (old.xyz_rpy[:, 2] > ztop)).sum() > 20  # the defect, reproduced: "solved" above the pulleys
+    from cablepose.solvers.plausibility import plausibility_codes
+
+    for term in (set_b(robot, 3.0), paper):
+        for start in (d["initial_warm"], d["initial"]):
+            traj = solve_trajectory(robot, Z, term, start, sensors="li")
+            has = np.array([s.has_pose for s in traj.status])
+            assert not (traj.xyz_rpy[:, 2] > ztop).any()
+            assert (plausibility_codes(robot, traj.xyz_rpy[has]) == 0).all()
+    traj = solve_trajectory(robot, Z, set_b(robot, 3.0), d["initial"], sensors="li")
+    ok = traj.ok
+    assert ok.sum() >= 40
+    assert np.linalg.norm(traj.xyz_rpy[ok, :3] - truth[ok, :3], axis=1).max() < 0.02

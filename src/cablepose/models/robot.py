@@ -54,6 +54,9 @@ class Robot:
     tension_min_n: float = 10.0
     tension_max_n: float = 200.0
     source: str = "<memory>"
+    #: (2, 3) [min; max] box of the platform origin (m, world), ``[workspace]`` in the file;
+    #: None: the default from the geometry (``cablepose.solvers.plausibility.default_workspace_box``).
+    workspace_box_m: np.ndarray | None = None
 
     @property
     def n_cables(self) -> int:
@@ -207,6 +210,18 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     if not 0 <= tmin < tmax:
         raise RobotFileError(f"{source}: statics: need 0 <= tension_min_n < tension_max_n, got {tmin}, {tmax}")
 
+    workspace = doc.get("workspace")
+    box = None
+    if workspace is not None:
+        ww = f"{source}: workspace"
+        if not isinstance(workspace, dict):
+            raise RobotFileError(f"{ww}: expected a table with box_min_m and box_max_m")
+        lo = _vector(f"{ww}.box_min_m", _require(workspace, "box_min_m", ww), 3)
+        hi = _vector(f"{ww}.box_max_m", _require(workspace, "box_max_m", ww), 3)
+        if not np.all(lo < hi):
+            raise RobotFileError(f"{ww}: box_min_m must be below box_max_m on every axis, got {list(lo)}, {list(hi)}")
+        box = _frozen(np.stack([lo, hi]))
+
     return Robot(
         name=name,
         entry_points_m=_frozen(np.stack(d)),
@@ -223,6 +238,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         tension_min_n=tmin,
         tension_max_n=tmax,
         source=source,
+        workspace_box_m=box,
     )
 
 

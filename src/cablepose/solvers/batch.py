@@ -18,12 +18,21 @@ from dataclasses import fields
 
 import numpy as np
 
-from cablepose.solvers.dk import DKTrajectory, measurement_matrix_mask, solve_trajectory
 from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.solvers.termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.guess import guess_from_imu_and_lengths
+from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.termination import (
+    PAPER_INITIAL_GUESS,
+    STATUS_BY_CODE,
+    Status,
+    Termination,
+    std_too_large,
+    stop_codes,
+)
 from cablepose.solvers.uncertainty import spd_inverse
 
 __all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
@@ -32,47 +41,10 @@ _BLOCK = 8192  # rows per block in solve_batch
 
 # status codes: 1-5 are stop_codes' ITC codes (1-4 solutions, 5 = iteration limit)
 _LAST_OK = 4
-_RANK, _GEOMETRY, _NONFINITE, _TOO_FEW, _DIVERGED = 6, 7, 8, 9, 10
+_RANK, _GEOMETRY, _NONFINITE, _TOO_FEW, _DIVERGED, _POORLY = 6, 7, 8, 9, 10, 11
 _STATUSES = np.array([None] + [STATUS_BY_CODE[c] for c in range(1, 6)] + [
     Status.RANK_DEFICIENT, Status.INVALID_GEOMETRY, Status.NONFINITE_MEASUREMENT,
-    Status.TOO_FEW_MEASUREMENTS, Status.DIVERGED], dtype=object)
-
-
-def guess_from_imu_and_lengths(robot: Robot, Z: np.ndarray, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """Per-sample guess with no sequential dependency: attitude from the IMU channels and the
-    position from a least-squares fit of the cable lengths.
-
-    With R known, a_i = p + R a'_i lies on a sphere about d_i of radius l_i - delta_i, where
-    delta_i (the wound arc and the pulley offset) is taken from the model at the workspace
-    centre below the pulleys; a few vectorized Gauss-Newton steps on the sphere residuals,
-    started below the pulleys' centroid, give p. Returns (xyz_rpy (N, 6), ok (N,)); ok is
-    False where an IMU angle or a length is missing or the fit did not settle.
-    """
-    n = robot.n_cables
-    Z = np.asarray(Z, dtype=float)
-    rpy = Z[:, 2 * n : 2 * n + 3]
-    L = Z[:, :n]
-    ok = np.isfinite(rpy).all(axis=1) & np.isfinite(L).all(axis=1)
-    D = robot.entry_points_m
-    centre = D.mean(axis=0) - np.array([0.0, 0.0, 0.6 * np.ptp(D[:, 0]) + 0.5])
-    ref = predict(robot, np.eye(3), centre, jacobians=False)
-    a_ref = centre + robot.attachments_m
-    delta = ref.h[0, :n] - np.linalg.norm(a_ref - D, axis=1)
-    R = rotation_from_rpy(np.where(np.isfinite(rpy), rpy, 0.0))
-    c = D[None] - np.einsum("nij,cj->nci", R, robot.attachments_m)  # sphere centres for p, (N, n, 3)
-    rad = np.where(np.isfinite(L), L, 1.0) - delta
-    p = np.tile(centre, (Z.shape[0], 1))
-    for _ in range(iterations):
-        v = p[:, None, :] - c
-        dist = np.linalg.norm(v, axis=-1)
-        J = v / dist[..., None]
-        res = dist - rad
-        step = np.linalg.solve(J.transpose(0, 2, 1) @ J + 1e-9 * np.eye(3), np.einsum("nki,nk->ni", J, res)[..., None])
-        p = p - step[..., 0]
-    ok &= np.isfinite(p).all(axis=1) & (np.abs(res).max(axis=1) < 0.05)
-    out = np.concatenate([p, rpy], axis=1)
-    out[~ok] = np.nan
-    return out, ok
+    Status.TOO_FEW_MEASUREMENTS, Status.DIVERGED, Status.POORLY_DETERMINED], dtype=object)
 
 
 def initial_guesses(
@@ -133,6 +105,7 @@ def solve_batch(
     guess_method: str = "decimated",
     guess_stride: int = 50,
     workers: int | None = None,
+    plausibility: PlausibilityCheck | None = PlausibilityCheck(),
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -141,6 +114,11 @@ def solve_batch(
     ``workers``: threads over contiguous blocks of rows (numpy's LAPACK loops and large
     array operations release the GIL); default: the number of cores, at most 4.
     Returns the same :class:`~cablepose.solvers.dk.DKTrajectory` as the per-sample runner.
+
+    ``plausibility``: every solution is checked
+    (:func:`~cablepose.solvers.plausibility.plausibility_codes`); an implausible one is solved
+    again from :func:`~cablepose.solvers.guess.guess_from_imu_and_lengths` (flag ``reseeded``
+    when that is plausible) and otherwise gets ``Status.IMPLAUSIBLE`` and a NaN pose. None: off.
     """
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
@@ -160,9 +138,47 @@ def solve_batch(
     else:
         with ThreadPoolExecutor(workers) as pool:
             parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance), blocks))
-    if len(parts) == 1:
-        return parts[0]
-    return DKTrajectory(*(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
+    out = parts[0] if len(parts) == 1 else DKTrajectory(
+        *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
+    if plausibility is not None:
+        out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility)
+    return out
+
+
+def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check) -> DKTrajectory:
+    has = np.array([s.has_pose for s in out.status], dtype=bool)
+    codes = np.zeros(len(has), dtype=np.int64)
+    if has.any():
+        codes[has] = plausibility_codes(robot, out.xyz_rpy[has], check=check)
+    bad = np.flatnonzero(codes)
+    if not bad.size:
+        return out
+    cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
+    seeds, seed_ok = guess_from_imu_and_lengths(robot, Z[bad], fallback_rpy=X0[bad, 3:])
+    fresh = seed_ok & ~np.all(np.isclose(seeds, X0[bad]), axis=1)
+    if fresh.any():
+        rows = bad[fresh]
+        again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance)
+        has2 = np.array([s.has_pose for s in again.status], dtype=bool)
+        codes2 = np.zeros(rows.size, dtype=np.int64)
+        if has2.any():
+            codes2[has2] = plausibility_codes(robot, again.xyz_rpy[has2], check=check)
+        take = codes2 == 0  # plausible now, or failed for another reason: keep the new verdict
+        for name in cols:
+            if name != "flags":
+                cols[name][rows[take]] = getattr(again, name)[take]
+        for q in rows[take & has2]:
+            cols["flags"][q] = add_flag(cols["flags"][q], "reseeded")
+        codes[rows[take]] = 0
+        codes[rows[~take]] = codes2[~take]
+    still = np.flatnonzero(codes)
+    for q in still:
+        cols["status"][q] = Status.IMPLAUSIBLE
+        cols["xyz_rpy"][q] = np.nan
+        cols["covariance"][q] = np.nan
+        cols["message"][q] = f"implausible solution: {describe(codes[q])}"
+        cols["flags"][q] = add_flag(cols["flags"][q], "implausible")
+    return DKTrajectory(**cols)
 
 
 def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool) -> DKTrajectory:
@@ -232,8 +248,13 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         if g.size:
             X_out[act[g], :3] = p[g]
             X_out[act[g], 3:] = rpy_from_rotation(R[g])
+            cov_g = spd_inverse(H[g])
+            vague = std_too_large(termination, cov_g)
+            if vague.any():
+                code_out[act[g[vague]]] = _POORLY
+                cov_out[act[g[vague]]] = cov_g[vague]
             if covariance:
-                cov_out[act[g]] = spd_inverse(H[g])
+                cov_out[act[g]] = cov_g
         keep = ~done
         act, R, p, H, grad = act[keep], R[keep], p[keep], H[keep], grad[keep]
         if not act.size:
@@ -266,4 +287,8 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
             message[i] = "iteration limit reached"
         elif st is Status.DIVERGED:
             message[i] = f"position left the {termination.max_position_m:g} m bound"
+        elif st is Status.POORLY_DETERMINED:
+            d = np.diag(cov_out[i])
+            message[i] = (f"converged but poorly determined: position std {100 * np.sqrt(d[3:].sum()):.3g} cm, "
+                          f"rotation std {np.rad2deg(np.sqrt(d[:3].sum())):.3g} deg")
     return DKTrajectory(X_out, status, iterations, cost, grad_norm, step_norm, condition, cov_out, res_out, message)

@@ -10,7 +10,7 @@ limit) come back as results with a status and a NaN pose, never as exceptions.
 from __future__ import annotations
 
 import gc
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -29,10 +29,20 @@ from cablepose.factors import (
 from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.solvers.termination import PAPER_INITIAL_GUESS, STATUS_BY_CODE, Status, Termination, stop_codes
+from cablepose.solvers.guess import guess_from_imu_and_lengths
+from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.termination import (
+    PAPER_INITIAL_GUESS,
+    STATUS_BY_CODE,
+    Status,
+    Termination,
+    std_too_large,
+    stop_codes,
+)
 from cablepose.solvers.uncertainty import condition_number, whitened_covariance
 
-__all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask"]
+__all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask",
+           "add_flag"]
 
 _NAN6 = np.full(6, np.nan)
 GROUPINGS = ("sample", "sensor", "channel")
@@ -54,6 +64,7 @@ class DKResult:
     condition: float  # condition number of the whitened Jacobian at the last iterate
     used: np.ndarray  # (m,) bool: channels in the problem
     message: str = ""
+    flags: str = ""  # ";"-separated tokens (e.g. "reseeded", "dropped:l1"), "" when clean
 
     @property
     def ok(self) -> bool:
@@ -127,6 +138,12 @@ def _failed(status, k, r, cost, grad, step, cond, used, message="") -> DKResult:
     return DKResult(status, k, None, _NAN6.copy(), r, cost, grad, step, np.full((6, 6), np.nan), cond, used, message)
 
 
+def _poorly_message(cov: np.ndarray, status: Status) -> str:
+    d = np.diag(cov)
+    return (f"converged ({status.value}) but poorly determined: position std {100 * np.sqrt(d[3:].sum()):.3g} cm, "
+            f"rotation std {np.rad2deg(np.sqrt(d[:3].sum())):.3g} deg")
+
+
 def solve_sample(
     robot: Robot,
     measurement,
@@ -191,7 +208,12 @@ def solve_sample(
             status = STATUS_BY_CODE[code]
             if not status.ok:
                 return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
-            cov = whitened_covariance(Jw) if covariance else np.full((6, 6), np.nan)
+            cov = whitened_covariance(Jw)
+            if std_too_large(termination, cov[None])[0]:
+                return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
+                                cov, cond, used, _poorly_message(cov, status))
+            if not covariance:
+                cov = np.full((6, 6), np.nan)
             return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
         try:
             if optimizer is None:
@@ -244,6 +266,11 @@ class DKTrajectory:
     covariance: np.ndarray  # (N, 6, 6) tangent [omega, v]
     residuals: np.ndarray  # (N, m)
     message: np.ndarray  # (N,) object: why a sample failed ("" when it did not)
+    flags: np.ndarray | None = None  # (N,) object: ";"-separated tokens, "" when clean (None: all "")
+
+    def __post_init__(self):
+        if self.flags is None:
+            object.__setattr__(self, "flags", np.full(len(self.status), "", dtype=object))
 
     @property
     def ok(self) -> np.ndarray:
@@ -262,7 +289,25 @@ class DKTrajectory:
             covariance=np.array([r.covariance for r in results]).reshape(-1, 6, 6),
             residuals=np.array([r.residuals for r in results]).reshape(len(results), -1),
             message=np.array([r.message for r in results], dtype=object),
+            flags=np.array([r.flags for r in results], dtype=object),
         )
+
+
+def _implausible(res: DKResult, code: int, message: str) -> DKResult:
+    return DKResult(Status.IMPLAUSIBLE, res.iterations, None, _NAN6.copy(), res.residuals, res.cost, res.grad_norm,
+                    res.step_norm, np.full((6, 6), np.nan), res.condition, res.used, message,
+                    add_flag(res.flags, "implausible"))
+
+
+def add_flag(flags: str, token: str) -> str:
+    """Append a token to a ";"-separated flags string (no duplicates)."""
+    if not flags:
+        return token
+    return flags if token in flags.split(";") else f"{flags};{token}"
+
+
+#: Rows per plausibility check in :func:`solve_trajectory` (one vectorized call per block).
+PLAUSIBILITY_BLOCK = 256
 
 
 def solve_trajectory(
@@ -275,28 +320,127 @@ def solve_trajectory(
     progress: bool = False,
     covariance: bool = True,
     grouping: str = "sample",
+    plausibility: PlausibilityCheck | None = PlausibilityCheck(),
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
-    their status; the run goes on. Rows out = rows in."""
+    their status; the run goes on. Rows out = rows in.
+
+    Re-seeding (trust issue item 1): a sample is started from a guess that does not depend on
+    the previous sample (:func:`~cablepose.solvers.guess.guess_from_imu_and_lengths`: the IMU
+    attitude, missing angles from the last solution, and a least-squares position from the
+    lengths; ``initial`` where that is unavailable) after a failed sample, and when its
+    warm-started solution is physically implausible. A sample with exactly 6 residuals (the
+    exactly determined case, where the mirror branch fits as well) is checked at once and
+    re-seeded when implausible; it is not re-seeded blindly because, measured on the IMU yaw
+    dropouts of the ``realistic`` log with sensors li, the independent guess then lands on
+    yaw branches 100-170 deg off (4 lengths + roll + pitch barely observe yaw there), while the
+    warm start keeps the branch the platform is on. Other rows are checked
+    (:func:`~cablepose.solvers.plausibility.plausibility_codes`) in blocks of
+    :data:`PLAUSIBILITY_BLOCK` rows (rows after a re-solved one are re-solved too). A re-seeded
+    solution that is still implausible gets ``Status.IMPLAUSIBLE`` and a NaN pose; a row solved
+    plausibly only after re-seeding carries the flag ``reseeded``. ``plausibility=None``
+    switches the check off (the paper's plain warm start).
+    """
     Z = measurement_matrix_mask(robot, measurements, sensors)
+    N = Z.shape[0]
     cache = PoseModelCache(robot)
-    guess = _as_pose(initial)
-    rows = range(Z.shape[0])
+    first = _as_pose(initial)
+    first_vec = xyz_rpy_from_pose(first)
+    n_used = np.isfinite(Z).sum(axis=1)
+    seeds, seed_ok = guess_from_imu_and_lengths(robot, Z)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        rows = tqdm(rows, desc="dk", unit="sample", mininterval=0.5)
-    results = []
+        bar = tqdm(total=N, desc="dk", unit="sample", mininterval=0.5)
+    results: list[DKResult | None] = [None] * N
+    forced = np.zeros(N, dtype=bool)  # re-seed this row (its warm-started solution was implausible)
+    reseeded = np.zeros(N, dtype=bool)  # this row's current result was solved from a re-seed guess
+    final = np.zeros(N, dtype=bool)  # verdict on this row is final (already marked implausible)
+
+    def seed_for(i: int, last: DKResult | None):
+        if seed_ok[i]:
+            return seeds[i]
+        fb = first_vec[3:] if last is None or not last.ok else last.xyz_rpy[3:]
+        g, ok = guess_from_imu_and_lengths(robot, Z[i : i + 1], fallback_rpy=fb)
+        return g[0] if ok[0] else first_vec
+
     gc_was_enabled = gc.isenabled()
     gc.disable()  # no collector pauses inside the loop (nothing here makes reference cycles)
     try:
-        for i in rows:
+        i = 0
+        block_start = 0
+        done_max = 0
+        last_good = first
+        while i < N:
+            last = results[i - 1] if i > 0 else None
+            if i == 0:
+                reseed = forced[0]
+                guess = first
+            elif last.ok:
+                reseed = forced[i]
+                guess = last.world_T_platform
+            elif last.status is Status.POORLY_DETERMINED:  # not a failure: warm start from the last solution
+                reseed = forced[i]
+                guess = last_good
+            else:
+                reseed = True
+                guess = last_good
+            if plausibility is None:  # the plain warm start: from the last good solution
+                reseed = False
+                guess = last_good
+            if reseed:
+                guess = seed_for(i, last)
             res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping)
+            if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
+                # exactly determined: the mirror branch fits as well; check now, re-seed if needed
+                code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
+                if code:
+                    reseed = True
+                    forced[i] = True
+                    res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
+                                       covariance=covariance, grouping=grouping)
+            if forced[i] and res.status.has_pose:
+                res = _with_flag(res, "reseeded")
+            results[i] = res
+            reseeded[i] = reseed
             if res.ok:
-                guess = res.world_T_platform
-            results.append(res)
+                last_good = res.world_T_platform
+            i += 1
+            if bar is not None and i > done_max:
+                bar.update(i - done_max)
+                done_max = i
+            if plausibility is None or (i - block_start < PLAUSIBILITY_BLOCK and i < N):
+                continue
+            rows = np.arange(block_start, i)
+            cand = np.array([results[j].status.has_pose and not final[j] for j in rows], dtype=bool)
+            block_start = i
+            if not cand.any():
+                continue
+            X = np.array([results[j].xyz_rpy for j in rows[cand]])
+            codes = plausibility_codes(robot, X, check=plausibility)
+            bad = np.flatnonzero(codes)
+            if not bad.size:
+                continue
+            j = int(rows[cand][bad[0]])
+            code = int(codes[bad[0]])
+            if reseeded[j]:  # already started independently of the previous sample: give up on it
+                results[j] = _implausible(results[j], code, f"implausible solution: {describe(code)}")
+                final[j] = True
+                i = j + 1
+            else:
+                forced[j] = True
+                i = j
+            block_start = i
+            last_good = next((results[q].world_T_platform for q in range(i - 1, -1, -1) if results[q].ok), first)
     finally:
         if gc_was_enabled:
             gc.enable()
+        if bar is not None:
+            bar.close()
     return DKTrajectory.from_results(results)
+
+
+def _with_flag(res: DKResult, token: str) -> DKResult:
+    return replace(res, flags=add_flag(res.flags, token))

@@ -30,6 +30,7 @@ __all__ = [
     "PAPER_INITIAL_GUESS",
     "stop_codes",
     "STATUS_BY_CODE",
+    "std_too_large",
 ]
 
 #: The paper's first-sample guess zeta_0 = [x, y, z (m), roll, pitch, yaw (rad)].
@@ -54,6 +55,9 @@ class Status(str, Enum):
     DIVERGED = "diverged"  # non-finite or runaway pose
     SOLVER_ERROR = "solver_error"  # GTSAM raised
     IMPLAUSIBLE = "implausible"  # converged, but physically implausible (e.g. the mirror branch above the pulleys)
+    # converged, but the pose's own std exceeds Termination.max_position_std_m / max_rotation_std_rad
+    # (e.g. li during an IMU yaw dropout: 6 residuals, yaw barely observed); pose and std are kept
+    POORLY_DETERMINED = "poorly_determined"
     SMOOTHED = "smoothed"  # smoothers: pose from the measurements and the motion prior
     PRIOR_ONLY = "prior_only"  # smoothers: own measurements cannot determine the pose; pose from the prior
     BRIDGED = "bridged"  # smoothers: no usable measurement; pose from the motion prior only
@@ -73,7 +77,7 @@ class Status(str, Enum):
 
 SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.SMOOTHED})
 #: Statuses whose rows carry a (finite) pose: the solutions and the smoothers' prior-only rows.
-WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY}
+WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY, Status.POORLY_DETERMINED}
 
 # Integer codes for the vectorized rule; 0 = keep iterating.
 _CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]
@@ -92,13 +96,27 @@ class Termination:
     residual_tol: np.ndarray | None = field(default=None)  # T_r per channel (ITC 5, set B), m / rad
     max_condition: float = 1e6  # whitened-Jacobian condition number above which a sample is rank deficient
     max_position_m: float = 100.0  # a position farther than this from the origin is divergence
+    #: ITCs 2-5 are only tested from this iteration on (ITC 1 always). 1 (default): every sample
+    #: takes at least one Gauss-Newton step, so a warm-started row is never a copy of the
+    #: previous solution (no sample-and-hold staircase); 0: the paper's exact Algorithms 1 and 2.
+    min_iterations: int = 1
+    #: A converged pose whose own std (sqrt of the trace of the tangent covariance blocks) exceeds
+    #: these is ``poorly_determined``, not a solution. Defaults: 5 cm and 15 deg, above the
+    #: largest std of any sensor set on the paper path with realistic errors (sl: 4.1 cm,
+    #: 10.1 deg), below that of the li rows of an IMU yaw dropout that err by > 5 cm (>= 5.4 cm).
+    max_position_std_m: float = 0.05
+    max_rotation_std_rad: float = float(np.deg2rad(15.0))
 
     def __post_init__(self):
         if (self.residual_norm_tol is None) == (self.residual_tol is None):
             raise ValueError("Termination: give exactly one of residual_norm_tol (set A) and residual_tol (set B)")
         if self.max_iterations < 0:
             raise ValueError(f"Termination.max_iterations: must be >= 0, got {self.max_iterations}")
-        for f in ("step_tol", "grad_tol", "max_condition", "max_position_m"):
+        if isinstance(self.min_iterations, bool) or int(self.min_iterations) != self.min_iterations \
+                or self.min_iterations < 0:
+            raise ValueError(f"Termination.min_iterations: must be an integer >= 0, got {self.min_iterations}")
+        for f in ("step_tol", "grad_tol", "max_condition", "max_position_m", "max_position_std_m",
+                  "max_rotation_std_rad"):
             v = getattr(self, f)
             if not v >= 0:
                 raise ValueError(f"Termination.{f}: must be >= 0, got {v}")
@@ -141,14 +159,27 @@ PAPER_SETTINGS = ("A", "B-sigma", "B-3sigma")
 
 
 def paper_setting(name: str, robot: Robot) -> Termination:
-    """The paper's settings by name: ``A`` (T_r = 1e-8), ``B-sigma``, ``B-3sigma``."""
+    """The paper's settings by name: ``A`` (T_r = 1e-8), ``B-sigma``, ``B-3sigma``; exactly the
+    paper's Algorithms 1 and 2 (``min_iterations=0``, no std limit)."""
+    exact = dict(min_iterations=0, max_position_std_m=np.inf, max_rotation_std_rad=np.inf)
     if name == "A":
-        return set_a(1e-8, name="A")
+        return set_a(1e-8, name="A", **exact)
     if name == "B-sigma":
-        return set_b(robot, 1.0, name="B-sigma")
+        return set_b(robot, 1.0, name="B-sigma", **exact)
     if name == "B-3sigma":
-        return set_b(robot, 3.0, name="B-3sigma")
+        return set_b(robot, 3.0, name="B-3sigma", **exact)
     raise ValueError(f"unknown termination setting {name!r}; choose one of {PAPER_SETTINGS}")
+
+
+def std_too_large(term: Termination, covariance: np.ndarray) -> np.ndarray:
+    """(N,) bool: tangent covariances (N, 6, 6) [omega, v] whose position std sqrt(tr Sigma_vv)
+    or rotation std sqrt(tr Sigma_ww) exceeds the termination's limits (NaN counts as too large)."""
+    cov = np.asarray(covariance, dtype=float).reshape(-1, 6, 6)
+    d = np.diagonal(cov, axis1=1, axis2=2)
+    with np.errstate(invalid="ignore"):
+        pos = np.sqrt(d[:, 3:].sum(axis=1))
+        rot = np.sqrt(d[:, :3].sum(axis=1))
+        return ~((pos <= term.max_position_std_m) & (rot <= term.max_rotation_std_rad))
 
 
 def stop_codes(term: Termination, k, step_norm, grad_norm, r, used) -> np.ndarray:
@@ -157,7 +188,7 @@ def stop_codes(term: Termination, k, step_norm, grad_norm, r, used) -> np.ndarra
     k, step_norm, grad_norm: (N,); r: residuals (N, m) in measurement units; used: (N, m)
     bool mask of the residuals in the problem. Returns int codes (N,): 0 = go on, else a key
     of :data:`STATUS_BY_CODE`. Before the first step, pass step_norm = inf (the paper
-    initialises dzeta to pass ITC 2).
+    initialises dzeta to pass ITC 2). ITCs 2-5 are tested only where k >= term.min_iterations.
     """
     k = np.asarray(k)
     code = np.zeros(k.shape, dtype=np.int8)
@@ -171,4 +202,6 @@ def stop_codes(term: Termination, k, step_norm, grad_norm, r, used) -> np.ndarra
     code[np.asarray(step_norm) <= term.step_tol] = 4
     code[np.asarray(grad_norm) <= term.grad_tol] = 3
     code[inside] = res_code
+    if term.min_iterations > 0:
+        code[(k < term.min_iterations) & (code != 5)] = 0
     return code
