@@ -2,6 +2,7 @@
 scales (issue 9). See :mod:`cablepose.calibration.params` for the parameters and
 :mod:`cablepose.calibration.solver` for the estimator."""
 
+from cablepose.calibration.files import read_calibration, write_calibration
 from cablepose.calibration.model import apply_calibration, miscalibrated_measurements
 from cablepose.calibration.params import (
     DEFAULT_GROUPS,
@@ -27,5 +28,7 @@ __all__ = [
     "parameter_names",
     "parse_groups",
     "prior_from_robot_file",
+    "read_calibration",
     "startup_calibration",
+    "write_calibration",
 ]

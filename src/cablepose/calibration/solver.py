@@ -248,7 +248,7 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
     cost = np.nan
     it = 0
     pinfo = np.diag(1.0 / prior.prior_std[idx] ** 2)
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
         rates = _rates(robot, t, R, p, c, use, halfwidth_s)
         e, mask, Jp, Jc = _residuals(robot, t, Z, R, p, c, use, rates, True)
         w = _huber(e, loss_k)[1] * mask
@@ -364,7 +364,7 @@ def calibrate(
     total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
     S_all = np.zeros((0, 0))
     all_idx = np.flatnonzero(asked)
-    for rounds in range(1, len(all_idx) + 2):
+    for rounds in range(1, len(all_idx) + 2):  # noqa: B007 - the count is returned
         idx = np.flatnonzero(estimated)
         c_fix = c.copy()
         c_fix[~estimated] = prior.prior_value[~estimated]

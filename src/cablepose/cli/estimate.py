@@ -35,9 +35,9 @@ def _prior(args):
 
     from cablepose.smoothing.motion import MotionPrior
 
-    return MotionPrior(speed_mps=args.prior_speed, angular_rate_radps=np.deg2rad(args.prior_rate_deg),
-                       model=args.prior_model, accel_mps2=args.prior_accel,
-                       angular_accel_radps2=np.deg2rad(args.prior_angular_accel_deg))
+    psd = getattr(args, "prior_psd", None)
+    return MotionPrior(model=args.prior_model, rw_trans=args.prior_speed, rw_rot=np.deg2rad(args.prior_rate_deg),
+                       psd_rot=None if psd is None else psd[0], psd_trans=None if psd is None else psd[1])
 
 
 def run_estimate(robot, log, args, mode: str):
@@ -64,8 +64,13 @@ def run_estimate(robot, log, args, mode: str):
         from cablepose.smoothing.smoother import smooth_trajectory
 
         res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
-                                init_termination=term, marginals=not args.no_marginals, progress=progress)
+                                init_termination=term, marginals=not args.no_marginals, progress=progress,
+                                loss=getattr(args, "loss", "none"))
         note = f"smoother: {res.stop_reason} after {int(res.iterations[0]) if len(res.iterations) else 0} iterations"
+        if res.prior is not None and res.prior.model == "wnoa":
+            q = res.prior.q
+            src = "from the data (maximum likelihood)" if res.psd is not None else "given"
+            note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
     elif mode == "window":
         from cablepose.smoothing.window import run_window
 
@@ -86,6 +91,9 @@ def estimate_table(robot, log, args):
 
     if len(log) == 0:
         raise ConfigError(f"{log.source}: the log has no samples (0 rows)")
+    from cablepose.cli.calibrate import calibrated_log  # --calibration / --self-calibrate (issue 9)
+
+    log = calibrated_log(robot, log, args)
     frame, elapsed, note = run_estimate(robot, log, args, args.mode)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
@@ -395,18 +403,25 @@ def add_parser(sub) -> None:
                    help="decimated guesses: solve every GUESS_STRIDE-th sample with DK (>= 1, default 50)")
     g = e.add_argument_group("smoothers (window, smooth)")
     g.add_argument("--lag", type=positive_float, default=1.0, help="window: lag in seconds (> 0, default 1)")
-    g.add_argument("--prior-model", choices=["random_walk", "constant_velocity"], default="random_walk",
-                   help="motion prior between consecutive samples: random_walk (pose increments; default) or "
-                        "constant_velocity (pose and velocity states)")
-    g.add_argument("--prior-speed", type=positive_float, default=0.01,
-                   help="motion prior: translation std per second between samples, m/s (> 0, default 0.01)")
-    g.add_argument("--prior-rate-deg", type=positive_float, default=math.degrees(0.01),
-                   help="motion prior: rotation std per second, deg/s (> 0, default 0.57)")
-    g.add_argument("--prior-accel", type=positive_float, default=0.01,
-                   help="constant velocity: acceleration std, m/s^2 (> 0, default 0.01)")
-    g.add_argument("--prior-angular-accel-deg", type=positive_float, default=math.degrees(0.01),
-                   help="constant velocity: angular acceleration std, deg/s^2 (> 0, default 0.57)")
+    g.add_argument("--prior-model", choices=["wnoa", "random_walk"], default="wnoa",
+                   help="motion prior between consecutive samples: wnoa (white noise on acceleration: pose and "
+                        "body-twist states, constant-velocity mean; default) or random_walk (pose increments)")
+    g.add_argument("--prior-psd", type=positive_float, nargs=2, default=None, metavar=("ROT", "TRANS"),
+                   help="wnoa: power spectral density of the body acceleration, rotation rad^2/s^3 and translation "
+                        "m^2/s^3 (> 0; default: chosen from the log by maximum likelihood)")
+    g.add_argument("--prior-speed", type=positive_float, default=0.001,
+                   help="random_walk: translation std after one second, m/sqrt(s); over a step dt the std is "
+                        "this times sqrt(dt) (> 0, default 0.001)")
+    g.add_argument("--prior-rate-deg", type=positive_float, default=math.degrees(0.001),
+                   help="random_walk: rotation std after one second, deg/sqrt(s) (> 0, default 0.057)")
+    g.add_argument("--loss", choices=["none", "huber", "cauchy"], default="none",
+                   help="smooth: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
+                        "the whitened residual; default none). Channels beyond a chi-square gate are dropped "
+                        "whatever the loss")
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
+    from cablepose.cli.calibrate import add_estimate_options  # calibration options (issue 9)
+
+    add_estimate_options(e)
     _add_termination_options(e)
     e.set_defaults(func=cmd_estimate)

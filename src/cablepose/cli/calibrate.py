@@ -1,0 +1,239 @@
+"""``cablepose calibrate``: estimate sensor offsets, the AHRS mounting rotation and stream
+latencies from a log, and write them to a calibration file for ``estimate --calibration``."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+#: cablepose.calibration.params.GROUPS and DEFAULT_GROUPS, spelled out so that building the
+#: parser imports no numpy (a test holds them equal)
+_GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
+_DEFAULT_GROUPS_ARG = "lengths,swivels,imu,time"
+
+
+def _check_out(out: str, inputs) -> Path:
+    p = Path(out)
+    if p.suffix.lower() != ".toml":
+        raise ValueError(f"--out {out}: a calibration file must end in .toml")
+    if p.is_dir():
+        raise ValueError(f"--out {out}: is a directory")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"--out {out}: folder {parent} does not exist")
+    for i in inputs:
+        if i is not None and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
+            raise ValueError(f"--out {out}: is also an input file; refusing to overwrite it")
+    return p
+
+
+def calibration_prior(robot, prior_path):
+    """The prior: a calibration file (its values and std), else the robot file's optional
+    ``[calibration]`` table, else the default weak prior."""
+    from cablepose.calibration import prior_from_robot_file, read_calibration
+
+    if prior_path:
+        return read_calibration(prior_path, robot).as_prior()
+    return prior_from_robot_file(robot)
+
+
+def run_calibration(robot, log, args, out=None):
+    """Calibrate from a read log with the parsed options; prints the table; returns the result."""
+    import numpy as np
+
+    from cablepose.calibration import calibrate, startup_calibration
+    from cablepose.calibration.files import file_sha256
+
+    out = sys.stdout if out is None else out
+    prior = calibration_prior(robot, getattr(args, "prior", None))
+    kw = dict(sensors=args.sensors, groups=args.groups, prior=prior, loss=args.calib_loss,
+              rate_halfwidth_s=args.rate_halfwidth, max_iterations=args.calib_max_iterations)
+    t0 = time.perf_counter()
+    if getattr(args, "startup", False):
+        start = np.concatenate([args.start_xyz_m, np.deg2rad(args.start_rpy_deg)])
+        res = startup_calibration(robot, log.t, log.measurements, start, **kw)
+    else:
+        res = calibrate(robot, log.t, log.measurements, **kw)
+    elapsed = time.perf_counter() - t0
+    info = res.calibration.info
+    src = Path(log.source)
+    info["log_file"] = str(log.source)
+    if src.is_file():
+        info["log_sha256"] = file_sha256(src)
+    info["elapsed_s"] = elapsed
+    print_calibration(res.calibration, out)
+    print(f"calibration: {res.stop_reason}; {res.iterations} iterations, {info['samples_used']} of "
+          f"{info['samples_total']} samples, {elapsed:.2f} s", file=out)
+    return res
+
+
+def print_calibration(cal, out=None) -> None:
+    import numpy as np
+
+    from cablepose.calibration.params import parameter_groups
+
+    out = sys.stdout if out is None else out
+    asked = set(cal.info.get("groups", ()))
+    groups = parameter_groups(cal.n_cables)
+    for name, g, v, s, e in zip(cal.names, groups, cal.value, cal.std, cal.estimated):
+        if g not in asked:
+            continue
+        if name.endswith("_rad"):
+            name, v, s = name[:-4] + "_deg", np.rad2deg(v), np.rad2deg(s)
+        state = "estimated" if e else "UNOBSERVABLE: kept at prior"
+        print(f"  {name:22s} {v:+12.6g} +- {s:<10.3g} {state}", file=out)
+
+
+def add_calibration_options(p) -> None:
+    """Options of ``calibrate``."""
+    p.add_argument("--groups", default=_DEFAULT_GROUPS_ARG,
+                   help=f"calibration groups to estimate, comma separated: {', '.join(_GROUPS)}; aliases time "
+                        "(both delays), offsets (lengths, swivels), all (default lengths,swivels,imu,time)")
+    p.add_argument("--prior", default=None, metavar="CAL.toml",
+                   help="prior values and std from a calibration file (default: the robot file's optional "
+                        "[calibration] table, else zero with weak std)")
+    p.add_argument("--calib-loss", choices=["huber", "none"], default="huber",
+                   help="robust loss of the calibration solve (default huber, k = 3 sigma)")
+    p.add_argument("--rate-halfwidth", type=float, default=0.08, metavar="S",
+                   help="time span (s) of the central differences that give the stream rates for the time "
+                        "offsets (default 0.08)")
+    p.add_argument("--calib-max-iterations", type=int, default=30, help="Gauss-Newton iteration limit (default 30)")
+
+
+def _validate(args) -> None:
+    import numpy as np
+
+    from cablepose.calibration.params import parse_groups
+
+    args.groups = parse_groups(args.groups)
+    if not args.groups:
+        raise ValueError("--groups: no calibration group given")
+    if not (np.isfinite(args.rate_halfwidth) and args.rate_halfwidth > 0):
+        raise ValueError(f"--rate-halfwidth: must be a positive number of seconds, got {args.rate_halfwidth}")
+    if args.calib_max_iterations < 1:
+        raise ValueError(f"--calib-max-iterations: must be >= 1, got {args.calib_max_iterations}")
+
+
+def cmd_calibrate(args) -> int:
+    import numpy as np
+
+    from cablepose.calibration import write_calibration
+    from cablepose.io.logs import read_log, require_sensors
+    from cablepose.models.robot import load_robot
+
+    _validate(args)
+    if args.startup:
+        if args.start_xyz_m is None or not np.all(np.isfinite(args.start_xyz_m)) \
+                or not np.all(np.isfinite(args.start_rpy_deg)):
+            raise ValueError("--startup needs --start-xyz-m X Y Z (finite; a rough guess of the first pose)")
+    out = _check_out(args.out, [args.log, args.robot, args.prior])
+    robot = load_robot(args.robot)
+    log = read_log(args.log, robot)
+    require_sensors(log, robot, args.sensors)
+    res = run_calibration(robot, log, args)
+    write_calibration(out, res.calibration, robot)
+    unobs = res.calibration.unobservable
+    if unobs:
+        print(f"unobservable (kept at their prior): {', '.join(unobs)}")
+    print(f"wrote {out}")
+    return 0
+
+
+def add_parser(sub) -> None:
+    c = sub.add_parser("calibrate", help="estimate sensor offsets, AHRS mounting and latencies from a log",
+                       description="Self-calibration: length and swivel offsets, the AHRS mounting rotation, "
+                                   "the AHRS and swivel latencies against the length encoders and optionally "
+                                   "winch scales, solved jointly with every sample's pose. Parameters the log "
+                                   "cannot determine are reported unobservable and kept at their prior.")
+    c.add_argument("log", help="log file (.csv or .parquet)")
+    c.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
+    c.add_argument("--sensors", default="sli", help="sensor set: letters s (swivel), l (lengths), i (IMU); default sli")
+    c.add_argument("--out", required=True, help="calibration file to write (.toml)")
+    add_calibration_options(c)
+    g = c.add_argument_group("relative encoders (start-up calibration)")
+    g.add_argument("--startup", action="store_true",
+                   help="lengths and swivel angles are increments from an unknown start: solve the start values "
+                        "(as offsets) from a log of a few distinct static poses after power-on")
+    g.add_argument("--start-xyz-m", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="rough first pose (m), e.g. the home pose; the offsets' prior is centred on it")
+    g.add_argument("--start-rpy-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=("ROLL", "PITCH", "YAW"), help="rough first attitude (deg; default 0 0 0)")
+    c.set_defaults(func=cmd_calibrate)
+
+
+def _calibration_file(value: str) -> str:
+    p = Path(value)
+    if p.suffix.lower() != ".toml":
+        raise ValueError(f"--calibration {value}: a calibration file ends in .toml")
+    if not p.is_file():
+        raise FileNotFoundError(f"--calibration {value}: no such file")
+    return value
+
+
+def _groups(value: str):
+    from cablepose.calibration.params import parse_groups
+
+    g = parse_groups(value)
+    if not g:
+        raise ValueError(f"--calib-groups {value!r}: no calibration group given")
+    return ",".join(g)
+
+
+def add_estimate_options(e) -> None:
+    """The ``estimate`` options of issue 9 (argument group "calibration")."""
+    g = e.add_argument_group("calibration")
+    g.add_argument("--calibration", type=_calibration_file, default=None, metavar="CAL.toml",
+                   help="apply a calibration file (from 'cablepose calibrate') before estimating, in every mode: "
+                        "the AHRS and swivel columns are shifted in time by their latencies (linear "
+                        "interpolation), then offsets, winch scales and the AHRS mounting rotation are removed")
+    g.add_argument("--self-calibrate", action="store_true",
+                   help="calibrate from this log first (with --calibration as the prior, if given) and apply "
+                        "the result; parameters the log cannot determine stay at their prior")
+    g.add_argument("--calib-groups", dest="groups", type=_groups, default=_DEFAULT_GROUPS_ARG,
+                   help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
+                        "lengths,swivels,imu,time)")
+    g.add_argument("--calib-out", default=None, metavar="CAL.toml",
+                   help="--self-calibrate: also write the calibration to this file")
+
+
+def calibrated_log(robot, log, args):
+    """The log with the calibration of ``--calibration`` / ``--self-calibrate`` applied (a new
+    Log; the input is not modified), or the log itself when neither is given."""
+    from dataclasses import replace
+
+    cal_path = getattr(args, "calibration", None)
+    if not cal_path and not getattr(args, "self_calibrate", False):
+        return log
+    from cablepose.calibration import apply_calibration, read_calibration, write_calibration
+
+    quiet = getattr(args, "_pool", False)
+    out = open("/dev/null", "w") if quiet else sys.stdout  # noqa: SIM115 - closed below
+    try:
+        if getattr(args, "self_calibrate", False):
+            ns = _self_calibration_args(args)
+            res = run_calibration(robot, log, ns, out=out)
+            cal = res.calibration
+            if getattr(args, "calib_out", None):
+                _check_out(args.calib_out, [log.source])
+                write_calibration(args.calib_out, cal, robot)
+                print(f"wrote {args.calib_out}", file=out)
+        else:
+            cal = read_calibration(cal_path, robot)
+            print(f"calibration {cal_path} applied", file=out)
+    finally:
+        if quiet:
+            out.close()
+    Z = apply_calibration(robot, log.t, log.measurements, cal)
+    return replace(log, measurements=Z)
+
+
+def _self_calibration_args(args):
+    import argparse
+
+    from cablepose.calibration.params import parse_groups
+
+    groups = parse_groups(getattr(args, "groups", None) or _DEFAULT_GROUPS_ARG)
+    return argparse.Namespace(sensors=args.sensors, groups=groups,
+                              prior=getattr(args, "calibration", None), calib_loss="huber", rate_halfwidth=0.08,
+                              calib_max_iterations=30, startup=False)
