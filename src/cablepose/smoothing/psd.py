@@ -1,0 +1,586 @@
+"""The WNOA prior's noise level from the log itself (type-II maximum likelihood).
+
+The white-noise-on-acceleration (constant-velocity Gaussian-process) prior of the smoothers,
+GTSAM's ``WnoaMotionFactorPose3``, has a power spectral density q per twist axis: rotation in
+rad^2/s^3, translation in m^2/s^3 (Barfoot, Tong, Sarkka, RSS 2014, eqs. 10-12 and 29; Anderson,
+Barfoot, IROS 2015). This module chooses q by maximizing the marginal likelihood (the evidence)
+of a linear per-axis WNOA model over the per-sample DK outputs:
+
+    state per axis  x_k = [p_k, v_k],   x_k+1 = F_k x_k + w_k,   F_k = [[1, dt], [0, 1]],
+    w_k ~ N(0, q Q_k),  Q_k = [[dt^3/3, dt^2/2], [dt^2/2, dt]],   y_k = p_k + e_k,  e_k ~ N(0, r_k)
+
+with r_k from the DK covariances (that is: from the robot file's sensor sigmas) and a diffuse
+start (the likelihood does not depend on the unknown first position and velocity).
+
+**Frames.** GTSAM's factor puts white noise on the *body* twist [omega, v]. The model here is
+linear in world coordinates: the three world position coordinates, and the rotation as the
+running sum of world-frame increments Log(R_k R_k-1^T) (an integral of the world angular
+velocity). With one isotropic q per group (rotation, translation), which is the default, the
+frame does not matter for the noise: a rotated isotropic white noise is the same white noise.
+World angular acceleration is exactly R times body angular acceleration; the world linear
+acceleration also contains R (omega x v), a deterministic coupling this linear model neglects.
+Per-axis values (``per_axis=True``) are world-frame diagnostics; feeding them to the body-frame
+factor is an approximation.
+
+**Evaluation.** The log-likelihood of each trial q is computed exactly from the band Cholesky
+factor of the posterior information matrix (block tridiagonal, bandwidth 3; LAPACK ``dpbtrf``),
+which gives the same number as one Kalman filter pass (tested) but runs all six axes, all
+segments and all trial values of a pass in one compiled call. NaN rows add no measurement
+(the chain continues through them), irregular time steps enter through dt_k.
+
+**Motion that changes character.** ``segments="auto"`` (the default, chosen by the
+measurements in ``experiments/bench_window.py``) cuts the log into windows of
+``window_s``, tabulates every window's evidence on a grid of q, and picks change points by an
+exact dynamic programme with a BIC penalty per segment; each segment's q is then refined by
+golden-section search. ``segments="single"`` returns one q per group for the whole log.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import lapack
+
+from cablepose.models.rotations import rotation_from_rpy
+
+__all__ = ["PsdEstimate", "PsdSegment", "estimate_wnoa_psd", "wnoa_loglik", "wnoa_linear_smooth",
+           "world_coordinates"]
+
+ISOTROPIC = ((0, 1, 2), (3, 4, 5))  # twist order [omega, v]: rotation group, translation group
+PER_AXIS = tuple((a,) for a in range(6))
+SEGMENT_MODES = ("auto", "single")
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
+_RESTART = 1e8  # process-noise inflation of a link across a long gap
+
+
+@dataclass(frozen=True)
+class PsdSegment:
+    t_start_s: float
+    t_end_s: float
+    q: np.ndarray  # (6,) per twist axis [omega, v]
+    samples: int
+    at_bound: bool  # the maximum lies at a search bound: the data cannot tell a smaller/larger q
+
+
+@dataclass(frozen=True, eq=False)
+class PsdEstimate:
+    """ML choice of the WNOA power spectral density. ``q`` is the whole-log value (6,) in twist
+    order [omega (rad^2/s^3), v (m^2/s^3)]; ``segments`` are the per-segment values (one segment
+    when the motion does not change character)."""
+
+    q: np.ndarray
+    log_likelihood: float  # of the whole log at ``q`` (one segment)
+    segments: tuple[PsdSegment, ...]
+    segmented_log_likelihood: float  # of the segmented model (equals log_likelihood with one segment)
+    samples_used: int
+    mode: str
+    groups: tuple[tuple[int, ...], ...] = field(default=ISOTROPIC)
+    bounds: tuple[float, float] = (1e-10, 1e4)
+
+    @property
+    def q_rot(self) -> float:
+        return float(self.q[:3].mean())
+
+    @property
+    def q_trans(self) -> float:
+        return float(self.q[3:].mean())
+
+    def q_at(self, t_s) -> np.ndarray:
+        """q (len(t), 6) of the segment containing each time (the first/last segment outside)."""
+        t = np.asarray(t_s, dtype=float)
+        starts = np.array([s.t_start_s for s in self.segments])
+        idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.segments) - 1)
+        return np.stack([s.q for s in self.segments])[idx]
+
+    def q_intervals(self, t_s) -> np.ndarray:
+        """q (N-1, 6) for the motion factor between samples k and k+1 (the segment of sample k)."""
+        t = np.asarray(t_s, dtype=float)
+        return self.q_at(t[:-1])
+
+    def describe(self) -> str:
+        def fmt(q):
+            return f"q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3"
+
+        head = (f"WNOA prior PSD by maximum likelihood over {self.samples_used} DK samples ({self.mode}): "
+                f"whole log {fmt(self.q)}")
+        if len(self.segments) == 1:
+            flag = " (at a search bound)" if self.segments[0].at_bound else ""
+            return head + flag
+        lines = [head, f"  {len(self.segments)} segments (log-likelihood gain "
+                       f"{self.segmented_log_likelihood - self.log_likelihood:.1f}):"]
+        for s in self.segments:
+            flag = " (at a search bound)" if s.at_bound else ""
+            lines.append(f"  t {s.t_start_s:9.2f} .. {s.t_end_s:9.2f} s ({s.samples:6d} samples): {fmt(s.q)}{flag}")
+        return "\n".join(lines)
+
+
+# --- measurements in world coordinates ---------------------------------------------------------
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) (angle below pi)."""
+    tr = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
+    theta = np.arccos(tr)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(theta)
+    small = s < 1e-6
+    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
+    return w * scale[:, None]
+
+
+def world_coordinates(xyz_rpy, covariance=None, measurement_std=None):
+    """Per-axis measurements for the linear model: y (N, 6) = [phi (rad), p (m)] and their
+    variances r (N, 6); NaN where a row cannot be used.
+
+    phi is the running sum of world-frame rotation increments between usable rows; the
+    variances are the diagonals of R Sigma R^T of the DK covariance blocks (tangent [omega, v],
+    body frame) or, without covariances, ``measurement_std`` (6,) [rad x3, m x3] squared."""
+    X = np.asarray(xyz_rpy, dtype=float)
+    if X.ndim != 2 or X.shape[1] != 6:
+        raise ValueError(f"xyz_rpy: expected (N, 6) [x, y, z, roll, pitch, yaw], got {X.shape}")
+    N = X.shape[0]
+    ok = np.isfinite(X).all(axis=1)
+    R = np.full((N, 3, 3), np.nan)
+    R[ok] = rotation_from_rpy(X[ok, 3:])
+    r = np.full((N, 6), np.nan)
+    if covariance is not None:
+        C = np.asarray(covariance, dtype=float)
+        if C.shape != (N, 6, 6):
+            raise ValueError(f"covariance: expected ({N}, 6, 6) in tangent order [omega, v], got {C.shape}")
+        ok &= np.isfinite(C).all(axis=(1, 2))
+        Ro = R[ok]
+        r[ok, :3] = ((Ro @ C[ok, :3, :3]) * Ro).sum(axis=2)  # diag(R Sigma R^T)
+        r[ok, 3:] = ((Ro @ C[ok, 3:, 3:]) * Ro).sum(axis=2)
+        ok &= (r > 0).all(axis=1) & np.isfinite(r).all(axis=1)
+    elif measurement_std is not None:
+        s = np.asarray(measurement_std, dtype=float)
+        if s.shape != (6,) or not (np.isfinite(s).all() and (s > 0).all()):
+            raise ValueError(f"measurement_std: expected 6 positive stds [rad x3, m x3], got {s}")
+        r[:] = s * s
+    else:
+        raise ValueError("estimate_wnoa_psd: give the DK covariances (N, 6, 6) or measurement_std (6,)")
+    y = np.full((N, 6), np.nan)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        Rv = R[idx]
+        inc = _so3_log(Rv[1:] @ np.transpose(Rv[:-1], (0, 2, 1)))
+        y[idx, :3] = np.vstack([np.zeros((1, 3)), np.cumsum(inc, axis=0)])
+        y[idx, 3:] = X[idx, :3]
+    r[~ok] = np.nan
+    return y, r
+
+
+# --- the exact evidence of the linear model, by band Cholesky ----------------------------------
+def _prepare_time(t_s) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1:
+        raise ValueError(f"t_s: expected a 1-D array of times in s, got shape {t.shape}")
+    keep = np.isfinite(t)
+    # rows not after the last kept time (duplicates, out of order) are left out of the estimate
+    if keep.any():
+        run_max = np.maximum.accumulate(np.where(keep, t, -np.inf))
+        prev = np.concatenate([[-np.inf], run_max[:-1]])
+        keep &= t > prev
+    return t, keep
+
+
+class _Chains:
+    """C independent chains (axes) of the same N sample times, cut into blocks (segments).
+
+    ``block`` (N,) int: the block id of each sample; a transition links k and k+1 only inside a
+    block. The band matrix is (2 C N) x (2 C N), states [p, tau v] per sample (tau = median dt
+    balances the scales), chain-major."""
+
+    def __init__(self, dt: np.ndarray, y: np.ndarray, r: np.ndarray, block: np.ndarray):
+        self.C, self.N = y.shape
+        self.dt = dt  # (N-1,)
+        self.tau = float(np.median(dt)) if dt.size else 1.0
+        self.block = block
+        self.link = block[1:] == block[:-1]  # (N-1,)
+        valid = np.isfinite(y) & np.isfinite(r)
+        self.valid = valid
+        yc = np.where(valid, y, 0.0)
+        # subtracting a constant per chain leaves the diffuse likelihood unchanged (better numerics)
+        cnt = np.maximum(valid.sum(axis=1, keepdims=True), 1)
+        self.offset = yc.sum(axis=1, keepdims=True) / cnt
+        self.y = np.where(valid, yc - self.offset, 0.0)
+        self.w = np.where(valid, 1.0 / np.where(valid, r, 1.0), 0.0)
+        self.nblocks = int(block.max()) + 1 if block.size else 0
+        # constant parts of -2 log L per (chain, block)
+        logr = np.where(valid, np.log(np.where(valid, r, 1.0)), 0.0)
+        self.m = np.stack([np.bincount(block, valid[c], self.nblocks) for c in range(self.C)])
+        self.const = np.stack([np.bincount(block, logr[c], self.nblocks) for c in range(self.C)]) + self.m * _LOG_2PI
+        lg = np.where(self.link, np.log(np.where(self.link, dt, 1.0) ** 4 / 12.0), 0.0)
+        self.const += np.bincount(block[:-1], lg, self.nblocks)[None, :] if self.N > 1 else 0.0
+        self.nsamp = np.bincount(block, minlength=self.nblocks)
+
+    def neg2_loglik(self, q_block: np.ndarray, want_mean: bool = False):
+        """-2 log-likelihood (C, nblocks) for q (C, nblocks); inf where the factorization fails."""
+        qs = q_block[:, self.block[:-1]] if self.N > 1 else np.ones((self.C, 0))
+        return self.neg2_loglik_steps(qs, want_mean)
+
+    def neg2_loglik_steps(self, qs: np.ndarray, want_mean: bool = False):
+        """As :meth:`neg2_loglik` with q (C, N-1) per transition."""
+        C, N, tau = self.C, self.N, self.tau
+        link = self.link[None, :]
+        dt = self.dt[None, :]
+        iq = np.where(link, 1.0 / qs, 0.0)
+        a = 12.0 / dt**3 * iq
+        b = 6.0 / dt**2 * iq / tau
+        c = 4.0 / dt * iq / tau**2
+        e = 2.0 / dt * iq / tau**2
+        ab = np.zeros((4, C, N, 2))
+        ab[0, :, :, 0] = self.w
+        ab[0, :, :-1, 0] += a
+        ab[0, :, 1:, 0] += a
+        ab[0, :, :-1, 1] += c
+        ab[0, :, 1:, 1] += c
+        ab[1, :, :-1, 0] += b  # (v_k, p_k) of F^T Qi F
+        ab[1, :, 1:, 0] -= b  # (v_k+1, p_k+1) of Qi
+        ab[1, :, :-1, 1] = -b  # (p_k+1, v_k)
+        ab[2, :, :-1, 0] = -a  # (p_k+1, p_k)
+        ab[2, :, :-1, 1] = e  # (v_k+1, v_k)
+        ab[3, :, :-1, 0] = b  # (v_k+1, p_k)
+        L, info = lapack.dpbtrf(ab.reshape(4, 2 * C * N), lower=1)
+        if info != 0:
+            return np.full((C, self.nblocks), np.inf), None
+        rhs = np.zeros((C, N, 2))
+        rhs[:, :, 0] = self.y * self.w
+        x, info = lapack.dpbtrs(L, rhs.reshape(-1), lower=1)
+        x = x.reshape(C, N, 2)
+        p, v = x[:, :, 0], x[:, :, 1] / tau
+        # y'R^-1 y - b' Lambda^-1 b = |y - p|^2_R + sum_k w_k' (q Q_k)^-1 w_k: a sum of terms >= 0
+        per_sample = np.where(self.valid, (self.y - p) ** 2 * self.w, 0.0)
+        per_sample += 2.0 * np.log(L[0].reshape(C, N, 2)).sum(axis=2) + 2.0 * np.log(tau)  # log det, v unscaled
+        out = np.empty((C, self.nblocks))
+        if N > 1:
+            d0 = p[:, 1:] - p[:, :-1] - dt * v[:, :-1]
+            d1 = v[:, 1:] - v[:, :-1]
+            per_step = (12.0 / dt**3 * d0 * d0 - 12.0 / dt**2 * d0 * d1 + 4.0 / dt * d1 * d1) * iq
+            per_step += np.where(link, 2.0 * np.log(np.where(link, qs, 1.0)), 0.0)
+        for ci in range(C):
+            out[ci] = np.bincount(self.block, per_sample[ci], self.nblocks)
+            if N > 1:
+                out[ci] += np.bincount(self.block[:-1], per_step[ci], self.nblocks)
+        out += self.const
+        return out, ((p + self.offset, v) if want_mean else None)
+
+
+def wnoa_loglik(t_s, y, r, q) -> float:
+    """Exact log-likelihood of per-axis measurements y (N, C) with variances r (N, C) (NaN =
+    none) under the linear WNOA model with PSD q (C,) and a diffuse start (the evidence the
+    estimator maximizes; equal to a Kalman filter's sum of innovation log-densities)."""
+    t, keep = _prepare_time(t_s)
+    y = np.asarray(y, dtype=float)[keep].T
+    r = np.asarray(r, dtype=float)[keep].T
+    ch = _Chains(np.diff(t[keep]), y, r, np.zeros(y.shape[1], dtype=int))
+    out, _ = ch.neg2_loglik(np.asarray(q, dtype=float).reshape(-1, 1))
+    return float(-0.5 * out.sum())
+
+
+def wnoa_linear_smooth(t_s, y, r, q_intervals) -> np.ndarray:
+    """Posterior mean (N, C) of the linear WNOA model (an RTS smoother's output) with PSD
+    ``q_intervals`` (N-1, C) per transition; a cheap stand-in for the smoother when comparing
+    choices of q. Rows that are not after the previous time are NaN."""
+    t, keep = _prepare_time(t_s)
+    yk = np.asarray(y, dtype=float)[keep].T
+    rk = np.asarray(r, dtype=float)[keep].T
+    qi = np.asarray(q_intervals, dtype=float)
+    if qi.shape != (t.size - 1, yk.shape[0]):
+        raise ValueError(f"q_intervals: expected ({t.size - 1}, {yk.shape[0]}), got {qi.shape}")
+    ch = _Chains(np.diff(t[keep]), yk, rk, np.zeros(yk.shape[1], dtype=int))
+    _, mean = ch.neg2_loglik_steps(qi[np.flatnonzero(keep)[:-1]].T, want_mean=True)
+    out = np.full((t.size, yk.shape[0]), np.nan)
+    if mean is not None:
+        out[keep] = mean[0].T
+    return out
+
+
+# --- the estimator: composite evidence over windows, vectorized over windows, axes and trial q ---
+class _Windows:
+    """The log cut into windows of ``L`` samples, each an independent WNOA chain with a diffuse
+    start. The evidence of a window is the information-filter (block Cholesky) forward pass,
+    run for all axes, windows and trial values of q at once; L steps of ~30 array operations."""
+
+    def __init__(self, t: np.ndarray, y: np.ndarray, r: np.ndarray, L: int, max_samples: int | None = None,
+                 breaks: np.ndarray | None = None):
+        n, C = y.shape
+        W = -(-n // L)
+        pad = W * L - n
+        dt = np.diff(t)
+        self.tau = tau = float(np.median(dt))
+        dtp = np.concatenate([dt, [tau], np.full(pad, tau)]).reshape(W, L)  # dt[w, k]: sample k -> k+1
+        valid = np.isfinite(y) & np.isfinite(r)
+        yv = np.concatenate([np.where(valid, y, 0.0), np.zeros((pad, C))]).T.reshape(C, W, L)
+        wv = np.concatenate([np.where(valid, 1.0 / np.where(valid, r, 1.0), 0.0), np.zeros((pad, C))]).T.reshape(C, W, L)
+        vv = np.concatenate([valid, np.zeros((pad, C), dtype=bool)]).T.reshape(C, W, L)
+        tt = np.concatenate([t, np.full(pad, t[-1])]).reshape(W, L)
+        brk = np.zeros(n - 1, dtype=bool) if breaks is None else np.asarray(breaks, dtype=bool)
+        lk = ~np.concatenate([brk, np.zeros(1 + pad, dtype=bool)]).reshape(W, L)[:, :-1]  # full links k -> k+1
+        # long logs: evenly spread windows carrying at most max_samples samples (bounded cost)
+        sel = np.arange(W)
+        if max_samples is not None and n > max_samples:
+            sel = np.unique(np.round(np.linspace(0, W - 1, max(2, max_samples // L))).astype(int))
+        dtp, yv, wv, vv, tt, lk = dtp[sel], yv[:, sel], wv[:, sel], vv[:, sel], tt[sel], lk[sel]
+        self.index = sel
+        W = sel.size
+        self.C, self.W, self.L = C, W, L
+        self.t_start = tt[:, 0]
+        # centre each (axis, window) on its first usable value: the diffuse evidence is unchanged
+        first = np.argmax(vv, axis=2)
+        y0 = np.take_along_axis(yv, first[..., None], axis=2)
+        self.y = np.where(vv, yv - y0, 0.0)
+        self.w = wv
+        self.m = vv.sum(axis=2)  # (C, W)
+        self.ok = self.m >= 3  # fewer than 3 readings cannot tell position, velocity and q apart
+        logr = np.where(vv, np.log(np.where(vv, 1.0 / np.where(wv > 0, wv, 1.0), 1.0)), 0.0).sum(axis=2)
+        h = dtp[:, :-1]
+        self.const = logr + self.m * _LOG_2PI + np.where(lk, np.log(h**4 / 12.0), 0.0).sum(axis=1)[None, :] \
+            + 2.0 * L * np.log(tau)
+        self.nlink = lk.sum(axis=1)  # (W,)
+        self.yy = (self.y**2 * self.w).sum(axis=2)
+        # unit-q information blocks in the scaled state [p, tau v], per (window, step)
+        # a broken link (a long gap) restarts the chain: its process noise is inflated by
+        # _RESTART (the diffuse limit; the unmeasured rows of the gap stay tied to the data) and
+        # it is not counted in the q-dependent terms
+        fac = np.where(lk, 1.0, 1.0 / _RESTART)
+        a = 12.0 / h**3 * fac
+        b = 6.0 / h**2 / tau * fac
+        c = 4.0 / h / tau**2 * fac
+        e = 2.0 / h / tau**2 * fac
+        z = np.zeros((W, 1))
+        self.u00 = (np.concatenate([a, z], 1) + np.concatenate([z, a], 1)).T.copy()  # (L, W)
+        self.u01 = (np.concatenate([b, z], 1) - np.concatenate([z, b], 1)).T.copy()
+        self.u11 = (np.concatenate([c, z], 1) + np.concatenate([z, c], 1)).T.copy()
+        # off-diagonal block (row k+1, col k) = -Qi F: [[-a, -b], [b, e]]
+        self.o00, self.o01, self.o10, self.o11 = (-a).T.copy(), (-b).T.copy(), b.T.copy(), e.T.copy()
+        self.yt = np.moveaxis(self.y * self.w, 2, 0).copy()  # (L, C, W) information vector b_k (p part)
+        self.wt = np.moveaxis(self.w, 2, 0).copy()
+        self.t_end = t[np.minimum(n - 1, (sel + 1) * L - 1)]
+
+    def neg2(self, q: np.ndarray) -> np.ndarray:
+        """-2 log-likelihood (..., C, W) for q broadcastable to (..., C, W); 0 for windows
+        with fewer than 3 readings, inf where the pass breaks down numerically."""
+        shape = np.broadcast_shapes(np.shape(q), (self.C, self.W))
+        iq = np.ascontiguousarray(1.0 / np.broadcast_to(q, shape))
+        s00, s01, s11, g0, g1, det, idet, logdet, quad = (np.empty(shape) for _ in range(9))
+        o00, o01, o10, o11, m00, m01, m10, m11, tmp, tmp2 = (np.empty(shape) for _ in range(10))
+        mul, add, sub = np.multiply, np.add, np.subtract
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            mul(iq, self.u00[0], out=s00)
+            add(s00, self.wt[0], out=s00)
+            mul(iq, self.u01[0], out=s01)
+            mul(iq, self.u11[0], out=s11)
+            g0[...] = self.yt[0]
+            g1.fill(0.0)
+            logdet.fill(0.0)
+            quad.fill(0.0)
+            for k in range(self.L):
+                if k:
+                    mul(iq, self.o00[k - 1], out=o00)
+                    mul(iq, self.o01[k - 1], out=o01)
+                    mul(iq, self.o10[k - 1], out=o10)
+                    mul(iq, self.o11[k - 1], out=o11)
+                    # M = O S_k-1^-1, S_k = Lambda_kk - M O^T, g_k = b_k - M g_k-1
+                    mul(o00, s11, out=m00), sub(m00, mul(o01, s01, out=tmp), out=m00), mul(m00, idet, out=m00)
+                    mul(o01, s00, out=m01), sub(m01, mul(o00, s01, out=tmp), out=m01), mul(m01, idet, out=m01)
+                    mul(o10, s11, out=m10), sub(m10, mul(o11, s01, out=tmp), out=m10), mul(m10, idet, out=m10)
+                    mul(o11, s00, out=m11), sub(m11, mul(o10, s01, out=tmp), out=m11), mul(m11, idet, out=m11)
+                    mul(m00, g0, out=tmp), add(tmp, mul(m01, g1, out=tmp2), out=tmp)
+                    mul(m10, g0, out=tmp2), add(tmp2, mul(m11, g1, out=g1), out=tmp2)
+                    sub(self.yt[k], tmp, out=g0)
+                    np.negative(tmp2, out=g1)
+                    mul(iq, self.u00[k], out=s00), add(s00, self.wt[k], out=s00)
+                    sub(s00, mul(m00, o00, out=tmp), out=s00), sub(s00, mul(m01, o01, out=tmp), out=s00)
+                    mul(iq, self.u01[k], out=s01)
+                    sub(s01, mul(m00, o10, out=tmp), out=s01), sub(s01, mul(m01, o11, out=tmp), out=s01)
+                    mul(iq, self.u11[k], out=s11)
+                    sub(s11, mul(m10, o10, out=tmp), out=s11), sub(s11, mul(m11, o11, out=tmp), out=s11)
+                mul(s00, s11, out=det), sub(det, mul(s01, s01, out=tmp), out=det)
+                np.divide(1.0, det, out=idet)
+                add(logdet, np.log(det, out=tmp), out=logdet)
+                # g' S^-1 g
+                mul(g0, g0, out=tmp), mul(tmp, s11, out=tmp)
+                mul(g0, g1, out=tmp2), mul(tmp2, s01, out=tmp2), mul(tmp2, 2.0, out=tmp2), sub(tmp, tmp2, out=tmp)
+                mul(g1, g1, out=tmp2), mul(tmp2, s00, out=tmp2), add(tmp, tmp2, out=tmp)
+                mul(tmp, idet, out=tmp)
+                add(quad, tmp, out=quad)
+            out = self.yy - quad + logdet + self.const + 2.0 * self.nlink * np.log(1.0 / iq)
+        out = np.where(np.isfinite(out), out, np.inf)
+        return np.where(self.ok, out, 0.0)
+
+
+def _golden(f, lo, hi, iters):
+    """Vectorized golden-section minimization of f (vector in -> vector out) over [lo, hi]."""
+    a, b = lo.copy(), hi.copy()
+    c = b - _GOLDEN * (b - a)
+    d = a + _GOLDEN * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(iters):
+        left = fc < fd
+        b = np.where(left, d, b)
+        a = np.where(left, a, c)
+        new = np.where(left, b - _GOLDEN * (b - a), a + _GOLDEN * (b - a))
+        fn = f(new)
+        c, d, fc, fd = (np.where(left, new, d), np.where(left, c, new), np.where(left, fn, fd), np.where(left, fc, fn))
+    return np.where(fc < fd, c, d), np.minimum(fc, fd)
+
+
+def _refine(win: _Windows, groups, block: np.ndarray, nb: int, log_grid: np.ndarray, start: np.ndarray, iters: int):
+    """Golden section in log q per (group, block) between the grid neighbours of ``start``
+    (grid indices (G, nb)). ``block`` (W,) maps windows to blocks. Returns log q (G, nb)."""
+    G = len(groups)
+    step = log_grid[1] - log_grid[0]
+    lo = log_grid[start] - step
+    hi = log_grid[start] + step
+    axis_group = np.empty(win.C, dtype=int)
+    for g, axes in enumerate(groups):
+        axis_group[list(axes)] = g
+
+    def f(flat):
+        logq = flat.reshape(G, nb)
+        n2 = win.neg2(np.exp(logq[axis_group][:, block]))  # (C, W)
+        per = np.stack([np.bincount(block, n2[list(axes)].sum(axis=0), nb) for axes in groups])
+        return per.reshape(-1)
+
+    best, _ = _golden(f, lo.reshape(-1), hi.reshape(-1), iters)
+    return np.clip(best.reshape(G, nb), log_grid[0], log_grid[-1])
+
+
+def estimate_wnoa_psd(
+    t_s,
+    xyz_rpy,
+    covariance=None,
+    *,
+    measurement_std=None,
+    segments: str = "auto",
+    window_s: float = 5.0,
+    min_segment_s: float = 10.0,
+    per_axis: bool = False,
+    bounds: tuple[float, float] = (1e-10, 1e4),
+    penalty: float | None = None,
+    chain_samples: int = 256,
+    max_samples: int | None = 32768,
+    max_gap_s: float = 0.25,
+) -> PsdEstimate:
+    """Choose the WNOA PSD q from a log's DK outputs by type-II maximum likelihood.
+
+    t_s (N,) s; xyz_rpy (N, 6) DK poses [x, y, z, roll, pitch, yaw] (NaN rows = unsolved, skipped);
+    covariance (N, 6, 6) DK covariances (tangent [omega, v]); without it ``measurement_std`` (6,).
+    ``segments``: "auto" (change points between cells of ``window_s``; segments at least
+    ``min_segment_s`` long; penalty per extra segment ``penalty`` in log-likelihood units,
+    default BIC: 1.5 log N for two q values and a change point) or "single".
+    ``per_axis``: one q per axis instead of one per group (rotation, translation).
+    ``bounds``: the search range of q. The evidence is the sum over consecutive chains of
+    ``chain_samples`` samples, each with a diffuse start (a composite likelihood: exact within a
+    chain, it only forgets the state at the cuts); longer logs use evenly spread chains holding
+    ``max_samples`` samples (None: all), so the cost is bounded. A gap longer than ``max_gap_s``
+    between usable rows restarts the chain (a fast rotation cannot be unrolled across it). Returns a :class:`PsdEstimate`; raises
+    ValueError when fewer than 3 rows are usable.
+    """
+    if segments not in SEGMENT_MODES:
+        raise ValueError(f"segments: expected one of {SEGMENT_MODES}, got {segments!r}")
+    lo, hi = float(bounds[0]), float(bounds[1])
+    if not (0 < lo < hi < np.inf):
+        raise ValueError(f"bounds: expected 0 < low < high < inf, got {bounds}")
+    if not (window_s > 0 and min_segment_s > 0):
+        raise ValueError("window_s and min_segment_s: must be > 0")
+    if int(chain_samples) < 3:
+        raise ValueError(f"chain_samples: must be >= 3, got {chain_samples}")
+    t, keep = _prepare_time(t_s)
+    X = np.asarray(xyz_rpy, dtype=float)
+    if X.shape != (t.size, 6):
+        raise ValueError(f"xyz_rpy: expected ({t.size}, 6), got {X.shape}")
+    C = None if covariance is None else np.asarray(covariance, dtype=float)
+    if C is not None and C.shape != (t.size, 6, 6):
+        raise ValueError(f"covariance: expected ({t.size}, 6, 6), got {C.shape}")
+    y, r = world_coordinates(X[keep], None if C is None else C[keep], measurement_std)
+    tk = t[keep]
+    valid = np.isfinite(y).all(axis=1)
+    used = int(valid.sum())
+    if used < 3:
+        raise ValueError(f"estimate_wnoa_psd: {used} usable rows (finite time, pose and covariance); need >= 3")
+    first, last = np.flatnonzero(valid)[[0, -1]]
+    tk, y, r = tk[first:last + 1], y[first:last + 1], r[first:last + 1]
+    groups = PER_AXIS if per_axis else ISOTROPIC
+    G = len(groups)
+    # a long gap between usable rows restarts the chains: a rotation is not unrolled across it
+    vi = np.flatnonzero(np.isfinite(y).all(axis=1))
+    breaks = np.zeros(tk.size - 1, dtype=bool)
+    gap = np.diff(tk[vi]) > max_gap_s
+    breaks[vi[:-1][gap]] = True  # after the last usable row: the gap's rows lead into the next chain
+    win = _Windows(tk, y, r, min(int(chain_samples), tk.size), max_samples, breaks)
+    log_grid = np.linspace(np.log(lo), np.log(hi), max(3, int(round(np.log10(hi / lo))) + 1))  # ~1 decade
+    # 1) every window's evidence on the grid: one pass, vectorized over (grid, axis, window)
+    table = win.neg2(np.exp(log_grid)[:, None, None])  # (grid, C, W)
+    finite = np.isfinite(table)
+    dead = ~finite.any(axis=0)  # e.g. fewer than 3 readings after a restart
+    win.ok &= ~dead
+    # a value of q at which a window's pass breaks down numerically fits it at least as badly as
+    # its worst finite value (an extreme q): use that, so that one window cannot veto a q
+    worst = np.where(finite, table, -np.inf).max(axis=0)
+    table = np.where(finite, table, worst[None])
+    table[:, dead] = 0.0
+    tg = np.stack([table[:, list(axes)].sum(axis=1) for axes in groups])  # (G, grid, W)
+
+    def segment(a_w, b_w, logq, qv):
+        """Segment from window a_w up to (not including) window b_w; it runs until the next one starts."""
+        at_bound = bool(np.any(np.minimum(logq - log_grid[0], log_grid[-1] - logq) < 0.1))
+        t0 = tk[0] if a_w == 0 else win.t_start[a_w]
+        t1 = np.inf if b_w >= win.W else win.t_start[b_w]
+        inside = (tk >= t0) & (tk < t1)
+        return PsdSegment(float(t0), float(tk[inside][-1]), qv, int(inside.sum()), at_bound)
+
+    def fit(block, nb):
+        start = np.stack([np.stack([tg[g][:, block == b].sum(axis=1) for b in range(nb)], axis=1).argmin(axis=0)
+                          for g in range(G)])  # (G, nb) grid index of the best value
+        logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
+        q = np.empty((win.C, nb))
+        for g, axes in enumerate(groups):
+            q[list(axes)] = np.exp(logq[g])
+        ll = float(-0.5 * win.neg2(q[:, block]).sum())
+        return logq, q, ll
+
+    logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+    single = (segment(0, win.W, logq1[:, 0], q1[:, 0]),)
+    if segments == "single" or tk[-1] - tk[0] < 2 * min_segment_s:
+        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi))
+
+    # 2) change points: exact partition of cells of window_s minimizing
+    #    sum_segments min_q (-2 log L) + penalty per segment (dynamic programme over the grid table)
+    cell = np.unique(np.floor((win.t_start - tk[0]) / window_s).astype(int), return_inverse=True)[1]
+    K = int(cell.max()) + 1
+    ct = np.stack([np.stack([np.bincount(cell, tg[g, gi], K) for gi in range(log_grid.size)]) for g in range(G)])
+    cum = np.concatenate([np.zeros((G, log_grid.size, 1)), np.cumsum(ct, axis=2)], axis=2)  # (G, grid, K+1)
+    pen = 2.0 * (0.5 * (G + 1) * np.log(used) if penalty is None else float(penalty))
+    c_start = np.array([win.t_start[cell == k][0] for k in range(K)])
+    c_end = np.array([win.t_end[cell == k][-1] for k in range(K)])
+    best = np.full(K + 1, np.inf)
+    best[0] = 0.0
+    back = np.zeros(K + 1, dtype=int)
+    for j in range(1, K + 1):
+        i = np.arange(j)
+        cost = (cum[:, :, j][:, :, None] - cum[:, :, i]).min(axis=1).sum(axis=0)  # (j,)
+        long_enough = c_end[j - 1] - c_start[i] >= min_segment_s
+        tot = np.where(long_enough, best[i] + cost + pen, np.inf)
+        if not np.isfinite(tot).any():  # the log so far is shorter than one segment
+            tot = best[i] + cost + pen
+            tot[1:] = np.inf
+        back[j] = int(np.argmin(tot))
+        best[j] = tot[back[j]]
+    cuts = [K]
+    while cuts[-1] > 0:
+        cuts.append(int(back[cuts[-1]]))
+    cuts = cuts[::-1]
+    # a last segment shorter than min_segment_s joins its predecessor
+    while len(cuts) > 2 and c_end[-1] - c_start[cuts[-2]] < min_segment_s:
+        del cuts[-2]
+    if len(cuts) == 2:
+        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "auto: one segment", groups, (lo, hi))
+    # 3) refine every segment's q (vectorized golden section over (group, segment))
+    block = np.searchsorted(np.array(cuts[1:-1]), cell, side="right")
+    nb = len(cuts) - 1
+    logq, q, lls = fit(block, nb)
+    wb = np.concatenate([[0], np.flatnonzero(np.diff(block)) + 1, [win.W]])
+    segs = tuple(segment(wb[b], wb[b + 1], logq[:, b], q[:, b]) for b in range(nb))
+    return PsdEstimate(q1[:, 0], ll1, segs, lls, used, f"auto: {nb} segments", groups, (lo, hi))

@@ -1,0 +1,168 @@
+"""WNOA power spectral density by maximum likelihood (smoothing/psd.py)."""
+
+import numpy as np
+import pytest
+
+from cablepose.models.lie import so3_exp
+from cablepose.models.rotations import rpy_from_rotation
+from cablepose.smoothing.psd import (
+    _Windows,
+    estimate_wnoa_psd,
+    wnoa_linear_smooth,
+    wnoa_loglik,
+    world_coordinates,
+)
+
+
+def _wnoa_paths(rng, t, q, C):
+    """Exact samples of the linear WNOA model (C axes, PSD q, or q (N-1,) per step) at times t."""
+    N = t.size
+    q = np.broadcast_to(np.asarray(q, dtype=float), (N - 1,))
+    p, v = np.zeros((N, C)), np.zeros((N, C))
+    for k in range(1, N):
+        h = t[k] - t[k - 1]
+        L = np.linalg.cholesky(np.array([[h**3 / 3, h**2 / 2], [h**2 / 2, h]]))
+        w = np.sqrt(q[k - 1]) * (rng.normal(size=(C, 2)) @ L.T)
+        p[k] = p[k - 1] + h * v[k - 1] + w[:, 0]
+        v[k] = v[k - 1] + w[:, 1]
+    return p
+
+
+def _poses(rng, t, q_rot, q_trans, s_rot=1e-3, s_trans=1e-3):
+    """DK-like outputs: world rotation increments and positions from WNOA paths, plus noise."""
+    phi = _wnoa_paths(rng, t, q_rot, 3)
+    p = _wnoa_paths(rng, t, q_trans, 3) + np.array([0.0, 0.0, 0.5])
+    inc = so3_exp(np.diff(phi, axis=0))
+    R = np.empty((t.size, 3, 3))
+    R[0] = np.eye(3)
+    for k in range(1, t.size):
+        R[k] = inc[k - 1] @ R[k - 1]
+    Rm = so3_exp(rng.normal(size=(t.size, 3)) * s_rot) @ R
+    X = np.column_stack([p + rng.normal(size=(t.size, 3)) * s_trans, rpy_from_rotation(Rm)])
+    cov = np.zeros((t.size, 6, 6))
+    cov[:, :3, :3] = np.eye(3) * s_rot**2
+    cov[:, 3:, 3:] = np.eye(3) * s_trans**2
+    return X, cov
+
+
+def _kalman_loglik(t, y, r, q, kappa=1e8):
+    """Textbook Kalman filter log-likelihood with a wide Gaussian start N(0, kappa I)."""
+    ll, m, P = 0.0, np.zeros(2), np.eye(2) * kappa
+    for k in range(t.size):
+        if k:
+            h = t[k] - t[k - 1]
+            F = np.array([[1.0, h], [0.0, 1.0]])
+            m, P = F @ m, F @ P @ F.T + q * np.array([[h**3 / 3, h**2 / 2], [h**2 / 2, h]])
+        if np.isfinite(y[k]):
+            S = P[0, 0] + r[k]
+            e = y[k] - m[0]
+            ll -= 0.5 * (np.log(2 * np.pi * S) + e * e / S)
+            K = P[:, 0] / S
+            m, P = m + K * e, P - np.outer(K, P[0])
+    return ll
+
+
+@pytest.fixture(scope="module")
+def irregular():
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.005, 0.015, 300))
+    y = _wnoa_paths(rng, t, 0.5, 1) + rng.normal(size=(300, 1)) * 1e-2
+    y[40:55] = np.nan
+    return t, y, np.full_like(y, 1e-4)
+
+
+def test_evidence_equals_a_kalman_filter(irregular):
+    t, y, r = irregular
+    # the diffuse evidence differs from a wide-start filter by a constant (log kappa) only
+    d_band = wnoa_loglik(t, y, r, [0.05]) - wnoa_loglik(t, y, r, [5.0])
+    d_kf = _kalman_loglik(t, y[:, 0], r[:, 0], 0.05) - _kalman_loglik(t, y[:, 0], r[:, 0], 5.0)
+    assert d_band == pytest.approx(d_kf, rel=1e-6, abs=1e-4)
+    assert wnoa_loglik(t, y, r, [0.5]) - _kalman_loglik(t, y[:, 0], r[:, 0], 0.5) == pytest.approx(np.log(1e8), abs=1e-4)
+    # the estimator's vectorized forward pass (one chain) gives the same number as the band Cholesky
+    win = _Windows(t, y, r, t.size)
+    for q in (0.05, 0.5, 5.0):
+        assert -0.5 * win.neg2(np.array([[q]])).sum() == pytest.approx(wnoa_loglik(t, y, r, [q]), abs=1e-5)
+
+
+def test_windows_are_independent_chains(irregular):
+    t, y, r = irregular
+    win = _Windows(t, y, r, 100)
+    per = win.neg2(np.array([[0.5]]))[0]
+    for w in range(3):
+        s = slice(100 * w, 100 * (w + 1))
+        assert -0.5 * per[w] == pytest.approx(wnoa_loglik(t[s], y[s], r[s], [0.5]), abs=1e-5)
+
+
+@pytest.mark.parametrize("q_rot, q_trans", [(1e-2, 1e-4), (1.0, 0.1)], ids=["slow", "fast"])
+def test_ml_recovers_a_known_psd(q_rot, q_trans):
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.008, 0.012, 20000))  # irregular sampling around 100 Hz
+    X, cov = _poses(rng, t, q_rot, q_trans)
+    X[500:700] = np.nan  # unsolved DK samples
+    cov[900:950] = np.nan
+    est = estimate_wnoa_psd(t, X, cov, segments="single")
+    assert est.q_rot == pytest.approx(q_rot, rel=0.2)
+    assert est.q_trans == pytest.approx(q_trans, rel=0.2)
+    assert est.samples_used == 20000 - 250
+    assert np.array_equal(est.q, estimate_wnoa_psd(t, X, cov, segments="single").q)  # deterministic
+    auto = estimate_wnoa_psd(t, X, cov)
+    assert len(auto.segments) == 1  # motion of one character: no change point
+    assert "q_rot" in est.describe() and "m^2/s^3" in est.describe()
+
+
+def test_motion_that_changes_character_gets_segments():
+    rng = np.random.default_rng(5)
+    t = np.arange(12000) * 0.01  # 60 s quasi-static, then 60 s fast
+    step = np.arange(t.size - 1) < 6000
+    X, cov = _poses(rng, t, np.where(step, 1e-4, 1.0), np.where(step, 1e-6, 0.1))
+    est = estimate_wnoa_psd(t, X, cov)
+    assert len(est.segments) == 2
+    assert abs(est.segments[1].t_start_s - 60.0) < 5.0
+    slow, fast = est.segments
+    assert slow.q[3] == pytest.approx(1e-6, rel=0.5) and fast.q[3] == pytest.approx(0.1, rel=0.3)
+    assert fast.q[0] == pytest.approx(1.0, rel=0.3)
+    assert est.segmented_log_likelihood > est.log_likelihood
+    q = est.q_intervals(t)
+    assert q.shape == (t.size - 1, 6) and q[100, 3] == slow.q[3] and q[-1, 3] == fast.q[3]
+    single = estimate_wnoa_psd(t, X, cov, segments="single")
+    assert len(single.segments) == 1 and single.segments[0].samples == t.size
+
+
+def test_world_coordinates_unroll_a_rotation_about_a_fixed_axis():
+    ang = np.linspace(0.0, 3 * np.pi, 400)  # beyond pi: the running sum does not wrap
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    R = so3_exp(ang[:, None] * axis)
+    X = np.column_stack([np.zeros((400, 3)), rpy_from_rotation(R)])
+    y, r = world_coordinates(X, measurement_std=np.full(6, 1e-3))
+    np.testing.assert_allclose(y[:, :3], ang[:, None] * axis, atol=1e-9)
+    np.testing.assert_allclose(r, 1e-6)
+    with pytest.raises(ValueError, match="covariance"):
+        world_coordinates(X)
+
+
+def test_linear_smoother_beats_the_raw_samples():
+    rng = np.random.default_rng(2)
+    t = np.arange(3000) * 0.01
+    p = _wnoa_paths(rng, t, 1e-3, 2)
+    y = p + rng.normal(size=p.shape) * 1e-3
+    y[1000:1010] = np.nan
+    sm = wnoa_linear_smooth(t, y, np.full_like(y, 1e-6), np.full((t.size - 1, 2), 1e-3))
+    ok = np.isfinite(y[:, 0])
+    assert np.abs(sm - p).mean() < 0.5 * np.abs(y[ok] - p[ok]).mean()
+    assert np.isfinite(sm).all()
+
+
+def test_bad_input_is_named():
+    t = np.arange(10) * 0.01
+    X = np.zeros((10, 6))
+    with pytest.raises(ValueError, match="usable rows"):
+        estimate_wnoa_psd(t, np.full((10, 6), np.nan), measurement_std=np.ones(6))
+    with pytest.raises(ValueError, match="xyz_rpy"):
+        estimate_wnoa_psd(t, X[:5], measurement_std=np.ones(6))
+    with pytest.raises(ValueError, match="segments"):
+        estimate_wnoa_psd(t, X, measurement_std=np.ones(6), segments="many")
+    with pytest.raises(ValueError, match="bounds"):
+        estimate_wnoa_psd(t, X, measurement_std=np.ones(6), bounds=(1.0, 0.1))
+    X0 = X.copy()
+    estimate_wnoa_psd(t, X, measurement_std=np.full(6, 1e-3))
+    np.testing.assert_array_equal(X, X0)
