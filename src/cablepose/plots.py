@@ -1,4 +1,17 @@
-"""PNG plots of simulated runs and estimates (matplotlib, no screen needed)."""
+"""PNG plots of simulated runs and estimates (matplotlib, no screen needed).
+
+Public functions (each writes a PNG and returns its path; every axis is labelled with units):
+
+- :func:`plot_estimate` (``cablepose estimate --plot``, ``cablepose evaluate --plot``): the six
+  pose coordinates against the truth with +-3 std bands, position and orientation errors on a
+  log scale, the residuals, and a status strip (solved, flagged, prior/bridged, failed).
+- :func:`plot_simulation` (``cablepose simulate --plot``): the 3D path, orientation and tensions
+  over time; with ``measurements`` also every measured channel beside its true value, and the
+  samples with a slack cable marked.
+- :func:`plot_estimate_errors`: position and orientation errors over time of several estimators.
+
+Long runs are decimated to at most 20,000 points per line for drawing.
+"""
 
 from __future__ import annotations
 
@@ -10,46 +23,190 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_simulation", "plot_estimate_errors"]
+__all__ = ["plot_simulation", "plot_estimate", "plot_estimate_errors", "STATUS_COLORS"]
+
+#: Colours of the status strip.
+STATUS_COLORS = {"solved": "#2ca02c", "flagged": "#ff7f0e", "prior": "#1f77b4", "failed": "#d62728"}
 
 
 def _decimate(n: int, max_points: int = 20000) -> slice:
     return slice(None, None, max(1, n // max_points))
 
 
-def plot_simulation(t, truth, tensions_n, path, tension_bounds_n=None, title="simulated run") -> Path:
-    """3D path, orientation (deg) and tensions (N) over time."""
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    from cablepose.io.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def plot_simulation(t, truth, tensions_n, path, tension_bounds_n=None, title="simulated run", measurements=None,
+                    clean=None, channel_names=None) -> Path:
+    """3D path, orientation (deg) and tensions (N) over time. With ``measurements`` (N, m) and
+    ``clean`` (N, m, the channels' true values) a second row of panels shows each measured
+    channel group (lengths in m, swivel and attitude angles in deg) beside the truth. Samples
+    with a slack cable (tension <= 0) are marked on every time axis."""
     t = np.asarray(t)
     s = _decimate(t.size)
-    fig = plt.figure(figsize=(13, 8))
-    ax = fig.add_subplot(2, 2, (1, 3), projection="3d")
-    ax.plot(truth[s, 0], truth[s, 1], truth[s, 2], lw=0.8)
+    tensions_n = np.asarray(tensions_n, dtype=float)
+    slack = (tensions_n <= 0).any(axis=1) if tensions_n.size else np.zeros(t.size, dtype=bool)
+    with_meas = measurements is not None and clean is not None and channel_names is not None
+    fig = plt.figure(figsize=(14, 12 if with_meas else 8))
+    rows = 4 if with_meas else 2
+    ax = fig.add_subplot(rows, 2, (1, 3), projection="3d")
+    ax.plot(truth[s, 0], truth[s, 1], truth[s, 2], lw=0.8, label="true path")
+    if slack.any():
+        ax.scatter(truth[slack, 0], truth[slack, 1], truth[slack, 2], s=4, color="r", label="slack cable")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
     ax.set_title(title)
-    ax2 = fig.add_subplot(2, 2, 2)
+    ax.legend(loc="upper left", fontsize=8)
+
+    def mark_slack(a):
+        if slack.any():
+            a.plot(t[slack], np.full(int(slack.sum()), a.get_ylim()[0]), "|", color="r", ms=6, label="slack cable")
+
+    ax2 = fig.add_subplot(rows, 2, 2)
     for k, name in enumerate(("roll", "pitch", "yaw")):
-        ax2.plot(t[s], np.rad2deg(truth[s, 3 + k]), lw=0.8, label=name)
+        ax2.plot(t[s], np.rad2deg(truth[s, 3 + k]), lw=0.8, label=f"true {name}")
+    ax2.set_xlabel("t [s]")
     ax2.set_ylabel("angle [deg]")
-    ax2.legend(loc="upper right")
+    mark_slack(ax2)
+    ax2.legend(loc="upper right", fontsize=8)
     ax2.grid(alpha=0.3)
-    ax3 = fig.add_subplot(2, 2, 4, sharex=ax2)
+    ax3 = fig.add_subplot(rows, 2, 4, sharex=ax2)
     for i in range(tensions_n.shape[1]):
         ax3.plot(t[s], tensions_n[s, i], lw=0.8, label=f"tau{i + 1}")
     if tension_bounds_n is not None:
-        for b in tension_bounds_n:
-            ax3.axhline(b, color="k", ls="--", lw=0.8)
+        for k, b in enumerate(tension_bounds_n):
+            ax3.axhline(b, color="k", ls="--", lw=0.8, label="tension limits" if k == 0 else None)
+    mark_slack(ax3)
     ax3.set_xlabel("t [s]")
     ax3.set_ylabel("tension [N]")
-    ax3.legend(loc="upper right", ncol=2)
+    ax3.legend(loc="upper right", ncol=3, fontsize=8)
     ax3.grid(alpha=0.3)
+    if with_meas:
+        names = list(channel_names)
+        M, C = np.asarray(measurements, dtype=float), np.asarray(clean, dtype=float)
+        groups = [("cable lengths", [j for j, c in enumerate(names) if c.startswith("l")], 1.0, "length [m]"),
+                  ("swivel angles", [j for j, c in enumerate(names) if c.startswith("sigma")], 180 / np.pi, "angle [deg]"),
+                  ("attitude (AHRS)", [j for j, c in enumerate(names) if c in ("roll", "pitch", "yaw")], 180 / np.pi,
+                   "angle [deg]")]
+        for g, (label, idx, scale, ylab) in enumerate(groups):
+            a = fig.add_subplot(rows, 2, 5 + g if g < 2 else 7, sharex=ax2)
+            for n_, j in enumerate(idx):
+                color = f"C{n_}"
+                a.plot(t[s], scale * M[s, j], ".", ms=1.5, color=color, alpha=0.5, label=f"measured {names[j]}")
+                a.plot(t[s], scale * C[s, j], "-", lw=0.8, color=color, label=f"true {names[j]}")
+            a.set_title(f"{label}: measured (dots) and true (lines)", fontsize=9)
+            a.set_xlabel("t [s]")
+            a.set_ylabel(ylab)
+            mark_slack(a)
+            a.legend(loc="upper right", ncol=4, fontsize=6)
+            a.grid(alpha=0.3)
+        a = fig.add_subplot(rows, 2, 8, sharex=ax2)
+        err = M - C
+        for j in (k for _, ids, _, _ in groups for k in ids):
+            scale = 1000.0 if names[j].startswith("l") else 180 / np.pi
+            a.plot(t[s], scale * err[s, j], lw=0.5, label=names[j])
+        a.set_title("measurement errors (measured - true)", fontsize=9)
+        a.set_xlabel("t [s]")
+        a.set_ylabel("error [mm | deg]")
+        a.legend(loc="upper right", ncol=6, fontsize=6)
+        a.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
+
+
+def _status_classes(frame) -> dict[str, np.ndarray]:
+    from cablepose.solvers.termination import SUCCESS, WITH_POSE
+
+    status = frame["status"].astype(str).to_numpy()
+    solved = np.isin(status, [s.value for s in SUCCESS])
+    prior = np.isin(status, [s.value for s in WITH_POSE]) & ~solved
+    flags = frame["flags"].fillna("").astype(str).to_numpy() if "flags" in frame.columns else np.full(len(frame), "")
+    flagged = solved & (flags != "")
+    return {"solved": solved & ~flagged, "flagged": flagged, "prior": prior, "failed": ~(solved | prior)}
+
+
+def plot_estimate(frame, path, truth=None, title="estimate") -> Path:
+    """Estimate table ``frame`` against ``truth`` (N, 6, optional): per coordinate the estimate
+    with its +-3 std band and the truth; position (cm) and orientation (deg) errors on a log
+    scale; the residuals (mm, deg); a status strip (solved, flagged, prior/bridged, failed)."""
+    from cablepose.io.estimates import pose_errors
+
+    t = frame["t"].to_numpy(dtype=float)
+    s = _decimate(t.size)
+    names = ("x", "y", "z", "roll", "pitch", "yaw")
+    X = frame[list(names)].to_numpy(dtype=float)
+    std = np.stack([frame[f"std_{c}"].to_numpy(dtype=float) if f"std_{c}" in frame else np.full(len(frame), np.nan)
+                    for c in names], axis=1)
+    fig = plt.figure(figsize=(14, 13))
+    gs = fig.add_gridspec(6, 2, height_ratios=[1, 1, 1, 1.1, 1.1, 0.35])
+    for k, c in enumerate(names):
+        a = fig.add_subplot(gs[k % 3, k // 3])
+        scale, unit = (1.0, "m") if k < 3 else (180 / np.pi, "deg")
+        if truth is not None:
+            a.plot(t[s], scale * np.asarray(truth)[s, k], color="k", lw=0.8, label="truth")
+        a.plot(t[s], scale * X[s, k], color="C0", lw=0.8, label="estimate")
+        a.fill_between(t[s], scale * (X[s, k] - 3 * std[s, k]), scale * (X[s, k] + 3 * std[s, k]), color="C0",
+                       alpha=0.25, lw=0, label="+-3 std")
+        a.set_ylabel(f"{c} [{unit}]")
+        a.set_xlabel("t [s]")
+        a.grid(alpha=0.3)
+        if k == 0:
+            a.legend(loc="upper right", fontsize=8)
+    ae = fig.add_subplot(gs[3, :])
+    if truth is not None:
+        pos, ang = pose_errors(X, truth)
+        ae.semilogy(t[s], 100 * pos[s], lw=0.7, label="position error [cm]")
+        ae.semilogy(t[s], np.rad2deg(ang[s]), lw=0.7, label="orientation error [deg]")
+        sp = 100 * 3 * np.linalg.norm(std[:, :3], axis=1)
+        ae.semilogy(t[s], sp[s], lw=0.6, ls="--", color="C0", alpha=0.7, label="3 x position std [cm]")
+        ae.set_ylabel("error [cm | deg] (log)")
+        ae.set_title("errors against the truth", fontsize=9)
+    else:
+        ae.semilogy(t[s], 100 * 3 * np.linalg.norm(std[s, :3], axis=1), lw=0.7, label="3 x position std [cm]")
+        ae.semilogy(t[s], np.rad2deg(3 * np.linalg.norm(std[s, 3:], axis=1)), lw=0.7, label="3 x orientation std [deg]")
+        ae.set_ylabel("3 std [cm | deg] (log)")
+        ae.set_title("uncertainty (no truth in the log)", fontsize=9)
+    ae.set_xlabel("t [s]")
+    ae.grid(alpha=0.3, which="both")
+    ae.legend(loc="upper right", fontsize=8)
+    ar = fig.add_subplot(gs[4, :])
+    rcols = [c for c in frame.columns if c.startswith("r_")]
+    for c in rcols:
+        name = c[2:]
+        scale = 1000.0 if name.startswith("l") else 180 / np.pi
+        ar.plot(t[s], scale * frame[c].to_numpy(dtype=float)[s], lw=0.5, label=name)
+    ar.set_ylabel("residual [mm | deg]")
+    ar.set_xlabel("t [s]")
+    ar.set_title("residuals at the estimate (lengths in mm, angles in deg)", fontsize=9)
+    ar.grid(alpha=0.3)
+    if rcols:
+        ar.legend(loc="upper right", ncol=min(len(rcols), 11), fontsize=6)
+    ast = fig.add_subplot(gs[5, :])
+    classes = _status_classes(frame)
+    dt = np.median(np.diff(t)) if t.size > 1 else 1.0
+    for row, (name, mask) in enumerate(classes.items()):
+        if mask.any():  # runs of consecutive rows as bars (fast for long logs)
+            edges = np.diff(np.r_[0, mask.astype(np.int8), 0])
+            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+            ast.broken_barh([(t[a] - dt / 2, t[b] - t[a] + dt) for a, b in zip(starts, ends)], (row, 1.0),
+                            color=STATUS_COLORS[name])
+    ast.set_yticks(np.arange(4) + 0.5, [f"{k} ({int(v.sum())})" for k, v in classes.items()], fontsize=7)
+    ast.set_ylim(0, 4)
+    ast.set_ylabel("status")
+    ast.set_xlabel("t [s]")
+    ast.set_title("status per row", fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def plot_estimate_errors(t, errors_by_label: dict, path, title="estimation errors") -> Path:
@@ -68,8 +225,4 @@ def plot_estimate_errors(t, errors_by_label: dict, path, title="estimation error
         a.grid(alpha=0.3)
         a.legend(loc="upper right")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -22,6 +22,7 @@ from cablepose.cli.common import (
     _termination,
     check_solved,
     finite_float,
+    nonnegative_int,
     positive_float,
     positive_int,
 )
@@ -40,11 +41,42 @@ def _prior(args):
                        psd_rot=None if psd is None else psd[0], psd_trans=None if psd is None else psd[1])
 
 
+def _dk_termination(args, term):
+    """The trust options that live in the termination (--min-iterations, --max-std)."""
+    changes = {}
+    if getattr(args, "min_iterations", None) is not None:
+        changes["min_iterations"] = args.min_iterations
+    if getattr(args, "max_std", None) is not None:
+        changes["max_position_std_m"] = args.max_std[0] / 100.0
+        changes["max_rotation_std_rad"] = math.radians(args.max_std[1])
+    return term.with_options(**changes) if changes else term
+
+
+def _dk_options(args) -> dict:
+    """Keyword options of solve_trajectory / solve_batch from the trust option group."""
+    from cablepose.solvers.plausibility import PlausibilityCheck
+
+    return {"plausibility": None if getattr(args, "no_plausibility", False) else PlausibilityCheck()}
+
+
+def _add_trust_options(e) -> None:
+    g = e.add_argument_group("plausibility and robustness (dk, batch)")
+    g.add_argument("--min-iterations", type=nonnegative_int, default=1,
+                   help="Gauss-Newton steps every sample takes before the ITCs 2-5 may stop it (default 1: no row "
+                        "repeats the previous one; 0: the paper's exact Algorithms 1 and 2)")
+    g.add_argument("--max-std", type=positive_float, nargs=2, default=None, metavar=("CM", "DEG"),
+                   help="a converged pose whose own position / rotation std exceeds these is 'poorly_determined', "
+                        "not a solution (default 5 cm, 15 deg)")
+    g.add_argument("--no-plausibility", action="store_true",
+                   help="skip the physical plausibility check (cables leave the pulleys downward, platform inside "
+                        "the robot's workspace box) and its re-seeding")
+
+
 def run_estimate(robot, log, args, mode: str):
     """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
     from cablepose.io.estimates import result_frame
 
-    term = _termination(args, robot)
+    term = _dk_termination(args, _termination(args, robot))
     progress = not args.quiet
     t0 = time.perf_counter()
     note = ""
@@ -52,12 +84,13 @@ def run_estimate(robot, log, args, mode: str):
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
 
-            traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress)
+            traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress,
+                                    **_dk_options(args))
         else:
             from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
-                               guess_stride=args.guess_stride)
+                               guess_stride=args.guess_stride, **_dk_options(args))
         elapsed = time.perf_counter() - t0
         return result_frame(robot, log.t, traj, mode), elapsed, note
     if mode == "smooth":
@@ -424,4 +457,5 @@ def add_parser(sub) -> None:
 
     add_estimate_options(e)
     _add_termination_options(e)
+    _add_trust_options(e)
     e.set_defaults(func=cmd_estimate)

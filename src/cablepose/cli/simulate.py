@@ -45,7 +45,8 @@ def cmd_simulate(args) -> int:
     print(f"wrote {args.out}")
     if args.plot:
         plot_simulation(sim.t, X, tau, args.plot, (robot.tension_min_n, robot.tension_max_n),
-                        title=f"{robot.name}: {tr.description.get('kind')}")
+                        title=f"{robot.name}: simulated {len(sim)} samples, {args.errors} errors, seed {args.seed}",
+                        measurements=sim.measurements, clean=sim.clean, channel_names=robot.channel_names)
         print(f"wrote {args.plot}")
     return 0
 

@@ -44,6 +44,15 @@ def _jsonable(v):
     return str(v)
 
 
+def _format_record(name):
+    if not name:
+        return None
+    from cablepose.io.formats import load_log_format
+
+    src = Path(load_log_format(name).source).resolve()
+    return {"path": str(src), "given_as": str(name), "sha256": file_sha256(src)}
+
+
 def estimate_provenance(robot, log_path, args, frame, argv=None, note: str = "", elapsed_s: float | None = None) -> dict:
     """The provenance record of an estimate table made from ``log_path`` with options ``args``."""
     from cablepose import __version__
@@ -63,7 +72,7 @@ def estimate_provenance(robot, log_path, args, frame, argv=None, note: str = "",
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "command": ["cablepose", "estimate", *argv] if argv is not None else None,
         "python": f"{platform.python_implementation()} {sys.version.split()[0]}",
-        "log": {"path": str(log_path), "sha256": file_sha256(log_path)},
+        "log": {"path": str(Path(log_path).resolve()), "sha256": file_sha256(log_path)},
         "robot": {"path": str(robot_path) if robot_path else None, "name": robot.name,
                   "sha256": file_sha256(robot_path) if robot_path else None},
         "sensors": config.get("sensors"),
@@ -72,8 +81,7 @@ def estimate_provenance(robot, log_path, args, frame, argv=None, note: str = "",
         "prior": prior,
         "calibration": config.get("calibration"),
         "units": config.get("units"),
-        "log_format": ({"path": config["log_format"], "sha256": file_sha256(config["log_format"])}
-                       if config.get("log_format") else None),
+        "log_format": _format_record(config.get("log_format")),
         "config_file": ({"path": str(args.config), "sha256": file_sha256(args.config)}
                         if getattr(args, "config", None) else None),
         "config": config,
