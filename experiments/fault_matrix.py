@@ -14,6 +14,8 @@ process, so a crash in one run is recorded and the benchmark goes on). Per case 
   of the faulty rows among them (``fault rows flagged``) and of those that name the faulty channel
   (in ``flags`` or ``message``);
 - ``fault err``: mean / max position error (cm) of the faulty rows that carry a pose;
+- ``3-std cover``: share of the faulty rows with a pose whose x, y, z errors are all inside 3 reported
+  std (issue 7: >= 95% on a 50 s gap; the gap is centred on a corner of the path);
 - ``untouched ratio``: mean position error of the rows the fault did not touch, over the clean run's
   mean on the same rows (target <= 1.10);
 - ``recover``: after each event (a spike, the jump, the end of a stuck/dead run, the end of the gap),
@@ -142,6 +144,12 @@ def case_metrics(frame, truth, fault, clean_frame, clean_truth, t, channels_name
         out["fault_err_mean_cm"] = float(pos[pose].mean() * 100) if pose.any() else np.nan
         out["fault_err_max_cm"] = float(pos[pose].max() * 100) if pose.any() else np.nan
         out["fault_with_pose"] = int(pose.sum())
+        std_cols = ["std_x", "std_y", "std_z"]
+        if pose.any() and all(c in frame for c in std_cols):
+            est = frame[["x", "y", "z"]].to_numpy(dtype=float)[pose]
+            std = frame[std_cols].to_numpy(dtype=float)[pose]
+            inside = (np.abs(est - truth[pose, :3]) <= 3.0 * std).all(axis=1)
+            out["fault_cover_pct"] = 100.0 * float(inside.mean())
     if clean_frame is not None:
         cpos, _ = _errors(clean_frame, clean_truth)
         if fault is not None and fault.keep is not None:
@@ -171,6 +179,7 @@ def build_cases(robot, sim, traj, errors, seed, which):
     N = len(sim)
     t, Z = sim.t, sim.measurements
     mid = N // 2
+    gap_start = _gap_start(sim.truth, sim.t, 50.0, N)
     cases = {
         "spikes_l1": lambda: F.spikes(robot, t, Z, "l1", fraction=0.01, magnitude_m=0.10, seed=seed),
         "spikes_sigma2": lambda: F.spikes(robot, t, Z, "sigma2", fraction=0.01, magnitude_deg=30.0, seed=seed + 1),
@@ -180,8 +189,8 @@ def build_cases(robot, sim, traj, errors, seed, which):
         "slip_l3": lambda: F.slip(robot, t, Z, "l3", mid, offset_m=0.02),
         "jump_25cm": lambda: F.jump(robot, traj, errors, seed, mid, offset_m=(0.0, 0.0, 0.25)),
         "nan_runs": lambda: F.nan_runs(robot, t, Z, robot.channel_names, runs=10, length=min(50, N // 40), seed=seed),
-        "gap_50s": lambda: F.gap(robot, t, Z, N // 4, 50.0),
-        "gap_50s_dropped": lambda: F.gap(robot, t, Z, N // 4, 50.0, drop=True),
+        "gap_50s": lambda: F.gap(robot, t, Z, gap_start, 50.0),
+        "gap_50s_dropped": lambda: F.gap(robot, t, Z, gap_start, 50.0, drop=True),
         "units_mm": lambda: F.wrong_units(robot, t, Z, lengths="mm"),
         "units_deg": lambda: F.wrong_units(robot, t, Z, angles="deg"),
         "units_ms": lambda: F.wrong_units(robot, t, Z, time="ms"),
@@ -189,6 +198,19 @@ def build_cases(robot, sim, traj, errors, seed, which):
     if which:
         cases = {k: v for k, v in cases.items() if k in which}
     return cases
+
+
+def _gap_start(truth, t, duration_s, N):
+    """Start row of a gap centred on the first corner of the path that leaves room for it (a gap
+    over a straight segment is trivially bridged by any motion prior)."""
+    d = np.diff(truth[:, :3], axis=0)
+    u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    turn = np.flatnonzero((u[1:] * u[:-1]).sum(axis=1) < 0.7) + 1
+    half = duration_s / 2
+    for c in turn:
+        if t[c] - half > t[0] + 0.1 * (t[-1] - t[0]) and t[c] + half < t[-1]:
+            return int(np.searchsorted(t, t[c] - half))
+    return N // 4
 
 
 def write_case_log(robot, path, t, Z, tensions, truth, meta):
@@ -233,6 +255,8 @@ def main():
                     help="rows of the README's realistic 100 Hz log to run with every sensor set and mode "
                          "(365000 = the whole log; 0 = skip)")
     ap.add_argument("--readme-sensors", default="sli,li,sl")
+    ap.add_argument("--readme-window-samples", type=int, default=20000,
+                    help="rows of the README log for the window mode (slowest; default 20000)")
     ap.add_argument("--rev", default=None, help="run the package as committed at this git revision")
     args = ap.parse_args()
     use_revision(args.rev)
@@ -330,21 +354,30 @@ def run_readme(args, run, tdir):
                                     "100", "--errors", "realistic", "--seed", "1", "--out", str(full)])
     if rc != 0:
         return [("simulate", "-", {"outcome": f"simulate failed: {err.strip()[-200:]}"})]
-    path = full
-    if args.readme_samples < 365000:
-        frame = pd.read_parquet(full).iloc[:args.readme_samples]
-        path = tdir / "readme.parquet"
-        import pyarrow.parquet as pq
+    import json
 
-        md = pq.read_schema(full).metadata or {}
-        import json
+    import pyarrow.parquet as pq
 
-        write_log(path, frame, json.loads(md[b"cablepose"]) if b"cablepose" in md else None)
-    log = read_log(path, robot)
-    print(f"README log: {len(log)} rows ({sec:.0f} s to simulate the whole log)", flush=True)
+    md = pq.read_schema(full).metadata or {}
+    whole = pd.read_parquet(full)
+
+    def prefix(rows, name):
+        if rows >= len(whole):
+            return full
+        p = tdir / name
+        write_log(p, whole.iloc[:rows], json.loads(md[b"cablepose"]) if b"cablepose" in md else None)
+        return p
+
+    paths = {"main": prefix(args.readme_samples, "readme.parquet"),
+             "window": prefix(min(args.readme_samples, args.readme_window_samples), "readme_window.parquet")}
+    logs = {k: read_log(p, robot) for k, p in paths.items()}
+    print(f"README log: {len(logs['main'])} rows, window {len(logs['window'])} ({sec:.0f} s to simulate the whole "
+          "log)", flush=True)
     out = []
     for sensors in args.readme_sensors.split(","):
         for mode in MODES:
+            which = "window" if mode == "window" else "main"
+            path, log = paths[which], logs[which]
             rc, _, err, secs, frame = run(path, mode, sensors, "readme")
             if frame is None:
                 lines = err.strip().splitlines()
@@ -353,7 +386,7 @@ def run_readme(args, run, tdir):
             else:
                 m = case_metrics(frame, log.ground_truth, None, None, None, log.t, ())
                 pos, ang = _errors(frame, log.ground_truth)
-                m.update(seconds=secs, mean_cm=float(np.nanmean(pos) * 100), mean_deg=float(np.nanmean(ang)),
+                m.update(rows=len(log), seconds=secs, mean_cm=float(np.nanmean(pos) * 100), mean_deg=float(np.nanmean(ang)),
                          above=int((frame["z"].to_numpy(dtype=float) > 1.839).sum()))
                 out.append((sensors, mode, m))
             print(f"  README {sensors} {mode}: {secs:.1f} s, rc {rc}", flush=True)
@@ -367,18 +400,18 @@ def report(args, results, readme, total_s, n):
              f"sensors `{args.sensors}`; default options of `cablepose estimate`. Total run time {total_s:.0f} s "
              "(shared 2-core machine under load: times are rough).", "",
              f"Command: `python experiments/fault_matrix.py {' '.join(sys.argv[1:])}`", ""]
-    header = ["case", "mode", "ok", "flagged", "fault rows flagged %", "named %", "fault err cm mean/max",
+    header = ["case", "mode", "ok", "flagged", "fault rows flagged %", "named %", "fault err cm mean/max", "3-std cover %",
               "untouched ratio", "recover med/max (before)", "first flag s", "ok > 5cm/5deg (unflagged)", "s"]
     rows = []
     for case, mode, m in results:
         if "outcome" in m and "ok" not in m:
-            rows.append([case, mode, m["outcome"], "", "", "", "", "", "", "", "", fmt(m.get("seconds"), ".1f")])
+            rows.append([case, mode, m["outcome"], "", "", "", "", "", "", "", "", "", fmt(m.get("seconds"), ".1f")])
             if m.get("message"):
                 rows[-1][3] = f"`{m['message']}`"
             continue
         if case.startswith("units"):
             rows.append([case, mode, f"{m['outcome']}: {m.get('ok', '-')} ok", m.get("flagged", "-"), "", "",
-                         f"max ok {fmt(m.get('max_ok_err_cm'), '.1f')}", "", "", "",
+                         f"max ok {fmt(m.get('max_ok_err_cm'), '.1f')}", "", "", "", "",
                          f"**{m.get('ok_wrong', '-')}** ({m.get('ok_wrong_unflagged', '-')})",
                          fmt(m.get("seconds"), ".1f")])
             continue
@@ -391,7 +424,8 @@ def report(args, results, readme, total_s, n):
         elif case == "clean":
             err = f"clean mean {fmt(m.get('clean_mean_cm'), '.3f')} cm, {fmt(m.get('clean_mean_deg'), '.3f')} deg"
         rows.append([case, mode, m["ok"], m["flagged"], fmt(m.get("fault_flagged_pct"), ".1f"),
-                     fmt(m.get("fault_named_pct"), ".1f"), err, fmt(m.get("untouched_ratio"), ".3f"), rec,
+                     fmt(m.get("fault_named_pct"), ".1f"), err, fmt(m.get("fault_cover_pct"), ".1f"),
+                     fmt(m.get("untouched_ratio"), ".3f"), rec,
                      fmt(m.get("first_flag_s"), ".2f"), f"**{m['ok_wrong']}** ({m['ok_wrong_unflagged']})",
                      fmt(m.get("seconds"), ".1f")])
     lines += ["## Fault cases", "", markdown_table(header, rows), ""]
@@ -401,17 +435,17 @@ def report(args, results, readme, total_s, n):
         lines += [f"- {c} {mo}: `{msg}`" for c, mo, msg in msgs]
         lines.append("")
     if readme:
-        lines += [f"## README realistic log (first {args.readme_samples} rows of the 100 Hz log), every sensor set "
-                  "and mode", ""]
-        hdr = ["sensors", "mode", "ok", "not ok or flagged", "mean err cm / deg", "max ok err cm", "rows z > 1.839 m",
+        lines += [f"## README realistic log (first {args.readme_samples} rows of the 100 Hz log; window: first "
+                  f"{min(args.readme_samples, args.readme_window_samples)}), every sensor set and mode", ""]
+        hdr = ["sensors", "mode", "rows", "ok", "not ok or flagged", "mean err cm / deg", "max ok err cm", "rows z > 1.839 m",
                "ok > 5cm/5deg (unflagged)", "s"]
         rr = []
         for sensors, mode, m in readme:
             if "ok" not in m:
-                rr.append([sensors, mode, m.get("outcome", ""), f"`{m.get('message', '')}`", "", "", "", "",
+                rr.append([sensors, mode, "", m.get("outcome", ""), f"`{m.get('message', '')}`", "", "", "", "",
                            fmt(m.get("seconds"), ".1f")])
                 continue
-            rr.append([sensors, mode, m["ok"], m["flagged"], f"{m['mean_cm']:.2f} / {m['mean_deg']:.2f}",
+            rr.append([sensors, mode, m["rows"], m["ok"], m["flagged"], f"{m['mean_cm']:.2f} / {m['mean_deg']:.2f}",
                        fmt(m["max_ok_err_cm"], ".1f"), m["above"], f"**{m['ok_wrong']}** ({m['ok_wrong_unflagged']})",
                        fmt(m["seconds"], ".1f")])
         lines += [markdown_table(hdr, rr), ""]
