@@ -4,23 +4,24 @@ from __future__ import annotations
 
 import time
 
-
-from cablepose.cli.common import _print_summary
-from cablepose.models.robot import load_robot
+from cablepose.cli.common import _print_summary, nonnegative_int, positive_int
 
 
 def cmd_demo(args) -> int:
-    from cablepose.solvers.dk import solve_trajectory
-    from cablepose.io.estimates import estimate_frame
+    from cablepose.io.estimates import result_frame
+    from cablepose.models.robot import load_robot
     from cablepose.sim.errors import load_errors
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import paper_trajectory
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.solvers.dk import solve_trajectory
     from cablepose.solvers.termination import paper_setting
 
+    if args.out:
+        from cablepose.io.atomic import check_output_path
+
+        check_output_path(args.out)
     robot = load_robot(args.robot)
     full = paper_trajectory(rate_hz=100.0)
-    from cablepose.sim.trajectories import Trajectory
-
     tr = Trajectory(full.t[: args.samples], full.controlled[: args.samples], full.description)
     print(f"demo: {robot.name}, first {len(tr)} samples of the eq. 18 path at 100 Hz, Table 3 Gaussian errors "
           f"(seed {args.seed}), sensors {args.sensors}, Algorithm 2 (3 sigma)")
@@ -29,7 +30,7 @@ def cmd_demo(args) -> int:
     t0 = time.perf_counter()
     traj = solve_trajectory(robot, sim.measurements, term, sensors=args.sensors, progress=not args.quiet)
     elapsed = time.perf_counter() - t0
-    frame = estimate_frame(robot, sim.t, traj.xyz_rpy, traj.status, traj.iterations, "dk", covariance=traj.covariance)
+    frame = result_frame(robot, sim.t, traj, "dk")
     _print_summary(frame, elapsed, sim.truth)
     if args.out:
         from cablepose.io.logs import write_table
@@ -40,12 +41,16 @@ def cmd_demo(args) -> int:
 
 
 def add_parser(sub) -> None:
-    d = sub.add_parser("demo", help="simulate a short noisy run of the prototype, estimate it, print the errors")
-    d.add_argument("--robot", default=None)
-    d.add_argument("--samples", type=int, default=2000)
-    d.add_argument("--sensors", default="sli")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", default=None, help="optionally write the estimate table")
-    d.add_argument("--quiet", action="store_true")
+    d = sub.add_parser("demo", help="simulate a short noisy run of the prototype, estimate it, print the errors",
+                       description="Simulate the first SAMPLES samples of the paper's eq. 18 path at 100 Hz with "
+                                   "Table 3 Gaussian sensor errors, estimate every sample with per-sample DK "
+                                   "(Algorithm 2, 3 sigma) and print the errors against the ground truth.")
+    d.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
+    d.add_argument("--samples", type=positive_int, default=2000,
+                   help="number of samples, 100 per second of the path (>= 1, default 2000 = 20 s)")
+    d.add_argument("--sensors", default="sli",
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    d.add_argument("--seed", type=nonnegative_int, default=0, help="random seed of the sensor errors (default 0)")
+    d.add_argument("--out", default=None, help="optionally write the estimate table (.csv or .parquet)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
-

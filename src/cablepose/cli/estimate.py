@@ -360,8 +360,21 @@ def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
+        import os
+
         ctx = mp.get_context("spawn")  # no fork of a process that holds GTSAM and BLAS threads
-        with ProcessPoolExecutor(max_workers=min(jobs, len(pairs)), mp_context=ctx) as pool:
+        # one BLAS/OpenMP thread per worker process (the pool is the parallelism), unless set
+        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        for k, v in saved.items():
+            if v is None:
+                os.environ[k] = "1"
+        try:
+            pool = ProcessPoolExecutor(max_workers=min(jobs, len(pairs)), mp_context=ctx)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+        with pool:
             futures = {pool.submit(estimate_one, lp, op, opts, argv): lp for lp, op in pairs}
             try:
                 for fut in as_completed(futures):

@@ -301,4 +301,7 @@ def read_table(path) -> pd.DataFrame:
     frame, is_csv = _read_frame(path)
     if is_csv:
         frame = pd.read_csv(path)
+        for col in ("status", "mode", "message", "flags"):  # text columns: an empty cell is "", not NaN
+            if col in frame.columns:
+                frame[col] = frame[col].astype(object).where(frame[col].notna(), "").astype(str)
     return frame

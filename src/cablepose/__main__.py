@@ -1,0 +1,7 @@
+"""``python -m cablepose``: the command line."""
+
+import sys
+
+from cablepose.cli import main
+
+sys.exit(main())
