@@ -246,10 +246,18 @@ def _stiction(x: np.ndarray, low: np.ndarray, band: float) -> np.ndarray:
     return y
 
 
-def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=None, seed: int = 0) -> np.ndarray:
+def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=None, seed: int = 0,
+                 truth: dict | None = None) -> np.ndarray:
     """Readings = clean model values (N, m) with the configured errors, in order. Seeded:
-    each model draws from its own stream of ``numpy.random.SeedSequence(seed)``."""
+    each model draws from its own stream of ``numpy.random.SeedSequence(seed)``.
+
+    ``truth``: a dict that receives the realized constant errors (the simulated truth a
+    calibration is scored against): ``offset`` (m,) the sum of every ``offset`` model's value
+    and random zero per channel (m, rad; channel order), ``drift_per_s`` (m,)."""
     Z = np.array(clean, dtype=float)
+    if truth is not None:
+        truth["offset"] = np.zeros(robot.n_channels)
+        truth["drift_per_s"] = np.zeros(robot.n_channels)
     if config is None or not config.models:
         return Z
     t = np.asarray(t, dtype=float)
@@ -267,7 +275,11 @@ def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=
         elif k == "quantization":
             Z[:, ch] = np.round(Z[:, ch] / P["step"]) * P["step"]
         elif k == "offset":
-            Z[:, ch] += P["value"] + rng.standard_normal(ch.size) * P["random_std"] + (t - t[0])[:, None] * P["drift"]
+            const = P["value"] + rng.standard_normal(ch.size) * P["random_std"]
+            Z[:, ch] += const + (t - t[0])[:, None] * P["drift"]
+            if truth is not None:
+                truth["offset"][ch] += const
+                truth["drift_per_s"][ch] += P["drift"]
         elif k == "stiction":
             if tensions_n is None:
                 raise ValueError(f"{model.where}: stiction needs the cable tensions")

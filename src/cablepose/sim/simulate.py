@@ -17,9 +17,10 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.sim.errors import ErrorConfig, apply_errors
 from cablepose.sim.statics import StaticsResult, solve_statics
+from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
 from cablepose.sim.trajectories import Trajectory
 
-__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation"]
+__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,35 +30,99 @@ class Simulation:
     tensions_n: np.ndarray  # (N, n)
     clean: np.ndarray  # (N, m) model values at the truth
     measurements: np.ndarray  # (N, m) readings with errors (NaN = dropout)
-    statics: StaticsResult
+    statics: StaticsResult  # dynamic runs: the integrated poses and tensions, converged = valid state
     metadata: dict
+    #: true body twist [omega, v] (N, 6) in the platform frame (GTSAM Pose3 tangent order; dynamic runs)
+    twist_body: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.size)
 
 
-def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, seed: int = 0,
-             path_spacing_m: float = 0.005) -> Simulation:
-    """Solve the statics along ``trajectory``, evaluate the models and add the errors.
-
-    Samples whose statics did not converge (or whose geometry is invalid) carry NaN readings
-    and are counted in the metadata; the run goes on.
-    """
-    st = solve_statics(robot, trajectory.controlled, path_spacing_m=path_spacing_m)
-    X = st.xyz_rpy
-    pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False)
-    clean = pred.h.copy()
-    bad = ~(st.converged & pred.valid.all(axis=1))
-    clean[bad] = np.nan
-    Z = apply_errors(robot, errors, trajectory.t, clean, st.tensions_n, seed)
-    in_bounds = ((st.tensions_n >= robot.tension_min_n) & (st.tensions_n <= robot.tension_max_n)).all(axis=1)
+def _robot_metadata(robot: Robot) -> dict:
     robot_text = Path(robot.source).read_text() if Path(robot.source).exists() else ""
-    meta = {
+    return {
         "cablepose_version": __version__,
         "robot_file": robot.source,
         "robot_name": robot.name,
         "robot_toml": robot_text,
         "robot_sha256": hashlib.sha256(robot_text.encode()).hexdigest(),
+    }
+
+
+def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | None, seed: int = 0,
+            streams: StreamConfig | None = None, pose_fn=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The sensor pipeline shared by the quasi-static and the dynamic simulators.
+
+    clean = h(truth) at the row times (eq. 4); the streams' error-free readings (latency,
+    AHRS mounting: ``cablepose.sim.streams``; ``pose_fn`` gives the true pose at any time);
+    the error models; then each stream's rate (NaN on the rows it does not report).
+    Returns (clean (N, m), measurements (N, m), metadata): the stream settings and the
+    simulated truth of every calibration parameter (offsets, mounting, latencies).
+    """
+    streams = StreamConfig() if streams is None else streams
+    X = np.asarray(truth_xyz_rpy, dtype=float)
+    ok = np.isfinite(X).all(axis=1)
+    clean = np.full((X.shape[0], robot.n_channels), np.nan)
+    if ok.any():
+        pred = predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3], jacobians=False)
+        clean[ok] = np.where(pred.valid.all(axis=1)[:, None], pred.h, np.nan)
+    if streams.is_identity:
+        readings = clean
+    else:
+        if pose_fn is None:
+            raise ValueError("streams with latency or an AHRS mounting rotation need pose_fn (the pose at any time)")
+        readings = stream_readings(robot, t, streams, pose_fn, clean_at_t=clean)
+    truth: dict = {}
+    Z = apply_errors(robot, errors, t, readings, tensions_n, seed, truth=truth)
+    Z = apply_rates(robot, t, Z, streams)
+    sl = robot.channel_slices()
+    off, drift = truth["offset"], truth["drift_per_s"]
+    lat = {name: streams.stream(name).latency_s for name in STREAMS}
+    calib = {
+        "length_offsets_m": off[sl["l"]].tolist(),
+        "swivel_offsets_rad": off[sl["s"]].tolist(),
+        "attitude_offsets_rad": off[sl["i"]].tolist(),
+        "attitude_drift_rad_per_s": drift[sl["i"]].tolist(),
+        "ahrs_mounting_rpy_rad": list(streams.ahrs_mounting_rpy_rad),
+        "latency_s": lat,
+        "time_offsets_s": {"attitude_minus_lengths": lat["attitude"] - lat["lengths"],
+                           "swivels_minus_lengths": lat["swivels"] - lat["lengths"]},
+        "convention": "reading = model(pose at t - latency, AHRS frame = platform frame @ mounting) + offset "
+                      "(+ drift * (t - t0)) + the other error models",
+    }
+    return clean, Z, {"streams": streams.metadata(), "calibration_truth": calib}
+
+
+def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, seed: int = 0,
+             path_spacing_m: float = 0.005, streams: StreamConfig | None = None) -> Simulation:
+    """Solve the statics along ``trajectory``, evaluate the models and add the errors.
+
+    Samples whose statics did not converge (or whose geometry is invalid) carry NaN readings
+    and are counted in the metadata; the run goes on. ``streams``: per-stream rates,
+    latencies and the AHRS mounting (a stream with latency d reads the statics pose at the
+    controlled coordinates interpolated at t - d).
+    """
+    st = solve_statics(robot, trajectory.controlled, path_spacing_m=path_spacing_m)
+    X = st.xyz_rpy
+    Xv = np.where(st.converged[:, None], X, np.nan)
+    t_path = np.asarray(trajectory.t, dtype=float)
+
+    def pose_fn(times):
+        times = np.asarray(times, dtype=float)
+        inside = (times >= t_path[0]) & (times <= t_path[-1])
+        out = np.full((times.size, 6), np.nan)
+        if inside.any():
+            C = np.stack([np.interp(times[inside], t_path, trajectory.controlled[:, k])
+                          for k in range(trajectory.controlled.shape[1])], axis=1)
+            s2 = solve_statics(robot, C, path_spacing_m=path_spacing_m)
+            out[inside] = np.where(s2.converged[:, None], s2.xyz_rpy, np.nan)
+        return rotation_from_rpy(out[:, 3:]), out[:, :3]
+
+    clean, Z, smeta = measure(robot, t_path, Xv, st.tensions_n, errors, seed, streams, pose_fn)
+    in_bounds = ((st.tensions_n >= robot.tension_min_n) & (st.tensions_n <= robot.tension_max_n)).all(axis=1)
+    meta = {
+        **_robot_metadata(robot),
         "seed": int(seed),
         "errors_file": None if errors is None else errors.source,
         "errors": None if errors is None else errors.document,
@@ -67,8 +132,10 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
         "slack_samples": int(st.slack.sum()),
         "outside_tension_bounds": int((~in_bounds).sum()),
         "tension_bounds_n": [robot.tension_min_n, robot.tension_max_n],
+        "simulator": "quasi_static",
+        **smeta,
     }
-    return Simulation(trajectory.t, X, st.tensions_n, clean, Z, st, meta)
+    return Simulation(t_path, X, st.tensions_n, clean, Z, st, meta)
 
 
 def simulation_frame(robot: Robot, sim: Simulation) -> pd.DataFrame:

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid"]
+__all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid",
+           "trapezoidal_profile", "driven_paper_trajectory"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,3 +101,58 @@ def workspace_grid(x_m, y_m, z_m, yaw_rad=(0.0,)) -> np.ndarray:
     g = np.meshgrid(np.asarray(x_m, float), np.asarray(y_m, float), np.asarray(z_m, float),
                     np.asarray(yaw_rad, float), indexing="ij")
     return np.stack([a.ravel() for a in g], axis=1)
+
+
+def trapezoidal_profile(waypoints, speed_mps: float, accel_mps2: float, rate_hz: float, dwell_s: float = 0.0,
+                        yaw_rad=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Point-to-point motion through waypoints (K, 3) with a trapezoidal velocity profile on
+    every segment: accelerate at ``accel_mps2`` to ``speed_mps``, cruise, decelerate to a stop
+    at the next waypoint (a triangle when the segment is too short to reach the speed), then
+    wait ``dwell_s``. Starts with a dwell at the first waypoint. Returns times t (s) at
+    ``rate_hz`` and the controlled coordinates (N, 4) x, y, z, yaw; ``yaw_rad``: a constant or
+    one value per waypoint (interpolated along each segment)."""
+    W = np.asarray(waypoints, dtype=float)
+    if W.ndim != 2 or W.shape[1] != 3 or W.shape[0] < 2:
+        raise ValueError(f"waypoints: expected (K >= 2, 3), got {W.shape}")
+    for name, v in (("speed_mps", speed_mps), ("accel_mps2", accel_mps2), ("rate_hz", rate_hz)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {v}")
+    if not (np.isfinite(dwell_s) and dwell_s >= 0):
+        raise ValueError(f"dwell_s must be finite and >= 0, got {dwell_s}")
+    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (W.shape[0],))
+    seg = np.linalg.norm(np.diff(W, axis=0), axis=1)
+    # per segment: acceleration time, peak speed, cruise time
+    v_peak = np.minimum(speed_mps, np.sqrt(seg * accel_mps2))
+    t_acc = v_peak / accel_mps2
+    t_cru = np.where(v_peak > 0, (seg - v_peak * t_acc) / np.where(v_peak > 0, v_peak, 1.0), 0.0)
+    t_seg = 2 * t_acc + t_cru
+    starts = dwell_s + np.concatenate([[0.0], np.cumsum(t_seg + dwell_s)[:-1]])
+    total = starts[-1] + t_seg[-1] + dwell_s
+    t = np.arange(int(np.floor(total * rate_hz + 1e-9)) + 1) / rate_hz
+    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, seg.size - 1)
+    tau = np.clip(t - starts[k], 0.0, t_seg[k])  # time inside the segment (clipped: dwell)
+    a, vp, ta, tc = accel_mps2, v_peak[k], t_acc[k], t_cru[k]
+    s = np.where(tau < ta, 0.5 * a * tau**2,
+                 np.where(tau < ta + tc, 0.5 * a * ta**2 + vp * (tau - ta),
+                          seg[k] - 0.5 * a * np.maximum(t_seg[k] - tau, 0.0) ** 2))
+    frac = np.where(seg[k] > 0, s / np.where(seg[k] > 0, seg[k], 1.0), 1.0)
+    before = t < starts[0]
+    frac[before] = 0.0
+    xyz = W[k] + frac[:, None] * (W[k + 1] - W[k])
+    yw = yaw[k] + frac * (yaw[k + 1] - yaw[k])
+    return t, np.column_stack([xyz, yw])
+
+
+def driven_paper_trajectory(rate_hz: float = 100.0, speed_mps: float = 0.3, accel_mps2: float = 1.0,
+                            dwell_s: float = 1.0, setpoints=None, yaw_rad: float = 0.0) -> Trajectory:
+    """The eq. 18 set-points driven point to point with a trapezoidal velocity profile and a
+    stop of ``dwell_s`` at each (the winches' motion; the platform's residual swings come from
+    the dynamics). ``setpoints``: an index array or slice of the 66 set-points (decimated
+    paths for short runs; default all)."""
+    P = paper_setpoints()
+    if setpoints is not None:
+        P = P[setpoints]
+    t, c = trapezoidal_profile(P, speed_mps, accel_mps2, rate_hz, dwell_s, yaw_rad)
+    return Trajectory(t, c, {"kind": "paper_eq18_driven", "rate_hz": float(rate_hz), "speed_mps": speed_mps,
+                             "accel_mps2": accel_mps2, "dwell_s": dwell_s, "setpoints": int(P.shape[0]),
+                             "yaw_rad": yaw_rad, "profile": "trapezoidal, stop at every set-point"})

@@ -1,0 +1,756 @@
+"""Dynamic simulation of a UACDPR: a rigid platform on elastic cables (issue 8, item 1).
+
+Model
+-----
+- The platform is a rigid body: mass m, centre of mass r_G and inertia I_G (about the centre
+  of mass, in the platform frame) from the robot file; gravity g = [0, 0, -9.81] m/s^2.
+- Cable i runs from the swivel pulley to the attachment point a_i. Its length l_i is eq. 3
+  (the wrapped arc on the pulley plus the free segment, ``cablepose.models.kinematics``), and
+  it pulls the platform at a_i along t_i = (b_i - a_i)/||b_i - a_i|| (SPEC section 6).
+  Because dl_i/da_i = (a_i - b_i)/||a_i - b_i|| (the arc term cancels), the elastic force
+  -k_i (l_i - l0_i) dl_i/da_i is exactly k_i (l_i - l0_i) t_i: the cable force derives from
+  the potential 1/2 k_i max(0, l_i - l0_i)^2 and the undamped model conserves energy.
+- Elastic cable: tension tau_i = max(0, k_i (l_i - l0_i) + c_i (ldot_i - l0dot_i)), with
+  k_i = EA_i / l0_i and c_i = C_i / l0_i (the stiffness EA and the strain-rate damping C of
+  the robot file's ``[dynamics]`` table); tau_i = 0 is a slack cable. l0_i is the rest
+  (unstretched) length the winch pays out: constant with the winches locked, a function of
+  time when they are driven.
+- Linear viscous damping of the platform (air drag and pulley friction, lumped):
+  F = -c_v v_G, M = -c_w omega.
+- Cable mass, pulley inertia and the winch servo dynamics are neglected.
+
+State and integration
+---------------------
+State y (13) = [p_G (3, world position of the centre of mass), q (4, unit quaternion
+w, x, y, z of world_R_platform), v_G (3, world), omega (3, body frame)]. Newton's law for
+the centre of mass in the world frame, Euler's equations I omega_dot = M_G - omega x I omega
+in the body frame, qdot = 1/2 q (x) [0, omega]. The quaternion is normalized wherever it is
+used (rotation in the right-hand side, output) and re-normalized between integration
+chunks, so its norm drift never enters the dynamics.
+
+``scipy.integrate.solve_ivp`` integrates the model in chunks (a tqdm progress bar for long
+runs); its dense output samples the motion at any rate, exactly at t - d for a stream with
+latency d. The default method is DOP853 (explicit, order 8): the cable-stretch modes are
+stiff only mildly (tens of Hz), and at the accuracy the checks need it is faster than the
+implicit methods; ``experiments/dynamics_integrators.py`` measures LSODA and Radau against it.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
+
+from cablepose.models.kinematics import cable_kinematics
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, skew
+from cablepose.sim.statics import GRAVITY_MPS2, solve_statics
+
+__all__ = [
+    "CableParameters",
+    "cable_parameters",
+    "rest_lengths_for",
+    "RestLengths",
+    "DynamicsResult",
+    "DynamicsError",
+    "integrate",
+    "initial_state",
+    "state_derivative",
+    "energy",
+    "linearized_modes",
+    "quat_from_rotation",
+    "rotation_from_quat",
+    "simulate_regime",
+    "simulate_swing",
+    "simulate_driven",
+    "swing_start",
+    "swing_modes",
+    "REGIMES",
+]
+
+#: Defaults of the robot file's optional ``[dynamics]`` table (see ``models/robot.py``).
+DEFAULT_AXIAL_STIFFNESS_N = 1.0e5
+DEFAULT_AXIAL_DAMPING_N_S = 40.0
+DEFAULT_LINEAR_DAMPING_N_S_PER_M = 2.0
+DEFAULT_ANGULAR_DAMPING_N_M_S = 0.04
+
+REGIMES = ("quasi_static", "driven", "swing")
+
+
+class DynamicsError(RuntimeError):
+    """The integration left the model's domain (invalid cable geometry) or failed."""
+
+
+# ----------------------------------------------------------------------------- parameters
+
+@dataclass(frozen=True)
+class CableParameters:
+    """Elastic cable and platform damping parameters (SI)."""
+
+    axial_stiffness_n: np.ndarray  # EA_i (n,)
+    axial_damping_n_s: np.ndarray  # C_i (n,)
+    linear_damping_n_s_per_m: float  # c_v
+    angular_damping_n_m_s: float  # c_w
+
+    def as_dict(self) -> dict:
+        return {
+            "axial_stiffness_n": [float(v) for v in self.axial_stiffness_n],
+            "axial_damping_n_s": [float(v) for v in self.axial_damping_n_s],
+            "linear_damping_n_s_per_m": float(self.linear_damping_n_s_per_m),
+            "angular_damping_n_m_s": float(self.angular_damping_n_m_s),
+        }
+
+
+def cable_parameters(robot: Robot, damping: bool = True, **overrides) -> CableParameters:
+    """The robot file's dynamics parameters (defaults where the file has none).
+
+    ``damping=False`` zeroes every damping term (the energy check). ``overrides`` replace
+    single fields (scalars broadcast to every cable).
+    """
+    n = robot.n_cables
+
+    def per_cable(name, default):
+        v = overrides.get(name, getattr(robot, name, None))
+        return np.broadcast_to(np.asarray(default if v is None else v, dtype=float), (n,)).copy()
+
+    def scalar(name, default):
+        v = overrides.get(name, getattr(robot, name, None))
+        return float(default if v is None else v)
+
+    unknown = set(overrides) - {"axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m",
+                                "angular_damping_n_m_s"}
+    if unknown:
+        raise ValueError(f"unknown dynamics parameter(s) {sorted(unknown)}")
+    p = CableParameters(
+        per_cable("axial_stiffness_n", DEFAULT_AXIAL_STIFFNESS_N),
+        per_cable("axial_damping_n_s", DEFAULT_AXIAL_DAMPING_N_S),
+        scalar("linear_damping_n_s_per_m", DEFAULT_LINEAR_DAMPING_N_S_PER_M),
+        scalar("angular_damping_n_m_s", DEFAULT_ANGULAR_DAMPING_N_M_S),
+    )
+    if np.any(p.axial_stiffness_n <= 0) or not np.all(np.isfinite(p.axial_stiffness_n)):
+        raise ValueError(f"axial_stiffness_n must be finite and > 0, got {p.axial_stiffness_n}")
+    for name in ("axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s"):
+        v = np.asarray(getattr(p, name))
+        if np.any(v < 0) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    if not damping:
+        p = CableParameters(p.axial_stiffness_n, np.zeros(n), 0.0, 0.0)
+    return p
+
+
+def rest_lengths_for(lengths_m, tensions_n, axial_stiffness_n) -> np.ndarray:
+    """Rest lengths l0 that give tension tau at length l: tau = EA (l - l0) / l0, so
+    l0 = l EA / (EA + tau). At a pose of the rigid-cable statics with its tensions, these rest
+    lengths make the same pose (at rest) an exact equilibrium of the elastic model."""
+    ea = np.asarray(axial_stiffness_n, dtype=float)
+    return np.asarray(lengths_m, dtype=float) * ea / (ea + np.asarray(tensions_n, dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class RestLengths:
+    """Rest lengths l0(t) (n,) and their rates: constant (locked winches) or a C2 cubic spline
+    through commanded values (driven winches)."""
+
+    constant_m: np.ndarray | None = None
+    spline: CubicSpline | None = None
+    t_range: tuple[float, float] = (-np.inf, np.inf)
+
+    @classmethod
+    def locked(cls, l0_m) -> "RestLengths":
+        return cls(constant_m=np.asarray(l0_m, dtype=float).copy())
+
+    @classmethod
+    def driven(cls, t, l0_m) -> "RestLengths":
+        t = np.asarray(t, dtype=float)
+        return cls(spline=CubicSpline(t, np.asarray(l0_m, dtype=float), axis=0), t_range=(float(t[0]), float(t[-1])))
+
+    def __call__(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """l0 and dl0/dt at time t: (n,) for a scalar t, (k, n) for an array of times (held
+        constant outside the commanded time range)."""
+        if self.constant_m is not None:
+            if np.ndim(t) == 0:
+                return self.constant_m, np.zeros_like(self.constant_m)
+            k = np.size(t)
+            return np.broadcast_to(self.constant_m, (k, self.constant_m.size)), np.zeros((k, self.constant_m.size))
+        tc = np.clip(t, self.t_range[0], self.t_range[1])
+        rate = self.spline(tc, 1)
+        rate = np.where(np.asarray(tc == t)[..., None] if np.ndim(t) else tc == t, rate, 0.0)
+        return self.spline(tc), rate
+
+
+# ----------------------------------------------------------------------------- rotations
+
+def rotation_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) = w, x, y, z (normalized here)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def quat_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion w, x, y, z (w >= 0) of a rotation matrix (3, 3) (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R)
+    cands = np.array([tr, R[0, 0], R[1, 1], R[2, 2]])
+    k = int(np.argmax(cands))
+    if k == 0:
+        w = 0.5 * math.sqrt(1 + tr)
+        q = [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+    elif k == 1:
+        x = 0.5 * math.sqrt(1 + 2 * R[0, 0] - tr)
+        q = [(R[2, 1] - R[1, 2]) / (4 * x), x, (R[0, 1] + R[1, 0]) / (4 * x), (R[0, 2] + R[2, 0]) / (4 * x)]
+    elif k == 2:
+        y = 0.5 * math.sqrt(1 + 2 * R[1, 1] - tr)
+        q = [(R[0, 2] - R[2, 0]) / (4 * y), (R[0, 1] + R[1, 0]) / (4 * y), y, (R[1, 2] + R[2, 1]) / (4 * y)]
+    else:
+        z = 0.5 * math.sqrt(1 + 2 * R[2, 2] - tr)
+        q = [(R[1, 0] - R[0, 1]) / (4 * z), (R[0, 2] + R[2, 0]) / (4 * z), (R[1, 2] + R[2, 1]) / (4 * z), z]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = skew(w)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * (K @ K)
+
+
+# ----------------------------------------------------------------------------- model
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcasting); much cheaper than np.cross on small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class _Model:
+    robot: Robot
+    params: CableParameters
+    rest: RestLengths
+    gravity: np.ndarray = field(default_factory=lambda: GRAVITY_MPS2.copy())
+
+    def __post_init__(self):
+        robot = self.robot
+        object.__setattr__(self, "r_G", np.asarray(robot.center_of_mass_m, dtype=float))
+        object.__setattr__(self, "lever", np.asarray(robot.attachments_m) - self.r_G)  # a'_i - r_G (n, 3)
+        object.__setattr__(self, "inertia", np.asarray(robot.inertia_kg_m2, dtype=float))
+        object.__setattr__(self, "inertia_inv", np.linalg.inv(self.inertia))
+        object.__setattr__(self, "weight", robot.mass_kg * self.gravity)
+
+
+def _unpack(Y: np.ndarray):
+    """Y (k, 13) -> p_G, q, v_G, omega."""
+    return Y[:, 0:3], Y[:, 3:7], Y[:, 7:10], Y[:, 10:13]
+
+
+def _cable_state(model: _Model, t: float, Y: np.ndarray):
+    """Rotations, platform-origin positions, cable lengths, rates, tensions and directions at
+    states Y (k, 13). Raises DynamicsError on invalid cable geometry."""
+    robot, prm = model.robot, model.params
+    pG, q, v, w = _unpack(Y)
+    R = rotation_from_quat(q)
+    pP = pG - R @ model.r_G
+    kin = cable_kinematics(robot, R, pP, jacobians=False)
+    if not kin.valid.all():
+        bad = np.argwhere(~kin.valid)[0]
+        tb = float(np.ravel(t)[bad[0]] if np.ndim(t) else t)
+        raise DynamicsError(f"t = {tb:.6f} s: cable {bad[1] + 1} geometry invalid (attachment point inside the "
+                            f"pulley circle or above the pulley); the motion left the model's domain")
+    d = kin.exit_point_m - kin.attachment_m  # (k, n, 3)
+    dist = np.sqrt((d * d).sum(-1))
+    u = d / dist[..., None]  # t_i
+    lever_w = model.lever @ R.transpose(0, 2, 1)  # R (a'_i - r_G), (k, n, 3)
+    w_world = (R @ w[:, :, None])[:, None, :, 0]
+    va = v[:, None, :] + _cross(w_world, lever_w)
+    ldot = -(u * va).sum(-1)
+    l0, l0dot = model.rest(t)
+    k_el = prm.axial_stiffness_n / l0
+    c_el = prm.axial_damping_n_s / l0
+    stretch = kin.length_m - l0
+    tau = np.maximum(0.0, k_el * stretch + c_el * (ldot - l0dot))
+    return R, pP, kin, u, lever_w, ldot, stretch, k_el, tau
+
+
+def _accelerations(model: _Model, t: float, Y: np.ndarray):
+    """Linear (world) and angular (body) accelerations at states Y (k, 13), and the tensions."""
+    robot, prm = model.robot, model.params
+    v, w = Y[:, 7:10], Y[:, 10:13]
+    R, pP, kin, u, lever_w, ldot, stretch, k_el, tau = _cable_state(model, t, Y)
+    f_cable = tau[..., None] * u  # (k, n, 3)
+    F = f_cable.sum(1) + model.weight - prm.linear_damping_n_s_per_m * v
+    M_world = _cross(lever_w, f_cable).sum(1)
+    M_body = (M_world[:, None, :] @ R)[:, 0] - prm.angular_damping_n_m_s * w  # R^T M
+    Iw = w @ model.inertia.T
+    wdot = (M_body - _cross(w, Iw)) @ model.inertia_inv.T
+    return F / robot.mass_kg, wdot, tau
+
+
+def state_derivative(model: _Model, t: float, y: np.ndarray) -> np.ndarray:
+    """dy/dt for y (13,) or (13, k) (the ``vectorized`` layout of solve_ivp)."""
+    y = np.asarray(y, dtype=float)
+    Y = y.reshape(13, -1).T
+    pG, q, v, w = _unpack(Y)
+    vdot, wdot, _ = _accelerations(model, t, Y)
+    qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+    qw, qx, qy, qz = qn.T
+    wx, wy, wz = w.T
+    qdot = 0.5 * np.stack([
+        -qx * wx - qy * wy - qz * wz,
+        qw * wx + qy * wz - qz * wy,
+        qw * wy - qx * wz + qz * wx,
+        qw * wz + qx * wy - qy * wx,
+    ], axis=1)
+    out = np.concatenate([v, qdot, vdot, wdot], axis=1).T
+    return out.reshape(y.shape)
+
+
+def energy(model: _Model, t, Y: np.ndarray) -> np.ndarray:
+    """Total mechanical energy (J) at states Y (N, 13) and times t (N,): kinetic + gravity +
+    elastic (only stretched cables store energy)."""
+    Y = np.atleast_2d(np.asarray(Y, dtype=float))
+    _, _, _, _, _, _, stretch, k_el, _ = _cable_state(model, np.asarray(t, dtype=float), Y)
+    v, w = Y[:, 7:10], Y[:, 10:13]
+    kin = 0.5 * model.robot.mass_kg * (v * v).sum(1) + 0.5 * ((w @ model.inertia) * w).sum(1)
+    grav = -Y[:, 0:3] @ model.weight
+    el = 0.5 * (k_el * np.maximum(stretch, 0.0) ** 2).sum(1)
+    return kin + grav + el
+
+
+def initial_state(robot: Robot, xyz_rpy, twist_body=None) -> np.ndarray:
+    """State y0 (13,) of the platform at pose [x, y, z, roll, pitch, yaw] (platform origin P)
+    with body twist [omega, v_P] (rad/s, m/s; body frame, GTSAM order; default at rest)."""
+    X = np.asarray(xyz_rpy, dtype=float)
+    R = rotation_from_rpy(X[3:])
+    rG = np.asarray(robot.center_of_mass_m)
+    pG = X[:3] + R @ rG
+    tw = np.zeros(6) if twist_body is None else np.asarray(twist_body, dtype=float)
+    w, vP_body = tw[:3], tw[3:]
+    vG = R @ (vP_body + np.cross(w, rG))
+    return np.concatenate([pG, quat_from_rotation(R), vG, w])
+
+
+# ----------------------------------------------------------------------------- integration
+
+@dataclass(frozen=True, eq=False)
+class DynamicsResult:
+    """A dynamic run sampled at ``t``; ``state_at`` evaluates the dense solution anywhere in
+    [t_start, t_end] (NaN outside)."""
+
+    t: np.ndarray  # (N,)
+    xyz_rpy: np.ndarray  # (N, 6) platform origin P and attitude
+    twist_body: np.ndarray  # (N, 6) [omega, v_P] in the platform frame (GTSAM Pose3 tangent order)
+    tensions_n: np.ndarray  # (N, n)
+    rest_lengths_m: np.ndarray  # (N, n)
+    states: np.ndarray  # (N, 13)
+    settings: dict  # method, tolerances, parameters, wall time, evaluations
+    _segments: list = field(repr=False, default_factory=list)
+    _model: _Model | None = field(repr=False, default=None)
+
+    @property
+    def slack(self) -> np.ndarray:
+        """(N, n) True where a cable is slack (zero tension)."""
+        return self.tensions_n <= 0.0
+
+    def state_at(self, times) -> np.ndarray:
+        """States (M, 13) at arbitrary times from the dense output (NaN outside the run)."""
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        out = np.full((times.size, 13), np.nan)
+        for t0, t1, sol in self._segments:
+            m = (times >= t0) & (times <= t1)
+            if m.any():
+                out[m] = sol(times[m]).T
+        return out
+
+    def pose_at(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """world_R_platform (M, 3, 3) and world_p_platform (M, 3) at arbitrary times (NaN outside)."""
+        Y = self.state_at(times)
+        R = rotation_from_quat(Y[:, 3:7])
+        pP = Y[:, 0:3] - R @ np.asarray(self._model.robot.center_of_mass_m)
+        return R, pP
+
+
+def _outputs(model: _Model, t: np.ndarray, Y: np.ndarray):
+    robot = model.robot
+    R = rotation_from_quat(Y[:, 3:7])
+    rG = np.asarray(robot.center_of_mass_m)
+    pP = Y[:, 0:3] - R @ rG
+    w = Y[:, 10:13]
+    vP_world = Y[:, 7:10] - np.cross(np.einsum("kij,kj->ki", R, w), R @ rG)
+    vP_body = np.einsum("kji,kj->ki", R, vP_world)
+    tau = _cable_state(model, t, Y)[-1]
+    l0 = np.array(np.broadcast_to(model.rest(t)[0], tau.shape))
+    X = np.concatenate([pP, rpy_from_rotation(R)], axis=1)
+    return X, np.concatenate([w, vP_body], axis=1), tau, l0
+
+
+def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: CableParameters | None = None, *,
+              method: str = "DOP853", rtol: float = 1e-9, atol: float | None = None, chunk_s: float = 1.0,
+              max_step: float = np.inf, progress: bool = False, t_start: float | None = None,
+              impulses=()) -> DynamicsResult:
+    """Integrate the platform dynamics from state y0 at ``t_start`` (default t_eval[0]) and
+    sample at ``t_eval`` (any rate: dense output).
+
+    ``impulses``: pushes, each (t_s, dv_G (3, world, m/s), domega (3, body, rad/s)): an
+    instantaneous change of the velocities at t_s (a blow; the pose stays continuous).
+
+    ``atol`` default: 1e-3 * rtol per state component (m, unit quaternion, m/s, rad/s).
+    The run is split into chunks of ``chunk_s`` (progress bar with ``progress``); the
+    quaternion is re-normalized at every chunk boundary.
+    """
+    params = cable_parameters(robot) if params is None else params
+    model = _Model(robot, params, rest)
+    t_eval = np.asarray(t_eval, dtype=float)
+    if t_eval.ndim != 1 or t_eval.size == 0 or np.any(np.diff(t_eval) <= 0) or not np.all(np.isfinite(t_eval)):
+        raise ValueError("t_eval: expected a non-empty, finite, strictly increasing time vector")
+    t0 = float(t_eval[0]) if t_start is None else float(t_start)
+    t1 = float(t_eval[-1])
+    if t0 > t_eval[0]:
+        raise ValueError(f"t_start {t0} is after the first output time {t_eval[0]}")
+    atol = 1e-3 * rtol if atol is None else atol
+    fun = lambda t, y: state_derivative(model, t, y)  # noqa: E731
+    vectorized = method in ("Radau", "BDF")
+    y = np.asarray(y0, dtype=float).copy()
+    segments = []
+    nfev = njev = nsteps = 0
+    edges = np.arange(t0, t1, chunk_s) if t1 > t0 else np.array([t0])
+    edges = np.append(edges, t1) if t1 > t0 else edges
+    kicks = {}
+    for tk, dv, dw in impulses:
+        if t0 < tk < t1:
+            kicks[float(tk)] = np.concatenate([np.asarray(dv, dtype=float), np.asarray(dw, dtype=float)])
+    if kicks:
+        edges = np.unique(np.concatenate([edges, list(kicks)]))
+    bar = None
+    if progress and edges.size > 2:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(t1 - t0, 6), unit="s", desc="integrating", leave=False)
+    wall = _time.perf_counter()
+    try:
+        for a, b in zip(edges[:-1], edges[1:]):
+            y[3:7] /= np.linalg.norm(y[3:7])
+            if float(a) in kicks:
+                y[7:13] += kicks[float(a)]
+            try:
+                sol = solve_ivp(fun, (a, b), y, method=method, rtol=rtol, atol=atol, dense_output=True,
+                                vectorized=vectorized, max_step=max_step)
+            except DynamicsError:
+                raise
+            if sol.status != 0:
+                raise DynamicsError(f"integration failed at t = {sol.t[-1]:.6f} s: {sol.message}")
+            nfev += sol.nfev
+            njev += sol.njev
+            nsteps += sol.t.size - 1
+            segments.append((float(a), float(b), sol.sol))
+            y = sol.y[:, -1].copy()
+            if bar is not None:
+                bar.update(round(b - a, 6))
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = _time.perf_counter() - wall
+    res = DynamicsResult(t_eval, np.empty(0), np.empty(0), np.empty(0), np.empty(0), np.empty(0), {}, segments, model)
+    if not segments:  # a single output time equal to the start
+        Y = y[None].copy()
+        segments.append((t0, t0, lambda tt: np.repeat(y[:, None], np.size(tt), axis=1)))
+    else:
+        Y = res.state_at(t_eval)
+    Y[:, 3:7] /= np.linalg.norm(Y[:, 3:7], axis=1, keepdims=True)
+    X, twist, tau, l0 = _outputs(model, t_eval, Y)
+    settings = {
+        "method": method, "rtol": rtol, "atol": atol, "chunk_s": chunk_s, "t_start_s": t0, "t_end_s": t1,
+        "nfev": int(nfev), "njev": int(njev), "steps": int(nsteps), "wall_time_s": wall,
+        "parameters": params.as_dict(), "gravity_mps2": [float(g) for g in model.gravity],
+        "impulses": [[tk, *map(float, v)] for tk, v in sorted(kicks.items())],
+        "state": "p_G, quaternion (w, x, y, z, normalized in use), v_G (world), omega (body)",
+    }
+    return DynamicsResult(t_eval, X, twist, tau, l0, Y, settings, segments, model)
+
+
+# ----------------------------------------------------------------------------- linearization
+
+def linearized_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameters | None = None,
+                     step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues of the dynamics linearized at a pose at rest (numerical Jacobian by central
+    differences), in minimal coordinates x = [dp_G (world), dtheta (body, R = R0 Exp(dtheta)),
+    v_G, omega] (12).
+
+    Returns (eigenvalues (12,), eigenvectors (12, 12), A (12, 12)). For an undamped model at
+    an equilibrium the eigenvalues are +-i omega_k; the small-swing frequencies are
+    |Im lambda| / 2 pi.
+    """
+    params = cable_parameters(robot) if params is None else params
+    model = _Model(robot, params, rest)
+    y0 = initial_state(robot, xyz_rpy)
+    R0 = rotation_from_quat(y0[3:7])
+
+    def accel(x):
+        y = y0.copy()
+        y[0:3] = y0[0:3] + x[0:3]
+        y[3:7] = quat_from_rotation(R0 @ _exp_so3(x[3:6]))
+        y[7:10] = x[6:9]
+        y[10:13] = x[9:12]
+        vdot, wdot, _ = _accelerations(model, 0.0, y[None])
+        return np.concatenate([vdot[0], wdot[0]])
+
+    A = np.zeros((12, 12))
+    A[0:3, 6:9] = np.eye(3)
+    A[3:6, 9:12] = np.eye(3)  # dtheta_dot = omega to first order at rest
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = step
+        A[6:12, j] = (accel(e) - accel(-e)) / (2 * step)
+    lam, vec = np.linalg.eig(A)
+    return lam, vec, A
+
+
+# ----------------------------------------------------------------------------- regimes
+
+def _equilibrium(robot: Robot, controlled, params: CableParameters):
+    st = solve_statics(robot, np.atleast_2d(controlled))
+    if not st.converged[0]:
+        raise DynamicsError(f"statics did not converge at the start pose {list(np.ravel(controlled))}")
+    X = st.xyz_rpy[0]
+    R = rotation_from_rpy(X[3:])
+    lengths = cable_kinematics(robot, R, X[:3], jacobians=False).length_m[0]
+    tau = st.tensions_n[0]
+    if np.any(tau <= 0):
+        raise DynamicsError(f"the start pose {list(np.ravel(controlled))} needs a slack cable (tensions {tau})")
+    return X, rest_lengths_for(lengths, tau, params.axial_stiffness_n), tau
+
+
+def swing_start(robot: Robot, controlled=(0.0, 0.0, 0.5, 0.0), tilt_rpy_rad=(0.0, 0.0, 0.0),
+                twist_body=None, params: CableParameters | None = None):
+    """Locked winches: rest lengths from the statics at ``controlled`` (x, y, z, yaw), and a
+    start state displaced from that equilibrium by ``tilt_rpy_rad`` (added to its roll, pitch,
+    yaw; the position follows so that the centre of mass stays put) and pushed with
+    ``twist_body``. Returns (y0, RestLengths, equilibrium xyz_rpy, equilibrium tensions)."""
+    params = cable_parameters(robot) if params is None else params
+    X, l0, tau = _equilibrium(robot, controlled, params)
+    R_eq = rotation_from_rpy(X[3:])
+    rG = np.asarray(robot.center_of_mass_m)
+    X1 = X.copy()
+    X1[3:] = X[3:] + np.asarray(tilt_rpy_rad, dtype=float)
+    R1 = rotation_from_rpy(X1[3:])
+    X1[:3] = X[:3] + R_eq @ rG - R1 @ rG  # same centre of mass
+    return initial_state(robot, X1, twist_body), RestLengths.locked(l0), X, tau
+
+
+def swing_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameters | None = None):
+    """The small-swing modes at an equilibrium: frequencies (Hz, ascending) and real mode
+    shapes (k, 12) in the coordinates of :func:`linearized_modes`, each scaled so that its
+    largest rotation component is 1 rad (sign: that component positive). Damping is ignored
+    (the undamped model's modes)."""
+    params = cable_parameters(robot) if params is None else params
+    undamped = CableParameters(params.axial_stiffness_n, np.zeros_like(params.axial_damping_n_s), 0.0, 0.0)
+    lam, vec, _ = linearized_modes(robot, xyz_rpy, rest, undamped)
+    keep = np.flatnonzero(lam.imag > 0)
+    keep = keep[np.argsort(lam.imag[keep])]
+    freqs = lam.imag[keep] / (2 * np.pi)
+    shapes = []
+    for i in keep:
+        v = vec[:, i]
+        rot = v[3:6]
+        j = int(np.argmax(np.abs(rot))) if np.abs(rot).max() > 1e-9 * np.abs(v[:6]).max() else int(np.argmax(np.abs(v[:6])))
+        comp = v[3 + j] if np.abs(rot).max() > 1e-9 * np.abs(v[:6]).max() else v[j]
+        shapes.append((v / comp).real)
+    return freqs, np.array(shapes)
+
+
+# ----------------------------------------------------------------------------- simulations
+
+def _modal_velocity(freqs: np.ndarray, shapes: np.ndarray, amplitudes_rad) -> np.ndarray:
+    """Velocity (6: v_G world, omega body) that starts the three lowest (swing) modes with the
+    given rotation amplitudes (rad): sum_k a_k 2 pi f_k phi_k."""
+    amp = np.asarray(amplitudes_rad, dtype=float)
+    xd = np.zeros(12)
+    for a, f, phi in zip(amp, freqs[: amp.size], shapes[: amp.size]):
+        xd += a * 2 * np.pi * f * phi
+    return xd[:6]
+
+
+def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, description: dict, extra: dict):
+    """A :class:`cablepose.sim.simulate.Simulation` from a dynamic run (same sensor pipeline)."""
+    from cablepose.sim.simulate import Simulation, _robot_metadata, measure
+    from cablepose.sim.statics import StaticsResult
+
+    X, tau = res.xyz_rpy, res.tensions_n
+    clean, Z, smeta = measure(robot, res.t, X, tau, errors, seed, streams,
+                              pose_fn=lambda times: res.pose_at(times))
+    N = res.t.size
+    valid = np.isfinite(X).all(axis=1)
+    st = StaticsResult(X, tau, np.full(N, np.nan), valid, np.zeros(N, dtype=int), valid)
+    in_bounds = ((tau >= robot.tension_min_n) & (tau <= robot.tension_max_n)).all(axis=1)
+    speed = np.linalg.norm(res.twist_body[:, 3:], axis=1)
+    rate = np.linalg.norm(res.twist_body[:, :3], axis=1)
+    meta = {
+        **_robot_metadata(robot),
+        "seed": int(seed),
+        "errors_file": None if errors is None else errors.source,
+        "errors": None if errors is None else errors.document,
+        "trajectory": description,
+        "samples": int(N),
+        "statics_not_converged": 0,
+        "slack_samples": int(res.slack.any(axis=1).sum()),
+        "outside_tension_bounds": int((~in_bounds).sum()),
+        "tension_bounds_n": [robot.tension_min_n, robot.tension_max_n],
+        "simulator": "dynamic",
+        "dynamics": {**res.settings, **extra},
+        "motion_summary": {
+            "speed_mean_mps": float(speed.mean()), "speed_p95_mps": float(np.percentile(speed, 95)),
+            "speed_max_mps": float(speed.max()), "angular_rate_max_deg_s": float(np.rad2deg(rate.max())),
+            "roll_range_deg": [float(np.rad2deg(X[:, 3].min())), float(np.rad2deg(X[:, 3].max()))],
+            "pitch_range_deg": [float(np.rad2deg(X[:, 4].min())), float(np.rad2deg(X[:, 4].max()))],
+            "yaw_range_deg": [float(np.rad2deg(X[:, 5].min())), float(np.rad2deg(X[:, 5].max()))],
+            "tension_range_n": [float(tau.min()), float(tau.max())],
+        },
+        **smeta,
+    }
+    return Simulation(res.t, X, tau, clean, Z, st, meta, twist_body=res.twist_body)
+
+
+#: The default swing (SPEC section 10: a calm start, big two-axis swings, calm): small swings
+#: from t = 0, a push at 15% of the run and a smaller one at 45%; amplitudes of the roll,
+#: pitch and yaw swing modes (deg) per push.
+SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (0.15, (20.0, 20.0, 8.0)), (0.45, (10.0, -12.0, 4.0)))
+
+
+def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None, seed: int = 0, streams=None, *,
+                   center=(0.0, 0.0, 0.5, 0.0), pushes=SWING_PUSHES, params: CableParameters | None = None,
+                   method: str = "LSODA", rtol: float = 1e-8, progress: bool = False):
+    """Free swing with the winches locked: rest lengths from the statics at ``center``
+    (x, y, z, yaw), the platform at that equilibrium at t = 0, and pushes ``(fraction of the
+    duration, (roll, pitch, yaw) mode amplitudes in deg))`` that start the swing modes (an
+    instantaneous velocity change along the linearized mode shapes; the response is the full
+    nonlinear model). Returns a Simulation."""
+    _check_run(duration_s, rate_hz)
+    params = cable_parameters(robot) if params is None else params
+    X_eq, rest, _ = _locked_at(robot, center, params)
+    freqs, shapes = swing_modes(robot, X_eq, rest, params)
+    y0 = initial_state(robot, X_eq)
+    impulses = []
+    for frac, amp_deg in pushes:
+        dv = _modal_velocity(freqs, shapes, np.deg2rad(amp_deg))
+        if frac == 0.0:
+            y0[7:13] += dv
+        else:
+            impulses.append((frac * duration_s, dv[:3], dv[3:]))
+    t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
+    res = integrate(robot, y0, t, rest, params, method=method, rtol=rtol, progress=progress, impulses=impulses)
+    desc = {"kind": "swing", "winches": "locked", "center_xyz_yaw": [float(c) for c in center],
+            "pushes": [[float(f), [float(a) for a in amp]] for f, amp in pushes],
+            "rate_hz": float(rate_hz), "duration_s": float(duration_s)}
+    extra = {"mode": "locked", "swing_mode_frequencies_hz": [float(f) for f in freqs[:3]],
+             "rest_lengths_m": [float(v) for v in rest.constant_m]}
+    return _simulation(robot, res, errors, seed, streams, desc, extra)
+
+
+def simulate_driven(robot: Robot, trajectory, rate_hz: float, errors=None, seed: int = 0, streams=None, *,
+                    duration_s: float | None = None, params: CableParameters | None = None,
+                    method: str = "LSODA", rtol: float = 1e-8, progress: bool = False):
+    """Driven winches: the rest lengths follow the statics along ``trajectory`` (controlled
+    coordinates over time, e.g. :func:`cablepose.sim.trajectories.driven_paper_trajectory`:
+    l0 = l EA / (EA + tau) at each commanded pose, a C2 cubic spline in time); the platform
+    starts at rest at the first pose's equilibrium and its swing follows from the dynamics.
+    ``duration_s`` truncates the run (default: the whole trajectory). Returns a Simulation."""
+    params = cable_parameters(robot) if params is None else params
+    tt = np.asarray(trajectory.t, dtype=float)
+    t_end = tt[-1] if duration_s is None else min(float(duration_s), tt[-1])
+    _check_run(t_end - tt[0], rate_hz)
+    keep = tt <= t_end + 2.0  # a margin for the spline's end conditions
+    C = trajectory.controlled[keep]
+    st = solve_statics(robot, C, path_spacing_m=0.005)
+    if not st.converged.all():
+        k = int(np.flatnonzero(~st.converged)[0])
+        raise DynamicsError(f"statics did not converge at t = {tt[keep][k]:.3f} s of the commanded path "
+                            f"({st.converged.size - int(st.converged.sum())} samples); cannot command the winches")
+    if np.any(st.tensions_n <= 0):
+        k = int(np.flatnonzero((st.tensions_n <= 0).any(axis=1))[0])
+        raise DynamicsError(f"the commanded path needs a slack cable at t = {tt[keep][k]:.3f} s")
+    R = rotation_from_rpy(st.xyz_rpy[:, 3:])
+    lengths = cable_kinematics(robot, R, st.xyz_rpy[:, :3], jacobians=False).length_m
+    l0 = rest_lengths_for(lengths, st.tensions_n, params.axial_stiffness_n)
+    rest = RestLengths.driven(tt[keep], l0)
+    y0 = initial_state(robot, st.xyz_rpy[0])
+    t = tt[0] + np.arange(int(round((t_end - tt[0]) * rate_hz)) + 1) / rate_hz
+    res = integrate(robot, y0, t, rest, params, method=method, rtol=rtol, progress=progress)
+    desc = {**trajectory.description, "winches": "driven", "duration_s": float(t_end - tt[0]),
+            "output_rate_hz": float(rate_hz)}
+    extra = {"mode": "driven", "rest_lengths": "statics along the commanded path, l0 = l EA / (EA + tau), "
+                                               "cubic spline in time"}
+    return _simulation(robot, res, errors, seed, streams, desc, extra)
+
+
+def _check_run(duration_s, rate_hz):
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be finite and > 0, got {duration_s}")
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz}")
+
+
+def _locked_at(robot: Robot, center, params: CableParameters):
+    X, l0, tau = _equilibrium(robot, center, params)
+    return X, RestLengths.locked(l0), tau
+
+
+def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float = 100.0, errors=None,
+                    seed: int = 0, streams=None, *, progress: bool = False, **options):
+    """One of the benchmark regimes as a :class:`cablepose.sim.simulate.Simulation`
+    (``save_simulation`` writes it):
+
+    - ``quasi_static``: the eq. 18 raster at 1 cm/s through the statics (the first
+      ``duration_s`` of the 3650 s path);
+    - ``driven``: the eq. 18 set-points driven point to point (0.3 m/s, 1 m/s^2, 1 s stops;
+      ``driven_paper_trajectory``), dynamics with driven winches: residual swings at every stop;
+    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed at 15%
+      and 45% of the run (``simulate_swing``), like the prototype's log of SPEC section 10.
+
+    ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
+    ``pushes``) or, for ``driven``, ``speed_mps``, ``accel_mps2``, ``dwell_s``, ``setpoints``
+    to the trajectory.
+    """
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, driven_paper_trajectory, paper_trajectory
+
+    if regime not in REGIMES:
+        raise ValueError(f"unknown regime {regime!r}; use one of {REGIMES}")
+    _check_run(duration_s, rate_hz)
+    if regime == "quasi_static":
+        if options:
+            raise ValueError(f"quasi_static takes no options, got {sorted(options)}")
+        tr = paper_trajectory(rate_hz=rate_hz)
+        n = min(tr.t.size, int(round(duration_s * rate_hz)) + 1)
+        tr = Trajectory(tr.t[:n], tr.controlled[:n], {**tr.description, "duration_s": float(tr.t[n - 1])})
+        sim = simulate(robot, tr, errors, seed=seed, streams=streams)
+        sim.metadata["regime"] = regime
+        return sim
+    if regime == "swing":
+        sim = simulate_swing(robot, duration_s, rate_hz, errors, seed, streams, progress=progress, **options)
+    else:
+        traj_keys = {"speed_mps", "accel_mps2", "dwell_s", "setpoints"}
+        tkw = {k: options.pop(k) for k in list(options) if k in traj_keys}
+        tr = driven_paper_trajectory(rate_hz=max(50.0, min(rate_hz, 200.0)), **tkw)
+        sim = simulate_driven(robot, tr, rate_hz, errors, seed, streams, duration_s=duration_s, progress=progress,
+                              **options)
+    sim.metadata["regime"] = regime
+    return sim
