@@ -1,7 +1,9 @@
-"""The README's quick start and Python examples stay true."""
+"""The README's quick start, command-line examples and Python examples stay true."""
 
 import re
 import runpy
+import shlex
+import tomllib
 from pathlib import Path
 
 from cablepose.cli import main
@@ -9,20 +11,89 @@ from cablepose.cli import main
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
+def _section(text: str, title: str) -> str:
+    return text.split(f"## {title}", 1)[1].split("\n## ", 1)[0]
+
+
 def test_quick_start_has_exactly_two_commands_and_the_test_command_is_ci():
     text = README.read_text()
-    quick = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    quick = _section(text, "Quick start")
     commands = re.findall(r"```bash\n(.*?)```", quick, re.S)[0].strip().splitlines()
     assert len(commands) == 2
-    assert commands[0].endswith("cablepose demo") and "pytest" in commands[1]
+    assert commands[0].startswith("python3.11 -m venv .venv") and commands[0].endswith("cablepose demo")
+    assert "pytest" in commands[1] and '".[test]"' in commands[1]
+    assert quick.index("cd ") < quick.index("```bash")  # where to run them is said first
+    assert "source .venv/bin/activate" in quick
     ci = (README.parent / ".ci" / "run").read_text()
     assert "pip install --quiet \".[test]\"" in ci and "python -m pytest -q" in ci
 
 
-def test_python_examples_run(tmp_path, monkeypatch):
+def test_demo_output_in_the_readme_is_what_the_demo_prints(capsys):
+    expected = re.findall(r"```text\n(demo: .*?)```", _section(README.read_text(), "Quick start"), re.S)[0]
+    assert main(["demo", "--quiet"]) == 0
+    out = capsys.readouterr().out
+
+    got, want = out.strip().splitlines(), expected.strip().splitlines()
+    assert got[0] == want[0] and re.fullmatch(r"2000 samples in [\d.]+ s \([\d.]+ ms per sample\)", got[1])
+
+    def counts(lines):  # status lines: name -> count
+        return {m.group(1): int(m.group(2)) for ln in lines if (m := re.fullmatch(r"  (\w[\w ]*?) +(\d+)", ln))}
+
+    c_got, c_want = counts(got), counts(want)
+    assert set(c_got) <= set(c_want) | {"rows with flags"} and abs(c_got["itc5_residuals"] - c_want["itc5_residuals"]) <= 40
+
+    def mean_pos(lines):
+        return float(re.search(r"position mean ([\d.]+) cm", lines[-1]).group(1))
+
+    assert abs(mean_pos(got) - mean_pos(want)) <= 0.1 * mean_pos(want)  # the README's figure still holds
+
+
+def test_no_reference_to_documents_outside_the_repository():
+    from cablepose.cli import build_parser
+
+    text = README.read_text()
+    assert "SPEC" not in text
+    parser = build_parser()
+    helps = [parser.format_help()] + [sp.format_help() for sp in parser._subparsers._group_actions[0].choices.values()]
+    for h in helps:
+        assert "SPEC" not in h
+
+
+def test_every_option_has_help_text():
+    from cablepose.cli import build_parser
+
+    parser = build_parser()
+    for name in ("estimate", "evaluate", "export", "info", "demo"):
+        sp = parser._subparsers._group_actions[0].choices[name]
+        for action in sp._actions:
+            assert action.help, f"cablepose {name} {action.option_strings or action.dest} has no help text"
+
+
+def test_command_line_examples_run(tmp_path, monkeypatch, capsys):
+    """The first-session commands (smaller: 300 samples) and the config example."""
+    monkeypatch.chdir(tmp_path)
+    block = re.findall(r"```bash\n(.*?)```", _section(README.read_text(), "Command line"), re.S)[0]
+    for line in block.strip().splitlines():
+        argv = shlex.split(line.replace("--samples 4000", "--samples 300"))
+        assert argv[0] == "cablepose"
+        assert main(argv[1:]) == 0, line
+    cfg = re.findall(r"```toml\n(.*?)```", _section(README.read_text(), "Run configuration"), re.S)[0]
+    tomllib.loads(cfg)
+    Path("run.toml").write_text(cfg)
+    assert main(["estimate", "run.parquet", "--config", "run.toml", "--k-sigma", "2", "--out", "est.parquet"]) == 0
+
+
+def test_python_examples_and_the_foreign_log_example_run(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["simulate", "--samples", "300", "--errors", "realistic", "--out", "run.parquet"]) == 0
-    code = "\n".join(re.findall(r"```python\n(.*?)```", README.read_text(), re.S))
+    text = README.read_text()
+    code = "\n".join(re.findall(r"```python\n(.*?)```", text, re.S))
     script = tmp_path / "snippets.py"
     script.write_text(code)
     runpy.run_path(str(script))
+    own = re.findall(r"```bash\n(.*?)```", _section(text, "Bring your own log"), re.S)[0]
+    for line in own.strip().splitlines():
+        argv = shlex.split(line.split("#")[0])
+        assert main(argv[1:]) == 0, line
+    out = capsys.readouterr().out
+    assert "absolute pose error" in out

@@ -84,7 +84,8 @@ def _rpe_spec(text: str):
     raise ConfigError(f"--rpe {text!r}: expected a delta with a unit, e.g. 1s, 0.5m or 10frames (> 0)")
 
 
-def _print_report(r: dict, out=sys.stdout) -> None:
+def _print_report(r: dict, out=None) -> None:
+    out = sys.stdout if out is None else out
     def line(label, s, unit):
         if not s["count"]:
             return f"  {label:16s} (no rows)"

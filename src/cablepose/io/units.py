@@ -246,9 +246,9 @@ def check_ranges(columns: dict[str, np.ndarray], robot, units: Units, source: st
         if fin.sum() and bad.sum() > UNIT_MISTAKE_FRACTION * fin.sum():
             key = _key_of(col)
             unit = getattr(units, key)
-            where = f"{row_label(int(np.flatnonzero(bad)[0]))}, " if row_label is not None else ""
+            where = f"{row_label(int(np.flatnonzero(bad)[0]))}" if row_label is not None else source
             raise UnitError(
-                f"{source}: {where}column '{col}': {int(bad.sum())} of {int(fin.sum())} values outside "
+                f"{where}, column '{col}': {int(bad.sum())} of {int(fin.sum())} values outside "
                 f"[{lo:.4g}, {hi:.4g}] {'m' if UNIT_KEYS[key] == 'length' else 'rad'} (median {np.median(v[fin]):.4g} "
                 f"after reading as {unit}); {_suggest(key, v[fin], lo, hi, units)}"
             )
