@@ -6,7 +6,7 @@ import pytest
 
 from cablepose.solvers.batch import solve_batch
 from cablepose.io.estimates import pose_errors
-from cablepose.smoothing.motion import MotionPrior, constant_velocity_factor
+from cablepose.smoothing.motion import MotionPrior
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
@@ -36,19 +36,18 @@ def _max_err(X, truth):
     return pos.max(), ang.max()
 
 
-# priors that do not contradict the true motion: a loose random walk, or constant velocity
-LOOSE = MotionPrior(speed_mps=2.0, angular_rate_radps=2.0)
-CV = MotionPrior(speed_mps=2.0, angular_rate_radps=2.0, model="constant_velocity")
+# priors that do not contradict the true motion: a loose random walk (0.02 m, 0.02 rad per
+# 100 Hz step), or a loose WNOA (constant velocity) prior
+LOOSE = MotionPrior(model="random_walk", rw_rot=0.2, rw_trans=0.2)
+WNOA_LOOSE = MotionPrior(model="wnoa", psd_rot=1.0, psd_trans=1.0)
 
 
-@pytest.mark.parametrize("prior", [LOOSE, CV], ids=["random_walk", "constant_velocity"])
+@pytest.mark.parametrize("prior", [LOOSE, WNOA_LOOSE], ids=["random_walk", "wnoa"])
 def test_noise_free_data_gives_the_truth(robot, clean, prior):
     s = smooth_trajectory(robot, clean.t, clean.measurements, prior=prior)
-    assert s.stop_reason == "converged" and s.ok.all()
+    assert s.stop_reason.startswith("converged") and s.ok.all()
     pos, ang = _max_err(s.xyz_rpy, clean.truth)
-    # the statics make roll and pitch vary non-linearly along a straight segment: CV is only nearly true
-    tol = 1e-5 if prior.model == "random_walk" else 1e-4
-    assert pos < tol and ang < tol
+    assert pos < 1e-5 and ang < 1e-5
     if prior.model == "random_walk":
         w = run_window(robot, clean.t, clean.measurements, 0.5, prior=prior)
         pos, ang = _max_err(w.xyz_rpy, clean.truth)
@@ -56,8 +55,8 @@ def test_noise_free_data_gives_the_truth(robot, clean, prior):
 
 
 def test_a_tight_random_walk_biases_toward_standing_still(robot, clean):
-    """The default prior (1 cm/s) trades a small lag on noise-free data for less noise."""
-    s = smooth_trajectory(robot, clean.t, clean.measurements)
+    """The random walk's default (1 mm after 1 s) trades a small lag on noise-free data for less noise."""
+    s = smooth_trajectory(robot, clean.t, clean.measurements, prior=MotionPrior(model="random_walk"))
     pos, _ = _max_err(s.xyz_rpy, clean.truth)
     assert 1e-5 < pos < 3e-3
 
@@ -74,7 +73,9 @@ def test_smoothers_beat_dk_on_noisy_data(robot, noisy):
 
 def test_window_longer_than_the_log_gives_the_whole_trajectory_answer(robot, noisy):
     sub = slice(0, 400)
-    s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12)
+    # the window links poses by the random walk (its prior's between_factor): compare like with like
+    s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12,
+                          prior=MotionPrior(model="random_walk"))
     w = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0])
     pos, ang = pose_errors(w.xyz_rpy, s.xyz_rpy)
     assert pos.max() < 5e-5 and ang.max() < 5e-5  # iSAM2 relinearizes only above 0.01 (tangent)
@@ -102,7 +103,9 @@ def test_missing_measurements_and_failed_samples_break_neither_smoother(robot, n
         pos, _ = pose_errors(res.xyz_rpy, noisy.truth[:500])
         assert pos.max() < 0.01
     dk = solve_batch(robot, Z, paper_setting("B-3sigma", robot))
-    assert not dk.ok[400] and s.ok[400]
+    # 3 residuals: DK fails; the smoother gives a pose from the prior and says so
+    assert not dk.ok[400] and s.status[400] is Status.PRIOR_ONLY and "prior_only" in s.flags[400]
+    assert "3 residuals" in s.message[400]
 
 
 def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy, monkeypatch):
@@ -138,29 +141,6 @@ def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy, mo
     del real
 
 
-def test_constant_velocity_factor_jacobians(robot):
-    rng = np.random.default_rng(7)
-    prior = MotionPrior(model="constant_velocity")
-    for _ in range(20):
-        poses = [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.3, 3)), rng.normal(0, 0.5, 3)) for _ in range(3)]
-        f = constant_velocity_factor(0, 1, 2, 0.01, 0.012, prior)
-        values = gtsam.Values()
-        for k, T in enumerate(poses):
-            values.insert(k, T)
-        lin = f.linearize(values)
-        A, b = lin.jacobian()
-        num = np.zeros_like(A)
-        for col in range(18):
-            d = np.zeros(18)
-            d[col] = 1e-6
-            vp, vm = gtsam.VectorValues(), gtsam.VectorValues()
-            for k in range(3):
-                vp.insert(k, d[6 * k : 6 * k + 6])
-                vm.insert(k, -d[6 * k : 6 * k + 6])
-            num[:, col] = (f.whitenedError(values.retract(vp)) - f.whitenedError(values.retract(vm))) / 2e-6
-        assert np.max(np.abs(A - num) / np.maximum(1.0, np.abs(num))) < 1e-6
-
-
 def test_marginal_covariances_on_request(robot, noisy):
     s = smooth_trajectory(robot, noisy.t[:200], noisy.measurements[:200], marginals=True)
     assert np.isfinite(s.covariance).all()
@@ -184,7 +164,7 @@ def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
     X0[40, 3:] = 0.0
     s = smooth_trajectory(robot, noisy.t[:100], noisy.measurements[:100], initial=X0)
     assert s.status[40] is Status.BRIDGED and "invalid at the starting pose" in s.message[40]
-    assert s.stop_reason == "converged"
+    assert s.stop_reason.startswith("converged")
     assert np.linalg.norm(s.xyz_rpy[40, :3] - noisy.truth[40, :3]) < 0.01
 
 

@@ -1,82 +1,190 @@
-"""Motion priors between consecutive poses, for the smoothers.
+"""Motion priors between consecutive samples, for the smoothers (all C++ GTSAM factors).
 
-- ``random_walk`` (default): a zero-mean ``BetweenFactorPose3`` between poses k and k+1 whose
-  standard deviations scale with the time step: angular_rate_radps * dt on the rotation,
-  speed_mps * dt on the translation (tangent [omega, v] of T_k^-1 T_k+1).
-- ``constant_velocity``: the twist per second stays constant: a factor on poses k-1, k, k+1
-  with error Log(T_k^-1 T_k+1)/dt_2 - Log(T_k-1^-1 T_k)/dt_1 and standard deviations
-  angular_accel_radps2 and accel_mps2 times (dt_1 + dt_2)/2, plus the random walk (weakly,
-  with ``speed_mps``/``angular_rate_radps``) so that every pair stays linked.
+- ``wnoa`` (default): white noise on acceleration, the constant-velocity Gaussian-process
+  prior (Barfoot, Tong, Sarkka, RSS 2014; Anderson, Barfoot, IROS 2015). The state of sample
+  k is its pose T_k (Pose3) and its body twist varpi_k = [omega, v] (rad/s, m/s, body frame).
+  Consecutive states are linked by GTSAM's ``WnoaMotionFactorPose3`` with error
+  [Log(T_k^-1 T_k+1) - dt varpi_k ; J_r^-1 varpi_k+1 - varpi_k] and covariance
+  Q(dt) = [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) diag(q): q (6,) is the power spectral density
+  of the body acceleration, rad^2/s^3 on the rotation, m^2/s^3 on the translation.
+- ``random_walk``: a zero-mean ``BetweenFactorPose3`` between poses k and k+1 with standard
+  deviations ``rw_rot * sqrt(dt)`` (rad) and ``rw_trans * sqrt(dt)`` (m) on the tangent
+  [omega, v] of T_k^-1 T_k+1 (a Brownian pose), so the prior's strength does not change with
+  the sampling rate. ``rw_rot`` / ``rw_trans`` are the std after one second (rad/sqrt(s),
+  m/sqrt(s)); the defaults equal the former 1 cm/s, 0.01 rad/s prior at 100 Hz.
+
+The former ``constant_velocity`` model (a Python callback on three poses plus a hidden random
+walk) is replaced by ``wnoa``, which is a proper constant-velocity prior without a hidden term.
+
+Keys: sample k's pose is ``pose_key(k) = 2k`` and its twist ``twist_key(k) = 2k + 1``, so
+sorting the keys gives the chain order (x0, v0, x1, v1, ...). Random walk uses pose keys only.
 """
 
 from __future__ import annotations
 
-import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
 
-__all__ = ["MotionPrior", "between_factor", "constant_velocity_factor", "motion_factors"]
+from cablepose.models.rotations import skew
 
-MODELS = ("random_walk", "constant_velocity")
+__all__ = [
+    "MotionPrior",
+    "MODELS",
+    "pose_key",
+    "twist_key",
+    "between_factor",
+    "wnoa_factor",
+    "wnoa_covariance",
+    "motion_factors",
+    "initial_twists",
+    "se3_log",
+]
+
+MODELS = ("wnoa", "random_walk")
+
+
+def pose_key(k):
+    """Key of sample k's pose (int or integer array)."""
+    return 2 * k
+
+
+def twist_key(k):
+    """Key of sample k's body twist [omega, v] (WNOA only)."""
+    return 2 * k + 1
 
 
 @dataclass(frozen=True)
 class MotionPrior:
-    speed_mps: float = 0.01  # the paper's path speed (1 cm/s)
-    angular_rate_radps: float = 0.01
-    model: str = "random_walk"
-    accel_mps2: float = 0.01
-    angular_accel_radps2: float = 0.01
-    min_dt_s: float = 1e-4  # time steps below this are treated as this (sigmas stay > 0)
+    """Motion prior of the smoothers. ``psd_rot`` / ``psd_trans``: WNOA power spectral density
+    q of the body acceleration (rad^2/s^3, m^2/s^3); None = choose it from the data (the
+    smoother calls :mod:`cablepose.smoothing.psd`). ``psd`` (6,) overrides both per axis."""
+
+    model: str = "wnoa"
+    psd_rot: float | None = None
+    psd_trans: float | None = None
+    psd: tuple | None = None  # per axis [omega_x, omega_y, omega_z, v_x, v_y, v_z]
+    rw_rot: float = 1e-3  # random walk: rad / sqrt(s)
+    rw_trans: float = 1e-3  # random walk: m / sqrt(s)
+    min_dt_s: float = 1e-6  # time steps below this are treated as this (covariances stay > 0)
 
     def __post_init__(self):
         if self.model not in MODELS:
             raise ValueError(f"MotionPrior.model: expected one of {MODELS}, got {self.model!r}")
-        for f in ("speed_mps", "angular_rate_radps", "accel_mps2", "angular_accel_radps2", "min_dt_s"):
-            if not getattr(self, f) > 0:
-                raise ValueError(f"MotionPrior.{f}: must be > 0, got {getattr(self, f)}")
+        for f in ("psd_rot", "psd_trans"):
+            v = getattr(self, f)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MotionPrior.{f}: must be a finite number > 0 (or None: from the data), got {v}")
+        if self.psd is not None:
+            q = np.asarray(self.psd, dtype=float)
+            if q.shape != (6,) or not np.all(np.isfinite(q) & (q > 0)):
+                raise ValueError(f"MotionPrior.psd: expected 6 finite values > 0, got {self.psd}")
+            object.__setattr__(self, "psd", tuple(float(x) for x in q))
+        for f in ("rw_rot", "rw_trans", "min_dt_s"):
+            v = getattr(self, f)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MotionPrior.{f}: must be a finite number > 0, got {v}")
+
+    @property
+    def has_psd(self) -> bool:
+        return self.psd is not None or (self.psd_rot is not None and self.psd_trans is not None)
+
+    @property
+    def q(self) -> np.ndarray:
+        """WNOA power spectral density per axis (6,), [omega, v] order."""
+        if self.psd is not None:
+            return np.array(self.psd)
+        if not self.has_psd:
+            raise ValueError("MotionPrior: the WNOA power spectral density is not set (psd_rot, psd_trans)")
+        return np.array([self.psd_rot] * 3 + [self.psd_trans] * 3, dtype=float)
+
+    def with_psd(self, q) -> "MotionPrior":
+        """This prior with the WNOA PSD set per axis."""
+        return replace(self, psd=tuple(float(x) for x in np.asarray(q, dtype=float).reshape(6)))
 
     def between_sigmas(self, dt_s: float) -> np.ndarray:
-        dt = max(float(dt_s), self.min_dt_s)
-        return np.array([self.angular_rate_radps * dt] * 3 + [self.speed_mps * dt] * 3)
+        """Random-walk standard deviations for a step dt: [rw_rot]*3 + [rw_trans]*3 times sqrt(dt)."""
+        s = np.sqrt(max(float(dt_s), self.min_dt_s))
+        return np.array([self.rw_rot * s] * 3 + [self.rw_trans * s] * 3)
 
 
 def between_factor(k0: int, k1: int, dt_s: float, prior: MotionPrior) -> gtsam.BetweenFactorPose3:
-    """Zero-mean random-walk factor between poses k0 and k1 (C++, no Python callback)."""
+    """Zero-mean random-walk factor between pose keys k0 and k1 (C++, no Python callback)."""
     return gtsam.BetweenFactorPose3(k0, k1, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(prior.between_sigmas(dt_s)))
 
 
-def _cv_error(dt1: float, dt2: float, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-    k0, k1, k2 = this.keys()
-    T0, T1, T2 = values.atPose3(k0), values.atPose3(k1), values.atPose3(k2)
-    if H is None:
-        return gtsam.Pose3.Logmap(T1.between(T2)) / dt2 - gtsam.Pose3.Logmap(T0.between(T1)) / dt1
-    Ha0, Ha1, Hb1, Hb2, La, Lb = (np.zeros((6, 6), order="F") for _ in range(6))
-    d1 = T0.between(T1, Ha0, Ha1)
-    d2 = T1.between(T2, Hb1, Hb2)
-    e = gtsam.Pose3.Logmap(d2, Lb) / dt2 - gtsam.Pose3.Logmap(d1, La) / dt1
-    H[0] = -(La @ Ha0) / dt1
-    H[1] = (Lb @ Hb1) / dt2 - (La @ Ha1) / dt1
-    H[2] = (Lb @ Hb2) / dt2
-    return e
+def wnoa_factor(k0: int, k1: int, t0_s: float, t1_s: float, q) -> gtsam.WnoaMotionFactorPose3:
+    """WNOA factor between samples k0 and k1 (keys pose_key/twist_key) taken at t0 < t1."""
+    return gtsam.WnoaMotionFactorPose3(gtsam.StateData(pose_key(k0), twist_key(k0), float(t0_s)),
+                                       gtsam.StateData(pose_key(k1), twist_key(k1), float(t1_s)),
+                                       np.asarray(q, dtype=float))
 
 
-def constant_velocity_factor(k0: int, k1: int, k2: int, dt1_s: float, dt2_s: float, prior: MotionPrior):
-    dt1, dt2 = max(dt1_s, prior.min_dt_s), max(dt2_s, prior.min_dt_s)
-    s = 0.5 * (dt1 + dt2)
-    sig = np.array([prior.angular_accel_radps2 * s] * 3 + [prior.accel_mps2 * s] * 3)
-    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sig), [k0, k1, k2], functools.partial(_cv_error, dt1, dt2))
+def wnoa_covariance(dt_s: float, q) -> np.ndarray:
+    """Q(dt) = [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) diag(q) (12, 12), the WNOA factor's covariance."""
+    dt = float(dt_s)
+    Qc = np.diag(np.asarray(q, dtype=float))
+    return np.block([[dt**3 / 3 * Qc, dt**2 / 2 * Qc], [dt**2 / 2 * Qc, dt * Qc]])
 
 
-def motion_factors(t: np.ndarray, prior: MotionPrior, key0: int = 0) -> gtsam.NonlinearFactorGraph:
-    """All motion-prior factors of a trajectory with sample times t (keys key0 .. key0+N-1)."""
+def motion_factors(t: np.ndarray, prior: MotionPrior, k0: int = 0, q=None) -> gtsam.NonlinearFactorGraph:
+    """All motion-prior factors of samples k0 .. k0+N-1 taken at times t (N,).
+
+    ``q``: WNOA PSD, (6,) or per interval (N-1, 6) (e.g. ``PsdEstimate.q_intervals(t)``);
+    default ``prior.q``. Time steps below ``prior.min_dt_s`` are treated as that step (WNOA:
+    the factor's times are spread accordingly, so Q stays positive definite)."""
+    t = np.asarray(t, dtype=float)
     g = gtsam.NonlinearFactorGraph()
-    dt = np.diff(np.asarray(t, dtype=float))
-    for k, d in enumerate(dt):
-        g.add(between_factor(key0 + k, key0 + k + 1, d, prior))
-    if prior.model == "constant_velocity":
-        for k in range(1, len(dt)):
-            g.add(constant_velocity_factor(key0 + k - 1, key0 + k, key0 + k + 1, dt[k - 1], dt[k], prior))
+    dt = np.maximum(np.diff(t), prior.min_dt_s)
+    if prior.model == "random_walk":
+        for k, d in enumerate(dt):
+            g.add(between_factor(pose_key(k0 + k), pose_key(k0 + k + 1), d, prior))
+        return g
+    Q = np.asarray(prior.q if q is None else q, dtype=float)
+    Q = np.broadcast_to(Q, (dt.size, 6)) if Q.ndim == 1 else Q
+    if Q.shape != (dt.size, 6) or not np.all(np.isfinite(Q) & (Q > 0)):
+        raise ValueError(f"q: expected 6 or ({dt.size}, 6) finite values > 0, got shape {Q.shape}")
+    tt = t[0] + np.concatenate([[0.0], np.cumsum(dt)]) if t.size else t
+    for k in range(dt.size):
+        g.add(wnoa_factor(k0 + k, k0 + k + 1, tt[k], tt[k + 1], Q[k]))
     return g
+
+
+def se3_log(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Log of poses (R (N, 3, 3), p (N, 3)) -> [omega, v] (N, 6), as ``gtsam.Pose3.Logmap``
+    (rotation angle below pi): omega = Log(R), v = V(omega)^-1 p."""
+    R = np.asarray(R, dtype=float)
+    p = np.asarray(p, dtype=float)
+    tr = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
+    theta = np.arccos(tr)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    s = np.sin(theta)
+    small = theta < 1e-4
+    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
+    omega = w * scale[..., None]
+    W = skew(omega)
+    # V^-1 = I - W/2 + (1/theta^2) (1 - A / (2B)) W^2, A = sin t / t, B = (1 - cos t) / t^2
+    t = np.where(small, 1.0, theta)
+    c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, (1.0 - (np.sin(t) / t) / (2.0 * (1.0 - np.cos(t)) / t**2)) / t**2)
+    Vinv = np.eye(3) - 0.5 * W + c[..., None, None] * (W @ W)
+    v = np.einsum("...ij,...j->...i", Vinv, p)
+    return np.concatenate([omega, v], axis=-1)
+
+
+def initial_twists(world_T_platform: np.ndarray, t: np.ndarray, min_dt_s: float = 1e-6) -> np.ndarray:
+    """Body twists [omega, v] (N, 6) from finite differences of poses (N, 4, 4): the mean of
+    the forward and backward Log(T_k^-1 T_k+1)/dt (one-sided at the ends); zero for N = 1."""
+    M = np.asarray(world_T_platform, dtype=float)
+    N = M.shape[0]
+    out = np.zeros((N, 6))
+    if N < 2:
+        return out
+    dt = np.maximum(np.diff(np.asarray(t, dtype=float)), min_dt_s)
+    R0T = M[:-1, :3, :3].transpose(0, 2, 1)
+    rel_R = R0T @ M[1:, :3, :3]
+    rel_p = np.einsum("nij,nj->ni", R0T, M[1:, :3, 3] - M[:-1, :3, 3])
+    fwd = se3_log(rel_R, rel_p) / dt[:, None]
+    out[0], out[-1] = fwd[0], fwd[-1]
+    out[1:-1] = 0.5 * (fwd[:-1] + fwd[1:])
+    return out

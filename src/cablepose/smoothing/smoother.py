@@ -1,75 +1,84 @@
-"""Whole-trajectory smoothing: one factor graph over every sample.
+"""Whole-trajectory smoothing: one factor graph over every sample (paper eqs. 6-12 plus a
+motion prior).
 
-Each sample with measurements gets one :class:`~cablepose.factors.PoseMeasurementFactor`
-(all its available channels); consecutive poses are linked by the motion prior
-(:mod:`cablepose.smoothing.motion`). Samples without usable measurements are bridged by the prior.
-Gauss-Newton is driven from Python (GTSAM's optimizers copy the whole Values for every Python
-callback, see GTSAM_NOTES): ``graph.linearize`` / ``optimize`` / ``retract``, with step
-halving when the error does not decrease. Before each linearization the model is evaluated
-for every pose at once (vectorized) into the factors' shared cache, so each callback is a
-lookup. Started from batch DK.
+State per sample: its pose, and with the default WNOA prior its body twist
+(:mod:`cablepose.smoothing.motion`). Measurements are linearized for every sample in one
+vectorized model call and enter GTSAM as whitened ``JacobianFactor``s; the motion prior is
+C++ factors (:mod:`cablepose.smoothing.graph`). Gauss-Newton is driven from Python with step
+halving and a stated stopping rule. Started from batch DK (failed rows interpolated).
+
+After convergence each channel's whitened residual is tested against a chi-square gate; a
+channel outside it is dropped and the trajectory re-solved (``dropped:<channel>`` in
+``flags`` and ``message``), so one bad reading cannot move its neighbours. A sample whose
+remaining measurements cannot determine its pose on their own (fewer than 6 residuals, or a
+whitened Jacobian with a condition number above the termination's ``max_condition``, the rule
+of :mod:`cablepose.solvers.batch`) is ``prior_only``; one with no usable measurement
+``bridged``. Their pose comes from the motion prior and their std from the marginals
+(:mod:`cablepose.smoothing.marginals`), which have no length limit.
+
+The WNOA power spectral density q is the prior's if set, else chosen from the log by
+:func:`cablepose.smoothing.psd.estimate_wnoa_psd` (type-II maximum likelihood over batch DK);
+the value used is in ``SmoothResult.prior`` / ``psd``.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.stats import chi2
 
-from cablepose.factors import InvalidGeometryError, sample_factor
-
-from cablepose.solvers.dk import measurement_matrix_mask
-from cablepose.models.measurements import PoseModelCache, predict, residuals
-from cablepose.smoothing.motion import MotionPrior, motion_factors
+from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.smoothing.graph import (
+    RobustLoss,
+    add_measurement_factors,
+    gauss_newton,
+    linearize_measurements,
+    pose_matrices,
+    reference_graph,
+    robust_loss,
+)
+from cablepose.smoothing.marginals import bayes_net_chain_covariances
+from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
+from cablepose.solvers.dk import measurement_matrix_mask
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
-__all__ = ["SmoothResult", "smooth_trajectory", "measurement_factors", "measurement_residuals", "pose_matrices",
-           "interpolate_failed"]
+__all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
+           "observable_samples", "TWIST_COLUMNS", "DEFAULT_GATE_PROBABILITY"]
+
+#: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
+TWIST_COLUMNS = ("wx", "wy", "wz", "vx", "vy", "vz")
+#: A channel whose whitened residual squared exceeds the chi-square(1) quantile at 1 - this
+#: probability is dropped (|u| > 4.89): about one false rejection per million channel readings.
+DEFAULT_GATE_PROBABILITY = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
 class SmoothResult:
     xyz_rpy: np.ndarray  # (N, 6)
-    status: np.ndarray  # (N,) Status: SMOOTHED where the sample had measurements, BRIDGED otherwise
+    status: np.ndarray  # (N,) Status: SMOOTHED, PRIOR_ONLY, BRIDGED
     iterations: np.ndarray  # (N,) Gauss-Newton iterations of the whole solve
-    covariance: np.ndarray  # (N, 6, 6) marginal covariances (tangent [omega, v]); NaN unless requested
+    covariance: np.ndarray  # (N, 6, 6) marginal pose covariances (tangent [omega, v]); NaN unless requested
     residuals: np.ndarray  # (N, m) at the estimate, NaN where not measured
-    cost: np.ndarray  # (N,) measurement part of the error per sample
+    cost: np.ndarray  # (N,) measurement part of the error per sample (robust loss)
     message: np.ndarray  # (N,)
     stop_reason: str
     error_history: list = field(default_factory=list)
+    twist: np.ndarray | None = None  # (N, 6) body twist [wx, wy, wz (rad/s), vx, vy, vz (m/s)]
+    twist_covariance: np.ndarray | None = None  # (N, 6, 6); NaN unless requested (WNOA only)
+    flags: np.ndarray | None = None  # (N,) ';'-separated tokens: dropped:<channel>, prior_only
+    dropped: np.ndarray | None = None  # (N, m) bool: channels rejected by the gate
+    prior: MotionPrior | None = None  # the prior used (WNOA: with the whole-log q)
+    psd: object | None = None  # the PsdEstimate when q was chosen from the data
+    timings: dict = field(default_factory=dict)  # seconds: initial (DK, q), solve, marginals, total
 
     @property
     def ok(self) -> np.ndarray:
         return np.array([s.ok for s in self.status], dtype=bool)
-
-
-def measurement_factors(robot: Robot, Z: np.ndarray, cache: PoseModelCache, key0: int = 0):
-    """One PoseMeasurementFactor per row with finite measurements. Returns (graph, has (N,),
-    messages (N,)); infinite readings are dropped and said so."""
-    graph = gtsam.NonlinearFactorGraph()
-    N = Z.shape[0]
-    finite = np.isfinite(Z)
-    has = finite.any(axis=1)
-    msg = np.full(N, "", dtype=object)
-    for i in np.flatnonzero(np.isinf(Z).any(axis=1)):
-        msg[i] = "infinite reading(s) dropped: " + ", ".join(np.array(robot.channel_names)[np.isinf(Z[i])])
-    for i in np.flatnonzero(has):
-        graph.add(sample_factor(key0 + int(i), robot, Z[i], cache))
-    return graph, has, msg
-
-
-def pose_matrices(values: gtsam.Values) -> np.ndarray:
-    """(N, 4, 4) matrices of all Pose3 in ``values`` in key order (as Pose3.matrix() gives them)."""
-    E = gtsam.utilities.extractPose3(values)
-    M = np.zeros((E.shape[0], 4, 4))
-    M[:, :3, :3] = E[:, :9].reshape(-1, 3, 3)
-    M[:, :3, 3] = E[:, 9:]
-    M[:, 3, 3] = 1.0
-    return M
 
 
 def measurement_residuals(robot: Robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -101,6 +110,96 @@ def interpolate_failed(X: np.ndarray, good: np.ndarray, fallback=PAPER_INITIAL_G
     return out
 
 
+def observable_samples(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray, max_condition: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Can each sample's own measurements determine its pose? The rule of batch DK: at least
+    6 residuals and a whitened Jacobian with condition number <= ``max_condition`` (sqrt of
+    that of J^T Q^-1 J). Returns (observable (N,), condition (N,); inf with < 6 residuals)."""
+    N = Z.shape[0]
+    n_used = np.isfinite(Z).sum(axis=1)
+    cond = np.full(N, np.inf)
+    cand = np.flatnonzero(n_used >= 6)
+    if cand.size:
+        lin = linearize_measurements(robot, world_T_platform[cand], Z[cand], loss="none")
+        H = np.einsum("kci,kcj->kij", lin.A, lin.A)
+        ev = np.linalg.eigvalsh(H)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        cond[cand] = np.where(lin.valid, c, np.inf)
+    return cond <= max_condition, cond
+
+
+def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
+    """The WNOA q per interval (N-1, 6) and the PsdEstimate (None when the prior sets q)."""
+    if prior.model != "wnoa":
+        return None, None
+    if prior.has_psd:
+        return np.broadcast_to(prior.q, (max(t.size - 1, 0), 6)), None
+    from cablepose.smoothing.psd import estimate_wnoa_psd
+
+    est = estimate_wnoa_psd(t, dk.xyz_rpy, dk.covariance)
+    return np.ascontiguousarray(est.q_intervals(t)), est
+
+
+class _Problem:
+    """The smoother's graph: the motion prior (C++ factors, built once), the measurement matrix
+    (replaced when the gate drops channels), the loss and the key layout."""
+
+    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool):
+        self.robot, self.loss, self.use_reference = robot, loss, reference
+        self.wnoa = prior.model == "wnoa"
+        N = t.size
+        self.N = N
+        self.motion = motion_factors(t, prior, q=q_int) if N > 1 else gtsam.NonlinearFactorGraph()
+        # weak priors fix the gauge where nothing measures enough
+        self.motion.add(gtsam.PriorFactorPose3(pose_key(0), pose_from_xyz_rpy(X0[0]),
+                                               gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        if self.wnoa:
+            self.motion.add(gtsam.PriorFactorVector(twist_key(0), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        k = np.arange(N)
+        self.state_keys = np.stack([pose_key(k), twist_key(k)], axis=1) if self.wnoa else pose_key(k)[:, None]
+        self.ordering = gtsam.Ordering()
+        for key in self.state_keys.ravel():
+            self.ordering.push_back(int(key))
+        self.set_measurements(Zg)
+
+    def set_measurements(self, Zg) -> None:
+        self.Zg = Zg
+        self.rows = np.flatnonzero(np.isfinite(Zg).any(axis=1))
+        self.reference = None
+        if self.use_reference:
+            self.reference = reference_graph(self.robot, Zg[self.rows], pose_key(self.rows), self.loss)
+            self.reference.push_back(self.motion)
+
+    def poses(self, values) -> np.ndarray:
+        return pose_matrices(values)  # keys 2k sort in sample order; twists are not Pose3
+
+    def linearize_meas(self, values, jacobians=True):
+        M = self.poses(values)
+        return linearize_measurements(self.robot, M[self.rows], self.Zg[self.rows], loss=self.loss,
+                                      rows=self.rows, jacobians=jacobians)
+
+    def linearize(self, values) -> gtsam.GaussianFactorGraph:
+        if self.reference is not None:
+            return self.reference.linearize(values)
+        gfg = self.motion.linearize(values)
+        add_measurement_factors(gfg, self.linearize_meas(values), pose_key(self.rows))
+        return gfg
+
+    def cost(self, values) -> float:
+        if self.reference is not None:
+            try:
+                return float(self.reference.error(values))
+            except (ValueError, RuntimeError):  # InvalidGeometryError is a ValueError
+                return float("inf")
+        return float(self.motion.error(values)) + self.linearize_meas(values, jacobians=False).total_cost
+
+    def marginals(self, values) -> np.ndarray:
+        """(N, s, s) marginal covariances of every state at ``values`` (s = 12 with twists)."""
+        bn = self.linearize(values).eliminateSequential(self.ordering)
+        return bayes_net_chain_covariances(bn, self.state_keys)
+
+
 def smooth_trajectory(
     robot: Robot,
     t,
@@ -110,111 +209,171 @@ def smooth_trajectory(
     initial=None,
     sensors: str | None = None,
     init_termination: Termination | None = None,
+    loss: str | RobustLoss = "none",
+    gate_probability: float | None = DEFAULT_GATE_PROBABILITY,
+    max_gate_rounds: int = 3,
+    max_gate_fraction: float = 0.05,
     max_iterations: int = 20,
     rel_tol: float = 1e-6,
     step_tol: float = 1e-8,
     marginals: bool = False,
     progress: bool = False,
+    implementation: str = "vectorized",
 ) -> SmoothResult:
-    """Smooth the whole trajectory. ``initial``: (N, 6) starting poses, or None for batch DK
-    (``init_termination``, default Algorithm 2 (3 sigma)) with failed rows interpolated."""
+    """Smooth the whole trajectory.
+
+    ``prior``: :class:`MotionPrior` (default WNOA with q from the data). ``initial``: (N, 6)
+    starting poses, or None for batch DK (``init_termination``, default Algorithm 2 (3 sigma))
+    with failed rows interpolated. ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, as
+    GTSAM's ``noiseModel.Robust``) or a :class:`~cablepose.smoothing.graph.RobustLoss`.
+    ``gate_probability``: chi-square gate of each channel's whitened residual after
+    convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds; when more
+    than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
+    prior or the noise model is at fault, not the channels) and ``stop_reason`` says so.
+    ``implementation``: ``vectorized`` (JacobianFactors) or ``reference`` (CustomFactors; slow).
+    """
     from cablepose.solvers.batch import solve_batch
 
+    tic = time.perf_counter()
+    timings = {}
+    if implementation not in ("vectorized", "reference"):
+        raise ValueError(f"implementation: expected 'vectorized' or 'reference', got {implementation!r}")
+    L = robust_loss(loss)
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    if N == 0:
+        raise ValueError("measurements: the log has no rows")
     if t.shape != (N,):
         raise ValueError(f"t: expected {N} sample times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"t: sample time of row {int(np.flatnonzero(~np.isfinite(t))[0])} is not finite")
     if N > 1 and not np.all(np.diff(t) > 0):
-        raise ValueError("t: sample times must be strictly increasing")
+        raise ValueError(f"t: sample times must be strictly increasing (row {int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1})")
+    if gate_probability is not None and not 0 < gate_probability < 1:
+        raise ValueError(f"gate_probability: expected a probability in (0, 1) or None, got {gate_probability}")
+    term = init_termination or paper_setting("B-3sigma", robot)
+    Zs = np.where(np.isinf(Z), np.nan, Z)
+    message = np.full(N, "", dtype=object)
+    for i in np.flatnonzero(np.isinf(Z).any(axis=1)):
+        message[i] = "infinite reading(s) dropped: " + ", ".join(np.array(robot.channel_names)[np.isinf(Z[i])])
+    need_psd = prior.model == "wnoa" and not prior.has_psd
+    dk = None
+    if initial is None or need_psd:
+        dk = solve_batch(robot, Zs, term, covariance=need_psd)
     if initial is None:
-        term = init_termination or paper_setting("B-3sigma", robot)
-        dk = solve_batch(robot, np.where(np.isinf(Z), np.nan, Z), term, covariance=False)
         X0 = interpolate_failed(dk.xyz_rpy, dk.ok)
     else:
         X0 = np.asarray(initial, dtype=float)
         if X0.shape != (N, 6):
             raise ValueError(f"initial: expected ({N}, 6), got {X0.shape}")
-    cache = PoseModelCache(robot, size=None)
-    Zs = np.where(np.isinf(Z), np.nan, Z)
-    # a sample whose model is invalid at its starting pose cannot enter the graph: bridge it
+    q_int, psd_est = _choose_psd(robot, t, Zs, dk, prior)
+    timings["initial"] = time.perf_counter() - tic
+    used_prior = prior
+    if prior.model == "wnoa":
+        q_whole = psd_est.q if psd_est is not None else prior.q
+        used_prior = prior.with_psd(q_whole)
+    # a sample whose model is invalid at its starting pose cannot enter the graph
     start_valid = predict(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], jacobians=False).valid
     bad_start = (~start_valid & np.isfinite(Zs)).any(axis=1)
-    Zg = Z.copy()
+    Zg = Zs.copy()
     Zg[bad_start] = np.nan
-    graph, has, message = measurement_factors(robot, Zg, cache)
     for i in np.flatnonzero(bad_start):
         message[i] = "measurement dropped: the model is invalid at the starting pose"
-    graph.push_back(motion_factors(t, prior))
-    # a very weak prior on the first pose fixes the gauge if no sample measures enough
-    graph.add(gtsam.PriorFactorPose3(0, pose_from_xyz_rpy(X0[0]), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+
     values = gtsam.Values()
+    M0 = np.zeros((N, 4, 4))
+    M0[:, :3, :3] = rotation_from_rpy(X0[:, 3:])
+    M0[:, :3, 3] = X0[:, :3]
+    M0[:, 3, 3] = 1.0
     for k in range(N):
-        values.insert(k, pose_from_xyz_rpy(X0[k]))
-    ordering = gtsam.Ordering()
-    for k in range(N):
-        ordering.push_back(k)  # a chain: the natural order has no fill-in beyond the band
-
-    def error_at(vals: gtsam.Values) -> float:
-        cache.clear()
-        cache.prefill(pose_matrices(vals))
-        try:
-            return float(graph.error(vals))
-        except (InvalidGeometryError, RuntimeError):
-            return float("inf")
-
-    err = error_at(values)
-    history = [err]
-    it = 0
-    stop = "iteration limit"
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_iterations, desc="smooth", unit="iter")
-    try:
-        if not np.isfinite(err):
-            stop = "invalid geometry at the initial poses"
-        while np.isfinite(err) and it < max_iterations:
-            gfg = graph.linearize(values)
-            delta = gfg.optimize(ordering)
-            alpha, accepted = 1.0, False
-            for _ in range(10):
-                step = delta if alpha == 1.0 else delta.scale(alpha)
-                cand = values.retract(step)
-                new_err = error_at(cand)
-                if new_err <= err:
-                    accepted = True
-                    break
-                alpha *= 0.5
-            if not accepted:
-                error_at(values)  # restore the cache for the current values
-                stop = "no error decrease along the step"
-                break
-            it += 1
-            rel = (err - new_err) / max(err, 1e-300)
-            max_step = float(np.abs(delta.vector()).max()) * alpha if delta.size() else 0.0
-            values, err = cand, new_err
-            history.append(err)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(error=f"{err:.6g}")
-            if rel < rel_tol or max_step < step_tol:
-                stop = "converged"
-                break
-    finally:
-        if bar is not None:
-            bar.close()
-
-    M = pose_matrices(values)
-    X = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
-    r, cost = measurement_residuals(robot, X, Zs)
-    cov = np.full((N, 6, 6), np.nan)
-    if marginals:
-        marg = gtsam.Marginals(graph, values)
+        values.insert(pose_key(k), gtsam.Pose3(M0[k]))
+    if prior.model == "wnoa":
+        V0 = initial_twists(M0, t, prior.min_dt_s)
         for k in range(N):
-            cov[k] = marg.marginalCovariance(k)
-    status = np.array([Status.SMOOTHED if h else Status.BRIDGED for h in has], dtype=object)
+            values.insert(twist_key(k), V0[k])
+
+    dropped = np.zeros((N, m), dtype=bool)
+    gate = None if gate_probability is None else float(np.sqrt(chi2.isf(gate_probability, 1)))
+    history: list = []
+    total_it = 0
+    stops = []
+    prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference")
+    for rnd in range(max_gate_rounds + 1):
+        if rnd:
+            prob.set_measurements(Zg)
+        values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering, max_iterations=max_iterations,
+                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress,
+                                   desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
+        history.extend(rep.error_history)
+        total_it += rep.iterations
+        stops.append(rep.stop_reason)
+        if gate is None or rnd == max_gate_rounds:
+            break
+        lin = prob.linearize_meas(values, jacobians=False)
+        out = np.zeros((N, m), dtype=bool)
+        out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (np.abs(np.nan_to_num(lin.u)) > gate)
+        if not out.any():
+            break
+        frac = out.sum() / max(int(lin.used.sum()), 1)
+        if frac > max_gate_fraction:
+            # so many channels beyond the gate: the model (e.g. a too stiff prior) is wrong, not the channels
+            stops.append(f"gate not applied: {100 * frac:.2g}% of the channel readings are beyond it "
+                         f"(more than {100 * max_gate_fraction:g}%): the motion prior or the noise model does not fit")
+            break
+        dropped |= out
+        Zg = np.where(out, np.nan, Zg)
+    stop_reason = stops[0] if len(stops) == 1 else "; ".join(
+        [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
+                      for i, s in enumerate(stops[1:], 1)])
+
+    timings["solve"] = time.perf_counter() - tic - timings["initial"]
+    M = prob.poses(values)
+    X = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
+    if prior.model == "wnoa":
+        twist = np.array([values.atVector(twist_key(k)) for k in range(N)])
+    else:
+        twist = initial_twists(M, t, prior.min_dt_s)
+    r, _ = measurement_residuals(robot, X, Zs)
+    final = prob.linearize_meas(values, jacobians=False)
+    cost = np.zeros(N)
+    cost[final.rows] = final.cost
+    cov = np.full((N, 6, 6), np.nan)
+    tcov = np.full((N, 6, 6), np.nan)
+    if marginals:
+        t_m = time.perf_counter()
+        S = prob.marginals(values)
+        cov = S[:, :6, :6].copy()
+        if prob.wnoa:
+            tcov = S[:, 6:, 6:].copy()
+        del S
+        timings["marginals"] = time.perf_counter() - t_m
+
+    has = np.isfinite(Zg).any(axis=1)
+    observable, cond = observable_samples(robot, M, Zg, term.max_condition)
+    status = np.empty(N, dtype=object)
+    status[:] = Status.SMOOTHED
+    prior_only = has & ~observable
+    status[prior_only] = Status.PRIOR_ONLY
+    status[~has] = Status.BRIDGED
+    names = np.array(robot.channel_names)
+    flags = np.full(N, "", dtype=object)
+    for i in np.flatnonzero(dropped.any(axis=1) | prior_only):
+        tok = [f"dropped:{c}" for c in names[dropped[i]]]
+        if prior_only[i]:
+            tok.append("prior_only")
+        flags[i] = ";".join(tok)
+    for i in np.flatnonzero(dropped.any(axis=1)):
+        note = "channel(s) rejected by the residual gate: " + ", ".join(names[dropped[i]])
+        message[i] = f"{message[i]}; {note}" if message[i] else note
+    n_used = np.isfinite(Zg).sum(axis=1)
+    for i in np.flatnonzero(prior_only):
+        why = (f"{int(n_used[i])} residuals, need at least 6" if n_used[i] < 6 else
+               f"whitened Jacobian condition number {cond[i]:.3g} > {term.max_condition:g}")
+        note = f"own measurements cannot determine the pose ({why}): pose from the motion prior"
+        message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    return SmoothResult(X, status, np.full(N, it), cov, r, cost, message, stop, history)
+    timings["total"] = time.perf_counter() - tic
+    return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
+                        twist, tcov, flags, dropped, used_prior, psd_est, timings)

@@ -1,0 +1,372 @@
+"""Shared graph building for the smoothers: vectorized measurement linearization, robust
+losses, Gauss-Newton driven from Python (paper eqs. 6-12 over many samples).
+
+All measurement factors of a trajectory are linearized in ONE vectorized model call
+(:func:`cablepose.models.measurements.predict`) and handed to GTSAM as whitened
+``gtsam.JacobianFactor(pose_key, A, b, Unit)`` factors of a ``GaussianFactorGraph``; the motion
+prior stays a graph of C++ factors (:mod:`cablepose.smoothing.motion`) that GTSAM linearizes.
+No Python callback runs inside GTSAM. The ``CustomFactor`` path
+(:func:`reference_graph`, :mod:`cablepose.factors`) is the reference and is tested equal.
+
+Robust losses are applied per channel exactly as GTSAM's ``noiseModel.Robust`` does for a
+one-channel factor (``mEstimator`` reweighting of the whitened system, IRLS): with the
+whitened residual u_i = r_i / sigma_i and the M-estimator weight w(u_i), the channel's row of
+A and b is scaled by sqrt(w(u_i)), and the channel's error is the loss rho(u_i). A per-channel
+robust factor means one bad channel does not down-weight the rest of its sample (a ``Robust``
+model on a bundled factor would: it reweights the whole block by the norm of its error).
+
+Building blocks for other graphs (the sliding window, self-calibration):
+- :func:`linearize_measurements` returns per-sample whitened (A_pose, b) blocks and the row
+  scales that whiten any extra Jacobian columns (e.g. calibration parameters),
+- :func:`add_measurement_factors` adds them to a ``GaussianFactorGraph`` under any pose keys,
+  with up to two extra keys per factor (``extra=[(keys, M), ...]``, M the raw dr/dparam),
+- :func:`gauss_newton` is the step-controlled loop over any (linearize, cost) pair.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from cablepose.models.measurements import predict
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import wrap_angle
+
+__all__ = [
+    "LOSSES",
+    "RobustLoss",
+    "robust_loss",
+    "LinearizedMeasurements",
+    "linearize_measurements",
+    "add_measurement_factors",
+    "pose_matrices",
+    "SolveReport",
+    "gauss_newton",
+    "reference_graph",
+    "unit_noise",
+]
+
+LOSSES = ("none", "huber", "cauchy")
+#: Default M-estimator thresholds (in whitened units): the 95%-efficiency constants.
+DEFAULT_THRESHOLD = {"huber": 1.345, "cauchy": 2.3849}
+#: A full Gauss-Newton step whose cost change is below this (relative) is at round-off level.
+ROUNDOFF = 1e-12
+
+
+@dataclass(frozen=True)
+class RobustLoss:
+    """An M-estimator on whitened residuals u, with GTSAM's formulas (``mEstimator``):
+    Huber: rho = u^2/2 (|u| <= k), k|u| - k^2/2 else; w = 1 or k/|u|.
+    Cauchy: rho = k^2/2 log(1 + (u/k)^2); w = 1 / (1 + (u/k)^2).
+    none: rho = u^2/2, w = 1."""
+
+    name: str = "none"
+    threshold: float = 1.0
+
+    def __post_init__(self):
+        if self.name not in LOSSES:
+            raise ValueError(f"loss: expected one of {LOSSES}, got {self.name!r}")
+        if not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise ValueError(f"loss threshold: must be a finite number > 0, got {self.threshold}")
+
+    def rho(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        k = self.threshold
+        if self.name == "huber":
+            a = np.abs(u)
+            return np.where(a <= k, 0.5 * u * u, k * a - 0.5 * k * k)
+        if self.name == "cauchy":
+            return 0.5 * k * k * np.log1p((u / k) ** 2)
+        return 0.5 * u * u
+
+    def weight(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        k = self.threshold
+        if self.name == "huber":
+            a = np.abs(u)
+            with np.errstate(divide="ignore"):
+                return np.where(a <= k, 1.0, k / a)
+        if self.name == "cauchy":
+            return 1.0 / (1.0 + (u / k) ** 2)
+        return np.ones_like(u)
+
+    def noise_model(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        """The equivalent GTSAM noise model (``Robust`` around ``base``; ``base`` for none)."""
+        if self.name == "huber":
+            return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.threshold), base)
+        if self.name == "cauchy":
+            return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.threshold), base)
+        return base
+
+
+def robust_loss(loss: "str | RobustLoss | None", threshold: float | None = None) -> RobustLoss:
+    """A :class:`RobustLoss` by name (``none``, ``huber``, ``cauchy``), default thresholds
+    :data:`DEFAULT_THRESHOLD`."""
+    if isinstance(loss, RobustLoss):
+        return loss
+    name = "none" if loss is None else str(loss)
+    if name not in LOSSES:
+        raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
+    return RobustLoss(name, DEFAULT_THRESHOLD.get(name, 1.0) if threshold is None else float(threshold))
+
+
+@functools.lru_cache(maxsize=64)
+def unit_noise(dim: int) -> gtsam.noiseModel.Unit:
+    """Shared unit noise model (the linear factors are whitened already)."""
+    return gtsam.noiseModel.Unit.Create(int(dim))
+
+
+@dataclass(frozen=True, eq=False)
+class LinearizedMeasurements:
+    """Whitened, robust-reweighted measurement blocks of K samples.
+
+    Row k is sample ``rows[k]``; columns are the channels ``channels`` (the channels used by
+    any sample). Unused (missing, dropped) channels of a row have zero rows in A and b.
+    The linear factor of row k is 1/2 ||A_k dxi - b_k||^2 with dxi the pose tangent [omega, v],
+    which equals GTSAM's linearization of per-channel factors with a ``Robust`` noise model.
+    """
+
+    rows: np.ndarray  # (K,) sample indices
+    channels: np.ndarray  # (c,) channel indices
+    A: np.ndarray | None  # (K, c, 6) sqrt(w) J / sigma (None without Jacobians)
+    b: np.ndarray  # (K, c) -sqrt(w) u
+    row_scale: np.ndarray  # (K, c) sqrt(w) / sigma (0 unused): whitens extra raw Jacobian columns
+    u: np.ndarray  # (K, c) whitened residual r / sigma, NaN where unused
+    weight: np.ndarray  # (K, c) IRLS weight, 0 where unused
+    used: np.ndarray  # (K, c) bool
+    valid: np.ndarray  # (K,) the model is valid on every used channel
+    cost: np.ndarray  # (K,) sum of rho(u) over the used channels (inf where not valid)
+    residuals: np.ndarray  # (K, c) r = h - z (m, rad), NaN where unused
+
+    @property
+    def total_cost(self) -> float:
+        return float(self.cost.sum())
+
+
+def pose_matrices(values: gtsam.Values, keys=None) -> np.ndarray:
+    """(N, 4, 4) matrices of the Pose3 in ``values`` (all, in key order, or those of ``keys``)."""
+    if keys is None:
+        E = gtsam.utilities.extractPose3(values)
+        M = np.zeros((E.shape[0], 4, 4))
+        M[:, :3, :3] = E[:, :9].reshape(-1, 3, 3)
+        M[:, :3, 3] = E[:, 9:]
+        M[:, 3, 3] = 1.0
+        return M
+    return np.array([values.atPose3(int(k)).matrix() for k in keys]).reshape(-1, 4, 4)
+
+
+def linearize_measurements(
+    robot: Robot,
+    world_T_platform: np.ndarray,
+    Z: np.ndarray,
+    *,
+    loss: RobustLoss | str | None = None,
+    rows: np.ndarray | None = None,
+    jacobians: bool = True,
+    std: np.ndarray | None = None,
+) -> LinearizedMeasurements:
+    """Linearize the measurements of many samples in one vectorized model call (eq. 6).
+
+    ``world_T_platform`` (K, 4, 4) poses of the samples ``rows`` (default 0..K-1); ``Z``
+    (K, m) their measurements in channel order, NaN = missing or dropped (non-finite values
+    are treated as missing). ``std``: (m,) or (K, m) channel standard deviations (default the
+    robot's). Residuals r = h - z with angles wrapped; u = r / sigma; IRLS weights w(u) of
+    ``loss``. Rows whose model is invalid on a used channel get ``valid`` False, cost inf and
+    zero blocks."""
+    L = robust_loss(loss)
+    M = np.asarray(world_T_platform, dtype=float).reshape(-1, 4, 4)
+    Z = np.asarray(Z, dtype=float)
+    K = M.shape[0]
+    if Z.shape != (K, robot.n_channels):
+        raise ValueError(f"Z: expected ({K}, {robot.n_channels}), got {Z.shape}")
+    used_all = np.isfinite(Z)
+    channels = np.flatnonzero(used_all.any(axis=0))
+    used = used_all[:, channels]
+    sig = robot.channel_std if std is None else np.asarray(std, dtype=float)
+    sig = np.broadcast_to(sig, Z.shape)[:, channels]
+    pred = predict(robot, M[:, :3, :3], M[:, :3, 3], jacobians=jacobians)
+    h = pred.h[:, channels]
+    r = h - Z[:, channels]
+    ang = robot.angle_channels[channels]
+    r[:, ang] = wrap_angle(r[:, ang])
+    valid = np.where(used, pred.valid[:, channels], True).all(axis=1)
+    ok = used & valid[:, None]
+    u = np.where(ok, r / sig, np.nan)
+    uz = np.where(ok, u, 0.0)
+    w = np.where(ok, L.weight(uz), 0.0)
+    sw = np.sqrt(w)
+    cost = np.where(ok, L.rho(uz), 0.0).sum(axis=1)
+    cost[~valid] = np.inf
+    row_scale = sw / sig
+    b = -sw * uz
+    A = None
+    if jacobians:
+        A = pred.J[:, channels] * row_scale[..., None]
+    r = np.where(ok, r, np.nan)
+    rws = np.arange(K) if rows is None else np.asarray(rows, dtype=np.intp)
+    return LinearizedMeasurements(rws, channels, A, b, row_scale, u, w, ok, valid, cost, r)
+
+
+def add_measurement_factors(
+    gfg: gtsam.GaussianFactorGraph,
+    lin: LinearizedMeasurements,
+    keys,
+    *,
+    extra=None,
+    compact: bool = True,
+) -> int:
+    """Add one whitened ``JacobianFactor`` per row of ``lin`` (rows with a used channel and a
+    valid model) on pose key ``keys[k]``. Returns the number of factors added.
+
+    ``extra``: up to two ``(extra_keys, M)`` pairs: ``extra_keys`` an int or (K,) ints, ``M``
+    (K, c, d) the raw (unwhitened) Jacobian of the residuals r w.r.t. that variable (for
+    example -I columns of calibration offsets); they are whitened and reweighted here with
+    ``lin.row_scale``. ``compact``: leave the zero rows of unused channels out of each factor.
+    """
+    keys = np.broadcast_to(np.asarray(keys, dtype=np.int64), lin.rows.shape)
+    ex = []
+    for ek, Mx in (extra or []):
+        Mx = np.asarray(Mx, dtype=float)
+        if Mx.ndim != 3 or Mx.shape[:2] != lin.b.shape:
+            raise ValueError(f"extra Jacobian: expected ({lin.b.shape[0]}, {lin.b.shape[1]}, d), got {Mx.shape}")
+        ex.append((np.broadcast_to(np.asarray(ek, dtype=np.int64), lin.rows.shape), Mx * lin.row_scale[..., None]))
+    if len(ex) > 2:
+        raise ValueError("add_measurement_factors: at most two extra keys per factor")
+    A, b = lin.A, lin.b
+    active = lin.valid & lin.used.any(axis=1)
+    full = lin.used.all(axis=1)
+    count = 0
+    c = lin.channels.size
+    for k in np.flatnonzero(active):
+        if compact and not full[k]:
+            sel = np.flatnonzero(lin.used[k])
+            Ak, bk, exk = A[k, sel], b[k, sel], [(kk[k], Mx[k, sel]) for kk, Mx in ex]
+            model = unit_noise(sel.size)
+        else:
+            Ak, bk, exk = A[k], b[k], [(kk[k], Mx[k]) for kk, Mx in ex]
+            model = unit_noise(c)
+        if not exk:
+            gfg.add(gtsam.JacobianFactor(int(keys[k]), Ak, bk, model))
+        elif len(exk) == 1:
+            gfg.add(gtsam.JacobianFactor(int(keys[k]), Ak, int(exk[0][0]), exk[0][1], bk, model))
+        else:
+            gfg.add(gtsam.JacobianFactor(int(keys[k]), Ak, int(exk[0][0]), exk[0][1], int(exk[1][0]), exk[1][1],
+                                         bk, model))
+        count += 1
+    return count
+
+
+@dataclass
+class SolveReport:
+    """How a Gauss-Newton solve ended. ``stop_reason`` is one of: ``converged (relative
+    decrease < rel_tol)``, ``converged (step < step_tol)``, ``converged (cost change at
+    round-off level)`` (no step lowers the cost, and the full step changes it by less than
+    :data:`ROUNDOFF` relative), ``iteration limit``, ``no error decrease along the step``,
+    ``invalid geometry at the initial values``."""
+
+    iterations: int = 0
+    stop_reason: str = ""
+    converged: bool = False
+    error_history: list = field(default_factory=list)
+
+
+def gauss_newton(
+    values: gtsam.Values,
+    linearize: Callable[[gtsam.Values], gtsam.GaussianFactorGraph],
+    cost: Callable[[gtsam.Values], float],
+    ordering: gtsam.Ordering | None = None,
+    *,
+    max_iterations: int = 20,
+    rel_tol: float = 1e-6,
+    step_tol: float = 1e-8,
+    max_halvings: int = 10,
+    progress: bool = False,
+    desc: str = "smooth",
+) -> tuple[gtsam.Values, SolveReport]:
+    """Gauss-Newton with step halving, driven from Python (GTSAM's optimizers would copy the
+    Values for every Python callback, see GTSAM_NOTES).
+
+    Each iteration: ``gfg = linearize(values)``, ``delta`` from its sequential elimination in
+    ``ordering`` (GTSAM's COLAMD and multifrontal elimination when ``ordering`` is None), then the
+    largest of 1, 1/2, 1/4, ... (``max_halvings`` halvings) whose ``cost(values.retract(a
+    delta))`` does not exceed the current cost is accepted. Stopping rule, checked after each
+    accepted step: the relative cost decrease is below ``rel_tol``, or the largest step
+    component (rad, m, rad/s, m/s) is below ``step_tol``; otherwise ``max_iterations``.
+    A step that no halving makes acceptable stops the solve at the current values (converged
+    if the full step changed the cost only at round-off level). ``cost``
+    returns inf where the model is invalid. Robust losses: ``linearize`` recomputes the IRLS
+    weights at each iterate, as GTSAM does.
+    """
+    err = float(cost(values))
+    rep = SolveReport(error_history=[err])
+    if not np.isfinite(err):
+        rep.stop_reason = "invalid geometry at the initial values"
+        return values, rep
+    rep.stop_reason = "iteration limit"
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_iterations, desc=desc, unit="iter")
+    try:
+        while rep.iterations < max_iterations:
+            gfg = linearize(values)
+            # sequential elimination in the given (chain) order is faster than multifrontal here
+            delta = gfg.eliminateSequential(ordering).optimize() if ordering is not None else gfg.optimize()
+            alpha, accepted, full_err = 1.0, False, None
+            for _ in range(max_halvings + 1):
+                cand = values.retract(delta if alpha == 1.0 else delta.scale(alpha))
+                new_err = float(cost(cand))
+                full_err = new_err if full_err is None else full_err
+                if new_err <= err:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                if abs(full_err - err) <= ROUNDOFF * max(abs(err), 1.0):
+                    rep.stop_reason, rep.converged = "converged (cost change at round-off level)", True
+                else:
+                    rep.stop_reason = "no error decrease along the step"
+                break
+            rep.iterations += 1
+            rel = (err - new_err) / max(err, 1e-300)
+            dv = delta.vector()
+            max_step = float(np.abs(dv).max()) * alpha if dv.size else 0.0
+            values, err = cand, new_err
+            rep.error_history.append(err)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(error=f"{err:.6g}")
+            if rel < rel_tol:
+                rep.stop_reason, rep.converged = "converged (relative decrease < rel_tol)", True
+                break
+            if max_step < step_tol:
+                rep.stop_reason, rep.converged = "converged (step < step_tol)", True
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    return values, rep
+
+
+def reference_graph(robot: Robot, Z: np.ndarray, keys, loss: RobustLoss | str | None = None
+                    ) -> gtsam.NonlinearFactorGraph:
+    """The reference path: one ``PoseMeasurementFactor`` (Python callback) per finite channel
+    of every row of ``Z`` on pose key ``keys[k]``, with the robust loss as GTSAM's
+    ``noiseModel.Robust``. Slow; for tests."""
+    from cablepose.factors import PoseMeasurementFactor
+    from cablepose.models.measurements import PoseModelCache
+
+    L = robust_loss(loss)
+    cache = PoseModelCache(robot, size=8)
+    g = gtsam.NonlinearFactorGraph()
+    std = robot.channel_std
+    for k, key in enumerate(np.asarray(keys)):
+        for c in np.flatnonzero(np.isfinite(Z[k])):
+            nm = L.noise_model(gtsam.noiseModel.Diagonal.Sigmas(std[[c]]))
+            g.add(PoseMeasurementFactor(int(key), robot, [c], [Z[k, c]], [std[c]], cache=cache, noise_model=nm))
+    return g
