@@ -37,6 +37,7 @@ def estimate_frame(
     residuals=None,
     message=None,
     flags=None,
+    twist=None,
 ) -> pd.DataFrame:
     t = np.asarray(t, dtype=float)
     N = t.size
@@ -65,6 +66,10 @@ def estimate_frame(
         R = np.asarray(residuals, dtype=float).reshape(N, robot.n_channels)
         for j, name in enumerate(robot.channel_names):
             cols[f"r_{name}"] = R[:, j]
+    if twist is not None:  # smoothers: body-frame twist, wx wy wz (rad/s), vx vy vz (m/s)
+        W = np.asarray(twist, dtype=float).reshape(N, 6)
+        for j, name in enumerate(("wx", "wy", "wz", "vx", "vy", "vz")):
+            cols[name] = W[:, j]
     return pd.DataFrame(cols)
 
 
