@@ -11,6 +11,7 @@ from cablepose.models.measurements import predict, residuals
 from cablepose.models.observability import channel_mask, observability
 from cablepose.models.robot import load_robot
 from cablepose.models.rotations import rotation_from_rpy
+from cablepose.sim.statics import solve_statics
 
 ROOT = Path(__file__).resolve().parents[1]
 POSES = np.array([[0.0, 0.0, 0.6, 0.0, 0.0, 0.0], [0.3, -0.4, 0.9, 0.05, -0.03, 0.02], [-0.5, 0.2, 0.2, -0.04, 0.06, 0.0]])
@@ -69,3 +70,22 @@ def test_channel_mask_attitude_subsets():
     assert channel_mask(robot, "sl", ("yaw",)).sum() == 9
     with pytest.raises(ValueError, match="attitude"):
         channel_mask(robot, "li", ("heading",))
+
+
+def test_si_design_robot_file_loads_and_si_is_full_rank_where_the_prototype_is_not():
+    path = ROOT / "data" / "robots" / "irma_4cable_si_design.toml"
+    design = load_robot(path)
+    proto = load_robot()
+    assert np.allclose(design.entry_points_m, proto.entry_points_m)  # same frame, new pulley frames
+    # controlled x, y, z, yaw inside the prototype's static workspace, from its corners to its centre
+    controlled = np.array([[0.0, 0.0, 0.5, 0.0], [-0.7, 0.9, 1.2, 0.0], [-0.5, 0.7, -0.4, np.deg2rad(1.0)],
+                           [0.5, -0.7, -0.2, np.deg2rad(1.0)], [-0.5, 0.5, 1.2, 0.0], [-0.3, -0.5, -0.4, 0.0]])
+    st_p = solve_statics(proto, controlled)
+    st_d = solve_statics(design, controlled, initial=st_p.xyz_rpy)
+    assert st_p.in_workspace(proto).all() and st_d.converged.all()
+    assert observability(proto, st_p.xyz_rpy, "si").rank_deficient.all()
+    si = observability(design, st_d.xyz_rpy, "si")
+    assert not si.rank_deficient.any() and np.all(si.condition < 1e3)
+    sli_d = observability(design, st_d.xyz_rpy, "sli").position_bound_m
+    sli_p = observability(proto, st_p.xyz_rpy, "sli").position_bound_m
+    assert np.all(sli_d <= 1.1 * sli_p)
