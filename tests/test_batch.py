@@ -121,3 +121,29 @@ def test_initial_guesses_without_sequential_dependency(robot):
     assert b.ok.mean() > 0.99
     with pytest.raises(ValueError, match="initial guess method"):
         initial_guesses(robot, sim.measurements, term, method="magic")
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_batch_equals_gtsam_robust_path(robot, loss):
+    """IRLS in numpy and GTSAM's noiseModel.Robust on per-channel factors: same iterates."""
+    from cablepose.solvers.dk import solve_sample
+    from cablepose.solvers.termination import set_a
+
+    rng = np.random.default_rng(12)
+    poses = random_workspace_poses(rng, 12)
+    Z = predict(robot, rotation_from_rpy(poses[:, 3:]), poses[:, :3]).h + rng.normal(size=(12, 11)) * robot.channel_std
+    Z[::3, 1] += 0.05  # outliers
+    Z[1::3, 6] += 0.3
+    G = np.array([xyz_rpy_from_pose(perturbed_guess(rng, p, 0.03, 5.0)) for p in poses])
+    term = set_a(1e-12, step_tol=1e-10, grad_tol=1e-9)
+    b = solve_batch(robot, Z, term, G, loss=loss, faults=None, plausibility=None)
+    for i in range(12):
+        a = solve_sample(robot, Z[i], G[i], term, loss=loss)
+        assert a.status is b.status[i] and a.iterations == b.iterations[i]
+        np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy[i], atol=1e-10)
+        np.testing.assert_allclose(a.covariance, b.covariance[i], rtol=1e-6, atol=1e-14)
+        assert a.cost == pytest.approx(b.cost[i], rel=1e-8)
+    # the robust fits resist the outliers that move least squares
+    ls = solve_batch(robot, Z, term, G, loss="none", faults=None, plausibility=None)
+    err = lambda tr: np.linalg.norm(tr.xyz_rpy[::3, :3] - poses[::3, :3], axis=1).mean()  # noqa: E731
+    assert err(b) < err(ls)

@@ -291,7 +291,8 @@ def test_mirror_jump_after_yaw_dropout_is_prevented(robot):
     Z, truth = d["Z"], d["truth"]
     ztop = robot.entry_points_m[:, 2].min()
     paper = paper_setting("B-3sigma", robot)
-    old = solve_trajectory(robot, Z, paper, d["initial_warm"], sensors="li", plausibility=None)
+    old = solve_trajectory(robot, Z, paper, d["initial_warm"], sensors="li", plausibility=None, faults=None,
+                           loss="none")
     assert (old.ok & (old.xyz_rpy[:, 2] > ztop)).sum() > 20  # the defect, reproduced: "solved" above the pulleys
     from cablepose.solvers.plausibility import plausibility_codes
 

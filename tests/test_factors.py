@@ -148,3 +148,47 @@ def test_debug_mode_validates_output(robot):
         mf._check(np.zeros((2, 6)), np.zeros(3))
     with pytest.raises(FloatingPointError, match="finite"):
         mf._check(None, np.array([np.nan]))
+
+
+def test_robust_loss_formulas_match_gtsam_mestimators():
+    from cablepose.solvers.robust import RobustLoss
+
+    e = np.linspace(-12, 12, 97)
+    for name, make in (("huber", gtsam.noiseModel.mEstimator.Huber.Create),
+                       ("cauchy", gtsam.noiseModel.mEstimator.Cauchy.Create)):
+        for k in (1.0, 1.345, 2.385, 4.0):
+            loss, est = RobustLoss(name, k), make(k)
+            np.testing.assert_allclose(loss.weight(e), [est.weight(x) for x in e], rtol=1e-12)
+            np.testing.assert_allclose(loss.rho(e), [est.loss(x) for x in e], rtol=1e-12, atol=1e-15)
+    none = RobustLoss("none")
+    np.testing.assert_allclose(none.weight(e), 1.0)
+    np.testing.assert_allclose(none.rho(e), 0.5 * e * e)
+    with pytest.raises(ValueError, match="loss"):
+        RobustLoss("tukey")
+    with pytest.raises(ValueError, match="tuning constant"):
+        RobustLoss("huber", -1.0)
+
+
+def test_robust_one_channel_factor_reweights_like_irls(robot):
+    """GTSAM's Robust model on a one-channel factor scales the whitened row by sqrt(w(e)): the
+    linearized system equals the numpy IRLS rows used by the batch path."""
+    from cablepose.solvers.robust import RobustLoss, robust_noise_model
+
+    rng = np.random.default_rng(11)
+    pose_vec = random_workspace_poses(rng, 1)[0]
+    T = pose_from_xyz_rpy(pose_vec)
+    pred = predict(robot, T.rotation().matrix(), T.translation())
+    values = gtsam.Values()
+    values.insert(3, T)
+    for name in ("huber", "cauchy"):
+        loss = RobustLoss(name)
+        for c, off in ((0, 0.02), (5, 0.001), (9, 0.05)):
+            s = robot.channel_std[c]
+            z = pred.h[0, c] + off
+            f = PoseMeasurementFactor(3, robot, [c], [z], [s], noise_model=robust_noise_model(loss, float(s)))
+            A, b = f.linearize(values).jacobian()
+            e = (pred.h[0, c] - z) / s
+            sw = np.sqrt(loss.weight(np.array([e])))[0]
+            np.testing.assert_allclose(A[0], sw * pred.J[0, c] / s, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(b[0], -sw * e, rtol=1e-9)
+            assert f.error(values) == pytest.approx(float(loss.rho(np.array([e]))[0]), rel=1e-9)

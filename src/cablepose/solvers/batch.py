@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 
@@ -22,9 +22,11 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.dk import DKTrajectory, _merge_report, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
@@ -80,9 +82,9 @@ def initial_guesses(
     keys = np.unique(np.r_[np.arange(0, N, max(1, int(stride))), N - 1]) if N else np.arange(0)
     key_guess, key_ok = guess_from_imu_and_lengths(robot, Zm[keys])
     if key_ok.all():  # no sequential pass at all: batch DK on the keys from their IMU/length guesses
-        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1)
+        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None)
     else:  # sequential warm start along the keys
-        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False)
+        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None)
     good = dec.ok
     if not good.any():
         return np.tile(np.asarray(first_guess, dtype=float), (N, 1))
@@ -106,6 +108,9 @@ def solve_batch(
     guess_stride: int = 50,
     workers: int | None = None,
     plausibility: PlausibilityCheck | None = PlausibilityCheck(),
+    loss=DEFAULT_LOSS,
+    faults: FaultSettings | None = FaultSettings(),
+    t=None,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -119,9 +124,38 @@ def solve_batch(
     (:func:`~cablepose.solvers.plausibility.plausibility_codes`); an implausible one is solved
     again from :func:`~cablepose.solvers.guess.guess_from_imu_and_lengths` (flag ``reseeded``
     when that is plausible) and otherwise gets ``Status.IMPLAUSIBLE`` and a NaN pose. None: off.
+    ``loss``: robust loss per channel (IRLS, the same weights as GTSAM's ``noiseModel.Robust`` on
+    one-channel factors in :func:`~cablepose.solvers.dk.solve_sample`).
+    ``faults``, ``t``: fault detection and the per-sample gate, as in
+    :func:`~cablepose.solvers.dk.solve_trajectory` (only the rows the gate hits are solved again).
     """
+    loss = as_loss(loss)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    report = None
+    if faults is not None and N:
+        tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
+        pre = range_mask(robot, Z) | frozen_mask(robot, Z, faults)
+        Zp = np.where(pre, np.nan, Z)
+        if initial is None:
+            initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
+        X0 = np.asarray(initial, dtype=float)
+        ls = loss if not loss.active else RobustLoss()
+        first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
+                            plausibility=plausibility, loss=ls, faults=None)
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy)
+        Z = report.apply(Z)
+        redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
+        out = first
+        if redo.size:
+            start = first.xyz_rpy[redo]
+            start = np.where(np.isfinite(start).all(axis=1, keepdims=True), start, X0[redo])
+            again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
+                                plausibility=plausibility, loss=loss, faults=None)
+            out = _assign(first, redo, again)
+        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate)
+        _merge_report(out, report)
+        return out
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
                          f"the robot has {m} channels")
@@ -134,18 +168,69 @@ def solve_batch(
     # blocks of rows keep every temporary small (reused memory, no page faults on big arrays)
     blocks = [slice(a, min(N, a + _BLOCK)) for a in range(0, N, _BLOCK)] or [slice(0, 0)]
     if workers == 1 or len(blocks) == 1:
-        parts = [_solve_rows(robot, Z[b], termination, X0[b], covariance) for b in blocks]
+        parts = [_solve_rows(robot, Z[b], termination, X0[b], covariance, loss) for b in blocks]
     else:
         with ThreadPoolExecutor(workers) as pool:
-            parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance), blocks))
+            parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance, loss), blocks))
     out = parts[0] if len(parts) == 1 else DKTrajectory(
         *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
     if plausibility is not None:
-        out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility)
+        out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss)
     return out
 
 
-def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check) -> DKTrajectory:
+def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None) -> DKTrajectory:
+    """A copy of ``out`` with ``rows`` (or ``rows[mask]``) taken from ``new`` (aligned with rows)."""
+    sel = np.ones(rows.size, dtype=bool) if mask is None else mask
+    cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
+    for name in cols:
+        cols[name][rows[sel]] = getattr(new, name)[sel]
+    return DKTrajectory(**cols)
+
+
+def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate) -> DKTrajectory:
+    """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`."""
+    if gate is None:
+        return out
+    std = robot.channel_std
+    names = robot.channel_names
+    Z = np.array(Z, dtype=float)
+    dropped = [[] for _ in range(Z.shape[0])]
+    live = np.array([s.has_pose for s in out.status], dtype=bool)
+    for _ in range(Z.shape[1]):
+        j = gate_order(out.residuals, std, gate)
+        j[~live] = -1
+        rows = np.flatnonzero(j >= 0)
+        if not rows.size:
+            break
+        Zr = Z[rows].copy()
+        Zr[np.arange(rows.size), j[rows]] = np.nan
+        again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss)
+        good = np.array([s.has_pose for s in again.status], dtype=bool)
+        flags = np.array(out.flags, copy=True)
+        message = np.array(out.message, copy=True)
+        for q, g in zip(rows, good):
+            nm = names[j[q]]
+            if g:
+                dropped[q].append(nm)
+            else:
+                flags[q] = add_flag(flags[q], f"suspect:{nm}")
+                message[q] = (message[q] + "; " if message[q] else "") + f"{nm} beyond the fault gate but needed"
+                live[q] = False
+        out = replace(out, flags=flags, message=message)
+        out = _assign(out, rows, again, good)
+        Z[rows[good]] = Zr[good]
+    flags = np.array(out.flags, copy=True)
+    message = np.array(out.message, copy=True)
+    for q in np.flatnonzero([bool(d) for d in dropped]):
+        for nm in dropped[q]:
+            flags[q] = add_flag(flags[q], f"dropped:{nm}")
+        msg = f"dropped {', '.join(dropped[q])} (whitened residual > {gate:g})"
+        message[q] = f"{message[q]}; {msg}" if message[q] else msg
+    return replace(out, flags=flags, message=message)
+
+
+def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check, loss) -> DKTrajectory:
     has = np.array([s.has_pose for s in out.status], dtype=bool)
     codes = np.zeros(len(has), dtype=np.int64)
     if has.any():
@@ -158,7 +243,7 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
     fresh = seed_ok & ~np.all(np.isclose(seeds, X0[bad]), axis=1)
     if fresh.any():
         rows = bad[fresh]
-        again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance)
+        again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance, loss)
         has2 = np.array([s.has_pose for s in again.status], dtype=bool)
         codes2 = np.zeros(rows.size, dtype=np.int64)
         if has2.any():
@@ -181,7 +266,8 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
     return DKTrajectory(**cols)
 
 
-def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool) -> DKTrajectory:
+def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
+                loss: RobustLoss = RobustLoss()) -> DKTrajectory:
     N, m = Z.shape
     std = robot.channel_std
     inv_std = 1.0 / std
@@ -217,13 +303,19 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         # 2. whitened problem; unused channels get zero rows
         wmask = u * inv_std
         rw = np.where(u, r, 0.0) * inv_std
+        if loss.active:  # IRLS: scale the whitened rows by sqrt(w(e)), as GTSAM's Robust model
+            c = loss.rho(rw).sum(axis=1)
+            sw = np.sqrt(loss.weight(rw))
+            rw *= sw
+            wmask = wmask * sw
+        else:
+            c = 0.5 * (rw * rw).sum(axis=1)
         Jw = pred.J  # ours: whiten in place
         Jw *= wmask[..., None]
         if bad_geo.any() or not u.all():
             Jw[~(u & pred.valid)] = 0.0
         grad = np.einsum("nki,nk->ni", Jw, rw)
         gn = np.sqrt((grad * grad).sum(axis=1))
-        c = 0.5 * (rw * rw).sum(axis=1)
         H = Jw.transpose(0, 2, 1) @ Jw
         # 3. rank: condition number of the whitened Jacobian, sqrt of that of J^T Q^-1 J
         if bad_geo.any():

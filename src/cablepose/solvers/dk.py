@@ -31,6 +31,8 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order
+from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
@@ -57,8 +59,8 @@ class DKResult:
     world_T_platform: gtsam.Pose3 | None
     xyz_rpy: np.ndarray  # [x, y, z, roll, pitch, yaw]; NaN unless ok
     residuals: np.ndarray  # (m,) at the last iterate
-    cost: float  # f = 1/2 r^T Q^-1 r (eq. 7)
-    grad_norm: float  # ||J^T Q^-1 r|| (eq. 10)
+    cost: float  # f = 1/2 r^T Q^-1 r (eq. 7); with a robust loss sum_i rho(r_i / sigma_i)
+    grad_norm: float  # ||J^T Q^-1 r|| (eq. 10); with a robust loss ||J^T W r||
     step_norm: float  # ||dzeta|| of the last step (inf before any step)
     covariance: np.ndarray  # (6, 6) (J^T Q^-1 J)^-1 in the tangent [omega, v]; NaN unless ok
     condition: float  # condition number of the whitened Jacobian at the last iterate
@@ -78,6 +80,7 @@ def sample_graph(
     cache: PoseModelCache,
     term: Termination | None = None,
     grouping: str = "sample",
+    loss: RobustLoss | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """Factor graph of one sample from whatever measurements it has (NaN = missing).
 
@@ -87,12 +90,23 @@ def sample_graph(
     ``grouping="sample"`` (default): one PoseMeasurementFactor with every available channel.
     All give the same Gauss-Newton steps; fewer factors mean fewer Python callbacks per
     iteration (sample: 2, channel: 18 for sensor set sli).
+
+    With an active robust ``loss`` every channel (each attitude angle too) is its own factor with
+    GTSAM's ``noiseModel.Robust`` (the robust weight is per factor, so one bad channel does not
+    down-weight the others); ``grouping`` is then ignored.
     """
     n = robot.n_cables
     thr = None if term is None else term.residual_tol
     std = robot.channel_std
     graph = gtsam.NonlinearFactorGraph()
     avail = np.isfinite(z)
+    if loss is not None and loss.active:
+        for c in np.flatnonzero(avail):
+            c = int(c)
+            graph.add(PoseMeasurementFactor(key, robot, [c], z[c : c + 1], std[c : c + 1],
+                                            None if thr is None else thr[c : c + 1], cache,
+                                            noise_model=robust_noise_model(loss, float(std[c]))))
+        return graph
     if grouping == "channel":
         for i in np.flatnonzero(avail[:n]):
             graph.add(CableLengthFactor(key, robot, int(i), z[i], std[i], None if thr is None else thr[i], cache))
@@ -154,13 +168,18 @@ def solve_sample(
     cache: PoseModelCache | None = None,
     covariance: bool = True,
     grouping: str = "sample",
+    loss="none",
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
     ``measurement``: (m,) in channel order (l_1..l_n, sigma_1..sigma_n, roll, pitch, yaw),
     m and rad, NaN where missing. ``sensors`` (e.g. ``"li"``) drops the other channels.
     ``initial``: gtsam.Pose3 or [x, y, z, roll, pitch, yaw]. ``grouping``: see :func:`sample_graph`.
+    ``loss``: robust loss per channel (:func:`~cablepose.solvers.robust.as_loss`: ``"none"``,
+    ``"huber"``, ``"cauchy"`` or a RobustLoss with its k); cost, gradient, condition number and
+    covariance are then those of the reweighted problem (IRLS weights at the iterate).
     """
+    loss = as_loss(loss)
     if grouping not in GROUPINGS:
         raise ValueError(f"grouping: expected one of {GROUPINGS}, got {grouping!r}")
     m = robot.n_channels
@@ -196,9 +215,15 @@ def solve_sample(
                            "an attachment point is inside a pulley circle or pitch is +-90 deg")
         rw = r[used] / std_used
         Jw = J[used] / std_used[:, None]
+        if loss.active:  # IRLS: the whitened system scaled by sqrt(w), as GTSAM's Robust model
+            sw = np.sqrt(loss.weight(rw))
+            cost = float(loss.rho(rw).sum())
+            rw = rw * sw
+            Jw = Jw * sw[:, None]
+        else:
+            cost = 0.5 * float(rw @ rw)
         grad = Jw.T @ rw
         grad_norm = float(np.sqrt(grad @ grad))
-        cost = 0.5 * float(rw @ rw)
         cond = condition_number(Jw)
         if not cond <= termination.max_condition:
             return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
@@ -221,7 +246,7 @@ def solve_sample(
                 values.insert(key, pose)
                 params = gtsam.GaussNewtonParams()
                 params.setMaxIterations(termination.max_iterations + 1)
-                graph = sample_graph(robot, z, key, cache, termination, grouping)
+                graph = sample_graph(robot, z, key, cache, termination, grouping, loss)
                 optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
             optimizer.iterate()
             new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
@@ -321,6 +346,9 @@ def solve_trajectory(
     covariance: bool = True,
     grouping: str = "sample",
     plausibility: PlausibilityCheck | None = PlausibilityCheck(),
+    loss=DEFAULT_LOSS,
+    faults: FaultSettings | None = FaultSettings(),
+    t=None,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -340,10 +368,25 @@ def solve_trajectory(
     :data:`PLAUSIBILITY_BLOCK` rows (rows after a re-solved one are re-solved too). A re-seeded
     solution that is still implausible gets ``Status.IMPLAUSIBLE`` and a NaN pose; a row solved
     plausibly only after re-seeding carries the flag ``reseeded``. ``plausibility=None``
-    switches the check off (the paper's plain warm start).
+    switches the check off (the paper's plain warm start). ``loss``: see :func:`solve_sample`.
+
+    ``faults`` (:class:`~cablepose.solvers.faults.FaultSettings`; None: off): readings the
+    log-wide detectors call bad (range, frozen, slip; ``t`` (N,) s sets the slip window, default
+    100 Hz) are treated as missing, and after each solve the channel with the largest whitened
+    residual beyond ``faults.gate`` is dropped and the sample re-solved, while more than 6
+    residuals remain and the result stays a solution. Affected rows name the dropped channels in
+    ``message`` and carry flags ``range:<ch>``, ``frozen:<ch>``, ``slip:<ch>``, ``dropped:<ch>``
+    (``suspect:<ch>`` where dropping it left no solution, so the row keeps it).
     """
+    loss = as_loss(loss)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
+    report = None
+    if faults is not None and N:
+        tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
+        report = detect_channel_faults(robot, tt, Z, settings=faults)
+        Z = report.apply(Z)
+    gate = None if faults is None else faults.gate
     cache = PoseModelCache(robot)
     first = _as_pose(initial)
     first_vec = xyz_rpy_from_pose(first)
@@ -392,7 +435,8 @@ def solve_trajectory(
                 guess = last_good
             if reseed:
                 guess = seed_for(i, last)
-            res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping)
+            res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
+                               loss=loss)
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -400,7 +444,10 @@ def solve_trajectory(
                     reseed = True
                     forced[i] = True
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
-                                       covariance=covariance, grouping=grouping)
+                                       covariance=covariance, grouping=grouping, loss=loss)
+            if gate is not None and res.status.has_pose:
+                res = _gated(robot, Z[i], res, termination, gate, cache=cache, covariance=covariance,
+                             grouping=grouping, loss=loss)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res
@@ -439,7 +486,49 @@ def solve_trajectory(
             gc.enable()
         if bar is not None:
             bar.close()
-    return DKTrajectory.from_results(results)
+    traj = DKTrajectory.from_results(results)
+    if report is not None:
+        _merge_report(traj, report)
+    return traj
+
+
+def _merge_report(traj: DKTrajectory, report) -> None:
+    """Add the fault report's flags and dropped-channel messages to a trajectory (in place:
+    the arrays are the runner's own)."""
+    for i in np.flatnonzero(report.mask.any(axis=1)):
+        for tok in report.flags[i].split(";"):
+            traj.flags[i] = add_flag(traj.flags[i], tok)
+        extra = report.message(i)
+        traj.message[i] = extra if not traj.message[i] else f"{traj.message[i]}; {extra}"
+
+
+def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, **kw) -> DKResult:
+    """Per-sample fault gate: drop the worst channel beyond ``gate`` and re-solve, repeatedly."""
+    std = robot.channel_std
+    names = robot.channel_names
+    dropped = []
+    z = np.array(z, dtype=float)
+    while True:
+        j = int(gate_order(res.residuals, std, gate)[0])
+        if j < 0:
+            break
+        z2 = z.copy()
+        z2[j] = np.nan
+        new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
+        if not new.status.has_pose:
+            res = replace(res, flags=add_flag(res.flags, f"suspect:{names[j]}"),
+                          message=(res.message + "; " if res.message else "")
+                          + f"{names[j]} beyond the fault gate but needed ({new.status.value} without it)")
+            break
+        dropped.append(names[j])
+        z, res = z2, new
+    if dropped:
+        flags = res.flags
+        for nm in dropped:
+            flags = add_flag(flags, f"dropped:{nm}")
+        msg = f"dropped {', '.join(dropped)} (whitened residual > {gate:g})"
+        res = replace(res, flags=flags, message=f"{res.message}; {msg}" if res.message else msg)
+    return res
 
 
 def _with_flag(res: DKResult, token: str) -> DKResult:

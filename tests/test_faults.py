@@ -1,0 +1,151 @@
+"""Per-channel fault detection: range, frozen, slip detectors and the per-sample gate."""
+
+import numpy as np
+import pytest
+
+from cablepose.sim import faults as inject
+from cablepose.sim.errors import load_errors, shipped_errors
+from cablepose.sim.simulate import simulate
+from cablepose.sim.trajectories import paper_trajectory
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.dk import solve_trajectory
+from cablepose.solvers.faults import (
+    FaultSettings,
+    detect_channel_faults,
+    frozen_mask,
+    gate_order,
+    length_ranges,
+    range_mask,
+    slip_mask,
+)
+from cablepose.solvers.termination import set_b
+
+
+@pytest.fixture(scope="module")
+def log(robot):
+    """1,500 samples (15 s at 100 Hz) of the paper path, Table 3 Gaussian errors."""
+    traj = paper_trajectory(rate_hz=100.0)
+    sl = slice(0, 1500)
+    from dataclasses import replace
+
+    traj = replace(traj, t=traj.t[sl], controlled=traj.controlled[sl])
+    sim = simulate(robot, traj, load_errors(robot, shipped_errors("table3_gaussian")), seed=4)
+    return sim.t, sim.measurements, sim.truth
+
+
+def _pos_err(X, G):
+    return np.linalg.norm(X[:, :3] - G[:, :3], axis=1)
+
+
+def test_clean_log_has_no_faults(robot, log):
+    t, Z, _ = log
+    rep = detect_channel_faults(robot, t, Z)
+    assert not rep.mask.any() and all(f == "" for f in rep.flags)
+
+
+def test_length_ranges_cover_the_workspace_and_reject_zero(robot, log):
+    t, Z, _ = log
+    lim = length_ranges(robot)
+    assert (Z[:, :4] > lim[:, 0]).all() and (Z[:, :4] < lim[:, 1]).all()
+    bad = Z[:3].copy()
+    bad[0, 1] = 0.0
+    bad[1, 2] = 50.0
+    bad[2, 3] = np.inf  # non-finite is a status of its own, not a range fault
+    m = range_mask(robot, bad)
+    assert m[0, 1] and m[1, 2] and not m[2].any() and m.sum() == 2
+
+
+def test_dead_and_stuck_encoders_are_flagged_and_dropped(robot, log):
+    t, Z, G = log
+    dead = inject.dead(robot, t, Z, "l1", 300, 400)
+    stuck = inject.stuck(robot, t, dead.measurements, "sigma3", 900, 300)
+    rep = detect_channel_faults(robot, t, stuck.measurements)
+    l1, s3 = robot.channel_names.index("l1"), robot.channel_names.index("sigma3")
+    assert rep.range[dead.rows, l1].all() and rep.mask[dead.rows, l1].mean() >= 0.95
+    assert rep.frozen[stuck.rows, s3].mean() >= 0.95
+    assert rep.mask.sum() <= rep.mask[dead.rows, l1].sum() + rep.mask[stuck.rows, s3].sum() + 5
+    assert "range:l1" in rep.flags[350] and "frozen:sigma3" in rep.flags[1000]
+    term = set_b(robot, 3.0)
+    for traj in (solve_batch(robot, stuck.measurements, term, t=t),
+                 solve_trajectory(robot, stuck.measurements[250:1250], term, G[250], t=t[250:1250])):
+        off = 0 if traj.xyz_rpy.shape[0] == len(t) else 250
+        ok = traj.ok
+        rows = np.arange(traj.xyz_rpy.shape[0]) + off
+        assert ok.mean() > 0.99
+        assert _pos_err(traj.xyz_rpy[ok], G[rows[ok]]).max() < 0.02
+        assert "l1" in traj.message[350 - off] and "range:l1" in traj.flags[350 - off]
+        assert "frozen:sigma3" in traj.flags[1000 - off]
+
+
+def test_platform_at_rest_is_not_frozen(robot):
+    Z = np.tile(np.linspace(1.0, 2.0, 11), (50, 1))
+    assert not frozen_mask(robot, Z).any()
+
+
+def test_slip_is_flagged_within_one_second(robot, log):
+    t, Z, G = log
+    f = inject.slip(robot, t, Z, "l3", 700, 0.02)
+    rep = detect_channel_faults(robot, t, f.measurements)
+    l3 = robot.channel_names.index("l3")
+    first = np.flatnonzero(rep.slip[:, l3])
+    assert first.size and 700 <= first[0] <= 700 + 100  # within 1 s at 100 Hz
+    assert rep.slip[first[0]:, l3].all() and not rep.slip[:700].any()
+    assert not np.delete(rep.slip, l3, axis=1).any()
+    tr = solve_batch(robot, f.measurements, set_b(robot, 3.0), t=t)
+    ok = tr.ok
+    assert _pos_err(tr.xyz_rpy[ok], G[ok]).max() < 0.02
+    assert "slip:l3" in tr.flags[900]
+
+
+@pytest.mark.parametrize("cable", ["l1", "l2", "l3", "l4"])
+def test_slip_of_each_cable_is_attributed_to_it(robot, log, cable):
+    t, Z, G = log
+    f = inject.slip(robot, t, Z, cable, 700, 0.02)
+    sol = solve_batch(robot, f.measurements, set_b(robot, 3.0), faults=None, covariance=False)
+    m = slip_mask(robot, t, f.measurements, sol.xyz_rpy)
+    c = robot.channel_names.index(cable)
+    assert m[700:, c].all() and m.sum() == m[700:, c].sum()
+    # the same readings with the platform itself displaced (truth and readings agree): no slip
+    clean = solve_batch(robot, Z, set_b(robot, 3.0), faults=None, covariance=False)
+    assert not slip_mask(robot, t, Z, clean.xyz_rpy).any()
+
+
+def test_gate_order_picks_the_worst_channel_only_with_redundancy(robot):
+    std = robot.channel_std
+    r = np.tile(0.5 * std, (3, 1))
+    r[0, 2] = 10 * std[2]
+    r[1, 2] = 10 * std[2]
+    r[1, 6] = 20 * std[6]
+    r[2, :5] = np.nan  # 6 residuals left: no redundancy
+    r[2, 7] = 10 * std[7]
+    np.testing.assert_array_equal(gate_order(r, std, 4.0), [2, 6, -1])
+    np.testing.assert_array_equal(gate_order(r, std, None), [-1, -1, -1])
+
+
+def test_spikes_are_dropped_by_the_gate(robot, log):
+    t, Z, G = log
+    f1 = inject.spikes(robot, t, Z, "l1", fraction=0.01, magnitude_m=0.10, seed=1)
+    f2 = inject.spikes(robot, t, f1.measurements, "sigma2", fraction=0.01, magnitude_deg=30.0, seed=2)
+    term = set_b(robot, 3.0)
+    tr = solve_batch(robot, f2.measurements, term, t=t)
+    for f, name in ((f1, "l1"), (f2, "sigma2")):
+        hit = np.array([f"dropped:{name}" in fl for fl in tr.flags])
+        assert hit[f.rows].mean() >= 0.95
+        assert all(name in m for m in tr.message[f.rows & hit])
+    ok = tr.ok
+    assert _pos_err(tr.xyz_rpy[ok], G[ok]).max() < 0.02
+    off = solve_batch(robot, f2.measurements, term, t=t, faults=None)
+    assert _pos_err(off.xyz_rpy[f1.rows], G[f1.rows]).mean() > 3 * _pos_err(tr.xyz_rpy[f1.rows], G[f1.rows]).mean()
+    # per-sample DK gives the same verdicts on a stretch with spikes
+    rows = slice(0, 400)
+    dk = solve_trajectory(robot, f2.measurements[rows], term, G[0], t=t[rows])
+    np.testing.assert_array_equal(dk.flags, tr.flags[rows])
+    assert _pos_err(dk.xyz_rpy[dk.ok], G[rows][dk.ok]).max() < 0.02  # set B: both stop inside 3 sigma
+
+
+def test_fault_settings_off_keeps_readings(robot, log):
+    t, Z, _ = log
+    f = inject.dead(robot, t, Z, "l2", 100, 50)
+    tr = solve_batch(robot, f.measurements[:300], set_b(robot, 3.0), faults=None)
+    assert all("range" not in fl for fl in tr.flags)
+    assert FaultSettings().gate == 4.0
