@@ -122,17 +122,20 @@ def stream_rates(t: np.ndarray, h: np.ndarray, angle_mask: np.ndarray, halfwidth
     return np.where(inner[:, None], (4.0 * d1 - d2) / 3.0, d1)
 
 
-def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool = True):
+def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool = True, with_static: bool = False):
     """Full model h(T_k, c) (N, m) with Jacobians w.r.t. the pose (N, m, 6) and the full
     calibration tangent (N, m, P), given the stream rates (N, m) of :func:`stream_rates`
     (None: no time-offset terms and zero delay Jacobians).
 
-    Returns (h, valid, J_pose, J_cal); the J are None without ``jacobians``.
+    Returns (h, valid, J_pose, J_cal); the J are None without ``jacobians``. With
+    ``with_static`` also the model values without the time-offset terms (what the rates of
+    the next iteration are computed from).
     """
     n = robot.n_cables
     sl = group_slices(n)
     c = np.asarray(cal_value, dtype=float)
     h, valid, Jp, R_imu, base = static_model(robot, R, p, c, jacobians)
+    h_static = h.copy() if with_static else None
     d_i, d_s = float(c[sl["imu_delay"]][0]), float(c[sl["swivel_delay"]][0])
     if rates is not None:
         h[:, n:2 * n] -= d_s * rates[:, n:2 * n]
@@ -140,7 +143,7 @@ def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool 
         h[:, n:] = wrap_angle(h[:, n:])
         valid = valid & np.isfinite(h)
     if not jacobians:
-        return h, valid, None, None
+        return (h, valid, None, None, h_static) if with_static else (h, valid, None, None)
     N = h.shape[0]
     P = 3 * n + 5
     Jc = np.zeros((N, 2 * n + 3, P))
@@ -152,7 +155,7 @@ def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool 
     if rates is not None:
         Jc[:, n:2 * n, sl["swivel_delay"].start] = -rates[:, n:2 * n]
         Jc[:, 2 * n:, sl["imu_delay"].start] = -rates[:, 2 * n:]
-    return h, valid, Jp, Jc
+    return (h, valid, Jp, Jc, h_static) if with_static else (h, valid, Jp, Jc)
 
 
 def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) -> np.ndarray:

@@ -29,7 +29,7 @@ computed here (:func:`calibration_crb`) is the bound of this estimator with free
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -85,9 +85,10 @@ def _huber(e: np.ndarray, k: float | None):
     return cost, w
 
 
-def _rates(robot, t, R, p, c, use, halfwidth_s):
-    hs = static_model(robot, R, p, c, jacobians=False)[0]
-    hs[~use] = np.nan
+def _rates(robot, t, R, p, c, use, halfwidth_s, hs=None):
+    if hs is None:
+        hs = static_model(robot, R, p, c, jacobians=False)[0]
+        hs[~use] = np.nan
     return stream_rates(t, hs, robot.angle_channels, halfwidth_s)
 
 
@@ -96,7 +97,7 @@ def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
     the stream rates held at ``rates``."""
     ang = robot.angle_channels
     std = robot.channel_std
-    h, valid, Jp, Jc = calibrated_model(robot, R, p, c, rates, jacobians=jacobians)
+    h, valid, Jp, Jc, hs = calibrated_model(robot, R, p, c, rates, jacobians=jacobians, with_static=True)
     r = h - Z
     r[:, ang] = wrap_angle(r[:, ang])
     mask = valid & np.isfinite(Z) & np.isfinite(r) & use[:, None]
@@ -104,49 +105,114 @@ def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
     e = np.where(mask, r / std, 0.0)
     if jacobians:
         # whitened, every channel with a finite model (the rates use the unmasked model)
-        Jp = np.where(np.isfinite(Jp), Jp / std[:, None], 0.0)
-        Jc = np.where(mask[..., None], Jc / std[:, None], 0.0)
-    return e, mask, Jp, Jc
+        Jp /= std[:, None]
+        np.nan_to_num(Jp, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        Jc /= std[:, None]
+        Jc *= mask[..., None]
+        np.nan_to_num(Jc, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    hs[~use] = np.nan
+    return e, mask, Jp, Jc, hs
 
 
 def normal_equations(Jp, Jc, e, w, active):
     """Blocks of the weighted normal equations (whitened inputs, weights w (N, m)):
-    H_pp (N, 6, 6), H_pc (N, 6, A), g_p (N, 6), H_cc (A, A), g_c (A)."""
+    H_pp (N, 6, 6), H_pc (N, 6, A), g_p (N, 6), H_cc (A, A), g_c (A), the weights used and
+    H_pp^-1 (N, 6, 6).
+
+    A sample whose pose block is rank deficient in this iteration (e.g. only the lengths left
+    where the rates of the delayed streams are missing) is left out (all its weights 0): its
+    pose cannot be eliminated, and it must not carry information about the calibration alone.
+    """
     N = e.shape[0]
     A = len(active)
     Hpp = np.empty((N, 6, 6))
+    for s in range(0, N, _CHUNK):
+        b = slice(s, min(N, s + _CHUNK))
+        Jw = Jp[b] * w[b, :, None]  # w is 0 where a channel has no data
+        Hpp[b] = Jw.transpose(0, 2, 1) @ Jp[b]
+    Hinv = _pose_inverse(Hpp)
+    # condition-number proxy: kappa <= tr(H) tr(H^-1) <= 6 kappa (cheaper than eigenvalues)
+    proxy = np.trace(Hpp, axis1=1, axis2=2) * np.trace(Hinv, axis1=1, axis2=2)
+    deficient = ~(proxy <= 1e11) & np.any(w > 0, axis=1)
+    if deficient.any():
+        w = w.copy()
+        w[deficient] = 0.0
+        Hpp[deficient] = 0.0
+        Hinv[deficient] = 0.0
     Hpc = np.empty((N, 6, A))
     gp = np.empty((N, 6))
     Hcc = np.zeros((A, A))
     gc = np.zeros(A)
     for s in range(0, N, _CHUNK):
         b = slice(s, min(N, s + _CHUNK))
-        Jw = Jp[b] * w[b, :, None]  # w is 0 where a channel has no data
+        Jw = Jp[b] * w[b, :, None]
         Bc = Jc[b][:, :, active]
-        JwT = Jw.transpose(0, 2, 1)
-        Hpp[b] = JwT @ Jp[b]
-        Hpc[b] = JwT @ Bc
+        Hpc[b] = Jw.transpose(0, 2, 1) @ Bc
         gp[b] = np.einsum("nmi,nm->ni", Jw, e[b])
         Bw = Bc * w[b, :, None]
         Hcc += np.einsum("nmi,nmj->ij", Bw, Bc)
         gc += np.einsum("nmi,nm->i", Bw, e[b])
-    return Hpp, Hpc, gp, Hcc, gc
+    return Hpp, Hpc, gp, Hcc, gc, w, Hinv
 
 
-def _schur(Hpp, Hpc, gp, Hcc, gc, prior_info, prior_grad):
-    """Solve the arrowhead system: returns (dc, dp (N, 6), S)."""
-    N = Hpp.shape[0]
+def _pose_inverse(Hpp: np.ndarray) -> np.ndarray:
+    """H_pp,k^-1 per sample; samples without data (zero blocks) get 0."""
     tr = np.trace(Hpp, axis1=1, axis2=2)
-    # samples without data (unused) have zero blocks: an identity keeps them out of the solve
-    reg = np.where(tr[:, None, None] > 0, 1e-12 * tr[:, None, None], 1.0) * np.eye(6)
-    rhs = np.concatenate([gp[:, :, None], Hpc], axis=2)
-    X = np.linalg.solve(Hpp + reg, rhs)  # (N, 6, 1 + A)
-    S = Hcc + prior_info - np.einsum("nia,nib->ab", Hpc, X[:, :, 1:])
-    b = gc + prior_grad - np.einsum("nia,ni->a", Hpc, X[:, :, 0])
-    S = 0.5 * (S + S.T)
+    has = tr > 0
+    reg = np.where(has[:, None, None], 1e-12 * tr[:, None, None], 1.0) * np.eye(6)
+    Hinv = np.linalg.inv(Hpp + reg)
+    Hinv[~has] = 0.0
+    return Hinv
+
+
+def _reduce(Hinv, Hpc, gp, Hcc, gc):
+    """Eliminate the poses: data part of the Schur complement S, of its right-hand side b, and
+    the per-sample terms X = H_pp^-1 [g_p, H_pc] for the back-substitution."""
+    X = Hinv @ np.concatenate([gp[:, :, None], Hpc], axis=2)  # (N, 6, 1 + A)
+    S = Hcc - np.einsum("nia,nib->ab", Hpc, X[:, :, 1:])
+    b = gc - np.einsum("nia,ni->a", Hpc, X[:, :, 0])
+    return 0.5 * (S + S.T), b, X
+
+
+def _back_substitute(S, b, X):
     dc = -np.linalg.solve(S, b) if S.size else np.zeros(0)
-    dp = -(X[:, :, 0] + np.einsum("nia,a->ni", X[:, :, 1:], dc)) if N else np.zeros((0, 6))
-    return dc, dp, S
+    dp = -(X[:, :, 0] + np.einsum("nia,a->ni", X[:, :, 1:], dc))
+    return dc, dp
+
+
+#: A time offset is observable only where the noise of its rates accounts for at most this
+#: fraction of its apparent information (rate signal-to-noise >= 1): beyond it the
+#: errors-in-variables correction would dominate the estimate.
+EIV_RATIO_LIMIT = 0.5
+
+
+def _clamp_eiv(K: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The errors-in-variables correction K limited, and each time offset's noise ratio.
+
+    ratio_a = K_aa / C_aa, C = the offsets' information with the other parameters
+    marginalized (S: information including the prior). K is scaled down (one factor) so that
+    it removes at most :data:`EIV_RATIO_LIMIT` of C in any direction: S - K then stays
+    positive definite (where it is scaled, the offsets are reported unobservable anyway).
+    Returns (K limited, ratio (A,), 0 outside the time offsets).
+    """
+    ratio = np.zeros(K.shape[0])
+    d = np.flatnonzero(np.any(K != 0, axis=0))
+    if d.size == 0:
+        return np.zeros_like(K), ratio
+    o = np.setdiff1d(np.arange(K.shape[0]), d)
+    C = S[np.ix_(d, d)]
+    if o.size:
+        C = C - S[np.ix_(d, o)] @ np.linalg.solve(S[np.ix_(o, o)], S[np.ix_(o, d)])
+    C = 0.5 * (C + C.T)
+    w, V = np.linalg.eigh(C)
+    if not np.all(w > 0):
+        ratio[d] = np.inf
+        return np.zeros_like(K), ratio
+    ratio[d] = np.diag(K)[d] / np.diag(C)
+    Ci = V @ np.diag(w ** -0.5) @ V.T
+    lam_max = float(np.max(np.linalg.eigvalsh(Ci @ K[np.ix_(d, d)] @ Ci)))
+    lam = 1.0 if lam_max <= EIV_RATIO_LIMIT else EIV_RATIO_LIMIT / lam_max
+    return lam * K, ratio
 
 
 def _stencil(t: np.ndarray, halfwidth_s: float):
@@ -166,7 +232,7 @@ def _stencil(t: np.ndarray, halfwidth_s: float):
     return ind, coef
 
 
-def _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s):
+def _eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s):
     """Errors-in-variables correction K (A, A) of the time-offset block.
 
     The rates come from the estimated poses of the neighbours, whose noise (covariance
@@ -182,12 +248,8 @@ def _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s):
     K = np.zeros((A, A))
     if not pos:
         return K
-    N = Hpp.shape[0]
+    N = Hinv.shape[0]
     chans = np.concatenate([np.arange(sl[j].start, sl[j].stop) for _, j in pos])
-    Hinv = np.zeros_like(Hpp)
-    tr = np.trace(Hpp, axis1=1, axis2=2)
-    ok = use & (tr > 0)
-    Hinv[ok] = np.linalg.pinv(Hpp[ok], hermitian=True)
     ind, coef = _stencil(t, halfwidth_s)
     for s in range(0, N, _CHUNK):
         b = slice(s, min(N, s + _CHUNK))
@@ -215,16 +277,23 @@ def _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s):
     return 0.5 * (K + K.T)
 
 
-def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior_std, loss_k, eiv=True):
+def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, eiv=True):
+    """Information S (poses eliminated, prior and errors-in-variables correction included)
+    of the parameters ``idx`` at the current state, the gradient b of the cost w.r.t. them,
+    and the time offsets' rate-noise ratios. -S^-1 b is the joint Gauss-Newton step."""
     rates = _rates(robot, t, R, p, c, use, halfwidth_s)
-    e, mask, Jp, Jc = _residuals(robot, t, Z, R, p, c, use, rates, True)
+    e, mask, Jp, Jc, _ = _residuals(robot, t, Z, R, p, c, use, rates, True)
     w = _huber(e, loss_k)[1] * mask
-    Hpp, Hpc, gp, Hcc, gc = normal_equations(Jp, Jc, e, w, idx)
-    prior_info = np.diag(1.0 / prior_std[idx] ** 2)
+    Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
+    S, b, _ = _reduce(Hinv, Hpc, gp, Hcc, gc)
+    S = S + np.diag(1.0 / prior.prior_std[idx] ** 2)
+    b = b + (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx] ** 2
+    ratio = np.zeros(len(idx))
     if eiv:
-        prior_info = prior_info - _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s)
-    _, _, S = _schur(Hpp, Hpc, gp, Hcc, gc, prior_info, np.zeros(len(idx)))
-    return S
+        K, ratio = _clamp_eiv(_eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s), S)
+        S = S - K
+        b = b - K @ c[idx]
+    return S, b, ratio
 
 
 def _total_cost(e, mask, c, prior, idx, loss_k, K=None):
@@ -241,23 +310,27 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
 
     The stream rates are recomputed from the current poses at the start of every iteration
     and held fixed within it (the Jacobian and the line search's cost use the same rates);
-    the iteration stops when the whitened steps are below ``tol``. Returns the new state.
+    the iteration stops when the steps are below ``tol`` (calibration, relative to its
+    conditional std) and 1e-6 (poses, m and rad). Returns the new state.
     """
     n = robot.n_cables
     stop = f"iteration limit ({max_iterations})"
     cost = np.nan
     it = 0
     pinfo = np.diag(1.0 / prior.prior_std[idx] ** 2)
+    hs = None
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
-        rates = _rates(robot, t, R, p, c, use, halfwidth_s)
-        e, mask, Jp, Jc = _residuals(robot, t, Z, R, p, c, use, rates, True)
+        rates = _rates(robot, t, R, p, c, use, halfwidth_s, hs)
+        e, mask, Jp, Jc, _ = _residuals(robot, t, Z, R, p, c, use, rates, True)
         w = _huber(e, loss_k)[1] * mask
-        Hpp, Hpc, gp, Hcc, gc = normal_equations(Jp, Jc, e, w, idx)
-        K = _eiv_correction(robot, t, Jp, w, Hpp, use, idx, halfwidth_s)
+        Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
+        S, b, X = _reduce(Hinv, Hpc, gp, Hcc, gc)
+        K = _clamp_eiv(_eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s), S + pinfo)[0]
         del Jp, Jc
         cost = _total_cost(e, mask, c, prior, idx, loss_k, K)
         pgrad = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx] ** 2 - K @ c[idx]
-        dc, dp, _ = _schur(Hpp, Hpc, gp, Hcc, gc, pinfo - K, pgrad)
+        S = S + pinfo - K
+        dc, dp = _back_substitute(S, b + pgrad, X)
         dp[~use] = 0.0
         step = 1.0
         accepted = False
@@ -266,7 +339,7 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             delta[idx] = step * dc
             c_new = retract_calibration(c, n, delta)
             R_new, p_new = retract(R, p, step * dp)
-            e_new, mask_new = _residuals(robot, t, Z, R_new, p_new, c_new, use, rates, False)[:2]
+            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Z, R_new, p_new, c_new, use, rates, False)
             cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K)
             if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
@@ -275,21 +348,51 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
         if not accepted:
             stop = "converged: no decrease of the cost along the Gauss-Newton step (at the minimum)"
             break
-        small_c = np.max(np.abs(step * dc) * np.sqrt(np.diag(Hcc) + np.diag(pinfo)), initial=0.0)
+        small_c = np.max(np.abs(step * dc) * np.sqrt(np.clip(np.diag(S), 0.0, None)), initial=0.0)
         small_p = np.max(np.abs(step * dp), initial=0.0)
-        c, R, p, cost = c_new, R_new, p_new, cost_new
-        if small_c < tol * 1e3 and small_p < tol * 1e-2:
-            stop = "converged: calibration step below 1e-3 of its std and pose steps below tolerance"
+        c, R, p, cost, hs = c_new, R_new, p_new, cost_new, hs_new
+        if small_c < tol and small_p < 1e-6:
+            stop = f"converged: calibration steps below {tol:g} of their std, pose steps below 1e-6"
             break
     return c, R, p, cost, it, stop
 
 
-def _initial_poses(robot, Z, sensors):
+def _initial_poses(robot, t, Z, sensors, c0, halfwidth_s, loss_k):
+    """Per-sample starting poses with the prior calibration ``c0`` (no time offsets).
+
+    With lengths and the IMU: the IMU attitude with a least-squares position from the
+    lengths, refined by this module's Gauss-Newton over the poses alone (no sequential
+    dependency, so one bad sample cannot spoil the next). Otherwise batch DK (decimated warm
+    starts). Returns (xyz_rpy (N, 6), ok (N,)).
+    """
+    n = robot.n_cables
+    if "i" in sensors and "l" in sensors:
+        try:
+            from cablepose.solvers.guess import guess_from_imu_and_lengths
+        except ImportError:  # older layout
+            from cablepose.solvers.batch import guess_from_imu_and_lengths
+        c_static = np.asarray(c0, dtype=float).copy()
+        sl = group_slices(n)
+        c_static[sl["imu_delay"]] = c_static[sl["swivel_delay"]] = 0.0
+        Zc = apply_calibration(robot, t, Z, Calibration(n, c_static, np.ones_like(c_static),
+                                                        np.zeros(c_static.size, bool), c_static, np.ones_like(c_static)))
+        X0, ok = guess_from_imu_and_lengths(robot, Zc)
+        ok = ok & np.isfinite(X0).all(axis=1)
+        X0 = np.where(ok[:, None], X0, 0.0)
+        R, p = rotation_from_rpy(X0[:, 3:]), X0[:, :3].copy()
+        pr = default_prior(robot)
+        # plain least squares here: quadratic convergence; the robust loss acts in the main solve
+        _, R, p, _, _, _ = _solve(robot, t, Z, R, p, c_static, ok, np.zeros(0, dtype=int), pr, halfwidth_s, None,
+                                  6, 1e-3)
+        X = np.column_stack([p, rpy_from_rotation(R)])
+        return X, ok & np.isfinite(X).all(axis=1)
     from cablepose.solvers.batch import solve_batch
     from cablepose.solvers.termination import set_b
 
-    method = "imu" if ("i" in sensors and "l" in sensors) else "decimated"
-    traj = solve_batch(robot, Z, set_b(robot, 3.0), sensors=sensors, covariance=False, guess_method=method)
+    cal = Calibration(n, np.asarray(c0, float), np.ones(3 * n + 5), np.zeros(3 * n + 5, bool), np.asarray(c0, float),
+                      np.ones(3 * n + 5))
+    traj = solve_batch(robot, apply_calibration(robot, t, Z, cal), set_b(robot, 3.0), sensors=sensors,
+                       covariance=False)
     return traj.xyz_rpy, traj.ok
 
 
@@ -306,7 +409,7 @@ def calibrate(
     huber_k: float = 3.0,
     rate_halfwidth_s: float = 0.08,
     max_iterations: int = 30,
-    tol: float = 1e-6,
+    tol: float = 1e-3,
     limits: dict | None = None,
 ) -> CalibrationResult:
     """Estimate the calibration of ``groups`` (see :mod:`cablepose.calibration.params`) and every
@@ -346,7 +449,7 @@ def calibrate(
     c = prior.prior_value.copy()
 
     if initial_xyz_rpy is None:
-        X0, ok = _initial_poses(robot, apply_calibration(robot, t, Z, replace(prior, value=prior.prior_value)), sensors)
+        X0, ok = _initial_poses(robot, t, Z, sensors, prior.prior_value, rate_halfwidth_s, loss_k)
     else:
         X0 = np.asarray(initial_xyz_rpy, dtype=float)
         if X0.shape != (t.size, 6):
@@ -360,47 +463,97 @@ def calibrate(
     R, p = rotation_from_rpy(X0[:, 3:]), X0[:, :3].copy()
     R[~use], p[~use] = np.eye(3), np.array([0.0, 0.0, 0.5])
 
-    estimated = asked.copy()
+    # Rounds. (1) Solve the static parameters (time offsets held at the prior: an unobservable
+    # offset left free wanders within its prior and slows or breaks the iteration). (2) At the
+    # solution, the joint information of every requested parameter gives its marginal std and
+    # (one Gauss-Newton step) its free estimate u_hat; the unobservable set U = std above the
+    # limit, or a time offset whose rates are mostly noise. (3) Solve again with U held at the
+    # prior value u0. The reported std of the others is their conditional std plus the effect
+    # of holding U at u0 instead of the truth: cov_E = S_EE^-1 + G M G^T, G = S_EE^-1 S_EU,
+    # M = (u_hat - u0)(u_hat - u0)^T + cov_U (the data's own estimate of that error). An
+    # estimated parameter whose std then exceeds its limit joins U; repeat until nothing moves.
+    delay = np.isin(grp, ("imu_delay", "swivel_delay"))
+    estimated = asked & ~delay
+    unobservable = np.zeros_like(asked)
     total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
-    S_all = np.zeros((0, 0))
     all_idx = np.flatnonzero(asked)
-    for rounds in range(1, len(all_idx) + 2):  # noqa: B007 - the count is returned
+    limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
+    cov_all = np.zeros((all_idx.size, all_idx.size))
+    ratio = np.zeros(all_idx.size)
+    joint = None
+    for rounds in range(1, len(all_idx) + 3):  # noqa: B007 - the count is returned
         idx = np.flatnonzero(estimated)
         c_fix = c.copy()
         c_fix[~estimated] = prior.prior_value[~estimated]
         c, R, p, cost, it, stop = _solve(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
                                          max_iterations, tol)
         total_it += it
-        # marginal information of every requested parameter at the solution
-        S_all = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior.prior_std, loss_k)
-        cov = _safe_inverse(S_all)
-        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
-        observable = std <= limit
-        new = np.zeros_like(estimated)
-        new[all_idx[observable]] = True
-        if np.array_equal(new, estimated):
+        if not all_idx.size:
             break
-        estimated = new & estimated  # never re-admit a parameter once found unobservable
+        S_all, b_all, ratio_now = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k)
+        if joint is None:  # the free (joint) estimate and its covariance, from the first solution
+            cov_joint = _safe_inverse(S_all)
+            u_hat = c[all_idx] - cov_joint @ b_all
+            var = np.diag(cov_joint)
+            std_joint = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
+            ratio = ratio_now
+            unobservable[all_idx] = ~((std_joint <= limit) & (ratio <= EIV_RATIO_LIMIT))
+            joint = (u_hat, cov_joint)
+        est_now = asked & ~unobservable
+        cov_all = _held_covariance(S_all, est_now[all_idx], prior.prior_std[all_idx],
+                                   joint[0] - prior.prior_value[all_idx], joint[1])
+        var = np.diag(cov_all)
+        std = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
+        newly = est_now[all_idx] & ~(std <= limit)
+        unobservable[all_idx[newly]] = True
+        est_now = asked & ~unobservable
+        if np.array_equal(est_now, estimated) and not newly.any():
+            break
+        estimated = est_now
+    estimated = asked & ~unobservable
     value = prior.prior_value.copy()
     value[estimated] = c[estimated]
     std_out = prior.prior_std.copy()
     cov_full = np.zeros((c.size, c.size))
     if all_idx.size:
-        cov = _safe_inverse(S_all)
-        cov_full[np.ix_(all_idx, all_idx)] = cov
-        d = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         keep = estimated[all_idx]
-        std_out[all_idx[keep]] = d[keep]
+        cov_full[np.ix_(all_idx, all_idx)] = cov_all
+        std_out[all_idx[keep]] = np.sqrt(np.clip(np.diag(cov_all), 0.0, None))[keep]
     X = np.full((t.size, 6), np.nan)
     X[use, :3] = p[use]
     X[use, 3:] = rpy_from_rotation(R[use])
     info = {"groups": list(requested), "sensors": sensors, "samples_used": int(use.sum()),
             "samples_total": int(t.size), "iterations": int(total_it), "stop_reason": stop, "rounds": int(rounds),
             "loss": loss if loss_k is None else f"huber(k={huber_k:g})", "rate_halfwidth_s": rate_halfwidth_s,
-            "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate"}
+            "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate",
+            "rate_noise_ratio": {grp[j]: float(r) for j, r in zip(all_idx, ratio) if grp[j].endswith("_delay")},
+            "rate_noise_ratio_limit": EIV_RATIO_LIMIT}
     cal = Calibration(n, value, std_out, estimated, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds)
+
+
+def _held_covariance(S: np.ndarray, est: np.ndarray, prior_std: np.ndarray, u_err: np.ndarray,
+                     cov_joint: np.ndarray) -> np.ndarray:
+    """Covariance of the estimated parameters E when the others, U, are held at their prior.
+
+    S: information of every requested parameter (poses eliminated, priors included). The
+    estimate of E errs by its noise (S_EE^-1) and by G (u_true - u0), G = S_EE^-1 S_EU; the
+    data's estimate of u_true - u0 is ``u_err`` (the joint estimate minus the prior) with
+    covariance ``cov_joint``[U, U], so cov_E = S_EE^-1 + G (u_err u_err^T + cov_U) G^T.
+    Entries of U get their prior variance; cross terms are zero.
+    """
+    out = np.zeros_like(S)
+    E, U = np.flatnonzero(est), np.flatnonzero(~est)
+    out[U, U] = prior_std[U] ** 2
+    if E.size == 0:
+        return out
+    See = _safe_inverse(S[np.ix_(E, E)])
+    if U.size:
+        G = See @ S[np.ix_(E, U)]
+        M = np.outer(u_err[U], u_err[U]) + cov_joint[np.ix_(U, U)]
+        See = See + G @ M @ G.T
+    out[np.ix_(E, E)] = See
+    return out
 
 
 def _safe_inverse(S: np.ndarray) -> np.ndarray:
@@ -436,7 +589,7 @@ def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensor
     h = calibrated_model(robot, R, p, calibration_value, None, jacobians=False)[0]
     Z = np.where(np.isnan(Z), np.nan, h)
     S = _information(robot, t, Z, R, p, np.asarray(calibration_value, float), use, rate_halfwidth_s, idx,
-                     prior.prior_std, None, eiv=False)
+                     prior, None, eiv=False)[0]
     out = np.full(3 * n + 5, np.nan)
     out[idx] = np.sqrt(np.diag(_safe_inverse(S)))
     return out
