@@ -1,70 +1,222 @@
-"""``cablepose simulate``: simulate a log of the robot along a path."""
+"""``cablepose simulate``: simulate a log of the robot, quasi-static along a path or dynamic
+(a free swing with the winches locked, or the winches driven along a path).
+
+Options are SI; degrees only in options named ``_deg`` and milliseconds only in options named
+``_ms``, converted here at the edge.
+"""
 
 from __future__ import annotations
 
+import math
 import time
 
-import numpy as np
+from cablepose.cli.common import ConfigError, finite_float, nonnegative_float, positive_float, positive_int
 
-from cablepose.models.robot import load_robot
+METHODS = ("LSODA", "DOP853", "Radau", "BDF", "RK45")
 
 
-def _trajectory(args):
-    from cablepose.sim.trajectories import paper_trajectory, waypoints_from_csv
+def _trajectory_quasi_static(args):
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory, waypoints_from_csv
 
+    speed = 0.01 if args.speed is None else args.speed
     if args.trajectory == "paper":
-        return paper_trajectory(rate_hz=args.rate, speed_mps=args.speed, samples=args.samples)
-    tr = waypoints_from_csv(args.trajectory, speed_mps=args.speed, rate_hz=args.rate)
-    if args.samples is not None:
-        from cablepose.sim.trajectories import Trajectory
-
-        tr = Trajectory(tr.t[: args.samples], tr.controlled[: args.samples], tr.description)
+        tr = paper_trajectory(rate_hz=args.rate, speed_mps=speed, samples=args.samples)
+    else:
+        tr = waypoints_from_csv(args.trajectory, speed_mps=speed, rate_hz=args.rate)
+        if args.samples is not None:
+            tr = Trajectory(tr.t[: args.samples], tr.controlled[: args.samples], tr.description)
+    if args.duration is not None:
+        n = int(math.floor(args.duration * tr.description["rate_hz"] + 1e-9)) + 1
+        tr = Trajectory(tr.t[:n], tr.controlled[:n], {**tr.description, "duration_s": float(tr.t[:n][-1])})
     return tr
 
 
+def _trajectory_driven(args):
+    import numpy as np
+
+    from cablepose.sim.trajectories import Trajectory, driven_paper_trajectory, read_waypoints, trapezoidal_profile
+
+    speed = 0.3 if args.speed is None else args.speed
+    plan_rate = max(50.0, min(args.rate, 200.0))
+    if args.trajectory == "paper":
+        return driven_paper_trajectory(rate_hz=plan_rate, speed_mps=speed, accel_mps2=args.accel,
+                                       dwell_s=args.dwell_s)
+    W, yaw = read_waypoints(args.trajectory)
+    t, c = trapezoidal_profile(W, speed, args.accel, plan_rate, args.dwell_s, yaw)
+    return Trajectory(t, c, {"kind": "waypoints_driven", "file": str(args.trajectory), "rate_hz": plan_rate,
+                             "speed_mps": speed, "accel_mps2": args.accel, "dwell_s": args.dwell_s,
+                             "setpoints": int(np.asarray(W).shape[0]), "profile": "trapezoidal, stop at every waypoint"})
+
+
+def _streams(args):
+    from cablepose.sim.streams import Stream, StreamConfig
+
+    def rate(specific, encoder=None):
+        r = specific if specific is not None else encoder
+        if r is not None and r > args.rate * (1 + 1e-9):
+            raise ConfigError(f"a stream rate of {r:g} Hz exceeds the log rate --rate {args.rate:g} Hz")
+        return r
+
+    ms = 1e-3
+    mount = [math.radians(v) for v in args.ahrs_mounting_deg] if args.ahrs_mounting_deg else (0.0, 0.0, 0.0)
+    return StreamConfig(
+        lengths=Stream(rate(args.length_rate, args.encoder_rate), args.length_latency_ms * ms),
+        swivels=Stream(rate(args.swivel_rate, args.encoder_rate), args.swivel_latency_ms * ms),
+        attitude=Stream(rate(args.ahrs_rate), args.ahrs_latency_ms * ms),
+        ahrs_mounting_rpy_rad=tuple(mount),
+    )
+
+
+def _validate(args) -> None:
+    dynamic = args.trajectory == "swing" or args.dynamics
+    if dynamic and args.samples is not None:
+        raise ConfigError("--samples applies to quasi-static paths only; use --duration S and --rate HZ "
+                          "with dynamic simulations")
+    if not dynamic:
+        for opt, val in (("--swing-amplitude-deg", args.swing_amplitude_deg), ("--center-xyz-m", args.center_xyz_m),
+                         ("--method", args.method), ("--rtol", args.rtol)):
+            if val is not None:
+                raise ConfigError(f"{opt} applies to dynamic simulations only (--trajectory swing or --dynamics)")
+
+
 def cmd_simulate(args) -> int:
-    from cablepose.plots import plot_simulation
+    from cablepose.io.atomic import check_output_path
+
+    _validate(args)
+    check_output_path(args.out, inputs=[args.robot, args.trajectory if args.trajectory not in ("paper", "swing")
+                                        else None, args.errors])
+    if args.plot:
+        check_output_path(args.plot, suffixes=(".png",), option="--plot")
+
+    import numpy as np
+
+    from cablepose.models.robot import load_robot
     from cablepose.sim.errors import load_errors
     from cablepose.sim.simulate import save_simulation, simulate
 
     robot = load_robot(args.robot)
     errors = load_errors(robot, args.errors)
+    streams = _streams(args)
+    say = (lambda *a, **k: None) if args.quiet else print
     t0 = time.perf_counter()
-    tr = _trajectory(args)
-    sim = simulate(robot, tr, errors, seed=args.seed)
+    dyn_kw = {}
+    if args.method is not None:
+        dyn_kw["method"] = args.method
+    if args.rtol is not None:
+        dyn_kw["rtol"] = args.rtol
+    if args.trajectory == "swing":
+        from cablepose.sim.dynamics import SWING_PUSHES, simulate_swing
+
+        center = tuple(args.center_xyz_m or (0.0, 0.0, 0.5)) + (math.radians(args.center_yaw_deg),)
+        pushes = SWING_PUSHES
+        if args.swing_amplitude_deg is not None:  # scale the pushes to the requested main amplitude
+            main = np.asarray(SWING_PUSHES[1][1], dtype=float)
+            req = np.asarray(args.swing_amplitude_deg, dtype=float)
+            scale = np.divide(req, main, out=np.zeros(3), where=main != 0)
+            pushes = tuple((f, tuple(float(v) for v in np.asarray(a) * scale)) for f, a in SWING_PUSHES)
+        duration = 49.0 if args.duration is None else args.duration
+        sim = simulate_swing(robot, duration, args.rate, errors, args.seed, streams, center=center, pushes=pushes,
+                             progress=not args.quiet, **dyn_kw)
+    elif args.dynamics:
+        from cablepose.sim.dynamics import simulate_driven
+
+        tr = _trajectory_driven(args)
+        sim = simulate_driven(robot, tr, args.rate, errors, args.seed, streams, duration_s=args.duration,
+                              progress=not args.quiet, **dyn_kw)
+    else:
+        tr = _trajectory_quasi_static(args)
+        sim = simulate(robot, tr, errors, seed=args.seed, streams=streams)
     elapsed = time.perf_counter() - t0
+    sim.metadata["command"] = "cablepose simulate " + " ".join(getattr(args, "_argv", []) or [])
     save_simulation(robot, sim, args.out)
     md = sim.metadata
     X, tau = sim.truth, sim.tensions_n
-    print(f"simulated {len(sim)} samples in {elapsed:.2f} s ({args.errors} errors, seed {args.seed})")
-    print(f"  roll  {np.rad2deg(X[:, 3].min()):+.3f} .. {np.rad2deg(X[:, 3].max()):+.3f} deg")
-    print(f"  pitch {np.rad2deg(X[:, 4].min()):+.3f} .. {np.rad2deg(X[:, 4].max()):+.3f} deg")
-    print(f"  tensions {np.nanmin(tau):.2f} .. {np.nanmax(tau):.2f} N; "
-          f"{md['outside_tension_bounds']} samples outside {robot.tension_min_n:g}-{robot.tension_max_n:g} N, "
-          f"{md['slack_samples']} with a slack cable, {md['statics_not_converged']} statics failures")
-    print(f"wrote {args.out}")
+    kind = md["trajectory"].get("kind")
+    say(f"simulated {len(sim)} samples ({md['simulator']}, {kind}) in {elapsed:.2f} s "
+        f"({args.errors} errors, seed {args.seed})")
+    for k, name in ((3, "roll "), (4, "pitch"), (5, "yaw  ")):
+        say(f"  {name} {np.rad2deg(np.nanmin(X[:, k])):+.3f} .. {np.rad2deg(np.nanmax(X[:, k])):+.3f} deg")
+    if "motion_summary" in md:
+        ms = md["motion_summary"]
+        say(f"  speed mean {ms['speed_mean_mps']:.3f} m/s, p95 {ms['speed_p95_mps']:.3f}, max {ms['speed_max_mps']:.3f}; "
+            f"angular rate max {ms['angular_rate_max_deg_s']:.0f} deg/s; integrator {md['dynamics']['method']} "
+            f"rtol {md['dynamics']['rtol']:g}, {md['dynamics']['nfev']} evaluations")
+    say(f"  tensions {np.nanmin(tau):.2f} .. {np.nanmax(tau):.2f} N; "
+        f"{md['outside_tension_bounds']} samples outside {robot.tension_min_n:g}-{robot.tension_max_n:g} N, "
+        f"{md['slack_samples']} with a slack cable, {md['statics_not_converged']} statics failures")
+    say(f"wrote {args.out}")
     if args.plot:
+        from cablepose.plots import plot_simulation
+
         plot_simulation(sim.t, X, tau, args.plot, (robot.tension_min_n, robot.tension_max_n),
-                        title=f"{robot.name}: simulated {len(sim)} samples, {args.errors} errors, seed {args.seed}",
+                        title=f"{robot.name}: simulated {len(sim)} samples ({kind}), {args.errors} errors, "
+                              f"seed {args.seed}",
                         measurements=sim.measurements, clean=sim.clean, channel_names=robot.channel_names)
-        print(f"wrote {args.plot}")
+        say(f"wrote {args.plot}")
     return 0
 
 
 def add_parser(sub) -> None:
-    s = sub.add_parser("simulate", help="simulate a log of the robot along a path")
+    s = sub.add_parser(
+        "simulate", help="simulate a log of the robot along a path",
+        description="Simulate a log of the robot. Quasi-static (default): statics-consistent poses along a path. "
+                    "Dynamic: '--trajectory swing' (free swing, winches locked) or '--dynamics' (winches driven "
+                    "along the path with a trapezoidal velocity profile and stops at the set-points).")
     s.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    s.add_argument("--trajectory", default="paper", help="'paper' (eq. 18) or a CSV of waypoints x, y, z[, yaw]")
-    s.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (default 100)")
-    s.add_argument("--speed", type=float, default=0.01, help="path speed in m/s (default 0.01)")
-    s.add_argument("--samples", type=int, default=None,
-                   help="paper path: set the rate so the path has exactly this many samples (73891 = the paper's N); "
-                        "waypoints: keep the first SAMPLES")
+    s.add_argument("--trajectory", default="paper",
+                   help="'paper' (the eq. 18 raster), 'swing' (free swing with locked winches; dynamic) or a CSV of "
+                        "waypoints with columns x, y, z (m) [, yaw (rad)]")
+    s.add_argument("--dynamics", action="store_true",
+                   help="with 'paper' or a waypoint CSV: simulate the dynamics with the winches driven point to "
+                        "point (stops at every set-point leave residual swings) instead of quasi-static poses")
+    s.add_argument("--rate", type=positive_float, default=100.0,
+                   help="log rate in Hz: one row per tick, the fastest stream's rate (default 100)")
+    s.add_argument("--duration", type=positive_float, default=None, metavar="S",
+                   help="simulated time in s (default: the whole path; 49 s for the swing). The quasi-static "
+                        "paper path is 3650 s long (365,000 rows at 100 Hz)")
+    s.add_argument("--speed", type=positive_float, default=None,
+                   help="path speed in m/s: quasi-static constant speed (default 0.01), driven cruise speed "
+                        "(default 0.3)")
+    s.add_argument("--samples", type=positive_int, default=None,
+                   help="quasi-static paper path: set the rate so the path has exactly this many samples (73891 = "
+                        "the paper's N); waypoints: keep the first SAMPLES")
     s.add_argument("--errors", default="table3_gaussian",
-                   help="error configuration TOML, or a shipped one: table3_gaussian, realistic, appendix_uniform, none")
-    s.add_argument("--seed", type=int, default=0)
+                   help="error configuration TOML, or a shipped one: table3_gaussian, realistic, appendix_uniform, "
+                        "none (default table3_gaussian)")
+    s.add_argument("--seed", type=int, default=0, help="seed of every random error draw: same seed, same log (default 0)")
     s.add_argument("--out", required=True, help="log to write (.csv or .parquet)")
-    s.add_argument("--plot", default=None, help="PNG: 3D path, orientation and tensions over time")
+    s.add_argument("--plot", default=None, help="PNG: 3D path, orientation, tensions and the measured channels")
+    s.add_argument("--quiet", action="store_true", help="print nothing (no summary, no progress bar)")
+
+    d = s.add_argument_group("dynamics (--trajectory swing or --dynamics)")
+    d.add_argument("--accel", type=positive_float, default=1.0,
+                   help="driven winches: path acceleration and deceleration in m/s^2 (default 1.0)")
+    d.add_argument("--dwell-s", type=nonnegative_float, default=1.0,
+                   help="driven winches: stop at every set-point for this many seconds (default 1.0)")
+    d.add_argument("--center-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="swing: the equilibrium the winches are locked at (default 0 0 0.5)")
+    d.add_argument("--center-yaw-deg", type=finite_float, default=0.0, help="swing: yaw of that equilibrium (default 0)")
+    d.add_argument("--swing-amplitude-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
+                   help="swing: amplitudes of the main push along the roll, pitch and yaw swing modes (default "
+                        "20 20 8; the other pushes scale with it)")
+    d.add_argument("--method", choices=METHODS, default=None,
+                   help="scipy solve_ivp method (default LSODA)")
+    d.add_argument("--rtol", type=positive_float, default=None, help="integrator relative tolerance (default 1e-8)")
+
+    st = s.add_argument_group("sensor streams (rates in Hz, at most --rate; latencies in ms)")
+    st.add_argument("--encoder-rate", type=positive_float, default=None,
+                    help="rate of the winch and swivel encoders (default: every row)")
+    st.add_argument("--length-rate", type=positive_float, default=None,
+                    help="rate of the cable-length stream (overrides --encoder-rate)")
+    st.add_argument("--swivel-rate", type=positive_float, default=None,
+                    help="rate of the swivel-angle stream (overrides --encoder-rate)")
+    st.add_argument("--ahrs-rate", type=positive_float, default=None,
+                    help="rate of the AHRS attitude stream (default: every row); NaN on the rows between")
+    st.add_argument("--length-latency-ms", type=nonnegative_float, default=0.0,
+                    help="latency of the cable lengths: a row at time t holds the lengths of t - latency (default 0)")
+    st.add_argument("--swivel-latency-ms", type=nonnegative_float, default=0.0, help="latency of the swivel angles (default 0)")
+    st.add_argument("--ahrs-latency-ms", type=nonnegative_float, default=0.0, help="latency of the AHRS attitude (default 0)")
+    st.add_argument("--ahrs-mounting-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
+                    help="AHRS mounting rotation platform_R_ahrs = Rz(yaw) Ry(pitch) Rx(roll): the AHRS reports the "
+                         "attitude of the platform frame rotated by it (default 0 0 0)")
     s.set_defaults(func=cmd_simulate)
-
-

@@ -159,6 +159,10 @@ class RestLengths:
     spline: CubicSpline | None = None
     t_range: tuple[float, float] = (-np.inf, np.inf)
 
+    def __post_init__(self):
+        if self.constant_m is not None:
+            object.__setattr__(self, "_zeros", np.zeros_like(self.constant_m))
+
     @classmethod
     def locked(cls, l0_m) -> "RestLengths":
         return cls(constant_m=np.asarray(l0_m, dtype=float).copy())
@@ -172,8 +176,8 @@ class RestLengths:
         """l0 and dl0/dt at time t: (n,) for a scalar t, (k, n) for an array of times (held
         constant outside the commanded time range)."""
         if self.constant_m is not None:
-            if np.ndim(t) == 0:
-                return self.constant_m, np.zeros_like(self.constant_m)
+            if isinstance(t, float) or np.ndim(t) == 0:
+                return self.constant_m, self._zeros
             k = np.size(t)
             return np.broadcast_to(self.constant_m, (k, self.constant_m.size)), np.zeros((k, self.constant_m.size))
         tc = np.clip(t, self.t_range[0], self.t_range[1])
@@ -305,9 +309,66 @@ def _accelerations(model: _Model, t: float, Y: np.ndarray):
     return F / robot.mass_kg, wdot, tau
 
 
+def _derivative_single(model: _Model, t: float, y: np.ndarray) -> np.ndarray:
+    """dy/dt for one state (13,): the same model as :func:`_accelerations`, written with
+    scalar arithmetic where numpy's per-call overhead dominates (the integrators call this
+    path; a test holds the two equal)."""
+    robot, prm = model.robot, model.params
+    qw, qx, qy, qz = y[3], y[4], y[5], y[6]
+    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / nq, qx / nq, qy / nq, qz / nq
+    R = np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)],
+    ])
+    pP = y[0:3] - R @ model.r_G
+    kin = cable_kinematics(robot, R[None], pP[None], jacobians=False)
+    if not kin.valid.all():
+        bad = int(np.flatnonzero(~kin.valid[0])[0])
+        raise DynamicsError(f"t = {t:.6f} s: cable {bad + 1} geometry invalid (attachment point inside the "
+                            f"pulley circle or above the pulley); the motion left the model's domain")
+    d = kin.exit_point_m[0] - kin.attachment_m[0]  # (n, 3)
+    u = d / np.sqrt((d * d).sum(1))[:, None]
+    lever_w = model.lever @ R.T
+    v = y[7:10]
+    wx, wy, wz = y[10], y[11], y[12]
+    ww = R @ y[10:13]
+    # omega_world x lever: lever @ [omega]x^T
+    Wx = np.array([[0.0, ww[2], -ww[1]], [-ww[2], 0.0, ww[0]], [ww[1], -ww[0], 0.0]])
+    va = v + lever_w @ Wx
+    ldot = -(u * va).sum(1)
+    l0, l0dot = model.rest(t)
+    tau = prm.axial_stiffness_n / l0 * (kin.length_m[0] - l0) + prm.axial_damping_n_s / l0 * (ldot - l0dot)
+    np.maximum(tau, 0.0, out=tau)
+    f = tau[:, None] * u
+    F = f.sum(0) + model.weight - prm.linear_damping_n_s_per_m * v
+    A = lever_w.T @ f  # sum_i lever_i f_i^T; the moment is its skew part
+    Mb = np.array([A[1, 2] - A[2, 1], A[2, 0] - A[0, 2], A[0, 1] - A[1, 0]]) @ R
+    I = model.inertia
+    Iw = I @ y[10:13]
+    cw = prm.angular_damping_n_m_s
+    rhs = np.array([Mb[0] - cw * wx - (wy * Iw[2] - wz * Iw[1]),
+                    Mb[1] - cw * wy - (wz * Iw[0] - wx * Iw[2]),
+                    Mb[2] - cw * wz - (wx * Iw[1] - wy * Iw[0])])
+    wdot = model.inertia_inv @ rhs
+    a = F / robot.mass_kg
+    out = np.empty(13)
+    out[0:3] = v
+    out[3] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    out[4] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    out[5] = 0.5 * (qw * wy - qx * wz + qz * wx)
+    out[6] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    out[7:10] = a
+    out[10:13] = wdot
+    return out
+
+
 def state_derivative(model: _Model, t: float, y: np.ndarray) -> np.ndarray:
     """dy/dt for y (13,) or (13, k) (the ``vectorized`` layout of solve_ivp)."""
     y = np.asarray(y, dtype=float)
+    if y.ndim == 1:
+        return _derivative_single(model, t, y)
     Y = y.reshape(13, -1).T
     pG, q, v, w = _unpack(Y)
     vdot, wdot, _ = _accelerations(model, t, Y)
@@ -444,7 +505,8 @@ def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: C
     if progress and edges.size > 2:
         from tqdm import tqdm
 
-        bar = tqdm(total=round(t1 - t0, 6), unit="s", desc="integrating", leave=False)
+        bar = tqdm(total=round(t1 - t0, 6), desc="integrating", leave=False,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s simulated [{elapsed}<{remaining}]")
     wall = _time.perf_counter()
     try:
         for a, b in zip(edges[:-1], edges[1:]):
@@ -684,9 +746,11 @@ def simulate_driven(robot: Robot, trajectory, rate_hz: float, errors=None, seed:
         k = int(np.flatnonzero(~st.converged)[0])
         raise DynamicsError(f"statics did not converge at t = {tt[keep][k]:.3f} s of the commanded path "
                             f"({st.converged.size - int(st.converged.sum())} samples); cannot command the winches")
-    if np.any(st.tensions_n <= 0):
-        k = int(np.flatnonzero((st.tensions_n <= 0).any(axis=1))[0])
-        raise DynamicsError(f"the commanded path needs a slack cable at t = {tt[keep][k]:.3f} s")
+    # a negative statics tension: that cable cannot hold the commanded pose; its rest length comes
+    # out longer than the cable (l0 > l, slack) and the dynamics find the pose the others hold
+    commanded_slack = (st.tensions_n <= 0).any(axis=1)
+    if np.any(st.tensions_n <= -0.5 * params.axial_stiffness_n):
+        raise DynamicsError("the commanded path needs a cable to push by more than half its axial stiffness")
     R = rotation_from_rpy(st.xyz_rpy[:, 3:])
     lengths = cable_kinematics(robot, R, st.xyz_rpy[:, :3], jacobians=False).length_m
     l0 = rest_lengths_for(lengths, st.tensions_n, params.axial_stiffness_n)
@@ -697,7 +761,9 @@ def simulate_driven(robot: Robot, trajectory, rate_hz: float, errors=None, seed:
     desc = {**trajectory.description, "winches": "driven", "duration_s": float(t_end - tt[0]),
             "output_rate_hz": float(rate_hz)}
     extra = {"mode": "driven", "rest_lengths": "statics along the commanded path, l0 = l EA / (EA + tau), "
-                                               "cubic spline in time"}
+                                               "cubic spline in time",
+             "commanded_slack_samples": int(commanded_slack[tt[keep] <= t_end].sum()),
+             "commanded_path_samples": int((tt[keep] <= t_end).sum())}
     return _simulation(robot, res, errors, seed, streams, desc, extra)
 
 

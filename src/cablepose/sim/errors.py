@@ -36,7 +36,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import wrap_angle
 
 __all__ = ["ErrorModel", "ErrorConfigError", "load_errors", "errors_from_dict", "apply_errors", "shipped_errors",
-           "KINDS"]
+           "shipped_error_names", "KINDS"]
 
 KINDS = ("gaussian", "uniform", "quantization", "offset", "stiction", "spikes", "dropouts")
 
@@ -76,8 +76,15 @@ def shipped_errors(name: str) -> Path:
     """Path of a shipped error configuration (``table3_gaussian``, ``realistic``, ``appendix_uniform``, ``none``)."""
     p = Path(str(resources.files("cablepose.data").joinpath(f"errors/{name}.toml")))
     if not p.exists():
-        raise ErrorConfigError(f"no shipped error configuration named {name!r}")
+        raise ErrorConfigError(f"no shipped error configuration named {name!r}; use one of "
+                               f"{', '.join(shipped_error_names())} or the path of a TOML file")
     return p
+
+
+def shipped_error_names() -> list[str]:
+    """Names of the shipped error configurations (``data/errors/*.toml``)."""
+    folder = Path(str(resources.files("cablepose.data").joinpath("errors")))
+    return sorted(f.stem for f in folder.glob("*.toml"))
 
 
 def _select(robot: Robot, sel, where: str) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid",
-           "trapezoidal_profile", "driven_paper_trajectory"]
+           "trapezoidal_profile", "driven_paper_trajectory", "read_waypoints"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +75,14 @@ def paper_trajectory(rate_hz: float = 100.0, speed_mps: float = 0.01, samples: i
 
 def waypoints_from_csv(path, speed_mps: float = 0.01, rate_hz: float = 100.0) -> Trajectory:
     """Waypoints from a CSV with columns x, y, z (m) and optionally yaw (rad)."""
+    W, yaw = read_waypoints(path)
+    t, c = polyline(W, speed_mps, rate_hz, yaw)
+    return Trajectory(t, c, {"kind": "waypoints", "file": str(path), "rate_hz": rate_hz, "speed_mps": speed_mps})
+
+
+def read_waypoints(path) -> tuple[np.ndarray, np.ndarray | float]:
+    """Waypoints (K, 3) and yaw (K,) or 0.0 from a CSV with columns x, y, z (m) and optionally
+    yaw (rad); a bad cell is named by file line and column."""
     path = Path(path)
     try:
         df = pd.read_csv(path)
@@ -92,8 +100,7 @@ def waypoints_from_csv(path, speed_mps: float = 0.01, rate_hz: float = 100.0) ->
         raise ValueError(f"{path}: line {row + 2}, column '{col}': not a number")
     W = vals[["x", "y", "z"]].to_numpy()
     yaw = vals["yaw"].to_numpy() if "yaw" in vals else 0.0
-    t, c = polyline(W, speed_mps, rate_hz, yaw)
-    return Trajectory(t, c, {"kind": "waypoints", "file": str(path), "rate_hz": rate_hz, "speed_mps": speed_mps})
+    return W, yaw
 
 
 def workspace_grid(x_m, y_m, z_m, yaw_rad=(0.0,)) -> np.ndarray:
