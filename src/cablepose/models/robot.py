@@ -57,6 +57,14 @@ class Robot:
     #: (2, 3) [min; max] box of the platform origin (m, world), ``[workspace]`` in the file;
     #: None: the default from the geometry (``cablepose.solvers.plausibility.default_workspace_box``).
     workspace_box_m: np.ndarray | None = None
+    #: Dynamics (optional ``[dynamics]`` table; None: the defaults of ``cablepose.sim.dynamics``):
+    #: axial stiffness EA (N) and strain-rate damping C (N s) per cable (k = EA / l0, c = C / l0),
+    #: and linear viscous damping of the platform (N s/m on the centre-of-mass velocity, N m s on
+    #: the angular velocity). The inertia is about the centre of mass.
+    axial_stiffness_n: np.ndarray | None = None
+    axial_damping_n_s: np.ndarray | None = None
+    linear_damping_n_s_per_m: float | None = None
+    angular_damping_n_m_s: float | None = None
 
     @property
     def n_cables(self) -> int:
@@ -222,7 +230,31 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
             raise RobotFileError(f"{ww}: box_min_m must be below box_max_m on every axis, got {list(lo)}, {list(hi)}")
         box = _frozen(np.stack([lo, hi]))
 
+    dyn = doc.get("dynamics", {})
+    dw = f"{source}: dynamics"
+    if not isinstance(dyn, dict):
+        raise RobotFileError(f"{dw}: expected a table")
+    unknown = sorted(set(dyn) - {"axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m",
+                                 "angular_damping_n_m_s"})
+    if unknown:
+        raise RobotFileError(f"{dw}: unknown field(s) {unknown}")
+    dyn_fields = {}
+    for key, positive in (("axial_stiffness_n", True), ("axial_damping_n_s", False)):
+        if key in dyn:
+            v = _per_cable(f"{dw}.{key}", dyn[key], n)
+            bad = np.flatnonzero(v <= 0 if positive else v < 0)
+            if bad.size:
+                raise RobotFileError(f"{dw}.{key}[{bad[0]}] (cable {bad[0] + 1}): must be {'> 0' if positive else '>= 0'}")
+            dyn_fields[key] = _frozen(v)
+    for key in ("linear_damping_n_s_per_m", "angular_damping_n_m_s"):
+        if key in dyn:
+            v = _scalar(f"{dw}.{key}", dyn[key])
+            if v < 0:
+                raise RobotFileError(f"{dw}.{key}: must be >= 0, got {v}")
+            dyn_fields[key] = v
+
     return Robot(
+        **dyn_fields,
         name=name,
         entry_points_m=_frozen(np.stack(d)),
         pulley_axes_world=_frozen(np.stack(axes)),
