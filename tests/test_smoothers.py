@@ -12,7 +12,7 @@ from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
 from cablepose.smoothing.smoother import smooth_trajectory
 from cablepose.solvers.termination import Status, paper_setting
-from cablepose.smoothing.window import SlidingWindow, run_window
+from cablepose.smoothing.window import run_window
 
 
 def _segment(robot, n, errors, seed=1, start=0):
@@ -71,20 +71,6 @@ def test_smoothers_beat_dk_on_noisy_data(robot, noisy):
     assert e_s < e_dk / 2 and e_w < e_dk / 2, (e_dk, e_s, e_w)
 
 
-def test_window_longer_than_the_log_gives_the_whole_trajectory_answer(robot, noisy):
-    sub = slice(0, 400)
-    # the window links poses by the random walk (its prior's between_factor): compare like with like
-    s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12,
-                          prior=MotionPrior(model="random_walk"))
-    w = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0])
-    pos, ang = pose_errors(w.xyz_rpy, s.xyz_rpy)
-    assert pos.max() < 5e-5 and ang.max() < 5e-5  # iSAM2 relinearizes only above 0.01 (tangent)
-    tight = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0],
-                       relinearize_threshold=1e-4)
-    pos, ang = pose_errors(tight.xyz_rpy, s.xyz_rpy)
-    assert pos.max() < 1e-6 and ang.max() < 1e-6
-
-
 def test_missing_measurements_and_failed_samples_break_neither_smoother(robot, noisy):
     Z = noisy.measurements[:500].copy()
     Z[100:110] = np.nan  # nothing measured for 0.1 s
@@ -108,54 +94,12 @@ def test_missing_measurements_and_failed_samples_break_neither_smoother(robot, n
     assert "3 residuals" in s.message[400]
 
 
-def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy, monkeypatch):
-    w = SlidingWindow(robot, 0.5, initial=noisy.truth[0])
-    ups = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(50)]
-    assert all(u.status is Status.SMOOTHED for u in ups)
-    late = w.add(noisy.t[10], noisy.measurements[10])
-    assert late.status is Status.REJECTED and "out of order" in late.message and late.key is None
-    same = w.add(noisy.t[49], noisy.measurements[49])
-    assert same.status is Status.REJECTED
-    # a fault inside GTSAM: the next update raises once
-    real = w._smoother.update
-    calls = {"n": 0}
-
-    class Boom:
-        def __init__(self, inner):
-            self.inner = inner
-
-        def __getattr__(self, name):
-            return getattr(self.inner, name)
-
-        def update(self, *a):
-            calls["n"] += 1
-            raise RuntimeError("map::at")
-
-    w._smoother = Boom(w._smoother)
-    up = w.add(noisy.t[50], noisy.measurements[50])
-    assert calls["n"] == 1 and w.restarts == 1 and "restarted" in up.message
-    assert up.status is Status.SMOOTHED and np.linalg.norm(up.xyz_rpy[:3] - noisy.truth[50, :3]) < 0.01
-    nxt = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(51, 120)]
-    assert all(u.status is Status.SMOOTHED for u in nxt)
-    assert np.linalg.norm(nxt[-1].xyz_rpy[:3] - noisy.truth[119, :3]) < 0.01
-    del real
-
-
 def test_marginal_covariances_on_request(robot, noisy):
     s = smooth_trajectory(robot, noisy.t[:200], noisy.measurements[:200], marginals=True)
     assert np.isfinite(s.covariance).all()
     dk = solve_batch(robot, noisy.measurements[:200], paper_setting("B-sigma", robot))
     # the smoother knows more than any single sample
     assert np.all(np.trace(s.covariance[:, 3:, 3:], axis1=1, axis2=2) < np.trace(dk.covariance[:, 3:, 3:], axis1=1, axis2=2))
-
-
-def test_window_reports_marginal_covariances(robot, noisy):
-    w = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
-    assert np.isfinite(w.covariance).all()
-    std = np.sqrt(np.diagonal(w.covariance, axis1=1, axis2=2))
-    assert np.all(std[:, 3:] < 0.003)  # sub-3 mm position std with sli at 100 Hz
-    no = run_window(robot, noisy.t[:50], noisy.measurements[:50], 0.5, covariance=False)
-    assert np.isnan(no.covariance).all()
 
 
 def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
@@ -166,24 +110,3 @@ def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
     assert s.status[40] is Status.BRIDGED and "invalid at the starting pose" in s.message[40]
     assert s.stop_reason.startswith("converged")
     assert np.linalg.norm(s.xyz_rpy[40, :3] - noisy.truth[40, :3]) < 0.01
-
-
-def test_offline_window_survives_a_restart(robot, noisy, monkeypatch):
-    from cablepose.smoothing import window as W
-
-    real_add = W.SlidingWindow._add
-    state = {"n": 0}
-
-    def flaky(self, t, z, msg):
-        state["n"] += 1
-        if state["n"] == 150:
-            raise RuntimeError("simulated fault")
-        return real_add(self, t, z, msg)
-
-    monkeypatch.setattr(W.SlidingWindow, "_add", flaky)
-    res = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
-    assert "1 restart" in res.stop_reason
-    assert "restarted" in res.message[149]
-    assert np.isfinite(res.xyz_rpy).all()
-    pos, _ = pose_errors(res.xyz_rpy, noisy.truth[:300])
-    assert pos.max() < 0.01

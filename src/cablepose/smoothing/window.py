@@ -1,15 +1,34 @@
-"""Sliding-window smoothing with ``gtsam.IncrementalFixedLagSmoother``.
+"""Sliding-window smoothing with ``gtsam.IncrementalFixedLagSmoother`` and the WNOA prior.
 
-Streaming: :class:`SlidingWindow` takes one sample at a time and returns the current estimate
-of that sample's pose (a filtered estimate). Offline: :func:`run_window` feeds a whole log
-and reports, for every row, the estimate of its pose just before it leaves the window (a
-fixed-lag smoothed estimate); rows still in the window at the end take the final estimate.
+Streaming: :class:`SlidingWindow` takes one sample at a time and returns the current (filtered)
+estimate of that sample's pose. Offline: :func:`run_window` feeds a whole log and reports, for
+every row, the estimate of its pose just before it leaves the window (fixed-lag smoothed);
+rows still in the window at the end take the final estimate.
 
-Each sample adds one :class:`~cablepose.factors.PoseMeasurementFactor` (its available
-channels) and the motion prior's ``BetweenFactorPose3`` to the previous pose; the first
-pose after a (re)start gets a weak prior. Late or out-of-order samples are rejected with a
-reason before they reach the smoother (a factor on a marginalized key would raise). If the
-smoother raises, it is restarted from the last good pose and the run goes on.
+State of sample k: pose T_k (key ``pose_key(k)``) and body twist varpi_k (``twist_key(k)``),
+linked to the previous sample by GTSAM's C++ ``WnoaMotionFactorPose3`` (white noise on
+acceleration, :mod:`cablepose.smoothing.motion`). The measurements of a sample are linearized
+by the shared vectorized model (:func:`cablepose.smoothing.graph.linearize_measurements`,
+eq. 6) at the WNOA prediction T_k-1 Exp(dt varpi_k-1) and enter iSAM2 as a whitened
+``JacobianFactor`` inside a ``LinearContainerFactor``: no Python callback runs inside GTSAM
+(a callback there receives a copy of the whole window's Values). When the updated estimate
+moves more than ``relinearize_tol`` from that point, the factor is linearized again at the
+estimate and swapped in (robust weights included).
+
+Noise level: unless the prior gives q, the window starts with a deliberately loose q
+(:data:`START_PSD`, a fast swing's level: it smooths little rather than lags) and re-estimates
+q every ``psd_update_s`` from batch DK of the last ``psd_history_s`` of samples
+(:func:`cablepose.smoothing.psd.estimate_wnoa_psd`, type-II maximum likelihood). It
+re-estimates at once when the measurements stop fitting the prediction (the mean whitened
+innovation over the last ``alarm_samples`` exceeds ``alarm_chi2`` per channel): motion that
+changes character (quasi-static, then a swing) is followed within a fraction of a second.
+
+Statuses: ``smoothed`` (the sample's own measurements determine the pose: >= 6 residuals and
+a whitened Jacobian with condition number below the limit), ``prior_only`` (measured, but
+not enough to determine the pose; the pose leans on the prior, the std says how much),
+``bridged`` (no usable measurement), ``rejected`` (late or out-of-order). Late samples are
+rejected before they reach the smoother (a factor on a marginalized key would raise). If the
+smoother raises, it restarts from the last good state and the run goes on.
 """
 
 from __future__ import annotations
@@ -20,32 +39,43 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from cablepose.factors import sample_factor
-
-from cablepose.solvers.dk import solve_sample
 from cablepose.models.measurements import PoseModelCache, sensor_mask
-from cablepose.smoothing.motion import MotionPrior, between_factor
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
+from cablepose.smoothing.graph import linearize_measurements, robust_loss, unit_noise
+from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
+from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
-__all__ = ["WindowUpdate", "SlidingWindow", "run_window"]
+__all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD"]
 
 _NAN6 = np.full(6, np.nan)
+#: WNOA PSD before the first estimate from the data: q_rot 10 rad^2/s^3, q_trans 1 m^2/s^3 (the
+#: level of a free swing of the prototype; on slow motion it costs accuracy, never a lag).
+START_PSD = np.array([10.0, 10.0, 10.0, 1.0, 1.0, 1.0])
+#: Numerical floor of the WNOA factors: q dt^3 >= STIFF_LIMIT. Stiffer links make iSAM2's
+#: elimination report an indeterminate system (measured: it fails at q dt^3 = 3e-12 with the
+#: sli measurement blocks, works at 1e-11); at 100 Hz the floor is q >= 3e-5.
+STIFF_LIMIT = 3e-11
 
 
 @dataclass(frozen=True, eq=False)
 class WindowUpdate:
     t: float
-    key: int | None  # None when the sample was rejected
+    key: int | None  # sample index (None when the sample was rejected)
     xyz_rpy: np.ndarray  # the current estimate of this sample's pose (NaN when rejected)
     status: Status
     message: str = ""
 
 
 class SlidingWindow:
-    """Fixed-lag smoother over the last ``lag_s`` seconds, fed one sample at a time."""
+    """Fixed-lag smoother over the last ``lag_s`` seconds, fed one sample at a time.
+
+    ``prior``: :class:`MotionPrior` (WNOA with q from the data by default; ``random_walk``
+    supported). ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, GTSAM's formulas).
+    ``max_condition``: whitened-Jacobian condition number above which a sample's own
+    measurements do not determine its pose (default: ``init_termination``'s limit)."""
 
     def __init__(
         self,
@@ -56,47 +86,121 @@ class SlidingWindow:
         sensors: str | None = None,
         initial=PAPER_INITIAL_GUESS,
         init_termination: Termination | None = None,
+        loss="none",
         relinearize_threshold: float = 0.01,
         relinearize_skip: int = 1,
-        wildfire_threshold: float = 0.0,
+        relinearize_tol: float = 1e-2,
         anchor_sigma: float = 1.0,
+        twist_sigma: float = 10.0,
+        psd_update_s: float = 5.0,
+        psd_history_s: float = 10.0,
+        alarm_chi2: float = 4.0,
+        alarm_samples: int = 10,
+        max_condition: float | None = None,
+        min_psd: float = 1e-10,
+        refresh_every: int = 10,
     ):
         if not lag_s > 0:
             raise ValueError(f"lag_s: must be > 0, got {lag_s}")
+        for name, v in (("psd_update_s", psd_update_s), ("psd_history_s", psd_history_s), ("alarm_chi2", alarm_chi2),
+                        ("relinearize_tol", relinearize_tol), ("anchor_sigma", anchor_sigma),
+                        ("twist_sigma", twist_sigma)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v}")
         self.robot = robot
         self.lag_s = float(lag_s)
         self.prior = prior
+        self.loss = robust_loss(loss)
         self.mask = None if sensors is None else sensor_mask(robot, sensors)
         self.init_termination = init_termination or paper_setting("B-3sigma", robot)
+        self.max_condition = self.init_termination.max_condition if max_condition is None else float(max_condition)
         self.anchor_sigma = anchor_sigma
+        self.twist_sigma = twist_sigma
+        self.relinearize_tol = relinearize_tol
+        self.psd_update_s, self.psd_history_s = float(psd_update_s), float(psd_history_s)
+        self.alarm_chi2, self.alarm_samples = float(alarm_chi2), int(alarm_samples)
+        self.min_psd = float(min_psd)
+        self.refresh_every = int(refresh_every)
+        self.adapt = prior.model == "wnoa" and not prior.has_psd
+        self.q = prior.q if (prior.model == "wnoa" and prior.has_psd) else START_PSD.copy()
+        self.psd_history: list[tuple[float, np.ndarray, str]] = []  # (t, q, reason) of each change
         self._params = gtsam.ISAM2Params()
         self._params.setRelinearizeThreshold(relinearize_threshold)
         self._params.relinearizeSkip = relinearize_skip
-        gn = gtsam.ISAM2GaussNewtonParams()
-        gn.setWildfireThreshold(wildfire_threshold)  # propagate every update of the linear delta
-        self._params.setOptimizationParams(gn)
         self._cache = PoseModelCache(robot, size=64)
         self._guess = pose_from_xyz_rpy(np.asarray(initial, dtype=float))
         self._next_key = 0
         self._last_t: float | None = None
         self.restarts = 0
+        self._buf: deque = deque()  # (t, z, xyz_rpy estimate) of recent samples, for q
+        self._innov: deque = deque(maxlen=self.alarm_samples)
+        self._last_psd_t: float | None = None
         self.reset()
 
     # -- state -----------------------------------------------------------------------------
     def reset(self, initial=None) -> None:
         """Start afresh (keeps the time of the last accepted sample, so order is still enforced)."""
         if initial is not None:
-            self._guess = pose_from_xyz_rpy(np.asarray(initial, dtype=float)) if not isinstance(initial, gtsam.Pose3) else initial
+            self._guess = initial if isinstance(initial, gtsam.Pose3) else pose_from_xyz_rpy(np.asarray(initial, float))
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
-        self._prev: tuple[int, float, gtsam.Pose3] | None = None  # key, t, estimate of the newest pose
+        self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
+        self._prev: tuple[int, float, gtsam.Pose3, np.ndarray] | None = None  # key, t, pose, twist
+
+    @property
+    def wnoa(self) -> bool:
+        return self.prior.model == "wnoa"
 
     def estimate(self, key: int) -> np.ndarray:
-        """Current estimate [x, y, z, roll, pitch, yaw] of a key still in the window."""
-        return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(key))
+        """Current estimate [x, y, z, roll, pitch, yaw] of sample ``key`` (still in the window)."""
+        return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(pose_key(key)))
+
+    def twist(self, key: int) -> np.ndarray:
+        """Current estimate of sample ``key``'s body twist [omega, v] (WNOA; NaN otherwise)."""
+        if not self.wnoa:
+            return _NAN6.copy()
+        return np.asarray(self._smoother.calculateEstimateVector(twist_key(key)), dtype=float).reshape(6)
 
     def covariance(self, key: int) -> np.ndarray:
-        """Marginal covariance (6, 6) of a key still in the window (tangent [omega, v])."""
-        return np.array(self._smoother.marginalCovariance(key))
+        """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]), by GTSAM's
+        Bayes-tree marginal (costs a pass from the root to the key's clique)."""
+        return np.array(self._smoother.marginalCovariance(pose_key(key)))
+
+    def window_covariances(self, keys) -> dict[int, np.ndarray]:
+        """Marginal pose covariances (6, 6) of the samples ``keys`` that are in the window, at once: the window's factors linearized at the estimate, eliminated in chain
+        order, and the chain's block-tridiagonal recursion
+        (:func:`cablepose.smoothing.marginals.block_tridiagonal_covariances`); equal to
+        :meth:`covariance` key by key, at the cost of one elimination for the whole window."""
+        from cablepose.smoothing.marginals import block_tridiagonal_covariances
+
+        want = {int(k) for k in keys}
+        stamps = self._smoother.timestamps()
+        keys = sorted({int(k) // 2 for k in stamps.keys()})  # samples still in the smoother
+        if not want or not keys:
+            return {}
+        est = self._smoother.calculateEstimate()
+        gfg = self._smoother.getFactors().linearize(est)
+        state = np.array([[pose_key(k), twist_key(k)] if self.wnoa else [pose_key(k)] for k in keys])
+        # sparse whitened Jacobian (columns in key order = chain order, 1-based triplets), H = A'A
+        from scipy.sparse import coo_matrix
+
+        ijs = gfg.sparseJacobian_()
+        s = state.shape[1] * 6
+        n = len(keys)
+        cols = ijs[1].astype(np.int64) - 1
+        keep = cols < n * s  # the last column is the right-hand side
+        A = coo_matrix((ijs[2][keep], (ijs[0][keep].astype(np.int64) - 1, cols[keep]))).tocsr()
+        H = (A.T @ A).tocoo()  # block tridiagonal in chain order
+        br, bc = H.row // s, H.col // s
+        D = np.zeros((n, s, s))
+        B = np.zeros((max(n - 1, 0), s, s))
+        on = br == bc
+        D[br[on], H.row[on] % s, H.col[on] % s] = H.data[on]
+        up = bc == br + 1
+        B[br[up], H.row[up] % s, H.col[up] % s] = H.data[up]
+        if np.any(np.abs(bc - br) > 1):
+            raise ValueError("the window's information matrix is not block tridiagonal in chain order")
+        cov = block_tridiagonal_covariances(D, B, overwrite=True)
+        return {k: cov[i, :6, :6] for i, k in enumerate(keys) if k in want}
 
     # -- one sample ------------------------------------------------------------------------
     def add(self, t: float, measurement) -> WindowUpdate:
@@ -118,7 +222,7 @@ class SlidingWindow:
             z[np.isinf(z)] = np.nan
         try:
             update = self._add(t, z, msg)
-        except Exception as exc:  # the smoother raised: restart from the last good pose
+        except Exception as exc:  # the smoother raised: restart from the last good state
             self.restarts += 1
             last = self._prev[2] if self._prev is not None else self._guess
             self.reset(last)
@@ -128,41 +232,165 @@ class SlidingWindow:
                 self.reset(last)
                 return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
         self._last_t = t
+        if self.adapt and update.key is not None:
+            self._adapt_psd(t, z, update.xyz_rpy)
         return update
 
+    def _measurement_factors(self, ks, poses, Z) -> list:
+        """[(factor or None, status, message, mean whitened chi2)] for samples ``ks`` with
+        measurements Z (K, m), linearized at ``poses`` (Pose3 list) in one vectorized call."""
+        out = [None] * len(ks)
+        has = np.isfinite(Z).any(axis=1)
+        for i in np.flatnonzero(~has):
+            out[i] = (None, Status.BRIDGED, "no measurement: pose from the motion prior", np.nan)
+        rows = np.flatnonzero(has)
+        if rows.size == 0:
+            return out
+        M = np.array([poses[i].matrix() for i in rows])
+        lin = linearize_measurements(self.robot, M, Z[rows], loss=self.loss)
+        for j, i in enumerate(rows):
+            if not lin.valid[j]:
+                out[i] = (None, Status.BRIDGED, "measurement dropped: the model is invalid at the predicted pose", np.nan)
+                continue
+            used = lin.used[j]
+            n = int(used.sum())
+            A, b = lin.A[j][used], lin.b[j][used]
+            lv = gtsam.Values()
+            lv.insert(pose_key(ks[i]), poses[i])
+            factor = gtsam.LinearContainerFactor(gtsam.JacobianFactor(pose_key(ks[i]), A, b, unit_noise(n)), lv)
+            chi2 = float(np.nanmean(lin.u[j] ** 2))
+            if n < 6:
+                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: {n} residual(s) cannot determine the pose", chi2)
+                continue
+            sv = np.linalg.svd(A, compute_uv=False)
+            cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
+            if cond > self.max_condition:
+                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: rank deficient (condition {cond:.3g})", chi2)
+            else:
+                out[i] = (factor, Status.SMOOTHED, "", chi2)
+        return out
+
+    def _swap(self, items) -> None:
+        """Replace the measurement factors of ``items`` [(k, pose)] by ones linearized at ``pose``."""
+        if not items:
+            return
+        ks = [k for k, _ in items]
+        made = self._measurement_factors(ks, [p for _, p in items], np.array([self._meas[k][2] for k in ks]))
+        g = gtsam.NonlinearFactorGraph()
+        added = []
+        for (k, pose), (f, *_rest) in zip(items, made):
+            if f is not None:
+                g.add(f)
+                added.append((k, pose))
+        remove = [self._meas[k][0] for k in ks]
+        self._smoother.update(g, gtsam.Values(), {}, remove)
+        new_idx = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+        for k in ks:
+            self._meas[k] = (None, None, self._meas[k][2])
+        for (k, pose), idx in zip(added, new_idx):
+            self._meas[k] = (idx, pose, self._meas[k][2])
+        for k in ks:
+            if self._meas[k][0] is None:
+                del self._meas[k]
+
+    def refresh(self) -> int:
+        """Linearize again every measurement factor in the window whose pose estimate has moved
+        more than ``relinearize_tol`` from its linearization point (the fixed-lag smoother
+        relinearizes its own factors; these are linear). Returns how many were swapped."""
+        est = self._smoother.calculateEstimate()
+        items = []
+        for k in list(self._meas):
+            if not est.exists(pose_key(k)):
+                del self._meas[k]
+                continue
+            T = est.atPose3(pose_key(k))
+            if np.abs(gtsam.Pose3.Logmap(self._meas[k][1].between(T))).max() > self.relinearize_tol:
+                items.append((k, T))
+        self._swap(items)
+        return len(items)
+
     def _add(self, t: float, z: np.ndarray, msg: str) -> WindowUpdate:
-        key = self._next_key
+        k = self._next_key
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        ch = np.flatnonzero(np.isfinite(z))
+        stamps = {pose_key(k): t}
         if self._prev is None:
-            guess = self._guess
-            if ch.size >= 6:
+            guess, twist = self._guess, np.zeros(6)
+            if np.isfinite(z).sum() >= 6:
                 res = solve_sample(self.robot, z, guess, self.init_termination, cache=self._cache, covariance=False)
                 if res.ok:
                     guess = res.world_T_platform
-            graph.add(gtsam.PriorFactorPose3(key, guess, gtsam.noiseModel.Isotropic.Sigma(6, self.anchor_sigma)))
+            graph.add(gtsam.PriorFactorPose3(pose_key(k), guess, gtsam.noiseModel.Isotropic.Sigma(6, self.anchor_sigma)))
+            if self.wnoa:
+                graph.add(gtsam.PriorFactorVector(twist_key(k), twist, gtsam.noiseModel.Isotropic.Sigma(6, self.twist_sigma)))
         else:
-            pk, pt, ppose = self._prev
-            guess = ppose
-            graph.add(between_factor(pk, key, t - pt, self.prior))
-        has = ch.size > 0
-        if has:
-            _, _, valid = self._cache.evaluate(guess)
-            if not valid[ch].all():
-                has = False
-                msg = msg or "measurement dropped: the model is invalid at the predicted pose"
-        if has:
-            graph.add(sample_factor(key, self.robot, z, self._cache))
-        values.insert(key, guess)
-        self._smoother.update(graph, values, {key: t})
-        pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(key))
+            pk, pt, ppose, ptwist = self._prev
+            dt = max(t - pt, self.prior.min_dt_s)
+            if self.wnoa:
+                guess, twist = ppose.compose(gtsam.Pose3.Expmap(dt * ptwist)), ptwist.copy()
+                graph.add(wnoa_factor(pk, k, pt, pt + dt, np.maximum(self.q, STIFF_LIMIT / dt**3)))
+            else:
+                guess, twist = ppose, np.zeros(6)
+                graph.add(between_factor(pose_key(pk), pose_key(k), dt, self.prior))
+        factor, status, note, chi2 = self._measurement_factors([k], [guess], z[None])[0]
+        if factor is not None:
+            graph.add(factor)
+        values.insert(pose_key(k), guess)
+        if self.wnoa:
+            values.insert(twist_key(k), twist)
+            stamps[twist_key(k)] = t
+        self._smoother.update(graph, values, stamps)
+        if factor is not None:
+            self._meas[k] = (list(self._smoother.getISAM2Result().getNewFactorsIndices())[-1], guess, z)
+        pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k)))
+        if factor is not None and np.abs(gtsam.Pose3.Logmap(guess.between(pose))).max() > self.relinearize_tol:
+            self._swap([(k, pose)])  # the prediction was off: linearize at the estimate
+            pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k)))
+        if self.refresh_every and (k + 1) % self.refresh_every == 0:
+            self.refresh()
+        self._innov.append(chi2)
         self._next_key += 1
-        self._prev = (key, t, pose)
-        status = Status.SMOOTHED if has else Status.BRIDGED
-        if not has and not msg:
-            msg = "no measurement: pose from the motion prior"
-        return WindowUpdate(t, key, xyz_rpy_from_pose(pose), status, msg)
+        twist = np.asarray(self._smoother.calculateEstimateVector(twist_key(k)), float).reshape(6) if self.wnoa else twist
+        self._prev = (k, t, pose, twist)
+        message = "; ".join(m for m in (msg, note) if m)
+        return WindowUpdate(t, k, xyz_rpy_from_pose(pose), status, message)
+
+    # -- the noise level from the data -----------------------------------------------------
+    def _adapt_psd(self, t: float, z: np.ndarray, xyz_rpy: np.ndarray) -> None:
+        self._buf.append((t, z, xyz_rpy))
+        while self._buf and self._buf[0][0] < t - self.psd_history_s:
+            self._buf.popleft()
+        if self._last_psd_t is None:
+            self._last_psd_t = t
+        inn = np.array([c for c in self._innov if np.isfinite(c)])
+        alarm = inn.size == self.alarm_samples and inn.mean() > self.alarm_chi2
+        due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
+        if not (due or alarm) or len(self._buf) < 50:
+            return
+        from cablepose.smoothing.psd import estimate_wnoa_psd
+        from cablepose.solvers.batch import solve_batch
+
+        if alarm:  # the motion changed: judge it by the recent samples only
+            recent = [b for b in self._buf if b[0] >= t - 1.0]
+            rows = recent if len(recent) >= 50 else list(self._buf)[-50:]
+        else:
+            rows = list(self._buf)
+        tt = np.array([b[0] for b in rows])
+        Z = np.array([b[1] for b in rows])
+        X0 = np.array([b[2] for b in rows])
+        self._last_psd_t = t
+        try:
+            dk = solve_batch(self.robot, Z, self.init_termination, X0, covariance=True)
+            X = np.where(dk.ok[:, None], dk.xyz_rpy, np.nan)
+            est = estimate_wnoa_psd(tt, X, dk.covariance, segments="single", chain_samples=min(256, tt.size))
+        except ValueError:  # too few solved samples: keep q
+            return
+        q = np.maximum(est.q, self.min_psd)
+        if alarm:
+            q = np.maximum(q, self.q)  # an alarm never stiffens the prior
+            self._innov.clear()
+        self.q = q
+        self.psd_history.append((t, q.copy(), "innovation alarm" if alarm else "periodic"))
 
     def flush(self, iterations: int = 3) -> None:
         """Let iSAM2 relinearize the window a few more times (no new factors)."""
@@ -181,15 +409,22 @@ def run_window(
     initial=PAPER_INITIAL_GUESS,
     progress: bool = False,
     covariance: bool = True,
+    marginal_every: int = 10,
     **window_options,
 ) -> SmoothResult:
-    """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate and
-    (with ``covariance``) the smoother's marginal covariance of that pose at the same moment."""
+    """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
+    twist and (with ``covariance``) the marginal covariance of its pose when it leaves the
+    window (computed for the whole window at once, at most ``marginal_every`` samples before
+    the row leaves: a slightly conservative std). ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
+    ``psd_update_s``, ...)."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
-    N, m = Z.shape
+    if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
+        raise ValueError(f"measurements: expected (N, {robot.n_channels}) with t (N,), got {Z.shape} and {t.shape}")
+    N = Z.shape[0]
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
     X = np.full((N, 6), np.nan)
+    V = np.full((N, 6), np.nan)
     cov = np.full((N, 6, 6), np.nan)
     status = np.empty(N, dtype=object)
     message = np.full(N, "", dtype=object)
@@ -201,6 +436,23 @@ def run_window(
         rows = tqdm(rows, desc="window", unit="sample", mininterval=0.5)
     pending: deque[tuple[int, float]] = deque()  # keys not yet finalized
     restarts_seen = 0
+    cov_cache: dict[int, np.ndarray] = {}
+    since = [0]
+
+    def finalize(k):
+        i = row_of_key[k]
+        X[i] = win.estimate(k)
+        V[i] = win.twist(k)
+        if covariance:
+            if k not in cov_cache:  # one elimination gives the marginals of the whole window
+                cov_cache.clear()
+                try:
+                    cov_cache.update(win.window_covariances([kk for kk, _ in pending] + [k]))
+                except (RuntimeError, ValueError, np.linalg.LinAlgError):
+                    cov_cache[k] = win.covariance(k)
+                since[0] = 0
+            cov[i] = cov_cache.pop(k)
+
     for i in rows:
         up = win.add(t[i], Z[i])
         if win.restarts != restarts_seen:  # keys of the previous smoother keep their last estimates
@@ -212,17 +464,24 @@ def run_window(
         row_of_key[up.key] = i
         X[i] = up.xyz_rpy
         pending.append((up.key, up.t))
+        since[0] += 1
+        if since[0] >= marginal_every:  # marginals at most marginal_every samples before a row leaves
+            cov_cache.clear()
         dt_next = (t[i + 1] - t[i]) if i + 1 < N else 0.0
         while pending and pending[0][1] < t[i] + dt_next - lag_s:
-            k, _ = pending.popleft()
-            X[row_of_key[k]] = win.estimate(k)
-            if covariance:
-                cov[row_of_key[k]] = win.covariance(k)
+            finalize(pending.popleft()[0])
     win.flush()
+    cov_cache.clear()
     for k, _ in pending:
-        X[row_of_key[k]] = win.estimate(k)
-        if covariance:
-            cov[row_of_key[k]] = win.covariance(k)
-    r, cost = measurement_residuals(robot, X, Z if win.mask is None else np.where(win.mask, Z, np.nan))
+        finalize(k)
+    Zm = Z if win.mask is None else np.where(win.mask, Z, np.nan)
+    r, cost = measurement_residuals(robot, X, Zm)
+    flags = np.array(["prior_only" if s is Status.PRIOR_ONLY else "" for s in status], dtype=object)
+    qdesc = ""
+    if win.wnoa:
+        src = "given" if not win.adapt else f"from the data, {len(win.psd_history)} update(s)"
+        qdesc = f", WNOA q_rot {win.q[:3].mean():.3g} rad^2/s^3, q_trans {win.q[3:].mean():.3g} m^2/s^3 at the end ({src})"
+    used_prior = prior.with_psd(win.q) if win.wnoa else prior
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
-                        f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s)")
+                        f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}",
+                        twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)

@@ -1,0 +1,179 @@
+"""Sliding window (smoothing/window.py): WNOA prior with q from the data, statuses, marginals."""
+
+import numpy as np
+import pytest
+
+from cablepose.io.estimates import pose_errors
+from cablepose.models.measurements import predict
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.sim.errors import load_errors
+from cablepose.sim.simulate import simulate
+from cablepose.sim.trajectories import Trajectory, paper_trajectory
+from cablepose.smoothing.motion import MotionPrior
+from cablepose.smoothing.smoother import smooth_trajectory
+from cablepose.smoothing.window import START_PSD, SlidingWindow, run_window
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.termination import Status, paper_setting
+
+
+@pytest.fixture(scope="module")
+def noisy(robot):
+    full = paper_trajectory(rate_hz=100.0)
+    tr = Trajectory(full.t[20000:21500], full.controlled[20000:21500], full.description)
+    return simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=4)
+
+
+def swing_log(robot, seconds, rate_hz=100.0, seed=0, still_s=0.0):
+    """Measurements of a kinematic swing (x, y +-8 cm at 1.5 / 1.9 Hz, roll, pitch +-17 deg),
+    optionally after ``still_s`` seconds at rest, with the robot file's Gaussian sensor noise."""
+    t = np.arange(int(round(seconds * rate_hz))) / rate_hz
+    s = np.clip(t - still_s, 0.0, None)
+    ramp = np.clip(s / 0.5, 0.0, 1.0)
+    X = np.zeros((t.size, 6))
+    X[:, 0] = 0.08 * ramp * np.sin(2 * np.pi * 1.5 * s)
+    X[:, 1] = 0.08 * ramp * np.sin(2 * np.pi * 1.9 * s + 0.4)
+    X[:, 2] = 0.5 + 0.01 * ramp * np.sin(2 * np.pi * 3.7 * s)
+    X[:, 3] = 0.3 * ramp * np.sin(2 * np.pi * 1.5 * s + 1.0)
+    X[:, 4] = 0.3 * ramp * np.sin(2 * np.pi * 1.9 * s + 2.0)
+    pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False)
+    Z = pred.h + np.random.default_rng(seed).normal(size=pred.h.shape) * robot.channel_std
+    return t, X, Z
+
+
+def test_window_longer_than_the_log_gives_the_whole_trajectory_answer(robot, noisy):
+    sub = slice(0, 300)
+    for prior in (MotionPrior(psd_rot=1e-3, psd_trans=1e-4), MotionPrior(model="random_walk")):
+        s = smooth_trajectory(robot, noisy.t[sub], noisy.measurements[sub], rel_tol=1e-12, prior=prior, gate_probability=None)
+        w = run_window(robot, noisy.t[sub], noisy.measurements[sub], 100.0, initial=noisy.truth[0], prior=prior,
+                       relinearize_threshold=1e-5, relinearize_tol=1e-6, covariance=False)
+        pos, ang = pose_errors(w.xyz_rpy, s.xyz_rpy)
+        # the window's weak start priors (pose 1 m, twist 10 m/s) are the only difference
+        assert pos.max() < 2e-5 and ang.max() < 2e-5, (prior.model, pos.max(), ang.max())
+        if prior.model == "wnoa":
+            assert np.abs(w.twist - s.twist)[20:-20].max() < 1e-3
+
+
+def test_quasi_static_log_q_from_the_data_and_accuracy(robot, noisy):
+    dk = solve_batch(robot, noisy.measurements, paper_setting("B-3sigma", robot))
+    w = run_window(robot, noisy.t, noisy.measurements, 1.0, initial=noisy.truth[0])
+    assert w.psd and np.all(w.prior.q < START_PSD / 100)  # q adapted down from the loose start
+    assert "from the data" in w.stop_reason
+    e_dk = pose_errors(dk.xyz_rpy, noisy.truth)
+    e_w = pose_errors(w.xyz_rpy, noisy.truth)
+    assert e_w[0].mean() < 0.5 * e_dk[0].mean() and e_w[1].mean() < 0.5 * e_dk[1].mean()
+    assert all(s is Status.SMOOTHED for s in w.status)
+    assert w.twist.shape == (1500, 6) and np.isfinite(w.twist).all()
+
+
+def test_motion_that_starts_swinging_raises_q_at_once(robot):
+    t, X, Z = swing_log(robot, 12.0, still_s=8.0)
+    dk = solve_batch(robot, Z, paper_setting("B-3sigma", robot))
+    w = run_window(robot, t, Z, 0.5, initial=X[0], covariance=False)
+    alarms = [h for h in w.psd if h[2] == "innovation alarm"]
+    assert alarms and 8.0 <= alarms[0][0] < 8.6  # within 0.6 s of the start of the swing
+    swing = t >= 8.0
+    e_dk = pose_errors(dk.xyz_rpy[swing], X[swing])
+    e_w = pose_errors(w.xyz_rpy[swing], X[swing])
+    assert e_w[0].mean() < e_dk[0].mean() and e_w[1].mean() < e_dk[1].mean()
+
+
+def test_statuses_say_when_the_measurements_cannot_determine_the_pose(robot, noisy):
+    n = 200
+    Z = noisy.measurements[:n].copy()
+    Z[100:110] = np.nan  # nothing measured: bridged
+    Z[150, [0, 1, 4, 5, 6, 7, 8, 9]] = np.nan  # 3 residuals: prior only
+    w = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0])
+    assert all(w.status[i] is Status.BRIDGED for i in range(100, 110))
+    assert w.status[150] is Status.PRIOR_ONLY and "3 residual" in w.message[150] and w.flags[150] == "prior_only"
+    assert np.isfinite(w.covariance[100:110]).all()
+    # si (swivels and AHRS): rank deficient on this robot
+    si = run_window(robot, noisy.t[:n], noisy.measurements[:n], 0.5, initial=noisy.truth[0], sensors="si")
+    assert all(s is Status.PRIOR_ONLY for s in si.status[1:]) and "rank deficient" in si.message[50]
+
+
+def test_window_marginals_equal_gtsam_key_by_key(robot, noisy):
+    w = SlidingWindow(robot, 0.5, initial=noisy.truth[0], prior=MotionPrior(psd_rot=1e-3, psd_trans=1e-4),
+                      relinearize_threshold=1e-9)
+    for i in range(120):
+        w.add(noisy.t[i], noisy.measurements[i])
+    w.flush(2)
+    keys = list(range(80, 120))
+    batch = w.window_covariances(keys)
+    assert sorted(batch) == keys
+    for k in keys:
+        ref = w.covariance(k)
+        np.testing.assert_allclose(batch[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
+    res = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
+    std = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
+    assert np.isfinite(std).all() and np.all(std[:, 3:] < 0.003)  # sub-3 mm position std, sli, 100 Hz
+    no = run_window(robot, noisy.t[:50], noisy.measurements[:50], 0.5, covariance=False)
+    assert np.isnan(no.covariance).all()
+
+
+def test_robust_loss_keeps_a_spike_from_moving_the_pose(robot, noisy):
+    n = 300
+    Z = noisy.measurements[:n].copy()
+    Z[150, 0] += 0.10  # a 10 cm spike on l1
+    prior = MotionPrior(psd_rot=1e-3, psd_trans=1e-4)
+    plain = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False)
+    huber = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False, loss="huber")
+    e_plain = pose_errors(plain.xyz_rpy[140:160], noisy.truth[140:160])[0]
+    e_huber = pose_errors(huber.xyz_rpy[140:160], noisy.truth[140:160])[0]
+    assert e_huber.max() < 0.5 * e_plain.max() and e_huber.max() < 0.003
+
+
+def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy):
+    w = SlidingWindow(robot, 0.5, initial=noisy.truth[0])
+    ups = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(50)]
+    assert all(u.status is Status.SMOOTHED for u in ups)
+    late = w.add(noisy.t[10], noisy.measurements[10])
+    assert late.status is Status.REJECTED and "out of order" in late.message and late.key is None
+    assert w.add(noisy.t[49], noisy.measurements[49]).status is Status.REJECTED
+    calls = {"n": 0}
+
+    class Boom:  # a fault inside GTSAM: the next update raises once
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def update(self, *a):
+            calls["n"] += 1
+            raise RuntimeError("map::at")
+
+    w._smoother = Boom(w._smoother)
+    up = w.add(noisy.t[50], noisy.measurements[50])
+    assert calls["n"] == 1 and w.restarts == 1 and "restarted" in up.message
+    assert up.status is Status.SMOOTHED and np.linalg.norm(up.xyz_rpy[:3] - noisy.truth[50, :3]) < 0.01
+    nxt = [w.add(noisy.t[i], noisy.measurements[i]) for i in range(51, 120)]
+    assert all(u.status is Status.SMOOTHED for u in nxt)
+    assert np.linalg.norm(nxt[-1].xyz_rpy[:3] - noisy.truth[119, :3]) < 0.01
+
+
+def test_offline_window_survives_a_restart(robot, noisy, monkeypatch):
+    from cablepose.smoothing import window as W
+
+    real_add = W.SlidingWindow._add
+    state = {"n": 0}
+
+    def flaky(self, t, z, msg):
+        state["n"] += 1
+        if state["n"] == 150:
+            raise RuntimeError("simulated fault")
+        return real_add(self, t, z, msg)
+
+    monkeypatch.setattr(W.SlidingWindow, "_add", flaky)
+    res = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
+    assert "1 restart" in res.stop_reason and "restarted" in res.message[149]
+    assert np.isfinite(res.xyz_rpy).all()
+    assert pose_errors(res.xyz_rpy, noisy.truth[:300])[0].max() < 0.01
+
+
+def test_bad_options_are_named(robot):
+    with pytest.raises(ValueError, match="lag_s"):
+        SlidingWindow(robot, 0.0)
+    with pytest.raises(ValueError, match="psd_update_s"):
+        SlidingWindow(robot, 1.0, psd_update_s=float("nan"))
+    with pytest.raises(ValueError, match="measurements"):
+        run_window(robot, np.arange(3.0), np.zeros((3, 2)))
