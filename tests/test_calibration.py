@@ -306,7 +306,6 @@ def test_quasi_static_time_offsets_unobservable_and_kept_at_prior(robot, quasi_s
 
 
 def test_startup_calibration_relative_encoders(robot):
-    rng = np.random.default_rng(9)
     poses = np.array([[0.0, 0.0, 0.6, 0, 0, 0], [0.4, 0.3, 0.5, 0.02, -0.03, 0.3],
                       [-0.4, 0.2, 0.8, -0.03, 0.02, -0.4], [0.2, -0.4, 0.4, 0.0, 0.04, 0.1],
                       [-0.3, -0.3, 0.9, 0.03, 0.0, 0.5]])
