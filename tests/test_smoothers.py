@@ -110,3 +110,94 @@ def test_smoother_bridges_a_sample_invalid_at_its_start(robot, noisy):
     assert s.status[40] is Status.BRIDGED and "invalid at the starting pose" in s.message[40]
     assert s.stop_reason.startswith("converged")
     assert np.linalg.norm(s.xyz_rpy[40, :3] - noisy.truth[40, :3]) < 0.01
+
+
+# --- whole-trajectory smoother: honest statuses and uncertainty, outliers, prior, twist ------
+def _path(robot, rate_hz, n, errors="table3_gaussian", seed=2):
+    full = paper_trajectory(rate_hz=rate_hz)
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    return simulate(robot, tr, load_errors(robot, errors), seed=seed)
+
+
+def _within_3_std(res, rows, truth):
+    from cablepose.solvers.uncertainty import pose_std_from_covariance
+
+    std = pose_std_from_covariance(res.xyz_rpy[rows], res.covariance[rows])
+    e = np.abs(res.xyz_rpy[rows] - truth[rows])
+    e[:, 3:] = np.abs((e[:, 3:] + np.pi) % (2 * np.pi) - np.pi)
+    return (e <= 3 * std).all(axis=1).mean()
+
+
+def test_a_long_gap_is_bridged_with_an_honest_std(robot):
+    sim = _path(robot, 10.0, 1200)
+    Z = sim.measurements.copy()
+    Z[300:800] = np.nan  # 50 s without any measurement
+    s = smooth_trajectory(robot, sim.t, Z, marginals=True)
+    gap = np.arange(300, 800)
+    assert all(s.status[i] is Status.BRIDGED for i in gap)
+    assert _within_3_std(s, gap, sim.truth) >= 0.95
+    assert s.psd is not None and np.all(s.prior.q > 0)  # q chosen from the data and recorded
+
+
+@pytest.mark.parametrize("sensors", ["si", "l"])
+def test_samples_that_cannot_determine_their_pose_are_prior_only(robot, sensors):
+    sim = _path(robot, 20.0, 300)
+    s = smooth_trajectory(robot, sim.t, sim.measurements, sensors=sensors, marginals=True)
+    assert all(st is Status.PRIOR_ONLY for st in s.status) and not s.ok.any()
+    assert all("prior_only" in f for f in s.flags)
+    why = "residuals, need at least 6" if sensors == "l" else "condition number"
+    assert why in s.message[10] and "motion prior" in s.message[10]
+    # the reported std covers the real error, or the rows say the solve did not converge
+    if _within_3_std(s, np.arange(300), sim.truth) < 0.95:
+        assert all("not_converged" in f for f in s.flags)
+
+
+def test_spikes_are_dropped_and_do_not_move_their_neighbours(robot):
+    sim = _path(robot, 100.0, 1500, seed=5)
+    rng = np.random.default_rng(0)
+    rows = rng.choice(1500, 15, replace=False)
+    Z = sim.measurements.copy()
+    Z[rows, 0] += 0.10  # 10 cm on l1
+    Z[rows[::2], 5] += np.deg2rad(30)  # 30 deg on sigma2
+    clean = smooth_trajectory(robot, sim.t, sim.measurements)
+    s = smooth_trajectory(robot, sim.t, Z)
+    assert all("dropped:l1" in s.flags[i] and "l1" in s.message[i] for i in rows)
+    assert all("dropped:sigma2" in s.flags[i] for i in rows[::2])
+    others = np.setdiff1d(np.arange(1500), rows)
+    assert sum("dropped" in s.flags[i] for i in others) <= 2
+    e_clean = pose_errors(clean.xyz_rpy, sim.truth)[0]
+    e = pose_errors(s.xyz_rpy, sim.truth)[0]
+    assert e[others].mean() <= 1.10 * e_clean[others].mean()
+    assert s.status[rows[0]] is Status.SMOOTHED  # 10 channels left: still its own solution
+
+
+def test_noise_free_swing_is_smoothed_back_to_the_truth(robot):
+    from cablepose.sim.dynamics import simulate_regime
+
+    sim = simulate_regime(robot, "swing", 2.0, 100.0, errors=None, seed=1)
+    loose = MotionPrior(psd_rot=1e8, psd_trans=1e8)  # the prior must not fight the real motion
+    s = smooth_trajectory(robot, sim.t, sim.measurements, prior=loose, rel_tol=1e-14, step_tol=1e-12)
+    pos, ang = pose_errors(s.xyz_rpy, sim.truth)
+    assert pos.max() < 1e-6 and ang.max() < 1e-6
+
+
+def test_twist_is_the_body_velocity(robot, clean):
+    s = smooth_trajectory(robot, clean.t, clean.measurements, prior=WNOA_LOOSE)
+    from cablepose.models.rotations import rotation_from_rpy
+
+    X = clean.truth
+    R = rotation_from_rpy(X[:, 3:])
+    v_world = np.gradient(X[:, :3], clean.t, axis=0)
+    v_body = np.einsum("nji,nj->ni", R, v_world)  # R^T v
+    inner = slice(5, -5)
+    np.testing.assert_allclose(s.twist[inner, 3:], v_body[inner], atol=2e-4)  # 1 cm/s path
+    assert np.abs(s.twist[inner, :3]).max() < 0.05
+
+
+def test_given_psd_is_used_and_recorded(robot, clean):
+    s = smooth_trajectory(robot, clean.t[:100], clean.measurements[:100],
+                          prior=MotionPrior(psd_rot=0.2, psd_trans=0.03))
+    assert s.psd is None
+    np.testing.assert_array_equal(s.prior.q, [0.2] * 3 + [0.03] * 3)
+    with pytest.raises(ValueError, match="no rows"):
+        smooth_trajectory(robot, clean.t[:0], clean.measurements[:0])

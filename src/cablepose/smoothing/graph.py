@@ -266,12 +266,17 @@ class SolveReport:
     decrease < rel_tol)``, ``converged (step < step_tol)``, ``converged (cost change at
     round-off level)`` (no step lowers the cost, and the full step changes it by less than
     :data:`ROUNDOFF` relative), ``iteration limit``, ``no error decrease along the step``,
-    ``invalid geometry at the initial values``."""
+    ``invalid geometry at the initial values``, ``linear solve failed: ...`` (GTSAM found the
+    linear system indeterminate; ``failed`` is then True)."""
 
     iterations: int = 0
     stop_reason: str = ""
     converged: bool = False
     error_history: list = field(default_factory=list)
+
+    @property
+    def failed(self) -> bool:
+        return self.stop_reason.startswith("linear solve failed")
 
 
 def gauss_newton(
@@ -315,8 +320,13 @@ def gauss_newton(
     try:
         while rep.iterations < max_iterations:
             gfg = linearize(values)
-            # sequential elimination in the given (chain) order is faster than multifrontal here
-            delta = gfg.eliminateSequential(ordering).optimize() if ordering is not None else gfg.optimize()
+            try:
+                # sequential elimination in the given (chain) order is faster than multifrontal here
+                delta = gfg.eliminateSequential(ordering).optimize() if ordering is not None else gfg.optimize()
+            except RuntimeError as exc:  # GTSAM: "Indeterminate linear system"
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                rep.stop_reason = f"linear solve failed: {first}"
+                break
             alpha, accepted, full_err = 1.0, False, None
             for _ in range(max_halvings + 1):
                 cand = values.retract(delta if alpha == 1.0 else delta.scale(alpha))

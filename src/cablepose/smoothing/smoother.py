@@ -55,6 +55,12 @@ TWIST_COLUMNS = ("wx", "wy", "wz", "vx", "vy", "vz")
 #: A channel whose whitened residual squared exceeds the chi-square(1) quantile at 1 - this
 #: probability is dropped (|u| > 4.89): about one false rejection per million channel readings.
 DEFAULT_GATE_PROBABILITY = 1e-6
+#: WNOA q when the log cannot tell (fewer than 3 samples solved by DK): loose (1 rad^2/s^3,
+#: 1 m^2/s^3, i.e. accelerations of order 1 m/s^2 are not penalized), so the reported std stays wide.
+FALLBACK_PSD = np.ones(6)
+#: Std (m, rad) of the weak pose priors on the first sample and on samples that cannot determine
+#: their pose from their own measurements (gauge and determinacy only).
+WEAK_PRIOR_SIGMA = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,23 +135,56 @@ def observable_samples(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray
     return cond <= max_condition, cond
 
 
+def _requalify_psd(robot, t, Zg, dk, term, rows_mask, values, prior):
+    """Batch DK again on ``rows_mask`` with the gated measurements ``Zg`` (started from the
+    smoother's poses), then q from the updated DK outputs. Returns (PsdEstimate, q per
+    interval, prior with the whole-log q)."""
+    from cablepose.solvers.batch import solve_batch
+
+    rows = np.flatnonzero(rows_mask)
+    M = pose_matrices(values)[rows]
+    X_start = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
+    sub = solve_batch(robot, Zg[rows], term, X_start, covariance=True)
+    X, C = dk.xyz_rpy.copy(), dk.covariance.copy()
+    X[rows], C[rows] = sub.xyz_rpy, sub.covariance
+    from types import SimpleNamespace
+
+    q_int, est = _choose_psd(robot, t, Zg, SimpleNamespace(xyz_rpy=X, covariance=C), prior)
+    return est, q_int, prior.with_psd(est.q if est is not None else q_int[0] if len(q_int) else FALLBACK_PSD)
+
+
 def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
-    """The WNOA q per interval (N-1, 6) and the PsdEstimate (None when the prior sets q)."""
+    """The WNOA q per interval (N-1, 6) and the PsdEstimate (None when the prior sets q, or
+    when batch DK solves too few samples to estimate it: then :data:`FALLBACK_PSD`)."""
     if prior.model != "wnoa":
         return None, None
     if prior.has_psd:
         return np.broadcast_to(prior.q, (max(t.size - 1, 0), 6)), None
     from cablepose.smoothing.psd import estimate_wnoa_psd
 
-    est = estimate_wnoa_psd(t, dk.xyz_rpy, dk.covariance)
+    try:
+        est = estimate_wnoa_psd(t, dk.xyz_rpy, dk.covariance)
+    except ValueError:  # too few DK solutions to tell: a loose prior (wide std, honest)
+        return np.broadcast_to(FALLBACK_PSD, (max(t.size - 1, 0), 6)), None
     return np.ascontiguousarray(est.q_intervals(t)), est
+
+
+def _failed_result(robot, t, Zs, message, reason, history, prior, psd_est, timings, tic) -> SmoothResult:
+    """Every row SOLVER_ERROR with a NaN pose: the linear system could not be solved."""
+    N, m = Zs.shape
+    msg = np.array([f"{mm}; smoother: {reason}" if mm else f"smoother: {reason}" for mm in message], dtype=object)
+    nan6, nan66 = np.full((N, 6), np.nan), np.full((N, 6, 6), np.nan)
+    timings["total"] = time.perf_counter() - tic
+    return SmoothResult(nan6, np.full(N, Status.SOLVER_ERROR, dtype=object), np.zeros(N, dtype=int), nan66,
+                        np.full((N, m), np.nan), np.full(N, np.nan), msg, reason, history, nan6.copy(), nan66.copy(),
+                        np.full(N, "", dtype=object), np.zeros((N, m), dtype=bool), prior, psd_est, timings)
 
 
 class _Problem:
     """The smoother's graph: the motion prior (C++ factors, built once), the measurement matrix
     (replaced when the gate drops channels), the loss and the key layout."""
 
-    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool):
+    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=()):
         self.robot, self.loss, self.use_reference = robot, loss, reference
         self.wnoa = prior.model == "wnoa"
         N = t.size
@@ -153,9 +192,15 @@ class _Problem:
         self.motion = motion_factors(t, prior, q=q_int) if N > 1 else gtsam.NonlinearFactorGraph()
         # weak priors fix the gauge where nothing measures enough
         self.motion.add(gtsam.PriorFactorPose3(pose_key(0), pose_from_xyz_rpy(X0[0]),
-                                               gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+                                               gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)))
         if self.wnoa:
-            self.motion.add(gtsam.PriorFactorVector(twist_key(0), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+            self.motion.add(gtsam.PriorFactorVector(twist_key(0), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)))
+        # samples whose own measurements cannot determine the pose: the same weak prior at their
+        # starting pose keeps the linear system determinate (their std stays of its size)
+        weak = gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)
+        for i in weak_rows:
+            if i:
+                self.motion.add(gtsam.PriorFactorPose3(pose_key(int(i)), pose_from_xyz_rpy(X0[i]), weak))
         k = np.arange(N)
         self.state_keys = np.stack([pose_key(k), twist_key(k)], axis=1) if self.wnoa else pose_key(k)[:, None]
         self.ordering = gtsam.Ordering()
@@ -270,8 +315,16 @@ def smooth_trajectory(
     q_int, psd_est = _choose_psd(robot, t, Zs, dk, prior)
     timings["initial"] = time.perf_counter() - tic
     used_prior = prior
+    psd_note = ""
     if prior.model == "wnoa":
-        q_whole = psd_est.q if psd_est is not None else prior.q
+        if psd_est is not None:
+            q_whole = psd_est.q
+        elif prior.has_psd:
+            q_whole = prior.q
+        else:
+            q_whole = FALLBACK_PSD
+            psd_note = (f"WNOA q could not be estimated (batch DK solved {int(dk.ok.sum())} samples): "
+                        f"loose default q = {FALLBACK_PSD[0]:g}")
         used_prior = prior.with_psd(q_whole)
     # a sample whose model is invalid at its starting pose cannot enter the graph
     start_valid = predict(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], jacobians=False).valid
@@ -298,7 +351,8 @@ def smooth_trajectory(
     history: list = []
     total_it = 0
     stops = []
-    prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference")
+    weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(robot, M0, Zg, term.max_condition)[0])
+    prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
@@ -308,6 +362,8 @@ def smooth_trajectory(
         history.extend(rep.error_history)
         total_it += rep.iterations
         stops.append(rep.stop_reason)
+        if rep.failed:
+            return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
         if gate is None or rnd == max_gate_rounds:
             break
         lin = prob.linearize_meas(values, jacobians=False)
@@ -323,6 +379,13 @@ def smooth_trajectory(
             break
         dropped |= out
         Zg = np.where(out, np.nan, Zg)
+        if psd_est is not None and rnd == 0:
+            # the outliers also inflated the q chosen from DK: re-solve DK on the rows that lost a
+            # channel (from the smoother's poses) and choose q again
+            psd_est, q_int, used_prior = _requalify_psd(robot, t, Zg, dk, term, out.any(axis=1), values, prior)
+            weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
+                robot, pose_matrices(values), Zg, term.max_condition)[0])
+            prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
@@ -358,11 +421,17 @@ def smooth_trajectory(
     status[~has] = Status.BRIDGED
     names = np.array(robot.channel_names)
     flags = np.full(N, "", dtype=object)
-    for i in np.flatnonzero(dropped.any(axis=1) | prior_only):
+    converged = rep.converged
+    for i in range(N) if not converged else np.flatnonzero(dropped.any(axis=1) | prior_only):
         tok = [f"dropped:{c}" for c in names[dropped[i]]]
         if prior_only[i]:
             tok.append("prior_only")
+        if not converged:
+            tok.append("not_converged")
         flags[i] = ";".join(tok)
+    if not converged:
+        note = f"the smoother did not converge ({rep.stop_reason}): poses and std may be off"
+        message = np.array([f"{mm}; {note}" if mm else note for mm in message], dtype=object)
     for i in np.flatnonzero(dropped.any(axis=1)):
         note = "channel(s) rejected by the residual gate: " + ", ".join(names[dropped[i]])
         message[i] = f"{message[i]}; {note}" if message[i] else note
@@ -374,6 +443,8 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
+    if psd_note:
+        stop_reason = f"{stop_reason}; {psd_note}"
     timings["total"] = time.perf_counter() - tic
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
                         twist, tcov, flags, dropped, used_prior, psd_est, timings)
