@@ -619,10 +619,11 @@ def swing_start(robot: Robot, controlled=(0.0, 0.0, 0.5, 0.0), tilt_rpy_rad=(0.0
 
 
 def swing_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameters | None = None):
-    """The small-swing modes at an equilibrium: frequencies (Hz, ascending) and real mode
-    shapes (k, 12) in the coordinates of :func:`linearized_modes`, each scaled so that its
-    largest rotation component is 1 rad (sign: that component positive). Damping is ignored
-    (the undamped model's modes)."""
+    """The small-oscillation modes at an equilibrium: frequencies (Hz, ascending) and real
+    mode shapes (k, 12) in the coordinates of :func:`linearized_modes`, each scaled so that its
+    largest displacement component (of dp_G in m, dtheta in rad) is +1. On the prototype the
+    three lowest are the swing modes (rotation-dominated: yaw, roll, pitch at the workspace
+    centre), the others stretch the cables. Damping is ignored (the undamped model's modes)."""
     params = cable_parameters(robot) if params is None else params
     undamped = CableParameters(params.axial_stiffness_n, np.zeros_like(params.axial_damping_n_s), 0.0, 0.0)
     lam, vec, _ = linearized_modes(robot, xyz_rpy, rest, undamped)
@@ -632,9 +633,7 @@ def swing_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameter
     shapes = []
     for i in keep:
         v = vec[:, i]
-        rot = v[3:6]
-        j = int(np.argmax(np.abs(rot))) if np.abs(rot).max() > 1e-9 * np.abs(v[:6]).max() else int(np.argmax(np.abs(v[:6])))
-        comp = v[3 + j] if np.abs(rot).max() > 1e-9 * np.abs(v[:6]).max() else v[j]
+        comp = v[int(np.argmax(np.abs(v[:6])))]
         shapes.append((v / comp).real)
     return freqs, np.array(shapes)
 
