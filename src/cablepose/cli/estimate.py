@@ -109,7 +109,7 @@ def run_estimate(robot, log, args, mode: str):
 
         res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
                          initial=_initial(args), init_termination=term, progress=progress,
-                         covariance=not args.no_marginals)
+                         covariance=not args.no_marginals, loss=getattr(args, "loss", "none"))
         note = res.stop_reason
     else:
         raise ValueError(f"--mode: unknown mode {mode!r}")
@@ -461,9 +461,9 @@ def add_parser(sub) -> None:
     g.add_argument("--prior-rate-deg", type=positive_float, default=math.degrees(0.001),
                    help="random_walk: rotation std after one second, deg/sqrt(s) (> 0, default 0.057)")
     g.add_argument("--loss", choices=["none", "huber", "cauchy"], default="none",
-                   help="smooth: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
-                        "the whitened residual; default none). Channels beyond a chi-square gate are dropped "
-                        "whatever the loss")
+                   help="smooth and window: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
+                        "the whitened residual; default none). smooth: channels beyond a chi-square gate are "
+                        "dropped whatever the loss")
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     from cablepose.cli.calibrate import add_estimate_options  # calibration options (issue 9)
