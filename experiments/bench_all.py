@@ -117,6 +117,22 @@ def make_log(samples: int, sensors_errors: str, seed: int) -> Path:
     return path
 
 
+def prefix_log(log: Path, rows: int) -> Path:
+    """The first ``rows`` rows of a cached log, cached beside it."""
+    out = log.with_name(f"{log.stem}_first{rows}.parquet")
+    if not out.exists():
+        import pandas as pd
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_pandas(pd.read_parquet(log).iloc[:rows], preserve_index=False)
+        table = table.replace_schema_metadata(pq.read_schema(log).metadata)
+        tmp = out.with_suffix(f".{os.getpid()}.parquet")
+        pq.write_table(table, tmp)
+        tmp.rename(out)
+    return out
+
+
 def measure(mode, log, sensors, env, repeats, timeout):
     runs = []
     for _ in range(repeats):
@@ -183,6 +199,9 @@ def main():
     ap.add_argument("--repeats-large", type=int, default=None,
                     help="runs per figure for the largest size (default: --repeats)")
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--per-sample-samples", type=int, default=None,
+                    help="run the per-sample modes (dk, window) on the first N rows of each log only (their targets "
+                         "are per-sample times; default: the whole log)")
     ap.add_argument("--sensors", default="sli")
     ap.add_argument("--errors", default="table3_gaussian")
     ap.add_argument("--baseline-rev", default=DEFAULT_BASELINE,
@@ -213,9 +232,12 @@ def main():
         reps = repeats_large if size == max(sizes) else repeats
         model = measure("model", log, args.sensors, cur_env, reps, args.timeout)
         for mode in modes:
-            cur = measure(mode, log, args.sensors, cur_env, reps, args.timeout)
-            base = measure(mode, log, args.sensors, base_env, reps, args.timeout) if base_env else None
-            rows.append((size, mode, cur, base, model))
+            n_run, mlog = size, log
+            if mode in ("dk", "window") and args.per_sample_samples and args.per_sample_samples < size:
+                n_run, mlog = args.per_sample_samples, prefix_log(log, args.per_sample_samples)
+            cur = measure(mode, mlog, args.sensors, cur_env, reps, args.timeout)
+            base = measure(mode, mlog, args.sensors, base_env, reps, args.timeout) if base_env else None
+            rows.append((size, n_run, mode, cur, base, model))
             print(f"  {size} {mode}: {cur.get('seconds', cur.get('failed'))} s, baseline "
                   f"{None if base is None else base.get('seconds', base.get('failed'))}", flush=True)
 
@@ -232,9 +254,9 @@ def main():
     header = ["samples", "mode", "time (median)", "min-max", "peak RSS", "baseline time", "baseline peak RSS",
               "speed-up vs baseline", "DK per sample mean / p99 ms (baseline)", "model eval (floor)"]
     table = []
-    for size, mode, cur, base, model in rows:
-        ct, cm = cell(cur, size, True)
-        bt, bm = cell(base, size, True)
+    for size, n_run, mode, cur, base, model in rows:
+        ct, cm = cell(cur, n_run, True)
+        bt, bm = cell(base, n_run, True)
         sp = ""
         if base and "seconds" in base and "seconds" in cur:
             sp = f"{base['seconds'] / cur['seconds']:.2f}x"
@@ -244,7 +266,7 @@ def main():
             if base and "per_sample_mean_ms" in base:
                 per += f" ({base['per_sample_mean_ms']:.3f} / {base['per_sample_p99_ms']:.3f})"
         spread = f"{cur['spread'][0]:.2f}-{cur['spread'][1]:.2f}" if "spread" in cur else ""
-        table.append([size, mode, ct, spread, cm, bt, bm, sp, per,
+        table.append([size if n_run == size else f"{n_run} (first rows of {size})", mode, ct, spread, cm, bt, bm, sp, per,
                       f"{model['seconds']:.3f} s" if "seconds" in model else model.get("failed", "")])
 
     extra = []
