@@ -57,7 +57,7 @@ def test_single_state_path_equals_the_vectorized_model(robot, undamped):
     model = D._Model(robot, prm, rest)
     rng = np.random.default_rng(1)
     Y = []
-    for k in range(5):
+    for _ in range(5):
         y = _pushed(robot, X_eq, freqs, shapes, rng.uniform(-10, 10, 3))
         y[0:3] += rng.normal(0, 0.002, 3)
         Y.append(y)
