@@ -206,6 +206,8 @@ def main():
     ap.add_argument("--errors", default="table3_gaussian")
     ap.add_argument("--baseline-rev", default=DEFAULT_BASELINE,
                     help=f"git revision whose package is the same-run baseline (default {DEFAULT_BASELINE}; 'none' to skip)")
+    ap.add_argument("--rev", default=None,
+                    help="measure the package as committed at this git revision (default: the working tree)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds before a run is killed")
     ap.add_argument("--no-jobs", action="store_true", help="skip the 8-log --jobs 2 measurement")
     ap.add_argument("--jobs-samples", type=int, default=None,
@@ -221,10 +223,12 @@ def main():
     repeats = args.repeats or (3 if args.quick else 5)
     repeats_large = args.repeats_large or repeats
     modes = [m for m in args.modes.split(",") if m]
-    cur_env = dict(os.environ)
+    cur_env = dict(os.environ) if args.rev is None else revision_env(args.rev)
     base_env = None if args.baseline_rev == "none" else revision_env(args.baseline_rev)
     t_start = time.perf_counter()
-    print(package_description(), flush=True)
+    cur_desc = package_description() if args.rev is None else (
+        f"the package at `{args.rev}` ({cur_env['CABLEPOSE_BENCH_REV'][:10]})")
+    print(cur_desc, flush=True)
 
     rows = []
     for size in sizes:
@@ -288,7 +292,7 @@ def main():
     base_desc = "none" if base_env is None else f"the package at `{args.baseline_rev}` ({base_env['CABLEPOSE_BENCH_REV'][:10]})"
     text = "\n".join([
         f"# bench_all ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})", "",
-        package_description(), "",
+        f"Measured: {cur_desc}", "",
         f"eq. 18 log, `{args.errors}` errors, seed 1, sensors `{args.sensors}`, default options of each mode "
         f"(smoothers with marginals). Median of {repeats} runs ({repeats_large} for {max(sizes)} samples), each in a "
         f"fresh process. Baseline: {base_desc}. Timings taken on a shared 2-core machine under load "
