@@ -198,10 +198,10 @@ def print_rows(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--poses", type=int, default=60, help="workspace poses for DK (default 60)")
-    ap.add_argument("--draws", type=int, default=200, help="noise draws per pose (default 200)")
+    ap.add_argument("--poses", type=int, default=40, help="workspace poses for DK (default 40)")
+    ap.add_argument("--draws", type=int, default=100, help="noise draws per pose (default 100)")
     ap.add_argument("--samples", type=int, default=1000, help="samples of each smoother log (20 Hz; default 1000)")
-    ap.add_argument("--seeds", type=int, default=5, help="smoother Monte Carlo runs per set (default 5)")
+    ap.add_argument("--seeds", type=int, default=4, help="smoother Monte Carlo runs per set (default 4)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="12 poses x 40 draws; 2 smoother runs of 300 samples")
     ap.add_argument("--no-smoother", action="store_true")
