@@ -75,3 +75,17 @@ def test_every_mode_writes_the_same_table(tmp_path, mode, capsys):
     else:
         assert (e.loc[50:54, "status"] == "too_few_measurements").all() and e.loc[50:54, "x"].isna().all()
     assert "errors vs ground truth" in capsys.readouterr().out
+
+
+def test_help_imports_no_heavy_module():
+    """``cablepose --help`` and ``estimate --help`` parse before numpy, pandas or gtsam load."""
+    import subprocess
+    import sys
+
+    for argv in (["--help"], ["estimate", "--help"], ["evaluate", "--help"]):
+        code = ("import sys\nfrom cablepose.cli import main\n"
+                f"rc = main({argv!r})\n"
+                "heavy = [m for m in ('numpy', 'pandas', 'gtsam', 'matplotlib') if m in sys.modules]\n"
+                "print('HEAVY', heavy, rc)")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        assert out.strip().splitlines()[-1] == "HEAVY [] 0", (argv, out[-300:])
