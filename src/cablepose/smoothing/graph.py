@@ -273,6 +273,9 @@ class SolveReport:
     stop_reason: str = ""
     converged: bool = False
     error_history: list = field(default_factory=list)
+    #: the Gaussian Bayes net of the last linearization (sequential elimination in ``ordering``;
+    #: None without an ordering): at the final values, or one converged step before them
+    bayes_net: object = None
 
     @property
     def failed(self) -> bool:
@@ -322,7 +325,12 @@ def gauss_newton(
             gfg = linearize(values)
             try:
                 # sequential elimination in the given (chain) order is faster than multifrontal here
-                delta = gfg.eliminateSequential(ordering).optimize() if ordering is not None else gfg.optimize()
+                if ordering is not None:
+                    rep.bayes_net = None
+                    rep.bayes_net = gfg.eliminateSequential(ordering)
+                    delta = rep.bayes_net.optimize()
+                else:
+                    delta = gfg.optimize()
             except RuntimeError as exc:  # GTSAM: "Indeterminate linear system"
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 rep.stop_reason = f"linear solve failed: {first}"

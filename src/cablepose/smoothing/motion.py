@@ -146,8 +146,10 @@ def motion_factors(t: np.ndarray, prior: MotionPrior, k0: int = 0, q=None) -> gt
     if Q.shape != (dt.size, 6) or not np.all(np.isfinite(Q) & (Q > 0)):
         raise ValueError(f"q: expected 6 or ({dt.size}, 6) finite values > 0, got shape {Q.shape}")
     tt = t[0] + np.concatenate([[0.0], np.cumsum(dt)]) if t.size else t
+    Q = np.ascontiguousarray(Q, dtype=float)
+    states = [gtsam.StateData(pose_key(k0 + k), twist_key(k0 + k), float(tt[k])) for k in range(t.size)]
     for k in range(dt.size):
-        g.add(wnoa_factor(k0 + k, k0 + k + 1, tt[k], tt[k + 1], Q[k]))
+        g.add(gtsam.WnoaMotionFactorPose3(states[k], states[k + 1], Q[k]))
     return g
 
 

@@ -210,6 +210,7 @@ class _Problem:
 
     def set_measurements(self, Zg) -> None:
         self.Zg = Zg
+        self._last = None
         self.rows = np.flatnonzero(np.isfinite(Zg).any(axis=1))
         self.reference = None
         if self.use_reference:
@@ -220,9 +221,14 @@ class _Problem:
         return pose_matrices(values)  # keys 2k sort in sample order; twists are not Pose3
 
     def linearize_meas(self, values, jacobians=True):
+        hit = self._last
+        if hit is not None and hit[0] is values and hit[2] is self.Zg and (hit[1].A is not None or not jacobians):
+            return hit[1]
         M = self.poses(values)
-        return linearize_measurements(self.robot, M[self.rows], self.Zg[self.rows], loss=self.loss,
-                                      rows=self.rows, jacobians=jacobians)
+        lin = linearize_measurements(self.robot, M[self.rows], self.Zg[self.rows], loss=self.loss,
+                                     rows=self.rows, jacobians=jacobians)
+        self._last = (values, lin, self.Zg)  # the next linearization is usually at these values
+        return lin
 
     def linearize(self, values) -> gtsam.GaussianFactorGraph:
         if self.reference is not None:
@@ -237,11 +243,13 @@ class _Problem:
                 return float(self.reference.error(values))
             except (ValueError, RuntimeError):  # InvalidGeometryError is a ValueError
                 return float("inf")
-        return float(self.motion.error(values)) + self.linearize_meas(values, jacobians=False).total_cost
+        # with Jacobians: an accepted step is linearized next at the same values (cached)
+        return float(self.motion.error(values)) + self.linearize_meas(values, jacobians=True).total_cost
 
-    def marginals(self, values) -> np.ndarray:
-        """(N, s, s) marginal covariances of every state at ``values`` (s = 12 with twists)."""
-        bn = self.linearize(values).eliminateSequential(self.ordering)
+    def marginals(self, values, bayes_net=None) -> np.ndarray:
+        """(N, s, s) marginal covariances of every state (s = 12 with twists), from ``bayes_net``
+        (the last Gauss-Newton linearization) or from a new linearization at ``values``."""
+        bn = self.linearize(values).eliminateSequential(self.ordering) if bayes_net is None else bayes_net
         return bayes_net_chain_covariances(bn, self.state_keys)
 
 
@@ -382,10 +390,12 @@ def smooth_trajectory(
         if psd_est is not None and rnd == 0:
             # the outliers also inflated the q chosen from DK: re-solve DK on the rows that lost a
             # channel (from the smoother's poses) and choose q again
-            psd_est, q_int, used_prior = _requalify_psd(robot, t, Zg, dk, term, out.any(axis=1), values, prior)
-            weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
-                robot, pose_matrices(values), Zg, term.max_condition)[0])
-            prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
+            new_est, new_q, new_prior = _requalify_psd(robot, t, Zg, dk, term, out.any(axis=1), values, prior)
+            if new_est is not None and np.max(np.abs(np.log(new_q / q_int))) > np.log(1.1):  # q moved > 10%
+                psd_est, q_int, used_prior = new_est, new_q, new_prior
+                weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
+                    robot, pose_matrices(values), Zg, term.max_condition)[0])
+                prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
@@ -405,7 +415,9 @@ def smooth_trajectory(
     tcov = np.full((N, 6, 6), np.nan)
     if marginals:
         t_m = time.perf_counter()
-        S = prob.marginals(values)
+        # the last iteration's Bayes net: linearized at the final values or one converged step before
+        S = prob.marginals(values, rep.bayes_net if rep.converged and implementation == "vectorized" else None)
+        rep.bayes_net = None
         cov = S[:, :6, :6].copy()
         if prob.wnoa:
             tcov = S[:, 6:, 6:].copy()
