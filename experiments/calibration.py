@@ -1,0 +1,317 @@
+"""Monte Carlo benchmark of the self-calibration (issue 9).
+
+For each regime (``cablepose.sim.dynamics.simulate_regime``: a free ``swing``, ``driven``
+point-to-point motion with residual swings, the ``quasi_static`` eq. 18 raster) the true motion
+is simulated once; every run then draws a new calibration truth of the issue's size (length
+offsets U(+-2 cm), swivel offsets U(+-2 deg), AHRS mounting rotation U(+-1 deg) per axis, AHRS
+latency 10 ms, swivel latency 5 ms) and new Gaussian noise (the robot file's Table 3 std),
+makes the readings with :func:`cablepose.calibration.miscalibrated_measurements` (the exact
+delayed forward model) and calibrates them. Per parameter it reports the fraction of runs in
+which the parameter was found observable, the coverage (|estimate - truth| <= 3 reported std
+among those runs), the mean reported std against the Cramer-Rao bound (free poses, same prior),
+and, for the first ``--estimator-runs`` runs, the smoother's and batch DK's mean errors with the
+nominal (none), the estimated and the true calibration. Finally the calibration of the paper's
+73,891-sample log is timed beside the smoother (with marginals, the CLI default) in the same run.
+
+Usage (about 8 minutes on 2 cores)::
+
+    .venv/bin/python experiments/calibration.py --runs 50
+    .venv/bin/python experiments/calibration.py --runs 5 --regimes swing --no-timing   # quick look
+
+Writes ``experiments/figures/calibration.png`` and ``experiments/figures/calibration.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cablepose.calibration import apply_calibration, calibrate, calibration_crb, miscalibrated_measurements
+from cablepose.calibration.params import GROUPS, group_slices, parameter_groups, parameter_names
+from cablepose.models.robot import load_robot
+from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+
+FIG_DIR = Path(__file__).resolve().parent / "figures"
+PAPER_N = 73891
+
+
+def truth_draw(rng: np.random.Generator, n: int, imu_delay_s: float, swivel_delay_s: float) -> np.ndarray:
+    sl = group_slices(n)
+    c = np.zeros(3 * n + 5)
+    c[sl["lengths"]] = rng.uniform(-0.02, 0.02, n)
+    c[sl["swivels"]] = np.deg2rad(rng.uniform(-2.0, 2.0, n))
+    c[sl["imu"]] = np.deg2rad(rng.uniform(-1.0, 1.0, 3))
+    c[sl["imu_delay"]] = imu_delay_s
+    c[sl["swivel_delay"]] = swivel_delay_s
+    return c
+
+
+def motion(robot, regime: str, duration_s: float, rate_hz: float, qs_samples: int):
+    t0 = time.perf_counter()
+    if regime == "quasi_static":
+        # the whole eq. 18 raster (the workspace diversity that separates the offsets from the
+        # poses), decimated to qs_samples samples over its 3650 s
+        from cablepose.sim.statics import solve_statics
+        from cablepose.sim.trajectories import paper_trajectory
+
+        tr = paper_trajectory(samples=qs_samples)
+        t, X = tr.t, solve_statics(robot, tr.controlled).xyz_rpy
+        rate_hz = qs_samples / tr.t[-1]
+        duration_s = tr.t[-1]
+    else:
+        from cablepose.sim.dynamics import simulate_regime
+
+        sim = simulate_regime(robot, regime, duration_s, rate_hz)
+        t, X = sim.t, sim.truth
+    ok = np.isfinite(X).all(axis=1)
+    print(f"{regime}: simulated {X.shape[0]} samples ({duration_s:g} s at {rate_hz:g} Hz) in "
+          f"{time.perf_counter() - t0:.1f} s; attitude rate rms "
+          f"{np.rad2deg(np.sqrt(np.nanmean(np.diff(X[ok, 3:], axis=0) ** 2, axis=0)) * rate_hz).round(1)} deg/s")
+    return t, X
+
+
+def pose_errors(X_est, ok, X_true):
+    ok = ok & np.isfinite(X_est).all(axis=1)
+    if not ok.any():
+        return np.nan, np.nan
+    pos = np.linalg.norm(X_est[ok, :3] - X_true[ok, :3], axis=1).mean()
+    ori = np.rad2deg(rotation_angle_between(rotation_from_rpy(X_est[ok, 3:]), rotation_from_rpy(X_true[ok, 3:]))).mean()
+    return float(pos), float(ori)
+
+
+def estimator_errors(robot, t, X, Z, cal, c_true, sensors):
+    """Smoother and batch DK mean errors (cm, deg) with nominal, estimated and true calibration."""
+    from dataclasses import replace
+
+    from cablepose.smoothing.smoother import smooth_trajectory
+    from cablepose.solvers.batch import solve_batch
+    from cablepose.solvers.termination import set_b
+
+    true_cal = replace(cal, value=c_true)
+    out = {}
+    for label, Zc in (("nominal", Z), ("estimated", apply_calibration(robot, t, Z, cal)),
+                      ("true", apply_calibration(robot, t, Z, true_cal))):
+        res = smooth_trajectory(robot, t, Zc, sensors=sensors, marginals=False)
+        ps, os_ = pose_errors(res.xyz_rpy, res.ok, X)
+        traj = solve_batch(robot, Zc, set_b(robot, 3.0), sensors=sensors, covariance=False)
+        pb, ob = pose_errors(traj.xyz_rpy, traj.ok, X)
+        out[label] = {"smooth_pos_cm": 100 * ps, "smooth_ori_deg": os_, "batch_pos_cm": 100 * pb, "batch_ori_deg": ob}
+    return out
+
+
+def stage_one_prior(robot, c_true, stage1, rng):
+    """The prior of a second-stage (dynamic) calibration, as the first stage's calibration
+    file would give it: the static parameters it estimated (in most of its runs) at the truth
+    plus noise of its mean reported std, with that std; everything else (what it found
+    unobservable, and the time offsets) at the default weak prior."""
+    from cablepose.calibration import Calibration, default_prior
+
+    stage1_std, stage1_observable = stage1
+    pr = default_prior(robot)
+    v, sd = pr.prior_value.copy(), pr.prior_std.copy()
+    static = np.isin(parameter_groups(robot.n_cables), ("lengths", "swivels", "imu")) & stage1_observable
+    sd[static] = stage1_std[static]
+    v[static] = c_true[static] + rng.normal(size=int(static.sum())) * sd[static]
+    return Calibration(robot.n_cables, v, sd, np.zeros(v.size, bool), v.copy(), sd.copy(),
+                       {"source": "simulated first-stage calibration"})
+
+
+def run_regime(robot, regime, args, rng, stage1_std=None):
+    n = robot.n_cables
+    t, X = motion(robot, regime, args.duration, args.rate, args.qs_samples)
+    names = parameter_names(n)
+    rows = {"truth": [], "value": [], "std": [], "estimated": [], "crb": [], "seconds": []}
+    est_errors = []
+    for r in tqdm(range(args.runs), desc=f"{regime} ({args.sensors})", disable=args.quiet):
+        c = truth_draw(rng, n, args.imu_delay, args.swivel_delay)
+        Z = miscalibrated_measurements(robot, t, X, c)
+        Z = Z + rng.normal(size=Z.shape) * robot.channel_std
+        t0 = time.perf_counter()
+        prior = None if stage1_std is None else stage_one_prior(robot, c, stage1_std, rng)
+        res = calibrate(robot, t, Z, sensors=args.sensors, prior=prior)
+        rows["seconds"].append(time.perf_counter() - t0)
+        cal = res.calibration
+        rows["truth"].append(c)
+        rows["value"].append(cal.value)
+        rows["std"].append(cal.std)
+        rows["estimated"].append(cal.estimated)
+        rows["crb"].append(calibration_crb(robot, t, X, c, sensors=args.sensors, prior=prior))
+        if r < args.estimator_runs:
+            est_errors.append(estimator_errors(robot, t, X, Z, cal, c, args.sensors))
+    A = {k: np.array(v) for k, v in rows.items()}
+    groups = parameter_groups(n)
+    asked = np.isin(groups, [g for g in GROUPS if g != "scale"])
+    per = []
+    for j in np.flatnonzero(asked):
+        e = A["estimated"][:, j]
+        err = A["value"][:, j] - A["truth"][:, j]
+        within = np.abs(err[e]) <= 3 * A["std"][e, j]
+        unit = 1e3 if names[j].endswith("_s") else (np.rad2deg(1.0) if names[j].endswith("_rad") else 100.0)
+        uname = "ms" if names[j].endswith("_s") else ("deg" if names[j].endswith("_rad") else "cm")
+        per.append({
+            "parameter": names[j], "unit": uname,
+            "observable_fraction": float(e.mean()),
+            "coverage_3std": float(within.mean()) if e.any() else None,
+            "mean_std": float(A["std"][e, j].mean() * unit) if e.any() else None,
+            "mean_crb": float(A["crb"][:, j].mean() * unit),
+            "std_over_crb": float((A["std"][e, j] / A["crb"][e, j]).mean()) if e.any() else None,
+            "rms_error": float(np.sqrt(np.mean(err[e] ** 2)) * unit) if e.any() else None,
+            "truth_example": float(A["truth"][0, j] * unit),
+        })
+    summary = {"regime": regime, "sensors": args.sensors, "runs": args.runs, "samples": int(t.size),
+               "stage": "first (default weak prior)" if stage1_std is None else
+               "second (static parameters' prior from the quasi-static stage)",
+               "mean_std_full": np.mean(A["std"], axis=0).tolist(),
+               "observable_full": (np.mean(A["estimated"], axis=0) >= 0.5).tolist(),
+               "seconds_per_calibration": float(np.median(A["seconds"])), "parameters": per,
+               "estimators": est_errors, "z": ((A["value"] - A["truth"]) / A["std"])[:, asked].tolist(),
+               "estimated": A["estimated"][:, asked].tolist()}
+    return summary
+
+
+def print_regime(s):
+    print(f"\n== {s['regime']} ({s['sensors']}, {s['samples']} samples, {s['runs']} runs, {s['stage']} stage; "
+          f"median {s['seconds_per_calibration']:.2f} s per calibration)")
+    print(f"{'parameter':20s} {'observable':>10s} {'cover3sd':>9s} {'std':>9s} {'CRB':>9s} {'std/CRB':>8s} "
+          f"{'rms err':>9s} unit")
+    for p in s["parameters"]:
+        def f(v, fmt):
+            return format(v, fmt) if v is not None else "-"
+        print(f"{p['parameter']:20s} {p['observable_fraction']:10.2f} {f(p['coverage_3std'], '9.2f')} "
+              f"{f(p['mean_std'], '9.4f')} {p['mean_crb']:9.4f} {f(p['std_over_crb'], '8.2f')} "
+              f"{f(p['rms_error'], '9.4f')} {p['unit']}")
+    if s["estimators"]:
+        print("estimator mean errors (cm / deg) over the first runs, by calibration applied:")
+        for label in ("nominal", "estimated", "true"):
+            v = {k: np.nanmean([e[label][k] for e in s["estimators"]]) for k in s["estimators"][0][label]}
+            print(f"  {label:10s} smoother {v['smooth_pos_cm']:.3f} cm {v['smooth_ori_deg']:.3f} deg; "
+                  f"batch DK {v['batch_pos_cm']:.3f} cm {v['batch_ori_deg']:.3f} deg")
+        est = [e["estimated"]["smooth_pos_cm"] / e["true"]["smooth_pos_cm"] for e in s["estimators"]]
+        print(f"  smoother position error, estimated / true calibration: mean {np.mean(est):.3f}, "
+              f"max {np.max(est):.3f} (target <= 1.10)")
+
+
+def timing(robot, rng, sensors):
+    """Calibration of the paper's 73,891-sample log beside the smoother, same run."""
+    from cablepose.sim.statics import solve_statics
+    from cablepose.sim.trajectories import paper_trajectory
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    tr = paper_trajectory(samples=PAPER_N)
+    X = solve_statics(robot, tr.controlled).xyz_rpy
+    c = truth_draw(rng, robot.n_cables, 0.010, 0.005)
+    Z = miscalibrated_measurements(robot, tr.t, X, c) + rng.normal(size=(tr.t.size, robot.n_channels)) * robot.channel_std
+    t0 = time.perf_counter()
+    res = calibrate(robot, tr.t, Z, sensors=sensors)
+    t_cal = time.perf_counter() - t0
+    Zc = apply_calibration(robot, tr.t, Z, res.calibration)
+    t0 = time.perf_counter()
+    smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=True)
+    t_smooth = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=False)
+    t_smooth_nm = time.perf_counter() - t0
+    out = {"samples": PAPER_N, "calibrate_s": t_cal, "smoother_marginals_s": t_smooth, "smoother_s": t_smooth_nm,
+           "ratio_vs_smoother_marginals": t_cal / t_smooth, "ratio_vs_smoother": t_cal / t_smooth_nm,
+           "iterations": res.iterations, "unobservable": list(res.calibration.unobservable)}
+    print(f"\n== timing, {PAPER_N} samples (quasi-static eq. 18 path, {sensors}): calibrate {t_cal:.1f} s "
+          f"({res.iterations} iterations; unobservable: {', '.join(res.calibration.unobservable) or 'none'}); "
+          f"smoother {t_smooth:.1f} s with marginals, {t_smooth_nm:.1f} s without; ratio "
+          f"{t_cal / t_smooth:.2f} / {t_cal / t_smooth_nm:.2f} (target <= 2)")
+    return out
+
+
+def plot(summaries, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = len(summaries)
+    fig, axes = plt.subplots(2, k, figsize=(5.5 * k, 7.5), squeeze=False)
+    for i, s in enumerate(summaries):
+        names = [p["parameter"].replace("_offset", "").replace("imu_rotvec_", "imu_") for p in s["parameters"]]
+        x = np.arange(len(names))
+        ax = axes[0, i]
+        obs = [p["observable_fraction"] for p in s["parameters"]]
+        cov = [p["coverage_3std"] if p["coverage_3std"] is not None else 0.0 for p in s["parameters"]]
+        ax.bar(x - 0.2, obs, 0.4, label="observable (fraction of runs)")
+        ax.bar(x + 0.2, cov, 0.4, label="within 3 std (of observable runs)")
+        ax.axhline(0.95, color="k", ls="--", lw=0.8, label="95% target")
+        ax.set_xticks(x, names, rotation=70, fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("fraction of runs")
+        ax.set_title(f"{s['regime']} ({s['sensors']}, {s['runs']} runs)")
+        ax.legend(fontsize=7, loc="lower left")
+        ax = axes[1, i]
+        ratio = [p["std_over_crb"] if p["std_over_crb"] is not None else np.nan for p in s["parameters"]]
+        ax.bar(x, ratio, 0.6, color="tab:green")
+        ax.axhline(1.5, color="r", ls="--", lw=0.8, label="1.5x target")
+        ax.axhline(1.0, color="k", lw=0.6)
+        ax.set_xticks(x, names, rotation=70, fontsize=7)
+        ax.set_ylabel("reported std / Cramer-Rao bound")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs per regime (default 50)")
+    p.add_argument("--regimes", default="swing,driven,quasi_static", help="comma-separated regimes")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds of motion per dynamic regime (default 30)")
+    p.add_argument("--qs-samples", type=int, default=8000,
+                   help="quasi_static: samples over the whole 3650 s eq. 18 raster (default 8000)")
+    p.add_argument("--rate", type=float, default=100.0, help="log rate, Hz (default 100)")
+    p.add_argument("--sensors", default="sli", help="sensor set (default sli)")
+    p.add_argument("--li-runs", type=int, default=5,
+                   help="extra quasi-static runs with sensors li (observability check; default 5, 0 = none)")
+    p.add_argument("--imu-delay", type=float, default=0.010, help="true AHRS latency, s (default 0.010)")
+    p.add_argument("--swivel-delay", type=float, default=0.005, help="true swivel latency, s (default 0.005)")
+    p.add_argument("--estimator-runs", type=int, default=3,
+                   help="runs per regime in which the smoother and batch DK are scored (default 3)")
+    p.add_argument("--no-timing", action="store_true", help="skip the 73,891-sample timing")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out-dir", default=str(FIG_DIR))
+    args = p.parse_args(argv)
+    robot = load_robot()
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = []
+    regimes = [r.strip() for r in args.regimes.split(",") if r.strip()]
+    # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
+    # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
+    stage1_std = None
+    if "quasi_static" in regimes:
+        s = run_regime(robot, "quasi_static", args, rng)
+        print_regime(s)
+        summaries.append(s)
+        stage1_std = (np.array(s["mean_std_full"]), np.array(s["observable_full"], dtype=bool))
+        if args.li_runs > 0:
+            li = argparse.Namespace(**{**vars(args), "sensors": "li", "runs": args.li_runs, "estimator_runs": 0})
+            s = run_regime(robot, "quasi_static", li, rng)
+            print_regime(s)
+            summaries.append(s)
+    for regime in [r for r in regimes if r != "quasi_static"]:
+        s = run_regime(robot, regime, args, rng, stage1_std)
+        print_regime(s)
+        summaries.append(s)
+    result = {"summaries": summaries, "args": vars(args)}
+    if not args.no_timing:
+        result["timing"] = timing(robot, rng, args.sensors)
+    (out / "calibration.json").write_text(json.dumps(result, indent=1))
+    plot(summaries, out / "calibration.png")
+    print(f"\nwrote {out / 'calibration.json'} and {out / 'calibration.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
