@@ -1,23 +1,54 @@
-"""Batch DK vs the per-sample GTSAM path, same log, same run (issue: batch and smoothing).
+"""Batch DK speed against a same-run baseline (trust issue item 5 / performance issue item 3).
 
-    python experiments/bench_batch.py            # 73,891 samples, sli, Algorithm 2 (3 sigma)
+    python experiments/bench_batch.py            # 73,891 samples, sli, with covariance
 
-Prints wall times (batch: median of --repeats runs, including the starting guesses), the time
-per pose, and the ratios to the per-sample GTSAM path and to the paper's 2.06 ms (MATLAB).
+The baseline is the batch solver as it was before the trust work (commit ``BASELINE``:
+eigenvalues per iterate for the rank check, the hand-written ``spd_inverse`` for the
+covariance), loaded from git (``git show BASELINE:src/cablepose/solvers/batch.py``) into its
+own module and run on the same log, guesses and termination in the same process. Prints the
+median of ``--repeats`` runs of the Gauss-Newton kernel alone (same starting guesses, single
+thread and the default threads), the speed-up, the largest pose difference between the two,
+and the time of the full ``solve_batch`` with the new defaults (plausibility, fault detection
+and gate) against the kernel.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
+import types
+from pathlib import Path
 
 import numpy as np
 from common import PAPER_N, paper_log
 
-from cablepose.solvers.batch import initial_guesses, solve_batch
-from cablepose.solvers.dk import solve_trajectory
-from cablepose.io.estimates import error_summary
-from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
+from cablepose.solvers import batch
+from cablepose.solvers.termination import paper_setting, set_b
+
+BASELINE = "affbdeb"  # main before the trust work
+
+
+def load_baseline(commit: str = BASELINE) -> types.ModuleType:
+    """The batch module of ``commit``, as a module of its own (it imports today's models)."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{commit}:src/cablepose/solvers/batch.py"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    mod = types.ModuleType("baseline_batch")
+    mod.__file__ = f"<{commit}:batch.py>"
+    sys.modules["baseline_batch"] = mod
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def _median_time(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), times, out
 
 
 def main():
@@ -25,36 +56,45 @@ def main():
     ap.add_argument("--samples", type=int, default=PAPER_N)
     ap.add_argument("--sensors", default="sli")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--workers", type=int, default=None)
     args = ap.parse_args()
     robot, sim = paper_log(args.samples)
-    Z = sim.measurements
-    term = paper_setting("B-3sigma", robot)
+    old = load_baseline()
+    Z = batch.measurement_matrix_mask(robot, sim.measurements, args.sensors)
     N = len(Z)
+    term = paper_setting("B-3sigma", robot)  # Algorithm 2 exactly (min_iterations 0): the same iterations
+    G = batch.initial_guesses(robot, Z, term)
+    print(f"batch DK kernel, {N} samples, sensors {args.sensors}, Algorithm 2 (3 sigma), with covariance; "
+          f"median of {args.repeats}; baseline = batch.py of {BASELINE} loaded from git")
+    blocks = [slice(a, min(N, a + batch._BLOCK)) for a in range(0, N, batch._BLOCK)]
 
-    t0 = time.perf_counter()
-    seq = solve_trajectory(robot, Z, term, PAPER_INITIAL_GUESS, sensors=args.sensors)
-    t_seq = time.perf_counter() - t0
+    def run_old():
+        return [old._solve_rows(robot, Z[b], term, G[b], True) for b in blocks]
 
-    runs, guess_s = [], []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        G = initial_guesses(robot, Z, term, sensors=args.sensors)
-        t1 = time.perf_counter()
-        b = solve_batch(robot, Z, term, G, sensors=args.sensors, workers=args.workers)
-        runs.append(time.perf_counter() - t0)
-        guess_s.append(t1 - t0)
-    t_b = float(np.median(runs))
-    s_seq, s_b = error_summary(seq.xyz_rpy, sim.truth), error_summary(b.xyz_rpy, sim.truth)
-    print(f"sensor set {args.sensors}, Algorithm 2 (3 sigma), {N} samples")
-    print(f"  per-sample GTSAM path : {t_seq:8.3f} s  {1e6 * t_seq / N:8.2f} us/pose  "
-          f"mean pos {s_seq['mean_pos_cm']:.3f} cm  solved {s_seq['solved']}")
-    print(f"  batch (numpy)         : {t_b:8.3f} s  {1e6 * t_b / N:8.2f} us/pose  "
-          f"mean pos {s_b['mean_pos_cm']:.3f} cm  solved {s_b['solved']}  "
-          f"(median of {len(runs)}: {', '.join(f'{r:.3f}' for r in runs)}; guesses {np.median(guess_s):.3f} s)")
-    print(f"  batch iterations      : {np.bincount(b.iterations).tolist()} samples with 0, 1, 2, ... iterations")
-    print(f"  speed-up vs per-sample GTSAM path: {t_seq / t_b:.1f}x; vs the paper's 2.06 ms/pose: "
-          f"{2.06e-3 * N / t_b:.0f}x")
+    def run_new():
+        return [batch._solve_rows(robot, Z[b], term, G[b], True) for b in blocks]
+
+    t_old, r_old, p_old = _median_time(run_old, args.repeats)
+    t_new, r_new, p_new = _median_time(run_new, args.repeats)
+    X_old = np.concatenate([p.xyz_rpy for p in p_old])
+    X_new = np.concatenate([p.xyz_rpy for p in p_new])
+    C_old = np.concatenate([p.covariance for p in p_old])
+    C_new = np.concatenate([p.covariance for p in p_new])
+    both = np.isfinite(X_old).all(axis=1) & np.isfinite(X_new).all(axis=1)
+    print(f"  single thread: baseline {1e6 * t_old / N:6.2f} us/pose, new {1e6 * t_new / N:6.2f} us/pose, "
+          f"speed-up {t_old / t_new:.2f}x  (runs: old {', '.join(f'{x:.2f}' for x in r_old)} s; "
+          f"new {', '.join(f'{x:.2f}' for x in r_new)} s)")
+    print(f"  agreement: {both.sum()} of {N} rows solved by both, max |pose difference| "
+          f"{np.abs(X_old[both] - X_new[both]).max():.2e}, max relative covariance difference "
+          f"{(np.abs(C_old[both] - C_new[both]).max(axis=(1, 2)) / np.abs(C_old[both]).max(axis=(1, 2))).max():.2e}")
+    t_oldt, _, _ = _median_time(lambda: old.solve_batch(robot, Z, term, G), args.repeats)
+    t_newt, _, _ = _median_time(lambda: batch.solve_batch(robot, Z, term, G, faults=None, plausibility=None),
+                                args.repeats)
+    print(f"  default threads: baseline {1e6 * t_oldt / N:6.2f} us/pose, new {1e6 * t_newt / N:6.2f} us/pose, "
+          f"speed-up {t_oldt / t_newt:.2f}x")
+    t_def, _, d = _median_time(lambda: batch.solve_batch(robot, Z, set_b(robot, 3.0), G, t=sim.t), args.repeats)
+    print(f"  new defaults (min_iterations 1, plausibility, fault detection + gate), same guesses: "
+          f"{1e6 * t_def / N:6.2f} us/pose ({t_def / t_oldt:.2f}x the baseline's time); "
+          f"rows with flags {int(sum(bool(f) for f in d.flags))}")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from cablepose.models.robot import load_robot
 from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
 from cablepose.sim import faults
 from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.faults import FaultSettings
 from cablepose.solvers.robust import RobustLoss
 from cablepose.solvers.termination import set_b
 
@@ -48,9 +49,9 @@ def _errors(X, G):
     return pos, np.rad2deg(ang)
 
 
-def run(robot, Z, G, rows, term, sensors, loss, gate):
-    kw = {} if gate is None else {"fault_gate": gate}
-    tr = solve_batch(robot, Z, term, sensors=sensors, loss=loss, **kw)
+def run(robot, t, Z, G, rows, term, sensors, loss, gate):
+    faults = None if gate is None else FaultSettings(gate=None if gate == 0 else gate)
+    tr = solve_batch(robot, Z, term, sensors=sensors, loss=loss, faults=faults, t=t)
     ok = tr.ok
     pos, ang = _errors(tr.xyz_rpy, G)
     bad = ok & ((pos > 0.05) | (ang > 5.0))
@@ -69,7 +70,8 @@ def main(argv=None):
     ap.add_argument("--errors", nargs="+", default=["table3_gaussian", "realistic"])
     ap.add_argument("--losses", nargs="+", default=["none", "huber:1.345", "huber:2", "cauchy:2.385", "cauchy:3"])
     ap.add_argument("--gate", type=float, nargs="*", default=None,
-                    help="also run with these fault gates (whitened residual)")
+                    help="also run with fault detection and these per-sample gates (whitened residual; 0: "
+                         "detectors without the gate); without: no fault detection at all")
     args = ap.parse_args(argv)
     robot = load_robot()
     term = set_b(robot, 3.0)
@@ -95,8 +97,8 @@ def main(argv=None):
                 base = None
                 for gate in gates:
                     for loss in losses:
-                        r = run(robot, Zc, G, rows, term, args.sensors, loss, gate)
-                        base = base or r
+                        r = run(robot, t, Zc, G, rows, term, args.sensors, loss, gate)
+                        base = base or r  # the first configuration (no detection, first loss) is the reference
                         rel = 100 * (r["pos_cm"] / base["pos_cm"] - 1)
                         print(f"{errors:16s} N={samples:6d} {case:20s} gate={gate!s:5s} {str(loss):18s} "
                               f"ok {r['ok']:6d} pos {r['pos_cm']:.4f} cm ({rel:+.1f}%) ori {r['ang_deg']:.4f} deg "

@@ -183,7 +183,7 @@ def test_trajectory_runner_warm_starts_and_survives_bad_samples(robot):
 def test_factor_groupings_give_identical_steps(robot):
     truth, z, guess = _noisy_problem(robot)
     term = paper_setting("B-sigma", robot)
-    runs = [solve_sample(robot, z, guess, term, grouping=g) for g in ("channel", "sensor", "sample")]
+    runs = [solve_sample(robot, z, guess, term, grouping=g) for g in ("channel", "sensor", "sample", "jacobian")]
     for res in runs[1:]:
         assert res.status is runs[0].status and res.iterations == runs[0].iterations
         np.testing.assert_allclose(res.xyz_rpy, runs[0].xyz_rpy, atol=1e-12)
@@ -306,3 +306,21 @@ def test_mirror_jump_after_yaw_dropout_is_prevented(robot):
     ok = traj.ok
     assert ok.sum() >= 40
     assert np.linalg.norm(traj.xyz_rpy[ok, :3] - truth[ok, :3], axis=1).max() < 0.02
+
+
+def test_scalar_stop_code_equals_the_vectorized_rule(robot):
+    from cablepose.solvers.termination import stop_code, stop_codes
+
+    rng = np.random.default_rng(5)
+    terms = [set_b(robot, 3.0), set_b(robot, 1.0, min_iterations=2, max_iterations=3), set_a(1e-3, min_iterations=0),
+             set_a(1e-2, step_tol=1e-3, grad_tol=1e-2, max_iterations=1, min_iterations=2)]
+    for term in terms:
+        for _ in range(300):
+            k = int(rng.integers(0, 5))
+            step = float(rng.choice([np.inf, 10 ** rng.uniform(-6, 0)]))
+            grad = float(10 ** rng.uniform(-6, 1))
+            r = rng.normal(size=11) * robot.channel_std * rng.uniform(0.1, 4)
+            used = rng.random(11) > 0.2
+            r[~used] = np.nan
+            vec = int(stop_codes(term, np.array([k]), np.array([step]), np.array([grad]), r[None], used[None])[0])
+            assert stop_code(term, k, step, grad, r, used) == vec, (term.name, k, step, grad)

@@ -35,7 +35,6 @@ from cablepose.solvers.termination import (
     std_too_large,
     stop_codes,
 )
-from cablepose.solvers.uncertainty import spd_inverse
 
 __all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
 
@@ -266,6 +265,44 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
     return DKTrajectory(**cols)
 
 
+def _exact_condition(H: np.ndarray) -> np.ndarray:
+    """Condition numbers of the whitened Jacobians, sqrt(lambda_max / lambda_min) of J^T Q^-1 J."""
+    ev = np.linalg.eigvalsh(H)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+
+
+def _inverse_and_rank(H: np.ndarray, limit: float):
+    """Inverses of J^T Q^-1 J (N, 6, 6) and a cheap rank test per iterate.
+
+    cond_1(H) = ||H||_1 ||H^-1||_1 bounds the 2-norm condition number within a factor of 6
+    (n = 6) either way, so the whitened Jacobian's condition number sqrt(cond_2(H)) lies in
+    [sqrt(cond_1 / 6), sqrt(6 cond_1)]: rows clearly inside or outside ``limit`` need no more;
+    the exact value (eigenvalues) is computed only where the bracket straddles it. Returns
+    (H^-1, condition (NaN where not computed exactly), rank_bad)."""
+    N = H.shape[0]
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:  # an exactly singular matrix in the stack: row by row
+        Hi = np.empty_like(H)
+        for q in range(N):
+            try:
+                Hi[q] = np.linalg.inv(H[q])
+            except np.linalg.LinAlgError:
+                Hi[q] = np.nan
+    est = np.abs(H).sum(axis=1).max(axis=1) * np.abs(Hi).sum(axis=1).max(axis=1)
+    with np.errstate(invalid="ignore"):
+        lo, hi = np.sqrt(est / 6.0), np.sqrt(6.0 * est)
+        sure_bad = ~np.isfinite(est) | (lo > limit)
+        close = ~sure_bad & ~(hi <= limit)
+    cond = np.full(N, np.nan)
+    rank_bad = sure_bad.copy()
+    if close.any():
+        cond[close] = _exact_condition(H[close])
+        rank_bad[close] = ~(cond[close] <= limit)
+    return Hi, cond, rank_bad
+
+
 def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
                 loss: RobustLoss = RobustLoss()) -> DKTrajectory:
     N, m = Z.shape
@@ -320,15 +357,16 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         # 3. rank: condition number of the whitened Jacobian, sqrt of that of J^T Q^-1 J
         if bad_geo.any():
             H[bad_geo] = np.eye(6)  # placeholder: these samples stop with invalid geometry
-        ev = np.linalg.eigvalsh(H)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
-        rank_bad = ~bad_geo & ~(cond <= termination.max_condition)
+        Hi, cond, rank_bad = _inverse_and_rank(H, termination.max_condition)
+        rank_bad &= ~bad_geo
         # 4. ITCs
         code = stop_codes(termination, np.full(act.size, k), step_norm[act], gn, r, u)
         code[rank_bad] = _RANK
         code[bad_geo] = _GEOMETRY
         done = code > 0
+        need = done & np.isnan(cond)  # the exact condition number only where a row stops
+        if need.any():
+            cond[need] = _exact_condition(H[need])
 
         res_out[act] = r
         cost[act] = np.where(bad_geo, np.nan, c)
@@ -340,7 +378,7 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
         if g.size:
             X_out[act[g], :3] = p[g]
             X_out[act[g], 3:] = rpy_from_rotation(R[g])
-            cov_g = spd_inverse(H[g])
+            cov_g = 0.5 * (Hi[g] + Hi[g].transpose(0, 2, 1))
             vague = std_too_large(termination, cov_g)
             if vague.any():
                 code_out[act[g[vague]]] = _POORLY
@@ -348,11 +386,11 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
             if covariance:
                 cov_out[act[g]] = cov_g
         keep = ~done
-        act, R, p, H, grad = act[keep], R[keep], p[keep], H[keep], grad[keep]
+        act, R, p, Hi, grad = act[keep], R[keep], p[keep], Hi[keep], grad[keep]
         if not act.size:
             break
         # 5. Gauss-Newton step on the tangent, GTSAM's retract, divergence check
-        dxi = -np.linalg.solve(H, grad[..., None])[..., 0]
+        dxi = -np.einsum("nij,nj->ni", Hi, grad)
         R, p = retract(R, p, dxi)
         k += 1
         step_norm[act] = np.sqrt((dxi * dxi).sum(axis=1))

@@ -9,7 +9,9 @@ limit) come back as results with a status and a NaN pose, never as exceptions.
 
 from __future__ import annotations
 
+import functools
 import gc
+import math
 from dataclasses import dataclass, replace
 
 import gtsam
@@ -31,15 +33,14 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
     Status,
     Termination,
-    std_too_large,
-    stop_codes,
+    stop_code,
 )
 from cablepose.solvers.uncertainty import condition_number, whitened_covariance
 
@@ -47,7 +48,12 @@ __all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "samp
            "add_flag"]
 
 _NAN6 = np.full(6, np.nan)
-GROUPINGS = ("sample", "sensor", "channel")
+GROUPINGS = ("jacobian", "sample", "sensor", "channel")
+
+
+@functools.lru_cache(maxsize=64)
+def _unit(dim: int):
+    return gtsam.noiseModel.Unit.Create(dim)
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,14 +173,18 @@ def solve_sample(
     sensors: str | None = None,
     cache: PoseModelCache | None = None,
     covariance: bool = True,
-    grouping: str = "sample",
+    grouping: str = "jacobian",
     loss="none",
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
     ``measurement``: (m,) in channel order (l_1..l_n, sigma_1..sigma_n, roll, pitch, yaw),
     m and rad, NaN where missing. ``sensors`` (e.g. ``"li"``) drops the other channels.
-    ``initial``: gtsam.Pose3 or [x, y, z, roll, pitch, yaw]. ``grouping``: see :func:`sample_graph`.
+    ``initial``: gtsam.Pose3 or [x, y, z, roll, pitch, yaw]. ``grouping``: ``"jacobian"``
+    (default): each Gauss-Newton step is GTSAM's solve of one ``JacobianFactor`` built from the
+    shared vectorized model (no Python callback); ``"sample"``, ``"sensor"``, ``"channel"``: the
+    CustomFactor graph of :func:`sample_graph` stepped by ``GaussNewtonOptimizer`` (the reference
+    path, equal to 1e-12). With an active loss the per-channel robust CustomFactors are used.
     ``loss``: robust loss per channel (:func:`~cablepose.solvers.robust.as_loss`: ``"none"``,
     ``"huber"``, ``"cauchy"`` or a RobustLoss with its k); cost, gradient, condition number and
     covariance are then those of the reweighted problem (IRLS weights at the iterate).
@@ -206,7 +216,6 @@ def solve_sample(
     k = 0
     step = np.inf
     optimizer = None
-    one = np.ones(1)
     while True:
         h, J, valid = cache.evaluate(pose)
         r = residuals(robot, h, z)
@@ -228,28 +237,39 @@ def solve_sample(
         if not cond <= termination.max_condition:
             return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
                            f"whitened Jacobian condition number {cond:.3g} > {termination.max_condition:g}")
-        code = int(stop_codes(termination, k * one, step * one, grad_norm * one, r[None], used[None])[0])
+        code = stop_code(termination, k, step, grad_norm, r, used)
         if code:
             status = STATUS_BY_CODE[code]
             if not status.ok:
                 return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
             cov = whitened_covariance(Jw)
-            if std_too_large(termination, cov[None])[0]:
+            d = cov.diagonal()
+            if not (math.sqrt(d[3] + d[4] + d[5]) <= termination.max_position_std_m
+                    and math.sqrt(d[0] + d[1] + d[2]) <= termination.max_rotation_std_rad):
                 return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
                                 cov, cond, used, _poorly_message(cov, status))
             if not covariance:
                 cov = np.full((6, 6), np.nan)
             return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
         try:
-            if optimizer is None:
+            if grouping == "jacobian" and not loss.active:
+                # the shared model's Jacobian as one GTSAM linear factor: the same Gauss-Newton
+                # step as GaussNewtonOptimizer on the CustomFactors, without Python callbacks
+                lin = gtsam.GaussianFactorGraph()
+                lin.add(gtsam.JacobianFactor(key, Jw, -rw, _unit(rw.size)))
+                new_pose = pose.retract(lin.optimize().at(key))
+            elif optimizer is None:
                 values = gtsam.Values()
                 values.insert(key, pose)
                 params = gtsam.GaussNewtonParams()
                 params.setMaxIterations(termination.max_iterations + 1)
                 graph = sample_graph(robot, z, key, cache, termination, grouping, loss)
                 optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
-            optimizer.iterate()
-            new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
+                optimizer.iterate()
+                new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
+            else:
+                optimizer.iterate()
+                new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
         except InvalidGeometryError as exc:  # a factor met an invalid pose inside the step
             return _failed(Status.INVALID_GEOMETRY, k, r, cost, grad_norm, step, cond, used, str(exc))
         except Exception as exc:  # GTSAM raised: report, never crash
@@ -344,7 +364,7 @@ def solve_trajectory(
     sensors: str | None = None,
     progress: bool = False,
     covariance: bool = True,
-    grouping: str = "sample",
+    grouping: str = "jacobian",
     plausibility: PlausibilityCheck | None = PlausibilityCheck(),
     loss=DEFAULT_LOSS,
     faults: FaultSettings | None = FaultSettings(),
@@ -509,8 +529,12 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
     dropped = []
     z = np.array(z, dtype=float)
     while True:
-        j = int(gate_order(res.residuals, std, gate)[0])
-        if j < 0:
+        e = np.abs(res.residuals) / std  # scalar twin of faults.gate_order (NaN = unused)
+        fin = np.isfinite(e)
+        if fin.sum() <= 6:
+            break
+        j = int(np.argmax(np.where(fin, e, -1.0)))
+        if not e[j] > gate:
             break
         z2 = z.copy()
         z2[j] = np.nan

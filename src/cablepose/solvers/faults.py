@@ -59,6 +59,7 @@ class FaultSettings:
     slip_window_s: float = 0.5  # window on each side of a candidate step
     slip_sigma: float = 8.0  # standardized residual step of one length (see slip_mask)
     slip_share: float = 0.8  # that length explains at least this share of the step's energy
+    slip_clip: float = 4.0  # whitened residuals are clipped to +-this before the window means
     slip_min_window: int = 8  # rows per window at least
     gate: float | None = 4.0  # per-sample gate on |r_i / sigma_i| after the solve (None: off)
 
@@ -155,7 +156,7 @@ def _window_rows(t: np.ndarray, seconds: float, minimum: int) -> int:
 
 
 def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
-    """Whitened residuals rw (N, m) at the solutions and the diagonal of the residual-maker
+    """Least-squares whitened residuals rw (N, m) near the solutions and the diagonal of the residual-maker
     Q = I - Jw (Jw^T Jw)^-1 Jw^T (N, m); NaN where a reading is unused or the row unsolved."""
     from cablepose.models.measurements import predict, residuals
     from cablepose.models.rotations import rotation_from_rpy
@@ -181,6 +182,9 @@ def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
     Hi[good] = np.linalg.inv(H[good])
     lev = np.einsum("nki,nij,nkj->nk", Jw, Hi, Jw)
     q = 1.0 - lev
+    # the least-squares residuals (one Gauss-Newton step on): a solution stopped early (set B)
+    # still carries part of its start in r, which would follow the motion
+    rw = rw - np.einsum("nki,ni->nk", Jw, np.einsum("nij,nj->ni", Hi, np.einsum("nki,nk->ni", Jw, rw)))
     bad = ~used | ~good[:, None]
     rw[bad] = np.nan
     q[bad] = np.nan
@@ -196,8 +200,8 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     c steps the whitened residual vector by about d / sigma_c (I - P) e_c (P the hat matrix).
     With Delta the difference of the mean residual vectors over the ``slip_window_s`` after and
     before a row (w rows each), T_c = Delta_c / sqrt(Q_cc 2 / w) is channel c's standardized
-    step (the generalized likelihood-ratio test of an offset on c). A step counts if c has the
-    largest |T_c| of the lengths, |T_c| > ``slip_sigma`` and c explains most of it (T_c^2 >=
+    step (the generalized likelihood-ratio test of an offset on c). A step counts if c is a
+    length and has the largest |T_c| of all channels (a swivel's stiction release is no slip), |T_c| > ``slip_sigma`` and c explains most of it (T_c^2 >=
     ``slip_share`` of the step's energy, so a change that all channels share is no slip), and the set of channels in use is the same on both sides.
     From the step on, the channel is flagged to the end of the log or to a step back.
     """
@@ -209,7 +213,9 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
         return out
     rw, q = _residual_projection(robot, Z, xyz_rpy)
     fin = np.isfinite(rw)
-    V = np.where(fin, rw, 0.0)
+    # winsorized: an isolated spike moves a window mean by at most slip_clip / w (a slip moves
+    # every row's residual, and mostly by less than the clip: most of it is absorbed by the pose)
+    V = np.clip(np.where(fin, rw, 0.0), -settings.slip_clip, settings.slip_clip)
     cs = np.vstack([np.zeros((1, m)), np.cumsum(V, axis=0)])
     cq = np.vstack([np.zeros((1, m)), np.cumsum(np.where(fin, q, 0.0), axis=0)])
     cn = np.vstack([np.zeros((1, m)), np.cumsum(fin, axis=0)])
@@ -221,10 +227,10 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     with np.errstate(invalid="ignore", divide="ignore"):
         T = np.where(full & (Q > 1e-6), D / np.sqrt(Q * 2.0 / w), 0.0)
     energy = (D * D).sum(axis=1) * (w / 2.0)
-    A = np.abs(T[:, : robot.n_cables])
-    best = np.argmax(A, axis=1)  # the likelihood-ratio test's choice of cable
+    A = np.abs(T)
+    best = np.argmax(A, axis=1)  # the likelihood-ratio test's choice among all channels ...
     a_best = A[np.arange(A.shape[0]), best]
-    big = (a_best > settings.slip_sigma) & (a_best ** 2 >= settings.slip_share * energy)
+    big = (best < robot.n_cables) & (a_best > settings.slip_sigma) & (a_best ** 2 >= settings.slip_share * energy)
     cand = np.flatnonzero(big)
     steps = []
     while cand.size:  # strongest first; a step's own echoes lie within w rows of it

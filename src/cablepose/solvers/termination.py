@@ -31,6 +31,7 @@ __all__ = [
     "stop_codes",
     "STATUS_BY_CODE",
     "std_too_large",
+    "stop_code",
 ]
 
 #: The paper's first-sample guess zeta_0 = [x, y, z (m), roll, pitch, yaw (rad)].
@@ -171,6 +172,29 @@ def paper_setting(name: str, robot: Robot) -> Termination:
     raise ValueError(f"unknown termination setting {name!r}; choose one of {PAPER_SETTINGS}")
 
 
+def stop_code(term: Termination, k: int, step_norm: float, grad_norm: float, r: np.ndarray, used: np.ndarray) -> int:
+    """:func:`stop_codes` for one sample (the per-sample path's fast twin; tested equal)."""
+    if k >= term.max_iterations:
+        code = 5
+    else:
+        code = 0
+    if k < term.min_iterations:
+        return code
+    if term.residual_tol is not None:
+        a = np.abs(r[used])
+        if (a <= term.residual_tol[used]).all():
+            return 1
+    else:
+        ru = r[used]
+        if float(np.sqrt(ru @ ru)) <= term.residual_norm_tol:
+            return 2
+    if grad_norm <= term.grad_tol:
+        return 3
+    if step_norm <= term.step_tol:
+        return 4
+    return code
+
+
 def std_too_large(term: Termination, covariance: np.ndarray) -> np.ndarray:
     """(N,) bool: tangent covariances (N, 6, 6) [omega, v] whose position std sqrt(tr Sigma_vv)
     or rotation std sqrt(tr Sigma_ww) exceeds the termination's limits (NaN counts as too large)."""
@@ -203,5 +227,6 @@ def stop_codes(term: Termination, k, step_norm, grad_norm, r, used) -> np.ndarra
     code[np.asarray(grad_norm) <= term.grad_tol] = 3
     code[inside] = res_code
     if term.min_iterations > 0:
-        code[(k < term.min_iterations) & (code != 5)] = 0
+        early = np.broadcast_to(k < term.min_iterations, code.shape)
+        code[early] = np.where(np.broadcast_to(k, code.shape)[early] >= term.max_iterations, 5, 0)
     return code
