@@ -54,9 +54,17 @@ def _dk_termination(args, term):
 
 def _dk_options(args) -> dict:
     """Keyword options of solve_trajectory / solve_batch from the trust option group."""
+    from cablepose.solvers.faults import FaultSettings
     from cablepose.solvers.plausibility import PlausibilityCheck
 
-    return {"plausibility": None if getattr(args, "no_plausibility", False) else PlausibilityCheck()}
+    opts = {"plausibility": None if getattr(args, "no_plausibility", False) else PlausibilityCheck()}
+    if getattr(args, "no_fault_detection", False):
+        opts["faults"] = None
+    elif getattr(args, "fault_gate", None) is not None:
+        opts["faults"] = FaultSettings(gate=args.fault_gate)
+    if getattr(args, "loss", None) is not None:
+        opts["loss"] = args.loss
+    return opts
 
 
 def _add_trust_options(e) -> None:
@@ -70,6 +78,11 @@ def _add_trust_options(e) -> None:
     g.add_argument("--no-plausibility", action="store_true",
                    help="skip the physical plausibility check (cables leave the pulleys downward, platform inside "
                         "the robot's workspace box) and its re-seeding")
+    g.add_argument("--fault-gate", type=positive_float, default=None,
+                   help="per-sample gate on the whitened residuals |r_i / sigma_i|: the worst channel beyond it is "
+                        "dropped and the sample re-solved while more than 6 residuals remain (default 4)")
+    g.add_argument("--no-fault-detection", action="store_true",
+                   help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 
 
 def run_estimate(robot, log, args, mode: str):
@@ -85,12 +98,12 @@ def run_estimate(robot, log, args, mode: str):
             from cablepose.solvers.dk import solve_trajectory
 
             traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress,
-                                    **_dk_options(args))
+                                    t=log.t, **_dk_options(args))
         else:
             from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
-                               guess_stride=args.guess_stride, **_dk_options(args))
+                               guess_stride=args.guess_stride, t=log.t, **_dk_options(args))
         elapsed = time.perf_counter() - t0
         return result_frame(robot, log.t, traj, mode), elapsed, note
     if mode == "smooth":
@@ -461,7 +474,7 @@ def add_parser(sub) -> None:
     g.add_argument("--prior-rate-deg", type=positive_float, default=math.degrees(0.001),
                    help="random_walk: rotation std after one second, deg/sqrt(s) (> 0, default 0.057)")
     g.add_argument("--loss", choices=["none", "huber", "cauchy"], default="none",
-                   help="smooth and window: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
+                   help="every mode: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
                         "the whitened residual; default none). smooth: channels beyond a chi-square gate are "
                         "dropped whatever the loss")
     g.add_argument("--no-marginals", action="store_true",
