@@ -53,14 +53,17 @@ def plot_simulation(t, truth, tensions_n, path, tension_bounds_n=None, title="si
     t = np.asarray(t)
     s = _decimate(t.size)
     tensions_n = np.asarray(tensions_n, dtype=float)
-    slack = (tensions_n <= 0).any(axis=1) if tensions_n.size else np.zeros(t.size, dtype=bool)
+    slack_all = (tensions_n <= 0).any(axis=1) if tensions_n.size else np.zeros(t.size, dtype=bool)
+    slack = np.zeros_like(slack_all)
+    slack[s] = slack_all[s]  # drawn on the decimated samples only
     with_meas = measurements is not None and clean is not None and channel_names is not None
     fig = plt.figure(figsize=(14, 12 if with_meas else 8))
     rows = 4 if with_meas else 2
     ax = fig.add_subplot(rows, 2, (1, 3), projection="3d")
     ax.plot(truth[s, 0], truth[s, 1], truth[s, 2], lw=0.8, label="true path")
     if slack.any():
-        ax.scatter(truth[slack, 0], truth[slack, 1], truth[slack, 2], s=4, color="r", label="slack cable")
+        ax.scatter(truth[slack, 0], truth[slack, 1], truth[slack, 2], s=4, color="r",
+                   label=f"slack cable ({int(slack_all.sum())} samples)")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")

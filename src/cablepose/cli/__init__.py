@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import importlib
 import sys
-import traceback
 
 from cablepose.cli.common import (
     EXIT_BAD_INPUT,
@@ -105,6 +104,12 @@ def _bad_input_types():
     return tuple(types)
 
 
+def _traceback() -> None:
+    import traceback
+
+    traceback.print_exc()
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -119,17 +124,17 @@ def main(argv=None) -> int:
         return code if isinstance(code, int) else (0 if code is None else EXIT_BAD_INPUT)
     except KeyboardInterrupt:
         if debug:
-            traceback.print_exc()
+            _traceback()
         print("cablepose: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except NothingSolved as exc:
         if debug:
-            traceback.print_exc()
+            _traceback()
         print(f"cablepose: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_NOTHING_SOLVED
     except Exception as exc:  # noqa: BLE001 - the boundary: classify, one line, exit code
         if debug:
-            traceback.print_exc()
+            _traceback()
         text = _one_line(exc)
         if "Indeterminate linear system" in text or "Indeterminant linear system" in text:
             print("cablepose: internal error: GTSAM: indeterminate linear system (some pose or variable is not "
