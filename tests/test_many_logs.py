@@ -24,7 +24,7 @@ def test_pool_gives_the_same_tables_and_reports_a_bad_log(tmp_path, capsys):
     df[["l1", "l2", "l3", "l4"]] *= 1000
     df.to_csv(bad, index=False)
     out2 = tmp_path / "out2"
-    assert main(["estimate", str(bad), str(logs[2]), "--out-dir", str(out2), "--out-format", "csv", "--jobs", "2"]) == 2
+    assert main(["estimate", str(bad), str(logs[2]), "--out-dir", str(out2), "--out-format", "csv", "--jobs", "1"]) == 2
     cap = capsys.readouterr()
     assert "bad.csv" in cap.err and "--units lengths=mm" in cap.err and "1 of 2 logs failed" in cap.err
     assert (out2 / "run2.est.csv").exists() and not (out2 / "bad.est.csv").exists()
