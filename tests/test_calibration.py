@@ -330,6 +330,30 @@ def test_startup_calibration_relative_encoders(robot):
         startup_calibration(robot, t, Z, [0.0, 0.0])
 
 
+def test_cli_startup_calibration(robot, tmp_path):
+    from cablepose.cli import main
+    from cablepose.io.logs import log_frame, write_log
+
+    poses = np.array([[0.0, 0.0, 0.6, 0, 0, 0], [0.4, 0.3, 0.5, 0.02, -0.03, 0.3], [-0.4, 0.2, 0.8, -0.03, 0.02, -0.4],
+                      [0.2, -0.4, 0.4, 0.0, 0.04, 0.1]])
+    X = np.repeat(poses, 50, axis=0)
+    t = np.arange(X.shape[0]) / 100.0
+    clean = miscalibrated_measurements(robot, t, X, np.zeros(3 * N_CAB + 5))
+    Z = noisy(robot, clean, 4)
+    Z[:, :2 * N_CAB] -= clean[0, :2 * N_CAB]  # relative encoders: negative lengths in the log
+    log = tmp_path / "startup.parquet"
+    write_log(log, log_frame(robot, t, Z, None, X), {})
+    cal = tmp_path / "cal.toml"
+    assert main(["calibrate", str(log), "--startup", "--start-xyz-m", "0.04", "-0.03", "0.62", "--groups", "offsets",
+                 "--out", str(cal)]) == 0
+    doc = tomllib.loads(cal.read_text())
+    got = np.array(doc["length_offset"]["value"])
+    std = np.array(doc["length_offset"]["std"])
+    assert all(doc["length_offset"]["estimated"])
+    assert np.max(np.abs(got + clean[0, :N_CAB]) / std) < 3.5
+    assert main(["calibrate", str(log), "--startup", "--out", str(cal)]) == 2  # no start pose given
+
+
 def test_bad_input_is_refused(robot):
     t, X = swing(50)
     Z = miscalibrated_measurements(robot, t, X, np.zeros(3 * N_CAB + 5))

@@ -129,7 +129,8 @@ def cmd_calibrate(args) -> int:
             raise ValueError("--startup needs --start-xyz-m X Y Z (finite; a rough guess of the first pose)")
     out = _check_out(args.out, [args.log, args.robot, args.prior])
     robot = load_robot(args.robot)
-    log = read_log(args.log, robot)
+    # relative encoders log increments (negative, near zero): no range check of the raw readings
+    log = read_log(args.log, robot, check=not args.startup)
     require_sensors(log, robot, args.sensors)
     res = run_calibration(robot, log, args)
     write_calibration(out, res.calibration, robot)
