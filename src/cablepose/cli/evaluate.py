@@ -53,8 +53,8 @@ def load_estimate_and_truth(est_path, truth_path=None, robot_path=None, log_form
         if log_format is None and units is None:
             log_format = (prov.get("log_format") or {}).get("path")
             units = prov.get("units")
-        if robot_path is None:
-            robot_path = (prov.get("robot") or {}).get("path")
+    if robot_path is None:
+        robot_path = (prov.get("robot") or {}).get("path")
     if not Path(truth_path).exists():
         raise ConfigError(f"{truth_path}: no such file (the truth log of {est_path}; give another with --truth)")
     robot = load_robot(robot_path)
