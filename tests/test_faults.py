@@ -93,7 +93,10 @@ def test_slip_is_flagged_within_one_second(robot, log):
     assert not np.delete(rep.slip, l3, axis=1).any()
     tr = solve_batch(robot, f.measurements, set_b(robot, 3.0), t=t)
     ok = tr.ok
-    assert _pos_err(tr.xyz_rpy[ok], G[ok]).max() < 0.02
+    late = np.zeros(len(t), dtype=bool)
+    late[700 : first[0]] = True  # the rows before the detection still carry the offset
+    assert _pos_err(tr.xyz_rpy[ok & ~late], G[ok & ~late]).max() < 0.02
+    assert _pos_err(tr.xyz_rpy[ok], G[ok]).max() < 0.05
     assert "slip:l3" in tr.flags[900]
 
 
@@ -104,7 +107,9 @@ def test_slip_of_each_cable_is_attributed_to_it(robot, log, cable):
     sol = solve_batch(robot, f.measurements, set_b(robot, 3.0), faults=None, covariance=False)
     m = slip_mask(robot, t, f.measurements, sol.xyz_rpy)
     c = robot.channel_names.index(cable)
-    assert m[700:, c].all() and m.sum() == m[700:, c].sum()
+    first = np.flatnonzero(m[:, c])
+    assert first.size and 700 <= first[0] <= 700 + 100  # flagged within 1 s (100 Hz)
+    assert m[first[0]:, c].all() and m.sum() == m[first[0]:, c].sum()
     # the same readings with the platform itself displaced (truth and readings agree): no slip
     clean = solve_batch(robot, Z, set_b(robot, 3.0), faults=None, covariance=False)
     assert not slip_mask(robot, t, Z, clean.xyz_rpy).any()

@@ -27,6 +27,7 @@ and the Jacobian stays full rank (:func:`gate_order`).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -212,21 +213,41 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     if N < 2 * w:
         return out
     rw, q = _residual_projection(robot, Z, xyz_rpy)
+    # isolated outlier rows (spikes: a standardized residual beyond slip_clip on a row whose
+    # neighbours are mostly clean) are left out of the window means; a slip's rows are not isolated
+    with np.errstate(invalid="ignore", divide="ignore"):
+        worst = np.nanmax(np.abs(rw) / np.sqrt(q), axis=1, initial=0.0)
+    out_row = worst > settings.slip_clip
+    share = np.convolve(out_row.astype(float), np.ones(2 * w + 1), mode="same") / (2 * w + 1)
+    spike = out_row & (share < 0.5)
+    rw[spike] = np.nan
     fin = np.isfinite(rw)
-    # winsorized: an isolated spike moves a window mean by at most slip_clip / w (a slip moves
-    # every row's residual, and mostly by less than the clip: most of it is absorbed by the pose)
+    # winsorized: what is left of a spike moves a window mean by at most slip_clip / w
     V = np.clip(np.where(fin, rw, 0.0), -settings.slip_clip, settings.slip_clip)
     cs = np.vstack([np.zeros((1, m)), np.cumsum(V, axis=0)])
     cq = np.vstack([np.zeros((1, m)), np.cumsum(np.where(fin, q, 0.0), axis=0)])
     cn = np.vstack([np.zeros((1, m)), np.cumsum(fin, axis=0)])
     i = np.arange(w, N - w + 1)
     nl, nr = cn[i] - cn[i - w], cn[i + w] - cn[i]
-    full = (nl == w) & (nr == w)
-    D = np.where(full, ((cs[i + w] - cs[i]) - (cs[i] - cs[i - w])) / w, 0.0)
-    Q = np.where(full, (cq[i + w] - cq[i - w]) / (2 * w), np.nan)
+    enough = (nl >= max(2, w // 2)) & (nr >= max(2, w // 2))
+    # the set of channels in use must not change across the two windows (spike rows aside)
+    pattern = (fin @ (1 << (np.arange(m, dtype=np.int64) % 62))).astype(np.int64)
+    keep_rows = np.flatnonzero(~spike)
+    if keep_rows.size:
+        pattern = pattern[keep_rows[np.clip(np.searchsorted(keep_rows, np.arange(N), side="right") - 1, 0, None)]]
+    change = np.r_[0, np.cumsum(pattern[1:] != pattern[:-1])]
+    steady = (change[i + w - 1] == change[i - w])[:, None]
+    ok = enough & steady
     with np.errstate(invalid="ignore", divide="ignore"):
-        T = np.where(full & (Q > 1e-6), D / np.sqrt(Q * 2.0 / w), 0.0)
-    energy = (D * D).sum(axis=1) * (w / 2.0)
+        D = np.where(ok, (cs[i + w] - cs[i]) / nr - (cs[i] - cs[i - w]) / nl, 0.0)
+        Q = (cq[i + w] - cq[i - w]) / (nl + nr)
+        T = np.where(ok & (Q > 1e-6), D / np.sqrt(Q * (1.0 / nl + 1.0 / nr)), 0.0)
+    D = np.where(np.isfinite(D), D, 0.0)
+    T = np.where(np.isfinite(T), T, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rows with no usable window: nan, handled below
+        scale = np.nanmean(np.where(ok, 1.0 / nl + 1.0 / nr, np.nan), axis=1)
+        energy = np.where(np.isfinite(scale), (D * D).sum(axis=1) / scale, 0.0)
     A = np.abs(T)
     best = np.argmax(A, axis=1)  # the likelihood-ratio test's choice among all channels ...
     a_best = A[np.arange(A.shape[0]), best]
