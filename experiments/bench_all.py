@@ -167,7 +167,7 @@ def has_jobs(env) -> bool:
     return rc == 0 and "--jobs" in out
 
 
-def jobs_bench(log, sensors, n_logs=8, mode="dk"):
+def jobs_bench(log, sensors, env, n_logs=8, mode="dk"):
     with tempfile.TemporaryDirectory() as tmp:
         logs = []
         for i in range(n_logs):
@@ -178,13 +178,13 @@ def jobs_bench(log, sensors, n_logs=8, mode="dk"):
         t_seq = 0.0
         for i, p in enumerate(logs):
             rc, _, err, wall, _ = run_child(base + [p, "--mode", mode, "--sensors", sensors, "--quiet", "--out",
-                                                    str(Path(tmp) / f"seq{i}.parquet")])
+                                                    str(Path(tmp) / f"seq{i}.parquet")], env=env)
             if rc != 0:
                 return {"failed": err.strip()[-120:]}
             t_seq += wall
         outdir = Path(tmp) / "par"
         rc, _, err, t_par, _ = run_child(base + logs + ["--mode", mode, "--sensors", sensors, "--quiet", "--jobs", "2",
-                                                        "--out-dir", str(outdir)])
+                                                        "--out-dir", str(outdir)], env=env)
         if rc != 0:
             return {"failed": err.strip()[-120:]}
         return {"sequential_s": t_seq, "jobs2_s": t_par, "ratio": t_par / t_seq}
@@ -281,7 +281,7 @@ def main():
     if not args.no_jobs:
         if has_jobs(cur_env):
             jsize = args.jobs_samples or (min(sizes) if args.quick else 73891)
-            j = jobs_bench(make_log(jsize, args.errors, 1), args.sensors)
+            j = jobs_bench(make_log(jsize, args.errors, 1), args.sensors, cur_env)
             if "failed" in j:
                 extra.append(f"- 8 logs with `--jobs 2`: failed: `{j['failed']}`")
             else:
