@@ -1,67 +1,170 @@
-"""Sliding-window smoother: milliseconds per sample (mean, p99) of the streaming API.
+"""Benchmark of the WNOA noise level from the data (smoothing/psd.py) and of the sliding window.
 
-    python experiments/bench_window.py              # 1 s lag, 100 Hz, 20,000 samples
+1. q from the data, single q against change-point segments, on a quasi-static log, a swing log
+   and a log that has both (rest, then a swing): the chosen q, the log-likelihood, and the
+   accuracy of the linear WNOA smoother (``wnoa_linear_smooth``, an RTS smoother over the DK
+   outputs) with each choice, against per-sample DK.
+2. ``estimate_wnoa_psd`` time on a 73,891-sample quasi-static log (median of repeats), beside a
+   same-run baseline (one batch DK pass over the same log).
+3. The window at 100 Hz, default options, on the quasi-static and the swing logs: ms per
+   sample with and without marginals beside per-sample DK (``solve_sample``) on the same rows,
+   and mean position / orientation errors against batch DK.
 
-Feeds the simulated eq. 18 log at 100 Hz one sample at a time to SlidingWindow.add and
-times every call; prints the per-sample DK of the same samples for comparison.
+    .venv/bin/python experiments/bench_window.py [--quick] [--cache DIR]
+
+Logs are simulated once (``cablepose.sim.dynamics.simulate_regime``, ``realistic`` errors) and
+cached in ``--cache``.
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
-import resource
 import time
+from pathlib import Path
 
 import numpy as np
-from common import paper_log
 
+from cablepose.io.estimates import pose_errors
+from cablepose.models.robot import load_robot
+from cablepose.models.rotations import pose_from_xyz_rpy
+from cablepose.sim.errors import load_errors
+from cablepose.smoothing.psd import estimate_wnoa_psd, wnoa_linear_smooth, world_coordinates
+from cablepose.smoothing.window import run_window
+from cablepose.solvers.batch import solve_batch
 from cablepose.solvers.dk import solve_sample
-from cablepose.io.estimates import error_summary
-from cablepose.models.measurements import PoseModelCache
-from cablepose.solvers.termination import PAPER_INITIAL_GUESS, paper_setting
-from cablepose.smoothing.window import SlidingWindow
+from cablepose.solvers.termination import paper_setting
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", type=int, default=20000)
-    ap.add_argument("--lag", type=float, default=1.0)
-    ap.add_argument("--rate", type=float, default=100.0)
-    ap.add_argument("--sensors", default="sli")
-    args = ap.parse_args()
-    robot, sim = paper_log(args.samples, rate_hz=args.rate)
-    win = SlidingWindow(robot, args.lag, sensors=args.sensors)
-    ms = np.empty(len(sim))
-    est = np.empty((len(sim), 6))
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    gc.disable()
-    for i in range(len(sim)):
-        t0 = time.perf_counter()
-        up = win.add(sim.t[i], sim.measurements[i])
-        ms[i] = 1e3 * (time.perf_counter() - t0)
-        est[i] = up.xyz_rpy
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    # per-sample DK on the same samples, same loop shape
+def load_regime(robot, regime, duration_s, cache: Path, errors="realistic", seed=1, tag="", **options):
+    f = cache / f"{regime}{tag}_{duration_s:g}s_{errors}_{seed}.npz"
+    if f.exists():
+        d = np.load(f)
+        return d["t"], d["truth"], d["Z"]
+    from cablepose.sim.dynamics import simulate_regime
+
+    tic = time.perf_counter()
+    sim = simulate_regime(robot, regime, duration_s, 100.0, load_errors(robot, errors), seed, progress=True, **options)
+    print(f"  simulated {regime} {duration_s:g} s in {time.perf_counter() - tic:.0f} s")
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(f, t=sim.t, truth=sim.truth, Z=sim.measurements)
+    return sim.t, sim.truth, sim.measurements
+
+
+def mean_err(X, truth):
+    pos, ang = pose_errors(X, truth)
+    ok = np.isfinite(pos)
+    return float(pos[ok].mean()), float(ang[ok].mean()), int((~ok).sum())
+
+
+def psd_comparison(robot, logs):
     term = paper_setting("B-3sigma", robot)
-    cache = PoseModelCache(robot)
-    guess = PAPER_INITIAL_GUESS
-    dk_ms = np.empty(len(sim))
-    for i in range(len(sim)):
-        t0 = time.perf_counter()
-        res = solve_sample(robot, sim.measurements[i], guess, term, sensors=args.sensors, cache=cache)
-        dk_ms[i] = 1e3 * (time.perf_counter() - t0)
-        if res.ok:
-            guess = res.world_T_platform
-    gc.enable()
-    s = error_summary(est, sim.truth)
-    print(f"sliding window, lag {args.lag:g} s at {args.rate:g} Hz ({int(args.lag * args.rate)} poses), {len(sim)} samples, "
-          f"sensors {args.sensors}, {win.restarts} restarts")
-    print(f"  window : mean {ms.mean():.3f} ms, p99 {np.percentile(ms, 99):.3f} ms, max {ms.max():.2f} ms per sample; "
-          f"filtered estimate error: mean {s['mean_pos_cm']:.3f} cm, {s['mean_ori_deg']:.3f} deg")
-    print(f"  peak RSS {rss0:.0f} MB before the run, {rss1:.0f} MB after {len(sim)} samples")
-    print(f"  per-sample DK: mean {dk_ms.mean():.3f} ms, p99 {np.percentile(dk_ms, 99):.3f} ms; window / DK = "
-          f"{ms.mean() / dk_ms.mean():.2f}x")
+    print("\n1) q from the data: single q against change-point segments (linear WNOA smoother over DK)")
+    print(f"{'log':>18} {'option':>7} {'segs':>4} {'q_rot':>9} {'q_trans':>9} {'logL':>12} "
+          f"{'DK pos mm':>9} {'lin pos mm':>10} {'ratio':>6} {'DK ang mrad':>11} {'lin ang':>8} {'ratio':>6}")
+    for name, (t, truth, Z) in logs.items():
+        dk = solve_batch(robot, Z, term)
+        X = np.where(dk.ok[:, None], dk.xyz_rpy, np.nan)
+        y, r = world_coordinates(X, dk.covariance)
+        yt, _ = world_coordinates(truth, measurement_std=np.full(6, 1e-3))
+        ok = np.isfinite(y).all(axis=1)
+        # the unrolled rotation of the DK outputs and of the truth share their origin at the first row
+        d_dk = np.abs(y - yt)
+        for option in ("single", "auto"):
+            est = estimate_wnoa_psd(t, X, dk.covariance, segments=option)
+            sm = wnoa_linear_smooth(t, y, r, est.q_intervals(t))
+            d_sm = np.abs(sm - yt)
+            p_dk = np.linalg.norm(d_dk[ok, 3:], axis=1).mean() * 1e3
+            p_sm = np.linalg.norm(d_sm[ok, 3:], axis=1).mean() * 1e3
+            a_dk = np.linalg.norm(d_dk[ok, :3], axis=1).mean() * 1e3
+            a_sm = np.linalg.norm(d_sm[ok, :3], axis=1).mean() * 1e3
+            print(f"{name:>18} {option:>7} {len(est.segments):4d} {est.q_rot:9.3g} {est.q_trans:9.3g} "
+                  f"{est.segmented_log_likelihood:12.1f} {p_dk:9.3f} {p_sm:10.3f} {p_sm / p_dk:6.2f} "
+                  f"{a_dk:11.3f} {a_sm:8.3f} {a_sm / a_dk:6.2f}")
+            if option == "auto" and len(est.segments) > 1:
+                for line in est.describe().splitlines()[2:]:
+                    print(f"{'':>18} {line}")
+
+
+def psd_timing(robot, t, Z, repeats):
+    term = paper_setting("B-3sigma", robot)
+    base, est_t = [], []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        dk = solve_batch(robot, Z, term)
+        base.append(time.perf_counter() - tic)
+        for option in ("single", "auto"):
+            tic = time.perf_counter()
+            est = estimate_wnoa_psd(t, dk.xyz_rpy, dk.covariance, segments=option)
+            est_t.append((option, time.perf_counter() - tic))
+    print(f"\n2) estimate_wnoa_psd on {t.size} samples (median of {repeats})")
+    b = float(np.median(base))
+    print(f"   baseline batch DK (same run): {b:.3f} s")
+    for option in ("single", "auto"):
+        m = float(np.median([d for o, d in est_t if o == option]))
+        print(f"   {option:>6}: {m:.3f} s ({m / b:.2f}x the batch DK)")
+    print("   " + est.describe().replace("\n", "\n   "))
+
+
+def window_figures(robot, logs, lag_s):
+    term = paper_setting("B-3sigma", robot)
+    print(f"\n3) sliding window, lag {lag_s:g} s, default options (WNOA, q from the data, adapted online)")
+    print(f"{'log':>18} {'N':>6} {'DK/sample ms':>12} {'win ms':>7} {'win+marg ms':>11} {'ratio':>6} "
+          f"{'DK pos mm':>9} {'win pos':>8} {'ratio':>6} {'DK ang mrad':>11} {'win ang':>8} {'ratio':>6}  statuses")
+    for name, (t, truth, Z) in logs.items():
+        # per-sample DK baseline (warm start), timed on the same rows
+        guess = pose_from_xyz_rpy(truth[0])
+        tic = time.perf_counter()
+        for i in range(Z.shape[0]):
+            res = solve_sample(robot, Z[i], guess, term, covariance=True)
+            if res.ok:
+                guess = res.world_T_platform
+        dk_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
+        dk = solve_batch(robot, Z, term)
+        tic = time.perf_counter()
+        w0 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=False)
+        w_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
+        tic = time.perf_counter()
+        w1 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True)
+        wm_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
+        e_dk, e_w = mean_err(dk.xyz_rpy, truth), mean_err(w1.xyz_rpy, truth)
+        counts = {}
+        for s in w1.status:
+            counts[str(s)] = counts.get(str(s), 0) + 1
+        print(f"{name:>18} {Z.shape[0]:6d} {dk_ms:12.3f} {w_ms:7.3f} {wm_ms:11.3f} {wm_ms / dk_ms:6.2f} "
+              f"{e_dk[0] * 1e3:9.3f} {e_w[0] * 1e3:8.3f} {e_w[0] / e_dk[0]:6.2f} {e_dk[1] * 1e3:11.3f} "
+              f"{e_w[1] * 1e3:8.3f} {e_w[1] / e_dk[1]:6.2f}  {counts}")
+        print(f"{'':>18} {w1.stop_reason}; {len(w1.psd)} q update(s), "
+              f"{sum(1 for h in w1.psd if h[2] == 'innovation alarm')} by innovation alarm")
+        del w0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short logs (development)")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/cablepose_bench_window"))
+    ap.add_argument("--lag", type=float, default=1.0)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: psd, timing, window")
+    args = ap.parse_args(argv)
+    robot = load_robot()
+    skip = set(filter(None, args.skip.split(",")))
+    qs_s, sw_s = (20.0, 12.0) if args.quick else (60.0, 30.0)
+    qs = load_regime(robot, "quasi_static", qs_s, args.cache)
+    sw = load_regime(robot, "swing", sw_s, args.cache)
+    t = sw[0]
+    first_push = 0.15 * (t[-1] - t[0]) + t[0]  # the regime's big push
+    swing_only = tuple(a[t >= first_push] for a in sw)
+    # both characters: at rest for the first half, then pushed into a swing
+    mixed = load_regime(robot, "swing", 2 * sw_s, args.cache, tag="_late",
+                        pushes=((0.5, (20.0, 20.0, 8.0)), (0.75, (10.0, -12.0, 4.0))))
+    logs = {"quasi-static": qs, "swing": swing_only, "rest, then swing": mixed}
+    if "psd" not in skip:
+        psd_comparison(robot, logs)
+    if "timing" not in skip:
+        big = load_regime(robot, "quasi_static", 738.9, args.cache)
+        psd_timing(robot, big[0], big[2], 1 if args.quick else args.repeats)
+    if "window" not in skip:
+        window_figures(robot, logs, args.lag)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """Sliding window (smoothing/window.py): WNOA prior with q from the data, statuses, marginals."""
 
+import gtsam
 import numpy as np
 import pytest
 
 from cablepose.io.estimates import pose_errors
 from cablepose.models.measurements import predict
-from cablepose.models.rotations import rotation_from_rpy
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
 from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
@@ -89,11 +90,17 @@ def test_statuses_say_when_the_measurements_cannot_determine_the_pose(robot, noi
     # si (swivels and AHRS): rank deficient on this robot
     si = run_window(robot, noisy.t[:n], noisy.measurements[:n], 0.5, initial=noisy.truth[0], sensors="si")
     assert all(s is Status.PRIOR_ONLY for s in si.status[1:]) and "rank deficient" in si.message[50]
+    # the pose leans on the prior along the free direction; its std says so and covers the error
+    err = np.array([gtsam.Pose3.Logmap(pose_from_xyz_rpy(si.xyz_rpy[i]).between(pose_from_xyz_rpy(noisy.truth[i])))
+                    for i in range(n)])
+    std = np.sqrt(np.diagonal(si.covariance, axis1=1, axis2=2))
+    assert np.mean(np.all(np.abs(err) <= 3 * std, axis=1)) >= 0.95
+    assert np.median(std[:, 3]) > 10 * np.median(std[:, 4])  # x is the free direction of si
 
 
 def test_window_marginals_equal_gtsam_key_by_key(robot, noisy):
     w = SlidingWindow(robot, 0.5, initial=noisy.truth[0], prior=MotionPrior(psd_rot=1e-3, psd_trans=1e-4),
-                      relinearize_threshold=1e-9)
+                      relinearize_threshold=1e-9, relinearize_skip=1)
     for i in range(120):
         w.add(noisy.t[i], noisy.measurements[i])
     w.flush(2)

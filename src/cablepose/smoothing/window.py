@@ -88,7 +88,7 @@ class SlidingWindow:
         init_termination: Termination | None = None,
         loss="none",
         relinearize_threshold: float = 0.01,
-        relinearize_skip: int = 1,
+        relinearize_skip: int = 10,
         relinearize_tol: float = 1e-2,
         anchor_sigma: float = 1.0,
         twist_sigma: float = 10.0,
@@ -99,6 +99,7 @@ class SlidingWindow:
         max_condition: float | None = None,
         min_psd: float = 1e-10,
         refresh_every: int = 10,
+        damping_sigma: float | None = 0.1,
     ):
         if not lag_s > 0:
             raise ValueError(f"lag_s: must be > 0, got {lag_s}")
@@ -121,6 +122,7 @@ class SlidingWindow:
         self.alarm_chi2, self.alarm_samples = float(alarm_chi2), int(alarm_samples)
         self.min_psd = float(min_psd)
         self.refresh_every = int(refresh_every)
+        self.damping_sigma = None if damping_sigma is None else float(damping_sigma)
         self.adapt = prior.model == "wnoa" and not prior.has_psd
         self.q = prior.q if (prior.model == "wnoa" and prior.has_psd) else START_PSD.copy()
         self.psd_history: list[tuple[float, np.ndarray, str]] = []  # (t, q, reason) of each change
@@ -335,6 +337,11 @@ class SlidingWindow:
         factor, status, note, chi2 = self._measurement_factors([k], [guess], z[None])[0]
         if factor is not None:
             graph.add(factor)
+        if self.wnoa and status is Status.PRIOR_ONLY and self.damping_sigma is not None:
+            # the measurements leave a direction free: a weak zero-twist prior keeps the pose
+            # from running away along it at the prior's speed (the row is flagged prior_only)
+            graph.add(gtsam.PriorFactorVector(twist_key(k), np.zeros(6),
+                                              gtsam.noiseModel.Isotropic.Sigma(6, self.damping_sigma)))
         values.insert(pose_key(k), guess)
         if self.wnoa:
             values.insert(twist_key(k), twist)
@@ -409,7 +416,7 @@ def run_window(
     initial=PAPER_INITIAL_GUESS,
     progress: bool = False,
     covariance: bool = True,
-    marginal_every: int = 10,
+    marginal_every: int = 25,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
