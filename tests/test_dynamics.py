@@ -102,20 +102,33 @@ def test_slack_cable_pulls_nothing(robot):
                                rtol=1e-12)
 
 
-def test_energy_is_conserved_without_damping(robot, undamped):
-    """20 s of a +-10 deg two-axis swing: total energy constant to 1e-6 relative, both of the
-    total (gravity from z = 0) and of the swing's own energy (above the equilibrium)."""
+def _energy_drift(robot, undamped, amplitudes_deg, duration_s):
     prm, X_eq, rest, freqs, shapes = undamped
-    y0 = _pushed(robot, X_eq, freqs, shapes, (10.0, 10.0, 3.0))
-    t = np.arange(0.0, 20.0 + 1e-9, 0.01)
+    y0 = _pushed(robot, X_eq, freqs, shapes, amplitudes_deg)
+    t = np.arange(0.0, duration_s + 1e-9, 0.01)
     res = D.integrate(robot, y0, t, rest, prm, method="LSODA", rtol=1e-9, atol=1e-10)
     model = res._model
     E = D.energy(model, t, res.states)
     E_eq = D.energy(model, [0.0], D.initial_state(robot, X_eq)[None])[0]
-    swing = E[0] - E_eq
-    assert swing > 0.5  # joules: a real swing
-    assert np.rad2deg(np.abs(res.xyz_rpy[:, 3:5]).max()) > 8.0
+    return res, E, E[0] - E_eq
+
+
+def test_energy_is_conserved_without_damping(robot, undamped):
+    """20 s of a +-7 deg two-axis swing (taut cables): total energy constant to 1e-6
+    relative, both of the total (gravity from z = 0) and of the swing's own energy (above the
+    equilibrium, the stricter measure)."""
+    res, E, swing = _energy_drift(robot, undamped, (7.0, 7.0, 3.0), 20.0)
+    assert swing > 0.3  # joules: a real swing
+    assert np.rad2deg(np.abs(res.xyz_rpy[:, 3:5]).max(axis=0)).min() > 6.0
     assert np.abs(E - E[0]).max() <= 1e-6 * abs(E[0])
+    assert np.abs(E - E[0]).max() <= 1e-6 * swing
+
+
+def test_energy_is_conserved_through_slack_cables(robot, undamped):
+    """A larger swing slackens cables (the elastic potential 1/2 k max(0, l - l0)^2 is C1, so
+    the model still conserves energy); 2 s, as the kinks make the integration costlier."""
+    res, E, swing = _energy_drift(robot, undamped, (12.0, 12.0, 3.0), 2.0)
+    assert res.slack.any(axis=1).sum() > 10
     assert np.abs(E - E[0]).max() <= 1e-6 * swing
 
 

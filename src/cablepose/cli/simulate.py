@@ -197,8 +197,8 @@ def add_parser(sub) -> None:
                    help="swing: the equilibrium the winches are locked at (default 0 0 0.5)")
     d.add_argument("--center-yaw-deg", type=finite_float, default=0.0, help="swing: yaw of that equilibrium (default 0)")
     d.add_argument("--swing-amplitude-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="swing: amplitudes of the main push along the roll, pitch and yaw swing modes (default "
-                        "20 20 8; the other pushes scale with it)")
+                   help="swing: amplitudes of the first big push along the roll, pitch and yaw swing modes "
+                        "(default 25 25 5; the other pushes scale with it)")
     d.add_argument("--method", choices=METHODS, default=None,
                    help="scipy solve_ivp method (default LSODA)")
     d.add_argument("--rtol", type=positive_float, default=None, help="integrator relative tolerance (default 1e-8)")

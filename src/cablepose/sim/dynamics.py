@@ -30,9 +30,13 @@ chunks, so its norm drift never enters the dynamics.
 
 ``scipy.integrate.solve_ivp`` integrates the model in chunks (a tqdm progress bar for long
 runs); its dense output samples the motion at any rate, exactly at t - d for a stream with
-latency d. The default method is DOP853 (explicit, order 8): the cable-stretch modes are
-stiff only mildly (tens of Hz), and at the accuracy the checks need it is faster than the
-implicit methods; ``experiments/dynamics_integrators.py`` measures LSODA and Radau against it.
+latency d. The default method is LSODA (Adams, switching to BDF where the problem turns stiff)
+at rtol 1e-8, atol 1e-9: the cable-stretch modes (about 12 Hz on the prototype) are stiff only
+mildly, so the implicit Radau pays its Jacobians for nothing. Measured on a 5 s undamped swing
+(``experiments/dynamics_integrators.py``, same run): LSODA 1e-8 2.7 s / 6,393 evaluations /
+3.5e-9 m; DOP853 1e-8 3.8 s / 8,404 / 1.1e-9 m; Radau 1e-7 22 s / 26,553 / 3.7e-10 m; BDF 1e-7
+9.2 s with an energy drift of 1.8e-5. Slack cables put kinks in the right-hand side that cost
+extra steps.
 """
 
 from __future__ import annotations
@@ -465,7 +469,7 @@ def _outputs(model: _Model, t: np.ndarray, Y: np.ndarray):
 
 
 def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: CableParameters | None = None, *,
-              method: str = "DOP853", rtol: float = 1e-9, atol: float | None = None, chunk_s: float = 1.0,
+              method: str = "LSODA", rtol: float = 1e-8, atol: float | None = None, chunk_s: float = 1.0,
               max_step: float = np.inf, progress: bool = False, t_start: float | None = None,
               impulses=()) -> DynamicsResult:
     """Integrate the platform dynamics from state y0 at ``t_start`` (default t_eval[0]) and
@@ -474,7 +478,7 @@ def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: C
     ``impulses``: pushes, each (t_s, dv_G (3, world, m/s), domega (3, body, rad/s)): an
     instantaneous change of the velocities at t_s (a blow; the pose stays continuous).
 
-    ``atol`` default: 1e-3 * rtol per state component (m, unit quaternion, m/s, rad/s).
+    ``atol`` default: 0.1 * rtol per state component (m, unit quaternion, m/s, rad/s).
     The run is split into chunks of ``chunk_s`` (progress bar with ``progress``); the
     quaternion is re-normalized at every chunk boundary.
     """
@@ -487,7 +491,7 @@ def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: C
     t1 = float(t_eval[-1])
     if t0 > t_eval[0]:
         raise ValueError(f"t_start {t0} is after the first output time {t_eval[0]}")
-    atol = 1e-3 * rtol if atol is None else atol
+    atol = 0.1 * rtol if atol is None else atol
     fun = lambda t, y: state_derivative(model, t, y)  # noqa: E731
     vectorized = method in ("Radau", "BDF")
     y = np.asarray(y0, dtype=float).copy()
@@ -642,11 +646,21 @@ def swing_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameter
 
 def _modal_velocity(freqs: np.ndarray, shapes: np.ndarray, amplitudes_rad) -> np.ndarray:
     """Velocity (6: v_G world, omega body) that starts the three lowest (swing) modes with the
-    given rotation amplitudes (rad): sum_k a_k 2 pi f_k phi_k."""
+    given amplitudes (rad) of roll, pitch and yaw: each swing mode is assigned to the body axis
+    its rotation is dominated by, and a mode of frequency f with rotation amplitude a starts
+    with velocity a 2 pi f phi (phi scaled so that its rotation about that axis is 1)."""
     amp = np.asarray(amplitudes_rad, dtype=float)
+    if amp.shape != (3,):
+        raise ValueError(f"expected three amplitudes (roll, pitch, yaw), got {amplitudes_rad!r}")
     xd = np.zeros(12)
-    for a, f, phi in zip(amp, freqs[: amp.size], shapes[: amp.size]):
-        xd += a * 2 * np.pi * f * phi
+    used = set()
+    for f, phi in zip(freqs[:3], shapes[:3]):
+        axis = int(np.argmax(np.abs(phi[3:6])))
+        if axis in used:
+            raise DynamicsError("two swing modes rotate about the same body axis; give the push as mode "
+                                "amplitudes with a different start pose")
+        used.add(axis)
+        xd += amp[axis] * 2 * np.pi * f * phi / phi[3 + axis]
     return xd[:6]
 
 
@@ -691,9 +705,13 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
 
 
 #: The default swing (SPEC section 10: a calm start, big two-axis swings, calm): small swings
-#: from t = 0, a push at 15% of the run and a smaller one at 45%; amplitudes of the roll,
-#: pitch and yaw swing modes (deg) per push.
-SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (0.15, (20.0, 20.0, 8.0)), (0.45, (10.0, -12.0, 4.0)))
+#: from t = 0, pushes at 12%, 30%, 48% and 64% of the run, then a free decay. Each push is
+#: (fraction of the duration, (roll, pitch, yaw) swing-mode amplitudes in deg). On a 49 s run
+#: this gives roll +-22 deg, pitch +-17 deg at 1.6-2.3 Hz, speeds mean 0.29 m/s, p95 0.67, peak
+#: 1.55 m/s, angular rate peak 430 deg/s, and slack cables at the largest swings
+#: (``experiments/dynamics_integrators.py --regimes`` prints the summary).
+SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (0.12, (25.0, 25.0, 5.0)), (0.30, (18.0, -22.0, 3.0)),
+                (0.48, (22.0, 18.0, -4.0)), (0.64, (12.0, -12.0, 2.0)))
 
 
 def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None, seed: int = 0, streams=None, *,
@@ -787,8 +805,8 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
       ``duration_s`` of the 3650 s path);
     - ``driven``: the eq. 18 set-points driven point to point (0.3 m/s, 1 m/s^2, 1 s stops;
       ``driven_paper_trajectory``), dynamics with driven winches: residual swings at every stop;
-    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed at 15%
-      and 45% of the run (``simulate_swing``), like the prototype's log of SPEC section 10.
+    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed four times
+      (``SWING_PUSHES``, ``simulate_swing``), like the prototype's log of SPEC section 10.
 
     ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
     ``pushes``) or, for ``driven``, ``speed_mps``, ``accel_mps2``, ``dwell_s``, ``setpoints``
