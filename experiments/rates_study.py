@@ -1,6 +1,6 @@
 """Accuracy against the AHRS rate: 1 kHz encoders, AHRS at 10-100 Hz (issue 12, item 4).
 
-    python experiments/rates_study.py            # 5 s logs at 1 kHz, ~6 min on 2 shared cores
+    python experiments/rates_study.py            # 4 s logs at 1 kHz, ~6 min on 2 shared cores
     python experiments/rates_study.py --quick    # 3 s logs, two rates
 
 Each log: the eq. 18 path sampled at 1 kHz (encoders, lengths and swivels, on every row) with
@@ -34,10 +34,10 @@ from cablepose.sim.errors import load_errors  # noqa: E402
 from cablepose.sim.simulate import simulate  # noqa: E402
 from cablepose.sim.trajectories import Trajectory, paper_trajectory  # noqa: E402
 from cablepose.solvers.batch import solve_batch  # noqa: E402
-from cablepose.solvers.termination import set_b  # noqa: E402
+from cablepose.solvers.termination import Status, set_b  # noqa: E402
 
 ENCODER_HZ = 1000
-AHRS_HZ = (1000, 100, 50, 20, 10)
+AHRS_HZ = (1000, 100, 20, 10)
 REGIMES = {"1 cm/s": 0.01, "20 cm/s": 0.20}
 
 
@@ -61,8 +61,9 @@ def run(robot, sim, Z, rows, sensors, smoother: bool):
     if smoother:
         t0 = time.perf_counter()
         sm = smooth_trajectory(robot, sim.t, Z, sensors=sensors)
-        has = np.array([getattr(s, "has_pose", s.ok) for s in sm.status], dtype=bool)
-        out["smooth"] = (sm.xyz_rpy, has, time.perf_counter() - t0, sm.status)
+        status = np.array([s if isinstance(s, Status) else Status(s) for s in sm.status], dtype=object)
+        has = np.array([s.has_pose for s in status], dtype=bool)
+        out["smooth"] = (sm.xyz_rpy, has, time.perf_counter() - t0, status)
     res = {}
     for mode, (X, use, secs, status) in out.items():
         pos, ori = pose_errors(X, sim.truth)
@@ -82,7 +83,7 @@ def run(robot, sim, Z, rows, sensors, smoother: bool):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=5.0, help="log duration, s (default 5)")
+    ap.add_argument("--seconds", type=float, default=4.0, help="log duration, s (default 4)")
     ap.add_argument("--rates", type=int, nargs="+", default=list(AHRS_HZ), help="AHRS rates, Hz (divisors of 1000)")
     ap.add_argument("--sensors", nargs="+", default=["sli", "li"])
     ap.add_argument("--errors", nargs="+", default=["table3_gaussian", "realistic"])
