@@ -3,6 +3,7 @@ AHRS mounting rotation, the simulated truth in the metadata, and the simulate CL
 
 import json
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -94,6 +95,8 @@ def test_metadata_records_the_truth_of_every_parameter(robot, swing, tmp_path):
     assert md["streams"]["lengths"] == {"rate_hz": None, "latency_s": 0.0}
     cal = md["calibration_truth"]
     assert cal["ahrs_mounting_rpy_rad"] == list(streams.ahrs_mounting_rpy_rad)
+    M = gtsam.Rot3.Expmap(np.array(cal["ahrs_mounting_rotvec_rad"])).matrix()
+    np.testing.assert_allclose(M, rotation_from_rpy(np.array(streams.ahrs_mounting_rpy_rad)), atol=1e-14)
     assert cal["time_offsets_s"]["attitude_minus_lengths"] == pytest.approx(0.010)
     log = read_log(save_simulation(robot, delayed, tmp_path / "d.parquet"), robot)
     assert log.metadata["calibration_truth"] == json.loads(json.dumps(cal))
@@ -101,6 +104,7 @@ def test_metadata_records_the_truth_of_every_parameter(robot, swing, tmp_path):
 
 def test_realized_offsets_are_recorded(robot):
     errs = errors_from_dict(robot, {"errors": [
+        {"kind": "scale", "channels": "lengths", "ratio_error": 0.01, "ratio_random_std": 0.02},
         {"kind": "offset", "channels": "lengths", "random_std_m": 0.02},
         {"kind": "offset", "channels": "swivels", "value_deg": 1.0, "random_std_deg": 2.0},
         {"kind": "offset", "channels": ["roll"], "value_deg": -0.6},
@@ -111,7 +115,9 @@ def test_realized_offsets_are_recorded(robot):
     n = robot.n_cables
     cal = sim.metadata["calibration_truth"]
     diff = sim.measurements - sim.clean
-    np.testing.assert_allclose(diff[:, :n], np.broadcast_to(cal["length_offsets_m"], (50, n)), atol=1e-12)
+    e, o = np.array(cal["length_scale_errors"]), np.array(cal["length_offsets_m"])
+    np.testing.assert_allclose(sim.measurements[:, :n], (1 + e) * sim.clean[:, :n] + o, rtol=0, atol=1e-12)
+    assert np.std(e) > 1e-3 and np.all(np.abs(e) < 0.1)
     np.testing.assert_allclose(diff[:, n:2 * n], np.broadcast_to(cal["swivel_offsets_rad"], (50, n)), atol=1e-12)
     np.testing.assert_allclose(cal["attitude_offsets_rad"], [np.deg2rad(-0.6), 0.0, 0.0], atol=1e-15)
     assert np.std(cal["length_offsets_m"]) > 1e-3  # drawn, not zero

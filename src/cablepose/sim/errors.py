@@ -15,6 +15,10 @@ Kinds:
 - ``offset``: a constant ``value_m`` / ``value_deg``, plus an unknown zero drawn once per
   channel with ``random_std_m`` / ``random_std_deg`` (relative encoders), plus a linear
   drift ``drift_m_per_s`` / ``drift_deg_per_s`` (an IMU yaw bias).
+- ``scale`` (length channels only): a winch transmission-ratio error, reading = (1 + e) *
+  reading with e = ``ratio_error`` (dimensionless, scalar or one per channel) plus a value
+  drawn once per channel with ``ratio_random_std``. Put it before an ``offset`` entry for the
+  convention reading = (1 + e) l + o.
 - ``stiction`` (swivel channels only): while cable i's tension is below
   ``tension_threshold_n`` the pulley lags the model by up to ``breakaway_deg`` (default:
   stays put until the tension rises again); above it, the pulley follows the model.
@@ -38,13 +42,14 @@ from cablepose.models.rotations import wrap_angle
 __all__ = ["ErrorModel", "ErrorConfigError", "load_errors", "errors_from_dict", "apply_errors", "shipped_errors",
            "shipped_error_names", "KINDS"]
 
-KINDS = ("gaussian", "uniform", "quantization", "offset", "stiction", "spikes", "dropouts")
+KINDS = ("gaussian", "uniform", "quantization", "offset", "scale", "stiction", "spikes", "dropouts")
 
 _PARAMS = {
     "gaussian": {"std", "scale"},
     "uniform": {"bound"},
     "quantization": {"step", "motor_step_deg", "drum_radius_m", "gear_ratio"},
     "offset": {"value", "random_std", "drift"},
+    "scale": {"ratio_error", "ratio_random_std"},
     "stiction": {"tension_threshold_n", "breakaway_deg"},
     "spikes": {"rate_hz", "magnitude"},
     "dropouts": {"rate_hz", "mean_duration_s"},
@@ -187,6 +192,19 @@ def _model(robot: Robot, entry: dict, where: str) -> ErrorModel:
             if key in entry:
                 drift[mask] = float(entry[key]) * conv
         P["drift"] = drift
+    elif kind == "scale":
+        n = robot.n_cables
+        if np.any(ch >= n):
+            raise ErrorConfigError(f"{where}: scale applies to length channels only (channels = \"lengths\")")
+        for key in ("ratio_error", "ratio_random_std"):
+            v = entry.get(key, 0.0)
+            vals = np.asarray(v if isinstance(v, list) else [v] * ch.size, dtype=float)
+            if vals.shape != (ch.size,) or not np.all(np.isfinite(vals)) or isinstance(v, bool):
+                raise ErrorConfigError(f"{where}.{key}: expected a finite number or one per selected channel "
+                                       f"({ch.size}), got {v!r}")
+            if key == "ratio_random_std" and np.any(vals < 0):
+                raise ErrorConfigError(f"{where}.{key}: must be >= 0, got {v!r}")
+            P[key] = vals
     elif kind == "stiction":
         n = robot.n_cables
         if np.any((ch < n) | (ch >= 2 * n)):
@@ -260,11 +278,13 @@ def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=
 
     ``truth``: a dict that receives the realized constant errors (the simulated truth a
     calibration is scored against): ``offset`` (m,) the sum of every ``offset`` model's value
-    and random zero per channel (m, rad; channel order), ``drift_per_s`` (m,)."""
+    and random zero per channel (m, rad; channel order), ``drift_per_s`` (m,), ``scale`` (m,)
+    the winch scale errors e (reading = (1 + e) reading)."""
     Z = np.array(clean, dtype=float)
     if truth is not None:
         truth["offset"] = np.zeros(robot.n_channels)
         truth["drift_per_s"] = np.zeros(robot.n_channels)
+        truth["scale"] = np.zeros(robot.n_channels)
     if config is None or not config.models:
         return Z
     t = np.asarray(t, dtype=float)
@@ -287,6 +307,11 @@ def apply_errors(robot: Robot, config: ErrorConfig | None, t, clean, tensions_n=
             if truth is not None:
                 truth["offset"][ch] += const
                 truth["drift_per_s"][ch] += P["drift"]
+        elif k == "scale":
+            e = P["ratio_error"] + rng.standard_normal(ch.size) * P["ratio_random_std"]
+            Z[:, ch] *= 1.0 + e
+            if truth is not None:
+                truth["scale"][ch] += e
         elif k == "stiction":
             if tensions_n is None:
                 raise ValueError(f"{model.where}: stiction needs the cable tensions")

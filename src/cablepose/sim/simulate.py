@@ -50,6 +50,13 @@ def _robot_metadata(robot: Robot) -> dict:
     }
 
 
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of a rotation matrix (GTSAM's Rot3.Logmap)."""
+    import gtsam
+
+    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(np.asarray(R, dtype=float))), dtype=float)
+
+
 def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | None, seed: int = 0,
             streams: StreamConfig | None = None, pose_fn=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The sensor pipeline shared by the quasi-static and the dynamic simulators.
@@ -84,12 +91,15 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
         "swivel_offsets_rad": off[sl["s"]].tolist(),
         "attitude_offsets_rad": off[sl["i"]].tolist(),
         "attitude_drift_rad_per_s": drift[sl["i"]].tolist(),
+        "length_scale_errors": truth["scale"][sl["l"]].tolist(),
         "ahrs_mounting_rpy_rad": list(streams.ahrs_mounting_rpy_rad),
+        "ahrs_mounting_rotvec_rad": _rotvec(streams.platform_R_ahrs).tolist(),
         "latency_s": lat,
         "time_offsets_s": {"attitude_minus_lengths": lat["attitude"] - lat["lengths"],
                            "swivels_minus_lengths": lat["swivels"] - lat["lengths"]},
-        "convention": "reading = model(pose at t - latency, AHRS frame = platform frame @ mounting) + offset "
-                      "(+ drift * (t - t0)) + the other error models",
+        "convention": "reading = (1 + scale error) model(pose at t - latency, AHRS frame = platform frame @ "
+                      "mounting) + offset (+ drift * (t - t0)) + the other error models, in the order of the "
+                      "error configuration; mounting rotvec: platform_R_ahrs = Exp(rotvec)",
     }
     return clean, Z, {"streams": streams.metadata(), "calibration_truth": calib}
 
