@@ -65,9 +65,13 @@ def test_single_state_path_equals_the_vectorized_model(robot, undamped):
     for tk in (0.3, 1.1):
         vec = D.state_derivative(model, tk, Y.T)
         assert np.abs(rest(tk)[1]).max() > 1e-4  # the rest-length rate enters the damping
+        for a, b in zip(rest(tk), rest(np.array([tk, 5.0]))):  # scalar path = scipy's spline
+            np.testing.assert_allclose(a, b[0], rtol=1e-14, atol=1e-15)
         for k in range(Y.shape[0]):
             single = D.state_derivative(model, tk, Y[k])
             np.testing.assert_allclose(single, vec[:, k], rtol=1e-12, atol=1e-12 * np.abs(vec[:, k]).max())
+    assert np.all(rest(5.0)[1] == 0.0) and np.all(rest(np.array([5.0]))[1] == 0.0)  # held after the path
+    np.testing.assert_allclose(rest(5.0)[0], rest(2.0)[0], rtol=1e-15)
 
 
 @pytest.mark.parametrize("controlled", [CENTER, OFF_CENTER])

@@ -41,6 +41,7 @@ extra steps.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -166,6 +167,9 @@ class RestLengths:
     def __post_init__(self):
         if self.constant_m is not None:
             object.__setattr__(self, "_zeros", np.zeros_like(self.constant_m))
+        if self.spline is not None:
+            object.__setattr__(self, "_knots", [float(v) for v in self.spline.x])
+            object.__setattr__(self, "_coef", np.ascontiguousarray(self.spline.c.transpose(1, 0, 2)))  # (K, 4, n)
 
     @classmethod
     def locked(cls, l0_m) -> "RestLengths":
@@ -184,6 +188,17 @@ class RestLengths:
                 return self.constant_m, self._zeros
             k = np.size(t)
             return np.broadcast_to(self.constant_m, (k, self.constant_m.size)), np.zeros((k, self.constant_m.size))
+        if isinstance(t, float) or np.ndim(t) == 0:  # the integrators' path: the cubic by hand
+            t = float(t)
+            inside = self.t_range[0] <= t <= self.t_range[1]
+            tc = min(max(t, self.t_range[0]), self.t_range[1])
+            x = self._knots
+            i = min(max(bisect.bisect_right(x, tc) - 1, 0), len(x) - 2)
+            c = self._coef[i]  # (4, n)
+            h = tc - x[i]
+            value = ((c[0] * h + c[1]) * h + c[2]) * h + c[3]
+            rate = (3.0 * c[0] * h + 2.0 * c[1]) * h + c[2] if inside else np.zeros_like(value)
+            return value, rate
         tc = np.clip(t, self.t_range[0], self.t_range[1])
         rate = self.spline(tc, 1)
         rate = np.where(np.asarray(tc == t)[..., None] if np.ndim(t) else tc == t, rate, 0.0)
