@@ -107,7 +107,7 @@ def estimator_errors(robot, t, X, Z, cal, c_true, sensors):
 def stage_one_prior(robot, c_true, stage1, rng):
     """The prior of a second-stage (dynamic) calibration, as the first stage's calibration
     file would give it: the static parameters it estimated (in most of its runs) at the truth
-    plus noise of its mean reported std, with that std; everything else (what it found
+    plus noise of its median reported std, with that std; everything else (what it found
     unobservable, and the time offsets) at the default weak prior."""
     from cablepose.calibration import Calibration, default_prior
 
@@ -166,7 +166,9 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
     summary = {"regime": regime, "sensors": args.sensors, "runs": args.runs, "samples": int(t.size),
                "stage": "first (default weak prior)" if stage1_std is None else
                "second (static parameters' prior from the quasi-static stage)",
-               "mean_std_full": np.mean(A["std"], axis=0).tolist(),
+               # per parameter over the runs that estimated it: what a first-stage file reports
+               "median_std_estimated_full": [float(np.median(A["std"][A["estimated"][:, j], j]))
+                                             if A["estimated"][:, j].any() else float("nan") for j in range(len(names))],
                "observable_full": (np.mean(A["estimated"], axis=0) >= 0.5).tolist(),
                "seconds_per_calibration": float(np.median(A["seconds"])), "parameters": per,
                "estimators": est_errors, "z": ((A["value"] - A["truth"]) / A["std"])[:, asked].tolist(),
@@ -294,7 +296,7 @@ def main(argv=None) -> int:
         s = run_regime(robot, "quasi_static", args, rng)
         print_regime(s)
         summaries.append(s)
-        stage1_std = (np.array(s["mean_std_full"]), np.array(s["observable_full"], dtype=bool))
+        stage1_std = (np.array(s["median_std_estimated_full"]), np.array(s["observable_full"], dtype=bool))
         if args.li_runs > 0:
             li = argparse.Namespace(**{**vars(args), "sensors": "li", "runs": args.li_runs, "estimator_runs": 0})
             s = run_regime(robot, "quasi_static", li, rng)
