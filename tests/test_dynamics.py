@@ -223,3 +223,14 @@ def test_quasi_static_regime(robot):
     sim = D.simulate_regime(robot, "quasi_static", 2.0, 100.0)
     assert len(sim) == 201 and sim.metadata["regime"] == "quasi_static"
     assert sim.metadata["trajectory"]["kind"] == "paper_eq18"
+
+
+def test_pushes_repeat_every_cycle_and_jump_the_velocity(robot):
+    sim = D.simulate_swing(robot, 1.0, 200.0, pushes=((0.2, (5.0, 5.0, 1.0)),), cycle_s=0.5)
+    kicks = sim.metadata["dynamics"]["impulses"]
+    assert [k[0] for k in kicks] == [0.2, 0.7]
+    w = np.linalg.norm(sim.twist_body[:, :3], axis=1)
+    assert w[:40].max() < 1e-9  # at rest until the first push
+    assert w[41] > np.deg2rad(20.0)  # 5 deg at about 2 Hz: about 60 deg/s
+    with pytest.raises(ValueError, match="three amplitudes"):
+        D.simulate_swing(robot, 1.0, 100.0, pushes=((0.2, (5.0, 5.0)),))

@@ -517,7 +517,8 @@ def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: C
     kicks = {}
     for tk, dv, dw in impulses:
         if t0 < tk < t1:
-            kicks[float(tk)] = np.concatenate([np.asarray(dv, dtype=float), np.asarray(dw, dtype=float)])
+            kick = np.concatenate([np.asarray(dv, dtype=float), np.asarray(dw, dtype=float)])
+            kicks[float(tk)] = kicks.get(float(tk), 0.0) + kick
     if kicks:
         edges = np.unique(np.concatenate([edges, list(kicks)]))
     bar = None
@@ -720,39 +721,51 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
 
 
 #: The default swing (SPEC section 10: a calm start, big two-axis swings, calm): small swings
-#: from t = 0, pushes at 12%, 30%, 48% and 64% of the run, then a free decay. Each push is
-#: (fraction of the duration, (roll, pitch, yaw) swing-mode amplitudes in deg). On a 49 s run
-#: this gives roll +-22 deg, pitch +-17 deg at 1.6-2.3 Hz, speeds mean 0.29 m/s, p95 0.67, peak
-#: 1.55 m/s, angular rate peak 430 deg/s, and slack cables at the largest swings
+#: from t = 0, pushes at 6, 14.5, 23.5 and 31.5 s, then a free decay; the pattern repeats every
+#: ``SWING_CYCLE_S`` on longer runs, so the motion's character does not depend on the duration.
+#: Each push is (time in the cycle in s, (roll, pitch, yaw) swing-mode amplitudes in deg). Over
+#: 49 s: roll +-25 deg, pitch +-17 deg at 1.6-2.3 Hz, speeds mean 0.31 m/s, p95 0.73, peak
+#: 1.64 m/s, angular rate mean 92 and peak 459 deg/s, a slack cable on 16% of the samples
 #: (``experiments/dynamics_integrators.py --regimes`` prints the summary).
-SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (0.12, (25.0, 25.0, 5.0)), (0.30, (18.0, -22.0, 3.0)),
-                (0.48, (22.0, 18.0, -4.0)), (0.64, (12.0, -12.0, 2.0)))
+SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (6.0, (25.0, 25.0, 5.0)), (14.5, (18.0, -22.0, 3.0)),
+                (23.5, (22.0, 18.0, -4.0)), (31.5, (12.0, -12.0, 2.0)))
+SWING_CYCLE_S = 49.0
 
 
 def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None, seed: int = 0, streams=None, *,
-                   center=(0.0, 0.0, 0.5, 0.0), pushes=SWING_PUSHES, params: CableParameters | None = None,
-                   method: str = "LSODA", rtol: float = 1e-8, progress: bool = False):
+                   center=(0.0, 0.0, 0.5, 0.0), pushes=SWING_PUSHES, cycle_s: float | None = SWING_CYCLE_S,
+                   params: CableParameters | None = None, method: str = "LSODA", rtol: float = 1e-8,
+                   progress: bool = False):
     """Free swing with the winches locked: rest lengths from the statics at ``center``
-    (x, y, z, yaw), the platform at that equilibrium at t = 0, and pushes ``(fraction of the
-    duration, (roll, pitch, yaw) mode amplitudes in deg))`` that start the swing modes (an
-    instantaneous velocity change along the linearized mode shapes; the response is the full
-    nonlinear model). Returns a Simulation."""
+    (x, y, z, yaw), the platform at that equilibrium at t = 0, and pushes ``(time s, (roll,
+    pitch, yaw) mode amplitudes in deg)`` that start the swing modes (an instantaneous
+    velocity change along the linearized mode shapes; the response is the full nonlinear
+    model), repeated every ``cycle_s`` (None: once). A push at time 0 sets the start velocity.
+    Returns a Simulation."""
     _check_run(duration_s, rate_hz)
+    if cycle_s is not None and not (np.isfinite(cycle_s) and cycle_s > 0):
+        raise ValueError(f"cycle_s must be finite and > 0 (or None), got {cycle_s}")
     params = cable_parameters(robot) if params is None else params
     X_eq, rest, _ = _locked_at(robot, center, params)
     freqs, shapes = swing_modes(robot, X_eq, rest, params)
     y0 = initial_state(robot, X_eq)
     impulses = []
-    for frac, amp_deg in pushes:
-        dv = _modal_velocity(freqs, shapes, np.deg2rad(amp_deg))
-        if frac == 0.0:
-            y0[7:13] += dv
-        else:
-            impulses.append((frac * duration_s, dv[:3], dv[3:]))
+    cycles = 1 if cycle_s is None else int(np.ceil(duration_s / cycle_s))
+    for c in range(cycles):
+        for t_push, amp_deg in pushes:
+            tk = float(t_push) + (0.0 if cycle_s is None else c * cycle_s)
+            if tk >= duration_s:
+                continue
+            dv = _modal_velocity(freqs, shapes, np.deg2rad(amp_deg))
+            if tk == 0.0:
+                y0[7:13] += dv
+            else:
+                impulses.append((tk, dv[:3], dv[3:]))
     t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
     res = integrate(robot, y0, t, rest, params, method=method, rtol=rtol, progress=progress, impulses=impulses)
     desc = {"kind": "swing", "winches": "locked", "center_xyz_yaw": [float(c) for c in center],
-            "pushes": [[float(f), [float(a) for a in amp]] for f, amp in pushes],
+            "pushes_s_deg": [[float(f), [float(a) for a in amp]] for f, amp in pushes],
+            "push_cycle_s": None if cycle_s is None else float(cycle_s),
             "rate_hz": float(rate_hz), "duration_s": float(duration_s)}
     extra = {"mode": "locked", "swing_mode_frequencies_hz": [float(f) for f in freqs[:3]],
              "rest_lengths_m": [float(v) for v in rest.constant_m]}
@@ -820,7 +833,7 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
       ``duration_s`` of the 3650 s path);
     - ``driven``: the eq. 18 set-points driven point to point (0.3 m/s, 1 m/s^2, 1 s stops;
       ``driven_paper_trajectory``), dynamics with driven winches: residual swings at every stop;
-    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed four times
+    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed four times a cycle
       (``SWING_PUSHES``, ``simulate_swing``), like the prototype's log of SPEC section 10.
 
     ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
