@@ -161,18 +161,18 @@ def test_window_rejects_late_samples_and_restarts_after_a_fault(robot, noisy):
 def test_offline_window_survives_a_restart(robot, noisy, monkeypatch):
     from cablepose.smoothing import window as W
 
-    real_add = W.SlidingWindow._add
+    real_add = W.SlidingWindow._add_block
     state = {"n": 0}
 
-    def flaky(self, t, z, msg):
+    def flaky(self, ts, Z, msgs):
         state["n"] += 1
-        if state["n"] == 150:
+        if state["n"] in (15, 16):  # the block of rows 140-149 fails, and so does the retry of row 140
             raise RuntimeError("simulated fault")
-        return real_add(self, t, z, msg)
+        return real_add(self, ts, Z, msgs)
 
-    monkeypatch.setattr(W.SlidingWindow, "_add", flaky)
+    monkeypatch.setattr(W.SlidingWindow, "_add_block", flaky)
     res = run_window(robot, noisy.t[:300], noisy.measurements[:300], 0.5)
-    assert "1 restart" in res.stop_reason and "restarted" in res.message[149]
+    assert "1 restart" in res.stop_reason and "restarted" in res.message[140]
     assert np.isfinite(res.xyz_rpy).all()
     assert pose_errors(res.xyz_rpy, noisy.truth[:300])[0].max() < 0.01
 

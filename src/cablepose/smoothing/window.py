@@ -89,7 +89,7 @@ class SlidingWindow:
         loss="none",
         relinearize_threshold: float = 0.01,
         relinearize_skip: int = 10,
-        relinearize_tol: float = 1e-2,
+        relinearize_tol: float = 1e-3,
         anchor_sigma: float = 1.0,
         twist_sigma: float = 10.0,
         psd_update_s: float = 5.0,
@@ -204,39 +204,59 @@ class SlidingWindow:
         cov = block_tridiagonal_covariances(D, B, overwrite=True)
         return {k: cov[i, :6, :6] for i, k in enumerate(keys) if k in want}
 
-    # -- one sample ------------------------------------------------------------------------
+    # -- samples ---------------------------------------------------------------------------
     def add(self, t: float, measurement) -> WindowUpdate:
         """Add the sample taken at ``t`` (s) with ``measurement`` (m,) in channel order (NaN = missing)."""
-        t = float(t)
-        if not np.isfinite(t):
-            return WindowUpdate(t, None, _NAN6.copy(), Status.REJECTED, "time is not finite")
-        if self._last_t is not None and t <= self._last_t:
-            return WindowUpdate(t, None, _NAN6.copy(), Status.REJECTED,
-                                f"out of order: t = {t!r} s is not after the last sample's {self._last_t!r} s")
-        z = np.array(measurement, dtype=float)
-        if z.shape != (self.robot.n_channels,):
-            raise ValueError(f"measurement: expected {self.robot.n_channels} values in channel order, got {z.shape}")
-        if self.mask is not None:
-            z[~self.mask] = np.nan
-        msg = ""
-        if np.isinf(z).any():
-            msg = "infinite reading(s) dropped"
-            z[np.isinf(z)] = np.nan
-        try:
-            update = self._add(t, z, msg)
-        except Exception as exc:  # the smoother raised: restart from the last good state
-            self.restarts += 1
-            last = self._prev[2] if self._prev is not None else self._guess
-            self.reset(last)
-            try:
-                update = self._add(t, z, f"smoother restarted after a fault ({type(exc).__name__}: {exc})")
-            except Exception as exc2:
-                self.reset(last)
-                return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
-        self._last_t = t
-        if self.adapt and update.key is not None:
-            self._adapt_psd(t, z, update.xyz_rpy)
-        return update
+        return self.add_block([t], np.asarray(measurement, dtype=float)[None])[0]
+
+    def add_block(self, t, measurements) -> list[WindowUpdate]:
+        """Add consecutive samples at once (one iSAM2 update and one vectorized model call for
+        all of them): the same factors as adding them one by one, linearized at the WNOA
+        prediction from the last estimate before the block. Returns one update per sample."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        Zin = np.atleast_2d(np.asarray(measurements, dtype=float))
+        if Zin.shape != (t.size, self.robot.n_channels):
+            raise ValueError(f"measurement: expected {self.robot.n_channels} values in channel order per sample, "
+                             f"got {Zin.shape}")
+        out: list[WindowUpdate | None] = [None] * t.size
+        acc, zs, msgs = [], [], []
+        last = self._last_t
+        for i, ti in enumerate(t):
+            ti = float(ti)
+            if not np.isfinite(ti):
+                out[i] = WindowUpdate(ti, None, _NAN6.copy(), Status.REJECTED, "time is not finite")
+                continue
+            if last is not None and ti <= last:
+                out[i] = WindowUpdate(ti, None, _NAN6.copy(), Status.REJECTED,
+                                      f"out of order: t = {ti!r} s is not after the last sample's {last!r} s")
+                continue
+            z = Zin[i].copy()
+            if self.mask is not None:
+                z[~self.mask] = np.nan
+            msg = ""
+            if np.isinf(z).any():
+                msg = "infinite reading(s) dropped"
+                z[np.isinf(z)] = np.nan
+            acc.append(i)
+            zs.append(z)
+            msgs.append(msg)
+            last = ti
+        if acc:
+            ts = [float(t[i]) for i in acc]
+            if len(acc) == 1:
+                ups = [self._add_one(ts[0], zs[0], msgs[0])]
+            else:
+                try:
+                    ups = self._add_block(ts, np.array(zs), msgs)
+                except Exception:  # the smoother raised: go sample by sample, restarting where needed
+                    ups = [self._add_one(ti, z, m) for ti, z, m in zip(ts, zs, msgs)]
+            for i, u, z in zip(acc, ups, zs):
+                out[i] = u
+                if u.key is not None:
+                    self._last_t = u.t
+                    if self.adapt:
+                        self._adapt_psd(u.t, z, u.xyz_rpy)
+        return out
 
     def _measurement_factors(self, ks, poses, Z) -> list:
         """[(factor or None, status, message, mean whitened chi2)] for samples ``ks`` with
@@ -311,56 +331,102 @@ class SlidingWindow:
         self._swap(items)
         return len(items)
 
-    def _add(self, t: float, z: np.ndarray, msg: str) -> WindowUpdate:
-        k = self._next_key
+    def _add_one(self, t: float, z: np.ndarray, msg: str) -> WindowUpdate:
+        try:
+            return self._add_block([t], z[None], [msg])[0]
+        except Exception as exc:  # restart from the last good state
+            self.restarts += 1
+            last = self._prev[2] if self._prev is not None else self._guess
+            self.reset(last)
+            try:
+                return self._add_block([t], z[None], [f"smoother restarted after a fault ({type(exc).__name__}: {exc})"])[0]
+            except Exception as exc2:
+                self.reset(last)
+                return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
+
+    def _add_block(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
+        K = len(ts)
+        k0 = self._next_key
+        ks = list(range(k0, k0 + K))
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        stamps = {pose_key(k): t}
-        if self._prev is None:
-            guess, twist = self._guess, np.zeros(6)
-            if np.isfinite(z).sum() >= 6:
-                res = solve_sample(self.robot, z, guess, self.init_termination, cache=self._cache, covariance=False)
-                if res.ok:
-                    guess = res.world_T_platform
-            graph.add(gtsam.PriorFactorPose3(pose_key(k), guess, gtsam.noiseModel.Isotropic.Sigma(6, self.anchor_sigma)))
-            if self.wnoa:
-                graph.add(gtsam.PriorFactorVector(twist_key(k), twist, gtsam.noiseModel.Isotropic.Sigma(6, self.twist_sigma)))
-        else:
-            pk, pt, ppose, ptwist = self._prev
-            dt = max(t - pt, self.prior.min_dt_s)
-            if self.wnoa:
-                guess, twist = ppose.compose(gtsam.Pose3.Expmap(dt * ptwist)), ptwist.copy()
-                graph.add(wnoa_factor(pk, k, pt, pt + dt, np.maximum(self.q, STIFF_LIMIT / dt**3)))
+        stamps = {}
+        guesses, twists = [], []
+        base = self._prev  # predictions start from the last estimate before the block
+        for j, (k, t) in enumerate(zip(ks, ts)):
+            if self._prev is None and j == 0:
+                guess, twist = self._guess, np.zeros(6)
+                if np.isfinite(Z[0]).sum() >= 6:
+                    res = solve_sample(self.robot, Z[0], guess, self.init_termination, cache=self._cache,
+                                       covariance=False)
+                    if res.ok:
+                        guess = res.world_T_platform
+                graph.add(gtsam.PriorFactorPose3(pose_key(k), guess,
+                                                 gtsam.noiseModel.Isotropic.Sigma(6, self.anchor_sigma)))
+                if self.wnoa:
+                    graph.add(gtsam.PriorFactorVector(twist_key(k), twist,
+                                                      gtsam.noiseModel.Isotropic.Sigma(6, self.twist_sigma)))
+                base = (k, t, guess, twist)
             else:
-                guess, twist = ppose, np.zeros(6)
-                graph.add(between_factor(pose_key(pk), pose_key(k), dt, self.prior))
-        factor, status, note, chi2 = self._measurement_factors([k], [guess], z[None])[0]
-        if factor is not None:
-            graph.add(factor)
-        if self.wnoa and status is Status.PRIOR_ONLY and self.damping_sigma is not None:
-            # the measurements leave a direction free: a weak zero-twist prior keeps the pose
-            # from running away along it at the prior's speed (the row is flagged prior_only)
-            graph.add(gtsam.PriorFactorVector(twist_key(k), np.zeros(6),
-                                              gtsam.noiseModel.Isotropic.Sigma(6, self.damping_sigma)))
-        values.insert(pose_key(k), guess)
-        if self.wnoa:
-            values.insert(twist_key(k), twist)
-            stamps[twist_key(k)] = t
+                _bk, bt, bpose, btwist = base
+                pk, pt = (ks[j - 1], ts[j - 1]) if j else (self._prev[0], self._prev[1])
+                dt = max(t - pt, self.prior.min_dt_s)
+                if self.wnoa:
+                    guess, twist = bpose.compose(gtsam.Pose3.Expmap((t - bt) * btwist)), btwist.copy()
+                    graph.add(wnoa_factor(pk, k, pt, pt + dt, np.maximum(self.q, STIFF_LIMIT / dt**3)))
+                else:
+                    guess, twist = bpose, np.zeros(6)
+                    graph.add(between_factor(pose_key(pk), pose_key(k), dt, self.prior))
+            guesses.append(guess)
+            twists.append(twist)
+            values.insert(pose_key(k), guess)
+            stamps[pose_key(k)] = t
+            if self.wnoa:
+                values.insert(twist_key(k), twist)
+                stamps[twist_key(k)] = t
+        made = self._measurement_factors(ks, guesses, Z)
+        slot = {}
+        for k, (factor, status, _note, _chi2) in zip(ks, made):
+            if factor is not None:
+                slot[k] = graph.size()
+                graph.add(factor)
+            if self.wnoa and status is Status.PRIOR_ONLY and self.damping_sigma is not None:
+                # the measurements leave a direction free: a weak zero-twist prior keeps the pose
+                # from running away along it at the prior's speed (the row is flagged prior_only)
+                graph.add(gtsam.PriorFactorVector(twist_key(k), np.zeros(6),
+                                                  gtsam.noiseModel.Isotropic.Sigma(6, self.damping_sigma)))
         self._smoother.update(graph, values, stamps)
-        if factor is not None:
-            self._meas[k] = (list(self._smoother.getISAM2Result().getNewFactorsIndices())[-1], guess, z)
-        pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k)))
-        if factor is not None and np.abs(gtsam.Pose3.Logmap(guess.between(pose))).max() > self.relinearize_tol:
-            self._swap([(k, pose)])  # the prediction was off: linearize at the estimate
-            pose = gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k)))
-        if self.refresh_every and (k + 1) % self.refresh_every == 0:
+        idx = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+        for j, k in enumerate(ks):
+            if k in slot:
+                self._meas[k] = (idx[slot[k]], guesses[j], Z[j])
+        poses = [gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k))) for k in ks]
+        moved = [(k, poses[j]) for j, k in enumerate(ks)
+                 if k in slot and np.abs(gtsam.Pose3.Logmap(guesses[j].between(poses[j]))).max() > self.relinearize_tol]
+        if moved:  # the prediction was off: linearize at the estimate
+            self._swap(moved)
+            poses = [gtsam.Pose3(self._smoother.calculateEstimatePose3(pose_key(k))) for k in ks]
+        self._next_key += K
+        if self.refresh_every and (k0 // self.refresh_every) != ((k0 + K) // self.refresh_every):
             self.refresh()
-        self._innov.append(chi2)
-        self._next_key += 1
-        twist = np.asarray(self._smoother.calculateEstimateVector(twist_key(k)), float).reshape(6) if self.wnoa else twist
-        self._prev = (k, t, pose, twist)
-        message = "; ".join(m for m in (msg, note) if m)
-        return WindowUpdate(t, k, xyz_rpy_from_pose(pose), status, message)
+        last = ks[-1]
+        twist = (np.asarray(self._smoother.calculateEstimateVector(twist_key(last)), float).reshape(6)
+                 if self.wnoa else np.zeros(6))
+        self._prev = (last, ts[-1], poses[-1], twist)
+        # fit of the measurements at the estimates (the innovation alarm's input): a prior too
+        # stiff for the motion leaves large residuals
+        fit = linearize_measurements(self.robot, np.array([p.matrix() for p in poses]), Z, loss="none",
+                                     jacobians=False)
+        n_used = fit.used.sum(axis=1)
+        chi2s = (np.where(fit.used, np.nan_to_num(fit.u), 0.0) ** 2).sum(axis=1) / np.maximum(n_used, 1)
+        chi2s = np.where(n_used > 0, chi2s, np.nan)
+        out = []
+        for j, k in enumerate(ks):
+            _f, status, note, _chi2 = made[j]
+            self._innov.append(float(chi2s[j]) if made[j][0] is not None else np.nan)
+            message = "; ".join(m for m in (msgs[j], note) if m)
+            out.append(WindowUpdate(ts[j], k, xyz_rpy_from_pose(poses[j]), status, message))
+        return out
 
     # -- the noise level from the data -----------------------------------------------------
     def _adapt_psd(self, t: float, z: np.ndarray, xyz_rpy: np.ndarray) -> None:
@@ -417,12 +483,15 @@ def run_window(
     progress: bool = False,
     covariance: bool = True,
     marginal_every: int = 25,
+    block: int = 10,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
     twist and (with ``covariance``) the marginal covariance of its pose when it leaves the
     window (computed for the whole window at once, at most ``marginal_every`` samples before
-    the row leaves: a slightly conservative std). ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
+    the row leaves: a slightly conservative std). Samples enter ``block`` at a time
+    (:meth:`SlidingWindow.add_block`: one iSAM2 update and one model call per block).
+    ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
     ``psd_update_s``, ...)."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
@@ -436,11 +505,12 @@ def run_window(
     status = np.empty(N, dtype=object)
     message = np.full(N, "", dtype=object)
     row_of_key: dict[int, int] = {}
-    rows = range(N)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        rows = tqdm(rows, desc="window", unit="sample", mininterval=0.5)
+        bar = tqdm(total=N, desc="window", unit="sample", mininterval=0.5)
+    block = max(1, int(block))
     pending: deque[tuple[int, float]] = deque()  # keys not yet finalized
     restarts_seen = 0
     cov_cache: dict[int, np.ndarray] = {}
@@ -448,8 +518,12 @@ def run_window(
 
     def finalize(k):
         i = row_of_key[k]
-        X[i] = win.estimate(k)
-        V[i] = win.twist(k)
+        try:
+            X[i] = win.estimate(k)
+            V[i] = win.twist(k)
+        except (RuntimeError, IndexError):  # already marginalized: keep its last estimate, no std
+            message[i] = "; ".join(m for m in (message[i], "no marginal: left the window early") if m)
+            return
         if covariance:
             if k not in cov_cache:  # one elimination gives the marginals of the whole window
                 cov_cache.clear()
@@ -460,23 +534,35 @@ def run_window(
                 since[0] = 0
             cov[i] = cov_cache.pop(k)
 
-    for i in rows:
-        up = win.add(t[i], Z[i])
+    a = 0
+    while a < N:
+        e = a + 1  # a block spans less than half the lag (its own update must not marginalize it)
+        while e < min(N, a + block) and not (np.isfinite(t[a]) and np.isfinite(t[e]) and t[e] - t[a] >= 0.5 * lag_s):
+            e += 1
+        tb = t[a:e]
+        t_new = np.max(tb[np.isfinite(tb)]) if np.isfinite(tb).any() else -np.inf
+        while pending and pending[0][1] < t_new - lag_s + 1e-6:  # this block's update marginalizes them
+            finalize(pending.popleft()[0])
+        ups = win.add_block(tb, Z[a:e])
         if win.restarts != restarts_seen:  # keys of the previous smoother keep their last estimates
             pending.clear()
-            restarts_seen = win.restarts
-        status[i], message[i] = up.status, up.message
-        if up.key is None:
-            continue
-        row_of_key[up.key] = i
-        X[i] = up.xyz_rpy
-        pending.append((up.key, up.t))
-        since[0] += 1
-        if since[0] >= marginal_every:  # marginals at most marginal_every samples before a row leaves
             cov_cache.clear()
-        dt_next = (t[i + 1] - t[i]) if i + 1 < N else 0.0
-        while pending and pending[0][1] < t[i] + dt_next - lag_s:
-            finalize(pending.popleft()[0])
+            restarts_seen = win.restarts
+        for i, up in zip(range(a, a + len(ups)), ups):
+            status[i], message[i] = up.status, up.message
+            if up.key is None:
+                continue
+            row_of_key[up.key] = i
+            X[i] = up.xyz_rpy
+            pending.append((up.key, up.t))
+            since[0] += 1
+            if since[0] >= marginal_every:  # marginals at most marginal_every samples before a row leaves
+                cov_cache.clear()
+        if bar is not None:
+            bar.update(len(ups))
+        a = e
+    if bar is not None:
+        bar.close()
     win.flush()
     cov_cache.clear()
     for k, _ in pending:
