@@ -2,6 +2,7 @@
 
     python experiments/consistency.py             # full size, ~4 min on 2 cores
     python experiments/consistency.py --quick     # a few seconds-to-a-minute development run
+    python experiments/consistency.py --robot data/robots/irma_4cable_si_design.toml --sets sli sl si --no-smoother
 
 DK (``cablepose.solvers.batch.solve_batch``): at P poses drawn from the prototype's static
 workspace (``study_common.static_workspace``), M independent noise draws each (Gaussian
@@ -33,7 +34,7 @@ from scipy.stats import chi2
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from study_common import set_mask, static_workspace  # noqa: E402
+from study_common import SENSOR_SETS, set_mask, static_workspace  # noqa: E402
 
 from cablepose.models.measurements import predict  # noqa: E402
 from cablepose.models.observability import observability  # noqa: E402
@@ -100,7 +101,7 @@ def status_text(status) -> str:
     return ", ".join(f"{k} {100 * v / len(status):.0f}%" for k, v in c.most_common(3))
 
 
-def dk_study(robot, poses, draws, errors_name, seed, progress):
+def dk_study(robot, poses, draws, errors_name, seed, progress, sets=DK_SETS):
     """Rows: one per (set, termination)."""
     P = len(poses)
     X = np.repeat(poses, draws, axis=0)
@@ -118,7 +119,7 @@ def dk_study(robot, poses, draws, errors_name, seed, progress):
     guess[:, :3] += 0.02 * d / np.linalg.norm(d, axis=1, keepdims=True)
     guess[:, 3:] += np.deg2rad(2.0) * a / np.linalg.norm(a, axis=1, keepdims=True)
     rows = []
-    jobs = [(s, term) for s in DK_SETS for term in ("A", "B3")]
+    jobs = [(s, term) for s in sets for term in ("A", "B3")]
     for name, term_name in tqdm(jobs, desc=f"DK {errors_name}", disable=not progress):
         term = set_a() if term_name == "A" else set_b(robot, 3.0)
         res = solve_batch(robot, masked(robot, Z, name), term, guess, workers=2)
@@ -143,13 +144,13 @@ def dk_study(robot, poses, draws, errors_name, seed, progress):
     return rows
 
 
-def smooth_study(robot, samples, seeds, errors_name, progress):
+def smooth_study(robot, samples, seeds, errors_name, progress, sets=SMOOTH_SETS):
     from cablepose.smoothing.smoother import smooth_trajectory
 
     full = paper_trajectory(rate_hz=20.0)
     tr = Trajectory(full.t[:samples], full.controlled[:samples], full.description)
     rows = []
-    jobs = [(s, seed) for s in SMOOTH_SETS for seed in range(seeds)]
+    jobs = [(s, seed) for s in sets for seed in range(seeds)]
     acc = {}
     for name, seed in tqdm(jobs, desc=f"smooth {errors_name}", disable=not progress):
         sim = simulate(robot, tr, load_errors(robot, errors_name), seed=seed + 1)
@@ -203,26 +204,29 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=1000, help="samples of each smoother log (20 Hz; default 1000)")
     ap.add_argument("--seeds", type=int, default=4, help="smoother Monte Carlo runs per set (default 4)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--robot", default=None, help="robot TOML (default: the shipped prototype)")
+    ap.add_argument("--sets", nargs="+", default=None, choices=list(SENSOR_SETS),
+                    help=f"sensor sets (default DK: {' '.join(DK_SETS)}; smoother: {' '.join(SMOOTH_SETS)})")
     ap.add_argument("--quick", action="store_true", help="12 poses x 40 draws; 2 smoother runs of 300 samples")
     ap.add_argument("--no-smoother", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
         args.poses, args.draws, args.samples, args.seeds = 12, 40, 300, 2
-    robot = load_robot()
+    robot = load_robot(args.robot)
     t0 = time.perf_counter()
     grid, X, inside = static_workspace(robot, 0.1)
     rng = np.random.default_rng(args.seed)
     poses = X[inside][rng.choice(inside.sum(), size=args.poses, replace=False)]
-    print(f"DK: {args.poses} workspace poses x {args.draws} draws; smoother: {args.seeds} runs x {args.samples} samples "
+    print(f"{robot.name}; DK: {args.poses} workspace poses x {args.draws} draws; smoother: {args.seeds} runs x {args.samples} samples "
           f"of the eq. 18 path at 20 Hz")
     rows = []
     for err in ERRORS:
-        rows += dk_study(robot, poses, args.draws, err, args.seed, True)
+        rows += dk_study(robot, poses, args.draws, err, args.seed, True, args.sets or DK_SETS)
     print_rows(rows)
     if not args.no_smoother:
         srows = []
         for err in ERRORS:
-            srows += smooth_study(robot, args.samples, args.seeds, err, True)
+            srows += smooth_study(robot, args.samples, args.seeds, err, True, args.sets or SMOOTH_SETS)
         print_rows(srows)
     print(f"\ntotal {time.perf_counter() - t0:.1f} s")
 
