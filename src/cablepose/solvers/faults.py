@@ -10,8 +10,9 @@ Detectors, each giving a mask (N, m) of bad readings in the robot's channel orde
 - **frozen** (:func:`frozen_mask`): a run of >= ``frozen_min_run`` identical consecutive readings
   of one channel while another channel of the same sensor moved by more than
   ``frozen_move_sigma`` of its standard deviation during the run, or changed its reading on at
-  least half of the run's rows (live readings carry noise; a stuck or dead encoder does not; a
-  quantized sensor on a platform at rest leaves every channel quiet and nothing is flagged).
+  least half of the run's rows, and the channel itself changed on at least half of the 50 rows
+  before the run (live readings carry noise; a stuck or dead encoder does not; a quantized sensor
+  on a platform at rest, or a channel constant from the start, is not flagged).
 - **slip** (:func:`slip_mask`): a lasting step in the least-squares residuals of the log's
   rows in the direction one cable length's offset would cause (a parity-space likelihood-ratio
   test; residuals do not follow the motion, so fast motion and stops are no steps). A cable
@@ -144,7 +145,12 @@ def frozen_mask(robot: Robot, Z: np.ndarray, settings: FaultSettings = FaultSett
                 with np.errstate(invalid="ignore"):
                     moved = np.nanmax(others, axis=0) - np.nanmin(others, axis=0)
                     changing = (np.diff(others, axis=0) != 0).mean(axis=0)  # noise keeps live readings changing
-                if np.nanmax(moved, initial=0.0) > settings.frozen_move_sigma or np.nanmax(changing) >= 0.5:
+                # ... and the channel itself was live before the run (a noise-free or constant
+                # signal, e.g. a simulated yaw held at 0, is not a stuck encoder)
+                before = Z[max(0, s - 50) : s, c]
+                before = before[np.isfinite(before)]
+                alive = before.size >= 2 and (np.diff(before) != 0).mean() >= 0.5
+                if alive and (np.nanmax(moved, initial=0.0) > settings.frozen_move_sigma or np.nanmax(changing) >= 0.5):
                     out[s:e, c] = True
     return out
 
