@@ -20,7 +20,8 @@ def _trajectory_quasi_static(args):
 
     speed = 0.01 if args.speed is None else args.speed
     if args.trajectory == "paper":
-        tr = paper_trajectory(rate_hz=args.rate, speed_mps=speed, samples=args.samples)
+        tr = paper_trajectory(rate_hz=args.rate, speed_mps=speed, samples=args.samples,
+                              duration_s=None if args.samples is not None else args.duration)
     else:
         tr = waypoints_from_csv(args.trajectory, speed_mps=speed, rate_hz=args.rate)
         if args.samples is not None:

@@ -841,7 +841,7 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
     to the trajectory.
     """
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import Trajectory, driven_paper_trajectory, paper_trajectory
+    from cablepose.sim.trajectories import driven_paper_trajectory, paper_trajectory
 
     if regime not in REGIMES:
         raise ValueError(f"unknown regime {regime!r}; use one of {REGIMES}")
@@ -849,9 +849,7 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
     if regime == "quasi_static":
         if options:
             raise ValueError(f"quasi_static takes no options, got {sorted(options)}")
-        tr = paper_trajectory(rate_hz=rate_hz)
-        n = min(tr.t.size, int(round(duration_s * rate_hz)) + 1)
-        tr = Trajectory(tr.t[:n], tr.controlled[:n], {**tr.description, "duration_s": float(tr.t[n - 1])})
+        tr = paper_trajectory(rate_hz=rate_hz, duration_s=duration_s)
         sim = simulate(robot, tr, errors, seed=seed, streams=streams)
         sim.metadata["regime"] = regime
         return sim

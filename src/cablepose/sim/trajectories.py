@@ -38,10 +38,12 @@ def paper_setpoints() -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
-def polyline(waypoints, speed_mps: float, rate_hz: float, yaw_rad=0.0) -> tuple[np.ndarray, np.ndarray]:
+def polyline(waypoints, speed_mps: float, rate_hz: float, yaw_rad=0.0,
+             duration_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sample straight segments between waypoints (K, 3) at constant speed, t in [0, length/speed).
 
     ``yaw_rad``: a constant, or one value per waypoint (interpolated along the arc length).
+    ``duration_s``: keep only t <= duration_s (without sampling the rest of the path).
     """
     W = np.asarray(waypoints, dtype=float)
     if W.ndim != 2 or W.shape[1] != 3 or W.shape[0] < 2:
@@ -51,7 +53,10 @@ def polyline(waypoints, speed_mps: float, rate_hz: float, yaw_rad=0.0) -> tuple[
     seg = np.linalg.norm(np.diff(W, axis=0), axis=1)
     s_way = np.concatenate([[0.0], np.cumsum(seg)])
     duration = s_way[-1] / speed_mps
-    t = np.arange(int(np.ceil(duration * rate_hz - 1e-9))) / rate_hz
+    count = int(np.ceil(duration * rate_hz - 1e-9))
+    if duration_s is not None:
+        count = min(count, int(np.floor(duration_s * rate_hz + 1e-9)) + 1)
+    t = np.arange(count) / rate_hz
     s = t * speed_mps
     xyz = np.stack([np.interp(s, s_way, W[:, k]) for k in range(3)], axis=1)
     yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (W.shape[0],))
@@ -59,18 +64,22 @@ def polyline(waypoints, speed_mps: float, rate_hz: float, yaw_rad=0.0) -> tuple[
 
 
 def paper_trajectory(rate_hz: float = 100.0, speed_mps: float = 0.01, samples: int | None = None,
-                     yaw_rad: float = 0.0) -> Trajectory:
+                     yaw_rad: float = 0.0, duration_s: float | None = None) -> Trajectory:
     """The eq. 18 raster at ``speed_mps`` (default 1 cm/s): 36.5 m, 3650 s, 365,000 samples at
     100 Hz. ``samples`` instead sets the rate so that the path has exactly that many samples
-    (the paper's N = 73,891 is ``samples=73891``)."""
+    (the paper's N = 73,891 is ``samples=73891``). ``duration_s``: only the first part of the
+    path, t <= duration_s."""
     W = paper_setpoints()
     if samples is not None:
         length = np.linalg.norm(np.diff(W, axis=0), axis=1).sum()
         rate_hz = samples / (length / speed_mps)
-    t, c = polyline(W, speed_mps, rate_hz, yaw_rad)
+    t, c = polyline(W, speed_mps, rate_hz, yaw_rad, duration_s=duration_s)
     if samples is not None:
         t, c = t[:samples], c[:samples]
-    return Trajectory(t, c, {"kind": "paper_eq18", "rate_hz": float(rate_hz), "speed_mps": speed_mps, "yaw_rad": yaw_rad})
+    desc = {"kind": "paper_eq18", "rate_hz": float(rate_hz), "speed_mps": speed_mps, "yaw_rad": yaw_rad}
+    if duration_s is not None:
+        desc["duration_s"] = float(t[-1])
+    return Trajectory(t, c, desc)
 
 
 def waypoints_from_csv(path, speed_mps: float = 0.01, rate_hz: float = 100.0) -> Trajectory:
