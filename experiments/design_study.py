@@ -276,8 +276,9 @@ def main(argv=None):
     ap.add_argument("--check-z-step", type=float, default=0.2, help="final check grid step in z, m (default 0.2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="40 designs, 20 cm search grid, 10 cm check")
-    ap.add_argument("--out", default=str(ROOT / "data" / "robots" / "irma_4cable_si_design.toml"),
-                    help="robot file of the best design")
+    ap.add_argument("--out", default=None,
+                    help="robot file of the best design (default data/robots/irma_4cable_si_design.toml; "
+                         "with --quick nothing is written unless --out is given)")
     ap.add_argument("--no-plots", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
@@ -332,7 +333,11 @@ def main(argv=None):
     si_vs_sli = ev_best["si"]["obs"].position_bound_m / ev_best["sli"]["obs"].position_bound_m
     print(f"  design: si position bound / sli position bound at the same pose: median {np.median(si_vs_sli):.1f}, "
           f"max {si_vs_sli.max():.1f}")
-    out = Path(args.out)
+    if args.out is None and args.quick:
+        print("--quick: robot file and figure not written (give --out to write the robot file)")
+        print(f"total {time.perf_counter() - t0:.1f} s")
+        return 0
+    out = Path(args.out) if args.out else ROOT / "data" / "robots" / "irma_4cable_si_design.toml"
     note = ("IRMA L@B 4-cable prototype with re-oriented swivel pulleys: the si set (swivels + IMU) is full rank "
             "over the prototype's static workspace")
     out.write_text(robot_toml(base, best, designed, note))

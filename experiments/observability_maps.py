@@ -130,12 +130,13 @@ def main(argv=None):
     ap.add_argument("--step", type=float, default=0.05, help="grid step in x and y, m (default 0.05)")
     ap.add_argument("--heights", type=float, nargs="+", default=[0.0, 0.4, 0.8, 1.2], help="heights z, m")
     ap.add_argument("--yaw-deg", type=float, nargs="+", default=list(YAW_DEG), help="yaw values, deg (default -2 -1 0 1 2)")
-    ap.add_argument("--quick", action="store_true", help="step 0.1 m (development)")
+    ap.add_argument("--quick", action="store_true", help="step 0.1 m (development; figure names end in _quick)")
     ap.add_argument("--tag", default="prototype", help="figure name suffix (default 'prototype')")
     ap.add_argument("--no-plots", action="store_true")
     args = ap.parse_args(argv)
     robot = load_robot(args.robot)
     step = 0.1 if args.quick else args.step
+    tag = args.tag + ("_quick" if args.quick else "")
     if 0.0 not in args.yaw_deg:
         ap.error("--yaw-deg must include 0 (the figures show yaw 0)")
     t0 = time.perf_counter()
@@ -149,8 +150,8 @@ def main(argv=None):
             f"{k} {100 * o.rank_deficient[sel].mean():.0f}" for k, o in res.items()))
     if not args.no_plots:
         for q in ("position", "orientation", "condition"):
-            plot_maps(grid, inside, res, q, FIG_DIR / f"{q}_bound_{args.tag}.png" if q != "condition"
-                      else FIG_DIR / f"condition_{args.tag}.png", args.heights, title=f"{robot.name}: {q}")
+            plot_maps(grid, inside, res, q, FIG_DIR / f"{q}_bound_{tag}.png" if q != "condition"
+                      else FIG_DIR / f"condition_{tag}.png", args.heights, title=f"{robot.name}: {q}")
     print(f"total {time.perf_counter() - t0:.1f} s")
 
 
