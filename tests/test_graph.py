@@ -111,21 +111,23 @@ def test_smoother_equals_the_custom_factor_path(robot, short, loss, model):
     sim, Z = short
     prior = MotionPrior(model=model, psd_rot=1e-2, psd_trans=1e-3)
     kw = dict(prior=prior, loss=loss, gate_probability=None, rel_tol=0.0, step_tol=1e-12, max_iterations=50)
-    a = smooth_trajectory(robot, sim.t, Z, marginals=True, **kw)
+    a = smooth_trajectory(robot, sim.t, Z, marginals=True, marginals_relinearize=True, **kw)
     b = smooth_trajectory(robot, sim.t, Z, implementation="reference", **kw)
     assert a.stop_reason.startswith("converged") and b.stop_reason.startswith("converged")
     pos, ang = pose_errors(a.xyz_rpy, b.xyz_rpy)
     assert pos.max() < 1e-9 and ang.max() < 1e-9
-    np.testing.assert_allclose(a.twist, b.twist, rtol=0, atol=1e-9)
-    # gtsam.Marginals on the reference graph at the reference solution
+    # twists (m/s, rad/s) are determined less sharply by the cost at round-off level than poses
+    np.testing.assert_allclose(a.twist, b.twist, rtol=0, atol=1e-8)
+    # gtsam.Marginals on the reference graph at the same estimate (the robust weights, and so
+    # the covariances, move with the estimate: compare at one point)
     from cablepose.smoothing.smoother import _Problem
 
     prob = _Problem(robot, sim.t, Z, prior, None if model == "random_walk" else np.broadcast_to(prior.q, (79, 6)),
                     b.xyz_rpy, robust_loss(loss), reference=True)
-    vals = _values(b.xyz_rpy)
+    vals = _values(a.xyz_rpy)
     if model == "wnoa":
         for k in range(len(sim.t)):
-            vals.insert(twist_key(k), b.twist[k])
+            vals.insert(twist_key(k), a.twist[k])
     marg = gtsam.Marginals(prob.reference, vals)
     for k in range(0, len(sim.t), 7):
         ref = marg.marginalCovariance(pose_key(k))

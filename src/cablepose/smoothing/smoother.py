@@ -135,6 +135,25 @@ def observable_samples(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray
     return cond <= max_condition, cond
 
 
+def _dk(traj):
+    """The parts of a batch-DK result the smoother uses, as writable copies."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(xyz_rpy=np.array(traj.xyz_rpy), ok=np.array(traj.ok, dtype=bool),
+                           covariance=np.array(traj.covariance))
+
+
+def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict]:
+    """(N, m) readings rejected by :func:`cablepose.solvers.faults.detect_channel_faults`
+    (range, frozen, slip) given least-squares poses of the rows, and the per-kind masks."""
+    from cablepose.solvers.faults import detect_channel_faults
+
+    X = np.where(np.isfinite(xyz_rpy), xyz_rpy, 0.0)
+    rep = detect_channel_faults(robot, t, Zs, xyz_rpy=X)
+    fin = np.isfinite(Zs)
+    return rep.mask & fin, {"range": rep.range & fin, "frozen": rep.frozen & fin, "slip": rep.slip & fin}
+
+
 def _requalify_psd(robot, t, Zg, dk, term, rows_mask, values, prior):
     """Batch DK again on ``rows_mask`` with the gated measurements ``Zg`` (started from the
     smoother's poses), then q from the updated DK outputs. Returns (PsdEstimate, q per
@@ -270,6 +289,7 @@ def smooth_trajectory(
     rel_tol: float = 1e-6,
     step_tol: float = 1e-8,
     marginals: bool = False,
+    marginals_relinearize: bool = False,
     progress: bool = False,
     implementation: str = "vectorized",
 ) -> SmoothResult:
@@ -284,6 +304,10 @@ def smooth_trajectory(
     than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
     prior or the noise model is at fault, not the channels) and ``stop_reason`` says so.
     ``implementation``: ``vectorized`` (JacobianFactors) or ``reference`` (CustomFactors; slow).
+    ``marginals``: marginal covariances from the last Gauss-Newton iteration's Bayes net (its
+    linearization point is the final estimate or one converged step before it), or, with
+    ``marginals_relinearize``, from a new linearization at the final estimate (exact, one more
+    linearization and elimination).
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -312,15 +336,30 @@ def smooth_trajectory(
         message[i] = "infinite reading(s) dropped: " + ", ".join(np.array(robot.channel_names)[np.isinf(Z[i])])
     need_psd = prior.model == "wnoa" and not prior.has_psd
     dk = None
+    if initial is not None:
+        X_init = np.asarray(initial, dtype=float)
+        if X_init.shape != (N, 6):
+            raise ValueError(f"initial: expected ({N}, 6), got {X_init.shape}")
     if initial is None or need_psd:
-        dk = solve_batch(robot, Zs, term, covariance=need_psd)
-    if initial is None:
-        X0 = interpolate_failed(dk.xyz_rpy, dk.ok)
-    else:
-        X0 = np.asarray(initial, dtype=float)
-        if X0.shape != (N, 6):
-            raise ValueError(f"initial: expected ({N}, 6), got {X0.shape}")
-    q_int, psd_est = _choose_psd(robot, t, Zs, dk, prior)
+        dk = _dk(solve_batch(robot, Zs, term, covariance=need_psd, faults=None))
+    # channels the fault detectors (cablepose.solvers.faults: range, frozen, slip) reject are missing
+    fault_note = ""
+    try:
+        fault_mask, fault_kinds = _fault_mask(robot, t, Zs, dk.xyz_rpy if dk is not None else X_init)
+    except Exception as exc:  # a detector's failure must not stop the run: said in stop_reason
+        fault_mask, fault_kinds = np.zeros(Zs.shape, dtype=bool), {}
+        fault_note = f"fault detection failed ({type(exc).__name__}: {exc}); no channel was rejected by it"
+    Zs_faults = np.where(fault_mask, np.nan, Zs)
+    if fault_mask.any() and dk is not None:  # DK again on the rows that lost a channel
+        rows = np.flatnonzero(fault_mask.any(axis=1))
+        start = np.where(np.isfinite(dk.xyz_rpy[rows]).all(axis=1, keepdims=True), dk.xyz_rpy[rows], np.nan)
+        start = np.where(np.isfinite(start), start, interpolate_failed(dk.xyz_rpy, dk.ok)[rows])
+        sub = solve_batch(robot, Zs_faults[rows], term, start, covariance=need_psd, faults=None)
+        dk.xyz_rpy[rows], dk.ok[rows] = sub.xyz_rpy, sub.ok
+        if need_psd:
+            dk.covariance[rows] = sub.covariance
+    X0 = interpolate_failed(dk.xyz_rpy, dk.ok) if initial is None else X_init
+    q_int, psd_est = _choose_psd(robot, t, Zs_faults, dk, prior)
     timings["initial"] = time.perf_counter() - tic
     used_prior = prior
     psd_note = ""
@@ -334,10 +373,15 @@ def smooth_trajectory(
             psd_note = (f"WNOA q could not be estimated (batch DK solved {int(dk.ok.sum())} samples): "
                         f"loose default q = {FALLBACK_PSD[0]:g}")
         used_prior = prior.with_psd(q_whole)
+    if fault_mask.any():
+        names_all = np.array(robot.channel_names)
+        for i in np.flatnonzero(fault_mask.any(axis=1)):
+            note = f"dropped {', '.join(names_all[fault_mask[i]])} (fault detection)"
+            message[i] = f"{message[i]}; {note}" if message[i] else note
     # a sample whose model is invalid at its starting pose cannot enter the graph
     start_valid = predict(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], jacobians=False).valid
-    bad_start = (~start_valid & np.isfinite(Zs)).any(axis=1)
-    Zg = Zs.copy()
+    bad_start = (~start_valid & np.isfinite(Zs_faults)).any(axis=1)
+    Zg = Zs_faults.copy()
     Zg[bad_start] = np.nan
     for i in np.flatnonzero(bad_start):
         message[i] = "measurement dropped: the model is invalid at the starting pose"
@@ -416,7 +460,8 @@ def smooth_trajectory(
     if marginals:
         t_m = time.perf_counter()
         # the last iteration's Bayes net: linearized at the final values or one converged step before
-        S = prob.marginals(values, rep.bayes_net if rep.converged and implementation == "vectorized" else None)
+        reuse = rep.converged and implementation == "vectorized" and not marginals_relinearize
+        S = prob.marginals(values, rep.bayes_net if reuse else None)
         rep.bayes_net = None
         cov = S[:, :6, :6].copy()
         if prob.wnoa:
@@ -434,8 +479,9 @@ def smooth_trajectory(
     names = np.array(robot.channel_names)
     flags = np.full(N, "", dtype=object)
     converged = rep.converged
-    for i in range(N) if not converged else np.flatnonzero(dropped.any(axis=1) | prior_only):
-        tok = [f"dropped:{c}" for c in names[dropped[i]]]
+    for i in range(N) if not converged else np.flatnonzero(dropped.any(axis=1) | prior_only | fault_mask.any(axis=1)):
+        tok = [f"{kind}:{c}" for kind, mk in fault_kinds.items() for c in names[mk[i]]]
+        tok += [f"dropped:{c}" for c in names[dropped[i]]]
         if prior_only[i]:
             tok.append("prior_only")
         if not converged:
@@ -455,8 +501,9 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    if psd_note:
-        stop_reason = f"{stop_reason}; {psd_note}"
+    for note in (psd_note, fault_note):
+        if note:
+            stop_reason = f"{stop_reason}; {note}"
     timings["total"] = time.perf_counter() - tic
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
                         twist, tcov, flags, dropped, used_prior, psd_est, timings)
