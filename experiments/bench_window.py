@@ -4,8 +4,8 @@
    and a log that has both (rest, then a swing): the chosen q, the log-likelihood, and the
    accuracy of the linear WNOA smoother (``wnoa_linear_smooth``, an RTS smoother over the DK
    outputs) with each choice, against per-sample DK.
-2. ``estimate_wnoa_psd`` time on a 73,891-sample quasi-static log (median of repeats), beside a
-   same-run baseline (one batch DK pass over the same log).
+2. ``estimate_wnoa_psd`` CPU time on a 73,891-sample quasi-static log (median of repeats),
+   beside a same-run baseline (one single-threaded batch DK pass over the same log).
 3. The window at 100 Hz, default options, on the quasi-static and the swing logs: ms per
    sample with and without marginals beside per-sample DK (``solve_sample``) on the same rows,
    and mean position / orientation errors against batch DK.
@@ -86,19 +86,21 @@ def psd_comparison(robot, logs):
 
 
 def psd_timing(robot, t, Z, repeats):
+    """CPU time (time.process_time; single-threaded work) of estimate_wnoa_psd beside one
+    single-threaded batch DK pass over the same log."""
     term = paper_setting("B-3sigma", robot)
     base, est_t = [], []
     for _ in range(repeats):
-        tic = time.perf_counter()
-        dk = solve_batch(robot, Z, term)
-        base.append(time.perf_counter() - tic)
+        tic = time.process_time()
+        dk = solve_batch(robot, Z, term, workers=1)
+        base.append(time.process_time() - tic)
         for option in ("single", "auto"):
-            tic = time.perf_counter()
+            tic = time.process_time()
             est = estimate_wnoa_psd(t, dk.xyz_rpy, dk.covariance, segments=option)
-            est_t.append((option, time.perf_counter() - tic))
-    print(f"\n2) estimate_wnoa_psd on {t.size} samples (median of {repeats})")
+            est_t.append((option, time.process_time() - tic))
+    print(f"\n2) estimate_wnoa_psd on {t.size} samples (CPU s, median of {repeats})")
     b = float(np.median(base))
-    print(f"   baseline batch DK (same run): {b:.3f} s")
+    print(f"   baseline batch DK, one thread (same run): {b:.3f} s")
     for option in ("single", "auto"):
         m = float(np.median([d for o, d in est_t if o == option]))
         print(f"   {option:>6}: {m:.3f} s ({m / b:.2f}x the batch DK)")
@@ -108,24 +110,26 @@ def psd_timing(robot, t, Z, repeats):
 def window_figures(robot, logs, lag_s):
     term = paper_setting("B-3sigma", robot)
     print(f"\n3) sliding window, lag {lag_s:g} s, default options (WNOA, q from the data, adapted online)")
+    print("   times: CPU ms per sample; ratio = window with marginals / per-sample DK (solve_sample)")
     print(f"{'log':>18} {'N':>6} {'DK/sample ms':>12} {'win ms':>7} {'win+marg ms':>11} {'ratio':>6} "
           f"{'DK pos mm':>9} {'win pos':>8} {'ratio':>6} {'DK ang mrad':>11} {'win ang':>8} {'ratio':>6}  statuses")
     for name, (t, truth, Z) in logs.items():
         # per-sample DK baseline (warm start), timed on the same rows
+        # CPU time (time.process_time) of this single-threaded work: robust to a loaded machine
         guess = pose_from_xyz_rpy(truth[0])
-        tic = time.perf_counter()
+        tic = time.process_time()
         for i in range(Z.shape[0]):
             res = solve_sample(robot, Z[i], guess, term, covariance=True)
             if res.ok:
                 guess = res.world_T_platform
-        dk_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
+        dk_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
         dk = solve_batch(robot, Z, term)
-        tic = time.perf_counter()
+        tic = time.process_time()
         w0 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=False)
-        w_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
-        tic = time.perf_counter()
+        w_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
+        tic = time.process_time()
         w1 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True)
-        wm_ms = (time.perf_counter() - tic) / Z.shape[0] * 1e3
+        wm_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
         e_dk, e_w = mean_err(dk.xyz_rpy, truth), mean_err(w1.xyz_rpy, truth)
         counts = {}
         for s in w1.status:

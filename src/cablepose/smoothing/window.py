@@ -98,7 +98,7 @@ class SlidingWindow:
         alarm_samples: int = 10,
         max_condition: float | None = None,
         min_psd: float = 1e-10,
-        refresh_every: int = 10,
+        refresh_every: int = 50,
         damping_sigma: float | None = 0.1,
     ):
         if not lag_s > 0:
@@ -259,7 +259,7 @@ class SlidingWindow:
         return out
 
     def _measurement_factors(self, ks, poses, Z) -> list:
-        """[(factor or None, status, message, mean whitened chi2)] for samples ``ks`` with
+        """[(factor or None, status, message, unused)] for samples ``ks`` with
         measurements Z (K, m), linearized at ``poses`` (Pose3 list) in one vectorized call."""
         out = [None] * len(ks)
         has = np.isfinite(Z).any(axis=1)
@@ -270,26 +270,27 @@ class SlidingWindow:
             return out
         M = np.array([poses[i].matrix() for i in rows])
         lin = linearize_measurements(self.robot, M, Z[rows], loss=self.loss)
+        n_used = lin.used.sum(axis=1)
+        # condition number of each whitened Jacobian from the eigenvalues of A^T A (batched)
+        ev = np.linalg.eigvalsh(np.einsum("kci,kcj->kij", lin.A, lin.A))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
         for j, i in enumerate(rows):
             if not lin.valid[j]:
                 out[i] = (None, Status.BRIDGED, "measurement dropped: the model is invalid at the predicted pose", np.nan)
                 continue
             used = lin.used[j]
-            n = int(used.sum())
-            A, b = lin.A[j][used], lin.b[j][used]
+            n = int(n_used[j])
             lv = gtsam.Values()
             lv.insert(pose_key(ks[i]), poses[i])
-            factor = gtsam.LinearContainerFactor(gtsam.JacobianFactor(pose_key(ks[i]), A, b, unit_noise(n)), lv)
-            chi2 = float(np.nanmean(lin.u[j] ** 2))
+            jf = gtsam.JacobianFactor(pose_key(ks[i]), lin.A[j][used], lin.b[j][used], unit_noise(n))
+            factor = gtsam.LinearContainerFactor(jf, lv)
             if n < 6:
-                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: {n} residual(s) cannot determine the pose", chi2)
-                continue
-            sv = np.linalg.svd(A, compute_uv=False)
-            cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
-            if cond > self.max_condition:
-                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: rank deficient (condition {cond:.3g})", chi2)
+                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: {n} residual(s) cannot determine the pose", np.nan)
+            elif cond[j] > self.max_condition:
+                out[i] = (factor, Status.PRIOR_ONLY, f"prior_only: rank deficient (condition {cond[j]:.3g})", np.nan)
             else:
-                out[i] = (factor, Status.SMOOTHED, "", chi2)
+                out[i] = (factor, Status.SMOOTHED, "", np.nan)
         return out
 
     def _swap(self, items) -> None:
@@ -455,7 +456,7 @@ class SlidingWindow:
         try:
             dk = solve_batch(self.robot, Z, self.init_termination, X0, covariance=True)
             X = np.where(dk.ok[:, None], dk.xyz_rpy, np.nan)
-            est = estimate_wnoa_psd(tt, X, dk.covariance, segments="single", chain_samples=min(256, tt.size))
+            est = estimate_wnoa_psd(tt, X, dk.covariance, segments="single", chain_samples=min(64, tt.size))
         except ValueError:  # too few solved samples: keep q
             return
         q = np.maximum(est.q, self.min_psd)
@@ -482,7 +483,7 @@ def run_window(
     initial=PAPER_INITIAL_GUESS,
     progress: bool = False,
     covariance: bool = True,
-    marginal_every: int = 25,
+    marginal_every: int = 50,
     block: int = 10,
     **window_options,
 ) -> SmoothResult:
