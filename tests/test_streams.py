@@ -134,6 +134,11 @@ def test_quasi_static_latency(robot):
     np.testing.assert_array_equal(late.measurements[:, n:], plain.clean[:, n:])
     h = predict(robot, rotation_from_rpy(plain.truth[:, 3:]), plain.truth[:, :3], jacobians=False).h
     np.testing.assert_array_equal(plain.measurements, h)
+    mount = (0.01, -0.02, 0.03)
+    mounted = simulate(robot, tr, None, streams=StreamConfig(ahrs_mounting_rpy_rad=mount))
+    np.testing.assert_array_equal(mounted.measurements[:, :2 * n], plain.clean[:, :2 * n])
+    np.testing.assert_allclose(rotation_from_rpy(mounted.measurements[:, 2 * n:]),
+                               rotation_from_rpy(plain.truth[:, 3:]) @ rotation_from_rpy(np.array(mount)), atol=1e-14)
 
 
 def test_stream_settings_are_validated():

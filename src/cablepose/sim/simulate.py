@@ -79,7 +79,8 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
     else:
         if pose_fn is None:
             raise ValueError("streams with latency or an AHRS mounting rotation need pose_fn (the pose at any time)")
-        readings = stream_readings(robot, t, streams, pose_fn, clean_at_t=clean)
+        readings = stream_readings(robot, t, streams, pose_fn, clean_at_t=clean,
+                                   pose_at_t=(rotation_from_rpy(X[:, 3:]), X[:, :3]))
     truth: dict = {}
     Z = apply_errors(robot, errors, t, readings, tensions_n, seed, truth=truth)
     Z = apply_rates(robot, t, Z, streams)

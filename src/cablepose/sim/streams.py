@@ -107,15 +107,23 @@ def report_rows(t, rate_hz: float | None) -> np.ndarray:
 
 
 def stream_readings(robot: Robot, t, config: StreamConfig, pose_fn: PoseFunction,
-                    clean_at_t: np.ndarray | None = None) -> np.ndarray:
+                    clean_at_t: np.ndarray | None = None, pose_at_t=None) -> np.ndarray:
     """Error-free readings (N, m) of every stream at the row times ``t``: each stream's
     channels from the true pose at t - latency (``pose_fn``), the attitude through the AHRS
     mounting. Every row is filled (rates are applied later by :func:`apply_rates`, after the
     error models). ``clean_at_t``: the model values at ``t`` if already known (reused for
-    streams with zero latency when there is no mounting rotation)."""
+    streams with zero latency when there is no mounting rotation); ``pose_at_t``: the true
+    (world_R_platform, world_p_platform) at ``t`` if already known (used for zero latency)."""
     t = np.asarray(t, dtype=float)
     out = np.full((t.size, robot.n_channels), np.nan)
     cache: dict[float, np.ndarray] = {}
+    poses: dict[float, tuple] = {} if pose_at_t is None else {0.0: pose_at_t}
+
+    def pose(d: float):
+        if d not in poses:
+            poses[d] = pose_fn(t - d)
+        return poses[d]
+
     for name in STREAMS:
         st = config.stream(name)
         sl = _channels(robot, name)
@@ -126,7 +134,7 @@ def stream_readings(robot: Robot, t, config: StreamConfig, pose_fn: PoseFunction
         d = st.latency_s
         if name != "attitude" or not mounted:
             if d not in cache:
-                R, p = pose_fn(t - d)
+                R, p = pose(d)
                 h = np.full((t.size, robot.n_channels), np.nan)
                 ok = np.isfinite(p).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
                 if ok.any():
@@ -134,7 +142,7 @@ def stream_readings(robot: Robot, t, config: StreamConfig, pose_fn: PoseFunction
                 cache[d] = h
             out[:, sl] = cache[d][:, sl]
         else:
-            R, _ = pose_fn(t - d)
+            R, _ = pose(d)
             ok = np.isfinite(R).all(axis=(1, 2))
             att = np.full((t.size, 3), np.nan)
             att[ok] = rpy_from_rotation(R[ok] @ config.platform_R_ahrs)
