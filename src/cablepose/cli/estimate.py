@@ -421,7 +421,7 @@ def add_parser(sub) -> None:
                     "Options may also come from a TOML file (--config); flags on the command line win.")
     _PARSER[:] = [e]
     e.add_argument("log", nargs="+", help="log file(s) (.csv or .parquet; the columns of the README's "
-                                          "'Data files' section, or mapped by --log-format)")
+                                          "'Bring your own log' section, or mapped by --log-format)")
     e.add_argument("--config", default=None, metavar="TOML",
                    help="run configuration: any option below as 'name = value' (e.g. k-sigma = 3); flags override it")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
