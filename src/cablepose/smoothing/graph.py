@@ -322,15 +322,17 @@ def gauss_newton(
         bar = tqdm(total=max_iterations, desc=desc, unit="iter")
     try:
         while rep.iterations < max_iterations:
+            rep.bayes_net = None  # free the previous linear system before building the next one
             gfg = linearize(values)
             try:
                 # sequential elimination in the given (chain) order is faster than multifrontal here
                 if ordering is not None:
-                    rep.bayes_net = None
                     rep.bayes_net = gfg.eliminateSequential(ordering)
+                    del gfg  # the Bayes net holds what is needed: keep one linear system in memory
                     delta = rep.bayes_net.optimize()
                 else:
                     delta = gfg.optimize()
+                    del gfg
             except RuntimeError as exc:  # GTSAM: "Indeterminate linear system"
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 rep.stop_reason = f"linear solve failed: {first}"

@@ -431,6 +431,7 @@ def smooth_trajectory(
             break
         dropped |= out
         Zg = np.where(out, np.nan, Zg)
+        rep.bayes_net = None  # re-solving: free this solve's linear system first
         if psd_est is not None and rnd == 0:
             # the outliers also inflated the q chosen from DK: re-solve DK on the rows that lost a
             # channel (from the smoother's poses) and choose q again
