@@ -188,7 +188,7 @@ def test_small_swing_frequencies_match_the_linearized_model(robot, undamped):
 def test_driven_winches_track_the_path_and_leave_a_residual_swing(robot):
     t_plan, C = trapezoidal_profile([[0.0, 0.0, 0.5], [0.3, 0.0, 0.5]], 0.3, 1.0, 100.0, dwell_s=1.0)
     tr = Trajectory(t_plan, C, {"kind": "test"})
-    sim = D.simulate_driven(robot, tr, 200.0)
+    sim = D.simulate_driven(robot, tr, 100.0)
     st = solve_statics(robot, C)
     X, t = sim.truth, sim.t
     at_rest = t < 1.0
