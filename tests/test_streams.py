@@ -172,6 +172,8 @@ def test_cli_swing_with_streams(robot, tmp_path, capsys):
     (["--ahrs-rate", "200"], "exceeds the log rate"),
     (["--rtol", "1e-8"], "dynamic simulations only"),
     (["--ahrs-latency-ms", "-1"], "must be >= 0"),
+    (["--trajectory", "swing", "--center-xyz-m", "0.6", "-0.6", "0.25", "--duration", "1"],
+     "not in the static workspace"),
 ])
 def test_cli_refuses_bad_options(tmp_path, capsys, argv, message):
     out = tmp_path / "x.csv"

@@ -89,17 +89,32 @@ def cmd_simulate(args) -> int:
     if args.plot:
         check_output_path(args.plot, suffixes=(".png",), option="--plot")
 
-    import numpy as np
-
     from cablepose.models.robot import load_robot
     from cablepose.sim.errors import load_errors
-    from cablepose.sim.simulate import save_simulation, simulate
 
     robot = load_robot(args.robot)
     errors = load_errors(robot, args.errors)
     streams = _streams(args)
     say = (lambda *a, **k: None) if args.quiet else print
     t0 = time.perf_counter()
+    try:
+        sim = _run(args, robot, errors, streams)
+    except RuntimeError as exc:
+        from cablepose.sim.dynamics import DynamicsError
+
+        if isinstance(exc, DynamicsError):  # caused by the options (start pose, amplitudes, path)
+            raise ConfigError(f"dynamic simulation: {exc}") from exc
+        raise
+    elapsed = time.perf_counter() - t0
+    _report(args, robot, sim, elapsed, say)
+    return 0
+
+
+def _run(args, robot, errors, streams):
+    import numpy as np
+
+    from cablepose.sim.simulate import simulate
+
     dyn_kw = {}
     if args.method is not None:
         dyn_kw["method"] = args.method
@@ -127,7 +142,14 @@ def cmd_simulate(args) -> int:
     else:
         tr = _trajectory_quasi_static(args)
         sim = simulate(robot, tr, errors, seed=args.seed, streams=streams)
-    elapsed = time.perf_counter() - t0
+    return sim
+
+
+def _report(args, robot, sim, elapsed, say) -> None:
+    import numpy as np
+
+    from cablepose.sim.simulate import save_simulation
+
     sim.metadata["command"] = "cablepose simulate " + " ".join(getattr(args, "_argv", []) or [])
     save_simulation(robot, sim, args.out)
     md = sim.metadata
@@ -154,7 +176,6 @@ def cmd_simulate(args) -> int:
                               f"seed {args.seed}",
                         measurements=sim.measurements, clean=sim.clean, channel_names=robot.channel_names)
         say(f"wrote {args.plot}")
-    return 0
 
 
 def add_parser(sub) -> None:

@@ -609,15 +609,18 @@ def linearized_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CablePara
 # ----------------------------------------------------------------------------- regimes
 
 def _equilibrium(robot: Robot, controlled, params: CableParameters):
+    where = ", ".join(f"{v:.4g}" for v in np.ravel(np.asarray(controlled, dtype=float)))
+    where = f"({where}) (x, y, z in m, yaw in rad)"
     st = solve_statics(robot, np.atleast_2d(controlled))
     if not st.converged[0]:
-        raise DynamicsError(f"statics did not converge at the start pose {list(np.ravel(controlled))}")
+        raise DynamicsError(f"statics did not converge at the start pose {where}")
     X = st.xyz_rpy[0]
     R = rotation_from_rpy(X[3:])
     lengths = cable_kinematics(robot, R, X[:3], jacobians=False).length_m[0]
     tau = st.tensions_n[0]
     if np.any(tau <= 0):
-        raise DynamicsError(f"the start pose {list(np.ravel(controlled))} needs a slack cable (tensions {tau})")
+        raise DynamicsError(f"the start pose {where} is not in the static workspace: it needs a cable to push "
+                            f"(statics tensions {np.round(tau, 2).tolist()} N)")
     return X, rest_lengths_for(lengths, tau, params.axial_stiffness_n), tau
 
 
