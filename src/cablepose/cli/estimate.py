@@ -41,9 +41,13 @@ def _prior(args):
                        psd_rot=None if psd is None else psd[0], psd_trans=None if psd is None else psd[1])
 
 
-def _dk_termination(args, term):
-    """The trust options that live in the termination (--min-iterations, --max-std)."""
+def _dk_termination(args, term, mode: str = "dk"):
+    """The trust options that live in the termination (--min-iterations, --max-std). The
+    smoothers judge their own rows: their starting DK gets no std limit (with sensors sl every
+    DK row is poorly determined, yet a fine start)."""
     changes = {}
+    if mode not in ("dk", "batch"):
+        changes.update(max_position_std_m=math.inf, max_rotation_std_rad=math.inf)
     if getattr(args, "min_iterations", None) is not None:
         changes["min_iterations"] = args.min_iterations
     if getattr(args, "max_std", None) is not None:
@@ -67,6 +71,18 @@ def _dk_options(args) -> dict:
     return opts
 
 
+def _honest(robot, traj, term, args):
+    """Honest std (dk, batch): the log's variance factors, poorly_determined re-check, flag
+    no_redundancy; returns (trajectory, note)."""
+    from cablepose.solvers.honest import honest_std, mark_no_redundancy
+
+    if getattr(args, "no_std_inflation", False):
+        return mark_no_redundancy(traj), ""
+    traj, factors = honest_std(robot, traj, term)
+    big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
+    return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
+
+
 def _add_trust_options(e) -> None:
     g = e.add_argument_group("plausibility and robustness (dk, batch)")
     g.add_argument("--min-iterations", type=nonnegative_int, default=1,
@@ -74,7 +90,10 @@ def _add_trust_options(e) -> None:
                         "repeats the previous one; 0: the paper's exact Algorithms 1 and 2)")
     g.add_argument("--max-std", type=positive_float, nargs=2, default=None, metavar=("CM", "DEG"),
                    help="a converged pose whose own position / rotation std exceeds these is 'poorly_determined', "
-                        "not a solution (default 5 cm, 15 deg)")
+                        "not a solution (default 1.67 cm, 1.67 deg: 3 std inside 5 cm / 5 deg)")
+    g.add_argument("--no-std-inflation", action="store_true",
+                   help="report the std from the robot file's sigmas only (default: sigmas inflated, never "
+                        "deflated, by the log's robust a-posteriori variance factor per channel)")
     g.add_argument("--no-plausibility", action="store_true",
                    help="skip the physical plausibility check (cables leave the pulleys downward, platform inside "
                         "the robot's workspace box) and its re-seeding")
@@ -89,7 +108,7 @@ def run_estimate(robot, log, args, mode: str):
     """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
     from cablepose.io.estimates import result_frame
 
-    term = _dk_termination(args, _termination(args, robot))
+    term = _dk_termination(args, _termination(args, robot), mode)
     progress = not args.quiet
     t0 = time.perf_counter()
     note = ""
@@ -104,6 +123,7 @@ def run_estimate(robot, log, args, mode: str):
 
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
                                guess_stride=args.guess_stride, t=log.t, **_dk_options(args))
+        traj, note = _honest(robot, traj, term, args)
         elapsed = time.perf_counter() - t0
         return result_frame(robot, log.t, traj, mode), elapsed, note
     if mode == "smooth":

@@ -444,9 +444,10 @@ def solve_trajectory(
             elif last.ok:
                 reseed = forced[i]
                 guess = last.world_T_platform
-            elif last.status is Status.POORLY_DETERMINED:  # not a failure: warm start from the last solution
+            elif last.status is Status.POORLY_DETERMINED:  # not a failure: warm start from its pose
+                # (with sensors sl every row may be poorly determined; the last ok pose could be far behind)
                 reseed = forced[i]
-                guess = last_good
+                guess = last.world_T_platform
             else:
                 reseed = True
                 guess = last_good

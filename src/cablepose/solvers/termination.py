@@ -32,6 +32,9 @@ __all__ = [
     "STATUS_BY_CODE",
     "std_too_large",
     "stop_code",
+    "ACCURACY_POSITION_M",
+    "ACCURACY_ROTATION_RAD",
+    "STD_BOUND_K",
 ]
 
 #: The paper's first-sample guess zeta_0 = [x, y, z (m), roll, pitch, yaw (rad)].
@@ -80,6 +83,12 @@ SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, St
 #: Statuses whose rows carry a (finite) pose: the solutions and the smoothers' prior-only rows.
 WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY, Status.POORLY_DETERMINED}
 
+#: Accuracy a solution must have with :data:`STD_BOUND_K`-sigma confidence to be ``ok``
+#: (issue 7: no row with an ok status more than 5 cm / 5 deg from the truth).
+ACCURACY_POSITION_M = 0.05
+ACCURACY_ROTATION_RAD = float(np.deg2rad(5.0))
+STD_BOUND_K = 3.0
+
 # Integer codes for the vectorized rule; 0 = keep iterating.
 _CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]
 STATUS_BY_CODE = {i: s for i, s in enumerate(_CODES) if s is not None}
@@ -102,11 +111,15 @@ class Termination:
     #: previous solution (no sample-and-hold staircase); 0: the paper's exact Algorithms 1 and 2.
     min_iterations: int = 1
     #: A converged pose whose own std (sqrt of the trace of the tangent covariance blocks) exceeds
-    #: these is ``poorly_determined``, not a solution. Defaults: 5 cm and 15 deg, above the
-    #: largest std of any sensor set on the paper path with realistic errors (sl: 4.1 cm,
-    #: 10.1 deg), below that of the li rows of an IMU yaw dropout that err by > 5 cm (>= 5.4 cm).
-    max_position_std_m: float = 0.05
-    max_rotation_std_rad: float = float(np.deg2rad(15.0))
+    #: these is ``poorly_determined``, not a solution. Defaults: :data:`STD_BOUND_K` = 3 std inside
+    #: the accuracy :data:`ACCURACY_POSITION_M` = 5 cm / :data:`ACCURACY_ROTATION_RAD` = 5 deg
+    #: (1.67 cm, 1.67 deg). Measured (batch DK, set B 3 sigma, 100 Hz, paper path and swing,
+    #: table3 Gaussian and realistic errors): sli and li std 0.34-0.38 cm / 0.49 deg (rejects 0.0 %
+    #: of clean rows, 0.2-0.3 % of realistic ones: IMU dropouts with 6 residuals, which err by
+    #: up to 10 deg), sl 2.2 cm / 7-10 deg on every regime, clean data included: sl cannot
+    #: determine the orientation to 5 deg, and its std says so honestly (errors 0.7-0.9 of it).
+    max_position_std_m: float = ACCURACY_POSITION_M / STD_BOUND_K
+    max_rotation_std_rad: float = ACCURACY_ROTATION_RAD / STD_BOUND_K
 
     def __post_init__(self):
         if (self.residual_norm_tol is None) == (self.residual_tol is None):

@@ -1,0 +1,152 @@
+"""Honest pose std for DK and batch DK: a-posteriori variance factors per channel.
+
+The covariance (J^T Q^-1 J)^-1 (paper eq. 12) is only as honest as the robot file's channel
+sigmas. Sensor biases, stiction and AHRS errors that the file does not model make the real
+errors larger than the sigmas say. The residuals of the whole log measure that: for a channel
+j in a sample with redundancy (more residuals than the 6 unknowns), the whitened residual
+e_j = r_j / sigma_j has variance (1 - h_jj) s_j^2, where h_jj is the leverage (diagonal of the
+whitened hat matrix J (J^T J)^-1 J^T) and s_j^2 the channel's a-posteriori variance factor
+(1 when the file's sigma is right). A robust estimate over the log,
+
+    s_j^2 = median_i( e_ij^2 / (1 - h_ij,jj) ) / median(chi2_1),
+
+is used to inflate the sigmas, sigma_j * max(1, s_j) -- never deflated below the file -- and the
+covariance is recomputed at each solution with the inflated sigmas. A pose whose inflated std
+exceeds the termination's limits is then ``poorly_determined``. Measured on the paper path and a
+fast swing (100 Hz): s_j = 0.98-1.03 on every channel with table3 Gaussian errors (the file's
+sigmas are right, nothing changes); 1.0-3.9 with ``realistic`` errors.
+
+A sample with exactly 6 residuals has no redundancy: nothing checks it (its residuals are zero
+whatever the errors). It carries the flag ``no_redundancy`` (see :func:`mark_no_redundancy`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from cablepose.models.measurements import predict
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.solvers.termination import Status, Termination, std_too_large
+
+__all__ = ["MEDIAN_CHI2_1", "MIN_ROWS", "variance_factors", "inflated_covariance", "honest_std",
+           "mark_no_redundancy", "NO_REDUNDANCY"]
+
+#: median of the chi-square distribution with 1 degree of freedom
+MEDIAN_CHI2_1 = 0.454936423119572
+#: a channel needs at least this many redundant solved rows for its factor (else 1)
+MIN_ROWS = 30
+#: flag of a row solved from exactly 6 residuals
+NO_REDUNDANCY = "no_redundancy"
+
+
+def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    pred = predict(robot, rotation_from_rpy(xyz_rpy[:, 3:]), xyz_rpy[:, :3])
+    J = pred.J * (used / sigma)[..., None]
+    J[~used] = 0.0
+    return J
+
+
+def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, ok: np.ndarray,
+                     min_rows: int = MIN_ROWS) -> np.ndarray:
+    """(m,) robust a-posteriori std factors s_j >= 1 of the channels (module docstring), from the
+    rows with a pose (``ok``: (N,) bool) and more than 6 residuals. ``residuals`` (N, m) in channel
+    units, NaN = not in the problem. A channel with fewer than ``min_rows`` such rows gets 1."""
+    X = np.asarray(xyz_rpy, dtype=float)
+    r = np.asarray(residuals, dtype=float)
+    used = np.isfinite(r)
+    rows = np.asarray(ok, dtype=bool) & (used.sum(axis=1) > 6) & np.isfinite(X).all(axis=1)
+    m = r.shape[1]
+    out = np.ones(m)
+    if not rows.any():
+        return out
+    sigma = robot.channel_std
+    u = used[rows]
+    J = _whitened_jacobians(robot, X[rows], u, sigma)
+    H = J.transpose(0, 2, 1) @ J
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return out
+    h = np.einsum("nki,nij,nkj->nk", J, Hi, J)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        e2 = np.where(u, (r[rows] / sigma) ** 2 / (1.0 - h), np.nan)
+    e2[~(h < 0.999)] = np.nan  # a channel the fit passes through carries no information on its noise
+    for j in range(m):
+        v = e2[:, j]
+        v = v[np.isfinite(v)]
+        if v.size >= min_rows:
+            out[j] = max(1.0, float(np.sqrt(np.median(v) / MEDIAN_CHI2_1)))
+    return out
+
+
+def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) tangent covariances (J^T Q^-1 J)^-1 at the poses with the channel sigmas times
+    ``factors`` (NaN where a pose is not finite or the problem is singular)."""
+    X = np.asarray(xyz_rpy, dtype=float)
+    N = X.shape[0]
+    cov = np.full((N, 6, 6), np.nan)
+    fin = np.isfinite(X).all(axis=1)
+    if not fin.any():
+        return cov
+    J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
+    H = J.transpose(0, 2, 1) @ J
+    good = np.linalg.matrix_rank(H) == 6
+    idx = np.flatnonzero(fin)[good]
+    if idx.size:
+        C = np.linalg.inv(H[good])
+        cov[idx] = 0.5 * (C + C.transpose(0, 2, 1))
+    return cov
+
+
+def mark_no_redundancy(traj):
+    """Add the flag ``no_redundancy`` to every row with a pose solved from exactly 6 residuals."""
+    from cablepose.solvers.dk import add_flag
+
+    n_res = np.isfinite(np.asarray(traj.residuals, dtype=float)).sum(axis=1)
+    rows = np.flatnonzero((n_res == 6) & np.array([s.has_pose for s in traj.status], dtype=bool))
+    if not rows.size:
+        return traj
+    flags = np.array(traj.flags, copy=True)
+    for q in rows:
+        flags[q] = add_flag(flags[q], NO_REDUNDANCY)
+    return replace(traj, flags=flags)
+
+
+def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray | None = None):
+    """(trajectory, factors): ``traj`` with covariances recomputed from the log's variance
+    factors (:func:`variance_factors`, or the given ``factors``; each clipped to >= 1), solutions
+    whose std now exceeds the termination's limits made ``poorly_determined`` (pose and std kept,
+    message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
+    Rows without a covariance (``covariance=False`` runs) are left as they are."""
+    traj = mark_no_redundancy(traj)
+    res = np.asarray(traj.residuals, dtype=float)
+    ok = traj.ok
+    has = np.array([s.has_pose for s in traj.status], dtype=bool)
+    if factors is None:  # poorly determined rows' residuals tell the noise as well as the solutions'
+        factors = variance_factors(robot, traj.xyz_rpy, res, has)
+    factors = np.maximum(1.0, np.asarray(factors, dtype=float))
+    has &= np.isfinite(np.asarray(traj.covariance)).reshape(len(has), -1).all(axis=1)
+    if np.all(factors == 1.0) or not has.any():
+        return traj, factors
+    rows = np.flatnonzero(has)
+    cov = np.array(traj.covariance, copy=True)
+    new = inflated_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors)
+    fine = np.isfinite(new).reshape(rows.size, -1).all(axis=1)
+    cov[rows[fine]] = new[fine]
+    status = np.array(traj.status, copy=True)
+    message = np.array(traj.message, copy=True)
+    sel = rows[fine]
+    okm = ok[sel]
+    vague = sel[okm][std_too_large(termination, new[fine][okm])]
+    worst = ", ".join(f"{robot.channel_names[j]} x{factors[j]:.2g}" for j in np.argsort(-factors)[:3]
+                      if factors[j] > 1.0)
+    for q in vague:
+        d = np.diag(cov[q])
+        status[q] = Status.POORLY_DETERMINED
+        msg = (f"converged but poorly determined: position std {100 * np.sqrt(d[3:].sum()):.3g} cm, rotation std "
+               f"{np.rad2deg(np.sqrt(d[:3].sum())):.3g} deg with the log's variance factors ({worst})")
+        message[q] = f"{message[q]}; {msg}" if message[q] else msg
+    return replace(traj, covariance=cov, status=status, message=message), factors
