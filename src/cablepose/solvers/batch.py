@@ -110,6 +110,7 @@ def solve_batch(
     loss=DEFAULT_LOSS,
     faults: FaultSettings | None = FaultSettings(),
     t=None,
+    kernel: str | None = None,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -127,8 +128,12 @@ def solve_batch(
     one-channel factors in :func:`~cablepose.solvers.dk.solve_sample`).
     ``faults``, ``t``: fault detection and the per-sample gate, as in
     :func:`~cablepose.solvers.dk.solve_trajectory` (only the rows the gate hits are solved again).
+    ``kernel``: ``"numba"`` (the compiled Gauss-Newton of :mod:`cablepose.solvers.kernels`, for
+    unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12) or None: numba when
+    it is importable.
     """
     loss = as_loss(loss)
+    kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
     report = None
@@ -141,7 +146,7 @@ def solve_batch(
         X0 = np.asarray(initial, dtype=float)
         ls = loss if not loss.active else RobustLoss()
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
-                            plausibility=plausibility, loss=ls, faults=None)
+                            plausibility=plausibility, loss=ls, faults=None, kernel=kernel)
         report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy)
         Z = report.apply(Z)
         redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
@@ -150,9 +155,9 @@ def solve_batch(
             start = first.xyz_rpy[redo]
             start = np.where(np.isfinite(start).all(axis=1, keepdims=True), start, X0[redo])
             again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
-                                plausibility=plausibility, loss=loss, faults=None)
+                                plausibility=plausibility, loss=loss, faults=None, kernel=kernel)
             out = _assign(first, redo, again)
-        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate)
+        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
         _merge_report(out, report)
         return out
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
@@ -167,15 +172,25 @@ def solve_batch(
     # blocks of rows keep every temporary small (reused memory, no page faults on big arrays)
     blocks = [slice(a, min(N, a + _BLOCK)) for a in range(0, N, _BLOCK)] or [slice(0, 0)]
     if workers == 1 or len(blocks) == 1:
-        parts = [_solve_rows(robot, Z[b], termination, X0[b], covariance, loss) for b in blocks]
+        parts = [_solve_rows(robot, Z[b], termination, X0[b], covariance, loss, kernel) for b in blocks]
     else:
         with ThreadPoolExecutor(workers) as pool:
-            parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance, loss), blocks))
+            parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance, loss, kernel),
+                                  blocks))
     out = parts[0] if len(parts) == 1 else DKTrajectory(
         *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
     if plausibility is not None:
-        out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss)
+        out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
     return out
+
+
+def _resolve_kernel(kernel: str | None) -> str:
+    """``"numba"`` or ``"numpy"``; None: numba when it is importable (see ``solve_batch``)."""
+    if kernel == "numpy":
+        return kernel
+    from cablepose.solvers.kernels import resolve
+
+    return resolve(kernel)
 
 
 def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None) -> DKTrajectory:
@@ -187,7 +202,7 @@ def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None) -
     return DKTrajectory(**cols)
 
 
-def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate) -> DKTrajectory:
+def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None) -> DKTrajectory:
     """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`."""
     if gate is None:
         return out
@@ -204,7 +219,7 @@ def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate)
             break
         Zr = Z[rows].copy()
         Zr[np.arange(rows.size), j[rows]] = np.nan
-        again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss)
+        again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)
         good = np.array([s.has_pose for s in again.status], dtype=bool)
         flags = np.array(out.flags, copy=True)
         message = np.array(out.message, copy=True)
@@ -229,7 +244,8 @@ def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate)
     return replace(out, flags=flags, message=message)
 
 
-def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check, loss) -> DKTrajectory:
+def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check, loss,
+                          kernel=None) -> DKTrajectory:
     has = np.array([s.has_pose for s in out.status], dtype=bool)
     codes = np.zeros(len(has), dtype=np.int64)
     if has.any():
@@ -242,7 +258,7 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
     fresh = seed_ok & ~np.all(np.isclose(seeds, X0[bad]), axis=1)
     if fresh.any():
         rows = bad[fresh]
-        again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance, loss)
+        again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance, loss, kernel)
         has2 = np.array([s.has_pose for s in again.status], dtype=bool)
         codes2 = np.zeros(rows.size, dtype=np.int64)
         if has2.any():
@@ -304,7 +320,7 @@ def _inverse_and_rank(H: np.ndarray, limit: float):
 
 
 def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
-                loss: RobustLoss = RobustLoss()) -> DKTrajectory:
+                loss: RobustLoss = RobustLoss(), kernel: str | None = None) -> DKTrajectory:
     N, m = Z.shape
     std = robot.channel_std
     inv_std = 1.0 / std
@@ -326,6 +342,14 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
     code_out[few] = _TOO_FEW
 
     act = np.flatnonzero(~inf_rows & ~few)
+    if not loss.active and _resolve_kernel(kernel) == "numba":  # the compiled loop, equal to the one below
+        from cablepose.solvers.kernels import gauss_newton_rows
+
+        g = gauss_newton_rows(robot, Z, termination, X0, covariance)
+        code_out, iterations, cost, grad_norm, step_norm = (g[c] for c in ("code", "iterations", "cost", "grad_norm",
+                                                                           "step_norm"))
+        condition, res_out, cov_out, X_out = g["condition"], g["residuals"], g["covariance"], g["xyz_rpy"]
+        act = act[:0]
     R = rotation_from_rpy(X0[act, 3:])
     p = X0[act, :3].copy()
     k = 0

@@ -1,0 +1,472 @@
+"""Compiled (numba) kernels of the direct-kinematics hot paths, equal to the numpy reference.
+
+* :func:`pose_model` - h(zeta), its Jacobian w.r.t. the Pose3 tangent [omega, v] and the
+  valid mask at one pose: cable lengths (eq. 3), swivel angles (eq. 1) through the tangency
+  angles (eq. 2), and roll/pitch/yaw. The same formulas, in the same order of operations, as
+  :func:`cablepose.models.kinematics.cable_kinematics` and
+  :func:`cablepose.models.measurements.predict` (the reference; tests hold them equal).
+* :func:`gauss_newton_rows` - the whole batch Gauss-Newton of
+  :func:`cablepose.solvers.batch._solve_rows` (eq. 12 on the tangent with GTSAM's retract,
+  :func:`cablepose.models.lie.retract`; the ITC rule of
+  :func:`cablepose.solvers.termination.stop_codes`; the cheap 1-norm rank bracket with exact
+  eigenvalues only where needed; the covariance (J^T Q^-1 J)^-1 and the std limits), one row
+  at a time without temporaries. Unweighted least squares only (no robust loss: the numpy path
+  serves those).
+
+Import this module lazily (it imports numba: ``cablepose --help`` must not pay for it); the
+functions are compiled once per machine (``cache=True``). :func:`available` says whether
+numba can be imported.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cablepose.models.robot import Robot
+
+__all__ = ["available", "resolve", "pose_model", "gauss_newton_rows", "KERNELS"]
+
+KERNELS = ("numba", "numpy")
+
+
+def available() -> bool:
+    """True when numba can be imported (the compiled kernels can run)."""
+    return numba is not None
+
+
+def resolve(kernel: str | None) -> str:
+    """``None`` -> ``"numba"`` when numba is importable, else ``"numpy"``; validates the name."""
+    if kernel is None:
+        return "numba" if available() else "numpy"
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel: expected one of {KERNELS} or None, got {kernel!r}")
+    if kernel == "numba" and not available():
+        raise ValueError("kernel='numba' needs the numba package (pip install 'numba>=0.59'); use kernel='numpy'")
+    return kernel
+
+
+def _geometry(robot: Robot):
+    ax = np.asarray(robot.pulley_axes_world, dtype=float)
+    c = np.ascontiguousarray
+    return (c(robot.attachments_m, dtype=float), c(robot.entry_points_m, dtype=float), c(ax[:, 0]), c(ax[:, 1]),
+            c(ax[:, 2]), c(robot.radii_m, dtype=float))
+
+
+try:
+    import numba
+except ImportError:  # the numpy path serves everything
+    numba = None
+
+
+def _compiled():
+    if numba is None:
+        raise ValueError("kernel='numba' needs the numba package (pip install 'numba>=0.59'); use kernel='numpy'")
+    return model_one, rows
+
+
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def model(R, p, A, D, X, Y, Zx, rad, h, J, valid):
+        """h (m,), J (m, 6) and valid (m,) at the pose (R, p): eqs. 1-3 and the attitude."""
+        n = A.shape[0]
+        pi = np.pi
+        for i in range(n):
+            a0 = p[0] + R[0, 0] * A[i, 0] + R[0, 1] * A[i, 1] + R[0, 2] * A[i, 2]
+            a1 = p[1] + R[1, 0] * A[i, 0] + R[1, 1] * A[i, 1] + R[1, 2] * A[i, 2]
+            a2 = p[2] + R[2, 0] * A[i, 0] + R[2, 1] * A[i, 1] + R[2, 2] * A[i, 2]
+            h0, h1, h2 = a0 - D[i, 0], a1 - D[i, 1], a2 - D[i, 2]
+            rx = h0 * X[i, 0] + h1 * X[i, 1] + h2 * X[i, 2]
+            ry = h0 * Y[i, 0] + h1 * Y[i, 1] + h2 * Y[i, 2]
+            rz = h0 * Zx[i, 0] + h1 * Zx[i, 1] + h2 * Zx[i, 2]
+            r = rad[i]
+            sigma = np.arctan2(ry, rx)
+            ru = np.hypot(rx, ry)
+            cs, sn = rx / ru, ry / ru
+            t = rz / ru
+            disc = t * t + 1.0 - 2.0 * r / ru
+            ok = (ru > 0) and (disc > 0) and np.isfinite(disc)
+            S = np.sqrt(disc) if ok else np.nan
+            q = t + S
+            psi = 2.0 * np.arctan(q)
+            u0 = cs * X[i, 0] + sn * Y[i, 0]
+            u1 = cs * X[i, 1] + sn * Y[i, 1]
+            u2 = cs * X[i, 2] + sn * Y[i, 2]
+            cpsi, spsi = np.cos(psi), np.sin(psi)
+            k_u = r * (1.0 + cpsi)
+            k_z = r * spsi
+            b0 = D[i, 0] + k_u * u0 + k_z * Zx[i, 0]
+            b1 = D[i, 1] + k_u * u1 + k_z * Zx[i, 1]
+            b2 = D[i, 2] + k_u * u2 + k_z * Zx[i, 2]
+            e0, e1, e2 = a0 - b0, a1 - b1, a2 - b2
+            L = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            h[i] = r * (pi - psi) + L
+            h[n + i] = sigma if ok else np.nan
+            valid[i] = ok
+            valid[n + i] = ok
+            ru2 = ru * ru
+            # gradients w.r.t. a_i of l_i (the wrapped-arc term cancels) and sigma_i; the Jacobian
+            # rows are g^T da/dxi = [a' x g_b, g_b] with g_b = R^T g
+            for k in range(2):
+                if k == 0:
+                    g0, g1, g2 = e0 / L, e1 / L, e2 / L
+                else:
+                    g0 = (rx * Y[i, 0] - ry * X[i, 0]) / ru2
+                    g1 = (rx * Y[i, 1] - ry * X[i, 1]) / ru2
+                    g2 = (rx * Y[i, 2] - ry * X[i, 2]) / ru2
+                gb0 = g0 * R[0, 0] + g1 * R[1, 0] + g2 * R[2, 0]
+                gb1 = g0 * R[0, 1] + g1 * R[1, 1] + g2 * R[2, 1]
+                gb2 = g0 * R[0, 2] + g1 * R[1, 2] + g2 * R[2, 2]
+                row = i + k * n
+                J[row, 0] = A[i, 1] * gb2 - A[i, 2] * gb1
+                J[row, 1] = A[i, 2] * gb0 - A[i, 0] * gb2
+                J[row, 2] = A[i, 0] * gb1 - A[i, 1] * gb0
+                J[row, 3] = gb0
+                J[row, 4] = gb1
+                J[row, 5] = gb2
+        # attitude (rotations.rpy_from_rotation, rpy_jacobian)
+        roll = np.arctan2(R[2, 1], R[2, 2])
+        pitch = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+        o = 2 * n
+        h[o], h[o + 1], h[o + 2] = roll, pitch, yaw
+        cp = np.cos(pitch)
+        ok = np.abs(cp) > 1e-9
+        valid[o] = ok
+        valid[o + 1] = ok
+        valid[o + 2] = ok
+        cr, sr = np.cos(roll), np.sin(roll)
+        tp = np.tan(pitch)
+        inv_cp = 1.0 / cp
+        for j in range(6):
+            J[o, j] = 0.0
+            J[o + 1, j] = 0.0
+            J[o + 2, j] = 0.0
+        J[o, 0] = 1.0
+        J[o, 1] = sr * tp
+        J[o, 2] = cr * tp
+        J[o + 1, 1] = cr
+        J[o + 1, 2] = -sr
+        J[o + 2, 1] = sr * inv_cp
+        J[o + 2, 2] = cr * inv_cp
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def model_one(R, p, A, D, X, Y, Zx, rad):
+        m = 2 * A.shape[0] + 3
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        model(R, p, A, D, X, Y, Zx, rad, h, J, valid)
+        return h, J, valid
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def inverse(H, Hi, W):
+        """H^-1 by Gauss-Jordan with partial pivoting (workspace W (6, 12)); NaN when singular."""
+        for i in range(6):
+            for j in range(6):
+                W[i, j] = H[i, j]
+                W[i, 6 + j] = 1.0 if i == j else 0.0
+        for c in range(6):
+            piv = c
+            best = np.abs(W[c, c])
+            for i in range(c + 1, 6):
+                if np.abs(W[i, c]) > best:
+                    best = np.abs(W[i, c])
+                    piv = i
+            if not best > 0.0:
+                Hi[:, :] = np.nan
+                return False
+            if piv != c:
+                for j in range(12):
+                    W[c, j], W[piv, j] = W[piv, j], W[c, j]
+            d = W[c, c]
+            for j in range(12):
+                W[c, j] /= d
+            for i in range(6):
+                if i != c:
+                    fct = W[i, c]
+                    if fct != 0.0:
+                        for j in range(12):
+                            W[i, j] -= fct * W[c, j]
+        for i in range(6):
+            for j in range(6):
+                Hi[i, j] = W[i, 6 + j]
+        return True
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def exact_condition(H):
+        for i in range(6):
+            for j in range(6):
+                if not np.isfinite(H[i, j]):
+                    return np.inf
+        ev = np.linalg.eigvalsh(H)
+        return np.sqrt(ev[5] / ev[0]) if ev[0] > 0 else np.inf
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def rows(Z, X0, inv_std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
+             grad_tol, max_condition, max_position_m, max_pos_std, max_rot_std, covariance,
+             A, D, X, Y, Zx, rad, code_out, iterations, cost, grad_norm, step_norm, condition, res_out, cov_out, X_out):
+        N, m = Z.shape
+        pi = np.pi
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        r = np.empty(m)
+        rw = np.empty(m)
+        Jw = np.empty((m, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        grad = np.empty(6)
+        dxi = np.empty(6)
+        R = np.empty((3, 3))
+        R2 = np.empty((3, 3))
+        dR = np.empty((3, 3))
+        p = np.empty(3)
+        pnew = np.empty(3)
+        dp = np.empty(3)
+        Wm = np.empty((3, 3))
+        W2 = np.empty((3, 3))
+        GJ = np.empty((6, 12))
+        for s in range(N):
+            n_used = 0
+            inf_row = False
+            for j in range(m):
+                if np.isfinite(Z[s, j]):
+                    n_used += 1
+                elif np.isinf(Z[s, j]):
+                    inf_row = True
+            step_norm[s] = np.inf
+            if inf_row:
+                code_out[s] = 8
+                continue
+            if n_used < 6:
+                code_out[s] = 9
+                continue
+            # rotation_from_rpy
+            cr, sr = np.cos(X0[s, 3]), np.sin(X0[s, 3])
+            cp, sp = np.cos(X0[s, 4]), np.sin(X0[s, 4])
+            cy, sy = np.cos(X0[s, 5]), np.sin(X0[s, 5])
+            R[0, 0] = cy * cp
+            R[0, 1] = cy * sp * sr - sy * cr
+            R[0, 2] = cy * sp * cr + sy * sr
+            R[1, 0] = sy * cp
+            R[1, 1] = sy * sp * sr + cy * cr
+            R[1, 2] = sy * sp * cr - cy * sr
+            R[2, 0] = -sp
+            R[2, 1] = cp * sr
+            R[2, 2] = cp * cr
+            p[0], p[1], p[2] = X0[s, 0], X0[s, 1], X0[s, 2]
+            k = 0
+            while True:
+                model(R, p, A, D, X, Y, Zx, rad, h, J, valid)
+                bad_geo = False
+                c = 0.0
+                rnorm2 = 0.0
+                inside = True
+                for j in range(m):
+                    z = Z[s, j]
+                    if np.isfinite(z):
+                        e = h[j] - z
+                        if is_angle[j]:
+                            e = pi - np.mod(pi - e, 2.0 * pi)
+                        r[j] = e
+                        if not valid[j]:
+                            bad_geo = True
+                        w = e * inv_std[j]
+                        rw[j] = w
+                        c += w * w
+                        rnorm2 += e * e
+                        if use_tol and not (np.abs(e) <= tol[j]):
+                            inside = False
+                        ok = valid[j]
+                        for q in range(6):
+                            Jw[j, q] = J[j, q] * inv_std[j] if ok else 0.0
+                    else:
+                        r[j] = np.nan
+                        rw[j] = 0.0
+                        for q in range(6):
+                            Jw[j, q] = 0.0
+                c = 0.5 * c
+                gn2 = 0.0
+                for a in range(6):
+                    acc = 0.0
+                    for j in range(m):
+                        acc += Jw[j, a] * rw[j]
+                    grad[a] = acc
+                    gn2 += acc * acc
+                gn = np.sqrt(gn2)
+                # rank: 1-norm bracket of cond(H), exact eigenvalues only where it straddles the limit
+                rank_bad = False
+                cond = np.nan
+                if not bad_geo:
+                    for a in range(6):
+                        for b in range(a, 6):
+                            acc = 0.0
+                            for j in range(m):
+                                acc += Jw[j, a] * Jw[j, b]
+                            H[a, b] = acc
+                            H[b, a] = acc
+                    inverse(H, Hi, GJ)
+                    n1 = 0.0
+                    n2 = 0.0
+                    for b in range(6):
+                        s1 = 0.0
+                        s2 = 0.0
+                        for a in range(6):
+                            s1 += np.abs(H[a, b])
+                            s2 += np.abs(Hi[a, b])
+                        n1 = max(n1, s1)
+                        n2 = s2 if s2 > n2 or np.isnan(s2) else n2
+                    est = n1 * n2
+                    if not np.isfinite(est) or np.sqrt(est / 6.0) > max_condition:
+                        rank_bad = True
+                    elif not (np.sqrt(6.0 * est) <= max_condition):
+                        cond = exact_condition(H)
+                        rank_bad = not (cond <= max_condition)
+                # ITCs (termination.stop_codes)
+                if not use_tol:
+                    inside = np.sqrt(rnorm2) <= residual_norm_tol
+                code = 0
+                if k >= max_iterations:
+                    code = 5
+                if step_norm[s] <= step_tol:
+                    code = 4
+                if gn <= grad_tol:
+                    code = 3
+                if inside:
+                    code = 1 if use_tol else 2
+                if min_iterations > 0 and k < min_iterations:
+                    code = 5 if k >= max_iterations else 0
+                if rank_bad:
+                    code = 6
+                if bad_geo:
+                    code = 7
+                done = code > 0
+                if done and not bad_geo and np.isnan(cond):
+                    cond = exact_condition(H)
+                for j in range(m):
+                    res_out[s, j] = r[j]
+                cost[s] = np.nan if bad_geo else c
+                grad_norm[s] = np.nan if bad_geo else gn
+                condition[s] = np.nan if bad_geo else cond
+                iterations[s] = k
+                if done:
+                    code_out[s] = code
+                    if code <= 4:
+                        X_out[s, 0], X_out[s, 1], X_out[s, 2] = p[0], p[1], p[2]
+                        X_out[s, 3] = np.arctan2(R[2, 1], R[2, 2])
+                        X_out[s, 4] = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
+                        X_out[s, 5] = np.arctan2(R[1, 0], R[0, 0])
+                        dw = 0.5 * (Hi[0, 0] + Hi[0, 0]) + 0.5 * (Hi[1, 1] + Hi[1, 1]) + 0.5 * (Hi[2, 2] + Hi[2, 2])
+                        dv = 0.5 * (Hi[3, 3] + Hi[3, 3]) + 0.5 * (Hi[4, 4] + Hi[4, 4]) + 0.5 * (Hi[5, 5] + Hi[5, 5])
+                        vague = not ((np.sqrt(dv) <= max_pos_std) and (np.sqrt(dw) <= max_rot_std))
+                        if vague:
+                            code_out[s] = 11
+                        if vague or covariance:
+                            for a in range(6):
+                                for b in range(6):
+                                    cov_out[s, a, b] = 0.5 * (Hi[a, b] + Hi[b, a])
+                    break
+                # Gauss-Newton step, GTSAM's retract (lie.se3_exp), divergence check
+                for a in range(6):
+                    acc = 0.0
+                    for b in range(6):
+                        acc += Hi[a, b] * grad[b]
+                    dxi[a] = -acc
+                w0, w1, w2 = dxi[0], dxi[1], dxi[2]
+                theta = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+                if theta < 1e-4:
+                    cA = 1.0 - theta ** 2 / 6.0
+                    cB = 0.5 - theta ** 2 / 24.0
+                    cC = 1.0 / 6.0 - theta ** 2 / 120.0
+                else:
+                    t2 = theta * theta
+                    cA = np.sin(theta) / theta
+                    cB = (1.0 - np.cos(theta)) / t2
+                    cC = (theta - np.sin(theta)) / (t2 * theta)
+                # W = [w]x, W2 = W @ W, dR = I + A W + B W2, V = I + B W + C W2
+                Wm[0, 0], Wm[0, 1], Wm[0, 2] = 0.0, -w2, w1
+                Wm[1, 0], Wm[1, 1], Wm[1, 2] = w2, 0.0, -w0
+                Wm[2, 0], Wm[2, 1], Wm[2, 2] = -w1, w0, 0.0
+                for a in range(3):
+                    for b in range(3):
+                        W2[a, b] = Wm[a, 0] * Wm[0, b] + Wm[a, 1] * Wm[1, b] + Wm[a, 2] * Wm[2, b]
+                for a in range(3):
+                    acc = 0.0
+                    for b in range(3):
+                        eye = 1.0 if a == b else 0.0
+                        dR[a, b] = eye + cA * Wm[a, b] + cB * W2[a, b]
+                        acc += (eye + cB * Wm[a, b] + cC * W2[a, b]) * dxi[3 + b]
+                    dp[a] = acc
+                finite = True
+                pn = 0.0
+                for a in range(3):
+                    pa = p[a] + (R[a, 0] * dp[0] + R[a, 1] * dp[1] + R[a, 2] * dp[2])
+                    pnew[a] = pa
+                    for b in range(3):
+                        R2[a, b] = R[a, 0] * dR[0, b] + R[a, 1] * dR[1, b] + R[a, 2] * dR[2, b]
+                        if not np.isfinite(R2[a, b]):
+                            finite = False
+                    if not np.isfinite(pa):
+                        finite = False
+                    pn += pa * pa
+                for a in range(3):
+                    p[a] = pnew[a]
+                    for b in range(3):
+                        R[a, b] = R2[a, b]
+                k += 1
+                step_norm[s] = np.sqrt(dxi[0] ** 2 + dxi[1] ** 2 + dxi[2] ** 2 + dxi[3] ** 2 + dxi[4] ** 2 + dxi[5] ** 2)
+                if not (finite and np.sqrt(pn) <= max_position_m):
+                    code_out[s] = 10
+                    iterations[s] = k
+                    break
+
+
+
+def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
+    """(h (m,), J (m, 6), valid (m,)) at one pose, compiled; equal to
+    ``predict(robot, R[None], p[None])`` (h, J[0], valid[0]) (eqs. 1-3, attitude)."""
+    model_one, _ = _compiled()
+    return model_one(np.ascontiguousarray(world_R_platform, dtype=float),
+                     np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot))
+
+
+_GEO_CACHE: dict[int, tuple] = {}
+
+
+def _geometry_cached(robot: Robot):
+    key = id(robot)
+    hit = _GEO_CACHE.get(key)
+    if hit is None or hit[0] is not robot:
+        hit = (robot, _geometry(robot))
+        _GEO_CACHE[key] = hit
+    return hit[1]
+
+
+def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool) -> dict:
+    """The Gauss-Newton of :func:`cablepose.solvers.batch._solve_rows` (no robust loss) on rows
+    Z (N, m) from guesses X0 (N, 6). Returns the per-row arrays: ``code`` (index into
+    ``batch._STATUSES``), ``iterations``, ``cost``, ``grad_norm``, ``step_norm``, ``condition``,
+    ``residuals``, ``covariance``, ``xyz_rpy``."""
+    _, rows = _compiled()
+    Z = np.ascontiguousarray(Z, dtype=float)
+    X0 = np.ascontiguousarray(X0, dtype=float)
+    N, m = Z.shape
+    is_angle = np.zeros(m, dtype=np.bool_)
+    is_angle[robot.angle_channels] = True
+    tol = termination.residual_tol
+    use_tol = tol is not None
+    tol = np.ascontiguousarray(tol if use_tol else np.zeros(m), dtype=float)
+    out = dict(code=np.zeros(N, dtype=np.int8), iterations=np.zeros(N, dtype=np.int64), cost=np.full(N, np.nan),
+               grad_norm=np.full(N, np.nan), step_norm=np.full(N, np.inf), condition=np.full(N, np.nan),
+               residuals=np.full((N, m), np.nan), covariance=np.full((N, 6, 6), np.nan),
+               xyz_rpy=np.full((N, 6), np.nan))
+    rnt = termination.residual_norm_tol
+    rows(Z, X0, 1.0 / np.asarray(robot.channel_std, dtype=float), is_angle, tol, use_tol,
+         float(rnt) if rnt is not None else 0.0, int(termination.max_iterations), int(termination.min_iterations),
+         float(termination.step_tol), float(termination.grad_tol), float(termination.max_condition),
+         float(termination.max_position_m), float(termination.max_position_std_m),
+         float(termination.max_rotation_std_rad), bool(covariance), *_geometry_cached(robot),
+         out["code"], out["iterations"], out["cost"], out["grad_norm"], out["step_norm"], out["condition"],
+         out["residuals"], out["covariance"], out["xyz_rpy"])
+    return out

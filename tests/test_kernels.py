@@ -1,0 +1,122 @@
+"""Compiled DK kernels (cablepose.solvers.kernels) equal to the numpy reference."""
+
+import numpy as np
+import pytest
+from conftest import numerical_jacobian, perturbed_guess, random_workspace_poses
+
+from cablepose.models.measurements import predict
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, xyz_rpy_from_pose
+from cablepose.sim.errors import load_errors
+from cablepose.sim.simulate import simulate
+from cablepose.sim.trajectories import paper_trajectory
+from cablepose.solvers import kernels
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.termination import Status, paper_setting, set_a, set_b
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba is not installed (the numpy path is used)")
+
+
+def _poses(robot, rng, count):
+    X = random_workspace_poses(rng, count)
+    X[0] = [0.1, -0.2, 0.6, 0.2, np.pi / 2, -0.3]  # pitch +90 deg: attitude invalid
+    X[1] = [0.3, 0.1, 5.0, 0.0, 0.0, 0.0]  # far above the pulleys: cable model invalid
+    X[2, 3:] = [0.1, 1e-7, 3.0]  # yaw near pi
+    X[3] = np.r_[robot.entry_points_m[0] - robot.attachments_m[0], 0.0, 0.0, 0.0]  # rho_1 = 0: 0 / 0
+    return X
+
+
+def test_pose_model_equals_predict_including_invalid_poses(robot):
+    X = _poses(robot, np.random.default_rng(7), 40)
+    R, p = rotation_from_rpy(X[:, 3:]), X[:, :3]
+    ref = predict(robot, R, p)
+    assert not ref.valid[:2].all()  # the invalid cases are exercised
+    for i in range(len(X)):
+        h, J, valid = kernels.pose_model(robot, R[i], p[i])
+        np.testing.assert_array_equal(valid, ref.valid[i])
+        np.testing.assert_allclose(h, ref.h[i], rtol=0, atol=1e-12)
+        ok = ref.valid[i]
+        np.testing.assert_allclose(J[ok], ref.J[i][ok], rtol=1e-12, atol=1e-12)
+
+
+def test_pose_model_jacobian_matches_numerical_derivative_through_retract(robot):
+    X = random_workspace_poses(np.random.default_rng(8), 5)
+    for x in X:
+        T = pose_from_xyz_rpy(x)
+        M = T.matrix()
+        h, J, valid = kernels.pose_model(robot, M[:3, :3], M[:3, 3])
+        assert valid.all()
+        num = numerical_jacobian(lambda P: kernels.pose_model(robot, P.matrix()[:3, :3], P.matrix()[:3, 3])[0], T)
+        np.testing.assert_allclose(J, num, rtol=1e-6, atol=1e-7)
+
+
+def _hard_rows(robot, rng):
+    """Noisy rows with every way a sample can fail, and their guesses."""
+    truth = random_workspace_poses(rng, 60)
+    Z = predict(robot, rotation_from_rpy(truth[:, 3:]), truth[:, :3], jacobians=False).h
+    Z = Z + rng.normal(size=Z.shape) * robot.channel_std
+    G = np.array([xyz_rpy_from_pose(perturbed_guess(rng, t, 0.05, 10.0)) for t in truth])
+    n = robot.n_cables
+    Z[0, 3] = np.inf  # nonfinite
+    Z[1, :-2] = np.nan  # too few
+    Z[2, n:] = np.nan  # lengths only (rank or poorly determined)
+    Z[3, :n] = np.nan  # swivels and attitude
+    G[4] = np.r_[robot.entry_points_m[0] - robot.attachments_m[0] + [0.0, 0.0, -0.01], 0.0, 0.0, 0.0]  # a_1 in pulley 1
+    G[5] = [0.0, 0.0, 1000.0, 0.0, 0.0, 0.0]  # diverges
+    Z[6, 0] += 0.5  # a gross length error
+    Z[7, n + 1] = np.nan  # missing channel
+    Z[8, 2 * n :] = np.nan  # no IMU
+    G[9] = np.r_[robot.entry_points_m[1] - robot.attachments_m[1], 0.0, 0.0, 0.0]  # a_2 at pulley 2's entry: 0 / 0
+    return Z, G
+
+
+def _assert_same(a, b, max_condition):
+    assert list(a.status) == list(b.status)
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    np.testing.assert_array_equal(a.flags, b.flags)
+    np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.residuals, b.residuals, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    # above the limit the condition number is round-off (1e8 in one, inf in the other): only its verdict
+    fine = b.condition <= max_condition
+    np.testing.assert_allclose(a.condition[fine], b.condition[fine], rtol=1e-9)
+    np.testing.assert_array_equal(a.condition > max_condition, b.condition > max_condition)
+    np.testing.assert_array_equal(np.isnan(a.condition), np.isnan(b.condition))
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-9)
+    np.testing.assert_allclose(a.grad_norm, b.grad_norm, rtol=1e-7, atol=1e-8)  # J^T r cancels at the optimum
+    np.testing.assert_allclose(a.step_norm, b.step_norm, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("term_name", ["B-3sigma", "set_b", "set_a_short"])
+def test_batch_kernel_equals_numpy_on_hard_rows(robot, term_name):
+    Z, G = _hard_rows(robot, np.random.default_rng(11))
+    term = {"B-3sigma": paper_setting("B-3sigma", robot), "set_b": set_b(robot, 3.0),
+            "set_a_short": set_a(1e-9, max_iterations=2)}[term_name]
+    kw = dict(workers=1, faults=None, plausibility=None)
+    a = solve_batch(robot, Z, term, G, kernel="numba", **kw)
+    b = solve_batch(robot, Z, term, G, kernel="numpy", **kw)
+    _assert_same(a, b, term.max_condition)
+    seen = set(a.status)
+    assert {Status.NONFINITE_MEASUREMENT, Status.TOO_FEW_MEASUREMENTS, Status.INVALID_GEOMETRY,
+            Status.DIVERGED} <= seen
+    if term_name == "set_a_short":
+        assert Status.MAX_ITERATIONS in seen
+    else:
+        assert any(s.ok for s in seen)
+
+
+def test_batch_kernel_equals_numpy_with_every_default_on_a_simulated_log(robot):
+    tr = paper_trajectory(samples=1500)
+    sim = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=3)
+    Z = np.array(sim.measurements, dtype=float)
+    Z[100:110, 2] = 5.0  # a frozen-looking, out-of-range length
+    Z[400] = np.nan
+    Z[401, 0] = np.inf
+    a = solve_batch(robot, Z, set_b(robot, 3.0), t=sim.t, kernel="numba")
+    b = solve_batch(robot, Z, set_b(robot, 3.0), t=sim.t, kernel="numpy")
+    _assert_same(a, b, 1e6)
+    assert np.mean(a.ok) > 0.9
+
+
+def test_kernel_name_is_checked(robot):
+    with pytest.raises(ValueError, match="kernel"):
+        solve_batch(robot, np.zeros((1, robot.n_channels)), set_b(robot, 3.0), np.zeros((1, 6)), kernel="cuda")
