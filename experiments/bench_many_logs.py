@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -48,12 +49,16 @@ def main() -> int:
         for r in range(a.repeat):
             out = work / f"out_j{jobs}_{r}"
             load0 = os.getloadavg()[0]
+            ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t = time.perf_counter()
             subprocess.run([*exe, "estimate", *logs, "--mode", a.mode, "--quiet", "--out-dir", str(out),
                             "--jobs", str(jobs)], check=True, stdout=subprocess.DEVNULL)
             runs.append(time.perf_counter() - t)
-            print(f"  --jobs {jobs} run {r + 1}: {runs[-1]:.1f} s (1-min load average {load0:.2f} before, "
-                  f"{os.getloadavg()[0]:.2f} after)")
+            ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+            print(f"  --jobs {jobs} run {r + 1}: {runs[-1]:.1f} s wall, {cpu:.1f} s CPU (all processes; "
+                  f"CPU/wall {cpu / runs[-1]:.2f} = cores actually obtained); 1-min load average {load0:.2f} "
+                  f"before, {os.getloadavg()[0]:.2f} after")
         times[jobs] = statistics.median(runs)
     ratio = times[a.jobs] / times[1]
     print(f"sequential {times[1]:.1f} s, --jobs {a.jobs} {times[a.jobs]:.1f} s: ratio {ratio:.2f} (target <= 0.6)")
