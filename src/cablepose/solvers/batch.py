@@ -84,7 +84,8 @@ def initial_guesses(
         dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None)
     else:  # sequential warm start along the keys
         dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None)
-    good = dec.ok
+    # a poorly determined key (e.g. every row with sensors sl) is still a far better start than zeta_0
+    good = np.array([s.has_pose for s in dec.status], dtype=bool) & np.isfinite(dec.xyz_rpy).all(axis=1)
     if not good.any():
         return np.tile(np.asarray(first_guess, dtype=float), (N, 1))
     kx, X = keys[good], dec.xyz_rpy[good].copy()
