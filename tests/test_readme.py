@@ -63,8 +63,7 @@ def test_every_option_has_help_text():
     from cablepose.cli import build_parser
 
     parser = build_parser()
-    for name in ("estimate", "evaluate", "export", "info", "demo"):
-        sp = parser._subparsers._group_actions[0].choices[name]
+    for name, sp in parser._subparsers._group_actions[0].choices.items():
         for action in sp._actions:
             assert action.help, f"cablepose {name} {action.option_strings or action.dest} has no help text"
 
