@@ -73,13 +73,25 @@ def main():
     def run_new():
         return [batch._solve_rows(robot, Z[b], term, G[b], True) for b in blocks]
 
+    def run_numpy():
+        return [batch._solve_rows(robot, Z[b], term, G[b], True, kernel="numpy") for b in blocks]
+
+    run_new()  # numba: compile (or load the cached machine code) outside the timing
+
     t_old, r_old, p_old = _median_time(run_old, args.repeats)
     t_new, r_new, p_new = _median_time(run_new, args.repeats)
+    t_np, r_np, p_np = _median_time(run_numpy, args.repeats)
     X_old = np.concatenate([p.xyz_rpy for p in p_old])
     X_new = np.concatenate([p.xyz_rpy for p in p_new])
     C_old = np.concatenate([p.covariance for p in p_old])
     C_new = np.concatenate([p.covariance for p in p_new])
     both = np.isfinite(X_old).all(axis=1) & np.isfinite(X_new).all(axis=1)
+    X_np = np.concatenate([p.xyz_rpy for p in p_np])
+    st_np = np.concatenate([p.status for p in p_np])
+    st_new = np.concatenate([p.status for p in p_new])
+    print(f"  kernel {batch._resolve_kernel(None)} vs numpy kernel of today: numpy {1e6 * t_np / N:6.2f} us/pose "
+          f"({t_old / t_np:.2f}x the baseline), compiled {t_np / t_new:.2f}x faster than numpy; statuses identical "
+          f"{bool((st_np == st_new).all())}, max |pose difference| {np.nanmax(np.abs(X_np - X_new)):.2e}")
     print(f"  single thread: baseline {1e6 * t_old / N:6.2f} us/pose, new {1e6 * t_new / N:6.2f} us/pose, "
           f"speed-up {t_old / t_new:.2f}x  (runs: old {', '.join(f'{x:.2f}' for x in r_old)} s; "
           f"new {', '.join(f'{x:.2f}' for x in r_new)} s)")

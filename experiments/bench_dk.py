@@ -13,6 +13,8 @@ Rows:
 - ``new, Algorithm 2``: today's ``solve_sample`` (one GTSAM JacobianFactor per step, scalar
   checks), min_iterations 0: the same iterations as the baseline;
 - ``new, min 1``: with the default of one Gauss-Newton step at least (no sample-and-hold);
+- ``..., numpy``: the same with the vectorized numpy model at N = 1 instead of the compiled
+  single-pose model (``PoseModelCache(kernel="numpy")``; the baseline uses the numpy model too);
 - ``runner, defaults``: ``solve_trajectory`` with every default (min 1, plausibility and
   re-seeding, fault detection and gate), total time / samples.
 
@@ -29,6 +31,7 @@ import time
 import types
 from pathlib import Path
 
+import gtsam
 import numpy as np
 
 from cablepose.io.estimates import error_summary
@@ -55,9 +58,12 @@ def load_baseline(commit: str = BASELINE) -> types.ModuleType:
     return mod
 
 
-def time_per_sample(solver, robot, Z, term, sensors):
-    """Warm start from the last solution, garbage collector paused, timing each sample."""
-    cache = PoseModelCache(robot)
+def time_per_sample(solver, robot, Z, term, sensors, kernel=None):
+    """Warm start from the last solution, garbage collector paused, timing each sample.
+    ``kernel``: the single-pose model of the ``PoseModelCache`` (None: numba when importable)."""
+    cache = PoseModelCache(robot, kernel=kernel)
+    cache.evaluate(gtsam.Pose3())  # load the compiled model outside the timing
+    cache.clear()
     guess = PAPER_INITIAL_GUESS
     ms = np.empty(len(Z))
     est = np.full((len(Z), 6), np.nan)
@@ -101,9 +107,12 @@ def main():
           f"{'pos cm':>7s} {'ori deg':>8s} {'held %':>7s}")
     for sensors in args.sensors:
         base = None
-        for name, solver, term in (("baseline", old.solve_sample, paper), ("new, Algorithm 2", solve_sample, paper),
-                                   ("new, min 1", solve_sample, set_b(robot, 3.0))):
-            ms, est, iters = time_per_sample(solver, robot, sim.measurements, term, sensors)
+        for name, solver, term, kernel in (
+                ("baseline", old.solve_sample, paper, "numpy"),
+                ("new, Alg. 2, numpy", solve_sample, paper, "numpy"), ("new, Algorithm 2", solve_sample, paper, None),
+                ("new, min 1, numpy", solve_sample, set_b(robot, 3.0), "numpy"),
+                ("new, min 1", solve_sample, set_b(robot, 3.0), None)):
+            ms, est, iters = time_per_sample(solver, robot, sim.measurements, term, sensors, kernel)
             base = base or ms.mean()
             s = error_summary(est, sim.truth)
             print(f"{sensors:8s} {name:22s} {ms.mean():8.3f} {np.percentile(ms, 99):8.3f} {base / ms.mean():7.2f}x "

@@ -120,3 +120,26 @@ def test_batch_kernel_equals_numpy_with_every_default_on_a_simulated_log(robot):
 def test_kernel_name_is_checked(robot):
     with pytest.raises(ValueError, match="kernel"):
         solve_batch(robot, np.zeros((1, robot.n_channels)), set_b(robot, 3.0), np.zeros((1, 6)), kernel="cuda")
+
+
+def test_per_sample_dk_with_the_compiled_model_equals_the_numpy_model(robot, monkeypatch):
+    from cablepose.models.measurements import PoseModelCache
+    from cablepose.solvers.dk import solve_sample, solve_trajectory
+
+    Z, G = _hard_rows(robot, np.random.default_rng(12))
+    Z, G = Z[:20], G[:20]
+    term = set_b(robot, 3.0)
+    fast, ref = PoseModelCache(robot, kernel="numba"), PoseModelCache(robot, kernel="numpy")
+    statuses = set()
+    for i in range(len(Z)):
+        a = solve_sample(robot, Z[i], G[i], term, cache=fast)
+        b = solve_sample(robot, Z[i], G[i], term, cache=ref)
+        statuses.add(a.status)
+        assert a.status is b.status and a.iterations == b.iterations
+        np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    assert Status.INVALID_GEOMETRY in statuses and any(s.ok for s in statuses)
+    a = solve_trajectory(robot, Z, term, G[0])
+    monkeypatch.setattr(PoseModelCache, "default_kernel", "numpy")
+    b = solve_trajectory(robot, Z, term, G[0])
+    _assert_same(a, b, term.max_condition)

@@ -101,11 +101,20 @@ class PoseModelCache:
     One model evaluation (all channels at once, through :func:`predict`) serves every factor
     of a sample that is linearized or evaluated at the same pose. The model output depends
     only on the robot and the pose, so the cache is exact (keyed on the pose's matrix bytes).
+
+    ``kernel``: ``"numba"`` evaluates single poses with the compiled
+    :func:`cablepose.solvers.kernels.pose_model` (equal to :func:`predict` to 1e-15, about 10x
+    faster at N = 1), ``"numpy"`` with :func:`predict`; None (default): the class attribute
+    ``default_kernel`` (None: numba when it is importable). :meth:`prefill` is always vectorized.
     """
 
-    def __init__(self, robot: Robot, size: int | None = 4):
+    default_kernel: str | None = None
+
+    def __init__(self, robot: Robot, size: int | None = 4, kernel: str | None = None):
         self.robot = robot
         self._size = size  # None: keep everything until clear()
+        self._kernel = kernel
+        self._model = None  # the single-pose function, chosen at the first evaluation
         self._store: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
 
     def evaluate(self, world_T_platform: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -115,14 +124,31 @@ class PoseModelCache:
         hit = self._store.get(key)
         if hit is not None:
             return hit
-        pred = predict(self.robot, M[None, :3, :3], M[None, :3, 3])
-        out = (pred.h[0], pred.J[0], pred.valid[0])
+        if self._model is None:
+            self._model = self._single_pose_model()
+        out = self._model(M)
         for arr in out:
             arr.setflags(write=False)
         self._store[key] = out
         if self._size is not None and len(self._store) > self._size:
             self._store.popitem(last=False)
         return out
+
+    def _single_pose_model(self):
+        kernel = self._kernel if self._kernel is not None else self.default_kernel
+        if kernel != "numpy":
+            from cablepose.solvers.kernels import pose_model, resolve
+
+            if resolve(kernel) == "numba":
+                robot = self.robot
+                return lambda M: pose_model(robot, M[:3, :3], M[:3, 3])
+        robot = self.robot
+
+        def numpy_model(M):
+            pred = predict(robot, M[None, :3, :3], M[None, :3, 3])
+            return pred.h[0], pred.J[0], pred.valid[0]
+
+        return numpy_model
 
     def prefill(self, world_T_platform: np.ndarray) -> None:
         """Evaluate many poses at once (vectorized) and keep them: (N, 4, 4) pose matrices,

@@ -9,7 +9,7 @@
   :func:`cablepose.solvers.batch._solve_rows` (eq. 12 on the tangent with GTSAM's retract,
   :func:`cablepose.models.lie.retract`; the ITC rule of
   :func:`cablepose.solvers.termination.stop_codes`; the cheap 1-norm rank bracket with exact
-  eigenvalues only where needed; the covariance (J^T Q^-1 J)^-1 and the std limits), one row
+  eigenvalues (Jacobi) only where needed; the covariance (J^T Q^-1 J)^-1 and the std limits), one row
   at a time without temporaries. Unweighted least squares only (no robust loss: the numpy path
   serves those).
 
@@ -194,13 +194,53 @@ if numba is not None:
         return True
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-    def exact_condition(H):
+    def exact_condition(H, E):
+        """sqrt(lambda_max / lambda_min) of the symmetric H by cyclic Jacobi rotations (workspace
+        E (6, 6)); a rotation is skipped once |e_pq| <= eps sqrt(|e_pp e_qq|), which keeps the small
+        eigenvalues accurate relative to themselves. inf when lambda_min <= 0 or H is not finite."""
         for i in range(6):
             for j in range(6):
                 if not np.isfinite(H[i, j]):
                     return np.inf
-        ev = np.linalg.eigvalsh(H)
-        return np.sqrt(ev[5] / ev[0]) if ev[0] > 0 else np.inf
+                E[i, j] = H[i, j]
+        eps = 2.220446049250313e-16
+        for _sweep in range(60):
+            rotated = False
+            for p in range(5):
+                for q in range(p + 1, 6):
+                    apq = E[p, q]
+                    app, aqq = E[p, p], E[q, q]
+                    if np.abs(apq) <= eps * np.sqrt(np.abs(app * aqq)):
+                        E[p, q] = 0.0
+                        E[q, p] = 0.0
+                        continue
+                    rotated = True
+                    theta = (aqq - app) / (2.0 * apq)
+                    if np.abs(theta) > 1e150:
+                        t = 0.5 / theta
+                    else:
+                        t = (1.0 if theta >= 0 else -1.0) / (np.abs(theta) + np.sqrt(theta * theta + 1.0))
+                    c = 1.0 / np.sqrt(t * t + 1.0)
+                    sn = t * c
+                    for k in range(6):
+                        if k != p and k != q:
+                            akp, akq = E[k, p], E[k, q]
+                            E[k, p] = c * akp - sn * akq
+                            E[p, k] = E[k, p]
+                            E[k, q] = sn * akp + c * akq
+                            E[q, k] = E[k, q]
+                    E[p, p] = app - t * apq
+                    E[q, q] = aqq + t * apq
+                    E[p, q] = 0.0
+                    E[q, p] = 0.0
+            if not rotated:
+                break
+        lo = E[0, 0]
+        hi = E[0, 0]
+        for i in range(1, 6):
+            lo = min(lo, E[i, i])
+            hi = max(hi, E[i, i])
+        return np.sqrt(hi / lo) if lo > 0 else np.inf
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def rows(Z, X0, inv_std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
@@ -227,6 +267,7 @@ if numba is not None:
         Wm = np.empty((3, 3))
         W2 = np.empty((3, 3))
         GJ = np.empty((6, 12))
+        EJ = np.empty((6, 6))
         for s in range(N):
             n_used = 0
             inf_row = False
@@ -321,7 +362,7 @@ if numba is not None:
                     if not np.isfinite(est) or np.sqrt(est / 6.0) > max_condition:
                         rank_bad = True
                     elif not (np.sqrt(6.0 * est) <= max_condition):
-                        cond = exact_condition(H)
+                        cond = exact_condition(H, EJ)
                         rank_bad = not (cond <= max_condition)
                 # ITCs (termination.stop_codes)
                 if not use_tol:
@@ -343,7 +384,7 @@ if numba is not None:
                     code = 7
                 done = code > 0
                 if done and not bad_geo and np.isnan(cond):
-                    cond = exact_condition(H)
+                    cond = exact_condition(H, EJ)
                 for j in range(m):
                     res_out[s, j] = r[j]
                 cost[s] = np.nan if bad_geo else c
