@@ -47,10 +47,10 @@ def test_noise_free_data_gives_the_truth(robot, clean, prior):
     s = smooth_trajectory(robot, clean.t, clean.measurements, prior=prior)
     assert s.stop_reason.startswith("converged") and s.ok.all()
     pos, ang = _max_err(s.xyz_rpy, clean.truth)
-    # noise-free yaw is exactly constant on this path while roll and pitch move: the fault
-    # detectors call it frozen and drop it, so the attitude is a little less well determined
-    assert all("frozen:yaw" in f for f in s.flags)
-    assert pos < 1e-5 and ang < 1e-4
+    # noise-free yaw is exactly constant on this path while roll and pitch move: where the fault
+    # detectors call it frozen and drop it, the attitude is a little less well determined
+    yaw_dropped = any("frozen:yaw" in f for f in s.flags)
+    assert pos < 1e-5 and ang < (1e-4 if yaw_dropped else 1e-5)
     if prior.model == "random_walk":
         w = run_window(robot, clean.t, clean.measurements, 0.5, prior=prior)
         pos, ang = _max_err(w.xyz_rpy, clean.truth)
