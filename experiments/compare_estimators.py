@@ -42,10 +42,10 @@ def main():
     t1 = time.perf_counter()
     runs[f"window ({args.lag:g} s lag)"] = run_window(robot, sim.t, sim.measurements, args.lag, sensors=args.sensors).xyz_rpy
     t2 = time.perf_counter()
-    runs["smoother (random walk)"] = smooth_trajectory(robot, sim.t, sim.measurements, sensors=args.sensors).xyz_rpy
+    runs["smoother (random walk)"] = smooth_trajectory(
+        robot, sim.t, sim.measurements, sensors=args.sensors, prior=MotionPrior(model="random_walk")).xyz_rpy
     t3 = time.perf_counter()
-    runs["smoother (const. velocity)"] = smooth_trajectory(
-        robot, sim.t, sim.measurements, sensors=args.sensors, prior=MotionPrior(model="constant_velocity")).xyz_rpy
+    runs["smoother (WNOA, default)"] = smooth_trajectory(robot, sim.t, sim.measurements, sensors=args.sensors).xyz_rpy
     t4 = time.perf_counter()
     seconds = [t0 - tq, t1 - t0, t2 - t1, t3 - t2, t4 - t3]
     print(f"{'estimator':30s} {'mean pos cm':>11s} {'max pos cm':>10s} {'mean ori deg':>12s} {'max ori deg':>11s} {'time s':>7s}")
