@@ -50,10 +50,18 @@ def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sig
 
 
 def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, ok: np.ndarray,
-                     min_rows: int = MIN_ROWS) -> np.ndarray:
+                     min_rows: int = MIN_ROWS, iterations: int = 1) -> np.ndarray:
     """(m,) robust a-posteriori std factors s_j >= 1 of the channels (module docstring), from the
     rows with a pose (``ok``: (N,) bool) and more than 6 residuals. ``residuals`` (N, m) in channel
-    units, NaN = not in the problem. A channel with fewer than ``min_rows`` such rows gets 1."""
+    units, NaN = not in the problem. A channel with fewer than ``min_rows`` such rows gets 1.
+
+    One noisy channel pulls the fit and so shows partly in the others' residuals: a single pass
+    (default) spreads part of its excess onto the channels it pulls (conservative: their std
+    grows too). ``iterations`` > 1 re-weights the linearized problem at the solutions with the
+    current factors and re-estimates (iterated variance-component estimation); with medians
+    and the few redundant residuals of a sample that is unstable (measured: 400 clean sli rows,
+    a correct channel drifts to 1.9), hence 1. Factors are clipped to 1 at the end (never
+    deflated)."""
     X = np.asarray(xyz_rpy, dtype=float)
     r = np.asarray(residuals, dtype=float)
     used = np.isfinite(r)
@@ -64,21 +72,34 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
         return out
     sigma = robot.channel_std
     u = used[rows]
-    J = _whitened_jacobians(robot, X[rows], u, sigma)
-    H = J.transpose(0, 2, 1) @ J
-    try:
-        Hi = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        return out
-    h = np.einsum("nki,nij,nkj->nk", J, Hi, J)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        e2 = np.where(u, (r[rows] / sigma) ** 2 / (1.0 - h), np.nan)
-    e2[~(h < 0.999)] = np.nan  # a channel the fit passes through carries no information on its noise
-    for j in range(m):
-        v = e2[:, j]
-        v = v[np.isfinite(v)]
-        if v.size >= min_rows:
-            out[j] = max(1.0, float(np.sqrt(np.median(v) / MEDIAN_CHI2_1)))
+    J0 = _whitened_jacobians(robot, X[rows], u, np.ones(m))  # unwhitened rows, zero where unused
+    r0 = np.where(u, r[rows], 0.0)
+    f = np.ones(m)
+    for _ in range(iterations):
+        # the residuals the solve would leave with sigmas sigma * f (one linear step from the solution)
+        w = np.where(u, 1.0 / (sigma * f), 0.0)
+        Jw = J0 * w[..., None]
+        H = Jw.transpose(0, 2, 1) @ Jw
+        try:
+            Hi = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return out
+        ew = r0 * w
+        e = ew - np.einsum("nki,nij,nlj,nl->nk", Jw, Hi, Jw, ew)
+        h = np.einsum("nki,nij,nkj->nk", Jw, Hi, Jw)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e2 = np.where(u & (h < 0.999), e * e / (1.0 - h), np.nan)  # a channel the fit passes through: no information
+        new = f.copy()
+        for j in range(m):
+            v = e2[:, j]
+            v = v[np.isfinite(v)]
+            if v.size >= min_rows:
+                new[j] = f[j] * float(np.sqrt(np.median(v) / MEDIAN_CHI2_1))
+        done = np.allclose(new, f, rtol=1e-3)
+        f = new
+        if done:
+            break
+    out = np.maximum(1.0, f)
     return out
 
 
