@@ -71,8 +71,13 @@ def chosen_q(stdout, path):
     """The motion-prior noise level a smoother printed or recorded, as text ('' when none)."""
     found = []
     for line in stdout.splitlines():
-        if re.search(r"\bpsd\b|\bq\b|q_rot|q_trans|prior", line, re.I):
+        m = re.search(r"q_rot\s*[=]?\s*([0-9.eE+-]+)[^,;]*,\s*q_trans\s*[=]?\s*([0-9.eE+-]+)", line)
+        if m:
+            found.append(f"q_rot {float(m.group(1)):.3g}, q_trans {float(m.group(2)):.3g}")
+        elif re.search(r"\bpsd\b|\bq\b", line, re.I):
             found.append(line.strip())
+    if found:
+        return "; ".join(dict.fromkeys(found))[:160]
     try:
         import pyarrow.parquet as pq
 
@@ -169,7 +174,7 @@ def main():
                 print(f"  {regime} {sensors} {mode}: {mean[0]:.3f} cm {mean[1]:.3f} deg, {est_s:.1f} s", flush=True)
     pool.shutdown()
     header = ["regime", "sensors", "mode", "ok rows", "rows with pose", "pos mean cm", "pos max cm", "ori mean deg",
-              "ori max deg", "mean / DK's (pos / ori)", "ok > 5cm/5deg", "time s", "ms per sample; chosen q"]
+              "ori max deg", "mean / DK's (pos / ori)", "ok > 5cm/5deg", "time s", "ms per sample; chosen q (q_rot rad^2/s^3, q_trans m^2/s^3)"]
     text = "\n".join([f"# Smoothing regimes ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})", "",
                       package_description(), "",
                       f"`{args.errors}` errors, seed {args.seed}, {args.rate:g} Hz, {args.duration:g} s per regime, "
