@@ -86,12 +86,13 @@ def _assert_same(a, b, max_condition):
     np.testing.assert_allclose(a.step_norm, b.step_norm, rtol=1e-9, atol=1e-15)
 
 
-@pytest.mark.parametrize("term_name", ["B-3sigma", "set_b", "set_a_short"])
-def test_batch_kernel_equals_numpy_on_hard_rows(robot, term_name):
+@pytest.mark.parametrize("term_name, covariance", [("B-3sigma", True), ("set_b", True), ("set_b", False),
+                                                   ("set_a_short", True)])
+def test_batch_kernel_equals_numpy_on_hard_rows(robot, term_name, covariance):
     Z, G = _hard_rows(robot, np.random.default_rng(11))
     term = {"B-3sigma": paper_setting("B-3sigma", robot), "set_b": set_b(robot, 3.0),
             "set_a_short": set_a(1e-9, max_iterations=2)}[term_name]
-    kw = dict(workers=1, faults=None, plausibility=None)
+    kw = dict(workers=1, faults=None, plausibility=None, covariance=covariance)
     a = solve_batch(robot, Z, term, G, kernel="numba", **kw)
     b = solve_batch(robot, Z, term, G, kernel="numpy", **kw)
     _assert_same(a, b, term.max_condition)

@@ -20,6 +20,8 @@ numba can be imported.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from cablepose.models.robot import Robot
@@ -472,16 +474,14 @@ def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.
                      np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot))
 
 
-_GEO_CACHE: dict[int, tuple] = {}
+_GEO_CACHE: "weakref.WeakKeyDictionary[Robot, tuple]" = weakref.WeakKeyDictionary()
 
 
 def _geometry_cached(robot: Robot):
-    key = id(robot)
-    hit = _GEO_CACHE.get(key)
-    if hit is None or hit[0] is not robot:
-        hit = (robot, _geometry(robot))
-        _GEO_CACHE[key] = hit
-    return hit[1]
+    geo = _GEO_CACHE.get(robot)
+    if geo is None:
+        geo = _GEO_CACHE[robot] = _geometry(robot)
+    return geo
 
 
 def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool) -> dict:
