@@ -42,12 +42,17 @@ def load_baseline(commit: str = BASELINE) -> types.ModuleType:
     return mod
 
 
+_CPU: dict = {}  # id(fn) -> median process CPU time of the last _median_time(fn)
+
+
 def _median_time(fn, repeats):
-    times, out = [], None
+    times, cpu, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    _CPU[fn] = float(np.median(cpu))
     return float(np.median(times)), times, out
 
 
@@ -95,6 +100,9 @@ def main():
     print(f"  single thread: baseline {1e6 * t_old / N:6.2f} us/pose, new {1e6 * t_new / N:6.2f} us/pose, "
           f"speed-up {t_old / t_new:.2f}x  (runs: old {', '.join(f'{x:.2f}' for x in r_old)} s; "
           f"new {', '.join(f'{x:.2f}' for x in r_new)} s)")
+    print(f"  single thread, process CPU time (less sensitive to a loaded machine): baseline "
+          f"{1e6 * _CPU[run_old] / N:6.2f}, numpy kernel {1e6 * _CPU[run_numpy] / N:6.2f}, new "
+          f"{1e6 * _CPU[run_new] / N:6.2f} us/pose; speed-up {_CPU[run_old] / _CPU[run_new]:.2f}x")
     print(f"  agreement: {both.sum()} of {N} rows solved by both, max |pose difference| "
           f"{np.abs(X_old[both] - X_new[both]).max():.2e}, max relative covariance difference "
           f"{(np.abs(C_old[both] - C_new[both]).max(axis=(1, 2)) / np.abs(C_old[both]).max(axis=(1, 2))).max():.2e}")
