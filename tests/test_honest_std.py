@@ -114,3 +114,25 @@ def test_six_residual_rows_are_flagged_no_redundancy(robot):
     tagged = np.array([NO_REDUNDANCY in f.split(";") for f in out.flags])
     assert tagged[:50][has[:50]].all() and has[:50].any()
     assert not tagged[50:].any()
+
+
+def test_poorly_determined_rows_still_warm_start_dk_and_batch_guesses(robot):
+    """With sensors sl every row is poorly determined under the default rule; DK must warm-start
+    from those poses and batch must build its guesses from them, exactly as with no std limit."""
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+    from cablepose.solvers.batch import initial_guesses
+    from cablepose.solvers.dk import solve_trajectory
+
+    sim = simulate(robot, paper_trajectory(rate_hz=20.0, duration_s=3.0), load_errors(robot, shipped_errors("table3_gaussian")),
+                   seed=1)
+    strict = set_b(robot, 3.0)
+    loose = strict.with_options(max_position_std_m=np.inf, max_rotation_std_rad=np.inf)
+    a = solve_trajectory(robot, sim.measurements, strict, sensors="sl", faults=None)
+    b = solve_trajectory(robot, sim.measurements, loose, sensors="sl", faults=None)
+    assert all(s is Status.POORLY_DETERMINED for s in a.status) and b.ok.all()
+    np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, atol=1e-12)
+    ga = initial_guesses(robot, sim.measurements, strict, sensors="sl", stride=10)
+    gb = initial_guesses(robot, sim.measurements, loose, sensors="sl", stride=10)
+    np.testing.assert_allclose(ga, gb, atol=1e-12)
