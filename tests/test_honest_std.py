@@ -136,3 +136,21 @@ def test_poorly_determined_rows_still_warm_start_dk_and_batch_guesses(robot):
     ga = initial_guesses(robot, sim.measurements, strict, sensors="sl", stride=10)
     gb = initial_guesses(robot, sim.measurements, loose, sensors="sl", stride=10)
     np.testing.assert_allclose(ga, gb, atol=1e-12)
+
+
+def test_cli_sl_rows_are_poorly_determined_unless_the_limits_are_widened(tmp_path, capsys):
+    import pandas as pd
+
+    from cablepose.cli import main
+
+    log = tmp_path / "run.parquet"
+    assert main(["simulate", "--samples", "300", "--rate", "100", "--errors", "realistic", "--seed", "1",
+                 "--out", str(log)]) == 0
+    strict, wide = tmp_path / "strict.parquet", tmp_path / "wide.parquet"
+    rc = main(["estimate", str(log), "--mode", "batch", "--sensors", "sl", "--out", str(strict), "--quiet"])
+    assert rc != 0 and "no row solved" in capsys.readouterr().err  # the output is still written
+    st = pd.read_parquet(strict)["status"]
+    assert (st == "poorly_determined").mean() > 0.9
+    assert main(["estimate", str(log), "--mode", "batch", "--sensors", "sl", "--out", str(wide), "--quiet",
+                 "--max-std", "5", "15", "--no-std-inflation"]) == 0
+    assert (pd.read_parquet(wide)["status"] == "poorly_determined").mean() < 0.1
