@@ -13,10 +13,12 @@ with r_k from the DK covariances (that is: from the robot file's sensor sigmas) 
 start (the likelihood does not depend on the unknown first position and velocity).
 
 **Frames.** GTSAM's factor puts white noise on the *body* twist [omega, v]. The model here is
-linear in world coordinates: the three world position coordinates, and the rotation as the
-running sum of world-frame increments Log(R_k R_k-1^T) (an integral of the world angular
-velocity). With one isotropic q per group (rotation, translation), which is the default, the
-frame does not matter for the noise: a rotated isotropic white noise is the same white noise.
+linear in world coordinates: the three world position coordinates, and the rotation as
+world-frame rotation vectors Log(R_k R_j^T) from an anchor row j, re-anchored
+whenever the rotation gets 1 rad from it (an integral of the world angular velocity; the
+running sum of the increments Log(R_k R_k-1^T) would add up the second-order terms of the
+measurement noise like motion). With one isotropic q per group (rotation, translation), which
+is the default, the frame does not matter for the noise: a rotated isotropic white noise is the same white noise.
 World angular acceleration is exactly R times body angular acceleration; the world linear
 acceleration also contains R (omega x v), a deterministic coupling this linear model neglects.
 Per-axis values (``per_axis=True``) are world-frame diagnostics; feeding them to the body-frame
@@ -44,7 +46,7 @@ from scipy.linalg import lapack
 
 from cablepose.models.rotations import rotation_from_rpy
 
-__all__ = ["PsdEstimate", "PsdSegment", "estimate_wnoa_psd", "wnoa_loglik", "wnoa_linear_smooth",
+__all__ = ["PsdEstimate", "PsdSegment", "converged_dk", "estimate_wnoa_psd", "wnoa_loglik", "wnoa_linear_smooth",
            "world_coordinates"]
 
 ISOTROPIC = ((0, 1, 2), (3, 4, 5))  # twist order [omega, v]: rotation group, translation group
@@ -53,6 +55,7 @@ SEGMENT_MODES = ("auto", "single")
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
 _RESTART = 1e8  # process-noise inflation of a link across a long gap
+RHO_MIN = 1e-10  # smallest q dt^3 / (12 r) evaluated (the numerical floor of q, see _Windows)
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,38 @@ class PsdEstimate:
         return "\n".join(lines)
 
 
+# --- the DK outputs the estimate needs: independent rows ---------------------------------------
+def converged_dk(robot, measurements, xyz_rpy, termination=None):
+    """DK outputs (N, 6) and covariances (N, 6, 6) fit for :func:`estimate_wnoa_psd`: every row
+    with a finite pose in ``xyz_rpy`` solved again from it to convergence (paper setting ``A``,
+    T_r = 1e-8, unless ``termination`` is given; batch DK, no fault gate); the other rows NaN.
+
+    Why: the linear model takes the DK errors as independent from row to row with the DK
+    covariance. A DK that stops early (setting B, the 3-sigma residual stop) from the previous
+    row's solution keeps most of that row's error: on slow motion its errors are correlated
+    over tens of rows (lag-10 autocorrelation ~0.5 on the eq. 18 path at 100 Hz, ~0 once
+    converged), and the evidence explains that slow wander as motion, choosing q 10^4-10^5 times
+    too large. Started from the early-stopped solutions, convergence costs ~2 Gauss-Newton
+    iterations per row (sensors sli; ~6 with sl)."""
+    from cablepose.solvers.batch import solve_batch
+    from cablepose.solvers.termination import paper_setting
+
+    X = np.asarray(xyz_rpy, dtype=float)
+    Z = np.asarray(measurements, dtype=float)
+    if X.ndim != 2 or X.shape[1] != 6 or Z.shape[0] != X.shape[0]:
+        raise ValueError(f"xyz_rpy: expected ({Z.shape[0]}, 6) poses for the measurement rows, got {X.shape}")
+    out = np.full(X.shape, np.nan)
+    cov = np.full((X.shape[0], 6, 6), np.nan)
+    rows = np.flatnonzero(np.isfinite(X).all(axis=1))
+    if rows.size:
+        term = termination if termination is not None else paper_setting("A", robot)
+        sub = solve_batch(robot, Z[rows], term, X[rows], covariance=True, faults=None)
+        ok = np.asarray(sub.ok, dtype=bool)
+        out[rows[ok]] = np.asarray(sub.xyz_rpy)[ok]
+        cov[rows[ok]] = np.asarray(sub.covariance)[ok]
+    return out, cov
+
+
 # --- measurements in world coordinates ---------------------------------------------------------
 def _so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) (angle below pi)."""
@@ -126,6 +161,43 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
     small = s < 1e-6
     scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
     return w * scale[:, None]
+
+
+ANCHOR_ANGLE_RAD = 1.0  # a rotation coordinate is re-anchored when it gets this far from its anchor (rad)
+
+
+def _anchored_rotation_vectors(R: np.ndarray, max_angle_rad: float = ANCHOR_ANGLE_RAD) -> np.ndarray:
+    """Unrolled world rotation coordinates (N, 3) of rotations R (N, 3, 3): phi_k = Phi_j +
+    Log(R_k R_j^T) with R_j the current anchor row; a row more than ``max_angle_rad`` from the
+    anchor becomes the next anchor (Phi_next = its phi), so fast or long rotations unroll.
+
+    Why not the running sum of the increments Log(R_k R_k-1^T): each increment carries the
+    noise of two rows, and the sum of their second-order (BCH) terms walks like motion. With
+    degree-level DK noise (sensors sl) that walk alone made the evidence choose q_rot ~1e-2
+    rad^2/s^3 on a path whose best q is ~1e-9; anchored, the noise of the anchor row enters only
+    at the (rare) re-anchorings."""
+    n = R.shape[0]
+    phi = np.empty((n, 3))
+    a, Phi = 0, np.zeros(3)
+    while a < n:
+        start, block, nxt = a, 64, None
+        while start < n:  # the rows in the chart of anchor a, in growing blocks
+            e = min(n, start + block)
+            v = _so3_log(R[start:e] @ R[a].T)
+            far = np.flatnonzero(np.linalg.norm(v, axis=1) > max_angle_rad)
+            if far.size:
+                j = int(far[0])
+                phi[start:start + j] = Phi + v[:j]
+                nxt = start + j
+                break
+            phi[start:e] = Phi + v
+            start, block = e, min(2 * block, 4096)
+        if nxt is None:
+            break
+        # the next anchor's coordinate: one increment from the row before it
+        Phi = phi[nxt - 1] + _so3_log((R[nxt] @ R[nxt - 1].T)[None])[0]
+        a = nxt
+    return phi
 
 
 def world_coordinates(xyz_rpy, covariance=None, measurement_std=None):
@@ -162,9 +234,7 @@ def world_coordinates(xyz_rpy, covariance=None, measurement_std=None):
     y = np.full((N, 6), np.nan)
     idx = np.flatnonzero(ok)
     if idx.size:
-        Rv = R[idx]
-        inc = _so3_log(Rv[1:] @ np.transpose(Rv[:-1], (0, 2, 1)))
-        y[idx, :3] = np.vstack([np.zeros((1, 3)), np.cumsum(inc, axis=0)])
+        y[idx, :3] = _anchored_rotation_vectors(R[idx])
         y[idx, 3:] = X[idx, :3]
     r[~ok] = np.nan
     return y, r
@@ -357,12 +427,20 @@ class _Windows:
         self.yt = np.moveaxis(self.y * self.w, 2, 0).copy()  # (L, C, W) information vector b_k (p part)
         self.wt = np.moveaxis(self.w, 2, 0).copy()
         self.t_end = t[np.minimum(n - 1, (sel + 1) * L - 1)]
+        # the information form subtracts the prior's information 12 / (q dt^3) from itself: once
+        # it exceeds the readings' information 1 / r by ~1e11 the remainder is rounding noise
+        # (measured against the band Cholesky: -2 log L off by > 1 below q dt^3 / (12 r) = 1e-11,
+        # by < 0.01 above 3e-11), while the exact evidence is already flat there
+        rmed = np.array([np.median(1.0 / wv[c][vv[c]]) if vv[c].any() else 1.0 for c in range(C)])
+        self.q_floor = 12.0 * RHO_MIN * rmed / tau**3  # (C,)
 
     def neg2(self, q: np.ndarray) -> np.ndarray:
         """-2 log-likelihood (..., C, W) for q broadcastable to (..., C, W); 0 for windows
         with fewer than 3 readings, inf where the pass breaks down numerically."""
         shape = np.broadcast_shapes(np.shape(q), (self.C, self.W))
-        iq = np.ascontiguousarray(1.0 / np.broadcast_to(q, shape))
+        # below its floor an axis's evidence is flat in exact arithmetic and garbage in floating
+        # point: evaluate it at the floor
+        iq = np.ascontiguousarray(1.0 / np.maximum(np.broadcast_to(q, shape), self.q_floor[:, None]))
         s00, s01, s11, g0, g1, det, idet, logdet, quad = (np.empty(shape) for _ in range(9))
         o00, o01, o10, o11, m00, m01, m10, m11, tmp, tmp2 = (np.empty(shape) for _ in range(10))
         mul, add, sub = np.multiply, np.add, np.subtract
@@ -447,6 +525,27 @@ def _refine(win: _Windows, groups, block: np.ndarray, nb: int, log_grid: np.ndar
     return np.clip(best.reshape(G, nb), log_grid[0], log_grid[-1])
 
 
+def _student_weights(t, y, r, q, groups, nu, weights):
+    """Row weights (N, C) in (0, 1] of Student-t measurement errors (nu dof) given the linear
+    posterior mean at PSD q (C,) and the current weights (variances r / weights):
+    (nu + d) / (nu + chi2) per group of d axes, chi2 the squared residual of the row in that
+    group whitened by r; rows without a reading keep 1."""
+    ch = _Chains(np.diff(t), y.T, (r / weights).T, np.zeros(t.size, dtype=int))
+    _, mean = ch.neg2_loglik_steps(np.repeat(np.asarray(q, dtype=float)[:, None], max(t.size - 1, 0), axis=1),
+                                   want_mean=True)
+    w = np.ones_like(r)
+    if mean is None:  # the band factorization failed: no reweighting
+        return w
+    with np.errstate(invalid="ignore"):
+        z2 = (y - mean[0].T) ** 2 / r
+    for axes in groups:
+        ax = list(axes)
+        chi2 = z2[:, ax].sum(axis=1)
+        wg = np.where(np.isfinite(chi2), np.minimum(1.0, (nu + len(ax)) / (nu + np.where(np.isfinite(chi2), chi2, 0.0))), 1.0)
+        w[:, ax] = wg[:, None]
+    return w
+
+
 def estimate_wnoa_psd(
     t_s,
     xyz_rpy,
@@ -462,6 +561,8 @@ def estimate_wnoa_psd(
     chain_samples: int = 256,
     max_samples: int | None = 32768,
     max_gap_s: float = 0.25,
+    robust: float | None = 4.0,
+    robust_iterations: int = 3,
 ) -> PsdEstimate:
     """Choose the WNOA PSD q from a log's DK outputs by type-II maximum likelihood.
 
@@ -477,7 +578,14 @@ def estimate_wnoa_psd(
     ``max_samples`` samples (None: all), so the cost is bounded. A gap longer than ``max_gap_s``
     between usable rows restarts the chain (a fast rotation cannot be unrolled across it). Returns a :class:`PsdEstimate`; raises
     ValueError when fewer than 3 rows are usable.
+    ``robust``: the DK errors are taken as Student-t with ``robust`` degrees of freedom (None:
+    Gaussian): up to ``robust_iterations`` reweightings (IRLS) inflate the variance of rows whose
+    residual to the linear posterior mean is beyond the DK covariance (spikes, stiction, a
+    wrong branch), so that a few bad rows do not pass for motion; the reported likelihoods are
+    those of the reweighted Gaussian model.
     """
+    if robust is not None and not (np.isfinite(robust) and robust > 0):
+        raise ValueError(f"robust: expected Student-t degrees of freedom > 0 or None, got {robust}")
     if segments not in SEGMENT_MODES:
         raise ValueError(f"segments: expected one of {SEGMENT_MODES}, got {segments!r}")
     lo, hi = float(bounds[0]), float(bounds[1])
@@ -509,23 +617,29 @@ def estimate_wnoa_psd(
     breaks = np.zeros(tk.size - 1, dtype=bool)
     gap = np.diff(tk[vi]) > max_gap_s
     breaks[vi[:-1][gap]] = True  # after the last usable row: the gap's rows lead into the next chain
-    win = _Windows(tk, y, r, min(int(chain_samples), tk.size), max_samples, breaks)
     log_grid = np.linspace(np.log(lo), np.log(hi), max(3, int(round(np.log10(hi / lo))) + 1))  # ~1 decade
-    # 1) every window's evidence on the grid: one pass, vectorized over (grid, axis, window)
-    table = win.neg2(np.exp(log_grid)[:, None, None])  # (grid, C, W)
-    finite = np.isfinite(table)
-    dead = ~finite.any(axis=0)  # e.g. fewer than 3 readings after a restart
-    win.ok &= ~dead
-    # a value of q at which a window's pass breaks down numerically fits it at least as badly as
-    # its worst finite value (an extreme q): use that, so that one window cannot veto a q
-    worst = np.where(finite, table, -np.inf).max(axis=0)
-    table = np.where(finite, table, worst[None])
-    table[:, dead] = 0.0
-    tg = np.stack([table[:, list(axes)].sum(axis=1) for axes in groups])  # (G, grid, W)
+
+    def evidence_table(r_used):
+        """The windows of r_used and every window's -2 log L on the grid, per group (G, grid, W)."""
+        w_ = _Windows(tk, y, r_used, min(int(chain_samples), tk.size), max_samples, breaks)
+        # 1) every window's evidence on the grid: one pass, vectorized over (grid, axis, window)
+        table = w_.neg2(np.exp(log_grid)[:, None, None])  # (grid, C, W)
+        finite = np.isfinite(table)
+        dead = ~finite.any(axis=0)  # e.g. fewer than 3 readings after a restart
+        w_.ok &= ~dead
+        # a value of q at which a window's pass breaks down numerically fits it at least as badly as
+        # its worst finite value (an extreme q): use that, so that one window cannot veto a q
+        worst = np.where(finite, table, -np.inf).max(axis=0)
+        table = np.where(finite, table, worst[None])
+        table[:, dead] = 0.0
+        return w_, np.stack([table[:, list(axes)].sum(axis=1) for axes in groups])
+
+    win, tg = evidence_table(r)
 
     def segment(a_w, b_w, logq, qv):
         """Segment from window a_w up to (not including) window b_w; it runs until the next one starts."""
-        at_bound = bool(np.any(np.minimum(logq - log_grid[0], log_grid[-1] - logq) < 0.1))
+        floor = np.log([win.q_floor[list(axes)].max() for axes in groups])
+        at_bound = bool(np.any(np.minimum(logq - np.maximum(log_grid[0], floor), log_grid[-1] - logq) < 0.1))
         t0 = tk[0] if a_w == 0 else win.t_start[a_w]
         t1 = np.inf if b_w >= win.W else win.t_start[b_w]
         inside = (tk >= t0) & (tk < t1)
@@ -535,6 +649,8 @@ def estimate_wnoa_psd(
         start = np.stack([np.stack([tg[g][:, block == b].sum(axis=1) for b in range(nb)], axis=1).argmin(axis=0)
                           for g in range(G)])  # (G, nb) grid index of the best value
         logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
+        floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
+        logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
         q = np.empty((win.C, nb))
         for g, axes in enumerate(groups):
             q[list(axes)] = np.exp(logq[g])
@@ -542,6 +658,19 @@ def estimate_wnoa_psd(
         return logq, q, ll
 
     logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+    weights = np.ones_like(r)
+    if robust is not None:
+        # Student-t measurement errors as a scale mixture of Gaussians (EM / IRLS): each row's
+        # variance per group is divided by its weight (nu + d) / (nu + chi2), chi2 the row's
+        # squared residual to the linear posterior mean at the current q, whitened by the DK
+        # covariance; weights are capped at 1, so the robot file's sigmas are never tightened
+        for _ in range(int(robust_iterations)):
+            w_new = _student_weights(tk, y, r, q1[:, 0], groups, float(robust), weights)
+            if np.allclose(w_new, weights, rtol=0.0, atol=1e-3):
+                break
+            weights = w_new
+            win, tg = evidence_table(r / weights)
+            logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
     single = (segment(0, win.W, logq1[:, 0], q1[:, 0]),)
     if segments == "single" or tk[-1] - tk[0] < 2 * min_segment_s:
         return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi))

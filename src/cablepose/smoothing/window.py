@@ -441,8 +441,7 @@ class SlidingWindow:
         due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
         if not (due or alarm) or len(self._buf) < 50:
             return
-        from cablepose.smoothing.psd import estimate_wnoa_psd
-        from cablepose.solvers.batch import solve_batch
+        from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
 
         if alarm:  # the motion changed: judge it by the recent samples only
             recent = [b for b in self._buf if b[0] >= t - 1.0]
@@ -454,9 +453,9 @@ class SlidingWindow:
         X0 = np.array([b[2] for b in rows])
         self._last_psd_t = t
         try:
-            dk = solve_batch(self.robot, Z, self.init_termination, X0, covariance=True)
-            X = np.where(dk.ok[:, None], dk.xyz_rpy, np.nan)
-            est = estimate_wnoa_psd(tt, X, dk.covariance, segments="single", chain_samples=min(64, tt.size))
+            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q
+            X, C = converged_dk(self.robot, Z, X0)
+            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size))
         except ValueError:  # too few solved samples: keep q
             return
         q = np.maximum(est.q, self.min_psd)
