@@ -166,3 +166,88 @@ def test_bad_input_is_named():
     X0 = X.copy()
     estimate_wnoa_psd(t, X, measurement_std=np.full(6, 1e-3))
     np.testing.assert_array_equal(X, X0)
+
+
+def test_heavy_tailed_dk_errors_do_not_pass_for_motion():
+    """3% of the rows 20x off their covariance (spikes, a stuck swivel): the Gaussian evidence
+    explains them as motion (q 1000x too large); the Student-t reweighting recovers q."""
+    t = np.arange(6000) * 0.01
+    for q_rot, q_trans in [(1e-2, 1e-4), (1.0, 0.1)]:
+        rng = np.random.default_rng(21)
+        X, cov = _poses(rng, t, q_rot, q_trans)
+        bad = rng.random(t.size) < 0.03
+        X[bad, :3] += rng.normal(size=(int(bad.sum()), 3)) * 20e-3
+        gauss = estimate_wnoa_psd(t, X, cov, segments="single", robust=None)
+        assert gauss.q_trans > 100 * q_trans  # the failure the reweighting is for
+        est = estimate_wnoa_psd(t, X, cov, segments="single")
+        assert est.q_trans == pytest.approx(q_trans, rel=0.2)
+        assert est.q_rot == pytest.approx(q_rot, rel=0.2)  # the clean group is left alone
+    with pytest.raises(ValueError, match="robust"):
+        estimate_wnoa_psd(t, X, cov, robust=0.0)
+
+
+def test_robust_default_does_not_bias_clean_data():
+    t = np.arange(6000) * 0.01
+    rng = np.random.default_rng(22)
+    X, cov = _poses(rng, t, 1.0, 0.1)
+    est, gauss = estimate_wnoa_psd(t, X, cov, segments="single"), estimate_wnoa_psd(t, X, cov, segments="single", robust=None)
+    assert est.q_rot == pytest.approx(gauss.q_rot, rel=0.1) and est.q_trans == pytest.approx(gauss.q_trans, rel=0.1)
+
+
+def test_degree_level_rotation_noise_neither_walks_nor_breaks_the_pass():
+    """Rotation noise of 3 deg (DK with sensors sl): the coordinates stay within the noise of a
+    static rotation (the running sum of increments walked 4x further), and q_rot is recovered
+    (the information pass, evaluated below its numerical floor, returned the lower bound)."""
+    rng = np.random.default_rng(5)
+    R = so3_exp(rng.normal(size=(20000, 3)) * 0.05) @ so3_exp(np.array([[0.3, -0.2, 1.0]]))
+    X = np.column_stack([np.zeros((20000, 3)), rpy_from_rotation(R)])
+    y, _ = world_coordinates(X, measurement_std=np.full(6, 0.05))
+    assert np.std(y[:, :3]) < 0.07 and np.abs(y[:, :3] - y[:, :3].mean(axis=0)).max() < 0.3
+    t = np.arange(6000) * 0.01
+    X, cov = _poses(np.random.default_rng(23), t, 1e-2, 1e-4, s_rot=0.05)
+    est = estimate_wnoa_psd(t, X, cov, segments="single")
+    assert est.q_rot == pytest.approx(1e-2, rel=0.2)
+
+
+def test_window_evidence_matches_the_band_cholesky_down_to_the_floor():
+    rng = np.random.default_rng(1)
+    t = np.arange(256) * 0.01
+    y = rng.normal(size=(256, 1)) * 0.05 + 0.3 * t[:, None]
+    r = np.full_like(y, 0.05**2)
+    win = _Windows(t, y, r, 256)
+    floor = win.q_floor[0]
+    assert floor == pytest.approx(12 * 1e-10 * 0.05**2 / 0.01**3)
+    for q in (floor, 10 * floor, 1e-3, 1.0):
+        assert win.neg2(np.array([[q]]))[0, 0] == pytest.approx(-2 * wnoa_loglik(t, y, r, [q]), abs=0.05)
+    # below the floor: the value at the floor (the exact evidence is flat there)
+    assert win.neg2(np.array([[floor * 1e-4]]))[0, 0] == win.neg2(np.array([[floor]]))[0, 0]
+
+
+def test_converged_dk_has_independent_errors(robot):
+    """Batch DK with the 3-sigma early stop keeps part of the previous row's error on slow
+    motion; to convergence the errors are independent (what the estimate assumes)."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.solvers.batch import solve_batch
+    from cablepose.solvers.termination import paper_setting
+    from cablepose.smoothing.psd import converged_dk
+
+    full = paper_trajectory(rate_hz=100.0)
+    sim = simulate(robot, Trajectory(full.t[:800], full.controlled[:800], full.description),
+                   load_errors(robot, "table3_gaussian"), seed=2)
+    early = solve_batch(robot, sim.measurements, paper_setting("B-3sigma", robot), faults=None)
+    X, C = converged_dk(robot, sim.measurements, early.xyz_rpy)
+    assert X.shape == (800, 6) and C.shape == (800, 6, 6) and np.isfinite(X).all()
+
+    def lag10(Xe):
+        e = Xe[:, :3] - sim.truth[:, :3]
+        return np.mean([np.corrcoef(e[10:, a], e[:-10, a])[0, 1] for a in range(3)])
+
+    assert lag10(np.asarray(early.xyz_rpy)) > 0.3 and abs(lag10(X)) < 0.15
+    q_early = estimate_wnoa_psd(sim.t, early.xyz_rpy, early.covariance, segments="single").q_trans
+    q_conv = estimate_wnoa_psd(sim.t, X, C, segments="single").q_trans
+    assert q_conv < q_early / 100
+    Xn = np.asarray(early.xyz_rpy).copy()
+    Xn[5] = np.nan  # a row without a pose stays without one
+    assert np.isnan(converged_dk(robot, sim.measurements, Xn)[0][5]).all()
