@@ -56,6 +56,15 @@ def _dk_termination(args, term, mode: str = "dk"):
     return term.with_options(**changes) if changes else term
 
 
+def _smoother_max_std(args):
+    """The std limits (m, rad) of a smoothed row: --max-std, or DK's defaults."""
+    from cablepose.smoothing.statuses import DEFAULT_MAX_STD
+
+    if getattr(args, "max_std", None) is None:
+        return DEFAULT_MAX_STD
+    return (args.max_std[0] / 100.0, math.radians(args.max_std[1]))
+
+
 def _dk_options(args) -> dict:
     """Keyword options of solve_trajectory / solve_batch from the trust option group."""
     from cablepose.solvers.faults import FaultSettings
@@ -89,8 +98,8 @@ def _add_trust_options(e) -> None:
                    help="Gauss-Newton steps every sample takes before the ITCs 2-5 may stop it (default 1: no row "
                         "repeats the previous one; 0: the paper's exact Algorithms 1 and 2)")
     g.add_argument("--max-std", type=positive_float, nargs=2, default=None, metavar=("CM", "DEG"),
-                   help="a converged pose whose own position / rotation std exceeds these is 'poorly_determined', "
-                        "not a solution (default 1.67 cm, 1.67 deg: 3 std inside 5 cm / 5 deg)")
+                   help="a converged pose whose own position / rotation std (smoothers: its marginal std) exceeds "
+                        "these is 'poorly_determined', not a solution (default 1.67 cm, 1.67 deg: 3 std inside 5 cm / 5 deg)")
     g.add_argument("--no-std-inflation", action="store_true",
                    help="report the std from the robot file's sigmas only (default: sigmas inflated, never "
                         "deflated, by the log's robust a-posteriori variance factor per channel)")
@@ -131,7 +140,7 @@ def run_estimate(robot, log, args, mode: str):
 
         res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
                                 init_termination=term, marginals=not args.no_marginals, progress=progress,
-                                loss=getattr(args, "loss", "none"))
+                                loss=getattr(args, "loss", "none"), max_std=_smoother_max_std(args))
         note = f"smoother: {res.stop_reason} after {int(res.iterations[0]) if len(res.iterations) else 0} iterations"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -142,7 +151,8 @@ def run_estimate(robot, log, args, mode: str):
 
         res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
                          initial=_initial(args), init_termination=term, progress=progress,
-                         covariance=not args.no_marginals, loss=getattr(args, "loss", "none"))
+                         covariance=not args.no_marginals, loss=getattr(args, "loss", "none"),
+                         max_std=_smoother_max_std(args))
         note = res.stop_reason
     else:
         raise ValueError(f"--mode: unknown mode {mode!r}")

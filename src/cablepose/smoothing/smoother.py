@@ -44,6 +44,7 @@ from cablepose.smoothing.graph import (
 )
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
+from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
 from cablepose.solvers.dk import measurement_matrix_mask
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
@@ -292,6 +293,7 @@ def smooth_trajectory(
     marginals_relinearize: bool = False,
     progress: bool = False,
     implementation: str = "vectorized",
+    max_std=DEFAULT_MAX_STD,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -505,6 +507,8 @@ def smooth_trajectory(
     for note in (psd_note, fault_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
+    if marginals or not converged:
+        status, flags, message = requalify_rows(status, cov, flags, message, converged, max_std)
     timings["total"] = time.perf_counter() - tic
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
                         twist, tcov, flags, dropped, used_prior, psd_est, timings)

@@ -44,6 +44,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.smoothing.graph import linearize_measurements, robust_loss, unit_noise
 from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
+from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
@@ -484,6 +485,7 @@ def run_window(
     covariance: bool = True,
     marginal_every: int = 50,
     block: int = 10,
+    max_std=DEFAULT_MAX_STD,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
@@ -575,6 +577,8 @@ def run_window(
         src = "given" if not win.adapt else f"from the data, {len(win.psd_history)} update(s)"
         qdesc = f", WNOA q_rot {win.q[:3].mean():.3g} rad^2/s^3, q_trans {win.q[3:].mean():.3g} m^2/s^3 at the end ({src})"
     used_prior = prior.with_psd(win.q) if win.wnoa else prior
+    if covariance:
+        status, flags, message = requalify_rows(status, cov, flags, message, True, max_std)
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
                         f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}",
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)

@@ -35,6 +35,7 @@ __all__ = [
     "ACCURACY_POSITION_M",
     "ACCURACY_ROTATION_RAD",
     "STD_BOUND_K",
+    "std_within_limits",
 ]
 
 #: The paper's first-sample guess zeta_0 = [x, y, z (m), roll, pitch, yaw (rad)].
@@ -88,6 +89,22 @@ WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY, Status.POORLY_DETERMIN
 ACCURACY_POSITION_M = 0.05
 ACCURACY_ROTATION_RAD = float(np.deg2rad(5.0))
 STD_BOUND_K = 3.0
+
+
+
+def std_within_limits(covariance: np.ndarray, max_position_std_m: float = ACCURACY_POSITION_M / STD_BOUND_K,
+                      max_rotation_std_rad: float = ACCURACY_ROTATION_RAD / STD_BOUND_K) -> np.ndarray:
+    """(N,) True where a pose's own std is inside the limits: sqrt of the trace of the
+    translation block <= ``max_position_std_m`` and of the rotation block <= ``max_rotation_std_rad``
+    (tangent [omega, v] covariance (N, 6, 6), the rule DK applies per sample). NaN covariances
+    (not computed) count as inside: the caller flags them."""
+    C = np.asarray(covariance, dtype=float).reshape(-1, 6, 6)
+    d = np.diagonal(C, axis1=1, axis2=2)
+    pos = np.sqrt(d[:, 3:].sum(axis=1))
+    rot = np.sqrt(d[:, :3].sum(axis=1))
+    known = np.isfinite(pos) & np.isfinite(rot)
+    return ~known | ((pos <= max_position_std_m) & (rot <= max_rotation_std_rad))
+
 
 # Integer codes for the vectorized rule; 0 = keep iterating.
 _CODES = [None, Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, Status.STEP, Status.MAX_ITERATIONS]

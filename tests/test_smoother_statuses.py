@@ -1,0 +1,62 @@
+"""The smoothers' final status rule (smoothing/statuses.py): smoothed rows with a wide marginal
+std, or from a smoother that did not converge, are poorly_determined, never ok."""
+
+import numpy as np
+
+from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
+from cablepose.solvers.termination import Status
+
+
+def _cov(pos_std_m, rot_std_rad):
+    C = np.zeros((6, 6))
+    C[:3, :3] = np.eye(3) * rot_std_rad**2 / 3
+    C[3:, 3:] = np.eye(3) * pos_std_m**2 / 3
+    return C
+
+
+def test_wide_std_rows_become_poorly_determined_and_inputs_stay():
+    status = np.array([Status.SMOOTHED, Status.SMOOTHED, Status.SMOOTHED, Status.BRIDGED, Status.SMOOTHED],
+                      dtype=object)
+    cov = np.stack([_cov(0.001, 0.001), _cov(0.03, 0.001), _cov(0.001, np.deg2rad(4.0)), _cov(0.5, 0.5),
+                    np.full((6, 6), np.nan)])
+    flags = np.array(["", "dropped:l1", "", "", ""], dtype=object)
+    message = np.array([""] * 5, dtype=object)
+    s, f, m = requalify_rows(status, cov, flags, message)
+    assert list(s) == [Status.SMOOTHED, Status.POORLY_DETERMINED, Status.POORLY_DETERMINED, Status.BRIDGED,
+                       Status.SMOOTHED]
+    assert f[1] == "dropped:l1;poorly_determined" and f[2] == "poorly_determined" and f[0] == ""
+    assert "position std 3 cm" in m[1] and "rotation std 4 deg" in m[2]
+    assert status[1] is Status.SMOOTHED and flags[1] == "dropped:l1"  # inputs untouched
+    # the limit itself is DK's: 3 std inside 5 cm / 5 deg
+    assert np.isclose(DEFAULT_MAX_STD[0], 0.05 / 3) and np.isclose(DEFAULT_MAX_STD[1], np.deg2rad(5) / 3)
+
+
+def test_a_smoother_that_did_not_converge_returns_no_ok_row():
+    status = np.array([Status.SMOOTHED] * 3 + [Status.PRIOR_ONLY], dtype=object)
+    cov = np.stack([_cov(0.001, 0.001)] * 4)
+    s, f, _ = requalify_rows(status, cov, np.array([""] * 4, dtype=object), np.array([""] * 4, dtype=object),
+                             converged=False)
+    assert not any(x.ok for x in s) and s[3] is Status.PRIOR_ONLY
+    assert all("not_converged" in x for x in f[:3])
+
+
+def test_smoother_marks_sl_orientation_rows_it_cannot_pin(robot):
+    """Sensor set sl cannot fix the orientation to 5 deg from one sample; with a loose motion prior
+    the smoother's marginal std says so and the rows are not ok."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.motion import MotionPrior
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    full = paper_trajectory(rate_hz=20.0)
+    tr = Trajectory(full.t[:300], full.controlled[:300], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=3)
+    loose = MotionPrior(model="random_walk", rw_trans=10.0, rw_rot=10.0)
+    res = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", prior=loose, marginals=True)
+    std_rot = np.sqrt(np.einsum("nii->n", res.covariance[:, :3, :3]))
+    wide = std_rot > DEFAULT_MAX_STD[1]
+    assert wide.any()
+    assert all(s is not Status.SMOOTHED for s in res.status[wide])
+    sli = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sli", prior=loose, marginals=True)
+    assert np.mean([s is Status.SMOOTHED for s in sli.status]) > 0.99  # well-determined rows stay solutions
