@@ -456,7 +456,8 @@ class SlidingWindow:
         try:
             # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q
             X, C = converged_dk(self.robot, Z, X0)
-            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size))
+            # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
+            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None)
         except ValueError:  # too few solved samples: keep q
             return
         q = np.maximum(est.q, self.min_psd)
