@@ -21,7 +21,7 @@ def test_wide_std_rows_become_poorly_determined_and_inputs_stay():
                     np.full((6, 6), np.nan)])
     flags = np.array(["", "dropped:l1", "", "", ""], dtype=object)
     message = np.array([""] * 5, dtype=object)
-    s, f, m = requalify_rows(status, cov, flags, message)
+    s, f, m, _ = requalify_rows(status, cov, flags, message)
     assert list(s) == [Status.SMOOTHED, Status.POORLY_DETERMINED, Status.POORLY_DETERMINED, Status.BRIDGED,
                        Status.SMOOTHED]
     assert f[1] == "dropped:l1;poorly_determined" and f[2] == "poorly_determined" and f[0] == ""
@@ -34,7 +34,7 @@ def test_wide_std_rows_become_poorly_determined_and_inputs_stay():
 def test_a_smoother_that_did_not_converge_returns_no_ok_row():
     status = np.array([Status.SMOOTHED] * 3 + [Status.PRIOR_ONLY], dtype=object)
     cov = np.stack([_cov(0.001, 0.001)] * 4)
-    s, f, _ = requalify_rows(status, cov, np.array([""] * 4, dtype=object), np.array([""] * 4, dtype=object),
+    s, f, _, _ = requalify_rows(status, cov, np.array([""] * 4, dtype=object), np.array([""] * 4, dtype=object),
                              converged=False)
     assert not any(x.ok for x in s) and s[3] is Status.PRIOR_ONLY
     assert all("not_converged" in x for x in f[:3])
@@ -60,3 +60,34 @@ def test_smoother_marks_sl_orientation_rows_it_cannot_pin(robot):
     assert all(s is not Status.SMOOTHED for s in res.status[wide])
     sli = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sli", prior=loose, marginals=True)
     assert np.mean([s is Status.SMOOTHED for s in sli.status]) > 0.99  # well-determined rows stay solutions
+
+
+def test_a_mirror_pose_from_a_smoother_is_implausible_with_a_nan_pose(robot):
+    status = np.array([Status.SMOOTHED, Status.BRIDGED, Status.SMOOTHED], dtype=object)
+    X = np.array([[0.0, 0.0, 0.5, 0, 0, 0], [0.0, 0.0, 2.3, 0, 0, 0], [0.1, 0.0, 2.5, 0, 0, 0]])
+    cov = np.stack([_cov(0.001, 0.001)] * 3)
+    s, f, m, X2 = requalify_rows(status, cov, np.array([""] * 3, dtype=object), np.array([""] * 3, dtype=object),
+                                 robot=robot, xyz_rpy=X)
+    assert s[0] is Status.SMOOTHED and np.isfinite(X2[0]).all()
+    assert s[1] is Status.IMPLAUSIBLE and s[2] is Status.IMPLAUSIBLE
+    assert np.isnan(X2[1:]).all() and all("implausible" in x for x in f[1:]) and m[2].startswith("implausible pose")
+    assert np.isfinite(X).all()  # input untouched
+
+
+def test_window_does_not_trust_a_dead_encoder(robot):
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.faults import dead
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.window import run_window
+
+    full = paper_trajectory(rate_hz=20.0)
+    tr = Trajectory(full.t[:400], full.controlled[:400], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=5)
+    f = dead(robot, sim.t, sim.measurements, "l1", start=150, count=100)
+    res = run_window(robot, sim.t, f.measurements, 1.0)
+    hit = f.rows
+    assert all("l1" in x for x in res.flags[hit])
+    err = np.linalg.norm(res.xyz_rpy[:, :3] - sim.truth[:, :3], axis=1)
+    ok = np.array([s.ok for s in res.status])
+    assert ok[hit].mean() > 0.9 and np.nanmax(err[ok]) < 0.05

@@ -122,8 +122,11 @@ def test_robust_loss_keeps_a_spike_from_moving_the_pose(robot, noisy):
     Z = noisy.measurements[:n].copy()
     Z[150, 0] += 0.10  # a 10 cm spike on l1
     prior = MotionPrior(psd_rot=1e-3, psd_trans=1e-4)
-    plain = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False)
-    huber = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False, loss="huber")
+    # screen=False: the loss alone (the default screening would drop the spike before the window)
+    plain = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False,
+                       screen=False)
+    huber = run_window(robot, noisy.t[:n], Z, 0.5, initial=noisy.truth[0], prior=prior, covariance=False,
+                       loss="huber", screen=False)
     e_plain = pose_errors(plain.xyz_rpy[140:160], noisy.truth[140:160])[0]
     e_huber = pose_errors(huber.xyz_rpy[140:160], noisy.truth[140:160])[0]
     assert e_huber.max() < 0.5 * e_plain.max() and e_huber.max() < 0.003

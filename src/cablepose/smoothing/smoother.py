@@ -507,8 +507,7 @@ def smooth_trajectory(
     for note in (psd_note, fault_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
-    if marginals or not converged:
-        status, flags, message = requalify_rows(status, cov, flags, message, converged, max_std)
+    status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X)
     timings["total"] = time.perf_counter() - tic
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
                         twist, tcov, flags, dropped, used_prior, psd_est, timings)

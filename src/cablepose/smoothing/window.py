@@ -473,6 +473,24 @@ class SlidingWindow:
             self._smoother.update()
 
 
+def screen_channels(robot: Robot, t, Z, sensors: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample fault screening of a log before the window sees it: batch DK with its fault
+    detectors (range, frozen, slip) and residual gate (:mod:`cablepose.solvers.faults`) over the
+    whole log; the channels it rejects are set missing. Returns (Z copy, flags (N,) of the
+    rejected channels). An offline replay only: the frozen and slip detectors look at the
+    whole log."""
+    from cablepose.smoothing.statuses import channel_mask_from_flags
+    from cablepose.solvers.batch import solve_batch
+
+    term = paper_setting("B-3sigma", robot).with_options(min_iterations=1)
+    Zs = Z if sensors is None else np.where(sensor_mask(robot, sensors)[None, :], Z, np.nan)
+    pre = solve_batch(robot, Zs, term, sensors=sensors, covariance=False, t=t)
+    bad = channel_mask_from_flags(robot.channel_names, pre.flags) & np.isfinite(Zs)
+    names = np.array(robot.channel_names)
+    flags = np.array([";".join(f"dropped:{c}" for c in names[b]) for b in bad], dtype=object)
+    return np.where(bad, np.nan, Z), flags
+
+
 def run_window(
     robot: Robot,
     t,
@@ -487,6 +505,7 @@ def run_window(
     marginal_every: int = 50,
     block: int = 10,
     max_std=DEFAULT_MAX_STD,
+    screen: bool = True,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
@@ -494,6 +513,8 @@ def run_window(
     window (computed for the whole window at once, at most ``marginal_every`` samples before
     the row leaves: a slightly conservative std). Samples enter ``block`` at a time
     (:meth:`SlidingWindow.add_block`: one iSAM2 update and one model call per block).
+    ``screen``: reject faulty channels first (:func:`screen_channels`). ``max_std``: the std
+    limits of a ``smoothed`` row (:mod:`cablepose.smoothing.statuses`).
     ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
     ``psd_update_s``, ...)."""
     t = np.asarray(t, dtype=float)
@@ -501,6 +522,9 @@ def run_window(
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
         raise ValueError(f"measurements: expected (N, {robot.n_channels}) with t (N,), got {Z.shape} and {t.shape}")
     N = Z.shape[0]
+    screened = None
+    if screen and N:
+        Z, screened = screen_channels(robot, t, Z, sensors)
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)
@@ -578,8 +602,10 @@ def run_window(
         src = "given" if not win.adapt else f"from the data, {len(win.psd_history)} update(s)"
         qdesc = f", WNOA q_rot {win.q[:3].mean():.3g} rad^2/s^3, q_trans {win.q[3:].mean():.3g} m^2/s^3 at the end ({src})"
     used_prior = prior.with_psd(win.q) if win.wnoa else prior
-    if covariance:
-        status, flags, message = requalify_rows(status, cov, flags, message, True, max_std)
+    if screened is not None:
+        flags = np.array([";".join(x for x in (a, b) if x) for a, b in zip(screened, flags)], dtype=object)
+    status, flags, message, X = requalify_rows(status, cov, flags, message, True,
+                                               max_std if covariance else (np.inf, np.inf), robot, X)
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
                         f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}",
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)
