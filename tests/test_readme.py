@@ -4,6 +4,7 @@ import re
 import runpy
 import shlex
 import tomllib
+import types
 from pathlib import Path
 
 from cablepose.cli import main
@@ -86,10 +87,14 @@ def test_python_examples_and_the_foreign_log_example_run(tmp_path, monkeypatch, 
     monkeypatch.chdir(tmp_path)
     assert main(["simulate", "--samples", "300", "--errors", "realistic", "--out", "run.parquet"]) == 0
     text = README.read_text()
-    code = "\n".join(re.findall(r"```python\n(.*?)```", text, re.S))
-    script = tmp_path / "snippets.py"
-    script.write_text(code)
-    runpy.run_path(str(script))
+    # Each block runs on its own script; it sees the previous blocks' variables (a block may
+    # continue the one before) but not their imports, so a block that forgets an import fails.
+    names: dict = {}
+    for i, code in enumerate(re.findall(r"```python\n(.*?)```", text, re.S)):
+        script = tmp_path / f"snippet_{i}.py"
+        script.write_text(code)
+        names = {k: v for k, v in runpy.run_path(str(script), init_globals=names).items()
+                 if not isinstance(v, types.ModuleType) and not k.startswith("__")}
     own = re.findall(r"```bash\n(.*?)```", _section(text, "Bring your own log"), re.S)[0]
     for line in own.strip().splitlines():
         argv = shlex.split(line.split("#")[0])
