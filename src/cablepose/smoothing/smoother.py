@@ -87,6 +87,18 @@ class SmoothResult:
     def ok(self) -> np.ndarray:
         return np.array([s.ok for s in self.status], dtype=bool)
 
+    def to_frame(self, robot, t=None, mode=None):
+        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
+        from cablepose.api import to_frame
+
+        return to_frame(self, robot, t, mode)
+
+    def pose_std(self) -> np.ndarray:
+        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
+        from cablepose.api import pose_std
+
+        return pose_std(self)
+
 
 def measurement_residuals(robot: Robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Residuals r = h - z (N, m) at estimated poses (NaN where not measured or not solved) and

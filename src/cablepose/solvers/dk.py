@@ -78,6 +78,18 @@ class DKResult:
     def ok(self) -> bool:
         return self.status.ok
 
+    def to_frame(self, robot, t=None, mode=None):
+        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
+        from cablepose.api import to_frame
+
+        return to_frame(self, robot, t, mode)
+
+    def pose_std(self) -> np.ndarray:
+        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
+        from cablepose.api import pose_std
+
+        return pose_std(self)
+
 
 def sample_graph(
     robot: Robot,
@@ -320,6 +332,18 @@ class DKTrajectory:
     @property
     def ok(self) -> np.ndarray:
         return np.array([s.ok for s in self.status], dtype=bool)
+
+    def to_frame(self, robot, t=None, mode=None):
+        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
+        from cablepose.api import to_frame
+
+        return to_frame(self, robot, t, mode)
+
+    def pose_std(self) -> np.ndarray:
+        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
+        from cablepose.api import pose_std
+
+        return pose_std(self)
 
     @classmethod
     def from_results(cls, results: list[DKResult]) -> "DKTrajectory":
