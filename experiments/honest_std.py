@@ -81,7 +81,7 @@ def main():
                                   seed=args.seed)
             for mode in args.modes.split(","):
                 for s in args.sensors.split(","):
-                    def solve(term):
+                    def solve(term, mode=mode, sim=sim, s=s):
                         if mode == "dk":
                             return solve_trajectory(robot, sim.measurements, term, sensors=s, t=sim.t)
                         return solve_batch(robot, sim.measurements, term, sensors=s, t=sim.t)

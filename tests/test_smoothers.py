@@ -1,6 +1,5 @@
 """Whole-trajectory and sliding-window smoothers."""
 
-import gtsam
 import numpy as np
 import pytest
 
