@@ -30,6 +30,13 @@ which gives the same number as one Kalman filter pass (tested) but runs all six 
 segments and all trial values of a pass in one compiled call. NaN rows add no measurement
 (the chain continues through them), irregular time steps enter through dt_k.
 
+**What the DK outputs must be.** The model takes the rows' errors as independent with the DK
+covariance: :func:`converged_dk` solves them to convergence first (an early-stopped DK keeps
+the previous row's error, which the evidence reads as motion); rows beyond their covariance
+(spikes, stiction) are down-weighted by Student-t reweighting (``robust``); q below
+``RHO_MIN`` 12 r / dt^3 is not evaluated (the information pass loses the readings to rounding
+there, and the exact evidence is flat): such a q is reported at that floor, flagged at_bound.
+
 **Motion that changes character.** ``segments="auto"`` (the default, chosen by the
 measurements in ``experiments/bench_window.py``) cuts the log into windows of
 ``window_s``, tabulates every window's evidence on a grid of q, and picks change points by an
