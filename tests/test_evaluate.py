@@ -212,3 +212,30 @@ def test_export_stamps_are_nanosecond_exact():
     t = 1702500000.123456789  # stored as 1702500000.12345671653747558...
     assert stamp_ns(t) == 1702500000123456717 and int(t * 1e9) == 1702500000123456768  # float product is off
     assert stamp_ns(0.01) == 10_000_000 and stamp_ns(-0.5) == -500_000_000
+
+
+def test_poorly_determined_and_implausible_rows_are_not_called_prior(tmp_path, capsys):
+    from cablepose.cli.evaluate import _print_report
+    from cablepose.plots import _status_classes, plot_evaluation
+
+    n = 40
+    rng = np.random.default_rng(0)
+    truth = np.c_[np.full((n, 3), 0.5), np.zeros((n, 3))]
+    est = truth + 1e-3 * rng.standard_normal((n, 6))
+    status = np.array(["itc5_residuals"] * n, dtype=object)
+    status[10:15], status[20:23], status[30:32] = "poorly_determined", "prior_only", "implausible"
+    est[30:32] = np.nan
+    frame = pd.DataFrame(est, columns=["x", "y", "z", "roll", "pitch", "yaw"])
+    frame.insert(0, "t", np.arange(n) * 0.1)
+    frame["status"], frame["flags"] = status, ""
+    frame.loc[25, "flags"] = "dropped:l1"
+    ev = evaluate_frame(frame, truth)
+    assert ev.report["ape_prior_rows"]["rows"] == 3
+    assert ev.report["ape_poorly_determined_rows"]["rows"] == 5
+    _print_report(ev.report)
+    out = capsys.readouterr().out
+    assert "motion prior (bridged, prior_only): 3," in out and "poorly determined rows (pose kept" in out
+    classes = {k: int(v.sum()) for k, v in _status_classes(frame).items()}
+    assert classes == {"solved": 29, "flagged": 1, "prior": 3, "poorly determined": 5, "implausible": 2, "failed": 0}
+    png = plot_evaluation(frame, ev, tmp_path / "eval.png")
+    assert png.stat().st_size > 10_000

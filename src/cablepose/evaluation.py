@@ -134,6 +134,7 @@ class Evaluation:
     rows_used: np.ndarray  # (N,) bool: solved with a finite truth
     ape_trans_m: np.ndarray  # (N,) NaN where unused
     ape_rot_rad: np.ndarray
+    truth: np.ndarray | None = None  # (N, 6) the truth scored against (time-shifted if applied)
 
 
 def _stats_scaled(v, scale):
@@ -146,7 +147,7 @@ def evaluate_frame(frame, truth, rpe_deltas=((1.0, "s"),), time_offset: bool = F
     """Score an estimate table against ``truth`` (N, 6) on the same rows. Returns the report
     (JSON-able): counts per status; APE over solved rows (position cm, orientation deg, per axis);
     RPE per delta; the estimated time offset if asked (applied only with ``apply_time_offset``)."""
-    from cablepose.solvers.termination import SUCCESS, WITH_POSE
+    from cablepose.solvers.termination import SUCCESS, WITH_POSE, Status
 
     est = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
     t = frame["t"].to_numpy(dtype=float)
@@ -196,11 +197,19 @@ def evaluate_frame(frame, truth, rpe_deltas=((1.0, "s"),), time_offset: bool = F
         axes[f"{name}_deg"] = _stats_scaled(np.abs(d[:, 3 + k]), 180 / np.pi)
     report["ape_per_axis_abs"] = axes
     extra = posed & ~solved & fin_t & np.isfinite(est).all(axis=1)
-    if extra.any():
-        p2, a2 = ape(est[extra], truth[extra])
-        report["ape_prior_rows"] = {"rows": int(extra.sum()), "position_cm": _stats_scaled(p2, 100.0),
-                                    "orientation_deg": _stats_scaled(a2, 180 / np.pi),
-                                    "note": "rows whose pose comes from the motion prior (bridged, prior_only)"}
+    # Rows with a pose that is not a solution, in two groups that mean different things: the
+    # smoothers' rows whose pose comes from the motion prior, and DK's/the smoothers' rows whose
+    # pose is kept but its std is beyond the accuracy limit (poorly_determined).
+    groups = (("ape_prior_rows", (Status.BRIDGED, Status.PRIOR_ONLY),
+               "rows whose pose comes from the motion prior (bridged, prior_only)"),
+              ("ape_poorly_determined_rows", (Status.POORLY_DETERMINED,),
+               "rows whose pose is kept but poorly determined: 3 std beyond the accuracy limit (poorly_determined)"))
+    for key, members, note in groups:
+        sel = extra & np.isin(status, [m.value for m in members])
+        if sel.any():
+            p2, a2 = ape(est[sel], truth[sel])
+            report[key] = {"rows": int(sel.sum()), "position_cm": _stats_scaled(p2, 100.0),
+                           "orientation_deg": _stats_scaled(a2, 180 / np.pi), "note": note}
     rpes = []
     for delta, unit in rpe_deltas:
         pairs = rpe_pairs(truth[use][:, :3], t[use], delta, unit)
@@ -208,4 +217,4 @@ def evaluate_frame(frame, truth, rpe_deltas=((1.0, "s"),), time_offset: bool = F
         rpes.append({"delta": delta, "unit": unit, "pairs": int(len(pairs)), "translation_cm": _stats_scaled(rt, 100.0),
                      "rotation_deg": _stats_scaled(rr, 180 / np.pi)})
     report["rpe"] = rpes
-    return Evaluation(report, use, pos, ang)
+    return Evaluation(report, use, pos, ang, truth)

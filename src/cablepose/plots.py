@@ -4,7 +4,8 @@ Public functions (each writes a PNG and returns its path; every axis is labelled
 
 - :func:`plot_estimate` (``cablepose estimate --plot``, ``cablepose evaluate --plot``): the six
   pose coordinates against the truth with +-3 std bands, position and orientation errors on a
-  log scale, the residuals, and a status strip (solved, flagged, prior/bridged, failed).
+  log scale, the residuals, and a status strip (solved, flagged, prior, poorly determined,
+  implausible, failed); :func:`plot_evaluation` draws an evaluation report.
 - :func:`plot_simulation` (``cablepose simulate --plot``): the 3D path, orientation and tensions
   over time; with ``measurements`` also every measured channel beside its true value, and the
   samples with a slack cable marked.
@@ -23,10 +24,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_simulation", "plot_estimate", "plot_estimate_errors", "STATUS_COLORS"]
+__all__ = ["plot_simulation", "plot_estimate", "plot_evaluation", "plot_estimate_errors", "STATUS_COLORS"]
 
 #: Colours of the status strip.
-STATUS_COLORS = {"solved": "#2ca02c", "flagged": "#ff7f0e", "prior": "#1f77b4", "failed": "#d62728"}
+#: Status-strip classes: solved (ok, no flag), solved with a flag, pose from the motion prior
+#: (bridged, prior_only), pose kept but poorly determined, implausible (NaN pose), other failures.
+STATUS_COLORS = {"solved": "#2ca02c", "flagged": "#ff7f0e", "prior": "#1f77b4", "poorly determined": "#9467bd",
+                 "implausible": "#8c564b", "failed": "#d62728"}
 
 
 def _decimate(n: int, max_points: int = 20000) -> slice:
@@ -127,20 +131,61 @@ def plot_simulation(t, truth, tensions_n, path, tension_bounds_n=None, title="si
 
 
 def _status_classes(frame) -> dict[str, np.ndarray]:
-    from cablepose.solvers.termination import SUCCESS, WITH_POSE
+    from cablepose.solvers.termination import SUCCESS, Status
 
     status = frame["status"].astype(str).to_numpy()
     solved = np.isin(status, [s.value for s in SUCCESS])
-    prior = np.isin(status, [s.value for s in WITH_POSE]) & ~solved
+    prior = np.isin(status, [Status.BRIDGED.value, Status.PRIOR_ONLY.value])
+    poor = status == Status.POORLY_DETERMINED.value
+    implausible = status == Status.IMPLAUSIBLE.value
     flags = frame["flags"].fillna("").astype(str).to_numpy() if "flags" in frame.columns else np.full(len(frame), "")
     flagged = solved & (flags != "")
-    return {"solved": solved & ~flagged, "flagged": flagged, "prior": prior, "failed": ~(solved | prior)}
+    return {"solved": solved & ~flagged, "flagged": flagged, "prior": prior, "poorly determined": poor,
+            "implausible": implausible, "failed": ~(solved | prior | poor | implausible)}
+
+
+def _status_strip(ax, t, frame) -> None:
+    classes = _status_classes(frame)
+    dt = np.median(np.diff(t)) if t.size > 1 else 1.0
+    for row, (name, mask) in enumerate(classes.items()):
+        if mask.any():  # runs of consecutive rows as bars (fast for long logs)
+            edges = np.diff(np.r_[0, mask.astype(np.int8), 0])
+            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+            ax.broken_barh([(t[a] - dt / 2, t[b] - t[a] + dt) for a, b in zip(starts, ends)], (row, 1.0),
+                           color=STATUS_COLORS[name])
+    ax.set_yticks(np.arange(len(classes)) + 0.5, [f"{k} ({int(v.sum())})" for k, v in classes.items()], fontsize=7)
+    ax.set_ylim(0, len(classes))
+    ax.set_ylabel("status")
+    ax.set_xlabel("t [s]")
+    ax.set_title("status per row", fontsize=9)
+
+
+def _residual_panels(fig, gs_row, t, s, frame) -> None:
+    """Residuals in three panels (lengths mm, swivels deg, attitude deg), one colour per channel."""
+    groups = (("lengths", "mm", 1000.0, lambda n: n.startswith("l")),
+              ("swivel angles", "deg", 180 / np.pi, lambda n: n.startswith("sigma")),
+              ("attitude", "deg", 180 / np.pi, lambda n: n in ("roll", "pitch", "yaw")))
+    rcols = [c for c in frame.columns if c.startswith("r_")]
+    sub = gs_row.subgridspec(1, 3, wspace=0.25)
+    for j, (label, unit, scale, member) in enumerate(groups):
+        a = fig.add_subplot(sub[0, j])
+        cols = [c for c in rcols if member(c[2:])]
+        colors = plt.get_cmap("tab10")(np.arange(max(len(cols), 1)) % 10)
+        for c, col in zip(cols, colors):
+            a.plot(t[s], scale * frame[c].to_numpy(dtype=float)[s], lw=0.5, color=col, label=c[2:])
+        a.set_title(f"residuals: {label} [{unit}]", fontsize=9)
+        a.set_ylabel(f"residual [{unit}]")
+        a.set_xlabel("t [s]")
+        a.grid(alpha=0.3)
+        if cols:
+            a.legend(loc="upper right", ncol=len(cols), fontsize=6)
 
 
 def plot_estimate(frame, path, truth=None, title="estimate") -> Path:
     """Estimate table ``frame`` against ``truth`` (N, 6, optional): per coordinate the estimate
     with its +-3 std band and the truth; position (cm) and orientation (deg) errors on a log
-    scale; the residuals (mm, deg); a status strip (solved, flagged, prior/bridged, failed)."""
+    scale; the residuals (lengths mm, swivels and attitude deg, one panel each); a status strip
+    (solved, flagged, prior, poorly determined, implausible, failed)."""
     from cablepose.io.estimates import pose_errors
 
     t = frame["t"].to_numpy(dtype=float)
@@ -150,15 +195,15 @@ def plot_estimate(frame, path, truth=None, title="estimate") -> Path:
     std = np.stack([frame[f"std_{c}"].to_numpy(dtype=float) if f"std_{c}" in frame else np.full(len(frame), np.nan)
                     for c in names], axis=1)
     fig = plt.figure(figsize=(14, 13))
-    gs = fig.add_gridspec(6, 2, height_ratios=[1, 1, 1, 1.1, 1.1, 0.35])
+    gs = fig.add_gridspec(6, 2, height_ratios=[1, 1, 1, 1.1, 1.1, 0.5])
     for k, c in enumerate(names):
         a = fig.add_subplot(gs[k % 3, k // 3])
         scale, unit = (1.0, "m") if k < 3 else (180 / np.pi, "deg")
+        a.fill_between(t[s], scale * (X[s, k] - 3 * std[s, k]), scale * (X[s, k] + 3 * std[s, k]), color="C1",
+                       alpha=0.35, lw=0, label="+-3 std", zorder=1)
+        a.plot(t[s], scale * X[s, k], color="C0", lw=1.0, label="estimate", zorder=2)
         if truth is not None:
-            a.plot(t[s], scale * np.asarray(truth)[s, k], color="k", lw=0.8, label="truth")
-        a.plot(t[s], scale * X[s, k], color="C0", lw=0.8, label="estimate")
-        a.fill_between(t[s], scale * (X[s, k] - 3 * std[s, k]), scale * (X[s, k] + 3 * std[s, k]), color="C0",
-                       alpha=0.25, lw=0, label="+-3 std")
+            a.plot(t[s], scale * np.asarray(truth)[s, k], color="k", lw=0.9, ls="--", label="truth", zorder=3)
         a.set_ylabel(f"{c} [{unit}]")
         a.set_xlabel("t [s]")
         a.grid(alpha=0.3)
@@ -181,32 +226,67 @@ def plot_estimate(frame, path, truth=None, title="estimate") -> Path:
     ae.set_xlabel("t [s]")
     ae.grid(alpha=0.3, which="both")
     ae.legend(loc="upper right", fontsize=8)
-    ar = fig.add_subplot(gs[4, :])
-    rcols = [c for c in frame.columns if c.startswith("r_")]
-    for c in rcols:
-        name = c[2:]
-        scale = 1000.0 if name.startswith("l") else 180 / np.pi
-        ar.plot(t[s], scale * frame[c].to_numpy(dtype=float)[s], lw=0.5, label=name)
-    ar.set_ylabel("residual [mm | deg]")
-    ar.set_xlabel("t [s]")
-    ar.set_title("residuals at the estimate (lengths in mm, angles in deg)", fontsize=9)
-    ar.grid(alpha=0.3)
-    if rcols:
-        ar.legend(loc="upper right", ncol=min(len(rcols), 11), fontsize=6)
-    ast = fig.add_subplot(gs[5, :])
-    classes = _status_classes(frame)
-    dt = np.median(np.diff(t)) if t.size > 1 else 1.0
-    for row, (name, mask) in enumerate(classes.items()):
-        if mask.any():  # runs of consecutive rows as bars (fast for long logs)
-            edges = np.diff(np.r_[0, mask.astype(np.int8), 0])
-            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-            ast.broken_barh([(t[a] - dt / 2, t[b] - t[a] + dt) for a, b in zip(starts, ends)], (row, 1.0),
-                            color=STATUS_COLORS[name])
-    ast.set_yticks(np.arange(4) + 0.5, [f"{k} ({int(v.sum())})" for k, v in classes.items()], fontsize=7)
-    ast.set_ylim(0, 4)
-    ast.set_ylabel("status")
-    ast.set_xlabel("t [s]")
-    ast.set_title("status per row", fontsize=9)
+    _residual_panels(fig, gs[4, :], t, s, frame)
+    _status_strip(fig.add_subplot(gs[5, :]), t, frame)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_evaluation(frame, evaluation, path, title="evaluation") -> Path:
+    """The evaluation of ``frame`` (an :class:`cablepose.evaluation.Evaluation`): APE position (cm) and orientation (deg) over time on the evaluated rows with their
+    rmse/mean/max in the titles; their empirical CDFs; per-axis errors (estimate - truth) over
+    time; the status strip."""
+    t = frame["t"].to_numpy(dtype=float)
+    use = np.asarray(evaluation.rows_used, dtype=bool)
+    rep = evaluation.report
+    X = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
+    d = X - np.asarray(evaluation.truth, dtype=float)
+    d[:, 3:] = (d[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    fig = plt.figure(figsize=(14, 12))
+    gs = fig.add_gridspec(4, 3, height_ratios=[1, 1, 1, 0.5], width_ratios=[2, 2, 1.2])
+    series = ((0, "position", 100 * np.asarray(evaluation.ape_trans_m), "cm", rep["ape"]["position_cm"]),
+              (1, "orientation", np.rad2deg(np.asarray(evaluation.ape_rot_rad)), "deg",
+               rep["ape"]["orientation_deg"]))
+    tu = t[use]
+    s = _decimate(int(use.sum()))
+    for row, name, err, unit, st in series:
+        a = fig.add_subplot(gs[row, :2])
+        e = err[use]
+        a.plot(tu[s], e[s], lw=0.6, color=f"C{row}")
+        if st["count"]:
+            a.axhline(st["rmse"], color="k", ls="--", lw=0.8, label=f"rmse {st['rmse']:.3f} {unit}")
+            a.set_title(f"APE {name} over {st['count']} solved rows: rmse {st['rmse']:.3f}, mean {st['mean']:.3f}, "
+                        f"median {st['median']:.3f}, max {st['max']:.3f} {unit}", fontsize=9)
+            a.legend(loc="upper right", fontsize=8)
+        else:
+            a.set_title(f"APE {name}: no solved row with truth", fontsize=9)
+        a.set_ylabel(f"APE {name} [{unit}]")
+        a.set_xlabel("t [s]")
+        a.grid(alpha=0.3)
+        c = fig.add_subplot(gs[row, 2])
+        if e.size:
+            srt = np.sort(e)
+            c.plot(srt, np.arange(1, srt.size + 1) / srt.size, color=f"C{row}")
+            for q in (0.5, 0.95):
+                c.axvline(np.quantile(srt, q), color="gray", ls=":", lw=0.8)
+        c.set_xlabel(f"APE {name} [{unit}]")
+        c.set_ylabel("fraction of rows")
+        c.set_title(f"CDF of the {name} error (dotted: median, 95%)", fontsize=9)
+        c.grid(alpha=0.3)
+    sub = gs[2, :].subgridspec(1, 2, wspace=0.2)
+    for j, (label, unit, scale, cols) in enumerate((("position", "cm", 100.0, range(3)),
+                                                   ("orientation", "deg", 180 / np.pi, range(3, 6)))):
+        a = fig.add_subplot(sub[0, j])
+        for k in cols:
+            name = ("x", "y", "z", "roll", "pitch", "yaw")[k]
+            a.plot(tu[s], scale * d[use, k][s], lw=0.5, label=name, color=f"C{k % 3}")
+        a.set_title(f"per-axis {label} error (estimate - truth) [{unit}]", fontsize=9)
+        a.set_ylabel(f"error [{unit}]")
+        a.set_xlabel("t [s]")
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", ncol=3, fontsize=7)
+    _status_strip(fig.add_subplot(gs[3, :]), t, frame)
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)

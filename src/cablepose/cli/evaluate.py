@@ -104,11 +104,13 @@ def _print_report(r: dict, out=None) -> None:
     for k, s in r["ape_per_axis_abs"].items():
         name, unit = k.rsplit("_", 1)
         print(line(f"|{name}|", s, unit), file=out)
-    if "ape_prior_rows" in r:
-        p = r["ape_prior_rows"]
-        print(f"rows with a pose from the motion prior ({p['rows']}, not in the APE above):", file=out)
-        print(line("position", p["position_cm"], "cm"), file=out)
-        print(line("orientation", p["orientation_deg"], "deg"), file=out)
+    for key, label in (("ape_prior_rows", "rows with a pose from the motion prior (bridged, prior_only)"),
+                       ("ape_poorly_determined_rows", "poorly determined rows (pose kept, 3 std beyond the limit)")):
+        if key in r:
+            p = r[key]
+            print(f"{label}: {p['rows']}, not in the APE above:", file=out)
+            print(line("position", p["position_cm"], "cm"), file=out)
+            print(line("orientation", p["orientation_deg"], "deg"), file=out)
     for e in r["rpe"]:
         print(f"relative pose error (RPE), delta {e['delta']:g} {e['unit']}, {e['pairs']} pairs:", file=out)
         print(line("translation", e["translation_cm"], "cm"), file=out)
@@ -147,9 +149,9 @@ def cmd_evaluate(args) -> int:
         if not args.json:
             print(f"wrote {args.json_out}")
     if args.plot:
-        from cablepose.plots import plot_estimate
+        from cablepose.plots import plot_evaluation
 
-        plot_estimate(frame, args.plot, truth=truth, title=f"{Path(args.estimate).name} against {Path(src).name}")
+        plot_evaluation(frame, ev, args.plot, title=f"evaluation of {Path(args.estimate).name} against {Path(src).name}")
         if not args.json:
             print(f"wrote {args.plot}")
     return 0
@@ -178,5 +180,5 @@ def add_parser(sub) -> None:
     e.add_argument("--json", action="store_true", help="print the report as JSON (for scripts)")
     e.add_argument("--json-out", default=None, metavar="FILE", help="also write the JSON report to FILE (.json)")
     e.add_argument("--plot", default=None, metavar="PNG",
-                   help="plot estimate against truth with +-3 std bands, errors (log scale), residuals, status strip")
+                   help="plot the evaluation: APE over time with rmse/mean/max, its CDF, per-axis errors, status strip")
     e.set_defaults(func=cmd_evaluate)
