@@ -91,6 +91,23 @@ def test_attitude_in_degrees_and_isolated_out_of_range_cells(robot, sim_csv, tmp
         read_log(p, robot)
 
 
+def test_swivels_and_attitude_in_degrees_get_one_combined_fix(robot, sim_csv, tmp_path):
+    df = pd.read_csv(sim_csv)
+    angles = [c for c in df if c.startswith("sigma")] + ["roll", "pitch", "yaw"]
+    df[angles] = np.rad2deg(df[angles])
+    p = tmp_path / "deg.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(UnitError, match=r"use --units angles=deg \(") as exc:
+        read_log(p, robot)
+    assert "sigma1" in str(exc.value) and "roll" in str(exc.value)  # every failing channel named at once
+    conv = read_log(p, robot, units="angles=deg")
+    np.testing.assert_allclose(conv.measurements, read_log(sim_csv, robot).measurements, rtol=1e-12, atol=1e-12)
+    df[[c for c in df if c[:1] == "l" and c[1:].isdigit()]] *= 1000  # and lengths in mm: one fix for all
+    df.to_csv(p, index=False)
+    with pytest.raises(UnitError, match=r"use --units lengths=mm,angles=deg \("):
+        read_log(p, robot)
+
+
 def test_parse_units():
     u = parse_units("lengths=mm, angles=deg,time=ms")
     assert (u.lengths, u.swivels, u.attitude, u.time) == ("mm", "deg", "deg", "ms")
@@ -138,7 +155,7 @@ def test_out_paths_checked_before_reading_the_log(sim_csv, tmp_path, monkeypatch
     ro.mkdir()
     ro.chmod(0o500)
     cases = [(tmp_path / "e.txt", "unknown file type"), (tmp_path / "missing" / "e.csv", "does not exist"),
-             (tmp_path / "dir.csv", "is a directory"), (sim_csv, "is the input file")]
+             (tmp_path / "dir.csv", "is a folder"), (tmp_path, "is a folder"), (sim_csv, "is the input file")]
     if os.geteuid() != 0:  # root can write anywhere
         cases.append((ro / "e.csv", "not writable"))
     for out, msg in cases:
@@ -152,7 +169,7 @@ def test_out_paths_checked_before_reading_the_log(sim_csv, tmp_path, monkeypatch
 def test_bad_logs_one_line_exit_2(robot, tmp_path, capsys):
     empty = tmp_path / "empty.csv"
     empty.write_text("t,l1,l2,l3,l4,roll,pitch,yaw\n")
-    for log, msg in [(empty, "no samples (0 rows)"), (tmp_path, "is a directory"), (tmp_path / "nope.csv", "no such file")]:
+    for log, msg in [(empty, "no samples (0 rows)"), (tmp_path, "is a folder"), (tmp_path / "nope.csv", "no such file")]:
         for mode in ("dk", "smooth"):
             assert main(["estimate", str(log), "--sensors", "li", "--mode", mode, "--out", str(tmp_path / "e.csv")]) == 2
             err = capsys.readouterr().err.strip().splitlines()

@@ -297,7 +297,7 @@ def _outputs(args) -> list[tuple[str, str]]:
         if not q.exists():
             raise ConfigError(f"{p}: no such file")
         if q.is_dir():
-            raise ConfigError(f"{p}: is a directory, expected a log file (.csv or .parquet)")
+            raise ConfigError(f"{p}: is a folder, expected a log file (.csv or .parquet)")
     if args.out and args.out_dir:
         raise ConfigError("give either --out (one log) or --out-dir (one or more logs), not both")
     if not args.out and not args.out_dir:

@@ -72,10 +72,11 @@ def check_output_path(path, suffixes=(".csv", ".parquet"), inputs=(), option: st
     """Refuse an output path before any work: wrong suffix, missing parent folder, a directory,
     a folder or file without write permission, or the same file as one of ``inputs``."""
     p = Path(path)
+    if p.is_dir():
+        example = f", e.g. {p / ('out' + suffixes[0])}" if suffixes else ""
+        raise OutputPathError(f"{option} {p}: is a folder; give a file name{example}")
     if suffixes and p.suffix.lower() not in suffixes:
         raise OutputPathError(f"{option} {p}: unknown file type {p.suffix!r}; use {' or '.join(suffixes)}")
-    if p.is_dir():
-        raise OutputPathError(f"{option} {p}: is a directory; give a file name")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise OutputPathError(f"{option} {p}: folder {parent} does not exist")

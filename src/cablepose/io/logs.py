@@ -70,7 +70,7 @@ def _read_frame(path: Path) -> tuple[pd.DataFrame, bool]:
     if not path.exists():
         raise LogFormatError(f"{path}: no such file")
     if path.is_dir():
-        raise LogFormatError(f"{path}: is a directory, expected a log file (.csv or .parquet)")
+        raise LogFormatError(f"{path}: is a folder, expected a log file (.csv or .parquet)")
     if suffix == ".parquet":
         try:
             return pd.read_parquet(path), False

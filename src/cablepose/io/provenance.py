@@ -101,7 +101,7 @@ def read_provenance(path) -> dict:
     if not p.exists():
         raise LogFormatError(f"{p}: no such file")
     if p.is_dir():
-        raise LogFormatError(f"{p}: is a directory, expected a table (.csv or .parquet)")
+        raise LogFormatError(f"{p}: is a folder, expected a table (.csv or .parquet)")
     if p.suffix.lower() == ".parquet":
         import pyarrow.parquet as pq
 

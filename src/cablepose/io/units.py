@@ -170,6 +170,38 @@ def _key_of(col: str) -> str:
     return _KEY_OF_COLUMN[col.rstrip("0123456789")]
 
 
+_LONG_UNIT = {"mm": "millimetres", "cm": "centimetres", "dm": "decimetres", "um": "micrometres",
+              "deg": "degrees", "mrad": "milliradians"}
+
+
+def _suggest_unit(key: str, values: np.ndarray, lo: float, hi: float, units: Units) -> str | None:
+    """The unit that would bring most of ``values`` (already converted with ``units``) into range, or None."""
+    quantity = UNIT_KEYS[key]
+    current = UNIT_FACTORS[quantity][getattr(units, key)]
+    hints = []
+    for name, f in UNIT_FACTORS[quantity].items():
+        scale = f / current
+        if scale >= 1.0:
+            continue
+        inside = np.mean((values * scale >= lo) & (values * scale <= hi))
+        if inside > 1.0 - UNIT_MISTAKE_FRACTION:
+            hints.append((abs(math.log10(scale)), name))
+    return min(hints)[1] if hints else None
+
+
+def _combined_units(fixes: dict[str, str]) -> dict[str, str]:
+    """Every key's fix in one mapping; swivels and attitude in the same unit become ``angles``."""
+    if fixes.get("swivels") is None or fixes.get("swivels") != fixes.get("attitude"):
+        return dict(fixes)
+    out = {}
+    for k, v in fixes.items():
+        if k in ("swivels", "attitude"):
+            out.setdefault("angles", v)
+        else:
+            out[k] = v
+    return out
+
+
 def _suggest(key: str, values: np.ndarray, lo: float, hi: float, units: Units) -> str:
     """Name the unit that would bring most of ``values`` (already converted with ``units``) into range."""
     quantity = UNIT_KEYS[key]
@@ -185,8 +217,7 @@ def _suggest(key: str, values: np.ndarray, lo: float, hi: float, units: Units) -
             hints.append((abs(math.log10(scale)), name))
     if hints:
         name = min(hints)[1]
-        long = {"mm": "millimetres", "cm": "centimetres", "dm": "decimetres", "um": "micrometres",
-                "deg": "degrees", "mrad": "milliradians"}.get(name, name)
+        long = _LONG_UNIT.get(name, name)
         return f"looks like {long}: use --units {key}={name} (or a --log-format file)"
     if quantity == "length" and med < lo:
         return "negative lengths: relative encoders? give their home values in a --log-format file"
@@ -236,6 +267,7 @@ def check_ranges(columns: dict[str, np.ndarray], robot, units: Units, source: st
         _time_check(np.asarray(columns["t"], dtype=float), units, source)
     ranges = channel_ranges(robot)
     names, masks = [], []
+    failures = []  # (column, message, key, suggested unit): every channel is checked before refusing
     for col, values in columns.items():
         if col not in ranges:
             continue
@@ -247,13 +279,32 @@ def check_ranges(columns: dict[str, np.ndarray], robot, units: Units, source: st
             key = _key_of(col)
             unit = getattr(units, key)
             where = f"{row_label(int(np.flatnonzero(bad)[0]))}" if row_label is not None else source
-            raise UnitError(
+            failures.append((col, (
                 f"{where}, column '{col}': {int(bad.sum())} of {int(fin.sum())} values outside "
                 f"[{lo:.4g}, {hi:.4g}] {'m' if UNIT_KEYS[key] == 'length' else 'rad'} (median {np.median(v[fin]):.4g} "
-                f"after reading as {unit}); {_suggest(key, v[fin], lo, hi, units)}"
-            )
+                f"after reading as {unit})"), key, _suggest_unit(key, v[fin], lo, hi, units),
+                _suggest(key, v[fin], lo, hi, units)))
         names.append(col)
         masks.append(bad)
+    if failures:
+        col, msg, key, _, hint = failures[0]
+        keys = list(dict.fromkeys(f[2] for f in failures))
+        if len(keys) == 1:
+            others = [f[0] for f in failures[1:]]
+            also = f" (also {', '.join(others)})" if others else ""
+            raise UnitError(f"{msg}{also}; {hint}")
+        fixes = {}
+        for f in failures:
+            fixes.setdefault(f[2], f[3])
+        if all(u is not None for u in fixes.values()):
+            fixes = _combined_units(fixes)
+            what = ", ".join(f"{k} in {_LONG_UNIT.get(u, u)}" for k, u in fixes.items())
+            fix = ",".join(f"{k}={u}" for k, u in fixes.items())
+            hint = f"looks like {what}: use --units {fix} (or a --log-format file)"
+        else:
+            hint = "; ".join(f"{k}: {next(f[4] for f in failures if f[2] == k)}" for k in keys)
+        others = [f[0] for f in failures[1:]]
+        raise UnitError(f"{msg} (also {', '.join(others)}); {hint}")
     N = len(next(iter(columns.values()))) if columns else 0
     mask = np.stack(masks, axis=1) if masks else np.zeros((N, 0), dtype=bool)
     return RangeReport(tuple(names), mask)
