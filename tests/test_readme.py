@@ -58,6 +58,17 @@ def test_no_reference_to_documents_outside_the_repository():
     helps = [parser.format_help()] + [sp.format_help() for sp in parser._subparsers._group_actions[0].choices.values()]
     for h in helps:
         assert "SPEC" not in h
+        assert "README" not in h  # a pip user has no README: the help says what to do itself
+    top = " ".join(helps[0].split())
+    assert "Mech. Mach. Theory 199 (2024) 105690" in top  # "the paper", "eq. 18", "Table 3" have a reference
+    for h in helps[1:]:
+        flat = " ".join(h.split())
+        if "zeta_0" in flat:
+            import numpy as np
+            from cablepose.solvers.termination import PAPER_INITIAL_GUESS as z0
+
+            assert "zeta_0: " + " ".join(f"{v:.4f}" for v in z0[:3]) in flat
+            assert "zeta_0: " + " ".join(f"{v:.2f}" for v in np.rad2deg(z0[3:])) in flat
 
 
 def test_every_option_has_help_text():

@@ -56,7 +56,10 @@ def build_parser(command: str | None = "*") -> Parser:
     one-line help: what ``cablepose --help`` needs, without importing any command)."""
     from cablepose import __version__
 
-    p = Parser(prog="cablepose", description="Pose estimation for underactuated cable-driven parallel robots.",
+    p = Parser(prog="cablepose", description="Pose estimation for underactuated cable-driven parallel robots. It implements "
+                           "Gabaldo, Ida, Carricato, Pose-estimation methods for underactuated cable-driven parallel "
+                           "robots, Mech. Mach. Theory 199 (2024) 105690 ('the paper' in the commands' help: its "
+                           "eq. 18 path, Table 3 sensor errors, Algorithms 1 and 2).",
                epilog=EXIT_CODES_HELP)
     p.add_argument("--version", action="version", version=f"cablepose {__version__}")
     _add_debug(p)

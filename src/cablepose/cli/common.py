@@ -115,9 +115,12 @@ class Parser(argparse.ArgumentParser):
 
 # ----------------------------------------------------------------------------- shared groups
 def _add_termination_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("termination (the paper's iteration termination conditions, ITCs 1-5)")
+    g = p.add_argument_group("termination (iteration termination conditions ITC 1-5: 1 iteration limit, 2 step, "
+                                 "3 gradient, 4 residual norm, 5 every residual inside its threshold)")
     g.add_argument("--itc", choices=["A", "B"], default="B",
-                   help="stopping set: A = ITCs 1-4 (Algorithm 1), B = ITCs 1-3 and 5 (Algorithm 2; default)")
+                   help="stopping set: A = ITCs 1-4 (the paper's Algorithm 1: stop when the residual norm is below "
+                        "--residual-norm-tol), B = ITCs 1-3 and 5 (Algorithm 2: stop when every residual is inside "
+                        "--k-sigma times its sensor's sigma; default)")
     g.add_argument("--k-sigma", type=positive_float, default=3.0,
                    help="set B: per-residual thresholds T_r,i = k * sigma_i of the robot file (> 0, default 3)")
     g.add_argument("--residual-norm-tol", type=positive_float, default=1e-8,

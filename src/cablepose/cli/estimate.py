@@ -450,8 +450,9 @@ def add_parser(sub) -> None:
         description="Estimate the platform pose of every sample of a log (one row out per row in). "
                     "Options may also come from a TOML file (--config); flags on the command line win.")
     _PARSER[:] = [e]
-    e.add_argument("log", nargs="+", help="log file(s) (.csv or .parquet; the columns of the README's "
-                                          "'Bring your own log' section, or mapped by --log-format)")
+    e.add_argument("log", nargs="+", help="log file(s) (.csv or .parquet) with columns t (s), l1..ln (m), sigma1..sigman (rad), "
+                                          "roll, pitch, yaw (rad), optional gt_x..gt_yaw (m, rad); other units: "
+                                          "--units; other column names: --log-format")
     e.add_argument("--config", default=None, metavar="TOML",
                    help="run configuration: any option below as 'name = value' (e.g. k-sigma = 3); flags override it")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
@@ -461,9 +462,9 @@ def add_parser(sub) -> None:
                    help="dk: per-sample DK on GTSAM, warm-started (default); batch: the same estimator vectorized "
                         "in numpy; window: sliding-window smoother (iSAM2); smooth: whole-trajectory smoother")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="first-sample guess position in m (default the paper's zeta_0)")
+                   help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0: -10.26 -10.07 0.51)")
     g = e.add_argument_group("input")
     g.add_argument("--units", default=None, metavar="KEY=UNIT,...",
                    help="units of the log's columns, converted to SI on reading, e.g. lengths=mm,angles=deg,time=ms. "
@@ -471,7 +472,9 @@ def add_parser(sub) -> None:
                         "tensions (N|kN), truth_lengths, truth_angles. Default: all SI")
     g.add_argument("--log-format", default=None, metavar="TOML",
                    help="log-description file mapping a lab's own columns, units, signs, encoder counts, home values "
-                        "and AHRS mounting to cablepose's (see the README's 'Bring your own log')")
+                        "and AHRS mounting to cablepose's: start from a copy of the shipped example 'irma_lab' "
+                        "(log_formats/irma_lab.toml in the installed package cablepose.data); every key is "
+                        "documented in the module cablepose.io.formats")
     g = e.add_argument_group("output")
     g.add_argument("--out", default=None, help="estimate table to write for one log (.csv or .parquet)")
     g.add_argument("--out-dir", default=None, metavar="DIR",
