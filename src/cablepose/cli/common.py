@@ -185,6 +185,9 @@ def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
         est = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy().copy()
         est[~solved_mask(frame)] = np.nan
         s = error_summary(est, truth)
+        if not s["solved"]:
+            print("errors vs ground truth: no solved sample to compare", file=out)
+            return
         print(
             f"errors vs ground truth over {s['solved']} solved samples: position mean {s['mean_pos_cm']:.3f} cm, "
             f"max {s['max_pos_cm']:.3f} cm; orientation mean {s['mean_ori_deg']:.3f} deg, max {s['max_ori_deg']:.3f} deg",
