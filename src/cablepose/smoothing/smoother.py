@@ -47,6 +47,7 @@ from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_facto
 from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
 from cablepose.solvers.dk import measurement_matrix_mask
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
+from cablepose.results import TableMethods
 
 __all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
            "observable_samples", "TWIST_COLUMNS", "DEFAULT_GATE_PROBABILITY"]
@@ -65,7 +66,7 @@ WEAK_PRIOR_SIGMA = 10.0
 
 
 @dataclass(frozen=True, eq=False)
-class SmoothResult:
+class SmoothResult(TableMethods):
     xyz_rpy: np.ndarray  # (N, 6)
     status: np.ndarray  # (N,) Status: SMOOTHED, PRIOR_ONLY, BRIDGED
     iterations: np.ndarray  # (N,) Gauss-Newton iterations of the whole solve
@@ -86,18 +87,6 @@ class SmoothResult:
     @property
     def ok(self) -> np.ndarray:
         return np.array([s.ok for s in self.status], dtype=bool)
-
-    def to_frame(self, robot, t=None, mode=None):
-        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
-        from cablepose.api import to_frame
-
-        return to_frame(self, robot, t, mode)
-
-    def pose_std(self) -> np.ndarray:
-        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
-        from cablepose.api import pose_std
-
-        return pose_std(self)
 
 
 def measurement_residuals(robot: Robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -43,6 +43,7 @@ from cablepose.solvers.termination import (
     stop_code,
 )
 from cablepose.solvers.uncertainty import condition_number, whitened_covariance
+from cablepose.results import TableMethods
 
 __all__ = ["DKResult", "DKTrajectory", "solve_sample", "solve_trajectory", "sample_graph", "measurement_matrix_mask",
            "add_flag"]
@@ -57,7 +58,7 @@ def _unit(dim: int):
 
 
 @dataclass(frozen=True, eq=False)
-class DKResult:
+class DKResult(TableMethods):
     """One sample's solution. ``residuals`` are in measurement units (m, rad), NaN where unused."""
 
     status: Status
@@ -77,18 +78,6 @@ class DKResult:
     @property
     def ok(self) -> bool:
         return self.status.ok
-
-    def to_frame(self, robot, t=None, mode=None):
-        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
-        from cablepose.api import to_frame
-
-        return to_frame(self, robot, t, mode)
-
-    def pose_std(self) -> np.ndarray:
-        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
-        from cablepose.api import pose_std
-
-        return pose_std(self)
 
 
 def sample_graph(
@@ -310,7 +299,7 @@ def measurement_matrix_mask(robot: Robot, Z: np.ndarray, sensors: str | None) ->
 
 
 @dataclass(frozen=True, eq=False)
-class DKTrajectory:
+class DKTrajectory(TableMethods):
     """Per-sample results of a trajectory, stacked (N leading)."""
 
     xyz_rpy: np.ndarray  # (N, 6), NaN where the sample failed
@@ -332,18 +321,6 @@ class DKTrajectory:
     @property
     def ok(self) -> np.ndarray:
         return np.array([s.ok for s in self.status], dtype=bool)
-
-    def to_frame(self, robot, t=None, mode=None):
-        """The estimate table of this result (the columns ``cablepose estimate`` writes)."""
-        from cablepose.api import to_frame
-
-        return to_frame(self, robot, t, mode)
-
-    def pose_std(self) -> np.ndarray:
-        """Standard deviations (m, rad) in pose order [x, y, z, roll, pitch, yaw]."""
-        from cablepose.api import pose_std
-
-        return pose_std(self)
 
     @classmethod
     def from_results(cls, results: list[DKResult]) -> "DKTrajectory":
