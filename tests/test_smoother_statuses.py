@@ -91,3 +91,48 @@ def test_window_does_not_trust_a_dead_encoder(robot):
     err = np.linalg.norm(res.xyz_rpy[:, :3] - sim.truth[:, :3], axis=1)
     ok = np.array([s.ok for s in res.status])
     assert ok[hit].mean() > 0.9 and np.nanmax(err[ok]) < 0.05
+
+
+def test_rows_out_of_reach_of_a_self_determined_row_are_not_solutions():
+    from cablepose.smoothing.statuses import within_reach
+
+    t = np.arange(6) * 0.1
+    lim = DEFAULT_MAX_STD
+    V = np.full((6, 2), np.inf)
+    V[0] = [(0.5 * lim[1]) ** 2, (0.5 * lim[0]) ** 2]  # only row 0 is determined by its own readings
+    slow = within_reach(t, V, growth=np.array([1e-6, 1e-8]), power=3.0)
+    assert slow.all()
+    # fast motion: the prior's variance grows past the limit after ~0.2 s
+    g = np.array([lim[1] ** 2, lim[0] ** 2]) * 0.75 / 0.2 ** 3
+    fast = within_reach(t, V, growth=g, power=3.0)
+    assert list(fast) == [True, True, True, False, False, False]
+    assert not within_reach(t, np.full((6, 2), np.inf), growth=np.zeros(2)).any()
+
+
+def test_own_pose_variance_is_finite_for_sli_and_infinite_for_si(robot):
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.smoothing.statuses import own_pose_variance
+
+    X = np.array([[0.1, -0.1, 0.6, 0.02, -0.03, 0.1], [0.0, 0.2, 0.5, 0.0, 0.05, -0.1]])
+    Z = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False).h
+    V = own_pose_variance(robot, X, Z)
+    assert np.isfinite(V).all() and (V[:, 1] < (0.01) ** 2).all()
+    si = Z.copy()
+    si[:, : robot.n_cables] = np.nan  # swivels and IMU only: x is unobservable on the prototype
+    assert np.isinf(own_pose_variance(robot, X, si)).all()
+
+
+def test_a_row_whose_readings_disagree_with_its_smoothed_pose_is_not_ok(robot):
+    from cablepose.smoothing.statuses import inconsistent_rows
+
+    m = robot.n_channels
+    r = np.tile(robot.channel_std, (3, 1)) * 0.5
+    r[1, 0] = 30 * robot.channel_std[0]  # one length 30 sigma off (e.g. a prior smearing a jump)
+    r[2, :] = np.nan
+    assert list(inconsistent_rows(robot, r)) == [False, True, False]
+    status = np.array([Status.SMOOTHED] * 3, dtype=object)
+    s, f, _, _ = requalify_rows(status, np.stack([_cov(0.001, 0.001)] * 3), np.array([""] * 3, dtype=object),
+                                np.array([""] * 3, dtype=object), robot=robot, residuals=r)
+    assert s[1] is Status.POORLY_DETERMINED and f[1] == "inconsistent" and s[0] is Status.SMOOTHED
+    assert m == r.shape[1]

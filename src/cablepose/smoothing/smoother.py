@@ -44,7 +44,13 @@ from cablepose.smoothing.graph import (
 )
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
-from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
+from cablepose.smoothing.statuses import (
+    DEFAULT_MAX_STD,
+    own_pose_variance,
+    prior_growth,
+    requalify_rows,
+    within_reach,
+)
 from cablepose.solvers.dk import measurement_matrix_mask
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 from cablepose.results import TableMethods
@@ -508,7 +514,10 @@ def smooth_trajectory(
     for note in (psd_note, fault_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
-    status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X)
+    r_used, _ = measurement_residuals(robot, X, prob.Zg)
+    reach = within_reach(t, own_pose_variance(robot, X, prob.Zg), *prior_growth(used_prior), max_std=max_std)
+    status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X, r_used,
+                                               reach)
     timings["total"] = time.perf_counter() - tic
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
                         twist, tcov, flags, dropped, used_prior, psd_est, timings)

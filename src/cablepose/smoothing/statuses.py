@@ -15,7 +15,8 @@ import numpy as np
 from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION_RAD, STD_BOUND_K, Status
 from cablepose.solvers.termination import std_within_limits
 
-__all__ = ["DEFAULT_MAX_STD", "requalify_rows", "channel_mask_from_flags"]
+__all__ = ["DEFAULT_MAX_STD", "CONSISTENCY_PROBABILITY", "requalify_rows", "inconsistent_rows",
+           "channel_mask_from_flags", "own_pose_variance", "prior_growth", "within_reach"]
 
 #: (position m, rotation rad): the default std limits of a ``smoothed`` row, the same as DK's.
 DEFAULT_MAX_STD = (ACCURACY_POSITION_M / STD_BOUND_K, ACCURACY_ROTATION_RAD / STD_BOUND_K)
@@ -40,14 +41,107 @@ def channel_mask_from_flags(channel_names, flags, kinds=("dropped", "range", "fr
     return mask
 
 
+#: A smoothed row whose own whitened residuals exceed the chi-square quantile 1 - this (with
+#: as many degrees of freedom as it has readings) disagrees with its pose: not a solution.
+CONSISTENCY_PROBABILITY = 1e-6
+
+
+def inconsistent_rows(robot, residuals: np.ndarray, probability: float = CONSISTENCY_PROBABILITY) -> np.ndarray:
+    """(N,) True where a row's residuals r (N, m; NaN where not measured) are beyond the
+    chi-square gate: sum (r_i / sigma_i)^2 > chi2.ppf(1 - probability, m_row), sigmas from the
+    robot file (eq. 7's weights)."""
+    from scipy.stats import chi2
+
+    r = np.asarray(residuals, dtype=float)
+    w = r / np.asarray(robot.channel_std)[None, :]
+    fin = np.isfinite(w)
+    dof = fin.sum(axis=1)
+    stat = np.where(fin, w * w, 0.0).sum(axis=1)
+    limit = chi2.ppf(1.0 - probability, np.maximum(dof, 1))
+    return (dof > 0) & (stat > limit)
+
+
+def own_pose_variance(robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """(N, 2) variances (rotation rad^2, translation m^2; traces of the blocks of
+    (J^T Q^-1 J)^-1, eq. 12's covariance) of each row's pose from its OWN readings alone, at
+    ``xyz_rpy``; inf where those readings cannot determine the pose (rank deficient, too few,
+    no pose)."""
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.smoothing.graph import linearize_measurements
+
+    X = np.asarray(xyz_rpy, dtype=float)
+    N = X.shape[0]
+    out = np.full((N, 2), np.inf)
+    have = np.isfinite(X).all(axis=1) & np.isfinite(Z).any(axis=1)
+    rows = np.flatnonzero(have)
+    if rows.size == 0:
+        return out
+    M = np.zeros((rows.size, 4, 4))
+    M[:, :3, :3] = rotation_from_rpy(X[rows, 3:])
+    M[:, :3, 3] = X[rows, :3]
+    M[:, 3, 3] = 1.0
+    lin = linearize_measurements(robot, M, np.asarray(Z, dtype=float)[rows])
+    info = np.einsum("kci,kcj->kij", lin.A, lin.A)
+    s = np.linalg.svd(info, compute_uv=False)
+    full = (s[:, -1] > 1e-12 * np.maximum(s[:, 0], 1e-300)) & (np.isfinite(Z[rows]).sum(axis=1) >= 6)
+    cov = np.full_like(info, np.inf)
+    if full.any():
+        cov[full] = np.linalg.inv(info[full])
+    d = np.diagonal(cov, axis1=1, axis2=2)
+    out[rows, 0] = np.where(full, d[:, :3].sum(axis=1), np.inf)
+    out[rows, 1] = np.where(full, d[:, 3:].sum(axis=1), np.inf)
+    return out
+
+
+def prior_growth(prior) -> tuple[np.ndarray, float]:
+    """(rotation, translation) variance growth rates and the power of the time step of a
+    :class:`~cablepose.smoothing.motion.MotionPrior`: WNOA q dt^3 / 3 (summed over each group's
+    axes), random walk sigma_1s^2 dt per axis."""
+    if prior.model == "wnoa":
+        q = np.asarray(prior.q, dtype=float)
+        return np.array([q[:3].sum(), q[3:].sum()]) / 3.0, 3.0
+    return np.array([3.0 * prior.rw_rot ** 2, 3.0 * prior.rw_trans ** 2]), 1.0
+
+
+def within_reach(t, own_variance: np.ndarray, growth, power: float = 3.0, max_std=DEFAULT_MAX_STD) -> np.ndarray:
+    """(N,) True where a row is within the motion prior's reach of a row its own readings
+    determine: some row k has own std inside ``max_std`` and
+    own_var_k + growth * |t - t_k|^power (the motion prior's pose variance growth over the gap,
+    :func:`prior_growth`) inside ``max_std``^2 too. A smoother must not report as
+    solved a pose that only the averaging of many rows, none of which determines it, makes
+    look precise: with time-correlated sensor errors that precision is false."""
+    t = np.asarray(t, dtype=float)
+    V = np.asarray(own_variance, dtype=float)
+    lim = np.array([max_std[1] ** 2, max_std[0] ** 2])  # (rot, trans) variance limits
+    qg = np.asarray(growth, dtype=float).reshape(2)
+    good = (V <= lim).all(axis=1) & np.isfinite(t)
+    ok = good.copy()
+    if not good.any():
+        return ok
+    idx = np.flatnonzero(good)
+    pos = np.searchsorted(t[idx], t)
+    for side in (pos - 1, pos):
+        k = np.clip(side, 0, idx.size - 1)
+        j = idx[k]
+        dt = np.abs(t - t[j])
+        var = V[j] + qg[None, :] * dt[:, None] ** power
+        ok |= (var <= lim).all(axis=1) & np.isfinite(dt)
+    return ok & np.isfinite(t)
+
+
 def requalify_rows(status: np.ndarray, covariance: np.ndarray, flags: np.ndarray, message: np.ndarray,
-                   converged: bool = True, max_std=DEFAULT_MAX_STD, robot=None, xyz_rpy=None):
+                   converged: bool = True, max_std=DEFAULT_MAX_STD, robot=None, xyz_rpy=None, residuals=None,
+                   reach=None):
     """New (status, flags, message, xyz_rpy) arrays: rows with a pose that ``robot``'s
     plausibility check rejects become ``implausible`` with a NaN pose (flag ``implausible``);
     ``smoothed`` rows whose marginal std exceeds ``max_std`` = (m, rad), or all of them when the
     smoother did not converge, become ``poorly_determined`` (flags ``poorly_determined`` /
-    ``not_converged``). The inputs are not modified; ``xyz_rpy`` is returned as given (a copy)
-    when ``robot`` is None."""
+    ``not_converged``); with ``residuals`` (N, m) at the estimate, ``smoothed`` rows whose own
+    readings disagree with the pose (:func:`inconsistent_rows`: e.g. the rows a motion prior
+    smears across a sudden jump) become ``poorly_determined`` too (flag ``inconsistent``); with
+    ``reach`` (N,) bool (:func:`within_reach`), so do ``smoothed`` rows out of the motion prior's
+    reach of any row their own sensors determine (flag ``not_self_determined``). The
+    inputs are not modified; ``xyz_rpy`` is returned as given (a copy) when ``robot`` is None."""
     status = np.array(status, dtype=object)
     flags = np.array(flags, dtype=object)
     message = np.array(message, dtype=object)
@@ -62,6 +156,21 @@ def requalify_rows(status: np.ndarray, covariance: np.ndarray, flags: np.ndarray
             message[i] = _append(message[i], "implausible pose: " + describe(codes[i]), "; ")
             X[i] = np.nan
     smoothed = np.array([s is Status.SMOOTHED for s in status], dtype=bool)
+    if robot is not None and residuals is not None:
+        for i in np.flatnonzero(smoothed & inconsistent_rows(robot, residuals)):
+            status[i] = Status.POORLY_DETERMINED
+            flags[i] = _append(flags[i], "inconsistent", ";")
+            message[i] = _append(message[i], "the row's readings disagree with its smoothed pose "
+                                             "(chi-square gate on its whitened residuals)", "; ")
+        smoothed = np.array([s is Status.SMOOTHED for s in status], dtype=bool)
+    if reach is not None:
+        for i in np.flatnonzero(smoothed & ~np.asarray(reach, dtype=bool)):
+            status[i] = Status.POORLY_DETERMINED
+            flags[i] = _append(flags[i], "not_self_determined", ";")
+            message[i] = _append(message[i], "no row within the motion prior's reach is determined by its own "
+                                             f"readings to {100 * max_std[0]:.3g} cm / "
+                                             f"{np.rad2deg(max_std[1]):.3g} deg std", "; ")
+        smoothed = np.array([s is Status.SMOOTHED for s in status], dtype=bool)
     wide = smoothed & ~std_within_limits(covariance, *max_std)
     cov = np.asarray(covariance, dtype=float).reshape(-1, 6, 6)
     d = np.diagonal(cov, axis1=1, axis2=2)

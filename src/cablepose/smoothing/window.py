@@ -44,7 +44,13 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.smoothing.graph import linearize_measurements, robust_loss, unit_noise
 from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
-from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
+from cablepose.smoothing.statuses import (
+    DEFAULT_MAX_STD,
+    own_pose_variance,
+    prior_growth,
+    requalify_rows,
+    within_reach,
+)
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
@@ -605,7 +611,9 @@ def run_window(
     if screened is not None:
         flags = np.array([";".join(x for x in (a, b) if x) for a, b in zip(screened, flags)], dtype=object)
     status, flags, message, X = requalify_rows(status, cov, flags, message, True,
-                                               max_std if covariance else (np.inf, np.inf), robot, X)
+                                               max_std if covariance else (np.inf, np.inf), robot, X, r,
+                                               within_reach(t, own_pose_variance(robot, X, Zm),
+                                                            *prior_growth(used_prior), max_std=max_std))
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
                         f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}",
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)
