@@ -205,18 +205,9 @@ def _combined_units(fixes: dict[str, str]) -> dict[str, str]:
 def _suggest(key: str, values: np.ndarray, lo: float, hi: float, units: Units) -> str:
     """Name the unit that would bring most of ``values`` (already converted with ``units``) into range."""
     quantity = UNIT_KEYS[key]
-    current = UNIT_FACTORS[quantity][getattr(units, key)]
     med = float(np.median(values))
-    hints = []
-    for name, f in UNIT_FACTORS[quantity].items():
-        scale = f / current
-        if scale >= 1.0:
-            continue
-        inside = np.mean((values * scale >= lo) & (values * scale <= hi))
-        if inside > 1.0 - UNIT_MISTAKE_FRACTION:
-            hints.append((abs(math.log10(scale)), name))
-    if hints:
-        name = min(hints)[1]
+    name = _suggest_unit(key, values, lo, hi, units)
+    if name is not None:
         long = _LONG_UNIT.get(name, name)
         return f"looks like {long}: use --units {key}={name} (or a --log-format file)"
     if quantity == "length" and med < lo:
