@@ -15,14 +15,11 @@ and gate) against the kernel.
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import time
 import types
-from pathlib import Path
 
 import numpy as np
-from common import PAPER_N, paper_log
+from common import PAPER_N, paper_log, module_at
 
 from cablepose.solvers import batch
 from cablepose.solvers.termination import paper_setting, set_b
@@ -31,15 +28,8 @@ BASELINE = "affbdeb"  # main before the trust work
 
 
 def load_baseline(commit: str = BASELINE) -> types.ModuleType:
-    """The batch module of ``commit``, as a module of its own (it imports today's models)."""
-    root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{commit}:src/cablepose/solvers/batch.py"], cwd=root, check=True,
-                         capture_output=True, text=True).stdout
-    mod = types.ModuleType("baseline_batch")
-    mod.__file__ = f"<{commit}:batch.py>"
-    sys.modules["baseline_batch"] = mod
-    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-    return mod
+    """The batch.py module of ``commit`` (it imports today's models)."""
+    return module_at(commit, "src/cablepose/solvers/batch.py", "baseline_batch")
 
 
 _CPU: dict = {}  # id(fn) -> median process CPU time of the last _median_time(fn)

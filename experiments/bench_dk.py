@@ -25,14 +25,12 @@ from __future__ import annotations
 
 import argparse
 import gc
-import subprocess
-import sys
 import time
 import types
-from pathlib import Path
 
 import gtsam
 import numpy as np
+from common import module_at
 
 from cablepose.io.estimates import error_summary
 from cablepose.models.measurements import PoseModelCache
@@ -48,14 +46,8 @@ PAPER_MS = {"sli": (2.06, 26.8), "li": (0.966, 5.36), "sl": (0.973, 9.72), "si":
 
 
 def load_baseline(commit: str = BASELINE) -> types.ModuleType:
-    root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{commit}:src/cablepose/solvers/dk.py"], cwd=root, check=True,
-                         capture_output=True, text=True).stdout
-    mod = types.ModuleType("baseline_dk")
-    mod.__file__ = f"<{commit}:dk.py>"
-    sys.modules["baseline_dk"] = mod
-    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-    return mod
+    """The dk.py module of ``commit`` (it imports today's models)."""
+    return module_at(commit, "src/cablepose/solvers/dk.py", "baseline_dk")
 
 
 def time_per_sample(solver, robot, Z, term, sensors, kernel=None):

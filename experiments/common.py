@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
+import types
+from pathlib import Path
 
 from cablepose.models.robot import load_robot
 from cablepose.sim.errors import load_errors
@@ -27,3 +31,17 @@ def paper_log(samples: int = PAPER_N, errors: str = "table3_gaussian", seed: int
     print(f"simulated {len(sim)} samples of the eq. 18 path at {rate:.2f} Hz with {errors} errors "
           f"(seed {seed}) in {time.perf_counter() - t0:.1f} s")
     return robot, sim
+
+
+def module_at(commit: str, path: str, name: str) -> types.ModuleType:
+    """The module file ``path`` (e.g. ``src/cablepose/solvers/batch.py``) as committed at
+    ``commit``, loaded as a module of its own named ``name`` (it imports today's package): the
+    same-run baseline of the benchmarks."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    mod = types.ModuleType(name)
+    mod.__file__ = f"<{commit}:{Path(path).name}>"
+    sys.modules[name] = mod
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
