@@ -147,3 +147,145 @@ def test_robust_batch_equals_gtsam_robust_path(robot, loss):
     ls = solve_batch(robot, Z, term, G, loss="none", faults=None, plausibility=None)
     err = lambda tr: np.linalg.norm(tr.xyz_rpy[::3, :3] - poses[::3, :3], axis=1).mean()  # noqa: E731
     assert err(b) < err(ls)
+
+
+def _faulty_log(robot, samples=1200):
+    """Realistic errors with spikes on l1 and sigma2, a dead l2 and a slip of l3 (100 Hz)."""
+    from dataclasses import replace
+
+    from cablepose.sim import faults as inject
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    traj = paper_trajectory(rate_hz=100.0)
+    traj = replace(traj, t=traj.t[:samples], controlled=traj.controlled[:samples])
+    sim = simulate(robot, traj, load_errors(robot, shipped_errors("realistic")), seed=5)
+    t, Z = sim.t, sim.measurements
+    Z = inject.spikes(robot, t, Z, "l1", fraction=0.03, magnitude_m=0.10, seed=1).measurements
+    Z = inject.spikes(robot, t, Z, "sigma2", fraction=0.03, magnitude_deg=30.0, seed=2).measurements
+    Z = inject.dead(robot, t, Z, "l2", 300, 80).measurements
+    Z = inject.slip(robot, t, Z, "l3", 700, offset_m=0.02).measurements
+    return t, Z
+
+
+def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None):
+    """The gate as first written: every row examined in every round, full copies (the reference)."""
+    from dataclasses import fields, replace
+
+    from cablepose.solvers import batch
+    from cablepose.solvers.dk import DKTrajectory, add_flag
+    from cablepose.solvers.faults import gate_order
+
+    def assign(out, rows, new, sel):
+        cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
+        for name in cols:
+            cols[name][rows[sel]] = getattr(new, name)[sel]
+        return DKTrajectory(**cols)
+
+    names = robot.channel_names
+    Z = np.array(Z, dtype=float)
+    dropped = [[] for _ in range(Z.shape[0])]
+    live = np.array([s.has_pose for s in out.status], dtype=bool)
+    for _ in range(Z.shape[1]):
+        j = gate_order(out.residuals, robot.channel_std, gate)
+        j[~live] = -1
+        rows = np.flatnonzero(j >= 0)
+        if not rows.size:
+            break
+        Zr = Z[rows].copy()
+        Zr[np.arange(rows.size), j[rows]] = np.nan
+        again = batch._solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)
+        good = np.array([s.has_pose for s in again.status], dtype=bool)
+        flags, message = np.array(out.flags, copy=True), np.array(out.message, copy=True)
+        for q, g in zip(rows, good):
+            nm = names[j[q]]
+            if g:
+                dropped[q].append(nm)
+            else:
+                flags[q] = add_flag(flags[q], f"suspect:{nm}")
+                message[q] = (message[q] + "; " if message[q] else "") + f"{nm} beyond the fault gate but needed"
+                live[q] = False
+        out = assign(replace(out, flags=flags, message=message), rows, again, good)
+        Z[rows[good]] = Zr[good]
+    flags, message = np.array(out.flags, copy=True), np.array(out.message, copy=True)
+    for q in np.flatnonzero([bool(d) for d in dropped]):
+        for nm in dropped[q]:
+            flags[q] = add_flag(flags[q], f"dropped:{nm}")
+        msg = f"dropped {', '.join(dropped[q])} (whitened residual > {gate:g})"
+        message[q] = f"{message[q]}; {msg}" if message[q] else msg
+    return replace(out, flags=flags, message=message)
+
+
+def _assert_same_trajectory(a, b):
+    from dataclasses import fields
+
+    for f in fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if x.dtype == object:
+            assert list(x) == list(y), f.name
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+
+
+def test_incremental_gate_equals_the_all_rows_reference_on_faulty_data(robot, monkeypatch):
+    from cablepose.solvers import batch
+
+    t, Z = _faulty_log(robot)
+    term = paper_setting("B-3sigma", robot)
+    fast = solve_batch(robot, Z, term, t=t, workers=1)
+    monkeypatch.setattr(batch, "_gate_rows", _gate_rows_reference)
+    ref = solve_batch(robot, Z, term, t=t, workers=1)
+    assert sum("dropped:" in f for f in ref.flags) > 20  # the gate had work to do
+    assert sum("slip:l3" in f for f in ref.flags) > 100
+    _assert_same_trajectory(fast, ref)
+
+
+def test_merged_fault_report_equals_the_row_by_row_merge(robot):
+    from dataclasses import replace
+
+    from cablepose.solvers.batch import _merge_fault_report
+    from cablepose.solvers.dk import _merge_report
+    from cablepose.solvers.faults import detect_channel_faults
+
+    t, Z = _faulty_log(robot)
+    term = paper_setting("B-3sigma", robot)
+    base = solve_batch(robot, Z, term, t=t, faults=None)
+    report = detect_channel_faults(robot, t, Z, xyz_rpy=base.xyz_rpy)
+    flags = np.array(base.flags, copy=True)
+    message = np.array(base.message, copy=True)
+    hit = np.flatnonzero(report.mask.any(axis=1))
+    assert hit.size > 100
+    flags[hit[::7]] = "reseeded"  # rows with flags / messages of their own
+    flags[hit[1::7]] = report.flags[hit[1]].split(";")[0]  # ... one of them already the report's
+    message[hit[::5]] = "earlier note"
+    a = replace(base, flags=flags.copy(), message=message.copy())
+    b = replace(base, flags=flags.copy(), message=message.copy())
+    _merge_report(a, report)
+    _merge_fault_report(b, report)
+    assert list(a.flags) == list(b.flags) and list(a.message) == list(b.message)
+
+
+def test_compiled_honest_std_equals_numpy_on_faulty_data(robot):
+    pytest.importorskip("numba")
+    from cablepose.solvers.honest import inflated_covariance, status_mask, variance_factors
+
+    t, Z = _faulty_log(robot)
+    d = solve_batch(robot, Z, paper_setting("B-3sigma", robot), t=t)
+    has = status_mask(d.status)
+    assert list(has) == [s.has_pose for s in d.status] and list(status_mask(d.status, "ok")) == list(d.ok)
+    f0 = variance_factors(robot, d.xyz_rpy, d.residuals, has, kernel="numpy")
+    f1 = variance_factors(robot, d.xyz_rpy, d.residuals, has, kernel="numba")
+    assert f0.max() > 1.05  # realistic errors: some channel's sigma is inflated
+    np.testing.assert_allclose(f1, f0, rtol=1e-12)
+    f2 = variance_factors(robot, d.xyz_rpy, d.residuals, has, iterations=3, kernel="numpy")
+    np.testing.assert_allclose(variance_factors(robot, d.xyz_rpy, d.residuals, has, iterations=3, kernel="numba"),
+                               f2, rtol=1e-12)
+    used = np.isfinite(d.residuals)
+    used[5, :6] = False  # 5 readings: singular, NaN in both
+    c0 = inflated_covariance(robot, d.xyz_rpy, used, f0, kernel="numpy")
+    c1 = inflated_covariance(robot, d.xyz_rpy, used, f0, kernel="numba")
+    np.testing.assert_array_equal(np.isnan(c1), np.isnan(c0))
+    assert np.isnan(c0[5]).all() and np.isfinite(c0).reshape(len(c0), -1).all(axis=1).sum() > 1000
+    scale = np.abs(np.nan_to_num(c0)).max(axis=(1, 2), keepdims=True) + 1e-300
+    np.testing.assert_allclose(c1 / scale, c0 / scale, rtol=0, atol=1e-12)

@@ -154,3 +154,74 @@ def test_fault_settings_off_keeps_readings(robot, log):
     tr = solve_batch(robot, f.measurements[:300], set_b(robot, 3.0), faults=None)
     assert all("range" not in fl for fl in tr.flags)
     assert FaultSettings().gate == 4.0
+
+
+@pytest.fixture(scope="module")
+def faulty_realistic(robot):
+    """1,500 samples at 100 Hz with ``realistic`` errors (quantized, biased sensors) and a stuck
+    l1, a dead l2, NaN runs, spikes on sigma2 and a slip of l3 injected."""
+    traj = paper_trajectory(rate_hz=100.0)
+    from dataclasses import replace
+
+    traj = replace(traj, t=traj.t[:1500], controlled=traj.controlled[:1500])
+    sim = simulate(robot, traj, load_errors(robot, shipped_errors("realistic")), seed=2)
+    t, Z = sim.t, sim.measurements
+    Z = inject.stuck(robot, t, Z, "l1", 200, 150).measurements
+    Z = inject.dead(robot, t, Z, "l2", 500, 100).measurements
+    Z = inject.nan_runs(robot, t, Z, robot.channel_names, runs=6, length=30, seed=3).measurements
+    Z = inject.spikes(robot, t, Z, "sigma2", fraction=0.02, magnitude_deg=30.0, seed=4).measurements
+    Z = inject.slip(robot, t, Z, "l3", 1000, offset_m=0.02).measurements
+    return t, Z
+
+
+@pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning")  # the reference's nanmax of all-NaN runs
+def test_vectorized_frozen_mask_equals_the_run_by_run_reference(robot, faulty_realistic):
+    from cablepose.solvers.faults import _frozen_mask_reference
+
+    t, Z = faulty_realistic
+    Z = Z.copy()
+    Z[700:720, 9] = Z[699, 9]  # a frozen pitch whose 50 rows before hold a NaN
+    Z[690, 9] = np.nan
+    ref = _frozen_mask_reference(robot, Z)
+    got = frozen_mask(robot, Z)
+    assert ref[220:350, 0].all() and ref[520:600, 1].all()  # the injected stuck and dead runs are in it
+    np.testing.assert_array_equal(got, ref)
+    for settings in (FaultSettings(frozen_min_run=3), FaultSettings(frozen_move_sigma=0.5)):
+        np.testing.assert_array_equal(frozen_mask(robot, Z, settings), _frozen_mask_reference(robot, Z, settings))
+
+
+def test_compiled_residual_projection_equals_numpy_on_faulty_rows(robot, faulty_realistic):
+    pytest.importorskip("numba")
+    from cablepose.solvers.faults import _residual_projection
+
+    t, Z = faulty_realistic
+    X = solve_batch(robot, Z, set_b(robot, 3.0), covariance=False, faults=None).xyz_rpy
+    Z = Z.copy()
+    Z[10, :6] = np.nan  # 5 readings: singular normal matrix (the reference's cond test rejects it)
+    Z[11, [0, 1, 2, 3, 4, 5]] = np.nan  # 5 again, other channels
+    X[12] = np.nan  # no pose
+    rw0, q0 = _residual_projection(robot, Z, X, kernel="numpy")
+    rw1, q1 = _residual_projection(robot, Z, X, kernel="numba")
+    np.testing.assert_array_equal(np.isnan(rw1), np.isnan(rw0))
+    np.testing.assert_array_equal(np.isnan(q1), np.isnan(q0))
+    assert np.isnan(rw0[10:13]).all() and np.isfinite(rw0[20]).sum() > 6
+    np.testing.assert_allclose(rw1, rw0, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(q1, q0, rtol=1e-9, atol=1e-10)
+
+
+def test_flag_strings_equal_a_row_by_row_join(robot, faulty_realistic):
+    from cablepose.solvers.faults import flag_strings
+
+    t, Z = faulty_realistic
+    rep = detect_channel_faults(robot, t, Z)
+    slip = rep.slip.copy()
+    slip[1000:, 2] = True  # a slip of l3 to the end, overlapping a range and a frozen row
+    slip[[510, 250], 3] = True
+    masks = {"range": rep.range, "frozen": rep.frozen, "slip": slip}
+    names = robot.channel_names
+    expected = ["" if not any(mk[i].any() for mk in masks.values()) else
+                ";".join(f"{k}:{names[j]}" for k, mk in masks.items() for j in np.flatnonzero(mk[i]))
+                for i in range(len(Z))]
+    got = flag_strings(names, masks)
+    assert list(got) == expected
+    assert {"frozen:l1", "range:l2", "slip:l3", "range:l2;slip:l4", "frozen:l1;slip:l4"} <= set(got)

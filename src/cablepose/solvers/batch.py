@@ -22,9 +22,10 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.solvers.dk import DKTrajectory, _merge_report, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
+from cablepose.solvers.honest import status_mask
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss
 from cablepose.solvers.termination import (
@@ -85,7 +86,7 @@ def initial_guesses(
     else:  # sequential warm start along the keys
         dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None)
     # a poorly determined key (e.g. every row with sensors sl) is still a far better start than zeta_0
-    good = np.array([s.has_pose for s in dec.status], dtype=bool) & np.isfinite(dec.xyz_rpy).all(axis=1)
+    good = status_mask(dec.status) & np.isfinite(dec.xyz_rpy).all(axis=1)
     if not good.any():
         return np.tile(np.asarray(first_guess, dtype=float), (N, 1))
     kx, X = keys[good], dec.xyz_rpy[good].copy()
@@ -140,15 +141,15 @@ def solve_batch(
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
-        pre = range_mask(robot, Z) | frozen_mask(robot, Z, faults)
-        Zp = np.where(pre, np.nan, Z)
+        rng, frz = range_mask(robot, Z), frozen_mask(robot, Z, faults)  # computed once, shared with the report
+        Zp = np.where(rng | frz, np.nan, Z)
         if initial is None:
             initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
         X0 = np.asarray(initial, dtype=float)
         ls = loss if not loss.active else RobustLoss()
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
                             plausibility=plausibility, loss=ls, faults=None, kernel=kernel)
-        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy)
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, masks=(rng, frz))
         Z = report.apply(Z)
         redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
         out = first
@@ -157,9 +158,9 @@ def solve_batch(
             start = np.where(np.isfinite(start).all(axis=1, keepdims=True), start, X0[redo])
             again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
                                 plausibility=plausibility, loss=loss, faults=None, kernel=kernel)
-            out = _assign(first, redo, again)
+            out = _assign(first, redo, again, inplace=True)  # first is this call's own
         out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
-        _merge_report(out, report)
+        _merge_fault_report(out, report)
         return out
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
@@ -194,73 +195,103 @@ def _resolve_kernel(kernel: str | None) -> str:
     return resolve(kernel)
 
 
-def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None) -> DKTrajectory:
-    """A copy of ``out`` with ``rows`` (or ``rows[mask]``) taken from ``new`` (aligned with rows)."""
+def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None, inplace: bool = False) -> DKTrajectory:
+    """A copy of ``out`` with ``rows`` (or ``rows[mask]``) taken from ``new`` (aligned with rows);
+    ``inplace``: ``out`` itself, changed (its arrays must be the caller's own)."""
     sel = np.ones(rows.size, dtype=bool) if mask is None else mask
-    cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
+    cols = {f.name: getattr(out, f.name) if inplace else np.array(getattr(out, f.name), copy=True)
+            for f in fields(DKTrajectory)}
     for name in cols:
         cols[name][rows[sel]] = getattr(new, name)[sel]
-    return DKTrajectory(**cols)
+    return out if inplace else DKTrajectory(**cols)
+
+
+def _merge_fault_report(traj: DKTrajectory, report) -> None:
+    """:func:`cablepose.solvers.dk._merge_report` (in place), one string per distinct pattern of
+    dropped readings instead of per row: rows without flags (messages) of their own take the
+    report's flags (message) as they are; the others are merged row by row, as there."""
+    hit = np.flatnonzero(report.mask.any(axis=1))
+    if not hit.size:
+        return
+    flags, message = traj.flags, traj.message
+    own_f = np.fromiter(map(bool, flags[hit]), dtype=bool, count=hit.size)
+    flags[hit[~own_f]] = report.flags[hit[~own_f]]  # add_flag from "": the report's tokens, each once
+    for i in hit[own_f]:
+        for tok in report.flags[i].split(";"):
+            flags[i] = add_flag(flags[i], tok)
+    patterns, inverse = np.unique(report.mask[hit], axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    extra = np.array([report.message(hit[int(np.argmax(inverse == k))]) for k in range(len(patterns))],
+                     dtype=object)[inverse]
+    own_m = np.fromiter(map(bool, message[hit]), dtype=bool, count=hit.size)
+    message[hit[~own_m]] = extra[~own_m]
+    for i, x in zip(hit[own_m], extra[own_m]):
+        message[i] = f"{message[i]}; {x}"
 
 
 def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None) -> DKTrajectory:
-    """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`."""
+    """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`.
+
+    ``out`` is changed in place (its arrays are the caller's own). Only rows that were re-solved
+    in a round are examined again in the next one (the others' residuals did not change)."""
     if gate is None:
         return out
     std = robot.channel_std
     names = robot.channel_names
-    Z = np.array(Z, dtype=float)
-    dropped = [[] for _ in range(Z.shape[0])]
-    live = np.array([s.has_pose for s in out.status], dtype=bool)
+    dropped = {}
+    live = status_mask(out.status)
+    cand = np.flatnonzero(live)  # rows whose residuals may still exceed the gate
+    Zr_all = None
     for _ in range(Z.shape[1]):
-        j = gate_order(out.residuals, std, gate)
-        j[~live] = -1
-        rows = np.flatnonzero(j >= 0)
+        if not cand.size:
+            break
+        j = gate_order(out.residuals[cand], std, gate)
+        rows, j = cand[j >= 0], j[j >= 0]
         if not rows.size:
             break
-        Zr = Z[rows].copy()
-        Zr[np.arange(rows.size), j[rows]] = np.nan
+        if Zr_all is None:
+            Zr_all = np.array(Z, dtype=float)
+        Zr = Zr_all[rows]
+        Zr[np.arange(rows.size), j] = np.nan
         again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)
-        good = np.array([s.has_pose for s in again.status], dtype=bool)
-        flags = np.array(out.flags, copy=True)
-        message = np.array(out.message, copy=True)
-        for q, g in zip(rows, good):
-            nm = names[j[q]]
+        good = status_mask(again.status)
+        flags, message = out.flags, out.message
+        for q, jq, g in zip(rows, j, good):
+            nm = names[jq]
             if g:
-                dropped[q].append(nm)
+                dropped.setdefault(q, []).append(nm)
             else:
                 flags[q] = add_flag(flags[q], f"suspect:{nm}")
                 message[q] = (message[q] + "; " if message[q] else "") + f"{nm} beyond the fault gate but needed"
                 live[q] = False
-        out = replace(out, flags=flags, message=message)
-        out = _assign(out, rows, again, good)
-        Z[rows[good]] = Zr[good]
-    flags = np.array(out.flags, copy=True)
-    message = np.array(out.message, copy=True)
-    for q in np.flatnonzero([bool(d) for d in dropped]):
+        _assign(out, rows, again, good, inplace=True)
+        Zr_all[rows[good]] = Zr[good]
+        cand = rows[good]
+    flags, message = out.flags, out.message
+    for q in sorted(dropped):
         for nm in dropped[q]:
             flags[q] = add_flag(flags[q], f"dropped:{nm}")
         msg = f"dropped {', '.join(dropped[q])} (whitened residual > {gate:g})"
         message[q] = f"{message[q]}; {msg}" if message[q] else msg
-    return replace(out, flags=flags, message=message)
+    return out
 
 
 def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajectory, check, loss,
                           kernel=None) -> DKTrajectory:
-    has = np.array([s.has_pose for s in out.status], dtype=bool)
+    has = status_mask(out.status)
     codes = np.zeros(len(has), dtype=np.int64)
     if has.any():
         codes[has] = plausibility_codes(robot, out.xyz_rpy[has], check=check)
     bad = np.flatnonzero(codes)
     if not bad.size:
         return out
-    cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
+    cols = {f.name: getattr(out, f.name) for f in fields(DKTrajectory)}  # in place: out is solve_batch's own
     seeds, seed_ok = guess_from_imu_and_lengths(robot, Z[bad], fallback_rpy=X0[bad, 3:])
     fresh = seed_ok & ~np.all(np.isclose(seeds, X0[bad]), axis=1)
     if fresh.any():
         rows = bad[fresh]
         again = _solve_rows(robot, Z[rows], termination, seeds[fresh], covariance, loss, kernel)
-        has2 = np.array([s.has_pose for s in again.status], dtype=bool)
+        has2 = status_mask(again.status)
         codes2 = np.zeros(rows.size, dtype=np.int64)
         if has2.any():
             codes2[has2] = plausibility_codes(robot, again.xyz_rpy[has2], check=check)

@@ -135,8 +135,59 @@ def frozen_mask(robot: Robot, Z: np.ndarray, settings: FaultSettings = FaultSett
         chans = np.arange(sl.start, sl.stop)
         if chans.size < 2:
             continue
+        W = Wp = changed = None
+        for a, c in enumerate(chans):
+            start, stop = _runs(Z[:, c])
+            long = (stop - start) >= settings.frozen_min_run
+            s_, e_ = start[long], stop[long]
+            if not s_.size:
+                continue
+            if W is None:
+                W = Z[:, chans] / std[chans]
+                Wp = np.vstack([W, np.full((1, chans.size), np.nan)])  # a row past the end for reduceat
+                changed = np.vstack([np.zeros((1, chans.size)), np.cumsum(np.diff(W, axis=0) != 0, axis=0)])
+            # all runs at once: the others' range (nanmax - nanmin) and share of changing rows
+            edges = np.stack([s_, e_], axis=1).reshape(-1)
+            oth = np.delete(np.arange(chans.size), a)
+            with np.errstate(invalid="ignore"):
+                moved = (np.fmax.reduceat(Wp[:, oth], edges, axis=0)[::2]
+                         - np.fmin.reduceat(Wp[:, oth], edges, axis=0)[::2])
+            changing = (changed[e_ - 1][:, oth] - changed[s_][:, oth]) / (e_ - s_ - 1)[:, None]
+            hit = (np.fmax.reduce(np.where(np.isnan(moved), 0.0, moved), axis=1, initial=0.0)
+                   > settings.frozen_move_sigma) | (changing.max(axis=1) >= 0.5)
+            # ... and the channel itself was live before the run (a noise-free or constant
+            # signal, e.g. a simulated yaw held at 0, is not a stuck encoder)
+            s_, e_ = s_[hit], e_[hit]
+            if not s_.size:
+                continue
+            b_ = np.maximum(0, s_ - 50)
+            col = Z[:, c]
+            fin = np.r_[0, np.cumsum(np.isfinite(col))]
+            full = (fin[s_] - fin[b_]) == (s_ - b_)  # the 50 rows before are all finite: counts suffice
+            live = np.r_[0, np.cumsum(np.diff(col) != 0)]
+            n = s_ - b_ - 1
+            with np.errstate(invalid="ignore", divide="ignore"):
+                alive = (n >= 1) & ((live[np.maximum(s_ - 1, 0)] - live[b_]) / np.maximum(n, 1) >= 0.5)
+            for k in np.flatnonzero(~full):
+                before = col[b_[k] : s_[k]]
+                before = before[np.isfinite(before)]
+                alive[k] = before.size >= 2 and (np.diff(before) != 0).mean() >= 0.5
+            for s, e in zip(s_[alive], e_[alive]):
+                out[s:e, c] = True
+    return out
+
+
+def _frozen_mask_reference(robot: Robot, Z: np.ndarray, settings: FaultSettings = FaultSettings()) -> np.ndarray:
+    """:func:`frozen_mask` run by run (the reference its vectorized form is tested against)."""
+    Z = np.asarray(Z, dtype=float)
+    N, m = Z.shape
+    out = np.zeros((N, m), dtype=bool)
+    std = robot.channel_std
+    for sl in robot.channel_slices().values():
+        chans = np.arange(sl.start, sl.stop)
+        if chans.size < 2:
+            continue
         W = Z[:, chans] / std[chans]
-        # running max/min of each channel via its cumulative extrema over a run: use per-run ranges
         for a, c in enumerate(chans):
             start, stop = _runs(Z[:, c])
             long = (stop - start) >= settings.frozen_min_run
@@ -162,12 +213,13 @@ def _window_rows(t: np.ndarray, seconds: float, minimum: int) -> int:
     return max(minimum, int(round(seconds / step)))
 
 
-def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
+def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, kernel: str | None = None):
     """Least-squares whitened residuals rw (N, m) near the solutions and the diagonal of the residual-maker
-    Q = I - Jw (Jw^T Jw)^-1 Jw^T (N, m); NaN where a reading is unused or the row unsolved."""
-    from cablepose.models.measurements import predict, residuals
-    from cablepose.models.rotations import rotation_from_rpy
+    Q = I - Jw (Jw^T Jw)^-1 Jw^T (N, m); NaN where a reading is unused or the row unsolved.
 
+    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.projection_rows`, one compiled pass
+    per row; rows it cannot decide go to the numpy code), ``"numpy"`` (the reference) or None:
+    numba when importable."""
     Z = np.asarray(Z, dtype=float)
     X = np.asarray(xyz_rpy, dtype=float)
     N, m = Z.shape
@@ -177,9 +229,28 @@ def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
     if not ok.any():
         return rw_out, q_out
     idx = np.flatnonzero(ok)
+    if kernel != "numpy":
+        from cablepose.solvers import leverage
+
+        if leverage.resolve(kernel) == "numba":
+            rw, q, code = leverage.projection_rows(robot, Z[idx], X[idx])
+            rw_out[idx], q_out[idx] = rw, q
+            rest = idx[code == 2]
+            if rest.size:
+                rw_out[rest], q_out[rest] = _projection_numpy(robot, Z[rest], X[rest])
+            return rw_out, q_out
+    rw_out[idx], q_out[idx] = _projection_numpy(robot, Z[idx], X[idx])
+    return rw_out, q_out
+
+
+def _projection_numpy(robot: Robot, Z: np.ndarray, X: np.ndarray):
+    """The reference of :func:`_residual_projection` on rows with finite poses."""
+    from cablepose.models.measurements import predict, residuals
+    from cablepose.models.rotations import rotation_from_rpy
+
     std = robot.channel_std
-    pred = predict(robot, rotation_from_rpy(X[idx, 3:]), X[idx, :3])
-    r = residuals(robot, pred.h, Z[idx])
+    pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3])
+    r = residuals(robot, pred.h, Z)
     used = np.isfinite(r) & pred.valid
     rw = np.where(used, r, 0.0) / std
     Jw = np.where(used[..., None], pred.J, 0.0) / std[:, None]
@@ -195,8 +266,7 @@ def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
     bad = ~used | ~good[:, None]
     rw[bad] = np.nan
     q[bad] = np.nan
-    rw_out[idx], q_out[idx] = rw, q
-    return rw_out, q_out
+    return rw, q
 
 
 def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
@@ -297,22 +367,29 @@ def flag_strings(names, masks: dict[str, np.ndarray]) -> np.ndarray:
     first = next(iter(masks.values()))
     N = first.shape[0]
     flags = np.full(N, "", dtype=object)
-    any_row = np.zeros(N, dtype=bool)
-    for mk in masks.values():
-        any_row |= mk.any(axis=1)
-    for i in np.flatnonzero(any_row):
-        flags[i] = ";".join(f"{kind}:{names[j]}" for kind, mk in masks.items() for j in np.flatnonzero(mk[i]))
+    both = np.concatenate([np.asarray(mk, dtype=bool) for mk in masks.values()], axis=1)  # (N, kinds * m)
+    rows = np.flatnonzero(both.any(axis=1))
+    if not rows.size:
+        return flags
+    tokens = [f"{kind}:{names[j]}" for kind, mk in masks.items() for j in range(mk.shape[1])]
+    # one string per distinct pattern of bad readings (a slip flags every row after it alike)
+    patterns, inverse = np.unique(both[rows], axis=0, return_inverse=True)
+    text = np.array([";".join(tokens[k] for k in np.flatnonzero(pt)) for pt in patterns], dtype=object)
+    flags[rows] = text[inverse.reshape(-1)]
     return flags
 
 
 def detect_channel_faults(robot: Robot, t, Z, *, settings: FaultSettings = FaultSettings(),
-                          xyz_rpy: np.ndarray | None = None, sensors: str | None = None) -> FaultReport:
+                          xyz_rpy: np.ndarray | None = None, sensors: str | None = None,
+                          masks: tuple[np.ndarray, np.ndarray] | None = None) -> FaultReport:
     """Run the range, frozen and slip detectors over a log (see the module docstring).
 
     ``t`` (N,) s; ``Z`` (N, m) in channel order, NaN = missing. The slip detector needs
     least-squares solutions of the rows: pass them (``xyz_rpy``, e.g. from batch DK with the
     range and frozen readings removed) or a batch DK of the log is run here (a few microseconds
-    per row). Inputs are not modified.
+    per row). ``masks``: (:func:`range_mask`, :func:`frozen_mask`) of this ``Z`` when the caller
+    has them already (batch DK removes those readings before its first solve). Inputs are not
+    modified.
     """
     from cablepose.solvers.dk import measurement_matrix_mask
 
@@ -320,8 +397,8 @@ def detect_channel_faults(robot: Robot, t, Z, *, settings: FaultSettings = Fault
     t = np.asarray(t, dtype=float)
     if t.shape != (Z.shape[0],):
         raise ValueError(f"t: expected {Z.shape[0]} sample times, got shape {t.shape}")
-    rng = range_mask(robot, Z)
-    frz = frozen_mask(robot, Z, settings) & ~rng
+    rng, frz = (range_mask(robot, Z), frozen_mask(robot, Z, settings)) if masks is None else masks
+    frz = frz & ~rng
     Zc = np.where(rng | frz, np.nan, Z)
     Zc[np.isinf(Zc)] = np.nan
     if xyz_rpy is None:

@@ -42,6 +42,17 @@ MIN_ROWS = 30
 NO_REDUNDANCY = "no_redundancy"
 
 
+_HAS_POSE = {st: st.has_pose for st in Status}
+_OK = {st: st.ok for st in Status}
+
+
+def status_mask(status, kind: str = "has_pose") -> np.ndarray:
+    """(N,) bool ``Status.has_pose`` (or ``"ok"``) of an object array of statuses, by table
+    look-up (no attribute call per row)."""
+    table = _HAS_POSE if kind == "has_pose" else _OK
+    return np.fromiter(map(table.__getitem__, status), dtype=bool, count=len(status))
+
+
 def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     pred = predict(robot, rotation_from_rpy(xyz_rpy[:, 3:]), xyz_rpy[:, :3])
     J = pred.J * (used / sigma)[..., None]
@@ -50,7 +61,7 @@ def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sig
 
 
 def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, ok: np.ndarray,
-                     min_rows: int = MIN_ROWS, iterations: int = 1) -> np.ndarray:
+                     min_rows: int = MIN_ROWS, iterations: int = 1, kernel: str | None = None) -> np.ndarray:
     """(m,) robust a-posteriori std factors s_j >= 1 of the channels (module docstring), from the
     rows with a pose (``ok``: (N,) bool) and more than 6 residuals. ``residuals`` (N, m) in channel
     units, NaN = not in the problem. A channel with fewer than ``min_rows`` such rows gets 1.
@@ -61,7 +72,11 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
     current factors and re-estimates (iterated variance-component estimation); with medians
     and the few redundant residuals of a sample that is unstable (measured: 400 clean sli rows,
     a correct channel drifts to 1.9), hence 1. Factors are clipped to 1 at the end (never
-    deflated)."""
+    deflated).
+
+    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.leverage_residual_rows`; the numpy
+    code takes over when a normal matrix is singular), ``"numpy"`` (the reference) or None: numba
+    when importable."""
     X = np.asarray(xyz_rpy, dtype=float)
     r = np.asarray(residuals, dtype=float)
     used = np.isfinite(r)
@@ -71,6 +86,27 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
     if not rows.any():
         return out
     sigma = robot.channel_std
+    if kernel != "numpy":
+        from cablepose.solvers import leverage
+
+        if leverage.resolve(kernel) == "numba":
+            Xr, rr = X[rows], r[rows]
+            f = np.ones(m)
+            for _ in range(iterations):
+                e2, code = leverage.leverage_residual_rows(robot, Xr, rr, 1.0 / (sigma * f))
+                if code.any():  # a singular normal matrix: the reference decides (it gives up)
+                    return variance_factors(robot, X, r, ok, min_rows, iterations, kernel="numpy")
+                new = f.copy()
+                for j in range(m):
+                    v = e2[:, j]
+                    v = v[np.isfinite(v)]
+                    if v.size >= min_rows:
+                        new[j] = f[j] * float(np.sqrt(np.median(v) / MEDIAN_CHI2_1))
+                done = np.allclose(new, f, rtol=1e-3)
+                f = new
+                if done:
+                    break
+            return np.maximum(1.0, f)
     u = used[rows]
     J0 = _whitened_jacobians(robot, X[rows], u, np.ones(m))  # unwhitened rows, zero where unused
     r0 = np.where(u, r[rows], 0.0)
@@ -103,15 +139,30 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
     return out
 
 
-def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray) -> np.ndarray:
+def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray,
+                        kernel: str | None = None) -> np.ndarray:
     """(N, 6, 6) tangent covariances (J^T Q^-1 J)^-1 at the poses with the channel sigmas times
-    ``factors`` (NaN where a pose is not finite or the problem is singular)."""
+    ``factors`` (NaN where a pose is not finite or the problem is singular). ``kernel``: as in
+    :func:`variance_factors` (:func:`cablepose.solvers.leverage.covariance_rows`; rows whose
+    full rank it cannot confirm go to the numpy code)."""
     X = np.asarray(xyz_rpy, dtype=float)
     N = X.shape[0]
     cov = np.full((N, 6, 6), np.nan)
     fin = np.isfinite(X).all(axis=1)
     if not fin.any():
         return cov
+    if kernel != "numpy":
+        from cablepose.solvers import leverage
+
+        if leverage.resolve(kernel) == "numba":
+            idx = np.flatnonzero(fin)
+            u = np.asarray(used, dtype=bool)
+            c, code = leverage.covariance_rows(robot, X[idx], u[idx], 1.0 / (robot.channel_std * factors))
+            cov[idx] = c
+            rest = code != 0
+            if rest.any():
+                cov[idx[rest]] = inflated_covariance(robot, X[idx[rest]], u[idx[rest]], factors, kernel="numpy")
+            return cov
     J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
     H = J.transpose(0, 2, 1) @ J
     good = np.linalg.matrix_rank(H) == 6
@@ -127,7 +178,7 @@ def mark_no_redundancy(traj):
     from cablepose.solvers.dk import add_flag
 
     n_res = np.isfinite(np.asarray(traj.residuals, dtype=float)).sum(axis=1)
-    rows = np.flatnonzero((n_res == 6) & np.array([s.has_pose for s in traj.status], dtype=bool))
+    rows = np.flatnonzero((n_res == 6) & status_mask(traj.status))
     if not rows.size:
         return traj
     flags = np.array(traj.flags, copy=True)
@@ -144,8 +195,8 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     Rows without a covariance (``covariance=False`` runs) are left as they are."""
     traj = mark_no_redundancy(traj)
     res = np.asarray(traj.residuals, dtype=float)
-    ok = traj.ok
-    has = np.array([s.has_pose for s in traj.status], dtype=bool)
+    ok = status_mask(traj.status, "ok")
+    has = status_mask(traj.status)
     if factors is None:  # poorly determined rows' residuals tell the noise as well as the solutions'
         factors = variance_factors(robot, traj.xyz_rpy, res, has)
     factors = np.maximum(1.0, np.asarray(factors, dtype=float))

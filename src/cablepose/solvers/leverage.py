@@ -1,0 +1,281 @@
+"""Compiled (numba) per-row least-squares diagnostics at given poses, equal to the numpy reference.
+
+The fault detectors and the honest std evaluate the model once more at every solution and
+work with the whitened Jacobian Jw (m, 6) of each row: the hat matrix Jw (Jw^T Jw)^-1 Jw^T,
+its diagonal (the leverages h_jj), the least-squares residuals one Gauss-Newton step on, and
+the covariance (Jw^T Jw)^-1 (paper eq. 12). In numpy that is a stack of (N, m, 6) temporaries,
+SVD-based rank or condition tests and multi-operand ``einsum`` calls (about 20 us per row in
+all on the paper log); here it is one pass per row with the compiled model of
+:mod:`cablepose.solvers.kernels` (eqs. 1-3 and the attitude) and no temporaries.
+
+* :func:`projection_rows` - :func:`cablepose.solvers.faults._residual_projection`.
+* :func:`leverage_residual_rows` - the per-row part of
+  :func:`cablepose.solvers.honest.variance_factors` (e_j^2 / (1 - h_jj)).
+* :func:`covariance_rows` - :func:`cablepose.solvers.honest.inflated_covariance`.
+
+The numpy functions stay the reference (``kernel="numpy"``). Decisions that the reference
+takes from an SVD (``cond(H) < 1e12``, ``matrix_rank(H) == 6``) are taken here from the
+1-norm bracket cond_2(H) in [cond_1(H) / 6, 6 cond_1(H)]; a row whose bracket straddles the
+limit, or whose normal matrix is singular or not finite, is handed back (``code``) and the
+caller runs the numpy reference on it, so every decision is the reference's. Values agree with
+the reference to rounding (about 1e-15 relative; tests hold them to 1e-12).
+
+Import lazily (numba).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cablepose.models.robot import Robot
+from cablepose.solvers.kernels import _geometry_cached, numba, resolve
+
+__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "resolve"]
+
+#: reference limits (see faults._residual_projection and numpy.linalg.matrix_rank for n = 6)
+COND_LIMIT = 1e12
+RANK_COND = 1.0 / (6.0 * np.finfo(float).eps)
+
+if numba is not None:
+    from cablepose.solvers.kernels import inverse, model
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _rotation(X, s, R):
+        """R = Rz(yaw) Ry(pitch) Rx(roll) of X[s, 3:] (as models.rotations.rotation_from_rpy)."""
+        cr, sr = np.cos(X[s, 3]), np.sin(X[s, 3])
+        cp, sp = np.cos(X[s, 4]), np.sin(X[s, 4])
+        cy, sy = np.cos(X[s, 5]), np.sin(X[s, 5])
+        R[0, 0] = cy * cp
+        R[0, 1] = cy * sp * sr - sy * cr
+        R[0, 2] = cy * sp * cr + sy * sr
+        R[1, 0] = sy * cp
+        R[1, 1] = sy * sp * sr + cy * cr
+        R[1, 2] = sy * sp * cr - cy * sr
+        R[2, 0] = -sp
+        R[2, 1] = cp * sr
+        R[2, 2] = cp * cr
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _normal(Jw, H):
+        """H = Jw^T Jw; False when not finite."""
+        m = Jw.shape[0]
+        fin = True
+        for i in range(6):
+            for j in range(i, 6):
+                acc = 0.0
+                for k in range(m):
+                    acc += Jw[k, i] * Jw[k, j]
+                H[i, j] = acc
+                H[j, i] = acc
+                if not np.isfinite(acc):
+                    fin = False
+        return fin
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _cond1(H, Hi):
+        """||H||_1 ||H^-1||_1 (columns' absolute sums)."""
+        a = 0.0
+        b = 0.0
+        for j in range(6):
+            sa = 0.0
+            sb = 0.0
+            for i in range(6):
+                sa += np.abs(H[i, j])
+                sb += np.abs(Hi[i, j])
+            a = max(a, sa)
+            b = max(b, sb)
+        return a * b
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _projection(X, Z, std, is_angle, A, D, Xa, Ya, Za, rad, rw_out, q_out, code):
+        N, m = Z.shape
+        pi = np.pi
+        R = np.empty((3, 3))
+        p = np.empty(3)
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        used = np.empty(m, dtype=np.bool_)
+        rw = np.empty(m)
+        Jw = np.empty((m, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        W = np.empty((6, 12))
+        g = np.empty(6)
+        d = np.empty(6)
+        for s in range(N):
+            _rotation(X, s, R)
+            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
+            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
+            for j in range(m):
+                e = h[j] - Z[s, j]
+                if is_angle[j]:
+                    e = pi - np.mod(pi - e, 2.0 * pi)
+                used[j] = np.isfinite(e) and valid[j]
+                if used[j]:
+                    rw[j] = e / std[j]
+                    for c in range(6):
+                        Jw[j, c] = J[j, c] / std[j]
+                else:
+                    rw[j] = 0.0
+                    for c in range(6):
+                        Jw[j, c] = 0.0
+            if not _normal(Jw, H) or not inverse(H, Hi, W):
+                code[s] = 2
+                continue
+            est = _cond1(H, Hi)
+            if not 6.0 * est < 1e12:
+                code[s] = 1 if est / 6.0 >= 1e12 else 2
+                continue
+            code[s] = 0
+            for i in range(6):
+                acc = 0.0
+                for k in range(m):
+                    acc += Jw[k, i] * rw[k]
+                g[i] = acc
+            for i in range(6):
+                acc = 0.0
+                for j in range(6):
+                    acc += Hi[i, j] * g[j]
+                d[i] = acc
+            for k in range(m):
+                if not used[k]:
+                    continue
+                lev = 0.0
+                proj = 0.0
+                for i in range(6):
+                    t = 0.0
+                    for j in range(6):
+                        t += Hi[i, j] * Jw[k, j]
+                    lev += Jw[k, i] * t
+                    proj += Jw[k, i] * d[i]
+                q_out[s, k] = 1.0 - lev
+                rw_out[s, k] = rw[k] - proj
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _leverage_residuals(X, r, w, A, D, Xa, Ya, Za, rad, e2_out, code):
+        N, m = r.shape
+        R = np.empty((3, 3))
+        p = np.empty(3)
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        ew = np.empty(m)
+        Jw = np.empty((m, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        W = np.empty((6, 12))
+        g = np.empty(6)
+        d = np.empty(6)
+        for s in range(N):
+            _rotation(X, s, R)
+            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
+            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
+            for j in range(m):
+                if np.isfinite(r[s, j]):
+                    ew[j] = r[s, j] * w[j]
+                    for c in range(6):
+                        Jw[j, c] = J[j, c] * w[j]
+                else:
+                    ew[j] = 0.0
+                    for c in range(6):
+                        Jw[j, c] = 0.0
+            if not _normal(Jw, H) or not inverse(H, Hi, W):
+                code[s] = 1
+                continue
+            code[s] = 0
+            for i in range(6):
+                acc = 0.0
+                for k in range(m):
+                    acc += Jw[k, i] * ew[k]
+                g[i] = acc
+            for i in range(6):
+                acc = 0.0
+                for j in range(6):
+                    acc += Hi[i, j] * g[j]
+                d[i] = acc
+            for k in range(m):
+                if not np.isfinite(r[s, k]):
+                    continue
+                lev = 0.0
+                proj = 0.0
+                for i in range(6):
+                    t = 0.0
+                    for j in range(6):
+                        t += Hi[i, j] * Jw[k, j]
+                    lev += Jw[k, i] * t
+                    proj += Jw[k, i] * d[i]
+                if lev < 0.999:
+                    e = ew[k] - proj
+                    e2_out[s, k] = e * e / (1.0 - lev)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _covariances(X, used, w, rank_cond, A, D, Xa, Ya, Za, rad, cov_out, code):
+        N, m = used.shape
+        R = np.empty((3, 3))
+        p = np.empty(3)
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        Jw = np.empty((m, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        W = np.empty((6, 12))
+        for s in range(N):
+            _rotation(X, s, R)
+            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
+            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
+            for j in range(m):
+                for c in range(6):
+                    Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
+            if not _normal(Jw, H) or not inverse(H, Hi, W) or not 6.0 * _cond1(H, Hi) < rank_cond:
+                code[s] = 1
+                continue
+            code[s] = 0
+            for i in range(6):
+                for j in range(6):
+                    cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
+
+
+def _c(a, dtype=float):
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+def projection_rows(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
+    """(rw (N, m), q (N, m), code (N,)) of finite poses ``xyz_rpy``: as the numpy
+    ``faults._residual_projection`` on rows with code 0 (NaN where a reading is unused); code 1:
+    the reference's condition test fails for sure (all NaN); code 2: undecided here (run the
+    reference)."""
+    Z = _c(Z)
+    N, m = Z.shape
+    rw = np.full((N, m), np.nan)
+    q = np.full((N, m), np.nan)
+    code = np.zeros(N, dtype=np.int8)
+    is_angle = np.zeros(m, dtype=np.bool_)
+    is_angle[robot.angle_channels] = True
+    _projection(_c(xyz_rpy), Z, _c(robot.channel_std), is_angle, *_geometry_cached(robot), rw, q, code)
+    return rw, q, code
+
+
+def leverage_residual_rows(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, w: np.ndarray):
+    """(e2 (N, m), code (N,)): e_j^2 / (1 - h_jj) of ``honest.variance_factors`` with whitening
+    weights ``w`` (m,) = 1 / (sigma f) at finite poses (NaN where unused or h_jj >= 0.999); code 1
+    where the normal matrix is singular or not finite (the reference decides)."""
+    r = _c(residuals)
+    N, m = r.shape
+    e2 = np.full((N, m), np.nan)
+    code = np.zeros(N, dtype=np.int8)
+    _leverage_residuals(_c(xyz_rpy), r, _c(w), *_geometry_cached(robot), e2, code)
+    return e2, code
+
+
+def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.ndarray):
+    """(cov (N, 6, 6), code (N,)): ``honest.inflated_covariance`` at finite poses with whitening
+    weights ``w`` (m,) = 1 / (sigma f) on the ``used`` readings; code 1 where full rank is not
+    certain here (the reference decides)."""
+    used = _c(used, np.bool_)
+    N = used.shape[0]
+    cov = np.full((N, 6, 6), np.nan)
+    code = np.zeros(N, dtype=np.int8)
+    _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *_geometry_cached(robot), cov, code)
+    return cov, code
