@@ -1,5 +1,14 @@
 """Custom GTSAM factors for UACDPR measurements (installed as ``cablepose.factors``)."""
 
+from .calibration_factors import (
+    CalibratedMeasurementFactor,
+    calibration_indices,
+    calibration_prior_factor,
+    calibration_sample_factor,
+    covariance_to_solver_tangent,
+    full_calibration,
+    mounting_chart_jacobian,
+)
 from .measurement_factors import (
     ATTITUDE_ANGLES,
     AttitudeFactor,
@@ -14,10 +23,17 @@ from .measurement_factors import (
 __all__ = [
     "ATTITUDE_ANGLES",
     "AttitudeFactor",
+    "CalibratedMeasurementFactor",
     "CableLengthFactor",
     "InvalidGeometryError",
     "PoseMeasurementFactor",
     "SwivelAngleFactor",
+    "calibration_indices",
+    "calibration_prior_factor",
+    "calibration_sample_factor",
+    "covariance_to_solver_tangent",
+    "full_calibration",
+    "mounting_chart_jacobian",
     "robot_noise_model",
     "sample_factor",
 ]
