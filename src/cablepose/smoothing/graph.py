@@ -148,7 +148,11 @@ class LinearizedMeasurements:
 
 
 def pose_matrices(values: gtsam.Values, keys=None) -> np.ndarray:
-    """(N, 4, 4) matrices of the Pose3 in ``values`` (all, in key order, or those of ``keys``)."""
+    """(N, 4, 4) matrices of the Pose3 in ``values`` (all, in key order, or those of ``keys``);
+    ``values`` may also be a :class:`cablepose.smoothing.chain.ChainValues`."""
+    if hasattr(values, "matrices"):
+        M = values.matrices()
+        return M if keys is None else M[np.asarray(keys) // 2]
     if keys is None:
         E = gtsam.utilities.extractPose3(values)
         M = np.zeros((E.shape[0], 4, 4))
@@ -288,6 +292,7 @@ def gauss_newton(
     cost: Callable[[gtsam.Values], float],
     ordering: gtsam.Ordering | None = None,
     *,
+    solve: Callable | None = None,
     max_iterations: int = 20,
     rel_tol: float = 1e-6,
     step_tol: float = 1e-8,
@@ -308,6 +313,12 @@ def gauss_newton(
     if the full step changed the cost only at round-off level). ``cost``
     returns inf where the model is invalid. Robust losses: ``linearize`` recomputes the IRLS
     weights at each iterate, as GTSAM does.
+
+    ``solve``: another linear solver, ``solve(linear_system) -> (delta, factorization)`` with
+    ``delta`` an (N, s) array and ``values.retract(delta, alpha)`` (e.g.
+    :class:`cablepose.smoothing.chain.ChainProblem` and ``ChainValues``); it raises
+    ``RuntimeError`` on an indeterminate system. ``SolveReport.bayes_net`` then holds its
+    factorization.
     """
     err = float(cost(values))
     rep = SolveReport(error_history=[err])
@@ -325,8 +336,11 @@ def gauss_newton(
             rep.bayes_net = None  # free the previous linear system before building the next one
             gfg = linearize(values)
             try:
+                if solve is not None:
+                    delta, rep.bayes_net = solve(gfg)
+                    del gfg
                 # sequential elimination in the given (chain) order is faster than multifrontal here
-                if ordering is not None:
+                elif ordering is not None:
                     rep.bayes_net = gfg.eliminateSequential(ordering)
                     del gfg  # the Bayes net holds what is needed: keep one linear system in memory
                     delta = rep.bayes_net.optimize()
@@ -339,7 +353,10 @@ def gauss_newton(
                 break
             alpha, accepted, full_err = 1.0, False, None
             for _ in range(max_halvings + 1):
-                cand = values.retract(delta if alpha == 1.0 else delta.scale(alpha))
+                if solve is not None:
+                    cand = values.retract(delta, alpha)
+                else:
+                    cand = values.retract(delta if alpha == 1.0 else delta.scale(alpha))
                 new_err = float(cost(cand))
                 full_err = new_err if full_err is None else full_err
                 if new_err <= err:
@@ -354,7 +371,7 @@ def gauss_newton(
                 break
             rep.iterations += 1
             rel = (err - new_err) / max(err, 1e-300)
-            dv = delta.vector()
+            dv = delta if solve is not None else delta.vector()
             max_step = float(np.abs(dv).max()) * alpha if dv.size else 0.0
             values, err = cand, new_err
             rep.error_history.append(err)

@@ -42,6 +42,8 @@ from cablepose.smoothing.graph import (
     reference_graph,
     robust_loss,
 )
+from cablepose.smoothing.chain import ChainProblem, ChainValues
+from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
@@ -58,6 +60,8 @@ from cablepose.results import TableMethods
 __all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
            "observable_samples", "TWIST_COLUMNS", "DEFAULT_GATE_PROBABILITY"]
 
+#: ``implementation`` of :func:`smooth_trajectory`.
+IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
 TWIST_COLUMNS = ("wx", "wy", "wz", "vx", "vy", "vz")
 #: A channel whose whitened residual squared exceeds the chi-square(1) quantile at 1 - this
@@ -247,6 +251,9 @@ class _Problem:
     def poses(self, values) -> np.ndarray:
         return pose_matrices(values)  # keys 2k sort in sample order; twists are not Pose3
 
+    def twists(self, values) -> np.ndarray:
+        return np.array([values.atVector(twist_key(k)) for k in range(self.N)]).reshape(self.N, 6)
+
     def linearize_meas(self, values, jacobians=True):
         hit = self._last
         if hit is not None and hit[0] is values and hit[2] is self.Zg and (hit[1].A is not None or not jacobians):
@@ -278,6 +285,18 @@ class _Problem:
         (the last Gauss-Newton linearization) or from a new linearization at ``values``."""
         bn = self.linearize(values).eliminateSequential(self.ordering) if bayes_net is None else bayes_net
         return bayes_net_chain_covariances(bn, self.state_keys)
+
+
+def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows):
+    """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
+    if not use_chain:
+        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows)
+    rows = np.unique(np.concatenate([[0], np.asarray(weak_rows, dtype=np.int64)]))
+    Mp = np.zeros((rows.size, 4, 4))
+    Mp[:, :3, :3] = rotation_from_rpy(X0[rows, 3:])
+    Mp[:, :3, 3] = X0[rows, :3]
+    Mp[:, 3, 3] = 1.0
+    return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA)
 
 
 def smooth_trajectory(
@@ -312,7 +331,9 @@ def smooth_trajectory(
     convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds; when more
     than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
     prior or the noise model is at fault, not the channels) and ``stop_reason`` says so.
-    ``implementation``: ``vectorized`` (JacobianFactors) or ``reference`` (CustomFactors; slow).
+    ``implementation``: ``vectorized`` (the compiled chain solver of
+    :mod:`cablepose.smoothing.chain`; ``gtsam`` without numba), ``gtsam`` (the same factors as
+    ``JacobianFactor``s, eliminated by GTSAM) or ``reference`` (CustomFactors; slow).
     ``marginals``: marginal covariances from the last Gauss-Newton iteration's Bayes net (its
     linearization point is the final estimate or one converged step before it), or, with
     ``marginals_relinearize``, from a new linearization at the final estimate (exact, one more
@@ -322,8 +343,11 @@ def smooth_trajectory(
 
     tic = time.perf_counter()
     timings = {}
-    if implementation not in ("vectorized", "reference"):
-        raise ValueError(f"implementation: expected 'vectorized' or 'reference', got {implementation!r}")
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"implementation: expected one of {IMPLEMENTATIONS}, got {implementation!r}")
+    use_chain = implementation == "vectorized" and chain_available()
+    if implementation == "vectorized" and not use_chain:
+        implementation = "gtsam"
     L = robust_loss(loss)
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -395,17 +419,20 @@ def smooth_trajectory(
     for i in np.flatnonzero(bad_start):
         message[i] = "measurement dropped: the model is invalid at the starting pose"
 
-    values = gtsam.Values()
     M0 = np.zeros((N, 4, 4))
     M0[:, :3, :3] = rotation_from_rpy(X0[:, 3:])
     M0[:, :3, 3] = X0[:, :3]
     M0[:, 3, 3] = 1.0
-    for k in range(N):
-        values.insert(pose_key(k), gtsam.Pose3(M0[k]))
-    if prior.model == "wnoa":
-        V0 = initial_twists(M0, t, prior.min_dt_s)
+    V0 = initial_twists(M0, t, prior.min_dt_s) if prior.model == "wnoa" else None
+    if use_chain:
+        values = ChainValues.from_matrices(M0, V0)
+    else:
+        values = gtsam.Values()
         for k in range(N):
-            values.insert(twist_key(k), V0[k])
+            values.insert(pose_key(k), gtsam.Pose3(M0[k]))
+        if V0 is not None:
+            for k in range(N):
+                values.insert(twist_key(k), V0[k])
 
     dropped = np.zeros((N, m), dtype=bool)
     gate = None if gate_probability is None else float(np.sqrt(chi2.isf(gate_probability, 1)))
@@ -413,11 +440,12 @@ def smooth_trajectory(
     total_it = 0
     stops = []
     weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(robot, M0, Zg, term.max_condition)[0])
-    prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
+    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows)
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
-        values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering, max_iterations=max_iterations,
+        values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
+                                   solve=prob.solve if use_chain else None, max_iterations=max_iterations,
                                    rel_tol=rel_tol, step_tol=step_tol, progress=progress,
                                    desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
         history.extend(rep.error_history)
@@ -449,7 +477,7 @@ def smooth_trajectory(
                 psd_est, q_int, used_prior = new_est, new_q, new_prior
                 weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
                     robot, pose_matrices(values), Zg, term.max_condition)[0])
-                prob = _Problem(robot, t, Zg, prior, q_int, X0, L, implementation == "reference", weak_rows)
+                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
@@ -458,7 +486,7 @@ def smooth_trajectory(
     M = prob.poses(values)
     X = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
     if prior.model == "wnoa":
-        twist = np.array([values.atVector(twist_key(k)) for k in range(N)])
+        twist = prob.twists(values)
     else:
         twist = initial_twists(M, t, prior.min_dt_s)
     r, _ = measurement_residuals(robot, X, Zs)
@@ -470,7 +498,7 @@ def smooth_trajectory(
     if marginals:
         t_m = time.perf_counter()
         # the last iteration's Bayes net: linearized at the final values or one converged step before
-        reuse = rep.converged and implementation == "vectorized" and not marginals_relinearize
+        reuse = rep.converged and implementation != "reference" and not marginals_relinearize
         S = prob.marginals(values, rep.bayes_net if reuse else None)
         rep.bayes_net = None
         cov = S[:, :6, :6].copy()

@@ -1,0 +1,254 @@
+"""The smoother's Gauss-Newton system solved as a chain, in compiled code (no GTSAM elimination).
+
+A smoother's linearized problem is block tridiagonal: state k (its pose, plus its body twist
+with the WNOA prior) is tied by the motion prior to states k - 1 and k + 1 only, and every
+measurement factor is unary (paper eqs. 6-12 per sample). GTSAM's sequential elimination of the
+12-dimensional WNOA states dominated the smoother's time and memory (73,891 samples: 11 s of
+47 s; 365,000 samples: about 6 GB). Here the same system is built and solved directly:
+
+- the measurement factors are linearized by the compiled single-pose model of
+  :mod:`cablepose.solvers.kernels` (the same as :func:`cablepose.models.measurements.predict`,
+  tested equal), with the robust IRLS weights of
+  :func:`cablepose.smoothing.graph.linearize_measurements`, and enter as A^T A and A^T b per sample;
+- the motion prior and the weak pose priors are GTSAM's own factors re-implemented term for
+  term in :mod:`cablepose.smoothing.chain_kernels` (``WnoaMotionFactorPose3``,
+  ``BetweenFactorPose3``, ``PriorFactorPose3``) and tested equal to GTSAM's linearization;
+- the normal equations H delta = g are solved by a block Cholesky factorization, and the
+  marginal covariances come from the same factors by the backward recursion
+  (:func:`cablepose.smoothing.chain_kernels.block_marginals`);
+- states are numpy arrays (:class:`ChainValues`) retracted exactly as GTSAM retracts ``Pose3``
+  (T Exp(xi)) and vectors.
+
+The GTSAM path (``implementation="gtsam"`` in :func:`cablepose.smoothing.smoother.smooth_trajectory`)
+builds the same system as ``JacobianFactor``s and is the reference: tests hold the steps, the
+costs and the marginals of the two equal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cablepose.models.robot import Robot
+from cablepose.smoothing import chain_kernels as ck
+from cablepose.smoothing.graph import LOSSES, LinearizedMeasurements, RobustLoss, robust_loss
+from cablepose.solvers.kernels import _geometry_cached
+from cablepose.smoothing.motion import MotionPrior
+
+__all__ = ["available", "ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT"]
+
+#: A Cholesky pivot below this fraction of its diagonal entry (in H, before elimination) means
+#: the linear system is indeterminate (a direction no factor constrains): the solve fails, as
+#: GTSAM's does. Measured: a singular chain gives 2e-15; the smallest ratio of well-posed logs
+#: (quasi-static, swing, driven; 100 Hz and 1 kHz; sli and li; realistic errors) was 7e-6 to 2e-8.
+MIN_PIVOT = 1e-13
+
+
+def available() -> bool:
+    """True when the compiled chain kernels can run (numba importable)."""
+    return ck.available()
+
+
+@dataclass(frozen=True, eq=False)
+class ChainValues:
+    """States of a chain: poses (R (N, 3, 3), p (N, 3)) and body twists W (N, 6) ((N, 0)
+    without twists)."""
+
+    R: np.ndarray
+    p: np.ndarray
+    W: np.ndarray
+
+    @classmethod
+    def from_matrices(cls, world_T_platform: np.ndarray, twists: np.ndarray | None = None) -> "ChainValues":
+        M = np.asarray(world_T_platform, dtype=float)
+        N = M.shape[0]
+        W = np.zeros((N, 0)) if twists is None else np.ascontiguousarray(twists, dtype=float)
+        return cls(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), W)
+
+    def matrices(self) -> np.ndarray:
+        """(N, 4, 4) pose matrices."""
+        N = self.R.shape[0]
+        M = np.zeros((N, 4, 4))
+        M[:, :3, :3] = self.R
+        M[:, :3, 3] = self.p
+        M[:, 3, 3] = 1.0
+        return M
+
+    def retract(self, delta: np.ndarray, alpha: float = 1.0) -> "ChainValues":
+        """States moved by alpha * delta (N, s): T Exp(alpha xi) and twist + alpha dtwist."""
+        W = self.W if self.W.shape[1] else np.zeros((self.R.shape[0], 6))
+        R, p, W2 = ck.retract(self.R, self.p, W, np.ascontiguousarray(delta), float(alpha))
+        return ChainValues(R, p, W2 if self.W.shape[1] else self.W)
+
+
+@dataclass(eq=False)
+class ChainSystem:
+    """The block-tridiagonal Gauss-Newton system H delta = g: diagonal blocks D (N, s, s),
+    upper blocks U (N-1, s, s), right-hand side g (N, s); ``cost`` the total error at the
+    linearization point."""
+
+    D: np.ndarray
+    U: np.ndarray
+    g: np.ndarray
+    cost: float
+
+    def dense(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, g) as a dense matrix and vector (for tests on short chains)."""
+        N, s = self.g.shape
+        H = np.zeros((N * s, N * s))
+        for k in range(N):
+            H[k * s:(k + 1) * s, k * s:(k + 1) * s] = self.D[k]
+            if k < N - 1:
+                H[k * s:(k + 1) * s, (k + 1) * s:(k + 2) * s] = self.U[k]
+                H[(k + 1) * s:(k + 2) * s, k * s:(k + 1) * s] = self.U[k].T
+        return H, self.g.ravel()
+
+
+@dataclass(eq=False)
+class ChainFactor:
+    """Block Cholesky factors of a :class:`ChainSystem` (L_k in ``L``, M_k^T in ``Mt``)."""
+
+    L: np.ndarray
+    Mt: np.ndarray
+    worst_pivot: float
+
+
+class ChainProblem:
+    """The smoother's problem as a chain (same interface as the GTSAM ``_Problem`` of
+    :mod:`cablepose.smoothing.smoother`).
+
+    ``q_int`` (N-1, 6): WNOA PSD per interval (WNOA prior); ``pose_priors``: (rows, poses
+    (K, 4, 4), sigma) isotropic pose priors; ``twist_prior_sigma``: isotropic prior on the first
+    twist (WNOA)."""
+
+    def __init__(self, robot: Robot, t: np.ndarray, Zg: np.ndarray, prior: MotionPrior, q_int, loss: RobustLoss,
+                 pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT):
+        if not available():
+            raise ValueError("the chain solver needs numba (pip install 'numba>=0.59'); use implementation='gtsam'")
+        self.robot, self.loss, self.min_pivot = robot, robust_loss(loss), float(min_pivot)
+        self.loss_code = LOSSES.index(self.loss.name)  # 0 none, 1 huber, 2 cauchy (as the kernel)
+        self.is_angle = np.ascontiguousarray(robot.angle_channels, dtype=np.bool_)
+        self.geometry = _geometry_cached(robot)
+        self.wnoa = prior.model == "wnoa"
+        t = np.asarray(t, dtype=float)
+        self.N = N = t.size
+        self.s = 12 if self.wnoa else 6
+        dt = np.maximum(np.diff(t), prior.min_dt_s)
+        self.dt = np.ascontiguousarray(dt)
+        if self.wnoa:
+            Q = np.broadcast_to(np.asarray(prior.q if q_int is None else q_int, dtype=float), (max(N - 1, 0), 6))
+            self.qinv = np.ascontiguousarray(1.0 / Q)
+        else:
+            sig = np.array([prior.between_sigmas(d) for d in dt]).reshape(-1, 6)
+            self.info = np.ascontiguousarray(1.0 / sig**2)
+        rows, M, sigma = pose_priors
+        rows = np.asarray(rows, dtype=np.int64)
+        M = np.asarray(M, dtype=float).reshape(-1, 4, 4)
+        self.prior_rows = np.ascontiguousarray(rows)
+        self.prior_R = np.ascontiguousarray(M[:, :3, :3])
+        self.prior_p = np.ascontiguousarray(M[:, :3, 3])
+        self.prior_info = np.full(rows.size, 1.0 / float(sigma) ** 2)
+        self.twist_info = 1.0 / float(twist_prior_sigma) ** 2
+        self.set_measurements(Zg)
+
+    # --- the interface the smoother drives ---------------------------------------------------
+    ordering = None
+
+    def set_measurements(self, Zg) -> None:
+        self.Zg = Zg
+        self._last = None
+        self.rows = np.flatnonzero(np.isfinite(Zg).any(axis=1)).astype(np.int64)
+        self.Zrows = np.ascontiguousarray(Zg[self.rows], dtype=float)
+        self.sig = np.ascontiguousarray(np.broadcast_to(self.robot.channel_std, self.Zrows.shape), dtype=float)
+
+    def poses(self, values: ChainValues) -> np.ndarray:
+        return values.matrices()
+
+    def twists(self, values: ChainValues) -> np.ndarray:
+        return values.W
+
+    def _measurements(self, values: ChainValues, D=None, g=None):
+        """Run the compiled measurement kernel on the rows with data (adding to D, g when given)."""
+        K, m = self.rows.size, self.Zrows.shape[1]
+        u = np.empty((K, m))
+        w = np.empty((K, m))
+        valid = np.empty(K, dtype=bool)
+        cost = np.empty(K)
+        jac = D is not None
+        if not jac:
+            D, g = np.zeros((1, 1, 1)), np.zeros((1, 1))
+        ck.measurement_assemble(values.R, values.p, self.rows, self.Zrows, self.sig, self.is_angle, self.loss_code,
+                                self.loss.threshold, *self.geometry, D, g, jac, u, w, valid, cost)
+        return u, w, valid, cost
+
+    def linearize_meas(self, values: ChainValues, jacobians=False) -> LinearizedMeasurements:
+        """The measurement factors at ``values`` as a :class:`LinearizedMeasurements` without the
+        Jacobian blocks (A None): whitened residuals, weights, costs (for the gate and the report)."""
+        hit = self._last
+        if hit is not None and hit[0] is values and hit[2] is self.Zg:
+            return hit[1]
+        u, w, valid, cost = self._measurements(values)
+        used = np.isfinite(u)
+        uz = np.where(used, u, 0.0)
+        sw = np.sqrt(w)
+        lin = LinearizedMeasurements(self.rows, np.arange(self.Zrows.shape[1]), None, -sw * uz, sw / self.sig, u, w,
+                                     used, valid, cost, np.where(used, u * self.sig, np.nan))
+        self._last = (values, lin, self.Zg)
+        return lin
+
+    def _prior_terms(self, values: ChainValues, D, U, g, jac: bool) -> float:
+        """Motion prior, pose priors and the first twist's prior; added to (D, U, g) with ``jac``
+        (without, only the cost: D, U, g may be None)."""
+        if not jac:
+            D = U = np.zeros((1, 1, 1))
+            g = np.zeros((1, 1))
+        if self.wnoa:
+            cost = ck.wnoa_assemble(values.R, values.p, values.W, self.dt, self.qinv, D, U, g, jac)
+            w0 = values.W[0]
+            cost += 0.5 * self.twist_info * float(w0 @ w0)
+            if jac:
+                D[0, 6:, 6:] += self.twist_info * np.eye(6)
+                g[0, 6:] -= self.twist_info * w0
+        else:
+            cost = ck.between_assemble(values.R, values.p, self.info, D, U, g, jac)
+        if self.prior_rows.size:
+            cost += ck.pose_prior_assemble(self.prior_rows, self.prior_R, self.prior_p, self.prior_info, values.R,
+                                           values.p, D, g, jac)
+        return float(cost)
+
+    def linearize(self, values: ChainValues) -> ChainSystem:
+        N, s = self.N, self.s
+        D = np.zeros((N, s, s))
+        U = np.zeros((max(N - 1, 0), s, s))
+        g = np.zeros((N, s))
+        cost = self._prior_terms(values, D, U, g, True)
+        meas_cost = self._measurements(values, D, g)[3]
+        return ChainSystem(D, U, g, cost + float(meas_cost.sum()))
+
+    def cost(self, values: ChainValues) -> float:
+        return self._prior_terms(values, None, None, None, False) + self.linearize_meas(values).total_cost
+
+    def factorize(self, system: ChainSystem, overwrite: bool = True) -> ChainFactor:
+        """Block Cholesky of the system (in place with ``overwrite``). Raises ``RuntimeError``
+        ("Indeterminate linear system ...", naming the sample) when a pivot falls below
+        ``min_pivot`` of its diagonal entry, like GTSAM's elimination."""
+        L = system.D if overwrite else system.D.copy()
+        Mt = system.U if overwrite else system.U.copy()
+        k, ratio = ck.block_cholesky(L, Mt, self.min_pivot)
+        if k >= 0:
+            raise RuntimeError(f"Indeterminate linear system: at sample {int(k)} (eliminated in time order, pivot "
+                               f"ratio {ratio:.3g}): a direction of the states up to it is constrained by no factor")
+        return ChainFactor(L, Mt, float(ratio))
+
+    def solve(self, system: ChainSystem):
+        """(delta (N, s), factor) of one Gauss-Newton step; ``system`` is consumed."""
+        g = system.g
+        f = self.factorize(system, overwrite=True)
+        return ck.block_solve(f.L, f.Mt, g), f
+
+    def marginals(self, values: ChainValues, factor: ChainFactor | None = None) -> np.ndarray:
+        """(N, s, s) marginal covariances (tangent [omega, v] of the pose, then the twist) from
+        ``factor`` (the last Gauss-Newton step) or from a new linearization at ``values``."""
+        f = self.factorize(self.linearize(values)) if factor is None else factor
+        return ck.block_marginals(f.L, f.Mt)

@@ -1,0 +1,170 @@
+"""The compiled chain solver of the smoothers against GTSAM (factors, linearization, solve, marginals)."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.sim.errors import load_errors
+from cablepose.sim import faults
+from cablepose.sim.simulate import simulate
+from cablepose.sim.trajectories import Trajectory, paper_trajectory
+from cablepose.smoothing import chain_kernels as ck
+from cablepose.smoothing import smoother as sm
+from cablepose.smoothing.chain import ChainValues
+from cablepose.smoothing.graph import linearize_measurements, robust_loss
+from cablepose.smoothing.motion import MotionPrior, initial_twists, pose_key, twist_key
+from cablepose.solvers.dk import measurement_matrix_mask
+
+pytestmark = pytest.mark.skipif(not ck.available(), reason="numba is a base dependency; chain kernels need it")
+
+
+def _tangent(rng, angle):
+    xi = rng.standard_normal(6)
+    xi[:3] *= angle / np.linalg.norm(xi[:3])
+    return xi
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-7, 1e-4, 5e-3, 0.0101, 0.3, 1.5, 3.0, np.pi - 5e-4])
+def test_se3_maps_equal_gtsam(angle):
+    rng = np.random.default_rng(int(angle * 1e6) % 1000)
+    xi = _tangent(rng, angle) if angle else np.r_[0, 0, 0, rng.standard_normal(3)]
+    T = gtsam.Pose3.Expmap(xi)
+    R, p = ck.se3_exp(xi)
+    assert np.allclose(R, T.rotation().matrix(), atol=1e-14) and np.allclose(p, T.translation(), atol=1e-14)
+    H = np.zeros((6, 6), order="F")
+    log = gtsam.Pose3.Logmap(T, H)
+    assert np.allclose(ck.se3_log(T.rotation().matrix(), T.translation()), log, atol=1e-12)
+    assert np.allclose(ck.se3_jrinv(log), H, atol=1e-11)
+
+
+def _problem(robot, model, n=40, loss="huber"):
+    """A short swing-like log, perturbed starting states and both problems (chain and GTSAM)."""
+    full = paper_trajectory(rate_hz=100.0)
+    tr = Trajectory(full.t[3000:3000 + n], full.controlled[3000:3000 + n], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=3)
+    t = sim.t
+    Z = measurement_matrix_mask(robot, sim.measurements, "sli")
+    if n > 20:
+        Z[5, :] = np.nan  # a gap
+        Z[7, 2] = np.nan  # a missing channel
+        Z[9, :-3] = np.nan  # only the attitude: a weak (prior-only) sample
+    rng = np.random.default_rng(7)
+    X0 = sim.truth[:, :6] + rng.normal(0, [0.01] * 3 + [0.02] * 3, (n, 6))
+    prior = MotionPrior(model=model, psd_rot=2.0, psd_trans=0.3, rw_rot=0.05, rw_trans=0.05)
+    q_int = np.tile(prior.q, (n - 1, 1)) * np.linspace(0.5, 2, n - 1)[:, None] if model == "wnoa" else None
+    L = robust_loss(loss)
+    weak = [9, 20] if n > 20 else []
+    gp = sm._make_problem(False, robot, t, Z, prior, q_int, X0, L, "gtsam", weak)
+    cp = sm._make_problem(True, robot, t, Z, prior, q_int, X0, L, "vectorized", weak)
+    M0 = np.zeros((n, 4, 4))
+    M0[:, :3, :3] = rotation_from_rpy(X0[:, 3:])
+    M0[:, :3, 3] = X0[:, :3]
+    M0[:, 3, 3] = 1
+    V0 = initial_twists(M0, t) + rng.normal(0, 0.3, (n, 6)) if model == "wnoa" else None
+    vals = gtsam.Values()
+    for k in range(n):
+        vals.insert(pose_key(k), gtsam.Pose3(M0[k]))
+        if V0 is not None:
+            vals.insert(twist_key(k), V0[k])
+    return gp, cp, vals, ChainValues.from_matrices(M0, V0)
+
+
+@pytest.mark.parametrize("model", ["wnoa", "random_walk"])
+@pytest.mark.parametrize("loss", ["none", "huber", "cauchy"])
+def test_chain_system_equals_gtsam_linearization(robot, model, loss):
+    gp, cp, vals, cv = _problem(robot, model, loss=loss)
+    assert cp.cost(cv) == pytest.approx(gp.cost(vals), rel=1e-12)
+    gfg = gp.linearize(vals)
+    H, eta = gfg.hessian(gp.ordering)
+    system = cp.linearize(cv)
+    Hc, gc = system.dense()
+    assert system.cost == pytest.approx(gp.cost(vals), rel=1e-12)
+    assert np.abs(Hc - H).max() <= 1e-11 * np.abs(H).max()
+    assert np.abs(gc - eta).max() <= 1e-11 * np.abs(eta).max()
+    # one Gauss-Newton step and the marginals
+    bn = gfg.eliminateSequential(gp.ordering)
+    d = bn.optimize()
+    dg = np.concatenate([d.at(int(k)) for k in gp.state_keys.ravel()])
+    dc, factor = cp.solve(system)
+    assert np.abs(dc.ravel() - dg).max() <= 1e-9 * max(np.abs(dg).max(), 1.0)
+    Sg, Sc = gp.marginals(vals, bn), cp.marginals(cv, factor)
+    assert np.abs(Sc - Sg).max() <= 1e-9 * np.abs(Sg).max()
+    # the retraction is GTSAM's
+    vg, vc = vals.retract(d.scale(0.5)), cv.retract(dc, 0.5)
+    assert np.abs(sm.pose_matrices(vg) - vc.matrices()).max() < 1e-12
+    if model == "wnoa":
+        assert np.allclose(gp.twists(vg), vc.W, atol=1e-12)
+    assert cp.cost(vc) == pytest.approx(gp.cost(vg), rel=1e-11)
+
+
+def test_wnoa_jacobian_is_the_derivative_at_small_steps(robot):
+    """GTSAM's WNOA Jacobian approximates d(J_r^-1(xi) w)/dxi to second order in xi: at a 100 Hz
+    step it matches central differences through the retraction to that order."""
+    _, cp, _, cv = _problem(robot, "wnoa", n=6, loss="none")
+    cp.set_measurements(np.full_like(cp.Zg, np.nan))
+    cp.prior_rows = cp.prior_rows[:0]
+    N, s = cv.R.shape[0], 12
+
+    def residual_cost_grad(v):
+        sys_ = cp.linearize(v)
+        return sys_.g.ravel()
+
+    g0 = residual_cost_grad(cv)
+    # the cost's gradient is -g; compare with the numerical gradient of the cost
+    eps = 1e-6
+    num = np.zeros(N * s)
+    for j in range(N * s):
+        d = np.zeros((N, s))
+        d.flat[j] = eps
+        num[j] = (cp.cost(cv.retract(d)) - cp.cost(cv.retract(-d))) / (2 * eps)
+    err = np.abs(-g0 - num).max() / np.abs(num).max()
+    assert err < 1e-6  # measured 2e-9: the neglected terms are O(|xi|^3) at 10 ms steps
+
+
+def test_indeterminate_system_is_reported_with_its_sample(robot):
+    gp, cp, vals, cv = _problem(robot, "random_walk", loss="none")
+    cp.prior_rows = cp.prior_rows[:0]  # no gauge prior: sample 5 (no data) ... still tied by the walk
+    Z = cp.Zg.copy()
+    Z[:, :] = np.nan
+    Z[:, -3:] = cp.Zg[:, -3:]  # attitude only everywhere: positions are undetermined
+    cp.set_measurements(Z)
+    with pytest.raises(RuntimeError, match="Indeterminate linear system: at sample 39"):
+        cp.solve(cp.linearize(cv))
+
+
+def test_measurement_kernel_equals_the_vectorized_model(robot):
+    gp, cp, vals, cv = _problem(robot, "wnoa", loss="cauchy")
+    M = cv.matrices()
+    Z = cp.Zg.copy()
+    Z[11, 0] = 50.0  # a huge length: still a valid model, a large residual
+    cp.set_measurements(Z)
+    ref = linearize_measurements(robot, M[cp.rows], Z[cp.rows], loss=cp.loss, rows=cp.rows)
+    got = cp.linearize_meas(cv)
+    cols = ref.channels
+    assert np.array_equal(got.rows, ref.rows)
+    assert np.array_equal(got.used[:, cols], ref.used)
+    assert np.allclose(np.nan_to_num(got.u[:, cols]), np.nan_to_num(ref.u), atol=1e-9, rtol=1e-12)
+    assert np.allclose(got.weight[:, cols], ref.weight, rtol=1e-12)
+    assert np.allclose(got.cost, ref.cost, rtol=1e-11)
+    assert np.array_equal(got.valid, ref.valid)
+
+
+def test_smoother_chain_and_gtsam_paths_agree(robot):
+    full = paper_trajectory(rate_hz=100.0)
+    n = 400
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "realistic"), seed=5)
+    Z = faults.spikes(robot, sim.t, sim.measurements, "l1", fraction=0.02, magnitude_m=0.1, seed=2).measurements
+    Z = faults.stuck(robot, sim.t, Z, "sigma2", 150, 60).measurements
+    out = {}
+    for impl in ("vectorized", "gtsam"):
+        out[impl] = sm.smooth_trajectory(robot, sim.t, Z, sensors="sli", marginals=True, implementation=impl)
+    a, b = out["vectorized"], out["gtsam"]
+    assert list(a.status) == list(b.status)
+    assert list(a.flags) == list(b.flags)
+    ok = np.isfinite(b.xyz_rpy).all(axis=1)
+    assert np.array_equal(ok, np.isfinite(a.xyz_rpy).all(axis=1))
+    assert np.abs(a.xyz_rpy[ok] - b.xyz_rpy[ok]).max() < 1e-5
+    sa, sb = np.sqrt(np.diagonal(a.covariance[ok], axis1=1, axis2=2)), np.sqrt(np.diagonal(b.covariance[ok], axis1=1, axis2=2))
+    assert np.abs(sa / sb - 1).max() < 1e-3
