@@ -95,9 +95,10 @@ def test_paper_set_a_on_noisy_data_stops_by_step_or_gradient(robot):
     assert np.linalg.norm(res.xyz_rpy[:3] - truth[:3]) < 0.02
 
 
-def test_result_reports_covariance_condition_and_cost(robot):
+@pytest.mark.parametrize("engine", ["numba", "gtsam"])
+def test_result_reports_covariance_condition_and_cost(robot, engine):
     truth, z, guess = _noisy_problem(robot)
-    res = solve_sample(robot, z, guess, paper_setting("B-sigma", robot))
+    res = solve_sample(robot, z, guess, paper_setting("B-sigma", robot), engine=engine)
     Jw = predict(robot, res.world_T_platform.rotation().matrix(), res.world_T_platform.translation()).J[0] / robot.channel_std[:, None]
     np.testing.assert_allclose(res.covariance, np.linalg.inv(Jw.T @ Jw), rtol=1e-9)
     assert res.condition == pytest.approx(np.linalg.cond(Jw), rel=1e-9)
@@ -106,20 +107,22 @@ def test_result_reports_covariance_condition_and_cost(robot):
     assert res.grad_norm == pytest.approx(np.linalg.norm(Jw.T @ rw))
 
 
-def test_degenerate_samples_are_statuses_not_exceptions(robot):
+@pytest.mark.parametrize("engine", ["numba", "gtsam"])
+def test_degenerate_samples_are_statuses_not_exceptions(robot, engine):
     truth, z, guess = _noisy_problem(robot)
     term = paper_setting("B-3sigma", robot)
     few = z.copy()
     few[[0, 1, 4, 5, 6, 7]] = np.nan  # 5 residuals left
     cases = {
-        Status.TOO_FEW_MEASUREMENTS: solve_sample(robot, few, guess, term),
-        Status.RANK_DEFICIENT: solve_sample(robot, z, guess, term, sensors="si"),
-        Status.NONFINITE_MEASUREMENT: solve_sample(robot, np.where(np.arange(11) == 3, np.inf, z), guess, term),
+        Status.TOO_FEW_MEASUREMENTS: solve_sample(robot, few, guess, term, engine=engine),
+        Status.RANK_DEFICIENT: solve_sample(robot, z, guess, term, sensors="si", engine=engine),
+        Status.NONFINITE_MEASUREMENT: solve_sample(robot, np.where(np.arange(11) == 3, np.inf, z), guess, term,
+                                                   engine=engine),
         Status.INVALID_GEOMETRY: solve_sample(
-            robot, z, gtsam.Pose3(gtsam.Rot3(), robot.entry_points_m[0] - robot.attachments_m[0]), term
+            robot, z, gtsam.Pose3(gtsam.Rot3(), robot.entry_points_m[0] - robot.attachments_m[0]), term, engine=engine
         ),
-        Status.DIVERGED: solve_sample(robot, z, guess, term.with_options(max_position_m=0.1)),
-        Status.MAX_ITERATIONS: solve_sample(robot, z, guess, term.with_options(max_iterations=0)),
+        Status.DIVERGED: solve_sample(robot, z, guess, term.with_options(max_position_m=0.1), engine=engine),
+        Status.MAX_ITERATIONS: solve_sample(robot, z, guess, term.with_options(max_iterations=0), engine=engine),
     }
     for status, res in cases.items():
         assert res.status is status, (status, res.status, res.message)
@@ -324,3 +327,80 @@ def test_scalar_stop_code_equals_the_vectorized_rule(robot):
             r[~used] = np.nan
             vec = int(stop_codes(term, np.array([k]), np.array([step]), np.array([grad]), r[None], used[None])[0])
             assert stop_code(term, k, step, grad, r, used) == vec, (term.name, k, step, grad)
+
+
+def _log(robot, errors: str, samples: int, faulty: bool):
+    """The eq. 18 path at 100 Hz; ``faulty``: spikes on l1 and sigma2, a dead l2 and a slip of l3."""
+    from dataclasses import replace
+
+    from cablepose.sim import faults as inject
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    traj = paper_trajectory(rate_hz=100.0)
+    traj = replace(traj, t=traj.t[:samples], controlled=traj.controlled[:samples])
+    sim = simulate(robot, traj, load_errors(robot, shipped_errors(errors)), seed=5)
+    t, Z = sim.t, sim.measurements
+    if faulty:
+        Z = inject.spikes(robot, t, Z, "l1", fraction=0.03, magnitude_m=0.10, seed=1).measurements
+        Z = inject.spikes(robot, t, Z, "sigma2", fraction=0.03, magnitude_deg=30.0, seed=2).measurements
+        Z = inject.dead(robot, t, Z, "l2", 150, 60).measurements
+        Z = inject.slip(robot, t, Z, "l3", 350, offset_m=0.02).measurements
+    return t, Z
+
+
+@pytest.mark.parametrize("errors,faulty", [("none", False), ("realistic", False), ("realistic", True)])
+def test_compiled_engine_equals_the_gtsam_step_along_a_log(robot, errors, faulty):
+    """The default engine (the whole sample in one compiled call) against the reference (each step
+    GTSAM's solve of one JacobianFactor), through the runner with every default (re-seeding, fault
+    detection and gate): the same statuses, iterations, messages and flags, poses to 1e-12."""
+    pytest.importorskip("numba")
+    t, Z = _log(robot, errors, 500, faulty)
+    for sensors in ("sli", "li"):
+        for term in (set_b(robot, 3.0), paper_setting("B-3sigma", robot), set_a(1e-8)):
+            ref = solve_trajectory(robot, Z, term, sensors=sensors, t=t, engine="gtsam")
+            new = solve_trajectory(robot, Z, term, sensors=sensors, t=t, engine="numba")
+            what = (errors, faulty, sensors, term.name)
+            assert list(new.status) == list(ref.status), what
+            np.testing.assert_array_equal(new.iterations, ref.iterations, err_msg=str(what))
+            assert list(new.message) == list(ref.message) and list(new.flags) == list(ref.flags), what
+            np.testing.assert_allclose(new.xyz_rpy, ref.xyz_rpy, rtol=0, atol=1e-12, err_msg=str(what))
+            np.testing.assert_allclose(new.residuals, ref.residuals, rtol=0, atol=1e-12, err_msg=str(what))
+            np.testing.assert_allclose(new.condition, ref.condition, rtol=1e-9, err_msg=str(what))
+            np.testing.assert_allclose(new.cost, ref.cost, rtol=1e-8, atol=1e-12, err_msg=str(what))
+            np.testing.assert_allclose(new.step_norm, ref.step_norm, rtol=1e-6, atol=1e-13, err_msg=str(what))
+            scale = np.nanmax(np.abs(ref.covariance), axis=(1, 2), keepdims=True)
+            np.testing.assert_allclose(new.covariance / scale, ref.covariance / scale, rtol=0, atol=1e-8,
+                                       err_msg=str(what))
+            assert ref.ok.sum() > 0.8 * len(Z)  # the comparison is over real solutions
+
+
+@pytest.mark.parametrize("sensors", ["sli", "sl"])
+def test_compiled_step_is_gtsams_jacobian_factor_solve(robot, sensors):
+    """One Gauss-Newton step from 10 cm / 20 deg off (ITC 4 with a huge T_r stops right after it):
+    the compiled QR step and retract equal GTSAM's JacobianFactor solve and Pose3.retract, also with
+    sensors sl, whose whitened Jacobian is about 20x worse conditioned (50-150 against 6-8)."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(71)
+    one_step = set_a(1e9, max_position_std_m=np.inf, max_rotation_std_rad=np.inf)
+    conds = []
+    for pose_vec in random_workspace_poses(rng, 40):
+        z = _h(robot, pose_vec) + rng.normal(size=11) * robot.channel_std
+        guess = perturbed_guess(rng, pose_vec, 0.10, 20.0)
+        ref = solve_sample(robot, z, guess, one_step, sensors=sensors, engine="gtsam")
+        new = solve_sample(robot, z, guess, one_step, sensors=sensors, engine="numba")
+        assert ref.iterations == new.iterations == 1 and ref.status is new.status is Status.RESIDUAL_NORM
+        assert new.step_norm > 1e-3  # a real step was taken
+        np.testing.assert_allclose(new.xyz_rpy, ref.xyz_rpy, rtol=0, atol=1e-12)
+        assert new.condition == pytest.approx(ref.condition, rel=1e-10)
+        conds.append(ref.condition)
+    assert max(conds) > (100 if sensors == "sl" else 5)
+
+
+def test_engine_is_validated(robot):
+    truth, z, guess = _noisy_problem(robot)
+    with pytest.raises(ValueError, match="engine"):
+        solve_sample(robot, z, guess, set_b(robot), engine="bogus")
+    with pytest.raises(ValueError, match="engine"):
+        solve_trajectory(robot, z[None], set_b(robot), engine="bogus")

@@ -165,6 +165,83 @@ def _poorly_message(cov: np.ndarray, status: Status) -> str:
             f"rotation std {np.rad2deg(np.sqrt(d[:3].sum())):.3g} deg")
 
 
+_NO_LOSS = as_loss("none")
+_SENSOR_MASKS: dict = {}
+ENGINES = ("numba", "gtsam")
+
+
+def _sensor_mask(robot: Robot, sensors: str) -> np.ndarray:
+    """:func:`sensor_mask`, kept per (robot, sensors) (the per-sample path asks for it every row)."""
+    key = (id(robot), sensors)
+    hit = _SENSOR_MASKS.get(key)
+    if hit is not None and hit[0] is robot:
+        return hit[1]
+    mask = sensor_mask(robot, sensors)
+    mask.setflags(write=False)
+    if len(_SENSOR_MASKS) > 64:
+        _SENSOR_MASKS.clear()
+    _SENSOR_MASKS[key] = (robot, mask)
+    return mask
+
+
+@functools.lru_cache(maxsize=None)
+def _engine_default() -> str:
+    from cablepose.solvers.kernels import available
+
+    return "numba" if available() else "gtsam"
+
+
+def _engine(engine: str | None) -> str:
+    if engine is None:
+        return _engine_default()
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES} or None, got {engine!r}")
+    if engine == "numba":
+        from cablepose.solvers.kernels import resolve
+
+        resolve("numba")  # says how to get numba when it is missing
+    return engine
+
+
+_sample_gauss_newton = None  # kernels.sample_gauss_newton, imported at the first compiled solve
+
+
+def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
+                    covariance: bool) -> DKResult:
+    """The ``engine="numba"`` path of :func:`solve_sample` (checks on z already done)."""
+    global _sample_gauss_newton
+    if _sample_gauss_newton is None:
+        from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
+    pose = _as_pose(initial)
+    M = pose.matrix()
+    code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
+        robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+    if code <= 4:
+        status = STATUS_BY_CODE[code]
+        pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else pose
+        d = cov.diagonal()
+        if not (math.sqrt(d[3] + d[4] + d[5]) <= termination.max_position_std_m
+                and math.sqrt(d[0] + d[1] + d[2]) <= termination.max_rotation_std_rad):
+            return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
+                            cov, cond, used, _poorly_message(cov, status))
+        if not covariance:
+            cov = np.full((6, 6), np.nan)
+        return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
+    if code == 5:
+        return _failed(Status.MAX_ITERATIONS, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
+    if code == 6:
+        return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
+                       f"whitened Jacobian condition number {cond:.3g} > {termination.max_condition:g}")
+    if code == 7:
+        return _failed(Status.INVALID_GEOMETRY, k, r, cost, grad_norm, step, cond, used,
+                       "an attachment point is inside a pulley circle or pitch is +-90 deg")
+    if code == 10:
+        return _failed(Status.DIVERGED, k, r, cost, grad_norm, step, cond, used,
+                       f"position {p} left the {termination.max_position_m:g} m bound")
+    return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
+                   f"indeterminate linear system (condition number {cond:.3g})")
+
+
 def solve_sample(
     robot: Robot,
     measurement,
@@ -176,6 +253,7 @@ def solve_sample(
     covariance: bool = True,
     grouping: str = "jacobian",
     loss="none",
+    engine: str | None = None,
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
@@ -189,8 +267,21 @@ def solve_sample(
     ``loss``: robust loss per channel (:func:`~cablepose.solvers.robust.as_loss`: ``"none"``,
     ``"huber"``, ``"cauchy"`` or a RobustLoss with its k); cost, gradient, condition number and
     covariance are then those of the reweighted problem (IRLS weights at the iterate).
+
+    ``engine`` (grouping ``"jacobian"`` without a robust loss): ``"numba"`` runs the whole
+    Gauss-Newton of the sample in one compiled call
+    (:func:`~cablepose.solvers.kernels.sample_gauss_newton`: the same checks in the same order,
+    the exact condition number from the SVD of the whitened Jacobian, the step as the
+    least-squares solution from that SVD, i.e. the problem GTSAM's QR solves, GTSAM's retract);
+    ``"gtsam"``: each step is GTSAM's solve of one ``JacobianFactor`` (the reference; tested equal:
+    the same statuses and iterations, poses to 1e-12); None (default): numba when importable.
+    The other groupings and robust losses always step GTSAM's optimizer. The two engines differ
+    by rounding only (1e-15 per step), which is invisible where Gauss-Newton converges; on a
+    sample that does not converge (e.g. sensors sl with a dead length and no fault detection,
+    100 iterations bouncing around a cost of 1e5) any two implementations, GTSAM's own groupings
+    included, end at different iterates.
     """
-    loss = as_loss(loss)
+    loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
     if grouping not in GROUPINGS:
         raise ValueError(f"grouping: expected one of {GROUPINGS}, got {grouping!r}")
     m = robot.n_channels
@@ -198,18 +289,21 @@ def solve_sample(
     if z.shape != (m,):
         raise ValueError(f"measurement: expected {m} values in channel order {robot.channel_names}, got shape {z.shape}")
     if sensors is not None:
-        z[~sensor_mask(robot, sensors)] = np.nan
+        z[~_sensor_mask(robot, sensors)] = np.nan
     used = np.isfinite(z)
-    nan_r = np.full(m, np.nan)
-    if np.isinf(z).any():
+    n_used = int(np.count_nonzero(used))
+    if n_used < m and np.isinf(z).any():
         bad = robot.channel_names[int(np.flatnonzero(np.isinf(z))[0])]
-        return _failed(Status.NONFINITE_MEASUREMENT, 0, nan_r, np.nan, np.nan, np.inf, np.nan, used, f"{bad} is infinite")
-    if used.sum() < 6:
-        return _failed(Status.TOO_FEW_MEASUREMENTS, 0, nan_r, np.nan, np.nan, np.inf, np.nan, used,
-                       f"{int(used.sum())} residuals, need at least 6")
+        return _failed(Status.NONFINITE_MEASUREMENT, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
+                       f"{bad} is infinite")
+    if n_used < 6:
+        return _failed(Status.TOO_FEW_MEASUREMENTS, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
+                       f"{n_used} residuals, need at least 6")
     thr = termination.residual_tol
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
+    if grouping == "jacobian" and not loss.active and _engine(engine) == "numba":
+        return _solve_compiled(robot, z, initial, termination, used, covariance)
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
     pose = _as_pose(initial)
@@ -370,6 +464,7 @@ def solve_trajectory(
     loss=DEFAULT_LOSS,
     faults: FaultSettings | None = FaultSettings(),
     t=None,
+    engine: str | None = None,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -398,8 +493,12 @@ def solve_trajectory(
     residuals remain and the result stays a solution. Affected rows name the dropped channels in
     ``message`` and carry flags ``range:<ch>``, ``frozen:<ch>``, ``slip:<ch>``, ``dropped:<ch>``
     (``suspect:<ch>`` where dropping it left no solution, so the row keeps it).
+
+    ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
+    is importable).
     """
     loss = as_loss(loss)
+    engine = _engine(engine)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
     report = None
@@ -458,7 +557,7 @@ def solve_trajectory(
             if reseed:
                 guess = seed_for(i, last)
             res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                               loss=loss)
+                               loss=loss, engine=engine)
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -466,10 +565,10 @@ def solve_trajectory(
                     reseed = True
                     forced[i] = True
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
-                                       covariance=covariance, grouping=grouping, loss=loss)
+                                       covariance=covariance, grouping=grouping, loss=loss, engine=engine)
             if gate is not None and res.status.has_pose:
                 res = _gated(robot, Z[i], res, termination, gate, cache=cache, covariance=covariance,
-                             grouping=grouping, loss=loss)
+                             grouping=grouping, loss=loss, engine=engine)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res

@@ -5,6 +5,12 @@
   angles (eq. 2), and roll/pitch/yaw. The same formulas, in the same order of operations, as
   :func:`cablepose.models.kinematics.cable_kinematics` and
   :func:`cablepose.models.measurements.predict` (the reference; tests hold them equal).
+* :func:`sample_gauss_newton` - the whole Gauss-Newton of one sample of the per-sample path
+  (:func:`cablepose.solvers.dk.solve_sample`, grouping ``"jacobian"``, no robust loss): the same
+  checks in the same order (validity, the exact condition number s_max / s_min of the whitened
+  Jacobian, ITCs by :func:`cablepose.solvers.termination.stop_code`), the step as the least-squares
+  solution from that one SVD (the problem GTSAM's QR solves for one ``JacobianFactor``), GTSAM's
+  retract, and the covariance (J^T Q^-1 J)^-1 at the stop.
 * :func:`gauss_newton_rows` - the whole batch Gauss-Newton of
   :func:`cablepose.solvers.batch._solve_rows` (eq. 12 on the tangent with GTSAM's retract,
   :func:`cablepose.models.lie.retract`; the ITC rule of
@@ -26,7 +32,7 @@ import numpy as np
 
 from cablepose.models.robot import Robot
 
-__all__ = ["available", "resolve", "pose_model", "gauss_newton_rows", "KERNELS"]
+__all__ = ["available", "resolve", "pose_model", "gauss_newton_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
 
 KERNELS = ("numba", "numpy")
 
@@ -465,6 +471,239 @@ if numba is not None:
                     break
 
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
+                  grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad):
+        """One sample's Gauss-Newton exactly as the per-sample loop of ``dk.solve_sample``
+        (grouping "jacobian", no robust loss): returns (code, k, r, cost, grad_norm, step_norm,
+        condition, covariance, R, p); codes as :data:`SAMPLE_CODES`."""
+        m = z.shape[0]
+        pi = np.pi
+        w = 0
+        for j in range(m):
+            if np.isfinite(z[j]):
+                w += 1
+        idx = np.empty(w, dtype=np.int64)
+        q = 0
+        for j in range(m):
+            if np.isfinite(z[j]):
+                idx[q] = j
+                q += 1
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        r = np.empty(m)
+        rw = np.empty(w)
+        Jw = np.empty((w, 6))
+        cov = np.full((6, 6), np.nan)
+        QA = np.empty((w, 7))
+        B = np.empty((6, 6))
+        H = np.empty((6, 6))
+        GJ = np.empty((6, 12))
+        dxi = np.empty(6)
+        dR = np.empty((3, 3))
+        dp = np.empty(3)
+        Wm = np.empty((3, 3))
+        W2 = np.empty((3, 3))
+        R = R0.copy()
+        p = p0.copy()
+        R2 = np.empty((3, 3))
+        pnew = np.empty(3)
+        k = 0
+        step = np.inf
+        while True:
+            model(R, p, A, D, X, Y, Zx, rad, h, J, valid)
+            geo_ok = True
+            for j in range(m):  # residuals (eq. 6), angles wrapped to (-pi, pi] (rotations.wrap_angle)
+                e = h[j] - z[j]
+                if is_angle[j]:
+                    e = pi - np.mod(pi - e, 2.0 * pi)
+                r[j] = e
+            for q in range(w):
+                if not valid[idx[q]]:
+                    geo_ok = False
+            if not geo_ok:
+                return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
+            finite = True
+            for q in range(w):
+                j = idx[q]
+                rw[q] = r[j] / std[j]
+                for b in range(6):
+                    Jw[q, b] = J[j, b] / std[j]
+                    if not np.isfinite(Jw[q, b]):
+                        finite = False
+            cost = 0.0
+            for q in range(w):
+                cost += rw[q] * rw[q]
+            cost = 0.5 * cost
+            gn2 = 0.0
+            for a in range(6):
+                acc = 0.0
+                for q in range(w):
+                    acc += Jw[q, a] * rw[q]
+                gn2 += acc * acc
+            grad_norm = np.sqrt(gn2)
+            if not finite:
+                return 6, k, r, cost, grad_norm, step, np.nan, cov, R, p
+            # Householder QR of [Jw | rw] (GTSAM eliminates one JacobianFactor the same way):
+            # Rt (6, 6) upper triangular, d = (Q^T rw)[:6]
+            for q in range(w):
+                for b in range(6):
+                    QA[q, b] = Jw[q, b]
+                QA[q, 6] = rw[q]
+            for c in range(6):
+                nrm = 0.0
+                for q in range(c, w):
+                    nrm += QA[q, c] * QA[q, c]
+                nrm = np.sqrt(nrm)
+                if nrm > 0.0:
+                    alpha = -nrm if QA[c, c] >= 0.0 else nrm
+                    vv = nrm * nrm - QA[c, c] * alpha  # v^T v / 2 with v = x - alpha e_1
+                    QA[c, c] -= alpha
+                    for b in range(c + 1, 7):
+                        acc = 0.0
+                        for q in range(c, w):
+                            acc += QA[q, c] * QA[q, b]
+                        f = acc / vv
+                        for q in range(c, w):
+                            QA[q, b] -= f * QA[q, c]
+                    QA[c, c] = alpha
+                for q in range(c + 1, w):
+                    QA[q, c] = 0.0
+            # rank check (uncertainty.condition_number): s_max / s_min of the whitened Jacobian,
+            # the singular values of Rt by one-sided Jacobi rotations
+            for a in range(6):
+                for b in range(6):
+                    B[a, b] = QA[a, b] if b >= a else 0.0
+            for _sweep in range(60):
+                rotated = False
+                for a in range(5):
+                    for b in range(a + 1, 6):
+                        al = 0.0
+                        be = 0.0
+                        ga = 0.0
+                        for q in range(6):
+                            al += B[q, a] * B[q, a]
+                            be += B[q, b] * B[q, b]
+                            ga += B[q, a] * B[q, b]
+                        if np.abs(ga) <= 2.220446049250313e-16 * np.sqrt(al * be):
+                            continue
+                        rotated = True
+                        zeta = (be - al) / (2.0 * ga)
+                        t = (1.0 if zeta >= 0 else -1.0) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                        cs = 1.0 / np.sqrt(1.0 + t * t)
+                        sn = cs * t
+                        for q in range(6):
+                            x0 = B[q, a]
+                            B[q, a] = cs * x0 - sn * B[q, b]
+                            B[q, b] = sn * x0 + cs * B[q, b]
+                if not rotated:
+                    break
+            smax = 0.0
+            smin = np.inf
+            for b in range(6):
+                acc = 0.0
+                for q in range(6):
+                    acc += B[q, b] * B[q, b]
+                sv = np.sqrt(acc)
+                smax = max(smax, sv)
+                smin = min(smin, sv)
+            if not (np.isfinite(smax) and np.isfinite(smin)):
+                cond = np.nan
+            else:
+                cond = smax / smin if smin > 0 else np.inf
+            if not cond <= max_condition:
+                return 6, k, r, cost, grad_norm, step, cond, cov, R, p
+            # ITCs (termination.stop_code)
+            code = 5 if k >= max_iterations else 0
+            if k >= min_iterations:
+                if use_tol:
+                    inside = True
+                    for q in range(w):
+                        j = idx[q]
+                        if not (np.abs(r[j]) <= tol[j]):
+                            inside = False
+                    rcode = 1
+                else:
+                    rn = 0.0
+                    for q in range(w):
+                        rn += r[idx[q]] * r[idx[q]]
+                    inside = np.sqrt(rn) <= residual_norm_tol
+                    rcode = 2
+                if inside:
+                    code = rcode
+                elif grad_norm <= grad_tol:
+                    code = 3
+                elif step <= step_tol:
+                    code = 4
+            if code > 0:
+                if code != 5:  # covariance (uncertainty.whitened_covariance): (Jw^T Jw)^-1
+                    for a in range(6):
+                        for b in range(a, 6):
+                            acc = 0.0
+                            for q in range(w):
+                                acc += Jw[q, a] * Jw[q, b]
+                            H[a, b] = acc
+                            H[b, a] = acc
+                    inverse(H, cov, GJ)
+                return code, k, r, cost, grad_norm, step, cond, cov, R, p
+            # the Gauss-Newton step: Rt dxi = -d by back substitution (GTSAM's GaussianConditional)
+            for a in range(5, -1, -1):
+                acc = -QA[a, 6]
+                for b in range(a + 1, 6):
+                    acc -= QA[a, b] * dxi[b]
+                dxi[a] = acc / QA[a, a]
+            sq = 0.0
+            for a in range(6):
+                sq += dxi[a] * dxi[a]
+            if not np.isfinite(sq):
+                return 12, k, r, cost, grad_norm, step, cond, cov, R, p
+            # GTSAM's retract T Exp(dxi) (lie.retract)
+            w0, w1, w2 = dxi[0], dxi[1], dxi[2]
+            theta = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            if theta < 1e-4:
+                cA = 1.0 - theta ** 2 / 6.0
+                cB = 0.5 - theta ** 2 / 24.0
+                cC = 1.0 / 6.0 - theta ** 2 / 120.0
+            else:
+                t2 = theta * theta
+                cA = np.sin(theta) / theta
+                cB = (1.0 - np.cos(theta)) / t2
+                cC = (theta - np.sin(theta)) / (t2 * theta)
+            Wm[0, 0], Wm[0, 1], Wm[0, 2] = 0.0, -w2, w1
+            Wm[1, 0], Wm[1, 1], Wm[1, 2] = w2, 0.0, -w0
+            Wm[2, 0], Wm[2, 1], Wm[2, 2] = -w1, w0, 0.0
+            for a in range(3):
+                for b in range(3):
+                    W2[a, b] = Wm[a, 0] * Wm[0, b] + Wm[a, 1] * Wm[1, b] + Wm[a, 2] * Wm[2, b]
+            for a in range(3):
+                acc = 0.0
+                for b in range(3):
+                    eye = 1.0 if a == b else 0.0
+                    dR[a, b] = eye + cA * Wm[a, b] + cB * W2[a, b]
+                    acc += (eye + cB * Wm[a, b] + cC * W2[a, b]) * dxi[3 + b]
+                dp[a] = acc
+            ok = True
+            pn = 0.0
+            for a in range(3):
+                pa = p[a] + (R[a, 0] * dp[0] + R[a, 1] * dp[1] + R[a, 2] * dp[2])
+                pnew[a] = pa
+                for b in range(3):
+                    R2[a, b] = R[a, 0] * dR[0, b] + R[a, 1] * dR[1, b] + R[a, 2] * dR[2, b]
+                    if not np.isfinite(R2[a, b]):
+                        ok = False
+                if not np.isfinite(pa):
+                    ok = False
+                pn += pa * pa
+            k += 1
+            step = np.sqrt(sq)
+            if not (ok and np.sqrt(pn) <= max_position_m):
+                return 10, k, r, cost, grad_norm, step, cond, cov, R2, pnew
+            for a in range(3):
+                p[a] = pnew[a]
+                for b in range(3):
+                    R[a, b] = R2[a, b]
+
 
 def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
     """(h (m,), J (m, 6), valid (m,)) at one pose, compiled; equal to
@@ -511,3 +750,47 @@ def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, 
          out["code"], out["iterations"], out["cost"], out["grad_norm"], out["step_norm"], out["condition"],
          out["residuals"], out["covariance"], out["xyz_rpy"])
     return out
+
+
+#: Codes of :func:`sample_gauss_newton`: 1-5 as :data:`cablepose.solvers.termination.STATUS_BY_CODE`
+#: (5 = iteration limit), 6 rank deficient, 7 invalid geometry, 10 diverged, 12 the step is not
+#: finite (the linear system is indeterminate).
+SAMPLE_CODES = {6: "rank_deficient", 7: "invalid_geometry", 10: "diverged", 12: "indeterminate"}
+
+_PREPARED: dict = {}
+
+
+def _prepared(robot: Robot, termination):
+    """The per-(robot, termination) constant arguments of ``sample_gn``, built once (keyed by
+    identity: both are frozen, compared by identity)."""
+    key = (id(robot), id(termination))
+    hit = _PREPARED.get(key)
+    if hit is not None and hit[0] is robot and hit[1] is termination:
+        return hit[2]
+    m = robot.n_channels
+    is_angle = np.zeros(m, dtype=np.bool_)
+    is_angle[robot.angle_channels] = True
+    tol = termination.residual_tol
+    use_tol = tol is not None
+    rnt = termination.residual_norm_tol
+    args = (np.ascontiguousarray(robot.channel_std, dtype=float), is_angle,
+            np.ascontiguousarray(tol if use_tol else np.zeros(m), dtype=float), use_tol,
+            float(rnt) if rnt is not None else 0.0, int(termination.max_iterations), int(termination.min_iterations),
+            float(termination.step_tol), float(termination.grad_tol), float(termination.max_condition),
+            float(termination.max_position_m))
+    if len(_PREPARED) > 32:
+        _PREPARED.clear()
+    _PREPARED[key] = (robot, termination, args)
+    return args
+
+
+def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
+                        world_p_platform: np.ndarray):
+    """One sample's Gauss-Newton (eq. 12 iterated, ITCs 1-5) from the pose (R, p) on the
+    measurement z (m,) (NaN = unused; no +-inf, at least 6 finite: the caller checks). Returns
+    (code, iterations, r (m,), cost, grad_norm, step_norm, condition, covariance (6, 6), R, p):
+    the iterate the solve stopped at (for code 10 the runaway iterate); codes in
+    :data:`SAMPLE_CODES`."""
+    _compiled()
+    return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
+                     *_geometry_cached(robot))
