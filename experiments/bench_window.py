@@ -6,11 +6,15 @@
    outputs) with each choice, against per-sample DK.
 2. ``estimate_wnoa_psd`` CPU time on a 73,891-sample quasi-static log (median of repeats),
    beside a same-run baseline (one single-threaded batch DK pass over the same log).
-3. The window at 100 Hz, default options, on the quasi-static and the swing logs: ms per
-   sample with and without marginals beside per-sample DK (``solve_sample``) on the same rows,
-   and mean position / orientation errors against batch DK.
+3. The window at 100 Hz, default options, on the quasi-static and the swing logs, both engines
+   in the same run (``engine="isam2"``, the reference, first: the ratios are against it, and
+   ``engine="chain"``): CPU ms per sample offline (``run_window``) without and with marginals,
+   and streaming (``SlidingWindow.add`` per sample plus its marginal: mean and p99); mean
+   position / orientation errors against the truth and their ratios to batch DK.
+4. Accuracy of both engines on the regimes of ``smoothing_regimes.py`` (quasi_static, driven,
+   swing; sensor sets sli, li, sl; ``--regimes-s`` seconds each, default options).
 
-    .venv/bin/python experiments/bench_window.py [--quick] [--cache DIR]
+    .venv/bin/python experiments/bench_window.py [--quick] [--cache DIR] [--skip psd,timing]
 
 Logs are simulated once (``cablepose.sim.dynamics.simulate_regime``, ``realistic`` errors) and
 cached in ``--cache``.
@@ -19,19 +23,21 @@ cached in ``--cache``.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 from cablepose.io.estimates import pose_errors
+from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import load_robot
-from cablepose.models.rotations import pose_from_xyz_rpy
 from cablepose.sim.errors import load_errors
 from cablepose.smoothing.psd import estimate_wnoa_psd, wnoa_linear_smooth, world_coordinates
-from cablepose.smoothing.window import run_window
+from cablepose.smoothing.window import ENGINES, run_window
 from cablepose.solvers.batch import solve_batch
-from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.termination import paper_setting
 
 
@@ -107,39 +113,97 @@ def psd_timing(robot, t, Z, repeats):
     print("   " + est.describe().replace("\n", "\n   "))
 
 
-def window_figures(robot, logs, lag_s):
+def streaming_times(robot, t, Z, lag_s, initial, engine):
+    """CPU ms of each ``SlidingWindow.add`` call (one sample) followed by the marginal covariance
+    of that sample's pose (the filtered std a streaming user reads)."""
+    from cablepose.smoothing.window import SlidingWindow
+
+    w = SlidingWindow(robot, lag_s, initial=initial, engine=engine)
+    ms = np.empty(Z.shape[0])
+    for i in range(Z.shape[0]):
+        tic = time.process_time()
+        up = w.add(t[i], Z[i])
+        if up.key is not None:
+            w.covariance(up.key)
+        ms[i] = (time.process_time() - tic) * 1e3
+    return ms, w.restarts
+
+
+def window_figures(robot, logs, lag_s, engines=ENGINES):
     term = paper_setting("B-3sigma", robot)
     print(f"\n3) sliding window, lag {lag_s:g} s, default options (WNOA, q from the data, adapted online)")
-    print("   times: CPU ms per sample; ratio = window with marginals / per-sample DK (solve_sample)")
-    print(f"{'log':>18} {'N':>6} {'DK/sample ms':>12} {'win ms':>7} {'win+marg ms':>11} {'ratio':>6} "
-          f"{'DK pos mm':>9} {'win pos':>8} {'ratio':>6} {'DK ang mrad':>11} {'win ang':>8} {'ratio':>6}  statuses")
+    print("   CPU ms per sample (time.process_time). offline: run_window (blocks of 10, screening, fixed-lag "
+          "output) without / with marginals; stream: SlidingWindow.add per sample + that sample's marginal, mean "
+          "and p99. ratio = engine / isam2 (same run); errors against the truth, ratio to batch DK")
+    print(f"{'log':>18} {'engine':>6} {'N':>6} {'off ms':>7} {'off+marg':>8} {'ratio':>6} {'strm mean':>9} "
+          f"{'p99':>6} {'ratio':>6} {'pos mm':>7} {'/DK':>5} {'ang mrad':>8} {'/DK':>5} {'restarts':>8}  statuses")
     for name, (t, truth, Z) in logs.items():
-        # per-sample DK baseline (warm start), timed on the same rows
-        # CPU time (time.process_time) of this single-threaded work: robust to a loaded machine
-        guess = pose_from_xyz_rpy(truth[0])
-        tic = time.process_time()
-        for i in range(Z.shape[0]):
-            res = solve_sample(robot, Z[i], guess, term, covariance=True)
-            if res.ok:
-                guess = res.world_T_platform
-        dk_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
         dk = solve_batch(robot, Z, term)
-        tic = time.process_time()
-        w0 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=False)
-        w_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
-        tic = time.process_time()
-        w1 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True)
-        wm_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
-        e_dk, e_w = mean_err(dk.xyz_rpy, truth), mean_err(w1.xyz_rpy, truth)
-        counts = {}
-        for s in w1.status:
-            counts[str(s)] = counts.get(str(s), 0) + 1
-        print(f"{name:>18} {Z.shape[0]:6d} {dk_ms:12.3f} {w_ms:7.3f} {wm_ms:11.3f} {wm_ms / dk_ms:6.2f} "
-              f"{e_dk[0] * 1e3:9.3f} {e_w[0] * 1e3:8.3f} {e_w[0] / e_dk[0]:6.2f} {e_dk[1] * 1e3:11.3f} "
-              f"{e_w[1] * 1e3:8.3f} {e_w[1] / e_dk[1]:6.2f}  {counts}")
-        print(f"{'':>18} {w1.stop_reason}; {len(w1.psd)} q update(s), "
-              f"{sum(1 for h in w1.psd if h[2] == 'innovation alarm')} by innovation alarm")
-        del w0
+        e_dk = mean_err(dk.xyz_rpy, truth)
+        base = {}
+        for engine in engines:
+            tic = time.process_time()
+            run_window(robot, t, Z, lag_s, initial=truth[0], covariance=False, engine=engine)
+            w_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
+            tic = time.process_time()
+            w1 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True, engine=engine)
+            wm_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
+            st, restarts = streaming_times(robot, t, Z, lag_s, truth[0], engine)
+            s_mean, s_p99 = float(st.mean()), float(np.percentile(st, 99))
+            if not base:
+                base = {"off": wm_ms, "strm": s_mean}
+            e_w = mean_err(w1.xyz_rpy, truth)
+            counts = {}
+            for s_ in w1.status:
+                counts[str(s_)] = counts.get(str(s_), 0) + 1
+            print(f"{name:>18} {engine:>6} {Z.shape[0]:6d} {w_ms:7.3f} {wm_ms:8.3f} {wm_ms / base['off']:6.2f} "
+                  f"{s_mean:9.3f} {s_p99:6.3f} {s_mean / base['strm']:6.2f} {e_w[0] * 1e3:7.3f} "
+                  f"{e_w[0] / e_dk[0]:5.2f} {e_w[1] * 1e3:8.3f} {e_w[1] / e_dk[1]:5.2f} {restarts:8d}  {counts}")
+            print(f"{'':>18} {w1.stop_reason}; {len(w1.psd)} q update(s), "
+                  f"{sum(1 for h in w1.psd if h[2] == 'innovation alarm')} by innovation alarm")
+
+
+def regime_accuracy(robot, duration_s, cache: Path, sensor_sets=("sli", "li", "sl"), engines=ENGINES):
+    """Both engines on smoothing_regimes.py's regimes (quasi_static: the eq. 18 path; driven; swing),
+    ``realistic`` errors, run_window defaults: mean position / orientation errors against the
+    truth, their ratios chain / isam2 and to per-sample DK (batch DK), restarts, CPU ms per sample."""
+    from collections import Counter
+
+    from smoothing_regimes import quasi_static  # noqa: E402  (the same quasi-static log as that benchmark)
+
+    term = paper_setting("B-3sigma", robot)
+    errors = load_errors(robot, "realistic")
+    print(f"\n4) accuracy on the regimes of smoothing_regimes.py ({duration_s:g} s, 100 Hz, realistic errors, "
+          "run_window defaults, lag 1 s); ratio = engine / first engine")
+    print(f"{'regime':>12} {'sens':>4} {'engine':>6} {'pos mm':>7} {'ratio':>6} {'/DK':>5} {'ang mdeg':>8} "
+          f"{'ratio':>6} {'/DK':>5} {'ms/smp':>6} {'rst':>4}  statuses")
+    for regime in ("quasi_static", "driven", "swing"):
+        if regime == "quasi_static":
+            f = cache / f"regime_quasi_static_{duration_s:g}s_realistic_1.npz"
+            if not f.exists():
+                sim = quasi_static(robot, duration_s, 100.0, errors, 1)
+                cache.mkdir(parents=True, exist_ok=True)
+                np.savez(f, t=sim.t, truth=sim.truth, Z=sim.measurements)
+            d = np.load(f)
+            t, truth, Z = d["t"], d["truth"], d["Z"]
+        else:
+            t, truth, Z = load_regime(robot, regime, duration_s, cache, tag="_regime")
+        for sensors in sensor_sets:
+            Zs = np.where(sensor_mask(robot, sensors)[None, :], Z, np.nan)
+            dk = solve_batch(robot, Zs, term, sensors=sensors)
+            e_dk = mean_err(dk.xyz_rpy, truth)
+            first = None
+            for engine in engines:
+                tic = time.process_time()
+                w = run_window(robot, t, Z, 1.0, sensors=sensors, engine=engine)
+                ms = (time.process_time() - tic) / t.size * 1e3
+                e = mean_err(w.xyz_rpy, truth)
+                first = first or e
+                counts = dict(Counter(str(s_) for s_ in w.status))
+                rst = int(w.stop_reason.split(" restart")[0].rsplit(" ", 1)[-1])
+                print(f"{regime:>12} {sensors:>4} {engine:>6} {e[0] * 1e3:7.3f} {e[0] / first[0]:6.3f} "
+                      f"{e[0] / e_dk[0]:5.2f} {np.degrees(e[1]) * 1e3:8.2f} {e[1] / first[1]:6.3f} "
+                      f"{e[1] / e_dk[1]:5.2f} {ms:6.3f} {rst:4d}  {counts}", flush=True)
 
 
 def main(argv=None):
@@ -148,10 +212,16 @@ def main(argv=None):
     ap.add_argument("--cache", type=Path, default=Path("/tmp/cablepose_bench_window"))
     ap.add_argument("--lag", type=float, default=1.0)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--skip", default="", help="comma-separated parts to skip: psd, timing, window")
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: psd, timing, window, regimes")
+    ap.add_argument("--engines", default="isam2,chain", help="window engines to time (the first is the baseline)")
+    ap.add_argument("--regimes-s", type=float, default=20.0, help="seconds per regime in part 4 (accuracy)")
     args = ap.parse_args(argv)
     robot = load_robot()
     skip = set(filter(None, args.skip.split(",")))
+    engines = tuple(args.engines.split(","))
+    if "regimes" not in skip:
+        regime_accuracy(robot, args.regimes_s, args.cache, engines=engines)
+        skip.add("regimes")
     qs_s, sw_s = (20.0, 12.0) if args.quick else (60.0, 30.0)
     qs = load_regime(robot, "quasi_static", qs_s, args.cache)
     sw = load_regime(robot, "swing", sw_s, args.cache)
@@ -168,7 +238,7 @@ def main(argv=None):
         big = load_regime(robot, "quasi_static", 738.9, args.cache)
         psd_timing(robot, big[0], big[2], 1 if args.quick else args.repeats)
     if "window" not in skip:
-        window_figures(robot, logs, args.lag)
+        window_figures(robot, logs, args.lag, engines)
 
 
 if __name__ == "__main__":

@@ -187,3 +187,88 @@ def test_bad_options_are_named(robot):
         SlidingWindow(robot, 1.0, psd_update_s=float("nan"))
     with pytest.raises(ValueError, match="measurements"):
         run_window(robot, np.arange(3.0), np.zeros((3, 2)))
+
+
+def test_chain_engine_agrees_with_isam2(robot, noisy):
+    """The compiled chain engine (default) against the iSAM2 reference on the same log: streaming
+    (filtered) and fixed-lag poses, twists and marginal std."""
+    n = 400
+    t, Z = noisy.t[:n], noisy.measurements[:n]
+    prior = MotionPrior(psd_rot=1e-3, psd_trans=1e-4)
+    out = {}
+    for engine in ("isam2", "chain"):
+        w = SlidingWindow(robot, 0.5, initial=noisy.truth[0], prior=prior, engine=engine,
+                          relinearize_threshold=1e-5, relinearize_skip=1, relinearize_tol=1e-6)
+        ups = [w.add(t[i], Z[i]) for i in range(n)]
+        keys = list(range(n - 40, n))
+        cov = w.window_covariances(keys)
+        out[engine] = (np.array([u.xyz_rpy for u in ups]), np.array([w.estimate(k) for k in keys]),
+                       np.array([w.twist(k) for k in keys]), np.array([np.sqrt(np.diag(cov[k])) for k in keys]),
+                       [u.status for u in ups])
+    (f_i, s_i, v_i, std_i, st_i), (f_c, s_c, v_c, std_c, st_c) = out["isam2"], out["chain"]
+    assert st_i == st_c
+    # streaming estimates: each engine takes one Gauss-Newton step per sample from the prediction
+    # (iSAM2) or relinearizes once more (chain): 1e-5 of the sensors' ~1e-3 accuracy
+    pos, ang = pose_errors(f_c, f_i)
+    assert pos.max() < 3e-5 and ang.max() < 5e-5, (pos.max(), ang.max())
+    pos, ang = pose_errors(s_c, s_i)  # fixed-lag (still in the window)
+    assert pos.max() < 1e-6 and ang.max() < 1e-6, (pos.max(), ang.max())
+    np.testing.assert_allclose(v_c, v_i, atol=1e-4)
+    np.testing.assert_allclose(std_c, std_i, rtol=1e-3)
+    # offline, q from the data, marginals: the chain's defaults against iSAM2 relinearizing
+    # everything (with its defaults iSAM2 stays up to 6e-5 m / 2e-4 rad from that answer, the
+    # chain within 1e-6 m / 5e-6 rad)
+    a = run_window(robot, t, Z, 0.5, initial=noisy.truth[0], engine="isam2", relinearize_threshold=1e-6,
+                   relinearize_skip=1, relinearize_tol=1e-7)
+    b = run_window(robot, t, Z, 0.5, initial=noisy.truth[0])
+    assert "0 restart" in b.stop_reason and [str(s) for s in a.status] == [str(s) for s in b.status]
+    pos, ang = pose_errors(b.xyz_rpy, a.xyz_rpy)
+    assert pos.max() < 1e-5 and ang.max() < 2e-5, (pos.max(), ang.max())
+    sa = np.sqrt(np.diagonal(a.covariance, axis1=1, axis2=2))
+    sb = np.sqrt(np.diagonal(b.covariance, axis1=1, axis2=2))
+    np.testing.assert_allclose(sb, sa, rtol=0.01)
+
+
+def test_chain_marginalization_is_the_schur_complement(robot, noisy):
+    """A window shorter than the log gives, for the states still in it, the poses and marginals
+    of the whole-log linear system (the dense prior left on the oldest state is exact)."""
+    from cablepose.smoothing.window_chain import ChainFixedLag
+
+    n = 120
+    prior = MotionPrior(psd_rot=1e-3, psd_trans=1e-4)
+    short = SlidingWindow(robot, 0.3, initial=noisy.truth[0], prior=prior, relinearize_tol=1e9)
+    long_ = SlidingWindow(robot, 100.0, initial=noisy.truth[0], prior=prior, relinearize_tol=1e9)
+    for i in range(n):
+        short.add(noisy.t[i], noisy.measurements[i])
+        long_.add(noisy.t[i], noisy.measurements[i])
+    assert isinstance(short._smoother, ChainFixedLag) and short._smoother.n < 40 and long_._smoother.n == n
+    # with no relinearization (tol 1e9) both solve the same linear system at the same points
+    keys = list(short._smoother.keys())
+    cs, cl = short.window_covariances(keys), long_.window_covariances(keys)
+    for k in keys:
+        np.testing.assert_allclose(short.estimate(k), long_.estimate(k), atol=1e-9)
+        np.testing.assert_allclose(cs[k], cl[k], rtol=1e-7, atol=1e-12)
+
+
+def test_sl_sensors_run_without_restarts_and_are_flagged(robot, noisy):
+    """Swivels and lengths without the AHRS (issue 11: iSAM2 restarted on every sample): the chain
+    engine runs through; rows whose std the sensors cannot bound are not called smoothed."""
+    n = 600
+    # a given q reproduced the restart loop on iSAM2 ("key already exists" on every sample)
+    res = run_window(robot, noisy.t[:n], noisy.measurements[:n], 1.0, initial=noisy.truth[0], sensors="sl",
+                     prior=MotionPrior(psd_rot=1e-6, psd_trans=1e-6))
+    assert "0 restart" in res.stop_reason and not any("restarted" in m for m in res.message)
+    assert pose_errors(res.xyz_rpy, noisy.truth[:n])[0].mean() < 0.003
+    assert np.isfinite(res.xyz_rpy).all() and np.isfinite(res.covariance).all()
+    std = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
+    err = np.array([gtsam.Pose3.Logmap(pose_from_xyz_rpy(res.xyz_rpy[i]).between(pose_from_xyz_rpy(noisy.truth[i])))
+                    for i in range(n)])
+    assert np.mean(np.all(np.abs(err) <= 3 * std, axis=1)) >= 0.95  # the std covers the error
+    smoothed = np.array([s is Status.SMOOTHED for s in res.status])
+    # a row called smoothed has its std within the limits; the others say why
+    from cablepose.smoothing.statuses import DEFAULT_MAX_STD
+
+    assert np.all(std[smoothed, 3:].max(axis=1) <= DEFAULT_MAX_STD[0] + 1e-12)
+    assert all(m for m, s in zip(res.message, smoothed) if not s)
+    auto = run_window(robot, noisy.t[:n], noisy.measurements[:n], 1.0, initial=noisy.truth[0], sensors="sl")
+    assert "0 restart" in auto.stop_reason and np.isfinite(auto.xyz_rpy).all()

@@ -1,4 +1,4 @@
-"""Sliding-window smoothing with ``gtsam.IncrementalFixedLagSmoother`` and the WNOA prior.
+"""Sliding-window (fixed-lag) smoothing with the WNOA prior, on two engines.
 
 Streaming: :class:`SlidingWindow` takes one sample at a time and returns the current (filtered)
 estimate of that sample's pose. Offline: :func:`run_window` feeds a whole log and reports, for
@@ -6,14 +6,36 @@ every row, the estimate of its pose just before it leaves the window (fixed-lag 
 rows still in the window at the end take the final estimate.
 
 State of sample k: pose T_k (key ``pose_key(k)``) and body twist varpi_k (``twist_key(k)``),
-linked to the previous sample by GTSAM's C++ ``WnoaMotionFactorPose3`` (white noise on
-acceleration, :mod:`cablepose.smoothing.motion`). The measurements of a sample are linearized
-by the shared vectorized model (:func:`cablepose.smoothing.graph.linearize_measurements`,
-eq. 6) at the WNOA prediction T_k-1 Exp(dt varpi_k-1) and enter iSAM2 as a whitened
-``JacobianFactor`` inside a ``LinearContainerFactor``: no Python callback runs inside GTSAM
-(a callback there receives a copy of the whole window's Values). When the updated estimate
-moves more than ``relinearize_tol`` from that point, the factor is linearized again at the
-estimate and swapped in (robust weights included).
+linked to the previous sample by GTSAM's ``WnoaMotionFactorPose3`` (white noise on
+acceleration, :mod:`cablepose.smoothing.motion`), with q fixed per interval when the sample
+enters. Samples older than the newest time minus ``lag_s`` leave the window (marginalized).
+
+Engines (``engine=``):
+
+- ``"chain"`` (default when numba is importable): :class:`cablepose.smoothing.window_chain.ChainFixedLag`,
+  an incremental fixed-lag smoother on the compiled chain kernels. The window's block-tridiagonal
+  Gauss-Newton system is kept factorized forward in time; a new sample refactorizes only the
+  tail from the first changed state, the back-substitution gives every state's step, and a
+  state whose pose moved more than ``relinearize_tol`` from its linearization point is
+  relinearized (its measurement and motion factors linearized again, robust weights included;
+  at most ``max_iterations`` relinearize-and-solve cycles per update). States that leave
+  leave their exact Schur complement as a dense Gaussian prior on the oldest state. Marginals:
+  the chain's backward recursion. GTSAM's factors are re-implemented term for term
+  (:mod:`cablepose.smoothing.chain_kernels`, tested equal to GTSAM's linearization).
+- ``"isam2"`` (the reference): ``gtsam.IncrementalFixedLagSmoother``. The measurements of a
+  sample are linearized by the shared vectorized model
+  (:func:`cablepose.smoothing.graph.linearize_measurements`, eq. 6) at the WNOA prediction
+  T_k-1 Exp(dt varpi_k-1) and enter iSAM2 as a whitened ``JacobianFactor`` inside a
+  ``LinearContainerFactor``: no Python callback runs inside GTSAM (a callback there receives a
+  copy of the whole window's Values). When the updated estimate moves more than
+  ``relinearize_tol`` from that point, the factor is linearized again at the estimate and
+  swapped in. ``relinearize_threshold``, ``relinearize_skip`` and ``refresh_every`` are its
+  options. Known fault: with the swivel and length sensors only (``sensors="sl"``) and a given q it
+  restarts on every sample (GTSAM: "Indeterminate linear system", then "key already exists");
+  the chain engine does not.
+
+Both engines judge a sample's status at its WNOA prediction with the same rules and give the
+same estimates (tests hold them equal).
 
 Noise level: unless the prior gives q, the window starts with a deliberately loose q
 (:data:`START_PSD`, a fast swing's level: it smooths little rather than lags) and re-estimates
@@ -28,7 +50,8 @@ a whitened Jacobian with condition number below the limit), ``prior_only`` (meas
 not enough to determine the pose; the pose leans on the prior, the std says how much),
 ``bridged`` (no usable measurement), ``rejected`` (late or out-of-order). Late samples are
 rejected before they reach the smoother (a factor on a marginalized key would raise). If the
-smoother raises, it restarts from the last good state and the run goes on.
+smoother raises (e.g. an indeterminate linear system: a pivot of the chain's Cholesky below
+``MIN_PIVOT``), it restarts from the last good state and the run goes on.
 """
 
 from __future__ import annotations
@@ -41,8 +64,10 @@ import numpy as np
 
 from cablepose.models.measurements import PoseModelCache, sensor_mask
 from cablepose.models.robot import Robot
-from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.smoothing.graph import linearize_measurements, robust_loss, unit_noise
+from cablepose.models.rotations import pose_from_xyz_rpy, rpy_from_rotation, xyz_rpy_from_pose
+from cablepose.smoothing import chain_kernels as ck
+from cablepose.smoothing.chain import available as chain_available
+from cablepose.smoothing.graph import LOSSES, linearize_measurements, robust_loss, unit_noise
 from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
 from cablepose.smoothing.statuses import (
     DEFAULT_MAX_STD,
@@ -52,10 +77,17 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
+from cablepose.smoothing.window_chain import ChainFixedLag
 from cablepose.solvers.dk import solve_sample
+from cablepose.solvers.kernels import _geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
-__all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD"]
+__all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
+
+#: Engines of the window: ``chain`` (compiled fixed-lag Gauss-Newton on the chain kernels,
+#: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable) and ``isam2``
+#: (``gtsam.IncrementalFixedLagSmoother``, the reference).
+ENGINES = ("chain", "isam2")
 
 _NAN6 = np.full(6, np.nan)
 #: WNOA PSD before the first estimate from the data: q_rot 10 rad^2/s^3, q_trans 1 m^2/s^3 (the
@@ -82,7 +114,11 @@ class SlidingWindow:
     ``prior``: :class:`MotionPrior` (WNOA with q from the data by default; ``random_walk``
     supported). ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, GTSAM's formulas).
     ``max_condition``: whitened-Jacobian condition number above which a sample's own
-    measurements do not determine its pose (default: ``init_termination``'s limit)."""
+    measurements do not determine its pose (default: ``init_termination``'s limit).
+    ``engine``: ``"chain"`` (default when numba is importable) or ``"isam2"`` (module docstring).
+    ``relinearize_tol``: the pose step (m, rad) beyond which a state is relinearized (both
+    engines). ``max_iterations``: relinearize-and-solve cycles per update (chain engine).
+    ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only."""
 
     def __init__(
         self,
@@ -107,7 +143,17 @@ class SlidingWindow:
         min_psd: float = 1e-10,
         refresh_every: int = 50,
         damping_sigma: float | None = 0.1,
+        engine: str | None = None,
+        max_iterations: int = 2,
     ):
+        if engine is None:
+            engine = "chain" if chain_available() else "isam2"
+        if engine not in ENGINES:
+            raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
+        if engine == "chain" and not chain_available():
+            raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
+        self.engine = engine
+        self.max_iterations = int(max_iterations)
         if not lag_s > 0:
             raise ValueError(f"lag_s: must be > 0, got {lag_s}")
         for name, v in (("psd_update_s", psd_update_s), ("psd_history_s", psd_history_s), ("alarm_chi2", alarm_chi2),
@@ -150,8 +196,19 @@ class SlidingWindow:
     def reset(self, initial=None) -> None:
         """Start afresh (keeps the time of the last accepted sample, so order is still enforced)."""
         if initial is not None:
-            self._guess = initial if isinstance(initial, gtsam.Pose3) else pose_from_xyz_rpy(np.asarray(initial, float))
-        self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
+            if isinstance(initial, gtsam.Pose3):
+                self._guess = initial
+            elif np.shape(initial) == (4, 4):  # a pose matrix (the chain engine's last estimate)
+                self._guess = gtsam.Pose3(np.asarray(initial, dtype=float))
+            else:
+                self._guess = pose_from_xyz_rpy(np.asarray(initial, float))
+        if self.engine == "chain":
+            self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
+                                           _geometry_cached(self.robot), LOSSES.index(self.loss.name),
+                                           self.loss.threshold, relinearize_tol=self.relinearize_tol,
+                                           max_iterations=self.max_iterations)
+        else:
+            self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
         self._prev: tuple[int, float, gtsam.Pose3, np.ndarray] | None = None  # key, t, pose, twist
 
@@ -161,17 +218,25 @@ class SlidingWindow:
 
     def estimate(self, key: int) -> np.ndarray:
         """Current estimate [x, y, z, roll, pitch, yaw] of sample ``key`` (still in the window)."""
+        if self.engine == "chain":
+            R, p = self._smoother.pose(key)
+            return np.concatenate([p, rpy_from_rotation(R)])
         return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(pose_key(key)))
 
     def twist(self, key: int) -> np.ndarray:
         """Current estimate of sample ``key``'s body twist [omega, v] (WNOA; NaN otherwise)."""
         if not self.wnoa:
             return _NAN6.copy()
+        if self.engine == "chain":
+            return self._smoother.twist(key)
         return np.asarray(self._smoother.calculateEstimateVector(twist_key(key)), dtype=float).reshape(6)
 
     def covariance(self, key: int) -> np.ndarray:
-        """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]), by GTSAM's
-        Bayes-tree marginal (costs a pass from the root to the key's clique)."""
+        """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]): GTSAM's
+        Bayes-tree marginal (iSAM2 engine; costs a pass from the root to the key's clique) or the
+        chain's backward recursion over the last factorization (chain engine)."""
+        if self.engine == "chain":
+            return self._smoother.covariance(key)[:6, :6].copy()
         return np.array(self._smoother.marginalCovariance(pose_key(key)))
 
     def window_covariances(self, keys) -> dict[int, np.ndarray]:
@@ -182,6 +247,12 @@ class SlidingWindow:
         from cablepose.smoothing.marginals import block_tridiagonal_covariances
 
         want = {int(k) for k in keys}
+        if self.engine == "chain":
+            eng = self._smoother
+            if not want or not eng.n:
+                return {}
+            cov = eng.marginals()
+            return {k: cov[i, :6, :6].copy() for i, k in enumerate(eng.keys()) if k in want}
         stamps = self._smoother.timestamps()
         keys = sorted({int(k) // 2 for k in stamps.keys()})  # samples still in the smoother
         if not want or not keys:
@@ -326,7 +397,10 @@ class SlidingWindow:
     def refresh(self) -> int:
         """Linearize again every measurement factor in the window whose pose estimate has moved
         more than ``relinearize_tol`` from its linearization point (the fixed-lag smoother
-        relinearizes its own factors; these are linear). Returns how many were swapped."""
+        relinearizes its own factors; these are linear). Returns how many were swapped (the chain
+        engine linearizes every factor at every iteration: always 0)."""
+        if self.engine == "chain":
+            return 0
         est = self._smoother.calculateEstimate()
         items = []
         for k in list(self._meas):
@@ -353,6 +427,8 @@ class SlidingWindow:
                 return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
 
     def _add_block(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
+        if self.engine == "chain":
+            return self._add_block_chain(ts, Z, msgs)
         K = len(ts)
         k0 = self._next_key
         ks = list(range(k0, k0 + K))
@@ -436,6 +512,147 @@ class SlidingWindow:
             out.append(WindowUpdate(ts[j], k, xyz_rpy_from_pose(poses[j]), status, message))
         return out
 
+    def _add_block_chain(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
+        """:meth:`_add_block` on the chain engine: the same factors (statuses judged at the WNOA
+        prediction, weak start priors, damping of prior_only twists, q fixed per interval when
+        it enters), Gauss-Newton over the window relinearizing every factor."""
+        K = len(ts)
+        k0 = self._next_key
+        eng = self._smoother
+        R = np.empty((K, 3, 3))
+        p = np.empty((K, 3))
+        W = np.zeros((K, 6))
+        first = self._prev is None
+        if first:
+            guess = self._guess
+            if np.isfinite(Z[0]).sum() >= 6:
+                res = solve_sample(self.robot, Z[0], guess, self.init_termination, cache=self._cache,
+                                   covariance=False)
+                if res.ok:
+                    guess = res.world_T_platform
+            M = guess.matrix()
+            R[0], p[0] = M[:3, :3], M[:3, 3]
+            bt, bR, bp, bW = ts[0], R[0], p[0], np.zeros(6)
+        else:
+            _bk, bt, M, bW = self._prev  # the chain engine keeps the pose as a matrix
+            bR, bp = M[:3, :3], M[:3, 3]
+        j0 = 1 if first else 0
+        if K > j0:  # predictions from the last estimate before the block
+            n = K - j0
+            dts = np.array(ts[j0:]) - bt
+            if self.wnoa:
+                Rb = np.repeat(bR[None], n, axis=0)
+                pb = np.repeat(bp[None], n, axis=0)
+                Wb = np.repeat(bW[None], n, axis=0)
+                R[j0:], p[j0:], _ = ck.retract(Rb, pb, Wb, dts[:, None] * Wb, 1.0)
+                W[j0:] = bW
+            else:
+                R[j0:], p[j0:] = bR, bp
+        made = self._measurement_status(R, p, Z)
+        damp_info = 0.0 if self.damping_sigma is None else 1.0 / self.damping_sigma**2
+        new = []
+        prev_t = ts[0] if first else self._prev[1]
+        for j, t in enumerate(ts):
+            status, _note, keep = made[j]
+            z = Z[j] if keep else np.full(Z.shape[1], np.nan)
+            damp = damp_info if (self.wnoa and status is Status.PRIOR_ONLY) else 0.0
+            if first and j == 0:
+                continue
+            dt = max(t - prev_t, self.prior.min_dt_s)
+            if self.wnoa:
+                link = 1.0 / np.maximum(self.q, STIFF_LIMIT / dt**3)
+            else:
+                link = 1.0 / self.prior.between_sigmas(dt) ** 2
+            new.append((k0 + j, t, R[j], p[j], W[j], z, damp, link, dt))
+            prev_t = t
+        if first:
+            eng.start(k0, ts[0], R[0], p[0], W[0], Z[0] if made[0][2] else np.full(Z.shape[1], np.nan),
+                      self.anchor_sigma, self.twist_sigma if self.wnoa else 1.0,
+                      damp_info if (self.wnoa and made[0][0] is Status.PRIOR_ONLY) else 0.0)
+        try:
+            eng.update(new)
+        except Exception:
+            if first:
+                self.reset()
+            raise
+        self._next_key += K
+        Re, pe, We = eng.estimates([eng.row(k0 + j) for j in range(K)])
+        Mlast = np.eye(4)
+        Mlast[:3, :3], Mlast[:3, 3] = Re[-1], pe[-1]
+        self._prev = (k0 + K - 1, ts[-1], Mlast, We[-1].copy())
+        # fit of the measurements at the estimates (the innovation alarm's input)
+        u = self._fit(Re, pe, Z)
+        n_used = np.isfinite(u).sum(axis=1)
+        chi2s = np.where(n_used > 0, np.nansum(u**2, axis=1) / np.maximum(n_used, 1), np.nan)
+        X = np.concatenate([pe, rpy_from_rotation(Re)], axis=1)
+        out = []
+        for j in range(K):
+            status, note, keep = made[j]
+            self._innov.append(float(chi2s[j]) if keep else np.nan)
+            message = "; ".join(m for m in (msgs[j], note) if m)
+            out.append(WindowUpdate(ts[j], k0 + j, X[j], status, message))
+        return out
+
+    def _measurement_status(self, R, p, Z) -> list:
+        """[(status, message, measurements kept)] of samples with measurements Z (K, m) at
+        poses (R, p): the rules of :meth:`_measurement_factors` (>= 6 residuals and a whitened
+        Jacobian with condition number below the limit), from the compiled model."""
+        K, m = Z.shape
+        out = [(Status.BRIDGED, "no measurement: pose from the motion prior", False)] * K
+        rows = np.flatnonzero(np.isfinite(Z).any(axis=1)).astype(np.int64)
+        if rows.size == 0:
+            return out
+        n = rows.size
+        D = np.zeros((K, 6, 6))
+        g = np.zeros((K, 6))
+        u = np.empty((n, m))
+        w = np.empty((n, m))
+        valid = np.empty(n, dtype=np.bool_)
+        cost = np.empty(n)
+        ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows, np.ascontiguousarray(Z[rows]),
+                                self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.threshold,
+                                *self._smoother.geometry, D, g, True, u, w, valid, cost)
+        n_used = np.isfinite(u).sum(axis=1)
+        ev = np.linalg.eigvalsh(D[rows])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        for j, i in enumerate(rows):
+            nu = int(n_used[j])
+            if not valid[j]:
+                out[i] = (Status.BRIDGED, "measurement dropped: the model is invalid at the predicted pose", False)
+            elif nu < 6:
+                out[i] = (Status.PRIOR_ONLY, f"prior_only: {nu} residual(s) cannot determine the pose", True)
+            elif cond[j] > self.max_condition:
+                out[i] = (Status.PRIOR_ONLY, f"prior_only: rank deficient (condition {cond[j]:.3g})", True)
+            else:
+                out[i] = (Status.SMOOTHED, "", True)
+        return out
+
+    def _sig_rows(self, n: int) -> np.ndarray:
+        """(n, m) channel sigmas (a cached contiguous block)."""
+        buf = getattr(self, "_sig_buf", None)
+        if buf is None or buf.shape[0] < n:
+            buf = self._sig_buf = np.ascontiguousarray(np.tile(self.robot.channel_std, (max(n, 64), 1)))
+        return buf[:n]
+
+    def _fit(self, R, p, Z) -> np.ndarray:
+        """Whitened residuals u (K, m) of measurements Z at poses (R, p), no loss (NaN unused)."""
+        K, m = Z.shape
+        u = np.full((K, m), np.nan)
+        rows = np.flatnonzero(np.isfinite(Z).any(axis=1)).astype(np.int64)
+        if rows.size == 0:
+            return u
+        n = rows.size
+        uu = np.empty((n, m))
+        w = np.empty((n, m))
+        valid = np.empty(n, dtype=np.bool_)
+        cost = np.empty(n)
+        ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows, np.ascontiguousarray(Z[rows]),
+                                self._sig_rows(n), self._smoother.is_angle, 0, 1.0, *self._smoother.geometry, np.zeros((1, 1, 1)),
+                                np.zeros((1, 1)), False, uu, w, valid, cost)
+        u[rows] = uu
+        return u
+
     # -- the noise level from the data -----------------------------------------------------
     def _adapt_psd(self, t: float, z: np.ndarray, xyz_rpy: np.ndarray) -> None:
         self._buf.append((t, z, xyz_rpy))
@@ -474,7 +691,12 @@ class SlidingWindow:
         self.psd_history.append((t, q.copy(), "innovation alarm" if alarm else "periodic"))
 
     def flush(self, iterations: int = 3) -> None:
-        """Let iSAM2 relinearize the window a few more times (no new factors)."""
+        """Let iSAM2 relinearize the window a few more times (no new factors); the chain engine runs
+        up to ``iterations`` more Gauss-Newton iterations over the window."""
+        if self.engine == "chain":
+            if self._smoother.n:
+                self._smoother.optimize(iterations)
+            return
         for _ in range(iterations):
             self._smoother.update()
 
