@@ -9,6 +9,9 @@ Every run is a fresh child process that reads the log from a file, so its peak r
 
 - ``wnoa``: this package's default smoother (WNOA prior, q by maximum likelihood), marginals on;
 - ``random_walk``: this package's smoother with the random-walk prior, marginals on;
+- ``wnoa_gtsam``: the default smoother with ``implementation="gtsam"`` (the same factors as
+  ``JacobianFactor``s eliminated by GTSAM instead of the compiled chain solver): the same-run
+  baseline of the chain solver;
 - ``baseline``: ``smooth_trajectory`` of the package at ``--baseline-rev`` (default affbdeb, main
   before the callback-free rebuild: random walk, CustomFactors, ``gtsam.Marginals``), marginals on.
   On logs longer than about 85,000 samples it overflows the stack inside ``gtsam.Marginals``
@@ -44,6 +47,8 @@ def child(log_path: str, sensors: str, run: str) -> None:
     robot = load_robot()
     log = read_log(log_path, robot)
     kw = {}
+    if run == "wnoa_gtsam":
+        kw["implementation"] = "gtsam"
     if run == "random_walk":
         from cablepose.smoothing.motion import MotionPrior
 
@@ -69,7 +74,7 @@ def main():
                     help="sampling rate in Hz (first SAMPLES of the path); default: the whole path in SAMPLES")
     ap.add_argument("--sensors", default="sli")
     ap.add_argument("--errors", default="table3_gaussian")
-    ap.add_argument("--runs", default="wnoa,random_walk,baseline", help="comma-separated: wnoa, random_walk, baseline")
+    ap.add_argument("--runs", default="wnoa,random_walk,baseline", help="comma-separated: wnoa, random_walk, wnoa_gtsam, baseline")
     ap.add_argument("--baseline-rev", default="affbdeb")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -99,6 +104,7 @@ def main():
                 r.update(wall=wall, rss=rss)
                 results[run] = r
     label = {"wnoa": "WNOA (default), marginals", "random_walk": "random walk, marginals",
+             "wnoa_gtsam": "WNOA, implementation='gtsam' (GTSAM elimination), marginals",
              "baseline": f"baseline {args.baseline_rev} (random walk, CustomFactors, gtsam.Marginals)"}
     print(f"\nwhole-trajectory smoother, {len(sim)} samples, sensors {args.sensors}, {args.errors} errors")
     for run, r in results.items():
@@ -124,6 +130,11 @@ def main():
         for run in ("wnoa", "random_walk"):
             if run in results and "failed" not in results[run]:
                 print(f"{run}: {results[run]['seconds'] / base:.2f}x the baseline's time")
+    if "wnoa_gtsam" in results and "wnoa" in results and "failed" not in results["wnoa_gtsam"] \
+            and "failed" not in results["wnoa"]:
+        g, c = results["wnoa_gtsam"], results["wnoa"]
+        print(f"chain solver vs GTSAM elimination (same prior and data): time {c['seconds'] / g['seconds']:.2f}x, "
+              f"peak RSS {c['rss'] / g['rss']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -168,3 +168,70 @@ def test_smoother_chain_and_gtsam_paths_agree(robot):
     assert np.abs(a.xyz_rpy[ok] - b.xyz_rpy[ok]).max() < 1e-5
     sa, sb = np.sqrt(np.diagonal(a.covariance[ok], axis1=1, axis2=2)), np.sqrt(np.diagonal(b.covariance[ok], axis1=1, axis2=2))
     assert np.abs(sa / sb - 1).max() < 1e-3
+
+
+def test_gtsam_wnoa_noise_model_turns_diagonal_at_small_q_and_the_chain_does_not():
+    """GTSAM's WnoaMotionFactorPose3 builds its noise model with Gaussian::Covariance, whose
+    'smart' check calls the covariance diagonal when the pose-twist terms q dt^2/2 fall below
+    1e-9, dropping them (quasi-static logs: q ~ 1e-7, dt 0.05 s). The chain kernel keeps the
+    exact Q(dt)^-1."""
+    from cablepose.smoothing.motion import wnoa_covariance
+
+    dt, q = 0.049, np.full(6, 1e-7)
+    f = gtsam.WnoaMotionFactorPose3(gtsam.StateData(0, 1, 0.0), gtsam.StateData(2, 3, dt), q)
+    assert f.noiseModel().covariance()[0, 6] == 0.0  # the trap (if GTSAM fixes it, drop the workaround note)
+    rng = np.random.default_rng(1)
+    T0 = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3)
+    T1 = T0.compose(gtsam.Pose3.Expmap(rng.normal(size=6) * 1e-3))
+    w0, w1 = rng.normal(size=6) * 0.01, rng.normal(size=6) * 0.01
+    v = gtsam.Values()
+    v.insert(0, T0), v.insert(1, w0), v.insert(2, T1), v.insert(3, w1)
+    e = f.unwhitenedError(v)
+    exact = 0.5 * e @ np.linalg.solve(wnoa_covariance(dt, q), e)
+    M = np.stack([T0.matrix(), T1.matrix()])
+    z3, z2 = np.zeros((1, 1, 1)), np.zeros((1, 1))
+    got = ck.wnoa_assemble(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), np.stack([w0, w1]),
+                           np.array([dt]), 1.0 / q[None, :], z3, z3, z2, False)
+    assert got == pytest.approx(exact, rel=1e-9)
+    assert abs(f.error(v) - exact) > 0.01 * exact  # GTSAM's differs
+
+
+def test_robust_motion_loss_is_gaussian_up_to_the_mean_error_and_downweights_beyond(robot):
+    _, cp, _, cv = _problem(robot, "wnoa", n=30, loss="none")
+    N = cv.R.shape[0]
+
+    def run(nu, qscale=1.0):
+        D, U, g = np.zeros((N, 12, 12)), np.zeros((N - 1, 12, 12)), np.zeros((N, 12))
+        d2 = np.empty(N - 1)
+        c = ck.wnoa_assemble_robust(cv.R, cv.p, cv.W, cp.dt, cp.qinv * qscale, nu, D, U, g, True, d2)
+        return c, D, U, g, d2
+
+    d2_1 = run(0.0)[4]
+    scale = 12.0 / np.median(d2_1)  # d2 is proportional to 1/q: half the factors below 12
+    c0, D0, U0, g0, d2 = run(0.0, scale)
+    c4, D4, U4, g4, _ = run(4.0, scale)
+    small = d2 <= 12.0
+    big = ~small
+    assert small.any() and big.any()  # the perturbed start has both kinds
+    rho = np.where(small, 0.5 * d2, 6.0 + 8.0 * np.log((4.0 + d2) / 16.0))
+    assert c4 == pytest.approx(rho.sum(), rel=1e-12)
+    assert c0 == pytest.approx(0.5 * d2.sum(), rel=1e-12)
+    w = np.where(small, 1.0, 16.0 / (4.0 + d2))
+    # the factor between k and k+1 is the only contribution to U_k: scaled by its weight
+    assert np.allclose(U4, U0 * w[:, None, None], rtol=1e-12, atol=1e-9 * np.abs(U0).max())
+
+
+def test_student_motion_loss_keeps_a_jump_sharp(robot):
+    full = paper_trajectory(rate_hz=20.24)
+    n = 1200
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    err = load_errors(robot, "table3_gaussian")
+    J = faults.jump(robot, tr, err, 1, n // 2, offset_m=(0.0, 0.0, 0.25))
+    out = {}
+    for ml in ("none", "student"):
+        s = sm.smooth_trajectory(robot, J.t, J.measurements, loss="huber", motion_loss=ml)
+        e = np.linalg.norm(s.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
+        out[ml] = np.nanmax(e[n // 2 - 20:n // 2 + 20])
+    assert out["student"] < 0.5 * out["none"]
+    with pytest.raises(ValueError, match="motion_loss"):
+        sm.smooth_trajectory(robot, J.t[:50], J.measurements[:50], motion_loss="cauchy")

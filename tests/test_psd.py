@@ -100,12 +100,12 @@ def test_ml_recovers_a_known_psd(q_rot, q_trans):
     X, cov = _poses(rng, t, q_rot, q_trans)
     X[500:700] = np.nan  # unsolved DK samples
     cov[900:950] = np.nan
-    est = estimate_wnoa_psd(t, X, cov, segments="single")
+    est = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single")
     assert est.q_rot == pytest.approx(q_rot, rel=0.2)
     assert est.q_trans == pytest.approx(q_trans, rel=0.2)
     assert est.samples_used == 20000 - 250
-    assert np.array_equal(est.q, estimate_wnoa_psd(t, X, cov, segments="single").q)  # deterministic
-    auto = estimate_wnoa_psd(t, X, cov)
+    assert np.array_equal(est.q, estimate_wnoa_psd(t, X, cov, confidence=None, segments="single").q)  # deterministic
+    auto = estimate_wnoa_psd(t, X, cov, confidence=None)
     assert len(auto.segments) == 1  # motion of one character: no change point
     assert "q_rot" in est.describe() and "m^2/s^3" in est.describe()
 
@@ -115,7 +115,7 @@ def test_motion_that_changes_character_gets_segments():
     t = np.arange(12000) * 0.01  # 60 s quasi-static, then 60 s fast
     step = np.arange(t.size - 1) < 6000
     X, cov = _poses(rng, t, np.where(step, 1e-4, 1.0), np.where(step, 1e-6, 0.1))
-    est = estimate_wnoa_psd(t, X, cov)
+    est = estimate_wnoa_psd(t, X, cov, confidence=None)
     assert len(est.segments) == 2
     assert abs(est.segments[1].t_start_s - 60.0) < 5.0
     slow, fast = est.segments
@@ -124,7 +124,7 @@ def test_motion_that_changes_character_gets_segments():
     assert est.segmented_log_likelihood > est.log_likelihood
     q = est.q_intervals(t)
     assert q.shape == (t.size - 1, 6) and q[100, 3] == slow.q[3] and q[-1, 3] == fast.q[3]
-    single = estimate_wnoa_psd(t, X, cov, segments="single")
+    single = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single")
     assert len(single.segments) == 1 and single.segments[0].samples == t.size
 
 
@@ -177,20 +177,20 @@ def test_heavy_tailed_dk_errors_do_not_pass_for_motion():
         X, cov = _poses(rng, t, q_rot, q_trans)
         bad = rng.random(t.size) < 0.03
         X[bad, :3] += rng.normal(size=(int(bad.sum()), 3)) * 20e-3
-        gauss = estimate_wnoa_psd(t, X, cov, segments="single", robust=None)
+        gauss = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single", robust=None)
         assert gauss.q_trans > 100 * q_trans  # the failure the reweighting is for
-        est = estimate_wnoa_psd(t, X, cov, segments="single")
+        est = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single")
         assert est.q_trans == pytest.approx(q_trans, rel=0.2)
         assert est.q_rot == pytest.approx(q_rot, rel=0.2)  # the clean group is left alone
     with pytest.raises(ValueError, match="robust"):
-        estimate_wnoa_psd(t, X, cov, robust=0.0)
+        estimate_wnoa_psd(t, X, cov, confidence=None, robust=0.0)
 
 
 def test_robust_default_does_not_bias_clean_data():
     t = np.arange(6000) * 0.01
     rng = np.random.default_rng(22)
     X, cov = _poses(rng, t, 1.0, 0.1)
-    est, gauss = estimate_wnoa_psd(t, X, cov, segments="single"), estimate_wnoa_psd(t, X, cov, segments="single", robust=None)
+    est, gauss = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single"), estimate_wnoa_psd(t, X, cov, confidence=None, segments="single", robust=None)
     assert est.q_rot == pytest.approx(gauss.q_rot, rel=0.1) and est.q_trans == pytest.approx(gauss.q_trans, rel=0.1)
 
 
@@ -205,7 +205,7 @@ def test_degree_level_rotation_noise_neither_walks_nor_breaks_the_pass():
     assert np.std(y[:, :3]) < 0.07 and np.abs(y[:, :3] - y[:, :3].mean(axis=0)).max() < 0.3
     t = np.arange(6000) * 0.01
     X, cov = _poses(np.random.default_rng(23), t, 1e-2, 1e-4, s_rot=0.05)
-    est = estimate_wnoa_psd(t, X, cov, segments="single")
+    est = estimate_wnoa_psd(t, X, cov, confidence=None, segments="single")
     assert est.q_rot == pytest.approx(1e-2, rel=0.2)
 
 
@@ -251,3 +251,49 @@ def test_converged_dk_has_independent_errors(robot):
     Xn = np.asarray(early.xyz_rpy).copy()
     Xn[5] = np.nan  # a row without a pose stays without one
     assert np.isnan(converged_dk(robot, sim.measurements, Xn)[0][5]).all()
+
+
+def test_the_default_q_is_an_upper_confidence_bound():
+    """The default q is the 95% upper confidence bound of the profile likelihood: above the
+    maximum-likelihood value by the small factor that a few thousand samples leave."""
+    t = np.arange(3000) * 0.01
+    for seed in range(3):
+        X, cov = _poses(np.random.default_rng(100 + seed), t, 1e-2, 1e-4)
+        ml = estimate_wnoa_psd(t, X, cov, segments="single", confidence=None)
+        ub = estimate_wnoa_psd(t, X, cov, segments="single")
+        looser = estimate_wnoa_psd(t, X, cov, segments="single", confidence=0.999)
+        for a, b, c in ((ml.q_rot, ub.q_rot, looser.q_rot), (ml.q_trans, ub.q_trans, looser.q_trans)):
+            assert 1.0 < b / a < 1.5 and c > b
+    with pytest.raises(ValueError, match="confidence"):
+        estimate_wnoa_psd(t, X, cov, confidence=1.0)
+
+
+def test_a_constant_velocity_segment_gets_the_stiffest_prior_the_data_support():
+    """Constant velocity (true q = 0): the maximum likelihood sits at the lower bound of the
+    search; the upper confidence bound is above it."""
+    t = np.arange(3000) * 0.1
+    X, cov = _poses(np.random.default_rng(3), t, 1e-12, 1e-14)
+    ml = estimate_wnoa_psd(t, X, cov, segments="single", confidence=None)
+    ub = estimate_wnoa_psd(t, X, cov, segments="single")
+    assert ml.segments[0].at_bound
+    assert ub.q_trans > ml.q_trans and ub.q_rot > ml.q_rot
+
+
+def test_long_gaps_get_at_least_the_kinematic_q_and_short_ones_keep_theirs():
+    from cablepose.smoothing.psd import loosen_long_gaps, peak_speeds
+
+    t = np.arange(400) * 0.1
+    X = np.zeros((400, 6))
+    X[:, 0] = 0.01 * t  # 1 cm/s along x
+    X[:, 5] = 0.02 * t  # 0.02 rad/s of yaw
+    det = np.ones(400, dtype=bool)
+    det[100:103] = False  # 0.4 s: short
+    det[200:300] = False  # 10 s: long
+    w_max, v_max = peak_speeds(t, X, np.flatnonzero(det))
+    assert v_max == pytest.approx(0.01, rel=1e-6) and w_max == pytest.approx(0.02, rel=1e-6)
+    q = np.full((399, 6), 1e-9)
+    Q, gaps = loosen_long_gaps(t, q, det, (w_max, v_max))
+    assert gaps == [(200, 299, pytest.approx(10.1))]
+    assert np.all(Q[199:300, 3:] == pytest.approx((2 * 0.01) ** 2 / 10.1)) and np.all(Q[199:300, :3] > 1e-9)
+    assert np.array_equal(Q[:199], q[:199]) and np.array_equal(Q[300:], q[300:])  # short gap untouched
+    assert np.array_equal(loosen_long_gaps(t, np.full((399, 6), 1.0), det, (w_max, v_max))[0], np.ones((399, 6)))

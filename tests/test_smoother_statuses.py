@@ -136,3 +136,20 @@ def test_a_row_whose_readings_disagree_with_its_smoothed_pose_is_not_ok(robot):
                                 np.array([""] * 3, dtype=object), robot=robot, residuals=r)
     assert s[1] is Status.POORLY_DETERMINED and f[1] == "inconsistent" and s[0] is Status.SMOOTHED
     assert m == r.shape[1]
+
+
+def test_reach_covariance_widens_undetermined_rows_by_the_distance_to_the_nearest_determined_row():
+    from cablepose.smoothing.statuses import reach_covariance
+
+    t = np.arange(10.0)
+    cov = np.tile(np.eye(6) * 1e-6, (10, 1, 1))
+    anchor = np.array([1, 1, 0, 0, 0, 0, 0, 1, 1, 1], dtype=bool)
+    twist = np.zeros((10, 6))
+    twist[:, 3] = 0.03  # 3 cm/s
+    twist[:, 0] = 0.3  # 0.3 rad/s
+    out = reach_covariance(t, cov, anchor, twist)
+    tau = np.array([0, 0, 1, 2, 3, 2, 1, 0, 0, 0.0])
+    assert np.allclose(out[:, 3, 3], 1e-6 + np.where(anchor, 0, (2 * 0.03 * tau / 3) ** 2))
+    assert np.allclose(out[:, 0, 0], 1e-6 + np.where(anchor, 0, (2 * 0.3 * tau / 3) ** 2))
+    assert np.array_equal(cov, np.tile(np.eye(6) * 1e-6, (10, 1, 1)))  # input unchanged
+    assert np.array_equal(reach_covariance(t, cov, np.ones(10, bool), twist), cov)

@@ -141,6 +141,33 @@ def test_a_long_gap_is_bridged_with_an_honest_std(robot):
     assert s.psd is not None and np.all(s.prior.q > 0)  # q chosen from the data and recorded
 
 
+def _corner_gap_start(truth, t, duration_s):
+    """Start row of a gap centred on the first corner of the path with room for it."""
+    d = np.diff(truth[:, :3], axis=0)
+    u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    turn = np.flatnonzero((u[1:] * u[:-1]).sum(axis=1) < 0.7) + 1
+    c = next(c for c in turn if t[c] - duration_s / 2 > t[0] + 0.1 * (t[-1] - t[0]) and t[c] + duration_s / 2 < t[-1])
+    return int(np.searchsorted(t, t[c] - duration_s / 2))
+
+
+def test_a_gap_over_a_corner_is_bridged_honestly_and_its_edges_keep_their_readings(robot):
+    """The q learned on the straight segments must not be carried stiffly across a 50 s gap that
+    holds a corner: the bridged rows stay within 3 std, and the smoothed rows next to the gap
+    are not bent away from their own readings (before: roll off by 0.3-0.9 deg at 0.05 deg std)."""
+    sim = _path(robot, 10.0, 2400)
+    g0 = _corner_gap_start(sim.truth, sim.t, 50.0)
+    gap = np.flatnonzero((sim.t >= sim.t[g0]) & (sim.t < sim.t[g0] + 50.0))
+    Z = sim.measurements.copy()
+    Z[gap] = np.nan
+    s = smooth_trajectory(robot, sim.t, Z, marginals=True)
+    assert all(s.status[i] is Status.BRIDGED for i in gap)
+    assert _within_3_std(s, gap, sim.truth) >= 0.95
+    edges = np.r_[np.arange(gap[0] - 10, gap[0]), np.arange(gap[-1] + 1, gap[-1] + 11)]
+    assert all(s.status[i] is Status.SMOOTHED for i in edges)
+    assert _within_3_std(s, edges, sim.truth) >= 0.95
+    assert "raised to the kinematic level" in s.stop_reason
+
+
 @pytest.mark.parametrize("sensors", ["si", "l"])
 def test_samples_that_cannot_determine_their_pose_are_prior_only(robot, sensors):
     sim = _path(robot, 20.0, 300)

@@ -140,11 +140,13 @@ def run_estimate(robot, log, args, mode: str):
 
         res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
                                 init_termination=term, marginals=not args.no_marginals, progress=progress,
-                                loss=getattr(args, "loss", "none"), max_std=_smoother_max_std(args))
+                                loss=getattr(args, "loss", "none"), max_std=_smoother_max_std(args),
+                                motion_loss=getattr(args, "motion_loss", "none"))
         note = f"smoother: {res.stop_reason} after {int(res.iterations[0]) if len(res.iterations) else 0} iterations"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
-            src = "from the data (maximum likelihood)" if res.psd is not None else "given"
+            src = ("from the data (95% upper confidence bound of the likelihood)" if res.psd is not None
+                   else "given")
             note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
     elif mode == "window":
         from cablepose.smoothing.window import run_window
@@ -500,7 +502,7 @@ def add_parser(sub) -> None:
                         "body-twist states, constant-velocity mean; default) or random_walk (pose increments)")
     g.add_argument("--prior-psd", type=positive_float, nargs=2, default=None, metavar=("ROT", "TRANS"),
                    help="wnoa: power spectral density of the body acceleration, rotation rad^2/s^3 and translation "
-                        "m^2/s^3 (> 0; default: chosen from the log by maximum likelihood)")
+                        "m^2/s^3 (> 0; default: chosen from the log: the 95%% upper confidence bound of its likelihood)")
     g.add_argument("--prior-speed", type=positive_float, default=0.001,
                    help="random_walk: translation std after one second, m/sqrt(s); over a step dt the std is "
                         "this times sqrt(dt) (> 0, default 0.001)")
@@ -510,6 +512,10 @@ def add_parser(sub) -> None:
                    help="every mode: robust loss per measurement channel (GTSAM's Huber k=1.345 / Cauchy k=2.385 on "
                         "the whitened residual; default none). smooth: channels beyond a chi-square gate are "
                         "dropped whatever the loss")
+    g.add_argument("--motion-loss", choices=["none", "student"], default="none",
+                   help="smooth, wnoa: loss on each motion-prior factor: none (Gaussian; default) or student "
+                        "(Gaussian up to its mean error, a Student-t tail beyond, so a jump or a push is not smeared "
+                        "over its neighbours; use it with --loss huber, or a spiked channel pulls its row)")
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     from cablepose.cli.calibrate import add_estimate_options  # calibration options (issue 9)

@@ -120,13 +120,17 @@ class ChainProblem:
 
     ``q_int`` (N-1, 6): WNOA PSD per interval (WNOA prior); ``pose_priors``: (rows, poses
     (K, 4, 4), sigma) isotropic pose priors; ``twist_prior_sigma``: isotropic prior on the first
-    twist (WNOA)."""
+    twist (WNOA); ``motion_dof`` > 0: a Student-t loss with that many degrees of freedom on each
+    WNOA factor (:func:`cablepose.smoothing.chain_kernels.wnoa_assemble_robust`), 0: Gaussian."""
 
     def __init__(self, robot: Robot, t: np.ndarray, Zg: np.ndarray, prior: MotionPrior, q_int, loss: RobustLoss,
-                 pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT):
+                 pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT, motion_dof: float = 0.0):
         if not available():
             raise ValueError("the chain solver needs numba (pip install 'numba>=0.59'); use implementation='gtsam'")
         self.robot, self.loss, self.min_pivot = robot, robust_loss(loss), float(min_pivot)
+        if not (np.isfinite(motion_dof) and motion_dof >= 0):
+            raise ValueError(f"motion_dof: expected Student-t degrees of freedom > 0, or 0 (Gaussian), got {motion_dof}")
+        self.motion_dof = float(motion_dof)  # Student-t loss on each WNOA factor (0: Gaussian)
         self.loss_code = LOSSES.index(self.loss.name)  # 0 none, 1 huber, 2 cauchy (as the kernel)
         self.is_angle = np.ascontiguousarray(robot.angle_channels, dtype=np.bool_)
         self.geometry = _geometry_cached(robot)
@@ -204,7 +208,9 @@ class ChainProblem:
             D = U = np.zeros((1, 1, 1))
             g = np.zeros((1, 1))
         if self.wnoa:
-            cost = ck.wnoa_assemble(values.R, values.p, values.W, self.dt, self.qinv, D, U, g, jac)
+            self.motion_d2 = np.empty(max(self.N - 1, 0))
+            cost = ck.wnoa_assemble_robust(values.R, values.p, values.W, self.dt, self.qinv, self.motion_dof, D, U, g,
+                                           jac, self.motion_d2)
             w0 = values.W[0]
             cost += 0.5 * self.twist_info * float(w0 @ w0)
             if jac:

@@ -381,7 +381,19 @@ if numba is not None:
     def wnoa_assemble(R, p, W, dt, qinv, D, U, g, jac):
         """Add the WNOA factors between consecutive states (k, k+1) to the block system (s = 12:
         pose then twist) and return their cost 1/2 sum e^T Q^-1 e. ``dt`` (N-1,), ``qinv`` (N-1, 6)
-        the inverse PSD per interval. With ``jac`` False only the cost is computed.
+        the inverse PSD per interval. With ``jac`` False only the cost is computed. (The Gaussian
+        case of :func:`wnoa_assemble_robust`.)"""
+        d2 = np.empty(max(R.shape[0] - 1, 0))
+        return wnoa_assemble_robust(R, p, W, dt, qinv, 0.0, D, U, g, jac, d2)
+
+    @_jit
+    def wnoa_assemble_robust(R, p, W, dt, qinv, nu, D, U, g, jac, d2_out):
+        """As :func:`wnoa_assemble` with a robust loss on each factor's squared whitened error
+        d2 = e^T Q^-1 e when ``nu`` > 0: Gaussian (d2 / 2) up to d2 = 12, beyond it the Student-t
+        tail with ``nu`` degrees of freedom (dimension 12): cost 6 + (nu + 12)/2 log((nu + d2) /
+        (nu + 12)) and IRLS weight (nu + 12)/(nu + d2) < 1 on the factor's H and g (GTSAM's
+        ``noiseModel.Robust`` reweighting of the whitened system); ``nu`` = 0: Gaussian.
+        ``d2_out`` (N-1,) receives d2.
 
         Per axis i the information of (e_i, e_6+i) is [[12/h^3, -6/h^2], [-6/h^2, 4/h]] / q_i =
         C^T C with C = [[sqrt(3/h^3), 0], [-3/h^1.5, 2/sqrt(h)]] / sqrt(q_i): the whitened
@@ -425,11 +437,24 @@ if numba is not None:
             c11f = np.sqrt(3.0 / (h * h * h))
             c21f = -3.0 / (h * np.sqrt(h))
             c22f = 2.0 / np.sqrt(h)
+            d2 = 0.0
             for i in range(6):
                 sq = np.sqrt(qinv[k, i])
                 ew[i] = sq * c11f * e[i]
                 ew[6 + i] = sq * (c22f * e[6 + i] + c21f * e[i])
-                cost += 0.5 * (ew[i] * ew[i] + ew[6 + i] * ew[6 + i])
+                d2 += ew[i] * ew[i] + ew[6 + i] * ew[6 + i]
+            d2_out[k] = d2
+            if nu > 0 and d2 > 12.0:
+                # Gaussian up to d2 = 12 (the mean of chi2_12), Student-t beyond: the weight never
+                # exceeds 1, so a factor that fits is never tightened
+                cost += 6.0 + 0.5 * (nu + 12.0) * np.log((nu + d2) / (nu + 12.0))
+                rw = (nu + 12.0) / (nu + d2)
+            elif nu > 0:
+                cost += 0.5 * d2
+                rw = 1.0
+            else:
+                cost += 0.5 * d2
+                rw = 1.0
             if not jac:
                 continue
             _pose_jacobians(Rb, pb, J3, K3, X0, Y0, S)
@@ -512,12 +537,12 @@ if numba is not None:
                     H[a, b_] = acc
                     H[b_, a] = acc
             for a in range(12):
-                g[k, a] += gl[a]
-                g[k + 1, a] += gl[12 + a]
+                g[k, a] += rw * gl[a]
+                g[k + 1, a] += rw * gl[12 + a]
                 for b_ in range(12):
-                    D[k, a, b_] += H[a, b_]
-                    D[k + 1, a, b_] += H[12 + a, 12 + b_]
-                    U[k, a, b_] += H[a, 12 + b_]
+                    D[k, a, b_] += rw * H[a, b_]
+                    D[k + 1, a, b_] += rw * H[12 + a, 12 + b_]
+                    U[k, a, b_] += rw * H[a, 12 + b_]
         return cost
 
     @_jit

@@ -54,7 +54,7 @@ from scipy.linalg import lapack
 from cablepose.models.rotations import rotation_from_rpy
 
 __all__ = ["PsdEstimate", "PsdSegment", "converged_dk", "estimate_wnoa_psd", "wnoa_loglik", "wnoa_linear_smooth",
-           "world_coordinates"]
+           "world_coordinates", "peak_speeds", "loosen_long_gaps", "MIN_GAP_S"]
 
 ISOTROPIC = ((0, 1, 2), (3, 4, 5))  # twist order [omega, v]: rotation group, translation group
 PER_AXIS = tuple((a,) for a in range(6))
@@ -532,6 +532,32 @@ def _refine(win: _Windows, groups, block: np.ndarray, nb: int, log_grid: np.ndar
     return np.clip(best.reshape(G, nb), log_grid[0], log_grid[-1])
 
 
+def _upper_bound(win: _Windows, groups, block: np.ndarray, nb: int, logq: np.ndarray, log_hi: float, delta: float,
+                 iters: int = 30):
+    """Per (group, block): the largest log q whose -2 log L exceeds that at ``logq`` (the maximum
+    likelihood, (G, nb)) by at most ``delta`` (the profile-likelihood upper confidence bound),
+    by vectorized bisection on [logq, log_hi]. The evidence of a group depends on its own q only."""
+    G = len(groups)
+    axis_group = np.empty(win.C, dtype=int)
+    for g, axes in enumerate(groups):
+        axis_group[list(axes)] = g
+
+    def f(lq):
+        n2 = win.neg2(np.exp(lq[axis_group][:, block]))  # (C, W)
+        return np.stack([np.bincount(block, n2[list(axes)].sum(axis=0), nb) for axes in groups])
+
+    f0 = f(logq)
+    lo = logq.copy()
+    hi = np.full_like(logq, log_hi)
+    top = f(hi) - f0 <= delta
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        inside = f(mid) - f0 <= delta
+        lo = np.where(inside, mid, lo)
+        hi = np.where(inside, hi, mid)
+    return np.where(top, log_hi, lo)
+
+
 def _student_weights(t, y, r, q, groups, nu, weights):
     """Row weights (N, C) in (0, 1] of Student-t measurement errors (nu dof) given the linear
     posterior mean at PSD q (C,) and the current weights (variances r / weights):
@@ -570,6 +596,7 @@ def estimate_wnoa_psd(
     max_gap_s: float = 0.25,
     robust: float | None = 4.0,
     robust_iterations: int = 3,
+    confidence: float | None = 0.95,
 ) -> PsdEstimate:
     """Choose the WNOA PSD q from a log's DK outputs by type-II maximum likelihood.
 
@@ -590,7 +617,18 @@ def estimate_wnoa_psd(
     residual to the linear posterior mean is beyond the DK covariance (spikes, stiction, a
     wrong branch), so that a few bad rows do not pass for motion; the reported likelihoods are
     those of the reweighted Gaussian model.
+    ``confidence``: q is the one-sided upper confidence bound of the profile likelihood at this
+    level (the largest q whose -2 log L is within chi2_1(2 confidence - 1) of the maximum: 2.71 at
+    0.95), per group and segment, not the maximum-likelihood value; None: maximum likelihood.
+    When the data cannot tell a small q from zero (a straight constant-speed segment: the
+    likelihood is flat down to the numerical floor), the maximum likelihood sits at the floor
+    and makes the prior nearly rigid: the smoothed std then shrinks with the segment's length
+    while any motion the prior cannot follow (e.g. a rotation that makes the body-frame
+    velocity vary) biases the poses (measured: 14% of the rows of a 10 Hz quasi-static log
+    beyond 3 std, up to 8.6 std). The upper bound is the stiffest prior the data support.
     """
+    if confidence is not None and not 0.5 < confidence < 1:
+        raise ValueError(f"confidence: expected a level in (0.5, 1) or None, got {confidence}")
     if robust is not None and not (np.isfinite(robust) and robust > 0):
         raise ValueError(f"robust: expected Student-t degrees of freedom > 0 or None, got {robust}")
     if segments not in SEGMENT_MODES:
@@ -658,6 +696,10 @@ def estimate_wnoa_psd(
         logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
         floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
         logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
+        if confidence is not None:
+            from scipy.stats import chi2 as _chi2
+
+            logq = _upper_bound(win, groups, block, nb, logq, log_grid[-1], float(_chi2.ppf(2 * confidence - 1, 1)))
         q = np.empty((win.C, nb))
         for g, axes in enumerate(groups):
             q[list(axes)] = np.exp(logq[g])
@@ -720,3 +762,81 @@ def estimate_wnoa_psd(
     wb = np.concatenate([[0], np.flatnonzero(np.diff(block)) + 1, [win.W]])
     segs = tuple(segment(wb[b], wb[b + 1], logq[:, b], q[:, b]) for b in range(nb))
     return PsdEstimate(q1[:, 0], ll1, segs, lls, used, f"auto: {nb} segments", groups, (lo, hi))
+
+
+# --- long gaps: the learned q is not trusted to be stiffer than the kinematic reach ------------
+#: A run of rows that their own readings do not determine, lasting at least this long, is a
+#: long gap: the motion inside it is not the motion q was learned from (a quasi-static path
+#: turns a corner; a swing is pushed), so the prior across it is loosened (:func:`loosen_long_gaps`).
+MIN_GAP_S = 1.0
+
+
+def peak_speeds(t_s, xyz_rpy, rows, baseline_s: float = 1.0) -> tuple[float, float]:
+    """(w_max rad/s, v_max m/s): the largest angular and linear speeds of the poses ``xyz_rpy``
+    over ``baseline_s`` (a long baseline: per-sample noise of 1 mm gives 1 mm/s, not 0.1 m/s at
+    100 Hz) between rows of ``rows`` (e.g. those DK determines) that are at most 2 baselines
+    apart; a median of three consecutive speeds removes single outlier rows. (0, 0) when no pair
+    qualifies."""
+    from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+
+    t = np.asarray(t_s, dtype=float)
+    rows = np.asarray(rows, dtype=np.intp)
+    X = np.asarray(xyz_rpy, dtype=float)
+    rows = rows[np.isfinite(X[rows]).all(axis=1)]
+    if rows.size < 2:
+        return 0.0, 0.0
+    tr = t[rows]
+    j = np.searchsorted(tr, tr + baseline_s)
+    keep = j < rows.size
+    i, j = np.flatnonzero(keep), j[keep]
+    dt = tr[j] - tr[i]
+    keep = dt <= 2.0 * baseline_s
+    i, j, dt = i[keep], j[keep], dt[keep]
+    if i.size == 0:
+        return 0.0, 0.0
+    a, b = rows[i], rows[j]
+    v = np.linalg.norm(X[b, :3] - X[a, :3], axis=1) / dt
+    w = rotation_angle_between(rotation_from_rpy(X[a, 3:]), rotation_from_rpy(X[b, 3:])) / dt
+    if v.size >= 3:
+        v = np.median(np.stack([v[:-2], v[1:-1], v[2:]]), axis=0)
+        w = np.median(np.stack([w[:-2], w[1:-1], w[2:]]), axis=0)
+    return float(w.max()), float(v.max())
+
+
+def loosen_long_gaps(t_s, q_intervals, determined, speeds, min_gap_s: float = MIN_GAP_S) -> tuple[np.ndarray, list]:
+    """q per interval (N-1, 6) with the intervals of every long gap raised to at least the
+    kinematic level, and the gaps [(first row, last row, duration s)].
+
+    A long gap is a run of rows that ``determined`` (N,) marks False, lasting ``min_gap_s`` or
+    more from the last determined row before it to the first after it (or to the log's end). A
+    WNOA prior with PSD q lets the velocity change by sqrt(q T) (1 std) over T seconds; inside a
+    long gap the platform may reverse its velocity, a change of up to 2 v_max, so q is raised to
+    (2 v_max)^2 / T on the translation and (2 w_max)^2 / T on the rotation (``speeds`` = (w_max,
+    v_max), e.g. :func:`peak_speeds`). Where the learned q is looser already it is kept. Without
+    this, the stiff q of a quasi-static path carried across a corner bends the rows on both sides
+    of the gap away from their own readings (roll off by 0.3-0.9 deg at 0.05 deg std)."""
+    t = np.asarray(t_s, dtype=float)
+    Q = np.array(q_intervals, dtype=float)
+    det = np.asarray(determined, dtype=bool)
+    N = t.size
+    gaps = []
+    if N < 2 or det.all() or not det.any():
+        return Q, gaps
+    w_max, v_max = speeds
+    k = 0
+    while k < N:
+        if det[k]:
+            k += 1
+            continue
+        stop = k
+        while stop < N and not det[stop]:
+            stop += 1
+        a = k - 1 if k > 0 else k  # last determined row before (or the first row)
+        b = stop if stop < N else N - 1  # first determined row after (or the last row)
+        T = t[b] - t[a]
+        if T >= min_gap_s and T > 0:
+            q_kin = np.array([(2.0 * w_max) ** 2 / T] * 3 + [(2.0 * v_max) ** 2 / T] * 3)
+            Q[a:b] = np.maximum(Q[a:b], q_kin[None, :])
+            gaps.append((int(k), int(stop - 1), float(T)))
+        k = stop
+    return Q, gaps

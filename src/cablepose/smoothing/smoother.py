@@ -45,12 +45,15 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
+from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
     DEFAULT_MAX_STD,
     own_pose_variance,
     prior_growth,
+    reach_covariance,
     requalify_rows,
+    self_determined,
     within_reach,
 )
 from cablepose.solvers.dk import measurement_matrix_mask
@@ -60,6 +63,9 @@ from cablepose.results import TableMethods
 __all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
            "observable_samples", "TWIST_COLUMNS", "DEFAULT_GATE_PROBABILITY"]
 
+#: ``motion_loss`` of :func:`smooth_trajectory` and the default Student-t degrees of freedom.
+MOTION_LOSSES = ("student", "none")
+DEFAULT_MOTION_DOF = 4.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -287,7 +293,11 @@ class _Problem:
         return bayes_net_chain_covariances(bn, self.state_keys)
 
 
-def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows):
+def _join(a: str, b: str) -> str:
+    return f"{a}; {b}" if a else b
+
+
+def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0):
     """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
     if not use_chain:
         return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows)
@@ -296,7 +306,8 @@ def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementatio
     Mp[:, :3, :3] = rotation_from_rpy(X0[rows, 3:])
     Mp[:, :3, 3] = X0[rows, :3]
     Mp[:, 3, 3] = 1.0
-    return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA)
+    return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA,
+                        motion_dof=motion_dof)
 
 
 def smooth_trajectory(
@@ -320,6 +331,8 @@ def smooth_trajectory(
     progress: bool = False,
     implementation: str = "vectorized",
     max_std=DEFAULT_MAX_STD,
+    motion_loss: str = "none",
+    motion_dof: float = DEFAULT_MOTION_DOF,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -334,6 +347,15 @@ def smooth_trajectory(
     ``implementation``: ``vectorized`` (the compiled chain solver of
     :mod:`cablepose.smoothing.chain`; ``gtsam`` without numba), ``gtsam`` (the same factors as
     ``JacobianFactor``s, eliminated by GTSAM) or ``reference`` (CustomFactors; slow).
+    ``motion_loss``: ``none`` (default: Gaussian WNOA factors) or ``student`` (Gaussian up to
+    the mean whitened error, a Student-t tail with ``motion_dof`` degrees of freedom beyond: an
+    abrupt change of motion, e.g. a 25 cm jump, is not smeared over its neighbours). Use
+    ``student`` together with a robust measurement ``loss`` (``huber``): with Gaussian
+    measurements a spiked channel then pulls its row's pose instead of being rejected
+    (measured: 6 of the row's 11 channels dropped, against 2 with ``huber``). Only the compiled
+    chain solver has it: ``gtsam`` and ``reference`` use ``none`` (GTSAM's
+    ``WnoaMotionFactorPose3`` cannot be wrapped in a robust noise model from Python) and say so
+    in ``stop_reason``.
     ``marginals``: marginal covariances from the last Gauss-Newton iteration's Bayes net (its
     linearization point is the final estimate or one converged step before it), or, with
     ``marginals_relinearize``, from a new linearization at the final estimate (exact, one more
@@ -348,6 +370,17 @@ def smooth_trajectory(
     use_chain = implementation == "vectorized" and chain_available()
     if implementation == "vectorized" and not use_chain:
         implementation = "gtsam"
+    if motion_loss not in MOTION_LOSSES:
+        raise ValueError(f"motion_loss: expected one of {MOTION_LOSSES}, got {motion_loss!r}")
+    if motion_loss == "student" and not (np.isfinite(motion_dof) and motion_dof > 0):
+        raise ValueError(f"motion_dof: expected Student-t degrees of freedom > 0, got {motion_dof}")
+    motion_note = ""
+    if motion_loss == "student" and (not use_chain or prior.model != "wnoa"):
+        if prior.model == "wnoa":
+            motion_note = f"motion loss: Gaussian (the {implementation} path has no robust WNOA factor)"
+        motion_dof = 0.0
+    elif motion_loss == "none":
+        motion_dof = 0.0
     L = robust_loss(loss)
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -439,8 +472,24 @@ def smooth_trajectory(
     history: list = []
     total_it = 0
     stops = []
-    weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(robot, M0, Zg, term.max_condition)[0])
-    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows)
+    observable0 = observable_samples(robot, M0, Zg, term.max_condition)[0]
+    weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable0)
+    loosen = None
+    if prior.model == "wnoa" and not prior.has_psd:
+        # the q learned from the log is not trusted across long gaps (psd.loosen_long_gaps)
+        determined0 = np.isfinite(Zg).any(axis=1) & observable0
+        speeds = peak_speeds(t, X0, np.flatnonzero(determined0))
+
+        def loosen(q):
+            return loosen_long_gaps(t, q, determined0, speeds)
+
+        q_int, long_gaps = loosen(q_int)
+        if long_gaps:
+            total = sum(g[2] for g in long_gaps)
+            psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
+                                       f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
+                                       f"({total:.3g} s in all)")
+    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof)
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
@@ -473,11 +522,13 @@ def smooth_trajectory(
             # the outliers also inflated the q chosen from DK: re-solve DK on the rows that lost a
             # channel (from the smoother's poses) and choose q again
             new_est, new_q, new_prior = _requalify_psd(robot, t, Zg, dk, term, out.any(axis=1), values, prior)
+            if new_est is not None and loosen is not None:
+                new_q = loosen(new_q)[0]
             if new_est is not None and np.max(np.abs(np.log(new_q / q_int))) > np.log(1.1):  # q moved > 10%
                 psd_est, q_int, used_prior = new_est, new_q, new_prior
                 weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
                     robot, pose_matrices(values), Zg, term.max_condition)[0])
-                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows)
+                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
@@ -539,11 +590,14 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    for note in (psd_note, fault_note):
+    for note in (psd_note, fault_note, motion_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
     r_used, _ = measurement_residuals(robot, X, prob.Zg)
-    reach = within_reach(t, own_pose_variance(robot, X, prob.Zg), *prior_growth(used_prior), max_std=max_std)
+    own_var = own_pose_variance(robot, X, prob.Zg)
+    reach = within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std)
+    if marginals:  # rows their own readings do not determine: the kinematic reach widens their std
+        cov = reach_covariance(t, cov, self_determined(own_var, max_std), twist)
     status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X, r_used,
                                                reach)
     timings["total"] = time.perf_counter() - tic

@@ -16,7 +16,8 @@ from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION
 from cablepose.solvers.termination import std_within_limits
 
 __all__ = ["DEFAULT_MAX_STD", "CONSISTENCY_PROBABILITY", "requalify_rows", "inconsistent_rows",
-           "channel_mask_from_flags", "own_pose_variance", "prior_growth", "within_reach"]
+           "channel_mask_from_flags", "own_pose_variance", "prior_growth", "within_reach",
+           "self_determined", "reach_covariance"]
 
 #: (position m, rotation rad): the default std limits of a ``smoothed`` row, the same as DK's.
 DEFAULT_MAX_STD = (ACCURACY_POSITION_M / STD_BOUND_K, ACCURACY_ROTATION_RAD / STD_BOUND_K)
@@ -127,6 +128,60 @@ def within_reach(t, own_variance: np.ndarray, growth, power: float = 3.0, max_st
         var = V[j] + qg[None, :] * dt[:, None] ** power
         ok |= (var <= lim).all(axis=1) & np.isfinite(dt)
     return ok & np.isfinite(t)
+
+
+def self_determined(own_variance: np.ndarray, max_std=DEFAULT_MAX_STD) -> np.ndarray:
+    """(N,) True where a row's own readings determine its pose inside ``max_std`` (the rows
+    :func:`within_reach` measures from)."""
+    V = np.asarray(own_variance, dtype=float)
+    lim = np.array([max_std[1] ** 2, max_std[0] ** 2])
+    return (V <= lim).all(axis=1)
+
+
+def reach_covariance(t, covariance: np.ndarray, anchor: np.ndarray, twist: np.ndarray | None,
+                     k: float = STD_BOUND_K, min_gap_s: float = 1.0) -> np.ndarray:
+    """Covariances (N, 6, 6) of the rows that their own readings do not determine (``anchor``
+    False: gaps, prior-only rows), widened by the kinematic reach of the nearest determined row:
+    a platform that moves at most v_max (m/s) and w_max (rad/s) can be up to v_max tau and
+    w_max tau away from where it was tau seconds earlier or later, whatever the motion prior
+    assumed (e.g. a corner inside a 50 s gap, against a constant-velocity prior learned on the
+    straight segments), and the bridged estimate itself moves away from that row at up to the
+    same speeds: their difference is up to 2 v_max tau. So (2 v_max tau / k)^2 is added to each
+    translation variance and (2 w_max tau / k)^2 to each rotation variance (k = 3: the reach is
+    the 3-std bound), with tau
+    the time to the nearest determined row and v_max, w_max the largest body speeds of the
+    smoothed twist (N, 6) on the determined rows. Only the rows of long gaps (runs of rows not
+    determined lasting ``min_gap_s`` or more between the determined rows around them, as in
+    :func:`cablepose.smoothing.psd.loosen_long_gaps`) are widened: across a short gap the
+    motion prior is the model. Inputs are not modified; without twist or without a determined
+    row the covariances are returned unchanged."""
+    cov = np.array(covariance, dtype=float).reshape(-1, 6, 6)
+    t = np.asarray(t, dtype=float)
+    anchor = np.asarray(anchor, dtype=bool)
+    if twist is None or not anchor.any() or anchor.all():
+        return cov
+    tw = np.asarray(twist, dtype=float)
+    ok = anchor & np.isfinite(tw).all(axis=1)
+    if not ok.any():
+        return cov
+    w_max = float(np.linalg.norm(tw[ok, :3], axis=1).max())
+    v_max = float(np.linalg.norm(tw[ok, 3:], axis=1).max())
+    idx = np.flatnonzero(anchor)
+    pos = np.searchsorted(t[idx], t)
+    lo = idx[np.clip(pos - 1, 0, idx.size - 1)]
+    hi = idx[np.clip(pos, 0, idx.size - 1)]
+    tau = np.minimum(np.abs(t - t[lo]), np.abs(t - t[hi]))
+    # the gap's duration: between the determined rows around it (or the log's ends)
+    before = np.where(t[lo] <= t, t[lo], t[0])
+    after = np.where(t[hi] >= t, t[hi], t[-1])
+    span = after - before
+    rows = np.flatnonzero(~anchor & np.isfinite(cov).all(axis=(1, 2)) & (span >= min_gap_s))
+    add_rot = (2.0 * w_max * tau[rows] / k) ** 2
+    add_trans = (2.0 * v_max * tau[rows] / k) ** 2
+    for j in range(3):
+        cov[rows, j, j] += add_rot
+        cov[rows, 3 + j, 3 + j] += add_trans
+    return cov
 
 
 def requalify_rows(status: np.ndarray, covariance: np.ndarray, flags: np.ndarray, message: np.ndarray,
