@@ -533,7 +533,7 @@ def _refine(win: _Windows, groups, block: np.ndarray, nb: int, log_grid: np.ndar
 
 
 def _upper_bound(win: _Windows, groups, block: np.ndarray, nb: int, logq: np.ndarray, log_hi: float, delta: float,
-                 iters: int = 30):
+                 iters: int = 14):
     """Per (group, block): the largest log q whose -2 log L exceeds that at ``logq`` (the maximum
     likelihood, (G, nb)) by at most ``delta`` (the profile-likelihood upper confidence bound),
     by vectorized bisection on [logq, log_hi]. The evidence of a group depends on its own q only."""
@@ -690,13 +690,15 @@ def estimate_wnoa_psd(
         inside = (tk >= t0) & (tk < t1)
         return PsdSegment(float(t0), float(tk[inside][-1]), qv, int(inside.sum()), at_bound)
 
-    def fit(block, nb):
+    def fit(block, nb, upper=False):
+        """Maximum likelihood per (group, block) or, with ``upper``, the upper confidence bound
+        (only for the q returned: the robust reweighting iterates on the maximum likelihood)."""
         start = np.stack([np.stack([tg[g][:, block == b].sum(axis=1) for b in range(nb)], axis=1).argmin(axis=0)
                           for g in range(G)])  # (G, nb) grid index of the best value
         logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
         floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
         logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
-        if confidence is not None:
+        if upper and confidence is not None:
             from scipy.stats import chi2 as _chi2
 
             logq = _upper_bound(win, groups, block, nb, logq, log_grid[-1], float(_chi2.ppf(2 * confidence - 1, 1)))
@@ -720,6 +722,8 @@ def estimate_wnoa_psd(
             weights = w_new
             win, tg = evidence_table(r / weights)
             logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+    if confidence is not None:
+        logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1, upper=True)
     single = (segment(0, win.W, logq1[:, 0], q1[:, 0]),)
     if segments == "single" or tk[-1] - tk[0] < 2 * min_segment_s:
         return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi))
@@ -758,7 +762,7 @@ def estimate_wnoa_psd(
     # 3) refine every segment's q (vectorized golden section over (group, segment))
     block = np.searchsorted(np.array(cuts[1:-1]), cell, side="right")
     nb = len(cuts) - 1
-    logq, q, lls = fit(block, nb)
+    logq, q, lls = fit(block, nb, upper=True)
     wb = np.concatenate([[0], np.flatnonzero(np.diff(block)) + 1, [win.W]])
     segs = tuple(segment(wb[b], wb[b + 1], logq[:, b], q[:, b]) for b in range(nb))
     return PsdEstimate(q1[:, 0], ll1, segs, lls, used, f"auto: {nb} segments", groups, (lo, hi))
