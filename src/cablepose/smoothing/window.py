@@ -77,7 +77,7 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
-from cablepose.smoothing.window_chain import ChainFixedLag
+from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.kernels import _geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
@@ -613,9 +613,7 @@ class SlidingWindow:
                                 self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.threshold,
                                 *self._smoother.geometry, D, g, True, u, w, valid, cost)
         n_used = np.isfinite(u).sum(axis=1)
-        ev = np.linalg.eigvalsh(D[rows])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        cond = condition_numbers(D, rows)
         for j, i in enumerate(rows):
             nu = int(n_used[j])
             if not valid[j]:

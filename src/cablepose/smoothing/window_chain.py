@@ -185,21 +185,87 @@ if ck.available():
         return -1, worst
 
     @_jit
-    def back_solve(L, Mt, y, a, b, delta):
-        """delta[k] for k = b-1..a: L_k^T delta_k = y_k - Mt_k delta_k+1."""
+    def back_solve(L, Mt, y, a, b, delta, stop_from, wildfire):
+        """delta[k] for k = b-1..a: L_k^T delta_k = y_k - Mt_k delta_k+1. Below row ``stop_from``
+        (rows whose y did not change) it stops at the first row whose step changes by less than
+        ``wildfire`` (GTSAM's wildfire back-substitution; ``wildfire`` 0: the whole window).
+        Returns the lowest row solved."""
         s = L.shape[1]
+        new = np.empty(s)
         for k in range(b - 1, a - 1, -1):
             for i in range(s):
                 acc = y[k, i]
                 if k < b - 1:
                     for r in range(s):
                         acc -= Mt[k, i, r] * delta[k + 1, r]
-                delta[k, i] = acc
+                new[i] = acc
             for i in range(s - 1, -1, -1):
-                acc = delta[k, i]
+                acc = new[i]
                 for r in range(i + 1, s):
-                    acc -= L[k, r, i] * delta[k, r]
-                delta[k, i] = acc / L[k, i, i]
+                    acc -= L[k, r, i] * new[r]
+                new[i] = acc / L[k, i, i]
+            change = 0.0
+            for i in range(s):
+                d = abs(new[i] - delta[k, i])
+                if not (d <= change):  # NaN-safe max
+                    change = d
+                delta[k, i] = new[i]
+            if k < stop_from and change < wildfire:
+                return k
+        return a
+
+    @_jit
+    def schur_prior(Hw, gw, Mt, y, c, s):
+        """(Lambda, eta) left on state c by eliminating the states before it (module docstring)."""
+        Lam = np.empty((s, s))
+        eta = np.empty(s)
+        for i in range(s):
+            acc = gw[c, s + i]
+            for r in range(s):
+                acc -= Mt[c - 1, r, i] * y[c - 1, r]
+            eta[i] = acc
+            for j in range(i + 1):
+                acc = Hw[c, s + i, s + j]
+                for r in range(s):
+                    acc -= Mt[c - 1, r, i] * Mt[c - 1, r, j]
+                acc2 = Hw[c, s + j, s + i]
+                for r in range(s):
+                    acc2 -= Mt[c - 1, r, j] * Mt[c - 1, r, i]
+                m = 0.5 * (acc + acc2)
+                Lam[i, j] = m
+                Lam[j, i] = m
+        return Lam, eta
+
+    @_jit
+    def block_covariance(Lk):
+        """(L L^T)^-1 of a lower-triangular block."""
+        s = Lk.shape[0]
+        Linv = np.zeros((s, s))
+        for c in range(s):
+            for i in range(c, s):
+                acc = 1.0 if i == c else 0.0
+                for r in range(c, i):
+                    acc -= Lk[i, r] * Linv[r, c]
+                Linv[i, c] = acc / Lk[i, i]
+        return Linv.T @ Linv
+
+    @_jit
+    def condition_numbers(D, rows):
+        """sqrt(lambda_max / lambda_min) of the (6, 6) blocks D[rows] (inf when singular)."""
+        out = np.empty(rows.shape[0])
+        for j in range(rows.shape[0]):
+            ev = np.linalg.eigvalsh(D[rows[j]])
+            out[j] = np.sqrt(ev[-1] / ev[0]) if ev[0] > 0 else np.inf
+        return out
+
+
+else:
+
+    def condition_numbers(D, rows):
+        """sqrt(lambda_max / lambda_min) of the (6, 6) blocks D[rows] (inf when singular)."""
+        ev = np.linalg.eigvalsh(D[rows])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
 
 
 _FIELDS = ("t", "Rl", "pl", "Wl", "delta", "Z", "damp", "link", "dt", "Dm", "gm", "Hw", "gw", "L", "Mt", "g", "y")
@@ -214,7 +280,7 @@ class ChainFixedLag:
 
     def __init__(self, lag_s: float, wnoa: bool, sig, is_angle, geometry, loss_code: int, loss_threshold: float,
                  *, relinearize_tol: float = 1e-3, max_iterations: int = 2, min_pivot: float = MIN_PIVOT,
-                 capacity: int = 256):
+                 wildfire: float = 1e-4, capacity: int = 256):
         if not ck.available():
             raise ValueError("the chain window needs numba (pip install 'numba>=0.59'); use engine='isam2'")
         self.lag_s = float(lag_s)
@@ -228,6 +294,8 @@ class ChainFixedLag:
         self.loss_code, self.loss_threshold = int(loss_code), float(loss_threshold)
         self.relinearize_tol, self.max_iterations = float(relinearize_tol), max(1, int(max_iterations))
         self.min_pivot = float(min_pivot)
+        self.wildfire = float(wildfire)
+        self._exact_from = 0  # the steps of rows from here on are solved against the current factors
         self._alloc(max(16, int(capacity)))
         self.a = self.b = 0  # the window is rows a..b-1 of the arrays
         self.key0 = 0  # key of row a
@@ -266,8 +334,12 @@ class ChainFixedLag:
         return self.a + i
 
     def estimates(self, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(R, p, W) of the estimates of array ``rows`` (linearization point moved by the step)."""
+        """(R, p, W) of the estimates of array ``rows`` (linearization point moved by the step;
+        the newest state's step is always exact, older ones after completing the
+        back-substitution)."""
         rows = np.asarray(rows, dtype=np.int64)
+        if rows.size and rows.min() < self._exact_from:
+            self._exact_steps()
         return ck.retract(np.ascontiguousarray(self.Rl[rows]), np.ascontiguousarray(self.pl[rows]),
                           np.ascontiguousarray(self.Wl[rows]), np.ascontiguousarray(self.delta[rows]), 1.0)
 
@@ -287,6 +359,7 @@ class ChainFixedLag:
             self._alloc(max(2 * self.C, 2 * (n + K)))
         for name, arr in old.items():  # shift the window to the front
             getattr(self, name)[:n] = arr[self.a:self.b].copy()
+        self._exact_from = max(0, self._exact_from - self.a)
         self.a, self.b = 0, n
 
     def start(self, key: int, t: float, R, p, W, z, pose_sigma: float, twist_sigma: float, damp: float = 0.0):
@@ -358,10 +431,17 @@ class ChainFixedLag:
             raise RuntimeError(f"Indeterminate linear system: at sample {self.key0 + int(k) - a} of the window "
                                f"(pivot ratio {ratio:.3g}): a direction of the states up to it is constrained by no "
                                f"factor")
-        back_solve(self.L, self.Mt, self.y, a, b, self.delta)
-        if not np.isfinite(self.delta[a:b]).all():
+        low = back_solve(self.L, self.Mt, self.y, a, b, self.delta, j, self.wildfire)
+        self._exact_from = low  # rows from here on hold the exact step
+        if not np.isfinite(self.delta[low:b]).all():
             raise RuntimeError("the window's Gauss-Newton step is not finite")
         self._marg = None
+
+    def _exact_steps(self) -> None:
+        """Complete the back-substitution over the whole window (after wildfire stops)."""
+        if self._exact_from > self.a and self.n:
+            back_solve(self.L, self.Mt, self.y, self.a, self.b, self.delta, self.b, -1.0)
+            self._exact_from = self.a
 
     def _cycles(self, first_changed: int, iterations: int, tol: float) -> None:
         """Refactorize from ``first_changed``, then relinearize-and-solve while a pose step
@@ -450,8 +530,7 @@ class ChainFixedLag:
         covariance) from its own Cholesky block alone, (L L^T)^-1."""
         i = self.row(key)
         if i == self.b - 1 and self._marg is None:
-            Linv = np.linalg.inv(self.L[i])
-            return Linv.T @ Linv
+            return block_covariance(self.L[i])
         return self.marginals()[i - self.a].copy()
 
     def marginalize(self, t_limit: float) -> int:
@@ -463,11 +542,7 @@ class ChainFixedLag:
         if m <= 0:
             return 0
         c = a + m  # the new oldest state
-        s = self.s
-        M = self.Mt[c - 1]
-        Lam = self.Hw[c, s:, s:] - M.T @ M
-        Lam = 0.5 * (Lam + Lam.T)
-        eta = self.gw[c, s:] - M.T @ self.y[c - 1]
+        Lam, eta = schur_prior(self.Hw, self.gw, self.Mt, self.y, c, self.s)
         self.prior = (self.Rl[c].copy(), self.pl[c].copy(), self.Wl[c].copy(), Lam, eta)
         self.a = c
         self.key0 += m
