@@ -235,3 +235,17 @@ def test_student_motion_loss_keeps_a_jump_sharp(robot):
     assert out["student"] < 0.5 * out["none"]
     with pytest.raises(ValueError, match="motion_loss"):
         sm.smooth_trajectory(robot, J.t[:50], J.measurements[:50], motion_loss="cauchy")
+
+
+def test_measurement_information_equals_the_vectorized_model(robot):
+    from cablepose.smoothing.chain import measurement_information
+
+    gp, cp, vals, cv = _problem(robot, "wnoa", loss="none")
+    M, Z = cv.matrices(), cp.Zg
+    info, valid = measurement_information(robot, M, Z)
+    rows = np.flatnonzero(np.isfinite(Z).any(axis=1))
+    lin = linearize_measurements(robot, M[rows], Z[rows], loss="none")
+    ref = np.einsum("kci,kcj->kij", lin.A, lin.A)
+    assert np.allclose(info[rows], ref, rtol=1e-11, atol=1e-9 * np.abs(ref).max())
+    assert np.array_equal(valid[rows], lin.valid)
+    assert not info[np.setdiff1d(np.arange(len(Z)), rows)].any()

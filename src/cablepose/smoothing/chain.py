@@ -36,7 +36,7 @@ from cablepose.smoothing.graph import LOSSES, LinearizedMeasurements, RobustLoss
 from cablepose.solvers.kernels import _geometry_cached
 from cablepose.smoothing.motion import MotionPrior
 
-__all__ = ["available", "ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT"]
+__all__ = ["available", "ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT", "measurement_information"]
 
 #: A Cholesky pivot below this fraction of its diagonal entry (in H, before elimination) means
 #: the linear system is indeterminate (a direction no factor constrains): the solve fails, as
@@ -258,3 +258,35 @@ class ChainProblem:
         ``factor`` (the last Gauss-Newton step) or from a new linearization at ``values``."""
         f = self.factorize(self.linearize(values)) if factor is None else factor
         return ck.block_marginals(f.L, f.Mt)
+
+
+def measurement_information(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's own measurement information J^T Q^-1 J (N, 6, 6) at its pose (eq. 12's inverse
+    covariance; Q the robot file's sigmas; zeros where the row has no reading) and whether the
+    model is valid on every reading of the row (N,). Compiled kernel when numba is available,
+    else :func:`cablepose.smoothing.graph.linearize_measurements`."""
+    M = np.asarray(world_T_platform, dtype=float).reshape(-1, 4, 4)
+    Z = np.asarray(Z, dtype=float)
+    N, m = Z.shape
+    rows = np.flatnonzero(np.isfinite(Z).any(axis=1)).astype(np.int64)
+    info = np.zeros((N, 6, 6))
+    valid = np.ones(N, dtype=bool)
+    if rows.size == 0:
+        return info, valid
+    if available():
+        Zr = np.ascontiguousarray(Z[rows])
+        sig = np.ascontiguousarray(np.broadcast_to(robot.channel_std, Zr.shape), dtype=float)
+        u, w = np.empty(Zr.shape), np.empty(Zr.shape)
+        ok, cost = np.empty(rows.size, dtype=bool), np.empty(rows.size)
+        g = np.zeros((N, 6))
+        ck.measurement_assemble(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), rows, Zr, sig,
+                                np.ascontiguousarray(robot.angle_channels, dtype=np.bool_), 0, 1.0,
+                                *_geometry_cached(robot), info, g, True, u, w, ok, cost)
+        valid[rows] = ok
+        return info, valid
+    from cablepose.smoothing.graph import linearize_measurements
+
+    lin = linearize_measurements(robot, M[rows], Z[rows], loss="none")
+    info[rows] = np.einsum("kci,kcj->kij", lin.A, lin.A)
+    valid[rows] = lin.valid
+    return info, valid

@@ -139,17 +139,18 @@ def observable_samples(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray
     """Can each sample's own measurements determine its pose? The rule of batch DK: at least
     6 residuals and a whitened Jacobian with condition number <= ``max_condition`` (sqrt of
     that of J^T Q^-1 J). Returns (observable (N,), condition (N,); inf with < 6 residuals)."""
+    from cablepose.smoothing.chain import measurement_information
+
     N = Z.shape[0]
     n_used = np.isfinite(Z).sum(axis=1)
     cond = np.full(N, np.inf)
     cand = np.flatnonzero(n_used >= 6)
     if cand.size:
-        lin = linearize_measurements(robot, world_T_platform[cand], Z[cand], loss="none")
-        H = np.einsum("kci,kcj->kij", lin.A, lin.A)
-        ev = np.linalg.eigvalsh(H)
+        info, valid = measurement_information(robot, np.asarray(world_T_platform)[cand], Z[cand])
+        ev = np.linalg.eigvalsh(info)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
-        cond[cand] = np.where(lin.valid, c, np.inf)
+        cond[cand] = np.where(valid, c, np.inf)
     return cond <= max_condition, cond
 
 

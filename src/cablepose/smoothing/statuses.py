@@ -68,7 +68,7 @@ def own_pose_variance(robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> np.ndarray:
     ``xyz_rpy``; inf where those readings cannot determine the pose (rank deficient, too few,
     no pose)."""
     from cablepose.models.rotations import rotation_from_rpy
-    from cablepose.smoothing.graph import linearize_measurements
+    from cablepose.smoothing.chain import measurement_information
 
     X = np.asarray(xyz_rpy, dtype=float)
     N = X.shape[0]
@@ -81,8 +81,7 @@ def own_pose_variance(robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> np.ndarray:
     M[:, :3, :3] = rotation_from_rpy(X[rows, 3:])
     M[:, :3, 3] = X[rows, :3]
     M[:, 3, 3] = 1.0
-    lin = linearize_measurements(robot, M, np.asarray(Z, dtype=float)[rows])
-    info = np.einsum("kci,kcj->kij", lin.A, lin.A)
+    info = measurement_information(robot, M, np.asarray(Z, dtype=float)[rows])[0]
     s = np.linalg.svd(info, compute_uv=False)
     full = (s[:, -1] > 1e-12 * np.maximum(s[:, 0], 1e-300)) & (np.isfinite(Z[rows]).sum(axis=1) >= 6)
     cov = np.full_like(info, np.inf)
