@@ -133,9 +133,10 @@ def window_figures(robot, logs, lag_s, engines=ENGINES):
     term = paper_setting("B-3sigma", robot)
     print(f"\n3) sliding window, lag {lag_s:g} s, default options (WNOA, q from the data, adapted online)")
     print("   CPU ms per sample (time.process_time). offline: run_window (blocks of 10, screening, fixed-lag "
-          "output) without / with marginals; stream: SlidingWindow.add per sample + that sample's marginal, mean "
+          "output) without / with marginals; q given: with marginals and the final q given (no online re-estimation); stream: SlidingWindow.add per sample + that sample's marginal, mean "
           "and p99. ratio = engine / isam2 (same run); errors against the truth, ratio to batch DK")
-    print(f"{'log':>18} {'engine':>6} {'N':>6} {'off ms':>7} {'off+marg':>8} {'ratio':>6} {'strm mean':>9} "
+    print(f"{'log':>18} {'engine':>6} {'N':>6} {'off ms':>7} {'off+marg':>8} {'ratio':>6} {'q given':>8} {'ratio':>6} "
+          f"{'strm mean':>9} "
           f"{'p99':>6} {'ratio':>6} {'pos mm':>7} {'/DK':>5} {'ang mrad':>8} {'/DK':>5} {'restarts':>8}  statuses")
     for name, (t, truth, Z) in logs.items():
         dk = solve_batch(robot, Z, term)
@@ -148,15 +149,20 @@ def window_figures(robot, logs, lag_s, engines=ENGINES):
             tic = time.process_time()
             w1 = run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True, engine=engine)
             wm_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
+            # the same with q given (w1's final q): the engine without the online q re-estimation
+            tic = time.process_time()
+            run_window(robot, t, Z, lag_s, initial=truth[0], covariance=True, engine=engine, prior=w1.prior)
+            fq_ms = (time.process_time() - tic) / Z.shape[0] * 1e3
             st, restarts = streaming_times(robot, t, Z, lag_s, truth[0], engine)
             s_mean, s_p99 = float(st.mean()), float(np.percentile(st, 99))
             if not base:
-                base = {"off": wm_ms, "strm": s_mean}
+                base = {"off": wm_ms, "strm": s_mean, "fq": fq_ms}
             e_w = mean_err(w1.xyz_rpy, truth)
             counts = {}
             for s_ in w1.status:
                 counts[str(s_)] = counts.get(str(s_), 0) + 1
             print(f"{name:>18} {engine:>6} {Z.shape[0]:6d} {w_ms:7.3f} {wm_ms:8.3f} {wm_ms / base['off']:6.2f} "
+                  f"{fq_ms:8.3f} {fq_ms / base['fq']:6.2f} "
                   f"{s_mean:9.3f} {s_p99:6.3f} {s_mean / base['strm']:6.2f} {e_w[0] * 1e3:7.3f} "
                   f"{e_w[0] / e_dk[0]:5.2f} {e_w[1] * 1e3:8.3f} {e_w[1] / e_dk[1]:5.2f} {restarts:8d}  {counts}")
             print(f"{'':>18} {w1.stop_reason}; {len(w1.psd)} q update(s), "

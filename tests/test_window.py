@@ -272,3 +272,21 @@ def test_sl_sensors_run_without_restarts_and_are_flagged(robot, noisy):
     assert all(m for m, s in zip(res.message, smoothed) if not s)
     auto = run_window(robot, noisy.t[:n], noisy.measurements[:n], 1.0, initial=noisy.truth[0], sensors="sl")
     assert "0 restart" in auto.stop_reason and np.isfinite(auto.xyz_rpy).all()
+
+
+@pytest.mark.parametrize("prior", [MotionPrior(psd_rot=1e-3, psd_trans=1e-4), MotionPrior(model="random_walk")],
+                         ids=["wnoa", "random_walk"])
+def test_fixed_lag_output_is_the_smoother_of_the_data_seen_when_the_row_leaves(robot, noisy, prior):
+    """Offline, row i is read just before the update that marginalizes it: the block of 10 that
+    holds the first sample at or after t_i + lag. Its estimate is the whole-trajectory smoother's
+    over the samples before that block (marginalization exact, linearization points frozen only
+    below relinearize_tol). Measured: the chain within 3e-7 m; iSAM2 (tight settings) up to 5e-4 m
+    off with the random walk."""
+    n, lag = 400, 0.5
+    t, Z = noisy.t[:n], noisy.measurements[:n]
+    w = run_window(robot, t, Z, lag, initial=noisy.truth[0], prior=prior, screen=False, covariance=False)
+    for i in (40, 179, 250):
+        end = (i + int(round(lag * 100))) // 10 * 10
+        s = smooth_trajectory(robot, t[:end], Z[:end], rel_tol=1e-12, prior=prior, gate_probability=None)
+        pos, ang = pose_errors(w.xyz_rpy[i:i + 1], s.xyz_rpy[i:i + 1])
+        assert pos[0] < 2e-6 and ang[0] < 1e-5, (i, pos[0], ang[0])
