@@ -297,3 +297,20 @@ def test_long_gaps_get_at_least_the_kinematic_q_and_short_ones_keep_theirs():
     assert np.all(Q[199:300, 3:] == pytest.approx((2 * 0.01) ** 2 / 10.1)) and np.all(Q[199:300, :3] > 1e-9)
     assert np.array_equal(Q[:199], q[:199]) and np.array_equal(Q[300:], q[300:])  # short gap untouched
     assert np.array_equal(loosen_long_gaps(t, np.full((399, 6), 1.0), det, (w_max, v_max))[0], np.ones((399, 6)))
+
+
+def test_compiled_evidence_pass_equals_the_numpy_pass():
+    from cablepose.smoothing import psd
+
+    if psd._neg2_kernel is None:
+        pytest.skip("numba is a base dependency; without it only the numpy pass exists")
+    t = np.cumsum(np.random.default_rng(4).uniform(0.008, 0.012, 3000))
+    X, cov = _poses(np.random.default_rng(2), t, 1e-2, 1e-4)
+    X[400:420] = np.nan
+    y, r = psd.world_coordinates(X, cov)
+    win = psd._Windows(t, y, r, 256, None, None)
+    q = np.exp(np.linspace(np.log(1e-12), np.log(1e3), 7))[:, None, None] * np.ones((1, win.C, win.W))
+    a, b = win.neg2(q, kernel="numpy"), win.neg2(q, kernel="numba")
+    assert np.array_equal(np.isfinite(a), np.isfinite(b))
+    fin = np.isfinite(a)
+    assert np.allclose(a[fin], b[fin], rtol=1e-12, atol=1e-9)

@@ -441,13 +441,24 @@ class _Windows:
         rmed = np.array([np.median(1.0 / wv[c][vv[c]]) if vv[c].any() else 1.0 for c in range(C)])
         self.q_floor = 12.0 * RHO_MIN * rmed / tau**3  # (C,)
 
-    def neg2(self, q: np.ndarray) -> np.ndarray:
+    def neg2(self, q: np.ndarray, kernel: str | None = None) -> np.ndarray:
         """-2 log-likelihood (..., C, W) for q broadcastable to (..., C, W); 0 for windows
-        with fewer than 3 readings, inf where the pass breaks down numerically."""
+        with fewer than 3 readings, inf where the pass breaks down numerically. ``kernel``:
+        ``numba`` (default when importable: the same pass, scalar loops compiled) or ``numpy``
+        (the vectorized reference)."""
         shape = np.broadcast_shapes(np.shape(q), (self.C, self.W))
         # below its floor an axis's evidence is flat in exact arithmetic and garbage in floating
         # point: evaluate it at the floor
         iq = np.ascontiguousarray(1.0 / np.maximum(np.broadcast_to(q, shape), self.q_floor[:, None]))
+        if (kernel or ("numba" if _neg2_kernel is not None else "numpy")) == "numba":
+            flat = iq.reshape(-1, self.C, self.W)
+            quad, logdet = _neg2_kernel(flat, self.u00, self.u01, self.u11, self.o00, self.o01, self.o10, self.o11,
+                                        self.yt, self.wt)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                out = self.yy - quad.reshape(shape) + logdet.reshape(shape) + self.const \
+                    + 2.0 * self.nlink * np.log(1.0 / iq)
+            out = np.where(np.isfinite(out), out, np.inf)
+            return np.where(self.ok, out, 0.0)
         s00, s01, s11, g0, g1, det, idet, logdet, quad = (np.empty(shape) for _ in range(9))
         o00, o01, o10, o11, m00, m01, m10, m11, tmp, tmp2 = (np.empty(shape) for _ in range(10))
         mul, add, sub = np.multiply, np.add, np.subtract
@@ -493,6 +504,60 @@ class _Windows:
             out = self.yy - quad + logdet + self.const + 2.0 * self.nlink * np.log(1.0 / iq)
         out = np.where(np.isfinite(out), out, np.inf)
         return np.where(self.ok, out, 0.0)
+
+
+try:
+    import numba as _numba
+except ImportError:  # the numpy pass serves
+    _numba = None
+_neg2_kernel = None
+if _numba is not None:
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _neg2_kernel(iq, u00, u01, u11, o00, o01, o10, o11, yt, wt):
+        """The information-filter pass of :meth:`_Windows.neg2` for every (trial, axis, window):
+        returns (quad, logdet) (P, C, W)."""
+        P, C, W = iq.shape
+        L = u00.shape[0]
+        quad = np.zeros((P, C, W))
+        logdet = np.zeros((P, C, W))
+        for p_ in range(P):
+            for c in range(C):
+                for w in range(W):
+                    q_ = iq[p_, c, w]
+                    s00 = q_ * u00[0, w] + wt[0, c, w]
+                    s01 = q_ * u01[0, w]
+                    s11 = q_ * u11[0, w]
+                    g0 = yt[0, c, w]
+                    g1 = 0.0
+                    ld = 0.0
+                    qd = 0.0
+                    idet = 0.0
+                    for k in range(L):
+                        if k:
+                            a00 = q_ * o00[k - 1, w]
+                            a01 = q_ * o01[k - 1, w]
+                            a10 = q_ * o10[k - 1, w]
+                            a11 = q_ * o11[k - 1, w]
+                            m00 = (a00 * s11 - a01 * s01) * idet
+                            m01 = (a01 * s00 - a00 * s01) * idet
+                            m10 = (a10 * s11 - a11 * s01) * idet
+                            m11 = (a11 * s00 - a10 * s01) * idet
+                            t0 = m00 * g0 + m01 * g1
+                            t1 = m10 * g0 + m11 * g1
+                            g0 = yt[k, c, w] - t0
+                            g1 = -t1
+                            n00 = q_ * u00[k, w] + wt[k, c, w] - m00 * a00 - m01 * a01
+                            n01 = q_ * u01[k, w] - m00 * a10 - m01 * a11
+                            n11 = q_ * u11[k, w] - m10 * a10 - m11 * a11
+                            s00, s01, s11 = n00, n01, n11
+                        det = s00 * s11 - s01 * s01
+                        idet = 1.0 / det
+                        ld += np.log(det)
+                        qd += (g0 * g0 * s11 - 2.0 * g0 * g1 * s01 + g1 * g1 * s00) * idet
+                    quad[p_, c, w] = qd
+                    logdet[p_, c, w] = ld
+        return quad, logdet
 
 
 def _golden(f, lo, hi, iters):
