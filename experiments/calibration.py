@@ -10,12 +10,13 @@ delayed forward model) and calibrates them. Per parameter it reports the fractio
 which the parameter was found observable, the coverage (|estimate - truth| <= 3 reported std
 among those runs), the mean reported std against the Cramer-Rao bound (free poses, same prior),
 and, for the first ``--estimator-runs`` runs, the smoother's and batch DK's mean errors with the
-nominal (none), the estimated and the true calibration. Finally the calibration of the paper's
+nominal (none), the estimated and the true calibration, and (attribution) the smoother's with
+the true calibration except one group at its estimated value. Finally the calibration of the paper's
 73,891-sample log is timed beside the smoother (with marginals, the CLI default) in the same run.
 
-Usage (about 8 minutes on 2 cores)::
+Usage (50 runs of 60 s logs: about 15 minutes on 2 shared cores without the timing)::
 
-    .venv/bin/python experiments/calibration.py --runs 50
+    .venv/bin/python experiments/calibration.py --runs 50 --duration 60 --no-timing
     .venv/bin/python experiments/calibration.py --runs 5 --regimes swing --no-timing   # quick look
 
 Writes ``experiments/figures/calibration.png`` and ``experiments/figures/calibration.json``.
@@ -84,8 +85,15 @@ def pose_errors(X_est, ok, X_true):
     return float(pos), float(ori)
 
 
-def estimator_errors(robot, t, X, Z, cal, c_true, sensors):
-    """Smoother and batch DK mean errors (cm, deg) with nominal, estimated and true calibration."""
+ATTRIBUTION_GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay")
+
+
+def estimator_errors(robot, t, X, Z, cal, c_true, sensors, attribution=True):
+    """Smoother and batch DK mean errors (cm, deg) with nominal, estimated and true calibration.
+
+    With ``attribution`` also the smoother's errors with the true calibration except one group
+    at its estimated (returned) value (``true_but_<group>``): which group's calibration error
+    makes the estimated calibration worse than the true one."""
     from dataclasses import replace
 
     from cablepose.smoothing.smoother import smooth_trajectory
@@ -101,6 +109,18 @@ def estimator_errors(robot, t, X, Z, cal, c_true, sensors):
         traj = solve_batch(robot, Zc, set_b(robot, 3.0), sensors=sensors, covariance=False)
         pb, ob = pose_errors(traj.xyz_rpy, traj.ok, X)
         out[label] = {"smooth_pos_cm": 100 * ps, "smooth_ori_deg": os_, "batch_pos_cm": 100 * pb, "batch_ori_deg": ob}
+    if attribution:
+        sl = group_slices(robot.n_cables)
+        for g in ATTRIBUTION_GROUPS:
+            v = c_true.copy()
+            v[sl[g]] = cal.value[sl[g]]
+            if np.array_equal(v, c_true):
+                ps, os_ = out["true"]["smooth_pos_cm"] / 100, out["true"]["smooth_ori_deg"]
+            else:
+                res = smooth_trajectory(robot, t, apply_calibration(robot, t, Z, replace(cal, value=v)),
+                                        sensors=sensors, marginals=False)
+                ps, os_ = pose_errors(res.xyz_rpy, res.ok, X)
+            out[f"true_but_{g}"] = {"smooth_pos_cm": 100 * ps, "smooth_ori_deg": os_}
     return out
 
 
@@ -125,7 +145,7 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
     n = robot.n_cables
     t, X = motion(robot, regime, args.duration, args.rate, args.qs_samples)
     names = parameter_names(n)
-    rows = {"truth": [], "value": [], "std": [], "estimated": [], "crb": [], "seconds": []}
+    rows = {"truth": [], "value": [], "std": [], "estimated": [], "crb": [], "seconds": [], "marginal": []}
     est_errors = []
     for r in tqdm(range(args.runs), desc=f"{regime} ({args.sensors})", disable=args.quiet):
         c = truth_draw(rng, n, args.imu_delay, args.swivel_delay)
@@ -133,16 +153,23 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
         Z = Z + rng.normal(size=Z.shape) * robot.channel_std
         t0 = time.perf_counter()
         prior = None if stage1_std is None else stage_one_prior(robot, c, stage1_std, rng)
-        res = calibrate(robot, t, Z, sensors=args.sensors, prior=prior)
+        limits = None
+        if prior is not None and args.stage2_ratio is not None:
+            from cablepose.calibration.params import OBSERVABILITY_LIMIT
+
+            limits = {**OBSERVABILITY_LIMIT, "ratio": args.stage2_ratio}
+        res = calibrate(robot, t, Z, sensors=args.sensors, prior=prior, limits=limits)
         rows["seconds"].append(time.perf_counter() - t0)
         cal = res.calibration
         rows["truth"].append(c)
         rows["value"].append(cal.value)
         rows["std"].append(cal.std)
         rows["estimated"].append(cal.estimated)
+        ms = cal.info.get("marginal_std", {})
+        rows["marginal"].append([ms.get(nm, np.nan) for nm in names])
         rows["crb"].append(calibration_crb(robot, t, X, c, sensors=args.sensors, prior=prior))
         if r < args.estimator_runs:
-            est_errors.append(estimator_errors(robot, t, X, Z, cal, c, args.sensors))
+            est_errors.append(estimator_errors(robot, t, X, Z, cal, c, args.sensors, not args.no_attribution))
     A = {k: np.array(v) for k, v in rows.items()}
     groups = parameter_groups(n)
     asked = np.isin(groups, [g for g in GROUPS if g != "scale"])
@@ -161,11 +188,16 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
             "mean_crb": float(A["crb"][:, j].mean() * unit),
             "std_over_crb": float((A["std"][e, j] / A["crb"][e, j]).mean()) if e.any() else None,
             "rms_error": float(np.sqrt(np.mean(err[e] ** 2)) * unit) if e.any() else None,
+            "rms_z": float(np.sqrt(np.mean((err[e] / A["std"][e, j]) ** 2))) if e.any() else None,
+            # every run's marginal std at the joint solution (estimated or not) over the bound
+            "marginal_std_over_crb_all_runs": float(np.mean(A["marginal"][:, j] / A["crb"][:, j])),
+            "mean_marginal_std_all_runs": float(np.mean(A["marginal"][:, j]) * unit),
             "truth_example": float(A["truth"][0, j] * unit),
         })
     summary = {"regime": regime, "sensors": args.sensors, "runs": args.runs, "samples": int(t.size),
                "stage": "first (default weak prior)" if stage1_std is None else
-               "second (static parameters' prior from the quasi-static stage)",
+               "second (static parameters' prior from the quasi-static stage" +
+               (f", observability ratio {args.stage2_ratio:g})" if args.stage2_ratio is not None else ")"),
                # per parameter over the runs that estimated it: what a first-stage file reports
                "median_std_estimated_full": [float(np.median(A["std"][A["estimated"][:, j], j]))
                                              if A["estimated"][:, j].any() else float("nan") for j in range(len(names))],
@@ -180,22 +212,32 @@ def print_regime(s):
     print(f"\n== {s['regime']} ({s['sensors']}, {s['samples']} samples, {s['runs']} runs, {s['stage']} stage; "
           f"median {s['seconds_per_calibration']:.2f} s per calibration)")
     print(f"{'parameter':20s} {'observable':>10s} {'cover3sd':>9s} {'std':>9s} {'CRB':>9s} {'std/CRB':>8s} "
-          f"{'rms err':>9s} unit")
+          f"{'rms err':>9s} {'rms z':>6s} {'marg/CRB':>8s} unit")
     for p in s["parameters"]:
         def f(v, fmt):
             return format(v, fmt) if v is not None else "-"
         print(f"{p['parameter']:20s} {p['observable_fraction']:10.2f} {f(p['coverage_3std'], '9.2f')} "
               f"{f(p['mean_std'], '9.4f')} {p['mean_crb']:9.4f} {f(p['std_over_crb'], '8.2f')} "
-              f"{f(p['rms_error'], '9.4f')} {p['unit']}")
+              f"{f(p['rms_error'], '9.4f')} {f(p['rms_z'], '6.2f')} {p['marginal_std_over_crb_all_runs']:8.2f} "
+              f"{p['unit']}")
     if s["estimators"]:
         print("estimator mean errors (cm / deg) over the first runs, by calibration applied:")
         for label in ("nominal", "estimated", "true"):
             v = {k: np.nanmean([e[label][k] for e in s["estimators"]]) for k in s["estimators"][0][label]}
             print(f"  {label:10s} smoother {v['smooth_pos_cm']:.3f} cm {v['smooth_ori_deg']:.3f} deg; "
                   f"batch DK {v['batch_pos_cm']:.3f} cm {v['batch_ori_deg']:.3f} deg")
-        est = [e["estimated"]["smooth_pos_cm"] / e["true"]["smooth_pos_cm"] for e in s["estimators"]]
-        print(f"  smoother position error, estimated / true calibration: mean {np.mean(est):.3f}, "
-              f"max {np.max(est):.3f} (target <= 1.10)")
+        for k in ("pos_cm", "ori_deg"):
+            est = [e["estimated"][f"smooth_{k}"] / e["true"][f"smooth_{k}"] for e in s["estimators"]]
+            print(f"  smoother {k[:3]} error, estimated / true calibration: mean {np.mean(est):.3f}, "
+                  f"max {np.max(est):.3f} (target <= 1.10)")
+        if "true_but_imu" in s["estimators"][0]:
+            print("  attribution: smoother error with the true calibration except one group at its estimate, "
+                  "over the true calibration's (position, orientation):")
+            for g in ATTRIBUTION_GROUPS:
+                rp = np.mean([e[f"true_but_{g}"]["smooth_pos_cm"] / e["true"]["smooth_pos_cm"] for e in s["estimators"]])
+                ro = np.mean([e[f"true_but_{g}"]["smooth_ori_deg"] / e["true"]["smooth_ori_deg"]
+                              for e in s["estimators"]])
+                print(f"    {g:13s} {rp:.3f} {ro:.3f}")
 
 
 def timing(robot, rng, sensors):
@@ -279,6 +321,12 @@ def main(argv=None) -> int:
     p.add_argument("--estimator-runs", type=int, default=3,
                    help="runs per regime in which the smoother and batch DK are scored (default 3)")
     p.add_argument("--no-timing", action="store_true", help="skip the 73,891-sample timing")
+    p.add_argument("--no-attribution", action="store_true",
+                   help="skip the smoother runs with the true calibration except one group at its estimate")
+    p.add_argument("--stage2-ratio", type=float, default=None,
+                   help="second stage: observability ratio (posterior std over prior std) instead of the "
+                        "package's 0.5; 1.0 = refine the first stage's values wherever the posterior std is "
+                        "within the group's absolute limit")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))

@@ -417,3 +417,60 @@ def test_cli_calibrate_then_estimate(robot, swing_case, tmp_path, capsys):
     assert "must end in .toml" in capsys.readouterr().err
     assert main(["estimate", str(log), "--out", str(tmp_path / "e.parquet"), "--calibration",
                  str(tmp_path / "missing.toml")]) == 2
+
+
+# ---------------------------------------------------------------- a poorly determined parameter is marginalized
+
+
+@pytest.fixture(scope="module")
+def raster_case(robot):
+    """The whole eq. 18 raster (1500 samples over 3650 s): offsets well determined, the AHRS
+    mounting (1 deg per axis) correlated with them and above its 0.25 deg limit."""
+    from cablepose.sim.statics import solve_statics
+    from cablepose.sim.trajectories import paper_trajectory
+
+    tr = paper_trajectory(samples=1500)
+    X = solve_statics(robot, tr.controlled).xyz_rpy
+    c = true_calibration(6)
+    c[group_slices(N_CAB)["imu"]] = np.deg2rad([0.9, -1.0, 1.0])
+    clean = miscalibrated_measurements(robot, tr.t, X, c)
+    return tr.t, X, c, clean, calibration_crb(robot, tr.t, X, c)
+
+
+def test_poorly_determined_mounting_is_marginalized_not_held(robot, raster_case):
+    """Issue 9: holding the unobservable mounting at its zero prior while solving the offsets
+    biased them by their correlation with it, and the honest std that carried the bias was
+    1.75-1.9x the Cramer-Rao bound. Marginalized, the offsets' std is the bound and, on
+    noise-free readings, their error is a small fraction of it."""
+    t, X, c, clean, crb = raster_case
+    sl = group_slices(N_CAB)
+    res = calibrate(robot, t, clean)
+    cal = res.calibration
+    off = np.r_[sl["lengths"], sl["swivels"]]
+    assert cal.estimated[off].all()
+    assert np.max(np.abs(cal.value[off] - c[off]) / crb[off]) < 0.25  # holding the mounting at zero: 2.1
+    # the rule is kept: the mounting is reported unobservable, returned at the prior exactly
+    assert set(cal.unobservable) >= {"imu_rotvec_x_rad", "imu_rotvec_y_rad", "imu_rotvec_z_rad"}
+    m = sl["imu"]
+    np.testing.assert_array_equal(cal.value[m], cal.prior_value[m])
+    np.testing.assert_array_equal(cal.std[m], cal.prior_std[m])
+    cov_m = res.covariance[m]
+    np.testing.assert_allclose(cov_m[:, m], np.diag(cal.prior_std[m] ** 2))
+    assert not np.any(cov_m[:, off])
+    # every requested parameter's marginal std (estimated or not) is the bound's
+    names = cal.names
+    for j in np.flatnonzero(np.isin(parameter_groups_list(), cal.info["groups"])):
+        ratio = cal.info["marginal_std"][names[j]] / crb[j]
+        assert 0.9 < ratio < 1.1, (names[j], ratio)
+        assert cal.info["limit"][names[j]] > 0
+
+
+def test_noisy_offsets_std_at_the_bound_with_a_large_mounting(robot, raster_case):
+    t, X, c, clean, crb = raster_case
+    Z = noisy(robot, clean, 31)
+    cal = calibrate(robot, t, Z).calibration
+    off = np.r_[group_slices(N_CAB)["lengths"], group_slices(N_CAB)["swivels"]]
+    assert cal.estimated[off].all()
+    ratio = cal.std[off] / crb[off]
+    assert np.all((ratio > 0.9) & (ratio < 1.15)), ratio  # holding the mounting at zero: 1.1-1.9
+    assert np.max(np.abs((cal.value[off] - c[off]) / cal.std[off])) < 3.5

@@ -14,12 +14,13 @@ the information matrix of c with the poses marginalized: the reported std is sqr
 Robust loss: Huber on the whitened residual of every channel (IRLS weights, k = 3 by default,
 so clean Gaussian data is weighted 1 for 99.7 % of the residuals).
 
-Observability (:data:`cablepose.calibration.params.OBSERVABILITY_LIMIT`): after a solve, a
-parameter whose marginal std exceeds the limit is unobservable; it is fixed at its prior, the
-others are solved again, and the reported std of the others is the marginal std with the
-unobservable ones kept in the information matrix at their prior (so their uncertainty is not
-hidden). Unobservable parameters are returned with their prior value, prior std and
-``estimated = False``.
+Observability (:data:`cablepose.calibration.params.OBSERVABILITY_LIMIT`): every requested
+parameter is solved jointly with the others (a poorly determined one is marginalized, free with
+its prior, so that it neither biases the others nor inflates their std beyond the Cramer-Rao
+bound); at the joint solution a parameter whose marginal std exceeds the limit is unobservable
+and returned with its prior value, prior std and ``estimated = False``. Only a time offset whose
+stream rates are mostly noise is held at its prior during the solve (its errors-in-variables
+correction is unreliable); the others' std then includes the effect of holding it.
 
 Time offsets enter through stream rates from central differences of the model along the
 current pose estimates (:func:`cablepose.calibration.model.stream_rates`), held fixed within an
@@ -48,6 +49,7 @@ from cablepose.calibration.params import (
     group_slices,
     groups_for_sensors,
     parameter_groups,
+    parameter_names,
     parse_groups,
 )
 from cablepose.models.lie import retract
@@ -65,7 +67,7 @@ class CalibrationResult:
     """Outcome of :func:`calibrate`: the calibration and the poses solved with it."""
 
     calibration: Calibration
-    xyz_rpy: np.ndarray  # (N, 6) poses of the joint solve, NaN for unused samples
+    xyz_rpy: np.ndarray  # (N, 6) poses of the joint solve (every free parameter at its estimate), NaN unused
     used: np.ndarray  # (N,) bool: samples in the solve
     covariance: np.ndarray  # (P, P) marginal covariance of the requested parameters (zero elsewhere)
     iterations: int
@@ -463,54 +465,72 @@ def calibrate(
     R, p = rotation_from_rpy(X0[:, 3:]), X0[:, :3].copy()
     R[~use], p[~use] = np.eye(3), np.array([0.0, 0.0, 0.5])
 
-    # Rounds. (1) Solve the static parameters (time offsets held at the prior: an unobservable
-    # offset left free wanders within its prior and slows or breaks the iteration). (2) At the
-    # solution, the joint information of every requested parameter gives its marginal std and
-    # (one Gauss-Newton step) its free estimate u_hat; the unobservable set U = std above the
-    # limit, or a time offset whose rates are mostly noise. (3) Solve again with U held at the
-    # prior value u0. The reported std of the others is their conditional std plus the effect
-    # of holding U at u0 instead of the truth: cov_E = S_EE^-1 + G M G^T, G = S_EE^-1 S_EU,
-    # M = (u_hat - u0)(u_hat - u0)^T + cov_U (the data's own estimate of that error). An
-    # estimated parameter whose std then exceeds its limit joins U; repeat until nothing moves.
+    # Rounds. (1) Solve the static parameters, the time offsets held at the prior (a start
+    # where the poses, and so the stream rates, are right). (2) At that solution the joint
+    # information of every requested parameter gives each time offset's rate-noise ratio; a
+    # time offset whose rates are mostly noise (ratio above EIV_RATIO_LIMIT) is held at its
+    # prior from then on (set H): its errors-in-variables correction is clamped, so a free
+    # estimate of it would be biased and would bias the others. (3) Every other requested
+    # parameter is solved jointly. A parameter that the data determine poorly is marginalized
+    # (free, with its prior), never held at its prior value: holding it would bias the others
+    # by their correlation times its prior error, and their std would have to carry that bias
+    # (issue 9: on the quasi-static raster, holding the AHRS mounting at zero doubled the
+    # offsets' std over the Cramer-Rao bound). Marginalized, the others' std is the bound's.
+    # (4) At the joint solution the marginal std of every parameter decides: estimated where
+    # std <= limit (and not in H); otherwise unobservable, returned at its prior value and std.
+    # Where H is not empty the estimated parameters' covariance also carries the effect of
+    # holding H at its prior (:func:`_held_covariance`).
     delay = np.isin(grp, ("imu_delay", "swivel_delay"))
-    estimated = asked & ~delay
-    unobservable = np.zeros_like(asked)
+    free = asked & ~delay
+    held = asked & delay
     total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
     all_idx = np.flatnonzero(asked)
     limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
     cov_all = np.zeros((all_idx.size, all_idx.size))
     ratio = np.zeros(all_idx.size)
-    joint = None
-    for rounds in range(1, len(all_idx) + 3):  # noqa: B007 - the count is returned
-        idx = np.flatnonzero(estimated)
+    S_all = b_all = None
+    for rounds in range(1, int(delay.sum()) + 3):  # noqa: B007 - the count is returned
+        idx = np.flatnonzero(free)
         c_fix = c.copy()
-        c_fix[~estimated] = prior.prior_value[~estimated]
+        c_fix[~free] = prior.prior_value[~free]
         c, R, p, cost, it, stop = _solve(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
                                          max_iterations, tol)
         total_it += it
         if not all_idx.size:
             break
-        S_all, b_all, ratio_now = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k)
-        if joint is None:  # the free (joint) estimate and its covariance, from the first solution
-            cov_joint = _safe_inverse(S_all)
+        S_all, b_all, ratio = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k)
+        noisy_rates = np.zeros(c.size, dtype=bool)
+        noisy_rates[all_idx] = delay[all_idx] & ~(ratio <= EIV_RATIO_LIMIT)
+        if rounds == 1:
+            held = asked & noisy_rates
+        else:
+            held = held | (asked & noisy_rates)  # H only grows: the rounds end
+        new_free = asked & ~held
+        if np.array_equal(new_free, free):  # the last solve had exactly this free set
+            break
+        free = new_free
+    estimated = np.zeros_like(asked)
+    if all_idx.size:
+        cov_joint = _safe_inverse(S_all)
+        fr = free[all_idx]
+        if fr.all():
+            cov_all = cov_joint
+        else:
             u_hat = c[all_idx] - cov_joint @ b_all
-            var = np.diag(cov_joint)
-            std_joint = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
-            ratio = ratio_now
-            unobservable[all_idx] = ~((std_joint <= limit) & (ratio <= EIV_RATIO_LIMIT))
-            joint = (u_hat, cov_joint)
-        est_now = asked & ~unobservable
-        cov_all = _held_covariance(S_all, est_now[all_idx], prior.prior_std[all_idx],
-                                   joint[0] - prior.prior_value[all_idx], joint[1])
+            cov_all = _held_covariance(S_all, fr, prior.prior_std[all_idx], u_hat - prior.prior_value[all_idx],
+                                       cov_joint)
         var = np.diag(cov_all)
         std = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
-        newly = est_now[all_idx] & ~(std <= limit)
-        unobservable[all_idx[newly]] = True
-        est_now = asked & ~unobservable
-        if np.array_equal(est_now, estimated) and not newly.any():
-            break
-        estimated = est_now
-    estimated = asked & ~unobservable
+        estimated[all_idx] = fr & (std <= limit)
+        # the returned value of an unobservable parameter is its prior, which the data did not
+        # move: prior variance, no correlation with the estimated ones
+        U = ~estimated[all_idx]
+        cov_all = cov_all.copy()
+        cov_all[U, :] = 0.0
+        cov_all[:, U] = 0.0
+        cov_all[U, U] = prior.prior_std[all_idx[U]] ** 2
+    else:
+        std = np.zeros(0)
     value = prior.prior_value.copy()
     value[estimated] = c[estimated]
     std_out = prior.prior_std.copy()
@@ -519,6 +539,7 @@ def calibrate(
         keep = estimated[all_idx]
         cov_full[np.ix_(all_idx, all_idx)] = cov_all
         std_out[all_idx[keep]] = np.sqrt(np.clip(np.diag(cov_all), 0.0, None))[keep]
+    names = parameter_names(n)
     X = np.full((t.size, 6), np.nan)
     X[use, :3] = p[use]
     X[use, 3:] = rpy_from_rotation(R[use])
@@ -527,7 +548,12 @@ def calibrate(
             "loss": loss if loss_k is None else f"huber(k={huber_k:g})", "rate_halfwidth_s": rate_halfwidth_s,
             "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate",
             "rate_noise_ratio": {grp[j]: float(r) for j, r in zip(all_idx, ratio) if grp[j].endswith("_delay")},
-            "rate_noise_ratio_limit": EIV_RATIO_LIMIT}
+            "rate_noise_ratio_limit": EIV_RATIO_LIMIT,
+            # every requested parameter's marginal std at the joint solution (SI), beside the
+            # limit it was compared with: how far an unobservable one is from being estimated
+            "marginal_std": {names[j]: float(s_) for j, s_ in zip(all_idx, std)},
+            "limit": {names[j]: float(lim) for j, lim in zip(all_idx, limit)},
+            "held_at_prior": [names[j] for j in np.flatnonzero(held)]}
     cal = Calibration(n, value, std_out, estimated, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds)
 
