@@ -111,7 +111,7 @@ def test_smoother_equals_the_custom_factor_path(robot, short, loss, model):
     sim, Z = short
     prior = MotionPrior(model=model, psd_rot=1e-2, psd_trans=1e-3)
     kw = dict(prior=prior, loss=loss, gate_probability=None, rel_tol=0.0, step_tol=1e-12, max_iterations=50)
-    a = smooth_trajectory(robot, sim.t, Z, marginals=True, marginals_relinearize=True, **kw)
+    a = smooth_trajectory(robot, sim.t, Z, marginals=True, marginals_relinearize=True, systematic=False, **kw)
     b = smooth_trajectory(robot, sim.t, Z, implementation="reference", **kw)
     assert a.stop_reason.startswith("converged") and b.stop_reason.startswith("converged")
     pos, ang = pose_errors(a.xyz_rpy, b.xyz_rpy)

@@ -314,3 +314,12 @@ def test_compiled_evidence_pass_equals_the_numpy_pass():
     assert np.array_equal(np.isfinite(a), np.isfinite(b))
     fin = np.isfinite(a)
     assert np.allclose(a[fin], b[fin], rtol=1e-12, atol=1e-9)
+
+
+def test_one_long_time_step_is_a_long_gap():
+    from cablepose.smoothing.psd import loosen_long_gaps
+
+    t = np.r_[np.arange(100) * 0.1, 60.0 + np.arange(100) * 0.1]  # 50 s between rows 99 and 100
+    Q, gaps = loosen_long_gaps(t, np.full((199, 6), 1e-9), np.ones(200, dtype=bool), (0.02, 0.01))
+    assert gaps == [(100, 99, pytest.approx(50.1))]
+    assert Q[99, 3] == pytest.approx(4e-4 / 50.1) and np.all(Q[:99] == 1e-9) and np.all(Q[100:] == 1e-9)

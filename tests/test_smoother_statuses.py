@@ -2,6 +2,7 @@
 std, or from a smoother that did not converge, are poorly_determined, never ok."""
 
 import numpy as np
+import pytest
 
 from cablepose.smoothing.statuses import DEFAULT_MAX_STD, requalify_rows
 from cablepose.solvers.termination import Status
@@ -153,3 +154,39 @@ def test_reach_covariance_widens_undetermined_rows_by_the_distance_to_the_neares
     assert np.allclose(out[:, 0, 0], 1e-6 + np.where(anchor, 0, (2 * 0.3 * tau / 3) ** 2))
     assert np.array_equal(cov, np.tile(np.eye(6) * 1e-6, (10, 1, 1)))  # input unchanged
     assert np.array_equal(reach_covariance(t, cov, np.ones(10, bool), twist), cov)
+
+
+def test_systematic_level_sees_a_bias_and_a_drift_but_not_white_noise():
+    from cablepose.smoothing.systematic import systematic_channel_std
+
+    rng = np.random.default_rng(0)
+    t = np.arange(20000) * 0.01
+    sig = np.array([1e-3, 1e-3, 1e-3])
+    r = rng.normal(size=(t.size, 3)) * sig
+    r[:, 1] += 4e-4  # a constant bias of 0.4 sigma
+    r[:, 2] += 1e-5 * t  # a drift: 0 to 2 mm over 200 s
+    r[::7, 0] = np.nan
+    s = systematic_channel_std(t, r, sig)
+    assert s[0] < 1e-4  # white noise: (almost) nothing
+    assert s[1] == pytest.approx(4e-4, rel=0.15)
+    assert s[2] == pytest.approx(np.sqrt(np.mean((1e-5 * t) ** 2)), rel=0.15)
+
+
+def test_smoothed_std_covers_time_correlated_sensor_errors(robot):
+    """Realistic errors (stiction, quantization): without the systematic term the smoothed
+    position std covered 68-93% of the rows per axis at 3 std."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.smoother import smooth_trajectory
+    from cablepose.solvers.uncertainty import pose_std_from_covariance
+
+    full = paper_trajectory(rate_hz=20.24)
+    tr = Trajectory(full.t[:2000], full.controlled[:2000], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "realistic"), seed=1)
+    s = smooth_trajectory(robot, sim.t, sim.measurements, marginals=True)
+    ok = np.array([x.ok for x in s.status])
+    std = pose_std_from_covariance(s.xyz_rpy[ok], s.covariance[ok])
+    e = np.abs(s.xyz_rpy[ok] - sim.truth[ok])
+    assert ((e[:, :3] <= 3 * std[:, :3]).mean(axis=0) >= 0.95).all()
+    assert ((e[:, 3:5] <= 3 * std[:, 3:5]).mean(axis=0) >= 0.95).all()

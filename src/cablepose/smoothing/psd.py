@@ -874,23 +874,41 @@ def peak_speeds(t_s, xyz_rpy, rows, baseline_s: float = 1.0) -> tuple[float, flo
 
 def loosen_long_gaps(t_s, q_intervals, determined, speeds, min_gap_s: float = MIN_GAP_S) -> tuple[np.ndarray, list]:
     """q per interval (N-1, 6) with the intervals of every long gap raised to at least the
-    kinematic level, and the gaps [(first row, last row, duration s)].
+    kinematic level, and the gaps [(first row, last row, duration s)] (first > last when the gap
+    holds no row: a long time step between two determined rows).
 
-    A long gap is a run of rows that ``determined`` (N,) marks False, lasting ``min_gap_s`` or
-    more from the last determined row before it to the first after it (or to the log's end). A
-    WNOA prior with PSD q lets the velocity change by sqrt(q T) (1 std) over T seconds; inside a
-    long gap the platform may reverse its velocity, a change of up to 2 v_max, so q is raised to
-    (2 v_max)^2 / T on the translation and (2 w_max)^2 / T on the rotation (``speeds`` = (w_max,
-    v_max), e.g. :func:`peak_speeds`). Where the learned q is looser already it is kept. Without
-    this, the stiff q of a quasi-static path carried across a corner bends the rows on both sides
-    of the gap away from their own readings (roll off by 0.3-0.9 deg at 0.05 deg std)."""
+    A long gap is a stretch of at least ``min_gap_s`` between consecutive rows that ``determined``
+    (N,) marks True (or between the log's ends and its first / last determined row), whether it
+    holds undetermined rows or is one long time step. A WNOA prior with PSD q lets the velocity
+    change by sqrt(q T) (1 std) over T seconds; inside a long gap the platform may reverse its
+    velocity, a change of up to 2 v_max, so q is raised to (2 v_max)^2 / T on the translation and
+    (2 w_max)^2 / T on the rotation (``speeds`` = (w_max, v_max), e.g. :func:`peak_speeds`). Where
+    the learned q is looser already it is kept. Without this, the stiff q of a quasi-static path
+    carried across a corner bends the rows on both sides of the gap away from their own readings
+    (roll off by 0.3-0.9 deg at 0.05 deg std)."""
     t = np.asarray(t_s, dtype=float)
     Q = np.array(q_intervals, dtype=float)
     det = np.asarray(determined, dtype=bool)
     N = t.size
     gaps = []
-    if N < 2 or det.all() or not det.any():
+    if N < 2 or not det.any():
         return Q, gaps
+    w_max, v_max = speeds
+    idx = np.flatnonzero(det)
+    bounds = list(zip(idx[:-1], idx[1:]))
+    if idx[0] > 0:
+        bounds.insert(0, (0, int(idx[0])))
+    if idx[-1] < N - 1:
+        bounds.append((int(idx[-1]), N - 1))
+    for a, b in bounds:
+        T = t[b] - t[a]
+        if T >= min_gap_s and T > 0:
+            q_kin = np.array([(2.0 * w_max) ** 2 / T] * 3 + [(2.0 * v_max) ** 2 / T] * 3)
+            Q[a:b] = np.maximum(Q[a:b], q_kin[None, :])
+            first = a + 1 if det[a] else a
+            last = b - 1 if det[b] else b
+            gaps.append((int(first), int(last), float(T)))
+    return Q, gaps
     w_max, v_max = speeds
     k = 0
     while k < N:

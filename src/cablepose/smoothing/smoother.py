@@ -334,6 +334,7 @@ def smooth_trajectory(
     max_std=DEFAULT_MAX_STD,
     motion_loss: str = "none",
     motion_dof: float = DEFAULT_MOTION_DOF,
+    systematic: bool = True,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -357,6 +358,9 @@ def smooth_trajectory(
     chain solver has it: ``gtsam`` and ``reference`` use ``none`` (GTSAM's
     ``WnoaMotionFactorPose3`` cannot be wrapped in a robust noise model from Python) and say so
     in ``stop_reason``.
+    ``systematic``: add to the covariance of every row its readings determine the effect of
+    the errors that do not average out (bias, drift, stiction), measured from the residuals
+    (:mod:`cablepose.smoothing.systematic`); False: the marginal covariance alone.
     ``marginals``: marginal covariances from the last Gauss-Newton iteration's Bayes net (its
     linearization point is the final estimate or one converged step before it), or, with
     ``marginals_relinearize``, from a new linearization at the final estimate (exact, one more
@@ -491,6 +495,10 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof)
+    motion_scale = np.ones(max(N - 1, 0))
+    broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
+    motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0
+                      else float(chi2.isf(gate_probability, 12)))
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
@@ -505,6 +513,22 @@ def smooth_trajectory(
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
         if gate is None or rnd == max_gate_rounds:
             break
+        if motion_gate_d2 is not None and use_chain and prob.wnoa and N > 1:
+            # the motion prior's own gate: a WNOA factor whose whitened error is beyond the
+            # chi-square(12) gate is an abrupt change of motion (a jump, a push) the prior cannot
+            # follow; its q is scaled until it fits (d2 -> 12) and the log re-solved before any
+            # channel is judged, so the rows around it keep their readings
+            prob._prior_terms(values, None, None, None, False)
+            d2 = prob.motion_d2
+            bad = d2 > motion_gate_d2
+            if bad.any() and bad.mean() <= max_gate_fraction:
+                motion_scale[bad] *= d2[bad] / 12.0
+                broken |= bad
+                rep.bayes_net = None
+                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
+                                     implementation, weak_rows, motion_dof)
+                stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
+                continue
         lin = prob.linearize_meas(values, jacobians=False)
         out = np.zeros((N, m), dtype=bool)
         out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (np.abs(np.nan_to_num(lin.u)) > gate)
@@ -529,9 +553,10 @@ def smooth_trajectory(
                 psd_est, q_int, used_prior = new_est, new_q, new_prior
                 weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
                     robot, pose_matrices(values), Zg, term.max_condition)[0])
-                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof)
+                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
+                                     implementation, weak_rows, motion_dof)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
-        [stops[0]] + [s if s.startswith("gate") else f"re-solve {i} after the gate: {s}"
+        [stops[0]] + [s if s.startswith(("gate", "motion prior")) else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
 
     timings["solve"] = time.perf_counter() - tic - timings["initial"]
@@ -569,9 +594,15 @@ def smooth_trajectory(
     names = np.array(robot.channel_names)
     flags = np.full(N, "", dtype=object)
     converged = rep.converged
-    for i in range(N) if not converged else np.flatnonzero(dropped.any(axis=1) | prior_only | fault_mask.any(axis=1)):
+    at_break = np.zeros(N, dtype=bool)
+    at_break[:-1] |= broken
+    at_break[1:] |= broken
+    for i in range(N) if not converged else np.flatnonzero(dropped.any(axis=1) | prior_only | fault_mask.any(axis=1)
+                                                            | at_break):
         tok = [f"{kind}:{c}" for kind, mk in fault_kinds.items() for c in names[mk[i]]]
         tok += [f"dropped:{c}" for c in names[dropped[i]]]
+        if at_break[i]:
+            tok.append("motion_break")
         if prior_only[i]:
             tok.append("prior_only")
         if not converged:
@@ -597,7 +628,21 @@ def smooth_trajectory(
     r_used, _ = measurement_residuals(robot, X, prob.Zg)
     own_var = own_pose_variance(robot, X, prob.Zg)
     reach = within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std)
-    if marginals:  # rows their own readings do not determine: the kinematic reach widens their std
+    sys_std = None
+    if marginals:
+        # errors that do not average out (bias, drift, stiction), measured from the residuals
+        from cablepose.smoothing.systematic import systematic_channel_std, systematic_covariance
+
+        det_rows = np.flatnonzero(self_determined(own_var, max_std) & np.isfinite(cov).all(axis=(1, 2)))
+        sys_std = systematic_channel_std(t, r_used, robot.channel_std) if systematic else np.zeros(m)
+        if np.any(sys_std > 0) and det_rows.size:
+            cov = cov.copy()
+            cov[det_rows] += systematic_covariance(robot, M, prob.Zg, sys_std, det_rows)
+            ratio = sys_std / robot.channel_std
+            top = int(np.argmax(ratio))
+            stop_reason = (f"{stop_reason}; std includes the errors that do not average out, measured from the "
+                           f"residuals (largest: {robot.channel_names[top]} at {ratio[top]:.2g} of its sigma)")
+        # rows their own readings do not determine: the kinematic reach widens their std
         cov = reach_covariance(t, cov, self_determined(own_var, max_std), twist)
     status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X, r_used,
                                                reach)
