@@ -3,6 +3,8 @@ benchmark regimes.
 
     python experiments/dynamics_integrators.py                    # methods on a 5 s undamped swing
     python experiments/dynamics_integrators.py --regimes          # also a 49 s swing at 1 kHz and a driven run
+    python experiments/dynamics_integrators.py --skip-methods --regimes --swing-rate 100 --compare-pushes
+                                                                  # the default swing against SPEC's log
     python experiments/dynamics_integrators.py --skip-methods --checks   # the figures of the physics checks
 
 Part 1: the same undamped +-10 deg two-axis swing (``cablepose.sim.dynamics``) integrated by
@@ -10,7 +12,10 @@ scipy's LSODA, DOP853, Radau and BDF at several tolerances; per run the wall tim
 evaluations, steps, the largest energy drift relative to the swing's energy (above the
 equilibrium) and the largest position difference from a tight reference (DOP853, rtol 1e-11).
 Part 2 (``--regimes``): the wall time of ``simulate_regime("swing", 49 s, 1 kHz)`` and of a
-driven run, with their motion summary. Times are taken on whatever machine runs this (a shared
+driven run, with their motion summary; the swing's statistics are printed beside those of the
+prototype's log (SPEC section 10, ``dynamics.SPEC_SWING_LOG``) and, with ``--compare-pushes``,
+beside the previous default excitation (instantaneous pushes along the linearized swing modes at
+6, 14.5, 23.5 and 31.5 s, no hand). Times are taken on whatever machine runs this (a shared
 2-core machine here): read ratios, not absolute figures.
 """
 
@@ -103,16 +108,66 @@ def checks() -> None:
               f"({100 * (measured / freqs[k] - 1):+.3f}%)")
 
 
-def regimes(driven_s: float) -> None:
+#: The previous default swing (before the pumping hand): blows along the swing modes.
+OLD_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (6.0, (25.0, 25.0, 5.0)), (14.5, (18.0, -22.0, 3.0)),
+              (23.5, (22.0, 18.0, -4.0)), (31.5, (12.0, -12.0, 2.0)))
+
+ROWS = (("roll amplitude, deg", "roll_amplitude_deg", "roll_amplitude_deg"),
+        ("pitch amplitude, deg", "pitch_amplitude_deg", "pitch_amplitude_deg"),
+        ("yaw amplitude, deg", "yaw_amplitude_deg", None),
+        ("roll frequency, Hz", "roll_frequency_hz", "swing_frequency_hz"),
+        ("pitch frequency, Hz", "pitch_frequency_hz", "swing_frequency_hz"),
+        ("vertical (bounce) frequency, Hz", "vertical_frequency_hz", "vertical_frequency_hz"),
+        ("speed mean, m/s", "speed_mean_mps", "speed_mean_mps"),
+        ("speed p95, m/s", "speed_p95_mps", "speed_p95_mps"),
+        ("speed peak, m/s", "speed_max_mps", "speed_max_mps"),
+        ("angular rate mean, deg/s", "angular_rate_mean_deg_s", "angular_rate_mean_deg_s"),
+        ("angular rate peak, deg/s", "angular_rate_max_deg_s", "angular_rate_max_deg_s"),
+        ("acceleration p95 / peak, m/s^2", ("acceleration_p95_mps2", "acceleration_max_mps2"), "acceleration_mps2"),
+        ("tensions min-max, N", "tension_range_n", "tension_range_n"),
+        ("samples with a slack cable", "slack_share", "slack"))
+
+
+def _cell(ms, key):
+    if isinstance(key, tuple):
+        return " / ".join(f"{ms[k]:.3g}" for k in key)
+    v = ms[key]
+    if isinstance(v, list):
+        return "-".join(f"{x:.3g}" for x in v)
+    return f"{100 * v:.1f}%" if key == "slack_share" else f"{v:.3g}"
+
+
+def swing_table(columns: dict) -> None:
+    """Markdown table: one column per simulated swing (motion summaries), then SPEC's log."""
+    names = list(columns)
+    print("| statistic | " + " | ".join(names) + " | prototype log (SPEC section 10) |")
+    print("|---" * (len(names) + 2) + "|")
+    for label, key, spec in ROWS:
+        ref = "" if spec is None else D.SPEC_SWING_LOG[spec]
+        ref = "-".join(map(str, ref)) if isinstance(ref, list) else str(ref)
+        print(f"| {label} | " + " | ".join(_cell(columns[n], key) for n in names) + f" | {ref} |")
+
+
+def regimes(driven_s: float, swing_rate_hz: float = 1000.0, compare_pushes: bool = False) -> None:
     robot = load_robot()
     w = time.perf_counter()
-    sim = D.simulate_regime(robot, "swing", 49.0, 1000.0, progress=True)
+    sim = D.simulate_regime(robot, "swing", 49.0, swing_rate_hz, progress=True)
     wall = time.perf_counter() - w
     d = sim.metadata["dynamics"]
-    print(f"swing 49 s at 1 kHz ({len(sim)} rows): {wall:.1f} s wall, integration {d['wall_time_s']:.1f} s, "
-          f"{d['nfev']} evaluations ({d['method']}, rtol {d['rtol']:g})")
-    print("  motion:", {k: (np.round(v, 3).tolist() if isinstance(v, list) else round(v, 3))
-                        for k, v in sim.metadata["motion_summary"].items()})
+    print(f"swing 49 s at {swing_rate_hz:g} Hz ({len(sim)} rows): {wall:.1f} s wall, integration "
+          f"{d['wall_time_s']:.1f} s, {d['nfev']} evaluations ({d['method']}, rtol {d['rtol']:g})")
+    h = d["hand"]
+    print(f"  hand: force peak {h['force_max_n']:.2f} N, mean {h['force_mean_n']:.2f} N; work in {h['work_in_j']:.1f} J, "
+          f"out {h['work_out_j']:.1f} J")
+    columns = {"default swing (pumping hand)": sim.metadata["motion_summary"]}
+    if compare_pushes:
+        w = time.perf_counter()
+        old = D.simulate_swing(robot, 49.0, swing_rate_hz, pushes=OLD_PUSHES, hand=None, progress=True)
+        print(f"previous default (blows along the swing modes, no hand): {time.perf_counter() - w:.1f} s wall")
+        columns["previous default (blows)"] = old.metadata["motion_summary"]
+    swing_table(columns)
+    if driven_s <= 0:
+        return
     w = time.perf_counter()
     sim = D.simulate_regime(robot, "driven", driven_s, 100.0, progress=True)
     wall = time.perf_counter() - w
@@ -127,7 +182,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=5.0, help="simulated time of the method comparison, s")
     p.add_argument("--regimes", action="store_true", help="also time the 49 s swing at 1 kHz and a driven run")
-    p.add_argument("--driven-s", type=float, default=60.0, help="simulated time of the driven run, s")
+    p.add_argument("--driven-s", type=float, default=60.0, help="simulated time of the driven run, s (0: none)")
+    p.add_argument("--swing-rate", type=float, default=1000.0, help="output rate of the 49 s swing, Hz")
+    p.add_argument("--compare-pushes", action="store_true",
+                   help="also run the previous default swing (blows, no hand) for the table")
     p.add_argument("--skip-methods", action="store_true", help="skip the method comparison")
     p.add_argument("--checks", action="store_true", help="print the figures of the energy, rest and frequency checks")
     a = p.parse_args()
@@ -136,7 +194,7 @@ def main() -> None:
     if a.checks:
         checks()
     if a.regimes:
-        regimes(a.driven_s)
+        regimes(a.driven_s, a.swing_rate, a.compare_pushes)
 
 
 if __name__ == "__main__":

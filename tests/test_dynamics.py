@@ -226,7 +226,7 @@ def test_quasi_static_regime(robot):
 
 
 def test_pushes_repeat_every_cycle_and_jump_the_velocity(robot):
-    sim = D.simulate_swing(robot, 1.0, 200.0, pushes=((0.2, (5.0, 5.0, 1.0)),), cycle_s=0.5)
+    sim = D.simulate_swing(robot, 1.0, 200.0, pushes=((0.2, (5.0, 5.0, 1.0)),), cycle_s=0.5, hand=None)
     kicks = sim.metadata["dynamics"]["impulses"]
     assert [k[0] for k in kicks] == [0.2, 0.7]
     w = np.linalg.norm(sim.twist_body[:, :3], axis=1)
@@ -234,3 +234,124 @@ def test_pushes_repeat_every_cycle_and_jump_the_velocity(robot):
     assert w[41] > np.deg2rad(20.0)  # 5 deg at about 2 Hz: about 60 deg/s
     with pytest.raises(ValueError, match="three amplitudes"):
         D.simulate_swing(robot, 1.0, 100.0, pushes=((0.2, (5.0, 5.0)),))
+    assert sim.metadata["dynamics"]["hand"] is None
+
+
+def _hand(robot, undamped, schedule, **kw):
+    prm, X_eq, rest, freqs, shapes = undamped
+    return D.swing_hand(robot, X_eq, freqs, shapes, schedule=schedule, cycle_s=None, **kw)
+
+
+def test_hand_pushes_nothing_at_rest_and_only_along_the_motion(robot, undamped):
+    """The hand's force is horizontal, zero on a platform at rest (the equilibrium stays exact),
+    and its power F . v_hand is >= 0 while the swing is below the target (it pumps) and <= 0
+    above it (it calms); the vectorized model equals the single-state path with a hand."""
+    prm, X_eq, rest, freqs, shapes = undamped
+    hand = _hand(robot, undamped, ((0.0, 20.0, 20.0), (10.0, 20.0, 20.0)), yaw_hold_n_m=0.0)
+    model = D._Model(robot, prm, rest, hand=hand)
+    y_rest = D.initial_state(robot, X_eq)
+    vdot, wdot, _ = D._accelerations(model, 1.0, y_rest[None])
+    assert np.abs(vdot).max() < 1e-9 and np.abs(wdot).max() < 1e-9
+    rng = np.random.default_rng(4)
+    for big, sign in ((5.0, 1.0), (35.0, -1.0)):  # below / above the 20 deg target
+        Y = np.array([_pushed(robot, X_eq, freqs, shapes, rng.uniform(0.5, 1.0, 3) * [big, big, 1.0]
+                              * rng.choice([-1, 1], 3)) for _ in range(6)])
+        R = D.rotation_from_quat(Y[:, 3:7])
+        F, M = hand.wrench(1.0, R, Y, model.r_G)
+        assert np.all(F[:, 2] == 0.0) and np.abs(F).max() > 0.5
+        lever = np.einsum("kij,j->ki", R, -model.r_G)  # the hand at the platform origin
+        v_h = Y[:, 7:10] + np.cross(np.einsum("kij,kj->ki", R, Y[:, 10:13]), lever)
+        assert np.all(sign * (F * v_h).sum(1) > 0)
+        np.testing.assert_allclose(M, np.cross(lever, F), atol=1e-12)
+        vec = D.state_derivative(model, 1.0, Y.T)
+        for k in range(Y.shape[0]):
+            np.testing.assert_allclose(D.state_derivative(model, 1.0, Y[k]), vec[:, k], rtol=1e-12,
+                                       atol=1e-12 * np.abs(vec[:, k]).max())
+    with pytest.raises(ValueError, match="schedule"):
+        D.PumpingHand(np.array([[1.0, 2.0, 3.0], [0.5, 2.0, 3.0]]), None, (0.0, 0.0), (10.0, 12.0))
+
+
+def test_hand_work_is_the_energy_it_adds(robot, undamped):
+    """Undamped platform pumped by the hand (yaw hold on): the total energy changes by exactly
+    the work of the hand's wrench, the integral of F . v_G + M_G . omega dt (within 0.1% of the
+    energy added); its moment is that of the force at the platform origin plus the yaw couple."""
+    prm, X_eq, rest, freqs, shapes = undamped
+    hand = _hand(robot, undamped, ((0.0, 15.0, 10.0), (3.0, 15.0, 10.0)), yaw_hold_n_m=1.0)
+    y0 = _pushed(robot, X_eq, freqs, shapes, (3.0, 3.0, 1.0))
+    t = np.linspace(0.0, 3.0, 6001)
+    res = D.integrate(robot, y0, t, rest, prm, rtol=1e-10, atol=1e-11, hand=hand)
+    model = res._model
+    E = D.energy(model, t, res.states)
+    Y = res.states
+    R = D.rotation_from_quat(Y[:, 3:7])
+    F, M = hand.wrench(t, R, Y, model.r_G)
+    lever = np.einsum("kij,j->ki", R, -model.r_G)
+    couple = M - np.cross(lever, F)
+    assert np.abs(couple[:, :2]).max() < 1e-12 and np.abs(couple[:, 2]).max() > 1e-3
+    w_world = np.einsum("kij,kj->ki", R, Y[:, 10:13])
+    power = (F * Y[:, 7:10]).sum(1) + (M * w_world).sum(1)
+    work = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * np.diff(t))])
+    added = E[-1] - E[0]
+    assert added > 1.0  # joules: the hand pumped
+    assert np.abs((E - E[0]) - work).max() < 1e-3 * added
+    summary = res.settings["hand"]
+    assert summary["work_in_j"] - summary["work_out_j"] == pytest.approx(work[-1], rel=1e-9)
+
+
+def test_pumped_planar_swing_follows_its_target_and_stays_taut(robot):
+    """A roll swing pumped from a 1 deg nudge along a target that ramps to 25 deg in 6 s: small
+    pushes (<= 6 N per axis, against 127 N of weight; a full push adds about 11 deg a cycle here)
+    make the amplitude follow the target (+-2.5 deg), the cables stay taut (all tensions > 10 N,
+    no snap above the 200 N bound), the pitch stays small, and the motion summary sees the
+    amplitude-dependent frequency and the bounce at twice it."""
+    sched = ((0.0, 0.0, 0.0), (6.0, 25.0, 0.0), (12.0, 25.0, 0.0))
+    sim = D.simulate_swing(robot, 12.0, 100.0, pushes=((0.0, (1.0, 0.0, 0.0)),), hand=sched, cycle_s=None)
+    X, t, tau = np.rad2deg(sim.truth[:, 3:]), sim.t, sim.tensions_n
+    for a in np.arange(1.0, 11.0, 1.0):
+        m = (t >= a) & (t < a + 1.0)
+        target = np.interp(a + 0.5, [0.0, 6.0, 12.0], [0.0, 25.0, 25.0])
+        assert np.ptp(X[m, 0]) / 2 == pytest.approx(target, abs=2.5), a
+    assert np.abs(X[:, 1]).max() < 1.0
+    assert tau.min() > 10.0 and tau.max() < 200.0
+    hand = sim.metadata["dynamics"]["hand"]
+    assert hand["force_max_n"] <= 6.0 * np.sqrt(2) + 1e-9 and hand["work_in_j"] > 1.0
+    ms = sim.metadata["motion_summary"]
+    assert 1.5 < ms["roll_frequency_hz"] < 1.79  # below the small-swing 1.79 Hz: the pendulum slows with amplitude
+    assert ms["vertical_frequency_hz"] == pytest.approx(2 * ms["roll_frequency_hz"], rel=0.05)  # the bounce
+
+
+def test_swing_schedule_scales_to_the_requested_amplitudes(robot, undamped):
+    hand = _hand(robot, undamped, D.SWING_HAND_SCHEDULE, amplitude_deg=(20.0, 10.0))
+    top = np.nanmax(hand.schedule[:, 1:], axis=0)
+    np.testing.assert_allclose(top, [20.0, 10.0])
+    base = np.array(D.SWING_HAND_SCHEDULE, dtype=float)
+    np.testing.assert_allclose(hand.schedule[:, 1], base[:, 1] * 20.0 / np.nanmax(base[:, 1]))
+    assert np.isnan(hand.targets(40.0)).all() and np.isfinite(hand.targets(10.0)).all()
+    with pytest.raises(ValueError, match="amplitude_deg"):
+        D.simulate_swing(robot, 0.1, 100.0, hand=None, amplitude_deg=(20.0, 10.0))
+
+
+def test_motion_summary_of_a_known_swing():
+    """A synthetic roll swing of 30 deg at 1.6 Hz with the platform origin 0.2 m below the
+    pivot: amplitude, frequencies (the bounce at twice the swing's), speeds and tensions."""
+    t = np.arange(0.0, 20.0, 0.001)
+    a, f, L = np.deg2rad(30.0), 1.6, 0.2
+    th = a * np.sin(2 * np.pi * f * t)
+    thd = a * 2 * np.pi * f * np.cos(2 * np.pi * f * t)
+    X = np.zeros((t.size, 6))
+    X[:, 1], X[:, 2], X[:, 3] = L * np.sin(th), 0.5 + L * (1 - np.cos(th)), th
+    tw = np.zeros((t.size, 6))
+    tw[:, 0], tw[:, 4] = thd, L * thd  # body frame: v_P along body y
+    tau = np.column_stack([40 + 50 * np.sin(2 * np.pi * f * t), np.full(t.size, 55.0)])
+    tau[:, 0] = np.maximum(tau[:, 0], 0.0)
+    ms = D.motion_summary(t, X, tw, tau)
+    assert ms["roll_amplitude_deg"] == pytest.approx(30.0, rel=1e-4)
+    assert ms["roll_frequency_hz"] == pytest.approx(f, abs=0.05)
+    assert ms["vertical_frequency_hz"] == pytest.approx(2 * f, abs=0.05)
+    peak = a * 2 * np.pi * f
+    assert ms["angular_rate_max_deg_s"] == pytest.approx(np.rad2deg(peak), rel=1e-4)
+    assert ms["angular_rate_mean_deg_s"] == pytest.approx(np.rad2deg(peak) * 2 / np.pi, rel=1e-3)
+    assert ms["speed_max_mps"] == pytest.approx(L * peak, rel=1e-4)
+    assert ms["tension_range_n"] == [0.0, pytest.approx(90.0, abs=1e-3)]
+    assert ms["slack_share"] == pytest.approx((np.pi - 2 * np.arcsin(0.8)) / (2 * np.pi), abs=2e-3)
+    assert 0.0 < ms["acceleration_p95_mps2"] < ms["acceleration_max_mps2"]

@@ -111,8 +111,6 @@ def cmd_simulate(args) -> int:
 
 
 def _run(args, robot, errors, streams):
-    import numpy as np
-
     from cablepose.sim.simulate import simulate
 
     dyn_kw = {}
@@ -121,18 +119,12 @@ def _run(args, robot, errors, streams):
     if args.rtol is not None:
         dyn_kw["rtol"] = args.rtol
     if args.trajectory == "swing":
-        from cablepose.sim.dynamics import SWING_PUSHES, simulate_swing
+        from cablepose.sim.dynamics import simulate_swing
 
         center = tuple(args.center_xyz_m or (0.0, 0.0, 0.5)) + (math.radians(args.center_yaw_deg),)
-        pushes = SWING_PUSHES
-        if args.swing_amplitude_deg is not None:  # scale the pushes to the requested main amplitude
-            main = np.asarray(SWING_PUSHES[1][1], dtype=float)
-            req = np.asarray(args.swing_amplitude_deg, dtype=float)
-            scale = np.divide(req, main, out=np.zeros(3), where=main != 0)
-            pushes = tuple((f, tuple(float(v) for v in np.asarray(a) * scale)) for f, a in SWING_PUSHES)
         duration = 49.0 if args.duration is None else args.duration
-        sim = simulate_swing(robot, duration, args.rate, errors, args.seed, streams, center=center, pushes=pushes,
-                             progress=not args.quiet, **dyn_kw)
+        sim = simulate_swing(robot, duration, args.rate, errors, args.seed, streams, center=center,
+                             amplitude_deg=args.swing_amplitude_deg, progress=not args.quiet, **dyn_kw)
     elif args.dynamics:
         from cablepose.sim.dynamics import simulate_driven
 
@@ -218,9 +210,9 @@ def add_parser(sub) -> None:
     d.add_argument("--center-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="swing: the equilibrium the winches are locked at (default 0 0 0.5)")
     d.add_argument("--center-yaw-deg", type=finite_float, default=0.0, help="swing: yaw of that equilibrium (default 0)")
-    d.add_argument("--swing-amplitude-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="swing: amplitudes of the first big push along the roll, pitch and yaw swing modes "
-                        "(default 25 25 5; the other pushes scale with it)")
+    d.add_argument("--swing-amplitude-deg", type=finite_float, nargs=2, default=None, metavar=("ROLL", "PITCH"),
+                   help="swing: the largest roll and pitch amplitudes the hand pumps the swing to (default 35 25; "
+                        "the whole schedule scales with them)")
     d.add_argument("--method", choices=METHODS, default=None,
                    help="scipy solve_ivp method (default LSODA)")
     d.add_argument("--rtol", type=positive_float, default=None, help="integrator relative tolerance (default 1e-8)")

@@ -18,6 +18,9 @@ Model
 - Linear viscous damping of the platform (air drag and pulley friction, lumped):
   F = -c_v v_G, M = -c_w omega.
 - Cable mass, pulley inertia and the winch servo dynamics are neglected.
+- Optionally a hand (:class:`PumpingHand`): a person pumping the swing with a small horizontal
+  force at the bottom of the platform, in phase with its motion, towards scheduled amplitudes;
+  the default free swing is excited so (``SWING_HAND_SCHEDULE``), as on the prototype.
 
 State and integration
 ---------------------
@@ -74,6 +77,12 @@ __all__ = [
     "simulate_driven",
     "swing_start",
     "swing_modes",
+    "swing_hand",
+    "PumpingHand",
+    "motion_summary",
+    "SPEC_SWING_LOG",
+    "SWING_PUSHES",
+    "SWING_HAND_SCHEDULE",
     "REGIMES",
 ]
 
@@ -256,6 +265,99 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * (K @ K)
 
 
+# ----------------------------------------------------------------------------- the hand
+
+@dataclass(frozen=True, eq=False)
+class PumpingHand:
+    """A person pumping the swing, as on the prototype: a small horizontal force at a point of
+    the platform (``point_m``, platform frame; default the platform origin P, its bottom), along
+    that point's own horizontal velocity, so that it only adds energy (or, with a negative
+    amplitude error, takes it out: the person calms the swing). The x component follows the
+    amplitude of the pitch swing, the y component that of the roll swing (a roll about x moves
+    the bottom of the platform along y, a pitch along x):
+
+        F_x = F_max tanh((A_pitch*(t) - A_pitch) / A_band) tanh(v_hx / v_0)
+        F_y = F_max tanh((A_roll*(t) - A_roll) / A_band) tanh(v_hy / v_0),  F_z = 0,
+
+    with the target amplitudes A*(t) piecewise linear in time (``schedule``: rows (t s, roll
+    deg, pitch deg), repeated every ``cycle_s``; a NaN target: hands off, no force) and the
+    amplitude the person sees estimated from the swing's phase portrait, A = sqrt(d^2 +
+    (rate / Omega)^2) (d the roll or pitch from the equilibrium, rate the body rate omega_x or
+    omega_y, Omega = 2 pi f of the linearized swing mode on that axis). Each push is small
+    (|F| <= sqrt(2) F_max, a few N against the platform's 127 N weight; at 6 N a full push adds
+    about 11 deg of roll a cycle on the prototype) and in phase with the swing, so the amplitude
+    follows a ramped target over several cycles and the swing stays on the taut branch as long
+    as the geometry allows, where an instantaneous blow along the linearized mode shapes jerks
+    the cables slack and snaps them taut again (the previous default swing reached 500 N so).
+    ``yaw_hold_n_m``: the hand also resists twisting, a moment -M_max tanh(omega_z / scale)
+    about the world z axis (the large roll swing of a symmetric platform is unstable to yaw).
+    The wrench is a smooth function of time and state (the integrators see no kinks). The
+    energy checks run without a hand (``hand=None``): the hand's work is the energy it adds.
+    """
+
+    schedule: np.ndarray  # (K, 3): t s, roll target deg, pitch target deg
+    cycle_s: float | None
+    equilibrium_rp_rad: tuple[float, float]
+    mode_omega_rad_s: tuple[float, float]  # 2 pi f of the roll and pitch swing modes
+    max_force_n: float = 6.0
+    amplitude_band_rad: float = math.radians(3.0)
+    velocity_scale_mps: float = 0.05
+    point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_hold_n_m: float = 0.0  # the largest twisting moment of the hand that holds the yaw
+    yaw_rate_scale_rad_s: float = 0.5
+
+    def __post_init__(self):
+        sch = np.asarray(self.schedule, dtype=float)
+        if sch.ndim != 2 or sch.shape[1] != 3 or sch.shape[0] < 1 or np.any(np.diff(sch[:, 0]) <= 0):
+            raise ValueError("hand schedule: expected rows (t s, roll deg, pitch deg) with increasing t")
+        if not (np.isfinite(self.max_force_n) and self.max_force_n >= 0):
+            raise ValueError(f"max_force_n must be finite and >= 0, got {self.max_force_n}")
+        object.__setattr__(self, "schedule", sch)
+        object.__setattr__(self, "_t", sch[:, 0].copy())
+        object.__setattr__(self, "_targets", np.deg2rad(sch[:, 1:]))
+
+    def targets(self, t) -> np.ndarray:
+        """Target (roll, pitch) amplitudes (rad) at times t: (..., 2); NaN where hands off."""
+        t = np.asarray(t, dtype=float)
+        tc = t if self.cycle_s is None else np.mod(t, self.cycle_s)
+        out = np.stack([np.interp(tc, self._t, self._targets[:, k]) for k in range(2)], axis=-1)
+        return out
+
+    def wrench(self, t, R: np.ndarray, Y: np.ndarray, r_G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Force (k, 3) and moment about the centre of mass (k, 3), both in the world frame, at
+        times t (scalar or (k,)), rotations R (k, 3, 3) and states Y (k, 13); r_G the centre of
+        mass in the platform frame."""
+        k = Y.shape[0]
+        target = np.broadcast_to(self.targets(t), (k, 2))
+        w = Y[:, 10:13]
+        lever = R @ (np.asarray(self.point_m) - r_G)  # (k, 3) world, from G to the hand
+        v_h = Y[:, 7:10] + _cross(np.einsum("kij,kj->ki", R, w), lever)
+        roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+        pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
+        d = np.stack([roll - self.equilibrium_rp_rad[0], pitch - self.equilibrium_rp_rad[1]], axis=-1)
+        rate = w[:, 0:2] / np.asarray(self.mode_omega_rad_s)
+        amp = np.sqrt(d * d + rate * rate)
+        err = np.where(np.isnan(target), 0.0, target - amp)
+        push = self.max_force_n * np.tanh(err / self.amplitude_band_rad)  # (k, 2): roll, pitch
+        F = np.zeros((k, 3))
+        F[:, 0] = push[:, 1] * np.tanh(v_h[:, 0] / self.velocity_scale_mps)
+        F[:, 1] = push[:, 0] * np.tanh(v_h[:, 1] / self.velocity_scale_mps)
+        M = _cross(lever, F)
+        if self.yaw_hold_n_m > 0:  # against the yaw rate (world z): the hand resists the twist
+            wz = np.einsum("kj,kj->k", R[:, 2, :], w)
+            M[:, 2] -= self.yaw_hold_n_m * np.tanh(wz / self.yaw_rate_scale_rad_s)
+        return F, M
+
+    def as_dict(self) -> dict:
+        return {"schedule_s_deg": self.schedule.tolist(), "cycle_s": self.cycle_s,
+                "max_force_n": float(self.max_force_n), "amplitude_band_deg": math.degrees(self.amplitude_band_rad),
+                "velocity_scale_mps": float(self.velocity_scale_mps),
+                "yaw_hold_n_m": float(self.yaw_hold_n_m), "yaw_rate_scale_rad_s": float(self.yaw_rate_scale_rad_s),
+                "point_m": [float(v) for v in self.point_m],
+                "equilibrium_roll_pitch_deg": [math.degrees(v) for v in self.equilibrium_rp_rad],
+                "mode_frequencies_roll_pitch_hz": [v / (2 * math.pi) for v in self.mode_omega_rad_s]}
+
+
 # ----------------------------------------------------------------------------- model
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -271,6 +373,7 @@ class _Model:
     params: CableParameters
     rest: RestLengths
     gravity: np.ndarray = field(default_factory=lambda: GRAVITY_MPS2.copy())
+    hand: "PumpingHand | None" = None  # an external push (a person's hand); None: a free platform
 
     def __post_init__(self):
         robot = self.robot
@@ -322,6 +425,10 @@ def _accelerations(model: _Model, t: float, Y: np.ndarray):
     f_cable = tau[..., None] * u  # (k, n, 3)
     F = f_cable.sum(1) + model.weight - prm.linear_damping_n_s_per_m * v
     M_world = _cross(lever_w, f_cable).sum(1)
+    if model.hand is not None:
+        F_h, M_h = model.hand.wrench(t, R, Y, model.r_G)
+        F = F + F_h
+        M_world = M_world + M_h
     M_body = (M_world[:, None, :] @ R)[:, 0] - prm.angular_damping_n_m_s * w  # R^T M
     Iw = w @ model.inertia.T
     wdot = (M_body - _cross(w, Iw)) @ model.inertia_inv.T
@@ -363,7 +470,12 @@ def _derivative_single(model: _Model, t: float, y: np.ndarray) -> np.ndarray:
     f = tau[:, None] * u
     F = f.sum(0) + model.weight - prm.linear_damping_n_s_per_m * v
     A = lever_w.T @ f  # sum_i lever_i f_i^T; the moment is its skew part
-    Mb = np.array([A[1, 2] - A[2, 1], A[2, 0] - A[0, 2], A[0, 1] - A[1, 0]]) @ R
+    Mw = np.array([A[1, 2] - A[2, 1], A[2, 0] - A[0, 2], A[0, 1] - A[1, 0]])
+    if model.hand is not None:
+        F_h, M_h = model.hand.wrench(t, R[None], y[None], model.r_G)
+        F = F + F_h[0]
+        Mw = Mw + M_h[0]
+    Mb = Mw @ R
     I = model.inertia
     Iw = I @ y[10:13]
     cw = prm.angular_damping_n_m_s
@@ -483,22 +595,37 @@ def _outputs(model: _Model, t: np.ndarray, Y: np.ndarray):
     return X, np.concatenate([w, vP_body], axis=1), tau, l0
 
 
+def _hand_summary(model: _Model, t: np.ndarray, Y: np.ndarray) -> dict:
+    """The hand's force over the sampled run and its work (J, trapezoid over the samples): the
+    power of its wrench is F . v_G + M_G . omega (world), split into energy put in and taken out."""
+    R = rotation_from_quat(Y[:, 3:7])
+    F, M = model.hand.wrench(t, R, Y, model.r_G)
+    power = (F * Y[:, 7:10]).sum(1) + (M * np.einsum("kij,kj->ki", R, Y[:, 10:13])).sum(1)
+    mag = np.linalg.norm(F, axis=1)
+    dt = np.diff(t)
+    pos, neg = np.maximum(power, 0.0), np.minimum(power, 0.0)
+    return {"force_max_n": float(mag.max()), "force_mean_n": float(mag.mean()),
+            "work_in_j": float((0.5 * (pos[1:] + pos[:-1]) * dt).sum()),
+            "work_out_j": float(-(0.5 * (neg[1:] + neg[:-1]) * dt).sum())}
+
+
 def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: CableParameters | None = None, *,
               method: str = "LSODA", rtol: float = 1e-8, atol: float | None = None, chunk_s: float = 1.0,
               max_step: float = np.inf, progress: bool = False, t_start: float | None = None,
-              impulses=()) -> DynamicsResult:
+              impulses=(), hand: PumpingHand | None = None) -> DynamicsResult:
     """Integrate the platform dynamics from state y0 at ``t_start`` (default t_eval[0]) and
     sample at ``t_eval`` (any rate: dense output).
 
     ``impulses``: pushes, each (t_s, dv_G (3, world, m/s), domega (3, body, rad/s)): an
     instantaneous change of the velocities at t_s (a blow; the pose stays continuous).
+    ``hand``: a :class:`PumpingHand` pushing the platform (None: no external force).
 
     ``atol`` default: 0.1 * rtol per state component (m, unit quaternion, m/s, rad/s).
     The run is split into chunks of ``chunk_s`` (progress bar with ``progress``); the
     quaternion is re-normalized at every chunk boundary.
     """
     params = cable_parameters(robot) if params is None else params
-    model = _Model(robot, params, rest)
+    model = _Model(robot, params, rest, hand=hand)
     t_eval = np.asarray(t_eval, dtype=float)
     if t_eval.ndim != 1 or t_eval.size == 0 or np.any(np.diff(t_eval) <= 0) or not np.all(np.isfinite(t_eval)):
         raise ValueError("t_eval: expected a non-empty, finite, strictly increasing time vector")
@@ -564,6 +691,7 @@ def integrate(robot: Robot, y0: np.ndarray, t_eval, rest: RestLengths, params: C
         "nfev": int(nfev), "njev": int(njev), "steps": int(nsteps), "wall_time_s": wall,
         "parameters": params.as_dict(), "gravity_mps2": [float(g) for g in model.gravity],
         "impulses": [[tk, *map(float, v)] for tk, v in sorted(kicks.items())],
+        "hand": None if hand is None else {**hand.as_dict(), **_hand_summary(model, t_eval, Y)},
         "state": "p_G, quaternion (w, x, y, z, normalized in use), v_G (world), omega (body)",
     }
     return DynamicsResult(t_eval, X, twist, tau, l0, Y, settings, segments, model)
@@ -683,6 +811,63 @@ def _modal_velocity(freqs: np.ndarray, shapes: np.ndarray, amplitudes_rad) -> np
     return xd[:6]
 
 
+#: The prototype's free-swing log of SPEC section 10, in the keys of :func:`motion_summary`.
+SPEC_SWING_LOG = {
+    "roll_amplitude_deg": "30-40", "pitch_amplitude_deg": "30-40", "swing_frequency_hz": "1.5-2",
+    "vertical_frequency_hz": 3.7, "speed_mean_mps": 0.41, "speed_p95_mps": 1.07, "speed_max_mps": 1.5,
+    "angular_rate_mean_deg_s": 146.0, "angular_rate_max_deg_s": 420.0, "acceleration_mps2": "6-16",
+    "tension_range_n": [2.7, 132.0], "slack": "one cable at times",
+}
+
+
+def _dominant_hz(t: np.ndarray, x: np.ndarray, band=(0.5, 10.0)) -> float:
+    """Frequency (Hz) of the largest peak of the (Hann-windowed) spectrum of x(t) in ``band``."""
+    if t.size < 16:
+        return float("nan")
+    dt = float(np.median(np.diff(t)))
+    x = np.asarray(x, dtype=float) - np.mean(x)
+    spec = np.abs(np.fft.rfft(x * np.hanning(x.size)))
+    f = np.fft.rfftfreq(x.size, dt)
+    m = (f >= band[0]) & (f <= band[1])
+    return float(f[m][np.argmax(spec[m])]) if m.any() else float("nan")
+
+
+def motion_summary(t, xyz_rpy, twist_body, tensions_n) -> dict:
+    """Statistics of a dynamic run in the terms of SPEC section 10 (``SPEC_SWING_LOG``): the
+    speed of the platform origin P (m/s) and the angular rate (deg/s), mean, p95 and peak; roll,
+    pitch and yaw ranges and their half peak-to-peak (the swing amplitude, deg); the dominant
+    frequencies of roll, pitch and the vertical position z (the bounce; spectral peak in 0.5-10
+    Hz); the acceleration of P (m/s^2, finite differences of its world velocity: p95 and peak);
+    the cable tensions (range, the share of samples with a slack cable, the largest tension)."""
+    t = np.asarray(t, dtype=float)
+    X = np.asarray(xyz_rpy, dtype=float)
+    tw = np.asarray(twist_body, dtype=float)
+    tau = np.asarray(tensions_n, dtype=float)
+    speed = np.linalg.norm(tw[:, 3:], axis=1)
+    rate = np.rad2deg(np.linalg.norm(tw[:, :3], axis=1))
+    deg = np.rad2deg(X[:, 3:])
+    R = rotation_from_rpy(X[:, 3:])
+    v_world = np.einsum("kij,kj->ki", R, tw[:, 3:])
+    acc = np.linalg.norm(np.gradient(v_world, t, axis=0), axis=1) if t.size > 2 else np.zeros(t.size)
+    out = {
+        "speed_mean_mps": float(speed.mean()), "speed_p95_mps": float(np.percentile(speed, 95)),
+        "speed_max_mps": float(speed.max()),
+        "angular_rate_mean_deg_s": float(rate.mean()), "angular_rate_p95_deg_s": float(np.percentile(rate, 95)),
+        "angular_rate_max_deg_s": float(rate.max()),
+        "acceleration_p95_mps2": float(np.percentile(acc, 95)), "acceleration_max_mps2": float(acc.max()),
+    }
+    for k, name in enumerate(("roll", "pitch", "yaw")):
+        out[f"{name}_range_deg"] = [float(deg[:, k].min()), float(deg[:, k].max())]
+        out[f"{name}_amplitude_deg"] = float(0.5 * (deg[:, k].max() - deg[:, k].min()))
+    out["roll_frequency_hz"] = _dominant_hz(t, X[:, 3])
+    out["pitch_frequency_hz"] = _dominant_hz(t, X[:, 4])
+    out["vertical_frequency_hz"] = _dominant_hz(t, X[:, 2])
+    out["tension_range_n"] = [float(tau.min()), float(tau.max())]
+    out["tension_p99_n"] = float(np.percentile(tau, 99))
+    out["slack_share"] = float((tau <= 0.0).any(axis=1).mean())
+    return out
+
+
 def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, description: dict, extra: dict):
     """A :class:`cablepose.sim.simulate.Simulation` from a dynamic run (same sensor pipeline)."""
     from cablepose.sim.simulate import Simulation, _robot_metadata, measure
@@ -695,8 +880,6 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
     valid = np.isfinite(X).all(axis=1)
     st = StaticsResult(X, tau, np.full(N, np.nan), valid, np.zeros(N, dtype=int), valid)
     in_bounds = ((tau >= robot.tension_min_n) & (tau <= robot.tension_max_n)).all(axis=1)
-    speed = np.linalg.norm(res.twist_body[:, 3:], axis=1)
-    rate = np.linalg.norm(res.twist_body[:, :3], axis=1)
     meta = {
         **_robot_metadata(robot),
         "seed": int(seed),
@@ -710,47 +893,90 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
         "tension_bounds_n": [robot.tension_min_n, robot.tension_max_n],
         "simulator": "dynamic",
         "dynamics": {**res.settings, **extra},
-        "motion_summary": {
-            "speed_mean_mps": float(speed.mean()), "speed_p95_mps": float(np.percentile(speed, 95)),
-            "speed_max_mps": float(speed.max()), "angular_rate_max_deg_s": float(np.rad2deg(rate.max())),
-            "roll_range_deg": [float(np.rad2deg(X[:, 3].min())), float(np.rad2deg(X[:, 3].max()))],
-            "pitch_range_deg": [float(np.rad2deg(X[:, 4].min())), float(np.rad2deg(X[:, 4].max()))],
-            "yaw_range_deg": [float(np.rad2deg(X[:, 5].min())), float(np.rad2deg(X[:, 5].max()))],
-            "tension_range_n": [float(tau.min()), float(tau.max())],
-        },
+        "motion_summary": motion_summary(res.t, X, res.twist_body, tau),
         **smeta,
     }
     return Simulation(res.t, X, tau, clean, Z, st, meta, twist_body=res.twist_body)
 
 
-#: The default swing (SPEC section 10: a calm start, big two-axis swings, calm): small swings
-#: from t = 0, pushes at 6, 14.5, 23.5 and 31.5 s, then a free decay; the pattern repeats every
-#: ``SWING_CYCLE_S`` on longer runs, so the motion's character does not depend on the duration.
-#: Each push is (time in the cycle in s, (roll, pitch, yaw) swing-mode amplitudes in deg). Over
-#: 49 s: roll +-25 deg, pitch +-17 deg at 1.6-2.3 Hz, speeds mean 0.31 m/s, p95 0.73, peak
-#: 1.64 m/s, angular rate mean 92 and peak 459 deg/s, a slack cable on 16% of the samples
-#: (``experiments/dynamics_integrators.py --regimes`` prints the summary).
-SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)), (6.0, (25.0, 25.0, 5.0)), (14.5, (18.0, -22.0, 3.0)),
-                (23.5, (22.0, 18.0, -4.0)), (31.5, (12.0, -12.0, 2.0)))
+#: The default swing (SPEC section 10: a calm start, big two-axis swings, calm), as people swing
+#: the prototype: nudged at t = 0 (``SWING_PUSHES``, 3 deg), then pumped by a hand at the swing's
+#: own frequency (``PumpingHand``, at most 6 N per axis) towards the target amplitudes of
+#: ``SWING_HAND_SCHEDULE`` (rows: time in the cycle s, roll deg, pitch deg; NaN: hands off, a
+#: free decay): a roll swing to +-35 deg, calmed, a pitch swing to +-25 deg, calmed, a roll swing
+#: to +-35 deg, released at 36 s. One axis at a time: on this platform a swing about both axes at
+#: once slackens a cable from about +-8 deg per axis (the tension oscillates at the sum of the two
+#: frequencies), while a planar roll swing stays taut to about +-35 deg and a pitch swing to
+#: about +-25 deg. The pattern repeats every ``SWING_CYCLE_S`` on longer runs. Over 49 s at
+#: 100 Hz (``experiments/dynamics_integrators.py --regimes``, ``motion_summary`` in the metadata;
+#: SPEC's log in brackets): roll +-36 deg at 1.53 Hz, pitch +-25.5 deg at 1.88 Hz (+-30-40 deg at
+#: 1.5-2 Hz), speed mean 0.49 m/s (0.41), p95 1.19 (1.07), peak 1.44 (1.5), angular rate mean
+#: 127 deg/s (146), peak 397 (420), tensions 0-138 N (2.7-132) with a slack cable on 3.8% of the
+#: samples (one cable slack at times), the vertical bounce at twice the swing frequency (3.0 Hz
+#: on the roll swings, 3.7 on the pitch swing; 3.7).
+SWING_PUSHES = ((0.0, (3.0, 3.0, 1.0)),)
+SWING_HAND_SCHEDULE = (
+    (0.0, 3.0, 1.0), (3.0, 3.0, 1.0), (7.0, 30.0, 1.0), (11.0, 35.0, 1.0), (13.0, 24.0, 1.0), (15.0, 6.0, 2.0),
+    (17.0, 3.0, 4.0), (20.0, 3.0, 22.0), (24.0, 3.0, 25.0), (27.0, 3.0, 6.0), (29.0, 6.0, 2.0), (33.0, 30.0, 1.0),
+    (36.0, 35.0, 1.0), (37.0, np.nan, np.nan), (49.0, np.nan, np.nan),
+)
 SWING_CYCLE_S = 49.0
+SWING_HAND_MAX_FORCE_N = 6.0
+SWING_HAND_YAW_HOLD_N_M = 1.0
+
+
+def swing_hand(robot: Robot, X_eq, freqs, shapes, schedule=SWING_HAND_SCHEDULE, cycle_s: float | None = SWING_CYCLE_S,
+               max_force_n: float = SWING_HAND_MAX_FORCE_N, yaw_hold_n_m: float = SWING_HAND_YAW_HOLD_N_M,
+               amplitude_deg=None) -> PumpingHand:
+    """The :class:`PumpingHand` of a swing about the equilibrium ``X_eq`` with swing modes
+    ``freqs``, ``shapes`` (:func:`swing_modes`): the roll and pitch mode frequencies are those
+    of the modes that rotate about body x and y. ``amplitude_deg`` (roll, pitch) rescales the
+    schedule so that its largest targets are these."""
+    sch = np.array(schedule, dtype=float)
+    if amplitude_deg is not None:
+        amp = np.asarray(amplitude_deg, dtype=float)
+        if amp.shape != (2,) or np.any(amp < 0) or not np.all(np.isfinite(amp)):
+            raise ValueError(f"amplitude_deg: expected (roll, pitch) >= 0, got {amplitude_deg!r}")
+        top = np.nanmax(sch[:, 1:], axis=0)
+        sch[:, 1:] *= np.divide(amp, top, out=np.zeros(2), where=top > 0)
+    omega = [np.nan, np.nan]
+    for f, phi in zip(freqs[:3], shapes[:3]):
+        axis = int(np.argmax(np.abs(phi[3:6])))
+        if axis < 2:
+            omega[axis] = 2 * np.pi * float(f)
+    if not np.all(np.isfinite(omega)):
+        raise DynamicsError("no swing mode about the body x or y axis at this pose; cannot pump the swing")
+    return PumpingHand(sch, cycle_s, (float(X_eq[3]), float(X_eq[4])), (omega[0], omega[1]), max_force_n=max_force_n,
+                       yaw_hold_n_m=yaw_hold_n_m)
 
 
 def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None, seed: int = 0, streams=None, *,
                    center=(0.0, 0.0, 0.5, 0.0), pushes=SWING_PUSHES, cycle_s: float | None = SWING_CYCLE_S,
-                   params: CableParameters | None = None, method: str = "LSODA", rtol: float = 1e-8,
-                   progress: bool = False):
+                   hand="default", amplitude_deg=None, params: CableParameters | None = None,
+                   method: str = "LSODA", rtol: float = 1e-8, progress: bool = False):
     """Free swing with the winches locked: rest lengths from the statics at ``center``
-    (x, y, z, yaw), the platform at that equilibrium at t = 0, and pushes ``(time s, (roll,
+    (x, y, z, yaw), the platform at that equilibrium at t = 0, pushes ``(time s, (roll,
     pitch, yaw) mode amplitudes in deg)`` that start the swing modes (an instantaneous
     velocity change along the linearized mode shapes; the response is the full nonlinear
-    model), repeated every ``cycle_s`` (None: once). A push at time 0 sets the start velocity.
-    Returns a Simulation."""
+    model), repeated every ``cycle_s`` (None: once); a push at time 0 sets the start velocity.
+    ``hand``: "default" (a :class:`PumpingHand` following ``SWING_HAND_SCHEDULE``, repeated
+    every ``cycle_s``, its largest targets rescaled to ``amplitude_deg`` (roll, pitch) if
+    given), None (no hand: the pushes alone), a schedule (rows t s, roll deg, pitch deg) or a
+    PumpingHand. Returns a Simulation."""
     _check_run(duration_s, rate_hz)
     if cycle_s is not None and not (np.isfinite(cycle_s) and cycle_s > 0):
         raise ValueError(f"cycle_s must be finite and > 0 (or None), got {cycle_s}")
     params = cable_parameters(robot) if params is None else params
     X_eq, rest, _ = _locked_at(robot, center, params)
     freqs, shapes = swing_modes(robot, X_eq, rest, params)
+    if isinstance(hand, str):
+        if hand != "default":
+            raise ValueError(f"hand: expected 'default', None, a schedule or a PumpingHand, got {hand!r}")
+        hand = swing_hand(robot, X_eq, freqs, shapes, cycle_s=cycle_s, amplitude_deg=amplitude_deg)
+    elif hand is not None and not isinstance(hand, PumpingHand):
+        hand = swing_hand(robot, X_eq, freqs, shapes, schedule=hand, cycle_s=cycle_s, amplitude_deg=amplitude_deg)
+    elif amplitude_deg is not None:
+        raise ValueError("amplitude_deg rescales the hand's schedule: give hand='default' or a schedule")
     y0 = initial_state(robot, X_eq)
     impulses = []
     cycles = 1 if cycle_s is None else int(np.ceil(duration_s / cycle_s))
@@ -765,10 +991,12 @@ def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None,
             else:
                 impulses.append((tk, dv[:3], dv[3:]))
     t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
-    res = integrate(robot, y0, t, rest, params, method=method, rtol=rtol, progress=progress, impulses=impulses)
+    res = integrate(robot, y0, t, rest, params, method=method, rtol=rtol, progress=progress, impulses=impulses,
+                    hand=hand)
     desc = {"kind": "swing", "winches": "locked", "center_xyz_yaw": [float(c) for c in center],
             "pushes_s_deg": [[float(f), [float(a) for a in amp]] for f, amp in pushes],
             "push_cycle_s": None if cycle_s is None else float(cycle_s),
+            "excitation": "pushes" if hand is None else "pumping hand (PumpingHand) after the pushes",
             "rate_hz": float(rate_hz), "duration_s": float(duration_s)}
     extra = {"mode": "locked", "swing_mode_frequencies_hz": [float(f) for f in freqs[:3]],
              "rest_lengths_m": [float(v) for v in rest.constant_m]}
@@ -836,8 +1064,8 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
       ``duration_s`` of the 3650 s path);
     - ``driven``: the eq. 18 set-points driven point to point (0.3 m/s, 1 m/s^2, 1 s stops;
       ``driven_paper_trajectory``), dynamics with driven winches: residual swings at every stop;
-    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pushed four times a cycle
-      (``SWING_PUSHES``, ``simulate_swing``), like the prototype's log of SPEC section 10.
+    - ``swing``: a free swing with the winches locked at (0, 0, 0.5 m, yaw 0), pumped by a hand
+      (``SWING_HAND_SCHEDULE``, ``simulate_swing``), like the prototype's log of SPEC section 10.
 
     ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
     ``pushes``) or, for ``driven``, ``speed_mps``, ``accel_mps2``, ``dwell_s``, ``setpoints``
