@@ -290,3 +290,25 @@ def test_fixed_lag_output_is_the_smoother_of_the_data_seen_when_the_row_leaves(r
         s = smooth_trajectory(robot, t[:end], Z[:end], rel_tol=1e-12, prior=prior, gate_probability=None)
         pos, ang = pose_errors(w.xyz_rpy[i:i + 1], s.xyz_rpy[i:i + 1])
         assert pos[0] < 2e-6 and ang[0] < 1e-5, (i, pos[0], ang[0])
+
+
+def test_a_jump_breaks_the_windows_motion_prior(robot):
+    """A 25 cm jump: the new interval's WNOA factor is beyond the motion prior's own gate, so it
+    is loosened (flag motion_break) and the window re-solved; the rows around the jump keep their
+    accuracy (before: 8-14 cm off over 20 rows, 162 rows to recover)."""
+    from cablepose.sim import faults as F
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+
+    full = paper_trajectory(rate_hz=20.24)
+    n = 800
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    J = F.jump(robot, tr, load_errors(robot, "table3_gaussian"), 1, n // 2, offset_m=(0.0, 0.0, 0.25))
+    r = run_window(robot, J.t, J.measurements)
+    assert "motion_break" in r.flags[n // 2] and "motion_break" in r.flags[n // 2 - 1]
+    e = np.linalg.norm(r.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
+    near = np.arange(n // 2 - 20, n // 2 + 20)
+    assert np.nanmax(e[near]) < 0.01
+    off = run_window(robot, J.t, J.measurements, motion_gate=False)
+    e_off = np.linalg.norm(off.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
+    assert np.nanmax(e_off[near]) > 0.05  # the gate is what keeps the jump sharp

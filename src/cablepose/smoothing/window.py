@@ -145,6 +145,7 @@ class SlidingWindow:
         damping_sigma: float | None = 0.1,
         engine: str | None = None,
         max_iterations: int = 2,
+        motion_gate: bool = True,
     ):
         if engine is None:
             engine = "chain" if chain_available() else "isam2"
@@ -154,6 +155,10 @@ class SlidingWindow:
             raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
         self.engine = engine
         self.max_iterations = int(max_iterations)
+        # chain engine, WNOA: the motion prior's own chi-square gate (p = 1e-6, 12 dof) on each new
+        # interval (an abrupt change of motion: a jump, a knock); the keys after loosened intervals
+        self.motion_gate = bool(motion_gate)
+        self.breaks: set = set()
         if not lag_s > 0:
             raise ValueError(f"lag_s: must be > 0, got {lag_s}")
         for name, v in (("psd_update_s", psd_update_s), ("psd_history_s", psd_history_s), ("alarm_chi2", alarm_chi2),
@@ -206,7 +211,9 @@ class SlidingWindow:
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
                                            _geometry_cached(self.robot), LOSSES.index(self.loss.name),
                                            self.loss.threshold, relinearize_tol=self.relinearize_tol,
-                                           max_iterations=self.max_iterations)
+                                           max_iterations=self.max_iterations,
+                                           motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
+                                           else None)
         else:
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
@@ -575,6 +582,7 @@ class SlidingWindow:
             if first:
                 self.reset()
             raise
+        self.breaks.update(eng.last_breaks)
         self._next_key += K
         Re, pe, We = eng.estimates([eng.row(k0 + j) for j in range(K)])
         Mlast = np.eye(4)
@@ -697,6 +705,12 @@ class SlidingWindow:
             return
         for _ in range(iterations):
             self._smoother.update()
+
+
+def _motion_gate_d2() -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.isf(1e-6, 12))
 
 
 def screen_channels(robot: Robot, t, Z, sensors: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -823,6 +837,11 @@ def run_window(
     Zm = Z if win.mask is None else np.where(win.mask, Z, np.nan)
     r, cost = measurement_residuals(robot, X, Zm)
     flags = np.array(["prior_only" if s is Status.PRIOR_ONLY else "" for s in status], dtype=object)
+    for k in win.breaks:  # the motion prior was loosened between these rows (an abrupt change of motion)
+        i = row_of_key.get(k)
+        for j in ((i - 1, i) if i is not None else ()):
+            if 0 <= j < N and "motion_break" not in flags[j]:
+                flags[j] = f"{flags[j]};motion_break" if flags[j] else "motion_break"
     qdesc = ""
     if win.wnoa:
         src = "given" if not win.adapt else f"from the data, {len(win.psd_history)} update(s)"

@@ -280,7 +280,7 @@ class ChainFixedLag:
 
     def __init__(self, lag_s: float, wnoa: bool, sig, is_angle, geometry, loss_code: int, loss_threshold: float,
                  *, relinearize_tol: float = 1e-3, max_iterations: int = 2, min_pivot: float = MIN_PIVOT,
-                 wildfire: float = 1e-4, capacity: int = 256):
+                 wildfire: float = 1e-4, capacity: int = 256, motion_gate_d2: float | None = None):
         if not ck.available():
             raise ValueError("the chain window needs numba (pip install 'numba>=0.59'); use engine='isam2'")
         self.lag_s = float(lag_s)
@@ -303,6 +303,11 @@ class ChainFixedLag:
         self._marg = None
         self.iterations = 0  # relinearize-and-solve cycles of the last update
         self.relinearized = 0  # states relinearized over the engine's life
+        # the motion prior's own gate (WNOA): a new interval whose whitened error at the estimate
+        # exceeds this (chi-square, 12 dof) is an abrupt change of motion; its 1/q is scaled by
+        # 12 / d2 and the window re-solved, so the new state follows its readings
+        self.motion_gate_d2 = None if motion_gate_d2 is None else float(motion_gate_d2)
+        self.last_breaks: list = []  # keys of the states after the intervals loosened by the last update
 
     def _alloc(self, C):
         s, m = self.s, self.m
@@ -487,10 +492,40 @@ class ChainFixedLag:
                 j = min(j, max(self.a, b0 - 1))
             if j < self.b:
                 self._cycles(j, self.max_iterations, self.relinearize_tol)
+            self.last_breaks = []
+            if self.motion_gate_d2 is not None and self.wnoa and rows.size:
+                ks = rows[rows > self.a]
+                broke = set()
+                for _ in range(4):  # loosen, re-solve, look again (the estimate moves with each)
+                    if not ks.size:
+                        break
+                    d2 = self._interval_d2(ks)
+                    bad = d2 > self.motion_gate_d2
+                    if not bad.any():
+                        break
+                    kb = ks[bad]
+                    self.link[kb] *= (12.0 / d2[bad])[:, None]
+                    broke.update(int(self.key0 + k - self.a) for k in kb)
+                    self._linearize_intervals(kb)
+                    self._cycles(max(self.a, int(kb.min()) - 1), max(self.max_iterations, 4), self.relinearize_tol)
+                self.last_breaks = sorted(broke)
         except Exception:
             self._recover(b0)
             raise
         self.marginalize(float(self.t[self.b - 1]) - self.lag_s)
+
+    def _interval_d2(self, ks: np.ndarray) -> np.ndarray:
+        """Whitened squared error e^T Q^-1 e of the WNOA factors into the states of rows ``ks``
+        at the current estimates."""
+        out = np.empty(ks.size)
+        z3, z2 = np.zeros((1, 1, 1)), np.zeros((1, 1))
+        d2 = np.empty(1)
+        for i, k in enumerate(ks):
+            R, p, W = self.estimates(np.array([k - 1, k]))
+            ck.wnoa_assemble_robust(np.ascontiguousarray(R), np.ascontiguousarray(p), np.ascontiguousarray(W),
+                                    self.dt[k:k + 1], self.link[k:k + 1], 0.0, z3, z3, z2, False, d2)
+            out[i] = d2[0]
+        return out
 
     def _recover(self, b0: int) -> None:
         """After a failed update: drop its new states and factorize the window again."""
