@@ -2,6 +2,7 @@
 
     python experiments/consistency.py             # full size, ~4 min on 2 cores
     python experiments/consistency.py --quick     # a few seconds-to-a-minute development run
+    python experiments/consistency.py --jobs 2    # the Monte Carlo runs on 2 processes, same numbers
     python experiments/consistency.py --robot data/robots/irma_4cable_si_design.toml --sets sli sl si --no-smoother
 
 DK (``cablepose.solvers.batch.solve_batch``): at P poses drawn from the prototype's static
@@ -27,16 +28,17 @@ import argparse
 import sys
 import time
 from collections import Counter
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from study_common import SENSOR_SETS, set_mask, static_workspace  # noqa: E402
 
 from cablepose.models.measurements import predict  # noqa: E402
+from cablepose.parallel import map_jobs, unwrap  # noqa: E402
 from cablepose.models.observability import observability  # noqa: E402
 from cablepose.models.robot import load_robot  # noqa: E402
 from cablepose.models.rotations import rotation_from_rpy  # noqa: E402
@@ -101,9 +103,9 @@ def status_text(status) -> str:
     return ", ".join(f"{k} {100 * v / len(status):.0f}%" for k, v in c.most_common(3))
 
 
-def dk_study(robot, poses, draws, errors_name, seed, progress, sets=DK_SETS):
-    """Rows: one per (set, termination)."""
-    P = len(poses)
+def dk_inputs(robot, poses, draws, errors_name, seed):
+    """(X, Z, guess) of :func:`dk_study`: the true poses repeated ``draws`` times, their noisy
+    measurements and the guesses 2 cm / 2 deg off."""
     X = np.repeat(poses, draws, axis=0)
     R = rotation_from_rpy(X[:, 3:])
     clean = predict(robot, R, X[:, :3], jacobians=False).h
@@ -118,67 +120,106 @@ def dk_study(robot, poses, draws, errors_name, seed, progress, sets=DK_SETS):
     guess = X.copy()
     guess[:, :3] += 0.02 * d / np.linalg.norm(d, axis=1, keepdims=True)
     guess[:, 3:] += np.deg2rad(2.0) * a / np.linalg.norm(a, axis=1, keepdims=True)
-    rows = []
-    jobs = [(s, term) for s in sets for term in ("A", "B3")]
-    for name, term_name in tqdm(jobs, desc=f"DK {errors_name}", disable=not progress):
-        term = set_a() if term_name == "A" else set_b(robot, 3.0)
-        res = solve_batch(robot, masked(robot, Z, name), term, guess, workers=2)
-        ok = res.ok
-        obs = observability(robot, poses, set_mask(robot, name))
-        e = tangent_error(res.xyz_rpy, X)
-        rep = nees_stats(nees(e[ok], res.covariance[ok]))
-        crb = nees_stats(nees(e[ok], np.repeat(obs.covariance, draws, axis=0)[ok]))
-        pos_ratio, ori_ratio = [], []
-        okp = ok.reshape(P, draws)
-        ep = np.linalg.norm(e[:, 3:], axis=1).reshape(P, draws)
-        eo = np.linalg.norm(e[:, :3], axis=1).reshape(P, draws)
-        for k in range(P):
-            if okp[k].sum() >= max(3, draws // 2) and not obs.rank_deficient[k]:
-                pos_ratio.append(np.sqrt(np.mean(ep[k, okp[k]] ** 2)) / obs.position_bound_m[k])
-                ori_ratio.append(np.sqrt(np.mean(eo[k, okp[k]] ** 2)) / obs.orientation_bound_rad[k])
-        rows.append({"set": name, "mode": f"dk-{term_name}", "errors": errors_name, "ok": float(ok.mean()),
-                     "pos_ratio": float(np.mean(pos_ratio)) if pos_ratio else np.nan,
-                     "ori_ratio": float(np.mean(ori_ratio)) if ori_ratio else np.nan,
-                     "rms_pos_mm": float(1e3 * np.sqrt(np.mean(ep[okp] ** 2))) if ok.any() else np.nan,
-                     "nees": rep, "nees_crb": crb, "status": status_text(res.status)})
-    return rows
+    return X, Z, guess
 
 
-def smooth_study(robot, samples, seeds, errors_name, progress, sets=SMOOTH_SETS):
+def dk_study(robot, poses, draws, errors_name, seed, progress, sets=DK_SETS, jobs=1):
+    """Rows: one per (set, termination), each solved on a pool item (``jobs`` processes)."""
+    return dk_studies(robot, poses, draws, (errors_name,), seed, progress, sets, jobs)
+
+
+def dk_studies(robot, poses, draws, errors, seed, progress, sets=DK_SETS, jobs=1):
+    """:func:`dk_study` of every error model in ``errors``, on one pool; rows in that order."""
+    inputs = {e: dk_inputs(robot, poses, draws, e, seed) for e in errors}
+    items = [(e, s, term) for e in errors for s in sets for term in ("A", "B3")]
+    fn = partial(_dk_row, robot, poses, draws, inputs, 2 if jobs <= 1 else 1)
+    return unwrap(map_jobs(fn, items, jobs=jobs, chunksize=1, progress="DK" if progress else False),
+                  labels=[f"DK {e} {s} {t}" for e, s, t in items])
+
+
+def _dk_row(robot, poses, draws, inputs, workers, item):
+    """One (errors, set, termination) of :func:`dk_studies` (a pool item). ``workers``:
+    solve_batch's threads (2 in one process, 1 per pool worker; the rows are solved
+    independently either way)."""
+    errors_name, name, term_name = item
+    X, Z, guess = inputs[errors_name]
+    P = len(poses)
+    term = set_a() if term_name == "A" else set_b(robot, 3.0)
+    res = solve_batch(robot, masked(robot, Z, name), term, guess, workers=workers)
+    ok = res.ok
+    obs = observability(robot, poses, set_mask(robot, name))
+    e = tangent_error(res.xyz_rpy, X)
+    rep = nees_stats(nees(e[ok], res.covariance[ok]))
+    crb = nees_stats(nees(e[ok], np.repeat(obs.covariance, draws, axis=0)[ok]))
+    pos_ratio, ori_ratio = [], []
+    okp = ok.reshape(P, draws)
+    ep = np.linalg.norm(e[:, 3:], axis=1).reshape(P, draws)
+    eo = np.linalg.norm(e[:, :3], axis=1).reshape(P, draws)
+    for k in range(P):
+        if okp[k].sum() >= max(3, draws // 2) and not obs.rank_deficient[k]:
+            pos_ratio.append(np.sqrt(np.mean(ep[k, okp[k]] ** 2)) / obs.position_bound_m[k])
+            ori_ratio.append(np.sqrt(np.mean(eo[k, okp[k]] ** 2)) / obs.orientation_bound_rad[k])
+    return {"set": name, "mode": f"dk-{term_name}", "errors": errors_name, "ok": float(ok.mean()),
+            "pos_ratio": float(np.mean(pos_ratio)) if pos_ratio else np.nan,
+            "ori_ratio": float(np.mean(ori_ratio)) if ori_ratio else np.nan,
+            "rms_pos_mm": float(1e3 * np.sqrt(np.mean(ep[okp] ** 2))) if ok.any() else np.nan,
+            "nees": rep, "nees_crb": crb, "status": status_text(res.status)}
+
+
+def _smooth_run(robot, tr, item):
+    """One (errors, set, seed) smoother run of :func:`smooth_studies` (a pool item)."""
     from cablepose.smoothing.smoother import smooth_trajectory
 
+    errors_name, name, seed = item
+    sim = simulate(robot, tr, load_errors(robot, errors_name), seed=seed + 1)
+    res = smooth_trajectory(robot, sim.t, masked(robot, sim.measurements, name), marginals=True)
+    ok = res.ok
+    e = tangent_error(res.xyz_rpy, sim.truth)
+    obs = observability(robot, sim.truth, set_mask(robot, name))
+    return {"nees": nees(e[ok], res.covariance[ok]), "ep": np.linalg.norm(e[ok, 3:], axis=1),
+            "eo": np.linalg.norm(e[ok, :3], axis=1), "bp": obs.position_bound_m[ok],
+            "bo": obs.orientation_bound_rad[ok], "ok": ok, "status": list(res.status), "stop": res.stop_reason}
+
+
+def smooth_study(robot, samples, seeds, errors_name, progress, sets=SMOOTH_SETS, jobs=1):
+    """Rows: one per set, over ``seeds`` smoother runs (pool items on ``jobs`` processes)."""
+    return smooth_studies(robot, samples, seeds, (errors_name,), progress, sets, jobs)
+
+
+def smooth_studies(robot, samples, seeds, errors, progress, sets=SMOOTH_SETS, jobs=1):
+    """:func:`smooth_study` of every error model in ``errors``, on one pool; rows in that order."""
     full = paper_trajectory(rate_hz=20.0)
     tr = Trajectory(full.t[:samples], full.controlled[:samples], full.description)
+    items = [(e, s, seed) for e in errors for s in sets for seed in range(seeds)]
+    runs = unwrap(map_jobs(partial(_smooth_run, robot, tr), items, jobs=jobs, chunksize=1,
+                           progress="smooth" if progress else False),
+                  labels=[f"smooth {e} {s} seed {k}" for e, s, k in items])
     rows = []
-    jobs = [(s, seed) for s in sets for seed in range(seeds)]
-    acc = {}
-    for name, seed in tqdm(jobs, desc=f"smooth {errors_name}", disable=not progress):
-        sim = simulate(robot, tr, load_errors(robot, errors_name), seed=seed + 1)
-        res = smooth_trajectory(robot, sim.t, masked(robot, sim.measurements, name), marginals=True)
-        ok = res.ok
-        e = tangent_error(res.xyz_rpy, sim.truth)
-        obs = observability(robot, sim.truth, set_mask(robot, name))
-        a = acc.setdefault(name, {"nees": [], "ep": [], "eo": [], "bp": [], "bo": [], "ok": [], "status": []})
-        a["nees"].append(nees(e[ok], res.covariance[ok]))
-        a["ep"].append(np.linalg.norm(e[ok, 3:], axis=1))
-        a["eo"].append(np.linalg.norm(e[ok, :3], axis=1))
-        a["bp"].append(obs.position_bound_m[ok])
-        a["bo"].append(obs.orientation_bound_rad[ok])
-        a["ok"].append(ok)
-        a["status"].extend(res.status)
-        a["stop"] = res.stop_reason
-    for name, a in acc.items():
-        ep, eo, bp, bo = (np.concatenate(a[k]) for k in ("ep", "eo", "bp", "bo"))
-        full_rank = np.isfinite(bp)
-        rows.append({"set": name, "mode": "smooth", "errors": errors_name, "ok": float(np.concatenate(a["ok"]).mean()),
-                     "pos_ratio": float(np.sqrt(np.mean(ep[full_rank] ** 2)) / np.sqrt(np.mean(bp[full_rank] ** 2)))
-                     if full_rank.any() else np.nan,
-                     "ori_ratio": float(np.sqrt(np.mean(eo[full_rank] ** 2)) / np.sqrt(np.mean(bo[full_rank] ** 2)))
-                     if full_rank.any() else np.nan,
-                     "rms_pos_mm": float(1e3 * np.sqrt(np.mean(ep ** 2))) if ep.size else np.nan,
-                     "nees": nees_stats(np.concatenate(a["nees"])), "nees_crb": None,
-                     "status": status_text(np.array(a["status"], dtype=object))})
+    for errors_name in errors:
+        acc = {}
+        for (e, name, _seed), run in zip(items, runs):  # in the items' order, whatever the completion order
+            if e != errors_name:
+                continue
+            a = acc.setdefault(name, {"nees": [], "ep": [], "eo": [], "bp": [], "bo": [], "ok": [], "status": []})
+            for k in ("nees", "ep", "eo", "bp", "bo", "ok"):
+                a[k].append(run[k])
+            a["status"].extend(run["status"])
+            a["stop"] = run["stop"]
+        rows += [_smooth_row(name, errors_name, a) for name, a in acc.items()]
     return rows
+
+
+def _smooth_row(name, errors_name, a) -> dict:
+    ep, eo, bp, bo = (np.concatenate(a[k]) for k in ("ep", "eo", "bp", "bo"))
+    full_rank = np.isfinite(bp)
+    return {"set": name, "mode": "smooth", "errors": errors_name, "ok": float(np.concatenate(a["ok"]).mean()),
+            "pos_ratio": float(np.sqrt(np.mean(ep[full_rank] ** 2)) / np.sqrt(np.mean(bp[full_rank] ** 2)))
+            if full_rank.any() else np.nan,
+            "ori_ratio": float(np.sqrt(np.mean(eo[full_rank] ** 2)) / np.sqrt(np.mean(bo[full_rank] ** 2)))
+            if full_rank.any() else np.nan,
+            "rms_pos_mm": float(1e3 * np.sqrt(np.mean(ep ** 2))) if ep.size else np.nan,
+            "nees": nees_stats(np.concatenate(a["nees"])), "nees_crb": None,
+            "status": status_text(np.array(a["status"], dtype=object))}
 
 
 def print_rows(rows):
@@ -209,6 +250,8 @@ def main(argv=None):
                     help=f"sensor sets (default DK: {' '.join(DK_SETS)}; smoother: {' '.join(SMOOTH_SETS)})")
     ap.add_argument("--quick", action="store_true", help="12 poses x 40 draws; 2 smoother runs of 300 samples")
     ap.add_argument("--no-smoother", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes for the Monte Carlo runs (default 1; the numbers do not depend on it)")
     args = ap.parse_args(argv)
     if args.quick:
         args.poses, args.draws, args.samples, args.seeds = 12, 40, 300, 2
@@ -219,14 +262,10 @@ def main(argv=None):
     poses = X[inside][rng.choice(inside.sum(), size=args.poses, replace=False)]
     print(f"{robot.name}; DK: {args.poses} workspace poses x {args.draws} draws; smoother: {args.seeds} runs x {args.samples} samples "
           f"of the eq. 18 path at 20 Hz")
-    rows = []
-    for err in ERRORS:
-        rows += dk_study(robot, poses, args.draws, err, args.seed, True, args.sets or DK_SETS)
+    rows = dk_studies(robot, poses, args.draws, ERRORS, args.seed, True, args.sets or DK_SETS, jobs=args.jobs)
     print_rows(rows)
     if not args.no_smoother:
-        srows = []
-        for err in ERRORS:
-            srows += smooth_study(robot, args.samples, args.seeds, err, True, args.sets or SMOOTH_SETS)
+        srows = smooth_studies(robot, args.samples, args.seeds, ERRORS, True, args.sets or SMOOTH_SETS, jobs=args.jobs)
         print_rows(srows)
     print(f"\ntotal {time.perf_counter() - t0:.1f} s")
 

@@ -3,6 +3,7 @@ well conditioned over the static workspace without hurting sli and li (issue 12,
 
     python experiments/design_study.py                 # full run, ~8 min on 2 shared cores
     python experiments/design_study.py --quick         # 40 random designs, 20 cm grid
+    python experiments/design_study.py --jobs 2        # the designs evaluated on 2 processes, same results
 
 Design space (entry points d_i and the frame stay where they are; stated ranges):
   * swivel-axis azimuth: each pulley frame rotated about the world vertical by beta_i in
@@ -38,6 +39,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +51,7 @@ from study_common import Z_RANGE_M, set_mask, static_workspace  # noqa: E402
 from cablepose.models.kinematics import cable_kinematics  # noqa: E402
 from cablepose.models.observability import observability  # noqa: E402
 from cablepose.models.robot import Robot, load_robot  # noqa: E402
+from cablepose.parallel import map_jobs, unwrap  # noqa: E402
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle  # noqa: E402
 from cablepose.sim.statics import solve_statics  # noqa: E402
 
@@ -146,6 +149,12 @@ def evaluate(robot: Robot, controlled: np.ndarray, start: np.ndarray) -> dict:
     sw = wrap_angle(sw - np.median(sw, axis=0)) if X.size else sw
     out["swivel_range_deg"] = float(np.rad2deg(np.ptp(sw, axis=0)).max()) if X.size else np.nan
     return out
+
+
+def evaluate_design(base: Robot, controlled: np.ndarray, start: np.ndarray, d: Design | None) -> dict:
+    """:func:`evaluate` of design ``d`` applied to ``base`` (``None``: ``base`` itself; a pool
+    item of :func:`map_jobs`)."""
+    return evaluate(base if d is None else apply_design(base, d), controlled, start)
 
 
 def admissible(ev: dict, ref: dict) -> bool:
@@ -280,6 +289,9 @@ def main(argv=None):
                     help="robot file of the best design (default data/robots/irma_4cable_si_design.toml; "
                          "with --quick nothing is written unless --out is given)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes for the design evaluations (default 1; the results do not depend on it; "
+                         "the local refinement is one random walk and stays sequential)")
     args = ap.parse_args(argv)
     if args.quick:
         args.designs, args.refine, args.step, args.z_step, args.check_step, args.check_z_step = 40, 5, 0.2, 0.2, 0.1, 0.1
@@ -290,9 +302,9 @@ def main(argv=None):
     print(f"prototype static workspace: {inside.sum()} poses (x, y step {args.step} m, z step {args.z_step} m) [{time.perf_counter() - t0:.1f} s]")
     rng = np.random.default_rng(args.seed)
     designs = candidates(rng, args.designs)
-    results = []
-    for d in tqdm(designs, desc="designs"):
-        results.append((d, evaluate(apply_design(base, d), C, S0)))
+    evs = unwrap(map_jobs(partial(evaluate_design, base, C, S0), designs, jobs=args.jobs, progress="designs"),
+                 labels=[d.label() for d in designs])
+    results = list(zip(designs, evs))
     ref = results[0][1]
     ok = [(d, ev) for d, ev in results[1:] if admissible(ev, ref)]
     ok.sort(key=lambda de: score(de[1], ref))
@@ -319,8 +331,7 @@ def main(argv=None):
     grid2, X2, inside2 = static_workspace(base, args.check_step, zs)
     C2, S2 = grid2[inside2], X2[inside2]
     designed = apply_design(base, best)
-    ev_ref = evaluate(base, C2, S2)
-    ev_best = evaluate(designed, C2, S2)
+    ev_ref, ev_best = unwrap(map_jobs(partial(evaluate_design, base, C2, S2), [None, best], jobs=args.jobs))
     ev_best["grid_kept"] = ev_best["at"]
     ev_ref["grid_kept"] = ev_ref["at"]
     print_table([(PROTOTYPE, ev_ref), (best, ev_best)],

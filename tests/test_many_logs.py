@@ -28,6 +28,14 @@ def test_pool_gives_the_same_tables_and_reports_a_bad_log(tmp_path, capsys):
     cap = capsys.readouterr()
     assert "bad.csv" in cap.err and "--units lengths=mm" in cap.err and "1 of 2 logs failed" in cap.err
     assert (out2 / "run2.est.csv").exists() and not (out2 / "bad.est.csv").exists()
+    # the same on the pool: the worker's error comes back with its type (exit 2, not 4)
+    out3 = tmp_path / "out3"
+    assert main(["estimate", str(bad), str(logs[2]), "--out-dir", str(out3), "--out-format", "csv", "--jobs", "2"]) == 2
+    cap = capsys.readouterr()
+    assert "bad.csv" in cap.err and "--units lengths=mm" in cap.err and "1 of 2 logs failed" in cap.err
+    assert "1 of 2 logs estimated" in cap.out
+    pd.testing.assert_frame_equal(pd.read_csv(out3 / "run2.est.csv"), pd.read_csv(out2 / "run2.est.csv"))
+    assert not (out3 / "bad.est.csv").exists()
 
 
 def test_clashing_names_and_bad_out_dir_refused_before_work(tmp_path, capsys):

@@ -371,67 +371,60 @@ def cmd_estimate(args) -> int:
     return _many(pairs, opts, argv, args.jobs, NothingSolved)
 
 
+#: Modules each --jobs worker imports once at start, by mode (numba's caches then load at the
+#: worker's first log, once: a worker estimates many logs).
+_WARM = {"dk": "cablepose.solvers.dk", "batch": "cablepose.solvers.batch", "smooth": "cablepose.smoothing.smoother",
+         "window": "cablepose.smoothing.window"}
+
+
+def _estimate_item(item) -> dict:
+    """One --jobs work item (log, out, options, argv): a module-level function, so it pickles."""
+    log_path, out_path, opts, argv = item
+    return estimate_one(log_path, out_path, opts, argv)
+
+
+def _log_size(item) -> float:
+    try:
+        return float(Path(item[0]).stat().st_size)
+    except OSError:
+        return 0.0
+
+
 def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
-    """Several logs, one table each; a log that fails is reported and the others go on."""
+    """Several logs, one table each, on :func:`cablepose.parallel.map_jobs` (``jobs`` worker
+    processes, the biggest log first); a log that fails is reported and the others go on."""
     from cablepose.cli import _bad_input_types
+    from cablepose.parallel import map_jobs
 
     opts = dict(opts, quiet=True, _pool=True)
     results, failures = [], []
     t0 = time.perf_counter()
+    items = [(lp, op, opts, argv) for lp, op in pairs]
 
-    def report(log_path, res=None, exc=None):
-        if exc is None:
+    def report(o):
+        log_path = pairs[o.index][0]
+        if o.ok:
+            res = o.value
             results.append(res)
             frac = res["solved"] / max(res["rows"], 1)
             print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
-                  f"{res['seconds']:.2f} s -> {res['out']}")
+                  f"{res['seconds']:.2f} s -> {res['out']}", flush=True)
             if res["rows"] and res["solved"] == 0:
                 failures.append((3, f"{log_path}: no row solved"))
             elif res["rows"] and frac < 0.5:
                 print(f"cablepose: warning: {log_path}: only {res['solved']} of {res['rows']} rows solved", file=sys.stderr)
         else:
-            code = 2 if isinstance(exc, _bad_input_types()) else 4
-            text = " ".join(str(exc).split()) or type(exc).__name__
-            failures.append((code, f"{log_path}: {text}"))
-            print(f"cablepose: error: {log_path}: {text}", file=sys.stderr)
+            types = _bad_input_types()  # an exception that did not pickle back is matched by name
+            bad_input = (isinstance(o.exception, types) if o.exception is not None
+                         else o.error_type in {t.__name__ for t in types})
+            code = 2 if bad_input else 4
+            failures.append((code, f"{log_path}: {o.error}"))
+            print(f"cablepose: error: {log_path}: {o.error}", file=sys.stderr, flush=True)
 
-    if jobs <= 1:
-        for log_path, out_path in pairs:
-            try:
-                report(log_path, estimate_one(log_path, out_path, opts, argv))
-            except Exception as exc:  # noqa: BLE001 - reported per log
-                report(log_path, exc=exc)
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        import os
-
-        ctx = mp.get_context("spawn")  # no fork of a process that holds GTSAM and BLAS threads
-        # one BLAS/OpenMP thread per worker process (the pool is the parallelism), unless set
-        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-        for k, v in saved.items():
-            if v is None:
-                os.environ[k] = "1"
-        try:
-            pool = ProcessPoolExecutor(max_workers=min(jobs, len(pairs)), mp_context=ctx)
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-        with pool:
-            futures = {pool.submit(estimate_one, lp, op, opts, argv): lp for lp, op in pairs}
-            try:
-                for fut in as_completed(futures):
-                    lp = futures[fut]
-                    try:
-                        report(lp, fut.result())
-                    except Exception as exc:  # noqa: BLE001 - reported per log
-                        report(lp, exc=exc)
-            except KeyboardInterrupt:
-                for f in futures:
-                    f.cancel()
-                raise
+    warm = ("pandas", "cablepose.io.logs", "cablepose.io.provenance", _WARM.get(opts.get("mode"), "cablepose.solvers.dk"))
+    map_jobs(_estimate_item, items, jobs=min(jobs, len(items)), chunksize=1,
+             cost=_log_size if jobs > 1 else None, warm=warm,
+             on_result=report)
     total = time.perf_counter() - t0
     print(f"{len(results)} of {len(pairs)} logs estimated in {total:.2f} s (jobs {jobs})")
     if failures:
