@@ -18,6 +18,9 @@ Usage (50 runs of 60 s logs: about 15 minutes on 2 shared cores without the timi
 
     .venv/bin/python experiments/calibration.py --runs 50 --duration 60 --no-timing
     .venv/bin/python experiments/calibration.py --runs 5 --regimes swing --no-timing   # quick look
+    # the delays' honesty on the swing (second stage, as in the lab's two-step procedure)
+    .venv/bin/python experiments/calibration.py --runs 20 --duration 30 --regimes quasi_static,swing \
+        --li-runs 0 --estimator-runs 0 --no-timing [--swing-amplitude-deg 60 45]
 
 Writes ``experiments/figures/calibration.png`` and ``experiments/figures/calibration.json``.
 """
@@ -52,7 +55,7 @@ def truth_draw(rng: np.random.Generator, n: int, imu_delay_s: float, swivel_dela
     return c
 
 
-def motion(robot, regime: str, duration_s: float, rate_hz: float, qs_samples: int):
+def motion(robot, regime: str, duration_s: float, rate_hz: float, qs_samples: int, swing_amplitude_deg=None):
     t0 = time.perf_counter()
     if regime == "quasi_static":
         # the whole eq. 18 raster (the workspace diversity that separates the offsets from the
@@ -67,7 +70,8 @@ def motion(robot, regime: str, duration_s: float, rate_hz: float, qs_samples: in
     else:
         from cablepose.sim.dynamics import simulate_regime
 
-        sim = simulate_regime(robot, regime, duration_s, rate_hz)
+        options = {"amplitude_deg": tuple(swing_amplitude_deg)} if regime == "swing" and swing_amplitude_deg else {}
+        sim = simulate_regime(robot, regime, duration_s, rate_hz, **options)
         t, X = sim.t, sim.truth
     ok = np.isfinite(X).all(axis=1)
     print(f"{regime}: simulated {X.shape[0]} samples ({duration_s:g} s at {rate_hz:g} Hz) in "
@@ -143,7 +147,7 @@ def stage_one_prior(robot, c_true, stage1, rng):
 
 def run_regime(robot, regime, args, rng, stage1_std=None):
     n = robot.n_cables
-    t, X = motion(robot, regime, args.duration, args.rate, args.qs_samples)
+    t, X = motion(robot, regime, args.duration, args.rate, args.qs_samples, args.swing_amplitude_deg)
     names = parameter_names(n)
     rows = {"truth": [], "value": [], "std": [], "estimated": [], "crb": [], "seconds": [], "marginal": []}
     est_errors = []
@@ -189,6 +193,8 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
             "std_over_crb": float((A["std"][e, j] / A["crb"][e, j]).mean()) if e.any() else None,
             "rms_error": float(np.sqrt(np.mean(err[e] ** 2)) * unit) if e.any() else None,
             "rms_z": float(np.sqrt(np.mean((err[e] / A["std"][e, j]) ** 2))) if e.any() else None,
+            # mean of z = (estimate - truth) / reported std: the bias in units of the reported std
+            "mean_z": float(np.mean(err[e] / A["std"][e, j])) if e.any() else None,
             # every run's marginal std at the joint solution (estimated or not) over the bound
             "marginal_std_over_crb_all_runs": float(np.mean(A["marginal"][:, j] / A["crb"][:, j])),
             "mean_marginal_std_all_runs": float(np.mean(A["marginal"][:, j]) * unit),
@@ -212,13 +218,14 @@ def print_regime(s):
     print(f"\n== {s['regime']} ({s['sensors']}, {s['samples']} samples, {s['runs']} runs, {s['stage']} stage; "
           f"median {s['seconds_per_calibration']:.2f} s per calibration)")
     print(f"{'parameter':20s} {'observable':>10s} {'cover3sd':>9s} {'std':>9s} {'CRB':>9s} {'std/CRB':>8s} "
-          f"{'rms err':>9s} {'rms z':>6s} {'marg/CRB':>8s} unit")
+          f"{'rms err':>9s} {'rms z':>6s} {'mean z':>6s} {'marg/CRB':>8s} unit")
     for p in s["parameters"]:
         def f(v, fmt):
             return format(v, fmt) if v is not None else "-"
         print(f"{p['parameter']:20s} {p['observable_fraction']:10.2f} {f(p['coverage_3std'], '9.2f')} "
               f"{f(p['mean_std'], '9.4f')} {p['mean_crb']:9.4f} {f(p['std_over_crb'], '8.2f')} "
-              f"{f(p['rms_error'], '9.4f')} {f(p['rms_z'], '6.2f')} {p['marginal_std_over_crb_all_runs']:8.2f} "
+              f"{f(p['rms_error'], '9.4f')} {f(p['rms_z'], '6.2f')} {f(p['mean_z'], '6.2f')} "
+              f"{p['marginal_std_over_crb_all_runs']:8.2f} "
               f"{p['unit']}")
     if s["estimators"]:
         print("estimator mean errors (cm / deg) over the first runs, by calibration applied:")
@@ -327,6 +334,9 @@ def main(argv=None) -> int:
                    help="second stage: observability ratio (posterior std over prior std) instead of the "
                         "package's 0.5; 1.0 = refine the first stage's values wherever the posterior std is "
                         "within the group's absolute limit")
+    p.add_argument("--swing-amplitude-deg", type=float, nargs=2, metavar=("ROLL", "PITCH"), default=None,
+                   help="swing: rescale the pumping hand's largest roll/pitch targets (default: the schedule's "
+                        "36 / 25.6 deg); e.g. 60 45 for a faster swing")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))

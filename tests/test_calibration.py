@@ -237,6 +237,127 @@ def test_calibrate_recovers_every_parameter_with_honest_std(robot, swing_case):
     assert "converged" in res.stop_reason
 
 
+def fast_swing(N: int, rate_hz: float = 100.0, seed: int = 0):
+    """A fast swing: roll 6 deg at 4 Hz and pitch 6 deg at 5 Hz, with 1 deg / 3-4 mm
+    components at 11-12 Hz (the cable-stretch modes), drifting through the workspace."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(N) / rate_hz
+    ph = rng.uniform(0, 2 * np.pi, 9)
+    X = np.empty((N, 6))
+    X[:, 0] = 0.3 * np.sin(2 * np.pi * 0.05 * t + ph[0]) + 0.003 * np.sin(2 * np.pi * 12 * t + ph[6])
+    X[:, 1] = 0.3 * np.sin(2 * np.pi * 0.07 * t + ph[1])
+    X[:, 2] = 0.6 + 0.2 * np.sin(2 * np.pi * 0.04 * t + ph[2]) + 0.004 * np.sin(2 * np.pi * 11 * t + ph[7])
+    X[:, 3] = np.deg2rad(6) * np.sin(2 * np.pi * 4.0 * t + ph[3]) + np.deg2rad(1) * np.sin(2 * np.pi * 12 * t + ph[8])
+    X[:, 4] = np.deg2rad(6) * np.sin(2 * np.pi * 5.0 * t + ph[4])
+    X[:, 5] = np.deg2rad(20) * np.sin(2 * np.pi * 0.03 * t + ph[5])
+    return t, X
+
+
+def test_delays_exact_on_a_fast_swing_without_noise(robot):
+    # noise-free readings of the exact delayed forward model: the first-order delay model with
+    # the +-80 ms stencil's attenuated rates was 1.9 ms (2.2 std) off on the AHRS delay and
+    # 0.8 ms on the swivels'; the shifted-stream model's fixed point is the exact one
+    sl = group_slices(N_CAB)
+    t, X = fast_swing(2000)
+    c = np.zeros(3 * N_CAB + 5)
+    c[sl["lengths"]] = 0.01
+    c[sl["imu"]] = np.deg2rad([0.5, -0.3, 0.8])
+    c[sl["imu_delay"]], c[sl["swivel_delay"]] = 0.010, 0.005
+    res = calibrate(robot, t, miscalibrated_measurements(robot, t, X, c))
+    cal = res.calibration
+    d = [sl["imu_delay"].start, sl["swivel_delay"].start]
+    assert cal.estimated[d].all()
+    err = np.abs(cal.value[d] - c[d])
+    assert np.all(err < 1e-4), err  # s
+    assert np.all(err < 0.1 * cal.std[d])
+    assert "converged" in res.stop_reason
+
+
+def test_delays_honest_on_a_fast_swing(robot):
+    # six noisy fast swings with known delays: every estimate within 3 reported std, no bias
+    # (mean z was +1.5 / +1.4 with the first-order model) and a z spread near 1 (was 1.7 / 1.6;
+    # the attenuated rates make the reported std slightly conservative, rms z about 0.7)
+    sl = group_slices(N_CAB)
+    d = [sl["imu_delay"].start, sl["swivel_delay"].start]
+    zs = []
+    for seed in range(6):
+        t, X = fast_swing(2000, seed=seed)
+        rng = np.random.default_rng(100 + seed)
+        c = np.zeros(3 * N_CAB + 5)
+        c[sl["lengths"]] = rng.uniform(-0.02, 0.02, N_CAB)
+        c[sl["swivels"]] = np.deg2rad(rng.uniform(-2, 2, N_CAB))
+        c[sl["imu"]] = np.deg2rad(rng.uniform(-1, 1, 3))
+        c[sl["imu_delay"]], c[sl["swivel_delay"]] = 0.010, 0.005
+        Z = miscalibrated_measurements(robot, t, X, c) + rng.normal(size=(t.size, robot.n_channels)) * robot.channel_std
+        cal = calibrate(robot, t, Z).calibration
+        assert cal.estimated[d].all()
+        zs.append((cal.value[d] - c[d]) / cal.std[d])
+    zs = np.array(zs)
+    assert np.max(np.abs(zs)) < 3.0, zs
+    assert np.all(np.abs(zs.mean(axis=0)) < 0.8), zs.mean(axis=0)
+    rms = np.sqrt(np.mean(zs ** 2, axis=0))
+    assert np.all((rms > 0.4) & (rms < 1.3)), rms
+
+
+def test_delays_not_claimed_from_rate_noise_on_the_pumped_swing(robot):
+    # the simulator's pumped free swing with locked winches: the lengths hardly move, so the
+    # common delay of the AHRS and swivels against them is seen only through the fast
+    # cable-stretch motion, which the +-80 ms stencil does not resolve; the Cramer-Rao bound at
+    # the true poses is ~10 ms on 12 s. The first-order model's information at the estimated
+    # poses (rate noise: its std halves with the stencil's width) gave 0.0 +- 4.2 ms
+    # "estimated" with relaxed limits. A delay must be unobservable or carry a std of at least
+    # 2/3 of the bound.
+    from cablepose.calibration.params import OBSERVABILITY_LIMIT
+    from cablepose.sim.dynamics import simulate_regime
+
+    sim = simulate_regime(robot, "swing", 12.0, 100.0)
+    t, X = sim.t, sim.truth
+    sl = group_slices(N_CAB)
+    c = np.zeros(3 * N_CAB + 5)
+    c[sl["imu_delay"]], c[sl["swivel_delay"]] = 0.010, 0.005
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, c), 5)
+    relaxed = {**OBSERVABILITY_LIMIT, "imu_delay": 1.0, "swivel_delay": 1.0, "ratio": 10.0}
+    cal = calibrate(robot, t, Z, limits=relaxed).calibration
+    crb = calibration_crb(robot, t, X, c)
+    for g in ("imu_delay", "swivel_delay"):
+        j = sl[g].start
+        assert not cal.estimated[j] or cal.std[j] >= crb[j] * 2 / 3, (g, cal.std[j], crb[j])
+    from cablepose.calibration.solver import STENCIL_RATIO_LIMIT
+
+    assert all(cal.info["rate_stencil_ratio"][g] < STENCIL_RATIO_LIMIT for g in ("imu_delay", "swivel_delay"))
+    assert {"imu_delay_s", "swivel_delay_s"} <= set(cal.info["held_at_prior"]) <= set(cal.unobservable)
+    # the AHRS mounting (roll and pitch axes) is still estimated, honestly, with the delays held
+    z = (cal.value - c) / cal.std
+    imu = np.arange(sl["imu"].start, sl["imu"].stop)
+    assert cal.estimated[imu[:2]].all() and np.max(np.abs(z[imu[cal.estimated[imu]]])) < 3.5
+
+
+def test_shift_delayed_streams_is_the_latency_correction(robot):
+    # the solver's shifted log and apply_calibration's correction use the same interpolation
+    from cablepose.calibration.model import shift_delayed_streams
+
+    t, X = swing(300)
+    c = true_calibration(3, delays=(0.013, -0.004))
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, c), 4)
+    Zs, shift = shift_delayed_streams(robot, t, Z, c)
+    sl = group_slices(N_CAB)
+    expect = np.zeros_like(c)
+    expect[sl["imu_delay"]], expect[sl["swivel_delay"]] = 0.013, -0.004
+    np.testing.assert_array_equal(shift, expect)
+    np.testing.assert_array_equal(Zs[:, :N_CAB], Z[:, :N_CAB])  # lengths: the time reference
+    static = c.copy()
+    static[sl["imu_delay"]] = static[sl["swivel_delay"]] = 0.0
+    cal = Calibration(N_CAB, c, np.ones_like(c), np.ones(c.size, bool), np.zeros_like(c), np.ones_like(c))
+    cal0 = Calibration(N_CAB, static, np.ones_like(c), np.ones(c.size, bool), np.zeros_like(c), np.ones_like(c))
+    np.testing.assert_array_equal(apply_calibration(robot, t, Z, cal), apply_calibration(robot, t, Zs, cal0))
+    # a reading 13 ms later lies between samples k+1 and k+2 (100 Hz)
+    k = 100
+    w = 0.3
+    a, b = Z[k + 1, 2 * N_CAB:], Z[k + 2, 2 * N_CAB:]
+    np.testing.assert_allclose(Zs[k, 2 * N_CAB:], a + w * wrap_angle(b - a), atol=1e-12)
+    assert np.isnan(Zs[-1, 2 * N_CAB:]).all() and np.isnan(Zs[0, N_CAB:2 * N_CAB]).all()
+
+
 def parameter_groups_list():
     from cablepose.calibration.params import parameter_groups
 

@@ -8,11 +8,20 @@ r = h(T, c) - z the offsets enter with +I, i.e. with -I in the error z - h):
     z_s,k = sigma(T(t_k - d_s)) + o_s       ~ sigma(T_k) - d_s dsigma/dt|_k + o_s
     z_i,k = rpy(R(t_k - d_i) R_imu)         ~ g_k - d_i dg/dt|_k,   g_k = rpy(R_k R_imu)
 
-The time offsets enter to first order through the rate of the measurement. The rates dh/dt
-are taken from the model along the current pose estimates of the whole log (central
+Here the time offsets enter to first order through the rate of the measurement. The rates
+dh/dt are taken from the model along the current pose estimates of the whole log (central
 differences of h over +-``halfwidth_s``, wrapped for angles; see :func:`stream_rates`); the
 solver holds them fixed within an iteration (their dependence on the neighbouring poses is
 second order in d and is not part of the Jacobian).
+
+The solver does not use this first-order model for the whole delay: the stencil's rate is
+attenuated on fast motion (about 7 % at 5 Hz over +-80 ms, more at the 12 Hz cable-stretch
+modes), which biased the delays by +1.5 std on a 4-5 Hz swing (issue 9; tests). It reads the
+delayed streams at t + d0, d0 the current delay estimate (:func:`shift_delayed_streams`, the
+interpolation of :func:`apply_calibration`), and linearizes only the remaining delay d - d0,
+which is zero at convergence: the fixed point is the exact delayed model's, whatever the
+rates' attenuation (it only scales the Gauss-Newton step and, to first order, makes the
+reported std conservative by the attenuation).
 
 Jacobians are w.r.t. the pose tangent [omega, v] (T -> T Exp(xi), GTSAM's retract) and w.r.t.
 the calibration tangent: additive for every entry except the mounting rotation, which is
@@ -36,6 +45,7 @@ __all__ = [
     "stream_rates",
     "calibrated_model",
     "apply_calibration",
+    "shift_delayed_streams",
     "miscalibrated_measurements",
 ]
 
@@ -179,6 +189,31 @@ def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) ->
     return out
 
 
+def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np.ndarray]:
+    """The delayed streams of a measurement matrix read at t + d (a new array), and the shift.
+
+    The swivel columns are read at t + d_s and the attitude columns at t + d_i by linear
+    interpolation between the bracketing samples (NaN where the shifted time leaves the log or
+    a bracketing reading is missing); the lengths, the time reference, are copied. Returns
+    (Z shifted (N, m), the shift as a full calibration vector: the two delays of ``cal_value``,
+    zero elsewhere). The solver's exact delayed model (:mod:`cablepose.calibration.solver`)
+    reads the log this way at the current delay estimate and linearizes only the remaining
+    delay c - shift; :func:`apply_calibration` uses the same shift.
+    """
+    n = robot.n_cables
+    sl = group_slices(n)
+    c = np.asarray(cal_value, dtype=float)
+    t = np.asarray(t, dtype=float)
+    Z = np.asarray(Z, dtype=float)
+    shift = np.zeros_like(c)
+    shift[sl["imu_delay"]] = c[sl["imu_delay"]]
+    shift[sl["swivel_delay"]] = c[sl["swivel_delay"]]
+    out = Z.copy()
+    out[:, n:2 * n] = _shift_stream(t, Z[:, n:2 * n], float(c[sl["swivel_delay"]][0]), True)
+    out[:, 2 * n:] = _shift_stream(t, Z[:, 2 * n:], float(c[sl["imu_delay"]][0]), True)
+    return out, shift
+
+
 def apply_calibration(robot: Robot, t, Z, calibration: Calibration) -> np.ndarray:
     """Correct a measurement matrix (N, m) so that it follows the nominal model (a new array).
 
@@ -196,9 +231,7 @@ def apply_calibration(robot: Robot, t, Z, calibration: Calibration) -> np.ndarra
         raise ValueError(f"measurements: expected shape ({t.size}, {robot.n_channels}), got {Z.shape}")
     sl = group_slices(n)
     c = calibration.value
-    out = Z.copy()
-    out[:, n:2 * n] = _shift_stream(t, Z[:, n:2 * n], float(c[sl["swivel_delay"]][0]), True)
-    out[:, 2 * n:] = _shift_stream(t, Z[:, 2 * n:], float(c[sl["imu_delay"]][0]), True)
+    out = shift_delayed_streams(robot, t, Z, c)[0]
     out[:, :n] = (out[:, :n] - c[sl["lengths"]]) / (1.0 + c[sl["scale"]])
     out[:, n:2 * n] = wrap_angle(out[:, n:2 * n] - c[sl["swivels"]])
     rpy = out[:, 2 * n:]

@@ -22,9 +22,18 @@ and returned with its prior value, prior std and ``estimated = False``. Only a t
 stream rates are mostly noise is held at its prior during the solve (its errors-in-variables
 correction is unreliable); the others' std then includes the effect of holding it.
 
-Time offsets enter through stream rates from central differences of the model along the
-current pose estimates (:func:`cablepose.calibration.model.stream_rates`), held fixed within an
-iteration. The motion prior of a smoother is not used: poses are free per sample, so the bound
+Time offsets: every iteration reads the delayed streams at t + d0, d0 the current delay
+estimate (:func:`cablepose.calibration.model.shift_delayed_streams`, the interpolation of
+``apply_calibration``), and linearizes only the remaining delay d - d0 through stream rates from
+central differences of the model along the current pose estimates
+(:func:`cablepose.calibration.model.stream_rates`), held fixed within the iteration. The fixed
+point (d - d0 = 0) is the exact delayed model's: the stencil's attenuation of fast motion (7 %
+at 5 Hz over +-80 ms) no longer biases the delay (it did by +1.5 std on a 4-5 Hz swing); it only
+scales the step and makes the reported std conservative by about the attenuation. A time offset
+whose information the stencil does not resolve is held at its prior and reported unobservable
+(:data:`STENCIL_RATIO_LIMIT`: its std must not fall by more than a quarter when the stencil is
+halved; information that grows as the stencil narrows is rate noise or motion faster than the
+stencil). The motion prior of a smoother is not used: poses are free per sample, so the bound
 computed here (:func:`calibration_crb`) is the bound of this estimator with free poses.
 """
 
@@ -38,6 +47,7 @@ from cablepose.calibration.model import (
     apply_calibration,
     calibrated_model,
     retract_calibration,
+    shift_delayed_streams,
     static_model,
     stream_rates,
 )
@@ -188,6 +198,36 @@ def _back_substitute(S, b, X):
 EIV_RATIO_LIMIT = 0.5
 
 
+#: A time offset is resolved by the rate stencil only where halving the stencil's width leaves
+#: its marginal std at least this fraction of the full-width std. Information from motion the
+#: stencil resolves does not depend on the width (a 5 Hz swing at +-80 ms: about 0.86);
+#: information from rate noise, whose variance grows as 1/width^2, halves the std (issue 9:
+#: the pumped swing with locked winches, 0.53: its common delay against the lengths is seen
+#: only through the fast cable-stretch motion, which the stencil does not resolve, and the
+#: estimate was 4 std wrong with a std of half the Cramer-Rao bound).
+STENCIL_RATIO_LIMIT = 0.75
+
+
+def _stencil_ratio(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, S_full) -> np.ndarray:
+    """Per requested parameter: marginal std with the rate stencil at half width over the std
+    with the full width (S_full), at the same state; 1 outside the time offsets, and where the
+    log is too coarse for a narrower stencil (one sample each side already)."""
+    out = np.ones(len(idx))
+    dt = float(np.median(np.diff(t)))
+    m = max(1, int(round(halfwidth_s / (2.0 * dt))))
+    if m < 2:
+        return out
+    grp = parameter_groups(robot.n_cables)[idx]
+    d = np.flatnonzero(np.isin(grp, ("imu_delay", "swivel_delay")))
+    if d.size == 0:
+        return out
+    S_half = _information(robot, t, Z, R, p, c, use, halfwidth_s / 2.0, idx, prior, loss_k)[0]
+    var_full = np.diag(_safe_inverse(S_full))[d]
+    var_half = np.diag(_safe_inverse(S_half))[d]
+    out[d] = np.sqrt(np.clip(var_half, 0.0, None) / np.where(var_full > 0, var_full, np.inf))
+    return out
+
+
 def _clamp_eiv(K: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The errors-in-variables correction K limited, and each time offset's noise ratio.
 
@@ -284,7 +324,8 @@ def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, eiv
     of the parameters ``idx`` at the current state, the gradient b of the cost w.r.t. them,
     and the time offsets' rate-noise ratios. -S^-1 b is the joint Gauss-Newton step."""
     rates = _rates(robot, t, R, p, c, use, halfwidth_s)
-    e, mask, Jp, Jc, _ = _residuals(robot, t, Z, R, p, c, use, rates, True)
+    Zs, shift = shift_delayed_streams(robot, t, Z, c)
+    e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
     w = _huber(e, loss_k)[1] * mask
     Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
     S, b, _ = _reduce(Hinv, Hpc, gp, Hcc, gc)
@@ -294,16 +335,17 @@ def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, eiv
     if eiv:
         K, ratio = _clamp_eiv(_eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s), S)
         S = S - K
-        b = b - K @ c[idx]
+        b = b - K @ (c - shift)[idx]
     return S, b, ratio
 
 
-def _total_cost(e, mask, c, prior, idx, loss_k, K=None):
+def _total_cost(e, mask, c, prior, idx, loss_k, K=None, shift=None):
     data = float(_huber(e, loss_k)[0][mask].sum())
     dz = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx]
     out = data + 0.5 * float(dz @ dz)
     if K is not None:
-        out -= 0.5 * float(c[idx] @ K @ c[idx])
+        u = (c if shift is None else c - shift)[idx]
+        out -= 0.5 * float(u @ K @ u)
     return out
 
 
@@ -323,14 +365,17 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
     hs = None
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
         rates = _rates(robot, t, R, p, c, use, halfwidth_s, hs)
-        e, mask, Jp, Jc, _ = _residuals(robot, t, Z, R, p, c, use, rates, True)
+        # exact delayed model: the delayed streams read at t + (current delay), only the
+        # remaining delay c - shift linearized through the rates (see the module docstring)
+        Zs, shift = shift_delayed_streams(robot, t, Z, c)
+        e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
         w = _huber(e, loss_k)[1] * mask
         Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
         S, b, X = _reduce(Hinv, Hpc, gp, Hcc, gc)
         K = _clamp_eiv(_eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s), S + pinfo)[0]
         del Jp, Jc
-        cost = _total_cost(e, mask, c, prior, idx, loss_k, K)
-        pgrad = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx] ** 2 - K @ c[idx]
+        cost = _total_cost(e, mask, c, prior, idx, loss_k, K, shift)
+        pgrad = (c[idx] - prior.prior_value[idx]) / prior.prior_std[idx] ** 2 - K @ (c - shift)[idx]
         S = S + pinfo - K
         dc, dp = _back_substitute(S, b + pgrad, X)
         dp[~use] = 0.0
@@ -341,8 +386,8 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             delta[idx] = step * dc
             c_new = retract_calibration(c, n, delta)
             R_new, p_new = retract(R, p, step * dp)
-            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Z, R_new, p_new, c_new, use, rates, False)
-            cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K)
+            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Zs, R_new, p_new, c_new - shift, use, rates, False)
+            cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K, shift)
             if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
                 break
@@ -467,9 +512,11 @@ def calibrate(
 
     # Rounds. (1) Solve the static parameters, the time offsets held at the prior (a start
     # where the poses, and so the stream rates, are right). (2) At that solution the joint
-    # information of every requested parameter gives each time offset's rate-noise ratio; a
-    # time offset whose rates are mostly noise (ratio above EIV_RATIO_LIMIT) is held at its
-    # prior from then on (set H): its errors-in-variables correction is clamped, so a free
+    # information of every requested parameter gives each time offset's rate-noise ratio and
+    # its stencil ratio (std with the rate stencil at half width over the full width's); a
+    # time offset whose rates are mostly noise (ratio above EIV_RATIO_LIMIT), or whose
+    # information the stencil does not resolve (stencil ratio below STENCIL_RATIO_LIMIT), is
+    # held at its prior from then on (set H): its errors-in-variables correction is clamped, so a free
     # estimate of it would be biased and would bias the others. (3) Every other requested
     # parameter is solved jointly. A parameter that the data determine poorly is marginalized
     # (free, with its prior), never held at its prior value: holding it would bias the others
@@ -488,6 +535,7 @@ def calibrate(
     limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
     cov_all = np.zeros((all_idx.size, all_idx.size))
     ratio = np.zeros(all_idx.size)
+    stencil = np.ones(all_idx.size)
     S_all = b_all = None
     for rounds in range(1, int(delay.sum()) + 3):  # noqa: B007 - the count is returned
         idx = np.flatnonzero(free)
@@ -499,8 +547,9 @@ def calibrate(
         if not all_idx.size:
             break
         S_all, b_all, ratio = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k)
+        stencil = _stencil_ratio(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k, S_all)
         noisy_rates = np.zeros(c.size, dtype=bool)
-        noisy_rates[all_idx] = delay[all_idx] & ~(ratio <= EIV_RATIO_LIMIT)
+        noisy_rates[all_idx] = delay[all_idx] & ~((ratio <= EIV_RATIO_LIMIT) & (stencil >= STENCIL_RATIO_LIMIT))
         if rounds == 1:
             held = asked & noisy_rates
         else:
@@ -549,6 +598,10 @@ def calibrate(
             "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate",
             "rate_noise_ratio": {grp[j]: float(r) for j, r in zip(all_idx, ratio) if grp[j].endswith("_delay")},
             "rate_noise_ratio_limit": EIV_RATIO_LIMIT,
+            # marginal std with the rate stencil at half width over the full width's: below the
+            # limit the information is rate noise or motion faster than the stencil resolves
+            "rate_stencil_ratio": {grp[j]: float(r) for j, r in zip(all_idx, stencil) if grp[j].endswith("_delay")},
+            "rate_stencil_ratio_limit": STENCIL_RATIO_LIMIT,
             # every requested parameter's marginal std at the joint solution (SI), beside the
             # limit it was compared with: how far an unobservable one is from being estimated
             "marginal_std": {names[j]: float(s_) for j, s_ in zip(all_idx, std)},
