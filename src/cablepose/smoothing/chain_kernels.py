@@ -501,41 +501,53 @@ if numba is not None:
                     Jw[6 + i, 6 + c] = 0.0
                 Jw[i, 6 + i] = -c11 * h
                 Jw[6 + i, 6 + i] = -c21 * h - c22
-            # H = Jw^T Jw and gl = -Jw^T ew over the nonzero rows of each column group
-            for a in range(24):
+            # H = Jw^T Jw and gl = -Jw^T ew over the nonzero rows of each column group: pose columns
+            # (0-5, 12-17) use all 12 rows, twist_k columns (6-11) rows i and 6+i, twist_k+1 columns
+            # (18-23) the bottom rows 6-11
+            for ia in range(12):
+                a = ia if ia < 6 else ia + 6
                 ga = 0.0
-                if 6 <= a < 12:  # rows a-6 and a
-                    i = a - 6
-                    ga = Jw[i, a] * ew[i] + Jw[6 + i, a] * ew[6 + i]
-                elif a >= 18:
-                    for r in range(6, 12):
-                        ga += Jw[r, a] * ew[r]
-                else:
-                    for r in range(12):
-                        ga += Jw[r, a] * ew[r]
+                for r in range(12):
+                    ga += Jw[r, a] * ew[r]
                 gl[a] = -ga
-                for b_ in range(a, 24):
-                    if 6 <= a < 12 and 6 <= b_ < 12:
-                        acc = Jw[a - 6, a] * Jw[a - 6, b_] + Jw[a, a] * Jw[a, b_] if a == b_ else 0.0
-                    elif 6 <= a < 12:
-                        i = a - 6
-                        if b_ >= 18:
-                            acc = Jw[6 + i, a] * Jw[6 + i, b_]
-                        else:
-                            acc = Jw[i, a] * Jw[i, b_] + Jw[6 + i, a] * Jw[6 + i, b_]
-                    elif 6 <= b_ < 12:
-                        i = b_ - 6
-                        acc = Jw[i, a] * Jw[i, b_] + Jw[6 + i, a] * Jw[6 + i, b_]
-                    elif a >= 18 or b_ >= 18:
-                        acc = 0.0
-                        for r in range(6, 12):
-                            acc += Jw[r, a] * Jw[r, b_]
-                    else:
-                        acc = 0.0
-                        for r in range(12):
-                            acc += Jw[r, a] * Jw[r, b_]
+                for ib in range(ia, 12):
+                    b_ = ib if ib < 6 else ib + 6
+                    acc = 0.0
+                    for r in range(12):
+                        acc += Jw[r, a] * Jw[r, b_]
                     H[a, b_] = acc
                     H[b_, a] = acc
+                for i2 in range(6):
+                    b_ = 6 + i2
+                    acc = Jw[i2, a] * Jw[i2, b_] + Jw[6 + i2, a] * Jw[6 + i2, b_]
+                    H[a, b_] = acc
+                    H[b_, a] = acc
+                    b_ = 18 + i2
+                    acc = 0.0
+                    for r in range(6, 12):
+                        acc += Jw[r, a] * Jw[r, b_]
+                    H[a, b_] = acc
+                    H[b_, a] = acc
+            for i2 in range(6):
+                a = 6 + i2
+                gl[a] = -(Jw[i2, a] * ew[i2] + Jw[6 + i2, a] * ew[6 + i2])
+                a2 = 18 + i2
+                ga = 0.0
+                for r in range(6, 12):
+                    ga += Jw[r, a2] * ew[r]
+                gl[a2] = -ga
+                for j2 in range(6):
+                    H[a, 6 + j2] = (Jw[i2, a] * Jw[i2, a] + Jw[6 + i2, a] * Jw[6 + i2, a]) if i2 == j2 else 0.0
+                    acc = Jw[6 + i2, a] * Jw[6 + i2, 18 + j2]  # the top rows of the twist_k+1 columns are 0
+                    H[a, 18 + j2] = acc
+                    H[18 + j2, a] = acc
+                for j2 in range(i2, 6):
+                    b_ = 18 + j2
+                    acc = 0.0
+                    for r in range(6, 12):
+                        acc += Jw[r, a2] * Jw[r, b_]
+                    H[a2, b_] = acc
+                    H[b_, a2] = acc
             for a in range(12):
                 g[k, a] += rw * gl[a]
                 g[k + 1, a] += rw * gl[12 + a]
