@@ -755,14 +755,16 @@ def estimate_wnoa_psd(
         inside = (tk >= t0) & (tk < t1)
         return PsdSegment(float(t0), float(tk[inside][-1]), qv, int(inside.sum()), at_bound)
 
-    def fit(block, nb, upper=False):
-        """Maximum likelihood per (group, block) or, with ``upper``, the upper confidence bound
-        (only for the q returned: the robust reweighting iterates on the maximum likelihood)."""
-        start = np.stack([np.stack([tg[g][:, block == b].sum(axis=1) for b in range(nb)], axis=1).argmin(axis=0)
-                          for g in range(G)])  # (G, nb) grid index of the best value
-        logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
-        floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
-        logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
+    def fit(block, nb, upper=False, logq=None):
+        """Maximum likelihood per (group, block) (from ``logq`` when given, e.g. the previous
+        call's) or, with ``upper``, the upper confidence bound (only for the q returned: the
+        robust reweighting iterates on the maximum likelihood)."""
+        if logq is None:
+            start = np.stack([np.stack([tg[g][:, block == b].sum(axis=1) for b in range(nb)], axis=1).argmin(axis=0)
+                              for g in range(G)])  # (G, nb) grid index of the best value
+            logq = _refine(win, groups, block, nb, log_grid, start, iters=12)
+            floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
+            logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
         if upper and confidence is not None:
             from scipy.stats import chi2 as _chi2
 
@@ -788,7 +790,7 @@ def estimate_wnoa_psd(
             win, tg = evidence_table(r / weights)
             logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
     if confidence is not None:
-        logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1, upper=True)
+        logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1, upper=True, logq=logq1)
     single = (segment(0, win.W, logq1[:, 0], q1[:, 0]),)
     if segments == "single" or tk[-1] - tk[0] < 2 * min_segment_s:
         return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi))

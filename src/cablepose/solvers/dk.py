@@ -219,14 +219,7 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
     if code <= 4:
         status = STATUS_BY_CODE[code]
         pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else pose
-        d = cov.diagonal()
-        if not (math.sqrt(d[3] + d[4] + d[5]) <= termination.max_position_std_m
-                and math.sqrt(d[0] + d[1] + d[2]) <= termination.max_rotation_std_rad):
-            return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
-                            cov, cond, used, _poorly_message(cov, status))
-        if not covariance:
-            cov = np.full((6, 6), np.nan)
-        return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
+        return _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance)
     if code == 5:
         return _failed(Status.MAX_ITERATIONS, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
     if code == 6:
@@ -240,6 +233,20 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
                        f"position {p} left the {termination.max_position_m:g} m bound")
     return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
                    f"indeterminate linear system (condition number {cond:.3g})")
+
+
+def _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance) -> DKResult:
+    """The result of a solve that stopped on an ITC: ``poorly_determined`` when the 3-std bound of
+    its covariance leaves the termination's accuracy limits, else ``status`` (covariance NaN
+    unless requested)."""
+    d = cov.diagonal()
+    if not (math.sqrt(d[3] + d[4] + d[5]) <= termination.max_position_std_m
+            and math.sqrt(d[0] + d[1] + d[2]) <= termination.max_rotation_std_rad):
+        return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
+                        cov, cond, used, _poorly_message(cov, status))
+    if not covariance:
+        cov = np.full((6, 6), np.nan)
+    return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
 
 
 def solve_sample(
@@ -338,14 +345,7 @@ def solve_sample(
             if not status.ok:
                 return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
             cov = whitened_covariance(Jw)
-            d = cov.diagonal()
-            if not (math.sqrt(d[3] + d[4] + d[5]) <= termination.max_position_std_m
-                    and math.sqrt(d[0] + d[1] + d[2]) <= termination.max_rotation_std_rad):
-                return DKResult(Status.POORLY_DETERMINED, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step,
-                                cov, cond, used, _poorly_message(cov, status))
-            if not covariance:
-                cov = np.full((6, 6), np.nan)
-            return DKResult(status, k, pose, xyz_rpy_from_pose(pose), r, cost, grad_norm, step, cov, cond, used)
+            return _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance)
         try:
             if grouping == "jacobian" and not loss.active:
                 # the shared model's Jacobian as one GTSAM linear factor: the same Gauss-Newton

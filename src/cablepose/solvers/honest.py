@@ -60,6 +60,19 @@ def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sig
     return J
 
 
+def _updated_factors(f: np.ndarray, e2: np.ndarray, min_rows: int) -> tuple[np.ndarray, bool]:
+    """One fixed-point step of the per-channel factors: f_j sqrt(median(e2_j) / median(chi2_1))
+    over the channel's finite leverage-corrected squared residuals e2 (N, m), for channels with at
+    least ``min_rows`` of them; and whether the factors moved by less than 0.1%."""
+    new = f.copy()
+    for j in range(f.size):
+        v = e2[:, j]
+        v = v[np.isfinite(v)]
+        if v.size >= min_rows:
+            new[j] = f[j] * float(np.sqrt(np.median(v) / MEDIAN_CHI2_1))
+    return new, bool(np.allclose(new, f, rtol=1e-3))
+
+
 def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, ok: np.ndarray,
                      min_rows: int = MIN_ROWS, iterations: int = 1, kernel: str | None = None) -> np.ndarray:
     """(m,) robust a-posteriori std factors s_j >= 1 of the channels (module docstring), from the
@@ -96,14 +109,7 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
                 e2, code = leverage.leverage_residual_rows(robot, Xr, rr, 1.0 / (sigma * f))
                 if code.any():  # a singular normal matrix: the reference decides (it gives up)
                     return variance_factors(robot, X, r, ok, min_rows, iterations, kernel="numpy")
-                new = f.copy()
-                for j in range(m):
-                    v = e2[:, j]
-                    v = v[np.isfinite(v)]
-                    if v.size >= min_rows:
-                        new[j] = f[j] * float(np.sqrt(np.median(v) / MEDIAN_CHI2_1))
-                done = np.allclose(new, f, rtol=1e-3)
-                f = new
+                f, done = _updated_factors(f, e2, min_rows)
                 if done:
                     break
             return np.maximum(1.0, f)
@@ -125,14 +131,7 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
         h = np.einsum("nki,nij,nkj->nk", Jw, Hi, Jw)
         with np.errstate(invalid="ignore", divide="ignore"):
             e2 = np.where(u & (h < 0.999), e * e / (1.0 - h), np.nan)  # a channel the fit passes through: no information
-        new = f.copy()
-        for j in range(m):
-            v = e2[:, j]
-            v = v[np.isfinite(v)]
-            if v.size >= min_rows:
-                new[j] = f[j] * float(np.sqrt(np.median(v) / MEDIAN_CHI2_1))
-        done = np.allclose(new, f, rtol=1e-3)
-        f = new
+        f, done = _updated_factors(f, e2, min_rows)
         if done:
             break
     out = np.maximum(1.0, f)

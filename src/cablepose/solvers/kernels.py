@@ -168,6 +168,49 @@ if numba is not None:
         return h, J, valid
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def retract_candidate(R, p, dxi, Wm, W2, dR, dp, pnew, R2):
+        """GTSAM's retract T Exp(dxi) (lie.retract) of (R, p) into (R2, pnew), not committed;
+        returns (every entry finite, |pnew|^2). Wm, W2, dR, dp: workspace (3, 3) x 3 and (3,)."""
+        w0, w1, w2 = dxi[0], dxi[1], dxi[2]
+        theta = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if theta < 1e-4:
+            cA = 1.0 - theta ** 2 / 6.0
+            cB = 0.5 - theta ** 2 / 24.0
+            cC = 1.0 / 6.0 - theta ** 2 / 120.0
+        else:
+            t2 = theta * theta
+            cA = np.sin(theta) / theta
+            cB = (1.0 - np.cos(theta)) / t2
+            cC = (theta - np.sin(theta)) / (t2 * theta)
+        # W = [w]x, W2 = W @ W, dR = I + A W + B W2, V = I + B W + C W2
+        Wm[0, 0], Wm[0, 1], Wm[0, 2] = 0.0, -w2, w1
+        Wm[1, 0], Wm[1, 1], Wm[1, 2] = w2, 0.0, -w0
+        Wm[2, 0], Wm[2, 1], Wm[2, 2] = -w1, w0, 0.0
+        for a in range(3):
+            for b in range(3):
+                W2[a, b] = Wm[a, 0] * Wm[0, b] + Wm[a, 1] * Wm[1, b] + Wm[a, 2] * Wm[2, b]
+        for a in range(3):
+            acc = 0.0
+            for b in range(3):
+                eye = 1.0 if a == b else 0.0
+                dR[a, b] = eye + cA * Wm[a, b] + cB * W2[a, b]
+                acc += (eye + cB * Wm[a, b] + cC * W2[a, b]) * dxi[3 + b]
+            dp[a] = acc
+        finite = True
+        pn = 0.0
+        for a in range(3):
+            pa = p[a] + (R[a, 0] * dp[0] + R[a, 1] * dp[1] + R[a, 2] * dp[2])
+            pnew[a] = pa
+            for b in range(3):
+                R2[a, b] = R[a, 0] * dR[0, b] + R[a, 1] * dR[1, b] + R[a, 2] * dR[2, b]
+                if not np.isfinite(R2[a, b]):
+                    finite = False
+            if not np.isfinite(pa):
+                finite = False
+            pn += pa * pa
+        return finite, pn
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     def inverse(H, Hi, W):
         """H^-1 by Gauss-Jordan with partial pivoting (workspace W (6, 12)); NaN when singular."""
         for i in range(6):
@@ -422,43 +465,7 @@ if numba is not None:
                     for b in range(6):
                         acc += Hi[a, b] * grad[b]
                     dxi[a] = -acc
-                w0, w1, w2 = dxi[0], dxi[1], dxi[2]
-                theta = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-                if theta < 1e-4:
-                    cA = 1.0 - theta ** 2 / 6.0
-                    cB = 0.5 - theta ** 2 / 24.0
-                    cC = 1.0 / 6.0 - theta ** 2 / 120.0
-                else:
-                    t2 = theta * theta
-                    cA = np.sin(theta) / theta
-                    cB = (1.0 - np.cos(theta)) / t2
-                    cC = (theta - np.sin(theta)) / (t2 * theta)
-                # W = [w]x, W2 = W @ W, dR = I + A W + B W2, V = I + B W + C W2
-                Wm[0, 0], Wm[0, 1], Wm[0, 2] = 0.0, -w2, w1
-                Wm[1, 0], Wm[1, 1], Wm[1, 2] = w2, 0.0, -w0
-                Wm[2, 0], Wm[2, 1], Wm[2, 2] = -w1, w0, 0.0
-                for a in range(3):
-                    for b in range(3):
-                        W2[a, b] = Wm[a, 0] * Wm[0, b] + Wm[a, 1] * Wm[1, b] + Wm[a, 2] * Wm[2, b]
-                for a in range(3):
-                    acc = 0.0
-                    for b in range(3):
-                        eye = 1.0 if a == b else 0.0
-                        dR[a, b] = eye + cA * Wm[a, b] + cB * W2[a, b]
-                        acc += (eye + cB * Wm[a, b] + cC * W2[a, b]) * dxi[3 + b]
-                    dp[a] = acc
-                finite = True
-                pn = 0.0
-                for a in range(3):
-                    pa = p[a] + (R[a, 0] * dp[0] + R[a, 1] * dp[1] + R[a, 2] * dp[2])
-                    pnew[a] = pa
-                    for b in range(3):
-                        R2[a, b] = R[a, 0] * dR[0, b] + R[a, 1] * dR[1, b] + R[a, 2] * dR[2, b]
-                        if not np.isfinite(R2[a, b]):
-                            finite = False
-                    if not np.isfinite(pa):
-                        finite = False
-                    pn += pa * pa
+                finite, pn = retract_candidate(R, p, dxi, Wm, W2, dR, dp, pnew, R2)
                 for a in range(3):
                     p[a] = pnew[a]
                     for b in range(3):
@@ -659,42 +666,7 @@ if numba is not None:
             if not np.isfinite(sq):
                 return 12, k, r, cost, grad_norm, step, cond, cov, R, p
             # GTSAM's retract T Exp(dxi) (lie.retract)
-            w0, w1, w2 = dxi[0], dxi[1], dxi[2]
-            theta = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            if theta < 1e-4:
-                cA = 1.0 - theta ** 2 / 6.0
-                cB = 0.5 - theta ** 2 / 24.0
-                cC = 1.0 / 6.0 - theta ** 2 / 120.0
-            else:
-                t2 = theta * theta
-                cA = np.sin(theta) / theta
-                cB = (1.0 - np.cos(theta)) / t2
-                cC = (theta - np.sin(theta)) / (t2 * theta)
-            Wm[0, 0], Wm[0, 1], Wm[0, 2] = 0.0, -w2, w1
-            Wm[1, 0], Wm[1, 1], Wm[1, 2] = w2, 0.0, -w0
-            Wm[2, 0], Wm[2, 1], Wm[2, 2] = -w1, w0, 0.0
-            for a in range(3):
-                for b in range(3):
-                    W2[a, b] = Wm[a, 0] * Wm[0, b] + Wm[a, 1] * Wm[1, b] + Wm[a, 2] * Wm[2, b]
-            for a in range(3):
-                acc = 0.0
-                for b in range(3):
-                    eye = 1.0 if a == b else 0.0
-                    dR[a, b] = eye + cA * Wm[a, b] + cB * W2[a, b]
-                    acc += (eye + cB * Wm[a, b] + cC * W2[a, b]) * dxi[3 + b]
-                dp[a] = acc
-            ok = True
-            pn = 0.0
-            for a in range(3):
-                pa = p[a] + (R[a, 0] * dp[0] + R[a, 1] * dp[1] + R[a, 2] * dp[2])
-                pnew[a] = pa
-                for b in range(3):
-                    R2[a, b] = R[a, 0] * dR[0, b] + R[a, 1] * dR[1, b] + R[a, 2] * dR[2, b]
-                    if not np.isfinite(R2[a, b]):
-                        ok = False
-                if not np.isfinite(pa):
-                    ok = False
-                pn += pa * pa
+            ok, pn = retract_candidate(R, p, dxi, Wm, W2, dR, dp, pnew, R2)
             k += 1
             step = np.sqrt(sq)
             if not (ok and np.sqrt(pn) <= max_position_m):
