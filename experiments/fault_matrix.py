@@ -16,12 +16,19 @@ process, so a crash in one run is recorded and the benchmark goes on). Per case 
 - ``fault err``: mean / max position error (cm) of the faulty rows that carry a pose;
 - ``3-std cover``: share of the faulty rows with a pose whose x, y, z errors are all inside 3 reported
   std (issue 7: >= 95% on a 50 s gap; the gap is centred on a corner of the path);
-- ``untouched ratio``: mean position error of the rows the fault did not touch, over the clean run's
-  mean on the same rows (target <= 1.10);
+- ``untouched ratio``: mean position error of the rows the fault did not touch, over the reference
+  run's mean on the same rows (target <= 1.10);
 - ``recover``: after each event (a spike, the jump, the end of a stuck/dead run, the end of the gap),
-  the number of rows until the error is back within 1 mm of the clean run's error on 3 consecutive
-  rows (median / max over events); ``before`` counts the rows before the event that are off by more
-  than that (smoothers smear backwards);
+  the number of rows until the error is back to at most 1 mm above the reference run's error on 3
+  consecutive rows (median / max over events); ``before`` counts the rows before the event that are
+  worse than that (smoothers smear backwards). A row better than the reference is not damage.
+
+The reference run is the clean log's estimate in the same mode, except for the jump: the platform
+really is 25 cm elsewhere after it, and realistic errors depend on the pose, so the clean run's
+errors after row N/2 are those of another path (per-sample DK, which cannot be affected by the
+jump, was 22 rows "unrecovered" against it). The jump's reference is the same mode run on the
+jumped log cut in two at the jump (the estimator that knows about the jump); ``untouched ratio
+(clean)`` in the jump's message line gives the ratio against the clean run as well.
 - ``ok > 5cm/5deg``: rows with a solution status more than 5 cm or 5 deg from the truth (the
   "confident wrong answer"; target 0), and in brackets those of them with empty ``flags``;
 - ``first flag``: for persistent faults (stuck, dead, slip), seconds from the fault's start to the
@@ -101,8 +108,8 @@ def _flags(frame):
 
 
 def _recovery(err, ref, events, n):
-    """Rows after / before each event until |err - ref| <= tol on 3 consecutive rows."""
-    bad = ~(np.abs(err - ref) <= TOL_RECOVER_M)  # NaN counts as not recovered
+    """Rows after / before each event until err <= ref + tol on 3 consecutive rows."""
+    bad = ~(err - ref <= TOL_RECOVER_M)  # NaN counts as not recovered
     after, before = [], []
     for a, b in events:
         k = b
@@ -198,6 +205,23 @@ def build_cases(robot, sim, traj, errors, seed, which):
     if which:
         cases = {k: v for k, v in cases.items() if k in which}
     return cases
+
+
+def split_reference(robot, tdir, fault, truth, tensions, meta, mode, sensors, run):
+    """The jump case's reference: ``mode`` run on the jumped log cut in two at the jump row (the
+    two halves estimated independently), rows concatenated; None if a half fails."""
+    import pandas as pd
+
+    row = fault.events[0][0]
+    frames = []
+    for tag, sl in (("jump_ref_a", slice(0, row)), ("jump_ref_b", slice(row, None))):
+        path = tdir / f"{tag}.parquet"
+        write_case_log(robot, path, fault.t[sl], fault.measurements[sl], tensions[sl], truth[sl], meta)
+        frame = run(path, mode, sensors, tag)[4]
+        if frame is None:
+            return None
+        frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
 
 
 def _gap_start(truth, t, duration_s, N):
@@ -326,7 +350,17 @@ def main():
                 lines = err.strip().splitlines()
                 m = {"outcome": f"failed (rc {rc})", "message": lines[-1][:140] if lines else "", "seconds": sec}
             else:
-                m = case_metrics(frame, truth, fault, clean.get(mode), sim.truth, fault.t, fault.channels)
+                ref, ref_truth = clean.get(mode), sim.truth
+                if name.startswith("jump"):
+                    ref, ref_truth = split_reference(robot, tdir, fault, truth, tens, meta, mode, args.sensors,
+                                                     run), truth
+                m = case_metrics(frame, truth, fault, ref, ref_truth, fault.t, fault.channels)
+                if name.startswith("jump") and clean.get(mode) is not None:
+                    against_clean = case_metrics(frame, truth, fault, clean.get(mode), sim.truth, fault.t, ())
+                    m["message"] = ("against the clean run instead of the split one: untouched ratio "
+                                    f"{fmt(against_clean.get('untouched_ratio'), '.3f')}, recover "
+                                    f"{fmt(against_clean.get('recover_med'), '.0f')}/"
+                                    f"{against_clean.get('recover_max', '-')} ({against_clean.get('before_max', '-')})")
                 m["seconds"] = sec
             results.append((name, mode, m))
             print(f"  {name} {mode}: {sec:.1f} s, rc {rc}", flush=True)
@@ -431,7 +465,7 @@ def report(args, results, readme, total_s, n):
     lines += ["## Fault cases", "", markdown_table(header, rows), ""]
     msgs = [(c, mo, m["message"]) for c, mo, m in results if m.get("message")]
     if msgs:
-        lines += ["Messages of refused / failed runs:", ""]
+        lines += ["Messages (refused or failed runs; the jump against the clean run):", ""]
         lines += [f"- {c} {mo}: `{msg}`" for c, mo, msg in msgs]
         lines.append("")
     if readme:

@@ -312,3 +312,24 @@ def test_a_jump_breaks_the_windows_motion_prior(robot):
     off = run_window(robot, J.t, J.measurements, motion_gate=False)
     e_off = np.linalg.norm(off.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
     assert np.nanmax(e_off[near]) > 0.05  # the gate is what keeps the jump sharp
+
+
+def test_a_motion_break_does_not_teach_the_window_its_q(robot):
+    """The window learns q from its recent poses every few seconds: a jump that the motion gate
+    loosened is not motion the prior should follow, so the evidence restarts its chain there. On
+    the old code one 25 cm jump raised q_trans about 6e5-fold for the next 10 s (those rows 1.8x
+    worse than a window restarted at the jump); now q stays at its level before the jump."""
+    from cablepose.sim import faults as F
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+
+    full = paper_trajectory(rate_hz=20.24)
+    n = 1000
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    J = F.jump(robot, tr, load_errors(robot, "realistic"), 1, n // 2, offset_m=(0.0, 0.0, 0.25))
+    r = run_window(robot, J.t, J.measurements)
+    tj = J.t[n // 2]
+    before = [q[3:].mean() for t, q, _ in r.psd if t < tj]
+    after = [q[3:].mean() for t, q, _ in r.psd if tj < t < tj + 10.0]
+    assert before and after and "motion_break" in r.flags[n // 2]
+    assert max(after) < 10.0 * before[-1]

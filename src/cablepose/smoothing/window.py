@@ -192,7 +192,7 @@ class SlidingWindow:
         self._next_key = 0
         self._last_t: float | None = None
         self.restarts = 0
-        self._buf: deque = deque()  # (t, z, xyz_rpy estimate) of recent samples, for q
+        self._buf: deque = deque()  # (t, z, xyz_rpy estimate, key) of recent samples, for q
         self._innov: deque = deque(maxlen=self.alarm_samples)
         self._last_psd_t: float | None = None
         self.reset()
@@ -340,7 +340,7 @@ class SlidingWindow:
                 if u.key is not None:
                     self._last_t = u.t
                     if self.adapt:
-                        self._adapt_psd(u.t, z, u.xyz_rpy)
+                        self._adapt_psd(u.t, z, u.xyz_rpy, u.key)
         return out
 
     def _measurement_factors(self, ks, poses, Z) -> list:
@@ -660,8 +660,8 @@ class SlidingWindow:
         return u
 
     # -- the noise level from the data -----------------------------------------------------
-    def _adapt_psd(self, t: float, z: np.ndarray, xyz_rpy: np.ndarray) -> None:
-        self._buf.append((t, z, xyz_rpy))
+    def _adapt_psd(self, t: float, z: np.ndarray, xyz_rpy: np.ndarray, key: int | None = None) -> None:
+        self._buf.append((t, z, xyz_rpy, key))
         while self._buf and self._buf[0][0] < t - self.psd_history_s:
             self._buf.popleft()
         if self._last_psd_t is None:
@@ -681,12 +681,20 @@ class SlidingWindow:
         tt = np.array([b[0] for b in rows])
         Z = np.array([b[1] for b in rows])
         X0 = np.array([b[2] for b in rows])
+        if self.breaks:
+            # an interval the motion gate loosened (a jump, a knock) is not motion the prior should
+            # learn: the evidence restarts its chain there, as at a gap (psd: a time gap longer
+            # than max_gap_s); without this, one 25 cm jump raised q for the next 10 s and made
+            # those rows 1.8x worse than a window restarted at the jump
+            after = np.array([b[3] in self.breaks for b in rows], dtype=bool)
+            tt = tt + np.cumsum(after) * (2.0 * _PSD_MAX_GAP_S)
         self._last_psd_t = t
         try:
             # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q
             X, C = converged_dk(self.robot, Z, X0)
             # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
-            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None)
+            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
+                                    max_gap_s=_PSD_MAX_GAP_S)
         except ValueError:  # too few solved samples: keep q
             return
         q = np.maximum(est.q, self.min_psd)
@@ -705,6 +713,9 @@ class SlidingWindow:
             return
         for _ in range(iterations):
             self._smoother.update()
+
+
+_PSD_MAX_GAP_S = 0.25  # the q estimate's chains restart across longer gaps (estimate_wnoa_psd's default)
 
 
 def _motion_gate_d2() -> float:
