@@ -8,6 +8,7 @@ import pytest
 from cablepose.models.robot import RobotFileError, robot_from_dict
 from cablepose.solvers.plausibility import (
     CABLE_ABOVE_EXIT,
+    INVALID,
     NEGATIVE_TENSION,
     OUTSIDE_WORKSPACE,
     PlausibilityCheck,
@@ -118,3 +119,29 @@ def test_batch_flags_and_reseeds_the_mirror(robot):
     assert all("reseeded" in f for f in on.flags[moved & on.ok])
     ok = on.ok
     assert ok.sum() >= moved.sum() and np.linalg.norm(on.xyz_rpy[ok, :3] - truth[ok, :3], axis=1).max() < 0.02
+
+
+def test_compiled_codes_equal_the_numpy_reference(robot):
+    """The compiled pass (leverage.plausibility_rows) gives the numpy codes bit for bit on poses
+    that hit every branch: plausible, mirrored above the pulleys, outside the box, an attachment
+    point inside a pulley circle (invalid model), NaN, and a custom box and clearance."""
+    from cablepose.solvers.kernels import available
+
+    if not available():
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(11)
+    n = 3000
+    X = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-1.0, 3.0, n),
+                         rng.uniform(-np.pi, np.pi, (n, 3))])
+    X[:5] = np.nan
+    X[5, 3] = np.nan
+    D = robot.entry_points_m
+    X[6, :3], X[6, 3:] = D[0] - robot.attachments_m[0], 0.0  # attachment point at the pulley's entry
+    for check in (PlausibilityCheck(), PlausibilityCheck(exit_clearance_m=0.05),
+                  PlausibilityCheck(box=np.array([[-0.5, -0.5, 0.0], [0.5, 0.5, 1.0]]))):
+        ref = plausibility_codes(robot, X, check=check, kernel="numpy")
+        got = plausibility_codes(robot, X, check=check, kernel="numba")
+        np.testing.assert_array_equal(got, ref)
+        assert got.dtype == ref.dtype
+        # every code occurs in the sample, so the branches above are all exercised
+        assert (ref[7:] == 0).any() and (ref & INVALID).any() and (ref & CABLE_ABOVE_EXIT).any() and (ref & OUTSIDE_WORKSPACE).any()

@@ -146,22 +146,28 @@ def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
     full rank it cannot confirm go to the numpy code)."""
     X = np.asarray(xyz_rpy, dtype=float)
     N = X.shape[0]
-    cov = np.full((N, 6, 6), np.nan)
     fin = np.isfinite(X).all(axis=1)
     if not fin.any():
-        return cov
+        return np.full((N, 6, 6), np.nan)
+    cov = None
     if kernel != "numpy":
         from cablepose.solvers import leverage
 
         if leverage.resolve(kernel) == "numba":
             idx = np.flatnonzero(fin)
             u = np.asarray(used, dtype=bool)
-            c, code = leverage.covariance_rows(robot, X[idx], u[idx], 1.0 / (robot.channel_std * factors))
-            cov[idx] = c
+            every = idx.size == N
+            c, code = leverage.covariance_rows(robot, X if every else X[idx], u if every else u[idx],
+                                               1.0 / (robot.channel_std * factors))
+            if every:  # c is (N, 6, 6), NaN where code != 0: no copy
+                cov = c
+            else:
+                cov[idx] = c
             rest = code != 0
             if rest.any():
                 cov[idx[rest]] = inflated_covariance(robot, X[idx[rest]], u[idx[rest]], factors, kernel="numpy")
             return cov
+    cov = np.full((N, 6, 6), np.nan)
     J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
     H = J.transpose(0, 2, 1) @ J
     good = np.linalg.matrix_rank(H) == 6
@@ -203,15 +209,19 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     if np.all(factors == 1.0) or not has.any():
         return traj, factors
     rows = np.flatnonzero(has)
-    cov = np.array(traj.covariance, copy=True)
-    new = inflated_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors)
+    every = rows.size == len(has)
+    new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
+                              np.isfinite(res if every else res[rows]), factors)
     fine = np.isfinite(new).reshape(rows.size, -1).all(axis=1)
-    cov[rows[fine]] = new[fine]
+    if every and fine.all():  # every row recomputed: the new array is the result (no copy)
+        cov = new
+    else:
+        cov = np.array(traj.covariance, copy=True)
+        cov[rows[fine]] = new[fine]
     status = np.array(traj.status, copy=True)
     message = np.array(traj.message, copy=True)
-    sel = rows[fine]
-    okm = ok[sel]
-    vague = sel[okm][std_too_large(termination, new[fine][okm])]
+    # std_too_large on the whole stack (views, no copies of (N, 6, 6) arrays), then the fine ok rows
+    vague = rows[fine & ok[rows] & std_too_large(termination, new)]
     worst = ", ".join(f"{robot.channel_names[j]} x{factors[j]:.2g}" for j in np.argsort(-factors)[:3]
                       if factors[j] > 1.0)
     for q in vague:

@@ -12,6 +12,9 @@ all on the paper log); here it is one pass per row with the compiled model of
 * :func:`leverage_residual_rows` - the per-row part of
   :func:`cablepose.solvers.honest.variance_factors` (e_j^2 / (1 - h_jj)).
 * :func:`covariance_rows` - :func:`cablepose.solvers.honest.inflated_covariance`.
+* :func:`plausibility_rows` - the geometric checks of
+  :func:`cablepose.solvers.plausibility.plausibility_codes` (valid cable model, attachment points
+  below their exits, workspace box; the statics check stays in numpy).
 
 The numpy functions stay the reference (``kernel="numpy"``). Decisions that the reference
 takes from an SVD (``cond(H) < 1e12``, ``matrix_rank(H) == 6``) are taken here from the
@@ -30,7 +33,7 @@ import numpy as np
 from cablepose.models.robot import Robot
 from cablepose.solvers.kernels import _geometry_cached, numba, resolve
 
-__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "resolve"]
+__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "resolve"]
 
 #: reference limits (see faults._residual_projection and numpy.linalg.matrix_rank for n = 6)
 COND_LIMIT = 1e12
@@ -237,6 +240,55 @@ if numba is not None:
                     cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
 
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _plausibility(X, lo, hi, clearance, A, D, Xa, Ya, Za, rad, code):
+        """Codes of plausibility.plausibility_codes (statics off): the attachment points a_i and
+        exit points b_i of models.kinematics.cable_kinematics (eqs. 1-3, same order of operations)."""
+        N = X.shape[0]
+        n = A.shape[0]
+        R = np.empty((3, 3))
+        for s in range(N):
+            _rotation(X, s, R)
+            p0, p1, p2 = X[s, 0], X[s, 1], X[s, 2]
+            have = np.isfinite(p0) and np.isfinite(p1) and np.isfinite(p2)
+            for a in range(3):
+                for b in range(3):
+                    if not np.isfinite(R[a, b]):
+                        have = False
+            if not have:
+                code[s] = 0
+                continue
+            valid = True
+            above = False
+            for i in range(n):
+                a0 = p0 + R[0, 0] * A[i, 0] + R[0, 1] * A[i, 1] + R[0, 2] * A[i, 2]
+                a1 = p1 + R[1, 0] * A[i, 0] + R[1, 1] * A[i, 1] + R[1, 2] * A[i, 2]
+                a2 = p2 + R[2, 0] * A[i, 0] + R[2, 1] * A[i, 1] + R[2, 2] * A[i, 2]
+                h0, h1, h2 = a0 - D[i, 0], a1 - D[i, 1], a2 - D[i, 2]
+                rx = h0 * Xa[i, 0] + h1 * Xa[i, 1] + h2 * Xa[i, 2]
+                ry = h0 * Ya[i, 0] + h1 * Ya[i, 1] + h2 * Ya[i, 2]
+                rz = h0 * Za[i, 0] + h1 * Za[i, 1] + h2 * Za[i, 2]
+                r = rad[i]
+                ru = np.hypot(rx, ry)
+                cs, sn = rx / ru, ry / ru
+                t = rz / ru
+                disc = t * t + 1.0 - 2.0 * r / ru
+                if not ((ru > 0) and (disc > 0) and np.isfinite(disc)):
+                    valid = False
+                    continue
+                psi = 2.0 * np.arctan(t + np.sqrt(disc))
+                u2 = cs * Xa[i, 2] + sn * Ya[i, 2]
+                b2 = D[i, 2] + r * (1.0 + np.cos(psi)) * u2 + (r * np.sin(psi)) * Za[i, 2]
+                if a2 >= b2 - clearance:
+                    above = True
+            c = 0 if valid else 8  # INVALID
+            if valid and above:
+                c |= 1  # CABLE_ABOVE_EXIT
+            if p0 < lo[0] or p1 < lo[1] or p2 < lo[2] or p0 > hi[0] or p1 > hi[1] or p2 > hi[2]:
+                c |= 2  # OUTSIDE_WORKSPACE
+            code[s] = c
+
+
 def _c(a, dtype=float):
     return np.ascontiguousarray(a, dtype=dtype)
 
@@ -279,3 +331,13 @@ def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.n
     code = np.zeros(N, dtype=np.int8)
     _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *_geometry_cached(robot), cov, code)
     return cov, code
+
+
+def plausibility_rows(robot: Robot, xyz_rpy: np.ndarray, box: np.ndarray, exit_clearance_m: float) -> np.ndarray:
+    """(N,) int64 codes of :func:`cablepose.solvers.plausibility.plausibility_codes` without the
+    statics check, for poses ``xyz_rpy`` (N, 6) and the workspace ``box`` (2, 3)."""
+    X = _c(np.atleast_2d(xyz_rpy))
+    code = np.zeros(X.shape[0], dtype=np.int64)
+    box = _c(box)
+    _plausibility(X, box[0], box[1], float(exit_clearance_m), *_geometry_cached(robot), code)
+    return code

@@ -123,13 +123,26 @@ def plausibility_codes(
     world_R_platform=None,
     world_p_platform=None,
     check: PlausibilityCheck | None = None,
+    kernel: str | None = None,
 ) -> np.ndarray:
     """Plausibility bit codes (N,) int of N poses (0 = plausible).
 
     Poses as ``xyz_rpy`` (N, 6) or as rotations (N, 3, 3) and positions (N, 3). Rows whose pose
     is NaN get code 0 (nothing to judge).
+
+    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.plausibility_rows`, one compiled
+    pass; ``xyz_rpy`` poses without the statics check only, else the numpy code runs),
+    ``"numpy"`` (the reference) or None: numba when importable.
     """
     check = check or PlausibilityCheck()
+    if xyz_rpy is not None and not check.statics and kernel != "numpy":
+        from cablepose.solvers.kernels import resolve
+
+        if resolve(kernel) == "numba":
+            from cablepose.solvers.leverage import plausibility_rows
+
+            box = check.box if check.box is not None else workspace_box(robot)
+            return plausibility_rows(robot, np.asarray(xyz_rpy, dtype=float), box, check.exit_clearance_m)
     if xyz_rpy is not None:
         X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
         R, p = rotation_from_rpy(X[:, 3:]), X[:, :3]

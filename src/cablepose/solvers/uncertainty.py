@@ -6,7 +6,6 @@ Covariances are in the Pose3 tangent [omega, v] at the estimate (as GTSAM's marg
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import lapack
 
 from cablepose.models.rotations import rotation_from_rpy, rpy_jacobian
 
@@ -29,9 +28,17 @@ def spd_inverse(H: np.ndarray) -> np.ndarray:
     return 0.5 * (inv + inv.transpose(0, 2, 1))
 
 
+_DGESDD = None  # scipy.linalg.lapack.dgesdd, imported at the first call (scipy costs about 0.2 s to import)
+
+
 def condition_number(J_whitened: np.ndarray) -> float:
     """s_max / s_min of one whitened Jacobian (w, 6); inf when it is rank deficient."""
-    _, s, _, info = lapack.dgesdd(J_whitened, compute_uv=0)
+    global _DGESDD
+    if _DGESDD is None:
+        from scipy.linalg import lapack
+
+        _DGESDD = lapack.dgesdd
+    _, s, _, info = _DGESDD(J_whitened, compute_uv=0)
     if info != 0 or s[-1] <= 0:
         return float("inf")
     return float(s[0] / s[-1])
@@ -53,7 +60,8 @@ def pose_std_from_covariance(xyz_rpy: np.ndarray, covariance: np.ndarray) -> np.
     cov = covariance.reshape(-1, 6, 6)
     R = rotation_from_rpy(xyz_rpy[:, 3:])
     E = rpy_jacobian(xyz_rpy[:, 3:])
-    cov_p = R @ cov[:, 3:, 3:] @ R.transpose(0, 2, 1)
-    cov_a = E @ cov[:, :3, :3] @ E.transpose(0, 2, 1)
-    var = np.concatenate([np.diagonal(cov_p, axis1=1, axis2=2), np.diagonal(cov_a, axis1=1, axis2=2)], axis=1)
+    # only the diagonals: diag(R S R^T)_i = sum_k (R S)_ik R_ik
+    var = np.empty((R.shape[0], 6))
+    np.sum((R @ cov[:, 3:, 3:]) * R, axis=2, out=var[:, :3])
+    np.sum((E @ cov[:, :3, :3]) * E, axis=2, out=var[:, 3:])
     return np.sqrt(np.clip(var, 0.0, None))
