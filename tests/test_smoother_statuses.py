@@ -190,3 +190,28 @@ def test_smoothed_std_covers_time_correlated_sensor_errors(robot):
     e = np.abs(s.xyz_rpy[ok] - sim.truth[ok])
     assert ((e[:, :3] <= 3 * std[:, :3]).mean(axis=0) >= 0.95).all()
     assert ((e[:, 3:5] <= 3 * std[:, 3:5]).mean(axis=0) >= 0.95).all()
+
+
+def test_window_std_covers_time_correlated_sensor_errors_too(robot):
+    """The sliding window adds the same systematic term (measured from its residuals): on realistic
+    errors its position std covered 94.3% of the rows in y at 3 std without it (4,000 rows), at
+    least 99.9% with it; on white Gaussian errors the term is zero and the std unchanged."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.window import run_window
+    from cablepose.solvers.uncertainty import pose_std_from_covariance
+
+    full = paper_trajectory(rate_hz=20.24)
+    tr = Trajectory(full.t[:2000], full.controlled[:2000], full.description)
+    sim = simulate(robot, tr, load_errors(robot, "realistic"), seed=1)
+    cover = {}
+    for systematic in (False, True):
+        w = run_window(robot, sim.t, sim.measurements, systematic=systematic)
+        std = pose_std_from_covariance(w.xyz_rpy, w.covariance)
+        cover[systematic] = (np.abs(w.xyz_rpy[:, :3] - sim.truth[:, :3]) <= 3 * std[:, :3]).mean(axis=0)
+    assert (cover[True] >= 0.99).all() and cover[False].min() < 0.97
+    white = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=1)
+    a = run_window(robot, white.t, white.measurements, systematic=False)
+    b = run_window(robot, white.t, white.measurements)
+    assert np.allclose(a.covariance, b.covariance, rtol=0.05, atol=0.0)

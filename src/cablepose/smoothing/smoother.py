@@ -633,20 +633,14 @@ def smooth_trajectory(
     r_used, _ = measurement_residuals(robot, X, prob.Zg)
     own_var = own_pose_variance(robot, X, prob.Zg)
     reach = within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std)
-    sys_std = None
     if marginals:
-        # errors that do not average out (bias, drift, stiction), measured from the residuals
-        from cablepose.smoothing.systematic import systematic_channel_std, systematic_covariance
+        if systematic:
+            # errors that do not average out (bias, drift, stiction), measured from the residuals
+            from cablepose.smoothing.systematic import add_systematic
 
-        det_rows = np.flatnonzero(self_determined(own_var, max_std) & np.isfinite(cov).all(axis=(1, 2)))
-        sys_std = systematic_channel_std(t, r_used, robot.channel_std) if systematic else np.zeros(m)
-        if np.any(sys_std > 0) and det_rows.size:
-            cov = cov.copy()
-            cov[det_rows] += systematic_covariance(robot, M, prob.Zg, sys_std, det_rows)
-            ratio = sys_std / robot.channel_std
-            top = int(np.argmax(ratio))
-            stop_reason = (f"{stop_reason}; std includes the errors that do not average out, measured from the "
-                           f"residuals (largest: {robot.channel_names[top]} at {ratio[top]:.2g} of its sigma)")
+            cov, note = add_systematic(robot, t, M, prob.Zg, r_used, cov, self_determined(own_var, max_std))
+            if note:
+                stop_reason = _join(stop_reason, note)
         # rows their own readings do not determine: the kinematic reach widens their std
         cov = reach_covariance(t, cov, self_determined(own_var, max_std), twist)
     status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X, r_used,

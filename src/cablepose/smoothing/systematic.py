@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["systematic_channel_std", "systematic_covariance", "WINDOW_S", "MIN_READINGS"]
+__all__ = ["systematic_channel_std", "systematic_covariance", "add_systematic", "WINDOW_S", "MIN_READINGS"]
 
 #: Window over which residuals are averaged to see what does not average out (s).
 WINDOW_S = 5.0
@@ -100,3 +100,22 @@ def systematic_covariance(robot, world_T_platform: np.ndarray, Z: np.ndarray, sy
         Hi = np.linalg.inv(info[full])
         out[full] = Hi @ S[full] @ Hi
     return 0.5 * (out + out.transpose(0, 2, 1))
+
+
+def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
+                   covariance: np.ndarray, determined: np.ndarray) -> tuple[np.ndarray, str]:
+    """Both smoothers' last step: ``covariance`` (N, 6, 6) plus :func:`systematic_covariance` on the
+    rows ``determined`` (bool (N,): their own readings determine the pose) whose covariance is
+    finite, with each channel's level measured from ``residuals`` (N, m) of the readings ``Z``
+    used. Returns (covariance, a note naming the largest level relative to its sigma, or "");
+    the input covariance is not modified."""
+    sys_std = systematic_channel_std(t, residuals, robot.channel_std)
+    rows = np.flatnonzero(np.asarray(determined, dtype=bool) & np.isfinite(covariance).all(axis=(1, 2)))
+    if not (np.any(sys_std > 0) and rows.size):
+        return covariance, ""
+    cov = covariance.copy()
+    cov[rows] += systematic_covariance(robot, world_T_platform, Z, sys_std, rows)
+    ratio = sys_std / np.asarray(robot.channel_std, dtype=float)
+    top = int(np.argmax(ratio))
+    return cov, (f"std includes the errors that do not average out, measured from the residuals (largest: "
+                 f"{robot.channel_names[top]} at {ratio[top]:.2g} of its sigma)")

@@ -64,7 +64,7 @@ import numpy as np
 
 from cablepose.models.measurements import PoseModelCache, sensor_mask
 from cablepose.models.robot import Robot
-from cablepose.models.rotations import pose_from_xyz_rpy, rpy_from_rotation, xyz_rpy_from_pose
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.smoothing import chain_kernels as ck
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.graph import LOSSES, linearize_measurements, robust_loss, unit_noise
@@ -74,6 +74,7 @@ from cablepose.smoothing.statuses import (
     own_pose_variance,
     prior_growth,
     requalify_rows,
+    self_determined,
     within_reach,
 )
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
@@ -757,6 +758,7 @@ def run_window(
     block: int = 10,
     max_std=DEFAULT_MAX_STD,
     screen: bool = True,
+    systematic: bool = True,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
@@ -765,7 +767,10 @@ def run_window(
     the row leaves: a slightly conservative std). Samples enter ``block`` at a time
     (:meth:`SlidingWindow.add_block`: one iSAM2 update and one model call per block).
     ``screen``: reject faulty channels first (:func:`screen_channels`). ``max_std``: the std
-    limits of a ``smoothed`` row (:mod:`cablepose.smoothing.statuses`).
+    limits of a ``smoothed`` row (:mod:`cablepose.smoothing.statuses`). ``systematic`` (with
+    ``covariance``): add the errors that do not average out, measured from the residuals, to the
+    std of every row its readings determine, as the smoother does
+    (:func:`cablepose.smoothing.systematic.add_systematic`).
     ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
     ``psd_update_s``, ...)."""
     t = np.asarray(t, dtype=float)
@@ -860,10 +865,21 @@ def run_window(
     used_prior = prior.with_psd(win.q) if win.wnoa else prior
     if screened is not None:
         flags = np.array([";".join(x for x in (a, b) if x) for a, b in zip(screened, flags)], dtype=object)
+    own_var = own_pose_variance(robot, X, Zm)
+    sys_note = ""
+    if covariance and systematic and N:
+        from cablepose.smoothing.systematic import add_systematic
+
+        fin = np.isfinite(X).all(axis=1)
+        M = np.tile(np.eye(4), (N, 1, 1))
+        M[fin, :3, :3] = rotation_from_rpy(X[fin, 3:])
+        M[fin, :3, 3] = X[fin, :3]
+        cov, sys_note = add_systematic(robot, t, M, np.where(fin[:, None], Zm, np.nan), r, cov,
+                                       self_determined(own_var, max_std) & fin)
     status, flags, message, X = requalify_rows(status, cov, flags, message, True,
                                                max_std if covariance else (np.inf, np.inf), robot, X, r,
-                                               within_reach(t, own_pose_variance(robot, X, Zm),
-                                                            *prior_growth(used_prior), max_std=max_std))
+                                               within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
-                        f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}",
+                        f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}"
+                        + (f"; {sys_note}" if sys_note else ""),
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)
