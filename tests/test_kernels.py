@@ -144,3 +144,32 @@ def test_per_sample_dk_with_the_compiled_model_equals_the_numpy_model(robot, mon
     monkeypatch.setattr(PoseModelCache, "default_kernel", "numpy")
     b = solve_trajectory(robot, Z, term, G[0])
     _assert_same(a, b, term.max_condition)
+
+
+def test_tridiagonal_condition_equals_jacobi_and_eigvalsh():
+    """The fast condition number of the batch kernel (Householder tridiagonalization, Newton on
+    the extreme eigenvalues) agrees with the Jacobi one and numpy's eigvalsh on SPD matrices of
+    condition 1 to 1e6 and entry scales 1e-5 to 1e5, and flags what it cannot do (NaN: the kernel
+    falls back to Jacobi) instead of returning a wrong number."""
+    from cablepose.solvers import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(5)
+    E, d, e = np.empty((6, 6)), np.empty(6), np.empty(6)
+    for logc in (0, 1, 3, 6):
+        Q, _ = np.linalg.qr(rng.normal(size=(300, 6, 6)))
+        lam = 10.0 ** rng.uniform(-logc, 0, size=(300, 6))
+        lam[:, 0], lam[:, 1] = 1.0, 10.0 ** -logc
+        lam[:100, 2] = lam[:100, 0]  # a repeated largest eigenvalue
+        H = 10.0 ** rng.uniform(-5, 5, size=(300, 1, 1)) * (Q * lam[:, None, :]) @ Q.transpose(0, 2, 1)
+        H = np.ascontiguousarray(0.5 * (H + H.transpose(0, 2, 1)))
+        ev = np.linalg.eigvalsh(H)
+        ref = np.sqrt(ev[:, -1] / ev[:, 0])
+        fast = np.array([kernels.tridiagonal_condition(h, E, d, e) for h in H])
+        jac = np.array([kernels.exact_condition(h, E) for h in H])
+        np.testing.assert_allclose(fast, jac, rtol=1e-12 * 10 ** logc + 1e-13)
+        np.testing.assert_allclose(fast, ref, rtol=1e-12 * 10 ** logc + 1e-13)
+    assert np.isnan(kernels.tridiagonal_condition(np.zeros((6, 6)), E, d, e))
+    assert kernels.tridiagonal_condition(np.eye(6), E, d, e) == pytest.approx(1.0, rel=1e-15)
+    assert kernels.tridiagonal_condition(np.diag([4.0, 1, 1, 1, 1, 1]), E, d, e) == pytest.approx(2.0, rel=1e-15)

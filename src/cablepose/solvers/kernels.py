@@ -15,8 +15,10 @@
   :func:`cablepose.solvers.batch._solve_rows` (eq. 12 on the tangent with GTSAM's retract,
   :func:`cablepose.models.lie.retract`; the ITC rule of
   :func:`cablepose.solvers.termination.stop_codes`; the cheap 1-norm rank bracket with exact
-  eigenvalues (Jacobi) only where needed; the covariance (J^T Q^-1 J)^-1 and the std limits), one row
-  at a time without temporaries. Unweighted least squares only (no robust loss: the numpy path
+  eigenvalues (Jacobi) only where needed; the reported condition number of a stopped row from the
+  tridiagonal eigenvalues (:func:`tridiagonal_condition`, 3x cheaper than Jacobi) where the bracket
+  proves it small, else Jacobi; the covariance (J^T Q^-1 J)^-1 and the std limits), one row at a
+  time without temporaries. Unweighted least squares only (no robust loss: the numpy path
   serves those).
 
 Import this module lazily (it imports numba: ``cablepose --help`` must not pay for it); the
@@ -64,6 +66,12 @@ try:
     import numba
 except ImportError:  # the numpy path serves everything
     numba = None
+
+
+#: ``gauss_newton_rows`` takes the condition number of a stopped row from the tridiagonal
+#: eigenvalues (:func:`tridiagonal_condition`) where the 1-norm bracket proves cond(J^T Q^-1 J)
+#: <= this (their error, a few eps cond(H) relative, then stays below 1e-9), else from Jacobi.
+FAST_COND = 1e6
 
 
 def _compiled():
@@ -293,6 +301,109 @@ if numba is not None:
             hi = max(hi, E[i, i])
         return np.sqrt(hi / lo) if lo > 0 else np.inf
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def tridiagonalize(H, E, d, e):
+        """Householder reduction of the symmetric H (6, 6) to a tridiagonal matrix with the same
+        eigenvalues: diagonal d (6,), off-diagonal e[1:] (e[i] couples rows i - 1 and i; e[0] = 0).
+        Workspace E (6, 6). Backward stable (the eigenvalues move by a few eps ||H||)."""
+        n = 6
+        for i in range(n):
+            for j in range(n):
+                E[i, j] = H[i, j]
+        for i in range(n - 1, 0, -1):
+            l = i - 1
+            h = 0.0
+            if l > 0:
+                scale = 0.0
+                for k in range(l + 1):
+                    scale += np.abs(E[i, k])
+                if scale == 0.0:
+                    e[i] = E[i, l]
+                else:
+                    for k in range(l + 1):
+                        E[i, k] /= scale
+                        h += E[i, k] * E[i, k]
+                    f = E[i, l]
+                    g = -np.sqrt(h) if f >= 0.0 else np.sqrt(h)
+                    e[i] = scale * g
+                    h -= f * g
+                    E[i, l] = f - g
+                    f = 0.0
+                    for j in range(l + 1):
+                        g = 0.0
+                        for k in range(j + 1):
+                            g += E[j, k] * E[i, k]
+                        for k in range(j + 1, l + 1):
+                            g += E[k, j] * E[i, k]
+                        e[j] = g / h
+                        f += e[j] * E[i, j]
+                    hh = f / (h + h)
+                    for j in range(l + 1):
+                        f = E[i, j]
+                        g = e[j] - hh * f
+                        e[j] = g
+                        for k in range(j + 1):
+                            E[j, k] -= f * e[k] + g * E[i, k]
+            else:
+                e[i] = E[i, l]
+        for i in range(n):
+            d[i] = E[i, i]
+        e[0] = 0.0
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _extreme_eigenvalue(d, e, x, sign):
+        """The largest (sign +1, x above every eigenvalue) or smallest (sign -1, x below every
+        eigenvalue) eigenvalue of the tridiagonal (d, e) by Newton's method on its characteristic
+        polynomial (three-term recurrence): from outside the spectrum of a polynomial with real
+        roots Newton moves monotonically to the extreme root; the iteration stops when a step no
+        longer moves towards it. NaN when 200 steps do not suffice."""
+        eps = 2.220446049250313e-16
+        for _ in range(200):
+            p0, p1 = 1.0, d[0] - x
+            q0, q1 = 0.0, -1.0
+            for i in range(1, 6):
+                e2 = e[i] * e[i]
+                p2 = (d[i] - x) * p1 - e2 * p0
+                q2 = (d[i] - x) * q1 - p1 - e2 * q0
+                p0, p1, q0, q1 = p1, p2, q1, q2
+            if p1 == 0.0:
+                return x
+            xn = x - p1 / q1
+            if not (sign * (x - xn) > 0.0):  # no progress towards the root: x is it to round-off
+                return x
+            if sign * (x - xn) <= 2.0 * eps * np.abs(xn):
+                return xn
+            x = xn
+        return np.nan
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def tridiagonal_condition(H, E, d, e):
+        """sqrt(lambda_max / lambda_min) of the symmetric H (6, 6): Householder tridiagonalization
+        (:func:`tridiagonalize`) and the two extreme eigenvalues of the tridiagonal by Newton's
+        method from its Gershgorin bounds (:func:`_extreme_eigenvalue`). Each eigenvalue is within a
+        few eps ||H|| of the exact one, as LAPACK's; the caller uses this only where cond(H) is
+        known to be small (so that is round-off of lambda_min too), else the Jacobi
+        :func:`exact_condition`. Workspace E (6, 6), d (6,), e (6,). NaN when Newton does not
+        converge (the caller falls back to Jacobi); inf when lambda_min <= 0."""
+        tridiagonalize(H, E, d, e)
+        lo = np.inf
+        hi = -np.inf
+        for i in range(6):
+            r = np.abs(e[i]) + (np.abs(e[i + 1]) if i < 5 else 0.0)
+            lo = min(lo, d[i] - r)
+            hi = max(hi, d[i] + r)
+        scale = max(np.abs(lo), np.abs(hi))
+        if not (scale > 0.0 and np.isfinite(scale)):
+            return np.nan
+        for i in range(6):  # scaled to |entries| <= 1: the recurrence neither overflows nor underflows
+            d[i] /= scale
+            e[i] /= scale
+        top = _extreme_eigenvalue(d, e, hi / scale, 1.0)
+        bottom = _extreme_eigenvalue(d, e, lo / scale, -1.0)
+        if not (np.isfinite(top) and np.isfinite(bottom)):
+            return np.nan
+        return np.sqrt(top / bottom) if bottom > 0 else np.inf
+
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def rows(Z, X0, inv_std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
              grad_tol, max_condition, max_position_m, max_pos_std, max_rot_std, covariance,
@@ -319,6 +430,10 @@ if numba is not None:
         W2 = np.empty((3, 3))
         GJ = np.empty((6, 12))
         EJ = np.empty((6, 6))
+        ev_d = np.empty(6)
+        ev_e = np.empty(6)
+        fast_cond = FAST_COND
+        est = np.nan
         for s in range(N):
             n_used = 0
             inf_row = False
@@ -390,6 +505,7 @@ if numba is not None:
                 # rank: 1-norm bracket of cond(H), exact eigenvalues only where it straddles the limit
                 rank_bad = False
                 cond = np.nan
+                est = np.nan
                 if not bad_geo:
                     for a in range(6):
                         for b in range(a, 6):
@@ -435,7 +551,11 @@ if numba is not None:
                     code = 7
                 done = code > 0
                 if done and not bad_geo and np.isnan(cond):
-                    cond = exact_condition(H, EJ)
+                    # cond(H) <= 6 est <= FAST_COND: the tridiagonal eigenvalues are exact to round-off
+                    if np.isfinite(est) and 6.0 * est <= fast_cond:
+                        cond = tridiagonal_condition(H, EJ, ev_d, ev_e)
+                    if np.isnan(cond):
+                        cond = exact_condition(H, EJ)
                 for j in range(m):
                     res_out[s, j] = r[j]
                 cost[s] = np.nan if bad_geo else c
