@@ -63,20 +63,6 @@ def systematic_channel_std(t, residuals: np.ndarray, channel_std: np.ndarray, wi
         out[c] = np.sqrt(max(0.0, float(excess.mean())))
     return out
 
-    lin = linearize_measurements(robot, np.asarray(world_T_platform, dtype=float)[rows],
-                                 np.asarray(Z, dtype=float)[rows], loss="none")
-    A = lin.A
-    info = np.einsum("kci,kcj->kij", A, A)
-    full = np.linalg.matrix_rank(info) == 6
-    if not full.any():
-        return out
-    Hi = np.linalg.inv(info[full])
-    h = np.einsum("kci,kij,kcj->kc", A[full], Hi, A[full])
-    used = lin.used[full]
-    with np.errstate(invalid="ignore"):
-        out[lin.channels] = np.where(used.any(axis=0), np.where(used, h, 0.0).sum(axis=0) / used.sum(axis=0), np.nan)
-    return out
-
 
 def systematic_covariance(robot, world_T_platform: np.ndarray, Z: np.ndarray, sys_std: np.ndarray,
                           rows: np.ndarray) -> np.ndarray:
