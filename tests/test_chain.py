@@ -249,3 +249,75 @@ def test_measurement_information_equals_the_vectorized_model(robot):
     assert np.allclose(info[rows], ref, rtol=1e-11, atol=1e-9 * np.abs(ref).max())
     assert np.array_equal(valid[rows], lin.valid)
     assert not info[np.setdiff1d(np.arange(len(Z)), rows)].any()
+
+
+def test_block_cholesky_solve_and_marginals_equal_dense_linear_algebra():
+    """The chain's block Cholesky, solve and marginals against numpy on a random SPD
+    block-tridiagonal system (12 x 12 blocks, badly scaled as the smoother's are)."""
+    rng = np.random.default_rng(11)
+    N, s = 9, 12
+    scale = np.geomspace(1e-3, 1e4, s)
+    H = np.zeros((N * s, N * s))
+    for k in range(N - 1):
+        A = rng.standard_normal((2 * s, 2 * s)) * np.tile(scale, 2)
+        H[k * s:(k + 2) * s, k * s:(k + 2) * s] += A.T @ A
+    H += np.diag(np.tile(scale**2, N)) * 1e-3
+    D = np.stack([H[k * s:(k + 1) * s, k * s:(k + 1) * s] for k in range(N)])
+    U = np.stack([H[k * s:(k + 1) * s, (k + 1) * s:(k + 2) * s] for k in range(N - 1)])
+    g = rng.standard_normal((N, s))
+    L, Mt = D.copy(), U.copy()
+    k, ratio = ck.block_cholesky(L, Mt, 1e-13)
+    assert k == -1 and 0 < ratio <= 1
+    Ld = np.linalg.cholesky(H)
+    for j in range(N):
+        assert np.allclose(L[j], Ld[j * s:(j + 1) * s, j * s:(j + 1) * s], rtol=1e-10, atol=1e-12 * np.abs(Ld).max())
+    x = ck.block_solve(L, Mt, g)
+    xd = np.linalg.solve(H, g.ravel())
+    assert np.abs(x.ravel() - xd).max() <= 1e-9 * np.abs(xd).max()
+    Sig = ck.block_marginals(L, Mt)
+    Hi = np.linalg.inv(H)
+    for j in range(N):
+        blk = Hi[j * s:(j + 1) * s, j * s:(j + 1) * s]
+        assert np.allclose(Sig[j], blk, rtol=1e-8, atol=1e-10 * np.abs(np.diag(blk)).max())
+    # an indeterminate block is named
+    D2 = D.copy()
+    D2[4] = 0.0
+    U2 = U.copy()
+    U2[3] = 0.0
+    U2[4] = 0.0
+    assert ck.block_cholesky(D2, U2, 1e-13)[0] == 4
+
+
+@pytest.mark.parametrize("nu", [0.0, 4.0])
+def test_one_pass_step_equals_assembling_then_factorizing(robot, nu):
+    """ChainProblem.solve on an unassembled system (chain_kernels.chain_step: assembly, Cholesky
+    and forward substitution in one pass) gives the step and factors of the assembled system."""
+    from cablepose.smoothing.chain import ChainSystem
+
+    _, cp, _, cv = _problem(robot, "wnoa", loss="huber")
+    cp.motion_dof = nu
+    assert cp.prior_rows.size >= 2  # the gauge prior and the weak rows
+    lazy = cp.linearize(cv)
+    assert not lazy.assembled
+    d1, f1 = cp.solve(lazy)
+    D, U, g, _ = cp.assemble(cv)
+    D0, U0, g0 = D.copy(), U.copy(), g.copy()
+    d2, f2 = cp.solve(ChainSystem(D, U, g, 0.0))
+    assert np.abs(d1 - d2).max() <= 1e-12 * np.abs(d2).max()
+    assert np.abs(f1.L - f2.L).max() <= 1e-12 * np.abs(f2.L).max()
+    assert np.abs(f1.Mt - f2.Mt).max() <= 1e-12 * np.abs(f2.Mt).max()
+    assert f1.worst_pivot == pytest.approx(f2.worst_pivot, rel=1e-9)
+    # reading the lazy system assembles it: the same blocks
+    lazy2 = cp.linearize(cv)
+    assert np.array_equal(lazy2.D, D0) and np.array_equal(lazy2.U, U0) and np.array_equal(lazy2.g, g0)
+    # an indeterminate system is reported by the one-pass step too, with its sample
+    Z = cp.Zg.copy()
+    Z[:, :-3] = np.nan
+    cp.set_measurements(Z)
+    cp.prior_rows = cp.prior_rows[:0]
+    msgs = []
+    for system in (cp.linearize(cv), ChainSystem(*cp.assemble(cv))):
+        with pytest.raises(RuntimeError, match="Indeterminate linear system: at sample ") as exc:
+            cp.solve(system)
+        msgs.append(str(exc.value).split(" (")[0])
+    assert msgs[0] == msgs[1]

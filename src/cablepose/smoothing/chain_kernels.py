@@ -42,6 +42,8 @@ def available() -> bool:
 if numba is not None:
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    # reassociation and contraction (FMA) only: NaN / inf semantics stay IEEE (the pivot tests)
+    _jit_fm = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 
     @_jit_inline
     def _skew(w, out):
@@ -386,7 +388,147 @@ if numba is not None:
         d2 = np.empty(max(R.shape[0] - 1, 0))
         return wnoa_assemble_robust(R, p, W, dt, qinv, 0.0, D, U, g, jac, d2)
 
-    @_jit
+    @_jit_inline
+    def _robust_weight(d2, nu):
+        """(cost, IRLS weight) of a WNOA factor with squared whitened error d2: Gaussian up to
+        d2 = 12 (the mean of chi2_12), the Student-t tail (``nu`` dof) beyond; ``nu`` = 0: Gaussian.
+        The weight never exceeds 1, so a factor that fits is never tightened."""
+        if nu > 0 and d2 > 12.0:
+            return 6.0 + 0.5 * (nu + 12.0) * np.log((nu + d2) / (nu + 12.0)), (nu + 12.0) / (nu + d2)
+        return 0.5 * d2, 1.0
+
+    @_jit_inline
+    def _wnoa_factor(R0, p0, R1, p1, w0, w1, h, qk, jac, Rb, pb, xi, tmp, J3, K3, X0, Y0, Xg, Yg, Xa, Ya, S, Jw,
+                     ew, e, u, H, Jt, gl):
+        """One WNOA factor between (R0, p0, w0) and (R1, p1, w1), dt ``h``, inverse PSD ``qk`` (6,):
+        returns its squared whitened error d2 and, with ``jac``, its information H (24, 24) and
+        gl = -Jw^T ew (24,) (unweighted) over [pose0, twist0, pose1, twist1]; the rest are scratch.
+        The factor of :func:`wnoa_assemble_robust` and of :func:`chain_step`."""
+        _between_into(R0, p0, R1, p1, Rb, pb)
+        th2 = _log_into(Rb, pb, xi, tmp)
+        _jr_into(xi, th2, J3, K3, S)
+        for i in range(3):  # J_r^-1 w1 = [J3 om1, K3 om1 + J3 v1]
+            a0 = J3[i, 0] * w1[0] + J3[i, 1] * w1[1] + J3[i, 2] * w1[2]
+            a1 = K3[i, 0] * w1[0] + K3[i, 1] * w1[1] + K3[i, 2] * w1[2] + J3[i, 0] * w1[3] + J3[i, 1] * w1[4] \
+                + J3[i, 2] * w1[5]
+            e[6 + i] = a0 - w0[i]
+            e[9 + i] = a1 - w0[3 + i]
+        for i in range(6):
+            e[i] = xi[i] - h * w0[i]
+        c11f = np.sqrt(3.0 / (h * h * h))
+        c21f = -3.0 / (h * np.sqrt(h))
+        c22f = 2.0 / np.sqrt(h)
+        d2 = 0.0
+        for i in range(6):
+            sq = np.sqrt(qk[i])
+            ew[i] = sq * c11f * e[i]
+            ew[6 + i] = sq * (c22f * e[6 + i] + c21f * e[i])
+            d2 += ew[i] * ew[i] + ew[6 + i] * ew[6 + i]
+        if not jac:
+            return d2
+        _pose_jacobians(Rb, pb, J3, K3, X0, Y0, S)
+        # d(J_r^-1 w1)/dxi ~ -ad(w1)/2 - (ad(ad(xi) w1) + ad(xi) ad(w1))/12 = [[Xg, 0], [Yg, Xg]]
+        _cross(xi[:3], w1[:3], u)
+        _cross(xi[3:], w1[:3], u[3:])
+        _cross(xi[:3], w1[3:], tmp)
+        for i in range(3):
+            u[3 + i] += tmp[i]
+        Wx, Vx, W1, V1 = S[0], S[1], S[2], S[3]
+        _skew_scaled(xi[:3], 1.0, Wx)
+        _skew_scaled(xi[3:], 1.0, Vx)
+        _skew_scaled(w1[:3], 1.0, W1)
+        _skew_scaled(w1[3:], 1.0, V1)
+        _mm3(Wx, W1, S[4])
+        _mm3(Vx, W1, S[5])
+        _mm3(Wx, V1, S[6])
+        _skew_scaled(u[:3], 1.0, S[7])
+        for i in range(3):
+            for j in range(3):
+                Xg[i, j] = -0.5 * W1[i, j] - (S[7, i, j] + S[4, i, j]) / 12.0
+        _skew_scaled(u[3:], 1.0, S[7])
+        for i in range(3):
+            for j in range(3):
+                Yg[i, j] = -0.5 * V1[i, j] - (S[7, i, j] + S[5, i, j] + S[6, i, j]) / 12.0
+        # raw Jacobian rows: top [d0, -h I, d1, 0]; bottom [G d0, -I, G d1, J_r^-1]
+        _put_se3(X0, Y0, Jw, 0, 0, 1.0)
+        _put_se3(J3, K3, Jw, 0, 12, 1.0)
+        _se3mul(Xg, Yg, X0, Y0, Xa, Ya, S[0])
+        _put_se3(Xa, Ya, Jw, 6, 0, 1.0)
+        _se3mul(Xg, Yg, J3, K3, Xa, Ya, S[0])
+        _put_se3(Xa, Ya, Jw, 6, 12, 1.0)
+        _put_se3(J3, K3, Jw, 6, 18, 1.0)
+        for i in range(6):  # whiten: bottom = c22 bottom + c21 top, then top *= c11
+            sq = np.sqrt(qk[i])
+            c11, c21, c22 = sq * c11f, sq * c21f, sq * c22f
+            for c in range(6):
+                Jw[6 + i, c] = c22 * Jw[6 + i, c] + c21 * Jw[i, c]
+                Jw[6 + i, 12 + c] = c22 * Jw[6 + i, 12 + c] + c21 * Jw[i, 12 + c]
+                Jw[6 + i, 18 + c] = c22 * Jw[6 + i, 18 + c]
+                Jw[i, c] *= c11
+                Jw[i, 12 + c] *= c11
+                Jw[i, 6 + c] = 0.0
+                Jw[6 + i, 6 + c] = 0.0
+            Jw[i, 6 + i] = -c11 * h
+            Jw[6 + i, 6 + i] = -c21 * h - c22
+        # H = Jw^T Jw and gl = -Jw^T ew over the nonzero rows of each column group: pose columns
+        # (0-5, 12-17) use all 12 rows, twist_k columns (6-11) rows i and 6+i, twist_k+1 columns
+        # (18-23) the bottom rows 6-11. Jt = Jw^T so that the sums over rows are contiguous.
+        for r in range(12):
+            for c in range(24):
+                Jt[c, r] = Jw[r, c]
+        for ia in range(12):
+            a = ia if ia < 6 else ia + 6
+            ja = Jt[a]
+            ga = 0.0
+            for r in range(12):
+                ga += ja[r] * ew[r]
+            gl[a] = -ga
+            for ib in range(ia, 12):
+                b_ = ib if ib < 6 else ib + 6
+                jb = Jt[b_]
+                acc = 0.0
+                for r in range(12):
+                    acc += ja[r] * jb[r]
+                H[a, b_] = acc
+                H[b_, a] = acc
+            for i2 in range(6):
+                b_ = 6 + i2
+                acc = ja[i2] * Jt[b_, i2] + ja[6 + i2] * Jt[b_, 6 + i2]
+                H[a, b_] = acc
+                H[b_, a] = acc
+                b_ = 18 + i2
+                jb = Jt[b_]
+                acc = 0.0
+                for r in range(6, 12):
+                    acc += ja[r] * jb[r]
+                H[a, b_] = acc
+                H[b_, a] = acc
+        for i2 in range(6):
+            a = 6 + i2
+            ta, tb = Jt[a, i2], Jt[a, 6 + i2]
+            gl[a] = -(ta * ew[i2] + tb * ew[6 + i2])
+            a2 = 18 + i2
+            ja = Jt[a2]
+            ga = 0.0
+            for r in range(6, 12):
+                ga += ja[r] * ew[r]
+            gl[a2] = -ga
+            for j2 in range(6):
+                H[a, 6 + j2] = (ta * ta + tb * tb) if i2 == j2 else 0.0
+                acc = tb * Jt[18 + j2, 6 + i2]  # the top rows of the twist_k+1 columns are 0
+                H[a, 18 + j2] = acc
+                H[18 + j2, a] = acc
+            for j2 in range(i2, 6):
+                b_ = 18 + j2
+                jb = Jt[b_]
+                acc = 0.0
+                for r in range(6, 12):
+                    acc += ja[r] * jb[r]
+                H[a2, b_] = acc
+                H[b_, a2] = acc
+        return d2
+
+    @_jit_fm
     def wnoa_assemble_robust(R, p, W, dt, qinv, nu, D, U, g, jac, d2_out):
         """As :func:`wnoa_assemble` with a robust loss on each factor's squared whitened error
         d2 = e^T Q^-1 e when ``nu`` > 0: Gaussian (d2 / 2) up to d2 = 12, beyond it the Student-t
@@ -418,143 +560,26 @@ if numba is not None:
         e = np.empty(12)
         u = np.empty(6)
         H = np.empty((24, 24))
+        Jt = np.empty((24, 12))
         gl = np.empty(24)
         for k in range(N - 1):
-            h = dt[k]
-            _between_into(R[k], p[k], R[k + 1], p[k + 1], Rb, pb)
-            th2 = _log_into(Rb, pb, xi, tmp)
-            _jr_into(xi, th2, J3, K3, S)
-            w0 = W[k]
-            w1 = W[k + 1]
-            for i in range(3):  # J_r^-1 w1 = [J3 om1, K3 om1 + J3 v1]
-                a0 = J3[i, 0] * w1[0] + J3[i, 1] * w1[1] + J3[i, 2] * w1[2]
-                a1 = K3[i, 0] * w1[0] + K3[i, 1] * w1[1] + K3[i, 2] * w1[2] + J3[i, 0] * w1[3] + J3[i, 1] * w1[4] \
-                    + J3[i, 2] * w1[5]
-                e[6 + i] = a0 - w0[i]
-                e[9 + i] = a1 - w0[3 + i]
-            for i in range(6):
-                e[i] = xi[i] - h * w0[i]
-            c11f = np.sqrt(3.0 / (h * h * h))
-            c21f = -3.0 / (h * np.sqrt(h))
-            c22f = 2.0 / np.sqrt(h)
-            d2 = 0.0
-            for i in range(6):
-                sq = np.sqrt(qinv[k, i])
-                ew[i] = sq * c11f * e[i]
-                ew[6 + i] = sq * (c22f * e[6 + i] + c21f * e[i])
-                d2 += ew[i] * ew[i] + ew[6 + i] * ew[6 + i]
+            d2 = _wnoa_factor(R[k], p[k], R[k + 1], p[k + 1], W[k], W[k + 1], dt[k], qinv[k], jac, Rb, pb, xi, tmp,
+                              J3, K3, X0, Y0, Xg, Yg, Xa, Ya, S, Jw, ew, e, u, H, Jt, gl)
             d2_out[k] = d2
-            if nu > 0 and d2 > 12.0:
-                # Gaussian up to d2 = 12 (the mean of chi2_12), Student-t beyond: the weight never
-                # exceeds 1, so a factor that fits is never tightened
-                cost += 6.0 + 0.5 * (nu + 12.0) * np.log((nu + d2) / (nu + 12.0))
-                rw = (nu + 12.0) / (nu + d2)
-            elif nu > 0:
-                cost += 0.5 * d2
-                rw = 1.0
-            else:
-                cost += 0.5 * d2
-                rw = 1.0
+            c_, rw = _robust_weight(d2, nu)
+            cost += c_
             if not jac:
                 continue
-            _pose_jacobians(Rb, pb, J3, K3, X0, Y0, S)
-            # d(J_r^-1 w1)/dxi ~ -ad(w1)/2 - (ad(ad(xi) w1) + ad(xi) ad(w1))/12 = [[Xg, 0], [Yg, Xg]]
-            _cross(xi[:3], w1[:3], u)
-            _cross(xi[3:], w1[:3], u[3:])
-            _cross(xi[:3], w1[3:], tmp)
-            for i in range(3):
-                u[3 + i] += tmp[i]
-            Wx, Vx, W1, V1 = S[0], S[1], S[2], S[3]
-            _skew_scaled(xi[:3], 1.0, Wx)
-            _skew_scaled(xi[3:], 1.0, Vx)
-            _skew_scaled(w1[:3], 1.0, W1)
-            _skew_scaled(w1[3:], 1.0, V1)
-            _mm3(Wx, W1, S[4])
-            _mm3(Vx, W1, S[5])
-            _mm3(Wx, V1, S[6])
-            _skew_scaled(u[:3], 1.0, S[7])
-            for i in range(3):
-                for j in range(3):
-                    Xg[i, j] = -0.5 * W1[i, j] - (S[7, i, j] + S[4, i, j]) / 12.0
-            _skew_scaled(u[3:], 1.0, S[7])
-            for i in range(3):
-                for j in range(3):
-                    Yg[i, j] = -0.5 * V1[i, j] - (S[7, i, j] + S[5, i, j] + S[6, i, j]) / 12.0
-            # raw Jacobian rows: top [d0, -h I, d1, 0]; bottom [G d0, -I, G d1, J_r^-1]
-            _put_se3(X0, Y0, Jw, 0, 0, 1.0)
-            _put_se3(J3, K3, Jw, 0, 12, 1.0)
-            _se3mul(Xg, Yg, X0, Y0, Xa, Ya, S[0])
-            _put_se3(Xa, Ya, Jw, 6, 0, 1.0)
-            _se3mul(Xg, Yg, J3, K3, Xa, Ya, S[0])
-            _put_se3(Xa, Ya, Jw, 6, 12, 1.0)
-            _put_se3(J3, K3, Jw, 6, 18, 1.0)
-            for i in range(6):  # whiten: bottom = c22 bottom + c21 top, then top *= c11
-                sq = np.sqrt(qinv[k, i])
-                c11, c21, c22 = sq * c11f, sq * c21f, sq * c22f
-                for c in range(6):
-                    Jw[6 + i, c] = c22 * Jw[6 + i, c] + c21 * Jw[i, c]
-                    Jw[6 + i, 12 + c] = c22 * Jw[6 + i, 12 + c] + c21 * Jw[i, 12 + c]
-                    Jw[6 + i, 18 + c] = c22 * Jw[6 + i, 18 + c]
-                    Jw[i, c] *= c11
-                    Jw[i, 12 + c] *= c11
-                    Jw[i, 6 + c] = 0.0
-                    Jw[6 + i, 6 + c] = 0.0
-                Jw[i, 6 + i] = -c11 * h
-                Jw[6 + i, 6 + i] = -c21 * h - c22
-            # H = Jw^T Jw and gl = -Jw^T ew over the nonzero rows of each column group: pose columns
-            # (0-5, 12-17) use all 12 rows, twist_k columns (6-11) rows i and 6+i, twist_k+1 columns
-            # (18-23) the bottom rows 6-11
-            for ia in range(12):
-                a = ia if ia < 6 else ia + 6
-                ga = 0.0
-                for r in range(12):
-                    ga += Jw[r, a] * ew[r]
-                gl[a] = -ga
-                for ib in range(ia, 12):
-                    b_ = ib if ib < 6 else ib + 6
-                    acc = 0.0
-                    for r in range(12):
-                        acc += Jw[r, a] * Jw[r, b_]
-                    H[a, b_] = acc
-                    H[b_, a] = acc
-                for i2 in range(6):
-                    b_ = 6 + i2
-                    acc = Jw[i2, a] * Jw[i2, b_] + Jw[6 + i2, a] * Jw[6 + i2, b_]
-                    H[a, b_] = acc
-                    H[b_, a] = acc
-                    b_ = 18 + i2
-                    acc = 0.0
-                    for r in range(6, 12):
-                        acc += Jw[r, a] * Jw[r, b_]
-                    H[a, b_] = acc
-                    H[b_, a] = acc
-            for i2 in range(6):
-                a = 6 + i2
-                gl[a] = -(Jw[i2, a] * ew[i2] + Jw[6 + i2, a] * ew[6 + i2])
-                a2 = 18 + i2
-                ga = 0.0
-                for r in range(6, 12):
-                    ga += Jw[r, a2] * ew[r]
-                gl[a2] = -ga
-                for j2 in range(6):
-                    H[a, 6 + j2] = (Jw[i2, a] * Jw[i2, a] + Jw[6 + i2, a] * Jw[6 + i2, a]) if i2 == j2 else 0.0
-                    acc = Jw[6 + i2, a] * Jw[6 + i2, 18 + j2]  # the top rows of the twist_k+1 columns are 0
-                    H[a, 18 + j2] = acc
-                    H[18 + j2, a] = acc
-                for j2 in range(i2, 6):
-                    b_ = 18 + j2
-                    acc = 0.0
-                    for r in range(6, 12):
-                        acc += Jw[r, a2] * Jw[r, b_]
-                    H[a2, b_] = acc
-                    H[b_, a2] = acc
+            Dk, Dk1, Uk, gk, gk1 = D[k], D[k + 1], U[k], g[k], g[k + 1]
             for a in range(12):
-                g[k, a] += rw * gl[a]
-                g[k + 1, a] += rw * gl[12 + a]
+                gk[a] += rw * gl[a]
+                gk1[a] += rw * gl[12 + a]
+                Ha, Hb = H[a], H[12 + a]
+                Da, Db, Ua = Dk[a], Dk1[a], Uk[a]
                 for b_ in range(12):
-                    D[k, a, b_] += rw * H[a, b_]
-                    D[k + 1, a, b_] += rw * H[12 + a, 12 + b_]
-                    U[k, a, b_] += rw * H[a, 12 + b_]
+                    Da[b_] += rw * Ha[b_]
+                    Db[b_] += rw * Hb[12 + b_]
+                    Ua[b_] += rw * Ha[12 + b_]
         return cost
 
     @_jit
@@ -693,184 +718,353 @@ if numba is not None:
         vld = np.empty(m, dtype=np.bool_)
         Ab = np.empty((m, 6))
         bb = np.empty(m)
-        twopi = 2.0 * np.pi
         for j in range(K):
             k = rows[j]
-            _measurement_model(R[k], p[k], geo_A, geo_D, geo_X, geo_Y, geo_Z, geo_r, h, J, vld)
-            ok = True
-            for c in range(m):
-                if np.isfinite(Z[j, c]) and not vld[c]:
-                    ok = False
+            kd = k if jac else 0  # without Jacobians D, g may be placeholders
+            ok, cost = _meas_row(R[k], p[k], Z[j], sig[j], is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y,
+                                 geo_Z, geo_r, D[kd], g[kd], jac, u_out[j], w_out[j], h, J, vld, Ab, bb)
             valid_out[j] = ok
-            cost = 0.0
-            nu = 0
-            for c in range(m):
-                z = Z[j, c]
-                if not (ok and np.isfinite(z)):
-                    u_out[j, c] = np.nan
-                    w_out[j, c] = 0.0
-                    continue
-                r = h[c] - z
-                if is_angle[c]:
-                    r = np.pi - ((np.pi - r) % twopi)
-                sgm = sig[j, c]
-                u = r / sgm
-                a = np.abs(u)
-                if loss_code == 1:
-                    w = 1.0 if a <= k_thr else k_thr / a
-                    rho = 0.5 * u * u if a <= k_thr else k_thr * a - 0.5 * k_thr * k_thr
-                elif loss_code == 2:
-                    w = 1.0 / (1.0 + (u / k_thr) ** 2)
-                    rho = 0.5 * k_thr * k_thr * np.log1p((u / k_thr) ** 2)
-                else:
-                    w = 1.0
-                    rho = 0.5 * u * u
-                u_out[j, c] = u
-                w_out[j, c] = w
-                cost += rho
-                if jac:
-                    sw = np.sqrt(w)
-                    sc = sw / sgm
-                    for i in range(6):
-                        Ab[nu, i] = sc * J[c, i]
-                    bb[nu] = -sw * u
-                    nu += 1
-            cost_out[j] = cost if ok else np.inf
-            if jac and nu:
-                for a_ in range(6):
-                    acc_g = 0.0
-                    for r_ in range(nu):
-                        acc_g += Ab[r_, a_] * bb[r_]
-                    g[k, a_] += acc_g
-                    for b_ in range(a_, 6):
-                        acc = 0.0
-                        for r_ in range(nu):
-                            acc += Ab[r_, a_] * Ab[r_, b_]
-                        D[k, a_, b_] += acc
-                        if b_ != a_:
-                            D[k, b_, a_] += acc
+            cost_out[j] = cost
 
     @_jit_inline
-    def _chol(A, s, diag0):
-        """In-place lower Cholesky of the (s, s) SPD block A; returns the smallest pivot ratio
-        (pivot / ``diag0``, the diagonal of H before any elimination), <= 0 when A is not
-        positive definite."""
-        worst = np.inf
+    def _meas_row(Rk, pk, Zj, sigj, is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y, geo_Z, geo_r, Dk, gk, jac,
+                  uj, wj, h, J, vld, Ab, bb):
+        """One sample's measurement factors (the body of :func:`measurement_assemble`): fills the
+        row's u, w, adds A^T A to Dk[:6, :6] and A^T b to gk[:6] with ``jac``; returns (valid,
+        cost). h, J, vld, Ab, bb are scratch."""
+        m = Zj.shape[0]
+        twopi = 2.0 * np.pi
+        _measurement_model(Rk, pk, geo_A, geo_D, geo_X, geo_Y, geo_Z, geo_r, h, J, vld)
+        ok = True
+        for c in range(m):
+            if np.isfinite(Zj[c]) and not vld[c]:
+                ok = False
+        cost = 0.0
+        nu = 0
+        for c in range(m):
+            z = Zj[c]
+            if not (ok and np.isfinite(z)):
+                uj[c] = np.nan
+                wj[c] = 0.0
+                continue
+            r = h[c] - z
+            if is_angle[c]:
+                r = np.pi - ((np.pi - r) % twopi)
+            sgm = sigj[c]
+            u = r / sgm
+            a = np.abs(u)
+            if loss_code == 1:
+                w = 1.0 if a <= k_thr else k_thr / a
+                rho = 0.5 * u * u if a <= k_thr else k_thr * a - 0.5 * k_thr * k_thr
+            elif loss_code == 2:
+                w = 1.0 / (1.0 + (u / k_thr) ** 2)
+                rho = 0.5 * k_thr * k_thr * np.log1p((u / k_thr) ** 2)
+            else:
+                w = 1.0
+                rho = 0.5 * u * u
+            uj[c] = u
+            wj[c] = w
+            cost += rho
+            if jac:
+                sw = np.sqrt(w)
+                sc = sw / sgm
+                for i in range(6):
+                    Ab[nu, i] = sc * J[c, i]
+                bb[nu] = -sw * u
+                nu += 1
+        if jac and nu:
+            for a_ in range(6):
+                acc_g = 0.0
+                for r_ in range(nu):
+                    acc_g += Ab[r_, a_] * bb[r_]
+                gk[a_] += acc_g
+                for b_ in range(a_, 6):
+                    acc = 0.0
+                    for r_ in range(nu):
+                        acc += Ab[r_, a_] * Ab[r_, b_]
+                    Dk[a_, b_] += acc
+                    if b_ != a_:
+                        Dk[b_, a_] += acc
+        return ok, (cost if ok else np.inf)
+
+    # The chain's linear algebra: loops ordered so that the innermost one runs over contiguous
+    # memory (rows of the blocks), with reassociation allowed so that it vectorizes; results
+    # equal the straightforward loops to round-off (tests/test_chain.py against dense numpy).
+    @_jit_inline
+    def _factor_block(D, U, k, diag0):
+        """Block k of :func:`block_cholesky` (blocks before k done): D_k -= M_k-1 M_k-1^T, D_k <- L_k
+        (lower; upper zeroed), and, when k < N - 1, U_k <- M_k^T = L_k^-1 U_k. Returns the smallest
+        pivot ratio (pivot / the diagonal entry of D_k before elimination), -1 when not positive;
+        U_k is left as is then."""
+        N, s = D.shape[0], D.shape[1]
+        Dk = D[k]
+        for i in range(s):
+            diag0[i] = Dk[i, i]
+        if k > 0:
+            Mt = U[k - 1]
+            for a in range(s):
+                for i in range(s):
+                    mai = Mt[a, i]
+                    for j in range(i + 1):
+                        Dk[i, j] -= mai * Mt[a, j]
+        rk = np.inf
         for j in range(s):
+            acc = Dk[j, j]
+            for a in range(j):
+                acc -= Dk[j, a] * Dk[j, a]
             d0 = diag0[j]
-            acc = A[j, j]
-            for k in range(j):
-                acc -= A[j, k] * A[j, k]
             ratio = acc / d0 if d0 > 0 else -1.0
-            if ratio < worst:
-                worst = ratio
+            if ratio < rk:
+                rk = ratio
             if not (acc > 0):
                 return -1.0
             ljj = np.sqrt(acc)
-            A[j, j] = ljj
+            Dk[j, j] = ljj
             for i in range(j + 1, s):
-                acc = A[i, j]
-                for k in range(j):
-                    acc -= A[i, k] * A[j, k]
-                A[i, j] = acc / ljj
+                acc = Dk[i, j]
+                for a in range(j):
+                    acc -= Dk[i, a] * Dk[j, a]
+                Dk[i, j] = acc / ljj
             for i in range(j):
-                A[i, j] = 0.0
-        return worst
+                Dk[i, j] = 0.0
+        if k < N - 1:
+            Uk = U[k]
+            for i in range(s):
+                for a in range(i):
+                    lia = Dk[i, a]
+                    for c in range(s):
+                        Uk[i, c] -= lia * Uk[a, c]
+                lii = Dk[i, i]
+                for c in range(s):
+                    Uk[i, c] /= lii
+        return rk
 
-    @_jit
+    @_jit_inline
+    def _forward_block(L, Mt, y, k):
+        """y_k <- L_k^-1 (y_k - M_k-1 y_k-1): block k of the forward substitution."""
+        s = L.shape[1]
+        yk = y[k]
+        if k > 0:
+            yp = y[k - 1]
+            M = Mt[k - 1]
+            for a in range(s):
+                ya = yp[a]
+                for i in range(s):
+                    yk[i] -= M[a, i] * ya
+        Lk = L[k]
+        for i in range(s):
+            acc = yk[i]
+            for a in range(i):
+                acc -= Lk[i, a] * yk[a]
+            yk[i] = acc / Lk[i, i]
+
+    @_jit_fm
     def block_cholesky(D, U, min_pivot):
         """In place: D_k <- L_k, U_k <- M_k^T (M_k = U_k^T L_k^-T, stored transposed so that row
         operations stay contiguous). Returns (-1, worst pivot ratio) on success, or (k, ratio) of
-        the first block whose pivot ratio is below ``min_pivot`` (indeterminate system)."""
+        the first block whose pivot ratio (pivot / the diagonal entry of H before elimination) is
+        below ``min_pivot`` or not positive (indeterminate system). Only the lower triangle of
+        each D_k is read; the upper triangle of L_k is zeroed."""
         N, s = D.shape[0], D.shape[1]
         worst = np.inf
         diag0 = np.empty(s)
         for k in range(N):
-            for i in range(s):
-                diag0[i] = D[k, i, i]
-            if k > 0:
-                Mt = U[k - 1]  # (s, s): rows = columns of M_{k-1}
-                # D_k -= M_{k-1} M_{k-1}^T = Mt^T Mt
-                for i in range(s):
-                    for j in range(i + 1):
-                        acc = 0.0
-                        for a in range(s):
-                            acc += Mt[a, i] * Mt[a, j]
-                        D[k, i, j] -= acc
-                        if j != i:
-                            D[k, j, i] -= acc
-            ratio = _chol(D[k], s, diag0)
-            if ratio < worst:
-                worst = ratio
-            if not (ratio > min_pivot):
-                return k, ratio
-            if k < N - 1:
-                # M_k^T = L_k^-1 U_k: solve L_k X = U_k column-wise == (U_k^T L_k^-T)^T
-                Uk = U[k]
-                for c in range(s):
-                    for i in range(s):
-                        acc = Uk[i, c]
-                        for a in range(i):
-                            acc -= D[k, i, a] * Uk[a, c]
-                        Uk[i, c] = acc / D[k, i, i]
+            rk = _factor_block(D, U, k, diag0)
+            if rk < worst:
+                worst = rk
+            if not (rk > min_pivot):
+                return k, rk
         return -1, worst
 
-    @_jit
-    def block_solve(L, Mt, g):
-        """x with L L^T x = g for the block Cholesky factors of :func:`block_cholesky`."""
+    @_jit_fm
+    def block_back_solve(L, Mt, y):
+        """In place: y <- L^-T y (the backward substitution of :func:`block_solve`); returns y."""
         N, s = L.shape[0], L.shape[1]
-        y = g.copy()
-        for k in range(N):
-            if k > 0:  # y_k -= M_{k-1} y_{k-1} = Mt_{k-1}^T y_{k-1}
-                for i in range(s):
-                    acc = 0.0
-                    for a in range(s):
-                        acc += Mt[k - 1, a, i] * y[k - 1, a]
-                    y[k, i] -= acc
-            for i in range(s):
-                acc = y[k, i]
-                for a in range(i):
-                    acc -= L[k, i, a] * y[k, a]
-                y[k, i] = acc / L[k, i, i]
         x = y
         for k in range(N - 1, -1, -1):
-            if k < N - 1:  # x_k = L_k^-T (y_k - M_k^T x_k+1), M_k^T = Mt_k
+            xk = x[k]
+            if k < N - 1:
+                xn = x[k + 1]
+                M = Mt[k]
                 for i in range(s):
                     acc = 0.0
                     for a in range(s):
-                        acc += Mt[k, i, a] * x[k + 1, a]
-                    x[k, i] -= acc
+                        acc += M[i, a] * xn[a]
+                    xk[i] -= acc
+            Lk = L[k]
             for i in range(s - 1, -1, -1):
-                acc = x[k, i]
-                for a in range(i + 1, s):
-                    acc -= L[k, a, i] * x[k, a]
-                x[k, i] = acc / L[k, i, i]
+                xi = xk[i] / Lk[i, i]
+                xk[i] = xi
+                for a in range(i):
+                    xk[a] -= Lk[i, a] * xi
         return x
 
-    @_jit
+    @_jit_fm
+    def block_solve(L, Mt, g):
+        """x with L L^T x = g for the block Cholesky factors of :func:`block_cholesky`."""
+        y = g.copy()
+        for k in range(L.shape[0]):
+            _forward_block(L, Mt, y, k)
+        return block_back_solve(L, Mt, y)
+
+    @_jit_fm
+    def chain_step(R, p, W, dt, qinv, nu, twist_info, prior_rows, prior_R, prior_p, prior_info, rows, Z, sig,
+                   is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y, geo_Z, geo_r, min_pivot, L, Mt, y,
+                   u_out, w_out, valid_out, cost_out, d2_out):
+        """One pass over a WNOA chain that assembles and factorizes the Gauss-Newton system block by
+        block: for k = 0 .. N-1, D_k and g_k from the WNOA factors (k-1, k) and (k, k+1)
+        (:func:`wnoa_assemble_robust`), the first twist's isotropic prior (``twist_info``), the pose
+        priors (``prior_rows`` sorted; :func:`pose_prior_assemble`) and the measurements of the
+        sample (``rows`` sorted; :func:`measurement_assemble`), added in that order; then block k
+        of :func:`block_cholesky` and of the forward substitution of :func:`block_solve`.
+
+        Writes L (N, 12, 12) and Mt (N-1, 12, 12) as :func:`block_cholesky` leaves D and U (the
+        system itself is never stored) and y = L^-1 g (N, 12), so that
+        ``block_back_solve(L, Mt, y)`` is the step; the outputs of :func:`measurement_assemble`
+        and d2 of each WNOA factor. Equal to assembling, then :func:`block_cholesky` and
+        :func:`block_solve`, to round-off. Returns (-1, worst pivot ratio) or (k, ratio) of the
+        first indeterminate block."""
+        N = R.shape[0]
+        m = Z.shape[1]
+        Rb = np.empty((3, 3))
+        pb = np.empty(3)
+        xi = np.empty(6)
+        tmp = np.empty(6)
+        J3 = np.empty((3, 3))
+        K3 = np.empty((3, 3))
+        X0 = np.empty((3, 3))
+        Y0 = np.empty((3, 3))
+        Xg = np.empty((3, 3))
+        Yg = np.empty((3, 3))
+        Xa = np.empty((3, 3))
+        Ya = np.empty((3, 3))
+        S = np.empty((8, 3, 3))
+        Jw = np.zeros((12, 24))
+        ew = np.empty(12)
+        e = np.empty(12)
+        u = np.empty(6)
+        H = np.empty((24, 24))
+        Jt = np.empty((24, 12))
+        gl = np.empty(24)
+        carryD = np.zeros((12, 12))
+        carryg = np.zeros(12)
+        h_ = np.empty(m)
+        Jm = np.empty((m, 6))
+        vld = np.empty(m, dtype=np.bool_)
+        Ab = np.empty((m, 6))
+        bb = np.empty(m)
+        diag0 = np.empty(12)
+        worst = np.inf
+        jp, jm = 0, 0
+        n_pr, K = prior_rows.shape[0], rows.shape[0]
+        for k in range(N):
+            Dk, gk = L[k], y[k]
+            for a in range(12):
+                gk[a] = carryg[a]
+                for b_ in range(12):
+                    Dk[a, b_] = carryD[a, b_]
+            if k < N - 1:
+                d2 = _wnoa_factor(R[k], p[k], R[k + 1], p[k + 1], W[k], W[k + 1], dt[k], qinv[k], True, Rb, pb, xi,
+                                  tmp, J3, K3, X0, Y0, Xg, Yg, Xa, Ya, S, Jw, ew, e, u, H, Jt, gl)
+                d2_out[k] = d2
+                rw = _robust_weight(d2, nu)[1]
+                Uk = Mt[k]
+                for a in range(12):
+                    gk[a] += rw * gl[a]
+                    carryg[a] = rw * gl[12 + a]
+                    Ha, Hb = H[a], H[12 + a]
+                    Da, Ca, Ua = Dk[a], carryD[a], Uk[a]
+                    for b_ in range(12):
+                        Da[b_] += rw * Ha[b_]
+                        Ca[b_] = rw * Hb[12 + b_]
+                        Ua[b_] = rw * Ha[12 + b_]
+            if k == 0:
+                for i in range(6):
+                    Dk[6 + i, 6 + i] += twist_info
+                    gk[6 + i] -= twist_info * W[0, i]
+            while jp < n_pr and prior_rows[jp] == k:
+                xi_p, _, d1, _ = _between_log(prior_R[jp], prior_p[jp], R[k], p[k], True)
+                It = d1.T * prior_info[jp]
+                Dk[:6, :6] += It @ d1
+                gk[:6] -= It @ xi_p
+                jp += 1
+            if jm < K and rows[jm] == k:
+                ok, c_ = _meas_row(R[k], p[k], Z[jm], sig[jm], is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y,
+                                   geo_Z, geo_r, Dk, gk, True, u_out[jm], w_out[jm], h_, Jm, vld, Ab, bb)
+                valid_out[jm] = ok
+                cost_out[jm] = c_
+                jm += 1
+            rk = _factor_block(L, Mt, k, diag0)
+            if rk < worst:
+                worst = rk
+            if not (rk > min_pivot):
+                return k, rk
+            _forward_block(L, Mt, y, k)
+        return -1, worst
+
+    @_jit_fm
     def block_marginals(L, Mt):
         """Diagonal blocks (N, s, s) of H^-1 from the block Cholesky factors: Sigma_N-1 = P_N-1,
         Sigma_k = P_k + G_k Sigma_k+1 G_k^T with P_k = L_k^-T L_k^-1 and G_k = -L_k^-T M_k^T."""
         N, s = L.shape[0], L.shape[1]
         out = np.empty((N, s, s))
         Linv = np.empty((s, s))
+        G = np.empty((s, s))
+        T = np.empty((s, s))
         for k in range(N - 1, -1, -1):
-            # Linv = L_k^-1 (lower)
-            for c in range(s):
+            Lk = L[k]
+            # Linv = L_k^-1 (lower), row by row: Linv[i] = (e_i - sum_{a<i} L[i,a] Linv[a]) / L[i,i]
+            for i in range(s):
+                for c in range(s):
+                    Linv[i, c] = 0.0
+                Linv[i, i] = 1.0
+                for a in range(i):
+                    lia = Lk[i, a]
+                    for c in range(a + 1):
+                        Linv[i, c] -= lia * Linv[a, c]
+                lii = Lk[i, i]
+                for c in range(i + 1):
+                    Linv[i, c] /= lii
+            Ok = out[k]
+            # P = Linv^T Linv
+            for i in range(s):
+                for j in range(s):
+                    Ok[i, j] = 0.0
+            for a in range(s):
+                for i in range(a + 1):
+                    lai = Linv[a, i]
+                    for j in range(a + 1):
+                        Ok[i, j] += lai * Linv[a, j]
+            if k < N - 1:
+                # G = -Linv^T Mt_k : G[i, c] = -sum_{a>=i} Linv[a, i] Mt[a, c]
+                M = Mt[k]
                 for i in range(s):
-                    acc = 1.0 if i == c else 0.0
-                    for a in range(i):
-                        acc -= L[k, i, a] * Linv[a, c]
-                    Linv[i, c] = acc / L[k, i, i] if i >= c else 0.0
-            P = Linv.T @ Linv
-            if k == N - 1:
-                out[k] = P
-            else:
-                G = -(Linv.T @ Mt[k])
-                out[k] = P + G @ out[k + 1] @ G.T
-            for i in range(s):  # symmetrize
+                    for c in range(s):
+                        G[i, c] = 0.0
+                for a in range(s):
+                    for i in range(a + 1):
+                        lai = Linv[a, i]
+                        for c in range(s):
+                            G[i, c] -= lai * M[a, c]
+                # T = G Sigma_{k+1}
+                Sn = out[k + 1]
+                for i in range(s):
+                    for c in range(s):
+                        T[i, c] = 0.0
+                    for a in range(s):
+                        gia = G[i, a]
+                        for c in range(s):
+                            T[i, c] += gia * Sn[a, c]
+                # out += T G^T
+                for i in range(s):
+                    for j in range(s):
+                        acc = 0.0
+                        for a in range(s):
+                            acc += T[i, a] * G[j, a]
+                        Ok[i, j] += acc
+            for i in range(s):
                 for j in range(i):
-                    m = 0.5 * (out[k, i, j] + out[k, j, i])
-                    out[k, i, j] = m
-                    out[k, j, i] = m
+                    m = 0.5 * (Ok[i, j] + Ok[j, i])
+                    Ok[i, j] = m
+                    Ok[j, i] = m
         return out
