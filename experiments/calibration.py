@@ -11,12 +11,21 @@ which the parameter was found observable, the coverage (|estimate - truth| <= 3 
 among those runs), the mean reported std against the Cramer-Rao bound (free poses, same prior),
 and, for the first ``--estimator-runs`` runs, the smoother's and batch DK's mean errors with the
 nominal (none), the estimated and the true calibration, and (attribution) the smoother's with
-the true calibration except one group at its estimated value. Finally the calibration of the paper's
-73,891-sample log is timed beside the smoother (with marginals, the CLI default) in the same run.
+the true calibration except one group at its estimated value. The **oracle at the bound**
+(``--oracle-draws``) scores the same estimators with calibrations drawn from N(truth, the
+Cramer-Rao covariance of the same log and prior): the error ratio (against the true
+calibration) that an estimator exactly at the bound would reach, i.e. how far the issue's
+<= 1.10 target is within the information of the data with free poses. ``--motion-prior-crb``
+compares, on each regime's first run, the bound with free poses with the bound when the poses
+and twists follow the smoother's WNOA prior (q as the smoother chose it on that log;
+:mod:`cablepose.calibration.motion_crb`): whether a joint calibration with the motion prior
+could carry more information. Finally the calibration of the paper's 73,891-sample log is
+timed beside the smoother (with marginals, the CLI default) in the same run.
 
 Usage (50 runs of 60 s logs: about 15 minutes on 2 shared cores without the timing)::
 
-    .venv/bin/python experiments/calibration.py --runs 50 --duration 60 --no-timing
+    .venv/bin/python experiments/calibration.py --runs 50 --duration 60 --qs-samples 8000 --li-runs 5 \
+        --estimator-runs 3 --oracle-draws 3 --motion-prior-crb --no-timing
     .venv/bin/python experiments/calibration.py --runs 5 --regimes swing --no-timing   # quick look
     # the delays' honesty on the swing (second stage, as in the lab's two-step procedure)
     .venv/bin/python experiments/calibration.py --runs 20 --duration 30 --regimes quasi_static,swing \
@@ -92,8 +101,25 @@ def pose_errors(X_est, ok, X_true):
 ATTRIBUTION_GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay")
 
 
-def estimator_errors(robot, t, X, Z, cal, c_true, sensors, attribution=True):
+def oracle_draws(robot, c_true, crb_cov, rng, k):
+    """k calibrations drawn from N(truth, the Cramer-Rao covariance of the same log) (solver
+    tangent: the AHRS mounting perturbed as R_imu Exp(delta)): what an estimator exactly at
+    the bound would return."""
+    from cablepose.calibration.model import retract_calibration
+
+    w, V = np.linalg.eigh(0.5 * (crb_cov + crb_cov.T))
+    L = V * np.sqrt(np.clip(w, 0.0, None))
+    return [retract_calibration(c_true, robot.n_cables, L @ rng.normal(size=c_true.size)) for _ in range(k)]
+
+
+def estimator_errors(robot, t, X, Z, cal, c_true, sensors, attribution=True, oracle=(), oracle_motion=()):
     """Smoother and batch DK mean errors (cm, deg) with nominal, estimated and true calibration.
+
+    ``oracle``: calibration vectors drawn from N(truth, Cramer-Rao covariance)
+    (:func:`oracle_draws`); each is scored like the others (``oracle_<i>``): the error ratio an
+    estimator at the bound would reach. ``oracle_motion``: the same with the Cramer-Rao covariance
+    of poses under the smoother's WNOA prior (``motion_<i>``): what a calibration jointly with
+    the motion prior could reach at best.
 
     With ``attribution`` also the smoother's errors with the true calibration except one group
     at its estimated (returned) value (``true_but_<group>``): which group's calibration error
@@ -106,8 +132,12 @@ def estimator_errors(robot, t, X, Z, cal, c_true, sensors, attribution=True):
 
     true_cal = replace(cal, value=c_true)
     out = {}
-    for label, Zc in (("nominal", Z), ("estimated", apply_calibration(robot, t, Z, cal)),
-                      ("true", apply_calibration(robot, t, Z, true_cal))):
+    cases = [("nominal", Z), ("estimated", apply_calibration(robot, t, Z, cal)),
+             ("true", apply_calibration(robot, t, Z, true_cal))]
+    cases += [(f"oracle_{i}", apply_calibration(robot, t, Z, replace(cal, value=v))) for i, v in enumerate(oracle)]
+    cases += [(f"motion_{i}", apply_calibration(robot, t, Z, replace(cal, value=v)))
+              for i, v in enumerate(oracle_motion)]
+    for label, Zc in cases:
         res = smooth_trajectory(robot, t, Zc, sensors=sensors, marginals=False)
         ps, os_ = pose_errors(res.xyz_rpy, res.ok, X)
         traj = solve_batch(robot, Zc, set_b(robot, 3.0), sensors=sensors, covariance=False)
@@ -126,6 +156,46 @@ def estimator_errors(robot, t, X, Z, cal, c_true, sensors, attribution=True):
                 ps, os_ = pose_errors(res.xyz_rpy, res.ok, X)
             out[f"true_but_{g}"] = {"smooth_pos_cm": 100 * ps, "smooth_ori_deg": os_}
     return out
+
+
+def motion_prior_bound(robot, t, X, Z, c_true, prior, sensors):
+    """The Cramer-Rao bound with free poses against the bound with poses and twists following
+    the smoother's WNOA prior (q per interval, as the smoother chose it on this log with the true
+    calibration applied), same log, calibration and prior. Returns (a dict per parameter, the
+    motion-prior bound's covariance)."""
+    from dataclasses import replace
+
+    from cablepose.calibration import default_prior
+    from cablepose.calibration.motion_crb import calibration_crb_motion_prior
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    pr = default_prior(robot) if prior is None else prior
+    cal = replace(pr, value=c_true)
+    res = smooth_trajectory(robot, t, apply_calibration(robot, t, Z, cal), sensors=sensors, marginals=False)
+    q = res.psd.q_intervals(t) if res.psd is not None else res.prior.q
+    free = calibration_crb(robot, t, X, c_true, sensors=sensors, prior=prior)
+    t0 = time.perf_counter()
+    mp, mp_cov = calibration_crb_motion_prior(robot, t, X, c_true, q, sensors=sensors, prior=pr,
+                                              return_covariance=True)
+    seconds = time.perf_counter() - t0
+    names = parameter_names(robot.n_cables)
+    prior_std = pr.prior_std
+    out = {"q_median": np.median(np.atleast_2d(q), axis=0).tolist(), "seconds": seconds, "parameters": {}}
+    for j in np.flatnonzero(np.isfinite(free)):
+        out["parameters"][names[j]] = {"free": float(free[j]), "motion_prior": float(mp[j]),
+                                       "ratio": float(mp[j] / free[j]), "prior_std": float(prior_std[j])}
+    return out, mp_cov
+
+
+def print_motion_crb(m):
+    q = np.array(m["q_median"])
+    print(f"  Cramer-Rao bound with the smoother's WNOA prior (median q: rot {q[:3].mean():.3g} rad^2/s^3, "
+          f"trans {q[3:].mean():.3g} m^2/s^3) over the bound with free poses (first run's log):")
+    for nm, v in m["parameters"].items():
+        unit = 1e3 if nm.endswith("_s") else (np.rad2deg(1.0) if nm.endswith("_rad") else 100.0)
+        flag = "  (prior-limited)" if v["free"] > 0.5 * v["prior_std"] else ""
+        print(f"    {nm:20s} free {v['free'] * unit:9.4f}  motion prior {v['motion_prior'] * unit:9.4f}  "
+              f"ratio {v['ratio']:.3f}{flag}")
 
 
 def stage_one_prior(robot, c_true, stage1, rng):
@@ -151,6 +221,7 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
     names = parameter_names(n)
     rows = {"truth": [], "value": [], "std": [], "estimated": [], "crb": [], "seconds": [], "marginal": []}
     est_errors = []
+    motion_crb = None
     for r in tqdm(range(args.runs), desc=f"{regime} ({args.sensors})", disable=args.quiet):
         c = truth_draw(rng, n, args.imu_delay, args.swivel_delay)
         Z = miscalibrated_measurements(robot, t, X, c)
@@ -171,9 +242,18 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
         rows["estimated"].append(cal.estimated)
         ms = cal.info.get("marginal_std", {})
         rows["marginal"].append([ms.get(nm, np.nan) for nm in names])
-        rows["crb"].append(calibration_crb(robot, t, X, c, sensors=args.sensors, prior=prior))
+        crb, crb_cov = calibration_crb(robot, t, X, c, sensors=args.sensors, prior=prior, return_covariance=True)
+        rows["crb"].append(crb)
+        mp_cov = None
+        if args.motion_prior_crb and (r == 0 or r < args.estimator_runs):
+            mp, mp_cov = motion_prior_bound(robot, t, X, Z, c, prior, args.sensors)
+            if r == 0:
+                motion_crb = mp
         if r < args.estimator_runs:
-            est_errors.append(estimator_errors(robot, t, X, Z, cal, c, args.sensors, not args.no_attribution))
+            oracle = oracle_draws(robot, c, crb_cov, rng, args.oracle_draws)
+            oracle_mp = () if mp_cov is None else oracle_draws(robot, c, mp_cov, rng, args.oracle_draws)
+            est_errors.append(estimator_errors(robot, t, X, Z, cal, c, args.sensors, not args.no_attribution, oracle,
+                                               oracle_mp))
     A = {k: np.array(v) for k, v in rows.items()}
     groups = parameter_groups(n)
     asked = np.isin(groups, [g for g in GROUPS if g != "scale"])
@@ -209,7 +289,7 @@ def run_regime(robot, regime, args, rng, stage1_std=None):
                                              if A["estimated"][:, j].any() else float("nan") for j in range(len(names))],
                "observable_full": (np.mean(A["estimated"], axis=0) >= 0.5).tolist(),
                "seconds_per_calibration": float(np.median(A["seconds"])), "parameters": per,
-               "estimators": est_errors, "z": ((A["value"] - A["truth"]) / A["std"])[:, asked].tolist(),
+               "estimators": est_errors, "motion_prior_crb": motion_crb, "z": ((A["value"] - A["truth"]) / A["std"])[:, asked].tolist(),
                "estimated": A["estimated"][:, asked].tolist()}
     return summary
 
@@ -233,10 +313,28 @@ def print_regime(s):
             v = {k: np.nanmean([e[label][k] for e in s["estimators"]]) for k in s["estimators"][0][label]}
             print(f"  {label:10s} smoother {v['smooth_pos_cm']:.3f} cm {v['smooth_ori_deg']:.3f} deg; "
                   f"batch DK {v['batch_pos_cm']:.3f} cm {v['batch_ori_deg']:.3f} deg")
-        for k in ("pos_cm", "ori_deg"):
-            est = [e["estimated"][f"smooth_{k}"] / e["true"][f"smooth_{k}"] for e in s["estimators"]]
-            print(f"  smoother {k[:3]} error, estimated / true calibration: mean {np.mean(est):.3f}, "
-                  f"max {np.max(est):.3f} (target <= 1.10)")
+        oracle = sorted(k for k in s["estimators"][0] if k.startswith("oracle_"))
+        motion = sorted(k for k in s["estimators"][0] if k.startswith("motion_"))
+        for label, keys, what in (("oracle", oracle, "free poses"), ("oracle WNOA", motion, "the WNOA motion prior")):
+            if not keys:
+                continue
+            v = {k: np.nanmean([e[o][k] for e in s["estimators"] for o in keys]) for k in s["estimators"][0]["true"]}
+            print(f"  {label:10s} smoother {v['smooth_pos_cm']:.3f} cm {v['smooth_ori_deg']:.3f} deg; "
+                  f"batch DK {v['batch_pos_cm']:.3f} cm {v['batch_ori_deg']:.3f} deg   "
+                  f"(calibration drawn from N(truth, Cramer-Rao covariance with {what}), {len(keys)} per run)")
+        for est_name in ("smooth", "batch"):
+            for k in ("pos_cm", "ori_deg"):
+                key = f"{est_name}_{k}"
+                est = [e["estimated"][key] / e["true"][key] for e in s["estimators"]]
+                line = (f"  {'smoother' if est_name == 'smooth' else 'batch DK'} {k[:3]} error / true calibration's: "
+                        f"estimated mean {np.mean(est):.3f} max {np.max(est):.3f}")
+                if oracle:
+                    orc = [e[o][key] / e["true"][key] for e in s["estimators"] for o in oracle]
+                    line += f"; oracle at the bound mean {np.mean(orc):.3f} max {np.max(orc):.3f}"
+                if motion:
+                    orc = [e[o][key] / e["true"][key] for e in s["estimators"] for o in motion]
+                    line += f"; at the WNOA bound mean {np.mean(orc):.3f} max {np.max(orc):.3f}"
+                print(line + " (target <= 1.10)")
         if "true_but_imu" in s["estimators"][0]:
             print("  attribution: smoother error with the true calibration except one group at its estimate, "
                   "over the true calibration's (position, orientation):")
@@ -245,6 +343,8 @@ def print_regime(s):
                 ro = np.mean([e[f"true_but_{g}"]["smooth_ori_deg"] / e["true"]["smooth_ori_deg"]
                               for e in s["estimators"]])
                 print(f"    {g:13s} {rp:.3f} {ro:.3f}")
+    if s.get("motion_prior_crb"):
+        print_motion_crb(s["motion_prior_crb"])
 
 
 def timing(robot, rng, sensors):
@@ -327,7 +427,13 @@ def main(argv=None) -> int:
     p.add_argument("--swivel-delay", type=float, default=0.005, help="true swivel latency, s (default 0.005)")
     p.add_argument("--estimator-runs", type=int, default=3,
                    help="runs per regime in which the smoother and batch DK are scored (default 3)")
+    p.add_argument("--oracle-draws", type=int, default=1,
+                   help="per scored run: calibrations drawn from N(truth, Cramer-Rao covariance) and scored "
+                        "like the estimate (the error ratio at the bound; default 1, 0 = none)")
     p.add_argument("--no-timing", action="store_true", help="skip the 73,891-sample timing")
+    p.add_argument("--motion-prior-crb", action="store_true",
+                   help="on each regime's first run: the Cramer-Rao bound with the smoother's WNOA motion prior "
+                        "against the free-pose bound")
     p.add_argument("--no-attribution", action="store_true",
                    help="skip the smoother runs with the true calibration except one group at its estimate")
     p.add_argument("--stage2-ratio", type=float, default=None,

@@ -648,11 +648,15 @@ def _safe_inverse(S: np.ndarray) -> np.ndarray:
 
 def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensors: str = "sli",
                     groups=DEFAULT_GROUPS, prior: Calibration | None = None,
-                    rate_halfwidth_s: float = 0.08) -> np.ndarray:
+                    rate_halfwidth_s: float = 0.08, return_covariance: bool = False):
     """Cramer-Rao bound (std, full vector; NaN outside the requested groups) of the calibration
     with free per-sample poses: sqrt(diag(S^-1)) at the true poses and calibration, the robot
     file's channel std and the prior, Gaussian noise (no robust weights). Rates are taken
-    from the true poses with the estimator's stencil."""
+    from the true poses with the estimator's stencil.
+
+    ``return_covariance``: also return the bound's covariance S^-1 (P, P) in the solver's
+    tangent (:func:`~cablepose.calibration.model.retract_calibration`), zero outside the
+    requested groups: ``(std, covariance)``."""
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
     X = np.asarray(truth_xyz_rpy, dtype=float)
@@ -669,9 +673,14 @@ def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensor
     Z = np.where(np.isnan(Z), np.nan, h)
     S = _information(robot, t, Z, R, p, np.asarray(calibration_value, float), use, rate_halfwidth_s, idx,
                      prior, None, eiv=False)[0]
+    cov = _safe_inverse(S)
     out = np.full(3 * n + 5, np.nan)
-    out[idx] = np.sqrt(np.diag(_safe_inverse(S)))
-    return out
+    out[idx] = np.sqrt(np.diag(cov))
+    if not return_covariance:
+        return out
+    full = np.zeros((3 * n + 5, 3 * n + 5))
+    full[np.ix_(idx, idx)] = 0.5 * (cov + cov.T)
+    return out, full
 
 
 def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
