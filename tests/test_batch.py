@@ -289,3 +289,50 @@ def test_compiled_honest_std_equals_numpy_on_faulty_data(robot):
     assert np.isnan(c0[5]).all() and np.isfinite(c0).reshape(len(c0), -1).all(axis=1).sum() > 1000
     scale = np.abs(np.nan_to_num(c0)).max(axis=(1, 2), keepdims=True) + 1e-300
     np.testing.assert_allclose(c1 / scale, c0 / scale, rtol=0, atol=1e-12)
+
+
+def test_kernel_diagnostics_equal_the_model_based_projection_and_factors(robot, monkeypatch):
+    """The compiled kernel's least-squares diagnostics at its solutions (no second model
+    evaluation) equal what the slip detector and honest_std compute from the model at the final
+    poses, the default path gives the same trajectory with or without them, and they are dropped
+    as soon as the poses are changed."""
+    pytest.importorskip("numba")
+    from dataclasses import replace
+
+    from cablepose.solvers import batch
+    from cablepose.solvers.faults import _residual_projection
+    from cablepose.solvers.honest import honest_std, status_mask, variance_factors
+
+    t, Z = _faulty_log(robot)
+    term = paper_setting("B-3sigma", robot)
+    d = solve_batch(robot, Z, term, t=t, workers=1)
+    diag = batch.lsq_diagnostics(d)
+    assert diag is not None
+    # at the final poses, on the readings each row was solved with (a NaN residual: not used)
+    Zu = np.where(np.isfinite(d.residuals), Z, np.nan)
+    rw, q = _residual_projection(robot, Zu, d.xyz_rpy, kernel="numpy")
+    rw1, q1 = batch._projection_from_diagnostics(robot, Zu, d)
+    assert np.isfinite(rw).sum() > 10000
+    np.testing.assert_array_equal(np.isnan(rw1), np.isnan(rw))
+    np.testing.assert_allclose(rw1, rw, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(q1, q, rtol=0, atol=1e-12)
+    has = status_mask(d.status)
+    f0 = variance_factors(robot, d.xyz_rpy, d.residuals, has, kernel="numpy")
+    assert f0.max() > 1.05  # realistic errors: the inflated covariance is recomputed below
+    np.testing.assert_allclose(variance_factors(robot, d.xyz_rpy, d.residuals, has, diagnostics=diag), f0, rtol=1e-12)
+    # the default path without the kernel's projection (the model evaluated again) is the same
+    monkeypatch.setattr(batch, "_projection_from_diagnostics", lambda *a: None)
+    ref = solve_batch(robot, Z, term, t=t, workers=1)
+    _assert_same_trajectory(d, ref)
+    # honest_std from the diagnostics equals honest_std without them (replace drops them)
+    plain = replace(d)
+    assert batch.lsq_diagnostics(plain) is None
+    (h1, g1), (h0, g0) = honest_std(robot, d, term), honest_std(robot, plain, term)
+    np.testing.assert_allclose(g1, g0, rtol=1e-12)
+    assert list(h1.status) == list(h0.status) and list(h1.message) == list(h0.message)
+    assert list(h1.flags) == list(h0.flags)
+    np.testing.assert_array_equal(np.isnan(h1.covariance), np.isnan(h0.covariance))
+    np.testing.assert_allclose(np.nan_to_num(h1.covariance), np.nan_to_num(h0.covariance), rtol=1e-10, atol=1e-18)
+    # a pose changed after the solve: the diagnostics no longer belong to it
+    d.xyz_rpy[np.flatnonzero(has)[0], 0] += 1e-3
+    assert batch.lsq_diagnostics(d) is None

@@ -37,7 +37,7 @@ from cablepose.solvers.termination import (
     stop_codes,
 )
 
-__all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths"]
+__all__ = ["solve_batch", "initial_guesses", "guess_from_imu_and_lengths", "lsq_diagnostics"]
 
 _BLOCK = 8192  # rows per block in solve_batch
 
@@ -47,6 +47,77 @@ _RANK, _GEOMETRY, _NONFINITE, _TOO_FEW, _DIVERGED, _POORLY = 6, 7, 8, 9, 10, 11
 _STATUSES = np.array([None] + [STATUS_BY_CODE[c] for c in range(1, 6)] + [
     Status.RANK_DEFICIENT, Status.INVALID_GEOMETRY, Status.NONFINITE_MEASUREMENT,
     Status.TOO_FEW_MEASUREMENTS, Status.DIVERGED, Status.POORLY_DETERMINED], dtype=object)
+
+
+#: the compiled kernel's least-squares diagnostics carried by a DKTrajectory of this module (the
+#: private attribute _DIAG_ATTR): lsq (N, m), leverage (N, m), projection_code (N,); see
+#: kernels.gauss_newton_rows. They let the slip detector and honest_std skip a second (and third)
+#: model evaluation at the solutions; every row operation below keeps them aligned with the rows.
+_DIAG_KEYS = ("lsq", "leverage", "projection_code")
+_DIAG_ATTR = "_lsq_diagnostics"
+
+
+def _attach(traj: DKTrajectory, diag: dict | None) -> DKTrajectory:
+    object.__setattr__(traj, _DIAG_ATTR, diag)
+    return traj
+
+
+def _diagnostics(traj) -> dict | None:
+    return getattr(traj, _DIAG_ATTR, None)
+
+
+def _seal(traj: DKTrajectory) -> DKTrajectory:
+    """Snapshot the poses and residuals the diagnostics belong to (solve_batch's result): a
+    consumer (:func:`lsq_diagnostics`) uses them only while the trajectory still holds these."""
+    diag = _diagnostics(traj)
+    if diag is not None:
+        diag["xyz_rpy"] = np.array(traj.xyz_rpy, copy=True)
+        diag["residuals"] = np.array(traj.residuals, copy=True)
+    return traj
+
+
+def lsq_diagnostics(traj) -> dict | None:
+    """The compiled kernel's least-squares diagnostics of a :func:`solve_batch` result (``lsq``,
+    ``leverage``, ``projection_code``; see :func:`cablepose.solvers.kernels.gauss_newton_rows`),
+    or None when there are none (numpy kernel, robust loss, another solver) or the trajectory's
+    poses or residuals were changed since (they are compared with the snapshot)."""
+    diag = _diagnostics(traj)
+    if diag is None or "xyz_rpy" not in diag:
+        return None
+    X, r = np.asarray(traj.xyz_rpy), np.asarray(traj.residuals)
+    if not (X.shape == diag["xyz_rpy"].shape and r.shape == diag["residuals"].shape
+            and np.array_equal(X, diag["xyz_rpy"], equal_nan=True)
+            and np.array_equal(r, diag["residuals"], equal_nan=True)):
+        return None
+    return diag
+
+
+def _concat_diagnostics(parts) -> dict | None:
+    diags = [_diagnostics(pt) for pt in parts]
+    if any(d is None for d in diags):
+        return None
+    return {k: np.concatenate([d[k] for d in diags]) for k in _DIAG_KEYS}
+
+
+def _projection_from_diagnostics(robot: Robot, Z: np.ndarray, traj: DKTrajectory):
+    """``faults._residual_projection(robot, Z, traj.xyz_rpy)`` from the diagnostics the kernel left
+    at the solutions (Z: the readings the rows were solved on), or None when there are none. As
+    there: code 1 rows all NaN, code 2 rows by the numpy reference."""
+    diag = _diagnostics(traj)
+    if diag is None:
+        return None
+    from cablepose.solvers.faults import _projection_numpy
+
+    ok = np.isfinite(traj.xyz_rpy).all(axis=1)
+    code = diag["projection_code"]
+    rw = np.where(ok[:, None], diag["lsq"], np.nan)
+    q = 1.0 - np.where(ok[:, None], diag["leverage"], np.nan)
+    rw[ok & (code == 1)] = np.nan
+    q[ok & (code == 1)] = np.nan
+    rest = np.flatnonzero(ok & (code == 2))
+    if rest.size:
+        rw[rest], q[rest] = _projection_numpy(robot, Z[rest], traj.xyz_rpy[rest])
+    return rw, q
 
 
 def initial_guesses(
@@ -149,7 +220,9 @@ def solve_batch(
         ls = loss if not loss.active else RobustLoss()
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
                             plausibility=plausibility, loss=ls, faults=None, kernel=kernel)
-        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, masks=(rng, frz))
+        proj = _projection_from_diagnostics(robot, Zp, first)  # no second model evaluation
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, masks=(rng, frz),
+                                       projection=proj)
         Z = report.apply(Z)
         redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
         out = first
@@ -161,7 +234,7 @@ def solve_batch(
             out = _assign(first, redo, again, inplace=True)  # first is this call's own
         out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
         _merge_fault_report(out, report)
-        return out
+        return _seal(out)
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
                          f"the robot has {m} channels")
@@ -179,11 +252,12 @@ def solve_batch(
         with ThreadPoolExecutor(workers) as pool:
             parts = list(pool.map(lambda b: _solve_rows(robot, Z[b], termination, X0[b], covariance, loss, kernel),
                                   blocks))
-    out = parts[0] if len(parts) == 1 else DKTrajectory(
-        *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory)))
+    out = parts[0] if len(parts) == 1 else _attach(DKTrajectory(
+        *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory))),
+        _concat_diagnostics(parts))
     if plausibility is not None:
         out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
-    return out
+    return _seal(out)
 
 
 def _resolve_kernel(kernel: str | None) -> str:
@@ -203,7 +277,13 @@ def _assign(out: DKTrajectory, rows: np.ndarray, new: DKTrajectory, mask=None, i
             for f in fields(DKTrajectory)}
     for name in cols:
         cols[name][rows[sel]] = getattr(new, name)[sel]
-    return out if inplace else DKTrajectory(**cols)
+    d_out, d_new = _diagnostics(out), _diagnostics(new)
+    diag = None
+    if d_out is not None and d_new is not None:
+        diag = {k: d_out[k] if inplace else np.array(d_out[k], copy=True) for k in _DIAG_KEYS}
+        for k in _DIAG_KEYS:
+            diag[k][rows[sel]] = d_new[k][sel]
+    return _attach(out if inplace else DKTrajectory(**cols), diag)
 
 
 def _merge_fault_report(traj: DKTrajectory, report) -> None:
@@ -286,6 +366,7 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
     if not bad.size:
         return out
     cols = {f.name: getattr(out, f.name) for f in fields(DKTrajectory)}  # in place: out is solve_batch's own
+    diag = _diagnostics(out)
     seeds, seed_ok = guess_from_imu_and_lengths(robot, Z[bad], fallback_rpy=X0[bad, 3:])
     fresh = seed_ok & ~np.all(np.isclose(seeds, X0[bad]), axis=1)
     if fresh.any():
@@ -299,6 +380,12 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
         for name in cols:
             if name != "flags":
                 cols[name][rows[take]] = getattr(again, name)[take]
+        d_again = _diagnostics(again)
+        if diag is not None and d_again is not None:
+            for k in _DIAG_KEYS:
+                diag[k][rows[take]] = d_again[k][take]
+        else:
+            diag = None
         for q in rows[take & has2]:
             cols["flags"][q] = add_flag(cols["flags"][q], "reseeded")
         codes[rows[take]] = 0
@@ -310,7 +397,11 @@ def _enforce_plausibility(robot, Z, termination, X0, covariance, out: DKTrajecto
         cols["covariance"][q] = np.nan
         cols["message"][q] = f"implausible solution: {describe(codes[q])}"
         cols["flags"][q] = add_flag(cols["flags"][q], "implausible")
-    return DKTrajectory(**cols)
+    if diag is not None and still.size:  # no pose, no diagnostics
+        diag["lsq"][still] = np.nan
+        diag["leverage"][still] = np.nan
+        diag["projection_code"][still] = 0
+    return _attach(DKTrajectory(**cols), diag)
 
 
 def _exact_condition(H: np.ndarray) -> np.ndarray:
@@ -377,11 +468,14 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
     if not loss.active and _resolve_kernel(kernel) == "numba":  # the compiled loop, equal to the one below
         from cablepose.solvers.kernels import gauss_newton_rows
 
-        g = gauss_newton_rows(robot, Z, termination, X0, covariance)
+        g = gauss_newton_rows(robot, Z, termination, X0, covariance, diagnostics=True)
         code_out, iterations, cost, grad_norm, step_norm = (g[c] for c in ("code", "iterations", "cost", "grad_norm",
                                                                            "step_norm"))
         condition, res_out, cov_out, X_out = g["condition"], g["residuals"], g["covariance"], g["xyz_rpy"]
+        diag = {k: g[k] for k in _DIAG_KEYS}
         act = act[:0]
+    else:
+        diag = None
     R = rotation_from_rpy(X0[act, 3:])
     p = X0[act, :3].copy()
     k = 0
@@ -477,4 +571,5 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
             d = np.diag(cov_out[i])
             message[i] = (f"converged but poorly determined: position std {100 * np.sqrt(d[3:].sum()):.3g} cm, "
                           f"rotation std {np.rad2deg(np.sqrt(d[:3].sum())):.3g} deg")
-    return DKTrajectory(X_out, status, iterations, cost, grad_norm, step_norm, condition, cov_out, res_out, message)
+    return _attach(DKTrajectory(X_out, status, iterations, cost, grad_norm, step_norm, condition, cov_out, res_out,
+                                message), diag)

@@ -270,7 +270,7 @@ def _projection_numpy(robot: Robot, Z: np.ndarray, X: np.ndarray):
 
 
 def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
-              settings: FaultSettings = FaultSettings()) -> np.ndarray:
+              settings: FaultSettings = FaultSettings(), projection=None) -> np.ndarray:
     """(N, m) cable lengths after a slip, from the least-squares solutions ``xyz_rpy`` (N, 6).
 
     Residuals do not follow the motion, only the readings' errors: a lasting offset d on channel
@@ -281,6 +281,9 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     length and has the largest |T_c| of all channels (a swivel's stiction release is no slip), |T_c| > ``slip_sigma`` and c explains most of it (T_c^2 >=
     ``slip_share`` of the step's energy, so a change that all channels share is no slip), and the set of channels in use is the same on both sides.
     From the step on, the channel is flagged to the end of the log or to a step back.
+
+    ``projection``: (rw, q) of :func:`_residual_projection` at these poses when the caller has them
+    (batch DK's compiled kernel leaves them at its solutions); they are not modified.
     """
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
@@ -288,7 +291,10 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     w = _window_rows(np.asarray(t, dtype=float), settings.slip_window_s, settings.slip_min_window)
     if N < 2 * w:
         return out
-    rw, q = _residual_projection(robot, Z, xyz_rpy)
+    if projection is None:
+        rw, q = _residual_projection(robot, Z, xyz_rpy)
+    else:
+        rw, q = np.array(projection[0], dtype=float, copy=True), np.asarray(projection[1], dtype=float)
     # isolated outlier rows (spikes: a standardized residual beyond slip_clip on a row whose
     # neighbours are mostly clean) are left out of the window means; a slip's rows are not isolated
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -381,15 +387,15 @@ def flag_strings(names, masks: dict[str, np.ndarray]) -> np.ndarray:
 
 def detect_channel_faults(robot: Robot, t, Z, *, settings: FaultSettings = FaultSettings(),
                           xyz_rpy: np.ndarray | None = None, sensors: str | None = None,
-                          masks: tuple[np.ndarray, np.ndarray] | None = None) -> FaultReport:
+                          masks: tuple[np.ndarray, np.ndarray] | None = None, projection=None) -> FaultReport:
     """Run the range, frozen and slip detectors over a log (see the module docstring).
 
     ``t`` (N,) s; ``Z`` (N, m) in channel order, NaN = missing. The slip detector needs
     least-squares solutions of the rows: pass them (``xyz_rpy``, e.g. from batch DK with the
     range and frozen readings removed) or a batch DK of the log is run here (a few microseconds
     per row). ``masks``: (:func:`range_mask`, :func:`frozen_mask`) of this ``Z`` when the caller
-    has them already (batch DK removes those readings before its first solve). Inputs are not
-    modified.
+    has them already (batch DK removes those readings before its first solve). ``projection``:
+    see :func:`slip_mask` (only with ``xyz_rpy``). Inputs are not modified.
     """
     from cablepose.solvers.dk import measurement_matrix_mask
 
@@ -402,11 +408,12 @@ def detect_channel_faults(robot: Robot, t, Z, *, settings: FaultSettings = Fault
     Zc = np.where(rng | frz, np.nan, Z)
     Zc[np.isinf(Zc)] = np.nan
     if xyz_rpy is None:
+        projection = None  # belongs to given poses only
         from cablepose.solvers.batch import solve_batch
         from cablepose.solvers.termination import set_b
 
         xyz_rpy = solve_batch(robot, Zc, set_b(robot, 3.0), covariance=False, faults=None, loss="none").xyz_rpy
-    slp = slip_mask(robot, t, Zc, xyz_rpy, settings) & np.isfinite(Zc)
+    slp = slip_mask(robot, t, Zc, xyz_rpy, settings, projection=projection) & np.isfinite(Zc)
     masks = {"range": rng, "frozen": frz, "slip": slp}
     mask = rng | frz | slp
     return FaultReport(mask, rng, frz, slp, flag_strings(robot.channel_names, masks), tuple(robot.channel_names))

@@ -74,7 +74,8 @@ def _updated_factors(f: np.ndarray, e2: np.ndarray, min_rows: int) -> tuple[np.n
 
 
 def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, ok: np.ndarray,
-                     min_rows: int = MIN_ROWS, iterations: int = 1, kernel: str | None = None) -> np.ndarray:
+                     min_rows: int = MIN_ROWS, iterations: int = 1, kernel: str | None = None,
+                     diagnostics: dict | None = None) -> np.ndarray:
     """(m,) robust a-posteriori std factors s_j >= 1 of the channels (module docstring), from the
     rows with a pose (``ok``: (N,) bool) and more than 6 residuals. ``residuals`` (N, m) in channel
     units, NaN = not in the problem. A channel with fewer than ``min_rows`` such rows gets 1.
@@ -89,7 +90,9 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
 
     ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.leverage_residual_rows`; the numpy
     code takes over when a normal matrix is singular), ``"numpy"`` (the reference) or None: numba
-    when importable."""
+    when importable. ``diagnostics``: the compiled batch kernel's ``lsq`` and ``leverage`` (N, m) at
+    these poses and residuals (:func:`cablepose.solvers.batch.lsq_diagnostics`): the first pass
+    (sigmas of the file) takes e_j^2 / (1 - h_jj) from them instead of evaluating the model again."""
     X = np.asarray(xyz_rpy, dtype=float)
     r = np.asarray(residuals, dtype=float)
     used = np.isfinite(r)
@@ -105,8 +108,14 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
         if leverage.resolve(kernel) == "numba":
             Xr, rr = X[rows], r[rows]
             f = np.ones(m)
-            for _ in range(iterations):
-                e2, code = leverage.leverage_residual_rows(robot, Xr, rr, 1.0 / (sigma * f))
+            for it in range(iterations):
+                if it == 0 and diagnostics is not None:  # as the kernel: NaN unless used and h < 0.999
+                    lev, lsq = diagnostics["leverage"][rows], diagnostics["lsq"][rows]
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        e2 = np.where(np.isfinite(rr) & (lev < 0.999), lsq * lsq / (1.0 - lev), np.nan)
+                    code = np.zeros(0, dtype=np.int8)
+                else:
+                    e2, code = leverage.leverage_residual_rows(robot, Xr, rr, 1.0 / (sigma * f))
                 if code.any():  # a singular normal matrix: the reference decides (it gives up)
                     return variance_factors(robot, X, r, ok, min_rows, iterations, kernel="numpy")
                 f, done = _updated_factors(f, e2, min_rows)
@@ -198,12 +207,15 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     whose std now exceeds the termination's limits made ``poorly_determined`` (pose and std kept,
     message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
     Rows without a covariance (``covariance=False`` runs) are left as they are."""
+    from cablepose.solvers.batch import lsq_diagnostics
+
+    diag = lsq_diagnostics(traj)  # a batch DK result's own leverages: no second model evaluation
     traj = mark_no_redundancy(traj)
     res = np.asarray(traj.residuals, dtype=float)
     ok = status_mask(traj.status, "ok")
     has = status_mask(traj.status)
     if factors is None:  # poorly determined rows' residuals tell the noise as well as the solutions'
-        factors = variance_factors(robot, traj.xyz_rpy, res, has)
+        factors = variance_factors(robot, traj.xyz_rpy, res, has, diagnostics=diag)
     factors = np.maximum(1.0, np.asarray(factors, dtype=float))
     has &= np.isfinite(np.asarray(traj.covariance)).reshape(len(has), -1).all(axis=1)
     if np.all(factors == 1.0) or not has.any():

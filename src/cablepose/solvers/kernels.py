@@ -407,7 +407,8 @@ if numba is not None:
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def rows(Z, X0, inv_std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
              grad_tol, max_condition, max_position_m, max_pos_std, max_rot_std, covariance,
-             A, D, X, Y, Zx, rad, code_out, iterations, cost, grad_norm, step_norm, condition, res_out, cov_out, X_out):
+             A, D, X, Y, Zx, rad, code_out, iterations, cost, grad_norm, step_norm, condition, res_out, cov_out, X_out,
+             diagnostics, lsq_out, lev_out, pcode_out):
         N, m = Z.shape
         pi = np.pi
         h = np.empty(m)
@@ -578,6 +579,28 @@ if numba is not None:
                             for a in range(6):
                                 for b in range(6):
                                     cov_out[s, a, b] = 0.5 * (Hi[a, b] + Hi[b, a])
+                        if diagnostics:
+                            # least-squares diagnostics at the solution (see gauss_newton_rows): the
+                            # step d = H^-1 g is the one not taken, h_kk = Jw_k H^-1 Jw_k^T
+                            pcode_out[s] = 0 if 6.0 * est < 1e12 else (1 if est / 6.0 >= 1e12 else 2)
+                            for a in range(6):
+                                acc = 0.0
+                                for b in range(6):
+                                    acc += Hi[a, b] * grad[b]
+                                dxi[a] = acc
+                            for j in range(m):
+                                if not np.isfinite(Z[s, j]):
+                                    continue
+                                lev = 0.0
+                                proj = 0.0
+                                for a in range(6):
+                                    t = 0.0
+                                    for b in range(6):
+                                        t += Hi[a, b] * Jw[j, b]
+                                    lev += Jw[j, a] * t
+                                    proj += Jw[j, a] * dxi[a]
+                                lev_out[s, j] = lev
+                                lsq_out[s, j] = rw[j] - proj
                     break
                 # Gauss-Newton step, GTSAM's retract (lie.se3_exp), divergence check
                 for a in range(6):
@@ -815,11 +838,21 @@ def _geometry_cached(robot: Robot):
     return geo
 
 
-def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool) -> dict:
+def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool,
+                      diagnostics: bool = False) -> dict:
     """The Gauss-Newton of :func:`cablepose.solvers.batch._solve_rows` (no robust loss) on rows
     Z (N, m) from guesses X0 (N, 6). Returns the per-row arrays: ``code`` (index into
     ``batch._STATUSES``), ``iterations``, ``cost``, ``grad_norm``, ``step_norm``, ``condition``,
-    ``residuals``, ``covariance``, ``xyz_rpy``."""
+    ``residuals``, ``covariance``, ``xyz_rpy``.
+
+    ``diagnostics``: also the least-squares diagnostics of every row with a pose, from the
+    whitened Jacobian Jw and (Jw^T Jw)^-1 the solve stopped with (no second model evaluation):
+    ``lsq`` (N, m) the whitened residuals one Gauss-Newton step on, rw - Jw (Jw^T Jw)^-1 Jw^T rw,
+    ``leverage`` (N, m) the hat matrix's diagonal h_kk (both NaN where a reading is unused or the
+    row has no pose) and ``projection_code`` (N,) the 1-norm verdict on cond(Jw^T Jw) < 1e12 of
+    :func:`cablepose.solvers.leverage.projection_rows` (0 below for sure, 1 above, 2 undecided).
+    These are what :func:`cablepose.solvers.faults._residual_projection` (q = 1 - h) and
+    :func:`cablepose.solvers.honest.variance_factors` compute at the solutions (equal to rounding)."""
     _, rows = _compiled()
     Z = np.ascontiguousarray(Z, dtype=float)
     X0 = np.ascontiguousarray(X0, dtype=float)
@@ -840,8 +873,16 @@ def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, 
          float(termination.max_position_m), float(termination.max_position_std_m),
          float(termination.max_rotation_std_rad), bool(covariance), *_geometry_cached(robot),
          out["code"], out["iterations"], out["cost"], out["grad_norm"], out["step_norm"], out["condition"],
-         out["residuals"], out["covariance"], out["xyz_rpy"])
+         out["residuals"], out["covariance"], out["xyz_rpy"], bool(diagnostics), *_diagnostic_arrays(out, N, m, diagnostics))
     return out
+
+
+def _diagnostic_arrays(out: dict, N: int, m: int, diagnostics: bool):
+    if not diagnostics:  # unused (not written) placeholders of the right types
+        return np.empty((0, m)), np.empty((0, m)), np.empty(0, dtype=np.int8)
+    out["lsq"], out["leverage"] = np.full((N, m), np.nan), np.full((N, m), np.nan)
+    out["projection_code"] = np.zeros(N, dtype=np.int8)
+    return out["lsq"], out["leverage"], out["projection_code"]
 
 
 #: Codes of :func:`sample_gauss_newton`: 1-5 as :data:`cablepose.solvers.termination.STATUS_BY_CODE`
