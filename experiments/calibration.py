@@ -180,7 +180,11 @@ def motion_prior_bound(robot, t, X, Z, c_true, prior, sensors):
     seconds = time.perf_counter() - t0
     names = parameter_names(robot.n_cables)
     prior_std = pr.prior_std
-    out = {"q_median": np.median(np.atleast_2d(q), axis=0).tolist(), "seconds": seconds, "parameters": {}}
+    from cablepose.calibration.motion_crb import time_shift_prior_check
+
+    q_med = np.median(np.atleast_2d(q), axis=0)
+    out = {"q_median": q_med.tolist(), "seconds": seconds, "parameters": {},
+           "time_shift_check": time_shift_prior_check(t, X, q_med) if np.isfinite(X).all() else None}
     for j in np.flatnonzero(np.isfinite(free)):
         out["parameters"][names[j]] = {"free": float(free[j]), "motion_prior": float(mp[j]),
                                        "ratio": float(mp[j] / free[j]), "prior_std": float(prior_std[j])}
@@ -196,6 +200,12 @@ def print_motion_crb(m):
         flag = "  (prior-limited)" if v["free"] > 0.5 * v["prior_std"] else ""
         print(f"    {nm:20s} free {v['free'] * unit:9.4f}  motion prior {v['motion_prior'] * unit:9.4f}  "
               f"ratio {v['ratio']:.3f}{flag}")
+    c = m.get("time_shift_check")
+    if c:
+        print(f"    time offsets: the WNOA cost of the true motion shifted by exactly {1e3 * c['d_s']:.0f} ms changes by "
+              f"{c['exact_shift_change']:+.1f} (of {c['cost_truth']:.0f}); along the linearized shift x +- d dx/dt "
+              f"the bound sees {c['linearized_curvature']:.1f}: a stationary prior does not know when a motion "
+              f"happened, the bound's gain on the delays is its linearization")
 
 
 def stage_one_prior(robot, c_true, stage1, rng):
@@ -347,8 +357,11 @@ def print_regime(s):
         print_motion_crb(s["motion_prior_crb"])
 
 
-def timing(robot, rng, sensors):
-    """Calibration of the paper's 73,891-sample log beside the smoother, same run."""
+def timing(robot, rng, sensors, repeats=2):
+    """Calibration of the paper's 73,891-sample log beside the smoother, same run: ``repeats``
+    alternating triples (calibrate, smoother with marginals, smoother without) on the same log;
+    the ratio is the median of the triples' ratios (a shared machine's load changes between
+    them)."""
     from cablepose.sim.statics import solve_statics
     from cablepose.sim.trajectories import paper_trajectory
     from cablepose.smoothing.smoother import smooth_trajectory
@@ -357,23 +370,29 @@ def timing(robot, rng, sensors):
     X = solve_statics(robot, tr.controlled).xyz_rpy
     c = truth_draw(rng, robot.n_cables, 0.010, 0.005)
     Z = miscalibrated_measurements(robot, tr.t, X, c) + rng.normal(size=(tr.t.size, robot.n_channels)) * robot.channel_std
-    t0 = time.perf_counter()
-    res = calibrate(robot, tr.t, Z, sensors=sensors)
-    t_cal = time.perf_counter() - t0
-    Zc = apply_calibration(robot, tr.t, Z, res.calibration)
-    t0 = time.perf_counter()
-    smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=True)
-    t_smooth = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=False)
-    t_smooth_nm = time.perf_counter() - t0
-    out = {"samples": PAPER_N, "calibrate_s": t_cal, "smoother_marginals_s": t_smooth, "smoother_s": t_smooth_nm,
-           "ratio_vs_smoother_marginals": t_cal / t_smooth, "ratio_vs_smoother": t_cal / t_smooth_nm,
+    triples = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        res = calibrate(robot, tr.t, Z, sensors=sensors)
+        t_cal = time.perf_counter() - t0
+        Zc = apply_calibration(robot, tr.t, Z, res.calibration)
+        t0 = time.perf_counter()
+        smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=True)
+        t_smooth = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        smooth_trajectory(robot, tr.t, Zc, sensors=sensors, marginals=False)
+        triples.append((t_cal, t_smooth, time.perf_counter() - t0))
+    T = np.array(triples)
+    r_m, r_nm = np.median(T[:, 0] / T[:, 1]), np.median(T[:, 0] / T[:, 2])
+    out = {"samples": PAPER_N, "triples_s": T.tolist(), "calibrate_s": float(np.median(T[:, 0])),
+           "smoother_marginals_s": float(np.median(T[:, 1])), "smoother_s": float(np.median(T[:, 2])),
+           "ratio_vs_smoother_marginals": float(r_m), "ratio_vs_smoother": float(r_nm),
            "iterations": res.iterations, "unobservable": list(res.calibration.unobservable)}
-    print(f"\n== timing, {PAPER_N} samples (quasi-static eq. 18 path, {sensors}): calibrate {t_cal:.1f} s "
-          f"({res.iterations} iterations; unobservable: {', '.join(res.calibration.unobservable) or 'none'}); "
-          f"smoother {t_smooth:.1f} s with marginals, {t_smooth_nm:.1f} s without; ratio "
-          f"{t_cal / t_smooth:.2f} / {t_cal / t_smooth_nm:.2f} (target <= 2)")
+    print(f"\n== timing, {PAPER_N} samples (quasi-static eq. 18 path, {sensors}; {len(T)} alternating triples): "
+          f"calibrate {', '.join(f'{v:.1f}' for v in T[:, 0])} s ({res.iterations} iterations; unobservable: "
+          f"{', '.join(res.calibration.unobservable) or 'none'}); smoother {', '.join(f'{v:.1f}' for v in T[:, 1])} s "
+          f"with marginals, {', '.join(f'{v:.1f}' for v in T[:, 2])} s without; median ratio {r_m:.2f} / {r_nm:.2f} "
+          f"(target <= 2)")
     return out
 
 
@@ -384,7 +403,7 @@ def plot(summaries, path):
     import matplotlib.pyplot as plt
 
     k = len(summaries)
-    fig, axes = plt.subplots(2, k, figsize=(5.5 * k, 7.5), squeeze=False)
+    fig, axes = plt.subplots(3, k, figsize=(5.5 * k, 11.0), squeeze=False)
     for i, s in enumerate(summaries):
         names = [p["parameter"].replace("_offset", "").replace("imu_rotvec_", "imu_") for p in s["parameters"]]
         x = np.arange(len(names))
@@ -406,6 +425,30 @@ def plot(summaries, path):
         ax.axhline(1.0, color="k", lw=0.6)
         ax.set_xticks(x, names, rotation=70, fontsize=7)
         ax.set_ylabel("reported std / Cramer-Rao bound")
+        ax.legend(fontsize=7)
+    for i, s in enumerate(summaries):
+        ax = axes[2, i]
+        ests = s.get("estimators") or []
+        if not ests:
+            ax.axis("off")
+            continue
+        cases = [("estimated", ["estimated"])]
+        for label, prefix in (("oracle, free-pose bound", "oracle_"), ("oracle, WNOA bound", "motion_")):
+            keys = sorted(k for k in ests[0] if k.startswith(prefix))
+            if keys:
+                cases.append((label, keys))
+        metrics = [("smooth_pos_cm", "smoother pos"), ("smooth_ori_deg", "smoother ori"),
+                   ("batch_pos_cm", "batch pos"), ("batch_ori_deg", "batch ori")]
+        x = np.arange(len(metrics))
+        width = 0.8 / len(cases)
+        for j, (label, keys) in enumerate(cases):
+            vals = [np.mean([e[kk][m] / e["true"][m] for e in ests for kk in keys]) for m, _ in metrics]
+            ax.bar(x - 0.4 + width * (j + 0.5), vals, width, label=label)
+        ax.axhline(1.1, color="r", ls="--", lw=0.8, label="1.10 target")
+        ax.axhline(1.0, color="k", lw=0.6)
+        ax.set_xticks(x, [m[1] for m in metrics], fontsize=8)
+        ax.set_ylabel("error / error with the true calibration")
+        ax.set_title(f"{s['regime']}: {len(ests)} scored runs", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -431,6 +474,11 @@ def main(argv=None) -> int:
                    help="per scored run: calibrations drawn from N(truth, Cramer-Rao covariance) and scored "
                         "like the estimate (the error ratio at the bound; default 1, 0 = none)")
     p.add_argument("--no-timing", action="store_true", help="skip the 73,891-sample timing")
+    p.add_argument("--timing-repeats", type=int, default=2,
+                   help="alternating (calibrate, smoother) triples of the timing (default 2)")
+    p.add_argument("--timing-only", action="store_true",
+                   help="only the 73,891-sample timing, added to the out-dir's calibration.json")
+    p.add_argument("--replot", metavar="JSON", default=None, help="only redraw the figure from a calibration.json")
     p.add_argument("--motion-prior-crb", action="store_true",
                    help="on each regime's first run: the Cramer-Rao bound with the smoother's WNOA motion prior "
                         "against the free-pose bound")
@@ -455,6 +503,20 @@ def main(argv=None) -> int:
     regimes = [r.strip() for r in args.regimes.split(",") if r.strip()]
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
+    if args.timing_only:
+        # adds the timing to the out-dir's calibration.json (the Monte Carlo's, when there is one)
+        path = out / "calibration.json"
+        result = json.loads(path.read_text()) if path.exists() else {"summaries": [], "args": vars(args)}
+        result["timing"] = timing(robot, rng, args.sensors, args.timing_repeats)
+        result["timing_args"] = vars(args)
+        path.write_text(json.dumps(result, indent=1))
+        print(f"\nwrote the timing into {path}")
+        return 0
+    if args.replot:
+        result = json.loads(Path(args.replot).read_text())
+        plot(result["summaries"], out / "calibration.png")
+        print(f"wrote {out / 'calibration.png'}")
+        return 0
     stage1_std = None
     if "quasi_static" in regimes:
         s = run_regime(robot, "quasi_static", args, rng)
@@ -472,7 +534,7 @@ def main(argv=None) -> int:
         summaries.append(s)
     result = {"summaries": summaries, "args": vars(args)}
     if not args.no_timing:
-        result["timing"] = timing(robot, rng, args.sensors)
+        result["timing"] = timing(robot, rng, args.sensors, args.timing_repeats)
     (out / "calibration.json").write_text(json.dumps(result, indent=1))
     plot(summaries, out / "calibration.png")
     print(f"\nwrote {out / 'calibration.json'} and {out / 'calibration.png'}")

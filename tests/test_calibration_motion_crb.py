@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+import pytest
 
 from cablepose.calibration import calibration_crb, default_prior
 from cablepose.calibration.model import calibrated_model, stream_rates
@@ -76,3 +77,16 @@ def test_motion_prior_bound_tends_to_free_poses_and_is_never_looser(robot):
     tight = calibration_crb_motion_prior(robot, t, X, c, np.full(6, 1e-2))
     assert np.all(tight[asked] <= free[asked] * (1 + 1e-9))
     assert np.min(tight[asked] / free[asked]) < 0.9  # a strong prior does add information somewhere
+
+
+def test_a_stationary_prior_barely_penalizes_an_exact_time_shift(robot):
+    # what the bound's delay information rests on: the linearized shift x + d dx/dt has a large
+    # prior curvature, the exact shift of the same motion (one sample, no interpolation) none
+    from cablepose.calibration.motion_crb import time_shift_prior_check
+
+    t, X = swing(600)
+    X[:, 3] += np.deg2rad(2) * np.sin(2 * np.pi * 3.0 * t)  # a faster component: more jerk
+    out = time_shift_prior_check(t, X, np.array([1e-3] * 3 + [1e-4] * 3))
+    assert out["d_s"] == pytest.approx(0.01)
+    assert out["linearized_curvature"] > 20.0
+    assert abs(out["exact_shift_change"]) < 0.05 * out["linearized_curvature"]

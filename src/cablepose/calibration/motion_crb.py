@@ -34,7 +34,7 @@ from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 
-__all__ = ["calibration_crb_motion_prior"]
+__all__ = ["calibration_crb_motion_prior", "time_shift_prior_check"]
 
 
 def _measurement_blocks(robot, t, X, c, sensors, idx, rate_halfwidth_s):
@@ -141,3 +141,53 @@ def calibration_crb_motion_prior(robot: Robot, t, truth_xyz_rpy, calibration_val
     full = np.zeros((3 * n + 5, 3 * n + 5))
     full[np.ix_(idx, idx)] = 0.5 * (cov + cov.T)
     return out, full
+
+
+def time_shift_prior_check(t, truth_xyz_rpy, q, shift_samples: int = 1) -> dict:
+    """How much the WNOA prior really penalizes a time shift of the true motion, against what
+    the linearized bound assumes.
+
+    A stationary motion prior cannot tell when a motion happened: the exact trajectory shifted
+    by ``shift_samples`` samples (d = shift_samples dt, no interpolation) costs about what the
+    truth costs (boundary terms only). The bound linearizes the absorption of a delay into the
+    poses along x + d dx/dt, where the prior's curvature 0.5 d^2 |dx/dt|^2_Q^-1 is large: that
+    curvature is the "information" the motion-prior bound adds to the time offsets. Returns the
+    WNOA costs (0.5 chi^2) of the truth, of the exact shift, and the curvature term of the
+    linearized shift (0.5 (c(x + d xdot) + c(x - d xdot)) - c(x)), all over the same N - 2 s
+    samples, and d (s). Twists from finite differences of the poses, rates central
+    differences over +-shift_samples."""
+    import gtsam
+
+    from cablepose.models.lie import retract
+    from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, se3_log, twist_key
+
+    t = np.asarray(t, dtype=float)
+    X = np.asarray(truth_xyz_rpy, dtype=float)
+    s = int(shift_samples)
+    N = t.size - 2 * s
+    M = np.zeros((t.size, 4, 4))
+    M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = rotation_from_rpy(X[:, 3:]), X[:, :3], 1.0
+    w = initial_twists(M, t)
+    tt = t[s:s + N]
+    graph = motion_factors(tt, MotionPrior(), q=q)
+
+    def cost(R, p, tw):
+        v = gtsam.Values()
+        for k in range(N):
+            v.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R[k]), np.asarray(p[k], float)))
+            v.insert(twist_key(k), np.asarray(tw[k], float))
+        return float(graph.error(v))
+
+    mid = slice(s, s + N)
+    R0, p0, w0 = M[mid, :3, :3], M[mid, :3, 3], w[mid]
+    c0 = cost(R0, p0, w0)
+    c_shift = cost(M[2 * s:, :3, :3], M[2 * s:, :3, 3], w[2 * s:])
+    inv = np.linalg.inv(M[mid])
+    fwd, bwd = inv @ M[2 * s:], inv @ M[:N]
+    xi = 0.5 * (se3_log(fwd[:, :3, :3], fwd[:, :3, 3]) - se3_log(bwd[:, :3, :3], bwd[:, :3, 3]))  # d dx/dt
+    wd = 0.5 * (w[2 * s:] - w[:N])
+    Rp, pp = retract(R0, p0, xi)
+    Rm, pm = retract(R0, p0, -xi)
+    curvature = 0.5 * (cost(Rp, pp, w0 + wd) + cost(Rm, pm, w0 - wd)) - c0
+    return {"d_s": float(s * np.median(np.diff(t))), "cost_truth": c0, "cost_exact_shift": c_shift,
+            "exact_shift_change": c_shift - c0, "linearized_curvature": float(curvature)}
