@@ -306,11 +306,14 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     fin = np.isfinite(rw)
     # winsorized: what is left of a spike moves a window mean by at most slip_clip / w
     V = np.clip(np.where(fin, rw, 0.0), -settings.slip_clip, settings.slip_clip)
-    cs = np.vstack([np.zeros((1, m)), np.cumsum(V, axis=0)])
-    cq = np.vstack([np.zeros((1, m)), np.cumsum(np.where(fin, q, 0.0), axis=0)])
-    cn = np.vstack([np.zeros((1, m)), np.cumsum(fin, axis=0)])
+    cs, cq, cn = np.zeros((N + 1, m)), np.zeros((N + 1, m)), np.zeros((N + 1, m))  # running sums from 0
+    np.cumsum(V, axis=0, out=cs[1:])
+    np.cumsum(np.where(fin, q, 0.0), axis=0, out=cq[1:])
+    np.cumsum(fin, axis=0, out=cn[1:])
     i = np.arange(w, N - w + 1)
-    nl, nr = cn[i] - cn[i - w], cn[i + w] - cn[i]
+    # cs[i - w], cs[i], cs[i + w] (and the same of cq, cn) as slices: views, no (N, m) copies
+    lo_, mid_, hi_ = slice(0, N - 2 * w + 1), slice(w, N - w + 1), slice(2 * w, N + 1)
+    nl, nr = cn[mid_] - cn[lo_], cn[hi_] - cn[mid_]
     enough = (nl >= max(2, w // 2)) & (nr >= max(2, w // 2))
     # the set of channels in use must not change across the two windows (spike rows aside)
     pattern = (fin @ (1 << (np.arange(m, dtype=np.int64) % 62))).astype(np.int64)
@@ -321,8 +324,8 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     steady = (change[i + w - 1] == change[i - w])[:, None]
     ok = enough & steady
     with np.errstate(invalid="ignore", divide="ignore"):
-        D = np.where(ok, (cs[i + w] - cs[i]) / nr - (cs[i] - cs[i - w]) / nl, 0.0)
-        Q = (cq[i + w] - cq[i - w]) / (nl + nr)
+        D = np.where(ok, (cs[hi_] - cs[mid_]) / nr - (cs[mid_] - cs[lo_]) / nl, 0.0)
+        Q = (cq[hi_] - cq[lo_]) / (nl + nr)
         T = np.where(ok & (Q > 1e-6), D / np.sqrt(Q * (1.0 / nl + 1.0 / nr)), 0.0)
     D = np.where(np.isfinite(D), D, 0.0)
     T = np.where(np.isfinite(T), T, 0.0)

@@ -384,14 +384,21 @@ if numba is not None:
         few eps ||H|| of the exact one, as LAPACK's; the caller uses this only where cond(H) is
         known to be small (so that is round-off of lambda_min too), else the Jacobi
         :func:`exact_condition`. Workspace E (6, 6), d (6,), e (6,). NaN when Newton does not
-        converge (the caller falls back to Jacobi); inf when lambda_min <= 0."""
+        converge (the caller falls back to Jacobi); inf when lambda_min <= 0. For Gram matrices
+        J^T J only (Newton starts from 0 below the spectrum)."""
         tridiagonalize(H, E, d, e)
         lo = np.inf
         hi = -np.inf
+        fro = 0.0
         for i in range(6):
             r = np.abs(e[i]) + (np.abs(e[i + 1]) if i < 5 else 0.0)
             lo = min(lo, d[i] - r)
             hi = max(hi, d[i] + r)
+            fro += d[i] * d[i] + 2.0 * e[i] * e[i]
+        # closer starts: ||H||_F >= lambda_max; H = Jw^T Jw is a Gram matrix, positive definite
+        # where the caller uses this (cond(H) <= 1e6 proven), so 0 <= lambda_min
+        hi = min(hi, 1.0000001 * np.sqrt(fro))
+        lo = max(lo, 0.0)
         scale = max(np.abs(lo), np.abs(hi))
         if not (scale > 0.0 and np.isfinite(scale)):
             return np.nan
