@@ -321,3 +321,33 @@ def test_one_pass_step_equals_assembling_then_factorizing(robot, nu):
             cp.solve(system)
         msgs.append(str(exc.value).split(" (")[0])
     assert msgs[0] == msgs[1]
+
+
+def test_marginals_in_place_equal_the_marginals(robot):
+    _, cp, _, cv = _problem(robot, "wnoa", loss="huber")
+    f = cp.factorize(cp.linearize(cv))
+    ref = ck.block_marginals(f.L, f.Mt)
+    S = cp.marginals(cv, f)  # consumes f: the marginals are written over its L
+    assert np.array_equal(S, ref) and f.L is None
+
+
+def test_systematic_covariance_is_the_rows_own_least_squares_propagation(robot):
+    """G diag(sys^2) G^T with G = (J^T W J)^-1 J^T W from the vectorized model (numpy), against
+    the compiled kernel path; a channel with no systematic level adds nothing."""
+    from cablepose.smoothing.systematic import systematic_covariance
+
+    _, cp, _, cv = _problem(robot, "wnoa", loss="none")
+    M, Z = cv.matrices(), cp.Zg
+    rows = np.flatnonzero(np.isfinite(Z).sum(axis=1) >= 6)
+    sys_std = np.asarray(robot.channel_std) * np.linspace(0.1, 0.5, Z.shape[1])
+    sys_std[1] = 0.0
+    got = systematic_covariance(robot, M, Z, sys_std, rows)
+    lin = linearize_measurements(robot, M[rows], Z[rows], loss="none")
+    for j, k in enumerate(rows):
+        c = lin.channels
+        used = np.isfinite(Z[k, c])
+        J = lin.A[j][used] * np.asarray(robot.channel_std)[c][used][:, None]  # unwhitened
+        Wm = np.diag(1.0 / np.asarray(robot.channel_std)[c][used] ** 2)
+        G = np.linalg.solve(J.T @ Wm @ J, J.T @ Wm)
+        ref = G @ np.diag(sys_std[c][used] ** 2) @ G.T
+        assert np.allclose(got[j], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())

@@ -220,17 +220,27 @@ class ChainProblem:
     def linearize_meas(self, values: ChainValues, jacobians=False) -> LinearizedMeasurements:
         """The measurement factors at ``values`` as a :class:`LinearizedMeasurements` without the
         Jacobian blocks (A None): whitened residuals, weights, costs (for the gate and the report)."""
+        u, w, valid, cost = self._meas_outputs(values)
         hit = self._last
-        if hit is not None and hit[0] is values and hit[2] is self.Zg:
+        if hit is not None and hit[0] is values and hit[2] is self.Zg and hit[1] is not None:
             return hit[1]
-        u, w, valid, cost = self._measurements(values)
         used = np.isfinite(u)
         uz = np.where(used, u, 0.0)
         sw = np.sqrt(w)
         lin = LinearizedMeasurements(self.rows, np.arange(self.Zrows.shape[1]), None, -sw * uz, sw / self.sig, u, w,
                                      used, valid, cost, np.where(used, u * self.sig, np.nan))
-        self._last = (values, lin, self.Zg)
+        self._last = (values, lin, self.Zg, (u, w, valid, cost))
         return lin
+
+    def _meas_outputs(self, values: ChainValues):
+        """(u, w, valid, cost) of the measurement kernel at ``values`` (cached for the last values:
+        the cost of an accepted step is read again by the gate and the report)."""
+        hit = self._last
+        if hit is not None and hit[0] is values and hit[2] is self.Zg:
+            return hit[3]
+        out = self._measurements(values)
+        self._last = (values, None, self.Zg, out)
+        return out
 
     def _prior_terms(self, values: ChainValues, D, U, g, jac: bool) -> float:
         """Motion prior, pose priors and the first twist's prior; added to (D, U, g) with ``jac``
@@ -293,7 +303,7 @@ class ChainProblem:
         return ck.block_back_solve(L, Mt, y), ChainFactor(L, Mt, float(ratio))
 
     def cost(self, values: ChainValues) -> float:
-        return self._prior_terms(values, None, None, None, False) + self.linearize_meas(values).total_cost
+        return self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
 
     def factorize(self, system: ChainSystem, overwrite: bool = True) -> ChainFactor:
         """Block Cholesky of the system (in place with ``overwrite``). Raises ``RuntimeError``
@@ -318,9 +328,14 @@ class ChainProblem:
 
     def marginals(self, values: ChainValues, factor: ChainFactor | None = None) -> np.ndarray:
         """(N, s, s) marginal covariances (tangent [omega, v] of the pose, then the twist) from
-        ``factor`` (the last Gauss-Newton step) or from a new linearization at ``values``."""
+        ``factor`` (the last Gauss-Newton step; consumed: its L holds the result afterwards) or
+        from a new linearization at ``values``."""
         f = self.factorize(self.linearize(values)) if factor is None else factor
-        return ck.block_marginals(f.L, f.Mt)
+        # in place: the marginals replace L (no second (N, s, s) array); the factor is consumed
+        S = f.L
+        ck.block_marginals_into(S, f.Mt, S)
+        f.L = f.Mt = None
+        return S
 
 
 def _indeterminate(k, ratio) -> RuntimeError:

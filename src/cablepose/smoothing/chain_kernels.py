@@ -1006,13 +1006,24 @@ if numba is not None:
     def block_marginals(L, Mt):
         """Diagonal blocks (N, s, s) of H^-1 from the block Cholesky factors: Sigma_N-1 = P_N-1,
         Sigma_k = P_k + G_k Sigma_k+1 G_k^T with P_k = L_k^-T L_k^-1 and G_k = -L_k^-T M_k^T."""
+        out = np.empty(L.shape)
+        block_marginals_into(L, Mt, out)
+        return out
+
+    @_jit_fm
+    def block_marginals_into(L, Mt, out):
+        """:func:`block_marginals` written to ``out`` (N, s, s), which may be ``L`` itself (the
+        factor is then consumed: each L_k is read before Sigma_k replaces it)."""
         N, s = L.shape[0], L.shape[1]
-        out = np.empty((N, s, s))
+        Lk = np.empty((s, s))
+        Ok = np.empty((s, s))
         Linv = np.empty((s, s))
         G = np.empty((s, s))
         T = np.empty((s, s))
         for k in range(N - 1, -1, -1):
-            Lk = L[k]
+            for i in range(s):
+                for j in range(s):
+                    Lk[i, j] = L[k, i, j]
             # Linv = L_k^-1 (lower), row by row: Linv[i] = (e_i - sum_{a<i} L[i,a] Linv[a]) / L[i,i]
             for i in range(s):
                 for c in range(s):
@@ -1025,7 +1036,6 @@ if numba is not None:
                 lii = Lk[i, i]
                 for c in range(i + 1):
                     Linv[i, c] /= lii
-            Ok = out[k]
             # P = Linv^T Linv
             for i in range(s):
                 for j in range(s):
@@ -1067,4 +1077,6 @@ if numba is not None:
                     m = 0.5 * (Ok[i, j] + Ok[j, i])
                     Ok[i, j] = m
                     Ok[j, i] = m
-        return out
+            for i in range(s):
+                for j in range(s):
+                    out[k, i, j] = Ok[i, j]

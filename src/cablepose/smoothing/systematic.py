@@ -69,23 +69,47 @@ def systematic_covariance(robot, world_T_platform: np.ndarray, Z: np.ndarray, sy
     """(len(rows), 6, 6) covariance G diag(sys_std^2) G^T of the rows' poses (tangent [omega, v])
     from their own readings Z (NaN = not used), G = (J^T W J)^-1 J^T W; zeros where the row's
     readings do not determine its pose."""
-    from cablepose.smoothing.graph import linearize_measurements
-
     rows = np.asarray(rows, dtype=np.intp)
     out = np.zeros((rows.size, 6, 6))
     if rows.size == 0 or not np.any(sys_std > 0):
         return out
     M = np.asarray(world_T_platform, dtype=float)[rows]
-    lin = linearize_measurements(robot, M, np.asarray(Z, dtype=float)[rows], loss="none")
-    A = lin.A  # (K, c, 6) = J / sigma on used channels, 0 elsewhere
-    info = np.einsum("kci,kcj->kij", A, A)
-    ratio = (np.asarray(sys_std, dtype=float)[lin.channels] / np.asarray(robot.channel_std)[lin.channels]) ** 2
-    S = np.einsum("kci,c,kcj->kij", A, ratio, A)  # J^T W diag(sys^2) W J
+    Zr = np.asarray(Z, dtype=float)[rows]
+    sig = np.asarray(robot.channel_std, dtype=float)
+    sys_ = np.asarray(sys_std, dtype=float)
+    info = _information(robot, M, Zr, sig)  # J^T W J, W = diag(1 / sigma^2) on the used channels
+    # J^T W diag(sys^2) W J: the information with sigma^2 / sys per channel (0 where sys = 0)
+    with np.errstate(divide="ignore"):
+        S = _information(robot, M, Zr, np.where(sys_ > 0, sig**2 / np.where(sys_ > 0, sys_, 1.0), np.inf))
     full = np.linalg.matrix_rank(info) == 6
     if full.any():
         Hi = np.linalg.inv(info[full])
         out[full] = Hi @ S[full] @ Hi
     return 0.5 * (out + out.transpose(0, 2, 1))
+
+
+def _information(robot, M, Z, sigma) -> np.ndarray:
+    """sum_c J_c^T J_c / sigma_c^2 (K, 6, 6) over each row's finite readings at its pose (the
+    compiled measurement kernel of the chain solver when numba is available)."""
+    from cablepose.smoothing import chain_kernels as ck
+    from cablepose.solvers.kernels import _geometry_cached
+
+    K, m = Z.shape
+    if ck.available():
+        rows = np.arange(K, dtype=np.int64)
+        Zc = np.ascontiguousarray(Z)
+        sg = np.ascontiguousarray(np.broadcast_to(sigma, Z.shape), dtype=float)
+        info, g = np.zeros((K, 6, 6)), np.zeros((K, 6))
+        u, w, ok, cost = np.empty((K, m)), np.empty((K, m)), np.empty(K, dtype=bool), np.empty(K)
+        ck.measurement_assemble(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), rows, Zc, sg,
+                                np.ascontiguousarray(robot.angle_channels, dtype=np.bool_), 0, 1.0,
+                                *_geometry_cached(robot), info, g, True, u, w, ok, cost)
+        return info
+    from cablepose.smoothing.graph import linearize_measurements
+
+    lin = linearize_measurements(robot, M, Z, loss="none")
+    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / np.asarray(sigma)[lin.channels])
+    return np.einsum("kci,kcj->kij", A, A)
 
 
 def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
