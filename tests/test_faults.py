@@ -225,3 +225,38 @@ def test_flag_strings_equal_a_row_by_row_join(robot, faulty_realistic):
     got = flag_strings(names, masks)
     assert list(got) == expected
     assert {"frozen:l1", "range:l2", "slip:l3", "range:l2;slip:l4", "frozen:l1;slip:l4"} <= set(got)
+
+
+def test_compiled_slip_scan_equals_numpy_and_gives_the_same_slip_mask(robot, faulty_realistic, log):
+    """The compiled window statistics of the slip detector (leverage.slip_scan_rows) equal the
+    numpy reference (the same operations: best channel, |T| and T bit for bit; the energy to
+    rounding, its sum runs in another order), and the detector's mask is the same with both."""
+    pytest.importorskip("numba")
+    from cablepose.solvers.faults import FaultSettings, _residual_projection, _slip_scan, range_mask, slip_mask
+
+    t, Z = faulty_realistic
+    Zc = np.where(range_mask(robot, Z), np.nan, Z)
+    X = solve_batch(robot, Zc, set_b(robot, 3.0), covariance=False, faults=None).xyz_rpy
+    rw, q = _residual_projection(robot, Zc, X)
+    rw[::37] = np.nan  # spike rows left out, as slip_mask does
+    fin = np.isfinite(rw)
+    w = 50
+    steady = np.ones(rw.shape[0] - 2 * w + 1, dtype=bool)
+    steady[300:420] = False  # channels in use changed across the windows
+    s = FaultSettings()
+    a = _slip_scan(rw, q, fin, w, steady, s, kernel="numpy")
+    b = _slip_scan(rw, q, fin, w, steady, s, kernel="numba")
+    for x, y in zip(a[:3], b[:3]):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_allclose(b[3], a[3], rtol=1e-12, atol=0)
+    assert (a[1] > s.slip_sigma).sum() > 10 and (a[3][300:420] == 0).all()  # the slip is in the scan
+    m0 = slip_mask(robot, t, Zc, X, kernel="numpy")
+    m1 = slip_mask(robot, t, Zc, X, kernel="numba")
+    np.testing.assert_array_equal(m1, m0)
+    # a log where the detector finds a slip (Gaussian errors, 2 cm on l3 from row 700): same mask
+    t, Z, _ = log
+    Z = inject.slip(robot, t, Z, "l3", 700, 0.02).measurements
+    X = solve_batch(robot, Z, set_b(robot, 3.0), covariance=False, faults=None).xyz_rpy
+    m0 = slip_mask(robot, t, Z, X, kernel="numpy")
+    assert m0[800:, 2].all() and m0.sum() == m0[:, 2].sum()
+    np.testing.assert_array_equal(slip_mask(robot, t, Z, X, kernel="numba"), m0)

@@ -269,8 +269,52 @@ def _projection_numpy(robot: Robot, Z: np.ndarray, X: np.ndarray):
     return rw, q
 
 
+def _slip_scan(rw, q, fin, w: int, steady: np.ndarray, settings: FaultSettings, kernel: str | None = None):
+    """The window statistics of :func:`slip_mask` at every candidate row i = w .. N - w: per
+    row the channel with the largest |T_c| (``best``), that |T| (``a_best``), its signed T
+    (``t_best``) and the step's energy sum_c D_c^2 / mean_c(1/n_l + 1/n_r) (``energy``).
+    ``rw`` (spike rows NaN), ``q``, ``fin`` = isfinite(rw): (N, m); ``steady`` (K,): the set of
+    channels in use is the same across the two windows. ``kernel``: ``"numba"``
+    (:func:`cablepose.solvers.leverage.slip_scan_rows`, one pass without (N, m) temporaries; the
+    same operations, so the same numbers except the energy's sum order), ``"numpy"`` (the
+    reference) or None: numba when importable."""
+    if kernel != "numpy":
+        from cablepose.solvers.kernels import resolve
+
+        if resolve(kernel) == "numba":
+            from cablepose.solvers.leverage import slip_scan_rows
+
+            return slip_scan_rows(rw, q, fin, w, steady, settings.slip_clip)
+    N, m = rw.shape
+    # winsorized: what is left of a spike moves a window mean by at most slip_clip / w
+    V = np.clip(np.where(fin, rw, 0.0), -settings.slip_clip, settings.slip_clip)
+    cs, cq, cn = np.zeros((N + 1, m)), np.zeros((N + 1, m)), np.zeros((N + 1, m))  # running sums from 0
+    np.cumsum(V, axis=0, out=cs[1:])
+    np.cumsum(np.where(fin, q, 0.0), axis=0, out=cq[1:])
+    np.cumsum(fin, axis=0, out=cn[1:])
+    # cs[i - w], cs[i], cs[i + w] (and the same of cq, cn) as slices: views, no (N, m) copies
+    lo_, mid_, hi_ = slice(0, N - 2 * w + 1), slice(w, N - w + 1), slice(2 * w, N + 1)
+    nl, nr = cn[mid_] - cn[lo_], cn[hi_] - cn[mid_]
+    enough = (nl >= max(2, w // 2)) & (nr >= max(2, w // 2))
+    ok = enough & np.asarray(steady, dtype=bool)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        D = np.where(ok, (cs[hi_] - cs[mid_]) / nr - (cs[mid_] - cs[lo_]) / nl, 0.0)
+        Q = (cq[hi_] - cq[lo_]) / (nl + nr)
+        T = np.where(ok & (Q > 1e-6), D / np.sqrt(Q * (1.0 / nl + 1.0 / nr)), 0.0)
+    D = np.where(np.isfinite(D), D, 0.0)
+    T = np.where(np.isfinite(T), T, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rows with no usable window: nan, handled below
+        scale = np.nanmean(np.where(ok, 1.0 / nl + 1.0 / nr, np.nan), axis=1)
+        energy = np.where(np.isfinite(scale), (D * D).sum(axis=1) / scale, 0.0)
+    A = np.abs(T)
+    best = np.argmax(A, axis=1)  # the likelihood-ratio test's choice among all channels ...
+    rows = np.arange(A.shape[0])
+    return best, A[rows, best], T[rows, best], energy
+
+
 def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
-              settings: FaultSettings = FaultSettings(), projection=None) -> np.ndarray:
+              settings: FaultSettings = FaultSettings(), projection=None, kernel: str | None = None) -> np.ndarray:
     """(N, m) cable lengths after a slip, from the least-squares solutions ``xyz_rpy`` (N, 6).
 
     Residuals do not follow the motion, only the readings' errors: a lasting offset d on channel
@@ -284,6 +328,7 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
 
     ``projection``: (rw, q) of :func:`_residual_projection` at these poses when the caller has them
     (batch DK's compiled kernel leaves them at its solutions); they are not modified.
+    ``kernel``: the window statistics (:func:`_slip_scan`).
     """
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
@@ -304,44 +349,21 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     spike = out_row & (share < 0.5)
     rw[spike] = np.nan
     fin = np.isfinite(rw)
-    # winsorized: what is left of a spike moves a window mean by at most slip_clip / w
-    V = np.clip(np.where(fin, rw, 0.0), -settings.slip_clip, settings.slip_clip)
-    cs, cq, cn = np.zeros((N + 1, m)), np.zeros((N + 1, m)), np.zeros((N + 1, m))  # running sums from 0
-    np.cumsum(V, axis=0, out=cs[1:])
-    np.cumsum(np.where(fin, q, 0.0), axis=0, out=cq[1:])
-    np.cumsum(fin, axis=0, out=cn[1:])
     i = np.arange(w, N - w + 1)
-    # cs[i - w], cs[i], cs[i + w] (and the same of cq, cn) as slices: views, no (N, m) copies
-    lo_, mid_, hi_ = slice(0, N - 2 * w + 1), slice(w, N - w + 1), slice(2 * w, N + 1)
-    nl, nr = cn[mid_] - cn[lo_], cn[hi_] - cn[mid_]
-    enough = (nl >= max(2, w // 2)) & (nr >= max(2, w // 2))
     # the set of channels in use must not change across the two windows (spike rows aside)
     pattern = (fin @ (1 << (np.arange(m, dtype=np.int64) % 62))).astype(np.int64)
     keep_rows = np.flatnonzero(~spike)
     if keep_rows.size:
         pattern = pattern[keep_rows[np.clip(np.searchsorted(keep_rows, np.arange(N), side="right") - 1, 0, None)]]
     change = np.r_[0, np.cumsum(pattern[1:] != pattern[:-1])]
-    steady = (change[i + w - 1] == change[i - w])[:, None]
-    ok = enough & steady
-    with np.errstate(invalid="ignore", divide="ignore"):
-        D = np.where(ok, (cs[hi_] - cs[mid_]) / nr - (cs[mid_] - cs[lo_]) / nl, 0.0)
-        Q = (cq[hi_] - cq[lo_]) / (nl + nr)
-        T = np.where(ok & (Q > 1e-6), D / np.sqrt(Q * (1.0 / nl + 1.0 / nr)), 0.0)
-    D = np.where(np.isfinite(D), D, 0.0)
-    T = np.where(np.isfinite(T), T, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # rows with no usable window: nan, handled below
-        scale = np.nanmean(np.where(ok, 1.0 / nl + 1.0 / nr, np.nan), axis=1)
-        energy = np.where(np.isfinite(scale), (D * D).sum(axis=1) / scale, 0.0)
-    A = np.abs(T)
-    best = np.argmax(A, axis=1)  # the likelihood-ratio test's choice among all channels ...
-    a_best = A[np.arange(A.shape[0]), best]
+    steady = change[i + w - 1] == change[i - w]
+    best, a_best, t_best, energy = _slip_scan(rw, q, fin, w, steady, settings, kernel)
     big = (best < robot.n_cables) & (a_best > settings.slip_sigma) & (a_best ** 2 >= settings.slip_share * energy)
     cand = np.flatnonzero(big)
     steps = []
     while cand.size:  # strongest first; a step's own echoes lie within w rows of it
         k = int(cand[np.argmax(a_best[cand])])
-        steps.append((int(i[k]), int(best[k]), float(T[k, best[k]])))
+        steps.append((int(i[k]), int(best[k]), float(t_best[k])))
         cand = cand[np.abs(cand - k) > w]
     steps.sort()
     for c in range(robot.n_cables):

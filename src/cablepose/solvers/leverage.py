@@ -12,6 +12,8 @@ all on the paper log); here it is one pass per row with the compiled model of
 * :func:`leverage_residual_rows` - the per-row part of
   :func:`cablepose.solvers.honest.variance_factors` (e_j^2 / (1 - h_jj)).
 * :func:`covariance_rows` - :func:`cablepose.solvers.honest.inflated_covariance`.
+* :func:`slip_scan_rows` - the window statistics of the slip detector
+  (:func:`cablepose.solvers.faults._slip_scan`; no model, one pass without (N, m) temporaries).
 * :func:`plausibility_rows` - the geometric checks of
   :func:`cablepose.solvers.plausibility.plausibility_codes` (valid cable model, attachment points
   below their exits, workspace box; the statics check stays in numpy).
@@ -33,7 +35,7 @@ import numpy as np
 from cablepose.models.robot import Robot
 from cablepose.solvers.kernels import _geometry_cached, numba, resolve
 
-__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "resolve"]
+__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "slip_scan_rows", "resolve"]
 
 #: reference limits (see faults._residual_projection and numpy.linalg.matrix_rank for n = 6)
 COND_LIMIT = 1e12
@@ -289,6 +291,67 @@ if numba is not None:
             code[s] = c
 
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _slip_scan(rw, q, fin, w, steady, clip, best, a_best, t_best, energy):
+        """faults._slip_scan (numpy reference) in one pass: running sums of the winsorized
+        residuals, q and the counts (sequential, as np.cumsum), then the window statistics of
+        every candidate row with the same operations."""
+        N, m = rw.shape
+        cs = np.zeros((N + 1, m))
+        cq = np.zeros((N + 1, m))
+        cn = np.zeros((N + 1, m))
+        for r in range(N):
+            for j in range(m):
+                if fin[r, j]:
+                    v = rw[r, j]
+                    v = -clip if v < -clip else (clip if v > clip else v)
+                    cs[r + 1, j] = cs[r, j] + v
+                    cq[r + 1, j] = cq[r, j] + q[r, j]
+                    cn[r + 1, j] = cn[r, j] + 1.0
+                else:
+                    cs[r + 1, j] = cs[r, j] + 0.0
+                    cq[r + 1, j] = cq[r, j] + 0.0
+                    cn[r + 1, j] = cn[r, j]
+        need = max(2, w // 2)
+        K = N - 2 * w + 1
+        for k in range(K):
+            i = w + k
+            e_sum = 0.0
+            s_sum = 0.0
+            s_cnt = 0
+            bj = 0
+            ba = -1.0
+            bt = 0.0
+            for j in range(m):
+                nl = cn[i, j] - cn[i - w, j]
+                nr = cn[i + w, j] - cn[i, j]
+                ok = steady[k] and nl >= need and nr >= need
+                D = 0.0
+                T = 0.0
+                if ok:
+                    D = (cs[i + w, j] - cs[i, j]) / nr - (cs[i, j] - cs[i - w, j]) / nl
+                    Q = (cq[i + w, j] - cq[i - w, j]) / (nl + nr)
+                    if Q > 1e-6:
+                        T = D / np.sqrt(Q * (1.0 / nl + 1.0 / nr))
+                    s_sum += 1.0 / nl + 1.0 / nr
+                    s_cnt += 1
+                if not np.isfinite(D):
+                    D = 0.0
+                if not np.isfinite(T):
+                    T = 0.0
+                e_sum += D * D
+                a = np.abs(T)
+                if a > ba:
+                    ba = a
+                    bj = j
+                    bt = T
+            best[k] = bj
+            a_best[k] = ba
+            t_best[k] = bt
+            scale = s_sum / s_cnt if s_cnt > 0 else np.nan
+            energy[k] = e_sum / scale if np.isfinite(scale) else 0.0
+
+
 def _c(a, dtype=float):
     return np.ascontiguousarray(a, dtype=dtype)
 
@@ -341,3 +404,13 @@ def plausibility_rows(robot: Robot, xyz_rpy: np.ndarray, box: np.ndarray, exit_c
     box = _c(box)
     _plausibility(X, box[0], box[1], float(exit_clearance_m), *_geometry_cached(robot), code)
     return code
+
+
+def slip_scan_rows(rw: np.ndarray, q: np.ndarray, fin: np.ndarray, w: int, steady: np.ndarray, clip: float):
+    """(best, a_best, t_best, energy) of :func:`cablepose.solvers.faults._slip_scan`, compiled."""
+    rw = _c(rw)
+    K = rw.shape[0] - 2 * int(w) + 1
+    best = np.zeros(K, dtype=np.int64)
+    a_best, t_best, energy = np.zeros(K), np.zeros(K), np.zeros(K)
+    _slip_scan(rw, _c(q), _c(fin, np.bool_), int(w), _c(steady, np.bool_), float(clip), best, a_best, t_best, energy)
+    return best, a_best, t_best, energy
