@@ -301,7 +301,7 @@ def test_kernel_diagnostics_equal_the_model_based_projection_and_factors(robot, 
 
     from cablepose.solvers import batch
     from cablepose.solvers.faults import _residual_projection
-    from cablepose.solvers.honest import honest_std, status_mask, variance_factors
+    from cablepose.solvers.honest import honest_std, inflated_covariance, status_mask, variance_factors
 
     t, Z = _faulty_log(robot)
     term = paper_setting("B-3sigma", robot)
@@ -320,6 +320,12 @@ def test_kernel_diagnostics_equal_the_model_based_projection_and_factors(robot, 
     f0 = variance_factors(robot, d.xyz_rpy, d.residuals, has, kernel="numpy")
     assert f0.max() > 1.05  # realistic errors: the inflated covariance is recomputed below
     np.testing.assert_allclose(variance_factors(robot, d.xyz_rpy, d.residuals, has, diagnostics=diag), f0, rtol=1e-12)
+    used = np.isfinite(d.residuals)
+    c0 = inflated_covariance(robot, d.xyz_rpy, used, f0, kernel="numpy")
+    c1 = inflated_covariance(robot, d.xyz_rpy, used, f0, jacobian=diag["jacobian"])  # no model evaluation
+    np.testing.assert_array_equal(np.isnan(c1), np.isnan(c0))
+    scale = np.abs(np.nan_to_num(c0)).max(axis=(1, 2), keepdims=True) + 1e-300
+    np.testing.assert_allclose(np.nan_to_num(c1) / scale, np.nan_to_num(c0) / scale, rtol=0, atol=1e-11)
     # the default path without the kernel's projection (the model evaluated again) is the same
     monkeypatch.setattr(batch, "_projection_from_diagnostics", lambda *a: None)
     ref = solve_batch(robot, Z, term, t=t, workers=1)

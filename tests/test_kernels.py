@@ -173,3 +173,30 @@ def test_tridiagonal_condition_equals_jacobi_and_eigvalsh():
     assert np.isnan(kernels.tridiagonal_condition(np.zeros((6, 6)), E, d, e))
     assert kernels.tridiagonal_condition(np.eye(6), E, d, e) == pytest.approx(1.0, rel=1e-15)
     assert kernels.tridiagonal_condition(np.diag([4.0, 1, 1, 1, 1, 1]), E, d, e) == pytest.approx(2.0, rel=1e-15)
+
+
+def test_compiled_pose_std_equals_the_numpy_reference():
+    """leverage.pose_std_rows (behind pose_std_from_covariance for long stacks once numba is
+    loaded) gives the numpy std: random poses and SPD covariances, a NaN row, and the by-hand
+    case of test_dk (a 90 deg yaw turns body x into world y)."""
+    if not kernels.available():
+        pytest.skip("numba is not installed")
+    from cablepose.solvers.uncertainty import pose_std_from_covariance
+
+    rng = np.random.default_rng(8)
+    n = 2000
+    X = np.column_stack([rng.uniform(-1, 1, (n, 3)), rng.uniform(-np.pi, np.pi, n), rng.uniform(-1.4, 1.4, n),
+                         rng.uniform(-np.pi, np.pi, n)])
+    A = rng.normal(size=(n, 6, 6)) * np.logspace(-4, -1, 6)
+    C = A @ A.transpose(0, 2, 1)
+    C[7] = np.nan
+    ref = pose_std_from_covariance(X, C, kernel="numpy")
+    got = pose_std_from_covariance(X, C, kernel="numba")
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    assert np.isnan(ref[7]).all() and np.isfinite(ref).sum() > 6 * (n - 2)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(pose_std_from_covariance(X, C), ref, rtol=1e-12, atol=0)  # the default
+    cov = np.zeros((1, 6, 6))
+    cov[0, 3, 3], cov[0, 0, 0] = 0.002**2, 0.01**2
+    std = pose_std_from_covariance(np.array([[0, 0, 0.5, 0, 0, np.pi / 2]]), cov, kernel="numba")
+    np.testing.assert_allclose(std[0], [0, 0.002, 0, 0.01, 0, 0], atol=1e-15)

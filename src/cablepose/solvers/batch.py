@@ -50,10 +50,10 @@ _STATUSES = np.array([None] + [STATUS_BY_CODE[c] for c in range(1, 6)] + [
 
 
 #: the compiled kernel's least-squares diagnostics carried by a DKTrajectory of this module (the
-#: private attribute _DIAG_ATTR): lsq (N, m), leverage (N, m), projection_code (N,); see
+#: private attribute _DIAG_ATTR): lsq (N, m), leverage (N, m), projection_code (N,), jacobian (N, m, 6); see
 #: kernels.gauss_newton_rows. They let the slip detector and honest_std skip a second (and third)
 #: model evaluation at the solutions; every row operation below keeps them aligned with the rows.
-_DIAG_KEYS = ("lsq", "leverage", "projection_code")
+_DIAG_KEYS = ("lsq", "leverage", "projection_code", "jacobian")
 _DIAG_ATTR = "_lsq_diagnostics"
 
 
@@ -78,7 +78,7 @@ def _seal(traj: DKTrajectory) -> DKTrajectory:
 
 def lsq_diagnostics(traj) -> dict | None:
     """The compiled kernel's least-squares diagnostics of a :func:`solve_batch` result (``lsq``,
-    ``leverage``, ``projection_code``; see :func:`cablepose.solvers.kernels.gauss_newton_rows`),
+    ``leverage``, ``projection_code``, ``jacobian``; see :func:`cablepose.solvers.kernels.gauss_newton_rows`),
     or None when there are none (numpy kernel, robust loss, another solver) or the trajectory's
     poses or residuals were changed since (they are compared with the snapshot)."""
     diag = _diagnostics(traj)

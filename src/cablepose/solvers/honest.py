@@ -148,11 +148,13 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
 
 
 def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray,
-                        kernel: str | None = None) -> np.ndarray:
+                        kernel: str | None = None, jacobian: np.ndarray | None = None) -> np.ndarray:
     """(N, 6, 6) tangent covariances (J^T Q^-1 J)^-1 at the poses with the channel sigmas times
     ``factors`` (NaN where a pose is not finite or the problem is singular). ``kernel``: as in
     :func:`variance_factors` (:func:`cablepose.solvers.leverage.covariance_rows`; rows whose
-    full rank it cannot confirm go to the numpy code)."""
+    full rank it cannot confirm go to the numpy code). ``jacobian`` (N, m, 6): the compiled batch
+    kernel's whitened Jacobians at these poses (:func:`cablepose.solvers.batch.lsq_diagnostics`):
+    the compiled pass takes them instead of evaluating the model."""
     X = np.asarray(xyz_rpy, dtype=float)
     N = X.shape[0]
     fin = np.isfinite(X).all(axis=1)
@@ -166,8 +168,9 @@ def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
             idx = np.flatnonzero(fin)
             u = np.asarray(used, dtype=bool)
             every = idx.size == N
+            jac = None if jacobian is None else (jacobian if every else jacobian[idx])
             c, code = leverage.covariance_rows(robot, X if every else X[idx], u if every else u[idx],
-                                               1.0 / (robot.channel_std * factors))
+                                               1.0 / (robot.channel_std * factors), jacobian=jac, factors=factors)
             if every:  # c is (N, 6, 6), NaN where code != 0: no copy
                 cov = c
             else:
@@ -222,8 +225,9 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
         return traj, factors
     rows = np.flatnonzero(has)
     every = rows.size == len(has)
+    jac = None if diag is None else (diag["jacobian"] if every else diag["jacobian"][rows])
     new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
-                              np.isfinite(res if every else res[rows]), factors)
+                              np.isfinite(res if every else res[rows]), factors, jacobian=jac)
     fine = np.isfinite(new).reshape(rows.size, -1).all(axis=1)
     if every and fine.all():  # every row recomputed: the new array is the result (no copy)
         cov = new

@@ -415,7 +415,7 @@ if numba is not None:
     def rows(Z, X0, inv_std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
              grad_tol, max_condition, max_position_m, max_pos_std, max_rot_std, covariance,
              A, D, X, Y, Zx, rad, code_out, iterations, cost, grad_norm, step_norm, condition, res_out, cov_out, X_out,
-             diagnostics, lsq_out, lev_out, pcode_out):
+             diagnostics, lsq_out, lev_out, pcode_out, jw_out):
         N, m = Z.shape
         pi = np.pi
         h = np.empty(m)
@@ -598,6 +598,8 @@ if numba is not None:
                             for j in range(m):
                                 if not np.isfinite(Z[s, j]):
                                     continue
+                                for a in range(6):
+                                    jw_out[s, j, a] = Jw[j, a]
                                 lev = 0.0
                                 proj = 0.0
                                 for a in range(6):
@@ -857,7 +859,9 @@ def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, 
     ``lsq`` (N, m) the whitened residuals one Gauss-Newton step on, rw - Jw (Jw^T Jw)^-1 Jw^T rw,
     ``leverage`` (N, m) the hat matrix's diagonal h_kk (both NaN where a reading is unused or the
     row has no pose) and ``projection_code`` (N,) the 1-norm verdict on cond(Jw^T Jw) < 1e12 of
-    :func:`cablepose.solvers.leverage.projection_rows` (0 below for sure, 1 above, 2 undecided).
+    :func:`cablepose.solvers.leverage.projection_rows` (0 below for sure, 1 above, 2 undecided),
+    ``jacobian`` (N, m, 6) the whitened Jacobian Jw itself (rows of unused readings and of rows
+    without a pose zero).
     These are what :func:`cablepose.solvers.faults._residual_projection` (q = 1 - h) and
     :func:`cablepose.solvers.honest.variance_factors` compute at the solutions (equal to rounding)."""
     _, rows = _compiled()
@@ -886,10 +890,11 @@ def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, 
 
 def _diagnostic_arrays(out: dict, N: int, m: int, diagnostics: bool):
     if not diagnostics:  # unused (not written) placeholders of the right types
-        return np.empty((0, m)), np.empty((0, m)), np.empty(0, dtype=np.int8)
+        return np.empty((0, m)), np.empty((0, m)), np.empty(0, dtype=np.int8), np.empty((0, m, 6))
     out["lsq"], out["leverage"] = np.full((N, m), np.nan), np.full((N, m), np.nan)
     out["projection_code"] = np.zeros(N, dtype=np.int8)
-    return out["lsq"], out["leverage"], out["projection_code"]
+    out["jacobian"] = np.zeros((N, m, 6))
+    return out["lsq"], out["leverage"], out["projection_code"], out["jacobian"]
 
 
 #: Codes of :func:`sample_gauss_newton`: 1-5 as :data:`cablepose.solvers.termination.STATUS_BY_CODE`

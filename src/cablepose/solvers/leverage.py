@@ -14,6 +14,7 @@ all on the paper log); here it is one pass per row with the compiled model of
 * :func:`covariance_rows` - :func:`cablepose.solvers.honest.inflated_covariance`.
 * :func:`slip_scan_rows` - the window statistics of the slip detector
   (:func:`cablepose.solvers.faults._slip_scan`; no model, one pass without (N, m) temporaries).
+* :func:`pose_std_rows` - :func:`cablepose.solvers.uncertainty.pose_std_from_covariance`.
 * :func:`plausibility_rows` - the geometric checks of
   :func:`cablepose.solvers.plausibility.plausibility_codes` (valid cable model, attachment points
   below their exits, workspace box; the statics check stays in numpy).
@@ -35,7 +36,7 @@ import numpy as np
 from cablepose.models.robot import Robot
 from cablepose.solvers.kernels import _geometry_cached, numba, resolve
 
-__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "slip_scan_rows", "resolve"]
+__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "slip_scan_rows", "pose_std_rows", "resolve"]
 
 #: reference limits (see faults._residual_projection and numpy.linalg.matrix_rank for n = 6)
 COND_LIMIT = 1e12
@@ -352,6 +353,66 @@ if numba is not None:
             energy[k] = e_sum / scale if np.isfinite(scale) else 0.0
 
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _pose_std(X, C, out):
+        """uncertainty.pose_std_from_covariance: sqrt of the diagonals of R S_vv R^T and E S_ww E^T."""
+        N = X.shape[0]
+        R = np.empty((3, 3))
+        E = np.zeros((3, 3))
+        for s in range(N):
+            _rotation(X, s, R)
+            cr, sr = np.cos(X[s, 3]), np.sin(X[s, 3])
+            cp = np.cos(X[s, 4])
+            tp = np.tan(X[s, 4])
+            inv_cp = 1.0 / cp
+            E[0, 0] = 1.0
+            E[0, 1] = sr * tp
+            E[0, 2] = cr * tp
+            E[1, 1] = cr
+            E[1, 2] = -sr
+            E[2, 1] = sr * inv_cp
+            E[2, 2] = cr * inv_cp
+            for i in range(3):
+                vp = 0.0
+                va = 0.0
+                for k in range(3):
+                    tp_ = 0.0
+                    ta = 0.0
+                    for j in range(3):
+                        tp_ += R[i, j] * C[s, 3 + j, 3 + k]
+                        ta += E[i, j] * C[s, j, k]
+                    vp += tp_ * R[i, k]
+                    va += ta * E[i, k]
+                if vp < 0.0:
+                    vp = 0.0
+                if va < 0.0:
+                    va = 0.0
+                out[s, i] = np.sqrt(vp)
+                out[s, 3 + i] = np.sqrt(va)
+
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _covariances_jw(Jw0, used, scale, rank_cond, cov_out, code):
+        """_covariances from the whitened Jacobians Jw0 (N, m, 6) the solve left (whitened by the
+        file's sigmas), each reading's row scaled by ``scale`` (m,) = 1 / factor: no model."""
+        N, m = used.shape
+        Jw = np.empty((m, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        W = np.empty((6, 12))
+        for s in range(N):
+            for j in range(m):
+                for c in range(6):
+                    Jw[j, c] = Jw0[s, j, c] * scale[j] if used[s, j] else 0.0
+            if not _normal(Jw, H) or not inverse(H, Hi, W) or not 6.0 * _cond1(H, Hi) < rank_cond:
+                code[s] = 1
+                continue
+            code[s] = 0
+            for i in range(6):
+                for j in range(6):
+                    cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
+
+
 def _c(a, dtype=float):
     return np.ascontiguousarray(a, dtype=dtype)
 
@@ -384,14 +445,20 @@ def leverage_residual_rows(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndar
     return e2, code
 
 
-def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.ndarray):
+def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.ndarray, jacobian=None,
+                    factors=None):
     """(cov (N, 6, 6), code (N,)): ``honest.inflated_covariance`` at finite poses with whitening
     weights ``w`` (m,) = 1 / (sigma f) on the ``used`` readings; code 1 where full rank is not
-    certain here (the reference decides)."""
+    certain here (the reference decides). ``jacobian`` (N, m, 6), ``factors`` (m,): the
+    whitened Jacobians at these poses (batch DK's diagnostics, whitened by the file's sigmas) and
+    the factors f: the covariance from them instead of the model (the same to rounding)."""
     used = _c(used, np.bool_)
     N = used.shape[0]
     cov = np.full((N, 6, 6), np.nan)
     code = np.zeros(N, dtype=np.int8)
+    if jacobian is not None:
+        _covariances_jw(_c(jacobian), used, _c(1.0 / np.asarray(factors, dtype=float)), float(RANK_COND), cov, code)
+        return cov, code
     _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *_geometry_cached(robot), cov, code)
     return cov, code
 
@@ -414,3 +481,11 @@ def slip_scan_rows(rw: np.ndarray, q: np.ndarray, fin: np.ndarray, w: int, stead
     a_best, t_best, energy = np.zeros(K), np.zeros(K), np.zeros(K)
     _slip_scan(rw, _c(q), _c(fin, np.bool_), int(w), _c(steady, np.bool_), float(clip), best, a_best, t_best, energy)
     return best, a_best, t_best, energy
+
+
+def pose_std_rows(xyz_rpy: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """(N, 6) std of :func:`cablepose.solvers.uncertainty.pose_std_from_covariance`, compiled."""
+    X = _c(np.atleast_2d(xyz_rpy))
+    out = np.empty((X.shape[0], 6))
+    _pose_std(X, _c(np.asarray(covariance).reshape(-1, 6, 6)), out)
+    return out

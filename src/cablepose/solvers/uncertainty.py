@@ -5,6 +5,8 @@ Covariances are in the Pose3 tangent [omega, v] at the estimate (as GTSAM's marg
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from cablepose.models.rotations import rotation_from_rpy, rpy_jacobian
@@ -50,13 +52,26 @@ def whitened_covariance(J_whitened: np.ndarray) -> np.ndarray:
     return np.linalg.inv(np.swapaxes(Jw, -1, -2) @ Jw)
 
 
-def pose_std_from_covariance(xyz_rpy: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+def pose_std_from_covariance(xyz_rpy: np.ndarray, covariance: np.ndarray, kernel: str | None = None) -> np.ndarray:
     """Standard deviations of [x, y, z, roll, pitch, yaw] (N, 6) from tangent covariances (N, 6, 6).
 
     To first order dp = R v and d(rpy) = E(rpy) omega, so Sigma_p = R Sigma_vv R^T and
     Sigma_rpy = E Sigma_ww E^T.
+
+    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.pose_std_rows`, one pass),
+    ``"numpy"`` (the reference) or None: numba for 1,000+ rows when numba is already loaded (a
+    compiled solver ran; importing it for this alone costs more than it saves), else numpy.
     """
     xyz_rpy = np.atleast_2d(xyz_rpy)
+    if kernel == "numba" or (kernel is None and "numba" in sys.modules and xyz_rpy.shape[0] >= 1000):
+        from cablepose.solvers.kernels import resolve
+
+        if resolve("numba" if kernel == "numba" else None) == "numba":
+            from cablepose.solvers.leverage import pose_std_rows
+
+            return pose_std_rows(xyz_rpy, covariance)
+    elif kernel not in (None, "numpy"):
+        raise ValueError(f"kernel: expected 'numba', 'numpy' or None, got {kernel!r}")
     cov = covariance.reshape(-1, 6, 6)
     R = rotation_from_rpy(xyz_rpy[:, 3:])
     E = rpy_jacobian(xyz_rpy[:, 3:])
