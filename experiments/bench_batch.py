@@ -2,6 +2,16 @@
 
     python experiments/bench_batch.py            # 73,891 samples, sli, with covariance
     python experiments/bench_batch.py --defaults # full solve_batch with every default (+ honest std) vs DEFAULTS_BASELINE
+    python experiments/bench_batch.py --cli      # `estimate --mode batch` as the CLI runs it, fresh processes,
+                                                 # vs the packages of CLI_BASELINES; equal-results check
+
+``--cli``: each run is a fresh process (``bench_common.revision_env``: the package as committed at a
+revision, or the working tree) that reads the log, times ``run_estimate`` with the CLI's defaults
+(solve_batch with plausibility, fault detection, gate and re-seeding, then honest_std and the
+estimate table) once fresh (imports, numba's cache) and twice more warm; revisions are interleaved,
+medians of ``--repeats``, wall and process CPU time. The estimate tables of the first baseline
+and of the working tree are then compared column by column: statuses, flags and messages must be
+identical, numbers equal to rounding (largest relative difference printed).
 
 The baseline is the batch solver as it was before the trust work (commit ``BASELINE``:
 eigenvalues per iterate for the rank check, the hand-written ``spd_inverse`` for the
@@ -27,6 +37,8 @@ from cablepose.solvers.termination import paper_setting, set_b
 
 BASELINE = "affbdeb"  # main before the trust work
 DEFAULTS_BASELINE = "4b6d7c1"  # main before the default path was made fast (issue 11)
+#: --cli: the session start (equal-results reference) and the round's baseline
+CLI_BASELINES = ("3c70ef9", "affbdeb")
 
 
 def load_baseline(commit: str = BASELINE) -> types.ModuleType:
@@ -81,7 +93,17 @@ def main():
                     help="time the full solve_batch with every default and honest_std against the same functions "
                          f"of {DEFAULTS_BASELINE} (loaded from git), same log and guesses, and compare their results")
     ap.add_argument("--errors", default="table3_gaussian", help="error configuration of the simulated log")
+    ap.add_argument("--cli", action="store_true",
+                    help=f"time `estimate --mode batch` in fresh processes against the packages of {', '.join(CLI_BASELINES)} "
+                         "and compare the estimate tables (see the module docstring)")
+    ap.add_argument("--baselines", default=",".join(CLI_BASELINES), help="--cli: comma-separated git revisions")
+    ap.add_argument("--log", default=None, help="--cli: this log instead of the simulated paper log")
+    ap.add_argument("--cli-child", nargs=3, metavar=("LOG", "SENSORS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.cli_child:
+        return cli_child(*args.cli_child)
+    if args.cli:
+        return bench_cli(args)
     robot, sim = paper_log(args.samples, errors=args.errors)
     if args.defaults:
         return bench_defaults(robot, sim, args)
@@ -199,6 +221,111 @@ def bench_defaults(robot, sim, args):
     print(f"  results: statuses identical {same_st}, flags and messages identical {same_fl}, NaN poses identical "
           f"{same_nan}, max |pose difference| {dx:.1e}, max relative covariance difference {dc:.1e}, variance "
           f"factors {np.abs(f_old - f_new).max():.1e}; rows with flags {int(sum(bool(f) for f in h_new.flags))}")
+
+
+def cli_child(log_path: str, sensors: str, out: str) -> None:
+    """One --cli run: `estimate --mode batch` with the CLI's defaults, 1 fresh + 2 warm timings;
+    writes {"wall": [...], "cpu": [...]} to OUT.json and the estimate table to OUT.pkl."""
+    import json
+
+    from cablepose.cli import build_parser
+    from cablepose.cli.estimate import run_estimate
+    from cablepose.io.logs import read_log
+    from cablepose.models.robot import load_robot
+
+    robot = load_robot()
+    log = read_log(log_path, robot)
+    args = build_parser().parse_args(["estimate", log_path, "--mode", "batch", "--sensors", sensors,
+                                      "--out", out + ".parquet", "--quiet"])
+    wall, cpu = [], []
+    for _ in range(3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        frame = run_estimate(robot, log, args, "batch")[0]
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    frame.to_pickle(out + ".pkl")
+    with open(out + ".json", "w") as fh:
+        json.dump({"wall": wall, "cpu": cpu, "rows": len(frame)}, fh)
+
+
+def _compare_tables(a, b) -> tuple[list, float]:
+    """(differences, largest relative difference of the numeric columns) of two estimate tables."""
+    bad, worst = [], 0.0
+    if list(a.columns) != list(b.columns):
+        return [f"columns {list(a.columns)} != {list(b.columns)}"], float("nan")
+    for c in a.columns:
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        if x.dtype.kind in "fi":
+            x, y = x.astype(float), y.astype(float)
+            if not np.array_equal(np.isnan(x), np.isnan(y)):
+                bad.append(f"{c}: NaN pattern")
+                continue
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rel = np.abs(x - y) / np.maximum(np.abs(x), 1e-300)
+            d = float(np.nanmax(np.where(x == y, 0.0, rel), initial=0.0))
+            worst = max(worst, d)
+            if d > 1e-9:
+                bad.append(f"{c}: relative difference {d:.1e}")
+        elif list(map(str, x)) != list(map(str, y)):
+            bad.append(f"{c}: {int(sum(str(p) != str(q) for p, q in zip(x, y)))} rows differ")
+    return bad, worst
+
+
+def bench_cli(args) -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import pandas as pd
+    from bench_common import revision_env
+
+    if args.log:
+        log = args.log
+    else:
+        from bench_all import make_log
+
+        log = str(make_log(args.samples, args.errors, 1))
+    revs = [r for r in args.baselines.split(",") if r] + ["working tree"]
+    envs = {r: dict(os.environ) if r == "working tree" else revision_env(r) for r in revs}
+    res = {r: {"fresh": [], "warm": [], "cfresh": [], "cwarm": []} for r in revs}
+    tables = {}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_batch_cli_"))
+    print(f"`estimate --mode batch` (every default, honest std, estimate table) on {log}, sensors {args.sensors}; "
+          f"fresh processes, interleaved, median of {args.repeats}", flush=True)
+    rows = 0
+    for rep in range(args.repeats):
+        for k, r in enumerate(revs):
+            out = str(tmp / f"run{k}")
+            p = subprocess.run([sys.executable, __file__, "--cli-child", log, args.sensors, out], env=envs[r],
+                               capture_output=True, text=True)
+            if p.returncode:
+                raise SystemExit(f"{r}: child failed:\n{p.stderr[-2000:]}")
+            d = json.loads(Path(out + ".json").read_text())
+            rows = d["rows"]
+            res[r]["fresh"].append(d["wall"][0])
+            res[r]["warm"].append(min(d["wall"][1:]))
+            res[r]["cfresh"].append(d["cpu"][0])
+            res[r]["cwarm"].append(min(d["cpu"][1:]))
+            if rep == 0:
+                tables[r] = pd.read_pickle(out + ".pkl")
+    med = {r: {k: float(np.median(v)) for k, v in res[r].items()} for r in revs}
+    us = 1e6 / rows
+    for r in revs:
+        m = med[r]
+        print(f"  {r:>12s}: fresh {us * m['fresh']:6.2f} us/pose, warm {us * m['warm']:6.2f} us/pose; process CPU "
+              f"fresh {us * m['cfresh']:6.2f}, warm {us * m['cwarm']:6.2f}  (fresh runs "
+              f"{', '.join(f'{x:.2f}' for x in res[r]['fresh'])} s)")
+    new = med["working tree"]
+    for r in revs[:-1]:
+        print(f"  speed vs {r}: fresh {med[r]['fresh'] / new['fresh']:.2f}x, warm {med[r]['warm'] / new['warm']:.2f}x; "
+              f"CPU fresh {med[r]['cfresh'] / new['cfresh']:.2f}x, warm {med[r]['cwarm'] / new['cwarm']:.2f}x")
+    ref = revs[0]
+    bad, worst = _compare_tables(tables[ref], tables["working tree"])
+    print(f"  estimate table vs {ref}: {'identical statuses, flags and messages' if not bad else 'DIFFERENT: ' + '; '.join(bad)}"
+          f", largest relative difference of the numbers {worst:.1e}")
 
 
 if __name__ == "__main__":

@@ -45,7 +45,12 @@ def estimate_frame(
     cols: dict[str, object] = {"t": t}
     for k, name in enumerate(POSE_COLUMNS):
         cols[name] = X[:, k]
-    cols["status"] = np.array([str(getattr(s, "value", s)) for s in status], dtype=object)
+    text: dict = {}  # status -> string, once per distinct status (an enum's .value per row is slow)
+    try:
+        cols["status"] = np.array([text[s] if s in text else text.setdefault(s, str(getattr(s, "value", s)))
+                                   for s in status], dtype=object)
+    except TypeError:  # unhashable status objects
+        cols["status"] = np.array([str(getattr(s, "value", s)) for s in status], dtype=object)
     cols["iterations"] = np.asarray(iterations, dtype=np.int64).reshape(N)
     cols["mode"] = np.full(N, mode, dtype=object)
     for name, v in (("cost", cost), ("grad_norm", grad_norm), ("step_norm", step_norm), ("condition", condition)):

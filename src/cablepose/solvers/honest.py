@@ -106,15 +106,19 @@ def variance_factors(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndarray, o
         from cablepose.solvers import leverage
 
         if leverage.resolve(kernel) == "numba":
-            Xr, rr = X[rows], r[rows]
+            every = bool(rows.all())
+            take = (lambda a: a) if every else (lambda a: a[rows])  # noqa: E731 (no copies when every row counts)
+            Xr = rr = None
             f = np.ones(m)
             for it in range(iterations):
                 if it == 0 and diagnostics is not None:  # as the kernel: NaN unless used and h < 0.999
-                    lev, lsq = diagnostics["leverage"][rows], diagnostics["lsq"][rows]
+                    lev, lsq = take(diagnostics["leverage"]), take(diagnostics["lsq"])
                     with np.errstate(invalid="ignore", divide="ignore"):
-                        e2 = np.where(np.isfinite(rr) & (lev < 0.999), lsq * lsq / (1.0 - lev), np.nan)
+                        e2 = np.where(np.isfinite(take(r)) & (lev < 0.999), lsq * lsq / (1.0 - lev), np.nan)
                     code = np.zeros(0, dtype=np.int8)
                 else:
+                    if Xr is None:
+                        Xr, rr = take(X), take(r)
                     e2, code = leverage.leverage_residual_rows(robot, Xr, rr, 1.0 / (sigma * f))
                 if code.any():  # a singular normal matrix: the reference decides (it gives up)
                     return variance_factors(robot, X, r, ok, min_rows, iterations, kernel="numpy")
