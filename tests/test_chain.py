@@ -288,41 +288,6 @@ def test_block_cholesky_solve_and_marginals_equal_dense_linear_algebra():
     assert ck.block_cholesky(D2, U2, 1e-13)[0] == 4
 
 
-@pytest.mark.parametrize("nu", [0.0, 4.0])
-def test_one_pass_step_equals_assembling_then_factorizing(robot, nu):
-    """ChainProblem.solve on an unassembled system (chain_kernels.chain_step: assembly, Cholesky
-    and forward substitution in one pass) gives the step and factors of the assembled system."""
-    from cablepose.smoothing.chain import ChainSystem
-
-    _, cp, _, cv = _problem(robot, "wnoa", loss="huber")
-    cp.motion_dof = nu
-    assert cp.prior_rows.size >= 2  # the gauge prior and the weak rows
-    lazy = cp.linearize(cv)
-    assert not lazy.assembled
-    d1, f1 = cp.solve(lazy)
-    D, U, g, _ = cp.assemble(cv)
-    D0, U0, g0 = D.copy(), U.copy(), g.copy()
-    d2, f2 = cp.solve(ChainSystem(D, U, g, 0.0))
-    assert np.abs(d1 - d2).max() <= 1e-12 * np.abs(d2).max()
-    assert np.abs(f1.L - f2.L).max() <= 1e-12 * np.abs(f2.L).max()
-    assert np.abs(f1.Mt - f2.Mt).max() <= 1e-12 * np.abs(f2.Mt).max()
-    assert f1.worst_pivot == pytest.approx(f2.worst_pivot, rel=1e-9)
-    # reading the lazy system assembles it: the same blocks
-    lazy2 = cp.linearize(cv)
-    assert np.array_equal(lazy2.D, D0) and np.array_equal(lazy2.U, U0) and np.array_equal(lazy2.g, g0)
-    # an indeterminate system is reported by the one-pass step too, with its sample
-    Z = cp.Zg.copy()
-    Z[:, :-3] = np.nan
-    cp.set_measurements(Z)
-    cp.prior_rows = cp.prior_rows[:0]
-    msgs = []
-    for system in (cp.linearize(cv), ChainSystem(*cp.assemble(cv))):
-        with pytest.raises(RuntimeError, match="Indeterminate linear system: at sample ") as exc:
-            cp.solve(system)
-        msgs.append(str(exc.value).split(" (")[0])
-    assert msgs[0] == msgs[1]
-
-
 def test_marginals_in_place_equal_the_marginals(robot):
     _, cp, _, cv = _problem(robot, "wnoa", loss="huber")
     f = cp.factorize(cp.linearize(cv))

@@ -82,47 +82,16 @@ class ChainValues:
         return ChainValues(R, p, W2 if self.W.shape[1] else self.W)
 
 
+@dataclass(eq=False)
 class ChainSystem:
     """The block-tridiagonal Gauss-Newton system H delta = g: diagonal blocks D (N, s, s),
     upper blocks U (N-1, s, s), right-hand side g (N, s); ``cost`` the total error at the
-    linearization point.
+    linearization point."""
 
-    :meth:`ChainProblem.linearize` returns it unassembled (WNOA chains): :meth:`ChainProblem.solve`
-    then assembles and factorizes it in one pass (:func:`cablepose.smoothing.chain_kernels.chain_step`)
-    without storing H; reading ``D``, ``U``, ``g`` or ``cost`` assembles it first."""
-
-    def __init__(self, D=None, U=None, g=None, cost=None, *, problem=None, values=None):
-        self._D, self._U, self._g, self._cost = D, U, g, cost
-        self._problem, self._values = problem, values
-
-    @property
-    def assembled(self) -> bool:
-        return self._problem is None
-
-    def _assemble(self) -> None:
-        if self._problem is not None:
-            self._D, self._U, self._g, self._cost = self._problem.assemble(self._values)
-            self._problem = self._values = None
-
-    @property
-    def D(self) -> np.ndarray:
-        self._assemble()
-        return self._D
-
-    @property
-    def U(self) -> np.ndarray:
-        self._assemble()
-        return self._U
-
-    @property
-    def g(self) -> np.ndarray:
-        self._assemble()
-        return self._g
-
-    @property
-    def cost(self) -> float:
-        self._assemble()
-        return self._cost
+    D: np.ndarray
+    U: np.ndarray
+    g: np.ndarray
+    cost: float
 
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, g) as a dense matrix and vector (for tests on short chains)."""
@@ -264,43 +233,14 @@ class ChainProblem:
                                            values.p, D, g, jac)
         return float(cost)
 
-    def assemble(self, values: ChainValues) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """(D, U, g, cost) of the Gauss-Newton system at ``values``."""
+    def linearize(self, values: ChainValues) -> ChainSystem:
         N, s = self.N, self.s
         D = np.zeros((N, s, s))
         U = np.zeros((max(N - 1, 0), s, s))
         g = np.zeros((N, s))
         cost = self._prior_terms(values, D, U, g, True)
         meas_cost = self._measurements(values, D, g)[3]
-        return D, U, g, cost + float(meas_cost.sum())
-
-    def linearize(self, values: ChainValues) -> ChainSystem:
-        if self._fused:
-            return ChainSystem(problem=self, values=values)
-        return ChainSystem(*self.assemble(values))
-
-    @property
-    def _fused(self) -> bool:
-        """One-pass assembly and factorization (:func:`chain_kernels.chain_step`): WNOA chains
-        whose pose priors are in sample order."""
-        return self.wnoa and self.N > 1 and bool(np.all(np.diff(self.prior_rows) > 0))
-
-    def _step(self, values: ChainValues):
-        """(delta, factor) of the Gauss-Newton step at ``values`` by :func:`chain_kernels.chain_step`."""
-        N, K, m = self.N, self.rows.size, self.Zrows.shape[1]
-        L = np.empty((N, 12, 12))
-        Mt = np.empty((N - 1, 12, 12))
-        y = np.empty((N, 12))
-        u, w = np.empty((K, m)), np.empty((K, m))
-        valid, cost = np.empty(K, dtype=bool), np.empty(K)
-        d2 = np.empty(N - 1)
-        k, ratio = ck.chain_step(values.R, values.p, values.W, self.dt, self.qinv, self.motion_dof, self.twist_info,
-                                 self.prior_rows, self.prior_R, self.prior_p, self.prior_info, self.rows, self.Zrows,
-                                 self.sig, self.is_angle, self.loss_code, self.loss.threshold, *self.geometry,
-                                 self.min_pivot, L, Mt, y, u, w, valid, cost, d2)
-        if k >= 0:
-            raise _indeterminate(k, ratio)
-        return ck.block_back_solve(L, Mt, y), ChainFactor(L, Mt, float(ratio))
+        return ChainSystem(D, U, g, cost + float(meas_cost.sum()))
 
     def cost(self, values: ChainValues) -> float:
         return self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
@@ -313,15 +253,12 @@ class ChainProblem:
         Mt = system.U if overwrite else system.U.copy()
         k, ratio = ck.block_cholesky(L, Mt, self.min_pivot)
         if k >= 0:
-            raise _indeterminate(k, ratio)
+            raise RuntimeError(f"Indeterminate linear system: at sample {int(k)} (eliminated in time order, pivot "
+                               f"ratio {ratio:.3g}): a direction of the states up to it is constrained by no factor")
         return ChainFactor(L, Mt, float(ratio))
 
     def solve(self, system: ChainSystem):
         """(delta (N, s), factor) of one Gauss-Newton step; ``system`` is consumed."""
-        if not system.assembled:
-            values = system._values
-            system._problem = system._values = None
-            return self._step(values)
         g = system.g
         f = self.factorize(system, overwrite=True)
         return ck.block_solve(f.L, f.Mt, g), f
@@ -336,11 +273,6 @@ class ChainProblem:
         ck.block_marginals_into(S, f.Mt, S)
         f.L = f.Mt = None
         return S
-
-
-def _indeterminate(k, ratio) -> RuntimeError:
-    return RuntimeError(f"Indeterminate linear system: at sample {int(k)} (eliminated in time order, pivot "
-                        f"ratio {ratio:.3g}): a direction of the states up to it is constrained by no factor")
 
 
 def measurement_information(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -403,7 +403,7 @@ if numba is not None:
         """One WNOA factor between (R0, p0, w0) and (R1, p1, w1), dt ``h``, inverse PSD ``qk`` (6,):
         returns its squared whitened error d2 and, with ``jac``, its information H (24, 24) and
         gl = -Jw^T ew (24,) (unweighted) over [pose0, twist0, pose1, twist1]; the rest are scratch.
-        The factor of :func:`wnoa_assemble_robust` and of :func:`chain_step`."""
+        The factor of :func:`wnoa_assemble_robust`."""
         _between_into(R0, p0, R1, p1, Rb, pb)
         th2 = _log_into(Rb, pb, xi, tmp)
         _jr_into(xi, th2, J3, K3, S)
@@ -906,101 +906,6 @@ if numba is not None:
         for k in range(L.shape[0]):
             _forward_block(L, Mt, y, k)
         return block_back_solve(L, Mt, y)
-
-    @_jit_fm
-    def chain_step(R, p, W, dt, qinv, nu, twist_info, prior_rows, prior_R, prior_p, prior_info, rows, Z, sig,
-                   is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y, geo_Z, geo_r, min_pivot, L, Mt, y,
-                   u_out, w_out, valid_out, cost_out, d2_out):
-        """One pass over a WNOA chain that assembles and factorizes the Gauss-Newton system block by
-        block: for k = 0 .. N-1, D_k and g_k from the WNOA factors (k-1, k) and (k, k+1)
-        (:func:`wnoa_assemble_robust`), the first twist's isotropic prior (``twist_info``), the pose
-        priors (``prior_rows`` sorted; :func:`pose_prior_assemble`) and the measurements of the
-        sample (``rows`` sorted; :func:`measurement_assemble`), added in that order; then block k
-        of :func:`block_cholesky` and of the forward substitution of :func:`block_solve`.
-
-        Writes L (N, 12, 12) and Mt (N-1, 12, 12) as :func:`block_cholesky` leaves D and U (the
-        system itself is never stored) and y = L^-1 g (N, 12), so that
-        ``block_back_solve(L, Mt, y)`` is the step; the outputs of :func:`measurement_assemble`
-        and d2 of each WNOA factor. Equal to assembling, then :func:`block_cholesky` and
-        :func:`block_solve`, to round-off. Returns (-1, worst pivot ratio) or (k, ratio) of the
-        first indeterminate block."""
-        N = R.shape[0]
-        m = Z.shape[1]
-        Rb = np.empty((3, 3))
-        pb = np.empty(3)
-        xi = np.empty(6)
-        tmp = np.empty(6)
-        J3 = np.empty((3, 3))
-        K3 = np.empty((3, 3))
-        X0 = np.empty((3, 3))
-        Y0 = np.empty((3, 3))
-        Xg = np.empty((3, 3))
-        Yg = np.empty((3, 3))
-        Xa = np.empty((3, 3))
-        Ya = np.empty((3, 3))
-        S = np.empty((8, 3, 3))
-        Jw = np.zeros((12, 24))
-        ew = np.empty(12)
-        e = np.empty(12)
-        u = np.empty(6)
-        H = np.empty((24, 24))
-        Jt = np.empty((24, 12))
-        gl = np.empty(24)
-        carryD = np.zeros((12, 12))
-        carryg = np.zeros(12)
-        h_ = np.empty(m)
-        Jm = np.empty((m, 6))
-        vld = np.empty(m, dtype=np.bool_)
-        Ab = np.empty((m, 6))
-        bb = np.empty(m)
-        diag0 = np.empty(12)
-        worst = np.inf
-        jp, jm = 0, 0
-        n_pr, K = prior_rows.shape[0], rows.shape[0]
-        for k in range(N):
-            Dk, gk = L[k], y[k]
-            for a in range(12):
-                gk[a] = carryg[a]
-                for b_ in range(12):
-                    Dk[a, b_] = carryD[a, b_]
-            if k < N - 1:
-                d2 = _wnoa_factor(R[k], p[k], R[k + 1], p[k + 1], W[k], W[k + 1], dt[k], qinv[k], True, Rb, pb, xi,
-                                  tmp, J3, K3, X0, Y0, Xg, Yg, Xa, Ya, S, Jw, ew, e, u, H, Jt, gl)
-                d2_out[k] = d2
-                rw = _robust_weight(d2, nu)[1]
-                Uk = Mt[k]
-                for a in range(12):
-                    gk[a] += rw * gl[a]
-                    carryg[a] = rw * gl[12 + a]
-                    Ha, Hb = H[a], H[12 + a]
-                    Da, Ca, Ua = Dk[a], carryD[a], Uk[a]
-                    for b_ in range(12):
-                        Da[b_] += rw * Ha[b_]
-                        Ca[b_] = rw * Hb[12 + b_]
-                        Ua[b_] = rw * Ha[12 + b_]
-            if k == 0:
-                for i in range(6):
-                    Dk[6 + i, 6 + i] += twist_info
-                    gk[6 + i] -= twist_info * W[0, i]
-            while jp < n_pr and prior_rows[jp] == k:
-                xi_p, _, d1, _ = _between_log(prior_R[jp], prior_p[jp], R[k], p[k], True)
-                It = d1.T * prior_info[jp]
-                Dk[:6, :6] += It @ d1
-                gk[:6] -= It @ xi_p
-                jp += 1
-            if jm < K and rows[jm] == k:
-                ok, c_ = _meas_row(R[k], p[k], Z[jm], sig[jm], is_angle, loss_code, k_thr, geo_A, geo_D, geo_X, geo_Y,
-                                   geo_Z, geo_r, Dk, gk, True, u_out[jm], w_out[jm], h_, Jm, vld, Ab, bb)
-                valid_out[jm] = ok
-                cost_out[jm] = c_
-                jm += 1
-            rk = _factor_block(L, Mt, k, diag0)
-            if rk < worst:
-                worst = rk
-            if not (rk > min_pivot):
-                return k, rk
-            _forward_block(L, Mt, y, k)
-        return -1, worst
 
     @_jit_fm
     def block_marginals(L, Mt):

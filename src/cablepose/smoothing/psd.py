@@ -521,42 +521,58 @@ if _numba is not None:
         L = u00.shape[0]
         quad = np.zeros((P, C, W))
         logdet = np.zeros((P, C, W))
+        # the windows' chains are independent: the loop over windows is innermost so that their
+        # (latency-bound) recursions overlap; each chain's operations are those of one window alone
+        s00 = np.empty(W)
+        s01 = np.empty(W)
+        s11 = np.empty(W)
+        g0 = np.empty(W)
+        g1 = np.empty(W)
+        ld = np.empty(W)
+        qd = np.empty(W)
+        idet = np.empty(W)
         for p_ in range(P):
             for c in range(C):
+                qv = iq[p_, c]
                 for w in range(W):
-                    q_ = iq[p_, c, w]
-                    s00 = q_ * u00[0, w] + wt[0, c, w]
-                    s01 = q_ * u01[0, w]
-                    s11 = q_ * u11[0, w]
-                    g0 = yt[0, c, w]
-                    g1 = 0.0
-                    ld = 0.0
-                    qd = 0.0
-                    idet = 0.0
-                    for k in range(L):
-                        if k:
+                    q_ = qv[w]
+                    s00[w] = q_ * u00[0, w] + wt[0, c, w]
+                    s01[w] = q_ * u01[0, w]
+                    s11[w] = q_ * u11[0, w]
+                    g0[w] = yt[0, c, w]
+                    g1[w] = 0.0
+                    ld[w] = 0.0
+                    qd[w] = 0.0
+                    idet[w] = 0.0
+                for k in range(L):
+                    if k:
+                        for w in range(W):
+                            q_ = qv[w]
                             a00 = q_ * o00[k - 1, w]
                             a01 = q_ * o01[k - 1, w]
                             a10 = q_ * o10[k - 1, w]
                             a11 = q_ * o11[k - 1, w]
-                            m00 = (a00 * s11 - a01 * s01) * idet
-                            m01 = (a01 * s00 - a00 * s01) * idet
-                            m10 = (a10 * s11 - a11 * s01) * idet
-                            m11 = (a11 * s00 - a10 * s01) * idet
-                            t0 = m00 * g0 + m01 * g1
-                            t1 = m10 * g0 + m11 * g1
-                            g0 = yt[k, c, w] - t0
-                            g1 = -t1
+                            m00 = (a00 * s11[w] - a01 * s01[w]) * idet[w]
+                            m01 = (a01 * s00[w] - a00 * s01[w]) * idet[w]
+                            m10 = (a10 * s11[w] - a11 * s01[w]) * idet[w]
+                            m11 = (a11 * s00[w] - a10 * s01[w]) * idet[w]
+                            t0 = m00 * g0[w] + m01 * g1[w]
+                            t1 = m10 * g0[w] + m11 * g1[w]
+                            g0[w] = yt[k, c, w] - t0
+                            g1[w] = -t1
                             n00 = q_ * u00[k, w] + wt[k, c, w] - m00 * a00 - m01 * a01
                             n01 = q_ * u01[k, w] - m00 * a10 - m01 * a11
                             n11 = q_ * u11[k, w] - m10 * a10 - m11 * a11
-                            s00, s01, s11 = n00, n01, n11
-                        det = s00 * s11 - s01 * s01
-                        idet = 1.0 / det
-                        ld += np.log(det)
-                        qd += (g0 * g0 * s11 - 2.0 * g0 * g1 * s01 + g1 * g1 * s00) * idet
-                    quad[p_, c, w] = qd
-                    logdet[p_, c, w] = ld
+                            s00[w], s01[w], s11[w] = n00, n01, n11
+                    for w in range(W):
+                        det = s00[w] * s11[w] - s01[w] * s01[w]
+                        idet[w] = 1.0 / det
+                        ld[w] += np.log(det)
+                        qd[w] += (g0[w] * g0[w] * s11[w] - 2.0 * g0[w] * g1[w] * s01[w] + g1[w] * g1[w] * s00[w]) \
+                            * idet[w]
+                for w in range(W):
+                    quad[p_, c, w] = qd[w]
+                    logdet[p_, c, w] = ld[w]
         return quad, logdet
 
 
@@ -673,8 +689,10 @@ def estimate_wnoa_psd(
     ``per_axis``: one q per axis instead of one per group (rotation, translation).
     ``bounds``: the search range of q. The evidence is the sum over consecutive chains of
     ``chain_samples`` samples, each with a diffuse start (a composite likelihood: exact within a
-    chain, it only forgets the state at the cuts); longer logs use evenly spread chains holding
-    ``max_samples`` samples (None: all), so the cost is bounded. A gap longer than ``max_gap_s``
+    chain, it only forgets the state at the cuts); a log longer than ``max_samples`` rows (None:
+    no limit) uses every k-th row (k = ceil(rows / max_samples), at most 0.8 max_gap_s apart) in
+    chains of chain_samples / k rows, so the cost is bounded and every part of the log is seen
+    (beyond that, evenly spread chains hold max_samples rows). A gap longer than ``max_gap_s``
     between usable rows restarts the chain (a fast rotation cannot be unrolled across it). Returns a :class:`PsdEstimate`; raises
     ValueError when fewer than 3 rows are usable.
     ``robust``: the DK errors are taken as Student-t with ``robust`` degrees of freedom (None:
@@ -720,6 +738,20 @@ def estimate_wnoa_psd(
         raise ValueError(f"estimate_wnoa_psd: {used} usable rows (finite time, pose and covariance); need >= 3")
     first, last = np.flatnonzero(valid)[[0, -1]]
     tk, y, r = tk[first:last + 1], y[first:last + 1], r[first:last + 1]
+    chain_len = int(chain_samples)
+    if max_samples is not None and tk.size > max_samples:
+        # a long log: every k-th row. The evidence of the decimated rows is a likelihood of the
+        # same continuous-time q and still sees every part of the log (the chains keep their
+        # duration). Evenly spread windows of consecutive rows, used before, left the rest
+        # unseen: on the 73,891-sample raster 56% of the windows, with the corners in them, so
+        # merged segments kept a straight-line q across corners and the motion gate loosened
+        # 2,777 intervals (mean error 0.046 cm against 0.028 cm with every row seen).
+        step = float(np.median(np.diff(tk)))
+        k = min(-(-tk.size // int(max_samples)), max(1, int(0.8 * max_gap_s / step)) if step > 0 else 1)
+        if k > 1:
+            tk, y, r = tk[::k], y[::k], r[::k]
+            chain_len = max(16, chain_len // k)
+            used = int(np.isfinite(y).all(axis=1).sum())
     groups = PER_AXIS if per_axis else ISOTROPIC
     G = len(groups)
     # a long gap between usable rows restarts the chains: a rotation is not unrolled across it
@@ -731,7 +763,7 @@ def estimate_wnoa_psd(
 
     def evidence_table(r_used):
         """The windows of r_used and every window's -2 log L on the grid, per group (G, grid, W)."""
-        w_ = _Windows(tk, y, r_used, min(int(chain_samples), tk.size), max_samples, breaks)
+        w_ = _Windows(tk, y, r_used, min(chain_len, tk.size), max_samples, breaks)
         # 1) every window's evidence on the grid: one pass, vectorized over (grid, axis, window)
         table = w_.neg2(np.exp(log_grid)[:, None, None])  # (grid, C, W)
         finite = np.isfinite(table)
@@ -897,35 +929,17 @@ def loosen_long_gaps(t_s, q_intervals, determined, speeds, min_gap_s: float = MI
         return Q, gaps
     w_max, v_max = speeds
     idx = np.flatnonzero(det)
-    bounds = list(zip(idx[:-1], idx[1:]))
+    A, B = idx[:-1], idx[1:]  # consecutive determined rows, then the log's ends
     if idx[0] > 0:
-        bounds.insert(0, (0, int(idx[0])))
+        A, B = np.r_[0, A], np.r_[idx[0], B]
     if idx[-1] < N - 1:
-        bounds.append((int(idx[-1]), N - 1))
-    for a, b in bounds:
-        T = t[b] - t[a]
-        if T >= min_gap_s and T > 0:
-            q_kin = np.array([(2.0 * w_max) ** 2 / T] * 3 + [(2.0 * v_max) ** 2 / T] * 3)
-            Q[a:b] = np.maximum(Q[a:b], q_kin[None, :])
-            first = a + 1 if det[a] else a
-            last = b - 1 if det[b] else b
-            gaps.append((int(first), int(last), float(T)))
-    return Q, gaps
-    w_max, v_max = speeds
-    k = 0
-    while k < N:
-        if det[k]:
-            k += 1
-            continue
-        stop = k
-        while stop < N and not det[stop]:
-            stop += 1
-        a = k - 1 if k > 0 else k  # last determined row before (or the first row)
-        b = stop if stop < N else N - 1  # first determined row after (or the last row)
-        T = t[b] - t[a]
-        if T >= min_gap_s and T > 0:
-            q_kin = np.array([(2.0 * w_max) ** 2 / T] * 3 + [(2.0 * v_max) ** 2 / T] * 3)
-            Q[a:b] = np.maximum(Q[a:b], q_kin[None, :])
-            gaps.append((int(k), int(stop - 1), float(T)))
-        k = stop
+        A, B = np.r_[A, idx[-1]], np.r_[B, N - 1]
+    span = t[B] - t[A]
+    for j in np.flatnonzero((span >= min_gap_s) & (span > 0)):
+        a, b, T = int(A[j]), int(B[j]), float(span[j])
+        q_kin = np.array([(2.0 * w_max) ** 2 / T] * 3 + [(2.0 * v_max) ** 2 / T] * 3)
+        Q[a:b] = np.maximum(Q[a:b], q_kin[None, :])
+        first = a + 1 if det[a] else a
+        last = b - 1 if det[b] else b
+        gaps.append((first, last, T))
     return Q, gaps
