@@ -3,6 +3,7 @@
     python experiments/bench_smoother.py                       # 73,891 samples, sli, Table 3 errors
     python experiments/bench_smoother.py --samples 365000      # the full eq. 18 path at 100 Hz
     python experiments/bench_smoother.py --baseline-rev affbdeb --runs wnoa,random_walk,baseline
+    python experiments/bench_smoother.py --runs wnoa,baseline --baseline-rev 3c70ef9 --repeat 3   # medians
 
 Every run is a fresh child process that reads the log from a file, so its peak resident memory
 (``os.wait4`` on that child) is its own. Runs:
@@ -18,7 +19,10 @@ Every run is a fresh child process that reads the log from a file, so its peak r
   (reported as the signal it died of).
 
 Prints time (and the split initial / solve / marginals for this package), peak RSS, Gauss-Newton
-iterations and stop reason, the chosen q, and mean/max position and orientation errors.
+iterations and stop reason, the chosen q, and mean/max position and orientation errors. With
+``--repeat N`` the runs are interleaved N times (run 1 of every kind, then run 2, ...: load on a
+shared machine hits all kinds alike) and the median time and the largest peak RSS are reported,
+with their ratios to the baseline's.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
 
 from bench_common import package_description, revision_env, run_child  # noqa: E402
 from common import PAPER_N, paper_log  # noqa: E402
@@ -77,6 +83,7 @@ def main():
     ap.add_argument("--runs", default="wnoa,random_walk,baseline", help="comma-separated: wnoa, random_walk, wnoa_gtsam, baseline")
     ap.add_argument("--baseline-rev", default="affbdeb")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
+    ap.add_argument("--repeat", type=int, default=1, help="interleaved repetitions; medians are reported")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--run", default="wnoa", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -87,26 +94,36 @@ def main():
     print(package_description())
     robot, sim = paper_log(args.samples, errors=args.errors, rate_hz=args.rate)
     results = {}
+    times = {}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.parquet"
         save_simulation(robot, sim, path)
-        for run in args.runs.split(","):
-            env = revision_env(args.baseline_rev) if run == "baseline" else None
-            cmd = [sys.executable, __file__, "--child", str(path), "--sensors", args.sensors,
-                   "--run", "wnoa" if run == "baseline" else run]
-            code, out, err, wall, rss = run_child(cmd, env=env, timeout=args.timeout)
-            if code != 0:
-                tail = err.strip().splitlines()[-1:] if err.strip() else []
-                results[run] = {"failed": f"exit {code}" + (" (SIGSEGV)" if code == -11 else "") +
-                                (f": {tail[0]}" if tail else ""), "wall": wall, "rss": rss}
-            else:
+        for _ in range(max(1, args.repeat)):
+            for run in args.runs.split(","):
+                env = revision_env(args.baseline_rev) if run == "baseline" else None
+                cmd = [sys.executable, __file__, "--child", str(path), "--sensors", args.sensors,
+                       "--run", "wnoa" if run == "baseline" else run]
+                code, out, err, wall, rss = run_child(cmd, env=env, timeout=args.timeout)
+                if code != 0:
+                    tail = err.strip().splitlines()[-1:] if err.strip() else []
+                    results[run] = {"failed": f"exit {code}" + (" (SIGSEGV)" if code == -11 else "") +
+                                    (f": {tail[0]}" if tail else ""), "wall": wall, "rss": rss}
+                    continue
                 r = json.loads(out.strip().splitlines()[-1])
                 r.update(wall=wall, rss=rss)
+                t = times.setdefault(run, {"seconds": [], "rss": []})
+                t["seconds"].append(r["seconds"])
+                t["rss"].append(rss)
                 results[run] = r
+    for run, t in times.items():  # medians over the repetitions (the last run's other figures)
+        if "failed" not in results[run]:
+            results[run]["seconds"] = float(np.median(t["seconds"]))
+            results[run]["rss"] = float(max(t["rss"]))
     label = {"wnoa": "WNOA (default), marginals", "random_walk": "random walk, marginals",
              "wnoa_gtsam": "WNOA, implementation='gtsam' (GTSAM elimination), marginals",
              "baseline": f"baseline {args.baseline_rev} (random walk, CustomFactors, gtsam.Marginals)"}
-    print(f"\nwhole-trajectory smoother, {len(sim)} samples, sensors {args.sensors}, {args.errors} errors")
+    print(f"\nwhole-trajectory smoother, {len(sim)} samples, sensors {args.sensors}, {args.errors} errors"
+          + (f"; median of {args.repeat} interleaved runs (largest peak RSS)" if args.repeat > 1 else ""))
     for run, r in results.items():
         print(f"- {label.get(run, run)}:")
         if "failed" in r:
@@ -116,7 +133,10 @@ def main():
         split = (f" (initial {tm['initial']:.1f} + solve {tm['solve']:.1f} + marginals {tm.get('marginals', 0):.1f})"
                  if "solve" in tm else "")
         s = r["summary"]
-        print(f"    time {r['seconds']:.1f} s{split}; peak RSS {r['rss']:.0f} MB; {r['iterations']} iterations ({r['stop']})")
+        runs = times.get(run, {}).get("seconds", [])
+        each = f" (runs: {', '.join(f'{x:.1f}' for x in runs)} s)" if len(runs) > 1 else ""
+        print(f"    time {r['seconds']:.1f} s{each}{split}; peak RSS {r['rss']:.0f} MB; {r['iterations']} iterations "
+              f"({r['stop']})")
         if r.get("q"):
             q = r["q"]
             print(f"    q_rot {sum(q[:3]) / 3:.3g} rad^2/s^3, q_trans {sum(q[3:]) / 3:.3g} m^2/s^3")
@@ -129,7 +149,8 @@ def main():
         base = results["baseline"]["seconds"]
         for run in ("wnoa", "random_walk"):
             if run in results and "failed" not in results[run]:
-                print(f"{run}: {results[run]['seconds'] / base:.2f}x the baseline's time")
+                print(f"{run}: {results[run]['seconds'] / base:.2f}x the baseline's time, "
+                      f"{results[run]['rss'] / results['baseline']['rss']:.2f}x its peak RSS")
     if "wnoa_gtsam" in results and "wnoa" in results and "failed" not in results["wnoa_gtsam"] \
             and "failed" not in results["wnoa"]:
         g, c = results["wnoa_gtsam"], results["wnoa"]
