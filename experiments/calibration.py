@@ -433,7 +433,8 @@ def plot(summaries, path):
             ax.axis("off")
             continue
         cases = [("estimated", ["estimated"])]
-        for label, prefix in (("oracle, free-pose bound", "oracle_"), ("oracle, WNOA bound", "motion_")):
+        for label, prefix in (("oracle, free-pose bound", "oracle_"),
+                              ("oracle, WNOA bound (linearized: its delay gain is not real)", "motion_")):
             keys = sorted(k for k in ests[0] if k.startswith(prefix))
             if keys:
                 cases.append((label, keys))
