@@ -323,3 +323,20 @@ def test_one_long_time_step_is_a_long_gap():
     Q, gaps = loosen_long_gaps(t, np.full((199, 6), 1e-9), np.ones(200, dtype=bool), (0.02, 0.01))
     assert gaps == [(100, 99, pytest.approx(50.1))]
     assert Q[99, 3] == pytest.approx(4e-4 / 50.1) and np.all(Q[:99] == 1e-9) and np.all(Q[100:] == 1e-9)
+
+
+def test_a_long_log_is_decimated_not_cut_so_a_burst_of_motion_is_not_missed():
+    """Above max_samples rows the evidence uses every k-th row, so every part of the log counts.
+    Evenly spread windows of consecutive rows (still the fallback when the rows may not be
+    thinned: here max_gap_s = one time step) skip a 30 s burst of fast motion between them, and
+    the straight-line q is then chosen across it."""
+    rng = np.random.default_rng(7)
+    t = np.arange(12000) * 0.05  # 600 s at 20 Hz
+    burst = (np.arange(t.size - 1) >= 5700) & (np.arange(t.size - 1) < 6300)  # 285-315 s
+    X, cov = _poses(rng, t, np.where(burst, 1e-2, 1e-6), np.where(burst, 1e-3, 1e-8))
+    kw = dict(max_samples=4096, chain_samples=256, confidence=None, robust=None)
+    seen = estimate_wnoa_psd(t, X, cov, **kw)
+    assert seen.q_at(300.0)[3] > 100 * seen.q_at(100.0)[3]
+    assert seen.samples_used <= 4096
+    cut = estimate_wnoa_psd(t, X, cov, max_gap_s=0.055, **kw)  # no thinning possible: windows are skipped
+    assert cut.q_at(300.0)[3] < 10 * cut.q_at(100.0)[3]

@@ -690,9 +690,9 @@ def estimate_wnoa_psd(
     ``bounds``: the search range of q. The evidence is the sum over consecutive chains of
     ``chain_samples`` samples, each with a diffuse start (a composite likelihood: exact within a
     chain, it only forgets the state at the cuts); a log longer than ``max_samples`` rows (None:
-    no limit) uses every k-th row (k = ceil(rows / max_samples), at most 0.8 max_gap_s apart) in
-    chains of chain_samples / k rows, so the cost is bounded and every part of the log is seen
-    (beyond that, evenly spread chains hold max_samples rows). A gap longer than ``max_gap_s``
+    no limit) uses every k-th row (k = ceil(rows / max_samples), at most 0.8 max_gap_s apart),
+    so the cost is bounded and every part of the log is seen (beyond that, evenly spread chains
+    hold max_samples rows). A gap longer than ``max_gap_s``
     between usable rows restarts the chain (a fast rotation cannot be unrolled across it). Returns a :class:`PsdEstimate`; raises
     ValueError when fewer than 3 rows are usable.
     ``robust``: the DK errors are taken as Student-t with ``robust`` degrees of freedom (None:
@@ -738,19 +738,20 @@ def estimate_wnoa_psd(
         raise ValueError(f"estimate_wnoa_psd: {used} usable rows (finite time, pose and covariance); need >= 3")
     first, last = np.flatnonzero(valid)[[0, -1]]
     tk, y, r = tk[first:last + 1], y[first:last + 1], r[first:last + 1]
-    chain_len = int(chain_samples)
     if max_samples is not None and tk.size > max_samples:
         # a long log: every k-th row. The evidence of the decimated rows is a likelihood of the
-        # same continuous-time q and still sees every part of the log (the chains keep their
-        # duration). Evenly spread windows of consecutive rows, used before, left the rest
-        # unseen: on the 73,891-sample raster 56% of the windows, with the corners in them, so
-        # merged segments kept a straight-line q across corners and the motion gate loosened
-        # 2,777 intervals (mean error 0.046 cm against 0.028 cm with every row seen).
+        # same continuous-time q and still sees every part of the log. Evenly spread windows of
+        # consecutive rows, used before, left the rest unseen: on the 73,891-sample raster 56%
+        # of the windows, with the corners in them, so merged segments kept a straight-line q
+        # across corners and the motion gate loosened 2,777 intervals (mean error 0.046 cm;
+        # decimated 0.033 cm; every row 0.028 cm).
         step = float(np.median(np.diff(tk)))
         k = min(-(-tk.size // int(max_samples)), max(1, int(0.8 * max_gap_s / step)) if step > 0 else 1)
         if k > 1:
+            # chains keep chain_samples rows (k times longer in time): the upper confidence bound
+            # of a small q needs long chains (chains of chain_samples / k rows raised the
+            # 365,000-row raster's error from 0.038 to 0.053 cm)
             tk, y, r = tk[::k], y[::k], r[::k]
-            chain_len = max(16, chain_len // k)
             used = int(np.isfinite(y).all(axis=1).sum())
     groups = PER_AXIS if per_axis else ISOTROPIC
     G = len(groups)
@@ -763,7 +764,7 @@ def estimate_wnoa_psd(
 
     def evidence_table(r_used):
         """The windows of r_used and every window's -2 log L on the grid, per group (G, grid, W)."""
-        w_ = _Windows(tk, y, r_used, min(chain_len, tk.size), max_samples, breaks)
+        w_ = _Windows(tk, y, r_used, min(int(chain_samples), tk.size), max_samples, breaks)
         # 1) every window's evidence on the grid: one pass, vectorized over (grid, axis, window)
         table = w_.neg2(np.exp(log_grid)[:, None, None])  # (grid, C, W)
         finite = np.isfinite(table)
