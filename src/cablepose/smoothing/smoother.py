@@ -173,24 +173,6 @@ def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict]:
     return rep.mask & fin, {"range": rep.range & fin, "frozen": rep.frozen & fin, "slip": rep.slip & fin}
 
 
-def _requalify_psd(robot, t, Zg, dk, term, rows_mask, values, prior):
-    """Batch DK again on ``rows_mask`` with the gated measurements ``Zg`` (started from the
-    smoother's poses), then q from the updated DK outputs. Returns (PsdEstimate, q per
-    interval, prior with the whole-log q)."""
-    from cablepose.solvers.batch import solve_batch
-
-    rows = np.flatnonzero(rows_mask)
-    M = pose_matrices(values)[rows]
-    X_start = np.concatenate([M[:, :3, 3], rpy_from_rotation(M[:, :3, :3])], axis=1)
-    sub = solve_batch(robot, Zg[rows], term, X_start, covariance=True)
-    X, C = dk.xyz_rpy.copy(), dk.covariance.copy()
-    X[rows], C[rows] = sub.xyz_rpy, sub.covariance
-    from types import SimpleNamespace
-
-    q_int, est = _choose_psd(robot, t, Zg, SimpleNamespace(xyz_rpy=X, covariance=C), prior)
-    return est, q_int, prior.with_psd(est.q if est is not None else q_int[0] if len(q_int) else FALLBACK_PSD)
-
-
 def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
     """The WNOA q per interval (N-1, 6) and the PsdEstimate (None when the prior sets q, or
     when batch DK solves too few samples to estimate it: then :data:`FALLBACK_PSD`)."""
@@ -484,16 +466,11 @@ def smooth_trajectory(
     stops = []
     observable0 = observable_samples(robot, M0, Zg, term.max_condition)[0]
     weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable0)
-    loosen = None
     if prior.model == "wnoa" and not prior.has_psd:
         # the q learned from the log is not trusted across long gaps (psd.loosen_long_gaps)
         determined0 = np.isfinite(Zg).any(axis=1) & observable0
         speeds = peak_speeds(t, X0, np.flatnonzero(determined0))
-
-        def loosen(q):
-            return loosen_long_gaps(t, q, determined0, speeds)
-
-        q_int, long_gaps = loosen(q_int)
+        q_int, long_gaps = loosen_long_gaps(t, q_int, determined0, speeds)
         if long_gaps:
             total = sum(g[2] for g in long_gaps)
             psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
@@ -548,18 +525,6 @@ def smooth_trajectory(
         dropped |= out
         Zg = np.where(out, np.nan, Zg)
         rep.bayes_net = None  # re-solving: free this solve's linear system first
-        if psd_est is not None and rnd == 0:
-            # the outliers also inflated the q chosen from DK: re-solve DK on the rows that lost a
-            # channel (from the smoother's poses) and choose q again
-            new_est, new_q, new_prior = _requalify_psd(robot, t, Zg, dk, term, out.any(axis=1), values, prior)
-            if new_est is not None and loosen is not None:
-                new_q = loosen(new_q)[0]
-            if new_est is not None and np.max(np.abs(np.log(new_q / q_int))) > np.log(1.1):  # q moved > 10%
-                psd_est, q_int, used_prior = new_est, new_q, new_prior
-                weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable_samples(
-                    robot, pose_matrices(values), Zg, term.max_condition)[0])
-                prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
-                                     implementation, weak_rows, motion_dof)
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith(("gate", "motion prior")) else f"re-solve {i} after the gate: {s}"
                       for i, s in enumerate(stops[1:], 1)])
