@@ -5,8 +5,6 @@ Covariances are in the Pose3 tangent [omega, v] at the estimate (as GTSAM's marg
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 
 from cablepose.models.rotations import rotation_from_rpy, rpy_jacobian
@@ -58,12 +56,12 @@ def pose_std_from_covariance(xyz_rpy: np.ndarray, covariance: np.ndarray, kernel
     To first order dp = R v and d(rpy) = E(rpy) omega, so Sigma_p = R Sigma_vv R^T and
     Sigma_rpy = E Sigma_ww E^T.
 
-    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.pose_std_rows`, one pass),
-    ``"numpy"`` (the reference) or None: numba for 1,000+ rows when numba is already loaded (a
-    compiled solver ran; importing it for this alone costs more than it saves), else numpy.
+    ``kernel``: ``"numba"`` (:func:`cablepose.solvers.leverage.pose_std_rows`, one pass; equal to
+    rounding), ``"numpy"`` (the reference) or None: numba for 1,000+ rows when it is installed,
+    else numpy (a rule of the input only, so the same rows give the same numbers in every process).
     """
     xyz_rpy = np.atleast_2d(xyz_rpy)
-    if kernel == "numba" or (kernel is None and "numba" in sys.modules and xyz_rpy.shape[0] >= 1000):
+    if kernel == "numba" or (kernel is None and xyz_rpy.shape[0] >= 1000):
         from cablepose.solvers.kernels import resolve
 
         if resolve("numba" if kernel == "numba" else None) == "numba":
