@@ -325,8 +325,10 @@ def test_delays_not_claimed_from_rate_noise_on_the_pumped_swing(robot):
     from cablepose.calibration.solver import STENCIL_RATIO_LIMIT
 
     assert all(cal.info["rate_stencil_ratio"][g] < STENCIL_RATIO_LIMIT for g in ("imu_delay", "swivel_delay"))
-    assert {"imu_delay_s", "swivel_delay_s"} <= set(cal.info["held_at_prior"]) <= set(cal.unobservable)
-    # the AHRS mounting (roll and pitch axes) is still estimated, honestly, with the delays held
+    # not resolved by the stencil: marginalized in the solve (not held at the prior), reported unobservable
+    assert {"imu_delay_s", "swivel_delay_s"} <= set(cal.info["stencil_unresolved"]) <= set(cal.unobservable)
+    assert not {"imu_delay_s", "swivel_delay_s"} & set(cal.info["held_at_prior"])
+    # the AHRS mounting (roll and pitch axes) is still estimated, honestly, with the delays marginalized
     z = (cal.value - c) / cal.std
     imu = np.arange(sl["imu"].start, sl["imu"].stop)
     assert cal.estimated[imu[:2]].all() and np.max(np.abs(z[imu[cal.estimated[imu]]])) < 3.5

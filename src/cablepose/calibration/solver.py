@@ -30,10 +30,10 @@ central differences of the model along the current pose estimates
 point (d - d0 = 0) is the exact delayed model's: the stencil's attenuation of fast motion (7 %
 at 5 Hz over +-80 ms) no longer biases the delay (it did by +1.5 std on a 4-5 Hz swing); it only
 scales the step and makes the reported std conservative by about the attenuation. A time offset
-whose information the stencil does not resolve is held at its prior and reported unobservable
-(:data:`STENCIL_RATIO_LIMIT`: its std must not fall by more than a quarter when the stencil is
-halved; information that grows as the stencil narrows is rate noise or motion faster than the
-stencil). The motion prior of a smoother is not used: poses are free per sample, so the bound
+whose information the stencil does not resolve is marginalized (free with its prior, so that
+holding it does not bias the others) and reported unobservable (:data:`STENCIL_RATIO_LIMIT`:
+its std must not fall by more than a quarter when the stencil is halved; information that
+grows as the stencil narrows is rate noise or motion faster than the stencil). The motion prior of a smoother is not used: poses are free per sample, so the bound
 computed here (:func:`calibration_crb`) is the bound of this estimator with free poses.
 """
 
@@ -514,22 +514,29 @@ def calibrate(
     # where the poses, and so the stream rates, are right). (2) At that solution the joint
     # information of every requested parameter gives each time offset's rate-noise ratio and
     # its stencil ratio (std with the rate stencil at half width over the full width's); a
-    # time offset whose rates are mostly noise (ratio above EIV_RATIO_LIMIT), or whose
-    # information the stencil does not resolve (stencil ratio below STENCIL_RATIO_LIMIT), is
-    # held at its prior from then on (set H): its errors-in-variables correction is clamped, so a free
-    # estimate of it would be biased and would bias the others. (3) Every other requested
+    # time offset whose rates are mostly noise (ratio above EIV_RATIO_LIMIT) is held at its
+    # prior from then on (set H): its errors-in-variables correction is clamped, so a free
+    # estimate of it would be biased and would bias the others. A time offset whose
+    # information the stencil does not resolve (stencil ratio below STENCIL_RATIO_LIMIT; set
+    # U) stays free, marginalized like any poorly determined parameter, and is reported
+    # unobservable: its own estimate is not trusted, but holding it at its prior biased the
+    # others more (issue 9, driven regime: the AHRS delay held at 0 against a true 10 ms put
+    # the swivel delay's std at 1.58x the bound with mean z +0.68; marginalized, 1.02x and
+    # +0.02 over 10 runs; on the pumped swing the mounting's rms z is 0.7-1.0 either way).
+    # (3) Every other requested
     # parameter is solved jointly. A parameter that the data determine poorly is marginalized
     # (free, with its prior), never held at its prior value: holding it would bias the others
     # by their correlation times its prior error, and their std would have to carry that bias
     # (issue 9: on the quasi-static raster, holding the AHRS mounting at zero doubled the
     # offsets' std over the Cramer-Rao bound). Marginalized, the others' std is the bound's.
     # (4) At the joint solution the marginal std of every parameter decides: estimated where
-    # std <= limit (and not in H); otherwise unobservable, returned at its prior value and std.
+    # std <= limit (and not in H or U); otherwise unobservable, returned at its prior value and std.
     # Where H is not empty the estimated parameters' covariance also carries the effect of
     # holding H at its prior (:func:`_held_covariance`).
     delay = np.isin(grp, ("imu_delay", "swivel_delay"))
     free = asked & ~delay
     held = asked & delay
+    unresolved = np.zeros_like(asked)
     total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
     all_idx = np.flatnonzero(asked)
     limit = np.array([min(limits["ratio"] * prior.prior_std[j], limits[grp[j]]) for j in all_idx])
@@ -549,7 +556,10 @@ def calibrate(
         S_all, b_all, ratio = _information(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k)
         stencil = _stencil_ratio(robot, t, Z, R, p, c, use, rate_halfwidth_s, all_idx, prior, loss_k, S_all)
         noisy_rates = np.zeros(c.size, dtype=bool)
-        noisy_rates[all_idx] = delay[all_idx] & ~((ratio <= EIV_RATIO_LIMIT) & (stencil >= STENCIL_RATIO_LIMIT))
+        noisy_rates[all_idx] = delay[all_idx] & ~(ratio <= EIV_RATIO_LIMIT)
+        unresolved_now = np.zeros(c.size, dtype=bool)
+        unresolved_now[all_idx] = delay[all_idx] & ~(stencil >= STENCIL_RATIO_LIMIT)
+        unresolved = unresolved | (asked & unresolved_now)  # U only grows
         if rounds == 1:
             held = asked & noisy_rates
         else:
@@ -570,7 +580,7 @@ def calibrate(
                                        cov_joint)
         var = np.diag(cov_all)
         std = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
-        estimated[all_idx] = fr & (std <= limit)
+        estimated[all_idx] = fr & (std <= limit) & ~unresolved[all_idx]
         # the returned value of an unobservable parameter is its prior, which the data did not
         # move: prior variance, no correlation with the estimated ones
         U = ~estimated[all_idx]
@@ -606,7 +616,9 @@ def calibrate(
             # limit it was compared with: how far an unobservable one is from being estimated
             "marginal_std": {names[j]: float(s_) for j, s_ in zip(all_idx, std)},
             "limit": {names[j]: float(lim) for j, lim in zip(all_idx, limit)},
-            "held_at_prior": [names[j] for j in np.flatnonzero(held)]}
+            "held_at_prior": [names[j] for j in np.flatnonzero(held)],
+            # time offsets the stencil does not resolve: solved free (marginalized), reported unobservable
+            "stencil_unresolved": [names[j] for j in np.flatnonzero(unresolved & ~held)]}
     cal = Calibration(n, value, std_out, estimated, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds)
 
