@@ -42,8 +42,6 @@ def available() -> bool:
 if numba is not None:
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-    # reassociation and contraction (FMA) only: NaN / inf semantics stay IEEE (the pivot tests)
-    _jit_fm = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 
     @_jit_inline
     def _skew(w, out):
@@ -528,7 +526,7 @@ if numba is not None:
                 H[b_, a2] = acc
         return d2
 
-    @_jit_fm
+    @_jit
     def wnoa_assemble_robust(R, p, W, dt, qinv, nu, D, U, g, jac, d2_out):
         """As :func:`wnoa_assemble` with a robust loss on each factor's squared whitened error
         d2 = e^T Q^-1 e when ``nu`` > 0: Gaussian (d2 / 2) up to d2 = 12, beyond it the Student-t
@@ -787,127 +785,104 @@ if numba is not None:
                         Dk[b_, a_] += acc
         return ok, (cost if ok else np.inf)
 
-    # The chain's linear algebra: loops ordered so that the innermost one runs over contiguous
-    # memory (rows of the blocks), with reassociation allowed so that it vectorizes; results
-    # equal the straightforward loops to round-off (tests/test_chain.py against dense numpy).
     @_jit_inline
-    def _factor_block(D, U, k, diag0):
-        """Block k of :func:`block_cholesky` (blocks before k done): D_k -= M_k-1 M_k-1^T, D_k <- L_k
-        (lower; upper zeroed), and, when k < N - 1, U_k <- M_k^T = L_k^-1 U_k. Returns the smallest
-        pivot ratio (pivot / the diagonal entry of D_k before elimination), -1 when not positive;
-        U_k is left as is then."""
-        N, s = D.shape[0], D.shape[1]
-        Dk = D[k]
-        for i in range(s):
-            diag0[i] = Dk[i, i]
-        if k > 0:
-            Mt = U[k - 1]
-            for a in range(s):
-                for i in range(s):
-                    mai = Mt[a, i]
-                    for j in range(i + 1):
-                        Dk[i, j] -= mai * Mt[a, j]
-        rk = np.inf
+    def _chol(A, s, diag0):
+        """In-place lower Cholesky of the (s, s) SPD block A; returns the smallest pivot ratio
+        (pivot / ``diag0``, the diagonal of H before any elimination), <= 0 when A is not
+        positive definite."""
+        worst = np.inf
         for j in range(s):
-            acc = Dk[j, j]
-            for a in range(j):
-                acc -= Dk[j, a] * Dk[j, a]
             d0 = diag0[j]
+            acc = A[j, j]
+            for k in range(j):
+                acc -= A[j, k] * A[j, k]
             ratio = acc / d0 if d0 > 0 else -1.0
-            if ratio < rk:
-                rk = ratio
+            if ratio < worst:
+                worst = ratio
             if not (acc > 0):
                 return -1.0
             ljj = np.sqrt(acc)
-            Dk[j, j] = ljj
+            A[j, j] = ljj
             for i in range(j + 1, s):
-                acc = Dk[i, j]
-                for a in range(j):
-                    acc -= Dk[i, a] * Dk[j, a]
-                Dk[i, j] = acc / ljj
+                acc = A[i, j]
+                for k in range(j):
+                    acc -= A[i, k] * A[j, k]
+                A[i, j] = acc / ljj
             for i in range(j):
-                Dk[i, j] = 0.0
-        if k < N - 1:
-            Uk = U[k]
-            for i in range(s):
-                for a in range(i):
-                    lia = Dk[i, a]
-                    for c in range(s):
-                        Uk[i, c] -= lia * Uk[a, c]
-                lii = Dk[i, i]
-                for c in range(s):
-                    Uk[i, c] /= lii
-        return rk
+                A[i, j] = 0.0
+        return worst
 
-    @_jit_inline
-    def _forward_block(L, Mt, y, k):
-        """y_k <- L_k^-1 (y_k - M_k-1 y_k-1): block k of the forward substitution."""
-        s = L.shape[1]
-        yk = y[k]
-        if k > 0:
-            yp = y[k - 1]
-            M = Mt[k - 1]
-            for a in range(s):
-                ya = yp[a]
-                for i in range(s):
-                    yk[i] -= M[a, i] * ya
-        Lk = L[k]
-        for i in range(s):
-            acc = yk[i]
-            for a in range(i):
-                acc -= Lk[i, a] * yk[a]
-            yk[i] = acc / Lk[i, i]
-
-    @_jit_fm
+    @_jit
     def block_cholesky(D, U, min_pivot):
         """In place: D_k <- L_k, U_k <- M_k^T (M_k = U_k^T L_k^-T, stored transposed so that row
         operations stay contiguous). Returns (-1, worst pivot ratio) on success, or (k, ratio) of
-        the first block whose pivot ratio (pivot / the diagonal entry of H before elimination) is
-        below ``min_pivot`` or not positive (indeterminate system). Only the lower triangle of
-        each D_k is read; the upper triangle of L_k is zeroed."""
+        the first block whose pivot ratio is below ``min_pivot`` (indeterminate system)."""
         N, s = D.shape[0], D.shape[1]
         worst = np.inf
         diag0 = np.empty(s)
         for k in range(N):
-            rk = _factor_block(D, U, k, diag0)
-            if rk < worst:
-                worst = rk
-            if not (rk > min_pivot):
-                return k, rk
+            for i in range(s):
+                diag0[i] = D[k, i, i]
+            if k > 0:
+                Mt = U[k - 1]  # (s, s): rows = columns of M_{k-1}
+                # D_k -= M_{k-1} M_{k-1}^T = Mt^T Mt
+                for i in range(s):
+                    for j in range(i + 1):
+                        acc = 0.0
+                        for a in range(s):
+                            acc += Mt[a, i] * Mt[a, j]
+                        D[k, i, j] -= acc
+                        if j != i:
+                            D[k, j, i] -= acc
+            ratio = _chol(D[k], s, diag0)
+            if ratio < worst:
+                worst = ratio
+            if not (ratio > min_pivot):
+                return k, ratio
+            if k < N - 1:
+                # M_k^T = L_k^-1 U_k: solve L_k X = U_k column-wise == (U_k^T L_k^-T)^T
+                Uk = U[k]
+                for c in range(s):
+                    for i in range(s):
+                        acc = Uk[i, c]
+                        for a in range(i):
+                            acc -= D[k, i, a] * Uk[a, c]
+                        Uk[i, c] = acc / D[k, i, i]
         return -1, worst
 
-    @_jit_fm
-    def block_back_solve(L, Mt, y):
-        """In place: y <- L^-T y (the backward substitution of :func:`block_solve`); returns y."""
+    @_jit
+    def block_solve(L, Mt, g):
+        """x with L L^T x = g for the block Cholesky factors of :func:`block_cholesky`."""
         N, s = L.shape[0], L.shape[1]
-        x = y
-        for k in range(N - 1, -1, -1):
-            xk = x[k]
-            if k < N - 1:
-                xn = x[k + 1]
-                M = Mt[k]
+        y = g.copy()
+        for k in range(N):
+            if k > 0:  # y_k -= M_{k-1} y_{k-1} = Mt_{k-1}^T y_{k-1}
                 for i in range(s):
                     acc = 0.0
                     for a in range(s):
-                        acc += M[i, a] * xn[a]
-                    xk[i] -= acc
-            Lk = L[k]
-            for i in range(s - 1, -1, -1):
-                xi = xk[i] / Lk[i, i]
-                xk[i] = xi
+                        acc += Mt[k - 1, a, i] * y[k - 1, a]
+                    y[k, i] -= acc
+            for i in range(s):
+                acc = y[k, i]
                 for a in range(i):
-                    xk[a] -= Lk[i, a] * xi
+                    acc -= L[k, i, a] * y[k, a]
+                y[k, i] = acc / L[k, i, i]
+        x = y
+        for k in range(N - 1, -1, -1):
+            if k < N - 1:  # x_k = L_k^-T (y_k - M_k^T x_k+1), M_k^T = Mt_k
+                for i in range(s):
+                    acc = 0.0
+                    for a in range(s):
+                        acc += Mt[k, i, a] * x[k + 1, a]
+                    x[k, i] -= acc
+            for i in range(s - 1, -1, -1):
+                acc = x[k, i]
+                for a in range(i + 1, s):
+                    acc -= L[k, a, i] * x[k, a]
+                x[k, i] = acc / L[k, i, i]
         return x
 
-    @_jit_fm
-    def block_solve(L, Mt, g):
-        """x with L L^T x = g for the block Cholesky factors of :func:`block_cholesky`."""
-        y = g.copy()
-        for k in range(L.shape[0]):
-            _forward_block(L, Mt, y, k)
-        return block_back_solve(L, Mt, y)
-
-    @_jit_fm
+    @_jit
     def block_marginals(L, Mt):
         """Diagonal blocks (N, s, s) of H^-1 from the block Cholesky factors: Sigma_N-1 = P_N-1,
         Sigma_k = P_k + G_k Sigma_k+1 G_k^T with P_k = L_k^-T L_k^-1 and G_k = -L_k^-T M_k^T."""
@@ -915,73 +890,28 @@ if numba is not None:
         block_marginals_into(L, Mt, out)
         return out
 
-    @_jit_fm
+    @_jit
     def block_marginals_into(L, Mt, out):
         """:func:`block_marginals` written to ``out`` (N, s, s), which may be ``L`` itself (the
-        factor is then consumed: each L_k is read before Sigma_k replaces it)."""
+        factor is then consumed: L_k is read before Sigma_k replaces it)."""
         N, s = L.shape[0], L.shape[1]
-        Lk = np.empty((s, s))
-        Ok = np.empty((s, s))
         Linv = np.empty((s, s))
-        G = np.empty((s, s))
-        T = np.empty((s, s))
         for k in range(N - 1, -1, -1):
-            for i in range(s):
-                for j in range(s):
-                    Lk[i, j] = L[k, i, j]
-            # Linv = L_k^-1 (lower), row by row: Linv[i] = (e_i - sum_{a<i} L[i,a] Linv[a]) / L[i,i]
-            for i in range(s):
-                for c in range(s):
-                    Linv[i, c] = 0.0
-                Linv[i, i] = 1.0
-                for a in range(i):
-                    lia = Lk[i, a]
-                    for c in range(a + 1):
-                        Linv[i, c] -= lia * Linv[a, c]
-                lii = Lk[i, i]
-                for c in range(i + 1):
-                    Linv[i, c] /= lii
-            # P = Linv^T Linv
-            for i in range(s):
-                for j in range(s):
-                    Ok[i, j] = 0.0
-            for a in range(s):
-                for i in range(a + 1):
-                    lai = Linv[a, i]
-                    for j in range(a + 1):
-                        Ok[i, j] += lai * Linv[a, j]
-            if k < N - 1:
-                # G = -Linv^T Mt_k : G[i, c] = -sum_{a>=i} Linv[a, i] Mt[a, c]
-                M = Mt[k]
+            # Linv = L_k^-1 (lower)
+            for c in range(s):
                 for i in range(s):
-                    for c in range(s):
-                        G[i, c] = 0.0
-                for a in range(s):
-                    for i in range(a + 1):
-                        lai = Linv[a, i]
-                        for c in range(s):
-                            G[i, c] -= lai * M[a, c]
-                # T = G Sigma_{k+1}
-                Sn = out[k + 1]
-                for i in range(s):
-                    for c in range(s):
-                        T[i, c] = 0.0
-                    for a in range(s):
-                        gia = G[i, a]
-                        for c in range(s):
-                            T[i, c] += gia * Sn[a, c]
-                # out += T G^T
-                for i in range(s):
-                    for j in range(s):
-                        acc = 0.0
-                        for a in range(s):
-                            acc += T[i, a] * G[j, a]
-                        Ok[i, j] += acc
-            for i in range(s):
+                    acc = 1.0 if i == c else 0.0
+                    for a in range(i):
+                        acc -= L[k, i, a] * Linv[a, c]
+                    Linv[i, c] = acc / L[k, i, i] if i >= c else 0.0
+            P = Linv.T @ Linv
+            if k == N - 1:
+                out[k] = P
+            else:
+                G = -(Linv.T @ Mt[k])
+                out[k] = P + G @ out[k + 1] @ G.T
+            for i in range(s):  # symmetrize
                 for j in range(i):
-                    m = 0.5 * (Ok[i, j] + Ok[j, i])
-                    Ok[i, j] = m
-                    Ok[j, i] = m
-            for i in range(s):
-                for j in range(s):
-                    out[k, i, j] = Ok[i, j]
+                    m = 0.5 * (out[k, i, j] + out[k, j, i])
+                    out[k, i, j] = m
+                    out[k, j, i] = m
