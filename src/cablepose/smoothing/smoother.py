@@ -595,7 +595,7 @@ def smooth_trajectory(
     for note in (psd_note, fault_note, motion_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
-    r_used, _ = measurement_residuals(robot, X, prob.Zg)
+    r_used = np.where(np.isfinite(prob.Zg), r, np.nan)  # the gated readings are a subset of Zs's
     own_var = own_pose_variance(robot, X, prob.Zg)
     reach = within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std)
     if marginals:
