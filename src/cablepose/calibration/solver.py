@@ -118,10 +118,10 @@ def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
     if jacobians:
         # whitened, every channel with a finite model (the rates use the unmasked model)
         Jp /= std[:, None]
-        np.nan_to_num(Jp, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        Jp[~np.isfinite(Jp)] = 0.0  # nan and +-inf (np.nan_to_num: 3 passes more)
         Jc /= std[:, None]
         Jc *= mask[..., None]
-        np.nan_to_num(Jc, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        Jc[~np.isfinite(Jc)] = 0.0
     hs[~use] = np.nan
     return e, mask, Jp, Jc, hs
 
