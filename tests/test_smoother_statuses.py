@@ -215,3 +215,58 @@ def test_window_std_covers_time_correlated_sensor_errors_too(robot):
     a = run_window(robot, white.t, white.measurements, systematic=False)
     b = run_window(robot, white.t, white.measurements)
     assert np.allclose(a.covariance, b.covariance, rtol=0.05, atol=0.0)
+
+
+def _reference_rules(robot, M, Z, max_condition):
+    """observable_samples' and own_pose_variance's rules written out: eigvalsh and SVD on every row."""
+    from cablepose.smoothing.chain import measurement_information
+
+    n_used = np.isfinite(Z).sum(axis=1)
+    info, valid = measurement_information(robot, M, Z)
+    ev = np.linalg.eigvalsh(info)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(valid & (ev[:, 0] > 0) & (n_used >= 6), np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+    s = np.linalg.svd(info, compute_uv=False)
+    full = (s[:, -1] > 1e-12 * np.maximum(s[:, 0], 1e-300)) & (n_used >= 6)
+    var = np.full((Z.shape[0], 2), np.inf)
+    d = np.diagonal(np.linalg.inv(info[full]), axis1=1, axis2=2)
+    var[full, 0], var[full, 1] = d[:, :3].sum(axis=1), d[:, 3:].sum(axis=1)
+    return cond <= max_condition, cond, var
+
+
+def test_own_information_equals_the_eigen_and_svd_rules_on_every_branch(robot):
+    """own_information decides most rows from the traces of H and H^-1 (a bound on the condition
+    number); held bitwise equal to the exact rules, with a limit at the rows' median condition
+    number so that rows fall on both sides of it and into the exact branch, plus rank-deficient
+    rows (swivels and IMU only), rows with < 6 readings and NaN poses."""
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.smoothing.statuses import own_information, own_pose_variance
+
+    rng = np.random.default_rng(3)
+    n = 400
+    X = np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n), rng.uniform(0.3, 0.8, n),
+                         rng.normal(0, 0.1, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    R = rotation_from_rpy(X[:, 3:])
+    Z = predict(robot, R, X[:, :3], jacobians=False).h + rng.normal(0, 1, (n, robot.n_channels)) * robot.channel_std
+    Z[rng.random(Z.shape) < 0.15] = np.nan  # rows with fewer readings, some below 6
+    Z[:40, : robot.n_cables] = np.nan  # rank deficient: no cable length
+    M = np.zeros((n, 4, 4))
+    M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R, X[:, :3], 1.0
+    cond_all = _reference_rules(robot, M, Z, np.inf)[1]
+    finite = cond_all[np.isfinite(cond_all)]
+    assert (np.isfinite(cond_all) & (np.arange(n) < 40)).sum() < 40 and finite.size > 200
+    for limit in (1e6, float(np.median(finite)), float(np.quantile(finite, 0.9))):
+        obs_ref, cond_ref, var_ref = _reference_rules(robot, M, Z, limit)
+        obs, cond, var = own_information(robot, M, Z, limit)
+        assert 0 < obs_ref.sum() < n
+        np.testing.assert_array_equal(obs, obs_ref)
+        np.testing.assert_array_equal(cond[~obs], cond_ref[~obs])  # exact where not observable
+        assert (cond[obs] >= cond_ref[obs] * (1 - 1e-9)).all()  # an upper bound elsewhere
+        np.testing.assert_array_equal(var, var_ref)
+    Xn = X.copy()
+    Xn[5] = np.nan
+    V = own_pose_variance(robot, Xn, Z)
+    assert np.isinf(V[5]).all() and np.isinf(V[:40]).all()
+    ok = np.isfinite(V).all(axis=1)
+    assert ok.sum() > 200

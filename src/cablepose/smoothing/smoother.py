@@ -49,7 +49,7 @@ from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
     DEFAULT_MAX_STD,
-    own_pose_variance,
+    own_information,
     prior_growth,
     reach_covariance,
     requalify_rows,
@@ -155,11 +155,11 @@ def observable_samples(robot: Robot, world_T_platform: np.ndarray, Z: np.ndarray
 
 
 def _dk(traj):
-    """The parts of a batch-DK result the smoother uses, as writable copies."""
+    """The parts of a batch-DK result the smoother uses (poses and ok: the psd's DK is
+    :func:`cablepose.smoothing.psd.converged_dk`, with its own covariances), as writable copies."""
     from types import SimpleNamespace
 
-    return SimpleNamespace(xyz_rpy=np.array(traj.xyz_rpy), ok=np.array(traj.ok, dtype=bool),
-                           covariance=np.array(traj.covariance))
+    return SimpleNamespace(xyz_rpy=np.array(traj.xyz_rpy), ok=np.array(traj.ok, dtype=bool))
 
 
 def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict]:
@@ -399,7 +399,9 @@ def smooth_trajectory(
         if X_init.shape != (N, 6):
             raise ValueError(f"initial: expected ({N}, 6), got {X_init.shape}")
     if initial is None or need_psd:
-        dk = _dk(solve_batch(robot, Zs, term, covariance=need_psd, faults=None))
+        # no covariances: the std limits of ``term`` are applied without them, and the psd
+        # solves its own converged DK (psd.converged_dk) with covariances
+        dk = _dk(solve_batch(robot, Zs, term, covariance=False, faults=None))
     # channels the fault detectors (cablepose.solvers.faults: range, frozen, slip) reject are missing
     fault_note = ""
     try:
@@ -412,10 +414,8 @@ def smooth_trajectory(
         rows = np.flatnonzero(fault_mask.any(axis=1))
         start = np.where(np.isfinite(dk.xyz_rpy[rows]).all(axis=1, keepdims=True), dk.xyz_rpy[rows], np.nan)
         start = np.where(np.isfinite(start), start, interpolate_failed(dk.xyz_rpy, dk.ok)[rows])
-        sub = solve_batch(robot, Zs_faults[rows], term, start, covariance=need_psd, faults=None)
+        sub = solve_batch(robot, Zs_faults[rows], term, start, covariance=False, faults=None)
         dk.xyz_rpy[rows], dk.ok[rows] = sub.xyz_rpy, sub.ok
-        if need_psd:
-            dk.covariance[rows] = sub.covariance
     X0 = interpolate_failed(dk.xyz_rpy, dk.ok) if initial is None else X_init
     q_int, psd_est = _choose_psd(robot, t, Zs_faults, dk, prior)
     timings["initial"] = time.perf_counter() - tic
@@ -464,7 +464,7 @@ def smooth_trajectory(
     history: list = []
     total_it = 0
     stops = []
-    observable0 = observable_samples(robot, M0, Zg, term.max_condition)[0]
+    observable0 = own_information(robot, M0, Zg, term.max_condition, variance=False)[0]  # = observable_samples'
     weak_rows = np.flatnonzero(np.isfinite(Zg).any(axis=1) & ~observable0)
     if prior.model == "wnoa" and not prior.has_psd:
         # the q learned from the log is not trusted across long gaps (psd.loosen_long_gaps)
@@ -555,7 +555,9 @@ def smooth_trajectory(
         timings["marginals"] = time.perf_counter() - t_m
 
     has = np.isfinite(Zg).any(axis=1)
-    observable, cond = observable_samples(robot, M, Zg, term.max_condition)
+    # one pass over the rows' own information at the final poses: observable_samples' rule (cond
+    # exact where not observable) and own_pose_variance (Zg is prob.Zg: the gate loop ends on it)
+    observable, cond, own_var = own_information(robot, M, Zg, term.max_condition)
     status = np.empty(N, dtype=object)
     status[:] = Status.SMOOTHED
     prior_only = has & ~observable
@@ -596,7 +598,6 @@ def smooth_trajectory(
         if note:
             stop_reason = f"{stop_reason}; {note}"
     r_used = np.where(np.isfinite(prob.Zg), r, np.nan)  # the gated readings are a subset of Zs's
-    own_var = own_pose_variance(robot, X, prob.Zg)
     reach = within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std)
     if marginals:
         if systematic:

@@ -16,7 +16,7 @@ from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION
 from cablepose.solvers.termination import std_within_limits
 
 __all__ = ["DEFAULT_MAX_STD", "CONSISTENCY_PROBABILITY", "requalify_rows", "inconsistent_rows",
-           "channel_mask_from_flags", "own_pose_variance", "prior_growth", "within_reach",
+           "channel_mask_from_flags", "own_pose_variance", "own_information", "prior_growth", "within_reach",
            "self_determined", "reach_covariance"]
 
 #: (position m, rotation rad): the default std limits of a ``smoothed`` row, the same as DK's.
@@ -62,34 +62,118 @@ def inconsistent_rows(robot, residuals: np.ndarray, probability: float = CONSIST
     return (dof > 0) & (stat > limit)
 
 
+#: For SPD H with eigenvalues l_1 <= ... <= l_6, T = tr(H) tr(H^-1) lies in [l_6 / l_1, 36 l_6 / l_1]:
+#: a row with T at most this fraction of a squared condition limit is inside that limit for
+#: certain (the factor leaves room for the round-off of H^-1 and of an eigen solver, relative
+#: eps l_6 / l_1 <= 1e-4 there); the other rows get the exact eigen/singular values.
+_TRACE_BOUND_MARGIN = 0.25
+#: The rank rule of :func:`own_pose_variance`: smallest singular value > this times the largest.
+_RANK_RTOL = 1e-12
+
+
+def _batched_inverse(H: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 6, 6) inverses of the stack H (the same per matrix as one ``np.linalg.inv`` call) and
+    (K,) True where LU found the matrix exactly singular (its inverse NaN): such a matrix makes
+    ``np.linalg.inv`` raise for the whole stack, so then the stack is inverted in chunks."""
+    try:
+        return np.linalg.inv(H), np.zeros(H.shape[0], dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
+    out = np.full_like(H, np.nan)
+    singular = np.zeros(H.shape[0], dtype=bool)
+    for a in range(0, H.shape[0], chunk):
+        try:
+            out[a:a + chunk] = np.linalg.inv(H[a:a + chunk])
+            continue
+        except np.linalg.LinAlgError:
+            pass
+        for k in range(a, min(a + chunk, H.shape[0])):
+            try:
+                out[k] = np.linalg.inv(H[k])
+            except np.linalg.LinAlgError:
+                singular[k] = True
+    return out, singular
+
+
+def own_information(robot, world_T_platform: np.ndarray, Z: np.ndarray, max_condition: float,
+                    variance: bool = True):
+    """One pass over each row's own measurement information H = J^T Q^-1 J (eq. 12's inverse
+    covariance) at its pose ``world_T_platform`` (N, 4, 4), for the rows with at least 6
+    readings in ``Z`` (N, m). Returns (observable (N,), condition (N,), variance (N, 2) or None):
+
+    - observable: the rule of batch DK (:func:`cablepose.smoothing.smoother.observable_samples`):
+      at least 6 residuals, the model valid on them and a whitened Jacobian with condition number
+      sqrt(l_max / l_min) of H at most ``max_condition``;
+    - condition: that condition number (eigvalsh of H), exact on the rows that are not observable;
+      on the observable rows an upper bound (sqrt of tr(H) tr(H^-1));
+    - variance: :func:`own_pose_variance` at these poses (traces of the blocks of H^-1; inf
+      where rank deficient).
+
+    The same results as those two functions, cheaper: H once, and one batched inverse whose
+    traces bound the condition number (``_TRACE_BOUND_MARGIN``), so the eigen and singular value
+    decompositions run only on the rows the bound does not decide."""
+    from cablepose.smoothing.chain import measurement_information
+
+    M = np.asarray(world_T_platform, dtype=float).reshape(-1, 4, 4)
+    Z = np.asarray(Z, dtype=float)
+    N = Z.shape[0]
+    n_used = np.isfinite(Z).sum(axis=1)
+    observable = np.zeros(N, dtype=bool)
+    cond = np.full(N, np.inf)
+    var = np.full((N, 2), np.inf) if variance else None
+    rows = np.flatnonzero((n_used >= 6) & np.isfinite(M).all(axis=(1, 2)))
+    if rows.size == 0:
+        return observable, cond, var
+    H, valid = measurement_information(robot, M[rows], Z[rows])
+    Hi, singular = _batched_inverse(H)
+    with np.errstate(invalid="ignore", over="ignore"):
+        T = np.trace(H, axis1=1, axis2=2) * np.trace(Hi, axis1=1, axis2=2)
+    limit = min(float(max_condition) ** 2, 1.0 / _RANK_RTOL) * _TRACE_BOUND_MARGIN
+    sure = valid & ~singular & np.isfinite(T) & (T > 0) & (T <= limit)
+    c = np.sqrt(np.where(sure, T, np.inf))
+    ex = np.flatnonzero(~sure)
+    if ex.size:  # exactly as observable_samples
+        ev = np.linalg.eigvalsh(H[ex])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ce = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        c[ex] = np.where(valid[ex], ce, np.inf)
+    observable[rows] = sure | (c <= max_condition)
+    cond[rows] = c
+    if variance:
+        full = sure.copy()
+        if ex.size:  # exactly as own_pose_variance (every row here has >= 6 readings)
+            s = np.linalg.svd(H[ex], compute_uv=False)
+            full[ex] = s[:, -1] > _RANK_RTOL * np.maximum(s[:, 0], 1e-300)
+        if full.any():
+            cov = Hi[full]
+            if singular[full].any():  # as own_pose_variance: LinAlgError on a singular "full" row
+                cov[singular[full]] = np.linalg.inv(H[full][singular[full]])
+            d = np.diagonal(cov, axis1=1, axis2=2)
+            var[rows[full], 0] = d[:, :3].sum(axis=1)
+            var[rows[full], 1] = d[:, 3:].sum(axis=1)
+    return observable, cond, var
+
+
 def own_pose_variance(robot, xyz_rpy: np.ndarray, Z: np.ndarray) -> np.ndarray:
     """(N, 2) variances (rotation rad^2, translation m^2; traces of the blocks of
     (J^T Q^-1 J)^-1, eq. 12's covariance) of each row's pose from its OWN readings alone, at
-    ``xyz_rpy``; inf where those readings cannot determine the pose (rank deficient, too few,
-    no pose)."""
+    ``xyz_rpy``; inf where those readings cannot determine the pose (rank deficient: smallest
+    singular value <= 1e-12 times the largest; fewer than 6 readings; no pose). Computed by
+    :func:`own_information`."""
     from cablepose.models.rotations import rotation_from_rpy
-    from cablepose.smoothing.chain import measurement_information
 
     X = np.asarray(xyz_rpy, dtype=float)
+    Z = np.asarray(Z, dtype=float)
     N = X.shape[0]
     out = np.full((N, 2), np.inf)
-    have = np.isfinite(X).all(axis=1) & np.isfinite(Z).any(axis=1)
-    rows = np.flatnonzero(have)
+    rows = np.flatnonzero(np.isfinite(X).all(axis=1) & (np.isfinite(Z).sum(axis=1) >= 6))
     if rows.size == 0:
         return out
     M = np.zeros((rows.size, 4, 4))
     M[:, :3, :3] = rotation_from_rpy(X[rows, 3:])
     M[:, :3, 3] = X[rows, :3]
     M[:, 3, 3] = 1.0
-    info = measurement_information(robot, M, np.asarray(Z, dtype=float)[rows])[0]
-    s = np.linalg.svd(info, compute_uv=False)
-    full = (s[:, -1] > 1e-12 * np.maximum(s[:, 0], 1e-300)) & (np.isfinite(Z[rows]).sum(axis=1) >= 6)
-    cov = np.full_like(info, np.inf)
-    if full.any():
-        cov[full] = np.linalg.inv(info[full])
-    d = np.diagonal(cov, axis1=1, axis2=2)
-    out[rows, 0] = np.where(full, d[:, :3].sum(axis=1), np.inf)
-    out[rows, 1] = np.where(full, d[:, 3:].sum(axis=1), np.inf)
+    out[rows] = own_information(robot, M, Z[rows], np.inf)[2]
     return out
 
 
