@@ -437,7 +437,8 @@ def smooth_trajectory(
             note = f"dropped {', '.join(names_all[fault_mask[i]])} (fault detection)"
             message[i] = f"{message[i]}; {note}" if message[i] else note
     # a sample whose model is invalid at its starting pose cannot enter the graph
-    start_valid = predict(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], jacobians=False).valid
+    R0 = rotation_from_rpy(X0[:, 3:])  # once: the validity test and the starting values
+    start_valid = predict(robot, R0, X0[:, :3], jacobians=False).valid
     bad_start = (~start_valid & np.isfinite(Zs_faults)).any(axis=1)
     Zg = Zs_faults.copy()
     Zg[bad_start] = np.nan
@@ -445,7 +446,7 @@ def smooth_trajectory(
         message[i] = "measurement dropped: the model is invalid at the starting pose"
 
     M0 = np.zeros((N, 4, 4))
-    M0[:, :3, :3] = rotation_from_rpy(X0[:, 3:])
+    M0[:, :3, :3] = R0
     M0[:, :3, 3] = X0[:, :3]
     M0[:, 3, 3] = 1.0
     V0 = initial_twists(M0, t, prior.min_dt_s) if prior.model == "wnoa" else None
