@@ -27,10 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cablepose.calibration.model import calibrated_model
 from cablepose.calibration.params import Calibration, DEFAULT_GROUPS, default_prior, groups_for_sensors, \
     parameter_groups, parse_groups
-from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 
@@ -41,16 +39,9 @@ def _measurement_blocks(robot, t, X, c, sensors, idx, rate_halfwidth_s):
     """Whitened measurement Jacobians at the truth: J_pose (N, m, 6), J_cal (N, m, A), as the
     free-pose bound builds them."""
     from cablepose.calibration.model import shift_delayed_streams
-    from cablepose.calibration.solver import _rates, _residuals
+    from cablepose.calibration.solver import _rates, _residuals, noise_free_readings
 
-    n = robot.n_cables
-    use = np.isfinite(X).all(axis=1)
-    Xs = np.where(use[:, None], X, 0.0)
-    R, p = rotation_from_rpy(Xs[:, 3:]), Xs[:, :3]
-    Z = np.zeros((t.size, 2 * n + 3))
-    Z[:, ~sensor_mask(robot, sensors)] = np.nan
-    h = calibrated_model(robot, R, p, c, None, jacobians=False)[0]
-    Z = np.where(np.isnan(Z), np.nan, h)
+    use, R, p, Z = noise_free_readings(robot, t, X, c, sensors)
     rates = _rates(robot, t, R, p, c, use, rate_halfwidth_s)
     Zs, shift = shift_delayed_streams(robot, t, Z, c)
     _, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)

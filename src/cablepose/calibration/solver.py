@@ -658,6 +658,19 @@ def _safe_inverse(S: np.ndarray) -> np.ndarray:
     return Li.T @ Li
 
 
+def noise_free_readings(robot: Robot, t, X, calibration_value, sensors: str):
+    """The readings of ``sensors`` that poses X (N, 6; NaN rows unused) give under the calibrated
+    model (no noise; the other channels NaN), for information and bound computations. Returns
+    (use (N,), R (N, 3, 3), p (N, 3), Z (N, 2n+3))."""
+    X = np.asarray(X, dtype=float)
+    use = np.isfinite(X).all(axis=1)
+    Xs = np.where(use[:, None], X, 0.0)
+    R, p = rotation_from_rpy(Xs[:, 3:]), Xs[:, :3]
+    h = calibrated_model(robot, R, p, calibration_value, None, jacobians=False)[0]
+    Z = np.where(sensor_mask(robot, sensors)[None, :], h, np.nan)
+    return use, R, p, Z
+
+
 def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensors: str = "sli",
                     groups=DEFAULT_GROUPS, prior: Calibration | None = None,
                     rate_halfwidth_s: float = 0.08, return_covariance: bool = False):
@@ -675,14 +688,8 @@ def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensor
     prior = default_prior(robot) if prior is None else prior
     requested = groups_for_sensors(parse_groups(groups), sensors)
     idx = np.flatnonzero(np.isin(parameter_groups(n), requested))
-    use = np.isfinite(X).all(axis=1)
-    Xs = np.where(use[:, None], X, 0.0)
-    R, p = rotation_from_rpy(Xs[:, 3:]), Xs[:, :3]
-    Z = np.zeros((t.size, 2 * n + 3))
-    Z[:, ~sensor_mask(robot, sensors)] = np.nan
     # residual values do not enter the information; only the masks and Jacobians do
-    h = calibrated_model(robot, R, p, calibration_value, None, jacobians=False)[0]
-    Z = np.where(np.isnan(Z), np.nan, h)
+    use, R, p, Z = noise_free_readings(robot, t, X, calibration_value, sensors)
     S = _information(robot, t, Z, R, p, np.asarray(calibration_value, float), use, rate_halfwidth_s, idx,
                      prior, None, eiv=False)[0]
     cov = _safe_inverse(S)
