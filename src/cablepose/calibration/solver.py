@@ -70,6 +70,9 @@ from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wra
 __all__ = ["CalibrationResult", "calibrate", "calibration_crb", "startup_calibration", "normal_equations"]
 
 _CHUNK = 4096
+#: the poses (nuisance parameters) stop at steps below POSE_TOL_FACTOR x tol of their conditional
+#: std, the calibration at tol of its own
+POSE_TOL_FACTOR = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,10 +399,13 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             stop = "converged: no decrease of the cost along the Gauss-Newton step (at the minimum)"
             break
         small_c = np.max(np.abs(step * dc) * np.sqrt(np.clip(np.diag(S), 0.0, None)), initial=0.0)
-        small_p = np.max(np.abs(step * dp), initial=0.0)
+        # pose steps against each pose's conditional std (H_pp^-1, the same rule as the calibration's)
+        pstd = np.sqrt(np.clip(np.diagonal(Hinv, axis1=1, axis2=2), 1e-300, None))
+        small_p = np.max(np.where(use[:, None], np.abs(step * dp) / pstd, 0.0), initial=0.0)
         c, R, p, cost, hs = c_new, R_new, p_new, cost_new, hs_new
-        if small_c < tol and small_p < 1e-6:
-            stop = f"converged: calibration steps below {tol:g} of their std, pose steps below 1e-6"
+        if small_c < tol and small_p < POSE_TOL_FACTOR * tol:
+            stop = (f"converged: calibration steps below {tol:g} of their std, pose steps below "
+                    f"{POSE_TOL_FACTOR * tol:g} of theirs")
             break
     return c, R, p, cost, it, stop
 
