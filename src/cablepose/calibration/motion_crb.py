@@ -88,6 +88,7 @@ def calibration_crb_motion_prior(robot: Robot, t, truth_xyz_rpy, calibration_val
     finite true pose. ``return_covariance``: also the covariance (P, P), zero outside."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import splu
+    from cablepose.calibration.solver import bound_output
 
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
@@ -125,13 +126,7 @@ def calibration_crb_motion_prior(robot: Robot, t, truth_xyz_rpy, calibration_val
     S = Hcc - Hxc.T @ Y
     S = 0.5 * (S + S.T)
     cov = np.linalg.inv(S)
-    out = np.full(3 * n + 5, np.nan)
-    out[idx] = np.sqrt(np.diag(cov))
-    if not return_covariance:
-        return out
-    full = np.zeros((3 * n + 5, 3 * n + 5))
-    full[np.ix_(idx, idx)] = 0.5 * (cov + cov.T)
-    return out, full
+    return bound_output(cov, idx, n, return_covariance)
 
 
 def time_shift_prior_check(t, truth_xyz_rpy, q, shift_samples: int = 1) -> dict:

@@ -664,6 +664,19 @@ def _safe_inverse(S: np.ndarray) -> np.ndarray:
     return Li.T @ Li
 
 
+def bound_output(cov: np.ndarray, idx: np.ndarray, n: int, return_covariance: bool):
+    """A bound's covariance ``cov`` of the active parameters ``idx`` as the calibration vector's
+    std (3n+5,) (NaN where not active), and with ``return_covariance`` also the full (3n+5, 3n+5)
+    covariance (zeros outside the active block)."""
+    out = np.full(3 * n + 5, np.nan)
+    out[idx] = np.sqrt(np.diag(cov))
+    if not return_covariance:
+        return out
+    full = np.zeros((3 * n + 5, 3 * n + 5))
+    full[np.ix_(idx, idx)] = 0.5 * (cov + cov.T)
+    return out, full
+
+
 def noise_free_readings(robot: Robot, t, X, calibration_value, sensors: str):
     """The readings of ``sensors`` that poses X (N, 6; NaN rows unused) give under the calibrated
     model (no noise; the other channels NaN), for information and bound computations. Returns
@@ -699,13 +712,7 @@ def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensor
     S = _information(robot, t, Z, R, p, np.asarray(calibration_value, float), use, rate_halfwidth_s, idx,
                      prior, None, eiv=False)[0]
     cov = _safe_inverse(S)
-    out = np.full(3 * n + 5, np.nan)
-    out[idx] = np.sqrt(np.diag(cov))
-    if not return_covariance:
-        return out
-    full = np.zeros((3 * n + 5, 3 * n + 5))
-    full[np.ix_(idx, idx)] = 0.5 * (cov + cov.T)
-    return out, full
+    return bound_output(cov, idx, n, return_covariance)
 
 
 def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
