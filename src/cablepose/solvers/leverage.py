@@ -216,6 +216,18 @@ if numba is not None:
                     e2_out[s, k] = e * e / (1.0 - lev)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s):
+        """Row s's covariance (J^T W J)^-1, symmetrized, from its whitened Jacobian Jw; code 1
+        (and no covariance) when J^T W J is singular or its condition number reaches rank_cond."""
+        if not _normal(Jw, H) or not inverse(H, Hi, W) or not 6.0 * _cond1(H, Hi) < rank_cond:
+            code[s] = 1
+            return
+        code[s] = 0
+        for i in range(6):
+            for j in range(6):
+                cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _covariances(X, used, w, rank_cond, A, D, Xa, Ya, Za, rad, cov_out, code):
         N, m = used.shape
         R = np.empty((3, 3))
@@ -234,13 +246,7 @@ if numba is not None:
             for j in range(m):
                 for c in range(6):
                     Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
-            if not _normal(Jw, H) or not inverse(H, Hi, W) or not 6.0 * _cond1(H, Hi) < rank_cond:
-                code[s] = 1
-                continue
-            code[s] = 0
-            for i in range(6):
-                for j in range(6):
-                    cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
+            _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s)
 
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -404,13 +410,7 @@ if numba is not None:
             for j in range(m):
                 for c in range(6):
                     Jw[j, c] = Jw0[s, j, c] * scale[j] if used[s, j] else 0.0
-            if not _normal(Jw, H) or not inverse(H, Hi, W) or not 6.0 * _cond1(H, Hi) < rank_cond:
-                code[s] = 1
-                continue
-            code[s] = 0
-            for i in range(6):
-                for j in range(6):
-                    cov_out[s, i, j] = 0.5 * (Hi[i, j] + Hi[j, i])
+            _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s)
 
 
 def _c(a, dtype=float):
