@@ -21,6 +21,8 @@ R_imu in the platform frame: the AHRS reports rpy(world_R_platform R_imu)), ``[i
 
 from __future__ import annotations
 
+from cablepose.errors import CalibrationFileError  # noqa: F401 - re-exported
+
 import datetime as _dt
 import hashlib
 import json
@@ -48,10 +50,6 @@ FILE_TABLES = {
     "swivel_delay": ("swivel_delay", "s", 1.0),
     "scale": ("length_scale", "1", 1.0),
 }
-
-
-class CalibrationFileError(ValueError):
-    """A calibration file is malformed; the message names the file, table and key."""
 
 
 def file_sha256(path) -> str:

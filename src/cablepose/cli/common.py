@@ -16,6 +16,8 @@ Exit codes (documented in the README and in ``cablepose --help``):
 
 from __future__ import annotations
 
+from cablepose.errors import ConfigError, NothingSolved  # noqa: F401 - re-exported
+
 import argparse
 import math
 import sys
@@ -29,14 +31,6 @@ EXIT_INTERRUPTED = 130
 EXIT_CODES_HELP = ("exit codes: 0 success; 2 bad input (option, file, log, robot or config); "
                    "3 nothing solved (table written, no row solved); 4 internal error (--debug shows the "
                    "traceback); 130 interrupted")
-
-
-class NothingSolved(RuntimeError):
-    """The run finished but no row has a solved pose (exit code 3)."""
-
-
-class ConfigError(ValueError):
-    """A run-configuration file or an option value is invalid (exit code 2)."""
 
 
 # ----------------------------------------------------------------------------- option types

@@ -8,16 +8,14 @@ was and removes (or, after SIGKILL, leaves behind) only the hidden temporary fil
 
 from __future__ import annotations
 
+from cablepose.errors import OutputPathError  # noqa: F401 - re-exported
+
 import contextlib
 import os
 import tempfile
 from pathlib import Path
 
 __all__ = ["atomic_path", "check_output_path", "OutputPathError"]
-
-
-class OutputPathError(ValueError):
-    """An output path that cannot be written (checked before any work is done)."""
 
 
 @contextlib.contextmanager

@@ -9,6 +9,8 @@ empty cell or NaN = that sample's measurement is missing. Errors name the file, 
 
 from __future__ import annotations
 
+from cablepose.errors import LogFormatError  # noqa: F401 - re-exported
+
 import csv
 import json
 import re
@@ -36,10 +38,6 @@ __all__ = [
 POSE_COLUMNS = ("x", "y", "z", "roll", "pitch", "yaw")
 GT_COLUMNS = tuple(f"gt_{c}" for c in POSE_COLUMNS)
 _INDEXED = re.compile(r"^(l|sigma|tau)(\d+)$")
-
-
-class LogFormatError(ValueError):
-    """A log or table file is malformed; the message names the file, line/row and column."""
 
 
 @dataclass(frozen=True, eq=False)

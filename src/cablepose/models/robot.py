@@ -7,6 +7,8 @@ radians; degrees appear only in file fields whose name ends in ``_deg``.
 
 from __future__ import annotations
 
+from cablepose.errors import RobotFileError  # noqa: F401 - re-exported
+
 import functools
 import math
 import tomllib
@@ -19,10 +21,6 @@ import numpy as np
 __all__ = ["Robot", "RobotFileError", "load_robot", "default_robot_path", "CONTROLLABLE"]
 
 CONTROLLABLE = ("x", "y", "z", "roll", "pitch", "yaw")
-
-
-class RobotFileError(ValueError):
-    """A robot file is missing a field or holds an invalid value."""
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -29,6 +29,8 @@ Kinds:
 
 from __future__ import annotations
 
+from cablepose.errors import ErrorConfigError  # noqa: F401 - re-exported
+
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -54,10 +56,6 @@ _PARAMS = {
     "spikes": {"rate_hz", "magnitude"},
     "dropouts": {"rate_hz", "mean_duration_s"},
 }
-
-
-class ErrorConfigError(ValueError):
-    """An error-model configuration is invalid; the message names the file, entry and key."""
 
 
 @dataclass(frozen=True, eq=False)
