@@ -168,33 +168,75 @@ def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool 
     return (h, valid, Jp, Jc, h_static) if with_static else (h, valid, Jp, Jc)
 
 
+#: Longest gap (s) between two readings of one stream that a re-timed reading is interpolated
+#: across; beyond it the reading keeps its own value (its time error is then at most half a row).
+MAX_INTERP_GAP_S = 0.5
+
+
 def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) -> np.ndarray:
-    """Z sampled at t + delay_s (linear interpolation between the two bracketing samples; NaN
-    where either is missing or t + delay_s is outside the log)."""
+    """Re-time one stream's columns Z (N, k) by its latency ``delay_s``, on its own readings.
+
+    A reading logged on row i was taken at tau_i = t_i - delay_s. It is moved to the row j
+    nearest tau_i (within half the row spacing there), with its value interpolated, between
+    the same column's own neighbouring readings, to the reading time t_j + delay_s (at most
+    half a row away from the reading; across at most :data:`MAX_INTERP_GAP_S`). Rows without
+    a reading stay NaN, so a sparse stream (an AHRS at 100 Hz in a 1 kHz log, bursty arrival)
+    keeps every reading whose time falls inside the log, and a NaN never spreads to the rows
+    around it. Two readings landing on one row (irregular rows): the nearer one is kept.
+    On a log where the stream reports every row this is linear interpolation at t + delay_s.
+    """
+    Z = np.asarray(Z, dtype=float)
     if delay_s == 0.0 or Z.shape[0] == 0:
         return Z.copy()
-    tq = t + delay_s
-    j = np.searchsorted(t, tq, side="right")
-    inside = (j >= 1) & (j <= t.size - 1) | (tq == t[-1])
-    j = np.clip(j, 1, t.size - 1)
-    a, b = Z[j - 1], Z[j]
-    w = ((tq - t[j - 1]) / (t[j] - t[j - 1]))[:, None]
-    d = b - a
-    if angles:
-        d = wrap_angle(d)
-    out = a + w * d
-    if angles:
-        out = wrap_angle(out)
-    out[~inside] = np.nan
+    t = np.asarray(t, dtype=float)
+    N = t.size
+    out = np.full_like(Z, np.nan)
+    if N == 1:
+        return out
+    gaps = np.diff(t)
+    for c in range(Z.shape[1]):
+        idx = np.flatnonzero(np.isfinite(Z[:, c]))
+        if idx.size == 0:
+            continue
+        ti = t[idx]
+        zi = np.unwrap(Z[idx, c]) if angles else Z[idx, c]
+        tau = ti - delay_s
+        j = np.clip(np.searchsorted(t, tau), 1, N - 1)
+        j = np.where(np.abs(t[j - 1] - tau) <= np.abs(t[j] - tau), j - 1, j)
+        # half the row spacing on the side of tau (the log's ends: the spacing next to them)
+        side = np.where(tau >= t[j], np.minimum(j, N - 2), np.maximum(j - 1, 0))
+        ok = np.abs(t[j] - tau) <= 0.5 * gaps[side] * (1.0 + 1e-9)
+        q = t[j] + delay_s  # reading time of row j
+        k = np.clip(np.searchsorted(ti, q), 1, max(1, ti.size - 1))
+        if ti.size >= 2:
+            a, b = k - 1, k
+            span = ti[b] - ti[a]
+            w = np.clip((q - ti[a]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+            val = zi[a] + w * (zi[b] - zi[a])
+            near = np.arange(idx.size)
+            interp = (span > 0) & (span <= MAX_INTERP_GAP_S) & (q >= ti[a]) & (q <= ti[b])
+            val = np.where(interp, val, zi[near])
+        else:
+            val = zi.copy()
+        if angles:
+            val = wrap_angle(val)
+        # one reading per row: where several land on one row, the nearest to it
+        dist = np.abs(t[j] - tau)
+        order = np.lexsort((dist, j))
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = j[order][1:] != j[order][:-1]
+        keep = order[first & ok[order]]
+        out[j[keep], c] = val[keep]
     return out
 
 
 def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np.ndarray]:
     """The delayed streams of a measurement matrix read at t + d (a new array), and the shift.
 
-    The swivel columns are read at t + d_s and the attitude columns at t + d_i by linear
-    interpolation between the bracketing samples (NaN where the shifted time leaves the log or
-    a bracketing reading is missing); the lengths, the time reference, are copied. Returns
+    The swivel columns are re-timed by d_s and the attitude columns by d_i on each stream's
+    own readings (:func:`_shift_stream`: every reading moves to the row nearest its reading
+    time, its value interpolated between the same stream's neighbouring readings; rows without
+    a reading stay NaN, a NaN never spreads); the lengths, the time reference, are copied. Returns
     (Z shifted (N, m), the shift as a full calibration vector: the two delays of ``cal_value``,
     zero elsewhere). The solver's exact delayed model (:mod:`cablepose.calibration.solver`)
     reads the log this way at the current delay estimate and linearizes only the remaining
@@ -217,9 +259,10 @@ def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np
 def apply_calibration(robot: Robot, t, Z, calibration: Calibration) -> np.ndarray:
     """Correct a measurement matrix (N, m) so that it follows the nominal model (a new array).
 
-    Streams are first shifted in time by their delays (the AHRS and swivel columns read at
-    t + d by linear interpolation; rows whose shifted time leaves the log or falls next to a
-    missing reading become NaN), then the static effects are undone: lengths (z - o) / (1 + e),
+    Streams are first re-timed by their delays on their own readings (:func:`_shift_stream`:
+    each AHRS / swivel reading moves to the row of its reading time t - d; a sparse stream
+    keeps every reading that falls inside the log, and no NaN spreads), then the static
+    effects are undone: lengths (z - o) / (1 + e),
     swivels z - o, attitude rpy(R(z) R_imu^T). Every estimation mode can then run unchanged.
     """
     n = robot.n_cables

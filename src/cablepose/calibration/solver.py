@@ -87,6 +87,9 @@ class CalibrationResult:
     stop_reason: str
     cost: float
     rounds: int
+    #: (P,) the solve's values of every requested parameter, also where not ``estimated`` (the
+    #: held-out check of :func:`cablepose.calibration.self_calibrate` scores them)
+    solved_value: np.ndarray | None = None
 
 
 def _huber(e: np.ndarray, k: float | None):
@@ -352,8 +355,11 @@ def _total_cost(e, mask, c, prior, idx, loss_k, K=None, shift=None):
     return out
 
 
-def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_iterations, tol):
-    """Gauss-Newton with a backtracking line search on the robust cost.
+def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_iterations, tol, method="gn"):
+    """Gauss-Newton with a backtracking line search on the robust cost (``method="gn"``), or
+    Levenberg-Marquardt (``"lm"``: a trust-region solve; each rejected step multiplies the
+    damping lambda by 10, each accepted one divides it by 10; the damping lambda diag(H) acts
+    on every pose block and on the calibration block before the poses are eliminated).
 
     The stream rates are recomputed from the current poses at the start of every iteration
     and held fixed within it (the Jacobian and the line search's cost use the same rates);
@@ -366,6 +372,7 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
     it = 0
     pinfo = np.diag(1.0 / prior.prior_std[idx] ** 2)
     hs = None
+    lam = 1e-4
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
         rates = _rates(robot, t, R, p, c, use, halfwidth_s, hs)
         # exact delayed model: the delayed streams read at t + (current delay), only the
@@ -384,7 +391,11 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
         dp[~use] = 0.0
         step = 1.0
         accepted = False
-        for _ in range(12):
+        for _ in range(12 if method == "gn" else 16):
+            if method == "lm":
+                step = 1.0
+                dc, dp = _damped_step(Hpp, Hpc, gp, Hcc, gc, pinfo - K, pgrad, lam)
+                dp[~use] = 0.0
             delta = np.zeros(c.size)
             delta[idx] = step * dc
             c_new = retract_calibration(c, n, delta)
@@ -393,10 +404,13 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K, shift)
             if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
+                lam = max(lam / 10.0, 1e-12)
                 break
             step *= 0.5
+            lam *= 10.0
         if not accepted:
-            stop = "converged: no decrease of the cost along the Gauss-Newton step (at the minimum)"
+            stop = ("converged: no decrease of the cost along the Gauss-Newton step (at the minimum)" if method == "gn"
+                    else "converged: no decrease of the cost within the smallest trust region (at the minimum)")
             break
         small_c = np.max(np.abs(step * dc) * np.sqrt(np.clip(np.diag(S), 0.0, None)), initial=0.0)
         # pose steps against each pose's conditional std (H_pp^-1, the same rule as the calibration's)
@@ -408,6 +422,20 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
                     f"{POSE_TOL_FACTOR * tol:g} of theirs")
             break
     return c, R, p, cost, it, stop
+
+
+def _damped_step(Hpp, Hpc, gp, Hcc, gc, extra, pgrad, lam):
+    """Levenberg-Marquardt step (dc, dp) of the arrowhead normal equations with damping
+    lam diag(H) on every pose block and on the calibration block (``extra``: prior information
+    minus the errors-in-variables correction, added after the poses are eliminated)."""
+    dpp = np.einsum("nii->ni", Hpp)
+    Hd = Hpp.copy()
+    Hd[:, np.arange(6), np.arange(6)] += lam * dpp
+    Hinv = _pose_inverse(Hd)
+    Hcc_d = Hcc + lam * np.diag(np.diag(Hcc))
+    S, b, X = _reduce(Hinv, Hpc, gp, Hcc_d, gc)
+    S = S + extra + lam * np.diag(np.clip(np.diag(extra), 0.0, None))
+    return _back_substitute(S, b + pgrad, X)
 
 
 def _initial_poses(robot, t, Z, sensors, c0, halfwidth_s, loss_k):
@@ -464,6 +492,8 @@ def calibrate(
     max_iterations: int = 30,
     tol: float = 1e-3,
     limits: dict | None = None,
+    initial_value=None,
+    method: str = "gn",
 ) -> CalibrationResult:
     """Estimate the calibration of ``groups`` (see :mod:`cablepose.calibration.params`) and every
     sample's pose from a log: times ``t`` (N,), measurements (N, 2n+3) in channel order.
@@ -473,7 +503,12 @@ def calibrate(
     guesses (default: batch DK on the prior-corrected log; samples that DK cannot solve, or
     with fewer than 7 measurements, are left out of the solve and get NaN poses).
     ``loss``: ``huber`` (default) or ``none``. ``limits``: observability limits (default
-    :data:`~cablepose.calibration.params.OBSERVABILITY_LIMIT`).
+    :data:`~cablepose.calibration.params.OBSERVABILITY_LIMIT`). ``initial_value`` (P,): the
+    starting point of the solve (default the prior value), e.g. a staged global estimate
+    (:func:`cablepose.calibration.self_calibrate`); the prior stays the prior.
+
+    A solve that stops at its iteration limit is not converged: nothing is reported
+    ``estimated`` (every parameter at its prior, ``info["converged"]`` False).
     """
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
@@ -498,8 +533,14 @@ def calibrate(
     requested = groups_for_sensors(parse_groups(groups), sensors)
     grp = parameter_groups(n)
     asked = np.isin(grp, requested)
-    # the parameters are solved as offsets from the prior value (also the starting point)
-    c = prior.prior_value.copy()
+    # the parameters are solved as offsets from the prior value, from the prior value or a given start
+    start = prior.prior_value.copy()
+    if initial_value is not None:
+        start = np.asarray(initial_value, dtype=float).copy()
+        if start.shape != prior.prior_value.shape or not np.all(np.isfinite(start)):
+            raise ValueError(f"initial_value: expected {prior.prior_value.size} finite numbers")
+        start[~np.isin(parameter_groups(n), requested)] = prior.prior_value[~np.isin(parameter_groups(n), requested)]
+    c = start.copy()
 
     if initial_xyz_rpy is None:
         X0, ok = _initial_poses(robot, t, Z, sensors, prior.prior_value, rate_halfwidth_s, loss_k)
@@ -553,9 +594,9 @@ def calibrate(
     for rounds in range(1, int(delay.sum()) + 3):  # noqa: B007 - the count is returned
         idx = np.flatnonzero(free)
         c_fix = c.copy()
-        c_fix[~free] = prior.prior_value[~free]
+        c_fix[~free] = start[~free]
         c, R, p, cost, it, stop = _solve(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
-                                         max_iterations, tol)
+                                         max_iterations, tol, method)
         total_it += it
         if not all_idx.size:
             break
@@ -586,7 +627,8 @@ def calibrate(
                                        cov_joint)
         var = np.diag(cov_all)
         std = np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
-        estimated[all_idx] = fr & (std <= limit) & ~unresolved[all_idx]
+        converged = not stop.startswith("iteration limit")
+        estimated[all_idx] = fr & (std <= limit) & ~unresolved[all_idx] & converged
         # the returned value of an unobservable parameter is its prior, which the data did not
         # move: prior variance, no correlation with the estimated ones
         U = ~estimated[all_idx]
@@ -610,6 +652,7 @@ def calibrate(
     X[use, 3:] = rpy_from_rotation(R[use])
     info = {"groups": list(requested), "sensors": sensors, "samples_used": int(use.sum()),
             "samples_total": int(t.size), "iterations": int(total_it), "stop_reason": stop, "rounds": int(rounds),
+            "converged": not stop.startswith("iteration limit"),
             "loss": loss if loss_k is None else f"huber(k={huber_k:g})", "rate_halfwidth_s": rate_halfwidth_s,
             "observability_limit": {k: float(v) for k, v in limits.items()}, "source": "calibrate",
             "rate_noise_ratio": {grp[j]: float(r) for j, r in zip(all_idx, ratio) if grp[j].endswith("_delay")},
@@ -626,7 +669,9 @@ def calibrate(
             # time offsets the stencil does not resolve: solved free (marginalized), reported unobservable
             "stencil_unresolved": [names[j] for j in np.flatnonzero(unresolved & ~held)]}
     cal = Calibration(n, value, std_out, estimated, prior.prior_value.copy(), prior.prior_std.copy(), info)
-    return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds)
+    solved = prior.prior_value.copy()
+    solved[asked] = c[asked]
+    return CalibrationResult(cal, X, use, cov_full, total_it, stop, cost, rounds, solved)
 
 
 def _held_covariance(S: np.ndarray, est: np.ndarray, prior_std: np.ndarray, u_err: np.ndarray,
