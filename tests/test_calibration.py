@@ -79,7 +79,9 @@ def test_layout_names_and_groups(robot):
     from cablepose.cli import calibrate as cli_cal
 
     assert cli_cal._GROUPS == GROUPS  # the parser's copy (no numpy at parse time) matches
-    assert parse_groups(cli_cal._DEFAULT_GROUPS_ARG) == parse_groups("lengths,swivels,imu,time")
+    from cablepose.calibration import SELF_CALIBRATION_GROUPS
+
+    assert parse_groups(cli_cal._DEFAULT_GROUPS_ARG) == SELF_CALIBRATION_GROUPS
 
 
 def test_so3_log_check_values():

@@ -1,6 +1,8 @@
 """Self-calibration of the sensors: offsets, AHRS mounting rotation, stream latencies, winch
-scales (issue 9). See :mod:`cablepose.calibration.params` for the parameters and
-:mod:`cablepose.calibration.solver` for the estimator."""
+scales (issue 9). See :mod:`cablepose.calibration.params` for the parameters,
+:mod:`cablepose.calibration.solver` for the joint estimator and
+:mod:`cablepose.calibration.selfcal` for :func:`self_calibrate`, the validated, staged entry
+point the pipeline calls (issue 18)."""
 
 from cablepose.calibration.files import read_calibration, write_calibration
 from cablepose.calibration.model import apply_calibration, miscalibrated_measurements
@@ -13,6 +15,13 @@ from cablepose.calibration.params import (
     parse_groups,
     prior_from_robot_file,
 )
+from cablepose.calibration.selfcal import (
+    SELF_CALIBRATION_GROUPS,
+    GroupReport,
+    SelfCalibration,
+    default_self_calibration,
+    self_calibrate,
+)
 from cablepose.calibration.solver import CalibrationResult, calibrate, calibration_crb, startup_calibration
 
 __all__ = [
@@ -20,6 +29,9 @@ __all__ = [
     "CalibrationResult",
     "DEFAULT_GROUPS",
     "GROUPS",
+    "GroupReport",
+    "SELF_CALIBRATION_GROUPS",
+    "SelfCalibration",
     "apply_calibration",
     "calibrate",
     "calibration_crb",
@@ -29,6 +41,8 @@ __all__ = [
     "parse_groups",
     "prior_from_robot_file",
     "read_calibration",
+    "default_self_calibration",
+    "self_calibrate",
     "startup_calibration",
     "write_calibration",
 ]

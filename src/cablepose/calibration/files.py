@@ -38,7 +38,8 @@ from cablepose import __version__
 from cablepose.calibration.params import Calibration, group_slices
 from cablepose.models.robot import Robot
 
-__all__ = ["write_calibration", "read_calibration", "CalibrationFileError", "file_sha256", "FILE_TABLES"]
+__all__ = ["write_calibration", "read_calibration", "CalibrationFileError", "file_sha256", "FILE_TABLES", "HEAD_KEYS",
+           "TABLE_KEYS"]
 
 FORMAT = "cablepose-calibration"
 #: group -> (table name, unit, factor from SI to the file's unit)
@@ -95,8 +96,9 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
         "robot_sha256": hashlib.sha256(robot_text).hexdigest(),
         "n_cables": robot.n_cables,
     }
-    for key in ("log_file", "log_sha256", "sensors", "groups", "samples_used", "samples_total", "iterations",
-                "rounds", "stop_reason", "loss", "rate_halfwidth_s", "source", "prior_from"):
+    for key in ("log_file", "log_sha256", "sensors", "groups", "samples_used", "samples_total",
+                "samples_calibration", "iterations", "rounds", "stop_reason", "converged", "loss", "rate_halfwidth_s",
+                "source", "prior_from", "block_s", "applied_groups", "held_at_prior_groups"):
         if key in info and info[key] is not None:
             head[key] = info[key]
     head["unobservable"] = list(calibration.unobservable)
@@ -107,9 +109,21 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
             "kept at the prior value with the prior std")
     lines = ["# cablepose calibration file: measured = model + offset (see cablepose.calibration)", "[calibration]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in head.items()]
+    gains = {k: float(v) for k, v in (info.get("heldout_gain") or {}).items() if np.isfinite(v)}
+    if info.get("heldout_gain") is not None:
+        lines.append("heldout_rule = " + _toml_value(
+            "a group is applied only where it lowers the whitened cost of the held-out time blocks (interleaved "
+            "folds) in both folds, by more than its parameter count and by 1e-3 per held-out reading; "
+            "heldout_gain: that gain (positive = better), scaled to the whole log"))
     if lim:
         lines.append("[calibration.observability_limit]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in lim.items()]
+    if info.get("heldout_gain") is not None:
+        lines.append("[calibration.heldout_gain]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in gains.items()]
+    if info.get("not_applied"):
+        lines.append("[calibration.not_applied]")
+        lines += [f"{k} = {_toml_value(str(v))}" for k, v in info["not_applied"].items()]
     sl = group_slices(robot.n_cables)
     for g, (table, unit, conv) in FILE_TABLES.items():
         s = sl[g]
@@ -135,44 +149,98 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
     return path
 
 
+#: Keys of the ``[calibration]`` head table (everything else is refused with a "did you mean")
+HEAD_KEYS = ("format", "version", "created_utc", "cablepose_version", "robot_name", "robot_file", "robot_sha256",
+             "n_cables", "log_file", "log_sha256", "sensors", "groups", "samples_used", "samples_total",
+             "samples_calibration", "iterations", "rounds", "stop_reason", "converged", "loss", "rate_halfwidth_s",
+             "source", "prior_from", "unobservable", "observability_rule", "observability_limit", "block_s",
+             "applied_groups", "heldout_gain", "heldout_rule", "not_applied", "held_at_prior_groups")
+#: Keys of every parameter table
+TABLE_KEYS = ("unit", "value", "std", "prior", "prior_std", "estimated")
+#: Largest magnitude (SI) of a value of each group that a file may hold (a latency of a second
+#: or an offset beyond the sensor's range is a corrupted or hand-edited file, not a calibration);
+#: lengths: the length channels' range, from the robot geometry
+_LIMITS = {"swivels": math.pi, "imu": math.pi, "imu_delay": 1.0, "swivel_delay": 1.0, "scale": 0.5}
+
+
+def _did_you_mean(key: str, allowed) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(allowed)}"
+
+
+def _unknown(path, where: str, keys, allowed) -> None:
+    for k in keys:
+        if k not in allowed:
+            raise CalibrationFileError(f"{path}: {where}: unknown key {k!r}{_did_you_mean(k, allowed)}")
+
+
 def read_calibration(path, robot: Robot) -> Calibration:
-    """Read a calibration file for ``robot`` (SI inside); errors name the file, table and key."""
+    """Read a calibration file for ``robot`` (SI inside); errors name the file, table and key.
+
+    Validated like a robot file: every table must be a table, every key known (else a
+    "did you mean"), every value finite and within range (a latency beyond 1 s, a length offset
+    beyond the length channels' range, an angle beyond 180 deg or a winch scale error beyond
+    50 % is refused with the field named), standard deviations positive and within the same
+    range. Raises :class:`CalibrationFileError`.
+    """
+    from cablepose.io.units import channel_ranges
+
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())
     except OSError as exc:
         raise CalibrationFileError(f"{path}: cannot read calibration file ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise CalibrationFileError(f"{path}: not a text (UTF-8) file") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationFileError(f"{path}: not valid TOML: {exc}") from None
     head = doc.get("calibration")
     if not isinstance(head, dict) or head.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: not a cablepose calibration file (missing [calibration] format = "
                                    f"{FORMAT!r})")
+    tables = ("calibration",) + tuple(tab for tab, _, _ in FILE_TABLES.values())
+    _unknown(path, "top level", doc.keys(), tables)
+    _unknown(path, "[calibration]", head.keys(), HEAD_KEYS)
+    for key in ("observability_limit", "heldout_gain", "not_applied"):
+        if key in head and not isinstance(head[key], dict):
+            raise CalibrationFileError(f"{path}: [calibration].{key}: expected a table, got {head[key]!r}")
     n = robot.n_cables
-    if head.get("n_cables", n) != n:
-        raise CalibrationFileError(f"{path}: calibration.n_cables = {head.get('n_cables')}, the robot has {n} cables")
+    n_file = head.get("n_cables", n)
+    if not isinstance(n_file, int) or isinstance(n_file, bool) or n_file != n:
+        raise CalibrationFileError(f"{path}: calibration.n_cables = {head.get('n_cables')!r}, the robot has {n} cables")
     P = 3 * n + 5
     out = {k: np.zeros(P) for k in ("value", "std", "prior", "prior_std")}
     est = np.zeros(P, dtype=bool)
     sl = group_slices(n)
+    limits = dict(_LIMITS)
+    limits["lengths"] = float(channel_ranges(robot)["l1"][1])
     for g, (table, unit, conv) in FILE_TABLES.items():
         s = sl[g]
         size = s.stop - s.start
         tab = doc.get(table)
         if tab is None:
             raise CalibrationFileError(f"{path}: missing table [{table}]")
+        if not isinstance(tab, dict):
+            raise CalibrationFileError(f"{path}: [{table}]: expected a table, got {tab!r}")
+        _unknown(path, f"[{table}]", tab.keys(), TABLE_KEYS)
         if tab.get("unit") != unit:
             raise CalibrationFileError(f"{path}: [{table}].unit: expected {unit!r}, got {tab.get('unit')!r}")
         for key in ("value", "std", "prior", "prior_std"):
             v = tab.get(key)
-            try:
-                arr = np.asarray(v, dtype=float)
-            except (TypeError, ValueError):
-                arr = np.empty(0)
+            if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise CalibrationFileError(f"{path}: [{table}].{key}: expected a list of {size} numbers, got {v!r}")
+            arr = np.asarray(v, dtype=float)
             if arr.shape != (size,) or not np.all(np.isfinite(arr)):
                 raise CalibrationFileError(f"{path}: [{table}].{key}: expected {size} finite numbers, got {v!r}")
             if key in ("std", "prior_std") and not np.all(arr > 0):
                 raise CalibrationFileError(f"{path}: [{table}].{key}: standard deviations must be > 0, got {v!r}")
+            lim = limits[g] * conv
+            if np.any(np.abs(arr) > lim):
+                bad = float(arr[np.argmax(np.abs(arr))])
+                raise CalibrationFileError(f"{path}: [{table}].{key}: {bad:g} {unit} is out of range (at most "
+                                           f"{lim:g} {unit} in magnitude)")
             out[key][s] = arr / conv
         e = tab.get("estimated")
         if not isinstance(e, list) or len(e) != size or not all(isinstance(x, bool) for x in e):
@@ -181,4 +249,7 @@ def read_calibration(path, robot: Robot) -> Calibration:
     info = {k: v for k, v in head.items() if k != "observability_limit"}
     info["source"] = str(path)
     info.setdefault("groups", [])
+    if not isinstance(info["groups"], list):
+        raise CalibrationFileError(f"{path}: [calibration].groups: expected a list of group names, "
+                                   f"got {info['groups']!r}")
     return Calibration(n, out["value"], out["std"], est, out["prior"], out["prior_std"], info)

@@ -176,14 +176,16 @@ MAX_INTERP_GAP_S = 0.5
 def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) -> np.ndarray:
     """Re-time one stream's columns Z (N, k) by its latency ``delay_s``, on its own readings.
 
-    A reading logged on row i was taken at tau_i = t_i - delay_s. It is moved to the row j
-    nearest tau_i (within half the row spacing there), with its value interpolated, between
-    the same column's own neighbouring readings, to the reading time t_j + delay_s (at most
-    half a row away from the reading; across at most :data:`MAX_INTERP_GAP_S`). Rows without
-    a reading stay NaN, so a sparse stream (an AHRS at 100 Hz in a 1 kHz log, bursty arrival)
-    keeps every reading whose time falls inside the log, and a NaN never spreads to the rows
-    around it. Two readings landing on one row (irregular rows): the nearer one is kept.
-    On a log where the stream reports every row this is linear interpolation at t + delay_s.
+    A reading logged on row i was taken at t_i - delay_s. It moves L rows back, L the delay in
+    whole rows (round(delay_s / median row spacing), the same for every reading, so that no two
+    readings land on one row), and its value is interpolated between the same column's own
+    neighbouring readings to the reading time of its new row, t_{i-L} + delay_s (at most half a
+    row from the reading itself; never across a gap over :data:`MAX_INTERP_GAP_S`, where the
+    reading keeps its value). Rows without a reading stay NaN, so a sparse stream (an AHRS at
+    100 Hz in a 1 kHz log, bursty arrival) keeps every reading whose time is inside the log,
+    and a NaN never spreads to the rows around it. Where the stream reports every row this is
+    the linear interpolation of the stream at t + delay_s. NaN where the reading time of the new
+    row is outside the stream's first and last reading.
     """
     Z = np.asarray(Z, dtype=float)
     if delay_s == 0.0 or Z.shape[0] == 0:
@@ -193,40 +195,31 @@ def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) ->
     out = np.full_like(Z, np.nan)
     if N == 1:
         return out
-    gaps = np.diff(t)
+    L = int(np.round(delay_s / float(np.median(np.diff(t)))))
     for c in range(Z.shape[1]):
         idx = np.flatnonzero(np.isfinite(Z[:, c]))
+        idx = idx[(idx - L >= 0) & (idx - L < N)]
         if idx.size == 0:
             continue
-        ti = t[idx]
-        zi = np.unwrap(Z[idx, c]) if angles else Z[idx, c]
-        tau = ti - delay_s
-        j = np.clip(np.searchsorted(t, tau), 1, N - 1)
-        j = np.where(np.abs(t[j - 1] - tau) <= np.abs(t[j] - tau), j - 1, j)
-        # half the row spacing on the side of tau (the log's ends: the spacing next to them)
-        side = np.where(tau >= t[j], np.minimum(j, N - 2), np.maximum(j - 1, 0))
-        ok = np.abs(t[j] - tau) <= 0.5 * gaps[side] * (1.0 + 1e-9)
-        q = t[j] + delay_s  # reading time of row j
-        k = np.clip(np.searchsorted(ti, q), 1, max(1, ti.size - 1))
-        if ti.size >= 2:
-            a, b = k - 1, k
-            span = ti[b] - ti[a]
-            w = np.clip((q - ti[a]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
-            val = zi[a] + w * (zi[b] - zi[a])
-            near = np.arange(idx.size)
-            interp = (span > 0) & (span <= MAX_INTERP_GAP_S) & (q >= ti[a]) & (q <= ti[b])
-            val = np.where(interp, val, zi[near])
+        allidx = np.flatnonzero(np.isfinite(Z[:, c]))
+        ts = t[allidx]
+        zs = np.unwrap(Z[allidx, c]) if angles else Z[allidx, c]
+        j = idx - L
+        q = t[j] + delay_s  # reading time of the new row
+        pos = np.searchsorted(allidx, idx)  # each reading's place among the column's readings
+        b = np.clip(np.searchsorted(ts, q), 1, max(1, ts.size - 1))
+        a = b - 1
+        if ts.size >= 2:
+            span = ts[b] - ts[a]
+            w = (q - ts[a]) / np.where(span > 0, span, 1.0)
+            val = zs[a] + w * (zs[b] - zs[a])
+            val = np.where((span > 0) & (span <= MAX_INTERP_GAP_S), val, zs[pos])
         else:
-            val = zi.copy()
+            val = zs[pos]
+        inside = (q >= ts[0] - 1e-12) & (q <= ts[-1] + 1e-12)
         if angles:
             val = wrap_angle(val)
-        # one reading per row: where several land on one row, the nearest to it
-        dist = np.abs(t[j] - tau)
-        order = np.lexsort((dist, j))
-        first = np.ones(order.size, dtype=bool)
-        first[1:] = j[order][1:] != j[order][:-1]
-        keep = order[first & ok[order]]
-        out[j[keep], c] = val[keep]
+        out[j[inside], c] = val[inside]
     return out
 
 

@@ -25,7 +25,9 @@ only when it lowers the cost of data it was not fitted on:
    fold's cost (whitened Huber cost of per-sample poses solved with the calibration, per
    reading) is compared with and without it. A group is applied only where it lowers the
    held-out cost in both folds and in total by more than its parameter count (whitened cost
-   units: a noise-fitted parameter raises the held-out cost by about 1/2 in expectation),
+   units: a noise-fitted parameter raises the held-out cost by about 1/2 in expectation) and
+   by at least :data:`MIN_GAIN_PER_READING` per held-out reading (model error, not noise, is
+   what a tiny consistent gain fits),
    was found observable and converged in both folds, and the two folds' estimates agree within
    3 std (folds that disagree show model error, e.g. elastic cables or stiction, that the
    parameter would absorb: reported ``confounded``).
@@ -56,10 +58,11 @@ from cablepose.calibration.params import (
 from cablepose.calibration.solver import _initial_poses, _solve, calibrate
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
-from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
-           "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS"]
+           "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
 #: swivel and length encoders arrive in one message (their latency is 0), and with locked
@@ -72,6 +75,15 @@ STAGE_ORDER = ("imu_delay", "swivel_delay", "imu", "swivels", "lengths", "scale"
 #: Fewest time blocks (both folds together) for a held-out check.
 MIN_BLOCKS = 4
 _HUBER_K = 3.0
+#: Smallest held-out gain per held-out reading (whitened cost units; white noise costs 0.5 per
+#: reading) for a group to be applied: a group must lower the mean whitened cost by 0.2 % of the
+#: noise's. On the 100 Hz swing with nothing to calibrate, elastic cables and stiction made a
+#: -1.2 ms AHRS latency lower the held-out cost in both folds (4e-4 per reading, 3 std from 0);
+#: applied, the smoother was 7 % worse. The real 10 ms latency gains 0.015 per reading, a
+#: -0.6 deg mounting 0.003 (0.0033 at 1 kHz with the AHRS at 100 Hz).
+MIN_GAIN_PER_READING = 1e-3
+#: Most rows of the refinements and held-out checks (the global delay search uses every row).
+MAX_ROWS = 3000
 
 
 @dataclass(frozen=True)
@@ -250,8 +262,10 @@ class _Scorer:
         use = rows & self.ok
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
         use = use & (np.isfinite(Zs).sum(axis=1) >= 7)
-        cost = _solve(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
-                      np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 8, 1e-3)[3]
+        # Gauss-Newton over the poses alone, warm-started from the last solve of these rows
+        _, R, p, cost, _, _ = _solve(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
+                                     np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 10, 1e-3)
+        self.R0, self.p0 = np.where(use[:, None, None], R, self.R0), np.where(use[:, None], p, self.p0)
         count = int(np.isfinite(Zs[use]).sum())
         return float(cost), count
 
@@ -310,15 +324,33 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
     return c, notes
 
 
+def calibration_rows(robot: Robot, t, Z, sensors: str, max_rows: int) -> np.ndarray:
+    """Row indices the refinement and the held-out check use: every row if there are at most
+    ``max_rows``; else the rows with an AHRS reading (with ``i``), thinned by a whole stride
+    to at most ``max_rows``."""
+    N = int(np.asarray(t).size)
+    if N <= max_rows:
+        return np.arange(N)
+    rows = np.arange(N)
+    if "i" in sensors:
+        att = np.isfinite(np.asarray(Z)[:, robot.channel_slices()["i"]]).all(axis=1)
+        if att.sum() >= 50:
+            rows = np.flatnonzero(att)
+    stride = int(np.ceil(rows.size / max_rows))
+    return rows[::stride]
+
+
 def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, prior: Calibration | None = None,
                    progress=None, block_s: float | None = None, max_delay_s: float = 0.05,
-                   max_iterations: int = 100, rate_halfwidth_s: float = 0.08) -> SelfCalibration:
+                   max_iterations: int = 100, rate_halfwidth_s: float = 0.08,
+                   max_rows: int = MAX_ROWS) -> SelfCalibration:
     """The validated, staged self-calibration of a log (module docstring): times ``t`` (N,),
     measurements ``Z`` (N, 2n+3) in channel order (not modified). ``groups``: requested groups
     (default :data:`SELF_CALIBRATION_GROUPS`); ``prior`` (default
     :func:`~cablepose.calibration.params.default_prior`); ``progress``: None or a callable
     taking a one-line message per stage. ``block_s``: held-out block length (default: the
-    log's duration / 16, at least 1 s, so every fold has 8 blocks). Returns a
+    log's duration / 16, at least 1 s, so every fold has 8 blocks). ``max_rows``: rows of the
+    refinements and held-out checks (:func:`calibration_rows`). Returns a
     :class:`SelfCalibration`; a group that fails any check stays at its prior."""
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
@@ -358,9 +390,6 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         # per-sample DK on lengths and swivels: its attitude is poor (degrees) but unbiased in time;
         # every finite pose counts (DK's "ok" also asks for cm accuracy)
         X_sl = _initial_poses(robot, t, Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
-    X0, ok0 = _initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
-    score = _Scorer(robot, t, Zm, X0, ok0, rate_halfwidth_s)
-
     staged = []
     for f in (0, 1):
         say(f"self-calibration: fold {'AB'[f]}: global delay search, mounting, offsets")
@@ -368,57 +397,86 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                              max_delay_s)
         staged.append(c_st)
         info[f"stage_fold_{'AB'[f]}"] = {k: float(v) for k, v in notes.items()}
+    # the refinements and held-out checks on at most max_rows rows (the global stages above ran
+    # on every row): the rows with an AHRS reading first (a sparse AHRS in a 1 kHz log), then
+    # every k-th of them
+    keep = calibration_rows(robot, t, Zm, sensors, max_rows)
+    info["samples_calibration"] = int(keep.size)
+    t, Zm, fold = t[keep], Zm[keep], fold[keep]
+    X0, ok0 = _initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
+    score = _Scorer(robot, t, Zm, X0, ok0, rate_halfwidth_s)
 
     sl = group_slices(n)
-    accepted: list[str] = []
-    reports = []
-    current = [prior.prior_value.copy(), prior.prior_value.copy()]  # per fold: accepted groups solved
-    total_rows = int(ok0.sum())
-    for g in order:
-        cand = tuple(accepted) + (g,)
-        say(f"self-calibration: {g}: joint Levenberg-Marquardt refinement of {', '.join(cand)} on each fold")
-        gains, vals, stds, why, results = [], [], [], [], []
-        for f in (0, 1):
-            rows = fold == f
-            Zf = Zm.copy()
-            Zf[~rows] = np.nan
-            start = _with(staged[f], current[f], accepted, n)
-            try:
-                res = calibrate(robot, t, Zf, sensors=sensors, groups=cand, prior=prior, initial_value=start,
-                                method="lm", max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s)
-            except ValueError as exc:
-                return nothing(f"fold {'AB'[f]}: {exc}")
-            results.append(res)
-            cal = res.calibration
-            raw = _raw_value(res)
-            vals.append(raw[sl[g]])
-            stds.append(np.sqrt(np.clip(np.diag(res.covariance)[sl[g]], 0.0, None)))
+    # joint refinement of every requested group on each fold, from the staged start
+    results = []
+    for f in (0, 1):
+        rows = fold == f
+        say(f"self-calibration: fold {'AB'[f]}: joint Levenberg-Marquardt refinement of {', '.join(order)}")
+        Zf = Zm.copy()
+        Zf[~rows] = np.nan
+        try:
+            res = calibrate(robot, t, Zf, sensors=sensors, groups=order, prior=prior, initial_value=staged[f],
+                            initial_xyz_rpy=np.where((rows & ok0)[:, None], X0, np.nan), method="lm",
+                            max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s)
+        except ValueError as exc:
+            return nothing(f"fold {'AB'[f]}: {exc}")
+        results.append(res)
+    raw = [_raw_value(r) for r in results]
+    why: dict[str, list] = {g: [] for g in order}
+    for f, res in enumerate(results):
+        cal = res.calibration
+        for g in order:
             if not cal.info.get("converged", True):
-                why.append(f"fold {'AB'[f]} did not converge ({res.stop_reason})")
+                why[g].append(f"fold {'AB'[f]} did not converge ({res.stop_reason})")
             elif not np.all(cal.estimated[sl[g]]):
-                why.append(f"fold {'AB'[f]}: unobservable")
+                why[g].append(f"fold {'AB'[f]}: unobservable")
+    # held-out check, backwards through the stages (offsets first, the delays last): each group
+    # of the kept set is set back to its prior and the other fold's cost compared
+    kept = [g for g in order if not why[g]]
+    gains_of: dict[str, tuple] = {}
+    for g in reversed(order):
+        if g not in kept:
+            continue
+        gains, counts = [], []
+        for f in (0, 1):
             other = fold != f
-            c0, k0 = score(current[f], other)
-            c1, k1 = score(raw, other)
+            c_with = _with(prior.prior_value, raw[f], kept, n)
+            c_without = _with(prior.prior_value, raw[f], [h for h in kept if h != g], n)
+            c1, k1 = score(c_with, other)
+            c0, k0 = score(c_without, other)
             gains.append((c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1))
-        rows_other = [int((ok0 & (fold != f)).sum()) for f in (0, 1)]
-        gain = float(sum(gains)) * total_rows / max(sum(rows_other), 1)
+            counts.append(k0)
+        gains_of[g] = (gains, counts)
         k = sl[g].stop - sl[g].start
-        va, vb = vals
-        disagree = np.abs(va - vb) > 3.0 * np.sqrt(stds[0] ** 2 + stds[1] ** 2)
-        if not why:
-            if min(gains) <= 0 or gain <= k:
-                why.append(f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; "
-                           f"needs > 0 each and > {k} in total)")
-            elif np.any(disagree):
-                why.append("confounded: the two folds' estimates disagree beyond 3 std (model error the group "
-                           "would absorb)")
-        ok_g = not why
-        if ok_g:
-            accepted.append(g)
-            current = [_raw_value(results[0]), _raw_value(results[1])]
-        reports.append(GroupReport(g, ok_g, "; ".join(why) if why else "lowers the held-out cost in both folds",
-                                   gain, (float(gains[0]), float(gains[1])), (va.tolist(), vb.tolist())))
+        total = float(sum(gains))
+        per_reading = total / max(sum(counts), 1)
+        va, vb = raw[0][sl[g]], raw[1][sl[g]]
+        sa = np.sqrt(np.clip(np.diag(results[0].covariance)[sl[g]], 0.0, None))
+        sb = np.sqrt(np.clip(np.diag(results[1].covariance)[sl[g]], 0.0, None))
+        if min(gains) <= 0 or total <= k:
+            why[g].append(f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; "
+                          f"needs > 0 each and > {k} in total)")
+        elif per_reading < MIN_GAIN_PER_READING:
+            why[g].append(f"too small an effect to tell from model error (held-out gain {per_reading:.2g} per "
+                          f"reading, needs {MIN_GAIN_PER_READING:g})")
+        elif np.any(np.abs(va - vb) > 3.0 * np.sqrt(sa ** 2 + sb ** 2)):
+            why[g].append("confounded: the two folds' estimates disagree beyond 3 std (model error the group "
+                          "would absorb)")
+        if why[g]:
+            kept.remove(g)
+    total_rows = int(ok0.sum())
+    rows_other = sum(int((ok0 & (fold != f)).sum()) for f in (0, 1))
+    reports = []
+    for g in order:
+        gains = gains_of.get(g, ((float("nan"), float("nan")), (0, 0)))[0]
+        gain = float(sum(gains)) * total_rows / max(rows_other, 1)
+        reports.append(GroupReport(g, g in kept, "; ".join(why[g]) if why[g] else
+                                   "lowers the held-out cost in both folds", gain,
+                                   (float(gains[0]), float(gains[1])),
+                                   (raw[0][sl[g]].tolist(), raw[1][sl[g]].tolist())))
+    accepted = [g for g in order if g in kept]
+    current = [_with(prior.prior_value, raw[f], accepted, n) for f in (0, 1)]
+
     info["heldout_gain"] = {r.group: r.heldout_gain for r in reports}
     info["applied_groups"] = list(accepted)
     info["not_applied"] = {r.group: r.reason for r in reports if not r.applied}
@@ -431,7 +489,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     say(f"self-calibration: final joint solve of {', '.join(accepted)}")
     start = 0.5 * (current[0] + current[1])
     res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
-                    method="lm", max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s)
+                    initial_xyz_rpy=np.where(ok0[:, None], X0, np.nan), method="lm", max_iterations=max_iterations,
+                    rate_halfwidth_s=rate_halfwidth_s)
     cal = res.calibration
     converged = bool(cal.info.get("converged", True))
     est = cal.estimated.copy()
@@ -461,3 +520,33 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
 def _raw_value(res) -> np.ndarray:
     """A refinement's solved values (also where not estimated: the held-out check decides)."""
     return np.asarray(res.solved_value if res.solved_value is not None else res.calibration.value, dtype=float)
+
+
+#: Shortest log (s) on which :func:`default_self_calibration` turns the self-calibration on:
+#: 16 held-out blocks of at least 1.25 s.
+DEFAULT_SELF_CALIBRATION_MIN_S = 20.0
+
+
+def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
+    """Whether ``estimate --mode MODE`` self-calibrates by default (no ``--self-calibrate`` and
+    no ``--calibration`` given), and why: (decision, one-line reason).
+
+    Yes for the smoothers (``smooth``, ``window``) on logs of at least
+    :data:`DEFAULT_SELF_CALIBRATION_MIN_S` with the AHRS and the cables (``i`` with ``l`` and
+    ``s``): a smoother averages many rows, so an AHRS latency or mounting it does not model is
+    its largest error (issue 18: 0.56 -> 0.14 cm, 1.45 -> 0.26 deg on the 100 Hz swing), while
+    the held-out check applies nothing where nothing is to be calibrated. No for the
+    per-sample modes (``dk``, ``batch``): there one row's AHRS error is within its own noise,
+    and their cost is a small multiple of the calibration's.
+    """
+    t = np.asarray(t, dtype=float)
+    if mode not in ("smooth", "window"):
+        return False, f"mode {mode}: per-sample modes do not self-calibrate by default"
+    if not ("i" in sensors and "l" in sensors and "s" in sensors):
+        return False, f"sensors {sensors}: the default self-calibration needs the AHRS, lengths and swivels"
+    duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    if duration < DEFAULT_SELF_CALIBRATION_MIN_S:
+        return False, (f"log of {duration:.3g} s: shorter than {DEFAULT_SELF_CALIBRATION_MIN_S:g} s, too short for "
+                       "a held-out check")
+    return True, (f"mode {mode}, {duration:.3g} s log: self-calibration on by default (groups applied only where "
+                  "they lower the held-out cost; --no-self-calibrate turns it off)")

@@ -489,7 +489,7 @@ def calibrate(
     loss: str = "huber",
     huber_k: float = 3.0,
     rate_halfwidth_s: float = 0.08,
-    max_iterations: int = 30,
+    max_iterations: int = 100,
     tol: float = 1e-3,
     limits: dict | None = None,
     initial_value=None,

@@ -10,7 +10,7 @@ from pathlib import Path
 #: cablepose.calibration.params.GROUPS and DEFAULT_GROUPS, spelled out so that building the
 #: parser imports no numpy (a test holds them equal)
 _GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
-_DEFAULT_GROUPS_ARG = "lengths,swivels,imu,time"
+_DEFAULT_GROUPS_ARG = "lengths,swivels,imu,imu_delay"  # cablepose.calibration.SELF_CALIBRATION_GROUPS
 
 
 def _check_out(out: str, inputs) -> Path:
@@ -39,22 +39,44 @@ def calibration_prior(robot, prior_path):
 
 
 def run_calibration(robot, log, args, out=None):
-    """Calibrate from a read log with the parsed options; prints the table; returns the result."""
+    """Calibrate from a read log with the parsed options; prints the table; returns the result
+    (a :class:`cablepose.calibration.SelfCalibration`, or with ``--startup`` the start-up
+    solve's :class:`cablepose.calibration.CalibrationResult`; both have ``calibration`` and
+    ``stop_reason``)."""
     import numpy as np
 
-    from cablepose.calibration import calibrate, startup_calibration
+    from cablepose.calibration import self_calibrate, startup_calibration
     from cablepose.calibration.files import file_sha256
 
     out = sys.stdout if out is None else out
     prior = calibration_prior(robot, getattr(args, "prior", None))
-    kw = dict(sensors=args.sensors, groups=args.groups, prior=prior, loss=args.calib_loss,
-              rate_halfwidth_s=args.rate_halfwidth, max_iterations=args.calib_max_iterations)
     t0 = time.perf_counter()
     if getattr(args, "startup", False):
+        kw = dict(sensors=args.sensors, groups=args.groups, prior=prior, loss=args.calib_loss,
+                  rate_halfwidth_s=args.rate_halfwidth, max_iterations=args.calib_max_iterations)
+        # static poses carry no latency information (and the swivels arrive with the lengths)
+        kw["groups"] = tuple(g for g in args.groups if not g.endswith("_delay"))
+        if not kw["groups"]:
+            raise ValueError("--startup: no group left to calibrate (latencies are not estimated from static poses)")
         start = np.concatenate([args.start_xyz_m, np.deg2rad(args.start_rpy_deg)])
         res = startup_calibration(robot, log.t, log.measurements, start, **kw)
+        # a group the data cannot determine is held at its prior in the solve too, so that what
+        # the file says (the prior) is what the other groups were solved with
+        from cablepose.calibration.params import group_slices
+
+        sl = group_slices(robot.n_cables)
+        held = [g for g in kw["groups"] if not res.calibration.estimated[sl[g]].all()]
+        if held and len(held) < len(kw["groups"]):
+            kw["groups"] = tuple(g for g in kw["groups"] if g not in held)
+            res = startup_calibration(robot, log.t, log.measurements, start, **kw)
+            res.calibration.info["held_at_prior_groups"] = held
+        summary = f"{res.iterations} iterations, {res.calibration.info['samples_used']} of " \
+                  f"{res.calibration.info['samples_total']} samples"
     else:
-        res = calibrate(robot, log.t, log.measurements, **kw)
+        res = self_calibrate(robot, log.t, log.measurements, sensors=args.sensors, groups=args.groups,
+                             prior=prior, rate_halfwidth_s=args.rate_halfwidth,
+                             max_iterations=args.calib_max_iterations)
+        summary = f"applied: {', '.join(res.applied) or 'nothing'}"
     elapsed = time.perf_counter() - t0
     info = res.calibration.info
     src = Path(log.source)
@@ -63,8 +85,11 @@ def run_calibration(robot, log, args, out=None):
         info["log_sha256"] = file_sha256(src)
     info["elapsed_s"] = elapsed
     print_calibration(res.calibration, out)
-    print(f"calibration: {res.stop_reason}; {res.iterations} iterations, {info['samples_used']} of "
-          f"{info['samples_total']} samples, {elapsed:.2f} s", file=out)
+    if hasattr(res, "lines"):
+        print("held-out check per group (gain: whitened cost of the data each fold was not fitted on):", file=out)
+        for line in res.lines():
+            print(line, file=out)
+    print(f"calibration: {res.stop_reason}; {summary}; {elapsed:.2f} s", file=out)
     return res
 
 
@@ -81,7 +106,7 @@ def print_calibration(cal, out=None) -> None:
             continue
         if name.endswith("_rad"):
             name, v, s = name[:-4] + "_deg", np.rad2deg(v), np.rad2deg(s)
-        state = "estimated" if e else "UNOBSERVABLE: kept at prior"
+        state = "estimated" if e else "not applied: kept at prior"
         print(f"  {name:22s} {v:+12.6g} +- {s:<10.3g} {state}", file=out)
 
 
@@ -89,7 +114,9 @@ def add_calibration_options(p) -> None:
     """Options of ``calibrate``."""
     p.add_argument("--groups", default=_DEFAULT_GROUPS_ARG,
                    help=f"calibration groups to estimate, comma separated: {', '.join(_GROUPS)}; aliases time "
-                        "(both delays), offsets (lengths, swivels), all (default lengths,swivels,imu,time)")
+                        "(both delays), offsets (lengths, swivels), all (default lengths,swivels,imu,imu_delay: "
+                        "not the swivel latency, the swivels arrive with the lengths); each group is applied "
+                        "only where it lowers the cost of held-out data")
     p.add_argument("--prior", default=None, metavar="CAL.toml",
                    help="prior values and std from a calibration file (default: the robot file's optional "
                         "[calibration] table, else zero with weak std)")
@@ -98,7 +125,9 @@ def add_calibration_options(p) -> None:
     p.add_argument("--rate-halfwidth", type=float, default=0.08, metavar="S",
                    help="time span (s) of the central differences that give the stream rates for the time "
                         "offsets (default 0.08)")
-    p.add_argument("--calib-max-iterations", type=int, default=30, help="Gauss-Newton iteration limit (default 30)")
+    p.add_argument("--calib-max-iterations", type=int, default=100,
+                   help="iteration limit of each Levenberg-Marquardt refinement (default 100); a solve that "
+                        "reaches it is not converged and nothing of it is applied")
 
 
 def _validate(args) -> None:
@@ -138,7 +167,7 @@ def cmd_calibrate(args) -> int:
     if unobs:
         # named as in the table above (angles in degrees at the edge; the file keeps the SI names)
         shown = [n[:-len("_rad")] + "_deg" if n.endswith("_rad") else n for n in unobs]
-        print(f"unobservable (kept at their prior): {', '.join(shown)}")
+        print(f"not applied (kept at their prior): {', '.join(shown)}")
     print(f"wrote {out}")
     return 0
 
@@ -192,12 +221,13 @@ def add_estimate_options(e) -> None:
                         "interpolation), then offsets, winch scales and the AHRS mounting rotation are removed")
     g.add_argument("--self-calibrate", action="store_true",
                    help="calibrate from this log first (with --calibration as the prior, if given) and apply "
-                        "the result; parameters the log cannot determine stay at their prior")
+                        "the groups that lower the cost of held-out data (staged: AHRS latency by a global "
+                        "search, then mounting, then offsets); the others stay at their prior")
     # default None, not the string: argparse converts a string default through type=, which would
     # import the calibration package (0.3 s) on every estimate that does not calibrate
     g.add_argument("--calib-groups", type=_groups, default=None,
                    help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
-                        "lengths,swivels,imu,time)")
+                        "lengths,swivels,imu,imu_delay)")
     g.add_argument("--calib-out", default=None, metavar="CAL.toml",
                    help="--self-calibrate: also write the calibration to this file")
 
@@ -241,4 +271,4 @@ def _self_calibration_args(args):
     groups = parse_groups(getattr(args, "calib_groups", None) or _DEFAULT_GROUPS_ARG)
     return argparse.Namespace(sensors=args.sensors, groups=groups,
                               prior=getattr(args, "calibration", None), calib_loss="huber", rate_halfwidth=0.08,
-                              calib_max_iterations=30, startup=False)
+                              calib_max_iterations=100, startup=False)
