@@ -83,7 +83,7 @@ _HUBER_K = 3.0
 #: -0.6 deg mounting 0.003 (0.0033 at 1 kHz with the AHRS at 100 Hz).
 MIN_GAIN_PER_READING = 1e-3
 #: Most rows of the refinements and held-out checks (the global delay search uses every row).
-MAX_ROWS = 3000
+MAX_ROWS = 4000
 
 
 @dataclass(frozen=True)
@@ -407,29 +407,95 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     score = _Scorer(robot, t, Zm, X0, ok0, rate_halfwidth_s)
 
     sl = group_slices(n)
-    # joint refinement of every requested group on each fold, from the staged start
-    results = []
-    for f in (0, 1):
-        rows = fold == f
-        say(f"self-calibration: fold {'AB'[f]}: joint Levenberg-Marquardt refinement of {', '.join(order)}")
-        Zf = Zm.copy()
-        Zf[~rows] = np.nan
-        try:
-            res = calibrate(robot, t, Zf, sensors=sensors, groups=order, prior=prior, initial_value=staged[f],
-                            initial_xyz_rpy=np.where((rows & ok0)[:, None], X0, np.nan), method="lm",
-                            max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s)
-        except ValueError as exc:
-            return nothing(f"fold {'AB'[f]}: {exc}")
-        results.append(res)
-    raw = [_raw_value(r) for r in results]
-    why: dict[str, list] = {g: [] for g in order}
-    for f, res in enumerate(results):
-        cal = res.calibration
-        for g in order:
-            if not cal.info.get("converged", True):
-                why[g].append(f"fold {'AB'[f]} did not converge ({res.stop_reason})")
-            elif not np.all(cal.estimated[sl[g]]):
-                why[g].append(f"fold {'AB'[f]}: unobservable")
+    # joint refinement of the requested groups on each fold, from the staged start. A group the
+    # folds cannot determine jointly with the others is held at its prior and the rest refined
+    # again, until every group left is determined, along two paths: (a) drop the group with the
+    # worst marginal std against its limit; (b) stage priority: while a group is undetermined,
+    # drop the last-stage group (the offsets before the rotation before the delays). Locked
+    # winches: (b) drops the length offsets, nearly confounded with the poses, and then the
+    # swivel offsets that take the mounting's information; large real offsets: (a) keeps them.
+    # Of the two end sets the one with the lower held-out cost is kept.
+    names = parameter_names(n)
+
+    def refine(active):
+        out = []
+        for f in (0, 1):
+            rows = fold == f
+            say(f"self-calibration: fold {'AB'[f]}: joint Levenberg-Marquardt refinement of {', '.join(active)}")
+            Zf = Zm.copy()
+            Zf[~rows] = np.nan
+            out.append(calibrate(robot, t, Zf, sensors=sensors, groups=tuple(active), prior=prior,
+                                 initial_value=_with(prior.prior_value, staged[f], active, n),
+                                 initial_xyz_rpy=np.where((rows & ok0)[:, None], X0, np.nan), method="lm",
+                                 max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s))
+        return out
+
+    def ratios(results, active):
+        out = {}
+        for g in active:
+            ratio = 0.0
+            for res in results:
+                i = res.calibration.info
+                for j in range(sl[g].start, sl[g].stop):
+                    r_ = i["marginal_std"][names[j]] / i["limit"][names[j]]
+                    if not res.calibration.estimated[j]:
+                        r_ = max(r_, 1.0 + 1e-9)
+                    ratio = max(ratio, r_)
+            out[g] = ratio
+        return out
+
+    cache: dict = {}
+
+    def path(rule):
+        why = {g: [] for g in order}
+        active = list(order)
+        results: list = []
+        while active:
+            key = tuple(active)
+            if key not in cache:
+                cache[key] = refine(active)
+            results = cache[key]
+            bad = [f for f in (0, 1) if not results[f].calibration.info.get("converged", True)]
+            if bad:
+                for g in active:
+                    why[g].extend(f"fold {'AB'[f]} did not converge ({results[f].stop_reason})" for f in bad)
+                return [], results, why
+            r = ratios(results, active)
+            undetermined = [g for g in active if r[g] > 1.0]
+            if not undetermined:
+                break
+            drop = max(undetermined, key=lambda g: r[g]) if rule == "worst" else active[-1]
+            others = [g for g in active if g != drop]
+            why[drop].append(f"unobservable ({r[drop]:.3g} x its std limit, jointly with "
+                             f"{', '.join(others) or 'nothing else'})" if r[drop] > 1.0 else
+                             f"held at its prior: {', '.join(undetermined)} undetermined with it")
+            active = others
+        return active, results, why
+
+    try:
+        paths = [path("worst"), path("stage")]
+    except ValueError as exc:
+        return nothing(f"calibration: {exc}")
+
+    def heldout_total(active, results):
+        if not active:
+            return 0.0
+        tot = 0.0
+        for f in (0, 1):
+            raw_f = _raw_value(results[f])
+            c0, k0 = score(prior.prior_value.copy(), fold != f)
+            c1, k1 = score(_with(prior.prior_value, raw_f, active, n), fold != f)
+            tot += (c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1)
+        return tot
+
+    if paths[0][0] != paths[1][0]:
+        totals = [heldout_total(a, r) for a, r, _ in paths]
+        info["elimination_paths"] = {"worst_std": [list(paths[0][0]), totals[0]],
+                                     "stage_priority": [list(paths[1][0]), totals[1]]}
+        active, results, why = paths[int(np.argmax(totals))]
+    else:
+        active, results, why = paths[0]
+    raw = [_raw_value(r) for r in results] if results else [prior.prior_value.copy()] * 2
     # held-out check, backwards through the stages (offsets first, the delays last): each group
     # of the kept set is set back to its prior and the other fold's cost compared
     kept = [g for g in order if not why[g]]

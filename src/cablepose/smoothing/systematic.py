@@ -35,7 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["systematic_channel_std", "systematic_covariance", "add_systematic", "WINDOW_S", "MIN_READINGS"]
+__all__ = ["systematic_channel_std", "systematic_covariance", "add_systematic", "latency_std", "WINDOW_S",
+           "MIN_READINGS", "LATENCY_K", "LATENCY_MAX_S"]
 
 #: Window over which residuals are averaged to see what does not average out (s).
 WINDOW_S = 5.0
@@ -76,15 +77,18 @@ def systematic_covariance(robot, world_T_platform: np.ndarray, Z: np.ndarray, sy
                           rows: np.ndarray) -> np.ndarray:
     """(len(rows), 6, 6) covariance G diag(sys_std^2) G^T of the rows' poses (tangent [omega, v])
     from their own readings Z (NaN = not used), G = (J^T W J)^-1 J^T W; zeros where the row's
-    readings do not determine its pose."""
+    readings do not determine its pose. ``sys_std``: (m,) one level per channel, or (N, m) one
+    per row of Z and channel."""
     rows = np.asarray(rows, dtype=np.intp)
     out = np.zeros((rows.size, 6, 6))
-    if rows.size == 0 or not np.any(sys_std > 0):
+    if rows.size == 0 or not np.any(np.asarray(sys_std) > 0):
         return out
     M = np.asarray(world_T_platform, dtype=float)[rows]
     Zr = np.asarray(Z, dtype=float)[rows]
     sig = np.asarray(robot.channel_std, dtype=float)
     sys_ = np.asarray(sys_std, dtype=float)
+    if sys_.ndim == 2:  # one level per row and channel (the latency term): the rows' own
+        sys_ = sys_[rows]
     info = _information(robot, M, Zr, sig)  # J^T W J, W = diag(1 / sigma^2) on the used channels
     # J^T W diag(sys^2) W J: the information with sigma^2 / sys per channel (0 where sys = 0)
     with np.errstate(divide="ignore"):
@@ -116,8 +120,77 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
     from cablepose.smoothing.graph import linearize_measurements
 
     lin = linearize_measurements(robot, M, Z, loss="none")
-    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / np.asarray(sigma)[lin.channels])
+    sg = np.asarray(sigma, dtype=float)
+    if sg.ndim == 2:  # per row: the smallest (the largest systematic level) of each channel
+        sg = sg.min(axis=0)
+    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / sg[lin.channels])
     return np.einsum("kci,kcj->kij", A, A)
+
+
+#: A latency the residuals show is counted at its estimate plus this many of its std.
+LATENCY_K = 2.0
+#: Largest AHRS latency (s) the term assumes (the delay search's range).
+LATENCY_MAX_S = 0.05
+
+
+def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray):
+    """(N, m) systematic level of each row's AHRS readings from an AHRS latency the estimator
+    does not model, and a note; (None, "") without AHRS readings or motion.
+
+    A stream delay d is a time-correlated attitude error of (attitude rate x d): 3 deg on a
+    300 deg/s swing at 10 ms. The residuals r = h - z of the AHRS channels then follow
+    (1 - lev) d g_dot, lev the AHRS readings' mean leverage on the attitude (the smoother
+    follows the AHRS where the cables see the attitude poorly). The latency the residuals show,
+    d_hat = sum r g_dot / sum g_dot^2 (all three channels, rates g_dot from the smoothed
+    attitude), with its std s, is counted as d_eff = (|d_hat| + LATENCY_K s) / (1 - lev), at
+    most LATENCY_MAX_S, and each row's AHRS channel c gets the level |g_dot_c| d_eff. A
+    calibrated latency leaves d_hat near 0 and the term small.
+    """
+    from cablepose.models.rotations import rpy_from_rotation
+
+    att = robot.channel_slices()["i"]
+    Z = np.asarray(Z, dtype=float)
+    r = np.asarray(residuals, dtype=float)[:, att]
+    t = np.asarray(t, dtype=float)
+    M = np.asarray(world_T_platform, dtype=float)
+    N = t.size
+    if N < 5 or not np.isfinite(r).any():
+        return None, ""
+    ok = np.isfinite(M).all(axis=(1, 2))
+    g = np.full((N, 3), np.nan)
+    g[ok] = rpy_from_rotation(M[ok, :3, :3])
+    gd = np.full((N, 3), np.nan)
+    if ok.sum() < 5:
+        return None, ""
+    tt = t[ok]
+    gd[ok] = np.gradient(np.unwrap(g[ok], axis=0), tt, axis=0)
+    use = np.isfinite(r) & np.isfinite(gd)
+    den = float(np.sum(np.where(use, gd * gd, 0.0)))
+    if not den > 0:
+        return None, ""
+    d_hat = float(np.sum(np.where(use, r * gd, 0.0))) / den
+    res = np.where(use, r - d_hat * gd, np.nan)
+    s2 = float(np.nanmedian(np.abs(res)) * 1.4826) ** 2
+    d_std = np.sqrt(s2 / den)
+    # mean leverage of the AHRS readings on the rows' poses
+    rows = np.flatnonzero(np.isfinite(Z[:, att]).all(axis=1) & ok)
+    lev = 0.0
+    if rows.size:
+        sel = rows[:: max(1, rows.size // 2000)]
+        sig = np.asarray(robot.channel_std, dtype=float)
+        info = _information(robot, M[sel], Z[sel], sig)
+        Za = np.full_like(Z[sel], np.nan)
+        Za[:, att] = Z[sel][:, att]
+        info_a = _information(robot, M[sel], Za, sig)
+        full = np.linalg.matrix_rank(info) == 6
+        if full.any():
+            lev = float(np.mean(np.trace(info_a[full] @ np.linalg.inv(info[full]), axis1=1, axis2=2)) / 3.0)
+    lev = min(max(lev, 0.0), 0.95)
+    d_eff = min((abs(d_hat) + LATENCY_K * d_std) / (1.0 - lev), LATENCY_MAX_S)
+    out = np.zeros(Z.shape)
+    out[:, att] = np.where(np.isfinite(gd), np.abs(gd), 0.0) * d_eff
+    note = f"an AHRS latency of up to {1e3 * d_eff:.2g} ms as seen in the residuals (attitude rate x latency)"
+    return out, note
 
 
 def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
@@ -133,12 +206,17 @@ def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residu
     rows = np.flatnonzero(np.asarray(determined, dtype=bool) & np.isfinite(covariance).all(axis=(1, 2)))
     if not (np.any(sys_std > 0) and rows.size):
         return covariance, ""
+    lat_std, lat_note = latency_std(robot, t, world_T_platform, Z, residuals)
+    if lat_std is not None:
+        sys_std = np.sqrt(sys_std[None, :] ** 2 + lat_std ** 2)
     cov = covariance.copy()
     cov[rows] += systematic_covariance(robot, world_T_platform, Z, sys_std, rows)
     ratio = measured / np.asarray(robot.channel_std, dtype=float)
     top = int(np.argmax(ratio))
     note = (f"std includes the errors that do not average out, measured from the residuals (largest: "
             f"{robot.channel_names[top]} at {ratio[top]:.2g} of its sigma)")
+    if lat_note:
+        note += f", {lat_note}"
     att = robot.channel_slices()["i"]
     used_att = np.isfinite(np.asarray(Z, dtype=float)[:, att]).any(axis=0) & (declared[att] > 0)
     if used_att.any():
