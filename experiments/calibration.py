@@ -456,6 +456,124 @@ def plot(summaries, path):
     plt.close(fig)
 
 
+# ------------------------------------------------------------------ issue 18: the default self-calibration
+
+#: name -> simulate options (the shipped CLI's); "cal" cases have the issue's 10 ms AHRS latency
+#: and -0.6 0.1 0.1 deg mounting, "clean" cases nothing to calibrate
+ISSUE18_CASES = {
+    "swing100_cal": "--trajectory swing --rate 100 --duration 49 --ahrs-latency-ms 10 "
+                    "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
+    "swing100_clean": "--trajectory swing --rate 100 --duration 49 --errors realistic --seed 7",
+    "swing1k_ahrs100_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 100 --ahrs-latency-ms 10 "
+                           "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
+    "swing1k_ahrs100_clean": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic "
+                             "--seed 5",
+    "swing1k_ahrs10_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 10 --ahrs-latency-ms 10 "
+                          "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 4",
+    "driven100_cal": "--dynamics --rate 100 --duration 40 --ahrs-latency-ms 10 --ahrs-mounting-deg -0.6 0.1 0.1 "
+                     "--errors realistic --seed 3",
+    "driven100_clean": "--dynamics --rate 100 --duration 40 --errors realistic --seed 7",
+    "quasi_static_cal": "--samples 3000 --ahrs-latency-ms 10 --ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic "
+                        "--seed 3",
+    "quasi_static_clean": "--samples 3000 --errors realistic --seed 7",
+}
+
+
+def true_calibration_of(robot, meta: dict):
+    """The simulator's ``calibration_truth`` as a :class:`Calibration` (the AHRS's own bias and
+    drift, not calibration parameters, are left out)."""
+    from cablepose.calibration import Calibration
+
+    n = robot.n_cables
+    sl = group_slices(n)
+    ct = meta["calibration_truth"]
+    c = np.zeros(3 * n + 5)
+    c[sl["lengths"]] = ct["length_offsets_m"]
+    c[sl["swivels"]] = ct["swivel_offsets_rad"]
+    c[sl["imu"]] = ct["ahrs_mounting_rotvec_rad"]
+    c[sl["imu_delay"]] = ct["time_offsets_s"]["attitude_minus_lengths"]
+    c[sl["swivel_delay"]] = ct["time_offsets_s"]["swivels_minus_lengths"]
+    c[sl["scale"]] = ct["length_scale_errors"]
+    one = np.ones_like(c)
+    return Calibration(n, c, one * 1e-6, np.ones(c.size, bool), c.copy(), one * 1e-6, {"source": "truth"})
+
+
+def smoother_scores(robot, log, mode: str):
+    """Mean position (cm) / orientation (deg) error, the share of rows within 3 std per axis and
+    the solve's seconds of ``cablepose.estimate`` in ``mode`` (default options)."""
+    from cablepose.api import estimate
+
+    t0 = time.perf_counter()
+    fr = estimate(log, robot, mode=mode)
+    el = time.perf_counter() - t0
+    X = fr[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
+    T = log.ground_truth
+    ok = np.isfinite(X).all(axis=1) & np.isfinite(T).all(axis=1)
+    E = np.abs(X - T)
+    E[:, 3:] = np.abs((X[:, 3:] - T[:, 3:] + np.pi) % (2 * np.pi) - np.pi)
+    S = fr[["std_x", "std_y", "std_z", "std_roll", "std_pitch", "std_yaw"]].to_numpy(dtype=float)
+    within = np.mean(E[ok] <= 3.0 * S[ok], axis=0)
+    return {"pos_cm": float(100 * np.mean(np.linalg.norm(X[ok, :3] - T[ok, :3], axis=1))),
+            "att_deg": float(np.rad2deg(np.mean(rotation_angle_between(rotation_from_rpy(X[ok, 3:]),
+                                                                         rotation_from_rpy(T[ok, 3:]))))),
+            "within_3std": [float(v) for v in within], "seconds": el}
+
+
+def issue18(robot, cases, modes, out_dir: Path) -> dict:
+    """Per case: the smoother (and window) with no calibration, with the default
+    self-calibration and with the true calibration, side by side; the self-calibration's
+    applied groups, delay and mounting errors and its time against the smoother's."""
+    from dataclasses import replace as dc_replace
+
+    from cablepose.calibration import self_calibrate
+    from cablepose.cli import main as cli_main
+    from cablepose.io.logs import read_log
+
+    out = {}
+    for name in cases:
+        path = out_dir / f"issue18_{name}.parquet"
+        if not path.exists():
+            assert cli_main(["simulate", *ISSUE18_CASES[name].split(), "--out", str(path)]) == 0
+        log = read_log(path, robot)
+        t0 = time.perf_counter()
+        sc = self_calibrate(robot, log.t, log.measurements)
+        cal_s = time.perf_counter() - t0
+        true = true_calibration_of(robot, log.metadata)
+        sl = group_slices(robot.n_cables)
+        row = {"applied": list(sc.applied), "calibration_s": cal_s,
+               "imu_delay_ms": 1e3 * float(sc.calibration.value[sl["imu_delay"]][0]),
+               "imu_delay_true_ms": 1e3 * float(true.value[sl["imu_delay"]][0]),
+               "mounting_err_deg": [float(v) for v in np.rad2deg(sc.calibration.value[sl["imu"]]
+                                                                 - true.value[sl["imu"]])],
+               "groups": {g.group: {"applied": g.applied, "gain": g.heldout_gain, "why": g.reason} for g in sc.groups}}
+        for mode in modes:
+            for label, cal in (("none", None), ("self", sc.calibration), ("true", true)):
+                lg = log if cal is None else dc_replace(log, measurements=apply_calibration(robot, log.t,
+                                                                                             log.measurements, cal))
+                row[f"{mode}_{label}"] = smoother_scores(robot, lg, mode)
+        out[name] = row
+        print_issue18(name, row, modes)
+    return out
+
+
+def print_issue18(name, row, modes):
+    print(f"\n{name}: applied {', '.join(row['applied']) or 'nothing'}; AHRS delay {row['imu_delay_ms']:.2f} ms "
+          f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg; "
+          f"calibration {row['calibration_s']:.1f} s")
+    for g, v in row["groups"].items():
+        print(f"    {g:12s} {'applied' if v['applied'] else 'not applied'}  gain {v['gain']:+.4g}  {v['why']}")
+    for mode in modes:
+        n, s_, t_ = (row[f"{mode}_{k}"] for k in ("none", "self", "true"))
+        print(f"  {mode:6s} none {n['pos_cm']:.3f} cm / {n['att_deg']:.3f} deg | self {s_['pos_cm']:.3f} / "
+              f"{s_['att_deg']:.3f} | true {t_['pos_cm']:.3f} / {t_['att_deg']:.3f} | self/true "
+              f"{s_['pos_cm'] / t_['pos_cm']:.3f}x pos, {s_['att_deg'] / t_['att_deg']:.3f}x att | self/none "
+              f"{s_['pos_cm'] / n['pos_cm']:.3f}x pos | {mode} {s_['seconds']:.1f} s")
+        for k, v in (("none", n), ("self", s_), ("true", t_)):
+            print(f"        within 3 std ({k}): " + " ".join(f"{ax} {100 * w:.1f}%" for ax, w in
+                                                             zip(("x", "y", "z", "roll", "pitch", "yaw"),
+                                                                 v["within_3std"])))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs per regime (default 50)")
@@ -492,6 +610,10 @@ def main(argv=None) -> int:
     p.add_argument("--swing-amplitude-deg", type=float, nargs=2, metavar=("ROLL", "PITCH"), default=None,
                    help="swing: rescale the pumping hand's largest roll/pitch targets (default: the schedule's "
                         "36 / 25.6 deg); e.g. 60 45 for a faster swing")
+    p.add_argument("--issue18", default=None, metavar="CASES",
+                   help="issue 18 only: comma-separated cases of ISSUE18_CASES (or 'all'): smoother error with no "
+                        "calibration, the default self-calibration and the true calibration, side by side")
+    p.add_argument("--issue18-modes", default="smooth", help="modes for --issue18 (default smooth; e.g. smooth,window)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))
@@ -504,6 +626,15 @@ def main(argv=None) -> int:
     regimes = [r.strip() for r in args.regimes.split(",") if r.strip()]
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
+    if args.issue18:
+        cases = list(ISSUE18_CASES) if args.issue18 == "all" else [c.strip() for c in args.issue18.split(",")]
+        result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out)
+        path = out / "calibration_issue18.json"
+        old = json.loads(path.read_text()) if path.exists() else {}
+        old.update(result)
+        path.write_text(json.dumps(old, indent=1))
+        print(f"\nwrote {path}")
+        return 0
     if args.timing_only:
         # adds the timing to the out-dir's calibration.json (the Monte Carlo's, when there is one)
         path = out / "calibration.json"

@@ -468,7 +468,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             others = [g for g in active if g != drop]
             why[drop].append(f"unobservable ({r[drop]:.3g} x its std limit, jointly with "
                              f"{', '.join(others) or 'nothing else'})" if r[drop] > 1.0 else
-                             f"held at its prior: {', '.join(undetermined)} undetermined with it")
+                             f"held at its prior: with it free, {', '.join(undetermined)} could not be determined")
             active = others
         return active, results, why
 
