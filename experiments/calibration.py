@@ -574,6 +574,44 @@ def print_issue18(name, row, modes):
                                                                  v["within_3std"])))
 
 
+def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
+    """Over ``runs`` seeds of one simulate command: how often each parameter is applied, how
+    often an applied one is within 3 reported std of the truth (the AHRS's constant attitude
+    offset counts as mounting: to first order they are one rotation), and whether any run
+    stopped at an iteration limit and applied something."""
+    from cablepose.calibration import self_calibrate
+    from cablepose.cli import main as cli_main
+    from cablepose.io.logs import read_log
+
+    names = parameter_names(robot.n_cables)
+    applied = np.zeros(len(names))
+    covered = np.zeros(len(names))
+    limit_applied = 0
+    for seed in range(runs):
+        path = out_dir / f"issue18_mc_{seed}.parquet"
+        if not path.exists():
+            assert cli_main(["simulate", *base.split(), "--seed", str(seed), "--quiet", "--out", str(path)]) == 0
+        log = read_log(path, robot)
+        sc = self_calibrate(robot, log.t, log.measurements)
+        true = true_calibration_of(robot, log.metadata).value.copy()
+        sl = group_slices(robot.n_cables)
+        true[sl["imu"]] += np.asarray(log.metadata["calibration_truth"]["attitude_offsets_rad"])
+        cal = sc.calibration
+        est = cal.estimated
+        if est.any() and not sc.converged:
+            limit_applied += 1
+        applied += est
+        covered += est & (np.abs(cal.value - true) <= 3.0 * cal.std)
+        print(f"  seed {seed}: applied {', '.join(sc.applied) or 'nothing'}; "
+              + ", ".join(f"{nm} {v:+.4g} (true {tv:+.4g}, std {sd:.2g})" for nm, v, tv, sd, e in
+                          zip(names, cal.value, true, cal.std, est) if e))
+    out = {"runs": runs, "command": base, "iteration_limit_and_applied": limit_applied,
+           "applied_fraction": {nm: float(a / runs) for nm, a in zip(names, applied) if a},
+           "within_3std_of_applied": {nm: float(c / a) for nm, c, a in zip(names, covered, applied) if a}}
+    print(json.dumps(out, indent=1))
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs per regime (default 50)")
@@ -613,6 +651,12 @@ def main(argv=None) -> int:
     p.add_argument("--issue18", default=None, metavar="CASES",
                    help="issue 18 only: comma-separated cases of ISSUE18_CASES (or 'all'): smoother error with no "
                         "calibration, the default self-calibration and the true calibration, side by side")
+    p.add_argument("--issue18-runs", type=int, default=0,
+                   help="issue 18: Monte Carlo over this many seeds of --issue18-base (coverage of the applied "
+                        "parameters)")
+    p.add_argument("--issue18-base", default="--trajectory swing --rate 100 --duration 30 --ahrs-latency-ms 10 "
+                                             "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic",
+                   help="simulate options of the --issue18-runs Monte Carlo (without --seed)")
     p.add_argument("--issue18-modes", default="smooth", help="modes for --issue18 (default smooth; e.g. smooth,window)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
@@ -626,6 +670,12 @@ def main(argv=None) -> int:
     regimes = [r.strip() for r in args.regimes.split(",") if r.strip()]
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
+    if args.issue18_runs:
+        result = issue18_monte_carlo(robot, args.issue18_runs, args.issue18_base, out)
+        path = out / "calibration_issue18_mc.json"
+        path.write_text(json.dumps(result, indent=1))
+        print(f"\nwrote {path}")
+        return 0
     if args.issue18:
         cases = list(ISSUE18_CASES) if args.issue18 == "all" else [c.strip() for c in args.issue18.split(",")]
         result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out)

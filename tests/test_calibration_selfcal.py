@@ -278,3 +278,37 @@ def test_file_table_replaced_by_scalar(robot, tmp_path):
     path.write_text("imu_mounting = 3\n" + doc)
     with pytest.raises(CalibrationFileError, match=r"\[imu_mounting\]: expected a table, got 3"):
         read_calibration(path, robot)
+
+
+def test_cli_startup_estimates_no_delay_and_holds_what_it_cannot_determine(robot, tmp_path):
+    """Item 7: static poses carry no latency information: the start-up calibration with the
+    default groups never estimates a delay; a group it cannot determine (the AHRS mounting
+    on a few nearly level poses) is held at its prior in the solve, not solved free and then
+    written as its prior."""
+    import tomllib
+
+    from cablepose.cli import main
+    from cablepose.io.logs import log_frame, write_log
+
+    poses = np.array([[0.0, 0.0, 0.6, 0, 0, 0], [0.4, 0.3, 0.5, 0.02, -0.03, 0.3], [-0.4, 0.2, 0.8, -0.03, 0.02, -0.4],
+                      [0.2, -0.4, 0.4, 0.0, 0.04, 0.1]])
+    X = np.repeat(poses, 50, axis=0)
+    t = np.arange(X.shape[0]) / 100.0
+    clean = miscalibrated_measurements(robot, t, X, np.zeros(3 * N_CAB + 5))
+    Z = noisy(robot, clean, 4)
+    Z[:, :2 * N_CAB] -= clean[0, :2 * N_CAB]
+    log = tmp_path / "startup.parquet"
+    write_log(log, log_frame(robot, t, Z, None, X), {})
+    cal = tmp_path / "cal.toml"
+    assert main(["calibrate", str(log), "--startup", "--start-xyz-m", "0.04", "-0.03", "0.62", "--out", str(cal)]) == 0
+    doc = tomllib.loads(cal.read_text())
+    assert not any(doc["imu_delay"]["estimated"]) and not any(doc["swivel_delay"]["estimated"])
+    assert "imu_delay" not in doc["calibration"]["groups"] and "swivel_delay" not in doc["calibration"]["groups"]
+    held = doc["calibration"].get("held_at_prior_groups", [])
+    for g, table in (("imu", "imu_mounting"), ("lengths", "length_offset"), ("swivels", "swivel_offset")):
+        if g in held:
+            assert not any(doc[table]["estimated"])
+    assert all(doc["length_offset"]["estimated"])  # the offsets are determined by the poses
+    got = np.array(doc["length_offset"]["value"])
+    std = np.array(doc["length_offset"]["std"])
+    assert np.max(np.abs(got + clean[0, :N_CAB]) / std) < 3.5

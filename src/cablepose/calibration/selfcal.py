@@ -575,7 +575,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             keep[sl[r.group]] = True
     value = np.where(keep, cal.value, prior.prior_value)
     std = np.where(keep, std, prior.prior_std)
-    info.update({k: v for k, v in cal.info.items() if k not in ("groups", "source")})
+    info.update({k: v for k, v in cal.info.items() if k not in ("groups", "source", "samples_total")})
     info["applied_groups"] = [r.group for r in rep2 if r.applied]
     info["not_applied"] = {r.group: r.reason for r in rep2 if not r.applied}
     info["fold_spread"] = {nm: float(s) for nm, s, k in zip(parameter_names(n), spread, keep) if k}
