@@ -66,7 +66,10 @@ def test_every_mode_writes_the_same_table(tmp_path, mode, capsys):
     assert main(["estimate", str(log), "--mode", mode, "--quiet", "--out", str(est)]) == 0
     e = read_table(est)
     assert len(e) == 300 and (e["mode"] == mode).all()
-    assert list(e.columns[:9]) == ["t", "x", "y", "z", "roll", "pitch", "yaw", "status", "iterations"]
+    assert list(e.columns[:10]) == ["t", "x", "y", "z", "roll", "pitch", "yaw", "status", "solved", "iterations"]
+    assert e["solved"].dtype == bool and (e["flags"] == "").sum() > 0  # empty flags survive the CSV round trip
+    has_own = e["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step", "smoothed"])
+    assert (e["solved"] == has_own).all()  # Gaussian errors, sli: no imprecise row
     good = e["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step", "smoothed", "bridged"])
     assert good.sum() >= 295
     assert np.isfinite(e.loc[good, ["std_x", "std_y", "std_z", "std_roll", "std_pitch", "std_yaw"]].to_numpy()).all()

@@ -36,7 +36,7 @@ __all__ = [
     "Config", "InputConfig", "TerminationConfig", "TrustConfig", "PriorConfig", "WindowConfig", "BatchConfig",
     "CalibrationConfig", "OutputConfig", "UnknownOptionError", "MODES", "SECTIONS", "OPTION_SECTION",
     "read_config_file", "finite_float", "positive_float", "nonnegative_float", "positive_int", "nonnegative_int",
-    "condition_limit", "CALIBRATION_GROUPS", "CALIBRATION_GROUP_ALIASES", "DEFAULT_CALIBRATION_GROUPS",
+    "condition_limit", "calibration_file", "calibration_groups", "CALIBRATION_GROUPS", "CALIBRATION_GROUP_ALIASES", "DEFAULT_CALIBRATION_GROUPS",
 ]
 
 MODES = ("dk", "batch", "window", "smooth")
@@ -178,7 +178,8 @@ def _units(value) -> str:
     return s
 
 
-def _calibration_file(value) -> str:
+def calibration_file(value) -> str:
+    """An existing ``.toml`` calibration file."""
     s = _text(value)
     p = Path(s)
     if p.suffix.lower() != ".toml":
@@ -188,7 +189,8 @@ def _calibration_file(value) -> str:
     return s
 
 
-def _calib_groups(value) -> str:
+def calibration_groups(value) -> str:
+    """Calibration groups (comma-separated or a list; aliases time, offsets, all), canonical."""
     items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else None
     if items is None:
         raise ValueError(f"expected a comma-separated string of groups, got {value!r}")
@@ -293,9 +295,9 @@ class BatchConfig:
 class CalibrationConfig:
     """A calibration file to apply, or a self-calibration from the log."""
 
-    calibration: str | None = field(default=None, metadata=_rule(_optional(_calibration_file)))
+    calibration: str | None = field(default=None, metadata=_rule(_optional(calibration_file)))
     self_calibrate: bool = field(default=False, metadata=_rule(_boolean))
-    calib_groups: str | None = field(default=None, metadata=_rule(_optional(_calib_groups)))
+    calib_groups: str | None = field(default=None, metadata=_rule(_optional(calibration_groups)))
     calib_out: str | None = field(default=None, metadata=_rule(_optional(_text)))
 
 

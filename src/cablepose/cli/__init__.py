@@ -20,10 +20,12 @@ from cablepose.cli.common import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_NOTHING_SOLVED,
-    ConfigError,
     NothingSolved,
     Parser,
 )
+from cablepose.errors import InputError
+
+EXIT_BROKEN_PIPE = 141
 
 __all__ = ["main", "build_parser", "COMMANDS"]
 
@@ -91,40 +93,45 @@ def _one_line(exc: BaseException) -> str:
     return text or type(exc).__name__
 
 
-def _bad_input_types():
-    types = [ConfigError, FileNotFoundError, IsADirectoryError, PermissionError, NotADirectoryError, ValueError]
-    for mod, name in (("cablepose.models.robot", "RobotFileError"), ("cablepose.io.logs", "LogFormatError"),
-                      ("cablepose.sim.errors", "ErrorConfigError"), ("cablepose.io.atomic", "OutputPathError")):
-        m = sys.modules.get(mod)
-        if m is not None and hasattr(m, name):
-            types.append(getattr(m, name))
-    try:
-        import tomllib
-
-        types.append(tomllib.TOMLDecodeError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(types)
-
-
 def _traceback() -> None:
     import traceback
 
     traceback.print_exc()
 
 
+def _quiet_broken_pipe() -> int:
+    """stdout's reader went away (``cablepose info EST | head``): end quietly. Further writes
+    to stdout (and the interpreter's flush at exit) go to /dev/null."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # pragma: no cover - no real stdout
+        pass
+    return EXIT_BROKEN_PIPE
+
+
 def main(argv=None) -> int:
+    """Run one command; the exit code. Exit 2 only for the input layer's own errors
+    (:class:`cablepose.errors.InputError` and argparse usage errors), 3 when no row has a pose,
+    4 for anything else ("internal error, please report"), 130 on Ctrl-C; a broken stdout pipe
+    ends quietly (141, as a process killed by SIGPIPE)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
         parser = build_parser(_command_of(argv))
         args = parser.parse_args(argv)
         cmd = argv.index(args.command) if args.command in argv else -1
-        args._argv = argv[cmd + 1:]  # the command's own arguments (for --config re-parsing, provenance)
-        return int(args.func(args) or 0)
+        args._argv = argv[cmd + 1:]  # the command's own arguments (for --config, provenance)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
     except SystemExit as exc:  # argparse (--help, --version, usage errors)
         code = exc.code
         return code if isinstance(code, int) else (0 if code is None else EXIT_BAD_INPUT)
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except KeyboardInterrupt:
         if debug:
             _traceback()
@@ -135,7 +142,12 @@ def main(argv=None) -> int:
             _traceback()
         print(f"cablepose: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_NOTHING_SOLVED
-    except Exception as exc:  # noqa: BLE001 - the boundary: classify, one line, exit code
+    except InputError as exc:
+        if debug:
+            _traceback()
+        print(f"cablepose: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # noqa: BLE001 - the boundary: anything else is a bug, one line, exit 4
         if debug:
             _traceback()
         text = _one_line(exc)
@@ -144,11 +156,7 @@ def main(argv=None) -> int:
                   "determined by the measurements and the prior; try --sensors with more sensors, a stronger "
                   "prior or --mode dk)" + ("" if debug else "; --debug shows the traceback"), file=sys.stderr)
             return EXIT_INTERNAL
-        linalg = getattr(sys.modules.get("numpy"), "linalg", None)
-        if isinstance(exc, _bad_input_types()) and not (linalg is not None and isinstance(exc, linalg.LinAlgError)):
-            print(f"cablepose: error: {text}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        print(f"cablepose: internal error: {type(exc).__name__}: {text}"
+        print(f"cablepose: internal error, please report: {type(exc).__name__}: {text}"
               + ("" if debug else " (--debug shows the traceback)"), file=sys.stderr)
         return EXIT_INTERNAL
 

@@ -8,7 +8,7 @@ Exit codes (documented in the README and in ``cablepose --help``):
 ==== =====================================================================================
 0    success
 2    bad input: an option, a file, a log, a robot or configuration file (nothing was written)
-3    nothing solved: the estimate was written but no row has a solved pose
+3    nothing solved: the estimate was written but no row has a pose (solved or from the motion prior)
 4    internal error (a bug or a degenerate problem GTSAM refused); ``--debug`` shows why
 130  interrupted (Ctrl-C)
 ==== =====================================================================================
@@ -16,11 +16,11 @@ Exit codes (documented in the README and in ``cablepose --help``):
 
 from __future__ import annotations
 
-from cablepose.errors import ConfigError, NothingSolved  # noqa: F401 - re-exported
-
 import argparse
-import math
 import sys
+
+import cablepose.config as _rules
+from cablepose.errors import ConfigError, NothingSolved  # noqa: F401 - re-exported
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -29,75 +29,34 @@ EXIT_INTERNAL = 4
 EXIT_INTERRUPTED = 130
 
 EXIT_CODES_HELP = ("exit codes: 0 success; 2 bad input (option, file, log, robot or config); "
-                   "3 nothing solved (table written, no row solved); 4 internal error (--debug shows the "
+                   "3 nothing solved (table written, no row has a pose); 4 internal error (--debug shows the "
                    "traceback); 130 interrupted")
 
 
 # ----------------------------------------------------------------------------- option types
-def _number(text, what: str) -> float:
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number ({what})") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number ({what})")
-    return v
+def _argtype(rule, name: str):
+    """An argparse type from a :mod:`cablepose.config` value rule (one rule for flags, TOML
+    values and Python keywords)."""
+
+    def convert(text):
+        try:
+            return rule(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = name
+    convert.__doc__ = rule.__doc__
+    return convert
 
 
-def finite_float(text) -> float:
-    """A finite float (refuses nan, inf)."""
-    return _number(text, "expected a finite value")
-
-
-def positive_float(text) -> float:
-    """A finite float > 0."""
-    v = _number(text, "expected a finite value > 0")
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return v
-
-
-def nonnegative_float(text) -> float:
-    """A finite float >= 0."""
-    v = _number(text, "expected a finite value >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
-
-
-def _integer(text) -> int:
-    if isinstance(text, bool):
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
-    if isinstance(text, int):
-        return text
-    try:
-        return int(str(text).strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-
-
-def positive_int(text) -> int:
-    """An integer >= 1."""
-    v = _integer(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
-    return v
-
-
-def nonnegative_int(text) -> int:
-    """An integer >= 0."""
-    v = _integer(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
-    return v
-
-
-def condition_limit(text) -> float:
-    """A finite condition-number limit > 1."""
-    v = _number(text, "expected a finite value > 1")
-    if v <= 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 1 (a condition number)")
-    return v
+finite_float = _argtype(_rules.finite_float, "finite_float")
+positive_float = _argtype(_rules.positive_float, "positive_float")
+nonnegative_float = _argtype(_rules.nonnegative_float, "nonnegative_float")
+positive_int = _argtype(_rules.positive_int, "positive_int")
+nonnegative_int = _argtype(_rules.nonnegative_int, "nonnegative_int")
+condition_limit = _argtype(_rules.condition_limit, "condition_limit")
+calibration_file = _argtype(_rules.calibration_file, "calibration_file")
+calibration_groups = _argtype(_rules.calibration_groups, "calibration_groups")
 
 
 class Parser(argparse.ArgumentParser):
@@ -129,72 +88,50 @@ def _add_termination_options(p: argparse.ArgumentParser) -> None:
                    help="whitened-Jacobian condition number above which a sample is rank deficient (> 1, default 1e6)")
 
 
-def _termination(args, robot):
-    from cablepose.solvers.termination import set_a, set_b
+def solved_mask(frame):
+    """Rows with a solution of their own readings (the table's ``solved`` column)."""
+    from cablepose.pipeline import solved_mask as _solved  # the pipeline loads numpy: after parsing
 
-    common = dict(max_iterations=args.max_iterations, step_tol=args.step_tol, grad_tol=args.grad_tol,
-                  max_condition=args.max_condition)
-    if args.itc == "A":
-        return set_a(args.residual_norm_tol, **common)
-    return set_b(robot, args.k_sigma, **common)
+    return _solved(frame)
 
 
-def _initial(args):
+def print_summary(frame, elapsed_s, truth=None, out=None) -> None:
+    """Counts per status, flagged rows and, with the truth, the errors over the solved rows
+    (and over the precise ones when some solved rows are imprecise)."""
     import numpy as np
 
-    from cablepose.solvers.termination import PAPER_INITIAL_GUESS
-
-    guess = PAPER_INITIAL_GUESS.copy()
-    if args.initial_xyz_m is not None:
-        guess[:3] = args.initial_xyz_m
-    if args.initial_rpy_deg is not None:
-        guess[3:] = np.deg2rad(args.initial_rpy_deg)
-    return guess
-
-
-def solved_mask(frame):
-    """Rows whose status is a solution (``Status.ok``)."""
-    from cablepose.solvers.termination import SUCCESS
-
-    ok = {s.value for s in SUCCESS}
-    return frame["status"].astype(str).isin(ok).to_numpy()
-
-
-def _print_summary(frame, elapsed_s, truth=None, out=None) -> None:
     from cablepose.io.estimates import error_summary
+    from cablepose.pipeline import IMPRECISE
 
     out = sys.stdout if out is None else out
     n = len(frame)
-    counts = frame["status"].value_counts()
     print(f"{n} samples in {elapsed_s:.2f} s ({1e3 * elapsed_s / max(n, 1):.3f} ms per sample)", file=out)
-    for status, c in counts.items():
+    for status, c in frame["status"].value_counts().items():
         print(f"  {status:24s} {c}", file=out)
-    if "flags" in frame.columns:
-        flagged = int((frame["flags"].fillna("").astype(str) != "").sum())
+    solved = solved_mask(frame)
+    print(f"  {'solved':24s} {int(solved.sum())}", file=out)
+    flags = frame["flags"].fillna("").astype(str) if "flags" in frame.columns else None
+    if flags is not None:
+        flagged = int((flags != "").sum())
         if flagged:
             print(f"  {'rows with flags':24s} {flagged}", file=out)
-    if truth is not None:
-        import numpy as np
-
-        est = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy().copy()
-        est[~solved_mask(frame)] = np.nan
+    if truth is None:
+        return
+    X = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
+    imprecise = (flags.str.contains(IMPRECISE, regex=False).to_numpy() if flags is not None
+                 else np.zeros(n, dtype=bool))
+    groups = [("solved", solved)]
+    if (solved & imprecise).any():
+        groups.append(("precise solved", solved & ~imprecise))
+    for label, rows in groups:
+        est = np.where(rows[:, None], X, np.nan)
         s = error_summary(est, truth)
         if not s["solved"]:
-            print("errors vs ground truth: no solved sample to compare", file=out)
-            return
-        print(
-            f"errors vs ground truth over {s['solved']} solved samples: position mean {s['mean_pos_cm']:.3f} cm, "
-            f"max {s['max_pos_cm']:.3f} cm; orientation mean {s['mean_ori_deg']:.3f} deg, max {s['max_ori_deg']:.3f} deg",
-            file=out,
-        )
+            print(f"errors vs ground truth: no {label} sample to compare", file=out)
+            continue
+        print(f"errors vs ground truth over {s['solved']} {label} samples: position mean {s['mean_pos_cm']:.3f} cm, "
+              f"max {s['max_pos_cm']:.3f} cm; orientation mean {s['mean_ori_deg']:.3f} deg, max "
+              f"{s['max_ori_deg']:.3f} deg", file=out)
 
 
-def check_solved(frame, what: str) -> None:
-    """Raise :class:`NothingSolved` when no row is solved; warn on stderr when fewer than half are."""
-    n = len(frame)
-    k = int(solved_mask(frame).sum())
-    if n and k == 0:
-        counts = ", ".join(f"{s} {c}" for s, c in frame["status"].value_counts().items())
-        raise NothingSolved(f"{what}: no row solved ({n} rows: {counts})")
-    if n and k < 0.5 * n:
-        print(f"cablepose: warning: {what}: only {k} of {n} rows solved ({100 * k / n:.1f}%)", file=sys.stderr)
+_print_summary = print_summary  # the name the commands used before

@@ -1,9 +1,10 @@
 """``cablepose estimate``: estimate the pose of every sample of one or more logs.
 
-Everything is validated before any work: the options (finite, positive where needed), the
-output paths (suffix, folder, not a directory, writable, not an input), the robot file. Outputs
-are written atomically and carry their provenance (:mod:`cablepose.io.provenance`). Several
-logs run in a process pool (``--jobs``; GTSAM holds the GIL, so threads would not help).
+Argparse and printing only: the options become a :class:`cablepose.config.Config` (a
+``--config`` TOML first, the flags over it), every input and output path is checked before any
+work (:func:`cablepose.pipeline.check_outputs`), and :func:`cablepose.pipeline.estimate_file`
+does the rest. Several logs run in a process pool (``--jobs``; GTSAM holds the GIL, so threads
+would not help).
 """
 
 from __future__ import annotations
@@ -15,91 +16,193 @@ import time
 from pathlib import Path
 
 from cablepose.cli.common import (
-    ConfigError,
     _add_termination_options,
-    _initial,
-    _print_summary,
-    _termination,
-    check_solved,
+    calibration_file,
+    calibration_groups,
     finite_float,
     nonnegative_int,
     positive_float,
     positive_int,
+    print_summary,
 )
+from cablepose.config import OPTION_SECTION, Config
+from cablepose.errors import InputError, NothingSolved
 
-#: Options that are not part of the run configuration (never read from ``--config``).
-_NOT_CONFIG = {"log", "config", "func", "debug", "help", "command", "_argv", "version"}
-
-
-def _prior(args):
-    import numpy as np
-
-    from cablepose.smoothing.motion import MotionPrior
-
-    psd = getattr(args, "prior_psd", None)
-    return MotionPrior(model=args.prior_model, rw_trans=args.prior_speed, rw_rot=np.deg2rad(args.prior_rate_deg),
-                       psd_rot=None if psd is None else psd[0], psd_trans=None if psd is None else psd[1])
+_UNSET = object()
 
 
-def _dk_termination(args, term, mode: str = "dk"):
-    """The trust options that live in the termination (--min-iterations, --max-std). The
-    smoothers judge their own rows: their starting DK gets no std limit (with sensors sl every
-    DK row is poorly determined, yet a fine start)."""
-    changes = {}
-    if mode not in ("dk", "batch"):
-        changes.update(max_position_std_m=math.inf, max_rotation_std_rad=math.inf)
-    if getattr(args, "min_iterations", None) is not None:
-        changes["min_iterations"] = args.min_iterations
-    if getattr(args, "max_std", None) is not None:
-        changes["max_position_std_m"] = args.max_std[0] / 100.0
-        changes["max_rotation_std_rad"] = math.radians(args.max_std[1])
-    return term.with_options(**changes) if changes else term
+def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> Config:
+    """The run configuration of parsed ``estimate`` arguments: the ``--config`` file's values
+    with the flags given on the command line over them (every value checked once)."""
+    values = {k: v for k, v in vars(args).items() if k in OPTION_SECTION}
+    cfg_path = getattr(args, "config", None)
+    if not cfg_path:
+        return Config.from_mapping(values)
+    base = Config.from_toml(cfg_path)
+    argv = getattr(args, "_argv", None)
+    parser = parser or (_PARSER[0] if _PARSER else None)
+    if argv is None or parser is None:  # no command line to tell given flags from defaults
+        return base
+    given = parser.parse_args(argv, namespace=argparse.Namespace(**{d: _UNSET for d in OPTION_SECTION}))
+    explicit = {k: v for k, v in vars(given).items() if k in OPTION_SECTION and v is not _UNSET}
+    return Config.from_mapping(explicit, base=base)
 
 
-def _smoother_max_std(args):
-    """The std limits (m, rad) of a smoothed row: --max-std, or DK's defaults."""
-    from cablepose.smoothing.statuses import DEFAULT_MAX_STD
-
-    if getattr(args, "max_std", None) is None:
-        return DEFAULT_MAX_STD
-    return (args.max_std[0] / 100.0, math.radians(args.max_std[1]))
+def _say(quiet: bool):
+    if quiet:
+        return None
+    return lambda msg: print(msg, file=sys.stderr, flush=True)
 
 
-def _dk_options(args) -> dict:
-    """Keyword options of solve_trajectory / solve_batch from the trust option group."""
-    from cablepose.solvers.faults import FaultSettings
-    from cablepose.solvers.plausibility import PlausibilityCheck
+def cmd_estimate(args) -> int:
+    from cablepose.models.robot import load_robot
+    from cablepose.pipeline import check_inputs, check_outputs
 
-    opts = {"plausibility": None if getattr(args, "no_plausibility", False) else PlausibilityCheck()}
-    if getattr(args, "no_fault_detection", False):
-        opts["faults"] = None
-    elif getattr(args, "fault_gate", None) is not None:
-        opts["faults"] = FaultSettings(gate=args.fault_gate)
-    if getattr(args, "loss", None) is not None:
-        opts["loss"] = args.loss
-    return opts
+    config = config_from_args(args)
+    check_inputs(config)
+    pairs = check_outputs(config, args.log)
+    load_robot(config.input.robot)  # a bad robot file is refused before any log is read
+    argv = getattr(args, "_argv", None)
+    if len(pairs) == 1:
+        return _one(pairs[0], config, argv)
+    return _many(pairs, config, argv)
 
 
-def _honest(robot, traj, term, args):
-    """Honest std (dk, batch): the log's variance factors, poorly_determined re-check, flag
-    no_redundancy; returns (trajectory, note)."""
-    from cablepose.solvers.honest import honest_std, mark_no_redundancy
+def _one(pair, config: Config, argv) -> int:
+    from cablepose.pipeline import estimate_file, run_summary
 
-    if getattr(args, "no_std_inflation", False):
-        return mark_no_redundancy(traj), ""
-    traj, factors = honest_std(robot, traj, term)
-    big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
-    return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
+    log_path, out_path = pair
+    est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot,
+                             progress=_say(config.output.quiet))
+    if est.calibration is not None:
+        from cablepose.cli.calibrate import print_calibration
+
+        print_calibration(est.calibration)
+        info = est.calibration.info
+        if "stop_reason" in info:
+            print(f"calibration: {info['stop_reason']}; {info.get('iterations')} iterations")
+    if est.note:
+        print(est.note)
+    print_summary(est.frame, est.seconds, log.ground_truth)
+    print(f"wrote {out_path}")
+    if config.output.plot:
+        print(f"wrote {config.output.plot}")
+    code, warnings = run_summary(est.frame, str(log_path))
+    if code == 3:
+        raise NothingSolved(warnings[0])
+    for w in warnings:
+        print(f"cablepose: warning: {w}", file=sys.stderr)
+    return 0
+
+
+def estimate_one(log_path: str, out_path: str, config: Config, argv=None) -> dict:
+    """Read, estimate and write one log; a summary (rows, solved, with pose, seconds, note).
+    The ``--jobs`` work item (a module-level function, so it pickles)."""
+    from cablepose.pipeline import estimate_file
+
+    est, _ = estimate_file(log_path, out_path, config, argv=argv)
+    return {"log": str(log_path), "out": str(out_path), "rows": est.rows, "solved": est.solved,
+            "with_pose": est.with_pose, "seconds": est.seconds, "note": est.note}
+
+
+def _estimate_item(item) -> dict:
+    log_path, out_path, config, argv = item
+    return estimate_one(log_path, out_path, config, argv)
+
+
+#: Modules each --jobs worker imports once at start, by mode (numba's caches then load at the
+#: worker's first log, once: a worker estimates many logs).
+_WARM = {"dk": "cablepose.solvers.dk", "batch": "cablepose.solvers.batch", "smooth": "cablepose.smoothing.smoother",
+         "window": "cablepose.smoothing.window"}
+
+
+def _log_size(item) -> float:
+    try:
+        return float(Path(item[0]).stat().st_size)
+    except OSError:
+        return 0.0
+
+
+def _many(pairs, config: Config, argv) -> int:
+    """Several logs, one table each, on :func:`cablepose.parallel.map_jobs` (``--jobs`` worker
+    processes, the biggest log first); a log that fails is reported and the others go on."""
+    from cablepose.parallel import map_jobs
+
+    jobs = config.output.jobs
+    config = config.with_options(quiet=True)
+    results, failures = [], []
+    t0 = time.perf_counter()
+    items = [(lp, op, config, argv) for lp, op in pairs]
+
+    def report(o):
+        log_path = pairs[o.index][0]
+        if o.ok:
+            res = o.value
+            results.append(res)
+            frac = res["solved"] / max(res["rows"], 1)
+            print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
+                  f"{res['seconds']:.2f} s -> {res['out']}", flush=True)
+            if res["rows"] and res["with_pose"] == 0:
+                failures.append((3, f"{log_path}: no row has a pose"))
+            elif res["rows"] and frac < 0.5:
+                print(f"cablepose: warning: {log_path}: only {res['solved']} of {res['rows']} rows solved",
+                      file=sys.stderr)
+        else:
+            # an exception that did not pickle back is matched by its type's name
+            bad_input = (isinstance(o.exception, InputError) if o.exception is not None
+                         else o.error_type in _input_error_names())
+            code = 2 if bad_input else 4
+            msg = o.error if str(o.error).startswith(str(log_path)) else f"{log_path}: {o.error}"  # named once
+            failures.append((code, msg))
+            print(f"cablepose: error: {msg}", file=sys.stderr, flush=True)
+
+    warm = ("pandas", "cablepose.io.logs", "cablepose.io.provenance", "cablepose.pipeline",
+            _WARM.get(config.mode, "cablepose.solvers.dk"))
+    map_jobs(_estimate_item, items, jobs=min(jobs, len(items)), chunksize=1,
+             cost=_log_size if jobs > 1 else None, warm=warm, on_result=report)
+    total = time.perf_counter() - t0
+    print(f"{len(results)} of {len(pairs)} logs estimated in {total:.2f} s (jobs {jobs})")
+    if failures:
+        code = max(c for c, _ in failures)
+        if code == 3 and len(failures) == len(pairs):
+            raise NothingSolved("; ".join(m for _, m in failures))
+        print(f"cablepose: error: {len(failures)} of {len(pairs)} logs failed", file=sys.stderr)
+        return code
+    return 0
+
+
+def _input_error_names() -> set[str]:
+    import cablepose.errors as E
+
+    return {n for n in E.__all__ if isinstance(getattr(E, n), type) and issubclass(getattr(E, n), InputError)} | {
+        "UnitError", "UnknownOptionError"}
+
+
+# ----------------------------------------------------------------------------- experiments' entry points
+def run_estimate(robot, log, args, mode: str):
+    """(estimate frame, seconds, note) of a read log with parsed options ``args`` in ``mode``:
+    the pipeline's :func:`~cablepose.pipeline.run` (kept for the experiments' benchmarks)."""
+    from cablepose.pipeline import run
+
+    config = config_from_args(args).with_options(mode=mode)
+    est = run(log, robot, config)
+    return est.frame, est.seconds, est.note
+
+
+def estimate_table(robot, log, args):
+    """(estimate table, seconds, note) of a read log with parsed options ``args``."""
+    return run_estimate(robot, log, args, args.mode)
 
 
 def _add_trust_options(e) -> None:
-    g = e.add_argument_group("plausibility and robustness (dk, batch)")
+    g = e.add_argument_group("plausibility, robustness and precision")
     g.add_argument("--min-iterations", type=nonnegative_int, default=1,
                    help="Gauss-Newton steps every sample takes before the ITCs 2-5 may stop it (default 1: no row "
                         "repeats the previous one; 0: the paper's exact Algorithms 1 and 2)")
     g.add_argument("--max-std", type=positive_float, nargs=2, default=None, metavar=("CM", "DEG"),
-                   help="a converged pose whose own position / rotation std (smoothers: its marginal std) exceeds "
-                        "these is 'poorly_determined', not a solution (default 1.67 cm, 1.67 deg: 3 std inside 5 cm / 5 deg)")
+                   help="precision limit: a solved row whose own position / rotation std (smoothers: its marginal "
+                        "std) exceeds these keeps its pose and std, gets status 'poorly_determined' and the flag "
+                        "'imprecise' (default 1.67 cm, 1.67 deg: 3 std inside 5 cm / 5 deg)")
     g.add_argument("--no-std-inflation", action="store_true",
                    help="report the std from the robot file's sigmas only (default: sigmas inflated, never "
                         "deflated, by the log's robust a-posteriori variance factor per channel)")
@@ -113,328 +216,20 @@ def _add_trust_options(e) -> None:
                    help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 
 
-def run_estimate(robot, log, args, mode: str):
-    """Estimate a log in the requested mode; returns (estimate frame, seconds, note)."""
-    from cablepose.io.estimates import result_frame
-
-    term = _dk_termination(args, _termination(args, robot), mode)
-    progress = not args.quiet
-    t0 = time.perf_counter()
-    note = ""
-    if mode in ("dk", "batch"):
-        if mode == "dk":
-            from cablepose.solvers.dk import solve_trajectory
-
-            traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress,
-                                    t=log.t, **_dk_options(args))
-        else:
-            from cablepose.solvers.batch import solve_batch
-
-            traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
-                               guess_stride=args.guess_stride, t=log.t, **_dk_options(args))
-        traj, note = _honest(robot, traj, term, args)
-        elapsed = time.perf_counter() - t0
-        return result_frame(robot, log.t, traj, mode), elapsed, note
-    if mode == "smooth":
-        from cablepose.smoothing.smoother import smooth_trajectory
-
-        res = smooth_trajectory(robot, log.t, log.measurements, prior=_prior(args), sensors=args.sensors,
-                                init_termination=term, marginals=not args.no_marginals, progress=progress,
-                                loss=getattr(args, "loss", "none"), max_std=_smoother_max_std(args),
-                                motion_loss=getattr(args, "motion_loss", "none"))
-        note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
-        if res.prior is not None and res.prior.model == "wnoa":
-            q = res.prior.q
-            src = ("from the data (95% upper confidence bound of the likelihood)" if res.psd is not None
-                   else "given")
-            note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
-    elif mode == "window":
-        from cablepose.smoothing.window import run_window
-
-        res = run_window(robot, log.t, log.measurements, args.lag, prior=_prior(args), sensors=args.sensors,
-                         initial=_initial(args), init_termination=term, progress=progress,
-                         covariance=not args.no_marginals, loss=getattr(args, "loss", "none"),
-                         max_std=_smoother_max_std(args))
-        note = res.stop_reason
-    else:
-        raise ValueError(f"--mode: unknown mode {mode!r}")
-    elapsed = time.perf_counter() - t0
-    return result_frame(robot, log.t, res, mode), elapsed, note
-
-
-def estimate_table(robot, log, args):
-    """The estimate table the CLI writes for ``log`` (range-flagged cells included), the
-    seconds the solve took and the solver's note."""
-    from cablepose.io.estimates import add_flags
-
-    if len(log) == 0:
-        raise ConfigError(f"{log.source}: the log has no samples (0 rows)")
-    from cablepose.cli.calibrate import calibrated_log  # --calibration / --self-calibrate (issue 9)
-
-    log = calibrated_log(robot, log, args)
-    frame, elapsed, note = run_estimate(robot, log, args, args.mode)
-    if log.out_of_range is not None and log.out_of_range.any():
-        frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
-    return frame, elapsed, note
-
-
-def effective_config(args) -> dict:
-    """The run configuration (every option but the inputs), JSON-able: what provenance records."""
-    out = {}
-    for k, v in sorted(vars(args).items()):
-        if k in _NOT_CONFIG or k.startswith("_") or callable(v):
-            continue
-        out[k] = list(v) if isinstance(v, tuple) else v
-    return out
-
-
-def read_input_log(path, robot, args):
-    from cablepose.io.logs import read_log
-
-    return read_log(path, robot, units=getattr(args, "units", None), log_format=getattr(args, "log_format", None))
-
-
-def estimate_one(log_path: str, out_path: str, opts: dict, argv: list | None = None, plot: str | None = None) -> dict:
-    """Read, estimate and write one log; returns a summary (rows, solved, seconds). Runs in a
-    worker process for ``--jobs``; the options are a plain dict (picklable)."""
-    from cablepose.io.logs import require_sensors, write_table
-    from cablepose.io.provenance import estimate_provenance
-    from cablepose.models.robot import load_robot
-
-    args = argparse.Namespace(**opts)
-    robot = load_robot(args.robot)
-    log = read_input_log(log_path, robot, args)
-    require_sensors(log, robot, args.sensors)
-    frame, elapsed, note = estimate_table(robot, log, args)
-    meta = estimate_provenance(robot, log_path, args, frame, argv=argv, note=note, elapsed_s=elapsed)
-    write_table(frame, out_path, metadata=meta)
-    if plot:
-        from cablepose.plots import plot_estimate
-
-        plot_estimate(frame, plot, truth=log.ground_truth, title=f"{Path(log_path).name}: {args.mode}, {args.sensors}")
-    from cablepose.cli.common import solved_mask
-
-    return {"log": str(log_path), "out": str(out_path), "rows": len(frame), "solved": int(solved_mask(frame).sum()),
-            "seconds": elapsed, "note": note, "frame": frame if not getattr(args, "_pool", False) else None,
-            "truth": log.ground_truth if not getattr(args, "_pool", False) else None}
-
-
-# ----------------------------------------------------------------------------- --config
-def _convert(action, value, where: str):
-    """Convert a configuration value with the option's own type and checks."""
-    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        return value
-    nargs = action.nargs
-    if nargs not in (None, "?"):
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list of {nargs} values, got {value!r}")
-        if isinstance(nargs, int) and len(value) != nargs:
-            raise ConfigError(f"{where}: expected {nargs} values, got {len(value)}")
-        return [_convert_one(action, v, where) for v in value]
-    return _convert_one(action, value, where)
-
-
-def _convert_one(action, value, where: str):
-    if isinstance(value, (dict, list)):
-        raise ConfigError(f"{where}: expected a single value, got {value!r}")
-    try:
-        v = action.type(value) if action.type is not None else value
-    except (argparse.ArgumentTypeError, TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
-    if action.type is None and not isinstance(v, str):
-        v = str(v)
-    if action.choices is not None and v not in action.choices:
-        raise ConfigError(f"{where}: {v!r} is not one of {', '.join(map(str, action.choices))}")
-    return v
-
-
-def load_config(path, parser) -> dict:
-    """Read a run-configuration TOML: keys are the option names (``k-sigma`` or ``k_sigma``),
-    at the top level or in tables (``[termination]``; the table name is only for grouping)."""
-    import tomllib
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"--config {p}: no such file")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--config {p}: invalid TOML: {exc}") from None
-    actions = {a.dest: a for a in parser._actions if a.dest not in _NOT_CONFIG}
-    flat: dict[str, tuple[str, object]] = {}
-    for key, value in doc.items():
-        items = value.items() if isinstance(value, dict) else [(key, value)]
-        prefix = f"[{key}] " if isinstance(value, dict) else ""
-        for k, v in items:
-            flat[k.replace("-", "_")] = (prefix + k, v)
-    out = {}
-    for dest, (label, value) in flat.items():
-        if dest not in actions:
-            raise ConfigError(f"--config {p}: unknown option {label!r}; valid: "
-                              f"{', '.join(sorted(d.replace('_', '-') for d in actions))}")
-        out[dest] = _convert(actions[dest], value, f"--config {p}: {label}")
-    return out
-
-
-def apply_config(args, parser) -> argparse.Namespace:
-    """Re-parse the command line over the configuration file's values (flags win)."""
-    if not getattr(args, "config", None):
-        return args
-    values = load_config(args.config, parser)
-    parser.set_defaults(**values)
-    new = parser.parse_args(args._argv)
-    new._argv = args._argv
-    return new
-
-
-# ----------------------------------------------------------------------------- validation
-def _outputs(args) -> list[tuple[str, str]]:
-    from cablepose.io.atomic import OutputPathError, check_output_path
-
-    logs = [str(p) for p in args.log]
-    for p in logs:
-        q = Path(p)
-        if not q.exists():
-            raise ConfigError(f"{p}: no such file")
-        if q.is_dir():
-            raise ConfigError(f"{p}: is a folder, expected a log file (.csv or .parquet)")
-    if args.out and args.out_dir:
-        raise ConfigError("give either --out (one log) or --out-dir (one or more logs), not both")
-    if not args.out and not args.out_dir:
-        raise ConfigError("--out FILE (one log) or --out-dir DIR (several logs) is required")
-    if args.out:
-        if len(logs) > 1:
-            raise ConfigError(f"--out names one file but {len(logs)} logs were given; use --out-dir DIR")
-        outs = [args.out]
-    else:
-        d = Path(args.out_dir)
-        if d.exists() and not d.is_dir():
-            raise OutputPathError(f"--out-dir {d}: exists and is not a directory")
-        if not d.exists():
-            if not d.parent.is_dir():
-                raise OutputPathError(f"--out-dir {d}: folder {d.parent} does not exist")
-            d.mkdir()
-        outs = [str(d / f"{Path(p).stem}.est.{args.out_format}") for p in logs]
-        seen: dict[str, str] = {}
-        for p, o in zip(logs, outs):
-            if o in seen:
-                raise ConfigError(f"--out-dir: logs {seen[o]} and {p} would both write {o}; rename one")
-            seen[o] = p
-    for o in outs:
-        check_output_path(o, inputs=logs + [args.robot, getattr(args, "log_format", None), args.config],
-                          option="--out" if args.out else "--out-dir")
-    if args.plot:
-        if len(logs) > 1:
-            raise ConfigError("--plot makes one PNG of one log; with several logs use cablepose evaluate --plot")
-        check_output_path(args.plot, suffixes=(".png",), inputs=logs, option="--plot")
-    return list(zip(logs, outs))
-
-
-def _validate(args) -> None:
-    from cablepose.io.units import parse_units
-
-    parse_units(args.units)
-    if args.units and args.log_format:
-        raise ConfigError("give the log's units either with --units or in the --log-format file, not both")
-    if args.log_format:
-        from cablepose.io.formats import load_log_format
-
-        load_log_format(args.log_format)
-    sensors = args.sensors
-    if not sensors or set(sensors) - set("sli") or len(set(sensors)) != len(sensors):
-        raise ConfigError(f"--sensors {sensors!r}: use letters s (swivel), l (lengths), i (IMU), each once, e.g. sli")
-
-
-def cmd_estimate(args) -> int:
-    from cablepose.cli.common import NothingSolved
-    from cablepose.models.robot import load_robot
-
-    args = apply_config(args, _PARSER[0]) if _PARSER else args
-    _validate(args)
-    pairs = _outputs(args)
-    load_robot(args.robot)  # a bad robot file is refused before any log is read
-    opts = {k: v for k, v in vars(args).items() if k not in ("func",) and not k.startswith("_")}
-    argv = getattr(args, "_argv", None)
-    if len(pairs) == 1:
-        (log_path, out_path), = pairs
-        s = estimate_one(log_path, out_path, opts, argv=argv, plot=args.plot)
-        if s["note"]:
-            print(s["note"])
-        _print_summary(s["frame"], s["seconds"], s["truth"])
-        print(f"wrote {out_path}")
-        if args.plot:
-            print(f"wrote {args.plot}")
-        check_solved(s["frame"], str(log_path))
-        return 0
-    return _many(pairs, opts, argv, args.jobs, NothingSolved)
-
-
-#: Modules each --jobs worker imports once at start, by mode (numba's caches then load at the
-#: worker's first log, once: a worker estimates many logs).
-_WARM = {"dk": "cablepose.solvers.dk", "batch": "cablepose.solvers.batch", "smooth": "cablepose.smoothing.smoother",
-         "window": "cablepose.smoothing.window"}
-
-
-def _estimate_item(item) -> dict:
-    """One --jobs work item (log, out, options, argv): a module-level function, so it pickles."""
-    log_path, out_path, opts, argv = item
-    return estimate_one(log_path, out_path, opts, argv)
-
-
-def _log_size(item) -> float:
-    try:
-        return float(Path(item[0]).stat().st_size)
-    except OSError:
-        return 0.0
-
-
-def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
-    """Several logs, one table each, on :func:`cablepose.parallel.map_jobs` (``jobs`` worker
-    processes, the biggest log first); a log that fails is reported and the others go on."""
-    from cablepose.cli import _bad_input_types
-    from cablepose.parallel import map_jobs
-
-    opts = dict(opts, quiet=True, _pool=True)
-    results, failures = [], []
-    t0 = time.perf_counter()
-    items = [(lp, op, opts, argv) for lp, op in pairs]
-
-    def report(o):
-        log_path = pairs[o.index][0]
-        if o.ok:
-            res = o.value
-            results.append(res)
-            frac = res["solved"] / max(res["rows"], 1)
-            print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
-                  f"{res['seconds']:.2f} s -> {res['out']}", flush=True)
-            if res["rows"] and res["solved"] == 0:
-                failures.append((3, f"{log_path}: no row solved"))
-            elif res["rows"] and frac < 0.5:
-                print(f"cablepose: warning: {log_path}: only {res['solved']} of {res['rows']} rows solved", file=sys.stderr)
-        else:
-            types = _bad_input_types()  # an exception that did not pickle back is matched by name
-            bad_input = (isinstance(o.exception, types) if o.exception is not None
-                         else o.error_type in {t.__name__ for t in types})
-            code = 2 if bad_input else 4
-            msg = o.error if str(o.error).startswith(str(log_path)) else f"{log_path}: {o.error}"  # named once
-            failures.append((code, msg))
-            print(f"cablepose: error: {msg}", file=sys.stderr, flush=True)
-
-    warm = ("pandas", "cablepose.io.logs", "cablepose.io.provenance", _WARM.get(opts.get("mode"), "cablepose.solvers.dk"))
-    map_jobs(_estimate_item, items, jobs=min(jobs, len(items)), chunksize=1,
-             cost=_log_size if jobs > 1 else None, warm=warm,
-             on_result=report)
-    total = time.perf_counter() - t0
-    print(f"{len(results)} of {len(pairs)} logs estimated in {total:.2f} s (jobs {jobs})")
-    if failures:
-        code = max(c for c, _ in failures)
-        if code == 3 and len(failures) == len(pairs):
-            raise NothingSolved("; ".join(m for _, m in failures))
-        print(f"cablepose: error: {len(failures)} of {len(pairs)} logs failed", file=sys.stderr)
-        return code
-    return 0
+def _add_calibration_options(e) -> None:
+    g = e.add_argument_group("calibration")
+    g.add_argument("--calibration", type=calibration_file, default=None, metavar="CAL.toml",
+                   help="apply a calibration file (from 'cablepose calibrate') before estimating, in every mode: "
+                        "the AHRS and swivel columns are shifted in time by their latencies (linear "
+                        "interpolation), then offsets, winch scales and the AHRS mounting rotation are removed")
+    g.add_argument("--self-calibrate", action="store_true",
+                   help="calibrate from this log first (with --calibration as the prior, if given) and apply "
+                        "the result; parameters the log cannot determine stay at their prior")
+    g.add_argument("--calib-groups", type=calibration_groups, default=None,
+                   help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
+                        "lengths,swivels,imu,time)")
+    g.add_argument("--calib-out", default=None, metavar="CAL.toml",
+                   help="--self-calibrate: also write the calibration to this file (never over an input)")
 
 
 _PARSER: list = []
@@ -513,9 +308,7 @@ def add_parser(sub) -> None:
                         "over its neighbours; use it with --loss huber, or a spiked channel pulls its row)")
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
-    from cablepose.cli.calibrate import add_estimate_options  # calibration options (issue 9)
-
-    add_estimate_options(e)
+    _add_calibration_options(e)
     _add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_estimate)

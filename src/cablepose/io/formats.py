@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cablepose.io.logs import LogFormatError
+from cablepose.errors import LogFormatError
 from cablepose.io.units import UNIT_FACTORS
 
 __all__ = ["LogFormat", "ChannelMap", "load_log_format", "log_format_from_dict", "shipped_log_format"]

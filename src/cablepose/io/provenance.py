@@ -11,25 +11,16 @@ full effective configuration (``--config`` merged with the flags) and the status
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import platform
 import sys
 from pathlib import Path
 
-__all__ = ["file_sha256", "estimate_provenance", "read_provenance"]
+from cablepose import __version__
+from cablepose.errors import LogFormatError
+from cablepose.files import file_sha256
 
-
-def file_sha256(path) -> str | None:
-    """SHA-256 of a file's bytes (None if it cannot be read)."""
-    try:
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
-    except OSError:
-        return None
+__all__ = ["file_sha256", "estimate_provenance", "read_provenance", "parse_provenance", "meta_path"]
 
 
 def _jsonable(v):
@@ -53,19 +44,23 @@ def _format_record(name):
     return {"path": str(src), "given_as": str(name), "sha256": file_sha256(src)}
 
 
-def estimate_provenance(robot, log_path, args, frame, argv=None, note: str = "", elapsed_s: float | None = None) -> dict:
-    """The provenance record of an estimate table made from ``log_path`` with options ``args``."""
-    from cablepose import __version__
-    from cablepose.cli.estimate import effective_config
-
-    config = effective_config(args)
+def estimate_provenance(robot, log_path, config: dict, frame, argv=None, note: str = "",
+                        elapsed_s: float | None = None, config_file: str | None = None, calibration=None) -> dict:
+    """The provenance record of an estimate table made from ``log_path`` with the run
+    configuration ``config`` (flat option names -> values: :meth:`cablepose.config.Config.options`,
+    which reads it back). ``config_file``: the ``--config`` TOML the values came from."""
     robot_path = Path(robot.source) if robot.source and robot.source != "<memory>" else None
     term = {k: config.get(k) for k in ("itc", "k_sigma", "residual_norm_tol", "max_iterations", "step_tol",
-                                       "grad_tol", "max_condition") if k in config}
-    prior = ({k: v for k, v in config.items() if k.startswith("prior_") or k in ("lag", "no_marginals")}
+                                       "grad_tol", "max_condition", "min_iterations") if k in config}
+    prior = ({k: v for k, v in config.items() if k.startswith("prior_") or k in ("lag", "no_marginals", "motion_loss")}
              if config.get("mode") in ("window", "smooth") else None)
     counts = {str(k): int(v) for k, v in frame["status"].value_counts().items()} if "status" in frame else {}
     flagged = int((frame["flags"].astype(str) != "").sum()) if "flags" in frame else 0
+    solved = int(frame["solved"].sum()) if "solved" in frame else None
+    cal_info = None
+    if calibration is not None:
+        cal_info = {"names": list(calibration.names), "value": calibration.value, "std": calibration.std,
+                    "unobservable": list(getattr(calibration, "unobservable", []) or [])}
     return _jsonable({
         "kind": "estimate",
         "cablepose_version": __version__,
@@ -80,42 +75,64 @@ def estimate_provenance(robot, log_path, args, frame, argv=None, note: str = "",
         "termination": term,
         "prior": prior,
         "calibration": config.get("calibration"),
+        "calibration_applied": cal_info,
         "units": config.get("units"),
         "log_format": _format_record(config.get("log_format")),
-        "config_file": ({"path": str(args.config), "sha256": file_sha256(args.config)}
-                        if getattr(args, "config", None) else None),
+        "config_file": ({"path": str(config_file), "sha256": file_sha256(config_file)}
+                        if config_file else None),
         "config": config,
         "rows": int(len(frame)),
         "status_counts": counts,
         "flagged_rows": flagged,
+        "solved_rows": solved,
         "solver_note": note,
         "solve_seconds": elapsed_s,
     })
 
 
+def parse_provenance(text, where) -> dict:
+    """A provenance record from its JSON text (str or bytes); ``where`` names the file. Invalid
+    JSON, a value that is not an object, or nesting too deep to read is a
+    :class:`~cablepose.errors.LogFormatError` naming the file."""
+    try:
+        doc = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise LogFormatError(f"{where}: metadata is not valid JSON: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise LogFormatError(f"{where}: metadata JSON is nested too deeply to read") from None
+    if not isinstance(doc, dict):
+        raise LogFormatError(f"{where}: metadata must be a JSON object, got a JSON {type(doc).__name__}")
+    return doc
+
+
 def read_provenance(path) -> dict:
     """The metadata recorded in a table (Parquet schema metadata or the CSV's sidecar), {} if none."""
-    from cablepose.io.logs import LogFormatError, _meta_path
-
     p = Path(path)
     if not p.exists():
         raise LogFormatError(f"{p}: no such file")
     if p.is_dir():
         raise LogFormatError(f"{p}: is a folder, expected a table (.csv or .parquet)")
     if p.suffix.lower() == ".parquet":
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # optional heavy dependency, only for Parquet tables
 
         try:
             md = pq.read_schema(p).metadata or {}
-        except Exception as exc:  # pyarrow raises many types
-            raise LogFormatError(f"{p}: cannot read Parquet file: {exc}") from None
-        return json.loads(md[b"cablepose"]) if b"cablepose" in md else {}
+        except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for a bad file
+            raise LogFormatError(f"{p}: cannot read Parquet file: {' '.join(str(exc).split())}") from None
+        return parse_provenance(md[b"cablepose"], f"{p} (Parquet metadata 'cablepose')") if b"cablepose" in md else {}
     if p.suffix.lower() == ".csv":
-        mp = _meta_path(p)
+        mp = meta_path(p)
         if not mp.exists():
             return {}
         try:
-            return json.loads(mp.read_text())
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(f"{mp}: metadata is not valid JSON: {exc}") from None
+            text = mp.read_bytes()
+        except OSError as exc:
+            raise LogFormatError(f"{mp}: cannot read: {exc.strerror or exc}") from None
+        return parse_provenance(text, mp)
     raise LogFormatError(f"{p}: unknown file type {p.suffix!r}; use .csv or .parquet")
+
+
+def meta_path(path) -> Path:
+    """The provenance sidecar of a CSV table: ``<name>.meta.json`` beside it."""
+    p = Path(path)
+    return p.with_name(p.name + ".meta.json")

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cablepose.io.logs import LogFormatError
+from cablepose.errors import LogFormatError
 
 __all__ = [
     "UnitError",

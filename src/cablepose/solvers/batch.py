@@ -25,7 +25,7 @@ from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wra
 from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
-from cablepose.solvers.honest import status_mask
+from cablepose.solvers.termination import status_mask
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss
 from cablepose.solvers.termination import (

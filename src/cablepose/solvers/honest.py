@@ -29,10 +29,12 @@ import numpy as np
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
-from cablepose.solvers.termination import Status, Termination, std_too_large
+from cablepose.solvers.batch import lsq_diagnostics
+from cablepose.solvers.dk import add_flag
+from cablepose.solvers.termination import Status, Termination, status_mask, std_too_large
 
 __all__ = ["MEDIAN_CHI2_1", "MIN_ROWS", "variance_factors", "inflated_covariance", "honest_std",
-           "mark_no_redundancy", "NO_REDUNDANCY"]
+           "mark_no_redundancy", "NO_REDUNDANCY", "status_mask"]
 
 #: median of the chi-square distribution with 1 degree of freedom
 MEDIAN_CHI2_1 = 0.454936423119572
@@ -40,17 +42,6 @@ MEDIAN_CHI2_1 = 0.454936423119572
 MIN_ROWS = 30
 #: flag of a row solved from exactly 6 residuals
 NO_REDUNDANCY = "no_redundancy"
-
-
-_HAS_POSE = {st: st.has_pose for st in Status}
-_OK = {st: st.ok for st in Status}
-
-
-def status_mask(status, kind: str = "has_pose") -> np.ndarray:
-    """(N,) bool ``Status.has_pose`` (or ``"ok"``) of an object array of statuses, by table
-    look-up (no attribute call per row)."""
-    table = _HAS_POSE if kind == "has_pose" else _OK
-    return np.fromiter(map(table.__getitem__, status), dtype=bool, count=len(status))
 
 
 def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -196,8 +187,6 @@ def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
 
 def mark_no_redundancy(traj):
     """Add the flag ``no_redundancy`` to every row with a pose solved from exactly 6 residuals."""
-    from cablepose.solvers.dk import add_flag
-
     n_res = np.isfinite(np.asarray(traj.residuals, dtype=float)).sum(axis=1)
     rows = np.flatnonzero((n_res == 6) & status_mask(traj.status))
     if not rows.size:
@@ -214,8 +203,6 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     whose std now exceeds the termination's limits made ``poorly_determined`` (pose and std kept,
     message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
     Rows without a covariance (``covariance=False`` runs) are left as they are."""
-    from cablepose.solvers.batch import lsq_diagnostics
-
     diag = lsq_diagnostics(traj)  # a batch DK result's own leverages: no second model evaluation
     traj = mark_no_redundancy(traj)
     res = np.asarray(traj.residuals, dtype=float)

@@ -84,6 +84,16 @@ SUCCESS = frozenset({Status.RESIDUALS, Status.RESIDUAL_NORM, Status.GRADIENT, St
 #: Statuses whose rows carry a (finite) pose: the solutions and the smoothers' prior-only rows.
 WITH_POSE = SUCCESS | {Status.BRIDGED, Status.PRIOR_ONLY, Status.POORLY_DETERMINED}
 
+_HAS_POSE = {st: st.has_pose for st in Status}
+_OK = {st: st.ok for st in Status}
+
+
+def status_mask(status, kind: str = "has_pose"):
+    """(N,) bool ``Status.has_pose`` (or ``"ok"``) of an object array of statuses, by table
+    look-up (no attribute call per row)."""
+    table = _HAS_POSE if kind == "has_pose" else _OK
+    return np.fromiter(map(table.__getitem__, status), dtype=bool, count=len(status))
+
 #: Accuracy a solution must have with :data:`STD_BOUND_K`-sigma confidence to be ``ok``
 #: (issue 7: no row with an ok status more than 5 cm / 5 deg from the truth).
 ACCURACY_POSITION_M = 0.05

@@ -1,0 +1,451 @@
+"""The estimation pipeline: log + robot + configuration -> estimate.
+
+This is the only place that decides a row's final status and flags. The command line
+(``cablepose estimate``) and the Python API (:func:`cablepose.estimate`) are thin layers over
+:func:`run`, so both give the same table. The steps, in order:
+
+1. the calibration step (:func:`calibration_step`): a calibration file applied, or a
+   self-calibration from the log, before any mode;
+2. the mode: ``dk`` (per-sample DK on GTSAM, paper eq. 12 iterated under ITCs 1-5),
+   ``batch`` (the same estimator vectorized), ``window`` (sliding-window smoother),
+   ``smooth`` (whole-trajectory smoother);
+3. dk and batch: honest std (:func:`cablepose.solvers.honest.honest_std`: the log's a-posteriori
+   variance factors, never below the robot file's sigmas) and the ``no_redundancy`` flag;
+4. range flags (``range:<channel>``) of cells outside the sensor's range;
+5. final statuses (:func:`finalize`): the ``solved`` column and the ``imprecise`` flag.
+
+Status semantics (what a researcher can rely on):
+
+- ``status`` says how the solver ended (an ITC, ``smoothed``, or why it failed);
+- ``solved`` (bool) says whether the row carries a solution of its own readings: a converged,
+  plausible pose (``itc*`` or ``smoothed``), or a converged, plausible pose whose honest std
+  exceeds ``max_std`` (status ``poorly_determined``, flag ``imprecise``: the pose and its std
+  are kept; the std is honest, even when it is large);
+- rows with a pose that are not solved: the smoothers' ``bridged`` / ``prior_only`` rows and
+  ``poorly_determined`` rows flagged ``inconsistent``, ``not_converged`` or
+  ``not_self_determined``;
+- a run has "nothing solved" (exit 3) only when no row has a pose at all.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from dataclasses import replace as _replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from cablepose.config import Config
+from cablepose.errors import LogFormatError, OptionError, OutputPathError
+from cablepose.firstrun import compile_notice
+from cablepose.io.atomic import check_output_path
+from cablepose.io.estimates import add_flags, result_frame
+from cablepose.io.logs import Log, read_log, require_sensors
+from cablepose.models.robot import Robot, load_robot
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
+
+__all__ = [
+    "Estimate", "Progress", "run", "estimate_file", "read_input_log", "check_inputs", "check_outputs", "finalize",
+    "calibration_step", "termination", "initial_guess", "motion_prior", "solved_mask", "has_pose_mask",
+    "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary",
+]
+
+#: flag of a solved row whose honest std exceeds ``max_std``
+IMPRECISE = "imprecise"
+#: flags that make a ``poorly_determined`` row not a solution of its own readings
+NOT_SOLVED_FLAGS = ("inconsistent", "not_converged", "not_self_determined", "implausible")
+
+#: ``progress(message)``: one line per stage (calibrating, compiling, solving ...)
+Progress = Callable[[str], None]
+
+_OK_TEXT = frozenset(s.value for s in SUCCESS)
+_POSE_TEXT = frozenset(s.value for s in WITH_POSE)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What every mode returns: the estimate table (one row per log row, in order; the
+    columns of :mod:`cablepose.io.estimates` plus ``solved``), the solver's note, the solve's
+    seconds, the calibration applied (or None) and the warnings of the run."""
+
+    frame: pd.DataFrame
+    mode: str
+    note: str = ""
+    seconds: float = 0.0
+    calibration: Any = None
+    warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def rows(self) -> int:
+        return len(self.frame)
+
+    @property
+    def solved(self) -> int:
+        return int(self.frame["solved"].sum())
+
+    @property
+    def with_pose(self) -> int:
+        return int(has_pose_mask(self.frame).sum())
+
+
+# ----------------------------------------------------------------------------- config -> solver objects
+def termination(config: Config, robot: Robot) -> Termination:
+    """The termination of the DK solves (ITCs 1-5) with the trust options that live in it
+    (``min_iterations``; ``max_std`` for dk and batch). The smoothers judge their own rows:
+    their starting DK gets no std limit."""
+    tc = config.termination
+    common = dict(max_iterations=tc.max_iterations, step_tol=tc.step_tol, grad_tol=tc.grad_tol,
+                  max_condition=tc.max_condition)
+    term = set_a(tc.residual_norm_tol, **common) if tc.itc == "A" else set_b(robot, tc.k_sigma, **common)
+    changes: dict[str, Any] = {"min_iterations": tc.min_iterations}
+    if config.mode not in ("dk", "batch"):
+        changes.update(max_position_std_m=math.inf, max_rotation_std_rad=math.inf)
+    elif config.max_std_m_rad is not None:
+        changes.update(max_position_std_m=config.max_std_m_rad[0], max_rotation_std_rad=config.max_std_m_rad[1])
+    return term.with_options(**changes)
+
+
+def initial_guess(config: Config) -> np.ndarray:
+    """The first sample's guess [x, y, z, roll, pitch, yaw] (m, rad): the paper's zeta_0 unless given."""
+    guess = PAPER_INITIAL_GUESS.copy()
+    if config.input.initial_xyz_m is not None:
+        guess[:3] = config.input.initial_xyz_m
+    if config.input.initial_rpy_deg is not None:
+        guess[3:] = np.deg2rad(config.input.initial_rpy_deg)
+    return guess
+
+
+def motion_prior(config: Config):
+    """The smoothers' :class:`~cablepose.smoothing.motion.MotionPrior`."""
+    from cablepose.smoothing.motion import MotionPrior
+
+    pc = config.prior
+    psd = pc.prior_psd
+    return MotionPrior(model=pc.prior_model, rw_trans=pc.prior_speed, rw_rot=math.radians(pc.prior_rate_deg),
+                       psd_rot=None if psd is None else psd[0], psd_trans=None if psd is None else psd[1])
+
+
+def _smoother_max_std(config: Config) -> tuple[float, float]:
+    from cablepose.smoothing.statuses import DEFAULT_MAX_STD
+
+    return DEFAULT_MAX_STD if config.max_std_m_rad is None else config.max_std_m_rad
+
+
+def _dk_options(config: Config) -> dict[str, Any]:
+    from cablepose.solvers.faults import FaultSettings
+    from cablepose.solvers.plausibility import PlausibilityCheck
+
+    tr = config.trust
+    opts: dict[str, Any] = {"plausibility": None if tr.no_plausibility else PlausibilityCheck()}
+    if tr.no_fault_detection:
+        opts["faults"] = None
+    elif tr.fault_gate is not None:
+        opts["faults"] = FaultSettings(gate=tr.fault_gate)
+    opts["loss"] = tr.loss
+    return opts
+
+
+# ----------------------------------------------------------------------------- inputs, outputs
+def read_input_log(path, robot: Robot, config: Config) -> Log:
+    """Read a log with the configuration's units or log format."""
+    return read_log(path, robot, units=config.input.units, log_format=config.input.log_format)
+
+
+def check_inputs(config: Config) -> None:
+    """The checks of the configuration that read files (before any log is read): the log format
+    loads, and units come from ``units`` or the log format, not both."""
+    if config.input.units and config.input.log_format:
+        raise OptionError("give the log's units either with --units or in the --log-format file, not both")
+    if config.input.log_format:
+        from cablepose.io.formats import load_log_format
+
+        load_log_format(config.input.log_format)
+
+
+def input_files(config: Config, logs=()) -> list[str]:
+    """Every file the run reads: the logs and their provenance sidecars, the robot, the log
+    format, the configuration and the calibration file. None of them is ever written."""
+    out = []
+    for p in logs:
+        out += [str(p), str(Path(p).with_name(Path(p).name + ".meta.json"))]
+    for p in (config.input.robot, config.input.log_format, config.source, config.calibration.calibration):
+        if p:
+            out.append(str(p))
+    return out
+
+
+def check_outputs(config: Config, logs) -> list[tuple[str, str | None]]:
+    """(log, table to write) pairs, every output path checked before any work: suffix, folder,
+    writable, not an input of the run (a log, its ``.meta.json``, the robot, log-format,
+    configuration or calibration file) and no two outputs the same file. ``--out-dir`` is
+    created here. Raises :class:`~cablepose.errors.OutputPathError` / ``OptionError``."""
+    oc = config.output
+    logs = [str(p) for p in logs]
+    for p in logs:
+        q = Path(p)
+        if not q.exists():
+            raise LogFormatError(f"{p}: no such file")
+        if q.is_dir():
+            raise LogFormatError(f"{p}: is a folder, expected a log file (.csv or .parquet)")
+    inputs = input_files(config, logs)
+    if oc.out and oc.out_dir:
+        raise OptionError("give either --out (one log) or --out-dir (one or more logs), not both")
+    if not oc.out and not oc.out_dir:
+        raise OptionError("--out FILE (one log) or --out-dir DIR (several logs) is required")
+    if oc.out:
+        if len(logs) > 1:
+            raise OptionError(f"--out names one file but {len(logs)} logs were given; use --out-dir DIR")
+        outs = [oc.out]
+        option = "--out"
+    else:
+        d = Path(oc.out_dir)
+        if d.exists() and not d.is_dir():
+            raise OutputPathError(f"--out-dir {d}: exists and is not a directory")
+        if not d.exists() and not d.parent.is_dir():
+            raise OutputPathError(f"--out-dir {d}: folder {d.parent} does not exist")
+        outs = [str(d / f"{Path(p).stem}.est.{oc.out_format}") for p in logs]
+        seen: dict[str, str] = {}
+        for p, o in zip(logs, outs):
+            if o in seen:
+                raise OptionError(f"--out-dir: logs {seen[o]} and {p} would both write {o}; rename one")
+            seen[o] = p
+        option = "--out-dir"
+        if not d.exists():
+            d.mkdir()
+    written: dict[str, str] = {}
+
+    def claim(path: str, opt: str) -> None:
+        key = str(Path(path).resolve())
+        if key in written:
+            raise OutputPathError(f"{opt} {path}: is also the {written[key]} output")
+        written[key] = opt
+
+    for o in outs:
+        check_output_path(o, inputs=inputs, option=option)
+        check_output_path(o + ".meta.json", suffixes=(), inputs=inputs, option=option)
+        claim(o, option)
+        claim(o + ".meta.json", option)
+    if oc.plot:
+        if len(logs) > 1:
+            raise OptionError("--plot makes one PNG of one log; with several logs use cablepose evaluate --plot")
+        check_output_path(oc.plot, suffixes=(".png",), inputs=inputs, option="--plot")
+        claim(oc.plot, "--plot")
+    check_calibration_out(config, logs)
+    if config.calibration.calib_out:
+        claim(config.calibration.calib_out, "--calib-out")
+    return list(zip(logs, outs))
+
+
+def check_calibration_out(config: Config, logs=()) -> None:
+    """``--calib-out``: only with ``--self-calibrate``, a ``.toml`` that is not an input."""
+    cc = config.calibration
+    if cc.calib_out is None:
+        return
+    if not cc.self_calibrate:
+        raise OptionError("--calib-out: only with --self-calibrate (it writes the calibration solved from the log)")
+    check_output_path(cc.calib_out, suffixes=(".toml",), inputs=input_files(config, logs), option="--calib-out")
+
+
+# ----------------------------------------------------------------------------- the calibration step
+def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress | None = None):
+    """(log, calibration or None): the log with the calibration applied (a new Log; the input
+    is not modified). ``--calibration``: read and applied; ``--self-calibrate``: solved from
+    this log (:func:`self_calibration`), written to ``--calib-out`` when given, and applied."""
+    cc = config.calibration
+    if not cc.calibration and not cc.self_calibrate:
+        return log, None
+    from cablepose.calibration import apply_calibration, read_calibration, write_calibration
+
+    say = progress or (lambda _m: None)
+    if cc.self_calibrate:
+        say("self-calibrating from the log")
+        cal = self_calibration(robot, log, config)
+        if cc.calib_out:
+            write_calibration(cc.calib_out, cal, robot)
+            say(f"wrote {cc.calib_out}")
+    else:
+        cal = read_calibration(cc.calibration, robot)
+        say(f"calibration {cc.calibration} applied")
+    Z = apply_calibration(robot, log.t, log.measurements, cal)
+    return _replace(log, measurements=Z), cal
+
+
+def self_calibration(robot: Robot, log: Log, config: Config):
+    """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
+    the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
+    from cablepose.calibration import calibrate, prior_from_robot_file, read_calibration
+    from cablepose.calibration.params import parse_groups
+
+    cc = config.calibration
+    prior = read_calibration(cc.calibration, robot).as_prior() if cc.calibration else prior_from_robot_file(robot)
+    res = calibrate(robot, log.t, log.measurements, sensors=config.input.sensors,
+                    groups=parse_groups(config.calibration_groups), prior=prior, loss="huber",
+                    rate_halfwidth_s=0.08, max_iterations=30)
+    cal = res.calibration
+    cal.info["log_file"] = str(log.source)
+    cal.info["stop_reason"] = res.stop_reason
+    cal.info["iterations"] = res.iterations
+    return cal
+
+
+# ----------------------------------------------------------------------------- modes
+def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFrame, str]:
+    mode = config.mode
+    term = termination(config, robot)
+    sensors = config.input.sensors
+    if mode in ("dk", "batch"):
+        if mode == "dk":
+            from cablepose.solvers.dk import solve_trajectory
+
+            traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
+                                    progress=bar, t=log.t, **_dk_options(config))
+        else:
+            from cablepose.solvers.batch import solve_batch
+
+            traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
+                               guess_stride=config.batch.guess_stride, t=log.t, **_dk_options(config))
+        traj, note = _honest(robot, traj, term, config)
+        return result_frame(robot, log.t, traj, mode), note
+    if mode == "smooth":
+        from cablepose.smoothing.smoother import smooth_trajectory
+
+        res = smooth_trajectory(robot, log.t, log.measurements, prior=motion_prior(config), sensors=sensors,
+                                init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
+                                loss=config.trust.loss, max_std=_smoother_max_std(config),
+                                motion_loss=config.prior.motion_loss)
+        note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
+        if res.prior is not None and res.prior.model == "wnoa":
+            q = res.prior.q
+            src = "from the data (95% upper confidence bound of the likelihood)" if res.psd is not None else "given"
+            note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
+        return result_frame(robot, log.t, res, mode), note
+    if mode == "window":
+        from cablepose.smoothing.window import run_window
+
+        res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
+                         sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
+                         covariance=not config.trust.no_marginals, loss=config.trust.loss,
+                         max_std=_smoother_max_std(config))
+        return result_frame(robot, log.t, res, mode), res.stop_reason
+    raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it
+
+
+def _honest(robot: Robot, traj, term: Termination, config: Config):
+    """dk, batch: std from the log's variance factors (never below the file's sigmas), the
+    poorly-determined re-check and the ``no_redundancy`` flag; (trajectory, note)."""
+    from cablepose.solvers.honest import honest_std, mark_no_redundancy
+
+    if config.trust.no_std_inflation:
+        return mark_no_redundancy(traj), ""
+    traj, factors = honest_std(robot, traj, term)
+    big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
+    return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
+
+
+# ----------------------------------------------------------------------------- final statuses
+def _flag_sets(frame: pd.DataFrame) -> list[set[str]]:
+    return [set(f.split(";")) if f else set() for f in frame["flags"].fillna("").astype(str)]
+
+
+def finalize(frame: pd.DataFrame) -> pd.DataFrame:
+    """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
+    ``solved`` column right after ``status`` and the ``imprecise`` flag on solved rows whose
+    std exceeds ``max_std`` (status ``poorly_determined``)."""
+    status = frame["status"].astype(str).to_numpy()
+    flags = _flag_sets(frame)
+    ok = np.isin(status, list(_OK_TEXT))
+    poorly = status == Status.POORLY_DETERMINED.value
+    blocked = np.array([bool(f.intersection(NOT_SOLVED_FLAGS)) for f in flags], dtype=bool)
+    pose = np.isfinite(frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)).all(axis=1)
+    imprecise = poorly & ~blocked & pose
+    solved = (ok | imprecise) & pose
+    out = add_flags(frame.drop(columns=["solved"], errors="ignore"), imprecise[:, None], [IMPRECISE])
+    out.insert(int(out.columns.get_loc("status")) + 1, "solved", solved)
+    return out
+
+
+def solved_mask(frame: pd.DataFrame) -> np.ndarray:
+    """(N,) bool: rows with a solution of their own readings (the ``solved`` column; for an
+    older table without it, the rows whose status is a solution)."""
+    if "solved" in frame.columns:
+        return frame["solved"].fillna(False).astype(bool).to_numpy()
+    return frame["status"].astype(str).isin(_OK_TEXT).to_numpy()
+
+
+def has_pose_mask(frame: pd.DataFrame) -> np.ndarray:
+    """(N,) bool: rows that carry a pose (solved, or the smoothers' prior-only and bridged rows)."""
+    return frame["status"].astype(str).isin(_POSE_TEXT).to_numpy() | solved_mask(frame)
+
+
+def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
+    """(exit code, warnings) of a finished table: 3 when no row has a pose ("nothing solved"),
+    else 0 with a warning that gives the counts and what to do when fewer than half the rows
+    are solved or any row is imprecise. ``estimate``, ``evaluate`` and ``export`` use it."""
+    n = len(frame)
+    if n == 0:
+        return 0, []
+    solved = solved_mask(frame)
+    pose = has_pose_mask(frame)
+    counts = ", ".join(f"{s} {c}" for s, c in frame["status"].astype(str).value_counts().items())
+    if not pose.any():
+        return 3, [f"{what}: no row has a pose ({n} rows: {counts})"]
+    warnings = []
+    k = int(solved.sum())
+    if k < 0.5 * n:
+        warnings.append(f"{what}: only {k} of {n} rows solved ({100 * k / n:.1f}%; {int(pose.sum())} with a pose; "
+                        f"{counts}); try more sensors (--sensors sli), --mode smooth, or see the status column")
+    flags = frame["flags"].fillna("").astype(str) if "flags" in frame.columns else pd.Series([""] * n)
+    imp = int(flags.str.contains(IMPRECISE, regex=False).sum())
+    if imp:
+        warnings.append(f"{what}: {imp} of {n} solved rows are imprecise (std beyond --max-std; pose and honest "
+                        "std kept, flag 'imprecise'); with these sensors the pose is not determined to that limit")
+    return 0, warnings
+
+
+# ----------------------------------------------------------------------------- the pipeline
+def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None) -> Estimate:
+    """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
+    and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
+    unless ``config.output.quiet``. The log is not modified."""
+    if len(log) == 0:
+        raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
+    require_sensors(log, robot, config.input.sensors)
+    say = progress or (lambda _m: None)
+    with compile_notice(say):
+        log, cal = calibration_step(robot, log, config, progress=say)
+        t0 = time.perf_counter()
+        frame, note = _solve(robot, log, config, bar=not config.output.quiet)
+        seconds = time.perf_counter() - t0
+    if log.out_of_range is not None and log.out_of_range.any():
+        frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
+    frame = finalize(frame)
+    _, warnings = run_summary(frame, str(log.source))
+    return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
+                    warnings=tuple(warnings))
+
+
+def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
+                  progress: Progress | None = None) -> tuple[Estimate, Log]:
+    """Read, estimate and (``out_path``) write one log with its provenance; (estimate, log).
+    The output paths must have been checked (:func:`check_outputs`)."""
+    from cablepose.io.logs import write_table
+    from cablepose.io.provenance import estimate_provenance
+
+    robot = load_robot(config.input.robot)
+    log = read_input_log(log_path, robot, config)
+    est = run(log, robot, config, progress=progress)
+    if out_path is not None:
+        meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
+                                   elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
+        write_table(est.frame, out_path, metadata=meta)
+    if plot:
+        from cablepose.plots import plot_estimate
+
+        plot_estimate(est.frame, plot, truth=log.ground_truth,
+                      title=f"{Path(log_path).name}: {config.mode}, {config.input.sensors}")
+    return est, log
