@@ -8,7 +8,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import cablepose.cli.estimate as est_cli
 from cablepose.cli import main
 from cablepose.io.atomic import atomic_path
 from cablepose.io.logs import read_log, write_table
@@ -136,7 +135,7 @@ def test_bad_options_refused_before_work(sim_csv, tmp_path, monkeypatch, capsys,
     def boom(*a, **k):
         raise AssertionError("work started")
 
-    monkeypatch.setattr(est_cli, "estimate_one", boom)
+    monkeypatch.setattr("cablepose.pipeline.estimate_file", boom)
     monkeypatch.setattr("cablepose.io.logs.read_log", boom)
     out = tmp_path / "e.csv"
     assert main(["estimate", str(sim_csv), "--quiet", "--out", str(out), *argv]) == 2
@@ -184,7 +183,7 @@ def test_nothing_solved_exits_3_and_few_solved_warns(sim_csv, tmp_path, capsys):
     out = tmp_path / "e.csv"
     assert main(["estimate", str(p), "--quiet", "--sensors", "l", "--out", str(out)]) == 3
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no row solved" in err[0] and "too_few_measurements 120" in err[0]
+    assert len(err) == 1 and "no row has a pose" in err[0] and "too_few_measurements 120" in err[0]
     assert len(pd.read_csv(out)) == 120  # the table is still written: it says why
     df = pd.read_csv(sim_csv)
     df.loc[:79, ["l1", "l2", "l3", "l4"]] = np.nan  # 80 of 120 rows without lengths
@@ -202,7 +201,7 @@ def test_internal_errors_and_interrupts(sim_csv, tmp_path, monkeypatch, capsys):
         raise RuntimeError("\nIndeterminate linear system detected while working near variable 8 (Symbol: x8).\n\n"
                            "Thrown when a linear system is ill-posed.")
 
-    monkeypatch.setattr(est_cli, "run_estimate", indeterminate)
+    monkeypatch.setattr("cablepose.pipeline._solve", indeterminate)
     out = tmp_path / "e.csv"
     assert main(["estimate", str(sim_csv), "--quiet", "--mode", "smooth", "--out", str(out)]) == 4
     err = capsys.readouterr().err.strip().splitlines()
@@ -213,7 +212,7 @@ def test_internal_errors_and_interrupts(sim_csv, tmp_path, monkeypatch, capsys):
     def interrupt(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(est_cli, "run_estimate", interrupt)
+    monkeypatch.setattr("cablepose.pipeline._solve", interrupt)
     assert main(["estimate", str(sim_csv), "--quiet", "--out", str(out)]) == 130
     assert capsys.readouterr().err.strip() == "cablepose: interrupted"
     assert not out.exists()

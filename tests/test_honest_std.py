@@ -138,7 +138,7 @@ def test_poorly_determined_rows_still_warm_start_dk_and_batch_guesses(robot):
     np.testing.assert_allclose(ga, gb, atol=1e-12)
 
 
-def test_cli_sl_rows_are_poorly_determined_unless_the_limits_are_widened(tmp_path, capsys):
+def test_cli_sl_rows_are_solved_and_imprecise_unless_the_limits_are_widened(tmp_path, capsys):
     import pandas as pd
 
     from cablepose.cli import main
@@ -148,9 +148,13 @@ def test_cli_sl_rows_are_poorly_determined_unless_the_limits_are_widened(tmp_pat
                  "--out", str(log)]) == 0
     strict, wide = tmp_path / "strict.parquet", tmp_path / "wide.parquet"
     rc = main(["estimate", str(log), "--mode", "batch", "--sensors", "sl", "--out", str(strict), "--quiet"])
-    assert rc != 0 and "no row solved" in capsys.readouterr().err  # the output is still written
-    st = pd.read_parquet(strict)["status"]
-    assert (st == "poorly_determined").mean() > 0.9
+    cap = capsys.readouterr()
+    # a converged, plausible pose with a large honest std is a solution: exit 0, a warning that says so
+    assert rc == 0 and "imprecise" in cap.err and "errors vs ground truth over" in cap.out
+    est = pd.read_parquet(strict)
+    assert (est["status"] == "poorly_determined").mean() > 0.9
+    imprecise = est["flags"].str.contains("imprecise")
+    assert (est["solved"] & imprecise).mean() > 0.9 and not (imprecise & ~est["solved"]).any()
     assert main(["estimate", str(log), "--mode", "batch", "--sensors", "sl", "--out", str(wide), "--quiet",
                  "--max-std", "5", "15", "--no-std-inflation"]) == 0
     assert (pd.read_parquet(wide)["status"] == "poorly_determined").mean() < 0.1

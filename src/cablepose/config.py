@@ -359,7 +359,8 @@ class Config:
                      base: "Config | None" = None, allowed: tuple[str, ...] | None = None,
                      source: str | None = None, labels: Mapping[str, str] | None = None) -> "Config":
         """A configuration from flat option names (``k_sigma`` or ``k-sigma``) over ``base``
-        (default: the defaults). ``where`` prefixes the messages (``"estimate()"``); an unknown
+        (default: the defaults). ``where`` prefixes the messages (``"estimate()"``; ``""``: the
+        command line's flag names, ``--k-sigma``); an unknown
         name raises :class:`UnknownOptionError` with a "did you mean"."""
         base = cls() if base is None else base
         valid = OPTION_SECTION if allowed is None else {k: OPTION_SECTION[k] for k in allowed}
@@ -368,9 +369,10 @@ class Config:
         for key, value in values.items():
             name = str(key).replace("-", "_")
             if name not in valid:
-                raise UnknownOptionError(f"{where}: unknown option {key!r}{did_you_mean(name, valid)}; valid: "
+                raise UnknownOptionError(f"{where or 'estimate'}: unknown option {key!r}{did_you_mean(name, valid)}; valid: "
                                          f"{', '.join(sorted(valid))}")
-            label = f"{where}: {labels.get(key, key) if labels else key}"
+            shown = labels.get(key, key) if labels else key
+            label = f"{where}: {shown}" if where else f"--{str(shown).replace('_', '-')}"
             sec = valid[name]
             if not sec:
                 mode = _check_mode(value, label, error)

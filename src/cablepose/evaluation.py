@@ -179,6 +179,8 @@ def evaluate_frame(frame, truth, rpe_deltas=((1.0, "s"),), time_offset: bool = F
     elif truth.shape[0] != est.shape[0]:
         raise ValueError(f"the truth has {truth.shape[0]} rows, the estimate {est.shape[0]}")
     solved = np.isin(status, [s.value for s in SUCCESS])
+    if "solved" in frame.columns:  # the pipeline's final verdict (includes imprecise solutions)
+        solved = frame["solved"].fillna(False).astype(bool).to_numpy()
     posed = np.isin(status, [s.value for s in WITH_POSE])
     fin_t = np.isfinite(truth).all(axis=1)
     use = solved & fin_t & np.isfinite(est).all(axis=1)

@@ -37,7 +37,7 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser |
     values = {k: v for k, v in vars(args).items() if k in OPTION_SECTION}
     cfg_path = getattr(args, "config", None)
     if not cfg_path:
-        return Config.from_mapping(values)
+        return Config.from_mapping(values, where="")
     base = Config.from_toml(cfg_path)
     argv = getattr(args, "_argv", None)
     parser = parser or (_PARSER[0] if _PARSER else None)
@@ -45,7 +45,7 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser |
         return base
     given = parser.parse_args(argv, namespace=argparse.Namespace(**{d: _UNSET for d in OPTION_SECTION}))
     explicit = {k: v for k, v in vars(given).items() if k in OPTION_SECTION and v is not _UNSET}
-    return Config.from_mapping(explicit, base=base)
+    return Config.from_mapping(explicit, base=base, where="")
 
 
 def _say(quiet: bool):

@@ -133,13 +133,26 @@ def _print_report(r: dict, out=None) -> None:
 def cmd_evaluate(args) -> int:
     from cablepose.io.atomic import check_output_path
 
+    from cablepose.io.provenance import meta_path, read_provenance
+
     rpes = [_rpe_spec(s) for s in (args.rpe or ["1s"])]
+    # never over an input: the estimate, its provenance sidecar, the truth log (and its sidecar),
+    # the robot and log-format files; checked before any work
+    source = (read_provenance(args.estimate).get("log") or {}).get("path")  # the estimate's own log
+    inputs = [args.estimate, meta_path(args.estimate), args.robot, args.log_format, source,
+              source and meta_path(source)]
+    if args.truth:
+        inputs += [args.truth, meta_path(args.truth)]
     if args.plot:
-        check_output_path(args.plot, suffixes=(".png",), inputs=[args.estimate], option="--plot")
+        check_output_path(args.plot, suffixes=(".png",), inputs=inputs, option="--plot")
     if args.json_out:
-        check_output_path(args.json_out, suffixes=(".json",), inputs=[args.estimate], option="--json-out")
+        check_output_path(args.json_out, suffixes=(".json",), inputs=inputs + [args.plot], option="--json-out")
     frame, truth, t_truth, src = load_estimate_and_truth(args.estimate, args.truth, args.robot, args.log_format,
                                                          args.units)
+    if args.json_out:  # the truth log named by the provenance is an input too
+        check_output_path(args.json_out, suffixes=(".json",), inputs=[src, meta_path(src)], option="--json-out")
+    if args.plot:
+        check_output_path(args.plot, suffixes=(".png",), inputs=[src, meta_path(src)], option="--plot")
     from cablepose.evaluation import evaluate_frame
 
     ev = evaluate_frame(frame, truth, rpes, time_offset=args.time_offset, max_offset_s=args.max_offset,
@@ -162,7 +175,23 @@ def cmd_evaluate(args) -> int:
         plot_evaluation(frame, ev, args.plot, title=f"evaluation of {Path(args.estimate).name} against {Path(src).name}")
         if not args.json:
             print(f"wrote {args.plot}")
-    return 0
+    return exit_code(frame, str(args.estimate))
+
+
+def exit_code(frame, what: str) -> int:
+    """The rule ``estimate``, ``evaluate`` and ``export`` share (:func:`cablepose.pipeline.run_summary`):
+    :class:`NothingSolved` (exit 3) when no row has a pose, else warnings on stderr and 0."""
+    import sys
+
+    from cablepose.errors import NothingSolved
+    from cablepose.pipeline import run_summary
+
+    code, warnings = run_summary(frame, what)
+    if code == 3:
+        raise NothingSolved(warnings[0])
+    for w in warnings:
+        print(f"cablepose: warning: {w}", file=sys.stderr)
+    return code
 
 
 def add_parser(sub) -> None:

@@ -7,6 +7,7 @@ so that evo's KITTI mode (no stamps) compares the right poses.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from cablepose.cli.common import ConfigError
@@ -22,10 +23,15 @@ def cmd_export(args) -> int:
     from cablepose.io.export import write_trajectory
     from cablepose.io.logs import read_table
 
+    from cablepose.io.provenance import meta_path, read_provenance
+
     sfx = _SUFFIXES[args.format]
-    check_output_path(args.out, suffixes=sfx, inputs=[args.file, args.truth], option="--out")
+    source = (read_provenance(args.file).get("log") or {}).get("path")  # an estimate's own log: never written
+    inputs = [args.file, meta_path(args.file), args.truth, args.truth and meta_path(args.truth), args.robot,
+              args.log_format, source, source and meta_path(source)]
+    check_output_path(args.out, suffixes=sfx, inputs=inputs, option="--out")
     if args.truth_out:
-        check_output_path(args.truth_out, suffixes=sfx, inputs=[args.file, args.truth, args.out], option="--truth-out")
+        check_output_path(args.truth_out, suffixes=sfx, inputs=inputs + [args.out], option="--truth-out")
         if Path(args.truth_out).resolve() == Path(args.out).resolve():
             raise ConfigError("--truth-out and --out are the same file")
     head = read_table(args.file)
@@ -43,14 +49,12 @@ def cmd_export(args) -> int:
         print(f"wrote {args.out}: {n} poses of the ground truth of {args.file} "
               f"({len(log) - n} rows without truth left out)")
         return 0
-    from cablepose.cli.common import solved_mask
-    from cablepose.solvers.termination import WITH_POSE
+    from cablepose.pipeline import has_pose_mask, solved_mask
 
     frame, truth, _, src = load_estimate_and_truth(args.file, args.truth, args.robot, args.log_format, args.units,
                                                    need_truth=bool(args.truth_out))
     X = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
-    rows = solved_mask(frame) if args.rows == "solved" else frame["status"].astype(str).isin(
-        [s.value for s in WITH_POSE]).to_numpy()
+    rows = solved_mask(frame) if args.rows == "solved" else has_pose_mask(frame)
     keep = rows & np.isfinite(X).all(axis=1)
     if args.truth_out:
         keep &= np.isfinite(truth).all(axis=1)
@@ -63,11 +67,12 @@ def cmd_export(args) -> int:
         T = np.where(keep[:, None], truth, np.nan)
         m = write_trajectory(args.truth_out, t, T, args.format)
         print(f"wrote {args.truth_out}: {m} poses of the truth of {src} on the same rows")
-    if n == 0:
-        from cablepose.cli.common import NothingSolved
+    from cablepose.cli.evaluate import exit_code
 
-        raise NothingSolved(f"{args.file}: no row to export")
-    return 0
+    if n == 0 and has_pose_mask(frame).any():
+        print(f"cablepose: warning: {args.file}: no {args.rows} row to export; --rows with-pose exports the rows "
+              "with a pose", file=sys.stderr)
+    return exit_code(frame, str(args.file))
 
 
 def add_parser(sub) -> None:

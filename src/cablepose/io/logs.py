@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cablepose.io.provenance import parse_provenance
 from cablepose.models.robot import Robot
 
 __all__ = [
@@ -245,16 +246,15 @@ def _read_metadata(path: Path) -> dict:
 
             md = pq.read_schema(path).metadata or {}
             if b"cablepose" in md:
-                return json.loads(md[b"cablepose"])
+                return parse_provenance(md[b"cablepose"], f"{path} (Parquet metadata 'cablepose')")
+        except LogFormatError:
+            raise
         except Exception:
             return {}
         return {}
     mp = _meta_path(path)
     if mp.exists():
-        try:
-            return json.loads(mp.read_text())
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(f"{mp}: metadata is not valid JSON: {exc}") from None
+        return parse_provenance(mp.read_bytes(), mp)
     return {}
 
 
