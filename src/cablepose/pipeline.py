@@ -348,24 +348,25 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
 
 
 # ----------------------------------------------------------------------------- final statuses
-def _flag_sets(frame: pd.DataFrame) -> list[set[str]]:
-    return [set(f.split(";")) if f else set() for f in frame["flags"].fillna("").astype(str)]
-
-
 def finalize(frame: pd.DataFrame) -> pd.DataFrame:
     """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
     ``solved`` column right after ``status`` and the ``imprecise`` flag on solved rows whose
     std exceeds ``max_std`` (status ``poorly_determined``)."""
     status = frame["status"].astype(str).to_numpy()
-    flags = _flag_sets(frame)
-    ok = np.isin(status, list(_OK_TEXT))
-    poorly = status == Status.POORLY_DETERMINED.value
-    blocked = np.array([bool(f.intersection(NOT_SOLVED_FLAGS)) for f in flags], dtype=bool)
     pose = np.isfinite(frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)).all(axis=1)
-    imprecise = poorly & ~blocked & pose
-    solved = (ok | imprecise) & pose
-    out = add_flags(frame.drop(columns=["solved"], errors="ignore"), imprecise[:, None], [IMPRECISE])
-    out.insert(int(out.columns.get_loc("status")) + 1, "solved", solved)
+    ok = np.isin(status, list(_OK_TEXT)) & pose
+    imprecise = (status == Status.POORLY_DETERMINED.value) & pose
+    rows = np.flatnonzero(imprecise)
+    if rows.size:
+        flags = frame["flags"].to_numpy(dtype=object)
+        blocked = set(NOT_SOLVED_FLAGS)
+        for i in rows:
+            f = flags[i]
+            if isinstance(f, str) and f and not blocked.isdisjoint(f.split(";")):
+                imprecise[i] = False
+    out = frame.drop(columns=["solved"]) if "solved" in frame.columns else frame
+    out = add_flags(out, imprecise[:, None], [IMPRECISE])  # a copy
+    out.insert(int(out.columns.get_loc("status")) + 1, "solved", ok | imprecise)
     return out
 
 

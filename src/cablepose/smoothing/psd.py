@@ -618,7 +618,6 @@ def _upper_bound(win: _Windows, groups, block: np.ndarray, nb: int, logq: np.nda
     """Per (group, block): the largest log q whose -2 log L exceeds that at ``logq`` (the maximum
     likelihood, (G, nb)) by at most ``delta`` (the profile-likelihood upper confidence bound),
     by vectorized bisection on [logq, log_hi]. The evidence of a group depends on its own q only."""
-    G = len(groups)
     axis_group = np.empty(win.C, dtype=int)
     for g, axes in enumerate(groups):
         axis_group[list(axes)] = g
