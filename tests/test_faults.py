@@ -33,13 +33,20 @@ def log(robot):
     return sim.t, sim.measurements, sim.truth
 
 
+def _detect(robot, t, Z, **kw):
+    """The detectors on batch DK poses of the rows without range faults (as batch DK runs them)."""
+    Zr = np.where(range_mask(robot, Z), np.nan, Z)
+    X = solve_batch(robot, Zr, set_b(robot, 3.0), covariance=False, faults=None, loss="none").xyz_rpy
+    return detect_channel_faults(robot, t, Z, xyz_rpy=X, **kw)
+
+
 def _pos_err(X, G):
     return np.linalg.norm(X[:, :3] - G[:, :3], axis=1)
 
 
 def test_clean_log_has_no_faults(robot, log):
     t, Z, _ = log
-    rep = detect_channel_faults(robot, t, Z)
+    rep = _detect(robot, t, Z)
     assert not rep.mask.any() and all(f == "" for f in rep.flags)
 
 
@@ -58,13 +65,15 @@ def test_length_ranges_cover_the_workspace_and_reject_zero(robot, log):
 def test_dead_and_stuck_encoders_are_flagged_and_dropped(robot, log):
     t, Z, G = log
     dead = inject.dead(robot, t, Z, "l1", 300, 400)
-    stuck = inject.stuck(robot, t, dead.measurements, "sigma3", 900, 300)
-    rep = detect_channel_faults(robot, t, stuck.measurements)
-    l1, s3 = robot.channel_names.index("l1"), robot.channel_names.index("sigma3")
+    # l3 moves 16 mm (16 std) over the 3 s it is stuck: frozen; a swivel that would move 2 std
+    # in that time is not distinguishable from noise (the gate handles its readings)
+    stuck = inject.stuck(robot, t, dead.measurements, "l3", 900, 300)
+    rep = _detect(robot, t, stuck.measurements)
+    l1, s3 = robot.channel_names.index("l1"), robot.channel_names.index("l3")
     assert rep.range[dead.rows, l1].all() and rep.mask[dead.rows, l1].mean() >= 0.95
     assert rep.frozen[stuck.rows, s3].mean() >= 0.95
     assert rep.mask.sum() <= rep.mask[dead.rows, l1].sum() + rep.mask[stuck.rows, s3].sum() + 5
-    assert "range:l1" in rep.flags[350] and "frozen:sigma3" in rep.flags[1000]
+    assert "range:l1" in rep.flags[350] and "frozen:l3" in rep.flags[1000]
     term = set_b(robot, 3.0)
     for traj in (solve_batch(robot, stuck.measurements, term, t=t),
                  solve_trajectory(robot, stuck.measurements[250:1250], term, G[250], t=t[250:1250])):
@@ -74,18 +83,79 @@ def test_dead_and_stuck_encoders_are_flagged_and_dropped(robot, log):
         assert ok.mean() > 0.99
         assert _pos_err(traj.xyz_rpy[ok], G[rows[ok]]).max() < 0.02
         assert "l1" in traj.message[350 - off] and "range:l1" in traj.flags[350 - off]
-        assert "frozen:sigma3" in traj.flags[1000 - off]
+        assert "frozen:l3" in traj.flags[1000 - off]
 
 
-def test_platform_at_rest_is_not_frozen(robot):
-    Z = np.tile(np.linspace(1.0, 2.0, 11), (50, 1))
-    assert not frozen_mask(robot, Z).any()
+def test_platform_at_rest_is_not_frozen(robot, log):
+    t, Z, G = log
+    Zr = np.tile(Z[0], (50, 1))  # every reading constant: the poses agree, nothing moved
+    X = np.tile(G[0], (50, 1))
+    assert not frozen_mask(robot, t[:50], Zr, X).any()
+
+
+def test_a_stuck_channel_is_frozen_at_any_rate(robot):
+    """The same stuck swivel on the same motion, logged at 20, 100 and 1000 Hz: its run is
+    frozen at every rate (the rule counts motion, not rows); the other channels are not."""
+    from dataclasses import replace
+
+    for rate in (20.0, 100.0, 1000.0):
+        n = int(20 * rate)
+        tr = paper_trajectory(rate_hz=rate)
+        tr = replace(tr, t=tr.t[:n], controlled=tr.controlled[:n])
+        sim = simulate(robot, tr, load_errors(robot, shipped_errors("table3_gaussian")), seed=3)
+        f = inject.stuck(robot, sim.t, sim.measurements, "l2", n // 4, n // 2)
+        rep = _detect(robot, sim.t, f.measurements)
+        c = robot.channel_names.index("l2")
+        assert rep.frozen[f.rows, c].mean() >= 0.95, rate
+        assert not np.delete(rep.frozen, c, axis=1).any(), rate
+
+
+def test_locked_winches_and_18_bit_swivels_are_healthy(robot):
+    """A free swing with locked winches (lengths constant but for cable stretch, 10 um steps)
+    and 18-bit swivels that hold one count at every turning point, at 1 kHz with a 100 Hz AHRS:
+    no reading is frozen (the old row-count rule flagged several % of these rows)."""
+    from cablepose.sim.dynamics import simulate_swing
+    from cablepose.sim.errors import errors_from_dict
+    from cablepose.sim.streams import Stream, StreamConfig
+
+    errors = errors_from_dict(robot, {"errors": [
+        {"kind": "gaussian", "channels": "attitude"},
+        {"kind": "quantization", "channels": "swivels", "step_deg": 360.0 / 2**18},
+        {"kind": "quantization", "channels": "lengths", "step_m": 1e-5}]})
+    sim = simulate_swing(robot, 8.0, 1000.0, errors, seed=5, streams=StreamConfig(attitude=Stream(rate_hz=100.0)))
+    Z = sim.measurements
+    held = (np.diff(Z[:, 4:8], axis=0) == 0).mean()
+    assert held > 0.05  # the swivels do hold counts
+    rep = _detect(robot, sim.t, Z)
+    assert not rep.frozen.any()
+    # a stuck swivel in the same swing, at 5.5-7.5 s where sigma1 swings by 12-18 of its std: frozen
+    f = inject.stuck(robot, sim.t, Z, "sigma1", 5500, 2000)
+    rep = _detect(robot, sim.t, f.measurements)
+    assert rep.frozen[f.rows, 4].mean() >= 0.95 and not np.delete(rep.frozen, 4, axis=1).any()
+
+
+@pytest.mark.parametrize("rate", [10.0, 100.0, 1000.0])
+def test_slip_mask_at_every_length_around_two_windows(robot, rate):
+    """slip_mask on logs of 2w - 1, 2w and 2w + 1 rows (w the window in rows): no crash, no slip."""
+    from cablepose.solvers.faults import _window_rows
+
+    t = np.arange(3000) / rate
+    w = _window_rows(t, FaultSettings().slip_window_s, FaultSettings().slip_min_window)
+    sim_t = np.arange(2 * w + 1) / rate
+    X = np.tile([0.0, 0.0, 0.5, 0.0, 0.0, 0.0], (2 * w + 1, 1))
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+
+    Z = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3]).h
+    for n in (2 * w - 1, 2 * w, 2 * w + 1):
+        m = slip_mask(robot, sim_t[:n], Z[:n], X[:n])
+        assert m.shape == (n, robot.n_channels) and not m.any()
 
 
 def test_slip_is_flagged_within_one_second(robot, log):
     t, Z, G = log
     f = inject.slip(robot, t, Z, "l3", 700, 0.02)
-    rep = detect_channel_faults(robot, t, f.measurements)
+    rep = _detect(robot, t, f.measurements)
     l3 = robot.channel_names.index("l3")
     first = np.flatnonzero(rep.slip[:, l3])
     assert first.size and 700 <= first[0] <= 700 + 100  # within 1 s at 100 Hz
@@ -174,22 +244,6 @@ def faulty_realistic(robot):
     return t, Z
 
 
-@pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning")  # the reference's nanmax of all-NaN runs
-def test_vectorized_frozen_mask_equals_the_run_by_run_reference(robot, faulty_realistic):
-    from cablepose.solvers.faults import _frozen_mask_reference
-
-    t, Z = faulty_realistic
-    Z = Z.copy()
-    Z[700:720, 9] = Z[699, 9]  # a frozen pitch whose 50 rows before hold a NaN
-    Z[690, 9] = np.nan
-    ref = _frozen_mask_reference(robot, Z)
-    got = frozen_mask(robot, Z)
-    assert ref[220:350, 0].all() and ref[520:600, 1].all()  # the injected stuck and dead runs are in it
-    np.testing.assert_array_equal(got, ref)
-    for settings in (FaultSettings(frozen_min_run=3), FaultSettings(frozen_move_sigma=0.5)):
-        np.testing.assert_array_equal(frozen_mask(robot, Z, settings), _frozen_mask_reference(robot, Z, settings))
-
-
 def test_compiled_residual_projection_equals_numpy_on_faulty_rows(robot, faulty_realistic):
     pytest.importorskip("numba")
     from cablepose.solvers.faults import _residual_projection
@@ -213,11 +267,13 @@ def test_flag_strings_equal_a_row_by_row_join(robot, faulty_realistic):
     from cablepose.solvers.faults import flag_strings
 
     t, Z = faulty_realistic
-    rep = detect_channel_faults(robot, t, Z)
+    rep = _detect(robot, t, Z)
     slip = rep.slip.copy()
     slip[1000:, 2] = True  # a slip of l3 to the end, overlapping a range and a frozen row
     slip[[510, 250], 3] = True
-    masks = {"range": rep.range, "frozen": rep.frozen, "slip": slip}
+    frozen = rep.frozen.copy()
+    frozen[200:350, 0] = True  # the stuck l1 (it moves 4 std while stuck: too little to be called frozen)
+    masks = {"range": rep.range, "frozen": frozen, "slip": slip}
     names = robot.channel_names
     expected = ["" if not any(mk[i].any() for mk in masks.values()) else
                 ";".join(f"{k}:{names[j]}" for k, mk in masks.items() for j in np.flatnonzero(mk[i]))

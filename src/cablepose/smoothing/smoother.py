@@ -167,8 +167,7 @@ def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict]:
     (range, frozen, slip) given least-squares poses of the rows, and the per-kind masks."""
     from cablepose.solvers.faults import detect_channel_faults
 
-    X = np.where(np.isfinite(xyz_rpy), xyz_rpy, 0.0)
-    rep = detect_channel_faults(robot, t, Zs, xyz_rpy=X)
+    rep = detect_channel_faults(robot, t, Zs, xyz_rpy=np.asarray(xyz_rpy, dtype=float))  # NaN rows: unsolved
     fin = np.isfinite(Zs)
     return rep.mask & fin, {"range": rep.range & fin, "frozen": rep.frozen & fin, "slip": rep.slip & fin}
 

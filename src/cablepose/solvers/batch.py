@@ -23,7 +23,7 @@ from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import status_mask
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
@@ -205,8 +205,8 @@ def solve_batch(
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
-        rng, frz = range_mask(robot, Z), frozen_mask(robot, Z, faults)  # computed once, shared with the report
-        Zp = np.where(rng | frz, np.nan, Z)
+        rng = range_mask(robot, Z)  # computed once, shared with the report
+        Zp = np.where(rng, np.nan, Z)
         if initial is None:
             initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
         X0 = np.asarray(initial, dtype=float)
@@ -214,10 +214,10 @@ def solve_batch(
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
                             plausibility=plausibility, loss=ls, faults=None, kernel=kernel)
         proj = _projection_from_diagnostics(robot, Zp, first)  # no second model evaluation
-        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, masks=(rng, frz),
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, range_bad=rng,
                                        projection=proj)
         Z = report.apply(Z)
-        redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
+        redo = np.flatnonzero((report.mask & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
         out = first
         if redo.size:
             start = first.xyz_rpy[redo]

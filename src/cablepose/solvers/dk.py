@@ -33,13 +33,14 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, range_mask
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
     Status,
     Termination,
+    set_b,
     stop_code,
 )
 from cablepose.solvers.uncertainty import condition_number, whitened_covariance
@@ -465,6 +466,7 @@ def solve_trajectory(
     faults: FaultSettings | None = FaultSettings(),
     t=None,
     engine: str | None = None,
+    fault_poses: np.ndarray | None = None,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -492,7 +494,9 @@ def solve_trajectory(
     residual beyond ``faults.gate`` is dropped and the sample re-solved, while more than 6
     residuals remain and the result stays a solution. Affected rows name the dropped channels in
     ``message`` and carry flags ``range:<ch>``, ``frozen:<ch>``, ``slip:<ch>``, ``dropped:<ch>``
-    (``suspect:<ch>`` where dropping it left no solution, so the row keeps it).
+    (``suspect:<ch>`` where dropping it left no solution, so the row keeps it). The detectors
+    need least-squares poses of the rows: ``fault_poses`` (N, 6) when the caller has them (e.g.
+    batch DK), else a plain DK pass (B, 3 sigma, no loss) over the rows without range faults.
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
     is importable).
@@ -504,7 +508,11 @@ def solve_trajectory(
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
-        report = detect_channel_faults(robot, tt, Z, settings=faults)
+        if fault_poses is None:  # least-squares poses for the detectors (they do not solve)
+            Zr = np.where(range_mask(robot, Z) | np.isinf(Z), np.nan, Z)
+            fault_poses = solve_trajectory(robot, Zr, set_b(robot, 3.0), initial, covariance=False, loss="none",
+                                           plausibility=plausibility, faults=None, engine=engine).xyz_rpy
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=fault_poses)
         Z = report.apply(Z)
     gate = None if faults is None else faults.gate
     cache = PoseModelCache(robot)

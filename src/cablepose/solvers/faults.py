@@ -7,19 +7,22 @@ Detectors, each giving a mask (N, m) of bad readings in the robot's channel orde
   above the longest cable the workspace box allows (farthest box corner + attachment radius +
   the half wrap pi r). Angles are not range-checked here (any value in (-pi, pi] is possible; unit
   mistakes are the log reader's job).
-- **frozen** (:func:`frozen_mask`): a run of >= ``frozen_min_run`` identical consecutive readings
-  of one channel while another channel of the same sensor moved by more than
-  ``frozen_move_sigma`` of its standard deviation during the run, or changed its reading on at
-  least half of the run's rows, and the channel itself changed on at least half of the 50 rows
-  before the run (live readings carry noise; a stuck or dead encoder does not; a quantized sensor
-  on a platform at rest, or a channel constant from the start, is not flagged).
+- **frozen** (:func:`frozen_mask`): a run of identical readings of one channel (at least
+  ``frozen_min_readings`` finite ones, whatever the rate) while the motion that the other
+  sensors show, through the estimated poses of the rows, should have moved it by more than
+  ``frozen_move_sigma`` times the larger of its quantization step and its std (plus
+  ``frozen_noise_sigma`` times the noise of that prediction). A locked winch (constant lengths
+  the poses agree with), an encoder holding one count at a turning point, pulley stiction below
+  the breakaway angle, or a channel constant from the start on a platform at rest are healthy.
 - **slip** (:func:`slip_mask`): a lasting step in the least-squares residuals of the log's
   rows in the direction one cable length's offset would cause (a parity-space likelihood-ratio
   test; residuals do not follow the motion, so fast motion and stops are no steps). A cable
   slipping on its drum keeps its offset, so from the step on the channel is flagged to the end
   of the log or until a step back.
 
-:func:`detect_channel_faults` runs them all and returns a :class:`FaultReport`; bad readings
+:func:`detect_channel_faults` runs them all on given poses (the detectors never solve: their
+caller gives least-squares solutions of the rows, e.g. batch DK with the range faults removed)
+and returns a :class:`FaultReport`; bad readings
 are to be treated as missing (:meth:`FaultReport.apply`). After each solve, DK and batch DK
 apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / sigma_i|: the
 worst channel beyond it is dropped and the sample re-solved, while more than 6 residuals remain
@@ -33,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 
 __all__ = [
@@ -42,6 +46,7 @@ __all__ = [
     "length_ranges",
     "range_mask",
     "frozen_mask",
+    "quantization_step",
     "slip_mask",
     "flag_strings",
     "gate_order",
@@ -56,8 +61,9 @@ MIN_LENGTH_M = 0.01
 class FaultSettings:
     """Thresholds of the detectors (whitened units are multiples of the channel's std)."""
 
-    frozen_min_run: int = 10  # rows of identical readings
-    frozen_move_sigma: float = 10.0  # the other channels of the sensor moved more than this (in their std)
+    frozen_min_readings: int = 3  # finite identical readings in a run at least (a count, not a duration)
+    frozen_move_sigma: float = 5.0  # the others' prediction moved more than this x max(step, std) ...
+    frozen_noise_sigma: float = 3.0  # ... plus this x that prediction's own std
     slip_window_s: float = 0.5  # window on each side of a candidate step
     slip_sigma: float = 8.0  # standardized residual step of one length (see slip_mask)
     slip_share: float = 0.8  # that length explains at least this share of the step's energy
@@ -114,95 +120,117 @@ def range_mask(robot: Robot, Z: np.ndarray) -> np.ndarray:
 
 
 def _runs(x: np.ndarray):
-    """Start and stop (half-open) of runs of identical finite consecutive values in x (N,)."""
-    N = x.size
-    if N == 0:
+    """Start and stop (half-open) of runs of identical consecutive values in x (N,), NaN rows
+    skipped: indices into x. A run holds its value on every finite row in [start, stop)."""
+    x = np.asarray(x, dtype=float)
+    idx = np.flatnonzero(np.isfinite(x))
+    if not idx.size:
         return np.zeros(0, int), np.zeros(0, int)
-    same = np.zeros(N, dtype=bool)
-    same[1:] = (x[1:] == x[:-1]) & np.isfinite(x[1:])
-    start = np.flatnonzero(~same)
-    stop = np.r_[start[1:], N]
-    return start, stop
+    v = x[idx]
+    same = np.r_[False, v[1:] == v[:-1]]
+    first = np.flatnonzero(~same)
+    last = np.r_[first[1:], v.size] - 1
+    return idx[first], idx[last] + 1
 
 
-def frozen_mask(robot: Robot, Z: np.ndarray, settings: FaultSettings = FaultSettings()) -> np.ndarray:
-    """(N, m) readings inside a frozen run while the sensor's other channels moved."""
-    Z = np.asarray(Z, dtype=float)
+def quantization_step(x: np.ndarray) -> float:
+    """The smallest nonzero change between consecutive finite readings of a channel (its
+    quantization step when the readings are quantized; 0 when they never change)."""
+    x = np.asarray(x, dtype=float)
+    v = x[np.isfinite(x)]
+    d = np.abs(np.diff(v))
+    d = d[d > 0]
+    return float(d.min()) if d.size else 0.0
+
+
+def _loo_deviation(robot: Robot, projection) -> tuple[np.ndarray, np.ndarray]:
+    """Per reading, the held reading minus what the other channels of its row predict
+    (z_c - h_c without c = sigma_c rw_c / Q_cc, the deleted residual of linear least squares)
+    and that prediction's std sigma_c sqrt(1 / Q_cc - 1); NaN where unused."""
+    rw, q = projection
+    std = robot.channel_std
+    with np.errstate(invalid="ignore", divide="ignore"):
+        good = np.isfinite(rw) & (q > 1e-3)
+        dev = np.where(good, std * rw / np.where(good, q, 1.0), np.nan)
+        noise = np.where(good, std * np.sqrt(np.maximum(1.0 / np.where(good, q, 1.0) - 1.0, 0.0)), np.nan)
+    return dev, noise
+
+
+def _frozen_runs(robot: Robot, Z: np.ndarray, projection, settings: FaultSettings):
+    """Frozen runs (channel, start, stop, score) of :func:`frozen_mask`; score > 1 = frozen
+    (the predicted motion over its threshold)."""
+    N, m = Z.shape
+    dev, noise = _loo_deviation(robot, projection)
+    std = robot.channel_std
+    found = []
+    for c in range(m):
+        col = Z[:, c]
+        start, stop = _runs(col)
+        fin = np.r_[0, np.cumsum(np.isfinite(col))]
+        long = (fin[stop] - fin[start]) >= settings.frozen_min_readings
+        if not long.any():
+            continue
+        unit = settings.frozen_move_sigma * max(quantization_step(col), float(std[c]))
+        for s, e in zip(start[long], stop[long]):
+            d = dev[s:e, c]
+            ok = np.isfinite(d)
+            if ok.sum() < settings.frozen_min_readings:
+                continue
+            d = d[ok]
+            lo, hi = np.quantile(d, [0.1, 0.9])
+            if hi - lo <= unit:
+                continue
+            # the prediction's noise: white from row to row, so its scatter shows in the
+            # differences of consecutive rows (the motion is smooth); the model's where few rows
+            scatter = (1.4826 / np.sqrt(2.0)) * float(np.median(np.abs(np.diff(d)))) if d.size >= 30 else \
+                float(np.median(noise[s:e, c][ok]))
+            score = (hi - lo) / (unit + settings.frozen_noise_sigma * scatter)
+            if score > 1.0:
+                found.append((c, int(s), int(e), float(score)))
+    return found
+
+
+def frozen_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray, settings: FaultSettings = FaultSettings(),
+                projection=None) -> np.ndarray:
+    """(N, m) readings held constant while the motion the other sensors show should have moved
+    them by more than ``frozen_move_sigma`` of max(quantization step, std) (module docstring).
+
+    The motion comes from the poses ``xyz_rpy`` (N, 6) of the rows (least-squares solutions;
+    NaN = unsolved): on each run of identical finite readings of a channel, the other channels'
+    prediction of it, z_c - sigma_c rw_c / Q_cc (:func:`_loo_deviation`), spans a range
+    (10th to 90th percentile over the run); the run is frozen when that range exceeds
+    ``frozen_move_sigma`` max(step_c, sigma_c) plus ``frozen_noise_sigma`` times the
+    prediction's own scatter (from the differences of consecutive rows, white noise against a
+    smooth motion; from the model's stds on runs of fewer than 30 readings). Runs, not rows, are
+    counted, so the rule does not depend on the log's rate; a locked winch (the poses keep the
+    length) and an encoder holding one count at a turning point (the motion is below a step)
+    are not frozen. A frozen channel pulls the poses of its rows: the channel with the largest
+    score is taken first, its runs removed and the residuals of those rows recomputed without
+    them before the others are tested again. ``t`` is unused (the detectors' signature).
+    ``projection``: (rw, q) of :func:`_residual_projection` of ``Z`` at these poses.
+    """
+    Z = np.array(Z, dtype=float)
     N, m = Z.shape
     out = np.zeros((N, m), dtype=bool)
-    std = robot.channel_std
-    for sl in robot.channel_slices().values():
-        chans = np.arange(sl.start, sl.stop)
-        if chans.size < 2:
-            continue
-        W = Wp = changed = None
-        for a, c in enumerate(chans):
-            start, stop = _runs(Z[:, c])
-            long = (stop - start) >= settings.frozen_min_run
-            s_, e_ = start[long], stop[long]
-            if not s_.size:
-                continue
-            if W is None:
-                W = Z[:, chans] / std[chans]
-                Wp = np.vstack([W, np.full((1, chans.size), np.nan)])  # a row past the end for reduceat
-                changed = np.vstack([np.zeros((1, chans.size)), np.cumsum(np.diff(W, axis=0) != 0, axis=0)])
-            # all runs at once: the others' range (nanmax - nanmin) and share of changing rows
-            edges = np.stack([s_, e_], axis=1).reshape(-1)
-            oth = np.delete(np.arange(chans.size), a)
-            with np.errstate(invalid="ignore"):
-                moved = (np.fmax.reduceat(Wp[:, oth], edges, axis=0)[::2]
-                         - np.fmin.reduceat(Wp[:, oth], edges, axis=0)[::2])
-            changing = (changed[e_ - 1][:, oth] - changed[s_][:, oth]) / (e_ - s_ - 1)[:, None]
-            hit = (np.fmax.reduce(np.where(np.isnan(moved), 0.0, moved), axis=1, initial=0.0)
-                   > settings.frozen_move_sigma) | (changing.max(axis=1) >= 0.5)
-            # ... and the channel itself was live before the run (a noise-free or constant
-            # signal, e.g. a simulated yaw held at 0, is not a stuck encoder)
-            s_, e_ = s_[hit], e_[hit]
-            if not s_.size:
-                continue
-            b_ = np.maximum(0, s_ - 50)
-            col = Z[:, c]
-            fin = np.r_[0, np.cumsum(np.isfinite(col))]
-            full = (fin[s_] - fin[b_]) == (s_ - b_)  # the 50 rows before are all finite: counts suffice
-            live = np.r_[0, np.cumsum(np.diff(col) != 0)]
-            n = s_ - b_ - 1
-            with np.errstate(invalid="ignore", divide="ignore"):
-                alive = (n >= 1) & ((live[np.maximum(s_ - 1, 0)] - live[b_]) / np.maximum(n, 1) >= 0.5)
-            for k in np.flatnonzero(~full):
-                before = col[b_[k] : s_[k]]
-                before = before[np.isfinite(before)]
-                alive[k] = before.size >= 2 and (np.diff(before) != 0).mean() >= 0.5
-            for s, e in zip(s_[alive], e_[alive]):
-                out[s:e, c] = True
-    return out
-
-
-def _frozen_mask_reference(robot: Robot, Z: np.ndarray, settings: FaultSettings = FaultSettings()) -> np.ndarray:
-    """:func:`frozen_mask` run by run (the reference its vectorized form is tested against)."""
-    Z = np.asarray(Z, dtype=float)
-    N, m = Z.shape
-    out = np.zeros((N, m), dtype=bool)
-    std = robot.channel_std
-    for sl in robot.channel_slices().values():
-        chans = np.arange(sl.start, sl.stop)
-        if chans.size < 2:
-            continue
-        W = Z[:, chans] / std[chans]
-        for a, c in enumerate(chans):
-            start, stop = _runs(Z[:, c])
-            long = (stop - start) >= settings.frozen_min_run
-            for s, e in zip(start[long], stop[long]):
-                others = np.delete(W[s:e], a, axis=1)
-                with np.errstate(invalid="ignore"):
-                    moved = np.nanmax(others, axis=0) - np.nanmin(others, axis=0)
-                    changing = (np.diff(others, axis=0) != 0).mean(axis=0)  # noise keeps live readings changing
-                # ... and the channel itself was live before the run (a noise-free or constant
-                # signal, e.g. a simulated yaw held at 0, is not a stuck encoder)
-                before = Z[max(0, s - 50) : s, c]
-                before = before[np.isfinite(before)]
-                alive = before.size >= 2 and (np.diff(before) != 0).mean() >= 0.5
-                if alive and (np.nanmax(moved, initial=0.0) > settings.frozen_move_sigma or np.nanmax(changing) >= 0.5):
-                    out[s:e, c] = True
+    if N < settings.frozen_min_readings:
+        return out
+    X = np.asarray(xyz_rpy, dtype=float)
+    if projection is None:
+        projection = _residual_projection(robot, Z, X)
+    rw, q = np.array(projection[0], dtype=float), np.array(projection[1], dtype=float)
+    for _ in range(m):
+        found = _frozen_runs(robot, Z, (rw, q), settings)
+        if not found:
+            break
+        best = max(found, key=lambda f: f[3])[0]
+        rows = []
+        for c, s, e, _score in found:
+            if c == best:
+                out[s:e, c] = np.isfinite(Z[s:e, c])
+                Z[s:e, c] = np.nan
+                rows.append(np.arange(s, e))
+        rows = np.unique(np.concatenate(rows))
+        rw[rows], q[rows] = _residual_projection(robot, Z[rows], X[rows])
     return out
 
 
@@ -316,6 +344,7 @@ def _slip_scan(rw, q, fin, w: int, steady: np.ndarray, settings: FaultSettings, 
 def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
               settings: FaultSettings = FaultSettings(), projection=None, kernel: str | None = None) -> np.ndarray:
     """(N, m) cable lengths after a slip, from the least-squares solutions ``xyz_rpy`` (N, 6).
+    Any N: a log shorter than two windows (2w rows) has no slip.
 
     Residuals do not follow the motion, only the readings' errors: a lasting offset d on channel
     c steps the whitened residual vector by about d / sigma_c (I - P) e_c (P the hat matrix).
@@ -345,7 +374,9 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     with np.errstate(invalid="ignore", divide="ignore"):
         worst = np.nanmax(np.abs(rw) / np.sqrt(q), axis=1, initial=0.0)
     out_row = worst > settings.slip_clip
-    share = np.convolve(out_row.astype(float), np.ones(2 * w + 1), mode="same") / (2 * w + 1)
+    cum = np.r_[0, np.cumsum(out_row)]  # share of outlier rows in the 2w + 1 rows centred on each row
+    rows_ = np.arange(N)
+    share = (cum[np.minimum(rows_ + w + 1, N)] - cum[np.maximum(rows_ - w, 0)]) / (2 * w + 1)
     spike = out_row & (share < 0.5)
     rw[spike] = np.nan
     fin = np.isfinite(rw)
@@ -410,35 +441,42 @@ def flag_strings(names, masks: dict[str, np.ndarray]) -> np.ndarray:
     return flags
 
 
-def detect_channel_faults(robot: Robot, t, Z, *, settings: FaultSettings = FaultSettings(),
-                          xyz_rpy: np.ndarray | None = None, sensors: str | None = None,
-                          masks: tuple[np.ndarray, np.ndarray] | None = None, projection=None) -> FaultReport:
+def detect_channel_faults(robot: Robot, t, Z, *, xyz_rpy: np.ndarray, settings: FaultSettings = FaultSettings(),
+                          sensors: str | None = None, range_bad: np.ndarray | None = None,
+                          projection=None) -> FaultReport:
     """Run the range, frozen and slip detectors over a log (see the module docstring).
 
-    ``t`` (N,) s; ``Z`` (N, m) in channel order, NaN = missing. The slip detector needs
-    least-squares solutions of the rows: pass them (``xyz_rpy``, e.g. from batch DK with the
-    range and frozen readings removed) or a batch DK of the log is run here (a few microseconds
-    per row). ``masks``: (:func:`range_mask`, :func:`frozen_mask`) of this ``Z`` when the caller
-    has them already (batch DK removes those readings before its first solve). ``projection``:
-    see :func:`slip_mask` (only with ``xyz_rpy``). Inputs are not modified.
+    ``t`` (N,) s; ``Z`` (N, m) in channel order, NaN = missing. ``xyz_rpy`` (N, 6): least-squares
+    solutions of the rows (NaN = unsolved), e.g. batch DK of ``Z`` with the range faults
+    removed; the detectors do not solve. ``range_bad``: :func:`range_mask` of this ``Z`` when the
+    caller has it already. ``projection``: (rw, q) of :func:`_residual_projection` of ``Z`` with
+    the range faults removed at ``xyz_rpy``, when the caller has it (batch DK's kernel leaves
+    it). Inputs are not modified.
     """
-    from cablepose.solvers.dk import measurement_matrix_mask
-
-    Z = measurement_matrix_mask(robot, Z, sensors)
+    Z = np.array(Z, dtype=float)
+    if Z.ndim != 2 or Z.shape[1] != robot.n_channels:
+        raise ValueError(f"measurements: expected shape (N, {robot.n_channels}) in channel order, got {Z.shape}")
+    if sensors is not None:
+        Z[:, ~sensor_mask(robot, sensors)] = np.nan
     t = np.asarray(t, dtype=float)
     if t.shape != (Z.shape[0],):
         raise ValueError(f"t: expected {Z.shape[0]} sample times, got shape {t.shape}")
-    rng, frz = (range_mask(robot, Z), frozen_mask(robot, Z, settings)) if masks is None else masks
-    frz = frz & ~rng
-    Zc = np.where(rng | frz, np.nan, Z)
-    Zc[np.isinf(Zc)] = np.nan
-    if xyz_rpy is None:
-        projection = None  # belongs to given poses only
-        from cablepose.solvers.batch import solve_batch
-        from cablepose.solvers.termination import set_b
-
-        xyz_rpy = solve_batch(robot, Zc, set_b(robot, 3.0), covariance=False, faults=None, loss="none").xyz_rpy
-    slp = slip_mask(robot, t, Zc, xyz_rpy, settings, projection=projection) & np.isfinite(Zc)
+    X = np.asarray(xyz_rpy, dtype=float)
+    if X.shape != (Z.shape[0], 6):
+        raise ValueError(f"xyz_rpy: expected shape ({Z.shape[0]}, 6), got {X.shape}")
+    rng = range_mask(robot, Z) if range_bad is None else np.asarray(range_bad, dtype=bool)
+    Zr = np.where(rng, np.nan, Z)
+    Zr[np.isinf(Zr)] = np.nan
+    if projection is None:
+        projection = _residual_projection(robot, Zr, X)
+    frz = frozen_mask(robot, t, Zr, X, settings, projection=projection) & ~rng
+    Zc = np.where(frz, np.nan, Zr)
+    if frz.any():  # the rows that lost a frozen reading: their residuals without it
+        rw, q = np.array(projection[0], dtype=float), np.array(projection[1], dtype=float)
+        rows = np.flatnonzero(frz.any(axis=1))
+        rw[rows], q[rows] = _residual_projection(robot, Zc[rows], X[rows])
+        projection = (rw, q)
+    slp = slip_mask(robot, t, Zc, X, settings, projection=projection) & np.isfinite(Zc)
     masks = {"range": rng, "frozen": frz, "slip": slp}
     mask = rng | frz | slp
     return FaultReport(mask, rng, frz, slp, flag_strings(robot.channel_names, masks), tuple(robot.channel_names))
