@@ -26,11 +26,13 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 EXIT_NOTHING_SOLVED = 3
 EXIT_INTERNAL = 4
+EXIT_FINDINGS = 5  # table written, but a channel was rejected on most rows (a finding: sign, offset, unit...)
 EXIT_INTERRUPTED = 130
 
 EXIT_CODES_HELP = ("exit codes: 0 success; 2 bad input (option, file, log, robot or config); "
                    "3 nothing solved (table written, no row solved); 4 internal error (--debug shows the "
-                   "traceback); 130 interrupted")
+                   "traceback); 5 table written with a finding (a channel rejected on most rows: see the warning); "
+                   "130 interrupted")
 
 
 # ----------------------------------------------------------------------------- option types

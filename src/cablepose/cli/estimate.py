@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from cablepose.cli.common import (
+    EXIT_FINDINGS,
     ConfigError,
     _add_termination_options,
     _initial,
@@ -207,6 +208,12 @@ def estimate_one(log_path: str, out_path: str, opts: dict, argv: list | None = N
     require_sensors(log, robot, args.sensors)
     frame, elapsed, note = estimate_table(robot, log, args)
     meta = estimate_provenance(robot, log_path, args, frame, argv=argv, note=note, elapsed_s=elapsed)
+    from cablepose.solvers.findings import table_findings  # a channel rejected on most rows (issue 20)
+
+    findings = [f.message() for f in table_findings(robot, log.measurements, frame)]
+    meta["findings"] = findings
+    for f in findings:
+        print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
     write_table(frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate
@@ -215,7 +222,7 @@ def estimate_one(log_path: str, out_path: str, opts: dict, argv: list | None = N
     from cablepose.cli.common import solved_mask
 
     return {"log": str(log_path), "out": str(out_path), "rows": len(frame), "solved": int(solved_mask(frame).sum()),
-            "seconds": elapsed, "note": note, "frame": frame if not getattr(args, "_pool", False) else None,
+            "seconds": elapsed, "note": note, "findings": findings, "frame": frame if not getattr(args, "_pool", False) else None,
             "truth": log.ground_truth if not getattr(args, "_pool", False) else None}
 
 
@@ -367,7 +374,7 @@ def cmd_estimate(args) -> int:
         if args.plot:
             print(f"wrote {args.plot}")
         check_solved(s["frame"], str(log_path))
-        return 0
+        return EXIT_FINDINGS if s["findings"] else 0
     return _many(pairs, opts, argv, args.jobs, NothingSolved)
 
 
@@ -397,7 +404,7 @@ def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
     from cablepose.parallel import map_jobs
 
     opts = dict(opts, quiet=True, _pool=True)
-    results, failures = [], []
+    results, failures, noted = [], [], []
     t0 = time.perf_counter()
     items = [(lp, op, opts, argv) for lp, op in pairs]
 
@@ -409,6 +416,7 @@ def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
             frac = res["solved"] / max(res["rows"], 1)
             print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
                   f"{res['seconds']:.2f} s -> {res['out']}", flush=True)
+            noted.extend(res.get("findings") or [])
             if res["rows"] and res["solved"] == 0:
                 failures.append((3, f"{log_path}: no row solved"))
             elif res["rows"] and frac < 0.5:
@@ -434,7 +442,7 @@ def _many(pairs, opts, argv, jobs: int, NothingSolved) -> int:
             raise NothingSolved("; ".join(m for _, m in failures))
         print(f"cablepose: error: {len(failures)} of {len(pairs)} logs failed", file=sys.stderr)
         return code
-    return 0
+    return EXIT_FINDINGS if noted else 0
 
 
 _PARSER: list = []
