@@ -110,8 +110,25 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _planned_rows(args, speed_default: float) -> tuple[float, str]:
+    """Rows the simulation will have (known before any array is built) and the options that set it."""
+    if args.samples is not None:
+        return float(args.samples), f"--samples {args.samples}"
+    if args.duration is not None:
+        return args.duration * args.rate + 1, f"--rate {args.rate:g} Hz x --duration {args.duration:g} s"
+    if args.trajectory == "swing":
+        return 49.0 * args.rate + 1, f"--rate {args.rate:g} Hz x the swing's 49 s"
+    speed = speed_default if args.speed is None else args.speed
+    if args.trajectory == "paper":
+        return 36.5 / speed * args.rate + 1, f"--rate {args.rate:g} Hz x the paper path's {36.5 / speed:.4g} s"
+    return 0.0, ""  # a waypoint file: checked once its length is known
+
+
 def _run(args, robot, errors, streams):
-    from cablepose.sim.simulate import simulate
+    from cablepose.sim.simulate import check_simulation_size, simulate
+
+    rows, what = _planned_rows(args, 0.3 if args.dynamics else 0.01)
+    check_simulation_size(robot, rows, what)  # before anything is allocated (issue 20)
 
     dyn_kw = {}
     if args.method is not None:

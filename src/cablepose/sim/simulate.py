@@ -20,7 +20,8 @@ from cablepose.sim.statics import StaticsResult, solve_statics
 from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
 from cablepose.sim.trajectories import Trajectory
 
-__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure"]
+__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure", "check_simulation_size",
+           "simulation_bytes", "available_memory_bytes"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +38,53 @@ class Simulation:
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+
+#: Copies of a row's ~2 + 2n + 2m + 12 floats alive at the peak of a simulation (the arrays of
+#: a Simulation, the statics or integrator state, the error models' temporaries, the table
+#: written): 2.1 kB per row of the 4-cable robot. Measured peak RSS growth per row, 4-cable
+#: robot: quasi-static 0.77 kB (20 s -> 200 s at 1 kHz: 201 -> 340 MB), swing 1.8 kB (10 s ->
+#: 60 s at 1 kHz: 244 -> 332 MB).
+_COPIES = 6
+
+
+def simulation_bytes(robot: Robot, rows: float) -> float:
+    """Peak memory (bytes) a simulation of ``rows`` rows needs, roughly."""
+    per_row = 8.0 * (2 + 2 * robot.n_cables + 2 * robot.n_channels + 12) * _COPIES
+    return float(rows) * per_row
+
+
+def available_memory_bytes() -> float | None:
+    """MemAvailable of /proc/meminfo (bytes), else the free physical pages; None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        import os
+
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_simulation_size(robot: Robot, rows: float, what: str, available: float | None = None) -> None:
+    """Refuse (:class:`~cablepose.errors.ConfigError`) a simulation of ``rows`` rows that would not
+    fit in memory, before anything is allocated. ``what`` names the options that set the size
+    (e.g. ``"--rate 1e+09 Hz x --duration 1 s"``); ``available``: bytes (default: the machine's)."""
+    from cablepose.errors import ConfigError
+
+    if not np.isfinite(rows) or rows > 2**40:
+        raise ConfigError(f"{what}: {rows:.3g} rows is not a simulation size; lower the rate or the duration")
+    need = simulation_bytes(robot, rows)
+    have = available_memory_bytes() if available is None else float(available)
+    if have is not None and need > have:
+        raise ConfigError(f"{what}: {rows:.4g} rows would need about {need / 2**30:.3g} GiB of memory, "
+                          f"{have / 2**30:.3g} GiB are available; lower the rate or the duration "
+                          f"(or simulate in parts)")
 
 
 def _robot_metadata(robot: Robot) -> dict:
