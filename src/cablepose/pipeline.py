@@ -46,6 +46,7 @@ from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, read_log, require_sensors
 from cablepose.models.robot import Robot, load_robot
+from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
 
 __all__ = [
@@ -79,6 +80,8 @@ class Estimate:
     calibration: Any = None
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: a channel rejected on most rows (:mod:`cablepose.solvers.findings`): one message each
+    findings: tuple[str, ...] = ()
 
     @property
     def rows(self) -> int:
@@ -426,8 +429,9 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     frame = finalize(frame)
     _, warnings = run_summary(frame, str(log.source))
+    findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
-                    warnings=tuple(warnings))
+                    warnings=tuple(warnings), findings=findings)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -443,6 +447,7 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
     if out_path is not None:
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
+        meta["findings"] = list(est.findings)
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate

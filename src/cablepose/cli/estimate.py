@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from cablepose.cli.common import (
+    EXIT_FINDINGS,
     _add_termination_options,
     calibration_file,
     calibration_groups,
@@ -92,7 +93,9 @@ def _one(pair, config: Config, argv) -> int:
         raise NothingSolved(warnings[0])
     for w in warnings:
         print(f"cablepose: warning: {w}", file=sys.stderr)
-    return 0
+    for f in est.findings:
+        print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
+    return EXIT_FINDINGS if est.findings else 0
 
 
 def estimate_one(log_path: str, out_path: str, config: Config, argv=None) -> dict:
@@ -102,7 +105,7 @@ def estimate_one(log_path: str, out_path: str, config: Config, argv=None) -> dic
 
     est, _ = estimate_file(log_path, out_path, config, argv=argv)
     return {"log": str(log_path), "out": str(out_path), "rows": est.rows, "solved": est.solved,
-            "with_pose": est.with_pose, "seconds": est.seconds, "note": est.note}
+            "with_pose": est.with_pose, "seconds": est.seconds, "note": est.note, "findings": list(est.findings)}
 
 
 def _estimate_item(item) -> dict:
@@ -130,7 +133,7 @@ def _many(pairs, config: Config, argv) -> int:
 
     jobs = config.output.jobs
     config = config.with_options(quiet=True)
-    results, failures = [], []
+    results, failures, noted = [], [], []
     t0 = time.perf_counter()
     items = [(lp, op, config, argv) for lp, op in pairs]
 
@@ -142,6 +145,9 @@ def _many(pairs, config: Config, argv) -> int:
             frac = res["solved"] / max(res["rows"], 1)
             print(f"{log_path}: {res['rows']} rows, {res['solved']} solved ({100 * frac:.1f}%), "
                   f"{res['seconds']:.2f} s -> {res['out']}", flush=True)
+            for f in res.get("findings") or ():
+                noted.append(f)
+                print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
             if res["rows"] and res["with_pose"] == 0:
                 failures.append((3, f"{log_path}: no row has a pose"))
             elif res["rows"] and frac < 0.5:
@@ -168,7 +174,7 @@ def _many(pairs, config: Config, argv) -> int:
             raise NothingSolved("; ".join(m for _, m in failures))
         print(f"cablepose: error: {len(failures)} of {len(pairs)} logs failed", file=sys.stderr)
         return code
-    return 0
+    return EXIT_FINDINGS if noted else 0
 
 
 def _input_error_names() -> set[str]:
