@@ -68,6 +68,16 @@ class Robot:
     #: time-correlated), ``attitude_bias_std_deg`` in ``[sensors]``. None: the attitude std itself
     #: (every part of the AHRS error may be slow). Used by the smoothers' std (systematic term).
     attitude_bias_std_rad: np.ndarray | None = None
+    #: Physics factors (issue 21; ``cablepose.models.statics``). ``[platform]``: the 1-sigma
+    #: uncertainty of the mass (kg) and of the centre of mass (m, isotropic, EE frame).
+    #: ``[statics]``: the declared model-error level of the equilibrium (cable mass, pulley
+    #: friction, geometry errors) as a force (N) and a moment (N m) std, and the tension below which
+    #: a measured cable counts as slack (N).
+    mass_std_kg: float = 0.0
+    center_of_mass_std_m: float = 0.0
+    statics_force_std_n: float = 0.5
+    statics_moment_std_nm: float = 0.05
+    slack_tension_n: float = 5.0
 
     @property
     def n_cables(self) -> int:
@@ -195,6 +205,20 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     if mass <= 0:
         raise RobotFileError(f"{pw}.mass_kg: must be > 0, got {mass}")
     com = _vector(f"{pw}.center_of_mass_m", _require(platform, "center_of_mass_m", pw), 3)
+    physics = {}
+    for table, tw, key in (
+        (platform, pw, "mass_std_kg"), (platform, pw, "center_of_mass_std_m"),
+        (doc.get("statics", {}), f"{source}: statics", "model_force_std_n"),
+        (doc.get("statics", {}), f"{source}: statics", "model_moment_std_nm"),
+        (doc.get("statics", {}), f"{source}: statics", "slack_tension_n"),
+    ):
+        if isinstance(table, dict) and key in table:
+            v = _scalar(f"{tw}.{key}", table[key])
+            positive = key.startswith("model_")
+            if v <= 0 if positive else v < 0:
+                raise RobotFileError(f"{tw}.{key}: must be {'> 0' if positive else '>= 0'}, got {v}")
+            physics[{"model_force_std_n": "statics_force_std_n",
+                     "model_moment_std_nm": "statics_moment_std_nm"}.get(key, key)] = v
     inertia_rows = _require(platform, "inertia_kg_m2", pw)
     if not isinstance(inertia_rows, list) or len(inertia_rows) != 3:
         raise RobotFileError(f"{pw}.inertia_kg_m2: expected a 3x3 matrix (3 lists of 3 numbers)")
@@ -273,6 +297,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
 
     return Robot(
         **dyn_fields,
+        **physics,
         name=name,
         entry_points_m=_frozen(np.stack(d)),
         pulley_axes_world=_frozen(np.stack(axes)),

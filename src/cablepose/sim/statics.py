@@ -7,6 +7,8 @@ controlled coordinates (x, y, z, yaw for the 4-cable prototype), the remaining 6
 coordinates and the n tensions solve these 6 equations: damped Newton, vectorized over
 samples, with continuation along a path for samples the default start does not reach.
 Non-convergence and slack (negative) tensions are reported, never hidden.
+The wrench matrix, gravity wrench and least-squares tensions are
+:mod:`cablepose.models.statics`' (re-exported here).
 """
 
 from __future__ import annotations
@@ -15,9 +17,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import CONTROLLABLE, Robot
 from cablepose.models.rotations import rotation_from_rpy
+
+# the wrench model is shared with the estimators' statics factor (issue 21): it lives in models
+from cablepose.models.statics import (  # noqa: F401 - re-exported
+    GRAVITY_MPS2,
+    cable_unit_vectors,
+    gravity_wrench,
+    tensions_at,
+    wrench_matrix,
+)
 
 __all__ = [
     "GRAVITY_MPS2",
@@ -30,36 +40,9 @@ __all__ = [
     "tensions_at",
 ]
 
-GRAVITY_MPS2 = np.array([0.0, 0.0, -9.81])
-
-
 def _rp(xyz_rpy):
     X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
     return rotation_from_rpy(X[:, 3:]), X[:, :3]
-
-
-def cable_unit_vectors(robot: Robot, world_R_platform, world_p_platform) -> tuple[np.ndarray, np.ndarray]:
-    """t_i = (b_i - a_i)/||b_i - a_i|| (N, n, 3) and the validity mask (N, n)."""
-    kin = cable_kinematics(robot, world_R_platform, world_p_platform, jacobians=False)
-    v = kin.exit_point_m - kin.attachment_m
-    return v / np.linalg.norm(v, axis=-1, keepdims=True), kin.valid
-
-
-def wrench_matrix(robot: Robot, world_R_platform, world_p_platform) -> tuple[np.ndarray, np.ndarray]:
-    """W (N, 6, n): columns [t_i; (R a'_i) x t_i] (moments about the platform origin P)."""
-    R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
-    t, valid = cable_unit_vectors(robot, R, np.asarray(world_p_platform, dtype=float).reshape(-1, 3))
-    Ra = np.einsum("nij,cj->nci", R, robot.attachments_m)
-    W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)
-    return W, valid.all(axis=1)
-
-
-def gravity_wrench(robot: Robot, world_R_platform) -> np.ndarray:
-    """w_g (N, 6) = [m g; (R r_G) x m g]."""
-    R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
-    mg = robot.mass_kg * GRAVITY_MPS2
-    rG = R @ robot.center_of_mass_m
-    return np.concatenate([np.broadcast_to(mg, rG.shape), np.cross(rG, mg)], axis=-1)
 
 
 def equilibrium_residual(robot: Robot, xyz_rpy, tensions_n) -> np.ndarray:
@@ -67,16 +50,6 @@ def equilibrium_residual(robot: Robot, xyz_rpy, tensions_n) -> np.ndarray:
     R, p = _rp(xyz_rpy)
     W, _ = wrench_matrix(robot, R, p)
     return np.einsum("nij,nj->ni", W, np.atleast_2d(tensions_n)) + gravity_wrench(robot, R)
-
-
-def tensions_at(robot: Robot, xyz_rpy) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares tensions at given poses and the equilibrium residual they leave."""
-    R, p = _rp(xyz_rpy)
-    W, _ = wrench_matrix(robot, R, p)
-    wg = gravity_wrench(robot, R)
-    WtW = W.transpose(0, 2, 1) @ W
-    tau = np.linalg.solve(WtW, -np.einsum("nji,nj->ni", W, wg)[..., None])[..., 0]
-    return tau, np.einsum("nij,nj->ni", W, tau) + wg
 
 
 @dataclass(frozen=True, eq=False)
