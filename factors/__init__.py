@@ -9,6 +9,7 @@ from .calibration_factors import (
     full_calibration,
     mounting_chart_jacobian,
 )
+from .physics_factors import StaticsFactor
 from .measurement_factors import (
     ATTITUDE_ANGLES,
     AttitudeFactor,
@@ -27,6 +28,7 @@ __all__ = [
     "CableLengthFactor",
     "InvalidGeometryError",
     "PoseMeasurementFactor",
+    "StaticsFactor",
     "SwivelAngleFactor",
     "calibration_indices",
     "calibration_prior_factor",

@@ -77,6 +77,8 @@ def _dk_options(args) -> dict:
         opts["faults"] = FaultSettings(gate=args.fault_gate)
     if getattr(args, "loss", None) is not None:
         opts["loss"] = args.loss
+    if getattr(args, "statics", False):  # issue 21: the statics rows (quasi-static logs)
+        opts["statics"] = True
     return opts
 
 
@@ -109,6 +111,9 @@ def _add_trust_options(e) -> None:
     g.add_argument("--fault-gate", type=positive_float, default=None,
                    help="per-sample gate on the whitened residuals |r_i / sigma_i|: the worst channel beyond it is "
                         "dropped and the sample re-solved while more than 6 residuals remain (default 4)")
+    g.add_argument("--statics", action="store_true",
+                   help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
+                        "and statics model error) to every sample (docs/physics.md; wrong on a swinging platform)")
     g.add_argument("--no-fault-detection", action="store_true",
                    help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 

@@ -23,6 +23,7 @@ from cablepose.factors import (
     CableLengthFactor,
     InvalidGeometryError,
     PoseMeasurementFactor,
+    StaticsFactor,
     SwivelAngleFactor,
     robot_noise_model,
     sample_factor,
@@ -31,6 +32,7 @@ from cablepose.factors import (
 from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
+from cablepose.models.statics import statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults
@@ -88,6 +90,7 @@ def sample_graph(
     term: Termination | None = None,
     grouping: str = "sample",
     loss: RobustLoss | None = None,
+    statics: bool = False,
 ) -> gtsam.NonlinearFactorGraph:
     """Factor graph of one sample from whatever measurements it has (NaN = missing).
 
@@ -101,7 +104,16 @@ def sample_graph(
     With an active robust ``loss`` every channel (each attitude angle too) is its own factor with
     GTSAM's ``noiseModel.Robust`` (the robust weight is per factor, so one bad channel does not
     down-weight the others); ``grouping`` is then ignored.
+
+    ``statics``: add the sample's :class:`~cablepose.factors.StaticsFactor` (issue 21).
     """
+    graph = _sample_graph(robot, z, key, cache, term, grouping, loss)
+    if statics:
+        graph.add(StaticsFactor(key, robot))
+    return graph
+
+
+def _sample_graph(robot, z, key, cache, term, grouping, loss) -> gtsam.NonlinearFactorGraph:
     n = robot.n_cables
     thr = None if term is None else term.residual_tol
     std = robot.channel_std
@@ -207,15 +219,22 @@ _sample_gauss_newton = None  # kernels.sample_gauss_newton, imported at the firs
 
 
 def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
-                    covariance: bool) -> DKResult:
+                    covariance: bool, statics: bool = False) -> DKResult:
     """The ``engine="numba"`` path of :func:`solve_sample` (checks on z already done)."""
     global _sample_gauss_newton
     if _sample_gauss_newton is None:
         from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
     pose = _as_pose(initial)
     M = pose.matrix()
-    code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
-        robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+    if statics:
+        from cablepose.solvers.kernels import _statics_constants, sample_gauss_newton_statics
+
+        code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gauss_newton_statics(
+            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
+            _statics_constants_cached(robot, _statics_constants), statics_tol(robot, termination))
+    else:
+        code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
+            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
     if code <= 4:
         status = STATUS_BY_CODE[code]
         pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else pose
@@ -233,6 +252,45 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
                        f"position {p} left the {termination.max_position_m:g} m bound")
     return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
                    f"indeterminate linear system (condition number {cond:.3g})")
+
+
+_STATICS_CONSTANTS: dict = {}
+
+
+def _statics_constants_cached(robot: Robot, build):
+    hit = _STATICS_CONSTANTS.get(id(robot))
+    if hit is not None and hit[0] is robot:
+        return hit[1]
+    if len(_STATICS_CONSTANTS) > 16:
+        _STATICS_CONSTANTS.clear()
+    val = build(robot)
+    _STATICS_CONSTANTS[id(robot)] = (robot, val)
+    return val
+
+
+def statics_tol(robot: Robot, termination: Termination) -> float:
+    """ITC 5's threshold on the unit-noise statics rows: the largest k of the termination's
+    per-channel thresholds k_i sigma_i (3 with the default set B); inf without ITC 5."""
+    if termination.residual_tol is None:
+        return np.inf
+    return float(np.max(termination.residual_tol / robot.channel_std))
+
+
+def _stop_code(termination, k, step, grad_norm, r, used, statics_rows, st_tol) -> int:
+    """:func:`stop_code`, with ITC 5 also requiring the statics rows within ``st_tol``."""
+    code = stop_code(termination, k, step, grad_norm, r, used)
+    if code != 1 or statics_rows is None or (np.abs(statics_rows) <= st_tol).all():
+        return code
+    if grad_norm <= termination.grad_tol:
+        return 3
+    if step <= termination.step_tol:
+        return 4
+    return 5 if k >= termination.max_iterations else 0
+
+
+def statics_dof(robot: Robot) -> int:
+    """Independent equations the statics rows add (6 - n for n < 6 cables, else 0)."""
+    return max(0, 6 - robot.n_cables)
 
 
 def _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance) -> DKResult:
@@ -261,6 +319,7 @@ def solve_sample(
     grouping: str = "jacobian",
     loss="none",
     engine: str | None = None,
+    statics: bool = False,
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
@@ -287,6 +346,14 @@ def solve_sample(
     sample that does not converge (e.g. sensors sl with a dead length and no fault detection,
     100 iterations bouncing around a cost of 1e5) any two implementations, GTSAM's own groupings
     included, end at different iterates.
+
+    ``statics`` (issue 21): the sample is also in static equilibrium (quasi-static motion): the
+    statics rows of :func:`cablepose.models.statics.statics_residual` (unit noise, 6 - n
+    independent equations plus the negative-tension penalty) join every path: the compiled
+    kernel, the JacobianFactor step and, as a :class:`~cablepose.factors.StaticsFactor`, the
+    CustomFactor graphs. They count in the cost, gradient, rank test, step and covariance; the
+    ITCs test the measurement residuals only. A sample then needs 6 - (6 - n) measurements.
+    Wrong on a moving platform (the dynamics are not in the model): off by default.
     """
     loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
     if grouping not in GROUPINGS:
@@ -303,14 +370,15 @@ def solve_sample(
         bad = robot.channel_names[int(np.flatnonzero(np.isinf(z))[0])]
         return _failed(Status.NONFINITE_MEASUREMENT, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
                        f"{bad} is infinite")
-    if n_used < 6:
+    need = 6 - (statics_dof(robot) if statics else 0)
+    if n_used < need:
         return _failed(Status.TOO_FEW_MEASUREMENTS, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
-                       f"{n_used} residuals, need at least 6")
+                       f"{n_used} residuals, need at least {need}")
     thr = termination.residual_tol
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
     if grouping == "jacobian" and not loss.active and _engine(engine) == "numba":
-        return _solve_compiled(robot, z, initial, termination, used, covariance)
+        return _solve_compiled(robot, z, initial, termination, used, covariance, statics)
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
     pose = _as_pose(initial)
@@ -333,13 +401,24 @@ def solve_sample(
             Jw = Jw * sw[:, None]
         else:
             cost = 0.5 * float(rw @ rw)
+        if statics:
+            M = pose.matrix()
+            st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3])
+            if not st.valid[0]:
+                return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
+                               "statics undefined at the pose (invalid cable model or degenerate directions)")
+            st_rows = st.residual[0]
+            rw = np.concatenate([rw, st.residual[0]])
+            Jw = np.concatenate([Jw, st.jacobian[0]])
+            cost += 0.5 * float(st.residual[0] @ st.residual[0])
         grad = Jw.T @ rw
         grad_norm = float(np.sqrt(grad @ grad))
         cond = condition_number(Jw)
         if not cond <= termination.max_condition:
             return _failed(Status.RANK_DEFICIENT, k, r, cost, grad_norm, step, cond, used,
                            f"whitened Jacobian condition number {cond:.3g} > {termination.max_condition:g}")
-        code = stop_code(termination, k, step, grad_norm, r, used)
+        code = _stop_code(termination, k, step, grad_norm, r, used, st_rows if statics else None,
+                          statics_tol(robot, termination) if statics else np.inf)
         if code:
             status = STATUS_BY_CODE[code]
             if not status.ok:
@@ -358,7 +437,7 @@ def solve_sample(
                 values.insert(key, pose)
                 params = gtsam.GaussNewtonParams()
                 params.setMaxIterations(termination.max_iterations + 1)
-                graph = sample_graph(robot, z, key, cache, termination, grouping, loss)
+                graph = sample_graph(robot, z, key, cache, termination, grouping, loss, statics)
                 optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
                 optimizer.iterate()
                 new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
@@ -465,6 +544,7 @@ def solve_trajectory(
     faults: FaultSettings | None = FaultSettings(),
     t=None,
     engine: str | None = None,
+    statics: bool = False,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -495,7 +575,7 @@ def solve_trajectory(
     (``suspect:<ch>`` where dropping it left no solution, so the row keeps it).
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
-    is importable).
+    is importable). ``statics``: the statics rows in every sample (see :func:`solve_sample`).
     """
     loss = as_loss(loss)
     engine = _engine(engine)
@@ -557,7 +637,7 @@ def solve_trajectory(
             if reseed:
                 guess = seed_for(i, last)
             res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                               loss=loss, engine=engine)
+                               loss=loss, engine=engine, statics=statics)
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -565,10 +645,11 @@ def solve_trajectory(
                     reseed = True
                     forced[i] = True
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
-                                       covariance=covariance, grouping=grouping, loss=loss, engine=engine)
+                                       covariance=covariance, grouping=grouping, loss=loss, engine=engine,
+                                       statics=statics)
             if gate is not None and res.status.has_pose:
                 res = _gated(robot, Z[i], res, termination, gate, cache=cache, covariance=covariance,
-                             grouping=grouping, loss=loss, engine=engine)
+                             grouping=grouping, loss=loss, engine=engine, statics=statics)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res

@@ -176,6 +176,202 @@ if numba is not None:
         J[o + 2, 1] = sr * inv_cp
         J[o + 2, 2] = cr * inv_cp
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau):
+        """The statics residual of :func:`cablepose.models.statics.statics_residual` at (R, p):
+        e (6 + n,), Js (6 + n, 6), tau (n,) (N); returns False where the cable model is invalid
+        or Wt^T Wt is not positive definite (e, Js NaN)."""
+        n = A.shape[0]
+        Wt = np.empty((6, n))
+        dWt = np.empty((6, n, 6))
+        M = np.empty((3, 3))
+        da = np.empty((3, 6))
+        for i in range(n):
+            a0 = p[0] + R[0, 0] * A[i, 0] + R[0, 1] * A[i, 1] + R[0, 2] * A[i, 2]
+            a1 = p[1] + R[1, 0] * A[i, 0] + R[1, 1] * A[i, 1] + R[1, 2] * A[i, 2]
+            a2 = p[2] + R[2, 0] * A[i, 0] + R[2, 1] * A[i, 1] + R[2, 2] * A[i, 2]
+            h0, h1, h2 = a0 - D[i, 0], a1 - D[i, 1], a2 - D[i, 2]
+            rx = h0 * X[i, 0] + h1 * X[i, 1] + h2 * X[i, 2]
+            ry = h0 * Y[i, 0] + h1 * Y[i, 1] + h2 * Y[i, 2]
+            rz = h0 * Zx[i, 0] + h1 * Zx[i, 1] + h2 * Zx[i, 2]
+            r = rad[i]
+            ru = np.hypot(rx, ry)
+            cs, sn = rx / ru, ry / ru
+            t = rz / ru
+            disc = t * t + 1.0 - 2.0 * r / ru
+            if not ((ru > 0) and (disc > 0) and np.isfinite(disc)):
+                e[:] = np.nan
+                Js[:, :] = np.nan
+                tau[:] = np.nan
+                return False
+            Sq = np.sqrt(disc)
+            q = t + Sq
+            k_u = 2.0 * r / (1.0 + q * q)
+            k_z = k_u * q
+            u = (cs * X[i, 0] + sn * Y[i, 0], cs * X[i, 1] + sn * Y[i, 1], cs * X[i, 2] + sn * Y[i, 2])
+            w = (cs * Y[i, 0] - sn * X[i, 0], cs * Y[i, 1] - sn * X[i, 1], cs * Y[i, 2] - sn * X[i, 2])
+            v0 = D[i, 0] + k_u * u[0] + k_z * Zx[i, 0] - a0
+            v1 = D[i, 1] + k_u * u[1] + k_z * Zx[i, 1] - a1
+            v2 = D[i, 2] + k_u * u[2] + k_z * Zx[i, 2] - a2
+            L = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            t0, t1, t2 = v0 / L, v1 / L, v2 / L
+            Ra0, Ra1, Ra2 = a0 - p[0], a1 - p[1], a2 - p[2]
+            Wt[0, i], Wt[1, i], Wt[2, i] = t0, t1, t2
+            Wt[3, i] = Ra1 * t2 - Ra2 * t1
+            Wt[4, i] = Ra2 * t0 - Ra0 * t2
+            Wt[5, i] = Ra0 * t1 - Ra1 * t0
+            # db/da = k_u w dsigma/da^T + (dk_u/dq u + dk_z/dq z) dq/da^T; M = db/da - I
+            ru2 = ru * ru
+            dk_u = -4.0 * r * q / ((1.0 + q * q) * (1.0 + q * q))
+            dk_z = k_u + q * dk_u
+            for c in range(3):
+                gs = (rx * Y[i, c] - ry * X[i, c]) / ru2
+                dtc = Zx[i, c] / ru - (rz / ru2) * u[c]
+                dq = dtc + (t * dtc + (r / ru2) * u[c]) / Sq
+                for b in range(3):
+                    M[b, c] = k_u * w[b] * gs + (dk_u * u[b] + dk_z * Zx[i, b]) * dq - (1.0 if b == c else 0.0)
+            # da/dxi = [R (e_k x a'), R e_k] (= [-R [a']x, R])
+            for k in range(3):
+                ex0 = (0.0 if k == 0 else (A[i, 2] if k == 1 else -A[i, 1]))
+                ex1 = (-A[i, 2] if k == 0 else (0.0 if k == 1 else A[i, 0]))
+                ex2 = (A[i, 1] if k == 0 else (-A[i, 0] if k == 1 else 0.0))
+                for b in range(3):
+                    da[b, k] = R[b, 0] * ex0 + R[b, 1] * ex1 + R[b, 2] * ex2
+                    da[b, 3 + k] = R[b, k]
+            for k in range(6):
+                dv0 = M[0, 0] * da[0, k] + M[0, 1] * da[1, k] + M[0, 2] * da[2, k]
+                dv1 = M[1, 0] * da[0, k] + M[1, 1] * da[1, k] + M[1, 2] * da[2, k]
+                dv2 = M[2, 0] * da[0, k] + M[2, 1] * da[1, k] + M[2, 2] * da[2, k]
+                tdv = t0 * dv0 + t1 * dv1 + t2 * dv2
+                dt0, dt1, dt2 = (dv0 - t0 * tdv) / L, (dv1 - t1 * tdv) / L, (dv2 - t2 * tdv) / L
+                if k < 3:
+                    dr0, dr1, dr2 = da[0, k], da[1, k], da[2, k]
+                else:
+                    dr0, dr1, dr2 = 0.0, 0.0, 0.0
+                dWt[0, i, k] = dt0
+                dWt[1, i, k] = dt1
+                dWt[2, i, k] = dt2
+                dWt[3, i, k] = dr1 * t2 - dr2 * t1 + Ra1 * dt2 - Ra2 * dt1
+                dWt[4, i, k] = dr2 * t0 - dr0 * t2 + Ra2 * dt0 - Ra0 * dt2
+                dWt[5, i, k] = dr0 * t1 - dr1 * t0 + Ra0 * dt1 - Ra1 * dt0
+        for rr in range(6):
+            for i in range(n):
+                Wt[rr, i] *= Sst[rr]
+                for k in range(6):
+                    dWt[rr, i, k] *= Sst[rr]
+        # s_w = S [-e_z; (R r_G) x (-e_z)] and its Jacobian (rotation columns only)
+        g0 = R[0, 0] * rG[0] + R[0, 1] * rG[1] + R[0, 2] * rG[2]
+        g1 = R[1, 0] * rG[0] + R[1, 1] * rG[1] + R[1, 2] * rG[2]
+        sw = np.zeros(6)
+        sw[2] = -Sst[2]
+        sw[3] = -g1 * Sst[3]
+        sw[4] = g0 * Sst[4]
+        u6 = np.zeros((6, 6))
+        for k in range(3):
+            ex0 = (0.0 if k == 0 else (rG[2] if k == 1 else -rG[1]))
+            ex1 = (-rG[2] if k == 0 else (0.0 if k == 1 else rG[0]))
+            ex2 = (rG[1] if k == 0 else (-rG[0] if k == 1 else 0.0))
+            d0 = R[0, 0] * ex0 + R[0, 1] * ex1 + R[0, 2] * ex2
+            d1 = R[1, 0] * ex0 + R[1, 1] * ex1 + R[1, 2] * ex2
+            u6[3, k] = -d1 * Sst[3]
+            u6[4, k] = d0 * Sst[4]
+        # G = Wt^T Wt, Cholesky G = C C^T
+        G = np.empty((n, n))
+        for a in range(n):
+            for b in range(a, n):
+                acc = 0.0
+                for rr in range(6):
+                    acc += Wt[rr, a] * Wt[rr, b]
+                G[a, b] = acc
+                G[b, a] = acc
+        C = np.zeros((n, n))
+        gmax = 0.0
+        for a in range(n):
+            gmax = max(gmax, G[a, a])
+        for a in range(n):
+            acc = G[a, a]
+            for b in range(a):
+                acc -= C[a, b] * C[a, b]
+            if not (acc > 1e-12 * gmax):
+                e[:] = np.nan
+                Js[:, :] = np.nan
+                tau[:] = np.nan
+                return False
+            C[a, a] = np.sqrt(acc)
+            for c in range(a + 1, n):
+                acc2 = G[c, a]
+                for b in range(a):
+                    acc2 -= C[c, b] * C[a, b]
+                C[c, a] = acc2 / C[a, a]
+        # x = -G^-1 Wt^T s_w
+        x = np.empty(n)
+        for a in range(n):
+            acc = 0.0
+            for rr in range(6):
+                acc += Wt[rr, a] * sw[rr]
+            x[a] = -acc
+        _chol_solve(C, x)
+        for rr in range(6):
+            acc = sw[rr]
+            for a in range(n):
+                acc += Wt[rr, a] * x[a]
+            e[rr] = acc
+        # u = ds_w + dWt x; Y = G^-1 (Wt^T u + dWt^T e); de = u - Wt Y; dx = -Y
+        for rr in range(6):
+            for k in range(6):
+                acc = u6[rr, k]
+                for a in range(n):
+                    acc += dWt[rr, a, k] * x[a]
+                u6[rr, k] = acc
+        Yk = np.empty(n)
+        for k in range(6):
+            for a in range(n):
+                acc = 0.0
+                for rr in range(6):
+                    acc += Wt[rr, a] * u6[rr, k] + dWt[rr, a, k] * e[rr]
+                Yk[a] = acc
+            _chol_solve(C, Yk)
+            for rr in range(6):
+                acc = u6[rr, k]
+                for a in range(n):
+                    acc -= Wt[rr, a] * Yk[a]
+                Js[rr, k] = acc
+            for a in range(n):
+                ti = mg * x[a]
+                if floor - ti > 0.0:
+                    Js[6 + a, k] = (mg / s_pen) * Yk[a]
+                else:
+                    Js[6 + a, k] = 0.0
+        for a in range(n):
+            ti = mg * x[a]
+            tau[a] = ti
+            e[6 + a] = (floor - ti) / s_pen if floor - ti > 0.0 else 0.0
+        return True
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _chol_solve(C, b):
+        """b <- (C C^T)^-1 b in place (C lower triangular)."""
+        n = C.shape[0]
+        for a in range(n):
+            acc = b[a]
+            for c in range(a):
+                acc -= C[a, c] * b[c]
+            b[a] = acc / C[a, a]
+        for a in range(n - 1, -1, -1):
+            acc = b[a]
+            for c in range(a + 1, n):
+                acc -= C[c, a] * b[c]
+            b[a] = acc / C[a, a]
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def statics_one(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen):
+        n = A.shape[0]
+        e = np.empty(6 + n)
+        Js = np.empty((6 + n, 6))
+        tau = np.empty(n)
+        ok = statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau)
+        return ok, e, Js, tau
+
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def model_one(R, p, A, D, X, Y, Zx, rad):
         m = 2 * A.shape[0] + 3
@@ -697,10 +893,13 @@ if numba is not None:
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
-                  grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad):
+                  grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg,
+              floor, s_pen, st_tol):
         """One sample's Gauss-Newton exactly as the per-sample loop of ``dk.solve_sample``
         (grouping "jacobian", no robust loss): returns (code, k, r, cost, grad_norm, step_norm,
-        condition, covariance, R, p); codes as :data:`SAMPLE_CODES`."""
+        condition, covariance, R, p); codes as :data:`SAMPLE_CODES`. ``use_statics``: the statics rows
+        (:func:`statics_model`, unit noise) join the whitened system (cost, gradient, rank, step and
+        covariance); ITC 5 also needs every statics row within ``st_tol`` (unit noise)."""
         m = z.shape[0]
         pi = np.pi
         w = 0
@@ -717,10 +916,15 @@ if numba is not None:
         J = np.empty((m, 6))
         valid = np.empty(m, dtype=np.bool_)
         r = np.empty(m)
-        rw = np.empty(w)
-        Jw = np.empty((w, 6))
+        ns = 6 + A.shape[0] if use_statics else 0
+        wt = w + ns
+        rw = np.empty(wt)
+        Jw = np.empty((wt, 6))
+        es = np.empty(6 + A.shape[0])
+        Jss = np.empty((6 + A.shape[0], 6))
+        taus = np.empty(A.shape[0])
         cov = np.full((6, 6), np.nan)
-        QA = np.empty((w, 7))
+        QA = np.empty((wt, 7))
         B = np.empty((6, 6))
         H = np.empty((6, 6))
         GJ = np.empty((6, 12))
@@ -756,14 +960,21 @@ if numba is not None:
                     Jw[q, b] = J[j, b] / std[j]
                     if not np.isfinite(Jw[q, b]):
                         finite = False
+            if use_statics:
+                if not statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, es, Jss, taus):
+                    return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
+                for q in range(ns):
+                    rw[w + q] = es[q]
+                    for b in range(6):
+                        Jw[w + q, b] = Jss[q, b]
             cost = 0.0
-            for q in range(w):
+            for q in range(wt):
                 cost += rw[q] * rw[q]
             cost = 0.5 * cost
             gn2 = 0.0
             for a in range(6):
                 acc = 0.0
-                for q in range(w):
+                for q in range(wt):
                     acc += Jw[q, a] * rw[q]
                 gn2 += acc * acc
             grad_norm = np.sqrt(gn2)
@@ -771,13 +982,13 @@ if numba is not None:
                 return 6, k, r, cost, grad_norm, step, np.nan, cov, R, p
             # Householder QR of [Jw | rw] (GTSAM eliminates one JacobianFactor the same way):
             # Rt (6, 6) upper triangular, d = (Q^T rw)[:6]
-            for q in range(w):
+            for q in range(wt):
                 for b in range(6):
                     QA[q, b] = Jw[q, b]
                 QA[q, 6] = rw[q]
             for c in range(6):
                 nrm = 0.0
-                for q in range(c, w):
+                for q in range(c, wt):
                     nrm += QA[q, c] * QA[q, c]
                 nrm = np.sqrt(nrm)
                 if nrm > 0.0:
@@ -786,13 +997,13 @@ if numba is not None:
                     QA[c, c] -= alpha
                     for b in range(c + 1, 7):
                         acc = 0.0
-                        for q in range(c, w):
+                        for q in range(c, wt):
                             acc += QA[q, c] * QA[q, b]
                         f = acc / vv
-                        for q in range(c, w):
+                        for q in range(c, wt):
                             QA[q, b] -= f * QA[q, c]
                     QA[c, c] = alpha
-                for q in range(c + 1, w):
+                for q in range(c + 1, wt):
                     QA[q, c] = 0.0
             # rank check (uncertainty.condition_number): s_max / s_min of the whitened Jacobian,
             # the singular values of Rt by one-sided Jacobi rotations
@@ -847,6 +1058,9 @@ if numba is not None:
                         j = idx[q]
                         if not (np.abs(r[j]) <= tol[j]):
                             inside = False
+                    for q in range(ns):
+                        if not (np.abs(rw[w + q]) <= st_tol):
+                            inside = False
                     rcode = 1
                 else:
                     rn = 0.0
@@ -865,7 +1079,7 @@ if numba is not None:
                     for a in range(6):
                         for b in range(a, 6):
                             acc = 0.0
-                            for q in range(w):
+                            for q in range(wt):
                                 acc += Jw[q, a] * Jw[q, b]
                             H[a, b] = acc
                             H[b, a] = acc
@@ -1013,4 +1227,35 @@ def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platfo
     :data:`SAMPLE_CODES`."""
     _compiled()
     return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
-                     *_geometry_cached(robot))
+                     *_geometry_cached(robot), False, *_NO_STATICS, 0.0)
+
+
+_NO_STATICS = (np.zeros(3), np.ones(6), 1.0, 0.0, 1.0)  # unused placeholders of the right types
+
+
+def sample_gauss_newton_statics(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
+                                world_p_platform: np.ndarray, statics: tuple, statics_tol: float):
+    """:func:`sample_gauss_newton` with the statics rows (``statics``: :func:`_statics_constants`;
+    ``statics_tol``: ITC 5's threshold on them, unit noise)."""
+    _compiled()
+    return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
+                     *_geometry_cached(robot), True, *statics, float(statics_tol))
+
+
+def _statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):
+    """(r_G, S, m |g|, floor, s_tau): the constant arguments of the compiled statics rows
+    (:func:`cablepose.models.statics.statics_residual`)."""
+    from cablepose.models.statics import GRAVITY_MPS2, statics_sigmas
+
+    s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
+    return (np.ascontiguousarray(robot.center_of_mass_m, dtype=float), 1.0 / statics_sigmas(robot),
+            float(robot.mass_kg * np.linalg.norm(GRAVITY_MPS2)), float(tension_floor_n), float(s_pen))
+
+
+def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
+    """(ok, e (6 + n,), J (6 + n, 6), tau (n,)) at one pose, compiled; equal to
+    :func:`cablepose.models.statics.statics_residual` (the reference)."""
+    _compiled()
+    return statics_one(np.ascontiguousarray(world_R_platform, dtype=float),
+                       np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot),
+                       *_statics_constants(robot))
