@@ -89,7 +89,7 @@ def _honest(robot, traj, term, args):
 
     if getattr(args, "no_std_inflation", False):
         return mark_no_redundancy(traj), ""
-    traj, factors = honest_std(robot, traj, term)
+    traj, factors = honest_std(robot, traj, term, statics=bool(getattr(args, "statics", False)))
     big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
 

@@ -20,6 +20,7 @@ import numpy as np
 from cablepose.models.measurements import predict, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
+from cablepose.models.statics import statics_residual
 
 __all__ = ["channel_mask", "ObservabilityResult", "observability", "DEFAULT_MAX_CONDITION"]
 
@@ -69,12 +70,18 @@ class ObservabilityResult:
     valid: np.ndarray
 
 
-def observability(robot: Robot, xyz_rpy, mask, max_condition: float = DEFAULT_MAX_CONDITION) -> ObservabilityResult:
+def observability(robot: Robot, xyz_rpy, mask, max_condition: float = DEFAULT_MAX_CONDITION,
+                  statics: bool = False) -> ObservabilityResult:
     """Cramer-Rao bound (J^T Q^-1 J)^-1 and whitened-Jacobian conditioning at N poses.
 
     ``xyz_rpy``: (N, 6) poses [x, y, z, roll, pitch, yaw] (m, rad); ``mask``: (m,) boolean
     channel mask (:func:`channel_mask`) or a sensor-set string. Q is diagonal with the robot
     file's standard deviations (``robot.channel_std``, Table 3).
+
+    ``statics`` (issue 21): the poses are static equilibria and the estimator knows it: the
+    6 unit-noise equilibrium rows of :func:`cablepose.models.statics.statics_residual` (6 - n
+    independent equations; noise from the robot file's centre-of-mass std and declared model
+    error) join the whitened Jacobian. The bound is then that of the DK with ``statics=True``.
     """
     X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
     if X.shape[1] != 6:
@@ -89,16 +96,21 @@ def observability(robot: Robot, xyz_rpy, mask, max_condition: float = DEFAULT_MA
     pred = predict(robot, R, X[:, :3])
     valid = pred.valid[:, mask].all(axis=1) & np.isfinite(X).all(axis=1)
     Jw = pred.J[:, mask, :] / robot.channel_std[mask][None, :, None]
+    if statics:
+        st = statics_residual(robot, R, X[:, :3])
+        valid &= st.valid
+        Jw = np.concatenate([Jw, np.nan_to_num(st.jacobian[:, :6])], axis=1)
     Jw = np.where(valid[:, None, None], Jw, 0.0)
-    if mask.sum() >= 6:
+    rows = Jw.shape[1]
+    if rows >= 6:
         _, s, Vt = np.linalg.svd(Jw, full_matrices=False)
     else:  # fewer channels than unknowns: pad so the SVD has 6 singular values (the rest are 0)
         pad = np.zeros((N, 6, 6))
-        pad[:, : mask.sum()] = Jw
+        pad[:, :rows] = Jw
         _, s, Vt = np.linalg.svd(pad)
     with np.errstate(divide="ignore", invalid="ignore"):
         cond = np.where(s[:, -1] > 0, s[:, 0] / s[:, -1], np.inf)
-    deficient = ~valid | ~(cond <= max_condition) | (mask.sum() < 6)
+    deficient = ~valid | ~(cond <= max_condition) | (mask.sum() + (max(0, 6 - robot.n_cables) if statics else 0) < 6)
     cov = np.full((N, 6, 6), np.nan)
     good = ~deficient
     if good.any():

@@ -386,9 +386,17 @@ def solve_sample(
     k = 0
     step = np.inf
     optimizer = None
+    backtrack = statics and grouping == "jacobian"  # as the compiled kernel: halve cost-raising steps
+    prev_cost, prev_pose, last_dxi, n_half = np.inf, pose, np.zeros(6), 0
     while True:
         h, J, valid = cache.evaluate(pose)
         r = residuals(robot, h, z)
+        if backtrack and k > 0 and n_half < 30 and not valid[used].all():
+            n_half += 1
+            last_dxi = 0.5 * last_dxi
+            pose = prev_pose.retract(last_dxi)
+            step = float(np.linalg.norm(last_dxi))
+            continue
         if not valid[used].all():
             return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
                            "an attachment point is inside a pulley circle or pitch is +-90 deg")
@@ -404,6 +412,12 @@ def solve_sample(
         if statics:
             M = pose.matrix()
             st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3])
+            if backtrack and k > 0 and n_half < 30 and not st.valid[0]:
+                n_half += 1
+                last_dxi = 0.5 * last_dxi
+                pose = prev_pose.retract(last_dxi)
+                step = float(np.linalg.norm(last_dxi))
+                continue
             if not st.valid[0]:
                 return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
                                "statics undefined at the pose (invalid cable model or degenerate directions)")
@@ -411,6 +425,14 @@ def solve_sample(
             rw = np.concatenate([rw, st.residual[0]])
             Jw = np.concatenate([Jw, st.jacobian[0]])
             cost += 0.5 * float(st.residual[0] @ st.residual[0])
+            if backtrack:
+                if k > 0 and cost > prev_cost and n_half < 30:
+                    n_half += 1
+                    last_dxi = 0.5 * last_dxi
+                    pose = prev_pose.retract(last_dxi)
+                    step = float(np.linalg.norm(last_dxi))
+                    continue
+                n_half, prev_cost = 0, cost
         grad = Jw.T @ rw
         grad_norm = float(np.sqrt(grad @ grad))
         cond = condition_number(Jw)
@@ -431,7 +453,9 @@ def solve_sample(
                 # step as GaussNewtonOptimizer on the CustomFactors, without Python callbacks
                 lin = gtsam.GaussianFactorGraph()
                 lin.add(gtsam.JacobianFactor(key, Jw, -rw, _unit(rw.size)))
-                new_pose = pose.retract(lin.optimize().at(key))
+                last_dxi = lin.optimize().at(key)
+                prev_pose = pose
+                new_pose = pose.retract(last_dxi)
             elif optimizer is None:
                 values = gtsam.Values()
                 values.insert(key, pose)

@@ -208,12 +208,35 @@ def mark_no_redundancy(traj):
     return replace(traj, flags=flags)
 
 
-def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray | None = None):
+def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """:func:`inflated_covariance` with the statics rows' information added (issue 21)."""
+    from cablepose.models.statics import statics_residual
+
+    X = np.asarray(xyz_rpy, dtype=float)
+    cov = np.full((X.shape[0], 6, 6), np.nan)
+    fin = np.flatnonzero(np.isfinite(X).all(axis=1))
+    if not fin.size:
+        return cov
+    J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
+    st = statics_residual(robot, rotation_from_rpy(X[fin, 3:]), X[fin, :3])
+    J = np.concatenate([J, np.where(st.valid[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)], axis=1)
+    H = J.transpose(0, 2, 1) @ J
+    good = np.linalg.matrix_rank(H) == 6
+    if good.any():
+        C = np.linalg.inv(H[good])
+        cov[fin[good]] = 0.5 * (C + C.transpose(0, 2, 1))
+    return cov
+
+
+def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray | None = None,
+               statics: bool = False):
     """(trajectory, factors): ``traj`` with covariances recomputed from the log's variance
     factors (:func:`variance_factors`, or the given ``factors``; each clipped to >= 1), solutions
     whose std now exceeds the termination's limits made ``poorly_determined`` (pose and std kept,
     message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
-    Rows without a covariance (``covariance=False`` runs) are left as they are."""
+    Rows without a covariance (``covariance=False`` runs) are left as they are. ``statics``: the
+    trajectory was solved with the statics rows (issue 21), whose information the recomputed
+    covariances keep."""
     from cablepose.solvers.batch import lsq_diagnostics
 
     diag = lsq_diagnostics(traj)  # a batch DK result's own leverages: no second model evaluation
@@ -230,8 +253,11 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     rows = np.flatnonzero(has)
     every = rows.size == len(has)
     jac = None if diag is None else (diag["jacobian"] if every else diag["jacobian"][rows])
-    new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
-                              np.isfinite(res if every else res[rows]), factors, jacobian=jac)
+    if statics:
+        new = _statics_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors)
+    else:
+        new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
+                                  np.isfinite(res if every else res[rows]), factors, jacobian=jac)
     fine = np.isfinite(new).reshape(rows.size, -1).all(axis=1)
     if every and fine.all():  # every row recomputed: the new array is the result (no copy)
         cov = new

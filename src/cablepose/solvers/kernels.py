@@ -891,15 +891,32 @@ if numba is not None:
                     break
 
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p):
+        """Halve the last step: dxi_prev /= 2, (R, p) = (Rprev, pprev) Exp(dxi_prev); returns |dxi|."""
+        sq = 0.0
+        for a in range(6):
+            dxi_prev[a] *= 0.5
+            sq += dxi_prev[a] * dxi_prev[a]
+        retract_candidate(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2)
+        for a in range(3):
+            p[a] = pnew[a]
+            for b in range(3):
+                R[a, b] = R2[a, b]
+        return np.sqrt(sq)
+
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
                   grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg,
-              floor, s_pen, st_tol):
+                  floor, s_pen, st_tol):
         """One sample's Gauss-Newton exactly as the per-sample loop of ``dk.solve_sample``
         (grouping "jacobian", no robust loss): returns (code, k, r, cost, grad_norm, step_norm,
         condition, covariance, R, p); codes as :data:`SAMPLE_CODES`. ``use_statics``: the statics rows
         (:func:`statics_model`, unit noise) join the whitened system (cost, gradient, rank, step and
-        covariance); ITC 5 also needs every statics row within ``st_tol`` (unit noise)."""
+        covariance); ITC 5 also needs every statics row within ``st_tol`` (unit noise), and a step
+        that raises the cost (or leaves the model's domain) is halved from the previous iterate
+        (at most 30 times per step): the statics rows make the problem too curved for plain
+        Gauss-Newton from some starts."""
         m = z.shape[0]
         pi = np.pi
         w = 0
@@ -937,6 +954,11 @@ if numba is not None:
         p = p0.copy()
         R2 = np.empty((3, 3))
         pnew = np.empty(3)
+        Rprev = R0.copy()
+        pprev = p0.copy()
+        dxi_prev = np.zeros(6)
+        prev_cost = np.inf
+        n_half = 0
         k = 0
         step = np.inf
         while True:
@@ -950,6 +972,10 @@ if numba is not None:
             for q in range(w):
                 if not valid[idx[q]]:
                     geo_ok = False
+            if not geo_ok and use_statics and k > 0 and n_half < 30:
+                n_half += 1
+                step = _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p)
+                continue
             if not geo_ok:
                 return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
             finite = True
@@ -962,6 +988,10 @@ if numba is not None:
                         finite = False
             if use_statics:
                 if not statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, es, Jss, taus):
+                    if k > 0 and n_half < 30:
+                        n_half += 1
+                        step = _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p)
+                        continue
                     return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
                 for q in range(ns):
                     rw[w + q] = es[q]
@@ -971,6 +1001,13 @@ if numba is not None:
             for q in range(wt):
                 cost += rw[q] * rw[q]
             cost = 0.5 * cost
+            if use_statics:
+                if k > 0 and cost > prev_cost and n_half < 30:
+                    n_half += 1
+                    step = _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p)
+                    continue
+                n_half = 0
+                prev_cost = cost
             gn2 = 0.0
             for a in range(6):
                 acc = 0.0
@@ -1097,6 +1134,13 @@ if numba is not None:
             if not np.isfinite(sq):
                 return 12, k, r, cost, grad_norm, step, cond, cov, R, p
             # GTSAM's retract T Exp(dxi) (lie.retract)
+            if use_statics:
+                for a in range(3):
+                    pprev[a] = p[a]
+                    for b in range(3):
+                        Rprev[a, b] = R[a, b]
+                for a in range(6):
+                    dxi_prev[a] = dxi[a]
             ok, pn = retract_candidate(R, p, dxi, Wm, W2, dR, dp, pnew, R2)
             k += 1
             step = np.sqrt(sq)
