@@ -177,6 +177,7 @@ def solve_batch(
     faults: FaultSettings | None = FaultSettings(),
     t=None,
     kernel: str | None = None,
+    statics: bool = False,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -197,7 +198,17 @@ def solve_batch(
     ``kernel``: ``"numba"`` (the compiled Gauss-Newton of :mod:`cablepose.solvers.kernels`, for
     unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12) or None: numba when
     it is importable.
+
+    ``statics`` (issue 21): every row is then solved again with the statics rows by the
+    per-sample solver (:func:`~cablepose.solvers.dk.solve_sample` with ``statics=True``, the
+    compiled kernel by default), started from this batch solution (rows without one: from their
+    batch guess), on the channels the batch solution used (fault flags and dropped channels
+    kept). The batch kernels themselves have no statics rows.
     """
+    if statics:
+        return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
+                               guess_method=guess_method, guess_stride=guess_stride, workers=workers,
+                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -254,6 +265,37 @@ def solve_batch(
     if plausibility is not None:
         out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
     return _seal(out)
+
+
+def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance, **kw):
+    """``solve_batch(..., statics=True)``: the batch solution, then each row re-solved with the
+    statics rows from it (see :func:`solve_batch`)."""
+    from cablepose.solvers.dk import DKResult, solve_sample
+
+    Z = measurement_matrix_mask(robot, measurements, sensors)
+    N = Z.shape[0]
+    if initial is None and N:
+        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"])
+    base = solve_batch(robot, Z, termination, initial, covariance=covariance, **kw)
+    X0 = np.full((N, 6), np.nan) if initial is None else np.asarray(initial, dtype=float)
+    has = np.isfinite(base.xyz_rpy).all(axis=1)
+    used = np.isfinite(np.asarray(base.residuals, dtype=float))
+    results: list[DKResult] = []
+    last = np.asarray(PAPER_INITIAL_GUESS, dtype=float)
+    for i in range(N):
+        z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
+        start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True)
+        if res.status.has_pose:
+            last = res.xyz_rpy
+        results.append(res)
+    out = DKTrajectory.from_results(results)
+    for i in range(N):  # keep the batch's fault flags and messages
+        for tok in (base.flags[i].split(";") if base.flags[i] else []):
+            out.flags[i] = add_flag(out.flags[i], tok)
+        if base.message[i] and not out.message[i] and out.status[i].has_pose:
+            out.message[i] = base.message[i]
+    return _attach(out, None)
 
 
 def _resolve_kernel(kernel: str | None) -> str:
