@@ -150,6 +150,8 @@ def _dk_options(config: Config) -> dict[str, Any]:
     elif tr.fault_gate is not None:
         opts["faults"] = FaultSettings(gate=tr.fault_gate)
     opts["loss"] = tr.loss
+    if tr.statics:  # issue 21: the statics rows (quasi-static logs)
+        opts["statics"] = True
     return opts
 
 
@@ -345,7 +347,7 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
 
     if config.trust.no_std_inflation:
         return mark_no_redundancy(traj), ""
-    traj, factors = honest_std(robot, traj, term)
+    traj, factors = honest_std(robot, traj, term, statics=config.trust.statics)
     big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
 

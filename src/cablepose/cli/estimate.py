@@ -218,6 +218,10 @@ def _add_trust_options(e) -> None:
     g.add_argument("--fault-gate", type=positive_float, default=None,
                    help="per-sample gate on the whitened residuals |r_i / sigma_i|: the worst channel beyond it is "
                         "dropped and the sample re-solved while more than 6 residuals remain (default 4)")
+    g.add_argument("--statics", action="store_true",
+                   help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
+                        "and statics model error) to every dk/batch sample (docs/physics.md; wrong on a swinging "
+                        "platform)")
     g.add_argument("--no-fault-detection", action="store_true",
                    help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 
