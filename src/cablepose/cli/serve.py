@@ -1,0 +1,198 @@
+"""``cablepose serve``: a long-running estimator answering measurement packets with poses.
+
+UDP (binary packets, bound to 127.0.0.1 unless ``--listen``) or JSON lines on stdin/stdout
+(``--transport stdio``). The estimator options are those of ``estimate`` (robot file, sensor set,
+calibration file, termination, plausibility and fault gate); :func:`serve_settings` is the one
+adapter from the parsed options to :class:`cablepose.serve.estimator.ServeSettings`. Packets and
+rules: docs/serve.md. SIGTERM / Ctrl-C stop the loop; the counters go to stderr.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+from cablepose.cli.common import (
+    ConfigError,
+    _add_termination_options,
+    finite_float,
+    nonnegative_float,
+    positive_float,
+    positive_int,
+)
+
+DEFAULT_PORT = 5710  # the client's default too (cablepose.serve.client.DEFAULT_PORT)
+_DELAY_KEYS = ("lengths", "swivels", "attitude")
+
+
+def _delays(text: str) -> dict:
+    """``attitude=10,swivels=0`` (ms) -> {key: seconds}."""
+    import argparse
+
+    out = {}
+    for part in str(text).split(","):
+        if not part.strip():
+            continue
+        key, sep, val = part.partition("=")
+        key = key.strip()
+        if not sep or key not in _DELAY_KEYS:
+            raise argparse.ArgumentTypeError(f"{part!r}: expected KEY=MS with KEY one of {', '.join(_DELAY_KEYS)}")
+        try:
+            ms = float(val)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r}: {val!r} is not a number of milliseconds") from None
+        if not (math.isfinite(ms) and ms >= 0):
+            raise argparse.ArgumentTypeError(f"{part!r}: a delay is a finite number of ms >= 0")
+        out[key] = ms / 1000.0
+    return out
+
+
+def serve_settings(args, robot):
+    """The adapter: parsed ``serve`` options (the ``estimate`` option names) -> ServeSettings.
+    The run-configuration rewrite (issue 19) only needs to repoint this function."""
+    from cablepose.cli.common import _initial, _termination
+    from cablepose.cli.estimate import _dk_options, _dk_termination
+    from cablepose.serve.estimator import ServeSettings
+
+    term = _dk_termination(args, _termination(args, robot), "dk")
+    opts = _dk_options(args)
+    cal = None
+    delays = [0.0, 0.0, 0.0]
+    if args.calibration:
+        from cablepose.calibration import read_calibration
+        from cablepose.calibration.params import group_slices
+
+        cal = read_calibration(args.calibration, robot)
+        sl = group_slices(robot.n_cables)
+        delays[1] = float(cal.value[sl["swivel_delay"]][0])
+        delays[2] = float(cal.value[sl["imu_delay"]][0])
+    for k, v in (args.delay_ms or {}).items():
+        delays[_DELAY_KEYS.index(k)] = v
+    if any(d < 0 for d in delays):
+        raise ConfigError(f"--calibration {args.calibration}: a negative stream delay ({delays}) cannot be "
+                          "compensated causally; override it with --delay-ms")
+    from cablepose.solvers.faults import FaultSettings
+
+    return ServeSettings(
+        termination=term, sensors=args.sensors, initial=_initial(args),
+        plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
+        loss=opts.get("loss", "none") or "none", std_inflation=not args.no_std_inflation, calibration=cal,
+        delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
+        motion_model=args.motion_model, history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0,
+        mode=args.mode, lag_s=args.lag)
+
+
+def _warm_up(est, robot) -> None:
+    """Compile and exercise the estimator's paths (numba) before the first packet, then reset."""
+    import numpy as np
+
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+
+    X = np.asarray(est.s.initial, dtype=float)
+    for k in range(40):
+        Xk = X + np.r_[0.001 * k, 0.0, 0.0, 0.0, 0.0, 0.0]
+        z = predict(robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
+        est.step(0.001 * k, z + 1e-4 * np.sin(np.arange(z.size) + k))
+    est.reset()
+
+
+def cmd_serve(args) -> int:
+    from cablepose.models.robot import load_robot
+    from cablepose.serve.estimator import StreamEstimator
+    from cablepose.serve.server import Server, StopFlag, serve_lines, serve_udp
+
+    robot = load_robot(args.robot)
+    settings = serve_settings(args, robot)
+    est = StreamEstimator(robot, settings)
+    sock = None
+    if args.transport == "udp":  # bound before the warm-up: packets sent meanwhile wait in the socket
+        import socket
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((args.listen, args.port))
+        except OSError as exc:
+            sock.close()
+            raise ConfigError(f"--listen {args.listen} --port {args.port}: cannot bind: {exc.strerror}") from None
+    _warm_up(est, robot)
+    server = Server(est, late_s=args.late_ms / 1000.0)
+    stop = StopFlag()
+    stop.install()
+    desc = (f"{args.mode}, sensors {args.sensors}, budget {args.budget_ms:g} ms, delays "
+            f"{', '.join(f'{k} {1e3 * d:g} ms' for k, d in zip(_DELAY_KEYS, settings.delays_s))}, "
+            f"hold {args.hold_ms:g} ms")
+    try:
+        if args.transport == "stdio":
+            print(f"cablepose serve: reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
+            serve_lines(server, sys.stdin, sys.stdout, stop=stop, max_packets=args.max_packets)
+        else:
+            host, port = sock.getsockname()[:2]
+            print(f"cablepose serve: listening on udp {host}:{port} ({desc})", file=sys.stderr, flush=True)
+            try:
+                serve_udp(server, sock, stop=stop, duration_s=args.duration, max_packets=args.max_packets,
+                          idle_timeout_s=args.idle_timeout)
+            finally:
+                sock.close()
+    except KeyboardInterrupt:  # a second Ctrl-C inside a handler-less section
+        pass
+    why = f" (signal {stop.signal})" if stop.signal is not None else ""
+    print(server.counters.line() + why, file=sys.stderr, flush=True)
+    return 0
+
+
+def add_parser(sub) -> None:
+    from cablepose.cli.estimate import _add_trust_options
+
+    e = sub.add_parser(
+        "serve", help="answer measurement packets with poses in real time (UDP or JSON lines)",
+        description="A long-running estimator: each measurement packet (UDP, or a JSON line on stdin) is answered "
+                    "with the pose, its covariance, status and flags. Packets and rules: docs/serve.md. "
+                    "The estimator options are those of 'estimate'. SIGTERM or Ctrl-C stop it and print the counters.")
+    e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
+    e.add_argument("--sensors", default="sli",
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    e.add_argument("--mode", default="dk", choices=["dk", "window"],
+                   help="dk: per-sample DK warm-started from the last sample (default); window: fixed-lag window "
+                        "smoother, the filtered estimate of each new sample")
+    e.add_argument("--lag", type=positive_float, default=0.2, help="window: lag in seconds (default 0.2)")
+    e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="first-sample guess position in m (default the paper's zeta_0)")
+    e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+    e.add_argument("--calibration", default=None, metavar="CAL.toml",
+                   help="calibration file from 'cablepose calibrate': offsets, winch scales and AHRS mounting are "
+                        "removed from every packet; its stream latencies become the delays (--delay-ms overrides)")
+    g = e.add_argument_group("transport")
+    g.add_argument("--transport", choices=["udp", "stdio"], default="udp",
+                   help="udp: binary packets (default); stdio: JSON lines on stdin, replies on stdout")
+    g.add_argument("--listen", default="127.0.0.1", metavar="HOST",
+                   help="udp: address to bind (default 127.0.0.1, this machine only)")
+    g.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"udp: port (default {DEFAULT_PORT}; 0: any free)")
+    g.add_argument("--duration", type=positive_float, default=None, metavar="S", help="stop after S seconds")
+    g.add_argument("--max-packets", type=positive_int, default=None, help="stop after this many packets")
+    g.add_argument("--idle-timeout", type=positive_float, default=None, metavar="S",
+                   help="udp: stop after S seconds without a packet")
+    g = e.add_argument_group("real time")
+    g.add_argument("--budget-ms", type=positive_float, default=0.8,
+                   help="time budget per packet, receipt to reply (default 0.8 ms): iterations are cut to it and the "
+                        "reply says so (status budget_exceeded, flag budget)")
+    g.add_argument("--delay-ms", type=_delays, default=None, metavar="KEY=MS,...",
+                   help="latency of each stream (lengths, swivels, attitude), e.g. attitude=10: a reading describes "
+                        "t minus its delay (default: the calibration file's, else 0)")
+    g.add_argument("--hold-ms", type=nonnegative_float, default=0.0,
+                   help="use a stream's last reading for up to this long when a packet lacks it, moved in time by "
+                        "the motion model (default 0: a missing reading is missing, as in 'estimate')")
+    g.add_argument("--no-compensation", action="store_true",
+                   help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
+    g.add_argument("--motion-model", choices=["cv", "ca"], default="cv",
+                   help="motion model of the compensation and prediction: cv constant velocity (default), ca "
+                        "constant acceleration; fitted to the poses of the last --history-ms")
+    g.add_argument("--history-ms", type=positive_float, default=30.0,
+                   help="poses the motion model is fitted to (default the last 30 ms)")
+    g.add_argument("--late-ms", type=positive_float, default=20.0,
+                   help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
+                        "(default 20 ms)")
+    _add_termination_options(e)
+    _add_trust_options(e)
+    e.set_defaults(func=cmd_serve)

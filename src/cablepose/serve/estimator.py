@@ -1,0 +1,494 @@
+"""The estimator behind ``cablepose serve``: one sample in, one pose out, causally.
+
+:class:`StreamEstimator` ``.step(t, z, ...)`` runs, per sample, what ``estimate --mode dk`` runs
+per row, with the same functions (:func:`cablepose.solvers.dk.solve_sample`, the plausibility
+check and its re-seeding, the per-sample fault gate, the range rule) in the same order, so a
+recorded log replayed through it gives the same poses as ``solve_trajectory`` on it. What
+``estimate`` decides from the whole log is replaced by its causal twin (docs/serve.md):
+
+- frozen readings: :class:`~cablepose.serve.causal_faults.CausalFrozen` (flagged from the
+  ``frozen_min_run``-th row of a run, not from its first); no slip detector (it needs 0.5 s of
+  the future; the gate still catches large slips);
+- the plausibility check runs on every row at once (offline: in blocks of 256 rows, re-solving
+  from the first implausible one; the outcome is the same);
+- honest std: the variance factors are a running robust estimate over the last
+  ``factor_rows`` redundant rows, refreshed every ``factor_every`` rows (offline: the whole log);
+  until ``MIN_ROWS`` such rows were seen the std is the robot file's and the reply says
+  ``warming_up``.
+
+Latency compensation: each reading is used at the time it describes, ``t - delay`` of its
+stream (``delays_s``: lengths, swivels, attitude; from the calibration file or declared), or
+the time of the packet that brought it when it is held (``hold_s``). Readings are moved to the
+solve time t_ref (the freshest stream's time) by the motion model
+(:class:`~cablepose.serve.motion.PoseHistory`); the solved pose is then predicted forward to the
+requested control instant (or the packet's t), and the horizon reported. The covariance grows
+with the prediction's variance.
+
+Bounded work: each step has a deadline (``budget_s`` after receipt). The Gauss-Newton iteration
+limit is cut to what the remaining time allows (from a running per-iteration cost); when the
+cut stops a solve its last iterate is returned with status ``budget_exceeded``; gate re-solves and
+re-seeds are skipped (flag ``budget``) when no time is left.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import gtsam
+import numpy as np
+
+from cablepose.models.measurements import PoseModelCache, predict, sensor_mask
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
+from cablepose.serve.causal_faults import CausalFrozen, CausalRange
+from cablepose.serve.motion import PoseHistory
+from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
+from cablepose.solvers.dk import DKResult, add_flag, solve_sample
+from cablepose.solvers.faults import FaultSettings
+from cablepose.solvers.guess import guess_from_imu_and_lengths
+from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
+from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
+from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination
+
+__all__ = ["ServeSettings", "StreamEstimator", "MODES"]
+
+MODES = ("dk", "window")
+_NAN6 = np.full(6, np.nan)
+_NAN66 = np.full((6, 6), np.nan)
+_MEDIAN_CHI2_1 = 0.454936423119572
+#: starting estimate of one compiled Gauss-Newton iteration (s); measured 1-3 us on the prototype
+ITER_COST_S = 5e-6
+
+
+@dataclass(frozen=True)
+class ServeSettings:
+    """Everything the serve estimator needs (the CLI's adapter builds it from the options of
+    ``estimate``; see :func:`cablepose.cli.serve.serve_settings`)."""
+
+    termination: Termination
+    sensors: str | None = "sli"
+    initial: np.ndarray = field(default_factory=lambda: PAPER_INITIAL_GUESS.copy())
+    plausibility: PlausibilityCheck | None = PlausibilityCheck()
+    faults: FaultSettings | None = FaultSettings()
+    loss: str = "none"
+    std_inflation: bool = True
+    calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
+    delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
+    hold_s: float = 0.0  # use a stream's last reading for this long when a packet lacks it (0: no)
+    compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
+    motion_model: str = "cv"
+    history_s: float = 0.03
+    psd: tuple[float, float] = (10.0, 1.0)  # motion-model white-noise level (rad^2/s^3, m^2/s^3)
+    budget_s: float = 0.0008
+    mode: str = "dk"
+    lag_s: float = 0.2
+    factor_rows: int = 5000
+    factor_every: int = 100
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
+        for name in ("budget_s", "history_s", "lag_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v}")
+        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ValueError(f"hold_s: must be a finite number >= 0, got {self.hold_s}")
+        if len(self.delays_s) != 3 or not all(math.isfinite(d) and d >= 0 for d in self.delays_s):
+            raise ValueError(f"delays_s: expected 3 finite delays >= 0 (lengths, swivels, attitude), got {self.delays_s}")
+
+
+@dataclass
+class _Out:
+    """What one step produced, before it becomes a Reply."""
+
+    status: str
+    xyz_rpy: np.ndarray
+    covariance: np.ndarray
+    iterations: int = 0
+    flags: set = field(default_factory=set)
+    used: np.ndarray | None = None
+    dropped: np.ndarray | None = None
+    t_ref: float = math.nan
+    message: str = ""
+
+
+class StreamEstimator:
+    """Causal per-sample estimator (module docstring). Not thread-safe: one stream per object."""
+
+    def __init__(self, robot: Robot, settings: ServeSettings):
+        self.robot = robot
+        self.s = settings
+        m = robot.n_channels
+        self.m = m
+        n = robot.n_cables
+        self.term = settings.termination
+        self.mask = np.ones(m, dtype=bool) if settings.sensors is None else sensor_mask(robot, settings.sensors)
+        self.delay = np.empty(m)
+        self.delay[:n], self.delay[n:2 * n], self.delay[2 * n:] = settings.delays_s
+        self.att = np.arange(2 * n, m)
+        self._cal = None
+        if settings.calibration is not None:
+            from cablepose.calibration.params import group_slices
+
+            cal = settings.calibration
+            if cal.n_cables != n:
+                raise ValueError(f"calibration: made for {cal.n_cables} cables, the robot has {n}")
+            v = np.array(cal.value, dtype=float)
+            sl = group_slices(n)
+            v[sl["imu_delay"]] = 0.0  # the delays are the latency compensation's (delays_s)
+            v[sl["swivel_delay"]] = 0.0
+            self._cal = replace(cal, value=v)
+        self.cache = PoseModelCache(robot)
+        self.range = CausalRange(robot) if settings.faults is not None else None
+        self.frozen = CausalFrozen(robot, settings.faults) if settings.faults is not None else None
+        self.gate = None if settings.faults is None else settings.faults.gate
+        self.history = PoseHistory(settings.history_s, settings.motion_model)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        self.iter_cost = ITER_COST_S  # running seconds per Gauss-Newton iteration (for the budget)
+        self.first = pose_from_xyz_rpy(np.asarray(self.s.initial, dtype=float))
+        self.first_vec = xyz_rpy_from_pose(self.first)
+        self.last: DKResult | None = None
+        self.last_good = self.first
+        self.rows = 0
+        self.held = np.full(self.m, np.nan)
+        self.held_t = np.full(self.m, -np.inf)
+        self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
+        self.e2_rows = 0
+        self.factors = np.ones(self.m)
+        self.history.clear()
+        if self.frozen is not None:
+            self.frozen.reset()
+        self.window = None
+        if self.s.mode == "window":
+            from cablepose.smoothing.window import SlidingWindow
+
+            self.window = SlidingWindow(self.robot, self.s.lag_s, sensors=self.s.sensors, initial=self.s.initial,
+                                        init_termination=self.term, loss=self.s.loss)
+
+    # ------------------------------------------------------------------ readings
+    def _corrected(self, t: float, z: np.ndarray) -> np.ndarray:
+        z = np.array(z, dtype=float)
+        z[~self.mask] = np.nan
+        if self._cal is not None:
+            from cablepose.calibration.model import apply_calibration
+
+            z = apply_calibration(self.robot, np.array([t]), z[None], self._cal)[0]
+        return z
+
+    def _readings(self, t: float, z: np.ndarray, flags: set):
+        """(readings at the solve time, t_ref, fault mask (m,)): faults judged on the fresh
+        readings, then held readings added and everything moved to t_ref."""
+        bad = np.zeros(self.m, dtype=bool)
+        if self.range is not None:
+            bad |= self.range(z)
+            bad |= self.frozen.update(z) & ~bad
+        if bad.any():
+            flags.add("fault")
+        zc = np.where(bad, np.nan, z)
+        ok = np.isfinite(zc)
+        self.held[ok] = zc[ok]
+        self.held_t[ok] = t - self.delay[ok]
+        tdesc = np.where(ok, t - self.delay, np.nan)
+        live = ok.copy()
+        if self.s.hold_s > 0:
+            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_t <= self.s.hold_s + 1e-12)
+            if use.any():
+                zc[use] = self.held[use]
+                tdesc[use] = self.held_t[use]
+                live |= use
+                flags.add("held")
+        t_ref = float(np.nanmax(tdesc)) if live.any() else t
+        if not self.s.compensate or not live.any():
+            return zc, t_ref, bad
+        late = live & (tdesc < t_ref - 1e-12)
+        if not late.any():
+            return zc, t_ref, bad
+        fit = self.history.fit()
+        if not fit.ok:
+            return zc, t_ref, bad
+        n = self.robot.n_cables
+        att = late[self.att]
+        if att.all() and len(np.unique(tdesc[self.att])) == 1:
+            R = rotation_from_rpy(zc[self.att][None])[0]
+            zc[self.att] = rpy_from_rotation(fit.rotate(R, float(tdesc[self.att][0]), t_ref)[None])[0]
+        cab = np.flatnonzero(late[: 2 * n])
+        if cab.size:  # lengths and swivels: z + h(T(t_ref)) - h(T(t_desc)), one model call per distinct time
+            times = np.unique(tdesc[cab])
+            Rs, ps = zip(*(fit.pose_at(tt) for tt in np.r_[t_ref, times]))
+            h = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
+            for k, tt in enumerate(times, start=1):
+                cc = cab[tdesc[cab] == tt]
+                d = h[0, cc] - h[k, cc]
+                zc[cc] = zc[cc] + np.where(cc >= n, np.angle(np.exp(1j * d)), d)
+        flags.add("compensated")
+        return zc, t_ref, bad
+
+    # ------------------------------------------------------------------ DK
+    def _remaining(self, deadline: float) -> float:
+        return deadline - time.perf_counter()
+
+    def _solve(self, z, guess, deadline, flags: set) -> DKResult:
+        """solve_sample, its iteration limit cut to the time left (status budget_exceeded then)."""
+        term = self.term
+        cap = int(self._remaining(deadline) / self.iter_cost) if math.isfinite(deadline) else term.max_iterations
+        t0 = time.perf_counter()
+        if cap >= term.max_iterations or self.s.loss != "none":
+            res = solve_sample(self.robot, z, guess, term, cache=self.cache, covariance=True, loss=self.s.loss)
+        else:
+            res = self._capped(z, guess, max(cap, 1), flags)
+        dt = time.perf_counter() - t0
+        if res.iterations:  # clipped: one stall of the machine (or a compilation) does not starve the next solves
+            self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / res.iterations, 1e-7), 10 * ITER_COST_S)
+        return res
+
+    def _capped(self, z, guess, cap: int, flags: set) -> DKResult:
+        res = solve_sample(self.robot, z, guess, self.term.with_options(max_iterations=cap), cache=self.cache)
+        if res.status is not Status.MAX_ITERATIONS:
+            return res
+        flags.add("budget")
+        from cablepose.solvers.kernels import sample_gauss_newton
+
+        zz = np.array(z, dtype=float)
+        zz[~self.mask] = np.nan
+        pose = guess if isinstance(guess, gtsam.Pose3) else pose_from_xyz_rpy(np.asarray(guess, dtype=float))
+        M = pose.matrix()
+        code, k, r, cost, g, st, cond, cov, R, p = sample_gauss_newton(
+            self.robot, zz, self.term.with_options(max_iterations=cap), np.ascontiguousarray(M[:3, :3]),
+            np.ascontiguousarray(M[:3, 3]))
+        best = gtsam.Pose3(gtsam.Rot3(R), p)
+        return DKResult(Status.MAX_ITERATIONS, k, best, xyz_rpy_from_pose(best), r, cost, g, st, cov, cond,
+                        np.isfinite(zz), "budget", "budget_exceeded")
+
+    def _seed(self, z, last: DKResult | None):
+        g, ok = guess_from_imu_and_lengths(self.robot, z[None])
+        if ok[0]:
+            return g[0]
+        fb = self.first_vec[3:] if last is None or not last.ok else last.xyz_rpy[3:]
+        g, ok = guess_from_imu_and_lengths(self.robot, z[None], fallback_rpy=fb)
+        return g[0] if ok[0] else self.first_vec
+
+    def _gated(self, z, res: DKResult, deadline, flags: set) -> DKResult:
+        """solvers.dk._gated with a deadline (same rule, same order)."""
+        std = self.robot.channel_std
+        names = self.robot.channel_names
+        dropped = []
+        z = np.array(z, dtype=float)
+        while True:
+            e = np.abs(res.residuals) / std
+            fin = np.isfinite(e)
+            if fin.sum() <= 6:
+                break
+            j = int(np.argmax(np.where(fin, e, -1.0)))
+            if not e[j] > self.gate:
+                break
+            if self._remaining(deadline) < 2 * self.iter_cost * max(res.iterations, 3):
+                flags.add("budget")
+                break
+            z2 = z.copy()
+            z2[j] = np.nan
+            new = self._solve(z2, res.world_T_platform, deadline, flags)
+            if not new.status.has_pose:
+                res = replace(res, flags=add_flag(res.flags, f"suspect:{names[j]}"))
+                break
+            dropped.append(names[j])
+            z, res = z2, new
+        if dropped:
+            fl = res.flags
+            for nm in dropped:
+                fl = add_flag(fl, f"dropped:{nm}")
+            res = replace(res, flags=fl)
+        return res
+
+    def _implausible(self, res: DKResult) -> bool:
+        return bool(plausibility_codes(self.robot, res.xyz_rpy[None], check=self.s.plausibility)[0])
+
+    def _dk(self, z, deadline, flags: set) -> DKResult:
+        """One row of solvers.dk.solve_trajectory (plausibility checked on the row at once)."""
+        plaus = self.s.plausibility
+        last = self.last
+        if last is None:
+            reseed, guess = False, self.first
+        elif last.ok or last.status is Status.POORLY_DETERMINED:
+            reseed, guess = False, last.world_T_platform
+        else:
+            reseed, guess = True, self.last_good
+        if plaus is None:
+            reseed, guess = False, self.last_good
+        forced = False
+        n_used = int(np.isfinite(z).sum())
+        for attempt in range(2):
+            if reseed:
+                guess = self._seed(z, last)
+            res = self._solve(z, guess, deadline, flags)
+            if plaus is not None and not reseed and n_used == 6 and res.status.has_pose and self._implausible(res):
+                reseed = forced = True
+                res = self._solve(z, self._seed(z, last), deadline, flags)
+            if self.gate is not None and res.status.has_pose:
+                res = self._gated(z, res, deadline, flags)
+            if forced and res.status.has_pose:
+                res = replace(res, flags=add_flag(res.flags, "reseeded"))
+            if plaus is None or not res.status.has_pose or not self._implausible(res):
+                break
+            if reseed or attempt == 1:
+                code = int(plausibility_codes(self.robot, res.xyz_rpy[None], check=plaus)[0])
+                res = DKResult(Status.IMPLAUSIBLE, res.iterations, None, _NAN6.copy(), res.residuals, res.cost,
+                               res.grad_norm, res.step_norm, _NAN66.copy(), res.condition, res.used,
+                               f"implausible solution: {describe(code)}", add_flag(res.flags, "implausible"))
+                break
+            if self._remaining(deadline) < 3 * self.iter_cost * max(res.iterations, 3):
+                flags.add("budget")  # no time to re-seed: keep it, flagged
+                res = DKResult(Status.IMPLAUSIBLE, res.iterations, None, _NAN6.copy(), res.residuals, res.cost,
+                               res.grad_norm, res.step_norm, _NAN66.copy(), res.condition, res.used,
+                               "implausible solution (no time left to re-seed)", add_flag(res.flags, "implausible"))
+                break
+            reseed = forced = True
+        self.last = res
+        if res.ok:
+            self.last_good = res.world_T_platform
+        return res
+
+    # ------------------------------------------------------------------ honest std
+    def _honest(self, res: DKResult, flags: set) -> DKResult:
+        n_res = int(np.isfinite(res.residuals).sum())
+        if res.status.has_pose and n_res == 6:
+            res = replace(res, flags=add_flag(res.flags, NO_REDUNDANCY))
+        if not self.s.std_inflation:
+            return res
+        if res.status.has_pose and n_res > 6:
+            e2, code = leverage_residual_rows(self.robot, res.xyz_rpy[None], res.residuals[None],
+                                              1.0 / self.robot.channel_std)
+            if not code[0]:
+                self.e2[self.e2_rows % self.s.factor_rows] = e2[0]
+                self.e2_rows += 1
+                if self.e2_rows % self.s.factor_every == 0 or self.e2_rows == MIN_ROWS:
+                    self._update_factors()
+        if self.e2_rows < MIN_ROWS:
+            flags.add("warming_up")
+        if not (res.status.has_pose and np.any(self.factors > 1.0) and np.isfinite(res.covariance).all()):
+            return res
+        used = np.isfinite(res.residuals)[None]
+        c, code = covariance_rows(self.robot, res.xyz_rpy[None], used, 1.0 / (self.robot.channel_std * self.factors))
+        cov = c[0] if not code[0] else inflated_covariance(self.robot, res.xyz_rpy[None], used, self.factors,
+                                                         kernel="numpy")[0]
+        if not np.isfinite(cov).all():
+            return res
+        flags.add("std_inflated")
+        d = cov.diagonal()
+        if res.ok and not (math.sqrt(d[3] + d[4] + d[5]) <= self.term.max_position_std_m
+                           and math.sqrt(d[0] + d[1] + d[2]) <= self.term.max_rotation_std_rad):
+            return replace(res, covariance=cov, status=Status.POORLY_DETERMINED,
+                           message="converged but poorly determined with the stream's variance factors")
+        return replace(res, covariance=cov)
+
+    def _update_factors(self) -> None:
+        buf = self.e2[: min(self.e2_rows, self.s.factor_rows)]
+        f = np.ones(self.m)
+        for j in range(self.m):
+            v = buf[:, j]
+            v = v[np.isfinite(v)]
+            if v.size >= MIN_ROWS:
+                f[j] = math.sqrt(float(np.median(v)) / _MEDIAN_CHI2_1)
+        self.factors = np.maximum(1.0, f)
+
+    # ------------------------------------------------------------------ one step
+    def step(self, t: float, z, *, t_control: float = math.nan, t_received: float | None = None,
+             seq: int = 0) -> Reply:
+        """Estimate the sample taken at ``t`` (s) with readings ``z`` (m,) (NaN = none) and answer
+        with the pose at ``t_control`` (NaN: ``t``). ``t_received``: perf_counter() at receipt
+        (the budget counts from it; default now)."""
+        t_recv = time.perf_counter() if t_received is None else t_received
+        deadline = t_recv + self.s.budget_s
+        flags: set = set()
+        zin = self._corrected(t, z)
+        read = np.isfinite(zin)
+        zs, t_ref, bad = self._readings(t, zin, flags)
+        if self.window is not None:
+            out = self._window_step(t_ref, zs, flags)
+        else:
+            res = self._dk(zs, deadline, flags)
+            res = self._honest(res, flags)
+            out = self._out(res, flags, t_ref)
+        out.dropped = read & ~out.used if out.used is not None else read
+        self.rows += 1
+        return self._reply(out, t, t_control, t_recv, seq)
+
+    def _out(self, res: DKResult, flags: set, t_ref: float) -> _Out:
+        for tok in (res.flags or "").split(";"):
+            kind = tok.split(":")[0]
+            if kind in ("reseeded", "dropped", "suspect", "no_redundancy", "implausible"):
+                flags.add(kind)
+            elif kind == "budget_exceeded":
+                flags.add("budget")
+        status = "budget_exceeded" if res.flags and "budget_exceeded" in res.flags.split(";") else res.status.value
+        has = res.status.has_pose or status == "budget_exceeded"
+        X = res.xyz_rpy if has else _NAN6.copy()
+        if has and res.world_T_platform is not None:
+            M = res.world_T_platform.matrix()
+            self.history.add(t_ref, M[:3, :3], M[:3, 3])
+        return _Out(status, X, res.covariance if has else _NAN66.copy(), int(res.iterations), flags,
+                    used=np.isfinite(res.residuals), t_ref=t_ref, message=res.message)
+
+    def _window_step(self, t_ref: float, z, flags: set) -> _Out:
+        flags.add("window")
+        w = self.window
+        up = w.add(t_ref, z)
+        if up.key is None:
+            return _Out("rejected", _NAN6.copy(), _NAN66.copy(), 0, flags, used=np.zeros(self.m, bool), t_ref=t_ref,
+                        message=up.message)
+        X = np.asarray(up.xyz_rpy, dtype=float)
+        try:
+            cov = w.covariance(up.key)
+        except Exception:  # noqa: BLE001 - a missing marginal is a NaN std, not a dead server
+            cov = _NAN66.copy()
+        if up.status.has_pose and np.isfinite(X).all():
+            self.history.add(t_ref, rotation_from_rpy(X[3:][None])[0], X[:3])
+        return _Out(up.status.value, X if up.status.has_pose else _NAN6.copy(), cov, 1, flags,
+                    used=np.isfinite(z), t_ref=t_ref, message=up.message)
+
+    def _reply(self, out: _Out, t: float, t_control: float, t_recv: float, seq: int) -> Reply:
+        target = t if not math.isfinite(t_control) else float(t_control)
+        X, cov = out.xyz_rpy, out.covariance
+        horizon = target - out.t_ref if math.isfinite(out.t_ref) else 0.0
+        if abs(horizon) > 1e-12 and np.isfinite(X).all():
+            if self.s.compensate:
+                X, cov = self._predict(X, cov, out.t_ref, target)
+                out.flags.add("predicted")
+        elif abs(horizon) <= 1e-12:
+            horizon = 0.0
+        flags = 0
+        for f in out.flags:
+            flags |= 1 << FLAG_BITS[f]
+        return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),
+                     solve_s=time.perf_counter() - t_recv, iterations=out.iterations, flags=flags,
+                     used=bits_from_mask(out.used if out.used is not None else np.zeros(self.m, bool)),
+                     dropped=bits_from_mask(out.dropped if out.dropped is not None else np.zeros(self.m, bool)),
+                     xyz_rpy=np.array(X, dtype=float), covariance=np.array(cov, dtype=float), n_channels=self.m)
+
+    def _predict(self, X, cov, t_from: float, t_to: float):
+        """The pose moved from t_from to t_to by the motion model; its covariance grown by the
+        prediction's variance (world-frame increments turned into the body tangent)."""
+        fit = self.history.fit()
+        if not fit.ok:
+            return X, cov
+        R = rotation_from_rpy(X[3:][None])[0]
+        dphi, dp, var = fit.displacement(t_from, t_to)
+        from cablepose.models.lie import so3_exp
+
+        R2 = so3_exp(dphi[None])[0] @ R
+        h = abs(t_to - t_from)
+        q_rot, q_trans = self.s.psd
+        grow = var + np.r_[np.full(3, q_rot), np.full(3, q_trans)] * h ** 3 / 3.0
+        # tangent of the new pose: body frame of R2
+        Rt = R2.T
+        add = np.zeros((6, 6))
+        add[:3, :3] = Rt @ np.diag(grow[:3]) @ Rt.T
+        add[3:, 3:] = Rt @ np.diag(grow[3:]) @ Rt.T
+        cov2 = cov + add if np.isfinite(cov).all() else cov
+        return np.r_[X[:3] + dp, rpy_from_rotation(R2[None])[0]], cov2
