@@ -22,6 +22,11 @@ from cablepose.solvers.faults import FaultSettings, length_ranges
 
 __all__ = ["CausalFrozen", "CausalRange"]
 
+try:  # the compiled step (the same rule, row for row; tested equal to the numpy one)
+    import numba
+except ImportError:  # pragma: no cover - numba is optional
+    numba = None
+
 _BEFORE = 50  # rows before a run that tell whether the channel was live (as offline)
 
 
@@ -67,6 +72,9 @@ class CausalFrozen:
         self.hi = np.full((m, m), np.nan)
         self.changes_at_start = np.zeros((m, m), dtype=np.int64)
         self.group_of = {int(c): g[g != c] for g in self.groups for c in g}
+        self.group_id = np.full(m, -1, dtype=np.int64)
+        for k, g in enumerate(self.groups):
+            self.group_id[g] = k
 
     def _alive_before(self, c: int, s: int) -> bool:
         """The channel changed on at least half of the rows before row s (offline rule)."""
@@ -78,9 +86,17 @@ class CausalFrozen:
         col = col[np.isfinite(col)]
         return col.size >= 2 and (np.diff(col) != 0).mean() >= 0.5
 
-    def update(self, z: np.ndarray) -> np.ndarray:
-        """(m,) bool: readings of this row that are frozen so far."""
+    def update(self, z: np.ndarray, engine: str | None = None) -> np.ndarray:
+        """(m,) bool: readings of this row that are frozen so far. ``engine``: ``"numba"``
+        (compiled; default when importable) or ``"numpy"`` (the reference)."""
         z = np.array(z, dtype=float)
+        if engine != "numpy" and numba is not None:
+            out = np.zeros(self.m, dtype=np.bool_)
+            self.row += 1
+            _step()(z, self.std, self.group_id, self.prev, self.changes, self.run_start, self.alive, self.lo, self.hi,
+                    self.changes_at_start, self.hist, self.row, int(self.settings.frozen_min_run),
+                    float(self.settings.frozen_move_sigma), out)
+            return out
         self.row += 1
         i = self.row
         W = z / self.std
@@ -119,3 +135,96 @@ class CausalFrozen:
         self.hist[i % self.size] = z
         self.prev = z
         return out
+
+
+_COMPILED = []
+
+
+def _step():
+    """The compiled row step (compiled at the first use, cached on disk)."""
+    if _COMPILED:
+        return _COMPILED[0]
+
+    @numba.njit(cache=True, nogil=True)
+    def alive_before(hist, c, s):
+        size = hist.shape[0]
+        b = max(0, s - _BEFORE)
+        k = s - b
+        col = np.empty(k)
+        full = True
+        for r in range(b, s):
+            v = hist[r % size, c]
+            col[r - b] = v
+            if not np.isfinite(v):
+                full = False
+        if full:
+            n = k - 1
+            if n < 1:
+                return False
+            cnt = 0
+            for q in range(1, k):
+                if col[q] != col[q - 1]:
+                    cnt += 1
+            return cnt / n >= 0.5
+        fin = col[np.isfinite(col)]
+        if fin.size < 2:
+            return False
+        cnt = 0
+        for q in range(1, fin.size):
+            if fin[q] != fin[q - 1]:
+                cnt += 1
+        return cnt / (fin.size - 1) >= 0.5
+
+    @numba.njit(cache=True, nogil=True)
+    def step(z, std, grp, prev, changes, run_start, alive, lo, hi, cas, hist, i, min_run, move_sigma, out):
+        m = z.size
+        W = z / std
+        if i > 0:
+            for c in range(m):
+                if z[c] != prev[c]:
+                    changes[c] += 1
+        for c in range(m):
+            new = not (i > 0 and z[c] == prev[c] and np.isfinite(z[c]))
+            if new:
+                run_start[c] = i
+                alive[c] = -1
+                for k in range(m):
+                    lo[c, k] = W[k]
+                    hi[c, k] = W[k]
+                    cas[c, k] = changes[k]
+                continue
+            for k in range(m):
+                w = W[k]
+                if np.isnan(lo[c, k]) or w < lo[c, k]:
+                    if not np.isnan(w):
+                        lo[c, k] = w
+                if np.isnan(hi[c, k]) or w > hi[c, k]:
+                    if not np.isnan(w):
+                        hi[c, k] = w
+            length = i - run_start[c] + 1
+            if length < min_run or grp[c] < 0:
+                continue
+            if alive[c] < 0:
+                s = run_start[c]
+                alive[c] = 1 if (s > 0 and alive_before(hist, c, s)) else 0
+            if alive[c] == 0:
+                continue
+            moved = 0.0
+            changing = 0.0
+            for k in range(m):
+                if k == c or grp[k] != grp[c]:
+                    continue
+                d = hi[c, k] - lo[c, k]
+                if not np.isnan(d) and d > moved:
+                    moved = d
+                share = (changes[k] - cas[c, k]) / (length - 1)
+                if share > changing:
+                    changing = share
+            out[c] = moved > move_sigma or changing >= 0.5
+        size = hist.shape[0]
+        for c in range(m):
+            hist[i % size, c] = z[c]
+            prev[c] = z[c]
+
+    _COMPILED.append(step)
+    return step

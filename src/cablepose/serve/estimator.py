@@ -12,7 +12,8 @@ recorded log replayed through it gives the same poses as ``solve_trajectory`` on
 - the plausibility check runs on every row at once (offline: in blocks of 256 rows, re-solving
   from the first implausible one; the outcome is the same);
 - honest std: the variance factors are a running robust estimate over the last
-  ``factor_rows`` redundant rows, refreshed every ``factor_every`` rows (offline: the whole log);
+  ``factor_rows`` redundant rows (one in ``factor_stride``), refreshed every ``factor_every``
+  of them (offline: the whole log);
   until ``MIN_ROWS`` such rows were seen the std is the robot file's and the reply says
   ``warming_up``.
 
@@ -85,8 +86,9 @@ class ServeSettings:
     budget_s: float = 0.0008
     mode: str = "dk"
     lag_s: float = 0.2
-    factor_rows: int = 5000
-    factor_every: int = 100
+    factor_rows: int = 2000  # redundant rows the running variance factors are estimated from
+    factor_every: int = 100  # ... refreshed every this many of them
+    factor_stride: int = 4  # one solved row in this many is sampled (the median needs no more)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -130,6 +132,7 @@ class StreamEstimator:
         self.delay = np.empty(m)
         self.delay[:n], self.delay[n:2 * n], self.delay[2 * n:] = settings.delays_s
         self.att = np.arange(2 * n, m)
+        self._timed = settings.hold_s > 0 or any(d > 0 for d in settings.delays_s)
         self._cal = None
         if settings.calibration is not None:
             from cablepose.calibration.params import group_slices
@@ -191,7 +194,11 @@ class StreamEstimator:
             bad |= self.frozen.update(z) & ~bad
         if bad.any():
             flags.add("fault")
-        zc = np.where(bad, np.nan, z)
+            zc = np.where(bad, np.nan, z)
+        else:
+            zc = z
+        if not self._timed:  # no delays, no held readings: every reading is at t
+            return zc, t, bad
         ok = np.isfinite(zc)
         self.held[ok] = zc[ok]
         self.held_t[ok] = t - self.delay[ok]
@@ -361,7 +368,7 @@ class StreamEstimator:
             res = replace(res, flags=add_flag(res.flags, NO_REDUNDANCY))
         if not self.s.std_inflation:
             return res
-        if res.status.has_pose and n_res > 6:
+        if res.status.has_pose and n_res > 6 and self.rows % self.s.factor_stride == 0:
             e2, code = leverage_residual_rows(self.robot, res.xyz_rpy[None], res.residuals[None],
                                               1.0 / self.robot.channel_std)
             if not code[0]:

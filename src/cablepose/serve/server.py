@@ -53,6 +53,7 @@ _NAN66 = np.full((6, 6), np.nan)
 class Counters:
     received: int = 0
     answered: int = 0
+    dropped: int = 0  # not answered (malformed, an older duplicate): received = answered + dropped
     estimated: int = 0
     malformed: int = 0
     duplicate: int = 0
@@ -157,9 +158,11 @@ class Server:
             req = decode_request(data)
         except ProtocolError:
             self.counters.malformed += 1
+            self.counters.dropped += 1
             return None
         reply = self.handle_request(req, t_recv)
         if reply is None:
+            self.counters.dropped += 1
             return None
         out = encode_reply(reply)
         self._sent(t_recv)
@@ -228,11 +231,13 @@ def serve_lines(server: Server, stdin, stdout, *, stop: StopFlag | None = None,
             req = request_from_json(line, server.m)
         except ProtocolError as exc:
             c.malformed += 1
+            c.dropped += 1  # answered by an error line, not by a pose
             stdout.write(json.dumps({"status": "malformed", "error": str(exc)}) + "\n")
             stdout.flush()
             continue
         reply = server.handle_request(req, t_recv)
         if reply is None:
+            c.dropped += 1
             continue
         stdout.write(reply_to_json(reply) + "\n")
         stdout.flush()
