@@ -3,7 +3,9 @@
 Channel order (SPEC section 3, eqs. 4-5 with theta restored): l_1..l_n, sigma_1..sigma_n,
 roll, pitch, yaw. A measurement vector uses NaN for a channel that is not available.
 Sensor sets are strings of the letters ``s`` (swivel angles), ``l`` (cable lengths) and
-``i`` (inclinometer/IMU attitude), e.g. ``"sli"``, ``"li"``.
+``i`` (inclinometer/IMU attitude), e.g. ``"sli"``, ``"li"``. A robot's sensor sets follow from
+what it has: ``s`` only with swivel pulleys (an anchor cable's swivel channel is never a sensor,
+see :attr:`cablepose.models.robot.Robot.swivel_cables`).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from cablepose.errors import OptionError
 from cablepose.models.kinematics import CHUNK, cable_kinematics
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rpy_from_rotation, rpy_jacobian, wrap_angle
@@ -23,6 +26,8 @@ __all__ = [
     "predict",
     "residuals",
     "sensor_mask",
+    "measurable_channels",
+    "robot_sensor_letters",
     "SENSOR_LETTERS",
     "PoseModelCache",
 ]
@@ -79,20 +84,40 @@ def residuals(robot: Robot, h: np.ndarray, z: np.ndarray) -> np.ndarray:
     return r
 
 
+def robot_sensor_letters(robot: Robot) -> str:
+    """The sensor letters a robot can have: ``"sli"`` with swivel pulleys, ``"li"`` without."""
+    return "sli" if robot.has_swivels else "li"
+
+
+def measurable_channels(robot: Robot) -> np.ndarray:
+    """(m,) bool: channels a sensor can measure (every channel but an anchor cable's swivel)."""
+    mask = np.ones(robot.n_channels, dtype=bool)
+    mask[robot.channel_slices()["s"]] = robot.swivel_cables
+    return mask
+
+
 def sensor_mask(robot: Robot, sensors: str) -> np.ndarray:
-    """Boolean channel mask of a sensor set such as ``"sli"``, ``"li"``, ``"sl"``, ``"si"``."""
+    """Boolean channel mask of a sensor set such as ``"sli"``, ``"li"``, ``"sl"``, ``"si"``.
+
+    ``s`` selects the swivel angles of the cables with a swivel pulley only; on a robot without
+    any, ``s`` raises :class:`cablepose.errors.OptionError` naming the robot."""
     if not isinstance(sensors, str) or not sensors:
-        raise ValueError(f"sensors: expected letters from 'sli', got {sensors!r}")
+        raise OptionError(f"sensors: expected letters from 'sli', got {sensors!r}")
     unknown = sorted(set(sensors) - set(SENSOR_LETTERS))
     if unknown:
-        raise ValueError(
+        raise OptionError(
             f"sensors: unknown letter(s) {unknown} in {sensors!r}; use s (swivel), l (lengths), i (IMU attitude)"
+        )
+    if "s" in sensors and not robot.has_swivels:
+        raise OptionError(
+            f"sensors {sensors!r}: robot '{robot.name}' ({robot.source}) has no swivel pulleys (every cable is an "
+            f"anchor), so it has no swivel angles 's'; use letters from 'li'"
         )
     mask = np.zeros(robot.n_channels, dtype=bool)
     for letter, sl in robot.channel_slices().items():
         if letter in sensors:
             mask[sl] = True
-    return mask
+    return mask & measurable_channels(robot)
 
 
 class PoseModelCache:

@@ -18,9 +18,23 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Robot", "RobotFileError", "load_robot", "default_robot_path", "CONTROLLABLE"]
+__all__ = ["Robot", "RobotFileError", "load_robot", "default_robot_path", "CONTROLLABLE", "CABLE_MODELS",
+           "CONFIGURATIONS", "default_controlled", "anchor_frame"]
 
 CONTROLLABLE = ("x", "y", "z", "roll", "pitch", "yaw")
+#: Cable models: a swivel pulley (paper eqs. 1-3, measured swivel angle) or a plain anchor
+#: (straight cable from a fixed exit point, no swivel measurement).
+CABLE_MODELS = ("swivel_pulley", "anchor")
+#: suspended: gravity keeps the cables taut (every exit point above the platform);
+#: fully_constrained: cables pull from all sides, the tensions are a distribution inside limits.
+CONFIGURATIONS = ("suspended", "fully_constrained")
+
+
+def default_controlled(n: int) -> tuple[str, ...]:
+    """The controlled coordinates of an n-cable robot when its file does not name them: x, y, z
+    (n = 3), x, y, z, yaw (n = 4), x, y, z, roll, yaw (n = 5), all six (n >= 6)."""
+    return {1: ("z",), 2: ("x", "z"), 3: ("x", "y", "z"), 4: ("x", "y", "z", "yaw"),
+            5: ("x", "y", "z", "roll", "yaw")}.get(n, CONTROLLABLE)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -68,6 +82,13 @@ class Robot:
     #: time-correlated), ``attitude_bias_std_deg`` in ``[sensors]``. None: the attitude std itself
     #: (every part of the AHRS error may be slow). Used by the smoothers' std (systematic term).
     attitude_bias_std_rad: np.ndarray | None = None
+    #: per cable, one of :data:`CABLE_MODELS` (default: every cable a swivel pulley). An anchor
+    #: is stored as a zero-radius pulley with a frame chosen by the loader (x_i towards the
+    #: workspace centre): eq. 3 then reduces to l_i = ||a_i - d_i|| exactly (SPEC section 2), and
+    #: its swivel channel is no sensor (:attr:`swivel_cables`).
+    cable_models: tuple[str, ...] | None = None
+    #: one of :data:`CONFIGURATIONS`
+    configuration: str = "suspended"
 
     @property
     def n_cables(self) -> int:
@@ -109,6 +130,23 @@ class Robot:
         n = self.n_cables
         att = self.attitude_std_rad if self.attitude_bias_std_rad is None else self.attitude_bias_std_rad
         return _frozen(np.concatenate([np.zeros(2 * n), np.asarray(att, dtype=float)]))
+
+    @functools.cached_property
+    def swivel_cables(self) -> np.ndarray:
+        """(n,) bool: cables with a swivel pulley (their swivel angle is measurable)."""
+        models = self.cable_models or ("swivel_pulley",) * self.n_cables
+        out = np.array([m == "swivel_pulley" for m in models], dtype=bool)
+        out.setflags(write=False)
+        return out
+
+    @property
+    def has_swivels(self) -> bool:
+        """True when at least one cable has a swivel pulley (sensor letter ``s`` applies)."""
+        return bool(self.swivel_cables.any())
+
+    @property
+    def suspended(self) -> bool:
+        return self.configuration == "suspended"
 
     def channel_slices(self) -> dict[str, slice]:
         """Channel index ranges of the three sensor types: l (lengths), s (swivel), i (IMU)."""
@@ -158,6 +196,22 @@ def _per_cable(where: str, value, n: int) -> np.ndarray:
     return out
 
 
+def anchor_frame(entry_point_m, center_m) -> np.ndarray:
+    """Rows x, y, z of the frame an anchor cable is computed in (a zero-radius pulley, eq. 3
+    reduces to l = ||a - d||): x towards ``center_m`` (the cable's usual direction, so rho_u =
+    |rho| there and the model stays valid wherever the cable is not along z), z horizontal
+    across it (or along world x when x is vertical), y = z cross x."""
+    x = np.asarray(center_m, dtype=float) - np.asarray(entry_point_m, dtype=float)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.array([0.0, 0.0, -1.0])
+    x = x / np.linalg.norm(x)
+    z = np.cross(x, [0.0, 0.0, 1.0])
+    if np.linalg.norm(z) < 1e-6:
+        z = np.cross(x, [1.0, 0.0, 0.0])
+    z = z / np.linalg.norm(z)
+    return np.stack([x, np.cross(z, x), z])
+
+
 def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     """Build and validate a :class:`Robot` from a parsed robot-file document."""
     name = str(doc.get("name", Path(source).stem))
@@ -165,12 +219,25 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     if not isinstance(cables, list) or not cables:
         raise RobotFileError(f"{source}: 'cables' must be a non-empty array of tables ([[cables]])")
     n = len(cables)
-    d, axes, radii, att = [], [], [], []
+    d, axes, radii, att, models = [], [], [], [], []
     for i, cable in enumerate(cables):
         where = f"{source}: cables[{i}] (cable {i + 1})"
         if not isinstance(cable, dict):
             raise RobotFileError(f"{where}: expected a table")
+        model = cable.get("model", "swivel_pulley")
+        if model not in CABLE_MODELS:
+            raise RobotFileError(f"{where}.model: expected one of {list(CABLE_MODELS)}, got {model!r}")
+        models.append(model)
         d.append(_vector(f"{where}.entry_point_m", _require(cable, "entry_point_m", where), 3))
+        att.append(_vector(f"{where}.attachment_m", _require(cable, "attachment_m", where), 3))
+        if model == "anchor":
+            extra = sorted(k for k in cable if k.startswith("pulley_") or k == "radius_m")
+            if extra:
+                raise RobotFileError(f"{where}: an anchor cable has no pulley; remove {extra} or set "
+                                     f"model = \"swivel_pulley\"")
+            axes.append(None)  # chosen below, once the workspace is known
+            radii.append(0.0)
+            continue
         frame = np.stack(
             [_vector(f"{where}.pulley_{ax}", _require(cable, f"pulley_{ax}", where), 3) for ax in "xyz"]
         )
@@ -187,7 +254,14 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         if r < 0:
             raise RobotFileError(f"{where}.radius_m: must be >= 0, got {r}")
         radii.append(r)
-        att.append(_vector(f"{where}.attachment_m", _require(cable, "attachment_m", where), 3))
+    for j in range(n):
+        for i in range(j):
+            if np.allclose(d[i], d[j], atol=1e-9) and np.allclose(att[i], att[j], atol=1e-9):
+                raise RobotFileError(f"{source}: cables[{j}] (cable {j + 1}): duplicates cable {i + 1} (same "
+                                     f"entry_point_m and attachment_m)")
+    configuration = doc.get("configuration", "suspended")
+    if configuration not in CONFIGURATIONS:
+        raise RobotFileError(f"{source}: configuration: expected one of {list(CONFIGURATIONS)}, got {configuration!r}")
 
     platform = _require(doc, "platform", source)
     pw = f"{source}: platform"
@@ -205,7 +279,10 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     sensors = _require(doc, "sensors", source)
     sw = f"{source}: sensors"
     length_std = _per_cable(f"{sw}.length_std_m", _require(sensors, "length_std_m", sw), n)
-    swivel_std = np.deg2rad(_per_cable(f"{sw}.swivel_std_deg", _require(sensors, "swivel_std_deg", sw), n))
+    if "swivel_std_deg" in sensors or "swivel_pulley" in models:
+        swivel_std = np.deg2rad(_per_cable(f"{sw}.swivel_std_deg", _require(sensors, "swivel_std_deg", sw), n))
+    else:  # no pulley, no swivel sensor: a placeholder that no estimator uses
+        swivel_std = np.deg2rad(np.ones(n))
     att_std = np.deg2rad(
         [_scalar(f"{sw}.{k}", _require(sensors, k, sw)) for k in ("roll_std_deg", "pitch_std_deg", "yaw_std_deg")]
     )
@@ -220,15 +297,16 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
             raise RobotFileError(f"{sw}.attitude_bias_std_deg: [roll, pitch, yaw] levels must be >= 0, got {list(v)}")
         att_bias = _frozen(np.deg2rad(v))
 
-    controlled = tuple(doc.get("controlled_coordinates", ("x", "y", "z", "yaw")))
+    controlled = tuple(doc.get("controlled_coordinates", default_controlled(n)))
     unknown = [c for c in controlled if c not in CONTROLLABLE]
     if unknown or len(set(controlled)) != len(controlled):
         raise RobotFileError(
             f"{source}: controlled_coordinates: expected distinct names from {CONTROLLABLE}, got {list(controlled)}"
         )
-    if len(controlled) != n:
+    if len(controlled) != min(n, 6):
         raise RobotFileError(
-            f"{source}: controlled_coordinates: an n-cable robot controls n coordinates ({n}), got {len(controlled)}"
+            f"{source}: controlled_coordinates: an n-cable robot controls min(n, 6) coordinates ({min(n, 6)}), "
+            f"got {len(controlled)}"
         )
     statics = doc.get("statics", {})
     tmin = _scalar(f"{source}: statics.tension_min_n", statics.get("tension_min_n", 10.0))
@@ -247,6 +325,14 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         if not np.all(lo < hi):
             raise RobotFileError(f"{ww}: box_min_m must be below box_max_m on every axis, got {list(lo)}, {list(hi)}")
         box = _frozen(np.stack([lo, hi]))
+        for i in range(n):
+            if np.all(d[i] > lo + 1e-9) & np.all(d[i] < hi - 1e-9):
+                raise RobotFileError(f"{source}: cables[{i}] (cable {i + 1}).entry_point_m: {list(d[i])} lies inside "
+                                     f"the workspace box (workspace.box_min_m {list(lo)}, box_max_m {list(hi)})")
+    center = box.mean(axis=0) if box is not None else np.mean(d, axis=0)
+    for i in range(n):
+        if axes[i] is None:
+            axes[i] = anchor_frame(d[i], center)
 
     dyn = doc.get("dynamics", {})
     dw = f"{source}: dynamics"
@@ -290,6 +376,8 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         source=source,
         workspace_box_m=box,
         attitude_bias_std_rad=att_bias,
+        cable_models=tuple(models),
+        configuration=configuration,
     )
 
 

@@ -12,13 +12,13 @@ import pandas as pd
 
 from cablepose import __version__
 from cablepose.io.logs import log_frame, write_log
-from cablepose.models.measurements import predict
+from cablepose.models.measurements import measurable_channels, predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.sim.errors import ErrorConfig, apply_errors
 from cablepose.sim.statics import StaticsResult, solve_statics
 from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
-from cablepose.sim.trajectories import Trajectory
+from cablepose.sim.trajectories import Trajectory, robot_controlled
 
 __all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure"]
 
@@ -84,6 +84,7 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
     truth: dict = {}
     Z = apply_errors(robot, errors, t, readings, tensions_n, seed, truth=truth)
     Z = apply_rates(robot, t, Z, streams)
+    Z[:, ~measurable_channels(robot)] = np.nan  # an anchor cable has no swivel encoder
     sl = robot.channel_slices()
     off, drift = truth["offset"], truth["drift_per_s"]
     lat = {name: streams.stream(name).latency_s for name in STREAMS}
@@ -114,7 +115,8 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
     latencies and the AHRS mounting (a stream with latency d reads the statics pose at the
     controlled coordinates interpolated at t - d).
     """
-    st = solve_statics(robot, trajectory.controlled, path_spacing_m=path_spacing_m)
+    C_robot = robot_controlled(robot, trajectory.controlled)
+    st = solve_statics(robot, C_robot, path_spacing_m=path_spacing_m)
     X = st.xyz_rpy
     Xv = np.where(st.converged[:, None], X, np.nan)
     t_path = np.asarray(trajectory.t, dtype=float)
@@ -124,8 +126,8 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
         inside = (times >= t_path[0]) & (times <= t_path[-1])
         out = np.full((times.size, 6), np.nan)
         if inside.any():
-            C = np.stack([np.interp(times[inside], t_path, trajectory.controlled[:, k])
-                          for k in range(trajectory.controlled.shape[1])], axis=1)
+            C = np.stack([np.interp(times[inside], t_path, C_robot[:, k])
+                          for k in range(C_robot.shape[1])], axis=1)
             s2 = solve_statics(robot, C, path_spacing_m=path_spacing_m)
             out[inside] = np.where(s2.converged[:, None], s2.xyz_rpy, np.nan)
         return rotation_from_rpy(out[:, 3:]), out[:, :3]

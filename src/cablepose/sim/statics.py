@@ -18,6 +18,7 @@ import numpy as np
 from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import CONTROLLABLE, Robot
 from cablepose.models.rotations import rotation_from_rpy
+from cablepose.models.tensions import distribute_tensions
 
 __all__ = [
     "GRAVITY_MPS2",
@@ -172,6 +173,17 @@ def _newton_block(robot, q, tau, free, tol, max_iter, fd_step=1e-7, max_angle_st
     return q, tau, norm, iters, valid
 
 
+def _fully_controlled(robot: Robot, q: np.ndarray) -> StaticsResult:
+    """Every pose coordinate controlled (n >= 6): tensions from :func:`distribute_tensions`."""
+    R, p = _rp(q)
+    W, valid = wrench_matrix(robot, R, p)
+    wg = gravity_wrench(robot, R)
+    tau, _ = distribute_tensions(W, -wg, robot.tension_min_n, robot.tension_max_n)
+    resid = np.linalg.norm(np.einsum("nij,nj->ni", W, np.nan_to_num(tau)) + wg, axis=1)
+    conv = valid & np.isfinite(tau).all(axis=1) & (resid <= 1e-8 * max(1.0, robot.mass_kg))
+    return StaticsResult(q, tau, resid, conv, np.zeros(q.shape[0], dtype=int), valid)
+
+
 def solve_statics(
     robot: Robot,
     controlled,
@@ -204,6 +216,8 @@ def solve_statics(
     N = C.shape[0]
     q = np.zeros((N, 6)) if initial is None else np.array(initial, dtype=float).reshape(N, 6)
     q[:, ctrl] = C
+    if free.size == 0:  # n >= 6: the pose is given, the tensions are a distribution inside limits
+        return _fully_controlled(robot, q)
     pos_cols = [k for k, c in enumerate(robot.controlled_coordinates) if c in ("x", "y", "z")]
     P = C[:, pos_cols]
     interpolated = None

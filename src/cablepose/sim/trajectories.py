@@ -2,8 +2,10 @@
 and a workspace grid.
 
 A path is sampled at constant speed along straight segments between waypoints. Every
-function returns times ``t`` (s) and the controlled coordinates ``(N, 4)`` = x, y, z, yaw
-(m, rad) for the 4-cable prototype's controlled set.
+function returns times ``t`` (s) and the commanded coordinates ``(N, 4)`` = x, y, z, yaw
+(m, rad); :func:`robot_controlled` maps them onto any robot's controlled coordinates (x, y, z
+for 3 cables, all six with roll = pitch = 0 for 6 or more). :func:`workspace_raster` is the
+eq. 18 raster scaled into any robot's workspace box.
 """
 
 from __future__ import annotations
@@ -14,8 +16,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cablepose.solvers.plausibility import workspace_box
+
 __all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid",
-           "trapezoidal_profile", "driven_paper_trajectory", "read_waypoints"]
+           "trapezoidal_profile", "driven_paper_trajectory", "read_waypoints", "robot_controlled",
+           "workspace_raster", "COMMANDED"]
+
+#: The coordinates a trajectory commands, in column order.
+COMMANDED = ("x", "y", "z", "yaw")
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,6 +34,35 @@ class Trajectory:
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+
+def robot_controlled(robot, commanded) -> np.ndarray:
+    """The commanded x, y, z, yaw (N, 4) as ``robot.controlled_coordinates`` (N, k): a coordinate
+    the path does not command (roll, pitch of a robot with 5 or more cables) is held at 0, a
+    commanded one the robot does not control (yaw of a 3-cable robot) follows from statics."""
+    C = np.atleast_2d(np.asarray(commanded, dtype=float))
+    if C.shape[1] != len(COMMANDED):
+        raise ValueError(f"commanded: expected columns {COMMANDED}, got {C.shape[1]}")
+    cols = [C[:, COMMANDED.index(c)] if c in COMMANDED else np.zeros(C.shape[0])
+            for c in robot.controlled_coordinates]
+    return np.stack(cols, axis=1)
+
+
+def workspace_raster(robot, rate_hz: float = 100.0, speed_mps: float = 0.05, fraction: float = 0.3,
+                     z_fraction: float = 0.3, duration_s: float | None = None) -> Trajectory:
+    """The eq. 18 raster (66 set-points) scaled to ``fraction`` of the robot's workspace box in
+    x and y, centred below the exit points' centroid, its three heights spread over the middle
+    ``z_fraction`` of the box in z; yaw 0, at ``speed_mps``. Any robot's quasi-static test path."""
+    box = workspace_box(robot)
+    P = paper_setpoints()
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    unit = (P - (lo + hi) / 2) / np.where(hi > lo, hi - lo, 1.0)  # in [-0.5, 0.5]
+    c, size = box.mean(axis=0), box[1] - box[0]
+    c[:2] = np.asarray(robot.entry_points_m)[:, :2].mean(axis=0)
+    W = c + unit * size * np.array([fraction, fraction, z_fraction])
+    t, C = polyline(W, speed_mps, rate_hz, 0.0, duration_s=duration_s)
+    return Trajectory(t, C, {"kind": "workspace_raster", "rate_hz": float(rate_hz), "speed_mps": speed_mps,
+                             "fraction": fraction, "z_fraction": z_fraction, "robot": robot.name})
 
 
 def paper_setpoints() -> np.ndarray:
