@@ -283,18 +283,19 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
 def self_calibration(robot: Robot, log: Log, config: Config):
     """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
     the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
-    from cablepose.calibration import calibrate, prior_from_robot_file, read_calibration
+    from cablepose.calibration import SELF_CALIBRATION_GROUPS, prior_from_robot_file, read_calibration, self_calibrate
     from cablepose.calibration.params import parse_groups
 
     cc = config.calibration
     prior = read_calibration(cc.calibration, robot).as_prior() if cc.calibration else prior_from_robot_file(robot)
-    res = calibrate(robot, log.t, log.measurements, sensors=config.input.sensors,
-                    groups=parse_groups(config.calibration_groups), prior=prior, loss="huber",
-                    rate_halfwidth_s=0.08, max_iterations=30)
+    # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
+    # cost are applied; --calib-groups, when given, replaces its default groups
+    groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
+    res = self_calibrate(robot, log.t, log.measurements, sensors=config.input.sensors, groups=groups, prior=prior)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
-    cal.info["iterations"] = res.iterations
+    cal.info["iterations"] = cal.info.get("iterations")
     return cal
 
 

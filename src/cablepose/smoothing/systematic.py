@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["systematic_channel_std", "systematic_covariance", "add_systematic", "latency_std", "WINDOW_S",
-           "MIN_READINGS", "LATENCY_K", "LATENCY_MAX_S"]
+           "MIN_READINGS", "LATENCY_K", "LATENCY_MAX_S", "LATENCY_PRIOR_STD_S"]
 
 #: Window over which residuals are averaged to see what does not average out (s).
 WINDOW_S = 5.0
@@ -131,9 +131,15 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
 LATENCY_K = 2.0
 #: Largest AHRS latency (s) the term assumes (the delay search's range).
 LATENCY_MAX_S = 0.05
+#: Std (s) of an AHRS latency that no calibration removed, used where the caller of
+#: :func:`add_systematic` passes none. 0: only what the residuals show. The pipeline should pass
+#: the prior std of the latency when no calibration is applied (e.g. 0.01 s for the prototype's
+#: AHRS, 10-11 ms behind the encoders) and the calibration's std when one is.
+LATENCY_PRIOR_STD_S = 0.0
 
 
-def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray):
+def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
+                prior_std_s: float = 0.0):
     """(N, m) systematic level of each row's AHRS readings from an AHRS latency the estimator
     does not model, and a note; (None, "") without AHRS readings or motion.
 
@@ -144,7 +150,10 @@ def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals
     d_hat = sum r g_dot / sum g_dot^2 (all three channels, rates g_dot from the smoothed
     attitude), with its std s, is counted as d_eff = (|d_hat| + LATENCY_K s) / (1 - lev), at
     most LATENCY_MAX_S, and each row's AHRS channel c gets the level |g_dot_c| d_eff. A
-    calibrated latency leaves d_hat near 0 and the term small.
+    calibrated latency leaves d_hat near 0 and the term small. ``prior_std_s``: the std of a
+    latency that is not calibrated (its prior): d_eff is at least that. The residuals alone
+    cannot show a latency the smoother follows (on the 100 Hz swing with a 10 ms AHRS latency
+    they show 0.1 ms: the cables see the attitude poorly), so an uncalibrated log needs it.
     """
     from cablepose.models.rotations import rpy_from_rotation
 
@@ -186,7 +195,7 @@ def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals
         if full.any():
             lev = float(np.mean(np.trace(info_a[full] @ np.linalg.inv(info[full]), axis1=1, axis2=2)) / 3.0)
     lev = min(max(lev, 0.0), 0.95)
-    d_eff = min((abs(d_hat) + LATENCY_K * d_std) / (1.0 - lev), LATENCY_MAX_S)
+    d_eff = min(max((abs(d_hat) + LATENCY_K * d_std) / (1.0 - lev), prior_std_s), LATENCY_MAX_S)
     out = np.zeros(Z.shape)
     out[:, att] = np.where(np.isfinite(gd), np.abs(gd), 0.0) * d_eff
     note = f"an AHRS latency of up to {1e3 * d_eff:.2g} ms as seen in the residuals (attitude rate x latency)"
@@ -194,7 +203,8 @@ def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals
 
 
 def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
-                   covariance: np.ndarray, determined: np.ndarray) -> tuple[np.ndarray, str]:
+                   covariance: np.ndarray, determined: np.ndarray,
+                   latency_prior_std_s: float | None = None) -> tuple[np.ndarray, str]:
     """Both smoothers' last step: ``covariance`` (N, 6, 6) plus :func:`systematic_covariance` on the
     rows ``determined`` (bool (N,): their own readings determine the pose) whose covariance is
     finite, with each channel's level measured from ``residuals`` (N, m) of the readings ``Z``
@@ -206,7 +216,8 @@ def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residu
     rows = np.flatnonzero(np.asarray(determined, dtype=bool) & np.isfinite(covariance).all(axis=(1, 2)))
     if not (np.any(sys_std > 0) and rows.size):
         return covariance, ""
-    lat_std, lat_note = latency_std(robot, t, world_T_platform, Z, residuals)
+    prior_lat = LATENCY_PRIOR_STD_S if latency_prior_std_s is None else float(latency_prior_std_s)
+    lat_std, lat_note = latency_std(robot, t, world_T_platform, Z, residuals, prior_lat)
     if lat_std is not None:
         sys_std = np.sqrt(sys_std[None, :] ** 2 + lat_std ** 2)
     cov = covariance.copy()
