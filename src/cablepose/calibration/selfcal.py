@@ -32,8 +32,9 @@ only when it lowers the cost of data it was not fitted on:
    3 std (folds that disagree show model error, e.g. elastic cables or stiction, that the
    parameter would absorb: reported ``confounded``).
 6. **Final values**: a joint LM solve on every row with only the accepted groups free; each
-   parameter's std is at least half the spread of the two folds' estimates (what model error
-   does to it), never only the white-noise std.
+   parameter's std is at least half the spread of the two folds' estimates and, for offsets
+   and mounting, at least one reading's std of its channel (:func:`model_error_floor`: model
+   error of a reading's size is not separable from an offset), never only the white-noise std.
 
 Groups that are not applied stay at their prior (value and std) with the reason in
 :attr:`SelfCalibration.groups`; the held-out gains go to the calibration file
@@ -62,7 +63,7 @@ from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
            "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
-           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows"]
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows", "model_error_floor"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
 #: swivel and length encoders arrive in one message (their latency is 0), and with locked
@@ -324,6 +325,27 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
     return c, notes
 
 
+def model_error_floor(robot: Robot) -> np.ndarray:
+    """(P,) the smallest std an applied offset or mounting is reported with: one reading's std
+    of its channel (lengths, swivels) and the AHRS's declared bias level per axis (mounting).
+
+    Model errors of about one reading's size do not average out and are not separable from a
+    constant offset: cable stretch, pulley stiction, low-tension swivel errors (SPEC section 10:
+    0.7-1.3 mm and 0.14-0.20 deg of residual at the truth), an AHRS bias. On the realistic 25 s
+    swing with no swivel offsets, the swivel offsets came out at -0.06 deg with a white-noise
+    std of 0.005 deg (12 std). Latencies and scales have no floor."""
+    n = robot.n_cables
+    sl = group_slices(n)
+    ch = robot.channel_slices()
+    out = np.zeros(3 * n + 5)
+    std = np.asarray(robot.channel_std, dtype=float)
+    out[sl["lengths"]] = std[ch["l"]]
+    out[sl["swivels"]] = std[ch["s"]]
+    bias = np.asarray(robot.channel_bias_std, dtype=float)[ch["i"]]
+    out[sl["imu"]] = np.where(bias > 0, bias, std[ch["i"]])
+    return out
+
+
 def calibration_rows(robot: Robot, t, Z, sensors: str, max_rows: int) -> np.ndarray:
     """Row indices the refinement and the held-out check use: every row if there are at most
     ``max_rows``; else the rows with an AHRS reading (with ``i``), thinned by a whole stride
@@ -562,7 +584,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     est = cal.estimated.copy()
     std = cal.std.copy()
     spread = 0.5 * np.abs(current[0] - current[1])
-    std[est] = np.maximum(std[est], spread[est])
+    std[est] = np.maximum(np.maximum(std[est], spread[est]), model_error_floor(robot)[est])
     rep2 = []
     for r in reports:
         if r.applied and (not converged or not np.all(est[sl[r.group]])):
