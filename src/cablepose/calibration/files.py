@@ -21,7 +21,7 @@ R_imu in the platform frame: the AHRS reports rpy(world_R_platform R_imu)), ``[i
 
 from __future__ import annotations
 
-from cablepose.errors import CalibrationFileError  # noqa: F401 - re-exported
+from cablepose.errors import CalibrationFileError, OutputPathError
 
 import datetime as _dt
 import hashlib
@@ -36,6 +36,7 @@ import numpy as np
 
 from cablepose import __version__
 from cablepose.calibration.params import Calibration, group_slices
+from cablepose.io.units import channel_ranges
 from cablepose.models.robot import Robot
 
 __all__ = ["write_calibration", "read_calibration", "CalibrationFileError", "file_sha256", "FILE_TABLES", "HEAD_KEYS",
@@ -82,7 +83,7 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
     """Write ``calibration`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
     if path.suffix.lower() != ".toml":
-        raise ValueError(f"{path}: a calibration file must end in .toml")
+        raise OutputPathError(f"{path}: a calibration file must end in .toml")
     info = dict(calibration.info)
     info.update(provenance or {})
     robot_text = Path(robot.source).read_bytes() if Path(robot.source).is_file() else b""
@@ -137,7 +138,7 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
     tomllib.loads(text)  # never write a file this module cannot read back
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise ValueError(f"{path}: folder {parent} does not exist")
+        raise OutputPathError(f"{path}: folder {parent} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
         with os.fdopen(fd, "w") as f:
@@ -185,8 +186,6 @@ def read_calibration(path, robot: Robot) -> Calibration:
     50 % is refused with the field named), standard deviations positive and within the same
     range. Raises :class:`CalibrationFileError`.
     """
-    from cablepose.io.units import channel_ranges
-
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cablepose.errors import OptionError, RobotFileError
 from cablepose.models.robot import Robot
 
 __all__ = [
@@ -119,7 +120,7 @@ def parse_groups(spec) -> tuple[str, ...]:
         elif it in GROUPS:
             out.append(it)
         else:
-            raise ValueError(f"calibration groups: unknown group {it!r}; use {', '.join(GROUPS)} "
+            raise OptionError(f"calibration groups: unknown group {it!r}; use {', '.join(GROUPS)} "
                              f"or {', '.join(_ALIASES)}")
     return tuple(g for g in GROUPS if g in out)
 
@@ -211,7 +212,7 @@ def prior_from_robot_file(robot: Robot) -> Calibration:
                 continue
             v = np.atleast_1d(np.asarray(table[key], dtype=float))
             if v.shape != (size,) or not np.all(np.isfinite(v)) or (positive and not np.all(v > 0)):
-                raise ValueError(f"{path}: calibration.{key}: expected {size} finite "
+                raise RobotFileError(f"{path}: calibration.{key}: expected {size} finite "
                                  f"{'positive ' if positive else ''}number(s), got {table[key]!r}")
             target[sl[g]] = v * conv
     return Calibration(n, value, std, cal.estimated, value.copy(), std.copy(), {"source": f"{path} [calibration]"})

@@ -62,6 +62,7 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
+from cablepose.errors import LogFormatError, OptionError
 from cablepose.models.lie import retract
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
@@ -776,10 +777,10 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
     Z = np.asarray(measurements, dtype=float)
     x0 = np.asarray(start_xyz_rpy, dtype=float)
     if x0.shape != (6,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"start_xyz_rpy: expected 6 finite numbers [x, y, z, roll, pitch, yaw], got {x0}")
+        raise OptionError(f"start_xyz_rpy: expected 6 finite numbers [x, y, z, roll, pitch, yaw], got {x0}")
     first = np.flatnonzero(np.isfinite(Z[:, :2 * n]).all(axis=1))
     if first.size == 0:
-        raise ValueError("startup calibration: no row with every length and swivel reading")
+        raise LogFormatError("startup calibration: no row with every length and swivel reading")
     prior = kwargs.pop("prior", None) or default_prior(robot)
     h0 = static_model(robot, rotation_from_rpy(x0[None, 3:]), x0[None, :3], np.zeros(3 * n + 5), False)[0][0]
     sl = group_slices(n)

@@ -10,21 +10,23 @@ from pathlib import Path
 #: cablepose.calibration.params.GROUPS and DEFAULT_GROUPS, spelled out so that building the
 #: parser imports no numpy (a test holds them equal)
 _GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
+from cablepose.errors import CalibrationFileError, OptionError, OutputPathError
+
 _DEFAULT_GROUPS_ARG = "lengths,swivels,imu,imu_delay"  # cablepose.calibration.SELF_CALIBRATION_GROUPS
 
 
 def _check_out(out: str, inputs) -> Path:
     p = Path(out)
     if p.suffix.lower() != ".toml":
-        raise ValueError(f"--out {out}: a calibration file must end in .toml")
+        raise OutputPathError(f"--out {out}: a calibration file must end in .toml")
     if p.is_dir():
-        raise ValueError(f"--out {out}: is a directory")
+        raise OutputPathError(f"--out {out}: is a directory")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
-        raise ValueError(f"--out {out}: folder {parent} does not exist")
+        raise OutputPathError(f"--out {out}: folder {parent} does not exist")
     for i in inputs:
         if i is not None and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
-            raise ValueError(f"--out {out}: is also an input file; refusing to overwrite it")
+            raise OutputPathError(f"--out {out}: is also an input file; refusing to overwrite it")
     return p
 
 
@@ -57,7 +59,7 @@ def run_calibration(robot, log, args, out=None):
         # static poses carry no latency information (and the swivels arrive with the lengths)
         kw["groups"] = tuple(g for g in args.groups if not g.endswith("_delay"))
         if not kw["groups"]:
-            raise ValueError("--startup: no group left to calibrate (latencies are not estimated from static poses)")
+            raise OptionError("--startup: no group left to calibrate (latencies are not estimated from static poses)")
         start = np.concatenate([args.start_xyz_m, np.deg2rad(args.start_rpy_deg)])
         res = startup_calibration(robot, log.t, log.measurements, start, **kw)
         # a group the data cannot determine is held at its prior in the solve too, so that what
@@ -135,13 +137,16 @@ def _validate(args) -> None:
 
     from cablepose.calibration.params import parse_groups
 
-    args.groups = parse_groups(args.groups)
+    try:
+        args.groups = parse_groups(args.groups)
+    except ValueError as exc:
+        raise OptionError(f"--groups: {exc}") from None
     if not args.groups:
-        raise ValueError("--groups: no calibration group given")
+        raise OptionError("--groups: no calibration group given")
     if not (np.isfinite(args.rate_halfwidth) and args.rate_halfwidth > 0):
-        raise ValueError(f"--rate-halfwidth: must be a positive number of seconds, got {args.rate_halfwidth}")
+        raise OptionError(f"--rate-halfwidth: must be a positive number of seconds, got {args.rate_halfwidth}")
     if args.calib_max_iterations < 1:
-        raise ValueError(f"--calib-max-iterations: must be >= 1, got {args.calib_max_iterations}")
+        raise OptionError(f"--calib-max-iterations: must be >= 1, got {args.calib_max_iterations}")
 
 
 def cmd_calibrate(args) -> int:
@@ -155,7 +160,7 @@ def cmd_calibrate(args) -> int:
     if args.startup:
         if args.start_xyz_m is None or not np.all(np.isfinite(args.start_xyz_m)) \
                 or not np.all(np.isfinite(args.start_rpy_deg)):
-            raise ValueError("--startup needs --start-xyz-m X Y Z (finite; a rough guess of the first pose)")
+            raise OptionError("--startup needs --start-xyz-m X Y Z (finite; a rough guess of the first pose)")
     out = _check_out(args.out, [args.log, args.robot, args.prior])
     robot = load_robot(args.robot)
     # relative encoders log increments (negative, near zero): no range check of the raw readings
@@ -197,9 +202,9 @@ def add_parser(sub) -> None:
 def _calibration_file(value: str) -> str:
     p = Path(value)
     if p.suffix.lower() != ".toml":
-        raise ValueError(f"--calibration {value}: a calibration file ends in .toml")
+        raise CalibrationFileError(f"--calibration {value}: a calibration file ends in .toml")
     if not p.is_file():
-        raise FileNotFoundError(f"--calibration {value}: no such file")
+        raise CalibrationFileError(f"--calibration {value}: no such file")
     return value
 
 
@@ -208,7 +213,7 @@ def _groups(value: str):
 
     g = parse_groups(value)
     if not g:
-        raise ValueError(f"--calib-groups {value!r}: no calibration group given")
+        raise OptionError(f"--calib-groups {value!r}: no calibration group given")
     return ",".join(g)
 
 
