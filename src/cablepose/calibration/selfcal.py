@@ -83,6 +83,8 @@ _HUBER_K = 3.0
 #: applied, the smoother was 7 % worse. The real 10 ms latency gains 0.015 per reading, a
 #: -0.6 deg mounting 0.003 (0.0033 at 1 kHz with the AHRS at 100 Hz).
 MIN_GAIN_PER_READING = 1e-3
+#: Smallest std (s) an applied latency is reported with (:func:`model_error_floor`).
+LATENCY_MODEL_ERROR_S = 0.001
 #: Most rows of the refinements and held-out checks (the global delay search uses every row).
 MAX_ROWS = 4000
 
@@ -333,7 +335,10 @@ def model_error_floor(robot: Robot) -> np.ndarray:
     constant offset: cable stretch, pulley stiction, low-tension swivel errors (SPEC section 10:
     0.7-1.3 mm and 0.14-0.20 deg of residual at the truth), an AHRS bias. On the realistic 25 s
     swing with no swivel offsets, the swivel offsets came out at -0.06 deg with a white-noise
-    std of 0.005 deg (12 std). Latencies and scales have no floor."""
+    std of 0.005 deg (12 std). Latencies: :data:`LATENCY_MODEL_ERROR_S` (the realistic errors
+    alone, elastic cables and stiction with no latency, look like an AHRS latency of -1.2 ms on
+    the 100 Hz swing; with a true 10 ms, 25 s swings gave 8.6-8.8 ms at a white-noise std of
+    0.33 ms). Scales have no floor."""
     n = robot.n_cables
     sl = group_slices(n)
     ch = robot.channel_slices()
@@ -343,6 +348,7 @@ def model_error_floor(robot: Robot) -> np.ndarray:
     out[sl["swivels"]] = std[ch["s"]]
     bias = np.asarray(robot.channel_bias_std, dtype=float)[ch["i"]]
     out[sl["imu"]] = np.where(bias > 0, bias, std[ch["i"]])
+    out[sl["imu_delay"]] = out[sl["swivel_delay"]] = LATENCY_MODEL_ERROR_S
     return out
 
 
