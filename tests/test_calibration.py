@@ -531,7 +531,10 @@ def test_cli_calibrate_then_estimate(robot, swing_case, tmp_path, capsys):
     errs = {}
     for name, extra in (("raw", []), ("file", ["--calibration", str(cal)]), ("self", ["--self-calibrate"])):
         out = tmp_path / f"{name}.parquet"
-        assert main(["estimate", str(log), "--mode", "batch", "--quiet", "--out", str(out)] + extra) == 0
+        # uncalibrated, the 2 cm / 2 deg offsets make the gate reject channels on most rows: a
+        # finding (exit 5, the results written); calibrated, a clean run
+        rc = main(["estimate", str(log), "--mode", "batch", "--quiet", "--out", str(out)] + extra)
+        assert rc == (0 if extra else rc) and rc in (0, 5)
         est = read_table(out)
         ok = est["status"].str.startswith("itc").to_numpy()
         errs[name] = np.mean(np.linalg.norm(est[["x", "y", "z"]].to_numpy()[ok] - X[sel][ok, :3], axis=1))

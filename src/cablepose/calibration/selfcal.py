@@ -149,9 +149,10 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     own readings, a sparse reference on its own rows; nothing is interpolated and no NaN
     spreads). The cost of a lag is the Huber cost (k = 4, one robust scale per channel fixed
     over the lags) of the residuals minus their per-channel median, per compared pair. The
-    best lag is refined by the vertex of the parabola through it and its two neighbours (the
-    misfit of a delay error e is quadratic in e, rate^2 e^2, so the vertex is the delay also
-    between rows). No interpolation matters: interpolating a noisy stream halves its noise
+    best lag (of the cost smoothed over +-5 ms: each lag compares other pairs, so the cost's
+    noise is independent per lag) is refined by the vertex of a least-squares parabola over
+    +-10 ms, at least +-2 lags (the misfit of a delay error e is quadratic in e, rate^2 e^2,
+    so the vertex is the delay also between rows). No interpolation matters: interpolating a noisy stream halves its noise
     variance half-way between samples, which pulled a 10 ms latency at 100 Hz to 5-8 ms.
     A grid search has no wrong local minimum. Returns (d (s), the lags (s), the cost per lag);
     d is NaN where fewer than 10 pairs could be compared.
@@ -208,13 +209,23 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     cost = costs(scales(best), 4.0)
     if not np.isfinite(cost).any():
         return float("nan"), lags * dt, cost
-    i = int(np.nanargmin(cost))
+    # each lag compares other pairs, so the cost has independent noise per lag: at 1 kHz the
+    # curvature between neighbouring lags (1 ms) is below that noise. The minimum of the cost
+    # smoothed over +-5 ms, then a least-squares parabola over +-10 ms (at least +-2 lags)
+    fin = np.isfinite(cost)
+    w = max(1, int(round(0.005 / dt)))
+    ker = np.ones(2 * w + 1)
+    sm = np.convolve(np.where(fin, cost, 0.0), ker, mode="same") / np.maximum(
+        np.convolve(fin.astype(float), ker, mode="same"), 1e-300)
+    sm[~fin] = np.nan
+    i = int(np.nanargmin(sm))
+    half = max(2, int(round(0.010 / dt)))
+    sel = np.flatnonzero(fin & (np.abs(np.arange(lags.size) - i) <= half))
     d = float(lags[i])
-    if 0 < i < lags.size - 1 and np.isfinite(cost[i - 1]) and np.isfinite(cost[i + 1]):
-        y0, y1, y2 = cost[i - 1], cost[i], cost[i + 1]
-        den = y0 - 2.0 * y1 + y2
-        if den > 0:
-            d += float(np.clip(0.5 * (y0 - y2) / den, -1.0, 1.0))
+    if sel.size >= 3:
+        a2, a1, _ = np.polyfit(lags[sel].astype(float), cost[sel], 2)
+        if a2 > 0:
+            d = float(np.clip(-a1 / (2.0 * a2), lags[sel[0]], lags[sel[-1]]))
     return d * dt, lags * dt, cost
 
 
