@@ -1,4 +1,6 @@
-"""The README's quick start, command-line examples and Python examples stay true."""
+"""The README (a short user path) and the docs/ pages it links stay true: the quick start, the
+first session, the Python examples, the run-configuration and own-log examples; every docs page
+is reachable from the README; no commit hash or "this round" wording in user docs."""
 
 import re
 import runpy
@@ -10,6 +12,7 @@ from pathlib import Path
 from cablepose.cli import main
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+DOCS = README.parent / "docs"
 
 
 def _section(text: str, title: str) -> str:
@@ -81,34 +84,63 @@ def test_every_option_has_help_text():
 
 
 def test_command_line_examples_run(tmp_path, monkeypatch, capsys):
-    """The first-session commands (smaller: 300 samples) and the config example."""
+    """The first-session commands (smaller: 300 samples) and the run-configuration example."""
     monkeypatch.chdir(tmp_path)
-    block = re.findall(r"```bash\n(.*?)```", _section(README.read_text(), "Command line"), re.S)[0]
+    block = re.findall(r"```bash\n(.*?)```", _section(README.read_text(), "A first session"), re.S)[0]
     for line in block.strip().splitlines():
         argv = shlex.split(line.replace("--samples 4000", "--samples 300"))
         assert argv[0] == "cablepose"
         assert main(argv[1:]) == 0, line
-    cfg = re.findall(r"```toml\n(.*?)```", _section(README.read_text(), "Run configuration"), re.S)[0]
+    cli = (DOCS / "cli.md").read_text()
+    cfg = re.findall(r"```toml\n(.*?)```", _section(cli, "Run configuration"), re.S)[0]
     tomllib.loads(cfg)
     Path("run.toml").write_text(cfg)
     assert main(["estimate", "run.parquet", "--config", "run.toml", "--k-sigma", "2", "--out", "est.parquet"]) == 0
 
 
-def test_python_examples_and_the_foreign_log_example_run(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    assert main(["simulate", "--samples", "300", "--errors", "realistic", "--out", "run.parquet"]) == 0
-    text = README.read_text()
+def _run_python_blocks(texts, tmp_path):
     # Each block runs on its own script; it sees the previous blocks' variables (a block may
     # continue the one before) but not their imports, so a block that forgets an import fails.
     names: dict = {}
-    for i, code in enumerate(re.findall(r"```python\n(.*?)```", text, re.S)):
-        script = tmp_path / f"snippet_{i}.py"
-        script.write_text(code)
-        names = {k: v for k, v in runpy.run_path(str(script), init_globals=names).items()
-                 if not isinstance(v, types.ModuleType) and not k.startswith("__")}
-    own = re.findall(r"```bash\n(.*?)```", _section(text, "Bring your own log"), re.S)[0]
-    for line in own.strip().splitlines():
+    i = 0
+    for text in texts:
+        for code in re.findall(r"```python\n(.*?)```", text, re.S):
+            script = tmp_path / f"snippet_{i}.py"
+            i += 1
+            script.write_text(code)
+            names = {k: v for k, v in runpy.run_path(str(script), init_globals=names).items()
+                     if not isinstance(v, types.ModuleType) and not k.startswith("__")}
+    return i
+
+
+def test_python_examples_and_the_foreign_log_example_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "--samples", "300", "--errors", "realistic", "--out", "run.parquet"]) == 0
+    own = (DOCS / "your-own-log.md").read_text()
+    assert _run_python_blocks([README.read_text(), (DOCS / "api.md").read_text(), own], tmp_path) >= 4
+    block = re.findall(r"```bash\n(.*?)```", own, re.S)[0]
+    for line in block.strip().splitlines():
         argv = shlex.split(line.split("#")[0])
         assert main(argv[1:]) == 0, line
     out = capsys.readouterr().out
     assert "absolute pose error" in out
+
+
+def test_readme_is_short_and_every_docs_page_is_reachable():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 150
+    pages = sorted(p.name for p in DOCS.glob("*.md"))
+    assert {"cli.md", "estimation.md", "smoothing.md", "calibration.md", "your-own-log.md", "evaluation.md",
+            "simulator.md", "api.md", "experiments.md", "architecture.md"} <= set(pages)
+    linked = set(re.findall(r"\(docs/([\w-]+\.md)\)", text))
+    assert linked == set(pages), set(pages) ^ linked
+    for target in re.findall(r"\]\(([^)#]+)\)", text):
+        assert (README.parent / target).exists(), target
+
+
+def test_no_commit_hash_or_round_wording_in_user_docs():
+    hexword = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
+    for p in [README, *DOCS.glob("*.md")]:
+        text = p.read_text()
+        assert not hexword.search(text), (p.name, hexword.search(text).group(0))
+        assert "this round" not in text.lower() and "previous round" not in text.lower(), p.name

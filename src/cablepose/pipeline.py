@@ -203,7 +203,7 @@ def check_outputs(config: Config, logs) -> list[tuple[str, str | None]]:
         outs = [oc.out]
         option = "--out"
     else:
-        d = Path(oc.out_dir)
+        d = Path(str(oc.out_dir))
         if d.exists() and not d.is_dir():
             raise OutputPathError(f"--out-dir {d}: exists and is not a directory")
         if not d.exists() and not d.parent.is_dir():

@@ -205,10 +205,10 @@ def log_format_from_dict(doc: dict, source: str = "<memory>") -> LogFormat:
         if not isinstance(spec, dict):
             raise LogFormatError(f"{source}: [channels.{name}] must be a table")
         prefix = name.rstrip("0123456789")
-        group = {"l": "lengths", "sigma": "swivels", "tau": "tensions"}.get(prefix)
+        group = {"l": "lengths", "sigma": "swivels", "tau": "tensions"}.get(prefix, "")
         if name in ("roll", "pitch", "yaw"):
             group = "attitude"
-        if group is None:
+        if not group:
             raise LogFormatError(f"{source}: [channels.{name}]: not a channel name (l1.., sigma1.., tau1.., roll, pitch, yaw)")
         base = {k: v for k, v in doc.get(group, {}).items() if k not in ("columns", "mounting_rpy_deg")}
         if name in chans:

@@ -193,7 +193,7 @@ def _combined_units(fixes: dict[str, str]) -> dict[str, str]:
     """Every key's fix in one mapping; swivels and attitude in the same unit become ``angles``."""
     if fixes.get("swivels") is None or fixes.get("swivels") != fixes.get("attitude"):
         return dict(fixes)
-    out = {}
+    out: dict = {}
     for k, v in fixes.items():
         if k in ("swivels", "attitude"):
             out.setdefault("angles", v)
@@ -284,7 +284,7 @@ def check_ranges(columns: dict[str, np.ndarray], robot, units: Units, source: st
             others = [f[0] for f in failures[1:]]
             also = f" (also {', '.join(others)})" if others else ""
             raise UnitError(f"{msg}{also}; {hint}")
-        fixes = {}
+        fixes: dict = {}
         for f in failures:
             fixes.setdefault(f[2], f[3])
         if all(u is not None for u in fixes.values()):
