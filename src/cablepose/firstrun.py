@@ -5,15 +5,21 @@ numba compiles a kernel at its first call and keeps the machine code in its on-d
 install compiles every kernel a mode needs once: tens of seconds with nothing to show.
 :func:`compile_notice` listens to numba's ``numba:compile`` event, which fires only on a real
 compile (a cache hit does not), and calls ``say`` once, before the first compile starts.
-Standard library and (optionally) numba only: the lowest layer.
+:func:`warm_marker` names a file beside numba's cache that says a mode's kernels were compiled
+for the current sources, so the pipeline can compile them on a few rows first (a warm-up) and
+start the progress clock after it. Standard library and (optionally) numba only: the lowest
+layer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import os
+from pathlib import Path
 from typing import Callable, Iterator
 
-__all__ = ["COMPILING", "compile_notice"]
+__all__ = ["COMPILING", "compile_notice", "warm_marker", "is_warm", "mark_warm"]
 
 COMPILING = "compiling kernels (first run only)"
 
@@ -44,3 +50,43 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iter
         yield fired
     finally:
         event.unregister("numba:compile", listener)
+
+
+def _marker_dir(module_file: str) -> Path:
+    """Where numba keeps its cache for a module: ``NUMBA_CACHE_DIR``, else ``__pycache__`` beside it."""
+    root = os.environ.get("NUMBA_CACHE_DIR")
+    return Path(root) if root else Path(module_file).parent / "__pycache__"
+
+
+def warm_marker(key: str, module_files) -> Path:
+    """The file that says the kernels of ``key`` (a mode) were compiled and cached for these
+    module sources: its name hashes the key, the numba version and each file's path and mtime,
+    so an edited kernel or another numba makes it stale (a warm-up runs again)."""
+    try:
+        import numba  # optional heavy dependency
+
+        nb = numba.__version__
+    except ImportError:  # pragma: no cover
+        nb = "none"
+    h = hashlib.sha256(f"{key}|{nb}".encode())
+    for f in sorted(module_files):
+        try:
+            h.update(f"{f}|{os.stat(f).st_mtime_ns}".encode())
+        except OSError:
+            h.update(f"{f}|missing".encode())
+    files = sorted(module_files)
+    return _marker_dir(files[0] if files else __file__) / f"cablepose-warm-{key}-{h.hexdigest()[:16]}"
+
+
+def is_warm(marker: Path) -> bool:
+    return marker.exists()
+
+
+def mark_warm(marker: Path) -> None:
+    """Record that the kernels are cached (best effort: a read-only cache folder just means the
+    next run warms up again)."""
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.touch()
+    except OSError:
+        pass

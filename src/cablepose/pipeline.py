@@ -30,6 +30,7 @@ Status semantics (what a researcher can rely on):
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from dataclasses import replace as _replace
@@ -347,6 +348,49 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
 
 
+# ----------------------------------------------------------------------------- first run
+#: the modules whose numba kernels a mode compiles (their sources key the warm-up marker)
+_KERNEL_MODULES = {
+    "dk": ("cablepose.solvers.kernels", "cablepose.solvers.leverage"),
+    "batch": ("cablepose.solvers.kernels", "cablepose.solvers.leverage"),
+    "smooth": ("cablepose.solvers.kernels", "cablepose.solvers.leverage", "cablepose.smoothing.chain_kernels",
+               "cablepose.smoothing.psd"),
+    "window": ("cablepose.solvers.kernels", "cablepose.solvers.leverage", "cablepose.smoothing.chain_kernels",
+               "cablepose.smoothing.psd", "cablepose.smoothing.window_chain"),
+}
+#: rows of the warm-up solve (enough for every mode's code path; the kernels compile per type, not size)
+WARM_UP_ROWS = 64
+
+
+def _warm_up(robot: Robot, log: Log, config: Config):
+    """On a first run (no warm marker for this mode and these kernel sources), solve the first
+    :data:`WARM_UP_ROWS` rows quietly so that numba compiles the mode's kernels before the
+    progress bar's clock starts. Returns the marker to write once the run succeeded (None when
+    already warm). A short log is solved directly (its run is the warm-up)."""
+    import importlib
+
+    from cablepose.firstrun import is_warm, warm_marker
+
+    files = []
+    for name in _KERNEL_MODULES.get(config.mode, ()):
+        mod = sys.modules.get(name) or importlib.import_module(name)
+        files.append(str(mod.__file__))
+    marker = warm_marker(f"{config.mode}-{config.trust.loss}", files)
+    if is_warm(marker):
+        return None
+    if len(log) > 2 * WARM_UP_ROWS:
+        k = WARM_UP_ROWS
+        head = _replace(log, t=log.t[:k], measurements=log.measurements[:k],
+                        tensions_n=None if log.tensions_n is None else log.tensions_n[:k],
+                        ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
+                        out_of_range=None if log.out_of_range is None else log.out_of_range[:k])
+        try:
+            _solve(robot, head, config, bar=False)
+        except Exception:  # noqa: BLE001 - only a warm-up: the real solve below reports any error
+            return None
+    return marker
+
+
 # ----------------------------------------------------------------------------- final statuses
 def finalize(frame: pd.DataFrame) -> pd.DataFrame:
     """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
@@ -419,9 +463,14 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
+        cold = _warm_up(robot, log, config)
         t0 = time.perf_counter()
         frame, note = _solve(robot, log, config, bar=not config.output.quiet)
         seconds = time.perf_counter() - t0
+    if cold is not None:
+        from cablepose.firstrun import mark_warm
+
+        mark_warm(cold)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     frame = finalize(frame)

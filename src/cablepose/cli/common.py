@@ -67,7 +67,7 @@ class Parser(argparse.ArgumentParser):
 
 
 # ----------------------------------------------------------------------------- shared groups
-def _add_termination_options(p: argparse.ArgumentParser) -> None:
+def add_termination_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("termination (iteration termination conditions ITC 1-5: 1 iteration limit, 2 step, "
                                  "3 gradient, 4 residual norm, 5 every residual inside its threshold)")
     g.add_argument("--itc", choices=["A", "B"], default="B",
@@ -134,4 +134,3 @@ def print_summary(frame, elapsed_s, truth=None, out=None) -> None:
               f"{s['max_ori_deg']:.3f} deg", file=out)
 
 
-_print_summary = print_summary  # the name the commands used before

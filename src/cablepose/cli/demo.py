@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from cablepose.cli.common import _print_summary, nonnegative_int, positive_int
+from cablepose.cli.common import nonnegative_int, positive_int, print_summary
 
 
 def cmd_demo(args) -> int:
@@ -31,7 +31,7 @@ def cmd_demo(args) -> int:
     traj = solve_trajectory(robot, sim.measurements, term, sensors=args.sensors, progress=not args.quiet)
     elapsed = time.perf_counter() - t0
     frame = result_frame(robot, sim.t, traj, "dk")
-    _print_summary(frame, elapsed, sim.truth)
+    print_summary(frame, elapsed, sim.truth)
     if args.out:
         from cablepose.io.logs import write_table
 

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from cablepose.cli.common import (
-    _add_termination_options,
+    add_termination_options,
     calibration_file,
     calibration_groups,
     finite_float,
@@ -309,6 +309,6 @@ def add_parser(sub) -> None:
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     _add_calibration_options(e)
-    _add_termination_options(e)
+    add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_estimate)

@@ -33,7 +33,7 @@ import numpy as np
 from cablepose.models.robot import Robot
 from cablepose.smoothing import chain_kernels as ck
 from cablepose.smoothing.graph import LOSSES, LinearizedMeasurements, RobustLoss, robust_loss
-from cablepose.solvers.kernels import _geometry_cached
+from cablepose.solvers.kernels import geometry_cached
 from cablepose.smoothing.motion import MotionPrior
 
 __all__ = ["available", "ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT", "measurement_information"]
@@ -133,7 +133,7 @@ class ChainProblem:
         self.motion_dof = float(motion_dof)  # Student-t loss on each WNOA factor (0: Gaussian)
         self.loss_code = LOSSES.index(self.loss.name)  # 0 none, 1 huber, 2 cauchy (as the kernel)
         self.is_angle = np.ascontiguousarray(robot.angle_channels, dtype=np.bool_)
-        self.geometry = _geometry_cached(robot)
+        self.geometry = geometry_cached(robot)
         self.wnoa = prior.model == "wnoa"
         t = np.asarray(t, dtype=float)
         self.N = N = t.size
@@ -296,7 +296,7 @@ def measurement_information(robot: Robot, world_T_platform: np.ndarray, Z: np.nd
         g = np.zeros((N, 6))
         ck.measurement_assemble(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), rows, Zr, sig,
                                 np.ascontiguousarray(robot.angle_channels, dtype=np.bool_), 0, 1.0,
-                                *_geometry_cached(robot), info, g, True, u, w, ok, cost)
+                                *geometry_cached(robot), info, g, True, u, w, ok, cost)
         valid[rows] = ok
         return info, valid
     from cablepose.smoothing.graph import linearize_measurements

@@ -100,7 +100,7 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
     """sum_c J_c^T J_c / sigma_c^2 (K, 6, 6) over each row's finite readings at its pose (the
     compiled measurement kernel of the chain solver when numba is available)."""
     from cablepose.smoothing import chain_kernels as ck
-    from cablepose.solvers.kernels import _geometry_cached
+    from cablepose.solvers.kernels import geometry_cached
 
     K, m = Z.shape
     if ck.available():
@@ -111,7 +111,7 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
         u, w, ok, cost = np.empty((K, m)), np.empty((K, m)), np.empty(K, dtype=bool), np.empty(K)
         ck.measurement_assemble(np.ascontiguousarray(M[:, :3, :3]), np.ascontiguousarray(M[:, :3, 3]), rows, Zc, sg,
                                 np.ascontiguousarray(robot.angle_channels, dtype=np.bool_), 0, 1.0,
-                                *_geometry_cached(robot), info, g, True, u, w, ok, cost)
+                                *geometry_cached(robot), info, g, True, u, w, ok, cost)
         return info
     from cablepose.smoothing.graph import linearize_measurements
 

@@ -80,7 +80,7 @@ from cablepose.smoothing.statuses import (
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
 from cablepose.solvers.dk import solve_sample
-from cablepose.solvers.kernels import _geometry_cached
+from cablepose.solvers.kernels import geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
@@ -210,7 +210,7 @@ class SlidingWindow:
                 self._guess = pose_from_xyz_rpy(np.asarray(initial, float))
         if self.engine == "chain":
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
-                                           _geometry_cached(self.robot), LOSSES.index(self.loss.name),
+                                           geometry_cached(self.robot), LOSSES.index(self.loss.name),
                                            self.loss.threshold, relinearize_tol=self.relinearize_tol,
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)

@@ -37,7 +37,7 @@ import numpy as np
 
 from cablepose.models.robot import Robot
 
-__all__ = ["available", "resolve", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
+__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
 
 KERNELS = ("numba", "numpy")
 
@@ -905,11 +905,17 @@ def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.
 _GEO_CACHE: "weakref.WeakKeyDictionary[Robot, tuple]" = weakref.WeakKeyDictionary()
 
 
-def _geometry_cached(robot: Robot):
+def geometry_cached(robot: Robot):
+    """The robot's geometry arrays as the compiled kernels take them, computed once per robot
+    (weakly cached): the one robot-geometry cache of the compiled kernels (DK, batch, chain
+    smoother, window)."""
     geo = _GEO_CACHE.get(robot)
     if geo is None:
         geo = _GEO_CACHE[robot] = _geometry(robot)
     return geo
+
+
+_geometry_cached = geometry_cached  # the former private name
 
 
 def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool,

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from cablepose.models.robot import Robot
-from cablepose.solvers.kernels import _geometry_cached, numba, resolve
+from cablepose.solvers.kernels import geometry_cached, numba, resolve
 
 __all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "slip_scan_rows", "pose_std_rows", "resolve"]
 
@@ -429,7 +429,7 @@ def projection_rows(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray):
     code = np.zeros(N, dtype=np.int8)
     is_angle = np.zeros(m, dtype=np.bool_)
     is_angle[robot.angle_channels] = True
-    _projection(_c(xyz_rpy), Z, _c(robot.channel_std), is_angle, *_geometry_cached(robot), rw, q, code)
+    _projection(_c(xyz_rpy), Z, _c(robot.channel_std), is_angle, *geometry_cached(robot), rw, q, code)
     return rw, q, code
 
 
@@ -441,7 +441,7 @@ def leverage_residual_rows(robot: Robot, xyz_rpy: np.ndarray, residuals: np.ndar
     N, m = r.shape
     e2 = np.full((N, m), np.nan)
     code = np.zeros(N, dtype=np.int8)
-    _leverage_residuals(_c(xyz_rpy), r, _c(w), *_geometry_cached(robot), e2, code)
+    _leverage_residuals(_c(xyz_rpy), r, _c(w), *geometry_cached(robot), e2, code)
     return e2, code
 
 
@@ -459,7 +459,7 @@ def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.n
     if jacobian is not None:
         _covariances_jw(_c(jacobian), used, _c(1.0 / np.asarray(factors, dtype=float)), float(RANK_COND), cov, code)
         return cov, code
-    _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *_geometry_cached(robot), cov, code)
+    _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *geometry_cached(robot), cov, code)
     return cov, code
 
 
@@ -469,7 +469,7 @@ def plausibility_rows(robot: Robot, xyz_rpy: np.ndarray, box: np.ndarray, exit_c
     X = _c(np.atleast_2d(xyz_rpy))
     code = np.zeros(X.shape[0], dtype=np.int64)
     box = _c(box)
-    _plausibility(X, box[0], box[1], float(exit_clearance_m), *_geometry_cached(robot), code)
+    _plausibility(X, box[0], box[1], float(exit_clearance_m), *geometry_cached(robot), code)
     return code
 
 

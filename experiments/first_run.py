@@ -1,0 +1,111 @@
+"""First run of each mode on a fresh install: total time and the longest silence.
+
+    python experiments/first_run.py --baseline-rev 71328b8 --samples 4000
+
+For each mode and each package (the working tree, and ``--baseline-rev`` exported from git), one
+``cablepose estimate LOG --mode M --out OUT`` in a fresh process with an empty numba cache
+(``NUMBA_CACHE_DIR`` a new temporary folder, so every kernel compiles), then a second run on
+that cache. Its stdout and stderr are read as they come (progress bars included): the figures
+are the wall time, the longest stretch with no output at all (from the start, between two
+outputs, or before the end), and whether "compiling kernels (first run only)" was said. The
+machine is shared: read the same-run ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import selectors
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import markdown_table, package_description, revision_env  # noqa: E402
+
+MODES = ("dk", "batch", "window", "smooth")
+CLI = [sys.executable, "-c", "import sys; from cablepose.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+def timed_run(argv, env) -> dict:
+    """Run ``argv``; wall seconds, the longest silence (s) and the whole output."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    sel = selectors.DefaultSelector()
+    sel.register(p.stdout, selectors.EVENT_READ)
+    sel.register(p.stderr, selectors.EVENT_READ)
+    last, longest, text, first = t0, 0.0, [], None
+    open_streams = 2
+    while open_streams:
+        for key, _ in sel.select(timeout=0.05):
+            chunk = os.read(key.fileobj.fileno(), 65536)
+            now = time.perf_counter()
+            if not chunk:
+                sel.unregister(key.fileobj)
+                open_streams -= 1
+                continue
+            longest = max(longest, now - last)
+            first = now - t0 if first is None else first
+            last = now
+            text.append(chunk.decode(errors="replace"))
+    rc = p.wait()
+    end = time.perf_counter()
+    longest = max(longest, end - last)
+    out = "".join(text)
+    return {"rc": rc, "seconds": end - t0, "silence": longest, "first_output": first,
+            "notice": "compiling kernels (first run only)" in out, "output": out}
+
+
+def make_log(samples: int, path: Path) -> Path:
+    if path.exists():
+        return path
+    from cablepose.models.robot import load_robot
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import save_simulation, simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    robot = load_robot()
+    save_simulation(robot, simulate(robot, paper_trajectory(samples=samples), load_errors(robot, "realistic"),
+                                    seed=1), path)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline-rev", default=None, help="git revision of 'before' (default: only the working tree)")
+    ap.add_argument("--samples", type=int, default=4000)
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--out", default=None, help="markdown file for the table")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="first_run_"))
+    log = make_log(args.samples, Path(tempfile.gettempdir()) / f"first_run_{args.samples}.parquet")
+    packages = [("now", dict(os.environ))]
+    if args.baseline_rev:
+        packages.insert(0, (args.baseline_rev, revision_env(args.baseline_rev)))
+    rows = []
+    print(package_description(), flush=True)
+    for mode in args.modes.split(","):
+        for label, env in packages:
+            cache = tempfile.mkdtemp(prefix="numba_", dir=tmp)
+            e = dict(env, NUMBA_CACHE_DIR=cache)
+            out = tmp / f"{mode}_{label}.parquet"
+            argv = [*CLI, "estimate", str(log), "--mode", mode, "--out", str(out)]
+            first = timed_run(argv, e)
+            second = timed_run(argv, e)
+            rows.append([mode, label, f"{first['seconds']:.1f} s", f"{first['silence']:.1f} s",
+                         "yes" if first["notice"] else "no", f"{second['seconds']:.1f} s",
+                         f"{second['silence']:.1f} s", str(first["rc"])])
+            print(" | ".join(rows[-1]), flush=True)
+    table = markdown_table(["mode", "package", "first run", "longest silence", "compile notice", "second run",
+                            "its longest silence", "exit"], rows)
+    text = (f"First run with an empty numba cache, {args.samples}-sample realistic log, "
+            f"`{' '.join(sys.argv)}`\n\n{table}\n")
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
