@@ -35,20 +35,15 @@ EXPLICIT = {
     "cablepose.__main__": "cli",
 }
 PACKAGE_LAYER = {"models": "models", "factors": "factors", "io": "io", "solvers": "solvers", "smoothing": "smoothing",
-                 "calibration": "study", "sim": "study", "cli": "cli"}
+                 "calibration": "study", "sim": "study", "serve": "study", "cli": "cli"}
 
 #: Upward or cycle-closing imports in files other engineers own, left for their owners (each
 #: listed in the merge notes); an import not listed here fails the test.
 KNOWN = {
-    # issue 20 (solvers/faults.py): the fault detectors should take poses, not run a batch DK
-    ("cablepose.solvers.faults", "cablepose.solvers.batch"),
-    ("cablepose.solvers.faults", "cablepose.solvers.dk"),
     # issue 18 (calibration): the calibration factors use the calibration model; the model's
     # functions belong below the factors (models/) for this to be a downward import
     ("cablepose.factors.calibration_factors", "cablepose.calibration.model"),
     ("cablepose.factors.calibration_factors", "cablepose.calibration.params"),
-    # gravity of the plausibility check from the simulator's statics: a constant for models/
-    ("cablepose.solvers.plausibility", "cablepose.sim.statics"),
     # optional numba: the model dispatches to the compiled pose model when numba is installed
     ("cablepose.models.measurements", "cablepose.solvers.kernels"),
 }
@@ -153,6 +148,12 @@ def test_no_import_cycle():
     edges = [e for e in imports(mods) if (e[0], e[1]) not in KNOWN]
     cycles = _cycles(mods, edges)
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_every_known_exception_is_still_an_import():
+    edges = {(a, b) for a, b, _ in imports(module_files())}
+    stale = sorted(k for k in KNOWN if k not in edges)
+    assert not stale, f"remove from KNOWN (fixed): {stale}"
 
 
 def test_the_checker_sees_an_upward_import_and_a_cycle():

@@ -47,6 +47,7 @@ from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, read_log, require_sensors
 from cablepose.models.robot import Robot, load_robot
+from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
 
 __all__ = [
@@ -80,6 +81,8 @@ class Estimate:
     calibration: Any = None
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: a channel rejected on most rows (:mod:`cablepose.solvers.findings`): one message each
+    findings: tuple[str, ...] = ()
 
     @property
     def rows(self) -> int:
@@ -148,6 +151,8 @@ def _dk_options(config: Config) -> dict[str, Any]:
     elif tr.fault_gate is not None:
         opts["faults"] = FaultSettings(gate=tr.fault_gate)
     opts["loss"] = tr.loss
+    if tr.statics:  # issue 21: the statics rows (quasi-static logs)
+        opts["statics"] = True
     return opts
 
 
@@ -343,7 +348,7 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
 
     if config.trust.no_std_inflation:
         return mark_no_redundancy(traj), ""
-    traj, factors = honest_std(robot, traj, term)
+    traj, factors = honest_std(robot, traj, term, statics=config.trust.statics)
     big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
 
@@ -475,8 +480,9 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     frame = finalize(frame)
     _, warnings = run_summary(frame, str(log.source))
+    findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
-                    warnings=tuple(warnings))
+                    warnings=tuple(warnings), findings=findings)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -492,6 +498,7 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
     if out_path is not None:
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
+        meta["findings"] = list(est.findings)
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate
