@@ -45,6 +45,7 @@ def test_demo_output_in_the_readme_is_what_the_demo_prints(capsys):
 
     c_got, c_want = counts(got), counts(want)
     assert set(c_got) <= set(c_want) | {"rows with flags"} and abs(c_got["itc5_residuals"] - c_want["itc5_residuals"]) <= 40
+    assert abs(c_got["solved"] - c_want["solved"]) <= 20
 
     def mean_pos(lines):
         return float(re.search(r"position mean ([\d.]+) cm", lines[-1]).group(1))

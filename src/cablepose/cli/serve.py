@@ -157,9 +157,9 @@ def add_parser(sub) -> None:
                         "smoother, the filtered estimate of each new sample")
     e.add_argument("--lag", type=positive_float, default=0.2, help="window: lag in seconds (default 0.2)")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="first-sample guess position in m (default the paper's zeta_0)")
+                   help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0: -10.26 -10.07 0.51)")
     e.add_argument("--calibration", default=None, metavar="CAL.toml",
                    help="calibration file from 'cablepose calibrate': offsets, winch scales and AHRS mounting are "
                         "removed from every packet; its stream latencies become the delays (--delay-ms overrides)")
