@@ -16,10 +16,12 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterator
 
-__all__ = ["COMPILING", "compile_notice", "warm_marker", "is_warm", "mark_warm"]
+__all__ = ["COMPILING", "compile_notice", "ticker", "warm_marker", "is_warm", "mark_warm"]
 
 COMPILING = "compiling kernels (first run only)"
 
@@ -50,6 +52,30 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iter
         yield fired
     finally:
         event.unregister("numba:compile", listener)
+
+
+@contextlib.contextmanager
+def ticker(say: Callable[[str], None], message: str = COMPILING, every_s: float = 1.0) -> Iterator[None]:
+    """Within the block, ``say(f"{message}: {n} s\\r")`` every ``every_s`` seconds from a
+    background thread (numba compiles in Python, so the thread gets its turns): a long compile
+    is never silent. The first tick comes after ``every_s``; a short block says nothing."""
+
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def run() -> None:
+        while not stop.wait(every_s):
+            say(f"{message}: {time.perf_counter() - t0:.0f} s\r")
+
+    th = threading.Thread(target=run, name="cablepose-compile-ticker", daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+        if time.perf_counter() - t0 >= every_s:
+            say(f"{message}: done in {time.perf_counter() - t0:.0f} s")
 
 
 def _marker_dir(module_file: str) -> Path:

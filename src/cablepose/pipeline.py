@@ -42,7 +42,7 @@ import pandas as pd
 
 from cablepose.config import Config
 from cablepose.errors import LogFormatError, OptionError, OutputPathError
-from cablepose.firstrun import compile_notice
+from cablepose.firstrun import compile_notice, ticker
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, read_log, require_sensors
@@ -367,7 +367,7 @@ _KERNEL_MODULES = {
 WARM_UP_ROWS = 64
 
 
-def _warm_up(robot: Robot, log: Log, config: Config):
+def _warm_up(robot: Robot, log: Log, config: Config, say: Progress):
     """On a first run (no warm marker for this mode and these kernel sources), solve the first
     :data:`WARM_UP_ROWS` rows quietly so that numba compiles the mode's kernels before the
     progress bar's clock starts. Returns the marker to write once the run succeeded (None when
@@ -390,7 +390,8 @@ def _warm_up(robot: Robot, log: Log, config: Config):
                         ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
                         out_of_range=None if log.out_of_range is None else log.out_of_range[:k])
         try:
-            _solve(robot, head, config, bar=False)
+            with ticker(say):
+                _solve(robot, head, config, bar=False)
         except Exception:  # noqa: BLE001 - only a warm-up: the real solve below reports any error
             return None
     return marker
@@ -468,7 +469,8 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
-        cold = _warm_up(robot, log, config)
+        cold = _warm_up(robot, log, config, say)
+        say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()
         frame, note = _solve(robot, log, config, bar=not config.output.quiet)
         seconds = time.perf_counter() - t0
@@ -494,6 +496,8 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
 
     robot = load_robot(config.input.robot)
     log = read_input_log(log_path, robot, config)
+    if progress is not None:
+        progress(f"read {len(log)} rows of {log_path}")
     est = run(log, robot, config, progress=progress)
     if out_path is not None:
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,

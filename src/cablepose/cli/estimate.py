@@ -50,9 +50,23 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser |
 
 
 def _say(quiet: bool):
+    """The progress printer: one line per stage on stderr; a message ending in ``"\r"`` (the
+    compile ticker) rewrites its line."""
     if quiet:
         return None
-    return lambda msg: print(msg, file=sys.stderr, flush=True)
+    state = {"open": False}
+
+    def say(msg: str) -> None:
+        if msg.endswith("\r"):
+            print("\r" + msg[:-1], end="", file=sys.stderr, flush=True)
+            state["open"] = True
+            return
+        if state["open"]:
+            print(file=sys.stderr)
+            state["open"] = False
+        print(msg, file=sys.stderr, flush=True)
+
+    return say
 
 
 def cmd_estimate(args) -> int:
@@ -73,8 +87,10 @@ def _one(pair, config: Config, argv) -> int:
     from cablepose.pipeline import estimate_file, run_summary
 
     log_path, out_path = pair
-    est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot,
-                             progress=_say(config.output.quiet))
+    say = _say(config.output.quiet)
+    if say is not None:  # at once, before the heavy imports: the run is never silent at its start
+        say(f"estimate {log_path} -> {out_path} (mode {config.mode}, sensors {config.input.sensors})")
+    est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot, progress=say)
     if est.calibration is not None:
         from cablepose.cli.calibrate import print_calibration
 

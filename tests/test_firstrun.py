@@ -1,0 +1,52 @@
+"""First run: the compile notice comes before numba's first real compile (never on a cache hit),
+a long compile ticks, and the warm-up marker follows the kernel sources."""
+
+from __future__ import annotations
+
+import os
+import time
+
+from cablepose.firstrun import COMPILING, compile_notice, is_warm, mark_warm, ticker, warm_marker
+
+
+def test_compile_notice_fires_once_before_a_real_compile_and_not_on_a_compiled_call():
+    import numba
+
+    @numba.njit(cache=False)
+    def f(x):
+        return x + 1
+
+    said = []
+    with compile_notice(said.append) as fired:
+        assert f(1) == 2 and f(2) == 3  # one compile, then a compiled call
+        assert fired == [True]
+    assert said == [COMPILING]
+    said.clear()
+    with compile_notice(said.append) as fired:
+        assert f(3) == 4  # already compiled: nothing to say
+    assert said == [] and fired == [False]
+
+
+def test_ticker_says_the_elapsed_time_of_a_long_block_and_nothing_for_a_short_one():
+    said = []
+    with ticker(said.append, every_s=0.2):
+        time.sleep(0.9)
+    assert len(said) >= 3 and all(m.startswith(COMPILING) and m.endswith(" s\r") for m in said[:-1])
+    assert said[-1].startswith(COMPILING + ": done in")
+    said.clear()
+    with ticker(said.append, every_s=5.0):
+        pass
+    assert said == []
+
+
+def test_warm_marker_follows_the_sources_and_the_cache_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    src = tmp_path / "kernels.py"
+    src.write_text("x = 1\n")
+    m = warm_marker("dk-none", [str(src)])
+    assert m.parent == tmp_path / "cache" and not is_warm(m)
+    mark_warm(m)
+    assert is_warm(m) and warm_marker("dk-none", [str(src)]) == m
+    assert warm_marker("smooth-none", [str(src)]) != m  # another mode
+    os.utime(src, ns=(time.time_ns(), time.time_ns() + 10**9))
+    assert warm_marker("dk-none", [str(src)]) != m  # an edited kernel source: warm up again
