@@ -459,13 +459,17 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
 
 
 # ----------------------------------------------------------------------------- the pipeline
+def _check_log(log: Log, robot: Robot, config: Config) -> None:
+    if len(log) == 0:
+        raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
+    require_sensors(log, robot, config.input.sensors)
+
+
 def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None) -> Estimate:
     """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
     and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
     unless ``config.output.quiet``. The log is not modified."""
-    if len(log) == 0:
-        raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
-    require_sensors(log, robot, config.input.sensors)
+    _check_log(log, robot, config)
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
@@ -474,6 +478,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         t0 = time.perf_counter()
         frame, note = _solve(robot, log, config, bar=not config.output.quiet)
         seconds = time.perf_counter() - t0
+    say(f"{config.mode}: solved in {seconds:.1f} s; final statuses, flags and findings")
     if cold is not None:
         from cablepose.firstrun import mark_warm
 
@@ -496,9 +501,12 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
 
     robot = load_robot(config.input.robot)
     log = read_input_log(log_path, robot, config)
-    if progress is not None:
-        progress(f"read {len(log)} rows of {log_path}")
+    if progress is not None:  # after the input checks: a refused log is one line on stderr
+        _check_log(log, robot, config)
+        progress(f"read {len(log)} rows of {log_path} (mode {config.mode}, sensors {config.input.sensors})")
     est = run(log, robot, config, progress=progress)
+    if progress is not None and out_path is not None:
+        progress(f"writing {out_path}")
     if out_path is not None:
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)

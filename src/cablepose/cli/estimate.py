@@ -88,8 +88,6 @@ def _one(pair, config: Config, argv) -> int:
 
     log_path, out_path = pair
     say = _say(config.output.quiet)
-    if say is not None:  # at once, before the heavy imports: the run is never silent at its start
-        say(f"estimate {log_path} -> {out_path} (mode {config.mode}, sensors {config.input.sensors})")
     est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot, progress=say)
     if est.calibration is not None:
         from cablepose.cli.calibrate import print_calibration
