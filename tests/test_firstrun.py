@@ -17,7 +17,7 @@ def test_compile_notice_fires_once_before_a_real_compile_and_not_on_a_compiled_c
         return x + 1
 
     said = []
-    with compile_notice(said.append) as fired:
+    with compile_notice(said.append, every_s=60.0) as fired:
         assert f(1) == 2 and f(2) == 3  # one compile, then a compiled call
         assert fired == [True]
     assert said == [COMPILING]
@@ -50,3 +50,17 @@ def test_warm_marker_follows_the_sources_and_the_cache_folder(tmp_path, monkeypa
     assert warm_marker("smooth-none", [str(src)]) != m  # another mode
     os.utime(src, ns=(time.time_ns(), time.time_ns() + 10**9))
     assert warm_marker("dk-none", [str(src)]) != m  # an edited kernel source: warm up again
+
+
+def test_compile_notice_ticks_while_a_compile_runs():
+    import numba
+
+    @numba.njit(cache=False)
+    def g(x):
+        return x * 2
+
+    said = []
+    with compile_notice(said.append, every_s=0.01) as fired:
+        assert g(2) == 4  # a compile of well over 10 ms
+    ticks = [m for m in said if m.endswith(" s\r")]
+    assert fired == [True] and said[0] == COMPILING and ticks and said[-1].endswith(" s in all")

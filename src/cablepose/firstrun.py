@@ -27,8 +27,11 @@ COMPILING = "compiling kernels (first run only)"
 
 
 @contextlib.contextmanager
-def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iterator[list[bool]]:
-    """Within the block, ``say(message)`` once when numba starts its first compile. Yields a
+def compile_notice(say: Callable[[str], None], message: str = COMPILING,
+                   every_s: float = 1.0) -> Iterator[list[bool]]:
+    """Within the block, ``say(message)`` once when numba starts its first compile, and while
+    any compile runs, ``say(f"{message}: {n} s\\r")`` every ``every_s`` seconds (the elapsed
+    compile time of this block): a compile is never silent, wherever it happens. Yields a
     one-item list that is ``[True]`` once a compile has started."""
     fired = [False]
     try:
@@ -36,22 +39,55 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iter
     except ImportError:  # pragma: no cover - numba is optional
         yield fired
         return
+    lock = threading.Lock()
+    state = {"depth": 0, "spent": 0.0, "since": 0.0}
+    wake = threading.Event()
+    done = threading.Event()
+
+    def compiling_for() -> float:
+        return state["spent"] + (time.perf_counter() - state["since"] if state["depth"] else 0.0)
+
+    def tick() -> None:
+        while not done.is_set():
+            wake.wait()
+            while not done.wait(every_s):
+                with lock:
+                    if not state["depth"]:
+                        wake.clear()
+                        break
+                    seconds = compiling_for()
+                say(f"{message}: {seconds:.0f} s\r")
 
     class _Listener(event.Listener):
         def on_start(self, ev) -> None:
-            if not fired[0]:
-                fired[0] = True
-                say(message)
+            with lock:
+                if not fired[0]:
+                    fired[0] = True
+                    say(message)
+                state["depth"] += 1
+                if state["depth"] == 1:
+                    state["since"] = time.perf_counter()
+                    wake.set()
 
         def on_end(self, ev) -> None:
-            pass
+            with lock:
+                state["depth"] = max(0, state["depth"] - 1)
+                if not state["depth"]:
+                    state["spent"] += time.perf_counter() - state["since"]
 
     listener = _Listener()
+    thread = threading.Thread(target=tick, name="cablepose-compile-ticker", daemon=True)
+    thread.start()
     event.register("numba:compile", listener)
     try:
         yield fired
     finally:
         event.unregister("numba:compile", listener)
+        done.set()
+        wake.set()
+        thread.join()
+        if state["spent"] >= every_s:
+            say(f"{message}: {state['spent']:.0f} s in all")
 
 
 @contextlib.contextmanager

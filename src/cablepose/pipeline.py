@@ -42,7 +42,7 @@ import pandas as pd
 
 from cablepose.config import Config
 from cablepose.errors import LogFormatError, OptionError, OutputPathError
-from cablepose.firstrun import compile_notice, ticker
+from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, read_log, require_sensors
@@ -367,7 +367,7 @@ _KERNEL_MODULES = {
 WARM_UP_ROWS = 64
 
 
-def _warm_up(robot: Robot, log: Log, config: Config, say: Progress):
+def _warm_up(robot: Robot, log: Log, config: Config):
     """On a first run (no warm marker for this mode and these kernel sources), solve the first
     :data:`WARM_UP_ROWS` rows quietly so that numba compiles the mode's kernels before the
     progress bar's clock starts. Returns the marker to write once the run succeeded (None when
@@ -390,8 +390,7 @@ def _warm_up(robot: Robot, log: Log, config: Config, say: Progress):
                         ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
                         out_of_range=None if log.out_of_range is None else log.out_of_range[:k])
         try:
-            with ticker(say):
-                _solve(robot, head, config, bar=False)
+            _solve(robot, head, config, bar=False)  # compile_notice (in run) ticks while numba compiles
         except Exception:  # noqa: BLE001 - only a warm-up: the real solve below reports any error
             return None
     return marker
@@ -473,7 +472,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
-        cold = _warm_up(robot, log, config, say)
+        cold = _warm_up(robot, log, config)
         say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()
         frame, note = _solve(robot, log, config, bar=not config.output.quiet)
