@@ -781,6 +781,55 @@ def run_window(
     screened = None
     if screen and N:
         Z, screened = screen_channels(robot, t, Z, sensors)
+    kw = dict(prior=prior, sensors=sensors, initial=initial, progress=progress, covariance=covariance,
+              marginal_every=marginal_every, block=block, max_std=max_std, systematic=systematic, **window_options)
+    cuts = gap_cuts(t, lag_s)
+    if cuts.size:  # a fresh window (motion prior, learned q) on each side of every long gap
+        bounds = np.r_[0, cuts, N]
+        parts = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], **kw)
+                 for a, b in zip(bounds[:-1], bounds[1:])]
+        return _concat_results(parts, f"restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s "
+                                      f"(the motion prior and its q learned anew on each side)")
+    return _run_segment(robot, t, Z, lag_s, screened, **kw)
+
+
+def gap_seconds(lag_s: float) -> float:
+    """A time step at least this long between consecutive rows is a gap the window restarts at:
+    the longer of the window's lag and the smoother's long-gap limit (psd.MIN_GAP_S)."""
+    from cablepose.smoothing.psd import MIN_GAP_S
+
+    return max(float(lag_s), MIN_GAP_S)
+
+
+def gap_cuts(t, lag_s: float) -> np.ndarray:
+    """Rows that start a new segment after a time gap (:func:`gap_seconds`); NaN times are no gap."""
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        return np.zeros(0, dtype=int)
+    fin = np.flatnonzero(np.isfinite(t))
+    if fin.size < 2:
+        return np.zeros(0, dtype=int)
+    with np.errstate(invalid="ignore"):
+        big = np.diff(t[fin]) >= gap_seconds(lag_s)
+    return fin[1:][big]
+
+
+def _concat_results(parts: list[SmoothResult], note: str) -> SmoothResult:
+    """One SmoothResult of consecutive segments' results."""
+    def cat(name):
+        vals = [getattr(p, name) for p in parts]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+
+    psd = [h for p in parts for h in (p.psd or [])]
+    return SmoothResult(cat("xyz_rpy"), cat("status"), cat("iterations"), cat("covariance"), cat("residuals"),
+                        cat("cost"), cat("message"), "; ".join([parts[0].stop_reason, note]),
+                        twist=cat("twist"), flags=cat("flags"), prior=parts[-1].prior, psd=psd)
+
+
+def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, initial, progress, covariance,
+                 marginal_every, block, max_std, systematic, **window_options) -> SmoothResult:
+    """:func:`run_window` on rows without a long time gap, screened already."""
+    N = Z.shape[0]
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)

@@ -1,0 +1,46 @@
+"""A long time gap restarts the sliding window: rows on both sides are solved as without the gap."""
+
+import numpy as np
+import pytest
+
+from cablepose.sim.errors import load_errors, shipped_errors
+from cablepose.smoothing.window import gap_cuts, run_window
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.termination import set_b
+
+
+@pytest.fixture(scope="module")
+def paused(robot):
+    """400 rows at 100 Hz of a realistic free swing with a 1-hour pause after row 200 (before
+    the restart, the window left 399 of these rows unsolved, those before the pause included)."""
+    from cablepose.sim.dynamics import simulate_swing
+
+    sim = simulate_swing(robot, 3.99, 100.0, load_errors(robot, shipped_errors("realistic")), seed=3)
+    assert len(sim) == 400
+    t = sim.t.copy()
+    t[200:] += 3600.0
+    return sim, t
+
+
+def test_gap_cuts_find_the_pause_only(paused):
+    sim, t = paused
+    assert list(gap_cuts(t, 1.0)) == [200]
+    assert gap_cuts(sim.t, 1.0).size == 0
+    assert gap_cuts(np.array([0.0, np.nan, 5.0]), 1.0).tolist() == [2]
+    assert gap_cuts(np.array([0.0]), 1.0).size == 0
+
+
+def test_window_solves_every_row_dk_solves_across_a_one_hour_pause(robot, paused):
+    sim, t = paused
+    dk = solve_batch(robot, sim.measurements, set_b(robot, 3.0), t=t)
+    win = run_window(robot, t, sim.measurements, 1.0)
+    assert win.xyz_rpy.shape == (400, 6)
+    assert dk.ok.sum() >= 390
+    assert win.ok[dk.ok].all()
+    err = np.linalg.norm(win.xyz_rpy[:, :3] - sim.truth[:, :3], axis=1)
+    assert err[win.ok].max() < 0.01
+    # ... as the same rows without the pause
+    ref = run_window(robot, sim.t, sim.measurements, 1.0)
+    far = np.r_[0:150, 250:400]  # away from the seam (the window without the pause smooths across it)
+    np.testing.assert_allclose(win.xyz_rpy[far, :3], ref.xyz_rpy[far, :3], atol=3e-3)
+    assert "restarted after 1 time gap" in win.stop_reason
