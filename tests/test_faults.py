@@ -214,8 +214,22 @@ def test_spikes_are_dropped_by_the_gate(robot, log):
     # per-sample DK gives the same verdicts on a stretch with spikes
     rows = slice(0, 400)
     dk = solve_trajectory(robot, f2.measurements[rows], term, G[0], t=t[rows])
-    np.testing.assert_array_equal(dk.flags, tr.flags[rows])
+    same = solve_batch(robot, f2.measurements[rows], term, t=t[rows])  # the gate's scale is the log's own
+    np.testing.assert_array_equal(dk.flags, same.flags)
     assert _pos_err(dk.xyz_rpy[dk.ok], G[rows][dk.ok]).max() < 0.02  # set B: both stop inside 3 sigma
+
+
+def test_gate_scale_follows_heavy_tails_within_bounds(robot):
+    from cablepose.solvers.faults import gate_scale
+
+    rng = np.random.default_rng(0)
+    q = np.full((5000, 3), 0.5)
+    rw = rng.standard_normal((5000, 3)) * np.sqrt(0.5)
+    rw[:, 1] *= 1.45  # a channel scattered 1.45 x its std
+    rw[:, 2] *= 10.0  # a channel far off (a wrong sign): capped
+    s = gate_scale((rw, q))
+    assert 0.95 <= s[0] <= 1.1 and 1.35 < s[1] <= 1.5 and s[2] == 1.5
+    assert (gate_scale((rw[:50], q[:50])) == 1.0).all()  # too few rows for a tail quantile
 
 
 def test_fault_settings_off_keeps_readings(robot, log):

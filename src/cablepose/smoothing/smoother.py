@@ -162,14 +162,16 @@ def _dk(traj):
     return SimpleNamespace(xyz_rpy=np.array(traj.xyz_rpy), ok=np.array(traj.ok, dtype=bool))
 
 
-def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict]:
+def _fault_mask(robot, t, Zs, xyz_rpy) -> tuple[np.ndarray, dict, np.ndarray]:
     """(N, m) readings rejected by :func:`cablepose.solvers.faults.detect_channel_faults`
-    (range, frozen, slip) given least-squares poses of the rows, and the per-kind masks."""
+    (range, frozen, slip) given least-squares poses of the rows, the per-kind masks and the
+    channels' gate scales (:func:`cablepose.solvers.faults.gate_scale`)."""
     from cablepose.solvers.faults import detect_channel_faults
 
     rep = detect_channel_faults(robot, t, Zs, xyz_rpy=np.asarray(xyz_rpy, dtype=float))  # NaN rows: unsolved
     fin = np.isfinite(Zs)
-    return rep.mask & fin, {"range": rep.range & fin, "frozen": rep.frozen & fin, "slip": rep.slip & fin}
+    return (rep.mask & fin, {"range": rep.range & fin, "frozen": rep.frozen & fin, "slip": rep.slip & fin},
+            rep.gate_scale)
 
 
 def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
@@ -404,9 +406,9 @@ def smooth_trajectory(
     # channels the fault detectors (cablepose.solvers.faults: range, frozen, slip) reject are missing
     fault_note = ""
     try:
-        fault_mask, fault_kinds = _fault_mask(robot, t, Zs, dk.xyz_rpy if dk is not None else X_init)
+        fault_mask, fault_kinds, gate_scale = _fault_mask(robot, t, Zs, dk.xyz_rpy if dk is not None else X_init)
     except Exception as exc:  # a detector's failure must not stop the run: said in stop_reason
-        fault_mask, fault_kinds = np.zeros(Zs.shape, dtype=bool), {}
+        fault_mask, fault_kinds, gate_scale = np.zeros(Zs.shape, dtype=bool), {}, np.ones(Zs.shape[1])
         fault_note = f"fault detection failed ({type(exc).__name__}: {exc}); no channel was rejected by it"
     Zs_faults = np.where(fault_mask, np.nan, Zs)
     if fault_mask.any() and dk is not None:  # DK again on the rows that lost a channel
@@ -513,7 +515,8 @@ def smooth_trajectory(
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
         out = np.zeros((N, m), dtype=bool)
-        out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (np.abs(np.nan_to_num(lin.u)) > gate)
+        out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (
+            np.abs(np.nan_to_num(lin.u)) > gate * gate_scale[lin.channels][None, :])  # scaled as the DK gate
         if not out.any():
             break
         frac = out.sum() / max(int(lin.used.sum()), 1)

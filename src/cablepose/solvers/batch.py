@@ -225,7 +225,7 @@ def solve_batch(
             again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
                                 plausibility=plausibility, loss=loss, faults=None, kernel=kernel)
             out = _assign(first, redo, again, inplace=True)  # first is this call's own
-        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
+        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel, std=report.gate_std(robot))
         _merge_fault_report(out, report)
         return _seal(out)
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
@@ -305,14 +305,15 @@ def _merge_fault_report(traj: DKTrajectory, report) -> None:
         message[i] = f"{message[i]}; {x}"
 
 
-def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None) -> DKTrajectory:
+def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None,
+               std=None) -> DKTrajectory:
     """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`.
 
     ``out`` is changed in place (its arrays are the caller's own). Only rows that were re-solved
     in a round are examined again in the next one (the others' residuals did not change)."""
     if gate is None:
         return out
-    std = robot.channel_std
+    std = robot.channel_std if std is None else std  # the gate's std per channel (faults.gate_scale)
     names = robot.channel_names
     dropped = {}
     live = status_mask(out.status)

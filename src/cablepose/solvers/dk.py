@@ -515,6 +515,7 @@ def solve_trajectory(
         report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=fault_poses)
         Z = report.apply(Z)
     gate = None if faults is None else faults.gate
+    gate_std = None if report is None else report.gate_std(robot)
     cache = PoseModelCache(robot)
     first = _as_pose(initial)
     first_vec = xyz_rpy_from_pose(first)
@@ -575,7 +576,7 @@ def solve_trajectory(
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine)
             if gate is not None and res.status.has_pose:
-                res = _gated(robot, Z[i], res, termination, gate, cache=cache, covariance=covariance,
+                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, cache=cache, covariance=covariance,
                              grouping=grouping, loss=loss, engine=engine)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
@@ -631,9 +632,11 @@ def _merge_report(traj: DKTrajectory, report) -> None:
         traj.message[i] = extra if not traj.message[i] else f"{traj.message[i]}; {extra}"
 
 
-def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, **kw) -> DKResult:
-    """Per-sample fault gate: drop the worst channel beyond ``gate`` and re-solve, repeatedly."""
-    std = robot.channel_std
+def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
+           **kw) -> DKResult:
+    """Per-sample fault gate: drop the worst channel beyond ``gate`` and re-solve, repeatedly
+    (``std``: what the residuals are divided by, default the robot's)."""
+    std = robot.channel_std if std is None else std
     names = robot.channel_names
     dropped = []
     z = np.array(z, dtype=float)

@@ -24,9 +24,10 @@ Detectors, each giving a mask (N, m) of bad readings in the robot's channel orde
 caller gives least-squares solutions of the rows, e.g. batch DK with the range faults removed)
 and returns a :class:`FaultReport`; bad readings
 are to be treated as missing (:meth:`FaultReport.apply`). After each solve, DK and batch DK
-apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / sigma_i|: the
-worst channel beyond it is dropped and the sample re-solved, while more than 6 residuals remain
-and the Jacobian stays full rank (:func:`gate_order`).
+apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / (s_i sigma_i)|:
+the worst channel beyond it is dropped and the sample re-solved, while more than 6 residuals
+remain and the Jacobian stays full rank (:func:`gate_order`). s_i (:func:`gate_scale`,
+``FaultReport.gate_std``) is the channel's own scatter on the log over its std, in [1, 1.5].
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ __all__ = [
     "slip_mask",
     "flag_strings",
     "gate_order",
+    "gate_scale",
     "MIN_LENGTH_M",
 ]
 
@@ -69,7 +71,8 @@ class FaultSettings:
     slip_share: float = 0.8  # that length explains at least this share of the step's energy
     slip_clip: float = 4.0  # whitened residuals are clipped to +-this before the window means
     slip_min_window: int = 8  # rows per window at least
-    gate: float | None = 4.0  # per-sample gate on |r_i / sigma_i| after the solve (None: off)
+    gate: float | None = 4.0  # per-sample gate on |r_i / (s_i sigma_i)| after the solve (None: off) ...
+    gate_scale_max: float = 1.5  # ... s_i: the channel's scatter on this log over its std, in [1, this]
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,6 +85,13 @@ class FaultReport:
     slip: np.ndarray
     flags: np.ndarray  # (N,) object: ";"-separated tokens range:<ch>, frozen:<ch>, slip:<ch>
     channel_names: tuple[str, ...] = field(default=())
+    #: (m,) the gate's scale per channel (:func:`gate_scale`): the gate applies to |r / (s sigma)|
+    gate_scale: np.ndarray | None = None
+
+    def gate_std(self, robot: Robot) -> np.ndarray:
+        """(m,) the stds the per-sample gate divides the residuals by: sigma times the scale."""
+        s = np.ones(robot.n_channels) if self.gate_scale is None else self.gate_scale
+        return robot.channel_std * s
 
     def apply(self, Z: np.ndarray) -> np.ndarray:
         """A copy of ``Z`` with the bad readings set to NaN (missing)."""
@@ -408,6 +418,27 @@ def slip_mask(robot: Robot, t, Z: np.ndarray, xyz_rpy: np.ndarray,
     return out
 
 
+def gate_scale(projection, settings: FaultSettings = FaultSettings()) -> np.ndarray:
+    """(m,) per channel, its scatter on this log over its std, in [1, ``gate_scale_max``]: the
+    95th percentile of the standardized least-squares residuals rw / sqrt(Q) (unit normal under
+    the model) about their median, over 1.96 (the normal's). Healthy channels whose errors have heavier tails
+    than their std (swivel stiction at low tension: up to 4.5 std) are not cut by the gate on
+    every such row; the percentile ignores up to 5% of faulty rows (1% of 25-std spikes leave
+    it alone), a constant offset is no scatter, and the cap keeps a wrong channel far beyond the
+    gate."""
+    rw, q = projection
+    m = rw.shape[1]
+    out = np.ones(m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = rw / np.sqrt(q)
+    for c in range(m):
+        v = u[:, c][np.isfinite(u[:, c])]
+        if v.size >= 100:  # a tail quantile needs rows; the scatter about the median (an offset is no scatter)
+            v = np.abs(v - np.median(v))
+            out[c] = float(np.clip(np.quantile(v, 0.95) / 1.960, 1.0, settings.gate_scale_max))
+    return out
+
+
 def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None) -> np.ndarray:
     """(N,) channel to drop from each sample (-1: none): the largest |r_i / sigma_i| where it
     exceeds ``gate`` and the sample has more than 6 residuals. NaN residuals are unused."""
@@ -479,4 +510,6 @@ def detect_channel_faults(robot: Robot, t, Z, *, xyz_rpy: np.ndarray, settings: 
     slp = slip_mask(robot, t, Zc, X, settings, projection=projection) & np.isfinite(Zc)
     masks = {"range": rng, "frozen": frz, "slip": slp}
     mask = rng | frz | slp
-    return FaultReport(mask, rng, frz, slp, flag_strings(robot.channel_names, masks), tuple(robot.channel_names))
+    rw = np.where(slp, np.nan, projection[0])  # the scatter of the readings kept
+    return FaultReport(mask, rng, frz, slp, flag_strings(robot.channel_names, masks), tuple(robot.channel_names),
+                       gate_scale=gate_scale((rw, projection[1]), settings))
