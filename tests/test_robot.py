@@ -48,7 +48,7 @@ def _write(tmp_path, doc_text):
          "sensors.length_std_m: expected one entry per cable (4 cables), got 3"),
         ("swivel_std_deg = [0.22, 0.62, 0.28, 0.38]", "swivel_std_deg = [0.22, 0.62, 0.28, inf]",
          "sensors.swivel_std_deg[3] (cable 4): must be finite"),
-        ("mass_kg = 12.966", "mass = 12.966", "platform: missing field 'mass_kg'"),
+        ("mass_kg = 12.966", "mass = 12.966", "[platform]: unknown field 'mass'; did you mean 'mass_kg'?"),
         ("attitude_bias_std_deg = [0.30, 0.16, 0.35]", "attitude_bias_std_deg = [0.30, -0.1, 0.35]",
          "sensors.attitude_bias_std_deg: [roll, pitch, yaw] levels must be >= 0"),
         ("attitude_bias_std_deg = [0.30, 0.16, 0.35]", "attitude_bias_std_deg = [0.30, 0.16]",

@@ -141,6 +141,47 @@ def _scalar(where: str, value) -> float:
     return float(value)
 
 
+#: The keys a robot file may hold, per table (anything else is refused with a "did you mean").
+KNOWN_KEYS = {
+    "": ("name", "controlled_coordinates", "platform", "statics", "workspace", "cables", "sensors", "dynamics"),
+    "platform": ("mass_kg", "center_of_mass_m", "inertia_kg_m2"),
+    "statics": ("tension_min_n", "tension_max_n"),
+    "workspace": ("box_min_m", "box_max_m"),
+    "cables": ("entry_point_m", "pulley_x", "pulley_y", "pulley_z", "radius_m", "attachment_m"),
+    "sensors": ("length_std_m", "swivel_std_deg", "roll_std_deg", "pitch_std_deg", "yaw_std_deg",
+                "attitude_bias_std_deg"),
+    "dynamics": ("axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s"),
+}
+
+
+def unknown_key_message(key: str, known) -> str:
+    """``'key' is not a known field`` with difflib's closest known one, if any."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), list(known), n=1, cutoff=0.6)
+    hint = f"; did you mean '{close[0]}'?" if close else f"; known: {', '.join(known)}"
+    return f"unknown field '{key}'{hint}"
+
+
+def _check_keys(table: dict, known, where: str) -> None:
+    for key in table:
+        if key not in known:
+            raise RobotFileError(f"{where}: {unknown_key_message(key, known)}")
+
+
+def _table(doc: dict, key: str, where: str, required: bool):
+    """Sub-table ``key`` of ``doc`` (a dict), checked for unknown keys; {} when optional and absent."""
+    if key not in doc:
+        if required:
+            raise RobotFileError(f"{where}: missing table [{key}]")
+        return {}
+    value = doc[key]
+    if not isinstance(value, dict):
+        raise RobotFileError(f"{where}: [{key}] must be a table, got {type(value).__name__} {value!r:.40}")
+    _check_keys(value, KNOWN_KEYS[key], f"{where}: [{key}]")
+    return value
+
+
 def _require(table: dict, key: str, where: str):
     if key not in table:
         raise RobotFileError(f"{where}: missing field '{key}'")
@@ -160,6 +201,9 @@ def _per_cable(where: str, value, n: int) -> np.ndarray:
 
 def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     """Build and validate a :class:`Robot` from a parsed robot-file document."""
+    if not isinstance(doc, dict):
+        raise RobotFileError(f"{source}: expected a TOML document of tables")
+    _check_keys(doc, KNOWN_KEYS[""], source)
     name = str(doc.get("name", Path(source).stem))
     cables = _require(doc, "cables", source)
     if not isinstance(cables, list) or not cables:
@@ -170,6 +214,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         where = f"{source}: cables[{i}] (cable {i + 1})"
         if not isinstance(cable, dict):
             raise RobotFileError(f"{where}: expected a table")
+        _check_keys(cable, KNOWN_KEYS["cables"], where)
         d.append(_vector(f"{where}.entry_point_m", _require(cable, "entry_point_m", where), 3))
         frame = np.stack(
             [_vector(f"{where}.pulley_{ax}", _require(cable, f"pulley_{ax}", where), 3) for ax in "xyz"]
@@ -189,7 +234,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         radii.append(r)
         att.append(_vector(f"{where}.attachment_m", _require(cable, "attachment_m", where), 3))
 
-    platform = _require(doc, "platform", source)
+    platform = _table(doc, "platform", source, required=True)
     pw = f"{source}: platform"
     mass = _scalar(f"{pw}.mass_kg", _require(platform, "mass_kg", pw))
     if mass <= 0:
@@ -202,7 +247,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     if np.max(np.abs(inertia - inertia.T)) > 1e-12:
         raise RobotFileError(f"{pw}.inertia_kg_m2: must be symmetric")
 
-    sensors = _require(doc, "sensors", source)
+    sensors = _table(doc, "sensors", source, required=True)
     sw = f"{source}: sensors"
     length_std = _per_cable(f"{sw}.length_std_m", _require(sensors, "length_std_m", sw), n)
     swivel_std = np.deg2rad(_per_cable(f"{sw}.swivel_std_deg", _require(sensors, "swivel_std_deg", sw), n))
@@ -220,7 +265,11 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
             raise RobotFileError(f"{sw}.attitude_bias_std_deg: [roll, pitch, yaw] levels must be >= 0, got {list(v)}")
         att_bias = _frozen(np.deg2rad(v))
 
-    controlled = tuple(doc.get("controlled_coordinates", ("x", "y", "z", "yaw")))
+    controlled = doc.get("controlled_coordinates", ("x", "y", "z", "yaw"))
+    if not isinstance(controlled, (list, tuple)) or not all(isinstance(c, str) for c in controlled):
+        raise RobotFileError(f"{source}: controlled_coordinates: expected a list of names from {CONTROLLABLE}, "
+                             f"got {controlled!r:.60}")
+    controlled = tuple(controlled)
     unknown = [c for c in controlled if c not in CONTROLLABLE]
     if unknown or len(set(controlled)) != len(controlled):
         raise RobotFileError(
@@ -230,32 +279,24 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         raise RobotFileError(
             f"{source}: controlled_coordinates: an n-cable robot controls n coordinates ({n}), got {len(controlled)}"
         )
-    statics = doc.get("statics", {})
+    statics = _table(doc, "statics", source, required=False)
     tmin = _scalar(f"{source}: statics.tension_min_n", statics.get("tension_min_n", 10.0))
     tmax = _scalar(f"{source}: statics.tension_max_n", statics.get("tension_max_n", 200.0))
     if not 0 <= tmin < tmax:
         raise RobotFileError(f"{source}: statics: need 0 <= tension_min_n < tension_max_n, got {tmin}, {tmax}")
 
-    workspace = doc.get("workspace")
+    workspace = _table(doc, "workspace", source, required=False) if "workspace" in doc else None
     box = None
     if workspace is not None:
         ww = f"{source}: workspace"
-        if not isinstance(workspace, dict):
-            raise RobotFileError(f"{ww}: expected a table with box_min_m and box_max_m")
         lo = _vector(f"{ww}.box_min_m", _require(workspace, "box_min_m", ww), 3)
         hi = _vector(f"{ww}.box_max_m", _require(workspace, "box_max_m", ww), 3)
         if not np.all(lo < hi):
             raise RobotFileError(f"{ww}: box_min_m must be below box_max_m on every axis, got {list(lo)}, {list(hi)}")
         box = _frozen(np.stack([lo, hi]))
 
-    dyn = doc.get("dynamics", {})
+    dyn = _table(doc, "dynamics", source, required=False)
     dw = f"{source}: dynamics"
-    if not isinstance(dyn, dict):
-        raise RobotFileError(f"{dw}: expected a table")
-    unknown = sorted(set(dyn) - {"axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m",
-                                 "angular_damping_n_m_s"})
-    if unknown:
-        raise RobotFileError(f"{dw}: unknown field(s) {unknown}")
     dyn_fields = {}
     for key, positive in (("axial_stiffness_n", True), ("axial_damping_n_s", False)):
         if key in dyn:
