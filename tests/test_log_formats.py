@@ -51,7 +51,7 @@ def test_shipped_irma_layout_reads_a_foreign_log(robot, sim, tmp_path, capsys):
     assert "absolute pose error" in capsys.readouterr().out
     # without the format: a clear error
     assert main(["estimate", str(p), "--quiet", "--out", str(out)]) == 2
-    assert "missing column 't'" in capsys.readouterr().err
+    assert "missing: l1, l2, l3, l4" in capsys.readouterr().err  # time_ms is read as a time in ms; no lengths
 
 
 def test_encoder_counts_signs_home_values_and_mounting(robot, sim, tmp_path):
@@ -107,7 +107,7 @@ mounting_rpy_deg = [2.0, -1.0, 90.0]
      "needs drum_radius_m"),
     ({"time": {"column": "t"}, "lengths": {"columns": ["a"], "sign": 2}}, "sign must be 1 or -1"),
     ({"time": {"column": "t"}, "attitude": {"columns": ["r", "p"]}}, "3 names"),
-    ({"time": {"column": "t"}, "colour": 1}, "unknown table"),
+    ({"time": {"column": "t"}, "colour": 1}, "unknown field 'colour'"),
     ({"time": {"column": "t"}, "channels": {"speed": {"column": "v"}}}, "not a channel name"),
 ])
 def test_bad_log_formats_name_the_field(doc, msg):

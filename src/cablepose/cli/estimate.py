@@ -205,6 +205,8 @@ def estimate_one(log_path: str, out_path: str, opts: dict, argv: list | None = N
     args = argparse.Namespace(**opts)
     robot = load_robot(args.robot)
     log = read_input_log(log_path, robot, args)
+    for n in log.notes:  # e.g. the columns ignored (issue 20)
+        print(f"cablepose: note: {n}", file=sys.stderr)
     require_sensors(log, robot, args.sensors)
     frame, elapsed, note = estimate_table(robot, log, args)
     meta = estimate_provenance(robot, log_path, args, frame, argv=argv, note=note, elapsed_s=elapsed)

@@ -46,6 +46,7 @@ import pandas as pd
 
 from cablepose.io.logs import LogFormatError
 from cablepose.io.units import UNIT_FACTORS
+from cablepose.models.robot import unknown_key_message
 
 __all__ = ["LogFormat", "ChannelMap", "load_log_format", "log_format_from_dict", "shipped_log_format"]
 
@@ -143,9 +144,10 @@ def _number(where: str, spec: dict, key: str, default: float) -> float:
 
 
 def _channel(where: str, name: str, quantity: str, spec: dict) -> ChannelMap:
-    unknown = set(spec) - _CHANNEL_KEYS - {"columns", "mounting_rpy_deg", "length_unit", "angle_unit"}
+    valid = sorted(_CHANNEL_KEYS | {"columns", "mounting_rpy_deg", "length_unit", "angle_unit"})
+    unknown = sorted(set(spec) - set(valid))
     if unknown:
-        raise LogFormatError(f"{where}: unknown key(s) {sorted(unknown)}; valid: {sorted(_CHANNEL_KEYS)}")
+        raise LogFormatError(f"{where}: {unknown_key_message(unknown[0], valid)}")
     col = spec.get("column")
     if not isinstance(col, str) or not col:
         raise LogFormatError(f"{where}: 'column' (the log's column name) is required")
@@ -159,9 +161,9 @@ def _channel(where: str, name: str, quantity: str, spec: dict) -> ChannelMap:
 def log_format_from_dict(doc: dict, source: str = "<memory>") -> LogFormat:
     """Build a :class:`LogFormat` from a parsed TOML document (see the module docstring)."""
     known = {"name", "time", "lengths", "swivels", "attitude", "tensions", "truth", "channels"}
-    unknown = set(doc) - known
+    unknown = sorted(set(doc) - known)
     if unknown:
-        raise LogFormatError(f"{source}: unknown table(s) or key(s) {sorted(unknown)}; valid: {sorted(known)}")
+        raise LogFormatError(f"{source}: {unknown_key_message(unknown[0], sorted(known))}")
     chans: dict[str, ChannelMap] = {}
     explicit = set()
     overrides = doc.get("channels", {})

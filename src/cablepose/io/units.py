@@ -9,8 +9,10 @@ against ranges derived from the robot geometry (:func:`channel_ranges`):
   the largest entry-point height (10 m for the shipped prototype);
 - swivel angles, roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2];
 - the median time step at least 10 us, and below 1 s if the stamps are integers (a counter of
-  ms, us or ns), below 100 s otherwise; skipped when the time unit is stated (``--units
-  time=s``) or the log was written by cablepose;
+  ms, us or ns), below 100 s otherwise, and fractional stamps with a step of 0.2-1 s (10.5,
+  11.0, 11.5: fractional milliseconds read as seconds?) are refused with the hint
+  ``--units time=ms``; skipped when the time unit is stated (``--units time=s``, a time
+  column named with its unit such as ``t_ms``) or the log was written by cablepose;
 - ground-truth positions inside the same span around the entry points' centre.
 
 A channel whose values are mostly (more than :data:`UNIT_MISTAKE_FRACTION`) outside its range
@@ -228,6 +230,11 @@ class RangeReport:
         return int(self.mask.sum())
 
 
+#: Fractional time stamps with a median step from this up to 1 s are ambiguous (s or ms):
+#: refused unless the unit is stated.
+AMBIGUOUS_STEP_S = 0.2
+
+
 def _time_check(t: np.ndarray, units: Units, source: str) -> None:
     if t.size < 2 or "time" in units.explicit:
         return
@@ -235,6 +242,11 @@ def _time_check(t: np.ndarray, units: Units, source: str) -> None:
     integer_stamps = bool(np.all(t == np.round(t)))
     # A real log sampled slower than 1 Hz is rare, and counters of ms/us/ns are integers; a
     # slow simulated path has fractional stamps. Refuse only what is very likely a unit mistake.
+    if not integer_stamps and AMBIGUOUS_STEP_S <= dt < 1.0 and 1e-5 <= dt * 1e-3:
+        # 10.5, 11.0, 11.5 ...: a rate below 5 Hz in s, or a robot's 2 kHz in ms
+        raise UnitError(
+            f"{source}: column 't': median time step {dt:g} s ({1 / dt:.3g} Hz) is slow for a robot log; "
+            f"if the times are fractional milliseconds use --units time=ms (or --units time=s if they are seconds)")
     if dt >= 1e-5 and (dt < 1.0 or (not integer_stamps and dt <= 100.0)):
         return
     if dt >= 1.0:
