@@ -170,6 +170,9 @@ def estimate_table(robot, log, args):
 
     if len(log) == 0:
         raise ConfigError(f"{log.source}: the log has no samples (0 rows)")
+    from cablepose.io.logs import check_times
+
+    check_times(log.t, log.source)  # a Log built in memory meets the reader's rule too
     from cablepose.cli.calibrate import calibrated_log  # --calibration / --self-calibrate (issue 9)
 
     log = calibrated_log(robot, log, args)

@@ -33,6 +33,7 @@ __all__ = [
     "GT_COLUMNS",
     "POSE_COLUMNS",
     "require_sensors",
+    "check_times",
 ]
 
 POSE_COLUMNS = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -292,17 +293,7 @@ def read_log(path, robot: Robot, units=None, log_format=None, check=True) -> Log
         if m and not 1 <= int(m.group(2)) <= n:
             raise LogFormatError(f"{source}: column '{col}' does not exist for a {n}-cable robot ({robot.name})")
     t = frame["t"].to_numpy()
-    bad_t = ~np.isfinite(t)
-    if bad_t.any():
-        row = int(rows[np.flatnonzero(bad_t)[0]])
-        raise LogFormatError(f"{_where(source, is_csv, row)}, column 't': time is missing or not finite")
-    dec = np.flatnonzero(np.diff(t) <= 0)
-    if dec.size:
-        i = int(dec[0]) + 1
-        raise LogFormatError(
-            f"{_where(source, is_csv, int(rows[i]))}, column 't': time {float(t[i])!r} is not greater than "
-            f"the previous sample's {float(t[i - 1])!r} (time must be strictly increasing)"
-        )
+    check_times(t, source, lambda i: _where(source, is_csv, int(rows[i])))
     names = robot.channel_names
     Z = np.full((t.size, robot.n_channels), np.nan)
     present = np.zeros(robot.n_channels, dtype=bool)
@@ -334,6 +325,23 @@ def read_log(path, robot: Robot, units=None, log_format=None, check=True) -> Log
     gt = frame[list(GT_COLUMNS)].to_numpy() if all(c in frame.columns for c in GT_COLUMNS) else None
     meta = _read_metadata(path)
     return Log(t, Z, present, tensions, gt, source, meta, out_of_range, tuple(notes))
+
+
+def check_times(t, source: str, label=None) -> None:
+    """Refuse (:class:`LogFormatError`) sample times that are not finite or not strictly
+    increasing, naming the first such row (``label(i)``, default "row i + 1")."""
+    t = np.asarray(t, dtype=float)
+    label = label or (lambda i: f"{source}: row {i + 1}")
+    bad_t = ~np.isfinite(t)
+    if bad_t.any():
+        raise LogFormatError(f"{label(int(np.flatnonzero(bad_t)[0]))}, column 't': time is missing or not finite")
+    dec = np.flatnonzero(np.diff(t) <= 0)
+    if dec.size:
+        i = int(dec[0]) + 1
+        raise LogFormatError(
+            f"{label(i)}, column 't': time {float(t[i])!r} is not greater than "
+            f"the previous sample's {float(t[i - 1])!r} (time must be strictly increasing)"
+        )
 
 
 def require_sensors(log: Log, robot: Robot, sensors: str) -> None:
