@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cablepose.io.logs import LogFormatError
+from cablepose.errors import LogFormatError
 from cablepose.io.units import UNIT_FACTORS
 from cablepose.models.robot import unknown_key_message
 

@@ -29,10 +29,12 @@ import numpy as np
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
-from cablepose.solvers.termination import Status, Termination, std_too_large
+from cablepose.solvers.batch import lsq_diagnostics
+from cablepose.solvers.dk import add_flag
+from cablepose.solvers.termination import Status, Termination, status_mask, std_too_large
 
 __all__ = ["MEDIAN_CHI2_1", "MIN_ROWS", "variance_factors", "inflated_covariance", "honest_std",
-           "mark_no_redundancy", "NO_REDUNDANCY"]
+           "mark_no_redundancy", "NO_REDUNDANCY", "status_mask"]
 
 #: median of the chi-square distribution with 1 degree of freedom
 MEDIAN_CHI2_1 = 0.454936423119572
@@ -40,17 +42,6 @@ MEDIAN_CHI2_1 = 0.454936423119572
 MIN_ROWS = 30
 #: flag of a row solved from exactly 6 residuals
 NO_REDUNDANCY = "no_redundancy"
-
-
-_HAS_POSE = {st: st.has_pose for st in Status}
-_OK = {st: st.ok for st in Status}
-
-
-def status_mask(status, kind: str = "has_pose") -> np.ndarray:
-    """(N,) bool ``Status.has_pose`` (or ``"ok"``) of an object array of statuses, by table
-    look-up (no attribute call per row)."""
-    table = _HAS_POSE if kind == "has_pose" else _OK
-    return np.fromiter(map(table.__getitem__, status), dtype=bool, count=len(status))
 
 
 def _whitened_jacobians(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -196,8 +187,6 @@ def inflated_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
 
 def mark_no_redundancy(traj):
     """Add the flag ``no_redundancy`` to every row with a pose solved from exactly 6 residuals."""
-    from cablepose.solvers.dk import add_flag
-
     n_res = np.isfinite(np.asarray(traj.residuals, dtype=float)).sum(axis=1)
     rows = np.flatnonzero((n_res == 6) & status_mask(traj.status))
     if not rows.size:
@@ -208,14 +197,35 @@ def mark_no_redundancy(traj):
     return replace(traj, flags=flags)
 
 
-def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray | None = None):
+def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """:func:`inflated_covariance` with the statics rows' information added (issue 21)."""
+    from cablepose.models.statics import statics_residual
+
+    X = np.asarray(xyz_rpy, dtype=float)
+    cov = np.full((X.shape[0], 6, 6), np.nan)
+    fin = np.flatnonzero(np.isfinite(X).all(axis=1))
+    if not fin.size:
+        return cov
+    J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
+    st = statics_residual(robot, rotation_from_rpy(X[fin, 3:]), X[fin, :3])
+    J = np.concatenate([J, np.where(st.valid[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)], axis=1)
+    H = J.transpose(0, 2, 1) @ J
+    good = np.linalg.matrix_rank(H) == 6
+    if good.any():
+        C = np.linalg.inv(H[good])
+        cov[fin[good]] = 0.5 * (C + C.transpose(0, 2, 1))
+    return cov
+
+
+def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray | None = None,
+               statics: bool = False):
     """(trajectory, factors): ``traj`` with covariances recomputed from the log's variance
     factors (:func:`variance_factors`, or the given ``factors``; each clipped to >= 1), solutions
     whose std now exceeds the termination's limits made ``poorly_determined`` (pose and std kept,
     message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
-    Rows without a covariance (``covariance=False`` runs) are left as they are."""
-    from cablepose.solvers.batch import lsq_diagnostics
-
+    Rows without a covariance (``covariance=False`` runs) are left as they are. ``statics``: the
+    trajectory was solved with the statics rows (issue 21), whose information the recomputed
+    covariances keep."""
     diag = lsq_diagnostics(traj)  # a batch DK result's own leverages: no second model evaluation
     traj = mark_no_redundancy(traj)
     res = np.asarray(traj.residuals, dtype=float)
@@ -230,8 +240,11 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     rows = np.flatnonzero(has)
     every = rows.size == len(has)
     jac = None if diag is None else (diag["jacobian"] if every else diag["jacobian"][rows])
-    new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
-                              np.isfinite(res if every else res[rows]), factors, jacobian=jac)
+    if statics:
+        new = _statics_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors)
+    else:
+        new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
+                                  np.isfinite(res if every else res[rows]), factors, jacobian=jac)
     fine = np.isfinite(new).reshape(rows.size, -1).all(axis=1)
     if every and fine.all():  # every row recomputed: the new array is the result (no copy)
         cov = new
