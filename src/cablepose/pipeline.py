@@ -45,7 +45,7 @@ from cablepose.errors import LogFormatError, OptionError, OutputPathError
 from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
-from cablepose.io.logs import Log, read_log, require_sensors
+from cablepose.io.logs import Log, check_times, read_log, require_sensors
 from cablepose.models.robot import Robot, load_robot
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
@@ -461,6 +461,7 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
 def _check_log(log: Log, robot: Robot, config: Config) -> None:
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
+    check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
     require_sensors(log, robot, config.input.sensors)
 
 
@@ -488,7 +489,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     _, warnings = run_summary(frame, str(log.source))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
-                    warnings=tuple(warnings), findings=findings)
+                    warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,

@@ -109,6 +109,8 @@ def _one(pair, config: Config, argv) -> int:
         print(f"cablepose: warning: {w}", file=sys.stderr)
     for f in est.findings:
         print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
+    for n in est.notes:  # e.g. the log's columns ignored (issue 20)
+        print(f"cablepose: note: {n}", file=sys.stderr)
     return EXIT_FINDINGS if est.findings else 0
 
 
