@@ -262,3 +262,27 @@ def test_robot_file_physics_keys():
 
 def test_shipped_robot_loads(robot):
     assert load_robot().statics_force_std_n > 0
+
+
+def test_slack_cables_are_dropped_and_flagged(robot):
+    from cablepose.models.statics import slack_cables
+    from cablepose.solvers.batch import solve_batch
+
+    X, Z = _noisy_equilibria(robot, 12, seed=16)
+    T = np.full((len(X), 4), 50.0)
+    T[3, 1] = 0.0  # slack
+    T[5, 2] = robot.slack_tension_n - 0.1  # below the threshold
+    T[6, 0] = np.nan  # not measured: not slack
+    s = slack_cables(robot, T)
+    assert s.sum() == 2 and s[3, 1] and s[5, 2]
+    Z0 = Z.copy()
+    term = set_b(robot, 3.0)
+    for run in (lambda **kw: solve_trajectory(robot, Z, term, initial=X[0], **kw),
+                lambda **kw: solve_batch(robot, Z, term, **kw)):
+        tr = run(tensions=T)
+        np.testing.assert_array_equal(Z, Z0)  # inputs never modified
+        assert {"slack:l2", "slack:sigma2"} <= set(tr.flags[3].split(";"))
+        assert {"slack:l3", "slack:sigma3"} <= set(tr.flags[5].split(";"))
+        assert not any("slack" in f for k, f in enumerate(tr.flags) if k not in (3, 5))
+        assert np.isnan(tr.residuals[3, [1, 5]]).all() and np.isfinite(tr.residuals[2, [1, 5]]).all()
+        assert tr.ok[3] and tr.ok[5]

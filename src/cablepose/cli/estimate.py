@@ -131,12 +131,12 @@ def run_estimate(robot, log, args, mode: str):
             from cablepose.solvers.dk import solve_trajectory
 
             traj = solve_trajectory(robot, log.measurements, term, _initial(args), sensors=args.sensors, progress=progress,
-                                    t=log.t, **_dk_options(args))
+                                    t=log.t, tensions=log.tensions_n, **_dk_options(args))
         else:
             from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=args.sensors, guess_method=args.guess,
-                               guess_stride=args.guess_stride, t=log.t, **_dk_options(args))
+                               guess_stride=args.guess_stride, t=log.t, tensions=log.tensions_n, **_dk_options(args))
         traj, note = _honest(robot, traj, term, args)
         elapsed = time.perf_counter() - t0
         return result_frame(robot, log.t, traj, mode), elapsed, note

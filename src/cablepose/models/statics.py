@@ -44,6 +44,7 @@ __all__ = [
     "StaticsResidual",
     "statics_residual",
     "statics_rows",
+    "slack_cables",
 ]
 
 GRAVITY_MPS2 = np.array([0.0, 0.0, -9.81])
@@ -183,3 +184,15 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
 def statics_rows(robot: Robot) -> int:
     """Rows of :func:`statics_residual`: 6 equilibrium rows and one penalty row per cable."""
     return 6 + robot.n_cables
+
+
+def slack_cables(robot: Robot, tensions_n, threshold_n: float | None = None) -> np.ndarray:
+    """(N, n) bool: cables whose measured tension is below ``threshold_n`` (default the robot
+    file's ``slack_tension_n``): a slack cable is not a straight line, so its length and swivel
+    readings are not the model's (issue 21). NaN tensions (not measured) are not slack."""
+    T = np.atleast_2d(np.asarray(tensions_n, dtype=float))
+    if T.shape[1] != robot.n_cables:
+        raise ValueError(f"tensions: expected {robot.n_cables} columns (one per cable), got shape {T.shape}")
+    thr = robot.slack_tension_n if threshold_n is None else float(threshold_n)
+    with np.errstate(invalid="ignore"):
+        return T < thr

@@ -22,7 +22,7 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.dk import DKTrajectory, add_flag, apply_slack, measurement_matrix_mask, merge_flags, solve_trajectory
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import status_mask
@@ -178,6 +178,7 @@ def solve_batch(
     t=None,
     kernel: str | None = None,
     statics: bool = False,
+    tensions=None,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -203,16 +204,19 @@ def solve_batch(
     per-sample solver (:func:`~cablepose.solvers.dk.solve_sample` with ``statics=True``, the
     compiled kernel by default), started from this batch solution (rows without one: from their
     batch guess), on the channels the batch solution used (fault flags and dropped channels
-    kept). The batch kernels themselves have no statics rows.
+    kept). The batch kernels themselves have no statics rows. ``tensions``: slack cables' readings
+    dropped and flagged, as in :func:`~cablepose.solvers.dk.solve_trajectory`.
     """
     if statics:
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
                                guess_method=guess_method, guess_stride=guess_stride, workers=workers,
-                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel)
+                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel,
+                               tensions=tensions)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    Z, slack_flags = apply_slack(robot, Z, tensions)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -238,6 +242,7 @@ def solve_batch(
             out = _assign(first, redo, again, inplace=True)  # first is this call's own
         out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
         _merge_fault_report(out, report)
+        merge_flags(out, slack_flags)
         return _seal(out)
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
@@ -264,6 +269,7 @@ def solve_batch(
             *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory))), None)
     if plausibility is not None:
         out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
+    merge_flags(out, slack_flags)
     return _seal(out)
 
 

@@ -32,7 +32,7 @@ from cablepose.factors import (
 from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.models.statics import statics_residual
+from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults
@@ -569,6 +569,7 @@ def solve_trajectory(
     t=None,
     engine: str | None = None,
     statics: bool = False,
+    tensions=None,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -600,11 +601,16 @@ def solve_trajectory(
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
     is importable). ``statics``: the statics rows in every sample (see :func:`solve_sample`).
+
+    ``tensions`` (N, n) N, measured (NaN = not measured): a cable below the robot file's
+    ``slack_tension_n`` is slack in that row (:func:`~cablepose.models.statics.slack_cables`): its
+    length and swivel readings are dropped and the row flagged ``slack:l<i>;slack:sigma<i>``.
     """
     loss = as_loss(loss)
     engine = _engine(engine)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
+    Z, slack_flags = apply_slack(robot, Z, tensions)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -715,7 +721,38 @@ def solve_trajectory(
     traj = DKTrajectory.from_results(results)
     if report is not None:
         _merge_report(traj, report)
+    merge_flags(traj, slack_flags)
     return traj
+
+
+def apply_slack(robot: Robot, Z: np.ndarray, tensions) -> tuple[np.ndarray, dict]:
+    """(Z with the length and swivel of slack cables set to NaN, {row: flags}) (issue 21); Z itself
+    when ``tensions`` is None or nothing is slack (never modified in place)."""
+    if tensions is None:
+        return Z, {}
+    T = np.asarray(tensions, dtype=float)
+    if T.shape != (Z.shape[0], robot.n_cables):
+        raise ValueError(f"tensions: expected shape ({Z.shape[0]}, {robot.n_cables}), got {T.shape}")
+    slack = slack_cables(robot, T)
+    if not slack.any():
+        return Z, {}
+    n = robot.n_cables
+    Z = np.array(Z, dtype=float)
+    rows, cables = np.nonzero(slack)
+    had = np.isfinite(Z[rows, cables]) | np.isfinite(Z[rows, n + cables])
+    Z[rows, cables] = np.nan
+    Z[rows, n + cables] = np.nan
+    flags: dict = {}
+    for i, c in zip(rows[had], cables[had]):
+        flags[int(i)] = add_flag(add_flag(flags.get(int(i), ""), f"slack:l{c + 1}"), f"slack:sigma{c + 1}")
+    return Z, flags
+
+
+def merge_flags(traj: DKTrajectory, flags: dict) -> None:
+    """Add {row: ";"-separated tokens} to a trajectory's flags (in place: the runner's own arrays)."""
+    for i, toks in flags.items():
+        for tok in toks.split(";"):
+            traj.flags[i] = add_flag(traj.flags[i], tok)
 
 
 def _merge_report(traj: DKTrajectory, report) -> None:
