@@ -1,0 +1,168 @@
+"""Physics in the graph (issue 21): statics rows and slack detection, measured.
+
+1. Cramer-Rao bound per sensor set with and without the statics rows (models.observability):
+   100 equilibrium poses of the eq. 18 path (median of sqrt(trace)), and the reachable poses of
+   a workspace grid, for the shipped robot (2% mass / 5 mm centre-of-mass std declared) and an
+   exact mass model (centre-of-mass std 0).
+2. Regimes x sensor sets x modes, each without and with ``statics``: quasi-static (eq. 18 path),
+   driven (winches driven point to point, stops at the set-points) and free swing, Table 3
+   Gaussian and ``realistic`` errors, 100 Hz and 1 kHz with a 100 Hz / 10 Hz AHRS. With statics
+   also an estimator whose robot file is off by +2% mass and a 5 mm centre of mass ("perturbed").
+   Per run: solved share, mean / max position and rotation error of the solved rows, RMS of the
+   rows with a pose (solved or poorly determined), std coverage (solved rows within 3 std).
+3. Slack detection on the swing (measured tensions): slack rows flagged, ok rows beyond 5 cm / 5 deg.
+
+    python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
+
+Modes smooth and window have no statics rows yet (issue 21 item 2, not done): not run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import cablepose
+from cablepose.evaluation import ape
+from cablepose.models.observability import observability
+from cablepose.models.robot import load_robot
+from cablepose.sim.statics import solve_statics
+from cablepose.sim.trajectories import paper_trajectory, workspace_grid
+
+SETS = ("sli", "li", "sl", "si")
+GT = [f"gt_{c}" for c in ("x", "y", "z", "roll", "pitch", "yaw")]
+
+#: name: (simulate arguments, keep every k-th row, first rows)
+REGIMES = {
+    "quasi-static gauss": (["--samples", "7390", "--errors", "table3_gaussian", "--seed", "1"], 5, None),
+    "quasi-static realistic": (["--samples", "7390", "--errors", "realistic", "--seed", "2"], 5, None),
+    "driven gauss": (["--dynamics", "--duration", "120", "--errors", "table3_gaussian", "--seed", "5"], 4, None),
+    "driven realistic": (["--dynamics", "--duration", "120", "--errors", "realistic", "--seed", "6"], 4, None),
+    "swing gauss": (["--trajectory", "swing", "--errors", "table3_gaussian", "--seed", "3"], 1, None),
+    "swing realistic": (["--trajectory", "swing", "--errors", "realistic", "--seed", "4"], 1, None),
+    "swing realistic 1kHz ahrs100": (["--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100",
+                                      "--errors", "realistic", "--seed", "7"], 1, 10000),
+    "swing realistic 1kHz ahrs10": (["--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "10",
+                                     "--errors", "realistic", "--seed", "8"], 1, 10000),
+}
+
+
+def bounds_table(robot) -> list[str]:
+    tr = paper_trajectory(rate_hz=1.0)
+    idx = np.linspace(0, len(tr.controlled) - 1, 100).astype(int)
+    st = solve_statics(robot, tr.controlled[idx], path_spacing_m=0.005)
+    path = st.xyz_rpy[st.converged]
+    grid = workspace_grid(np.arange(-0.9, 0.91, 0.15), np.arange(-0.9, 0.91, 0.15), np.arange(0.1, 1.21, 0.15))
+    gs = solve_statics(robot, grid)
+    ws = gs.xyz_rpy[gs.in_workspace(robot)]
+    lines = ["| poses | robot | set | without statics cm / deg | with statics cm / deg | solvable without / with |",
+             "|---|---|---|---|---|---|"]
+    for pname, X in (("eq.18 path (100)", path), (f"workspace grid ({len(ws)})", ws)):
+        for rname, r in (("2% / 5 mm std", robot), ("exact mass model", dataclasses.replace(robot, center_of_mass_std_m=0.0))):
+            for s in SETS:
+                a = observability(r, X, s)
+                b = observability(r, X, s, statics=True)
+
+                def fmt(o):
+                    ok = ~o.rank_deficient
+                    if not ok.any():
+                        return "rank deficient"
+                    return (f"{100 * np.median(o.position_bound_m[ok]):.3g} / "
+                            f"{np.rad2deg(np.median(o.orientation_bound_rad[ok])):.3g}")
+                lines.append(f"| {pname} | {rname} | {s} | {fmt(a)} | {fmt(b)} | "
+                             f"{(~a.rank_deficient).mean():.0%} / {(~b.rank_deficient).mean():.0%} |")
+    return lines
+
+
+def make_log(work: Path, name: str, quick: bool) -> Path:
+    args, every, first = REGIMES[name]
+    raw = work / (name.replace(" ", "_") + ".raw.parquet")
+    out = work / (name.replace(" ", "_") + ".parquet")
+    if not out.exists():
+        if not raw.exists():
+            subprocess.run([sys.executable, "-m", "cablepose", "simulate", *args, "--out", str(raw), "--quiet"],
+                           check=True)
+        d = pd.read_parquet(raw)
+        if first:
+            d = d.iloc[:first]
+        d = d.iloc[::every * (4 if quick else 1)].reset_index(drop=True)
+        d.to_parquet(out)
+    return out
+
+
+def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
+    d = pd.read_parquet(log)
+    t0 = time.perf_counter()
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics)
+    elapsed = time.perf_counter() - t0
+    X = d[GT].to_numpy()
+    E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+    ep, eo = ape(E, X)
+    ok = est["status"].isin([s for s in est["status"].unique() if s.startswith("itc") and "max_iter" not in s]).to_numpy()
+    has = np.isfinite(E).all(axis=1)
+    sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+    so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+    cover = ((ep <= 3 * sp) & (eo <= 3 * so))[ok]
+    out = dict(rows=len(d), solved=ok.mean(), seconds=elapsed)
+    if ok.any():
+        out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
+                   rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
+                   coverage_3std=cover.mean())
+    if has.any():
+        out.update(pose_share=has.mean(), pos_rms_cm=100 * np.sqrt(np.mean(ep[has] ** 2)),
+                   rot_rms_deg=np.rad2deg(np.sqrt(np.mean(eo[has] ** 2))))
+    if "tau1" in d.columns:
+        slack = (d[[c for c in d.columns if c.startswith("tau")]].to_numpy() <= 0).any(axis=1)
+        flagged = est["flags"].fillna("").str.contains("slack").to_numpy()
+        out.update(slack_rows=int(slack.sum()), slack_flagged=flagged[slack].mean() if slack.any() else np.nan,
+                   ok_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum()))
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
+    ap.add_argument("--work", type=Path, default=Path("physics_factors_work"), help="folder for the simulated logs")
+    ap.add_argument("--csv", type=Path, default=None, help="write every run's figures here")
+    ap.add_argument("--regimes", nargs="*", default=list(REGIMES), help="subset of the regimes")
+    ap.add_argument("--no-bounds", action="store_true")
+    a = ap.parse_args(argv)
+    robot = load_robot()
+    perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
+                                    center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    if not a.no_bounds:
+        print("## Cramer-Rao bound (median sqrt(trace)), position cm / rotation deg")
+        print("\n".join(bounds_table(robot)))
+    a.work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    sets = ("sli", "sl") if a.quick else SETS
+    modes = ("dk",) if a.quick else ("dk", "batch")
+    for name in a.regimes:
+        log = make_log(a.work, name, a.quick)
+        for mode in modes:
+            for s in sets:
+                for label, r, st in (("without", robot, False), ("statics", robot, True),
+                                     ("statics perturbed", perturbed, True)):
+                    res = run(log, r, mode, s, st)
+                    res.update(regime=name, mode=mode, sensors=s, physics=label)
+                    rows.append(res)
+                    print(f"{name:30s} {mode:5s} {s:4s} {label:18s} solved {res['solved']:.3f} "
+                          f"mean {res.get('pos_mean_cm', np.nan):.3f} cm / {res.get('rot_mean_deg', np.nan):.3f} deg, "
+                          f"max {res.get('pos_max_cm', np.nan):.2f} / {res.get('rot_max_deg', np.nan):.2f}, "
+                          f"rms(pose rows) {res.get('pos_rms_cm', np.nan):.3f} / {res.get('rot_rms_deg', np.nan):.3f}, "
+                          f"cover {res.get('coverage_3std', np.nan):.3f}, "
+                          f"slack flagged {res.get('slack_flagged', np.nan):.3f}, ok>5 {res.get('ok_beyond_5', -1)}, "
+                          f"{1e3 * res['seconds'] / res['rows']:.3f} ms/row", flush=True)
+    if a.csv:
+        pd.DataFrame(rows).to_csv(a.csv, index=False)
+
+
+if __name__ == "__main__":
+    main()
