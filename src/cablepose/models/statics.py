@@ -129,6 +129,9 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
     R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
     p = np.asarray(world_p_platform, dtype=float).reshape(-1, 3)
     N, n = R.shape[0], robot.n_cables
+    if n >= 6:
+        raise ValueError(f"statics: a robot with {n} >= 6 cables balances any wrench; the statics rows add no "
+                         "equation (they are for underactuated robots)")
     mg = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
     s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
     S = 1.0 / statics_sigmas(robot)

@@ -29,19 +29,21 @@ from cablepose.factors import (
     sample_factor,
 )
 
+from cablepose.errors import OptionError
 from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, range_mask
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
     Status,
     Termination,
+    set_b,
     stop_code,
 )
 from cablepose.solvers.uncertainty import condition_number, whitened_covariance
@@ -288,6 +290,13 @@ def _stop_code(termination, k, step, grad_norm, r, used, statics_rows, st_tol) -
     return 5 if k >= termination.max_iterations else 0
 
 
+def check_statics(robot: Robot) -> None:
+    """OptionError unless the statics rows add equations (an underactuated robot, n < 6 cables)."""
+    if robot.n_cables >= 6:
+        raise OptionError(f"--statics: the robot has {robot.n_cables} cables; statics adds no equation to a robot "
+                          "with 6 or more cables (it is for underactuated robots)")
+
+
 def statics_dof(robot: Robot) -> int:
     """Independent equations the statics rows add (6 - n for n < 6 cables, else 0)."""
     return max(0, 6 - robot.n_cables)
@@ -356,6 +365,8 @@ def solve_sample(
     Wrong on a moving platform (the dynamics are not in the model): off by default.
     """
     loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
+    if statics:
+        check_statics(robot)
     if grouping not in GROUPINGS:
         raise ValueError(f"grouping: expected one of {GROUPINGS}, got {grouping!r}")
     m = robot.n_channels
@@ -568,6 +579,7 @@ def solve_trajectory(
     faults: FaultSettings | None = FaultSettings(),
     t=None,
     engine: str | None = None,
+    fault_poses: np.ndarray | None = None,
     statics: bool = False,
     tensions=None,
 ) -> DKTrajectory:
@@ -597,7 +609,9 @@ def solve_trajectory(
     residual beyond ``faults.gate`` is dropped and the sample re-solved, while more than 6
     residuals remain and the result stays a solution. Affected rows name the dropped channels in
     ``message`` and carry flags ``range:<ch>``, ``frozen:<ch>``, ``slip:<ch>``, ``dropped:<ch>``
-    (``suspect:<ch>`` where dropping it left no solution, so the row keeps it).
+    (``suspect:<ch>`` where dropping it left no solution, so the row keeps it). The detectors
+    need least-squares poses of the rows: ``fault_poses`` (N, 6) when the caller has them (e.g.
+    batch DK), else a plain DK pass (B, 3 sigma, no loss) over the rows without range faults.
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
     is importable). ``statics``: the statics rows in every sample (see :func:`solve_sample`).
@@ -608,13 +622,19 @@ def solve_trajectory(
     """
     loss = as_loss(loss)
     engine = _engine(engine)
+    if statics:
+        check_statics(robot)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
     Z, slack_flags = apply_slack(robot, Z, tensions)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
-        report = detect_channel_faults(robot, tt, Z, settings=faults)
+        if fault_poses is None:  # least-squares poses for the detectors (they do not solve)
+            Zr = np.where(range_mask(robot, Z) | np.isinf(Z), np.nan, Z)
+            fault_poses = solve_trajectory(robot, Zr, set_b(robot, 3.0), initial, covariance=False, loss="none",
+                                           plausibility=plausibility, faults=None, engine=engine).xyz_rpy
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=fault_poses)
         Z = report.apply(Z)
     gate = None if faults is None else faults.gate
     cache = PoseModelCache(robot)
