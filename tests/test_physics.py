@@ -172,7 +172,8 @@ def test_dk_sl_with_statics_is_more_accurate_and_si_becomes_solvable(robot):
     si_plain = solve_sample(robot, Z[0], X[0], term, sensors="si")
     assert si_plain.status is Status.RANK_DEFICIENT
     si = [solve_sample(robot, Z[k], X[k], term, sensors="si", statics=True) for k in range(len(X))]
-    assert all(r.ok for r in si)
+    # a pose, but resting on the statics model where the readings are blind: never a confident solution
+    assert all(r.status is Status.POORLY_DETERMINED and "statics_only" in r.flags for r in si)
     ep, eo = _errors(X, np.array([r.xyz_rpy for r in si]))
     assert np.median(ep) < 0.15 and np.rad2deg(np.median(eo)) < 2.0
 

@@ -30,7 +30,7 @@ from cablepose.factors import (
 )
 
 from cablepose.errors import OptionError
-from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
+from cablepose.models.measurements import PoseModelCache, predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
@@ -389,7 +389,44 @@ def solve_sample(
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
     if grouping == "jacobian" and not loss.active and _engine(engine) == "numba":
-        return _solve_compiled(robot, z, initial, termination, used, covariance, statics)
+        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics)
+        return _statics_only(robot, z, res, termination) if statics else res
+    res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics)
+    return _statics_only(robot, z, res, termination) if statics else res
+
+
+def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
+    """A statics solution whose readings alone cannot determine the pose (fewer than 6, or a
+    whitened Jacobian beyond ``max_condition``: e.g. sensors si) rests on the statics model in
+    some direction, where its linearized std proved optimistic (quasi-static realistic log, sensors
+    si: of 35 rows solved so, a third inside 3 std and 15 beyond 5 cm): ``poorly_determined``
+    (pose kept), flag ``statics_only``."""
+    if not res.status.ok:
+        return res
+    used = np.isfinite(z)
+    n = robot.n_cables
+    if used.sum() >= 6 and used[:n].any() and (used[n:].any()):
+        return res  # lengths and other readings: not statics-only on the workspace (models.observability)
+    J = _measurement_jacobian(robot, res.world_T_platform)[used] / robot.channel_std[used][:, None]
+    cond = condition_number(J) if used.sum() >= 6 else np.inf
+    if cond <= termination.max_condition:
+        return res
+    return replace(res, status=Status.POORLY_DETERMINED, flags=add_flag(res.flags, "statics_only"),
+                   message=f"solvable only through the statics model (readings alone: condition number {cond:.3g}); "
+                           "pose kept, not a solution")
+
+
+def _measurement_jacobian(robot: Robot, pose: gtsam.Pose3) -> np.ndarray:
+    M = pose.matrix()
+    from cablepose.solvers.kernels import available, pose_model
+
+    if available():
+        return pose_model(robot, M[:3, :3], M[:3, 3])[1]
+    return predict(robot, M[None, :3, :3], M[None, :3, 3]).J[0]
+
+
+def _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics) -> DKResult:
+    """The GTSAM paths of :func:`solve_sample` (checks on z already done)."""
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
     pose = _as_pose(initial)
