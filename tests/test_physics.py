@@ -287,3 +287,21 @@ def test_slack_cables_are_dropped_and_flagged(robot):
         assert not any("slack" in f for k, f in enumerate(tr.flags) if k not in (3, 5))
         assert np.isnan(tr.residuals[3, [1, 5]]).all() and np.isfinite(tr.residuals[2, [1, 5]]).all()
         assert tr.ok[3] and tr.ok[5]
+
+
+def test_honest_std_keeps_the_statics_information(robot):
+    from cablepose.solvers.honest import honest_std
+
+    X, Z = _noisy_equilibria(robot, 30, seed=17)
+    term = set_b(robot, 3.0, max_position_std_m=0.05, max_rotation_std_rad=np.deg2rad(15))
+    tr = solve_trajectory(robot, Z, term, initial=X[0], sensors="sl", statics=True)
+    factors = np.full(robot.n_channels, 1.5)  # force a recomputation
+    with_st, _ = honest_std(robot, tr, term, factors=factors, statics=True)
+    without, _ = honest_std(robot, tr, term, factors=factors)
+    rot = lambda c: np.sqrt(np.trace(c[:, :3, :3], axis1=1, axis2=2))  # noqa: E731
+    has = np.isfinite(with_st.covariance).all(axis=(1, 2))
+    assert has.sum() >= 25
+    # with statics: the sigmas x1.5 on the measurement rows only, so the std lies between 1x and 1.5x the solver's
+    assert (rot(with_st.covariance[has]) < rot(without.covariance[has])).all()
+    assert (rot(with_st.covariance[has]) >= rot(tr.covariance[has]) * (1 - 1e-9)).all()
+    assert (rot(with_st.covariance[has]) <= 1.5 * rot(tr.covariance[has]) * (1 + 1e-9)).all()

@@ -493,7 +493,8 @@ def _solve_python(robot, z, initial, termination, used, cache, covariance, group
             status = STATUS_BY_CODE[code]
             if not status.ok:
                 return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
-            cov = whitened_covariance(Jw)
+            # the one-sided negative-tension penalty rows add no information to the covariance
+            cov = whitened_covariance(Jw[: Jw.shape[0] - robot.n_cables] if statics else Jw)
             return _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance)
         try:
             if grouping == "jacobian" and not loss.active:

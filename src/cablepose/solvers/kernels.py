@@ -935,6 +935,7 @@ if numba is not None:
         r = np.empty(m)
         ns = 6 + A.shape[0] if use_statics else 0
         wt = w + ns
+        wcov = w + 6 if use_statics else w  # the covariance leaves out the one-sided tension penalty
         rw = np.empty(wt)
         Jw = np.empty((wt, 6))
         es = np.empty(6 + A.shape[0])
@@ -1116,7 +1117,7 @@ if numba is not None:
                     for a in range(6):
                         for b in range(a, 6):
                             acc = 0.0
-                            for q in range(wt):
+                            for q in range(wcov):
                                 acc += Jw[q, a] * Jw[q, b]
                             H[a, b] = acc
                             H[b, a] = acc
