@@ -91,7 +91,7 @@ class Robot:
     center_of_mass_std_m: float = 0.0
     statics_force_std_n: float = 0.5
     statics_moment_std_nm: float = 0.05
-    slack_tension_n: float = 5.0
+    slack_tension_n: float = 1.0
     #: per cable, one of :data:`CABLE_MODELS` (default: every cable a swivel pulley). An anchor
     #: is stored as a zero-radius pulley with a frame chosen by the loader (x_i towards the
     #: workspace centre): eq. 3 then reduces to l_i = ||a_i - d_i|| exactly (SPEC section 2), and
