@@ -310,12 +310,13 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFr
             from cablepose.solvers.dk import solve_trajectory
 
             traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
-                                    progress=bar, t=log.t, **_dk_options(config))
+                                    progress=bar, t=log.t, tensions=log.tensions_n, **_dk_options(config))
         else:
             from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
-                               guess_stride=config.batch.guess_stride, t=log.t, **_dk_options(config))
+                               guess_stride=config.batch.guess_stride, t=log.t, tensions=log.tensions_n,
+                               **_dk_options(config))
         traj, note = _honest(robot, traj, term, config)
         return result_frame(robot, log.t, traj, mode), note
     if mode == "smooth":
