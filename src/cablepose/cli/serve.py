@@ -78,7 +78,7 @@ def serve_settings(args, robot):
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
         loss=opts.get("loss", "none") or "none", std_inflation=not args.no_std_inflation, calibration=cal,
         delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
-        motion_model=args.motion_model, history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0,
+        history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0,
         mode=args.mode, lag_s=args.lag)
 
 
@@ -185,11 +185,9 @@ def add_parser(sub) -> None:
                         "the motion model (default 0: a missing reading is missing, as in 'estimate')")
     g.add_argument("--no-compensation", action="store_true",
                    help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
-    g.add_argument("--motion-model", choices=["cv", "ca"], default="cv",
-                   help="motion model of the compensation and prediction: cv constant velocity (default), ca "
-                        "constant acceleration; fitted to the poses of the last --history-ms")
-    g.add_argument("--history-ms", type=positive_float, default=30.0,
-                   help="poses the motion model is fitted to (default the last 30 ms)")
+    g.add_argument("--history-ms", type=positive_float, default=60.0,
+                   help="the motion model (constant velocity) of the compensation and prediction is fitted to the "
+                        "poses of the last HISTORY_MS (default 60; at least 3x delay plus hold, or it can run away)")
     g.add_argument("--late-ms", type=positive_float, default=20.0,
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")

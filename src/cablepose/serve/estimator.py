@@ -78,10 +78,11 @@ class ServeSettings:
     std_inflation: bool = True
     calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
     delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
-    hold_s: float = 0.0  # use a stream's last reading for this long when a packet lacks it (0: no)
+    hold_s: float = 0.0  # use a stream's last reading for this long after its packet when one lacks it (0: no)
     compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
     motion_model: str = "cv"
-    history_s: float = 0.03
+    history_s: float = 0.06
+    max_rate: float = 20.0  # rad/s: a fitted rotation rate beyond this is not used (no compensation)
     psd: tuple[float, float] = (10.0, 1.0)  # motion-model white-noise level (rad^2/s^3, m^2/s^3)
     budget_s: float = 0.0008
     mode: str = "dk"
@@ -161,7 +162,8 @@ class StreamEstimator:
         self.last_good = self.first
         self.rows = 0
         self.held = np.full(self.m, np.nan)
-        self.held_t = np.full(self.m, -np.inf)
+        self.held_t = np.full(self.m, -np.inf)  # the time each held reading describes
+        self.held_arrival = np.full(self.m, -np.inf)  # the packet time it came with
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
         self.e2_rows = 0
         self.factors = np.ones(self.m)
@@ -202,10 +204,11 @@ class StreamEstimator:
         ok = np.isfinite(zc)
         self.held[ok] = zc[ok]
         self.held_t[ok] = t - self.delay[ok]
+        self.held_arrival[ok] = t
         tdesc = np.where(ok, t - self.delay, np.nan)
         live = ok.copy()
         if self.s.hold_s > 0:
-            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_t <= self.s.hold_s + 1e-12)
+            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self.s.hold_s + 1e-12)
             if use.any():
                 zc[use] = self.held[use]
                 tdesc[use] = self.held_t[use]
@@ -218,7 +221,7 @@ class StreamEstimator:
         if not late.any():
             return zc, t_ref, bad
         fit = self.history.fit()
-        if not fit.ok:
+        if not fit.ok or fit.rate() > self.s.max_rate:
             return zc, t_ref, bad
         n = self.robot.n_cables
         att = late[self.att]
@@ -482,7 +485,7 @@ class StreamEstimator:
         """The pose moved from t_from to t_to by the motion model; its covariance grown by the
         prediction's variance (world-frame increments turned into the body tangent)."""
         fit = self.history.fit()
-        if not fit.ok:
+        if not fit.ok or fit.rate() > self.s.max_rate:
             return X, cov
         R = rotation_from_rpy(X[3:][None])[0]
         dphi, dp, var = fit.displacement(t_from, t_to)

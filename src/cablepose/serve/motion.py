@@ -4,7 +4,10 @@ The serve estimator moves readings in time (a reading is used at the time it des
 predicts the pose forward to a control instant with it. The fit is in world-frame increments
 relative to the newest pose T0 = (R0, p0): phi_k = Log(R_k R0^T), p_k - p0, each component a
 least-squares polynomial in tau = t_k - t0 of degree 1 (``"cv"``, constant velocity: the mean of
-the smoothers' WNOA prior) or 2 (``"ca"``), over the poses of the last ``history_s`` seconds.
+the smoothers' WNOA prior) over the poses of the last ``history_s`` seconds. (Degree 2 was tried
+and is not offered: on the 1 kHz swing with a 10 ms AHRS delay the compensated readings feed
+the fit and the quadratic extrapolation runs away, 75 deg of error; constant velocity over 60 ms
+gives 0.64 deg. A fit over 30 ms ran away as well, hence the 60 ms default.)
 A displacement between two instants is the difference of the fitted polynomial; its variance
 is the fit's (residual variance times g^T (X^T X)^-1 g) plus the white-noise-on-acceleration
 growth q h^3 / 3 over the horizon h (q: ``psd``, rad^2/s^3 and m^2/s^3).
@@ -21,7 +24,7 @@ from cablepose.models.lie import so3_exp
 
 __all__ = ["MotionFit", "PoseHistory", "MOTION_MODELS"]
 
-MOTION_MODELS = ("cv", "ca")
+MOTION_MODELS = ("cv",)
 
 
 class MotionFit:
@@ -34,6 +37,12 @@ class MotionFit:
     @property
     def ok(self) -> bool:
         return self.coef is not None
+
+    def rate(self) -> float:
+        """The fitted rotation rate at t0 (rad/s; inf without a fit)."""
+        if self.coef is None:
+            return float("inf")
+        return float(np.linalg.norm(self.coef[1, :3]))
 
     def _g(self, tau: float) -> np.ndarray:
         return np.array([1.0, tau, tau * tau][: self.degree + 1])

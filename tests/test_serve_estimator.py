@@ -1,0 +1,188 @@
+"""The serve estimator: replaying a log gives estimate --mode dk's poses (to 1e-9), or those of
+its causal equivalent where the offline run uses the whole log; the compiled causal frozen rule
+equals the numpy one; latency compensation and prediction beat the readings as they arrive; the
+time budget answers with the best iterate; running variance factors approach the log's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cablepose.cli import main
+from cablepose.io.logs import read_log
+from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+from cablepose.serve.causal_faults import CausalFrozen
+from cablepose.serve.estimator import ServeSettings, StreamEstimator
+from cablepose.solvers.dk import measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults
+from cablepose.solvers.termination import set_b
+
+POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
+
+
+@pytest.fixture(scope="module")
+def paper_log(tmp_path_factory):
+    p = tmp_path_factory.mktemp("serve") / "paper.parquet"
+    assert main(["simulate", "--duration", "12", "--errors", "table3_gaussian", "--seed", "3", "--out", str(p),
+                 "--quiet"]) == 0
+    return p
+
+
+@pytest.fixture(scope="module")
+def swing_1k(tmp_path_factory):
+    """1 kHz swing, AHRS at 100 Hz, 10 ms behind the encoders."""
+    p = tmp_path_factory.mktemp("serve") / "swing1k.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--ahrs-latency-ms",
+                 "10", "--duration", "6", "--errors", "table3_gaussian", "--seed", "5", "--out", str(p), "--quiet"]) == 0
+    return p
+
+
+def _settings(robot, argv=()):
+    from cablepose.cli import build_parser
+    from cablepose.cli.serve import serve_settings
+
+    args = build_parser("serve").parse_args(["serve", *argv])
+    return serve_settings(args, robot)
+
+
+def _replay(robot, settings, t, Z, t_control=None):
+    est = StreamEstimator(robot, settings)
+    X = np.full((len(t), 6), np.nan)
+    st = []
+    for i in range(len(t)):
+        r = est.step(float(t[i]), Z[i], t_control=np.nan if t_control is None else float(t_control[i]), seq=i)
+        X[i] = r.xyz_rpy
+        st.append(r.status)
+    return X, np.array(st), est
+
+
+def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
+    """The whole command: `estimate --mode dk` on the log and the serve estimator fed row by row
+    (options through the serve CLI's adapter) give the same poses and statuses."""
+    out = tmp_path / "est.parquet"
+    assert main(["estimate", str(paper_log), "--mode", "dk", "--out", str(out), "--quiet"]) == 0
+    est = pd.read_parquet(out)
+    log = read_log(paper_log, robot)
+    # precondition: the log-wide detectors flag nothing here, so nothing non-causal is involved
+    rep = detect_channel_faults(robot, log.t, log.measurements, sensors="sli")
+    assert not rep.mask.any()
+    # a budget that never binds (the first solves here include numba's first calls)
+    X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements)
+    off = est[POSE].to_numpy()
+    assert np.array_equal(np.isfinite(X), np.isfinite(off))
+    np.testing.assert_allclose(X, off, rtol=0, atol=1e-9, equal_nan=True)
+    assert list(st) == list(est["status"].astype(str))
+
+
+def test_replay_equals_the_causal_equivalent_with_a_frozen_encoder(robot, paper_log):
+    """A frozen length: offline flags its whole run, the stream from the run's 10th row. Serve
+    equals solve_trajectory on the readings with the causal mask (the other log-wide detectors
+    off), to 1e-9; and the causal mask is the offline one minus each run's first 9 rows."""
+    log = read_log(paper_log, robot)
+    Z = log.measurements.copy()
+    Z[300:360, 1] = Z[300, 1]  # l2 stuck for 60 rows
+    Zm = measurement_matrix_mask(robot, Z, "sli")
+    offline = detect_channel_faults(robot, log.t, Zm).frozen
+    assert offline[300:360, 1].all()
+    cf = CausalFrozen(robot)
+    causal = np.array([cf.update(z) for z in Zm])
+    assert not (causal & ~offline).any()
+    assert causal[309:360, 1].all() and not causal[300:309, 1].any()
+    term = _settings(robot).termination
+    ref = solve_trajectory(robot, np.where(causal, np.nan, Zm), term, t=log.t,
+                           faults=FaultSettings(frozen_min_run=10**9, slip_sigma=np.inf))
+    X, _, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, Z)
+    np.testing.assert_allclose(X, ref.xyz_rpy, rtol=0, atol=1e-9, equal_nan=True)
+
+
+def test_compiled_frozen_rule_equals_numpy(robot, paper_log):
+    log = read_log(paper_log, robot)
+    Z = measurement_matrix_mask(robot, log.measurements, "sli")
+    Z[100:140, 0] = Z[100, 0]
+    Z[400:430, 5] = Z[400, 5]
+    Z[150:160] = np.nan  # gaps break runs and the live-before test
+    Z[600:700:3, 9] = np.nan
+    a, b = CausalFrozen(robot), CausalFrozen(robot)
+    A = np.array([a.update(z, engine="numpy") for z in Z])
+    B = np.array([b.update(z) for z in Z])
+    assert A.sum() > 40
+    np.testing.assert_array_equal(A, B)
+
+
+def _errors(X, truth):
+    ok = np.isfinite(X).all(axis=1)
+    pos = 100 * np.linalg.norm(X[ok, :3] - truth[ok, :3], axis=1)
+    ori = np.rad2deg(rotation_angle_between(rotation_from_rpy(X[ok, 3:]), rotation_from_rpy(truth[ok, 3:])))
+    return pos.mean(), ori.mean()
+
+
+def _truth_at(log, tq):
+    G = log.ground_truth
+    out = np.empty((tq.size, 6))
+    for k in range(6):
+        out[:, k] = np.interp(tq, log.t, np.unwrap(G[:, k]) if k >= 3 else G[:, k])
+    return out
+
+
+def test_latency_compensation_and_prediction_beat_readings_as_they_arrive(robot, swing_1k):
+    log = read_log(swing_1k, robot)
+    sl = slice(1000, None)  # after the first second (the variance factors and the motion fit settle)
+    tc = log.t + 0.010  # the control instant: 10 ms after the encoders' sample
+    arrive, _, _ = _replay(robot, _settings(robot, ["--hold-ms", "11", "--no-compensation"]), log.t, log.measurements,
+                           tc)
+    comp, _, e = _replay(robot, _settings(robot, ["--hold-ms", "11", "--delay-ms", "attitude=10"]), log.t,
+                         log.measurements, tc)
+    truth = _truth_at(log, tc)
+    pa, oa = _errors(arrive[sl], truth[sl])
+    pc, oc = _errors(comp[sl], truth[sl])
+    assert oc * 1.3 < oa and pc * 1.2 < pa, (pa, oa, pc, oc)
+    # the horizon is reported: t_control minus the encoders' time
+    r = e.step(log.t[-1] + 0.001, log.measurements[-1], t_control=log.t[-1] + 0.011)
+    assert r.horizon_s == pytest.approx(0.010) and "predicted" in r.flag_names()
+
+
+def test_budget_answers_with_the_best_iterate(robot, paper_log):
+    """A budget far too small for the first sample (from the paper's zeta_0): the reply is the
+    last iterate with status budget_exceeded, flagged; later samples are still answered."""
+    log = read_log(paper_log, robot)
+    est = StreamEstimator(robot, _settings(robot, ["--budget-ms", "0.00001"]))
+    r = est.step(log.t[0], log.measurements[0])
+    assert r.status == "budget_exceeded" and "budget" in r.flag_names()
+    assert np.isfinite(r.xyz_rpy).all() and r.iterations >= 1
+    full = StreamEstimator(robot, _settings(robot)).step(log.t[0], log.measurements[0])
+    assert full.status == "itc5_residuals" and full.iterations > r.iterations
+    for i in range(1, 30):
+        r = est.step(log.t[i], log.measurements[i])
+        assert r.status in ("budget_exceeded", "itc5_residuals", "itc2_step", "itc3_gradient")
+
+
+def test_running_variance_factors_follow_the_log(robot, paper_log):
+    """Two channels noisier than the robot file says (l1 3x, sigma2 2x): the stream's running
+    factors approach the whole log's (honest_std), and the std is inflated on the replies."""
+    log = read_log(paper_log, robot)
+    rng = np.random.default_rng(7)
+    Z = log.measurements.copy()
+    std = robot.channel_std
+    Z[:, 0] += rng.normal(scale=np.sqrt(8.0) * std[0], size=len(Z))
+    Z[:, 5] += rng.normal(scale=np.sqrt(3.0) * std[5], size=len(Z))
+    s = _settings(robot, ["--budget-ms", "10000"])
+    est = StreamEstimator(robot, s)
+    for i in range(len(log.t)):
+        r = est.step(log.t[i], Z[i])
+    assert "std_inflated" in r.flag_names() and "warming_up" not in r.flag_names()
+    from cablepose.solvers.honest import honest_std
+
+    ref = solve_trajectory(robot, Z, s.termination, sensors="sli", t=log.t)
+    _, offline = honest_std(robot, ref, s.termination)
+    assert offline[0] > 2.0 and offline[5] > 1.4
+    np.testing.assert_allclose(est.factors, offline, rtol=0.15)
+
+
+def test_window_mode_streams_smoothed_poses(robot, swing_1k):
+    log = read_log(swing_1k, robot)
+    n = 1500
+    X, st, _ = _replay(robot, _settings(robot, ["--mode", "window", "--lag", "0.2"]), log.t[:n], log.measurements[:n])
+    assert (st[200:] == "smoothed").mean() > 0.9
+    pos, ori = _errors(X[200:], log.ground_truth[200:n])
+    assert pos < 1.0 and ori < 1.0
