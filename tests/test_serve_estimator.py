@@ -13,10 +13,9 @@ from cablepose.cli import main
 from cablepose.io.logs import read_log
 from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
 from cablepose.serve.causal_faults import CausalFrozen
-from cablepose.serve.estimator import ServeSettings, StreamEstimator
+from cablepose.serve.estimator import StreamEstimator
 from cablepose.solvers.dk import measurement_matrix_mask, solve_trajectory
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults
-from cablepose.solvers.termination import set_b
 
 POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
 

@@ -110,6 +110,7 @@ def cmd_serve(args) -> int:
         import socket
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # bursts wait, not drop (capped by the OS)
         try:
             sock.bind((args.listen, args.port))
         except OSError as exc:

@@ -1,0 +1,158 @@
+"""cablepose serve as a process: UDP on loopback (replies, counters, SIGTERM), JSON lines on
+stdin/stdout equal to estimate --mode dk, random datagrams never kill it; the C client compiles
+with the system cc and talks to it."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cablepose.cli import main
+from cablepose.serve.client import ServeClient
+from cablepose.serve.protocol import encode_request
+
+ROOT = Path(__file__).resolve().parents[1]
+CHANNELS = ["l1", "l2", "l3", "l4", "sigma1", "sigma2", "sigma3", "sigma4", "roll", "pitch", "yaw"]
+
+
+@pytest.fixture(scope="module")
+def log_path(tmp_path_factory):
+    p = tmp_path_factory.mktemp("srv") / "paper.csv"
+    assert main(["simulate", "--duration", "4", "--errors", "table3_gaussian", "--seed", "11", "--out", str(p),
+                 "--quiet"]) == 0
+    return p
+
+
+def _cablepose(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "cablepose", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _start_udp(*extra):
+    proc = _cablepose("serve", "--port", "0", "--idle-timeout", "60", *extra)
+    line = proc.stderr.readline()  # the ready line names the port
+    assert "listening on udp 127.0.0.1:" in line, line
+    port = int(line.split("127.0.0.1:")[1].split()[0])
+    return proc, port
+
+
+def test_udp_replies_counters_and_sigterm(log_path):
+    frame = pd.read_csv(log_path)
+    Z = frame[CHANNELS].to_numpy()
+    proc, port = _start_udp("--budget-ms", "50")
+    try:
+        with ServeClient(port=port, timeout_s=5.0) as c:
+            replies = [c.request(i + 1, float(frame.t[i]), Z[i]) for i in range(50)]
+            assert all(r is not None for r in replies)
+            assert [r.seq for r in replies] == list(range(1, 51))
+            assert all(r.status in ("itc5_residuals", "itc2_step", "itc3_gradient") for r in replies)
+            err = np.abs(np.array([r.xyz_rpy[:3] for r in replies]) - frame[["gt_x", "gt_y", "gt_z"]].to_numpy()[:50])
+            assert err.max() < 0.02
+            dup = c.request(50, float(frame.t[49]), Z[49])  # the last packet again: its reply again
+            assert dup.seq == 50 and "duplicate" in dup.flag_names()
+            old = c.request(10, float(frame.t[9]), Z[9])  # seen earlier: dropped (no reply)
+            assert old is None or old.seq != 10
+            ooo = c.request(60, float(frame.t[5]), Z[5])  # new seq, old time: answered, no pose
+            assert ooo.status == "out_of_order" and np.isnan(ooo.xyz_rpy).all()
+            c.sock.send(b"garbage")
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0
+    last = err.strip().splitlines()[-1]
+    assert "received 54" in last and "answered 52" in last and "malformed 1" in last and "duplicate 2" in last
+    assert "out_of_order 1" in last and f"signal {int(signal.SIGTERM)}" in last
+
+
+def test_random_datagrams_do_not_kill_the_process(log_path):
+    proc, port = _start_udp()
+    rng = np.random.default_rng(3)
+    frame = pd.read_csv(log_path)
+    z = frame[CHANNELS].to_numpy()[0]
+    try:
+        with ServeClient(port=port, timeout_s=5.0) as c:
+            for k in range(2000):
+                if k % 50 == 0:
+                    time.sleep(0.05)  # paced: a flood would overflow the socket buffer (the kernel drops those)
+                if k % 2:
+                    c.sock.send(rng.bytes(int(rng.integers(0, 300))))
+                else:
+                    c.sock.send(encode_request(int(rng.integers(0, 2**63)), float(rng.normal() * 1e3),
+                                               z * rng.choice([1.0, np.nan, np.inf, 1e300], size=z.size)))
+            r = None  # the server still answers a good packet (once through its backlog)
+            for k in range(30):
+                r = c.request(2**63 + k, 1e12 + k, z)
+                if r is not None:
+                    break
+            assert r is not None and r.seq >= 2**63
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0
+    last = err.strip().splitlines()[-1]
+    counts = dict(kv.rsplit(" ", 1) for kv in last.split(": ", 1)[1].split(" (")[0].split(", "))
+    assert int(counts["received"]) == 2001 + k
+    assert int(counts["received"]) == int(counts["answered"]) + int(counts["dropped"])
+    assert int(counts["internal_error"]) == 0
+
+
+def test_json_lines_replay_equals_estimate_dk(log_path, tmp_path):
+    est_path = tmp_path / "est.parquet"
+    assert main(["estimate", str(log_path), "--mode", "dk", "--out", str(est_path), "--quiet"]) == 0
+    est = pd.read_parquet(est_path)
+    frame = pd.read_csv(log_path)
+    lines = []
+    for i, row in enumerate(frame[["t", *CHANNELS]].itertuples(index=False)):
+        vals = [None if not np.isfinite(v) else float(v) for v in row[1:]]
+        lines.append(json.dumps({"seq": i + 1, "t": float(row[0]), "values": vals}))
+    lines.insert(5, "{not json")  # answered with an error line, counted
+    proc = subprocess.run([sys.executable, "-m", "cablepose", "serve", "--transport", "stdio", "--budget-ms", "10000"],
+                          input="\n".join(lines) + "\n", capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    out = [json.loads(s) for s in proc.stdout.splitlines()]
+    assert out[5]["status"] == "malformed"
+    poses = [o for o in out if "pose" in o]
+    assert len(poses) == len(frame)
+    X = np.array([[np.nan if o["pose"][k] is None else o["pose"][k] for k in ("x", "y", "z", "roll", "pitch", "yaw")]
+                  for o in poses])
+    np.testing.assert_allclose(X, est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(), rtol=0, atol=1e-9,
+                               equal_nan=True)
+    assert [o["status"] for o in poses] == list(est["status"].astype(str))
+    assert "malformed 1" in proc.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no system C compiler (cc)")
+def test_c_client_compiles_and_records_replies(log_path, tmp_path):
+    exe = tmp_path / "serve_client"
+    cc = subprocess.run(["cc", "-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", f"-I{ROOT / 'include'}",
+                         str(ROOT / "examples" / "serve_client.c"), "-o", str(exe), "-lm"], capture_output=True, text=True)
+    assert cc.returncode == 0, cc.stderr
+    frame = pd.read_csv(log_path).iloc[:100]
+    small = tmp_path / "small.csv"
+    frame.to_csv(small, index=False)
+    proc, port = _start_udp("--budget-ms", "50")
+    try:
+        out = tmp_path / "replies.csv"
+        run = subprocess.run([str(exe), str(small), str(out), str(port), "4"], capture_output=True, text=True,
+                             timeout=120, env={**os.environ})
+        assert run.returncode == 0, run.stderr
+        rep = pd.read_csv(out)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert len(rep) >= 95  # a reply later than the next row's due time is counted lost by the example
+    assert set(rep["status"]) <= {0, 2, 3}  # ITC 5, 3, 2: solutions
+    err = np.abs(rep[["x", "y", "z"]].to_numpy() - frame.set_index("t").loc[rep["t"], ["gt_x", "gt_y", "gt_z"]].to_numpy())
+    assert err.max() < 0.02
+    assert (rep["rtt_s"] > 0).all() and (rep["std_vx"] > 0).all()
