@@ -153,3 +153,30 @@ def test_ten_thousand_random_packets_no_crash_all_counted(robot):
     r = decode_reply(server.handle_packet(encode_request(2**63 + 5, 1e9, z0), __import__("time").perf_counter()))
     assert r.status in ("itc5_residuals", "itc2_step", "itc3_gradient", "poorly_determined")
     np.testing.assert_allclose(r.xyz_rpy, X, atol=0.01)  # set B stops once every residual is inside 3 sigma
+
+
+def test_c_header_status_and_flag_numbers_match_the_protocol():
+    """include/cablepose_serve.h spells the same numbers as protocol.py (a C client reads them)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "include" / "cablepose_serve.h").read_text()
+    for name, code in STATUS_CODES.items():
+        assert re.search(rf"CPS_STATUS_{name.upper()} = {code}\b", text), name
+    for name, bit in FLAG_BITS.items():
+        assert re.search(rf"CPS_FLAG_{name.upper()} = 1u << {bit}\b", text), name
+    assert f"CPS_REPLY_SIZE {REPLY_SIZE}" in text and f"CPS_REQUEST_HEADER_SIZE {REQUEST_HEADER}" in text
+
+
+def test_superseded_packets_are_answered_without_a_solve(robot):
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+
+    server = _server(robot)
+    X = np.array([0.1, -0.1, 0.6, 0.02, -0.03, 0.1])
+    z = predict(robot, rotation_from_rpy(X[3:][None]), X[:3][None], jacobians=False).h[0]
+    r1 = decode_reply(server.handle_packet(encode_request(1, 0.001, z), 0.0, superseded=True))
+    r2 = decode_reply(server.handle_packet(encode_request(2, 0.002, z), 0.0))
+    assert r1.status == "superseded" and np.isnan(r1.xyz_rpy).all()
+    assert r2.status != "superseded" and np.isfinite(r2.xyz_rpy).all()
+    assert server.counters.superseded == 1 and server.counters.estimated == 1

@@ -66,9 +66,11 @@ class MotionFit:
 
 
 class PoseHistory:
-    """The last solved poses (t, R, p) of the stream and their fit (:class:`MotionFit`)."""
+    """The last solved poses (t, R, p) of the stream and their fit (:class:`MotionFit`), refitted
+    when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further)."""
 
-    def __init__(self, history_s: float = 0.03, model: str = "cv", max_poses: int = 256, min_poses: int = 4):
+    def __init__(self, history_s: float = 0.06, model: str = "cv", max_poses: int = 256, min_poses: int = 4,
+                 refit_s: float = 0.005):
         if model not in MOTION_MODELS:
             raise ValueError(f"motion model: expected one of {MOTION_MODELS}, got {model!r}")
         if not history_s > 0:
@@ -76,6 +78,7 @@ class PoseHistory:
         self.history_s = float(history_s)
         self.degree = 1 if model == "cv" else 2
         self.min_poses = max(int(min_poses), self.degree + 2)
+        self.refit_s = float(refit_s)  # a fit is reused for this long (the rate changes slowly; fits cost)
         self._buf: deque = deque(maxlen=int(max_poses))
         self._fit: MotionFit | None = None
 
@@ -87,7 +90,8 @@ class PoseHistory:
         self._buf.append((float(t), np.array(R, dtype=float), np.array(p, dtype=float)))
         while self._buf and self._buf[0][0] < t - self.history_s:
             self._buf.popleft()
-        self._fit = None
+        if self._fit is not None and not (self._fit.ok and t - self._fit.t0 < self.refit_s):
+            self._fit = None
 
     def __len__(self) -> int:
         return len(self._buf)

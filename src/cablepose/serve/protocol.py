@@ -76,6 +76,7 @@ STATUS_CODES = {
     "budget_exceeded": 32,  # the time budget ran out before the solve stopped: the pose is its best iterate
     "out_of_order": 33,  # seq or t not after the last processed packet's: not used, no pose
     "internal_error": 34,  # the estimator raised on this packet (a bug): no pose, the server goes on
+    "superseded": 35,  # a newer packet was already waiting when this one was read: not estimated, no pose
 }
 STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 

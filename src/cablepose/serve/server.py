@@ -10,9 +10,12 @@ transports are :func:`serve_udp` (binary packets, :mod:`cablepose.serve.protocol
    sent again (flag ``duplicate``); a seq seen earlier than that is dropped. Both are counted.
 3. A packet with a seq below the last one, or a t not after the last one, is *out of order*:
    answered with status ``out_of_order`` and no pose; the estimator does not see it.
-4. A packet is *late* when its transit (receipt clock minus its t) exceeds the smallest transit
+4. UDP: when several packets are waiting, only the newest is estimated; the older ones are
+   *superseded*: answered at once with status ``superseded`` and no pose (a controller wants the
+   newest pose, and the queue drains instead of growing). Counted.
+5. A packet is *late* when its transit (receipt clock minus its t) exceeds the smallest transit
    seen so far by more than ``late_s``: it is estimated as usual and its reply flagged ``late``.
-5. Every other packet is estimated and answered. A reply that leaves after the time budget is
+6. Every other packet is estimated and answered. A reply that leaves after the time budget is
    counted in ``over_budget`` (it should never happen: the estimator cuts its work to the budget).
    An exception inside the estimator (a bug) is answered with status ``internal_error`` and
    counted; the server goes on.
@@ -59,6 +62,7 @@ class Counters:
     duplicate: int = 0
     out_of_order: int = 0
     late: int = 0
+    superseded: int = 0
     budget_exceeded: int = 0  # replies whose solve the budget stopped (status budget_exceeded)
     budget_flagged: int = 0  # replies where the budget cut some work (flag budget)
     over_budget: int = 0  # replies that left after the budget
@@ -112,8 +116,8 @@ class Server:
                      iterations=0, flags=0, used=0, dropped=0, xyz_rpy=_NAN6.copy(), covariance=_NAN66.copy(),
                      n_channels=self.m)
 
-    def handle_request(self, req, t_recv: float) -> Reply | None:
-        """The reply to a decoded request (None: dropped)."""
+    def handle_request(self, req, t_recv: float, superseded: bool = False) -> Reply | None:
+        """The reply to a decoded request (None: dropped). ``superseded``: a newer packet is waiting."""
         c = self.counters
         if req.n_channels != self.m:
             c.malformed += 1
@@ -128,6 +132,12 @@ class Server:
         if (self.last_seq is not None and req.seq < self.last_seq) or not req.t > self.last_t:
             c.out_of_order += 1
             return self._no_pose(req.seq, "out_of_order", req.t, t_recv)
+        if superseded:
+            c.superseded += 1
+            reply = self._no_pose(req.seq, "superseded", req.t, t_recv)
+            self.last_seq, self.last_t, self.last_reply = req.seq, req.t, reply
+            self._remember(req.seq)
+            return reply
         if req.flags & REQ_RESET:
             self.est.reset()
             c.resets += 1
@@ -152,7 +162,7 @@ class Server:
         self._remember(req.seq)
         return reply
 
-    def handle_packet(self, data: bytes, t_recv: float) -> bytes | None:
+    def handle_packet(self, data: bytes, t_recv: float, superseded: bool = False) -> bytes | None:
         self.counters.received += 1
         try:
             req = decode_request(data)
@@ -160,7 +170,7 @@ class Server:
             self.counters.malformed += 1
             self.counters.dropped += 1
             return None
-        reply = self.handle_request(req, t_recv)
+        reply = self.handle_request(req, t_recv, superseded)
         if reply is None:
             self.counters.dropped += 1
             return None
@@ -172,6 +182,14 @@ class Server:
         self.counters.answered += 1
         if time.perf_counter() - t_recv > self.budget_s:
             self.counters.over_budget += 1
+
+
+def _decodes(data: bytes) -> bool:
+    try:
+        decode_request(data)
+    except ProtocolError:
+        return False
+    return True
 
 
 def _bounded(start: float, duration_s: float | None, max_packets: int | None, counters: Counters) -> bool:
@@ -195,23 +213,29 @@ def serve_udp(server: Server, sock: socket.socket, *, stop: StopFlag | None = No
             if idle_timeout_s is not None and time.perf_counter() - last >= idle_timeout_s:
                 break
             continue
-        while True:  # drain what is waiting, each packet answered in turn
+        batch = []  # everything waiting now (at most 256): the newest well-formed one is estimated
+        while len(batch) < 256:
             try:
                 data, addr = sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ICMP port unreachable from a client that left: not ours to die on
                 break
-            t_recv = time.perf_counter()
-            last = t_recv
-            out = server.handle_packet(data, t_recv)
+            batch.append((data, addr, time.perf_counter()))
+        if not batch:
+            continue
+        last = batch[-1][2]
+        newest = len(batch) - 1 if len(batch) == 1 else max((k for k, (d, _, _) in enumerate(batch) if _decodes(d)),
+                                                            default=-1)
+        for k, (data, addr, t_recv) in enumerate(batch):
+            if max_packets is not None and server.counters.received >= max_packets:
+                break
+            out = server.handle_packet(data, t_recv, superseded=k < newest)
             if out is not None:
                 try:
                     sock.sendto(out, addr)
                 except OSError:
                     pass
-            if max_packets is not None and server.counters.received >= max_packets:
-                break
     return server.counters
 
 

@@ -1,0 +1,180 @@
+"""Benchmark of ``cablepose serve`` (issue 22): a separate client process replays a log at 1 kHz over
+UDP on loopback and records every reply.
+
+Log: the swing (winches locked, free two-axis swing) simulated at 1 kHz, lengths and swivels on
+every row, the AHRS at 100 Hz and 10 ms behind the encoders (``--errors`` table3_gaussian by
+default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and client process:
+
+- ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``: a missing reading is
+  missing, so 9 rows in 10 have no AHRS);
+- ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
+- ``comp``: the same with the 10 ms AHRS delay declared: the reading is moved to the encoders'
+  time by the motion model and the pose predicted to the control instant;
+- ``window``: the fixed-lag window (lag 0.2 s).
+
+``arrive`` and ``comp`` run at two control instants: the encoders' time t and t + 10 ms. Same-run
+baseline: the round trip of a bare UDP echo server in Python (the transport's floor). Figures:
+round trip p50 / p99 / max (client clock), the server's solve time, lost replies (never came),
+replies later than 1 ms, the server's counters, and the pose error against the truth at the
+control instant.
+
+    python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs dk,arrive,comp,window]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def simulate(path: Path, duration: float, errors: str, seed: int) -> None:
+    subprocess.run([PY, "-m", "cablepose", "simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100",
+                    "--ahrs-latency-ms", "10", "--duration", str(duration), "--errors", errors, "--seed", str(seed),
+                    "--out", str(path), "--quiet"], check=True)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+ECHO = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", int(sys.argv[1]))); s.settimeout(5)
+print("listening", flush=True)
+from cablepose.serve.protocol import REPLY_SIZE
+pad = bytes(REPLY_SIZE)
+try:
+    while True:
+        data, a = s.recvfrom(65536)
+        s.sendto(b"CPPO\\x01\\x00\\x00\\x0b" + data[8:16] + pad[16:], a)
+except socket.timeout:
+    pass
+"""
+
+
+def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False):
+    port = free_port()
+    if echo:
+        srv = subprocess.Popen([PY, "-c", ECHO, str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        srv.stdout.readline()
+    else:
+        srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "3",
+                                *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = srv.stderr.readline()
+        if "listening" not in line:
+            raise RuntimeError(f"{name}: server did not start: {line}{srv.stderr.read()}")
+    out = workdir / f"{name}.parquet"
+    cmd = [PY, str(REPO / "examples" / "serve_client.py"), str(log), "--out", str(out), "--port", str(port)]
+    if offset_ms is not None:
+        cmd += ["--control-offset-ms", str(offset_ms)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    _, err = srv.communicate(timeout=60)
+    counters = err.strip().splitlines()[-1] if err.strip() else ""
+    return pd.read_parquet(out), counters
+
+
+def truth_at(frame: pd.DataFrame, tq: np.ndarray) -> np.ndarray:
+    t = frame["t"].to_numpy()
+    cols = ["gt_x", "gt_y", "gt_z", "gt_roll", "gt_pitch", "gt_yaw"]
+    return np.stack([np.interp(tq, t, np.unwrap(frame[c].to_numpy()) if k >= 3 else frame[c].to_numpy())
+                     for k, c in enumerate(cols)], axis=1)
+
+
+def pose_errors(rep: pd.DataFrame, truth: np.ndarray, skip_s: float = 1.0):
+    from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+
+    X = rep[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+    ok = np.isfinite(X).all(axis=1) & (rep["t"].to_numpy() >= rep["t"].iloc[0] + skip_s)
+    pos = 100 * np.linalg.norm(X[ok, :3] - truth[ok, :3], axis=1)
+    ori = np.rad2deg(rotation_angle_between(rotation_from_rpy(X[ok, 3:]), rotation_from_rpy(truth[ok, 3:])))
+    return pos.mean(), ori.mean(), int(ok.sum())
+
+
+def summary(name: str, rep: pd.DataFrame, counters: str, truth: np.ndarray | None) -> dict:
+    rtt = rep["rtt_s"].to_numpy()
+    got = np.isfinite(rtt)
+    row = {"run": name, "packets": len(rep), "lost": int((~got).sum()),
+           "rtt_p50_ms": 1e3 * np.percentile(rtt[got], 50), "rtt_p99_ms": 1e3 * np.percentile(rtt[got], 99),
+           "rtt_max_ms": 1e3 * rtt[got].max(), "later_than_1ms": int((rtt[got] > 1e-3).sum())}
+    sol = rep["solve_s"].to_numpy()
+    if np.isfinite(sol).any():
+        row.update(solve_p50_ms=1e3 * np.nanpercentile(sol, 50), solve_p99_ms=1e3 * np.nanpercentile(sol, 99),
+                   solve_max_ms=1e3 * np.nanmax(sol))
+    if truth is not None:
+        ok_status = rep["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step",
+                                        "smoothed"]).mean()
+        p, o, n = pose_errors(rep, truth)
+        row.update(pos_err_cm=p, ori_err_deg=o, rows_with_pose=n, solutions=f"{100 * ok_status:.1f}%")
+    row["counters"] = counters.replace("cablepose serve: ", "")
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--errors", default="table3_gaussian")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log", default=None, help="use this 1 kHz log instead of simulating one")
+    p.add_argument("--runs", default="echo,dk,arrive,comp,window")
+    p.add_argument("--out", default=None, help="also write the table as markdown")
+    a = p.parse_args(argv)
+    runs = a.runs.split(",")
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        log = Path(a.log) if a.log else work / "swing1k.parquet"
+        if not a.log:
+            simulate(log, a.duration, a.errors, a.seed)
+        frame = pd.read_parquet(log)
+        t = frame["t"].to_numpy()
+        rows = []
+        plan = [("echo", [], None, True), ("dk", [], None, False)]
+        for off in (None, 10.0):
+            tag = "" if off is None else "@t+10ms"
+            plan.append((f"arrive{tag}", ["--hold-ms", "11", "--no-compensation"], off, False))
+            plan.append((f"comp{tag}", ["--hold-ms", "11", "--delay-ms", "attitude=10"], off, False))
+        plan.append(("window", ["--mode", "window", "--lag", "0.2"], None, False))
+        for name, args, off, echo in plan:
+            if name.split("@")[0] not in runs:
+                continue
+            t0 = time.perf_counter()
+            rep, counters = run(log, work, name.replace("@", "_"), args, off, echo)
+            truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
+            rows.append(summary(name, rep, counters, truth))
+            print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    table = pd.DataFrame(rows)
+    pd.set_option("display.width", 250)
+    pd.set_option("display.max_columns", 30)
+    pd.set_option("display.max_colwidth", 400)
+    print(f"swing, {a.duration:g} s at 1 kHz, AHRS 100 Hz with 10 ms latency, errors {a.errors}, seed {a.seed}; "
+          f"load average at the end {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(table.drop(columns=["counters"]).to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    for r in rows:
+        print(f"{r['run']}: {r['counters']}")
+    by = {r["run"]: r for r in rows}
+    for tag in ("", "@t+10ms"):
+        if f"arrive{tag}" in by and f"comp{tag}" in by:
+            A, C = by[f"arrive{tag}"], by[f"comp{tag}"]
+            print(f"compensation at the control instant {'t' if not tag else 't + 10 ms'}: position "
+                  f"{A['pos_err_cm'] / C['pos_err_cm']:.2f}x, orientation {A['ori_err_deg'] / C['ori_err_deg']:.2f}x "
+                  f"better than the readings as they arrive")
+    if a.out:
+        Path(a.out).write_text(table.to_markdown(index=False, floatfmt=".3f") + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
