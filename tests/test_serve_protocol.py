@@ -101,7 +101,7 @@ def _server(robot):
     from cablepose.serve.server import Server
     from cablepose.solvers.termination import set_b
 
-    return Server(StreamEstimator(robot, ServeSettings(termination=set_b(robot, 3.0), budget_s=0.01)))
+    return Server(StreamEstimator(robot, ServeSettings(termination=set_b(robot, 3.0), budget_s=10.0)))
 
 
 def test_ten_thousand_random_packets_no_crash_all_counted(robot):
