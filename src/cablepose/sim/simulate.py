@@ -12,15 +12,16 @@ import pandas as pd
 
 from cablepose import __version__
 from cablepose.io.logs import log_frame, write_log
-from cablepose.models.measurements import predict
+from cablepose.models.measurements import measurable_channels, predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.sim.errors import ErrorConfig, apply_errors
 from cablepose.sim.statics import StaticsResult, solve_statics
 from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
-from cablepose.sim.trajectories import Trajectory
+from cablepose.sim.trajectories import Trajectory, robot_controlled
 
-__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure"]
+__all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure", "check_simulation_size",
+           "simulation_bytes", "available_memory_bytes"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +38,53 @@ class Simulation:
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+
+#: Copies of a row's ~2 + 2n + 2m + 12 floats alive at the peak of a simulation (the arrays of
+#: a Simulation, the statics or integrator state, the error models' temporaries, the table
+#: written): 2.1 kB per row of the 4-cable robot. Measured peak RSS growth per row, 4-cable
+#: robot: quasi-static 0.77 kB (20 s -> 200 s at 1 kHz: 201 -> 340 MB), swing 1.8 kB (10 s ->
+#: 60 s at 1 kHz: 244 -> 332 MB).
+_COPIES = 6
+
+
+def simulation_bytes(robot: Robot, rows: float) -> float:
+    """Peak memory (bytes) a simulation of ``rows`` rows needs, roughly."""
+    per_row = 8.0 * (2 + 2 * robot.n_cables + 2 * robot.n_channels + 12) * _COPIES
+    return float(rows) * per_row
+
+
+def available_memory_bytes() -> float | None:
+    """MemAvailable of /proc/meminfo (bytes), else the free physical pages; None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        import os
+
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_simulation_size(robot: Robot, rows: float, what: str, available: float | None = None) -> None:
+    """Refuse (:class:`~cablepose.errors.ConfigError`) a simulation of ``rows`` rows that would not
+    fit in memory, before anything is allocated. ``what`` names the options that set the size
+    (e.g. ``"--rate 1e+09 Hz x --duration 1 s"``); ``available``: bytes (default: the machine's)."""
+    from cablepose.errors import ConfigError
+
+    if not np.isfinite(rows) or rows > 2**40:
+        raise ConfigError(f"{what}: {rows:.3g} rows is not a simulation size; lower the rate or the duration")
+    need = simulation_bytes(robot, rows)
+    have = available_memory_bytes() if available is None else float(available)
+    if have is not None and need > have:
+        raise ConfigError(f"{what}: {rows:.4g} rows would need about {need / 2**30:.3g} GiB of memory, "
+                          f"{have / 2**30:.3g} GiB are available; lower the rate or the duration "
+                          f"(or simulate in parts)")
 
 
 def _robot_metadata(robot: Robot) -> dict:
@@ -84,6 +132,7 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
     truth: dict = {}
     Z = apply_errors(robot, errors, t, readings, tensions_n, seed, truth=truth)
     Z = apply_rates(robot, t, Z, streams)
+    Z[:, ~measurable_channels(robot)] = np.nan  # an anchor cable has no swivel encoder
     sl = robot.channel_slices()
     off, drift = truth["offset"], truth["drift_per_s"]
     lat = {name: streams.stream(name).latency_s for name in STREAMS}
@@ -114,7 +163,8 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
     latencies and the AHRS mounting (a stream with latency d reads the statics pose at the
     controlled coordinates interpolated at t - d).
     """
-    st = solve_statics(robot, trajectory.controlled, path_spacing_m=path_spacing_m)
+    C_robot = robot_controlled(robot, trajectory.controlled)
+    st = solve_statics(robot, C_robot, path_spacing_m=path_spacing_m)
     X = st.xyz_rpy
     Xv = np.where(st.converged[:, None], X, np.nan)
     t_path = np.asarray(trajectory.t, dtype=float)
@@ -124,8 +174,8 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
         inside = (times >= t_path[0]) & (times <= t_path[-1])
         out = np.full((times.size, 6), np.nan)
         if inside.any():
-            C = np.stack([np.interp(times[inside], t_path, trajectory.controlled[:, k])
-                          for k in range(trajectory.controlled.shape[1])], axis=1)
+            C = np.stack([np.interp(times[inside], t_path, C_robot[:, k])
+                          for k in range(C_robot.shape[1])], axis=1)
             s2 = solve_statics(robot, C, path_spacing_m=path_spacing_m)
             out[inside] = np.where(s2.converged[:, None], s2.xyz_rpy, np.nan)
         return rotation_from_rpy(out[:, 3:]), out[:, :3]
