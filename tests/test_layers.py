@@ -35,7 +35,7 @@ EXPLICIT = {
     "cablepose.__main__": "cli",
 }
 PACKAGE_LAYER = {"models": "models", "factors": "factors", "io": "io", "solvers": "solvers", "smoothing": "smoothing",
-                 "calibration": "study", "sim": "study", "cli": "cli"}
+                 "calibration": "study", "sim": "study", "serve": "study", "cli": "cli"}
 
 #: Upward or cycle-closing imports in files other engineers own, left for their owners (each
 #: listed in the merge notes); an import not listed here fails the test.

@@ -12,9 +12,8 @@ import pytest
 from cablepose.cli import main
 from cablepose.io.logs import read_log
 from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
-from cablepose.serve.causal_faults import CausalFrozen
 from cablepose.serve.estimator import StreamEstimator
-from cablepose.solvers.dk import measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.dk import solve_trajectory
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults
 
 POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
@@ -64,7 +63,9 @@ def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
     est = pd.read_parquet(out)
     log = read_log(paper_log, robot)
     # precondition: the log-wide detectors flag nothing here, so nothing non-causal is involved
-    rep = detect_channel_faults(robot, log.t, log.measurements, sensors="sli")
+    s = _settings(robot)
+    poses = solve_trajectory(robot, log.measurements, s.termination, sensors="sli", faults=None).xyz_rpy
+    rep = detect_channel_faults(robot, log.t, log.measurements, sensors="sli", xyz_rpy=poses)
     assert not rep.mask.any()
     # a budget that never binds (the first solves here include numba's first calls)
     X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements)
@@ -75,38 +76,21 @@ def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
 
 
 def test_replay_equals_the_causal_equivalent_with_a_frozen_encoder(robot, paper_log):
-    """A frozen length: offline flags its whole run, the stream from the run's 10th row. Serve
-    equals solve_trajectory on the readings with the causal mask (the other log-wide detectors
-    off), to 1e-9; and the causal mask is the offline one minus each run's first 9 rows."""
+    """A stuck length: the log-wide frozen detector flags its run; the stream has no frozen
+    detector (it judges whole runs) and keeps the readings until the gate drops them. Serve
+    equals solve_trajectory with the log-wide detectors off (range rule and gate on), to 1e-9."""
     log = read_log(paper_log, robot)
     Z = log.measurements.copy()
-    Z[300:360, 1] = Z[300, 1]  # l2 stuck for 60 rows
-    Zm = measurement_matrix_mask(robot, Z, "sli")
-    offline = detect_channel_faults(robot, log.t, Zm).frozen
-    assert offline[300:360, 1].all()
-    cf = CausalFrozen(robot)
-    causal = np.array([cf.update(z) for z in Zm])
-    assert not (causal & ~offline).any()
-    assert causal[309:360, 1].all() and not causal[300:309, 1].any()
-    term = _settings(robot).termination
-    ref = solve_trajectory(robot, np.where(causal, np.nan, Zm), term, t=log.t,
-                           faults=FaultSettings(frozen_min_run=10**9, slip_sigma=np.inf))
-    X, _, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, Z)
+    Z[300:900, 1] = Z[300, 1]  # l2 stuck for 6 s while the platform moves (6 cm)
+    s = _settings(robot, ["--budget-ms", "10000"])
+    ref = solve_trajectory(robot, Z, s.termination, sensors="sli", t=log.t,
+                           faults=FaultSettings(frozen_min_readings=10**9, slip_sigma=np.inf))
+    X, _, _ = _replay(robot, s, log.t, Z)
     np.testing.assert_allclose(X, ref.xyz_rpy, rtol=0, atol=1e-9, equal_nan=True)
-
-
-def test_compiled_frozen_rule_equals_numpy(robot, paper_log):
-    log = read_log(paper_log, robot)
-    Z = measurement_matrix_mask(robot, log.measurements, "sli")
-    Z[100:140, 0] = Z[100, 0]
-    Z[400:430, 5] = Z[400, 5]
-    Z[150:160] = np.nan  # gaps break runs and the live-before test
-    Z[600:700:3, 9] = np.nan
-    a, b = CausalFrozen(robot), CausalFrozen(robot)
-    A = np.array([a.update(z, engine="numpy") for z in Z])
-    B = np.array([b.update(z) for z in Z])
-    assert A.sum() > 40
-    np.testing.assert_array_equal(A, B)
+    offline = solve_trajectory(robot, Z, s.termination, sensors="sli", t=log.t)
+    flags = offline.flags[300:900]
+    assert any("frozen:l2" in f for f in flags)  # what the stream cannot do
+    assert any("dropped:l2" in f for f in ref.flags[300:900])  # what the gate still does
 
 
 def _errors(X, truth):

@@ -48,21 +48,26 @@ def _delays(text: str) -> dict:
 
 
 def serve_settings(args, robot):
-    """The adapter: parsed ``serve`` options (the ``estimate`` option names) -> ServeSettings.
-    The run-configuration rewrite (issue 19) only needs to repoint this function."""
-    from cablepose.cli.common import _initial, _termination
-    from cablepose.cli.estimate import _dk_options, _dk_termination
+    """The adapter: parsed ``serve`` options (the ``estimate`` option names) -> ServeSettings,
+    through the run configuration (:class:`cablepose.config.Config`) and the pipeline's own
+    helpers, so serve and ``estimate`` read their shared options the same way."""
+    from cablepose import pipeline
+    from cablepose.config import OPTION_SECTION, Config
     from cablepose.serve.estimator import ServeSettings
+    from cablepose.solvers.faults import FaultSettings
 
-    term = _dk_termination(args, _termination(args, robot), "dk")
-    opts = _dk_options(args)
+    config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
+    if config.trust.statics:
+        raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
+    term = pipeline.termination(config, robot)
+    opts = pipeline._dk_options(config)
     cal = None
     delays = [0.0, 0.0, 0.0]
-    if args.calibration:
+    if config.calibration.calibration:
         from cablepose.calibration import read_calibration
         from cablepose.calibration.params import group_slices
 
-        cal = read_calibration(args.calibration, robot)
+        cal = read_calibration(config.calibration.calibration, robot)
         sl = group_slices(robot.n_cables)
         delays[1] = float(cal.value[sl["swivel_delay"]][0])
         delays[2] = float(cal.value[sl["imu_delay"]][0])
@@ -71,15 +76,13 @@ def serve_settings(args, robot):
     if any(d < 0 for d in delays):
         raise ConfigError(f"--calibration {args.calibration}: a negative stream delay ({delays}) cannot be "
                           "compensated causally; override it with --delay-ms")
-    from cablepose.solvers.faults import FaultSettings
-
     return ServeSettings(
-        termination=term, sensors=args.sensors, initial=_initial(args),
+        termination=term, sensors=config.input.sensors, initial=pipeline.initial_guess(config),
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
-        loss=opts.get("loss", "none") or "none", std_inflation=not args.no_std_inflation, calibration=cal,
+        loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
         delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
-        history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0,
-        mode=args.mode, lag_s=args.lag)
+        history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
+        lag_s=config.window.lag)
 
 
 def _warm_up(est, robot) -> None:

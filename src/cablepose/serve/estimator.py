@@ -6,9 +6,9 @@ check and its re-seeding, the per-sample fault gate, the range rule) in the same
 recorded log replayed through it gives the same poses as ``solve_trajectory`` on it. What
 ``estimate`` decides from the whole log is replaced by its causal twin (docs/serve.md):
 
-- frozen readings: :class:`~cablepose.serve.causal_faults.CausalFrozen` (flagged from the
-  ``frozen_min_run``-th row of a run, not from its first); no slip detector (it needs 0.5 s of
-  the future; the gate still catches large slips);
+- the frozen and slip detectors are not run (they judge whole runs and 0.5 s windows on both
+  sides of a step: :mod:`cablepose.serve.causal_faults`); the range rule and the per-sample gate
+  are, so a stuck or slipped reading is dropped once the motion takes it beyond the gate;
 - the plausibility check runs on every row at once (offline: in blocks of 256 rows, re-solving
   from the first implausible one; the outcome is the same);
 - honest std: the variance factors are a running robust estimate over the last
@@ -43,7 +43,7 @@ import numpy as np
 from cablepose.models.measurements import PoseModelCache, predict, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
-from cablepose.serve.causal_faults import CausalFrozen, CausalRange
+from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
 from cablepose.solvers.dk import DKResult, add_flag, solve_sample
@@ -148,7 +148,6 @@ class StreamEstimator:
             self._cal = replace(cal, value=v)
         self.cache = PoseModelCache(robot)
         self.range = CausalRange(robot) if settings.faults is not None else None
-        self.frozen = CausalFrozen(robot, settings.faults) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
         self.reset()
@@ -168,8 +167,6 @@ class StreamEstimator:
         self.e2_rows = 0
         self.factors = np.ones(self.m)
         self.history.clear()
-        if self.frozen is not None:
-            self.frozen.reset()
         self.window = None
         if self.s.mode == "window":
             from cablepose.smoothing.window import SlidingWindow
@@ -193,7 +190,6 @@ class StreamEstimator:
         bad = np.zeros(self.m, dtype=bool)
         if self.range is not None:
             bad |= self.range(z)
-            bad |= self.frozen.update(z) & ~bad
         if bad.any():
             flags.add("fault")
             zc = np.where(bad, np.nan, z)

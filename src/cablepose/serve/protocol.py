@@ -84,7 +84,7 @@ STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 FLAG_BITS = {
     "reseeded": 0,  # solved from a guess independent of the previous sample (plausibility)
     "dropped": 1,  # the per-sample fault gate dropped a channel (see the dropped mask)
-    "fault": 2,  # a reading was masked by the causal fault detectors (range, frozen)
+    "fault": 2,  # a reading was masked by the range rule
     "suspect": 3,  # a channel beyond the gate was kept because the pose needs it
     "no_redundancy": 4,  # exactly 6 residuals: nothing checks this pose
     "budget": 5,  # the time budget cut work short (iterations capped, gate or re-seed skipped)
