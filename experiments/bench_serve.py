@@ -53,7 +53,7 @@ def free_port() -> int:
 
 ECHO = """
 import socket, sys
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", int(sys.argv[1]))); s.settimeout(5)
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", int(sys.argv[1]))); s.settimeout(30)
 print("listening", flush=True)
 from cablepose.serve.protocol import REPLY_SIZE
 pad = bytes(REPLY_SIZE)
@@ -72,7 +72,7 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
         srv = subprocess.Popen([PY, "-c", ECHO, str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         srv.stdout.readline()
     else:
-        srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "3",
+        srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "30",
                                 *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = srv.stderr.readline()
         if "listening" not in line:
@@ -107,6 +107,8 @@ def pose_errors(rep: pd.DataFrame, truth: np.ndarray, skip_s: float = 1.0):
 def summary(name: str, rep: pd.DataFrame, counters: str, truth: np.ndarray | None) -> dict:
     rtt = rep["rtt_s"].to_numpy()
     got = np.isfinite(rtt)
+    if not got.any():
+        return {"run": name, "packets": len(rep), "lost": len(rep), "counters": counters.replace("cablepose serve: ", "")}
     row = {"run": name, "packets": len(rep), "lost": int((~got).sum()),
            "rtt_p50_ms": 1e3 * np.percentile(rtt[got], 50), "rtt_p99_ms": 1e3 * np.percentile(rtt[got], 99),
            "rtt_max_ms": 1e3 * rtt[got].max(), "later_than_1ms": int((rtt[got] > 1e-3).sum())}
