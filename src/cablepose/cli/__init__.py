@@ -36,6 +36,7 @@ COMMANDS = (
     ("simulate", "cablepose.cli.simulate", "simulate a log of the robot along a path"),
     ("demo", "cablepose.cli.demo", "simulate a short noisy run of the prototype, estimate it, print the errors"),
     ("calibrate", "cablepose.cli.calibrate", "estimate sensor offsets, AHRS bias and latencies from a log"),
+    ("robot", "cablepose.cli.robot", "check a robot file: validate it, print its workspace and conditioning"),
 )
 
 

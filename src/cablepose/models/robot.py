@@ -305,7 +305,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         )
     if len(controlled) != min(n, 6):
         raise RobotFileError(
-            f"{source}: controlled_coordinates: an n-cable robot controls min(n, 6) coordinates ({min(n, 6)}), "
+            f"{source}: controlled_coordinates: an n-cable robot controls n coordinates, at most 6 ({min(n, 6)}), "
             f"got {len(controlled)}"
         )
     statics = doc.get("statics", {})
