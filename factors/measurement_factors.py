@@ -170,6 +170,8 @@ class SwivelAngleFactor(PoseMeasurementFactor):
                  threshold_rad: float | None = None, cache=None, k_sigma: float | None = None):
         if not 0 <= cable < robot.n_cables:
             raise ValueError(f"cable index {cable} out of range 0..{robot.n_cables - 1}")
+        if not robot.swivel_cables[cable]:
+            raise ValueError(f"cable {cable + 1} of robot '{robot.name}' is a plain anchor: it has no swivel angle")
         ch = robot.n_cables + cable
         std = robot.swivel_std_rad[cable] if std_rad is None else std_rad
         thr = _threshold(robot, ch, threshold_rad, k_sigma)
