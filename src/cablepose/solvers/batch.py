@@ -23,9 +23,9 @@ from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, frozen_mask, gate_order, range_mask
+from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
-from cablepose.solvers.honest import status_mask
+from cablepose.solvers.termination import status_mask
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss
 from cablepose.solvers.termination import (
@@ -177,6 +177,7 @@ def solve_batch(
     faults: FaultSettings | None = FaultSettings(),
     t=None,
     kernel: str | None = None,
+    statics: bool = False,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -197,7 +198,17 @@ def solve_batch(
     ``kernel``: ``"numba"`` (the compiled Gauss-Newton of :mod:`cablepose.solvers.kernels`, for
     unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12) or None: numba when
     it is importable.
+
+    ``statics`` (issue 21): every row is then solved again with the statics rows by the
+    per-sample solver (:func:`~cablepose.solvers.dk.solve_sample` with ``statics=True``, the
+    compiled kernel by default), started from this batch solution (rows without one: from their
+    batch guess), on the channels the batch solution used (fault flags and dropped channels
+    kept). The batch kernels themselves have no statics rows.
     """
+    if statics:
+        return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
+                               guess_method=guess_method, guess_stride=guess_stride, workers=workers,
+                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -205,8 +216,8 @@ def solve_batch(
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
-        rng, frz = range_mask(robot, Z), frozen_mask(robot, Z, faults)  # computed once, shared with the report
-        Zp = np.where(rng | frz, np.nan, Z)
+        rng = range_mask(robot, Z)  # computed once, shared with the report
+        Zp = np.where(rng, np.nan, Z)
         if initial is None:
             initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
         X0 = np.asarray(initial, dtype=float)
@@ -214,10 +225,10 @@ def solve_batch(
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
                             plausibility=plausibility, loss=ls, faults=None, kernel=kernel)
         proj = _projection_from_diagnostics(robot, Zp, first)  # no second model evaluation
-        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, masks=(rng, frz),
+        report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=first.xyz_rpy, range_bad=rng,
                                        projection=proj)
         Z = report.apply(Z)
-        redo = np.flatnonzero((report.slip & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
+        redo = np.flatnonzero((report.mask & np.isfinite(Zp)).any(axis=1)) if not loss.active else np.arange(N)
         out = first
         if redo.size:
             start = first.xyz_rpy[redo]
@@ -254,6 +265,37 @@ def solve_batch(
     if plausibility is not None:
         out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
     return _seal(out)
+
+
+def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance, **kw):
+    """``solve_batch(..., statics=True)``: the batch solution, then each row re-solved with the
+    statics rows from it (see :func:`solve_batch`)."""
+    from cablepose.solvers.dk import DKResult, solve_sample
+
+    Z = measurement_matrix_mask(robot, measurements, sensors)
+    N = Z.shape[0]
+    if initial is None and N:
+        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"])
+    base = solve_batch(robot, Z, termination, initial, covariance=covariance, **kw)
+    X0 = np.full((N, 6), np.nan) if initial is None else np.asarray(initial, dtype=float)
+    has = np.isfinite(base.xyz_rpy).all(axis=1)
+    used = np.isfinite(np.asarray(base.residuals, dtype=float))
+    results: list[DKResult] = []
+    last = np.asarray(PAPER_INITIAL_GUESS, dtype=float)
+    for i in range(N):
+        z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
+        start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True)
+        if res.status.has_pose:
+            last = res.xyz_rpy
+        results.append(res)
+    out = DKTrajectory.from_results(results)
+    for i in range(N):  # keep the batch's fault flags and messages
+        for tok in (base.flags[i].split(";") if base.flags[i] else []):
+            out.flags[i] = add_flag(out.flags[i], tok)
+        if base.message[i] and not out.message[i] and out.status[i].has_pose:
+            out.message[i] = base.message[i]
+    return _attach(out, None)
 
 
 def _resolve_kernel(kernel: str | None) -> str:
