@@ -230,7 +230,9 @@ def test_fault_detection_flags_a_frozen_length_and_the_gate_drops_a_spike(case):
     name, robot, sim = case
     Z = sim.measurements.copy()
     Z[60:110, 1] = Z[60, 1]  # l2 frozen for 50 rows while the platform moves
-    rep = detect_channel_faults(robot, sim.t, Z, sensors=OBSERVABLE[name][-1])
+    s = OBSERVABLE[name][-1]
+    X = np.asarray(solve_batch(robot, Z, set_b(robot, 3.0), sensors=s).xyz_rpy)
+    rep = detect_channel_faults(robot, sim.t, Z, xyz_rpy=X, sensors=s)
     assert rep.frozen[62:110, 1].mean() > 0.9 and rep.frozen[:60, 1].sum() == 0
     assert rep.mask[:, [c for c in range(robot.n_cables) if c != 1]].mean() < 0.02
     Zs = sim.measurements.copy()
