@@ -57,6 +57,7 @@ from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, skew
 from cablepose.sim.statics import GRAVITY_MPS2, solve_statics
+from cablepose.sim.trajectories import COMMANDED, robot_controlled
 
 __all__ = [
     "CableParameters",
@@ -736,10 +737,17 @@ def linearized_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CablePara
 
 # ----------------------------------------------------------------------------- regimes
 
+def _as_controlled(robot: Robot, commanded) -> np.ndarray:
+    """Commanded x, y, z, yaw (N, 4) as the robot's controlled coordinates (any n); an array
+    with another column count is taken as already in ``robot.controlled_coordinates`` order."""
+    C = np.atleast_2d(np.asarray(commanded, dtype=float))
+    return robot_controlled(robot, C) if C.shape[1] == len(COMMANDED) else C
+
+
 def _equilibrium(robot: Robot, controlled, params: CableParameters):
     where = ", ".join(f"{v:.4g}" for v in np.ravel(np.asarray(controlled, dtype=float)))
     where = f"({where}) (x, y, z in m, yaw in rad)"
-    st = solve_statics(robot, np.atleast_2d(controlled))
+    st = solve_statics(robot, _as_controlled(robot, controlled))
     if not st.converged[0]:
         raise DynamicsError(f"statics did not converge at the start pose {where}")
     X = st.xyz_rpy[0]
@@ -1016,7 +1024,7 @@ def simulate_driven(robot: Robot, trajectory, rate_hz: float, errors=None, seed:
     t_end = tt[-1] if duration_s is None else min(float(duration_s), tt[-1])
     _check_run(t_end - tt[0], rate_hz)
     keep = tt <= t_end + 2.0  # a margin for the spline's end conditions
-    C = trajectory.controlled[keep]
+    C = _as_controlled(robot, trajectory.controlled[keep])
     st = solve_statics(robot, C, path_spacing_m=0.005)
     if not st.converged.all():
         k = int(np.flatnonzero(~st.converged)[0])
