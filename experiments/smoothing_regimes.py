@@ -43,16 +43,17 @@ MODES = ("dk", "batch", "window", "smooth")
 REGIMES = ("quasi_static", "driven", "swing")
 
 
-def quasi_static(robot, duration_s, rate_hz, errors, seed):
+def quasi_static(robot, duration_s, rate_hz, errors, seed, paths="paper"):
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory, workspace_raster
 
-    full = paper_trajectory(rate_hz=rate_hz)
+    full = (paper_trajectory(rate_hz=rate_hz) if paths == "paper" else
+            workspace_raster(robot, rate_hz=rate_hz, speed_mps=0.01, duration_s=duration_s))
     n = int(round(duration_s * rate_hz))
     return simulate(robot, Trajectory(full.t[:n], full.controlled[:n], full.description), errors, seed=seed)
 
 
-def dynamic(robot, regime, duration_s, rate_hz, errors, seed):
+def dynamic(robot, regime, duration_s, rate_hz, errors, seed, paths="paper"):
     """``cablepose.sim.dynamics.simulate_regime`` with the keyword arguments it accepts, or None."""
     try:
         from cablepose.sim import dynamics
@@ -63,6 +64,8 @@ def dynamic(robot, regime, duration_s, rate_hz, errors, seed):
         return None, "cablepose.sim.dynamics.simulate_regime not available"
     params = inspect.signature(fn).parameters
     wanted = {"duration_s": duration_s, "rate_hz": rate_hz, "errors": errors, "seed": seed}
+    if paths != "paper":
+        wanted["paths"] = paths
     kwargs = {k: v for k, v in wanted.items() if k in params}
     return fn(robot, regime, **kwargs), ""
 
@@ -108,6 +111,8 @@ def main():
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--regimes", default=",".join(REGIMES))
     ap.add_argument("--rev", default=None, help="run the package as committed at this git revision")
+    ap.add_argument("--robot", default=None, help="robot TOML file (default the prototype); another robot runs "
+                    "the regimes' paths scaled into its workspace (simulate_regime(..., paths='workspace'))")
     args = ap.parse_args()
     use_revision(args.rev)
 
@@ -116,7 +121,8 @@ def main():
     from cablepose.sim.errors import load_errors
 
     t_start = time.perf_counter()
-    robot = load_robot()
+    robot = load_robot(args.robot)
+    paths = "paper" if args.robot is None else "workspace"
     errors = load_errors(robot, args.errors)
     tmp = tempfile.TemporaryDirectory()
     tdir = Path(tmp.name)
@@ -127,9 +133,9 @@ def main():
     rows, notes = [], []
     for regime in args.regimes.split(","):
         if regime == "quasi_static":
-            sim, why = quasi_static(robot, args.duration, args.rate, errors, args.seed), ""
+            sim, why = quasi_static(robot, args.duration, args.rate, errors, args.seed, paths), ""
         else:
-            sim, why = dynamic(robot, regime, args.duration, args.rate, errors, args.seed)
+            sim, why = dynamic(robot, regime, args.duration, args.rate, errors, args.seed, paths)
         if sim is None:
             notes.append(f"- {regime}: not run ({why})")
             print(f"{regime}: skipped ({why})", flush=True)
@@ -146,6 +152,8 @@ def main():
             for mode in args.modes.split(","):
                 outp = tdir / f"est_{regime}_{sensors}_{mode}.parquet"
                 argv = ["estimate", str(path), "--mode", mode, "--sensors", sensors, "--out", str(outp), "--quiet"]
+                if args.robot is not None:
+                    argv += ["--robot", args.robot]
                 try:
                     rc, stdout, stderr, sec, frame = pool.submit(_cli, argv).result()
                 except BrokenProcessPool:

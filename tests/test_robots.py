@@ -337,3 +337,20 @@ def test_robot_check_refuses_a_bad_file_with_exit_2(tmp_path, capsys):
 
 def test_robot_files_are_found():
     assert all(os.path.exists(f) for f in ROBOT_FILES)
+
+
+@pytest.mark.parametrize("name", ["three_cable_swivel", "ipanema1_8cable"])
+def test_dynamics_of_any_robot_rest_at_equilibrium_and_swing_when_pushed(name):
+    from cablepose.sim.dynamics import simulate_swing
+
+    robot = load_robot(ROBOT_DIR / f"{name}.toml")
+    box = workspace_box(robot)
+    c = box.mean(axis=0)
+    c[:2] = np.asarray(robot.entry_points_m)[:, :2].mean(axis=0)
+    center = (c[0], c[1], c[2], 0.0)
+    still = simulate_swing(robot, 0.5, 100.0, center=center, pushes=(), hand=None)
+    assert np.abs(still.truth - still.truth[0]).max() < 1e-6
+    assert np.abs(equilibrium_residual(robot, still.truth[:1], still.tensions_n[:1])).max() < 1e-3 * robot.mass_kg
+    pushed = simulate_swing(robot, 1.0, 100.0, center=center)
+    assert np.degrees(np.ptp(pushed.truth[:, 3:5], axis=0)).max() > 1.0  # the push makes it swing
+    assert (pushed.tensions_n > 0).all()  # taut throughout

@@ -1064,7 +1064,7 @@ def _locked_at(robot: Robot, center, params: CableParameters):
 
 
 def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float = 100.0, errors=None,
-                    seed: int = 0, streams=None, *, progress: bool = False, **options):
+                    seed: int = 0, streams=None, *, progress: bool = False, paths: str = "paper", **options):
     """One of the benchmark regimes as a :class:`cablepose.sim.simulate.Simulation`
     (``save_simulation`` writes it):
 
@@ -1078,25 +1078,37 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
     ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
     ``pushes``) or, for ``driven``, ``speed_mps``, ``accel_mps2``, ``dwell_s``, ``setpoints``
     to the trajectory.
+
+    ``paths``: ``"paper"`` (default: the prototype's paths above) or ``"workspace"`` (any robot:
+    the same set-points scaled into its workspace, ``workspace_setpoints``, and the swing locked
+    at ``workspace_center``).
     """
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import driven_paper_trajectory, paper_trajectory
+    from cablepose.sim.trajectories import (driven_paper_trajectory, paper_trajectory, workspace_center,
+                                            workspace_raster, workspace_setpoints)
 
     if regime not in REGIMES:
         raise ValueError(f"unknown regime {regime!r}; use one of {REGIMES}")
+    if paths not in ("paper", "workspace"):
+        raise ValueError(f"paths: expected 'paper' or 'workspace', got {paths!r}")
     _check_run(duration_s, rate_hz)
     if regime == "quasi_static":
         if options:
             raise ValueError(f"quasi_static takes no options, got {sorted(options)}")
-        tr = paper_trajectory(rate_hz=rate_hz, duration_s=duration_s)
+        tr = (paper_trajectory(rate_hz=rate_hz, duration_s=duration_s) if paths == "paper" else
+              workspace_raster(robot, rate_hz=rate_hz, speed_mps=0.01, duration_s=duration_s))
         sim = simulate(robot, tr, errors, seed=seed, streams=streams)
         sim.metadata["regime"] = regime
         return sim
     if regime == "swing":
+        if paths == "workspace":
+            options.setdefault("center", (*workspace_center(robot), 0.0))
         sim = simulate_swing(robot, duration_s, rate_hz, errors, seed, streams, progress=progress, **options)
     else:
         traj_keys = {"speed_mps", "accel_mps2", "dwell_s", "setpoints"}
         tkw = {k: options.pop(k) for k in list(options) if k in traj_keys}
+        if paths == "workspace":
+            tkw["points"] = workspace_setpoints(robot)
         tr = driven_paper_trajectory(rate_hz=max(50.0, min(rate_hz, 200.0)), **tkw)
         sim = simulate_driven(robot, tr, rate_hz, errors, seed, streams, duration_s=duration_s, progress=progress,
                               **options)

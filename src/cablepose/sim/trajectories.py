@@ -20,7 +20,7 @@ from cablepose.solvers.plausibility import workspace_box
 
 __all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid",
            "trapezoidal_profile", "driven_paper_trajectory", "read_waypoints", "robot_controlled",
-           "workspace_raster", "COMMANDED"]
+           "workspace_raster", "workspace_setpoints", "workspace_center", "COMMANDED"]
 
 #: The coordinates a trajectory commands, in column order.
 COMMANDED = ("x", "y", "z", "yaw")
@@ -48,18 +48,31 @@ def robot_controlled(robot, commanded) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def workspace_raster(robot, rate_hz: float = 100.0, speed_mps: float = 0.05, fraction: float = 0.3,
-                     z_fraction: float = 0.3, duration_s: float | None = None) -> Trajectory:
-    """The eq. 18 raster (66 set-points) scaled to ``fraction`` of the robot's workspace box in
-    x and y, centred below the exit points' centroid, its three heights spread over the middle
-    ``z_fraction`` of the box in z; yaw 0, at ``speed_mps``. Any robot's quasi-static test path."""
+def workspace_setpoints(robot, fraction: float = 0.3, z_fraction: float = 0.5) -> np.ndarray:
+    """The 66 eq. 18 set-points (66, 3) scaled to ``fraction`` of the robot's workspace box in
+    x and y, centred below the exit points' centroid, the three heights over the middle
+    ``z_fraction`` of the box in z (see :func:`workspace_raster`)."""
     box = workspace_box(robot)
     P = paper_setpoints()
     lo, hi = P.min(axis=0), P.max(axis=0)
     unit = (P - (lo + hi) / 2) / np.where(hi > lo, hi - lo, 1.0)  # in [-0.5, 0.5]
-    c, size = box.mean(axis=0), box[1] - box[0]
+    c, size = workspace_center(robot), box[1] - box[0]
+    return c + unit * size * np.array([fraction, fraction, z_fraction])
+
+
+def workspace_center(robot) -> np.ndarray:
+    """(3,) below the exit points' centroid (x, y), at the middle of the workspace box (z)."""
+    c = workspace_box(robot).mean(axis=0)
     c[:2] = np.asarray(robot.entry_points_m)[:, :2].mean(axis=0)
-    W = c + unit * size * np.array([fraction, fraction, z_fraction])
+    return c
+
+
+def workspace_raster(robot, rate_hz: float = 100.0, speed_mps: float = 0.05, fraction: float = 0.3,
+                     z_fraction: float = 0.5, duration_s: float | None = None) -> Trajectory:
+    """The eq. 18 raster scaled into any robot's workspace (:func:`workspace_setpoints`), yaw 0,
+    at ``speed_mps``: any robot's quasi-static test path. ``fraction`` 0.3 keeps every shipped
+    robot's statics inside its tension limits."""
+    W = workspace_setpoints(robot, fraction, z_fraction)
     t, C = polyline(W, speed_mps, rate_hz, 0.0, duration_s=duration_s)
     return Trajectory(t, C, {"kind": "workspace_raster", "rate_hz": float(rate_hz), "speed_mps": speed_mps,
                              "fraction": fraction, "z_fraction": z_fraction, "robot": robot.name})
@@ -197,12 +210,13 @@ def trapezoidal_profile(waypoints, speed_mps: float, accel_mps2: float, rate_hz:
 
 
 def driven_paper_trajectory(rate_hz: float = 100.0, speed_mps: float = 0.3, accel_mps2: float = 1.0,
-                            dwell_s: float = 1.0, setpoints=None, yaw_rad: float = 0.0) -> Trajectory:
+                            dwell_s: float = 1.0, setpoints=None, yaw_rad: float = 0.0, points=None) -> Trajectory:
     """The eq. 18 set-points driven point to point with a trapezoidal velocity profile and a
     stop of ``dwell_s`` at each (the winches' motion; the platform's residual swings come from
     the dynamics). ``setpoints``: an index array or slice of the 66 set-points (decimated
-    paths for short runs; default all)."""
-    P = paper_setpoints()
+    paths for short runs; default all). ``points``: other set-points (66, 3) in their place, e.g.
+    :func:`workspace_setpoints` for any robot."""
+    P = paper_setpoints() if points is None else np.asarray(points, dtype=float)
     if setpoints is not None:
         P = P[setpoints]
     t, c = trapezoidal_profile(P, speed_mps, accel_mps2, rate_hz, dwell_s, yaw_rad)
