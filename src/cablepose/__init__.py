@@ -7,11 +7,11 @@ cheap: numpy, pandas and gtsam load on first use.
 """
 
 __version__ = "0.1.0"
-__all__ = ["__version__", "estimate", "to_frame", "pose_std"]
+__all__ = ["__version__", "estimate", "to_frame", "pose_std", "pose_key", "twist_key"]
 
 
 def __getattr__(name):
-    if name in ("estimate", "to_frame", "pose_std"):
+    if name in ("estimate", "to_frame", "pose_std", "pose_key", "twist_key"):
         from cablepose import api
 
         return getattr(api, name)

@@ -27,8 +27,10 @@ from cablepose.io.logs import Log
 from cablepose.models.robot import Robot, load_robot
 from cablepose.pipeline import Estimate, Progress, check_calibration_out, check_inputs, read_input_log, run
 from cablepose.results import one_row_result, result_mode
+from cablepose.smoothing.user_factors import pose_key, twist_key
 
-__all__ = ["estimate", "estimate_result", "estimate_options", "to_frame", "pose_std", "API_OPTIONS"]
+__all__ = ["estimate", "estimate_result", "estimate_options", "to_frame", "pose_std", "API_OPTIONS", "pose_key",
+           "twist_key"]
 
 #: the options of :func:`estimate` (the command's, without the output files)
 API_OPTIONS = tuple(k for k in OPTION_SECTION if k not in OUTPUT_OPTIONS)
@@ -53,20 +55,24 @@ def _inputs(log, robot, config: Config) -> tuple[Log, Robot]:
     return log, rob
 
 
-def estimate_result(log, robot=None, mode: str = "dk", *, progress: Progress | None = None, **options) -> Estimate:
+def estimate_result(log, robot=None, mode: str = "dk", *, progress: Progress | None = None, extra_factors=None,
+                    **options) -> Estimate:
     """As :func:`estimate`, the whole :class:`~cablepose.pipeline.Estimate` (table, note,
-    seconds, calibration, warnings). ``progress(message)`` gets one line per stage."""
+    seconds, calibration, warnings, the engine that ran). ``progress(message)`` gets one line per
+    stage."""
     config = estimate_options(mode=mode, **options)
     lg, rob = _inputs(log, robot, config)
-    return run(lg, rob, config, progress=progress)
+    return run(lg, rob, config, progress=progress, extra_factors=extra_factors)
 
 
-def estimate(log, robot=None, mode: str = "dk", **options) -> pd.DataFrame:
+def estimate(log, robot=None, mode: str = "dk", *, extra_factors=None, **options) -> pd.DataFrame:
     """Estimate every sample of ``log`` (a path, or a :class:`cablepose.io.Log`); returns the
     estimate table as a pandas DataFrame, the same as ``cablepose estimate LOG --out ...``
     writes. ``robot``: a :class:`cablepose.models.robot.Robot`, a robot TOML path, or None (the
-    shipped prototype)."""
-    return estimate_result(log, robot, mode, **options).frame
+    shipped prototype). ``engine="compiled"`` (default) or ``"gtsam"``: what solves the mode's
+    graph. ``extra_factors`` (modes smooth, window): the user's own ``gtsam`` factors on the keys
+    ``cablepose.pose_key(k)`` / ``cablepose.twist_key(k)`` of row k (docs/graph.md)."""
+    return estimate_result(log, robot, mode, extra_factors=extra_factors, **options).frame
 
 
 def to_frame(result, robot, t=None, mode: str | None = None) -> pd.DataFrame:

@@ -13,6 +13,7 @@ Sections (a TOML file may group its keys under these table names)::
     [window]       lag
     [batch]        guess, guess_stride
     [calibration]  calibration, self_calibrate, calib_groups, calib_out
+    [solver]       engine                  (compiled | gtsam: what solves the mode's graph, docs/graph.md)
     [output]       out, out_dir, out_format, jobs, plot, quiet
 
 A key is the command-line option's name with ``_`` or ``-`` (``k-sigma = 3``), at the top level
@@ -34,12 +35,16 @@ from cablepose.files import did_you_mean, read_toml
 
 __all__ = [
     "Config", "InputConfig", "TerminationConfig", "TrustConfig", "PriorConfig", "WindowConfig", "BatchConfig",
-    "CalibrationConfig", "OutputConfig", "UnknownOptionError", "MODES", "SECTIONS", "OPTION_SECTION",
+    "CalibrationConfig", "SolverConfig", "OutputConfig", "ENGINES", "UnknownOptionError", "MODES", "SECTIONS", "OPTION_SECTION",
     "read_config_file", "finite_float", "positive_float", "nonnegative_float", "positive_int", "nonnegative_int",
     "condition_limit", "calibration_file", "calibration_groups", "CALIBRATION_GROUPS", "CALIBRATION_GROUP_ALIASES", "DEFAULT_CALIBRATION_GROUPS",
 ]
 
 MODES = ("dk", "batch", "window", "smooth")
+#: ``[solver] engine``: the compiled (numba) solvers of every mode, or GTSAM's own solvers of the
+#: same graph (dk, batch: per-sample GTSAM Gauss-Newton; smooth: GTSAM's elimination; window:
+#: iSAM2's fixed-lag smoother)
+ENGINES = ("compiled", "gtsam")
 
 #: cablepose.calibration.params.GROUPS and its aliases, spelled out so that validating a
 #: configuration imports no numpy or gtsam (a test holds them equal)
@@ -304,6 +309,13 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class SolverConfig:
+    """What solves the mode's factor graph (:data:`ENGINES`; docs/graph.md)."""
+
+    engine: str = field(default="compiled", metadata=_rule(_choice(*ENGINES)))
+
+
+@dataclass(frozen=True)
 class OutputConfig:
     """Where and how the estimate is written (the command line's; the API writes nothing)."""
 
@@ -317,7 +329,8 @@ class OutputConfig:
 
 SECTIONS: dict[str, type] = {
     "input": InputConfig, "termination": TerminationConfig, "trust": TrustConfig, "prior": PriorConfig,
-    "window": WindowConfig, "batch": BatchConfig, "calibration": CalibrationConfig, "output": OutputConfig,
+    "window": WindowConfig, "batch": BatchConfig, "calibration": CalibrationConfig, "solver": SolverConfig,
+    "output": OutputConfig,
 }
 
 #: option name (the command line's ``dest``) -> its section ("" for ``mode``)
@@ -351,6 +364,7 @@ class Config:
     window: WindowConfig = field(default_factory=WindowConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     #: the ``--config`` file the values came from (recorded in the provenance), or None
     source: str | None = None

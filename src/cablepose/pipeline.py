@@ -6,9 +6,11 @@ This is the only place that decides a row's final status and flags. The command 
 
 1. the calibration step (:func:`calibration_step`): a calibration file applied, or a
    self-calibration from the log, before any mode;
-2. the mode: ``dk`` (per-sample DK on GTSAM, paper eq. 12 iterated under ITCs 1-5),
-   ``batch`` (the same estimator vectorized), ``window`` (sliding-window smoother),
-   ``smooth`` (whole-trajectory smoother);
+2. the mode: ``dk`` (per-sample DK, paper eq. 12 iterated under ITCs 1-5, warm-started),
+   ``batch`` (the same estimator on every row at once), ``window`` (sliding-window smoother),
+   ``smooth`` (whole-trajectory smoother), each on the engine of ``[solver] engine``
+   (``compiled``: numba kernels; ``gtsam``: GTSAM's own solvers of the same graph; the engine
+   that actually ran is ``Estimate.engine``, recorded in the provenance; docs/graph.md);
 3. dk and batch: honest std (:func:`cablepose.solvers.honest.honest_std`: the log's a-posteriori
    variance factors, never below the robot file's sigmas) and the ``no_redundancy`` flag;
 4. range flags (``range:<channel>``) of cells outside the sensor's range;
@@ -82,6 +84,9 @@ class Estimate:
     notes: tuple[str, ...] = field(default_factory=tuple)
     #: a channel rejected on most rows (:mod:`cablepose.solvers.findings`): one message each
     findings: tuple[str, ...] = ()
+    #: what solved the mode's graph (``compiled ...`` or ``gtsam ...``, with the reason when the
+    #: requested engine could not run it)
+    engine: str = ""
 
     @property
     def rows(self) -> int:
@@ -299,44 +304,90 @@ def self_calibration(robot: Robot, log: Log, config: Config):
 
 
 # ----------------------------------------------------------------------------- modes
-def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFrame, str]:
+def _numba() -> bool:
+    from cablepose.solvers.kernels import available
+
+    return available()
+
+
+def dk_engine(config: Config) -> tuple[str | None, str]:
+    """(``engine`` of the per-sample solver, what runs): ``compiled`` is the whole-sample compiled
+    Gauss-Newton (numba), except with a robust loss, which only GTSAM's per-channel factors have."""
+    want = config.solver.engine
+    if want == "gtsam":
+        return "gtsam", "gtsam (each sample's Gauss-Newton steps solved by GTSAM)"
+    if not _numba():
+        return "gtsam", "gtsam (numba is not importable: no compiled kernel)"
+    if config.trust.loss != "none":
+        return None, f"gtsam (robust loss {config.trust.loss}: GTSAM's per-channel robust factors; no compiled path)"
+    return "numba", "compiled (numba per-sample Gauss-Newton)"
+
+
+def batch_engine(config: Config) -> tuple[str | None, str]:
+    """(``kernel`` of :func:`~cablepose.solvers.batch.solve_batch`, what runs)."""
+    if config.solver.engine == "gtsam":
+        return "gtsam", "gtsam (every row's Gauss-Newton steps solved by GTSAM, from the batch guesses)"
+    if config.trust.loss != "none":
+        return "numpy", f"numpy (vectorized IRLS for the robust loss {config.trust.loss}; no compiled path)"
+    if not _numba():
+        return "numpy", "numpy (numba is not importable: vectorized numpy)"
+    return "numba", "compiled (numba batch Gauss-Newton)"
+
+
+def _ran(engine: str, compiled: str, compiled_text: str, gtsam_text: str) -> str:
+    """What a smoother result says ran (``<engine>[ + user factors ...]``), in words."""
+    head, _, rest = (engine or "").partition(" ")
+    return (compiled_text if head == compiled else gtsam_text) + (f" {rest}" if rest else "")
+
+
+def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None) -> tuple[pd.DataFrame, str, str]:
     mode = config.mode
     term = termination(config, robot)
     sensors = config.input.sensors
+    if extra_factors is not None and mode not in ("smooth", "window"):
+        raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {mode} mode solves "
+                          "each sample on its own); see docs/graph.md")
     if mode in ("dk", "batch"):
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
 
+            engine, ran = dk_engine(config)
             traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
-                                    progress=bar, t=log.t, **_dk_options(config))
+                                    progress=bar, t=log.t, engine=engine, **_dk_options(config))
         else:
             from cablepose.solvers.batch import solve_batch
 
+            kernel, ran = batch_engine(config)
             traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
-                               guess_stride=config.batch.guess_stride, t=log.t, **_dk_options(config))
+                               guess_stride=config.batch.guess_stride, t=log.t, kernel=kernel, **_dk_options(config))
         traj, note = _honest(robot, traj, term, config)
-        return result_frame(robot, log.t, traj, mode), note
+        return result_frame(robot, log.t, traj, mode), note, ran
     if mode == "smooth":
         from cablepose.smoothing.smoother import smooth_trajectory
 
+        impl = "gtsam" if config.solver.engine == "gtsam" else "vectorized"
         res = smooth_trajectory(robot, log.t, log.measurements, prior=motion_prior(config), sensors=sensors,
                                 init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
                                 loss=config.trust.loss, max_std=_smoother_max_std(config),
-                                motion_loss=config.prior.motion_loss)
+                                motion_loss=config.prior.motion_loss, implementation=impl,
+                                extra_factors=extra_factors)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
             src = "from the data (95% upper confidence bound of the likelihood)" if res.psd is not None else "given"
             note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
-        return result_frame(robot, log.t, res, mode), note
+        ran = _ran(res.engine, "compiled", "compiled (numba chain solver)", "gtsam (GTSAM's elimination of the same graph)")
+        return result_frame(robot, log.t, res, mode), note, ran
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
         res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
                          sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
                          covariance=not config.trust.no_marginals, loss=config.trust.loss,
-                         max_std=_smoother_max_std(config))
-        return result_frame(robot, log.t, res, mode), res.stop_reason
+                         max_std=_smoother_max_std(config),
+                         engine="isam2" if config.solver.engine == "gtsam" else None, extra_factors=extra_factors)
+        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)", "gtsam (iSAM2 fixed-lag smoother)")
+        return result_frame(robot, log.t, res, mode), res.stop_reason, ran
     raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it
 
 
@@ -414,10 +465,12 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
 
 
 # ----------------------------------------------------------------------------- the pipeline
-def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None) -> Estimate:
+def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
+        extra_factors=None) -> Estimate:
     """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
     and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
-    unless ``config.output.quiet``. The log is not modified."""
+    unless ``config.output.quiet``. The log is not modified. ``extra_factors``: the user's own
+    GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     require_sensors(log, robot, config.input.sensors)
@@ -425,7 +478,8 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
         t0 = time.perf_counter()
-        frame, note = _solve(robot, log, config, bar=not config.output.quiet)
+        frame, note, engine = _solve(robot, log, config, bar=not config.output.quiet, extra_factors=extra_factors)
+        say(f"engine: {engine}")
         seconds = time.perf_counter() - t0
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
@@ -433,7 +487,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     _, warnings = run_summary(frame, str(log.source))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
-                    warnings=tuple(warnings), findings=findings)
+                    warnings=tuple(warnings), findings=findings, engine=engine)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -450,6 +504,7 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
         meta["findings"] = list(est.findings)
+        meta["engine"] = est.engine
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate

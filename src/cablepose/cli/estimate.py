@@ -84,6 +84,8 @@ def _one(pair, config: Config, argv) -> int:
             print(f"calibration: {info['stop_reason']}; {info.get('iterations')} iterations")
     if est.note:
         print(est.note)
+    if est.engine:
+        print(f"engine: {est.engine}")
     print_summary(est.frame, est.seconds, log.ground_truth)
     print(f"wrote {out_path}")
     if config.output.plot:
@@ -260,9 +262,16 @@ def add_parser(sub) -> None:
     e.add_argument("--sensors", default="sli",
                    help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
     e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
-                   help="dk: per-sample DK on GTSAM, warm-started (default); batch: the same estimator vectorized "
-                        "in numpy; window: sliding-window smoother (compiled chain engine; iSAM2 is the reference); "
-                        "smooth: whole-trajectory smoother")
+                   help="dk: per-sample DK, warm-started (default); batch: the same estimator on every row at once "
+                        "(guesses from decimated DK); window: sliding-window (fixed-lag) smoother; smooth: "
+                        "whole-trajectory smoother. What solves each is --engine")
+    e.add_argument("--engine", default="compiled", choices=["compiled", "gtsam"],
+                   help="what solves the mode's factor graph: compiled (default: numba kernels; dk/batch Gauss-Newton "
+                        "per sample, the smoothers' block-tridiagonal chain solver; with --loss huber/cauchy dk runs "
+                        "GTSAM's robust factors and batch vectorized numpy) or gtsam (GTSAM's own solvers of the same "
+                        "graph: dk/batch each Gauss-Newton step a GTSAM JacobianFactor solve, smooth GTSAM's "
+                        "elimination, window iSAM2's fixed-lag smoother; slower). The engine that ran is printed "
+                        "and recorded in the provenance ('engine'); docs/graph.md")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),

@@ -124,7 +124,8 @@ class ChainProblem:
     WNOA factor (:func:`cablepose.smoothing.chain_kernels.wnoa_assemble_robust`), 0: Gaussian."""
 
     def __init__(self, robot: Robot, t: np.ndarray, Zg: np.ndarray, prior: MotionPrior, q_int, loss: RobustLoss,
-                 pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT, motion_dof: float = 0.0):
+                 pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT, motion_dof: float = 0.0,
+                 extra=None):
         if not available():
             raise ValueError("the chain solver needs numba (pip install 'numba>=0.59'); use implementation='gtsam'")
         self.robot, self.loss, self.min_pivot = robot, robust_loss(loss), float(min_pivot)
@@ -154,6 +155,11 @@ class ChainProblem:
         self.prior_p = np.ascontiguousarray(M[:, :3, 3])
         self.prior_info = np.full(rows.size, 1.0 / float(sigma) ** 2)
         self.twist_info = 1.0 / float(twist_prior_sigma) ** 2
+        #: the user's factors (:class:`cablepose.smoothing.user_factors.UserFactors`, each on one
+        #: state or two consecutive ones), linearized by GTSAM at every iteration
+        self.extra = extra if extra is not None and len(extra) else None
+        if self.extra is not None and not self.extra.chain:
+            raise ValueError("ChainProblem: a user factor couples states that are not consecutive")
         self.set_measurements(Zg)
 
     # --- the interface the smoother drives ---------------------------------------------------
@@ -240,10 +246,15 @@ class ChainProblem:
         g = np.zeros((N, s))
         cost = self._prior_terms(values, D, U, g, True)
         meas_cost = self._measurements(values, D, g)[3]
+        if self.extra is not None:
+            cost += self.extra.add_to_chain(self.extra.values_from_chain(values), D, U, g)
         return ChainSystem(D, U, g, cost + float(meas_cost.sum()))
 
     def cost(self, values: ChainValues) -> float:
-        return self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
+        c = self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
+        if self.extra is not None:
+            c += self.extra.error(self.extra.values_from_chain(values))
+        return c
 
     def factorize(self, system: ChainSystem, overwrite: bool = True) -> ChainFactor:
         """Block Cholesky of the system (in place with ``overwrite``). Raises ``RuntimeError``

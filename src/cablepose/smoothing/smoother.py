@@ -45,6 +45,7 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
+from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
@@ -99,6 +100,7 @@ class SmoothResult(TableMethods):
     prior: MotionPrior | None = None  # the prior used (WNOA: with the whole-log q)
     psd: object | None = None  # the PsdEstimate when q was chosen from the data
     timings: dict = field(default_factory=dict)  # seconds: initial (DK, q), solve, marginals, total
+    engine: str = ""  # what solved it: "compiled" (chain solver) or "gtsam", and the user factors
 
     @property
     def ok(self) -> np.ndarray:
@@ -200,15 +202,30 @@ def _failed_result(robot, t, Zs, message, reason, history, prior, psd_est, timin
 
 
 class _Problem:
-    """The smoother's graph: the motion prior (C++ factors, built once), the measurement matrix
-    (replaced when the gate drops channels), the loss and the key layout."""
+    """The smoother's graph on GTSAM: the motion prior (GTSAM's C++ factors, built once), the
+    measurement matrix (replaced when the gate drops channels), the user's factors, the loss and
+    the key layout.
 
-    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=()):
+    The WNOA factors are GTSAM's ``WnoaMotionFactorPose3`` with its exact covariance: GTSAM builds
+    that factor's noise model with a "smart" ``Gaussian::Covariance`` that turns diagonal when
+    the pose-twist terms q dt^2 / 2 fall below 1e-9 (quasi-static logs; tests/test_chain.py), so
+    each factor is built with a reference q_ref (where the check keeps the full matrix),
+    linearized by GTSAM and given the diagonal row scale sqrt(q / q_ref): Q(dt) is
+    [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) diag(q), and its Cholesky factor is that of the q_ref
+    factor times that scale (a Kronecker product). The linear system is then the compiled chain's,
+    term for term."""
+
+    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None):
         self.robot, self.loss, self.use_reference = robot, loss, reference
         self.wnoa = prior.model == "wnoa"
         N = t.size
         self.N = N
-        self.motion = motion_factors(t, prior, q=q_int) if N > 1 else gtsam.NonlinearFactorGraph()
+        self.motion = gtsam.NonlinearFactorGraph()  # priors (and the random walk): linearized in bulk
+        self.wnoa_factors = []  # (factor with q_ref, row sigmas (12,)) per interval
+        if N > 1 and self.wnoa:
+            self._build_wnoa(np.asarray(t, dtype=float), prior, q_int)
+        elif N > 1:
+            self.motion.push_back(motion_factors(t, prior))
         # weak priors fix the gauge where nothing measures enough
         self.motion.add(gtsam.PriorFactorPose3(pose_key(0), pose_from_xyz_rpy(X0[0]),
                                                gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)))
@@ -220,12 +237,31 @@ class _Problem:
         for i in weak_rows:
             if i:
                 self.motion.add(gtsam.PriorFactorPose3(pose_key(int(i)), pose_from_xyz_rpy(X0[i]), weak))
+        self.extra = extra if extra is not None and len(extra) else None
         k = np.arange(N)
         self.state_keys = np.stack([pose_key(k), twist_key(k)], axis=1) if self.wnoa else pose_key(k)[:, None]
-        self.ordering = gtsam.Ordering()
-        for key in self.state_keys.ravel():
-            self.ordering.push_back(int(key))
+        # chain order (sequential elimination, the chain's Bayes net); a user factor between states
+        # further apart: GTSAM's COLAMD and multifrontal elimination (no ordering)
+        self.ordering = None
+        if self.extra is None or self.extra.chain:
+            self.ordering = gtsam.Ordering()
+            for key in self.state_keys.ravel():
+                self.ordering.push_back(int(key))
         self.set_measurements(Zg)
+
+    def _build_wnoa(self, t, prior, q_int) -> None:
+        dt = np.maximum(np.diff(t), prior.min_dt_s)
+        tt = t[0] + np.concatenate([[0.0], np.cumsum(dt)])
+        Q = np.broadcast_to(np.asarray(prior.q if q_int is None else q_int, dtype=float), (dt.size, 6))
+        if not np.all(np.isfinite(Q) & (Q > 0)):
+            raise ValueError("q: expected finite values > 0")
+        states = [gtsam.StateData(pose_key(k), twist_key(k), float(tt[k])) for k in range(t.size)]
+        for k in range(dt.size):
+            # q_ref dt^2 / 2 >= 5e-9: GTSAM keeps the full covariance of the q_ref factor
+            q_ref = max(1.0, 1e-8 / dt[k] ** 2)
+            f = gtsam.WnoaMotionFactorPose3(states[k], states[k + 1], np.full(6, q_ref))
+            qk = np.ascontiguousarray(Q[k], dtype=float)
+            self.wnoa_factors.append((f, np.sqrt(np.concatenate([qk, qk]) / q_ref)))
 
     def set_measurements(self, Zg) -> None:
         self.Zg = Zg
@@ -234,7 +270,6 @@ class _Problem:
         self.reference = None
         if self.use_reference:
             self.reference = reference_graph(self.robot, Zg[self.rows], pose_key(self.rows), self.loss)
-            self.reference.push_back(self.motion)
 
     def poses(self, values) -> np.ndarray:
         return pose_matrices(values)  # keys 2k sort in sample order; twists are not Pose3
@@ -252,25 +287,48 @@ class _Problem:
         self._last = (values, lin, self.Zg)  # the next linearization is usually at these values
         return lin
 
+    def motion_d2(self, values) -> np.ndarray:
+        """e^T Q^-1 e of each WNOA factor at ``values`` (N-1,)."""
+        return np.array([float(np.sum((f.whitenedError(values) / sig) ** 2)) for f, sig in self.wnoa_factors])
+
     def linearize(self, values) -> gtsam.GaussianFactorGraph:
-        if self.reference is not None:
-            return self.reference.linearize(values)
         gfg = self.motion.linearize(values)
-        add_measurement_factors(gfg, self.linearize_meas(values), pose_key(self.rows))
+        for f, sig in self.wnoa_factors:
+            lf = f.linearize(values)
+            lf.setModel(False, sig)
+            gfg.add(lf)
+        if self.extra is not None:
+            gfg.push_back(self.extra.graph.linearize(values))
+        if self.reference is not None:
+            gfg.push_back(self.reference.linearize(values))
+        else:
+            add_measurement_factors(gfg, self.linearize_meas(values), pose_key(self.rows))
         return gfg
 
     def cost(self, values) -> float:
+        c = float(self.motion.error(values)) + 0.5 * float(self.motion_d2(values).sum())
+        if self.extra is not None:
+            c += self.extra.error(values)
         if self.reference is not None:
             try:
-                return float(self.reference.error(values))
+                return c + float(self.reference.error(values))
             except (ValueError, RuntimeError):  # InvalidGeometryError is a ValueError
                 return float("inf")
         # with Jacobians: an accepted step is linearized next at the same values (cached)
-        return float(self.motion.error(values)) + self.linearize_meas(values, jacobians=True).total_cost
+        return c + self.linearize_meas(values, jacobians=True).total_cost
 
     def marginals(self, values, bayes_net=None) -> np.ndarray:
         """(N, s, s) marginal covariances of every state (s = 12 with twists), from ``bayes_net``
         (the last Gauss-Newton linearization) or from a new linearization at ``values``."""
+        if self.ordering is None:  # not a chain: GTSAM's own marginals (short logs: stack, GTSAM_NOTES)
+            mg = gtsam.Marginals(self.linearize(values), values)
+            keys = self.state_keys
+            s = 6 * keys.shape[1]
+            out = np.empty((self.N, s, s))
+            for k in range(self.N):
+                kv = gtsam.KeyVector([int(x) for x in keys[k]])
+                out[k] = mg.jointMarginalCovariance(kv).fullMatrix()
+            return out
         bn = self.linearize(values).eliminateSequential(self.ordering) if bayes_net is None else bayes_net
         return bayes_net_chain_covariances(bn, self.state_keys)
 
@@ -279,17 +337,26 @@ def _join(a: str, b: str) -> str:
     return f"{a}; {b}" if a else b
 
 
-def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0):
+def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0,
+                  extra=None):
     """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
     if not use_chain:
-        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows)
+        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows, extra)
     rows = np.unique(np.concatenate([[0], np.asarray(weak_rows, dtype=np.int64)]))
     Mp = np.zeros((rows.size, 4, 4))
     Mp[:, :3, :3] = rotation_from_rpy(X0[rows, 3:])
     Mp[:, :3, 3] = X0[rows, :3]
     Mp[:, 3, 3] = 1.0
     return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA,
-                        motion_dof=motion_dof)
+                        motion_dof=motion_dof, extra=extra)
+
+
+def _motion_d2(prob, values) -> np.ndarray:
+    """Each WNOA factor's whitened squared error at ``values`` (either engine)."""
+    if isinstance(prob, ChainProblem):
+        prob._prior_terms(values, None, None, None, False)
+        return prob.motion_d2
+    return prob.motion_d2(values)
 
 
 def smooth_trajectory(
@@ -317,6 +384,7 @@ def smooth_trajectory(
     motion_dof: float = DEFAULT_MOTION_DOF,
     systematic: bool = True,
     motion_gate: bool = True,
+    extra_factors=None,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -351,6 +419,11 @@ def smooth_trajectory(
     linearization point is the final estimate or one converged step before it), or, with
     ``marginals_relinearize``, from a new linearization at the final estimate (exact, one more
     linearization and elimination).
+    ``extra_factors``: the user's own GTSAM factors on the pose and twist keys
+    (:mod:`cablepose.smoothing.user_factors`; docs/graph.md): linearized by GTSAM at every
+    iteration and added to the compiled chain system when each touches one state or two
+    consecutive ones; otherwise the whole solve runs on GTSAM (``implementation="gtsam"``, its own
+    elimination) and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran.
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -359,8 +432,10 @@ def smooth_trajectory(
     if implementation not in IMPLEMENTATIONS:
         raise ValueError(f"implementation: expected one of {IMPLEMENTATIONS}, got {implementation!r}")
     use_chain = implementation == "vectorized" and chain_available()
+    engine_note = ""
     if implementation == "vectorized" and not use_chain:
         implementation = "gtsam"
+        engine_note = "engine: GTSAM (numba is not importable: no compiled chain solver)"
     if motion_loss not in MOTION_LOSSES:
         raise ValueError(f"motion_loss: expected one of {MOTION_LOSSES}, got {motion_loss!r}")
     if motion_loss == "student" and not (np.isfinite(motion_dof) and motion_dof > 0):
@@ -378,6 +453,15 @@ def smooth_trajectory(
     N, m = Z.shape
     if N == 0:
         raise ValueError("measurements: the log has no rows")
+    extra = UserFactors(extra_factors, N, prior.model == "wnoa") if extra_factors is not None else None
+    if extra is not None and not len(extra):
+        extra = None
+    if extra is not None and use_chain and not extra.chain:
+        use_chain, implementation = False, "gtsam"
+        engine_note = _join(engine_note, "engine: GTSAM elimination (a user factor couples samples that are not "
+                                         "consecutive: the compiled chain solver cannot take it)")
+        if motion_dof > 0:
+            motion_note, motion_dof = "motion loss: Gaussian (the gtsam path has no robust WNOA factor)", 0.0
     if t.shape != (N,):
         raise ValueError(f"t: expected {N} sample times, got shape {t.shape}")
     if not np.all(np.isfinite(t)):
@@ -476,7 +560,7 @@ def smooth_trajectory(
             psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
-    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof)
+    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra)
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
@@ -495,20 +579,19 @@ def smooth_trajectory(
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
         if gate is None or rnd == max_gate_rounds:
             break
-        if motion_gate_d2 is not None and use_chain and prob.wnoa and N > 1:
+        if motion_gate_d2 is not None and prob.wnoa and N > 1:
             # the motion prior's own gate: a WNOA factor whose whitened error is beyond the
             # chi-square(12) gate is an abrupt change of motion (a jump, a push) the prior cannot
             # follow; its q is scaled until it fits (d2 -> 12) and the log re-solved before any
             # channel is judged, so the rows around it keep their readings
-            prob._prior_terms(values, None, None, None, False)
-            d2 = prob.motion_d2
+            d2 = _motion_d2(prob, values)
             bad = d2 > motion_gate_d2
             if bad.any() and bad.mean() <= max_gate_fraction:
                 motion_scale[bad] *= d2[bad] / 12.0
                 broken |= bad
                 rep.bayes_net = None
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
-                                     implementation, weak_rows, motion_dof)
+                                     implementation, weak_rows, motion_dof, extra)
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
@@ -594,7 +677,7 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    for note in (psd_note, fault_note, motion_note):
+    for note in (psd_note, fault_note, motion_note, engine_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
     r_used = np.where(np.isfinite(prob.Zg), r, np.nan)  # the gated readings are a subset of Zs's
@@ -612,5 +695,6 @@ def smooth_trajectory(
     status, flags, message, X = requalify_rows(status, cov, flags, message, converged, max_std, robot, X, r_used,
                                                reach)
     timings["total"] = time.perf_counter() - tic
+    engine = ("compiled" if use_chain else "gtsam") + (f" + {extra.describe()} (GTSAM-linearized)" if extra else "")
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
-                        twist, tcov, flags, dropped, used_prior, psd_est, timings)
+                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine)

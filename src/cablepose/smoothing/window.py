@@ -147,6 +147,7 @@ class SlidingWindow:
         engine: str | None = None,
         max_iterations: int = 2,
         motion_gate: bool = True,
+        user_factors=None,
     ):
         if engine is None:
             engine = "chain" if chain_available() else "isam2"
@@ -155,6 +156,13 @@ class SlidingWindow:
         if engine == "chain" and not chain_available():
             raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
         self.engine = engine
+        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys):
+        # chain engine: single-pose factors, linearized by GTSAM with their state; iSAM2: added
+        # with the newest sample they touch (skipped when one of their samples already left)
+        self.user_factors = user_factors if user_factors is not None and len(user_factors) else None
+        if self.user_factors is not None and engine == "chain" and not self.user_factors.unary_pose_only:
+            raise ValueError("the chain window takes user factors on one pose key each; use engine='isam2'")
+        self.user_skipped = 0
         self.max_iterations = int(max_iterations)
         # chain engine, WNOA: the motion prior's own chi-square gate (p = 1e-6, 12 dof) on each new
         # interval (an abrupt change of motion: a jump, a knock); the keys after loosened intervals
@@ -215,6 +223,8 @@ class SlidingWindow:
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
                                            else None)
+            if self.user_factors is not None:
+                self._smoother.user_factors = self.user_factors.unary_pose_by_state
         else:
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
@@ -477,6 +487,8 @@ class SlidingWindow:
                 values.insert(twist_key(k), twist)
                 stamps[twist_key(k)] = t
         made = self._measurement_factors(ks, guesses, Z)
+        if self.user_factors is not None:
+            self._add_user_factors(graph, ks)
         slot = {}
         for k, (factor, status, _note, _chi2) in zip(ks, made):
             if factor is not None:
@@ -519,6 +531,18 @@ class SlidingWindow:
             message = "; ".join(m for m in (msgs[j], note) if m)
             out.append(WindowUpdate(ts[j], k, xyz_rpy_from_pose(poses[j]), status, message))
         return out
+
+    def _add_user_factors(self, graph, ks) -> None:
+        """iSAM2 engine: the user factors whose newest sample is in ``ks``, when all their samples
+        are still in the smoother (or new)."""
+        new = set(ks)
+        have = {int(k) // 2 for k in self._smoother.timestamps().keys()} | new
+        for i, e in enumerate(self.user_factors.entries):
+            if self.user_factors.last_state(i) in new:
+                if all(st in have for st in e.states):
+                    graph.add(e.factor)
+                else:
+                    self.user_skipped += 1
 
     def _add_block_chain(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
         """:meth:`_add_block` on the chain engine: the same factors (statuses judged at the WNOA
@@ -759,6 +783,7 @@ def run_window(
     max_std=DEFAULT_MAX_STD,
     screen: bool = True,
     systematic: bool = True,
+    extra_factors=None,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
@@ -772,16 +797,36 @@ def run_window(
     std of every row its readings determine, as the smoother does
     (:func:`cablepose.smoothing.systematic.add_systematic`).
     ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
-    ``psd_update_s``, ...)."""
+    ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
+    pose / twist keys of the rows (:mod:`cablepose.smoothing.user_factors`, docs/graph.md; the
+    rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
+    factors on one pose key each (linearized by GTSAM with their state); any other factor makes
+    the window run on iSAM2, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
         raise ValueError(f"measurements: expected (N, {robot.n_channels}) with t (N,), got {Z.shape} and {t.shape}")
     N = Z.shape[0]
+    user, engine_note = None, ""
+    if extra_factors is not None:
+        from cablepose.errors import OptionError
+        from cablepose.smoothing.user_factors import UserFactors
+
+        user = UserFactors(extra_factors, N, prior.model == "wnoa")
+        if not len(user):
+            user = None
+        elif N > 1 and not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise OptionError("extra_factors: the window places user factors by row, which needs finite, strictly "
+                              "increasing sample times")
+        elif not user.unary_pose_only and window_options.get("engine") in (None, "chain"):
+            window_options["engine"] = "isam2"
+            engine_note = ("engine: iSAM2 (a user factor touches a twist or more than one sample: the compiled window "
+                           "takes factors on one pose key each)")
     screened = None
     if screen and N:
         Z, screened = screen_channels(robot, t, Z, sensors)
-    win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
+    win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, user_factors=user,
+                        **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)
     cov = np.full((N, 6, 6), np.nan)
@@ -879,7 +924,12 @@ def run_window(
     status, flags, message, X = requalify_rows(status, cov, flags, message, True,
                                                max_std if covariance else (np.inf, np.inf), robot, X, r,
                                                within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    if user is not None and win.user_skipped:
+        engine_note = "; ".join(x for x in (engine_note, f"{win.user_skipped} user factor(s) skipped: a sample they "
+                                                        "touch had left the window") if x)
+    engine = win.engine + (f" + {user.describe()} (GTSAM-linearized)" if user is not None else "")
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
                         f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}"
-                        + (f"; {sys_note}" if sys_note else ""),
-                        twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)
+                        + (f"; {sys_note}" if sys_note else "") + (f"; {engine_note}" if engine_note else ""),
+                        twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history,
+                        engine=engine)

@@ -308,6 +308,9 @@ class ChainFixedLag:
         # 12 / d2 and the window re-solved, so the new state follows its readings
         self.motion_gate_d2 = None if motion_gate_d2 is None else float(motion_gate_d2)
         self.last_breaks: list = []  # keys of the states after the intervals loosened by the last update
+        #: the user's factors on single pose keys ({sample key: [gtsam factors]}), linearized by
+        #: GTSAM with the state's measurements (docs/graph.md)
+        self.user_factors: dict = {}
 
     def _alloc(self, C):
         s, m = self.s, self.m
@@ -390,6 +393,8 @@ class ChainFixedLag:
     def _linearize_measurements(self, rows: np.ndarray) -> None:
         self.Dm[rows] = 0.0
         self.gm[rows] = 0.0
+        if self.user_factors:
+            self._linearize_user(rows)
         Zr = self.Z[rows]
         rows = rows[np.isfinite(Zr).any(axis=1)]
         K = rows.size
@@ -404,6 +409,27 @@ class ChainFixedLag:
         ck.measurement_assemble(self.Rl, self.pl, rows, np.ascontiguousarray(self.Z[rows]), self._sig[:K], self.is_angle,
                                 self.loss_code, self.loss_threshold, *self.geometry, self.Dm, self.gm, True, u, w,
                                 valid, cost)
+
+    def _linearize_user(self, rows: np.ndarray) -> None:
+        """The user's pose factors of ``rows`` linearized by GTSAM at the linearization points:
+        A^T A and A^T b into the state's measurement block (GTSAM's whitened blocks)."""
+        import gtsam
+
+        for i in rows:
+            key = self.key0 + int(i) - self.a
+            fs = self.user_factors.get(key)
+            if not fs:
+                continue
+            M = np.eye(4)
+            M[:3, :3], M[:3, 3] = self.Rl[i], self.pl[i]
+            vals = gtsam.Values()
+            vals.insert(2 * key, gtsam.Pose3(M))
+            for f in fs:
+                A, b = f.linearize(vals).jacobian()
+                A = np.asarray(A, dtype=float)
+                b = np.asarray(b, dtype=float).ravel()
+                self.Dm[i] += A.T @ A
+                self.gm[i] += A.T @ b
 
     def _relinearize(self, rows: np.ndarray) -> None:
         """Move the linearization points of ``rows`` to their estimates and linearize again the

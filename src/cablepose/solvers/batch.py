@@ -122,6 +122,7 @@ def initial_guesses(
     stride: int = 50,
     first_guess=PAPER_INITIAL_GUESS,
     sensors: str | None = None,
+    kernel: str | None = None,
 ) -> np.ndarray:
     """Starting guesses (N, 6) that do not wait for the previous sample's solution.
 
@@ -140,15 +141,18 @@ def initial_guesses(
         guess, ok = guess_from_imu_and_lengths(robot, Zm)
         if ok.all():
             return guess
-        rest = initial_guesses(robot, Zm, termination, method="decimated", stride=stride, first_guess=first_guess)
+        rest = initial_guesses(robot, Zm, termination, method="decimated", stride=stride, first_guess=first_guess,
+                               kernel=kernel)
         guess[~ok] = rest[~ok]
         return guess
     keys = np.unique(np.r_[np.arange(0, N, max(1, int(stride))), N - 1]) if N else np.arange(0)
     key_guess, key_ok = guess_from_imu_and_lengths(robot, Zm[keys])
     if key_ok.all():  # no sequential pass at all: batch DK on the keys from their IMU/length guesses
-        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None)
+        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None,
+                          kernel=kernel)
     else:  # sequential warm start along the keys
-        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None)
+        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None,
+                               engine="gtsam" if kernel == "gtsam" else None)
     # a poorly determined key (e.g. every row with sensors sl) is still a far better start than zeta_0
     good = status_mask(dec.status) & np.isfinite(dec.xyz_rpy).all(axis=1)
     if not good.any():
@@ -196,8 +200,10 @@ def solve_batch(
     ``faults``, ``t``: fault detection and the per-sample gate, as in
     :func:`~cablepose.solvers.dk.solve_trajectory` (only the rows the gate hits are solved again).
     ``kernel``: ``"numba"`` (the compiled Gauss-Newton of :mod:`cablepose.solvers.kernels`, for
-    unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12) or None: numba when
-    it is importable.
+    unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12), ``"gtsam"`` (each
+    row on GTSAM: :func:`~cablepose.solvers.dk.solve_sample` with ``engine="gtsam"`` from the
+    same guesses, also for the guesses' key rows; ``--engine gtsam``) or None: numba when it is
+    importable.
 
     ``statics`` (issue 21): every row is then solved again with the statics rows by the
     per-sample solver (:func:`~cablepose.solvers.dk.solve_sample` with ``statics=True``, the
@@ -219,7 +225,7 @@ def solve_batch(
         rng = range_mask(robot, Z)  # computed once, shared with the report
         Zp = np.where(rng, np.nan, Z)
         if initial is None:
-            initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
+            initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride, kernel=kernel)
         X0 = np.asarray(initial, dtype=float)
         ls = loss if not loss.active else RobustLoss()
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
@@ -243,7 +249,7 @@ def solve_batch(
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
                          f"the robot has {m} channels")
     if initial is None:
-        initial = initial_guesses(robot, Z, termination, method=guess_method, stride=guess_stride)
+        initial = initial_guesses(robot, Z, termination, method=guess_method, stride=guess_stride, kernel=kernel)
     X0 = np.asarray(initial, dtype=float)
     if X0.shape != (N, 6):
         raise ValueError(f"initial: expected ({N}, 6) guesses [x, y, z, roll, pitch, yaw], got {X0.shape}")
@@ -275,7 +281,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
     if initial is None and N:
-        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"])
+        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"],
+                                  kernel=kw.get("kernel"))
     base = solve_batch(robot, Z, termination, initial, covariance=covariance, **kw)
     X0 = np.full((N, 6), np.nan) if initial is None else np.asarray(initial, dtype=float)
     has = np.isfinite(base.xyz_rpy).all(axis=1)
@@ -285,7 +292,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     for i in range(N):
         z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
-        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True)
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True,
+                           engine="gtsam" if kw.get("kernel") == "gtsam" else None)
         if res.status.has_pose:
             last = res.xyz_rpy
         results.append(res)
@@ -299,8 +307,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
 
 
 def _resolve_kernel(kernel: str | None) -> str:
-    """``"numba"`` or ``"numpy"``; None: numba when it is importable (see ``solve_batch``)."""
-    if kernel == "numpy":
+    """``"numba"``, ``"numpy"`` or ``"gtsam"``; None: numba when it is importable (see ``solve_batch``)."""
+    if kernel in ("numpy", "gtsam"):
         return kernel
     from cablepose.solvers.kernels import resolve
 
@@ -484,6 +492,8 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
                 loss: RobustLoss = RobustLoss(), kernel: str | None = None) -> DKTrajectory:
     if not loss.active and _resolve_kernel(kernel) == "numba":  # the compiled loop, equal to the one below
         return _solve_rows_compiled(robot, Z, termination, X0, covariance)
+    if kernel == "gtsam":
+        return _solve_rows_gtsam(robot, Z, termination, X0, covariance, loss)
     N, m = Z.shape
     std = robot.channel_std
     inv_std = 1.0 / std
@@ -586,6 +596,21 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
 
 #: rows per thread chunk of the compiled batch path (below 2 chunks' worth: one thread)
 _MIN_CHUNK = 4096
+
+
+def _solve_rows_gtsam(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
+                      loss: RobustLoss = RobustLoss()) -> DKTrajectory:
+    """:func:`_solve_rows` by GTSAM: each row's Gauss-Newton steps are GTSAM's solves of its
+    ``JacobianFactor`` (robust loss: its CustomFactor graph), from its own guess
+    (:func:`cablepose.solvers.dk.solve_sample` with ``engine="gtsam"``; no warm start)."""
+    from cablepose.solvers.dk import DKTrajectory as _T
+    from cablepose.solvers.dk import solve_sample
+
+    results = [solve_sample(robot, Z[i], X0[i], termination, covariance=covariance, loss=loss, engine="gtsam")
+               for i in range(Z.shape[0])]
+    if not results:
+        return _solve_rows(robot, Z, termination, X0, covariance, loss, "numpy")
+    return _attach(_T.from_results(results), None)
 
 
 def _solve_rows_compiled(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
