@@ -1,0 +1,137 @@
+"""--engine compiled|gtsam: every mode gives the same table with either engine (statuses,
+flags, solved; numbers to 1e-9 relative where the arithmetic allows), the engine that ran is
+printed and recorded in the provenance, and the help says what runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cablepose.api import estimate_result
+from cablepose.cli import main
+from cablepose.config import Config
+from cablepose.io.provenance import read_provenance
+
+pytest.importorskip("numba")
+
+POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
+STD = ["std_x", "std_y", "std_z", "std_roll", "std_pitch", "std_yaw"]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    """A realistic 100 Hz log, and the same with a spiked length and a frozen swivel."""
+    from test_cli_boundary import simulated_log
+
+    from cablepose.io.logs import read_log
+    from cablepose.models.robot import load_robot
+    from cablepose.sim import faults
+
+    d = tmp_path_factory.mktemp("engines")
+    clean = simulated_log(d / "realistic.csv", 240, errors="realistic", seed=4)
+    robot = load_robot()
+    log = read_log(clean, robot)
+    Z = faults.spikes(robot, log.t, log.measurements, "l1", fraction=0.03, magnitude_m=0.1, seed=2).measurements
+    Z = faults.stuck(robot, log.t, Z, "sigma2", 120, 50).measurements
+    df = pd.read_csv(clean)
+    df[list(robot.channel_names)] = Z
+    faulty = d / "faulty.csv"
+    df.to_csv(faulty, index=False)
+    return {"clean": clean, "faulty": faulty}
+
+
+def _same_table(a: pd.DataFrame, b: pd.DataFrame, rtol: float, what) -> None:
+    assert list(a.columns) == list(b.columns), what
+    for col in ("status", "solved", "flags", "message"):
+        if col in a:
+            assert a[col].fillna("").astype(str).tolist() == b[col].fillna("").astype(str).tolist(), (what, col)
+    for col in a.columns:
+        if a[col].dtype.kind != "f":
+            continue
+        x, y = a[col].to_numpy(float), b[col].to_numpy(float)
+        assert np.array_equal(np.isfinite(x), np.isfinite(y)), (what, col)
+        if col == "grad_norm":
+            # the gradient at convergence is round-off of the normal equations (|g| ~ 1e-9 of
+            # the whitened Jacobian's scale): compared in absolute terms
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-8, err_msg=f"{what} {col}")
+            continue
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-14, equal_nan=True, err_msg=f"{what} {col}")
+
+
+@pytest.mark.parametrize("mode", ["dk", "batch", "smooth"])
+@pytest.mark.parametrize("which", ["clean", "faulty"])
+def test_gtsam_engine_gives_the_compiled_table(logs, mode, which):
+    """dk and batch: each Gauss-Newton step the compiled kernel's own or GTSAM's JacobianFactor
+    solve; smooth: the compiled chain (block Cholesky of the normal equations) or GTSAM's
+    elimination (QR) of the same graph. Measured: poses and residuals within 5e-12 relative, the
+    smoother's std within 3e-10 (the marginals of the normal equations against GTSAM's QR:
+    eps x the information matrix's condition number), so 1e-9 holds everywhere."""
+    out = {e: estimate_result(logs[which], mode=mode, engine=e) for e in ("compiled", "gtsam")}
+    a, b = out["compiled"], out["gtsam"]
+    assert a.engine.startswith("compiled") and b.engine.startswith("gtsam"), (a.engine, b.engine)
+    assert a.frame["solved"].mean() > 0.8  # the comparison is over real solutions
+    _same_table(a.frame, b.frame, 1e-9, (mode, which))
+
+
+@pytest.mark.parametrize("which", ["clean", "faulty"])
+def test_window_engines_agree_to_the_relinearization_schedule(logs, which):
+    """The window's engines are two incremental algorithms over the same factors: the compiled
+    chain relinearizes every state that moved more than relinearize_tol and re-solves (up to two
+    cycles per update); iSAM2 relinearizes by its threshold and takes one step per update. Their
+    fixed-lag estimates cannot agree to 1e-9: the statuses, flags and solved rows are the same,
+    and the poses agree to 2e-4 m / 1e-3 rad (measured 1.1e-4 m), a tenth of the sensors' noise."""
+    out = {e: estimate_result(logs[which], mode="window", engine=e) for e in ("compiled", "gtsam")}
+    a, b = out["compiled"].frame, out["gtsam"].frame
+    assert out["compiled"].engine.startswith("compiled") and out["gtsam"].engine.startswith("gtsam (iSAM2")
+    for col in ("status", "solved", "flags"):
+        assert a[col].fillna("").astype(str).tolist() == b[col].fillna("").astype(str).tolist(), col
+    X, Y = a[POSE].to_numpy(float), b[POSE].to_numpy(float)
+    assert np.array_equal(np.isfinite(X), np.isfinite(Y))
+    fin = np.isfinite(X).all(axis=1)
+    assert np.abs(X[fin, :3] - Y[fin, :3]).max() < 2e-4
+    assert np.abs(X[fin, 3:] - Y[fin, 3:]).max() < 1e-3
+    S, T = a[STD].to_numpy(float), b[STD].to_numpy(float)
+    np.testing.assert_allclose(S[fin], T[fin], rtol=0.05)
+
+
+def test_engine_is_a_config_field_flag_and_keyword(tmp_path):
+    assert Config().solver.engine == "compiled"
+    assert Config.from_options(engine="gtsam").solver.engine == "gtsam"
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('mode = "smooth"\n[solver]\nengine = "gtsam"\n')
+    c = Config.from_toml(cfg)
+    assert c.solver.engine == "gtsam" and c.options()["engine"] == "gtsam"
+    from cablepose.errors import ConfigError, OptionError
+
+    with pytest.raises(OptionError, match="engine"):
+        Config.from_options(engine="numba")
+    cfg.write_text('[trust]\nengine = "gtsam"\n')
+    with pytest.raises(ConfigError, match=r"belongs in \[solver\]"):
+        Config.from_toml(cfg)
+
+
+def test_engine_in_use_is_printed_and_in_the_provenance(logs, tmp_path, capsys):
+    out = tmp_path / "s.parquet"
+    assert main(["estimate", str(logs["clean"]), "--mode", "batch", "--engine", "gtsam", "--quiet",
+                 "--out", str(out)]) == 0
+    assert "engine: gtsam" in capsys.readouterr().out
+    meta = read_provenance(out)
+    assert meta["engine"].startswith("gtsam (every row") and meta["config"]["engine"] == "gtsam"
+    json.dumps(meta)
+    # a robust loss has no compiled dk path: the run says GTSAM ran, not "compiled"
+    est = estimate_result(logs["clean"], mode="dk", loss="huber")
+    assert est.engine.startswith("gtsam (robust loss huber")
+
+
+def test_help_says_what_runs(capsys):
+    try:
+        code = main(["estimate", "--help"])
+    except SystemExit as exc:
+        code = exc.code
+    assert code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "per-sample DK on GTSAM" not in text
+    assert "--engine {compiled,gtsam}" in text and "iSAM2" in text and "numba" in text
