@@ -344,9 +344,6 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
     mode = config.mode
     term = termination(config, robot)
     sensors = config.input.sensors
-    if extra_factors is not None and mode not in ("smooth", "window"):
-        raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {mode} mode solves "
-                          "each sample on its own); see docs/graph.md")
     if mode in ("dk", "batch"):
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
@@ -474,12 +471,14 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     require_sensors(log, robot, config.input.sensors)
+    if extra_factors is not None and config.mode not in ("smooth", "window"):
+        raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
+                          "solves each sample on its own); see docs/graph.md")
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
         t0 = time.perf_counter()
         frame, note, engine = _solve(robot, log, config, bar=not config.output.quiet, extra_factors=extra_factors)
-        say(f"engine: {engine}")
         seconds = time.perf_counter() - t0
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
