@@ -320,7 +320,7 @@ def dk_engine(config: Config) -> tuple[str | None, str]:
         return "gtsam", "gtsam (numba is not importable: no compiled kernel)"
     if config.trust.loss != "none":
         return None, f"gtsam (robust loss {config.trust.loss}: GTSAM's per-channel robust factors; no compiled path)"
-    return "numba", "compiled (numba per-sample Gauss-Newton)"
+    return None, "compiled (numba per-sample Gauss-Newton)"  # None: the solver's default, numba
 
 
 def batch_engine(config: Config) -> tuple[str | None, str]:
