@@ -172,7 +172,8 @@ def test_dk_sl_with_statics_is_more_accurate_and_si_becomes_solvable(robot):
     si_plain = solve_sample(robot, Z[0], X[0], term, sensors="si")
     assert si_plain.status is Status.RANK_DEFICIENT
     si = [solve_sample(robot, Z[k], X[k], term, sensors="si", statics=True) for k in range(len(X))]
-    assert all(r.ok for r in si)
+    # a pose, but resting on the statics model where the readings are blind: never a confident solution
+    assert all(r.status is Status.POORLY_DETERMINED and "statics_only" in r.flags for r in si)
     ep, eo = _errors(X, np.array([r.xyz_rpy for r in si]))
     assert np.median(ep) < 0.15 and np.rad2deg(np.median(eo)) < 2.0
 
@@ -262,3 +263,45 @@ def test_robot_file_physics_keys():
 
 def test_shipped_robot_loads(robot):
     assert load_robot().statics_force_std_n > 0
+
+
+def test_slack_cables_are_dropped_and_flagged(robot):
+    from cablepose.models.statics import slack_cables
+    from cablepose.solvers.batch import solve_batch
+
+    X, Z = _noisy_equilibria(robot, 12, seed=16)
+    T = np.full((len(X), 4), 50.0)
+    T[3, 1] = 0.0  # slack
+    T[5, 2] = robot.slack_tension_n - 0.1  # below the threshold
+    T[6, 0] = np.nan  # not measured: not slack
+    s = slack_cables(robot, T)
+    assert s.sum() == 2 and s[3, 1] and s[5, 2]
+    Z0 = Z.copy()
+    term = set_b(robot, 3.0)
+    for run in (lambda **kw: solve_trajectory(robot, Z, term, initial=X[0], **kw),
+                lambda **kw: solve_batch(robot, Z, term, **kw)):
+        tr = run(tensions=T)
+        np.testing.assert_array_equal(Z, Z0)  # inputs never modified
+        assert {"slack:l2", "slack:sigma2"} <= set(tr.flags[3].split(";"))
+        assert {"slack:l3", "slack:sigma3"} <= set(tr.flags[5].split(";"))
+        assert not any("slack" in f for k, f in enumerate(tr.flags) if k not in (3, 5))
+        assert np.isnan(tr.residuals[3, [1, 5]]).all() and np.isfinite(tr.residuals[2, [1, 5]]).all()
+        assert tr.ok[3] and tr.ok[5]
+
+
+def test_honest_std_keeps_the_statics_information(robot):
+    from cablepose.solvers.honest import honest_std
+
+    X, Z = _noisy_equilibria(robot, 30, seed=17)
+    term = set_b(robot, 3.0, max_position_std_m=0.05, max_rotation_std_rad=np.deg2rad(15))
+    tr = solve_trajectory(robot, Z, term, initial=X[0], sensors="sl", statics=True)
+    factors = np.full(robot.n_channels, 1.5)  # force a recomputation
+    with_st, _ = honest_std(robot, tr, term, factors=factors, statics=True)
+    without, _ = honest_std(robot, tr, term, factors=factors)
+    rot = lambda c: np.sqrt(np.trace(c[:, :3, :3], axis1=1, axis2=2))  # noqa: E731
+    has = np.isfinite(with_st.covariance).all(axis=(1, 2))
+    assert has.sum() >= 25
+    # with statics: the sigmas x1.5 on the measurement rows only, so the std lies between 1x and 1.5x the solver's
+    assert (rot(with_st.covariance[has]) < rot(without.covariance[has])).all()
+    assert (rot(with_st.covariance[has]) >= rot(tr.covariance[has]) * (1 - 1e-9)).all()
+    assert (rot(with_st.covariance[has]) <= 1.5 * rot(tr.covariance[has]) * (1 + 1e-9)).all()

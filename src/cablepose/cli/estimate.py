@@ -17,7 +17,7 @@ from pathlib import Path
 
 from cablepose.cli.common import (
     EXIT_FINDINGS,
-    _add_termination_options,
+    add_termination_options,
     calibration_file,
     calibration_groups,
     finite_float,
@@ -50,9 +50,23 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser |
 
 
 def _say(quiet: bool):
+    """The progress printer: one line per stage on stderr; a message ending in ``"\r"`` (the
+    compile ticker) rewrites its line."""
     if quiet:
         return None
-    return lambda msg: print(msg, file=sys.stderr, flush=True)
+    state = {"open": False}
+
+    def say(msg: str) -> None:
+        if msg.endswith("\r"):
+            print("\r" + msg[:-1], end="", file=sys.stderr, flush=True)
+            state["open"] = True
+            return
+        if state["open"]:
+            print(file=sys.stderr)
+            state["open"] = False
+        print(msg, file=sys.stderr, flush=True)
+
+    return say
 
 
 def cmd_estimate(args) -> int:
@@ -73,8 +87,8 @@ def _one(pair, config: Config, argv) -> int:
     from cablepose.pipeline import estimate_file, run_summary
 
     log_path, out_path = pair
-    est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot,
-                             progress=_say(config.output.quiet))
+    say = _say(config.output.quiet)
+    est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot, progress=say)
     if est.calibration is not None:
         from cablepose.cli.calibrate import print_calibration
 
@@ -84,6 +98,8 @@ def _one(pair, config: Config, argv) -> int:
             print(f"calibration: {info['stop_reason']}; {info.get('iterations')} iterations")
     if est.note:
         print(est.note)
+    if est.engine:
+        print(f"engine: {est.engine}")
     print_summary(est.frame, est.seconds, log.ground_truth)
     print(f"wrote {out_path}")
     if config.output.plot:
@@ -95,6 +111,8 @@ def _one(pair, config: Config, argv) -> int:
         print(f"cablepose: warning: {w}", file=sys.stderr)
     for f in est.findings:
         print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
+    for n in est.notes:  # e.g. the log's columns ignored (issue 20)
+        print(f"cablepose: note: {n}", file=sys.stderr)
     return EXIT_FINDINGS if est.findings else 0
 
 
@@ -260,9 +278,16 @@ def add_parser(sub) -> None:
     e.add_argument("--sensors", default="sli",
                    help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
     e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
-                   help="dk: per-sample DK on GTSAM, warm-started (default); batch: the same estimator vectorized "
-                        "in numpy; window: sliding-window smoother (compiled chain engine; iSAM2 is the reference); "
-                        "smooth: whole-trajectory smoother")
+                   help="dk: per-sample DK, warm-started (default); batch: the same estimator on every row at once "
+                        "(guesses from decimated DK); window: sliding-window (fixed-lag) smoother; smooth: "
+                        "whole-trajectory smoother. What solves each is --engine")
+    e.add_argument("--engine", default="compiled", choices=["compiled", "gtsam"],
+                   help="what solves the mode's factor graph: compiled (default: numba kernels; dk/batch Gauss-Newton "
+                        "per sample, the smoothers' block-tridiagonal chain solver; with --loss huber/cauchy dk runs "
+                        "GTSAM's robust factors and batch vectorized numpy) or gtsam (GTSAM's own solvers of the same "
+                        "graph: dk/batch each Gauss-Newton step a GTSAM JacobianFactor solve, smooth GTSAM's "
+                        "elimination, window iSAM2's fixed-lag smoother; slower). The engine that ran is printed "
+                        "and recorded in the provenance ('engine'); docs/graph.md")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
@@ -319,6 +344,6 @@ def add_parser(sub) -> None:
     g.add_argument("--no-marginals", action="store_true",
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     _add_calibration_options(e)
-    _add_termination_options(e)
+    add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_estimate)

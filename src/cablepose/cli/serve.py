@@ -14,7 +14,7 @@ import sys
 
 from cablepose.cli.common import (
     ConfigError,
-    _add_termination_options,
+    add_termination_options,
     finite_float,
     nonnegative_float,
     positive_float,
@@ -48,21 +48,26 @@ def _delays(text: str) -> dict:
 
 
 def serve_settings(args, robot):
-    """The adapter: parsed ``serve`` options (the ``estimate`` option names) -> ServeSettings.
-    The run-configuration rewrite (issue 19) only needs to repoint this function."""
-    from cablepose.cli.common import _initial, _termination
-    from cablepose.cli.estimate import _dk_options, _dk_termination
+    """The adapter: parsed ``serve`` options (the ``estimate`` option names) -> ServeSettings,
+    through the run configuration (:class:`cablepose.config.Config`) and the pipeline's own
+    helpers, so serve and ``estimate`` read their shared options the same way."""
+    from cablepose import pipeline
+    from cablepose.config import OPTION_SECTION, Config
     from cablepose.serve.estimator import ServeSettings
+    from cablepose.solvers.faults import FaultSettings
 
-    term = _dk_termination(args, _termination(args, robot), "dk")
-    opts = _dk_options(args)
+    config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
+    if config.trust.statics:
+        raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
+    term = pipeline.termination(config, robot)
+    opts = pipeline._dk_options(config)
     cal = None
     delays = [0.0, 0.0, 0.0]
-    if args.calibration:
+    if config.calibration.calibration:
         from cablepose.calibration import read_calibration
         from cablepose.calibration.params import group_slices
 
-        cal = read_calibration(args.calibration, robot)
+        cal = read_calibration(config.calibration.calibration, robot)
         sl = group_slices(robot.n_cables)
         delays[1] = float(cal.value[sl["swivel_delay"]][0])
         delays[2] = float(cal.value[sl["imu_delay"]][0])
@@ -71,15 +76,13 @@ def serve_settings(args, robot):
     if any(d < 0 for d in delays):
         raise ConfigError(f"--calibration {args.calibration}: a negative stream delay ({delays}) cannot be "
                           "compensated causally; override it with --delay-ms")
-    from cablepose.solvers.faults import FaultSettings
-
     return ServeSettings(
-        termination=term, sensors=args.sensors, initial=_initial(args),
+        termination=term, sensors=config.input.sensors, initial=pipeline.initial_guess(config),
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
-        loss=opts.get("loss", "none") or "none", std_inflation=not args.no_std_inflation, calibration=cal,
+        loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
         delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
-        motion_model=args.motion_model, history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0,
-        mode=args.mode, lag_s=args.lag)
+        history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
+        lag_s=config.window.lag)
 
 
 def _warm_up(est, robot) -> None:
@@ -110,6 +113,7 @@ def cmd_serve(args) -> int:
         import socket
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # bursts wait, not drop (capped by the OS)
         try:
             sock.bind((args.listen, args.port))
         except OSError as exc:
@@ -157,9 +161,9 @@ def add_parser(sub) -> None:
                         "smoother, the filtered estimate of each new sample")
     e.add_argument("--lag", type=positive_float, default=0.2, help="window: lag in seconds (default 0.2)")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="first-sample guess position in m (default the paper's zeta_0)")
+                   help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0: -10.26 -10.07 0.51)")
     e.add_argument("--calibration", default=None, metavar="CAL.toml",
                    help="calibration file from 'cablepose calibrate': offsets, winch scales and AHRS mounting are "
                         "removed from every packet; its stream latencies become the delays (--delay-ms overrides)")
@@ -185,14 +189,12 @@ def add_parser(sub) -> None:
                         "the motion model (default 0: a missing reading is missing, as in 'estimate')")
     g.add_argument("--no-compensation", action="store_true",
                    help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
-    g.add_argument("--motion-model", choices=["cv", "ca"], default="cv",
-                   help="motion model of the compensation and prediction: cv constant velocity (default), ca "
-                        "constant acceleration; fitted to the poses of the last --history-ms")
-    g.add_argument("--history-ms", type=positive_float, default=30.0,
-                   help="poses the motion model is fitted to (default the last 30 ms)")
+    g.add_argument("--history-ms", type=positive_float, default=60.0,
+                   help="the motion model (constant velocity) of the compensation and prediction is fitted to the "
+                        "poses of the last HISTORY_MS (default 60; at least 3x delay plus hold, or it can run away)")
     g.add_argument("--late-ms", type=positive_float, default=20.0,
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")
-    _add_termination_options(e)
+    add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_serve)

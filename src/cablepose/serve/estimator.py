@@ -6,9 +6,9 @@ check and its re-seeding, the per-sample fault gate, the range rule) in the same
 recorded log replayed through it gives the same poses as ``solve_trajectory`` on it. What
 ``estimate`` decides from the whole log is replaced by its causal twin (docs/serve.md):
 
-- frozen readings: :class:`~cablepose.serve.causal_faults.CausalFrozen` (flagged from the
-  ``frozen_min_run``-th row of a run, not from its first); no slip detector (it needs 0.5 s of
-  the future; the gate still catches large slips);
+- the frozen and slip detectors are not run (they judge whole runs and 0.5 s windows on both
+  sides of a step: :mod:`cablepose.serve.causal_faults`); the range rule and the per-sample gate
+  are, so a stuck or slipped reading is dropped once the motion takes it beyond the gate;
 - the plausibility check runs on every row at once (offline: in blocks of 256 rows, re-solving
   from the first implausible one; the outcome is the same);
 - honest std: the variance factors are a running robust estimate over the last
@@ -43,7 +43,7 @@ import numpy as np
 from cablepose.models.measurements import PoseModelCache, predict, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
-from cablepose.serve.causal_faults import CausalFrozen, CausalRange
+from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
 from cablepose.solvers.dk import DKResult, add_flag, solve_sample
@@ -78,10 +78,11 @@ class ServeSettings:
     std_inflation: bool = True
     calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
     delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
-    hold_s: float = 0.0  # use a stream's last reading for this long when a packet lacks it (0: no)
+    hold_s: float = 0.0  # use a stream's last reading for this long after its packet when one lacks it (0: no)
     compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
     motion_model: str = "cv"
-    history_s: float = 0.03
+    history_s: float = 0.06
+    max_rate: float = 20.0  # rad/s: a fitted rotation rate beyond this is not used (no compensation)
     psd: tuple[float, float] = (10.0, 1.0)  # motion-model white-noise level (rad^2/s^3, m^2/s^3)
     budget_s: float = 0.0008
     mode: str = "dk"
@@ -147,7 +148,6 @@ class StreamEstimator:
             self._cal = replace(cal, value=v)
         self.cache = PoseModelCache(robot)
         self.range = CausalRange(robot) if settings.faults is not None else None
-        self.frozen = CausalFrozen(robot, settings.faults) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
         self.reset()
@@ -161,13 +161,12 @@ class StreamEstimator:
         self.last_good = self.first
         self.rows = 0
         self.held = np.full(self.m, np.nan)
-        self.held_t = np.full(self.m, -np.inf)
+        self.held_t = np.full(self.m, -np.inf)  # the time each held reading describes
+        self.held_arrival = np.full(self.m, -np.inf)  # the packet time it came with
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
         self.e2_rows = 0
         self.factors = np.ones(self.m)
         self.history.clear()
-        if self.frozen is not None:
-            self.frozen.reset()
         self.window = None
         if self.s.mode == "window":
             from cablepose.smoothing.window import SlidingWindow
@@ -191,7 +190,6 @@ class StreamEstimator:
         bad = np.zeros(self.m, dtype=bool)
         if self.range is not None:
             bad |= self.range(z)
-            bad |= self.frozen.update(z) & ~bad
         if bad.any():
             flags.add("fault")
             zc = np.where(bad, np.nan, z)
@@ -202,10 +200,11 @@ class StreamEstimator:
         ok = np.isfinite(zc)
         self.held[ok] = zc[ok]
         self.held_t[ok] = t - self.delay[ok]
+        self.held_arrival[ok] = t
         tdesc = np.where(ok, t - self.delay, np.nan)
         live = ok.copy()
         if self.s.hold_s > 0:
-            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_t <= self.s.hold_s + 1e-12)
+            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self.s.hold_s + 1e-12)
             if use.any():
                 zc[use] = self.held[use]
                 tdesc[use] = self.held_t[use]
@@ -218,7 +217,7 @@ class StreamEstimator:
         if not late.any():
             return zc, t_ref, bad
         fit = self.history.fit()
-        if not fit.ok:
+        if not fit.ok or fit.rate() > self.s.max_rate:
             return zc, t_ref, bad
         n = self.robot.n_cables
         att = late[self.att]
@@ -482,7 +481,7 @@ class StreamEstimator:
         """The pose moved from t_from to t_to by the motion model; its covariance grown by the
         prediction's variance (world-frame increments turned into the body tangent)."""
         fit = self.history.fit()
-        if not fit.ok:
+        if not fit.ok or fit.rate() > self.s.max_rate:
             return X, cov
         R = rotation_from_rpy(X[3:][None])[0]
         dphi, dp, var = fit.displacement(t_from, t_to)

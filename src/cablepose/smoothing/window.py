@@ -80,7 +80,7 @@ from cablepose.smoothing.statuses import (
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
 from cablepose.solvers.dk import solve_sample
-from cablepose.solvers.kernels import _geometry_cached
+from cablepose.solvers.kernels import geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
@@ -147,6 +147,7 @@ class SlidingWindow:
         engine: str | None = None,
         max_iterations: int = 2,
         motion_gate: bool = True,
+        user_factors=None,
     ):
         if engine is None:
             engine = "chain" if chain_available() else "isam2"
@@ -155,6 +156,13 @@ class SlidingWindow:
         if engine == "chain" and not chain_available():
             raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
         self.engine = engine
+        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys):
+        # chain engine: single-pose factors, linearized by GTSAM with their state; iSAM2: added
+        # with the newest sample they touch (skipped when one of their samples already left)
+        self.user_factors = user_factors if user_factors is not None and len(user_factors) else None
+        if self.user_factors is not None and engine == "chain" and not self.user_factors.unary_pose_only:
+            raise ValueError("the chain window takes user factors on one pose key each; use engine='isam2'")
+        self.user_skipped = 0
         self.max_iterations = int(max_iterations)
         # chain engine, WNOA: the motion prior's own chi-square gate (p = 1e-6, 12 dof) on each new
         # interval (an abrupt change of motion: a jump, a knock); the keys after loosened intervals
@@ -210,11 +218,13 @@ class SlidingWindow:
                 self._guess = pose_from_xyz_rpy(np.asarray(initial, float))
         if self.engine == "chain":
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
-                                           _geometry_cached(self.robot), LOSSES.index(self.loss.name),
+                                           geometry_cached(self.robot), LOSSES.index(self.loss.name),
                                            self.loss.threshold, relinearize_tol=self.relinearize_tol,
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
                                            else None)
+            if self.user_factors is not None:
+                self._smoother.user_factors = self.user_factors.unary_pose_by_state
         else:
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
@@ -477,6 +487,8 @@ class SlidingWindow:
                 values.insert(twist_key(k), twist)
                 stamps[twist_key(k)] = t
         made = self._measurement_factors(ks, guesses, Z)
+        if self.user_factors is not None:
+            self._add_user_factors(graph, ks)
         slot = {}
         for k, (factor, status, _note, _chi2) in zip(ks, made):
             if factor is not None:
@@ -519,6 +531,18 @@ class SlidingWindow:
             message = "; ".join(m for m in (msgs[j], note) if m)
             out.append(WindowUpdate(ts[j], k, xyz_rpy_from_pose(poses[j]), status, message))
         return out
+
+    def _add_user_factors(self, graph, ks) -> None:
+        """iSAM2 engine: the user factors whose newest sample is in ``ks``, when all their samples
+        are still in the smoother (or new)."""
+        new = set(ks)
+        have = {int(k) // 2 for k in self._smoother.timestamps().keys()} | new
+        for i, e in enumerate(self.user_factors.entries):
+            if self.user_factors.last_state(i) in new:
+                if all(st in have for st in e.states):
+                    graph.add(e.factor)
+                else:
+                    self.user_skipped += 1
 
     def _add_block_chain(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
         """:meth:`_add_block` on the chain engine: the same factors (statuses judged at the WNOA
@@ -759,6 +783,7 @@ def run_window(
     max_std=DEFAULT_MAX_STD,
     screen: bool = True,
     systematic: bool = True,
+    extra_factors=None,
     **window_options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
@@ -772,16 +797,87 @@ def run_window(
     std of every row its readings determine, as the smoother does
     (:func:`cablepose.smoothing.systematic.add_systematic`).
     ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
-    ``psd_update_s``, ...)."""
+    ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
+    pose / twist keys of the rows (:mod:`cablepose.smoothing.user_factors`, docs/graph.md; the
+    rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
+    factors on one pose key each (linearized by GTSAM with their state); any other factor makes
+    the window run on iSAM2, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
         raise ValueError(f"measurements: expected (N, {robot.n_channels}) with t (N,), got {Z.shape} and {t.shape}")
     N = Z.shape[0]
+    user, engine_note = None, ""
+    if extra_factors is not None:
+        from cablepose.errors import OptionError
+        from cablepose.smoothing.user_factors import UserFactors
+
+        user = UserFactors(extra_factors, N, prior.model == "wnoa")
+        if not len(user):
+            user = None
+        elif N > 1 and not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise OptionError("extra_factors: the window places user factors by row, which needs finite, strictly "
+                              "increasing sample times")
+        elif not user.unary_pose_only and window_options.get("engine") in (None, "chain"):
+            window_options["engine"] = "isam2"
+            engine_note = ("engine: iSAM2 (a user factor touches a twist or more than one sample: the compiled window "
+                           "takes factors on one pose key each)")
     screened = None
     if screen and N:
         Z, screened = screen_channels(robot, t, Z, sensors)
-    win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, **window_options)
+    kw = dict(prior=prior, sensors=sensors, initial=initial, progress=progress, covariance=covariance,
+              marginal_every=marginal_every, block=block, max_std=max_std, systematic=systematic, **window_options)
+    cuts = gap_cuts(t, lag_s) if user is None else np.zeros(0, dtype=int)  # user factors are placed by row
+    if cuts.size:  # a fresh window (motion prior, learned q) on each side of every long gap
+        bounds = np.r_[0, cuts, N]
+        parts = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], **kw)
+                 for a, b in zip(bounds[:-1], bounds[1:])]
+        return _concat_results(parts, f"restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s "
+                                      f"(the motion prior and its q learned anew on each side)")
+    return _run_segment(robot, t, Z, lag_s, screened, user=user, engine_note=engine_note, **kw)
+
+
+def gap_seconds(lag_s: float) -> float:
+    """A time step at least this long between consecutive rows is a gap the window restarts at:
+    the longer of the window's lag and the smoother's long-gap limit (psd.MIN_GAP_S)."""
+    from cablepose.smoothing.psd import MIN_GAP_S
+
+    return max(float(lag_s), MIN_GAP_S)
+
+
+def gap_cuts(t, lag_s: float) -> np.ndarray:
+    """Rows that start a new segment after a time gap (:func:`gap_seconds`); NaN times are no gap."""
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        return np.zeros(0, dtype=int)
+    fin = np.flatnonzero(np.isfinite(t))
+    if fin.size < 2:
+        return np.zeros(0, dtype=int)
+    with np.errstate(invalid="ignore"):
+        big = np.diff(t[fin]) >= gap_seconds(lag_s)
+    return fin[1:][big]
+
+
+def _concat_results(parts: list[SmoothResult], note: str) -> SmoothResult:
+    """One SmoothResult of consecutive segments' results."""
+    def cat(name):
+        vals = [getattr(p, name) for p in parts]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+
+    psd = [h for p in parts for h in (p.psd or [])]
+    return SmoothResult(cat("xyz_rpy"), cat("status"), cat("iterations"), cat("covariance"), cat("residuals"),
+                        cat("cost"), cat("message"), "; ".join([parts[0].stop_reason, note]),
+                        twist=cat("twist"), flags=cat("flags"), prior=parts[-1].prior, psd=psd,
+                        engine=parts[0].engine)
+
+
+def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, initial, progress, covariance,
+                 marginal_every, block, max_std, systematic, user=None, engine_note: str = "",
+                 **window_options) -> SmoothResult:
+    """:func:`run_window` on rows without a long time gap, screened already."""
+    N = Z.shape[0]
+    win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, user_factors=user,
+                        **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)
     cov = np.full((N, 6, 6), np.nan)
@@ -879,7 +975,12 @@ def run_window(
     status, flags, message, X = requalify_rows(status, cov, flags, message, True,
                                                max_std if covariance else (np.inf, np.inf), robot, X, r,
                                                within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    if user is not None and win.user_skipped:
+        engine_note = "; ".join(x for x in (engine_note, f"{win.user_skipped} user factor(s) skipped: a sample they "
+                                                        "touch had left the window") if x)
+    engine = win.engine + (f" + {user.describe()} (GTSAM-linearized)" if user is not None else "")
     return SmoothResult(X, status, np.zeros(N, dtype=int), cov, r, cost, message,
                         f"sliding window, lag {lag_s:g} s, {win.restarts} restart(s){qdesc}"
-                        + (f"; {sys_note}" if sys_note else ""),
-                        twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history)
+                        + (f"; {sys_note}" if sys_note else "") + (f"; {engine_note}" if engine_note else ""),
+                        twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history,
+                        engine=engine)
