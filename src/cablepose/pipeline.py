@@ -286,6 +286,22 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
     return _replace(log, measurements=Z), cal
 
 
+def latency_after_calibration(robot: Robot, cal) -> Robot:
+    """The robot whose AHRS latency std (what the smoothers' std counts for an unmodelled
+    latency, :func:`cablepose.smoothing.systematic.add_systematic`) is the applied calibration's
+    std when it estimated ``imu_delay`` (the stream was shifted), else the robot file's declared
+    ``attitude_latency_std_ms`` (issue 18 item 6)."""
+    if cal is None:
+        return robot
+    names = list(cal.names)
+    if "imu_delay_s" not in names:
+        return robot
+    k = names.index("imu_delay_s")
+    if not bool(cal.estimated[k]):
+        return robot
+    return _replace(robot, attitude_latency_std_s=float(cal.std[k]))
+
+
 def self_calibration(robot: Robot, log: Log, config: Config):
     """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
     the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
@@ -529,6 +545,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
+        robot = latency_after_calibration(robot, cal)
         cold = _warm_up(robot, log, config)
         say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()

@@ -82,6 +82,11 @@ class Robot:
     #: time-correlated), ``attitude_bias_std_deg`` in ``[sensors]``. None: the attitude std itself
     #: (every part of the AHRS error may be slow). Used by the smoothers' std (systematic term).
     attitude_bias_std_rad: np.ndarray | None = None
+    #: The 1-sigma uncertainty (s) of the AHRS stream's latency against the encoders while no
+    #: calibration has estimated it (``attitude_latency_std_ms`` in ``[sensors]``; default 0): the
+    #: smoothers' std then includes attitude rate x this latency (issue 18 item 6). The pipeline
+    #: replaces it by the applied calibration's std when one estimated ``imu_delay``.
+    attitude_latency_std_s: float = 0.0
     #: Physics factors (issue 21; ``cablepose.models.statics``). ``[platform]``: the 1-sigma
     #: uncertainty of the mass (kg) and of the centre of mass (m, isotropic, EE frame).
     #: ``[statics]``: the declared model-error level of the equilibrium (cable mass, pulley
@@ -198,7 +203,7 @@ KNOWN_KEYS = {
     "workspace": ("box_min_m", "box_max_m"),
     "cables": ("model", "entry_point_m", "pulley_x", "pulley_y", "pulley_z", "radius_m", "attachment_m"),
     "sensors": ("length_std_m", "swivel_std_deg", "roll_std_deg", "pitch_std_deg", "yaw_std_deg",
-                "attitude_bias_std_deg"),
+                "attitude_bias_std_deg", "attitude_latency_std_ms"),
     "dynamics": ("axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s"),
 }
 
@@ -366,6 +371,12 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         if np.any(v < 0):
             raise RobotFileError(f"{sw}.attitude_bias_std_deg: [roll, pitch, yaw] levels must be >= 0, got {list(v)}")
         att_bias = _frozen(np.deg2rad(v))
+    att_latency = 0.0
+    if "attitude_latency_std_ms" in sensors:
+        v = sensors["attitude_latency_std_ms"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) <= 1000.0):
+            raise RobotFileError(f"{sw}.attitude_latency_std_ms: a latency std in ms from 0 to 1000, got {v!r}")
+        att_latency = float(v) / 1000.0
 
     controlled = doc.get("controlled_coordinates", default_controlled(n))
     if not isinstance(controlled, (list, tuple)) or not all(isinstance(c, str) for c in controlled):
@@ -443,6 +454,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         source=source,
         workspace_box_m=box,
         attitude_bias_std_rad=att_bias,
+        attitude_latency_std_s=att_latency,
         cable_models=tuple(models),
         configuration=configuration,
     )

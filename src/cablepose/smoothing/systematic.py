@@ -216,7 +216,9 @@ def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residu
     rows = np.flatnonzero(np.asarray(determined, dtype=bool) & np.isfinite(covariance).all(axis=(1, 2)))
     if not (np.any(sys_std > 0) and rows.size):
         return covariance, ""
-    prior_lat = LATENCY_PRIOR_STD_S if latency_prior_std_s is None else float(latency_prior_std_s)
+    if latency_prior_std_s is None:  # the robot's declared (or the applied calibration's) latency std
+        latency_prior_std_s = max(LATENCY_PRIOR_STD_S, float(getattr(robot, "attitude_latency_std_s", 0.0)))
+    prior_lat = float(latency_prior_std_s)
     lat_std, lat_note = latency_std(robot, t, world_T_platform, Z, residuals, prior_lat)
     if lat_std is not None:
         sys_std = np.sqrt(sys_std[None, :] ** 2 + lat_std ** 2)
