@@ -520,7 +520,9 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
     imp = int(flags.str.contains(IMPRECISE, regex=False).sum())
     if imp:
         warnings.append(f"{what}: {imp} of {n} solved rows are imprecise (std beyond --max-std; pose and honest "
-                        "std kept, flag 'imprecise'); with these sensors the pose is not determined to that limit")
+                        "std kept, flag 'imprecise'); with these sensors the pose is not determined to that limit, or an "
+                        "uncalibrated AHRS latency counts in the std (the note says so: --self-calibrate, or "
+                        "cablepose calibrate)")
     return 0, warnings
 
 

@@ -202,6 +202,32 @@ def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals
     return out, note
 
 
+def hold_sparse_streams(t, Z: np.ndarray, columns) -> np.ndarray:
+    """Z with each sparse stream's columns (a stream read on fewer than 90% of the rows) filled on
+    the rows between its readings by the nearest reading in time, where that reading is at most
+    the stream's median reading interval away. For the systematic term only: between two AHRS
+    readings the smoothed attitude follows them through the motion prior, so their systematic
+    error (bias, latency) is the row's too. The input is not modified."""
+    t = np.asarray(t, dtype=float)
+    Z = np.asarray(Z, dtype=float)
+    out = Z.copy()
+    for c in columns:
+        have = np.flatnonzero(np.isfinite(Z[:, c]) & np.isfinite(t))
+        if have.size < 2 or have.size >= 0.9 * Z.shape[0]:
+            continue
+        th = t[have]
+        step = float(np.median(np.diff(th)))
+        if not (np.isfinite(step) and step > 0):
+            continue
+        right = np.clip(np.searchsorted(th, t), 0, th.size - 1)
+        left = np.clip(right - 1, 0, th.size - 1)
+        with np.errstate(invalid="ignore"):
+            near = np.where(np.abs(th[left] - t) <= np.abs(th[right] - t), left, right)
+            ok = np.isnan(Z[:, c]) & np.isfinite(t) & (np.abs(th[near] - t) <= step)
+        out[ok, c] = Z[have[near[ok]], c]
+    return out
+
+
 def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals: np.ndarray,
                    covariance: np.ndarray, determined: np.ndarray,
                    latency_prior_std_s: float | None = None) -> tuple[np.ndarray, str]:
@@ -223,7 +249,12 @@ def add_systematic(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residu
     if lat_std is not None:
         sys_std = np.sqrt(sys_std[None, :] ** 2 + lat_std ** 2)
     cov = covariance.copy()
-    cov[rows] += systematic_covariance(robot, world_T_platform, Z, sys_std, rows)
+    att_cols = np.arange(robot.n_channels)[robot.channel_slices()["i"]]
+    Z_sys = hold_sparse_streams(t, Z, att_cols)  # a sparse AHRS: its error is the rows' between readings too
+    Zf = np.asarray(Z, dtype=float)
+    held = np.isnan(Zf[:, att_cols]).any(axis=1) & np.isfinite(Z_sys[:, att_cols]).all(axis=1)
+    rows = np.flatnonzero((np.asarray(determined, dtype=bool) | held) & np.isfinite(covariance).all(axis=(1, 2)))
+    cov[rows] += systematic_covariance(robot, world_T_platform, Z_sys, sys_std, rows)
     ratio = measured / np.asarray(robot.channel_std, dtype=float)
     top = int(np.argmax(ratio))
     note = (f"std includes the errors that do not average out, measured from the residuals (largest: "
