@@ -6,9 +6,11 @@ This is the only place that decides a row's final status and flags. The command 
 
 1. the calibration step (:func:`calibration_step`): a calibration file applied, or a
    self-calibration from the log, before any mode;
-2. the mode: ``dk`` (per-sample DK on GTSAM, paper eq. 12 iterated under ITCs 1-5),
-   ``batch`` (the same estimator vectorized), ``window`` (sliding-window smoother),
-   ``smooth`` (whole-trajectory smoother);
+2. the mode: ``dk`` (per-sample DK, paper eq. 12 iterated under ITCs 1-5, warm-started),
+   ``batch`` (the same estimator on every row at once), ``window`` (sliding-window smoother),
+   ``smooth`` (whole-trajectory smoother), each on the engine of ``[solver] engine``
+   (``compiled``: numba kernels; ``gtsam``: GTSAM's own solvers of the same graph; the engine
+   that actually ran is ``Estimate.engine``, recorded in the provenance; docs/graph.md);
 3. dk and batch: honest std (:func:`cablepose.solvers.honest.honest_std`: the log's a-posteriori
    variance factors, never below the robot file's sigmas) and the ``no_redundancy`` flag;
 4. range flags (``range:<channel>``) of cells outside the sensor's range;
@@ -30,6 +32,7 @@ Status semantics (what a researcher can rely on):
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from dataclasses import replace as _replace
@@ -44,7 +47,7 @@ from cablepose.errors import LogFormatError, OptionError, OutputPathError
 from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
-from cablepose.io.logs import Log, read_log, require_sensors
+from cablepose.io.logs import Log, check_times, read_log, require_sensors
 from cablepose.models.robot import Robot, load_robot
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
@@ -82,6 +85,9 @@ class Estimate:
     notes: tuple[str, ...] = field(default_factory=tuple)
     #: a channel rejected on most rows (:mod:`cablepose.solvers.findings`): one message each
     findings: tuple[str, ...] = ()
+    #: what solved the mode's graph (``compiled ...`` or ``gtsam ...``, with the reason when the
+    #: requested engine could not run it)
+    engine: str = ""
 
     @property
     def rows(self) -> int:
@@ -208,7 +214,7 @@ def check_outputs(config: Config, logs) -> list[tuple[str, str | None]]:
         outs = [oc.out]
         option = "--out"
     else:
-        d = Path(oc.out_dir)
+        d = Path(str(oc.out_dir))
         if d.exists() and not d.is_dir():
             raise OutputPathError(f"--out-dir {d}: exists and is not a directory")
         if not d.exists() and not d.parent.is_dir():
@@ -283,23 +289,60 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
 def self_calibration(robot: Robot, log: Log, config: Config):
     """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
     the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
-    from cablepose.calibration import calibrate, prior_from_robot_file, read_calibration
+    from cablepose.calibration import SELF_CALIBRATION_GROUPS, prior_from_robot_file, read_calibration, self_calibrate
     from cablepose.calibration.params import parse_groups
 
     cc = config.calibration
     prior = read_calibration(cc.calibration, robot).as_prior() if cc.calibration else prior_from_robot_file(robot)
-    res = calibrate(robot, log.t, log.measurements, sensors=config.input.sensors,
-                    groups=parse_groups(config.calibration_groups), prior=prior, loss="huber",
-                    rate_halfwidth_s=0.08, max_iterations=30)
+    # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
+    # cost are applied; --calib-groups, when given, replaces its default groups
+    groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
+    res = self_calibrate(robot, log.t, log.measurements, sensors=config.input.sensors, groups=groups, prior=prior)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
-    cal.info["iterations"] = res.iterations
+    cal.info["iterations"] = cal.info.get("iterations")
     return cal
 
 
 # ----------------------------------------------------------------------------- modes
-def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFrame, str]:
+def _numba() -> bool:
+    from cablepose.solvers.kernels import available
+
+    return available()
+
+
+def dk_engine(config: Config) -> tuple[str | None, str]:
+    """(``engine`` of the per-sample solver, what runs): ``compiled`` is the whole-sample compiled
+    Gauss-Newton (numba), except with a robust loss, which only GTSAM's per-channel factors have."""
+    want = config.solver.engine
+    if want == "gtsam":
+        return "gtsam", "gtsam (each sample's Gauss-Newton steps solved by GTSAM)"
+    if not _numba():
+        return "gtsam", "gtsam (numba is not importable: no compiled kernel)"
+    if config.trust.loss != "none":
+        return None, f"gtsam (robust loss {config.trust.loss}: GTSAM's per-channel robust factors; no compiled path)"
+    return None, "compiled (numba per-sample Gauss-Newton)"  # None: the solver's default, numba
+
+
+def batch_engine(config: Config) -> tuple[str | None, str]:
+    """(``kernel`` of :func:`~cablepose.solvers.batch.solve_batch`, what runs)."""
+    if config.solver.engine == "gtsam":
+        return "gtsam", "gtsam (every row's Gauss-Newton steps solved by GTSAM, from the batch guesses)"
+    if config.trust.loss != "none":
+        return "numpy", f"numpy (vectorized IRLS for the robust loss {config.trust.loss}; no compiled path)"
+    if not _numba():
+        return "numpy", "numpy (numba is not importable: vectorized numpy)"
+    return "numba", "compiled (numba batch Gauss-Newton)"
+
+
+def _ran(engine: str, compiled: str, compiled_text: str, gtsam_text: str) -> str:
+    """What a smoother result says ran (``<engine>[ + user factors ...]``), in words."""
+    head, _, rest = (engine or "").partition(" ")
+    return (compiled_text if head == compiled else gtsam_text) + (f" {rest}" if rest else "")
+
+
+def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None) -> tuple[pd.DataFrame, str, str]:
     mode = config.mode
     term = termination(config, robot)
     sensors = config.input.sensors
@@ -307,36 +350,45 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFr
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
 
+            engine, ran = dk_engine(config)
             traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
-                                    progress=bar, t=log.t, **_dk_options(config))
+                                    progress=bar, t=log.t, tensions=log.tensions_n, engine=engine,
+                                    **_dk_options(config))
         else:
             from cablepose.solvers.batch import solve_batch
 
+            kernel, ran = batch_engine(config)
             traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
-                               guess_stride=config.batch.guess_stride, t=log.t, **_dk_options(config))
+                               guess_stride=config.batch.guess_stride, t=log.t, tensions=log.tensions_n,
+                               kernel=kernel, **_dk_options(config))
         traj, note = _honest(robot, traj, term, config)
-        return result_frame(robot, log.t, traj, mode), note
+        return result_frame(robot, log.t, traj, mode), note, ran
     if mode == "smooth":
         from cablepose.smoothing.smoother import smooth_trajectory
 
+        impl = "gtsam" if config.solver.engine == "gtsam" else "vectorized"
         res = smooth_trajectory(robot, log.t, log.measurements, prior=motion_prior(config), sensors=sensors,
                                 init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
                                 loss=config.trust.loss, max_std=_smoother_max_std(config),
-                                motion_loss=config.prior.motion_loss)
+                                motion_loss=config.prior.motion_loss, implementation=impl,
+                                extra_factors=extra_factors)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
             src = "from the data (95% upper confidence bound of the likelihood)" if res.psd is not None else "given"
             note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
-        return result_frame(robot, log.t, res, mode), note
+        ran = _ran(res.engine, "compiled", "compiled (numba chain solver)", "gtsam (GTSAM's elimination of the same graph)")
+        return result_frame(robot, log.t, res, mode), note, ran
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
         res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
                          sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
                          covariance=not config.trust.no_marginals, loss=config.trust.loss,
-                         max_std=_smoother_max_std(config))
-        return result_frame(robot, log.t, res, mode), res.stop_reason
+                         max_std=_smoother_max_std(config),
+                         engine="isam2" if config.solver.engine == "gtsam" else None, extra_factors=extra_factors)
+        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)", "gtsam (iSAM2 fixed-lag smoother)")
+        return result_frame(robot, log.t, res, mode), res.stop_reason, ran
     raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it
 
 
@@ -350,6 +402,49 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
     traj, factors = honest_std(robot, traj, term, statics=config.trust.statics)
     big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
+
+
+# ----------------------------------------------------------------------------- first run
+#: the modules whose numba kernels a mode compiles (their sources key the warm-up marker)
+_KERNEL_MODULES = {
+    "dk": ("cablepose.solvers.kernels", "cablepose.solvers.leverage"),
+    "batch": ("cablepose.solvers.kernels", "cablepose.solvers.leverage"),
+    "smooth": ("cablepose.solvers.kernels", "cablepose.solvers.leverage", "cablepose.smoothing.chain_kernels",
+               "cablepose.smoothing.psd"),
+    "window": ("cablepose.solvers.kernels", "cablepose.solvers.leverage", "cablepose.smoothing.chain_kernels",
+               "cablepose.smoothing.psd", "cablepose.smoothing.window_chain"),
+}
+#: rows of the warm-up solve (enough for every mode's code path; the kernels compile per type, not size)
+WARM_UP_ROWS = 64
+
+
+def _warm_up(robot: Robot, log: Log, config: Config):
+    """On a first run (no warm marker for this mode and these kernel sources), solve the first
+    :data:`WARM_UP_ROWS` rows quietly so that numba compiles the mode's kernels before the
+    progress bar's clock starts. Returns the marker to write once the run succeeded (None when
+    already warm). A short log is solved directly (its run is the warm-up)."""
+    import importlib
+
+    from cablepose.firstrun import is_warm, warm_marker
+
+    files = []
+    for name in _KERNEL_MODULES.get(config.mode, ()):
+        mod = sys.modules.get(name) or importlib.import_module(name)
+        files.append(str(mod.__file__))
+    marker = warm_marker(f"{config.mode}-{config.trust.loss}", files)
+    if is_warm(marker):
+        return None
+    if len(log) > 2 * WARM_UP_ROWS:
+        k = WARM_UP_ROWS
+        head = _replace(log, t=log.t[:k], measurements=log.measurements[:k],
+                        tensions_n=None if log.tensions_n is None else log.tensions_n[:k],
+                        ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
+                        out_of_range=None if log.out_of_range is None else log.out_of_range[:k])
+        try:
+            _solve(robot, head, config, bar=False)  # compile_notice (in run) ticks while numba compiles
+        except Exception:  # noqa: BLE001 - only a warm-up: the real solve below reports any error
+            return None
+    return marker
 
 
 # ----------------------------------------------------------------------------- final statuses
@@ -414,26 +509,44 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
 
 
 # ----------------------------------------------------------------------------- the pipeline
-def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None) -> Estimate:
-    """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
-    and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
-    unless ``config.output.quiet``. The log is not modified."""
+def _check_log(log: Log, robot: Robot, config: Config) -> None:
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
+    check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
     require_sensors(log, robot, config.input.sensors)
+
+
+def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
+        extra_factors=None) -> Estimate:
+    """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
+    and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
+    unless ``config.output.quiet``. The log is not modified. ``extra_factors``: the user's own
+    GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
+    _check_log(log, robot, config)
+    if extra_factors is not None and config.mode not in ("smooth", "window"):
+        raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
+                          "solves each sample on its own); see docs/graph.md")
     say = progress or (lambda _m: None)
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
+        cold = _warm_up(robot, log, config)
+        say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()
-        frame, note = _solve(robot, log, config, bar=not config.output.quiet)
+        frame, note, engine = _solve(robot, log, config, bar=not config.output.quiet, extra_factors=extra_factors)
         seconds = time.perf_counter() - t0
+    say(f"{config.mode}: solved in {seconds:.1f} s; final statuses, flags and findings")
+    if cold is not None:
+        from cablepose.firstrun import mark_warm
+
+        mark_warm(cold)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     frame = finalize(frame)
     _, warnings = run_summary(frame, str(log.source))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
-                    warnings=tuple(warnings), findings=findings)
+                    warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings,
+                    engine=engine)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -445,11 +558,17 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
 
     robot = load_robot(config.input.robot)
     log = read_input_log(log_path, robot, config)
+    if progress is not None:  # after the input checks: a refused log is one line on stderr
+        _check_log(log, robot, config)
+        progress(f"read {len(log)} rows of {log_path} (mode {config.mode}, sensors {config.input.sensors})")
     est = run(log, robot, config, progress=progress)
+    if progress is not None and out_path is not None:
+        progress(f"writing {out_path}")
     if out_path is not None:
         meta = estimate_provenance(robot, log_path, config.options(), est.frame, argv=argv, note=est.note,
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
         meta["findings"] = list(est.findings)
+        meta["engine"] = est.engine
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate
