@@ -400,21 +400,31 @@ def _warm_up(robot: Robot, log: Log, config: Config):
 def finalize(frame: pd.DataFrame) -> pd.DataFrame:
     """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
     ``solved`` column right after ``status`` and the ``imprecise`` flag on solved rows whose
-    std exceeds ``max_std`` (status ``poorly_determined``)."""
-    status = frame["status"].astype(str).to_numpy()
+    std exceeds ``max_std`` (status ``poorly_determined``). The input is not modified (a
+    shallow copy whose ``flags`` column is a new array)."""
+    status = frame["status"]
     pose = np.isfinite(frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)).all(axis=1)
-    ok = np.isin(status, list(_OK_TEXT)) & pose
-    imprecise = (status == Status.POORLY_DETERMINED.value) & pose
+    ok = status.isin(_OK_TEXT).to_numpy() & pose
+    imprecise = (status == Status.POORLY_DETERMINED.value).to_numpy() & pose
+    out = frame.drop(columns=["solved"]) if "solved" in frame.columns else frame.copy(deep=False)
+    if "flags" not in out.columns:
+        out["flags"] = ""
     rows = np.flatnonzero(imprecise)
     if rows.size:
-        flags = frame["flags"].to_numpy(dtype=object)
+        col = out["flags"].copy()  # only the imprecise rows' cells change (no whole-column rebuild)
+        old = col.iloc[rows].tolist()
+        new = []
         blocked = set(NOT_SOLVED_FLAGS)
-        for i in rows:
-            f = flags[i]
-            if isinstance(f, str) and f and not blocked.isdisjoint(f.split(";")):
+        for k, i in enumerate(rows):
+            f = old[k] if isinstance(old[k], str) else ""
+            have = f.split(";") if f else []
+            if not blocked.isdisjoint(have):
                 imprecise[i] = False
-    out = frame.drop(columns=["solved"]) if "solved" in frame.columns else frame
-    out = add_flags(out, imprecise[:, None], [IMPRECISE])  # a copy
+                new.append(f)
+            else:
+                new.append(f if IMPRECISE in have else (f"{f};{IMPRECISE}" if f else IMPRECISE))
+        col.iloc[rows] = new
+        out["flags"] = col
     out.insert(int(out.columns.get_loc("status")) + 1, "solved", ok | imprecise)
     return out
 
@@ -429,7 +439,7 @@ def solved_mask(frame: pd.DataFrame) -> np.ndarray:
 
 def has_pose_mask(frame: pd.DataFrame) -> np.ndarray:
     """(N,) bool: rows that carry a pose (solved, or the smoothers' prior-only and bridged rows)."""
-    return frame["status"].astype(str).isin(_POSE_TEXT).to_numpy() | solved_mask(frame)
+    return frame["status"].isin(_POSE_TEXT).to_numpy() | solved_mask(frame)
 
 
 def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
@@ -441,7 +451,7 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
         return 0, []
     solved = solved_mask(frame)
     pose = has_pose_mask(frame)
-    counts = ", ".join(f"{s} {c}" for s, c in frame["status"].astype(str).value_counts().items())
+    counts = ", ".join(f"{s} {c}" for s, c in frame["status"].value_counts().items())
     if not pose.any():
         return 3, [f"{what}: no row has a pose ({n} rows: {counts})"]
     warnings = []
@@ -449,8 +459,8 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
     if k < 0.5 * n:
         warnings.append(f"{what}: only {k} of {n} rows solved ({100 * k / n:.1f}%; {int(pose.sum())} with a pose; "
                         f"{counts}); try more sensors (--sensors sli), --mode smooth, or see the status column")
-    flags = frame["flags"].fillna("").astype(str) if "flags" in frame.columns else pd.Series([""] * n)
-    imp = int(flags.str.contains(IMPRECISE, regex=False).sum())
+    # imprecise rows: solved and poorly determined (finalize's rule; no string search per row)
+    imp = int((solved & (frame["status"] == Status.POORLY_DETERMINED.value).to_numpy()).sum())
     if imp:
         warnings.append(f"{what}: {imp} of {n} solved rows are imprecise (std beyond --max-std; pose and honest "
                         "std kept, flag 'imprecise'); with these sensors the pose is not determined to that limit")
