@@ -39,6 +39,7 @@ COMMANDS = (
     ("demo", "cablepose.cli.demo", "simulate a short noisy run of the prototype, estimate it, print the errors"),
     ("calibrate", "cablepose.cli.calibrate", "estimate sensor offsets, AHRS bias and latencies from a log"),
     ("serve", "cablepose.cli.serve", "answer measurement packets with poses in real time (UDP or JSON lines)"),
+    ("robot", "cablepose.cli.robot", "check a robot file: validate it, print its workspace and conditioning"),
 )
 
 

@@ -22,7 +22,15 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.solvers.dk import DKTrajectory, add_flag, measurement_matrix_mask, solve_trajectory
+from cablepose.solvers.dk import (
+    DKTrajectory,
+    add_flag,
+    apply_slack,
+    check_statics,
+    measurement_matrix_mask,
+    merge_flags,
+    solve_trajectory,
+)
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.termination import status_mask
@@ -122,6 +130,7 @@ def initial_guesses(
     stride: int = 50,
     first_guess=PAPER_INITIAL_GUESS,
     sensors: str | None = None,
+    kernel: str | None = None,
 ) -> np.ndarray:
     """Starting guesses (N, 6) that do not wait for the previous sample's solution.
 
@@ -140,15 +149,18 @@ def initial_guesses(
         guess, ok = guess_from_imu_and_lengths(robot, Zm)
         if ok.all():
             return guess
-        rest = initial_guesses(robot, Zm, termination, method="decimated", stride=stride, first_guess=first_guess)
+        rest = initial_guesses(robot, Zm, termination, method="decimated", stride=stride, first_guess=first_guess,
+                               kernel=kernel)
         guess[~ok] = rest[~ok]
         return guess
     keys = np.unique(np.r_[np.arange(0, N, max(1, int(stride))), N - 1]) if N else np.arange(0)
     key_guess, key_ok = guess_from_imu_and_lengths(robot, Zm[keys])
     if key_ok.all():  # no sequential pass at all: batch DK on the keys from their IMU/length guesses
-        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None)
+        dec = solve_batch(robot, Zm[keys], termination, key_guess, covariance=False, workers=1, faults=None,
+                          kernel=kernel)
     else:  # sequential warm start along the keys
-        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None)
+        dec = solve_trajectory(robot, Zm[keys], termination, first_guess, covariance=False, faults=None,
+                               engine="gtsam" if kernel == "gtsam" else None)
     # a poorly determined key (e.g. every row with sensors sl) is still a far better start than zeta_0
     good = status_mask(dec.status) & np.isfinite(dec.xyz_rpy).all(axis=1)
     if not good.any():
@@ -178,6 +190,7 @@ def solve_batch(
     t=None,
     kernel: str | None = None,
     statics: bool = False,
+    tensions=None,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -196,30 +209,36 @@ def solve_batch(
     ``faults``, ``t``: fault detection and the per-sample gate, as in
     :func:`~cablepose.solvers.dk.solve_trajectory` (only the rows the gate hits are solved again).
     ``kernel``: ``"numba"`` (the compiled Gauss-Newton of :mod:`cablepose.solvers.kernels`, for
-    unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12) or None: numba when
-    it is importable.
+    unweighted rows), ``"numpy"`` (the vectorized reference, equal to 1e-12), ``"gtsam"`` (each
+    row on GTSAM: :func:`~cablepose.solvers.dk.solve_sample` with ``engine="gtsam"`` from the
+    same guesses, also for the guesses' key rows; ``--engine gtsam``) or None: numba when it is
+    importable.
 
     ``statics`` (issue 21): every row is then solved again with the statics rows by the
     per-sample solver (:func:`~cablepose.solvers.dk.solve_sample` with ``statics=True``, the
     compiled kernel by default), started from this batch solution (rows without one: from their
     batch guess), on the channels the batch solution used (fault flags and dropped channels
-    kept). The batch kernels themselves have no statics rows.
+    kept). The batch kernels themselves have no statics rows. ``tensions``: slack cables' readings
+    dropped and flagged, as in :func:`~cablepose.solvers.dk.solve_trajectory`.
     """
     if statics:
+        check_statics(robot)
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
                                guess_method=guess_method, guess_stride=guess_stride, workers=workers,
-                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel)
+                               plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel,
+                               tensions=tensions)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    Z, slack_flags = apply_slack(robot, Z, tensions)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
         rng = range_mask(robot, Z)  # computed once, shared with the report
         Zp = np.where(rng, np.nan, Z)
         if initial is None:
-            initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride)
+            initial = initial_guesses(robot, Zp, termination, method=guess_method, stride=guess_stride, kernel=kernel)
         X0 = np.asarray(initial, dtype=float)
         ls = loss if not loss.active else RobustLoss()
         first = solve_batch(robot, Zp, termination, X0, covariance=covariance, workers=workers,
@@ -236,14 +255,15 @@ def solve_batch(
             again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
                                 plausibility=plausibility, loss=loss, faults=None, kernel=kernel)
             out = _assign(first, redo, again, inplace=True)  # first is this call's own
-        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel)
+        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel, std=report.gate_std(robot))
         _merge_fault_report(out, report)
+        merge_flags(out, slack_flags)
         return _seal(out)
     if termination.residual_tol is not None and termination.residual_tol.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {termination.residual_tol.size} entries, "
                          f"the robot has {m} channels")
     if initial is None:
-        initial = initial_guesses(robot, Z, termination, method=guess_method, stride=guess_stride)
+        initial = initial_guesses(robot, Z, termination, method=guess_method, stride=guess_stride, kernel=kernel)
     X0 = np.asarray(initial, dtype=float)
     if X0.shape != (N, 6):
         raise ValueError(f"initial: expected ({N}, 6) guesses [x, y, z, roll, pitch, yaw], got {X0.shape}")
@@ -264,6 +284,7 @@ def solve_batch(
             *(np.concatenate([getattr(pt, f.name) for pt in parts]) for f in fields(DKTrajectory))), None)
     if plausibility is not None:
         out = _enforce_plausibility(robot, Z, termination, X0, covariance, out, plausibility, loss, kernel)
+    merge_flags(out, slack_flags)
     return _seal(out)
 
 
@@ -275,7 +296,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
     if initial is None and N:
-        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"])
+        initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"],
+                                  kernel=kw.get("kernel"))
     base = solve_batch(robot, Z, termination, initial, covariance=covariance, **kw)
     X0 = np.full((N, 6), np.nan) if initial is None else np.asarray(initial, dtype=float)
     has = np.isfinite(base.xyz_rpy).all(axis=1)
@@ -285,7 +307,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     for i in range(N):
         z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
-        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True)
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True,
+                           engine="gtsam" if kw.get("kernel") == "gtsam" else None)
         if res.status.has_pose:
             last = res.xyz_rpy
         results.append(res)
@@ -299,8 +322,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
 
 
 def _resolve_kernel(kernel: str | None) -> str:
-    """``"numba"`` or ``"numpy"``; None: numba when it is importable (see ``solve_batch``)."""
-    if kernel == "numpy":
+    """``"numba"``, ``"numpy"`` or ``"gtsam"``; None: numba when it is importable (see ``solve_batch``)."""
+    if kernel in ("numpy", "gtsam"):
         return kernel
     from cablepose.solvers.kernels import resolve
 
@@ -347,14 +370,15 @@ def _merge_fault_report(traj: DKTrajectory, report) -> None:
         message[i] = f"{message[i]}; {x}"
 
 
-def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None) -> DKTrajectory:
+def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None,
+               std=None) -> DKTrajectory:
     """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`.
 
     ``out`` is changed in place (its arrays are the caller's own). Only rows that were re-solved
     in a round are examined again in the next one (the others' residuals did not change)."""
     if gate is None:
         return out
-    std = robot.channel_std
+    std = robot.channel_std if std is None else std  # the gate's std per channel (faults.gate_scale)
     names = robot.channel_names
     dropped = {}
     live = status_mask(out.status)
@@ -484,6 +508,8 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
                 loss: RobustLoss = RobustLoss(), kernel: str | None = None) -> DKTrajectory:
     if not loss.active and _resolve_kernel(kernel) == "numba":  # the compiled loop, equal to the one below
         return _solve_rows_compiled(robot, Z, termination, X0, covariance)
+    if kernel == "gtsam":
+        return _solve_rows_gtsam(robot, Z, termination, X0, covariance, loss)
     N, m = Z.shape
     std = robot.channel_std
     inv_std = 1.0 / std
@@ -586,6 +612,21 @@ def _solve_rows(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.nd
 
 #: rows per thread chunk of the compiled batch path (below 2 chunks' worth: one thread)
 _MIN_CHUNK = 4096
+
+
+def _solve_rows_gtsam(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
+                      loss: RobustLoss = RobustLoss()) -> DKTrajectory:
+    """:func:`_solve_rows` by GTSAM: each row's Gauss-Newton steps are GTSAM's solves of its
+    ``JacobianFactor`` (robust loss: its CustomFactor graph), from its own guess
+    (:func:`cablepose.solvers.dk.solve_sample` with ``engine="gtsam"``; no warm start)."""
+    from cablepose.solvers.dk import DKTrajectory as _T
+    from cablepose.solvers.dk import solve_sample
+
+    results = [solve_sample(robot, Z[i], X0[i], termination, covariance=covariance, loss=loss, engine="gtsam")
+               for i in range(Z.shape[0])]
+    if not results:
+        return _solve_rows(robot, Z, termination, X0, covariance, loss, "numpy")
+    return _attach(_T.from_results(results), None)
 
 
 def _solve_rows_compiled(robot: Robot, Z: np.ndarray, termination: Termination, X0: np.ndarray, covariance: bool,
