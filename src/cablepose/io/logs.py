@@ -115,7 +115,7 @@ def _sniff_csv(path: Path) -> _Csv:
                              "not a CSV header (expected column names such as t, l1, sigma1, roll)")
     first = head[: nl if nl >= 0 else len(head)].decode("utf-8", errors="replace").lstrip("\ufeff").rstrip("\r")
     counts = {sep: first.count(sep) for sep in (",", ";", "\t")}
-    sep = max(counts, key=counts.get) if max(counts.values()) else ","
+    sep = max(counts, key=lambda k: counts[k]) if max(counts.values()) else ","
     header = [h.strip() for h in next(csv.reader([first], delimiter=sep))]
     for h in header:
         if len(h) > 1024:
@@ -276,6 +276,7 @@ def read_log(path, robot: Robot, units=None, log_format=None, check=True) -> Log
             if "time" in units.explicit:
                 raise LogFormatError(f"{source}: column {named[0]!r} names its unit; drop time= from --units")
             m = _TIME_NAMED.match(named[0])
+            assert m is not None  # named[0] was selected by this pattern
             unit = m.group(1) or m.group(2)
             from cablepose.io.units import UNIT_FACTORS
 
