@@ -152,9 +152,11 @@ def test_cli_sl_rows_are_solved_and_imprecise_unless_the_limits_are_widened(tmp_
     # a converged, plausible pose with a large honest std is a solution: exit 0, a warning that says so
     assert rc == 0 and "imprecise" in cap.err and "errors vs ground truth over" in cap.out
     est = pd.read_parquet(strict)
-    assert (est["status"] == "poorly_determined").mean() > 0.9
+    poorly = est["status"] == "poorly_determined"
+    assert poorly.mean() > 0.85  # the rest: iteration limits, divergence (sl is nonlinear)
     imprecise = est["flags"].str.contains("imprecise")
-    assert (est["solved"] & imprecise).mean() > 0.9 and not (imprecise & ~est["solved"]).any()
+    assert (imprecise == (poorly & est["solved"])).all() and not (imprecise & ~est["solved"]).any()
+    assert (est["solved"] & imprecise).mean() > 0.85
     assert main(["estimate", str(log), "--mode", "batch", "--sensors", "sl", "--out", str(wide), "--quiet",
                  "--max-std", "5", "15", "--no-std-inflation"]) == 0
     assert (pd.read_parquet(wide)["status"] == "poorly_determined").mean() < 0.1

@@ -12,14 +12,14 @@ Cramer-Rao bound and the whitened-Jacobian condition of each sensor set are summ
 
 from __future__ import annotations
 
-import numpy as np
-
 __all__ = ["check_robot", "add_parser"]
 
 _SETS = ("l", "li", "sl", "si", "sli")
 
 
-def _grid(robot, points: int, fraction: float) -> np.ndarray:
+def _grid(robot, points: int, fraction: float):
+    import numpy as np  # command dispatch: numpy loads after the arguments are parsed
+
     from cablepose.solvers.plausibility import workspace_box
     from cablepose.sim.trajectories import workspace_grid
 
@@ -32,6 +32,8 @@ def _grid(robot, points: int, fraction: float) -> np.ndarray:
 
 def check_robot(robot, points: int = 5, fraction: float = 0.6) -> list[str]:
     """The report's lines for a loaded robot (see the module docstring)."""
+    import numpy as np  # command dispatch: numpy loads after the arguments are parsed
+
     from cablepose.models.measurements import robot_sensor_letters
     from cablepose.models.observability import observability
     from cablepose.sim.statics import solve_statics
