@@ -15,7 +15,7 @@ def test_simulate_then_estimate_rows_out_equal_rows_in(tmp_path, capsys):
     assert "simulated 400 samples" in out and "outside 10-200 N" in out and png.exists()
     # knock out a few cells: a missing value and a whole missing row of measurements
     df = pd.read_csv(log)
-    df.loc[10, "l2"] = np.nan
+    df.loc[11, "l2"] = np.nan  # (row 10 has a slack cable 3 in this log: its l3 is dropped too)
     df.loc[20, ["l1", "l2", "l3", "l4", "sigma1", "sigma2", "sigma3", "sigma4", "roll", "pitch", "yaw"]] = np.nan
     df.to_csv(log, index=False)
     est = tmp_path / "est.parquet"
@@ -26,7 +26,7 @@ def test_simulate_then_estimate_rows_out_equal_rows_in(tmp_path, capsys):
     assert len(e) == 400
     np.testing.assert_array_equal(e["t"].to_numpy(), df["t"].to_numpy())
     assert e.loc[20, "status"] == "too_few_measurements" and np.isnan(e.loc[20, "x"])
-    assert e.loc[10, "status"].startswith("itc") and np.isnan(e.loc[10, "r_l2"])
+    assert e.loc[11, "status"].startswith("itc") and np.isnan(e.loc[11, "r_l2"])
     for col in ("x", "y", "z", "roll", "pitch", "yaw", "status", "iterations", "mode", "std_x", "std_yaw", "r_l1", "condition"):
         assert col in e.columns
     assert (e["mode"] == "dk").all()
