@@ -169,7 +169,7 @@ def _faulty_log(robot, samples=1200):
     return t, Z
 
 
-def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None):
+def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None, std=None):
     """The gate as first written: every row examined in every round, full copies (the reference)."""
     from dataclasses import fields, replace
 
@@ -188,7 +188,7 @@ def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, ker
     dropped = [[] for _ in range(Z.shape[0])]
     live = np.array([s.has_pose for s in out.status], dtype=bool)
     for _ in range(Z.shape[1]):
-        j = gate_order(out.residuals, robot.channel_std, gate)
+        j = gate_order(out.residuals, robot.channel_std if std is None else std, gate)
         j[~live] = -1
         rows = np.flatnonzero(j >= 0)
         if not rows.size:
