@@ -34,6 +34,10 @@ jumped log cut in two at the jump (the estimator that knows about the jump); ``u
 - ``first flag``: for persistent faults (stuck, dead, slip), seconds from the fault's start to the
   first row that is flagged (target for the slip: <= 1 s).
 
+A run that exits 5 (the table written with a finding: a channel rejected on more than half its
+rows, e.g. the slipped cable for the rest of the log) is scored like exit 0 and its finding is
+listed under the messages.
+
 Unit mistakes (lengths in mm, angles in degrees, times in ms) count as ``refused`` when the command
 exits non-zero with a one-line message that names a unit, without a traceback. The README's
 realistic log (``cablepose simulate --trajectory paper --rate 100 --errors realistic --seed 1``; its
@@ -86,7 +90,7 @@ def _cli(argv):
     seconds = time.perf_counter() - t0
     frame = None
     outp = argv[argv.index("--out") + 1]
-    if rc == 0 and Path(outp).exists():
+    if rc in (0, 5) and Path(outp).exists():  # 5: the table is written, with a finding (a channel rejected on most rows)
         frame = read_table(outp)
     return rc, out.getvalue(), err.getvalue(), seconds, frame
 
@@ -361,6 +365,9 @@ def main():
                                     f"{fmt(against_clean.get('untouched_ratio'), '.3f')}, recover "
                                     f"{fmt(against_clean.get('recover_med'), '.0f')}/"
                                     f"{against_clean.get('recover_max', '-')} ({against_clean.get('before_max', '-')})")
+                if rc == 5:  # a finding: said on stderr, listed under the messages
+                    found = [ln for ln in err.splitlines() if "finding:" in ln]
+                    m["message"] = "exit 5, " + (found[0].split("finding: ", 1)[1][:160] if found else "finding")
                 m["seconds"] = sec
             results.append((name, mode, m))
             print(f"  {name} {mode}: {sec:.1f} s, rc {rc}", flush=True)
@@ -465,7 +472,7 @@ def report(args, results, readme, total_s, n):
     lines += ["## Fault cases", "", markdown_table(header, rows), ""]
     msgs = [(c, mo, m["message"]) for c, mo, m in results if m.get("message")]
     if msgs:
-        lines += ["Messages (refused or failed runs; the jump against the clean run):", ""]
+        lines += ["Messages (refused or failed runs; findings (exit 5); the jump against the clean run):", ""]
         lines += [f"- {c} {mo}: `{msg}`" for c, mo, msg in msgs]
         lines.append("")
     if readme:
