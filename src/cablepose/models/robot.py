@@ -91,7 +91,7 @@ class Robot:
     center_of_mass_std_m: float = 0.0
     statics_force_std_n: float = 0.5
     statics_moment_std_nm: float = 0.05
-    slack_tension_n: float = 5.0
+    slack_tension_n: float = 1.0
     #: per cable, one of :data:`CABLE_MODELS` (default: every cable a swivel pulley). An anchor
     #: is stored as a zero-radius pulley with a frame chosen by the loader (x_i towards the
     #: workspace centre): eq. 3 then reduces to l_i = ||a_i - d_i|| exactly (SPEC section 2), and
@@ -379,7 +379,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         )
     if len(controlled) != min(n, 6):
         raise RobotFileError(
-            f"{source}: controlled_coordinates: an n-cable robot controls min(n, 6) coordinates ({min(n, 6)}), "
+            f"{source}: controlled_coordinates: an n-cable robot controls n coordinates, at most 6 ({min(n, 6)}), "
             f"got {len(controlled)}"
         )
     statics = _table(doc, "statics", source, required=False)

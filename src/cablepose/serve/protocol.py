@@ -76,6 +76,7 @@ STATUS_CODES = {
     "budget_exceeded": 32,  # the time budget ran out before the solve stopped: the pose is its best iterate
     "out_of_order": 33,  # seq or t not after the last processed packet's: not used, no pose
     "internal_error": 34,  # the estimator raised on this packet (a bug): no pose, the server goes on
+    "superseded": 35,  # a newer packet was already waiting when this one was read: not estimated, no pose
 }
 STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 
@@ -83,7 +84,7 @@ STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 FLAG_BITS = {
     "reseeded": 0,  # solved from a guess independent of the previous sample (plausibility)
     "dropped": 1,  # the per-sample fault gate dropped a channel (see the dropped mask)
-    "fault": 2,  # a reading was masked by the causal fault detectors (range, frozen)
+    "fault": 2,  # a reading was masked by the range rule
     "suspect": 3,  # a channel beyond the gate was kept because the pose needs it
     "no_redundancy": 4,  # exactly 6 residuals: nothing checks this pose
     "budget": 5,  # the time budget cut work short (iterations capped, gate or re-seed skipped)

@@ -29,10 +29,11 @@ from cablepose.factors import (
     sample_factor,
 )
 
-from cablepose.models.measurements import PoseModelCache, residuals, sensor_mask
+from cablepose.errors import OptionError
+from cablepose.models.measurements import PoseModelCache, predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.models.statics import statics_residual
+from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
 from cablepose.solvers.faults import FaultSettings, detect_channel_faults, range_mask
@@ -289,6 +290,13 @@ def _stop_code(termination, k, step, grad_norm, r, used, statics_rows, st_tol) -
     return 5 if k >= termination.max_iterations else 0
 
 
+def check_statics(robot: Robot) -> None:
+    """OptionError unless the statics rows add equations (an underactuated robot, n < 6 cables)."""
+    if robot.n_cables >= 6:
+        raise OptionError(f"--statics: the robot has {robot.n_cables} cables; statics adds no equation to a robot "
+                          "with 6 or more cables (it is for underactuated robots)")
+
+
 def statics_dof(robot: Robot) -> int:
     """Independent equations the statics rows add (6 - n for n < 6 cables, else 0)."""
     return max(0, 6 - robot.n_cables)
@@ -357,6 +365,8 @@ def solve_sample(
     Wrong on a moving platform (the dynamics are not in the model): off by default.
     """
     loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
+    if statics:
+        check_statics(robot)
     if grouping not in GROUPINGS:
         raise ValueError(f"grouping: expected one of {GROUPINGS}, got {grouping!r}")
     m = robot.n_channels
@@ -379,7 +389,44 @@ def solve_sample(
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
     if grouping == "jacobian" and not loss.active and _engine(engine) == "numba":
-        return _solve_compiled(robot, z, initial, termination, used, covariance, statics)
+        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics)
+        return _statics_only(robot, z, res, termination) if statics else res
+    res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics)
+    return _statics_only(robot, z, res, termination) if statics else res
+
+
+def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
+    """A statics solution whose readings alone cannot determine the pose (fewer than 6, or a
+    whitened Jacobian beyond ``max_condition``: e.g. sensors si) rests on the statics model in
+    some direction, where its linearized std proved optimistic (quasi-static realistic log, sensors
+    si: of 35 rows solved so, a third inside 3 std and 15 beyond 5 cm): ``poorly_determined``
+    (pose kept), flag ``statics_only``."""
+    if not res.status.ok:
+        return res
+    used = np.isfinite(z)
+    n = robot.n_cables
+    if used.sum() >= 6 and used[:n].any() and (used[n:].any()):
+        return res  # lengths and other readings: not statics-only on the workspace (models.observability)
+    J = _measurement_jacobian(robot, res.world_T_platform)[used] / robot.channel_std[used][:, None]
+    cond = condition_number(J) if used.sum() >= 6 else np.inf
+    if cond <= termination.max_condition:
+        return res
+    return replace(res, status=Status.POORLY_DETERMINED, flags=add_flag(res.flags, "statics_only"),
+                   message=f"solvable only through the statics model (readings alone: condition number {cond:.3g}); "
+                           "pose kept, not a solution")
+
+
+def _measurement_jacobian(robot: Robot, pose: gtsam.Pose3) -> np.ndarray:
+    M = pose.matrix()
+    from cablepose.solvers.kernels import available, pose_model
+
+    if available():
+        return pose_model(robot, M[:3, :3], M[:3, 3])[1]
+    return predict(robot, M[None, :3, :3], M[None, :3, 3]).J[0]
+
+
+def _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics) -> DKResult:
+    """The GTSAM paths of :func:`solve_sample` (checks on z already done)."""
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
     pose = _as_pose(initial)
@@ -446,7 +493,8 @@ def solve_sample(
             status = STATUS_BY_CODE[code]
             if not status.ok:
                 return _failed(status, k, r, cost, grad_norm, step, cond, used, "iteration limit reached")
-            cov = whitened_covariance(Jw)
+            # the one-sided negative-tension penalty rows add no information to the covariance
+            cov = whitened_covariance(Jw[: Jw.shape[0] - robot.n_cables] if statics else Jw)
             return _accepted(status, k, pose, r, cost, grad_norm, step, cov, cond, used, termination, covariance)
         try:
             if grouping == "jacobian" and not loss.active:
@@ -571,6 +619,7 @@ def solve_trajectory(
     engine: str | None = None,
     fault_poses: np.ndarray | None = None,
     statics: bool = False,
+    tensions=None,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -604,11 +653,18 @@ def solve_trajectory(
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
     is importable). ``statics``: the statics rows in every sample (see :func:`solve_sample`).
+
+    ``tensions`` (N, n) N, measured (NaN = not measured): a cable below the robot file's
+    ``slack_tension_n`` is slack in that row (:func:`~cablepose.models.statics.slack_cables`): its
+    length and swivel readings are dropped and the row flagged ``slack:l<i>;slack:sigma<i>``.
     """
     loss = as_loss(loss)
     engine = _engine(engine)
+    if statics:
+        check_statics(robot)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
+    Z, slack_flags = apply_slack(robot, Z, tensions)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -724,7 +780,38 @@ def solve_trajectory(
     traj = DKTrajectory.from_results(results)
     if report is not None:
         _merge_report(traj, report)
+    merge_flags(traj, slack_flags)
     return traj
+
+
+def apply_slack(robot: Robot, Z: np.ndarray, tensions) -> tuple[np.ndarray, dict]:
+    """(Z with the length and swivel of slack cables set to NaN, {row: flags}) (issue 21); Z itself
+    when ``tensions`` is None or nothing is slack (never modified in place)."""
+    if tensions is None:
+        return Z, {}
+    T = np.asarray(tensions, dtype=float)
+    if T.shape != (Z.shape[0], robot.n_cables):
+        raise ValueError(f"tensions: expected shape ({Z.shape[0]}, {robot.n_cables}), got {T.shape}")
+    slack = slack_cables(robot, T)
+    if not slack.any():
+        return Z, {}
+    n = robot.n_cables
+    Z = np.array(Z, dtype=float)
+    rows, cables = np.nonzero(slack)
+    had = np.isfinite(Z[rows, cables]) | np.isfinite(Z[rows, n + cables])
+    Z[rows, cables] = np.nan
+    Z[rows, n + cables] = np.nan
+    flags: dict = {}
+    for i, c in zip(rows[had], cables[had]):
+        flags[int(i)] = add_flag(add_flag(flags.get(int(i), ""), f"slack:l{c + 1}"), f"slack:sigma{c + 1}")
+    return Z, flags
+
+
+def merge_flags(traj: DKTrajectory, flags: dict) -> None:
+    """Add {row: ";"-separated tokens} to a trajectory's flags (in place: the runner's own arrays)."""
+    for i, toks in flags.items():
+        for tok in toks.split(";"):
+            traj.flags[i] = add_flag(traj.flags[i], tok)
 
 
 def _merge_report(traj: DKTrajectory, report) -> None:
