@@ -305,3 +305,26 @@ def test_honest_std_keeps_the_statics_information(robot):
     assert (rot(with_st.covariance[has]) < rot(without.covariance[has])).all()
     assert (rot(with_st.covariance[has]) >= rot(tr.covariance[has]) * (1 - 1e-9)).all()
     assert (rot(with_st.covariance[has]) <= 1.5 * rot(tr.covariance[has]) * (1 + 1e-9)).all()
+
+
+def test_statics_conflict_gate_drops_the_statics_rows_on_a_moving_platform(robot):
+    """A pose 8 deg off its equilibrium tilt (a swinging platform) read by sli: the statics rows
+    disagree with the readings, so they are dropped (flag statics_conflict) and the result is the
+    plain DK's; at a true equilibrium they are kept."""
+    from cablepose.solvers.dk import statics_conflict
+
+    X, Z = _noisy_equilibria(robot, 6, seed=18)
+    term = set_b(robot, 3.0)
+    rng = np.random.default_rng(19)
+    for k in range(len(X)):
+        tilted = X[k] + np.r_[0, 0, 0, np.deg2rad(8.0), np.deg2rad(-3.0), 0]
+        pred = predict(robot, rotation_from_rpy(tilted[None, 3:]), tilted[None, :3], jacobians=False)
+        z = pred.h[0] + rng.normal(size=robot.n_channels) * robot.channel_std
+        a = solve_sample(robot, z, tilted, term, sensors="sli", statics=True)
+        b = solve_sample(robot, z, tilted, term, sensors="sli")
+        assert "statics_conflict" in a.flags and a.ok
+        # the plain DK from another start (ITC 5 stops inside the thresholds): the same solution to ~mm / 0.1 deg
+        np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, atol=5e-3)
+        c = solve_sample(robot, Z[k], X[k], term, sensors="sli", statics=True)
+        assert "statics_conflict" not in c.flags
+        assert statics_conflict(robot, c.world_T_platform) < statics_conflict(robot, a.world_T_platform)

@@ -388,11 +388,52 @@ def solve_sample(
     thr = termination.residual_tol
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
-    if grouping == "jacobian" and not loss.active and _engine(engine) == "numba":
+    compiled = grouping == "jacobian" and not loss.active and _engine(engine) == "numba"
+    if compiled:
         res = _solve_compiled(robot, z, initial, termination, used, covariance, statics)
-        return _statics_only(robot, z, res, termination) if statics else res
-    res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics)
-    return _statics_only(robot, z, res, termination) if statics else res
+    else:
+        res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics)
+    if not statics:
+        return res
+    if res.status.has_pose and statics_conflict(robot, res.world_T_platform) > _statics_gate(robot):
+        # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
+        plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
+                 _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
+                               False))
+        msg = "statics rows dropped: the readings disagree with the static equilibrium"
+        return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
+                       message=f"{plain.message}; {msg}" if plain.message else msg)
+    return _statics_only(robot, z, res, termination)
+
+
+#: False-alarm probability of the statics conflict gate (chi-square of the statics rows at the solution).
+STATICS_GATE_P = 1e-3
+
+
+@functools.lru_cache(maxsize=8)
+def _gate_value(dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.isf(STATICS_GATE_P, dof))
+
+
+def _statics_gate(robot: Robot) -> float:
+    return _gate_value(max(1, statics_dof(robot)))
+
+
+def statics_conflict(robot: Robot, pose: gtsam.Pose3) -> float:
+    """Chi-square of the statics rows (equilibrium and tension penalty, unit noise) at a pose: above
+    :func:`_statics_gate` (the 1 - STATICS_GATE_P quantile for 6 - n dof) the readings' solution is
+    not a static equilibrium within the declared model error."""
+    M = pose.matrix()
+    from cablepose.solvers.kernels import available, statics_model_one
+
+    if available():
+        ok, e, _, _ = statics_model_one(robot, M[:3, :3], M[:3, 3])
+    else:
+        st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False)
+        ok, e = bool(st.valid[0]), st.residual[0]
+    return float(e @ e) if ok else np.inf
 
 
 def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
