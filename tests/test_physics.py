@@ -328,3 +328,25 @@ def test_statics_conflict_gate_drops_the_statics_rows_on_a_moving_platform(robot
         c = solve_sample(robot, Z[k], X[k], term, sensors="sli", statics=True)
         assert "statics_conflict" not in c.flags
         assert statics_conflict(robot, c.world_T_platform) < statics_conflict(robot, a.world_T_platform)
+
+
+def test_cli_slack_option_flags_slack_rows(tmp_path, robot):
+    import pandas as pd
+
+    from cablepose.cli import main
+
+    X, Z = _noisy_equilibria(robot, 20, seed=20)
+    from cablepose.io.logs import log_frame
+
+    T = np.full((len(X), 4), 40.0)
+    T[4, 2] = 0.0
+    frame = log_frame(robot, 0.01 * np.arange(len(X)), Z, T)
+    log = tmp_path / "log.parquet"
+    frame.to_parquet(log)
+    for extra, expect in (([], False), (["--slack"], True)):
+        out = tmp_path / f"e{len(extra)}.parquet"
+        assert main(["estimate", str(log), "--quiet", "--out", str(out), *extra]) == 0
+        est = pd.read_parquet(out)
+        assert len(est) == len(X)
+        assert ("slack:l3" in est["flags"][4]) is expect
+        assert not any("slack" in f for k, f in enumerate(est["flags"]) if k != 4)

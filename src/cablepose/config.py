@@ -7,7 +7,7 @@ Sections (a TOML file may group its keys under these table names)::
     [input]        robot, sensors, units, log_format, initial_xyz_m, initial_rpy_deg
     [termination]  itc, k_sigma, residual_norm_tol, max_iterations, step_tol, grad_tol,
                    max_condition, min_iterations        (the paper's ITCs 1-5, Algorithms 1-2)
-    [trust]        max_std, no_std_inflation, no_plausibility, fault_gate, no_fault_detection, statics,
+    [trust]        max_std, no_std_inflation, no_plausibility, fault_gate, no_fault_detection, statics, slack,
                    loss, no_marginals
     [prior]        prior_model, prior_psd, prior_speed, prior_rate_deg, motion_loss
     [window]       lag
@@ -265,6 +265,9 @@ class TrustConfig:
     no_marginals: bool = field(default=False, metadata=_rule(_boolean))
     #: the platform's static equilibrium as extra rows in every dk/batch sample (issue 21)
     statics: bool = field(default=False, metadata=_rule(_boolean))
+    #: measured tensions (the log's tau columns): a cable below the robot's slack_tension_n is slack,
+    #: its length and swivel dropped in that dk/batch row (issue 21)
+    slack: bool = field(default=False, metadata=_rule(_boolean))
 
 
 @dataclass(frozen=True)

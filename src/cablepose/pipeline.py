@@ -299,6 +299,11 @@ def self_calibration(robot: Robot, log: Log, config: Config):
 
 
 # ----------------------------------------------------------------------------- modes
+def _tensions(log: Log, config: Config):
+    """The log's measured tensions when slack detection is on (``--slack``, issue 21), else None."""
+    return log.tensions_n if config.trust.slack else None
+
+
 def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFrame, str]:
     mode = config.mode
     term = termination(config, robot)
@@ -308,12 +313,12 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool) -> tuple[pd.DataFr
             from cablepose.solvers.dk import solve_trajectory
 
             traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
-                                    progress=bar, t=log.t, tensions=log.tensions_n, **_dk_options(config))
+                                    progress=bar, t=log.t, tensions=_tensions(log, config), **_dk_options(config))
         else:
             from cablepose.solvers.batch import solve_batch
 
             traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
-                               guess_stride=config.batch.guess_stride, t=log.t, tensions=log.tensions_n,
+                               guess_stride=config.batch.guess_stride, t=log.t, tensions=_tensions(log, config),
                                **_dk_options(config))
         traj, note = _honest(robot, traj, term, config)
         return result_frame(robot, log.t, traj, mode), note

@@ -222,6 +222,10 @@ def _add_trust_options(e) -> None:
                    help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
                         "and statics model error) to every dk/batch sample (docs/physics.md; wrong on a swinging "
                         "platform)")
+    g.add_argument("--slack", action="store_true",
+                   help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default 1 N) is "
+                        "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "
+                        "(docs/physics.md)")
     g.add_argument("--no-fault-detection", action="store_true",
                    help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 
