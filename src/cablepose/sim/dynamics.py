@@ -57,6 +57,7 @@ from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, skew
 from cablepose.sim.statics import GRAVITY_MPS2, solve_statics
+from cablepose.sim.trajectories import COMMANDED, robot_controlled
 
 __all__ = [
     "CableParameters",
@@ -736,10 +737,17 @@ def linearized_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CablePara
 
 # ----------------------------------------------------------------------------- regimes
 
+def _as_controlled(robot: Robot, commanded) -> np.ndarray:
+    """Commanded x, y, z, yaw (N, 4) as the robot's controlled coordinates (any n); an array
+    with another column count is taken as already in ``robot.controlled_coordinates`` order."""
+    C = np.atleast_2d(np.asarray(commanded, dtype=float))
+    return robot_controlled(robot, C) if C.shape[1] == len(COMMANDED) else C
+
+
 def _equilibrium(robot: Robot, controlled, params: CableParameters):
     where = ", ".join(f"{v:.4g}" for v in np.ravel(np.asarray(controlled, dtype=float)))
     where = f"({where}) (x, y, z in m, yaw in rad)"
-    st = solve_statics(robot, np.atleast_2d(controlled))
+    st = solve_statics(robot, _as_controlled(robot, controlled))
     if not st.converged[0]:
         raise DynamicsError(f"statics did not converge at the start pose {where}")
     X = st.xyz_rpy[0]
@@ -1016,7 +1024,7 @@ def simulate_driven(robot: Robot, trajectory, rate_hz: float, errors=None, seed:
     t_end = tt[-1] if duration_s is None else min(float(duration_s), tt[-1])
     _check_run(t_end - tt[0], rate_hz)
     keep = tt <= t_end + 2.0  # a margin for the spline's end conditions
-    C = trajectory.controlled[keep]
+    C = _as_controlled(robot, trajectory.controlled[keep])
     st = solve_statics(robot, C, path_spacing_m=0.005)
     if not st.converged.all():
         k = int(np.flatnonzero(~st.converged)[0])
@@ -1056,7 +1064,7 @@ def _locked_at(robot: Robot, center, params: CableParameters):
 
 
 def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float = 100.0, errors=None,
-                    seed: int = 0, streams=None, *, progress: bool = False, **options):
+                    seed: int = 0, streams=None, *, progress: bool = False, paths: str = "paper", **options):
     """One of the benchmark regimes as a :class:`cablepose.sim.simulate.Simulation`
     (``save_simulation`` writes it):
 
@@ -1070,25 +1078,37 @@ def simulate_regime(robot: Robot, regime: str, duration_s: float, rate_hz: float
     ``options`` go to ``simulate_swing`` / ``simulate_driven`` (e.g. ``params``, ``rtol``,
     ``pushes``) or, for ``driven``, ``speed_mps``, ``accel_mps2``, ``dwell_s``, ``setpoints``
     to the trajectory.
+
+    ``paths``: ``"paper"`` (default: the prototype's paths above) or ``"workspace"`` (any robot:
+    the same set-points scaled into its workspace, ``workspace_setpoints``, and the swing locked
+    at ``workspace_center``).
     """
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import driven_paper_trajectory, paper_trajectory
+    from cablepose.sim.trajectories import (driven_paper_trajectory, paper_trajectory, workspace_center,
+                                            workspace_raster, workspace_setpoints)
 
     if regime not in REGIMES:
         raise ValueError(f"unknown regime {regime!r}; use one of {REGIMES}")
+    if paths not in ("paper", "workspace"):
+        raise ValueError(f"paths: expected 'paper' or 'workspace', got {paths!r}")
     _check_run(duration_s, rate_hz)
     if regime == "quasi_static":
         if options:
             raise ValueError(f"quasi_static takes no options, got {sorted(options)}")
-        tr = paper_trajectory(rate_hz=rate_hz, duration_s=duration_s)
+        tr = (paper_trajectory(rate_hz=rate_hz, duration_s=duration_s) if paths == "paper" else
+              workspace_raster(robot, rate_hz=rate_hz, speed_mps=0.01, duration_s=duration_s))
         sim = simulate(robot, tr, errors, seed=seed, streams=streams)
         sim.metadata["regime"] = regime
         return sim
     if regime == "swing":
+        if paths == "workspace":
+            options.setdefault("center", (*workspace_center(robot), 0.0))
         sim = simulate_swing(robot, duration_s, rate_hz, errors, seed, streams, progress=progress, **options)
     else:
         traj_keys = {"speed_mps", "accel_mps2", "dwell_s", "setpoints"}
         tkw = {k: options.pop(k) for k in list(options) if k in traj_keys}
+        if paths == "workspace":
+            tkw["points"] = workspace_setpoints(robot)
         tr = driven_paper_trajectory(rate_hz=max(50.0, min(rate_hz, 200.0)), **tkw)
         sim = simulate_driven(robot, tr, rate_hz, errors, seed, streams, duration_s=duration_s, progress=progress,
                               **options)
