@@ -156,7 +156,7 @@ def main(argv=None) -> int:
             rep, counters = run(log, work, name.replace("@", "_"), args, off, echo)
             truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
             rows.append(summary(name, rep, counters, truth))
-            print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+            print(f"{name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
     pd.set_option("display.width", 250)
     pd.set_option("display.max_columns", 30)
