@@ -5,22 +5,33 @@ numba compiles a kernel at its first call and keeps the machine code in its on-d
 install compiles every kernel a mode needs once: tens of seconds with nothing to show.
 :func:`compile_notice` listens to numba's ``numba:compile`` event, which fires only on a real
 compile (a cache hit does not), and calls ``say`` once, before the first compile starts.
-Standard library and (optionally) numba only: the lowest layer.
+:func:`warm_marker` names a file beside numba's cache that says a mode's kernels were compiled
+for the current sources, so the pipeline can compile them on a few rows first (a warm-up) and
+start the progress clock after it. Standard library and (optionally) numba only: the lowest
+layer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import os
+import threading
+import time
+from pathlib import Path
 from typing import Callable, Iterator
 
-__all__ = ["COMPILING", "compile_notice"]
+__all__ = ["COMPILING", "compile_notice", "ticker", "warm_marker", "is_warm", "mark_warm"]
 
 COMPILING = "compiling kernels (first run only)"
 
 
 @contextlib.contextmanager
-def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iterator[list[bool]]:
-    """Within the block, ``say(message)`` once when numba starts its first compile. Yields a
+def compile_notice(say: Callable[[str], None], message: str = COMPILING,
+                   every_s: float = 1.0) -> Iterator[list[bool]]:
+    """Within the block, ``say(message)`` once when numba starts its first compile, and while
+    any compile runs, ``say(f"{message}: {n} s\\r")`` every ``every_s`` seconds (the elapsed
+    compile time of this block): a compile is never silent, wherever it happens. Yields a
     one-item list that is ``[True]`` once a compile has started."""
     fired = [False]
     try:
@@ -28,19 +39,116 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING) -> Iter
     except ImportError:  # pragma: no cover - numba is optional
         yield fired
         return
+    lock = threading.Lock()
+    state = {"depth": 0, "spent": 0.0, "since": 0.0}
+    wake = threading.Event()
+    done = threading.Event()
+
+    def compiling_for() -> float:
+        return state["spent"] + (time.perf_counter() - state["since"] if state["depth"] else 0.0)
+
+    def tick() -> None:
+        while not done.is_set():
+            wake.wait()
+            while not done.wait(every_s):
+                with lock:
+                    if not state["depth"]:
+                        wake.clear()
+                        break
+                    seconds = compiling_for()
+                say(f"{message}: {seconds:.0f} s\r")
 
     class _Listener(event.Listener):
         def on_start(self, ev) -> None:
-            if not fired[0]:
-                fired[0] = True
-                say(message)
+            with lock:
+                if not fired[0]:
+                    fired[0] = True
+                    say(message)
+                state["depth"] += 1
+                if state["depth"] == 1:
+                    state["since"] = time.perf_counter()
+                    wake.set()
 
         def on_end(self, ev) -> None:
-            pass
+            with lock:
+                state["depth"] = max(0, state["depth"] - 1)
+                if not state["depth"]:
+                    state["spent"] += time.perf_counter() - state["since"]
 
     listener = _Listener()
+    thread = threading.Thread(target=tick, name="cablepose-compile-ticker", daemon=True)
+    thread.start()
     event.register("numba:compile", listener)
     try:
         yield fired
     finally:
         event.unregister("numba:compile", listener)
+        done.set()
+        wake.set()
+        thread.join()
+        if state["spent"] >= every_s:
+            say(f"{message}: {state['spent']:.0f} s in all")
+
+
+@contextlib.contextmanager
+def ticker(say: Callable[[str], None], message: str = COMPILING, every_s: float = 1.0) -> Iterator[None]:
+    """Within the block, ``say(f"{message}: {n} s\\r")`` every ``every_s`` seconds from a
+    background thread (numba compiles in Python, so the thread gets its turns): a long compile
+    is never silent. The first tick comes after ``every_s``; a short block says nothing."""
+
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def run() -> None:
+        while not stop.wait(every_s):
+            say(f"{message}: {time.perf_counter() - t0:.0f} s\r")
+
+    th = threading.Thread(target=run, name="cablepose-compile-ticker", daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+        if time.perf_counter() - t0 >= every_s:
+            say(f"{message}: done in {time.perf_counter() - t0:.0f} s")
+
+
+def _marker_dir(module_file: str) -> Path:
+    """Where numba keeps its cache for a module: ``NUMBA_CACHE_DIR``, else ``__pycache__`` beside it."""
+    root = os.environ.get("NUMBA_CACHE_DIR")
+    return Path(root) if root else Path(module_file).parent / "__pycache__"
+
+
+def warm_marker(key: str, module_files) -> Path:
+    """The file that says the kernels of ``key`` (a mode) were compiled and cached for these
+    module sources: its name hashes the key, the numba version and each file's path and mtime,
+    so an edited kernel or another numba makes it stale (a warm-up runs again)."""
+    try:
+        import numba  # optional heavy dependency
+
+        nb = numba.__version__
+    except ImportError:  # pragma: no cover
+        nb = "none"
+    h = hashlib.sha256(f"{key}|{nb}".encode())
+    for f in sorted(module_files):
+        try:
+            h.update(f"{f}|{os.stat(f).st_mtime_ns}".encode())
+        except OSError:
+            h.update(f"{f}|missing".encode())
+    files = sorted(module_files)
+    return _marker_dir(files[0] if files else __file__) / f"cablepose-warm-{key}-{h.hexdigest()[:16]}"
+
+
+def is_warm(marker: Path) -> bool:
+    return marker.exists()
+
+
+def mark_warm(marker: Path) -> None:
+    """Record that the kernels are cached (best effort: a read-only cache folder just means the
+    next run warms up again)."""
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.touch()
+    except OSError:
+        pass

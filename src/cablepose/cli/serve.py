@@ -14,7 +14,7 @@ import sys
 
 from cablepose.cli.common import (
     ConfigError,
-    _add_termination_options,
+    add_termination_options,
     finite_float,
     nonnegative_float,
     positive_float,
@@ -161,9 +161,9 @@ def add_parser(sub) -> None:
                         "smoother, the filtered estimate of each new sample")
     e.add_argument("--lag", type=positive_float, default=0.2, help="window: lag in seconds (default 0.2)")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="first-sample guess position in m (default the paper's zeta_0)")
+                   help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
     e.add_argument("--initial-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
-                   help="first-sample guess attitude in degrees (default the paper's zeta_0)")
+                   help="first-sample guess attitude in degrees (default the paper's zeta_0: -10.26 -10.07 0.51)")
     e.add_argument("--calibration", default=None, metavar="CAL.toml",
                    help="calibration file from 'cablepose calibrate': offsets, winch scales and AHRS mounting are "
                         "removed from every packet; its stream latencies become the delays (--delay-ms overrides)")
@@ -195,6 +195,6 @@ def add_parser(sub) -> None:
     g.add_argument("--late-ms", type=positive_float, default=20.0,
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")
-    _add_termination_options(e)
+    add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_serve)

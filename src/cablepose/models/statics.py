@@ -44,6 +44,7 @@ __all__ = [
     "StaticsResidual",
     "statics_residual",
     "statics_rows",
+    "slack_cables",
 ]
 
 GRAVITY_MPS2 = np.array([0.0, 0.0, -9.81])
@@ -128,6 +129,9 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
     R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
     p = np.asarray(world_p_platform, dtype=float).reshape(-1, 3)
     N, n = R.shape[0], robot.n_cables
+    if n >= 6:
+        raise ValueError(f"statics: a robot with {n} >= 6 cables balances any wrench; the statics rows add no "
+                         "equation (they are for underactuated robots)")
     mg = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
     s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
     S = 1.0 / statics_sigmas(robot)
@@ -183,3 +187,15 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
 def statics_rows(robot: Robot) -> int:
     """Rows of :func:`statics_residual`: 6 equilibrium rows and one penalty row per cable."""
     return 6 + robot.n_cables
+
+
+def slack_cables(robot: Robot, tensions_n, threshold_n: float | None = None) -> np.ndarray:
+    """(N, n) bool: cables whose measured tension is below ``threshold_n`` (default the robot
+    file's ``slack_tension_n``): a slack cable is not a straight line, so its length and swivel
+    readings are not the model's (issue 21). NaN tensions (not measured) are not slack."""
+    T = np.atleast_2d(np.asarray(tensions_n, dtype=float))
+    if T.shape[1] != robot.n_cables:
+        raise ValueError(f"tensions: expected {robot.n_cables} columns (one per cable), got shape {T.shape}")
+    thr = robot.slack_tension_n if threshold_n is None else float(threshold_n)
+    with np.errstate(invalid="ignore"):
+        return T < thr

@@ -37,7 +37,7 @@ import numpy as np
 
 from cablepose.models.robot import Robot
 
-__all__ = ["available", "resolve", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
+__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
 
 KERNELS = ("numba", "numpy")
 
@@ -935,6 +935,7 @@ if numba is not None:
         r = np.empty(m)
         ns = 6 + A.shape[0] if use_statics else 0
         wt = w + ns
+        wcov = w + 6 if use_statics else w  # the covariance leaves out the one-sided tension penalty
         rw = np.empty(wt)
         Jw = np.empty((wt, 6))
         es = np.empty(6 + A.shape[0])
@@ -1116,7 +1117,7 @@ if numba is not None:
                     for a in range(6):
                         for b in range(a, 6):
                             acc = 0.0
-                            for q in range(wt):
+                            for q in range(wcov):
                                 acc += Jw[q, a] * Jw[q, b]
                             H[a, b] = acc
                             H[b, a] = acc
@@ -1163,11 +1164,17 @@ def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.
 _GEO_CACHE: "weakref.WeakKeyDictionary[Robot, tuple]" = weakref.WeakKeyDictionary()
 
 
-def _geometry_cached(robot: Robot):
+def geometry_cached(robot: Robot):
+    """The robot's geometry arrays as the compiled kernels take them, computed once per robot
+    (weakly cached): the one robot-geometry cache of the compiled kernels (DK, batch, chain
+    smoother, window)."""
     geo = _GEO_CACHE.get(robot)
     if geo is None:
         geo = _GEO_CACHE[robot] = _geometry(robot)
     return geo
+
+
+_geometry_cached = geometry_cached  # the former private name
 
 
 def gauss_newton_rows(robot: Robot, Z: np.ndarray, termination, X0: np.ndarray, covariance: bool,
