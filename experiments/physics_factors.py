@@ -100,7 +100,7 @@ def make_log(work: Path, name: str, quick: bool) -> Path:
 def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     d = pd.read_parquet(log)
     t0 = time.perf_counter()
-    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics)
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics, slack=True)
     elapsed = time.perf_counter() - t0
     X = d[GT].to_numpy()
     E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
