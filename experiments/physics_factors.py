@@ -126,6 +126,30 @@ def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     return out
 
 
+def speed(log: Path, repeats: int = 3) -> None:
+    """Per-row time of per-sample DK (solve_trajectory, default options) without and with statics,
+    medians of ``repeats`` runs in the same process after a warm-up (same-run baseline)."""
+    from cablepose.io.logs import read_log
+    from cablepose.solvers.dk import solve_trajectory
+    from cablepose.solvers.termination import set_b
+
+    robot = load_robot()
+    lg = read_log(log, robot)
+    term = set_b(robot, 3.0)
+    for sens in ("sli", "sl"):
+        for st in (False, True):
+            solve_trajectory(robot, lg.measurements[:50], term, sensors=sens, statics=st)
+        ts = {False: [], True: []}
+        for _ in range(repeats):
+            for st in (False, True):
+                t0 = time.perf_counter()
+                solve_trajectory(robot, lg.measurements, term, sensors=sens, statics=st, t=lg.t)
+                ts[st].append(time.perf_counter() - t0)
+        a, b = (np.median(ts[k]) for k in (False, True))
+        n = len(lg.t)
+        print(f"speed {sens}: without {1e6 * a / n:.1f} us/row, with statics {1e6 * b / n:.1f} us/row, ratio {b / a:.2f}")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -133,7 +157,11 @@ def main(argv=None) -> None:
     ap.add_argument("--csv", type=Path, default=None, help="write every run's figures here")
     ap.add_argument("--regimes", nargs="*", default=list(REGIMES), help="subset of the regimes")
     ap.add_argument("--no-bounds", action="store_true")
+    ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK with and without statics")
     a = ap.parse_args(argv)
+    if a.speed is not None:
+        speed(a.speed)
+        return
     robot = load_robot()
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
