@@ -44,12 +44,13 @@ def _settings(robot, argv=()):
     return serve_settings(args, robot)
 
 
-def _replay(robot, settings, t, Z, t_control=None):
+def _replay(robot, settings, t, Z, t_control=None, tensions=None):
     est = StreamEstimator(robot, settings)
     X = np.full((len(t), 6), np.nan)
     st = []
     for i in range(len(t)):
-        r = est.step(float(t[i]), Z[i], t_control=np.nan if t_control is None else float(t_control[i]), seq=i)
+        r = est.step(float(t[i]), Z[i], t_control=np.nan if t_control is None else float(t_control[i]), seq=i,
+                     tensions_n=None if tensions is None else tensions[i])
         X[i] = r.xyz_rpy
         st.append(r.status)
     return X, np.array(st), est
@@ -68,7 +69,8 @@ def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
     rep = detect_channel_faults(robot, log.t, log.measurements, sensors="sli", xyz_rpy=poses)
     assert not rep.mask.any()
     # a budget that never binds (the first solves here include numba's first calls)
-    X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements)
+    X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements,
+                       tensions=log.tensions_n)
     off = est[POSE].to_numpy()
     assert np.array_equal(np.isfinite(X), np.isfinite(off))
     np.testing.assert_allclose(X, off, rtol=0, atol=1e-9, equal_nan=True)

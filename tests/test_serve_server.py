@@ -109,9 +109,11 @@ def test_random_datagrams_do_not_kill_the_process(log_path):
 
 def test_json_lines_replay_equals_estimate_dk(log_path, tmp_path):
     est_path = tmp_path / "est.parquet"
-    assert main(["estimate", str(log_path), "--mode", "dk", "--out", str(est_path), "--quiet"]) == 0
-    est = pd.read_parquet(est_path)
     frame = pd.read_csv(log_path)
+    plain = tmp_path / "no_tensions.csv"  # protocol version 1 carries no tensions (no slack rule)
+    frame.drop(columns=[c for c in frame.columns if c.startswith("tau")]).to_csv(plain, index=False)
+    assert main(["estimate", str(plain), "--mode", "dk", "--out", str(est_path), "--quiet"]) == 0
+    est = pd.read_parquet(est_path)
     lines = []
     for i, row in enumerate(frame[["t", *CHANNELS]].itertuples(index=False)):
         vals = [None if not np.isfinite(v) else float(v) for v in row[1:]]

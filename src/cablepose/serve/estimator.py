@@ -46,7 +46,7 @@ from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy
 from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
-from cablepose.solvers.dk import DKResult, add_flag, solve_sample
+from cablepose.solvers.dk import DKResult, add_flag, apply_slack, solve_sample
 from cablepose.solvers.faults import FaultSettings
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
@@ -405,14 +405,21 @@ class StreamEstimator:
 
     # ------------------------------------------------------------------ one step
     def step(self, t: float, z, *, t_control: float = math.nan, t_received: float | None = None,
-             seq: int = 0) -> Reply:
+             seq: int = 0, tensions_n=None) -> Reply:
         """Estimate the sample taken at ``t`` (s) with readings ``z`` (m,) (NaN = none) and answer
         with the pose at ``t_control`` (NaN: ``t``). ``t_received``: perf_counter() at receipt
-        (the budget counts from it; default now)."""
+        (the budget counts from it; default now). ``tensions_n`` (n,) N: measured cable tensions
+        (not in protocol version 1; Python API only): a slack cable's length and swivel are
+        dropped, as ``solve_trajectory`` does (``solvers.dk.apply_slack``)."""
         t_recv = time.perf_counter() if t_received is None else t_received
         deadline = t_recv + self.s.budget_s
         flags: set = set()
         zin = self._corrected(t, z)
+        if tensions_n is not None:
+            slack, _ = apply_slack(self.robot, zin[None], np.asarray(tensions_n, dtype=float).reshape(1, -1))
+            if not np.array_equal(slack[0], zin, equal_nan=True):
+                flags.add("fault")
+            zin = slack[0]
         read = np.isfinite(zin)
         zs, t_ref, bad = self._readings(t, zin, flags)
         if self.window is not None:
