@@ -195,7 +195,10 @@ def latency_std(robot, t, world_T_platform: np.ndarray, Z: np.ndarray, residuals
         if full.any():
             lev = float(np.mean(np.trace(info_a[full] @ np.linalg.inv(info[full]), axis1=1, axis2=2)) / 3.0)
     lev = min(max(lev, 0.0), 0.95)
-    d_eff = min(max((abs(d_hat) + LATENCY_K * d_std) / (1.0 - lev), prior_std_s), LATENCY_MAX_S)
+    if prior_std_s > 0 and LATENCY_K * d_std > prior_std_s:
+        d_eff = prior_std_s  # slow motion: the residuals cannot resolve the latency, its declared std counts
+    else:
+        d_eff = min(max((abs(d_hat) + LATENCY_K * d_std) / (1.0 - lev), prior_std_s), LATENCY_MAX_S)
     out = np.zeros(Z.shape)
     out[:, att] = np.where(np.isfinite(gd), np.abs(gd), 0.0) * d_eff
     note = f"an AHRS latency of up to {1e3 * d_eff:.2g} ms as seen in the residuals (attitude rate x latency)"
