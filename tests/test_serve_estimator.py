@@ -69,8 +69,7 @@ def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
     rep = detect_channel_faults(robot, log.t, log.measurements, sensors="sli", xyz_rpy=poses)
     assert not rep.mask.any()
     # a budget that never binds (the first solves here include numba's first calls)
-    X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements,
-                       tensions=log.tensions_n)
+    X, st, _ = _replay(robot, _settings(robot, ["--budget-ms", "10000"]), log.t, log.measurements)
     off = est[POSE].to_numpy()
     assert np.array_equal(np.isfinite(X), np.isfinite(off))
     np.testing.assert_allclose(X, off, rtol=0, atol=1e-9, equal_nan=True)
