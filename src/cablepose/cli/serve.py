@@ -59,6 +59,9 @@ def serve_settings(args, robot):
     config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
     if config.trust.statics:
         raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
+    if getattr(config.trust, "slack", False):
+        raise ConfigError("--slack: protocol version 1 carries no tensions (StreamEstimator.step(tensions_n=...) "
+                          "applies the rule from Python)")
     term = pipeline.termination(config, robot)
     opts = pipeline._dk_options(config)
     cal = None
