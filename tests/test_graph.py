@@ -128,7 +128,9 @@ def test_smoother_equals_the_custom_factor_path(robot, short, loss, model):
     if model == "wnoa":
         for k in range(len(sim.t)):
             vals.insert(twist_key(k), a.twist[k])
-    marg = gtsam.Marginals(prob.reference, vals)
+    # the reference problem's whole linear system at that point: its CustomFactor measurement graph, the
+    # motion prior and GTSAM's WNOA factors with their exact covariance (_Problem.linearize)
+    marg = gtsam.Marginals(prob.linearize(vals), vals)
     for k in range(0, len(sim.t), 7):
         ref = marg.marginalCovariance(pose_key(k))
         assert np.abs(a.covariance[k] - ref).max() <= 1e-9 * np.abs(ref).max()
