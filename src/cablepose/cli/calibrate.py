@@ -10,7 +10,7 @@ from pathlib import Path
 #: cablepose.calibration.params.GROUPS and DEFAULT_GROUPS, spelled out so that building the
 #: parser imports no numpy (a test holds them equal)
 _GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
-from cablepose.errors import CalibrationFileError, OptionError, OutputPathError
+from cablepose.errors import OptionError, OutputPathError
 
 _DEFAULT_GROUPS_ARG = "lengths,swivels,imu,imu_delay"  # cablepose.calibration.SELF_CALIBRATION_GROUPS
 
@@ -197,83 +197,3 @@ def add_parser(sub) -> None:
     g.add_argument("--start-rpy-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0),
                    metavar=("ROLL", "PITCH", "YAW"), help="rough first attitude (deg; default 0 0 0)")
     c.set_defaults(func=cmd_calibrate)
-
-
-def _calibration_file(value: str) -> str:
-    p = Path(value)
-    if p.suffix.lower() != ".toml":
-        raise CalibrationFileError(f"--calibration {value}: a calibration file ends in .toml")
-    if not p.is_file():
-        raise CalibrationFileError(f"--calibration {value}: no such file")
-    return value
-
-
-def _groups(value: str):
-    from cablepose.calibration.params import parse_groups
-
-    g = parse_groups(value)
-    if not g:
-        raise OptionError(f"--calib-groups {value!r}: no calibration group given")
-    return ",".join(g)
-
-
-def add_estimate_options(e) -> None:
-    """The ``estimate`` options of issue 9 (argument group "calibration")."""
-    g = e.add_argument_group("calibration")
-    g.add_argument("--calibration", type=_calibration_file, default=None, metavar="CAL.toml",
-                   help="apply a calibration file (from 'cablepose calibrate') before estimating, in every mode: "
-                        "the AHRS and swivel columns are shifted in time by their latencies (linear "
-                        "interpolation), then offsets, winch scales and the AHRS mounting rotation are removed")
-    g.add_argument("--self-calibrate", action="store_true",
-                   help="calibrate from this log first (with --calibration as the prior, if given) and apply "
-                        "the groups that lower the cost of held-out data (staged: AHRS latency by a global "
-                        "search, then mounting, then offsets); the others stay at their prior")
-    # default None, not the string: argparse converts a string default through type=, which would
-    # import the calibration package (0.3 s) on every estimate that does not calibrate
-    g.add_argument("--calib-groups", type=_groups, default=None,
-                   help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
-                        "lengths,swivels,imu,imu_delay)")
-    g.add_argument("--calib-out", default=None, metavar="CAL.toml",
-                   help="--self-calibrate: also write the calibration to this file")
-
-
-def calibrated_log(robot, log, args):
-    """The log with the calibration of ``--calibration`` / ``--self-calibrate`` applied (a new
-    Log; the input is not modified), or the log itself when neither is given."""
-    from dataclasses import replace
-
-    cal_path = getattr(args, "calibration", None)
-    if not cal_path and not getattr(args, "self_calibrate", False):
-        return log
-    from cablepose.calibration import apply_calibration, read_calibration, write_calibration
-
-    quiet = getattr(args, "_pool", False)
-    out = open("/dev/null", "w") if quiet else sys.stdout  # noqa: SIM115 - closed below
-    try:
-        if getattr(args, "self_calibrate", False):
-            ns = _self_calibration_args(args)
-            res = run_calibration(robot, log, ns, out=out)
-            cal = res.calibration
-            if getattr(args, "calib_out", None):
-                _check_out(args.calib_out, [log.source])
-                write_calibration(args.calib_out, cal, robot)
-                print(f"wrote {args.calib_out}", file=out)
-        else:
-            cal = read_calibration(cal_path, robot)
-            print(f"calibration {cal_path} applied", file=out)
-    finally:
-        if quiet:
-            out.close()
-    Z = apply_calibration(robot, log.t, log.measurements, cal)
-    return replace(log, measurements=Z)
-
-
-def _self_calibration_args(args):
-    import argparse
-
-    from cablepose.calibration.params import parse_groups
-
-    groups = parse_groups(getattr(args, "calib_groups", None) or _DEFAULT_GROUPS_ARG)
-    return argparse.Namespace(sensors=args.sensors, groups=groups,
-                              prior=getattr(args, "calibration", None), calib_loss="huber", rate_halfwidth=0.08,
-                              calib_max_iterations=100, startup=False)
