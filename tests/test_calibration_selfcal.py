@@ -18,26 +18,18 @@ from cablepose.calibration.selfcal import (
 from cablepose.models.measurements import predict
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
+from conftest import drifting_swing, noisy_readings
+
 N_CAB = 4
 
 
 def fast_swing(N: int, rate_hz: float = 100.0, seed: int = 0):
     """A two-axis swing of 20 deg at 1.3-1.7 Hz (up to 200 deg/s) drifting through the workspace."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(N) / rate_hz
-    ph = rng.uniform(0, 2 * np.pi, 6)
-    X = np.empty((N, 6))
-    X[:, 0] = 0.3 * np.sin(2 * np.pi * 0.05 * t + ph[0])
-    X[:, 1] = 0.3 * np.sin(2 * np.pi * 0.07 * t + ph[1])
-    X[:, 2] = 0.6 + 0.2 * np.sin(2 * np.pi * 0.04 * t + ph[2])
-    X[:, 3] = np.deg2rad(20) * np.sin(2 * np.pi * 1.3 * t + ph[3])
-    X[:, 4] = np.deg2rad(20) * np.sin(2 * np.pi * 1.7 * t + ph[4])
-    X[:, 5] = np.deg2rad(20) * np.sin(2 * np.pi * 0.03 * t + ph[5])
-    return t, X
+    return drifting_swing(N, rate_hz, seed, 20, 1.3, 1.7)
 
 
 def noisy(robot, Z, seed):
-    return Z + np.random.default_rng(seed).normal(size=Z.shape) * robot.channel_std
+    return noisy_readings(robot, Z, seed)
 
 
 def calib(**groups) -> np.ndarray:
