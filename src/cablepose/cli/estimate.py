@@ -259,7 +259,8 @@ def _add_calibration_options(e) -> None:
                         "the result; parameters the log cannot determine stay at their prior")
     g.add_argument("--calib-groups", type=calibration_groups, default=None,
                    help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
-                        "lengths,swivels,imu,time)")
+                        "lengths,swivels,imu,imu_delay: the swivel latency is left out, since with locked winches "
+                        "it is not separable from the AHRS latency)")
     g.add_argument("--calib-out", default=None, metavar="CAL.toml",
                    help="--self-calibrate: also write the calibration to this file (never over an input)")
 
