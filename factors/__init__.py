@@ -9,7 +9,7 @@ from .calibration_factors import (
     full_calibration,
     mounting_chart_jacobian,
 )
-from .physics_factors import StaticsFactor
+from .physics_factors import DynamicsFactor, StaticsFactor
 from .measurement_factors import (
     ATTITUDE_ANGLES,
     AttitudeFactor,
@@ -25,6 +25,7 @@ __all__ = [
     "ATTITUDE_ANGLES",
     "AttitudeFactor",
     "CalibratedMeasurementFactor",
+    "DynamicsFactor",
     "CableLengthFactor",
     "InvalidGeometryError",
     "PoseMeasurementFactor",

@@ -1,4 +1,4 @@
-"""GTSAM factors of the platform's physics on Pose3 (issue 21): the statics factor.
+"""GTSAM factors of the platform's physics on Pose3 (issue 21): the statics and dynamics factors.
 
 :class:`StaticsFactor` is a thin wrapper over :func:`cablepose.models.statics.statics_residual`:
 its error is the unit-noise statics residual (the gravity wrench per unit weight that the cable
@@ -7,6 +7,10 @@ matrix, then one negative-tension penalty per cable), its Jacobian the model's a
 Jacobian w.r.t. the Pose3 tangent [omega, v]. The noise (the robot file's centre-of-mass std
 and declared model-error level, :func:`cablepose.models.statics.statics_sigmas`) is inside the
 residual, so the factor's noise model is the unit one.
+
+:class:`DynamicsFactor` wraps :func:`cablepose.models.dynamics.dynamics_residual` the same way
+on two consecutive WNOA states (pose and body twist of samples k and k+1): Newton-Euler with the
+tensions eliminated, for the smoothers (``cablepose.smoothing.physics``).
 
 Follows the CustomFactor contract (GTSAM_NOTES): the callback uses ``this``, assigns a fresh
 2-D array to ``H[0]`` and returns a 1-D array.
@@ -19,12 +23,13 @@ import functools
 import gtsam
 import numpy as np
 
+from cablepose.models.dynamics import dynamics_residual, dynamics_rows
 from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual, statics_rows
 
 from .measurement_factors import InvalidGeometryError
 
-__all__ = ["StaticsFactor"]
+__all__ = ["StaticsFactor", "DynamicsFactor"]
 
 
 def _statics_error(robot: Robot, floor: float, s_pen, this: gtsam.CustomFactor, values: gtsam.Values, H):
@@ -56,3 +61,45 @@ class StaticsFactor(gtsam.CustomFactor):
         """The weighted least-squares tensions (n,) at the factor's pose in ``values``."""
         M = values.atPose3(self.keys()[0]).matrix()
         return statics_residual(self.robot, M[None, :3, :3], M[None, :3, 3], jacobians=False).tensions_n[0]
+
+
+def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, this: gtsam.CustomFactor,
+                    values: gtsam.Values, H):
+    k = this.keys()
+    M0 = values.atPose3(k[0]).matrix()
+    M1 = values.atPose3(k[2]).matrix()
+    w0 = values.atVector(k[1])
+    w1 = values.atVector(k[3])
+    res = dynamics_residual(robot, M0[None, :3, :3], M0[None, :3, 3], w0[None], M1[None, :3, :3], M1[None, :3, 3],
+                            w1[None], dt, jacobians=H is not None, tension_floor_n=floor, penalty_std_n=s_pen,
+                            sigmas=sigmas)
+    if not res.valid[0]:
+        raise InvalidGeometryError(f"dynamics undefined between poses {M0[:3, 3]} and {M1[:3, 3]} (cable model "
+                                   "invalid or the cable directions are degenerate)")
+    if H is not None:
+        for i in range(4):
+            H[i] = np.ascontiguousarray(res.jacobians[i][0])
+    return res.residual[0].copy()
+
+
+class DynamicsFactor(gtsam.CustomFactor):
+    """Newton-Euler between consecutive WNOA states k, k+1 (keys: pose_k, twist_k, pose_k+1,
+    twist_k+1; 6 + n unit-noise rows), a thin wrapper over
+    :func:`cablepose.models.dynamics.dynamics_residual`: the inertial and gravity wrench per unit
+    weight that the cable directions cannot balance, then one negative-tension penalty per cable.
+
+    ``dt_s``: the time between the states. ``sigmas`` (6,): the noise per unit weight to hold
+    (default :func:`cablepose.models.dynamics.dynamics_sigmas` at the values the factor is
+    evaluated at; held constant in the Jacobian).
+    """
+
+    def __init__(self, pose_key0: int, twist_key0: int, pose_key1: int, twist_key1: int, dt_s: float, robot: Robot,
+                 tension_floor_n: float = 0.0, penalty_std_n: float | None = None, sigmas=None):
+        if not (np.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"DynamicsFactor: dt_s must be finite and > 0, got {dt_s}")
+        self.robot = robot
+        sig = None if sigmas is None else np.asarray(sigmas, dtype=float).reshape(1, 6)
+        noise = gtsam.noiseModel.Unit.Create(dynamics_rows(robot))
+        super().__init__(noise, [pose_key0, twist_key0, pose_key1, twist_key1],
+                         functools.partial(_dynamics_error, robot, float(dt_s), float(tension_floor_n), penalty_std_n,
+                                           sig))

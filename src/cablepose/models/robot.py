@@ -94,6 +94,9 @@ class Robot:
     #: a measured cable counts as slack (N).
     mass_std_kg: float = 0.0
     center_of_mass_std_m: float = 0.0
+    #: 1-sigma uncertainty of each diagonal entry of ``inertia_kg_m2`` (kg m^2), for the dynamics
+    #: factor of the smoothers (``cablepose.models.dynamics``; ``[platform] inertia_std_kg_m2``)
+    inertia_std_kg_m2: float = 0.0
     statics_force_std_n: float = 0.5
     statics_moment_std_nm: float = 0.05
     slack_tension_n: float = 1.0
@@ -198,7 +201,8 @@ def _scalar(where: str, value) -> float:
 KNOWN_KEYS = {
     "": ("name", "configuration", "controlled_coordinates", "platform", "statics", "workspace", "cables", "sensors",
          "dynamics"),
-    "platform": ("mass_kg", "center_of_mass_m", "inertia_kg_m2", "mass_std_kg", "center_of_mass_std_m"),
+    "platform": ("mass_kg", "center_of_mass_m", "inertia_kg_m2", "mass_std_kg", "center_of_mass_std_m",
+                 "inertia_std_kg_m2"),
     "statics": ("tension_min_n", "tension_max_n", "model_force_std_n", "model_moment_std_nm", "slack_tension_n"),
     "workspace": ("box_min_m", "box_max_m"),
     "cables": ("model", "entry_point_m", "pulley_x", "pulley_y", "pulley_z", "radius_m", "attachment_m"),
@@ -332,7 +336,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     com = _vector(f"{pw}.center_of_mass_m", _require(platform, "center_of_mass_m", pw), 3)
     physics = {}
     for table, tw, key in (
-        (platform, pw, "mass_std_kg"), (platform, pw, "center_of_mass_std_m"),
+        (platform, pw, "mass_std_kg"), (platform, pw, "center_of_mass_std_m"), (platform, pw, "inertia_std_kg_m2"),
         (doc.get("statics", {}), f"{source}: statics", "model_force_std_n"),
         (doc.get("statics", {}), f"{source}: statics", "model_moment_std_nm"),
         (doc.get("statics", {}), f"{source}: statics", "slack_tension_n"),

@@ -125,7 +125,7 @@ class ChainProblem:
 
     def __init__(self, robot: Robot, t: np.ndarray, Zg: np.ndarray, prior: MotionPrior, q_int, loss: RobustLoss,
                  pose_priors, twist_prior_sigma: float, min_pivot: float = MIN_PIVOT, motion_dof: float = 0.0,
-                 extra=None):
+                 extra=None, physics=None):
         if not available():
             raise ValueError("the chain solver needs numba (pip install 'numba>=0.59'); use implementation='gtsam'")
         self.robot, self.loss, self.min_pivot = robot, robust_loss(loss), float(min_pivot)
@@ -160,6 +160,8 @@ class ChainProblem:
         self.extra = extra if extra is not None and len(extra) else None
         if self.extra is not None and not self.extra.chain:
             raise ValueError("ChainProblem: a user factor couples states that are not consecutive")
+        #: vectorized physics terms between consecutive states (``cablepose.smoothing.physics``)
+        self.physics = physics
         self.set_measurements(Zg)
 
     # --- the interface the smoother drives ---------------------------------------------------
@@ -248,12 +250,16 @@ class ChainProblem:
         meas_cost = self._measurements(values, D, g)[3]
         if self.extra is not None:
             cost += self.extra.add_to_chain(self.extra.values_from_chain(values), D, U, g)
+        if self.physics is not None:
+            cost += self.physics.add_to_chain(values, D, U, g)
         return ChainSystem(D, U, g, cost + float(meas_cost.sum()))
 
     def cost(self, values: ChainValues) -> float:
         c = self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
         if self.extra is not None:
             c += self.extra.error(self.extra.values_from_chain(values))
+        if self.physics is not None:
+            c += self.physics.cost(values)
         return c
 
     def factorize(self, system: ChainSystem, overwrite: bool = True) -> ChainFactor:

@@ -45,6 +45,7 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
+from cablepose.smoothing.physics import DynamicsTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
@@ -217,8 +218,11 @@ class _Problem:
     factor times that scale (a Kronecker product). The linear system is then the compiled chain's,
     term for term."""
 
-    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None):
+    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None,
+                 physics=None):
         self.robot, self.loss, self.use_reference = robot, loss, reference
+        #: physics factors (``cablepose.smoothing.physics``) as GTSAM factors
+        self.physics = None if physics is None else physics.factors()
         self.wnoa = prior.model == "wnoa"
         N = t.size
         self.N = N
@@ -301,6 +305,8 @@ class _Problem:
             gfg.add(lf)
         if self.extra is not None:
             gfg.push_back(self.extra.graph.linearize(values))
+        if self.physics is not None:
+            gfg.push_back(self.physics.linearize(values))
         if self.reference is not None:
             gfg.push_back(self.reference.linearize(values))
         else:
@@ -311,6 +317,11 @@ class _Problem:
         c = float(self.motion.error(values)) + 0.5 * float(self.motion_d2(values).sum())
         if self.extra is not None:
             c += self.extra.error(values)
+        if self.physics is not None:
+            try:
+                c += float(self.physics.error(values))
+            except (ValueError, RuntimeError):  # InvalidGeometryError is a ValueError
+                return float("inf")
         if self.reference is not None:
             try:
                 return c + float(self.reference.error(values))
@@ -340,17 +351,18 @@ def _join(a: str, b: str) -> str:
 
 
 def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0,
-                  extra=None):
+                  extra=None, physics=None):
     """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
     if not use_chain:
-        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows, extra)
+        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows, extra,
+                        physics)
     rows = np.unique(np.concatenate([[0], np.asarray(weak_rows, dtype=np.int64)]))
     Mp = np.zeros((rows.size, 4, 4))
     Mp[:, :3, :3] = rotation_from_rpy(X0[rows, 3:])
     Mp[:, :3, 3] = X0[rows, :3]
     Mp[:, 3, 3] = 1.0
     return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA,
-                        motion_dof=motion_dof, extra=extra)
+                        motion_dof=motion_dof, extra=extra, physics=physics)
 
 
 def _motion_d2(prob, values) -> np.ndarray:
@@ -387,6 +399,7 @@ def smooth_trajectory(
     systematic: bool = True,
     motion_gate: bool = True,
     extra_factors=None,
+    dynamics: bool = False,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -426,6 +439,10 @@ def smooth_trajectory(
     iteration and added to the compiled chain system when each touches one state or two
     consecutive ones; otherwise the whole solve runs on GTSAM (``implementation="gtsam"``, its own
     elimination) and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran.
+    ``dynamics``: Newton-Euler between consecutive states with the tensions eliminated
+    (:mod:`cablepose.smoothing.physics`, :mod:`cablepose.models.dynamics`; WNOA prior and an
+    underactuated robot only): vectorized blocks in the compiled chain, GTSAM
+    ``DynamicsFactor``\ s on the GTSAM path.
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -562,7 +579,13 @@ def smooth_trajectory(
             psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
-    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra)
+    physics = None
+    if dynamics:
+        if prior.model != "wnoa":
+            raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
+        physics = DynamicsTerms(robot, t, prior.min_dt_s)
+    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
+                         physics)
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
@@ -593,7 +616,7 @@ def smooth_trajectory(
                 broken |= bad
                 rep.bayes_net = None
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
-                                     implementation, weak_rows, motion_dof, extra)
+                                     implementation, weak_rows, motion_dof, extra, physics)
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
                 continue
         lin = prob.linearize_meas(values, jacobians=False)

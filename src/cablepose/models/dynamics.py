@@ -1,0 +1,239 @@
+"""Newton-Euler of a UACDPR between two consecutive WNOA states, as a measurement model (issue 21).
+
+The platform (mass m, centre of mass r_G and inertia I_G about it, platform frame, from the robot
+file's ``[platform]``) moves under gravity and the n < 6 cable forces tau_i t_i (SPEC section 6;
+the simulator's model, :mod:`cablepose.sim.dynamics`, without its small viscous damping):
+
+    W(zeta) tau + m [g - a_G; (R r_G) x (g - a_G)] - [0; R (I_G alpha + omega x I_G omega)] = 0,
+
+moments about the platform origin P, world frame; a_G the acceleration of the centre of mass,
+alpha and omega the body angular acceleration and velocity. At rest it is the equilibrium of
+:mod:`cablepose.models.statics`, which this module generalizes: divided by the weight m |g|,
+
+    W x + w_hat = 0,   w_hat = [f; (R r_G) x f - R tau_I / (m |g|)],   f = (g - R a_G^b) / |g|,
+
+and the unknown non-negative tensions x = tau / (m |g|) are eliminated by the same weighted
+least squares: e = (I - Pi) S w_hat (6 - n independent rows, unit noise), plus one smooth
+penalty row per cable on negative least-squares tensions (``statics_residual``'s).
+
+Kinematics from the two states (pose T_k, body twist varpi_k = [omega_k, v_k], the WNOA states
+of :mod:`cablepose.smoothing.motion`), at the interval's midpoint, which is where the finite
+difference of the twists is second-order accurate:
+
+    omega = (omega_k + omega_k+1) / 2,  v = (v_k + v_k+1) / 2,
+    alpha = (omega_k+1 - omega_k) / dt,  a_P^b = (v_k+1 - v_k) / dt + omega x v,
+    a_G^b = a_P^b + alpha x r_G + omega x (omega x r_G),   tau_I = I_G alpha + omega x I_G omega,
+
+and the pose-dependent parts (the wrench matrix W and the rotation R in w_hat) averaged over
+T_k and T_k+1. The WNOA model's mean acceleration over the interval is (J_r^-1(xi) varpi_k+1 -
+varpi_k) / dt with xi = Log(T_k^-1 T_k+1) ~ dt varpi; the J_r^-1 term differs from the plain
+difference by (1/2) ad(varpi_k) (varpi_k+1 - varpi_k) = O(dt |varpi|) relative to the
+acceleration (0.3% on the prototype's swing at 100 Hz) and is neglected.
+
+Noise (per unit weight, :func:`dynamics_sigmas`): the statics' declared model error
+(``statics_force_std_n``, ``statics_moment_std_nm``), the centre of mass's std (it moves a_G by
+alpha x dc + omega x (omega x dc) and the moment of f by (R dc) x f), and the inertia and mass
+std (they scale tau_I / m). It is evaluated at the linearization point and held constant in the
+Jacobians (its dependence on the state is weak: below 10% of the force std on the swing).
+
+Jacobians w.r.t. the Pose3 tangent [omega, v] of T -> T Exp(xi) for the two poses and w.r.t. the
+plain 6-vectors of the twists. Everything is vectorized over a leading interval axis M.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cablepose.models.kinematics import cable_kinematics
+from cablepose.models.robot import Robot
+from cablepose.models.rotations import skew
+from cablepose.models.statics import GRAVITY_MPS2
+
+__all__ = ["DynamicsResidual", "accelerations", "dynamics_sigmas", "dynamics_residual", "dynamics_rows"]
+
+_G = float(np.linalg.norm(GRAVITY_MPS2))
+_E_G = GRAVITY_MPS2 / _G
+
+
+def _cross(a, b):
+    return np.cross(a, b)
+
+
+def accelerations(robot: Robot, twist0, twist1, dt_s):
+    """Midpoint kinematics of M intervals: (omega (M, 3), alpha (M, 3), a_G body (M, 3),
+    tau_I = I alpha + omega x I omega (M, 3)) from the body twists [omega, v] at both ends."""
+    W0 = np.atleast_2d(np.asarray(twist0, dtype=float))
+    W1 = np.atleast_2d(np.asarray(twist1, dtype=float))
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (W0.shape[0],))[:, None]
+    om = 0.5 * (W0[:, :3] + W1[:, :3])
+    v = 0.5 * (W0[:, 3:] + W1[:, 3:])
+    al = (W1[:, :3] - W0[:, :3]) / dt
+    rG = robot.center_of_mass_m
+    aG = (W1[:, 3:] - W0[:, 3:]) / dt + _cross(om, v) + _cross(al, rG[None]) + _cross(om, _cross(om, rG[None]))
+    I = robot.inertia_kg_m2
+    tq = al @ I.T + _cross(om, om @ I.T)
+    return om, al, aG, tq
+
+
+def dynamics_sigmas(robot: Robot, omega, alpha, tau_inertial, f) -> np.ndarray:
+    """(M, 6) std of the Newton-Euler rows per unit weight (force unitless, moment in m).
+
+    Force: hypot(``statics_force_std_n`` / (m |g|), c (|alpha| + |omega|^2) / |g|) with c the
+    centre of mass's isotropic std. Moment about P, axis a: sqrt((``statics_moment_std_nm`` /
+    (m |g|))^2 + c^2 (|f|^2 - f_a^2) + s_I^2), with f the specific force per unit g (the
+    covariance of (R dc) x f is c^2 (|f|^2 I - f f^T)) and s_I = sqrt((I_std (|alpha| +
+    |omega|^2))^2 + (|tau_I| m_std / m)^2) / (m |g|) the inertial torque's. At rest this is
+    :func:`cablepose.models.statics.statics_sigmas`.
+    """
+    mg = robot.mass_kg * _G
+    c = robot.center_of_mass_std_m
+    om2 = np.sum(np.asarray(omega) ** 2, axis=-1)
+    acc = np.linalg.norm(alpha, axis=-1) + om2
+    fs = np.hypot(robot.statics_force_std_n / mg, c * acc / _G)
+    sI = np.hypot(robot.inertia_std_kg_m2 * acc,
+                  np.linalg.norm(tau_inertial, axis=-1) * robot.mass_std_kg / robot.mass_kg) / mg
+    f = np.asarray(f, dtype=float)
+    ms = np.sqrt((robot.statics_moment_std_nm / mg) ** 2 + c**2 * np.maximum(np.sum(f * f, -1, keepdims=True) - f * f, 0)
+                 + sI[:, None] ** 2)
+    return np.concatenate([np.repeat(fs[:, None], 3, axis=1), ms], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class DynamicsResidual:
+    """Newton-Euler residual of M intervals: ``residual`` (M, 6 + n) unit-noise rows (6
+    projected rows, then one negative-tension penalty per cable), ``jacobians`` (J_pose_k,
+    J_twist_k, J_pose_k+1, J_twist_k+1), each (M, 6 + n, 6) (None unless asked), ``tensions_n``
+    (M, n) the least-squares tensions, ``sigmas`` (M, 6) the noise used, ``valid`` (M,)."""
+
+    residual: np.ndarray
+    jacobians: tuple | None
+    tensions_n: np.ndarray
+    sigmas: np.ndarray
+    valid: np.ndarray
+
+
+def _pose_parts(robot, R, p, aG, tq, jac):
+    """Per pose: W (M, 6, n), w_hat (M, 6), kinematics pieces for the Jacobian."""
+    kin = cable_kinematics(robot, R, p, jacobians=False, point_jacobians=jac)
+    v = kin.exit_point_m - kin.attachment_m
+    L = np.linalg.norm(v, axis=-1)
+    t = v / L[..., None]
+    Ra = kin.attachment_m - p[:, None, :]
+    W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)
+    mg = robot.mass_kg * _G
+    RaG = np.einsum("nij,nj->ni", R, aG)
+    f = _E_G[None] - RaG / _G
+    RrG = R @ robot.center_of_mass_m
+    Rtq = np.einsum("nij,nj->ni", R, tq)
+    wh = np.concatenate([f, _cross(RrG, f) - Rtq / mg], axis=1)
+    return kin, t, L, Ra, W, f, RrG, wh
+
+
+def _dW(kin, t, L, Ra):
+    dv = kin.d_exit_point - kin.d_attachment
+    dt = (dv - t[..., None] * np.einsum("nci,ncik->nck", t, dv)[:, :, None, :]) / L[..., None, None]
+    dRa = kin.d_attachment.copy()
+    dRa[..., 3:] = 0.0
+    dm = np.cross(dRa, t[..., None], axis=2) + np.cross(Ra[..., None], dt, axis=2)
+    return np.concatenate([dt, dm], axis=2).transpose(0, 2, 1, 3)  # (M, 6, n, 6)
+
+
+def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobians: bool = True,
+                      tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
+                      sigmas=None) -> DynamicsResidual:
+    """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
+    apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
+    :func:`dynamics_sigmas` at these states). Invalid intervals carry NaN rows."""
+    R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
+    R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
+    p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
+    p1 = np.asarray(p1, dtype=float).reshape(-1, 3)
+    W0 = np.asarray(twist0, dtype=float).reshape(-1, 6)
+    W1 = np.asarray(twist1, dtype=float).reshape(-1, 6)
+    M, n = R0.shape[0], robot.n_cables
+    if n >= 6:
+        raise ValueError(f"dynamics: a robot with {n} >= 6 cables balances any wrench; the Newton-Euler rows add no "
+                         "equation once the tensions are eliminated (they are for underactuated robots)")
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (M,))
+    mg = robot.mass_kg * _G
+    s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
+    om, al, aG, tq = accelerations(robot, W0, W1, dt)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k0, t0, L0, Ra0, Wm0, f0, RrG0, wh0 = _pose_parts(robot, R0, p0, aG, tq, jacobians)
+        k1, t1, L1, Ra1, Wm1, f1, RrG1, wh1 = _pose_parts(robot, R1, p1, aG, tq, jacobians)
+        Wm = 0.5 * (Wm0 + Wm1)
+        wh = 0.5 * (wh0 + wh1)
+        sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if sigmas is None else \
+            np.broadcast_to(np.asarray(sigmas, dtype=float), (M, 6))
+        S = 1.0 / sig
+        Wt = S[:, :, None] * Wm
+        sw = S * wh
+        G = Wt.transpose(0, 2, 1) @ Wt
+        ok = k0.valid.all(axis=1) & k1.valid.all(axis=1) & np.isfinite(G).all(axis=(1, 2)) & np.isfinite(sw).all(1)
+        ok[ok] &= np.linalg.cond(G[ok]) < 1e12
+        Gs = np.where(ok[:, None, None], G, np.eye(n))
+        x = -np.linalg.solve(Gs, np.einsum("nrj,nr->nj", Wt, np.where(ok[:, None], sw, 0.0))[..., None])[..., 0]
+        e = sw + np.einsum("nrj,nj->nr", Wt, x)
+        tau = mg * x
+        deficit = tension_floor_n - tau
+        active = deficit > 0
+        res = np.concatenate([e, np.where(active, deficit / s_pen, 0.0)], axis=1)
+        res[~ok] = np.nan
+        tau[~ok] = np.nan
+        if not jacobians:
+            return DynamicsResidual(res, None, tau, sig, ok)
+        I3 = np.eye(3)
+        Wtn = np.where(ok[:, None, None], Wt, 0.0)
+
+        def project(u):
+            """(de, dx) for a change u of S w_hat (M, 6, 6) at a fixed wrench matrix (twists)."""
+            Gi = np.linalg.solve(Gs, np.einsum("nrj,nrk->njk", Wtn, u))
+            return u - np.einsum("nrj,njk->nrk", Wtn, Gi), -Gi
+
+        def finish(de, dx):
+            Jp = np.where(active[..., None], -(mg / s_pen) * dx, 0.0)
+            J = np.concatenate([de, Jp], axis=1)
+            J[~ok] = np.nan
+            return J
+
+        rG = robot.center_of_mass_m
+        Jposes = []
+        for R, kin, t, L, Ra, f, RrG in ((R0, k0, t0, L0, Ra0, f0, RrG0), (R1, k1, t1, L1, Ra1, f1, RrG1)):
+            dWt = 0.5 * S[:, :, None, None] * _dW(kin, t, L, Ra)
+            dwh = np.zeros((M, 6, 6))
+            df = R @ skew(aG) / _G  # d f / d omega_pose (M, 3, 3)
+            dwh[:, :3, :3] = df
+            dwh[:, 3:, :3] = (skew(f) @ R @ skew(rG)[None] + skew(RrG) @ df + R @ skew(tq) / mg)
+            u = S[:, :, None] * (0.5 * dwh) + np.einsum("nrjk,nj->nrk", dWt, x)
+            rhs = np.einsum("nrj,nrk->njk", Wtn, u) + np.einsum("nrjk,nr->njk", dWt, np.where(ok[:, None], e, 0.0))
+            Gi = np.linalg.solve(Gs, rhs)
+            de = u - np.einsum("nrj,njk->nrk", Wtn, Gi)
+            Jposes.append(finish(de, -Gi))
+        # twists: d a_G^b and d tau_I w.r.t. [omega_j, v_j] (j = k: sign -1, j = k+1: +1)
+        v = 0.5 * (W0[:, 3:] + W1[:, 3:])
+        Iner = robot.inertia_kg_m2
+        omrG = _cross(om, rG[None])
+        Rsum = R0 + R1
+        Jtw = []
+        for sgn in (-1.0, 1.0):
+            c = (sgn / dt)[:, None, None]
+            daG = np.zeros((M, 3, 6))
+            daG[:, :, :3] = -0.5 * skew(v) - c * skew(rG)[None] + 0.5 * (-skew(omrG) - skew(om) @ skew(rG)[None])
+            daG[:, :, 3:] = c * I3 + 0.5 * skew(om)
+            dtq = np.zeros((M, 3, 6))
+            dtq[:, :, :3] = c * Iner[None] + 0.5 * (-skew(om @ Iner.T) + skew(om) @ Iner[None])
+            dwh = np.zeros((M, 6, 6))
+            df0 = -R0 @ daG / _G
+            df1 = -R1 @ daG / _G
+            dwh[:, :3] = 0.5 * (df0 + df1)
+            dwh[:, 3:] = 0.5 * (skew(RrG0) @ df0 + skew(RrG1) @ df1 - Rsum @ dtq / mg)
+            de, dx = project(S[:, :, None] * dwh)
+            Jtw.append(finish(de, dx))
+    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok)
+
+
+def dynamics_rows(robot: Robot) -> int:
+    """Rows of :func:`dynamics_residual`: 6 projected Newton-Euler rows and one penalty row per cable."""
+    return 6 + robot.n_cables

@@ -1,0 +1,214 @@
+"""Physics in the graph (issue 21 item 2): the Newton-Euler model between consecutive WNOA
+states, its GTSAM factor, its blocks in the compiled chain and the smoother's ``dynamics``."""
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+
+from cablepose.errors import RobotFileError
+from cablepose.factors import DynamicsFactor
+from cablepose.models.dynamics import accelerations, dynamics_residual, dynamics_sigmas
+from cablepose.models.robot import load_robot, robot_from_dict
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.models.statics import statics_residual, statics_sigmas, wrench_matrix
+from cablepose.smoothing.motion import pose_key, twist_key
+from cablepose.smoothing.physics import DynamicsTerms
+
+from conftest import numerical_jacobian, random_workspace_poses
+
+
+@pytest.fixture(scope="module")
+def swing():
+    """3 s of the simulator's pumped swing at 100 Hz (its dynamics: elastic cables, damping, hand)."""
+    from cablepose.sim.dynamics import simulate_swing
+
+    return simulate_swing(load_robot(), 3.0, 100.0)
+
+
+def _states(rng, n, step=0.003):
+    X0 = random_workspace_poses(rng, n)
+    X1 = X0 + rng.normal(0, step, X0.shape)
+    W0 = rng.normal(0, 0.4, (n, 6))
+    W1 = W0 + rng.normal(0, 0.05, (n, 6))
+    return X0, W0, X1, W1
+
+
+def _res(robot, X0, W0, X1, W1, dt, **kw):
+    return dynamics_residual(robot, rotation_from_rpy(X0[:, 3:]), X0[:, :3], W0, rotation_from_rpy(X1[:, 3:]),
+                             X1[:, :3], W1, dt, **kw)
+
+
+def test_at_rest_it_is_the_statics_residual(robot):
+    """Zero twists, the same pose at both ends: the statics rows, noise and Jacobian (split over the two poses)."""
+    rng = np.random.default_rng(0)
+    X = random_workspace_poses(rng, 10)
+    R = rotation_from_rpy(X[:, 3:])
+    d = dynamics_residual(robot, R, X[:, :3], np.zeros((10, 6)), R, X[:, :3], np.zeros((10, 6)), 0.01)
+    s = statics_residual(robot, R, X[:, :3])
+    np.testing.assert_allclose(d.residual, s.residual, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(d.sigmas, np.broadcast_to(statics_sigmas(robot), (10, 6)), rtol=1e-12)
+    np.testing.assert_allclose(d.jacobians[0] + d.jacobians[2], s.jacobian, atol=1e-8 * np.abs(s.jacobian).max())
+    np.testing.assert_allclose(d.tensions_n, s.tensions_n, rtol=1e-9)
+
+
+def test_residual_equals_an_independent_newton_euler_least_squares(robot):
+    """e = S (W x + w_hat) at the weighted least-squares x, with w_hat written out from
+    Newton-Euler about P here (same pose at both ends, so W and R are the pose's)."""
+    rng = np.random.default_rng(1)
+    X = random_workspace_poses(rng, 8)
+    W0 = rng.normal(0, 0.5, (8, 6))
+    W1 = W0 + rng.normal(0, 0.02, (8, 6))
+    dt = 0.01
+    d = _res(robot, X, W0, X, W1, dt)
+    R = rotation_from_rpy(X[:, 3:])
+    Wm, _ = wrench_matrix(robot, R, X[:, :3])
+    m, rG, I = robot.mass_kg, robot.center_of_mass_m, robot.inertia_kg_m2
+    g = np.array([0, 0, -9.81])
+    for k in range(len(X)):
+        om, v = (W0[k, :3] + W1[k, :3]) / 2, (W0[k, 3:] + W1[k, 3:]) / 2
+        al, dv = (W1[k, :3] - W0[k, :3]) / dt, (W1[k, 3:] - W0[k, 3:]) / dt
+        aP = R[k] @ (dv + np.cross(om, v))  # world acceleration of P
+        aG = aP + R[k] @ (np.cross(al, rG) + np.cross(om, np.cross(om, rG)))
+        # cable wrench W tau must supply m aG - m g, and about P: r_PG x m (aG - g) + R (I al + om x I om)
+        need = np.r_[m * (aG - g), np.cross(R[k] @ rG, m * (aG - g)) + R[k] @ (I @ al + np.cross(om, I @ om))]
+        S = 1.0 / d.sigmas[k]
+        x, *_ = np.linalg.lstsq(S[:, None] * Wm[k], S * need, rcond=None)
+        np.testing.assert_allclose(d.residual[k, :6], S * (Wm[k] @ x - need) / (m * 9.81), atol=1e-8)
+        np.testing.assert_allclose(d.tensions_n[k], x, rtol=1e-8, atol=1e-7)
+
+
+def test_the_simulators_swing_satisfies_it_and_a_tilt_does_not(robot, swing):
+    """At the simulated truth (pose, body twist) the Newton-Euler rows are within their noise;
+    the same motion 2 deg tilted in roll is not."""
+    X, V, t = swing.truth, swing.twist_body, swing.t
+    d = _res(robot, X[:-1], V[:-1], X[1:], V[1:], np.diff(t), jacobians=False)
+    chi = np.sum(d.residual[:, :6] ** 2, axis=1)
+    assert d.valid.all()
+    assert np.median(chi) < 0.5 and np.percentile(chi, 99) < 9.2  # 2 dof: the 99% quantile is 9.2
+    Xt = X.copy()
+    Xt[:, 3] += np.deg2rad(2.0)
+    dt_ = _res(robot, Xt[:-1], V[:-1], Xt[1:], V[1:], np.diff(t), jacobians=False)
+    assert np.median(np.sum(dt_.residual[:, :6] ** 2, axis=1)) > 2 * np.median(chi) + 0.3
+    # the motion matters: the same poses at rest (the statics rows, same noise) do not fit
+    om, al, aG, _ = accelerations(robot, V[:-1], V[1:], np.diff(t))
+    assert np.abs(om).max() > 0.5 and np.abs(aG).max() > 0.3
+    Z = np.zeros_like(V)
+    still = _res(robot, X[:-1], Z[:-1], X[1:], Z[1:], np.diff(t), jacobians=False, sigmas=d.sigmas)
+    assert np.median(np.sum(still.residual[:, :6] ** 2, axis=1)) > 3 * np.median(chi)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_jacobians_match_numerical_derivatives(robot, seed):
+    """Poses through Pose3.retract, twists by plain vector perturbation (noise held, as the factor)."""
+    rng = np.random.default_rng(seed)
+    X0, W0, X1, W1 = _states(rng, 3)
+    dt = 0.01
+    for k in range(3):
+        a = [pose_from_xyz_rpy(X0[k]), W0[k], pose_from_xyz_rpy(X1[k]), W1[k]]
+        base = dynamics_residual(robot, a[0].rotation().matrix()[None], a[0].translation()[None], a[1][None],
+                                 a[2].rotation().matrix()[None], a[2].translation()[None], a[3][None], dt)
+        sig = base.sigmas
+
+        def f(b, sig=sig):
+            return dynamics_residual(robot, b[0].rotation().matrix()[None], b[0].translation()[None], b[1][None],
+                                     b[2].rotation().matrix()[None], b[2].translation()[None], b[3][None], dt,
+                                     jacobians=False, sigmas=sig).residual[0]
+
+        for i in range(4):
+            if i in (0, 2):
+                Jn = numerical_jacobian(lambda P, a=a, i=i: f(a[:i] + [P] + a[i + 1:]), a[i])
+            else:
+                cols = []
+                for j in range(6):
+                    e = np.zeros(6)
+                    e[j] = 1e-6
+                    cols.append((f(a[:i] + [a[i] + e] + a[i + 1:]) - f(a[:i] + [a[i] - e] + a[i + 1:])) / 2e-6)
+                Jn = np.stack(cols, axis=-1)
+            np.testing.assert_allclose(base.jacobians[i][0], Jn, atol=2e-6 * max(1.0, np.abs(Jn).max()))
+        assert (base.residual[0, 6:] > 0).any() or k < 2  # random twists: some tension negative somewhere
+
+
+def test_noise_grows_with_the_motion_and_the_declared_uncertainty(robot):
+    om = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    al = np.array([[0.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    tq = al @ robot.inertia_kg_m2.T + np.cross(om, om @ robot.inertia_kg_m2.T)
+    f = np.array([[0, 0, -1.0], [0, 0, -1.0]])
+    s = dynamics_sigmas(robot, om, al, tq, f)
+    np.testing.assert_allclose(s[0], statics_sigmas(robot), rtol=1e-12)
+    assert np.all(s[1] > s[0])
+    # c (|alpha| + |omega|^2) / g on the force: 5 mm x 9 / 9.81 against 0.5 N / (m g)
+    mg = robot.mass_kg * 9.81
+    np.testing.assert_allclose(s[1, 0], np.hypot(0.5 / mg, 0.005 * 9.0 / 9.81), rtol=1e-12)
+    exact = dataclasses.replace(robot, center_of_mass_std_m=0.0, inertia_std_kg_m2=0.0, mass_std_kg=0.0)
+    np.testing.assert_allclose(dynamics_sigmas(exact, om, al, tq, f)[1],
+                               [0.5 / mg] * 3 + [0.05 / mg] * 3, rtol=1e-12)
+
+
+def test_factor_error_and_jacobians(robot):
+    rng = np.random.default_rng(4)
+    X0, W0, X1, W1 = _states(rng, 1)
+    keys = [pose_key(5), twist_key(5), pose_key(6), twist_key(6)]
+    f = DynamicsFactor(*keys, 0.01, robot)
+    v = gtsam.Values()
+    v.insert(keys[0], pose_from_xyz_rpy(X0[0]))
+    v.insert(keys[1], W0[0])
+    v.insert(keys[2], pose_from_xyz_rpy(X1[0]))
+    v.insert(keys[3], W1[0])
+    ref = _res(robot, X0, W0, X1, W1, 0.01)
+    np.testing.assert_allclose(f.unwhitenedError(v), ref.residual[0], rtol=1e-9, atol=1e-9)
+    lf = f.linearize(v)
+    A, b = lf.jacobian()
+    np.testing.assert_allclose(A, np.concatenate([J[0] for J in ref.jacobians], axis=1), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(b, -ref.residual[0], rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="dt_s"):
+        DynamicsFactor(*keys, 0.0, robot)
+
+
+def test_chain_blocks_equal_gtsam_factors(robot):
+    """DynamicsTerms' vectorized blocks are the GTSAM factors' Gauss-Newton system, term for term."""
+    from cablepose.smoothing.chain import ChainValues
+
+    rng = np.random.default_rng(6)
+    N = 5
+    X = random_workspace_poses(rng, 1) + np.cumsum(rng.normal(0, 0.003, (N, 6)), axis=0)
+    W = rng.normal(0, 0.3, (N, 6))
+    t = np.cumsum(np.r_[0.0, rng.uniform(0.008, 0.012, N - 1)])
+    terms = DynamicsTerms(robot, t)
+    M = np.stack([pose_from_xyz_rpy(x).matrix() for x in X])
+    D, U, g = np.zeros((N, 12, 12)), np.zeros((N - 1, 12, 12)), np.zeros((N, 12))
+    cost = terms.add_to_chain(ChainValues.from_matrices(M, W), D, U, g)
+    v = gtsam.Values()
+    for k in range(N):
+        v.insert(pose_key(k), gtsam.Pose3(M[k]))
+        v.insert(twist_key(k), W[k])
+    graph = terms.factors()
+    H, eta = graph.linearize(v).hessian()
+    order = [pose_key(k) if j == 0 else twist_key(k) for k in range(N) for j in (0, 1)]
+    assert sorted(order) == order  # GTSAM's default ordering of these keys is the chain's
+    Hc = np.zeros((12 * N, 12 * N))
+    for k in range(N):
+        Hc[12 * k:12 * k + 12, 12 * k:12 * k + 12] = D[k]
+        if k < N - 1:
+            Hc[12 * k:12 * k + 12, 12 * k + 12:12 * k + 24] = U[k]
+            Hc[12 * k + 12:12 * k + 24, 12 * k:12 * k + 12] = U[k].T
+    np.testing.assert_allclose(Hc, H, rtol=1e-8, atol=1e-8 * np.abs(H).max())
+    np.testing.assert_allclose(g.ravel(), eta, rtol=1e-8, atol=1e-8 * np.abs(eta).max())
+    np.testing.assert_allclose(cost, graph.error(v), rtol=1e-10)
+    np.testing.assert_allclose(terms.cost(ChainValues.from_matrices(M, W)), cost, rtol=1e-12)
+
+
+def test_robot_file_inertia_std_key():
+    import tomllib
+
+    from cablepose.models.robot import default_robot_path
+
+    doc = tomllib.loads(default_robot_path().read_text())
+    assert robot_from_dict(dict(doc, platform=dict(doc["platform"], inertia_std_kg_m2=0.03)), "x.toml"
+                           ).inertia_std_kg_m2 == 0.03
+    with pytest.raises(RobotFileError, match="inertia_std_kg_m2"):
+        robot_from_dict(dict(doc, platform=dict(doc["platform"], inertia_std_kg_m2=-0.01)), "x.toml")
+    bare = {k: v for k, v in doc["platform"].items() if k != "inertia_std_kg_m2"}
+    assert robot_from_dict(dict(doc, platform=bare), "x.toml").inertia_std_kg_m2 == 0.0
+    assert load_robot().inertia_std_kg_m2 == 0.02  # the shipped prototype declares it
