@@ -11,10 +11,16 @@
    Per run: solved share, mean / max position and rotation error of the solved rows, RMS of the
    rows with a pose (solved or poorly determined), std coverage (solved rows within 3 std).
 3. Slack detection on the swing (measured tensions): slack rows flagged, ok rows beyond 5 cm / 5 deg.
+4. ``--dynamics LOG``: the smoother (mode smooth) without and with the dynamics factor
+   (Newton-Euler between consecutive states), and with it on a robot file off by +2% mass and a
+   5 mm centre of mass, for sli, li and sl on a simulated log (gt_ columns): mean / max errors of
+   the rows with a pose, std coverage, seconds (same run: the ratio is the figure).
 
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
+    cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
+    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
 
-Modes smooth and window have no statics rows yet (issue 21 item 2, not done): not run.
+Modes smooth and window have no statics rows yet: not run in 2.
 """
 
 from __future__ import annotations
@@ -150,6 +156,40 @@ def speed(log: Path, repeats: int = 3) -> None:
         print(f"speed {sens}: without {1e6 * a / n:.1f} us/row, with statics {1e6 * b / n:.1f} us/row, ratio {b / a:.2f}")
 
 
+def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None) -> list[dict]:
+    """Smoother without and with ``dynamics`` (and with dynamics on the perturbed robot file)
+    on one log: mean / max position and rotation error of the rows with a pose, the solved share,
+    std coverage (rows with a pose whose error is within 3 std, position and rotation) and the
+    seconds (same run: the ratio is the figure)."""
+    d = pd.read_parquet(log)
+    if first:
+        d = d.iloc[:first].reset_index(drop=True)
+        log = log.with_name(log.stem + f".first{first}.parquet")
+        d.to_parquet(log)
+    X = d[GT].to_numpy()
+    out = []
+    for s in sets:
+        for label, r, dyn in (("without", robot, False), ("dynamics", robot, True),
+                              ("dynamics perturbed", perturbed, True)):
+            t0 = time.perf_counter()
+            est = cablepose.estimate(log, robot=r, mode="smooth", sensors=s, dynamics=dyn, quiet=True)
+            el = time.perf_counter() - t0
+            E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+            ep, eo = ape(E, X)
+            has = np.isfinite(E).all(axis=1)
+            sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+            so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+            res = dict(log=log.name, sensors=s, physics=label, rows=len(d), seconds=el, solved=est["solved"].mean(),
+                       pos_mean_cm=100 * ep[has].mean(), pos_max_cm=100 * ep[has].max(),
+                       rot_mean_deg=np.rad2deg(eo[has].mean()), rot_max_deg=np.rad2deg(eo[has].max()),
+                       coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[has].mean())
+            out.append(res)
+            print(f"smooth {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
+                  f"max {res['pos_max_cm']:.2f} / {res['rot_max_deg']:.2f}, cover {res['coverage_3std']:.3f}, "
+                  f"solved {res['solved']:.3f}, {el:.1f} s", flush=True)
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -158,6 +198,10 @@ def main(argv=None) -> None:
     ap.add_argument("--regimes", nargs="*", default=list(REGIMES), help="subset of the regimes")
     ap.add_argument("--no-bounds", action="store_true")
     ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK with and without statics")
+    ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
+                    help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
+    ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
+    ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     a = ap.parse_args(argv)
     if a.speed is not None:
         speed(a.speed)
@@ -165,6 +209,11 @@ def main(argv=None) -> None:
     robot = load_robot()
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    if a.dynamics is not None:
+        rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if not a.no_bounds:
         print("## Cramer-Rao bound (median sqrt(trace)), position cm / rotation deg")
         print("\n".join(bounds_table(robot)))

@@ -70,6 +70,8 @@ def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, this: 
     M1 = values.atPose3(k[2]).matrix()
     w0 = values.atVector(k[1])
     w1 = values.atVector(k[3])
+    if callable(sigmas):  # noise held by the caller (a smoother's solve), None: evaluate here
+        sigmas = sigmas()
     res = dynamics_residual(robot, M0[None, :3, :3], M0[None, :3, 3], w0[None], M1[None, :3, :3], M1[None, :3, 3],
                             w1[None], dt, jacobians=H is not None, tension_floor_n=floor, penalty_std_n=s_pen,
                             sigmas=sigmas)
@@ -90,7 +92,8 @@ class DynamicsFactor(gtsam.CustomFactor):
 
     ``dt_s``: the time between the states. ``sigmas`` (6,): the noise per unit weight to hold
     (default :func:`cablepose.models.dynamics.dynamics_sigmas` at the values the factor is
-    evaluated at; held constant in the Jacobian).
+    evaluated at; held constant in the Jacobian), or a callable returning it or None (the
+    smoothers hold the noise through a solve).
     """
 
     def __init__(self, pose_key0: int, twist_key0: int, pose_key1: int, twist_key1: int, dt_s: float, robot: Robot,
@@ -98,7 +101,7 @@ class DynamicsFactor(gtsam.CustomFactor):
         if not (np.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"DynamicsFactor: dt_s must be finite and > 0, got {dt_s}")
         self.robot = robot
-        sig = None if sigmas is None else np.asarray(sigmas, dtype=float).reshape(1, 6)
+        sig = sigmas if sigmas is None or callable(sigmas) else np.asarray(sigmas, dtype=float).reshape(1, 6)
         noise = gtsam.noiseModel.Unit.Create(dynamics_rows(robot))
         super().__init__(noise, [pose_key0, twist_key0, pose_key1, twist_key1],
                          functools.partial(_dynamics_error, robot, float(dt_s), float(tension_floor_n), penalty_std_n,

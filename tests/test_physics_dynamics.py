@@ -212,3 +212,75 @@ def test_robot_file_inertia_std_key():
     bare = {k: v for k, v in doc["platform"].items() if k != "inertia_std_kg_m2"}
     assert robot_from_dict(dict(doc, platform=bare), "x.toml").inertia_std_kg_m2 == 0.0
     assert load_robot().inertia_std_kg_m2 == 0.02  # the shipped prototype declares it
+
+
+
+def test_dynamics_option_is_refused_where_it_has_no_meaning(tmp_path, robot):
+    import pandas as pd
+
+    import cablepose
+    from cablepose.errors import OptionError
+    from cablepose.models.measurements import predict
+    from cablepose.models.robot import default_robot_path
+
+    X = np.tile([0.0, 0.0, 0.5, 0.0, 0.0, 0.0], (5, 1))
+    h = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False).h
+    log = tmp_path / "still.csv"
+    frame = pd.DataFrame(h, columns=list(robot.channel_names))
+    frame.insert(0, "t", np.arange(5) * 0.01)
+    frame.to_csv(log, index=False)
+    with pytest.raises(OptionError, match="only mode smooth"):
+        cablepose.estimate(log, mode="dk", dynamics=True)
+    with pytest.raises(OptionError, match="WNOA"):
+        cablepose.estimate(log, mode="smooth", dynamics=True, prior_model="random_walk")
+    six = load_robot(default_robot_path().with_name("nist_robocrane_6cable.toml"))
+    with pytest.raises(ValueError, match="balances any wrench"):
+        DynamicsTerms(six, np.arange(3) * 0.01)
+
+
+def _noisy(robot, swing, seed):
+    rng = np.random.default_rng(seed)
+    return swing.clean + rng.normal(size=swing.clean.shape) * robot.channel_std
+
+
+def test_smoother_with_dynamics_follows_newton_euler(robot, swing):
+    """sl (no AHRS) on 3 s of the simulated swing: with the dynamics factor the smoothed states
+    satisfy Newton-Euler (median squared residual, tension penalty included, at the truth's noise:
+    below the 2-dof chi-square median 1.39, and lower than without), every row keeps a pose, and the tilt is not made worse
+    beyond 10% (the accuracy gain is measured on the whole swing, experiments/physics_factors.py)."""
+    from cablepose.evaluation import ape
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    Z = _noisy(robot, swing, 1)
+    T, VT, dt = swing.truth, swing.twist_body, np.diff(swing.t)
+    sig = _res(robot, T[:-1], VT[:-1], T[1:], VT[1:], dt, jacobians=False).sigmas  # the truth's noise, both
+    chi, rot = {}, {}
+    for dyn in (False, True):
+        r = smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=dyn)
+        assert r.xyz_rpy.shape == (len(swing.t), 6) and np.isfinite(r.xyz_rpy).all()
+        X, V = r.xyz_rpy, r.twist
+        d = _res(robot, X[:-1], V[:-1], X[1:], V[1:], dt, jacobians=False, sigmas=sig)
+        chi[dyn] = np.median(np.sum(d.residual ** 2, axis=1))
+        rot[dyn] = np.rad2deg(ape(X, swing.truth)[1].mean())
+    assert chi[True] < min(1.39, chi[False]), chi
+    assert rot[True] < 1.1 * rot[False], rot
+
+
+def test_gtsam_path_equals_the_compiled_chain(robot, swing):
+    """The DynamicsFactor graph (GTSAM's elimination) and the vectorized chain blocks give the
+    same smoothed trajectory (to the stopping tolerance: 1 mm / 1 mrad against a std of about
+    1.5 mm / 5 mrad)."""
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    n = 40
+    Z = _noisy(robot, swing, 2)[:n]
+    a = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None)
+    b = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None,
+                          implementation="gtsam")
+    from cablepose.smoothing.smoother import PHYSICS_DECREMENT_TOL
+
+    assert a.engine.startswith("compiled") and b.engine.startswith("gtsam")
+    assert "converged" in a.stop_reason and "converged" in b.stop_reason
+    # both stop where the predicted decrease is below the tolerance: the same minimum within it
+    assert abs(a.error_history[-1] - b.error_history[-1]) < 2 * PHYSICS_DECREMENT_TOL
+    np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, atol=1e-3)

@@ -392,7 +392,7 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
                                 init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
                                 loss=config.trust.loss, max_std=_smoother_max_std(config),
                                 motion_loss=config.prior.motion_loss, implementation=impl,
-                                extra_factors=extra_factors)
+                                extra_factors=extra_factors, dynamics=config.trust.dynamics)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -549,6 +549,21 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
     require_sensors(log, robot, config.input.sensors)
 
 
+def _check_physics(robot: Robot, config: Config) -> None:
+    """``--dynamics``: mode smooth with the WNOA prior, an underactuated robot (issue 21)."""
+    if not config.trust.dynamics:
+        return
+    if config.mode != "smooth":
+        raise OptionError(f"dynamics: only mode smooth has the Newton-Euler factor (got mode {config.mode}); "
+                          "see docs/physics.md")
+    if config.prior.prior_model != "wnoa":
+        raise OptionError("dynamics: the Newton-Euler factor needs the WNOA prior's twists (prior_model wnoa, "
+                          f"got {config.prior.prior_model})")
+    if robot.n_cables >= 6:
+        raise OptionError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench; the "
+                          "Newton-Euler rows add no equation (they are for underactuated robots)")
+
+
 def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
         extra_factors=None) -> Estimate:
     """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
@@ -556,6 +571,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     unless ``config.output.quiet``. The log is not modified. ``extra_factors``: the user's own
     GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
     _check_log(log, robot, config)
+    _check_physics(robot, config)
     if extra_factors is not None and config.mode not in ("smooth", "window"):
         raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
                           "solves each sample on its own); see docs/graph.md")

@@ -240,6 +240,9 @@ def _add_trust_options(e) -> None:
                    help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
                         "and statics model error) to every dk/batch sample (docs/physics.md; wrong on a swinging "
                         "platform)")
+    g.add_argument("--dynamics", action="store_true",
+                   help="mode smooth: add the platform's Newton-Euler equations (robot file's mass, centre of mass, "
+                        "inertia and their std) between consecutive states, tensions eliminated (docs/physics.md)")
     g.add_argument("--slack", action="store_true",
                    help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default 1 N) is "
                         "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "

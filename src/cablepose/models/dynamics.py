@@ -158,7 +158,6 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                          "equation once the tensions are eliminated (they are for underactuated robots)")
     dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (M,))
     mg = robot.mass_kg * _G
-    s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
     om, al, aG, tq = accelerations(robot, W0, W1, dt)
     with np.errstate(invalid="ignore", divide="ignore"):
         k0, t0, L0, Ra0, Wm0, f0, RrG0, wh0 = _pose_parts(robot, R0, p0, aG, tq, jacobians)
@@ -168,11 +167,14 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if sigmas is None else \
             np.broadcast_to(np.asarray(sigmas, dtype=float), (M, 6))
         S = 1.0 / sig
+        # the tension deficit counted as one std: the interval's force std (N; at rest the statics')
+        s_pen = (sig[:, :1] * mg) if penalty_std_n is None else np.full((M, 1), float(penalty_std_n))
         Wt = S[:, :, None] * Wm
         sw = S * wh
         G = Wt.transpose(0, 2, 1) @ Wt
         ok = k0.valid.all(axis=1) & k1.valid.all(axis=1) & np.isfinite(G).all(axis=(1, 2)) & np.isfinite(sw).all(1)
-        ok[ok] &= np.linalg.cond(G[ok]) < 1e12
+        ev = np.linalg.eigvalsh(np.where(ok[:, None, None], G, np.eye(n)))  # G is symmetric
+        ok &= ev[:, 0] > 1e-12 * ev[:, -1]
         Gs = np.where(ok[:, None, None], G, np.eye(n))
         x = -np.linalg.solve(Gs, np.einsum("nrj,nr->nj", Wt, np.where(ok[:, None], sw, 0.0))[..., None])[..., 0]
         e = sw + np.einsum("nrj,nj->nr", Wt, x)
@@ -193,7 +195,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             return u - np.einsum("nrj,njk->nrk", Wtn, Gi), -Gi
 
         def finish(de, dx):
-            Jp = np.where(active[..., None], -(mg / s_pen) * dx, 0.0)
+            Jp = np.where(active[..., None], -(mg / s_pen)[:, :, None] * dx, 0.0)
             J = np.concatenate([de, Jp], axis=1)
             J[~ok] = np.nan
             return J

@@ -299,6 +299,7 @@ def gauss_newton(
     max_halvings: int = 10,
     progress: bool = False,
     desc: str = "smooth",
+    decrement_tol: float = 0.0,
 ) -> tuple[gtsam.Values, SolveReport]:
     """Gauss-Newton with step halving, driven from Python (GTSAM's optimizers would copy the
     Values for every Python callback, see GTSAM_NOTES).
@@ -319,6 +320,11 @@ def gauss_newton(
     :class:`cablepose.smoothing.chain.ChainProblem` and ``ChainValues``); it raises
     ``RuntimeError`` on an indeterminate system. ``SolveReport.bayes_net`` then holds its
     factorization.
+
+    ``decrement_tol`` > 0: a step that no halving makes acceptable while the linear model's
+    predicted decrease (g^T delta / 2, the Newton decrement) is at most this is convergence
+    (the cost cannot drop by a statistically meaningful amount; where the residuals are strongly
+    curved the Gauss-Newton step is then too long to be accepted, e.g. the dynamics factor).
     """
     err = float(cost(values))
     rep = SolveReport(error_history=[err])
@@ -335,17 +341,25 @@ def gauss_newton(
         while rep.iterations < max_iterations:
             rep.bayes_net = None  # free the previous linear system before building the next one
             gfg = linearize(values)
+            g_rhs = gfg.g.copy() if decrement_tol > 0 and solve is not None else None
+            predicted = None
             try:
                 if solve is not None:
                     delta, rep.bayes_net = solve(gfg)
                     del gfg
+                    if g_rhs is not None:
+                        predicted = 0.5 * float(np.sum(g_rhs * delta))
                 # sequential elimination in the given (chain) order is faster than multifrontal here
                 elif ordering is not None:
                     rep.bayes_net = gfg.eliminateSequential(ordering)
-                    del gfg  # the Bayes net holds what is needed: keep one linear system in memory
                     delta = rep.bayes_net.optimize()
+                    if decrement_tol > 0:
+                        predicted = float(gfg.error(delta.scale(0.0)) - gfg.error(delta))
+                    del gfg  # the Bayes net holds what is needed: keep one linear system in memory
                 else:
                     delta = gfg.optimize()
+                    if decrement_tol > 0:
+                        predicted = float(gfg.error(delta.scale(0.0)) - gfg.error(delta))
                     del gfg
             except RuntimeError as exc:  # GTSAM: "Indeterminate linear system"
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -366,6 +380,9 @@ def gauss_newton(
             if not accepted:
                 if abs(full_err - err) <= ROUNDOFF * max(abs(err), 1.0):
                     rep.stop_reason, rep.converged = "converged (cost change at round-off level)", True
+                elif predicted is not None and predicted <= decrement_tol:
+                    rep.stop_reason, rep.converged = (f"converged (predicted decrease {predicted:.3g} <= "
+                                                      f"{decrement_tol:g})"), True
                 else:
                     rep.stop_reason = "no error decrease along the step"
                 break

@@ -16,6 +16,8 @@ at that iteration.
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 
@@ -30,7 +32,7 @@ __all__ = ["DynamicsTerms"]
 class DynamicsTerms:
     """Newton-Euler terms of samples 0..N-1 taken at times ``t`` (WNOA states)."""
 
-    def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6):
+    def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0):
         if robot.n_cables >= 6:
             raise ValueError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot = robot
@@ -38,8 +40,20 @@ class DynamicsTerms:
         self.N = t.size
         self.dt = np.maximum(np.diff(t), min_dt_s)
         self.rows = dynamics_rows(robot)
+        self.tension_floor_n = float(tension_floor_n)
+        #: Levenberg-Marquardt damping of the physics blocks (lambda diag(J^T J) added to the
+        #: system, not to the cost: the solution is the same, the steps shorter where the
+        #: one-sided tension penalty makes the Gauss-Newton model overshoot): raised when the last
+        #: step needed halving (more than one cost evaluation between linearizations), lowered
+        #: when it did not
+        self.damping = 0.0
+        self._costs = 0
+        #: the negative-tension penalty rows on (off: the projected Newton-Euler rows alone)
+        self.penalty = True
         #: intervals left out (their model invalid) at the last evaluation
         self.invalid = 0
+        #: the noise (M, 6) of the last linearization, held for the cost of the steps from it
+        self.sigmas = None
 
     def __len__(self) -> int:
         return max(self.N - 1, 0)
@@ -47,14 +61,27 @@ class DynamicsTerms:
     def describe(self) -> str:
         return f"dynamics factor on {len(self)} interval(s)"
 
+    def refresh(self) -> None:
+        """Evaluate the noise again at the next linearization (between solves)."""
+        self.sigmas = None
+        self.damping, self._costs = 0.0, 0
+
     def residual(self, R, p, W, jacobians: bool):
-        return dynamics_residual(self.robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], self.dt,
-                                 jacobians=jacobians)
+        """The noise is evaluated at the first linearization after :meth:`refresh` and held: every
+        cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
+        decreases are comparable)."""
+        res = dynamics_residual(self.robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], self.dt,
+                                jacobians=jacobians, sigmas=self.sigmas,
+                                tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
+        if self.sigmas is None and jacobians:
+            self.sigmas = np.where(np.isfinite(res.sigmas), res.sigmas, np.nanmedian(res.sigmas, axis=0))
+        return res
 
     def cost(self, values) -> float:
         """0.5 sum of the squared unit-noise rows at ``values`` (a ChainValues)."""
         if self.N < 2:
             return 0.0
+        self._costs += 1
         res = self.residual(values.R, values.p, values.W, False)
         r = np.where(res.valid[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
@@ -72,17 +99,40 @@ class DynamicsTerms:
         Jp0, Jw0, Jp1, Jw1 = (np.where(ok[:, None, None], J, 0.0) for J in res.jacobians)
         A = np.concatenate([Jp0, Jw0], axis=2)  # (M, r, 12): state k
         B = np.concatenate([Jp1, Jw1], axis=2)  # state k+1
-        D[:-1] += np.einsum("mri,mrj->mij", A, A)
-        D[1:] += np.einsum("mri,mrj->mij", B, B)
+        AA = np.einsum("mri,mrj->mij", A, A)
+        BB = np.einsum("mri,mrj->mij", B, B)
+        if self._costs > 2:
+            self.damping = max(1e-3, 4.0 * self.damping)
+        elif self._costs:
+            self.damping = 0.0 if self.damping < 2e-3 else self.damping / 4.0
+        self._costs = 0
+        D[:-1] += AA
+        D[1:] += BB
+        if self.damping:
+            i = np.arange(A.shape[2])
+            D[:-1, i, i] += self.damping * AA[:, i, i]
+            D[1:, i, i] += self.damping * BB[:, i, i]
         U += np.einsum("mri,mrj->mij", A, B)
         g[:-1] -= np.einsum("mri,mr->mi", A, r)
         g[1:] -= np.einsum("mri,mr->mi", B, r)
         return 0.5 * float(np.sum(r * r))
 
-    def factors(self) -> gtsam.NonlinearFactorGraph:
-        """The same terms as GTSAM factors (one :class:`DynamicsFactor` per interval)."""
+    def hold(self, R, p, W) -> None:
+        """Evaluate and hold the noise at these states unless it is held (the GTSAM path's
+        linearization: its factors read it)."""
+        if self.sigmas is None and self.N > 1:
+            self.residual(R, p, W, True)
+
+    def _held(self, k: int):
+        return None if self.sigmas is None else self.sigmas[k:k + 1]
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        """The same terms as GTSAM factors (one :class:`DynamicsFactor` per interval); ``held``:
+        they read this object's held noise (as the compiled chain's blocks), else each
+        evaluates its own."""
         g = gtsam.NonlinearFactorGraph()
         for k in range(len(self)):
             g.add(DynamicsFactor(pose_key(k), twist_key(k), pose_key(k + 1), twist_key(k + 1), float(self.dt[k]),
-                                 self.robot))
+                                 self.robot, tension_floor_n=self.tension_floor_n,
+                                 sigmas=functools.partial(self._held, k) if held else None))
         return g

@@ -68,6 +68,14 @@ __all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_m
 #: ``motion_loss`` of :func:`smooth_trajectory` and the default Student-t degrees of freedom.
 MOTION_LOSSES = ("student", "none")
 DEFAULT_MOTION_DOF = 4.0
+#: relative cost decrease that ends a solve with the dynamics factor (``dynamics``): its
+#: Newton-Euler rows leave a slow valley (a cost decrease of 1e-5 relative per iteration on the
+#: swing, far below the chi-square's own spread) that rel_tol 1e-6 would follow to the limit
+PHYSICS_REL_TOL = 1e-5
+#: a solve with the dynamics factor whose Gauss-Newton step no halving makes acceptable has
+#: converged when the linear model predicts a cost decrease of at most this (two units of
+#: chi-square over the whole log): the residuals are then too curved for the full step
+PHYSICS_DECREMENT_TOL = 1.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -221,8 +229,10 @@ class _Problem:
     def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None,
                  physics=None):
         self.robot, self.loss, self.use_reference = robot, loss, reference
-        #: physics factors (``cablepose.smoothing.physics``) as GTSAM factors
-        self.physics = None if physics is None else physics.factors()
+        #: physics factors (``cablepose.smoothing.physics``) as GTSAM factors reading the noise
+        #: ``terms`` holds through a solve (as the compiled chain's blocks)
+        self.physics_terms = physics
+        self.physics = None if physics is None else physics.factors(held=True)
         self.wnoa = prior.model == "wnoa"
         N = t.size
         self.N = N
@@ -283,6 +293,10 @@ class _Problem:
     def twists(self, values) -> np.ndarray:
         return np.array([values.atVector(twist_key(k)) for k in range(self.N)]).reshape(self.N, 6)
 
+    def _states(self, values):
+        M = self.poses(values)
+        return M[:, :3, :3], M[:, :3, 3], self.twists(values)
+
     def linearize_meas(self, values, jacobians=True):
         hit = self._last
         if hit is not None and hit[0] is values and hit[2] is self.Zg and (hit[1].A is not None or not jacobians):
@@ -306,6 +320,7 @@ class _Problem:
         if self.extra is not None:
             gfg.push_back(self.extra.graph.linearize(values))
         if self.physics is not None:
+            self.physics_terms.hold(*self._states(values))
             gfg.push_back(self.physics.linearize(values))
         if self.reference is not None:
             gfg.push_back(self.reference.linearize(values))
@@ -442,7 +457,7 @@ def smooth_trajectory(
     ``dynamics``: Newton-Euler between consecutive states with the tensions eliminated
     (:mod:`cablepose.smoothing.physics`, :mod:`cablepose.models.dynamics`; WNOA prior and an
     underactuated robot only): vectorized blocks in the compiled chain, GTSAM
-    ``DynamicsFactor``\ s on the GTSAM path.
+    ``DynamicsFactor`` objects on the GTSAM path.
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -590,12 +605,31 @@ def smooth_trajectory(
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
                       else float(chi2.isf(gate_probability, 12)))
+    if physics is not None:
+        # the twists of the starting values are finite differences of per-sample poses: their
+        # accelerations are noise, far from any Newton-Euler balance. The smoother without the
+        # physics first, then with it from there.
+        plain = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof,
+                              extra)
+        values, rep = gauss_newton(values, plain.linearize, plain.cost, plain.ordering,
+                                   solve=plain.solve if use_chain else None, max_iterations=max_iterations,
+                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)")
+        rep.bayes_net = None
+        del plain
+        if rep.failed:
+            return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
+                                  timings, tic)
+        total_it += rep.iterations
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
+        if physics is not None:
+            physics.refresh()  # the dynamics noise at this solve's start, held through it
         values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
                                    solve=prob.solve if use_chain else None, max_iterations=max_iterations,
-                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress,
+                                   rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
+                                   decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
+                                   step_tol=step_tol, progress=progress,
                                    desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
         history.extend(rep.error_history)
         total_it += rep.iterations
