@@ -392,7 +392,8 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
                                 init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
                                 loss=config.trust.loss, max_std=_smoother_max_std(config),
                                 motion_loss=config.prior.motion_loss, implementation=impl,
-                                extra_factors=extra_factors, dynamics=config.trust.dynamics)
+                                extra_factors=extra_factors, dynamics=config.trust.dynamics,
+                                statics=config.trust.statics)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -403,6 +404,11 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
+        if config.trust.statics:  # issue 21: the statics factor on every pose, as user factors
+            from cablepose.factors import StaticsFactor
+            from cablepose.smoothing.user_factors import as_factor_list, pose_key
+
+            extra_factors = as_factor_list(extra_factors) + [StaticsFactor(pose_key(k), robot) for k in range(len(log))]
         res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
                          sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
                          covariance=not config.trust.no_marginals, loss=config.trust.loss,
@@ -550,7 +556,12 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
 
 
 def _check_physics(robot: Robot, config: Config) -> None:
-    """``--dynamics``: mode smooth with the WNOA prior, an underactuated robot (issue 21)."""
+    """``--dynamics``: mode smooth with the WNOA prior, an underactuated robot; ``--statics``: an
+    underactuated robot (issue 21)."""
+    if config.trust.statics:
+        from cablepose.solvers.dk import check_statics  # as _solve: the solver modules load with the mode
+
+        check_statics(robot)
     if not config.trust.dynamics:
         return
     if config.mode != "smooth":

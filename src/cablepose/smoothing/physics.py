@@ -1,14 +1,17 @@
 """The physics factors of a trajectory for the smoothers (issue 21): Newton-Euler between every
-pair of consecutive WNOA states (``--dynamics``).
+pair of consecutive WNOA states (``--dynamics``) and the static equilibrium of every pose
+(``--statics``, quasi-static logs).
 
 :class:`DynamicsTerms` evaluates :func:`cablepose.models.dynamics.dynamics_residual` on all
 N - 1 intervals at once (vectorized numpy) and adds its Gauss-Newton blocks to the compiled
 chain system of :class:`cablepose.smoothing.chain.ChainProblem` (each interval couples states k
 and k+1 only: two diagonal blocks and one upper block, so the system stays block
 tridiagonal). :meth:`DynamicsTerms.factors` gives the same terms as GTSAM
-:class:`cablepose.factors.physics_factors.DynamicsFactor`\\ s for the GTSAM path (and for a
+:class:`cablepose.factors.physics_factors.DynamicsFactor` objects for the GTSAM path (and for a
 user's own graph through ``extra_factors``, :mod:`cablepose.smoothing.user_factors`), which costs
-a Python callback per interval and iteration (``experiments/physics_factors.py --dynamics-speed``).
+a Python callback per interval and iteration. :class:`StaticsTerms` does the same with
+:func:`cablepose.models.statics.statics_residual` on every pose (unary: the pose block of each
+diagonal block). :class:`PhysicsTerms` is the smoother's set of them.
 
 An interval whose model is invalid at the current states (cable geometry) contributes nothing
 at that iteration.
@@ -21,12 +24,13 @@ import functools
 import gtsam
 import numpy as np
 
-from cablepose.factors.physics_factors import DynamicsFactor
+from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
 from cablepose.models.dynamics import dynamics_residual, dynamics_rows
 from cablepose.models.robot import Robot
+from cablepose.models.statics import statics_residual
 from cablepose.smoothing.motion import pose_key, twist_key
 
-__all__ = ["DynamicsTerms"]
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms"]
 
 
 class DynamicsTerms:
@@ -135,4 +139,82 @@ class DynamicsTerms:
             g.add(DynamicsFactor(pose_key(k), twist_key(k), pose_key(k + 1), twist_key(k + 1), float(self.dt[k]),
                                  self.robot, tension_floor_n=self.tension_floor_n,
                                  sigmas=functools.partial(self._held, k) if held else None))
+        return g
+
+
+class StaticsTerms:
+    """The statics rows of every pose of samples 0..N-1 (quasi-static logs), vectorized."""
+
+    def __init__(self, robot: Robot, N: int):
+        if robot.n_cables >= 6:
+            raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
+        self.robot, self.N = robot, int(N)
+        self.invalid = 0
+
+    def __len__(self) -> int:
+        return self.N
+
+    def describe(self) -> str:
+        return f"statics factor on {self.N} pose(s)"
+
+    def refresh(self) -> None:
+        pass
+
+    def hold(self, R, p, W) -> None:
+        pass
+
+    def cost(self, values) -> float:
+        res = statics_residual(self.robot, values.R, values.p, jacobians=False)
+        r = np.where(res.valid[:, None], res.residual, 0.0)
+        return 0.5 * float(np.sum(r * r))
+
+    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
+        """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
+        res = statics_residual(self.robot, values.R, values.p, jacobians=True)
+        ok = res.valid
+        self.invalid = int((~ok).sum())
+        r = np.where(ok[:, None], res.residual, 0.0)
+        J = np.where(ok[:, None, None], res.jacobian, 0.0)
+        D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
+        g[:, :6] -= np.einsum("nri,nr->ni", J, r)
+        return 0.5 * float(np.sum(r * r))
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for k in range(self.N):
+            g.add(StaticsFactor(pose_key(k), self.robot))
+        return g
+
+
+class PhysicsTerms:
+    """The smoother's physics terms (any of :class:`DynamicsTerms`, :class:`StaticsTerms`),
+    with their interface: the sum of their costs and blocks."""
+
+    def __init__(self, terms):
+        self.terms = [t for t in terms if t is not None]
+
+    def __len__(self) -> int:
+        return len(self.terms)
+
+    def describe(self) -> str:
+        return ", ".join(t.describe() for t in self.terms)
+
+    def refresh(self) -> None:
+        for t in self.terms:
+            t.refresh()
+
+    def hold(self, R, p, W) -> None:
+        for t in self.terms:
+            t.hold(R, p, W)
+
+    def cost(self, values) -> float:
+        return sum(t.cost(values) for t in self.terms)
+
+    def add_to_chain(self, values, D, U, g) -> float:
+        return sum(t.add_to_chain(values, D, U, g) for t in self.terms)
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for t in self.terms:
+            g.push_back(t.factors(held))
         return g

@@ -45,7 +45,7 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
-from cablepose.smoothing.physics import DynamicsTerms
+from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
@@ -295,7 +295,7 @@ class _Problem:
 
     def _states(self, values):
         M = self.poses(values)
-        return M[:, :3, :3], M[:, :3, 3], self.twists(values)
+        return M[:, :3, :3], M[:, :3, 3], self.twists(values) if self.wnoa else np.zeros((self.N, 6))
 
     def linearize_meas(self, values, jacobians=True):
         hit = self._last
@@ -415,6 +415,7 @@ def smooth_trajectory(
     motion_gate: bool = True,
     extra_factors=None,
     dynamics: bool = False,
+    statics: bool = False,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -457,7 +458,9 @@ def smooth_trajectory(
     ``dynamics``: Newton-Euler between consecutive states with the tensions eliminated
     (:mod:`cablepose.smoothing.physics`, :mod:`cablepose.models.dynamics`; WNOA prior and an
     underactuated robot only): vectorized blocks in the compiled chain, GTSAM
-    ``DynamicsFactor`` objects on the GTSAM path.
+    ``DynamicsFactor`` objects on the GTSAM path. ``statics``: the static equilibrium of every
+    pose (:func:`cablepose.models.statics.statics_residual`; quasi-static logs only, an
+    underactuated robot), vectorized the same way.
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -595,10 +598,11 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics = None
-    if dynamics:
-        if prior.model != "wnoa":
+    if dynamics or statics:
+        if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
-        physics = DynamicsTerms(robot, t, prior.min_dt_s)
+        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
+                                StaticsTerms(robot, N) if statics else None])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
