@@ -150,6 +150,7 @@ class StaticsTerms:
             raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot, self.N = robot, int(N)
         self.invalid = 0
+        self.penalty = True
 
     def __len__(self) -> int:
         return self.N
@@ -170,7 +171,8 @@ class StaticsTerms:
 
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
         """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
-        res = statics_residual(self.robot, values.R, values.p, jacobians=True)
+        res = statics_residual(self.robot, values.R, values.p, jacobians=True,
+                               tension_floor_n=0.0 if self.penalty else -np.inf)
         ok = res.valid
         self.invalid = int((~ok).sum())
         r = np.where(ok[:, None], res.residual, 0.0)
@@ -202,6 +204,12 @@ class PhysicsTerms:
     def refresh(self) -> None:
         for t in self.terms:
             t.refresh()
+
+    def set_penalty(self, on: bool) -> None:
+        """The negative-tension penalty rows on or off (off: the covariance, an inequality is not
+        a measurement)."""
+        for t in self.terms:
+            t.penalty = bool(on)
 
     def hold(self, R, p, W) -> None:
         for t in self.terms:

@@ -692,8 +692,17 @@ def smooth_trajectory(
     if marginals:
         t_m = time.perf_counter()
         # the last iteration's Bayes net: linearized at the final values or one converged step before
-        reuse = rep.converged and implementation != "reference" and not marginals_relinearize
+        reuse = rep.converged and implementation != "reference" and not marginals_relinearize and physics is None
+        held = getattr(prob, "physics", None)
+        if physics is not None:
+            # the covariance leaves the physics rows out: their model errors (centre of mass, the
+            # unmodelled forces) are correlated over many samples, not white, and counted as white
+            # they made the std too small (swing, sl: 66% of the rows within 3 std, 99% without
+            # them); the std is then the one without physics, which the smaller errors make
+            # conservative
+            prob.physics = None
         S = prob.marginals(values, rep.bayes_net if reuse else None)
+        prob.physics = held
         rep.bayes_net = None
         cov = S[:, :6, :6].copy()
         if prob.wnoa:
