@@ -19,8 +19,10 @@
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
     python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
+    python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (smooth, window)
 
-Modes smooth and window have no statics rows yet: not run in 2.
+5. ``--smoother-statics LOG``: modes smooth and window without and with ``statics`` on a
+   quasi-static log (2 runs DK and batch only).
 """
 
 from __future__ import annotations
@@ -156,11 +158,12 @@ def speed(log: Path, repeats: int = 3) -> None:
         print(f"speed {sens}: without {1e6 * a / n:.1f} us/row, with statics {1e6 * b / n:.1f} us/row, ratio {b / a:.2f}")
 
 
-def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None) -> list[dict]:
-    """Smoother without and with ``dynamics`` (and with dynamics on the perturbed robot file)
-    on one log: mean / max position and rotation error of the rows with a pose, the solved share,
-    std coverage (rows with a pose whose error is within 3 std, position and rotation) and the
-    seconds (same run: the ratio is the figure)."""
+def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
+                   option: str = "dynamics", modes=("smooth",)) -> list[dict]:
+    """A smoother without and with the physics ``option`` (``dynamics`` or ``statics``; and with
+    it on the perturbed robot file) on one log: mean / max position and rotation error of the
+    rows with a pose, the solved share, std coverage (rows with a pose whose error is within 3
+    std, position and rotation) and the seconds (same run: the ratio is the figure)."""
     d = pd.read_parquet(log)
     if first:
         d = d.iloc[:first].reset_index(drop=True)
@@ -168,23 +171,23 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
         d.to_parquet(log)
     X = d[GT].to_numpy()
     out = []
-    for s in sets:
-        for label, r, dyn in (("without", robot, False), ("dynamics", robot, True),
-                              ("dynamics perturbed", perturbed, True)):
+    for mode, s in ((m, s) for m in modes for s in sets):
+        for label, r, dyn in (("without", robot, False), (option, robot, True),
+                              (f"{option} perturbed", perturbed, True)):
             t0 = time.perf_counter()
-            est = cablepose.estimate(log, robot=r, mode="smooth", sensors=s, dynamics=dyn, quiet=True)
+            est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
             el = time.perf_counter() - t0
             E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
             ep, eo = ape(E, X)
             has = np.isfinite(E).all(axis=1)
             sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
             so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
-            res = dict(log=log.name, sensors=s, physics=label, rows=len(d), seconds=el, solved=est["solved"].mean(),
+            res = dict(log=log.name, mode=mode, sensors=s, physics=label, rows=len(d), seconds=el, solved=est["solved"].mean(),
                        pos_mean_cm=100 * ep[has].mean(), pos_max_cm=100 * ep[has].max(),
                        rot_mean_deg=np.rad2deg(eo[has].mean()), rot_max_deg=np.rad2deg(eo[has].max()),
                        coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[has].mean())
             out.append(res)
-            print(f"smooth {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
+            print(f"{mode:6s} {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
                   f"max {res['pos_max_cm']:.2f} / {res['rot_max_deg']:.2f}, cover {res['coverage_3std']:.3f}, "
                   f"solved {res['solved']:.3f}, {el:.1f} s", flush=True)
     return out
@@ -200,6 +203,8 @@ def main(argv=None) -> None:
     ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK with and without statics")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
+    ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
+                    help="only smooth and window without / with the statics factor on LOG (quasi-static)")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     a = ap.parse_args(argv)
@@ -209,8 +214,12 @@ def main(argv=None) -> None:
     robot = load_robot()
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
-    if a.dynamics is not None:
-        rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
+    if a.dynamics is not None or a.smoother_statics is not None:
+        if a.dynamics is not None:
+            rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
+        else:
+            rows = dynamics_bench(a.smoother_statics, robot, perturbed, tuple(a.sets.split(",")), a.first,
+                                  option="statics", modes=("smooth", "window"))
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
