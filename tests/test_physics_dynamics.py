@@ -284,3 +284,21 @@ def test_gtsam_path_equals_the_compiled_chain(robot, swing):
     # both stop where the predicted decrease is below the tolerance: the same minimum within it
     assert abs(a.error_history[-1] - b.error_history[-1]) < 2 * PHYSICS_DECREMENT_TOL
     np.testing.assert_allclose(a.xyz_rpy, b.xyz_rpy, atol=1e-3)
+
+
+def test_smoother_statics_fixes_the_tilt_on_a_quasi_static_log(robot):
+    """sl on 300 samples of the eq. 18 path (quasi-static, Table 3 Gaussian errors): the statics
+    rows on every pose of the smoother bring the tilt error down."""
+    from cablepose.evaluation import ape
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    errors = load_errors(robot, shipped_errors("table3_gaussian"))
+    sim = simulate(robot, paper_trajectory(samples=300), errors, seed=3)
+    rot = {}
+    for st in (False, True):
+        r = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", statics=st)
+        rot[st] = np.rad2deg(ape(r.xyz_rpy, sim.truth)[1].mean())
+    assert rot[True] < 0.6 * rot[False], rot
