@@ -233,6 +233,8 @@ def test_dynamics_option_is_refused_where_it_has_no_meaning(tmp_path, robot):
         cablepose.estimate(log, mode="dk", dynamics=True)
     with pytest.raises(OptionError, match="WNOA"):
         cablepose.estimate(log, mode="smooth", dynamics=True, prior_model="random_walk")
+    with pytest.raises(OptionError, match="mode window has no statics"):
+        cablepose.estimate(log, mode="window", statics=True)
     six = load_robot(default_robot_path().with_name("nist_robocrane_6cable.toml"))
     with pytest.raises(ValueError, match="balances any wrench"):
         DynamicsTerms(six, np.arange(3) * 0.01)

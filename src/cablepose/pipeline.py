@@ -404,11 +404,6 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
-        if config.trust.statics:  # issue 21: the statics factor on every pose, as user factors
-            from cablepose.factors import StaticsFactor
-            from cablepose.smoothing.user_factors import as_factor_list, pose_key
-
-            extra_factors = as_factor_list(extra_factors) + [StaticsFactor(pose_key(k), robot) for k in range(len(log))]
         res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
                          sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
                          covariance=not config.trust.no_marginals, loss=config.trust.loss,
@@ -562,6 +557,12 @@ def _check_physics(robot: Robot, config: Config) -> None:
         from cablepose.solvers.dk import check_statics  # as _solve: the solver modules load with the mode
 
         check_statics(robot)
+        if config.mode == "window":
+            # measured (experiments/physics_factors.py --smoother-statics, quasi-static log with
+            # realistic errors): the window with a statics factor per pose diverged on sl (42 cm /
+            # 112 deg mean, 13% of the rows within 3 std) and lost 20% in position on sli
+            raise OptionError("statics: mode window has no statics rows (measured: with them the window "
+                              "diverged on sensors sl); use --mode smooth, dk or batch (docs/physics.md)")
     if not config.trust.dynamics:
         return
     if config.mode != "smooth":
