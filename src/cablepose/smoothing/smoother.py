@@ -597,7 +597,7 @@ def smooth_trajectory(
             psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
-    physics = None
+    physics, physics_note = None, ""
     if dynamics or statics:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
@@ -620,6 +620,7 @@ def smooth_trajectory(
                                    rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)")
         rep.bayes_net = None
         del plain
+        plain_values = values
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -638,6 +639,21 @@ def smooth_trajectory(
         history.extend(rep.error_history)
         total_it += rep.iterations
         stops.append(rep.stop_reason)
+        if physics is not None and not rep.converged and not rep.failed:
+            # the physics solve did not converge: no unconverged answer from it; the smoother
+            # without the physics, from its own converged solution, and said so
+            physics_note = (f"physics factor(s) not converged ({rep.stop_reason}): the solution without them is "
+                            "kept")
+            physics = None
+            prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
+                                 implementation, weak_rows, motion_dof, extra)
+            values, rep = gauss_newton(plain_values, prob.linearize, prob.cost, prob.ordering,
+                                       solve=prob.solve if use_chain else None, max_iterations=max_iterations,
+                                       rel_tol=rel_tol, step_tol=step_tol, progress=progress,
+                                       desc="smooth (without the physics)")
+            history.extend(rep.error_history)
+            total_it += rep.iterations
+            stops[-1] = rep.stop_reason
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
         if gate is None or rnd == max_gate_rounds:
@@ -750,7 +766,7 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    for note in (psd_note, fault_note, motion_note, engine_note):
+    for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
     r_used = np.where(np.isfinite(prob.Zg), r, np.nan)  # the gated readings are a subset of Zs's
