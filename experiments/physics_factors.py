@@ -19,9 +19,9 @@
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
     python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
-    python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (smooth, window)
+    python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (mode smooth)
 
-5. ``--smoother-statics LOG``: modes smooth and window without and with ``statics`` on a
+5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
 """
 
@@ -204,7 +204,7 @@ def main(argv=None) -> None:
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
-                    help="only smooth and window without / with the statics factor on LOG (quasi-static)")
+                    help="only mode smooth without / with the statics factor on LOG (quasi-static)")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     a = ap.parse_args(argv)
@@ -219,7 +219,7 @@ def main(argv=None) -> None:
             rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
         else:
             rows = dynamics_bench(a.smoother_statics, robot, perturbed, tuple(a.sets.split(",")), a.first,
-                                  option="statics", modes=("smooth", "window"))
+                                  option="statics", modes=("smooth",))
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return

@@ -246,10 +246,11 @@ def _noisy(robot, swing, seed):
 
 
 def test_smoother_with_dynamics_follows_newton_euler(robot, swing):
-    """sl (no AHRS) on 3 s of the simulated swing: with the dynamics factor the smoothed states
-    satisfy Newton-Euler (median squared residual, tension penalty included, at the truth's noise:
-    below the 2-dof chi-square median 1.39, and lower than without), every row keeps a pose, and the tilt is not made worse
-    beyond 10% (the accuracy gain is measured on the whole swing, experiments/physics_factors.py)."""
+    """sli on 3 s of the simulated swing: with the dynamics factor the smoothed states satisfy
+    Newton-Euler (median squared residual, tension penalty included, at the truth's noise: below
+    the 2-dof chi-square median 1.39, and lower than without), every row keeps a pose, and the
+    tilt is not made worse beyond 10% (the accuracy gain is measured on the whole swing,
+    experiments/physics_factors.py)."""
     from cablepose.evaluation import ape
     from cablepose.smoothing.smoother import smooth_trajectory
 
@@ -258,14 +259,29 @@ def test_smoother_with_dynamics_follows_newton_euler(robot, swing):
     sig = _res(robot, T[:-1], VT[:-1], T[1:], VT[1:], dt, jacobians=False).sigmas  # the truth's noise, both
     chi, rot = {}, {}
     for dyn in (False, True):
-        r = smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=dyn)
+        r = smooth_trajectory(robot, swing.t, Z, sensors="sli", dynamics=dyn)
         assert r.xyz_rpy.shape == (len(swing.t), 6) and np.isfinite(r.xyz_rpy).all()
+        assert "not converged" not in r.stop_reason
         X, V = r.xyz_rpy, r.twist
         d = _res(robot, X[:-1], V[:-1], X[1:], V[1:], dt, jacobians=False, sigmas=sig)
         chi[dyn] = np.median(np.sum(d.residual ** 2, axis=1))
         rot[dyn] = np.rad2deg(ape(X, swing.truth)[1].mean())
     assert chi[True] < min(1.39, chi[False]), chi
     assert rot[True] < 1.1 * rot[False], rot
+
+
+def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing):
+    """sl on the same 3 s: the physics solve reaches its iteration limit; the smoother then keeps
+    its own solution without the physics (to the solver's tolerance: it re-solves from there),
+    with the reason in the note."""
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    Z = _noisy(robot, swing, 1)
+    a = smooth_trajectory(robot, swing.t, Z, sensors="sl")
+    b = smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True)
+    assert "physics factor(s) not converged" in b.stop_reason
+    np.testing.assert_allclose(b.xyz_rpy, a.xyz_rpy, atol=1e-4)
+    assert (b.status == a.status).all()
 
 
 def test_gtsam_path_equals_the_compiled_chain(robot, swing):
