@@ -77,24 +77,18 @@ def test_gtsam_engine_gives_the_compiled_table(logs, mode, which):
 
 
 @pytest.mark.parametrize("which", ["clean", "faulty"])
-def test_window_engines_agree_to_the_relinearization_schedule(logs, which):
-    """The window's engines are two incremental algorithms over the same factors: the compiled
-    chain relinearizes every state that moved more than relinearize_tol and re-solves (up to two
-    cycles per update); iSAM2 relinearizes by its threshold and takes one step per update. Their
-    fixed-lag estimates cannot agree to 1e-9: the statuses, flags and solved rows are the same,
-    and the poses agree to 2e-4 m / 1e-3 rad (measured 1.1e-4 m), a tenth of the sensors' noise."""
+def test_window_gtsam_engine_gives_the_compiled_table(logs, which):
+    """The window's engines run one fixed-lag smoother (window_chain.FixedLagSchedule: the same
+    linearization points, relinearization rule, cycles, wildfire rule and marginalization time);
+    the compiled chain kernels or GTSAM (its factors' linearization, eliminateSequential, the
+    marginal by eliminatePartialSequential kept as LinearContainerFactors, gtsam.Marginals)
+    compute the numbers. Measured: poses within 5e-16, std within 7e-11 relative (the marginals
+    of the normal equations against GTSAM's QR), so 1e-9 holds, statuses and flags identical."""
     out = {e: estimate_result(logs[which], mode="window", engine=e) for e in ("compiled", "gtsam")}
-    a, b = out["compiled"].frame, out["gtsam"].frame
-    assert out["compiled"].engine.startswith("compiled") and out["gtsam"].engine.startswith("gtsam (iSAM2")
-    for col in ("status", "solved", "flags"):
-        assert a[col].fillna("").astype(str).tolist() == b[col].fillna("").astype(str).tolist(), col
-    X, Y = a[POSE].to_numpy(float), b[POSE].to_numpy(float)
-    assert np.array_equal(np.isfinite(X), np.isfinite(Y))
-    fin = np.isfinite(X).all(axis=1)
-    assert np.abs(X[fin, :3] - Y[fin, :3]).max() < 2e-4
-    assert np.abs(X[fin, 3:] - Y[fin, 3:]).max() < 1e-3
-    S, T = a[STD].to_numpy(float), b[STD].to_numpy(float)
-    np.testing.assert_allclose(S[fin], T[fin], rtol=0.05)
+    a, b = out["compiled"], out["gtsam"]
+    assert a.engine.startswith("compiled") and b.engine.startswith("gtsam (GTSAM's linearization"), (a.engine, b.engine)
+    assert a.frame["solved"].mean() > 0.8
+    _same_table(a.frame, b.frame, 1e-9, ("window", which))
 
 
 def test_engine_is_a_config_field_flag_and_keyword(tmp_path):

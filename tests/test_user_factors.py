@@ -190,6 +190,10 @@ def test_user_pose_factor_moves_the_window_as_gtsams_optimizer_does(sim):
     opt = _poses(_gtsam_optimum(_window_graph(robot, s.t, s.measurements, extra, s.truth[0]), _start(s.truth, s.t)), N)
     _same_pose(win.xyz_rpy, opt, 1e-9)
     assert np.abs(win.xyz_rpy[rows, 0] - base.xyz_rpy[rows, 0]).min() > 1e-3
+    gt = run_window(robot, s.t, s.measurements, 10.0, engine="gtsam",
+                    extra_factors=probe_factors(s.truth, rows, offset_m=(0.01, 0, 0)), **kw)
+    assert gt.engine.startswith("gtsam + 3 user factor(s)")
+    _same_pose(gt.xyz_rpy, opt, 1e-9)
     isam = run_window(robot, s.t, s.measurements, 10.0, engine="isam2", relinearize_threshold=1e-6, relinearize_skip=1,
                       extra_factors=probe_factors(s.truth, rows, offset_m=(0.01, 0, 0)),
                       **{k: v for k, v in kw.items() if k != "relinearize_tol"}, relinearize_tol=1e-7)
@@ -197,12 +201,77 @@ def test_user_pose_factor_moves_the_window_as_gtsams_optimizer_does(sim):
     _same_pose(isam.xyz_rpy, opt, 1e-4)
 
 
-def test_window_falls_back_to_isam2_for_a_factor_on_two_samples(sim):
+def _twist_and_pair_factors():
+    """A zero-twist prior on sample 40's twist, a factor on sample 55's pose and twist together
+    (the twist's linear velocity along the pose's z axis is zero), a stiff zero motion between
+    samples 70 and 71, and a factor on both poses and twists of samples 90, 91."""
+    def vz_zero(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        k0, k1 = this.keys()
+        W = values.atVector(k1)
+        if H is not None:
+            H[0] = np.zeros((1, 6))
+            H[1] = np.array([[0, 0, 0, 0, 0, 1.0]])
+        return np.array([W[5]])
+
+    def twist_change(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        p0, w0, p1, w1 = this.keys()
+        d = values.atVector(w1) - values.atVector(w0)
+        if H is not None:
+            H[0] = np.zeros((6, 6))
+            H[1] = -np.eye(6)
+            H[2] = np.zeros((6, 6))
+            H[3] = np.eye(6)
+        return d
+
+    return [gtsam.PriorFactorVector(twist_key(40), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)),
+            gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, 1e-3), [pose_key(55), twist_key(55)], vz_zero),
+            gtsam.BetweenFactorPose3(pose_key(70), pose_key(71), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-5)),
+            gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(6, 1e-2),
+                               [pose_key(90), twist_key(90), pose_key(91), twist_key(91)], twist_change)]
+
+
+def test_twist_and_consecutive_factors_go_into_the_compiled_window(sim):
+    """Factors on twist keys and on two consecutive states join the compiled window's chain (no
+    fallback): with a lag longer than the log the window's answer is the graph's optimum, equal
+    to GTSAM's optimizer on the same graph to 1e-9; with a 0.5 s lag (the factors are
+    marginalized with their states) the compiled window equals the GTSAM engine to 1e-9."""
     robot, s = sim
-    extra = [gtsam.BetweenFactorPose3(pose_key(30), pose_key(31), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4))]
-    r = run_window(robot, s.t, s.measurements, 0.5, prior=PRIOR, initial=s.truth[0], covariance=False,
-                   extra_factors=extra)
-    assert r.engine.startswith("isam2 +") and "engine: iSAM2" in r.stop_reason
+    kw = dict(prior=PRIOR, initial=s.truth[0], screen=False, covariance=False, relinearize_tol=1e-10)
+    win = run_window(robot, s.t, s.measurements, 10.0, extra_factors=_twist_and_pair_factors(), **kw)
+    assert win.engine.startswith("chain + 4 user factor(s)") and "GTSAM elimination" not in win.stop_reason
+    opt_v = _gtsam_optimum(_window_graph(robot, s.t, s.measurements, _twist_and_pair_factors(), s.truth[0]),
+                           _start(s.truth, s.t))
+    _same_pose(win.xyz_rpy, _poses(opt_v, N), 1e-9)
+    W = np.array([opt_v.atVector(twist_key(k)) for k in range(N)])
+    np.testing.assert_allclose(win.twist, W, rtol=0, atol=1e-8)
+    base = run_window(robot, s.t, s.measurements, 10.0, **kw)  # the factors hold where they act
+    assert np.abs(win.twist[40]).max() < 0.3 * np.abs(base.twist[40]).max(), (win.twist[40], base.twist[40])
+    assert abs(win.twist[55, 5]) < 0.3 * abs(base.twist[55, 5]), (win.twist[55], base.twist[55])
+    short = {e: run_window(robot, s.t, s.measurements, 0.5, extra_factors=_twist_and_pair_factors(), engine=e,
+                           **{**kw, "covariance": True, "relinearize_tol": 1e-3})
+             for e in ("chain", "gtsam")}
+    assert [str(x) for x in short["chain"].status] == [str(x) for x in short["gtsam"].status]
+    _same_pose(short["chain"].xyz_rpy, short["gtsam"].xyz_rpy, 1e-9)
+    fin = np.isfinite(short["chain"].covariance)
+    np.testing.assert_allclose(short["chain"].covariance[fin], short["gtsam"].covariance[fin], rtol=1e-6,
+                               atol=1e-9 * np.abs(short["chain"].covariance[fin]).max())
+
+
+def test_window_falls_back_to_gtsam_for_a_factor_on_distant_samples(sim):
+    """A factor between samples 5 rows apart cannot go into the block-tridiagonal system: the
+    window runs on the GTSAM engine (the same fixed-lag schedule, GTSAM's elimination of any
+    graph) and says so; with a lag longer than the log it equals GTSAM's optimizer to 1e-9."""
+    robot, s = sim
+    Tij = pose_from_xyz_rpy(s.truth[30]).between(pose_from_xyz_rpy(s.truth[35]))
+    extra = [gtsam.BetweenFactorPose3(pose_key(30), pose_key(35), Tij, gtsam.noiseModel.Isotropic.Sigma(6, 1e-4))]
+    kw = dict(prior=PRIOR, initial=s.truth[0], screen=False, covariance=False, relinearize_tol=1e-10)
+    r = run_window(robot, s.t, s.measurements, 10.0, extra_factors=extra, **kw)
+    assert r.engine.startswith("gtsam + 1 user factor(s)") and "engine: GTSAM elimination" in r.stop_reason
+    opt = _poses(_gtsam_optimum(_window_graph(robot, s.t, s.measurements, extra, s.truth[0]), _start(s.truth, s.t)), N)
+    _same_pose(r.xyz_rpy, opt, 1e-9)
+    short = run_window(robot, s.t, s.measurements, 0.5, extra_factors=extra, **{**kw, "covariance": True})
+    assert short.engine.startswith("gtsam +") and np.isfinite(short.xyz_rpy).all()
+    assert "skipped" not in short.stop_reason  # both samples were in the window when the factor joined
 
 
 def test_bad_keys_and_objects_are_refused_naming_the_factor(sim):

@@ -407,8 +407,9 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
                          sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
                          covariance=not config.trust.no_marginals, loss=config.trust.loss,
                          max_std=_smoother_max_std(config),
-                         engine="isam2" if config.solver.engine == "gtsam" else None, extra_factors=extra_factors)
-        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)", "gtsam (iSAM2 fixed-lag smoother)")
+                         engine="gtsam" if config.solver.engine == "gtsam" else None, extra_factors=extra_factors)
+        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)",
+                   "gtsam (GTSAM's linearization and elimination of the window's graph, same fixed-lag schedule)")
         return result_frame(robot, log.t, res, mode), res.stop_reason, ran
     raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it
 

@@ -19,6 +19,7 @@ mode fall back to GTSAM's own elimination, and the run says so.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -159,33 +160,54 @@ class UserFactors:
                         U[sa, oa:oa + 6, ob:ob + 6] += Aa.T @ Ab
         return self.error(values)
 
-    def add_to_pose_block(self, values: gtsam.Values, rows_keys, Dm: np.ndarray, gm: np.ndarray) -> None:
-        """Unary pose factors into per-state 6x6 pose blocks: for (row, sample) in
-        ``rows_keys``, the factors on ``pose_key(sample)`` alone add A^T A to ``Dm[row]`` and
-        A^T b to ``gm[row]`` (the window's chain engine)."""
-        by_state = self.unary_pose_by_state
-        for row, k in rows_keys:
-            for f in by_state.get(int(k), ()):
-                lf = f.linearize(values)
-                A, b = lf.jacobian()
-                A = np.asarray(A, dtype=float)
-                b = np.asarray(b, dtype=float).ravel()
-                Dm[row] += A.T @ A
-                gm[row] += A.T @ b
+    # ------------------------------------------------------------------ the window's chain
+    def normal_blocks(self, factors, values: gtsam.Values, slots: dict, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(A^T A (size, size), A^T b (size,)) of ``factors`` linearized by GTSAM at ``values``
+        (whitened, robust-reweighted), each key's 6 columns placed at ``slots[sample] + 0`` (pose)
+        or ``+ 6`` (twist): the blocks the window's compiled engine adds to one state's system
+        (``slots`` {k: 0}) or to one interval's (``{k - 1: 0, k: s}``)."""
+        H = np.zeros((size, size))
+        g = np.zeros(size)
+        for f in factors:
+            lf = f.linearize(values)
+            A, b = lf.jacobian()
+            A = np.asarray(A, dtype=float)
+            b = np.asarray(b, dtype=float).ravel()
+            lkeys = [int(k) for k in lf.keys()]
+            if A.shape[1] != 6 * len(lkeys):
+                raise OptionError(f"extra factor on keys {lkeys}: its Jacobian has {A.shape[1]} columns, expected "
+                                  f"{6 * len(lkeys)} (6 per pose or twist)")
+            Af = np.zeros((A.shape[0], size))
+            for c, key in enumerate(lkeys):
+                k, r = divmod(key, 2)
+                o = slots[k] + 6 * r
+                Af[:, o:o + 6] += A[:, 6 * c:6 * c + 6]
+            H += Af.T @ Af
+            g += Af.T @ b
+        return H, g
 
-    @property
-    def unary_pose_by_state(self) -> dict:
-        """{sample: [factors on its pose key only]}."""
+    @cached_property
+    def by_state(self) -> dict:
+        """{sample k: [factors on the pose and/or twist of sample k only]}."""
         out: dict = {}
         for e in self.entries:
-            if len(e.keys) == 1 and e.offsets[0] == 0:
+            if len(set(e.states)) == 1:
                 out.setdefault(e.states[0], []).append(e.factor)
         return out
 
-    @property
-    def unary_pose_only(self) -> bool:
-        """Every factor is on one pose key alone (what the window's chain engine takes)."""
-        return all(len(e.keys) == 1 and e.offsets[0] == 0 for e in self.entries)
+    @cached_property
+    def by_interval(self) -> dict:
+        """{sample k: [factors on samples k - 1 and k]} (two consecutive states)."""
+        out: dict = {}
+        for e in self.entries:
+            if len(set(e.states)) == 2 and max(e.states) - min(e.states) == 1:
+                out.setdefault(max(e.states), []).append(e.factor)
+        return out
+
+    @cached_property
+    def general(self) -> list:
+        """The entries on samples further apart than consecutive ones."""
+        return [e for e in self.entries if max(e.states) - min(e.states) > 1]
 
     def last_state(self, i: int) -> int:
         """The newest sample factor ``i`` touches (it can join a streaming graph then)."""

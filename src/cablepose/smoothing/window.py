@@ -1,4 +1,4 @@
-"""Sliding-window (fixed-lag) smoothing with the WNOA prior, on two engines.
+"""Sliding-window (fixed-lag) smoothing with the WNOA prior, on three engines.
 
 Streaming: :class:`SlidingWindow` takes one sample at a time and returns the current (filtered)
 estimate of that sample's pose. Offline: :func:`run_window` feeds a whole log and reports, for
@@ -21,8 +21,17 @@ Engines (``engine=``):
   at most ``max_iterations`` relinearize-and-solve cycles per update). States that leave
   leave their exact Schur complement as a dense Gaussian prior on the oldest state. Marginals:
   the chain's backward recursion. GTSAM's factors are re-implemented term for term
-  (:mod:`cablepose.smoothing.chain_kernels`, tested equal to GTSAM's linearization).
-- ``"isam2"`` (the reference): ``gtsam.IncrementalFixedLagSmoother``. The measurements of a
+  (:mod:`cablepose.smoothing.chain_kernels`, tested equal to GTSAM's linearization). User
+  factors on one sample or two consecutive ones are linearized by GTSAM and join the chain.
+- ``"gtsam"`` (default without numba): :class:`cablepose.smoothing.window_graph.GtsamFixedLag`,
+  the same fixed-lag smoother (:class:`cablepose.smoothing.window_chain.FixedLagSchedule`: the
+  same linearization points, relinearization rule, cycles, wildfire rule and marginalization
+  time) on GTSAM's factors, linearization and elimination, with GTSAM's partial elimination for
+  the marginal (kept as ``LinearContainerFactor`` s) and ``gtsam.Marginals``. It equals the
+  chain engine to round-off (tests: poses 5e-16, std 7e-11 relative) and takes user factors on
+  any samples in the window.
+- ``"isam2"``: ``gtsam.IncrementalFixedLagSmoother``, a different incremental algorithm (its
+  own relinearization schedule; it agrees with the others to ~1e-4 m). The measurements of a
   sample are linearized by the shared vectorized model
   (:func:`cablepose.smoothing.graph.linearize_measurements`, eq. 6) at the WNOA prediction
   T_k-1 Exp(dt varpi_k-1) and enter iSAM2 as a whitened ``JacobianFactor`` inside a
@@ -32,10 +41,9 @@ Engines (``engine=``):
   swapped in. ``relinearize_threshold``, ``relinearize_skip`` and ``refresh_every`` are its
   options. Known fault: with the swivel and length sensors only (``sensors="sl"``) and a given q it
   restarts on every sample (GTSAM: "Indeterminate linear system", then "key already exists");
-  the chain engine does not.
+  the other engines do not.
 
-Both engines judge a sample's status at its WNOA prediction with the same rules and give the
-same estimates (tests hold them equal).
+All engines judge a sample's status at its WNOA prediction with the same rules.
 
 Noise level: unless the prior gives q, the window starts with a deliberately loose q
 (:data:`START_PSD`, a fast swing's level: it smooths little rather than lags) and re-estimates
@@ -79,6 +87,7 @@ from cablepose.smoothing.statuses import (
 )
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
+from cablepose.smoothing.window_graph import GtsamFixedLag
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.kernels import geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
@@ -86,9 +95,10 @@ from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Terminati
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
 
 #: Engines of the window: ``chain`` (compiled fixed-lag Gauss-Newton on the chain kernels,
-#: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable) and ``isam2``
-#: (``gtsam.IncrementalFixedLagSmoother``, the reference).
-ENGINES = ("chain", "isam2")
+#: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable), ``gtsam`` (the
+#: same fixed-lag smoother on GTSAM's factors and elimination, :mod:`cablepose.smoothing.window_graph`)
+#: and ``isam2`` (``gtsam.IncrementalFixedLagSmoother``).
+ENGINES = ("chain", "gtsam", "isam2")
 
 _NAN6 = np.full(6, np.nan)
 #: WNOA PSD before the first estimate from the data: q_rot 10 rad^2/s^3, q_trans 1 m^2/s^3 (the
@@ -116,7 +126,8 @@ class SlidingWindow:
     supported). ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, GTSAM's formulas).
     ``max_condition``: whitened-Jacobian condition number above which a sample's own
     measurements do not determine its pose (default: ``init_termination``'s limit).
-    ``engine``: ``"chain"`` (default when numba is importable) or ``"isam2"`` (module docstring).
+    ``engine``: ``"chain"`` (default when numba is importable), ``"gtsam"`` or ``"isam2"`` (module
+    docstring).
     ``relinearize_tol``: the pose step (m, rad) beyond which a state is relinearized (both
     engines). ``max_iterations``: relinearize-and-solve cycles per update (chain engine).
     ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only."""
@@ -150,19 +161,21 @@ class SlidingWindow:
         user_factors=None,
     ):
         if engine is None:
-            engine = "chain" if chain_available() else "isam2"
+            engine = "chain" if chain_available() else "gtsam"
         if engine not in ENGINES:
             raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
         if engine == "chain" and not chain_available():
-            raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
+            raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='gtsam'")
         self.engine = engine
-        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys):
-        # chain engine: single-pose factors, linearized by GTSAM with their state; iSAM2: added
-        # with the newest sample they touch (skipped when one of their samples already left)
+        self._schedule = engine in ("chain", "gtsam")  # the fixed-lag schedule of window_chain
+        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys),
+        # added with the newest sample they touch (skipped when one of their samples already left):
+        # chain engine, factors on one sample or two consecutive ones; gtsam and iSAM2, any
         self.user_factors = user_factors if user_factors is not None and len(user_factors) else None
-        if self.user_factors is not None and engine == "chain" and not self.user_factors.unary_pose_only:
-            raise ValueError("the chain window takes user factors on one pose key each; use engine='isam2'")
-        self.user_skipped = 0
+        if self.user_factors is not None and engine == "chain" and not self.user_factors.chain:
+            raise ValueError("the chain window takes user factors on one sample or two consecutive ones; "
+                             "use engine='gtsam'")
+        self._user_skipped = 0
         self.max_iterations = int(max_iterations)
         # chain engine, WNOA: the motion prior's own chi-square gate (p = 1e-6, 12 dof) on each new
         # interval (an abrupt change of motion: a jump, a knock); the keys after loosened intervals
@@ -216,6 +229,9 @@ class SlidingWindow:
                 self._guess = gtsam.Pose3(np.asarray(initial, dtype=float))
             else:
                 self._guess = pose_from_xyz_rpy(np.asarray(initial, float))
+        old = getattr(self, "_smoother", None)
+        if self._schedule and old is not None:
+            self._user_skipped += old.user_skipped
         if self.engine == "chain":
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
                                            geometry_cached(self.robot), LOSSES.index(self.loss.name),
@@ -223,12 +239,22 @@ class SlidingWindow:
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
                                            else None)
-            if self.user_factors is not None:
-                self._smoother.user_factors = self.user_factors.unary_pose_by_state
+        elif self.engine == "gtsam":
+            self._smoother = GtsamFixedLag(self.lag_s, self.wnoa, self.robot, self.loss,
+                                           relinearize_tol=self.relinearize_tol, max_iterations=self.max_iterations,
+                                           motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
+                                           else None)
         else:
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
+        if self._schedule:
+            self._smoother.set_user_factors(self.user_factors)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
         self._prev: tuple[int, float, gtsam.Pose3, np.ndarray] | None = None  # key, t, pose, twist
+
+    @property
+    def user_skipped(self) -> int:
+        """User factors left out: a sample they touch had left the window when they could join."""
+        return self._user_skipped + (self._smoother.user_skipped if self._schedule else 0)
 
     @property
     def wnoa(self) -> bool:
@@ -236,7 +262,7 @@ class SlidingWindow:
 
     def estimate(self, key: int) -> np.ndarray:
         """Current estimate [x, y, z, roll, pitch, yaw] of sample ``key`` (still in the window)."""
-        if self.engine == "chain":
+        if self._schedule:
             R, p = self._smoother.pose(key)
             return np.concatenate([p, rpy_from_rotation(R)])
         return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(pose_key(key)))
@@ -245,7 +271,7 @@ class SlidingWindow:
         """Current estimate of sample ``key``'s body twist [omega, v] (WNOA; NaN otherwise)."""
         if not self.wnoa:
             return _NAN6.copy()
-        if self.engine == "chain":
+        if self._schedule:
             return self._smoother.twist(key)
         return np.asarray(self._smoother.calculateEstimateVector(twist_key(key)), dtype=float).reshape(6)
 
@@ -253,7 +279,7 @@ class SlidingWindow:
         """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]): GTSAM's
         Bayes-tree marginal (iSAM2 engine; costs a pass from the root to the key's clique) or the
         chain's backward recursion over the last factorization (chain engine)."""
-        if self.engine == "chain":
+        if self._schedule:
             return self._smoother.covariance(key)[:6, :6].copy()
         return np.array(self._smoother.marginalCovariance(pose_key(key)))
 
@@ -265,7 +291,7 @@ class SlidingWindow:
         from cablepose.smoothing.marginals import block_tridiagonal_covariances
 
         want = {int(k) for k in keys}
-        if self.engine == "chain":
+        if self._schedule:
             eng = self._smoother
             if not want or not eng.n:
                 return {}
@@ -417,7 +443,7 @@ class SlidingWindow:
         more than ``relinearize_tol`` from its linearization point (the fixed-lag smoother
         relinearizes its own factors; these are linear). Returns how many were swapped (the chain
         engine linearizes every factor at every iteration: always 0)."""
-        if self.engine == "chain":
+        if self._schedule:
             return 0
         est = self._smoother.calculateEstimate()
         items = []
@@ -445,7 +471,7 @@ class SlidingWindow:
                 return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
 
     def _add_block(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
-        if self.engine == "chain":
+        if self._schedule:
             return self._add_block_chain(ts, Z, msgs)
         K = len(ts)
         k0 = self._next_key
@@ -542,7 +568,7 @@ class SlidingWindow:
                 if all(st in have for st in e.states):
                     graph.add(e.factor)
                 else:
-                    self.user_skipped += 1
+                    self._user_skipped += 1
 
     def _add_block_chain(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
         """:meth:`_add_block` on the chain engine: the same factors (statuses judged at the WNOA
@@ -576,7 +602,7 @@ class SlidingWindow:
                 Rb = np.repeat(bR[None], n, axis=0)
                 pb = np.repeat(bp[None], n, axis=0)
                 Wb = np.repeat(bW[None], n, axis=0)
-                R[j0:], p[j0:], _ = ck.retract(Rb, pb, Wb, dts[:, None] * Wb, 1.0)
+                R[j0:], p[j0:] = _predict(self.engine, Rb, pb, Wb, dts)
                 W[j0:] = bW
             else:
                 R[j0:], p[j0:] = bR, bp
@@ -636,17 +662,27 @@ class SlidingWindow:
         if rows.size == 0:
             return out
         n = rows.size
-        D = np.zeros((K, 6, 6))
-        g = np.zeros((K, 6))
-        u = np.empty((n, m))
-        w = np.empty((n, m))
-        valid = np.empty(n, dtype=np.bool_)
-        cost = np.empty(n)
-        ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows, np.ascontiguousarray(Z[rows]),
-                                self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.threshold,
-                                *self._smoother.geometry, D, g, True, u, w, valid, cost)
-        n_used = np.isfinite(u).sum(axis=1)
-        cond = condition_numbers(D, rows)
+        if self.engine == "gtsam":  # the shared vectorized model (no numba)
+            M = np.zeros((n, 4, 4))
+            M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R[rows], p[rows], 1.0
+            lin = linearize_measurements(self.robot, M, Z[rows], loss=self.loss)
+            n_used, valid = lin.used.sum(axis=1), lin.valid
+            ev = np.linalg.eigvalsh(np.einsum("kci,kcj->kij", lin.A, lin.A))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        else:
+            D = np.zeros((K, 6, 6))
+            g = np.zeros((K, 6))
+            u = np.empty((n, m))
+            w = np.empty((n, m))
+            valid = np.empty(n, dtype=np.bool_)
+            cost = np.empty(n)
+            ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows,
+                                    np.ascontiguousarray(Z[rows]), self._sig_rows(n), self._smoother.is_angle,
+                                    self._smoother.loss_code, self.loss.threshold, *self._smoother.geometry, D, g, True,
+                                    u, w, valid, cost)
+            n_used = np.isfinite(u).sum(axis=1)
+            cond = condition_numbers(D, rows)
         for j, i in enumerate(rows):
             nu = int(n_used[j])
             if not valid[j]:
@@ -674,6 +710,12 @@ class SlidingWindow:
         if rows.size == 0:
             return u
         n = rows.size
+        if self.engine == "gtsam":
+            M = np.zeros((n, 4, 4))
+            M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R[rows], p[rows], 1.0
+            fit = linearize_measurements(self.robot, M, Z[rows], loss="none", jacobians=False)
+            u[np.ix_(rows, fit.channels)] = fit.u
+            return u
         uu = np.empty((n, m))
         w = np.empty((n, m))
         valid = np.empty(n, dtype=np.bool_)
@@ -715,8 +757,11 @@ class SlidingWindow:
             tt = tt + np.cumsum(after) * (2.0 * _PSD_MAX_GAP_S)
         self._last_psd_t = t
         try:
-            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q
-            X, C = converged_dk(self.robot, Z, X0)
+            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q.
+            # The start is rounded to 1 nm / 1 nrad (far below DK's own tolerance): the search for q is discrete
+            # (grid, golden section), and a round-off difference of the poses (1e-16, e.g. between the engines)
+            # moved q by up to 7e-4 relative
+            X, C = converged_dk(self.robot, Z, np.round(X0, 9))
             # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
             est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
                                     max_gap_s=_PSD_MAX_GAP_S)
@@ -732,12 +777,27 @@ class SlidingWindow:
     def flush(self, iterations: int = 3) -> None:
         """Let iSAM2 relinearize the window a few more times (no new factors); the chain engine runs
         up to ``iterations`` more Gauss-Newton iterations over the window."""
-        if self.engine == "chain":
+        if self._schedule:
             if self._smoother.n:
                 self._smoother.optimize(iterations)
             return
         for _ in range(iterations):
             self._smoother.update()
+
+
+def _predict(engine: str, R, p, W, dts) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (R, p) at T Exp(dt W) from (R, p, W) (K, ...) after dts (K,): the compiled retraction,
+    or GTSAM's on the gtsam engine."""
+    if engine == "chain":
+        Rn, pn, _ = ck.retract(R, p, W, dts[:, None] * W, 1.0)
+        return Rn, pn
+    Rn, pn = np.empty_like(R), np.empty_like(p)
+    for i in range(R.shape[0]):
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R[i], p[i]
+        T = gtsam.Pose3(M).retract(dts[i] * W[i])
+        Rn[i], pn[i] = T.rotation().matrix(), T.translation()
+    return Rn, pn
 
 
 _PSD_MAX_GAP_S = 0.25  # the q estimate's chains restart across longer gaps (estimate_wnoa_psd's default)
@@ -800,8 +860,9 @@ def run_window(
     ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
     pose / twist keys of the rows (:mod:`cablepose.smoothing.user_factors`, docs/graph.md; the
     rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
-    factors on one pose key each (linearized by GTSAM with their state); any other factor makes
-    the window run on iSAM2, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
+    factors on one sample or two consecutive ones (linearized by GTSAM at their states'
+    linearization points); a factor on samples further apart makes the window run on the gtsam
+    engine, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
@@ -818,10 +879,10 @@ def run_window(
         elif N > 1 and not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise OptionError("extra_factors: the window places user factors by row, which needs finite, strictly "
                               "increasing sample times")
-        elif not user.unary_pose_only and window_options.get("engine") in (None, "chain"):
-            window_options["engine"] = "isam2"
-            engine_note = ("engine: iSAM2 (a user factor touches a twist or more than one sample: the compiled window "
-                           "takes factors on one pose key each)")
+        elif not user.chain and window_options.get("engine") in (None, "chain"):
+            window_options["engine"] = "gtsam"
+            engine_note = ("engine: GTSAM elimination (a user factor couples samples further apart than consecutive "
+                           "ones: the compiled window takes factors on one sample or two consecutive ones)")
     screened = None
     if screen and N:
         Z, screened = screen_channels(robot, t, Z, sensors)

@@ -30,6 +30,15 @@ factorized and updates it the way iSAM2 updates a Bayes tree, but on the chain's
   local coordinates d = [Log(T_lin^-1 T), W - W_lin] at state m's linearization point, as
   GTSAM's ``LinearContainerFactor`` of a marginal. The remaining forward factors stay valid.
 
+The rules above (which states, linearization points, relinearization, cycles, wildfire, when
+states leave) live in :class:`FixedLagSchedule`; :class:`ChainFixedLag` computes the numbers on
+the compiled kernels, :class:`cablepose.smoothing.window_graph.GtsamFixedLag` on GTSAM, so the
+window's two engines solve the same problem by the same steps (equal to round-off).
+
+A ``prior_only`` state's weak zero-twist prior (information ``damp``) is the factor
+||W / sigma||^2 (GTSAM's ``PriorFactorVector`` at zero): its information and its gradient at the
+linearization point.
+
 Marginal covariances of the window's states come from the factors by the backward recursion of
 :func:`cablepose.smoothing.chain_kernels.block_marginals` (at the linearization points, as
 iSAM2's); the newest state's (the filtered covariance) from its own block, (L L^T)^-1. A pivot
@@ -97,9 +106,10 @@ if ck.available():
                     Hw[k, s + b, a] = U2[0, a, b]
 
     @_jit
-    def assemble_rows(j, b, a, Dm, gm, Hw, gw, damp, L, Mt, g):
+    def assemble_rows(j, b, a, Dm, gm, Hw, gw, damp, Wl, L, Mt, g):
         """Rows j..b-1 of the window [a, b) from the cached factors: L[k] <- the diagonal block
-        (measurement, the two motion factors, twist damping), Mt[k] <- the upper block, g[k] <- the
+        (measurement, the two motion factors, the zero-twist prior of a prior_only state, with
+        information damp[k], linearized at its twist Wl[k]), Mt[k] <- the upper block, g[k] <- the
         gradient (the oldest state's prior is added by the caller)."""
         s = L.shape[1]
         for k in range(j, b):
@@ -114,6 +124,7 @@ if ck.available():
             if s == 12 and damp[k] > 0:
                 for x in range(6, 12):
                     L[k, x, x] += damp[k]
+                    g[k, x] -= damp[k] * Wl[k, x - 6]
             if k > a:  # interval k (k-1, k): its lower-right block
                 for x in range(s):
                     g[k, x] += gw[k, s + x]
@@ -268,30 +279,27 @@ else:
             return np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
 
 
-_FIELDS = ("t", "Rl", "pl", "Wl", "delta", "Z", "damp", "link", "dt", "Dm", "gm", "Hw", "gw", "L", "Mt", "g", "y")
-
-
-class ChainFixedLag:
-    """Incremental fixed-lag smoother over a chain of states (see the module docstring).
+class FixedLagSchedule:
+    """The fixed-lag smoother's rules, independent of who linearizes and eliminates (see the
+    module docstring): the window's states and their linearization points, which states are
+    relinearized and when, how many relinearize-and-solve cycles an update takes, the wildfire
+    back-substitution's stopping rule, the motion gate and the marginalization time. The numbers
+    come from the subclass: :class:`ChainFixedLag` (the compiled chain kernels) or
+    :class:`cablepose.smoothing.window_graph.GtsamFixedLag` (GTSAM's linearization and
+    elimination of the same factors), so both engines solve the same problem by the same steps.
 
     ``wnoa``: states pose + twist (s = 12) with WNOA links, else pose only (s = 6) with
-    random-walk links. ``sig``, ``is_angle``, ``geometry``, ``loss_code``, ``loss_threshold``:
-    the measurement model as :class:`cablepose.smoothing.chain.ChainProblem` takes it."""
+    random-walk links; ``m``: the number of measurement channels."""
 
-    def __init__(self, lag_s: float, wnoa: bool, sig, is_angle, geometry, loss_code: int, loss_threshold: float,
-                 *, relinearize_tol: float = 1e-3, max_iterations: int = 2, min_pivot: float = MIN_PIVOT,
-                 wildfire: float = 1e-4, capacity: int = 256, motion_gate_d2: float | None = None):
-        if not ck.available():
-            raise ValueError("the chain window needs numba (pip install 'numba>=0.59'); use engine='isam2'")
+    _FIELDS: tuple = ("t", "Rl", "pl", "Wl", "delta", "Z", "damp", "link", "dt")
+
+    def __init__(self, lag_s: float, wnoa: bool, m: int, *, relinearize_tol: float = 1e-3, max_iterations: int = 2,
+                 min_pivot: float = MIN_PIVOT, wildfire: float = 1e-4, capacity: int = 256,
+                 motion_gate_d2: float | None = None):
         self.lag_s = float(lag_s)
         self.wnoa = bool(wnoa)
         self.s = 12 if wnoa else 6
-        self.sig = np.ascontiguousarray(sig, dtype=float)
-        self.m = self.sig.size
-        self._sig = np.ascontiguousarray(np.tile(self.sig, (64, 1)))
-        self.is_angle = np.ascontiguousarray(is_angle, dtype=np.bool_)
-        self.geometry = geometry
-        self.loss_code, self.loss_threshold = int(loss_code), float(loss_threshold)
+        self.m = int(m)
         self.relinearize_tol, self.max_iterations = float(relinearize_tol), max(1, int(max_iterations))
         self.min_pivot = float(min_pivot)
         self.wildfire = float(wildfire)
@@ -299,7 +307,7 @@ class ChainFixedLag:
         self._alloc(max(16, int(capacity)))
         self.a = self.b = 0  # the window is rows a..b-1 of the arrays
         self.key0 = 0  # key of row a
-        self.prior = None  # (R (3,3), p (3,), W (6,), Lambda (s,s), eta (s,)) on the oldest state
+        self.first_key = 0  # key of the engine's first state
         self._marg = None
         self.iterations = 0  # relinearize-and-solve cycles of the last update
         self.relinearized = 0  # states relinearized over the engine's life
@@ -308,9 +316,15 @@ class ChainFixedLag:
         # 12 / d2 and the window re-solved, so the new state follows its readings
         self.motion_gate_d2 = None if motion_gate_d2 is None else float(motion_gate_d2)
         self.last_breaks: list = []  # keys of the states after the intervals loosened by the last update
-        #: the user's factors on single pose keys ({sample key: [gtsam factors]}), linearized by
-        #: GTSAM with the state's measurements (docs/graph.md)
-        self.user_factors: dict = {}
+        #: the user's factors (cablepose.smoothing.user_factors.UserFactors, docs/graph.md), or None
+        self.user = None
+        self.user_skipped = 0  # user factors left out: a state they touch had left the window
+
+    def set_user_factors(self, user) -> None:
+        """The user's factors (:class:`cablepose.smoothing.user_factors.UserFactors`): each is
+        linearized by GTSAM at its states' linearization points and joins the window's system
+        when its newest state enters."""
+        self.user = user if user is not None and len(user) else None
 
     def _alloc(self, C):
         s, m = self.s, self.m
@@ -322,10 +336,6 @@ class ChainFixedLag:
         self.damp = np.zeros(C)  # information of a zero-twist prior per state (0: none)
         self.link = np.empty((C, 6))  # motion prior into state k from k-1 (1/q or random-walk information)
         self.dt = np.empty(C)  # time step into state k
-        self.Dm, self.gm = np.zeros((C, 6, 6)), np.zeros((C, 6))  # measurement factor per state
-        self.Hw, self.gw = np.zeros((C, 2 * s, 2 * s)), np.zeros((C, 2 * s))  # motion factor into state k
-        self.L, self.Mt = np.zeros((C, s, s)), np.zeros((C, s, s))  # block Cholesky factors
-        self.g, self.y = np.zeros((C, s)), np.zeros((C, s))
 
     # -- the window ---------------------------------------------------------------------------
     @property
@@ -341,6 +351,9 @@ class ChainFixedLag:
             raise IndexError(f"sample {key} is not in the window")
         return self.a + i
 
+    def key_of(self, row: int) -> int:
+        return self.key0 + int(row) - self.a
+
     def estimates(self, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(R, p, W) of the estimates of array ``rows`` (linearization point moved by the step;
         the newest state's step is always exact, older ones after completing the
@@ -348,8 +361,7 @@ class ChainFixedLag:
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size and rows.min() < self._exact_from:
             self._exact_steps()
-        return ck.retract(np.ascontiguousarray(self.Rl[rows]), np.ascontiguousarray(self.pl[rows]),
-                          np.ascontiguousarray(self.Wl[rows]), np.ascontiguousarray(self.delta[rows]), 1.0)
+        return self._retract(rows)
 
     def pose(self, key: int) -> tuple[np.ndarray, np.ndarray]:
         R, p, _W = self.estimates([self.row(key)])
@@ -362,7 +374,7 @@ class ChainFixedLag:
         if self.b + K <= self.C:
             return
         n = self.n
-        old = {name: getattr(self, name) for name in _FIELDS}
+        old = {name: getattr(self, name) for name in self._FIELDS}
         if n + K > self.C // 2:
             self._alloc(max(2 * self.C, 2 * (n + K)))
         for name, arr in old.items():  # shift the window to the front
@@ -372,13 +384,16 @@ class ChainFixedLag:
 
     def start(self, key: int, t: float, R, p, W, z, pose_sigma: float, twist_sigma: float, damp: float = 0.0):
         """The first state, with the weak priors (isotropic ``pose_sigma`` on the pose at R, p,
-        ``twist_sigma`` on the twist at W) as the oldest state's prior."""
+        ``twist_sigma`` on the twist at W), linear in the local coordinates at that point, as the
+        oldest state's prior."""
         if self.n:
             raise RuntimeError("start: the window is not empty")
-        self.key0 = int(key)
+        self.key0 = self.first_key = int(key)
         lam = np.full(self.s, 1.0 / pose_sigma**2)
         lam[6:] = 1.0 / twist_sigma**2
-        self.prior = (np.array(R, float), np.array(p, float), np.array(W, float), np.diag(lam), np.zeros(self.s))
+        self._start_prior(np.array(R, float), np.array(p, float), np.array(W, float), lam)
+        if self.user is not None:  # a factor into this state from the one before it cannot join
+            self.user_skipped += len(self.user.by_interval.get(int(key), ()))
         self._pending = [(key, t, R, p, W, z, damp, np.zeros(6), 1.0)]
 
     def _append(self, t, R, p, W, z, damp, link, dt):
@@ -388,48 +403,6 @@ class ChainFixedLag:
         self.delta[i] = 0.0
         self.damp[i], self.link[i], self.dt[i] = damp, link, dt
         self.b += 1
-
-    # -- linearization -------------------------------------------------------------------------
-    def _linearize_measurements(self, rows: np.ndarray) -> None:
-        self.Dm[rows] = 0.0
-        self.gm[rows] = 0.0
-        if self.user_factors:
-            self._linearize_user(rows)
-        Zr = self.Z[rows]
-        rows = rows[np.isfinite(Zr).any(axis=1)]
-        K = rows.size
-        if not K:
-            return
-        u = np.empty((K, self.m))
-        w = np.empty((K, self.m))
-        valid = np.empty(K, dtype=np.bool_)
-        cost = np.empty(K)
-        if self._sig.shape[0] < K:
-            self._sig = np.ascontiguousarray(np.tile(self.sig, (2 * K, 1)))
-        ck.measurement_assemble(self.Rl, self.pl, rows, np.ascontiguousarray(self.Z[rows]), self._sig[:K], self.is_angle,
-                                self.loss_code, self.loss_threshold, *self.geometry, self.Dm, self.gm, True, u, w,
-                                valid, cost)
-
-    def _linearize_user(self, rows: np.ndarray) -> None:
-        """The user's pose factors of ``rows`` linearized by GTSAM at the linearization points:
-        A^T A and A^T b into the state's measurement block (GTSAM's whitened blocks)."""
-        import gtsam
-
-        for i in rows:
-            key = self.key0 + int(i) - self.a
-            fs = self.user_factors.get(key)
-            if not fs:
-                continue
-            M = np.eye(4)
-            M[:3, :3], M[:3, 3] = self.Rl[i], self.pl[i]
-            vals = gtsam.Values()
-            vals.insert(2 * key, gtsam.Pose3(M))
-            for f in fs:
-                A, b = f.linearize(vals).jacobian()
-                A = np.asarray(A, dtype=float)
-                b = np.asarray(b, dtype=float).ravel()
-                self.Dm[i] += A.T @ A
-                self.gm[i] += A.T @ b
 
     def _relinearize(self, rows: np.ndarray) -> None:
         """Move the linearization points of ``rows`` to their estimates and linearize again the
@@ -444,35 +417,20 @@ class ChainFixedLag:
         ks = np.union1d(rows, rows + 1)
         self._linearize_intervals(ks[(ks > self.a) & (ks < self.b)])
 
-    def _linearize_intervals(self, ks: np.ndarray) -> None:
-        if ks.size:
-            motion_intervals(self.Rl, self.pl, self.Wl, self.dt, self.link, ks.astype(np.int64), self.wnoa, self.Hw,
-                             self.gw)
-
-    def _factor_from(self, j: int) -> None:
-        """Assemble and factorize rows j..b-1 and solve for the steps of the whole window."""
+    def _wildfire(self, new: np.ndarray, j: int) -> None:
+        """Take the exact steps ``new`` (n, s) of rows a..b-1 from the newest row back, stopping
+        below row ``j`` at the first row whose step changed by less than ``wildfire``
+        (GTSAM's wildfire back-substitution; the rows below keep their steps)."""
         a, b = self.a, self.b
-        assemble_rows(j, b, a, self.Dm, self.gm, self.Hw, self.gw, self.damp, self.L, self.Mt, self.g)
-        if j == a:
-            Rl, pl, Wl, Lam, eta = self.prior
-            linear_prior_assemble(self.Rl[a:a + 1], self.pl[a:a + 1], self.Wl[a:a + 1], Rl, pl, Wl, Lam, eta,
-                                  self.L[a:a + 1], self.g[a:a + 1])
-        k, ratio = tail_factor(self.L, self.Mt, self.g, self.y, j, b, a, self.min_pivot)
-        if k >= 0:
-            raise RuntimeError(f"Indeterminate linear system: at sample {self.key0 + int(k) - a} of the window "
-                               f"(pivot ratio {ratio:.3g}): a direction of the states up to it is constrained by no "
-                               f"factor")
-        low = back_solve(self.L, self.Mt, self.y, a, b, self.delta, j, self.wildfire)
-        self._exact_from = low  # rows from here on hold the exact step
-        if not np.isfinite(self.delta[low:b]).all():
-            raise RuntimeError("the window's Gauss-Newton step is not finite")
-        self._marg = None
-
-    def _exact_steps(self) -> None:
-        """Complete the back-substitution over the whole window (after wildfire stops)."""
-        if self._exact_from > self.a and self.n:
-            back_solve(self.L, self.Mt, self.y, self.a, self.b, self.delta, self.b, -1.0)
-            self._exact_from = self.a
+        low = a
+        for k in range(b - 1, a - 1, -1):
+            d = np.abs(new[k - a] - self.delta[k])
+            change = np.inf if np.isnan(d).any() else float(d.max(initial=0.0))
+            self.delta[k] = new[k - a]
+            if k < j and change < self.wildfire:
+                low = k
+                break
+        self._exact_from = low
 
     def _cycles(self, first_changed: int, iterations: int, tol: float) -> None:
         """Refactorize from ``first_changed``, then relinearize-and-solve while a pose step
@@ -540,19 +498,6 @@ class ChainFixedLag:
             raise
         self.marginalize(float(self.t[self.b - 1]) - self.lag_s)
 
-    def _interval_d2(self, ks: np.ndarray) -> np.ndarray:
-        """Whitened squared error e^T Q^-1 e of the WNOA factors into the states of rows ``ks``
-        at the current estimates."""
-        out = np.empty(ks.size)
-        z3, z2 = np.zeros((1, 1, 1)), np.zeros((1, 1))
-        d2 = np.empty(1)
-        for i, k in enumerate(ks):
-            R, p, W = self.estimates(np.array([k - 1, k]))
-            ck.wnoa_assemble_robust(np.ascontiguousarray(R), np.ascontiguousarray(p), np.ascontiguousarray(W),
-                                    self.dt[k:k + 1], self.link[k:k + 1], 0.0, z3, z3, z2, False, d2)
-            out[i] = d2[0]
-        return out
-
     def _recover(self, b0: int) -> None:
         """After a failed update: drop its new states and factorize the window again."""
         self.b = max(self.a, min(self.b, b0))
@@ -577,6 +522,207 @@ class ChainFixedLag:
             self._relinearize(moved)
             self._factor_from(max(self.a, int(moved[0]) - 1))
 
+    def covariance(self, key: int) -> np.ndarray:
+        """Marginal covariance (s, s) of state ``key``."""
+        return self.marginals()[self.row(key) - self.a].copy()
+
+    def marginalize(self, t_limit: float) -> int:
+        """Eliminate the states with t < ``t_limit`` (never the newest): their marginal (the
+        Schur complement) becomes the new oldest state's prior. Returns how many left."""
+        a, b = self.a, self.b
+        m = int(np.searchsorted(self.t[a:b], t_limit, side="left"))
+        m = min(m, self.n - 1)
+        if m <= 0:
+            return 0
+        self._leave(a + m)
+        self.a = a + m
+        self.key0 += m
+        if self._marg is not None:
+            self._marg = self._marg[m:]
+        return m
+
+    # -- the numbers (subclasses) ---------------------------------------------------------------
+    def _start_prior(self, R, p, W, lam) -> None:
+        raise NotImplementedError
+
+    def _retract(self, rows: np.ndarray):
+        raise NotImplementedError
+
+    def _linearize_measurements(self, rows: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _linearize_intervals(self, ks: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _factor_from(self, j: int) -> None:
+        raise NotImplementedError
+
+    def _exact_steps(self) -> None:
+        raise NotImplementedError
+
+    def _interval_d2(self, ks: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _leave(self, c: int) -> None:
+        raise NotImplementedError
+
+    def marginals(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ChainFixedLag(FixedLagSchedule):
+    """Incremental fixed-lag smoother over a chain of states on the compiled chain kernels (see
+    the module docstring).
+
+    ``sig``, ``is_angle``, ``geometry``, ``loss_code``, ``loss_threshold``: the measurement model
+    as :class:`cablepose.smoothing.chain.ChainProblem` takes it. User factors on one state or on
+    two consecutive ones (:attr:`UserFactors.chain`): GTSAM linearizes them at the linearization
+    points and their A^T A, A^T b join the state's block or the interval's block."""
+
+    _FIELDS = FixedLagSchedule._FIELDS + ("Dm", "gm", "Du", "gu", "Hw", "gw", "L", "Mt", "g", "y")
+
+    def __init__(self, lag_s: float, wnoa: bool, sig, is_angle, geometry, loss_code: int, loss_threshold: float,
+                 *, relinearize_tol: float = 1e-3, max_iterations: int = 2, min_pivot: float = MIN_PIVOT,
+                 wildfire: float = 1e-4, capacity: int = 256, motion_gate_d2: float | None = None):
+        if not ck.available():
+            raise ValueError("the chain window needs numba (pip install 'numba>=0.59'); use engine='gtsam'")
+        self.sig = np.ascontiguousarray(sig, dtype=float)
+        super().__init__(lag_s, wnoa, self.sig.size, relinearize_tol=relinearize_tol, max_iterations=max_iterations,
+                         min_pivot=min_pivot, wildfire=wildfire, capacity=capacity, motion_gate_d2=motion_gate_d2)
+        self._sig = np.ascontiguousarray(np.tile(self.sig, (64, 1)))
+        self.is_angle = np.ascontiguousarray(is_angle, dtype=np.bool_)
+        self.geometry = geometry
+        self.loss_code, self.loss_threshold = int(loss_code), float(loss_threshold)
+        self.prior = None  # (R (3,3), p (3,), W (6,), Lambda (s,s), eta (s,)) on the oldest state
+
+    def set_user_factors(self, user) -> None:
+        if user is not None and len(user) and not user.chain:
+            raise ValueError("the chain window takes user factors on one sample or two consecutive ones; "
+                             "use engine='gtsam'")
+        super().set_user_factors(user)
+
+    def _alloc(self, C):
+        super()._alloc(C)
+        s = self.s
+        self.Dm, self.gm = np.zeros((C, 6, 6)), np.zeros((C, 6))  # measurement factor per state
+        self.Du, self.gu = np.zeros((C, s, s)), np.zeros((C, s))  # the user's factors on one state
+        self.Hw, self.gw = np.zeros((C, 2 * s, 2 * s)), np.zeros((C, 2 * s))  # motion factor into state k
+        self.L, self.Mt = np.zeros((C, s, s)), np.zeros((C, s, s))  # block Cholesky factors
+        self.g, self.y = np.zeros((C, s)), np.zeros((C, s))
+
+    def _start_prior(self, R, p, W, lam) -> None:
+        self.prior = (R, p, W, np.diag(lam), np.zeros(self.s))
+
+    def _retract(self, rows: np.ndarray):
+        return ck.retract(np.ascontiguousarray(self.Rl[rows]), np.ascontiguousarray(self.pl[rows]),
+                          np.ascontiguousarray(self.Wl[rows]), np.ascontiguousarray(self.delta[rows]), 1.0)
+
+    # -- linearization -------------------------------------------------------------------------
+    def _linearize_measurements(self, rows: np.ndarray) -> None:
+        self.Dm[rows] = 0.0
+        self.gm[rows] = 0.0
+        if self.user is not None:
+            self._linearize_user_states(rows)
+        Zr = self.Z[rows]
+        rows = rows[np.isfinite(Zr).any(axis=1)]
+        K = rows.size
+        if not K:
+            return
+        u = np.empty((K, self.m))
+        w = np.empty((K, self.m))
+        valid = np.empty(K, dtype=np.bool_)
+        cost = np.empty(K)
+        if self._sig.shape[0] < K:
+            self._sig = np.ascontiguousarray(np.tile(self.sig, (2 * K, 1)))
+        ck.measurement_assemble(self.Rl, self.pl, rows, np.ascontiguousarray(self.Z[rows]), self._sig[:K], self.is_angle,
+                                self.loss_code, self.loss_threshold, *self.geometry, self.Dm, self.gm, True, u, w,
+                                valid, cost)
+
+    def _state_values(self, rows):
+        """GTSAM Values of the linearization points of ``rows`` (pose and twist keys)."""
+        import gtsam
+
+        vals = gtsam.Values()
+        for i in rows:
+            key = self.key_of(i)
+            M = np.eye(4)
+            M[:3, :3], M[:3, 3] = self.Rl[i], self.pl[i]
+            vals.insert(2 * key, gtsam.Pose3(M))
+            if self.wnoa:
+                vals.insert(2 * key + 1, np.array(self.Wl[i], dtype=float))
+        return vals
+
+    def _linearize_user_states(self, rows: np.ndarray) -> None:
+        """The user's factors on one state of ``rows``, linearized by GTSAM at the linearization
+        point: A^T A and A^T b into the state's user block (GTSAM's whitened blocks)."""
+        by_state = self.user.by_state
+        for i in rows:
+            self.Du[i] = 0.0
+            self.gu[i] = 0.0
+            key = self.key_of(i)
+            fs = by_state.get(key)
+            if fs:
+                H, g = self.user.normal_blocks(fs, self._state_values([i]), {key: 0}, self.s)
+                self.Du[i] += H
+                self.gu[i] += g
+
+    def _linearize_intervals(self, ks: np.ndarray) -> None:
+        if not ks.size:
+            return
+        motion_intervals(self.Rl, self.pl, self.Wl, self.dt, self.link, ks.astype(np.int64), self.wnoa, self.Hw,
+                         self.gw)
+        if self.user is not None:
+            by_interval = self.user.by_interval
+            for k in ks:
+                key = self.key_of(k)
+                fs = by_interval.get(key)
+                if fs:
+                    H, g = self.user.normal_blocks(fs, self._state_values([k - 1, k]), {key - 1: 0, key: self.s},
+                                                   2 * self.s)
+                    self.Hw[k] += H
+                    self.gw[k] += g
+
+    def _factor_from(self, j: int) -> None:
+        """Assemble and factorize rows j..b-1 and solve for the steps of the whole window."""
+        a, b = self.a, self.b
+        assemble_rows(j, b, a, self.Dm, self.gm, self.Hw, self.gw, self.damp, self.Wl, self.L, self.Mt, self.g)
+        if self.user is not None:
+            self.L[j:b] += self.Du[j:b]
+            self.g[j:b] += self.gu[j:b]
+        if j == a:
+            Rl, pl, Wl, Lam, eta = self.prior
+            linear_prior_assemble(self.Rl[a:a + 1], self.pl[a:a + 1], self.Wl[a:a + 1], Rl, pl, Wl, Lam, eta,
+                                  self.L[a:a + 1], self.g[a:a + 1])
+        k, ratio = tail_factor(self.L, self.Mt, self.g, self.y, j, b, a, self.min_pivot)
+        if k >= 0:
+            raise RuntimeError(f"Indeterminate linear system: at sample {self.key0 + int(k) - a} of the window "
+                               f"(pivot ratio {ratio:.3g}): a direction of the states up to it is constrained by no "
+                               f"factor")
+        low = back_solve(self.L, self.Mt, self.y, a, b, self.delta, j, self.wildfire)
+        self._exact_from = low  # rows from here on hold the exact step
+        if not np.isfinite(self.delta[low:b]).all():
+            raise RuntimeError("the window's Gauss-Newton step is not finite")
+        self._marg = None
+
+    def _exact_steps(self) -> None:
+        """Complete the back-substitution over the whole window (after wildfire stops)."""
+        if self._exact_from > self.a and self.n:
+            back_solve(self.L, self.Mt, self.y, self.a, self.b, self.delta, self.b, -1.0)
+            self._exact_from = self.a
+
+    def _interval_d2(self, ks: np.ndarray) -> np.ndarray:
+        """Whitened squared error e^T Q^-1 e of the WNOA factors into the states of rows ``ks``
+        at the current estimates."""
+        out = np.empty(ks.size)
+        z3, z2 = np.zeros((1, 1, 1)), np.zeros((1, 1))
+        d2 = np.empty(1)
+        for i, k in enumerate(ks):
+            R, p, W = self.estimates(np.array([k - 1, k]))
+            ck.wnoa_assemble_robust(np.ascontiguousarray(R), np.ascontiguousarray(p), np.ascontiguousarray(W),
+                                    self.dt[k:k + 1], self.link[k:k + 1], 0.0, z3, z3, z2, False, d2)
+            out[i] = d2[0]
+        return out
+
     # -- marginals and marginalization ------------------------------------------------------------
     def marginals(self) -> np.ndarray:
         """(n, s, s) marginal covariances of the window's states (tangent [omega, v], then the
@@ -594,19 +740,6 @@ class ChainFixedLag:
             return block_covariance(self.L[i])
         return self.marginals()[i - self.a].copy()
 
-    def marginalize(self, t_limit: float) -> int:
-        """Eliminate the states with t < ``t_limit`` (never the newest): their Schur complement
-        becomes the new oldest state's prior. Returns how many left."""
-        a, b = self.a, self.b
-        m = int(np.searchsorted(self.t[a:b], t_limit, side="left"))
-        m = min(m, self.n - 1)
-        if m <= 0:
-            return 0
-        c = a + m  # the new oldest state
+    def _leave(self, c: int) -> None:
         Lam, eta = schur_prior(self.Hw, self.gw, self.Mt, self.y, c, self.s)
         self.prior = (self.Rl[c].copy(), self.pl[c].copy(), self.Wl[c].copy(), Lam, eta)
-        self.a = c
-        self.key0 += m
-        if self._marg is not None:
-            self._marg = self._marg[m:]
-        return m
