@@ -1,4 +1,5 @@
-"""A long time gap restarts the sliding window: rows on both sides are solved as without the gap."""
+"""A long time gap restarts the sliding window (motion prior and q learned anew; the sensors'
+systematic errors measured over the whole log): rows on both sides are solved as without the gap."""
 
 import numpy as np
 import pytest
@@ -36,11 +37,11 @@ def test_window_solves_every_row_dk_solves_across_a_one_hour_pause(robot, paused
     win = run_window(robot, t, sim.measurements, 1.0)
     assert win.xyz_rpy.shape == (400, 6)
     assert dk.ok.sum() >= 390
-    # solved as the pipeline counts it: a smoothed row, or a poorly determined one whose pose is kept (the two
-    # rows at the log's end, where the window has no future samples, have a 1.7 deg std)
-    solved = win.ok | ((win.status.astype(str) == "poorly_determined") & np.isfinite(win.xyz_rpy).all(axis=1))
-    assert solved[dk.ok].all()
-    assert win.ok[dk.ok].mean() >= 0.99
+    # every row dk solves is solved (smoothed, within the std limits). The sensors' systematic errors are measured
+    # once over all the rows: measured on the 2 s after the pause alone, the AHRS latency came out 25 ms (13 ms
+    # over the whole log) and its share of the std left two fast-swinging rows at 1.7 deg, poorly determined
+    assert win.ok[dk.ok].all(), np.flatnonzero(dk.ok & ~win.ok)
+    assert win.stop_reason.count("std includes the errors that do not average out") == 1  # measured once
     err = np.linalg.norm(win.xyz_rpy[:, :3] - sim.truth[:, :3], axis=1)
     assert err[win.ok].max() < 0.01
     # ... as the same rows without the pause

@@ -65,7 +65,7 @@ smoother raises (e.g. an indeterminate linear system: a pivot of the chain's Cho
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import gtsam
 import numpy as np
@@ -738,6 +738,18 @@ class SlidingWindow:
         due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
         if not (due or alarm) or len(self._buf) < 50:
             return
+        self._update_psd(t, alarm)
+
+    def learn_psd_now(self) -> bool:
+        """Estimate q now from the buffered samples (at least 50; the rule of the periodic
+        update, whenever it is due). Returns whether q was estimated."""
+        if not self.adapt or len(self._buf) < 50:
+            return False
+        n = len(self.psd_history)
+        self._update_psd(float(self._buf[-1][0]), False)
+        return len(self.psd_history) > n
+
+    def _update_psd(self, t: float, alarm: bool) -> None:
         from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
 
         if alarm:  # the motion changed: judge it by the recent samples only
@@ -890,11 +902,22 @@ def run_window(
               marginal_every=marginal_every, block=block, max_std=max_std, systematic=systematic, **window_options)
     cuts = gap_cuts(t, lag_s) if user is None else np.zeros(0, dtype=int)  # user factors are placed by row
     if cuts.size:  # a fresh window (motion prior, learned q) on each side of every long gap
+        # the sensors' systematic errors (offsets, AHRS latency and bias) do not change over a pause: they are
+        # measured once from all the rows (one 2 s segment alone measured an AHRS latency of 25 ms where the whole
+        # log shows 14 ms, and the std it adds left fast-swinging rows poorly determined)
         bounds = np.r_[0, cuts, N]
-        parts = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], **kw)
-                 for a, b in zip(bounds[:-1], bounds[1:])]
-        return _concat_results(parts, f"restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s "
-                                      f"(the motion prior and its q learned anew on each side)")
+        segs = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], finish=False,
+                             **kw) for a, b in zip(bounds[:-1], bounds[1:])]
+        part = _Part.concat([sg[0] for sg in segs])
+        X, status, flags, message, cov, sys_note = _finish(robot, t, part, covariance, systematic, max_std)
+        wins = [sg[3] for sg in segs]
+        note = (f"sliding window, lag {lag_s:g} s, {sum(w.restarts for w in wins)} restart(s){segs[-1][2]}"
+                + (f"; {sys_note}" if sys_note else "")
+                + f"; restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s (the motion prior and "
+                  f"its q learned anew on each side)")
+        return SmoothResult(X, status, np.zeros(N, dtype=int), cov, part.r, part.cost, message, note,
+                            twist=part.V if wins[0].wnoa else None, flags=flags, prior=segs[-1][1],
+                            psd=[h for w in wins for h in w.psd_history], engine=wins[0].engine)
     return _run_segment(robot, t, Z, lag_s, screened, user=user, engine_note=engine_note, **kw)
 
 
@@ -919,23 +942,11 @@ def gap_cuts(t, lag_s: float) -> np.ndarray:
     return fin[1:][big]
 
 
-def _concat_results(parts: list[SmoothResult], note: str) -> SmoothResult:
-    """One SmoothResult of consecutive segments' results."""
-    def cat(name):
-        vals = [getattr(p, name) for p in parts]
-        return None if any(v is None for v in vals) else np.concatenate(vals)
-
-    psd = [h for p in parts for h in (p.psd or [])]
-    return SmoothResult(cat("xyz_rpy"), cat("status"), cat("iterations"), cat("covariance"), cat("residuals"),
-                        cat("cost"), cat("message"), "; ".join([parts[0].stop_reason, note]),
-                        twist=cat("twist"), flags=cat("flags"), prior=parts[-1].prior, psd=psd,
-                        engine=parts[0].engine)
-
-
 def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, initial, progress, covariance,
                  marginal_every, block, max_std, systematic, user=None, engine_note: str = "",
-                 **window_options) -> SmoothResult:
-    """:func:`run_window` on rows without a long time gap, screened already."""
+                 finish: bool = True, **window_options):
+    """:func:`run_window` on rows without a long time gap, screened already. ``finish`` False:
+    the solve only (:class:`_Part`), before the systematic errors and the final statuses."""
     N = Z.shape[0]
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, user_factors=user,
                         **window_options)
@@ -1023,19 +1034,11 @@ def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, 
     if screened is not None:
         flags = np.array([";".join(x for x in (a, b) if x) for a, b in zip(screened, flags)], dtype=object)
     own_var = own_pose_variance(robot, X, Zm)
-    sys_note = ""
-    if covariance and systematic and N:
-        from cablepose.smoothing.systematic import add_systematic
-
-        fin = np.isfinite(X).all(axis=1)
-        M = np.tile(np.eye(4), (N, 1, 1))
-        M[fin, :3, :3] = rotation_from_rpy(X[fin, 3:])
-        M[fin, :3, 3] = X[fin, :3]
-        cov, sys_note = add_systematic(robot, t, M, np.where(fin[:, None], Zm, np.nan), r, cov,
-                                       self_determined(own_var, max_std) & fin)
-    status, flags, message, X = requalify_rows(status, cov, flags, message, True,
-                                               max_std if covariance else (np.inf, np.inf), robot, X, r,
-                                               within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    part = _Part(X, V, cov, status, message, flags, r, cost, Zm, own_var,
+                 within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    if not finish:
+        return part, used_prior, qdesc, win
+    X, status, flags, message, cov, sys_note = _finish(robot, t, part, covariance, systematic, max_std)
     if user is not None and win.user_skipped:
         engine_note = "; ".join(x for x in (engine_note, f"{win.user_skipped} user factor(s) skipped: a sample they "
                                                         "touch had left the window") if x)
@@ -1045,3 +1048,45 @@ def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, 
                         + (f"; {sys_note}" if sys_note else "") + (f"; {engine_note}" if engine_note else ""),
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history,
                         engine=engine)
+
+
+@dataclass(frozen=True, eq=False)
+class _Part:
+    """A segment's solve before its systematic errors and final statuses (:func:`_finish`)."""
+
+    X: np.ndarray
+    V: np.ndarray
+    cov: np.ndarray
+    status: np.ndarray
+    message: np.ndarray
+    flags: np.ndarray
+    r: np.ndarray
+    cost: np.ndarray
+    Zm: np.ndarray
+    own_var: np.ndarray
+    reach: np.ndarray
+
+    @staticmethod
+    def concat(parts: list) -> "_Part":
+        return _Part(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(_Part)))
+
+
+def _finish(robot: Robot, t, part: _Part, covariance: bool, systematic: bool, max_std):
+    """The systematic errors (measured from the residuals of all the rows given) added to the std
+    of the rows their readings determine, and the final statuses: (X, status, flags, message,
+    covariance, note)."""
+    X, cov, r, Zm = part.X, part.cov, part.r, part.Zm
+    N = X.shape[0]
+    sys_note = ""
+    if covariance and systematic and N:
+        from cablepose.smoothing.systematic import add_systematic
+
+        fin = np.isfinite(X).all(axis=1)
+        M = np.tile(np.eye(4), (N, 1, 1))
+        M[fin, :3, :3] = rotation_from_rpy(X[fin, 3:])
+        M[fin, :3, 3] = X[fin, :3]
+        cov, sys_note = add_systematic(robot, t, M, np.where(fin[:, None], Zm, np.nan), r, cov,
+                                       self_determined(part.own_var, max_std) & fin)
+    status, flags, message, X = requalify_rows(part.status, cov, part.flags, part.message, True,
+                                               max_std if covariance else (np.inf, np.inf), robot, X, r, part.reach)
+    return X, status, flags, message, cov, sys_note
