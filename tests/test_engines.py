@@ -128,4 +128,5 @@ def test_help_says_what_runs(capsys):
     assert code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "per-sample DK on GTSAM" not in text
-    assert "--engine {compiled,gtsam}" in text and "iSAM2" in text and "numba" in text
+    assert "--engine {compiled,gtsam}" in text and "numba" in text
+    assert "iSAM2" not in text  # the window's gtsam engine is the compiled one's fixed-lag smoother, on GTSAM

@@ -43,7 +43,7 @@ __all__ = [
 MODES = ("dk", "batch", "window", "smooth")
 #: ``[solver] engine``: the compiled (numba) solvers of every mode, or GTSAM's own solvers of the
 #: same graph (dk, batch: per-sample GTSAM Gauss-Newton; smooth: GTSAM's elimination; window:
-#: iSAM2's fixed-lag smoother)
+#: the same fixed-lag smoother on GTSAM's linearization and elimination)
 ENGINES = ("compiled", "gtsam")
 
 #: cablepose.calibration.params.GROUPS and its aliases, spelled out so that validating a

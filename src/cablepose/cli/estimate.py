@@ -291,7 +291,8 @@ def add_parser(sub) -> None:
                         "per sample, the smoothers' block-tridiagonal chain solver; with --loss huber/cauchy dk runs "
                         "GTSAM's robust factors and batch vectorized numpy) or gtsam (GTSAM's own solvers of the same "
                         "graph: dk/batch each Gauss-Newton step a GTSAM JacobianFactor solve, smooth GTSAM's "
-                        "elimination, window iSAM2's fixed-lag smoother; slower). The engine that ran is printed "
+                        "elimination, window the same fixed-lag smoother on GTSAM's linearization and elimination; slower). "
+                        "The engine that ran is printed "
                         "and recorded in the provenance ('engine'); docs/graph.md")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")

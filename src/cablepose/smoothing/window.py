@@ -740,15 +740,6 @@ class SlidingWindow:
             return
         self._update_psd(t, alarm)
 
-    def learn_psd_now(self) -> bool:
-        """Estimate q now from the buffered samples (at least 50; the rule of the periodic
-        update, whenever it is due). Returns whether q was estimated."""
-        if not self.adapt or len(self._buf) < 50:
-            return False
-        n = len(self.psd_history)
-        self._update_psd(float(self._buf[-1][0]), False)
-        return len(self.psd_history) > n
-
     def _update_psd(self, t: float, alarm: bool) -> None:
         from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
 
