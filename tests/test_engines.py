@@ -130,3 +130,43 @@ def test_help_says_what_runs(capsys):
     assert "per-sample DK on GTSAM" not in text
     assert "--engine {compiled,gtsam}" in text and "numba" in text
     assert "iSAM2" not in text  # the window's gtsam engine is the compiled one's fixed-lag smoother, on GTSAM
+
+
+_NO_NUMBA = """
+import sys
+sys.modules["numba"] = None  # numba is not importable
+import numpy as np
+from cablepose.io.logs import read_log
+from cablepose.models.robot import load_robot
+from cablepose.smoothing import chain_kernels
+from cablepose.smoothing.window import run_window
+assert not chain_kernels.available()
+robot = load_robot()
+log = read_log(sys.argv[1], robot)
+r = run_window(robot, log.t[:150], log.measurements[:150], 1.0, systematic=False)
+np.savez(sys.argv[2], X=r.xyz_rpy, C=r.covariance, S=np.array([str(s) for s in r.status]), E=np.array(r.engine))
+"""
+
+
+def test_window_without_numba_runs_the_gtsam_engine_and_gives_the_compiled_answer(logs, tmp_path):
+    """Without numba the window's default is the gtsam engine (no numba anywhere on its path); it
+    equals the compiled window run with numba (the std without the systematic share, whose
+    numba-free path in smoothing/systematic.py is not the window's)."""
+    import subprocess
+    import sys
+
+    from cablepose.io.logs import read_log
+    from cablepose.models.robot import load_robot
+    from cablepose.smoothing.window import run_window
+
+    out = tmp_path / "w.npz"
+    subprocess.run([sys.executable, "-c", _NO_NUMBA, str(logs["faulty"]), str(out)], check=True, timeout=600)
+    got = np.load(out)
+    assert str(got["E"]).startswith("gtsam")
+    robot = load_robot()
+    log = read_log(logs["faulty"], robot)
+    ref = run_window(robot, log.t[:150], log.measurements[:150], 1.0, systematic=False)
+    assert ref.engine.startswith("chain")
+    assert got["S"].tolist() == [str(s) for s in ref.status]
+    np.testing.assert_allclose(got["X"], ref.xyz_rpy, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got["C"], ref.covariance, rtol=1e-6, atol=1e-9 * np.nanmax(np.abs(ref.covariance)))

@@ -123,7 +123,7 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
     sg = np.asarray(sigma, dtype=float)
     if sg.ndim == 2:  # per row: the smallest (the largest systematic level) of each channel
         sg = sg.min(axis=0)
-    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / sg[lin.channels])
+    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / sg[lin.channels])[:, None]
     return np.einsum("kci,kcj->kij", A, A)
 
 
