@@ -143,15 +143,15 @@ from cablepose.smoothing.window import run_window
 assert not chain_kernels.available()
 robot = load_robot()
 log = read_log(sys.argv[1], robot)
-r = run_window(robot, log.t[:150], log.measurements[:150], 1.0, systematic=False)
+r = run_window(robot, log.t[:150], log.measurements[:150], 1.0)
 np.savez(sys.argv[2], X=r.xyz_rpy, C=r.covariance, S=np.array([str(s) for s in r.status]), E=np.array(r.engine))
 """
 
 
 def test_window_without_numba_runs_the_gtsam_engine_and_gives_the_compiled_answer(logs, tmp_path):
     """Without numba the window's default is the gtsam engine (no numba anywhere on its path); it
-    equals the compiled window run with numba (the std without the systematic share, whose
-    numba-free path in smoothing/systematic.py is not the window's)."""
+    equals the compiled window run with numba, std included (the systematic share's numba-free
+    information once took the smallest per-row sigma of each channel: twice the compiled std)."""
     import subprocess
     import sys
 
@@ -165,7 +165,7 @@ def test_window_without_numba_runs_the_gtsam_engine_and_gives_the_compiled_answe
     assert str(got["E"]).startswith("gtsam")
     robot = load_robot()
     log = read_log(logs["faulty"], robot)
-    ref = run_window(robot, log.t[:150], log.measurements[:150], 1.0, systematic=False)
+    ref = run_window(robot, log.t[:150], log.measurements[:150], 1.0)
     assert ref.engine.startswith("chain")
     assert got["S"].tolist() == [str(s) for s in ref.status]
     np.testing.assert_allclose(got["X"], ref.xyz_rpy, rtol=1e-9, atol=1e-12)

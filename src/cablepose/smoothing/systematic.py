@@ -120,10 +120,8 @@ def _information(robot, M, Z, sigma) -> np.ndarray:
     from cablepose.smoothing.graph import linearize_measurements
 
     lin = linearize_measurements(robot, M, Z, loss="none")
-    sg = np.asarray(sigma, dtype=float)
-    if sg.ndim == 2:  # per row: the smallest (the largest systematic level) of each channel
-        sg = sg.min(axis=0)
-    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels] / sg[lin.channels])[:, None]
+    sg = np.broadcast_to(np.asarray(sigma, dtype=float), Z.shape)  # per channel, or per row and channel
+    A = lin.A * (np.asarray(robot.channel_std, dtype=float)[lin.channels][None, :] / sg[:, lin.channels])[..., None]
     return np.einsum("kci,kcj->kij", A, A)
 
 
