@@ -49,3 +49,37 @@ def test_window_solves_every_row_dk_solves_across_a_one_hour_pause(robot, paused
     far = np.r_[0:150, 250:400]  # away from the seam (the window without the pause smooths across it)
     np.testing.assert_allclose(win.xyz_rpy[far, :3], ref.xyz_rpy[far, :3], atol=3e-3)
     assert "restarted after 1 time gap" in win.stop_reason
+
+
+def test_user_factors_keep_their_rows_across_a_pause(robot, paused):
+    """With the user's factors the window restarts at the pause as well: the factors keep the log's
+    keys (row k is sample k on both sides), a factor spanning the pause is skipped and counted,
+    and every row dk solves is solved."""
+    import gtsam
+
+    from cablepose.smoothing.motion import pose_key
+
+    sim, t = paused
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 2e-4)
+
+    def probe(point, this, values, H):
+        T = values.atPose3(this.keys()[0])
+        if H is not None:
+            H[0] = np.hstack([np.zeros((3, 3)), T.rotation().matrix()])
+        return T.translation() - point
+
+    from functools import partial
+
+    rows = (50, 300)
+    factors = [gtsam.CustomFactor(noise, [pose_key(k)], partial(probe, sim.truth[k, :3] + np.array([0.005, 0, 0])))
+               for k in rows]
+    factors.append(gtsam.BetweenFactorPose3(pose_key(199), pose_key(200), gtsam.Pose3(),
+                                            gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    dk = solve_batch(robot, sim.measurements, set_b(robot, 3.0), t=t)
+    base = run_window(robot, t, sim.measurements, 1.0)
+    win = run_window(robot, t, sim.measurements, 1.0, extra_factors=factors)
+    assert win.engine.startswith("chain + 3 user factor(s)")
+    assert "restarted after 1 time gap" in win.stop_reason and "1 user factor(s) skipped" in win.stop_reason
+    assert win.ok[dk.ok].all(), np.flatnonzero(dk.ok & ~win.ok)
+    moved = win.xyz_rpy[list(rows), 0] - base.xyz_rpy[list(rows), 0]
+    assert (moved > 1e-3).all(), moved  # each probe pulls its own row, on its side of the pause

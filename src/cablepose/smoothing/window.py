@@ -130,7 +130,8 @@ class SlidingWindow:
     docstring).
     ``relinearize_tol``: the pose step (m, rad) beyond which a state is relinearized (both
     engines). ``max_iterations``: relinearize-and-solve cycles per update (chain engine).
-    ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only."""
+    ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only.
+    ``first_key``: the first sample's key (the user factors' keys: row k of the log is sample k)."""
 
     def __init__(
         self,
@@ -159,6 +160,7 @@ class SlidingWindow:
         max_iterations: int = 2,
         motion_gate: bool = True,
         user_factors=None,
+        first_key: int = 0,
     ):
         if engine is None:
             engine = "chain" if chain_available() else "gtsam"
@@ -211,7 +213,7 @@ class SlidingWindow:
         self._params.relinearizeSkip = relinearize_skip
         self._cache = PoseModelCache(robot, size=64)
         self._guess = pose_from_xyz_rpy(np.asarray(initial, dtype=float))
-        self._next_key = 0
+        self._next_key = int(first_key)  # sample keys from here (a segment of a log: its first row's index)
         self._last_t: float | None = None
         self.restarts = 0
         self._buf: deque = deque()  # (t, z, xyz_rpy estimate, key) of recent samples, for q
@@ -865,7 +867,8 @@ def run_window(
     rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
     factors on one sample or two consecutive ones (linearized by GTSAM at their states'
     linearization points); a factor on samples further apart makes the window run on the gtsam
-    engine, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
+    engine, and ``stop_reason`` says so. At a long time gap the window restarts as without user
+    factors (they keep the log's keys); a factor spanning the gap is skipped and counted. ``SmoothResult.engine`` names what ran."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
@@ -891,24 +894,30 @@ def run_window(
         Z, screened = screen_channels(robot, t, Z, sensors)
     kw = dict(prior=prior, sensors=sensors, initial=initial, progress=progress, covariance=covariance,
               marginal_every=marginal_every, block=block, max_std=max_std, systematic=systematic, **window_options)
-    cuts = gap_cuts(t, lag_s) if user is None else np.zeros(0, dtype=int)  # user factors are placed by row
+    cuts = gap_cuts(t, lag_s)
     if cuts.size:  # a fresh window (motion prior, learned q) on each side of every long gap
         # the sensors' systematic errors (offsets, AHRS latency and bias) do not change over a pause: they are
         # measured once from all the rows (one 2 s segment alone measured an AHRS latency of 25 ms where the whole
         # log shows 14 ms, and the std it adds left fast-swinging rows poorly determined)
         bounds = np.r_[0, cuts, N]
+        # user factors keep the log's keys (row k is sample k in every segment); one spanning a gap is skipped
         segs = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], finish=False,
-                             **kw) for a, b in zip(bounds[:-1], bounds[1:])]
+                             user=user, first_key=int(a), **kw) for a, b in zip(bounds[:-1], bounds[1:])]
         part = _Part.concat([sg[0] for sg in segs])
         X, status, flags, message, cov, sys_note = _finish(robot, t, part, covariance, systematic, max_std)
         wins = [sg[3] for sg in segs]
+        skipped = sum(w.user_skipped for w in wins) if user is not None else 0
         note = (f"sliding window, lag {lag_s:g} s, {sum(w.restarts for w in wins)} restart(s){segs[-1][2]}"
                 + (f"; {sys_note}" if sys_note else "")
                 + f"; restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s (the motion prior and "
-                  f"its q learned anew on each side)")
+                  f"its q learned anew on each side)" + (f"; {engine_note}" if engine_note else "")
+                + (f"; {skipped} user factor(s) skipped: a sample they touch had left the window or is across a "
+                   f"gap" if skipped else ""))
         return SmoothResult(X, status, np.zeros(N, dtype=int), cov, part.r, part.cost, message, note,
                             twist=part.V if wins[0].wnoa else None, flags=flags, prior=segs[-1][1],
-                            psd=[h for w in wins for h in w.psd_history], engine=wins[0].engine)
+                            psd=[h for w in wins for h in w.psd_history],
+                            engine=wins[0].engine + (f" + {user.describe()} (GTSAM-linearized)" if user is not None
+                                                     else ""))
     return _run_segment(robot, t, Z, lag_s, screened, user=user, engine_note=engine_note, **kw)
 
 
@@ -935,12 +944,12 @@ def gap_cuts(t, lag_s: float) -> np.ndarray:
 
 def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, initial, progress, covariance,
                  marginal_every, block, max_std, systematic, user=None, engine_note: str = "",
-                 finish: bool = True, **window_options):
+                 finish: bool = True, first_key: int = 0, **window_options):
     """:func:`run_window` on rows without a long time gap, screened already. ``finish`` False:
     the solve only (:class:`_Part`), before the systematic errors and the final statuses."""
     N = Z.shape[0]
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, user_factors=user,
-                        **window_options)
+                        first_key=first_key, **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)
     cov = np.full((N, 6, 6), np.nan)
