@@ -234,7 +234,9 @@ class InputConfig:
     """How to read the log and which sensors to use."""
 
     robot: str | None = field(default=None, metadata=_rule(_optional(_text)))
-    sensors: str = field(default="sli", metadata=_rule(_sensors))
+    #: None: the robot's own sensors (``cablepose.pipeline.sensors_for``: ``sli`` with swivel
+    #: pulleys, ``li`` without), resolved once the robot is loaded
+    sensors: str | None = field(default=None, metadata=_rule(_optional(_sensors)))
     units: str | None = field(default=None, metadata=_rule(_optional(_units)))
     log_format: str | None = field(default=None, metadata=_rule(_optional(_text)))
     initial_xyz_m: tuple[float, float, float] | None = field(default=None,

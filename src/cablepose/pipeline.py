@@ -55,7 +55,7 @@ from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POS
 __all__ = [
     "Estimate", "Progress", "run", "estimate_file", "read_input_log", "check_inputs", "check_outputs", "finalize",
     "calibration_step", "termination", "initial_guess", "motion_prior", "solved_mask", "has_pose_mask",
-    "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary",
+    "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary", "sensors_for", "with_robot_sensors",
 ]
 
 #: flag of a solved row whose honest std exceeds ``max_std``
@@ -103,6 +103,25 @@ class Estimate:
 
 
 # ----------------------------------------------------------------------------- config -> solver objects
+def sensors_for(robot: Robot, sensors: str | None) -> str:
+    """The sensor set of a run on ``robot``, the one rule every command and the API use: None
+    (no ``--sensors`` given) is what the robot has (``robot_sensor_letters``: ``sli`` with
+    swivel pulleys, ``li`` with plain anchors only); a set asking for ``s`` on a robot without
+    swivel pulleys raises :class:`~cablepose.errors.OptionError` naming the robot and its cables."""
+    from cablepose.models.measurements import robot_sensor_letters, sensor_mask
+
+    if sensors is None:
+        return robot_sensor_letters(robot)
+    sensor_mask(robot, sensors)  # checks the letters against the robot
+    return sensors
+
+
+def with_robot_sensors(config: Config, robot: Robot) -> Config:
+    """``config`` with its sensor set resolved for ``robot`` (:func:`sensors_for`)."""
+    s = sensors_for(robot, config.input.sensors)
+    return config if s == config.input.sensors else _replace(config, input=_replace(config.input, sensors=s))
+
+
 def termination(config: Config, robot: Robot) -> Termination:
     """The termination of the DK solves (ITCs 1-5) with the trust options that live in it
     (``min_iterations``; ``max_std`` for dk and batch). The smoothers judge their own rows:
@@ -313,7 +332,8 @@ def self_calibration(robot: Robot, log: Log, config: Config):
     # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
     # cost are applied; --calib-groups, when given, replaces its default groups
     groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
-    res = self_calibrate(robot, log.t, log.measurements, sensors=config.input.sensors, groups=groups, prior=prior)
+    res = self_calibrate(robot, log.t, log.measurements, sensors=sensors_for(robot, config.input.sensors), groups=groups,
+                         prior=prior)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
@@ -366,7 +386,7 @@ def _ran(engine: str, compiled: str, compiled_text: str, gtsam_text: str) -> str
 def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None) -> tuple[pd.DataFrame, str, str]:
     mode = config.mode
     term = termination(config, robot)
-    sensors = config.input.sensors
+    sensors = sensors_for(robot, config.input.sensors)
     if mode in ("dk", "batch"):
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
@@ -546,7 +566,7 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
-    require_sensors(log, robot, config.input.sensors)
+    require_sensors(log, robot, sensors_for(robot, config.input.sensors))
 
 
 def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
@@ -555,6 +575,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
     unless ``config.output.quiet``. The log is not modified. ``extra_factors``: the user's own
     GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
+    config = with_robot_sensors(config, robot)
     _check_log(log, robot, config)
     if extra_factors is not None and config.mode not in ("smooth", "window"):
         raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
@@ -591,6 +612,7 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
     from cablepose.io.provenance import estimate_provenance
 
     robot = load_robot(config.input.robot)
+    config = with_robot_sensors(config, robot)  # the provenance records the set that ran
     log = read_input_log(log_path, robot, config)
     if progress is not None:  # after the input checks: a refused log is one line on stderr
         _check_log(log, robot, config)

@@ -155,6 +155,7 @@ def cmd_calibrate(args) -> int:
     from cablepose.calibration import write_calibration
     from cablepose.io.logs import read_log, require_sensors
     from cablepose.models.robot import load_robot
+    from cablepose.pipeline import sensors_for
 
     _validate(args)
     if args.startup:
@@ -163,6 +164,7 @@ def cmd_calibrate(args) -> int:
             raise OptionError("--startup needs --start-xyz-m X Y Z (finite; a rough guess of the first pose)")
     out = _check_out(args.out, [args.log, args.robot, args.prior])
     robot = load_robot(args.robot)
+    args.sensors = sensors_for(robot, args.sensors)
     # relative encoders log increments (negative, near zero): no range check of the raw readings
     log = read_log(args.log, robot, check=not args.startup)
     require_sensors(log, robot, args.sensors)
@@ -185,7 +187,8 @@ def add_parser(sub) -> None:
                                    "cannot determine are reported unobservable and kept at their prior.")
     c.add_argument("log", help="log file (.csv or .parquet)")
     c.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    c.add_argument("--sensors", default="sli", help="sensor set: letters s (swivel), l (lengths), i (IMU); default sli")
+    c.add_argument("--sensors", default=None,
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default: the robot's (sli with swivel pulleys, li with plain anchors only)")
     c.add_argument("--out", required=True, help="calibration file to write (.toml)")
     add_calibration_options(c)
     g = c.add_argument_group("relative encoders (start-up calibration)")

@@ -10,6 +10,7 @@ from cablepose.cli.common import nonnegative_int, positive_int, print_summary
 def cmd_demo(args) -> int:
     from cablepose.io.estimates import result_frame
     from cablepose.models.robot import load_robot
+    from cablepose.pipeline import sensors_for
     from cablepose.sim.errors import load_errors
     from cablepose.sim.simulate import simulate
     from cablepose.sim.trajectories import Trajectory, paper_trajectory
@@ -21,6 +22,7 @@ def cmd_demo(args) -> int:
 
         check_output_path(args.out)
     robot = load_robot(args.robot)
+    args.sensors = sensors_for(robot, args.sensors)
     full = paper_trajectory(rate_hz=100.0)
     tr = Trajectory(full.t[: args.samples], full.controlled[: args.samples], full.description)
     print(f"demo: {robot.name}, first {len(tr)} samples of the eq. 18 path at 100 Hz, Table 3 Gaussian errors "
@@ -48,8 +50,8 @@ def add_parser(sub) -> None:
     d.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
     d.add_argument("--samples", type=positive_int, default=2000,
                    help="number of samples, 100 per second of the path (>= 1, default 2000 = 20 s)")
-    d.add_argument("--sensors", default="sli",
-                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    d.add_argument("--sensors", default=None,
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default: the robot's (sli with swivel pulleys, li with plain anchors only)")
     d.add_argument("--seed", type=nonnegative_int, default=0, help="random seed of the sensor errors (default 0)")
     d.add_argument("--out", default=None, help="optionally write the estimate table (.csv or .parquet)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")

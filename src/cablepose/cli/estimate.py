@@ -76,7 +76,9 @@ def cmd_estimate(args) -> int:
     config = config_from_args(args)
     check_inputs(config)
     pairs = check_outputs(config, args.log)
-    load_robot(config.input.robot)  # a bad robot file is refused before any log is read
+    from cablepose.pipeline import sensors_for
+
+    sensors_for(load_robot(config.input.robot), config.input.sensors)  # a bad robot file or sensor set: before any log
     argv = getattr(args, "_argv", None)
     if len(pairs) == 1:
         return _one(pairs[0], config, argv)
@@ -280,8 +282,8 @@ def add_parser(sub) -> None:
     e.add_argument("--config", default=None, metavar="TOML",
                    help="run configuration: any option below as 'name = value' (e.g. k-sigma = 3); flags override it")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    e.add_argument("--sensors", default="sli",
-                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    e.add_argument("--sensors", default=None,
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default: the robot's (sli with swivel pulleys, li with plain anchors only)")
     e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
                    help="dk: per-sample DK, warm-started (default); batch: the same estimator on every row at once "
                         "(guesses from decimated DK); window: sliding-window (fixed-lag) smoother; smooth: "

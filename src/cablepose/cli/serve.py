@@ -80,7 +80,7 @@ def serve_settings(args, robot):
         raise ConfigError(f"--calibration {args.calibration}: a negative stream delay ({delays}) cannot be "
                           "compensated causally; override it with --delay-ms")
     return ServeSettings(
-        termination=term, sensors=config.input.sensors, initial=pipeline.initial_guess(config),
+        termination=term, sensors=pipeline.sensors_for(robot, config.input.sensors), initial=pipeline.initial_guess(config),
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
         loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
         delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
@@ -126,7 +126,7 @@ def cmd_serve(args) -> int:
     server = Server(est, late_s=args.late_ms / 1000.0)
     stop = StopFlag()
     stop.install()
-    desc = (f"{args.mode}, sensors {args.sensors}, budget {args.budget_ms:g} ms, delays "
+    desc = (f"{args.mode}, sensors {settings.sensors}, budget {args.budget_ms:g} ms, delays "
             f"{', '.join(f'{k} {1e3 * d:g} ms' for k, d in zip(_DELAY_KEYS, settings.delays_s))}, "
             f"hold {args.hold_ms:g} ms")
     try:
@@ -157,8 +157,8 @@ def add_parser(sub) -> None:
                     "with the pose, its covariance, status and flags. Packets and rules: docs/serve.md. "
                     "The estimator options are those of 'estimate'. SIGTERM or Ctrl-C stop it and print the counters.")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    e.add_argument("--sensors", default="sli",
-                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    e.add_argument("--sensors", default=None,
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default: the robot's (sli with swivel pulleys, li with plain anchors only)")
     e.add_argument("--mode", default="dk", choices=["dk", "window"],
                    help="dk: per-sample DK warm-started from the last sample (default); window: fixed-lag window "
                         "smoother, the filtered estimate of each new sample")

@@ -13,13 +13,20 @@ import time
 from cablepose.cli.common import ConfigError, finite_float, nonnegative_float, positive_float, positive_int
 
 METHODS = ("LSODA", "DOP853", "Radau", "BDF", "RK45")
+#: the named paths of ``--trajectory`` (anything else is a waypoint CSV)
+TRAJECTORIES = ("paper", "workspace", "swing")
 
 
-def _trajectory_quasi_static(args):
-    from cablepose.sim.trajectories import Trajectory, paper_trajectory, waypoints_from_csv
+def _trajectory_quasi_static(args, robot):
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory, waypoints_from_csv, workspace_raster
 
     speed = 0.01 if args.speed is None else args.speed
-    if args.trajectory == "paper":
+    if args.trajectory == "workspace":
+        tr = workspace_raster(robot, rate_hz=args.rate, speed_mps=speed,
+                              duration_s=None if args.samples is not None else args.duration)
+        if args.samples is not None:
+            tr = Trajectory(tr.t[: args.samples], tr.controlled[: args.samples], tr.description)
+    elif args.trajectory == "paper":
         tr = paper_trajectory(rate_hz=args.rate, speed_mps=speed, samples=args.samples,
                               duration_s=None if args.samples is not None else args.duration)
     else:
@@ -32,16 +39,18 @@ def _trajectory_quasi_static(args):
     return tr
 
 
-def _trajectory_driven(args):
+def _trajectory_driven(args, robot):
     import numpy as np
 
-    from cablepose.sim.trajectories import Trajectory, driven_paper_trajectory, read_waypoints, trapezoidal_profile
+    from cablepose.sim.trajectories import (Trajectory, driven_paper_trajectory, read_waypoints, trapezoidal_profile,
+                                            workspace_setpoints)
 
     speed = 0.3 if args.speed is None else args.speed
     plan_rate = max(50.0, min(args.rate, 200.0))
-    if args.trajectory == "paper":
+    if args.trajectory in ("paper", "workspace"):
+        points = workspace_setpoints(robot) if args.trajectory == "workspace" else None
         return driven_paper_trajectory(rate_hz=plan_rate, speed_mps=speed, accel_mps2=args.accel,
-                                       dwell_s=args.dwell_s)
+                                       dwell_s=args.dwell_s, points=points)
     W, yaw = read_waypoints(args.trajectory)
     t, c = trapezoidal_profile(W, speed, args.accel, plan_rate, args.dwell_s, yaw)
     return Trajectory(t, c, {"kind": "waypoints_driven", "file": str(args.trajectory), "rate_hz": plan_rate,
@@ -84,7 +93,7 @@ def cmd_simulate(args) -> int:
     from cablepose.io.atomic import check_output_path
 
     _validate(args)
-    check_output_path(args.out, inputs=[args.robot, args.trajectory if args.trajectory not in ("paper", "swing")
+    check_output_path(args.out, inputs=[args.robot, args.trajectory if args.trajectory not in TRAJECTORIES
                                         else None, args.errors])
     if args.plot:
         check_output_path(args.plot, suffixes=(".png",), option="--plot")
@@ -110,7 +119,7 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _planned_rows(args, speed_default: float) -> tuple[float, str]:
+def _planned_rows(args, speed_default: float, robot=None) -> tuple[float, str]:
     """Rows the simulation will have (known before any array is built) and the options that set it."""
     if args.samples is not None:
         return float(args.samples), f"--samples {args.samples}"
@@ -121,13 +130,30 @@ def _planned_rows(args, speed_default: float) -> tuple[float, str]:
     speed = speed_default if args.speed is None else args.speed
     if args.trajectory == "paper":
         return 36.5 / speed * args.rate + 1, f"--rate {args.rate:g} Hz x the paper path's {36.5 / speed:.4g} s"
+    if args.trajectory == "workspace" and robot is not None:
+        import numpy as np
+
+        from cablepose.sim.trajectories import workspace_setpoints
+
+        length = float(np.linalg.norm(np.diff(workspace_setpoints(robot), axis=0), axis=1).sum())
+        return length / speed * args.rate + 1, f"--rate {args.rate:g} Hz x the workspace path's {length / speed:.4g} s"
     return 0.0, ""  # a waypoint file: checked once its length is known
+
+
+def _swing_center(args, robot) -> tuple[float, float, float]:
+    """The swing's default equilibrium: (0, 0, 0.5 m) on the shipped prototype (no --robot), the
+    centre of the robot's workspace with --robot (below the exit points' centroid, mid-height)."""
+    if args.robot is None:
+        return (0.0, 0.0, 0.5)
+    from cablepose.sim.trajectories import workspace_center
+
+    return tuple(float(v) for v in workspace_center(robot))
 
 
 def _run(args, robot, errors, streams):
     from cablepose.sim.simulate import check_simulation_size, simulate
 
-    rows, what = _planned_rows(args, 0.3 if args.dynamics else 0.01)
+    rows, what = _planned_rows(args, 0.3 if args.dynamics else 0.01, robot)
     check_simulation_size(robot, rows, what)  # before anything is allocated (issue 20)
 
     dyn_kw = {}
@@ -138,18 +164,18 @@ def _run(args, robot, errors, streams):
     if args.trajectory == "swing":
         from cablepose.sim.dynamics import simulate_swing
 
-        center = tuple(args.center_xyz_m or (0.0, 0.0, 0.5)) + (math.radians(args.center_yaw_deg),)
+        center = tuple(args.center_xyz_m or _swing_center(args, robot)) + (math.radians(args.center_yaw_deg),)
         duration = 49.0 if args.duration is None else args.duration
         sim = simulate_swing(robot, duration, args.rate, errors, args.seed, streams, center=center,
                              amplitude_deg=args.swing_amplitude_deg, progress=not args.quiet, **dyn_kw)
     elif args.dynamics:
         from cablepose.sim.dynamics import simulate_driven
 
-        tr = _trajectory_driven(args)
+        tr = _trajectory_driven(args, robot)
         sim = simulate_driven(robot, tr, args.rate, errors, args.seed, streams, duration_s=args.duration,
                               progress=not args.quiet, **dyn_kw)
     else:
-        tr = _trajectory_quasi_static(args)
+        tr = _trajectory_quasi_static(args, robot)
         sim = simulate(robot, tr, errors, seed=args.seed, streams=streams)
     return sim
 
@@ -176,6 +202,14 @@ def _report(args, robot, sim, elapsed, say) -> None:
     say(f"  tensions {np.nanmin(tau):.2f} .. {np.nanmax(tau):.2f} N; "
         f"{md['outside_tension_bounds']} samples outside {robot.tension_min_n:g}-{robot.tension_max_n:g} N, "
         f"{md['slack_samples']} with a slack cable, {md['statics_not_converged']} statics failures")
+    from cablepose.models.measurements import robot_sensor_letters
+
+    letters = robot_sensor_letters(robot)
+    say(f"  sensors: {letters}" + ("" if robot.has_swivels else " (no swivel pulleys: the sigma columns are empty)"))
+    traj = md["trajectory"]
+    if traj.get("kind") == "swing" and traj.get("push_scale", 1.0) < 1.0:
+        taut = ", ".join("-" if a is None else f"{a:.2g}" for a in traj["taut_amplitude_deg"])
+        say(f"  the swing is capped at the amplitudes that keep every cable taut (roll, pitch, yaw {taut} deg; pushes x{traj['push_scale']:.2g})")
     say(f"wrote {args.out}")
     if args.plot:
         from cablepose.plots import plot_simulation
@@ -195,8 +229,9 @@ def add_parser(sub) -> None:
                     "along the path with a trapezoidal velocity profile and stops at the set-points).")
     s.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
     s.add_argument("--trajectory", default="paper",
-                   help="'paper' (the eq. 18 raster), 'swing' (free swing with locked winches; dynamic) or a CSV of "
-                        "waypoints with columns x, y, z (m) [, yaw (rad)]")
+                   help="'paper' (the eq. 18 raster, the prototype's workspace), 'workspace' (the eq. 18 raster scaled "
+                        "into the robot's workspace: any robot), 'swing' (locked winches, pushed and pumped by a hand; "
+                        "dynamic) or a CSV of waypoints with columns x, y, z (m) [, yaw (rad)]")
     s.add_argument("--dynamics", action="store_true",
                    help="with 'paper' or a waypoint CSV: simulate the dynamics with the winches driven point to "
                         "point (stops at every set-point leave residual swings) instead of quasi-static poses")
@@ -225,7 +260,8 @@ def add_parser(sub) -> None:
     d.add_argument("--dwell-s", type=nonnegative_float, default=1.0,
                    help="driven winches: stop at every set-point for this many seconds (default 1.0)")
     d.add_argument("--center-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="swing: the equilibrium the winches are locked at (default 0 0 0.5)")
+                   help="swing: the equilibrium the winches are locked at (default 0 0 0.5 on the prototype; with "
+                        "--robot the centre of its workspace)")
     d.add_argument("--center-yaw-deg", type=finite_float, default=0.0, help="swing: yaw of that equilibrium (default 0)")
     d.add_argument("--swing-amplitude-deg", type=finite_float, nargs=2, default=None, metavar=("ROLL", "PITCH"),
                    help="swing: the largest roll and pitch amplitudes the hand pumps the swing to (default 35 25; "

@@ -110,8 +110,8 @@ def sensor_mask(robot: Robot, sensors: str) -> np.ndarray:
         )
     if "s" in sensors and not robot.has_swivels:
         raise OptionError(
-            f"sensors {sensors!r}: robot '{robot.name}' ({robot.source}) has no swivel pulleys (every cable is an "
-            f"anchor), so it has no swivel angles 's'; use letters from 'li'"
+            f"sensors {sensors!r}: robot '{robot.name}' ({robot.source}) has no swivel pulleys (its cables "
+            f"1-{robot.n_cables} are plain anchors), so it has no swivel angles 's'; use letters from 'li'"
         )
     mask = np.zeros(robot.n_channels, dtype=bool)
     for letter, sl in robot.channel_slices().items():

@@ -799,23 +799,81 @@ def swing_modes(robot: Robot, xyz_rpy, rest: RestLengths, params: CableParameter
 
 # ----------------------------------------------------------------------------- simulations
 
+#: a mode rotates when its largest rotation component (rad) is at least this share of its
+#: largest displacement component (mode shapes are scaled so that the latter is 1)
+SWING_MODE_MIN_ROTATION = 0.1
+
+
+def swing_mode_axes(freqs: np.ndarray, shapes: np.ndarray) -> dict[int, int]:
+    """``{body axis (0 roll, 1 pitch, 2 yaw): mode index}``: for each axis the lowest mode whose
+    rotation is dominated by that axis (:data:`SWING_MODE_MIN_ROTATION`). On the prototype these
+    are the three lowest modes; on a stiffer robot such as the RoboCrane the lowest mode is the
+    vertical bounce (no rotation) and the swing modes come above it. An axis without such a mode
+    is left out."""
+    out: dict[int, int] = {}
+    for k in np.argsort(freqs):
+        rot = np.abs(shapes[k][3:6])
+        axis = int(np.argmax(rot))
+        if rot[axis] >= SWING_MODE_MIN_ROTATION and axis not in out:
+            out[axis] = int(k)
+    return out
+
+
+#: the largest linearized tension change a swing may cause, as a share of each cable's
+#: equilibrium tension (:func:`taut_amplitudes_rad`)
+TAUT_TENSION_SHARE = 0.5
+
+
+def taut_amplitudes_rad(robot: Robot, X_eq, rest: RestLengths, params: CableParameters, freqs: np.ndarray,
+                        shapes: np.ndarray, share: float = TAUT_TENSION_SHARE) -> np.ndarray:
+    """(3,) per body axis (roll, pitch, yaw), the rotation amplitude (rad) of its swing mode
+    (:func:`swing_mode_axes`) at which the linearized change of some cable's tension reaches
+    ``share`` of its equilibrium tension (inf: no such mode, or no tension change). On a robot
+    whose locked winches leave the platform free to swing (fewer than six cables, the
+    prototype: 55 deg roll, 41 deg pitch) this is far above the default swing; where six or
+    more taut cables hold every coordinate (RoboCrane, CoGiRo, IPAnema 1) a rotation stretches
+    the cables and it is a fraction of a degree to a few degrees: a larger amplitude would go
+    slack, not swing."""
+    model = _Model(robot, params, rest)
+    y0 = initial_state(robot, X_eq)
+    R0 = rotation_from_quat(y0[3:7])
+    tau0 = _cable_state(model, 0.0, y0[None])[-1][0]
+
+    def tension(x):
+        y = y0.copy()
+        y[0:3] = y0[0:3] + x[0:3]
+        y[3:7] = quat_from_rotation(R0 @ _exp_so3(x[3:6]))
+        return _cable_state(model, 0.0, y[None])[-1][0]
+
+    out = np.full(3, np.inf)
+    eps = 1e-4
+    for axis, k in swing_mode_axes(freqs, shapes).items():
+        x = shapes[k][:6] / shapes[k][3 + axis]  # 1 rad about the axis
+        slope = np.abs(tension(eps * x) - tension(-eps * x)) / (2 * eps)  # N per rad
+        with np.errstate(divide="ignore"):
+            out[axis] = float(np.min(np.where(slope > 0, share * tau0 / slope, np.inf)))
+    return out
+
+
 def _modal_velocity(freqs: np.ndarray, shapes: np.ndarray, amplitudes_rad) -> np.ndarray:
-    """Velocity (6: v_G world, omega body) that starts the three lowest (swing) modes with the
-    given amplitudes (rad) of roll, pitch and yaw: each swing mode is assigned to the body axis
-    its rotation is dominated by, and a mode of frequency f with rotation amplitude a starts
-    with velocity a 2 pi f phi (phi scaled so that its rotation about that axis is 1)."""
+    """Velocity (6: v_G world, omega body) that starts the swing modes (:func:`swing_mode_axes`)
+    with the given amplitudes (rad) of roll, pitch and yaw: a mode of frequency f with rotation
+    amplitude a about its axis starts with velocity a 2 pi f phi (phi scaled so that its rotation
+    about that axis is 1)."""
     amp = np.asarray(amplitudes_rad, dtype=float)
     if amp.shape != (3,):
         raise ValueError(f"expected three amplitudes (roll, pitch, yaw), got {amplitudes_rad!r}")
     xd = np.zeros(12)
-    used = set()
-    for f, phi in zip(freqs[:3], shapes[:3]):
-        axis = int(np.argmax(np.abs(phi[3:6])))
-        if axis in used:
-            raise DynamicsError("two swing modes rotate about the same body axis; give the push as mode "
-                                "amplitudes with a different start pose")
-        used.add(axis)
-        xd += amp[axis] * 2 * np.pi * f * phi / phi[3 + axis]
+    axes = swing_mode_axes(freqs, shapes)
+    for axis in range(3):
+        if amp[axis] == 0.0:
+            continue
+        if axis not in axes:
+            raise DynamicsError(f"no swing mode rotates about the body {'xyz'[axis]} axis at this pose; cannot push "
+                                f"a {('roll', 'pitch', 'yaw')[axis]} swing")
+        k = axes[axis]
+        phi = shapes[k]
+        xd += amp[axis] * 2 * np.pi * freqs[k] * phi / phi[3 + axis]
     return xd[:6]
 
 
@@ -935,11 +993,12 @@ SWING_HAND_YAW_HOLD_N_M = 1.0
 
 def swing_hand(robot: Robot, X_eq, freqs, shapes, schedule=SWING_HAND_SCHEDULE, cycle_s: float | None = SWING_CYCLE_S,
                max_force_n: float = SWING_HAND_MAX_FORCE_N, yaw_hold_n_m: float = SWING_HAND_YAW_HOLD_N_M,
-               amplitude_deg=None) -> PumpingHand:
+               amplitude_deg=None, taut_rad=None) -> PumpingHand:
     """The :class:`PumpingHand` of a swing about the equilibrium ``X_eq`` with swing modes
     ``freqs``, ``shapes`` (:func:`swing_modes`): the roll and pitch mode frequencies are those
     of the modes that rotate about body x and y. ``amplitude_deg`` (roll, pitch) rescales the
-    schedule so that its largest targets are these."""
+    schedule so that its largest targets are these; ``taut_rad`` (roll, pitch, yaw;
+    :func:`taut_amplitudes_rad`) caps every target at what keeps the cables taut."""
     sch = np.array(schedule, dtype=float)
     if amplitude_deg is not None:
         amp = np.asarray(amplitude_deg, dtype=float)
@@ -947,11 +1006,12 @@ def swing_hand(robot: Robot, X_eq, freqs, shapes, schedule=SWING_HAND_SCHEDULE, 
             raise ValueError(f"amplitude_deg: expected (roll, pitch) >= 0, got {amplitude_deg!r}")
         top = np.nanmax(sch[:, 1:], axis=0)
         sch[:, 1:] *= np.divide(amp, top, out=np.zeros(2), where=top > 0)
+    if taut_rad is not None:
+        sch[:, 1:] = np.minimum(sch[:, 1:], np.degrees(np.asarray(taut_rad, dtype=float)[:2]))  # NaN stays NaN
     omega = [np.nan, np.nan]
-    for f, phi in zip(freqs[:3], shapes[:3]):
-        axis = int(np.argmax(np.abs(phi[3:6])))
+    for axis, k in swing_mode_axes(freqs, shapes).items():
         if axis < 2:
-            omega[axis] = 2 * np.pi * float(f)
+            omega[axis] = 2 * np.pi * float(freqs[k])
     if not np.all(np.isfinite(omega)):
         raise DynamicsError("no swing mode about the body x or y axis at this pose; cannot pump the swing")
     return PumpingHand(sch, cycle_s, (float(X_eq[3]), float(X_eq[4])), (omega[0], omega[1]), max_force_n=max_force_n,
@@ -977,23 +1037,35 @@ def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None,
     params = cable_parameters(robot) if params is None else params
     X_eq, rest, _ = _locked_at(robot, center, params)
     freqs, shapes = swing_modes(robot, X_eq, rest, params)
+    # what the cables allow: pushes and the hand's targets are capped at the amplitudes that keep
+    # every cable taut (the prototype's defaults are far below them; a 6+-cable robot's are small)
+    taut = taut_amplitudes_rad(robot, X_eq, rest, params, freqs, shapes)
     if isinstance(hand, str):
         if hand != "default":
             raise ValueError(f"hand: expected 'default', None, a schedule or a PumpingHand, got {hand!r}")
-        hand = swing_hand(robot, X_eq, freqs, shapes, cycle_s=cycle_s, amplitude_deg=amplitude_deg)
+        hand = swing_hand(robot, X_eq, freqs, shapes, cycle_s=cycle_s, amplitude_deg=amplitude_deg,
+                          taut_rad=taut)
     elif hand is not None and not isinstance(hand, PumpingHand):
-        hand = swing_hand(robot, X_eq, freqs, shapes, schedule=hand, cycle_s=cycle_s, amplitude_deg=amplitude_deg)
+        hand = swing_hand(robot, X_eq, freqs, shapes, schedule=hand, cycle_s=cycle_s, amplitude_deg=amplitude_deg,
+                          taut_rad=taut)
     elif amplitude_deg is not None:
         raise ValueError("amplitude_deg rescales the hand's schedule: give hand='default' or a schedule")
     y0 = initial_state(robot, X_eq)
     impulses = []
     cycles = 1 if cycle_s is None else int(np.ceil(duration_s / cycle_s))
+    push_scales = []
     for c in range(cycles):
         for t_push, amp_deg in pushes:
             tk = float(t_push) + (0.0 if cycle_s is None else c * cycle_s)
             if tk >= duration_s:
                 continue
-            dv = _modal_velocity(freqs, shapes, np.deg2rad(amp_deg))
+            amp = np.deg2rad(np.asarray(amp_deg, dtype=float))
+            if amp.shape != (3,):
+                raise ValueError(f"expected three amplitudes (roll, pitch, yaw), got {amp_deg!r}")
+            load = float(np.sum(np.abs(amp) / taut))  # 1: the summed tension swings reach the taut share
+            scale = 1.0 if load <= 1.0 else 1.0 / load
+            push_scales.append(scale)
+            dv = _modal_velocity(freqs, shapes, scale * amp)
             if tk == 0.0:
                 y0[7:13] += dv
             else:
@@ -1005,8 +1077,11 @@ def simulate_swing(robot: Robot, duration_s: float, rate_hz: float, errors=None,
             "pushes_s_deg": [[float(f), [float(a) for a in amp]] for f, amp in pushes],
             "push_cycle_s": None if cycle_s is None else float(cycle_s),
             "excitation": "pushes" if hand is None else "pumping hand (PumpingHand) after the pushes",
+            "taut_amplitude_deg": [float(np.degrees(a)) if np.isfinite(a) else None for a in taut],
+            "push_scale": float(min(push_scales)) if push_scales else 1.0,
             "rate_hz": float(rate_hz), "duration_s": float(duration_s)}
-    extra = {"mode": "locked", "swing_mode_frequencies_hz": [float(f) for f in freqs[:3]],
+    extra = {"mode": "locked",
+             "swing_mode_frequencies_hz": sorted(float(freqs[k]) for k in swing_mode_axes(freqs, shapes).values()),
              "rest_lengths_m": [float(v) for v in rest.constant_m]}
     return _simulation(robot, res, errors, seed, streams, desc, extra)
 
