@@ -3,6 +3,7 @@
     python experiments/fault_matrix.py --out fault_matrix.md              # ~4,000 samples, sli, realistic
     python experiments/fault_matrix.py --rev affbdeb --out base.md        # the package as committed at a revision
     python experiments/fault_matrix.py --readme-samples 365000 --out f.md # the README log in full
+    python experiments/fault_matrix.py --robot data/robots/cogiro_8cable.toml --out c.md  # another robot
 
 A clean log of ``--samples`` samples of the eq. 18 path (``--rate``, default the paper's 20.24 Hz, so
 the 50 s gap fits) is simulated with ``--errors`` (default ``realistic``); each fault of
@@ -43,6 +44,11 @@ exits non-zero with a one-line message that names a unit, without a traceback. T
 realistic log (``cablepose simulate --trajectory paper --rate 100 --errors realistic --seed 1``; its
 first ``--readme-samples`` rows) is run with every sensor set and mode by the ``cablepose`` command:
 rows ok but > 5 cm / 5 deg off. Timings were taken on a shared machine: read them as rough.
+
+``--robot ROBOT.toml``: another robot (issue 23). Its log is the eq. 18 raster scaled into its
+workspace (``workspace_raster``, 1 cm/s), every estimate gets ``--robot``, ``--sensors`` defaults
+to the robot's own set (``li`` without swivel pulleys), cases on a swivel channel the robot does
+not have are left out and the README log (the prototype's) is skipped.
 """
 
 from __future__ import annotations
@@ -276,7 +282,9 @@ def main():
     ap.add_argument("--rate", type=float, default=PAPER_RATE_HZ, help="sample rate, Hz (default the paper's 20.24)")
     ap.add_argument("--errors", default="realistic", help="error configuration of the simulated log")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--sensors", default="sli")
+    ap.add_argument("--sensors", default=None, help="sensor set (default: the robot's, sli on the prototype)")
+    ap.add_argument("--robot", default=None, help="robot TOML file (default the prototype); another robot runs "
+                                                  "along the eq. 18 raster scaled into its workspace")
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--cases", default="", help="comma-separated subset of the cases (default all)")
     ap.add_argument("--readme-samples", type=int, default=20000,
@@ -290,20 +298,28 @@ def main():
     use_revision(args.rev)
 
     from cablepose.models.robot import load_robot
+    from cablepose.pipeline import sensors_for
     from cablepose.sim.errors import load_errors
     from cablepose.sim.simulate import simulate
-    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory, workspace_raster
 
     t_start = time.perf_counter()
     modes = [m for m in args.modes.split(",") if m]
-    robot = load_robot()
+    robot = load_robot(args.robot)
+    args.sensors = sensors_for(robot, args.sensors)
     errors = load_errors(robot, args.errors)
-    full = paper_trajectory(rate_hz=args.rate)
+    full = (paper_trajectory(rate_hz=args.rate) if args.robot is None else
+            workspace_raster(robot, rate_hz=args.rate, speed_mps=0.01, duration_s=(args.samples + 1) / args.rate))
     traj = Trajectory(full.t[:args.samples], full.controlled[:args.samples], full.description)
     sim = simulate(robot, traj, errors, seed=args.seed)
     print(package_description())
-    print(f"simulated {len(sim)} samples at {args.rate:.2f} Hz, {args.errors} errors, seed {args.seed}", flush=True)
+    print(f"simulated {len(sim)} samples of {robot.name} at {args.rate:.2f} Hz, {args.errors} errors, seed "
+          f"{args.seed}", flush=True)
     cases = build_cases(robot, sim, traj, errors, args.seed, [c for c in args.cases.split(",") if c])
+    if args.robot is not None:
+        absent = set(np.array(robot.channel_names)[robot.channel_slices()["s"]][~robot.swivel_cables])
+        cases = {k: v for k, v in cases.items() if not absent & set(k.split("_"))}
+        args.readme_samples = 0  # the README log is the prototype's
 
     tmp = tempfile.TemporaryDirectory()
     tdir = Path(tmp.name)
@@ -314,6 +330,8 @@ def main():
         nonlocal pool
         outp = str(tdir / f"est_{tag}_{mode}_{sensors}.parquet")
         argv = ["estimate", str(log_path), "--mode", mode, "--sensors", sensors, "--out", outp, "--quiet"]
+        if args.robot is not None:
+            argv += ["--robot", args.robot]
         try:
             return pool.submit(_cli, argv).result()
         except BrokenProcessPool:
@@ -437,7 +455,9 @@ def run_readme(args, run, tdir):
 def report(args, results, readme, total_s, n):
     lines = [f"# Fault matrix ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})", "",
              f"{package_description()}", "",
-             f"Log: {n} samples of the eq. 18 path at {args.rate:.2f} Hz, `{args.errors}` errors, seed {args.seed}; "
+             f"Log: {n} samples of the eq. 18 path"
+             f"{'' if args.robot is None else ' scaled into the workspace of ' + args.robot} at {args.rate:.2f} Hz, "
+             f"`{args.errors}` errors, seed {args.seed}; "
              f"sensors `{args.sensors}`; default options of `cablepose estimate`. Total run time {total_s:.0f} s "
              "(shared 2-core machine under load: times are rough).", "",
              f"Command: `python experiments/fault_matrix.py {' '.join(sys.argv[1:])}`", ""]

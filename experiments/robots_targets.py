@@ -6,12 +6,14 @@ with the IMU (``li``) and with the swivels where the robot has them (``sli``), a
 
 Per run: rows solved (the table's ``solved`` column), the mean position error of the solved
 rows against the mean Cramer-Rao bound at the true poses (``cablepose.models.observability``),
-the largest position / orientation error of a solved row, and the median bound (position mm,
+the rows solved but imprecise (``poorly_determined``, flag ``imprecise``: the honest std is above
+``--max-std``), the largest position / orientation error of an ok row (solved, not imprecise)
+and of an imprecise one, and the median bound (position mm,
 orientation deg) that says whether the set determines the pose. Targets: >= 99% solved, DK mean
-error <= 1.2 x the bound, no solved row more than 5 cm / 5 deg off; on a set that does not
+error <= 1.2 x the bound, no ok row more than 5 cm / 5 deg off; on a set that does not
 determine the pose the rows must be reported (not solved), never wrong.
 
-    nice python experiments/robots_targets.py --out robots_targets.md [--rows 300] [--errors table3_gaussian]
+    nice python experiments/robots_targets.py --out robots_targets.md [--rows 600] [--rate 10] [--speed 0.01]
 
 The commands run in this process (``cablepose.cli.main``, the same code as the ``cablepose``
 executable) so that the start-up of each command is not timed; every command is printed.
@@ -49,8 +51,14 @@ def errors(table: pd.DataFrame, truth: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return ep, eo
 
 
-def run(argv: list[str], shown: list[str]) -> int:
-    shown.append("cablepose " + " ".join(argv))
+def worst(ep: np.ndarray, eo: np.ndarray, rows: np.ndarray) -> str:
+    """The largest position (mm) / orientation (deg) error over ``rows``, or "-"."""
+    return f"{1e3 * np.nanmax(ep[rows]):.1f} / {np.nanmax(eo[rows]):.2f}" if rows.any() else "-"
+
+
+def run(argv: list[str], shown: list[str], tmp: str) -> int:
+    root = str(default_robot_path().parent)
+    shown.append("cablepose " + " ".join(a.replace(tmp, "TMP").replace(root, "data/robots") for a in argv))
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         return cli(argv)
 
@@ -58,7 +66,9 @@ def run(argv: list[str], shown: list[str]) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="markdown file for the table")
-    ap.add_argument("--rows", type=int, default=300, help="rows per simulated log (10 Hz, 5 cm/s; default 300)")
+    ap.add_argument("--rows", type=int, default=600, help="rows per simulated log (default 600)")
+    ap.add_argument("--rate", type=float, default=10.0, help="simulate --rate, Hz (default 10)")
+    ap.add_argument("--speed", type=float, default=0.01, help="simulate --speed, m/s (default 0.01, simulate's own)")
     ap.add_argument("--errors", default="table3_gaussian", help="simulate --errors (default table3_gaussian)")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--robots", default="", help="comma-separated robot file stems (default every shipped robot)")
@@ -69,11 +79,13 @@ def main() -> None:
     modes = [m for m in args.modes.split(",") if m]
     lines = [f"# Issue 23 targets through the command line ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})", "",
              f"`{args.errors}` errors, seed {args.seed}, {args.rows} rows per robot (quasi-static workspace raster, "
-             "10 Hz, 5 cm/s). `mean/CRB`: mean position error of the solved rows over the mean Cramer-Rao bound; "
-             "`bound`: median CRB at the true poses (position mm / orientation deg); `max`: the largest error of a "
-             "solved row.", "",
-             "| robot | n | sensors | mode | solved | mean mm | mean/CRB | max mm | max deg | bound mm / deg | "
-             "statuses | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"{args.rate:g} Hz, {100 * args.speed:g} cm/s). `solved`: the table's solved column (ok rows and "
+             "imprecise ones); `mean/CRB`: mean position error of the solved rows over the mean Cramer-Rao bound; "
+             "`bound`: median CRB at the true poses (position mm / orientation deg); `ok max`: the largest error of "
+             "an ok row (solved, not imprecise); `imprecise max`: of an imprecise row (reported with its std).", "",
+             "| robot | n | sensors | mode | solved | imprecise | mean mm | mean/CRB | ok max mm / deg | "
+             "imprecise max mm / deg | bound mm / deg | statuses | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     shown: list[str] = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -81,10 +93,11 @@ def main() -> None:
             path = str(root / f"{name}.toml")
             robot = load_robot(path)
             log = str(Path(tmp) / f"{name}.parquet")
-            duration = (args.rows - 1) / 10.0
-            code = run(["simulate", "--robot", path, "--trajectory", "workspace", "--rate", "10", "--speed", "0.05",
+            duration = (args.rows - 1) / args.rate
+            code = run(["simulate", "--robot", path, "--trajectory", "workspace", "--rate", f"{args.rate:g}",
+                        "--speed", f"{args.speed:g}",
                         "--duration", f"{duration:g}", "--errors", args.errors, "--seed", str(args.seed),
-                        "--out", log, "--quiet"], shown)
+                        "--out", log, "--quiet"], shown, tmp)
             assert code == 0, (name, code)
             truth = pd.read_parquet(log)[GT].to_numpy(dtype=float)
             letters = robot_sensor_letters(robot)
@@ -92,30 +105,36 @@ def main() -> None:
             for s in sets:
                 crb_set = s or letters
                 obs = observability(robot, truth, crb_set)
-                crb = float(np.nanmean(obs.position_bound_m))
-                bound = (f"{1e3 * np.nanmedian(obs.position_bound_m):.2f} / "
-                         f"{np.degrees(np.nanmedian(obs.orientation_bound_rad)):.2f}")
+                if np.isfinite(obs.position_bound_m).any():
+                    crb = float(np.nanmean(obs.position_bound_m))
+                    bound = (f"{1e3 * np.nanmedian(obs.position_bound_m):.2f} / "
+                             f"{np.degrees(np.nanmedian(obs.orientation_bound_rad)):.2f}")
+                else:
+                    crb, bound = np.nan, "unobservable"
                 for mode in modes if s is not None else ["dk"]:
                     est = str(Path(tmp) / f"{name}-{s}-{mode}.parquet")
                     argv = ["estimate", log, "--robot", path, "--mode", mode, "--out", est, "--quiet"]
                     if s is not None:
                         argv += ["--sensors", s]
                     t0 = time.perf_counter()
-                    code = run(argv, shown)
+                    code = run(argv, shown, tmp)
                     secs = time.perf_counter() - t0
                     if code not in (0, 1, 3):
-                        lines.append(f"| {name} | {robot.n_cables} | {s} | {mode} | exit {code} | | | | | | | |")
+                        lines.append(f"| {name} | {robot.n_cables} | {s} | {mode} | exit {code} |" + " |" * 8)
                         continue
                     tab = pd.read_parquet(est)
-                    ok = tab["solved"].to_numpy(dtype=bool)
+                    solved = tab["solved"].to_numpy(dtype=bool)
+                    imp = solved & tab["flags"].fillna("").str.split(";").apply(lambda f: "imprecise" in f).to_numpy()
+                    ok = solved & ~imp
                     ep, eo = errors(tab, truth)
                     counts = ", ".join(f"{k} {v}" for k, v in tab["status"].value_counts().items())
-                    mean = ep[ok].mean() if ok.any() else np.nan
+                    mean = ep[solved].mean() if solved.any() else np.nan
                     label = s if s is not None else f"(default: {letters})"
+
                     lines.append(
-                        f"| {name} | {robot.n_cables} | {label} | {mode} | {ok.mean():.1%} | {1e3 * mean:.2f} | "
-                        f"{mean / crb:.2f} | {1e3 * np.nanmax(ep[ok], initial=0):.1f} | "
-                        f"{np.nanmax(eo[ok], initial=0):.2f} | {bound} | {counts} | {secs:.1f} |")
+                        f"| {name} | {robot.n_cables} | {label} | {mode} | {solved.mean():.1%} | {imp.mean():.1%} | "
+                        f"{1e3 * mean:.2f} | {mean / crb:.2f} | {worst(ep, eo, ok)} | {worst(ep, eo, imp)} | {bound} | {counts} | "
+                        f"{secs:.1f} |")
                     print(lines[-1], flush=True)
     lines += ["", f"Total {time.perf_counter() - t_all:.0f} s. Commands (in this order):", "", "```"]
     lines += shown[:1 + len(MODES)] + ["... (the same for every robot and sensor set)"] + ["```", ""]
