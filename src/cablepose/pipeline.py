@@ -48,6 +48,7 @@ from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_times, read_log, require_sensors
+from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
@@ -108,8 +109,6 @@ def sensors_for(robot: Robot, sensors: str | None) -> str:
     (no ``--sensors`` given) is what the robot has (``robot_sensor_letters``: ``sli`` with
     swivel pulleys, ``li`` with plain anchors only); a set asking for ``s`` on a robot without
     swivel pulleys raises :class:`~cablepose.errors.OptionError` naming the robot and its cables."""
-    from cablepose.models.measurements import robot_sensor_letters, sensor_mask
-
     if sensors is None:
         return robot_sensor_letters(robot)
     sensor_mask(robot, sensors)  # checks the letters against the robot
