@@ -179,3 +179,31 @@ def test_swing_modes_skip_a_mode_that_does_not_rotate():
     assert sorted(axes) == [0, 1, 2]
     for axis, k in axes.items():
         assert int(np.argmax(np.abs(shapes[k][3:6]))) == axis
+
+
+def test_every_command_refuses_a_bad_robot_file_naming_the_field(tmp_path, capsys):
+    """A wrong shape, an exit point inside the workspace (the loader tests: tests/test_robots.py): estimate, simulate and
+    calibrate exit 2 with the field in the one-line message, before reading or writing anything."""
+    base = (ROBOT_DIR / "ipanema1_8cable.toml").read_text()
+    first = base.index("entry_point_m = ")
+    line = base[first:base.index("\n", first)]
+    bad = {
+        "wrong shape": (base.replace(line, "entry_point_m = [1.0, 2.0]", 1), r"cables[0] (cable 1).entry_point_m"),
+        "inside": (base.replace(line, "entry_point_m = [0.0, 0.0, 1.0]", 1), "inside the workspace box"),
+    }
+    log = tmp_path / "log.parquet"
+    assert main(["simulate", "--robot", str(ROBOT_DIR / "ipanema1_8cable.toml"), "--trajectory", "workspace",
+                 "--rate", "10", "--duration", "2", "--out", str(log), "--quiet"]) == 0
+    for what, (text, field) in bad.items():
+        robot = tmp_path / f"{what.replace(' ', '_')}.toml"
+        robot.write_text(text)
+        out = tmp_path / "out.parquet"
+        for argv in (["estimate", str(log), "--robot", str(robot), "--out", str(out), "--quiet"],
+                     ["simulate", "--robot", str(robot), "--trajectory", "workspace", "--duration", "1", "--out",
+                      str(out), "--quiet"],
+                     ["calibrate", str(log), "--robot", str(robot), "--out", str(tmp_path / "c.toml")]):
+            capsys.readouterr()
+            assert main(argv) == 2, (what, argv[0])
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and field in err[0], (what, argv[0], err)
+            assert not out.exists()
