@@ -207,3 +207,23 @@ def test_every_command_refuses_a_bad_robot_file_naming_the_field(tmp_path, capsy
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and field in err[0], (what, argv[0], err)
             assert not out.exists()
+
+
+def test_simulate_command_swings_and_drives_the_robocrane(tmp_path):
+    """The RoboCrane's swing was refused (its lowest mode, the bounce, does not rotate); through
+    the command line it now swings at its workspace centre, capped to keep every cable taut, and
+    its winches drive the workspace raster."""
+    from cablepose.sim.trajectories import workspace_center
+
+    path = str(ROBOT_DIR / "nist_robocrane_6cable.toml")
+    robot = load_robot(path)
+    out = tmp_path / "swing.parquet"
+    assert main(["simulate", "--robot", path, "--trajectory", "swing", "--duration", "1", "--rate", "50",
+                 "--out", str(out), "--quiet"]) == 0
+    meta = read_provenance(out)
+    assert np.allclose(meta["trajectory"]["center_xyz_yaw"][:3], workspace_center(robot))
+    assert meta["trajectory"]["push_scale"] < 0.2 and meta["slack_samples"] == 0
+    drive = tmp_path / "driven.parquet"
+    assert main(["simulate", "--robot", path, "--trajectory", "workspace", "--dynamics", "--duration", "1",
+                 "--rate", "50", "--out", str(drive), "--quiet"]) == 0
+    assert read_provenance(drive)["trajectory"]["winches"] == "driven"
