@@ -1,4 +1,4 @@
-"""Sliding-window (fixed-lag) smoothing with the WNOA prior, on two engines.
+"""Sliding-window (fixed-lag) smoothing with the WNOA prior, on three engines.
 
 Streaming: :class:`SlidingWindow` takes one sample at a time and returns the current (filtered)
 estimate of that sample's pose. Offline: :func:`run_window` feeds a whole log and reports, for
@@ -21,8 +21,17 @@ Engines (``engine=``):
   at most ``max_iterations`` relinearize-and-solve cycles per update). States that leave
   leave their exact Schur complement as a dense Gaussian prior on the oldest state. Marginals:
   the chain's backward recursion. GTSAM's factors are re-implemented term for term
-  (:mod:`cablepose.smoothing.chain_kernels`, tested equal to GTSAM's linearization).
-- ``"isam2"`` (the reference): ``gtsam.IncrementalFixedLagSmoother``. The measurements of a
+  (:mod:`cablepose.smoothing.chain_kernels`, tested equal to GTSAM's linearization). User
+  factors on one sample or two consecutive ones are linearized by GTSAM and join the chain.
+- ``"gtsam"`` (default without numba): :class:`cablepose.smoothing.window_graph.GtsamFixedLag`,
+  the same fixed-lag smoother (:class:`cablepose.smoothing.window_chain.FixedLagSchedule`: the
+  same linearization points, relinearization rule, cycles, wildfire rule and marginalization
+  time) on GTSAM's factors, linearization and elimination, with GTSAM's partial elimination for
+  the marginal (kept as ``LinearContainerFactor`` s) and ``gtsam.Marginals``. It equals the
+  chain engine to round-off (tests: poses 5e-16, std 7e-11 relative) and takes user factors on
+  any samples in the window.
+- ``"isam2"``: ``gtsam.IncrementalFixedLagSmoother``, a different incremental algorithm (its
+  own relinearization schedule; it agrees with the others to ~1e-4 m). The measurements of a
   sample are linearized by the shared vectorized model
   (:func:`cablepose.smoothing.graph.linearize_measurements`, eq. 6) at the WNOA prediction
   T_k-1 Exp(dt varpi_k-1) and enter iSAM2 as a whitened ``JacobianFactor`` inside a
@@ -32,10 +41,9 @@ Engines (``engine=``):
   swapped in. ``relinearize_threshold``, ``relinearize_skip`` and ``refresh_every`` are its
   options. Known fault: with the swivel and length sensors only (``sensors="sl"``) and a given q it
   restarts on every sample (GTSAM: "Indeterminate linear system", then "key already exists");
-  the chain engine does not.
+  the other engines do not.
 
-Both engines judge a sample's status at its WNOA prediction with the same rules and give the
-same estimates (tests hold them equal).
+All engines judge a sample's status at its WNOA prediction with the same rules.
 
 Noise level: unless the prior gives q, the window starts with a deliberately loose q
 (:data:`START_PSD`, a fast swing's level: it smooths little rather than lags) and re-estimates
@@ -57,7 +65,7 @@ smoother raises (e.g. an indeterminate linear system: a pivot of the chain's Cho
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import gtsam
 import numpy as np
@@ -79,6 +87,7 @@ from cablepose.smoothing.statuses import (
 )
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
+from cablepose.smoothing.window_graph import GtsamFixedLag
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.kernels import geometry_cached
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
@@ -86,9 +95,10 @@ from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Terminati
 __all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
 
 #: Engines of the window: ``chain`` (compiled fixed-lag Gauss-Newton on the chain kernels,
-#: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable) and ``isam2``
-#: (``gtsam.IncrementalFixedLagSmoother``, the reference).
-ENGINES = ("chain", "isam2")
+#: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable), ``gtsam`` (the
+#: same fixed-lag smoother on GTSAM's factors and elimination, :mod:`cablepose.smoothing.window_graph`)
+#: and ``isam2`` (``gtsam.IncrementalFixedLagSmoother``).
+ENGINES = ("chain", "gtsam", "isam2")
 
 _NAN6 = np.full(6, np.nan)
 #: WNOA PSD before the first estimate from the data: q_rot 10 rad^2/s^3, q_trans 1 m^2/s^3 (the
@@ -116,10 +126,12 @@ class SlidingWindow:
     supported). ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, GTSAM's formulas).
     ``max_condition``: whitened-Jacobian condition number above which a sample's own
     measurements do not determine its pose (default: ``init_termination``'s limit).
-    ``engine``: ``"chain"`` (default when numba is importable) or ``"isam2"`` (module docstring).
+    ``engine``: ``"chain"`` (default when numba is importable), ``"gtsam"`` or ``"isam2"`` (module
+    docstring).
     ``relinearize_tol``: the pose step (m, rad) beyond which a state is relinearized (both
     engines). ``max_iterations``: relinearize-and-solve cycles per update (chain engine).
-    ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only."""
+    ``relinearize_threshold``, ``relinearize_skip``, ``refresh_every``: iSAM2 engine only.
+    ``first_key``: the first sample's key (the user factors' keys: row k of the log is sample k)."""
 
     def __init__(
         self,
@@ -148,21 +160,24 @@ class SlidingWindow:
         max_iterations: int = 2,
         motion_gate: bool = True,
         user_factors=None,
+        first_key: int = 0,
     ):
         if engine is None:
-            engine = "chain" if chain_available() else "isam2"
+            engine = "chain" if chain_available() else "gtsam"
         if engine not in ENGINES:
             raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
         if engine == "chain" and not chain_available():
-            raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='isam2'")
+            raise ValueError("engine='chain' needs numba (pip install 'numba>=0.59'); use engine='gtsam'")
         self.engine = engine
-        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys):
-        # chain engine: single-pose factors, linearized by GTSAM with their state; iSAM2: added
-        # with the newest sample they touch (skipped when one of their samples already left)
+        self._schedule = engine in ("chain", "gtsam")  # the fixed-lag schedule of window_chain
+        # the user's factors (cablepose.smoothing.user_factors.UserFactors, keys = sample keys),
+        # added with the newest sample they touch (skipped when one of their samples already left):
+        # chain engine, factors on one sample or two consecutive ones; gtsam and iSAM2, any
         self.user_factors = user_factors if user_factors is not None and len(user_factors) else None
-        if self.user_factors is not None and engine == "chain" and not self.user_factors.unary_pose_only:
-            raise ValueError("the chain window takes user factors on one pose key each; use engine='isam2'")
-        self.user_skipped = 0
+        if self.user_factors is not None and engine == "chain" and not self.user_factors.chain:
+            raise ValueError("the chain window takes user factors on one sample or two consecutive ones; "
+                             "use engine='gtsam'")
+        self._user_skipped = 0
         self.max_iterations = int(max_iterations)
         # chain engine, WNOA: the motion prior's own chi-square gate (p = 1e-6, 12 dof) on each new
         # interval (an abrupt change of motion: a jump, a knock); the keys after loosened intervals
@@ -198,7 +213,7 @@ class SlidingWindow:
         self._params.relinearizeSkip = relinearize_skip
         self._cache = PoseModelCache(robot, size=64)
         self._guess = pose_from_xyz_rpy(np.asarray(initial, dtype=float))
-        self._next_key = 0
+        self._next_key = int(first_key)  # sample keys from here (a segment of a log: its first row's index)
         self._last_t: float | None = None
         self.restarts = 0
         self._buf: deque = deque()  # (t, z, xyz_rpy estimate, key) of recent samples, for q
@@ -216,6 +231,9 @@ class SlidingWindow:
                 self._guess = gtsam.Pose3(np.asarray(initial, dtype=float))
             else:
                 self._guess = pose_from_xyz_rpy(np.asarray(initial, float))
+        old = getattr(self, "_smoother", None)
+        if self._schedule and old is not None:
+            self._user_skipped += old.user_skipped
         if self.engine == "chain":
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
                                            geometry_cached(self.robot), LOSSES.index(self.loss.name),
@@ -223,12 +241,22 @@ class SlidingWindow:
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
                                            else None)
-            if self.user_factors is not None:
-                self._smoother.user_factors = self.user_factors.unary_pose_by_state
+        elif self.engine == "gtsam":
+            self._smoother = GtsamFixedLag(self.lag_s, self.wnoa, self.robot, self.loss,
+                                           relinearize_tol=self.relinearize_tol, max_iterations=self.max_iterations,
+                                           motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
+                                           else None)
         else:
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
+        if self._schedule:
+            self._smoother.set_user_factors(self.user_factors)
         self._meas: dict[int, tuple] = {}  # sample -> (factor index, linearization pose, z)
         self._prev: tuple[int, float, gtsam.Pose3, np.ndarray] | None = None  # key, t, pose, twist
+
+    @property
+    def user_skipped(self) -> int:
+        """User factors left out: a sample they touch had left the window when they could join."""
+        return self._user_skipped + (self._smoother.user_skipped if self._schedule else 0)
 
     @property
     def wnoa(self) -> bool:
@@ -236,7 +264,7 @@ class SlidingWindow:
 
     def estimate(self, key: int) -> np.ndarray:
         """Current estimate [x, y, z, roll, pitch, yaw] of sample ``key`` (still in the window)."""
-        if self.engine == "chain":
+        if self._schedule:
             R, p = self._smoother.pose(key)
             return np.concatenate([p, rpy_from_rotation(R)])
         return xyz_rpy_from_pose(self._smoother.calculateEstimatePose3(pose_key(key)))
@@ -245,7 +273,7 @@ class SlidingWindow:
         """Current estimate of sample ``key``'s body twist [omega, v] (WNOA; NaN otherwise)."""
         if not self.wnoa:
             return _NAN6.copy()
-        if self.engine == "chain":
+        if self._schedule:
             return self._smoother.twist(key)
         return np.asarray(self._smoother.calculateEstimateVector(twist_key(key)), dtype=float).reshape(6)
 
@@ -253,7 +281,7 @@ class SlidingWindow:
         """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]): GTSAM's
         Bayes-tree marginal (iSAM2 engine; costs a pass from the root to the key's clique) or the
         chain's backward recursion over the last factorization (chain engine)."""
-        if self.engine == "chain":
+        if self._schedule:
             return self._smoother.covariance(key)[:6, :6].copy()
         return np.array(self._smoother.marginalCovariance(pose_key(key)))
 
@@ -265,7 +293,7 @@ class SlidingWindow:
         from cablepose.smoothing.marginals import block_tridiagonal_covariances
 
         want = {int(k) for k in keys}
-        if self.engine == "chain":
+        if self._schedule:
             eng = self._smoother
             if not want or not eng.n:
                 return {}
@@ -417,7 +445,7 @@ class SlidingWindow:
         more than ``relinearize_tol`` from its linearization point (the fixed-lag smoother
         relinearizes its own factors; these are linear). Returns how many were swapped (the chain
         engine linearizes every factor at every iteration: always 0)."""
-        if self.engine == "chain":
+        if self._schedule:
             return 0
         est = self._smoother.calculateEstimate()
         items = []
@@ -445,7 +473,7 @@ class SlidingWindow:
                 return WindowUpdate(t, None, _NAN6.copy(), Status.SOLVER_ERROR, f"{type(exc2).__name__}: {exc2}")
 
     def _add_block(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
-        if self.engine == "chain":
+        if self._schedule:
             return self._add_block_chain(ts, Z, msgs)
         K = len(ts)
         k0 = self._next_key
@@ -542,7 +570,7 @@ class SlidingWindow:
                 if all(st in have for st in e.states):
                     graph.add(e.factor)
                 else:
-                    self.user_skipped += 1
+                    self._user_skipped += 1
 
     def _add_block_chain(self, ts, Z: np.ndarray, msgs) -> list[WindowUpdate]:
         """:meth:`_add_block` on the chain engine: the same factors (statuses judged at the WNOA
@@ -576,7 +604,7 @@ class SlidingWindow:
                 Rb = np.repeat(bR[None], n, axis=0)
                 pb = np.repeat(bp[None], n, axis=0)
                 Wb = np.repeat(bW[None], n, axis=0)
-                R[j0:], p[j0:], _ = ck.retract(Rb, pb, Wb, dts[:, None] * Wb, 1.0)
+                R[j0:], p[j0:] = _predict(self.engine, Rb, pb, Wb, dts)
                 W[j0:] = bW
             else:
                 R[j0:], p[j0:] = bR, bp
@@ -636,17 +664,27 @@ class SlidingWindow:
         if rows.size == 0:
             return out
         n = rows.size
-        D = np.zeros((K, 6, 6))
-        g = np.zeros((K, 6))
-        u = np.empty((n, m))
-        w = np.empty((n, m))
-        valid = np.empty(n, dtype=np.bool_)
-        cost = np.empty(n)
-        ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows, np.ascontiguousarray(Z[rows]),
-                                self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.threshold,
-                                *self._smoother.geometry, D, g, True, u, w, valid, cost)
-        n_used = np.isfinite(u).sum(axis=1)
-        cond = condition_numbers(D, rows)
+        if self.engine == "gtsam":  # the shared vectorized model (no numba)
+            M = np.zeros((n, 4, 4))
+            M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R[rows], p[rows], 1.0
+            lin = linearize_measurements(self.robot, M, Z[rows], loss=self.loss)
+            n_used, valid = lin.used.sum(axis=1), lin.valid
+            ev = np.linalg.eigvalsh(np.einsum("kci,kcj->kij", lin.A, lin.A))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cond = np.where(ev[:, 0] > 0, np.sqrt(ev[:, -1] / ev[:, 0]), np.inf)
+        else:
+            D = np.zeros((K, 6, 6))
+            g = np.zeros((K, 6))
+            u = np.empty((n, m))
+            w = np.empty((n, m))
+            valid = np.empty(n, dtype=np.bool_)
+            cost = np.empty(n)
+            ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows,
+                                    np.ascontiguousarray(Z[rows]), self._sig_rows(n), self._smoother.is_angle,
+                                    self._smoother.loss_code, self.loss.threshold, *self._smoother.geometry, D, g, True,
+                                    u, w, valid, cost)
+            n_used = np.isfinite(u).sum(axis=1)
+            cond = condition_numbers(D, rows)
         for j, i in enumerate(rows):
             nu = int(n_used[j])
             if not valid[j]:
@@ -674,6 +712,12 @@ class SlidingWindow:
         if rows.size == 0:
             return u
         n = rows.size
+        if self.engine == "gtsam":
+            M = np.zeros((n, 4, 4))
+            M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R[rows], p[rows], 1.0
+            fit = linearize_measurements(self.robot, M, Z[rows], loss="none", jacobians=False)
+            u[np.ix_(rows, fit.channels)] = fit.u
+            return u
         uu = np.empty((n, m))
         w = np.empty((n, m))
         valid = np.empty(n, dtype=np.bool_)
@@ -696,6 +740,9 @@ class SlidingWindow:
         due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
         if not (due or alarm) or len(self._buf) < 50:
             return
+        self._update_psd(t, alarm)
+
+    def _update_psd(self, t: float, alarm: bool) -> None:
         from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
 
         if alarm:  # the motion changed: judge it by the recent samples only
@@ -715,8 +762,11 @@ class SlidingWindow:
             tt = tt + np.cumsum(after) * (2.0 * _PSD_MAX_GAP_S)
         self._last_psd_t = t
         try:
-            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q
-            X, C = converged_dk(self.robot, Z, X0)
+            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q.
+            # The start is rounded to 1 nm / 1 nrad (far below DK's own tolerance): the search for q is discrete
+            # (grid, golden section), and a round-off difference of the poses (1e-16, e.g. between the engines)
+            # moved q by up to 7e-4 relative
+            X, C = converged_dk(self.robot, Z, np.round(X0, 9))
             # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
             est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
                                     max_gap_s=_PSD_MAX_GAP_S)
@@ -732,12 +782,27 @@ class SlidingWindow:
     def flush(self, iterations: int = 3) -> None:
         """Let iSAM2 relinearize the window a few more times (no new factors); the chain engine runs
         up to ``iterations`` more Gauss-Newton iterations over the window."""
-        if self.engine == "chain":
+        if self._schedule:
             if self._smoother.n:
                 self._smoother.optimize(iterations)
             return
         for _ in range(iterations):
             self._smoother.update()
+
+
+def _predict(engine: str, R, p, W, dts) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (R, p) at T Exp(dt W) from (R, p, W) (K, ...) after dts (K,): the compiled retraction,
+    or GTSAM's on the gtsam engine."""
+    if engine == "chain":
+        Rn, pn, _ = ck.retract(R, p, W, dts[:, None] * W, 1.0)
+        return Rn, pn
+    Rn, pn = np.empty_like(R), np.empty_like(p)
+    for i in range(R.shape[0]):
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R[i], p[i]
+        T = gtsam.Pose3(M).retract(dts[i] * W[i])
+        Rn[i], pn[i] = T.rotation().matrix(), T.translation()
+    return Rn, pn
 
 
 _PSD_MAX_GAP_S = 0.25  # the q estimate's chains restart across longer gaps (estimate_wnoa_psd's default)
@@ -800,8 +865,10 @@ def run_window(
     ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
     pose / twist keys of the rows (:mod:`cablepose.smoothing.user_factors`, docs/graph.md; the
     rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
-    factors on one pose key each (linearized by GTSAM with their state); any other factor makes
-    the window run on iSAM2, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
+    factors on one sample or two consecutive ones (linearized by GTSAM at their states'
+    linearization points); a factor on samples further apart makes the window run on the gtsam
+    engine, and ``stop_reason`` says so. At a long time gap the window restarts as without user
+    factors (they keep the log's keys); a factor spanning the gap is skipped and counted. ``SmoothResult.engine`` names what ran."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):
@@ -818,22 +885,39 @@ def run_window(
         elif N > 1 and not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise OptionError("extra_factors: the window places user factors by row, which needs finite, strictly "
                               "increasing sample times")
-        elif not user.unary_pose_only and window_options.get("engine") in (None, "chain"):
-            window_options["engine"] = "isam2"
-            engine_note = ("engine: iSAM2 (a user factor touches a twist or more than one sample: the compiled window "
-                           "takes factors on one pose key each)")
+        elif not user.chain and window_options.get("engine") in (None, "chain"):
+            window_options["engine"] = "gtsam"
+            engine_note = ("engine: GTSAM elimination (a user factor couples samples further apart than consecutive "
+                           "ones: the compiled window takes factors on one sample or two consecutive ones)")
     screened = None
     if screen and N:
         Z, screened = screen_channels(robot, t, Z, sensors)
     kw = dict(prior=prior, sensors=sensors, initial=initial, progress=progress, covariance=covariance,
               marginal_every=marginal_every, block=block, max_std=max_std, systematic=systematic, **window_options)
-    cuts = gap_cuts(t, lag_s) if user is None else np.zeros(0, dtype=int)  # user factors are placed by row
+    cuts = gap_cuts(t, lag_s)
     if cuts.size:  # a fresh window (motion prior, learned q) on each side of every long gap
+        # the sensors' systematic errors (offsets, AHRS latency and bias) do not change over a pause: they are
+        # measured once from all the rows (one 2 s segment alone measured an AHRS latency of 25 ms where the whole
+        # log shows 14 ms, and the std it adds left fast-swinging rows poorly determined)
         bounds = np.r_[0, cuts, N]
-        parts = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], **kw)
-                 for a, b in zip(bounds[:-1], bounds[1:])]
-        return _concat_results(parts, f"restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s "
-                                      f"(the motion prior and its q learned anew on each side)")
+        # user factors keep the log's keys (row k is sample k in every segment); one spanning a gap is skipped
+        segs = [_run_segment(robot, t[a:b], Z[a:b], lag_s, None if screened is None else screened[a:b], finish=False,
+                             user=user, first_key=int(a), **kw) for a, b in zip(bounds[:-1], bounds[1:])]
+        part = _Part.concat([sg[0] for sg in segs])
+        X, status, flags, message, cov, sys_note = _finish(robot, t, part, covariance, systematic, max_std)
+        wins = [sg[3] for sg in segs]
+        skipped = sum(w.user_skipped for w in wins) if user is not None else 0
+        note = (f"sliding window, lag {lag_s:g} s, {sum(w.restarts for w in wins)} restart(s){segs[-1][2]}"
+                + (f"; {sys_note}" if sys_note else "")
+                + f"; restarted after {cuts.size} time gap(s) of >= {gap_seconds(lag_s):g} s (the motion prior and "
+                  f"its q learned anew on each side)" + (f"; {engine_note}" if engine_note else "")
+                + (f"; {skipped} user factor(s) skipped: a sample they touch had left the window or is across a "
+                   f"gap" if skipped else ""))
+        return SmoothResult(X, status, np.zeros(N, dtype=int), cov, part.r, part.cost, message, note,
+                            twist=part.V if wins[0].wnoa else None, flags=flags, prior=segs[-1][1],
+                            psd=[h for w in wins for h in w.psd_history],
+                            engine=wins[0].engine + (f" + {user.describe()} (GTSAM-linearized)" if user is not None
+                                                     else ""))
     return _run_segment(robot, t, Z, lag_s, screened, user=user, engine_note=engine_note, **kw)
 
 
@@ -858,26 +942,14 @@ def gap_cuts(t, lag_s: float) -> np.ndarray:
     return fin[1:][big]
 
 
-def _concat_results(parts: list[SmoothResult], note: str) -> SmoothResult:
-    """One SmoothResult of consecutive segments' results."""
-    def cat(name):
-        vals = [getattr(p, name) for p in parts]
-        return None if any(v is None for v in vals) else np.concatenate(vals)
-
-    psd = [h for p in parts for h in (p.psd or [])]
-    return SmoothResult(cat("xyz_rpy"), cat("status"), cat("iterations"), cat("covariance"), cat("residuals"),
-                        cat("cost"), cat("message"), "; ".join([parts[0].stop_reason, note]),
-                        twist=cat("twist"), flags=cat("flags"), prior=parts[-1].prior, psd=psd,
-                        engine=parts[0].engine)
-
-
 def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, initial, progress, covariance,
                  marginal_every, block, max_std, systematic, user=None, engine_note: str = "",
-                 **window_options) -> SmoothResult:
-    """:func:`run_window` on rows without a long time gap, screened already."""
+                 finish: bool = True, first_key: int = 0, **window_options):
+    """:func:`run_window` on rows without a long time gap, screened already. ``finish`` False:
+    the solve only (:class:`_Part`), before the systematic errors and the final statuses."""
     N = Z.shape[0]
     win = SlidingWindow(robot, lag_s, prior=prior, sensors=sensors, initial=initial, user_factors=user,
-                        **window_options)
+                        first_key=first_key, **window_options)
     X = np.full((N, 6), np.nan)
     V = np.full((N, 6), np.nan)
     cov = np.full((N, 6, 6), np.nan)
@@ -962,19 +1034,11 @@ def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, 
     if screened is not None:
         flags = np.array([";".join(x for x in (a, b) if x) for a, b in zip(screened, flags)], dtype=object)
     own_var = own_pose_variance(robot, X, Zm)
-    sys_note = ""
-    if covariance and systematic and N:
-        from cablepose.smoothing.systematic import add_systematic
-
-        fin = np.isfinite(X).all(axis=1)
-        M = np.tile(np.eye(4), (N, 1, 1))
-        M[fin, :3, :3] = rotation_from_rpy(X[fin, 3:])
-        M[fin, :3, 3] = X[fin, :3]
-        cov, sys_note = add_systematic(robot, t, M, np.where(fin[:, None], Zm, np.nan), r, cov,
-                                       self_determined(own_var, max_std) & fin)
-    status, flags, message, X = requalify_rows(status, cov, flags, message, True,
-                                               max_std if covariance else (np.inf, np.inf), robot, X, r,
-                                               within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    part = _Part(X, V, cov, status, message, flags, r, cost, Zm, own_var,
+                 within_reach(t, own_var, *prior_growth(used_prior), max_std=max_std))
+    if not finish:
+        return part, used_prior, qdesc, win
+    X, status, flags, message, cov, sys_note = _finish(robot, t, part, covariance, systematic, max_std)
     if user is not None and win.user_skipped:
         engine_note = "; ".join(x for x in (engine_note, f"{win.user_skipped} user factor(s) skipped: a sample they "
                                                         "touch had left the window") if x)
@@ -984,3 +1048,45 @@ def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, 
                         + (f"; {sys_note}" if sys_note else "") + (f"; {engine_note}" if engine_note else ""),
                         twist=V if win.wnoa else None, flags=flags, prior=used_prior, psd=win.psd_history,
                         engine=engine)
+
+
+@dataclass(frozen=True, eq=False)
+class _Part:
+    """A segment's solve before its systematic errors and final statuses (:func:`_finish`)."""
+
+    X: np.ndarray
+    V: np.ndarray
+    cov: np.ndarray
+    status: np.ndarray
+    message: np.ndarray
+    flags: np.ndarray
+    r: np.ndarray
+    cost: np.ndarray
+    Zm: np.ndarray
+    own_var: np.ndarray
+    reach: np.ndarray
+
+    @staticmethod
+    def concat(parts: list) -> "_Part":
+        return _Part(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(_Part)))
+
+
+def _finish(robot: Robot, t, part: _Part, covariance: bool, systematic: bool, max_std):
+    """The systematic errors (measured from the residuals of all the rows given) added to the std
+    of the rows their readings determine, and the final statuses: (X, status, flags, message,
+    covariance, note)."""
+    X, cov, r, Zm = part.X, part.cov, part.r, part.Zm
+    N = X.shape[0]
+    sys_note = ""
+    if covariance and systematic and N:
+        from cablepose.smoothing.systematic import add_systematic
+
+        fin = np.isfinite(X).all(axis=1)
+        M = np.tile(np.eye(4), (N, 1, 1))
+        M[fin, :3, :3] = rotation_from_rpy(X[fin, 3:])
+        M[fin, :3, 3] = X[fin, :3]
+        cov, sys_note = add_systematic(robot, t, M, np.where(fin[:, None], Zm, np.nan), r, cov,
+                                       self_determined(part.own_var, max_std) & fin)
+    status, flags, message, X = requalify_rows(part.status, cov, part.flags, part.message, True,
+                                               max_std if covariance else (np.inf, np.inf), robot, X, r, part.reach)
+    return X, status, flags, message, cov, sys_note
