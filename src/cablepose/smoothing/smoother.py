@@ -72,8 +72,9 @@ DEFAULT_MOTION_DOF = 4.0
 #: Newton-Euler rows leave a slow valley (a cost decrease of 1e-5 relative per iteration on the
 #: swing, far below the chi-square's own spread) that rel_tol 1e-6 would follow to the limit
 PHYSICS_REL_TOL = 1e-5
-#: (a solve with the physics may take twice ``max_iterations``: measured, the statics rows on a
+#: solves of ``max_iterations`` each a physics solve may take (measured: the statics rows on a
 #: 300-sample quasi-static sl log converge in 20-40 iterations, the tilt 6.8 -> 1.9 deg)
+PHYSICS_ATTEMPTS = 3
 #: a solve with the dynamics factor whose Gauss-Newton step no halving makes acceptable has
 #: converged when the linear model predicts a cost decrease of at most this (two units of
 #: chi-square over the whole log): the residuals are then too curved for the full step
@@ -630,17 +631,22 @@ def smooth_trajectory(
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
-        if physics is not None:
-            physics.refresh()  # the dynamics noise at this solve's start, held through it
-        values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
-                                   solve=prob.solve if use_chain else None,
-                                   max_iterations=max_iterations if physics is None else 2 * max_iterations,
-                                   rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
-                                   decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
-                                   step_tol=step_tol, progress=progress,
-                                   desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
-        history.extend(rep.error_history)
-        total_it += rep.iterations
+        # with the physics: up to PHYSICS_ATTEMPTS solves, each from the last one's values with the
+        # noise evaluated again at its start (measured: a solve stopped at the iteration limit is
+        # often converged by the next, e.g. sl on the swing)
+        for _attempt in range(1 if physics is None else PHYSICS_ATTEMPTS):
+            if physics is not None:
+                physics.refresh()  # the physics noise at this solve's start, held through it
+            values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
+                                       solve=prob.solve if use_chain else None, max_iterations=max_iterations,
+                                       rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
+                                       decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
+                                       step_tol=step_tol, progress=progress,
+                                       desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
+            history.extend(rep.error_history)
+            total_it += rep.iterations
+            if rep.converged or rep.failed:
+                break
         stops.append(rep.stop_reason)
         if physics is not None and not rep.converged and not rep.failed:
             # the physics solve did not converge: no unconverged answer from it; the smoother
