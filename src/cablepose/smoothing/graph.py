@@ -26,6 +26,7 @@ Building blocks for other graphs (the sliding window, self-calibration):
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -300,6 +301,7 @@ def gauss_newton(
     progress: bool = False,
     desc: str = "smooth",
     decrement_tol: float = 0.0,
+    decrement_spread: float = 0.0,
 ) -> tuple[gtsam.Values, SolveReport]:
     """Gauss-Newton with step halving, driven from Python (GTSAM's optimizers would copy the
     Values for every Python callback, see GTSAM_NOTES).
@@ -380,9 +382,10 @@ def gauss_newton(
             if not accepted:
                 if abs(full_err - err) <= ROUNDOFF * max(abs(err), 1.0):
                     rep.stop_reason, rep.converged = "converged (cost change at round-off level)", True
-                elif predicted is not None and predicted <= decrement_tol:
-                    rep.stop_reason, rep.converged = (f"converged (predicted decrease {predicted:.3g} <= "
-                                                      f"{decrement_tol:g})"), True
+                elif predicted is not None and predicted <= max(decrement_tol,
+                                                                decrement_spread * math.sqrt(2.0 * max(err, 0.0))):
+                    tol = max(decrement_tol, decrement_spread * math.sqrt(2.0 * max(err, 0.0)))
+                    rep.stop_reason, rep.converged = f"converged (predicted decrease {predicted:.3g} <= {tol:.3g})", True
                 else:
                     rep.stop_reason = "no error decrease along the step"
                 break

@@ -79,6 +79,10 @@ PHYSICS_ATTEMPTS = 3
 #: converged when the linear model predicts a cost decrease of at most this (two units of
 #: chi-square over the whole log): the residuals are then too curved for the full step
 PHYSICS_DECREMENT_TOL = 1.0
+#: ... or at most this fraction of the cost's statistical spread sqrt(2 cost) (measured: the
+#: statics rows on the quasi-static sli log stop at a predicted decrease of 8.7 on a cost of
+#: 10,286, whose spread is 143, while the full step raises the cost to 71,823)
+PHYSICS_DECREMENT_SPREAD = 0.1
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -641,6 +645,7 @@ def smooth_trajectory(
                                        solve=prob.solve if use_chain else None, max_iterations=max_iterations,
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
+                                       decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
