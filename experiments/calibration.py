@@ -498,13 +498,22 @@ def true_calibration_of(robot, meta: dict):
     return Calibration(n, c, one * 1e-6, np.ones(c.size, bool), c.copy(), one * 1e-6, {"source": "truth"})
 
 
-def smoother_scores(robot, log, mode: str):
+def smoother_scores(robot, log, mode: str, cal=None):
     """Mean position (cm) / orientation (deg) error, the share of rows within 3 std per axis and
-    the solve's seconds of ``cablepose.estimate`` in ``mode`` (default options)."""
-    from cablepose.api import estimate
+    the solve's seconds of ``cablepose.estimate`` in ``mode`` (default options, no
+    self-calibration) on ``log`` with calibration ``cal`` applied as the pipeline applies it
+    (the streams re-timed and corrected; the AHRS latency std the smoothers count is the
+    calibration's std where it estimated the delay, else the robot file's)."""
+    from dataclasses import replace as dc_replace
 
+    from cablepose.api import estimate
+    from cablepose.pipeline import latency_after_calibration
+
+    if cal is not None:
+        log = dc_replace(log, measurements=apply_calibration(robot, log.t, log.measurements, cal))
+        robot = latency_after_calibration(robot, cal)
     t0 = time.perf_counter()
-    fr = estimate(log, robot, mode=mode)
+    fr = estimate(log, robot, mode=mode, self_calibrate=False)
     el = time.perf_counter() - t0
     X = fr[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
     T = log.ground_truth
@@ -535,6 +544,17 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
         if not path.exists():
             assert cli_main(["simulate", *ISSUE18_CASES[name].split(), "--out", str(path)]) == 0
         log = read_log(path, robot)
+        # warm-up on the first 2,000 rows (loads the compiled kernels both use), then the
+        # uncalibrated smoother and the self-calibration's time beside it, under the same load
+        k = min(len(log), 2000)
+        short = dc_replace(log, t=log.t[:k], measurements=log.measurements[:k],
+                           tensions_n=None if log.tensions_n is None else log.tensions_n[:k],
+                           ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
+                           out_of_range=None)
+        for mode in modes:
+            smoother_scores(robot, short, mode)
+        self_calibrate(robot, short.t, short.measurements, block_s=0.5)
+        first = {mode: smoother_scores(robot, log, mode) for mode in modes}
         t0 = time.perf_counter()
         sc = self_calibrate(robot, log.t, log.measurements)
         cal_s = time.perf_counter() - t0
@@ -547,10 +567,10 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
                                                                  - true.value[sl["imu"]])],
                "groups": {g.group: {"applied": g.applied, "gain": g.heldout_gain, "why": g.reason} for g in sc.groups}}
         for mode in modes:
-            for label, cal in (("none", None), ("self", sc.calibration), ("true", true)):
-                lg = log if cal is None else dc_replace(log, measurements=apply_calibration(robot, log.t,
-                                                                                             log.measurements, cal))
-                row[f"{mode}_{label}"] = smoother_scores(robot, lg, mode)
+            row[f"{mode}_none"] = first[mode]
+            for label, cal in (("self", sc.calibration), ("true", true)):
+                row[f"{mode}_{label}"] = smoother_scores(robot, log, mode, cal)
+        row["calibration_over_smoother"] = cal_s / first["smooth"]["seconds"] if "smooth" in first else float("nan")
         out[name] = row
         print_issue18(name, row, modes)
     return out
@@ -559,7 +579,8 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
 def print_issue18(name, row, modes):
     print(f"\n{name}: applied {', '.join(row['applied']) or 'nothing'}; AHRS delay {row['imu_delay_ms']:.2f} ms "
           f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg; "
-          f"calibration {row['calibration_s']:.1f} s")
+          f"calibration {row['calibration_s']:.1f} s ({row['calibration_over_smoother']:.2f}x the uncalibrated "
+          f"smoother's time in the same run)")
     for g, v in row["groups"].items():
         print(f"    {g:12s} {'applied' if v['applied'] else 'not applied'}  gain {v['gain']:+.4g}  {v['why']}")
     for mode in modes:

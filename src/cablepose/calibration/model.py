@@ -173,7 +173,7 @@ def calibrated_model(robot: Robot, R, p, cal_value, rates=None, jacobians: bool 
 MAX_INTERP_GAP_S = 0.5
 
 
-def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) -> np.ndarray:
+def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool, noise: bool = False):
     """Re-time one stream's columns Z (N, k) by its latency ``delay_s``, on its own readings.
 
     A reading logged on row i was taken at t_i - delay_s. It moves L rows back, L the delay in
@@ -186,15 +186,23 @@ def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) ->
     and a NaN never spreads to the rows around it. Where the stream reports every row this is
     the linear interpolation of the stream at t + delay_s. NaN where the reading time of the new
     row is outside the stream's first and last reading.
+
+    ``noise=True``: also return the noise factor F (N, k) of every value, its noise std over a
+    reading's: sqrt((1 - w)^2 + w^2) for a value interpolated at weight w between two readings
+    (independent noise), 1 elsewhere. An interpolated value is less noisy than a reading (half
+    the variance half-way between readings), so a cost that whitens it with a reading's std
+    falls where the delay puts the rows between readings: on a sparse stream (an AHRS at 100 Hz
+    on its own rows) that pulled a 10 ms latency to 9.2 ms. The solver whitens with F.
     """
     Z = np.asarray(Z, dtype=float)
+    F = np.ones_like(Z)
     if delay_s == 0.0 or Z.shape[0] == 0:
-        return Z.copy()
+        return (Z.copy(), F) if noise else Z.copy()
     t = np.asarray(t, dtype=float)
     N = t.size
     out = np.full_like(Z, np.nan)
     if N == 1:
-        return out
+        return (out, F) if noise else out
     L = int(np.round(delay_s / float(np.median(np.diff(t)))))
     for c in range(Z.shape[1]):
         idx = np.flatnonzero(np.isfinite(Z[:, c]))
@@ -213,17 +221,22 @@ def _shift_stream(t: np.ndarray, Z: np.ndarray, delay_s: float, angles: bool) ->
             span = ts[b] - ts[a]
             w = (q - ts[a]) / np.where(span > 0, span, 1.0)
             val = zs[a] + w * (zs[b] - zs[a])
-            val = np.where((span > 0) & (span <= MAX_INTERP_GAP_S), val, zs[pos])
+            interp = (span > 0) & (span <= MAX_INTERP_GAP_S)
+            val = np.where(interp, val, zs[pos])
+            wc = np.clip(w, 0.0, 1.0)
+            fac = np.where(interp, np.sqrt((1.0 - wc) ** 2 + wc ** 2), 1.0)
         else:
             val = zs[pos]
+            fac = np.ones(idx.size)
         inside = (q >= ts[0] - 1e-12) & (q <= ts[-1] + 1e-12)
         if angles:
             val = wrap_angle(val)
         out[j[inside], c] = val[inside]
-    return out
+        F[j[inside], c] = fac[inside]
+    return (out, F) if noise else out
 
 
-def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np.ndarray]:
+def shift_delayed_streams(robot: Robot, t, Z, cal_value, noise: bool = False):
     """The delayed streams of a measurement matrix read at t + d (a new array), and the shift.
 
     The swivel columns are re-timed by d_s and the attitude columns by d_i on each stream's
@@ -233,7 +246,9 @@ def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np
     (Z shifted (N, m), the shift as a full calibration vector: the two delays of ``cal_value``,
     zero elsewhere). The solver's exact delayed model (:mod:`cablepose.calibration.solver`)
     reads the log this way at the current delay estimate and linearizes only the remaining
-    delay c - shift; :func:`apply_calibration` uses the same shift.
+    delay c - shift; :func:`apply_calibration` uses the same shift. ``noise=True``: also the
+    noise factor (N, m) of every value (:func:`_shift_stream`; 1 on the lengths and wherever
+    no interpolation happened), which the solver whitens with.
     """
     n = robot.n_cables
     sl = group_slices(n)
@@ -244,9 +259,10 @@ def shift_delayed_streams(robot: Robot, t, Z, cal_value) -> tuple[np.ndarray, np
     shift[sl["imu_delay"]] = c[sl["imu_delay"]]
     shift[sl["swivel_delay"]] = c[sl["swivel_delay"]]
     out = Z.copy()
-    out[:, n:2 * n] = _shift_stream(t, Z[:, n:2 * n], float(c[sl["swivel_delay"]][0]), True)
-    out[:, 2 * n:] = _shift_stream(t, Z[:, 2 * n:], float(c[sl["imu_delay"]][0]), True)
-    return out, shift
+    F = np.ones_like(Z)
+    out[:, n:2 * n], F[:, n:2 * n] = _shift_stream(t, Z[:, n:2 * n], float(c[sl["swivel_delay"]][0]), True, True)
+    out[:, 2 * n:], F[:, 2 * n:] = _shift_stream(t, Z[:, 2 * n:], float(c[sl["imu_delay"]][0]), True, True)
+    return (out, shift, F) if noise else (out, shift)
 
 
 def apply_calibration(robot: Robot, t, Z, calibration: Calibration) -> np.ndarray:

@@ -63,7 +63,8 @@ from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
            "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
-           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows", "model_error_floor"]
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows", "model_error_floor", "search_grid",
+           "stuck_swivels"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
 #: swivel and length encoders arrive in one message (their latency is 0), and with locked
@@ -139,7 +140,7 @@ def heldout_folds(t: np.ndarray, block_s: float) -> np.ndarray:
 
 
 def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarray, *, angles: bool = True,
-                 max_delay_s: float = 0.05) -> tuple[float, np.ndarray, np.ndarray]:
+                 max_delay_s: float = 0.05, step: int = 1) -> tuple[float, np.ndarray, np.ndarray]:
     """Global 1-D search of a stream's latency d: readings z (N, k) (NaN where the stream has
     none) against a reference (N, k) of what the other sensors say the stream should read at
     each row (NaN where unknown), with z(t) = ref(t - d) + a constant per channel.
@@ -154,8 +155,11 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     +-10 ms, at least +-2 lags (the misfit of a delay error e is quadratic in e, rate^2 e^2,
     so the vertex is the delay also between rows). No interpolation matters: interpolating a noisy stream halves its noise
     variance half-way between samples, which pulled a 10 ms latency at 100 Hz to 5-8 ms.
-    A grid search has no wrong local minimum. Returns (d (s), the lags (s), the cost per lag);
-    d is NaN where fewer than 10 pairs could be compared.
+    A grid search has no wrong local minimum. ``step``: the lags are whole multiples of
+    ``step`` rows (the reference is then needed only on a grid of every ``step``-th row,
+    :func:`search_grid`; the smoothing and the parabola keep their widths in seconds, at
+    least +-2 lags). Returns (d (s), the lags (s), the cost per lag); d is NaN where fewer
+    than 10 pairs could be compared.
     """
     t = np.asarray(t, dtype=float)
     Zr = np.asarray(readings, dtype=float)
@@ -163,10 +167,11 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     rows = np.asarray(rows, dtype=bool)
     N = t.size
     dt = float(np.median(np.diff(t))) if N > 1 else 0.0
+    step = max(1, int(step))
     if not dt > 0:
         return float("nan"), np.zeros(0), np.zeros(0)
-    L = int(np.ceil(max_delay_s / dt - 1e-9))
-    lags = np.arange(-L, L + 1)
+    L = max(2, int(np.ceil(max_delay_s / (step * dt) - 1e-9)))
+    lags = np.arange(-L, L + 1) * step
     k = Zr.shape[1]
     idx = [np.flatnonzero(np.isfinite(Zr[:, c]) & rows) for c in range(k)]
 
@@ -213,13 +218,14 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     # curvature between neighbouring lags (1 ms) is below that noise. The minimum of the cost
     # smoothed over +-5 ms, then a least-squares parabola over +-10 ms (at least +-2 lags)
     fin = np.isfinite(cost)
-    w = max(1, int(round(0.005 / dt)))
+    lag_dt = step * dt
+    w = max(1, int(round(0.005 / lag_dt)))
     ker = np.ones(2 * w + 1)
     sm = np.convolve(np.where(fin, cost, 0.0), ker, mode="same") / np.maximum(
         np.convolve(fin.astype(float), ker, mode="same"), 1e-300)
     sm[~fin] = np.nan
     i = int(np.nanargmin(sm))
-    half = max(2, int(round(0.010 / dt)))
+    half = max(2, int(round(0.010 / lag_dt)))
     sel = np.flatnonzero(fin & (np.abs(np.arange(lags.size) - i) <= half))
     d = float(lags[i])
     if sel.size >= 3:
@@ -227,6 +233,28 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
         if a2 > 0:
             d = float(np.clip(-a1 / (2.0 * a2), lags[sel[0]], lags[sel[-1]]))
     return d * dt, lags * dt, cost
+
+
+def search_grid(readings: np.ndarray, n_rows: int, budget: int) -> tuple[int, np.ndarray]:
+    """Rows of the global stages: a grid of every ``step``-th row (phase r0) with at most
+    ``budget`` rows, chosen (step from ceil(N / budget) to 4x that, every phase) to hold the
+    most rows with a reading (``readings`` (N,) bool: the AHRS's). An AHRS at 100 Hz in a
+    1 kHz log of 30 s: step 10 on the AHRS's own rows, 3,000 rows instead of 30,001; a
+    reading every row: every k-th row. The lags of :func:`delay_search` are multiples of the
+    step, so the reference is needed on the grid only. Returns (step, grid rows)."""
+    N = int(n_rows)
+    r = np.flatnonzero(np.asarray(readings, dtype=bool))
+    s0 = max(1, int(np.ceil(N / max(int(budget), 1))))
+    if s0 == 1 or r.size == 0:
+        return s0, np.arange(0, N, s0)
+    best = (-1, s0, 0)
+    for s_ in range(s0, 4 * s0 + 1):
+        counts = np.bincount(r % s_, minlength=s_)
+        k = int(np.argmax(counts))
+        if counts[k] > best[0]:
+            best = (int(counts[k]), s_, k)
+    _, step, r0 = best
+    return step, np.arange(r0, N, step)
 
 
 def _mounting(R_ref: np.ndarray, R_meas: np.ndarray) -> np.ndarray:
@@ -284,17 +312,23 @@ class _Scorer:
         return float(cost), count
 
 
-def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_delay_s) -> tuple[np.ndarray, dict]:
-    """Stages 2-3 on one fold's rows: delays by global search, mounting, swivel offsets.
-    Returns the staged calibration value (P,) and notes."""
+def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_delay_s,
+           grid=None, step=1) -> tuple[np.ndarray, dict]:
+    """Stages 2-3 on one fold's rows: delays by global search, mounting, swivel offsets, on
+    the rows of ``grid`` (every ``step``-th row, :func:`search_grid`; None = every row), where
+    the reference poses ``X_sl`` (N, 6; NaN elsewhere) were solved. Returns the staged
+    calibration value (P,) and notes."""
     n = robot.n_cables
     sl = group_slices(n)
     ch = robot.channel_slices()
     c = prior.prior_value.copy()
     notes: dict = {}
+    on_grid = np.zeros(t.size, bool)
+    on_grid[np.arange(t.size) if grid is None else grid] = True
+    rows = rows & on_grid
     have_ref = X_sl is not None
     if "imu_delay" in requested and have_ref:
-        d, _, _ = delay_search(t, Z[:, ch["i"]], X_sl[:, 3:], rows, max_delay_s=max_delay_s)
+        d, _, _ = delay_search(t, Z[:, ch["i"]], X_sl[:, 3:], rows, max_delay_s=max_delay_s, step=step)
         if np.isfinite(d):
             c[sl["imu_delay"]] = d
         notes["imu_delay_search_s"] = d
@@ -315,15 +349,17 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
         c_li[sl["swivel_delay"]] = 0.0
         Zc = apply_calibration(robot, t, Z, _cal(n, c_li, prior))
         Zc[:, ch["s"]] = np.nan
-        X_li, ok_li = _initial_poses(robot, t, Zc, "li", np.zeros_like(c), halfwidth_s, None)
-        X_li = np.where(ok_li[:, None], X_li, np.nan)
+        g = np.flatnonzero(on_grid)
+        X_li = np.full((t.size, 6), np.nan)
+        Xg, ok_li = _initial_poses(robot, t[g], Zc[g], "li", np.zeros_like(c), halfwidth_s, None)
+        X_li[g] = np.where(ok_li[:, None], Xg, np.nan)
         f = np.isfinite(X_li).all(axis=1)
         if f.sum() >= 10:
             H = np.full((t.size, n), np.nan)
             H[f] = static_model(robot, rotation_from_rpy(X_li[f, 3:]), X_li[f, :3], np.zeros_like(c),
                                 jacobians=False)[0][:, ch["s"]]
             if "swivel_delay" in requested:
-                d, _, _ = delay_search(t, Z[:, ch["s"]], H, rows, max_delay_s=max_delay_s)
+                d, _, _ = delay_search(t, Z[:, ch["s"]], H, rows, max_delay_s=max_delay_s, step=step)
                 if np.isfinite(d):
                     c[sl["swivel_delay"]] = d
                 notes["swivel_delay_search_s"] = d
@@ -336,6 +372,23 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
                     if rk.size >= 10:
                         c[sl["swivels"].start + k] = float(np.median(rk))
     return c, notes
+
+
+def stuck_swivels(robot: Robot, Z: np.ndarray) -> np.ndarray:
+    """(N, n) bool: swivel readings equal to the same channel's previous reading (the row before).
+
+    A pulley that sticks (friction at low tension, SPEC section 10: swivel errors 2-4x larger
+    below 30 N) holds its reading while the cable turns, until the error breaks it loose: its
+    error grows with the motion and lags it, which a latency fit takes for a time offset (on
+    the 1 kHz swing with the AHRS at 100 Hz, realistic stiction pulled a 10 ms AHRS latency to
+    9.24 ms; without these readings 9.93 ms). The self-calibration leaves them out; a reading
+    held at a turning point is also left out, which costs little (it carries little of a
+    latency's information). The estimators still use every reading."""
+    S = np.asarray(Z, dtype=float)[:, robot.channel_slices()["s"]]
+    out = np.zeros(S.shape, dtype=bool)
+    if S.shape[0] > 1:
+        out[1:] = np.isfinite(S[1:]) & (S[1:] == S[:-1])
+    return out
 
 
 def model_error_floor(robot: Robot) -> np.ndarray:
@@ -402,11 +455,13 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     say = progress if callable(progress) else (lambda msg: None)
     Zm = Z0.copy()
     Zm[:, ~sensor_mask(robot, sensors)] = np.nan
+    stuck = stuck_swivels(robot, Zm)
+    Zm[:, robot.channel_slices()["s"]][stuck] = np.nan
     duration = float(t[-1] - t[0]) if t.size else 0.0
     block = float(block_s) if block_s else max(1.0, duration / 16.0)
     nblocks = int(np.floor(duration / block)) + 1 if t.size else 0
     info = {"groups": list(requested), "sensors": sensors, "block_s": block, "source": "self-calibration",
-            "samples_total": int(t.size)}
+            "samples_total": int(t.size), "stuck_swivel_readings": int(stuck.sum())}
 
     def nothing(reason):
         rep = tuple(GroupReport(g, False, reason) for g in order)
@@ -422,18 +477,26 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                        f"needs {MIN_BLOCKS} blocks)")
     fold = heldout_folds(t, block)
     say("self-calibration: reference poses")
+    # the global stages on a grid of every step-th row (at most 1.5 max_rows; the AHRS's own
+    # rows where it is sparse): their lags are multiples of the step
+    ia = robot.channel_slices()["i"]
+    att = np.isfinite(Zm[:, ia]).all(axis=1) if "i" in sensors else np.ones(t.size, bool)
+    step, grid = search_grid(att, t.size, int(1.5 * max_rows))
+    info["global_stage_rows"] = int(grid.size)
+    info["global_stage_step_s"] = float(step * np.median(np.diff(t)))
     X_sl = None
     if "s" in sensors and "l" in sensors and ("imu_delay" in requested or "imu" in requested):
-        Zsl = Zm.copy()
-        Zsl[:, robot.channel_slices()["i"]] = np.nan
+        Zsl = Zm[grid].copy()
+        Zsl[:, ia] = np.nan
         # per-sample DK on lengths and swivels: its attitude is poor (degrees) but unbiased in time;
         # every finite pose counts (DK's "ok" also asks for cm accuracy)
-        X_sl = _initial_poses(robot, t, Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
+        X_sl = np.full((t.size, 6), np.nan)
+        X_sl[grid] = _initial_poses(robot, t[grid], Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
     staged = []
     for f in (0, 1):
         say(f"self-calibration: fold {'AB'[f]}: global delay search, mounting, offsets")
         c_st, notes = _stage(robot, t, Zm, sensors, requested, prior, fold == f, X_sl, rate_halfwidth_s,
-                             max_delay_s)
+                             max_delay_s, grid, step)
         staged.append(c_st)
         info[f"stage_fold_{'AB'[f]}"] = {k: float(v) for k, v in notes.items()}
     # the refinements and held-out checks on at most max_rows rows (the global stages above ran
@@ -443,7 +506,17 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     info["samples_calibration"] = int(keep.size)
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
     X0, ok0 = _initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
-    score = _Scorer(robot, t, Zm, X0, ok0, rate_halfwidth_s)
+    # each fold's refinements and held-out scores run on that fold's rows and a margin (the rate
+    # stencil and the re-timing's reach; the margin's readings are NaN in a refinement, so that it
+    # fits its own fold only): half the rows of the whole-log arrays
+    dt_k = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    margin = 2 * max(1, int(round(rate_halfwidth_s / (2.0 * dt_k)))) + int(np.ceil(max_delay_s / dt_k)) + 2
+    sub = [np.flatnonzero(_dilate(fold == f, margin)) for f in (0, 1)]
+    scorers = [_Scorer(robot, t[sub[g]], Zm[sub[g]], X0[sub[g]], ok0[sub[g]], rate_halfwidth_s) for g in (0, 1)]
+
+    def score(c, g):
+        """Held-out cost (and readings) of calibration value c on fold g's rows."""
+        return scorers[g](c, fold[sub[g]] == g)
 
     sl = group_slices(n)
     # joint refinement of the requested groups on each fold, from the staged start. A group the
@@ -459,13 +532,14 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     def refine(active):
         out = []
         for f in (0, 1):
-            rows = fold == f
+            sf = sub[f]
+            rows = fold[sf] == f
             say(f"self-calibration: fold {'AB'[f]}: joint Levenberg-Marquardt refinement of {', '.join(active)}")
-            Zf = Zm.copy()
+            Zf = Zm[sf].copy()
             Zf[~rows] = np.nan
-            out.append(calibrate(robot, t, Zf, sensors=sensors, groups=tuple(active), prior=prior,
+            out.append(calibrate(robot, t[sf], Zf, sensors=sensors, groups=tuple(active), prior=prior,
                                  initial_value=_with(prior.prior_value, staged[f], active, n),
-                                 initial_xyz_rpy=np.where((rows & ok0)[:, None], X0, np.nan), method="lm",
+                                 initial_xyz_rpy=np.where((rows & ok0[sf])[:, None], X0[sf], np.nan), method="lm",
                                  max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s))
         return out
 
@@ -522,8 +596,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         tot = 0.0
         for f in (0, 1):
             raw_f = _raw_value(results[f])
-            c0, k0 = score(prior.prior_value.copy(), fold != f)
-            c1, k1 = score(_with(prior.prior_value, raw_f, active, n), fold != f)
+            c0, k0 = score(prior.prior_value.copy(), 1 - f)
+            c1, k1 = score(_with(prior.prior_value, raw_f, active, n), 1 - f)
             tot += (c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1)
         return tot
 
@@ -544,7 +618,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             continue
         gains, counts = [], []
         for f in (0, 1):
-            other = fold != f
+            other = 1 - f
             c_with = _with(prior.prior_value, raw[f], kept, n)
             c_without = _with(prior.prior_value, raw[f], [h for h in kept if h != g], n)
             c1, k1 = score(c_with, other)
@@ -620,6 +694,14 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     info["fold_spread"] = {nm: float(s) for nm, s, k in zip(parameter_names(n), spread, keep) if k}
     out = Calibration(n, value, std, keep, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return SelfCalibration(out, tuple(rep2), res.stop_reason, converged, tuple(staged), info)
+
+
+def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
+    """``mask`` (N,) grown by ``k`` rows each side."""
+    m = np.asarray(mask, dtype=bool)
+    if k <= 0 or m.size == 0:
+        return m.copy()
+    return np.convolve(m.astype(float), np.ones(2 * k + 1), mode="same") > 0.5
 
 
 def _raw_value(res) -> np.ndarray:

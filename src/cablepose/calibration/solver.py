@@ -111,11 +111,13 @@ def _rates(robot, t, R, p, c, use, halfwidth_s, hs=None):
     return stream_rates(t, hs, robot.angle_channels, halfwidth_s)
 
 
-def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
+def _residuals(robot, t, Z, R, p, c, use, rates, jacobians, noise=None):
     """Whitened residuals e (N, m) (0 where unused), data mask, and Jacobians (whitened), with
-    the stream rates held at ``rates``."""
+    the stream rates held at ``rates``. ``noise`` (N, m): each value's noise std over its
+    channel's (the interpolated readings of a re-timed stream,
+    :func:`cablepose.calibration.model.shift_delayed_streams`), None = 1."""
     ang = robot.angle_channels
-    std = robot.channel_std
+    std = robot.channel_std if noise is None else robot.channel_std * noise
     h, valid, Jp, Jc, hs = calibrated_model(robot, R, p, c, rates, jacobians=jacobians, with_static=True)
     r = h - Z
     r[:, ang] = wrap_angle(r[:, ang])
@@ -124,9 +126,9 @@ def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
     e = np.where(mask, r / std, 0.0)
     if jacobians:
         # whitened, every channel with a finite model (the rates use the unmasked model)
-        Jp /= std[:, None]
+        Jp /= std[..., None]
         Jp[~np.isfinite(Jp)] = 0.0  # nan and +-inf (np.nan_to_num: 3 passes more)
-        Jc /= std[:, None]
+        Jc /= std[..., None]
         Jc *= mask[..., None]
         Jc[~np.isfinite(Jc)] = 0.0
     hs[~use] = np.nan
@@ -331,8 +333,8 @@ def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, eiv
     of the parameters ``idx`` at the current state, the gradient b of the cost w.r.t. them,
     and the time offsets' rate-noise ratios. -S^-1 b is the joint Gauss-Newton step."""
     rates = _rates(robot, t, R, p, c, use, halfwidth_s)
-    Zs, shift = shift_delayed_streams(robot, t, Z, c)
-    e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
+    Zs, shift, F = shift_delayed_streams(robot, t, Z, c, noise=True)
+    e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True, F)
     w = _huber(e, loss_k)[1] * mask
     Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
     S, b, _ = _reduce(Hinv, Hpc, gp, Hcc, gc)
@@ -378,8 +380,8 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
         rates = _rates(robot, t, R, p, c, use, halfwidth_s, hs)
         # exact delayed model: the delayed streams read at t + (current delay), only the
         # remaining delay c - shift linearized through the rates (see the module docstring)
-        Zs, shift = shift_delayed_streams(robot, t, Z, c)
-        e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
+        Zs, shift, F = shift_delayed_streams(robot, t, Z, c, noise=True)
+        e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True, F)
         w = _huber(e, loss_k)[1] * mask
         Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
         S, b, X = _reduce(Hinv, Hpc, gp, Hcc, gc)
@@ -401,7 +403,8 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             delta[idx] = step * dc
             c_new = retract_calibration(c, n, delta)
             R_new, p_new = retract(R, p, step * dp)
-            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Zs, R_new, p_new, c_new - shift, use, rates, False)
+            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Zs, R_new, p_new, c_new - shift, use, rates,
+                                                               False, F)
             cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K, shift)
             if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
