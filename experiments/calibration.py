@@ -466,6 +466,8 @@ ISSUE18_CASES = {
     "swing100_clean": "--trajectory swing --rate 100 --duration 49 --errors realistic --seed 7",
     "swing1k_ahrs100_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 100 --ahrs-latency-ms 10 "
                            "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
+    "swing1k_ahrs100_cal49": "--trajectory swing --rate 1000 --duration 49 --ahrs-rate 100 --ahrs-latency-ms 10 "
+                             "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
     "swing1k_ahrs100_clean": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic "
                              "--seed 5",
     "swing1k_ahrs10_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 10 --ahrs-latency-ms 10 "
@@ -528,7 +530,17 @@ def smoother_scores(robot, log, mode: str, cal=None):
             "within_3std": [float(v) for v in within], "seconds": el}
 
 
-def issue18(robot, cases, modes, out_dir: Path) -> dict:
+def case_options(name: str, duration_s: float | None = None) -> tuple[list[str], str]:
+    """The simulate options of an :data:`ISSUE18_CASES` case, with ``--duration`` replaced by
+    ``duration_s`` when given (not the quasi-static raster's sample count), and its file stem."""
+    opts = ISSUE18_CASES[name].split()
+    if duration_s is None or "--duration" not in opts:
+        return opts, f"issue18_{name}"
+    opts[opts.index("--duration") + 1] = f"{duration_s:g}"
+    return opts, f"issue18_{name}_{duration_s:g}s"
+
+
+def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None) -> dict:
     """Per case: the smoother (and window) with no calibration, with the default
     self-calibration and with the true calibration, side by side; the self-calibration's
     applied groups, delay and mounting errors and its time against the smoother's."""
@@ -540,9 +552,10 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
 
     out = {}
     for name in cases:
-        path = out_dir / f"issue18_{name}.parquet"
+        opts, stem = case_options(name, duration_s)
+        path = out_dir / f"{stem}.parquet"
         if not path.exists():
-            assert cli_main(["simulate", *ISSUE18_CASES[name].split(), "--out", str(path)]) == 0
+            assert cli_main(["simulate", *opts, "--quiet", "--out", str(path)]) == 0
         log = read_log(path, robot)
         # warm-up on the first 2,000 rows (loads the compiled kernels both use), then the
         # uncalibrated smoother and the self-calibration's time beside it, under the same load
@@ -565,20 +578,27 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
                "imu_delay_true_ms": 1e3 * float(true.value[sl["imu_delay"]][0]),
                "mounting_err_deg": [float(v) for v in np.rad2deg(sc.calibration.value[sl["imu"]]
                                                                  - true.value[sl["imu"]])],
+               # the AHRS's constant attitude offset (a yaw bias) is one rotation with the mounting to
+               # first order: the error against both together
+               "mounting_err_with_offset_deg": [float(v) for v in np.rad2deg(
+                   sc.calibration.value[sl["imu"]] - true.value[sl["imu"]]
+                   - np.asarray(log.metadata["calibration_truth"].get("attitude_offsets_rad", [0.0] * 3)))],
                "groups": {g.group: {"applied": g.applied, "gain": g.heldout_gain, "why": g.reason} for g in sc.groups}}
         for mode in modes:
             row[f"{mode}_none"] = first[mode]
             for label, cal in (("self", sc.calibration), ("true", true)):
                 row[f"{mode}_{label}"] = smoother_scores(robot, log, mode, cal)
         row["calibration_over_smoother"] = cal_s / first["smooth"]["seconds"] if "smooth" in first else float("nan")
-        out[name] = row
+        row["simulate"] = " ".join(opts)
+        out[stem.removeprefix("issue18_")] = row
         print_issue18(name, row, modes)
     return out
 
 
 def print_issue18(name, row, modes):
     print(f"\n{name}: applied {', '.join(row['applied']) or 'nothing'}; AHRS delay {row['imu_delay_ms']:.2f} ms "
-          f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg; "
+          f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg "
+          f"({np.round(row['mounting_err_with_offset_deg'], 3)} against mounting and AHRS offset); "
           f"calibration {row['calibration_s']:.1f} s ({row['calibration_over_smoother']:.2f}x the uncalibrated "
           f"smoother's time in the same run)")
     for g, v in row["groups"].items():
@@ -679,6 +699,8 @@ def main(argv=None) -> int:
                                              "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic",
                    help="simulate options of the --issue18-runs Monte Carlo (without --seed)")
     p.add_argument("--issue18-modes", default="smooth", help="modes for --issue18 (default smooth; e.g. smooth,window)")
+    p.add_argument("--issue18-duration", type=float, default=None, metavar="S",
+                   help="--issue18: simulate the dynamic cases for S seconds instead of the case's own duration")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))
@@ -699,7 +721,8 @@ def main(argv=None) -> int:
         return 0
     if args.issue18:
         cases = list(ISSUE18_CASES) if args.issue18 == "all" else [c.strip() for c in args.issue18.split(",")]
-        result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out)
+        result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out,
+                         args.issue18_duration)
         path = out / "calibration_issue18.json"
         old = json.loads(path.read_text()) if path.exists() else {}
         old.update(result)
