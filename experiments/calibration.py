@@ -515,7 +515,7 @@ def smoother_scores(robot, log, mode: str, cal=None):
         log = dc_replace(log, measurements=apply_calibration(robot, log.t, log.measurements, cal))
         robot = latency_after_calibration(robot, cal)
     t0 = time.perf_counter()
-    fr = estimate(log, robot, mode=mode, self_calibrate=False)
+    fr = estimate(log, robot, mode=mode, no_self_calibrate=True)
     el = time.perf_counter() - t0
     X = fr[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
     T = log.ground_truth
@@ -540,7 +540,7 @@ def case_options(name: str, duration_s: float | None = None) -> tuple[list[str],
     return opts, f"issue18_{name}_{duration_s:g}s"
 
 
-def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None) -> dict:
+def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None, groups=None) -> dict:
     """Per case: the smoother (and window) with no calibration, with the default
     self-calibration and with the true calibration, side by side; the self-calibration's
     applied groups, delay and mounting errors and its time against the smoother's."""
@@ -566,10 +566,10 @@ def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None)
                            out_of_range=None)
         for mode in modes:
             smoother_scores(robot, short, mode)
-        self_calibrate(robot, short.t, short.measurements, block_s=0.5)
+        self_calibrate(robot, short.t, short.measurements, block_s=0.5, groups=groups)
         first = {mode: smoother_scores(robot, log, mode) for mode in modes}
         t0 = time.perf_counter()
-        sc = self_calibrate(robot, log.t, log.measurements)
+        sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
         cal_s = time.perf_counter() - t0
         true = true_calibration_of(robot, log.metadata)
         sl = group_slices(robot.n_cables)
@@ -699,6 +699,9 @@ def main(argv=None) -> int:
                                              "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic",
                    help="simulate options of the --issue18-runs Monte Carlo (without --seed)")
     p.add_argument("--issue18-modes", default="smooth", help="modes for --issue18 (default smooth; e.g. smooth,window)")
+    p.add_argument("--issue18-groups", default=None,
+                   help="--issue18: the self-calibration's groups (default: --self-calibrate's, "
+                        "lengths,swivels,imu,imu_delay; 'default-run' for the groups of the smoothers' default run)")
     p.add_argument("--issue18-duration", type=float, default=None, metavar="S",
                    help="--issue18: simulate the dynamic cases for S seconds instead of the case's own duration")
     p.add_argument("--seed", type=int, default=0)
@@ -721,8 +724,11 @@ def main(argv=None) -> int:
         return 0
     if args.issue18:
         cases = list(ISSUE18_CASES) if args.issue18 == "all" else [c.strip() for c in args.issue18.split(",")]
+        from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
+
+        groups = DEFAULT_RUN_GROUPS if args.issue18_groups == "default-run" else args.issue18_groups
         result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out,
-                         args.issue18_duration)
+                         args.issue18_duration, groups)
         path = out / "calibration_issue18.json"
         old = json.loads(path.read_text()) if path.exists() else {}
         old.update(result)

@@ -304,3 +304,38 @@ def test_cli_startup_estimates_no_delay_and_holds_what_it_cannot_determine(robot
     got = np.array(doc["length_offset"]["value"])
     std = np.array(doc["length_offset"]["std"])
     assert np.max(np.abs(got + clean[0, :N_CAB]) / std) < 3.5
+
+
+# ------------------------------------------------------------------------------ the pipeline's default
+
+
+def _log(t, Z):
+    from cablepose.io.logs import Log
+
+    return Log(t=t, measurements=Z, present=np.ones(Z.shape[1], bool), tensions_n=None, ground_truth=None)
+
+
+def test_smoother_self_calibrates_by_default_and_the_flag_turns_it_off(robot):
+    """Mode smooth on a 25 s log with a 10 ms AHRS latency and -0.6 deg of mounting: the default
+    run self-calibrates, records that it ran by default and what it applied, and its poses are
+    closer to the truth than with --no-self-calibrate (which applies no calibration)."""
+    from cablepose.api import estimate_result
+    from cablepose.errors import OptionError
+
+    t, X = fast_swing(2500)
+    c = calib(imu_delay=0.010, imu=np.deg2rad([-0.6, 0.1, 0.1]))
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, c), 5)
+    on = estimate_result(_log(t, Z), robot, "smooth")
+    off = estimate_result(_log(t, Z), robot, "smooth", no_self_calibrate=True)
+    assert off.calibration is None
+    info = on.calibration.info
+    assert info["self_calibration_run"].startswith("by default")
+    assert "imu_delay" in info["applied_groups"], info.get("not_applied")
+
+    def err(est):
+        P = est.frame[["x", "y", "z"]].to_numpy(float)
+        return float(np.nanmean(np.linalg.norm(P - X[:, :3], axis=1)))
+
+    assert err(on) < 0.8 * err(off), (err(on), err(off))
+    with pytest.raises(OptionError, match="no-self-calibrate"):
+        estimate_result(_log(t, Z), robot, "smooth", self_calibrate=True, no_self_calibrate=True)

@@ -12,7 +12,7 @@ Sections (a TOML file may group its keys under these table names)::
     [prior]        prior_model, prior_psd, prior_speed, prior_rate_deg, motion_loss
     [window]       lag
     [batch]        guess, guess_stride
-    [calibration]  calibration, self_calibrate, calib_groups, calib_out
+    [calibration]  calibration, self_calibrate, no_self_calibrate, calib_groups, calib_out
     [solver]       engine                  (compiled | gtsam: what solves the mode's graph, docs/graph.md)
     [output]       out, out_dir, out_format, jobs, plot, quiet
 
@@ -307,6 +307,9 @@ class CalibrationConfig:
 
     calibration: str | None = field(default=None, metadata=_rule(_optional(calibration_file)))
     self_calibrate: bool = field(default=False, metadata=_rule(_boolean))
+    #: turn off the default self-calibration of the smoothers on long logs (issue 18,
+    #: docs/self_calibration.md); ``self_calibrate`` asks for it in every mode
+    no_self_calibrate: bool = field(default=False, metadata=_rule(_boolean))
     calib_groups: str | None = field(default=None, metadata=_rule(_optional(calibration_groups)))
     calib_out: str | None = field(default=None, metadata=_rule(_optional(_text)))
 

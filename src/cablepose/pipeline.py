@@ -266,16 +266,32 @@ def check_calibration_out(config: Config, logs=()) -> None:
 def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress | None = None):
     """(log, calibration or None): the log with the calibration applied (a new Log; the input
     is not modified). ``--calibration``: read and applied; ``--self-calibrate``: solved from
-    this log (:func:`self_calibration`), written to ``--calib-out`` when given, and applied."""
+    this log (:func:`self_calibration`), written to ``--calib-out`` when given, and applied.
+    Neither given: modes smooth and window self-calibrate by default on long-enough logs
+    (:func:`cablepose.calibration.default_self_calibration`; ``--no-self-calibrate`` turns
+    it off); the calibration's info records that it ran by default and what it applied."""
     cc = config.calibration
-    if not cc.calibration and not cc.self_calibrate:
+    if cc.self_calibrate and cc.no_self_calibrate:
+        raise OptionError("--self-calibrate and --no-self-calibrate: give one of them")
+    by_default = ""
+    if not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate:
+        from cablepose.calibration import default_self_calibration
+
+        on, why = default_self_calibration(log.t, config.input.sensors, config.mode)
+        by_default = why if on else ""
+    if not cc.calibration and not cc.self_calibrate and not by_default:
         return log, None
     from cablepose.calibration import apply_calibration, read_calibration, write_calibration
 
     say = progress or (lambda _m: None)
-    if cc.self_calibrate:
-        say("self-calibrating from the log")
-        cal = self_calibration(robot, log, config)
+    if cc.self_calibrate or by_default:
+        say("self-calibrating from the log" + (f" by default ({by_default})" if by_default else ""))
+        cal = self_calibration(robot, log, config, default_run=bool(by_default))
+        cal.info["self_calibration_run"] = ("by default: " + by_default) if by_default else "--self-calibrate"
+        applied = cal.info.get("applied_groups") or []
+        say(f"self-calibration applied {', '.join(applied) if applied else 'nothing'}")
+        if by_default and not applied:
+            return log, cal  # nothing passed the held-out check: the log as it is, the run recorded
         if cc.calib_out:
             write_calibration(cc.calib_out, cal, robot)
             say(f"wrote {cc.calib_out}")
@@ -302,17 +318,21 @@ def latency_after_calibration(robot: Robot, cal) -> Robot:
     return _replace(robot, attitude_latency_std_s=float(cal.std[k]))
 
 
-def self_calibration(robot: Robot, log: Log, config: Config):
-    """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
-    the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
+def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool = False):
+    """The one call of the self-calibration (``--self-calibrate``, or the smoothers' default
+    run with ``default_run``): the calibration solved from the log, with ``--calibration``
+    (else the robot file's ``[calibration]`` table) as prior."""
     from cablepose.calibration import SELF_CALIBRATION_GROUPS, prior_from_robot_file, read_calibration, self_calibrate
     from cablepose.calibration.params import parse_groups
+    from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
 
     cc = config.calibration
     prior = read_calibration(cc.calibration, robot).as_prior() if cc.calibration else prior_from_robot_file(robot)
     # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
-    # cost are applied; --calib-groups, when given, replaces its default groups
-    groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
+    # cost are applied; --calib-groups, when given, replaces its default groups (the default
+    # run's: the AHRS latency and mounting)
+    groups = (parse_groups(cc.calib_groups) if cc.calib_groups else
+              DEFAULT_RUN_GROUPS if default_run else SELF_CALIBRATION_GROUPS)
     res = self_calibrate(robot, log.t, log.measurements, sensors=config.input.sensors, groups=groups, prior=prior)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)

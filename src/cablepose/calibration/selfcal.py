@@ -63,7 +63,7 @@ from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
            "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
-           "DEFAULT_SELF_CALIBRATION_MIN_S", "calibration_rows", "model_error_floor", "search_grid",
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "DEFAULT_RUN_GROUPS", "calibration_rows", "model_error_floor", "search_grid",
            "stuck_swivels"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
@@ -72,6 +72,13 @@ __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "
 #: jointly, both delays came out unresolved at 2-3 ms std on the 100 Hz swing. Ask for
 #: ``swivel_delay`` where the swivels are a separate stream.
 SELF_CALIBRATION_GROUPS = ("lengths", "swivels", "imu", "imu_delay")
+#: Groups of the smoothers' default run (:func:`default_self_calibration`; no
+#: ``--self-calibrate``, ``--calibration`` or ``--calib-groups`` given): the AHRS latency and
+#: mounting, the errors a smoother cannot average out. Not the offsets: on the quasi-static
+#: raster with a latency and mounting (unobservable there: no motion, and the mounting 3.9x
+#: its std limit jointly with the offsets) the length and swivel offsets passed the held-out
+#: check by absorbing the mounting's misfit, and the smoother came out 9 % worse.
+DEFAULT_RUN_GROUPS = ("imu", "imu_delay")
 #: The order of the stages and of the held-out check: time offsets, rotation, offsets, scales.
 STAGE_ORDER = ("imu_delay", "swivel_delay", "imu", "swivels", "lengths", "scale")
 #: Fewest time blocks (both folds together) for a held-out check.
@@ -159,7 +166,7 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
     ``step`` rows (the reference is then needed only on a grid of every ``step``-th row,
     :func:`search_grid`; the smoothing and the parabola keep their widths in seconds, at
     least +-2 lags). Returns (d (s), the lags (s), the cost per lag); d is NaN where fewer
-    than 10 pairs could be compared.
+    than 10 pairs could be compared, or where the least cost is at the edge of the range.
     """
     t = np.asarray(t, dtype=float)
     Zr = np.asarray(readings, dtype=float)
@@ -232,6 +239,12 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
         a2, a1, _ = np.polyfit(lags[sel].astype(float), cost[sel], 2)
         if a2 > 0:
             d = float(np.clip(-a1 / (2.0 * a2), lags[sel[0]], lags[sel[-1]]))
+    fl = lags[fin]
+    if d <= fl[0] + 0.5 * step or d >= fl[-1] - 0.5 * step:
+        # the least cost at the edge of the range is no minimum (the driven regime's slow
+        # motion: 50 ms in one fold, -17 ms in the other, the truth 10 ms); the refinement
+        # then starts at the prior
+        return float("nan"), lags * dt, cost
     return d * dt, lags * dt, cost
 
 
@@ -514,9 +527,15 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     sub = [np.flatnonzero(_dilate(fold == f, margin)) for f in (0, 1)]
     scorers = [_Scorer(robot, t[sub[g]], Zm[sub[g]], X0[sub[g]], ok0[sub[g]], rate_halfwidth_s) for g in (0, 1)]
 
+    scored: dict = {}
+
     def score(c, g):
-        """Held-out cost (and readings) of calibration value c on fold g's rows."""
-        return scorers[g](c, fold[sub[g]] == g)
+        """Held-out cost (and readings) of calibration value c on fold g's rows (each value
+        scored once: the check below asks for the same calibration with every group)."""
+        key = (g, np.asarray(c, dtype=float).tobytes())
+        if key not in scored:
+            scored[key] = scorers[g](c, fold[sub[g]] == g)
+        return scored[key]
 
     sl = group_slices(n)
     # joint refinement of the requested groups on each fold, from the staged start. A group the
@@ -570,9 +589,18 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             results = cache[key]
             bad = [f for f in (0, 1) if not results[f].calibration.info.get("converged", True)]
             if bad:
-                for g in active:
-                    why[g].extend(f"fold {'AB'[f]} did not converge ({results[f].stop_reason})" for f in bad)
-                return [], results, why
+                # not converged: nothing of it is used. The time offsets (whose rates are
+                # re-linearized every iteration) are held first, then the last stage's group,
+                # and the rest refined again (the driven regime: the AHRS latency and mounting
+                # together hit the iteration limit in one fold; the mounting alone converges)
+                stop = "; ".join(f"fold {'AB'[f]}: {results[f].stop_reason}" for f in bad)
+                delays = [g for g in active if g.endswith("_delay")]
+                drop = delays[0] if delays else active[-1]
+                why[drop].append(f"its refinement did not converge ({stop}; jointly with "
+                                 f"{', '.join(g for g in active if g != drop) or 'nothing else'})")
+                active = [g for g in active if g != drop]
+                results = []
+                continue
             r = ratios(results, active)
             undetermined = [g for g in active if r[g] > 1.0]
             if not undetermined:

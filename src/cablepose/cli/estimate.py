@@ -257,6 +257,11 @@ def _add_calibration_options(e) -> None:
     g.add_argument("--self-calibrate", action="store_true",
                    help="calibrate from this log first (with --calibration as the prior, if given) and apply "
                         "the result; parameters the log cannot determine stay at their prior")
+    g.add_argument("--no-self-calibrate", action="store_true",
+                   help="do not self-calibrate by default: modes smooth and window on a log of 20 s or more with "
+                        "lengths, swivels and the AHRS run the validated self-calibration and apply only the "
+                        "groups that lower the held-out cost, unless --calibration is given "
+                        "(docs/self_calibration.md)")
     g.add_argument("--calib-groups", type=calibration_groups, default=None,
                    help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
                         "lengths,swivels,imu,imu_delay: the swivel latency is left out, since with locked winches "

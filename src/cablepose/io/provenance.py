@@ -61,6 +61,11 @@ def estimate_provenance(robot, log_path, config: dict, frame, argv=None, note: s
     if calibration is not None:
         cal_info = {"names": list(calibration.names), "value": calibration.value, "std": calibration.std,
                     "unobservable": list(getattr(calibration, "unobservable", []) or [])}
+        info = getattr(calibration, "info", None) or {}
+        if "self_calibration_run" in info:  # the self-calibration: how it ran and what it applied
+            cal_info["self_calibration"] = {"run": info["self_calibration_run"],
+                                            "applied_groups": list(info.get("applied_groups") or []),
+                                            "not_applied": dict(info.get("not_applied") or {})}
     return _jsonable({
         "kind": "estimate",
         "cablepose_version": __version__,
