@@ -98,6 +98,42 @@ def test_retiming_a_fractional_delay_interpolates_on_the_streams_own_readings(ro
     assert np.abs(err).max() < np.deg2rad(0.02)  # 0.3 ms of a 200 deg/s swing is 0.06 deg uncorrected
 
 
+def test_interpolated_readings_carry_their_own_noise_factor(robot):
+    """The noise factor of a re-timed reading is its noise std over a reading's: 1 where it
+    keeps its value, sqrt((1 - w)^2 + w^2) where interpolated at weight w (0.707 half-way)."""
+    t = np.arange(200) * 0.01
+    Z = np.zeros((t.size, robot.n_channels))
+    for d, w in ((0.005, 0.5), (0.0125, 0.25), (0.010, 0.0)):
+        _, _, F = shift_delayed_streams(robot, t, Z, calib(imu_delay=d), noise=True)
+        inner = F[5:-5, 2 * N_CAB:]
+        np.testing.assert_allclose(inner, np.sqrt((1 - w) ** 2 + w ** 2), rtol=1e-9)
+        np.testing.assert_array_equal(F[:, :2 * N_CAB], 1.0)  # lengths and undelayed swivels
+
+
+def test_stuck_swivel_readings_are_the_repeated_ones(robot):
+    from cablepose.calibration.selfcal import stuck_swivels
+
+    Z = np.zeros((6, robot.n_channels))
+    Z[:, N_CAB] = [0.1, 0.2, 0.2, 0.2, 0.3, np.nan]  # held for two rows, then a NaN
+    Z[:, N_CAB + 1:2 * N_CAB] = np.arange(6)[:, None] * 0.01
+    stuck = stuck_swivels(robot, Z)
+    assert stuck[:, 0].tolist() == [False, False, True, True, False, False]
+    assert not stuck[:, 1:].any()
+
+
+def test_search_grid_is_the_sparse_streams_own_rows():
+    """An AHRS at 100 Hz in a 30 s log at 1 kHz (phase 3): the global stages' grid is every
+    10th row on the AHRS's rows; a stream on every row: a uniform grid within the budget."""
+    from cablepose.calibration.selfcal import search_grid
+
+    N = 30001
+    att = (np.arange(N) % 10) == 3
+    step, grid = search_grid(att, N, 6000)
+    assert step == 10 and np.all(att[grid]) and grid.size == att.sum()
+    step, grid = search_grid(np.ones(N, bool), N, 6000)
+    assert grid.size <= 6000 and np.all(np.diff(grid) == step)
+
+
 # ------------------------------------------------------------------------------ the delay search
 
 
@@ -116,6 +152,20 @@ def test_delay_search_recovers_10_ms_from_a_wrong_start_of_zero(robot):
         d, lags, cost = delay_search(t, Z[:, 2 * N_CAB:], ref, np.ones(t.size, bool))
         assert abs(d - 0.010) < 0.001, (rate, d)
         assert lags[0] <= -0.05 + 1e-9 and lags[-1] >= 0.05 - 1e-9  # the whole +-50 ms was searched
+        if sparse:  # the lags on the AHRS's own rows only: every 10th row, the reference there only
+            grid = np.zeros(t.size, bool)
+            grid[::10] = True
+            d10, _, _ = delay_search(t, Z[:, 2 * N_CAB:], np.where(grid[:, None], ref, np.nan), grid, step=10)
+            assert abs(d10 - 0.010) < 0.001, d10
+
+
+def test_delay_search_refuses_a_minimum_at_the_edge_of_its_range(robot):
+    """A latency beyond +-50 ms (80 ms) has its least cost at the edge: no minimum, NaN (the
+    refinement then starts at the prior), not 50 ms."""
+    t, X = fast_swing(3000)
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, calib(imu_delay=0.080)), 5)
+    d, _, _ = delay_search(t, Z[:, 2 * N_CAB:], X[:, 3:], np.ones(t.size, bool))
+    assert np.isnan(d), d
 
 
 def test_self_calibration_finds_latency_and_mounting_that_the_joint_solve_misses(robot):
@@ -208,6 +258,7 @@ def test_default_self_calibration_rule():
     assert not default_self_calibration(t, "sli", "dk")[0]
     assert not default_self_calibration(t[:1000], "sli", "smooth")[0]  # 10 s
     assert not default_self_calibration(t, "sl", "smooth")[0]
+    assert not default_self_calibration(np.linspace(0.0, 3650.0, 300), "sli", "smooth")[0]  # 300 rows
 
 
 # ------------------------------------------------------------------------------ calibration files

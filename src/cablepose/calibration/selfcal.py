@@ -63,7 +63,7 @@ from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
            "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
-           "DEFAULT_SELF_CALIBRATION_MIN_S", "DEFAULT_RUN_GROUPS", "calibration_rows", "model_error_floor", "search_grid",
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "DEFAULT_SELF_CALIBRATION_MIN_ROWS", "DEFAULT_RUN_GROUPS", "calibration_rows", "model_error_floor", "search_grid",
            "stuck_swivels"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
@@ -740,6 +740,9 @@ def _raw_value(res) -> np.ndarray:
 #: Shortest log (s) on which :func:`default_self_calibration` turns the self-calibration on:
 #: 16 held-out blocks of at least 1.25 s.
 DEFAULT_SELF_CALIBRATION_MIN_S = 20.0
+#: Fewest rows on which :func:`default_self_calibration` turns it on: 16 held-out blocks of at
+#: least about 60 rows (a 300-sample quasi-static raster over an hour is not calibrated by default).
+DEFAULT_SELF_CALIBRATION_MIN_ROWS = 1000
 
 
 def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
@@ -747,10 +750,12 @@ def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
     no ``--calibration`` given), and why: (decision, one-line reason).
 
     Yes for the smoothers (``smooth``, ``window``) on logs of at least
-    :data:`DEFAULT_SELF_CALIBRATION_MIN_S` with the AHRS and the cables (``i`` with ``l`` and
-    ``s``): a smoother averages many rows, so an AHRS latency or mounting it does not model is
-    its largest error (issue 18: 0.56 -> 0.14 cm, 1.45 -> 0.26 deg on the 100 Hz swing), while
-    the held-out check applies nothing where nothing is to be calibrated. No for the
+    :data:`DEFAULT_SELF_CALIBRATION_MIN_S` and :data:`DEFAULT_SELF_CALIBRATION_MIN_ROWS` with
+    the AHRS and the cables (``i`` with ``l`` and ``s``); the groups are
+    :data:`DEFAULT_RUN_GROUPS`. A smoother averages many rows, so an AHRS latency or mounting
+    it does not model is its largest error (issue 18: 0.56 -> 0.14 cm, 1.45 -> 0.24 deg on the
+    100 Hz swing), while the held-out check applies nothing where nothing is to be calibrated
+    (docs/self_calibration.md has the measurements on every regime). No for the
     per-sample modes (``dk``, ``batch``): there one row's AHRS error is within its own noise,
     and their cost is a small multiple of the calibration's.
     """
@@ -760,6 +765,9 @@ def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
     if not ("i" in sensors and "l" in sensors and "s" in sensors):
         return False, f"sensors {sensors}: the default self-calibration needs the AHRS, lengths and swivels"
     duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    if t.size < DEFAULT_SELF_CALIBRATION_MIN_ROWS:
+        return False, (f"log of {t.size} rows: fewer than {DEFAULT_SELF_CALIBRATION_MIN_ROWS}, too few for a "
+                       "default held-out check")
     if duration < DEFAULT_SELF_CALIBRATION_MIN_S:
         return False, (f"log of {duration:.3g} s: shorter than {DEFAULT_SELF_CALIBRATION_MIN_S:g} s, too short for "
                        "a held-out check")
