@@ -512,6 +512,17 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                              max_delay_s, grid, step)
         staged.append(c_st)
         info[f"stage_fold_{'AB'[f]}"] = {k: float(v) for k, v in notes.items()}
+    # a time offset whose global search found no minimum inside +-max_delay_s in a fold is not
+    # determined by this log: it is held at its prior, not refined from nowhere (the driven
+    # regime's slow motion: 10 deg/s against 3-7 deg of DK attitude noise; from 0 the
+    # refinement wandered to 43-51 ms and stopped at its iteration limit)
+    no_minimum = {}
+    for g in ("imu_delay", "swivel_delay"):
+        found = [info.get(f"stage_fold_{F}", {}).get(f"{g}_search_s") for F in "AB"]
+        if g in order and any(v is not None and not np.isfinite(v) for v in found):
+            no_minimum[g] = ("not determined: the global search found no minimum within "
+                             f"+-{1e3 * max_delay_s:g} ms in fold " +
+                             " and ".join(F for F, v in zip("AB", found) if v is not None and not np.isfinite(v)))
     # the refinements and held-out checks on at most max_rows rows (the global stages above ran
     # on every row): the rows with an AHRS reading first (a sparse AHRS in a 1 kHz log), then
     # every k-th of them
@@ -579,8 +590,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     cache: dict = {}
 
     def path(rule):
-        why = {g: [] for g in order}
-        active = list(order)
+        why = {g: ([no_minimum[g]] if g in no_minimum else []) for g in order}
+        active = [g for g in order if g not in no_minimum]
         results: list = []
         while active:
             key = tuple(active)
