@@ -573,7 +573,13 @@ def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None,
         cal_s = time.perf_counter() - t0
         true = true_calibration_of(robot, log.metadata)
         sl = group_slices(robot.n_cables)
+        from cablepose.calibration.selfcal import attitude_rate_rms_deg_s, default_self_calibration
+
+        att = log.measurements[:, robot.channel_slices()["i"]]
+        on, why = default_self_calibration(log.t, "sli", "smooth", att)
         row = {"applied": list(sc.applied), "calibration_s": cal_s,
+               "default_run": bool(on), "default_run_why": why,
+               "attitude_rate_rms_deg_s": attitude_rate_rms_deg_s(log.t, att),
                "imu_delay_ms": 1e3 * float(sc.calibration.value[sl["imu_delay"]][0]),
                "imu_delay_true_ms": 1e3 * float(true.value[sl["imu_delay"]][0]),
                "mounting_err_deg": [float(v) for v in np.rad2deg(sc.calibration.value[sl["imu"]]
@@ -601,6 +607,8 @@ def print_issue18(name, row, modes):
           f"({np.round(row['mounting_err_with_offset_deg'], 3)} against mounting and AHRS offset); "
           f"calibration {row['calibration_s']:.1f} s ({row['calibration_over_smoother']:.2f}x the uncalibrated "
           f"smoother's time in the same run)")
+    print(f"    the pipeline's default run (smooth, window): {'yes' if row['default_run'] else 'no'}: "
+          f"{row['default_run_why']}")
     for g, v in row["groups"].items():
         print(f"    {g:12s} {'applied' if v['applied'] else 'not applied'}  gain {v['gain']:+.4g}  {v['why']}")
     for mode in modes:

@@ -259,6 +259,12 @@ def test_default_self_calibration_rule():
     assert not default_self_calibration(t[:1000], "sli", "smooth")[0]  # 10 s
     assert not default_self_calibration(t, "sl", "smooth")[0]
     assert not default_self_calibration(np.linspace(0.0, 3650.0, 300), "sli", "smooth")[0]  # 300 rows
+    # it needs motion: a swing of 20 deg at 1.5 Hz (190 deg/s peak) yes, a still AHRS no
+    swing = np.deg2rad(20.0) * np.sin(2 * np.pi * 1.5 * t)
+    att = np.column_stack([swing, 0 * t, 0 * t])
+    assert default_self_calibration(t, "sli", "smooth", att)[0]
+    on, why = default_self_calibration(t, "sli", "smooth", 0.01 * att)
+    assert not on and "deg/s" in why
 
 
 # ------------------------------------------------------------------------------ calibration files

@@ -277,7 +277,8 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
     if not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate:
         from cablepose.calibration import default_self_calibration
 
-        on, why = default_self_calibration(log.t, config.input.sensors, config.mode)
+        on, why = default_self_calibration(log.t, config.input.sensors, config.mode,
+                                           log.measurements[:, robot.channel_slices()["i"]])
         by_default = why if on else ""
     if not cc.calibration and not cc.self_calibrate and not by_default:
         return log, None

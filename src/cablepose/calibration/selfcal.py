@@ -63,7 +63,8 @@ from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 __all__ = ["SelfCalibration", "GroupReport", "self_calibrate", "delay_search", "heldout_folds",
            "STAGE_ORDER", "MIN_BLOCKS", "SELF_CALIBRATION_GROUPS", "default_self_calibration",
-           "DEFAULT_SELF_CALIBRATION_MIN_S", "DEFAULT_SELF_CALIBRATION_MIN_ROWS", "DEFAULT_RUN_GROUPS", "calibration_rows", "model_error_floor", "search_grid",
+           "DEFAULT_SELF_CALIBRATION_MIN_S", "DEFAULT_SELF_CALIBRATION_MIN_ROWS", "DEFAULT_RUN_GROUPS",
+           "DEFAULT_SELF_CALIBRATION_MIN_RATE_DEG_S", "attitude_rate_rms_deg_s", "calibration_rows", "model_error_floor", "search_grid",
            "stuck_swivels"]
 
 #: Groups :func:`self_calibrate` estimates by default: not the swivel latency. The prototype's
@@ -756,13 +757,45 @@ DEFAULT_SELF_CALIBRATION_MIN_S = 20.0
 DEFAULT_SELF_CALIBRATION_MIN_ROWS = 1000
 
 
-def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
+#: Least attitude motion (rms rate of the AHRS readings, deg/s) for the default run: where an
+#: uncalibrated 10 ms latency costs at least the AHRS's own noise (0.3 deg). Below it the
+#: latency is not determined (driven regime, 10 deg/s: no minimum within +-50 ms) and the
+#: mounting took model error on the quasi-static raster with nothing to calibrate (position
+#: +4.8 % smooth, +11 % window); the swing (150-300 deg/s) is where the default run helps.
+DEFAULT_SELF_CALIBRATION_MIN_RATE_DEG_S = 30.0
+
+
+def attitude_rate_rms_deg_s(t, attitude_rpy) -> float:
+    """RMS angular rate (deg/s) of an attitude stream (N, 3) rpy rad, NaN where it has no
+    reading: differences over 0.1-0.2 s between the stream's own readings (a sparse or bursty
+    AHRS; over one 10 ms row the difference of two readings with 0.3 deg of noise alone is
+    40 deg/s). NaN with fewer than 10 such pairs."""
+    t = np.asarray(t, dtype=float)
+    A = np.asarray(attitude_rpy, dtype=float)
+    ok = np.isfinite(A).all(axis=1)
+    if ok.sum() < 11:
+        return float("nan")
+    ts, As = t[ok], np.unwrap(A[ok], axis=0)
+    j = np.searchsorted(ts, ts + 0.1)
+    i = np.flatnonzero(j < ts.size)
+    j = j[i]
+    dt = ts[j] - ts[i]
+    use = dt <= 0.2
+    if use.sum() < 10:
+        return float("nan")
+    w = (As[j[use]] - As[i[use]]) / dt[use, None]
+    return float(np.rad2deg(np.sqrt(np.mean(np.sum(w * w, axis=1)))))
+
+
+def default_self_calibration(t, sensors: str, mode: str, attitude_rpy=None) -> tuple[bool, str]:
     """Whether ``estimate --mode MODE`` self-calibrates by default (no ``--self-calibrate`` and
     no ``--calibration`` given), and why: (decision, one-line reason).
 
     Yes for the smoothers (``smooth``, ``window``) on logs of at least
     :data:`DEFAULT_SELF_CALIBRATION_MIN_S` and :data:`DEFAULT_SELF_CALIBRATION_MIN_ROWS` with
-    the AHRS and the cables (``i`` with ``l`` and ``s``); the groups are
+    the AHRS and the cables (``i`` with ``l`` and ``s``) that move: with ``attitude_rpy``
+    (N, 3; the AHRS columns), an attitude rate of at least
+    :data:`DEFAULT_SELF_CALIBRATION_MIN_RATE_DEG_S` rms. The groups are
     :data:`DEFAULT_RUN_GROUPS`. A smoother averages many rows, so an AHRS latency or mounting
     it does not model is its largest error (issue 18: 0.56 -> 0.14 cm, 1.45 -> 0.24 deg on the
     100 Hz swing), while the held-out check applies nothing where nothing is to be calibrated
@@ -782,5 +815,12 @@ def default_self_calibration(t, sensors: str, mode: str) -> tuple[bool, str]:
     if duration < DEFAULT_SELF_CALIBRATION_MIN_S:
         return False, (f"log of {duration:.3g} s: shorter than {DEFAULT_SELF_CALIBRATION_MIN_S:g} s, too short for "
                        "a held-out check")
+    if attitude_rpy is not None:
+        rate = attitude_rate_rms_deg_s(t, attitude_rpy)
+        if not rate >= DEFAULT_SELF_CALIBRATION_MIN_RATE_DEG_S:
+            what = (f"attitude rate {rate:.3g} deg/s rms" if np.isfinite(rate) else
+                    "attitude rate unknown (the AHRS readings are more than 0.2 s apart)")
+            return False, (f"{what}: below {DEFAULT_SELF_CALIBRATION_MIN_RATE_DEG_S:g} deg/s, where an AHRS latency "
+                           "is not determined (ask with --self-calibrate)")
     return True, (f"mode {mode}, {duration:.3g} s log: self-calibration on by default (groups applied only where "
                   "they lower the held-out cost; --no-self-calibrate turns it off)")
