@@ -623,7 +623,7 @@ def print_issue18(name, row, modes):
                                                                  v["within_3std"])))
 
 
-def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
+def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path, groups=None, tag: str = "mc") -> dict:
     """Over ``runs`` seeds of one simulate command: how often each parameter is applied, how
     often an applied one is within 3 reported std of the truth (the AHRS's constant attitude
     offset counts as mounting: to first order they are one rotation), and whether any run
@@ -636,12 +636,14 @@ def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
     applied = np.zeros(len(names))
     covered = np.zeros(len(names))
     limit_applied = 0
+    all_within = 0
+    any_applied = 0
     for seed in range(runs):
-        path = out_dir / f"issue18_mc_{seed}.parquet"
+        path = out_dir / f"issue18_{tag}_{seed}.parquet"
         if not path.exists():
             assert cli_main(["simulate", *base.split(), "--seed", str(seed), "--quiet", "--out", str(path)]) == 0
         log = read_log(path, robot)
-        sc = self_calibrate(robot, log.t, log.measurements)
+        sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
         true = true_calibration_of(robot, log.metadata).value.copy()
         sl = group_slices(robot.n_cables)
         true[sl["imu"]] += np.asarray(log.metadata["calibration_truth"]["attitude_offsets_rad"])
@@ -650,11 +652,18 @@ def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
         if est.any() and not sc.converged:
             limit_applied += 1
         applied += est
-        covered += est & (np.abs(cal.value - true) <= 3.0 * cal.std)
+        inside = est & (np.abs(cal.value - true) <= 3.0 * cal.std)
+        covered += inside
+        all_within += bool(np.all(inside[est]))
+        any_applied += bool(est.any())
         print(f"  seed {seed}: applied {', '.join(sc.applied) or 'nothing'}; "
               + ", ".join(f"{nm} {v:+.4g} (true {tv:+.4g}, std {sd:.2g})" for nm, v, tv, sd, e in
                           zip(names, cal.value, true, cal.std, est) if e))
-    out = {"runs": runs, "command": base, "iteration_limit_and_applied": limit_applied,
+    out = {"runs": runs, "command": base, "groups": list(groups) if groups else None,
+           "iteration_limit_and_applied": limit_applied,
+           # runs in which every estimated parameter is within 3 of its std of the truth (a run
+           # that applies nothing counts as within), and runs that applied anything
+           "all_estimated_within_3std_fraction": all_within / max(runs, 1), "runs_applying_any": any_applied,
            "applied_fraction": {nm: float(a / runs) for nm, a in zip(names, applied) if a},
            "within_3std_of_applied": {nm: float(c / a) for nm, c, a in zip(names, covered, applied) if a}}
     print(json.dumps(out, indent=1))
@@ -701,8 +710,9 @@ def main(argv=None) -> int:
                    help="issue 18 only: comma-separated cases of ISSUE18_CASES (or 'all'): smoother error with no "
                         "calibration, the default self-calibration and the true calibration, side by side")
     p.add_argument("--issue18-runs", type=int, default=0,
-                   help="issue 18: Monte Carlo over this many seeds of --issue18-base (coverage of the applied "
-                        "parameters)")
+                   help="issue 18: Monte Carlo over this many seeds of --issue18-base, or of each case of --issue18 "
+                        "(at --issue18-duration, with --issue18-groups): coverage of the applied parameters, the "
+                        "share of runs with every estimated parameter within 3 std, iteration-limit runs")
     p.add_argument("--issue18-base", default="--trajectory swing --rate 100 --duration 30 --ahrs-latency-ms 10 "
                                              "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic",
                    help="simulate options of the --issue18-runs Monte Carlo (without --seed)")
@@ -725,9 +735,24 @@ def main(argv=None) -> int:
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
     if args.issue18_runs:
-        result = issue18_monte_carlo(robot, args.issue18_runs, args.issue18_base, out)
+        from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
+
+        groups = DEFAULT_RUN_GROUPS if args.issue18_groups == "default-run" else args.issue18_groups
+        cases = [c.strip() for c in args.issue18.split(",")] if args.issue18 else [None]
+        result = {}
+        for case in cases:
+            if case is None:
+                base, tag = args.issue18_base, "mc"
+            else:  # a case of ISSUE18_CASES without its seed, at --issue18-duration
+                opts, stem = case_options(case, args.issue18_duration)
+                k = opts.index("--seed")
+                base, tag = " ".join(opts[:k] + opts[k + 2:]), "mc_" + stem.removeprefix("issue18_")
+            print(f"\n{tag}: {args.issue18_runs} runs of simulate {base}")
+            result[tag] = issue18_monte_carlo(robot, args.issue18_runs, base, out, groups, tag)
         path = out / "calibration_issue18_mc.json"
-        path.write_text(json.dumps(result, indent=1))
+        old = json.loads(path.read_text()) if path.exists() else {}
+        old.update(result)
+        path.write_text(json.dumps(old, indent=1))
         print(f"\nwrote {path}")
         return 0
     if args.issue18:
