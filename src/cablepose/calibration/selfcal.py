@@ -8,18 +8,24 @@ only when it lowers the cost of data it was not fitted on:
 1. **Held-out folds.** The log is cut into time blocks of ``block_s`` (interleaved: even
    blocks fold A, odd blocks fold B). Every stage below runs on one fold; the other scores it.
 2. **Time offsets first, by a global 1-D search** (:func:`delay_search`): the misfit of a
-   stream against the pose the other sensors give, over a grid of +-``max_delay_s`` (1 ms
-   steps, then a parabola through the best three), on the stream's own readings. The AHRS
-   is compared with the attitude of per-sample DK on the lengths and swivels; the swivels
-   with the model along per-sample poses from the lengths and the (corrected) AHRS. A
-   constant offset per channel is removed at every candidate, so offsets and mounting do not
-   bias the delay. A grid search has no wrong local minimum to fall into.
+   stream against the pose the other sensors give, over +-``max_delay_s`` in whole lags of
+   the rows of :func:`search_grid` (every k-th row, at most 1.5 ``max_rows``; an AHRS at
+   100 Hz in a 1 kHz log: its own rows), then a parabola through the best lags, on the
+   stream's own readings. The AHRS is compared with the attitude of per-sample DK on the
+   lengths and swivels; the swivels with the model along per-sample poses from the lengths
+   and the (corrected) AHRS. A constant offset per channel is removed at every candidate, so
+   offsets and mounting do not bias the delay. A grid search has no wrong local minimum to
+   fall into; where its least cost is at the edge of the range the delay is not determined
+   and held at its prior. Stuck swivel readings (:func:`stuck_swivels`) are left out of
+   every stage.
 3. **Then the rotation** (the AHRS mounting, a robust chordal mean of R_ref^T R_ahrs at the
    delay found), **then the offsets** (swivel offsets: robust mean of the swivel residuals
    along the poses of lengths and AHRS; length offsets start at the prior).
 4. **Joint refinement** of every requested group from that start by Levenberg-Marquardt
    (:func:`cablepose.calibration.solver.calibrate` with ``method="lm"``) run to convergence;
-   a refinement that stops at its iteration limit is not converged and nothing of it is applied.
+   a refinement that stops at its iteration limit is not converged and nothing of it is applied
+   (the time offset is held and the rest refined again). Each fold's refinements run on its
+   own rows and a margin.
 5. **Held-out check per group**, in the staged order (delays, mounting, offsets): the group is
    added to the already accepted ones with the values its fold estimated, and the other
    fold's cost (whitened Huber cost of per-sample poses solved with the calibration, per
