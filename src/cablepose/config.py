@@ -43,7 +43,7 @@ __all__ = [
 MODES = ("dk", "batch", "window", "smooth")
 #: ``[solver] engine``: the compiled (numba) solvers of every mode, or GTSAM's own solvers of the
 #: same graph (dk, batch: per-sample GTSAM Gauss-Newton; smooth: GTSAM's elimination; window:
-#: iSAM2's fixed-lag smoother)
+#: the same fixed-lag smoother on GTSAM's linearization and elimination)
 ENGINES = ("compiled", "gtsam")
 
 #: cablepose.calibration.params.GROUPS and its aliases, spelled out so that validating a
@@ -234,7 +234,9 @@ class InputConfig:
     """How to read the log and which sensors to use."""
 
     robot: str | None = field(default=None, metadata=_rule(_optional(_text)))
-    sensors: str = field(default="sli", metadata=_rule(_sensors))
+    #: None: the robot's own sensors (``cablepose.pipeline.sensors_for``: ``sli`` with swivel
+    #: pulleys, ``li`` without), resolved once the robot is loaded
+    sensors: str | None = field(default=None, metadata=_rule(_optional(_sensors)))
     units: str | None = field(default=None, metadata=_rule(_optional(_units)))
     log_format: str | None = field(default=None, metadata=_rule(_optional(_text)))
     initial_xyz_m: tuple[float, float, float] | None = field(default=None,
