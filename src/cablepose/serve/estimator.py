@@ -52,6 +52,7 @@ from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.serve_kernel import NEED_REFERENCE_COVARIANCE, STATUS_BUDGET
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination
 
 __all__ = ["ServeSettings", "StreamEstimator", "MODES"]
@@ -104,6 +105,31 @@ class ServeSettings:
             raise ValueError(f"delays_s: expected 3 finite delays >= 0 (lengths, swivels, attitude), got {self.delays_s}")
 
 
+class _Last:
+    """The last result as the next sample needs it: status, pose (R, p; None without one) and
+    xyz_rpy; ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
+
+    __slots__ = ("status", "R", "p", "xyz_rpy", "_pose")
+
+    def __init__(self, status: Status, R, p, xyz_rpy):
+        self.status, self.R, self.p, self.xyz_rpy, self._pose = status, R, p, xyz_rpy, None
+
+    @property
+    def ok(self) -> bool:
+        return self.status.ok
+
+    @property
+    def world_T_platform(self):
+        if self._pose is None and self.R is not None:
+            self._pose = gtsam.Pose3(gtsam.Rot3(self.R), self.p)
+        return self._pose
+
+
+_KERNEL_STATUS = {1: Status.RESIDUALS, 2: Status.RESIDUAL_NORM, 3: Status.GRADIENT, 4: Status.STEP,
+                  5: Status.MAX_ITERATIONS, 6: Status.RANK_DEFICIENT, 7: Status.INVALID_GEOMETRY, 10: Status.DIVERGED,
+                  12: Status.RANK_DEFICIENT, 20: Status.POORLY_DETERMINED, 32: Status.MAX_ITERATIONS}
+
+
 @dataclass
 class _Out:
     """What one step produced, before it becomes a Reply."""
@@ -113,6 +139,7 @@ class _Out:
     covariance: np.ndarray
     iterations: int = 0
     flags: set = field(default_factory=set)
+    bits: int = 0  # flag bits set by the compiled step (beside the names in flags)
     used: np.ndarray | None = None
     dropped: np.ndarray | None = None
     t_ref: float = math.nan
@@ -150,22 +177,68 @@ class StreamEstimator:
         self.range = CausalRange(robot) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
+        self._kernel = self._compiled_step()
         self.reset()
+
+    def _compiled_step(self):
+        """The arguments of the one compiled call per sample
+        (:func:`cablepose.solvers.serve_kernel.dk_step`), or None where it does not apply
+        (window mode, a robust loss, no numba, a plausibility check with statics, a robot
+        that is not suspended): then every sample takes the Python path."""
+        from cablepose.solvers.kernels import available, geometry_cached
+
+        plaus = self.s.plausibility
+        if (self.s.mode != "dk" or self.s.loss != "none" or not available() or not self.robot.suspended
+                or (plaus is not None and plaus.statics)):
+            return None
+        from cablepose.solvers import serve_kernel as sk
+        from cablepose.solvers.leverage import RANK_COND
+        from cablepose.solvers.plausibility import workspace_box
+
+        term, m = self.term, self.m
+        P, I = sk.PAR, sk.IPAR
+        par = np.zeros(len(P))
+        par[P["residual_norm_tol"]] = term.residual_norm_tol if term.residual_norm_tol is not None else 0.0
+        par[P["step_tol"]], par[P["grad_tol"]] = term.step_tol, term.grad_tol
+        par[P["max_condition"]], par[P["max_position_m"]] = term.max_condition, term.max_position_m
+        par[P["max_position_std_m"]] = term.max_position_std_m
+        par[P["max_rotation_std_rad"]] = term.max_rotation_std_rad
+        par[P["gate"]] = self.gate if self.gate is not None else np.inf
+        par[P["clearance"]] = plaus.exit_clearance_m if plaus is not None else 0.0
+        par[P["rank_cond"]] = RANK_COND
+        ipar = np.zeros(len(I), dtype=np.int64)
+        ipar[I["max_iterations"]], ipar[I["min_iterations"]] = term.max_iterations, term.min_iterations
+        ipar[I["use_tol"]] = term.residual_tol is not None
+        ipar[I["plausibility"]] = plaus is not None
+        ipar[I["gate"]] = self.gate is not None
+        ipar[I["std_inflation"]] = self.s.std_inflation
+        ipar[I["min_rows"]], ipar[I["factor_every"]] = MIN_ROWS, self.s.factor_every
+        is_angle = np.zeros(m, dtype=np.bool_)
+        is_angle[self.robot.angle_channels] = True
+        box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
+        self._std = np.ascontiguousarray(self.robot.channel_std, dtype=float)
+        self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
+        self._out_f = np.empty(54 + m)
+        self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
+        self._ipar = ipar
+        return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
+                tuple(geometry_cached(self.robot)))
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         self.iter_cost = ITER_COST_S  # running seconds per Gauss-Newton iteration (for the budget)
         self.first = pose_from_xyz_rpy(np.asarray(self.s.initial, dtype=float))
         self.first_vec = xyz_rpy_from_pose(self.first)
-        self.last: DKResult | None = None
-        self.last_good = self.first
+        self.last: DKResult | _Last | None = None
         self.rows = 0
         self.held = np.full(self.m, np.nan)
         self.held_t = np.full(self.m, -np.inf)  # the time each held reading describes
         self.held_arrival = np.full(self.m, -np.inf)  # the packet time it came with
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
-        self.e2_rows = 0
+        self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
         self.factors = np.ones(self.m)
+        self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
+        self._good_R, self._good_p = self._pose_arrays(self.first)
         self.history.clear()
         self.window = None
         if self.s.mode == "window":
@@ -173,6 +246,19 @@ class StreamEstimator:
 
             self.window = SlidingWindow(self.robot, self.s.lag_s, sensors=self.s.sensors, initial=self.s.initial,
                                         init_termination=self.term, loss=self.s.loss)
+
+    @property
+    def e2_rows(self) -> int:
+        return int(self._e2count[0])
+
+    def _last_good(self) -> gtsam.Pose3:
+        """The last solution's pose (the first guess before one)."""
+        return gtsam.Pose3(gtsam.Rot3(self._good_R), self._good_p)
+
+    @staticmethod
+    def _pose_arrays(pose: gtsam.Pose3):
+        M = pose.matrix()
+        return np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3])
 
     # ------------------------------------------------------------------ readings
     def _corrected(self, t: float, z: np.ndarray) -> np.ndarray:
@@ -324,9 +410,9 @@ class StreamEstimator:
         elif last.ok or last.status is Status.POORLY_DETERMINED:
             reseed, guess = False, last.world_T_platform
         else:
-            reseed, guess = True, self.last_good
+            reseed, guess = True, self._last_good()
         if plaus is None:
-            reseed, guess = False, self.last_good
+            reseed, guess = False, self._last_good()
         forced = False
         n_used = int(np.isfinite(z).sum())
         for attempt in range(2):
@@ -357,8 +443,67 @@ class StreamEstimator:
             reseed = forced = True
         self.last = res
         if res.ok:
-            self.last_good = res.world_T_platform
+            self._good_R, self._good_p = self._pose_arrays(res.world_T_platform)
         return res
+
+    def _fast_dk(self, z, deadline, t_ref: float):
+        """The sample in one compiled call (:mod:`cablepose.solvers.serve_kernel`): an _Out, or
+        None when the sample needs the Python path (a re-seed)."""
+        plaus = self.s.plausibility
+        last = self.last
+        if plaus is None or last is None:
+            R0, p0 = self._good_R, self._good_p
+        elif last.status.ok or last.status is Status.POORLY_DETERMINED:
+            if isinstance(last, _Last):
+                R0, p0 = last.R, last.p
+            else:
+                R0, p0 = self._pose_arrays(last.world_T_platform)
+        else:
+            return None  # re-seed from an independent guess: the Python path
+        step, is_angle, par, ipar, box, geo = self._kernel
+        out_f, out_i = self._out_f, self._out_i
+        t0 = time.perf_counter()
+        ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
+        ipar[7] = self.rows % self.s.factor_stride == 0
+        step(z, self._std, is_angle, self._tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             out_f, out_i)
+        it = int(out_i[6])
+        if it:
+            dt = time.perf_counter() - t0
+            self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
+        if out_i[0]:
+            return None
+        code = int(out_i[1])
+        status = _KERNEL_STATUS[code]
+        bits = int(out_i[3])
+        m = self.m
+        if bits & NEED_REFERENCE_COVARIANCE:
+            bits &= ~NEED_REFERENCE_COVARIANCE
+            used = np.isfinite(out_f[54:54 + m])[None]
+            cov = inflated_covariance(self.robot, out_f[None, :6], used, self.factors, kernel="numpy")[0]
+            if np.isfinite(cov).all():
+                bits |= 1 << FLAG_BITS["std_inflated"]
+                out_f[18:54] = cov.reshape(-1)
+                d = cov.diagonal()
+                if status.ok and not (math.sqrt(d[3] + d[4] + d[5]) <= self.term.max_position_std_m
+                                      and math.sqrt(d[0] + d[1] + d[2]) <= self.term.max_rotation_std_rad):
+                    status = Status.POORLY_DETERMINED
+        budget = code == STATUS_BUDGET
+        has = status.has_pose or budget
+        if has:
+            R = out_f[6:15].reshape(3, 3).copy()
+            p = out_f[15:18].copy()
+            X = out_f[:6].copy()
+            self.last = _Last(status, R, p, X)
+            if status.ok:
+                self._good_R, self._good_p = R, p
+            self.history.add(t_ref, R, p)
+            cov = out_f[18:54].reshape(6, 6).copy()
+        else:
+            self.last = _Last(status, None, None, _NAN6)
+            X, cov = _NAN6.copy(), _NAN66.copy()
+        name = "budget_exceeded" if budget else status.value
+        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used=np.isfinite(out_f[54:54 + m]), t_ref=t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -372,7 +517,7 @@ class StreamEstimator:
                                               1.0 / self.robot.channel_std)
             if not code[0]:
                 self.e2[self.e2_rows % self.s.factor_rows] = e2[0]
-                self.e2_rows += 1
+                self._e2count[0] += 1
                 if self.e2_rows % self.s.factor_every == 0 or self.e2_rows == MIN_ROWS:
                     self._update_factors()
         if self.e2_rows < MIN_ROWS:
@@ -401,7 +546,7 @@ class StreamEstimator:
             v = v[np.isfinite(v)]
             if v.size >= MIN_ROWS:
                 f[j] = math.sqrt(float(np.median(v)) / _MEDIAN_CHI2_1)
-        self.factors = np.maximum(1.0, f)
+        self.factors[:] = np.maximum(1.0, f)  # in place: the compiled step holds this array
 
     # ------------------------------------------------------------------ one step
     def step(self, t: float, z, *, t_control: float = math.nan, t_received: float | None = None,
@@ -422,7 +567,14 @@ class StreamEstimator:
             zin = slack[0]
         read = np.isfinite(zin)
         zs, t_ref, bad = self._readings(t, zin, flags)
-        if self.window is not None:
+        out = None
+        if self._kernel is not None:
+            out = self._fast_dk(zs, deadline, t_ref)
+            if out is not None:
+                out.flags = flags
+        if out is not None:
+            pass
+        elif self.window is not None:
             out = self._window_step(t_ref, zs, flags)
         else:
             res = self._dk(zs, deadline, flags)
@@ -475,7 +627,7 @@ class StreamEstimator:
                 out.flags.add("predicted")
         elif abs(horizon) <= 1e-12:
             horizon = 0.0
-        flags = 0
+        flags = out.bits
         for f in out.flags:
             flags |= 1 << FLAG_BITS[f]
         return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),

@@ -1,0 +1,274 @@
+"""One compiled call per streamed sample: the per-packet work of ``cablepose serve`` (issue 22).
+
+:func:`dk_step` runs, for one sample warm-started from the previous pose, what the serve
+estimator's Python path (``StreamEstimator._dk`` then ``_honest``, themselves the per-row steps
+of :func:`cablepose.solvers.dk.solve_trajectory`) runs, in the same order and with the same
+compiled pieces:
+
+1. the whole-sample Gauss-Newton (:func:`cablepose.solvers.kernels.sample_gn`, eq. 12 iterated,
+   ITCs 1-5) and the ``poorly_determined`` rule of ``dk._accepted``;
+2. the plausibility check of an exactly determined sample (6 residuals);
+3. the per-sample fault gate (``dk._gated``: drop the channel with the largest whitened residual
+   beyond the gate and re-solve from the current pose, while more than 6 residuals remain);
+4. the plausibility check of the result;
+5. the honest std (``solvers.honest``): the no-redundancy flag, the running variance factors
+   (e_j^2 / (1 - h_jj) of one row in ``stride``, a ring of ``factor_rows`` rows, the factors
+   sqrt(median / median(chi2_1)) refreshed every ``factor_every`` rows or at ``MIN_ROWS``), and
+   the covariance whitened by sigma f (:func:`cablepose.solvers.leverage._covariances`).
+
+Whatever needs more than this (a re-seed from an independent guess after an implausible
+solution, a covariance whose rank the 1-norm bracket cannot decide) is handed back to the
+Python path (``result`` 1, nothing changed) or finished there (``flags`` bit of
+:data:`NEED_REFERENCE_COVARIANCE`), so every decision is the Python path's.
+
+The time budget enters as an iteration allowance (the budget left at entry over the running
+cost of one iteration): the first solve may use at most that many iterations, a gate re-solve
+what is left, and a gate step is skipped (flag ``budget``) when fewer than 2 max(k, 3) are left,
+the Python path's rule with its clock replaced by the count.
+
+Import lazily (numba).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cablepose.solvers.kernels import numba
+
+__all__ = ["dk_step", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+           "rpy_into"]
+
+#: float parameters (index in ``par``)
+PAR = {"residual_norm_tol": 0, "step_tol": 1, "grad_tol": 2, "max_condition": 3, "max_position_m": 4,
+       "max_position_std_m": 5, "max_rotation_std_rad": 6, "gate": 7, "clearance": 8, "rank_cond": 9}
+#: int parameters (index in ``ipar``)
+IPAR = {"allowance": 0, "max_iterations": 1, "min_iterations": 2, "use_tol": 3, "plausibility": 4, "gate": 5,
+        "std_inflation": 6, "sample_e2": 7, "min_rows": 8, "factor_every": 9}
+#: outputs: ``out_f`` = [xyz_rpy (6), R (9), p (3), covariance (36), residuals (m)]
+OUT_F = {"xyz_rpy": 0, "R": 6, "p": 15, "cov": 18, "residuals": 54}
+#: ``out_i`` = [result (0 done, 1 hand back), status, iterations, flag bits, dropped bits, suspect channel (-1),
+#: iterations of all the solves]
+OUT_I = {"result": 0, "status": 1, "iterations": 2, "flags": 3, "dropped": 4, "suspect": 5, "total_iterations": 6}
+STATUS_POORLY = 20  # status: converged but poorly determined (the kernel's codes 1-12 otherwise)
+STATUS_BUDGET = 32  # status: the iteration allowance stopped the first solve (its last iterate)
+NEED_REFERENCE_COVARIANCE = 1 << 30  # flag: the inflated covariance needs the numpy reference
+_MEDIAN_CHI2_1 = 0.454936423119572
+# reply flag bits (cablepose.serve.protocol.FLAG_BITS; tested equal)
+_DROPPED, _SUSPECT, _NO_REDUNDANCY, _BUDGET, _STD_INFLATED, _WARMING_UP = 1, 3, 4, 5, 11, 13
+
+if numba is not None:
+    from cablepose.solvers.kernels import sample_gn
+    from cablepose.solvers.leverage import _covariances, _leverage_residuals, _plausibility
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def rpy_into(R, out, o):
+        """out[o:o+3] = roll, pitch, yaw of R (models.rotations.rpy_from_rotation)."""
+        out[o] = np.arctan2(R[2, 1], R[2, 2])
+        out[o + 1] = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
+        out[o + 2] = np.arctan2(R[1, 0], R[0, 0])
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _solve(z, std, is_angle, tol, par, ipar, max_it, R0, p0, A, D, X, Y, Zx, rad):
+        return sample_gn(z, std, is_angle, tol, ipar[3] != 0, par[0], max_it, ipar[2], par[1], par[2], par[3],
+                         par[4], R0, p0, A, D, X, Y, Zx, rad, False, np.zeros(3), np.ones(6), 1.0, 0.0, 1.0, 0.0)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _status(code, cov, par):
+        """dk._accepted's status of a stopped solve (code 1-4), else the code."""
+        if code > 4:
+            return code
+        if not (np.sqrt(cov[3, 3] + cov[4, 4] + cov[5, 5]) <= par[5]
+                and np.sqrt(cov[0, 0] + cov[1, 1] + cov[2, 2]) <= par[6]):
+            return STATUS_POORLY
+        return code
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _has_pose(status):
+        return status <= 4 or status == STATUS_POORLY
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
+        Xp = np.empty((1, 6))
+        Xp[0, 0], Xp[0, 1], Xp[0, 2] = p[0], p[1], p[2]
+        rpy_into(R, Xp[0], 3)
+        code = np.zeros(1, dtype=np.int64)
+        _plausibility(Xp, box[0], box[1], par[8], A, D, X, Y, Zx, rad, code)
+        return code[0] != 0
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def dk_step(z, std, is_angle, tol, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf, e2count,
+                out_f, out_i):
+        """One streamed sample (module docstring). ``z`` (m,) readings (NaN = none), ``std`` and
+        ``tol`` (m,) the sigma and ITC 5 threshold of each reading, (R0, p0) the warm start;
+        ``factors`` (m,), ``e2buf`` (factor_rows, m) and ``e2count`` (1,) the running variance
+        factors' state (updated); results in ``out_f`` / ``out_i`` (:data:`OUT_F`, :data:`OUT_I`)."""
+        m = z.shape[0]
+        allow = ipar[0]
+        max_iter = ipar[1]
+        out_i[0] = 0
+        out_i[3] = 0
+        out_i[4] = 0
+        out_i[5] = -1
+        n_used = 0
+        for j in range(m):
+            if np.isfinite(z[j]):
+                n_used += 1
+        cap = min(allow, max_iter)
+        capped = cap < max_iter
+        code, k, r, cost, gn, st, cond, cov, R, p = _solve(z, std, is_angle, tol, par, ipar, max(cap, 1), R0, p0,
+                                                           A, D, X, Y, Zx, rad)
+        used_it = k
+        if capped and code == 5:  # the allowance stopped it: its last iterate, status budget
+            out_i[1] = STATUS_BUDGET
+            out_i[2] = k
+            out_i[6] = k
+            out_i[3] |= 1 << _BUDGET
+            if ipar[6] and e2count[0] < ipar[8]:
+                out_i[3] |= 1 << _WARMING_UP
+            _write(R, p, cov, r, out_f)
+            return
+        status = _status(code, cov, par)
+        if ipar[4] and n_used == 6 and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
+            out_i[0] = 1  # re-seed: the Python path
+            out_i[6] = used_it
+            return
+        if ipar[5] and _has_pose(status):  # the fault gate (dk._gated)
+            zg = z.copy()
+            while True:
+                best = -1.0
+                jb = -1
+                nfin = 0
+                for j in range(m):
+                    e = np.abs(r[j]) / std[j]
+                    if np.isfinite(e):
+                        nfin += 1
+                        if e > best:
+                            best = e
+                            jb = j
+                if nfin <= 6 or not best > par[7]:
+                    break
+                left = allow - used_it
+                if left < 2 * max(k, 3):
+                    out_i[3] |= 1 << _BUDGET
+                    break
+                z2 = zg.copy()
+                z2[jb] = np.nan
+                cap2 = min(left, max_iter)
+                c2, k2, r2, cost2, gn2, st2, cond2, cov2, R2, p2 = _solve(z2, std, is_angle, tol, par, ipar,
+                                                                          max(cap2, 1), R, p, A, D, X, Y, Zx, rad)
+                used_it += k2
+                s2 = _status(c2, cov2, par)
+                if cap2 < max_iter and c2 == 5:
+                    out_i[3] |= 1 << _BUDGET
+                if not _has_pose(s2):
+                    out_i[3] |= 1 << _SUSPECT
+                    out_i[5] = jb
+                    break
+                out_i[4] |= 1 << jb
+                out_i[3] |= 1 << _DROPPED
+                zg = z2
+                code, k, r, cost, gn, st, cond, cov, R, p, status = c2, k2, r2, cost2, gn2, st2, cond2, cov2, R2, p2, s2
+        if ipar[4] and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
+            out_i[0] = 1
+            out_i[6] = used_it
+            return
+        out_i[1] = status
+        out_i[2] = k
+        out_i[6] = used_it
+        has = _has_pose(status)
+        n_res = 0
+        for j in range(m):
+            if np.isfinite(r[j]):
+                n_res += 1
+        if has and n_res == 6:
+            out_i[3] |= 1 << _NO_REDUNDANCY
+        _write(R, p, cov, r, out_f)
+        if not has:
+            for a in range(36):
+                out_f[18 + a] = np.nan
+            for a in range(6):
+                out_f[a] = np.nan
+        if not ipar[6]:
+            return
+        min_rows = ipar[8]
+        if has and n_res > 6 and ipar[7]:
+            Xp = np.empty((1, 6))
+            for a in range(6):
+                Xp[0, a] = out_f[a]
+            rr = np.empty((1, m))
+            w = np.empty(m)
+            for j in range(m):
+                rr[0, j] = r[j]
+                w[j] = 1.0 / std[j]
+            e2 = np.full((1, m), np.nan)
+            lc = np.zeros(1, dtype=np.int8)
+            _leverage_residuals(Xp, rr, w, A, D, X, Y, Zx, rad, e2, lc)
+            if lc[0] == 0:
+                rows = e2buf.shape[0]
+                slot = e2count[0] % rows
+                for j in range(m):
+                    e2buf[slot, j] = e2[0, j]
+                e2count[0] += 1
+                if e2count[0] % ipar[9] == 0 or e2count[0] == min_rows:
+                    nb = min(e2count[0], rows)
+                    v = np.empty(nb)
+                    for j in range(m):
+                        q = 0
+                        for i in range(nb):
+                            if np.isfinite(e2buf[i, j]):
+                                v[q] = e2buf[i, j]
+                                q += 1
+                        f = 1.0
+                        if q >= min_rows:
+                            f = np.sqrt(np.median(v[:q]) / _MEDIAN_CHI2_1)
+                        factors[j] = max(1.0, f)
+        if e2count[0] < min_rows:
+            out_i[3] |= 1 << _WARMING_UP
+        inflate = False
+        for j in range(m):
+            if factors[j] > 1.0:
+                inflate = True
+        if not (has and inflate):
+            return
+        for a in range(36):
+            if not np.isfinite(out_f[18 + a]):
+                return
+        Xp = np.empty((1, 6))
+        for a in range(6):
+            Xp[0, a] = out_f[a]
+        used = np.empty((1, m), dtype=np.bool_)
+        w = np.empty(m)
+        for j in range(m):
+            used[0, j] = np.isfinite(r[j])
+            w[j] = 1.0 / (std[j] * factors[j])
+        c = np.full((1, 6, 6), np.nan)
+        cc = np.zeros(1, dtype=np.int8)
+        _covariances(Xp, used, w, par[9], A, D, X, Y, Zx, rad, c, cc)
+        if cc[0] != 0:
+            out_i[3] |= NEED_REFERENCE_COVARIANCE
+            return
+        for a in range(6):
+            for b in range(6):
+                if not np.isfinite(c[0, a, b]):
+                    return
+        out_i[3] |= 1 << _STD_INFLATED
+        for a in range(6):
+            for b in range(6):
+                out_f[18 + 6 * a + b] = c[0, a, b]
+        if status <= 4 and not (np.sqrt(c[0, 3, 3] + c[0, 4, 4] + c[0, 5, 5]) <= par[5]
+                                and np.sqrt(c[0, 0, 0] + c[0, 1, 1] + c[0, 2, 2]) <= par[6]):
+            out_i[1] = STATUS_POORLY
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _write(R, p, cov, r, out_f):
+        for a in range(3):
+            out_f[a] = p[a]
+            out_f[15 + a] = p[a]
+            for b in range(3):
+                out_f[6 + 3 * a + b] = R[a, b]
+        rpy_into(R, out_f, 3)
+        for a in range(6):
+            for b in range(6):
+                out_f[18 + 6 * a + b] = cov[a, b]
+        for j in range(r.shape[0]):
+            out_f[54 + j] = r[j]
