@@ -88,19 +88,10 @@ def serve_settings(args, robot):
         lag_s=config.window.lag)
 
 
-def _warm_up(est, robot) -> None:
-    """Compile and exercise the estimator's paths (numba) before the first packet, then reset."""
-    import numpy as np
-
-    from cablepose.models.measurements import predict
-    from cablepose.models.rotations import rotation_from_rpy
-
-    X = np.asarray(est.s.initial, dtype=float)
-    for k in range(40):
-        Xk = X + np.r_[0.001 * k, 0.0, 0.0, 0.0, 0.0, 0.0]
-        z = predict(robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
-        est.step(0.001 * k, z + 1e-4 * np.sin(np.arange(z.size) + k))
-    est.reset()
+def _warm_up(est, robot) -> None:  # noqa: ARG001 - kept for scripts that call it
+    """Compile and exercise every per-sample path before the first packet
+    (:meth:`~cablepose.serve.estimator.StreamEstimator.warm_up`), then reset."""
+    est.warm_up()
 
 
 def cmd_serve(args) -> int:

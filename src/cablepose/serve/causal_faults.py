@@ -35,6 +35,10 @@ class CausalRange:
     def __call__(self, z: np.ndarray) -> np.ndarray:
         out = np.zeros(self.m, dtype=bool)
         L = z[: self.n]
-        with np.errstate(invalid="ignore"):
-            out[: self.n] = np.isfinite(L) & ((L < self.lo) | (L > self.hi))
+        out[: self.n] = (L < self.lo) | (L > self.hi)  # False for NaN (no reading; comparisons do not warn)
         return out
+
+    def any(self, z: np.ndarray) -> bool:
+        """Whether a length is out of range (the per-packet quick test)."""
+        L = z[: self.n]
+        return bool(((L < self.lo) | (L > self.hi)).any())

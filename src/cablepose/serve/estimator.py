@@ -160,6 +160,9 @@ class StreamEstimator:
         self.delay = np.empty(m)
         self.delay[:n], self.delay[n:2 * n], self.delay[2 * n:] = settings.delays_s
         self.att = np.arange(2 * n, m)
+        self._off = np.flatnonzero(~self.mask)  # channels the sensor set leaves out
+        self._no_fault = np.zeros(m, dtype=bool)
+        self._no_fault.setflags(write=False)
         self._timed = settings.hold_s > 0 or any(d > 0 for d in settings.delays_s)
         self._cal = None
         if settings.calibration is not None:
@@ -226,6 +229,7 @@ class StreamEstimator:
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
+        """Back to the state before the first sample (the compiled step's arrays are kept)."""
         self.iter_cost = ITER_COST_S  # running seconds per Gauss-Newton iteration (for the budget)
         self.first = pose_from_xyz_rpy(np.asarray(self.s.initial, dtype=float))
         self.first_vec = xyz_rpy_from_pose(self.first)
@@ -260,10 +264,42 @@ class StreamEstimator:
         M = pose.matrix()
         return np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3])
 
+    def warm_up(self) -> None:
+        """Compile and run every per-sample path before the first packet (then reset): the
+        compiled step, the Python path (re-seed after a failed sample, the plausibility check of
+        an exactly determined sample, the fault gate, the budget's capped solve, the honest std's
+        kernels), the motion model and the prediction. Numba compiles (or loads from its cache) a
+        kernel at its first call, tens of milliseconds: a packet must never pay that."""
+        X0 = np.asarray(self.s.initial, dtype=float)
+        n = self.robot.n_cables
+        kernel = self._kernel
+        rng = np.random.default_rng(0)
+        for phase in range(2):  # 0: the compiled step (where it applies), 1: the Python path
+            self.reset()
+            self._kernel = kernel if phase == 0 else None
+            for k in range(160):
+                Xk = X0 + np.r_[0.001 * np.sin(0.05 * k), 0.001 * np.cos(0.05 * k), 0.0, 0.0, 0.0, 0.002 * k]
+                z = predict(self.robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
+                z = z + 1.5 * self.robot.channel_std * rng.standard_normal(z.size)  # factors > 1: inflated std
+                if k == 50:
+                    z[0] += 0.05  # beyond the fault gate: dropped and re-solved
+                if k == 60:
+                    z[:] = np.nan  # a failed sample: the next one is re-seeded
+                if k == 70:
+                    z[n:2 * n] = np.nan  # 4 lengths and the attitude: exactly determined, plausibility checked
+                tc = 0.001 * k + 0.01 if k % 2 else math.nan
+                self.step(0.001 * k, z, t_control=tc)
+            cost, self.iter_cost = self.iter_cost, 1.0  # no time for a whole solve: the capped one
+            self.step(0.2, z)
+            self.iter_cost = cost
+        self._kernel = kernel
+        self.reset()
+
     # ------------------------------------------------------------------ readings
     def _corrected(self, t: float, z: np.ndarray) -> np.ndarray:
         z = np.array(z, dtype=float)
-        z[~self.mask] = np.nan
+        if self._off.size:
+            z[self._off] = np.nan
         if self._cal is not None:
             from cablepose.calibration.model import apply_calibration
 
@@ -273,13 +309,12 @@ class StreamEstimator:
     def _readings(self, t: float, z: np.ndarray, flags: set):
         """(readings at the solve time, t_ref, fault mask (m,)): faults judged on the fresh
         readings, then held readings added and everything moved to t_ref."""
-        bad = np.zeros(self.m, dtype=bool)
-        if self.range is not None:
-            bad |= self.range(z)
-        if bad.any():
+        if self.range is not None and self.range.any(z):
+            bad = self.range(z)
             flags.add("fault")
             zc = np.where(bad, np.nan, z)
         else:
+            bad = self._no_fault
             zc = z
         if not self._timed:  # no delays, no held readings: every reading is at t
             return zc, t, bad

@@ -146,15 +146,22 @@ class Reply:
 
 
 _POW2 = 1 << np.arange(MAX_CHANNELS, dtype=np.int64)
+_CHANNEL = np.arange(MAX_CHANNELS, dtype=np.int64)
+_UPPER = np.flatnonzero(np.triu(np.ones((6, 6), dtype=bool)))  # flat indices of the upper triangle, row by row
+_LOWER_FROM_UPPER = np.empty(36, dtype=np.int64)  # full matrix (flat) from the 21 upper entries
+for _k, _f in enumerate(_UPPER):
+    _i, _j = divmod(int(_f), 6)
+    _LOWER_FROM_UPPER[6 * _i + _j] = _LOWER_FROM_UPPER[6 * _j + _i] = _k
+_NAN_CHANNELS = np.full(MAX_CHANNELS, np.nan)
 
 
 def bits_from_mask(mask) -> int:
     mk = np.asarray(mask, dtype=bool)
-    return int(_POW2[: mk.size][mk].sum())
+    return int(_POW2[: mk.size] @ mk)
 
 
 def mask_from_bits(bits: int, m: int) -> np.ndarray:
-    return np.array([(int(bits) >> j) & 1 for j in range(m)], dtype=bool)
+    return ((int(bits) >> _CHANNEL[:m]) & 1).astype(bool)
 
 
 def encode_request(seq: int, t: float, values, valid=None, t_control: float = math.nan, flags: int = 0) -> bytes:
@@ -188,25 +195,24 @@ def decode_request(data: bytes) -> Request:
     if valid >> m:
         raise ProtocolError(f"seq {seq}: validity bits set beyond channel {m}")
     vals = np.frombuffer(data, dtype="<f8", count=m, offset=REQUEST_HEADER).astype(float)
-    vals[~mask_from_bits(valid, m)] = np.nan
-    return Request(int(seq), float(t), vals, float(t_control), int(flags))
+    if valid != (1 << m) - 1:
+        vals[((valid >> _CHANNEL[:m]) & 1) == 0] = np.nan
+    return Request(seq, t, vals, t_control, flags)
 
 
 def _upper(cov: np.ndarray) -> np.ndarray:
-    return np.asarray(cov, dtype=float)[np.triu_indices(6)]
+    return np.asarray(cov, dtype=float).reshape(36)[_UPPER]
 
 
 def _full(upper) -> np.ndarray:
-    c = np.zeros((6, 6))
-    c[np.triu_indices(6)] = upper
-    return c + np.triu(c, 1).T
+    return np.asarray(upper, dtype=float)[_LOWER_FROM_UPPER].reshape(6, 6)
 
 
 def encode_reply(r: Reply) -> bytes:
     return _REPLY.pack(REPLY_MAGIC, VERSION, STATUS_CODES[r.status], int(r.n_channels), int(r.seq), float(r.t_pose),
                        float(r.horizon_s), float(r.solve_s), min(int(r.iterations), 65535), 0, int(r.flags),
-                       int(r.used), int(r.dropped), *np.asarray(r.xyz_rpy, dtype=float).reshape(6),
-                       *_upper(r.covariance))
+                       int(r.used), int(r.dropped), *np.asarray(r.xyz_rpy, dtype=float).reshape(6).tolist(),
+                       *_upper(r.covariance).tolist())
 
 
 def decode_reply(data: bytes) -> Reply:

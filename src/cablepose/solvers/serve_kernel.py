@@ -115,7 +115,7 @@ if numba is not None:
                 n_used += 1
         cap = min(allow, max_iter)
         capped = cap < max_iter
-        code, k, r, cost, gn, st, cond, cov, R, p = _solve(z, std, is_angle, tol, par, ipar, max(cap, 1), R0, p0,
+        code, k, r, _, _, _, _, cov, R, p = _solve(z, std, is_angle, tol, par, ipar, max(cap, 1), R0, p0,
                                                            A, D, X, Y, Zx, rad)
         used_it = k
         if capped and code == 5:  # the allowance stopped it: its last iterate, status budget
@@ -154,7 +154,7 @@ if numba is not None:
                 z2 = zg.copy()
                 z2[jb] = np.nan
                 cap2 = min(left, max_iter)
-                c2, k2, r2, cost2, gn2, st2, cond2, cov2, R2, p2 = _solve(z2, std, is_angle, tol, par, ipar,
+                c2, k2, r2, _, _, _, _, cov2, R2, p2 = _solve(z2, std, is_angle, tol, par, ipar,
                                                                           max(cap2, 1), R, p, A, D, X, Y, Zx, rad)
                 used_it += k2
                 s2 = _status(c2, cov2, par)
@@ -167,7 +167,7 @@ if numba is not None:
                 out_i[4] |= 1 << jb
                 out_i[3] |= 1 << _DROPPED
                 zg = z2
-                code, k, r, cost, gn, st, cond, cov, R, p, status = c2, k2, r2, cost2, gn2, st2, cond2, cov2, R2, p2, s2
+                k, r, cov, R, p, status = k2, r2, cov2, R2, p2, s2
         if ipar[4] and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
             out_i[0] = 1
             out_i[6] = used_it
