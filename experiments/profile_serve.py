@@ -89,6 +89,16 @@ def main(argv=None) -> int:
     elif a.gc == "off":
         gc.collect()
         gc.disable()
+    pauses = []  # (generation, seconds) of every cyclic-GC collection inside the timed loop
+    started = {}
+
+    def on_gc(phase, info):
+        if phase == "start":
+            started["t"] = time.perf_counter()
+        else:
+            pauses.append((info["generation"], time.perf_counter() - started.get("t", time.perf_counter())))
+
+    gc.callbacks.append(on_gc)
     prof = None
     if a.profile:
         import cProfile
@@ -106,6 +116,7 @@ def main(argv=None) -> int:
         statuses.append(decode_reply(out).status if out is not None else "dropped")
     if prof is not None:
         prof.disable()
+    gc.callbacks.remove(on_gc)
     gc.enable()
     st, cnt = np.unique(statuses, return_counts=True)
     print(f"{a.trajectory}, {N} packets at 1 kHz (AHRS 100 Hz, 10 ms late), serve {a.serve_args or '(defaults)'}, "
@@ -118,6 +129,13 @@ def main(argv=None) -> int:
     print("slowest packets:", ", ".join(f"#{k} {ns[k] / 1e3:.0f} us ({statuses[k]})" for k in slow))
     print("statuses:", ", ".join(f"{s} {c}" for s, c in zip(st, cnt)))
     print(server.counters.line())
+    for g in range(3):
+        d = [s for gen, s in pauses if gen == g]
+        if d:
+            print(f"cyclic GC generation {g}: {len(d)} collections, longest {1e6 * max(d):.0f} us, "
+                  f"total {1e3 * sum(d):.1f} ms")
+    if not pauses:
+        print("cyclic GC: no collection inside the timed loop")
     if prof is not None:
         import pstats
 

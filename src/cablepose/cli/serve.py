@@ -94,6 +94,43 @@ def _warm_up(est, robot) -> None:  # noqa: ARG001 - kept for scripts that call i
     est.warm_up()
 
 
+def _cpus(text: str) -> set:
+    """``0`` or ``0,1`` -> {0, 1} (CPU numbers for ``os.sched_setaffinity``)."""
+    import argparse
+
+    try:
+        cpus = {int(c) for c in str(text).split(",") if c.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected CPU numbers separated by commas, e.g. 1") from None
+    if not cpus or min(cpus) < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected CPU numbers >= 0, e.g. 1")
+    return cpus
+
+
+def _realtime_setup(args) -> str:
+    """The process-level options, applied after the warm-up: CPU affinity and the cyclic GC.
+    Returns their description for the start-up line."""
+    import gc
+    import os
+
+    done = []
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, args.cpu)
+        except (OSError, AttributeError, ValueError) as exc:
+            raise ConfigError(f"--cpu {','.join(map(str, sorted(args.cpu)))}: cannot pin the process: {exc}") from None
+        done.append(f"cpu {','.join(map(str, sorted(args.cpu)))}")
+    gc.collect()
+    if args.gc == "freeze":  # what exists now is never scanned again: a collection stays short
+        gc.freeze()
+    elif args.gc == "off":
+        gc.disable()
+    done.append(f"gc {args.gc}")
+    if args.busy_poll:
+        done.append("busy poll")
+    return ", ".join(done)
+
+
 def cmd_serve(args) -> int:
     from cablepose.models.robot import load_robot
     from cablepose.serve.estimator import StreamEstimator
@@ -114,22 +151,23 @@ def cmd_serve(args) -> int:
             sock.close()
             raise ConfigError(f"--listen {args.listen} --port {args.port}: cannot bind: {exc.strerror}") from None
     _warm_up(est, robot)
+    rt = _realtime_setup(args)
     server = Server(est, late_s=args.late_ms / 1000.0)
     stop = StopFlag()
     stop.install()
     desc = (f"{args.mode}, sensors {args.sensors}, budget {args.budget_ms:g} ms, delays "
             f"{', '.join(f'{k} {1e3 * d:g} ms' for k, d in zip(_DELAY_KEYS, settings.delays_s))}, "
-            f"hold {args.hold_ms:g} ms")
+            f"hold {args.hold_ms:g} ms, {rt})")
     try:
         if args.transport == "stdio":
-            print(f"cablepose serve: reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
+            print(f"cablepose serve: ready, reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
             serve_lines(server, sys.stdin, sys.stdout, stop=stop, max_packets=args.max_packets)
         else:
             host, port = sock.getsockname()[:2]
-            print(f"cablepose serve: listening on udp {host}:{port} ({desc})", file=sys.stderr, flush=True)
+            print(f"cablepose serve: ready, listening on udp {host}:{port} ({desc})", file=sys.stderr, flush=True)
             try:
                 serve_udp(server, sock, stop=stop, duration_s=args.duration, max_packets=args.max_packets,
-                          idle_timeout_s=args.idle_timeout)
+                          idle_timeout_s=args.idle_timeout, busy_poll=args.busy_poll)
             finally:
                 sock.close()
     except KeyboardInterrupt:  # a second Ctrl-C inside a handler-less section
@@ -189,6 +227,14 @@ def add_parser(sub) -> None:
     g.add_argument("--late-ms", type=positive_float, default=20.0,
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")
+    g.add_argument("--gc", choices=["freeze", "on", "off"], default="freeze",
+                   help="cyclic garbage collector while serving: freeze (default: collect and freeze what the "
+                        "start-up made, so a collection only scans new objects), on, off")
+    g.add_argument("--busy-poll", action="store_true",
+                   help="udp: spin on the socket instead of sleeping until a packet comes (a core at 100%%, no "
+                        "wake-up latency)")
+    g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
+                   help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
     add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_serve)

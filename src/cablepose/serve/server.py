@@ -199,16 +199,23 @@ def _bounded(start: float, duration_s: float | None, max_packets: int | None, co
 
 
 def serve_udp(server: Server, sock: socket.socket, *, stop: StopFlag | None = None, duration_s: float | None = None,
-              max_packets: int | None = None, idle_timeout_s: float | None = None, poll_s: float = 0.1) -> Counters:
-    """Answer packets on a bound UDP socket until stopped (flag, duration, packet count or idle time)."""
+              max_packets: int | None = None, idle_timeout_s: float | None = None, poll_s: float = 0.1,
+              busy_poll: bool = False) -> Counters:
+    """Answer packets on a bound UDP socket until stopped (flag, duration, packet count or idle time).
+    ``busy_poll``: spin on the non-blocking socket instead of sleeping in ``select`` (one core at
+    100%, no wake-up latency)."""
     stop = stop or StopFlag()
     sock.setblocking(False)
     start = last = time.perf_counter()
+    spins = 0
     while not stop.stop and _bounded(start, duration_s, max_packets, server.counters):
-        try:
-            ready, _, _ = select.select([sock], [], [], poll_s)
-        except InterruptedError:  # pragma: no cover - PEP 475 retries; a handler may have set stop
-            continue
+        if busy_poll:
+            ready = True
+        else:
+            try:
+                ready, _, _ = select.select([sock], [], [], poll_s)
+            except InterruptedError:  # pragma: no cover - PEP 475 retries; a handler may have set stop
+                continue
         if not ready:
             if idle_timeout_s is not None and time.perf_counter() - last >= idle_timeout_s:
                 break
@@ -223,6 +230,10 @@ def serve_udp(server: Server, sock: socket.socket, *, stop: StopFlag | None = No
                 break
             batch.append((data, addr, time.perf_counter()))
         if not batch:
+            if busy_poll:
+                spins += 1
+                if spins % 4096 == 0 and idle_timeout_s is not None and time.perf_counter() - last >= idle_timeout_s:
+                    break
             continue
         last = batch[-1][2]
         newest = len(batch) - 1 if len(batch) == 1 else max((k for k, (d, _, _) in enumerate(batch) if _decodes(d)),
