@@ -10,7 +10,12 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
 - ``comp``: the same with the 10 ms AHRS delay declared: the reading is moved to the encoders'
   time by the motion model and the pose predicted to the control instant;
-- ``window``: the fixed-lag window (lag 0.2 s).
+- ``window``: the fixed-lag window (lag 0.2 s);
+- ``hold``: DK with ``--hold-ms auto`` (each stream's last reading held for 1.5 of its periods,
+  its sigma grown with its age) and the AHRS delay declared: the replies are solutions;
+- ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);
+- ``busy``: DK with ``--busy-poll``; ``pinned``: DK with ``--busy-poll --cpu 1`` and the client
+  pinned to CPU 0 (the two processes never share a core).
 
 ``arrive`` and ``comp`` run at two control instants: the encoders' time t and t + 10 ms. Same-run
 baseline: the round trip of a bare UDP echo server in Python (the transport's floor). Figures:
@@ -18,7 +23,8 @@ round trip p50 / p99 / max (client clock), the server's solve time, lost replies
 replies later than 1 ms, the server's counters, and the pose error against the truth at the
 control instant.
 
-    python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs dk,arrive,comp,window]
+    python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs echo,dk,arrive,comp,window]
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,gcon,busy,pinned,hold
 """
 
 from __future__ import annotations
@@ -66,6 +72,10 @@ except socket.timeout:
 """
 
 
+def _pin_client():  # preexec_fn of the client process in the "pinned" run
+    os.sched_setaffinity(0, {0})
+
+
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False):
     port = free_port()
     if echo:
@@ -81,7 +91,8 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
     cmd = [PY, str(REPO / "examples" / "serve_client.py"), str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    subprocess.run(cmd, check=True, capture_output=True, text=True,
+                   preexec_fn=_pin_client if "--cpu" in serve_args else None)
     _, err = srv.communicate(timeout=60)
     counters = err.strip().splitlines()[-1] if err.strip() else ""
     return pd.read_parquet(out), counters
@@ -149,6 +160,10 @@ def main(argv=None) -> int:
             plan.append((f"arrive{tag}", ["--hold-ms", "11", "--no-compensation"], off, False))
             plan.append((f"comp{tag}", ["--hold-ms", "11", "--delay-ms", "attitude=10"], off, False))
         plan.append(("window", ["--mode", "window", "--lag", "0.2"], None, False))
+        plan.append(("hold", ["--hold-ms", "auto", "--delay-ms", "attitude=10"], None, False))
+        plan.append(("gcon", ["--gc", "on"], None, False))
+        plan.append(("busy", ["--busy-poll"], None, False))
+        plan.append(("pinned", ["--busy-poll", "--cpu", "1"], None, False))
         for name, args, off, echo in plan:
             if name.split("@")[0] not in runs:
                 continue

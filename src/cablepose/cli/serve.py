@@ -83,7 +83,7 @@ def serve_settings(args, robot):
         termination=term, sensors=config.input.sensors, initial=pipeline.initial_guess(config),
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
         loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
-        delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
+        delays_s=tuple(delays), hold_s=None if args.hold_ms is None else args.hold_ms / 1000.0, compensate=not args.no_compensation,
         history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
         lag_s=config.window.lag)
 
@@ -92,6 +92,13 @@ def _warm_up(est, robot) -> None:  # noqa: ARG001 - kept for scripts that call i
     """Compile and exercise every per-sample path before the first packet
     (:meth:`~cablepose.serve.estimator.StreamEstimator.warm_up`), then reset."""
     est.warm_up()
+
+
+def _hold(text: str):
+    """``--hold-ms``: ``auto`` -> None (each stream's own period), else milliseconds >= 0."""
+    if str(text).strip().lower() == "auto":
+        return None
+    return nonnegative_float(text)
 
 
 def _cpus(text: str) -> set:
@@ -157,7 +164,7 @@ def cmd_serve(args) -> int:
     stop.install()
     desc = (f"{args.mode}, sensors {args.sensors}, budget {args.budget_ms:g} ms, delays "
             f"{', '.join(f'{k} {1e3 * d:g} ms' for k, d in zip(_DELAY_KEYS, settings.delays_s))}, "
-            f"hold {args.hold_ms:g} ms, {rt})")
+            f"hold {'auto' if args.hold_ms is None else f'{args.hold_ms:g} ms'}, {rt})")
     try:
         if args.transport == "stdio":
             print(f"cablepose serve: ready, reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
@@ -216,7 +223,7 @@ def add_parser(sub) -> None:
     g.add_argument("--delay-ms", type=_delays, default=None, metavar="KEY=MS,...",
                    help="latency of each stream (lengths, swivels, attitude), e.g. attitude=10: a reading describes "
                         "t minus its delay (default: the calibration file's, else 0)")
-    g.add_argument("--hold-ms", type=nonnegative_float, default=0.0,
+    g.add_argument("--hold-ms", type=_hold, default=0.0,
                    help="use a stream's last reading for up to this long when a packet lacks it, moved in time by "
                         "the motion model (default 0: a missing reading is missing, as in 'estimate')")
     g.add_argument("--no-compensation", action="store_true",

@@ -61,6 +61,9 @@ MODES = ("dk", "window")
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
 _MEDIAN_CHI2_1 = 0.454936423119572
+#: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
+#: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
+MAX_AUTO_HOLD_S = 0.02
 #: starting estimate of one compiled Gauss-Newton iteration (s); measured 1-3 us on the prototype
 ITER_COST_S = 5e-6
 
@@ -79,7 +82,8 @@ class ServeSettings:
     std_inflation: bool = True
     calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
     delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
-    hold_s: float = 0.0  # use a stream's last reading for this long after its packet when one lacks it (0: no)
+    hold_s: float | None = 0.0  # use a stream's last reading this long after its packet when one lacks it (0: no;
+    # None: 1.5 times the stream's mean gap between readings, learnt from the stream)
     compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
     motion_model: str = "cv"
     history_s: float = 0.06
@@ -99,8 +103,8 @@ class ServeSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v}")
-        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
-            raise ValueError(f"hold_s: must be a finite number >= 0, got {self.hold_s}")
+        if self.hold_s is not None and not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ValueError(f"hold_s: must be None or a finite number >= 0, got {self.hold_s}")
         if len(self.delays_s) != 3 or not all(math.isfinite(d) and d >= 0 for d in self.delays_s):
             raise ValueError(f"delays_s: expected 3 finite delays >= 0 (lengths, swivels, attitude), got {self.delays_s}")
 
@@ -163,7 +167,10 @@ class StreamEstimator:
         self._off = np.flatnonzero(~self.mask)  # channels the sensor set leaves out
         self._no_fault = np.zeros(m, dtype=bool)
         self._no_fault.setflags(write=False)
-        self._timed = settings.hold_s > 0 or any(d > 0 for d in settings.delays_s)
+        self._auto_hold = settings.hold_s is None
+        self._hold_on = self._auto_hold or settings.hold_s > 0
+        self._timed = self._hold_on or any(d > 0 for d in settings.delays_s)
+        self._std_file = np.ascontiguousarray(robot.channel_std, dtype=float)
         self._cal = None
         if settings.calibration is not None:
             from cablepose.calibration.params import group_slices
@@ -181,6 +188,19 @@ class StreamEstimator:
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
         self._kernel = self._compiled_step()
+        from cablepose.solvers.kernels import available
+
+        if available():
+            from cablepose.solvers.serve_kernel import rotate_rpy as _rr
+
+            self._rotate_rpy = _rr
+        else:  # numpy twin
+            def _rr(rpy, dphi, out):
+                from cablepose.models.lie import so3_exp
+
+                out[:] = rpy_from_rotation((so3_exp(dphi[None])[0] @ rotation_from_rpy(rpy[None])[0])[None])[0]
+
+            self._rotate_rpy = _rr
         self.reset()
 
     def _compiled_step(self):
@@ -219,7 +239,6 @@ class StreamEstimator:
         is_angle = np.zeros(m, dtype=np.bool_)
         is_angle[self.robot.angle_channels] = True
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
-        self._std = np.ascontiguousarray(self.robot.channel_std, dtype=float)
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
         self._out_f = np.empty(54 + m)
         self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
@@ -238,6 +257,10 @@ class StreamEstimator:
         self.held = np.full(self.m, np.nan)
         self.held_t = np.full(self.m, -np.inf)  # the time each held reading describes
         self.held_arrival = np.full(self.m, -np.inf)  # the packet time it came with
+        self._gap = np.full(self.m, np.nan)  # mean gap between a stream's readings (s; hold_s None)
+        # how long (s) each channel's last reading is used: hold_s, or (hold_s None) 1.5 times the
+        # stream's mean gap when that is at most MAX_AUTO_HOLD_S (a slower stream is not held: -1)
+        self._limit = np.full(self.m, -1.0 if self._auto_hold else float(self.s.hold_s or 0.0))
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
         self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
         self.factors = np.ones(self.m)
@@ -274,10 +297,11 @@ class StreamEstimator:
         n = self.robot.n_cables
         kernel = self._kernel
         rng = np.random.default_rng(0)
-        for phase in range(2):  # 0: the compiled step (where it applies), 1: the Python path
+        steps = 160 if self.window is None else int(self.s.lag_s / 0.001) + 160  # the window full, then sliding
+        for phase in range(2 if self.window is None else 1):  # 0: the compiled step (where it applies), 1: Python
             self.reset()
             self._kernel = kernel if phase == 0 else None
-            for k in range(160):
+            for k in range(steps):
                 Xk = X0 + np.r_[0.001 * np.sin(0.05 * k), 0.001 * np.cos(0.05 * k), 0.0, 0.0, 0.0, 0.002 * k]
                 z = predict(self.robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
                 z = z + 1.5 * self.robot.channel_std * rng.standard_normal(z.size)  # factors > 1: inflated std
@@ -287,10 +311,12 @@ class StreamEstimator:
                     z[:] = np.nan  # a failed sample: the next one is re-seeded
                 if k == 70:
                     z[n:2 * n] = np.nan  # 4 lengths and the attitude: exactly determined, plausibility checked
+                if self._hold_on and k % 10:
+                    z[2 * n:] = np.nan  # a slow AHRS: its reading held
                 tc = 0.001 * k + 0.01 if k % 2 else math.nan
                 self.step(0.001 * k, z, t_control=tc)
             cost, self.iter_cost = self.iter_cost, 1.0  # no time for a whole solve: the capped one
-            self.step(0.2, z)
+            self.step(0.001 * steps, z)
             self.iter_cost = cost
         self._kernel = kernel
         self.reset()
@@ -307,8 +333,13 @@ class StreamEstimator:
         return z
 
     def _readings(self, t: float, z: np.ndarray, flags: set):
-        """(readings at the solve time, t_ref, fault mask (m,)): faults judged on the fresh
-        readings, then held readings added and everything moved to t_ref."""
+        """(readings at the solve time, t_ref, fault mask (m,), sigma (m,) of each reading):
+        faults judged on the fresh readings, then held readings added and everything moved to
+        t_ref. A held reading's sigma includes the motion model's error over its age (the fit's
+        variance plus the white-noise-on-acceleration growth psd h^3 / 3); one that cannot be
+        moved (no motion fit yet, or a rate beyond ``max_rate``) is not used, unless
+        ``compensate`` is off (then every reading is used as it arrives, with its file sigma)."""
+        std = self._std_file
         if self.range is not None and self.range.any(z):
             bad = self.range(z)
             flags.add("fault")
@@ -317,34 +348,51 @@ class StreamEstimator:
             bad = self._no_fault
             zc = z
         if not self._timed:  # no delays, no held readings: every reading is at t
-            return zc, t, bad
+            return zc, t, bad, std
         ok = np.isfinite(zc)
+        if self._auto_hold:  # each stream's period, learnt from the gaps between its readings
+            fresh = ok & np.isfinite(self.held_arrival)
+            if fresh.any():
+                gap = t - self.held_arrival[fresh]
+                g = self._gap[fresh]
+                g = np.where(np.isfinite(g), 0.9 * g + 0.1 * gap, gap)
+                self._gap[fresh] = g
+                self._limit[fresh] = np.where(1.5 * g <= MAX_AUTO_HOLD_S, 1.5 * g, -1.0)
         self.held[ok] = zc[ok]
         self.held_t[ok] = t - self.delay[ok]
         self.held_arrival[ok] = t
         tdesc = np.where(ok, t - self.delay, np.nan)
         live = ok.copy()
-        if self.s.hold_s > 0:
-            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self.s.hold_s + 1e-12)
+        use = None
+        if self._hold_on:
+            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self._limit + 1e-12)
             if use.any():
                 zc[use] = self.held[use]
                 tdesc[use] = self.held_t[use]
                 live |= use
                 flags.add("held")
+            else:
+                use = None
         t_ref = float(np.nanmax(tdesc)) if live.any() else t
         if not self.s.compensate or not live.any():
-            return zc, t_ref, bad
+            return zc, t_ref, bad, std
         late = live & (tdesc < t_ref - 1e-12)
         if not late.any():
-            return zc, t_ref, bad
+            return zc, t_ref, bad, std
         fit = self.history.fit()
         if not fit.ok or fit.rate() > self.s.max_rate:
-            return zc, t_ref, bad
+            if use is not None:  # a held reading that cannot be moved in time is not used
+                zc[use] = np.nan
+                flags.discard("held")
+            return zc, t_ref, bad, std
         n = self.robot.n_cables
         att = late[self.att]
-        if att.all() and len(np.unique(tdesc[self.att])) == 1:
-            R = rotation_from_rpy(zc[self.att][None])[0]
-            zc[self.att] = rpy_from_rotation(fit.rotate(R, float(tdesc[self.att][0]), t_ref)[None])[0]
+        ta = tdesc[self.att]
+        if att.all() and ta.min() == ta.max():
+            dphi = fit.displacement(float(ta[0]), t_ref)[0]
+            out = np.empty(3)
+            self._rotate_rpy(np.ascontiguousarray(zc[self.att]), np.ascontiguousarray(dphi), out)
+            zc[self.att] = out
         cab = np.flatnonzero(late[: 2 * n])
         if cab.size:  # lengths and swivels: z + h(T(t_ref)) - h(T(t_desc)), one model call per distinct time
             times = np.unique(tdesc[cab])
@@ -355,7 +403,20 @@ class StreamEstimator:
                 d = h[0, cc] - h[k, cc]
                 zc[cc] = zc[cc] + np.where(cc >= n, np.angle(np.exp(1j * d)), d)
         flags.add("compensated")
-        return zc, t_ref, bad
+        if use is not None:
+            std = std.copy()
+            q_rot, q_trans = self.s.psd
+            known = {}  # the motion model's variance per age (the channels of a stream share theirs)
+            for j in np.flatnonzero(use):
+                td = float(tdesc[j])
+                if td not in known:
+                    h = t_ref - td
+                    var = fit.displacement(td, t_ref)[2]
+                    known[td] = (float(var[3:].max()) + q_trans * h ** 3 / 3.0,
+                                 float(var[:3].max()) + q_rot * h ** 3 / 3.0)
+                v = known[td][0 if j < n else 1]
+                std[j] = math.sqrt(std[j] ** 2 + v)
+        return zc, t_ref, bad, std
 
     # ------------------------------------------------------------------ DK
     def _remaining(self, deadline: float) -> float:
@@ -481,7 +542,7 @@ class StreamEstimator:
             self._good_R, self._good_p = self._pose_arrays(res.world_T_platform)
         return res
 
-    def _fast_dk(self, z, deadline, t_ref: float):
+    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray):
         """The sample in one compiled call (:mod:`cablepose.solvers.serve_kernel`): an _Out, or
         None when the sample needs the Python path (a re-seed)."""
         plaus = self.s.plausibility
@@ -500,8 +561,8 @@ class StreamEstimator:
         t0 = time.perf_counter()
         ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
         ipar[7] = self.rows % self.s.factor_stride == 0
-        step(z, self._std, is_angle, self._tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
-             out_f, out_i)
+        tol = self._tol if std is self._std_file else self._tol * (std / self._std_file)  # k sigma of each reading
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
         it = int(out_i[6])
         if it:
             dt = time.perf_counter() - t0
@@ -601,10 +662,10 @@ class StreamEstimator:
                 flags.add("fault")
             zin = slack[0]
         read = np.isfinite(zin)
-        zs, t_ref, bad = self._readings(t, zin, flags)
+        zs, t_ref, bad, std = self._readings(t, zin, flags)
         out = None
         if self._kernel is not None:
-            out = self._fast_dk(zs, deadline, t_ref)
+            out = self._fast_dk(zs, deadline, t_ref, std)
             if out is not None:
                 out.flags = flags
         if out is not None:

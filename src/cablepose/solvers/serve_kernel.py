@@ -16,8 +16,8 @@ compiled pieces:
    sqrt(median / median(chi2_1)) refreshed every ``factor_every`` rows or at ``MIN_ROWS``), and
    the covariance whitened by sigma f (:func:`cablepose.solvers.leverage._covariances`).
 
-Whatever needs more than this (a re-seed from an independent guess after an implausible
-solution, a covariance whose rank the 1-norm bracket cannot decide) is handed back to the
+Whatever needs more than this (fewer than 6 readings or an infinite one, a re-seed from an
+independent guess after an implausible solution, a covariance whose rank the 1-norm bracket cannot decide) is handed back to the
 Python path (``result`` 1, nothing changed) or finished there (``flags`` bit of
 :data:`NEED_REFERENCE_COVARIANCE`), so every decision is the Python path's.
 
@@ -35,7 +35,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -66,6 +66,30 @@ if numba is not None:
         out[o] = np.arctan2(R[2, 1], R[2, 2])
         out[o + 1] = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
         out[o + 2] = np.arctan2(R[1, 0], R[0, 0])
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def rotate_rpy(rpy, dphi, out):
+        """out = rpy of Exp(dphi) R(rpy) (a world-frame rotation increment applied to an attitude
+        reading: models.lie.so3_exp, models.rotations.rotation_from_rpy / rpy_from_rotation)."""
+        cr, sr = np.cos(rpy[0]), np.sin(rpy[0])
+        cp, sp = np.cos(rpy[1]), np.sin(rpy[1])
+        cy, sy = np.cos(rpy[2]), np.sin(rpy[2])
+        R = np.empty((3, 3))
+        R[0, 0], R[0, 1], R[0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+        R[1, 0], R[1, 1], R[1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+        R[2, 0], R[2, 1], R[2, 2] = -sp, cp * sr, cp * cr
+        th = np.sqrt(dphi[0] ** 2 + dphi[1] ** 2 + dphi[2] ** 2)
+        if th < 1e-4:
+            A = 1.0 - th * th / 6.0
+            B = 0.5 - th * th / 24.0
+        else:
+            A = np.sin(th) / th
+            B = (1.0 - np.cos(th)) / (th * th)
+        W = np.zeros((3, 3))
+        W[0, 1], W[0, 2], W[1, 2] = -dphi[2], dphi[1], -dphi[0]
+        W[1, 0], W[2, 0], W[2, 1] = dphi[2], -dphi[1], dphi[0]
+        E = np.eye(3) + A * W + B * (W @ W)
+        rpy_into(E @ R, out, 0)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _solve(z, std, is_angle, tol, par, ipar, max_it, R0, p0, A, D, X, Y, Zx, rad):
@@ -113,6 +137,14 @@ if numba is not None:
         for j in range(m):
             if np.isfinite(z[j]):
                 n_used += 1
+            elif np.isinf(z[j]):
+                out_i[0] = 1  # an infinite reading: solve_sample's nonfinite_measurement (the Python path)
+                out_i[6] = 0
+                return
+        if n_used < 6:  # too few measurements: the Python path says so
+            out_i[0] = 1
+            out_i[6] = 0
+            return
         cap = min(allow, max_iter)
         capped = cap < max_iter
         code, k, r, _, _, _, _, cov, R, p = _solve(z, std, is_angle, tol, par, ipar, max(cap, 1), R0, p0,

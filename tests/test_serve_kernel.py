@@ -1,0 +1,143 @@
+"""The compiled per-sample step of the serve estimator (solvers/serve_kernel.dk_step) gives what
+the Python path gives, sample by sample, on a stream that exercises every branch it takes: the
+fault gate (spikes), the exactly determined samples (attitude dropouts, plausibility checked),
+failed samples (re-seeded by the Python path), the running variance factors and the inflated
+std; the warm-up leaves nothing to compile for the first packets; a held reading's sigma grows
+with its age."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cablepose.cli import main
+from cablepose.io.logs import read_log
+from cablepose.serve.estimator import StreamEstimator
+from cablepose.serve.protocol import FLAG_BITS
+
+
+@pytest.fixture(scope="module")
+def paper_log(tmp_path_factory):
+    p = tmp_path_factory.mktemp("kernel") / "paper.parquet"
+    assert main(["simulate", "--duration", "8", "--errors", "table3_gaussian", "--seed", "11", "--out", str(p),
+                 "--quiet"]) == 0
+    return p
+
+
+def _settings(robot, argv=()):
+    from cablepose.cli import build_parser
+    from cablepose.cli.serve import serve_settings
+
+    return serve_settings(build_parser("serve").parse_args(["serve", *argv]), robot)
+
+
+def _stressed(robot, log):
+    """The log with l1 noisier than the file says (factors > 1), spikes beyond the gate, attitude
+    and swivel dropouts (6 residuals) and empty rows (failed samples)."""
+    rng = np.random.default_rng(3)
+    Z = log.measurements.copy()
+    Z[:, 0] += rng.normal(scale=2.5 * robot.channel_std[0], size=len(Z))
+    Z[100::37, 2] += 0.03  # l3 spikes: dropped by the gate
+    Z[250:260, 4:8] = np.nan  # no swivels and no yaw: 4 lengths, roll and pitch, exactly determined
+    Z[250:260, 10] = np.nan
+    Z[400:403] = np.nan  # nothing: too few measurements, the next sample is re-seeded
+    return Z
+
+
+def _run(robot, settings, t, Z, compiled: bool):
+    est = StreamEstimator(robot, settings)
+    if not compiled:
+        est._kernel = None
+    out = []
+    for i in range(len(t)):
+        out.append(est.step(float(t[i]), Z[i], seq=i))
+    return out, est
+
+
+def test_compiled_step_equals_the_python_path(robot, paper_log):
+    log = read_log(paper_log, robot)
+    Z = _stressed(robot, log)
+    s = _settings(robot, ["--budget-ms", "10000"])  # a budget that never binds: the same decisions
+    fast, ef = _run(robot, s, log.t, Z, True)
+    slow, es = _run(robot, s, log.t, Z, False)
+    assert ef._kernel is not None
+    X1 = np.array([r.xyz_rpy for r in fast])
+    X2 = np.array([r.xyz_rpy for r in slow])
+    np.testing.assert_allclose(X1, X2, rtol=0, atol=1e-9)
+    C1 = np.array([r.covariance for r in fast])
+    C2 = np.array([r.covariance for r in slow])
+    np.testing.assert_allclose(C1, C2, rtol=1e-7, atol=1e-15)
+    assert [r.status for r in fast] == [r.status for r in slow]
+    assert [r.flags for r in fast] == [r.flags for r in slow]
+    assert [(r.used, r.dropped, r.iterations) for r in fast] == [(r.used, r.dropped, r.iterations) for r in slow]
+    np.testing.assert_allclose(ef.factors, es.factors, rtol=1e-12)
+    # the stream exercised what it was built to
+    names = [set(r.flag_names()) for r in fast]
+    assert sum("dropped" in f for f in names) >= 15  # the l3 spikes (19 rows)
+    assert sum("std_inflated" in f for f in names) > 100 and ef.factors[0] > 1.5
+    assert sum("no_redundancy" in f for f in names) >= 3  # rows 250-259 (the others: re-seeded or no pose)
+    assert {r.status for r in fast[400:403]} == {"too_few_measurements"}
+    assert fast[403].status in ("itc5_residuals", "itc2_step", "itc3_gradient")
+
+
+def test_kernel_flag_bits_are_the_protocol_s():
+    from cablepose.solvers import serve_kernel as sk
+
+    assert (sk._DROPPED, sk._SUSPECT, sk._NO_REDUNDANCY, sk._BUDGET, sk._STD_INFLATED, sk._WARMING_UP) == tuple(
+        FLAG_BITS[k] for k in ("dropped", "suspect", "no_redundancy", "budget", "std_inflated", "warming_up"))
+    assert sk.NEED_REFERENCE_COVARIANCE > 1 << max(FLAG_BITS.values())
+
+
+def test_warm_up_leaves_nothing_to_compile(robot, paper_log):
+    """After warm_up no numba kernel gets a new compiled version while a stressed stream is served
+    (a first-use compilation is tens of milliseconds: a packet must never pay it)."""
+    import numba
+
+    import cablepose.solvers.kernels as K
+    import cablepose.solvers.leverage as L
+    import cablepose.solvers.serve_kernel as S
+
+    def versions():
+        return {f"{mod.__name__}.{k}": len(v.signatures) for mod in (K, L, S) for k, v in vars(mod).items()
+                if isinstance(v, numba.core.registry.CPUDispatcher)}
+
+    log = read_log(paper_log, robot)
+    Z = _stressed(robot, log)
+    est = StreamEstimator(robot, _settings(robot))
+    est.warm_up()
+    before = versions()
+    for i in range(len(log.t)):
+        est.step(float(log.t[i]), Z[i], t_control=float(log.t[i]) + 0.01 if i % 3 else math.nan)
+    assert versions() == before
+
+
+def test_auto_hold_learns_the_period_and_grows_the_sigma(robot, tmp_path):
+    """1 kHz encoders, a 100 Hz AHRS: hold 'auto' learns the 10 ms period and holds the attitude
+    in the 9 packets without one; the held reading's sigma grows with its age, so the std of the
+    pose does too; the poses are solutions (not the sl-only rows of no hold)."""
+    p = tmp_path / "swing.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "3",
+                 "--errors", "table3_gaussian", "--seed", "2", "--out", str(p), "--quiet"]) == 0
+    log = read_log(p, robot)
+    est = StreamEstimator(robot, _settings(robot, ["--hold-ms", "auto", "--budget-ms", "10000"]))
+    none = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"]))
+    held, sol_auto, sol_none, age_std = 0, 0, 0, {}
+    for i in range(len(log.t)):
+        r = est.step(float(log.t[i]), log.measurements[i])
+        q = none.step(float(log.t[i]), log.measurements[i])
+        if i < 1000:
+            continue
+        held += "held" in r.flag_names()
+        sol_auto += r.status.startswith("itc")
+        sol_none += q.status.startswith("itc")
+        if r.status.startswith("itc"):
+            age_std.setdefault(i % 10, []).append(math.sqrt(np.trace(r.covariance[:3, :3])))
+    n = len(log.t) - 1000
+    assert 0.85 * n <= held <= 0.92 * n  # 9 in 10
+    assert sol_auto > 0.95 * n and sol_none < 0.2 * n
+    ages = sorted(age_std, key=lambda k: np.mean(age_std[k]))
+    std = [np.median(age_std[k]) for k in range(10)]
+    assert max(std) > 1.05 * min(std), std  # older held readings, larger std
+    assert len(ages) == 10
