@@ -141,3 +141,31 @@ def test_auto_hold_learns_the_period_and_grows_the_sigma(robot, tmp_path):
     std = [np.median(age_std[k]) for k in range(10)]
     assert max(std) > 1.05 * min(std), std  # older held readings, larger std
     assert len(ages) == 10
+
+
+@pytest.mark.parametrize("argv", [["--hold-ms", "auto"], ["--hold-ms", "11", "--delay-ms", "attitude=10"],
+                                  ["--hold-ms", "auto", "--delay-ms", "attitude=10,swivels=2"]])
+def test_stream_by_stream_readings_equal_the_channel_rules(robot, tmp_path, argv):
+    """The quick stream-by-stream handling of held and delayed readings gives what the channel-by-
+    channel rules give (poses, covariances, flags), on a 1 kHz log with a 100 Hz AHRS and a few
+    packets where only part of a stream is present."""
+    p = tmp_path / "swing.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "1.5",
+                 "--errors", "table3_gaussian", "--seed", "4", "--out", str(p), "--quiet"]) == 0
+    log = read_log(p, robot)
+    Z = log.measurements.copy()
+    Z[700:705, 9] = np.nan  # pitch missing alone: a partial attitude
+    Z[900:903, 2] = np.nan  # one length missing
+    s = _settings(robot, [*argv, "--budget-ms", "10000"])
+    quick = StreamEstimator(robot, s)
+    ref = StreamEstimator(robot, s)
+    ref._stream_readings = lambda *a: None
+    held = 0
+    for i in range(len(log.t)):
+        r1 = quick.step(float(log.t[i]), Z[i])
+        held += "held" in r1.flag_names()
+        r2 = ref.step(float(log.t[i]), Z[i])
+        np.testing.assert_allclose(r1.xyz_rpy, r2.xyz_rpy, rtol=0, atol=1e-12, err_msg=f"row {i}")
+        np.testing.assert_allclose(r1.covariance, r2.covariance, rtol=1e-9, atol=1e-18, err_msg=f"row {i}")
+        assert (r1.status, r1.flags, r1.horizon_s) == (r2.status, r2.flags, r2.horizon_s), i
+    assert held > 0.8 * len(log.t)  # the AHRS held in 9 packets of 10

@@ -165,6 +165,12 @@ class StreamEstimator:
         self.delay[:n], self.delay[n:2 * n], self.delay[2 * n:] = settings.delays_s
         self.att = np.arange(2 * n, m)
         self._off = np.flatnonzero(~self.mask)  # channels the sensor set leaves out
+        # the streams (lengths, swivels, attitude) as channel ranges, each trimmed to the sensor set
+        # (a stream the sensor set leaves out, or only partly in, is handled channel by channel)
+        self._streams = []
+        for a, b in ((0, n), (n, 2 * n), (2 * n, m)):
+            keep = self.mask[a:b]
+            self._streams.append((a, b) if keep.all() else (a, a) if not keep.any() else (a, b))
         self._no_fault = np.zeros(m, dtype=bool)
         self._no_fault.setflags(write=False)
         self._auto_hold = settings.hold_s is None
@@ -350,6 +356,9 @@ class StreamEstimator:
         if not self._timed:  # no delays, no held readings: every reading is at t
             return zc, t, bad, std
         ok = np.isfinite(zc)
+        quick = self._stream_readings(t, zc, ok, flags)
+        if quick is not None:
+            return quick[0], quick[1], bad, quick[2]
         if self._auto_hold:  # each stream's period, learnt from the gaps between its readings
             fresh = ok & np.isfinite(self.held_arrival)
             if fresh.any():
@@ -417,6 +426,83 @@ class StreamEstimator:
                 v = known[td][0 if j < n else 1]
                 std[j] = math.sqrt(std[j] ** 2 + v)
         return zc, t_ref, bad, std
+
+    def _stream_readings(self, t: float, zc: np.ndarray, ok: np.ndarray, flags: set):
+        """:meth:`_readings` stream by stream (lengths, swivels, attitude), for the usual packet in
+        which each stream is wholly present or wholly absent: the same state, the same rules,
+        the same result, with scalar decisions. None for any other packet (the channel-by-channel
+        rules then run)."""
+        kinds = []
+        for a, b in self._streams:  # classify first: nothing changes when the answer is None
+            if a == b:
+                continue
+            blk = ok[a:b]
+            if blk.all():
+                kinds.append((a, b, True))
+            elif blk.any():
+                return None
+            else:
+                ha = self.held_arrival[a:b]
+                if ha.min() != ha.max():  # its readings came with different packets
+                    return None
+                kinds.append((a, b, False))
+        live_t = []  # (first, stop, time described, held)
+        for a, b, present in kinds:
+            if present:
+                d = self.delay[a]
+                if self._auto_hold and math.isfinite(self.held_arrival[a]):
+                    gap = t - self.held_arrival[a]
+                    g = self._gap[a]
+                    g = 0.9 * g + 0.1 * gap if math.isfinite(g) else gap
+                    self._gap[a:b] = g
+                    self._limit[a:b] = 1.5 * g if 1.5 * g <= MAX_AUTO_HOLD_S else -1.0
+                self.held[a:b] = zc[a:b]
+                self.held_t[a:b] = t - d
+                self.held_arrival[a:b] = t
+                live_t.append((a, b, t - d, False))
+            elif (self._hold_on and t - self.held_arrival[a] <= self._limit[a] + 1e-12
+                  and math.isfinite(self.held[a])):
+                zc[a:b] = self.held[a:b]
+                live_t.append((a, b, float(self.held_t[a]), True))
+        std = self._std_file
+        if not live_t:
+            return zc, t, std
+        if any(h for _, _, _, h in live_t):
+            flags.add("held")
+        t_ref = max(td for _, _, td, _ in live_t)
+        late = [(a, b, td, h) for a, b, td, h in live_t if td < t_ref - 1e-12]
+        if not self.s.compensate or not late:
+            return zc, t_ref, std
+        fit = self.history.fit()
+        if not fit.ok or fit.rate() > self.s.max_rate:
+            for a, b, _, h in live_t:
+                if h:  # a held reading that cannot be moved in time is not used
+                    zc[a:b] = np.nan
+            flags.discard("held")
+            return zc, t_ref, std
+        n = self.robot.n_cables
+        for a, b, td, h in late:
+            if a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
+                dphi = fit.displacement(td, t_ref)[0]
+                out = np.empty(3)
+                self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
+                zc[a:b] = out
+            else:  # lengths or swivels: z + h(T(t_ref)) - h(T(td))
+                Rs, ps = zip(fit.pose_at(t_ref), fit.pose_at(td))
+                hh = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
+                dd = hh[0, a:b] - hh[1, a:b]
+                zc[a:b] = zc[a:b] + (np.angle(np.exp(1j * dd)) if a >= n else dd)
+            if h:
+                if std is self._std_file:
+                    std = std.copy()
+                var = fit.displacement(td, t_ref)[2]
+                age = t_ref - td
+                q_rot, q_trans = self.s.psd
+                v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n
+                     else float(var[:3].max()) + q_rot * age ** 3 / 3.0)
+                std[a:b] = np.sqrt(std[a:b] ** 2 + v)
+        flags.add("compensated")
+        return zc, t_ref, std
 
     # ------------------------------------------------------------------ DK
     def _remaining(self, deadline: float) -> float:
