@@ -78,11 +78,14 @@ def main(argv=None) -> int:
     # baseline: the protocol alone
     r0 = server._no_pose(0, "superseded", 0.0, time.perf_counter())
     base = np.empty(N, dtype=np.int64)
+    base_cpu = np.empty(N, dtype=np.int64)
     for i, pk in enumerate(packets):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         decode_request(pk)
         encode_reply(r0)
         base[i] = time.perf_counter_ns() - t0
+        base_cpu[i] = time.thread_time_ns() - c0
     if a.gc == "freeze":
         gc.collect()
         gc.freeze()
@@ -106,13 +109,16 @@ def main(argv=None) -> int:
         prof = cProfile.Profile()
         prof.enable()
     ns = np.empty(N, dtype=np.int64)
+    cpu = np.empty(N, dtype=np.int64)  # this thread's CPU time: what the load cannot inflate (preemption)
     statuses = []
     from cablepose.serve.protocol import decode_reply
 
     for i, pk in enumerate(packets):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         out = server.handle_packet(pk, time.perf_counter())
         ns[i] = time.perf_counter_ns() - t0
+        cpu[i] = time.thread_time_ns() - c0
         statuses.append(decode_reply(out).status if out is not None else "dropped")
     if prof is not None:
         prof.disable()
@@ -121,9 +127,12 @@ def main(argv=None) -> int:
     st, cnt = np.unique(statuses, return_counts=True)
     print(f"{a.trajectory}, {N} packets at 1 kHz (AHRS 100 Hz, 10 ms late), serve {a.serve_args or '(defaults)'}, "
           f"gc {a.gc}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"per packet (handle_packet): {percentiles(ns)}")
-    print(f"baseline (decode + encode only): {percentiles(base)}")
-    print(f"ratio p50 {np.percentile(ns, 50) / np.percentile(base, 50):.1f}x, p99 "
+    print(f"per packet (handle_packet), wall: {percentiles(ns)}")
+    print(f"per packet (handle_packet), CPU:  {percentiles(cpu)}")
+    print(f"baseline (decode + encode only), wall: {percentiles(base)}")
+    print(f"baseline (decode + encode only), CPU:  {percentiles(base_cpu)}")
+    print(f"CPU ratio p50 {np.percentile(cpu, 50) / np.percentile(base_cpu, 50):.1f}x")
+    print(f"wall ratio p50 {np.percentile(ns, 50) / np.percentile(base, 50):.1f}x, p99 "
           f"{np.percentile(ns, 99) / np.percentile(base, 99):.1f}x")
     slow = np.argsort(ns)[-5:][::-1]
     print("slowest packets:", ", ".join(f"#{k} {ns[k] / 1e3:.0f} us ({statuses[k]})" for k in slow))

@@ -59,7 +59,7 @@ def _run(robot, settings, t, Z, compiled: bool):
 def test_compiled_step_equals_the_python_path(robot, paper_log):
     log = read_log(paper_log, robot)
     Z = _stressed(robot, log)
-    s = _settings(robot, ["--budget-ms", "10000"])  # a budget that never binds: the same decisions
+    s = _settings(robot, ["--budget-ms", "10000", "--hold-ms", "0"])  # a budget that never binds: the same decisions
     fast, ef = _run(robot, s, log.t, Z, True)
     slow, es = _run(robot, s, log.t, Z, False)
     assert ef._kernel is not None
@@ -121,8 +121,8 @@ def test_auto_hold_learns_the_period_and_grows_the_sigma(robot, tmp_path):
     assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "3",
                  "--errors", "table3_gaussian", "--seed", "2", "--out", str(p), "--quiet"]) == 0
     log = read_log(p, robot)
-    est = StreamEstimator(robot, _settings(robot, ["--hold-ms", "auto", "--budget-ms", "10000"]))
-    none = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"]))
+    est = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"]))  # the default: hold auto
+    none = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000", "--hold-ms", "0"]))
     held, sol_auto, sol_none, age_std = 0, 0, 0, {}
     for i in range(len(log.t)):
         r = est.step(float(log.t[i]), log.measurements[i])

@@ -223,9 +223,11 @@ def add_parser(sub) -> None:
     g.add_argument("--delay-ms", type=_delays, default=None, metavar="KEY=MS,...",
                    help="latency of each stream (lengths, swivels, attitude), e.g. attitude=10: a reading describes "
                         "t minus its delay (default: the calibration file's, else 0)")
-    g.add_argument("--hold-ms", type=_hold, default=0.0,
+    g.add_argument("--hold-ms", type=_hold, default=None, metavar="MS|auto",
                    help="use a stream's last reading for up to this long when a packet lacks it, moved in time by "
-                        "the motion model (default 0: a missing reading is missing, as in 'estimate')")
+                        "the motion model, its sigma grown by the model's error over its age (default auto: 1.5 "
+                        "times each stream's own period, learnt from the stream; a stream slower than 75 Hz is not "
+                        "held; 0: a missing reading is missing, as in 'estimate')")
     g.add_argument("--no-compensation", action="store_true",
                    help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
     g.add_argument("--history-ms", type=positive_float, default=60.0,

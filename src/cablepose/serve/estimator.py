@@ -82,8 +82,8 @@ class ServeSettings:
     std_inflation: bool = True
     calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
     delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
-    hold_s: float | None = 0.0  # use a stream's last reading this long after its packet when one lacks it (0: no;
-    # None: 1.5 times the stream's mean gap between readings, learnt from the stream)
+    hold_s: float | None = None  # use a stream's last reading this long after its packet when one lacks it (0: no;
+    # None, the default: 1.5 times the stream's mean gap between readings, learnt from the stream, if <= 20 ms)
     compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
     motion_model: str = "cv"
     history_s: float = 0.06
