@@ -5,14 +5,15 @@ Log: the swing (winches locked, free two-axis swing) simulated at 1 kHz, lengths
 every row, the AHRS at 100 Hz and 10 ms behind the encoders (``--errors`` table3_gaussian by
 default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and client process:
 
-- ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``: a missing reading is
-  missing, so 9 rows in 10 have no AHRS);
+- ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``, each stream's last
+  reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age);
+- ``nohold``: DK with ``--hold-ms 0`` (a missing reading is missing, as in ``estimate``: 9 rows
+  in 10 have no AHRS);
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
 - ``comp``: the same with the 10 ms AHRS delay declared: the reading is moved to the encoders'
   time by the motion model and the pose predicted to the control instant;
 - ``window``: the fixed-lag window (lag 0.2 s);
-- ``hold``: DK with ``--hold-ms auto`` (each stream's last reading held for 1.5 of its periods,
-  its sigma grown with its age) and the AHRS delay declared: the replies are solutions;
+- ``delay``: the default with the AHRS delay declared (``--delay-ms attitude=10``);
 - ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);
 - ``busy``: DK with ``--busy-poll``; ``pinned``: DK with ``--busy-poll --cpu 1`` and the client
   pinned to CPU 0 (the two processes never share a core).
@@ -24,7 +25,7 @@ replies later than 1 ms, the server's counters, and the pose error against the t
 control instant.
 
     python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs echo,dk,arrive,comp,window]
-    python experiments/bench_serve.py --duration 60 --runs echo,dk,gcon,busy,pinned,hold
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
 """
 
 from __future__ import annotations
@@ -154,13 +155,13 @@ def main(argv=None) -> int:
         frame = pd.read_parquet(log)
         t = frame["t"].to_numpy()
         rows = []
-        plan = [("echo", [], None, True), ("dk", [], None, False)]
+        plan = [("echo", [], None, True), ("dk", [], None, False), ("nohold", ["--hold-ms", "0"], None, False)]
         for off in (None, 10.0):
             tag = "" if off is None else "@t+10ms"
             plan.append((f"arrive{tag}", ["--hold-ms", "11", "--no-compensation"], off, False))
             plan.append((f"comp{tag}", ["--hold-ms", "11", "--delay-ms", "attitude=10"], off, False))
         plan.append(("window", ["--mode", "window", "--lag", "0.2"], None, False))
-        plan.append(("hold", ["--hold-ms", "auto", "--delay-ms", "attitude=10"], None, False))
+        plan.append(("delay", ["--delay-ms", "attitude=10"], None, False))
         plan.append(("gcon", ["--gc", "on"], None, False))
         plan.append(("busy", ["--busy-poll"], None, False))
         plan.append(("pinned", ["--busy-poll", "--cpu", "1"], None, False))

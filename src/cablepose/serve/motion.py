@@ -15,8 +15,6 @@ growth q h^3 / 3 over the horizon h (q: ``psd``, rad^2/s^3 and m^2/s^3).
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from cablepose.calibration.model import so3_log
@@ -67,7 +65,8 @@ class MotionFit:
 
 class PoseHistory:
     """The last solved poses (t, R, p) of the stream and their fit (:class:`MotionFit`), refitted
-    when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further)."""
+    when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further).
+    The poses live in preallocated arrays (no allocation per pose)."""
 
     def __init__(self, history_s: float = 0.06, model: str = "cv", max_poses: int = 256, min_poses: int = 4,
                  refit_s: float = 0.005):
@@ -79,35 +78,50 @@ class PoseHistory:
         self.degree = 1 if model == "cv" else 2
         self.min_poses = max(int(min_poses), self.degree + 2)
         self.refit_s = float(refit_s)  # a fit is reused for this long (the rate changes slowly; fits cost)
-        self._buf: deque = deque(maxlen=int(max_poses))
+        self.max_poses = int(max_poses)
+        cap = 2 * self.max_poses
+        self._t = np.empty(cap)
+        self._R = np.empty((cap, 3, 3))
+        self._p = np.empty((cap, 3))
+        self._a = self._b = 0  # the poses are rows a..b-1
         self._fit: MotionFit | None = None
 
     def clear(self) -> None:
-        self._buf.clear()
+        self._a = self._b = 0
         self._fit = None
 
     def add(self, t: float, R: np.ndarray, p: np.ndarray) -> None:
-        self._buf.append((float(t), np.array(R, dtype=float), np.array(p, dtype=float)))
-        while self._buf and self._buf[0][0] < t - self.history_s:
-            self._buf.popleft()
+        if self._b == self._t.size:  # shift the newest max_poses - 1 rows to the front
+            k = self.max_poses - 1
+            a = self._b - k
+            self._t[:k], self._R[:k], self._p[:k] = self._t[a:self._b], self._R[a:self._b], self._p[a:self._b]
+            self._a, self._b = max(0, self._a - a), k
+        b = self._b
+        self._t[b] = t
+        self._R[b] = R
+        self._p[b] = p
+        self._b = b + 1
+        self._a = max(self._a, self._b - self.max_poses)
+        while self._a < self._b and self._t[self._a] < t - self.history_s:
+            self._a += 1
         if self._fit is not None and not (self._fit.ok and t - self._fit.t0 < self.refit_s):
             self._fit = None
 
     def __len__(self) -> int:
-        return len(self._buf)
+        return self._b - self._a
 
     def fit(self) -> MotionFit:
         if self._fit is not None:
             return self._fit
-        if len(self._buf) < self.min_poses:
-            last = self._buf[-1] if self._buf else (np.nan, np.eye(3), np.zeros(3))
+        a, b = self._a, self._b
+        if b - a < self.min_poses:
+            last = (self._t[b - 1], self._R[b - 1].copy(), self._p[b - 1].copy()) if b > a else \
+                (np.nan, np.eye(3), np.zeros(3))
             self._fit = MotionFit(*last)
             return self._fit
-        t0, R0, p0 = self._buf[-1]
-        ts = np.array([b[0] for b in self._buf]) - t0
-        Rs = np.array([b[1] for b in self._buf])
-        ps = np.array([b[2] for b in self._buf])
-        Y = np.concatenate([so3_log(Rs @ R0.T), ps - p0], axis=1)  # (K, 6)
+        t0, R0, p0 = float(self._t[b - 1]), self._R[b - 1].copy(), self._p[b - 1].copy()
+        ts = self._t[a:b] - t0
+        Y = np.concatenate([so3_log(self._R[a:b] @ R0.T), self._p[a:b] - p0], axis=1)  # (K, 6)
         X = np.vander(ts, self.degree + 1, increasing=True)
         xtx_inv = np.linalg.pinv(X.T @ X)
         coef = xtx_inv @ X.T @ Y
