@@ -436,10 +436,10 @@ class StreamEstimator:
         for a, b in self._streams:  # classify first: nothing changes when the answer is None
             if a == b:
                 continue
-            blk = ok[a:b]
-            if blk.all():
+            k = np.count_nonzero(ok[a:b])
+            if k == b - a:
                 kinds.append((a, b, True))
-            elif blk.any():
+            elif k:
                 return None
             else:
                 ha = self.held_arrival[a:b]
@@ -482,8 +482,8 @@ class StreamEstimator:
             return zc, t_ref, std
         n = self.robot.n_cables
         for a, b, td, h in late:
+            dphi, _, var = fit.displacement(td, t_ref)
             if a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
-                dphi = fit.displacement(td, t_ref)[0]
                 out = np.empty(3)
                 self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
                 zc[a:b] = out
@@ -495,7 +495,6 @@ class StreamEstimator:
             if h:
                 if std is self._std_file:
                     std = std.copy()
-                var = fit.displacement(td, t_ref)[2]
                 age = t_ref - td
                 q_rot, q_trans = self.s.psd
                 v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n

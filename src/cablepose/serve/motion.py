@@ -31,6 +31,7 @@ class MotionFit:
     def __init__(self, t0, R0, p0, coef=None, xtx_inv=None, s2=None, degree=1):
         self.t0, self.R0, self.p0 = t0, R0, p0
         self.coef, self.xtx_inv, self.s2, self.degree = coef, xtx_inv, s2, degree
+        self._rate = None
 
     @property
     def ok(self) -> bool:
@@ -40,7 +41,10 @@ class MotionFit:
         """The fitted rotation rate at t0 (rad/s; inf without a fit)."""
         if self.coef is None:
             return float("inf")
-        return float(np.linalg.norm(self.coef[1, :3]))
+        if self._rate is None:
+            c = self.coef[1]
+            self._rate = float(np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]))
+        return self._rate
 
     def _g(self, tau: float) -> np.ndarray:
         return np.array([1.0, tau, tau * tau][: self.degree + 1])
