@@ -105,12 +105,16 @@ def test_warm_up_leaves_nothing_to_compile(robot, paper_log):
 
     log = read_log(paper_log, robot)
     Z = _stressed(robot, log)
-    est = StreamEstimator(robot, _settings(robot))
+    Z[np.arange(len(Z)) % 3 != 0, 8:] = np.nan  # an AHRS at a third of the rate, held
+    est = StreamEstimator(robot, _settings(robot, ["--delay-ms", "swivels=3", "--hold-ms", "25"]))
     est.warm_up()
     before = versions()
+    held = 0
     for i in range(len(log.t)):
-        est.step(float(log.t[i]), Z[i], t_control=float(log.t[i]) + 0.01 if i % 3 else math.nan)
+        r = est.step(float(log.t[i]), Z[i], t_control=float(log.t[i]) + 0.01 if i % 3 else math.nan)
+        held += "held" in r.flag_names()
     assert versions() == before
+    assert held > len(Z) / 2
 
 
 def test_auto_hold_learns_the_period_and_grows_the_sigma(robot, tmp_path):

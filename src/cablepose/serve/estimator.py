@@ -196,10 +196,14 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
+        self._move_attitude = None
+        self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
+            from cablepose.solvers.serve_kernel import move_attitude
             from cablepose.solvers.serve_kernel import rotate_rpy as _rr
 
             self._rotate_rpy = _rr
+            self._move_attitude = move_attitude
         else:  # numpy twin
             def _rr(rpy, dphi, out):
                 from cablepose.models.lie import so3_exp
@@ -482,12 +486,17 @@ class StreamEstimator:
             return zc, t_ref, std
         n = self.robot.n_cables
         for a, b, td, h in late:
-            dphi, _, var = fit.displacement(td, t_ref)
-            if a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
+            if a >= 2 * n and self._move_attitude is not None and fit.degree == 1:  # one compiled call
+                out, var = self._att_out, self._att_var
+                self._move_attitude(zc[a:b], fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, out, var)
+                zc[a:b] = out
+            elif a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
+                dphi, _, var = fit.displacement(td, t_ref)
                 out = np.empty(3)
                 self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
                 zc[a:b] = out
             else:  # lengths or swivels: z + h(T(t_ref)) - h(T(td))
+                var = fit.displacement(td, t_ref)[2]
                 Rs, ps = zip(fit.pose_at(t_ref), fit.pose_at(td))
                 hh = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
                 dd = hh[0, a:b] - hh[1, a:b]

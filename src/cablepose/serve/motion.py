@@ -132,5 +132,6 @@ class PoseHistory:
         res = Y - X @ coef
         dof = max(1, ts.size - self.degree - 1)
         s2 = (res * res).sum(axis=0) / dof
-        self._fit = MotionFit(t0, R0, p0, coef, xtx_inv, s2, self.degree)
+        C = np.ascontiguousarray  # the compiled attitude move takes C-ordered arrays (one compiled version)
+        self._fit = MotionFit(t0, R0, p0, C(coef), C(xtx_inv), C(s2), self.degree)
         return self._fit

@@ -35,7 +35,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "move_attitude", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -90,6 +90,22 @@ if numba is not None:
         W[1, 0], W[2, 0], W[2, 1] = dphi[2], -dphi[1], dphi[0]
         E = np.eye(3) + A * W + B * (W @ W)
         rpy_into(E @ R, out, 0)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def move_attitude(rpy, coef, xtx_inv, s2, tau_from, tau_to, out, var):
+        """An attitude reading moved from tau_from to tau_to (s from the fit's newest pose) by a
+        constant-velocity motion fit (serve.motion.MotionFit with degree 1: ``coef`` (2, 6),
+        ``xtx_inv`` (2, 2), ``s2`` (6,)): out = rpy of Exp(dphi) R(rpy), var (6,) the fit's
+        variance of the displacement [dphi, dp] (MotionFit.displacement)."""
+        g0 = 0.0
+        g1 = tau_to - tau_from
+        dphi = np.empty(3)
+        for a in range(3):
+            dphi[a] = g0 * coef[0, a] + g1 * coef[1, a]
+        q = g0 * (xtx_inv[0, 0] * g0 + xtx_inv[0, 1] * g1) + g1 * (xtx_inv[1, 0] * g0 + xtx_inv[1, 1] * g1)
+        for a in range(6):
+            var[a] = s2[a] * q
+        rotate_rpy(rpy, dphi, out)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _solve(z, std, is_angle, tol, par, ipar, max_it, R0, p0, A, D, X, Y, Zx, rad):
