@@ -141,7 +141,7 @@ def test_budget_answers_with_the_best_iterate(robot, paper_log):
     r = est.step(log.t[0], log.measurements[0])
     assert r.status == "budget_exceeded" and "budget" in r.flag_names()
     assert np.isfinite(r.xyz_rpy).all() and r.iterations >= 1
-    full = StreamEstimator(robot, _settings(robot)).step(log.t[0], log.measurements[0])
+    full = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"])).step(log.t[0], log.measurements[0])
     assert full.status == "itc5_residuals" and full.iterations > r.iterations
     for i in range(1, 30):
         r = est.step(log.t[i], log.measurements[i])

@@ -173,3 +173,24 @@ def test_stream_by_stream_readings_equal_the_channel_rules(robot, tmp_path, argv
         np.testing.assert_allclose(r1.covariance, r2.covariance, rtol=1e-9, atol=1e-18, err_msg=f"row {i}")
         assert (r1.status, r1.flags, r1.horizon_s) == (r2.status, r2.flags, r2.horizon_s), i
     assert held > 0.8 * len(log.t)  # the AHRS held in 9 packets of 10
+
+
+def test_compiled_motion_fit_equals_the_numpy_fit(monkeypatch):
+    """PoseHistory's compiled constant-velocity fit (serve_kernel.fit_cv) equals its numpy fit."""
+    from cablepose.models.lie import so3_exp
+    from cablepose.serve import motion
+
+    rng = np.random.default_rng(5)
+    hist = [motion.PoseHistory(0.06), motion.PoseHistory(0.06)]
+    R = np.eye(3)
+    for k in range(400):  # more than the buffer holds: the arrays shift
+        R = so3_exp(rng.normal(scale=0.01, size=(1, 3)))[0] @ R
+        p = np.array([0.001 * k, np.sin(0.01 * k), 0.5]) + rng.normal(scale=1e-4, size=3)
+        for h in hist:
+            h.add(0.001 * k, R, p)
+    fits = [hist[0].fit()]
+    monkeypatch.setattr(motion, "_fit_cv", None)
+    fits.append(hist[1].fit())
+    for name in ("coef", "xtx_inv", "s2"):
+        np.testing.assert_allclose(getattr(fits[0], name), getattr(fits[1], name), rtol=1e-9, atol=1e-15)
+    assert len(hist[0]) == 61 and fits[0].t0 == fits[1].t0

@@ -24,6 +24,11 @@ __all__ = ["MotionFit", "PoseHistory", "MOTION_MODELS"]
 
 MOTION_MODELS = ("cv",)
 
+try:  # the compiled fit (numba optional: the numpy fit otherwise)
+    from cablepose.solvers.serve_kernel import fit_cv as _fit_cv
+except ImportError:  # pragma: no cover - numba missing
+    _fit_cv = None
+
 
 class MotionFit:
     """A fitted local motion (see the module docstring). ``ok`` is False with too few poses."""
@@ -124,6 +129,11 @@ class PoseHistory:
             self._fit = MotionFit(*last)
             return self._fit
         t0, R0, p0 = float(self._t[b - 1]), self._R[b - 1].copy(), self._p[b - 1].copy()
+        if self.degree == 1 and _fit_cv is not None:  # one compiled pass (the numpy lines below: the reference)
+            coef, xtx_inv, s2 = np.empty((2, 6)), np.empty((2, 2)), np.empty(6)
+            if _fit_cv(self._t, self._R, self._p, a, b, coef, xtx_inv, s2):
+                self._fit = MotionFit(t0, R0, p0, coef, xtx_inv, s2, self.degree)
+                return self._fit
         ts = self._t[a:b] - t0
         Y = np.concatenate([so3_log(self._R[a:b] @ R0.T), self._p[a:b] - p0], axis=1)  # (K, 6)
         X = np.vander(ts, self.degree + 1, increasing=True)

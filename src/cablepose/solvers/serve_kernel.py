@@ -35,7 +35,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "move_attitude", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -90,6 +90,58 @@ if numba is not None:
         W[1, 0], W[2, 0], W[2, 1] = dphi[2], -dphi[1], dphi[0]
         E = np.eye(3) + A * W + B * (W @ W)
         rpy_into(E @ R, out, 0)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def fit_cv(T, Rs, ps, a, b, coef, xtx_inv, s2):
+        """The constant-velocity fit of serve.motion.PoseHistory.fit (degree 1) over the poses a..b-1
+        relative to the newest: y_k = [Log(R_k R0^T), p_k - p0] (calibration.model.so3_log),
+        least squares in tau = t_k - t0; writes coef (2, 6), (X^T X)^-1 (2, 2) and the residual
+        variance s2 (6,). False (nothing written) when X^T X is singular (the numpy fit decides)."""
+        K = b - a
+        t0 = T[b - 1]
+        s0 = float(K)
+        s1 = 0.0
+        s11 = 0.0
+        for k in range(a, b):
+            tau = T[k] - t0
+            s1 += tau
+            s11 += tau * tau
+        det = s0 * s11 - s1 * s1
+        if not (det > 1e-12 * max(1.0, s0 * s11)):
+            return False
+        i00, i01, i11 = s11 / det, -s1 / det, s0 / det
+        Y = np.empty((K, 6))
+        M = np.empty((3, 3))
+        for k in range(a, b):
+            q = k - a
+            for i in range(3):  # M = R_k R0^T
+                for j in range(3):
+                    M[i, j] = Rs[k, i, 0] * Rs[b - 1, j, 0] + Rs[k, i, 1] * Rs[b - 1, j, 1] + Rs[k, i, 2] * Rs[b - 1, j, 2]
+            w0 = 0.5 * (M[2, 1] - M[1, 2])
+            w1 = 0.5 * (M[0, 2] - M[2, 0])
+            w2 = 0.5 * (M[1, 0] - M[0, 1])
+            sn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            c = (M[0, 0] + M[1, 1] + M[2, 2] - 1.0) / 2.0
+            th = np.arctan2(sn, c)
+            f = 1.0 if sn < 1e-12 else th / sn
+            Y[q, 0], Y[q, 1], Y[q, 2] = w0 * f, w1 * f, w2 * f
+            for j in range(3):
+                Y[q, 3 + j] = ps[k, j] - ps[b - 1, j]
+        for j in range(6):
+            y0 = 0.0
+            y1 = 0.0
+            for k in range(a, b):
+                y0 += Y[k - a, j]
+                y1 += (T[k] - t0) * Y[k - a, j]
+            coef[0, j] = i00 * y0 + i01 * y1
+            coef[1, j] = i01 * y0 + i11 * y1
+            ss = 0.0
+            for k in range(a, b):
+                e = Y[k - a, j] - coef[0, j] - coef[1, j] * (T[k] - t0)
+                ss += e * e
+            s2[j] = ss / max(1, K - 2)
+        xtx_inv[0, 0], xtx_inv[0, 1], xtx_inv[1, 0], xtx_inv[1, 1] = i00, i01, i01, i11
+        return True
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def move_attitude(rpy, coef, xtx_inv, s2, tau_from, tau_to, out, var):
