@@ -15,8 +15,6 @@ growth q h^3 / 3 over the horizon h (q: ``psd``, rad^2/s^3 and m^2/s^3).
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from cablepose.calibration.model import so3_log
@@ -26,6 +24,11 @@ __all__ = ["MotionFit", "PoseHistory", "MOTION_MODELS"]
 
 MOTION_MODELS = ("cv",)
 
+try:  # the compiled fit (numba optional: the numpy fit otherwise)
+    from cablepose.solvers.serve_kernel import fit_cv as _fit_cv
+except ImportError:  # pragma: no cover - numba missing
+    _fit_cv = None
+
 
 class MotionFit:
     """A fitted local motion (see the module docstring). ``ok`` is False with too few poses."""
@@ -33,6 +36,7 @@ class MotionFit:
     def __init__(self, t0, R0, p0, coef=None, xtx_inv=None, s2=None, degree=1):
         self.t0, self.R0, self.p0 = t0, R0, p0
         self.coef, self.xtx_inv, self.s2, self.degree = coef, xtx_inv, s2, degree
+        self._rate = None
 
     @property
     def ok(self) -> bool:
@@ -42,7 +46,10 @@ class MotionFit:
         """The fitted rotation rate at t0 (rad/s; inf without a fit)."""
         if self.coef is None:
             return float("inf")
-        return float(np.linalg.norm(self.coef[1, :3]))
+        if self._rate is None:
+            c = self.coef[1]
+            self._rate = float(np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]))
+        return self._rate
 
     def _g(self, tau: float) -> np.ndarray:
         return np.array([1.0, tau, tau * tau][: self.degree + 1])
@@ -67,7 +74,8 @@ class MotionFit:
 
 class PoseHistory:
     """The last solved poses (t, R, p) of the stream and their fit (:class:`MotionFit`), refitted
-    when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further)."""
+    when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further).
+    The poses live in preallocated arrays (no allocation per pose)."""
 
     def __init__(self, history_s: float = 0.06, model: str = "cv", max_poses: int = 256, min_poses: int = 4,
                  refit_s: float = 0.005):
@@ -79,40 +87,61 @@ class PoseHistory:
         self.degree = 1 if model == "cv" else 2
         self.min_poses = max(int(min_poses), self.degree + 2)
         self.refit_s = float(refit_s)  # a fit is reused for this long (the rate changes slowly; fits cost)
-        self._buf: deque = deque(maxlen=int(max_poses))
+        self.max_poses = int(max_poses)
+        cap = 2 * self.max_poses
+        self._t = np.empty(cap)
+        self._R = np.empty((cap, 3, 3))
+        self._p = np.empty((cap, 3))
+        self._a = self._b = 0  # the poses are rows a..b-1
         self._fit: MotionFit | None = None
 
     def clear(self) -> None:
-        self._buf.clear()
+        self._a = self._b = 0
         self._fit = None
 
     def add(self, t: float, R: np.ndarray, p: np.ndarray) -> None:
-        self._buf.append((float(t), np.array(R, dtype=float), np.array(p, dtype=float)))
-        while self._buf and self._buf[0][0] < t - self.history_s:
-            self._buf.popleft()
+        if self._b == self._t.size:  # shift the newest max_poses - 1 rows to the front
+            k = self.max_poses - 1
+            a = self._b - k
+            self._t[:k], self._R[:k], self._p[:k] = self._t[a:self._b], self._R[a:self._b], self._p[a:self._b]
+            self._a, self._b = max(0, self._a - a), k
+        b = self._b
+        self._t[b] = t
+        self._R[b] = R
+        self._p[b] = p
+        self._b = b + 1
+        self._a = max(self._a, self._b - self.max_poses)
+        while self._a < self._b and self._t[self._a] < t - self.history_s:
+            self._a += 1
         if self._fit is not None and not (self._fit.ok and t - self._fit.t0 < self.refit_s):
             self._fit = None
 
     def __len__(self) -> int:
-        return len(self._buf)
+        return self._b - self._a
 
     def fit(self) -> MotionFit:
         if self._fit is not None:
             return self._fit
-        if len(self._buf) < self.min_poses:
-            last = self._buf[-1] if self._buf else (np.nan, np.eye(3), np.zeros(3))
+        a, b = self._a, self._b
+        if b - a < self.min_poses:
+            last = (self._t[b - 1], self._R[b - 1].copy(), self._p[b - 1].copy()) if b > a else \
+                (np.nan, np.eye(3), np.zeros(3))
             self._fit = MotionFit(*last)
             return self._fit
-        t0, R0, p0 = self._buf[-1]
-        ts = np.array([b[0] for b in self._buf]) - t0
-        Rs = np.array([b[1] for b in self._buf])
-        ps = np.array([b[2] for b in self._buf])
-        Y = np.concatenate([so3_log(Rs @ R0.T), ps - p0], axis=1)  # (K, 6)
+        t0, R0, p0 = float(self._t[b - 1]), self._R[b - 1].copy(), self._p[b - 1].copy()
+        if self.degree == 1 and _fit_cv is not None:  # one compiled pass (the numpy lines below: the reference)
+            coef, xtx_inv, s2 = np.empty((2, 6)), np.empty((2, 2)), np.empty(6)
+            if _fit_cv(self._t, self._R, self._p, a, b, coef, xtx_inv, s2):
+                self._fit = MotionFit(t0, R0, p0, coef, xtx_inv, s2, self.degree)
+                return self._fit
+        ts = self._t[a:b] - t0
+        Y = np.concatenate([so3_log(self._R[a:b] @ R0.T), self._p[a:b] - p0], axis=1)  # (K, 6)
         X = np.vander(ts, self.degree + 1, increasing=True)
         xtx_inv = np.linalg.pinv(X.T @ X)
         coef = xtx_inv @ X.T @ Y
         res = Y - X @ coef
         dof = max(1, ts.size - self.degree - 1)
         s2 = (res * res).sum(axis=0) / dof
-        self._fit = MotionFit(t0, R0, p0, coef, xtx_inv, s2, self.degree)
+        C = np.ascontiguousarray  # the compiled attitude move takes C-ordered arrays (one compiled version)
+        self._fit = MotionFit(t0, R0, p0, C(coef), C(xtx_inv), C(s2), self.degree)
         return self._fit
