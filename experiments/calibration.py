@@ -466,6 +466,8 @@ ISSUE18_CASES = {
     "swing100_clean": "--trajectory swing --rate 100 --duration 49 --errors realistic --seed 7",
     "swing1k_ahrs100_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 100 --ahrs-latency-ms 10 "
                            "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
+    "swing1k_ahrs100_cal49": "--trajectory swing --rate 1000 --duration 49 --ahrs-rate 100 --ahrs-latency-ms 10 "
+                             "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic --seed 3",
     "swing1k_ahrs100_clean": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic "
                              "--seed 5",
     "swing1k_ahrs10_cal": "--trajectory swing --rate 1000 --duration 30 --ahrs-rate 10 --ahrs-latency-ms 10 "
@@ -498,13 +500,22 @@ def true_calibration_of(robot, meta: dict):
     return Calibration(n, c, one * 1e-6, np.ones(c.size, bool), c.copy(), one * 1e-6, {"source": "truth"})
 
 
-def smoother_scores(robot, log, mode: str):
+def smoother_scores(robot, log, mode: str, cal=None):
     """Mean position (cm) / orientation (deg) error, the share of rows within 3 std per axis and
-    the solve's seconds of ``cablepose.estimate`` in ``mode`` (default options)."""
-    from cablepose.api import estimate
+    the solve's seconds of ``cablepose.estimate`` in ``mode`` (default options, no
+    self-calibration) on ``log`` with calibration ``cal`` applied as the pipeline applies it
+    (the streams re-timed and corrected; the AHRS latency std the smoothers count is the
+    calibration's std where it estimated the delay, else the robot file's)."""
+    from dataclasses import replace as dc_replace
 
+    from cablepose.api import estimate
+    from cablepose.pipeline import latency_after_calibration
+
+    if cal is not None:
+        log = dc_replace(log, measurements=apply_calibration(robot, log.t, log.measurements, cal))
+        robot = latency_after_calibration(robot, cal)
     t0 = time.perf_counter()
-    fr = estimate(log, robot, mode=mode)
+    fr = estimate(log, robot, mode=mode, no_self_calibrate=True)
     el = time.perf_counter() - t0
     X = fr[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
     T = log.ground_truth
@@ -519,7 +530,17 @@ def smoother_scores(robot, log, mode: str):
             "within_3std": [float(v) for v in within], "seconds": el}
 
 
-def issue18(robot, cases, modes, out_dir: Path) -> dict:
+def case_options(name: str, duration_s: float | None = None) -> tuple[list[str], str]:
+    """The simulate options of an :data:`ISSUE18_CASES` case, with ``--duration`` replaced by
+    ``duration_s`` when given (not the quasi-static raster's sample count), and its file stem."""
+    opts = ISSUE18_CASES[name].split()
+    if duration_s is None or "--duration" not in opts:
+        return opts, f"issue18_{name}"
+    opts[opts.index("--duration") + 1] = f"{duration_s:g}"
+    return opts, f"issue18_{name}_{duration_s:g}s"
+
+
+def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None, groups=None) -> dict:
     """Per case: the smoother (and window) with no calibration, with the default
     self-calibration and with the true calibration, side by side; the self-calibration's
     applied groups, delay and mounting errors and its time against the smoother's."""
@@ -531,35 +552,63 @@ def issue18(robot, cases, modes, out_dir: Path) -> dict:
 
     out = {}
     for name in cases:
-        path = out_dir / f"issue18_{name}.parquet"
+        opts, stem = case_options(name, duration_s)
+        path = out_dir / f"{stem}.parquet"
         if not path.exists():
-            assert cli_main(["simulate", *ISSUE18_CASES[name].split(), "--out", str(path)]) == 0
+            assert cli_main(["simulate", *opts, "--quiet", "--out", str(path)]) == 0
         log = read_log(path, robot)
+        # warm-up on the first 2,000 rows (loads the compiled kernels both use), then the
+        # uncalibrated smoother and the self-calibration's time beside it, under the same load
+        k = min(len(log), 2000)
+        short = dc_replace(log, t=log.t[:k], measurements=log.measurements[:k],
+                           tensions_n=None if log.tensions_n is None else log.tensions_n[:k],
+                           ground_truth=None if log.ground_truth is None else log.ground_truth[:k],
+                           out_of_range=None)
+        for mode in modes:
+            smoother_scores(robot, short, mode)
+        self_calibrate(robot, short.t, short.measurements, block_s=0.5, groups=groups)
+        first = {mode: smoother_scores(robot, log, mode) for mode in modes}
         t0 = time.perf_counter()
-        sc = self_calibrate(robot, log.t, log.measurements)
+        sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
         cal_s = time.perf_counter() - t0
         true = true_calibration_of(robot, log.metadata)
         sl = group_slices(robot.n_cables)
+        from cablepose.calibration.selfcal import attitude_rate_rms_deg_s, default_self_calibration
+
+        att = log.measurements[:, robot.channel_slices()["i"]]
+        on, why = default_self_calibration(log.t, "sli", "smooth", att)
         row = {"applied": list(sc.applied), "calibration_s": cal_s,
+               "default_run": bool(on), "default_run_why": why,
+               "attitude_rate_rms_deg_s": attitude_rate_rms_deg_s(log.t, att),
                "imu_delay_ms": 1e3 * float(sc.calibration.value[sl["imu_delay"]][0]),
                "imu_delay_true_ms": 1e3 * float(true.value[sl["imu_delay"]][0]),
                "mounting_err_deg": [float(v) for v in np.rad2deg(sc.calibration.value[sl["imu"]]
                                                                  - true.value[sl["imu"]])],
+               # the AHRS's constant attitude offset (a yaw bias) is one rotation with the mounting to
+               # first order: the error against both together
+               "mounting_err_with_offset_deg": [float(v) for v in np.rad2deg(
+                   sc.calibration.value[sl["imu"]] - true.value[sl["imu"]]
+                   - np.asarray(log.metadata["calibration_truth"].get("attitude_offsets_rad", [0.0] * 3)))],
                "groups": {g.group: {"applied": g.applied, "gain": g.heldout_gain, "why": g.reason} for g in sc.groups}}
         for mode in modes:
-            for label, cal in (("none", None), ("self", sc.calibration), ("true", true)):
-                lg = log if cal is None else dc_replace(log, measurements=apply_calibration(robot, log.t,
-                                                                                             log.measurements, cal))
-                row[f"{mode}_{label}"] = smoother_scores(robot, lg, mode)
-        out[name] = row
+            row[f"{mode}_none"] = first[mode]
+            for label, cal in (("self", sc.calibration), ("true", true)):
+                row[f"{mode}_{label}"] = smoother_scores(robot, log, mode, cal)
+        row["calibration_over_smoother"] = cal_s / first["smooth"]["seconds"] if "smooth" in first else float("nan")
+        row["simulate"] = " ".join(opts)
+        out[stem.removeprefix("issue18_")] = row
         print_issue18(name, row, modes)
     return out
 
 
 def print_issue18(name, row, modes):
     print(f"\n{name}: applied {', '.join(row['applied']) or 'nothing'}; AHRS delay {row['imu_delay_ms']:.2f} ms "
-          f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg; "
-          f"calibration {row['calibration_s']:.1f} s")
+          f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg "
+          f"({np.round(row['mounting_err_with_offset_deg'], 3)} against mounting and AHRS offset); "
+          f"calibration {row['calibration_s']:.1f} s ({row['calibration_over_smoother']:.2f}x the uncalibrated "
+          f"smoother's time in the same run)")
+    print(f"    the pipeline's default run (smooth, window): {'yes' if row['default_run'] else 'no'}: "
+          f"{row['default_run_why']}")
     for g, v in row["groups"].items():
         print(f"    {g:12s} {'applied' if v['applied'] else 'not applied'}  gain {v['gain']:+.4g}  {v['why']}")
     for mode in modes:
@@ -574,7 +623,7 @@ def print_issue18(name, row, modes):
                                                                  v["within_3std"])))
 
 
-def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
+def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path, groups=None, tag: str = "mc") -> dict:
     """Over ``runs`` seeds of one simulate command: how often each parameter is applied, how
     often an applied one is within 3 reported std of the truth (the AHRS's constant attitude
     offset counts as mounting: to first order they are one rotation), and whether any run
@@ -587,12 +636,14 @@ def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
     applied = np.zeros(len(names))
     covered = np.zeros(len(names))
     limit_applied = 0
+    all_within = 0
+    any_applied = 0
     for seed in range(runs):
-        path = out_dir / f"issue18_mc_{seed}.parquet"
+        path = out_dir / f"issue18_{tag}_{seed}.parquet"
         if not path.exists():
             assert cli_main(["simulate", *base.split(), "--seed", str(seed), "--quiet", "--out", str(path)]) == 0
         log = read_log(path, robot)
-        sc = self_calibrate(robot, log.t, log.measurements)
+        sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
         true = true_calibration_of(robot, log.metadata).value.copy()
         sl = group_slices(robot.n_cables)
         true[sl["imu"]] += np.asarray(log.metadata["calibration_truth"]["attitude_offsets_rad"])
@@ -601,11 +652,18 @@ def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path) -> dict:
         if est.any() and not sc.converged:
             limit_applied += 1
         applied += est
-        covered += est & (np.abs(cal.value - true) <= 3.0 * cal.std)
+        inside = est & (np.abs(cal.value - true) <= 3.0 * cal.std)
+        covered += inside
+        all_within += bool(np.all(inside[est]))
+        any_applied += bool(est.any())
         print(f"  seed {seed}: applied {', '.join(sc.applied) or 'nothing'}; "
               + ", ".join(f"{nm} {v:+.4g} (true {tv:+.4g}, std {sd:.2g})" for nm, v, tv, sd, e in
                           zip(names, cal.value, true, cal.std, est) if e))
-    out = {"runs": runs, "command": base, "iteration_limit_and_applied": limit_applied,
+    out = {"runs": runs, "command": base, "groups": list(groups) if groups else None,
+           "iteration_limit_and_applied": limit_applied,
+           # runs in which every estimated parameter is within 3 of its std of the truth (a run
+           # that applies nothing counts as within), and runs that applied anything
+           "all_estimated_within_3std_fraction": all_within / max(runs, 1), "runs_applying_any": any_applied,
            "applied_fraction": {nm: float(a / runs) for nm, a in zip(names, applied) if a},
            "within_3std_of_applied": {nm: float(c / a) for nm, c, a in zip(names, covered, applied) if a}}
     print(json.dumps(out, indent=1))
@@ -652,12 +710,18 @@ def main(argv=None) -> int:
                    help="issue 18 only: comma-separated cases of ISSUE18_CASES (or 'all'): smoother error with no "
                         "calibration, the default self-calibration and the true calibration, side by side")
     p.add_argument("--issue18-runs", type=int, default=0,
-                   help="issue 18: Monte Carlo over this many seeds of --issue18-base (coverage of the applied "
-                        "parameters)")
+                   help="issue 18: Monte Carlo over this many seeds of --issue18-base, or of each case of --issue18 "
+                        "(at --issue18-duration, with --issue18-groups): coverage of the applied parameters, the "
+                        "share of runs with every estimated parameter within 3 std, iteration-limit runs")
     p.add_argument("--issue18-base", default="--trajectory swing --rate 100 --duration 30 --ahrs-latency-ms 10 "
                                              "--ahrs-mounting-deg -0.6 0.1 0.1 --errors realistic",
                    help="simulate options of the --issue18-runs Monte Carlo (without --seed)")
     p.add_argument("--issue18-modes", default="smooth", help="modes for --issue18 (default smooth; e.g. smooth,window)")
+    p.add_argument("--issue18-groups", default=None,
+                   help="--issue18: the self-calibration's groups (default: --self-calibrate's, "
+                        "lengths,swivels,imu,imu_delay; 'default-run' for the groups of the smoothers' default run)")
+    p.add_argument("--issue18-duration", type=float, default=None, metavar="S",
+                   help="--issue18: simulate the dynamic cases for S seconds instead of the case's own duration")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))
@@ -671,14 +735,33 @@ def main(argv=None) -> int:
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
     if args.issue18_runs:
-        result = issue18_monte_carlo(robot, args.issue18_runs, args.issue18_base, out)
+        from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
+
+        groups = DEFAULT_RUN_GROUPS if args.issue18_groups == "default-run" else args.issue18_groups
+        cases = [c.strip() for c in args.issue18.split(",")] if args.issue18 else [None]
+        result = {}
+        for case in cases:
+            if case is None:
+                base, tag = args.issue18_base, "mc"
+            else:  # a case of ISSUE18_CASES without its seed, at --issue18-duration
+                opts, stem = case_options(case, args.issue18_duration)
+                k = opts.index("--seed")
+                base, tag = " ".join(opts[:k] + opts[k + 2:]), "mc_" + stem.removeprefix("issue18_")
+            print(f"\n{tag}: {args.issue18_runs} runs of simulate {base}")
+            result[tag] = issue18_monte_carlo(robot, args.issue18_runs, base, out, groups, tag)
         path = out / "calibration_issue18_mc.json"
-        path.write_text(json.dumps(result, indent=1))
+        old = json.loads(path.read_text()) if path.exists() else {}
+        old.update(result)
+        path.write_text(json.dumps(old, indent=1))
         print(f"\nwrote {path}")
         return 0
     if args.issue18:
         cases = list(ISSUE18_CASES) if args.issue18 == "all" else [c.strip() for c in args.issue18.split(",")]
-        result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out)
+        from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
+
+        groups = DEFAULT_RUN_GROUPS if args.issue18_groups == "default-run" else args.issue18_groups
+        result = issue18(robot, cases, [m.strip() for m in args.issue18_modes.split(",")], out,
+                         args.issue18_duration, groups)
         path = out / "calibration_issue18.json"
         old = json.loads(path.read_text()) if path.exists() else {}
         old.update(result)

@@ -83,24 +83,59 @@ def serve_settings(args, robot):
         termination=term, sensors=pipeline.sensors_for(robot, config.input.sensors), initial=pipeline.initial_guess(config),
         plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
         loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
-        delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
+        delays_s=tuple(delays), hold_s=None if args.hold_ms is None else args.hold_ms / 1000.0, compensate=not args.no_compensation,
         history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
         lag_s=config.window.lag)
 
 
-def _warm_up(est, robot) -> None:
-    """Compile and exercise the estimator's paths (numba) before the first packet, then reset."""
-    import numpy as np
+def _warm_up(est, robot) -> None:  # noqa: ARG001 - kept for scripts that call it
+    """Compile and exercise every per-sample path before the first packet
+    (:meth:`~cablepose.serve.estimator.StreamEstimator.warm_up`), then reset."""
+    est.warm_up()
 
-    from cablepose.models.measurements import predict
-    from cablepose.models.rotations import rotation_from_rpy
 
-    X = np.asarray(est.s.initial, dtype=float)
-    for k in range(40):
-        Xk = X + np.r_[0.001 * k, 0.0, 0.0, 0.0, 0.0, 0.0]
-        z = predict(robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
-        est.step(0.001 * k, z + 1e-4 * np.sin(np.arange(z.size) + k))
-    est.reset()
+def _hold(text: str):
+    """``--hold-ms``: ``auto`` -> None (each stream's own period), else milliseconds >= 0."""
+    if str(text).strip().lower() == "auto":
+        return None
+    return nonnegative_float(text)
+
+
+def _cpus(text: str) -> set:
+    """``0`` or ``0,1`` -> {0, 1} (CPU numbers for ``os.sched_setaffinity``)."""
+    import argparse
+
+    try:
+        cpus = {int(c) for c in str(text).split(",") if c.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected CPU numbers separated by commas, e.g. 1") from None
+    if not cpus or min(cpus) < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected CPU numbers >= 0, e.g. 1")
+    return cpus
+
+
+def _realtime_setup(args) -> str:
+    """The process-level options, applied after the warm-up: CPU affinity and the cyclic GC.
+    Returns their description for the start-up line."""
+    import gc
+    import os
+
+    done = []
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, args.cpu)
+        except (OSError, AttributeError, ValueError) as exc:
+            raise ConfigError(f"--cpu {','.join(map(str, sorted(args.cpu)))}: cannot pin the process: {exc}") from None
+        done.append(f"cpu {','.join(map(str, sorted(args.cpu)))}")
+    gc.collect()
+    if args.gc == "freeze":  # what exists now is never scanned again: a collection stays short
+        gc.freeze()
+    elif args.gc == "off":
+        gc.disable()
+    done.append(f"gc {args.gc}")
+    if args.busy_poll:
+        done.append("busy poll")
+    return ", ".join(done)
 
 
 def cmd_serve(args) -> int:
@@ -123,22 +158,23 @@ def cmd_serve(args) -> int:
             sock.close()
             raise ConfigError(f"--listen {args.listen} --port {args.port}: cannot bind: {exc.strerror}") from None
     _warm_up(est, robot)
+    rt = _realtime_setup(args)
     server = Server(est, late_s=args.late_ms / 1000.0)
     stop = StopFlag()
     stop.install()
     desc = (f"{args.mode}, sensors {settings.sensors}, budget {args.budget_ms:g} ms, delays "
             f"{', '.join(f'{k} {1e3 * d:g} ms' for k, d in zip(_DELAY_KEYS, settings.delays_s))}, "
-            f"hold {args.hold_ms:g} ms")
+            f"hold {'auto' if args.hold_ms is None else f'{args.hold_ms:g} ms'}, {rt})")
     try:
         if args.transport == "stdio":
-            print(f"cablepose serve: reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
+            print(f"cablepose serve: ready, reading JSON lines on stdin ({desc})", file=sys.stderr, flush=True)
             serve_lines(server, sys.stdin, sys.stdout, stop=stop, max_packets=args.max_packets)
         else:
             host, port = sock.getsockname()[:2]
-            print(f"cablepose serve: listening on udp {host}:{port} ({desc})", file=sys.stderr, flush=True)
+            print(f"cablepose serve: ready, listening on udp {host}:{port} ({desc})", file=sys.stderr, flush=True)
             try:
                 serve_udp(server, sock, stop=stop, duration_s=args.duration, max_packets=args.max_packets,
-                          idle_timeout_s=args.idle_timeout)
+                          idle_timeout_s=args.idle_timeout, busy_poll=args.busy_poll)
             finally:
                 sock.close()
     except KeyboardInterrupt:  # a second Ctrl-C inside a handler-less section
@@ -187,9 +223,11 @@ def add_parser(sub) -> None:
     g.add_argument("--delay-ms", type=_delays, default=None, metavar="KEY=MS,...",
                    help="latency of each stream (lengths, swivels, attitude), e.g. attitude=10: a reading describes "
                         "t minus its delay (default: the calibration file's, else 0)")
-    g.add_argument("--hold-ms", type=nonnegative_float, default=0.0,
+    g.add_argument("--hold-ms", type=_hold, default=None, metavar="MS|auto",
                    help="use a stream's last reading for up to this long when a packet lacks it, moved in time by "
-                        "the motion model (default 0: a missing reading is missing, as in 'estimate')")
+                        "the motion model, its sigma grown by the model's error over its age (default auto: 1.5 "
+                        "times each stream's own period, learnt from the stream; a stream slower than 75 Hz is not "
+                        "held; 0: a missing reading is missing, as in 'estimate')")
     g.add_argument("--no-compensation", action="store_true",
                    help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
     g.add_argument("--history-ms", type=positive_float, default=60.0,
@@ -198,6 +236,14 @@ def add_parser(sub) -> None:
     g.add_argument("--late-ms", type=positive_float, default=20.0,
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")
+    g.add_argument("--gc", choices=["freeze", "on", "off"], default="freeze",
+                   help="cyclic garbage collector while serving: freeze (default: collect and freeze what the "
+                        "start-up made, so a collection only scans new objects), on, off")
+    g.add_argument("--busy-poll", action="store_true",
+                   help="udp: spin on the socket instead of sleeping until a packet comes (a core at 100%%, no "
+                        "wake-up latency)")
+    g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
+                   help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
     add_termination_options(e)
     _add_trust_options(e)
     e.set_defaults(func=cmd_serve)
