@@ -37,6 +37,7 @@ from scipy.stats import chi2
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from study_common import SENSOR_SETS, set_mask, static_workspace  # noqa: E402
 
+from cablepose.models.lie import so3_log  # noqa: E402
 from cablepose.models.measurements import predict  # noqa: E402
 from cablepose.parallel import map_jobs, unwrap  # noqa: E402
 from cablepose.models.observability import observability  # noqa: E402
@@ -51,16 +52,6 @@ from cablepose.solvers.termination import set_a, set_b  # noqa: E402
 DK_SETS = ("sli", "li", "sl", "si", "li-rp", "sl+yaw", "l")
 SMOOTH_SETS = ("sli", "li", "sl", "si")
 ERRORS = ("table3_gaussian", "realistic")
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3)."""
-    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    th = np.arccos(c)
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    s = np.sin(th)
-    k = np.where(th < 1e-8, 0.5, th / (2 * np.where(s == 0, 1, s)))
-    return k[:, None] * w
 
 
 def tangent_error(xyz_rpy_est: np.ndarray, xyz_rpy_true: np.ndarray) -> np.ndarray:

@@ -78,10 +78,12 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=4000)
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--out", default=None, help="markdown file for the table")
+    ap.add_argument("--baseline-only", action="store_true",
+                    help="measure only --baseline-rev (e.g. while the working tree is being edited)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="first_run_"))
     log = make_log(args.samples, Path(tempfile.gettempdir()) / f"first_run_{args.samples}.parquet")
-    packages = [("now", dict(os.environ))]
+    packages = [] if args.baseline_only and args.baseline_rev else [("now", dict(os.environ))]
     if args.baseline_rev:
         packages.insert(0, (args.baseline_rev, revision_env(args.baseline_rev)))
     rows = []

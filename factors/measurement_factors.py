@@ -20,6 +20,7 @@ import gtsam
 import numpy as np
 
 from cablepose.models.measurements import PoseModelCache
+from cablepose.solvers import kernels as _kernels  # noqa: F401 - registers PoseModelCache's compiled model
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import wrap_angle
 

@@ -20,9 +20,9 @@ from cablepose.calibration import (
     write_calibration,
 )
 from cablepose.calibration.files import CalibrationFileError
-from cablepose.calibration.model import calibrated_model, retract_calibration, so3_log, stream_rates
+from cablepose.calibration.model import calibrated_model, retract_calibration, stream_rates
 from cablepose.calibration.params import GROUPS, Calibration, group_slices, parameter_names
-from cablepose.models.lie import so3_exp
+from cablepose.models.lie import so3_exp, so3_log
 from cablepose.models.measurements import predict
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 

@@ -11,7 +11,7 @@ import pytest
 from conftest import random_workspace_poses
 
 from cablepose.calibration import calibrate, default_prior, miscalibrated_measurements
-from cablepose.calibration.model import calibrated_model, so3_log, static_model
+from cablepose.calibration.model import calibrated_model, static_model
 from cablepose.calibration.params import group_slices
 from cablepose.factors import (
     CalibratedMeasurementFactor,
@@ -23,7 +23,7 @@ from cablepose.factors import (
     full_calibration,
     mounting_chart_jacobian,
 )
-from cablepose.models.lie import so3_exp
+from cablepose.models.lie import so3_exp, so3_log
 from cablepose.models.rotations import pose_from_xyz_rpy, rpy_from_rotation, wrap_angle
 
 N_CAB = 4

@@ -12,7 +12,8 @@ from cablepose.sim.trajectories import Trajectory, paper_trajectory
 from cablepose.smoothing import chain_kernels as ck
 from cablepose.smoothing import smoother as sm
 from cablepose.smoothing.chain import ChainValues
-from cablepose.smoothing.graph import linearize_measurements, robust_loss
+from cablepose.smoothing.graph import linearize_measurements
+from cablepose.solvers.robust import as_loss
 from cablepose.smoothing.motion import MotionPrior, initial_twists, pose_key, twist_key
 from cablepose.solvers.dk import measurement_matrix_mask
 
@@ -53,7 +54,7 @@ def _problem(robot, model, n=40, loss="huber"):
     X0 = sim.truth[:, :6] + rng.normal(0, [0.01] * 3 + [0.02] * 3, (n, 6))
     prior = MotionPrior(model=model, psd_rot=2.0, psd_trans=0.3, rw_rot=0.05, rw_trans=0.05)
     q_int = np.tile(prior.q, (n - 1, 1)) * np.linspace(0.5, 2, n - 1)[:, None] if model == "wnoa" else None
-    L = robust_loss(loss)
+    L = as_loss(loss)
     weak = [9, 20] if n > 20 else []
     gp = sm._make_problem(False, robot, t, Z, prior, q_int, X0, L, "gtsam", weak)
     cp = sm._make_problem(True, robot, t, Z, prior, q_int, X0, L, "vectorized", weak)

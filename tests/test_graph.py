@@ -11,14 +11,13 @@ from cablepose.sim.errors import load_errors
 from cablepose.sim.simulate import simulate
 from cablepose.sim.trajectories import Trajectory, paper_trajectory
 from cablepose.smoothing.graph import (
-    RobustLoss,
     add_measurement_factors,
     gauss_newton,
     linearize_measurements,
     pose_matrices,
     reference_graph,
-    robust_loss,
 )
+from cablepose.solvers.robust import RobustLoss, as_loss
 from cablepose.smoothing.motion import (
     MotionPrior,
     initial_twists,
@@ -91,15 +90,15 @@ def test_extra_columns_enter_the_factor_whitened(robot, short):
 
 @pytest.mark.parametrize("name", ["huber", "cauchy"])
 def test_robust_loss_formulas_are_gtsams(name):
-    L = robust_loss(name)
+    L = as_loss(name)
     est = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[name].Create(
-        L.threshold)
+        L.k)
     for u in (-7.3, -1.5, -0.2, 0.0, 0.4, 1.2, 2.5, 40.0):
         assert L.rho(np.array([u]))[0] == pytest.approx(est.loss(u), rel=1e-12, abs=1e-15)
         assert L.weight(np.array([u]))[0] == pytest.approx(est.weight(u), rel=1e-12)
     with pytest.raises(ValueError, match="loss"):
-        robust_loss("tukey")
-    with pytest.raises(ValueError, match="threshold"):
+        as_loss("tukey")
+    with pytest.raises(ValueError, match="tuning constant"):
         RobustLoss("huber", -1.0)
 
 
@@ -123,7 +122,7 @@ def test_smoother_equals_the_custom_factor_path(robot, short, loss, model):
     from cablepose.smoothing.smoother import _Problem
 
     prob = _Problem(robot, sim.t, Z, prior, None if model == "random_walk" else np.broadcast_to(prior.q, (79, 6)),
-                    b.xyz_rpy, robust_loss(loss), reference=True)
+                    b.xyz_rpy, as_loss(loss), reference=True)
     vals = _values(a.xyz_rpy)
     if model == "wnoa":
         for k in range(len(sim.t)):

@@ -44,8 +44,6 @@ KNOWN = {
     # functions belong below the factors (models/) for this to be a downward import
     ("cablepose.factors.calibration_factors", "cablepose.calibration.model"),
     ("cablepose.factors.calibration_factors", "cablepose.calibration.params"),
-    # optional numba: the model dispatches to the compiled pose model when numba is installed
-    ("cablepose.models.measurements", "cablepose.solvers.kernels"),
 }
 
 

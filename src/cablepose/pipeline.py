@@ -55,6 +55,7 @@ from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POS
 __all__ = [
     "Estimate", "Progress", "run", "estimate_file", "read_input_log", "check_inputs", "check_outputs", "finalize",
     "calibration_step", "termination", "initial_guess", "motion_prior", "solved_mask", "has_pose_mask",
+    "dk_params", "batch_params", "smoother_params", "window_params",
     "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary",
 ]
 
@@ -145,7 +146,8 @@ def _smoother_max_std(config: Config) -> tuple[float, float]:
     return DEFAULT_MAX_STD if config.max_std_m_rad is None else config.max_std_m_rad
 
 
-def _dk_options(config: Config) -> dict[str, Any]:
+def _trust_params(config: Config) -> dict[str, Any]:
+    """The DK and batch parameters that come from ``[trust]``: plausibility, faults, loss, statics."""
     from cablepose.solvers.faults import FaultSettings
     from cablepose.solvers.plausibility import PlausibilityCheck
 
@@ -159,6 +161,44 @@ def _dk_options(config: Config) -> dict[str, Any]:
     if tr.statics:  # issue 21: the statics rows (quasi-static logs)
         opts["statics"] = True
     return opts
+
+
+def dk_params(config: Config, engine: str | None = None):
+    """The per-sample DK's :class:`~cablepose.solvers.params.DKParams` of ``config``
+    (``engine``: :func:`dk_engine`'s)."""
+    from cablepose.solvers.params import DKParams
+
+    return DKParams(sensors=config.input.sensors, engine=engine, **_trust_params(config))
+
+
+def batch_params(config: Config, kernel: str | None = None):
+    """Batch DK's :class:`~cablepose.solvers.params.BatchParams` of ``config``
+    (``kernel``: :func:`batch_engine`'s)."""
+    from cablepose.solvers.params import BatchParams
+
+    return BatchParams(sensors=config.input.sensors, guess_method=config.batch.guess,
+                       guess_stride=config.batch.guess_stride, kernel=kernel, **_trust_params(config))
+
+
+def smoother_params(config: Config, robot: Robot):
+    """The whole-trajectory smoother's :class:`~cablepose.smoothing.params.SmootherParams` of ``config``."""
+    from cablepose.smoothing.params import SmootherParams
+
+    return SmootherParams(prior=motion_prior(config), sensors=config.input.sensors,
+                          init_termination=termination(config, robot), marginals=not config.trust.no_marginals,
+                          loss=config.trust.loss, max_std=_smoother_max_std(config),
+                          motion_loss=config.prior.motion_loss,
+                          implementation="gtsam" if config.solver.engine == "gtsam" else "vectorized")
+
+
+def window_params(config: Config, robot: Robot):
+    """The sliding window's :class:`~cablepose.smoothing.params.WindowParams` of ``config``."""
+    from cablepose.smoothing.params import WindowParams
+
+    return WindowParams(lag_s=config.window.lag, prior=motion_prior(config), sensors=config.input.sensors,
+                        init_termination=termination(config, robot), covariance=not config.trust.no_marginals,
+                        loss=config.trust.loss, max_std=_smoother_max_std(config),
+                        engine="isam2" if config.solver.engine == "gtsam" else None)
 
 
 # ----------------------------------------------------------------------------- inputs, outputs
@@ -366,32 +406,26 @@ def _ran(engine: str, compiled: str, compiled_text: str, gtsam_text: str) -> str
 def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None) -> tuple[pd.DataFrame, str, str]:
     mode = config.mode
     term = termination(config, robot)
-    sensors = config.input.sensors
     if mode in ("dk", "batch"):
         if mode == "dk":
             from cablepose.solvers.dk import solve_trajectory
 
             engine, ran = dk_engine(config)
-            traj = solve_trajectory(robot, log.measurements, term, initial_guess(config), sensors=sensors,
-                                    progress=bar, t=log.t, tensions=_tensions(log, config), engine=engine,
-                                    **_dk_options(config))
+            traj = solve_trajectory(robot, log.measurements, term, initial_guess(config),
+                                    params=dk_params(config, engine), progress=bar, t=log.t,
+                                    tensions=_tensions(log, config))
         else:
             from cablepose.solvers.batch import solve_batch
 
             kernel, ran = batch_engine(config)
-            traj = solve_batch(robot, log.measurements, term, sensors=sensors, guess_method=config.batch.guess,
-                               guess_stride=config.batch.guess_stride, t=log.t, tensions=_tensions(log, config),
-                               kernel=kernel, **_dk_options(config))
+            traj = solve_batch(robot, log.measurements, term, params=batch_params(config, kernel), t=log.t,
+                               tensions=_tensions(log, config))
         traj, note = _honest(robot, traj, term, config)
         return result_frame(robot, log.t, traj, mode), note, ran
     if mode == "smooth":
         from cablepose.smoothing.smoother import smooth_trajectory
 
-        impl = "gtsam" if config.solver.engine == "gtsam" else "vectorized"
-        res = smooth_trajectory(robot, log.t, log.measurements, prior=motion_prior(config), sensors=sensors,
-                                init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
-                                loss=config.trust.loss, max_std=_smoother_max_std(config),
-                                motion_loss=config.prior.motion_loss, implementation=impl,
+        res = smooth_trajectory(robot, log.t, log.measurements, params=smoother_params(config, robot), progress=bar,
                                 extra_factors=extra_factors)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
@@ -403,11 +437,8 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
-        res = run_window(robot, log.t, log.measurements, config.window.lag, prior=motion_prior(config),
-                         sensors=sensors, initial=initial_guess(config), init_termination=term, progress=bar,
-                         covariance=not config.trust.no_marginals, loss=config.trust.loss,
-                         max_std=_smoother_max_std(config),
-                         engine="isam2" if config.solver.engine == "gtsam" else None, extra_factors=extra_factors)
+        res = run_window(robot, log.t, log.measurements, params=window_params(config, robot),
+                         initial=initial_guess(config), progress=bar, extra_factors=extra_factors)
         ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)", "gtsam (iSAM2 fixed-lag smoother)")
         return result_frame(robot, log.t, res, mode), res.stop_reason, ran
     raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it

@@ -33,13 +33,12 @@ from __future__ import annotations
 import numpy as np
 
 from cablepose.calibration.params import Calibration, group_slices
-from cablepose.models.lie import so3_exp
+from cablepose.models.lie import so3_exp, so3_log
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, rpy_jacobian, wrap_angle
 
 __all__ = [
-    "so3_log",
     "retract_calibration",
     "static_model",
     "stream_rates",
@@ -48,17 +47,6 @@ __all__ = [
     "shift_delayed_streams",
     "miscalibrated_measurements",
 ]
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors of rotations (..., 3, 3) (angles below pi)."""
-    R = np.asarray(R, dtype=float)
-    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    s = np.linalg.norm(w, axis=-1)
-    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    theta = np.arctan2(s, c)
-    f = np.where(s < 1e-12, 1.0, theta / np.where(s < 1e-12, 1.0, s))
-    return w * f[..., None]
 
 
 def imu_rotation(cal_value: np.ndarray, n: int) -> np.ndarray:

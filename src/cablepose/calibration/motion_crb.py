@@ -144,8 +144,8 @@ def time_shift_prior_check(t, truth_xyz_rpy, q, shift_samples: int = 1) -> dict:
     differences over +-shift_samples."""
     import gtsam
 
-    from cablepose.models.lie import retract
-    from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, se3_log, twist_key
+    from cablepose.models.lie import retract, se3_log
+    from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 
     t = np.asarray(t, dtype=float)
     X = np.asarray(truth_xyz_rpy, dtype=float)

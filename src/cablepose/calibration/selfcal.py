@@ -232,7 +232,7 @@ def delay_search(t, readings: np.ndarray, reference: np.ndarray, rows: np.ndarra
 def _mounting(R_ref: np.ndarray, R_meas: np.ndarray) -> np.ndarray:
     """Robust chordal mean of R_ref^T R_meas (K, 3, 3) as a rotation vector (Huber-weighted,
     3 rounds)."""
-    from cablepose.calibration.model import so3_log
+    from cablepose.models.lie import so3_log
 
     M = np.einsum("kji,kjl->kil", R_ref, R_meas)
     w = np.ones(M.shape[0])

@@ -54,8 +54,6 @@ def serve_settings(args, robot):
     from cablepose import pipeline
     from cablepose.config import OPTION_SECTION, Config
     from cablepose.serve.estimator import ServeSettings
-    from cablepose.solvers.faults import FaultSettings
-
     config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
     if config.trust.statics:
         raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
@@ -63,7 +61,7 @@ def serve_settings(args, robot):
         raise ConfigError("--slack: protocol version 1 carries no tensions (StreamEstimator.step(tensions_n=...) "
                           "applies the rule from Python)")
     term = pipeline.termination(config, robot)
-    opts = pipeline._dk_options(config)
+    dk = pipeline.dk_params(config)  # the DK settings estimate uses (plausibility, faults, loss)
     cal = None
     delays = [0.0, 0.0, 0.0]
     if config.calibration.calibration:
@@ -81,8 +79,7 @@ def serve_settings(args, robot):
                           "compensated causally; override it with --delay-ms")
     return ServeSettings(
         termination=term, sensors=config.input.sensors, initial=pipeline.initial_guess(config),
-        plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
-        loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
+        plausibility=dk.plausibility, faults=dk.faults, loss=dk.loss or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
         delays_s=tuple(delays), hold_s=args.hold_ms / 1000.0, compensate=not args.no_compensation,
         history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
         lag_s=config.window.lag)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Callable
 
 import gtsam
 import numpy as np
@@ -130,10 +131,17 @@ class PoseModelCache:
     ``kernel``: ``"numba"`` evaluates single poses with the compiled
     :func:`cablepose.solvers.kernels.pose_model` (equal to :func:`predict` to 1e-15, about 10x
     faster at N = 1), ``"numpy"`` with :func:`predict`; None (default): the class attribute
-    ``default_kernel`` (None: numba when it is importable). :meth:`prefill` is always vectorized.
+    ``default_kernel`` (None: the compiled model when it is registered). :meth:`prefill` is
+    always vectorized.
+
+    The compiled model is :attr:`compiled_model`, registered by the kernels layer when
+    :mod:`cablepose.solvers.kernels` is imported and numba is importable (the factors import it),
+    so that this module imports nothing above the models layer.
     """
 
     default_kernel: str | None = None
+    #: ``(robot, R (3, 3), p (3,)) -> (h (m,), J (m, 6), valid (m,))``, compiled; None: numpy only
+    compiled_model: Callable | None = None
 
     def __init__(self, robot: Robot, size: int | None = 4, kernel: str | None = None):
         self.robot = robot
@@ -161,13 +169,15 @@ class PoseModelCache:
 
     def _single_pose_model(self):
         kernel = self._kernel if self._kernel is not None else self.default_kernel
-        if kernel != "numpy":
-            from cablepose.solvers.kernels import pose_model, resolve
-
-            if resolve(kernel) == "numba":
-                robot = self.robot
-                return lambda M: pose_model(robot, M[:3, :3], M[:3, 3])
+        if kernel not in (None, "numba", "numpy"):
+            raise ValueError(f"kernel: expected 'numba', 'numpy' or None, got {kernel!r}")
+        compiled = PoseModelCache.compiled_model
         robot = self.robot
+        if kernel == "numba" and compiled is None:
+            raise ValueError("kernel='numba' needs the numba package (pip install 'numba>=0.59') and the compiled "
+                             "kernels (import cablepose.solvers.kernels); use kernel='numpy'")
+        if kernel != "numpy" and compiled is not None:
+            return lambda M: compiled(robot, M[:3, :3], M[:3, 3])
 
         def numpy_model(M):
             pred = predict(robot, M[None, :3, :3], M[None, :3, 3])

@@ -19,8 +19,7 @@ from collections import deque
 
 import numpy as np
 
-from cablepose.calibration.model import so3_log
-from cablepose.models.lie import so3_exp
+from cablepose.models.lie import so3_exp, so3_log
 
 __all__ = ["MotionFit", "PoseHistory", "MOTION_MODELS"]
 

@@ -32,7 +32,8 @@ import numpy as np
 
 from cablepose.models.robot import Robot
 from cablepose.smoothing import chain_kernels as ck
-from cablepose.smoothing.graph import LOSSES, LinearizedMeasurements, RobustLoss, robust_loss
+from cablepose.smoothing.graph import LinearizedMeasurements
+from cablepose.solvers.robust import LOSSES, RobustLoss, as_loss
 from cablepose.solvers.kernels import geometry_cached
 from cablepose.smoothing.motion import MotionPrior
 
@@ -128,7 +129,7 @@ class ChainProblem:
                  extra=None):
         if not available():
             raise ValueError("the chain solver needs numba (pip install 'numba>=0.59'); use implementation='gtsam'")
-        self.robot, self.loss, self.min_pivot = robot, robust_loss(loss), float(min_pivot)
+        self.robot, self.loss, self.min_pivot = robot, as_loss(loss), float(min_pivot)
         if not (np.isfinite(motion_dof) and motion_dof >= 0):
             raise ValueError(f"motion_dof: expected Student-t degrees of freedom > 0, or 0 (Gaussian), got {motion_dof}")
         self.motion_dof = float(motion_dof)  # Student-t loss on each WNOA factor (0: Gaussian)
@@ -189,7 +190,7 @@ class ChainProblem:
         if not jac:
             D, g = np.zeros((1, 1, 1)), np.zeros((1, 1))
         ck.measurement_assemble(values.R, values.p, self.rows, self.Zrows, self.sig, self.is_angle, self.loss_code,
-                                self.loss.threshold, *self.geometry, D, g, jac, u, w, valid, cost)
+                                self.loss.tuning, *self.geometry, D, g, jac, u, w, valid, cost)
         return u, w, valid, cost
 
     def linearize_meas(self, values: ChainValues, jacobians=False) -> LinearizedMeasurements:

@@ -35,11 +35,9 @@ import numpy as np
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import wrap_angle
+from cablepose.solvers.robust import RobustLoss, as_loss
 
 __all__ = [
-    "LOSSES",
-    "RobustLoss",
-    "robust_loss",
     "LinearizedMeasurements",
     "linearize_measurements",
     "add_measurement_factors",
@@ -50,68 +48,8 @@ __all__ = [
     "unit_noise",
 ]
 
-LOSSES = ("none", "huber", "cauchy")
-#: Default M-estimator thresholds (in whitened units): the 95%-efficiency constants.
-DEFAULT_THRESHOLD = {"huber": 1.345, "cauchy": 2.3849}
 #: A full Gauss-Newton step whose cost change is below this (relative) is at round-off level.
 ROUNDOFF = 1e-12
-
-
-@dataclass(frozen=True)
-class RobustLoss:
-    """An M-estimator on whitened residuals u, with GTSAM's formulas (``mEstimator``):
-    Huber: rho = u^2/2 (|u| <= k), k|u| - k^2/2 else; w = 1 or k/|u|.
-    Cauchy: rho = k^2/2 log(1 + (u/k)^2); w = 1 / (1 + (u/k)^2).
-    none: rho = u^2/2, w = 1."""
-
-    name: str = "none"
-    threshold: float = 1.0
-
-    def __post_init__(self):
-        if self.name not in LOSSES:
-            raise ValueError(f"loss: expected one of {LOSSES}, got {self.name!r}")
-        if not (np.isfinite(self.threshold) and self.threshold > 0):
-            raise ValueError(f"loss threshold: must be a finite number > 0, got {self.threshold}")
-
-    def rho(self, u: np.ndarray) -> np.ndarray:
-        u = np.asarray(u, dtype=float)
-        k = self.threshold
-        if self.name == "huber":
-            a = np.abs(u)
-            return np.where(a <= k, 0.5 * u * u, k * a - 0.5 * k * k)
-        if self.name == "cauchy":
-            return 0.5 * k * k * np.log1p((u / k) ** 2)
-        return 0.5 * u * u
-
-    def weight(self, u: np.ndarray) -> np.ndarray:
-        u = np.asarray(u, dtype=float)
-        k = self.threshold
-        if self.name == "huber":
-            a = np.abs(u)
-            with np.errstate(divide="ignore"):
-                return np.where(a <= k, 1.0, k / a)
-        if self.name == "cauchy":
-            return 1.0 / (1.0 + (u / k) ** 2)
-        return np.ones_like(u)
-
-    def noise_model(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        """The equivalent GTSAM noise model (``Robust`` around ``base``; ``base`` for none)."""
-        if self.name == "huber":
-            return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.threshold), base)
-        if self.name == "cauchy":
-            return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.threshold), base)
-        return base
-
-
-def robust_loss(loss: "str | RobustLoss | None", threshold: float | None = None) -> RobustLoss:
-    """A :class:`RobustLoss` by name (``none``, ``huber``, ``cauchy``), default thresholds
-    :data:`DEFAULT_THRESHOLD`."""
-    if isinstance(loss, RobustLoss):
-        return loss
-    name = "none" if loss is None else str(loss)
-    if name not in LOSSES:
-        raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
-    return RobustLoss(name, DEFAULT_THRESHOLD.get(name, 1.0) if threshold is None else float(threshold))
 
 
 @functools.lru_cache(maxsize=64)
@@ -181,7 +119,7 @@ def linearize_measurements(
     robot's). Residuals r = h - z with angles wrapped; u = r / sigma; IRLS weights w(u) of
     ``loss``. Rows whose model is invalid on a used channel get ``valid`` False, cost inf and
     zero blocks."""
-    L = robust_loss(loss)
+    L = as_loss(loss)
     M = np.asarray(world_T_platform, dtype=float).reshape(-1, 4, 4)
     Z = np.asarray(Z, dtype=float)
     K = M.shape[0]
@@ -398,7 +336,7 @@ def reference_graph(robot: Robot, Z: np.ndarray, keys, loss: RobustLoss | str | 
     from cablepose.factors import PoseMeasurementFactor
     from cablepose.models.measurements import PoseModelCache
 
-    L = robust_loss(loss)
+    L = as_loss(loss)
     cache = PoseModelCache(robot, size=8)
     g = gtsam.NonlinearFactorGraph()
     std = robot.channel_std

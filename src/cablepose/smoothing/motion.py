@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from cablepose.models.rotations import skew
+from cablepose.models.lie import se3_log
 
 __all__ = [
     "MotionPrior",
@@ -39,7 +39,6 @@ __all__ = [
     "wnoa_covariance",
     "motion_factors",
     "initial_twists",
-    "se3_log",
 ]
 
 MODELS = ("wnoa", "random_walk")
@@ -151,27 +150,6 @@ def motion_factors(t: np.ndarray, prior: MotionPrior, k0: int = 0, q=None) -> gt
     for k in range(dt.size):
         g.add(gtsam.WnoaMotionFactorPose3(states[k], states[k + 1], Q[k]))
     return g
-
-
-def se3_log(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Log of poses (R (N, 3, 3), p (N, 3)) -> [omega, v] (N, 6), as ``gtsam.Pose3.Logmap``
-    (rotation angle below pi): omega = Log(R), v = V(omega)^-1 p."""
-    R = np.asarray(R, dtype=float)
-    p = np.asarray(p, dtype=float)
-    tr = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
-    theta = np.arccos(tr)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    s = np.sin(theta)
-    small = theta < 1e-4
-    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
-    omega = w * scale[..., None]
-    W = skew(omega)
-    # V^-1 = I - W/2 + (1/theta^2) (1 - A / (2B)) W^2, A = sin t / t, B = (1 - cos t) / t^2
-    t = np.where(small, 1.0, theta)
-    c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, (1.0 - (np.sin(t) / t) / (2.0 * (1.0 - np.cos(t)) / t**2)) / t**2)
-    Vinv = np.eye(3) - 0.5 * W + c[..., None, None] * (W @ W)
-    v = np.einsum("...ij,...j->...i", Vinv, p)
-    return np.concatenate([omega, v], axis=-1)
 
 
 def initial_twists(world_T_platform: np.ndarray, t: np.ndarray, min_dt_s: float = 1e-6) -> np.ndarray:

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import lapack
 
+from cablepose.models.lie import so3_log
 from cablepose.models.rotations import rotation_from_rpy
 
 __all__ = ["PsdEstimate", "PsdSegment", "converged_dk", "estimate_wnoa_psd", "wnoa_loglik", "wnoa_linear_smooth",
@@ -159,17 +160,6 @@ def converged_dk(robot, measurements, xyz_rpy, termination=None):
 
 
 # --- measurements in world coordinates ---------------------------------------------------------
-def _so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) (angle below pi)."""
-    tr = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
-    theta = np.arccos(tr)
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    s = np.sin(theta)
-    small = s < 1e-6
-    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
-    return w * scale[:, None]
-
-
 ANCHOR_ANGLE_RAD = 1.0  # a rotation coordinate is re-anchored when it gets this far from its anchor (rad)
 
 
@@ -190,7 +180,7 @@ def _anchored_rotation_vectors(R: np.ndarray, max_angle_rad: float = ANCHOR_ANGL
         start, block, nxt = a, 64, None
         while start < n:  # the rows in the chart of anchor a, in growing blocks
             e = min(n, start + block)
-            v = _so3_log(R[start:e] @ R[a].T)
+            v = so3_log(R[start:e] @ R[a].T)
             far = np.flatnonzero(np.linalg.norm(v, axis=1) > max_angle_rad)
             if far.size:
                 j = int(far[0])
@@ -202,7 +192,7 @@ def _anchored_rotation_vectors(R: np.ndarray, max_angle_rad: float = ANCHOR_ANGL
         if nxt is None:
             break
         # the next anchor's coordinate: one increment from the row before it
-        Phi = phi[nxt - 1] + _so3_log((R[nxt] @ R[nxt - 1].T)[None])[0]
+        Phi = phi[nxt - 1] + so3_log((R[nxt] @ R[nxt - 1].T)[None])[0]
         a = nxt
     return phi
 

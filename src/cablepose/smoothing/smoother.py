@@ -34,22 +34,20 @@ from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.smoothing.graph import (
-    RobustLoss,
     add_measurement_factors,
     gauss_newton,
     linearize_measurements,
     pose_matrices,
     reference_graph,
-    robust_loss,
 )
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
+from cablepose.smoothing.params import DEFAULT_GATE_PROBABILITY, SmootherParams
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
-    DEFAULT_MAX_STD,
     own_information,
     prior_growth,
     reach_covariance,
@@ -58,22 +56,20 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.solvers.dk import measurement_matrix_mask
-from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
+from cablepose.solvers.params import resolve_params
+from cablepose.solvers.robust import RobustLoss, as_loss
+from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, paper_setting
 from cablepose.results import TableMethods
 
-__all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
+__all__ = ["SmoothResult", "SmootherParams", "smooth_trajectory", "measurement_residuals", "pose_matrices", "interpolate_failed",
            "observable_samples", "TWIST_COLUMNS", "DEFAULT_GATE_PROBABILITY"]
 
-#: ``motion_loss`` of :func:`smooth_trajectory` and the default Student-t degrees of freedom.
+#: ``motion_loss`` of :func:`smooth_trajectory` (default Student-t degrees of freedom: ``DEFAULT_MOTION_DOF``).
 MOTION_LOSSES = ("student", "none")
-DEFAULT_MOTION_DOF = 4.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
 TWIST_COLUMNS = ("wx", "wy", "wz", "vx", "vy", "vz")
-#: A channel whose whitened residual squared exceeds the chi-square(1) quantile at 1 - this
-#: probability is dropped (|u| > 4.89): about one false rejection per million channel readings.
-DEFAULT_GATE_PROBABILITY = 1e-6
 #: WNOA q when the log cannot tell (fewer than 3 samples solved by DK): loose (1 rad^2/s^3,
 #: 1 m^2/s^3, i.e. accelerations of order 1 m/s^2 are not penalized), so the reported std stays wide.
 FALLBACK_PSD = np.ones(6)
@@ -366,34 +362,20 @@ def smooth_trajectory(
     t,
     measurements,
     *,
-    prior: MotionPrior = MotionPrior(),
+    params: SmootherParams | None = None,
     initial=None,
-    sensors: str | None = None,
-    init_termination: Termination | None = None,
-    loss: str | RobustLoss = "none",
-    gate_probability: float | None = DEFAULT_GATE_PROBABILITY,
-    max_gate_rounds: int = 3,
-    max_gate_fraction: float = 0.05,
-    max_iterations: int = 20,
-    rel_tol: float = 1e-6,
-    step_tol: float = 1e-8,
-    marginals: bool = False,
-    marginals_relinearize: bool = False,
     progress: bool = False,
-    implementation: str = "vectorized",
-    max_std=DEFAULT_MAX_STD,
-    motion_loss: str = "none",
-    motion_dof: float = DEFAULT_MOTION_DOF,
-    systematic: bool = True,
-    motion_gate: bool = True,
     extra_factors=None,
+    **options,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
+    ``params``: :class:`~cablepose.smoothing.params.SmootherParams` (default: its defaults);
+    keyword ``options`` of its field names replace single fields (``marginals=True``).
     ``prior``: :class:`MotionPrior` (default WNOA with q from the data). ``initial``: (N, 6)
     starting poses, or None for batch DK (``init_termination``, default Algorithm 2 (3 sigma))
     with failed rows interpolated. ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, as
-    GTSAM's ``noiseModel.Robust``) or a :class:`~cablepose.smoothing.graph.RobustLoss`.
+    GTSAM's ``noiseModel.Robust``) or a :class:`~cablepose.solvers.robust.RobustLoss`.
     ``gate_probability``: chi-square gate of each channel's whitened residual after
     convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds; when more
     than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
@@ -429,6 +411,13 @@ def smooth_trajectory(
     """
     from cablepose.solvers.batch import solve_batch
 
+    p = resolve_params(SmootherParams, params, options, "smooth_trajectory")
+    prior, sensors, init_termination, loss = p.prior, p.sensors, p.init_termination, p.loss
+    gate_probability, max_gate_rounds, max_gate_fraction = p.gate_probability, p.max_gate_rounds, p.max_gate_fraction
+    max_iterations, rel_tol, step_tol = p.max_iterations, p.rel_tol, p.step_tol
+    marginals, marginals_relinearize, implementation = p.marginals, p.marginals_relinearize, p.implementation
+    max_std, motion_loss, motion_dof = p.max_std, p.motion_loss, p.motion_dof
+    systematic, motion_gate = p.systematic, p.motion_gate
     tic = time.perf_counter()
     timings = {}
     if implementation not in IMPLEMENTATIONS:
@@ -449,7 +438,7 @@ def smooth_trajectory(
         motion_dof = 0.0
     elif motion_loss == "none":
         motion_dof = 0.0
-    L = robust_loss(loss)
+    L = as_loss(loss)
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape

@@ -67,10 +67,10 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.smoothing import chain_kernels as ck
 from cablepose.smoothing.chain import available as chain_available
-from cablepose.smoothing.graph import LOSSES, linearize_measurements, robust_loss, unit_noise
+from cablepose.smoothing.graph import linearize_measurements, unit_noise
 from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
+from cablepose.smoothing.params import WindowParams
 from cablepose.smoothing.statuses import (
-    DEFAULT_MAX_STD,
     own_pose_variance,
     prior_growth,
     requalify_rows,
@@ -81,9 +81,11 @@ from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
 from cablepose.solvers.dk import solve_sample
 from cablepose.solvers.kernels import geometry_cached
+from cablepose.solvers.params import resolve_params
+from cablepose.solvers.robust import LOSSES, as_loss
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 
-__all__ = ["WindowUpdate", "SlidingWindow", "run_window", "START_PSD", "ENGINES"]
+__all__ = ["WindowUpdate", "SlidingWindow", "run_window", "WindowParams", "START_PSD", "ENGINES"]
 
 #: Engines of the window: ``chain`` (compiled fixed-lag Gauss-Newton on the chain kernels,
 #: :mod:`cablepose.smoothing.window_chain`; the default when numba is importable) and ``isam2``
@@ -178,7 +180,7 @@ class SlidingWindow:
         self.robot = robot
         self.lag_s = float(lag_s)
         self.prior = prior
-        self.loss = robust_loss(loss)
+        self.loss = as_loss(loss)
         self.mask = None if sensors is None else sensor_mask(robot, sensors)
         self.init_termination = init_termination or paper_setting("B-3sigma", robot)
         self.max_condition = self.init_termination.max_condition if max_condition is None else float(max_condition)
@@ -219,7 +221,7 @@ class SlidingWindow:
         if self.engine == "chain":
             self._smoother = ChainFixedLag(self.lag_s, self.wnoa, self.robot.channel_std, self.robot.angle_channels,
                                            geometry_cached(self.robot), LOSSES.index(self.loss.name),
-                                           self.loss.threshold, relinearize_tol=self.relinearize_tol,
+                                           self.loss.tuning, relinearize_tol=self.relinearize_tol,
                                            max_iterations=self.max_iterations,
                                            motion_gate_d2=_motion_gate_d2() if (self.motion_gate and self.wnoa)
                                            else None)
@@ -643,7 +645,7 @@ class SlidingWindow:
         valid = np.empty(n, dtype=np.bool_)
         cost = np.empty(n)
         ck.measurement_assemble(np.ascontiguousarray(R), np.ascontiguousarray(p), rows, np.ascontiguousarray(Z[rows]),
-                                self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.threshold,
+                                self._sig_rows(n), self._smoother.is_angle, self._smoother.loss_code, self.loss.tuning,
                                 *self._smoother.geometry, D, g, True, u, w, valid, cost)
         n_used = np.isfinite(u).sum(axis=1)
         cond = condition_numbers(D, rows)
@@ -771,20 +773,13 @@ def run_window(
     robot: Robot,
     t,
     measurements,
-    lag_s: float = 1.0,
+    lag_s: float | None = None,
     *,
-    prior: MotionPrior = MotionPrior(),
-    sensors: str | None = None,
+    params: WindowParams | None = None,
     initial=PAPER_INITIAL_GUESS,
     progress: bool = False,
-    covariance: bool = True,
-    marginal_every: int = 50,
-    block: int = 10,
-    max_std=DEFAULT_MAX_STD,
-    screen: bool = True,
-    systematic: bool = True,
     extra_factors=None,
-    **window_options,
+    **options,
 ) -> SmoothResult:
     """Offline sliding window over a log: every row gets its fixed-lag smoothed estimate, its
     twist and (with ``covariance``) the marginal covariance of its pose when it leaves the
@@ -796,12 +791,20 @@ def run_window(
     ``covariance``): add the errors that do not average out, measured from the residuals, to the
     std of every row its readings determine, as the smoother does
     (:func:`cablepose.smoothing.systematic.add_systematic`).
-    ``window_options`` go to :class:`SlidingWindow` (``loss``, ``init_termination``,
-    ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
+    ``params``: :class:`~cablepose.smoothing.params.WindowParams` (default: its defaults);
+    ``lag_s`` and keyword ``options`` of its field names replace single fields; its
+    :data:`~cablepose.smoothing.params.WINDOW_OPTIONS` go to :class:`SlidingWindow` (``loss``,
+    ``init_termination``, ``psd_update_s``, ``engine`` ...). ``extra_factors``: the user's own GTSAM factors on the
     pose / twist keys of the rows (:mod:`cablepose.smoothing.user_factors`, docs/graph.md; the
     rows' times must be finite and increasing, so that row k is sample k): the chain engine takes
     factors on one pose key each (linearized by GTSAM with their state); any other factor makes
     the window run on iSAM2, and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran."""
+    if lag_s is not None:
+        options = dict(options, lag_s=lag_s)
+    p = resolve_params(WindowParams, params, options, "run_window")
+    lag_s, prior, sensors, covariance, marginal_every = p.lag_s, p.prior, p.sensors, p.covariance, p.marginal_every
+    block, max_std, screen, systematic = p.block, p.max_std, p.screen, p.systematic
+    window_options = p.window_options()
     t = np.asarray(t, dtype=float)
     Z = np.asarray(measurements, dtype=float)
     if Z.ndim != 2 or Z.shape[1] != robot.n_channels or t.shape != (Z.shape[0],):

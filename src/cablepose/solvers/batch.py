@@ -31,11 +31,12 @@ from cablepose.solvers.dk import (
     merge_flags,
     solve_trajectory,
 )
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order, range_mask
+from cablepose.solvers.faults import detect_channel_faults, gate_order, range_mask
 from cablepose.solvers.guess import guess_from_imu_and_lengths
+from cablepose.solvers.params import BatchParams, resolve_params
 from cablepose.solvers.termination import status_mask
-from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss
+from cablepose.solvers.plausibility import describe, plausibility_codes
+from cablepose.solvers.robust import RobustLoss, as_loss
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
@@ -179,18 +180,10 @@ def solve_batch(
     termination: Termination,
     initial=None,
     *,
-    sensors: str | None = None,
-    covariance: bool = True,
-    guess_method: str = "decimated",
-    guess_stride: int = 50,
-    workers: int | None = None,
-    plausibility: PlausibilityCheck | None = PlausibilityCheck(),
-    loss=DEFAULT_LOSS,
-    faults: FaultSettings | None = FaultSettings(),
+    params: BatchParams | None = None,
     t=None,
-    kernel: str | None = None,
-    statics: bool = False,
     tensions=None,
+    **options,
 ) -> DKTrajectory:
     """Direct kinematics of every row of ``measurements`` (N, m) at once.
 
@@ -220,7 +213,14 @@ def solve_batch(
     batch guess), on the channels the batch solution used (fault flags and dropped channels
     kept). The batch kernels themselves have no statics rows. ``tensions``: slack cables' readings
     dropped and flagged, as in :func:`~cablepose.solvers.dk.solve_trajectory`.
+
+    ``params``: :class:`~cablepose.solvers.params.BatchParams` (the settings above; default: its
+    defaults); keyword ``options`` of its field names replace single fields (``sensors="li"``).
     """
+    p = resolve_params(BatchParams, params, options, "solve_batch")
+    sensors, covariance, guess_method, guess_stride, workers = (p.sensors, p.covariance, p.guess_method,
+                                                                p.guess_stride, p.workers)
+    plausibility, loss, faults, kernel, statics = p.plausibility, p.loss, p.faults, p.kernel, p.statics
     if statics:
         check_statics(robot)
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,

@@ -35,9 +35,10 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
-from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, range_mask
-from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
+from cablepose.solvers.plausibility import describe, plausibility_codes
+from cablepose.solvers.faults import detect_channel_faults, range_mask
+from cablepose.solvers.params import DKParams, resolve_params
+from cablepose.solvers.robust import RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
     STATUS_BY_CODE,
@@ -649,18 +650,12 @@ def solve_trajectory(
     termination: Termination,
     initial=PAPER_INITIAL_GUESS,
     *,
-    sensors: str | None = None,
+    params: DKParams | None = None,
     progress: bool = False,
-    covariance: bool = True,
-    grouping: str = "jacobian",
-    plausibility: PlausibilityCheck | None = PlausibilityCheck(),
-    loss=DEFAULT_LOSS,
-    faults: FaultSettings | None = FaultSettings(),
     t=None,
-    engine: str | None = None,
     fault_poses: np.ndarray | None = None,
-    statics: bool = False,
     tensions=None,
+    **options,
 ) -> DKTrajectory:
     """DK of every row of ``measurements`` (N, m), each warm-started from the last good solution
     (the first from ``initial``, default the paper's zeta_0). Failed samples get a NaN pose and
@@ -698,9 +693,16 @@ def solve_trajectory(
     ``tensions`` (N, n) N, measured (NaN = not measured): a cable below the robot file's
     ``slack_tension_n`` is slack in that row (:func:`~cablepose.models.statics.slack_cables`): its
     length and swivel readings are dropped and the row flagged ``slack:l<i>;slack:sigma<i>``.
+
+    ``params``: :class:`~cablepose.solvers.params.DKParams` (``sensors``, ``covariance``,
+    ``grouping``, ``plausibility``, ``loss``, ``faults``, ``engine``, ``statics``; default: its
+    defaults); keyword ``options`` of those names replace single fields (``sensors="li"``).
     """
-    loss = as_loss(loss)
-    engine = _engine(engine)
+    p = resolve_params(DKParams, params, options, "solve_trajectory")
+    sensors, covariance, grouping, plausibility = p.sensors, p.covariance, p.grouping, p.plausibility
+    faults, statics = p.faults, p.statics
+    loss = as_loss(p.loss)
+    engine = _engine(p.engine)
     if statics:
         check_statics(robot)
     Z = measurement_matrix_mask(robot, measurements, sensors)

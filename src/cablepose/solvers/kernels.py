@@ -35,6 +35,7 @@ import weakref
 
 import numpy as np
 
+from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
 __all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
@@ -1310,3 +1311,7 @@ def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platfo
     return statics_one(np.ascontiguousarray(world_R_platform, dtype=float),
                        np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot),
                        *_statics_constants(robot))
+
+
+if numba is not None:  # the models layer's single-pose cache evaluates with the compiled model from now on
+    PoseModelCache.compiled_model = staticmethod(pose_model)

@@ -1,4 +1,5 @@
-"""Robust losses (M-estimators) on whitened residuals, shared by the GTSAM and numpy paths.
+"""Robust losses (M-estimators) on whitened residuals: the one :class:`RobustLoss` of every
+estimator (DK, batch, the smoother, the window, the compiled kernels' ``k``).
 
 The weights and losses are GTSAM's ``noiseModel.mEstimator`` formulas (checked against GTSAM in
 ``tests/test_factors.py``), applied per channel: e is one channel's whitened residual
@@ -24,7 +25,7 @@ __all__ = ["LOSSES", "DEFAULT_K", "DEFAULT_LOSS", "RobustLoss", "as_loss", "robu
 
 LOSSES = ("none", "huber", "cauchy")
 #: GTSAM's and the textbook's 95 %-efficiency constants (whitened units).
-DEFAULT_K = {"huber": 1.345, "cauchy": 2.385}
+DEFAULT_K = {"huber": 1.345, "cauchy": 2.3849}
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,21 @@ class RobustLoss:
         k2 = self.k * self.k
         return 0.5 * k2 * np.log1p(e * e / k2)
 
+    @property
+    def tuning(self) -> float:
+        """``k`` as the compiled kernels take it (a float; 1.0 for ``none``, where it is unused)."""
+        return 1.0 if self.k is None else float(self.k)
+
+    def noise_model(self, base):
+        """GTSAM's equivalent noise model: ``noiseModel.Robust`` around ``base`` (``base`` for none)."""
+        import gtsam
+
+        if not self.active:
+            return base
+        est = gtsam.noiseModel.mEstimator
+        m = est.Huber.Create(self.k) if self.name == "huber" else est.Cauchy.Create(self.k)
+        return gtsam.noiseModel.Robust.Create(m, base)
+
     def __str__(self) -> str:
         return self.name if self.name == "none" else f"{self.name}(k={self.k:g})"
 
@@ -95,9 +111,4 @@ def robust_noise_model(loss: RobustLoss, sigma: float):
     """GTSAM's ``noiseModel.Robust`` of one channel (shared: noise models are immutable)."""
     import gtsam
 
-    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
-    if not loss.active:
-        return base
-    est = gtsam.noiseModel.mEstimator
-    m = est.Huber.Create(loss.k) if loss.name == "huber" else est.Cauchy.Create(loss.k)
-    return gtsam.noiseModel.Robust.Create(m, base)
+    return loss.noise_model(gtsam.noiseModel.Isotropic.Sigma(1, float(sigma)))
