@@ -43,7 +43,7 @@ def test_estimate_errors_name_file_line_and_column(tmp_path, capsys):
     assert main(["estimate", str(good), "--sensors", "sli", "--out", str(tmp_path / "e.csv")]) == 2
     assert "missing: sigma1" in capsys.readouterr().err
     assert main(["estimate", str(bad), "--sensors", "li", "--robot", str(tmp_path / "none.toml"), "--out", "x.csv"]) == 2
-    assert "none.toml: cannot read robot file" in capsys.readouterr().err
+    assert "none.toml: cannot read: no such file" in capsys.readouterr().err
 
 
 def test_demo_runs_and_reports_errors(capsys):

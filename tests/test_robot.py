@@ -80,7 +80,7 @@ def test_attitude_bias_level_defaults_to_the_attitude_std(tmp_path):
 
 def test_not_toml_and_missing_file(tmp_path):
     bad = _write(tmp_path, "name = [")
-    with pytest.raises(RobotFileError, match="not valid TOML"):
+    with pytest.raises(RobotFileError, match=r"robot file .*robot.toml: invalid TOML"):
         load_robot(bad)
     with pytest.raises(RobotFileError, match="cannot read"):
         load_robot(tmp_path / "nope.toml")

@@ -31,19 +31,22 @@ def file_sha256(path) -> str | None:
 
 
 def read_toml(path, what: str, error: type[InputError] = InputError) -> dict[str, Any]:
-    """The table of a TOML file. ``what`` names the file in messages (e.g. ``"--config x.toml"``);
-    a missing file, a folder, unreadable bytes or invalid TOML raise ``error`` with one line."""
+    """The table of a TOML file: the one TOML reader of the package (run configuration, robot,
+    calibration, log-format and error-model files). ``what`` names the file in messages (e.g.
+    ``"--config x.toml"``, ``"robot file x.toml"``); a missing file, a folder, unreadable bytes or
+    invalid TOML raise the caller's ``error`` type with one line (``"<what>: cannot read: no such
+    file"``, ``"<what>: invalid TOML: ... (at line 3, column 5)"``)."""
     p = Path(path)
     if not p.exists():
-        raise error(f"{what}: no such file")
+        raise error(f"{what}: cannot read: no such file")
     if p.is_dir():
-        raise error(f"{what}: is a folder, expected a TOML file")
+        raise error(f"{what}: cannot read: is a folder, expected a TOML file")
     try:
         text = p.read_bytes().decode("utf-8")
     except OSError as exc:
         raise error(f"{what}: cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
-        raise error(f"{what}: is not a UTF-8 text file") from None
+        raise error(f"{what}: cannot read: is not a UTF-8 text file") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

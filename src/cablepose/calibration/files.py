@@ -22,6 +22,7 @@ R_imu in the platform frame: the AHRS reports rpy(world_R_platform R_imu)), ``[i
 from __future__ import annotations
 
 from cablepose.errors import CalibrationFileError, OutputPathError
+from cablepose.files import read_toml
 
 import datetime as _dt
 import hashlib
@@ -39,7 +40,7 @@ from cablepose.calibration.params import Calibration, group_slices
 from cablepose.io.units import channel_ranges
 from cablepose.models.robot import Robot
 
-__all__ = ["write_calibration", "read_calibration", "CalibrationFileError", "file_sha256", "FILE_TABLES", "HEAD_KEYS",
+__all__ = ["write_calibration", "read_calibration", "CalibrationFileError", "FILE_TABLES", "HEAD_KEYS",
            "TABLE_KEYS"]
 
 FORMAT = "cablepose-calibration"
@@ -52,14 +53,6 @@ FILE_TABLES = {
     "swivel_delay": ("swivel_delay", "s", 1.0),
     "scale": ("length_scale", "1", 1.0),
 }
-
-
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _toml_value(v) -> str:
@@ -187,14 +180,7 @@ def read_calibration(path, robot: Robot) -> Calibration:
     range. Raises :class:`CalibrationFileError`.
     """
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise CalibrationFileError(f"{path}: cannot read calibration file ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise CalibrationFileError(f"{path}: not a text (UTF-8) file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationFileError(f"{path}: not valid TOML: {exc}") from None
+    doc = read_toml(path, f"calibration file {path}", CalibrationFileError)
     head = doc.get("calibration")
     if not isinstance(head, dict) or head.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: not a cablepose calibration file (missing [calibration] format = "

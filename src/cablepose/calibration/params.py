@@ -25,13 +25,13 @@ prior (value and std) is :data:`DEFAULT_PRIOR_STD` around zero unless a calibrat
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from cablepose.errors import OptionError, RobotFileError
+from cablepose.files import read_toml
 from cablepose.models.robot import Robot
 
 __all__ = [
@@ -195,8 +195,8 @@ def prior_from_robot_file(robot: Robot) -> Calibration:
     if not path.is_file():
         return cal
     try:
-        table = tomllib.loads(path.read_text()).get("calibration")
-    except (OSError, tomllib.TOMLDecodeError):
+        table = read_toml(path, f"robot file {path}", RobotFileError).get("calibration")
+    except RobotFileError:  # the robot was loaded from it: only a file changed since is unreadable
         return cal
     if not table:
         return cal

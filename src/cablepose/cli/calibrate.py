@@ -48,7 +48,7 @@ def run_calibration(robot, log, args, out=None):
     import numpy as np
 
     from cablepose.calibration import self_calibrate, startup_calibration
-    from cablepose.calibration.files import file_sha256
+    from cablepose.files import file_sha256
 
     out = sys.stdout if out is None else out
     prior = calibration_prior(robot, getattr(args, "prior", None))

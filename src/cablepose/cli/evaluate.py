@@ -60,7 +60,7 @@ def load_estimate_and_truth(est_path, truth_path=None, robot_path=None, log_form
         raise ConfigError(f"{truth_path}: no such file (the truth log of {est_path}; give another with --truth)")
     recorded = (prov.get("log") or {}).get("sha256") if from_provenance else None
     if recorded is not None:
-        from cablepose.io.provenance import file_sha256
+        from cablepose.files import file_sha256
 
         if file_sha256(truth_path) != recorded:  # the log was rewritten since: its truth is not this estimate's
             raise ConfigError(f"{truth_path}: changed since {est_path} was made from it (SHA-256 differs from the "

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from cablepose.errors import LogFormatError
+from cablepose.files import read_toml
 from cablepose.io.units import UNIT_FACTORS
 from cablepose.models.robot import unknown_key_message
 
@@ -242,10 +242,7 @@ def load_log_format(path) -> LogFormat:
             p = shipped
     if not p.is_file():
         raise LogFormatError(f"{path}: no such log-format file (shipped ones: {', '.join(_shipped_names())})")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise LogFormatError(f"{p}: invalid TOML: {exc}") from None
+    doc = read_toml(p, f"log format {p}", LogFormatError)
     return log_format_from_dict(doc, str(p))
 
 

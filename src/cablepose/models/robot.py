@@ -8,10 +8,10 @@ radians; degrees appear only in file fields whose name ends in ``_deg``.
 from __future__ import annotations
 
 from cablepose.errors import RobotFileError  # noqa: F401 - re-exported
+from cablepose.files import read_toml
 
 import functools
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -463,12 +463,5 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
 def load_robot(path: str | Path | None = None) -> Robot:
     """Load and validate a robot TOML file (default: the shipped 4-cable prototype)."""
     path = Path(path) if path is not None else default_robot_path()
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise RobotFileError(f"{path}: cannot read robot file ({exc.strerror})") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotFileError(f"{path}: not valid TOML: {exc}") from None
+    doc = read_toml(path, f"robot file {path}", RobotFileError)
     return robot_from_dict(doc, source=str(path))

@@ -30,8 +30,8 @@ Kinds:
 from __future__ import annotations
 
 from cablepose.errors import ErrorConfigError  # noqa: F401 - re-exported
+from cablepose.files import read_toml
 
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -233,12 +233,7 @@ def load_errors(robot: Robot, path) -> ErrorConfig:
     p = Path(path)
     if not p.exists() and p.suffix == "" and "/" not in str(path):
         p = shipped_errors(str(path))
-    try:
-        doc = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ErrorConfigError(f"{p}: cannot read error configuration ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ErrorConfigError(f"{p}: not valid TOML: {exc}") from None
+    doc = read_toml(p, f"error configuration {p}", ErrorConfigError)
     return errors_from_dict(robot, doc, str(p))
 
 
