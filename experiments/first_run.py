@@ -37,6 +37,7 @@ def timed_run(argv, env) -> dict:
     sel.register(p.stdout, selectors.EVENT_READ)
     sel.register(p.stderr, selectors.EVENT_READ)
     last, longest, text, first = t0, 0.0, [], None
+    where = ("start", "")
     open_streams = 2
     while open_streams:
         for key, _ in sel.select(timeout=0.05):
@@ -46,16 +47,20 @@ def timed_run(argv, env) -> dict:
                 sel.unregister(key.fileobj)
                 open_streams -= 1
                 continue
-            longest = max(longest, now - last)
+            piece = chunk.decode(errors="replace")
+            if now - last > longest:
+                longest = now - last
+                where = ("".join(text)[-80:], piece[:80])
             first = now - t0 if first is None else first
             last = now
-            text.append(chunk.decode(errors="replace"))
+            text.append(piece)
     rc = p.wait()
     end = time.perf_counter()
-    longest = max(longest, end - last)
     out = "".join(text)
+    if end - last > longest:
+        longest, where = end - last, (out[-80:], "end")
     return {"rc": rc, "seconds": end - t0, "silence": longest, "first_output": first,
-            "notice": "compiling kernels (first run only)" in out, "output": out}
+            "notice": "compiling kernels (first run only)" in out, "output": out, "where": where}
 
 
 def make_log(samples: int, path: Path) -> Path:
@@ -78,6 +83,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=4000)
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--out", default=None, help="markdown file for the table")
+    ap.add_argument("--verbose", action="store_true", help="print where each run's longest silence was")
     ap.add_argument("--baseline-only", action="store_true",
                     help="measure only --baseline-rev (e.g. while the working tree is being edited)")
     args = ap.parse_args()
@@ -100,6 +106,10 @@ def main() -> None:
                          "yes" if first["notice"] else "no", f"{second['seconds']:.1f} s",
                          f"{second['silence']:.1f} s", str(first["rc"])])
             print(" | ".join(rows[-1]), flush=True)
+            if args.verbose:
+                for name, run in (("first", first), ("second", second)):
+                    before, after = run["where"]
+                    print(f"  {name} run's longest silence: after {before!r} until {after!r}", flush=True)
     table = markdown_table(["mode", "package", "first run", "longest silence", "compile notice", "second run",
                             "its longest silence", "exit"], rows)
     text = (f"First run with an empty numba cache, {args.samples}-sample realistic log, "

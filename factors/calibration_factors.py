@@ -2,7 +2,7 @@
 calibration vector, and optionally the sample's body twist (for the time offsets).
 
 A thin :class:`gtsam.CustomFactor` wrapper over the package's numpy model
-:func:`cablepose.calibration.model.calibrated_model` (paper eq. 4 extended with offsets,
+:func:`cablepose.models.calibration.calibrated_model` (paper eq. 4 extended with offsets,
 winch scales, the AHRS mounting rotation and stream latencies; residual eq. 6). The error is
 r = h(T, c) - z for the factor's channels, angles wrapped to (-pi, pi], so the offsets enter
 with +I here (with -I in the error z - h of the issue's wording).
@@ -63,8 +63,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from cablepose.calibration.model import calibrated_model, static_model
-from cablepose.calibration.params import Calibration, group_slices, parse_groups
+from cablepose.models.calibration import calibrated_model, static_model
+from cablepose.models.calibration_groups import group_slices, parse_groups
 from cablepose.models.lie import retract
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import skew, wrap_angle
@@ -90,7 +90,7 @@ _RATE_STEP = 1e-5
 
 def calibration_indices(n_cables: int, groups) -> np.ndarray:
     """Indices into the full calibration vector of the groups (names or a comma-separated string,
-    aliases as in :func:`cablepose.calibration.params.parse_groups`), in vector order."""
+    aliases as in :func:`cablepose.models.calibration_groups.parse_groups`), in vector order."""
     sl = group_slices(n_cables)
     names = parse_groups(groups)
     if not names:
@@ -317,8 +317,10 @@ def calibration_sample_factor(pose_key: int, calibration_key: int, robot: Robot,
                                        noise_model=robot_noise_model(robot, tuple(int(c) for c in ch)))
 
 
-def calibration_prior_factor(calibration_key: int, prior: Calibration, active=None) -> gtsam.PriorFactorVector:
-    """The calibration prior (value and std of the ``active`` entries) as a C++ PriorFactorVector.
+def calibration_prior_factor(calibration_key: int, prior, active=None) -> gtsam.PriorFactorVector:
+    """The calibration prior (value and std of the ``active`` entries of ``prior``, a
+    :class:`cablepose.calibration.params.Calibration`: its ``prior_value`` and ``prior_std``) as
+    a C++ PriorFactorVector.
 
     The same prior as :func:`cablepose.calibration.calibrate` applies (on the stored vector,
     mounting entries included)."""

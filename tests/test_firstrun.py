@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import time
 
-from cablepose.firstrun import COMPILING, compile_notice, is_warm, mark_warm, ticker, warm_marker
+from cablepose.firstrun import COMPILING, compile_notice, heartbeat, is_warm, mark_warm, ticker, warm_marker
 
 
 def test_compile_notice_fires_once_before_a_real_compile_and_not_on_a_compiled_call():
@@ -64,3 +64,25 @@ def test_compile_notice_ticks_while_a_compile_runs():
         assert g(2) == 4  # a compile of well over 10 ms
     ticks = [m for m in said if m.endswith(" s\r")]
     assert fired == [True] and said[0] == COMPILING and ticks and said[-1].endswith(" s in all")
+
+
+def test_heartbeat_says_the_stage_while_nothing_is_written_and_restores_the_streams():
+    import sys
+
+    said: list[str] = []
+    out, err = sys.stdout, sys.stderr
+    with heartbeat(said.append, every_s=0.2) as say:
+        time.sleep(0.3)  # no stage yet: nothing to say
+        assert said == []
+        say("solving 10 rows")
+        time.sleep(1.0)  # silent: the heartbeat speaks for the stage
+        ticks = [m for m in said if m.endswith("\r")]
+        assert ticks and all(m.startswith("solving 10 rows: ") for m in ticks)
+        say("writing x.parquet")
+        n = len(said)
+        for _ in range(20):  # a stream that keeps writing (a progress bar) is never interrupted
+            print("bar", file=sys.stderr, end="\r")
+            time.sleep(0.01)
+        assert all(not m.startswith("writing") or not m.endswith("\r") for m in said[n:])
+    assert (sys.stdout, sys.stderr) == (out, err)
+    assert said[0] == "solving 10 rows" and "writing x.parquet" in said

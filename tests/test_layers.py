@@ -37,14 +37,9 @@ EXPLICIT = {
 PACKAGE_LAYER = {"models": "models", "factors": "factors", "io": "io", "solvers": "solvers", "smoothing": "smoothing",
                  "calibration": "study", "sim": "study", "serve": "study", "cli": "cli"}
 
-#: Upward or cycle-closing imports in files other engineers own, left for their owners (each
-#: listed in the merge notes); an import not listed here fails the test.
-KNOWN = {
-    # issue 18 (calibration): the calibration factors use the calibration model; the model's
-    # functions belong below the factors (models/) for this to be a downward import
-    ("cablepose.factors.calibration_factors", "cablepose.calibration.model"),
-    ("cablepose.factors.calibration_factors", "cablepose.calibration.params"),
-}
+#: Upward or cycle-closing imports allowed for now (each justified in docs/architecture.md);
+#: an import not listed here fails the test. Empty: the graph follows the layers.
+KNOWN: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:

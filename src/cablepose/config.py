@@ -32,6 +32,7 @@ from typing import Any, Callable, Mapping
 
 from cablepose.errors import ConfigError, InputError, OptionError
 from cablepose.files import did_you_mean, read_toml
+from cablepose.models.calibration_groups import GROUP_ALIASES, GROUPS, parse_groups
 
 __all__ = [
     "Config", "InputConfig", "TerminationConfig", "TrustConfig", "PriorConfig", "WindowConfig", "BatchConfig",
@@ -48,9 +49,8 @@ ENGINES = ("compiled", "gtsam")
 
 #: cablepose.calibration.params.GROUPS and its aliases, spelled out so that validating a
 #: configuration imports no numpy or gtsam (a test holds them equal)
-CALIBRATION_GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
-CALIBRATION_GROUP_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"),
-                             "all": CALIBRATION_GROUPS}
+CALIBRATION_GROUPS = GROUPS
+CALIBRATION_GROUP_ALIASES = GROUP_ALIASES
 DEFAULT_CALIBRATION_GROUPS = "lengths,swivels,imu,time"
 
 
@@ -199,20 +199,10 @@ def calibration_groups(value) -> str:
     items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else None
     if items is None:
         raise ValueError(f"expected a comma-separated string of groups, got {value!r}")
-    out: list[str] = []
-    for it in (str(s).strip() for s in items):
-        if not it:
-            continue
-        if it in CALIBRATION_GROUP_ALIASES:
-            out.extend(CALIBRATION_GROUP_ALIASES[it])
-        elif it in CALIBRATION_GROUPS:
-            out.append(it)
-        else:
-            raise ValueError(f"unknown group {it!r}; use {', '.join(CALIBRATION_GROUPS)} or "
-                             f"{', '.join(CALIBRATION_GROUP_ALIASES)}")
+    out = parse_groups(items, what="")
     if not out:
         raise ValueError(f"{value!r}: no calibration group given")
-    return ",".join(g for g in CALIBRATION_GROUPS if g in out)
+    return ",".join(out)
 
 
 def _optional(check: Callable[[Any], Any]) -> Callable[[Any], Any]:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
-__all__ = ["COMPILING", "compile_notice", "ticker", "warm_marker", "is_warm", "mark_warm"]
+__all__ = ["COMPILING", "compile_notice", "ticker", "heartbeat", "warm_marker", "is_warm", "mark_warm"]
 
 COMPILING = "compiling kernels (first run only)"
 
@@ -112,6 +112,59 @@ def ticker(say: Callable[[str], None], message: str = COMPILING, every_s: float 
         th.join()
         if time.perf_counter() - t0 >= every_s:
             say(f"{message}: done in {time.perf_counter() - t0:.0f} s")
+
+
+class _Watched:
+    """A text stream that notes the time of its last write (the heartbeat's silence clock)."""
+
+    def __init__(self, stream, last: list[float]):
+        self._stream, self._last = stream, last
+
+    def write(self, text):
+        if text:
+            self._last[0] = time.perf_counter()
+        return self._stream.write(text)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def heartbeat(say: Callable[[str], None], every_s: float = 1.0) -> Iterator[Callable[[str], None]]:
+    """A run that is never silent for more than about ``every_s`` seconds: yields a ``say``
+    that remembers the current stage (its last line); while nothing at all is written to stdout
+    or stderr for ``every_s`` (no stage line, no progress bar, no compile tick), a background
+    thread says ``f"{stage}: {n} s\\r"`` (n: the stage's seconds so far; the line is rewritten).
+    Imports, reading a log, a solve without a bar, writing the table: each shows it is alive.
+    stdout and stderr are watched (wrapped) within the block and restored after it."""
+    import sys
+
+    last = [time.perf_counter()]
+    stage = {"text": "", "since": last[0]}
+    out, err = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _Watched(out, last), _Watched(err, last)
+    stop = threading.Event()
+
+    def stage_say(msg: str) -> None:
+        if not msg.endswith("\r"):
+            stage["text"], stage["since"] = msg.rstrip("\n"), time.perf_counter()
+        say(msg)
+
+    def run() -> None:
+        while not stop.wait(min(0.25, every_s / 4)):
+            now = time.perf_counter()
+            if stage["text"] and now - last[0] >= every_s:
+                say(f"{stage['text']}: {now - stage['since']:.0f} s\r")
+                last[0] = now
+
+    th = threading.Thread(target=run, name="cablepose-heartbeat", daemon=True)
+    th.start()
+    try:
+        yield stage_say
+    finally:
+        stop.set()
+        th.join()
+        sys.stdout, sys.stderr = out, err
 
 
 def _marker_dir(module_file: str) -> Path:

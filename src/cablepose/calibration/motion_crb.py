@@ -39,12 +39,12 @@ def _measurement_blocks(robot, t, X, c, sensors, idx, rate_halfwidth_s):
     """Whitened measurement Jacobians at the truth: J_pose (N, m, 6), J_cal (N, m, A), as the
     free-pose bound builds them."""
     from cablepose.calibration.model import shift_delayed_streams
-    from cablepose.calibration.solver import _rates, _residuals, noise_free_readings
+    from cablepose.calibration.solver import reading_rates, whitened_residuals, noise_free_readings
 
     use, R, p, Z = noise_free_readings(robot, t, X, c, sensors)
-    rates = _rates(robot, t, R, p, c, use, rate_halfwidth_s)
+    rates = reading_rates(robot, t, R, p, c, use, rate_halfwidth_s)
     Zs, shift = shift_delayed_streams(robot, t, Z, c)
-    _, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
+    _, mask, Jp, Jc, _ = whitened_residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
     Jp = Jp * mask[..., None]
     return Jp, Jc[:, :, idx], use, R, p
 

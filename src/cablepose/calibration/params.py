@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cablepose.errors import OptionError, RobotFileError
+from cablepose.errors import RobotFileError
 from cablepose.files import read_toml
+from cablepose.models.calibration_groups import GROUPS, group_slices, parse_groups
 from cablepose.models.robot import Robot
 
 __all__ = [
@@ -48,11 +49,8 @@ __all__ = [
     "groups_for_sensors",
 ]
 
-GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
 #: Groups estimated by default: everything but the winch scales (enable with ``scale``).
 DEFAULT_GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay")
-_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"), "all": GROUPS}
-
 #: Weak default priors (std around a zero value), SI. They only regularize: each is several
 #: times the largest error the issue's targets expect (2 cm, 2 deg, 1 deg, 10 ms).
 DEFAULT_PRIOR_STD = {
@@ -80,18 +78,6 @@ OBSERVABILITY_LIMIT = {
 }
 
 
-def group_slices(n: int) -> dict[str, slice]:
-    """Index ranges of the groups in the full vector of an n-cable robot."""
-    return {
-        "lengths": slice(0, n),
-        "swivels": slice(n, 2 * n),
-        "imu": slice(2 * n, 2 * n + 3),
-        "imu_delay": slice(2 * n + 3, 2 * n + 4),
-        "swivel_delay": slice(2 * n + 4, 2 * n + 5),
-        "scale": slice(2 * n + 5, 3 * n + 5),
-    }
-
-
 def parameter_names(n: int) -> tuple[str, ...]:
     """Names with units, in vector order: l1_offset_m.., sigma1_offset_rad.., imu_rotvec_{x,y,z}_rad,
     imu_delay_s, swivel_delay_s, l1_scale.."""
@@ -106,23 +92,6 @@ def parameter_groups(n: int) -> np.ndarray:
     for g, sl in group_slices(n).items():
         out[sl] = g
     return out
-
-
-def parse_groups(spec) -> tuple[str, ...]:
-    """Group names from a comma-separated string or a sequence; aliases ``time``, ``offsets``, ``all``."""
-    items = spec.split(",") if isinstance(spec, str) else list(spec)
-    out: list[str] = []
-    for it in (s.strip() for s in items):
-        if not it:
-            continue
-        if it in _ALIASES:
-            out.extend(_ALIASES[it])
-        elif it in GROUPS:
-            out.append(it)
-        else:
-            raise OptionError(f"calibration groups: unknown group {it!r}; use {', '.join(GROUPS)} "
-                             f"or {', '.join(_ALIASES)}")
-    return tuple(g for g in GROUPS if g in out)
 
 
 def groups_for_sensors(groups, sensors: str) -> tuple[str, ...]:

@@ -56,7 +56,7 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
-from cablepose.calibration.solver import _initial_poses, _solve, calibrate
+from cablepose.calibration.solver import initial_poses, solve_calibration, calibrate
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -277,7 +277,7 @@ class _Scorer:
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
         use = use & (np.isfinite(Zs).sum(axis=1) >= 7)
         # Gauss-Newton over the poses alone, warm-started from the last solve of these rows
-        _, R, p, cost, _, _ = _solve(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
+        _, R, p, cost, _, _ = solve_calibration(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
                                      np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 10, 1e-3)
         self.R0, self.p0 = np.where(use[:, None, None], R, self.R0), np.where(use[:, None], p, self.p0)
         count = int(np.isfinite(Zs[use]).sum())
@@ -315,7 +315,7 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
         c_li[sl["swivel_delay"]] = 0.0
         Zc = apply_calibration(robot, t, Z, _cal(n, c_li, prior))
         Zc[:, ch["s"]] = np.nan
-        X_li, ok_li = _initial_poses(robot, t, Zc, "li", np.zeros_like(c), halfwidth_s, None)
+        X_li, ok_li = initial_poses(robot, t, Zc, "li", np.zeros_like(c), halfwidth_s, None)
         X_li = np.where(ok_li[:, None], X_li, np.nan)
         f = np.isfinite(X_li).all(axis=1)
         if f.sum() >= 10:
@@ -428,7 +428,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         Zsl[:, robot.channel_slices()["i"]] = np.nan
         # per-sample DK on lengths and swivels: its attitude is poor (degrees) but unbiased in time;
         # every finite pose counts (DK's "ok" also asks for cm accuracy)
-        X_sl = _initial_poses(robot, t, Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
+        X_sl = initial_poses(robot, t, Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
     staged = []
     for f in (0, 1):
         say(f"self-calibration: fold {'AB'[f]}: global delay search, mounting, offsets")
@@ -442,7 +442,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     keep = calibration_rows(robot, t, Zm, sensors, max_rows)
     info["samples_calibration"] = int(keep.size)
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
-    X0, ok0 = _initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
+    X0, ok0 = initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
     score = _Scorer(robot, t, Zm, X0, ok0, rate_halfwidth_s)
 
     sl = group_slices(n)

@@ -68,7 +68,8 @@ from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
 
-__all__ = ["CalibrationResult", "calibrate", "calibration_crb", "startup_calibration", "normal_equations"]
+__all__ = ["CalibrationResult", "calibrate", "calibration_crb", "startup_calibration", "normal_equations",
+           "reading_rates", "whitened_residuals", "solve_calibration", "initial_poses"]
 
 _CHUNK = 4096
 #: the poses (nuisance parameters) stop at steps below POSE_TOL_FACTOR x tol of their conditional
@@ -104,14 +105,14 @@ def _huber(e: np.ndarray, k: float | None):
     return cost, w
 
 
-def _rates(robot, t, R, p, c, use, halfwidth_s, hs=None):
+def reading_rates(robot, t, R, p, c, use, halfwidth_s, hs=None):
     if hs is None:
         hs = static_model(robot, R, p, c, jacobians=False)[0]
         hs[~use] = np.nan
     return stream_rates(t, hs, robot.angle_channels, halfwidth_s)
 
 
-def _residuals(robot, t, Z, R, p, c, use, rates, jacobians):
+def whitened_residuals(robot, t, Z, R, p, c, use, rates, jacobians):
     """Whitened residuals e (N, m) (0 where unused), data mask, and Jacobians (whitened), with
     the stream rates held at ``rates``."""
     ang = robot.angle_channels
@@ -330,9 +331,9 @@ def _information(robot, t, Z, R, p, c, use, halfwidth_s, idx, prior, loss_k, eiv
     """Information S (poses eliminated, prior and errors-in-variables correction included)
     of the parameters ``idx`` at the current state, the gradient b of the cost w.r.t. them,
     and the time offsets' rate-noise ratios. -S^-1 b is the joint Gauss-Newton step."""
-    rates = _rates(robot, t, R, p, c, use, halfwidth_s)
+    rates = reading_rates(robot, t, R, p, c, use, halfwidth_s)
     Zs, shift = shift_delayed_streams(robot, t, Z, c)
-    e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
+    e, mask, Jp, Jc, _ = whitened_residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
     w = _huber(e, loss_k)[1] * mask
     Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
     S, b, _ = _reduce(Hinv, Hpc, gp, Hcc, gc)
@@ -356,7 +357,7 @@ def _total_cost(e, mask, c, prior, idx, loss_k, K=None, shift=None):
     return out
 
 
-def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_iterations, tol, method="gn"):
+def solve_calibration(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_iterations, tol, method="gn"):
     """Gauss-Newton with a backtracking line search on the robust cost (``method="gn"``), or
     Levenberg-Marquardt (``"lm"``: a trust-region solve; each rejected step multiplies the
     damping lambda by 10, each accepted one divides it by 10; the damping lambda diag(H) acts
@@ -375,11 +376,11 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
     hs = None
     lam = 1e-4
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
-        rates = _rates(robot, t, R, p, c, use, halfwidth_s, hs)
+        rates = reading_rates(robot, t, R, p, c, use, halfwidth_s, hs)
         # exact delayed model: the delayed streams read at t + (current delay), only the
         # remaining delay c - shift linearized through the rates (see the module docstring)
         Zs, shift = shift_delayed_streams(robot, t, Z, c)
-        e, mask, Jp, Jc, _ = _residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
+        e, mask, Jp, Jc, _ = whitened_residuals(robot, t, Zs, R, p, c - shift, use, rates, True)
         w = _huber(e, loss_k)[1] * mask
         Hpp, Hpc, gp, Hcc, gc, w, Hinv = normal_equations(Jp, Jc, e, w, idx)
         S, b, X = _reduce(Hinv, Hpc, gp, Hcc, gc)
@@ -401,7 +402,7 @@ def _solve(robot, t, Z, R, p, c, use, idx, prior, halfwidth_s, loss_k, max_itera
             delta[idx] = step * dc
             c_new = retract_calibration(c, n, delta)
             R_new, p_new = retract(R, p, step * dp)
-            e_new, mask_new, _, _, hs_new = _residuals(robot, t, Zs, R_new, p_new, c_new - shift, use, rates, False)
+            e_new, mask_new, _, _, hs_new = whitened_residuals(robot, t, Zs, R_new, p_new, c_new - shift, use, rates, False)
             cost_new = _total_cost(e_new, mask_new, c_new, prior, idx, loss_k, K, shift)
             if cost_new <= cost * (1.0 + 1e-12) + 1e-300:
                 accepted = True
@@ -439,7 +440,7 @@ def _damped_step(Hpp, Hpc, gp, Hcc, gc, extra, pgrad, lam):
     return _back_substitute(S, b + pgrad, X)
 
 
-def _initial_poses(robot, t, Z, sensors, c0, halfwidth_s, loss_k):
+def initial_poses(robot, t, Z, sensors, c0, halfwidth_s, loss_k):
     """Per-sample starting poses with the prior calibration ``c0`` (no time offsets).
 
     With lengths and the IMU: the IMU attitude with a least-squares position from the
@@ -464,7 +465,7 @@ def _initial_poses(robot, t, Z, sensors, c0, halfwidth_s, loss_k):
         R, p = rotation_from_rpy(X0[:, 3:]), X0[:, :3].copy()
         pr = default_prior(robot)
         # plain least squares here: quadratic convergence; the robust loss acts in the main solve
-        _, R, p, _, _, _ = _solve(robot, t, Z, R, p, c_static, ok, np.zeros(0, dtype=int), pr, halfwidth_s, None,
+        _, R, p, _, _, _ = solve_calibration(robot, t, Z, R, p, c_static, ok, np.zeros(0, dtype=int), pr, halfwidth_s, None,
                                   6, 1e-3)
         X = np.column_stack([p, rpy_from_rotation(R)])
         return X, ok & np.isfinite(X).all(axis=1)
@@ -544,7 +545,7 @@ def calibrate(
     c = start.copy()
 
     if initial_xyz_rpy is None:
-        X0, ok = _initial_poses(robot, t, Z, sensors, prior.prior_value, rate_halfwidth_s, loss_k)
+        X0, ok = initial_poses(robot, t, Z, sensors, prior.prior_value, rate_halfwidth_s, loss_k)
     else:
         X0 = np.asarray(initial_xyz_rpy, dtype=float)
         if X0.shape != (t.size, 6):
@@ -596,7 +597,7 @@ def calibrate(
         idx = np.flatnonzero(free)
         c_fix = c.copy()
         c_fix[~free] = start[~free]
-        c, R, p, cost, it, stop = _solve(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
+        c, R, p, cost, it, stop = solve_calibration(robot, t, Z, R, p, c_fix, use, idx, prior, rate_halfwidth_s, loss_k,
                                          max_iterations, tol, method)
         total_it += it
         if not all_idx.size:

@@ -70,24 +70,36 @@ def _say(quiet: bool):
 
 
 def cmd_estimate(args) -> int:
+    config = config_from_args(args)
+    say = _say(config.output.quiet)
+    if say is None or len(args.log) != 1:
+        return _estimate(args, config, None)
+    from cablepose.firstrun import heartbeat
+
+    # never silent for more than about a second once the inputs are accepted (the first stage
+    # line comes after the input checks: a refused input stays one line on stderr)
+    with heartbeat(say) as stage_say:
+        return _estimate(args, config, stage_say)
+
+
+def _estimate(args, config: Config, say) -> int:
     from cablepose.models.robot import load_robot
     from cablepose.pipeline import check_inputs, check_outputs
 
-    config = config_from_args(args)
     check_inputs(config)
     pairs = check_outputs(config, args.log)
     load_robot(config.input.robot)  # a bad robot file is refused before any log is read
     argv = getattr(args, "_argv", None)
     if len(pairs) == 1:
-        return _one(pairs[0], config, argv)
+        return _one(pairs[0], config, argv, say)
     return _many(pairs, config, argv)
 
 
-def _one(pair, config: Config, argv) -> int:
+def _one(pair, config: Config, argv, say=None) -> int:
     from cablepose.pipeline import estimate_file, run_summary
 
     log_path, out_path = pair
-    say = _say(config.output.quiet)
+    say = say or _say(config.output.quiet)
     est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot, progress=say)
     if est.calibration is not None:
         from cablepose.cli.calibrate import print_calibration
@@ -218,7 +230,7 @@ def estimate_table(robot, log, args):
     return run_estimate(robot, log, args, args.mode)
 
 
-def _add_trust_options(e) -> None:
+def add_trust_options(e) -> None:
     g = e.add_argument_group("plausibility, robustness and precision")
     g.add_argument("--min-iterations", type=nonnegative_int, default=1,
                    help="Gauss-Newton steps every sample takes before the ITCs 2-5 may stop it (default 1: no row "
@@ -350,5 +362,5 @@ def add_parser(sub) -> None:
                    help="skip the per-row pose uncertainty (the smoothers' marginal covariances)")
     _add_calibration_options(e)
     add_termination_options(e)
-    _add_trust_options(e)
+    add_trust_options(e)
     e.set_defaults(func=cmd_estimate)

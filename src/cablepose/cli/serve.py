@@ -146,7 +146,7 @@ def cmd_serve(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from cablepose.cli.estimate import _add_trust_options
+    from cablepose.cli.estimate import add_trust_options
 
     e = sub.add_parser(
         "serve", help="answer measurement packets with poses in real time (UDP or JSON lines)",
@@ -196,5 +196,5 @@ def add_parser(sub) -> None:
                    help="a packet whose transit exceeds the shortest seen by more than this is flagged late "
                         "(default 20 ms)")
     add_termination_options(e)
-    _add_trust_options(e)
+    add_trust_options(e)
     e.set_defaults(func=cmd_serve)

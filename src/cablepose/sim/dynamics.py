@@ -878,7 +878,7 @@ def motion_summary(t, xyz_rpy, twist_body, tensions_n) -> dict:
 
 def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, description: dict, extra: dict):
     """A :class:`cablepose.sim.simulate.Simulation` from a dynamic run (same sensor pipeline)."""
-    from cablepose.sim.simulate import Simulation, _robot_metadata, measure
+    from cablepose.sim.simulate import Simulation, robot_metadata, measure
     from cablepose.sim.statics import StaticsResult
 
     X, tau = res.xyz_rpy, res.tensions_n
@@ -889,7 +889,7 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
     st = StaticsResult(X, tau, np.full(N, np.nan), valid, np.zeros(N, dtype=int), valid)
     in_bounds = ((tau >= robot.tension_min_n) & (tau <= robot.tension_max_n)).all(axis=1)
     meta = {
-        **_robot_metadata(robot),
+        **robot_metadata(robot),
         "seed": int(seed),
         "errors_file": None if errors is None else errors.source,
         "errors": None if errors is None else errors.document,

@@ -87,7 +87,7 @@ def check_simulation_size(robot: Robot, rows: float, what: str, available: float
                           f"(or simulate in parts)")
 
 
-def _robot_metadata(robot: Robot) -> dict:
+def robot_metadata(robot: Robot) -> dict:
     robot_text = Path(robot.source).read_text() if Path(robot.source).exists() else ""
     return {
         "cablepose_version": __version__,
@@ -183,7 +183,7 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
     clean, Z, smeta = measure(robot, t_path, Xv, st.tensions_n, errors, seed, streams, pose_fn)
     in_bounds = ((st.tensions_n >= robot.tension_min_n) & (st.tensions_n <= robot.tension_max_n)).all(axis=1)
     meta = {
-        **_robot_metadata(robot),
+        **robot_metadata(robot),
         "seed": int(seed),
         "errors_file": None if errors is None else errors.source,
         "errors": None if errors is None else errors.document,

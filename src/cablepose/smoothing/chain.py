@@ -34,21 +34,16 @@ from cablepose.models.robot import Robot
 from cablepose.smoothing import chain_kernels as ck
 from cablepose.smoothing.graph import LinearizedMeasurements
 from cablepose.solvers.robust import LOSSES, RobustLoss, as_loss
-from cablepose.solvers.kernels import geometry_cached
+from cablepose.solvers.kernels import available, geometry_cached
 from cablepose.smoothing.motion import MotionPrior
 
-__all__ = ["available", "ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT", "measurement_information"]
+__all__ = ["ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT", "measurement_information"]
 
 #: A Cholesky pivot below this fraction of its diagonal entry (in H, before elimination) means
 #: the linear system is indeterminate (a direction no factor constrains): the solve fails, as
 #: GTSAM's does. Measured: a singular chain gives 2e-15; the smallest ratio of well-posed logs
 #: (quasi-static, swing, driven; 100 Hz and 1 kHz; sli and li; realistic errors) was 7e-6 to 2e-8.
 MIN_PIVOT = 1e-13
-
-
-def available() -> bool:
-    """True when the compiled chain kernels can run (numba importable)."""
-    return ck.available()
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,16 +27,10 @@ from __future__ import annotations
 
 import numpy as np
 
-try:
-    import numba
-except ImportError:  # the chain solver needs numba; the smoothers then use GTSAM's elimination
-    numba = None
+# the one numba check (the chain solver needs numba; without it the smoothers use GTSAM's elimination)
+from cablepose.solvers.kernels import available, numba
 
 __all__ = ["available"]
-
-
-def available() -> bool:
-    return numba is not None
 
 
 if numba is not None:
@@ -214,7 +208,7 @@ if numba is not None:
         return A
 
     @_jit
-    def _between_log(R0, p0, R1, p1, jac):
+    def between_log(R0, p0, R1, p1, jac):
         """xi = Log(T0^-1 T1) and, with ``jac``, dxi/dT0 = -J Ad(T1^-1 T0), dxi/dT1 = J (J the Logmap
         derivative) and J itself."""
         Rb = R0.T @ R1
@@ -639,7 +633,7 @@ if numba is not None:
         cost = 0.0
         for j in range(rows.shape[0]):
             k = rows[j]
-            xi, _, d1, _ = _between_log(Rp[j], pp[j], R[k], p[k], jac)
+            xi, _, d1, _ = between_log(Rp[j], pp[j], R[k], p[k], jac)
             cost += 0.5 * info[j] * (xi @ xi)
             if not jac:
                 continue

@@ -41,7 +41,6 @@ from cablepose.smoothing.graph import (
     reference_graph,
 )
 from cablepose.smoothing.chain import ChainProblem, ChainValues
-from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
@@ -56,6 +55,7 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.solvers.dk import measurement_matrix_mask
+from cablepose.solvers.kernels import available as chain_available
 from cablepose.solvers.params import resolve_params
 from cablepose.solvers.robust import RobustLoss, as_loss
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, paper_setting

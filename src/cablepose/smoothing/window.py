@@ -66,7 +66,6 @@ from cablepose.models.measurements import PoseModelCache, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.smoothing import chain_kernels as ck
-from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.graph import linearize_measurements, unit_noise
 from cablepose.smoothing.motion import MotionPrior, between_factor, pose_key, twist_key, wnoa_factor
 from cablepose.smoothing.params import WindowParams
@@ -80,6 +79,7 @@ from cablepose.smoothing.statuses import (
 from cablepose.smoothing.smoother import SmoothResult, measurement_residuals
 from cablepose.smoothing.window_chain import ChainFixedLag, condition_numbers
 from cablepose.solvers.dk import solve_sample
+from cablepose.solvers.kernels import available as chain_available
 from cablepose.solvers.kernels import geometry_cached
 from cablepose.solvers.params import resolve_params
 from cablepose.solvers.robust import LOSSES, as_loss

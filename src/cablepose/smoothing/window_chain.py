@@ -56,7 +56,7 @@ if ck.available():
         d = [Log(T_l^-1 T), W - W_l] (pose only when ``Lam`` is 6 x 6): adds Lam to D[0] and
         eta - Lam d to g[0]."""
         s = Lam.shape[0]
-        xi = ck._between_log(Rl, pl, R[0], p[0], False)[0]
+        xi = ck.between_log(Rl, pl, R[0], p[0], False)[0]
         d = np.empty(s)
         for i in range(6):
             d[i] = xi[i]

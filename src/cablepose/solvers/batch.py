@@ -108,7 +108,7 @@ def _projection_from_diagnostics(robot: Robot, Z: np.ndarray, traj: DKTrajectory
     diag = _diagnostics(traj)
     if diag is None:
         return None
-    from cablepose.solvers.faults import _projection_numpy
+    from cablepose.solvers.faults import projection_numpy
 
     ok = np.isfinite(traj.xyz_rpy).all(axis=1)
     code = diag["projection_code"]
@@ -118,7 +118,7 @@ def _projection_from_diagnostics(robot: Robot, Z: np.ndarray, traj: DKTrajectory
     q[ok & (code == 1)] = np.nan
     rest = np.flatnonzero(ok & (code == 2))
     if rest.size:
-        rw[rest], q[rest] = _projection_numpy(robot, Z[rest], traj.xyz_rpy[rest])
+        rw[rest], q[rest] = projection_numpy(robot, Z[rest], traj.xyz_rpy[rest])
     return rw, q
 
 

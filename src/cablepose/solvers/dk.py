@@ -230,11 +230,11 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
     pose = _as_pose(initial)
     M = pose.matrix()
     if statics:
-        from cablepose.solvers.kernels import _statics_constants, sample_gauss_newton_statics
+        from cablepose.solvers.kernels import statics_constants, sample_gauss_newton_statics
 
         code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gauss_newton_statics(
             robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
-            _statics_constants_cached(robot, _statics_constants), statics_tol(robot, termination))
+            _statics_constants_cached(robot, statics_constants), statics_tol(robot, termination))
     else:
         code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
             robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))

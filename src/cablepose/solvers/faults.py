@@ -275,13 +275,13 @@ def _residual_projection(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, kerne
             rw_out[idx], q_out[idx] = rw, q
             rest = idx[code == 2]
             if rest.size:
-                rw_out[rest], q_out[rest] = _projection_numpy(robot, Z[rest], X[rest])
+                rw_out[rest], q_out[rest] = projection_numpy(robot, Z[rest], X[rest])
             return rw_out, q_out
-    rw_out[idx], q_out[idx] = _projection_numpy(robot, Z[idx], X[idx])
+    rw_out[idx], q_out[idx] = projection_numpy(robot, Z[idx], X[idx])
     return rw_out, q_out
 
 
-def _projection_numpy(robot: Robot, Z: np.ndarray, X: np.ndarray):
+def projection_numpy(robot: Robot, Z: np.ndarray, X: np.ndarray):
     """The reference of :func:`_residual_projection` on rows with finite poses."""
     from cablepose.models.measurements import predict, residuals
     from cablepose.models.rotations import rotation_from_rpy

@@ -1287,14 +1287,14 @@ _NO_STATICS = (np.zeros(3), np.ones(6), 1.0, 0.0, 1.0)  # unused placeholders of
 
 def sample_gauss_newton_statics(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
                                 world_p_platform: np.ndarray, statics: tuple, statics_tol: float):
-    """:func:`sample_gauss_newton` with the statics rows (``statics``: :func:`_statics_constants`;
+    """:func:`sample_gauss_newton` with the statics rows (``statics``: :func:`statics_constants`;
     ``statics_tol``: ITC 5's threshold on them, unit noise)."""
     _compiled()
     return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
                      *_geometry_cached(robot), True, *statics, float(statics_tol))
 
 
-def _statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):
+def statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):
     """(r_G, S, m |g|, floor, s_tau): the constant arguments of the compiled statics rows
     (:func:`cablepose.models.statics.statics_residual`)."""
     from cablepose.models.statics import GRAVITY_MPS2, statics_sigmas
@@ -1310,7 +1310,7 @@ def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platfo
     _compiled()
     return statics_one(np.ascontiguousarray(world_R_platform, dtype=float),
                        np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot),
-                       *_statics_constants(robot))
+                       *statics_constants(robot))
 
 
 if numba is not None:  # the models layer's single-pose cache evaluates with the compiled model from now on

@@ -1,0 +1,47 @@
+"""The groups of the calibration vector of an n-cable robot and their index ranges (standard
+library only, so that the run configuration can check ``calib_groups`` without numpy).
+
+Layout of the full vector c (P = 3n + 5 entries): length offsets (n, m), swivel offsets (n,
+rad), the AHRS mounting rotation vector (3, rad), the AHRS delay (s), the swivel delay (s), the
+winch scale errors (n)."""
+
+from __future__ import annotations
+
+from cablepose.errors import OptionError
+
+__all__ = ["GROUPS", "GROUP_ALIASES", "group_slices", "parse_groups"]
+
+GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
+#: names that stand for several groups
+GROUP_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"), "all": GROUPS}
+
+
+def group_slices(n: int) -> dict[str, slice]:
+    """Index ranges of the groups in the full vector of an n-cable robot."""
+    return {
+        "lengths": slice(0, n),
+        "swivels": slice(n, 2 * n),
+        "imu": slice(2 * n, 2 * n + 3),
+        "imu_delay": slice(2 * n + 3, 2 * n + 4),
+        "swivel_delay": slice(2 * n + 4, 2 * n + 5),
+        "scale": slice(2 * n + 5, 3 * n + 5),
+    }
+
+
+def parse_groups(spec, what: str = "calibration groups") -> tuple[str, ...]:
+    """Group names, in vector order, from a comma-separated string or a sequence; aliases
+    ``time``, ``offsets``, ``all``. An unknown name is an ``OptionError`` (``"<what>: unknown
+    group ..."``; no prefix for an empty ``what``)."""
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    out: list[str] = []
+    for it in (str(s).strip() for s in items):
+        if not it:
+            continue
+        if it in GROUP_ALIASES:
+            out.extend(GROUP_ALIASES[it])
+        elif it in GROUPS:
+            out.append(it)
+        else:
+            head = f"{what}: " if what else ""
+            raise OptionError(f"{head}unknown group {it!r}; use {', '.join(GROUPS)} or {', '.join(GROUP_ALIASES)}")
+    return tuple(g for g in GROUPS if g in out)
