@@ -75,9 +75,9 @@ def test_the_window_options_are_the_sliding_windows_keywords_with_its_defaults()
 
 def test_the_pipeline_builds_the_params_from_the_configuration(robot):
     c = Config.from_options(mode="batch", sensors="li", guess_stride=7, loss="huber", no_fault_detection=True)
-    b = pipeline.batch_params(c, "numpy")
+    b = pipeline.batch_params(c, robot, "numpy")
     assert (b.sensors, b.guess_stride, b.loss, b.faults, b.kernel) == ("li", 7, "huber", None, "numpy")
-    d = pipeline.dk_params(Config.from_options(no_plausibility=True, fault_gate=4.0))
+    d = pipeline.dk_params(Config.from_options(no_plausibility=True, fault_gate=4.0), robot)
     assert d.plausibility is None and d.faults.gate == 4.0 and d.sensors == "sli"
     s = pipeline.smoother_params(Config.from_options(mode="smooth", no_marginals=True, engine="gtsam",
                                                      max_std=(2.0, 3.0)), robot)

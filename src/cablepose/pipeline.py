@@ -48,6 +48,7 @@ from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_times, read_log, require_sensors
+from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
@@ -56,7 +57,7 @@ __all__ = [
     "Estimate", "Progress", "run", "estimate_file", "read_input_log", "check_inputs", "check_outputs", "finalize",
     "calibration_step", "termination", "initial_guess", "motion_prior", "solved_mask", "has_pose_mask",
     "dk_params", "batch_params", "smoother_params", "window_params",
-    "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary",
+    "IMPRECISE", "NOT_SOLVED_FLAGS", "run_summary", "sensors_for", "with_robot_sensors",
 ]
 
 #: flag of a solved row whose honest std exceeds ``max_std``
@@ -104,6 +105,23 @@ class Estimate:
 
 
 # ----------------------------------------------------------------------------- config -> solver objects
+def sensors_for(robot: Robot, sensors: str | None) -> str:
+    """The sensor set of a run on ``robot``, the one rule every command and the API use: None
+    (no ``--sensors`` given) is what the robot has (``robot_sensor_letters``: ``sli`` with
+    swivel pulleys, ``li`` with plain anchors only); a set asking for ``s`` on a robot without
+    swivel pulleys raises :class:`~cablepose.errors.OptionError` naming the robot and its cables."""
+    if sensors is None:
+        return robot_sensor_letters(robot)
+    sensor_mask(robot, sensors)  # checks the letters against the robot
+    return sensors
+
+
+def with_robot_sensors(config: Config, robot: Robot) -> Config:
+    """``config`` with its sensor set resolved for ``robot`` (:func:`sensors_for`)."""
+    s = sensors_for(robot, config.input.sensors)
+    return config if s == config.input.sensors else _replace(config, input=_replace(config.input, sensors=s))
+
+
 def termination(config: Config, robot: Robot) -> Termination:
     """The termination of the DK solves (ITCs 1-5) with the trust options that live in it
     (``min_iterations``; ``max_std`` for dk and batch). The smoothers judge their own rows:
@@ -163,20 +181,20 @@ def _trust_params(config: Config) -> dict[str, Any]:
     return opts
 
 
-def dk_params(config: Config, engine: str | None = None):
-    """The per-sample DK's :class:`~cablepose.solvers.params.DKParams` of ``config``
+def dk_params(config: Config, robot: Robot, engine: str | None = None):
+    """The per-sample DK's :class:`~cablepose.solvers.params.DKParams` of ``config`` on ``robot``
     (``engine``: :func:`dk_engine`'s)."""
     from cablepose.solvers.params import DKParams
 
-    return DKParams(sensors=config.input.sensors, engine=engine, **_trust_params(config))
+    return DKParams(sensors=sensors_for(robot, config.input.sensors), engine=engine, **_trust_params(config))
 
 
-def batch_params(config: Config, kernel: str | None = None):
-    """Batch DK's :class:`~cablepose.solvers.params.BatchParams` of ``config``
+def batch_params(config: Config, robot: Robot, kernel: str | None = None):
+    """Batch DK's :class:`~cablepose.solvers.params.BatchParams` of ``config`` on ``robot``
     (``kernel``: :func:`batch_engine`'s)."""
     from cablepose.solvers.params import BatchParams
 
-    return BatchParams(sensors=config.input.sensors, guess_method=config.batch.guess,
+    return BatchParams(sensors=sensors_for(robot, config.input.sensors), guess_method=config.batch.guess,
                        guess_stride=config.batch.guess_stride, kernel=kernel, **_trust_params(config))
 
 
@@ -184,7 +202,7 @@ def smoother_params(config: Config, robot: Robot):
     """The whole-trajectory smoother's :class:`~cablepose.smoothing.params.SmootherParams` of ``config``."""
     from cablepose.smoothing.params import SmootherParams
 
-    return SmootherParams(prior=motion_prior(config), sensors=config.input.sensors,
+    return SmootherParams(prior=motion_prior(config), sensors=sensors_for(robot, config.input.sensors),
                           init_termination=termination(config, robot), marginals=not config.trust.no_marginals,
                           loss=config.trust.loss, max_std=_smoother_max_std(config),
                           motion_loss=config.prior.motion_loss,
@@ -195,10 +213,10 @@ def window_params(config: Config, robot: Robot):
     """The sliding window's :class:`~cablepose.smoothing.params.WindowParams` of ``config``."""
     from cablepose.smoothing.params import WindowParams
 
-    return WindowParams(lag_s=config.window.lag, prior=motion_prior(config), sensors=config.input.sensors,
+    return WindowParams(lag_s=config.window.lag, prior=motion_prior(config), sensors=sensors_for(robot, config.input.sensors),
                         init_termination=termination(config, robot), covariance=not config.trust.no_marginals,
                         loss=config.trust.loss, max_std=_smoother_max_std(config),
-                        engine="isam2" if config.solver.engine == "gtsam" else None)
+                        engine="gtsam" if config.solver.engine == "gtsam" else None)
 
 
 # ----------------------------------------------------------------------------- inputs, outputs
@@ -353,7 +371,8 @@ def self_calibration(robot: Robot, log: Log, config: Config):
     # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
     # cost are applied; --calib-groups, when given, replaces its default groups
     groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
-    res = self_calibrate(robot, log.t, log.measurements, sensors=config.input.sensors, groups=groups, prior=prior)
+    res = self_calibrate(robot, log.t, log.measurements, sensors=sensors_for(robot, config.input.sensors), groups=groups,
+                         prior=prior)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
@@ -412,13 +431,13 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
 
             engine, ran = dk_engine(config)
             traj = solve_trajectory(robot, log.measurements, term, initial_guess(config),
-                                    params=dk_params(config, engine), progress=bar, t=log.t,
+                                    params=dk_params(config, robot, engine), progress=bar, t=log.t,
                                     tensions=_tensions(log, config))
         else:
             from cablepose.solvers.batch import solve_batch
 
             kernel, ran = batch_engine(config)
-            traj = solve_batch(robot, log.measurements, term, params=batch_params(config, kernel), t=log.t,
+            traj = solve_batch(robot, log.measurements, term, params=batch_params(config, robot, kernel), t=log.t,
                                tensions=_tensions(log, config))
         traj, note = _honest(robot, traj, term, config)
         return result_frame(robot, log.t, traj, mode), note, ran
@@ -439,7 +458,8 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
 
         res = run_window(robot, log.t, log.measurements, params=window_params(config, robot),
                          initial=initial_guess(config), progress=bar, extra_factors=extra_factors)
-        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)", "gtsam (iSAM2 fixed-lag smoother)")
+        ran = _ran(res.engine, "chain", "compiled (numba chain fixed-lag smoother)",
+                   "gtsam (GTSAM's linearization and elimination of the window's graph, same fixed-lag schedule)")
         return result_frame(robot, log.t, res, mode), res.stop_reason, ran
     raise OptionError(f"mode: unknown mode {mode!r}")  # pragma: no cover - Config checks it
 
@@ -577,7 +597,7 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
     if len(log) == 0:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
-    require_sensors(log, robot, config.input.sensors)
+    require_sensors(log, robot, sensors_for(robot, config.input.sensors))
 
 
 def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
@@ -586,6 +606,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     and flags. ``progress(message)`` gets one line per stage; the solvers' per-sample bars show
     unless ``config.output.quiet``. The log is not modified. ``extra_factors``: the user's own
     GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
+    config = with_robot_sensors(config, robot)
     _check_log(log, robot, config)
     if extra_factors is not None and config.mode not in ("smooth", "window"):
         raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
@@ -622,6 +643,7 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
     from cablepose.io.provenance import estimate_provenance
 
     robot = load_robot(config.input.robot)
+    config = with_robot_sensors(config, robot)  # the provenance records the set that ran
     log = read_input_log(log_path, robot, config)
     if progress is not None:  # after the input checks: a refused log is one line on stderr
         _check_log(log, robot, config)

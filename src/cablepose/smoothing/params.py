@@ -71,7 +71,7 @@ class WindowParams(Params):
     (faulty channels rejected first), ``systematic``; and the
     :class:`~cablepose.smoothing.window.SlidingWindow`'s own settings (:data:`WINDOW_OPTIONS`:
     ``loss``, ``init_termination``, iSAM2 relinearization, priors' sigmas, the WNOA q update,
-    the alarm, ``max_condition``, ``engine`` (``chain``, ``isam2``; None: chain when numba is
+    the alarm, ``max_condition``, ``engine`` (``chain``, ``gtsam``, ``isam2``; None: chain when numba is
     importable), ``max_iterations``, ``motion_gate``)."""
 
     lag_s: float = 1.0
