@@ -1,6 +1,6 @@
 """First run of each mode on a fresh install: total time and the longest silence.
 
-    python experiments/first_run.py --baseline-rev 71328b8 --samples 4000
+    python experiments/first_run.py --baseline-rev main --samples 2000 --verbose
 
 For each mode and each package (the working tree, and ``--baseline-rev`` exported from git), one
 ``cablepose estimate LOG --mode M --out OUT`` in a fresh process with an empty numba cache
