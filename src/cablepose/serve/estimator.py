@@ -52,6 +52,7 @@ from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
+from cablepose.solvers.serve_kernel import NEED_REFERENCE_COVARIANCE, STATUS_BUDGET
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination
 
 __all__ = ["ServeSettings", "StreamEstimator", "MODES"]
@@ -60,6 +61,9 @@ MODES = ("dk", "window")
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
 _MEDIAN_CHI2_1 = 0.454936423119572
+#: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
+#: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
+MAX_AUTO_HOLD_S = 0.02
 #: starting estimate of one compiled Gauss-Newton iteration (s); measured 1-3 us on the prototype
 ITER_COST_S = 5e-6
 
@@ -78,7 +82,8 @@ class ServeSettings:
     std_inflation: bool = True
     calibration: object | None = None  # cablepose.calibration.Calibration: static corrections (delays: delays_s)
     delays_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # lengths, swivels, attitude
-    hold_s: float = 0.0  # use a stream's last reading for this long after its packet when one lacks it (0: no)
+    hold_s: float | None = None  # use a stream's last reading this long after its packet when one lacks it (0: no;
+    # None, the default: 1.5 times the stream's mean gap between readings, learnt from the stream, if <= 20 ms)
     compensate: bool = True  # move delayed / held readings to the solve time, predict to t_control
     motion_model: str = "cv"
     history_s: float = 0.06
@@ -98,10 +103,35 @@ class ServeSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v}")
-        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
-            raise ValueError(f"hold_s: must be a finite number >= 0, got {self.hold_s}")
+        if self.hold_s is not None and not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ValueError(f"hold_s: must be None or a finite number >= 0, got {self.hold_s}")
         if len(self.delays_s) != 3 or not all(math.isfinite(d) and d >= 0 for d in self.delays_s):
             raise ValueError(f"delays_s: expected 3 finite delays >= 0 (lengths, swivels, attitude), got {self.delays_s}")
+
+
+class _Last:
+    """The last result as the next sample needs it: status, pose (R, p; None without one) and
+    xyz_rpy; ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
+
+    __slots__ = ("status", "R", "p", "xyz_rpy", "_pose")
+
+    def __init__(self, status: Status, R, p, xyz_rpy):
+        self.status, self.R, self.p, self.xyz_rpy, self._pose = status, R, p, xyz_rpy, None
+
+    @property
+    def ok(self) -> bool:
+        return self.status.ok
+
+    @property
+    def world_T_platform(self):
+        if self._pose is None and self.R is not None:
+            self._pose = gtsam.Pose3(gtsam.Rot3(self.R), self.p)
+        return self._pose
+
+
+_KERNEL_STATUS = {1: Status.RESIDUALS, 2: Status.RESIDUAL_NORM, 3: Status.GRADIENT, 4: Status.STEP,
+                  5: Status.MAX_ITERATIONS, 6: Status.RANK_DEFICIENT, 7: Status.INVALID_GEOMETRY, 10: Status.DIVERGED,
+                  12: Status.RANK_DEFICIENT, 20: Status.POORLY_DETERMINED, 32: Status.MAX_ITERATIONS}
 
 
 @dataclass
@@ -113,6 +143,7 @@ class _Out:
     covariance: np.ndarray
     iterations: int = 0
     flags: set = field(default_factory=set)
+    bits: int = 0  # flag bits set by the compiled step (beside the names in flags)
     used: np.ndarray | None = None
     dropped: np.ndarray | None = None
     t_ref: float = math.nan
@@ -133,7 +164,19 @@ class StreamEstimator:
         self.delay = np.empty(m)
         self.delay[:n], self.delay[n:2 * n], self.delay[2 * n:] = settings.delays_s
         self.att = np.arange(2 * n, m)
-        self._timed = settings.hold_s > 0 or any(d > 0 for d in settings.delays_s)
+        self._off = np.flatnonzero(~self.mask)  # channels the sensor set leaves out
+        # the streams (lengths, swivels, attitude) as channel ranges, each trimmed to the sensor set
+        # (a stream the sensor set leaves out, or only partly in, is handled channel by channel)
+        self._streams = []
+        for a, b in ((0, n), (n, 2 * n), (2 * n, m)):
+            keep = self.mask[a:b]
+            self._streams.append((a, b) if keep.all() else (a, a) if not keep.any() else (a, b))
+        self._no_fault = np.zeros(m, dtype=bool)
+        self._no_fault.setflags(write=False)
+        self._auto_hold = settings.hold_s is None
+        self._hold_on = self._auto_hold or settings.hold_s > 0
+        self._timed = self._hold_on or any(d > 0 for d in settings.delays_s)
+        self._std_file = np.ascontiguousarray(robot.channel_std, dtype=float)
         self._cal = None
         if settings.calibration is not None:
             from cablepose.calibration.params import group_slices
@@ -150,22 +193,89 @@ class StreamEstimator:
         self.range = CausalRange(robot) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
+        self._kernel = self._compiled_step()
+        from cablepose.solvers.kernels import available
+
+        self._move_attitude = None
+        self._att_out, self._att_var = np.empty(3), np.empty(6)
+        if available():
+            from cablepose.solvers.serve_kernel import move_attitude
+            from cablepose.solvers.serve_kernel import rotate_rpy as _rr
+
+            self._rotate_rpy = _rr
+            self._move_attitude = move_attitude
+        else:  # numpy twin
+            def _rr(rpy, dphi, out):
+                from cablepose.models.lie import so3_exp
+
+                out[:] = rpy_from_rotation((so3_exp(dphi[None])[0] @ rotation_from_rpy(rpy[None])[0])[None])[0]
+
+            self._rotate_rpy = _rr
         self.reset()
+
+    def _compiled_step(self):
+        """The arguments of the one compiled call per sample
+        (:func:`cablepose.solvers.serve_kernel.dk_step`), or None where it does not apply
+        (window mode, a robust loss, no numba, a plausibility check with statics, a robot
+        that is not suspended): then every sample takes the Python path."""
+        from cablepose.solvers.kernels import available, geometry_cached
+
+        plaus = self.s.plausibility
+        if (self.s.mode != "dk" or self.s.loss != "none" or not available() or not self.robot.suspended
+                or (plaus is not None and plaus.statics)):
+            return None
+        from cablepose.solvers import serve_kernel as sk
+        from cablepose.solvers.leverage import RANK_COND
+        from cablepose.solvers.plausibility import workspace_box
+
+        term, m = self.term, self.m
+        P, I = sk.PAR, sk.IPAR
+        par = np.zeros(len(P))
+        par[P["residual_norm_tol"]] = term.residual_norm_tol if term.residual_norm_tol is not None else 0.0
+        par[P["step_tol"]], par[P["grad_tol"]] = term.step_tol, term.grad_tol
+        par[P["max_condition"]], par[P["max_position_m"]] = term.max_condition, term.max_position_m
+        par[P["max_position_std_m"]] = term.max_position_std_m
+        par[P["max_rotation_std_rad"]] = term.max_rotation_std_rad
+        par[P["gate"]] = self.gate if self.gate is not None else np.inf
+        par[P["clearance"]] = plaus.exit_clearance_m if plaus is not None else 0.0
+        par[P["rank_cond"]] = RANK_COND
+        ipar = np.zeros(len(I), dtype=np.int64)
+        ipar[I["max_iterations"]], ipar[I["min_iterations"]] = term.max_iterations, term.min_iterations
+        ipar[I["use_tol"]] = term.residual_tol is not None
+        ipar[I["plausibility"]] = plaus is not None
+        ipar[I["gate"]] = self.gate is not None
+        ipar[I["std_inflation"]] = self.s.std_inflation
+        ipar[I["min_rows"]], ipar[I["factor_every"]] = MIN_ROWS, self.s.factor_every
+        is_angle = np.zeros(m, dtype=np.bool_)
+        is_angle[self.robot.angle_channels] = True
+        box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
+        self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
+        self._out_f = np.empty(54 + m)
+        self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
+        self._ipar = ipar
+        return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
+                tuple(geometry_cached(self.robot)))
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
+        """Back to the state before the first sample (the compiled step's arrays are kept)."""
         self.iter_cost = ITER_COST_S  # running seconds per Gauss-Newton iteration (for the budget)
         self.first = pose_from_xyz_rpy(np.asarray(self.s.initial, dtype=float))
         self.first_vec = xyz_rpy_from_pose(self.first)
-        self.last: DKResult | None = None
-        self.last_good = self.first
+        self.last: DKResult | _Last | None = None
         self.rows = 0
         self.held = np.full(self.m, np.nan)
         self.held_t = np.full(self.m, -np.inf)  # the time each held reading describes
         self.held_arrival = np.full(self.m, -np.inf)  # the packet time it came with
+        self._gap = np.full(self.m, np.nan)  # mean gap between a stream's readings (s; hold_s None)
+        # how long (s) each channel's last reading is used: hold_s, or (hold_s None) 1.5 times the
+        # stream's mean gap when that is at most MAX_AUTO_HOLD_S (a slower stream is not held: -1)
+        self._limit = np.full(self.m, -1.0 if self._auto_hold else float(self.s.hold_s or 0.0))
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
-        self.e2_rows = 0
+        self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
         self.factors = np.ones(self.m)
+        self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
+        self._good_R, self._good_p = self._pose_arrays(self.first)
         self.history.clear()
         self.window = None
         if self.s.mode == "window":
@@ -174,10 +284,58 @@ class StreamEstimator:
             self.window = SlidingWindow(self.robot, self.s.lag_s, sensors=self.s.sensors, initial=self.s.initial,
                                         init_termination=self.term, loss=self.s.loss)
 
+    @property
+    def e2_rows(self) -> int:
+        return int(self._e2count[0])
+
+    def _last_good(self) -> gtsam.Pose3:
+        """The last solution's pose (the first guess before one)."""
+        return gtsam.Pose3(gtsam.Rot3(self._good_R), self._good_p)
+
+    @staticmethod
+    def _pose_arrays(pose: gtsam.Pose3):
+        M = pose.matrix()
+        return np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3])
+
+    def warm_up(self) -> None:
+        """Compile and run every per-sample path before the first packet (then reset): the
+        compiled step, the Python path (re-seed after a failed sample, the plausibility check of
+        an exactly determined sample, the fault gate, the budget's capped solve, the honest std's
+        kernels), the motion model and the prediction. Numba compiles (or loads from its cache) a
+        kernel at its first call, tens of milliseconds: a packet must never pay that."""
+        X0 = np.asarray(self.s.initial, dtype=float)
+        n = self.robot.n_cables
+        kernel = self._kernel
+        rng = np.random.default_rng(0)
+        steps = 160 if self.window is None else int(self.s.lag_s / 0.001) + 160  # the window full, then sliding
+        for phase in range(2 if self.window is None else 1):  # 0: the compiled step (where it applies), 1: Python
+            self.reset()
+            self._kernel = kernel if phase == 0 else None
+            for k in range(steps):
+                Xk = X0 + np.r_[0.001 * np.sin(0.05 * k), 0.001 * np.cos(0.05 * k), 0.0, 0.0, 0.0, 0.002 * k]
+                z = predict(self.robot, rotation_from_rpy(Xk[3:][None]), Xk[:3][None], jacobians=False).h[0]
+                z = z + 1.5 * self.robot.channel_std * rng.standard_normal(z.size)  # factors > 1: inflated std
+                if k == 50:
+                    z[0] += 0.05  # beyond the fault gate: dropped and re-solved
+                if k == 60:
+                    z[:] = np.nan  # a failed sample: the next one is re-seeded
+                if k == 70:
+                    z[n:2 * n] = np.nan  # 4 lengths and the attitude: exactly determined, plausibility checked
+                if self._hold_on and k % 10:
+                    z[2 * n:] = np.nan  # a slow AHRS: its reading held
+                tc = 0.001 * k + 0.01 if k % 2 else math.nan
+                self.step(0.001 * k, z, t_control=tc)
+            cost, self.iter_cost = self.iter_cost, 1.0  # no time for a whole solve: the capped one
+            self.step(0.001 * steps, z)
+            self.iter_cost = cost
+        self._kernel = kernel
+        self.reset()
+
     # ------------------------------------------------------------------ readings
     def _corrected(self, t: float, z: np.ndarray) -> np.ndarray:
         z = np.array(z, dtype=float)
-        z[~self.mask] = np.nan
+        if self._off.size:
+            z[self._off] = np.nan
         if self._cal is not None:
             from cablepose.calibration.model import apply_calibration
 
@@ -185,45 +343,69 @@ class StreamEstimator:
         return z
 
     def _readings(self, t: float, z: np.ndarray, flags: set):
-        """(readings at the solve time, t_ref, fault mask (m,)): faults judged on the fresh
-        readings, then held readings added and everything moved to t_ref."""
-        bad = np.zeros(self.m, dtype=bool)
-        if self.range is not None:
-            bad |= self.range(z)
-        if bad.any():
+        """(readings at the solve time, t_ref, fault mask (m,), sigma (m,) of each reading):
+        faults judged on the fresh readings, then held readings added and everything moved to
+        t_ref. A held reading's sigma includes the motion model's error over its age (the fit's
+        variance plus the white-noise-on-acceleration growth psd h^3 / 3); one that cannot be
+        moved (no motion fit yet, or a rate beyond ``max_rate``) is not used, unless
+        ``compensate`` is off (then every reading is used as it arrives, with its file sigma)."""
+        std = self._std_file
+        if self.range is not None and self.range.any(z):
+            bad = self.range(z)
             flags.add("fault")
             zc = np.where(bad, np.nan, z)
         else:
+            bad = self._no_fault
             zc = z
         if not self._timed:  # no delays, no held readings: every reading is at t
-            return zc, t, bad
+            return zc, t, bad, std
         ok = np.isfinite(zc)
+        quick = self._stream_readings(t, zc, ok, flags)
+        if quick is not None:
+            return quick[0], quick[1], bad, quick[2]
+        if self._auto_hold:  # each stream's period, learnt from the gaps between its readings
+            fresh = ok & np.isfinite(self.held_arrival)
+            if fresh.any():
+                gap = t - self.held_arrival[fresh]
+                g = self._gap[fresh]
+                g = np.where(np.isfinite(g), 0.9 * g + 0.1 * gap, gap)
+                self._gap[fresh] = g
+                self._limit[fresh] = np.where(1.5 * g <= MAX_AUTO_HOLD_S, 1.5 * g, -1.0)
         self.held[ok] = zc[ok]
         self.held_t[ok] = t - self.delay[ok]
         self.held_arrival[ok] = t
         tdesc = np.where(ok, t - self.delay, np.nan)
         live = ok.copy()
-        if self.s.hold_s > 0:
-            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self.s.hold_s + 1e-12)
+        use = None
+        if self._hold_on:
+            use = ~ok & self.mask & np.isfinite(self.held) & (t - self.held_arrival <= self._limit + 1e-12)
             if use.any():
                 zc[use] = self.held[use]
                 tdesc[use] = self.held_t[use]
                 live |= use
                 flags.add("held")
+            else:
+                use = None
         t_ref = float(np.nanmax(tdesc)) if live.any() else t
         if not self.s.compensate or not live.any():
-            return zc, t_ref, bad
+            return zc, t_ref, bad, std
         late = live & (tdesc < t_ref - 1e-12)
         if not late.any():
-            return zc, t_ref, bad
+            return zc, t_ref, bad, std
         fit = self.history.fit()
         if not fit.ok or fit.rate() > self.s.max_rate:
-            return zc, t_ref, bad
+            if use is not None:  # a held reading that cannot be moved in time is not used
+                zc[use] = np.nan
+                flags.discard("held")
+            return zc, t_ref, bad, std
         n = self.robot.n_cables
         att = late[self.att]
-        if att.all() and len(np.unique(tdesc[self.att])) == 1:
-            R = rotation_from_rpy(zc[self.att][None])[0]
-            zc[self.att] = rpy_from_rotation(fit.rotate(R, float(tdesc[self.att][0]), t_ref)[None])[0]
+        ta = tdesc[self.att]
+        if att.all() and ta.min() == ta.max():
+            dphi = fit.displacement(float(ta[0]), t_ref)[0]
+            out = np.empty(3)
+            self._rotate_rpy(np.ascontiguousarray(zc[self.att]), np.ascontiguousarray(dphi), out)
+            zc[self.att] = out
         cab = np.flatnonzero(late[: 2 * n])
         if cab.size:  # lengths and swivels: z + h(T(t_ref)) - h(T(t_desc)), one model call per distinct time
             times = np.unique(tdesc[cab])
@@ -234,7 +416,101 @@ class StreamEstimator:
                 d = h[0, cc] - h[k, cc]
                 zc[cc] = zc[cc] + np.where(cc >= n, np.angle(np.exp(1j * d)), d)
         flags.add("compensated")
-        return zc, t_ref, bad
+        if use is not None:
+            std = std.copy()
+            q_rot, q_trans = self.s.psd
+            known = {}  # the motion model's variance per age (the channels of a stream share theirs)
+            for j in np.flatnonzero(use):
+                td = float(tdesc[j])
+                if td not in known:
+                    h = t_ref - td
+                    var = fit.displacement(td, t_ref)[2]
+                    known[td] = (float(var[3:].max()) + q_trans * h ** 3 / 3.0,
+                                 float(var[:3].max()) + q_rot * h ** 3 / 3.0)
+                v = known[td][0 if j < n else 1]
+                std[j] = math.sqrt(std[j] ** 2 + v)
+        return zc, t_ref, bad, std
+
+    def _stream_readings(self, t: float, zc: np.ndarray, ok: np.ndarray, flags: set):
+        """:meth:`_readings` stream by stream (lengths, swivels, attitude), for the usual packet in
+        which each stream is wholly present or wholly absent: the same state, the same rules,
+        the same result, with scalar decisions. None for any other packet (the channel-by-channel
+        rules then run)."""
+        kinds = []
+        for a, b in self._streams:  # classify first: nothing changes when the answer is None
+            if a == b:
+                continue
+            k = np.count_nonzero(ok[a:b])
+            if k == b - a:
+                kinds.append((a, b, True))
+            elif k:
+                return None
+            else:
+                ha = self.held_arrival[a:b]
+                if ha.min() != ha.max():  # its readings came with different packets
+                    return None
+                kinds.append((a, b, False))
+        live_t = []  # (first, stop, time described, held)
+        for a, b, present in kinds:
+            if present:
+                d = self.delay[a]
+                if self._auto_hold and math.isfinite(self.held_arrival[a]):
+                    gap = t - self.held_arrival[a]
+                    g = self._gap[a]
+                    g = 0.9 * g + 0.1 * gap if math.isfinite(g) else gap
+                    self._gap[a:b] = g
+                    self._limit[a:b] = 1.5 * g if 1.5 * g <= MAX_AUTO_HOLD_S else -1.0
+                self.held[a:b] = zc[a:b]
+                self.held_t[a:b] = t - d
+                self.held_arrival[a:b] = t
+                live_t.append((a, b, t - d, False))
+            elif (self._hold_on and t - self.held_arrival[a] <= self._limit[a] + 1e-12
+                  and math.isfinite(self.held[a])):
+                zc[a:b] = self.held[a:b]
+                live_t.append((a, b, float(self.held_t[a]), True))
+        std = self._std_file
+        if not live_t:
+            return zc, t, std
+        if any(h for _, _, _, h in live_t):
+            flags.add("held")
+        t_ref = max(td for _, _, td, _ in live_t)
+        late = [(a, b, td, h) for a, b, td, h in live_t if td < t_ref - 1e-12]
+        if not self.s.compensate or not late:
+            return zc, t_ref, std
+        fit = self.history.fit()
+        if not fit.ok or fit.rate() > self.s.max_rate:
+            for a, b, _, h in live_t:
+                if h:  # a held reading that cannot be moved in time is not used
+                    zc[a:b] = np.nan
+            flags.discard("held")
+            return zc, t_ref, std
+        n = self.robot.n_cables
+        for a, b, td, h in late:
+            if a >= 2 * n and self._move_attitude is not None and fit.degree == 1:  # one compiled call
+                out, var = self._att_out, self._att_var
+                self._move_attitude(zc[a:b], fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, out, var)
+                zc[a:b] = out
+            elif a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
+                dphi, _, var = fit.displacement(td, t_ref)
+                out = np.empty(3)
+                self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
+                zc[a:b] = out
+            else:  # lengths or swivels: z + h(T(t_ref)) - h(T(td))
+                var = fit.displacement(td, t_ref)[2]
+                Rs, ps = zip(fit.pose_at(t_ref), fit.pose_at(td))
+                hh = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
+                dd = hh[0, a:b] - hh[1, a:b]
+                zc[a:b] = zc[a:b] + (np.angle(np.exp(1j * dd)) if a >= n else dd)
+            if h:
+                if std is self._std_file:
+                    std = std.copy()
+                age = t_ref - td
+                q_rot, q_trans = self.s.psd
+                v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n
+                     else float(var[:3].max()) + q_rot * age ** 3 / 3.0)
+                std[a:b] = np.sqrt(std[a:b] ** 2 + v)
+        flags.add("compensated")
+        return zc, t_ref, std
 
     # ------------------------------------------------------------------ DK
     def _remaining(self, deadline: float) -> float:
@@ -324,9 +600,9 @@ class StreamEstimator:
         elif last.ok or last.status is Status.POORLY_DETERMINED:
             reseed, guess = False, last.world_T_platform
         else:
-            reseed, guess = True, self.last_good
+            reseed, guess = True, self._last_good()
         if plaus is None:
-            reseed, guess = False, self.last_good
+            reseed, guess = False, self._last_good()
         forced = False
         n_used = int(np.isfinite(z).sum())
         for attempt in range(2):
@@ -357,8 +633,67 @@ class StreamEstimator:
             reseed = forced = True
         self.last = res
         if res.ok:
-            self.last_good = res.world_T_platform
+            self._good_R, self._good_p = self._pose_arrays(res.world_T_platform)
         return res
+
+    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray):
+        """The sample in one compiled call (:mod:`cablepose.solvers.serve_kernel`): an _Out, or
+        None when the sample needs the Python path (a re-seed)."""
+        plaus = self.s.plausibility
+        last = self.last
+        if plaus is None or last is None:
+            R0, p0 = self._good_R, self._good_p
+        elif last.status.ok or last.status is Status.POORLY_DETERMINED:
+            if isinstance(last, _Last):
+                R0, p0 = last.R, last.p
+            else:
+                R0, p0 = self._pose_arrays(last.world_T_platform)
+        else:
+            return None  # re-seed from an independent guess: the Python path
+        step, is_angle, par, ipar, box, geo = self._kernel
+        out_f, out_i = self._out_f, self._out_i
+        t0 = time.perf_counter()
+        ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
+        ipar[7] = self.rows % self.s.factor_stride == 0
+        tol = self._tol if std is self._std_file else self._tol * (std / self._std_file)  # k sigma of each reading
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        it = int(out_i[6])
+        if it:
+            dt = time.perf_counter() - t0
+            self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
+        if out_i[0]:
+            return None
+        code = int(out_i[1])
+        status = _KERNEL_STATUS[code]
+        bits = int(out_i[3])
+        m = self.m
+        if bits & NEED_REFERENCE_COVARIANCE:
+            bits &= ~NEED_REFERENCE_COVARIANCE
+            used = np.isfinite(out_f[54:54 + m])[None]
+            cov = inflated_covariance(self.robot, out_f[None, :6], used, self.factors, kernel="numpy")[0]
+            if np.isfinite(cov).all():
+                bits |= 1 << FLAG_BITS["std_inflated"]
+                out_f[18:54] = cov.reshape(-1)
+                d = cov.diagonal()
+                if status.ok and not (math.sqrt(d[3] + d[4] + d[5]) <= self.term.max_position_std_m
+                                      and math.sqrt(d[0] + d[1] + d[2]) <= self.term.max_rotation_std_rad):
+                    status = Status.POORLY_DETERMINED
+        budget = code == STATUS_BUDGET
+        has = status.has_pose or budget
+        if has:
+            R = out_f[6:15].reshape(3, 3).copy()
+            p = out_f[15:18].copy()
+            X = out_f[:6].copy()
+            self.last = _Last(status, R, p, X)
+            if status.ok:
+                self._good_R, self._good_p = R, p
+            self.history.add(t_ref, R, p)
+            cov = out_f[18:54].reshape(6, 6).copy()
+        else:
+            self.last = _Last(status, None, None, _NAN6)
+            X, cov = _NAN6.copy(), _NAN66.copy()
+        name = "budget_exceeded" if budget else status.value
+        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used=np.isfinite(out_f[54:54 + m]), t_ref=t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -372,7 +707,7 @@ class StreamEstimator:
                                               1.0 / self.robot.channel_std)
             if not code[0]:
                 self.e2[self.e2_rows % self.s.factor_rows] = e2[0]
-                self.e2_rows += 1
+                self._e2count[0] += 1
                 if self.e2_rows % self.s.factor_every == 0 or self.e2_rows == MIN_ROWS:
                     self._update_factors()
         if self.e2_rows < MIN_ROWS:
@@ -401,7 +736,7 @@ class StreamEstimator:
             v = v[np.isfinite(v)]
             if v.size >= MIN_ROWS:
                 f[j] = math.sqrt(float(np.median(v)) / _MEDIAN_CHI2_1)
-        self.factors = np.maximum(1.0, f)
+        self.factors[:] = np.maximum(1.0, f)  # in place: the compiled step holds this array
 
     # ------------------------------------------------------------------ one step
     def step(self, t: float, z, *, t_control: float = math.nan, t_received: float | None = None,
@@ -421,8 +756,15 @@ class StreamEstimator:
                 flags.add("fault")
             zin = slack[0]
         read = np.isfinite(zin)
-        zs, t_ref, bad = self._readings(t, zin, flags)
-        if self.window is not None:
+        zs, t_ref, bad, std = self._readings(t, zin, flags)
+        out = None
+        if self._kernel is not None:
+            out = self._fast_dk(zs, deadline, t_ref, std)
+            if out is not None:
+                out.flags = flags
+        if out is not None:
+            pass
+        elif self.window is not None:
             out = self._window_step(t_ref, zs, flags)
         else:
             res = self._dk(zs, deadline, flags)
@@ -475,7 +817,7 @@ class StreamEstimator:
                 out.flags.add("predicted")
         elif abs(horizon) <= 1e-12:
             horizon = 0.0
-        flags = 0
+        flags = out.bits
         for f in out.flags:
             flags |= 1 << FLAG_BITS[f]
         return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),
