@@ -62,7 +62,7 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
-from cablepose.calibration.solver import _initial_poses, _solve, calibrate
+from cablepose.calibration.solver import initial_poses, solve_calibration, calibrate
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -280,7 +280,7 @@ def search_grid(readings: np.ndarray, n_rows: int, budget: int) -> tuple[int, np
 def _mounting(R_ref: np.ndarray, R_meas: np.ndarray) -> np.ndarray:
     """Robust chordal mean of R_ref^T R_meas (K, 3, 3) as a rotation vector (Huber-weighted,
     3 rounds)."""
-    from cablepose.calibration.model import so3_log
+    from cablepose.models.lie import so3_log
 
     M = np.einsum("kji,kjl->kil", R_ref, R_meas)
     w = np.ones(M.shape[0])
@@ -325,7 +325,7 @@ class _Scorer:
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
         use = use & (np.isfinite(Zs).sum(axis=1) >= 7)
         # Gauss-Newton over the poses alone, warm-started from the last solve of these rows
-        _, R, p, cost, _, _ = _solve(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
+        _, R, p, cost, _, _ = solve_calibration(self.robot, self.t, self.Z, self.R0, self.p0, np.asarray(c, float), use,
                                      np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 10, 1e-3)
         self.R0, self.p0 = np.where(use[:, None, None], R, self.R0), np.where(use[:, None], p, self.p0)
         count = int(np.isfinite(Zs[use]).sum())
@@ -371,7 +371,7 @@ def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_
         Zc[:, ch["s"]] = np.nan
         g = np.flatnonzero(on_grid)
         X_li = np.full((t.size, 6), np.nan)
-        Xg, ok_li = _initial_poses(robot, t[g], Zc[g], "li", np.zeros_like(c), halfwidth_s, None)
+        Xg, ok_li = initial_poses(robot, t[g], Zc[g], "li", np.zeros_like(c), halfwidth_s, None)
         X_li[g] = np.where(ok_li[:, None], Xg, np.nan)
         f = np.isfinite(X_li).all(axis=1)
         if f.sum() >= 10:
@@ -511,7 +511,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         # per-sample DK on lengths and swivels: its attitude is poor (degrees) but unbiased in time;
         # every finite pose counts (DK's "ok" also asks for cm accuracy)
         X_sl = np.full((t.size, 6), np.nan)
-        X_sl[grid] = _initial_poses(robot, t[grid], Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
+        X_sl[grid] = initial_poses(robot, t[grid], Zsl, "sl", prior.prior_value, rate_halfwidth_s, None)[0]
     staged = []
     for f in (0, 1):
         say(f"self-calibration: fold {'AB'[f]}: global delay search, mounting, offsets")
@@ -536,7 +536,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     keep = calibration_rows(robot, t, Zm, sensors, max_rows)
     info["samples_calibration"] = int(keep.size)
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
-    X0, ok0 = _initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
+    X0, ok0 = initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
     # each fold's refinements and held-out scores run on that fold's rows and a margin (the rate
     # stencil and the re-timing's reach; the margin's readings are NaN in a refinement, so that it
     # fits its own fold only): half the rows of the whole-log arrays

@@ -54,8 +54,6 @@ def serve_settings(args, robot):
     from cablepose import pipeline
     from cablepose.config import OPTION_SECTION, Config
     from cablepose.serve.estimator import ServeSettings
-    from cablepose.solvers.faults import FaultSettings
-
     config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
     if config.trust.statics:
         raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
@@ -63,7 +61,7 @@ def serve_settings(args, robot):
         raise ConfigError("--slack: protocol version 1 carries no tensions (StreamEstimator.step(tensions_n=...) "
                           "applies the rule from Python)")
     term = pipeline.termination(config, robot)
-    opts = pipeline._dk_options(config)
+    dk = pipeline.dk_params(config, robot)  # the DK settings estimate uses (plausibility, faults, loss)
     cal = None
     delays = [0.0, 0.0, 0.0]
     if config.calibration.calibration:
@@ -81,9 +79,10 @@ def serve_settings(args, robot):
                           "compensated causally; override it with --delay-ms")
     return ServeSettings(
         termination=term, sensors=pipeline.sensors_for(robot, config.input.sensors), initial=pipeline.initial_guess(config),
-        plausibility=opts["plausibility"], faults=opts.get("faults", FaultSettings()),
-        loss=opts.get("loss", "none") or "none", std_inflation=not config.trust.no_std_inflation, calibration=cal,
-        delays_s=tuple(delays), hold_s=None if args.hold_ms is None else args.hold_ms / 1000.0, compensate=not args.no_compensation,
+        plausibility=dk.plausibility, faults=dk.faults, loss=dk.loss or "none",
+        std_inflation=not config.trust.no_std_inflation, calibration=cal,
+        delays_s=tuple(delays), hold_s=None if args.hold_ms is None else args.hold_ms / 1000.0,
+        compensate=not args.no_compensation,
         history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
         lag_s=config.window.lag)
 
@@ -185,7 +184,7 @@ def cmd_serve(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from cablepose.cli.estimate import _add_trust_options
+    from cablepose.cli.estimate import add_trust_options
 
     e = sub.add_parser(
         "serve", help="answer measurement packets with poses in real time (UDP or JSON lines)",
@@ -245,5 +244,5 @@ def add_parser(sub) -> None:
     g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
                    help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
     add_termination_options(e)
-    _add_trust_options(e)
+    add_trust_options(e)
     e.set_defaults(func=cmd_serve)

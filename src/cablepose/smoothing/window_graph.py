@@ -32,7 +32,8 @@ import numpy as np
 
 from cablepose.models.robot import Robot
 from cablepose.smoothing.chain import MIN_PIVOT
-from cablepose.smoothing.graph import RobustLoss, linearize_measurements, unit_noise
+from cablepose.smoothing.graph import linearize_measurements, unit_noise
+from cablepose.solvers.robust import RobustLoss
 from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.smoothing.window_chain import FixedLagSchedule
 
