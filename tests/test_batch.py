@@ -169,13 +169,15 @@ def _faulty_log(robot, samples=1200):
     return t, Z
 
 
-def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None, std=None):
-    """The gate as first written: every row examined in every round, full copies (the reference)."""
+def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None, std=None, margin=9.0):
+    """The gate as first written: every row examined in every round, full copies (the reference);
+    the channel chosen by faults.gate_order with the poses (leave-one-out), INCONSISTENT rows refused."""
     from dataclasses import fields, replace
 
     from cablepose.solvers import batch
     from cablepose.solvers.dk import DKTrajectory, add_flag
-    from cablepose.solvers.faults import gate_order
+    from cablepose.solvers.faults import INCONSISTENT, gate_order
+    from cablepose.solvers.termination import Status
 
     def assign(out, rows, new, sel):
         cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
@@ -184,12 +186,25 @@ def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, ker
         return DKTrajectory(**cols)
 
     names = robot.channel_names
+    std = robot.channel_std if std is None else std
     Z = np.array(Z, dtype=float)
     dropped = [[] for _ in range(Z.shape[0])]
     live = np.array([s.has_pose for s in out.status], dtype=bool)
     for _ in range(Z.shape[1]):
-        j = gate_order(out.residuals, robot.channel_std if std is None else std, gate)
+        j = gate_order(out.residuals, std, gate, robot=robot, Z=Z, xyz_rpy=out.xyz_rpy, margin=margin)
         j[~live] = -1
+        status, flags, message = (np.array(out.status, copy=True), np.array(out.flags, copy=True),
+                                  np.array(out.message, copy=True))
+        for q in np.flatnonzero(j == INCONSISTENT):
+            e = np.abs(out.residuals[q] / std)
+            w = int(np.nanargmax(e))
+            status[q] = Status.POORLY_DETERMINED
+            flags[q] = add_flag(flags[q], "inconsistent")
+            note = (f"readings inconsistent: {names[w]} beyond the fault gate (whitened residual {e[w]:.3g} > "
+                    f"{gate:g}) and no single channel explains it ({int(np.isfinite(e).sum())} residuals)")
+            message[q] = f"{message[q]}; {note}" if message[q] else note
+            live[q] = False
+        out = replace(out, status=status, flags=flags, message=message)
         rows = np.flatnonzero(j >= 0)
         if not rows.size:
             break

@@ -47,10 +47,10 @@ SOLVED = [s.value for s in SUCCESS]
 #: marginal-std limit). The RoboCrane's (level platform) have marginal std 1.6-2.3 cm and the
 #: 3-cable robot's two of three: calibrate must report them undetermined.
 LENGTH_OFFSETS_DETERMINED = {"irma_4cable", "irma_4cable_si_design", "cogiro_8cable", "ipanema1_8cable"}
-#: Robots on which the per-sample gate does not isolate a 10 cm spike on l1 with the sensor set
-#: used below (9 channels, low redundancy of l1): some spike rows come out "solved" 5-11 cm off.
-#: A known defect reported to the lead (issue 23 report), kept visible as a strict xfail.
-GATE_MISSES_SPIKES = {"three_cable_swivel", "nist_robocrane_6cable"}
+#: Robots whose readings cannot tell a spike on l1 from an error of another channel (sensors sli,
+#: 9 channels: removing l1 or roll leaves an equally consistent row, poses 10 cm apart): the
+#: per-sample gate must then refuse the spike rows (flag ``inconsistent``), never solve them wrong.
+L1_SPIKE_AMBIGUOUS = {"three_cable_swivel"}
 
 
 def test_every_shipped_robot_is_tested():
@@ -238,13 +238,20 @@ def test_fault_detection_flags_a_frozen_length_and_the_gate_drops_a_spike(case):
     Zs = sim.measurements.copy()
     Zs[5::10, 0] += 0.10  # 10 cm spikes on l1 (from row 5: see the issue-23 report on a spike in row 0)
     s = "sli" if robot.has_swivels else "li"
-    res = solve_batch(robot, Zs, set_b(robot, 3.0), sensors=s)
-    ok = np.isin(np.asarray([getattr(v, "value", v) for v in res.status]), SOLVED)
-    ep = np.linalg.norm(np.asarray(res.xyz_rpy)[:, :3] - sim.truth[:, :3], axis=1)
-    if name in GATE_MISSES_SPIKES and not (ep[ok] < 0.05).all():
-        pytest.xfail(f"{name}: the per-sample gate misses l1 spikes (max error {ep[ok].max():.3f} m)")
-    assert (ep[ok] < 0.05).all()
-    assert ok[5::10].mean() >= 0.9
+    for run in (solve_batch(robot, Zs, set_b(robot, 3.0), sensors=s),
+                solve_trajectory(robot, Zs, set_b(robot, 3.0), sensors=s, t=sim.t)):
+        ok = np.isin(np.asarray([getattr(v, "value", v) for v in run.status]), SOLVED)
+        X = np.asarray(run.xyz_rpy)
+        ep = np.linalg.norm(X[:, :3] - sim.truth[:, :3], axis=1)
+        dR = rotation_from_rpy(X[ok, 3:]).transpose(0, 2, 1) @ rotation_from_rpy(sim.truth[ok, 3:])
+        er = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+        assert (ep[ok] < 0.05).all() and (er < np.deg2rad(5.0)).all(), (name, ep[ok].max(), np.rad2deg(er.max()))
+        if name in L1_SPIKE_AMBIGUOUS:  # refused, not solved: status poorly_determined, flag inconsistent
+            refused = np.array(["inconsistent" in str(f).split(";") for f in run.flags])
+            assert refused[5::10].mean() >= 0.9 and not ok[5::10].any()
+            assert ok.sum() >= 0.85 * len(ok)  # the clean rows stay solved
+        else:
+            assert ok[5::10].mean() >= 0.9
 
 
 def test_calibration_recovers_length_offsets(case):

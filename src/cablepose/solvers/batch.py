@@ -31,7 +31,14 @@ from cablepose.solvers.dk import (
     merge_flags,
     solve_trajectory,
 )
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, gate_order, range_mask
+from cablepose.solvers.faults import (
+    INCONSISTENT,
+    FaultSettings,
+    detect_channel_faults,
+    gate_choice,
+    gate_order,
+    range_mask,
+)
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.termination import status_mask
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
@@ -255,7 +262,8 @@ def solve_batch(
             again = solve_batch(robot, Z[redo], termination, start, covariance=covariance, workers=workers,
                                 plausibility=plausibility, loss=loss, faults=None, kernel=kernel)
             out = _assign(first, redo, again, inplace=True)  # first is this call's own
-        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel, std=report.gate_std(robot))
+        out = _gate_rows(robot, Z, termination, covariance, loss, out, faults.gate, kernel, std=report.gate_std(robot),
+                         margin=faults.gate_margin)
         _merge_fault_report(out, report)
         merge_flags(out, slack_flags)
         return _seal(out)
@@ -371,7 +379,7 @@ def _merge_fault_report(traj: DKTrajectory, report) -> None:
 
 
 def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None,
-               std=None) -> DKTrajectory:
+               std=None, margin: float = FaultSettings.gate_margin) -> DKTrajectory:
     """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`.
 
     ``out`` is changed in place (its arrays are the caller's own). Only rows that were re-solved
@@ -387,12 +395,27 @@ def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate,
     for _ in range(Z.shape[1]):
         if not cand.size:
             break
-        j = gate_order(out.residuals[cand], std, gate)
-        rows, j = cand[j >= 0], j[j >= 0]
-        if not rows.size:
+        j = gate_order(out.residuals[cand], std, gate)  # detection; the channel is chosen below
+        hit = np.flatnonzero(j >= 0)
+        if not hit.size:
             break
         if Zr_all is None:
             Zr_all = np.array(Z, dtype=float)
+        j[hit] = gate_choice(robot, Zr_all[cand[hit]], out.xyz_rpy[cand[hit]], margin)
+        bad = cand[j == INCONSISTENT]
+        if bad.size:
+            e = np.abs(out.residuals[bad] / std)
+            worst = np.nanargmax(e, axis=1)
+            for k, (q, w) in enumerate(zip(bad, worst)):
+                out.status[q] = Status.POORLY_DETERMINED
+                out.flags[q] = add_flag(out.flags[q], "inconsistent")
+                note = (f"readings inconsistent: {names[w]} beyond the fault gate (whitened residual "
+                        f"{e[k, w]:.3g} > {gate:g}) and no single channel explains it "
+                        f"({int(np.isfinite(e[k]).sum())} residuals)")
+                out.message[q] = f"{out.message[q]}; {note}" if out.message[q] else note
+        rows, j = cand[j >= 0], j[j >= 0]
+        if not rows.size:
+            break
         Zr = Zr_all[rows]
         Zr[np.arange(rows.size), j] = np.nan
         again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)

@@ -36,7 +36,7 @@ from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import FaultSettings, detect_channel_faults, range_mask
+from cablepose.solvers.faults import INCONSISTENT, FaultSettings, detect_channel_faults, gate_choice, range_mask
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
@@ -778,7 +778,8 @@ def solve_trajectory(
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine,
                                        statics=statics)
             if gate is not None and res.status.has_pose:
-                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, cache=cache, covariance=covariance,
+                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                             cache=cache, covariance=covariance,
                              grouping=grouping, loss=loss, engine=engine, statics=statics)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
@@ -866,20 +867,28 @@ def _merge_report(traj: DKTrajectory, report) -> None:
 
 
 def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
-           **kw) -> DKResult:
-    """Per-sample fault gate: drop the worst channel beyond ``gate`` and re-solve, repeatedly
-    (``std``: what the residuals are divided by, default the robot's)."""
+           margin: float = FaultSettings.gate_margin, **kw) -> DKResult:
+    """Per-sample fault gate (:func:`cablepose.solvers.faults.gate_order`, the scalar twin): while
+    the largest |r / std| is beyond ``gate``, drop the channel whose removal lowers the whitened
+    cost most and re-solve; a sample no single removal explains is not solved (``poorly_determined``,
+    flag ``inconsistent``). ``std``: what the residuals are divided by, default the robot's."""
     std = robot.channel_std if std is None else std
     names = robot.channel_names
     dropped = []
     z = np.array(z, dtype=float)
     while True:
-        e = np.abs(res.residuals) / std  # scalar twin of faults.gate_order (NaN = unused)
+        e = np.abs(res.residuals) / std  # the detection of faults.gate_order (NaN = unused)
         fin = np.isfinite(e)
         if fin.sum() <= 6:
             break
-        j = int(np.argmax(np.where(fin, e, -1.0)))
-        if not e[j] > gate:
+        worst = int(np.argmax(np.where(fin, e, -1.0)))
+        if not e[worst] > gate:
+            break
+        j = int(gate_choice(robot, z[None], res.xyz_rpy[None], margin)[0])
+        if j == INCONSISTENT:
+            res = _inconsistent(res, f"readings inconsistent: {names[worst]} beyond the fault gate "
+                                     f"(whitened residual {e[worst]:.3g} > {gate:g}) and no single channel "
+                                     f"explains it ({int(fin.sum())} residuals)")
             break
         z2 = z.copy()
         z2[j] = np.nan
@@ -898,6 +907,13 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
         msg = f"dropped {', '.join(dropped)} (whitened residual > {gate:g})"
         res = replace(res, flags=flags, message=f"{res.message}; {msg}" if res.message else msg)
     return res
+
+
+def _inconsistent(res: DKResult, message: str) -> DKResult:
+    """``res`` not solved: its readings disagree and no single channel explains it (pose and std
+    kept, status ``poorly_determined``, flag ``inconsistent``)."""
+    return replace(res, status=Status.POORLY_DETERMINED, flags=add_flag(res.flags, "inconsistent"),
+                   message=f"{res.message}; {message}" if res.message else message)
 
 
 def _with_flag(res: DKResult, token: str) -> DKResult:

@@ -25,9 +25,15 @@ caller gives least-squares solutions of the rows, e.g. batch DK with the range f
 and returns a :class:`FaultReport`; bad readings
 are to be treated as missing (:meth:`FaultReport.apply`). After each solve, DK and batch DK
 apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / (s_i sigma_i)|:
-the worst channel beyond it is dropped and the sample re-solved, while more than 6 residuals
-remain and the Jacobian stays full rank (:func:`gate_order`). s_i (:func:`gate_scale`,
-``FaultReport.gate_std``) is the channel's own scatter on the log over its std, in [1, 1.5].
+when one is beyond it, the channel whose removal lowers the whitened cost most (the exact
+leave-one-out cost drop of linear least squares, e_i^2 / (1 - h_ii) from the hat matrix, not
+the largest residual: at low redundancy a wrong reading with a high leverage pulls the pose and
+shows in the other channels' residuals) is dropped and the sample re-solved, while more than 6
+residuals remain and the Jacobian stays full rank (:func:`gate_order`). When no single channel
+explains the excess (7 residuals: every removal fits alike; or the two best removals within
+``gate_margin`` of each other) the sample is not solved: status ``poorly_determined``, flag
+``inconsistent`` (:data:`INCONSISTENT`). s_i (:func:`gate_scale`, ``FaultReport.gate_std``) is
+the channel's own scatter on the log over its std, in [1, 1.5].
 """
 
 from __future__ import annotations
@@ -51,7 +57,9 @@ __all__ = [
     "slip_mask",
     "flag_strings",
     "gate_order",
+    "gate_choice",
     "gate_scale",
+    "INCONSISTENT",
     "MIN_LENGTH_M",
 ]
 
@@ -73,6 +81,9 @@ class FaultSettings:
     slip_min_window: int = 8  # rows per window at least
     gate: float | None = 4.0  # per-sample gate on |r_i / (s_i sigma_i)| after the solve (None: off) ...
     gate_scale_max: float = 1.5  # ... s_i: the channel's scatter on this log over its std, in [1, this]
+    #: the best single-channel removal must lower the whitened cost by this much more than the
+    #: second best (a likelihood ratio of exp(margin / 2) = 90 between the two explanations)
+    gate_margin: float = 9.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -439,9 +450,53 @@ def gate_scale(projection, settings: FaultSettings = FaultSettings()) -> np.ndar
     return out
 
 
-def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None) -> np.ndarray:
-    """(N,) channel to drop from each sample (-1: none): the largest |r_i / sigma_i| where it
-    exceeds ``gate`` and the sample has more than 6 residuals. NaN residuals are unused."""
+#: :func:`gate_order` / :func:`gate_choice` code of a sample beyond the gate that no single
+#: channel's removal explains (not solved: ``poorly_determined``, flag ``inconsistent``)
+INCONSISTENT = -2
+
+
+def gate_choice(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray,
+                margin: float = FaultSettings.gate_margin) -> np.ndarray:
+    """(N,) channel to drop from each sample already beyond the gate, or :data:`INCONSISTENT`.
+
+    ``Z`` (N, m): the readings each sample was solved on (NaN = unused); ``xyz_rpy`` (N, 6) its
+    least-squares solutions. The choice is the channel whose removal lowers the whitened cost most:
+    the exact leave-one-out drop of linear least squares at the solution, e_c^2 / (1 - h_cc)
+    (e: the residuals the solve leaves, h: the leverages of the hat matrix Jw (Jw^T Jw)^-1 Jw^T,
+    whitened by the robot's stds as the solve is: the cost the solve minimizes). A channel with h_cc >= 0.999 is not a candidate (the fit passes
+    through it: its removal leaves nothing to test). INCONSISTENT where no single removal is
+    distinguishable: 7 residuals (redundancy 1: every removal fits alike), no candidate, or
+    the best two drops within ``margin`` of each other (two explanations alike likely)."""
+    Z = np.atleast_2d(np.asarray(Z, dtype=float))
+    X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
+    N, m = Z.shape
+    out = np.full(N, INCONSISTENT, dtype=np.int64)
+    if not N:
+        return out
+    rw, q = _residual_projection(robot, Z, X)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        drop = np.where(np.isfinite(rw) & (q > 1e-3), rw * rw / q, np.nan)
+    k = np.isfinite(Z).sum(axis=1)
+    d = np.where(np.isfinite(drop), drop, -np.inf)
+    order = np.argsort(-d, axis=1)
+    best, second = order[:, 0], order[:, 1] if m > 1 else order[:, 0]
+    rows = np.arange(N)
+    d1 = d[rows, best]
+    d2 = d[rows, second] if m > 1 else np.full(N, -np.inf)
+    ok = (k >= 8) & np.isfinite(d1) & ((d1 - d2) >= margin)
+    out[ok] = best[ok]
+    return out
+
+
+def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None, *, robot: Robot | None = None,
+               Z: np.ndarray | None = None, xyz_rpy: np.ndarray | None = None,
+               margin: float = FaultSettings.gate_margin) -> np.ndarray:
+    """(N,) what the gate does to each sample: -1 nothing, else the channel to drop, or
+    :data:`INCONSISTENT`. A sample is beyond the gate when its largest |r_i / std_i| exceeds
+    ``gate`` and it has more than 6 residuals (NaN residuals are unused). Given the ``robot``,
+    the readings ``Z`` the samples were solved on and their poses ``xyz_rpy``, the channel is
+    :func:`gate_choice`'s; without them, the largest
+    |r_i / std_i| (the plain rule)."""
     r = np.atleast_2d(np.asarray(residuals, dtype=float))
     out = np.full(r.shape[0], -1, dtype=np.int64)
     if gate is None:
@@ -451,7 +506,12 @@ def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None) -> np
     e = np.where(used, e, -1.0)
     worst = np.argmax(e, axis=1)
     hit = (e[np.arange(r.shape[0]), worst] > gate) & (used.sum(axis=1) > 6)
-    out[hit] = worst[hit]
+    if robot is None or Z is None or xyz_rpy is None:
+        out[hit] = worst[hit]
+        return out
+    rows = np.flatnonzero(hit)
+    if rows.size:
+        out[rows] = gate_choice(robot, np.asarray(Z, dtype=float)[rows], np.asarray(xyz_rpy, dtype=float)[rows], margin)
     return out
 
 
