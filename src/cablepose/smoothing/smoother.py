@@ -58,6 +58,7 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.solvers.dk import measurement_matrix_mask
+from cablepose.solvers.faults import own_normalized_residuals
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, Status, Termination, paper_setting
 from cablepose.results import TableMethods
 
@@ -361,6 +362,27 @@ def _motion_d2(prob, values) -> np.ndarray:
     return prob.motion_d2(values)
 
 
+def _confirmed_by_own_row(robot, Zg, M, out, limit) -> np.ndarray:
+    """(N, m) the readings beyond the smoother's gate (``out``) that their own row confirms: the
+    reading's normalized residual against the row's other readings alone
+    (:func:`cablepose.solvers.faults.own_normalized_residuals`) is beyond the same ``limit`` (m,),
+    or the row cannot judge it (the fit passes through the reading, or 6 readings or fewer: the
+    smoother's residual decides alone).
+
+    The smoothed pose averages the neighbouring rows' readings, which makes it more precise than
+    one row only when their errors are white. Time-correlated errors do not average out: with a
+    10 Hz AHRS and 1 kHz encoders, the 100 swivel readings between two AHRS readings, held by
+    stiction at low tension, set the smoothed roll 5-6 deg off with a 0.25 deg std, and the correct
+    AHRS roll reading then looked 20 std wrong (0.21% of a healthy driven 1 kHz log's rows dropped
+    it). Against its own row's readings (the cables see the roll to about 2 deg) it is not."""
+    rows = np.flatnonzero(out.any(axis=1))
+    X = np.concatenate([M[rows, :3, 3], rpy_from_rotation(M[rows, :3, :3])], axis=1)
+    w = own_normalized_residuals(robot, Zg[rows], X)
+    keep = out.copy()
+    keep[rows] &= ~np.isfinite(w) | (w > limit[None, :])
+    return keep
+
+
 def smooth_trajectory(
     robot: Robot,
     t,
@@ -600,6 +622,8 @@ def smooth_trajectory(
         out = np.zeros((N, m), dtype=bool)
         out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (
             np.abs(np.nan_to_num(lin.u)) > gate * gate_scale[lin.channels][None, :])  # scaled as the DK gate
+        if out.any():
+            out &= _confirmed_by_own_row(robot, Zg, prob.poses(values), out, gate * gate_scale)
         if not out.any():
             break
         frac = out.sum() / max(int(lin.used.sum()), 1)

@@ -59,6 +59,7 @@ __all__ = [
     "gate_order",
     "gate_choice",
     "gate_scale",
+    "own_normalized_residuals",
     "INCONSISTENT",
     "MIN_LENGTH_M",
 ]
@@ -448,6 +449,19 @@ def gate_scale(projection, settings: FaultSettings = FaultSettings()) -> np.ndar
             v = np.abs(v - np.median(v))
             out[c] = float(np.clip(np.quantile(v, 0.95) / 1.960, 1.0, settings.gate_scale_max))
     return out
+
+
+def own_normalized_residuals(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray) -> np.ndarray:
+    """(N, m) |w_c| of each reading against its own row's other readings alone: the row's
+    least-squares residual at (one Gauss-Newton step from) ``xyz_rpy``, whitened by the robot's
+    stds, over sqrt(1 - h_cc) (the leave-one-out deleted residual over its std: unit normal when
+    the row's readings agree). NaN where the row cannot judge the reading: unused, h_cc >= 0.999
+    (the fit passes through it) or 6 readings or fewer."""
+    rw, q = _residual_projection(robot, np.asarray(Z, dtype=float), np.asarray(xyz_rpy, dtype=float))
+    k = np.isfinite(np.asarray(Z, dtype=float)).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(np.isfinite(rw) & (q > 1e-3) & (k > 6)[:, None], np.abs(rw) / np.sqrt(q), np.nan)
+    return w
 
 
 #: :func:`gate_order` / :func:`gate_choice` code of a sample beyond the gate that no single
