@@ -22,6 +22,9 @@ in this process, one run after the other). Per log and mode:
   ``slip:``, ``dropped:``, ``suspect:``), the share of the rows (target <= 0.1%);
 - ``worst channel %``: the channel with the most such rows and its share of the rows;
 - ``tokens``: the count of each fault kind;
+- ``inconsistent %``: rows refused with the flag ``inconsistent`` (readings that disagree beyond
+  the gate with no single channel to blame, or the smoothers' rows whose readings disagree with
+  their pose): not solved, so also a false alarm on a healthy log, reported beside the target;
 - ``finding``: the rejected-channel finding of the run (a channel dropped on most rows), if any;
 - ``rc``: exit code; ``s``: wall time of the estimate (a shared machine: rough).
 
@@ -101,7 +104,9 @@ def summarize(est_path, n_rows):
         for ch in {tok.split(":", 1)[1] for tok in t}:
             by_channel[ch] = by_channel.get(ch, 0) + 1
     worst = max(by_channel.items(), key=lambda kv: kv[1]) if by_channel else ("-", 0)
+    inconsistent = np.array(["inconsistent" in ("" if not isinstance(f, str) else f).split(";") for f in flags])
     return {
+        "inconsistent": float(inconsistent.mean()) if len(frame) else 0.0,
         "rows_out": len(frame),
         "share": float(hit.mean()) if len(frame) else 0.0,
         "worst": (worst[0], worst[1] / max(n_rows, 1)),
@@ -141,7 +146,7 @@ def main():
                                          "--seed", str(args.seed), "--out", str(log), "--quiet"])
                 if rc != 0:
                     rows.append([tag, "-", "simulate failed", f"rc {rc}: {err.strip().splitlines()[-1:]}", "", "", "",
-                                 "", f"{secs:.1f}"])
+                                 "", "", f"{secs:.1f}"])
                     continue
                 import pandas as pd
 
@@ -151,7 +156,8 @@ def main():
                     rc, _, err, secs = _cli(["estimate", str(log), "--mode", mode, "--out", str(est), "--quiet"])
                     warn = " ".join(line.split(": ", 2)[-1] for line in err.strip().splitlines() if "finding" in line)
                     if not est.exists():
-                        rows.append([tag, mode, n_rows, f"failed (rc {rc})", "", "", err.strip()[-160:], "", f"{secs:.1f}"])
+                        rows.append([tag, mode, n_rows, f"failed (rc {rc})", "", "", "", err.strip()[-160:], "",
+                                     f"{secs:.1f}"])
                         worst_share = 1.0
                         continue
                     s = summarize(est, n_rows)
@@ -159,7 +165,8 @@ def main():
                     kinds = ", ".join(f"{k} {v}" for k, v in sorted(s["kinds"].items())) or "-"
                     mark = "**" if s["share"] > TARGET_SHARE else ""
                     rows.append([tag, mode, f"{n_rows} / {s['rows_out']} ({s['ok']} ok)", f"{mark}{100 * s['share']:.3f}{mark}",
-                                 f"{s['worst'][0]} {100 * s['worst'][1]:.3f}", kinds, warn or "-", str(rc),
+                                 f"{s['worst'][0]} {100 * s['worst'][1]:.3f}", kinds, f"{100 * s['inconsistent']:.3f}",
+                                 warn or "-", str(rc),
                                  f"{secs:.1f}"])
                     print(" | ".join(str(x) for x in rows[-1]), flush=True)
     total = time.perf_counter() - t_start
@@ -171,7 +178,7 @@ def main():
              f"Largest share of rows flagged or dropped: **{100 * worst_share:.3f}%** (target <= "
              f"{100 * TARGET_SHARE:.1f}%).", "",
              markdown_table(["log", "mode", "rows in / out", "flagged or dropped %", "worst channel %", "tokens",
-                             "finding", "rc", "s"], rows), ""]
+                             "inconsistent %", "finding", "rc", "s"], rows), ""]
     if args.with_fault_matrix:
         fm = Path(args.out).with_suffix(".fault_matrix.md")
         cmd = [sys.executable, str(Path(__file__).resolve().parent / "fault_matrix.py"), "--out", str(fm)]
