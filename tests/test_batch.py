@@ -170,19 +170,19 @@ def _faulty_log(robot, samples=1200):
 
 
 def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, kernel=None, std=None, margin=9.0):
-    """The gate as first written: every row examined in every round, full copies (the reference);
-    the channel chosen by faults.gate_order with the poses (leave-one-out), INCONSISTENT rows refused."""
+    """The gate as first written: every row examined in every round, one re-solve per row and
+    candidate, full copies (the reference); the removal kept is faults.gate_decide's."""
     from dataclasses import fields, replace
 
     from cablepose.solvers import batch
     from cablepose.solvers.dk import DKTrajectory, add_flag
-    from cablepose.solvers.faults import INCONSISTENT, gate_order
+    from cablepose.solvers.faults import INCONSISTENT, gate_candidates, gate_decide, gate_order, whitened_cost
     from cablepose.solvers.termination import Status
 
-    def assign(out, rows, new, sel):
+    def assign(out, q, new, k):
         cols = {f.name: np.array(getattr(out, f.name), copy=True) for f in fields(DKTrajectory)}
         for name in cols:
-            cols[name][rows[sel]] = getattr(new, name)[sel]
+            cols[name][q] = getattr(new, name)[k]
         return DKTrajectory(**cols)
 
     names = robot.channel_names
@@ -191,38 +191,44 @@ def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, ker
     dropped = [[] for _ in range(Z.shape[0])]
     live = np.array([s.has_pose for s in out.status], dtype=bool)
     for _ in range(Z.shape[1]):
-        j = gate_order(out.residuals, std, gate, robot=robot, Z=Z, xyz_rpy=out.xyz_rpy, margin=margin)
+        j = gate_order(out.residuals, std, gate)
         j[~live] = -1
-        status, flags, message = (np.array(out.status, copy=True), np.array(out.flags, copy=True),
-                                  np.array(out.message, copy=True))
-        for q in np.flatnonzero(j == INCONSISTENT):
-            e = np.abs(out.residuals[q] / std)
-            w = int(np.nanargmax(e))
-            status[q] = Status.POORLY_DETERMINED
-            flags[q] = add_flag(flags[q], "inconsistent")
-            note = (f"readings inconsistent: {names[w]} beyond the fault gate (whitened residual {e[w]:.3g} > "
-                    f"{gate:g}) and no single channel explains it ({int(np.isfinite(e).sum())} residuals)")
-            message[q] = f"{message[q]}; {note}" if message[q] else note
-            live[q] = False
-        out = replace(out, status=status, flags=flags, message=message)
         rows = np.flatnonzero(j >= 0)
         if not rows.size:
             break
-        Zr = Z[rows].copy()
-        Zr[np.arange(rows.size), j[rows]] = np.nan
-        again = batch._solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)
-        good = np.array([s.has_pose for s in again.status], dtype=bool)
-        flags, message = np.array(out.flags, copy=True), np.array(out.message, copy=True)
-        for q, g in zip(rows, good):
-            nm = names[j[q]]
-            if g:
-                dropped[q].append(nm)
-            else:
-                flags[q] = add_flag(flags[q], f"suspect:{nm}")
-                message[q] = (message[q] + "; " if message[q] else "") + f"{nm} beyond the fault gate but needed"
+        for q in rows:
+            C = gate_candidates(robot, Z[q : q + 1], out.xyz_rpy[q : q + 1])
+            tried, costs = [], np.full(C.shape, np.inf)
+            for k, c in enumerate(C[0]):
+                if c < 0:
+                    tried.append(None)
+                    continue
+                zq = Z[q : q + 1].copy()
+                zq[0, c] = np.nan
+                new = batch._solve_rows(robot, zq, termination, out.xyz_rpy[q : q + 1], covariance, loss, kernel)
+                tried.append((zq, new))
+                if new.status[0].has_pose:
+                    costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
+            choice, pick, best = gate_decide(C, costs, np.array([np.isfinite(Z[q]).sum()]), margin)
+            if choice[0] == INCONSISTENT:
+                e = np.abs(out.residuals[q] / std)
+                w = int(np.nanargmax(e))
+                status, flags, message = (np.array(out.status, copy=True), np.array(out.flags, copy=True),
+                                          np.array(out.message, copy=True))
+                status[q] = Status.POORLY_DETERMINED
+                flags[q] = add_flag(flags[q], "inconsistent")
+                if best[0] >= 0:
+                    flags[q] = add_flag(flags[q], f"suspect:{names[best[0]]}")
+                note = (f"readings inconsistent: {names[w]} beyond the fault gate (whitened residual {e[w]:.3g} > "
+                        f"{gate:g}) and no single channel explains it ({int(np.isfinite(e).sum())} residuals)")
+                message[q] = f"{message[q]}; {note}" if message[q] else note
+                out = replace(out, status=status, flags=flags, message=message)
                 live[q] = False
-        out = assign(replace(out, flags=flags, message=message), rows, again, good)
-        Z[rows[good]] = Zr[good]
+                continue
+            zq, new = tried[pick[0]]
+            dropped[q].append(names[choice[0]])
+            out = assign(out, q, new, 0)
+            Z[q] = zq[0]
     flags, message = np.array(out.flags, copy=True), np.array(out.message, copy=True)
     for q in np.flatnonzero([bool(d) for d in dropped]):
         for nm in dropped[q]:

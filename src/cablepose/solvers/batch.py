@@ -35,9 +35,11 @@ from cablepose.solvers.faults import (
     INCONSISTENT,
     FaultSettings,
     detect_channel_faults,
-    gate_choice,
+    gate_candidates,
+    gate_decide,
     gate_order,
     range_mask,
+    whitened_cost,
 )
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.termination import status_mask
@@ -378,9 +380,20 @@ def _merge_fault_report(traj: DKTrajectory, report) -> None:
         message[i] = f"{message[i]}; {x}"
 
 
+def _take(traj: DKTrajectory, idx: np.ndarray) -> DKTrajectory:
+    """The rows ``idx`` of a trajectory (copies), its kernel diagnostics with them."""
+    sub = DKTrajectory(**{f.name: getattr(traj, f.name)[idx] for f in fields(DKTrajectory)})
+    diag = _diagnostics(traj)
+    return _attach(sub, None if diag is None else {k: diag[k][idx] for k in _DIAG_KEYS})
+
+
 def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate, kernel=None,
                std=None, margin: float = FaultSettings.gate_margin) -> DKTrajectory:
     """The per-sample fault gate, vectorized: see :func:`cablepose.solvers.dk.solve_trajectory`.
+    Each row beyond the gate is solved again without each of its
+    :func:`~cablepose.solvers.faults.gate_candidates` (all such rows and candidates in one call),
+    and :func:`~cablepose.solvers.faults.gate_decide` keeps the removal that leaves the lowest
+    whitened cost, or refuses the row (``inconsistent``).
 
     ``out`` is changed in place (its arrays are the caller's own). Only rows that were re-solved
     in a round are examined again in the next one (the others' residuals did not change)."""
@@ -389,49 +402,50 @@ def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate,
     std = robot.channel_std if std is None else std  # the gate's std per channel (faults.gate_scale)
     names = robot.channel_names
     dropped = {}
-    live = status_mask(out.status)
-    cand = np.flatnonzero(live)  # rows whose residuals may still exceed the gate
+    cand = np.flatnonzero(status_mask(out.status))  # rows whose residuals may still exceed the gate
     Zr_all = None
     for _ in range(Z.shape[1]):
         if not cand.size:
             break
-        j = gate_order(out.residuals[cand], std, gate)  # detection; the channel is chosen below
-        hit = np.flatnonzero(j >= 0)
+        hit = cand[gate_order(out.residuals[cand], std, gate) >= 0]
         if not hit.size:
             break
         if Zr_all is None:
             Zr_all = np.array(Z, dtype=float)
-        j[hit] = gate_choice(robot, Zr_all[cand[hit]], out.xyz_rpy[cand[hit]], margin)
-        bad = cand[j == INCONSISTENT]
+        C = gate_candidates(robot, Zr_all[hit], out.xyz_rpy[hit])
+        rr, kk = np.nonzero(C >= 0)
+        Zs = Zr_all[hit[rr]]
+        Zs[np.arange(rr.size), C[rr, kk]] = np.nan
+        again = _solve_rows(robot, Zs, termination, out.xyz_rpy[hit[rr]], covariance, loss, kernel)
+        costs = np.full(C.shape, np.inf)
+        good = status_mask(again.status)
+        costs[rr[good], kk[good]] = whitened_cost(again.residuals[good], robot.channel_std)
+        choice, pick, best = gate_decide(C, costs, np.isfinite(Zr_all[hit]).sum(axis=1), margin)
+        bad = np.flatnonzero(choice == INCONSISTENT)
         if bad.size:
-            e = np.abs(out.residuals[bad] / std)
+            e = np.abs(out.residuals[hit[bad]] / std)
             worst = np.nanargmax(e, axis=1)
-            for k, (q, w) in enumerate(zip(bad, worst)):
+            for k, (q, w) in enumerate(zip(hit[bad], worst)):
                 out.status[q] = Status.POORLY_DETERMINED
                 out.flags[q] = add_flag(out.flags[q], "inconsistent")
+                if best[bad[k]] >= 0:
+                    out.flags[q] = add_flag(out.flags[q], f"suspect:{names[best[bad[k]]]}")
                 note = (f"readings inconsistent: {names[w]} beyond the fault gate (whitened residual "
                         f"{e[k, w]:.3g} > {gate:g}) and no single channel explains it "
                         f"({int(np.isfinite(e[k]).sum())} residuals)")
                 out.message[q] = f"{out.message[q]}; {note}" if out.message[q] else note
-        rows, j = cand[j >= 0], j[j >= 0]
-        if not rows.size:
+        ok = np.flatnonzero(choice >= 0)
+        if not ok.size:
             break
-        Zr = Zr_all[rows]
-        Zr[np.arange(rows.size), j] = np.nan
-        again = _solve_rows(robot, Zr, termination, out.xyz_rpy[rows], covariance, loss, kernel)
-        good = status_mask(again.status)
-        flags, message = out.flags, out.message
-        for q, jq, g in zip(rows, j, good):
-            nm = names[jq]
-            if g:
-                dropped.setdefault(q, []).append(nm)
-            else:
-                flags[q] = add_flag(flags[q], f"suspect:{nm}")
-                message[q] = (message[q] + "; " if message[q] else "") + f"{nm} beyond the fault gate but needed"
-                live[q] = False
-        _assign(out, rows, again, good, inplace=True)
-        Zr_all[rows[good]] = Zr[good]
-        cand = rows[good]
+        pos = np.full(C.shape, -1)
+        pos[rr, kk] = np.arange(rr.size)
+        sel = pos[ok, pick[ok]]
+        rows = hit[ok]
+        for q, jq in zip(rows, choice[ok]):
+            dropped.setdefault(q, []).append(names[jq])
+        _assign(out, rows, _take(again, sel), inplace=True)
+        Zr_all[rows] = Zs[sel]
+        cand = rows
     flags, message = out.flags, out.message
     for q in sorted(dropped):
         for nm in dropped[q]:

@@ -36,7 +36,15 @@ from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import PlausibilityCheck, describe, plausibility_codes
-from cablepose.solvers.faults import INCONSISTENT, FaultSettings, detect_channel_faults, gate_choice, range_mask
+from cablepose.solvers.faults import (
+    INCONSISTENT,
+    FaultSettings,
+    detect_channel_faults,
+    gate_candidates,
+    gate_decide,
+    range_mask,
+    whitened_cost,
+)
 from cablepose.solvers.robust import DEFAULT_LOSS, RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
     PAPER_INITIAL_GUESS,
@@ -868,10 +876,12 @@ def _merge_report(traj: DKTrajectory, report) -> None:
 
 def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
            margin: float = FaultSettings.gate_margin, **kw) -> DKResult:
-    """Per-sample fault gate (:func:`cablepose.solvers.faults.gate_order`, the scalar twin): while
-    the largest |r / std| is beyond ``gate``, drop the channel whose removal lowers the whitened
-    cost most and re-solve; a sample no single removal explains is not solved (``poorly_determined``,
-    flag ``inconsistent``). ``std``: what the residuals are divided by, default the robot's."""
+    """Per-sample fault gate (the scalar twin of :func:`cablepose.solvers.batch._gate_rows`):
+    while the largest |r / std| is beyond ``gate``, re-solve without each of
+    :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the lowest
+    whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single removal
+    explains is not solved (``poorly_determined``, flags ``inconsistent`` and ``suspect:<ch>``).
+    ``std``: what the residuals are divided by for the detection, default the robot's."""
     std = robot.channel_std if std is None else std
     names = robot.channel_names
     dropped = []
@@ -884,22 +894,27 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
         worst = int(np.argmax(np.where(fin, e, -1.0)))
         if not e[worst] > gate:
             break
-        j = int(gate_choice(robot, z[None], res.xyz_rpy[None], margin)[0])
-        if j == INCONSISTENT:
+        cand = gate_candidates(robot, z[None], res.xyz_rpy[None])
+        costs = np.full(cand.shape, np.inf)
+        tried = []
+        for k, j in enumerate(cand[0]):
+            if j < 0:
+                tried.append(None)
+                continue
+            z2 = z.copy()
+            z2[j] = np.nan
+            new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
+            tried.append((z2, new))
+            if new.status.has_pose:
+                costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
+        choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin)
+        if choice[0] == INCONSISTENT:
             res = _inconsistent(res, f"readings inconsistent: {names[worst]} beyond the fault gate "
                                      f"(whitened residual {e[worst]:.3g} > {gate:g}) and no single channel "
-                                     f"explains it ({int(fin.sum())} residuals)")
+                                     f"explains it ({int(fin.sum())} residuals)", int(best[0]), names)
             break
-        z2 = z.copy()
-        z2[j] = np.nan
-        new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
-        if not new.status.has_pose:
-            res = replace(res, flags=add_flag(res.flags, f"suspect:{names[j]}"),
-                          message=(res.message + "; " if res.message else "")
-                          + f"{names[j]} beyond the fault gate but needed ({new.status.value} without it)")
-            break
-        dropped.append(names[j])
-        z, res = z2, new
+        dropped.append(names[int(choice[0])])
+        z, res = tried[int(pick[0])]
     if dropped:
         flags = res.flags
         for nm in dropped:
@@ -909,10 +924,14 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
     return res
 
 
-def _inconsistent(res: DKResult, message: str) -> DKResult:
+def _inconsistent(res: DKResult, message: str, best: int = -1, names=()) -> DKResult:
     """``res`` not solved: its readings disagree and no single channel explains it (pose and std
-    kept, status ``poorly_determined``, flag ``inconsistent``)."""
-    return replace(res, status=Status.POORLY_DETERMINED, flags=add_flag(res.flags, "inconsistent"),
+    kept, status ``poorly_determined``, flags ``inconsistent`` and ``suspect:<best>``, the channel
+    whose removal fits best, when there is one)."""
+    flags = add_flag(res.flags, "inconsistent")
+    if best >= 0:
+        flags = add_flag(flags, f"suspect:{names[best]}")
+    return replace(res, status=Status.POORLY_DETERMINED, flags=flags,
                    message=f"{res.message}; {message}" if res.message else message)
 
 

@@ -25,14 +25,16 @@ caller gives least-squares solutions of the rows, e.g. batch DK with the range f
 and returns a :class:`FaultReport`; bad readings
 are to be treated as missing (:meth:`FaultReport.apply`). After each solve, DK and batch DK
 apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / (s_i sigma_i)|:
-when one is beyond it, the channel whose removal lowers the whitened cost most (the exact
-leave-one-out cost drop of linear least squares, e_i^2 / (1 - h_ii) from the hat matrix, not
-the largest residual: at low redundancy a wrong reading with a high leverage pulls the pose and
-shows in the other channels' residuals) is dropped and the sample re-solved, while more than 6
-residuals remain and the Jacobian stays full rank (:func:`gate_order`). When no single channel
-explains the excess (7 residuals: every removal fits alike; or the two best removals within
-``gate_margin`` of each other) the sample is not solved: status ``poorly_determined``, flag
-``inconsistent`` (:data:`INCONSISTENT`). s_i (:func:`gate_scale`, ``FaultReport.gate_std``) is
+when one is beyond it, the sample is re-solved without each of the channels whose removal
+lowers its whitened cost most by the exact leave-one-out drop of linear least squares
+(e_i^2 / (1 - h_ii) from the hat matrix; :func:`gate_candidates`), and the removal that leaves
+the lowest cost is kept (:func:`gate_decide`), not the largest residual's: at low redundancy
+a wrong reading with a high leverage pulls the pose and shows in the other channels'
+residuals. This repeats while more than 6 residuals remain (:func:`gate_order`). When no single channel
+explains the excess (7 residuals: every removal fits alike; no removal with a solution; or the
+two best removals within ``gate_margin`` of each other) the sample is not solved: status ``poorly_determined``, flags
+``inconsistent`` and ``suspect:<ch>`` (the removal that fits best, for the findings)
+(:data:`INCONSISTENT`). s_i (:func:`gate_scale`, ``FaultReport.gate_std``) is
 the channel's own scatter on the log over its std, in [1, 1.5].
 """
 
@@ -57,7 +59,10 @@ __all__ = [
     "slip_mask",
     "flag_strings",
     "gate_order",
-    "gate_choice",
+    "gate_candidates",
+    "gate_decide",
+    "whitened_cost",
+    "GATE_CANDIDATES",
     "gate_scale",
     "own_normalized_residuals",
     "INCONSISTENT",
@@ -464,53 +469,76 @@ def own_normalized_residuals(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray) -
     return w
 
 
-#: :func:`gate_order` / :func:`gate_choice` code of a sample beyond the gate that no single
-#: channel's removal explains (not solved: ``poorly_determined``, flag ``inconsistent``)
+#: :func:`gate_decide` code of a sample beyond the gate that no single channel's removal
+#: explains (not solved: ``poorly_determined``, flags ``inconsistent`` and ``suspect:<ch>``)
 INCONSISTENT = -2
+#: Channels the gate re-solves a sample without: the largest linear leave-one-out cost drops.
+GATE_CANDIDATES = 3
 
 
-def gate_choice(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray,
-                margin: float = FaultSettings.gate_margin) -> np.ndarray:
-    """(N,) channel to drop from each sample already beyond the gate, or :data:`INCONSISTENT`.
-
-    ``Z`` (N, m): the readings each sample was solved on (NaN = unused); ``xyz_rpy`` (N, 6) its
-    least-squares solutions. The choice is the channel whose removal lowers the whitened cost most:
-    the exact leave-one-out drop of linear least squares at the solution, e_c^2 / (1 - h_cc)
-    (e: the residuals the solve leaves, h: the leverages of the hat matrix Jw (Jw^T Jw)^-1 Jw^T,
-    whitened by the robot's stds as the solve is: the cost the solve minimizes). A channel with h_cc >= 0.999 is not a candidate (the fit passes
-    through it: its removal leaves nothing to test). INCONSISTENT where no single removal is
-    distinguishable: 7 residuals (redundancy 1: every removal fits alike), no candidate, or
-    the best two drops within ``margin`` of each other (two explanations alike likely)."""
+def gate_candidates(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, top: int = GATE_CANDIDATES) -> np.ndarray:
+    """(N, top) the channels whose removal would lower each sample's whitened cost most, best
+    first (-1: no more candidates), by the exact leave-one-out drop of linear least squares at
+    the solution, e_c^2 / (1 - h_cc) (e: the residuals the solve leaves, h: the leverages of the
+    hat matrix Jw (Jw^T Jw)^-1 Jw^T, whitened by the robot's stds as the solve is). A channel
+    with h_cc >= 0.999 is no candidate (the fit passes through it). ``Z`` (N, m): the readings
+    each sample was solved on (NaN = unused); ``xyz_rpy`` (N, 6) its solutions. The drop is
+    linear: the gate re-solves without each candidate and compares (:func:`gate_decide`)."""
     Z = np.atleast_2d(np.asarray(Z, dtype=float))
     X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
     N, m = Z.shape
-    out = np.full(N, INCONSISTENT, dtype=np.int64)
+    out = np.full((N, top), -1, dtype=np.int64)
     if not N:
         return out
     rw, q = _residual_projection(robot, Z, X)
     with np.errstate(invalid="ignore", divide="ignore"):
-        drop = np.where(np.isfinite(rw) & (q > 1e-3), rw * rw / q, np.nan)
-    k = np.isfinite(Z).sum(axis=1)
-    d = np.where(np.isfinite(drop), drop, -np.inf)
-    order = np.argsort(-d, axis=1)
-    best, second = order[:, 0], order[:, 1] if m > 1 else order[:, 0]
-    rows = np.arange(N)
-    d1 = d[rows, best]
-    d2 = d[rows, second] if m > 1 else np.full(N, -np.inf)
-    ok = (k >= 8) & np.isfinite(d1) & ((d1 - d2) >= margin)
-    out[ok] = best[ok]
+        drop = np.where(np.isfinite(rw) & (q > 1e-3), rw * rw / q, -np.inf)
+    order = np.argsort(-drop, axis=1)[:, :top]
+    k = order.shape[1]
+    fin = np.isfinite(np.take_along_axis(drop, order, axis=1))
+    out[:, :k] = np.where(fin, order, -1)
     return out
 
 
-def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None, *, robot: Robot | None = None,
-               Z: np.ndarray | None = None, xyz_rpy: np.ndarray | None = None,
-               margin: float = FaultSettings.gate_margin) -> np.ndarray:
-    """(N,) what the gate does to each sample: -1 nothing, else the channel to drop, or
-    :data:`INCONSISTENT`. A sample is beyond the gate when its largest |r_i / std_i| exceeds
-    ``gate`` and it has more than 6 residuals (NaN residuals are unused). Given the ``robot``,
-    the readings ``Z`` the samples were solved on and their poses ``xyz_rpy``, the channel is
-    :func:`gate_choice`'s; without them, the largest
-    |r_i / std_i| (the plain rule)."""
+def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarray,
+                margin: float = FaultSettings.gate_margin) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(choice, pick, best), each (N,), of samples beyond the gate, from the whitened costs
+    (N, K) of their re-solves without each of ``candidates`` (N, K) (:func:`gate_candidates`;
+    inf: no candidate, or no solution without it), ``n_readings`` (N,) the readings used.
+
+    ``best``: the candidate whose removal leaves the lowest cost (the linear best where none
+    solves; -1 without candidates or with fewer than 8 readings); ``pick``: its column. ``choice``: ``best``, or
+    :data:`INCONSISTENT` where no single removal is distinguishable: fewer than 8 readings (7:
+    every removal fits alike), no removal with a solution, or the second best within ``margin``
+    of the best (two explanations alike likely: a likelihood ratio below exp(margin / 2))."""
+    C = np.atleast_2d(np.asarray(candidates))
+    cost = np.atleast_2d(np.asarray(costs, dtype=float))
+    N = C.shape[0]
+    rows = np.arange(N)
+    srt = np.sort(cost, axis=1)
+    pick = np.argmin(cost, axis=1)
+    c1 = srt[:, 0]
+    c2 = srt[:, 1] if cost.shape[1] > 1 else np.full(N, np.inf)
+    solved = np.isfinite(c1)
+    pick = np.where(solved, pick, 0)
+    enough = np.asarray(n_readings) >= 8
+    best = np.where(enough, C[rows, pick], -1)  # with 7 readings every removal fits exactly: no suspect
+    with np.errstate(invalid="ignore"):
+        ok = solved & enough & ~((c2 - c1) < margin)
+    choice = np.where(ok, best, INCONSISTENT)
+    return choice, np.where(ok, pick, -1), best
+
+
+def whitened_cost(residuals: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(N,) sum of (r / std)^2 over the used (finite) residuals of each sample."""
+    r = np.atleast_2d(np.asarray(residuals, dtype=float)) / std
+    return np.sum(np.where(np.isfinite(r), r * r, 0.0), axis=1)
+
+
+def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None) -> np.ndarray:
+    """(N,) the samples beyond the gate: their largest |r_i / std_i| (-1: none), where it exceeds
+    ``gate`` and the sample has more than 6 residuals (NaN residuals are unused). Which channel
+    the gate then drops is :func:`gate_candidates` / :func:`gate_decide`'s."""
     r = np.atleast_2d(np.asarray(residuals, dtype=float))
     out = np.full(r.shape[0], -1, dtype=np.int64)
     if gate is None:
@@ -520,12 +548,7 @@ def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None, *, ro
     e = np.where(used, e, -1.0)
     worst = np.argmax(e, axis=1)
     hit = (e[np.arange(r.shape[0]), worst] > gate) & (used.sum(axis=1) > 6)
-    if robot is None or Z is None or xyz_rpy is None:
-        out[hit] = worst[hit]
-        return out
-    rows = np.flatnonzero(hit)
-    if rows.size:
-        out[rows] = gate_choice(robot, np.asarray(Z, dtype=float)[rows], np.asarray(xyz_rpy, dtype=float)[rows], margin)
+    out[hit] = worst[hit]
     return out
 
 

@@ -1,7 +1,8 @@
 """A channel rejected on most rows is a finding about the setup, not a filter.
 
 When the fault detectors or the residual gate reject a channel on more than ``min_share`` of the
-rows where it could be judged (a reading and a pose; at least ``MIN_ROWS`` rows) (range, frozen, slip or ``dropped``), the channel is more likely wrong as a whole
+rows where it could be judged (a reading and a pose; at least ``MIN_ROWS`` rows) (range, frozen, slip, ``dropped``
+or ``suspect``), the channel is more likely wrong as a whole
 than faulty on that many rows: a sign, an offset (the zero of a relative encoder, a home
 value), a unit, a scale (a winch transmission ratio) or a mapping of the log's columns, or a
 calibration to run. :func:`channel_findings` says so once per channel and log, with the likely
@@ -29,11 +30,14 @@ import numpy as np
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
+from cablepose.solvers.batch import solve_batch
+from cablepose.solvers.termination import set_b, status_mask
 
 __all__ = ["ChannelFinding", "channel_findings", "table_findings", "rejected_from_flags", "REJECT_KINDS", "DEFAULT_MIN_SHARE"]
 
-#: Flag kinds that reject a channel's reading on a row.
-REJECT_KINDS = ("range", "frozen", "slip", "dropped")
+#: Flag kinds that reject a channel's reading on a row (``suspect``: beyond the gate but kept, or the
+#: best single explanation of a row refused as ``inconsistent``).
+REJECT_KINDS = ("range", "frozen", "slip", "dropped", "suspect")
 #: A channel rejected on more than this share of the rows is a finding.
 DEFAULT_MIN_SHARE = 0.5
 #: ... and on at least this many rows (a short log with one dropped spike is no finding).
@@ -132,6 +136,23 @@ def _causes(robot: Robot, c: int, z: np.ndarray, H: np.ndarray) -> list[str]:
     return [text for fit, text in found if fit <= 2.0 * best + 1e-12]
 
 
+def _model_without(robot: Robot, Z: np.ndarray, X: np.ndarray, rej: np.ndarray, c: int, rows: np.ndarray,
+                   H: np.ndarray) -> np.ndarray:
+    """(rows.sum(), m) the model at the rows' poses solved again without channel c and the
+    readings rejected with it (from the estimated poses): a row refused as ``inconsistent`` keeps
+    every reading, so its pose leans towards the wrong one (a 3 cm offset looked like 3 mm).
+    Rows that do not solve keep the model at their estimated pose."""
+    Zr = np.where(rej[rows], np.nan, Z[rows])
+    Zr[:, c] = np.nan
+    sol = solve_batch(robot, Zr, set_b(robot, 3.0), X[rows], covariance=False, plausibility=None, faults=None)
+    Hr = np.array(H[rows], copy=True)
+    good = status_mask(sol.status, "ok") & np.isfinite(sol.xyz_rpy).all(axis=1)
+    if good.any():
+        Xg = np.asarray(sol.xyz_rpy)[good]
+        Hr[good] = predict(robot, rotation_from_rpy(Xg[:, 3:]), Xg[:, :3]).h
+    return Hr
+
+
 def channel_findings(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, rejected: np.ndarray,
                      min_share: float = DEFAULT_MIN_SHARE) -> list[ChannelFinding]:
     """One :class:`ChannelFinding` per channel rejected on more than ``min_share`` of the rows.
@@ -162,7 +183,7 @@ def channel_findings(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, rejected:
     for c in hit:
         rows = rej[:, c] & posed & np.isfinite(Z[:, c]) & np.isfinite(H).all(axis=1)
         if rows.sum() >= 3:
-            causes = _causes(robot, int(c), Z[rows, c], H[rows])
+            causes = _causes(robot, int(c), Z[rows, c], _model_without(robot, Z, X, rej, int(c), rows, H))
         else:
             causes = ["too few solved rows to compare it with the model: check the channel's wiring, unit and sign"]
         out.append(ChannelFinding(robot.channel_names[c], float(share[c]), int(rej[:, c].sum()), tuple(causes)))
