@@ -197,6 +197,59 @@ def test_gate_order_picks_the_worst_channel_only_with_redundancy(robot):
     np.testing.assert_array_equal(gate_order(r, std, None), [-1, -1, -1])
 
 
+def test_gate_decide_keeps_the_lowest_cost_only_when_it_is_distinguishable():
+    from cablepose.solvers.faults import INCONSISTENT, gate_decide
+
+    C = np.array([[0, 4, 8]] * 5)
+    inf = np.inf
+    costs = np.array([
+        [30.0, 5.0, 40.0],  # l5 (index 4) clearly best: chosen although the linear ranking put l1 first
+        [5.0, 9.0, 40.0],  # best two within the margin (9): two explanations alike likely
+        [inf, 3.0, inf],  # only one removal solves: it is the explanation
+        [inf, inf, inf],  # no removal solves
+        [1.0, 30.0, 40.0],  # clear, but 7 readings: every removal fits alike
+    ])
+    n = np.array([11, 11, 11, 11, 7])
+    choice, pick, best = gate_decide(C, costs, n, margin=9.0)
+    np.testing.assert_array_equal(choice, [4, INCONSISTENT, 4, INCONSISTENT, INCONSISTENT])
+    np.testing.assert_array_equal(pick, [1, -1, 1, -1, -1])
+    np.testing.assert_array_equal(best, [4, 0, 4, 0, -1])  # the suspect named on refused rows
+
+
+def test_gate_candidates_rank_the_high_leverage_reading_that_pulled_the_pose():
+    """NIST RoboCrane, li (9 channels): a 10 cm error on l1 pulls the pose so that roll and pitch
+    carry the largest residuals; the leave-one-out drop ranks l1 first."""
+    from cablepose.models.robot import default_robot_path, load_robot
+    from cablepose.solvers.faults import gate_candidates
+
+    robot = load_robot(default_robot_path().parent / "nist_robocrane_6cable.toml")
+    X = np.array([[0.05, -0.03, 1.5, 0.02, -0.01, 0.3]])
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+
+    z = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3]).h.copy()
+    z[:, robot.channel_slices()["s"]] = np.nan
+    z[0, 0] += 0.10
+    sol = solve_batch(robot, z, set_b(robot, 3.0), X, faults=None, plausibility=None)
+    e = np.abs(sol.residuals[0] / robot.channel_std)
+    assert np.nanargmax(e) != 0  # the largest residual is not l1's
+    assert gate_candidates(robot, z, sol.xyz_rpy)[0, 0] == 0
+
+
+def test_own_normalized_residuals_judge_a_reading_against_its_row_alone(robot, log):
+    from cablepose.solvers.faults import own_normalized_residuals
+
+    t, Z, G = log
+    z = Z[:50].copy()
+    z[10, 1] += 0.05  # 5 cm on l2: 19 std
+    w = own_normalized_residuals(robot, z, G[:50])
+    assert w[10, 1] > 8 and np.nanmedian(w[np.arange(50) != 10]) < 1.5
+    assert np.isnan(w[~np.isfinite(z)]).all()  # a missing reading is not judged
+    z6 = z.copy()
+    z6[:, 6:] = np.nan  # 6 readings: the row cannot judge any of them
+    assert np.isnan(own_normalized_residuals(robot, z6, G[:50])).all()
+
+
 def test_spikes_are_dropped_by_the_gate(robot, log):
     t, Z, G = log
     f1 = inject.spikes(robot, t, Z, "l1", fraction=0.01, magnitude_m=0.10, seed=1)

@@ -253,3 +253,27 @@ def test_a_jump_breaks_the_motion_prior_instead_of_smearing_over_its_neighbours(
     assert ok[near].mean() >= 0.9
     assert np.nanmax(np.where(ok[near], e[near], np.nan)) < 0.01
     assert sum("dropped" in f for f in s.flags[near]) <= 2
+
+
+def test_smoother_gate_keeps_a_sparse_ahrs_against_time_correlated_swivel_errors(robot):
+    """1 kHz encoders, a 10 Hz AHRS, and sigma1 and sigma3 held 1 deg off for 1.5 s (stiction at low
+    tension: an error that does not average out over the 100 rows between two AHRS readings). The
+    AHRS roll and pitch readings are right: the gate must not drop them (it dropped 15 of the
+    segment's AHRS rows when it judged them against the smoothed pose alone)."""
+    from dataclasses import replace
+
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    n = 3000
+    traj = paper_trajectory(rate_hz=1000.0)
+    traj = replace(traj, t=traj.t[:n], controlled=traj.controlled[:n])
+    sim = simulate(robot, traj, load_errors(robot, shipped_errors("table3_gaussian")), seed=2)
+    Z = sim.measurements.copy()
+    Z[np.arange(n) % 100 != 0, 8:] = np.nan
+    Z[750:2250, [4, 6]] += np.deg2rad(1.0)
+    res = smooth_trajectory(robot, sim.t, Z)
+    assert not any(tok in f.split(";") for f in res.flags for tok in ("dropped:roll", "dropped:pitch"))
+    roll_err = np.rad2deg(np.abs(res.xyz_rpy[750:2250, 3] - sim.truth[750:2250, 3]))
+    assert roll_err.mean() < 3.0  # 4.9 deg when the AHRS roll was dropped

@@ -362,24 +362,44 @@ def _motion_d2(prob, values) -> np.ndarray:
     return prob.motion_d2(values)
 
 
-def _confirmed_by_own_row(robot, Zg, M, out, limit) -> np.ndarray:
-    """(N, m) the readings beyond the smoother's gate (``out``) that their own row confirms: the
-    reading's normalized residual against the row's other readings alone
-    (:func:`cablepose.solvers.faults.own_normalized_residuals`) is beyond the same ``limit`` (m,),
-    or the row cannot judge it (the fit passes through the reading, or 6 readings or fewer: the
-    smoother's residual decides alone).
+def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
+    """(N, m) the readings beyond the smoother's gate (``out``) that are a fault of their own: the
+    reading's normalized residual against its own row's other readings alone
+    (:func:`cablepose.solvers.faults.own_normalized_residuals`) is beyond the same ``limit`` (m,);
+    or, where the row cannot judge it (the fit passes through the reading, e.g. the AHRS yaw; or
+    6 readings or fewer), its whitened residual jumps against the residuals of the same
+    channel's previous and next readings by more than ``limit`` x sqrt(1 + 1 / neighbours) (a
+    spike; a slowly varying disagreement is no spike).
 
     The smoothed pose averages the neighbouring rows' readings, which makes it more precise than
     one row only when their errors are white. Time-correlated errors do not average out: with a
     10 Hz AHRS and 1 kHz encoders, the 100 swivel readings between two AHRS readings, held by
     stiction at low tension, set the smoothed roll 5-6 deg off with a 0.25 deg std, and the correct
     AHRS roll reading then looked 20 std wrong (0.21% of a healthy driven 1 kHz log's rows dropped
-    it). Against its own row's readings (the cables see the roll to about 2 deg) it is not."""
+    it). Against its own row's readings (the cables see the roll to about 2 deg) it is 2.8 std,
+    and from one AHRS reading to the next its residual changes slowly."""
     rows = np.flatnonzero(out.any(axis=1))
     X = np.concatenate([M[rows, :3, 3], rpy_from_rotation(M[rows, :3, :3])], axis=1)
     w = own_normalized_residuals(robot, Zg[rows], X)
     keep = out.copy()
     keep[rows] &= ~np.isfinite(w) | (w > limit[None, :])
+    unjudged = np.zeros(out.shape, dtype=bool)
+    unjudged[rows] = out[rows] & ~np.isfinite(w)
+    if unjudged.any():
+        N, m = out.shape
+        U = np.full((N, m), np.nan)
+        U[lin.rows[:, None], lin.channels[None, :]] = np.where(lin.used, lin.u, np.nan)
+        for c in np.flatnonzero(unjudged.any(axis=0)):
+            have = np.flatnonzero(np.isfinite(U[:, c]))
+            at = np.searchsorted(have, np.flatnonzero(unjudged[:, c]))
+            prev = np.where(at > 0, U[have[np.maximum(at - 1, 0)], c], np.nan)
+            nxt = np.where(at + 1 < have.size, U[have[np.minimum(at + 1, have.size - 1)], c], np.nan)
+            nb = np.isfinite(prev).astype(int) + np.isfinite(nxt).astype(int)
+            ref = np.where(nb > 0, (np.nan_to_num(prev) + np.nan_to_num(nxt)) / np.maximum(nb, 1), np.nan)
+            i = have[at]
+            with np.errstate(invalid="ignore"):
+                jump = np.abs(U[i, c] - ref) > limit[c] * np.sqrt(1.0 + 1.0 / np.maximum(nb, 1))
+            keep[i, c] = np.where(nb > 0, jump, True)  # a lone reading: the smoother's residual decides
     return keep
 
 
@@ -623,7 +643,7 @@ def smooth_trajectory(
         out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (
             np.abs(np.nan_to_num(lin.u)) > gate * gate_scale[lin.channels][None, :])  # scaled as the DK gate
         if out.any():
-            out &= _confirmed_by_own_row(robot, Zg, prob.poses(values), out, gate * gate_scale)
+            out &= _confirmed_by_own_row(robot, Zg, prob.poses(values), out, gate * gate_scale, lin)
         if not out.any():
             break
         frac = out.sum() / max(int(lin.used.sum()), 1)
