@@ -5,7 +5,8 @@ Property-based (hypothesis) over lengths from 1 row, rates 1 Hz - 2 kHz, jittere
 non-monotonic times, NaN patterns per channel and streams at different rates, through
 ``cablepose.estimate`` (a :class:`cablepose.io.Log`, no reader checks in the way) and through
 the CLI (a CSV log: the reader's checks apply); plus fixed lengths 1, 2, 3, 5, 10, 99, 100,
-101, 200 in every mode. Example counts are kept small (CI budget: a few seconds per example).
+101, 200 in every mode. Example counts fit the CI budget (the file ran in about 1 min on a loaded
+2-core machine).
 """
 
 from dataclasses import replace
@@ -82,7 +83,7 @@ def _check_frame(frame, n):
 
 
 @pytest.mark.parametrize("mode", MODES)
-@settings(max_examples=6, **SETTINGS)
+@settings(max_examples=15, **SETTINGS)
 @given(shape=log_shapes())
 def test_api_any_shape_rows_out_equal_rows_in(robot, base, mode, shape):
     n, t, timing, patterns, seed = shape
@@ -98,7 +99,7 @@ def test_api_any_shape_rows_out_equal_rows_in(robot, base, mode, shape):
 
 
 @pytest.mark.parametrize("mode", MODES)
-@settings(max_examples=4, **SETTINGS)
+@settings(max_examples=10, **SETTINGS)
 @given(shape=log_shapes(max_rows=150))
 def test_cli_any_shape_follows_the_exit_code_rule(robot, base, mode, shape, tmp_path_factory, capsys):
     n, t, timing, patterns, seed = shape
@@ -117,7 +118,7 @@ def test_cli_any_shape_follows_the_exit_code_rule(robot, base, mode, shape, tmp_
         assert np.all(np.diff(t) > 0)
         _check_frame(read_table(out), n)
         if rc == 3:
-            assert "no row solved" in err
+            assert "no row has a pose" in err  # the documented exit-3 message
 
 
 @pytest.mark.parametrize("mode", MODES)
