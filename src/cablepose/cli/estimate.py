@@ -76,7 +76,9 @@ def cmd_estimate(args) -> int:
     config = config_from_args(args)
     check_inputs(config)
     pairs = check_outputs(config, args.log)
-    load_robot(config.input.robot)  # a bad robot file is refused before any log is read
+    from cablepose.pipeline import sensors_for
+
+    sensors_for(load_robot(config.input.robot), config.input.sensors)  # a bad robot file or sensor set: before any log
     argv = getattr(args, "_argv", None)
     if len(pairs) == 1:
         return _one(pairs[0], config, argv)
@@ -280,8 +282,8 @@ def add_parser(sub) -> None:
     e.add_argument("--config", default=None, metavar="TOML",
                    help="run configuration: any option below as 'name = value' (e.g. k-sigma = 3); flags override it")
     e.add_argument("--robot", default=None, help="robot TOML file (default: the shipped 4-cable prototype)")
-    e.add_argument("--sensors", default="sli",
-                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default sli")
+    e.add_argument("--sensors", default=None,
+                   help="sensor set: letters s (swivel angles), l (cable lengths), i (IMU attitude); default: the robot's (sli with swivel pulleys, li with plain anchors only)")
     e.add_argument("--mode", default="dk", choices=["dk", "batch", "window", "smooth"],
                    help="dk: per-sample DK, warm-started (default); batch: the same estimator on every row at once "
                         "(guesses from decimated DK); window: sliding-window (fixed-lag) smoother; smooth: "
@@ -291,7 +293,8 @@ def add_parser(sub) -> None:
                         "per sample, the smoothers' block-tridiagonal chain solver; with --loss huber/cauchy dk runs "
                         "GTSAM's robust factors and batch vectorized numpy) or gtsam (GTSAM's own solvers of the same "
                         "graph: dk/batch each Gauss-Newton step a GTSAM JacobianFactor solve, smooth GTSAM's "
-                        "elimination, window iSAM2's fixed-lag smoother; slower). The engine that ran is printed "
+                        "elimination, window the same fixed-lag smoother on GTSAM's linearization and elimination; slower). "
+                        "The engine that ran is printed "
                         "and recorded in the provenance ('engine'); docs/graph.md")
     e.add_argument("--initial-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="first-sample guess position in m (default the paper's zeta_0: 0.5037 -0.5520 0.5155)")
