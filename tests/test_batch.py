@@ -209,7 +209,12 @@ def _gate_rows_reference(robot, Z, termination, covariance, loss, out, gate, ker
                 tried.append((zq, new))
                 if new.status[0].has_pose:
                     costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
-            choice, pick, best = gate_decide(C, costs, np.array([np.isfinite(Z[q]).sum()]), margin)
+            poses = np.array([[t[1].xyz_rpy[0] if t is not None else np.full(6, np.nan) for t in tried]])
+            choice, pick, best = gate_decide(C, costs, np.array([np.isfinite(Z[q]).sum()]), margin, poses,
+                                             whitened_cost(out.residuals[q : q + 1], robot.channel_std))
+            if choice[0] == -1:
+                live[q] = False
+                continue
             if choice[0] == INCONSISTENT:
                 e = np.abs(out.residuals[q] / std)
                 w = int(np.nanargmax(e))

@@ -214,6 +214,12 @@ def test_gate_decide_keeps_the_lowest_cost_only_when_it_is_distinguishable():
     np.testing.assert_array_equal(choice, [4, INCONSISTENT, 4, INCONSISTENT, INCONSISTENT])
     np.testing.assert_array_equal(pick, [1, -1, 1, -1, -1])
     np.testing.assert_array_equal(best, [4, 0, 4, 0, -1])  # the suspect named on refused rows
+    # a row whose excess is within its noise (cost 20 with 5 dof, p = 1e-3) is kept whole (-1); one
+    # far beyond it (cost 400) is refused; a clear choice is made whatever the cost
+    choice, _, _ = gate_decide(C[:3], costs[:3], n[:3], margin=9.0, full_cost=np.array([20.0, 20.0, 400.0]))
+    np.testing.assert_array_equal(choice, [4, -1, 4])
+    choice, _, _ = gate_decide(C[1:2], costs[1:2], n[1:2], margin=9.0, full_cost=np.array([400.0]))
+    np.testing.assert_array_equal(choice, [INCONSISTENT])
 
 
 def test_gate_candidates_rank_the_high_leverage_reading_that_pulled_the_pose():

@@ -420,7 +420,10 @@ def _gate_rows(robot, Z, termination, covariance, loss, out: DKTrajectory, gate,
         costs = np.full(C.shape, np.inf)
         good = status_mask(again.status)
         costs[rr[good], kk[good]] = whitened_cost(again.residuals[good], robot.channel_std)
-        choice, pick, best = gate_decide(C, costs, np.isfinite(Zr_all[hit]).sum(axis=1), margin)
+        poses = np.full(C.shape + (6,), np.nan)
+        poses[rr, kk] = again.xyz_rpy
+        choice, pick, best = gate_decide(C, costs, np.isfinite(Zr_all[hit]).sum(axis=1), margin, poses,
+                                         whitened_cost(out.residuals[hit], robot.channel_std))
         bad = np.flatnonzero(choice == INCONSISTENT)
         if bad.size:
             e = np.abs(out.residuals[hit[bad]] / std)

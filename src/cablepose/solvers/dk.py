@@ -907,7 +907,11 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
             tried.append((z2, new))
             if new.status.has_pose:
                 costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
-        choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin)
+        poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
+        choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
+                                         whitened_cost(res.residuals, robot.channel_std))
+        if choice[0] == -1:  # no removal distinguishable, and the row as a whole within its noise
+            break
         if choice[0] == INCONSISTENT:
             res = _inconsistent(res, f"readings inconsistent: {names[worst]} beyond the fault gate "
                                      f"(whitened residual {e[worst]:.3g} > {gate:g}) and no single channel "

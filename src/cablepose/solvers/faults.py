@@ -47,6 +47,7 @@ import numpy as np
 
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
+from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION_RAD, STD_BOUND_K
 
 __all__ = [
     "FaultSettings",
@@ -63,6 +64,7 @@ __all__ = [
     "gate_decide",
     "whitened_cost",
     "GATE_CANDIDATES",
+    "GATE_CONSISTENCY_PROBABILITY",
     "gate_scale",
     "own_normalized_residuals",
     "INCONSISTENT",
@@ -500,8 +502,32 @@ def gate_candidates(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, top: int =
     return out
 
 
+#: Two removals whose poses differ by less than this (m, rad: the 1-std accuracy an ok row must
+#: have, termination.ACCURACY_* / STD_BOUND_K) give the same answer: either may be kept.
+GATE_SAME_POSE = (ACCURACY_POSITION_M / STD_BOUND_K, ACCURACY_ROTATION_RAD / STD_BOUND_K)
+
+
+def _pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position m, rotation rad) distance of poses [x, y, z, roll, pitch, yaw] (..., 6)."""
+    from cablepose.models.rotations import rotation_from_rpy
+
+    dp = np.linalg.norm(a[..., :3] - b[..., :3], axis=-1)
+    Ra, Rb = rotation_from_rpy(a[..., 3:].reshape(-1, 3)), rotation_from_rpy(b[..., 3:].reshape(-1, 3))
+    c = (np.trace(Ra.transpose(0, 2, 1) @ Rb, axis1=1, axis2=2) - 1.0) / 2.0
+    return dp, np.arccos(np.clip(c, -1.0, 1.0)).reshape(dp.shape)
+
+
+#: A sample whose drop is not distinguishable is kept whole (solved on all its readings, nothing
+#: dropped) while its whitened cost is within the chi-square quantile of this probability for
+#: its redundancy (a reading just beyond the gate is noise as likely as a fault); beyond it, it
+#: is refused (INCONSISTENT).
+GATE_CONSISTENCY_PROBABILITY = 1e-6
+
+
 def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarray,
-                margin: float = FaultSettings.gate_margin) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                margin: float = FaultSettings.gate_margin,
+                poses: np.ndarray | None = None,
+                full_cost: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(choice, pick, best), each (N,), of samples beyond the gate, from the whitened costs
     (N, K) of their re-solves without each of ``candidates`` (N, K) (:func:`gate_candidates`;
     inf: no candidate, or no solution without it), ``n_readings`` (N,) the readings used.
@@ -510,7 +536,13 @@ def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarra
     solves; -1 without candidates or with fewer than 8 readings); ``pick``: its column. ``choice``: ``best``, or
     :data:`INCONSISTENT` where no single removal is distinguishable: fewer than 8 readings (7:
     every removal fits alike), no removal with a solution, or the second best within ``margin``
-    of the best (two explanations alike likely: a likelihood ratio below exp(margin / 2))."""
+    of the best (two explanations alike likely: a likelihood ratio below exp(margin / 2)) while
+    their poses (``poses`` (N, K, 6), the re-solves') differ by more than
+    :data:`GATE_SAME_POSE` (a healthy reading just beyond the gate: either removal gives the
+    same pose, and the best is kept). Where no removal is chosen and the sample's own whitened
+    cost with every reading (``full_cost`` (N,)) is within the chi-square quantile of
+    :data:`GATE_CONSISTENCY_PROBABILITY` for n_readings - 6 degrees of freedom, ``choice`` is -1:
+    nothing is dropped and the sample stays solved (its excess is not beyond its noise)."""
     C = np.atleast_2d(np.asarray(candidates))
     cost = np.atleast_2d(np.asarray(costs, dtype=float))
     N = C.shape[0]
@@ -524,8 +556,22 @@ def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarra
     enough = np.asarray(n_readings) >= 8
     best = np.where(enough, C[rows, pick], -1)  # with 7 readings every removal fits exactly: no suspect
     with np.errstate(invalid="ignore"):
+        close = cost - c1[:, None] < margin  # the best itself and its rivals within the margin
         ok = solved & enough & ~((c2 - c1) < margin)
+    if poses is not None:
+        P = np.asarray(poses, dtype=float)
+        amb = np.flatnonzero(solved & enough & ~ok)
+        if amb.size:
+            dp, dr = _pose_gap(P[amb], np.repeat(P[amb, pick[amb]][:, None, :], P.shape[1], axis=1))
+            same = (dp <= GATE_SAME_POSE[0]) & (dr <= GATE_SAME_POSE[1])
+            ok[amb] = np.all(same | ~close[amb], axis=1)
     choice = np.where(ok, best, INCONSISTENT)
+    if full_cost is not None:
+        from scipy.stats import chi2
+
+        dof = np.maximum(np.asarray(n_readings) - 6, 1)
+        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chi2.isf(GATE_CONSISTENCY_PROBABILITY, dof))
+        choice = np.where(calm, -1, choice)
     return choice, np.where(ok, pick, -1), best
 
 
