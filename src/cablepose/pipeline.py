@@ -284,16 +284,33 @@ def check_calibration_out(config: Config, logs=()) -> None:
 def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress | None = None):
     """(log, calibration or None): the log with the calibration applied (a new Log; the input
     is not modified). ``--calibration``: read and applied; ``--self-calibrate``: solved from
-    this log (:func:`self_calibration`), written to ``--calib-out`` when given, and applied."""
+    this log (:func:`self_calibration`), written to ``--calib-out`` when given, and applied.
+    Neither given: modes smooth and window self-calibrate by default on long-enough logs
+    (:func:`cablepose.calibration.default_self_calibration`; ``--no-self-calibrate`` turns
+    it off); the calibration's info records that it ran by default and what it applied."""
     cc = config.calibration
-    if not cc.calibration and not cc.self_calibrate:
+    if cc.self_calibrate and cc.no_self_calibrate:
+        raise OptionError("--self-calibrate and --no-self-calibrate: give one of them")
+    by_default = ""
+    if not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate:
+        from cablepose.calibration import default_self_calibration
+
+        on, why = default_self_calibration(log.t, sensors_for(robot, config.input.sensors), config.mode,
+                                           log.measurements[:, robot.channel_slices()["i"]])
+        by_default = why if on else ""
+    if not cc.calibration and not cc.self_calibrate and not by_default:
         return log, None
     from cablepose.calibration import apply_calibration, read_calibration, write_calibration
 
     say = progress or (lambda _m: None)
-    if cc.self_calibrate:
-        say("self-calibrating from the log")
-        cal = self_calibration(robot, log, config)
+    if cc.self_calibrate or by_default:
+        say("self-calibrating from the log" + (f" by default ({by_default})" if by_default else ""))
+        cal = self_calibration(robot, log, config, default_run=bool(by_default))
+        cal.info["self_calibration_run"] = ("by default: " + by_default) if by_default else "--self-calibrate"
+        applied = cal.info.get("applied_groups") or []
+        say(f"self-calibration applied {', '.join(applied) if applied else 'nothing'}")
+        if by_default and not applied:
+            return log, cal  # nothing passed the held-out check: the log as it is, the run recorded
         if cc.calib_out:
             write_calibration(cc.calib_out, cal, robot)
             say(f"wrote {cc.calib_out}")
@@ -320,17 +337,21 @@ def latency_after_calibration(robot: Robot, cal) -> Robot:
     return _replace(robot, attitude_latency_std_s=float(cal.std[k]))
 
 
-def self_calibration(robot: Robot, log: Log, config: Config):
-    """The one call of the self-calibration (``--self-calibrate``): the calibration solved from
-    the log, with ``--calibration`` (else the robot file's ``[calibration]`` table) as prior."""
+def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool = False):
+    """The one call of the self-calibration (``--self-calibrate``, or the smoothers' default
+    run with ``default_run``): the calibration solved from the log, with ``--calibration``
+    (else the robot file's ``[calibration]`` table) as prior."""
     from cablepose.calibration import SELF_CALIBRATION_GROUPS, prior_from_robot_file, read_calibration, self_calibrate
     from cablepose.calibration.params import parse_groups
+    from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
 
     cc = config.calibration
     prior = read_calibration(cc.calibration, robot).as_prior() if cc.calibration else prior_from_robot_file(robot)
     # the validated, staged self-calibration (issue 18): only the groups that lower the held-out
-    # cost are applied; --calib-groups, when given, replaces its default groups
-    groups = parse_groups(cc.calib_groups) if cc.calib_groups else SELF_CALIBRATION_GROUPS
+    # cost are applied; --calib-groups, when given, replaces its default groups (the default
+    # run's: the AHRS latency and mounting)
+    groups = (parse_groups(cc.calib_groups) if cc.calib_groups else
+              DEFAULT_RUN_GROUPS if default_run else SELF_CALIBRATION_GROUPS)
     res = self_calibrate(robot, log.t, log.measurements, sensors=sensors_for(robot, config.input.sensors), groups=groups,
                          prior=prior)
     cal = res.calibration
@@ -411,7 +432,8 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
                                 init_termination=term, marginals=not config.trust.no_marginals, progress=bar,
                                 loss=config.trust.loss, max_std=_smoother_max_std(config),
                                 motion_loss=config.prior.motion_loss, implementation=impl,
-                                extra_factors=extra_factors)
+                                extra_factors=extra_factors, dynamics=config.trust.dynamics,
+                                statics=config.trust.statics)
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -569,6 +591,32 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
     require_sensors(log, robot, sensors_for(robot, config.input.sensors))
 
 
+def _check_physics(robot: Robot, config: Config) -> None:
+    """``--dynamics``: mode smooth with the WNOA prior, an underactuated robot; ``--statics``: an
+    underactuated robot (issue 21)."""
+    if config.trust.statics:
+        from cablepose.solvers.dk import check_statics  # as _solve: the solver modules load with the mode
+
+        check_statics(robot)
+        if config.mode == "window":
+            # measured (experiments/physics_factors.py --smoother-statics, quasi-static log with
+            # realistic errors): the window with a statics factor per pose diverged on sl (42 cm /
+            # 112 deg mean, 13% of the rows within 3 std) and lost 20% in position on sli
+            raise OptionError("statics: mode window has no statics rows (measured: with them the window "
+                              "diverged on sensors sl); use --mode smooth, dk or batch (docs/physics.md)")
+    if not config.trust.dynamics:
+        return
+    if config.mode != "smooth":
+        raise OptionError(f"dynamics: only mode smooth has the Newton-Euler factor (got mode {config.mode}); "
+                          "see docs/physics.md")
+    if config.prior.prior_model != "wnoa":
+        raise OptionError("dynamics: the Newton-Euler factor needs the WNOA prior's twists (prior_model wnoa, "
+                          f"got {config.prior.prior_model})")
+    if robot.n_cables >= 6:
+        raise OptionError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench; the "
+                          "Newton-Euler rows add no equation (they are for underactuated robots)")
+
+
 def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = None,
         extra_factors=None) -> Estimate:
     """Estimate every row of ``log`` with ``config``; the only place that sets final statuses
@@ -577,6 +625,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     GTSAM factors on the pose / twist keys (modes smooth and window; docs/graph.md)."""
     config = with_robot_sensors(config, robot)
     _check_log(log, robot, config)
+    _check_physics(robot, config)
     if extra_factors is not None and config.mode not in ("smooth", "window"):
         raise OptionError(f"extra_factors: only mode smooth or window takes user factors (the {config.mode} mode "
                           "solves each sample on its own); see docs/graph.md")

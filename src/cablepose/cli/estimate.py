@@ -242,6 +242,9 @@ def _add_trust_options(e) -> None:
                    help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
                         "and statics model error) to every dk/batch sample (docs/physics.md; wrong on a swinging "
                         "platform)")
+    g.add_argument("--dynamics", action="store_true",
+                   help="mode smooth: add the platform's Newton-Euler equations (robot file's mass, centre of mass, "
+                        "inertia and their std) between consecutive states, tensions eliminated (docs/physics.md)")
     g.add_argument("--slack", action="store_true",
                    help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default 1 N) is "
                         "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "
@@ -259,6 +262,11 @@ def _add_calibration_options(e) -> None:
     g.add_argument("--self-calibrate", action="store_true",
                    help="calibrate from this log first (with --calibration as the prior, if given) and apply "
                         "the result; parameters the log cannot determine stay at their prior")
+    g.add_argument("--no-self-calibrate", action="store_true",
+                   help="do not self-calibrate by default: modes smooth and window on a log of 20 s or more with "
+                        "lengths, swivels and the AHRS run the validated self-calibration and apply only the "
+                        "groups that lower the held-out cost, unless --calibration is given "
+                        "(docs/self_calibration.md)")
     g.add_argument("--calib-groups", type=calibration_groups, default=None,
                    help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
                         "lengths,swivels,imu,imu_delay: the swivel latency is left out, since with locked winches "

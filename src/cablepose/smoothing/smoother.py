@@ -45,6 +45,7 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.chain import available as chain_available
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
+from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
@@ -68,6 +69,21 @@ __all__ = ["SmoothResult", "smooth_trajectory", "measurement_residuals", "pose_m
 #: ``motion_loss`` of :func:`smooth_trajectory` and the default Student-t degrees of freedom.
 MOTION_LOSSES = ("student", "none")
 DEFAULT_MOTION_DOF = 4.0
+#: relative cost decrease that ends a solve with the dynamics factor (``dynamics``): its
+#: Newton-Euler rows leave a slow valley (a cost decrease of 1e-5 relative per iteration on the
+#: swing, far below the chi-square's own spread) that rel_tol 1e-6 would follow to the limit
+PHYSICS_REL_TOL = 1e-5
+#: solves of ``max_iterations`` each a physics solve may take (measured: the statics rows on a
+#: 300-sample quasi-static sl log converge in 20-40 iterations, the tilt 6.8 -> 1.9 deg)
+PHYSICS_ATTEMPTS = 3
+#: a solve with the dynamics factor whose Gauss-Newton step no halving makes acceptable has
+#: converged when the linear model predicts a cost decrease of at most this (two units of
+#: chi-square over the whole log): the residuals are then too curved for the full step
+PHYSICS_DECREMENT_TOL = 1.0
+#: ... or at most this fraction of the cost's statistical spread sqrt(2 cost) (measured: the
+#: statics rows on the quasi-static sli log stop at a predicted decrease of 8.7 on a cost of
+#: 10,286, whose spread is 143, while the full step raises the cost to 71,823)
+PHYSICS_DECREMENT_SPREAD = 0.1
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -218,8 +234,13 @@ class _Problem:
     factor times that scale (a Kronecker product). The linear system is then the compiled chain's,
     term for term."""
 
-    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None):
+    def __init__(self, robot, t, Zg, prior, q_int, X0, loss: RobustLoss, reference: bool, weak_rows=(), extra=None,
+                 physics=None):
         self.robot, self.loss, self.use_reference = robot, loss, reference
+        #: physics factors (``cablepose.smoothing.physics``) as GTSAM factors reading the noise
+        #: ``terms`` holds through a solve (as the compiled chain's blocks)
+        self.physics_terms = physics
+        self.physics = None if physics is None else physics.factors(held=True)
         self.wnoa = prior.model == "wnoa"
         N = t.size
         self.N = N
@@ -280,6 +301,10 @@ class _Problem:
     def twists(self, values) -> np.ndarray:
         return np.array([values.atVector(twist_key(k)) for k in range(self.N)]).reshape(self.N, 6)
 
+    def _states(self, values):
+        M = self.poses(values)
+        return M[:, :3, :3], M[:, :3, 3], self.twists(values) if self.wnoa else np.zeros((self.N, 6))
+
     def linearize_meas(self, values, jacobians=True):
         hit = self._last
         if hit is not None and hit[0] is values and hit[2] is self.Zg and (hit[1].A is not None or not jacobians):
@@ -302,6 +327,9 @@ class _Problem:
             gfg.add(lf)
         if self.extra is not None:
             gfg.push_back(self.extra.graph.linearize(values))
+        if self.physics is not None:
+            self.physics_terms.hold(*self._states(values))
+            gfg.push_back(self.physics.linearize(values))
         if self.reference is not None:
             gfg.push_back(self.reference.linearize(values))
         else:
@@ -312,6 +340,11 @@ class _Problem:
         c = float(self.motion.error(values)) + 0.5 * float(self.motion_d2(values).sum())
         if self.extra is not None:
             c += self.extra.error(values)
+        if self.physics is not None:
+            try:
+                c += float(self.physics.error(values))
+            except (ValueError, RuntimeError):  # InvalidGeometryError is a ValueError
+                return float("inf")
         if self.reference is not None:
             try:
                 return c + float(self.reference.error(values))
@@ -341,17 +374,18 @@ def _join(a: str, b: str) -> str:
 
 
 def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0,
-                  extra=None):
+                  extra=None, physics=None):
     """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
     if not use_chain:
-        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows, extra)
+        return _Problem(robot, t, Zg, prior, q_int, X0, loss, implementation == "reference", weak_rows, extra,
+                        physics)
     rows = np.unique(np.concatenate([[0], np.asarray(weak_rows, dtype=np.int64)]))
     Mp = np.zeros((rows.size, 4, 4))
     Mp[:, :3, :3] = rotation_from_rpy(X0[rows, 3:])
     Mp[:, :3, 3] = X0[rows, :3]
     Mp[:, 3, 3] = 1.0
     return ChainProblem(robot, t, Zg, prior, q_int, loss, (rows, Mp, WEAK_PRIOR_SIGMA), WEAK_PRIOR_SIGMA,
-                        motion_dof=motion_dof, extra=extra)
+                        motion_dof=motion_dof, extra=extra, physics=physics)
 
 
 def _motion_d2(prob, values) -> np.ndarray:
@@ -429,6 +463,8 @@ def smooth_trajectory(
     systematic: bool = True,
     motion_gate: bool = True,
     extra_factors=None,
+    dynamics: bool = False,
+    statics: bool = False,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
 
@@ -468,6 +504,12 @@ def smooth_trajectory(
     iteration and added to the compiled chain system when each touches one state or two
     consecutive ones; otherwise the whole solve runs on GTSAM (``implementation="gtsam"``, its own
     elimination) and ``stop_reason`` says so. ``SmoothResult.engine`` names what ran.
+    ``dynamics``: Newton-Euler between consecutive states with the tensions eliminated
+    (:mod:`cablepose.smoothing.physics`, :mod:`cablepose.models.dynamics`; WNOA prior and an
+    underactuated robot only): vectorized blocks in the compiled chain, GTSAM
+    ``DynamicsFactor`` objects on the GTSAM path. ``statics``: the static equilibrium of every
+    pose (:func:`cablepose.models.statics.statics_residual`; quasi-static logs only, an
+    underactuated robot), vectorized the same way.
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -604,21 +646,70 @@ def smooth_trajectory(
             psd_note = _join(psd_note, f"WNOA q raised to the kinematic level (peak speeds {speeds[1]:.3g} m/s, "
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
-    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra)
+    physics, physics_note = None, ""
+    if dynamics or statics:
+        if dynamics and prior.model != "wnoa":
+            raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
+        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
+                                StaticsTerms(robot, N) if statics else None])
+    prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
+                         physics)
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
                       else float(chi2.isf(gate_probability, 12)))
+    if physics is not None:
+        # the twists of the starting values are finite differences of per-sample poses: their
+        # accelerations are noise, far from any Newton-Euler balance. The smoother without the
+        # physics first, then with it from there.
+        plain = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof,
+                              extra)
+        values, rep = gauss_newton(values, plain.linearize, plain.cost, plain.ordering,
+                                   solve=plain.solve if use_chain else None, max_iterations=max_iterations,
+                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)")
+        rep.bayes_net = None
+        del plain
+        plain_values = values
+        if rep.failed:
+            return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
+                                  timings, tic)
+        total_it += rep.iterations
     for rnd in range(max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
-        values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
-                                   solve=prob.solve if use_chain else None, max_iterations=max_iterations,
-                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress,
-                                   desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
-        history.extend(rep.error_history)
-        total_it += rep.iterations
+        # with the physics: up to PHYSICS_ATTEMPTS solves, each from the last one's values with the
+        # noise evaluated again at its start (measured: a solve stopped at the iteration limit is
+        # often converged by the next, e.g. sl on the swing)
+        for _attempt in range(1 if physics is None else PHYSICS_ATTEMPTS):
+            if physics is not None:
+                physics.refresh()  # the physics noise at this solve's start, held through it
+            values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
+                                       solve=prob.solve if use_chain else None, max_iterations=max_iterations,
+                                       rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
+                                       decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
+                                       decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
+                                       step_tol=step_tol, progress=progress,
+                                       desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
+            history.extend(rep.error_history)
+            total_it += rep.iterations
+            if rep.converged or rep.failed:
+                break
         stops.append(rep.stop_reason)
+        if physics is not None and not rep.converged and not rep.failed:
+            # the physics solve did not converge: no unconverged answer from it; the smoother
+            # without the physics, from its own converged solution, and said so
+            physics_note = (f"physics factor(s) not converged ({rep.stop_reason}): the solution without them is "
+                            "kept")
+            physics = None
+            prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
+                                 implementation, weak_rows, motion_dof, extra)
+            values, rep = gauss_newton(plain_values, prob.linearize, prob.cost, prob.ordering,
+                                       solve=prob.solve if use_chain else None, max_iterations=max_iterations,
+                                       rel_tol=rel_tol, step_tol=step_tol, progress=progress,
+                                       desc="smooth (without the physics)")
+            history.extend(rep.error_history)
+            total_it += rep.iterations
+            stops[-1] = rep.stop_reason
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
         if gate is None or rnd == max_gate_rounds:
@@ -635,7 +726,7 @@ def smooth_trajectory(
                 broken |= bad
                 rep.bayes_net = None
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
-                                     implementation, weak_rows, motion_dof, extra)
+                                     implementation, weak_rows, motion_dof, extra, physics)
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
@@ -675,8 +766,17 @@ def smooth_trajectory(
     if marginals:
         t_m = time.perf_counter()
         # the last iteration's Bayes net: linearized at the final values or one converged step before
-        reuse = rep.converged and implementation != "reference" and not marginals_relinearize
+        reuse = rep.converged and implementation != "reference" and not marginals_relinearize and physics is None
+        held = getattr(prob, "physics", None)
+        if physics is not None:
+            # the covariance leaves the physics rows out: their model errors (centre of mass, the
+            # unmodelled forces) are correlated over many samples, not white, and counted as white
+            # they made the std too small (swing, sl: 66% of the rows within 3 std, 99% without
+            # them); the std is then the one without physics, which the smaller errors make
+            # conservative
+            prob.physics = None
         S = prob.marginals(values, rep.bayes_net if reuse else None)
+        prob.physics = held
         rep.bayes_net = None
         cov = S[:, :6, :6].copy()
         if prob.wnoa:
@@ -724,7 +824,7 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
-    for note in (psd_note, fault_note, motion_note, engine_note):
+    for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
     r_used = np.where(np.isfinite(prob.Zg), r, np.nan)  # the gated readings are a subset of Zs's

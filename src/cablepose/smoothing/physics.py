@@ -1,0 +1,228 @@
+"""The physics factors of a trajectory for the smoothers (issue 21): Newton-Euler between every
+pair of consecutive WNOA states (``--dynamics``) and the static equilibrium of every pose
+(``--statics``, quasi-static logs).
+
+:class:`DynamicsTerms` evaluates :func:`cablepose.models.dynamics.dynamics_residual` on all
+N - 1 intervals at once (vectorized numpy) and adds its Gauss-Newton blocks to the compiled
+chain system of :class:`cablepose.smoothing.chain.ChainProblem` (each interval couples states k
+and k+1 only: two diagonal blocks and one upper block, so the system stays block
+tridiagonal). :meth:`DynamicsTerms.factors` gives the same terms as GTSAM
+:class:`cablepose.factors.physics_factors.DynamicsFactor` objects for the GTSAM path (and for a
+user's own graph through ``extra_factors``, :mod:`cablepose.smoothing.user_factors`), which costs
+a Python callback per interval and iteration. :class:`StaticsTerms` does the same with
+:func:`cablepose.models.statics.statics_residual` on every pose (unary: the pose block of each
+diagonal block). :class:`PhysicsTerms` is the smoother's set of them.
+
+An interval whose model is invalid at the current states (cable geometry) contributes nothing
+at that iteration.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gtsam
+import numpy as np
+
+from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
+from cablepose.models.dynamics import dynamics_residual, dynamics_rows
+from cablepose.models.robot import Robot
+from cablepose.models.statics import statics_residual
+from cablepose.smoothing.motion import pose_key, twist_key
+
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms"]
+
+
+class DynamicsTerms:
+    """Newton-Euler terms of samples 0..N-1 taken at times ``t`` (WNOA states)."""
+
+    def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0):
+        if robot.n_cables >= 6:
+            raise ValueError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
+        self.robot = robot
+        t = np.asarray(t, dtype=float)
+        self.N = t.size
+        self.dt = np.maximum(np.diff(t), min_dt_s)
+        self.rows = dynamics_rows(robot)
+        self.tension_floor_n = float(tension_floor_n)
+        #: Levenberg-Marquardt damping of the physics blocks (lambda diag(J^T J) added to the
+        #: system, not to the cost: the solution is the same, the steps shorter where the
+        #: one-sided tension penalty makes the Gauss-Newton model overshoot): raised when the last
+        #: step needed halving (more than one cost evaluation between linearizations), lowered
+        #: when it did not
+        self.damping = 0.0
+        self._costs = 0
+        #: the negative-tension penalty rows on (off: the projected Newton-Euler rows alone)
+        self.penalty = True
+        #: intervals left out (their model invalid) at the last evaluation
+        self.invalid = 0
+        #: the noise (M, 6) of the last linearization, held for the cost of the steps from it
+        self.sigmas = None
+
+    def __len__(self) -> int:
+        return max(self.N - 1, 0)
+
+    def describe(self) -> str:
+        return f"dynamics factor on {len(self)} interval(s)"
+
+    def refresh(self) -> None:
+        """Evaluate the noise again at the next linearization (between solves)."""
+        self.sigmas = None
+        self.damping, self._costs = 0.0, 0
+
+    def residual(self, R, p, W, jacobians: bool):
+        """The noise is evaluated at the first linearization after :meth:`refresh` and held: every
+        cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
+        decreases are comparable)."""
+        res = dynamics_residual(self.robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], self.dt,
+                                jacobians=jacobians, sigmas=self.sigmas,
+                                tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
+        if self.sigmas is None and jacobians:
+            self.sigmas = np.where(np.isfinite(res.sigmas), res.sigmas, np.nanmedian(res.sigmas, axis=0))
+        return res
+
+    def cost(self, values) -> float:
+        """0.5 sum of the squared unit-noise rows at ``values`` (a ChainValues)."""
+        if self.N < 2:
+            return 0.0
+        self._costs += 1
+        res = self.residual(values.R, values.p, values.W, False)
+        r = np.where(res.valid[:, None], res.residual, 0.0)
+        return 0.5 * float(np.sum(r * r))
+
+    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
+        """Add the Gauss-Newton blocks (J^T J into D and U, -J^T r into g; H delta = g) of every
+        interval at ``values`` (a :class:`cablepose.smoothing.chain.ChainValues` with twists);
+        returns their cost."""
+        if self.N < 2:
+            return 0.0
+        res = self.residual(values.R, values.p, values.W, True)
+        ok = res.valid
+        self.invalid = int((~ok).sum())
+        r = np.where(ok[:, None], res.residual, 0.0)
+        Jp0, Jw0, Jp1, Jw1 = (np.where(ok[:, None, None], J, 0.0) for J in res.jacobians)
+        A = np.concatenate([Jp0, Jw0], axis=2)  # (M, r, 12): state k
+        B = np.concatenate([Jp1, Jw1], axis=2)  # state k+1
+        AA = np.einsum("mri,mrj->mij", A, A)
+        BB = np.einsum("mri,mrj->mij", B, B)
+        if self._costs > 2:
+            self.damping = max(1e-3, 4.0 * self.damping)
+        elif self._costs:
+            self.damping = 0.0 if self.damping < 2e-3 else self.damping / 4.0
+        self._costs = 0
+        D[:-1] += AA
+        D[1:] += BB
+        if self.damping:
+            i = np.arange(A.shape[2])
+            D[:-1, i, i] += self.damping * AA[:, i, i]
+            D[1:, i, i] += self.damping * BB[:, i, i]
+        U += np.einsum("mri,mrj->mij", A, B)
+        g[:-1] -= np.einsum("mri,mr->mi", A, r)
+        g[1:] -= np.einsum("mri,mr->mi", B, r)
+        return 0.5 * float(np.sum(r * r))
+
+    def hold(self, R, p, W) -> None:
+        """Evaluate and hold the noise at these states unless it is held (the GTSAM path's
+        linearization: its factors read it)."""
+        if self.sigmas is None and self.N > 1:
+            self.residual(R, p, W, True)
+
+    def _held(self, k: int):
+        return None if self.sigmas is None else self.sigmas[k:k + 1]
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        """The same terms as GTSAM factors (one :class:`DynamicsFactor` per interval); ``held``:
+        they read this object's held noise (as the compiled chain's blocks), else each
+        evaluates its own."""
+        g = gtsam.NonlinearFactorGraph()
+        for k in range(len(self)):
+            g.add(DynamicsFactor(pose_key(k), twist_key(k), pose_key(k + 1), twist_key(k + 1), float(self.dt[k]),
+                                 self.robot, tension_floor_n=self.tension_floor_n,
+                                 sigmas=functools.partial(self._held, k) if held else None))
+        return g
+
+
+class StaticsTerms:
+    """The statics rows of every pose of samples 0..N-1 (quasi-static logs), vectorized."""
+
+    def __init__(self, robot: Robot, N: int):
+        if robot.n_cables >= 6:
+            raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
+        self.robot, self.N = robot, int(N)
+        self.invalid = 0
+        self.penalty = True
+
+    def __len__(self) -> int:
+        return self.N
+
+    def describe(self) -> str:
+        return f"statics factor on {self.N} pose(s)"
+
+    def refresh(self) -> None:
+        pass
+
+    def hold(self, R, p, W) -> None:
+        pass
+
+    def cost(self, values) -> float:
+        res = statics_residual(self.robot, values.R, values.p, jacobians=False)
+        r = np.where(res.valid[:, None], res.residual, 0.0)
+        return 0.5 * float(np.sum(r * r))
+
+    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
+        """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
+        res = statics_residual(self.robot, values.R, values.p, jacobians=True,
+                               tension_floor_n=0.0 if self.penalty else -np.inf)
+        ok = res.valid
+        self.invalid = int((~ok).sum())
+        r = np.where(ok[:, None], res.residual, 0.0)
+        J = np.where(ok[:, None, None], res.jacobian, 0.0)
+        D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
+        g[:, :6] -= np.einsum("nri,nr->ni", J, r)
+        return 0.5 * float(np.sum(r * r))
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for k in range(self.N):
+            g.add(StaticsFactor(pose_key(k), self.robot))
+        return g
+
+
+class PhysicsTerms:
+    """The smoother's physics terms (any of :class:`DynamicsTerms`, :class:`StaticsTerms`),
+    with their interface: the sum of their costs and blocks."""
+
+    def __init__(self, terms):
+        self.terms = [t for t in terms if t is not None]
+
+    def __len__(self) -> int:
+        return len(self.terms)
+
+    def describe(self) -> str:
+        return ", ".join(t.describe() for t in self.terms)
+
+    def refresh(self) -> None:
+        for t in self.terms:
+            t.refresh()
+
+    def set_penalty(self, on: bool) -> None:
+        """The negative-tension penalty rows on or off (off: the covariance, an inequality is not
+        a measurement)."""
+        for t in self.terms:
+            t.penalty = bool(on)
+
+    def hold(self, R, p, W) -> None:
+        for t in self.terms:
+            t.hold(R, p, W)
+
+    def cost(self, values) -> float:
+        return sum(t.cost(values) for t in self.terms)
+
+    def add_to_chain(self, values, D, U, g) -> float:
+        return sum(t.add_to_chain(values, D, U, g) for t in self.terms)
+
+    def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for t in self.terms:
+            g.push_back(t.factors(held))
+        return g
