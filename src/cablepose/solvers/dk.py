@@ -36,7 +36,15 @@ from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
-from cablepose.solvers.faults import detect_channel_faults, range_mask
+from cablepose.solvers.faults import (
+    INCONSISTENT,
+    FaultSettings,
+    detect_channel_faults,
+    gate_candidates,
+    gate_decide,
+    range_mask,
+    whitened_cost,
+)
 from cablepose.solvers.params import DKParams, resolve_params
 from cablepose.solvers.robust import RobustLoss, as_loss, robust_noise_model
 from cablepose.solvers.termination import (
@@ -780,7 +788,8 @@ def solve_trajectory(
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine,
                                        statics=statics)
             if gate is not None and res.status.has_pose:
-                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, cache=cache, covariance=covariance,
+                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                             cache=cache, covariance=covariance,
                              grouping=grouping, loss=loss, engine=engine, statics=statics)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
@@ -868,31 +877,50 @@ def _merge_report(traj: DKTrajectory, report) -> None:
 
 
 def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
-           **kw) -> DKResult:
-    """Per-sample fault gate: drop the worst channel beyond ``gate`` and re-solve, repeatedly
-    (``std``: what the residuals are divided by, default the robot's)."""
+           margin: float = FaultSettings.gate_margin, **kw) -> DKResult:
+    """Per-sample fault gate (the scalar twin of :func:`cablepose.solvers.batch._gate_rows`):
+    while the largest |r / std| is beyond ``gate``, re-solve without each of
+    :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the lowest
+    whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single removal
+    explains is not solved (``poorly_determined``, flags ``inconsistent`` and ``suspect:<ch>``).
+    ``std``: what the residuals are divided by for the detection, default the robot's."""
     std = robot.channel_std if std is None else std
     names = robot.channel_names
     dropped = []
     z = np.array(z, dtype=float)
     while True:
-        e = np.abs(res.residuals) / std  # scalar twin of faults.gate_order (NaN = unused)
+        e = np.abs(res.residuals) / std  # the detection of faults.gate_order (NaN = unused)
         fin = np.isfinite(e)
         if fin.sum() <= 6:
             break
-        j = int(np.argmax(np.where(fin, e, -1.0)))
-        if not e[j] > gate:
+        worst = int(np.argmax(np.where(fin, e, -1.0)))
+        if not e[worst] > gate:
             break
-        z2 = z.copy()
-        z2[j] = np.nan
-        new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
-        if not new.status.has_pose:
-            res = replace(res, flags=add_flag(res.flags, f"suspect:{names[j]}"),
-                          message=(res.message + "; " if res.message else "")
-                          + f"{names[j]} beyond the fault gate but needed ({new.status.value} without it)")
+        cand = gate_candidates(robot, z[None], res.xyz_rpy[None])
+        costs = np.full(cand.shape, np.inf)
+        tried = []
+        for k, j in enumerate(cand[0]):
+            if j < 0:
+                tried.append(None)
+                continue
+            z2 = z.copy()
+            z2[j] = np.nan
+            new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
+            tried.append((z2, new))
+            if new.status.has_pose:
+                costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
+        poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
+        choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
+                                         whitened_cost(res.residuals, robot.channel_std))
+        if choice[0] == -1:  # no removal distinguishable, and the row as a whole within its noise
             break
-        dropped.append(names[j])
-        z, res = z2, new
+        if choice[0] == INCONSISTENT:
+            res = _inconsistent(res, f"readings inconsistent: {names[worst]} beyond the fault gate "
+                                     f"(whitened residual {e[worst]:.3g} > {gate:g}) and no single channel "
+                                     f"explains it ({int(fin.sum())} residuals)", int(best[0]), names)
+            break
+        dropped.append(names[int(choice[0])])
+        z, res = tried[int(pick[0])]
     if dropped:
         flags = res.flags
         for nm in dropped:
@@ -900,6 +928,17 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
         msg = f"dropped {', '.join(dropped)} (whitened residual > {gate:g})"
         res = replace(res, flags=flags, message=f"{res.message}; {msg}" if res.message else msg)
     return res
+
+
+def _inconsistent(res: DKResult, message: str, best: int = -1, names=()) -> DKResult:
+    """``res`` not solved: its readings disagree and no single channel explains it (pose and std
+    kept, status ``poorly_determined``, flags ``inconsistent`` and ``suspect:<best>``, the channel
+    whose removal fits best, when there is one)."""
+    flags = add_flag(res.flags, "inconsistent")
+    if best >= 0:
+        flags = add_flag(flags, f"suspect:{names[best]}")
+    return replace(res, status=Status.POORLY_DETERMINED, flags=flags,
+                   message=f"{res.message}; {message}" if res.message else message)
 
 
 def _with_flag(res: DKResult, token: str) -> DKResult:

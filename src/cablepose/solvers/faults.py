@@ -25,9 +25,17 @@ caller gives least-squares solutions of the rows, e.g. batch DK with the range f
 and returns a :class:`FaultReport`; bad readings
 are to be treated as missing (:meth:`FaultReport.apply`). After each solve, DK and batch DK
 apply a per-sample gate (``FaultSettings.gate``) on the whitened residuals |r_i / (s_i sigma_i)|:
-the worst channel beyond it is dropped and the sample re-solved, while more than 6 residuals
-remain and the Jacobian stays full rank (:func:`gate_order`). s_i (:func:`gate_scale`,
-``FaultReport.gate_std``) is the channel's own scatter on the log over its std, in [1, 1.5].
+when one is beyond it, the sample is re-solved without each of the channels whose removal
+lowers its whitened cost most by the exact leave-one-out drop of linear least squares
+(e_i^2 / (1 - h_ii) from the hat matrix; :func:`gate_candidates`), and the removal that leaves
+the lowest cost is kept (:func:`gate_decide`), not the largest residual's: at low redundancy
+a wrong reading with a high leverage pulls the pose and shows in the other channels'
+residuals. This repeats while more than 6 residuals remain (:func:`gate_order`). When no single channel
+explains the excess (7 residuals: every removal fits alike; no removal with a solution; or the
+two best removals within ``gate_margin`` of each other) the sample is not solved: status ``poorly_determined``, flags
+``inconsistent`` and ``suspect:<ch>`` (the removal that fits best, for the findings)
+(:data:`INCONSISTENT`). s_i (:func:`gate_scale`, ``FaultReport.gate_std``) is
+the channel's own scatter on the log over its std, in [1, 1.5].
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ import numpy as np
 
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
+from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION_RAD, STD_BOUND_K
 
 __all__ = [
     "FaultSettings",
@@ -51,7 +60,14 @@ __all__ = [
     "slip_mask",
     "flag_strings",
     "gate_order",
+    "gate_candidates",
+    "gate_decide",
+    "whitened_cost",
+    "GATE_CANDIDATES",
+    "GATE_CONSISTENCY_PROBABILITY",
     "gate_scale",
+    "own_normalized_residuals",
+    "INCONSISTENT",
     "MIN_LENGTH_M",
 ]
 
@@ -73,6 +89,9 @@ class FaultSettings:
     slip_min_window: int = 8  # rows per window at least
     gate: float | None = 4.0  # per-sample gate on |r_i / (s_i sigma_i)| after the solve (None: off) ...
     gate_scale_max: float = 1.5  # ... s_i: the channel's scatter on this log over its std, in [1, this]
+    #: the best single-channel removal must lower the whitened cost by this much more than the
+    #: second best (a likelihood ratio of exp(margin / 2) = 90 between the two explanations)
+    gate_margin: float = 9.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -439,9 +458,133 @@ def gate_scale(projection, settings: FaultSettings = FaultSettings()) -> np.ndar
     return out
 
 
+def own_normalized_residuals(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray) -> np.ndarray:
+    """(N, m) |w_c| of each reading against its own row's other readings alone: the row's
+    least-squares residual at (one Gauss-Newton step from) ``xyz_rpy``, whitened by the robot's
+    stds, over sqrt(1 - h_cc) (the leave-one-out deleted residual over its std: unit normal when
+    the row's readings agree). NaN where the row cannot judge the reading: unused, h_cc >= 0.999
+    (the fit passes through it) or 6 readings or fewer."""
+    rw, q = _residual_projection(robot, np.asarray(Z, dtype=float), np.asarray(xyz_rpy, dtype=float))
+    k = np.isfinite(np.asarray(Z, dtype=float)).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(np.isfinite(rw) & (q > 1e-3) & (k > 6)[:, None], np.abs(rw) / np.sqrt(q), np.nan)
+    return w
+
+
+#: :func:`gate_decide` code of a sample beyond the gate that no single channel's removal
+#: explains (not solved: ``poorly_determined``, flags ``inconsistent`` and ``suspect:<ch>``)
+INCONSISTENT = -2
+#: Channels the gate re-solves a sample without: the largest linear leave-one-out cost drops.
+GATE_CANDIDATES = 3
+
+
+def gate_candidates(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray, top: int = GATE_CANDIDATES) -> np.ndarray:
+    """(N, top) the channels whose removal would lower each sample's whitened cost most, best
+    first (-1: no more candidates), by the exact leave-one-out drop of linear least squares at
+    the solution, e_c^2 / (1 - h_cc) (e: the residuals the solve leaves, h: the leverages of the
+    hat matrix Jw (Jw^T Jw)^-1 Jw^T, whitened by the robot's stds as the solve is). A channel
+    with h_cc >= 0.999 is no candidate (the fit passes through it). ``Z`` (N, m): the readings
+    each sample was solved on (NaN = unused); ``xyz_rpy`` (N, 6) its solutions. The drop is
+    linear: the gate re-solves without each candidate and compares (:func:`gate_decide`)."""
+    Z = np.atleast_2d(np.asarray(Z, dtype=float))
+    X = np.atleast_2d(np.asarray(xyz_rpy, dtype=float))
+    N, m = Z.shape
+    out = np.full((N, top), -1, dtype=np.int64)
+    if not N:
+        return out
+    rw, q = _residual_projection(robot, Z, X)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        drop = np.where(np.isfinite(rw) & (q > 1e-3), rw * rw / q, -np.inf)
+    order = np.argsort(-drop, axis=1)[:, :top]
+    k = order.shape[1]
+    fin = np.isfinite(np.take_along_axis(drop, order, axis=1))
+    out[:, :k] = np.where(fin, order, -1)
+    return out
+
+
+#: Two removals whose poses differ by less than this (m, rad: the 1-std accuracy an ok row must
+#: have, termination.ACCURACY_* / STD_BOUND_K) give the same answer: either may be kept.
+GATE_SAME_POSE = (ACCURACY_POSITION_M / STD_BOUND_K, ACCURACY_ROTATION_RAD / STD_BOUND_K)
+
+
+def _pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position m, rotation rad) distance of poses [x, y, z, roll, pitch, yaw] (..., 6)."""
+    from cablepose.models.rotations import rotation_from_rpy
+
+    dp = np.linalg.norm(a[..., :3] - b[..., :3], axis=-1)
+    Ra, Rb = rotation_from_rpy(a[..., 3:].reshape(-1, 3)), rotation_from_rpy(b[..., 3:].reshape(-1, 3))
+    c = (np.trace(Ra.transpose(0, 2, 1) @ Rb, axis1=1, axis2=2) - 1.0) / 2.0
+    return dp, np.arccos(np.clip(c, -1.0, 1.0)).reshape(dp.shape)
+
+
+#: A sample whose drop is not distinguishable is kept whole (solved on all its readings, nothing
+#: dropped) while its whitened cost is within the chi-square quantile of this probability for
+#: its redundancy (a reading just beyond the gate is noise as likely as a fault); beyond it, it
+#: is refused (INCONSISTENT).
+GATE_CONSISTENCY_PROBABILITY = 1e-6
+
+
+def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarray,
+                margin: float = FaultSettings.gate_margin,
+                poses: np.ndarray | None = None,
+                full_cost: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(choice, pick, best), each (N,), of samples beyond the gate, from the whitened costs
+    (N, K) of their re-solves without each of ``candidates`` (N, K) (:func:`gate_candidates`;
+    inf: no candidate, or no solution without it), ``n_readings`` (N,) the readings used.
+
+    ``best``: the candidate whose removal leaves the lowest cost (the linear best where none
+    solves; -1 without candidates or with fewer than 8 readings); ``pick``: its column. ``choice``: ``best``, or
+    :data:`INCONSISTENT` where no single removal is distinguishable: fewer than 8 readings (7:
+    every removal fits alike), no removal with a solution, or the second best within ``margin``
+    of the best (two explanations alike likely: a likelihood ratio below exp(margin / 2)) while
+    their poses (``poses`` (N, K, 6), the re-solves') differ by more than
+    :data:`GATE_SAME_POSE` (a healthy reading just beyond the gate: either removal gives the
+    same pose, and the best is kept). Where no removal is chosen and the sample's own whitened
+    cost with every reading (``full_cost`` (N,)) is within the chi-square quantile of
+    :data:`GATE_CONSISTENCY_PROBABILITY` for n_readings - 6 degrees of freedom, ``choice`` is -1:
+    nothing is dropped and the sample stays solved (its excess is not beyond its noise)."""
+    C = np.atleast_2d(np.asarray(candidates))
+    cost = np.atleast_2d(np.asarray(costs, dtype=float))
+    N = C.shape[0]
+    rows = np.arange(N)
+    srt = np.sort(cost, axis=1)
+    pick = np.argmin(cost, axis=1)
+    c1 = srt[:, 0]
+    c2 = srt[:, 1] if cost.shape[1] > 1 else np.full(N, np.inf)
+    solved = np.isfinite(c1)
+    pick = np.where(solved, pick, 0)
+    enough = np.asarray(n_readings) >= 8
+    best = np.where(enough, C[rows, pick], -1)  # with 7 readings every removal fits exactly: no suspect
+    with np.errstate(invalid="ignore"):
+        close = cost - c1[:, None] < margin  # the best itself and its rivals within the margin
+        ok = solved & enough & ~((c2 - c1) < margin)
+    if poses is not None:
+        P = np.asarray(poses, dtype=float)
+        amb = np.flatnonzero(solved & enough & ~ok)
+        if amb.size:
+            dp, dr = _pose_gap(P[amb], np.repeat(P[amb, pick[amb]][:, None, :], P.shape[1], axis=1))
+            same = (dp <= GATE_SAME_POSE[0]) & (dr <= GATE_SAME_POSE[1])
+            ok[amb] = np.all(same | ~close[amb], axis=1)
+    choice = np.where(ok, best, INCONSISTENT)
+    if full_cost is not None:
+        from scipy.stats import chi2
+
+        dof = np.maximum(np.asarray(n_readings) - 6, 1)
+        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chi2.isf(GATE_CONSISTENCY_PROBABILITY, dof))
+        choice = np.where(calm, -1, choice)
+    return choice, np.where(ok, pick, -1), best
+
+
+def whitened_cost(residuals: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(N,) sum of (r / std)^2 over the used (finite) residuals of each sample."""
+    r = np.atleast_2d(np.asarray(residuals, dtype=float)) / std
+    return np.sum(np.where(np.isfinite(r), r * r, 0.0), axis=1)
+
+
 def gate_order(residuals: np.ndarray, std: np.ndarray, gate: float | None) -> np.ndarray:
-    """(N,) channel to drop from each sample (-1: none): the largest |r_i / sigma_i| where it
-    exceeds ``gate`` and the sample has more than 6 residuals. NaN residuals are unused."""
+    """(N,) the samples beyond the gate: their largest |r_i / std_i| (-1: none), where it exceeds
+    ``gate`` and the sample has more than 6 residuals (NaN residuals are unused). Which channel
+    the gate then drops is :func:`gate_candidates` / :func:`gate_decide`'s."""
     r = np.atleast_2d(np.asarray(residuals, dtype=float))
     out = np.full(r.shape[0], -1, dtype=np.int64)
     if gate is None:
