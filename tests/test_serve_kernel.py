@@ -75,7 +75,11 @@ def test_compiled_step_equals_the_python_path(robot, paper_log):
     np.testing.assert_allclose(ef.factors, es.factors, rtol=1e-12)
     # the stream exercised what it was built to
     names = [set(r.flag_names()) for r in fast]
-    assert sum("dropped" in f for f in names) >= 15  # the l3 spikes (19 rows)
+    # the l3 spikes (19 rows): l3 dropped, or the row refused when removing l3 or l4 fit alike
+    # (dk._gated's rule: the spiked row is never solved with the spike in it)
+    spikes = range(100, len(Z), 37)
+    assert sum(("dropped" in names[i]) or ("suspect" in names[i]) for i in spikes) >= 15
+    assert all(fast[i].status == "poorly_determined" for i in spikes if "suspect" in names[i])
     assert sum("std_inflated" in f for f in names) > 100 and ef.factors[0] > 1.5
     assert sum("no_redundancy" in f for f in names) >= 3  # rows 250-259 (the others: re-seeded or no pose)
     assert {r.status for r in fast[400:403]} == {"too_few_measurements"}

@@ -47,7 +47,7 @@ from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, solve_sample
-from cablepose.solvers.faults import FaultSettings
+from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates, gate_decide, whitened_cost
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
@@ -557,9 +557,16 @@ class StreamEstimator:
         return g[0] if ok[0] else self.first_vec
 
     def _gated(self, z, res: DKResult, deadline, flags: set) -> DKResult:
-        """solvers.dk._gated with a deadline (same rule, same order)."""
-        std = self.robot.channel_std
-        names = self.robot.channel_names
+        """solvers.dk._gated with a deadline (same rule, same order): while the largest
+        |r / std| is beyond the gate, re-solve without each of
+        :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the
+        lowest whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single
+        removal explains is not solved (``inconsistent``). A gate step whose re-solves the budget
+        cannot pay for is skipped (flag ``budget``)."""
+        robot = self.robot
+        std = robot.channel_std
+        names = robot.channel_names
+        margin = getattr(self.s.faults, "gate_margin", FaultSettings.gate_margin)
         dropped = []
         z = np.array(z, dtype=float)
         while True:
@@ -567,20 +574,39 @@ class StreamEstimator:
             fin = np.isfinite(e)
             if fin.sum() <= 6:
                 break
-            j = int(np.argmax(np.where(fin, e, -1.0)))
-            if not e[j] > self.gate:
+            worst = int(np.argmax(np.where(fin, e, -1.0)))
+            if not e[worst] > self.gate:
                 break
-            if self._remaining(deadline) < 2 * self.iter_cost * max(res.iterations, 3):
+            cand = gate_candidates(robot, z[None], res.xyz_rpy[None])
+            n_try = int((cand[0] >= 0).sum())
+            if self._remaining(deadline) < 2 * n_try * self.iter_cost * max(res.iterations, 3):
                 flags.add("budget")
                 break
-            z2 = z.copy()
-            z2[j] = np.nan
-            new = self._solve(z2, res.world_T_platform, deadline, flags)
-            if not new.status.has_pose:
-                res = replace(res, flags=add_flag(res.flags, f"suspect:{names[j]}"))
+            costs = np.full(cand.shape, np.inf)
+            tried: list = []
+            for k, j in enumerate(cand[0]):
+                if j < 0:
+                    tried.append(None)
+                    continue
+                z2 = z.copy()
+                z2[j] = np.nan
+                new = self._solve(z2, res.world_T_platform, deadline, flags)
+                tried.append((z2, new))
+                if new.status.has_pose:
+                    costs[0, k] = whitened_cost(new.residuals, std)[0]
+            poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
+            choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
+                                             whitened_cost(res.residuals, std))
+            if choice[0] == -1:  # no removal distinguishable, and the row as a whole within its noise
                 break
-            dropped.append(names[j])
-            z, res = z2, new
+            if choice[0] == INCONSISTENT:
+                fl = add_flag(res.flags, "inconsistent")
+                if int(best[0]) >= 0:
+                    fl = add_flag(fl, f"suspect:{names[int(best[0])]}")
+                res = replace(res, status=Status.POORLY_DETERMINED, flags=fl)
+                break
+            dropped.append(names[int(choice[0])])
+            z, res = tried[int(pick[0])]
         if dropped:
             fl = res.flags
             for nm in dropped:

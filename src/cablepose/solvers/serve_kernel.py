@@ -8,8 +8,9 @@ compiled pieces:
 1. the whole-sample Gauss-Newton (:func:`cablepose.solvers.kernels.sample_gn`, eq. 12 iterated,
    ITCs 1-5) and the ``poorly_determined`` rule of ``dk._accepted``;
 2. the plausibility check of an exactly determined sample (6 residuals);
-3. the per-sample fault gate (``dk._gated``: drop the channel with the largest whitened residual
-   beyond the gate and re-solve from the current pose, while more than 6 residuals remain);
+3. the per-sample fault gate's test (``dk._gated``): a sample with a reading beyond the gate
+   (more than 6 residuals) is handed back to the Python path, which re-solves without each
+   candidate channel and keeps the removal with the lowest whitened cost (rare on a healthy log);
 4. the plausibility check of the result;
 5. the honest std (``solvers.honest``): the no-redundancy flag, the running variance factors
    (e_j^2 / (1 - h_jj) of one row in ``stride``, a ring of ``factor_rows`` rows, the factors
@@ -232,42 +233,19 @@ if numba is not None:
             out_i[0] = 1  # re-seed: the Python path
             out_i[6] = used_it
             return
-        if ipar[5] and _has_pose(status):  # the fault gate (dk._gated)
-            zg = z.copy()
-            while True:
-                best = -1.0
-                jb = -1
-                nfin = 0
-                for j in range(m):
-                    e = np.abs(r[j]) / std[j]
-                    if np.isfinite(e):
-                        nfin += 1
-                        if e > best:
-                            best = e
-                            jb = j
-                if nfin <= 6 or not best > par[7]:
-                    break
-                left = allow - used_it
-                if left < 2 * max(k, 3):
-                    out_i[3] |= 1 << _BUDGET
-                    break
-                z2 = zg.copy()
-                z2[jb] = np.nan
-                cap2 = min(left, max_iter)
-                c2, k2, r2, _, _, _, _, cov2, R2, p2 = _solve(z2, std, is_angle, tol, par, ipar,
-                                                                          max(cap2, 1), R, p, A, D, X, Y, Zx, rad)
-                used_it += k2
-                s2 = _status(c2, cov2, par)
-                if cap2 < max_iter and c2 == 5:
-                    out_i[3] |= 1 << _BUDGET
-                if not _has_pose(s2):
-                    out_i[3] |= 1 << _SUSPECT
-                    out_i[5] = jb
-                    break
-                out_i[4] |= 1 << jb
-                out_i[3] |= 1 << _DROPPED
-                zg = z2
-                k, r, cov, R, p, status = k2, r2, cov2, R2, p2, s2
+        if ipar[5] and _has_pose(status):  # the fault gate (dk._gated): its choice is the Python path's
+            best = -1.0
+            nfin = 0
+            for j in range(m):
+                e = np.abs(r[j]) / std[j]
+                if np.isfinite(e):
+                    nfin += 1
+                    if e > best:
+                        best = e
+            if nfin > 6 and best > par[7]:
+                out_i[0] = 1  # a reading beyond the gate: the candidates' re-solves run in Python
+                out_i[6] = used_it
+                return
         if ipar[4] and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
             out_i[0] = 1
             out_i[6] = used_it
