@@ -526,8 +526,12 @@ def test_cli_calibrate_then_estimate(robot, swing_case, tmp_path, capsys):
         rc = main(["estimate", str(log), "--mode", "batch", "--quiet", "--out", str(out)] + extra)
         assert rc == (0 if extra else rc) and rc in (0, 5)
         est = read_table(out)
-        ok = est["status"].str.startswith("itc").to_numpy()
+        # every row with a pose: uncalibrated, the gate may refuse (not solve) rows whose offsets
+        # no single channel's removal explains, and those rows keep their pose
+        ok = np.isfinite(est["x"].to_numpy())
         errs[name] = np.mean(np.linalg.norm(est[["x", "y", "z"]].to_numpy()[ok] - X[sel][ok, :3], axis=1))
+        if extra:
+            assert est["solved"].mean() > 0.99
     assert errs["file"] < 0.3 * errs["raw"]
     assert errs["self"] == pytest.approx(errs["file"], rel=1e-6)
     capsys.readouterr()
