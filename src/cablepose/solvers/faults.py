@@ -566,11 +566,11 @@ def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarra
             same = (dp <= GATE_SAME_POSE[0]) & (dr <= GATE_SAME_POSE[1])
             ok[amb] = np.all(same | ~close[amb], axis=1)
     choice = np.where(ok, best, INCONSISTENT)
-    if full_cost is not None:
-        from scipy.stats import chi2
+    if full_cost is not None and (~ok).any():  # (scipy's quantile only when a row needs it: its import is slow)
+        from scipy.special import chdtri  # the chi-square quantile of an upper-tail probability (chi2.isf)
 
         dof = np.maximum(np.asarray(n_readings) - 6, 1)
-        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chi2.isf(GATE_CONSISTENCY_PROBABILITY, dof))
+        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chdtri(dof, GATE_CONSISTENCY_PROBABILITY))
         choice = np.where(calm, -1, choice)
     return choice, np.where(ok, pick, -1), best
 
