@@ -42,6 +42,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import markdown_table  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
@@ -190,7 +193,8 @@ def main(argv=None) -> int:
                   f"{A['pos_err_cm'] / C['pos_err_cm']:.2f}x, orientation {A['ori_err_deg'] / C['ori_err_deg']:.2f}x "
                   f"better than the readings as they arrive")
     if a.out:
-        Path(a.out).write_text(table.to_markdown(index=False, floatfmt=".3f") + "\n")
+        cells = [[f"{v:.3f}" if isinstance(v, float) else str(v) for v in row] for row in table.itertuples(index=False)]
+        Path(a.out).write_text(markdown_table(list(table.columns), cells) + "\n")  # (no tabulate dependency)
     return 0
 
 
