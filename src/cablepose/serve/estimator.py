@@ -46,8 +46,8 @@ from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy
 from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
-from cablepose.solvers.dk import DKResult, add_flag, apply_slack, solve_sample
-from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates, gate_decide, whitened_cost
+from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
+from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
@@ -582,31 +582,18 @@ class StreamEstimator:
             if self._remaining(deadline) < 2 * n_try * self.iter_cost * max(res.iterations, 3):
                 flags.add("budget")
                 break
-            costs = np.full(cand.shape, np.inf)
-            tried: list = []
-            for k, j in enumerate(cand[0]):
-                if j < 0:
-                    tried.append(None)
-                    continue
-                z2 = z.copy()
-                z2[j] = np.nan
-                new = self._solve(z2, res.world_T_platform, deadline, flags)
-                tried.append((z2, new))
-                if new.status.has_pose:
-                    costs[0, k] = whitened_cost(new.residuals, std)[0]
-            poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
-            choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
-                                             whitened_cost(res.residuals, std))
-            if choice[0] == -1:  # no removal distinguishable, and the row as a whole within its noise
+            choice, best, picked = gate_removal(robot, z, res, margin,
+                                                lambda z2, start: self._solve(z2, start, deadline, flags), cand)
+            if choice == -1:  # no removal distinguishable, and the row as a whole within its noise
                 break
-            if choice[0] == INCONSISTENT:
+            if choice == INCONSISTENT:
                 fl = add_flag(res.flags, "inconsistent")
-                if int(best[0]) >= 0:
-                    fl = add_flag(fl, f"suspect:{names[int(best[0])]}")
+                if best >= 0:
+                    fl = add_flag(fl, f"suspect:{names[best]}")
                 res = replace(res, status=Status.POORLY_DETERMINED, flags=fl)
                 break
-            dropped.append(names[int(choice[0])])
-            z, res = tried[int(pick[0])]
+            dropped.append(names[choice])
+            z, res = picked
         if dropped:
             fl = res.flags
             for nm in dropped:

@@ -876,6 +876,33 @@ def _merge_report(traj: DKTrajectory, report) -> None:
         traj.message[i] = extra if not traj.message[i] else f"{traj.message[i]}; {extra}"
 
 
+def gate_removal(robot: Robot, z: np.ndarray, res: DKResult, margin: float, solve,
+                 candidates: np.ndarray | None = None) -> tuple[int, int, tuple | None]:
+    """One step of the per-sample gate: re-solve ``z`` without each of
+    :func:`~cablepose.solvers.faults.gate_candidates` (``candidates``: already computed, (1, K)),
+    each by ``solve(z_without, start_pose) -> DKResult`` from ``res``'s pose, and decide by
+    :func:`~cablepose.solvers.faults.gate_decide`. Returns (choice, best, picked): ``choice`` the
+    channel to drop, -1 (keep the row whole) or ``INCONSISTENT``; ``best`` the channel whose
+    removal fits best (-1: none); ``picked`` (readings, result) of the chosen removal, or None."""
+    cand = gate_candidates(robot, z[None], res.xyz_rpy[None]) if candidates is None else candidates
+    costs = np.full(cand.shape, np.inf)
+    tried: list = []
+    for k, j in enumerate(cand[0]):
+        if j < 0:
+            tried.append(None)
+            continue
+        z2 = z.copy()
+        z2[j] = np.nan
+        new = solve(z2, res.world_T_platform)
+        tried.append((z2, new))
+        if new.status.has_pose:
+            costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
+    poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
+    choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
+                                     whitened_cost(res.residuals, robot.channel_std))
+    return int(choice[0]), int(best[0]), (tried[int(pick[0])] if pick[0] >= 0 else None)
+
+
 def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
            margin: float = FaultSettings.gate_margin, **kw) -> DKResult:
     """Per-sample fault gate (the scalar twin of :func:`cablepose.solvers.batch._gate_rows`):
@@ -896,31 +923,17 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
         worst = int(np.argmax(np.where(fin, e, -1.0)))
         if not e[worst] > gate:
             break
-        cand = gate_candidates(robot, z[None], res.xyz_rpy[None])
-        costs = np.full(cand.shape, np.inf)
-        tried = []
-        for k, j in enumerate(cand[0]):
-            if j < 0:
-                tried.append(None)
-                continue
-            z2 = z.copy()
-            z2[j] = np.nan
-            new = solve_sample(robot, z2, res.world_T_platform, termination, **kw)
-            tried.append((z2, new))
-            if new.status.has_pose:
-                costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
-        poses = np.array([[t[1].xyz_rpy if t is not None else np.full(6, np.nan) for t in tried]])
-        choice, pick, best = gate_decide(cand, costs, np.array([int(np.isfinite(z).sum())]), margin, poses,
-                                         whitened_cost(res.residuals, robot.channel_std))
-        if choice[0] == -1:  # no removal distinguishable, and the row as a whole within its noise
+        choice, best, picked = gate_removal(robot, z, res, margin,
+                                            lambda z2, start: solve_sample(robot, z2, start, termination, **kw))
+        if choice == -1:  # no removal distinguishable, and the row as a whole within its noise
             break
-        if choice[0] == INCONSISTENT:
+        if choice == INCONSISTENT:
             res = _inconsistent(res, f"readings inconsistent: {names[worst]} beyond the fault gate "
                                      f"(whitened residual {e[worst]:.3g} > {gate:g}) and no single channel "
-                                     f"explains it ({int(fin.sum())} residuals)", int(best[0]), names)
+                                     f"explains it ({int(fin.sum())} residuals)", best, names)
             break
-        dropped.append(names[int(choice[0])])
-        z, res = tried[int(pick[0])]
+        dropped.append(names[choice])
+        z, res = picked
     if dropped:
         flags = res.flags
         for nm in dropped:
