@@ -670,6 +670,126 @@ def issue18_monte_carlo(robot, runs: int, base: str, out_dir: Path, groups=None,
     return out
 
 
+#: --regime-runs: regime -> simulate options without the seed, the shortest logs on which the
+#: smoothers' default self-calibration runs (20 s / 1,000 rows; the quasi-static raster: 1,000
+#: samples over its hour, where the rate gate keeps it off). Every dynamic regime has the
+#: simulator's elastic cables; ``--errors realistic`` everywhere.
+REGIME_RUNS = {
+    "swing100": "--trajectory swing --rate 100 --duration 20 --errors realistic",
+    "swing1k_ahrs100": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic",
+    "driven100": "--dynamics --rate 100 --duration 20 --errors realistic",
+    "quasi_static": "--samples 1000 --errors realistic",
+}
+#: what the "cal" variant of every regime adds (the issue's latency and mounting)
+REGIME_CAL = "--ahrs-latency-ms 10 --ahrs-mounting-deg -0.6 0.1 0.1"
+
+
+def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs: int, mode: str = "smooth",
+                first_seed: int = 0) -> dict:
+    """``runs`` seeds of each regime x {cal, clean} (:data:`REGIME_RUNS`): per run the
+    smoothers' default decision (:func:`default_self_calibration`), the self-calibration with
+    ``groups`` (asked for, also where the default is off), whether a solve that stopped at an
+    iteration limit reported anything ``estimated``, each estimated parameter's error against
+    3 of its std (the AHRS's constant attitude offset counts with the mounting: one rotation to
+    first order), and the smoother's mean error uncalibrated / with the default run's
+    calibration / with the true calibration. Where the self-calibration applies nothing the
+    calibrated smoother is the uncalibrated one (the same log and robot: not re-run); the
+    true-calibration smoother runs on the first ``estimator_runs`` seeds of the "cal" variant
+    (on "clean" logs the truth is no calibration)."""
+    from cablepose.calibration import self_calibrate
+    from cablepose.calibration.selfcal import default_self_calibration
+    from cablepose.cli import main as cli_main
+    from cablepose.io.logs import read_log
+
+    names = parameter_names(robot.n_cables)
+    sl = group_slices(robot.n_cables)
+    out = {}
+    for regime in regimes:
+        for variant in ("cal", "clean"):
+            base = REGIME_RUNS[regime] + (" " + REGIME_CAL if variant == "cal" else "")
+            tag = f"{regime}_{variant}"
+            t_start = time.process_time()
+            rows = []
+            for seed in range(first_seed, first_seed + runs):
+                path = out_dir / f"regime_{tag}_{seed}.parquet"
+                if not path.exists():
+                    assert cli_main(["simulate", *base.split(), "--seed", str(seed), "--quiet", "--out",
+                                     str(path)]) == 0
+                log = read_log(path, robot)
+                att = log.measurements[:, robot.channel_slices()["i"]]
+                on, _ = default_self_calibration(log.t, "sli", mode, att)
+                t0 = time.process_time()
+                sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
+                cal_cpu = time.process_time() - t0
+                true = true_calibration_of(robot, log.metadata)
+                tv = true.value.copy()
+                tv[sl["imu"]] += np.asarray(log.metadata["calibration_truth"]["attitude_offsets_rad"])
+                cal = sc.calibration
+                est = np.asarray(cal.estimated, bool)
+                z = np.abs(cal.value - tv) / np.where(cal.std > 0, cal.std, np.inf)
+                row = {"seed": seed, "default_on": bool(on), "applied": list(sc.applied), "converged": sc.converged,
+                       # a solve that stopped at its iteration limit and reported something estimated
+                       "limit_and_estimated": bool(est.any() and (not sc.converged or str(
+                           sc.stop_reason).startswith("iteration limit"))),
+                       "z": {nm: float(v) for nm, v, e in zip(names, z, est) if e}, "calibration_cpu_s": cal_cpu}
+                none = smoother_scores(robot, log, mode)
+                self_s = smoother_scores(robot, log, mode, cal) if est.any() else none
+                row["none"] = [none["pos_cm"], none["att_deg"]]
+                row["self"] = [self_s["pos_cm"], self_s["att_deg"]]
+                row["default"] = row["self"] if on else row["none"]
+                if variant == "cal" and seed - first_seed < estimator_runs:
+                    tr = smoother_scores(robot, log, mode, true)
+                    row["true"] = [tr["pos_cm"], tr["att_deg"]]
+                rows.append(row)
+                print(f"  {tag} seed {seed}: default {'on' if on else 'off'}; applied "
+                      f"{', '.join(sc.applied) or 'nothing'}; z " +
+                      " ".join(f"{k} {v:.2f}" for k, v in row["z"].items()) +
+                      f"; {mode} none {none['pos_cm']:.3f} cm / {none['att_deg']:.3f} deg, self "
+                      f"{self_s['pos_cm']:.3f} / {self_s['att_deg']:.3f}"
+                      + (f", true {row['true'][0]:.3f} / {row['true'][1]:.3f}" if "true" in row else "")
+                      + f"; calibration {cal_cpu:.1f} s CPU", flush=True)
+            out[tag] = summarize_regime(tag, base, rows, mode, time.process_time() - t_start)
+    return out
+
+
+def summarize_regime(tag, base, rows, mode, cpu_s) -> dict:
+    """The per-regime figures of :func:`regime_runs` (printed and returned)."""
+    runs = len(rows)
+    est_runs: dict[str, int] = {}
+    covered: dict[str, int] = {}
+    for r in rows:
+        for nm, z in r["z"].items():
+            est_runs[nm] = est_runs.get(nm, 0) + 1
+            covered[nm] = covered.get(nm, 0) + int(z <= 3.0)
+
+    def mean(key, k):
+        v = [r[key][k] for r in rows if key in r]
+        return float(np.mean(v)) if v else float("nan")
+
+    ratios = [max(r["self"][0] / r["none"][0], r["self"][1] / r["none"][1]) for r in rows]
+    ratios_default = [max(r["default"][0] / r["none"][0], r["default"][1] / r["none"][1]) for r in rows]
+    s = {"runs": runs, "command": base, "mode": mode, "cpu_s": cpu_s,
+         "default_on": int(sum(r["default_on"] for r in rows)),
+         "applied_any": int(sum(bool(r["applied"]) for r in rows)),
+         "limit_and_estimated": int(sum(r["limit_and_estimated"] for r in rows)),
+         "estimated_runs": est_runs, "within_3std": {nm: covered[nm] / est_runs[nm] for nm in est_runs},
+         "none": [mean("none", 0), mean("none", 1)], "self": [mean("self", 0), mean("self", 1)],
+         "default": [mean("default", 0), mean("default", 1)], "true": [mean("true", 0), mean("true", 1)],
+         "true_runs": int(sum("true" in r for r in rows)),
+         "worst_self_over_none": float(max(ratios)), "worst_default_over_none": float(max(ratios_default)),
+         "rows": rows}
+    cov = ", ".join(f"{nm} {100 * v:.0f}% of {s['estimated_runs'][nm]}" for nm, v in s["within_3std"].items())
+    print(f"\n{tag}: {runs} runs ({cpu_s:.0f} s CPU); default on in {s['default_on']}; self-calibration applied "
+          f"something in {s['applied_any']}; iteration-limit and estimated: {s['limit_and_estimated']}")
+    print(f"    within 3 std (of the runs estimating it): {cov or 'nothing estimated'}")
+    print(f"    {mode} mean error cm / deg: none {s['none'][0]:.3f} / {s['none'][1]:.3f} | self-cal "
+          f"{s['self'][0]:.3f} / {s['self'][1]:.3f} | default {s['default'][0]:.3f} / {s['default'][1]:.3f} | true "
+          f"{s['true'][0]:.3f} / {s['true'][1]:.3f} ({s['true_runs']} runs)")
+    print(f"    worst run, max(pos, att) ratio over none: self-cal {s['worst_self_over_none']:.3f}x, default "
+          f"{s['worst_default_over_none']:.3f}x", flush=True)
+    return s
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs per regime (default 50)")
@@ -722,6 +842,13 @@ def main(argv=None) -> int:
                         "lengths,swivels,imu,imu_delay; 'default-run' for the groups of the smoothers' default run)")
     p.add_argument("--issue18-duration", type=float, default=None, metavar="S",
                    help="--issue18: simulate the dynamic cases for S seconds instead of the case's own duration")
+    p.add_argument("--regime-runs", type=int, default=0, metavar="N",
+                   help="issue 18: N seeds of each --regimes of REGIME_RUNS (swing100, swing1k_ahrs100, driven100, "
+                        "quasi_static), each with the issue's latency and mounting and with nothing to calibrate: "
+                        "iteration-limit runs, 3-std coverage, smoother error none / self-cal / default / true, "
+                        "worst ratio (groups: --issue18-groups, default the default run's)")
+    p.add_argument("--estimator-runs-true", type=int, default=10, metavar="K",
+                   help="--regime-runs: the true-calibration smoother on the first K seeds (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))
@@ -734,6 +861,19 @@ def main(argv=None) -> int:
     regimes = [r.strip() for r in args.regimes.split(",") if r.strip()]
     # stage 1: the quasi-static raster with the default weak prior; stage 2: the dynamic
     # regimes, with the static parameters' prior from stage 1 (the lab's two-step procedure)
+    if args.regime_runs:
+        from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
+
+        groups = DEFAULT_RUN_GROUPS if args.issue18_groups in (None, "default-run") else args.issue18_groups
+        names = regimes if args.regimes != "swing,driven,quasi_static" else list(REGIME_RUNS)
+        result = regime_runs(robot, args.regime_runs, names, out, groups, args.estimator_runs_true,
+                             first_seed=args.seed)
+        path = out / "calibration_regimes.json"
+        old = json.loads(path.read_text()) if path.exists() else {}
+        old.update(result)
+        path.write_text(json.dumps(old, indent=1))
+        print(f"\nwrote {path}")
+        return 0
     if args.issue18_runs:
         from cablepose.calibration.selfcal import DEFAULT_RUN_GROUPS
 

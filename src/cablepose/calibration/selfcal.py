@@ -320,6 +320,13 @@ class _Scorer:
         self.ok = ok
         self.pr = default_prior(robot)
 
+    def warm_start(self, xyz_rpy: np.ndarray) -> None:
+        """Start the next solves at these poses (rows of ``ok`` with finite poses)."""
+        X = np.asarray(xyz_rpy, dtype=float)
+        good = self.ok & np.isfinite(X).all(axis=1)
+        self.R0[good] = rotation_from_rpy(X[good, 3:])
+        self.p0[good] = X[good, :3]
+
     def __call__(self, c: np.ndarray, rows: np.ndarray) -> tuple[float, int]:
         use = rows & self.ok
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
@@ -577,7 +584,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             out.append(calibrate(robot, t[sf], Zf, sensors=sensors, groups=tuple(active), prior=prior,
                                  initial_value=_with(prior.prior_value, staged[f], active, n),
                                  initial_xyz_rpy=np.where((rows & ok0[sf])[:, None], X0[sf], np.nan), method="lm",
-                                 max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s))
+                                 max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s,
+                                 joint_start=True))
         return out
 
     def ratios(results, active):
@@ -647,7 +655,27 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             tot += (c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1)
         return tot
 
+    def warm(results):
+        """Per-row poses of the refinements (each fold's on its own rows), X0 elsewhere: the
+        held-out scores and the final solve start there (fewer Gauss-Newton iterations to the
+        same minimum)."""
+        X = X0.copy()
+        for f, res in enumerate(results):
+            own = fold[sub[f]] == f
+            Xf = res.xyz_rpy
+            good = own & np.isfinite(Xf).all(axis=1) & ok0[sub[f]]
+            X[sub[f][good]] = Xf[good]
+        return X
+
+    def warm_scorers(results):
+        if not results:
+            return
+        X = warm(results)
+        for g in (0, 1):
+            scorers[g].warm_start(X[sub[g]])
+
     if paths[0][0] != paths[1][0]:
+        warm_scorers(paths[0][1] or paths[1][1])
         totals = [heldout_total(a, r) for a, r, _ in paths]
         info["elimination_paths"] = {"worst_std": [list(paths[0][0]), totals[0]],
                                      "stage_priority": [list(paths[1][0]), totals[1]]}
@@ -655,6 +683,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     else:
         active, results, why = paths[0]
     raw = [_raw_value(r) for r in results] if results else [prior.prior_value.copy()] * 2
+    warm_scorers(results)
     # held-out check, backwards through the stages (offsets first, the delays last): each group
     # of the kept set is set back to its prior and the other fold's cost compared
     kept = [g for g in order if not why[g]]
@@ -714,8 +743,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     say(f"self-calibration: final joint solve of {', '.join(accepted)}")
     start = 0.5 * (current[0] + current[1])
     res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
-                    initial_xyz_rpy=np.where(ok0[:, None], X0, np.nan), method="lm", max_iterations=max_iterations,
-                    rate_halfwidth_s=rate_halfwidth_s)
+                    initial_xyz_rpy=np.where(ok0[:, None], warm(results), np.nan), method="lm",
+                    max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, joint_start=True)
     cal = res.calibration
     converged = bool(cal.info.get("converged", True))
     est = cal.estimated.copy()

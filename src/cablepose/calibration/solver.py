@@ -499,6 +499,7 @@ def calibrate(
     limits: dict | None = None,
     initial_value=None,
     method: str = "gn",
+    joint_start: bool = False,
 ) -> CalibrationResult:
     """Estimate the calibration of ``groups`` (see :mod:`cablepose.calibration.params`) and every
     sample's pose from a log: times ``t`` (N,), measurements (N, 2n+3) in channel order.
@@ -510,7 +511,11 @@ def calibrate(
     ``loss``: ``huber`` (default) or ``none``. ``limits``: observability limits (default
     :data:`~cablepose.calibration.params.OBSERVABILITY_LIMIT`). ``initial_value`` (P,): the
     starting point of the solve (default the prior value), e.g. a staged global estimate
-    (:func:`cablepose.calibration.self_calibrate`); the prior stays the prior.
+    (:func:`cablepose.calibration.self_calibrate`); the prior stays the prior. ``joint_start``:
+    the first round solves every requested parameter jointly, the time offsets included
+    (where ``initial_value`` holds time offsets from a global search, already near the
+    minimum: the round with the time offsets held is then a detour to the same joint
+    minimum); a time offset whose rates are noise at that solution is held, as below.
 
     A solve that stops at its iteration limit is not converged: nothing is reported
     ``estimated`` (every parameter at its prior, ``info["converged"]`` False).
@@ -586,8 +591,8 @@ def calibrate(
     # Where H is not empty the estimated parameters' covariance also carries the effect of
     # holding H at its prior (:func:`_held_covariance`).
     delay = np.isin(grp, ("imu_delay", "swivel_delay"))
-    free = asked & ~delay
-    held = asked & delay
+    free = asked.copy() if joint_start else asked & ~delay
+    held = np.zeros_like(asked) if joint_start else asked & delay
     unresolved = np.zeros_like(asked)
     total_it, stop, cost, rounds = 0, "no parameter to estimate", 0.0, 0
     all_idx = np.flatnonzero(asked)
