@@ -684,6 +684,43 @@ REGIME_RUNS = {
 REGIME_CAL = "--ahrs-latency-ms 10 --ahrs-mounting-deg -0.6 0.1 0.1"
 
 
+def memoize_motion() -> None:
+    """In this process, integrate each dynamic motion once: the simulator's motion does not
+    depend on the seed (only the sensor errors do) nor on the streams' latencies (they sample
+    the motion's dense output at t - d), so every seed and both variants of a regime reuse it.
+    The logs are the ones ``cablepose simulate`` writes (same seed, same file)."""
+    import pickle
+
+    from cablepose.sim import dynamics
+
+    if getattr(dynamics.integrate, "_memoized", False):
+        return
+    original = dynamics.integrate
+    cache: dict = {}
+
+    def fingerprint(v):
+        if isinstance(v, np.ndarray):
+            return ("array", v.shape, str(v.dtype), v.tobytes())
+        if isinstance(v, (list, tuple)):
+            return tuple(fingerprint(x) for x in v)
+        if isinstance(v, dict):
+            return tuple((k, fingerprint(x)) for k, x in sorted(v.items()))
+        if hasattr(v, "__dict__"):
+            return (type(v).__name__, fingerprint(vars(v)))
+        return repr(v)
+
+    def integrate(robot, y0, t_eval, rest, params=None, **kw):
+        key = pickle.dumps((robot.name, fingerprint(np.asarray(y0)), fingerprint(np.asarray(t_eval)),
+                            fingerprint(rest), fingerprint(params),
+                            fingerprint({k: v for k, v in kw.items() if k != "progress"})))
+        if key not in cache:
+            cache[key] = original(robot, y0, t_eval, rest, params, **kw)
+        return cache[key]
+
+    integrate._memoized = True
+    dynamics.integrate = integrate
+
+
 def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs: int, mode: str = "smooth",
                 first_seed: int = 0) -> dict:
     """``runs`` seeds of each regime x {cal, clean} (:data:`REGIME_RUNS`): per run the
@@ -701,6 +738,7 @@ def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs
     from cablepose.cli import main as cli_main
     from cablepose.io.logs import read_log
 
+    memoize_motion()
     names = parameter_names(robot.n_cables)
     sl = group_slices(robot.n_cables)
     out = {}
