@@ -38,6 +38,46 @@ def test_pose_model_equals_predict_including_invalid_poses(robot):
         np.testing.assert_allclose(J[ok], ref.J[i][ok], rtol=1e-12, atol=1e-12)
 
 
+def test_pose_model_rows_equals_predict_and_serves_the_calibration_model(robot, monkeypatch):
+    """The compiled batch model (registered for cablepose.models.calibration.static_model) equals
+    predict, invalid poses included, and the calibration model gives the same values with it."""
+    from cablepose.models.calibration import CompiledPrediction, static_model
+
+    X = _poses(robot, np.random.default_rng(8), 60)
+    R, p = rotation_from_rpy(X[:, 3:]), X[:, :3]
+    ref = predict(robot, R, p)
+    got = kernels.pose_model_rows(robot, R, p)
+    assert not ref.valid[:2].all()
+    np.testing.assert_array_equal(got.valid, ref.valid)
+    np.testing.assert_array_equal(np.isnan(got.h), np.isnan(ref.h))
+    np.testing.assert_allclose(got.h, ref.h, rtol=0, atol=1e-12)
+    ok = ref.valid
+    np.testing.assert_allclose(got.J[ok], ref.J[ok], rtol=1e-12, atol=1e-12)
+    assert kernels.pose_model_rows(robot, R, p, jacobians=False).J is None
+    assert CompiledPrediction.rows is not None  # registered by importing the kernels
+    c = np.zeros(3 * robot.n_cables + 5)
+    c[2 * robot.n_cables:2 * robot.n_cables + 3] = [0.01, -0.02, 0.005]
+    c[:robot.n_cables] = 0.003
+    fast = static_model(robot, R[4:], p[4:], c)
+    monkeypatch.setattr(CompiledPrediction, "rows", None)
+    slow = static_model(robot, R[4:], p[4:], c)
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_inverse_rows_equals_numpy_and_marks_singular_matrices():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(50, 6, 6))
+    H = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(6)
+    H[7] = 0.0
+    H[7, :5, :5] = np.eye(5)  # singular
+    got = kernels.inverse_rows(H)
+    good = np.ones(50, bool)
+    good[7] = False
+    np.testing.assert_allclose(got[good], np.linalg.inv(H[good]), rtol=1e-9, atol=1e-9)
+    assert np.isnan(got[7]).all()
+
+
 def test_pose_model_jacobian_matches_numerical_derivative_through_retract(robot):
     X = random_workspace_poses(np.random.default_rng(8), 5)
     for x in X:

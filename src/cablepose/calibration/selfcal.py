@@ -471,6 +471,9 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     log's duration / 16, at least 1 s, so every fold has 8 blocks). ``max_rows``: rows of the
     refinements and held-out checks (:func:`calibration_rows`). Returns a
     :class:`SelfCalibration`; a group that fails any check stays at its prior."""
+    # the compiled calibration model (numba, an optional heavy dependency: registered on import)
+    import cablepose.solvers.kernels  # noqa: F401
+
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
     Z0 = np.array(Z, dtype=float)

@@ -182,9 +182,16 @@ def _pose_inverse(Hpp: np.ndarray) -> np.ndarray:
     tr = np.trace(Hpp, axis1=1, axis2=2)
     has = tr > 0
     reg = np.where(has[:, None, None], 1e-12 * tr[:, None, None], 1.0) * np.eye(6)
-    Hinv = np.linalg.inv(Hpp + reg)
+    Hinv = _inverse_rows(Hpp + reg)
     Hinv[~has] = 0.0
     return Hinv
+
+
+def _inverse_rows(H: np.ndarray) -> np.ndarray:
+    """Batched 6x6 inverses: compiled where numba is importable (equal to rounding), else numpy."""
+    from cablepose.solvers import kernels
+
+    return kernels.inverse_rows(H) if kernels.available() else np.linalg.inv(H)
 
 
 def _reduce(Hinv, Hpc, gp, Hcc, gc):
@@ -311,12 +318,11 @@ def _eiv_correction(robot, t, Jp, w, Hinv, idx, halfwidth_s):
             j = ind[b, q]
             Jj = Jp[j][:, chans]
             cov += (coef[b, q] ** 2)[:, None, None] * (Jj @ Hinv[j] @ Jj.transpose(0, 2, 1))
-        Wb = w[b]
-        Jw = Jp[b] * Wb[:, :, None]
-        Hi = Hinv[b]
-        M = -(Jw @ Hi @ Jw.transpose(0, 2, 1))
-        M[:, np.arange(M.shape[1]), np.arange(M.shape[1])] += Wb
-        Mc = M[:, chans][:, :, chans]
+        # M = W - W J H^-1 J^T W on the delayed channels only (the rows and columns used below)
+        Wc = w[b][:, chans]
+        Jw = Jp[b][:, chans] * Wc[:, :, None]
+        Mc = -(Jw @ Hinv[b] @ Jw.transpose(0, 2, 1))
+        Mc[:, np.arange(chans.size), np.arange(chans.size)] += Wc
         off = 0
         offsets = {}
         for k, j in pos:
@@ -520,6 +526,9 @@ def calibrate(
     A solve that stops at its iteration limit is not converged: nothing is reported
     ``estimated`` (every parameter at its prior, ``info["converged"]`` False).
     """
+    # the compiled calibration model (numba, an optional heavy dependency: registered on import)
+    import cablepose.solvers.kernels  # noqa: F401
+
     n = robot.n_cables
     t = np.asarray(t, dtype=float)
     Z0 = np.array(measurements, dtype=float)

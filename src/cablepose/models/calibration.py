@@ -13,6 +13,8 @@ the :class:`~cablepose.calibration.params.Calibration` type and the priors.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from cablepose.models.calibration_groups import group_slices
@@ -22,7 +24,19 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import rpy_from_rotation, rpy_jacobian, wrap_angle
 
 __all__ = ["imu_rotation", "retract_calibration", "static_model",
-           "calibrated_model"]
+           "calibrated_model", "CompiledPrediction"]
+
+
+class CompiledPrediction:
+    """The compiled twin of :func:`~cablepose.models.measurements.predict` that
+    :func:`static_model` evaluates with (equal to rounding, :func:`cablepose.solvers.kernels.
+    pose_model_rows`), registered by the kernels layer when :mod:`cablepose.solvers.kernels`
+    is imported and numba is importable (as ``PoseModelCache.compiled_model``), so that this
+    module imports nothing above the models layer. The self-calibration evaluates a few
+    thousand poses per iteration; the numpy model was a quarter of its time. None: numpy."""
+
+    #: ``(robot, R (N, 3, 3), p (N, 3), jacobians) -> Prediction``; None: :func:`predict`
+    rows: Callable | None = None
 
 def imu_rotation(cal_value: np.ndarray, n: int) -> np.ndarray:
     """R_imu = Exp(b) from a full calibration vector."""
@@ -46,7 +60,8 @@ def static_model(robot: Robot, R: np.ndarray, p: np.ndarray, cal_value: np.ndarr
     sl = group_slices(n)
     c = np.asarray(cal_value, dtype=float)
     R_imu = imu_rotation(c, n)
-    pred = predict(robot, R, p, jacobians=jacobians)
+    compiled = CompiledPrediction.rows
+    pred = predict(robot, R, p, jacobians=jacobians) if compiled is None else compiled(robot, R, p, jacobians)
     h = pred.h
     base = h[:, :n].copy()
     scale = 1.0 + c[sl["scale"]]

@@ -35,6 +35,7 @@ import weakref
 
 import numpy as np
 
+from cablepose.models.calibration import CompiledPrediction
 from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
@@ -1162,6 +1163,54 @@ def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.
                      np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot))
 
 
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def model_rows(R, p, A, D, X, Y, Zx, rad, h, J, valid):
+        """:func:`model` at every pose of R (N, 3, 3), p (N, 3) into h (N, m), J (N, m, 6),
+        valid (N, m)."""
+        for k in range(R.shape[0]):
+            model(R[k], p[k], A, D, X, Y, Zx, rad, h[k], J[k], valid[k])
+
+
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _inverse_rows(H, Hi):
+        W = np.empty((6, 12))
+        for k in range(H.shape[0]):
+            inverse(H[k], Hi[k], W)
+
+
+def inverse_rows(H: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) inverses of (N, 6, 6) matrices by the pivoted Gauss-Jordan :func:`inverse`
+    (``np.linalg.inv`` compiled, equal to rounding; NaN where a matrix is singular)."""
+    _compiled()
+    H = np.ascontiguousarray(H, dtype=float)
+    out = np.empty_like(H)
+    _inverse_rows(H, out)
+    return out
+
+
+def pose_model_rows(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray,
+                    jacobians: bool = True):
+    """``predict(robot, R, p, jacobians)`` compiled (a :class:`~cablepose.models.measurements.
+    Prediction`, equal to rounding: eqs. 1-3 and the attitude at N poses)."""
+    from cablepose.models.measurements import Prediction
+
+    _compiled()
+    R = np.asarray(world_R_platform, dtype=float)
+    p = np.asarray(world_p_platform, dtype=float)
+    if R.ndim == 2:
+        R, p = R[None], p.reshape(1, 3)
+    N, m = R.shape[0], robot.n_channels
+    h = np.empty((N, m))
+    J = np.empty((N, m, 6))
+    valid = np.empty((N, m), dtype=np.bool_)
+    model_rows(np.ascontiguousarray(R), np.ascontiguousarray(p), *_geometry_cached(robot), h, J, valid)
+    return Prediction(h, J if jacobians else None, valid)
+
+
 _GEO_CACHE: "weakref.WeakKeyDictionary[Robot, tuple]" = weakref.WeakKeyDictionary()
 
 
@@ -1315,3 +1364,5 @@ def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platfo
 
 if numba is not None:  # the models layer's single-pose cache evaluates with the compiled model from now on
     PoseModelCache.compiled_model = staticmethod(pose_model)
+    # and the calibration model's batches (cablepose.models.calibration.static_model)
+    CompiledPrediction.rows = staticmethod(pose_model_rows)
