@@ -514,9 +514,9 @@ def smoother_scores(robot, log, mode: str, cal=None):
     if cal is not None:
         log = dc_replace(log, measurements=apply_calibration(robot, log.t, log.measurements, cal))
         robot = latency_after_calibration(robot, cal)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fr = estimate(log, robot, mode=mode, no_self_calibrate=True)
-    el = time.perf_counter() - t0
+    el, cpu = time.perf_counter() - t0, time.process_time() - c0
     X = fr[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
     T = log.ground_truth
     ok = np.isfinite(X).all(axis=1) & np.isfinite(T).all(axis=1)
@@ -527,7 +527,7 @@ def smoother_scores(robot, log, mode: str, cal=None):
     return {"pos_cm": float(100 * np.mean(np.linalg.norm(X[ok, :3] - T[ok, :3], axis=1))),
             "att_deg": float(np.rad2deg(np.mean(rotation_angle_between(rotation_from_rpy(X[ok, 3:]),
                                                                          rotation_from_rpy(T[ok, 3:]))))),
-            "within_3std": [float(v) for v in within], "seconds": el}
+            "within_3std": [float(v) for v in within], "seconds": el, "cpu_seconds": cpu}
 
 
 def case_options(name: str, duration_s: float | None = None) -> tuple[list[str], str]:
@@ -568,16 +568,16 @@ def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None,
             smoother_scores(robot, short, mode)
         self_calibrate(robot, short.t, short.measurements, block_s=0.5, groups=groups)
         first = {mode: smoother_scores(robot, log, mode) for mode in modes}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sc = self_calibrate(robot, log.t, log.measurements, groups=groups)
-        cal_s = time.perf_counter() - t0
+        cal_s, cal_cpu = time.perf_counter() - t0, time.process_time() - c0
         true = true_calibration_of(robot, log.metadata)
         sl = group_slices(robot.n_cables)
         from cablepose.calibration.selfcal import attitude_rate_rms_deg_s, default_self_calibration
 
         att = log.measurements[:, robot.channel_slices()["i"]]
         on, why = default_self_calibration(log.t, "sli", "smooth", att)
-        row = {"applied": list(sc.applied), "calibration_s": cal_s,
+        row = {"applied": list(sc.applied), "calibration_s": cal_s, "calibration_cpu_s": cal_cpu,
                "default_run": bool(on), "default_run_why": why,
                "attitude_rate_rms_deg_s": attitude_rate_rms_deg_s(log.t, att),
                "imu_delay_ms": 1e3 * float(sc.calibration.value[sl["imu_delay"]][0]),
@@ -595,6 +595,8 @@ def issue18(robot, cases, modes, out_dir: Path, duration_s: float | None = None,
             for label, cal in (("self", sc.calibration), ("true", true)):
                 row[f"{mode}_{label}"] = smoother_scores(robot, log, mode, cal)
         row["calibration_over_smoother"] = cal_s / first["smooth"]["seconds"] if "smooth" in first else float("nan")
+        row["calibration_over_smoother_cpu"] = (cal_cpu / first["smooth"]["cpu_seconds"] if "smooth" in first
+                                                else float("nan"))
         row["simulate"] = " ".join(opts)
         out[stem.removeprefix("issue18_")] = row
         print_issue18(name, row, modes)
@@ -606,7 +608,8 @@ def print_issue18(name, row, modes):
           f"(true {row['imu_delay_true_ms']:.1f}); mounting error {np.round(row['mounting_err_deg'], 3)} deg "
           f"({np.round(row['mounting_err_with_offset_deg'], 3)} against mounting and AHRS offset); "
           f"calibration {row['calibration_s']:.1f} s ({row['calibration_over_smoother']:.2f}x the uncalibrated "
-          f"smoother's time in the same run)")
+          f"smoother's time in the same run; CPU {row['calibration_cpu_s']:.2f} s, "
+          f"{row['calibration_over_smoother_cpu']:.2f}x the smoother's CPU)")
     print(f"    the pipeline's default run (smooth, window): {'yes' if row['default_run'] else 'no'}: "
           f"{row['default_run_why']}")
     for g, v in row["groups"].items():
