@@ -90,7 +90,8 @@ class DynamicsFactor(gtsam.CustomFactor):
     :func:`cablepose.models.dynamics.dynamics_residual`: the inertial and gravity wrench per unit
     weight that the cable directions cannot balance, then one negative-tension penalty per cable.
 
-    ``dt_s``: the time between the states. ``sigmas`` (6,): the noise per unit weight to hold
+    ``dt_s``: the time between the states. ``sigmas`` (6,) or (6 + n,): the noise per unit weight
+    (and each cable's tension-deficit std, N) to hold
     (default :func:`cablepose.models.dynamics.dynamics_sigmas` at the values the factor is
     evaluated at; held constant in the Jacobian), or a callable returning it or None (the
     smoothers hold the noise through a solve).
@@ -101,7 +102,7 @@ class DynamicsFactor(gtsam.CustomFactor):
         if not (np.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"DynamicsFactor: dt_s must be finite and > 0, got {dt_s}")
         self.robot = robot
-        sig = sigmas if sigmas is None or callable(sigmas) else np.asarray(sigmas, dtype=float).reshape(1, 6)
+        sig = sigmas if sigmas is None or callable(sigmas) else np.asarray(sigmas, dtype=float).reshape(1, -1)
         noise = gtsam.noiseModel.Unit.Create(dynamics_rows(robot))
         super().__init__(noise, [pose_key0, twist_key0, pose_key1, twist_key1],
                          functools.partial(_dynamics_error, robot, float(dt_s), float(tension_floor_n), penalty_std_n,

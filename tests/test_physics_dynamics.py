@@ -12,7 +12,7 @@ from cablepose.factors import DynamicsFactor
 from cablepose.models.dynamics import accelerations, dynamics_residual, dynamics_sigmas
 from cablepose.models.robot import load_robot, robot_from_dict
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
-from cablepose.models.statics import statics_residual, statics_sigmas, wrench_matrix
+from cablepose.models.statics import GRAVITY_MPS2, statics_residual, statics_sigmas, wrench_matrix
 from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.smoothing.physics import DynamicsTerms
 
@@ -41,12 +41,24 @@ def _res(robot, X0, W0, X1, W1, dt, **kw):
 
 
 def test_at_rest_it_is_the_statics_residual(robot):
-    """Zero twists, the same pose at both ends: the statics rows, noise and Jacobian (split over the two poses)."""
+    """Zero twists, the same pose at both ends: the statics rows, noise and Jacobian (split over the
+    two poses), with the statics' tension-deficit std (the force std); by default the dynamics
+    counts a deficit in the least-squares tension's own std, which is never smaller."""
     rng = np.random.default_rng(0)
     X = random_workspace_poses(rng, 10)
     R = rotation_from_rpy(X[:, 3:])
-    d = dynamics_residual(robot, R, X[:, :3], np.zeros((10, 6)), R, X[:, :3], np.zeros((10, 6)), 0.01)
+    zero = np.zeros((10, 6))
+    own = dynamics_residual(robot, R, X[:, :3], zero, R, X[:, :3], zero, 0.01, jacobians=False)
+    mg = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
+    assert (own.penalty_std_n >= mg * own.sigmas[:, :1] * (1 - 1e-12)).all()
+    assert (own.penalty_std_n > 2 * mg * own.sigmas[:, :1]).any()
+    d = dynamics_residual(robot, R, X[:, :3], zero, R, X[:, :3], zero, 0.01,
+                          penalty_std_n=robot.statics_force_std_n)
     s = statics_residual(robot, R, X[:, :3])
+    np.testing.assert_allclose(d.residual[:, :6], own.residual[:, :6], rtol=1e-12, atol=1e-12)
+    active = own.residual[:, 6:] > 0
+    np.testing.assert_allclose(own.residual[:, 6:][active] * own.penalty_std_n[active],
+                               d.residual[:, 6:][active] * robot.statics_force_std_n, rtol=1e-9)
     np.testing.assert_allclose(d.residual, s.residual, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(d.sigmas, np.broadcast_to(statics_sigmas(robot), (10, 6)), rtol=1e-12)
     np.testing.assert_allclose(d.jacobians[0] + d.jacobians[2], s.jacobian, atol=1e-8 * np.abs(s.jacobian).max())
@@ -109,7 +121,7 @@ def test_jacobians_match_numerical_derivatives(robot, seed):
         a = [pose_from_xyz_rpy(X0[k]), W0[k], pose_from_xyz_rpy(X1[k]), W1[k]]
         base = dynamics_residual(robot, a[0].rotation().matrix()[None], a[0].translation()[None], a[1][None],
                                  a[2].rotation().matrix()[None], a[2].translation()[None], a[3][None], dt)
-        sig = base.sigmas
+        sig = np.concatenate([base.sigmas, base.penalty_std_n], axis=1)  # the noise and deficit std, held
 
         def f(b, sig=sig):
             return dynamics_residual(robot, b[0].rotation().matrix()[None], b[0].translation()[None], b[1][None],
@@ -270,15 +282,20 @@ def test_smoother_with_dynamics_follows_newton_euler(robot, swing):
     assert rot[True] < 1.1 * rot[False], rot
 
 
-def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing):
-    """sl on the same 3 s: the physics solve reaches its iteration limit; the smoother then keeps
-    its own solution without the physics (to the solver's tolerance: it re-solves from there),
-    with the reason in the note."""
-    from cablepose.smoothing.smoother import smooth_trajectory
+def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing, monkeypatch):
+    """sl on the same 3 s with the physics solve's own stopping rules off (one solve, no
+    statistical stop): it reaches its iteration limit; the smoother then keeps its own solution
+    without the physics (to the solver's tolerance: it re-solves from there), with the reason in
+    the note. (With the default rules sl converges here.)"""
+    import cablepose.smoothing.smoother as sm
 
     Z = _noisy(robot, swing, 1)
-    a = smooth_trajectory(robot, swing.t, Z, sensors="sl")
-    b = smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True)
+    a = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl")
+    assert "not converged" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
+    for name, value in (("PHYSICS_ATTEMPTS", 1), ("PHYSICS_REL_TOL", 0.0), ("PHYSICS_DECREMENT_TOL", 0.0),
+                        ("PHYSICS_DECREMENT_SPREAD", 0.0)):
+        monkeypatch.setattr(sm, name, value)
+    b = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True, max_iterations=3)
     assert "physics factor(s) not converged" in b.stop_reason
     np.testing.assert_allclose(b.xyz_rpy, a.xyz_rpy, atol=1e-4)
     assert (b.status == a.status).all()

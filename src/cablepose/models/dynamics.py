@@ -105,13 +105,15 @@ class DynamicsResidual:
     """Newton-Euler residual of M intervals: ``residual`` (M, 6 + n) unit-noise rows (6
     projected rows, then one negative-tension penalty per cable), ``jacobians`` (J_pose_k,
     J_twist_k, J_pose_k+1, J_twist_k+1), each (M, 6 + n, 6) (None unless asked), ``tensions_n``
-    (M, n) the least-squares tensions, ``sigmas`` (M, 6) the noise used, ``valid`` (M,)."""
+    (M, n) the least-squares tensions, ``sigmas`` (M, 6) the noise used, ``penalty_std_n`` (M, n)
+    the std of each cable's tension deficit used, ``valid`` (M,)."""
 
     residual: np.ndarray
     jacobians: tuple | None
     tensions_n: np.ndarray
     sigmas: np.ndarray
     valid: np.ndarray
+    penalty_std_n: np.ndarray | None = None
 
 
 def _pose_parts(robot, R, p, aG, tq, jac):
@@ -145,7 +147,14 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                       sigmas=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
-    :func:`dynamics_sigmas` at these states). Invalid intervals carry NaN rows."""
+    :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
+    ``penalty_std_n`` (both held, e.g. through a solve). ``penalty_std_n``: the tension deficit
+    counted as one std, N (a scalar or (M, n)); default the least-squares tension's own std under
+    the wrench noise, m |g| sqrt(diag(G^-1)) with G the whitened wrench matrix's Gram matrix, at
+    least the interval's force std m |g| sigma_f (the tension is an estimate: on the prototype's
+    swing its std is 4-43x, median 20x, the force std; a deficit counted in the force std alone
+    made the one-sided penalty dominate the cost by 1000x at the smoother's starting twists and
+    its Gauss-Newton steps overshoot). Invalid intervals carry NaN rows."""
     R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
     R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
     p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
@@ -164,11 +173,14 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         k1, t1, L1, Ra1, Wm1, f1, RrG1, wh1 = _pose_parts(robot, R1, p1, aG, tq, jacobians)
         Wm = 0.5 * (Wm0 + Wm1)
         wh = 0.5 * (wh0 + wh1)
-        sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if sigmas is None else \
-            np.broadcast_to(np.asarray(sigmas, dtype=float), (M, 6))
+        held = None if sigmas is None else np.asarray(sigmas, dtype=float)
+        if held is not None and held.shape[-1] == 6 + n:
+            held = np.broadcast_to(held, (M, 6 + n))
+            sig, penalty_std_n = held[:, :6], held[:, 6:]
+        else:
+            sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if held is None else \
+                np.broadcast_to(held, (M, 6))
         S = 1.0 / sig
-        # the tension deficit counted as one std: the interval's force std (N; at rest the statics')
-        s_pen = (sig[:, :1] * mg) if penalty_std_n is None else np.full((M, 1), float(penalty_std_n))
         Wt = S[:, :, None] * Wm
         sw = S * wh
         G = Wt.transpose(0, 2, 1) @ Wt
@@ -176,6 +188,12 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         ev = np.linalg.eigvalsh(np.where(ok[:, None, None], G, np.eye(n)))  # G is symmetric
         ok &= ev[:, 0] > 1e-12 * ev[:, -1]
         Gs = np.where(ok[:, None, None], G, np.eye(n))
+        if penalty_std_n is None:
+            # the deficit counted in the least-squares tension's own std (N; at rest the statics')
+            Gi_diag = np.diagonal(np.linalg.inv(Gs), axis1=1, axis2=2)
+            s_pen = mg * np.maximum(np.sqrt(np.maximum(Gi_diag, 0.0)), sig[:, :1])
+        else:
+            s_pen = np.broadcast_to(np.asarray(penalty_std_n, dtype=float), (M, n)).copy()
         x = -np.linalg.solve(Gs, np.einsum("nrj,nr->nj", Wt, np.where(ok[:, None], sw, 0.0))[..., None])[..., 0]
         e = sw + np.einsum("nrj,nj->nr", Wt, x)
         tau = mg * x
@@ -185,7 +203,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         res[~ok] = np.nan
         tau[~ok] = np.nan
         if not jacobians:
-            return DynamicsResidual(res, None, tau, sig, ok)
+            return DynamicsResidual(res, None, tau, sig, ok, s_pen)
         I3 = np.eye(3)
         Wtn = np.where(ok[:, None, None], Wt, 0.0)
 
@@ -233,7 +251,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             dwh[:, 3:] = 0.5 * (skew(RrG0) @ df0 + skew(RrG1) @ df1 - Rsum @ dtq / mg)
             de, dx = project(S[:, :, None] * dwh)
             Jtw.append(finish(de, dx))
-    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok)
+    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok, s_pen)
 
 
 def dynamics_rows(robot: Robot) -> int:

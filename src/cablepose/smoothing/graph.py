@@ -240,6 +240,7 @@ def gauss_newton(
     desc: str = "smooth",
     decrement_tol: float = 0.0,
     decrement_spread: float = 0.0,
+    spread_tol: float = 0.0,
 ) -> tuple[gtsam.Values, SolveReport]:
     """Gauss-Newton with step halving, driven from Python (GTSAM's optimizers would copy the
     Values for every Python callback, see GTSAM_NOTES).
@@ -265,6 +266,10 @@ def gauss_newton(
     predicted decrease (g^T delta / 2, the Newton decrement) is at most this is convergence
     (the cost cannot drop by a statistically meaningful amount; where the residuals are strongly
     curved the Gauss-Newton step is then too long to be accepted, e.g. the dynamics factor).
+
+    ``spread_tol`` > 0: an accepted step that lowered the cost by at most ``spread_tol`` times
+    the cost's statistical spread sqrt(2 cost) also ends the solve (converged): further
+    decreases are below what the data can tell apart (e.g. 0.1: a tenth of the chi-square's std).
     """
     err = float(cost(values))
     rep = SolveReport(error_history=[err])
@@ -338,6 +343,10 @@ def gauss_newton(
                 bar.set_postfix(error=f"{err:.6g}")
             if rel < rel_tol:
                 rep.stop_reason, rep.converged = "converged (relative decrease < rel_tol)", True
+                break
+            if spread_tol > 0 and rep.error_history[-2] - err <= spread_tol * math.sqrt(2.0 * max(err, 0.0)):
+                rep.stop_reason, rep.converged = (f"converged (decrease {rep.error_history[-2] - err:.3g} <= "
+                                                  f"{spread_tol:g} sqrt(2 cost))"), True
                 break
             if max_step < step_tol:
                 rep.stop_reason, rep.converged = "converged (step < step_tol)", True

@@ -56,7 +56,8 @@ class DynamicsTerms:
         self.penalty = True
         #: intervals left out (their model invalid) at the last evaluation
         self.invalid = 0
-        #: the noise (M, 6) of the last linearization, held for the cost of the steps from it
+        #: the noise of the last linearization, held for the cost of the steps from it: (M, 6 + n),
+        #: the wrench noise and each cable's tension-deficit std (``dynamics_residual``'s ``sigmas``)
         self.sigmas = None
 
     def __len__(self) -> int:
@@ -78,7 +79,9 @@ class DynamicsTerms:
                                 jacobians=jacobians, sigmas=self.sigmas,
                                 tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
         if self.sigmas is None and jacobians:
-            self.sigmas = np.where(np.isfinite(res.sigmas), res.sigmas, np.nanmedian(res.sigmas, axis=0))
+            # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
+            held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
+            self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
         return res
 
     def cost(self, values) -> float:

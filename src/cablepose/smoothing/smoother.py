@@ -83,6 +83,9 @@ PHYSICS_DECREMENT_TOL = 1.0
 #: statics rows on the quasi-static sli log stop at a predicted decrease of 8.7 on a cost of
 #: 10,286, whose spread is 143, while the full step raises the cost to 71,823)
 PHYSICS_DECREMENT_SPREAD = 0.1
+#: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
+#: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
+#: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -676,6 +679,7 @@ def smooth_trajectory(
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
                                        decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
+                                       spread_tol=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
