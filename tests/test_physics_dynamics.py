@@ -9,7 +9,7 @@ import pytest
 
 from cablepose.errors import RobotFileError
 from cablepose.factors import DynamicsFactor
-from cablepose.models.dynamics import accelerations, dynamics_residual, dynamics_sigmas
+from cablepose.models.dynamics import accelerations, dynamics_residual, dynamics_residual_chain, dynamics_sigmas
 from cablepose.models.robot import load_robot, robot_from_dict
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
 from cablepose.models.statics import GRAVITY_MPS2, statics_residual, statics_sigmas, wrench_matrix
@@ -156,6 +156,23 @@ def test_noise_grows_with_the_motion_and_the_declared_uncertainty(robot):
     exact = dataclasses.replace(robot, center_of_mass_std_m=0.0, inertia_std_kg_m2=0.0, mass_std_kg=0.0)
     np.testing.assert_allclose(dynamics_sigmas(exact, om, al, tq, f)[1],
                                [0.5 / mg] * 3 + [0.05 / mg] * 3, rtol=1e-12)
+
+
+def test_chain_evaluation_equals_the_per_interval_one(robot):
+    """dynamics_residual_chain (each pose's cable geometry once) is dynamics_residual on the
+    consecutive pairs: residual, Jacobians, tensions, noise and deficit std."""
+    rng = np.random.default_rng(9)
+    N = 7
+    X = random_workspace_poses(rng, 1) + np.cumsum(rng.normal(0, 0.01, (N, 6)), axis=0)
+    W = rng.normal(0, 0.5, (N, 6))
+    dt = rng.uniform(0.008, 0.012, N - 1)
+    R = rotation_from_rpy(X[:, 3:])
+    a = dynamics_residual_chain(robot, R, X[:, :3], W, dt)
+    b = dynamics_residual(robot, R[:-1], X[:-1, :3], W[:-1], R[1:], X[1:, :3], W[1:], dt)
+    assert (a.residual[:, 6:] > 0).any()  # some penalty rows active
+    for u, v in [(a.residual, b.residual), (a.tensions_n, b.tensions_n), (a.sigmas, b.sigmas),
+                 (a.penalty_std_n, b.penalty_std_n), *zip(a.jacobians, b.jacobians)]:
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(v).max()))
 
 
 def test_factor_error_and_jacobians(robot):

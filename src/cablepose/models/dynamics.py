@@ -51,7 +51,8 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import skew
 from cablepose.models.statics import GRAVITY_MPS2
 
-__all__ = ["DynamicsResidual", "accelerations", "dynamics_sigmas", "dynamics_residual", "dynamics_rows"]
+__all__ = ["DynamicsResidual", "accelerations", "dynamics_sigmas", "dynamics_residual", "dynamics_residual_chain",
+           "dynamics_rows"]
 
 _G = float(np.linalg.norm(GRAVITY_MPS2))
 _E_G = GRAVITY_MPS2 / _G
@@ -116,35 +117,63 @@ class DynamicsResidual:
     penalty_std_n: np.ndarray | None = None
 
 
-def _pose_parts(robot, R, p, aG, tq, jac):
-    """Per pose: W (M, 6, n), w_hat (M, 6), kinematics pieces for the Jacobian."""
+@dataclass(frozen=True, eq=False)
+class _Geometry:
+    """The pose-only parts of M poses: cables valid (M, n), wrench matrix W (M, 6, n) and its
+    derivative w.r.t. the pose tangent (M, 6, n, 6) (None unless asked)."""
+
+    valid: np.ndarray
+    W: np.ndarray
+    dW: np.ndarray | None
+
+    def take(self, rows: slice) -> "_Geometry":
+        return _Geometry(self.valid[rows], self.W[rows], None if self.dW is None else self.dW[rows])
+
+
+def _geometry(robot, R, p, jac) -> _Geometry:
     kin = cable_kinematics(robot, R, p, jacobians=False, point_jacobians=jac)
     v = kin.exit_point_m - kin.attachment_m
     L = np.linalg.norm(v, axis=-1)
     t = v / L[..., None]
     Ra = kin.attachment_m - p[:, None, :]
     W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)
+    return _Geometry(kin.valid, W, _dW(kin, t, L, Ra) if jac else None)
+
+
+def _pose_parts(robot, R, aG, tq):
+    """Per pose and interval: the specific force f (M, 3), R r_G (M, 3) and w_hat (M, 6)."""
     mg = robot.mass_kg * _G
-    RaG = np.einsum("nij,nj->ni", R, aG)
-    f = _E_G[None] - RaG / _G
+    f = _E_G[None] - (R @ aG[..., None])[..., 0] / _G
     RrG = R @ robot.center_of_mass_m
-    Rtq = np.einsum("nij,nj->ni", R, tq)
-    wh = np.concatenate([f, _cross(RrG, f) - Rtq / mg], axis=1)
-    return kin, t, L, Ra, W, f, RrG, wh
+    wh = np.concatenate([f, _cross(RrG, f) - (R @ tq[..., None])[..., 0] / mg], axis=1)
+    return f, RrG, wh
 
 
 def _dW(kin, t, L, Ra):
     dv = kin.d_exit_point - kin.d_attachment
-    dt = (dv - t[..., None] * np.einsum("nci,ncik->nck", t, dv)[:, :, None, :]) / L[..., None, None]
+    dt = (dv - t[..., None] * (t[..., None, :] @ dv)) / L[..., None, None]
     dRa = kin.d_attachment.copy()
     dRa[..., 3:] = 0.0
     dm = np.cross(dRa, t[..., None], axis=2) + np.cross(Ra[..., None], dt, axis=2)
     return np.concatenate([dt, dm], axis=2).transpose(0, 2, 1, 3)  # (M, 6, n, 6)
 
 
+def dynamics_residual_chain(robot: Robot, R, p, twist, dt_s, jacobians: bool = True, **options) -> DynamicsResidual:
+    """:func:`dynamics_residual` of the N - 1 intervals between N consecutive states (R (N, 3, 3),
+    p (N, 3), twist (N, 6), dt_s (N - 1,)), each pose's cable geometry (and its derivative)
+    computed once instead of once per interval end; ``options`` as ``dynamics_residual``'s."""
+    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    p = np.asarray(p, dtype=float).reshape(-1, 3)
+    W = np.asarray(twist, dtype=float).reshape(-1, 6)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = _geometry(robot, R, p, jacobians)
+    return dynamics_residual(robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], dt_s, jacobians=jacobians,
+                             _geometries=(g.take(slice(None, -1)), g.take(slice(1, None))), **options)
+
+
 def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobians: bool = True,
                       tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
-                      sigmas=None) -> DynamicsResidual:
+                      sigmas=None, _geometries=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
     :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
@@ -169,9 +198,11 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
     mg = robot.mass_kg * _G
     om, al, aG, tq = accelerations(robot, W0, W1, dt)
     with np.errstate(invalid="ignore", divide="ignore"):
-        k0, t0, L0, Ra0, Wm0, f0, RrG0, wh0 = _pose_parts(robot, R0, p0, aG, tq, jacobians)
-        k1, t1, L1, Ra1, Wm1, f1, RrG1, wh1 = _pose_parts(robot, R1, p1, aG, tq, jacobians)
-        Wm = 0.5 * (Wm0 + Wm1)
+        g0, g1 = ((_geometry(robot, R0, p0, jacobians), _geometry(robot, R1, p1, jacobians)) if _geometries is None
+                  else _geometries)
+        f0, RrG0, wh0 = _pose_parts(robot, R0, aG, tq)
+        f1, RrG1, wh1 = _pose_parts(robot, R1, aG, tq)
+        Wm = 0.5 * (g0.W + g1.W)
         wh = 0.5 * (wh0 + wh1)
         held = None if sigmas is None else np.asarray(sigmas, dtype=float)
         if held is not None and held.shape[-1] == 6 + n:
@@ -184,18 +215,25 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         Wt = S[:, :, None] * Wm
         sw = S * wh
         G = Wt.transpose(0, 2, 1) @ Wt
-        ok = k0.valid.all(axis=1) & k1.valid.all(axis=1) & np.isfinite(G).all(axis=(1, 2)) & np.isfinite(sw).all(1)
-        ev = np.linalg.eigvalsh(np.where(ok[:, None, None], G, np.eye(n)))  # G is symmetric
-        ok &= ev[:, 0] > 1e-12 * ev[:, -1]
+        ok = g0.valid.all(axis=1) & g1.valid.all(axis=1) & np.isfinite(G).all(axis=(1, 2)) & np.isfinite(sw).all(1)
         Gs = np.where(ok[:, None, None], G, np.eye(n))
+        # one inverse serves every solve with G below; an ill-conditioned G (Frobenius condition
+        # number ||G|| ||G^-1|| >= 1e12, at most n times the 2-norm one) makes the interval invalid
+        with np.errstate(all="ignore"):
+            Ginv = np.linalg.inv(Gs)
+        cond = np.sqrt(np.sum(Gs * Gs, axis=(1, 2)) * np.sum(Ginv * Ginv, axis=(1, 2)))
+        ok &= np.isfinite(cond) & (cond < 1e12)
+        Gs = np.where(ok[:, None, None], Gs, np.eye(n))
+        Ginv = np.where(ok[:, None, None], Ginv, np.eye(n))
         if penalty_std_n is None:
             # the deficit counted in the least-squares tension's own std (N; at rest the statics')
-            Gi_diag = np.diagonal(np.linalg.inv(Gs), axis1=1, axis2=2)
+            Gi_diag = np.diagonal(Ginv, axis1=1, axis2=2)
             s_pen = mg * np.maximum(np.sqrt(np.maximum(Gi_diag, 0.0)), sig[:, :1])
         else:
             s_pen = np.broadcast_to(np.asarray(penalty_std_n, dtype=float), (M, n)).copy()
-        x = -np.linalg.solve(Gs, np.einsum("nrj,nr->nj", Wt, np.where(ok[:, None], sw, 0.0))[..., None])[..., 0]
-        e = sw + np.einsum("nrj,nj->nr", Wt, x)
+        WtT = Wt.transpose(0, 2, 1)
+        x = -(Ginv @ (WtT @ np.where(ok[:, None], sw, 0.0)[..., None]))[..., 0]
+        e = sw + (Wt @ x[..., None])[..., 0]
         tau = mg * x
         deficit = tension_floor_n - tau
         active = deficit > 0
@@ -206,11 +244,12 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             return DynamicsResidual(res, None, tau, sig, ok, s_pen)
         I3 = np.eye(3)
         Wtn = np.where(ok[:, None, None], Wt, 0.0)
+        WtnT = Wtn.transpose(0, 2, 1)
 
         def project(u):
             """(de, dx) for a change u of S w_hat (M, 6, 6) at a fixed wrench matrix (twists)."""
-            Gi = np.linalg.solve(Gs, np.einsum("nrj,nrk->njk", Wtn, u))
-            return u - np.einsum("nrj,njk->nrk", Wtn, Gi), -Gi
+            Gi = Ginv @ (WtnT @ u)
+            return u - Wtn @ Gi, -Gi
 
         def finish(de, dx):
             Jp = np.where(active[..., None], -(mg / s_pen)[:, :, None] * dx, 0.0)
@@ -220,16 +259,17 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
 
         rG = robot.center_of_mass_m
         Jposes = []
-        for R, kin, t, L, Ra, f, RrG in ((R0, k0, t0, L0, Ra0, f0, RrG0), (R1, k1, t1, L1, Ra1, f1, RrG1)):
-            dWt = 0.5 * S[:, :, None, None] * _dW(kin, t, L, Ra)
+        e0 = np.where(ok[:, None], e, 0.0)
+        for R, geo, f, RrG in ((R0, g0, f0, RrG0), (R1, g1, f1, RrG1)):
+            dWt = 0.5 * S[:, :, None, None] * geo.dW
             dwh = np.zeros((M, 6, 6))
             df = R @ skew(aG) / _G  # d f / d omega_pose (M, 3, 3)
             dwh[:, :3, :3] = df
             dwh[:, 3:, :3] = (skew(f) @ R @ skew(rG)[None] + skew(RrG) @ df + R @ skew(tq) / mg)
-            u = S[:, :, None] * (0.5 * dwh) + np.einsum("nrjk,nj->nrk", dWt, x)
-            rhs = np.einsum("nrj,nrk->njk", Wtn, u) + np.einsum("nrjk,nr->njk", dWt, np.where(ok[:, None], e, 0.0))
-            Gi = np.linalg.solve(Gs, rhs)
-            de = u - np.einsum("nrj,njk->nrk", Wtn, Gi)
+            u = S[:, :, None] * (0.5 * dwh) + (x[:, None, None, :] @ dWt)[:, :, 0, :]
+            rhs = WtnT @ u + (dWt.transpose(0, 2, 3, 1) @ e0[:, None, :, None])[..., 0]
+            Gi = Ginv @ rhs
+            de = u - Wtn @ Gi
             Jposes.append(finish(de, -Gi))
         # twists: d a_G^b and d tau_I w.r.t. [omega_j, v_j] (j = k: sign -1, j = k+1: +1)
         v = 0.5 * (W0[:, 3:] + W1[:, 3:])

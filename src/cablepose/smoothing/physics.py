@@ -25,7 +25,7 @@ import gtsam
 import numpy as np
 
 from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
-from cablepose.models.dynamics import dynamics_residual, dynamics_rows
+from cablepose.models.dynamics import dynamics_residual_chain, dynamics_rows
 from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual
 from cablepose.smoothing.motion import pose_key, twist_key
@@ -75,9 +75,8 @@ class DynamicsTerms:
         """The noise is evaluated at the first linearization after :meth:`refresh` and held: every
         cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
         decreases are comparable)."""
-        res = dynamics_residual(self.robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], self.dt,
-                                jacobians=jacobians, sigmas=self.sigmas,
-                                tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
+        res = dynamics_residual_chain(self.robot, R, p, W, self.dt, jacobians=jacobians, sigmas=self.sigmas,
+                                      tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
             held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
@@ -106,8 +105,9 @@ class DynamicsTerms:
         Jp0, Jw0, Jp1, Jw1 = (np.where(ok[:, None, None], J, 0.0) for J in res.jacobians)
         A = np.concatenate([Jp0, Jw0], axis=2)  # (M, r, 12): state k
         B = np.concatenate([Jp1, Jw1], axis=2)  # state k+1
-        AA = np.einsum("mri,mrj->mij", A, A)
-        BB = np.einsum("mri,mrj->mij", B, B)
+        AT, BT = A.transpose(0, 2, 1), B.transpose(0, 2, 1)
+        AA = AT @ A
+        BB = BT @ B
         if self._costs > 2:
             self.damping = max(1e-3, 4.0 * self.damping)
         elif self._costs:
@@ -119,9 +119,9 @@ class DynamicsTerms:
             i = np.arange(A.shape[2])
             D[:-1, i, i] += self.damping * AA[:, i, i]
             D[1:, i, i] += self.damping * BB[:, i, i]
-        U += np.einsum("mri,mrj->mij", A, B)
-        g[:-1] -= np.einsum("mri,mr->mi", A, r)
-        g[1:] -= np.einsum("mri,mr->mi", B, r)
+        U += AT @ B
+        g[:-1] -= (AT @ r[..., None])[..., 0]
+        g[1:] -= (BT @ r[..., None])[..., 0]
         return 0.5 * float(np.sum(r * r))
 
     def hold(self, R, p, W) -> None:
