@@ -23,6 +23,16 @@
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
+6. ``--dynamics-bound LOG``: the dynamics model at the simulator's TRUE states of the default
+   swing (its first ``--first`` rows, simulated again without errors: poses and body twists), its
+   whitened residual against the declared noise (the 6 - n = 2 projected rows: a mean squared
+   norm of 2 when the noise is right), and the linearized posterior std of the smoother's graph
+   at the true states (WNOA prior with the q the smoother picks on LOG, LOG's channels of each
+   set, no robust loss), without and with the dynamics rows: what the dynamics can give each set
+   in principle (a Cramer-Rao-style bound; the tension inequality is not in it), for the robot
+   file's declared uncertainty and for an exact mass model.
+
+    python experiments/physics_factors.py --dynamics-bound swing.parquet --first 1500 --sets sl,li,sli
 """
 
 from __future__ import annotations
@@ -193,6 +203,51 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+def dynamics_bound(log: Path, robot, first: int, sets) -> None:
+    from cablepose.io.logs import read_log
+    from cablepose.models.dynamics import dynamics_residual_chain
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.sim.dynamics import simulate_swing
+    from cablepose.smoothing.chain import ChainProblem, ChainValues
+    from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    lg = read_log(log, robot)
+    t, Z = lg.t[:first], lg.measurements[:first]
+    sim = simulate_swing(robot, float(t[-1] - t[0]), 1.0 / float(np.median(np.diff(t))))
+    X, V = sim.truth[:first], sim.twist_body[:first]
+    gt = pd.read_parquet(log)[GT].to_numpy()[:first]
+    print(f"truth vs LOG's gt_ columns: largest difference {np.abs(X - gt).max():.2g}")
+    R = rotation_from_rpy(X[:, 3:])
+    M = np.zeros((first, 4, 4))
+    M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R, X[:, :3], 1.0
+    exact = dataclasses.replace(robot, center_of_mass_std_m=0.0, inertia_std_kg_m2=0.0, mass_std_kg=0.0)
+    for rname, r in (("declared 2% / 5 mm / inertia std", robot), ("exact mass model", exact)):
+        res = dynamics_residual_chain(r, R, X[:, :3], V, np.diff(t), jacobians=False)
+        e = res.residual[res.valid][:, :6]
+        print(f"{rname}: at the truth, mean squared whitened projected residual {np.mean(np.sum(e * e, 1)):.3g} "
+              f"(2 if the declared noise were right; per row RMS {np.sqrt(np.mean(e * e, 0)).round(3)})")
+    for s in sets:
+        prior = smooth_trajectory(robot, t, Z, sensors=s).prior
+        Zg = Z.copy()
+        for j, name in enumerate(robot.channel_names):
+            kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
+            if kind not in s:
+                Zg[:, j] = np.nan
+        for rname, r in (("declared", robot), ("exact mass model", exact)):
+            out = {}
+            for dyn in (False, True):
+                phys = PhysicsTerms([DynamicsTerms(r, t)]) if dyn else None
+                prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
+                S = prob.marginals(ChainValues.from_matrices(M, V))
+                po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
+                ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
+                out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
+            print(f"bound {s:4s} {rname:17s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+                  f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
+                  f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -205,6 +260,8 @@ def main(argv=None) -> None:
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
                     help="only mode smooth without / with the statics factor on LOG (quasi-static)")
+    ap.add_argument("--dynamics-bound", type=Path, default=None, metavar="LOG",
+                    help="only the dynamics model at the simulated swing's true states and its bound (LOG: that swing)")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     a = ap.parse_args(argv)
@@ -212,6 +269,9 @@ def main(argv=None) -> None:
         speed(a.speed)
         return
     robot = load_robot()
+    if a.dynamics_bound is not None:
+        dynamics_bound(a.dynamics_bound, robot, a.first or 1500, tuple(a.sets.split(",")))
+        return
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     if a.dynamics is not None or a.smoother_statics is not None:

@@ -5,6 +5,12 @@ Python-callback GTSAM factors through the user-factor mechanism
 time on the same log for scale (same run; medians of ``--repeats``).
 
     python experiments/physics_speed.py LOG [--first ROWS] [--repeats 3]
+
+``--whole``: the whole smoother (``smooth_trajectory``, default options) without and with
+``dynamics`` on the first ROWS of LOG, alternating, after a warm-up: median wall and CPU seconds
+of ``--repeats`` runs each and their ratio (the target: with dynamics <= 2x), per sensor set::
+
+    python experiments/physics_speed.py swing.parquet --whole --first 4901 --sensors sl,li,sli --repeats 3
 """
 
 from __future__ import annotations
@@ -22,15 +28,33 @@ from cablepose.smoothing.smoother import smooth_trajectory
 from cablepose.smoothing.user_factors import UserFactors
 
 
+def whole(robot, t, Z, sets, repeats: int) -> None:
+    smooth_trajectory(robot, t[:100], Z[:100], sensors=sets[0], dynamics=True)  # compile
+    for s in sets:
+        times = {False: [], True: []}
+        for _ in range(repeats):
+            for dyn in (False, True):
+                w0, c0 = time.perf_counter(), time.process_time()
+                r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=dyn)
+                times[dyn].append((time.perf_counter() - w0, time.process_time() - c0))
+        (wa, ca), (wb, cb) = (np.median(np.array(times[k]), axis=0) for k in (False, True))
+        print(f"{t.size} rows, sensors {s}: smoother {wa:.2f} s wall / {ca:.2f} s CPU, with dynamics {wb:.2f} / "
+              f"{cb:.2f} s: ratio {wb / wa:.2f}x wall, {cb / ca:.2f}x CPU ({r.stop_reason[:80]})", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("log")
     ap.add_argument("--first", type=int, default=1500)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sensors", default="sl")
+    ap.add_argument("--whole", action="store_true", help="time the whole smoother without / with dynamics")
     a = ap.parse_args(argv)
     robot = load_robot()
     lg = read_log(a.log, robot)
+    if a.whole:
+        whole(robot, lg.t[:a.first], lg.measurements[:a.first], a.sensors.split(","), a.repeats)
+        return
     t, Z = lg.t[:a.first], lg.measurements[:a.first]
     N = t.size
     plain = []
