@@ -227,3 +227,13 @@ def test_simulate_command_swings_and_drives_the_robocrane(tmp_path):
     assert main(["simulate", "--robot", path, "--trajectory", "workspace", "--dynamics", "--duration", "1",
                  "--rate", "50", "--out", str(drive), "--quiet"]) == 0
     assert read_provenance(drive)["trajectory"]["winches"] == "driven"
+
+
+def test_the_few_solved_hint_names_the_robots_own_sensors():
+    from cablepose.pipeline import run_summary
+
+    frame = pd.DataFrame({"status": ["poorly_determined", "diverged", "converged"], "solved": [False, False, True]})
+    frame["flags"] = ""
+    _, generic = run_summary(frame, "log")
+    _, li = run_summary(frame, "log", "li")
+    assert "--sensors li" in li[0] and "--sensors sli" not in li[0] and "sli" not in generic[0]

@@ -587,10 +587,13 @@ def has_pose_mask(frame: pd.DataFrame) -> np.ndarray:
     return frame["status"].isin(_POSE_TEXT).to_numpy() | solved_mask(frame)
 
 
-def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
+def run_summary(frame: pd.DataFrame, what: str, robot_sensors: str | None = None) -> tuple[int, list[str]]:
     """(exit code, warnings) of a finished table: 3 when no row has a pose ("nothing solved"),
     else 0 with a warning that gives the counts and what to do when fewer than half the rows
-    are solved or any row is imprecise. ``estimate``, ``evaluate`` and ``export`` use it."""
+    are solved or any row is imprecise. ``estimate``, ``evaluate`` and ``export`` use it.
+    ``robot_sensors``: every sensor letter the robot has (``robot_sensor_letters``), named in
+    the "try more sensors" hint; None gives a hint without a set (a robot without swivel
+    pulleys has no ``s``)."""
     n = len(frame)
     if n == 0:
         return 0, []
@@ -602,8 +605,9 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
     warnings = []
     k = int(solved.sum())
     if k < 0.5 * n:
+        more = f"--sensors {robot_sensors}" if robot_sensors else "--sensors with every channel the robot has"
         warnings.append(f"{what}: only {k} of {n} rows solved ({100 * k / n:.1f}%; {int(pose.sum())} with a pose; "
-                        f"{counts}); try more sensors (--sensors sli), --mode smooth, or see the status column")
+                        f"{counts}); try more sensors ({more}), --mode smooth, or see the status column")
     # imprecise rows: solved and poorly determined (finalize's rule; no string search per row)
     imp = int((solved & (frame["status"] == Status.POORLY_DETERMINED.value).to_numpy()).sum())
     if imp:
@@ -677,7 +681,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
     frame = finalize(frame)
-    _, warnings = run_summary(frame, str(log.source))
+    _, warnings = run_summary(frame, str(log.source), robot_sensor_letters(robot))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
                     warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings,

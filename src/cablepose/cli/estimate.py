@@ -121,7 +121,7 @@ def _one(pair, config: Config, argv, say=None) -> int:
     code, warnings = run_summary(est.frame, str(log_path))
     if code == 3:
         raise NothingSolved(warnings[0])
-    for w in warnings:
+    for w in est.warnings:  # the pipeline's, which name the robot's own sensor set
         print(f"cablepose: warning: {w}", file=sys.stderr)
     for f in est.findings:
         print(f"cablepose: warning: {log_path}: finding: {f}", file=sys.stderr)
