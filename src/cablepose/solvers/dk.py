@@ -421,9 +421,9 @@ STATICS_GATE_P = 1e-3
 
 @functools.lru_cache(maxsize=8)
 def _gate_value(dof: int) -> float:
-    from scipy.stats import chi2
+    from scipy.special import chdtri  # chi2.isf(p, dof); scipy.stats' import alone costs about 0.5 s
 
-    return float(chi2.isf(STATICS_GATE_P, dof))
+    return float(chdtri(dof, STATICS_GATE_P))
 
 
 def _statics_gate(robot: Robot) -> float:
@@ -435,10 +435,10 @@ def statics_conflict(robot: Robot, pose: gtsam.Pose3) -> float:
     :func:`_statics_gate` (the 1 - STATICS_GATE_P quantile for 6 - n dof) the readings' solution is
     not a static equilibrium within the declared model error."""
     M = pose.matrix()
-    from cablepose.solvers.kernels import available, statics_model_one
+    from cablepose.solvers.kernels import available, statics_constants, statics_model_one
 
     if available():
-        ok, e, _, _ = statics_model_one(robot, M[:3, :3], M[:3, 3])
+        ok, e, _, _ = statics_model_one(robot, M[:3, :3], M[:3, 3], _statics_constants_cached(robot, statics_constants))
     else:
         st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False)
         ok, e = bool(st.valid[0]), st.residual[0]

@@ -1304,13 +1304,14 @@ def statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n:
             float(robot.mass_kg * np.linalg.norm(GRAVITY_MPS2)), float(tension_floor_n), float(s_pen))
 
 
-def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
+def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray, constants=None):
     """(ok, e (6 + n,), J (6 + n, 6), tau (n,)) at one pose, compiled; equal to
-    :func:`cablepose.models.statics.statics_residual` (the reference)."""
+    :func:`cablepose.models.statics.statics_residual` (the reference). ``constants``: the
+    robot's :func:`statics_constants` when the caller holds them (per-sample loops)."""
     _compiled()
     return statics_one(np.ascontiguousarray(world_R_platform, dtype=float),
                        np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot),
-                       *statics_constants(robot))
+                       *(statics_constants(robot) if constants is None else constants))
 
 
 if numba is not None:  # the models layer's single-pose cache evaluates with the compiled model from now on
