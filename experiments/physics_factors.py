@@ -33,6 +33,12 @@
    file's declared uncertainty and for an exact mass model.
 
     python experiments/physics_factors.py --dynamics-bound swing.parquet --first 1500 --sets sl,li,sli
+
+7. ``--statics-ratio LOG``: per-sample DK (default options) without and with ``statics`` on a
+   quasi-static LOG, RMS error of the rows with a pose against the statics Cramer-Rao bound at
+   the true poses (RMS of sqrt(trace), models.observability), for ``--sets`` (e.g. sl,si).
+
+    python experiments/physics_factors.py --statics-ratio pf/quasi-static_gauss.parquet --sets sl,si
 """
 
 from __future__ import annotations
@@ -118,7 +124,8 @@ def make_log(work: Path, name: str, quick: bool) -> Path:
 def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     d = pd.read_parquet(log)
     t0 = time.perf_counter()
-    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics, slack=True)
+    # the decimated logs have 2.5-10 s steps: their times are seconds (the log check would take them for ms)
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics, slack=True, units="time=s")
     elapsed = time.perf_counter() - t0
     X = d[GT].to_numpy()
     E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
@@ -248,6 +255,28 @@ def dynamics_bound(log: Path, robot, first: int, sets) -> None:
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
 
 
+def statics_ratio(log: Path, robot, sets) -> None:
+    d = pd.read_parquet(log)
+    X = d[GT].to_numpy()
+    for s in sets:
+        o = observability(robot, X, s, statics=True)
+        full = ~o.rank_deficient
+        pb = np.sqrt(np.mean(o.position_bound_m[full] ** 2))
+        rb = np.sqrt(np.mean(o.orientation_bound_rad[full] ** 2))
+        for st in (False, True):
+            est = cablepose.estimate(log, robot=robot, mode="dk", sensors=s, statics=st, quiet=True, units="time=s")
+            E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+            has = np.isfinite(E).all(axis=1)
+            if not has.any():
+                print(f"{s:4s} statics={st!s:5s}: no row with a pose ({est['status'].iloc[0]})")
+                continue
+            ep, eo = ape(E[has], X[has])
+            p, r = np.sqrt(np.mean(ep ** 2)), np.sqrt(np.mean(eo ** 2))
+            print(f"{s:4s} statics={st!s:5s}: rows with a pose {has.mean():.3f}, RMS {100 * p:.3f} cm / "
+                  f"{np.rad2deg(r):.3f} deg; statics bound {100 * pb:.3f} cm / {np.rad2deg(rb):.3f} deg "
+                  f"({full.mean():.0%} of the poses full rank): ratio {p / pb:.2f}x / {r / rb:.2f}x", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -262,6 +291,8 @@ def main(argv=None) -> None:
                     help="only mode smooth without / with the statics factor on LOG (quasi-static)")
     ap.add_argument("--dynamics-bound", type=Path, default=None, metavar="LOG",
                     help="only the dynamics model at the simulated swing's true states and its bound (LOG: that swing)")
+    ap.add_argument("--statics-ratio", type=Path, default=None, metavar="LOG",
+                    help="only DK without / with statics on a quasi-static LOG against the statics bound")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     a = ap.parse_args(argv)
@@ -269,6 +300,9 @@ def main(argv=None) -> None:
         speed(a.speed)
         return
     robot = load_robot()
+    if a.statics_ratio is not None:
+        statics_ratio(a.statics_ratio, robot, tuple(a.sets.split(",")))
+        return
     if a.dynamics_bound is not None:
         dynamics_bound(a.dynamics_bound, robot, a.first or 1500, tuple(a.sets.split(",")))
         return
