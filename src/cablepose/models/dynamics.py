@@ -14,7 +14,8 @@ alpha and omega the body angular acceleration and velocity. At rest it is the eq
 
 and the unknown non-negative tensions x = tau / (m |g|) are eliminated by the same weighted
 least squares: e = (I - Pi) S w_hat (6 - n independent rows, unit noise), plus one smooth
-penalty row per cable on negative least-squares tensions (``statics_residual``'s).
+penalty row per cable on negative least-squares tensions (``statics_residual``'s, the
+deficit counted in the least-squares tension's own std: :func:`dynamics_residual`).
 
 Kinematics from the two states (pose T_k, body twist varpi_k = [omega_k, v_k], the WNOA states
 of :mod:`cablepose.smoothing.motion`), at the interval's midpoint, which is where the finite
