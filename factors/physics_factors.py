@@ -63,7 +63,7 @@ class StaticsFactor(gtsam.CustomFactor):
         return statics_residual(self.robot, M[None, :3, :3], M[None, :3, 3], jacobians=False).tensions_n[0]
 
 
-def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, this: gtsam.CustomFactor,
+def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, corr: float, this: gtsam.CustomFactor,
                     values: gtsam.Values, H):
     k = this.keys()
     M0 = values.atPose3(k[0]).matrix()
@@ -74,7 +74,7 @@ def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, this: 
         sigmas = sigmas()
     res = dynamics_residual(robot, M0[None, :3, :3], M0[None, :3, 3], w0[None], M1[None, :3, :3], M1[None, :3, 3],
                             w1[None], dt, jacobians=H is not None, tension_floor_n=floor, penalty_std_n=s_pen,
-                            sigmas=sigmas)
+                            sigmas=sigmas, correlation_s=corr)
     if not res.valid[0]:
         raise InvalidGeometryError(f"dynamics undefined between poses {M0[:3, 3]} and {M1[:3, 3]} (cable model "
                                    "invalid or the cable directions are degenerate)")
@@ -94,11 +94,14 @@ class DynamicsFactor(gtsam.CustomFactor):
     (and each cable's tension-deficit std, N) to hold
     (default :func:`cablepose.models.dynamics.dynamics_sigmas` at the values the factor is
     evaluated at; held constant in the Jacobian), or a callable returning it or None (the
-    smoothers hold the noise through a solve).
+    smoothers hold the noise through a solve). ``correlation_s``: the model error's correlation
+    time (``dynamics_residual``'s; the smoothers use
+    :data:`cablepose.smoothing.physics.DYNAMICS_CORRELATION_S`).
     """
 
     def __init__(self, pose_key0: int, twist_key0: int, pose_key1: int, twist_key1: int, dt_s: float, robot: Robot,
-                 tension_floor_n: float = 0.0, penalty_std_n: float | None = None, sigmas=None):
+                 tension_floor_n: float = 0.0, penalty_std_n: float | None = None, sigmas=None,
+                 correlation_s: float = 0.0):
         if not (np.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"DynamicsFactor: dt_s must be finite and > 0, got {dt_s}")
         self.robot = robot
@@ -106,4 +109,4 @@ class DynamicsFactor(gtsam.CustomFactor):
         noise = gtsam.noiseModel.Unit.Create(dynamics_rows(robot))
         super().__init__(noise, [pose_key0, twist_key0, pose_key1, twist_key1],
                          functools.partial(_dynamics_error, robot, float(dt_s), float(tension_floor_n), penalty_std_n,
-                                           sig))
+                                           sig, float(correlation_s)))

@@ -175,6 +175,22 @@ def test_chain_evaluation_equals_the_per_interval_one(robot):
         np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(v).max()))
 
 
+def test_intervals_shorter_than_the_correlation_time_share_its_information(robot):
+    """correlation_s: an interval of dt < correlation_s gets the noise times sqrt(correlation_s /
+    dt) (10 intervals of 1 ms carry the information of one of 10 ms); longer ones are unchanged."""
+    rng = np.random.default_rng(3)
+    X0, W0, X1, W1 = _states(rng, 4)
+    for dt, factor in ((0.001, np.sqrt(10.0)), (0.01, 1.0), (0.05, 1.0)):
+        a = _res(robot, X0, W0, X1, W1, dt, jacobians=False)
+        b = _res(robot, X0, W0, X1, W1, dt, jacobians=False, correlation_s=0.01)
+        np.testing.assert_allclose(b.sigmas, factor * a.sigmas, rtol=1e-12)
+        if factor == 1.0:
+            np.testing.assert_allclose(b.residual, a.residual, rtol=1e-12)
+        else:
+            np.testing.assert_allclose(b.residual[:, :6], a.residual[:, :6] / factor, rtol=1e-9,
+                                       atol=1e-9 * np.abs(a.residual[:, :6]).max())
+
+
 def test_factor_error_and_jacobians(robot):
     rng = np.random.default_rng(4)
     X0, W0, X1, W1 = _states(rng, 1)

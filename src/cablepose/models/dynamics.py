@@ -174,7 +174,7 @@ def dynamics_residual_chain(robot: Robot, R, p, twist, dt_s, jacobians: bool = T
 
 def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobians: bool = True,
                       tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
-                      sigmas=None, _geometries=None) -> DynamicsResidual:
+                      sigmas=None, correlation_s: float = 0.0, _geometries=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
     :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
@@ -184,7 +184,11 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
     least the interval's force std m |g| sigma_f (the tension is an estimate: on the prototype's
     swing its std is 4-43x, median 20x, the force std; a deficit counted in the force std alone
     made the one-sided penalty dominate the cost by 1000x at the smoother's starting twists and
-    its Gauss-Newton steps overshoot). Invalid intervals carry NaN rows."""
+    its Gauss-Newton steps overshoot). ``correlation_s``: the model error's correlation time; an
+    interval shorter than it gets the noise (when not held) times sqrt(correlation_s / dt), so
+    that a log sampled faster than 1 / correlation_s gets no more information per second from
+    these rows (a wrong centre of mass or an unmodelled push is one error over many short
+    intervals, not independent ones). Invalid intervals carry NaN rows."""
     R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
     R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
     p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
@@ -212,6 +216,8 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         else:
             sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if held is None else \
                 np.broadcast_to(held, (M, 6))
+            if held is None and correlation_s > 0:
+                sig = sig * np.sqrt(np.maximum(1.0, correlation_s / dt))[:, None]
         S = 1.0 / sig
         Wt = S[:, :, None] * Wm
         sw = S * wh

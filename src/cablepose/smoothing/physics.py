@@ -30,7 +30,14 @@ from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual
 from cablepose.smoothing.motion import pose_key, twist_key
 
-__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms"]
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S"]
+
+#: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
+#: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
+#: (10 Hz AHRS, sl), with the robot file off by +2% mass and 5 mm centre of mass: counted per
+#: 1 ms interval the same error made the dynamics 22% worse than none in position; 100 Hz logs
+#: (dt = 10 ms) are unchanged.
+DYNAMICS_CORRELATION_S = 0.01
 
 
 class DynamicsTerms:
@@ -76,6 +83,7 @@ class DynamicsTerms:
         cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
         decreases are comparable)."""
         res = dynamics_residual_chain(self.robot, R, p, W, self.dt, jacobians=jacobians, sigmas=self.sigmas,
+                                      correlation_s=DYNAMICS_CORRELATION_S,
                                       tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
@@ -140,7 +148,7 @@ class DynamicsTerms:
         g = gtsam.NonlinearFactorGraph()
         for k in range(len(self)):
             g.add(DynamicsFactor(pose_key(k), twist_key(k), pose_key(k + 1), twist_key(k + 1), float(self.dt[k]),
-                                 self.robot, tension_floor_n=self.tension_floor_n,
+                                 self.robot, tension_floor_n=self.tension_floor_n, correlation_s=DYNAMICS_CORRELATION_S,
                                  sigmas=functools.partial(self._held, k) if held else None))
         return g
 
