@@ -30,7 +30,12 @@ class CausalRange:
         self.n = robot.n_cables
         self.m = robot.n_channels
         lim = length_ranges(robot)
-        self.lo, self.hi = lim[:, 0], lim[:, 1]
+        self.lo, self.hi = np.ascontiguousarray(lim[:, 0]), np.ascontiguousarray(lim[:, 1])
+        try:  # the per-packet quick test compiled (numba optional)
+            from cablepose.solvers.serve_kernel import out_of_range
+        except ImportError:  # pragma: no cover - numba missing
+            out_of_range = None
+        self._compiled = out_of_range
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         out = np.zeros(self.m, dtype=bool)
@@ -40,5 +45,7 @@ class CausalRange:
 
     def any(self, z: np.ndarray) -> bool:
         """Whether a length is out of range (the per-packet quick test)."""
+        if self._compiled is not None and z.dtype == np.float64 and z.flags.c_contiguous:
+            return self._compiled(z, self.lo, self.hi)
         L = z[: self.n]
         return bool(((L < self.lo) | (L > self.hi)).any())

@@ -60,6 +60,11 @@ __all__ = ["ServeSettings", "StreamEstimator", "MODES"]
 MODES = ("dk", "window")
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
+
+
+def _finite_bits(x: np.ndarray) -> int:
+    """Bit mask of the finite entries (numpy twin of serve_kernel.finite_bits)."""
+    return bits_from_mask(np.isfinite(x))
 _MEDIAN_CHI2_1 = 0.454936423119572
 #: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
 #: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
@@ -145,7 +150,8 @@ class _Out:
     flags: set = field(default_factory=set)
     bits: int = 0  # flag bits set by the compiled step (beside the names in flags)
     used: np.ndarray | None = None
-    dropped: np.ndarray | None = None
+    used_bits: int = -1  # bit mask of used (-1: from used)
+    dropped_bits: int = 0  # channels read but not used
     t_ref: float = math.nan
     message: str = ""
 
@@ -171,6 +177,8 @@ class StreamEstimator:
         for a, b in ((0, n), (n, 2 * n), (2 * n, m)):
             keep = self.mask[a:b]
             self._streams.append((a, b) if keep.all() else (a, a) if not keep.any() else (a, b))
+        self._bounds = np.array(self._streams, dtype=np.int64)
+        self._live_td, self._live_held = np.empty(len(self._streams)), np.zeros(len(self._streams), dtype=np.int64)
         self._no_fault = np.zeros(m, dtype=bool)
         self._no_fault.setflags(write=False)
         self._auto_hold = settings.hold_s is None
@@ -189,6 +197,7 @@ class StreamEstimator:
             v[sl["imu_delay"]] = 0.0  # the delays are the latency compensation's (delays_s)
             v[sl["swivel_delay"]] = 0.0
             self._cal = replace(cal, value=v)
+        self._latency_prior_s = self._attitude_latency_prior(robot, settings)
         self.cache = PoseModelCache(robot)
         self.range = CausalRange(robot) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
@@ -196,11 +205,14 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = None
+        self._move_attitude = self._hold_streams = None
+        self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
-            from cablepose.solvers.serve_kernel import move_attitude
+            from cablepose.solvers.serve_kernel import finite_bits, hold_streams, move_attitude
             from cablepose.solvers.serve_kernel import rotate_rpy as _rr
+
+            self._hold_streams, self._finite_bits = hold_streams, finite_bits
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
@@ -212,6 +224,22 @@ class StreamEstimator:
 
             self._rotate_rpy = _rr
         self.reset()
+
+    @staticmethod
+    def _attitude_latency_prior(robot: Robot, settings: ServeSettings) -> float:
+        """The std (s) of an AHRS latency the stream's timing does not know, counted (times the
+        fitted attitude rate) in a held attitude reading's sigma, as the smoothers count it in
+        their std (issue 18 item 6): the calibration's std of ``imu_delay`` when it estimated one,
+        0 when the attitude delay is declared (``--delay-ms attitude=...``), else the robot file's
+        ``attitude_latency_std_ms`` (the prototype's: 10 ms)."""
+        cal = settings.calibration
+        if cal is not None and "imu_delay_s" in list(getattr(cal, "names", ())):
+            k = list(cal.names).index("imu_delay_s")
+            if bool(cal.estimated[k]):
+                return float(cal.std[k])
+        if settings.delays_s[2] > 0:
+            return 0.0
+        return float(getattr(robot, "attitude_latency_std_s", 0.0))
 
     def _compiled_step(self):
         """The arguments of the one compiled call per sample
@@ -251,6 +279,7 @@ class StreamEstimator:
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
         self._out_f = np.empty(54 + m)
+        self._res_view = self._out_f[54:54 + m]  # the residuals (one view: one compiled version of finite_bits)
         self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
         self._ipar = ipar
         return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
@@ -428,46 +457,29 @@ class StreamEstimator:
                     known[td] = (float(var[3:].max()) + q_trans * h ** 3 / 3.0,
                                  float(var[:3].max()) + q_rot * h ** 3 / 3.0)
                 v = known[td][0 if j < n else 1]
+                if j >= 2 * n:  # an undeclared AHRS latency: attitude rate x its prior std
+                    v += (fit.rate() * self._latency_prior_s) ** 2
                 std[j] = math.sqrt(std[j] ** 2 + v)
         return zc, t_ref, bad, std
 
     def _stream_readings(self, t: float, zc: np.ndarray, ok: np.ndarray, flags: set):
         """:meth:`_readings` stream by stream (lengths, swivels, attitude), for the usual packet in
         which each stream is wholly present or wholly absent: the same state, the same rules,
-        the same result, with scalar decisions. None for any other packet (the channel-by-channel
-        rules then run)."""
-        kinds = []
-        for a, b in self._streams:  # classify first: nothing changes when the answer is None
-            if a == b:
-                continue
-            k = np.count_nonzero(ok[a:b])
-            if k == b - a:
-                kinds.append((a, b, True))
-            elif k:
+        the same result, with scalar decisions (the bookkeeping in one compiled call,
+        :func:`cablepose.solvers.serve_kernel.hold_streams`, where numba is there). None for any
+        other packet (the channel-by-channel rules then run)."""
+        if self._hold_streams is not None:
+            n_live = self._hold_streams(t, zc, self._bounds, self.held, self.held_t, self.held_arrival, self._gap,
+                                        self._limit, self.delay, self._auto_hold, self._hold_on, MAX_AUTO_HOLD_S,
+                                        self._live_td, self._live_held)
+            if n_live < 0:
                 return None
-            else:
-                ha = self.held_arrival[a:b]
-                if ha.min() != ha.max():  # its readings came with different packets
-                    return None
-                kinds.append((a, b, False))
-        live_t = []  # (first, stop, time described, held)
-        for a, b, present in kinds:
-            if present:
-                d = self.delay[a]
-                if self._auto_hold and math.isfinite(self.held_arrival[a]):
-                    gap = t - self.held_arrival[a]
-                    g = self._gap[a]
-                    g = 0.9 * g + 0.1 * gap if math.isfinite(g) else gap
-                    self._gap[a:b] = g
-                    self._limit[a:b] = 1.5 * g if 1.5 * g <= MAX_AUTO_HOLD_S else -1.0
-                self.held[a:b] = zc[a:b]
-                self.held_t[a:b] = t - d
-                self.held_arrival[a:b] = t
-                live_t.append((a, b, t - d, False))
-            elif (self._hold_on and t - self.held_arrival[a] <= self._limit[a] + 1e-12
-                  and math.isfinite(self.held[a])):
-                zc[a:b] = self.held[a:b]
-                live_t.append((a, b, float(self.held_t[a]), True))
+            live_t = [(a, b, td, h) for (a, b), td, h in zip(self._streams, self._live_td.tolist(),
+                                                             self._live_held.tolist()) if td == td]
+        else:
+            live_t = self._stream_bookkeeping(t, zc, ok)
+            if live_t is None:
+                return None
         std = self._std_file
         if not live_t:
             return zc, t, std
@@ -508,9 +520,48 @@ class StreamEstimator:
                 q_rot, q_trans = self.s.psd
                 v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n
                      else float(var[:3].max()) + q_rot * age ** 3 / 3.0)
+                if a >= 2 * n:  # an undeclared AHRS latency: attitude rate x its prior std
+                    v += (fit.rate() * self._latency_prior_s) ** 2
                 std[a:b] = np.sqrt(std[a:b] ** 2 + v)
         flags.add("compensated")
         return zc, t_ref, std
+
+    def _stream_bookkeeping(self, t: float, zc: np.ndarray, ok: np.ndarray):
+        """The numpy twin of :func:`~cablepose.solvers.serve_kernel.hold_streams` (no numba): the
+        live streams as (first, stop, time described, held), or None (the channel rules decide)."""
+        kinds = []
+        for a, b in self._streams:  # classify first: nothing changes when the answer is None
+            if a == b:
+                continue
+            k = np.count_nonzero(ok[a:b])
+            if k == b - a:
+                kinds.append((a, b, True))
+            elif k:
+                return None
+            else:
+                ha = self.held_arrival[a:b]
+                if ha.min() != ha.max():  # its readings came with different packets
+                    return None
+                kinds.append((a, b, False))
+        live_t = []  # (first, stop, time described, held)
+        for a, b, present in kinds:
+            if present:
+                d = self.delay[a]
+                if self._auto_hold and math.isfinite(self.held_arrival[a]):
+                    gap = t - self.held_arrival[a]
+                    g = self._gap[a]
+                    g = 0.9 * g + 0.1 * gap if math.isfinite(g) else gap
+                    self._gap[a:b] = g
+                    self._limit[a:b] = 1.5 * g if 1.5 * g <= MAX_AUTO_HOLD_S else -1.0
+                self.held[a:b] = zc[a:b]
+                self.held_t[a:b] = t - d
+                self.held_arrival[a:b] = t
+                live_t.append((a, b, t - d, False))
+            elif (self._hold_on and t - self.held_arrival[a] <= self._limit[a] + 1e-12
+                  and math.isfinite(self.held[a])):
+                zc[a:b] = self.held[a:b]
+                live_t.append((a, b, float(self.held_t[a]), True))
+        return live_t
 
     # ------------------------------------------------------------------ DK
     def _remaining(self, deadline: float) -> float:
@@ -706,7 +757,8 @@ class StreamEstimator:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
         name = "budget_exceeded" if budget else status.value
-        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used=np.isfinite(out_f[54:54 + m]), t_ref=t_ref)
+        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used_bits=self._finite_bits(self._res_view),
+                    t_ref=t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -768,7 +820,7 @@ class StreamEstimator:
             if not np.array_equal(slack[0], zin, equal_nan=True):
                 flags.add("fault")
             zin = slack[0]
-        read = np.isfinite(zin)
+        read_bits = self._finite_bits(zin)
         zs, t_ref, bad, std = self._readings(t, zin, flags)
         out = None
         if self._kernel is not None:
@@ -783,7 +835,9 @@ class StreamEstimator:
             res = self._dk(zs, deadline, flags)
             res = self._honest(res, flags)
             out = self._out(res, flags, t_ref)
-        out.dropped = read & ~out.used if out.used is not None else read
+        if out.used_bits < 0:
+            out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
+        out.dropped_bits = read_bits & ~out.used_bits
         self.rows += 1
         return self._reply(out, t, t_control, t_recv, seq)
 
@@ -835,8 +889,7 @@ class StreamEstimator:
             flags |= 1 << FLAG_BITS[f]
         return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),
                      solve_s=time.perf_counter() - t_recv, iterations=out.iterations, flags=flags,
-                     used=bits_from_mask(out.used if out.used is not None else np.zeros(self.m, bool)),
-                     dropped=bits_from_mask(out.dropped if out.dropped is not None else np.zeros(self.m, bool)),
+                     used=out.used_bits, dropped=out.dropped_bits,
                      xyz_rpy=np.array(X, dtype=float), covariance=np.array(cov, dtype=float), n_channels=self.m)
 
     def _predict(self, X, cov, t_from: float, t_to: float):

@@ -36,7 +36,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -159,6 +159,81 @@ if numba is not None:
         for a in range(6):
             var[a] = s2[a] * q
         rotate_rpy(rpy, dphi, out)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def hold_streams(t, zc, bounds, held, held_t, held_arrival, gap, limit, delay, auto_hold, hold_on, max_auto_hold,
+                     live_td, live_held):
+        """The stream-by-stream hold bookkeeping of ``StreamEstimator._stream_readings`` (one
+        compiled call instead of a few dozen numpy operations per packet): ``bounds`` (k, 2) the
+        streams' channel ranges (a == b: none). Each stream wholly present updates its learnt gap
+        (``auto_hold``), limit and held reading; a stream wholly absent takes its held reading into
+        ``zc`` while it is younger than its limit (``hold_on``). Returns -1 (nothing changed: a
+        stream partly present, or absent with readings from different packets: the channel rules
+        decide) or the number of live streams, live_td[k] the time stream k describes (NaN: not
+        live) and live_held[k] 1 when it is a held reading."""
+        k_n = bounds.shape[0]
+        for k in range(k_n):  # classify first: nothing changes when the answer is -1
+            a, b = bounds[k, 0], bounds[k, 1]
+            if a == b:
+                continue
+            c = 0
+            for j in range(a, b):
+                if np.isfinite(zc[j]):
+                    c += 1
+            if 0 < c < b - a:
+                return -1
+            if c == 0:
+                for j in range(a + 1, b):
+                    if held_arrival[j] != held_arrival[a]:
+                        return -1
+        n_live = 0
+        for k in range(k_n):
+            a, b = bounds[k, 0], bounds[k, 1]
+            live_td[k] = np.nan
+            live_held[k] = 0
+            if a == b:
+                continue
+            if np.isfinite(zc[a]):
+                d = delay[a]
+                if auto_hold and np.isfinite(held_arrival[a]):
+                    gp = t - held_arrival[a]
+                    g = gap[a]
+                    g = 0.9 * g + 0.1 * gp if np.isfinite(g) else gp
+                    lim = 1.5 * g if 1.5 * g <= max_auto_hold else -1.0
+                    for j in range(a, b):
+                        gap[j] = g
+                        limit[j] = lim
+                for j in range(a, b):
+                    held[j] = zc[j]
+                    held_t[j] = t - d
+                    held_arrival[j] = t
+                live_td[k] = t - d
+                n_live += 1
+            elif hold_on and t - held_arrival[a] <= limit[a] + 1e-12 and np.isfinite(held[a]):
+                for j in range(a, b):
+                    zc[j] = held[j]
+                live_td[k] = held_t[a]
+                live_held[k] = 1
+                n_live += 1
+        return n_live
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def out_of_range(z, lo, hi):
+        """Whether a cable length z[j] (j < lo.size) is below lo[j] or above hi[j] (NaN: no reading,
+        in range): serve.causal_faults.CausalRange.any."""
+        for j in range(lo.shape[0]):
+            if z[j] < lo[j] or z[j] > hi[j]:
+                return True
+        return False
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def finite_bits(x):
+        """The bit mask of the finite entries of x (bit j = x[j] finite; protocol.bits_from_mask)."""
+        bits = 0
+        for j in range(x.shape[0]):
+            if np.isfinite(x[j]):
+                bits |= 1 << j
+        return bits
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _solve(z, std, is_angle, tol, par, ipar, max_it, R0, p0, A, D, X, Y, Zx, rad):
