@@ -3,10 +3,17 @@ server (decode, packet rules, estimator step, encode), without the socket.
 
 A 1 kHz swing log (AHRS 100 Hz, 10 ms late) is encoded into measurement packets; after the
 server's start-up warm-up every packet goes through ``Server.handle_packet`` once and its time is
-taken with ``time.perf_counter_ns``. Same-run baseline: ``decode_request`` + ``encode_reply`` of
-a fixed reply alone (the protocol's floor). ``--profile`` adds a cProfile table of the run.
+taken with ``time.perf_counter_ns``. Same-run baselines: ``decode_request`` + ``encode_reply`` of
+a fixed reply alone (the protocol's floor), and with ``--baseline-rev REV`` the same packets
+through the package as committed at REV (e.g. ``main``), in a child process run just before.
+``--stages`` times each stage of every packet (decode, packet rules, reading corrections, hold
+bookkeeping and latency compensation, the compiled step, the rest of the compiled path, the
+Python path, the reply with its prediction, encode) and prints their percentiles and the 20
+slowest packets stage by stage (the wrappers add about 1 us per stage). ``--profile`` adds a
+cProfile table of the run.
 
     python experiments/profile_serve.py [--duration 5] [--serve-args="--hold-ms 11"] [--profile]
+    python experiments/profile_serve.py --duration 10 --baseline-rev main --stages
 """
 
 from __future__ import annotations
@@ -24,6 +31,37 @@ from pathlib import Path
 import numpy as np
 
 PY = sys.executable
+STAGES = ("decode", "rules", "corrected", "readings", "kernel", "compiled_rest", "python_path", "reply", "encode")
+
+
+def instrument(server):
+    """Wrap the stages of one packet with timers (after the warm-up); returns the dict a packet's
+    stage times (ns) accumulate in."""
+    import cablepose.serve.server as srv
+
+    cur = dict.fromkeys(STAGES, 0)
+    clock = time.perf_counter_ns
+
+    def wrap(name, fn):
+        def timed(*a, **k):
+            t0 = clock()
+            try:
+                return fn(*a, **k)
+            finally:
+                cur[name] += clock() - t0
+        return timed
+
+    est = server.est
+    srv.decode_request = wrap("decode", srv.decode_request)
+    srv.encode_reply = wrap("encode", srv.encode_reply)
+    for name, attr in (("corrected", "_corrected"), ("readings", "_readings"), ("compiled_rest", "_fast_dk"),
+                       ("python_path", "_dk"), ("python_path", "_honest"), ("python_path", "_out"),
+                       ("reply", "_reply")):
+        if hasattr(est, attr):
+            setattr(est, attr, wrap(name, getattr(est, attr)))
+    if getattr(est, "_kernel", None) is not None:
+        est._kernel = (wrap("kernel", est._kernel[0]),) + tuple(est._kernel[1:])
+    return cur
 
 
 def simulate(path: Path, duration: float, errors: str, seed: int, trajectory: str) -> None:
@@ -63,7 +101,28 @@ def main(argv=None) -> int:
     p.add_argument("--gc", choices=["on", "freeze", "off"], default="on",
                    help="cyclic GC during the timed loop: on, frozen (gc.freeze after the warm-up) or disabled")
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--stages", action="store_true", help="time every stage of every packet (see the docstring)")
+    p.add_argument("--baseline-rev", default=None, help="also run the packets through the package at this git "
+                   "revision (a child process, same log, same options) and print the ratios")
+    p.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the baseline child's figures
     a = p.parse_args(argv)
+    if a.baseline_rev and not a.log:
+        tmp_log = Path(tempfile.mkdtemp()) / "log.parquet"
+        simulate(tmp_log, a.duration, a.errors, a.seed, a.trajectory)
+        a.log = str(tmp_log)
+    base_fig = None
+    if a.baseline_rev:
+        import json
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_common import revision_env
+
+        out_json = Path(tempfile.mkdtemp()) / "base.json"
+        cmd = [PY, __file__, "--log", a.log, "--serve-args", a.serve_args, "--gc", a.gc, "--trajectory",
+               a.trajectory, "--json", str(out_json)]
+        print(f"baseline: revision {a.baseline_rev} (child process)", flush=True)
+        subprocess.run(cmd, check=True, env=revision_env(a.baseline_rev), stdout=subprocess.DEVNULL)
+        base_fig = json.loads(out_json.read_text())
     from cablepose.io.logs import read_log
     from cablepose.serve.protocol import decode_request, encode_reply, encode_request
 
@@ -102,6 +161,8 @@ def main(argv=None) -> int:
             pauses.append((info["generation"], time.perf_counter() - started.get("t", time.perf_counter())))
 
     gc.callbacks.append(on_gc)
+    cur = instrument(server) if a.stages else None
+    stage_ns = np.zeros((N, len(STAGES)), dtype=np.int64)
     prof = None
     if a.profile:
         import cProfile
@@ -114,17 +175,30 @@ def main(argv=None) -> int:
     from cablepose.serve.protocol import decode_reply
 
     for i, pk in enumerate(packets):
+        if cur is not None:
+            for k in cur:
+                cur[k] = 0
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         out = server.handle_packet(pk, time.perf_counter())
         ns[i] = time.perf_counter_ns() - t0
         cpu[i] = time.thread_time_ns() - c0
+        if cur is not None:
+            stage_ns[i] = [cur[k] for k in STAGES]
         statuses.append(decode_reply(out).status if out is not None else "dropped")
     if prof is not None:
         prof.disable()
     gc.callbacks.remove(on_gc)
     gc.enable()
     st, cnt = np.unique(statuses, return_counts=True)
+    fig = {"wall_p50_us": np.percentile(ns, 50) / 1e3, "wall_p99_us": np.percentile(ns, 99) / 1e3,
+           "wall_max_us": ns.max() / 1e3, "cpu_p50_us": np.percentile(cpu, 50) / 1e3,
+           "cpu_p99_us": np.percentile(cpu, 99) / 1e3, "cpu_max_us": cpu.max() / 1e3,
+           "base_cpu_p50_us": np.percentile(base_cpu, 50) / 1e3}
+    if a.json:
+        import json
+
+        Path(a.json).write_text(json.dumps(fig))
     print(f"{a.trajectory}, {N} packets at 1 kHz (AHRS 100 Hz, 10 ms late), serve {a.serve_args or '(defaults)'}, "
           f"gc {a.gc}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"per packet (handle_packet), wall: {percentiles(ns)}")
@@ -145,6 +219,25 @@ def main(argv=None) -> int:
                   f"total {1e3 * sum(d):.1f} ms")
     if not pauses:
         print("cyclic GC: no collection inside the timed loop")
+    if base_fig is not None:
+        print(f"baseline revision {a.baseline_rev}, same packets, same options (run just before):")
+        for k in ("cpu_p50_us", "cpu_p99_us", "cpu_max_us", "wall_p50_us", "wall_p99_us", "wall_max_us"):
+            print(f"  {k:12s} {base_fig[k]:8.1f} -> {fig[k]:8.1f}  ({base_fig[k] / fig[k]:.2f}x faster)")
+        print(f"  protocol floor (decode + encode) CPU p50 {base_fig['base_cpu_p50_us']:.1f} -> "
+              f"{fig['base_cpu_p50_us']:.1f} us (the load's yardstick)")
+    if cur is not None:
+        ki = STAGES.index("kernel")
+        stage_ns[:, STAGES.index("compiled_rest")] -= stage_ns[:, ki]  # the kernel runs inside _fast_dk
+        rules = ns - stage_ns.sum(axis=1)  # everything not inside a timed stage: the packet rules, glue
+        stage_ns[:, STAGES.index("rules")] = np.maximum(rules, 0)
+        print("stage times per packet (us; wrappers included): p50 / p99 / max")
+        for j, name in enumerate(STAGES):
+            col = stage_ns[:, j] / 1e3
+            print(f"  {name:14s} {np.percentile(col, 50):7.1f} {np.percentile(col, 99):8.1f} {col.max():9.1f}")
+        print("the 20 slowest packets (us): " + " ".join(f"{n[:8]:>8s}" for n in STAGES) + "   total status")
+        for k in np.argsort(ns)[-20:][::-1]:
+            print(f"  #{k:<6d} " + " ".join(f"{v / 1e3:8.1f}" for v in stage_ns[k]) + f" {ns[k] / 1e3:8.1f} "
+                  f"{statuses[k]}")
     if prof is not None:
         import pstats
 

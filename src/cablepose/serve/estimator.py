@@ -45,7 +45,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
-from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
+from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask, make_reply
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
 from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates
 from cablepose.solvers.guess import guess_from_imu_and_lengths
@@ -205,14 +205,15 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = self._hold_streams = None
+        self._move_attitude = self._hold_streams = self._move_held = None
         self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
-            from cablepose.solvers.serve_kernel import finite_bits, hold_streams, move_attitude
+            from cablepose.solvers.serve_kernel import finite_bits, hold_streams, move_attitude, move_held_attitude
             from cablepose.solvers.serve_kernel import rotate_rpy as _rr
 
             self._hold_streams, self._finite_bits = hold_streams, finite_bits
+            self._move_held = move_held_attitude
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
@@ -279,6 +280,7 @@ class StreamEstimator:
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
         self._out_f = np.empty(54 + m)
+        self._tol_buf, self._std_buf = np.empty(m), np.empty(m)  # a packet's grown sigma and ITC 5 threshold
         self._res_view = self._out_f[54:54 + m]  # the residuals (one view: one compiled version of finite_bits)
         self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
         self._ipar = ipar
@@ -388,10 +390,10 @@ class StreamEstimator:
             zc = z
         if not self._timed:  # no delays, no held readings: every reading is at t
             return zc, t, bad, std
-        ok = np.isfinite(zc)
-        quick = self._stream_readings(t, zc, ok, flags)
+        quick = self._stream_readings(t, zc, None, flags)
         if quick is not None:
             return quick[0], quick[1], bad, quick[2]
+        ok = np.isfinite(zc)
         if self._auto_hold:  # each stream's period, learnt from the gaps between its readings
             fresh = ok & np.isfinite(self.held_arrival)
             if fresh.any():
@@ -477,7 +479,7 @@ class StreamEstimator:
             live_t = [(a, b, td, h) for (a, b), td, h in zip(self._streams, self._live_td.tolist(),
                                                              self._live_held.tolist()) if td == td]
         else:
-            live_t = self._stream_bookkeeping(t, zc, ok)
+            live_t = self._stream_bookkeeping(t, zc, np.isfinite(zc) if ok is None else ok)
             if live_t is None:
                 return None
         std = self._std_file
@@ -498,6 +500,15 @@ class StreamEstimator:
             return zc, t_ref, std
         n = self.robot.n_cables
         for a, b, td, h in late:
+            if a >= 2 * n and self._move_held is not None and fit.degree == 1 and self._kernel is not None:
+                # one compiled call: moved, and (held) its sigma and ITC 5 threshold grown
+                lat_var = (fit.rate() * self._latency_prior_s) ** 2 if h else 0.0
+                fresh = std is self._std_file
+                if self._move_held(zc, a, b, fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, h,
+                                   t_ref - td, self.s.psd[0], lat_var, fresh, self._std_file, self._std_buf,
+                                   self._tol, self._tol_buf, self._att_out, self._att_var):
+                    std = self._std_buf
+                continue
             if a >= 2 * n and self._move_attitude is not None and fit.degree == 1:  # one compiled call
                 out, var = self._att_out, self._att_var
                 self._move_attitude(zc[a:b], fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, out, var)
@@ -514,7 +525,7 @@ class StreamEstimator:
                 dd = hh[0, a:b] - hh[1, a:b]
                 zc[a:b] = zc[a:b] + (np.angle(np.exp(1j * dd)) if a >= n else dd)
             if h:
-                if std is self._std_file:
+                if std is self._std_file or std is self._std_buf:
                     std = std.copy()
                 age = t_ref - td
                 q_rot, q_trans = self.s.psd
@@ -719,7 +730,8 @@ class StreamEstimator:
         t0 = time.perf_counter()
         ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
         ipar[7] = self.rows % self.s.factor_stride == 0
-        tol = self._tol if std is self._std_file else self._tol * (std / self._std_file)  # k sigma of each reading
+        tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf  # k sigma of each reading
+               else self._tol * (std / self._std_file))
         step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
         it = int(out_i[6])
         if it:
@@ -887,10 +899,9 @@ class StreamEstimator:
         flags = out.bits
         for f in out.flags:
             flags |= 1 << FLAG_BITS[f]
-        return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),
-                     solve_s=time.perf_counter() - t_recv, iterations=out.iterations, flags=flags,
-                     used=out.used_bits, dropped=out.dropped_bits,
-                     xyz_rpy=np.array(X, dtype=float), covariance=np.array(cov, dtype=float), n_channels=self.m)
+        return make_reply(int(seq), out.status, target, float(horizon), time.perf_counter() - t_recv, out.iterations,
+                          flags, out.used_bits, out.dropped_bits, np.array(X, dtype=float), np.array(cov, dtype=float),
+                          self.m)
 
     def _predict(self, X, cov, t_from: float, t_to: float):
         """The pose moved from t_from to t_to by the motion model; its covariance grown by the

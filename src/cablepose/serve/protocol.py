@@ -52,7 +52,7 @@ __all__ = [
     "VERSION", "REQUEST_MAGIC", "REPLY_MAGIC", "REQUEST_HEADER", "REPLY_SIZE", "MAX_CHANNELS",
     "STATUS_CODES", "STATUS_NAMES", "FLAG_BITS", "REQ_RESET", "Request", "Reply", "ProtocolError",
     "encode_request", "decode_request", "encode_reply", "decode_reply", "request_size",
-    "request_from_json", "reply_to_json", "mask_from_bits", "bits_from_mask",
+    "request_from_json", "reply_to_json", "mask_from_bits", "bits_from_mask", "make_reply",
 ]
 
 VERSION = 1
@@ -145,6 +145,23 @@ class Reply:
         return np.sqrt(np.diagonal(self.covariance))
 
 
+def make_reply(seq, status, t_pose, horizon_s, solve_s, iterations, flags, used, dropped, xyz_rpy, covariance,
+               n_channels) -> Reply:
+    """A :class:`Reply` without the frozen dataclass's per-field ``object.__setattr__`` (the same
+    object, a few microseconds less per packet); the caller passes the right types."""
+    r = object.__new__(Reply)
+    r.__dict__.update(seq=seq, status=status, t_pose=t_pose, horizon_s=horizon_s, solve_s=solve_s,
+                      iterations=iterations, flags=flags, used=used, dropped=dropped, xyz_rpy=xyz_rpy,
+                      covariance=covariance, n_channels=n_channels)
+    return r
+
+
+def _make_request(seq, t, values, t_control, flags) -> Request:
+    r = object.__new__(Request)
+    r.__dict__.update(seq=seq, t=t, values=values, t_control=t_control, flags=flags)
+    return r
+
+
 _POW2 = 1 << np.arange(MAX_CHANNELS, dtype=np.int64)
 _CHANNEL = np.arange(MAX_CHANNELS, dtype=np.int64)
 _UPPER = np.flatnonzero(np.triu(np.ones((6, 6), dtype=bool)))  # flat indices of the upper triangle, row by row
@@ -197,7 +214,7 @@ def decode_request(data: bytes) -> Request:
     vals = np.frombuffer(data, dtype="<f8", count=m, offset=REQUEST_HEADER).astype(float)
     if valid != (1 << m) - 1:
         vals[((valid >> _CHANNEL[:m]) & 1) == 0] = np.nan
-    return Request(seq, t, vals, t_control, flags)
+    return _make_request(seq, t, vals, t_control, flags)
 
 
 def _upper(cov: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -216,6 +216,30 @@ if numba is not None:
                 live_held[k] = 1
                 n_live += 1
         return n_live
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def move_held_attitude(zc, a, b, coef, xtx_inv, s2, tau_from, tau_to, held, age, q_rot, lat_var, fresh, std_file,
+                           std, tol_file, tol, out, var):
+        """The attitude stream zc[a:b] moved from tau_from to tau_to (:func:`move_attitude`); a held
+        one (``held``) also gets in ``std`` the variance of the fit's displacement (its largest
+        rotation component) plus q_rot age^3 / 3 and ``lat_var`` (an undeclared latency's share),
+        and in ``tol`` its ITC 5 threshold tol_file std / std_file (k sigma). ``fresh``: std and
+        tol are first set to std_file and tol_file (the packet's first grown stream). Returns
+        whether std / tol were written."""
+        move_attitude(zc[a:b], coef, xtx_inv, s2, tau_from, tau_to, out, var)
+        for j in range(3):
+            zc[a + j] = out[j]
+        if not held:
+            return False
+        if fresh:
+            for j in range(std.shape[0]):
+                std[j] = std_file[j]
+                tol[j] = tol_file[j]
+        v = max(var[0], max(var[1], var[2])) + q_rot * age ** 3 / 3.0 + lat_var
+        for j in range(a, b):
+            std[j] = np.sqrt(std[j] ** 2 + v)
+            tol[j] = tol_file[j] * (std[j] / std_file[j])
+        return True
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def out_of_range(z, lo, hi):
