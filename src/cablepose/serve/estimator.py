@@ -139,7 +139,7 @@ _KERNEL_STATUS = {1: Status.RESIDUALS, 2: Status.RESIDUAL_NORM, 3: Status.GRADIE
                   12: Status.RANK_DEFICIENT, 20: Status.POORLY_DETERMINED, 32: Status.MAX_ITERATIONS}
 
 
-@dataclass
+@dataclass(slots=True)
 class _Out:
     """What one step produced, before it becomes a Reply."""
 
@@ -711,7 +711,7 @@ class StreamEstimator:
             self._good_R, self._good_p = self._pose_arrays(res.world_T_platform)
         return res
 
-    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray):
+    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray, flags: set):
         """The sample in one compiled call (:mod:`cablepose.solvers.serve_kernel`): an _Out, or
         None when the sample needs the Python path (a re-seed)."""
         plaus = self.s.plausibility
@@ -757,20 +757,17 @@ class StreamEstimator:
         budget = code == STATUS_BUDGET
         has = status.has_pose or budget
         if has:
-            R = out_f[6:15].reshape(3, 3).copy()
-            p = out_f[15:18].copy()
-            X = out_f[:6].copy()
+            buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
+            X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
             self.last = _Last(status, R, p, X)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
-            cov = out_f[18:54].reshape(6, 6).copy()
         else:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
         name = "budget_exceeded" if budget else status.value
-        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used_bits=self._finite_bits(self._res_view),
-                    t_ref=t_ref)
+        return _Out(name, X, cov, int(out_i[2]), flags, bits, None, self._finite_bits(self._res_view), 0, t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -836,9 +833,7 @@ class StreamEstimator:
         zs, t_ref, bad, std = self._readings(t, zin, flags)
         out = None
         if self._kernel is not None:
-            out = self._fast_dk(zs, deadline, t_ref, std)
-            if out is not None:
-                out.flags = flags
+            out = self._fast_dk(zs, deadline, t_ref, std, flags)
         if out is not None:
             pass
         elif self.window is not None:
@@ -890,7 +885,7 @@ class StreamEstimator:
         target = t if not math.isfinite(t_control) else float(t_control)
         X, cov = out.xyz_rpy, out.covariance
         horizon = target - out.t_ref if math.isfinite(out.t_ref) else 0.0
-        if abs(horizon) > 1e-12 and np.isfinite(X).all():
+        if abs(horizon) > 1e-12 and all(map(math.isfinite, X.tolist())):
             if self.s.compensate:
                 X, cov = self._predict(X, cov, out.t_ref, target)
                 out.flags.add("predicted")

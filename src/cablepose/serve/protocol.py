@@ -211,10 +211,32 @@ def decode_request(data: bytes) -> Request:
         raise ProtocolError(f"seq {seq}: t is not finite")
     if valid >> m:
         raise ProtocolError(f"seq {seq}: validity bits set beyond channel {m}")
-    vals = np.frombuffer(data, dtype="<f8", count=m, offset=REQUEST_HEADER).astype(float)
+    vals = np.array(_values_struct(m).unpack_from(data, REQUEST_HEADER))
     if valid != (1 << m) - 1:
-        vals[((valid >> _CHANNEL[:m]) & 1) == 0] = np.nan
+        vals[_invalid_channels(valid, m)] = np.nan
     return _make_request(seq, t, vals, t_control, flags)
+
+
+_VALUES: dict = {}
+_INVALID: dict = {}
+
+
+def _values_struct(m: int) -> struct.Struct:
+    s = _VALUES.get(m)
+    if s is None:
+        s = _VALUES[m] = struct.Struct(f"<{m}d")
+    return s
+
+
+def _invalid_channels(valid: int, m: int) -> np.ndarray:
+    """The channels whose valid bit is clear (a stream's few masks are remembered, at most 256)."""
+    key = (valid, m)
+    idx = _INVALID.get(key)
+    if idx is None:
+        idx = np.flatnonzero(((valid >> _CHANNEL[:m]) & 1) == 0)
+        if len(_INVALID) < 256:
+            _INVALID[key] = idx
+    return idx
 
 
 def _upper(cov: np.ndarray) -> np.ndarray:
