@@ -8,9 +8,12 @@ model's error over its age. The serve estimator runs in process on simulated log
 and hold: the share of rows that are solutions, the pose error of the rows with a pose (mean,
 first second skipped), and the *confident wrong* share: rows with a pose whose position or
 rotation error exceeds 3 times its std (sqrt of the covariance trace block; the honest std is
-meant to cover the error).
+meant to cover the error), over the rows with a pose (``confident_wrong_%``) and over the
+solutions (``ok_wrong_%``, the target: <= 0.1%). ``--baseline-rev REV`` runs the study on the
+package as committed at REV (e.g. ``main``) instead of the working tree.
 
     python experiments/serve_hold.py [--duration 10] [--regimes swing,paper,dynamics] [--errors table3_gaussian,realistic]
+    python experiments/serve_hold.py --errors realistic --baseline-rev main
 """
 
 from __future__ import annotations
@@ -67,7 +70,9 @@ def replay(robot, log, frame, hold_s):
         rot_std = np.sqrt(d[:, :3].sum(axis=1))
         wrong = (pos > 3 * pos_std) | (ori > 3 * rot_std)
     sol = np.isin(st[keep], SOLUTIONS)
-    return {"solutions_%": 100 * sol.mean(), "pos_cm": 100 * pos.mean(), "ori_deg": np.rad2deg(ori.mean()),
+    ok_has = np.isin(st[has], SOLUTIONS)
+    return {"solutions_%": 100 * sol.mean(),
+            "ok_wrong_%": 100 * wrong[ok_has].mean() if ok_has.any() else np.nan, "pos_cm": 100 * pos.mean(), "ori_deg": np.rad2deg(ori.mean()),
             "sol_pos_cm": 100 * pos[np.isin(st[has], SOLUTIONS)].mean() if sol.any() else np.nan,
             "sol_ori_deg": np.rad2deg(ori[np.isin(st[has], SOLUTIONS)].mean()) if sol.any() else np.nan,
             "confident_wrong_%": 100 * wrong.mean() if has.any() else np.nan, "us_per_row": 1e6 * per_row}
@@ -80,7 +85,13 @@ def main(argv=None) -> int:
     p.add_argument("--errors", default="table3_gaussian,realistic")
     p.add_argument("--rates", default="1000/100,100/10", help="encoder rate / AHRS rate pairs (Hz)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--holds", default="none,auto", help="hold settings: none (0), auto, or milliseconds")
+    p.add_argument("--baseline-rev", default=None, help="run on the package at this git revision")
     a = p.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_common import package_description, use_revision
+
+    use_revision(a.baseline_rev)
     import pandas as pd
 
     from cablepose.io.logs import read_log
@@ -97,13 +108,15 @@ def main(argv=None) -> int:
                     simulate(path, regime, rate, ahrs, a.duration, errors, a.seed)
                     log = read_log(path, robot)
                     frame = pd.read_parquet(path)
-                    for name, hold in (("none", 0.0), ("auto", None)):
+                    for name in a.holds.split(","):
+                        hold = 0.0 if name == "none" else None if name == "auto" else float(name) / 1000.0
                         r = replay(robot, log, frame, hold)
                         rows.append({"regime": regime, "errors": errors, "rates": pair, "hold": name, **r})
                         print(rows[-1], file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
     pd.set_option("display.width", 250)
-    print(f"serve hold study, {a.duration:g} s per log, seed {a.seed}; load average {os.getloadavg()[0]:.2f}")
+    print(f"serve hold study, {a.duration:g} s per log, seed {a.seed}; load average {os.getloadavg()[0]:.2f}; "
+          f"{package_description()}")
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     return 0
 
