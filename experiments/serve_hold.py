@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -39,13 +40,13 @@ def simulate(path: Path, regime: str, rate: float, ahrs_rate: float, duration: f
                     "--quiet"], check=True)
 
 
-def replay(robot, log, frame, hold_s):
+def replay(robot, log, frame, hold_s, serve_args=()):
     from cablepose.cli import build_parser
     from cablepose.cli.serve import serve_settings
     from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
     from cablepose.serve.estimator import StreamEstimator
 
-    args = build_parser("serve").parse_args(["serve", "--budget-ms", "1000"])
+    args = build_parser("serve").parse_args(["serve", "--budget-ms", "1000", *serve_args])
     settings = serve_settings(args, robot)
     from dataclasses import replace
 
@@ -87,6 +88,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--holds", default="none,auto", help="hold settings: none (0), auto, or milliseconds")
     p.add_argument("--baseline-rev", default=None, help="run on the package at this git revision")
+    p.add_argument("--serve-args", default="", help="more options of 'cablepose serve', e.g. \"--delay-ms attitude=10\"")
     a = p.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_common import package_description, use_revision
@@ -110,7 +112,7 @@ def main(argv=None) -> int:
                     frame = pd.read_parquet(path)
                     for name in a.holds.split(","):
                         hold = 0.0 if name == "none" else None if name == "auto" else float(name) / 1000.0
-                        r = replay(robot, log, frame, hold)
+                        r = replay(robot, log, frame, hold, shlex.split(a.serve_args))
                         rows.append({"regime": regime, "errors": errors, "rates": pair, "hold": name, **r})
                         print(rows[-1], file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
