@@ -198,3 +198,63 @@ def test_compiled_motion_fit_equals_the_numpy_fit(monkeypatch):
     for name in ("coef", "xtx_inv", "s2"):
         np.testing.assert_allclose(getattr(fits[0], name), getattr(fits[1], name), rtol=1e-9, atol=1e-15)
     assert len(hist[0]) == 61 and fits[0].t0 == fits[1].t0
+
+
+def test_compiled_hold_bookkeeping_equals_its_numpy_twin(robot, tmp_path):
+    """serve_kernel.hold_streams (the per-stream hold bookkeeping in one compiled call) and its
+    numpy twin (StreamEstimator._stream_bookkeeping, used without numba) give the same replies on a
+    1 kHz log with a 100 Hz AHRS and packets with part of a stream."""
+    p = tmp_path / "swing.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "1.2",
+                 "--errors", "table3_gaussian", "--seed", "6", "--out", str(p), "--quiet"]) == 0
+    log = read_log(p, robot)
+    Z = log.measurements.copy()
+    Z[600:604, 9] = np.nan  # a partial attitude: the channel rules
+    s = _settings(robot, ["--budget-ms", "10000"])
+    compiled, twin = StreamEstimator(robot, s), StreamEstimator(robot, s)
+    assert compiled._hold_streams is not None
+    twin._hold_streams = None
+    held = 0
+    for i in range(len(log.t)):
+        r1, r2 = compiled.step(float(log.t[i]), Z[i]), twin.step(float(log.t[i]), Z[i])
+        held += "held" in r1.flag_names()
+        np.testing.assert_array_equal(r1.xyz_rpy, r2.xyz_rpy, err_msg=f"row {i}")
+        np.testing.assert_allclose(r1.covariance, r2.covariance, rtol=1e-12, atol=0, err_msg=f"row {i}")
+        assert (r1.status, r1.flags, r1.used, r1.dropped) == (r2.status, r2.flags, r2.used, r2.dropped), i
+    for name in ("held", "held_t", "held_arrival", "_gap", "_limit"):
+        np.testing.assert_array_equal(getattr(compiled, name), getattr(twin, name))
+    assert held > 0.8 * len(log.t)
+
+
+def test_held_attitude_sigma_counts_the_undeclared_latency(robot, tmp_path):
+    """A held AHRS reading's sigma counts (attitude rate x the latency's prior std)^2 while the
+    delay is undeclared: with the robot file's 10 ms prior the held rows' rotation std is wider
+    than with a prior of 0, the fresh rows' is not (their sigma is the file's, as offline); a
+    declared delay sets the prior to 0."""
+    from dataclasses import replace
+
+    assert robot.attitude_latency_std_s == pytest.approx(0.010)  # the prototype's file
+    p = tmp_path / "swing.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "2",
+                 "--errors", "table3_gaussian", "--seed", "8", "--out", str(p), "--quiet"]) == 0
+    log = read_log(p, robot)
+    s = _settings(robot, ["--budget-ms", "10000"])
+    prior = StreamEstimator(robot, s)
+    none = StreamEstimator(replace(robot, attitude_latency_std_s=0.0), s)
+    assert prior._latency_prior_s == pytest.approx(0.010) and none._latency_prior_s == 0.0
+    declared = StreamEstimator(robot, _settings(robot, ["--delay-ms", "attitude=10"]))
+    assert declared._latency_prior_s == 0.0
+    held_ratio, fresh_ratio = [], []
+    for i in range(len(log.t)):
+        r1 = prior.step(float(log.t[i]), log.measurements[i])
+        r2 = none.step(float(log.t[i]), log.measurements[i])
+        if i < 300 or not (np.isfinite(r1.covariance).all() and np.isfinite(r2.covariance).all()):
+            continue
+        ratio = math.sqrt(np.trace(r1.covariance[:3, :3]) / np.trace(r2.covariance[:3, :3]))
+        if "held" in r1.flag_names():
+            held_ratio.append(ratio)
+        elif np.isfinite(log.measurements[i, 8:]).all():
+            fresh_ratio.append(ratio)
+    assert len(held_ratio) > 0.8 * (len(log.t) - 300) and len(fresh_ratio) > 50
+    assert np.median(held_ratio) > 1.2, np.median(held_ratio)  # the swing's rates: a wider attitude std
+    assert abs(np.median(fresh_ratio) - 1.0) < 0.05, np.median(fresh_ratio)

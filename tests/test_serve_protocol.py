@@ -42,6 +42,20 @@ def test_request_round_trip_keeps_every_bit():
     assert math.isnan(r2.values[2]) and r2.values[1] == v[1]
 
 
+def test_every_validity_mask_decodes_to_its_own_channels():
+    """The decoder's cached index of invalid channels (per validity mask, at most 256 kept) gives
+    each of 600 masks its own NaNs, also past the cache's size and when a mask repeats."""
+    rng = np.random.default_rng(4)
+    m = 12
+    for k in range(600):
+        valid = rng.random(m) < 0.7 if k < 500 else np.arange(m) != k % m
+        v = rng.normal(size=m)
+        r = decode_request(encode_request(k, 0.001 * k + 1.0, v, valid=valid))
+        np.testing.assert_array_equal(np.isfinite(r.values), valid, err_msg=f"mask {k}")
+        np.testing.assert_array_equal(r.values[valid], v[valid])
+        assert r.values.dtype == np.float64 and r.values.flags.writeable
+
+
 def test_reply_round_trip_and_symmetric_covariance():
     rng = np.random.default_rng(2)
     A = rng.normal(size=(6, 6))
