@@ -234,10 +234,12 @@ def main(argv=None) -> int:
         for j, name in enumerate(STAGES):
             col = stage_ns[:, j] / 1e3
             print(f"  {name:14s} {np.percentile(col, 50):7.1f} {np.percentile(col, 99):8.1f} {col.max():9.1f}")
-        print("the 20 slowest packets (us): " + " ".join(f"{n[:8]:>8s}" for n in STAGES) + "   total status")
-        for k in np.argsort(ns)[-20:][::-1]:
-            print(f"  #{k:<6d} " + " ".join(f"{v / 1e3:8.1f}" for v in stage_ns[k]) + f" {ns[k] / 1e3:8.1f} "
-                  f"{statuses[k]}")
+        for what, key in (("wall", ns), ("CPU", cpu)):  # wall: preemption included; CPU: our own work
+            print(f"the 20 slowest packets by {what} time (us): " + " ".join(f"{n[:8]:>8s}" for n in STAGES)
+                  + "     wall      CPU status")
+            for k in np.argsort(key)[-20:][::-1]:
+                print(f"  #{k:<6d} " + " ".join(f"{v / 1e3:8.1f}" for v in stage_ns[k]) + f" {ns[k] / 1e3:8.1f} "
+                      f"{cpu[k] / 1e3:8.1f} {statuses[k]}")
     if prof is not None:
         import pstats
 
