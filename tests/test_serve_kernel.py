@@ -238,11 +238,12 @@ def test_held_attitude_sigma_counts_the_undeclared_latency(robot, tmp_path):
     assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "2",
                  "--errors", "table3_gaussian", "--seed", "8", "--out", str(p), "--quiet"]) == 0
     log = read_log(p, robot)
-    s = _settings(robot, ["--budget-ms", "10000"])
+    s = _settings(robot, ["--budget-ms", "10000", "--latency-prior"])
+    assert StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"]))._latency_prior_s == 0.0  # default off
     prior = StreamEstimator(robot, s)
     none = StreamEstimator(replace(robot, attitude_latency_std_s=0.0), s)
     assert prior._latency_prior_s == pytest.approx(0.010) and none._latency_prior_s == 0.0
-    declared = StreamEstimator(robot, _settings(robot, ["--delay-ms", "attitude=10"]))
+    declared = StreamEstimator(robot, _settings(robot, ["--delay-ms", "attitude=10", "--latency-prior"]))
     assert declared._latency_prior_s == 0.0
     held_ratio, fresh_ratio = [], []
     for i in range(len(log.t)):

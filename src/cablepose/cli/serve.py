@@ -84,7 +84,7 @@ def serve_settings(args, robot):
         delays_s=tuple(delays), hold_s=None if args.hold_ms is None else args.hold_ms / 1000.0,
         compensate=not args.no_compensation,
         history_s=args.history_ms / 1000.0, budget_s=args.budget_ms / 1000.0, mode=config.mode,
-        lag_s=config.window.lag)
+        lag_s=config.window.lag, latency_prior=bool(getattr(args, "latency_prior", False)))
 
 
 def _warm_up(est, robot) -> None:  # noqa: ARG001 - kept for scripts that call it
@@ -227,6 +227,10 @@ def add_parser(sub) -> None:
                         "the motion model, its sigma grown by the model's error over its age (default auto: 1.5 "
                         "times each stream's own period, learnt from the stream; a stream slower than 75 Hz is not "
                         "held; 0: a missing reading is missing, as in 'estimate')")
+    g.add_argument("--latency-prior", action="store_true",
+                   help="count an undeclared AHRS latency (the robot file's attitude_latency_std_ms) in a held "
+                        "attitude's sigma: fewer confident-wrong rows on fast motion, fewer precise solutions and a "
+                        "larger error (docs/serve.md); default off")
     g.add_argument("--no-compensation", action="store_true",
                    help="use delayed and held readings as they arrive (no motion-model correction, no prediction)")
     g.add_argument("--history-ms", type=positive_float, default=60.0,

@@ -100,6 +100,10 @@ class ServeSettings:
     factor_rows: int = 2000  # redundant rows the running variance factors are estimated from
     factor_every: int = 100  # ... refreshed every this many of them
     factor_stride: int = 4  # one solved row in this many is sampled (the median needs no more)
+    # count an undeclared AHRS latency's prior (robot file: attitude_latency_std_ms) in a held attitude's sigma. Off by
+    # default: on the realistic 1 kHz swing with a 100 Hz AHRS it took solutions from 99.2% to 58.9% and the error
+    # from 0.55 to 0.95 deg for 0.10% -> 0.00% confident-wrong (offline DK without hold: 0.22-0.34%)
+    latency_prior: bool = False
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -232,7 +236,10 @@ class StreamEstimator:
         fitted attitude rate) in a held attitude reading's sigma, as the smoothers count it in
         their std (issue 18 item 6): the calibration's std of ``imu_delay`` when it estimated one,
         0 when the attitude delay is declared (``--delay-ms attitude=...``), else the robot file's
-        ``attitude_latency_std_ms`` (the prototype's: 10 ms)."""
+        ``attitude_latency_std_ms`` (the prototype's: 10 ms); 0 unless ``settings.latency_prior``
+        (``serve --latency-prior``)."""
+        if not settings.latency_prior:
+            return 0.0
         cal = settings.calibration
         if cal is not None and "imu_delay_s" in list(getattr(cal, "names", ())):
             k = list(cal.names).index("imu_delay_s")
