@@ -45,7 +45,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
-from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask
+from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask, make_reply
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
 from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates
 from cablepose.solvers.guess import guess_from_imu_and_lengths
@@ -60,6 +60,11 @@ __all__ = ["ServeSettings", "StreamEstimator", "MODES"]
 MODES = ("dk", "window")
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
+
+
+def _finite_bits(x: np.ndarray) -> int:
+    """Bit mask of the finite entries (numpy twin of serve_kernel.finite_bits)."""
+    return bits_from_mask(np.isfinite(x))
 _MEDIAN_CHI2_1 = 0.454936423119572
 #: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
 #: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
@@ -95,6 +100,10 @@ class ServeSettings:
     factor_rows: int = 2000  # redundant rows the running variance factors are estimated from
     factor_every: int = 100  # ... refreshed every this many of them
     factor_stride: int = 4  # one solved row in this many is sampled (the median needs no more)
+    # count an undeclared AHRS latency's prior (robot file: attitude_latency_std_ms) in a held attitude's sigma. Off by
+    # default: on the realistic 1 kHz swing with a 100 Hz AHRS it took solutions from 99.2% to 58.9% and the error
+    # from 0.55 to 0.95 deg for 0.10% -> 0.00% confident-wrong (offline DK without hold: 0.22-0.34%)
+    latency_prior: bool = False
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -134,7 +143,7 @@ _KERNEL_STATUS = {1: Status.RESIDUALS, 2: Status.RESIDUAL_NORM, 3: Status.GRADIE
                   12: Status.RANK_DEFICIENT, 20: Status.POORLY_DETERMINED, 32: Status.MAX_ITERATIONS}
 
 
-@dataclass
+@dataclass(slots=True)
 class _Out:
     """What one step produced, before it becomes a Reply."""
 
@@ -145,7 +154,8 @@ class _Out:
     flags: set = field(default_factory=set)
     bits: int = 0  # flag bits set by the compiled step (beside the names in flags)
     used: np.ndarray | None = None
-    dropped: np.ndarray | None = None
+    used_bits: int = -1  # bit mask of used (-1: from used)
+    dropped_bits: int = 0  # channels read but not used
     t_ref: float = math.nan
     message: str = ""
 
@@ -171,6 +181,8 @@ class StreamEstimator:
         for a, b in ((0, n), (n, 2 * n), (2 * n, m)):
             keep = self.mask[a:b]
             self._streams.append((a, b) if keep.all() else (a, a) if not keep.any() else (a, b))
+        self._bounds = np.array(self._streams, dtype=np.int64)
+        self._live_td, self._live_held = np.empty(len(self._streams)), np.zeros(len(self._streams), dtype=np.int64)
         self._no_fault = np.zeros(m, dtype=bool)
         self._no_fault.setflags(write=False)
         self._auto_hold = settings.hold_s is None
@@ -189,6 +201,7 @@ class StreamEstimator:
             v[sl["imu_delay"]] = 0.0  # the delays are the latency compensation's (delays_s)
             v[sl["swivel_delay"]] = 0.0
             self._cal = replace(cal, value=v)
+        self._latency_prior_s = self._attitude_latency_prior(robot, settings)
         self.cache = PoseModelCache(robot)
         self.range = CausalRange(robot) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
@@ -196,11 +209,15 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = None
+        self._move_attitude = self._hold_streams = self._move_held = None
+        self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
-            from cablepose.solvers.serve_kernel import move_attitude
+            from cablepose.solvers.serve_kernel import finite_bits, hold_streams, move_attitude, move_held_attitude
             from cablepose.solvers.serve_kernel import rotate_rpy as _rr
+
+            self._hold_streams, self._finite_bits = hold_streams, finite_bits
+            self._move_held = move_held_attitude
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
@@ -212,6 +229,25 @@ class StreamEstimator:
 
             self._rotate_rpy = _rr
         self.reset()
+
+    @staticmethod
+    def _attitude_latency_prior(robot: Robot, settings: ServeSettings) -> float:
+        """The std (s) of an AHRS latency the stream's timing does not know, counted (times the
+        fitted attitude rate) in a held attitude reading's sigma, as the smoothers count it in
+        their std (issue 18 item 6): the calibration's std of ``imu_delay`` when it estimated one,
+        0 when the attitude delay is declared (``--delay-ms attitude=...``), else the robot file's
+        ``attitude_latency_std_ms`` (the prototype's: 10 ms); 0 unless ``settings.latency_prior``
+        (``serve --latency-prior``)."""
+        if not settings.latency_prior:
+            return 0.0
+        cal = settings.calibration
+        if cal is not None and "imu_delay_s" in list(getattr(cal, "names", ())):
+            k = list(cal.names).index("imu_delay_s")
+            if bool(cal.estimated[k]):
+                return float(cal.std[k])
+        if settings.delays_s[2] > 0:
+            return 0.0
+        return float(getattr(robot, "attitude_latency_std_s", 0.0))
 
     def _compiled_step(self):
         """The arguments of the one compiled call per sample
@@ -251,6 +287,8 @@ class StreamEstimator:
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
         self._out_f = np.empty(54 + m)
+        self._tol_buf, self._std_buf = np.empty(m), np.empty(m)  # a packet's grown sigma and ITC 5 threshold
+        self._res_view = self._out_f[54:54 + m]  # the residuals (one view: one compiled version of finite_bits)
         self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
         self._ipar = ipar
         return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
@@ -359,10 +397,10 @@ class StreamEstimator:
             zc = z
         if not self._timed:  # no delays, no held readings: every reading is at t
             return zc, t, bad, std
-        ok = np.isfinite(zc)
-        quick = self._stream_readings(t, zc, ok, flags)
+        quick = self._stream_readings(t, zc, None, flags)
         if quick is not None:
             return quick[0], quick[1], bad, quick[2]
+        ok = np.isfinite(zc)
         if self._auto_hold:  # each stream's period, learnt from the gaps between its readings
             fresh = ok & np.isfinite(self.held_arrival)
             if fresh.any():
@@ -428,14 +466,87 @@ class StreamEstimator:
                     known[td] = (float(var[3:].max()) + q_trans * h ** 3 / 3.0,
                                  float(var[:3].max()) + q_rot * h ** 3 / 3.0)
                 v = known[td][0 if j < n else 1]
+                if j >= 2 * n:  # an undeclared AHRS latency: attitude rate x its prior std
+                    v += (fit.rate() * self._latency_prior_s) ** 2
                 std[j] = math.sqrt(std[j] ** 2 + v)
         return zc, t_ref, bad, std
 
     def _stream_readings(self, t: float, zc: np.ndarray, ok: np.ndarray, flags: set):
         """:meth:`_readings` stream by stream (lengths, swivels, attitude), for the usual packet in
         which each stream is wholly present or wholly absent: the same state, the same rules,
-        the same result, with scalar decisions. None for any other packet (the channel-by-channel
-        rules then run)."""
+        the same result, with scalar decisions (the bookkeeping in one compiled call,
+        :func:`cablepose.solvers.serve_kernel.hold_streams`, where numba is there). None for any
+        other packet (the channel-by-channel rules then run)."""
+        if self._hold_streams is not None:
+            n_live = self._hold_streams(t, zc, self._bounds, self.held, self.held_t, self.held_arrival, self._gap,
+                                        self._limit, self.delay, self._auto_hold, self._hold_on, MAX_AUTO_HOLD_S,
+                                        self._live_td, self._live_held)
+            if n_live < 0:
+                return None
+            live_t = [(a, b, td, h) for (a, b), td, h in zip(self._streams, self._live_td.tolist(),
+                                                             self._live_held.tolist()) if td == td]
+        else:
+            live_t = self._stream_bookkeeping(t, zc, np.isfinite(zc) if ok is None else ok)
+            if live_t is None:
+                return None
+        std = self._std_file
+        if not live_t:
+            return zc, t, std
+        if any(h for _, _, _, h in live_t):
+            flags.add("held")
+        t_ref = max(td for _, _, td, _ in live_t)
+        late = [(a, b, td, h) for a, b, td, h in live_t if td < t_ref - 1e-12]
+        if not self.s.compensate or not late:
+            return zc, t_ref, std
+        fit = self.history.fit()
+        if not fit.ok or fit.rate() > self.s.max_rate:
+            for a, b, _, h in live_t:
+                if h:  # a held reading that cannot be moved in time is not used
+                    zc[a:b] = np.nan
+            flags.discard("held")
+            return zc, t_ref, std
+        n = self.robot.n_cables
+        for a, b, td, h in late:
+            if a >= 2 * n and self._move_held is not None and fit.degree == 1 and self._kernel is not None:
+                # one compiled call: moved, and (held) its sigma and ITC 5 threshold grown
+                lat_var = (fit.rate() * self._latency_prior_s) ** 2 if h else 0.0
+                fresh = std is self._std_file
+                if self._move_held(zc, a, b, fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, h,
+                                   t_ref - td, self.s.psd[0], lat_var, fresh, self._std_file, self._std_buf,
+                                   self._tol, self._tol_buf, self._att_out, self._att_var):
+                    std = self._std_buf
+                continue
+            if a >= 2 * n and self._move_attitude is not None and fit.degree == 1:  # one compiled call
+                out, var = self._att_out, self._att_var
+                self._move_attitude(zc[a:b], fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, out, var)
+                zc[a:b] = out
+            elif a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
+                dphi, _, var = fit.displacement(td, t_ref)
+                out = np.empty(3)
+                self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
+                zc[a:b] = out
+            else:  # lengths or swivels: z + h(T(t_ref)) - h(T(td))
+                var = fit.displacement(td, t_ref)[2]
+                Rs, ps = zip(fit.pose_at(t_ref), fit.pose_at(td))
+                hh = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
+                dd = hh[0, a:b] - hh[1, a:b]
+                zc[a:b] = zc[a:b] + (np.angle(np.exp(1j * dd)) if a >= n else dd)
+            if h:
+                if std is self._std_file or std is self._std_buf:
+                    std = std.copy()
+                age = t_ref - td
+                q_rot, q_trans = self.s.psd
+                v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n
+                     else float(var[:3].max()) + q_rot * age ** 3 / 3.0)
+                if a >= 2 * n:  # an undeclared AHRS latency: attitude rate x its prior std
+                    v += (fit.rate() * self._latency_prior_s) ** 2
+                std[a:b] = np.sqrt(std[a:b] ** 2 + v)
+        flags.add("compensated")
+        return zc, t_ref, std
+
+    def _stream_bookkeeping(self, t: float, zc: np.ndarray, ok: np.ndarray):
+        """The numpy twin of :func:`~cablepose.solvers.serve_kernel.hold_streams` (no numba): the
+        live streams as (first, stop, time described, held), or None (the channel rules decide)."""
         kinds = []
         for a, b in self._streams:  # classify first: nothing changes when the answer is None
             if a == b:
@@ -468,49 +579,7 @@ class StreamEstimator:
                   and math.isfinite(self.held[a])):
                 zc[a:b] = self.held[a:b]
                 live_t.append((a, b, float(self.held_t[a]), True))
-        std = self._std_file
-        if not live_t:
-            return zc, t, std
-        if any(h for _, _, _, h in live_t):
-            flags.add("held")
-        t_ref = max(td for _, _, td, _ in live_t)
-        late = [(a, b, td, h) for a, b, td, h in live_t if td < t_ref - 1e-12]
-        if not self.s.compensate or not late:
-            return zc, t_ref, std
-        fit = self.history.fit()
-        if not fit.ok or fit.rate() > self.s.max_rate:
-            for a, b, _, h in live_t:
-                if h:  # a held reading that cannot be moved in time is not used
-                    zc[a:b] = np.nan
-            flags.discard("held")
-            return zc, t_ref, std
-        n = self.robot.n_cables
-        for a, b, td, h in late:
-            if a >= 2 * n and self._move_attitude is not None and fit.degree == 1:  # one compiled call
-                out, var = self._att_out, self._att_var
-                self._move_attitude(zc[a:b], fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, out, var)
-                zc[a:b] = out
-            elif a >= 2 * n:  # the attitude: rotated by the fitted rotation over (td, t_ref)
-                dphi, _, var = fit.displacement(td, t_ref)
-                out = np.empty(3)
-                self._rotate_rpy(np.ascontiguousarray(zc[a:b]), np.ascontiguousarray(dphi), out)
-                zc[a:b] = out
-            else:  # lengths or swivels: z + h(T(t_ref)) - h(T(td))
-                var = fit.displacement(td, t_ref)[2]
-                Rs, ps = zip(fit.pose_at(t_ref), fit.pose_at(td))
-                hh = predict(self.robot, np.array(Rs), np.array(ps), jacobians=False).h
-                dd = hh[0, a:b] - hh[1, a:b]
-                zc[a:b] = zc[a:b] + (np.angle(np.exp(1j * dd)) if a >= n else dd)
-            if h:
-                if std is self._std_file:
-                    std = std.copy()
-                age = t_ref - td
-                q_rot, q_trans = self.s.psd
-                v = (float(var[3:].max()) + q_trans * age ** 3 / 3.0 if a < n
-                     else float(var[:3].max()) + q_rot * age ** 3 / 3.0)
-                std[a:b] = np.sqrt(std[a:b] ** 2 + v)
-        flags.add("compensated")
-        return zc, t_ref, std
+        return live_t
 
     # ------------------------------------------------------------------ DK
     def _remaining(self, deadline: float) -> float:
@@ -649,7 +718,7 @@ class StreamEstimator:
             self._good_R, self._good_p = self._pose_arrays(res.world_T_platform)
         return res
 
-    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray):
+    def _fast_dk(self, z, deadline, t_ref: float, std: np.ndarray, flags: set):
         """The sample in one compiled call (:mod:`cablepose.solvers.serve_kernel`): an _Out, or
         None when the sample needs the Python path (a re-seed)."""
         plaus = self.s.plausibility
@@ -668,7 +737,8 @@ class StreamEstimator:
         t0 = time.perf_counter()
         ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
         ipar[7] = self.rows % self.s.factor_stride == 0
-        tol = self._tol if std is self._std_file else self._tol * (std / self._std_file)  # k sigma of each reading
+        tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf  # k sigma of each reading
+               else self._tol * (std / self._std_file))
         step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
         it = int(out_i[6])
         if it:
@@ -694,19 +764,17 @@ class StreamEstimator:
         budget = code == STATUS_BUDGET
         has = status.has_pose or budget
         if has:
-            R = out_f[6:15].reshape(3, 3).copy()
-            p = out_f[15:18].copy()
-            X = out_f[:6].copy()
+            buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
+            X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
             self.last = _Last(status, R, p, X)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
-            cov = out_f[18:54].reshape(6, 6).copy()
         else:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
         name = "budget_exceeded" if budget else status.value
-        return _Out(name, X, cov, int(out_i[2]), set(), bits=bits, used=np.isfinite(out_f[54:54 + m]), t_ref=t_ref)
+        return _Out(name, X, cov, int(out_i[2]), flags, bits, None, self._finite_bits(self._res_view), 0, t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -768,13 +836,11 @@ class StreamEstimator:
             if not np.array_equal(slack[0], zin, equal_nan=True):
                 flags.add("fault")
             zin = slack[0]
-        read = np.isfinite(zin)
+        read_bits = self._finite_bits(zin)
         zs, t_ref, bad, std = self._readings(t, zin, flags)
         out = None
         if self._kernel is not None:
-            out = self._fast_dk(zs, deadline, t_ref, std)
-            if out is not None:
-                out.flags = flags
+            out = self._fast_dk(zs, deadline, t_ref, std, flags)
         if out is not None:
             pass
         elif self.window is not None:
@@ -783,7 +849,9 @@ class StreamEstimator:
             res = self._dk(zs, deadline, flags)
             res = self._honest(res, flags)
             out = self._out(res, flags, t_ref)
-        out.dropped = read & ~out.used if out.used is not None else read
+        if out.used_bits < 0:
+            out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
+        out.dropped_bits = read_bits & ~out.used_bits
         self.rows += 1
         return self._reply(out, t, t_control, t_recv, seq)
 
@@ -824,7 +892,7 @@ class StreamEstimator:
         target = t if not math.isfinite(t_control) else float(t_control)
         X, cov = out.xyz_rpy, out.covariance
         horizon = target - out.t_ref if math.isfinite(out.t_ref) else 0.0
-        if abs(horizon) > 1e-12 and np.isfinite(X).all():
+        if abs(horizon) > 1e-12 and all(map(math.isfinite, X.tolist())):
             if self.s.compensate:
                 X, cov = self._predict(X, cov, out.t_ref, target)
                 out.flags.add("predicted")
@@ -833,11 +901,9 @@ class StreamEstimator:
         flags = out.bits
         for f in out.flags:
             flags |= 1 << FLAG_BITS[f]
-        return Reply(seq=int(seq), status=out.status, t_pose=target, horizon_s=float(horizon),
-                     solve_s=time.perf_counter() - t_recv, iterations=out.iterations, flags=flags,
-                     used=bits_from_mask(out.used if out.used is not None else np.zeros(self.m, bool)),
-                     dropped=bits_from_mask(out.dropped if out.dropped is not None else np.zeros(self.m, bool)),
-                     xyz_rpy=np.array(X, dtype=float), covariance=np.array(cov, dtype=float), n_channels=self.m)
+        return make_reply(int(seq), out.status, target, float(horizon), time.perf_counter() - t_recv, out.iterations,
+                          flags, out.used_bits, out.dropped_bits, np.array(X, dtype=float), np.array(cov, dtype=float),
+                          self.m)
 
     def _predict(self, X, cov, t_from: float, t_to: float):
         """The pose moved from t_from to t_to by the motion model; its covariance grown by the
