@@ -10,6 +10,7 @@ from .calibration_factors import (
     mounting_chart_jacobian,
 )
 from .physics_factors import DynamicsFactor, StaticsFactor
+from .tension_factors import TensionFactor
 from .measurement_factors import (
     ATTITUDE_ANGLES,
     AttitudeFactor,
@@ -31,6 +32,7 @@ __all__ = [
     "PoseMeasurementFactor",
     "StaticsFactor",
     "SwivelAngleFactor",
+    "TensionFactor",
     "calibration_indices",
     "calibration_prior_factor",
     "calibration_sample_factor",

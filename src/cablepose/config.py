@@ -8,7 +8,7 @@ Sections (a TOML file may group its keys under these table names)::
     [termination]  itc, k_sigma, residual_norm_tol, max_iterations, step_tol, grad_tol,
                    max_condition, min_iterations        (the paper's ITCs 1-5, Algorithms 1-2)
     [trust]        max_std, no_std_inflation, no_plausibility, fault_gate, no_fault_detection, statics, slack,
-                   dynamics, loss, no_marginals
+                   tensions, dynamics, loss, no_marginals
     [prior]        prior_model, prior_psd, prior_speed, prior_rate_deg, motion_loss
     [window]       lag
     [batch]        guess, guess_stride
@@ -265,6 +265,9 @@ class TrustConfig:
     #: measured tensions (the log's tau columns): a cable below the robot's slack_tension_n is slack,
     #: its length and swivel dropped in that dk/batch row (issue 21)
     slack: bool = field(default=False, metadata=_rule(_boolean))
+    #: measured tensions (the log's tau columns) as the wrench balance's rows in every dk/batch
+    #: sample and on every smoother pose, slack cables dropped as with ``slack`` (issue 21)
+    tensions: bool = field(default=False, metadata=_rule(_boolean))
     #: Newton-Euler between consecutive states (robot file's mass, centre of mass, inertia) in
     #: the smoother (mode smooth, WNOA prior; issue 21)
     dynamics: bool = field(default=False, metadata=_rule(_boolean))

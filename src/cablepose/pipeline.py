@@ -178,6 +178,8 @@ def _trust_params(config: Config) -> dict[str, Any]:
     opts["loss"] = tr.loss
     if tr.statics:  # issue 21: the statics rows (quasi-static logs)
         opts["statics"] = True
+    if tr.tensions:  # issue 21: the measured tensions' wrench balance
+        opts["tensions"] = True
     return opts
 
 
@@ -207,7 +209,8 @@ def smoother_params(config: Config, robot: Robot):
                           loss=config.trust.loss, max_std=_smoother_max_std(config),
                           motion_loss=config.prior.motion_loss,
                           implementation="gtsam" if config.solver.engine == "gtsam" else "vectorized",
-                          dynamics=config.trust.dynamics, statics=config.trust.statics)
+                          dynamics=config.trust.dynamics, statics=config.trust.statics,
+                          tensions=config.trust.tensions)
 
 
 def window_params(config: Config, robot: Robot):
@@ -404,8 +407,9 @@ def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool =
 
 # ----------------------------------------------------------------------------- modes
 def _tensions(log: Log, config: Config):
-    """The log's measured tensions when slack detection is on (``--slack``, issue 21), else None."""
-    return log.tensions_n if config.trust.slack else None
+    """The log's measured tensions when slack detection or the tension rows are on (``--slack``,
+    ``--tensions``, issue 21), else None."""
+    return log.tensions_n if config.trust.slack or config.trust.tensions else None
 
 
 def _numba() -> bool:
@@ -467,7 +471,7 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
         from cablepose.smoothing.smoother import smooth_trajectory
 
         res = smooth_trajectory(robot, log.t, log.measurements, params=smoother_params(config, robot), progress=bar,
-                                extra_factors=extra_factors)
+                                extra_factors=extra_factors, tensions=_tensions(log, config))
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -620,6 +624,9 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
     require_sensors(log, robot, sensors_for(robot, config.input.sensors))
+    if config.trust.tensions and log.tensions_n is None:
+        raise LogFormatError(f"{log.source}: --tensions needs the measured tensions, columns "
+                             f"tau1..tau{robot.n_cables} (N); the log has none")
 
 
 def _check_physics(robot: Robot, config: Config) -> None:
@@ -635,6 +642,9 @@ def _check_physics(robot: Robot, config: Config) -> None:
             # 112 deg mean, 13% of the rows within 3 std) and lost 20% in position on sli
             raise OptionError("statics: mode window has no statics rows (measured: with them the window "
                               "diverged on sensors sl); use --mode smooth, dk or batch (docs/physics.md)")
+    if config.trust.tensions and config.mode == "window":
+        raise OptionError("tensions: mode window has no tension rows (not measured there); use --mode smooth, dk "
+                          "or batch (docs/physics.md)")
     if not config.trust.dynamics:
         return
     if config.mode != "smooth":

@@ -261,6 +261,10 @@ def add_trust_options(e) -> None:
                    help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default 1 N) is "
                         "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "
                         "(docs/physics.md)")
+    g.add_argument("--tensions", action="store_true",
+                   help="logs with tensions tau1..n: add the measured tensions' wrench balance (robot file's mass, "
+                        "centre of mass and [tensions] std, filter, delay, offsets) to every dk/batch sample and "
+                        "smoother pose, gated per row; implies --slack (docs/physics.md; quasi-static logs)")
     g.add_argument("--no-fault-detection", action="store_true",
                    help="keep every reading: no range, frozen-encoder or slip detection and no per-sample gate")
 

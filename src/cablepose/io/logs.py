@@ -69,6 +69,8 @@ def _where(source: str, is_csv: bool, row: int) -> str:
 
 #: Columns cablepose's simulator adds to a log (read, not noted as ignored).
 SIMULATOR_COLUMNS = ("statics_converged",)
+#: the simulator's true tensions beside the load-cell readings (``cablepose.sim.tensions``); not read
+_GT_TAU = re.compile(r"^gt_tau\d+$")
 #: A CSV header longer than this is not a header (Python's csv field limit is 128 KiB).
 MAX_HEADER_BYTES = 1 << 17
 _TIME_NAMED = re.compile(r"^t(?:ime)?\s*(?:[\[(]\s*(s|ms|us|ns)\s*[\])]|_(s|ms|us|ns))$")
@@ -90,7 +92,7 @@ def is_log_column(name: str) -> bool:
     """Whether ``name`` is one of cablepose's log columns (t, l1.., sigma1.., tau1.., roll, pitch,
     yaw, gt_*) or a time column with its unit in its name (``t_ms``, ``t [ms]``, ``time (us)``)."""
     return (name == "t" or bool(_INDEXED.match(name)) or name in ("roll", "pitch", "yaw") or name in GT_COLUMNS
-            or name in SIMULATOR_COLUMNS or bool(_TIME_NAMED.match(name)))
+            or name in SIMULATOR_COLUMNS or bool(_TIME_NAMED.match(name)) or bool(_GT_TAU.match(name)))
 
 
 @dataclass(frozen=True)

@@ -107,6 +107,15 @@ class Robot:
     cable_models: tuple[str, ...] | None = None
     #: one of :data:`CONFIGURATIONS`
     configuration: str = "suspended"
+    #: The load-cell stream of the measured tensions (``[tensions]``, issue 21;
+    #: ``cablepose.models.tension_balance``): the 1-sigma of one reading per cable (N; None: the
+    #: table is absent, the default :data:`DEFAULT_TENSION_STD_N`), the bandwidth of the
+    #: first-order load-cell filter (Hz; 0: unfiltered), the stream's transport delay behind the
+    #: encoders (s) and a constant offset per cable (N; reading = tension + offset).
+    tension_std_n: np.ndarray | None = None
+    tension_filter_hz: float = 0.0
+    tension_delay_s: float = 0.0
+    tension_offsets_n: np.ndarray | None = None
 
     @property
     def n_cables(self) -> int:
@@ -200,7 +209,7 @@ def _scalar(where: str, value) -> float:
 #: The keys a robot file may hold, per table (anything else is refused with a "did you mean").
 KNOWN_KEYS = {
     "": ("name", "configuration", "controlled_coordinates", "platform", "statics", "workspace", "cables", "sensors",
-         "dynamics"),
+         "dynamics", "tensions"),
     "platform": ("mass_kg", "center_of_mass_m", "inertia_kg_m2", "mass_std_kg", "center_of_mass_std_m",
                  "inertia_std_kg_m2"),
     "statics": ("tension_min_n", "tension_max_n", "model_force_std_n", "model_moment_std_nm", "slack_tension_n"),
@@ -209,7 +218,11 @@ KNOWN_KEYS = {
     "sensors": ("length_std_m", "swivel_std_deg", "roll_std_deg", "pitch_std_deg", "yaw_std_deg",
                 "attitude_bias_std_deg", "attitude_latency_std_ms"),
     "dynamics": ("axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s"),
+    "tensions": ("std_n", "filter_hz", "delay_s", "offsets_n"),
 }
+
+#: 1-sigma of a load-cell reading (N) when the robot file has no ``[tensions] std_n``.
+DEFAULT_TENSION_STD_N = 1.0
 
 
 def unknown_key_message(key: str, known) -> str:
@@ -438,8 +451,11 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
                 raise RobotFileError(f"{dw}.{key}: must be >= 0, got {v}")
             dyn_fields[key] = v
 
+    ten_fields = _tension_table(doc, source, n)
+
     return Robot(
         **dyn_fields,
+        **ten_fields,
         **physics,
         name=name,
         entry_points_m=_frozen(np.stack(d)),
@@ -462,6 +478,37 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
         cable_models=tuple(models),
         configuration=configuration,
     )
+
+
+def _tension_table(doc: dict, source: str, n: int) -> dict:
+    """The ``[tensions]`` table (the load-cell stream; optional): std_n (scalar or one per
+    cable, > 0), filter_hz (>= 0, 0: unfiltered), delay_s (0-1 s), offsets_n (one per cable)."""
+    tab = _table(doc, "tensions", source, required=False)
+    tw = f"{source}: tensions"
+    out: dict = {}
+    if "std_n" in tab:
+        v = tab["std_n"]
+        std = (np.full(n, _scalar(f"{tw}.std_n", v)) if not isinstance(v, (list, tuple))
+               else _per_cable(f"{tw}.std_n", v, n))
+        bad = np.flatnonzero(std <= 0)
+        if bad.size:
+            raise RobotFileError(f"{tw}.std_n[{bad[0]}] (cable {bad[0] + 1}): a reading std must be > 0 N, "
+                                 f"got {std[bad[0]]:g}")
+        out["tension_std_n"] = _frozen(std)
+    if "filter_hz" in tab:
+        v = _scalar(f"{tw}.filter_hz", tab["filter_hz"])
+        if v < 0:
+            raise RobotFileError(f"{tw}.filter_hz: the load-cell filter's bandwidth must be >= 0 Hz (0: none), "
+                                 f"got {v:g}")
+        out["tension_filter_hz"] = v
+    if "delay_s" in tab:
+        v = _scalar(f"{tw}.delay_s", tab["delay_s"])
+        if not 0.0 <= v <= 1.0:
+            raise RobotFileError(f"{tw}.delay_s: the tension stream's delay must be within 0-1 s, got {v:g}")
+        out["tension_delay_s"] = v
+    if "offsets_n" in tab:
+        out["tension_offsets_n"] = _frozen(_per_cable(f"{tw}.offsets_n", tab["offsets_n"], n))
+    return out
 
 
 def load_robot(path: str | Path | None = None) -> Robot:

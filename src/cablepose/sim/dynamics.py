@@ -962,7 +962,12 @@ def _simulation(robot: Robot, res: DynamicsResult, errors, seed: int, streams, d
         "motion_summary": motion_summary(res.t, X, res.twist_body, tau),
         **smeta,
     }
-    return Simulation(res.t, X, tau, clean, Z, st, meta, twist_body=res.twist_body)
+    from cablepose.sim.tensions import tension_readings, tension_stream_metadata
+
+    tau_meas = tension_readings(robot, res.t, tau, errors, seed)
+    if tau_meas is not None:
+        meta["tension_stream"] = tension_stream_metadata(robot)
+    return Simulation(res.t, X, tau, clean, Z, st, meta, twist_body=res.twist_body, measured_tensions_n=tau_meas)
 
 
 #: The default swing (SPEC section 10: a calm start, big two-axis swings, calm), as people swing

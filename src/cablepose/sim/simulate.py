@@ -19,6 +19,7 @@ from cablepose.sim.errors import ErrorConfig, apply_errors
 from cablepose.sim.statics import StaticsResult, solve_statics
 from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
 from cablepose.sim.trajectories import Trajectory, robot_controlled
+from cablepose.sim.tensions import tension_readings, tension_stream_metadata
 
 __all__ = ["Simulation", "simulate", "simulation_frame", "save_simulation", "measure", "check_simulation_size",
            "simulation_bytes", "available_memory_bytes"]
@@ -35,6 +36,9 @@ class Simulation:
     metadata: dict
     #: true body twist [omega, v] (N, 6) in the platform frame (GTSAM Pose3 tangent order; dynamic runs)
     twist_body: np.ndarray | None = None
+    #: (N, n) load-cell readings of the tensions (``cablepose.sim.tensions``; None: the log's
+    #: tensions are the true ones)
+    measured_tensions_n: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -196,12 +200,20 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
         "simulator": "quasi_static",
         **smeta,
     }
-    return Simulation(t_path, X, st.tensions_n, clean, Z, st, meta)
+    tau_meas = tension_readings(robot, t_path, st.tensions_n, errors, seed)
+    if tau_meas is not None:
+        meta["tension_stream"] = tension_stream_metadata(robot)
+    return Simulation(t_path, X, st.tensions_n, clean, Z, st, meta, measured_tensions_n=tau_meas)
 
 
 def simulation_frame(robot: Robot, sim: Simulation) -> pd.DataFrame:
     """The log table of SPEC section 9, plus ``statics_converged`` (1/0)."""
-    frame = log_frame(robot, sim.t, sim.measurements, sim.tensions_n, sim.truth)
+    measured = sim.measured_tensions_n is not None
+    frame = log_frame(robot, sim.t, sim.measurements, sim.measured_tensions_n if measured else sim.tensions_n,
+                      sim.truth)
+    if measured:  # the readings in tau1..n, the true tensions beside them
+        for i in range(robot.n_cables):
+            frame[f"gt_tau{i + 1}"] = sim.tensions_n[:, i]
     frame["statics_converged"] = sim.statics.converged.astype(float)
     return frame
 

@@ -56,6 +56,7 @@ class SmootherParams(Params):
     motion_gate: bool = True
     dynamics: bool = False
     statics: bool = False
+    tensions: bool = False
 
 
 #: the fields of :class:`WindowParams` that configure the :class:`~cablepose.smoothing.window.SlidingWindow`

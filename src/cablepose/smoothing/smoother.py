@@ -43,6 +43,7 @@ from cablepose.smoothing.graph import (
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
 from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms
+from cablepose.smoothing.tension_terms import TensionTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.params import DEFAULT_GATE_PROBABILITY, SmootherParams
@@ -55,7 +56,7 @@ from cablepose.smoothing.statuses import (
     self_determined,
     within_reach,
 )
-from cablepose.solvers.dk import measurement_matrix_mask
+from cablepose.solvers.dk import measured_tensions, add_flag, apply_slack, measurement_matrix_mask
 from cablepose.solvers.faults import own_normalized_residuals
 from cablepose.solvers.kernels import available as chain_available
 from cablepose.solvers.params import resolve_params
@@ -442,6 +443,7 @@ def smooth_trajectory(
     initial=None,
     progress: bool = False,
     extra_factors=None,
+    tensions=None,
     **options,
 ) -> SmoothResult:
     """Smooth the whole trajectory.
@@ -489,7 +491,12 @@ def smooth_trajectory(
     underactuated robot only): vectorized blocks in the compiled chain, GTSAM
     ``DynamicsFactor`` objects on the GTSAM path. ``statics``: the static equilibrium of every
     pose (:func:`cablepose.models.statics.statics_residual`; quasi-static logs only, an
-    underactuated robot), vectorized the same way.
+    underactuated robot), vectorized the same way. ``tensions`` (N, n) N, measured (the log's
+    tau columns; issue 21): slack cables' length and swivel readings are dropped (flags
+    ``slack:<channel>``, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
+    ``tensions``, the measured tensions' wrench balance joins every pose whose row passes its gate
+    at the solution without the physics (:mod:`cablepose.smoothing.tension_terms`; flag
+    ``tensions_conflict`` on the others).
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -546,6 +553,11 @@ def smooth_trajectory(
         raise ValueError(f"gate_probability: expected a probability in (0, 1) or None, got {gate_probability}")
     term = init_termination or paper_setting("B-3sigma", robot)
     Zs = np.where(np.isinf(Z), np.nan, Z)
+    T_meas, T_std = measured_tensions(robot, t, tensions, N)
+    Zs, slack_flags = apply_slack(robot, Zs, T_meas)
+    if p.tensions and T_meas is None:
+        raise ValueError("smooth_trajectory: tensions=True needs the measured tensions (tensions=...)")
+    tension_terms = TensionTerms(robot, T_meas, T_std) if p.tensions else None
     message = np.full(N, "", dtype=object)
     for i in np.flatnonzero(np.isinf(Z).any(axis=1)):
         message[i] = "infinite reading(s) dropped: " + ", ".join(np.array(robot.channel_names)[np.isinf(Z[i])])
@@ -635,11 +647,11 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
-    if dynamics or statics:
+    if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
         physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
-                                StaticsTerms(robot, N) if statics else None])
+                                StaticsTerms(robot, N) if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
@@ -658,6 +670,8 @@ def smooth_trajectory(
         rep.bayes_net = None
         del plain
         plain_values = values
+        if tension_terms is not None:  # the tension rows' gate at the solution without the physics
+            tension_terms.gate(values)
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -798,6 +812,12 @@ def smooth_trajectory(
         if not converged:
             tok.append("not_converged")
         flags[i] = ";".join(tok)
+    for i, toks in slack_flags.items():
+        for tok in toks.split(";"):
+            flags[i] = add_flag(flags[i], tok)
+    if tension_terms is not None and physics is not None:
+        for i in np.flatnonzero(tension_terms.conflict):
+            flags[i] = add_flag(flags[i], "tensions_conflict")
     if not converged:
         note = f"the smoother did not converge ({rep.stop_reason}): poses and std may be off"
         message = np.array([f"{mm}; {note}" if mm else note for mm in message], dtype=object)

@@ -25,6 +25,7 @@ from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wra
 from cablepose.solvers.dk import (
     DKTrajectory,
     add_flag,
+    measured_tensions,
     apply_slack,
     check_statics,
     measurement_matrix_mask,
@@ -230,12 +231,19 @@ def solve_batch(
     sensors, covariance, guess_method, guess_stride, workers = (p.sensors, p.covariance, p.guess_method,
                                                                 p.guess_stride, p.workers)
     plausibility, loss, faults, kernel, statics = p.plausibility, p.loss, p.faults, p.kernel, p.statics
-    if statics:
-        check_statics(robot)
+    if tensions is not None and not getattr(tensions, "_stream_done", False):
+        # the raw readings through the robot file's [tensions] offsets, delay and filter, once
+        tensions, t_std = measured_tensions(robot, t, tensions, np.shape(measurements)[0])
+        tensions = _Corrected(tensions, t_std)
+    if p.tensions and tensions is None:
+        raise ValueError("solve_batch: tensions=True needs the measured tensions (tensions=...)")
+    if statics or p.tensions:
+        if statics:
+            check_statics(robot)
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
                                guess_method=guess_method, guess_stride=guess_stride, workers=workers,
                                plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel,
-                               tensions=tensions)
+                               tensions=tensions, statics=statics, tension_rows=p.tensions)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -298,9 +306,22 @@ def solve_batch(
     return _seal(out)
 
 
-def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance, **kw):
-    """``solve_batch(..., statics=True)``: the batch solution, then each row re-solved with the
-    statics rows from it (see :func:`solve_batch`)."""
+class _Corrected(np.ndarray):
+    """Tensions already through :func:`measured_tensions` (with their std ``std``)."""
+
+    _stream_done = True
+
+    def __new__(cls, a, std):
+        obj = np.asarray(a, dtype=float).view(cls)
+        obj.std = std
+        return obj
+
+
+def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance,
+                    statics: bool = True, tension_rows: bool = False, **kw):
+    """``solve_batch(..., statics=True)`` (or ``tensions=True``): the batch solution, then each
+    row re-solved with the statics rows (and the measured tensions' rows) from it (see
+    :func:`solve_batch`)."""
     from cablepose.solvers.dk import DKResult, solve_sample
 
     Z = measurement_matrix_mask(robot, measurements, sensors)
@@ -314,11 +335,14 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     used = np.isfinite(np.asarray(base.residuals, dtype=float))
     results: list[DKResult] = []
     last = np.asarray(PAPER_INITIAL_GUESS, dtype=float)
+    T = kw.get("tensions")
+    Zs, _ = apply_slack(robot, Z, T)
     for i in range(N):
-        z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
+        z = np.where(used[i], Z[i], np.nan) if has[i] else Zs[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
-        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True,
-                           engine="gtsam" if kw.get("kernel") == "gtsam" else None)
+        rows = (np.asarray(T[i]), T.std) if tension_rows and np.isfinite(np.asarray(T[i])).all() else None
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=statics,
+                           engine="gtsam" if kw.get("kernel") == "gtsam" else None, tension_rows=rows)
         if res.status.has_pose:
             last = res.xyz_rpy
         results.append(res)

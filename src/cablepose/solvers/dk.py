@@ -34,6 +34,7 @@ from cablepose.models.measurements import PoseModelCache, predict, residuals, se
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
+from cablepose.models.tension_balance import tension_balance, tension_stream
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
 from cablepose.solvers.faults import (
@@ -338,6 +339,7 @@ def solve_sample(
     loss="none",
     engine: str | None = None,
     statics: bool = False,
+    tension_rows: tuple | None = None,
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
@@ -372,7 +374,22 @@ def solve_sample(
     CustomFactor graphs. They count in the cost, gradient, rank test, step and covariance; the
     ITCs test the measurement residuals only. A sample then needs 6 - (6 - n) measurements.
     Wrong on a moving platform (the dynamics are not in the model): off by default.
+
+    ``tension_rows`` (issue 21): (tensions (n,) N, their std (n,) N) measured at the sample: the
+    6 unit-noise rows of the wrench balance W tau + w_g = 0
+    (:func:`cablepose.models.tension_balance.tension_balance`) join the GTSAM JacobianFactor
+    path (the compiled kernel has no tension rows: the sample runs on the GTSAM path). They count
+    in the cost, step, rank test and covariance. A solution whose tension rows' chi-square
+    exceeds the 1 - TENSION_GATE_P quantile (6 dof) is solved again without them and flagged
+    ``tensions_conflict`` (a moving platform, a wrong mass model, a bad load cell).
     """
+    if tension_rows is not None:
+        tau_s, std_s = (np.asarray(a, dtype=float) for a in tension_rows)
+        if not np.isfinite(tau_s).all():
+            tension_rows = None
+        else:
+            tension_rows = (tau_s, std_s)
+            grouping, engine = "jacobian", "gtsam"
     loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
     if statics:
         check_statics(robot)
@@ -398,6 +415,18 @@ def solve_sample(
     if thr is not None and thr.shape != (m,):
         raise ValueError(f"termination {termination.name}: residual_tol has {thr.size} entries, the robot has {m} channels")
     compiled = grouping == "jacobian" and not loss.active and _engine(engine) == "numba"
+    if tension_rows is not None and loss.active:
+        tension_rows = None  # the robust per-channel graphs have no tension rows
+    if tension_rows is not None:
+        res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
+                            tension_rows)
+        if res.status.has_pose and tension_conflict(robot, res.world_T_platform, tension_rows) > TENSION_GATE:
+            plain = solve_sample(robot, z, res.world_T_platform, termination, cache=cache, covariance=covariance,
+                                 grouping="jacobian", loss=loss, engine=None, statics=statics)
+            msg = "tension rows dropped: the readings disagree with the measured tensions' equilibrium"
+            return replace(plain, flags=add_flag(plain.flags, "tensions_conflict"),
+                           message=f"{plain.message}; {msg}" if plain.message else msg)
+        return res
     if compiled:
         res = _solve_compiled(robot, z, initial, termination, used, covariance, statics)
     else:
@@ -417,6 +446,10 @@ def solve_sample(
 
 #: False-alarm probability of the statics conflict gate (chi-square of the statics rows at the solution).
 STATICS_GATE_P = 1e-3
+#: False-alarm probability of the tension conflict gate, and its chi-square threshold (6 dof):
+#: scipy.stats.chi2.isf(1e-3, 6)
+TENSION_GATE_P = 1e-3
+TENSION_GATE = 22.45774448
 
 
 @functools.lru_cache(maxsize=8)
@@ -443,6 +476,14 @@ def statics_conflict(robot: Robot, pose: gtsam.Pose3) -> float:
         st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False)
         ok, e = bool(st.valid[0]), st.residual[0]
     return float(e @ e) if ok else np.inf
+
+
+def tension_conflict(robot: Robot, pose: gtsam.Pose3, tension_rows: tuple) -> float:
+    """Chi-square of the tension rows (unit noise, 6 dof) at a pose (inf where undefined)."""
+    M = pose.matrix()
+    tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1],
+                         jacobians=False)
+    return float(tb.residual[0] @ tb.residual[0]) if tb.valid[0] else np.inf
 
 
 def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
@@ -475,7 +516,8 @@ def _measurement_jacobian(robot: Robot, pose: gtsam.Pose3) -> np.ndarray:
     return predict(robot, M[None, :3, :3], M[None, :3, 3]).J[0]
 
 
-def _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics) -> DKResult:
+def _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
+                  tension_rows=None) -> DKResult:
     """The GTSAM paths of :func:`solve_sample` (checks on z already done)."""
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
@@ -507,6 +549,15 @@ def _solve_python(robot, z, initial, termination, used, cache, covariance, group
             Jw = Jw * sw[:, None]
         else:
             cost = 0.5 * float(rw @ rw)
+        if tension_rows is not None:
+            M = pose.matrix()
+            tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1])
+            if not tb.valid[0]:
+                return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
+                               "tension balance undefined at the pose (invalid cable model)")
+            rw = np.concatenate([rw, tb.residual[0]])
+            Jw = np.concatenate([Jw, tb.jacobian[0]])
+            cost += 0.5 * float(tb.residual[0] @ tb.residual[0])
         if statics:
             M = pose.matrix()
             st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3])
@@ -697,6 +748,10 @@ def solve_trajectory(
 
     ``engine``: see :func:`solve_sample` (None: the compiled whole-sample Gauss-Newton when numba
     is importable). ``statics``: the statics rows in every sample (see :func:`solve_sample`).
+    ``tensions`` (params): the measured tensions' wrench-balance rows in every sample whose n
+    tensions are finite (``tension_rows`` of :func:`solve_sample`), from ``tensions`` (argument)
+    through :func:`~cablepose.models.tension_balance.tension_stream` (the robot file's
+    ``[tensions]`` offsets, delay and filter; ``t`` needed for the last two).
 
     ``tensions`` (N, n) N, measured (NaN = not measured): a cable below the robot file's
     ``slack_tension_n`` is slack in that row (:func:`~cablepose.models.statics.slack_cables`): its
@@ -715,7 +770,13 @@ def solve_trajectory(
         check_statics(robot)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
-    Z, slack_flags = apply_slack(robot, Z, tensions)
+    T_meas, T_std = measured_tensions(robot, t, tensions, N)
+    Z, slack_flags = apply_slack(robot, Z, T_meas)
+    rows_t = [None] * N
+    if p.tensions:
+        if T_meas is None:
+            raise ValueError("solve_trajectory: tensions=True needs the measured tensions (tensions=...)")
+        rows_t = [(T_meas[i], T_std) if np.isfinite(T_meas[i]).all() else None for i in range(N)]
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -777,7 +838,7 @@ def solve_trajectory(
             if reseed:
                 guess = seed_for(i, last)
             res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                               loss=loss, engine=engine, statics=statics)
+                               loss=loss, engine=engine, statics=statics, tension_rows=rows_t[i])
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -786,11 +847,12 @@ def solve_trajectory(
                     forced[i] = True
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine,
-                                       statics=statics)
+                                       statics=statics, tension_rows=rows_t[i])
             if gate is not None and res.status.has_pose:
                 res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
                              cache=cache, covariance=covariance,
-                             grouping=grouping, loss=loss, engine=engine, statics=statics)
+                             grouping=grouping, loss=loss, engine=engine, statics=statics,
+                             tension_rows=rows_t[i])
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res
@@ -834,6 +896,18 @@ def solve_trajectory(
         _merge_report(traj, report)
     merge_flags(traj, slack_flags)
     return traj
+
+
+def measured_tensions(robot: Robot, t, tensions, N: int):
+    """(tensions at the rows (N, n) or None, their std (n,)): the raw readings through
+    :func:`~cablepose.models.tension_balance.tension_stream` (offsets, delay, filter)."""
+    if tensions is None:
+        return None, None
+    T = np.asarray(tensions, dtype=float)
+    if T.shape != (N, robot.n_cables):
+        raise ValueError(f"tensions: expected shape ({N}, {robot.n_cables}), got {T.shape}")
+    tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
+    return tension_stream(robot, tt, T)
 
 
 def apply_slack(robot: Robot, Z: np.ndarray, tensions) -> tuple[np.ndarray, dict]:

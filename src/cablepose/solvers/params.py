@@ -69,7 +69,9 @@ class DKParams(Params):
     that re-seeds implausible solutions; ``loss``: robust loss per channel (``none``, ``huber``,
     ``cauchy``); ``faults`` (None: off): the log-wide fault detectors and the per-sample gate;
     ``engine``: ``gtsam`` or None (the compiled Gauss-Newton when numba is importable);
-    ``statics``: the statics rows in every sample (issue 21)."""
+    ``statics``: the statics rows in every sample (issue 21); ``tensions``: the measured
+    tensions' wrench-balance rows in every sample (issue 21; the tensions are data: the call's
+    ``tensions=`` argument)."""
 
     sensors: str | None = None
     covariance: bool = True
@@ -79,6 +81,7 @@ class DKParams(Params):
     faults: FaultSettings | None = field(default_factory=FaultSettings)
     engine: str | None = None
     statics: bool = False
+    tensions: bool = False
 
 
 @dataclass(frozen=True)
@@ -99,3 +102,4 @@ class BatchParams(Params):
     faults: FaultSettings | None = field(default_factory=FaultSettings)
     kernel: str | None = None
     statics: bool = False
+    tensions: bool = False
