@@ -23,6 +23,17 @@
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
+6. ``--tensions``: measured tensions (``--tensions``: the wrench balance, slack cables dropped)
+   on the quasi-static, driven and swing logs with ``realistic`` errors, their tau columns
+   replaced by simulated load-cell readings (``cablepose.sim.tensions``: 0.5 N std, a
+   ``--loadcell-hz`` first-order filter, 5 ms delay, declared offsets; the true tensions kept as
+   gt_tau), for the estimator's robot file off by +2% mass and a 5 mm centre of mass (and exact,
+   for reference). Sets sli, li, sl; modes dk and smooth; mean / max errors of the solved rows,
+   std coverage, rows beyond 5 cm / 5 deg, slack-row recall and precision (truth: a true tension
+   <= 0), the rows whose tension rows the gate dropped, seconds.
+
+    python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
+        [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
 """
 
 from __future__ import annotations
@@ -193,6 +204,111 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+#: the regimes of the --tensions case (``REGIMES`` names) and the extra decimation of each log
+TENSION_REGIMES = {"quasi-static realistic": 1, "driven realistic": 2, "swing realistic": 2}
+#: the simulated load cells of the --tensions case (a robot file's [tensions] table)
+LOADCELL = {"std_n": 0.5, "delay_s": 0.005, "offsets_n": [0.4, -0.3, 0.2, -0.5]}
+
+
+def loadcell_robot(work: Path, filter_hz: float) -> Path:
+    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``)."""
+    from cablepose.models.robot import default_robot_path
+
+    path = work / f"robot_loadcell_{filter_hz:g}hz.toml"
+    offs = ", ".join(f"{v:g}" for v in LOADCELL["offsets_n"])
+    path.write_text(default_robot_path().read_text() + f"""
+[tensions]
+std_n = {LOADCELL['std_n']}
+filter_hz = {filter_hz}
+delay_s = {LOADCELL['delay_s']}
+offsets_n = [{offs}]
+""")
+    return path
+
+
+def tension_log(work: Path, name: str, robot_file: Path, every: int) -> Path:
+    """The regime's log (``make_log``) with load-cell readings in tau1..n and the true tensions in
+    gt_tau1..n (every ``every``-th row after the filter ran on the whole log)."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    out = work / (name.replace(" ", "_") + f".{robot_file.stem}.x{every}.parquet")
+    if out.exists():
+        return out
+    args, step, first = REGIMES[name]
+    raw = work / (name.replace(" ", "_") + ".raw.parquet")
+    make_log(work, name, False)
+    d = pd.read_parquet(raw)
+    if first:
+        d = d.iloc[:first]
+    r = load_robot(robot_file)
+    tau_cols = [f"tau{i + 1}" for i in range(r.n_cables)]
+    true = d[tau_cols].to_numpy()
+    seed = int(args[args.index("--seed") + 1]) if "--seed" in args else 0
+    meas = tension_readings(r, d["t"].to_numpy(), true, load_errors(r, "realistic"), seed)
+    d = d.copy()
+    d[tau_cols] = meas
+    for i, c in enumerate(tau_cols):
+        d[f"gt_{c}"] = true[:, i]
+    d = d.iloc[::step * every].reset_index(drop=True)
+    d.to_parquet(out)
+    return out
+
+
+def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> dict:
+    d = pd.read_parquet(log)
+    t0 = time.perf_counter()
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, tensions=tensions, quiet=True)
+    elapsed = time.perf_counter() - t0
+    X = d[GT].to_numpy()
+    E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+    ep, eo = ape(E, X)
+    ok = est["solved"].fillna(False).astype(bool).to_numpy()
+    sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+    so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+    flags = est["flags"].fillna("").astype(str)
+    G = d[[c for c in d.columns if c.startswith("gt_tau")]].to_numpy()
+    slack = (G <= 0).any(axis=1)
+    flagged = flags.str.contains("slack:").to_numpy()
+    out = dict(rows=len(d), solved=ok.mean(), seconds=elapsed, slack_rows=int(slack.sum()),
+               slack_recall=flagged[slack].mean() if slack.any() else np.nan,
+               slack_precision=slack[flagged].mean() if flagged.any() else np.nan,
+               conflict_share=flags.str.contains("tensions_conflict").mean(),
+               ok_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum()))
+    if ok.any():
+        out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
+                   rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
+                   coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[ok].mean())
+    return out
+
+
+def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
+    """The ``--tensions`` case (module docstring, item 6)."""
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, filter_hz)
+    exact = load_robot(rfile)
+    perturbed = dataclasses.replace(exact, mass_kg=1.02 * exact.mass_kg,
+                                    center_of_mass_m=exact.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    rows = []
+    for name in regimes:
+        log = tension_log(work, name, rfile, TENSION_REGIMES.get(name, 1) * every_extra)
+        for mode in modes:
+            for s in sets:
+                for label, r, use in (("without", perturbed, False), ("tensions perturbed", perturbed, True),
+                                      ("tensions exact", exact, True)):
+                    res = tension_run(log, r, mode, s, use)
+                    res.update(regime=name, mode=mode, sensors=s, physics=label, loadcell_hz=filter_hz)
+                    rows.append(res)
+                    print(f"{name:24s} {mode:6s} {s:4s} {label:18s} rows {res['rows']} solved {res['solved']:.3f} "
+                          f"mean {res.get('pos_mean_cm', np.nan):.3f} cm / {res.get('rot_mean_deg', np.nan):.3f} deg, "
+                          f"max {res.get('pos_max_cm', np.nan):.2f} / {res.get('rot_max_deg', np.nan):.2f}, "
+                          f"cover {res.get('coverage_3std', np.nan):.3f}, ok>5 {res['ok_beyond_5']}, "
+                          f"slack rows {res['slack_rows']} recall {res['slack_recall']:.3f} "
+                          f"precision {res['slack_precision']:.3f}, conflict {res['conflict_share']:.3f}, "
+                          f"{res['seconds']:.1f} s", flush=True)
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -207,7 +323,20 @@ def main(argv=None) -> None:
                     help="only mode smooth without / with the statics factor on LOG (quasi-static)")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
+    ap.add_argument("--tensions", action="store_true",
+                    help="only the measured-tension case (item 6 of the module docstring)")
+    ap.add_argument("--modes", default="dk,smooth", help="with --tensions: modes (comma-separated)")
+    ap.add_argument("--loadcell-hz", type=float, default=4.0,
+                    help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
+    ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
     a = ap.parse_args(argv)
+    if a.tensions:
+        regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
+        rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,
+                              a.every_extra)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.speed is not None:
         speed(a.speed)
         return

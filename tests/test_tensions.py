@@ -206,3 +206,82 @@ def test_tension_gate_drops_rows_that_disagree(robot):
     np.testing.assert_allclose(res.xyz_rpy, plain.xyz_rpy, atol=1e-3)  # both within the stopping rule
     good = solve_sample(r, Z[0], pose_from_xyz_rpy(X[0]), term, sensors="sli", tension_rows=(T[0], np.full(4, 0.5)))
     assert "tensions_conflict" not in good.flags and good.status.has_pose
+
+
+def _tension_log(tmp_path, robot, X, Z, T, name="log.parquet"):
+    from cablepose.io.logs import log_frame
+
+    frame = log_frame(robot, 0.01 * np.arange(len(X)), Z, T, X)
+    path = tmp_path / name
+    frame.to_parquet(path)
+    return path
+
+
+def test_smoother_with_tensions_keeps_rows_and_pins_the_tilt(tmp_path, robot):
+    """Mode smooth, sensors sl, quasi-static rows with measured tensions: rows out = rows in, the
+    orientation error falls, no gate conflict; a slack cable's readings are dropped and flagged."""
+    import cablepose
+    from cablepose.evaluation import ape
+
+    r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
+    X, Z, T = _equilibria(r, 40, seed=6)
+    T[7, 2] = 0.0  # slack (its readings stay geometric here: only the flag and the drop are tested)
+    log = _tension_log(tmp_path, r, X, Z, T)
+    out = {}
+    for use in (False, True):
+        est = cablepose.estimate(log, robot=r, mode="smooth", sensors="sl", tensions=use, slack=True, quiet=True)
+        assert len(est) == len(X)
+        E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+        out[use] = np.nanmean(ape(E, X)[1])
+        assert {"slack:l3", "slack:sigma3"} <= set(est["flags"][7].split(";"))
+        assert not any("slack" in f for k, f in enumerate(est["flags"]) if k != 7)
+    assert out[True] < 0.7 * out[False]
+
+
+def test_tensions_option_rules(tmp_path, robot):
+    import cablepose
+    from cablepose.errors import LogFormatError, OptionError
+    from cablepose.io.logs import log_frame
+
+    X, Z, T = _equilibria(robot, 6, seed=7)
+    log = _tension_log(tmp_path, robot, X, Z, T)
+    with pytest.raises(OptionError, match="tensions: mode window"):
+        cablepose.estimate(log, mode="window", tensions=True, quiet=True)
+    bare = tmp_path / "bare.parquet"
+    log_frame(robot, 0.01 * np.arange(len(X)), Z).to_parquet(bare)
+    with pytest.raises(LogFormatError, match="tau1..tau4"):
+        cablepose.estimate(bare, tensions=True, quiet=True)
+
+
+def test_statics_flags_cables_with_a_non_positive_eliminated_tension(robot):
+    """Without measured tensions, --statics flags a cable whose least-squares tension at the
+    solution is <= 0 (a flag only)."""
+    import pandas as pd
+
+    from cablepose.pipeline import statics_slack
+
+    frame = pd.DataFrame([[0.0, 0.0, 0.5, 0.0, 0.0, 0.0], [0.3, 0.1, 0.5, 0.3, -0.3, 0.2],
+                          [np.nan] * 6], columns=["x", "y", "z", "roll", "pitch", "yaw"])
+    mask = statics_slack(robot, frame)
+    assert not mask[0].any() and mask[1].any() and not mask[2].any()
+
+
+def test_simulated_log_has_load_cell_readings_and_true_tensions(tmp_path, robot):
+    from cablepose.cli import main
+    from cablepose.io.logs import read_log
+
+    doc = default_robot_path().read_text() + "\n[tensions]\nstd_n = 0.5\nfilter_hz = 4.0\ndelay_s = 0.01\n"
+    rf = tmp_path / "r.toml"
+    rf.write_text(doc)
+    for name, extra in (("plain.parquet", []), ("lc.parquet", ["--robot", str(rf)])):
+        assert main(["simulate", "--samples", "300", "--errors", "realistic", "--seed", "3", "--quiet",
+                     "--out", str(tmp_path / name), *extra]) == 0
+    import pandas as pd
+
+    plain, lc = (pd.read_parquet(tmp_path / n) for n in ("plain.parquet", "lc.parquet"))
+    assert "gt_tau1" not in plain.columns and "gt_tau1" in lc.columns
+    np.testing.assert_allclose(lc[[f"gt_tau{i}" for i in range(1, 5)]], plain[[f"tau{i}" for i in range(1, 5)]])
+    diff = lc[[f"tau{i}" for i in range(1, 5)]].to_numpy() - plain[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+    assert 0.2 < np.nanstd(diff) < 5.0  # noise and the filter's lag
+    log = read_log(tmp_path / "lc.parquet", robot)
+    assert log.tensions_n is not None and not any("gt_tau" in n for n in log.notes)

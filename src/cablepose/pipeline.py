@@ -50,6 +50,8 @@ from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_times, read_log, require_sensors
 from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.models.statics import statics_residual
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
 
@@ -545,6 +547,21 @@ def _warm_up(robot: Robot, log: Log, config: Config):
     return marker
 
 
+def statics_slack(robot: Robot, frame: pd.DataFrame) -> np.ndarray:
+    """(N, n) bool: without measured tensions, the cables whose tension eliminated by the statics
+    (the weighted least-squares tensions of :func:`cablepose.models.statics.statics_residual`) at
+    the row's pose is <= 0: the solution needs that cable slack (issue 21; a flag only, the
+    readings stay, as the statics rows were solved with them)."""
+    X = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
+    out = np.zeros((len(X), robot.n_cables), dtype=bool)
+    has = np.isfinite(X).all(axis=1)
+    if has.any():
+        st = statics_residual(robot, rotation_from_rpy(X[has, 3:]), X[has, :3], jacobians=False)
+        with np.errstate(invalid="ignore"):
+            out[has] = st.valid[:, None] & (st.tensions_n <= 0.0)
+    return out
+
+
 # ----------------------------------------------------------------------------- final statuses
 def finalize(frame: pd.DataFrame) -> pd.DataFrame:
     """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
@@ -686,6 +703,9 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         mark_warm(cold)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
+    if config.trust.statics and _tensions(log, config) is None and config.mode in ("dk", "batch"):
+        frame = add_flags(frame, statics_slack(robot, frame), [f"statics_slack:cable{i + 1}"
+                                                               for i in range(robot.n_cables)])
     frame = finalize(frame)
     _, warnings = run_summary(frame, str(log.source))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))

@@ -453,6 +453,11 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
 
     ten_fields = _tension_table(doc, source, n)
 
+    if "slack_tension_n" not in physics:
+        # the robot's lower tension limit: below it a cable is not reliably taut (SPEC section 10:
+        # swivels 2-4x worse below 30 N); a short slack snap reaches a load cell smeared over
+        # its sample interval and filter (docs/physics.md, measured on the swing)
+        physics["slack_tension_n"] = tmin if tmin > 0 else 1.0
     return Robot(
         **dyn_fields,
         **ten_fields,
