@@ -44,14 +44,19 @@ class TensionFactor(gtsam.CustomFactor):
     """The wrench balance of one quasi-static sample with measured tensions ``tensions_n`` (n,)
     N on its Pose3 (6 unit-noise rows). ``tension_std_n`` (n,): the readings' std (default the
     robot file's ``[tensions] std_n``); ``whitening`` (6, 6): L^-1 held (default: evaluated at
-    each evaluation's pose, held in the Jacobian)."""
+    each evaluation's pose, held in the Jacobian); ``cauchy_k``: a Cauchy loss on the error's norm
+    (GTSAM's ``mEstimator.Cauchy``; None: none)."""
 
-    def __init__(self, key: int, robot: Robot, tensions_n, tension_std_n=None, whitening=None):
+    def __init__(self, key: int, robot: Robot, tensions_n, tension_std_n=None, whitening=None,
+                 cauchy_k: float | None = None):
         tau = np.asarray(tensions_n, dtype=float).reshape(robot.n_cables)
         if not np.isfinite(tau).all():
             raise ValueError(f"TensionFactor: every tension must be finite, got {tau.tolist()}")
         self.robot = robot
         std = None if tension_std_n is None else np.asarray(tension_std_n, dtype=float).reshape(robot.n_cables)
         wh = None if whitening is None else np.asarray(whitening, dtype=float).reshape(1, 6, 6)
-        super().__init__(gtsam.noiseModel.Unit.Create(TENSION_ROWS), [key],
+        noise = gtsam.noiseModel.Unit.Create(TENSION_ROWS)
+        if cauchy_k is not None:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(float(cauchy_k)), noise)
+        super().__init__(noise, [key],
                          functools.partial(_tension_error, robot, tau, std, wh))

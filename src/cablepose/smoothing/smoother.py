@@ -494,9 +494,9 @@ def smooth_trajectory(
     underactuated robot), vectorized the same way. ``tensions`` (N, n) N, measured (the log's
     tau columns; issue 21): slack cables' length and swivel readings are dropped (flags
     ``slack:<channel>``, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
-    ``tensions``, the measured tensions' wrench balance joins every pose whose row passes its gate
-    at the solution without the physics (:mod:`cablepose.smoothing.tension_terms`; flag
-    ``tensions_conflict`` on the others).
+    ``tensions``, the measured tensions' wrench balance joins every pose, each row's 6 rows under a
+    Cauchy loss at the 99.9% chi-square quantile (:mod:`cablepose.smoothing.tension_terms`; flag
+    ``tensions_conflict`` where the final solution is beyond it).
     """
     from cablepose.solvers.batch import solve_batch
 
@@ -670,8 +670,6 @@ def smooth_trajectory(
         rep.bayes_net = None
         del plain
         plain_values = values
-        if tension_terms is not None:  # the tension rows' gate at the solution without the physics
-            tension_terms.gate(values)
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)

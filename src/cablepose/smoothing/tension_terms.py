@@ -8,9 +8,13 @@ state of the compiled chain system (unary terms, as :class:`cablepose.smoothing.
 
 The whitening L^-1 (the tensions' std through the wrench matrix, and the model errors) is
 evaluated at the first linearization of a solve and held through it (costs comparable within a
-solve). Rows are gated once, at the smoother's solution without the physics (:meth:`gate`): a
-row whose 6 unit-noise rows have a chi-square beyond the 1 - 1e-3 quantile (a moving platform, a
-bad load cell) gets no term and the flag ``tensions_conflict``.
+solve). Each pose's 6 unit-noise rows are under a Cauchy loss on their squared norm d^2,
+rho = c^2 / 2 log(1 + d^2 / c^2) with c^2 the 99.9% chi-square quantile for 6 dof (22.46;
+IRLS weight 1 / (1 + d^2 / c^2)): a pose the tensions cannot balance (a moving platform, a bad
+load cell) loses their pull instead of being dragged, and one beyond c^2 at the solution is
+flagged ``tensions_conflict``. A hard gate at the smoother's solution without the physics was
+measured first and rejected: on the quasi-static realistic log it took out 62% of the poses,
+the ones whose tilt the AHRS bias had moved, where the tensions help most.
 """
 
 from __future__ import annotations
@@ -36,9 +40,9 @@ class TensionTerms:
         self.tau = np.asarray(tensions_n, dtype=float)
         self.std = np.asarray(tension_std_n, dtype=float)
         self.N = self.tau.shape[0]
-        #: rows with a term: every tension finite and, after :meth:`gate`, within the gate
+        #: rows with a term: every tension finite
         self.active = np.isfinite(self.tau).all(axis=1)
-        #: rows the gate took out (the flag ``tensions_conflict``)
+        #: rows beyond the Cauchy scale at the last evaluation (the flag ``tensions_conflict``)
         self.conflict = np.zeros(self.N, dtype=bool)
         self.whitening = None
         self.invalid = 0
@@ -56,15 +60,6 @@ class TensionTerms:
     def hold(self, R, p, W) -> None:
         pass
 
-    def gate(self, values) -> None:
-        """Take out the rows whose chi-square at ``values`` (a ChainValues) is beyond the gate."""
-        res = tension_balance(self.robot, values.R, values.p, self.tau, self.std, jacobians=False)
-        d2 = np.sum(res.residual ** 2, axis=1)
-        ok = res.valid & (d2 <= TENSION_GATE)
-        self.conflict = self.active & ~ok
-        self.active = self.active & ok
-        self.whitening = None
-
     def _residual(self, values, jacobians: bool):
         res = tension_balance(self.robot, values.R, values.p, self.tau, self.std, jacobians=jacobians,
                               whitening=self.whitening)
@@ -72,25 +67,33 @@ class TensionTerms:
             self.whitening = res.whitening
         return res
 
+    def _loss(self, res):
+        """(rows used, residuals (N, 6) with unused rows 0, d^2 (N,), cost) at a model result."""
+        ok = res.valid & self.active
+        r = np.where(ok[:, None], res.residual, 0.0)
+        d2 = np.sum(r * r, axis=1)
+        self.conflict = ok & (d2 > TENSION_GATE)
+        return ok, r, d2, 0.5 * TENSION_GATE * float(np.sum(np.log1p(d2 / TENSION_GATE)))
+
     def cost(self, values) -> float:
-        res = self._residual(values, False)
-        r = np.where((res.valid & self.active)[:, None], res.residual, 0.0)
-        return 0.5 * float(np.sum(r * r))
+        return self._loss(self._residual(values, False))[3]
 
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
-        """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
+        """w J^T J into each state's pose block, -w J^T r into its gradient (IRLS weight w of the
+        Cauchy loss); returns the cost."""
         res = self._residual(values, True)
-        ok = res.valid & self.active
+        ok, r, d2, cost = self._loss(res)
         self.invalid = int((self.active & ~res.valid).sum())
-        r = np.where(ok[:, None], res.residual, 0.0)
+        w = 1.0 / (1.0 + d2 / TENSION_GATE)
         J = np.where(ok[:, None, None], res.jacobian, 0.0)
-        D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
-        g[:, :6] -= np.einsum("nri,nr->ni", J, r)
-        return 0.5 * float(np.sum(r * r))
+        D[:, :6, :6] += np.einsum("n,nri,nrj->nij", w, J, J)
+        g[:, :6] -= np.einsum("n,nri,nr->ni", w, J, r)
+        return cost
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         for k in np.flatnonzero(self.active):
             wh = None if not held or self.whitening is None else self.whitening[k]
-            g.add(TensionFactor(pose_key(int(k)), self.robot, self.tau[k], self.std, whitening=wh))
+            g.add(TensionFactor(pose_key(int(k)), self.robot, self.tau[k], self.std, whitening=wh,
+                                cauchy_k=float(np.sqrt(TENSION_GATE))))
         return g

@@ -407,7 +407,9 @@ def solve_sample(
         bad = robot.channel_names[int(np.flatnonzero(np.isinf(z))[0])]
         return _failed(Status.NONFINITE_MEASUREMENT, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
                        f"{bad} is infinite")
-    need = 6 - (statics_dof(robot) if statics else 0)
+    # the statics rows add 6 - n equations, the tension rows 6 (counted as the statics': their
+    # moments about the cable directions are what the readings miss; the rank test guards the rest)
+    need = 6 - (statics_dof(robot) if statics or tension_rows is not None else 0)
     if n_used < need:
         return _failed(Status.TOO_FEW_MEASUREMENTS, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
                        f"{n_used} residuals, need at least {need}")
@@ -853,6 +855,11 @@ def solve_trajectory(
                              cache=cache, covariance=covariance,
                              grouping=grouping, loss=loss, engine=engine, statics=statics,
                              tension_rows=rows_t[i])
+                if rows_t[i] is not None and "inconsistent" in res.flags.split(";"):
+                    # the readings and the tension rows disagree in a way no single channel
+                    # explains (e.g. an AHRS yaw bias the tensions see): the row without them
+                    res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
+                                            covariance, grouping, loss, engine, statics)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res
@@ -896,6 +903,19 @@ def solve_trajectory(
         _merge_report(traj, report)
     merge_flags(traj, slack_flags)
     return traj
+
+
+def _without_tensions(robot, z, guess, termination, gate, gate_std, faults, cache, covariance, grouping, loss,
+                      engine, statics) -> DKResult:
+    """The sample solved and gated without its tension rows, flagged ``tensions_conflict``."""
+    res = solve_sample(robot, z, guess, termination, cache=cache, covariance=covariance, grouping=grouping,
+                       loss=loss, engine=engine, statics=statics)
+    if res.status.has_pose:
+        res = _gated(robot, z, res, termination, gate, std=gate_std, margin=faults.gate_margin, cache=cache,
+                     covariance=covariance, grouping=grouping, loss=loss, engine=engine, statics=statics)
+    msg = "tension rows dropped: with them the readings were inconsistent"
+    return replace(res, flags=add_flag(res.flags, "tensions_conflict"),
+                   message=f"{res.message}; {msg}" if res.message else msg)
 
 
 def measured_tensions(robot: Robot, t, tensions, N: int):
