@@ -279,6 +279,10 @@ def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> di
         out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
                    rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
                    coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[ok].mean())
+    has = np.isfinite(E).all(axis=1)
+    if has.any():  # the rows with a pose (a smoother's sl rows are rarely "solved")
+        out.update(pose_share=has.mean(), pose_pos_mean_cm=100 * ep[has].mean(),
+                   pose_rot_mean_deg=np.rad2deg(eo[has].mean()))
     return out
 
 
@@ -303,6 +307,8 @@ def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_ext
                           f"mean {res.get('pos_mean_cm', np.nan):.3f} cm / {res.get('rot_mean_deg', np.nan):.3f} deg, "
                           f"max {res.get('pos_max_cm', np.nan):.2f} / {res.get('rot_max_deg', np.nan):.2f}, "
                           f"cover {res.get('coverage_3std', np.nan):.3f}, ok>5 {res['ok_beyond_5']}, "
+                          f"pose rows {res.get('pose_share', np.nan):.3f}: {res.get('pose_pos_mean_cm', np.nan):.3f} cm / "
+                          f"{res.get('pose_rot_mean_deg', np.nan):.3f} deg, "
                           f"slack rows {res['slack_rows']} recall {res['slack_recall']:.3f} "
                           f"precision {res['slack_precision']:.3f}, conflict {res['conflict_share']:.3f}, "
                           f"{res['seconds']:.1f} s", flush=True)

@@ -285,3 +285,24 @@ def test_simulated_log_has_load_cell_readings_and_true_tensions(tmp_path, robot)
     assert 0.2 < np.nanstd(diff) < 5.0  # noise and the filter's lag
     log = read_log(tmp_path / "lc.parquet", robot)
     assert log.tensions_n is not None and not any("gt_tau" in n for n in log.notes)
+
+
+def test_batch_with_tensions_and_slack(robot):
+    """solve_batch(tensions=True): the rows re-solved with the tension rows (sl orientation pinned),
+    a slack cable's readings dropped and flagged, rows out = rows in."""
+    from cablepose.evaluation import ape
+    from cablepose.solvers.batch import solve_batch
+    from cablepose.solvers.params import BatchParams
+
+    r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
+    X, Z, T = _equilibria(r, 30, seed=8)
+    T[4, 0] = 0.0
+    term = set_b(r, 3.0)
+    out = {}
+    for use in (False, True):
+        tr = solve_batch(r, Z, term, params=BatchParams(sensors="sl", tensions=use), tensions=T,
+                         t=0.01 * np.arange(len(X)))
+        assert len(tr.status) == len(X)
+        assert {"slack:l1", "slack:sigma1"} <= set(tr.flags[4].split(";"))
+        out[use] = np.nanmean(ape(tr.xyz_rpy, X)[1])
+    assert out[True] < 0.6 * out[False]

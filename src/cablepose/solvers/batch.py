@@ -231,10 +231,6 @@ def solve_batch(
     sensors, covariance, guess_method, guess_stride, workers = (p.sensors, p.covariance, p.guess_method,
                                                                 p.guess_stride, p.workers)
     plausibility, loss, faults, kernel, statics = p.plausibility, p.loss, p.faults, p.kernel, p.statics
-    if tensions is not None and not getattr(tensions, "_stream_done", False):
-        # the raw readings through the robot file's [tensions] offsets, delay and filter, once
-        tensions, t_std = measured_tensions(robot, t, tensions, np.shape(measurements)[0])
-        tensions = _Corrected(tensions, t_std)
     if p.tensions and tensions is None:
         raise ValueError("solve_batch: tensions=True needs the measured tensions (tensions=...)")
     if statics or p.tensions:
@@ -248,7 +244,7 @@ def solve_batch(
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
-    Z, slack_flags = apply_slack(robot, Z, tensions)
+    Z, slack_flags = apply_slack(robot, Z, measured_tensions(robot, t, tensions, N)[0])
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -306,17 +302,6 @@ def solve_batch(
     return _seal(out)
 
 
-class _Corrected(np.ndarray):
-    """Tensions already through :func:`measured_tensions` (with their std ``std``)."""
-
-    _stream_done = True
-
-    def __new__(cls, a, std):
-        obj = np.asarray(a, dtype=float).view(cls)
-        obj.std = std
-        return obj
-
-
 def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance,
                     statics: bool = True, tension_rows: bool = False, **kw):
     """``solve_batch(..., statics=True)`` (or ``tensions=True``): the batch solution, then each
@@ -326,6 +311,10 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
 
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
+    # the raw readings through the robot file's [tensions] offsets, delay and filter, once; the
+    # batch solution below gets the slack-dropped readings (and no tensions)
+    T, T_std = measured_tensions(robot, kw.get("t"), kw.pop("tensions", None), N)
+    Z, slack_flags = apply_slack(robot, Z, T)
     if initial is None and N:
         initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"],
                                   kernel=kw.get("kernel"))
@@ -335,12 +324,10 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     used = np.isfinite(np.asarray(base.residuals, dtype=float))
     results: list[DKResult] = []
     last = np.asarray(PAPER_INITIAL_GUESS, dtype=float)
-    T = kw.get("tensions")
-    Zs, _ = apply_slack(robot, Z, T)
     for i in range(N):
-        z = np.where(used[i], Z[i], np.nan) if has[i] else Zs[i]
+        z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
-        rows = (np.asarray(T[i]), T.std) if tension_rows and np.isfinite(np.asarray(T[i])).all() else None
+        rows = (T[i], T_std) if tension_rows and np.isfinite(T[i]).all() else None
         res = solve_sample(robot, z, start, termination, covariance=covariance, statics=statics,
                            engine="gtsam" if kw.get("kernel") == "gtsam" else None, tension_rows=rows)
         if res.status.has_pose:
@@ -352,6 +339,7 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
             out.flags[i] = add_flag(out.flags[i], tok)
         if base.message[i] and not out.message[i] and out.status[i].has_pose:
             out.message[i] = base.message[i]
+    merge_flags(out, slack_flags)
     return _attach(out, None)
 
 
