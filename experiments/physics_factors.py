@@ -34,6 +34,7 @@
 
     python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
         [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
+    python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
 """
 
 from __future__ import annotations
@@ -286,6 +287,36 @@ def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> di
     return out
 
 
+def slack_table(work: Path) -> list[str]:
+    """Slack-row recall / precision of the compensated load-cell readings (the estimator's rule,
+    ``cablepose.solvers.dk.apply_slack`` after ``tension_stream``) on the full-rate swing, per
+    threshold and load-cell filter (no solve: the rule needs only the tensions)."""
+    from cablepose.models.tension_balance import tension_stream
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    make_log(work, "swing realistic", False)
+    d = pd.read_parquet(work / "swing_realistic.raw.parquet")
+    t = d["t"].to_numpy()
+    G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+    truth = (G <= 0).any(axis=1)
+    lines = [f"swing: {len(d)} rows, {truth.mean():.2%} with a slack cable (true tension 0); recall / precision",
+             "| threshold | " + " | ".join(f"{fc:g} Hz load cell" if fc else "unfiltered" for fc in (0.0, 4.0)) + " |",
+             "|---|---|---|"]
+    cols = {}
+    for fc in (0.0, 4.0):
+        r = load_robot(loadcell_robot(work, fc))
+        C, _ = tension_stream(r, t, tension_readings(r, t, G, load_errors(r, "realistic"), 4))
+        cols[fc] = C
+    for thr in (1.0, 2.0, 5.0, 10.0, 15.0, 20.0):
+        cells = []
+        for fc in (0.0, 4.0):
+            f = (cols[fc] < thr).any(axis=1)
+            cells.append(f"{f[truth].mean():.3f} / {truth[f].mean() if f.any() else np.nan:.3f} ({f.mean():.1%} flagged)")
+        lines.append(f"| {thr:g} N | " + " | ".join(cells) + " |")
+    return lines
+
+
 def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
     """The ``--tensions`` case (module docstring, item 6)."""
     work.mkdir(parents=True, exist_ok=True)
@@ -335,7 +366,13 @@ def main(argv=None) -> None:
     ap.add_argument("--loadcell-hz", type=float, default=4.0,
                     help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
+    ap.add_argument("--slack-table", action="store_true",
+                    help="only the slack rule's recall / precision per threshold on the full-rate swing")
     a = ap.parse_args(argv)
+    if a.slack_table:
+        a.work.mkdir(parents=True, exist_ok=True)
+        print("\n".join(slack_table(a.work)))
+        return
     if a.tensions:
         regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
         rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,

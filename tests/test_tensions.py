@@ -166,7 +166,7 @@ def _equilibria(robot, count, seed):
     rng = np.random.default_rng(seed)
     C = paper_trajectory(rate_hz=0.5).controlled
     st = solve_statics(robot, C[np.sort(rng.choice(len(C), count, replace=False))])
-    keep = st.converged & (st.tensions_n > 15.0).all(axis=1)  # taut: above the 10 N slack threshold
+    keep = st.converged & (st.tensions_n > 15.0).all(axis=1)  # taut: above the 5 N slack threshold
     X, tau = st.xyz_rpy[keep], st.tensions_n[keep]
     pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False)
     Z = pred.h + rng.normal(size=pred.h.shape) * robot.channel_std

@@ -258,7 +258,7 @@ def add_trust_options(e) -> None:
                    help="mode smooth: add the platform's Newton-Euler equations (robot file's mass, centre of mass, "
                         "inertia and their std) between consecutive states, tensions eliminated (docs/physics.md)")
     g.add_argument("--slack", action="store_true",
-                   help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default: its tension_min_n) is "
+                   help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default: half its tension_min_n) is "
                         "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "
                         "(docs/physics.md)")
     g.add_argument("--tensions", action="store_true",

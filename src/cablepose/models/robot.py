@@ -454,10 +454,10 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
     ten_fields = _tension_table(doc, source, n)
 
     if "slack_tension_n" not in physics:
-        # the robot's lower tension limit: below it a cable is not reliably taut (SPEC section 10:
-        # swivels 2-4x worse below 30 N); a short slack snap reaches a load cell smeared over
-        # its sample interval and filter (docs/physics.md, measured on the swing)
-        physics["slack_tension_n"] = tmin if tmin > 0 else 1.0
+        # half the robot's lower tension limit: a slack snap of 10-30 ms reaches a load cell
+        # smeared over its sample interval and filter, so a 1 N threshold misses half of them;
+        # higher, the readings of taut cables are dropped (docs/physics.md, measured)
+        physics["slack_tension_n"] = 0.5 * tmin if tmin > 0 else 1.0
     return Robot(
         **dyn_fields,
         **ten_fields,

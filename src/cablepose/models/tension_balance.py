@@ -43,11 +43,11 @@ import numpy as np
 
 from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import DEFAULT_TENSION_STD_N, Robot
-from cablepose.models.rotations import skew
+from cablepose.models.rotations import rotation_from_rpy, skew
 from cablepose.models.statics import GRAVITY_MPS2
 
 __all__ = ["TensionBalance", "tension_balance", "tension_sigmas_model", "tension_stream", "TENSION_ROWS",
-           "tension_std"]
+           "tension_std", "inertial_wrench_cov", "inertial_wrench_cov_from_poses"]
 
 #: rows of :func:`tension_balance` (force and moment about P)
 TENSION_ROWS = 6
@@ -124,6 +124,74 @@ def tension_sigmas_model(robot: Robot, world_R_platform) -> np.ndarray:
     return S
 
 
+def inertial_wrench_cov(robot: Robot, t, twist_body) -> np.ndarray:
+    """(N, 6, 6) the quasi-static balance's model error on a moving platform: the Newton-Euler
+    wrench it leaves out, as an isotropic std of its size, from body twists [omega, v] (N, 6) at
+    times ``t`` (e.g. a smoother's WNOA states). alpha = d omega / dt, a_P = dv/dt + omega x v
+    (body frame), a_G = a_P + alpha x r_G + omega x (omega x r_G); force std m |a_G|, moment
+    (about P) std |r_G x m a_G + I alpha + omega x I omega| (N, N m)."""
+    t = np.asarray(t, dtype=float)
+    V = np.asarray(twist_body, dtype=float).reshape(-1, 6)
+    N = V.shape[0]
+    out = np.zeros((N, 6, 6))
+    if N < 3:
+        return out
+    w, v = V[:, :3], V[:, 3:]
+    alpha = np.gradient(w, t, axis=0)
+    aP = np.gradient(v, t, axis=0) + np.cross(w, v)
+    rG = np.broadcast_to(robot.center_of_mass_m, w.shape)
+    aG = aP + np.cross(alpha, rG) + np.cross(w, np.cross(w, rG))
+    Iw = w @ robot.inertia_kg_m2.T
+    f = robot.mass_kg * np.linalg.norm(aG, axis=1)
+    mo = np.linalg.norm(np.cross(rG, robot.mass_kg * aG) + alpha @ robot.inertia_kg_m2.T + np.cross(w, Iw), axis=1)
+    out[:, [0, 1, 2], [0, 1, 2]] = (f * f)[:, None]
+    out[:, [3, 4, 5], [3, 4, 5]] = (mo * mo)[:, None]
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def _local_quadratic(x: np.ndarray, half: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """First and second derivatives (N, k) of columns sampled every ``dt`` by a least-squares
+    quadratic over +-``half`` samples (Savitzky-Golay, numpy only); NaN-free input."""
+    k = np.arange(-half, half + 1, dtype=float)
+    P = np.linalg.pinv(np.stack([np.ones_like(k), k, k * k], axis=1))
+    d1, d2 = P[1][::-1] / dt, 2.0 * P[2][::-1] / dt ** 2
+    pad = np.pad(x, ((half, half), (0, 0)), mode="edge")
+    return (np.stack([np.convolve(pad[:, j], d1, mode="valid") for j in range(x.shape[1])], axis=1),
+            np.stack([np.convolve(pad[:, j], d2, mode="valid") for j in range(x.shape[1])], axis=1))
+
+
+def inertial_wrench_cov_from_poses(robot: Robot, t, xyz_rpy, window_s: float = 0.2) -> np.ndarray:
+    """:func:`inertial_wrench_cov`'s model error from per-sample poses (N, 6) (e.g. the readings'
+    own DK solutions): velocities and accelerations of a local quadratic over ``window_s``
+    (angle rates from roll/pitch/yaw rates: a size, not a direction). Rows without a pose are
+    interpolated; fewer than 5 poses: zeros."""
+    t = np.asarray(t, dtype=float)
+    X = np.array(xyz_rpy, dtype=float).reshape(-1, 6)
+    N = X.shape[0]
+    ok = np.isfinite(X).all(axis=1)
+    if N < 5 or ok.sum() < 5:
+        return np.zeros((N, 6, 6))
+    for j in range(6):
+        X[:, j] = np.interp(t, t[ok], X[ok, j])
+    X[:, 3:] = np.unwrap(X[:, 3:], axis=0)
+    dt = float(np.median(np.diff(t)))
+    half = max(2, int(round(0.5 * window_s / dt)))
+    if 2 * half + 1 > N:
+        half = (N - 1) // 2
+    v, a = _local_quadratic(X[:, :3], half, dt)
+    w, _ = _local_quadratic(X[:, 3:], half, dt)
+    R = rotation_from_rpy(X[:, 3:])
+    a_body = np.einsum("nji,nj->ni", R, a)  # a size in the body frame (omega x v folded in below)
+    V = np.concatenate([w, np.zeros_like(v)], axis=1)
+    cov = inertial_wrench_cov(robot, t, V)  # the angular part (alpha, omega x I omega, omega x (omega x r_G))
+    f_lin = robot.mass_kg * np.linalg.norm(a_body, axis=1)
+    mo_lin = robot.mass_kg * np.linalg.norm(np.cross(robot.center_of_mass_m, a_body), axis=1)
+    idx3, idx6 = [0, 1, 2], [3, 4, 5]
+    cov[:, idx3, idx3] = (np.sqrt(cov[:, idx3, idx3]) + f_lin[:, None]) ** 2
+    cov[:, idx6, idx6] = (np.sqrt(cov[:, idx6, idx6]) + mo_lin[:, None]) ** 2
+    return np.where(np.isfinite(cov), cov, 0.0)
+
+
 @dataclass(frozen=True, eq=False)
 class TensionBalance:
     """The wrench balance of N poses with measured tensions: ``residual`` (N, 6) unit-noise rows
@@ -139,11 +207,12 @@ class TensionBalance:
 
 
 def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n, tension_std_n=None,
-                    jacobians: bool = True, whitening=None) -> TensionBalance:
+                    jacobians: bool = True, whitening=None, extra_cov=None) -> TensionBalance:
     """The wrench balance W tau + w_g at N poses with measured tensions ``tensions_n`` (N, n) N
     (SPEC section 6; module docstring). ``tension_std_n``: (n,) or (N, n) reading std (default
     :func:`tension_std`); ``whitening`` (N, 6, 6): hold L^-1 at these values (default: evaluated
-    at the poses)."""
+    at the poses); ``extra_cov`` (N, 6, 6): added to the covariance (e.g.
+    :func:`inertial_wrench_cov` on a moving platform)."""
     R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
     p = np.asarray(world_p_platform, dtype=float).reshape(-1, 3)
     N, n = R.shape[0], robot.n_cables
@@ -165,6 +234,8 @@ def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n
         ok = kin.valid.all(axis=1) & np.isfinite(tau).all(axis=1) & np.isfinite(e).all(axis=1)
         if whitening is None:
             Sig = np.einsum("nri,ni,nsi->nrs", np.nan_to_num(W), s * s, np.nan_to_num(W)) + tension_sigmas_model(robot, R)
+            if extra_cov is not None:
+                Sig = Sig + np.asarray(extra_cov, dtype=float)
             good = np.isfinite(Sig).all(axis=(1, 2))
             Sig[~good] = np.eye(6)
             Lc = np.linalg.cholesky(Sig)

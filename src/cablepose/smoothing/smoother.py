@@ -670,6 +670,8 @@ def smooth_trajectory(
         rep.bayes_net = None
         del plain
         plain_values = values
+        if tension_terms is not None:  # the platform's motion as the tension rows' model error
+            tension_terms.set_motion(t, values)
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)

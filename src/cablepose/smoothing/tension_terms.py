@@ -24,7 +24,7 @@ import numpy as np
 
 from cablepose.factors.tension_factors import TensionFactor
 from cablepose.models.robot import Robot
-from cablepose.models.tension_balance import tension_balance
+from cablepose.models.tension_balance import inertial_wrench_cov, tension_balance
 from cablepose.smoothing.motion import pose_key
 from cablepose.solvers.dk import TENSION_GATE
 
@@ -45,6 +45,8 @@ class TensionTerms:
         #: rows beyond the Cauchy scale at the last evaluation (the flag ``tensions_conflict``)
         self.conflict = np.zeros(self.N, dtype=bool)
         self.whitening = None
+        #: (N, 6, 6) the left-out Newton-Euler wrench as model error (:meth:`set_motion`; None: 0)
+        self.motion_cov = None
         self.invalid = 0
         self.penalty = True  # the PhysicsTerms interface (no one-sided rows here)
 
@@ -60,9 +62,17 @@ class TensionTerms:
     def hold(self, R, p, W) -> None:
         pass
 
+    def set_motion(self, t, values) -> None:
+        """The model error of the quasi-static balance from the twists of ``values`` (a
+        ChainValues with WNOA twists: the smoother's solution without the physics)."""
+        W = getattr(values, "W", None)
+        if W is not None and np.ndim(W) == 2 and W.shape[1] == 6:
+            self.motion_cov = inertial_wrench_cov(self.robot, t, W)
+            self.whitening = None
+
     def _residual(self, values, jacobians: bool):
         res = tension_balance(self.robot, values.R, values.p, self.tau, self.std, jacobians=jacobians,
-                              whitening=self.whitening)
+                              whitening=self.whitening, extra_cov=self.motion_cov)
         if self.whitening is None and jacobians:
             self.whitening = res.whitening
         return res

@@ -34,7 +34,7 @@ from cablepose.models.measurements import PoseModelCache, predict, residuals, se
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
 from cablepose.models.statics import slack_cables, statics_residual
-from cablepose.models.tension_balance import tension_balance, tension_stream
+from cablepose.models.tension_balance import inertial_wrench_cov_from_poses, tension_balance, tension_stream
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
 from cablepose.solvers.faults import (
@@ -383,12 +383,13 @@ def solve_sample(
     exceeds the 1 - TENSION_GATE_P quantile (6 dof) is solved again without them and flagged
     ``tensions_conflict`` (a moving platform, a wrong mass model, a bad load cell).
     """
+    plain_grouping, plain_engine = grouping, engine
     if tension_rows is not None:
-        tau_s, std_s = (np.asarray(a, dtype=float) for a in tension_rows)
+        tau_s, std_s = (np.asarray(a, dtype=float) for a in tension_rows[:2])
         if not np.isfinite(tau_s).all():
             tension_rows = None
         else:
-            tension_rows = (tau_s, std_s)
+            tension_rows = (tau_s, std_s, *tuple(tension_rows)[2:3])
             grouping, engine = "jacobian", "gtsam"
     loss = _NO_LOSS if loss is None or (isinstance(loss, str) and loss == "none") else as_loss(loss)
     if statics:
@@ -420,6 +421,19 @@ def solve_sample(
     if tension_rows is not None and loss.active:
         tension_rows = None  # the robust per-channel graphs have no tension rows
     if tension_rows is not None:
+        # the innovation test first: the tension rows at the readings' own solution, against their
+        # noise plus the solution's uncertainty mapped through them (r^T (I + J P J^T)^-1 r): beyond
+        # the gate the tensions contradict the readings (a moving platform: the Newton-Euler term
+        # the balance leaves out; a bad load cell) and the row keeps the readings' solution
+        plain = solve_sample(robot, z, initial, termination, cache=cache, covariance=True, grouping=plain_grouping,
+                             loss=loss, engine=plain_engine, statics=statics)
+        if plain.status.has_pose:
+            if TENSION_INNOVATION_TEST and tension_innovation(robot, plain, tension_rows) > TENSION_GATE:
+                msg = "tension rows dropped: the measured tensions' equilibrium contradicts the readings"
+                return replace(plain, covariance=plain.covariance if covariance else np.full((6, 6), np.nan),
+                               flags=add_flag(plain.flags, "tensions_conflict"),
+                               message=f"{plain.message}; {msg}" if plain.message else msg)
+            initial = plain.world_T_platform
         res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
                             tension_rows)
         if res.status.has_pose and tension_conflict(robot, res.world_T_platform, tension_rows) > TENSION_GATE:
@@ -451,6 +465,8 @@ STATICS_GATE_P = 1e-3
 #: False-alarm probability of the tension conflict gate, and its chi-square threshold (6 dof):
 #: scipy.stats.chi2.isf(1e-3, 6)
 TENSION_GATE_P = 1e-3
+#: the innovation test before the tension rows join a sample (:func:`tension_innovation`)
+TENSION_INNOVATION_TEST = False
 TENSION_GATE = 22.45774448
 
 
@@ -480,11 +496,30 @@ def statics_conflict(robot: Robot, pose: gtsam.Pose3) -> float:
     return float(e @ e) if ok else np.inf
 
 
+def _extra(tension_rows: tuple):
+    """The optional third entry of ``tension_rows``: a (6, 6) model covariance to add, as (1, 6, 6)."""
+    return None if len(tension_rows) < 3 or tension_rows[2] is None else np.asarray(tension_rows[2])[None]
+
+
+def tension_innovation(robot: Robot, plain: DKResult, tension_rows: tuple) -> float:
+    """r^T (I + J P J^T)^-1 r of the tension rows (unit noise r, Jacobian J) at a solution of the
+    readings alone with covariance P (tangent [omega, v]); inf where undefined."""
+    M = plain.world_T_platform.matrix()
+    tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1],
+                         extra_cov=_extra(tension_rows))
+    P = np.asarray(plain.covariance, dtype=float)
+    if not tb.valid[0] or not np.isfinite(P).all():
+        return np.inf
+    r, J = tb.residual[0], tb.jacobian[0]
+    S = np.eye(r.size) + J @ P @ J.T
+    return float(r @ np.linalg.solve(S, r))
+
+
 def tension_conflict(robot: Robot, pose: gtsam.Pose3, tension_rows: tuple) -> float:
     """Chi-square of the tension rows (unit noise, 6 dof) at a pose (inf where undefined)."""
     M = pose.matrix()
     tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1],
-                         jacobians=False)
+                         jacobians=False, extra_cov=_extra(tension_rows))
     return float(tb.residual[0] @ tb.residual[0]) if tb.valid[0] else np.inf
 
 
@@ -553,7 +588,8 @@ def _solve_python(robot, z, initial, termination, used, cache, covariance, group
             cost = 0.5 * float(rw @ rw)
         if tension_rows is not None:
             M = pose.matrix()
-            tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1])
+            tb = tension_balance(robot, M[None, :3, :3], M[None, :3, 3], tension_rows[0][None], tension_rows[1],
+                         extra_cov=_extra(tension_rows))
             if not tb.valid[0]:
                 return _failed(Status.INVALID_GEOMETRY, k, r, np.nan, np.nan, step, np.nan, used,
                                "tension balance undefined at the pose (invalid cable model)")
@@ -774,11 +810,8 @@ def solve_trajectory(
     N = Z.shape[0]
     T_meas, T_std = measured_tensions(robot, t, tensions, N)
     Z, slack_flags = apply_slack(robot, Z, T_meas)
-    rows_t = [None] * N
-    if p.tensions:
-        if T_meas is None:
-            raise ValueError("solve_trajectory: tensions=True needs the measured tensions (tensions=...)")
-        rows_t = [(T_meas[i], T_std) if np.isfinite(T_meas[i]).all() else None for i in range(N)]
+    if p.tensions and T_meas is None:
+        raise ValueError("solve_trajectory: tensions=True needs the measured tensions (tensions=...)")
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -788,6 +821,13 @@ def solve_trajectory(
                                            plausibility=plausibility, faults=None, engine=engine).xyz_rpy
         report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=fault_poses)
         Z = report.apply(Z)
+    rows_t = [None] * N
+    if p.tensions:
+        # the left-out Newton-Euler wrench as the rows' model error, from the readings' own poses
+        # (the fault detectors' plain pass; without fault detection: none)
+        motion = (np.zeros((N, 6, 6)) if fault_poses is None else
+                  inertial_wrench_cov_from_poses(robot, 0.01 * np.arange(N) if t is None else t, fault_poses))
+        rows_t = [(T_meas[i], T_std, motion[i]) if np.isfinite(T_meas[i]).all() else None for i in range(N)]
     gate = None if faults is None else faults.gate
     gate_std = None if report is None else report.gate_std(robot)
     cache = PoseModelCache(robot)
