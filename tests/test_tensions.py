@@ -163,15 +163,24 @@ def test_tension_stream_undoes_the_simulated_load_cell(robot):
 
 
 def _equilibria(robot, count, seed):
+    """A stretch of ``count`` taut samples of the eq. 18 path (a sample every 0.2 s), with Table 3
+    noise on the readings and 0.5 N on the tensions: (poses, readings, tensions, times)."""
     rng = np.random.default_rng(seed)
-    C = paper_trajectory(rate_hz=0.5).controlled
-    st = solve_statics(robot, C[np.sort(rng.choice(len(C), count, replace=False))])
-    keep = st.converged & (st.tensions_n > 15.0).all(axis=1)  # taut: above the 5 N slack threshold
-    X, tau = st.xyz_rpy[keep], st.tensions_n[keep]
+    tr = paper_trajectory(rate_hz=5.0)
+    C = tr.controlled
+    for _ in range(50):
+        start = int(rng.integers(0, len(C) - count))
+        idx = np.arange(start, start + count)
+        st = solve_statics(robot, C[idx])
+        keep = st.converged & (st.tensions_n > 15.0).all(axis=1)  # taut: above the 5 N slack threshold
+        if keep.all():
+            break
+    assert keep.all()
+    X, tau = st.xyz_rpy, st.tensions_n
     pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False)
     Z = pred.h + rng.normal(size=pred.h.shape) * robot.channel_std
     T = tau + rng.normal(size=tau.shape) * 0.5
-    return X, Z, T
+    return X, Z, T, np.asarray(tr.t, dtype=float)[idx]
 
 
 def test_dk_sl_with_measured_tensions_is_more_accurate(robot):
@@ -179,11 +188,11 @@ def test_dk_sl_with_measured_tensions_is_more_accurate(robot):
     from cablepose.evaluation import ape
 
     r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
-    X, Z, T = _equilibria(r, 30, seed=4)
+    X, Z, T, t = _equilibria(r, 30, seed=4)
     term = set_b(r, 3.0)
     out = {}
     for use in (False, True):
-        tr = solve_trajectory(r, Z, term, sensors="sl", tensions=T, t=0.01 * np.arange(len(X)),
+        tr = solve_trajectory(r, Z, term, sensors="sl", tensions=T, t=t,
                               params=DKParams(sensors="sl", tensions=use))
         assert len(tr.status) == len(X)
         ep, eo = ape(tr.xyz_rpy, X)
@@ -197,7 +206,7 @@ def test_dk_sl_with_measured_tensions_is_more_accurate(robot):
 def test_tension_gate_drops_rows_that_disagree(robot):
     """A load cell 30 N off: the rows are dropped (flag), the sample solved from its readings."""
     r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
-    X, Z, T = _equilibria(r, 5, seed=5)
+    X, Z, T, t = _equilibria(r, 5, seed=5)
     term = set_b(r, 3.0)
     bad = T[0] + np.array([30.0, 0, 0, 0])
     res = solve_sample(r, Z[0], pose_from_xyz_rpy(X[0]), term, sensors="sli", tension_rows=(bad, np.full(4, 0.5)))
@@ -208,10 +217,10 @@ def test_tension_gate_drops_rows_that_disagree(robot):
     assert "tensions_conflict" not in good.flags and good.status.has_pose
 
 
-def _tension_log(tmp_path, robot, X, Z, T, name="log.parquet"):
+def _tension_log(tmp_path, robot, X, Z, T, t, name="log.parquet"):
     from cablepose.io.logs import log_frame
 
-    frame = log_frame(robot, 0.01 * np.arange(len(X)), Z, T, X)
+    frame = log_frame(robot, 0.01 * np.arange(len(t)), Z, T, X)  # a log at 100 Hz (the reader refuses slow ones)
     path = tmp_path / name
     frame.to_parquet(path)
     return path
@@ -224,9 +233,9 @@ def test_smoother_with_tensions_keeps_rows_and_pins_the_tilt(tmp_path, robot):
     from cablepose.evaluation import ape
 
     r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
-    X, Z, T = _equilibria(r, 40, seed=6)
+    X, Z, T, t = _equilibria(r, 40, seed=6)
     T[7, 2] = 0.0  # slack (its readings stay geometric here: only the flag and the drop are tested)
-    log = _tension_log(tmp_path, r, X, Z, T)
+    log = _tension_log(tmp_path, r, X, Z, T, t)
     out = {}
     for use in (False, True):
         est = cablepose.estimate(log, robot=r, mode="smooth", sensors="sl", tensions=use, slack=True, quiet=True)
@@ -243,12 +252,12 @@ def test_tensions_option_rules(tmp_path, robot):
     from cablepose.errors import LogFormatError, OptionError
     from cablepose.io.logs import log_frame
 
-    X, Z, T = _equilibria(robot, 6, seed=7)
-    log = _tension_log(tmp_path, robot, X, Z, T)
+    X, Z, T, t = _equilibria(robot, 6, seed=7)
+    log = _tension_log(tmp_path, robot, X, Z, T, t)
     with pytest.raises(OptionError, match="tensions: mode window"):
         cablepose.estimate(log, mode="window", tensions=True, quiet=True)
     bare = tmp_path / "bare.parquet"
-    log_frame(robot, 0.01 * np.arange(len(X)), Z).to_parquet(bare)
+    log_frame(robot, 0.01 * np.arange(len(t)), Z).to_parquet(bare)
     with pytest.raises(LogFormatError, match="tau1..tau4"):
         cablepose.estimate(bare, tensions=True, quiet=True)
 
@@ -295,13 +304,13 @@ def test_batch_with_tensions_and_slack(robot):
     from cablepose.solvers.params import BatchParams
 
     r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
-    X, Z, T = _equilibria(r, 30, seed=8)
+    X, Z, T, t = _equilibria(r, 30, seed=8)
     T[4, 0] = 0.0
     term = set_b(r, 3.0)
     out = {}
     for use in (False, True):
         tr = solve_batch(r, Z, term, params=BatchParams(sensors="sl", tensions=use), tensions=T,
-                         t=0.01 * np.arange(len(X)))
+                         t=t)
         assert len(tr.status) == len(X)
         assert {"slack:l1", "slack:sigma1"} <= set(tr.flags[4].split(";"))
         out[use] = np.nanmean(ape(tr.xyz_rpy, X)[1])
