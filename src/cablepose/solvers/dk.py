@@ -421,10 +421,11 @@ def solve_sample(
     if tension_rows is not None and loss.active:
         tension_rows = None  # the robust per-channel graphs have no tension rows
     if tension_rows is not None:
-        # the innovation test first: the tension rows at the readings' own solution, against their
-        # noise plus the solution's uncertainty mapped through them (r^T (I + J P J^T)^-1 r): beyond
-        # the gate the tensions contradict the readings (a moving platform: the Newton-Euler term
-        # the balance leaves out; a bad load cell) and the row keeps the readings' solution
+        # the readings' own solution first: the tension solve starts from it. With
+        # TENSION_INNOVATION_TEST, the tension rows there against their noise plus the solution's
+        # uncertainty mapped through them (r^T (I + J P J^T)^-1 r) decide before the solve; off:
+        # measured on the quasi-static realistic log, it refused the rows whose tilt the AHRS bias
+        # had moved, where the tensions help most (the gate after the solve is kept)
         plain = solve_sample(robot, z, initial, termination, cache=cache, covariance=True, grouping=plain_grouping,
                              loss=loss, engine=plain_engine, statics=statics)
         if plain.status.has_pose:
@@ -465,7 +466,8 @@ STATICS_GATE_P = 1e-3
 #: False-alarm probability of the tension conflict gate, and its chi-square threshold (6 dof):
 #: scipy.stats.chi2.isf(1e-3, 6)
 TENSION_GATE_P = 1e-3
-#: the innovation test before the tension rows join a sample (:func:`tension_innovation`)
+#: the innovation test before the tension rows join a sample (:func:`tension_innovation`); off
+#: (measured: docs/physics.md, "Moving platforms")
 TENSION_INNOVATION_TEST = False
 TENSION_GATE = 22.45774448
 
