@@ -315,3 +315,35 @@ def test_batch_with_tensions_and_slack(robot):
         assert {"slack:l1", "slack:sigma1"} <= set(tr.flags[4].split(";"))
         out[use] = np.nanmean(ape(tr.xyz_rpy, X)[1])
     assert out[True] < 0.6 * out[False]
+
+
+def test_inertial_wrench_cov_sizes(robot):
+    """At rest: no model error; a constant spin about z at 2 rad/s: the moment omega x I omega of a
+    diagonal inertia is 0, the centre of mass's centripetal force m |omega|^2 |r_G,xy| (0 here) and
+    a linear acceleration of 1 m/s^2 along x: force m * 1 N."""
+    from cablepose.models.tension_balance import inertial_wrench_cov, inertial_wrench_cov_from_poses
+
+    t = np.arange(50) * 0.01
+    V = np.zeros((50, 6))
+    assert np.abs(inertial_wrench_cov(robot, t, V)).max() == 0.0
+    V[:, 3] = t  # v_x grows by 1 m/s^2
+    C = inertial_wrench_cov(robot, t, V)
+    np.testing.assert_allclose(np.sqrt(C[10, 0, 0]), robot.mass_kg * 1.0, rtol=1e-9)
+    np.testing.assert_allclose(np.sqrt(C[10, 3, 3]), robot.mass_kg * 0.173, rtol=1e-9)  # r_G x m a
+    X = np.tile([0.1, 0.0, 0.6, 0.0, 0.0, 0.0], (50, 1))
+    assert np.abs(inertial_wrench_cov_from_poses(robot, t, X)).max() < 1e-9
+    X[:, 0] += 0.5 * t ** 2  # 1 m/s^2 along x
+    C = inertial_wrench_cov_from_poses(robot, t, X)
+    np.testing.assert_allclose(np.sqrt(C[25, 0, 0]), robot.mass_kg, rtol=1e-6)
+
+
+def test_tension_innovation_separates_consistent_and_wrong_tensions(robot):
+    from cablepose.solvers.dk import tension_innovation
+
+    r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
+    X, Z, T, _ = _equilibria(r, 3, seed=9)
+    term = set_b(r, 3.0)
+    plain = solve_sample(r, Z[0], pose_from_xyz_rpy(X[0]), term, sensors="sli")
+    std = np.full(4, 0.5)
+    assert tension_innovation(r, plain, (T[0], std)) < TENSION_GATE
+    assert tension_innovation(r, plain, (T[0] + np.array([0, 30.0, 0, 0]), std)) > TENSION_GATE
