@@ -50,6 +50,8 @@ from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_times, read_log, require_sensors
 from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
+from cablepose.models.rotations import rotation_from_rpy
+from cablepose.models.statics import statics_residual
 from cablepose.solvers.findings import table_findings
 from cablepose.solvers.termination import PAPER_INITIAL_GUESS, SUCCESS, WITH_POSE, Status, Termination, set_a, set_b
 
@@ -178,6 +180,8 @@ def _trust_params(config: Config) -> dict[str, Any]:
     opts["loss"] = tr.loss
     if tr.statics:  # issue 21: the statics rows (quasi-static logs)
         opts["statics"] = True
+    if tr.tensions:  # issue 21: the measured tensions' wrench balance
+        opts["tensions"] = True
     return opts
 
 
@@ -207,7 +211,8 @@ def smoother_params(config: Config, robot: Robot):
                           loss=config.trust.loss, max_std=_smoother_max_std(config),
                           motion_loss=config.prior.motion_loss,
                           implementation="gtsam" if config.solver.engine == "gtsam" else "vectorized",
-                          dynamics=config.trust.dynamics, statics=config.trust.statics)
+                          dynamics=config.trust.dynamics, statics=config.trust.statics,
+                          tensions=config.trust.tensions)
 
 
 def window_params(config: Config, robot: Robot):
@@ -404,8 +409,9 @@ def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool =
 
 # ----------------------------------------------------------------------------- modes
 def _tensions(log: Log, config: Config):
-    """The log's measured tensions when slack detection is on (``--slack``, issue 21), else None."""
-    return log.tensions_n if config.trust.slack else None
+    """The log's measured tensions when slack detection or the tension rows are on (``--slack``,
+    ``--tensions``, issue 21), else None."""
+    return log.tensions_n if config.trust.slack or config.trust.tensions else None
 
 
 def _numba() -> bool:
@@ -467,7 +473,7 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
         from cablepose.smoothing.smoother import smooth_trajectory
 
         res = smooth_trajectory(robot, log.t, log.measurements, params=smoother_params(config, robot), progress=bar,
-                                extra_factors=extra_factors)
+                                extra_factors=extra_factors, tensions=_tensions(log, config))
         note = f"smoother: {int(res.iterations[0]) if len(res.iterations) else 0} iterations; {res.stop_reason}"
         if res.prior is not None and res.prior.model == "wnoa":
             q = res.prior.q
@@ -541,6 +547,21 @@ def _warm_up(robot: Robot, log: Log, config: Config):
     return marker
 
 
+def statics_slack(robot: Robot, frame: pd.DataFrame) -> np.ndarray:
+    """(N, n) bool: without measured tensions, the cables whose tension eliminated by the statics
+    (the weighted least-squares tensions of :func:`cablepose.models.statics.statics_residual`) at
+    the row's pose is <= 0: the solution needs that cable slack (issue 21; a flag only, the
+    readings stay, as the statics rows were solved with them)."""
+    X = frame[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(dtype=float)
+    out = np.zeros((len(X), robot.n_cables), dtype=bool)
+    has = np.isfinite(X).all(axis=1)
+    if has.any():
+        st = statics_residual(robot, rotation_from_rpy(X[has, 3:]), X[has, :3], jacobians=False)
+        with np.errstate(invalid="ignore"):
+            out[has] = st.valid[:, None] & (st.tensions_n <= 0.0)
+    return out
+
+
 # ----------------------------------------------------------------------------- final statuses
 def finalize(frame: pd.DataFrame) -> pd.DataFrame:
     """The final statuses and flags (module docstring): a copy of ``frame`` with the boolean
@@ -587,10 +608,13 @@ def has_pose_mask(frame: pd.DataFrame) -> np.ndarray:
     return frame["status"].isin(_POSE_TEXT).to_numpy() | solved_mask(frame)
 
 
-def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
+def run_summary(frame: pd.DataFrame, what: str, robot_sensors: str | None = None) -> tuple[int, list[str]]:
     """(exit code, warnings) of a finished table: 3 when no row has a pose ("nothing solved"),
     else 0 with a warning that gives the counts and what to do when fewer than half the rows
-    are solved or any row is imprecise. ``estimate``, ``evaluate`` and ``export`` use it."""
+    are solved or any row is imprecise. ``estimate``, ``evaluate`` and ``export`` use it.
+    ``robot_sensors``: every sensor letter the robot has (``robot_sensor_letters``), named in
+    the "try more sensors" hint; None gives a hint without a set (a robot without swivel
+    pulleys has no ``s``)."""
     n = len(frame)
     if n == 0:
         return 0, []
@@ -602,8 +626,9 @@ def run_summary(frame: pd.DataFrame, what: str) -> tuple[int, list[str]]:
     warnings = []
     k = int(solved.sum())
     if k < 0.5 * n:
+        more = f"--sensors {robot_sensors}" if robot_sensors else "--sensors with every channel the robot has"
         warnings.append(f"{what}: only {k} of {n} rows solved ({100 * k / n:.1f}%; {int(pose.sum())} with a pose; "
-                        f"{counts}); try more sensors (--sensors sli), --mode smooth, or see the status column")
+                        f"{counts}); try more sensors ({more}), --mode smooth, or see the status column")
     # imprecise rows: solved and poorly determined (finalize's rule; no string search per row)
     imp = int((solved & (frame["status"] == Status.POORLY_DETERMINED.value).to_numpy()).sum())
     if imp:
@@ -620,6 +645,9 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
         raise LogFormatError(f"{log.source}: the log has no samples (0 rows)")
     check_times(log.t, str(log.source))  # a Log built in memory meets the reader's rule too
     require_sensors(log, robot, sensors_for(robot, config.input.sensors))
+    if config.trust.tensions and log.tensions_n is None:
+        raise LogFormatError(f"{log.source}: --tensions needs the measured tensions, columns "
+                             f"tau1..tau{robot.n_cables} (N); the log has none")
 
 
 def _check_physics(robot: Robot, config: Config) -> None:
@@ -635,6 +663,9 @@ def _check_physics(robot: Robot, config: Config) -> None:
             # 112 deg mean, 13% of the rows within 3 std) and lost 20% in position on sli
             raise OptionError("statics: mode window has no statics rows (measured: with them the window "
                               "diverged on sensors sl); use --mode smooth, dk or batch (docs/physics.md)")
+    if config.trust.tensions and config.mode == "window":
+        raise OptionError("tensions: mode window has no tension rows (not measured there); use --mode smooth, dk "
+                          "or batch (docs/physics.md)")
     if not config.trust.dynamics:
         return
     if config.mode != "smooth":
@@ -676,8 +707,11 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         mark_warm(cold)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
+    if config.trust.statics and _tensions(log, config) is None and config.mode in ("dk", "batch"):
+        frame = add_flags(frame, statics_slack(robot, frame), [f"statics_slack:cable{i + 1}"
+                                                               for i in range(robot.n_cables)])
     frame = finalize(frame)
-    _, warnings = run_summary(frame, str(log.source))
+    _, warnings = run_summary(frame, str(log.source), robot_sensor_letters(robot))
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
                     warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings,
