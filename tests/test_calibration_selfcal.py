@@ -396,3 +396,24 @@ def test_smoother_self_calibrates_by_default_and_the_flag_turns_it_off(robot):
     assert err(on) < 0.8 * err(off), (err(on), err(off))
     with pytest.raises(OptionError, match="no-self-calibrate"):
         estimate_result(_log(t, Z), robot, "smooth", self_calibrate=True, no_self_calibrate=True)
+
+
+def test_joint_start_reaches_the_minimum_of_the_staged_rounds(robot):
+    """calibrate(joint_start=True) (the self-calibration's refinements: the delay starts at the
+    global search's value) skips the round with the delay held and reaches the same joint
+    minimum as the default rounds, in fewer iterations."""
+    t, X = fast_swing(1500)
+    truth = calib(imu_delay=0.010, imu=np.deg2rad([-0.6, 0.1, 0.1]))
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, truth), 5)
+    start = truth.copy()
+    start[group_slices(N_CAB)["imu_delay"]] = 0.0085  # a global search's value, 1.5 ms off
+    kw = dict(groups=("imu", "imu_delay"), initial_value=start, method="lm")
+    staged = calibrate(robot, t, Z, **kw)
+    joint = calibrate(robot, t, Z, joint_start=True, **kw)
+    assert staged.calibration.info["converged"] and joint.calibration.info["converged"]
+    np.testing.assert_array_equal(joint.calibration.estimated, staged.calibration.estimated)
+    assert joint.calibration.estimated[group_slices(N_CAB)["imu_delay"]].all()
+    # the same minimum: within a hundredth of the reported std
+    d = np.abs(joint.calibration.value - staged.calibration.value)
+    assert np.all(d <= 0.01 * staged.calibration.std + 1e-12), d / staged.calibration.std
+    assert joint.iterations < staged.iterations
