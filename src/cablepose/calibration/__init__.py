@@ -22,7 +22,8 @@ from cablepose.calibration.selfcal import (
     default_self_calibration,
     self_calibrate,
 )
-from cablepose.calibration.solver import CalibrationResult, calibrate, calibration_crb, startup_calibration
+from cablepose.calibration.solver import CalibrationResult, calibrate, calibration_crb
+from cablepose.calibration.startup import startup_calibration
 
 __all__ = [
     "Calibration",

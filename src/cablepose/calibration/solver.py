@@ -62,13 +62,12 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
-from cablepose.errors import LogFormatError, OptionError
 from cablepose.models.lie import retract
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
 
-__all__ = ["CalibrationResult", "calibrate", "calibration_crb", "startup_calibration", "normal_equations",
+__all__ = ["CalibrationResult", "calibrate", "calibration_crb", "normal_equations",
            "reading_rates", "whitened_residuals", "solve_calibration", "initial_poses"]
 
 _CHUNK = 4096
@@ -763,39 +762,3 @@ def calibration_crb(robot: Robot, t, truth_xyz_rpy, calibration_value, *, sensor
                      prior, None, eiv=False)[0]
     cov = _safe_inverse(S)
     return bound_output(cov, idx, n, return_covariance)
-
-
-def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
-                        groups=("lengths", "swivels"), start_std_m: float = 0.2, start_std_deg: float = 20.0,
-                        **kwargs) -> CalibrationResult:
-    """Relative encoders: lengths and swivel angles logged as increments from an unknown start.
-
-    The unknown start values are length and swivel offsets (measured = model + offset, so the
-    start value of channel j is z_j(0) - o_j). Their prior is centred on the readings at a
-    rough guess of the first pose (``start_xyz_rpy``, e.g. the home pose), with std
-    ``start_std_m`` / ``start_std_deg``; then :func:`calibrate` solves offsets and poses
-    together. Needs a log with a few distinct static poses (the lab's power-on procedure):
-    one pose does not separate the offsets from the pose.
-    """
-    n = robot.n_cables
-    Z = np.asarray(measurements, dtype=float)
-    x0 = np.asarray(start_xyz_rpy, dtype=float)
-    if x0.shape != (6,) or not np.all(np.isfinite(x0)):
-        raise OptionError(f"start_xyz_rpy: expected 6 finite numbers [x, y, z, roll, pitch, yaw], got {x0}")
-    first = np.flatnonzero(np.isfinite(Z[:, :2 * n]).all(axis=1))
-    if first.size == 0:
-        raise LogFormatError("startup calibration: no row with every length and swivel reading")
-    prior = kwargs.pop("prior", None) or default_prior(robot)
-    h0 = static_model(robot, rotation_from_rpy(x0[None, 3:]), x0[None, :3], np.zeros(3 * n + 5), False)[0][0]
-    sl = group_slices(n)
-    pv, ps = prior.prior_value.copy(), prior.prior_std.copy()
-    z0 = Z[first[0]]
-    pv[sl["lengths"]] = z0[:n] - h0[:n]
-    pv[sl["swivels"]] = wrap_angle(z0[n:2 * n] - h0[n:2 * n])
-    ps[sl["lengths"]] = start_std_m
-    ps[sl["swivels"]] = np.deg2rad(start_std_deg)
-    pr = Calibration(n, pv, ps, np.zeros(pv.size, bool), pv.copy(), ps.copy(), {"source": "start-up guess"})
-    res = calibrate(robot, t, Z, sensors=sensors, groups=groups, prior=pr, **kwargs)
-    res.calibration.info["startup"] = {"start_xyz_rpy": [float(v) for v in x0], "start_std_m": start_std_m,
-                                       "start_std_deg": start_std_deg}
-    return res
