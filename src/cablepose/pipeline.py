@@ -47,7 +47,7 @@ from cablepose.errors import LogFormatError, OptionError, OutputPathError
 from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
-from cablepose.io.logs import Log, check_times, read_log, require_sensors
+from cablepose.io.logs import Log, check_log_ranges, check_times, read_log, require_sensors
 from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
 from cablepose.solvers.findings import table_findings
@@ -222,8 +222,15 @@ def window_params(config: Config, robot: Robot):
 
 # ----------------------------------------------------------------------------- inputs, outputs
 def read_input_log(path, robot: Robot, config: Config) -> Log:
-    """Read a log with the configuration's units or log format."""
-    return read_log(path, robot, units=config.input.units, log_format=config.input.log_format)
+    """Read a log with the configuration's units or log format. With a calibration file (and
+    no self-calibration) the range check waits for the calibration (:func:`calibration_step`):
+    relative encoders read as increments from power-on until their start-up offsets apply."""
+    return read_log(path, robot, units=config.input.units, log_format=config.input.log_format,
+                    check=not _checks_after_calibration(config))
+
+
+def _checks_after_calibration(config: Config) -> bool:
+    return bool(config.calibration.calibration) and not config.calibration.self_calibrate
 
 
 def check_inputs(config: Config) -> None:
@@ -359,7 +366,10 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
         cal = read_calibration(cc.calibration, robot)
         say(f"calibration {cc.calibration} applied")
     Z = apply_calibration(robot, log.t, log.measurements, cal)
-    return _replace(log, measurements=Z), cal
+    log = _replace(log, measurements=Z)
+    if _checks_after_calibration(config):  # read_input_log left it to this point
+        log = check_log_ranges(log, robot, config.input.units if not config.input.log_format else None)
+    return log, cal
 
 
 def latency_after_calibration(robot: Robot, cal) -> Robot:

@@ -72,6 +72,30 @@ def _toml_value(v) -> str:
     raise TypeError(f"calibration file: cannot write {type(v).__name__}")
 
 
+def _startup_lines(info: dict) -> list[str]:
+    """``[calibration.startup]`` (a start-up solve's dwells, starts, not-estimated groups),
+    ``[calibration.start_sensitivity]`` and ``[calibration.dropped]`` (rows left out, by reason)."""
+    su = info.get("startup")
+    if not su:
+        return []
+    lines = ["[calibration.startup]"]
+    for k, v in su.items():
+        if v is None or isinstance(v, dict):
+            continue
+        lines.append(f"{k} = {_toml_value(v)}")
+    for k, v in (su.get("error_scale") or {}).items():
+        lines.append(f"error_scale_{k} = {_toml_value(float(v))}")
+    for k, v in (su.get("not_estimated") or {}).items():
+        lines.append(f"not_estimated_{k} = {_toml_value(str(v))}")
+    if info.get("start_sensitivity"):
+        lines.append("[calibration.start_sensitivity]")
+        lines += [f"{k} = {_toml_value(float(v))}" for k, v in info["start_sensitivity"].items()]
+    if su.get("dropped"):
+        lines.append("[calibration.dropped]")
+        lines += [f"{_toml_value(str(k))} = {_toml_value(str(v))}" for k, v in su["dropped"].items()]
+    return lines
+
+
 def write_calibration(path, calibration: Calibration, robot: Robot, provenance: dict | None = None) -> Path:
     """Write ``calibration`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
@@ -118,6 +142,7 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
     if info.get("not_applied"):
         lines.append("[calibration.not_applied]")
         lines += [f"{k} = {_toml_value(str(v))}" for k, v in info["not_applied"].items()]
+    lines += _startup_lines(info)
     sl = group_slices(robot.n_cables)
     for g, (table, unit, conv) in FILE_TABLES.items():
         s = sl[g]
@@ -148,7 +173,8 @@ HEAD_KEYS = ("format", "version", "created_utc", "cablepose_version", "robot_nam
              "n_cables", "log_file", "log_sha256", "sensors", "groups", "samples_used", "samples_total",
              "samples_calibration", "iterations", "rounds", "stop_reason", "converged", "loss", "rate_halfwidth_s",
              "source", "prior_from", "unobservable", "observability_rule", "observability_limit", "block_s",
-             "applied_groups", "heldout_gain", "heldout_rule", "not_applied", "held_at_prior_groups")
+             "applied_groups", "heldout_gain", "heldout_rule", "not_applied", "held_at_prior_groups",
+             "startup", "start_sensitivity", "dropped")
 #: Keys of every parameter table
 TABLE_KEYS = ("unit", "value", "std", "prior", "prior_std", "estimated")
 #: Largest magnitude (SI) of a value of each group that a file may hold (a latency of a second

@@ -10,7 +10,7 @@ from pathlib import Path
 #: cablepose.calibration.params.GROUPS and DEFAULT_GROUPS, spelled out so that building the
 #: parser imports no numpy (a test holds them equal)
 _GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
-from cablepose.errors import OptionError, OutputPathError
+from cablepose.errors import LogFormatError, OptionError, OutputPathError
 
 _DEFAULT_GROUPS_ARG = "lengths,swivels,imu,imu_delay"  # cablepose.calibration.SELF_CALIBRATION_GROUPS
 
@@ -54,26 +54,19 @@ def run_calibration(robot, log, args, out=None):
     prior = calibration_prior(robot, getattr(args, "prior", None))
     t0 = time.perf_counter()
     if getattr(args, "startup", False):
-        kw = dict(sensors=args.sensors, groups=args.groups, prior=prior, loss=args.calib_loss,
-                  rate_halfwidth_s=args.rate_halfwidth, max_iterations=args.calib_max_iterations)
-        # static poses carry no latency information (and the swivels arrive with the lengths)
-        kw["groups"] = tuple(g for g in args.groups if not g.endswith("_delay"))
-        if not kw["groups"]:
-            raise OptionError("--startup: no group left to calibrate (latencies are not estimated from static poses)")
         start = np.concatenate([args.start_xyz_m, np.deg2rad(args.start_rpy_deg)])
-        res = startup_calibration(robot, log.t, log.measurements, start, **kw)
-        # a group the data cannot determine is held at its prior in the solve too, so that what
-        # the file says (the prior) is what the other groups were solved with
-        from cablepose.calibration.params import group_slices
-
-        sl = group_slices(robot.n_cables)
-        held = [g for g in kw["groups"] if not res.calibration.estimated[sl[g]].all()]
-        if held and len(held) < len(kw["groups"]):
-            kw["groups"] = tuple(g for g in kw["groups"] if g not in held)
-            res = startup_calibration(robot, log.t, log.measurements, start, **kw)
-            res.calibration.info["held_at_prior_groups"] = held
-        summary = f"{res.iterations} iterations, {res.calibration.info['samples_used']} of " \
-                  f"{res.calibration.info['samples_total']} samples"
+        # the delay groups are dropped there (static poses carry no latency information), a
+        # group the dwells cannot determine is held at its prior and the others solved again
+        res = startup_calibration(robot, log.t, log.measurements, start, sensors=args.sensors, groups=args.groups,
+                                  prior=prior, loss=args.calib_loss, rate_halfwidth_s=args.rate_halfwidth,
+                                  max_iterations=args.calib_max_iterations)
+        su = res.calibration.info["startup"]
+        if su.get("offsets_not_determined"):
+            raise LogFormatError(f"{log.source}: --startup: the {' and '.join(su['offsets_not_determined'])} offsets "
+                                 f"are not determined by its {su['static_dwells']} static dwells; log more distinct "
+                                 "static poses (8 or more, spread over the workspace)")
+        summary = f"{res.iterations} iterations, {su['static_dwells']} static dwells on " \
+                  f"{res.calibration.info['samples_used']} of {res.calibration.info['samples_total']} rows"
     else:
         res = self_calibrate(robot, log.t, log.measurements, sensors=args.sensors, groups=args.groups,
                              prior=prior, rate_halfwidth_s=args.rate_halfwidth,
@@ -87,6 +80,8 @@ def run_calibration(robot, log, args, out=None):
         info["log_sha256"] = file_sha256(src)
     info["elapsed_s"] = elapsed
     print_calibration(res.calibration, out)
+    if getattr(args, "startup", False):
+        print_startup(res.calibration, out)
     if hasattr(res, "lines"):
         print("held-out check per group (gain: whitened cost of the data each fold was not fitted on):", file=out)
         for line in res.lines():
@@ -110,6 +105,28 @@ def print_calibration(cal, out=None) -> None:
             name, v, s = name[:-4] + "_deg", np.rad2deg(v), np.rad2deg(s)
         state = "estimated" if e else "not applied: kept at prior"
         print(f"  {name:22s} {v:+12.6g} +- {s:<10.3g} {state}", file=out)
+
+
+def print_startup(cal, out=None) -> None:
+    """The start-up solve's held and not-estimated groups, start sensitivity and dropped rows."""
+    import numpy as np
+
+    out = sys.stdout if out is None else out
+    info = cal.info
+    su = info["startup"]
+    for g, why in (su.get("not_estimated") or {}).items():
+        print(f"  {g}: not estimated: {why}", file=out)
+    for g in info.get("held_at_prior_groups") or ():
+        print(f"  {g}: held at its prior in the solve (not determined by the static dwells), written as its prior",
+              file=out)
+    sens = info.get("start_sensitivity") or {}
+    if sens:
+        worst_m = max((v for k, v in sens.items() if k.endswith("_m")), default=0.0)
+        worst_deg = np.rad2deg(max((v for k, v in sens.items() if k.endswith("_rad")), default=0.0))
+        print(f"start sensitivity: {su['starts_at_minimum']} of {su['starts']} starts reached the minimum; their "
+              f"largest spread {worst_m * 1e3:.3g} mm, {worst_deg:.3g} deg (the std above is at least this)", file=out)
+    for why, rows in (su.get("dropped") or {}).items():
+        print(f"dropped {why}: {rows}", file=out)
 
 
 def add_calibration_options(p) -> None:

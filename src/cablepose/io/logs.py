@@ -385,6 +385,31 @@ def _meta_path(path: Path) -> Path:
     return path.with_name(path.name + ".meta.json")
 
 
+def check_log_ranges(log: Log, robot: Robot, units=None) -> Log:
+    """The range check of :func:`read_log` (``check``) on a log already read without it, e.g.
+    after a calibration that turns relative encoder readings into absolute ones: a new Log with
+    the out-of-range cells NaN and marked in ``out_of_range`` (with the cells marked before);
+    a channel out of range as a whole raises :class:`cablepose.io.units.UnitError`."""
+    from cablepose.io.units import Units, check_ranges, parse_units
+
+    units = units if isinstance(units, Units) else parse_units(units)
+    if "cablepose_version" in log.metadata and "time" not in units.explicit:
+        units = replace(units, explicit=units.explicit | {"time"})
+    Z = np.array(log.measurements, dtype=float)
+    names = robot.channel_names
+    cols = {"t": np.asarray(log.t, dtype=float)}
+    cols.update({name: Z[:, j] for j, name in enumerate(names) if log.present[j]})
+    report = check_ranges(cols, robot, units, log.source, lambda i: f"{log.source}: row {i + 1}")
+    mask = np.zeros(Z.shape, dtype=bool)
+    for k, name in enumerate(report.columns):
+        if name in names:
+            mask[:, names.index(name)] = report.mask[:, k]
+    Z[mask] = np.nan
+    if log.out_of_range is not None:
+        mask = mask | log.out_of_range
+    return replace(log, measurements=Z, out_of_range=mask)
+
+
 def _read_metadata(path: Path) -> dict:
     if path.suffix.lower() == ".parquet":
         try:
