@@ -1,0 +1,143 @@
+"""Start-up calibration over simulated sessions (issue 18 item 7).
+
+Each run simulates a start-up session (:func:`cablepose.sim.startup.startup_session`: the
+prototype driven through K static poses, a dwell at each, logged at 10 Hz with the realistic
+errors, lengths and swivels relative to the power-on pose), calibrates it with
+:func:`cablepose.calibration.startup_calibration` (what ``calibrate --startup`` runs, default
+groups) from a first-pose guess ``--offset-m`` away in a random direction and rotated by
+``--offset-deg`` about a random axis, and then runs ``estimate --calibration`` (the API, mode
+dk) on the relative log. Reported per K:
+
+- the 3-std coverage of every offset (runs with |estimate - truth| <= 3 std, of the runs where
+  it is estimated) and the largest |z|;
+- the start sensitivity (largest spread over the starts that reached the minimum) beside the
+  median std, and how many of the starts reached it;
+- the delays reported ``estimated`` (must be 0) and the groups held at their prior;
+- rows kept by ``estimate --calibration``: rows out / rows in, rows with a range flag, rows solved.
+
+    python experiments/startup_calibration.py --runs 50
+    python experiments/startup_calibration.py --runs 5 --poses 8 --dwell 2
+
+The error-free simulation and the solve are deterministic per seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def random_guess(truth0: np.ndarray, offset_m: float, offset_deg: float, rng) -> np.ndarray:
+    """The true first pose moved by ``offset_m`` in a random direction and rotated by
+    ``offset_deg`` about a random axis (xyz, rpy in rad)."""
+    from scipy.spatial.transform import Rotation
+
+    d = rng.normal(size=3)
+    d *= offset_m / np.linalg.norm(d)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R0 = Rotation.from_euler("xyz", truth0[3:])
+    R = R0 * Rotation.from_rotvec(np.deg2rad(offset_deg) * axis)
+    return np.concatenate([truth0[:3] + d, R.as_euler("xyz")])
+
+
+def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
+    from cablepose.api import estimate
+    from cablepose.calibration import startup_calibration, write_calibration
+    from cablepose.calibration.params import group_slices
+    from cablepose.models.rotations import wrap_angle
+    from cablepose.sim.simulate import save_simulation
+    from cablepose.sim.startup import startup_session
+
+    n = robot.n_cables
+    sim = startup_session(robot, k, errors, seed=seed, dwell_s=args.dwell)
+    tr = sim.metadata["calibration_truth"]
+    truth = np.concatenate([tr["length_offsets_m"], tr["swivel_offsets_rad"]])
+    guess = random_guess(sim.truth[0], args.offset_m, args.offset_deg, np.random.default_rng(10_000 + seed))
+    t0 = time.perf_counter()
+    res = startup_calibration(robot, sim.t, sim.measurements, guess, groups=args.groups.split(","))
+    seconds = time.perf_counter() - t0
+    cal = res.calibration
+    sl = group_slices(n)
+    off = np.r_[np.arange(sl["lengths"].start, sl["lengths"].stop), np.arange(sl["swivels"].start, sl["swivels"].stop)]
+    err = cal.value[off] - truth
+    err[n:] = wrap_angle(err[n:])
+    z = err / cal.std[off]
+    est = cal.estimated[off]
+    delays = int(cal.estimated[sl["imu_delay"]].sum() + cal.estimated[sl["swivel_delay"]].sum())
+    sens = np.array([cal.info["start_sensitivity"].get(nm, np.nan) for nm in np.array(cal.names)[off]])
+    out = {"k": k, "seed": seed, "z": z, "est": est, "std": cal.std[off], "err": err, "sens": sens,
+           "delays": delays, "held": tuple(cal.info.get("held_at_prior_groups") or ()),
+           "starts_at_min": cal.info["startup"]["starts_at_minimum"], "starts": cal.info["startup"]["starts"],
+           "seconds": seconds, "rows": len(sim)}
+    if args.no_estimate:
+        return out
+    log = folder / f"startup_{k}_{seed}.parquet"
+    calf = folder / f"startup_{k}_{seed}.toml"
+    save_simulation(robot, sim, log)
+    write_calibration(calf, cal, robot)
+    frame = estimate(str(log), mode="dk", calibration=str(calf))
+    flags = frame["flags"].astype(str) if "flags" in frame else None
+    out.update({"rows_out": len(frame), "range_rows": int(flags.str.contains("range:").sum()) if flags is not None
+                else 0, "solved": int(frame["solved"].sum()) if "solved" in frame else -1})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--poses", default="8,27", help="static pose counts, comma separated (default 8,27)")
+    ap.add_argument("--dwell", type=float, default=2.0, help="dwell at each pose (s; default 2)")
+    ap.add_argument("--offset-m", type=float, default=0.15, help="start guess distance from the truth (m)")
+    ap.add_argument("--offset-deg", type=float, default=10.0, help="start guess rotation from the truth (deg)")
+    ap.add_argument("--errors", default="realistic")
+    ap.add_argument("--groups", default="lengths,swivels,imu,imu_delay",
+                    help="groups asked for (default: calibrate's default groups)")
+    ap.add_argument("--no-estimate", action="store_true", help="skip estimate --calibration (faster)")
+    args = ap.parse_args()
+    from cablepose.models.robot import load_robot
+    from cablepose.sim.errors import load_errors
+
+    robot = load_robot(None)
+    errors = load_errors(robot, args.errors)
+    print(f"start-up sessions: {args.runs} runs per pose count, {args.errors} errors, 10 Hz, dwell {args.dwell:g} s, "
+          f"guess {args.offset_m * 100:g} cm / {args.offset_deg:g} deg off, groups {args.groups}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in (int(v) for v in args.poses.split(",")):
+            runs = [one_run(robot, errors, k, seed, args, Path(tmp)) for seed in range(args.runs)]
+            Z = np.array([r["z"] for r in runs])
+            E = np.array([r["est"] for r in runs])
+            S = np.array([r["std"] for r in runs])
+            SENS = np.array([r["sens"] for r in runs])
+            n = robot.n_cables
+            names = [f"l{i + 1}" for i in range(n)] + [f"sigma{i + 1}" for i in range(n)]
+            print(f"\n## {k} static poses ({runs[0]['rows']} rows per session; calibration "
+                  f"{np.median([r['seconds'] for r in runs]):.2f} s median)")
+            print("| offset | estimated | within 3 std | max abs z | median std | median start sensitivity |")
+            print("|---|---|---|---|---|---|")
+            for j, nm in enumerate(names):
+                e = E[:, j]
+                cov = np.mean(np.abs(Z[e, j]) <= 3.0) if e.any() else np.nan
+                unit, f = ("mm", 1e3) if j < n else ("deg", np.rad2deg(1.0))
+                print(f"| {nm} | {e.sum()}/{len(runs)} | {100 * cov:.0f}% | {np.max(np.abs(Z[e, j]), initial=0):.2f} | "
+                      f"{np.median(S[e, j]) * f:.3g} {unit} | {np.nanmedian(SENS[e, j]) * f:.2g} {unit} |")
+            allcov = np.mean(np.abs(Z[E]) <= 3.0) if E.any() else np.nan
+            print(f"all offsets: {100 * allcov:.1f}% within 3 std ({int(E.sum())} estimated of {E.size}); "
+                  f"worst offset {100 * min(np.mean(np.abs(Z[E[:, j], j]) <= 3) for j in range(2 * n)):.0f}%")
+            print(f"delays reported estimated: {sum(r['delays'] for r in runs)}; held at prior: "
+                  f"{sorted({g for r in runs for g in r['held']})} in "
+                  f"{sum(bool(r['held']) for r in runs)} runs; starts at the minimum: "
+                  f"{min(r['starts_at_min'] for r in runs)}-{max(r['starts_at_min'] for r in runs)} of "
+                  f"{runs[0]['starts']}")
+            if not args.no_estimate:
+                print(f"estimate --calibration: rows out = rows in in {sum(r['rows_out'] == r['rows'] for r in runs)}"
+                      f"/{len(runs)} runs; range-flagged rows {sum(r['range_rows'] for r in runs)}; solved "
+                      f"{sum(r['solved'] for r in runs)} of {sum(r['rows'] for r in runs)} rows")
+
+
+if __name__ == "__main__":
+    main()
