@@ -7,8 +7,9 @@ offsets (measured = model + offset, paper eqs. 4-6 with the offsets of
 distinct static poses; :func:`startup_calibration` solves the offsets (and the AHRS mounting
 where the poses determine it) together with the K poses:
 
-1. **Static dwells** (:func:`static_dwells`). Rows where every length stays within
-   :data:`STILL_STD` reading std of the dwell's running median, for at least ``min_rows`` rows,
+1. **Static dwells** (:func:`static_dwells`). Rows whose lengths stay within the chi-square
+   quantile :data:`STILL_PROBABILITY` of the dwell's running median (whitened by the reading
+   std), for at least ``min_rows`` rows,
    form a dwell; its readings are replaced by their per-channel median (robust to spikes and to
    the last rows of a deceleration). A dwell's median is one reading with the channel's std:
    errors that stay constant while the platform stands (stiction, AHRS bias, the rest of a
@@ -42,11 +43,11 @@ from cablepose.models.calibration import static_model
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
-__all__ = ["startup_calibration", "static_dwells", "row_ranges", "STILL_STD", "SAME_MINIMUM_COST"]
+__all__ = ["startup_calibration", "static_dwells", "row_ranges", "STILL_PROBABILITY", "SAME_MINIMUM_COST"]
 
-#: a row belongs to a static dwell while every length is within this many reading std of the
-#: dwell's running median
-STILL_STD = 4.0
+#: a row belongs to a static dwell while its lengths' whitened squared distance from the dwell's
+#: running median is within the chi-square quantile of this probability
+STILL_PROBABILITY = 0.999
 #: starts whose final cost is within this of the lowest (0.5 chi-square units: a 1-std change
 #: of one parameter) reached the same minimum; their spread is the start sensitivity
 SAME_MINIMUM_COST = 0.5
@@ -74,15 +75,21 @@ def row_ranges(rows: np.ndarray, t: np.ndarray | None = None, limit: int = 12) -
     return "rows " + ", ".join(parts) + more
 
 
-def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_std: float = STILL_STD):
+def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_probability: float = STILL_PROBABILITY):
     """Static dwells of a log: a list of row-index arrays, one per dwell, and the per-row
     reason a row is in none (object array, "" inside a dwell).
 
-    A dwell grows while every finite length of the next row is within ``still_std`` reading
-    std of the dwell's median so far; a run shorter than ``min_rows`` is not a dwell."""
+    A dwell grows while the next row's lengths are within the ``still_probability`` quantile of
+    the chi-square distance (whitened by the lengths' reading std) from the dwell's median so
+    far; a run shorter than ``min_rows`` is not a dwell."""
     n = robot.n_cables
     L = np.asarray(Z, dtype=float)[:, :n]
-    tol = still_std * robot.channel_std[:n]
+    from scipy.special import chdtri
+
+    sd = robot.channel_std[:n]
+    # the whitened distance of a row's lengths from the dwell's median: within the chi-square
+    # quantile of STILL_PROBABILITY for the lengths it has (a row at rest passes 99.9 % of the time)
+    limit = np.array([0.0] + [float(chdtri(k, 1.0 - still_probability)) for k in range(1, n + 1)])
     N = L.shape[0]
     reason = np.full(N, "", dtype=object)
     has = np.isfinite(L).any(axis=1)
@@ -102,8 +109,9 @@ def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_std: flo
             continue
         if cur:
             med = np.nanmedian(L[cur[-min(len(cur), 50):]], axis=0)
-            d = np.abs(L[i] - med)
-            if np.all(~np.isfinite(d) | (d <= tol)):
+            d = (L[i] - med) / sd
+            fin = np.isfinite(d)
+            if fin.any() and float(np.sum(d[fin] ** 2)) <= limit[int(fin.sum())]:
                 cur.append(i)
                 continue
             close()
