@@ -59,7 +59,9 @@ def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
     truth = np.concatenate([tr["length_offsets_m"], tr["swivel_offsets_rad"]])
     guess = random_guess(sim.truth[0], args.offset_m, args.offset_deg, np.random.default_rng(10_000 + seed))
     t0 = time.perf_counter()
-    res = startup_calibration(robot, sim.t, sim.measurements, guess, groups=args.groups.split(","))
+    tensions = None if args.no_tensions else sim.tensions_n  # calibrate --startup passes the log's tau columns
+    res = startup_calibration(robot, sim.t, sim.measurements, guess, groups=args.groups.split(","),
+                              tensions_n=tensions)
     seconds = time.perf_counter() - t0
     cal = res.calibration
     sl = group_slices(n)
@@ -73,7 +75,7 @@ def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
     out = {"k": k, "seed": seed, "z": z, "est": est, "std": cal.std[off], "err": err, "sens": sens,
            "delays": delays, "held": tuple(cal.info.get("held_at_prior_groups") or ()),
            "starts_at_min": cal.info["startup"]["starts_at_minimum"], "starts": cal.info["startup"]["starts"],
-           "seconds": seconds, "rows": len(sim)}
+           "seconds": seconds, "rows": len(sim), "low": cal.info["startup"]["low_tension_swivels_left_out"]}
     if args.no_estimate:
         return out
     log = folder / f"startup_{k}_{seed}.parquet"
@@ -98,14 +100,23 @@ def main() -> None:
     ap.add_argument("--groups", default="lengths,swivels,imu,imu_delay",
                     help="groups asked for (default: calibrate's default groups)")
     ap.add_argument("--no-estimate", action="store_true", help="skip estimate --calibration (faster)")
+    ap.add_argument("--no-tensions", action="store_true",
+                    help="no measured tensions (the statics at the solved poses find the low-tension swivels)")
+    ap.add_argument("--low-tension-n", type=float, default=None,
+                    help="override cablepose.calibration.startup.LOW_TENSION_N (0: keep every swivel reading)")
     args = ap.parse_args()
     from cablepose.models.robot import load_robot
     from cablepose.sim.errors import load_errors
 
     robot = load_robot(None)
     errors = load_errors(robot, args.errors)
+    if args.low_tension_n is not None:
+        import cablepose.calibration.startup as su
+
+        su.LOW_TENSION_N = args.low_tension_n
     print(f"start-up sessions: {args.runs} runs per pose count, {args.errors} errors, 10 Hz, dwell {args.dwell:g} s, "
-          f"guess {args.offset_m * 100:g} cm / {args.offset_deg:g} deg off, groups {args.groups}")
+          f"guess {args.offset_m * 100:g} cm / {args.offset_deg:g} deg off, groups {args.groups}, "
+          f"{'no tensions' if args.no_tensions else 'measured tensions'}")
     with tempfile.TemporaryDirectory() as tmp:
         for k in (int(v) for v in args.poses.split(",")):
             runs = [one_run(robot, errors, k, seed, args, Path(tmp)) for seed in range(args.runs)]
@@ -128,6 +139,7 @@ def main() -> None:
             allcov = np.mean(np.abs(Z[E]) <= 3.0) if E.any() else np.nan
             print(f"all offsets: {100 * allcov:.1f}% within 3 std ({int(E.sum())} estimated of {E.size}); "
                   f"worst offset {100 * min(np.mean(np.abs(Z[E[:, j], j]) <= 3) for j in range(2 * n)):.0f}%")
+            print(f"low-tension swivel readings left out: {sum(r['low'] for r in runs)} in {len(runs)} runs")
             print(f"delays reported estimated: {sum(r['delays'] for r in runs)}; held at prior: "
                   f"{sorted({g for r in runs for g in r['held']})} in "
                   f"{sum(bool(r['held']) for r in runs)} runs; starts at the minimum: "

@@ -41,6 +41,23 @@ def _guess(sim, dx=(0.09, -0.09, 0.08), yaw_deg=10.0):
     return g
 
 
+def test_low_tension_swivels_are_left_out(robot, session8):
+    """Measured tensions below 30 N (or, without them, the statics at the solved poses) take
+    the dwell's swivel reading out; the count is recorded with its source."""
+    from cablepose.calibration.startup import LOW_TENSION_N
+
+    sim = session8
+    dwells, _ = static_dwells(robot, sim.measurements)
+    expected = int(sum((np.median(sim.tensions_n[d], axis=0) < LOW_TENSION_N).sum() for d in dwells))
+    assert expected > 0  # the 8-pose box holds cables below 30 N
+    g = _guess(sim)
+    su = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels"),
+                             tensions_n=sim.tensions_n).calibration.info["startup"]
+    assert su["low_tension_swivels_left_out"] == expected and su["low_tension_source"] == "measured tensions"
+    su = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels")).calibration.info["startup"]
+    assert su["low_tension_source"].startswith("statics") and su["low_tension_swivels_left_out"] > 0
+
+
 def test_session_is_relative_with_its_offsets_as_truth(robot):
     sim = startup_session(robot, 8, None, seed=0, dwell_s=1.0)
     n = robot.n_cables
@@ -119,7 +136,8 @@ def test_a_held_group_is_held_and_written_as_solved(robot, session8, tmp_path):
 
     sim = session8
     g = _guess(sim)
-    res = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels", "imu"))
+    T = sim.tensions_n  # measured tensions: the same low-tension swivel readings left out in both solves
+    res = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels", "imu"), tensions_n=T)
     cal = res.calibration
     sl = group_slices(robot.n_cables)
     held = cal.info["held_at_prior_groups"] or []
@@ -129,7 +147,8 @@ def test_a_held_group_is_held_and_written_as_solved(robot, session8, tmp_path):
     assert np.array_equal(res.solved_value[sl["imu"]], cal.prior_value[sl["imu"]])  # held in the solve too
     for grp in ("lengths", "swivels"):
         assert np.array_equal(cal.value[sl[grp]], res.solved_value[sl[grp]])
-    alone = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels")).calibration
+    alone = startup_calibration(robot, sim.t, sim.measurements, g, groups=("lengths", "swivels"),
+                                tensions_n=T).calibration
     assert np.allclose(alone.value, cal.value, atol=1e-9, rtol=0)
     path = tmp_path / "cal.toml"
     write_calibration(path, cal, robot)

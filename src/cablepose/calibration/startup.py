@@ -27,7 +27,11 @@ where the poses determine it) together with the K poses:
    cost wins. **Start sensitivity**: the largest distance of a parameter from the winner over
    the starts that reach the winner's cost (within :data:`SAME_MINIMUM_COST`); the reported
    std is never below it.
-4. **A held group is held.** A group that the winner does not determine (any parameter
+4. **Low tension.** A swivel reading of a dwell whose cable tension is below
+   :data:`LOW_TENSION_N` is left out (pulley friction holds it off the cable: a bias that
+   stays while the platform stands). The tension is the log's measured one when it has the
+   ``tau`` columns, else the statics at the solved pose (then the starts are solved again).
+5. **A held group is held.** A group that the winner does not determine (any parameter
    unobservable) is held at its prior and the others are solved again (multi-start again), so
    the file holds exactly the values the solve used, and fits as well as the solve did.
 """
@@ -53,6 +57,9 @@ STILL_PROBABILITY = 0.999
 SAME_MINIMUM_COST = 0.5
 _DELAY_GROUPS = ("imu_delay", "swivel_delay")
 _OFFSET_GROUPS = ("lengths", "swivels")
+#: below this tension (N) a swivel pulley's friction holds it off the cable's direction (SPEC
+#: section 10: swivel errors 2-4x larger below 30 N): its dwell reading is left out
+LOW_TENSION_N = 30.0
 _WHY_NO_DELAY = ("static poses carry no latency information (the readings do not change while the platform "
                  "stands) and the swivels arrive in the same message as the lengths")
 
@@ -168,6 +175,14 @@ def _offsets_at(robot: Robot, z0: np.ndarray, x: np.ndarray, base: np.ndarray) -
     return c
 
 
+def _without_low_swivels(Zd: np.ndarray, low: np.ndarray | None, n: int) -> np.ndarray:
+    out = Zd.copy()
+    if low is not None:
+        sw = out[:, n:2 * n]
+        sw[low] = np.nan
+    return out
+
+
 def _error_scale(robot: Robot, td, Zd, res: CalibrationResult, m_med: float) -> np.ndarray:
     """(3,) factors on the length, swivel and attitude std: sqrt(sum of the group's squared
     whitened residuals at the solution / its share of the degrees of freedom), at least
@@ -229,14 +244,16 @@ def _multi_start(robot, td, Zd, starts, z0, prior, sensors, groups, kwargs):
 def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
                         groups=("lengths", "swivels", "imu"), start_std_m: float = 0.2, start_std_deg: float = 20.0,
                         spread_m: float = 0.15, spread_deg: float = 10.0, min_rows: int = 5,
-                        prior: Calibration | None = None, **kwargs) -> CalibrationResult:
+                        prior: Calibration | None = None, tensions_n=None, **kwargs) -> CalibrationResult:
     """Relative encoders: lengths and swivel angles logged as increments from an unknown start
     (see the module docstring for the steps).
 
     ``start_xyz_rpy``: a rough guess of the first pose (m, rad), e.g. the home pose. ``groups``:
     the groups to solve (delay groups are dropped: never estimated from static poses).
     ``spread_m`` / ``spread_deg``: the multi-start's moves of the guess (0 = one start).
-    ``min_rows``: the shortest static dwell. Other keywords go to
+    ``min_rows``: the shortest static dwell. ``tensions_n`` (N, n): measured tensions (the
+    log's ``tau`` columns), else the statics at the solved poses tell which swivel readings are
+    at low tension (:data:`LOW_TENSION_N`: left out). Other keywords go to
     :func:`cablepose.calibration.calibrate`. Returns the winner's result on the log's rows:
     ``xyz_rpy`` the dwell's pose on each of its rows (NaN on dropped rows), ``used`` the rows of
     solved dwells; ``calibration.info["startup"]`` records the dwells, the dropped rows with
@@ -272,17 +289,41 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
     pr = Calibration(n, pv, ps, np.zeros(pv.size, bool), pv.copy(), ps.copy(), {"source": "start-up guess"})
     starts = _starts(x0, spread_m, spread_deg) if (spread_m > 0 or spread_deg > 0) else [x0.copy()]
 
+    # swivels at low tension (pulley friction): left out of the dwells where the measured
+    # tension (the log's, when it has them) or, else, the statics at the solved pose is below
+    # LOW_TENSION_N
+    low = None
+    tension_source = "statics at the solved dwell poses"
+    if tensions_n is not None and np.isfinite(tensions_n).any():
+        T = np.asarray(tensions_n, dtype=float)
+        Td = np.array([np.nanmedian(T[d], axis=0) if np.isfinite(T[d]).any() else np.full(n, np.nan)
+                       for d in dwells])
+        low = np.isfinite(Td) & (Td < LOW_TENSION_N)
+        tension_source = "measured tensions"
+    Zs = _without_low_swivels(Zd, low, n)
+
     held: list[str] = []
     current = solve_groups
     m_med = float(np.median([d.size for d in dwells]))
     while True:
-        res0, results, best = _multi_start(robot, td, Zd, starts, z0, pr, sensors, current, kwargs)
+        res0, results, best = _multi_start(robot, td, Zs, starts, z0, pr, sensors, current, kwargs)
+        if low is None:
+            from cablepose.models.statics import tensions_at
+
+            Xd = res0.xyz_rpy
+            ok = np.isfinite(Xd).all(axis=1)
+            low = np.zeros((len(dwells), n), dtype=bool)
+            if ok.any():
+                low[ok] = tensions_at(robot, Xd[ok])[0] < LOW_TENSION_N
+            if low.any():
+                Zs = _without_low_swivels(Zd, low, n)
+                continue
         res = res0
         # the dwells' error level, measured: each channel group's std scaled by its residual
         # rms over the fit's degrees of freedom, then the winner solved again with it
-        scale = _error_scale(robot, td, Zd, res, m_med)
+        scale = _error_scale(robot, td, Zs, res, m_med)
         robot_s = _scaled_robot(robot, scale)
-        res = calibrate(robot_s, td, Zd, sensors=sensors, groups=current, prior=pr, initial_xyz_rpy=res.xyz_rpy,
+        res = calibrate(robot_s, td, Zs, sensors=sensors, groups=current, prior=pr, initial_xyz_rpy=res.xyz_rpy,
                         initial_value=res.solved_value, **kwargs)
         cal = res.calibration
         # the offsets of relative encoders have no prior worth holding them at (the guess): only
@@ -336,7 +377,9 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
         "start_xyz_rpy": [float(v) for v in x0], "start_std_m": start_std_m, "start_std_deg": start_std_deg,
         "static_dwells": len(dwells), "error_scale": {"lengths": float(scale[0]), "swivels": float(scale[1]),
                                                       "attitude": float(scale[2])},
-        "offsets_not_determined": failed or None, "dwell_rows": [int(d.size) for d in dwells],
+        "offsets_not_determined": failed or None,
+        "low_tension_swivels_left_out": int(low.sum()) if low is not None else 0,
+        "low_tension_source": tension_source, "dwell_rows": [int(d.size) for d in dwells],
         "min_dwell_rows": int(min_rows), "dwell_reading": "per-channel median, one reading's std",
         "starts": len(starts), "starts_at_minimum": len(same), "winner": int(best),
         "other_minima_cost": other,

@@ -59,7 +59,7 @@ def run_calibration(robot, log, args, out=None):
         # group the dwells cannot determine is held at its prior and the others solved again
         res = startup_calibration(robot, log.t, log.measurements, start, sensors=args.sensors, groups=args.groups,
                                   prior=prior, loss=args.calib_loss, rate_halfwidth_s=args.rate_halfwidth,
-                                  max_iterations=args.calib_max_iterations)
+                                  max_iterations=args.calib_max_iterations, tensions_n=log.tensions_n)
         su = res.calibration.info["startup"]
         if su.get("offsets_not_determined"):
             raise LogFormatError(f"{log.source}: --startup: the {' and '.join(su['offsets_not_determined'])} offsets "
@@ -111,6 +111,8 @@ def print_startup(cal, out=None) -> None:
     """The start-up solve's held and not-estimated groups, start sensitivity and dropped rows."""
     import numpy as np
 
+    from cablepose.calibration.startup import LOW_TENSION_N
+
     out = sys.stdout if out is None else out
     info = cal.info
     su = info["startup"]
@@ -125,6 +127,9 @@ def print_startup(cal, out=None) -> None:
         worst_deg = np.rad2deg(max((v for k, v in sens.items() if k.endswith("_rad")), default=0.0))
         print(f"start sensitivity: {su['starts_at_minimum']} of {su['starts']} starts reached the minimum; their "
               f"largest spread {worst_m * 1e3:.3g} mm, {worst_deg:.3g} deg (the std above is at least this)", file=out)
+    if su.get("low_tension_swivels_left_out"):
+        print(f"left out {su['low_tension_swivels_left_out']} swivel reading(s) of dwells below {LOW_TENSION_N:g} N "
+              f"({su['low_tension_source']}): pulley friction", file=out)
     for why, rows in (su.get("dropped") or {}).items():
         print(f"dropped {why}: {rows}", file=out)
 
