@@ -54,7 +54,7 @@ def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
     from cablepose.sim.startup import startup_session
 
     n = robot.n_cables
-    sim = startup_session(robot, k, errors, seed=seed, dwell_s=args.dwell)
+    sim = startup_session(robot, k, errors, seed=seed, dwell_s=args.dwell, rate_hz=args.rate)
     tr = sim.metadata["calibration_truth"]
     truth = np.concatenate([tr["length_offsets_m"], tr["swivel_offsets_rad"]])
     guess = random_guess(sim.truth[0], args.offset_m, args.offset_deg, np.random.default_rng(10_000 + seed))
@@ -94,6 +94,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--poses", default="8,27", help="static pose counts, comma separated (default 8,27)")
     ap.add_argument("--dwell", type=float, default=2.0, help="dwell at each pose (s; default 2)")
+    ap.add_argument("--rate", type=float, default=10.0, help="log rate (Hz; default 10, the lab's)")
     ap.add_argument("--offset-m", type=float, default=0.15, help="start guess distance from the truth (m)")
     ap.add_argument("--offset-deg", type=float, default=10.0, help="start guess rotation from the truth (deg)")
     ap.add_argument("--errors", default="realistic")
@@ -114,7 +115,7 @@ def main() -> None:
         import cablepose.calibration.startup as su
 
         su.LOW_TENSION_N = args.low_tension_n
-    print(f"start-up sessions: {args.runs} runs per pose count, {args.errors} errors, 10 Hz, dwell {args.dwell:g} s, "
+    print(f"start-up sessions: {args.runs} runs per pose count, {args.errors} errors, {args.rate:g} Hz, dwell {args.dwell:g} s, "
           f"guess {args.offset_m * 100:g} cm / {args.offset_deg:g} deg off, groups {args.groups}, "
           f"{'no tensions' if args.no_tensions else 'measured tensions'}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -204,3 +204,18 @@ def test_cli_calibrate_startup_then_estimate_keeps_every_row(robot, session8, tm
     assert main(["estimate", str(bad), "--calibration", str(cal), "--mode", "batch", "--quiet", "--out", str(out2)]) in (0, 3)
     flags = pd.read_parquet(out2)["flags"].astype(str)
     assert flags.str.contains("range:l2").sum() == 1 and "range:l2" in flags.iloc[100]
+
+
+def test_cli_simulate_startup_session(tmp_path):
+    from cablepose.cli import main
+    from cablepose.io.logs import read_log
+
+    out = tmp_path / "s.parquet"
+    assert main(["simulate", "--startup-poses", "8", "--rate", "10", "--dwell-s", "1", "--errors", "none",
+                 "--quiet", "--out", str(out)]) == 0
+    robot = load_robot(None)
+    log = read_log(out, robot, check=False)
+    tr = log.metadata["calibration_truth"]
+    assert log.metadata["relative_encoders"] and len(tr["length_offsets_m"]) == 4
+    assert np.allclose(log.measurements[0, :8], 0.0) and np.all(np.asarray(tr["length_offsets_m"]) < -1.0)
+    assert main(["simulate", "--startup-poses", "8", "--dynamics", "--out", str(tmp_path / "x.parquet")]) == 2

@@ -79,6 +79,12 @@ def _streams(args):
 
 def _validate(args) -> None:
     dynamic = args.trajectory == "swing" or args.dynamics
+    if args.startup_poses is not None:
+        if dynamic or args.trajectory != "paper" or args.samples is not None or args.duration is not None:
+            raise ConfigError("--startup-poses is a path of its own (quasi-static, with --rate and --dwell-s): "
+                              "not with --trajectory, --dynamics, --samples or --duration")
+        if not 2 <= args.startup_poses <= 27:
+            raise ConfigError(f"--startup-poses: expected 2..27 static poses, got {args.startup_poses}")
     if dynamic and args.samples is not None:
         raise ConfigError("--samples applies to quasi-static paths only; use --duration S and --rate HZ "
                           "with dynamic simulations")
@@ -152,6 +158,11 @@ def _swing_center(args, robot) -> tuple[float, float, float]:
 
 def _run(args, robot, errors, streams):
     from cablepose.sim.simulate import check_simulation_size, simulate
+
+    if args.startup_poses is not None:
+        from cablepose.sim.startup import startup_session
+
+        return startup_session(robot, args.startup_poses, errors, args.seed, rate_hz=args.rate, dwell_s=args.dwell_s)
 
     rows, what = _planned_rows(args, 0.3 if args.dynamics else 0.01, robot)
     check_simulation_size(robot, rows, what)  # before anything is allocated (issue 20)
@@ -254,11 +265,16 @@ def add_parser(sub) -> None:
     s.add_argument("--plot", default=None, help="PNG: 3D path, orientation, tensions and the measured channels")
     s.add_argument("--quiet", action="store_true", help="print nothing (no summary, no progress bar)")
 
+    s.add_argument("--startup-poses", type=positive_int, default=None, metavar="K",
+                   help="a start-up session instead of a trajectory: K static poses (8 or 27 in the lab's "
+                        "procedure) with a stop of --dwell-s at each, lengths and swivels relative to the "
+                        "power-on pose (relative encoders; the true offsets in the log's calibration_truth); "
+                        "e.g. --startup-poses 8 --rate 10 --dwell-s 2 --errors realistic")
     d = s.add_argument_group("dynamics (--trajectory swing or --dynamics)")
     d.add_argument("--accel", type=positive_float, default=1.0,
                    help="driven winches: path acceleration and deceleration in m/s^2 (default 1.0)")
     d.add_argument("--dwell-s", type=nonnegative_float, default=1.0,
-                   help="driven winches: stop at every set-point for this many seconds (default 1.0)")
+                   help="driven winches and --startup-poses: stop at every set-point for this many seconds (default 1.0)")
     d.add_argument("--center-xyz-m", type=finite_float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="swing: the equilibrium the winches are locked at (default 0 0 0.5 on the prototype; with "
                         "--robot the centre of its workspace)")
