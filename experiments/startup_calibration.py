@@ -17,6 +17,7 @@ dk) on the relative log. Reported per K:
 
     python experiments/startup_calibration.py --runs 50
     python experiments/startup_calibration.py --runs 5 --poses 8 --dwell 2
+    python experiments/startup_calibration.py --runs 20 --previous   # the same-run baseline
 
 The error-free simulation and the solve are deterministic per seed.
 """
@@ -45,6 +46,38 @@ def random_guess(truth0: np.ndarray, offset_m: float, offset_deg: float, rng) ->
     return np.concatenate([truth0[:3] + d, R.as_euler("xyz")])
 
 
+def previous_method(robot, t, Z, guess, groups):
+    """The start-up calibration before the static dwells (the same-run baseline): the offsets'
+    prior centred on the first row's readings at the guess (std 20 cm / 20 deg), ``calibrate``
+    on every row, the delay groups dropped, and a group it did not determine held and the
+    others solved again (what ``calibrate --startup`` did)."""
+    from cablepose.calibration import calibrate
+    from cablepose.calibration.params import Calibration, default_prior, group_slices
+    from cablepose.models.calibration import static_model
+    from cablepose.models.rotations import rotation_from_rpy, wrap_angle
+
+    n = robot.n_cables
+    first = np.flatnonzero(np.isfinite(Z[:, :2 * n]).all(axis=1))[0]
+    prior = default_prior(robot)
+    h0 = static_model(robot, rotation_from_rpy(guess[None, 3:]), guess[None, :3], np.zeros(3 * n + 5), False)[0][0]
+    sl = group_slices(n)
+    pv, ps = prior.prior_value.copy(), prior.prior_std.copy()
+    pv[sl["lengths"]] = Z[first, :n] - h0[:n]
+    pv[sl["swivels"]] = wrap_angle(Z[first, n:2 * n] - h0[n:2 * n])
+    ps[sl["lengths"]] = 0.2
+    ps[sl["swivels"]] = np.deg2rad(20.0)
+    pr = Calibration(n, pv, ps, np.zeros(pv.size, bool), pv.copy(), ps.copy(), {"source": "start-up guess"})
+    groups = tuple(g for g in groups if not g.endswith("_delay"))
+    res = calibrate(robot, t, Z, groups=groups, prior=pr)
+    held = [g for g in groups if not res.calibration.estimated[sl[g]].all()]
+    if held and len(held) < len(groups):
+        res = calibrate(robot, t, Z, groups=tuple(g for g in groups if g not in held), prior=pr)
+        res.calibration.info["held_at_prior_groups"] = held
+    res.calibration.info["start_sensitivity"] = {}
+    res.calibration.info["startup"] = {"starts_at_minimum": 1, "starts": 1, "low_tension_swivels_left_out": 0}
+    return res
+
+
 def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
     from cablepose.api import estimate
     from cablepose.calibration import startup_calibration, write_calibration
@@ -60,8 +93,11 @@ def one_run(robot, errors, k: int, seed: int, args, folder: Path) -> dict:
     guess = random_guess(sim.truth[0], args.offset_m, args.offset_deg, np.random.default_rng(10_000 + seed))
     t0 = time.perf_counter()
     tensions = None if args.no_tensions else sim.tensions_n  # calibrate --startup passes the log's tau columns
-    res = startup_calibration(robot, sim.t, sim.measurements, guess, groups=args.groups.split(","),
-                              tensions_n=tensions)
+    if args.previous:
+        res = previous_method(robot, sim.t, sim.measurements, guess, args.groups.split(","))
+    else:
+        res = startup_calibration(robot, sim.t, sim.measurements, guess, groups=args.groups.split(","),
+                                  tensions_n=tensions)
     seconds = time.perf_counter() - t0
     cal = res.calibration
     sl = group_slices(n)
@@ -103,6 +139,8 @@ def main() -> None:
     ap.add_argument("--no-estimate", action="store_true", help="skip estimate --calibration (faster)")
     ap.add_argument("--no-tensions", action="store_true",
                     help="no measured tensions (the statics at the solved poses find the low-tension swivels)")
+    ap.add_argument("--previous", action="store_true",
+                    help="the baseline: the start-up calibration before the static dwells (every row, one start)")
     ap.add_argument("--low-tension-n", type=float, default=None,
                     help="override cablepose.calibration.startup.LOW_TENSION_N (0: keep every swivel reading)")
     args = ap.parse_args()

@@ -9,7 +9,7 @@ where the poses determine it) together with the K poses:
 
 1. **Static dwells** (:func:`static_dwells`). Rows whose lengths stay within the chi-square
    quantile :data:`STILL_PROBABILITY` of the dwell's running median (whitened by the reading
-   std), for at least ``min_rows`` rows,
+   std), for at least ``min_rows`` rows and :data:`MIN_DWELL_S`,
    form a dwell; its readings are replaced by their per-channel median (robust to spikes and to
    the last rows of a deceleration). A dwell's median is one reading with the channel's std:
    errors that stay constant while the platform stands (stiction, AHRS bias, the rest of a
@@ -52,6 +52,8 @@ __all__ = ["startup_calibration", "static_dwells", "row_ranges", "STILL_PROBABIL
 #: a row belongs to a static dwell while its lengths' whitened squared distance from the dwell's
 #: running median is within the chi-square quantile of this probability
 STILL_PROBABILITY = 0.999
+#: the shortest static dwell (s), beside its 5 rows
+MIN_DWELL_S = 0.4
 #: starts whose final cost is within this of the lowest (0.5 chi-square units: a 1-std change
 #: of one parameter) reached the same minimum; their spread is the start sensitivity
 SAME_MINIMUM_COST = 0.5
@@ -82,13 +84,15 @@ def row_ranges(rows: np.ndarray, t: np.ndarray | None = None, limit: int = 12) -
     return "rows " + ", ".join(parts) + more
 
 
-def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_probability: float = STILL_PROBABILITY):
+def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_probability: float = STILL_PROBABILITY,
+                  t=None, min_dwell_s: float = MIN_DWELL_S):
     """Static dwells of a log: a list of row-index arrays, one per dwell, and the per-row
     reason a row is in none (object array, "" inside a dwell).
 
     A dwell grows while the next row's lengths are within the ``still_probability`` quantile of
     the chi-square distance (whitened by the lengths' reading std) from the dwell's median so
-    far; a run shorter than ``min_rows`` is not a dwell."""
+    far; a run shorter than ``min_rows`` rows, or (with the times ``t``) than ``min_dwell_s``,
+    is not a dwell (at 100 Hz a slow move creeps by less than the noise from row to row)."""
     n = robot.n_cables
     L = np.asarray(Z, dtype=float)[:, :n]
     from scipy.special import chdtri
@@ -104,12 +108,16 @@ def static_dwells(robot: Robot, Z: np.ndarray, min_rows: int = 5, still_probabil
     dwells = []
     cur: list[int] = []
 
+    why = f"moving (not in a static dwell of >= {min_rows} rows" + (f" and {min_dwell_s:g} s)" if t is not None
+                                                                      else ")")
+
     def close():
-        if len(cur) >= min_rows:
+        long_enough = t is None or float(t[cur[-1]] - t[cur[0]]) >= min_dwell_s - 1e-6
+        if len(cur) >= min_rows and long_enough:
             dwells.append(np.array(cur))
         else:
             for i in cur:
-                reason[i] = f"moving (not in a static dwell of >= {min_rows} rows)"
+                reason[i] = why
 
     for i in range(N):
         if not has[i]:
@@ -244,16 +252,18 @@ def _multi_start(robot, td, Zd, starts, z0, prior, sensors, groups, kwargs):
 def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors: str = "sli",
                         groups=("lengths", "swivels", "imu"), start_std_m: float = 0.2, start_std_deg: float = 20.0,
                         spread_m: float = 0.15, spread_deg: float = 10.0, min_rows: int = 5,
+                        min_dwell_s: float = MIN_DWELL_S,
                         prior: Calibration | None = None, tensions_n=None, **kwargs) -> CalibrationResult:
     """Relative encoders: lengths and swivel angles logged as increments from an unknown start
     (see the module docstring for the steps).
 
-    ``start_xyz_rpy``: a rough guess of the first pose (m, rad), e.g. the home pose. ``groups``:
-    the groups to solve (delay groups are dropped: never estimated from static poses).
-    ``spread_m`` / ``spread_deg``: the multi-start's moves of the guess (0 = one start).
-    ``min_rows``: the shortest static dwell. ``tensions_n`` (N, n): measured tensions (the
-    log's ``tau`` columns), else the statics at the solved poses tell which swivel readings are
-    at low tension (:data:`LOW_TENSION_N`: left out). Other keywords go to
+    ``start_xyz_rpy``: a rough guess of the first static pose (m, rad; the power-on pose, e.g.
+    the home pose). ``groups``: the groups to solve (delay groups are dropped: never estimated
+    from static poses). ``spread_m`` / ``spread_deg``: the multi-start's moves of the guess
+    (0 = one start). ``min_rows`` / ``min_dwell_s``: the shortest static dwell (rows, s).
+    ``tensions_n`` (N, n): measured tensions (the log's ``tau`` columns), else the statics at the
+    solved poses tell which swivel readings are at low tension (:data:`LOW_TENSION_N`: left
+    out). Other keywords go to
     :func:`cablepose.calibration.calibrate`. Returns the winner's result on the log's rows:
     ``xyz_rpy`` the dwell's pose on each of its rows (NaN on dropped rows), ``used`` the rows of
     solved dwells; ``calibration.info["startup"]`` records the dwells, the dropped rows with
@@ -274,7 +284,7 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
     if not solve_groups:
         raise OptionError("startup calibration: no group left to calibrate (latencies are not estimated from "
                           "static poses)")
-    dwells, reason = static_dwells(robot, Z, min_rows)
+    dwells, reason = static_dwells(robot, Z, min_rows, t=t, min_dwell_s=min_dwell_s)
     if len(dwells) < 2:
         raise LogFormatError(f"startup calibration: {len(dwells)} static dwell(s) of >= {min_rows} rows found; "
                              "one pose does not separate the offsets from the pose: log a few distinct static poses")
@@ -380,7 +390,7 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
         "offsets_not_determined": failed or None,
         "low_tension_swivels_left_out": int(low.sum()) if low is not None else 0,
         "low_tension_source": tension_source, "dwell_rows": [int(d.size) for d in dwells],
-        "min_dwell_rows": int(min_rows), "dwell_reading": "per-channel median, one reading's std",
+        "min_dwell_rows": int(min_rows), "min_dwell_s": float(min_dwell_s), "dwell_reading": "per-channel median, one reading's std",
         "starts": len(starts), "starts_at_minimum": len(same), "winner": int(best),
         "other_minima_cost": other,
         "not_estimated": not_estimated or None,
