@@ -167,14 +167,17 @@ def main() -> None:
             names = [f"l{i + 1}" for i in range(n)] + [f"sigma{i + 1}" for i in range(n)]
             print(f"\n## {k} static poses ({runs[0]['rows']} rows per session; calibration "
                   f"{np.median([r['seconds'] for r in runs]):.2f} s median)")
-            print("| offset | estimated | within 3 std | max abs z | median std | median start sensitivity |")
-            print("|---|---|---|---|---|---|")
+            ERR = np.array([r["err"] for r in runs])
+            print("| offset | estimated | within 3 std | max abs z | rms error | median std | median start sensitivity |")
+            print("|---|---|---|---|---|---|---|")
             for j, nm in enumerate(names):
                 e = E[:, j]
                 cov = np.mean(np.abs(Z[e, j]) <= 3.0) if e.any() else np.nan
                 unit, f = ("mm", 1e3) if j < n else ("deg", np.rad2deg(1.0))
+                sens = np.nanmedian(SENS[e, j]) if np.isfinite(SENS[e, j]).any() else np.nan
+                rms = np.sqrt(np.mean(ERR[e, j] ** 2)) if e.any() else np.nan
                 print(f"| {nm} | {e.sum()}/{len(runs)} | {100 * cov:.0f}% | {np.max(np.abs(Z[e, j]), initial=0):.2f} | "
-                      f"{np.median(S[e, j]) * f:.3g} {unit} | {np.nanmedian(SENS[e, j]) * f:.2g} {unit} |")
+                      f"{rms * f:.3g} {unit} | {np.median(S[e, j]) * f:.3g} {unit} | {sens * f:.2g} {unit} |")
             allcov = np.mean(np.abs(Z[E]) <= 3.0) if E.any() else np.nan
             print(f"all offsets: {100 * allcov:.1f}% within 3 std ({int(E.sum())} estimated of {E.size}); "
                   f"worst offset {100 * min(np.mean(np.abs(Z[E[:, j], j]) <= 3) for j in range(2 * n)):.0f}%")
