@@ -204,6 +204,12 @@ def test_cli_calibrate_startup_then_estimate_keeps_every_row(robot, session8, tm
     assert main(["estimate", str(bad), "--calibration", str(cal), "--mode", "batch", "--quiet", "--out", str(out2)]) in (0, 3)
     flags = pd.read_parquet(out2)["flags"].astype(str)
     assert flags.str.contains("range:l2").sum() == 1 and "range:l2" in flags.iloc[100]
+    # one static pose: refused (exit 2, one line naming the log), no file written
+    one = tmp_path / "one.parquet"
+    write_log(one, f.iloc[:20].reset_index(drop=True), sim.metadata)
+    cal2 = tmp_path / "cal2.toml"
+    assert main(["calibrate", str(one), "--startup", "--start-xyz-m", "0", "0", "0.45", "--out", str(cal2)]) == 2
+    assert not cal2.exists()
 
 
 def test_cli_simulate_startup_session(tmp_path):

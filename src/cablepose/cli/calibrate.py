@@ -57,9 +57,13 @@ def run_calibration(robot, log, args, out=None):
         start = np.concatenate([args.start_xyz_m, np.deg2rad(args.start_rpy_deg)])
         # the delay groups are dropped there (static poses carry no latency information), a
         # group the dwells cannot determine is held at its prior and the others solved again
-        res = startup_calibration(robot, log.t, log.measurements, start, sensors=args.sensors, groups=args.groups,
-                                  prior=prior, loss=args.calib_loss, rate_halfwidth_s=args.rate_halfwidth,
-                                  max_iterations=args.calib_max_iterations, tensions_n=log.tensions_n)
+        try:
+            res = startup_calibration(robot, log.t, log.measurements, start, sensors=args.sensors,
+                                      groups=args.groups, prior=prior, loss=args.calib_loss,
+                                      rate_halfwidth_s=args.rate_halfwidth, max_iterations=args.calib_max_iterations,
+                                      tensions_n=log.tensions_n)
+        except LogFormatError as exc:  # e.g. too few static dwells: name the log
+            raise LogFormatError(f"{log.source}: --startup: {exc}") from None
         su = res.calibration.info["startup"]
         if su.get("offsets_not_determined"):
             raise LogFormatError(f"{log.source}: --startup: the {' and '.join(su['offsets_not_determined'])} offsets "
