@@ -23,6 +23,34 @@
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
+6. ``--dynamics-bound LOG``: the dynamics model at the simulator's TRUE states of the default
+   swing (its first ``--first`` rows, simulated again without errors: poses and body twists), its
+   whitened residual against the declared noise (the 6 - n = 2 projected rows: a mean squared
+   norm of 2 when the noise is right), and the linearized posterior std of the smoother's graph
+   at the true states (WNOA prior with the q the smoother picks on LOG, LOG's channels of each
+   set, no robust loss), without and with the dynamics rows: what the dynamics can give each set
+   in principle (a Cramer-Rao-style bound; the tension inequality is not in it), for the robot
+   file's declared uncertainty and for an exact mass model.
+
+    python experiments/physics_factors.py --dynamics-bound swing.parquet --first 1500 --sets sl,li,sli
+
+7. ``--statics-ratio LOG``: per-sample DK (default options) without and with ``statics`` on a
+   quasi-static LOG, RMS error of the rows with a pose against the statics Cramer-Rao bound at
+   the true poses (RMS of sqrt(trace), models.observability), for ``--sets`` (e.g. sl,si).
+
+    python experiments/physics_factors.py --statics-ratio pf/quasi-static_gauss.parquet --sets sl,si
+8. ``--tensions``: measured tensions (``--tensions``: the wrench balance, slack cables dropped)
+   on the quasi-static, driven and swing logs with ``realistic`` errors, their tau columns
+   replaced by simulated load-cell readings (``cablepose.sim.tensions``: 0.5 N std, a
+   ``--loadcell-hz`` first-order filter, 5 ms delay, declared offsets; the true tensions kept as
+   gt_tau), for the estimator's robot file off by +2% mass and a 5 mm centre of mass (and exact,
+   for reference). Sets sli, li, sl; modes dk and smooth; mean / max errors of the solved rows,
+   std coverage, rows beyond 5 cm / 5 deg, slack-row recall and precision (truth: a true tension
+   <= 0), the rows whose tension rows the gate dropped, seconds.
+
+    python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
+        [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
+    python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
 """
 
 from __future__ import annotations
@@ -108,7 +136,8 @@ def make_log(work: Path, name: str, quick: bool) -> Path:
 def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     d = pd.read_parquet(log)
     t0 = time.perf_counter()
-    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics, slack=True)
+    # the decimated logs have 2.5-10 s steps: their times are seconds (the log check would take them for ms)
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, statics=statics, slack=True, units="time=s")
     elapsed = time.perf_counter() - t0
     X = d[GT].to_numpy()
     E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
@@ -193,6 +222,212 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+def dynamics_bound(log: Path, robot, first: int, sets) -> None:
+    from cablepose.io.logs import read_log
+    from cablepose.models.dynamics import dynamics_residual_chain
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.sim.dynamics import simulate_swing
+    from cablepose.smoothing.chain import ChainProblem, ChainValues
+    from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    lg = read_log(log, robot)
+    t, Z = lg.t[:first], lg.measurements[:first]
+    sim = simulate_swing(robot, float(t[-1] - t[0]), 1.0 / float(np.median(np.diff(t))))
+    X, V = sim.truth[:first], sim.twist_body[:first]
+    gt = pd.read_parquet(log)[GT].to_numpy()[:first]
+    print(f"truth vs LOG's gt_ columns: largest difference {np.abs(X - gt).max():.2g}")
+    R = rotation_from_rpy(X[:, 3:])
+    M = np.zeros((first, 4, 4))
+    M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R, X[:, :3], 1.0
+    exact = dataclasses.replace(robot, center_of_mass_std_m=0.0, inertia_std_kg_m2=0.0, mass_std_kg=0.0)
+    for rname, r in (("declared 2% / 5 mm / inertia std", robot), ("exact mass model", exact)):
+        res = dynamics_residual_chain(r, R, X[:, :3], V, np.diff(t), jacobians=False)
+        e = res.residual[res.valid][:, :6]
+        print(f"{rname}: at the truth, mean squared whitened projected residual {np.mean(np.sum(e * e, 1)):.3g} "
+              f"(2 if the declared noise were right; per row RMS {np.sqrt(np.mean(e * e, 0)).round(3)})")
+    for s in sets:
+        prior = smooth_trajectory(robot, t, Z, sensors=s).prior
+        Zg = Z.copy()
+        for j, name in enumerate(robot.channel_names):
+            kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
+            if kind not in s:
+                Zg[:, j] = np.nan
+        for rname, r in (("declared", robot), ("exact mass model", exact)):
+            out = {}
+            for dyn in (False, True):
+                phys = PhysicsTerms([DynamicsTerms(r, t)]) if dyn else None
+                prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
+                S = prob.marginals(ChainValues.from_matrices(M, V))
+                po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
+                ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
+                out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
+            print(f"bound {s:4s} {rname:17s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+                  f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
+                  f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
+
+
+def statics_ratio(log: Path, robot, sets) -> None:
+    d = pd.read_parquet(log)
+    X = d[GT].to_numpy()
+    for s in sets:
+        o = observability(robot, X, s, statics=True)
+        full = ~o.rank_deficient
+        pb = np.sqrt(np.mean(o.position_bound_m[full] ** 2))
+        rb = np.sqrt(np.mean(o.orientation_bound_rad[full] ** 2))
+        for st in (False, True):
+            est = cablepose.estimate(log, robot=robot, mode="dk", sensors=s, statics=st, quiet=True, units="time=s")
+            E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+            has = np.isfinite(E).all(axis=1)
+            if not has.any():
+                print(f"{s:4s} statics={st!s:5s}: no row with a pose ({est['status'].iloc[0]})")
+                continue
+            ep, eo = ape(E[has], X[has])
+            p, r = np.sqrt(np.mean(ep ** 2)), np.sqrt(np.mean(eo ** 2))
+            print(f"{s:4s} statics={st!s:5s}: rows with a pose {has.mean():.3f}, RMS {100 * p:.3f} cm / "
+                  f"{np.rad2deg(r):.3f} deg; statics bound {100 * pb:.3f} cm / {np.rad2deg(rb):.3f} deg "
+                  f"({full.mean():.0%} of the poses full rank): ratio {p / pb:.2f}x / {r / rb:.2f}x", flush=True)
+#: the regimes of the --tensions case (``REGIMES`` names) and the extra decimation of each log
+TENSION_REGIMES = {"quasi-static realistic": 1, "driven realistic": 2, "swing realistic": 2}
+#: the simulated load cells of the --tensions case (a robot file's [tensions] table)
+LOADCELL = {"std_n": 0.5, "delay_s": 0.005, "offsets_n": [0.4, -0.3, 0.2, -0.5]}
+
+
+def loadcell_robot(work: Path, filter_hz: float) -> Path:
+    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``)."""
+    from cablepose.models.robot import default_robot_path
+
+    path = work / f"robot_loadcell_{filter_hz:g}hz.toml"
+    offs = ", ".join(f"{v:g}" for v in LOADCELL["offsets_n"])
+    path.write_text(default_robot_path().read_text() + f"""
+[tensions]
+std_n = {LOADCELL['std_n']}
+filter_hz = {filter_hz}
+delay_s = {LOADCELL['delay_s']}
+offsets_n = [{offs}]
+""")
+    return path
+
+
+def tension_log(work: Path, name: str, robot_file: Path, every: int) -> Path:
+    """The regime's log (``make_log``) with load-cell readings in tau1..n and the true tensions in
+    gt_tau1..n (every ``every``-th row after the filter ran on the whole log)."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    out = work / (name.replace(" ", "_") + f".{robot_file.stem}.x{every}.parquet")
+    if out.exists():
+        return out
+    args, step, first = REGIMES[name]
+    raw = work / (name.replace(" ", "_") + ".raw.parquet")
+    make_log(work, name, False)
+    d = pd.read_parquet(raw)
+    if first:
+        d = d.iloc[:first]
+    r = load_robot(robot_file)
+    tau_cols = [f"tau{i + 1}" for i in range(r.n_cables)]
+    true = d[tau_cols].to_numpy()
+    seed = int(args[args.index("--seed") + 1]) if "--seed" in args else 0
+    meas = tension_readings(r, d["t"].to_numpy(), true, load_errors(r, "realistic"), seed)
+    d = d.copy()
+    d[tau_cols] = meas
+    for i, c in enumerate(tau_cols):
+        d[f"gt_{c}"] = true[:, i]
+    d = d.iloc[::step * every].reset_index(drop=True)
+    d.to_parquet(out)
+    return out
+
+
+def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> dict:
+    d = pd.read_parquet(log)
+    t0 = time.perf_counter()
+    est = cablepose.estimate(log, robot=robot, mode=mode, sensors=sensors, tensions=tensions, quiet=True)
+    elapsed = time.perf_counter() - t0
+    X = d[GT].to_numpy()
+    E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+    ep, eo = ape(E, X)
+    ok = est["solved"].fillna(False).astype(bool).to_numpy()
+    sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+    so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+    flags = est["flags"].fillna("").astype(str)
+    G = d[[c for c in d.columns if c.startswith("gt_tau")]].to_numpy()
+    slack = (G <= 0).any(axis=1)
+    flagged = flags.str.contains("slack:").to_numpy()
+    out = dict(rows=len(d), solved=ok.mean(), seconds=elapsed, slack_rows=int(slack.sum()),
+               slack_recall=flagged[slack].mean() if slack.any() else np.nan,
+               slack_precision=slack[flagged].mean() if flagged.any() else np.nan,
+               conflict_share=flags.str.contains("tensions_conflict").mean(),
+               ok_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum()))
+    if ok.any():
+        out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
+                   rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
+                   coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[ok].mean())
+    has = np.isfinite(E).all(axis=1)
+    if has.any():  # the rows with a pose (a smoother's sl rows are rarely "solved")
+        out.update(pose_share=has.mean(), pose_pos_mean_cm=100 * ep[has].mean(),
+                   pose_rot_mean_deg=np.rad2deg(eo[has].mean()))
+    return out
+
+
+def slack_table(work: Path) -> list[str]:
+    """Slack-row recall / precision of the compensated load-cell readings (the estimator's rule,
+    ``cablepose.solvers.dk.apply_slack`` after ``tension_stream``) on the full-rate swing, per
+    threshold and load-cell filter (no solve: the rule needs only the tensions)."""
+    from cablepose.models.tension_balance import tension_stream
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    make_log(work, "swing realistic", False)
+    d = pd.read_parquet(work / "swing_realistic.raw.parquet")
+    t = d["t"].to_numpy()
+    G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+    truth = (G <= 0).any(axis=1)
+    lines = [f"swing: {len(d)} rows, {truth.mean():.2%} with a slack cable (true tension 0); recall / precision",
+             "| threshold | " + " | ".join(f"{fc:g} Hz load cell" if fc else "unfiltered" for fc in (0.0, 4.0)) + " |",
+             "|---|---|---|"]
+    cols = {}
+    for fc in (0.0, 4.0):
+        r = load_robot(loadcell_robot(work, fc))
+        C, _ = tension_stream(r, t, tension_readings(r, t, G, load_errors(r, "realistic"), 4))
+        cols[fc] = C
+    for thr in (1.0, 2.0, 5.0, 10.0, 15.0, 20.0):
+        cells = []
+        for fc in (0.0, 4.0):
+            f = (cols[fc] < thr).any(axis=1)
+            cells.append(f"{f[truth].mean():.3f} / {truth[f].mean() if f.any() else np.nan:.3f} ({f.mean():.1%} flagged)")
+        lines.append(f"| {thr:g} N | " + " | ".join(cells) + " |")
+    return lines
+
+
+def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
+    """The ``--tensions`` case (module docstring, item 6)."""
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, filter_hz)
+    exact = load_robot(rfile)
+    perturbed = dataclasses.replace(exact, mass_kg=1.02 * exact.mass_kg,
+                                    center_of_mass_m=exact.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    rows = []
+    for name in regimes:
+        log = tension_log(work, name, rfile, TENSION_REGIMES.get(name, 1) * every_extra)
+        for mode in modes:
+            for s in sets:
+                for label, r, use in (("without", perturbed, False), ("tensions perturbed", perturbed, True),
+                                      ("tensions exact", exact, True)):
+                    res = tension_run(log, r, mode, s, use)
+                    res.update(regime=name, mode=mode, sensors=s, physics=label, loadcell_hz=filter_hz)
+                    rows.append(res)
+                    print(f"{name:24s} {mode:6s} {s:4s} {label:18s} rows {res['rows']} solved {res['solved']:.3f} "
+                          f"mean {res.get('pos_mean_cm', np.nan):.3f} cm / {res.get('rot_mean_deg', np.nan):.3f} deg, "
+                          f"max {res.get('pos_max_cm', np.nan):.2f} / {res.get('rot_max_deg', np.nan):.2f}, "
+                          f"cover {res.get('coverage_3std', np.nan):.3f}, ok>5 {res['ok_beyond_5']}, "
+                          f"pose rows {res.get('pose_share', np.nan):.3f}: {res.get('pose_pos_mean_cm', np.nan):.3f} cm / "
+                          f"{res.get('pose_rot_mean_deg', np.nan):.3f} deg, "
+                          f"slack rows {res['slack_rows']} recall {res['slack_recall']:.3f} "
+                          f"precision {res['slack_precision']:.3f}, conflict {res['conflict_share']:.3f}, "
+                          f"{res['seconds']:.1f} s", flush=True)
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -205,13 +440,42 @@ def main(argv=None) -> None:
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
                     help="only mode smooth without / with the statics factor on LOG (quasi-static)")
+    ap.add_argument("--dynamics-bound", type=Path, default=None, metavar="LOG",
+                    help="only the dynamics model at the simulated swing's true states and its bound (LOG: that swing)")
+    ap.add_argument("--statics-ratio", type=Path, default=None, metavar="LOG",
+                    help="only DK without / with statics on a quasi-static LOG against the statics bound")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
+    ap.add_argument("--tensions", action="store_true",
+                    help="only the measured-tension case (item 6 of the module docstring)")
+    ap.add_argument("--modes", default="dk,smooth", help="with --tensions: modes (comma-separated)")
+    ap.add_argument("--loadcell-hz", type=float, default=4.0,
+                    help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
+    ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
+    ap.add_argument("--slack-table", action="store_true",
+                    help="only the slack rule's recall / precision per threshold on the full-rate swing")
     a = ap.parse_args(argv)
+    if a.slack_table:
+        a.work.mkdir(parents=True, exist_ok=True)
+        print("\n".join(slack_table(a.work)))
+        return
+    if a.tensions:
+        regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
+        rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,
+                              a.every_extra)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.speed is not None:
         speed(a.speed)
         return
     robot = load_robot()
+    if a.statics_ratio is not None:
+        statics_ratio(a.statics_ratio, robot, tuple(a.sets.split(",")))
+        return
+    if a.dynamics_bound is not None:
+        dynamics_bound(a.dynamics_bound, robot, a.first or 1500, tuple(a.sets.split(",")))
+        return
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     if a.dynamics is not None or a.smoother_statics is not None:
