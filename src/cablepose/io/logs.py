@@ -401,6 +401,8 @@ def check_log_ranges(log: Log, robot: Robot, units=None) -> Log:
     names = robot.channel_names
     cols = {"t": np.asarray(log.t, dtype=float)}
     cols.update({name: Z[:, j] for j, name in enumerate(names) if log.present[j]})
+    if log.ground_truth is not None:  # checked for unit mistakes, as by the reader
+        cols.update({name: log.ground_truth[:, k] for k, name in enumerate(GT_COLUMNS)})
     report = check_ranges(cols, robot, units, log.source, lambda i: f"{log.source}: row {i + 1}")
     mask = np.zeros(Z.shape, dtype=bool)
     for k, name in enumerate(report.columns):
