@@ -1,0 +1,158 @@
+"""The fixed-lag window for ``cablepose serve --mode window``: one compiled call per packet.
+
+:class:`StreamWindow` is :class:`cablepose.smoothing.window.SlidingWindow` (chain engine, WNOA
+prior) whose per-sample update runs in one compiled call
+(:func:`cablepose.smoothing.window_step.window_step`: prediction, status, fixed-lag update,
+motion gate, marginalization, the newest state's covariance and fit). The factors, schedule and
+rules are the window's, so its newest-state estimate equals ``SlidingWindow.add``'s to round-off
+(``tests/test_window_stream.py``). What stays on the window's Python path: the first sample
+(start priors, DK start), a restart after a failed update, user factors, and the random-walk
+prior.
+
+The window's noise level q is re-estimated from the data every ``psd_update_s`` (batch DK over
+the last ``psd_history_s`` of samples, type-II maximum likelihood): at 1 kHz that is 10,000 DK
+solves, 0.1-0.2 s, one stall every 5 s that delays the next hundred packets. Here the evidence
+keeps one sample in ``psd_stride`` (default: the samples ~10 ms apart, ``psd_rate_hz`` = 100), so
+an update costs a tenth; q from 100 Hz-spaced poses is the same WNOA estimate (the model is in
+continuous time), with ten times fewer samples behind it (docs/serve.md gives the measured
+pose differences).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cablepose.models.rotations import rpy_from_rotation
+from cablepose.smoothing import window_step as ws
+from cablepose.smoothing.window import STIFF_LIMIT, SlidingWindow, WindowUpdate
+from cablepose.solvers.termination import Status
+
+__all__ = ["StreamWindow"]
+
+_STATUS = {ws.SMOOTHED: Status.SMOOTHED, ws.PRIOR_ONLY: Status.PRIOR_ONLY, ws.BRIDGED_NONE: Status.BRIDGED,
+           ws.BRIDGED_INVALID: Status.BRIDGED}
+_I = ws.IST
+
+
+class StreamWindow(SlidingWindow):
+    """:class:`SlidingWindow` with the compiled per-sample update (module docstring).
+    ``psd_rate_hz``: the rate the q evidence is kept at (None: every sample, as the window)."""
+
+    def __init__(self, robot, lag_s: float = 0.2, *, psd_rate_hz: float | None = 100.0, **kw):
+        super().__init__(robot, lag_s, **kw)
+        self.psd_rate_hz = None if psd_rate_hz is None else float(psd_rate_hz)
+        if self.psd_rate_hz is not None and not (math.isfinite(self.psd_rate_hz) and self.psd_rate_hz > 0):
+            raise ValueError(f"psd_rate_hz: must be None or a finite number > 0, got {psd_rate_hz}")
+        self._psd_next = -math.inf
+        self.fast = ws.available() and self.engine == "chain" and self.wnoa and self.user_factors is None
+        self._ist = np.zeros(len(_I), dtype=np.int64)
+        self._fout = np.empty(ws.N_FOUT)
+        self._cov = None  # the newest state's covariance from the last compiled update (key, (6, 6))
+        self._gate = 0.0
+        if self.fast:
+            from cablepose.smoothing.window import _motion_gate_d2
+
+            self._gate = _motion_gate_d2() if self.motion_gate else 0.0
+            self._sigrow = np.ascontiguousarray(robot.channel_std, dtype=float)
+            self._bufs = (np.eye(3), np.zeros(3), np.zeros(6), np.zeros((12, 12)), np.zeros(12))
+        self.compiled_updates = 0
+
+    # the q evidence at psd_rate_hz
+    def _adapt_psd(self, t, z, xyz_rpy, key=None) -> None:
+        """SlidingWindow._adapt_psd, the evidence kept at ``psd_rate_hz`` (the alarm judged on every sample)."""
+        if self.psd_rate_hz is None or t >= self._psd_next - 1e-9:
+            if self.psd_rate_hz is not None:
+                self._psd_next = t + 1.0 / self.psd_rate_hz
+            self._buf.append((t, z, xyz_rpy, key))
+        while self._buf and self._buf[0][0] < t - self.psd_history_s:
+            self._buf.popleft()
+        if self._last_psd_t is None:
+            self._last_psd_t = t
+        inn = [c for c in self._innov if c == c]
+        alarm = len(inn) == self.alarm_samples and sum(inn) / len(inn) > self.alarm_chi2
+        due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
+        if not (due or alarm) or len(self._buf) < 50:
+            return
+        self._update_psd(t, alarm)
+
+    def covariance(self, key: int) -> np.ndarray:
+        if self._cov is not None and self._cov[0] == key:
+            return self._cov[1].copy()
+        return super().covariance(key)
+
+    def _add_block_chain(self, ts, Z, msgs) -> list[WindowUpdate]:
+        eng = self._smoother
+        if not (self.fast and len(ts) == 1 and self._prev is not None and eng.n and not eng._pending):
+            self._cov = None
+            return super()._add_block_chain(ts, Z, msgs)
+        t = float(ts[0])
+        z = np.ascontiguousarray(Z[0], dtype=float)
+        eng._make_room(1)
+        pr = eng.prior
+        bufs = self._bufs
+        if pr[0] is not bufs[0]:
+            for dst, src in zip(bufs, pr):
+                dst[...] = src
+            eng.prior = bufs
+        ist, fout = self._ist, self._fout
+        a0, b0 = eng.a, eng.b
+        ist[_I["a"]], ist[_I["b"]], ist[_I["exact_from"]] = a0, b0, eng._exact_from
+        ist[_I["relinearized"]] = eng.relinearized
+        _k, bt, M, bW = self._prev
+        damp_info = 0.0 if self.damping_sigma is None else 1.0 / self.damping_sigma ** 2
+        err = ws.window_step(
+            t, z, np.ascontiguousarray(self.q, dtype=float), self.lag_s, self.prior.min_dt_s, STIFF_LIMIT,
+            self.max_condition, damp_info, self._gate, eng.relinearize_tol, eng.max_iterations, eng.min_pivot,
+            eng.wildfire, self._sigrow, eng.is_angle, eng.loss_code, eng.loss_threshold, eng.geometry, eng.t, eng.Rl,
+            eng.pl, eng.Wl, eng.delta, eng.Z, eng.damp, eng.link, eng.dt, eng.Dm, eng.gm, eng.Hw, eng.gw, eng.L, eng.Mt,
+            eng.g, eng.y, *bufs, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
+            np.ascontiguousarray(bW, dtype=float), float(bt), ist, fout)
+        eng.b = int(ist[_I["b"]])
+        eng._exact_from = int(ist[_I["exact_from"]])
+        eng.relinearized = int(ist[_I["relinearized"]])
+        eng.iterations = int(ist[_I["iterations"]])
+        eng._marg = None
+        key = self._next_key
+        if err:
+            self._cov = None
+            if err == ws.ERR_PIVOT:
+                k = int(ist[_I["error_row"]])
+                msg = (f"Indeterminate linear system: at sample {eng.key0 + k - a0} of the window (pivot ratio "
+                       f"{fout[ws.FOUT['ratio']]:.3g}): a direction of the states up to it is constrained by no factor")
+            else:
+                msg = "the window's Gauss-Newton step is not finite"
+            eng._recover(b0)
+            raise RuntimeError(msg)
+        left = int(ist[_I["left"]])
+        if left:
+            eng.a = int(ist[_I["a"]])
+            eng.key0 += left
+        eng.last_breaks = [key] if ist[_I["broke"]] else []
+        self.breaks.update(eng.last_breaks)
+        self._next_key += 1
+        Re = fout[0:9].reshape(3, 3).copy()
+        pe = fout[9:12].copy()
+        Mlast = np.eye(4)
+        Mlast[:3, :3], Mlast[:3, 3] = Re, pe
+        self._prev = (key, t, Mlast, fout[12:18].copy())
+        self._cov = (key, fout[18:54].reshape(6, 6)[:6, :6].copy())
+        code = int(ist[_I["status"]])
+        status = _STATUS[code]
+        keep = bool(ist[_I["kept"]])
+        self._innov.append(float(fout[54]) if keep else np.nan)
+        if code == ws.BRIDGED_NONE:
+            note = "no measurement: pose from the motion prior"
+        elif code == ws.BRIDGED_INVALID:
+            note = "measurement dropped: the model is invalid at the predicted pose"
+        elif code == ws.PRIOR_ONLY:
+            nu = int(ist[_I["n_used"]])
+            note = (f"prior_only: {nu} residual(s) cannot determine the pose" if nu < 6 else
+                    f"prior_only: rank deficient (condition {fout[ws.FOUT['cond']]:.3g})")
+        else:
+            note = ""
+        self.compiled_updates += 1
+        X = np.concatenate([pe, rpy_from_rotation(Re[None])[0]])
+        message = "; ".join(m for m in (msgs[0], note) if m)
+        return [WindowUpdate(t, key, X, status, message)]
