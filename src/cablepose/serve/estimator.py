@@ -277,12 +277,17 @@ class StreamEstimator:
         self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
         self._good_R, self._good_p = self._pose_arrays(self.first)
         self.history.clear()
+        if getattr(self, "window", None) is not None:
+            self.window.close()
         self.window = None
         if self.s.mode == "window":
-            from cablepose.smoothing.window import SlidingWindow
+            from cablepose.serve.window_stream import StreamWindow
 
-            self.window = SlidingWindow(self.robot, self.s.lag_s, sensors=self.s.sensors, initial=self.s.initial,
-                                        init_termination=self.term, loss=self.s.loss)
+            if getattr(self, "window", None) is not None:
+                self.window.close()
+            self.window = StreamWindow(self.robot, self.s.lag_s, sensors=self.s.sensors, initial=self.s.initial,
+                                       init_termination=self.term, loss=self.s.loss)
+            self._window_cost = 0.0  # running seconds of one window update (the budget's estimate)
 
     @property
     def e2_rows(self) -> int:
@@ -328,6 +333,8 @@ class StreamEstimator:
             cost, self.iter_cost = self.iter_cost, 1.0  # no time for a whole solve: the capped one
             self.step(0.001 * steps, z)
             self.iter_cost = cost
+            if self.window is not None:  # the window's periodic q update (its batch DK and evidence)
+                self.window._update_psd(0.001 * steps, False)
         self._kernel = kernel
         self.reset()
 
@@ -778,7 +785,7 @@ class StreamEstimator:
         if out is not None:
             pass
         elif self.window is not None:
-            out = self._window_step(t_ref, zs, flags)
+            out = self._window_step(t_ref, zs, flags, deadline)
         else:
             res = self._dk(zs, deadline, flags)
             res = self._honest(res, flags)
@@ -803,10 +810,19 @@ class StreamEstimator:
         return _Out(status, X, res.covariance if has else _NAN66.copy(), int(res.iterations), flags,
                     used=np.isfinite(res.residuals), t_ref=t_ref, message=res.message)
 
-    def _window_step(self, t_ref: float, z, flags: set) -> _Out:
+    def _window_step(self, t_ref: float, z, flags: set, deadline: float = math.inf) -> _Out:
+        """One sample into the window (:class:`cablepose.serve.window_stream.StreamWindow`, one
+        compiled call). Budget: when the time left is below the running cost of an update, the
+        update is the light one (one cycle, only the newest states relinearized), flag ``budget``."""
         flags.add("window")
         w = self.window
+        t0 = time.perf_counter()
+        w.light = deadline - t0 < self._window_cost
+        if w.light:
+            flags.add("budget")
         up = w.add(t_ref, z)
+        dt = time.perf_counter() - t0
+        self._window_cost = dt if self._window_cost == 0.0 else 0.95 * self._window_cost + 0.05 * min(dt, 0.01)
         if up.key is None:
             return _Out("rejected", _NAN6.copy(), _NAN66.copy(), 0, flags, used=np.zeros(self.m, bool), t_ref=t_ref,
                         message=up.message)

@@ -21,6 +21,8 @@ pose differences).
 from __future__ import annotations
 
 import math
+from collections import deque
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -34,14 +36,33 @@ __all__ = ["StreamWindow"]
 _STATUS = {ws.SMOOTHED: Status.SMOOTHED, ws.PRIOR_ONLY: Status.PRIOR_ONLY, ws.BRIDGED_NONE: Status.BRIDGED,
            ws.BRIDGED_INVALID: Status.BRIDGED}
 _I = ws.IST
+_NAN6 = np.full(6, np.nan)
 
 
 class StreamWindow(SlidingWindow):
     """:class:`SlidingWindow` with the compiled per-sample update (module docstring).
-    ``psd_rate_hz``: the rate the q evidence is kept at (None: every sample, as the window)."""
+    ``psd_rate_hz``: the rate the q evidence is kept at (None: every sample, as the window).
+    ``relin_rows``: only the newest this many states are relinearized (0: every state that moved,
+    the window's rule). ``light``: set by the caller before :meth:`add` when the packet has
+    little time: that update runs one Gauss-Newton cycle and relinearizes only the newest
+    ``LIGHT_ROWS`` states."""
 
-    def __init__(self, robot, lag_s: float = 0.2, *, psd_rate_hz: float | None = 100.0, **kw):
+    LIGHT_ROWS = 4
+
+    def __init__(self, robot, lag_s: float = 0.2, *, psd_rate_hz: float | None = None, relin_rows: int = 32,
+                 psd_delay_s: float | None = 0.5, psd_thread: bool = True, **kw):
         super().__init__(robot, lag_s, **kw)
+        if psd_delay_s is not None and not (math.isfinite(psd_delay_s) and psd_delay_s >= 0):
+            raise ValueError(f"psd_delay_s: must be None or a finite number >= 0, got {psd_delay_s}")
+        self.psd_delay_s = None if psd_delay_s is None else float(psd_delay_s)
+        self.psd_thread = bool(psd_thread)
+        self._psd_job = None  # (t to apply at, future or shadow, alarm) of the q update under way
+        self._pool = None
+        self.psd_waits = 0  # q updates not ready at their time (the packet waited for them)
+        self.relin_rows = int(relin_rows)
+        if self.relin_rows < 0:
+            raise ValueError(f"relin_rows: must be >= 0, got {relin_rows}")
+        self.light = False
         self.psd_rate_hz = None if psd_rate_hz is None else float(psd_rate_hz)
         if self.psd_rate_hz is not None and not (math.isfinite(self.psd_rate_hz) and self.psd_rate_hz > 0):
             raise ValueError(f"psd_rate_hz: must be None or a finite number > 0, got {psd_rate_hz}")
@@ -58,6 +79,34 @@ class StreamWindow(SlidingWindow):
             self._sigrow = np.ascontiguousarray(robot.channel_std, dtype=float)
             self._bufs = (np.eye(3), np.zeros(3), np.zeros(6), np.zeros((12, 12)), np.zeros(12))
         self.compiled_updates = 0
+
+    def add(self, t: float, measurement) -> WindowUpdate:
+        """:meth:`SlidingWindow.add` (the same rules for late, out-of-order and non-finite input),
+        without the block machinery."""
+        t = float(t)
+        z = np.array(measurement, dtype=float).reshape(-1)
+        if z.size != self.robot.n_channels:
+            raise ValueError(f"measurement: expected {self.robot.n_channels} values in channel order, got {z.size}")
+        if not math.isfinite(t):
+            return WindowUpdate(t, None, _NAN6.copy(), Status.REJECTED, "time is not finite")
+        if self._last_t is not None and t <= self._last_t:
+            return WindowUpdate(t, None, _NAN6.copy(), Status.REJECTED,
+                                f"out of order: t = {t!r} s is not after the last sample's {self._last_t!r} s")
+        if self._psd_job is not None:
+            self._apply_psd(t)
+        if self.mask is not None:
+            z[~self.mask] = np.nan
+        msg = ""
+        inf = np.isinf(z)
+        if inf.any():
+            msg = "infinite reading(s) dropped"
+            z[inf] = np.nan
+        u = self._add_one(t, z, msg)
+        if u.key is not None:
+            self._last_t = u.t
+            if self.adapt:
+                self._adapt_psd(u.t, z, u.xyz_rpy, u.key)
+        return u
 
     # the q evidence at psd_rate_hz
     def _adapt_psd(self, t, z, xyz_rpy, key=None) -> None:
@@ -76,6 +125,53 @@ class StreamWindow(SlidingWindow):
         if not (due or alarm) or len(self._buf) < 50:
             return
         self._update_psd(t, alarm)
+
+    def _update_psd(self, t: float, alarm: bool) -> None:
+        """SlidingWindow._update_psd (the same evidence, rule and q). The periodic updates after
+        the first are computed on a worker thread and applied ``psd_delay_s`` later (at the first
+        sample at or after t + psd_delay_s), so no packet pays for their 10 s of evidence; the
+        first update and an innovation alarm's (2 s and 1 s of evidence, and the large changes of
+        q) run at once, as in the window. ``psd_delay_s`` None: every update at once."""
+        if self.psd_delay_s is None or alarm or not self.psd_history:
+            if self._psd_job is not None:  # a periodic update under way is superseded
+                self._psd_job = None
+            return super()._update_psd(t, alarm)
+        if self._psd_job is not None:  # one update at a time
+            return
+        self._last_psd_t = t
+        shadow = SimpleNamespace(_buf=list(self._buf), breaks=set(self.breaks), robot=self.robot, _last_psd_t=None,
+                                 min_psd=self.min_psd, q=np.array(self.q, dtype=float), _innov=deque(), psd_history=[])
+        if self.psd_thread:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cablepose-window-q")
+            job = self._pool.submit(SlidingWindow._update_psd, shadow, t, alarm)
+        else:
+            SlidingWindow._update_psd(shadow, t, alarm)
+            job = None
+        self._psd_job = (t + self.psd_delay_s, job, shadow, alarm)
+
+    def _apply_psd(self, t: float) -> None:
+        t_apply, job, shadow, alarm = self._psd_job
+        if t < t_apply - 1e-12:
+            return
+        if job is not None:
+            if not job.done():
+                self.psd_waits += 1
+            job.result()
+        self._psd_job = None
+        if shadow.psd_history:
+            self.q = shadow.q
+            if alarm:
+                self._innov.clear()
+            self.psd_history.append(shadow.psd_history[-1])
+
+    def close(self) -> None:
+        """Stop the q worker thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def covariance(self, key: int) -> np.ndarray:
         if self._cov is not None and self._cov[0] == key:
@@ -104,8 +200,8 @@ class StreamWindow(SlidingWindow):
         damp_info = 0.0 if self.damping_sigma is None else 1.0 / self.damping_sigma ** 2
         err = ws.window_step(
             t, z, np.ascontiguousarray(self.q, dtype=float), self.lag_s, self.prior.min_dt_s, STIFF_LIMIT,
-            self.max_condition, damp_info, self._gate, eng.relinearize_tol, eng.max_iterations, eng.min_pivot,
-            eng.wildfire, self._sigrow, eng.is_angle, eng.loss_code, eng.loss_threshold, eng.geometry, eng.t, eng.Rl,
+            self.max_condition, damp_info, self._gate, eng.relinearize_tol, 1 if self.light else eng.max_iterations,
+            eng.min_pivot, eng.wildfire, self.LIGHT_ROWS if self.light else self.relin_rows, self._sigrow, eng.is_angle, eng.loss_code, eng.loss_threshold, eng.geometry, eng.t, eng.Rl,
             eng.pl, eng.Wl, eng.delta, eng.Z, eng.damp, eng.link, eng.dt, eng.Dm, eng.gm, eng.Hw, eng.gw, eng.L, eng.Mt,
             eng.g, eng.y, *bufs, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
             np.ascontiguousarray(bW, dtype=float), float(bt), ist, fout)

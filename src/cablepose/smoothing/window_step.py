@@ -94,6 +94,11 @@ if ck.available():
         return out[:n]
 
     @_jit
+    def _lowest(a, b, relin_rows):
+        """The oldest row a relinearization may touch: a, or only the newest ``relin_rows`` (> 0)."""
+        return a if relin_rows <= 0 else max(a, b - relin_rows)
+
+    @_jit
     def _lin_meas(rows, Rl, pl, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm, gm, m):
         """ChainFixedLag._linearize_measurements: zero, then the rows with a reading."""
         for r in rows:
@@ -179,7 +184,7 @@ if ck.available():
 
     @_jit
     def _cycles(first, iterations, tol, Rl, pl, Wl, delta, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm, gm, dt,
-                link, Hw, gw, damp, L, Mt, g, y, prR, prp, prW, Lam, eta, min_pivot, wildfire, ist, fout, m):
+                link, Hw, gw, damp, L, Mt, g, y, prR, prp, prW, Lam, eta, min_pivot, wildfire, ist, fout, m, relin_rows):
         a = ist[0]
         j = max(a, first)
         ist[4] = 0
@@ -191,7 +196,7 @@ if ck.available():
             ist[4] += 1
             if ist[4] >= iterations:
                 return 0
-            moved = _moved(delta, a, ist[1], tol)
+            moved = _moved(delta, _lowest(a, ist[1], relin_rows), ist[1], tol)
             if moved.shape[0] == 0:
                 return 0
             _relinearize(moved, Rl, pl, Wl, delta, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm, gm, dt, link, Hw,
@@ -200,10 +205,12 @@ if ck.available():
 
     @_jit
     def window_step(t, z, q, lag_s, min_dt, stiff, max_condition, damp_info, gate_d2, relin_tol, max_iter, min_pivot,
-                    wildfire, sigrow, is_angle, loss_code, k_thr, geo, tt, Rl, pl, Wl, delta, Z, damp, link, dtv, Dm,
+                    wildfire, relin_rows, sigrow, is_angle, loss_code, k_thr, geo, tt, Rl, pl, Wl, delta, Z, damp, link, dtv, Dm,
                     gm, Hw, gw, L, Mt, g, y, prR, prp, prW, Lam, eta, baseR, basep, baseW, base_t, ist, fout):
         """One new sample (t, z (m,)) into the window held in the arrays (module docstring); the
-        window's rows are ist[a]..ist[b]-1 and the arrays have room for one more. ``q`` (6,)
+        window's rows are ist[a]..ist[b]-1 and the arrays have room for one more. ``relin_rows``
+        > 0: only the newest this many states may be relinearized (older ones keep their
+        linearization points; their steps are still solved exactly); 0: the window's rule. ``q`` (6,)
         the WNOA PSD, ``base*`` the last estimate (the prediction's start) at ``base_t``.
         Returns 0, or an error code (the caller recovers as the window does)."""
         m = z.shape[0]
@@ -263,7 +270,7 @@ if ck.available():
         dt = max(t - base_t, min_dt)
         # 3. the fixed-lag update (FixedLagSchedule.update with one new state)
         j = b0
-        moved = _moved(delta, a, b0, relin_tol)
+        moved = _moved(delta, _lowest(a, b0, relin_rows), b0, relin_tol)
         if moved.shape[0]:
             _relinearize(moved, Rl, pl, Wl, delta, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm, gm, dtv, link, Hw,
                          gw, L, Mt, y, ist, m)
@@ -296,7 +303,7 @@ if ck.available():
         if j < b:
             err = _cycles(j, max_iter, relin_tol, Rl, pl, Wl, delta, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm,
                           gm, dtv, link, Hw, gw, damp, L, Mt, g, y, prR, prp, prW, Lam, eta, min_pivot, wildfire, ist,
-                          fout, m)
+                          fout, m, relin_rows)
             if err:
                 return err
         if gate_d2 > 0 and i > a:
@@ -320,7 +327,7 @@ if ck.available():
                 _lin_intervals(ks, Rl, pl, Wl, dtv, link, Hw, gw)
                 err = _cycles(max(a, i - 1), max(max_iter, 4), relin_tol, Rl, pl, Wl, delta, Z, sigrow, is_angle,
                               loss_code, k_thr, geo, Dm, gm, dtv, link, Hw, gw, damp, L, Mt, g, y, prR, prp, prW, Lam,
-                              eta, min_pivot, wildfire, ist, fout, m)
+                              eta, min_pivot, wildfire, ist, fout, m, relin_rows)
                 if err:
                     return err
         # 4. the newest estimate, its covariance, the fit (before the marginalization: as the window)
