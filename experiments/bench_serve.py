@@ -12,7 +12,9 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
 - ``comp``: the same with the 10 ms AHRS delay declared: the reading is moved to the encoders'
   time by the motion model and the pose predicted to the control instant;
-- ``window``: the fixed-lag window (lag 0.2 s);
+- ``window``: the fixed-lag window (lag 0.2 s; one compiled call per packet,
+  serve/window_stream.py; its in-process time beside the window it replaced:
+  experiments/bench_window_stream.py);
 - ``delay``: the default with the AHRS delay declared (``--delay-ms attitude=10``);
 - ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);
 - ``busy``: DK with ``--busy-poll``; ``pinned``: DK with ``--busy-poll --cpu 1`` and the client
@@ -26,6 +28,7 @@ control instant.
 
     python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs echo,dk,arrive,comp,window]
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
+    python experiments/bench_serve.py --duration 60 --runs echo,window
 """
 
 from __future__ import annotations

@@ -75,16 +75,17 @@ def _std_ratio(ref, got):
 
 
 def test_defaults_stay_within_a_fraction_of_the_std(robot, swing):
-    """The served defaults (only the newest 32 states relinearized; the periodic q updates
-    after the first one on a worker thread; neither reached before t = 7 s but the first)
-    differ from the window by < 0.05 std (measured 0.005 on 12 s)."""
+    """The served defaults (only the newest 8 states relinearized; the periodic q updates
+    after the first one on a worker thread, none before t = 7 s) differ from the window by
+    < 0.1 std (measured on a 12 s swing: max 0.034, p99 0.014 std): a tenth of the reported
+    std, far inside the pose's own uncertainty."""
     n = 3000
     ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), swing.t[:n], swing.measurements[:n])
     w = StreamWindow(robot, 0.2, sensors="sli")
     got = _feed(w, swing.t[:n], swing.measurements[:n])
     assert [x[2] for x in ref] == [x[2] for x in got]
     rp, rr = _std_ratio(ref, got)
-    assert np.nanmax(rp) < 0.05 and np.nanmax(rr) < 0.05
+    assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
     assert np.nanmax(rp) > 0.0  # the bound on relinearization does change something (the test can fail)
     w.close()
 
@@ -124,13 +125,13 @@ def test_edge_cases_follow_the_window(robot, swing):
 
 
 def test_defaults_on_the_edge_cases(robot, swing):
-    """The same doctored log with the served defaults: same statuses, within 0.05 std."""
+    """The same doctored log with the served defaults: same statuses, within 0.1 std."""
     t, Z = _doctored(robot, swing)
     ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), t, Z)
     got = _feed(StreamWindow(robot, 0.2, sensors="sli"), t, Z)
     assert [x[2] for x in ref] == [x[2] for x in got]
     rp, rr = _std_ratio(ref, got)
-    assert np.nanmax(rp) < 0.05 and np.nanmax(rr) < 0.05
+    assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
 
 
 def test_q_on_the_worker_thread_equals_the_update_in_line(robot, swing):

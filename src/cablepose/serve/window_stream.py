@@ -9,13 +9,9 @@ rules are the window's, so its newest-state estimate equals ``SlidingWindow.add`
 (start priors, DK start), a restart after a failed update, user factors, and the random-walk
 prior.
 
-The window's noise level q is re-estimated from the data every ``psd_update_s`` (batch DK over
-the last ``psd_history_s`` of samples, type-II maximum likelihood): at 1 kHz that is 10,000 DK
-solves, 0.1-0.2 s, one stall every 5 s that delays the next hundred packets. Here the evidence
-keeps one sample in ``psd_stride`` (default: the samples ~10 ms apart, ``psd_rate_hz`` = 100), so
-an update costs a tenth; q from 100 Hz-spaced poses is the same WNOA estimate (the model is in
-continuous time), with ten times fewer samples behind it (docs/serve.md gives the measured
-pose differences).
+Two defaults bound the work of one packet (docs/serve.md, "The window"): only the newest
+``relin_rows`` states are relinearized, and the periodic q updates after the first run on a
+worker thread and take effect ``psd_delay_s`` later.
 """
 
 from __future__ import annotations
@@ -41,7 +37,6 @@ _NAN6 = np.full(6, np.nan)
 
 class StreamWindow(SlidingWindow):
     """:class:`SlidingWindow` with the compiled per-sample update (module docstring).
-    ``psd_rate_hz``: the rate the q evidence is kept at (None: every sample, as the window).
     ``relin_rows``: only the newest this many states are relinearized (0: every state that moved,
     the window's rule). ``light``: set by the caller before :meth:`add` when the packet has
     little time: that update runs one Gauss-Newton cycle and relinearizes only the newest
@@ -49,7 +44,7 @@ class StreamWindow(SlidingWindow):
 
     LIGHT_ROWS = 4
 
-    def __init__(self, robot, lag_s: float = 0.2, *, psd_rate_hz: float | None = None, relin_rows: int = 32,
+    def __init__(self, robot, lag_s: float = 0.2, *, relin_rows: int = 8,
                  psd_delay_s: float | None = 0.5, psd_thread: bool = True, **kw):
         super().__init__(robot, lag_s, **kw)
         if psd_delay_s is not None and not (math.isfinite(psd_delay_s) and psd_delay_s >= 0):
@@ -63,10 +58,6 @@ class StreamWindow(SlidingWindow):
         if self.relin_rows < 0:
             raise ValueError(f"relin_rows: must be >= 0, got {relin_rows}")
         self.light = False
-        self.psd_rate_hz = None if psd_rate_hz is None else float(psd_rate_hz)
-        if self.psd_rate_hz is not None and not (math.isfinite(self.psd_rate_hz) and self.psd_rate_hz > 0):
-            raise ValueError(f"psd_rate_hz: must be None or a finite number > 0, got {psd_rate_hz}")
-        self._psd_next = -math.inf
         self.fast = ws.available() and self.engine == "chain" and self.wnoa and self.user_factors is None
         self._ist = np.zeros(len(_I), dtype=np.int64)
         self._fout = np.empty(ws.N_FOUT)
@@ -107,24 +98,6 @@ class StreamWindow(SlidingWindow):
             if self.adapt:
                 self._adapt_psd(u.t, z, u.xyz_rpy, u.key)
         return u
-
-    # the q evidence at psd_rate_hz
-    def _adapt_psd(self, t, z, xyz_rpy, key=None) -> None:
-        """SlidingWindow._adapt_psd, the evidence kept at ``psd_rate_hz`` (the alarm judged on every sample)."""
-        if self.psd_rate_hz is None or t >= self._psd_next - 1e-9:
-            if self.psd_rate_hz is not None:
-                self._psd_next = t + 1.0 / self.psd_rate_hz
-            self._buf.append((t, z, xyz_rpy, key))
-        while self._buf and self._buf[0][0] < t - self.psd_history_s:
-            self._buf.popleft()
-        if self._last_psd_t is None:
-            self._last_psd_t = t
-        inn = [c for c in self._innov if c == c]
-        alarm = len(inn) == self.alarm_samples and sum(inn) / len(inn) > self.alarm_chi2
-        due = t - self._last_psd_t >= (self.psd_update_s if self.psd_history else min(self.psd_update_s, 2.0))
-        if not (due or alarm) or len(self._buf) < 50:
-            return
-        self._update_psd(t, alarm)
 
     def _update_psd(self, t: float, alarm: bool) -> None:
         """SlidingWindow._update_psd (the same evidence, rule and q). The periodic updates after
