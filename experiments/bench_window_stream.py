@@ -113,9 +113,11 @@ def run(name, serve_args, packets, swap_window=False):
             r = decode_reply(out)
             X[i], C[i], flags[i] = r.xyz_rpy, r.covariance, r.flags
     gc.unfreeze()
+    waits = getattr(est.window, "psd_waits", None)
     if est.window is not None and hasattr(est.window, "close"):
         est.window.close()
-    return dict(name=name, ns=ns, cpu=cpu, X=X, C=C, flags=flags, counters=server.counters.line())
+    counters = server.counters.line() + (f"; q updates waited for: {waits}" if waits is not None else "")
+    return dict(name=name, ns=ns, cpu=cpu, X=X, C=C, flags=flags, counters=counters)
 
 
 def main(argv=None) -> int:
@@ -174,6 +176,8 @@ def main(argv=None) -> int:
         budget = int(((r["flags"] >> FLAG_BITS["budget"]) & 1).sum())
         print(f"{name:7s} wall {pct(r['ns'])}; CPU {pct(r['cpu'])}; error {e[0]:.3f} cm / {e[1]:.3f} deg; "
               f"budget-flagged {budget}")
+        slow = np.argsort(r["cpu"])[-5:][::-1]
+        print("        slowest (CPU): " + ", ".join(f"t {log.t[k]:.3f} s {r['cpu'][k] / 1e3:.0f} us" for k in slow))
         print(f"        {r['counters']}")
     if "stream" in res and "window" in res:
         ws, ww = res["stream"], res["window"]

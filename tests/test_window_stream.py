@@ -159,3 +159,66 @@ def test_bad_options(robot):
         StreamWindow(robot, 0.2, relin_rows=-1)
     with pytest.raises(ValueError, match="psd_delay_s"):
         StreamWindow(robot, 0.2, psd_delay_s=float("nan"))
+
+
+def _serve(robot, argv):
+    from cablepose.cli import build_parser
+    from cablepose.cli.serve import serve_settings
+    from cablepose.serve.estimator import StreamEstimator
+
+    args = build_parser("serve").parse_args(["serve", *argv])
+    return StreamEstimator(robot, serve_settings(args, robot))
+
+
+def test_served_window_matches_the_causal_window(robot, swing):
+    """The serve estimator (--mode window, readings used as they come: --hold-ms 0, a budget that
+    never binds) replayed over the log: its replies are the window's newest-state estimates
+    within 0.1 std, with the window's statuses; and with the exact setting, equal."""
+    from cablepose.serve.protocol import FLAG_BITS
+
+    n = 1500
+    t, Z = swing.t[:n], swing.measurements[:n]
+    ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), t, Z)
+    for exact in (False, True):
+        est = _serve(robot, ["--mode", "window", "--lag", "0.2", "--hold-ms", "0", "--budget-ms", "10000"])
+        if exact:
+            est.window.relin_rows, est.window.psd_delay_s = 0, None
+        got = []
+        for i in range(n):
+            r = est.step(float(t[i]), Z[i], seq=i)
+            assert r.flags >> FLAG_BITS["window"] & 1 and not r.flags >> FLAG_BITS["budget"] & 1
+            got.append((i, r.xyz_rpy, r.status, "", r.covariance, np.zeros(6)))
+        est.window.close()
+        assert [x[2] for x in ref] == [x[2] for x in got]
+        X = np.array([x[1] for x in got])
+        assert np.isfinite(X).all()
+        if exact:
+            np.testing.assert_allclose(X, np.array([x[1] for x in ref]), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(np.array([x[4] for x in got]), np.array([x[4] for x in ref]), rtol=0,
+                                       atol=1e-12)
+        else:
+            rp, rr = _std_ratio(ref, got)
+            assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
+
+
+def test_a_short_budget_gives_the_light_update_flagged(robot, swing):
+    """No time left (a budget far below one update): every reply is flagged budget, every update
+    after the first (the window's start) is the light one, still a pose with a finite std, never
+    far from the window."""
+    from cablepose.serve.protocol import FLAG_BITS
+
+    n = 600
+    t, Z = swing.t[:n], swing.measurements[:n]
+    ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), t, Z)
+    est = _serve(robot, ["--mode", "window", "--lag", "0.2", "--hold-ms", "0", "--budget-ms", "0.001"])
+    flagged, got = [], []
+    for i in range(n):
+        r = est.step(float(t[i]), Z[i], seq=i)
+        flagged.append(bool(r.flags >> FLAG_BITS["budget"] & 1))
+        got.append((i, r.xyz_rpy, r.status, "", r.covariance, np.zeros(6)))
+    est.window.close()
+    assert all(flagged)
+    assert np.isfinite(np.array([x[1] for x in got])).all()
+    assert np.isfinite(np.array([x[4] for x in got])).all()
+    rp, rr = _std_ratio(ref, got)
+    assert np.nanmax(rp[200:]) < 1.0 and np.nanmax(rr[200:]) < 1.0
