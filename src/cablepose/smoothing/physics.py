@@ -25,12 +25,19 @@ import gtsam
 import numpy as np
 
 from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
-from cablepose.models.dynamics import dynamics_residual, dynamics_rows
+from cablepose.models.dynamics import dynamics_residual_chain, dynamics_rows
 from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual
 from cablepose.smoothing.motion import pose_key, twist_key
 
-__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms"]
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S"]
+
+#: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
+#: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
+#: (10 Hz AHRS, sl), with the robot file off by +2% mass and 5 mm centre of mass: counted per
+#: 1 ms interval the same error made the dynamics 22% worse than none in position; 100 Hz logs
+#: (dt = 10 ms) are unchanged.
+DYNAMICS_CORRELATION_S = 0.01
 
 
 class DynamicsTerms:
@@ -56,7 +63,8 @@ class DynamicsTerms:
         self.penalty = True
         #: intervals left out (their model invalid) at the last evaluation
         self.invalid = 0
-        #: the noise (M, 6) of the last linearization, held for the cost of the steps from it
+        #: the noise of the last linearization, held for the cost of the steps from it: (M, 6 + n),
+        #: the wrench noise and each cable's tension-deficit std (``dynamics_residual``'s ``sigmas``)
         self.sigmas = None
 
     def __len__(self) -> int:
@@ -74,11 +82,13 @@ class DynamicsTerms:
         """The noise is evaluated at the first linearization after :meth:`refresh` and held: every
         cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
         decreases are comparable)."""
-        res = dynamics_residual(self.robot, R[:-1], p[:-1], W[:-1], R[1:], p[1:], W[1:], self.dt,
-                                jacobians=jacobians, sigmas=self.sigmas,
-                                tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
+        res = dynamics_residual_chain(self.robot, R, p, W, self.dt, jacobians=jacobians, sigmas=self.sigmas,
+                                      correlation_s=DYNAMICS_CORRELATION_S,
+                                      tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
         if self.sigmas is None and jacobians:
-            self.sigmas = np.where(np.isfinite(res.sigmas), res.sigmas, np.nanmedian(res.sigmas, axis=0))
+            # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
+            held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
+            self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
         return res
 
     def cost(self, values) -> float:
@@ -103,8 +113,9 @@ class DynamicsTerms:
         Jp0, Jw0, Jp1, Jw1 = (np.where(ok[:, None, None], J, 0.0) for J in res.jacobians)
         A = np.concatenate([Jp0, Jw0], axis=2)  # (M, r, 12): state k
         B = np.concatenate([Jp1, Jw1], axis=2)  # state k+1
-        AA = np.einsum("mri,mrj->mij", A, A)
-        BB = np.einsum("mri,mrj->mij", B, B)
+        AT, BT = A.transpose(0, 2, 1), B.transpose(0, 2, 1)
+        AA = AT @ A
+        BB = BT @ B
         if self._costs > 2:
             self.damping = max(1e-3, 4.0 * self.damping)
         elif self._costs:
@@ -116,9 +127,9 @@ class DynamicsTerms:
             i = np.arange(A.shape[2])
             D[:-1, i, i] += self.damping * AA[:, i, i]
             D[1:, i, i] += self.damping * BB[:, i, i]
-        U += np.einsum("mri,mrj->mij", A, B)
-        g[:-1] -= np.einsum("mri,mr->mi", A, r)
-        g[1:] -= np.einsum("mri,mr->mi", B, r)
+        U += AT @ B
+        g[:-1] -= (AT @ r[..., None])[..., 0]
+        g[1:] -= (BT @ r[..., None])[..., 0]
         return 0.5 * float(np.sum(r * r))
 
     def hold(self, R, p, W) -> None:
@@ -137,7 +148,7 @@ class DynamicsTerms:
         g = gtsam.NonlinearFactorGraph()
         for k in range(len(self)):
             g.add(DynamicsFactor(pose_key(k), twist_key(k), pose_key(k + 1), twist_key(k + 1), float(self.dt[k]),
-                                 self.robot, tension_floor_n=self.tension_floor_n,
+                                 self.robot, tension_floor_n=self.tension_floor_n, correlation_s=DYNAMICS_CORRELATION_S,
                                  sigmas=functools.partial(self._held, k) if held else None))
         return g
 

@@ -25,6 +25,7 @@ from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wra
 from cablepose.solvers.dk import (
     DKTrajectory,
     add_flag,
+    measured_tensions,
     apply_slack,
     check_statics,
     measurement_matrix_mask,
@@ -230,17 +231,20 @@ def solve_batch(
     sensors, covariance, guess_method, guess_stride, workers = (p.sensors, p.covariance, p.guess_method,
                                                                 p.guess_stride, p.workers)
     plausibility, loss, faults, kernel, statics = p.plausibility, p.loss, p.faults, p.kernel, p.statics
-    if statics:
-        check_statics(robot)
+    if p.tensions and tensions is None:
+        raise ValueError("solve_batch: tensions=True needs the measured tensions (tensions=...)")
+    if statics or p.tensions:
+        if statics:
+            check_statics(robot)
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
                                guess_method=guess_method, guess_stride=guess_stride, workers=workers,
                                plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel,
-                               tensions=tensions)
+                               tensions=tensions, statics=statics, tension_rows=p.tensions)
     loss = as_loss(loss)
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
-    Z, slack_flags = apply_slack(robot, Z, tensions)
+    Z, slack_flags = apply_slack(robot, Z, measured_tensions(robot, t, tensions, N)[0])
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -298,13 +302,19 @@ def solve_batch(
     return _seal(out)
 
 
-def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance, **kw):
-    """``solve_batch(..., statics=True)``: the batch solution, then each row re-solved with the
-    statics rows from it (see :func:`solve_batch`)."""
+def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance,
+                    statics: bool = True, tension_rows: bool = False, **kw):
+    """``solve_batch(..., statics=True)`` (or ``tensions=True``): the batch solution, then each
+    row re-solved with the statics rows (and the measured tensions' rows) from it (see
+    :func:`solve_batch`)."""
     from cablepose.solvers.dk import DKResult, solve_sample
 
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
+    # the raw readings through the robot file's [tensions] offsets, delay and filter, once; the
+    # batch solution below gets the slack-dropped readings (and no tensions)
+    T, T_std = measured_tensions(robot, kw.get("t"), kw.pop("tensions", None), N)
+    Z, slack_flags = apply_slack(robot, Z, T)
     if initial is None and N:
         initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"],
                                   kernel=kw.get("kernel"))
@@ -317,8 +327,9 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     for i in range(N):
         z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
-        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=True,
-                           engine="gtsam" if kw.get("kernel") == "gtsam" else None)
+        rows = (T[i], T_std) if tension_rows and np.isfinite(T[i]).all() else None
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=statics,
+                           engine="gtsam" if kw.get("kernel") == "gtsam" else None, tension_rows=rows)
         if res.status.has_pose:
             last = res.xyz_rpy
         results.append(res)
@@ -328,6 +339,7 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
             out.flags[i] = add_flag(out.flags[i], tok)
         if base.message[i] and not out.message[i] and out.status[i].has_pose:
             out.message[i] = base.message[i]
+    merge_flags(out, slack_flags)
     return _attach(out, None)
 
 
