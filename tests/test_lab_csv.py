@@ -135,14 +135,3 @@ def test_unknown_log_format_keys_say_did_you_mean(tmp_path):
     p.write_text('[time]\ncolum = "t"\n')
     with pytest.raises(LogFormatError, match="did you mean 'column'"):
         load_log_format(p)
-
-
-def test_a_slow_log_in_fractional_milliseconds_is_refused_with_the_unit(robot, frame, tmp_path):
-    f = frame.copy()
-    f["t"] = 1000.0 * np.arange(len(f)) / 20.24  # a 20.24 Hz log in ms: steps of 49.4 "s" read as seconds
-    p = tmp_path / "ms20.csv"
-    f.to_csv(p, index=False)
-    with pytest.raises(UnitError, match="looks like time in ms: use --units time=ms"):
-        read_log(p, robot)
-    assert read_log(p, robot, units="time=ms").t[1] == pytest.approx(1 / 20.24)
-    assert read_log(p, robot, units="time=s").t[1] == pytest.approx(1000 / 20.24)

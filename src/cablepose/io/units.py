@@ -8,9 +8,10 @@ against ranges derived from the robot geometry (:func:`channel_ranges`):
 - cable lengths in [0, 2 x span], span = largest distance between two cable entry points plus
   the largest entry-point height (10 m for the shipped prototype);
 - swivel angles, roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2];
-- the median time step at least 10 us and below 1 s (a larger integer step is a counter of ms,
-  us or ns); fractional stamps with a step of 0.2-100 s (10.5, 11.0, 11.5 or 49.407, 98.814:
-  fractional milliseconds read as seconds?) are refused with the hint ``--units time=ms``; skipped when the time unit is stated (``--units time=s``, a time
+- the median time step at least 10 us, and below 1 s if the stamps are integers (a counter of
+  ms, us or ns), below 100 s otherwise, and fractional stamps with a step of 0.2-1 s (10.5,
+  11.0, 11.5: fractional milliseconds read as seconds?) are refused with the hint
+  ``--units time=ms``; skipped when the time unit is stated (``--units time=s``, a time
   column named with its unit such as ``t_ms``) or the log was written by cablepose;
 - ground-truth positions inside the same span around the entry points' centre.
 
@@ -246,12 +247,7 @@ def _time_check(t: np.ndarray, units: Units, source: str) -> None:
         raise UnitError(
             f"{source}: column 't': median time step {dt:g} s ({1 / dt:.3g} Hz) is slow for a robot log; "
             f"if the times are fractional milliseconds use --units time=ms (or --units time=s if they are seconds)")
-    if not integer_stamps and 1.0 <= dt <= 100.0:
-        # 49.407 ...: a 20 Hz log in ms read as seconds (0.02 Hz); a real log this slow is not a robot log
-        raise UnitError(
-            f"{source}: column 't': median time step {dt:g} s ({1 / dt:.3g} Hz) is implausible for a robot log; "
-            f"looks like time in ms: use --units time=ms (or --units time=s if it really is seconds)")
-    if dt >= 1e-5 and dt < 1.0:
+    if dt >= 1e-5 and (dt < 1.0 or (not integer_stamps and dt <= 100.0)):
         return
     if dt >= 1.0:
         for name in ("ms", "us", "ns"):
