@@ -3,17 +3,21 @@
     python experiments/first_run.py --baseline-rev main --samples 2000 --verbose
 
 For each mode and each package (the working tree, and ``--baseline-rev`` exported from git), one
-``cablepose estimate LOG --mode M --out OUT`` in a fresh process with an empty numba cache
+``python -m cablepose estimate LOG --mode M --out OUT`` (mode ``demo``: ``python -m cablepose
+demo``, the README's first command) in a fresh process with an empty numba cache
 (``NUMBA_CACHE_DIR`` a new temporary folder, so every kernel compiles), then a second run on
-that cache. Its stdout and stderr are read as they come (progress bars included): the figures
-are the wall time, the longest stretch with no output at all (from the start, between two
-outputs, or before the end), and whether "compiling kernels (first run only)" was said. The
-machine is shared: read the same-run ratios.
+that cache. Its stdout and stderr are a terminal (a pseudo-terminal, as a user at a shell sees
+them; ``--pipe``: pipes, as a script or a log file does) and are read as they come (progress
+bars and status lines included): the figures are the wall time, the longest stretch with no
+output at all (from the start, between two outputs, or from the last output to the process's
+end), and whether "compiling kernels (first run only)" was said. The machine is shared: read
+the same-run ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import selectors
 import subprocess
@@ -25,26 +29,55 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_common import markdown_table, package_description, revision_env  # noqa: E402
 
-MODES = ("dk", "batch", "window", "smooth")
-CLI = [sys.executable, "-c", "import sys; from cablepose.cli import main; sys.exit(main(sys.argv[1:]))"]
+MODES = ("dk", "batch", "window", "smooth", "demo")
+CLI = [sys.executable, "-m", "cablepose"]
 
 
-def timed_run(argv, env) -> dict:
-    """Run ``argv``; wall seconds, the longest silence (s) and the whole output."""
+def _terminal():
+    """A pseudo-terminal pair (master, slave) of 120 columns (tqdm reads the width)."""
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    return master, slave
+
+
+def _read(fd: int) -> bytes:
+    try:
+        return os.read(fd, 65536)
+    except OSError as exc:  # a pseudo-terminal's master reads EIO once the child closed it
+        if exc.errno == errno.EIO:
+            return b""
+        raise
+
+
+def timed_run(argv, env, pipe: bool = False) -> dict:
+    """Run ``argv`` (stdout and stderr one terminal, or two pipes); wall seconds, the longest
+    silence (s) and the whole output."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    if pipe:
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+        fds = [p.stdout.fileno(), p.stderr.fileno()]
+    else:
+        master, slave = _terminal()
+        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, env=env)
+        os.close(slave)
+        fds = [master]
     sel = selectors.DefaultSelector()
-    sel.register(p.stdout, selectors.EVENT_READ)
-    sel.register(p.stderr, selectors.EVENT_READ)
+    for fd in fds:
+        sel.register(fd, selectors.EVENT_READ)
     last, longest, text, first = t0, 0.0, [], None
     where = ("start", "")
-    open_streams = 2
+    open_streams = len(fds)
     while open_streams:
         for key, _ in sel.select(timeout=0.05):
-            chunk = os.read(key.fileobj.fileno(), 65536)
+            chunk = _read(key.fd)
             now = time.perf_counter()
             if not chunk:
-                sel.unregister(key.fileobj)
+                sel.unregister(key.fd)
                 open_streams -= 1
                 continue
             piece = chunk.decode(errors="replace")
@@ -56,6 +89,8 @@ def timed_run(argv, env) -> dict:
             text.append(piece)
     rc = p.wait()
     end = time.perf_counter()
+    if not pipe:
+        os.close(master)
     out = "".join(text)
     if end - last > longest:
         longest, where = end - last, (out[-80:], "end")
@@ -84,6 +119,8 @@ def main() -> None:
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--out", default=None, help="markdown file for the table")
     ap.add_argument("--verbose", action="store_true", help="print where each run's longest silence was")
+    ap.add_argument("--pipe", action="store_true",
+                    help="stdout and stderr are pipes (default: a terminal, as a user at a shell sees the run)")
     ap.add_argument("--baseline-only", action="store_true",
                     help="measure only --baseline-rev (e.g. while the working tree is being edited)")
     args = ap.parse_args()
@@ -99,9 +136,12 @@ def main() -> None:
             cache = tempfile.mkdtemp(prefix="numba_", dir=tmp)
             e = dict(env, NUMBA_CACHE_DIR=cache)
             out = tmp / f"{mode}_{label}.parquet"
-            argv = [*CLI, "estimate", str(log), "--mode", mode, "--out", str(out)]
-            first = timed_run(argv, e)
-            second = timed_run(argv, e)
+            if mode == "demo":
+                argv = [*CLI, "demo", "--samples", str(args.samples)]
+            else:
+                argv = [*CLI, "estimate", str(log), "--mode", mode, "--out", str(out)]
+            first = timed_run(argv, e, args.pipe)
+            second = timed_run(argv, e, args.pipe)
             rows.append([mode, label, f"{first['seconds']:.1f} s", f"{first['silence']:.1f} s",
                          "yes" if first["notice"] else "no", f"{second['seconds']:.1f} s",
                          f"{second['silence']:.1f} s", str(first["rc"])])
@@ -113,6 +153,7 @@ def main() -> None:
     table = markdown_table(["mode", "package", "first run", "longest silence", "compile notice", "second run",
                             "its longest silence", "exit"], rows)
     text = (f"First run with an empty numba cache, {args.samples}-sample realistic log, "
+            f"output to {'pipes' if args.pipe else 'a terminal'}, load {os.getloadavg()[0]:.1f}, "
             f"`{' '.join(sys.argv)}`\n\n{table}\n")
     print(text)
     if args.out:

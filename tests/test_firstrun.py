@@ -71,7 +71,7 @@ def test_heartbeat_says_the_stage_while_nothing_is_written_and_restores_the_stre
 
     said: list[str] = []
     out, err = sys.stdout, sys.stderr
-    with heartbeat(said.append, every_s=0.2) as say:
+    with heartbeat(said.append, every_s=0.2, tty=True) as say:
         time.sleep(0.3)  # no stage yet: nothing to say
         assert said == []
         say("solving 10 rows")
@@ -86,3 +86,47 @@ def test_heartbeat_says_the_stage_while_nothing_is_written_and_restores_the_stre
         assert all(not m.startswith("writing") or not m.endswith("\r") for m in said[n:])
     assert (sys.stdout, sys.stderr) == (out, err)
     assert said[0] == "solving 10 rows" and "writing x.parquet" in said
+
+
+def test_heartbeat_on_a_terminal_shows_the_pending_text_at_once_and_while_nothing_is_written():
+    said: list[str] = []
+    with heartbeat(said.append, every_s=0.2, tty=True, pending="starting") as say:
+        assert said == ["starting\r"]  # the first output comes before any work (or import)
+        time.sleep(0.5)
+        assert len(said) >= 2 and all(m.startswith("starting: ") and m.endswith(" s\r") for m in said[1:])
+        say.pending("loading GTSAM")  # a transient status, said at once
+        assert said[-1] == "loading GTSAM\r"
+        say("read 10 rows")
+        n = len(said)
+        say.pending("ignored once a stage was said")
+        assert len(said) == n
+
+
+def test_heartbeat_into_a_file_writes_sparse_full_lines_and_nothing_before_the_first_stage():
+    said: list[str] = []
+    with heartbeat(said.append, every_s=0.2, tty=False, pending="starting") as say:
+        time.sleep(0.5)
+        assert said == []  # no pending text into a file: a refused input stays one line
+        say("solving 10 rows")
+        time.sleep(1.05)  # silent: lines after 0.2 s, then 0.4 s, 0.8 s ... of silence
+    ticks = said[1:]
+    assert said[0] == "solving 10 rows" and 1 <= len(ticks) <= 3
+    assert all(m.startswith("solving 10 rows: still working (") and not m.endswith("\r") for m in ticks)
+
+
+def test_progress_printer_rewrites_one_status_line_on_a_terminal_and_drops_it_into_a_file(capsys):
+    from cablepose.cli.common import progress_printer
+
+    say = progress_printer(False, tty=True)
+    say("compiling: 1 s\r")
+    say("compiling: 2 s\r")
+    say("done")
+    say("tick\r")
+    say.finish()
+    assert capsys.readouterr().err == "\r\x1b[Kcompiling: 1 s\r\x1b[Kcompiling: 2 s\r\x1b[Kdone\n\r\x1b[Ktick\r\x1b[K"
+    say = progress_printer(False, tty=False)
+    say("compiling: 1 s\r")
+    say("done")
+    say.finish()
+    assert capsys.readouterr().err == "done\n"
+    assert progress_printer(True) is None

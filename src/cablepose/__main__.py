@@ -1,7 +1,5 @@
-"""``python -m cablepose``: the command line."""
+"""``python -m cablepose``: the command line (as the ``cablepose`` console script)."""
 
-import sys
+from cablepose.cli import console_main
 
-from cablepose.cli import main
-
-sys.exit(main())
+console_main()

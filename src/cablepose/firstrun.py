@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
-__all__ = ["COMPILING", "compile_notice", "ticker", "heartbeat", "warm_marker", "is_warm", "mark_warm"]
+__all__ = ["COMPILING", "compile_notice", "ticker", "heartbeat", "is_terminal", "warm_marker", "is_warm", "mark_warm"]
 
 COMPILING = "compiling kernels (first run only)"
 
@@ -129,34 +129,82 @@ class _Watched:
         return getattr(self._stream, name)
 
 
+#: the heartbeat's interval on a terminal (a ``\r``-rewritten line) and its first and longest
+#: interval into a file or pipe (full lines, the interval doubling: 2, 4, 8, 10, 10 ... s)
+TTY_EVERY_S = 0.5
+FILE_FIRST_S = 2.0
+FILE_MAX_S = 10.0
+
+
+def is_terminal(stream) -> bool:
+    """True when ``stream`` is an interactive terminal (a ``\r`` line rewrites itself there)."""
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError, OSError):  # a closed or replaced stream
+        return False
+
+
 @contextlib.contextmanager
-def heartbeat(say: Callable[[str], None], every_s: float = 1.0) -> Iterator[Callable[[str], None]]:
-    """A run that is never silent for more than about ``every_s`` seconds: yields a ``say``
-    that remembers the current stage (its last line); while nothing at all is written to stdout
-    or stderr for ``every_s`` (no stage line, no progress bar, no compile tick), a background
-    thread says ``f"{stage}: {n} s\\r"`` (n: the stage's seconds so far; the line is rewritten).
-    Imports, reading a log, a solve without a bar, writing the table: each shows it is alive.
-    stdout and stderr are watched (wrapped) within the block and restored after it."""
+def heartbeat(say: Callable[[str], None], every_s: float | None = None, *, tty: bool | None = None,
+              pending: str = "") -> Iterator[Callable[[str], None]]:
+    """A run that always shows it is alive: yields a ``say`` that remembers the current stage
+    (its last line) and calls ``say`` with it. While nothing at all is written to stdout or
+    stderr (no stage line, no progress bar, no compile tick), a background thread speaks for the
+    stage:
+
+    - on a terminal (``tty``; default: stderr is one) every ``every_s`` (default
+      :data:`TTY_EVERY_S`) as ``f"{stage}: {n} s\r"``, one line rewritten in place; before the
+      first stage the ``pending`` text (e.g. "starting"), shown at once: the first output comes
+      before any heavy import;
+    - into a file or a pipe as sparse full lines ``f"{stage}: still working ({n} s)"``, after
+      ``every_s`` (default :data:`FILE_FIRST_S`) of silence and then at doubling intervals up to
+      :data:`FILE_MAX_S`; nothing for the pending text (a refused input stays one line).
+
+    The returned ``say`` also has ``say.pending(text)``: replace the pending text (a terminal's
+    transient status, e.g. "loading GTSAM" before a long import). Imports, reading a log, a solve
+    without a bar, writing the table: each shows it is alive. stdout and stderr are watched
+    (wrapped) within the block and restored after it. The thread needs the GIL: a C call that
+    holds it (an extension module's initialization) is announced by its caller."""
     import sys
 
-    last = [time.perf_counter()]
-    stage = {"text": "", "since": last[0]}
     out, err = sys.stdout, sys.stderr
+    tty = is_terminal(err) if tty is None else tty
+    first = every_s if every_s is not None else (TTY_EVERY_S if tty else FILE_FIRST_S)
+    last = [time.perf_counter()]
+    stage = {"text": "", "since": last[0], "pending": pending, "next": first}
     sys.stdout, sys.stderr = _Watched(out, last), _Watched(err, last)
     stop = threading.Event()
 
     def stage_say(msg: str) -> None:
         if not msg.endswith("\r"):
-            stage["text"], stage["since"] = msg.rstrip("\n"), time.perf_counter()
+            stage["text"], stage["since"], stage["next"] = msg.rstrip("\n"), time.perf_counter(), first
         say(msg)
 
-    def run() -> None:
-        while not stop.wait(min(0.25, every_s / 4)):
-            now = time.perf_counter()
-            if stage["text"] and now - last[0] >= every_s:
-                say(f"{stage['text']}: {now - stage['since']:.0f} s\r")
-                last[0] = now
+    def set_pending(text: str) -> None:
+        stage["pending"] = text
+        if tty and not stage["text"] and text:
+            say(f"{text}\r")
 
+    stage_say.pending = set_pending  # type: ignore[attr-defined]
+
+    def run() -> None:
+        while not stop.wait(min(0.1, first / 4)):
+            now = time.perf_counter()
+            if now - last[0] < stage["next"]:
+                continue
+            if stage["text"]:
+                seconds = now - stage["since"]
+                if tty:
+                    say(f"{stage['text']}: {seconds:.1f} s\r")
+                else:
+                    say(f"{stage['text']}: still working ({seconds:.0f} s)")
+                    stage["next"] = min(2 * stage["next"], max(FILE_MAX_S, first))
+            elif tty and stage["pending"]:
+                say(f"{stage['pending']}: {now - stage['since']:.1f} s\r")
+            last[0] = now
+
+    if tty and pending:
+        say(f"{pending}\r")
     th = threading.Thread(target=run, name="cablepose-heartbeat", daemon=True)
     th.start()
     try:

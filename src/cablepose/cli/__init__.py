@@ -27,7 +27,7 @@ from cablepose.errors import InputError
 
 EXIT_BROKEN_PIPE = 141
 
-__all__ = ["main", "build_parser", "COMMANDS"]
+__all__ = ["main", "console_main", "build_parser", "COMMANDS"]
 
 #: (command, module, one-line help). The module has ``add_parser(subparsers)``.
 COMMANDS = (
@@ -163,5 +163,23 @@ def main(argv=None) -> int:
         return EXIT_INTERNAL
 
 
+def console_main() -> None:
+    """The program's entry (the ``cablepose`` console script and ``python -m cablepose``): run
+    :func:`main` on ``sys.argv``, flush stdout and stderr, and end the process at once with its
+    exit code (``os._exit``). Every file the command writes is complete and closed before
+    :func:`main` returns; what is skipped is the interpreter's teardown of numpy, pandas, GTSAM
+    and numba (module and object finalization, a silent second or more under load after the
+    last line). Never call it from a program that goes on: use :func:`main`, which returns."""
+    import os
+
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken stream: nothing more to say
+            pass
+    os._exit(code if isinstance(code, int) and 0 <= code <= 255 else 1)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console_main()

@@ -136,3 +136,57 @@ def print_summary(frame, elapsed_s, truth=None, out=None) -> None:
               f"{s['max_ori_deg']:.3f} deg", file=out)
 
 
+# ----------------------------------------------------------------------------- progress
+def progress_printer(quiet: bool, tty: bool | None = None):
+    """The progress printer: one line per stage on stderr. A message ending in ``"\r"`` (a
+    compile tick, the heartbeat, the pending start-up text) is transient: on a terminal it
+    rewrites one status line, cleared before the next line; into a file or a pipe it is not
+    written (the heartbeat writes sparse full lines there instead). ``say.finish()`` clears an
+    open status line (before an error message)."""
+    if quiet:
+        return None
+    from cablepose.firstrun import is_terminal
+
+    tty = is_terminal(sys.stderr) if tty is None else tty
+    state = {"open": False}
+
+    def say(msg: str) -> None:
+        if msg.endswith("\r"):
+            if tty:
+                print("\r\033[K" + msg[:-1], end="", file=sys.stderr, flush=True)
+                state["open"] = True
+            return
+        finish()
+        print(msg, file=sys.stderr, flush=True)
+
+    def finish() -> None:
+        if state["open"]:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+            state["open"] = False
+
+    say.finish = finish  # type: ignore[attr-defined]
+    return say
+
+
+def pending(say, text: str) -> None:
+    """Show ``text`` as the terminal's transient status line before the first stage line (the
+    heartbeat's ``say.pending``; nothing with another printer or in a file or pipe)."""
+    show = getattr(say, "pending", None)
+    if show is not None:
+        show(text)
+
+
+def load_solvers(say, what: str) -> None:
+    """Import numpy, then GTSAM, then the pipeline, each announced on the terminal's status line
+    first: GTSAM's extension module holds the GIL while it initializes (about a second under
+    load), so the heartbeat thread cannot speak during it; the line just before it can."""
+    pending(say, f"{what}: loading numpy")
+    import numpy  # noqa: F401
+
+    pending(say, f"{what}: loading GTSAM")
+    import gtsam  # noqa: F401
+
+    pending(say, f"{what}: loading pandas and the solvers")
+    import cablepose.pipeline  # noqa: F401
+
+    pending(say, f"{what}: checking the inputs")

@@ -4,10 +4,29 @@ from __future__ import annotations
 
 import time
 
-from cablepose.cli.common import nonnegative_int, positive_int, print_summary
+from cablepose.cli.common import load_solvers, nonnegative_int, pending, positive_int, print_summary, progress_printer
 
 
 def cmd_demo(args) -> int:
+    say = progress_printer(args.quiet)
+    if say is None:
+        return _demo(args, None)
+    from cablepose.firstrun import heartbeat
+
+    # as estimate: a terminal's status line at once and every half second while nothing else is
+    # written (the imports, the simulation, a first run's compile), sparse lines into a pipe
+    try:
+        with heartbeat(say, pending="demo: starting") as stage_say:
+            return _demo(args, stage_say)
+    finally:
+        say.finish()  # type: ignore[attr-defined]
+
+
+def _demo(args, say) -> int:
+    if say is not None:
+        load_solvers(say, "demo")
+        pending(say, "demo: loading the simulator")
+    from cablepose.firstrun import compile_notice
     from cablepose.io.estimates import result_frame
     from cablepose.models.robot import load_robot
     from cablepose.pipeline import sensors_for
@@ -26,12 +45,16 @@ def cmd_demo(args) -> int:
     full = paper_trajectory(rate_hz=100.0)
     tr = Trajectory(full.t[: args.samples], full.controlled[: args.samples], full.description)
     print(f"demo: {robot.name}, first {len(tr)} samples of the eq. 18 path at 100 Hz, Table 3 Gaussian errors "
-          f"(seed {args.seed}), sensors {args.sensors}, Algorithm 2 (3 sigma)")
+          f"(seed {args.seed}), sensors {args.sensors}, Algorithm 2 (3 sigma)", flush=True)
+    progress = say or (lambda _m: None)
+    progress("simulating")
     sim = simulate(robot, tr, load_errors(robot, "table3_gaussian"), seed=args.seed)
     term = paper_setting("B-3sigma", robot)
-    t0 = time.perf_counter()
-    traj = solve_trajectory(robot, sim.measurements, term, sensors=args.sensors, progress=not args.quiet)
-    elapsed = time.perf_counter() - t0
+    with compile_notice(progress):
+        progress(f"dk: solving {len(tr)} rows")
+        t0 = time.perf_counter()
+        traj = solve_trajectory(robot, sim.measurements, term, sensors=args.sensors, progress=not args.quiet)
+        elapsed = time.perf_counter() - t0
     frame = result_frame(robot, sim.t, traj, "dk")
     print_summary(frame, elapsed, sim.truth)
     if args.out:

@@ -21,10 +21,12 @@ from cablepose.cli.common import (
     calibration_file,
     calibration_groups,
     finite_float,
+    load_solvers,
     nonnegative_int,
     positive_float,
     positive_int,
     print_summary,
+    progress_printer,
 )
 from cablepose.config import OPTION_SECTION, Config
 from cablepose.errors import InputError, NothingSolved
@@ -49,40 +51,27 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser |
     return Config.from_mapping(explicit, base=base, where="")
 
 
-def _say(quiet: bool):
-    """The progress printer: one line per stage on stderr; a message ending in ``"\r"`` (the
-    compile ticker) rewrites its line."""
-    if quiet:
-        return None
-    state = {"open": False}
-
-    def say(msg: str) -> None:
-        if msg.endswith("\r"):
-            print("\r" + msg[:-1], end="", file=sys.stderr, flush=True)
-            state["open"] = True
-            return
-        if state["open"]:
-            print(file=sys.stderr)
-            state["open"] = False
-        print(msg, file=sys.stderr, flush=True)
-
-    return say
-
-
 def cmd_estimate(args) -> int:
     config = config_from_args(args)
-    say = _say(config.output.quiet)
+    say = progress_printer(config.output.quiet)
     if say is None or len(args.log) != 1:
         return _estimate(args, config, None)
     from cablepose.firstrun import heartbeat
 
-    # never silent for more than about a second once the inputs are accepted (the first stage
-    # line comes after the input checks: a refused input stays one line on stderr)
-    with heartbeat(say) as stage_say:
-        return _estimate(args, config, stage_say)
+    # never silent on a terminal: a status line at once ("starting", then the heavy imports),
+    # rewritten every half second while nothing else is written; into a file or a pipe only
+    # the stage lines (the first after the input checks: a refused input stays one line on
+    # stderr) and sparse "still working" lines
+    try:
+        with heartbeat(say, pending=f"estimate {args.log[0]}: starting") as stage_say:
+            return _estimate(args, config, stage_say)
+    finally:
+        say.finish()  # type: ignore[attr-defined]
 
 
 def _estimate(args, config: Config, say) -> int:
+    if say is not None:
+        load_solvers(say, f"estimate {args.log[0]}")
     from cablepose.models.robot import load_robot
     from cablepose.pipeline import check_inputs, check_outputs
 
@@ -101,7 +90,7 @@ def _one(pair, config: Config, argv, say=None) -> int:
     from cablepose.pipeline import estimate_file, run_summary
 
     log_path, out_path = pair
-    say = say or _say(config.output.quiet)
+    say = say or progress_printer(config.output.quiet)
     est, log = estimate_file(log_path, out_path, config, argv=argv, plot=config.output.plot, progress=say)
     if est.calibration is not None:
         from cablepose.cli.calibrate import print_calibration
