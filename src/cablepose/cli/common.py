@@ -176,17 +176,29 @@ def pending(say, text: str) -> None:
         show(text)
 
 
-def load_solvers(say, what: str) -> None:
-    """Import numpy, then GTSAM, then the pipeline, each announced on the terminal's status line
-    first: GTSAM's extension module holds the GIL while it initializes (about a second under
-    load), so the heartbeat thread cannot speak during it; the line just before it can."""
+def load_solvers(say, what: str, modules: tuple[str, ...] = ()) -> None:
+    """The command line's heavy imports, each announced on the terminal's status line first:
+    numpy, GTSAM (its extension module holds the GIL while it initializes, about a second under
+    load, so the heartbeat thread cannot speak during it; the line just before it can), pandas
+    and the pipeline, then ``modules`` (the mode's solver, with numba). Then ``gc.freeze()``:
+    the million objects of these modules leave the garbage collector's oldest generation, so a
+    full collection (which holds the GIL: over a second under load during a first run's numba
+    compile) walks only what the run itself made. The command line's process only: a program
+    that imports cablepose keeps its own collector."""
+    import gc
+    import importlib
+
     pending(say, f"{what}: loading numpy")
     import numpy  # noqa: F401
 
     pending(say, f"{what}: loading GTSAM")
     import gtsam  # noqa: F401
 
-    pending(say, f"{what}: loading pandas and the solvers")
+    pending(say, f"{what}: loading pandas and the pipeline")
     import cablepose.pipeline  # noqa: F401
 
+    for name in modules:
+        pending(say, f"{what}: loading {name}")
+        importlib.import_module(name)
+    gc.freeze()
     pending(say, f"{what}: checking the inputs")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from cablepose.cli.common import load_solvers, nonnegative_int, pending, positive_int, print_summary, progress_printer
+from cablepose.cli.common import load_solvers, nonnegative_int, positive_int, print_summary, progress_printer
 
 
 def cmd_demo(args) -> int:
@@ -24,8 +24,7 @@ def cmd_demo(args) -> int:
 
 def _demo(args, say) -> int:
     if say is not None:
-        load_solvers(say, "demo")
-        pending(say, "demo: loading the simulator")
+        load_solvers(say, "demo", ("cablepose.solvers.dk", "cablepose.sim.simulate"))
     from cablepose.firstrun import compile_notice
     from cablepose.io.estimates import result_frame
     from cablepose.models.robot import load_robot
