@@ -2,8 +2,8 @@
 
     python experiments/bench_command.py --baseline-rev 71328b8 --modes dk,batch --samples 4000 --repeats 5
 
-Each run is a fresh interpreter (``cablepose estimate LOG --mode M --quiet --out OUT``: start-up,
-imports, reading, solving, statuses, writing), on a warm numba cache (one untimed run of each
+Each run is a fresh interpreter (``python -m cablepose estimate LOG --mode M --quiet --out OUT``, the
+console script's path: start-up, imports, reading, solving, statuses, writing, the process's end), on a warm numba cache (one untimed run of each
 package first). Runs alternate now / baseline, so a change of machine load hits both; the
 figure is the median of ``--repeats`` pairs and the median of the per-pair ratios. The tables
 of the two packages are compared on the columns they share (statuses, flags, poses).
@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_common import markdown_table, package_description, revision_env, run_child  # noqa: E402
 from first_run import make_log  # noqa: E402
 
-CLI = [sys.executable, "-c", "import sys; from cablepose.cli import main; sys.exit(main(sys.argv[1:]))"]
+CLI = [sys.executable, "-m", "cablepose"]  # the console script's path (the process ends as a user's does)
 
 
 def main() -> None:

@@ -130,3 +130,30 @@ def test_progress_printer_rewrites_one_status_line_on_a_terminal_and_drops_it_in
     say.finish()
     assert capsys.readouterr().err == "done\n"
     assert progress_printer(True) is None
+
+
+def test_a_compile_runs_with_the_garbage_collector_on_and_its_state_is_restored():
+    import gc
+
+    import numba
+
+    @numba.njit(cache=False)
+    def h(x):
+        return x - 1
+
+    collections = []
+
+    def count(phase, info):
+        if phase == "stop":
+            collections.append(info["generation"])
+
+    gc.disable()  # as a solver's hot loop does
+    gc.callbacks.append(count)
+    try:
+        with compile_notice(lambda _m: None, every_s=60.0):
+            assert h(3) == 2
+            assert not gc.isenabled()  # off again after the compile, as the loop left it
+    finally:
+        gc.callbacks.remove(count)
+        gc.enable()
+    assert collections  # the compile's garbage was collected while it ran

@@ -32,15 +32,23 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING,
     """Within the block, ``say(message)`` once when numba starts its first compile, and while
     any compile runs, ``say(f"{message}: {n} s\\r")`` every ``every_s`` seconds (the elapsed
     compile time of this block): a compile is never silent, wherever it happens. Yields a
-    one-item list that is ``[True]`` once a compile has started."""
+    one-item list that is ``[True]`` once a compile has started.
+
+    A compile runs with Python's garbage collector on, even inside a loop that turned it off
+    (``gc.disable()`` in a solver's hot loop, whose first call compiles): numba's compiler makes
+    over a million cyclic objects per kernel, and collecting them all at once when the loop
+    ends held the GIL (no tick, no heartbeat) for 2.2 s under load. The collector's state is
+    restored when the compile ends."""
     fired = [False]
     try:
         from numba.core import event  # optional heavy dependency
     except ImportError:  # pragma: no cover - numba is optional
         yield fired
         return
+    import gc
+
     lock = threading.Lock()
-    state = {"depth": 0, "spent": 0.0, "since": 0.0}
+    state = {"depth": 0, "spent": 0.0, "since": 0.0, "gc_off": False}
     wake = threading.Event()
     done = threading.Event()
 
@@ -67,6 +75,9 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING,
                 state["depth"] += 1
                 if state["depth"] == 1:
                     state["since"] = time.perf_counter()
+                    state["gc_off"] = not gc.isenabled()
+                    if state["gc_off"]:
+                        gc.enable()
                     wake.set()
 
         def on_end(self, ev) -> None:
@@ -74,6 +85,9 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING,
                 state["depth"] = max(0, state["depth"] - 1)
                 if not state["depth"]:
                     state["spent"] += time.perf_counter() - state["since"]
+                    if state["gc_off"]:
+                        gc.disable()
+                        state["gc_off"] = False
 
     listener = _Listener()
     thread = threading.Thread(target=tick, name="cablepose-compile-ticker", daemon=True)

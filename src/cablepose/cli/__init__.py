@@ -20,6 +20,7 @@ from cablepose.cli.common import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_NOTHING_SOLVED,
+    OWN_PROCESS,
     NothingSolved,
     Parser,
 )
@@ -118,7 +119,11 @@ def main(argv=None) -> int:
     """Run one command; the exit code. Exit 2 only for the input layer's own errors
     (:class:`cablepose.errors.InputError` and argparse usage errors), 3 when no row has a pose,
     4 for anything else ("internal error, please report"), 130 on Ctrl-C; a broken stdout pipe
-    ends quietly (141, as a process killed by SIGPIPE)."""
+    ends quietly (141, as a process killed by SIGPIPE). ``argv=None``: ``sys.argv`` and the
+    process is the command's (the heavy imports are then frozen out of the garbage collector,
+    :func:`cablepose.cli.common.load_solvers`); a list: a call inside a program that goes on."""
+    if argv is None:  # the process's own command line: the process is the command's
+        OWN_PROCESS[0] = True
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:

@@ -137,6 +137,11 @@ def print_summary(frame, elapsed_s, truth=None, out=None) -> None:
 
 
 # ----------------------------------------------------------------------------- progress
+#: ``[True]`` when this process is the command's own (``cablepose ...``, ``python -m
+#: cablepose``: :func:`cablepose.cli.main` called on ``sys.argv``), set by the entry point
+OWN_PROCESS = [False]
+
+
 def progress_printer(quiet: bool, tty: bool | None = None):
     """The progress printer: one line per stage on stderr. A message ending in ``"\r"`` (a
     compile tick, the heartbeat, the pending start-up text) is transient: on a terminal it
@@ -177,14 +182,17 @@ def pending(say, text: str) -> None:
 
 
 def load_solvers(say, what: str, modules: tuple[str, ...] = ()) -> None:
-    """The command line's heavy imports, each announced on the terminal's status line first:
+    """The command line's heavy imports, each announced on the terminal's status line first
+    (``say``: the heartbeat's printer, or None with ``--quiet``):
     numpy, GTSAM (its extension module holds the GIL while it initializes, about a second under
     load, so the heartbeat thread cannot speak during it; the line just before it can), pandas
     and the pipeline, then ``modules`` (the mode's solver, with numba). Then ``gc.freeze()``:
     the million objects of these modules leave the garbage collector's oldest generation, so a
     full collection (which holds the GIL: over a second under load during a first run's numba
     compile) walks only what the run itself made. The command line's process only: a program
-    that imports cablepose keeps its own collector."""
+    that imports cablepose (or calls :func:`cablepose.cli.main` with its own arguments, as the
+    tests do) keeps its own collector: only when :data:`OWN_PROCESS` says the process is the
+    command's."""
     import gc
     import importlib
 
@@ -200,5 +208,6 @@ def load_solvers(say, what: str, modules: tuple[str, ...] = ()) -> None:
     for name in modules:
         pending(say, f"{what}: loading {name}")
         importlib.import_module(name)
-    gc.freeze()
+    if OWN_PROCESS[0]:
+        gc.freeze()
     pending(say, f"{what}: checking the inputs")

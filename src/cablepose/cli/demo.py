@@ -23,8 +23,7 @@ def cmd_demo(args) -> int:
 
 
 def _demo(args, say) -> int:
-    if say is not None:
-        load_solvers(say, "demo", ("cablepose.solvers.dk", "cablepose.sim.simulate"))
+    load_solvers(say, "demo", ("cablepose.solvers.dk", "cablepose.sim.simulate"))
     from cablepose.firstrun import compile_notice
     from cablepose.io.estimates import result_frame
     from cablepose.models.robot import load_robot

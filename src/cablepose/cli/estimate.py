@@ -70,8 +70,7 @@ def cmd_estimate(args) -> int:
 
 
 def _estimate(args, config: Config, say) -> int:
-    if say is not None:
-        load_solvers(say, f"estimate {args.log[0]}", (_WARM.get(config.mode, "cablepose.solvers.dk"),))
+    load_solvers(say, f"estimate {args.log[0]}", (_WARM.get(config.mode, "cablepose.solvers.dk"),))
     from cablepose.models.robot import load_robot
     from cablepose.pipeline import check_inputs, check_outputs
 
