@@ -12,6 +12,7 @@ import pandas as pd
 
 from cablepose.cli import main
 from cablepose.cli.common import OWN_PROCESS
+from cablepose.firstrun import FREEZE_AFTER_COMPILE
 
 
 def _run(*args, cwd=None):
@@ -42,5 +43,5 @@ def test_entry_writes_complete_tables_before_it_ends(tmp_path):
 def test_main_with_arguments_leaves_the_garbage_collector_alone(tmp_path, capsys):
     frozen = gc.get_freeze_count()
     assert main(["estimate", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "e.parquet")]) == 2
-    assert OWN_PROCESS == [False] and gc.get_freeze_count() == frozen
+    assert OWN_PROCESS == [False] and FREEZE_AFTER_COMPILE == [False] and gc.get_freeze_count() == frozen
     assert "missing.csv" in capsys.readouterr().err

@@ -25,6 +25,12 @@ __all__ = ["COMPILING", "compile_notice", "ticker", "heartbeat", "is_terminal", 
 
 COMPILING = "compiling kernels (first run only)"
 
+#: ``[True]``: at the end of each outermost compile, collect the garbage and freeze what is
+#: left (``gc.freeze()``), so later full collections do not walk numba's compiled-function
+#: records again. Only a process that is the command's own sets it (the command line's
+#: ``load_solvers``): a program that imports cablepose keeps its collector.
+FREEZE_AFTER_COMPILE = [False]
+
 
 @contextlib.contextmanager
 def compile_notice(say: Callable[[str], None], message: str = COMPILING,
@@ -38,7 +44,8 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING,
     (``gc.disable()`` in a solver's hot loop, whose first call compiles): numba's compiler makes
     over a million cyclic objects per kernel, and collecting them all at once when the loop
     ends held the GIL (no tick, no heartbeat) for 2.2 s under load. The collector's state is
-    restored when the compile ends."""
+    restored when the compile ends. With :data:`FREEZE_AFTER_COMPILE`, each outermost compile
+    ends with a collection and ``gc.freeze()``."""
     fired = [False]
     try:
         from numba.core import event  # optional heavy dependency
@@ -85,6 +92,11 @@ def compile_notice(say: Callable[[str], None], message: str = COMPILING,
                 state["depth"] = max(0, state["depth"] - 1)
                 if not state["depth"]:
                     state["spent"] += time.perf_counter() - state["since"]
+                    if FREEZE_AFTER_COMPILE[0]:
+                        # the collection holds the GIL (no tick during it): say so just before
+                        say(f"{message}: {state['spent']:.0f} s\r")
+                        gc.collect()
+                        gc.freeze()
                     if state["gc_off"]:
                         gc.disable()
                         state["gc_off"] = False
@@ -145,7 +157,7 @@ class _Watched:
 
 #: the heartbeat's interval on a terminal (a ``\r``-rewritten line) and its first and longest
 #: interval into a file or pipe (full lines, the interval doubling: 2, 4, 8, 10, 10 ... s)
-TTY_EVERY_S = 0.5
+TTY_EVERY_S = 0.25
 FILE_FIRST_S = 2.0
 FILE_MAX_S = 10.0
 

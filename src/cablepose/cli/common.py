@@ -209,5 +209,8 @@ def load_solvers(say, what: str, modules: tuple[str, ...] = ()) -> None:
         pending(say, f"{what}: loading {name}")
         importlib.import_module(name)
     if OWN_PROCESS[0]:
+        from cablepose.firstrun import FREEZE_AFTER_COMPILE
+
         gc.freeze()
+        FREEZE_AFTER_COMPILE[0] = True
     pending(say, f"{what}: checking the inputs")

@@ -13,7 +13,7 @@ def cmd_demo(args) -> int:
         return _demo(args, None)
     from cablepose.firstrun import heartbeat
 
-    # as estimate: a terminal's status line at once and every half second while nothing else is
+    # as estimate: a terminal's status line at once and every quarter second while nothing else is
     # written (the imports, the simulation, a first run's compile), sparse lines into a pipe
     try:
         with heartbeat(say, pending="demo: starting") as stage_say:

@@ -59,7 +59,7 @@ def cmd_estimate(args) -> int:
     from cablepose.firstrun import heartbeat
 
     # never silent on a terminal: a status line at once ("starting", then the heavy imports),
-    # rewritten every half second while nothing else is written; into a file or a pipe only
+    # rewritten every quarter second while nothing else is written; into a file or a pipe only
     # the stage lines (the first after the input checks: a refused input stays one line on
     # stderr) and sparse "still working" lines
     try:
