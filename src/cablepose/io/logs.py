@@ -69,6 +69,8 @@ def _where(source: str, is_csv: bool, row: int) -> str:
 
 #: Columns cablepose's simulator adds to a log (read, not noted as ignored).
 SIMULATOR_COLUMNS = ("statics_converged",)
+#: the simulator's true tensions beside the load-cell readings (``cablepose.sim.tensions``); not read
+_GT_TAU = re.compile(r"^gt_tau\d+$")
 #: A CSV header longer than this is not a header (Python's csv field limit is 128 KiB).
 MAX_HEADER_BYTES = 1 << 17
 _TIME_NAMED = re.compile(r"^t(?:ime)?\s*(?:[\[(]\s*(s|ms|us|ns)\s*[\])]|_(s|ms|us|ns))$")
@@ -90,7 +92,7 @@ def is_log_column(name: str) -> bool:
     """Whether ``name`` is one of cablepose's log columns (t, l1.., sigma1.., tau1.., roll, pitch,
     yaw, gt_*) or a time column with its unit in its name (``t_ms``, ``t [ms]``, ``time (us)``)."""
     return (name == "t" or bool(_INDEXED.match(name)) or name in ("roll", "pitch", "yaw") or name in GT_COLUMNS
-            or name in SIMULATOR_COLUMNS or bool(_TIME_NAMED.match(name)))
+            or name in SIMULATOR_COLUMNS or bool(_TIME_NAMED.match(name)) or bool(_GT_TAU.match(name)))
 
 
 @dataclass(frozen=True)
@@ -383,6 +385,33 @@ def log_frame(robot: Robot, t, measurements, tensions_n=None, ground_truth=None,
 
 def _meta_path(path: Path) -> Path:
     return path.with_name(path.name + ".meta.json")
+
+
+def check_log_ranges(log: Log, robot: Robot, units=None) -> Log:
+    """The range check of :func:`read_log` (``check``) on a log already read without it, e.g.
+    after a calibration that turns relative encoder readings into absolute ones: a new Log with
+    the out-of-range cells NaN and marked in ``out_of_range`` (with the cells marked before);
+    a channel out of range as a whole raises :class:`cablepose.io.units.UnitError`."""
+    from cablepose.io.units import Units, check_ranges, parse_units
+
+    units = units if isinstance(units, Units) else parse_units(units)
+    if "cablepose_version" in log.metadata and "time" not in units.explicit:
+        units = replace(units, explicit=units.explicit | {"time"})
+    Z = np.array(log.measurements, dtype=float)
+    names = robot.channel_names
+    cols = {"t": np.asarray(log.t, dtype=float)}
+    cols.update({name: Z[:, j] for j, name in enumerate(names) if log.present[j]})
+    if log.ground_truth is not None:  # checked for unit mistakes, as by the reader
+        cols.update({name: log.ground_truth[:, k] for k, name in enumerate(GT_COLUMNS)})
+    report = check_ranges(cols, robot, units, log.source, lambda i: f"{log.source}: row {i + 1}")
+    mask = np.zeros(Z.shape, dtype=bool)
+    for k, name in enumerate(report.columns):
+        if name in names:
+            mask[:, names.index(name)] = report.mask[:, k]
+    Z[mask] = np.nan
+    if log.out_of_range is not None:
+        mask = mask | log.out_of_range
+    return replace(log, measurements=Z, out_of_range=mask)
 
 
 def _read_metadata(path: Path) -> dict:
