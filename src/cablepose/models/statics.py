@@ -38,6 +38,8 @@ __all__ = [
     "GRAVITY_MPS2",
     "cable_unit_vectors",
     "wrench_matrix",
+    "wrench_geometry",
+    "wrench_matrix_jacobian",
     "gravity_wrench",
     "tensions_at",
     "statics_sigmas",
@@ -121,6 +123,30 @@ class StaticsResidual:
     valid: np.ndarray
 
 
+
+def wrench_geometry(kin, world_p_platform: np.ndarray):
+    """The cable wrench matrix at a pose (SPEC sec. 6, eq. of the static equilibrium W tau + w_g = 0):
+    ``(t, L, Ra, W)`` with the unit vectors t (N, n, 3) from the attachment to the exit point, the
+    straight-line lengths L (N, n), the attachments relative to the platform origin Ra = R a'_i
+    (N, n, 3) and W (N, 6, n) = [t_i; Ra_i x t_i] per cable. ``kin``: :func:`cable_kinematics`."""
+    v = kin.exit_point_m - kin.attachment_m  # (N, n, 3)
+    L = np.linalg.norm(v, axis=-1)
+    t = v / L[..., None]
+    Ra = kin.attachment_m - np.asarray(world_p_platform, dtype=float)[:, None, :]  # R a'_i
+    W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)  # (N, 6, n)
+    return t, L, Ra, W
+
+
+def wrench_matrix_jacobian(kin, t: np.ndarray, L: np.ndarray, Ra: np.ndarray) -> np.ndarray:
+    """d W / d(pose tangent) of :func:`wrench_geometry` (``kin`` with ``point_jacobians``): (N, n, 6, 6),
+    indexed cable, wrench row, tangent (rotation first, as ``Pose3.retract``)."""
+    dv = kin.d_exit_point - kin.d_attachment  # (N, n, 3, 6)
+    dt = (dv - t[..., None] * np.einsum("nci,ncik->nck", t, dv)[:, :, None, :]) / L[..., None, None]
+    dRa = kin.d_attachment.copy()
+    dRa[..., 3:] = 0.0  # d(R a')/dv = 0
+    dm = np.cross(dRa, t[..., None], axis=2) + np.cross(Ra[..., None], dt, axis=2)  # (N, n, 3, 6)
+    return np.concatenate([dt, dm], axis=2)
+
 def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians: bool = True,
                      tension_floor_n: float = 0.0, penalty_std_n: float | None = None) -> StaticsResidual:
     """Equilibrium residual e = (I - Pi) S w_hat and negative-tension penalty at N poses (module
@@ -137,11 +163,7 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
     S = 1.0 / statics_sigmas(robot)
     kin = cable_kinematics(robot, R, p, jacobians=False, point_jacobians=jacobians)
     with np.errstate(invalid="ignore", divide="ignore"):
-        v = kin.exit_point_m - kin.attachment_m  # (N, n, 3)
-        L = np.linalg.norm(v, axis=-1)
-        t = v / L[..., None]
-        Ra = kin.attachment_m - p[:, None, :]  # R a'_i
-        W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)  # (N, 6, n)
+        t, L, Ra, W = wrench_geometry(kin, p)
         rG = R @ robot.center_of_mass_m  # (N, 3)
         w_hat = np.concatenate([np.broadcast_to(-_E_Z, rG.shape), np.cross(rG, -_E_Z)], axis=-1)
         Wt = S[None, :, None] * W
@@ -160,12 +182,7 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         tau[~ok] = np.nan
         if not jacobians:
             return StaticsResidual(res, None, tau, ok)
-        dv = kin.d_exit_point - kin.d_attachment  # (N, n, 3, 6)
-        dt = (dv - t[..., None] * np.einsum("nci,ncik->nck", t, dv)[:, :, None, :]) / L[..., None, None]
-        dRa = kin.d_attachment.copy()
-        dRa[..., 3:] = 0.0  # d(R a')/dv = 0
-        dm = np.cross(dRa, t[..., None], axis=2) + np.cross(Ra[..., None], dt, axis=2)  # (N, n, 3, 6)
-        dW = np.concatenate([dt, dm], axis=2).transpose(0, 2, 1, 3)  # (N, 6, n, 6)
+        dW = wrench_matrix_jacobian(kin, t, L, Ra).transpose(0, 2, 1, 3)  # (N, 6, n, 6)
         dWt = S[None, :, None, None] * dW
         drG = np.zeros((N, 3, 6))
         drG[..., :3] = -R @ skew(robot.center_of_mass_m)  # d(R r_G)/domega = -R [r_G]x

@@ -44,7 +44,7 @@ import numpy as np
 from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import DEFAULT_TENSION_STD_N, Robot
 from cablepose.models.rotations import rotation_from_rpy, skew
-from cablepose.models.statics import GRAVITY_MPS2
+from cablepose.models.statics import GRAVITY_MPS2, wrench_geometry, wrench_matrix_jacobian
 
 __all__ = ["TensionBalance", "tension_balance", "tension_sigmas_model", "tension_stream", "TENSION_ROWS",
            "tension_std", "inertial_wrench_cov", "inertial_wrench_cov_from_poses"]
@@ -222,11 +222,7 @@ def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n
     mg = robot.mass_kg * GRAVITY_MPS2
     kin = cable_kinematics(robot, R, p, jacobians=False, point_jacobians=jacobians)
     with np.errstate(invalid="ignore", divide="ignore"):
-        v = kin.exit_point_m - kin.attachment_m  # (N, n, 3)
-        L = np.linalg.norm(v, axis=-1)
-        t = v / L[..., None]
-        Ra = kin.attachment_m - p[:, None, :]  # R a'_i
-        W = np.concatenate([t, np.cross(Ra, t)], axis=-1).transpose(0, 2, 1)  # (N, 6, n)
+        t, L, Ra, W = wrench_geometry(kin, p)
         rG = R @ robot.center_of_mass_m
         wg = np.concatenate([np.broadcast_to(mg, rG.shape), np.cross(rG, mg)], axis=-1)
         tau0 = np.nan_to_num(tau)
@@ -246,12 +242,7 @@ def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n
         r[~ok] = np.nan
         if not jacobians:
             return TensionBalance(r, None, np.where(ok[:, None], e, np.nan), Wh, ok)
-        dv = kin.d_exit_point - kin.d_attachment  # (N, n, 3, 6)
-        dt = (dv - t[..., None] * np.einsum("nci,ncik->nck", t, dv)[:, :, None, :]) / L[..., None, None]
-        dRa = kin.d_attachment.copy()
-        dRa[..., 3:] = 0.0  # d(R a')/dv = 0
-        dm = np.cross(dRa, t[..., None], axis=2) + np.cross(Ra[..., None], dt, axis=2)  # (N, n, 3, 6)
-        dW = np.concatenate([dt, dm], axis=2)  # (N, n, 6, 6): cable, row, tangent
+        dW = wrench_matrix_jacobian(kin, t, L, Ra)  # (N, n, 6, 6): cable, row, tangent
         de = np.einsum("ncrk,nc->nrk", dW, tau0)
         drG = np.zeros((N, 3, 6))
         drG[..., :3] = -R @ skew(robot.center_of_mass_m)  # d(R r_G)/domega = -R [r_G]x
