@@ -204,6 +204,25 @@ if ck.available():
             j = max(a, moved[0] - 1)
 
     @_jit
+    def _assemble_one(R, p, z, sigrow, is_angle, loss_code, k_thr, geo, D, gg, with_normal):
+        """One sample's measurement rows at pose (R, p) (``ck.measurement_assemble`` on a one-row
+        batch): whitened residuals u (1, m) and validity (1,); the normal block into D, gg when
+        ``with_normal``."""
+        m = z.shape[0]
+        rows0 = np.zeros(1, dtype=np.int64)
+        zz = np.empty((1, m))
+        zz[0] = z
+        sg = np.empty((1, m))
+        sg[0] = sigrow
+        u = np.empty((1, m))
+        w = np.empty((1, m))
+        valid = np.empty(1, dtype=np.bool_)
+        cost = np.empty(1)
+        ck.measurement_assemble(R, p, rows0, zz, sg, is_angle, loss_code, k_thr, geo[0], geo[1], geo[2], geo[3],
+                                geo[4], geo[5], D, gg, with_normal, u, w, valid, cost)
+        return u, valid
+
+    @_jit
     def window_step(t, z, q, lag_s, min_dt, stiff, max_condition, damp_info, gate_d2, relin_tol, max_iter, min_pivot,
                     wildfire, relin_rows, sigrow, is_angle, loss_code, k_thr, geo, tt, Rl, pl, Wl, delta, Z, damp, link, dtv, Dm,
                     gm, Hw, gw, L, Mt, g, y, prR, prp, prW, Lam, eta, baseR, basep, baseW, base_t, ist, fout):
@@ -242,16 +261,7 @@ if ck.available():
         fout[55] = np.nan
         if anyz:
             rows0 = np.zeros(1, dtype=np.int64)
-            zz = np.empty((1, m))
-            zz[0] = z
-            sg = np.empty((1, m))
-            sg[0] = sigrow
-            u = np.empty((1, m))
-            w = np.empty((1, m))
-            valid = np.empty(1, dtype=np.bool_)
-            cost = np.empty(1)
-            ck.measurement_assemble(Rp, pp, rows0, zz, sg, is_angle, loss_code, k_thr, geo[0], geo[1], geo[2], geo[3],
-                                    geo[4], geo[5], D, gg, True, u, w, valid, cost)
+            u, valid = _assemble_one(Rp, pp, z, sigrow, is_angle, loss_code, k_thr, geo, D, gg, True)
             for c in range(m):
                 if np.isfinite(u[0, c]):
                     n_used += 1
@@ -342,17 +352,8 @@ if ck.available():
             fout[12 + c] = We[0, c]
         fout[54] = np.nan
         if anyz:
-            rows0 = np.zeros(1, dtype=np.int64)
-            zz = np.empty((1, m))
-            zz[0] = z
-            sg = np.empty((1, m))
-            sg[0] = sigrow
-            u = np.empty((1, m))
-            w = np.empty((1, m))
-            valid = np.empty(1, dtype=np.bool_)
-            cost = np.empty(1)
-            ck.measurement_assemble(Re, pe, rows0, zz, sg, is_angle, 0, 1.0, geo[0], geo[1], geo[2], geo[3], geo[4],
-                                    geo[5], np.zeros((1, 1, 1)), np.zeros((1, 1)), False, u, w, valid, cost)
+            u, valid = _assemble_one(Re, pe, z, sigrow, is_angle, 0, 1.0, geo, np.zeros((1, 1, 1)), np.zeros((1, 1)),
+                                     False)
             acc = 0.0
             nu = 0
             for c in range(m):
