@@ -277,3 +277,29 @@ def test_smoother_gate_keeps_a_sparse_ahrs_against_time_correlated_swivel_errors
     assert not any(tok in f.split(";") for f in res.flags for tok in ("dropped:roll", "dropped:pitch"))
     roll_err = np.rad2deg(np.abs(res.xyz_rpy[750:2250, 3] - sim.truth[750:2250, 3]))
     assert roll_err.mean() < 3.0  # 4.9 deg when the AHRS roll was dropped
+
+
+def test_smoother_gate_drops_a_spike_its_sl_row_is_too_little_redundant_to_see(robot):
+    """sl (8 readings, 2 redundant): spikes of 2.5 deg on sigma3 and 2 deg on sigma1 are 9 std off
+    the smoothed pose and their neighbours, but their rows keep only 1 - h = 0.10-0.16 of a fault,
+    so against its own row each is about 3 std, inside the gate. The row cannot judge them; the
+    jump against the same channel's neighbours does, and both are dropped (they were kept)."""
+    from cablepose.solvers.faults import own_normalized_residuals
+
+    sim = _path(robot, 100.0, 600, seed=3)
+    Z = sim.measurements.copy()
+    Z[:, 8:] = np.nan  # no AHRS
+    spikes = {(300, 6): 2.5, (400, 4): 2.0}  # (row, channel): deg
+    for (k, c), deg in spikes.items():
+        Z[k, c] += np.deg2rad(deg)
+    w = own_normalized_residuals(robot, Z, sim.truth)
+    for k, c in spikes:
+        assert w[k, c] < 4.0  # the row alone does not see the spike beyond the 4.9 std gate
+    res = smooth_trajectory(robot, sim.t, Z)
+    names = robot.channel_names
+    for k, c in spikes:
+        assert f"dropped:{names[c]}" in res.flags[k].split(";")
+    dropped = [i for i, f in enumerate(res.flags) if "dropped:" in f]
+    assert dropped == sorted(k for k, _ in spikes)  # and nothing else
+    clean = smooth_trajectory(robot, sim.t, np.where(np.isfinite(Z), sim.measurements, np.nan))
+    assert not any("dropped:" in f for f in clean.flags)

@@ -57,7 +57,7 @@ from cablepose.smoothing.statuses import (
     within_reach,
 )
 from cablepose.solvers.dk import measured_tensions, add_flag, apply_slack, measurement_matrix_mask
-from cablepose.solvers.faults import own_normalized_residuals
+from cablepose.solvers.faults import own_residuals
 from cablepose.solvers.kernels import available as chain_available
 from cablepose.solvers.params import resolve_params
 from cablepose.solvers.robust import RobustLoss, as_loss
@@ -400,10 +400,16 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     """(N, m) the readings beyond the smoother's gate (``out``) that are a fault of their own: the
     reading's normalized residual against its own row's other readings alone
     (:func:`cablepose.solvers.faults.own_normalized_residuals`) is beyond the same ``limit`` (m,);
-    or, where the row cannot judge it (the fit passes through the reading, e.g. the AHRS yaw; or
-    6 readings or fewer), its whitened residual jumps against the residuals of the same
+    or, where the row cannot judge it (the fit passes through the reading, e.g. the AHRS yaw; 6
+    readings or fewer; or a row too little redundant to see it: even if the whole smoother
+    residual u were the reading's fault, it would move the row's w by only |u| sqrt(1 - h_cc),
+    not beyond ``limit``), its whitened residual jumps against the residuals of the same
     channel's previous and next readings by more than ``limit`` x sqrt(1 + 1 / neighbours) (a
     spike; a slowly varying disagreement is no spike).
+
+    The redundancy test matters for sl (8 readings, 2 redundant): a 2 deg swivel spike, 8.4 std
+    off the smoothed pose and its neighbours, has 1 - h = 0.08 in its row, so w is 2.2 std, and
+    keeping it cost 0.1-0.5% of the sl smoother's mean errors on every regime.
 
     The smoothed pose averages the neighbouring rows' readings, which makes it more precise than
     one row only when their errors are white. Time-correlated errors do not average out: with a
@@ -414,15 +420,17 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     and from one AHRS reading to the next its residual changes slowly."""
     rows = np.flatnonzero(out.any(axis=1))
     X = np.concatenate([M[rows, :3, 3], rpy_from_rotation(M[rows, :3, :3])], axis=1)
-    w = own_normalized_residuals(robot, Zg[rows], X)
+    w, q = own_residuals(robot, Zg[rows], X)
+    N, m = out.shape
+    U = np.full((N, m), np.nan)
+    U[lin.rows[:, None], lin.channels[None, :]] = np.where(lin.used, lin.u, np.nan)
+    with np.errstate(invalid="ignore"):
+        judged = np.isfinite(w) & (np.abs(U[rows]) * np.sqrt(q) > limit[None, :])
     keep = out.copy()
-    keep[rows] &= ~np.isfinite(w) | (w > limit[None, :])
+    keep[rows] &= ~judged | (w > limit[None, :])
     unjudged = np.zeros(out.shape, dtype=bool)
-    unjudged[rows] = out[rows] & ~np.isfinite(w)
+    unjudged[rows] = out[rows] & ~judged
     if unjudged.any():
-        N, m = out.shape
-        U = np.full((N, m), np.nan)
-        U[lin.rows[:, None], lin.channels[None, :]] = np.where(lin.used, lin.u, np.nan)
         for c in np.flatnonzero(unjudged.any(axis=0)):
             have = np.flatnonzero(np.isfinite(U[:, c]))
             at = np.searchsorted(have, np.flatnonzero(unjudged[:, c]))

@@ -67,6 +67,7 @@ __all__ = [
     "GATE_CONSISTENCY_PROBABILITY",
     "gate_scale",
     "own_normalized_residuals",
+    "own_residuals",
     "INCONSISTENT",
     "MIN_LENGTH_M",
 ]
@@ -464,11 +465,19 @@ def own_normalized_residuals(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray) -
     stds, over sqrt(1 - h_cc) (the leave-one-out deleted residual over its std: unit normal when
     the row's readings agree). NaN where the row cannot judge the reading: unused, h_cc >= 0.999
     (the fit passes through it) or 6 readings or fewer."""
+    return own_residuals(robot, Z, xyz_rpy)[0]
+
+
+def own_residuals(robot: Robot, Z: np.ndarray, xyz_rpy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(w, q), each (N, m): ``w`` as :func:`own_normalized_residuals`, and ``q`` = 1 - h_cc, the
+    share of a fault of reading c that its row's least-squares residual keeps (NaN where unused).
+    A fault of f std on reading c moves w_c by f sqrt(q) on average: a row with little
+    redundancy (q small: the fit follows the reading) sees even a large fault as a small w."""
     rw, q = _residual_projection(robot, np.asarray(Z, dtype=float), np.asarray(xyz_rpy, dtype=float))
     k = np.isfinite(np.asarray(Z, dtype=float)).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         w = np.where(np.isfinite(rw) & (q > 1e-3) & (k > 6)[:, None], np.abs(rw) / np.sqrt(q), np.nan)
-    return w
+    return w, np.where(np.isfinite(rw), q, np.nan)
 
 
 #: :func:`gate_decide` code of a sample beyond the gate that no single channel's removal
