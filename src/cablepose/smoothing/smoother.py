@@ -405,7 +405,8 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     residual u were the reading's fault, it would move the row's w by only |u| sqrt(1 - h_cc),
     not beyond ``limit``), its whitened residual jumps against the residuals of the same
     channel's previous and next readings by more than ``limit`` x sqrt(1 + 1 / neighbours) (a
-    spike; a slowly varying disagreement is no spike).
+    spike; a slowly varying disagreement is no spike). Every reading the row rejects is dropped,
+    so the drops are those of the row test alone plus the spikes a row cannot see.
 
     The redundancy test matters for sl (8 readings, 2 redundant): a 2 deg swivel spike, 8.4 std
     off the smoothed pose and its neighbours, has 1 - h = 0.08 in its row, so w is 2.2 std, and
@@ -426,8 +427,11 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     U[lin.rows[:, None], lin.channels[None, :]] = np.where(lin.used, lin.u, np.nan)
     with np.errstate(invalid="ignore"):
         judged = np.isfinite(w) & (np.abs(U[rows]) * np.sqrt(q) > limit[None, :])
+    rejects = np.zeros(out.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        rejects[rows] = w > limit[None, :]  # the row's own verdict (NaN: none) stands whatever its power
     keep = out.copy()
-    keep[rows] &= ~judged | (w > limit[None, :])
+    keep[rows] &= ~judged | rejects[rows]
     unjudged = np.zeros(out.shape, dtype=bool)
     unjudged[rows] = out[rows] & ~judged
     if unjudged.any():
@@ -441,7 +445,7 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
             i = have[at]
             with np.errstate(invalid="ignore"):
                 jump = np.abs(U[i, c] - ref) > limit[c] * np.sqrt(1.0 + 1.0 / np.maximum(nb, 1))
-            keep[i, c] = np.where(nb > 0, jump, True)  # a lone reading: the smoother's residual decides
+            keep[i, c] = rejects[i, c] | np.where(nb > 0, jump, True)  # a lone reading: the smoother's residual decides
     return keep
 
 
