@@ -256,6 +256,28 @@ def test_own_normalized_residuals_judge_a_reading_against_its_row_alone(robot, l
     assert np.isnan(own_normalized_residuals(robot, z6, G[:50])).all()
 
 
+def test_own_residuals_q_is_the_share_of_a_fault_its_row_keeps(robot, log):
+    """A fault of f std on reading c of an otherwise exact row moves w_c by f sqrt(q_c) (q = 1 - h):
+    with sl (no AHRS) a swivel's q is small, so its row sees a large fault as a small w."""
+    from cablepose.models.measurements import predict
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.solvers.faults import own_residuals
+
+    t, Z, G = log
+    X = G[:20]
+    z = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3]).h.copy()
+    z[:, 8:] = np.nan  # sl
+    w0, q = own_residuals(robot, z, X)
+    assert np.nanmax(w0) < 1e-6 and np.isnan(q[:, 8:]).all()
+    assert ((q[:, :8] > 0) & (q[:, :8] < 1)).all() and np.allclose(q[:, :8].sum(axis=1), 2.0)  # trace(I - H) = 8 - 6
+    for c in range(8):
+        f = 10.0  # std
+        zf = z.copy()
+        zf[:, c] += f * robot.channel_std[c]
+        w, _ = own_residuals(robot, zf, X)
+        np.testing.assert_allclose(w[:, c], f * np.sqrt(q[:, c]), rtol=0.05)
+
+
 def test_spikes_are_dropped_by_the_gate(robot, log):
     t, Z, G = log
     f1 = inject.spikes(robot, t, Z, "l1", fraction=0.01, magnitude_m=0.10, seed=1)
