@@ -51,6 +51,7 @@
     python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
         [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
     python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
+    python experiments/physics_factors.py --slack-detect [--work DIR] [--seeds 3]   (the detector, slack.py)
 """
 
 from __future__ import annotations
@@ -399,6 +400,56 @@ def slack_table(work: Path) -> list[str]:
     return lines
 
 
+#: the --slack-detect logs (``REGIMES`` names, read at their full rate) and their seeds' base
+SLACK_LOGS = {"swing 100 Hz": "swing realistic", "swing 1 kHz": "swing realistic 1kHz ahrs100",
+              "driven 100 Hz": "driven realistic", "quasi-static": "quasi-static realistic"}
+
+
+def slack_detect(work: Path, seeds: int = 3, logs=tuple(SLACK_LOGS)) -> list[str]:
+    """The slack rule (``cablepose.solvers.slack.detect_slack``) against the old one (the
+    compensated stream of ``tension_stream`` below ``slack_tension_n``), per log at its full rate,
+    unfiltered and 4 Hz load cells (``LOADCELL``), ``seeds`` load-cell noise draws (the motion is
+    the same). Truth: a true tension <= 0. Per row (any cable): recall, precision, precision
+    against "a true tension below slack_tension_n" (near slack), the share of the rows without a
+    slack cable that are flagged (false rate) and of the rows whose cables are all at or above
+    slack_tension_n (false rate, taut), and the share of rows whose readings are dropped."""
+    from cablepose.models.tension_balance import tension_stream
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+    from cablepose.solvers.slack import detect_slack
+
+    lines = ["| log | load cell | rule | recall | precision | precision (near slack) | false rate | false rate (taut) "
+             "| rows dropped |", "|---|---|---|---|---|---|---|---|---|"]
+    for label in logs:
+        name = SLACK_LOGS[label]
+        make_log(work, name, False)
+        d = pd.read_parquet(work / (name.replace(" ", "_") + ".raw.parquet"))
+        t = d["t"].to_numpy()
+        G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+        args = REGIMES[name][0]
+        seed0 = int(args[args.index("--seed") + 1])
+        for fc in (0.0, 4.0):
+            r = load_robot(loadcell_robot(work, fc))
+            thr = r.slack_tension_n
+            truth, near = (G <= 0).any(axis=1), (G < thr).any(axis=1)
+            acc: dict = {"old": [], "new": []}
+            for k in range(seeds):
+                raw = tension_readings(r, t, G, load_errors(r, "realistic"), seed0 + 100 * k)
+                old = (tension_stream(r, t, raw)[0] < thr).any(axis=1)
+                det = detect_slack(r, t, raw)
+                for rule, f, drop in (("old", old, old), ("new", det.suspected.any(axis=1), det.drop.any(axis=1))):
+                    acc[rule].append((f[truth].mean() if truth.any() else np.nan, truth[f].mean() if f.any() else np.nan,
+                                      near[f].mean() if f.any() else np.nan, f[~truth].mean(), f[~near].mean(),
+                                      drop.mean()))
+            for rule in ("old", "new"):
+                a = np.array(acc[rule])
+                cells = [f"{np.nanmin(a[:, j]):.3f}-{np.nanmax(a[:, j]):.3f}" for j in range(6)]
+                lines.append(f"| {label} ({len(d)} rows, {truth.mean():.2%} slack) | "
+                             f"{'unfiltered' if fc == 0 else f'{fc:g} Hz'} | {rule} | " + " | ".join(cells) + " |")
+                print(lines[-1], flush=True)
+    return lines
+
+
 def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
     """The ``--tensions`` case (module docstring, item 6)."""
     work.mkdir(parents=True, exist_ok=True)
@@ -454,7 +505,15 @@ def main(argv=None) -> None:
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
+    ap.add_argument("--slack-detect", action="store_true",
+                    help="only the slack detector against the old rule: swing 100 Hz / 1 kHz, driven, quasi-static, "
+                         "unfiltered and 4 Hz load cells, --seeds noise draws")
+    ap.add_argument("--seeds", type=int, default=3, help="with --slack-detect: load-cell noise draws per log")
     a = ap.parse_args(argv)
+    if a.slack_detect:
+        a.work.mkdir(parents=True, exist_ok=True)
+        slack_detect(a.work, a.seeds)
+        return
     if a.slack_table:
         a.work.mkdir(parents=True, exist_ok=True)
         print("\n".join(slack_table(a.work)))

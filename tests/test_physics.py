@@ -266,27 +266,34 @@ def test_shipped_robot_loads(robot):
 
 
 def test_slack_cables_are_dropped_and_flagged(robot):
+    """A cable slack for the whole 0.12 s (100 Hz rows): sustained, its length and swivel are
+    dropped (flags slack:l2;slack:sigma2, flag slack:cable2); one row below the threshold: flagged
+    slack:cable3, its readings kept (a short slack leaves the readings in line:
+    cablepose.solvers.slack); a NaN tension is not slack."""
     from cablepose.models.statics import slack_cables
     from cablepose.solvers.batch import solve_batch
 
     X, Z = _noisy_equilibria(robot, 12, seed=16)
     T = np.full((len(X), 4), 50.0)
-    T[3, 1] = 0.0  # slack
-    T[5, 2] = robot.slack_tension_n - 0.1  # below the threshold
+    T[:, 1] = 0.0  # slack on every row
+    T[5, 2] = robot.slack_tension_n - 0.1  # below the threshold, one row
     T[6, 0] = np.nan  # not measured: not slack
     s = slack_cables(robot, T)
-    assert s.sum() == 2 and s[3, 1] and s[5, 2]
-    Z0 = Z.copy()
+    assert s.sum() == len(X) + 1 and s[:, 1].all() and s[5, 2]
+    Z0, T0 = Z.copy(), T.copy()
     term = set_b(robot, 3.0)
     for run in (lambda **kw: solve_trajectory(robot, Z, term, initial=X[0], **kw),
                 lambda **kw: solve_batch(robot, Z, term, **kw)):
         tr = run(tensions=T)
         np.testing.assert_array_equal(Z, Z0)  # inputs never modified
-        assert {"slack:l2", "slack:sigma2"} <= set(tr.flags[3].split(";"))
-        assert {"slack:l3", "slack:sigma3"} <= set(tr.flags[5].split(";"))
-        assert not any("slack" in f for k, f in enumerate(tr.flags) if k not in (3, 5))
-        assert np.isnan(tr.residuals[3, [1, 5]]).all() and np.isfinite(tr.residuals[2, [1, 5]]).all()
-        assert tr.ok[3] and tr.ok[5]
+        np.testing.assert_array_equal(T, T0)
+        for k in range(len(X)):
+            toks = set(tr.flags[k].split(";"))
+            assert {"slack:cable2", "slack:l2", "slack:sigma2"} <= toks
+            assert ("slack:cable3" in toks) is (k == 5)
+            assert not {"slack:l3", "slack:sigma3", "slack:cable1", "slack:l1"} & toks
+        assert np.isnan(tr.residuals[:, [1, 5]]).all() and np.isfinite(tr.residuals[5, [2, 6]]).all()
+        assert tr.ok.all()
 
 
 def test_honest_std_keeps_the_statics_information(robot):
@@ -348,5 +355,5 @@ def test_cli_slack_option_flags_slack_rows(tmp_path, robot):
         assert main(["estimate", str(log), "--quiet", "--out", str(out), *extra]) == 0
         est = pd.read_parquet(out)
         assert len(est) == len(X)
-        assert ("slack:l3" in est["flags"][4]) is expect
+        assert ("slack:cable3" in est["flags"][4]) is expect  # one row: flagged, readings kept
         assert not any("slack" in f for k, f in enumerate(est["flags"]) if k != 4)

@@ -228,13 +228,13 @@ def _tension_log(tmp_path, robot, X, Z, T, t, name="log.parquet"):
 
 def test_smoother_with_tensions_keeps_rows_and_pins_the_tilt(tmp_path, robot):
     """Mode smooth, sensors sl, quasi-static rows with measured tensions: rows out = rows in, the
-    orientation error falls, no gate conflict; a slack cable's readings are dropped and flagged."""
+    orientation error falls, no gate conflict; a slack cable is flagged."""
     import cablepose
     from cablepose.evaluation import ape
 
     r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
     X, Z, T, t = _equilibria(r, 40, seed=6)
-    T[7, 2] = 0.0  # slack (its readings stay geometric here: only the flag and the drop are tested)
+    T[7, 2] = 0.0  # slack one row (its readings stay geometric here: only the flag is tested)
     log = _tension_log(tmp_path, r, X, Z, T, t)
     out = {}
     for use in (False, True):
@@ -242,7 +242,7 @@ def test_smoother_with_tensions_keeps_rows_and_pins_the_tilt(tmp_path, robot):
         assert len(est) == len(X)
         E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
         out[use] = np.nanmean(ape(E, X)[1])
-        assert {"slack:l3", "slack:sigma3"} <= set(est["flags"][7].split(";"))
+        assert "slack:cable3" in est["flags"][7].split(";")
         assert not any("slack" in f for k, f in enumerate(est["flags"]) if k != 7)
     assert out[True] < 0.7 * out[False]
 
@@ -298,7 +298,7 @@ def test_simulated_log_has_load_cell_readings_and_true_tensions(tmp_path, robot)
 
 def test_batch_with_tensions_and_slack(robot):
     """solve_batch(tensions=True): the rows re-solved with the tension rows (sl orientation pinned),
-    a slack cable's readings dropped and flagged, rows out = rows in."""
+    a slack cable flagged, rows out = rows in."""
     from cablepose.evaluation import ape
     from cablepose.solvers.batch import solve_batch
     from cablepose.solvers.params import BatchParams
@@ -312,7 +312,7 @@ def test_batch_with_tensions_and_slack(robot):
         tr = solve_batch(r, Z, term, params=BatchParams(sensors="sl", tensions=use), tensions=T,
                          t=t)
         assert len(tr.status) == len(X)
-        assert {"slack:l1", "slack:sigma1"} <= set(tr.flags[4].split(";"))
+        assert "slack:cable1" in tr.flags[4].split(";")
         out[use] = np.nanmean(ape(tr.xyz_rpy, X)[1])
     assert out[True] < 0.6 * out[False]
 

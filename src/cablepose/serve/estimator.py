@@ -830,14 +830,16 @@ class StreamEstimator:
         """Estimate the sample taken at ``t`` (s) with readings ``z`` (m,) (NaN = none) and answer
         with the pose at ``t_control`` (NaN: ``t``). ``t_received``: perf_counter() at receipt
         (the budget counts from it; default now). ``tensions_n`` (n,) N: measured cable tensions
-        (not in protocol version 1; Python API only): a slack cable's length and swivel are
-        dropped, as ``solve_trajectory`` does (``solvers.dk.apply_slack``)."""
+        (not in protocol version 1; Python API only): a confidently slack cable's length and
+        swivel are dropped (``solvers.dk.apply_slack`` on the one row, without the offline rule's
+        0.1 s duration: one row has no history)."""
         t_recv = time.perf_counter() if t_received is None else t_received
         deadline = t_recv + self.s.budget_s
         flags: set = set()
         zin = self._corrected(t, z)
         if tensions_n is not None:
-            slack, _ = apply_slack(self.robot, zin[None], np.asarray(tensions_n, dtype=float).reshape(1, -1))
+            slack, _ = apply_slack(self.robot, zin[None], np.asarray(tensions_n, dtype=float).reshape(1, -1),
+                                   sustained_s=0.0)
             if not np.array_equal(slack[0], zin, equal_nan=True):
                 flags.add("fault")
             zin = slack[0]

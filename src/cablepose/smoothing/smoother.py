@@ -495,8 +495,8 @@ def smooth_trajectory(
     ``DynamicsFactor`` objects on the GTSAM path. ``statics``: the static equilibrium of every
     pose (:func:`cablepose.models.statics.statics_residual`; quasi-static logs only, an
     underactuated robot), vectorized the same way. ``tensions`` (N, n) N, measured (the log's
-    tau columns; issue 21): slack cables' length and swivel readings are dropped (flags
-    ``slack:<channel>``, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
+    tau columns; issue 21): slack cables flagged, and dropped where the slack is sustained
+    (:func:`cablepose.solvers.dk.apply_slack`, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
     ``tensions``, the measured tensions' wrench balance joins every pose, each row's 6 rows under a
     Cauchy loss at the 99.9% chi-square quantile (:mod:`cablepose.smoothing.tension_terms`; flag
     ``tensions_conflict`` where the final solution is beyond it).
@@ -557,7 +557,7 @@ def smooth_trajectory(
     term = init_termination or paper_setting("B-3sigma", robot)
     Zs = np.where(np.isinf(Z), np.nan, Z)
     T_meas, T_std = measured_tensions(robot, t, tensions, N)
-    Zs, slack_flags = apply_slack(robot, Zs, T_meas)
+    Zs, slack_flags = apply_slack(robot, Zs, tensions, t)
     if p.tensions and T_meas is None:
         raise ValueError("smooth_trajectory: tensions=True needs the measured tensions (tensions=...)")
     tension_terms = TensionTerms(robot, T_meas, T_std) if p.tensions else None

@@ -244,7 +244,7 @@ def solve_batch(
     kernel = _resolve_kernel(kernel)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
-    Z, slack_flags = apply_slack(robot, Z, measured_tensions(robot, t, tensions, N)[0])
+    Z, slack_flags = apply_slack(robot, Z, tensions, t)
     report = None
     if faults is not None and N:
         tt = 0.01 * np.arange(N) if t is None else np.asarray(t, dtype=float)
@@ -313,8 +313,9 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     N = Z.shape[0]
     # the raw readings through the robot file's [tensions] offsets, delay and filter, once; the
     # batch solution below gets the slack-dropped readings (and no tensions)
-    T, T_std = measured_tensions(robot, kw.get("t"), kw.pop("tensions", None), N)
-    Z, slack_flags = apply_slack(robot, Z, T)
+    raw = kw.pop("tensions", None)
+    T, T_std = measured_tensions(robot, kw.get("t"), raw, N)
+    Z, slack_flags = apply_slack(robot, Z, raw, kw.get("t"))
     if initial is None and N:
         initial = initial_guesses(robot, Z, termination, method=kw["guess_method"], stride=kw["guess_stride"],
                                   kernel=kw.get("kernel"))

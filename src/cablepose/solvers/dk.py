@@ -33,10 +33,11 @@ from cablepose.errors import OptionError
 from cablepose.models.measurements import PoseModelCache, predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.models.statics import slack_cables, statics_residual
+from cablepose.models.statics import statics_residual
 from cablepose.models.tension_balance import inertial_wrench_cov_from_poses, tension_balance, tension_stream
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
+from cablepose.solvers.slack import SUSTAINED_S, detect_slack
 from cablepose.solvers.faults import (
     INCONSISTENT,
     FaultSettings,
@@ -793,9 +794,10 @@ def solve_trajectory(
     through :func:`~cablepose.models.tension_balance.tension_stream` (the robot file's
     ``[tensions]`` offsets, delay and filter; ``t`` needed for the last two).
 
-    ``tensions`` (N, n) N, measured (NaN = not measured): a cable below the robot file's
-    ``slack_tension_n`` is slack in that row (:func:`~cablepose.models.statics.slack_cables`): its
-    length and swivel readings are dropped and the row flagged ``slack:l<i>;slack:sigma<i>``.
+    ``tensions`` (N, n) N, measured (NaN = not measured): slack cables by
+    :func:`cablepose.solvers.slack.detect_slack` (:func:`apply_slack`): rows flagged
+    ``slack:cable<i>``; a sustained confident slack drops the cable's length and swivel, flags
+    ``slack:l<i>;slack:sigma<i>``.
 
     ``params``: :class:`~cablepose.solvers.params.DKParams` (``sensors``, ``covariance``,
     ``grouping``, ``plausibility``, ``loss``, ``faults``, ``engine``, ``statics``; default: its
@@ -811,7 +813,7 @@ def solve_trajectory(
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
     T_meas, T_std = measured_tensions(robot, t, tensions, N)
-    Z, slack_flags = apply_slack(robot, Z, T_meas)
+    Z, slack_flags = apply_slack(robot, Z, tensions, t)
     if p.tensions and T_meas is None:
         raise ValueError("solve_trajectory: tensions=True needs the measured tensions (tensions=...)")
     report = None
@@ -972,24 +974,30 @@ def measured_tensions(robot: Robot, t, tensions, N: int):
     return tension_stream(robot, tt, T)
 
 
-def apply_slack(robot: Robot, Z: np.ndarray, tensions) -> tuple[np.ndarray, dict]:
-    """(Z with the length and swivel of slack cables set to NaN, {row: flags}) (issue 21); Z itself
-    when ``tensions`` is None or nothing is slack (never modified in place)."""
+def apply_slack(robot: Robot, Z: np.ndarray, tensions, t=None, sustained_s: float = SUSTAINED_S) -> tuple[np.ndarray, dict]:
+    """(Z with the length and swivel of confidently slack cables set to NaN, {row: flags})
+    (issue 21; :func:`cablepose.solvers.slack.detect_slack` on the RAW load-cell readings
+    ``tensions`` (N, n) at the row times ``t``, None: 100 Hz): rows with a suspected slack cable
+    are flagged ``slack:cable<i>``, and where the slack is confident and lasts
+    ``sustained_s`` the readings are dropped, flags ``slack:l<i>;slack:sigma<i>``. Z itself when
+    ``tensions`` is None or nothing is dropped (never modified in place)."""
     if tensions is None:
         return Z, {}
     T = np.asarray(tensions, dtype=float)
     if T.shape != (Z.shape[0], robot.n_cables):
         raise ValueError(f"tensions: expected shape ({Z.shape[0]}, {robot.n_cables}), got {T.shape}")
-    slack = slack_cables(robot, T)
-    if not slack.any():
-        return Z, {}
+    det = detect_slack(robot, t, T, sustained_s=sustained_s)
+    flags: dict = {}
+    for i, c in zip(*np.nonzero(det.suspected | det.drop)):
+        flags[int(i)] = add_flag(flags.get(int(i), ""), f"slack:cable{c + 1}")
+    if not det.drop.any():
+        return Z, flags
     n = robot.n_cables
     Z = np.array(Z, dtype=float)
-    rows, cables = np.nonzero(slack)
+    rows, cables = np.nonzero(det.drop)
     had = np.isfinite(Z[rows, cables]) | np.isfinite(Z[rows, n + cables])
     Z[rows, cables] = np.nan
     Z[rows, n + cables] = np.nan
-    flags: dict = {}
     for i, c in zip(rows[had], cables[had]):
         flags[int(i)] = add_flag(add_flag(flags.get(int(i), ""), f"slack:l{c + 1}"), f"slack:sigma{c + 1}")
     return Z, flags
