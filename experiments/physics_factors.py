@@ -359,6 +359,12 @@ def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> di
                slack_precision=slack[flagged].mean() if flagged.any() else np.nan,
                conflict_share=flags.str.contains("tensions_conflict").mean(),
                ok_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum()))
+    # solved rows without the imprecise flag (status ok: their std is within --max-std): the
+    # solved means above include imprecise rows whose std covers tens of degrees
+    conf = ok & ~flags.str.contains("imprecise").to_numpy()
+    out.update(confident_share=conf.mean(), confident_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[conf].sum()))
+    if conf.any():
+        out.update(conf_pos_mean_cm=100 * ep[conf].mean(), conf_rot_mean_deg=np.rad2deg(eo[conf].mean()))
     if ok.any():
         out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
                    rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
@@ -450,20 +456,23 @@ def slack_detect(work: Path, seeds: int = 3, logs=tuple(SLACK_LOGS)) -> list[str
     return lines
 
 
-def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
+def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1,
+                   exact: bool = True) -> list[dict]:
     """The ``--tensions`` case (module docstring, item 6)."""
     work.mkdir(parents=True, exist_ok=True)
     rfile = loadcell_robot(work, filter_hz)
-    exact = load_robot(rfile)
-    perturbed = dataclasses.replace(exact, mass_kg=1.02 * exact.mass_kg,
-                                    center_of_mass_m=exact.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    exact_robot = load_robot(rfile)
+    perturbed = dataclasses.replace(exact_robot, mass_kg=1.02 * exact_robot.mass_kg,
+                                    center_of_mass_m=exact_robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     rows = []
     for name in regimes:
         log = tension_log(work, name, rfile, TENSION_REGIMES.get(name, 1) * every_extra)
         for mode in modes:
             for s in sets:
-                for label, r, use in (("without", perturbed, False), ("tensions perturbed", perturbed, True),
-                                      ("tensions exact", exact, True)):
+                variants = [("without", perturbed, False), ("tensions perturbed", perturbed, True)]
+                if exact:
+                    variants.append(("tensions exact", exact_robot, True))
+                for label, r, use in variants:
                     res = tension_run(log, r, mode, s, use)
                     res.update(regime=name, mode=mode, sensors=s, physics=label, loadcell_hz=filter_hz)
                     rows.append(res)
@@ -473,6 +482,8 @@ def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_ext
                           f"cover {res.get('coverage_3std', np.nan):.3f}, ok>5 {res['ok_beyond_5']}, "
                           f"pose rows {res.get('pose_share', np.nan):.3f}: {res.get('pose_pos_mean_cm', np.nan):.3f} cm / "
                           f"{res.get('pose_rot_mean_deg', np.nan):.3f} deg, "
+                          f"status ok {res['confident_share']:.3f}: {res.get('conf_pos_mean_cm', np.nan):.3f} cm / "
+                          f"{res.get('conf_rot_mean_deg', np.nan):.3f} deg, >5 {res['confident_beyond_5']}, "
                           f"slack rows {res['slack_rows']} recall {res['slack_recall']:.3f} "
                           f"precision {res['slack_precision']:.3f}, conflict {res['conflict_share']:.3f}, "
                           f"{res['seconds']:.1f} s", flush=True)
@@ -503,6 +514,7 @@ def main(argv=None) -> None:
     ap.add_argument("--loadcell-hz", type=float, default=4.0,
                     help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
+    ap.add_argument("--no-exact", action="store_true", help="with --tensions: skip the exact-mass-model runs")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
     ap.add_argument("--slack-detect", action="store_true",
@@ -521,7 +533,7 @@ def main(argv=None) -> None:
     if a.tensions:
         regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
         rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,
-                              a.every_extra)
+                              a.every_extra, exact=not a.no_exact)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return

@@ -105,3 +105,30 @@ def test_threshold_and_missing_readings(robot):
     det = detect_slack(r, None, T, sustained_s=0.0)
     assert det.suspected[0].tolist() == [True, False, False, True]
     assert det.drop[0].tolist() == [False, False, False, True]
+
+
+def test_tension_offsets_from_quasi_static_rows(robot):
+    """Load-cell offsets pinned by the wrench balance at known (noisy) poses of the eq. 18 path,
+    with the estimator's mass 2% and centre of mass 5 mm off: offsets within 3 std and 0.5 N,
+    accepted by the held-out fold; no offsets: refused."""
+    from cablepose.calibration.tension_offsets import estimate_tension_offsets
+    from cablepose.sim.statics import solve_statics
+    from cablepose.sim.trajectories import paper_trajectory
+
+    r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5))
+    tr = paper_trajectory(rate_hz=1.0)
+    idx = np.linspace(0, len(tr.t) - 1, 300).astype(int)
+    st = solve_statics(r, tr.controlled[idx], path_spacing_m=0.005)
+    keep = st.converged & (st.tensions_n > 10).all(axis=1)
+    X, tau, t = st.xyz_rpy[keep], st.tensions_n[keep], np.asarray(tr.t, dtype=float)[idx][keep]
+    pert = dataclasses.replace(r, mass_kg=1.02 * r.mass_kg, center_of_mass_m=r.center_of_mass_m + [0.003, 0.004, 0.0])
+    rng = np.random.default_rng(5)
+    Xn = X + rng.normal(size=X.shape) * np.r_[0.003, 0.003, 0.003, np.deg2rad([0.3, 0.3, 0.3])]
+    true = np.array([3.0, -2.0, 1.5, -2.5])
+    raw = tau + true + rng.normal(size=tau.shape) * 0.5
+    res = estimate_tension_offsets(pert, t, raw, Xn, block_s=200.0)
+    assert res.accepted, res.note
+    assert (np.abs(res.offsets_n - true) < np.minimum(0.5, 3 * res.std_n)).all()
+    assert res.mass_correction_kg == pytest.approx(-0.02 * r.mass_kg, rel=0.3)
+    none = estimate_tension_offsets(pert, t, tau + rng.normal(size=tau.shape) * 0.5, Xn, block_s=200.0)
+    assert not none.accepted and "refused" in none.note

@@ -246,9 +246,10 @@ def add_trust_options(e) -> None:
                    help="mode smooth: add the platform's Newton-Euler equations (robot file's mass, centre of mass, "
                         "inertia and their std) between consecutive states, tensions eliminated (docs/physics.md)")
     g.add_argument("--slack", action="store_true",
-                   help="logs with tensions tau1..n: a cable below the robot file's slack_tension_n (default: half its tension_min_n) is "
-                        "slack; its length and swivel are dropped in that dk/batch row, flag slack:<channel> "
-                        "(docs/physics.md)")
+                   help="logs with tensions tau1..n: slack cables from the load cells through the robot file's [tensions] "
+                        "filter and delay; a tension below 1.5x slack_tension_n (default: half its tension_min_n) flags "
+                        "the row slack:cable<i>, a sustained slack (0.1 s) drops the cable's length and swivel, flags "
+                        "slack:l<i>;slack:sigma<i> (docs/physics.md)")
     g.add_argument("--tensions", action="store_true",
                    help="logs with tensions tau1..n: add the measured tensions' wrench balance (robot file's mass, "
                         "centre of mass and [tensions] std, filter, delay, offsets) to every dk/batch sample and "
