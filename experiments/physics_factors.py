@@ -294,12 +294,19 @@ TENSION_REGIMES = {"quasi-static realistic": 1, "driven realistic": 2, "swing re
 LOADCELL = {"std_n": 0.5, "delay_s": 0.005, "offsets_n": [0.4, -0.3, 0.2, -0.5]}
 
 
-def loadcell_robot(work: Path, filter_hz: float) -> Path:
-    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``)."""
+#: --undeclared-offsets: the load cells' offsets in the log, absent from the estimator's robot file
+UNDECLARED_OFFSETS_N = (3.0, -2.0, 1.5, -2.5)
+
+
+def loadcell_robot(work: Path, filter_hz: float, offsets_n=None) -> Path:
+    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``; ``offsets_n``
+    instead of LOADCELL's)."""
     from cablepose.models.robot import default_robot_path
 
-    path = work / f"robot_loadcell_{filter_hz:g}hz.toml"
-    offs = ", ".join(f"{v:g}" for v in LOADCELL["offsets_n"])
+    offsets_n = LOADCELL["offsets_n"] if offsets_n is None else offsets_n
+    tag = "" if offsets_n == LOADCELL["offsets_n"] else "_off" + "_".join(f"{v:g}" for v in offsets_n)
+    path = work / f"robot_loadcell_{filter_hz:g}hz{tag}.toml"
+    offs = ", ".join(f"{v:g}" for v in offsets_n)
     path.write_text(default_robot_path().read_text() + f"""
 [tensions]
 std_n = {LOADCELL['std_n']}
@@ -457,11 +464,14 @@ def slack_detect(work: Path, seeds: int = 3, logs=tuple(SLACK_LOGS)) -> list[str
 
 
 def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1,
-                   exact: bool = True) -> list[dict]:
-    """The ``--tensions`` case (module docstring, item 6)."""
+                   exact: bool = True, undeclared: bool = False) -> list[dict]:
+    """The ``--tensions`` case (module docstring, item 6). ``undeclared``: the log's load cells
+    have ``UNDECLARED_OFFSETS_N`` and the estimator's robot file declares none."""
     work.mkdir(parents=True, exist_ok=True)
-    rfile = loadcell_robot(work, filter_hz)
+    rfile = loadcell_robot(work, filter_hz, list(UNDECLARED_OFFSETS_N) if undeclared else None)
     exact_robot = load_robot(rfile)
+    if undeclared:
+        exact_robot = dataclasses.replace(exact_robot, tension_offsets_n=None)
     perturbed = dataclasses.replace(exact_robot, mass_kg=1.02 * exact_robot.mass_kg,
                                     center_of_mass_m=exact_robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     rows = []
@@ -515,6 +525,8 @@ def main(argv=None) -> None:
                     help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
     ap.add_argument("--no-exact", action="store_true", help="with --tensions: skip the exact-mass-model runs")
+    ap.add_argument("--undeclared-offsets", action="store_true",
+                    help="with --tensions: load-cell offsets of a few N in the log, none declared to the estimator")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
     ap.add_argument("--slack-detect", action="store_true",
@@ -533,7 +545,7 @@ def main(argv=None) -> None:
     if a.tensions:
         regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
         rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,
-                              a.every_extra, exact=not a.no_exact)
+                              a.every_extra, exact=not a.no_exact, undeclared=a.undeclared_offsets)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
