@@ -132,3 +132,7 @@ def test_tension_offsets_from_quasi_static_rows(robot):
     assert res.mass_correction_kg == pytest.approx(-0.02 * r.mass_kg, rel=0.3)
     none = estimate_tension_offsets(pert, t, tau + rng.normal(size=tau.shape) * 0.5, Xn, block_s=200.0)
     assert not none.accepted and "refused" in none.note
+    # poses tilted about 1 deg per row, like per-sample DK's on a realistic log (mean 1.07 deg with sli)
+    tilted = Xn + np.c_[np.zeros((len(X), 3)), rng.normal(size=(len(X), 3)) * np.deg2rad(1.0)]
+    bad = estimate_tension_offsets(pert, t, raw, tilted, block_s=200.0)
+    assert not bad.accepted and "not consistent" in bad.note

@@ -21,9 +21,13 @@ ways) by ``HELDOUT_GAIN`` (5%) and one offset must be beyond 3 std, else they ar
 off, 3 seeds): offsets of 1.5-3 N recovered within 0.35 N (within 3 std; the held-out chi-square
 per row 9.8-10.2 -> 6.1-6.6, accepted) and the mass and centre-of-mass errors found as the
 nuisance corrections (-0.28 kg, -3 / -4 mm); with no offsets the held-out figure does not move
-(6.08 -> 6.08) and they are refused. Use quasi-static rows
-(a platform at rest or slow: the balance has no inertial term) and poses of the readings' own
-solutions (e.g. per-sample DK with sli).
+(6.08 -> 6.08) and they are refused. With the poses of per-sample DK (sli) on the simulator's
+`realistic` quasi-static and driven logs (their tilt is off by about 1 deg per row) the
+chi-square per row is 85-111: the offsets would absorb the tilt error (8.9 N found for 3 N), so
+they are refused (``CONSISTENT_CHI2``). It needs poses better than the readings' own (motion
+capture, or a joint solve with the tension rows, not built). Use quasi-static rows
+(a platform at rest or slow: the balance has no inertial term) and poses known better than the
+tension balance's own noise (below).
 """
 
 from __future__ import annotations
@@ -38,10 +42,13 @@ from cablepose.models.rotations import rotation_from_rpy
 from cablepose.models.statics import GRAVITY_MPS2
 from cablepose.models.tension_balance import tension_balance, tension_std, tension_stream
 
-__all__ = ["TensionOffsets", "estimate_tension_offsets", "HELDOUT_GAIN"]
+__all__ = ["TensionOffsets", "estimate_tension_offsets", "HELDOUT_GAIN", "CONSISTENT_CHI2"]
 
 #: the held-out chi-square per row must fall by this share, and one offset be beyond 3 std
 HELDOUT_GAIN = 0.05
+#: ... and stay at most this (6 rows: 6 when the balance's noise is right), else the poses or
+#: the mass model do not fit the balance and the offsets would absorb it
+CONSISTENT_CHI2 = 12.0
 
 
 @dataclass(frozen=True)
@@ -127,8 +134,11 @@ def estimate_tension_offsets(robot: Robot, t, tensions_raw_n, xyz_rpy, block_s: 
     c0, c1 = (float(np.mean([c[0] for c in chi])), float(np.mean([c[1] for c in chi])))
     gain = c1 < (1.0 - HELDOUT_GAIN) * c0
     big = bool(np.any(np.abs(x[:n]) > 3.0 * std))
-    accepted = gain and big
-    note = (f"held out: chi-square per row {c0:.3g} -> {c1:.3g} with the offsets"
-            + ("" if accepted else "; refused (" + ("no offset beyond 3 std" if gain else
-                                                   f"held-out gain below {HELDOUT_GAIN:.0%}") + ")"))
+    consistent = c1 <= CONSISTENT_CHI2
+    accepted = gain and big and consistent
+    why = ("" if accepted else
+           f"; refused (the balance at these poses is not consistent: chi-square per row {c1:.3g} > "
+           f"{CONSISTENT_CHI2:g}, the poses or the mass model are off)" if not consistent else
+           f"; refused (held-out gain below {HELDOUT_GAIN:.0%})" if not gain else "; refused (no offset beyond 3 std)")
+    note = f"held out: chi-square per row {c0:.3g} -> {c1:.3g} with the offsets" + why
     return TensionOffsets(x[:n], std, float(x[n]), x[n + 1:], (c0, c1), int(ok.sum()), accepted, note)
