@@ -52,6 +52,7 @@
         [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
     python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
     python experiments/physics_factors.py --slack-detect [--work DIR] [--seeds 3]   (the detector, slack.py)
+    python experiments/physics_factors.py --slack-e2e [--work DIR]   (its flags in the estimate table, full rate)
 """
 
 from __future__ import annotations
@@ -463,6 +464,48 @@ def slack_detect(work: Path, seeds: int = 3, logs=tuple(SLACK_LOGS)) -> list[str
     return lines
 
 
+def slack_e2e(work: Path) -> list[str]:
+    """The slack flags of the estimate table (``cablepose.estimate(..., mode="dk", sensors="sli",
+    slack=True)``) on the full-rate swing with load-cell readings: 100 Hz with an unfiltered and a
+    4 Hz cell, 1 kHz (AHRS 100 Hz) with a 4 Hz cell; recall / precision of the rows flagged
+    ``slack:``, status-ok rows (solved, not imprecise) beyond 5 cm / 5 deg, rows with dropped
+    readings, seconds."""
+    lines = []
+    for name, fc in (("swing realistic", 0.0), ("swing realistic", 4.0), ("swing realistic 1kHz ahrs100", 4.0)):
+        rfile = loadcell_robot(work, fc)
+        r = load_robot(rfile)
+        log = tension_log(work, name, rfile, 1)
+        d = pd.read_parquet(log)
+        if REGIMES[name][2]:  # tension_log keeps the regime's first rows: the whole run here
+            from cablepose.sim.errors import load_errors
+            from cablepose.sim.tensions import tension_readings
+
+            d = pd.read_parquet(work / (name.replace(" ", "_") + ".raw.parquet"))
+            G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+            args = REGIMES[name][0]
+            raw = tension_readings(r, d["t"].to_numpy(), G, load_errors(r, "realistic"),
+                                   int(args[args.index("--seed") + 1]))
+            d[[f"tau{i}" for i in range(1, 5)]] = raw
+            for i in range(4):
+                d[f"gt_tau{i + 1}"] = G[:, i]
+            log = work / (name.replace(" ", "_") + f".{rfile.stem}.full.parquet")
+            d.to_parquet(log)
+        truth = (d[[f"gt_tau{i}" for i in range(1, 5)]].to_numpy() <= 0).any(axis=1)
+        t0 = time.perf_counter()
+        est = cablepose.estimate(log, robot=r, mode="dk", sensors="sli", slack=True, quiet=True)
+        sec = time.perf_counter() - t0
+        fl = est["flags"].fillna("").astype(str)
+        f = fl.str.contains("slack:").to_numpy()
+        ep, eo = ape(est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(), d[GT].to_numpy())
+        ok = est["solved"].fillna(False).astype(bool).to_numpy() & ~fl.str.contains("imprecise").to_numpy()
+        lines.append(f"{name}, {'unfiltered' if fc == 0 else f'{fc:g} Hz'} load cell: {len(d)} rows, slack rows flagged "
+                     f"{f[truth].mean():.3f}, precision {truth[f].mean():.3f}, status-ok rows beyond 5 cm / 5 deg "
+                     f"{int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum())}, rows with dropped readings "
+                     f"{fl.str.contains('slack:l').mean():.3f}, {sec:.0f} s")
+        print(lines[-1], flush=True)
+    return lines
+
+
 def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1,
                    exact: bool = True, undeclared: bool = False) -> list[dict]:
     """The ``--tensions`` case (module docstring, item 6). ``undeclared``: the log's load cells
@@ -533,7 +576,13 @@ def main(argv=None) -> None:
                     help="only the slack detector against the old rule: swing 100 Hz / 1 kHz, driven, quasi-static, "
                          "unfiltered and 4 Hz load cells, --seeds noise draws")
     ap.add_argument("--seeds", type=int, default=3, help="with --slack-detect: load-cell noise draws per log")
+    ap.add_argument("--slack-e2e", action="store_true",
+                    help="only the estimate table's slack flags (dk sli --slack) on the full-rate swing")
     a = ap.parse_args(argv)
+    if a.slack_e2e:
+        a.work.mkdir(parents=True, exist_ok=True)
+        slack_e2e(a.work)
+        return
     if a.slack_detect:
         a.work.mkdir(parents=True, exist_ok=True)
         slack_detect(a.work, a.seeds)
