@@ -53,6 +53,14 @@ __all__ = ["TensionBalance", "tension_balance", "tension_sigmas_model", "tension
 TENSION_ROWS = 6
 
 
+def _cross(a, b):
+    """a x b over the last axis (broadcast), without np.cross's axis bookkeeping (which costs
+    about 0.3 ms per call on the one-pose calls of per-sample DK)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def tension_std(robot: Robot) -> np.ndarray:
     """(n,) the declared 1-sigma of one tension reading (N), ``[tensions] std_n``."""
     if robot.tension_std_n is None:
@@ -116,7 +124,7 @@ def tension_sigmas_model(robot: Robot, world_R_platform) -> np.ndarray:
     S[:, [3, 4, 5], [3, 4, 5]] = mo * mo
     g = GRAVITY_MPS2
     rG = R @ robot.center_of_mass_m
-    u = np.concatenate([np.broadcast_to(g, rG.shape), np.cross(rG, g)], axis=-1)
+    u = np.concatenate([np.broadcast_to(g, rG.shape), _cross(rG, g)], axis=-1)
     S += robot.mass_std_kg ** 2 * np.einsum("ni,nj->nij", u, u)
     c = robot.mass_kg * float(np.linalg.norm(g)) * robot.center_of_mass_std_m
     S[:, 3, 3] += c * c
@@ -224,7 +232,7 @@ def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n
     with np.errstate(invalid="ignore", divide="ignore"):
         t, L, Ra, W = wrench_geometry(kin, p)
         rG = R @ robot.center_of_mass_m
-        wg = np.concatenate([np.broadcast_to(mg, rG.shape), np.cross(rG, mg)], axis=-1)
+        wg = np.concatenate([np.broadcast_to(mg, rG.shape), _cross(rG, mg)], axis=-1)
         tau0 = np.nan_to_num(tau)
         e = np.einsum("nrj,nj->nr", W, tau0) + wg
         ok = kin.valid.all(axis=1) & np.isfinite(tau).all(axis=1) & np.isfinite(e).all(axis=1)
@@ -246,7 +254,7 @@ def tension_balance(robot: Robot, world_R_platform, world_p_platform, tensions_n
         de = np.einsum("ncrk,nc->nrk", dW, tau0)
         drG = np.zeros((N, 3, 6))
         drG[..., :3] = -R @ skew(robot.center_of_mass_m)  # d(R r_G)/domega = -R [r_G]x
-        de[:, 3:] += np.cross(drG, mg[None, :, None], axis=1)
+        de[:, 3:] += _cross(drG.transpose(0, 2, 1), mg).transpose(0, 2, 1)
         J = np.einsum("nrs,nsk->nrk", Wh, de)
         J[~ok] = np.nan
     return TensionBalance(r, J, np.where(ok[:, None], e, np.nan), Wh, ok)
