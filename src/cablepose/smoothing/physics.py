@@ -25,10 +25,12 @@ import gtsam
 import numpy as np
 
 from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
-from cablepose.models.dynamics import dynamics_residual_chain, dynamics_rows
+from cablepose.models.dynamics import DynamicsResidual, dynamics_residual_chain, dynamics_rows
 from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual
+from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_parameters, kernel_geometry
 from cablepose.smoothing.motion import pose_key, twist_key
+from cablepose.solvers.kernels import resolve
 
 __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S"]
 
@@ -43,7 +45,8 @@ DYNAMICS_CORRELATION_S = 0.01
 class DynamicsTerms:
     """Newton-Euler terms of samples 0..N-1 taken at times ``t`` (WNOA states)."""
 
-    def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0):
+    def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0,
+                 kernel: str | None = None):
         if robot.n_cables >= 6:
             raise ValueError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot = robot
@@ -63,6 +66,15 @@ class DynamicsTerms:
         self.penalty = True
         #: intervals left out (their model invalid) at the last evaluation
         self.invalid = 0
+        #: "numba": the compiled twin (:mod:`cablepose.smoothing.dynamics_kernels`, one loop
+        #: over the intervals assembling straight into the chain system), "numpy": the model
+        #: functions of :mod:`cablepose.models.dynamics` (the reference); default numba when
+        #: importable
+        self.kernel = resolve(kernel)
+        if self.kernel == "numba":
+            self._geo = kernel_geometry(robot)
+            self._prm = dynamics_parameters(robot)
+            self._dt = np.ascontiguousarray(self.dt)
         #: the noise of the last linearization, held for the cost of the steps from it: (M, 6 + n),
         #: the wrench noise and each cable's tension-deficit std (``dynamics_residual``'s ``sigmas``)
         self.sigmas = None
@@ -91,11 +103,41 @@ class DynamicsTerms:
             self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
         return res
 
+    def compiled(self, R, p, W, jacobians: bool, D=None, U=None, g=None, damping: float = 0.0,
+                 store_jacobians: bool = False):
+        """The compiled twin of :meth:`residual` (and, with ``jacobians``, of the blocks of
+        :meth:`add_to_chain`, added to D, U, g): (cost, DynamicsResidual); the noise held as
+        :meth:`residual` holds it. ``store_jacobians``: the DynamicsResidual's ``jacobians`` too
+        (for the tests)."""
+        N, M, n = self.N, self.N - 1, self.robot.n_cables
+        R = np.ascontiguousarray(R, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        W = np.ascontiguousarray(W, dtype=float)
+        res, tau = np.empty((M, 6 + n)), np.empty((M, n))
+        sig, pen, ok = np.empty((M, 6)), np.empty((M, n)), np.empty(M, dtype=np.bool_)
+        J = np.empty((M, 6 + n, 24) if store_jacobians else (1, 1, 1))
+        if D is None:
+            D, U, g = np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1))
+        use_held = self.sigmas is not None
+        held = self.sigmas if use_held else np.zeros((1, 6 + n))
+        floor = self.tension_floor_n if self.penalty else -np.inf
+        cost = dynamics_assemble(R, p, W, self._dt, *self._geo, self._prm, DYNAMICS_CORRELATION_S, floor, held,
+                                 use_held, jacobians, float(damping), D, U, g, res, tau, sig, pen, ok,
+                                 store_jacobians, J)
+        jac = (J[..., :6], J[..., 6:12], J[..., 12:18], J[..., 18:]) if store_jacobians else None
+        out = DynamicsResidual(res, jac, tau, sig, ok, pen)
+        if self.sigmas is None and jacobians:
+            held = np.concatenate([sig, pen], axis=1)
+            self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
+        return float(cost), out
+
     def cost(self, values) -> float:
         """0.5 sum of the squared unit-noise rows at ``values`` (a ChainValues)."""
         if self.N < 2:
             return 0.0
         self._costs += 1
+        if self.kernel == "numba":
+            return self.compiled(values.R, values.p, values.W, False)[0]
         res = self.residual(values.R, values.p, values.W, False)
         r = np.where(res.valid[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
@@ -106,6 +148,15 @@ class DynamicsTerms:
         returns their cost."""
         if self.N < 2:
             return 0.0
+        if self._costs > 2:
+            self.damping = max(1e-3, 4.0 * self.damping)
+        elif self._costs:
+            self.damping = 0.0 if self.damping < 2e-3 else self.damping / 4.0
+        self._costs = 0
+        if self.kernel == "numba":
+            cost, res = self.compiled(values.R, values.p, values.W, True, D, U, g, self.damping)
+            self.invalid = int((~res.valid).sum())
+            return cost
         res = self.residual(values.R, values.p, values.W, True)
         ok = res.valid
         self.invalid = int((~ok).sum())
@@ -116,11 +167,6 @@ class DynamicsTerms:
         AT, BT = A.transpose(0, 2, 1), B.transpose(0, 2, 1)
         AA = AT @ A
         BB = BT @ B
-        if self._costs > 2:
-            self.damping = max(1e-3, 4.0 * self.damping)
-        elif self._costs:
-            self.damping = 0.0 if self.damping < 2e-3 else self.damping / 4.0
-        self._costs = 0
         D[:-1] += AA
         D[1:] += BB
         if self.damping:
