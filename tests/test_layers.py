@@ -29,6 +29,7 @@ EXPLICIT = {
     "cablepose.parallel": "errors",
     "cablepose.solvers.kernels": "kernels", "cablepose.solvers.leverage": "kernels",
     "cablepose.solvers.uncertainty": "kernels", "cablepose.smoothing.chain_kernels": "kernels",
+    "cablepose.smoothing.dynamics_kernels": "kernels",
     "cablepose.results": "solvers",
     "cablepose.evaluation": "study", "cablepose.plots": "study",
     "cablepose.config": "config", "cablepose.pipeline": "pipeline", "cablepose.api": "api", "cablepose": "api",

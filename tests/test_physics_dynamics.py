@@ -370,3 +370,102 @@ def test_smoother_statics_fixes_the_tilt_on_a_quasi_static_log(robot):
         r = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", statics=st)
         rot[st] = np.rad2deg(ape(r.xyz_rpy, sim.truth)[1].mean())
     assert rot[True] < 0.6 * rot[False], rot
+
+
+def _chain_states(robot, rng, N=30):
+    X = random_workspace_poses(rng, 1) + np.cumsum(rng.normal(0, 0.01, (N, 6)), axis=0)
+    X[N // 2, 0] = np.nan  # no cable geometry at this pose: both of its intervals are invalid
+    W = rng.normal(0, 0.8, (N, 6))
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.002, 0.015, N - 1))])  # some below the correlation time
+    return X, W, t
+
+
+@pytest.mark.parametrize("floor", [0.0, 30.0, -np.inf])
+def test_compiled_blocks_equal_the_numpy_model(robot, floor):
+    """The compiled twin (smoothing.dynamics_kernels, DynamicsTerms' default) gives the numpy
+    model's residuals, tensions, noise, tension-deficit std, validity and Jacobian blocks, and
+    the same Gauss-Newton blocks D, U, g and cost, with the noise evaluated and held, damping on,
+    an invalid pose (NaN rows, nothing added), intervals shorter than the correlation time, and
+    the tension penalty active (floor 30 N), at 0 N or off (-inf)."""
+    from cablepose.smoothing.chain import ChainValues
+    from cablepose.smoothing.physics import DYNAMICS_CORRELATION_S
+
+    rng = np.random.default_rng(11)
+    X, W, t = _chain_states(robot, rng)
+    N = len(t)
+    M4 = np.zeros((N, 4, 4))
+    M4[:, :3, :3], M4[:, :3, 3], M4[:, 3, 3] = rotation_from_rpy(X[:, 3:]), X[:, :3], 1.0
+    values = ChainValues.from_matrices(M4, W)
+    terms = {k: DynamicsTerms(robot, t, tension_floor_n=0.0 if not np.isfinite(floor) else floor, kernel=k)
+             for k in ("numba", "numpy")}
+    if not np.isfinite(floor):
+        for d in terms.values():
+            d.penalty = False
+    ref = dynamics_residual_chain(robot, values.R, values.p, values.W, np.diff(t), correlation_s=DYNAMICS_CORRELATION_S,
+                                  tension_floor_n=floor)
+    assert (~ref.valid).sum() == 2 and ref.valid.sum() == N - 3
+    if floor == 30.0:
+        assert (ref.residual[ref.valid, 6:] > 0).any()
+    _, got = terms["numba"].compiled(values.R, values.p, values.W, True, store_jacobians=True)
+    ok = ref.valid
+    np.testing.assert_array_equal(got.valid, ok)
+    assert np.isnan(got.residual[~ok]).all()
+    for u, v in [(got.residual[ok], ref.residual[ok]), (got.tensions_n[ok], ref.tensions_n[ok]),
+                 (got.sigmas, ref.sigmas), (got.penalty_std_n, ref.penalty_std_n),
+                 *((a[ok], b[ok]) for a, b in zip(got.jacobians, ref.jacobians))]:
+        np.testing.assert_allclose(u, v, rtol=1e-7, atol=1e-7 * np.abs(v).max())
+    for held in (False, True):  # first linearization: the noise evaluated; then held (and damping)
+        out = {}
+        for k, d in terms.items():
+            if held:
+                d.damping = 0.01
+            D, U, g = np.zeros((N, 12, 12)), np.zeros((N - 1, 12, 12)), np.zeros((N, 12))
+            c = d.add_to_chain(values, D, U, g)
+            out[k] = (c, D, U, g, d.cost(values), d.invalid)
+        a, b = out["numba"], out["numpy"]
+        assert a[5] == b[5] == 2
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-9)
+        np.testing.assert_allclose(a[4], b[4], rtol=1e-9)
+        for u, v in zip(a[1:4], b[1:4]):
+            np.testing.assert_allclose(u, v, rtol=1e-7, atol=1e-7 * np.abs(v).max())
+        np.testing.assert_allclose(terms["numba"].sigmas, terms["numpy"].sigmas, rtol=1e-9)
+
+
+def test_compiled_blocks_are_the_numerical_derivative(robot):
+    """The compiled twin's Jacobian blocks (not only the numpy model's) against central
+    differences through Pose3.retract (poses) and plain steps (twists), held noise."""
+    rng = np.random.default_rng(12)
+    N = 3
+    X = random_workspace_poses(rng, 1) + np.cumsum(rng.normal(0, 0.01, (N, 6)), axis=0)
+    W = rng.normal(0, 0.5, (N, 6))
+    t = np.array([0.0, 0.01, 0.02])
+    d = DynamicsTerms(robot, t, tension_floor_n=40.0, kernel="numba")
+    T = [pose_from_xyz_rpy(x) for x in X]
+
+    def res(poses, twists):
+        R = np.array([p.rotation().matrix() for p in poses])
+        p = np.array([p.translation() for p in poses])
+        return d.compiled(R, p, twists, False)[1].residual
+
+    base = d.compiled(np.array([p.rotation().matrix() for p in T]), X[:, :3].copy(), W, True,
+                      store_jacobians=True)[1]
+    assert base.valid.all() and (base.residual[:, 6:] > 0).any()
+    h = 1e-5  # central differences: truncation ~h^2, round-off ~1e-16 |r| / h
+    for k in range(N - 1):
+        for j, block in ((k, 0), (k + 1, 2)):
+            num = np.empty((10, 6))
+            for c in range(6):
+                e = np.zeros(6)
+                e[c] = h
+                up = list(T)
+                dn = list(T)
+                up[j], dn[j] = T[j].retract(e), T[j].retract(-e)
+                num[:, c] = (res(up, W)[k] - res(dn, W)[k]) / (2 * h)
+            np.testing.assert_allclose(base.jacobians[block][k], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+            num = np.empty((10, 6))
+            for c in range(6):
+                Wu, Wd = W.copy(), W.copy()
+                Wu[j, c] += h
+                Wd[j, c] -= h
+                num[:, c] = (res(T, Wu)[k] - res(T, Wd)[k]) / (2 * h)
+            np.testing.assert_allclose(base.jacobians[block + 1][k], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())

@@ -116,8 +116,9 @@ class DynamicsTerms:
         res, tau = np.empty((M, 6 + n)), np.empty((M, n))
         sig, pen, ok = np.empty((M, 6)), np.empty((M, n)), np.empty(M, dtype=np.bool_)
         J = np.empty((M, 6 + n, 24) if store_jacobians else (1, 1, 1))
-        if D is None:
-            D, U, g = np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1))
+        if D is None:  # the blocks are not wanted: the kernel adds them to scratch arrays
+            D, U, g = ((np.zeros((N, 12, 12)), np.zeros((M, 12, 12)), np.zeros((N, 12))) if jacobians else
+                       (np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1))))
         use_held = self.sigmas is not None
         held = self.sigmas if use_held else np.zeros((1, 6 + n))
         floor = self.tension_floor_n if self.penalty else -np.inf
