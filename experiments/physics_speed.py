@@ -11,6 +11,10 @@ time on the same log for scale (same run; medians of ``--repeats``).
 of ``--repeats`` runs each and their ratio (the target: with dynamics <= 2x), per sensor set::
 
     python experiments/physics_speed.py swing.parquet --whole --first 4901 --sensors sl,li,sli --repeats 3
+
+``--reference``: also with the dynamics terms' numpy reference model (``DynamicsTerms(kernel="numpy")``,
+the implementation before the compiled twin), its ratio and its largest difference from the compiled
+one's trajectory.
 """
 
 from __future__ import annotations
@@ -28,18 +32,38 @@ from cablepose.smoothing.smoother import smooth_trajectory
 from cablepose.smoothing.user_factors import UserFactors
 
 
-def whole(robot, t, Z, sets, repeats: int) -> None:
-    smooth_trajectory(robot, t[:100], Z[:100], sensors=sets[0], dynamics=True)  # compile
+def _kernel(name: str) -> None:
+    """The dynamics terms' kernel for the runs that follow ("numba": the compiled twin, the
+    default; "numpy": the reference model functions)."""
+    DynamicsTerms.__init__.__defaults__ = DynamicsTerms.__init__.__defaults__[:-1] + (name,)
+
+
+def whole(robot, t, Z, sets, repeats: int, reference: bool = False) -> None:
+    kinds = ["plain", "numba"] + (["numpy"] if reference else [])
+    for k in kinds[1:]:
+        _kernel(k)
+        smooth_trajectory(robot, t[:100], Z[:100], sensors=sets[0], dynamics=True)  # compile
     for s in sets:
-        times = {False: [], True: []}
+        times = {k: [] for k in kinds}
+        errs = {}
         for _ in range(repeats):
-            for dyn in (False, True):
+            for k in kinds:
+                _kernel("numba" if k == "plain" else k)
                 w0, c0 = time.perf_counter(), time.process_time()
-                r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=dyn)
-                times[dyn].append((time.perf_counter() - w0, time.process_time() - c0))
-        (wa, ca), (wb, cb) = (np.median(np.array(times[k]), axis=0) for k in (False, True))
-        print(f"{t.size} rows, sensors {s}: smoother {wa:.2f} s wall / {ca:.2f} s CPU, with dynamics {wb:.2f} / "
-              f"{cb:.2f} s: ratio {wb / wa:.2f}x wall, {cb / ca:.2f}x CPU ({r.stop_reason[:80]})", flush=True)
+                r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=k != "plain")
+                times[k].append((time.perf_counter() - w0, time.process_time() - c0))
+                errs[k] = (r.xyz_rpy, r.stop_reason, int(r.iterations[0]))
+        _kernel("numba")
+        (wa, ca), (wb, cb) = (np.median(np.array(times[k]), axis=0) for k in ("plain", "numba"))
+        print(f"{t.size} rows, sensors {s}: smoother {wa:.2f} s wall / {ca:.2f} s CPU ({errs['plain'][2]} iterations), "
+              f"with dynamics {wb:.2f} / {cb:.2f} s ({errs['numba'][2]} iterations): ratio {wb / wa:.2f}x wall, "
+              f"{cb / ca:.2f}x CPU ({errs['numba'][1][:80]})", flush=True)
+        if reference:
+            wn, cn = np.median(np.array(times["numpy"]), axis=0)
+            d = np.abs(errs["numpy"][0] - errs["numba"][0]).max(axis=0)
+            print(f"    with dynamics, numpy reference kernel: {wn:.2f} / {cn:.2f} s: ratio {wn / wa:.2f}x wall, "
+                  f"{cn / ca:.2f}x CPU; largest difference from the compiled one {1e3 * d[:3].max():.3g} mm / "
+                  f"{np.rad2deg(d[3:]).max():.3g} deg", flush=True)
 
 
 def main(argv=None) -> None:
@@ -49,11 +73,13 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sensors", default="sl")
     ap.add_argument("--whole", action="store_true", help="time the whole smoother without / with dynamics")
+    ap.add_argument("--reference", action="store_true",
+                    help="with --whole: also with the dynamics terms' numpy reference kernel (same run)")
     a = ap.parse_args(argv)
     robot = load_robot()
     lg = read_log(a.log, robot)
     if a.whole:
-        whole(robot, lg.t[:a.first], lg.measurements[:a.first], a.sensors.split(","), a.repeats)
+        whole(robot, lg.t[:a.first], lg.measurements[:a.first], a.sensors.split(","), a.repeats, a.reference)
         return
     t, Z = lg.t[:a.first], lg.measurements[:a.first]
     N = t.size

@@ -84,6 +84,13 @@ PHYSICS_DECREMENT_TOL = 1.0
 #: statics rows on the quasi-static sli log stop at a predicted decrease of 8.7 on a cost of
 #: 10,286, whose spread is 143, while the full step raises the cost to 71,823)
 PHYSICS_DECREMENT_SPREAD = 0.1
+#: the solve without the physics that gives the dynamics solve its start ends at an accepted step
+#: that lowered the cost by at most this fraction of sqrt(2 cost) (one std of the chi-square): the
+#: dynamics rows then move the cost by far more (on the 49 s swing, sl: from 17,057 to 49,773 at
+#: the start of the dynamics solve), so a start converged below the data's spread buys nothing;
+#: measured on that swing (seed 4): sl 15 -> 10 iterations in all, the errors 0.452 / 1.390 ->
+#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py)
+DYNAMICS_START_SPREAD = 1.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
@@ -669,7 +676,8 @@ def smooth_trajectory(
                               extra)
         values, rep = gauss_newton(values, plain.linearize, plain.cost, plain.ordering,
                                    solve=plain.solve if use_chain else None, max_iterations=max_iterations,
-                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)")
+                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)",
+                                   spread_tol=DYNAMICS_START_SPREAD if dynamics else 0.0)
         rep.bayes_net = None
         del plain
         plain_values = values
