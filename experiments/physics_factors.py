@@ -24,7 +24,8 @@
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
 6. ``--dynamics-bound LOG``: the dynamics model at the simulator's TRUE states of the default
-   swing (its first ``--first`` rows, simulated again without errors: poses and body twists), its
+   swing (the whole log, or its first ``--first`` rows, simulated again without errors: poses and
+   body twists; the same rate, the same noise function and correlation time as the smoother's), its
    whitened residual against the declared noise (the 6 - n = 2 projected rows: a mean squared
    norm of 2 when the noise is right), and the linearized posterior std of the smoother's graph
    at the true states (WNOA prior with the q the smoother picks on LOG, LOG's channels of each
@@ -32,7 +33,7 @@
    in principle (a Cramer-Rao-style bound; the tension inequality is not in it), for the robot
    file's declared uncertainty and for an exact mass model.
 
-    python experiments/physics_factors.py --dynamics-bound swing.parquet --first 1500 --sets sl,li,sli
+    python experiments/physics_factors.py --dynamics-bound swing.parquet --sets sl,li,sli
 
 7. ``--statics-ratio LOG``: per-sample DK (default options) without and with ``statics`` on a
    quasi-static LOG, RMS error of the rows with a pose against the statics Cramer-Rao bound at
@@ -222,7 +223,7 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
-def dynamics_bound(log: Path, robot, first: int, sets) -> None:
+def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
     from cablepose.io.logs import read_log
     from cablepose.models.dynamics import dynamics_residual_chain
     from cablepose.models.rotations import rotation_from_rpy
@@ -232,6 +233,7 @@ def dynamics_bound(log: Path, robot, first: int, sets) -> None:
     from cablepose.smoothing.smoother import smooth_trajectory
 
     lg = read_log(log, robot)
+    first = first or lg.t.size  # default: the whole log, as the estimator sees it
     t, Z = lg.t[:first], lg.measurements[:first]
     sim = simulate_swing(robot, float(t[-1] - t[0]), 1.0 / float(np.median(np.diff(t))))
     X, V = sim.truth[:first], sim.twist_body[:first]
@@ -474,7 +476,7 @@ def main(argv=None) -> None:
         statics_ratio(a.statics_ratio, robot, tuple(a.sets.split(",")))
         return
     if a.dynamics_bound is not None:
-        dynamics_bound(a.dynamics_bound, robot, a.first or 1500, tuple(a.sets.split(",")))
+        dynamics_bound(a.dynamics_bound, robot, a.first, tuple(a.sets.split(",")))
         return
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
