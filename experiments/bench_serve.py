@@ -65,41 +65,82 @@ def free_port() -> int:
 
 
 ECHO = """
-import socket, sys
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", int(sys.argv[1]))); s.settimeout(30)
-print("listening", flush=True)
+import os, socket, sys, time
+port, prio, cpu, busy = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", port))
 from cablepose.serve.protocol import REPLY_SIZE
 pad = bytes(REPLY_SIZE)
-try:
-    while True:
-        data, a = s.recvfrom(65536)
+if cpu >= 0:
+    os.sched_setaffinity(0, {cpu})
+if prio > 0:  # the scheduling of serve --realtime (same module)
+    from cablepose.serve.realtime import apply
+    for w in apply(prio)[1]:
+        print("warning:", w, file=sys.stderr, flush=True)
+print("listening", flush=True)
+if busy:
+    s.setblocking(False)
+    last = time.perf_counter()
+    while time.perf_counter() - last < 30:
+        try:
+            data, a = s.recvfrom(65536)
+        except BlockingIOError:
+            continue
+        last = time.perf_counter()
         s.sendto(b"CPPO\\x01\\x00\\x00\\x0b" + data[8:16] + pad[16:], a)
-except socket.timeout:
-    pass
+else:
+    s.settimeout(30)
+    try:
+        while True:
+            data, a = s.recvfrom(65536)
+            s.sendto(b"CPPO\\x01\\x00\\x00\\x0b" + data[8:16] + pad[16:], a)
+    except socket.timeout:
+        pass
+"""
+
+#: the client process under a given scheduling: CPU pinning and (prio > 0) the same real-time
+#: settings as the server's --realtime, then the example client itself
+CLIENT = """
+import os, runpy, sys
+prio, cpu = int(sys.argv[1]), int(sys.argv[2])
+if cpu >= 0:
+    os.sched_setaffinity(0, {cpu})
+if prio > 0:
+    from cablepose.serve.realtime import apply
+    for w in apply(prio)[1]:
+        print("warning:", w, file=sys.stderr, flush=True)
+sys.argv = sys.argv[3:]
+runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
 
-def _pin_client():  # preexec_fn of the client process in the "pinned" run
-    os.sched_setaffinity(0, {0})
-
-
-def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False):
+def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
+        rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False):
+    """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
+    client (and the echo) under SCHED_FIFO at rt with the memory locked; ``cpus``: (server, client)
+    CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args)."""
     port = free_port()
     if echo:
-        srv = subprocess.Popen([PY, "-c", ECHO, str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        srv = subprocess.Popen([PY, "-c", ECHO, str(port), str(rt), str(cpus[0] if cpus else -1), "1" if busy else "0"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         srv.stdout.readline()
     else:
         srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "30",
                                 *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = srv.stderr.readline()
+        while line.startswith("cablepose serve: warning"):
+            print(f"{name}: {line.strip()}", file=sys.stderr, flush=True)
+            line = srv.stderr.readline()
         if "listening" not in line:
             raise RuntimeError(f"{name}: server did not start: {line}{srv.stderr.read()}")
     out = workdir / f"{name}.parquet"
-    cmd = [PY, str(REPO / "examples" / "serve_client.py"), str(log), "--out", str(out), "--port", str(port)]
+    cmd = [PY, "-c", CLIENT, str(rt), str(cpus[1] if cpus else -1), str(REPO / "examples" / "serve_client.py"),
+           str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
-    subprocess.run(cmd, check=True, capture_output=True, text=True,
-                   preexec_fn=_pin_client if "--cpu" in serve_args else None)
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    for w in done.stderr.splitlines():
+        if w.startswith("warning"):
+            print(f"{name} client: {w}", file=sys.stderr, flush=True)
     _, err = srv.communicate(timeout=60)
     counters = err.strip().splitlines()[-1] if err.strip() else ""
     return pd.read_parquet(out), counters
@@ -151,6 +192,8 @@ def main(argv=None) -> int:
     p.add_argument("--log", default=None, help="use this 1 kHz log instead of simulating one")
     p.add_argument("--runs", default="echo,dk,arrive,comp,window")
     p.add_argument("--out", default=None, help="also write the table as markdown")
+    p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority of the real-time runs (fifo, rt, "
+                   "rtbusy and their echoes; default 80)")
     a = p.parse_args(argv)
     runs = a.runs.split(",")
     with tempfile.TemporaryDirectory() as tmp:
@@ -161,21 +204,32 @@ def main(argv=None) -> int:
         frame = pd.read_parquet(log)
         t = frame["t"].to_numpy()
         rows = []
-        plan = [("echo", [], None, True), ("dk", [], None, False), ("nohold", ["--hold-ms", "0"], None, False)]
+        P = str(a.rt_priority)
+        # (name, serve options, control offset ms, echo, client/echo SCHED_FIFO priority, (server, client) CPUs, echo spins)
+        plan = [("echo", [], None, True, 0, None, False), ("dk", [], None, False, 0, None, False),
+                ("nohold", ["--hold-ms", "0"], None, False, 0, None, False)]
         for off in (None, 10.0):
             tag = "" if off is None else "@t+10ms"
-            plan.append((f"arrive{tag}", ["--hold-ms", "11", "--no-compensation"], off, False))
-            plan.append((f"comp{tag}", ["--hold-ms", "11", "--delay-ms", "attitude=10"], off, False))
-        plan.append(("window", ["--mode", "window", "--lag", "0.2"], None, False))
-        plan.append(("delay", ["--delay-ms", "attitude=10"], None, False))
-        plan.append(("gcon", ["--gc", "on"], None, False))
-        plan.append(("busy", ["--busy-poll"], None, False))
-        plan.append(("pinned", ["--busy-poll", "--cpu", "1"], None, False))
-        for name, args, off, echo in plan:
+            plan.append((f"arrive{tag}", ["--hold-ms", "11", "--no-compensation"], off, False, 0, None, False))
+            plan.append((f"comp{tag}", ["--hold-ms", "11", "--delay-ms", "attitude=10"], off, False, 0, None, False))
+        plan += [("window", ["--mode", "window", "--lag", "0.2"], None, False, 0, None, False),
+                 ("delay", ["--delay-ms", "attitude=10"], None, False, 0, None, False),
+                 ("gcon", ["--gc", "on"], None, False, 0, None, False),
+                 ("echo_busy", [], None, True, 0, None, True), ("busy", ["--busy-poll"], None, False, 0, None, False),
+                 ("echo_pinned", [], None, True, 0, (1, 0), True),
+                 ("pinned", ["--busy-poll", "--cpu", "1"], None, False, 0, (1, 0), False),
+                 # real time: server and client (or echo and client) under SCHED_FIFO, memory locked
+                 ("echo_fifo", [], None, True, a.rt_priority, None, False),
+                 ("fifo", ["--realtime", P], None, False, a.rt_priority, None, False),
+                 ("echo_rt", [], None, True, a.rt_priority, (1, 0), False),
+                 ("rt", ["--realtime", P, "--cpu", "1"], None, False, a.rt_priority, (1, 0), False),
+                 ("echo_rtbusy", [], None, True, a.rt_priority, (1, 0), True),
+                 ("rtbusy", ["--realtime", P, "--cpu", "1", "--busy-poll"], None, False, a.rt_priority, (1, 0), False)]
+        for name, args, off, echo, rt, cpus, busy in plan:
             if name.split("@")[0] not in runs:
                 continue
             t0 = time.perf_counter()
-            rep, counters = run(log, work, name.replace("@", "_"), args, off, echo)
+            rep, counters = run(log, work, name.replace("@", "_"), args, off, echo, rt, cpus, busy)
             truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
             rows.append(summary(name, rep, counters, truth))
             print(f"{name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)

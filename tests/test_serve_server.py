@@ -158,3 +158,61 @@ def test_c_client_compiles_and_records_replies(log_path, tmp_path):
     err = np.abs(rep[["x", "y", "z"]].to_numpy() - frame.set_index("t").loc[rep["t"], ["gt_x", "gt_y", "gt_z"]].to_numpy())
     assert err.max() < 0.02
     assert (rep["rtt_s"] > 0).all() and (rep["std_vx"] > 0).all()
+
+
+def test_realtime_option_parses_and_falls_back_with_one_warning(monkeypatch, capsys):
+    """--realtime [PRIO]: 80 without a value, 1-99 or a usage error; a scheduler or memory lock the
+    system refuses is one warning line each, never an error (checked without changing this
+    process's scheduling: the system calls are replaced by refusals)."""
+    import argparse
+
+    from cablepose.cli import build_parser
+    from cablepose.cli.serve import _realtime_setup
+    from cablepose.serve import realtime
+
+    parse = build_parser("serve").parse_args
+    assert parse(["serve"]).realtime is None
+    assert parse(["serve", "--realtime"]).realtime == realtime.DEFAULT_PRIORITY == 80
+    assert parse(["serve", "--realtime", "42"]).realtime == 42
+    for bad in ("0", "100", "high"):
+        with pytest.raises(SystemExit):
+            parse(["serve", "--realtime", bad])
+    capsys.readouterr()
+
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime, "lock_memory", lambda: "mlockall refused: Operation not permitted")
+    args = argparse.Namespace(cpu=None, gc="on", busy_poll=False, realtime=42)
+    desc = _realtime_setup(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(e.startswith("cablepose serve: warning: --realtime") for e in err), err
+    assert "SCHED_FIFO is not permitted" in err[0] and "normal scheduler" in err[0]
+    assert "memory not locked" in err[1]
+    assert "SCHED_FIFO" not in desc and "locked" not in desc
+    done, warn = realtime.apply(120)  # outside SCHED_FIFO's range: refused before any system call
+    assert done == [] and "outside" in warn[0]
+
+
+def test_realtime_serve_answers_under_sched_fifo(log_path):
+    """Where SCHED_FIFO is permitted (root here), `serve --realtime 10` says so on its ready line
+    and answers packets as usual; elsewhere it warns and answers anyway."""
+    proc = _cablepose("serve", "--port", "0", "--idle-timeout", "60", "--realtime", "10", "--max-packets", "20")
+    warnings = []
+    line = proc.stderr.readline()
+    while line.startswith("cablepose serve: warning: --realtime"):
+        warnings.append(line)
+        line = proc.stderr.readline()
+    assert "listening on udp 127.0.0.1:" in line, line
+    assert ("SCHED_FIFO 10" in line) == (not warnings), (line, warnings)
+    port = int(line.split("127.0.0.1:")[1].split()[0])
+    frame = pd.read_csv(log_path)
+    got = []
+    with ServeClient(port=port, timeout_s=5.0) as c:
+        for i, row in enumerate(frame[CHANNELS].to_numpy()[:20]):
+            r = c.request(i + 1, float(frame["t"].iloc[i]), row)
+            got.append(r is not None and np.isfinite(r.xyz_rpy).all())
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and all(got)
+    assert "received 20, answered 20" in err

@@ -20,6 +20,7 @@ from cablepose.cli.common import (
     positive_float,
     positive_int,
 )
+from cablepose.serve.realtime import DEFAULT_PRIORITY
 
 DEFAULT_PORT = 5710  # the client's default too (cablepose.serve.client.DEFAULT_PORT)
 _DELAY_KEYS = ("lengths", "swivels", "attitude")
@@ -100,6 +101,19 @@ def _hold(text: str):
     return nonnegative_float(text)
 
 
+def _priority(text: str) -> int:
+    """``--realtime PRIO``: a SCHED_FIFO priority 1-99."""
+    import argparse
+
+    try:
+        prio = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a SCHED_FIFO priority 1-99, e.g. 80") from None
+    if not 1 <= prio <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a SCHED_FIFO priority 1-99, e.g. 80")
+    return prio
+
+
 def _cpus(text: str) -> set:
     """``0`` or ``0,1`` -> {0, 1} (CPU numbers for ``os.sched_setaffinity``)."""
     import argparse
@@ -134,6 +148,13 @@ def _realtime_setup(args) -> str:
     done.append(f"gc {args.gc}")
     if args.busy_poll:
         done.append("busy poll")
+    if args.realtime is not None:  # last: the warm-up and the collection ran under the normal scheduler
+        from cablepose.serve.realtime import apply
+
+        applied, warnings = apply(args.realtime)
+        for w in warnings:
+            print(f"cablepose serve: warning: {w}", file=sys.stderr, flush=True)
+        done.extend(applied)
     return ", ".join(done)
 
 
@@ -247,6 +268,10 @@ def add_parser(sub) -> None:
                         "wake-up latency)")
     g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
                    help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
+    g.add_argument("--realtime", type=_priority, nargs="?", const=DEFAULT_PRIORITY, default=None, metavar="PRIO",
+                   help="after the warm-up, run under the real-time scheduler SCHED_FIFO at PRIO (1-99; without a "
+                        f"value {DEFAULT_PRIORITY}) with the memory locked (mlockall), as controllers run under PREEMPT_RT; needs "
+                        "root or CAP_SYS_NICE / CAP_IPC_LOCK, else a one-line warning and the normal scheduler")
     add_termination_options(e)
     add_trust_options(e)
     e.set_defaults(func=cmd_serve)

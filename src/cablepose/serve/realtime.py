@@ -1,0 +1,75 @@
+"""Process-level real-time settings of ``cablepose serve --realtime [PRIO]`` (and of its benchmark's
+client and echo server, so that a comparison runs under the same scheduling).
+
+- :func:`set_fifo`: the POSIX real-time scheduler, ``SCHED_FIFO`` at a priority (1-99), as a
+  PREEMPT_RT lab runs its controller (``chrt -f PRIO``): the process runs as soon as its packet
+  arrives instead of waiting for the normal scheduler's next slice. Needs root or
+  ``CAP_SYS_NICE`` (or an ``rtprio`` limit in /etc/security/limits.conf).
+- :func:`lock_memory`: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` through the C library, so no page
+  of the process is paged out and faulted back in the middle of a packet. Needs root,
+  ``CAP_IPC_LOCK`` or a large enough ``memlock`` limit.
+
+Each returns None when applied, else a one-line reason; :func:`apply` does both and never
+raises: a setting the system refuses is a warning, not a dead server.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["DEFAULT_PRIORITY", "set_fifo", "lock_memory", "apply"]
+
+#: ``--realtime`` without a value: below the kernel's interrupt threads of PREEMPT_RT (50) is too
+#: low for a 1 kHz loop; 80 leaves 81-99 to the controller's own cycle and the watchdogs
+DEFAULT_PRIORITY = 80
+_MCL_CURRENT, _MCL_FUTURE = 1, 2  # Linux <sys/mman.h>
+
+
+def set_fifo(priority: int) -> str | None:
+    """This process under SCHED_FIFO at ``priority``; None, or why not."""
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+        return "this system has no POSIX real-time scheduler (os.sched_setscheduler)"
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= int(priority) <= hi:
+        return f"priority {priority} is outside SCHED_FIFO's {lo}..{hi}"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except PermissionError:
+        return "SCHED_FIFO is not permitted (needs root, CAP_SYS_NICE or an rtprio limit)"
+    except OSError as exc:
+        return f"SCHED_FIFO refused: {exc.strerror or exc}"
+    return None
+
+
+def lock_memory() -> str | None:
+    """mlockall(MCL_CURRENT | MCL_FUTURE); None, or why not."""
+    import ctypes  # here: `cablepose --help` loads this module for the default priority only
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+        fn = libc.mlockall
+    except (OSError, AttributeError):
+        return "no mlockall in the C library"
+    if fn(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        err = ctypes.get_errno()
+        return f"mlockall refused: {os.strerror(err)} (needs root, CAP_IPC_LOCK or a larger memlock limit)"
+    return None
+
+
+def apply(priority: int, lock: bool = True) -> tuple[list[str], list[str]]:
+    """SCHED_FIFO at ``priority`` and (``lock``) the memory locked: (what was applied, warnings)."""
+    done, warn = [], []
+    why = set_fifo(priority)
+    if why:
+        warn.append(f"--realtime {priority}: {why}; running under the normal scheduler")
+    else:
+        done.append(f"SCHED_FIFO {priority}")
+    if lock:
+        why = lock_memory()
+        if why:
+            warn.append(f"--realtime: {why}; memory not locked")
+        else:
+            done.append("memory locked")
+    return done, warn
