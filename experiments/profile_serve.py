@@ -8,7 +8,8 @@ a fixed reply alone (the protocol's floor), and with ``--baseline-rev REV`` the 
 through the package as committed at REV (e.g. ``main``), in a child process run just before.
 ``--stages`` times each stage of every packet (decode, packet rules, reading corrections, hold
 bookkeeping and latency compensation, the compiled step, the rest of the compiled path, the
-Python path, the reply with its prediction, encode) and prints their percentiles and the 20
+Python path, the reply with its prediction, encode; on the lean lane of the usual packet,
+``StreamEstimator._lean_step``, its glue counts as "rules") and prints their percentiles and the 20
 slowest packets stage by stage (the wrappers add about 1 us per stage). ``--profile`` adds a
 cProfile table of the run.
 
@@ -54,9 +55,12 @@ def instrument(server):
     est = server.est
     srv.decode_request = wrap("decode", srv.decode_request)
     srv.encode_reply = wrap("encode", srv.encode_reply)
+    # the general step's stages, and the lean lane's (StreamEstimator._lean_step: its compiled packet start and held
+    # attitude move count as readings, _lean_dk as the compiled path, the prediction as the reply; its glue as rules)
     for name, attr in (("corrected", "_corrected"), ("readings", "_readings"), ("compiled_rest", "_fast_dk"),
                        ("python_path", "_dk"), ("python_path", "_honest"), ("python_path", "_out"),
-                       ("reply", "_reply")):
+                       ("reply", "_reply"), ("readings", "_packet_in"), ("readings", "_move_held"),
+                       ("compiled_rest", "_lean_dk"), ("reply", "_predict")):
         if hasattr(est, attr):
             setattr(est, attr, wrap(name, getattr(est, attr)))
     if getattr(est, "_kernel", None) is not None:

@@ -168,6 +168,7 @@ def test_stream_by_stream_readings_equal_the_channel_rules(robot, tmp_path, argv
     quick = StreamEstimator(robot, s)
     ref = StreamEstimator(robot, s)
     ref._stream_readings = lambda *a: None
+    ref.lean = False  # (the lean lane has its own test: test_lean_lane_equals_the_general_step)
     held = 0
     for i in range(len(log.t)):
         r1 = quick.step(float(log.t[i]), Z[i])
@@ -213,7 +214,7 @@ def test_compiled_hold_bookkeeping_equals_its_numpy_twin(robot, tmp_path):
     s = _settings(robot, ["--budget-ms", "10000"])
     compiled, twin = StreamEstimator(robot, s), StreamEstimator(robot, s)
     assert compiled._hold_streams is not None
-    twin._hold_streams = None
+    twin._hold_streams = None  # (also keeps the twin off the lean lane, which needs the compiled bookkeeping)
     held = 0
     for i in range(len(log.t)):
         r1, r2 = compiled.step(float(log.t[i]), Z[i]), twin.step(float(log.t[i]), Z[i])
@@ -259,3 +260,52 @@ def test_held_attitude_sigma_counts_the_undeclared_latency(robot, tmp_path):
     assert len(held_ratio) > 0.8 * (len(log.t) - 300) and len(fresh_ratio) > 50
     assert np.median(held_ratio) > 1.2, np.median(held_ratio)  # the swing's rates: a wider attitude std
     assert abs(np.median(fresh_ratio) - 1.0) < 0.05, np.median(fresh_ratio)
+
+
+@pytest.mark.parametrize("argv", [[], ["--hold-ms", "11", "--delay-ms", "attitude=10"],
+                                  ["--delay-ms", "attitude=10,swivels=2"], ["--no-compensation"]])
+def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
+    """StreamEstimator._lean_step (the usual packet with less Python) gives exactly what the
+    general step gives, reply field by reply field and in the state it leaves, on a 1 kHz swing
+    with a 100 Hz AHRS stressed with every branch: gated spikes (the Python path), empty rows
+    (re-seeds), a partial attitude and an out-of-range length (the general path), requested
+    control instants (prediction), and with delayed lengths or swivels (the general rules)."""
+    p = tmp_path / "swing.parquet"
+    assert main(["simulate", "--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "100", "--duration", "1.5",
+                 "--errors", "table3_gaussian", "--seed", "9", "--out", str(p), "--quiet"]) == 0
+    log = read_log(p, robot)
+    Z = _stressed(robot, log)
+    Z[700:704, 9] = np.nan  # pitch missing alone: a partial attitude
+    Z[800, 1] = 50.0  # a length beyond its range
+    s = _settings(robot, [*argv, "--budget-ms", "10000"])
+    lean, ref = StreamEstimator(robot, s), StreamEstimator(robot, s)
+    assert lean.lean
+    ref.lean = False
+    calls = {"lean": 0, "done": 0}
+    inner = lean._lean_step
+
+    def counted(*a):
+        calls["lean"] += 1
+        r = inner(*a)
+        calls["done"] += r is not None
+        return r
+
+    lean._lean_step = counted
+    fields = ("seq", "status", "t_pose", "horizon_s", "iterations", "flags", "used", "dropped", "n_channels")
+    names, statuses = set(), []
+    for i in range(len(log.t)):
+        tc = float(log.t[i]) + 0.01 if i % 3 == 0 else math.nan
+        r1, r2 = lean.step(float(log.t[i]), Z[i], t_control=tc, seq=i), ref.step(float(log.t[i]), Z[i], t_control=tc,
+                                                                                  seq=i)
+        assert [getattr(r1, f) for f in fields] == [getattr(r2, f) for f in fields], i
+        np.testing.assert_array_equal(r1.xyz_rpy, r2.xyz_rpy, err_msg=f"row {i}")
+        np.testing.assert_array_equal(r1.covariance, r2.covariance, err_msg=f"row {i}")
+        names |= set(r1.flag_names())
+        statuses.append(r1.status)
+    for name in ("held", "held_t", "held_arrival", "_gap", "_limit", "factors", "e2"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(ref, name))
+    assert (lean.rows, lean.e2_rows, lean.iter_cost > 0) == (ref.rows, ref.e2_rows, True)
+    assert calls["lean"] == len(log.t) and calls["done"] >= 0.99 * len(log.t) - 10  # the general path: rows 700-703, 800
+    assert {"dropped", "std_inflated", "held"} <= names  # "dropped": the gate's re-solves, on the Python path
+    assert statuses.count("poorly_determined") >= 3  # gated spikes
+    assert ("predicted" in names) == ("--no-compensation" not in argv)

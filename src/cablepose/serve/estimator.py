@@ -66,6 +66,17 @@ def _finite_bits(x: np.ndarray) -> int:
     """Bit mask of the finite entries (numpy twin of serve_kernel.finite_bits)."""
     return bits_from_mask(np.isfinite(x))
 _MEDIAN_CHI2_1 = 0.454936423119572
+_HELD, _COMPENSATED, _PREDICTED = (1 << FLAG_BITS[k] for k in ("held", "compensated", "predicted"))
+_FLAG_NAMES = tuple((k, 1 << b) for k, b in FLAG_BITS.items())
+_HAS_POSE = {st: st.has_pose for st in Status}
+
+
+def _flag_bits(flags: set) -> int:
+    out = 0
+    for f in flags:
+        out |= 1 << FLAG_BITS[f]
+    return out
+
 #: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
 #: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
 MAX_AUTO_HOLD_S = 0.02
@@ -209,7 +220,7 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = self._hold_streams = self._move_held = None
+        self._move_attitude = self._hold_streams = self._move_held = self._packet_in = None
         self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
@@ -221,6 +232,9 @@ class StreamEstimator:
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
+            from cablepose.solvers.serve_kernel import packet_in
+
+            self._packet_in = packet_in
         else:  # numpy twin
             def _rr(rpy, dphi, out):
                 from cablepose.models.lie import so3_exp
@@ -228,6 +242,12 @@ class StreamEstimator:
                 out[:] = rpy_from_rotation((so3_exp(dphi[None])[0] @ rotation_from_rpy(rpy[None])[0])[None])[0]
 
             self._rotate_rpy = _rr
+        # the usual packet's lane (_lean_step): compiled step and bookkeeping, no calibration, held or delayed streams
+        self.lean = (self._kernel is not None and self._packet_in is not None and self._cal is None and self._timed
+                     and settings.mode == "dk")
+        self._bits = np.zeros(1, dtype=np.int64)
+        self._range_lo = self.range.lo if self.range is not None else np.empty(0)
+        self._range_hi = self.range.hi if self.range is not None else np.empty(0)
         self.reset()
 
     @staticmethod
@@ -494,12 +514,16 @@ class StreamEstimator:
             live_t = self._stream_bookkeeping(t, zc, np.isfinite(zc) if ok is None else ok)
             if live_t is None:
                 return None
-        std = self._std_file
         if not live_t:
-            return zc, t, std
+            return zc, t, self._std_file
         if any(h for _, _, _, h in live_t):
             flags.add("held")
-        t_ref = max(td for _, _, td, _ in live_t)
+        return self._stream_tail(zc, live_t, max(td for _, _, td, _ in live_t), flags)
+
+    def _stream_tail(self, zc: np.ndarray, live_t: list, t_ref: float, flags: set):
+        """The rest of :meth:`_stream_readings` once the live streams (first, stop, time
+        described, held) are known: the late ones moved to t_ref, held sigmas grown."""
+        std = self._std_file
         late = [(a, b, td, h) for a, b, td, h in live_t if td < t_ref - 1e-12]
         if not self.s.compensate or not late:
             return zc, t_ref, std
@@ -833,6 +857,10 @@ class StreamEstimator:
         (not in protocol version 1; Python API only): a slack cable's length and swivel are
         dropped, as ``solve_trajectory`` does (``solvers.dk.apply_slack``)."""
         t_recv = time.perf_counter() if t_received is None else t_received
+        if self.lean and tensions_n is None and self._kernel is not None and self._hold_streams is not None:
+            reply = self._lean_step(t, z, t_control, t_recv, seq)
+            if reply is not None:
+                return reply
         deadline = t_recv + self.s.budget_s
         flags: set = set()
         zin = self._corrected(t, z)
@@ -859,6 +887,148 @@ class StreamEstimator:
         out.dropped_bits = read_bits & ~out.used_bits
         self.rows += 1
         return self._reply(out, t, t_control, t_recv, seq)
+
+    def _lean_step(self, t: float, z, t_control: float, t_recv: float, seq: int) -> Reply | None:
+        """:meth:`step` for the usual packet, with the same state, rules and results and less
+        Python around the compiled calls: the range test, the read mask and the hold bookkeeping
+        in one call (:func:`cablepose.solvers.serve_kernel.packet_in`), flags as bits, no
+        intermediate objects. None (nothing changed) for a packet the general path must take: a
+        length out of range, or a stream partly present. A sample the compiled step hands back
+        (a re-seed, a reading beyond the gate) finishes on the Python path here."""
+        zin = np.array(z, dtype=float)
+        if self._off.size:
+            zin[self._off] = np.nan
+        bits_in = self._bits
+        n_live = self._packet_in(t, zin, self.range is not None, self._range_lo, self._range_hi, self._bounds,
+                                 self.held, self.held_t, self.held_arrival, self._gap, self._limit, self.delay,
+                                 self._auto_hold, self._hold_on, MAX_AUTO_HOLD_S, self._live_td, self._live_held,
+                                 bits_in)
+        if n_live < 0:
+            return None
+        read_bits = int(bits_in[0])
+        deadline = t_recv + self.s.budget_s
+        flags = 0
+        std = self._std_file
+        t_ref = t
+        if n_live:
+            tds = self._live_td.tolist()
+            hs = self._live_held.tolist()
+            t_ref = -math.inf
+            late = 0  # streams whose reading describes an earlier time than t_ref
+            for k in range(len(tds)):
+                td = tds[k]
+                if td == td:
+                    if td > t_ref:
+                        t_ref = td
+                    if hs[k]:
+                        flags |= _HELD
+            for k in range(len(tds)):
+                td = tds[k]
+                if td == td and td < t_ref - 1e-12:
+                    late += 1
+            if late and self.s.compensate:
+                att = len(tds) - 1  # the attitude stream (last); its first channel 2n
+                fit = self.history.fit()
+                if not fit.ok or fit.rate() > self.s.max_rate:
+                    for k in range(len(tds)):
+                        if tds[k] == tds[k] and hs[k]:  # a held reading that cannot be moved in time is not used
+                            a, b = self._streams[k]
+                            zin[a:b] = np.nan
+                    flags &= ~_HELD
+                elif (late == 1 and tds[att] == tds[att] and tds[att] < t_ref - 1e-12 and fit.degree == 1
+                      and self._move_held is not None):
+                    a, b = self._streams[att]
+                    td, h = tds[att], hs[att]
+                    lat_var = (fit.rate() * self._latency_prior_s) ** 2 if h else 0.0
+                    if self._move_held(zin, a, b, fit.coef, fit.xtx_inv, fit.s2, td - fit.t0, t_ref - fit.t0, h,
+                                       t_ref - td, self.s.psd[0], lat_var, True, self._std_file, self._std_buf,
+                                       self._tol, self._tol_buf, self._att_out, self._att_var):
+                        std = self._std_buf
+                    flags |= _COMPENSATED
+                else:  # lengths or swivels late too: the general rules (same code as _stream_readings)
+                    fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
+                    live_t = [(a, b, td, h) for (a, b), td, h in zip(self._streams, tds, hs) if td == td]
+                    zin, t_ref, std = self._stream_tail(zin, live_t, t_ref, fs)
+                    flags = _flag_bits(fs)
+        res = self._lean_dk(zin, deadline, t_ref, std)
+        if res is None:  # the Python path (as step)
+            fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
+            r = self._dk(zin, deadline, fs)
+            r = self._honest(r, fs)
+            out = self._out(r, fs, t_ref)
+            if out.used_bits < 0:
+                out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
+            out.dropped_bits = read_bits & ~out.used_bits
+            self.rows += 1
+            return self._reply(out, t, t_control, t_recv, seq)
+        name, X, cov, iterations, kbits, used_bits = res
+        self.rows += 1
+        target = t if not math.isfinite(t_control) else float(t_control)
+        horizon = target - t_ref
+        flags |= kbits
+        if abs(horizon) > 1e-12:
+            if self.s.compensate and all(map(math.isfinite, X.tolist())):
+                X, cov = self._predict(X, cov, t_ref, target)
+                flags |= _PREDICTED
+        else:
+            horizon = 0.0
+        return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
+                          used_bits, read_bits & ~used_bits, X, cov, self.m)
+
+    def _lean_dk(self, z, deadline, t_ref: float, std: np.ndarray):
+        """:meth:`_fast_dk` for :meth:`_lean_step`: (status name, xyz_rpy, covariance, iterations,
+        flag bits, used bits), or None when the sample needs the Python path."""
+        last = self.last
+        if self.s.plausibility is None or last is None:
+            R0, p0 = self._good_R, self._good_p
+        else:
+            st = last.status
+            if st.ok or st is Status.POORLY_DETERMINED:
+                if isinstance(last, _Last):
+                    R0, p0 = last.R, last.p
+                else:
+                    R0, p0 = self._pose_arrays(last.world_T_platform)
+            else:
+                return None  # re-seed from an independent guess: the Python path
+        step, is_angle, par, ipar, box, geo = self._kernel
+        out_f, out_i = self._out_f, self._out_i
+        t0 = time.perf_counter()
+        ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
+        ipar[7] = self.rows % self.s.factor_stride == 0
+        tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf
+               else self._tol * (std / self._std_file))
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        hand_back, code, iterations, bits, _, _, it = out_i.tolist()
+        if it:
+            dt = time.perf_counter() - t0
+            self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
+        if hand_back:
+            return None
+        status = _KERNEL_STATUS[code]
+        if bits & NEED_REFERENCE_COVARIANCE:
+            bits &= ~NEED_REFERENCE_COVARIANCE
+            used = np.isfinite(out_f[54:54 + self.m])[None]
+            cov = inflated_covariance(self.robot, out_f[None, :6], used, self.factors, kernel="numpy")[0]
+            if np.isfinite(cov).all():
+                bits |= 1 << FLAG_BITS["std_inflated"]
+                out_f[18:54] = cov.reshape(-1)
+                d = cov.diagonal()
+                if status.ok and not (math.sqrt(d[3] + d[4] + d[5]) <= self.term.max_position_std_m
+                                      and math.sqrt(d[0] + d[1] + d[2]) <= self.term.max_rotation_std_rad):
+                    status = Status.POORLY_DETERMINED
+        budget = code == STATUS_BUDGET
+        if budget or _HAS_POSE[status]:
+            buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
+            X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
+            self.last = _Last(status, R, p, X)
+            if status.ok:
+                self._good_R, self._good_p = R, p
+            self.history.add(t_ref, R, p)
+        else:
+            self.last = _Last(status, None, None, _NAN6)
+            X, cov = _NAN6.copy(), _NAN66.copy()
+        return ("budget_exceeded" if budget else status.value, X, cov, iterations, bits,
+                self._finite_bits(self._res_view))
 
     def _out(self, res: DKResult, flags: set, t_ref: float) -> _Out:
         for tok in (res.flags or "").split(";"):

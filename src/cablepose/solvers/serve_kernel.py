@@ -36,7 +36,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -216,6 +216,20 @@ if numba is not None:
                 live_held[k] = 1
                 n_live += 1
         return n_live
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def packet_in(t, zc, check_range, lo, hi, bounds, held, held_t, held_arrival, gap, limit, delay, auto_hold,
+                  hold_on, max_auto_hold, live_td, live_held, bits):
+        """The start of a usual packet in one compiled call (``StreamEstimator._lean_step``): the
+        range rule's quick test (:func:`out_of_range`, ``check_range``), the bit mask of the finite
+        readings (:func:`finite_bits`, into ``bits[0]``) and the stream-by-stream hold bookkeeping
+        (:func:`hold_streams`). Returns -2 (a length out of range) or -1 (a stream partly present:
+        the channel rules) with nothing changed, else the number of live streams."""
+        if check_range and out_of_range(zc, lo, hi):
+            return -2
+        bits[0] = finite_bits(zc)
+        return hold_streams(t, zc, bounds, held, held_t, held_arrival, gap, limit, delay, auto_hold, hold_on,
+                            max_auto_hold, live_td, live_held)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def move_held_attitude(zc, a, b, coef, xtx_inv, s2, tau_from, tau_to, held, age, q_rot, lat_var, fresh, std_file,
