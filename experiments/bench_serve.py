@@ -18,7 +18,14 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 - ``delay``: the default with the AHRS delay declared (``--delay-ms attitude=10``);
 - ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);
 - ``busy``: DK with ``--busy-poll``; ``pinned``: DK with ``--busy-poll --cpu 1`` and the client
-  pinned to CPU 0 (the two processes never share a core).
+  pinned to CPU 0 (the two processes never share a core);
+- real time (``--rt-priority``, default 80): ``fifo``: DK with ``--realtime`` and the client under
+  the same SCHED_FIFO priority with its memory locked; ``rt``: the same, server on CPU 1 and
+  client on CPU 0; ``rtbusy``: ``rt`` with ``--busy-poll``.
+
+Every scheduling has its echo, run the same way (the same CPUs and priority, the echo spinning
+where serve does): ``echo_busy``, ``echo_pinned``, ``echo_fifo``, ``echo_rt``, ``echo_rtbusy``, so
+that each DK run is read beside the transport's floor under the same scheduling.
 
 ``arrive`` and ``comp`` run at two control instants: the encoders' time t and t + 10 ms. Same-run
 baseline: the round trip of a bare UDP echo server in Python (the transport's floor). Figures:
@@ -29,6 +36,7 @@ control instant.
     python experiments/bench_serve.py [--duration 60] [--errors table3_gaussian] [--runs echo,dk,arrive,comp,window]
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
     python experiments/bench_serve.py --duration 60 --runs echo,window
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
 """
 
 from __future__ import annotations
