@@ -193,6 +193,14 @@ def test_realtime_option_parses_and_falls_back_with_one_warning(monkeypatch, cap
     assert "SCHED_FIFO" not in desc and "locked" not in desc
     done, warn = realtime.apply(120)  # outside SCHED_FIFO's range: refused before any system call
     assert done == [] and "outside" in warn[0]
+    # granted, with --busy-poll and the kernel's default throttling: one warning naming it
+    monkeypatch.setattr(realtime, "apply", lambda prio: ([f"SCHED_FIFO {prio}", "memory locked"], []))
+    for throttle, n_warn in (((950000, 1000000), 1), (None, 0)):
+        monkeypatch.setattr(realtime, "rt_throttle", lambda t=throttle: t)
+        desc = _realtime_setup(argparse.Namespace(cpu=None, gc="on", busy_poll=True, realtime=42))
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == n_warn and "SCHED_FIFO 42" in desc and "busy poll" in desc
+        assert all("50 ms of every 1 s" in e and "sched_rt_runtime_us 950000" in e for e in err), err
 
 
 def test_realtime_serve_answers_under_sched_fifo(log_path):

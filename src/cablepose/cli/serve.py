@@ -149,9 +149,14 @@ def _realtime_setup(args) -> str:
     if args.busy_poll:
         done.append("busy poll")
     if args.realtime is not None:  # last: the warm-up and the collection ran under the normal scheduler
-        from cablepose.serve.realtime import apply
+        from cablepose.serve.realtime import apply, rt_throttle
 
         applied, warnings = apply(args.realtime)
+        throttle = rt_throttle() if args.busy_poll and applied and applied[0].startswith("SCHED_FIFO") else None
+        if throttle is not None:  # measured: p99 41 ms (docs/serve.md, "Real time")
+            warnings.append(f"--busy-poll under SCHED_FIFO: the kernel stops a spinning real-time process for "
+                            f"{(throttle[1] - throttle[0]) / 1000:g} ms of every {throttle[1] / 1e6:g} s "
+                            f"(kernel.sched_rt_runtime_us {throttle[0]}); lift it (-1) or drop --busy-poll")
         for w in warnings:
             print(f"cablepose serve: warning: {w}", file=sys.stderr, flush=True)
         done.extend(applied)

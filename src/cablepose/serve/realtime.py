@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["DEFAULT_PRIORITY", "set_fifo", "lock_memory", "apply"]
+__all__ = ["DEFAULT_PRIORITY", "set_fifo", "lock_memory", "apply", "rt_throttle"]
 
 #: ``--realtime`` without a value: below the kernel's interrupt threads of PREEMPT_RT (50) is too
 #: low for a 1 kHz loop; 80 leaves 81-99 to the controller's own cycle and the watchdogs
@@ -73,3 +73,18 @@ def apply(priority: int, lock: bool = True) -> tuple[list[str], list[str]]:
         else:
             done.append("memory locked")
     return done, warn
+
+
+def rt_throttle() -> tuple[int, int] | None:
+    """The kernel's real-time throttling (runtime, period) in us (``kernel.sched_rt_runtime_us`` /
+    ``sched_rt_period_us``), or None where it is off (-1) or unknown. A SCHED_FIFO process that
+    never sleeps (``--busy-poll``) is stopped for period - runtime (50 ms of each second by
+    default) once it has used its runtime."""
+    try:
+        with open("/proc/sys/kernel/sched_rt_runtime_us") as f:
+            runtime = int(f.read())
+        with open("/proc/sys/kernel/sched_rt_period_us") as f:
+            period = int(f.read())
+    except (OSError, ValueError):
+        return None
+    return None if runtime < 0 or runtime >= period else (runtime, period)
