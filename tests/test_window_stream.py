@@ -75,19 +75,41 @@ def _std_ratio(ref, got):
 
 
 def test_defaults_stay_within_a_fraction_of_the_std(robot, swing):
-    """The served defaults (only the newest 8 states relinearized; the periodic q updates
-    after the first one on a worker thread, none before t = 7 s) differ from the window by
-    < 0.1 std (measured on a 12 s swing: max 0.034, p99 0.014 std): a tenth of the reported
-    std, far inside the pose's own uncertainty."""
+    """The served defaults: only the newest 8 states relinearized (with the first q update in
+    line: < 0.1 std from the window; measured on a 12 s swing: max 0.034, p99 0.014 std), and
+    the first q update (t = 2 s) computed on the worker thread and applied 0.05 s later
+    (``psd_first_delay_s``): the replies in between keep the start q, so they differ more, there
+    only (measured: 0.79 std at most, 124 rows, t = 2.016-2.139 s), at an error against the truth
+    within 5% of the window's over that half second (measured +3.6% / +0.3%)."""
+    from cablepose.models.rotations import rotation_angle_between
+
     n = 3000
     ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), swing.t[:n], swing.measurements[:n])
-    w = StreamWindow(robot, 0.2, sensors="sli")
+    w = StreamWindow(robot, 0.2, sensors="sli", psd_first_delay_s=None)
     got = _feed(w, swing.t[:n], swing.measurements[:n])
+    w.close()
     assert [x[2] for x in ref] == [x[2] for x in got]
     rp, rr = _std_ratio(ref, got)
     assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
     assert np.nanmax(rp) > 0.0  # the bound on relinearization does change something (the test can fail)
+    w = StreamWindow(robot, 0.2, sensors="sli")
+    got = _feed(w, swing.t[:n], swing.measurements[:n])
     w.close()
+    assert [x[2] for x in ref] == [x[2] for x in got]
+    assert [h[0] for h in w.psd_history] == [2.0]
+    rp, rr = _std_ratio(ref, got)
+    apart = np.flatnonzero((rp > 0.1) | (rr > 0.1))
+    assert apart.size > 0  # the delay is real
+    t_apart = swing.t[apart]
+    assert t_apart.min() > 2.0 and t_apart.max() < 2.0 + 0.05 + 0.2  # the delay, then the lag
+    assert np.nanmax(rp) < 1.0 and np.nanmax(rr) < 1.0
+    span = slice(1900, 2400)  # 1.9-2.4 s: the update, the delay, the lag
+    truth = swing.ground_truth[span]
+    Xa, Xb = (np.array([x[1] for x in o])[span] for o in (ref, got))
+    pos = [np.linalg.norm(X[:, :3] - truth[:, :3], axis=1).mean() for X in (Xa, Xb)]
+    rot = [rotation_angle_between(rotation_from_rpy(X[:, 3:]), rotation_from_rpy(truth[:, 3:])).mean()
+           for X in (Xa, Xb)]
+    assert pos[1] < 1.05 * pos[0] and rot[1] < 1.05 * rot[0]
 
 
 def _doctored(robot, log):

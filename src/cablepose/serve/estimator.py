@@ -886,21 +886,16 @@ class StreamEstimator:
         w.light = deadline - t0 < self._window_cost
         if w.light:
             flags.add("budget")
-        up = w.add(t_ref, z)
+        status, message, X, cov, R, p = w.serve(t_ref, z)  # views of the window's buffers (the reply copies)
         dt = time.perf_counter() - t0
         self._window_cost = dt if self._window_cost == 0.0 else 0.95 * self._window_cost + 0.05 * min(dt, 0.01)
-        if up.key is None:
+        if status is None:
             return _Out("rejected", _NAN6.copy(), _NAN66.copy(), 0, flags, used=np.zeros(self.m, bool), t_ref=t_ref,
-                        message=up.message)
-        X = np.asarray(up.xyz_rpy, dtype=float)
-        try:
-            cov = w.covariance(up.key)
-        except Exception:  # noqa: BLE001 - a missing marginal is a NaN std, not a dead server
-            cov = _NAN66.copy()
-        if up.status.has_pose and np.isfinite(X).all():
-            self.history.add(t_ref, rotation_from_rpy(X[3:][None])[0], X[:3])
-        return _Out(up.status.value, X if up.status.has_pose else _NAN6.copy(), cov, 1, flags,
-                    used=np.isfinite(z), t_ref=t_ref, message=up.message)
+                        message=message)
+        if status.has_pose and math.isfinite(X[0] + X[1] + X[2] + X[3] + X[4] + X[5]):
+            self.history.add(t_ref, R, p)
+        return _Out(status.value, X if status.has_pose else _NAN6.copy(), cov, 1, flags, used_bits=w.used_bits(z),
+                    t_ref=t_ref, message=message)
 
     def _reply(self, out: _Out, t: float, t_control: float, t_recv: float, seq: int) -> Reply:
         target = t if not math.isfinite(t_control) else float(t_control)

@@ -745,8 +745,6 @@ class SlidingWindow:
         self._update_psd(t, alarm)
 
     def _update_psd(self, t: float, alarm: bool) -> None:
-        from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
-
         if alarm:  # the motion changed: judge it by the recent samples only
             recent = [b for b in self._buf if b[0] >= t - 1.0]
             rows = recent if len(recent) >= 50 else list(self._buf)[-50:]
@@ -755,28 +753,12 @@ class SlidingWindow:
         tt = np.array([b[0] for b in rows])
         Z = np.array([b[1] for b in rows])
         X0 = np.array([b[2] for b in rows])
-        if self.breaks:
-            # an interval the motion gate loosened (a jump, a knock) is not motion the prior should
-            # learn: the evidence restarts its chain there, as at a gap (psd: a time gap longer
-            # than max_gap_s); without this, one 25 cm jump raised q for the next 10 s and made
-            # those rows 1.8x worse than a window restarted at the jump
-            after = np.array([b[3] in self.breaks for b in rows], dtype=bool)
-            tt = tt + np.cumsum(after) * (2.0 * _PSD_MAX_GAP_S)
+        after = np.array([b[3] in self.breaks for b in rows], dtype=bool) if self.breaks else None
         self._last_psd_t = t
-        try:
-            # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q.
-            # The start is rounded to 1 nm / 1 nrad (far below DK's own tolerance): the search for q is discrete
-            # (grid, golden section), and a round-off difference of the poses (1e-16, e.g. between the engines)
-            # moved q by up to 7e-4 relative
-            X, C = converged_dk(self.robot, Z, np.round(X0, 9))
-            # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
-            est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
-                                    max_gap_s=_PSD_MAX_GAP_S)
-        except ValueError:  # too few solved samples: keep q
+        q = psd_from_evidence(self.robot, tt, Z, X0, after, self.min_psd, self.q, alarm)
+        if q is None:  # too few solved samples: keep q
             return
-        q = np.maximum(est.q, self.min_psd)
         if alarm:
-            q = np.maximum(q, self.q)  # an alarm never stiffens the prior
             self._innov.clear()
         self.q = q
         self.psd_history.append((t, q.copy(), "innovation alarm" if alarm else "periodic"))
@@ -790,6 +772,36 @@ class SlidingWindow:
             return
         for _ in range(iterations):
             self._smoother.update()
+
+
+def psd_from_evidence(robot: Robot, tt, Z, X0, after, min_psd: float, q_now, alarm: bool) -> np.ndarray | None:
+    """The window's q update (:meth:`SlidingWindow._update_psd`) from its evidence rows: times tt
+    (K,), readings Z (K, m), the window's estimates X0 (K, 6); ``after`` (K,) bool marks the rows
+    after an interval the motion gate loosened (None: none). Returns the new q (6,), or None
+    when too few rows solve (q is kept)."""
+    from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
+
+    if after is not None:
+        # an interval the motion gate loosened (a jump, a knock) is not motion the prior should
+        # learn: the evidence restarts its chain there, as at a gap (psd: a time gap longer
+        # than max_gap_s); without this, one 25 cm jump raised q for the next 10 s and made
+        # those rows 1.8x worse than a window restarted at the jump
+        tt = tt + np.cumsum(after) * (2.0 * _PSD_MAX_GAP_S)
+    try:
+        # DK to convergence from the window's poses: early-stopped rows have correlated errors that inflate q.
+        # The start is rounded to 1 nm / 1 nrad (far below DK's own tolerance): the search for q is discrete
+        # (grid, golden section), and a round-off difference of the poses (1e-16, e.g. between the engines)
+        # moved q by up to 7e-4 relative
+        X, C = converged_dk(robot, Z, np.round(X0, 9))
+        # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
+        est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
+                                max_gap_s=_PSD_MAX_GAP_S)
+    except ValueError:  # too few solved samples
+        return None
+    q = np.maximum(est.q, min_psd)
+    if alarm:
+        q = np.maximum(q, q_now)  # an alarm never stiffens the prior
+    return q
 
 
 def _predict(engine: str, R, p, W, dts) -> tuple[np.ndarray, np.ndarray]:

@@ -31,13 +31,17 @@ import numpy as np
 
 from cablepose.smoothing import chain_kernels as ck
 
-__all__ = ["available", "window_step", "IST", "FOUT", "ERR_PIVOT", "ERR_NONFINITE"]
+__all__ = ["available", "window_step", "stream_step", "evidence_push", "IST", "FOUT", "EST", "ERR_PIVOT",
+           "ERR_NONFINITE", "PSD_DUE", "PSD_ALARM", "PSD_ASK"]
 
 available = ck.available
 
 #: integer state and outputs of :func:`window_step` (``ist``)
 IST = {"a": 0, "b": 1, "exact_from": 2, "relinearized": 3, "iterations": 4, "left": 5, "error_row": 6, "status": 7,
-       "n_used": 8, "broke": 9, "kept": 10}
+       "n_used": 8, "broke": 9, "kept": 10, "inf": 11, "used_bits": 12, "psd": 13}
+#: the q evidence's integer state (``est``, :func:`evidence_push`): the innovation ring's oldest slot and
+#: count, the evidence rows' first and end row
+EST = {"inn_head": 0, "inn_count": 1, "head": 2, "tail": 3}
 #: float outputs (``fout``): R (9), p (3), W (6) of the newest estimate, its covariance (36), the fit's chi2 per
 #: channel, the condition number at the prediction, the worst pivot ratio of a failed factorization
 FOUT = {"R": 0, "p": 9, "W": 12, "cov": 18, "chi2": 54, "cond": 55, "ratio": 56}
@@ -46,6 +50,9 @@ ERR_PIVOT = 1  # a pivot of the block Cholesky below min_pivot ("Indeterminate l
 ERR_NONFINITE = 2  # the Gauss-Newton step is not finite
 #: sample statuses (``ist[status]``)
 SMOOTHED, PRIOR_ONLY, BRIDGED_NONE, BRIDGED_INVALID = 0, 1, 2, 3
+#: the q bookkeeping's answer (``ist[psd]``, bits): an update is due, an innovation alarm, the alarm
+#: test within round-off of its limit (the caller decides it with numpy's mean, as the window does)
+PSD_DUE, PSD_ALARM, PSD_ASK = 1, 2, 4
 
 if ck.available():
     import numba
@@ -383,4 +390,115 @@ if ck.available():
         for r in range(6):
             for c in range(6):
                 fout[18 + 6 * r + c] = C[r, c]
+        return 0
+
+    @_jit
+    def rpy_into(R, out, off):
+        """Roll, pitch, yaw of R (3, 3) into out[off:off + 3]
+        (:func:`cablepose.models.rotations.rpy_from_rotation`'s formulas)."""
+        out[off] = np.arctan2(R[2, 1], R[2, 2])
+        out[off + 1] = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
+        out[off + 2] = np.arctan2(R[1, 0], R[0, 0])
+
+    @_jit
+    def evidence_push(t, z, x, key, push_innov, innov, inn, est, fst, Bt, BZ, BX, Bkey, history_s, due_s,
+                      alarm_chi2, alarm_samples):
+        """SlidingWindow._adapt_psd's bookkeeping for one accepted sample: its innovation into the
+        ring ``inn`` (the window's deque of the last ``alarm_samples``), the sample (t, z, x, key)
+        appended to the evidence rows (the caller keeps room for one more) and the rows older than
+        ``history_s`` dropped, then the decision: PSD_DUE (``due_s`` since the last update),
+        PSD_ALARM (the last ``alarm_samples`` innovations all finite, their mean above
+        ``alarm_chi2``), PSD_ASK (that mean within round-off of the limit); 0 with fewer than 50
+        rows. ``fst[0]``: the time of the last update (NaN: none yet). ``push_innov`` False: the
+        innovation is already in the ring (the window's Python path appended it)."""
+        L = inn.shape[0]
+        if push_innov:
+            if est[1] < L:
+                inn[(est[0] + est[1]) % L] = innov
+                est[1] += 1
+            else:
+                inn[est[0]] = innov
+                est[0] = (est[0] + 1) % L
+        r = est[3]
+        Bt[r] = t
+        for c in range(z.shape[0]):
+            BZ[r, c] = z[c]
+        for c in range(6):
+            BX[r, c] = x[c]
+        Bkey[r] = key
+        est[3] = r + 1
+        while est[2] < est[3] and Bt[est[2]] < t - history_s:
+            est[2] += 1
+        if fst[0] != fst[0]:
+            fst[0] = t
+        code = 0
+        nf = 0
+        acc = 0.0
+        for i in range(est[1]):
+            v = inn[(est[0] + i) % L]
+            if np.isfinite(v):
+                nf += 1
+                acc += v
+        if nf == alarm_samples:
+            mean = acc / nf
+            if abs(mean - alarm_chi2) <= 1e-9 * abs(alarm_chi2):
+                code |= PSD_ASK
+            elif mean > alarm_chi2:
+                code |= PSD_ALARM
+        if t - fst[0] >= due_s:
+            code |= PSD_DUE
+        if est[3] - est[2] < 50:
+            return 0
+        return code
+
+    @_jit
+    def stream_step(t, zraw, mask, z, q, lag_s, min_dt, stiff, max_condition, damp_info, gate_d2, relin_tol,
+                    max_iter, min_pivot, wildfire, relin_rows, sigrow, is_angle, loss_code, k_thr, geo, tt, Rl, pl,
+                    Wl, delta, Z, damp, link, dtv, Dm, gm, Hw, gw, L, Mt, g, y, prR, prp, prW, Lam, eta, baseR,
+                    basep, baseW, bfs, ist, fout, X, Mlast, key, adapt, inn, est, Bt, BZ, BX, Bkey, history_s,
+                    due_s, alarm_chi2, alarm_samples):
+        """One packet of ``cablepose serve --mode window`` in one call: the readings ``zraw``
+        masked (``mask``, the sensor set) with infinite values dropped (into ``z``; ``ist[inf]``,
+        ``ist[used_bits]`` the finite readings of zraw), :func:`window_step` from the last estimate
+        (``baseR``, ``basep``, ``baseW`` at ``bfs[0]``, then moved to the new one; ``Mlast`` its
+        pose matrix), the new estimate as [x, y, z, roll, pitch, yaw] into ``X``, and (``adapt``)
+        the q bookkeeping (:func:`evidence_push`, its answer in ``ist[psd]``, ``bfs[1]`` the last
+        update's time). Returns window_step's code."""
+        m = zraw.shape[0]
+        inf = 0
+        bits = 0
+        for c in range(m):
+            v = zraw[c]
+            if np.isfinite(v):
+                bits |= 1 << c
+            if not mask[c]:
+                v = np.nan
+            elif np.isinf(v):
+                v = np.nan
+                inf = 1
+            z[c] = v
+        ist[11] = inf
+        ist[12] = bits
+        ist[13] = 0
+        err = window_step(t, z, q, lag_s, min_dt, stiff, max_condition, damp_info, gate_d2, relin_tol, max_iter,
+                          min_pivot, wildfire, relin_rows, sigrow, is_angle, loss_code, k_thr, geo, tt, Rl, pl, Wl,
+                          delta, Z, damp, link, dtv, Dm, gm, Hw, gw, L, Mt, g, y, prR, prp, prW, Lam, eta, baseR,
+                          basep, baseW, bfs[0], ist, fout)
+        if err:
+            return err
+        for r in range(3):
+            for c in range(3):
+                baseR[r, c] = fout[3 * r + c]
+                Mlast[r, c] = fout[3 * r + c]
+            basep[r] = fout[9 + r]
+            Mlast[r, 3] = fout[9 + r]
+            X[r] = fout[9 + r]
+        for c in range(6):
+            baseW[c] = fout[12 + c]
+        bfs[0] = t
+        rpy_into(baseR, X, 3)
+        if adapt:
+            innov = fout[54] if ist[10] else np.nan
+            ist[13] = evidence_push(t, z, X, key, True, innov, inn, est, bfs[1:], Bt, BZ, BX, Bkey, history_s, due_s,
+                                    alarm_chi2, alarm_samples)
         return 0
