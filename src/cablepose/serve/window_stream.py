@@ -17,6 +17,7 @@ worker thread and take effect ``psd_delay_s`` later.
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 
@@ -33,6 +34,10 @@ _E = ws.EST
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
 _INF = math.inf
+#: the interpreter's thread switch interval (s) while a q update runs on the worker thread: a
+#: packet's thread waits at most about this long for the GIL the worker holds (CPython's default
+#: 5 ms would be five control periods)
+SWITCH_S = 1e-4
 _POW2 = 1 << np.arange(63, dtype=np.int64)
 
 
@@ -91,6 +96,7 @@ class StreamWindow(SlidingWindow):
         self.psd_thread = bool(psd_thread)
         self._psd_job = None  # (t to apply at, future or result, alarm, t of the update) of the q update under way
         self._pool = None
+        self._switch = None  # the switch interval to restore when the q update under way is applied
         self.psd_waits = 0  # q updates not ready at their time (the packet waited for them)
         self.relin_rows = int(relin_rows)
         if self.relin_rows < 0:
@@ -403,6 +409,7 @@ class StreamWindow(SlidingWindow):
             if not alarm:
                 return
             self._psd_job = None  # a periodic update under way is superseded (its result is not used)
+            self._restore_switch()
         tt, Z, X0, keys = self._evidence(t, alarm)
         breaks = np.array(sorted(self.breaks), dtype=np.int64) if self.breaks else None
         self._last_psd_t = t
@@ -410,7 +417,13 @@ class StreamWindow(SlidingWindow):
         if delay is None:
             self._psd_apply(_psd_job(*args), alarm, t)
             return
-        job = self._pool.submit(_psd_job, *args) if self._pool is not None else _psd_job(*args)
+        if self._pool is not None:
+            if self._switch is None:
+                self._switch = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._switch, SWITCH_S))
+            job = self._pool.submit(_psd_job, *args)
+        else:
+            job = _psd_job(*args)
         self._psd_job = (t + delay, job, alarm, t)
 
     def _apply_psd(self, t: float) -> None:
@@ -422,7 +435,13 @@ class StreamWindow(SlidingWindow):
                 self.psd_waits += 1
             job = job.result()
         self._psd_job = None
+        self._restore_switch()
         self._psd_apply(job, alarm, t_job)
+
+    def _restore_switch(self) -> None:
+        if self._switch is not None:
+            sys.setswitchinterval(self._switch)
+            self._switch = None
 
     def _psd_apply(self, q, alarm: bool, t_job: float) -> None:
         if q is None:  # too few solved samples: keep q
@@ -437,6 +456,7 @@ class StreamWindow(SlidingWindow):
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        self._restore_switch()
 
 
 def _psd_job(robot, tt, Z, X0, keys, breaks, min_psd, q_now, alarm):
