@@ -170,7 +170,7 @@ if ck.available():
 
     @_jit
     def _factor_from(j, Dm, gm, Hw, gw, damp, Wl, L, Mt, g, y, delta, Rl, pl, prR, prp, prW, Lam, eta, min_pivot,
-                     wildfire, ist, fout):
+                     wildfire, ist, fout, relin_rows):
         a, b = ist[0], ist[1]
         wc.assemble_rows(j, b, a, Dm, gm, Hw, gw, damp, Wl, L, Mt, g)
         if j == a:
@@ -181,7 +181,14 @@ if ck.available():
             ist[6] = k
             fout[56] = ratio
             return ERR_PIVOT
-        low = wc.back_solve(L, Mt, y, a, b, delta, j, wildfire)
+        if relin_rows > 0:
+            # only the newest relin_rows states can be relinearized: the steps of the newest
+            # relin_rows + 2 (and of the rows refactorized) are solved exactly, the older ones
+            # when something asks for them (ist[2]: the lowest exact row; _exact)
+            low = max(a, min(j, b - relin_rows - 2))
+            wc.back_solve(L, Mt, y, low, b, delta, b, -1.0)
+        else:
+            low = wc.back_solve(L, Mt, y, a, b, delta, j, wildfire)
         ist[2] = low
         for r in range(low, b):
             for i in range(delta.shape[1]):
@@ -197,7 +204,7 @@ if ck.available():
         ist[4] = 0
         while True:
             err = _factor_from(j, Dm, gm, Hw, gw, damp, Wl, L, Mt, g, y, delta, Rl, pl, prR, prp, prW, Lam, eta,
-                               min_pivot, wildfire, ist, fout)
+                               min_pivot, wildfire, ist, fout, relin_rows)
             if err:
                 return err
             ist[4] += 1
@@ -287,7 +294,11 @@ if ck.available():
         dt = max(t - base_t, min_dt)
         # 3. the fixed-lag update (FixedLagSchedule.update with one new state)
         j = b0
-        moved = _moved(delta, _lowest(a, b0, relin_rows), b0, relin_tol)
+        lo = _lowest(a, b0, relin_rows)
+        if relin_rows > 0 and ist[2] > lo and b0 > a:  # the steps the test below reads: exact (_factor_from)
+            wc.back_solve(L, Mt, y, lo, b0, delta, b0, -1.0)
+            ist[2] = lo
+        moved = _moved(delta, lo, b0, relin_tol)
         if moved.shape[0]:
             _relinearize(moved, Rl, pl, Wl, delta, Z, sigrow, is_angle, loss_code, k_thr, geo, Dm, gm, dtv, link, Hw,
                          gw, L, Mt, y, ist, m)
