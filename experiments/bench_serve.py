@@ -13,7 +13,8 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 - ``comp``: the same with the 10 ms AHRS delay declared: the reading is moved to the encoders'
   time by the motion model and the pose predicted to the control instant;
 - ``window``: the fixed-lag window (lag 0.2 s; one compiled call per packet,
-  serve/window_stream.py; its in-process time beside the window it replaced:
+  serve/window_stream.py; its in-process time stage by stage, with a same-run baseline
+  revision: experiments/profile_window_stream.py; beside ``SlidingWindow.add``:
   experiments/bench_window_stream.py);
 - ``delay``: the default with the AHRS delay declared (``--delay-ms attitude=10``);
 - ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);

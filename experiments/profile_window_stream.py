@@ -16,9 +16,11 @@ split into stages:
 
 Same-run baseline with ``--baseline-rev REV`` (e.g. ``main``): the same packets through the
 package as committed at REV, in a child process run just before; the ratios are printed. The q
-worker thread is not in the CPU column (its waits are in the wall column).
+worker thread is not in the CPU column (its waits are in the wall column). ``--offline`` adds
+``estimate --mode window --lag 0.2`` on the log (fixed-lag smoothed over the lag: not causal)
+and the served poses' distance from it.
 
-    python experiments/profile_window_stream.py [--duration 12] [--baseline-rev main] [--serve-args="..."]
+    python experiments/profile_window_stream.py [--duration 12] [--baseline-rev main] [--offline] [--serve-args="..."]
 """
 
 from __future__ import annotations
@@ -117,7 +119,7 @@ def measure(log_path: str, serve_args: list[str]) -> dict:
             X[i] = decode_reply(out).xyz_rpy
     gc.unfreeze()
     w = est.window
-    waits = getattr(w, "psd_waits", None)
+    waits = (getattr(w, "psd_waits", None), getattr(w, "psd_late", None))
     hist = [(float(h[0]), h[2]) for h in getattr(w, "psd_history", [])]
     if hasattr(w, "close"):
         w.close()
@@ -142,7 +144,7 @@ def pct(a) -> str:
 def report(name: str, fig: dict) -> None:
     ns, cpu, st = np.array(fig["ns"]), np.array(fig["cpu"]), np.array(fig["stages"])
     print(f"{name}: {fig['N']} packets; error {fig['pos_cm']:.3f} cm / {fig['ori_deg']:.3f} deg; q updates "
-          f"{fig['psd_history']}, waited for {fig['waits']}")
+          f"{fig['psd_history']}, waited for, applied late {fig['waits']}")
     print(f"  {'us':14s} {'p50':>7s} {'p99':>8s} {'max':>9s}")
     print(f"  {'wall':14s} {pct(ns)}")
     print(f"  {'CPU':14s} {pct(cpu)}")
@@ -163,6 +165,7 @@ def main(argv=None) -> int:
     p.add_argument("--serve-args", default="", help="more options of 'cablepose serve' (after --mode window --lag 0.2)")
     p.add_argument("--baseline-rev", default=None, help="also run the packets through the package at this git "
                    "revision (a child process, run first) and print the ratios")
+    p.add_argument("--offline", action="store_true", help="also estimate --mode window on the log")
     p.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the baseline child's figures
     a = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp())
@@ -200,6 +203,26 @@ def main(argv=None) -> int:
         d = np.abs(Xb[ok] - Xf[ok])
         print(f"poses, this tree - baseline: position max {100 * d[:, :3].max():.4f} cm, angles max "
               f"{np.rad2deg(d[:, 3:]).max():.4f} deg")
+    if a.offline:
+        import cablepose
+        from cablepose.models.rotations import rotation_angle_between, rotation_from_rpy
+
+        off = cablepose.estimate(a.log, mode="window", lag=0.2)
+        Xo = off[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+        Xf = np.array(fig["X"])
+        t = np.array(fig["t"])
+        from cablepose.io.logs import read_log
+        from cablepose.models.robot import load_robot
+
+        gt = read_log(a.log, load_robot()).ground_truth
+        ok = (t >= t[0] + 1.0) & np.isfinite(Xo).all(axis=1) & np.isfinite(Xf).all(axis=1)
+        eo = 100 * np.linalg.norm(Xo[ok, :3] - gt[ok, :3], axis=1).mean()
+        ro = np.rad2deg(rotation_angle_between(rotation_from_rpy(Xo[ok, 3:]), rotation_from_rpy(gt[ok, 3:]))).mean()
+        dp = 100 * np.linalg.norm(Xf[ok, :3] - Xo[ok, :3], axis=1)
+        dr = np.rad2deg(rotation_angle_between(rotation_from_rpy(Xf[ok, 3:]), rotation_from_rpy(Xo[ok, 3:])))
+        print(f"offline estimate --mode window (smoothed over the lag, not causal): error {eo:.3f} cm / {ro:.3f} deg; "
+              f"served - offline: position mean {dp.mean():.3f} / max {dp.max():.3f} cm, rotation mean "
+              f"{dr.mean():.3f} / max {dr.max():.3f} deg")
     return 0
 
 

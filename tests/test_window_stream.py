@@ -92,7 +92,7 @@ def test_defaults_stay_within_a_fraction_of_the_std(robot, swing):
     rp, rr = _std_ratio(ref, got)
     assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
     assert np.nanmax(rp) > 0.0  # the bound on relinearization does change something (the test can fail)
-    w = StreamWindow(robot, 0.2, sensors="sli")
+    w = StreamWindow(robot, 0.2, sensors="sli", psd_wait=True)  # applied at 2.05 s, however slow the machine
     got = _feed(w, swing.t[:n], swing.measurements[:n])
     w.close()
     assert [x[2] for x in ref] == [x[2] for x in got]
@@ -161,7 +161,7 @@ def test_q_on_the_worker_thread_equals_the_update_in_line(robot, swing):
     psd_delay_s later, equal to the same update computed at once and applied at the same
     sample; and not equal to applying it at once (the delay is real)."""
     n = 3000
-    kw = dict(sensors="sli", psd_update_s=0.5, relin_rows=0)
+    kw = dict(sensors="sli", psd_update_s=0.5, relin_rows=0, psd_wait=True)
     a = StreamWindow(robot, 0.2, psd_delay_s=0.1, psd_thread=True, **kw)
     b = StreamWindow(robot, 0.2, psd_delay_s=0.1, psd_thread=False, **kw)
     c = StreamWindow(robot, 0.2, psd_delay_s=None, **kw)
@@ -174,6 +174,33 @@ def test_q_on_the_worker_thread_equals_the_update_in_line(robot, swing):
     np.testing.assert_array_equal(np.array([h[1] for h in a.psd_history]), np.array([h[1] for h in b.psd_history]))
     _assert_same(ra, rb, atol=0.0)
     assert not np.allclose(np.array([x[1] for x in ra]), np.array([x[1] for x in rc]), rtol=0, atol=1e-12)
+
+
+def test_a_late_q_update_never_blocks_a_sample(robot, swing, monkeypatch):
+    """The serve default (psd_wait False): a q update not finished at its time is not waited
+    for; it applies at the first sample after it finished (counted in psd_late)."""
+    import threading
+
+    from cablepose.serve import window_stream as wsm
+
+    go = threading.Event()
+    q_new = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.1])
+
+    def slow(*args):
+        go.wait(60)
+        return q_new
+
+    monkeypatch.setattr(wsm, "_psd_job", slow)
+    w = StreamWindow(robot, 0.2, sensors="sli")
+    _feed(w, swing.t[:2300], swing.measurements[:2300])  # the first update was due at 2.05 s
+    assert w.psd_late == 1 and w.psd_waits == 0 and not w.psd_history
+    assert not np.array_equal(w.q, q_new)
+    go.set()
+    w._psd_job[1].result()
+    _feed(w, swing.t[2300:2400], swing.measurements[2300:2400])
+    w.close()
+    assert [h[0] for h in w.psd_history] == [2.0]
+    np.testing.assert_array_equal(w.q, q_new)
 
 
 def test_bad_options(robot):

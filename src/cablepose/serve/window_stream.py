@@ -78,14 +78,18 @@ class StreamWindow(SlidingWindow):
     ``LIGHT_ROWS`` states. ``psd_delay_s``: the periodic q updates are computed on a worker
     thread and applied this long after they were due (None: every update at once, as the
     window); ``psd_first_delay_s``: the same for the first update (None: at once). An
-    innovation alarm's update runs at once (the prior is too stiff for the motion now). ``capacity``: rows held before the arrays grow (a growth copies the
-    window: done at start, not on a packet)."""
+    innovation alarm's update runs at once (the prior is too stiff for the motion now).
+    ``psd_wait``: a sample arriving when a q update is due but not finished waits for it (the
+    results then do not depend on the worker's speed); False (serve): it does not wait, the
+    update applies at the first sample after it finished (counted in ``psd_late``).
+    ``capacity``: rows held before the arrays grow (a growth copies the window: done at start,
+    not on a packet)."""
 
     LIGHT_ROWS = 4
 
     def __init__(self, robot, lag_s: float = 0.2, *, relin_rows: int = 8,
                  psd_delay_s: float | None = 0.5, psd_first_delay_s: float | None = 0.05, psd_thread: bool = True,
-                 capacity: int = 2048, **kw):
+                 psd_wait: bool = False, capacity: int = 2048, **kw):
         self.capacity = int(capacity)
         super().__init__(robot, lag_s, **kw)
         for name, v in (("psd_delay_s", psd_delay_s), ("psd_first_delay_s", psd_first_delay_s)):
@@ -97,7 +101,9 @@ class StreamWindow(SlidingWindow):
         self._psd_job = None  # (t to apply at, future or result, alarm, t of the update) of the q update under way
         self._pool = None
         self._switch = None  # the switch interval to restore when the q update under way is applied
-        self.psd_waits = 0  # q updates not ready at their time (the packet waited for them)
+        self.psd_wait = bool(psd_wait)
+        self.psd_waits = 0  # q updates not ready at their time that a sample waited for (psd_wait)
+        self.psd_late = 0  # q updates not ready at their time, applied when ready (not psd_wait)
         self.relin_rows = int(relin_rows)
         if self.relin_rows < 0:
             raise ValueError(f"relin_rows: must be >= 0, got {relin_rows}")
@@ -432,6 +438,11 @@ class StreamWindow(SlidingWindow):
             return
         if not isinstance(job, np.ndarray) and job is not None:
             if not job.done():
+                if not self.psd_wait:  # never a packet's wait: applied at the first sample after it is ready
+                    if t_apply > -_INF:
+                        self.psd_late += 1
+                        self._psd_job = (-_INF, job, alarm, t_job)
+                    return
                 self.psd_waits += 1
             job = job.result()
         self._psd_job = None
