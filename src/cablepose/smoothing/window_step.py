@@ -54,6 +54,57 @@ SMOOTHED, PRIOR_ONLY, BRIDGED_NONE, BRIDGED_INVALID = 0, 1, 2, 3
 #: test within round-off of its limit (the caller decides it with numpy's mean, as the window does)
 PSD_DUE, PSD_ALARM, PSD_ASK = 1, 2, 4
 
+def _evidence_push(t, z, x, key, push_innov, innov, inn, est, fst, Bt, BZ, BX, Bkey, history_s, due_s,
+                  alarm_chi2, alarm_samples):
+    """SlidingWindow._adapt_psd's bookkeeping for one accepted sample (compiled as
+    :func:`evidence_push` where numba is there): its innovation into the ring ``inn`` (the window's deque of the last ``alarm_samples``), the sample (t, z, x, key)
+    appended to the evidence rows (the caller keeps room for one more) and the rows older than
+    ``history_s`` dropped, then the decision: PSD_DUE (``due_s`` since the last update),
+    PSD_ALARM (the last ``alarm_samples`` innovations all finite, their mean above
+    ``alarm_chi2``), PSD_ASK (that mean within round-off of the limit); 0 with fewer than 50
+    rows. ``fst[0]``: the time of the last update (NaN: none yet). ``push_innov`` False: the
+    innovation is already in the ring (the window's Python path appended it)."""
+    L = inn.shape[0]
+    if push_innov:
+        if est[1] < L:
+            inn[(est[0] + est[1]) % L] = innov
+            est[1] += 1
+        else:
+            inn[est[0]] = innov
+            est[0] = (est[0] + 1) % L
+    r = est[3]
+    Bt[r] = t
+    for c in range(z.shape[0]):
+        BZ[r, c] = z[c]
+    for c in range(6):
+        BX[r, c] = x[c]
+    Bkey[r] = key
+    est[3] = r + 1
+    while est[2] < est[3] and Bt[est[2]] < t - history_s:
+        est[2] += 1
+    if fst[0] != fst[0]:
+        fst[0] = t
+    code = 0
+    nf = 0
+    acc = 0.0
+    for i in range(est[1]):
+        v = inn[(est[0] + i) % L]
+        if np.isfinite(v):
+            nf += 1
+            acc += v
+    if nf == alarm_samples:
+        mean = acc / nf
+        if abs(mean - alarm_chi2) <= 1e-9 * abs(alarm_chi2):
+            code |= PSD_ASK
+        elif mean > alarm_chi2:
+            code |= PSD_ALARM
+    if t - fst[0] >= due_s:
+        code |= PSD_DUE
+    if est[3] - est[2] < 50:
+        return 0
+    return code
+
+
 if ck.available():
     import numba
 
@@ -411,56 +462,7 @@ if ck.available():
         out[off + 1] = np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2]))
         out[off + 2] = np.arctan2(R[1, 0], R[0, 0])
 
-    @_jit
-    def evidence_push(t, z, x, key, push_innov, innov, inn, est, fst, Bt, BZ, BX, Bkey, history_s, due_s,
-                      alarm_chi2, alarm_samples):
-        """SlidingWindow._adapt_psd's bookkeeping for one accepted sample: its innovation into the
-        ring ``inn`` (the window's deque of the last ``alarm_samples``), the sample (t, z, x, key)
-        appended to the evidence rows (the caller keeps room for one more) and the rows older than
-        ``history_s`` dropped, then the decision: PSD_DUE (``due_s`` since the last update),
-        PSD_ALARM (the last ``alarm_samples`` innovations all finite, their mean above
-        ``alarm_chi2``), PSD_ASK (that mean within round-off of the limit); 0 with fewer than 50
-        rows. ``fst[0]``: the time of the last update (NaN: none yet). ``push_innov`` False: the
-        innovation is already in the ring (the window's Python path appended it)."""
-        L = inn.shape[0]
-        if push_innov:
-            if est[1] < L:
-                inn[(est[0] + est[1]) % L] = innov
-                est[1] += 1
-            else:
-                inn[est[0]] = innov
-                est[0] = (est[0] + 1) % L
-        r = est[3]
-        Bt[r] = t
-        for c in range(z.shape[0]):
-            BZ[r, c] = z[c]
-        for c in range(6):
-            BX[r, c] = x[c]
-        Bkey[r] = key
-        est[3] = r + 1
-        while est[2] < est[3] and Bt[est[2]] < t - history_s:
-            est[2] += 1
-        if fst[0] != fst[0]:
-            fst[0] = t
-        code = 0
-        nf = 0
-        acc = 0.0
-        for i in range(est[1]):
-            v = inn[(est[0] + i) % L]
-            if np.isfinite(v):
-                nf += 1
-                acc += v
-        if nf == alarm_samples:
-            mean = acc / nf
-            if abs(mean - alarm_chi2) <= 1e-9 * abs(alarm_chi2):
-                code |= PSD_ASK
-            elif mean > alarm_chi2:
-                code |= PSD_ALARM
-        if t - fst[0] >= due_s:
-            code |= PSD_DUE
-        if est[3] - est[2] < 50:
-            return 0
-        return code
+    evidence_push = _jit(_evidence_push)
 
     @_jit
     def stream_step(t, zraw, mask, z, q, lag_s, min_dt, stiff, max_condition, damp_info, gate_d2, relin_tol,
@@ -513,3 +515,6 @@ if ck.available():
             ist[13] = evidence_push(t, z, X, key, True, innov, inn, est, bfs[1:], Bt, BZ, BX, Bkey, history_s, due_s,
                                     alarm_chi2, alarm_samples)
         return 0
+
+else:
+    evidence_push = _evidence_push  # the window's Python path without numba (its samples' q bookkeeping)
