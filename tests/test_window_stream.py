@@ -271,3 +271,38 @@ def test_a_short_budget_gives_the_light_update_flagged(robot, swing):
     assert np.isfinite(np.array([x[4] for x in got])).all()
     rp, rr = _std_ratio(ref, got)
     assert np.nanmax(rp[200:]) < 1.0 and np.nanmax(rr[200:]) < 1.0
+
+
+def test_window_warm_up_leaves_nothing_to_compile(robot, swing):
+    """serve --mode window after its warm-up: no numba kernel on the packet path or the q
+    worker's (the window step, the chain kernels, batch DK, the evidence search) gets a new
+    compiled version over a stream past the first q update (a first-use compilation is tens of
+    milliseconds: a packet must never pay it), and that update is applied."""
+    import numba
+
+    import cablepose.smoothing.chain_kernels as CK
+    import cablepose.smoothing.psd as P
+    import cablepose.smoothing.window_chain as WC
+    import cablepose.solvers.kernels as K
+    import cablepose.solvers.leverage as L
+
+    mods = (window_step, CK, WC, K, L, P)
+
+    def versions():
+        return {f"{mod.__name__}.{k}": len(v.signatures) for mod in mods for k, v in vars(mod).items()
+                if isinstance(v, numba.core.registry.CPUDispatcher)}
+
+    est = _serve(robot, ["--mode", "window", "--lag", "0.2"])
+    est.warm_up()
+    before = versions()
+    n = 2300  # the first q update at 2 s, applied from 2.05 s
+    for i in range(n):
+        est.step(float(swing.t[i]), swing.measurements[i])
+    w = est.window
+    if w._psd_job is not None:
+        w._psd_job[1].result()
+        est.step(float(swing.t[n]), swing.measurements[n])
+    w.close()
+    assert [h[0] for h in w.psd_history] == [2.0]
+    assert w.compiled_updates >= n - 1
+    assert versions() == before
