@@ -32,11 +32,11 @@ from .measurement_factors import InvalidGeometryError
 __all__ = ["StaticsFactor", "DynamicsFactor"]
 
 
-def _statics_error(robot: Robot, floor: float, s_pen, this: gtsam.CustomFactor, values: gtsam.Values, H):
+def _statics_error(robot: Robot, floor: float, s_pen, sigmas, this: gtsam.CustomFactor, values: gtsam.Values, H):
     pose = values.atPose3(this.keys()[0])
     M = pose.matrix()
     res = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=H is not None,
-                           tension_floor_n=floor, penalty_std_n=s_pen)
+                           tension_floor_n=floor, penalty_std_n=s_pen, sigmas=sigmas)
     if not res.valid[0]:
         raise InvalidGeometryError(f"statics undefined at pose {pose.translation()} (cable model invalid "
                                    "or the cable directions are degenerate)")
@@ -49,18 +49,25 @@ class StaticsFactor(gtsam.CustomFactor):
     """The equilibrium of one quasi-static sample on its Pose3 (6 + n unit-noise rows).
 
     ``tension_floor_n``: tensions below it are penalized (default 0 N), ``penalty_std_n``: the
-    deficit counted as one std (default the robot's ``statics_force_std_n``).
+    deficit counted as one std (default the force std). ``sigmas``: (6,) std per unit weight of
+    the equilibrium rows at this sample (default the robot's
+    :func:`~cablepose.models.statics.statics_sigmas`; ``statics="auto"`` passes the row's
+    :func:`~cablepose.models.statics.statics_motion_sigmas`).
     """
 
-    def __init__(self, key: int, robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):
+    def __init__(self, key: int, robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
+                 sigmas=None):
         self.robot = robot
+        self.sigmas = None if sigmas is None else np.asarray(sigmas, dtype=float).reshape(6)
         noise = gtsam.noiseModel.Unit.Create(statics_rows(robot))
-        super().__init__(noise, [key], functools.partial(_statics_error, robot, float(tension_floor_n), penalty_std_n))
+        super().__init__(noise, [key], functools.partial(_statics_error, robot, float(tension_floor_n), penalty_std_n,
+                                                         self.sigmas))
 
     def tensions_n(self, values: gtsam.Values) -> np.ndarray:
         """The weighted least-squares tensions (n,) at the factor's pose in ``values``."""
         M = values.atPose3(self.keys()[0]).matrix()
-        return statics_residual(self.robot, M[None, :3, :3], M[None, :3, 3], jacobians=False).tensions_n[0]
+        return statics_residual(self.robot, M[None, :3, :3], M[None, :3, 3], jacobians=False,
+                                sigmas=self.sigmas).tensions_n[0]
 
 
 def _dynamics_error(robot: Robot, dt: float, floor: float, s_pen, sigmas, corr: float, this: gtsam.CustomFactor,

@@ -135,6 +135,22 @@ def _boolean(value) -> bool:
     return value
 
 
+#: ``[trust] statics``: ``auto`` (default: the statics rows in dk, batch and smooth on an
+#: underactuated robot, each row's noise counting the inertial wrench of the motion its
+#: neighbours' readings show), ``on`` (the declared model error only: quasi-static logs), ``off``
+STATICS_VALUES = ("auto", "on", "off")
+
+
+def _statics_value(value) -> str:
+    """``auto``, ``on`` or ``off``; a boolean is ``on`` (true) or ``off`` (false)."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    v = _text(value) if isinstance(value, (str, Path)) else None
+    if v not in STATICS_VALUES:
+        raise ValueError(f"expected one of {', '.join(STATICS_VALUES)} (or true / false), got {value!r}")
+    return v
+
+
 def _text(value) -> str:
     if isinstance(value, Path):
         return str(value)
@@ -260,8 +276,9 @@ class TrustConfig:
     no_fault_detection: bool = field(default=False, metadata=_rule(_boolean))
     loss: str = field(default="none", metadata=_rule(_choice("none", "huber", "cauchy")))
     no_marginals: bool = field(default=False, metadata=_rule(_boolean))
-    #: the platform's static equilibrium as extra rows in every dk/batch sample (issue 21)
-    statics: bool = field(default=False, metadata=_rule(_boolean))
+    #: the platform's static equilibrium as extra rows in every dk/batch sample and smoother pose
+    #: (issue 21): ``auto``, ``on`` or ``off`` (:data:`STATICS_VALUES`; true = on, false = off)
+    statics: str = field(default="auto", metadata=_rule(_statics_value))
     #: measured tensions (the log's tau columns): a cable below the robot's slack_tension_n is slack,
     #: its length and swivel dropped in that dk/batch row (issue 21)
     slack: bool = field(default=False, metadata=_rule(_boolean))

@@ -166,7 +166,31 @@ def _smoother_max_std(config: Config) -> tuple[float, float]:
     return DEFAULT_MAX_STD if config.max_std_m_rad is None else config.max_std_m_rad
 
 
-def _trust_params(config: Config) -> dict[str, Any]:
+#: ``statics = "auto"``: the sensor sets whose statics rows are on (the others: off). Measured
+#: (docs/physics.md, "statics = auto"): every set where it is no worse than off by more than 3%.
+AUTO_STATICS_SETS = None  # None: every set
+
+
+def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tuple[bool, bool]:
+    """(statics rows on, their noise counts each row's motion) of ``config`` on ``robot`` (issue 21):
+    ``on``: (True, False), the declared model error only; ``off``: (False, False); ``auto``: on with
+    the motion term (:func:`cablepose.models.statics.statics_motion_sigmas`) for an underactuated
+    robot in dk, batch and smooth without measured tensions (their wrench balance is the same
+    equilibrium) on the sets of :data:`AUTO_STATICS_SETS`; else off (window: no statics rows)."""
+    v = config.trust.statics
+    if v == "on":
+        return True, False
+    if v == "off":
+        return False, False
+    mode = config.mode if mode is None else mode
+    sens = sensors_for(robot, config.input.sensors)
+    if (robot.n_cables >= 6 or mode == "window" or config.trust.tensions
+            or (AUTO_STATICS_SETS is not None and sens not in AUTO_STATICS_SETS)):
+        return False, False
+    return True, True
+
+
+def _trust_params(config: Config, robot: Robot) -> dict[str, Any]:
     """The DK and batch parameters that come from ``[trust]``: plausibility, faults, loss, statics."""
     from cablepose.solvers.faults import FaultSettings
     from cablepose.solvers.plausibility import PlausibilityCheck
@@ -178,8 +202,10 @@ def _trust_params(config: Config) -> dict[str, Any]:
     elif tr.fault_gate is not None:
         opts["faults"] = FaultSettings(gate=tr.fault_gate)
     opts["loss"] = tr.loss
-    if tr.statics:  # issue 21: the statics rows (quasi-static logs)
+    statics, motion = statics_setting(config, robot)
+    if statics:  # issue 21: the statics rows (auto: with each row's motion in their noise)
         opts["statics"] = True
+        opts["statics_motion"] = motion
     if tr.tensions:  # issue 21: the measured tensions' wrench balance
         opts["tensions"] = True
     return opts
@@ -190,7 +216,7 @@ def dk_params(config: Config, robot: Robot, engine: str | None = None):
     (``engine``: :func:`dk_engine`'s)."""
     from cablepose.solvers.params import DKParams
 
-    return DKParams(sensors=sensors_for(robot, config.input.sensors), engine=engine, **_trust_params(config))
+    return DKParams(sensors=sensors_for(robot, config.input.sensors), engine=engine, **_trust_params(config, robot))
 
 
 def batch_params(config: Config, robot: Robot, kernel: str | None = None):
@@ -199,7 +225,7 @@ def batch_params(config: Config, robot: Robot, kernel: str | None = None):
     from cablepose.solvers.params import BatchParams
 
     return BatchParams(sensors=sensors_for(robot, config.input.sensors), guess_method=config.batch.guess,
-                       guess_stride=config.batch.guess_stride, kernel=kernel, **_trust_params(config))
+                       guess_stride=config.batch.guess_stride, kernel=kernel, **_trust_params(config, robot))
 
 
 def smoother_params(config: Config, robot: Robot):
@@ -211,7 +237,8 @@ def smoother_params(config: Config, robot: Robot):
                           loss=config.trust.loss, max_std=_smoother_max_std(config),
                           motion_loss=config.prior.motion_loss,
                           implementation="gtsam" if config.solver.engine == "gtsam" else "vectorized",
-                          dynamics=config.trust.dynamics, statics=config.trust.statics,
+                          dynamics=config.trust.dynamics, statics=statics_setting(config, robot)[0],
+                          statics_motion=statics_setting(config, robot)[1],
                           tensions=config.trust.tensions)
 
 
@@ -509,7 +536,7 @@ def _honest(robot: Robot, traj, term: Termination, config: Config):
 
     if config.trust.no_std_inflation:
         return mark_no_redundancy(traj), ""
-    traj, factors = honest_std(robot, traj, term, statics=config.trust.statics)
+    traj, factors = honest_std(robot, traj, term, statics=statics_setting(config, robot)[0])
     big = [f"{robot.channel_names[j]} x{factors[j]:.2f}" for j in range(factors.size) if factors[j] > 1.005]
     return traj, ("std inflated by the log's variance factors: " + ", ".join(big)) if big else ""
 
@@ -663,7 +690,7 @@ def _check_log(log: Log, robot: Robot, config: Config) -> None:
 def _check_physics(robot: Robot, config: Config) -> None:
     """``--dynamics``: mode smooth with the WNOA prior, an underactuated robot; ``--statics``: an
     underactuated robot (issue 21)."""
-    if config.trust.statics:
+    if config.trust.statics == "on":  # auto: off where statics cannot apply
         from cablepose.solvers.dk import check_statics  # as _solve: the solver modules load with the mode
 
         check_statics(robot)
@@ -717,7 +744,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         mark_warm(cold)
     if log.out_of_range is not None and log.out_of_range.any():
         frame = add_flags(frame, log.out_of_range, [f"range:{c}" for c in robot.channel_names])
-    if config.trust.statics and _tensions(log, config) is None and config.mode in ("dk", "batch"):
+    if config.trust.statics == "on" and _tensions(log, config) is None and config.mode in ("dk", "batch"):
         frame = add_flags(frame, statics_slack(robot, frame), [f"statics_slack:cable{i + 1}"
                                                                for i in range(robot.n_cables)])
     frame = finalize(frame)

@@ -238,10 +238,13 @@ def add_trust_options(e) -> None:
     g.add_argument("--fault-gate", type=positive_float, default=None,
                    help="per-sample gate on the whitened residuals |r_i / sigma_i|: the worst channel beyond it is "
                         "dropped and the sample re-solved while more than 6 residuals remain (default 4)")
-    g.add_argument("--statics", action="store_true",
-                   help="quasi-static logs: add the platform's static equilibrium (robot file's mass, centre of mass "
-                        "and statics model error) to every dk/batch sample (docs/physics.md; wrong on a swinging "
-                        "platform)")
+    g.add_argument("--statics", action="store_const", const="on", default="auto",
+                   help="the platform's static equilibrium (robot file's mass, centre of mass and statics model "
+                        "error) in every dk/batch sample and smoother pose with the declared noise only: quasi-static "
+                        "logs (default: auto, an underactuated robot's statics rows with each row's inertial wrench "
+                        "from the motion its neighbours' readings show; docs/physics.md)")
+    g.add_argument("--no-statics", dest="statics", action="store_const", const="off",
+                   help="no statics rows (default: auto, see --statics)")
     g.add_argument("--dynamics", action="store_true",
                    help="mode smooth: add the platform's Newton-Euler equations (robot file's mass, centre of mass, "
                         "inertia and their std) between consecutive states, tensions eliminated (docs/physics.md)")

@@ -55,7 +55,7 @@ def serve_settings(args, robot):
     from cablepose.config import OPTION_SECTION, Config
     from cablepose.serve.estimator import ServeSettings
     config = Config.from_mapping({k: v for k, v in vars(args).items() if k in OPTION_SECTION}, where="")
-    if config.trust.statics:
+    if config.trust.statics == "on":  # auto: serve has no statics rows, as off
         raise ConfigError("--statics: not supported by serve yet (the stream's honest std has no statics rows)")
     if getattr(config.trust, "slack", False):
         raise ConfigError("--slack: protocol version 1 carries no tensions (StreamEstimator.step(tensions_n=...) "

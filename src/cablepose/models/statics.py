@@ -43,6 +43,10 @@ __all__ = [
     "gravity_wrench",
     "tensions_at",
     "statics_sigmas",
+    "channel_accelerations",
+    "statics_motion_sigmas",
+    "MOTION_SCALES_S",
+    "MOTION_K",
     "StaticsResidual",
     "statics_residual",
     "statics_rows",
@@ -110,6 +114,141 @@ def statics_sigmas(robot: Robot) -> np.ndarray:
     return np.array([f, f, f, mxy, mxy, mz])
 
 
+#: Half-widths (s) of the local quadratic fits that estimate each channel's second derivative
+#: (:func:`channel_accelerations`): short for a swing's snaps, long for a driven log's slow
+#: accelerations, where the short fits' noise would hide them. On a log whose step is coarser, a
+#: scale's half-width is at least 2 steps.
+MOTION_SCALES_S = (0.1, 0.3, 1.0)
+#: A fitted second derivative counts as motion when it exceeds MOTION_K times its own noise std.
+MOTION_K = 3.0
+#: Points per side of one fit at most (a longer window is subsampled evenly).
+_MOTION_POINTS = 12
+
+
+def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int):
+    """(d2, s) (N,): the second derivative of z at every row from a least-squares quadratic over
+    rows i - half .. i + half (every ``stride``-th; finite ones), and its std per unit reading
+    noise (inf where fewer than 4 finite points or no spread)."""
+    N = t.shape[0]
+    offs = np.arange(-half, half + 1, stride)
+    idx = np.arange(N)[:, None] + offs[None, :]
+    inside = (idx >= 0) & (idx < N)
+    idx = np.clip(idx, 0, N - 1)
+    scale = max(float(np.median(np.abs(t[idx[:, -1]] - t[idx[:, 0]]))), 1e-9) if N > 1 else 1.0
+    tau = (t[idx] - t[:, None]) / scale
+    zz = z[idx]
+    w = inside & np.isfinite(zz)
+    tau = np.where(w, tau, 0.0)
+    zz = np.where(w, zz - np.where(np.isfinite(z), z, 0.0)[:, None], 0.0)
+    wf = w.astype(float)
+    mom = [np.sum(wf * tau**k, axis=1) for k in range(5)]
+    M = np.stack([np.stack(mom[0:3], -1), np.stack(mom[1:4], -1), np.stack(mom[2:5], -1)], -2)  # (N, 3, 3)
+    b = np.stack([np.sum(zz * tau**k, axis=1) for k in range(3)], -1)
+    ok = (w.sum(axis=1) >= 4) & (np.abs(np.linalg.det(M)) > 1e-12 * np.maximum(mom[0], 1.0) ** 3)
+    Ms = np.where(ok[:, None, None], M, np.eye(3))
+    Minv = np.linalg.inv(Ms)
+    c = np.einsum("nij,nj->ni", Minv, b)
+    d2 = np.where(ok, 2.0 * c[:, 2] / scale**2, np.nan)
+    s = np.where(ok, 2.0 * np.sqrt(np.maximum(Minv[:, 2, 2], 0.0)) / scale**2, np.inf)
+    return d2, s
+
+
+def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K):
+    """Each channel's significant second derivative at every row, from its neighbours' readings.
+
+    For each channel of ``Z`` (N, m; NaN = not used) and each half-width of ``scales_s`` (at
+    least 2 log steps), a least-squares quadratic in time around the row gives the second
+    derivative d2 and its std s from the channel's reading std (``robot.channel_std``). The
+    channel's acceleration at the row is the largest |d2| over the scales that exceeds k s (the
+    motion the readings show), and at least the smallest s (the motion they cannot rule out).
+    Angles (swivels, attitude) are unwrapped first. Returns (N, m), in the channel's unit / s^2
+    (NaN for an unused channel)."""
+    t = np.asarray(t, dtype=float)
+    Z = np.asarray(Z, dtype=float)
+    N, m = Z.shape
+    out = np.full((N, m), np.nan)
+    if N < 3:
+        return out
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        return out
+    std = robot.channel_std
+    n = robot.n_cables
+    for j in range(m):
+        z = Z[:, j].copy()
+        fin = np.isfinite(z)
+        if fin.sum() < 4:
+            continue
+        if j >= n:  # angles: unwrap the finite readings
+            z[fin] = np.unwrap(z[fin])
+        best = np.zeros(N)
+        floor = np.full(N, np.inf)
+        for h in scales_s:
+            half = max(2, int(round(h / dt)))
+            stride = max(1, half // _MOTION_POINTS)
+            d2, s = _local_second_derivative(t, z, half, stride)
+            s = s * std[j]
+            sig = np.isfinite(d2) & (np.abs(d2) > k * s)
+            best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
+            floor = np.minimum(floor, s)
+        out[:, j] = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
+    return out
+
+
+def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K) -> np.ndarray:
+    """(N, 6) std per unit weight of the statics rows at every row of a log (issue 21): the
+    declared model error (:func:`statics_sigmas`) plus the platform's inertial wrench that a
+    static equilibrium leaves out, from the motion the row's neighbours show
+    (:func:`channel_accelerations` of the used channels of ``Z``).
+
+    Newton-Euler (SPEC section 6) adds m a_G to the force and r_G x m a_G + I alpha (about P) to
+    the moment; per unit weight a force std |a| / |g| and a moment std (|r_G| |a| + I_max / m
+    |alpha|) / |g|. The linear acceleration |a| is bounded by the channels' second derivatives:
+    a length's is the acceleration along its cable, a swivel angle's times the cable length the
+    sideways acceleration of its attachment point, and the attitude's angular acceleration times
+    the cable length (a swing on locked cables, which their lengths do not show); the angular
+    acceleration |alpha| by the attitude angles' (rad/s^2), or without attitude channels by |a|
+    over the smallest attachment radius. Each term enters in quadrature with the declared level (its largest channel: a bound,
+    not an estimate). Rows with no usable channel (fewer than 4 finite readings in every window)
+    get an infinite std (no statics there)."""
+    Z = np.asarray(Z, dtype=float)
+    N = Z.shape[0]
+    n = robot.n_cables
+    base = statics_sigmas(robot)
+    acc = channel_accelerations(robot, t, Z, scales_s, k)
+    g = float(np.linalg.norm(GRAVITY_MPS2))
+    with np.errstate(invalid="ignore"):
+        lengths = acc[:, :n]
+        # a swivel's lever: the cable length (its reading, else the median of the lengths read)
+        L = Z[:, :n]
+        Lmed = np.nanmedian(np.where(np.isfinite(L), L, np.nan)) if np.isfinite(L).any() else 1.0
+        lever = np.where(np.isfinite(L), L, Lmed if np.isfinite(Lmed) else 1.0)
+        swivels = acc[:, n:2 * n] * lever
+        lin_ch = np.concatenate([lengths, swivels], axis=1)
+        has_lin = np.isfinite(lin_ch).any(axis=1)
+        a_lin = np.where(has_lin, np.nanmax(np.where(np.isfinite(lin_ch), lin_ch, -np.inf), axis=1), np.nan)
+        att = acc[:, 2 * n:]
+        has_att = np.isfinite(att).any(axis=1)
+        alpha = np.where(has_att, np.nanmax(np.where(np.isfinite(att), att, -np.inf), axis=1), np.nan)
+    r_att = float(np.min(np.linalg.norm(robot.attachments_m, axis=1)))
+    alpha = np.where(has_att, alpha, np.where(has_lin, a_lin / max(r_att, 1e-3), np.nan))
+    # a hanging platform swings on its cables: a tilt acceleration alpha moves it by about alpha
+    # times the cable length, which locked cables' lengths do not show (sets without swivels)
+    Lc = float(Lmed) if np.isfinite(Lmed) else float(np.max(np.linalg.norm(robot.attachments_m, axis=1)))
+    a_lin = np.fmax(np.where(has_lin, a_lin, np.nan), np.where(has_att, alpha * Lc, np.nan))
+    a_lin = np.where(np.isfinite(a_lin), a_lin, 0.0)
+    usable = has_lin | has_att
+    rG = float(np.linalg.norm(robot.center_of_mass_m))
+    i_over_m = float(np.max(np.linalg.eigvalsh(robot.inertia_kg_m2))) / robot.mass_kg
+    f_in = a_lin / g
+    m_in = (rG * a_lin + i_over_m * np.nan_to_num(alpha)) / g
+    out = np.empty((N, 6))
+    out[:, :3] = np.hypot(base[:3], f_in[:, None])
+    out[:, 3:] = np.hypot(base[3:], m_in[:, None])
+    out[~usable] = np.inf
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class StaticsResidual:
     """The statics residual of N poses: ``residual`` (N, 6 + n) unit-noise rows (6 projected
@@ -148,10 +287,14 @@ def wrench_matrix_jacobian(kin, t: np.ndarray, L: np.ndarray, Ra: np.ndarray) ->
     return np.concatenate([dt, dm], axis=2)
 
 def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians: bool = True,
-                     tension_floor_n: float = 0.0, penalty_std_n: float | None = None) -> StaticsResidual:
+                     tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
+                     sigmas=None) -> StaticsResidual:
     """Equilibrium residual e = (I - Pi) S w_hat and negative-tension penalty at N poses (module
     docstring; SPEC section 6). ``penalty_std_n``: the tension deficit counted as one std
-    (default the robot's ``statics_force_std_n``). Invalid poses carry NaN rows."""
+    (default the force std: the robot's ``statics_force_std_n``, or ``sigmas``' force entry
+    times m |g|). ``sigmas``: (6,) or (N, 6) std per unit weight of the 6 equilibrium rows
+    (default :func:`statics_sigmas`; e.g. :func:`statics_motion_sigmas`' per-row values).
+    Invalid poses carry NaN rows."""
     R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
     p = np.asarray(world_p_platform, dtype=float).reshape(-1, 3)
     N, n = R.shape[0], robot.n_cables
@@ -159,14 +302,19 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         raise ValueError(f"statics: a robot with {n} >= 6 cables balances any wrench; the statics rows add no "
                          "equation (they are for underactuated robots)")
     mg = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
-    s_pen = robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n)
-    S = 1.0 / statics_sigmas(robot)
+    if sigmas is None:
+        S = np.broadcast_to(1.0 / statics_sigmas(robot), (N, 6))
+        s_pen = np.full(N, robot.statics_force_std_n if penalty_std_n is None else float(penalty_std_n))
+    else:
+        sig = np.broadcast_to(np.asarray(sigmas, dtype=float), (N, 6))
+        S = 1.0 / sig
+        s_pen = sig[:, 0] * mg if penalty_std_n is None else np.full(N, float(penalty_std_n))
     kin = cable_kinematics(robot, R, p, jacobians=False, point_jacobians=jacobians)
     with np.errstate(invalid="ignore", divide="ignore"):
         t, L, Ra, W = wrench_geometry(kin, p)
         rG = R @ robot.center_of_mass_m  # (N, 3)
         w_hat = np.concatenate([np.broadcast_to(-_E_Z, rG.shape), np.cross(rG, -_E_Z)], axis=-1)
-        Wt = S[None, :, None] * W
+        Wt = S[:, :, None] * W
         sw = S * w_hat
         G = Wt.transpose(0, 2, 1) @ Wt  # (N, n, n)
         ok = kin.valid.all(axis=1) & np.isfinite(G).all(axis=(1, 2))
@@ -177,17 +325,17 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         tau = mg * x
         deficit = tension_floor_n - tau
         active = deficit > 0
-        res = np.concatenate([e, np.where(active, deficit / s_pen, 0.0)], axis=1)
+        res = np.concatenate([e, np.where(active, deficit / s_pen[:, None], 0.0)], axis=1)
         res[~ok] = np.nan
         tau[~ok] = np.nan
         if not jacobians:
             return StaticsResidual(res, None, tau, ok)
         dW = wrench_matrix_jacobian(kin, t, L, Ra).transpose(0, 2, 1, 3)  # (N, 6, n, 6)
-        dWt = S[None, :, None, None] * dW
+        dWt = S[:, :, None, None] * dW
         drG = np.zeros((N, 3, 6))
         drG[..., :3] = -R @ skew(robot.center_of_mass_m)  # d(R r_G)/domega = -R [r_G]x
         dsw = np.zeros((N, 6, 6))
-        dsw[:, 3:] = S[3:, None] * np.cross(drG, -_E_Z[None, :, None], axis=1)
+        dsw[:, 3:] = S[:, 3:, None] * np.cross(drG, -_E_Z[None, :, None], axis=1)
         u = dsw + np.einsum("nrjk,nj->nrk", dWt, x)  # (N, 6, 6)
         Wtu = np.einsum("nrj,nrk->njk", Wt, u)  # (N, n, 6)
         dWte = np.einsum("nrjk,nr->njk", dWt, e)  # (N, n, 6)
@@ -195,7 +343,7 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         Ginv_dWte = np.linalg.solve(Gs, dWte)
         de = u - np.einsum("nrj,njk->nrk", Wt, Ginv_Wtu + Ginv_dWte)
         dx = -(Ginv_dWte + Ginv_Wtu)
-        Jp = np.where(active[..., None], -(mg / s_pen) * dx, 0.0)
+        Jp = np.where(active[..., None], -(mg / s_pen)[:, None, None] * dx, 0.0)
         J = np.concatenate([de, Jp], axis=1)
         J[~ok] = np.nan
     return StaticsResidual(res, J, tau, ok)

@@ -34,7 +34,9 @@ class SmootherParams(Params):
     ``implementation`` (``vectorized``, ``gtsam``, ``reference``), ``max_std`` (m, rad: the std
     limits of a ``smoothed`` row), ``motion_loss`` (``none``, ``student``) and ``motion_dof``,
     ``systematic`` (the errors that do not average out in the std), ``motion_gate``, and the
-    physics factors ``dynamics`` (Newton-Euler between consecutive states) and ``statics``."""
+    physics factors ``dynamics`` (Newton-Euler between consecutive states) and ``statics`` (with
+    ``statics_motion``: each pose's statics noise counts the inertial wrench of the motion its
+    neighbours' readings show, :func:`cablepose.models.statics.statics_motion_sigmas`)."""
 
     prior: MotionPrior = field(default_factory=MotionPrior)
     sensors: str | None = None
@@ -56,6 +58,7 @@ class SmootherParams(Params):
     motion_gate: bool = True
     dynamics: bool = False
     statics: bool = False
+    statics_motion: bool = False
     tensions: bool = False
 
 

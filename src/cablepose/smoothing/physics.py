@@ -154,12 +154,20 @@ class DynamicsTerms:
 
 
 class StaticsTerms:
-    """The statics rows of every pose of samples 0..N-1 (quasi-static logs), vectorized."""
+    """The statics rows of every pose of samples 0..N-1 (quasi-static logs), vectorized.
+    ``sigmas`` (N, 6): each pose's std per unit weight of the equilibrium rows (None: the robot's
+    :func:`~cablepose.models.statics.statics_sigmas`; inf: no statics rows on that pose)."""
 
-    def __init__(self, robot: Robot, N: int):
+    def __init__(self, robot: Robot, N: int, sigmas=None):
         if robot.n_cables >= 6:
             raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot, self.N = robot, int(N)
+        self.on = np.ones(self.N, dtype=bool)
+        self.sigmas = None
+        if sigmas is not None:
+            sig = np.asarray(sigmas, dtype=float).reshape(self.N, 6)
+            self.on = np.isfinite(sig).all(axis=1)
+            self.sigmas = np.where(self.on[:, None], sig, 1.0)
         self.invalid = 0
         self.penalty = True
 
@@ -176,16 +184,16 @@ class StaticsTerms:
         pass
 
     def cost(self, values) -> float:
-        res = statics_residual(self.robot, values.R, values.p, jacobians=False)
-        r = np.where(res.valid[:, None], res.residual, 0.0)
+        res = statics_residual(self.robot, values.R, values.p, jacobians=False, sigmas=self.sigmas)
+        r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
 
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
         """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
         res = statics_residual(self.robot, values.R, values.p, jacobians=True,
-                               tension_floor_n=0.0 if self.penalty else -np.inf)
-        ok = res.valid
-        self.invalid = int((~ok).sum())
+                               tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
+        ok = res.valid & self.on
+        self.invalid = int((~res.valid & self.on).sum())
         r = np.where(ok[:, None], res.residual, 0.0)
         J = np.where(ok[:, None, None], res.jacobian, 0.0)
         D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
@@ -194,8 +202,9 @@ class StaticsTerms:
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
-        for k in range(self.N):
-            g.add(StaticsFactor(pose_key(k), self.robot))
+        for k in np.flatnonzero(self.on):
+            g.add(StaticsFactor(pose_key(int(k)), self.robot,
+                                sigmas=None if self.sigmas is None else self.sigmas[k]))
         return g
 
 

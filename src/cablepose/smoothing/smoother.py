@@ -33,6 +33,7 @@ from scipy.stats import chi2
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.models.statics import statics_motion_sigmas
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -654,7 +655,8 @@ def smooth_trajectory(
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
         physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
-                                StaticsTerms(robot, N) if statics else None, tension_terms])
+                                StaticsTerms(robot, N, statics_motion_sigmas(robot, t, Zg) if p.statics_motion
+                                             else None) if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))

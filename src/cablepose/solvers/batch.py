@@ -237,6 +237,7 @@ def solve_batch(
         if statics:
             check_statics(robot)
         return _statics_refine(robot, measurements, termination, initial, sensors=sensors, covariance=covariance,
+                               statics_motion=p.statics_motion,
                                guess_method=guess_method, guess_stride=guess_stride, workers=workers,
                                plausibility=plausibility, loss=loss, faults=faults, t=t, kernel=kernel,
                                tensions=tensions, statics=statics, tension_rows=p.tensions)
@@ -303,11 +304,12 @@ def solve_batch(
 
 
 def _statics_refine(robot: Robot, measurements, termination: Termination, initial, *, sensors, covariance,
-                    statics: bool = True, tension_rows: bool = False, **kw):
+                    statics: bool = True, tension_rows: bool = False, statics_motion: bool = False, **kw):
     """``solve_batch(..., statics=True)`` (or ``tensions=True``): the batch solution, then each
     row re-solved with the statics rows (and the measured tensions' rows) from it (see
     :func:`solve_batch`)."""
-    from cablepose.solvers.dk import DKResult, solve_sample
+    from cablepose.models.statics import statics_motion_sigmas
+    from cablepose.solvers.dk import DKResult, attach_statics_sigma, solve_sample
 
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N = Z.shape[0]
@@ -324,12 +326,19 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     used = np.isfinite(np.asarray(base.residuals, dtype=float))
     results: list[DKResult] = []
     last = np.asarray(PAPER_INITIAL_GUESS, dtype=float)
+    # statics_motion: each row's statics noise from the motion its neighbours' readings show (the
+    # channels the batch solution used: its fault detectors' drops are missing)
+    Zu = np.where(used | ~has[:, None], Z, np.nan)
+    ssig = statics_motion_sigmas(robot, 0.01 * np.arange(N) if kw.get("t") is None else kw["t"], Zu) \
+        if statics and statics_motion else None
+    st_row = np.full(N, bool(statics)) if ssig is None else np.isfinite(ssig).all(axis=1)
     for i in range(N):
         z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)
         rows = (T[i], T_std) if tension_rows and np.isfinite(T[i]).all() else None
-        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=statics,
-                           engine="gtsam" if kw.get("kernel") == "gtsam" else None, tension_rows=rows)
+        res = solve_sample(robot, z, start, termination, covariance=covariance, statics=bool(st_row[i]),
+                           engine="gtsam" if kw.get("kernel") == "gtsam" else None, tension_rows=rows,
+                           statics_sigma=None if ssig is None else ssig[i])
         if res.status.has_pose:
             last = res.xyz_rpy
         results.append(res)
@@ -340,6 +349,8 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
         if base.message[i] and not out.message[i] and out.status[i].has_pose:
             out.message[i] = base.message[i]
     merge_flags(out, slack_flags)
+    if statics:
+        attach_statics_sigma(out, ssig, st_row)
     return _attach(out, None)
 
 

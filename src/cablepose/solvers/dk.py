@@ -33,7 +33,7 @@ from cablepose.errors import OptionError
 from cablepose.models.measurements import PoseModelCache, predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.models.statics import slack_cables, statics_residual
+from cablepose.models.statics import slack_cables, statics_motion_sigmas, statics_residual, statics_sigmas
 from cablepose.models.tension_balance import inertial_wrench_cov_from_poses, tension_balance, tension_stream
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
@@ -103,6 +103,7 @@ def sample_graph(
     grouping: str = "sample",
     loss: RobustLoss | None = None,
     statics: bool = False,
+    statics_sigma=None,
 ) -> gtsam.NonlinearFactorGraph:
     """Factor graph of one sample from whatever measurements it has (NaN = missing).
 
@@ -117,11 +118,12 @@ def sample_graph(
     GTSAM's ``noiseModel.Robust`` (the robust weight is per factor, so one bad channel does not
     down-weight the others); ``grouping`` is then ignored.
 
-    ``statics``: add the sample's :class:`~cablepose.factors.StaticsFactor` (issue 21).
+    ``statics``: add the sample's :class:`~cablepose.factors.StaticsFactor` (issue 21), with the
+    equilibrium rows' std per unit weight ``statics_sigma`` (6,) (None: the robot's).
     """
     graph = _sample_graph(robot, z, key, cache, term, grouping, loss)
     if statics:
-        graph.add(StaticsFactor(key, robot))
+        graph.add(StaticsFactor(key, robot, sigmas=statics_sigma))
     return graph
 
 
@@ -231,7 +233,7 @@ _sample_gauss_newton = None  # kernels.sample_gauss_newton, imported at the firs
 
 
 def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
-                    covariance: bool, statics: bool = False) -> DKResult:
+                    covariance: bool, statics: bool = False, statics_sigma=None) -> DKResult:
     """The ``engine="numba"`` path of :func:`solve_sample` (checks on z already done)."""
     global _sample_gauss_newton
     if _sample_gauss_newton is None:
@@ -239,11 +241,12 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
     pose = _as_pose(initial)
     M = pose.matrix()
     if statics:
-        from cablepose.solvers.kernels import statics_constants, sample_gauss_newton_statics
+        from cablepose.solvers.kernels import sample_gauss_newton_statics, statics_constants, statics_constants_with
 
         code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gauss_newton_statics(
             robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
-            _statics_constants_cached(robot, statics_constants), statics_tol(robot, termination))
+            statics_constants_with(_statics_constants_cached(robot, statics_constants), statics_sigma),
+            statics_tol(robot, termination))
     else:
         code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
             robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
@@ -340,6 +343,7 @@ def solve_sample(
     engine: str | None = None,
     statics: bool = False,
     tension_rows: tuple | None = None,
+    statics_sigma=None,
 ) -> DKResult:
     """Direct kinematics of one sample (eq. 12 iterated, stopped by ITCs 1-5).
 
@@ -373,7 +377,10 @@ def solve_sample(
     kernel, the JacobianFactor step and, as a :class:`~cablepose.factors.StaticsFactor`, the
     CustomFactor graphs. They count in the cost, gradient, rank test, step and covariance; the
     ITCs test the measurement residuals only. A sample then needs 6 - (6 - n) measurements.
-    Wrong on a moving platform (the dynamics are not in the model): off by default.
+    ``statics_sigma`` (6,): the equilibrium rows' std per unit weight at this sample (None: the
+    robot's :func:`~cablepose.models.statics.statics_sigmas`; :func:`solve_trajectory` with
+    ``statics_motion`` passes :func:`~cablepose.models.statics.statics_motion_sigmas`' row, which
+    counts the inertial wrench of the motion the neighbouring readings show).
 
     ``tension_rows`` (issue 21): (tensions (n,) N, their std (n,) N) measured at the sample: the
     6 unit-noise rows of the wrench balance W tau + w_g = 0
@@ -427,7 +434,7 @@ def solve_sample(
         # measured on the quasi-static realistic log, it refused the rows whose tilt the AHRS bias
         # had moved, where the tensions help most (the gate after the solve is kept)
         plain = solve_sample(robot, z, initial, termination, cache=cache, covariance=True, grouping=plain_grouping,
-                             loss=loss, engine=plain_engine, statics=statics)
+                             loss=loss, engine=plain_engine, statics=statics, statics_sigma=statics_sigma)
         if plain.status.has_pose:
             if TENSION_INNOVATION_TEST and tension_innovation(robot, plain, tension_rows) > TENSION_GATE:
                 msg = "tension rows dropped: the measured tensions' equilibrium contradicts the readings"
@@ -436,21 +443,23 @@ def solve_sample(
                                message=f"{plain.message}; {msg}" if plain.message else msg)
             initial = plain.world_T_platform
         res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
-                            tension_rows)
+                            tension_rows, statics_sigma)
         if res.status.has_pose and tension_conflict(robot, res.world_T_platform, tension_rows) > TENSION_GATE:
             plain = solve_sample(robot, z, res.world_T_platform, termination, cache=cache, covariance=covariance,
-                                 grouping="jacobian", loss=loss, engine=None, statics=statics)
+                                 grouping="jacobian", loss=loss, engine=None, statics=statics,
+                                 statics_sigma=statics_sigma)
             msg = "tension rows dropped: the readings disagree with the measured tensions' equilibrium"
             return replace(plain, flags=add_flag(plain.flags, "tensions_conflict"),
                            message=f"{plain.message}; {msg}" if plain.message else msg)
         return res
     if compiled:
-        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics)
+        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics, statics_sigma)
     else:
-        res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics)
+        res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
+                            statics_sigma=statics_sigma)
     if not statics:
         return res
-    if res.status.has_pose and statics_conflict(robot, res.world_T_platform) > _statics_gate(robot):
+    if res.status.has_pose and statics_conflict(robot, res.world_T_platform, statics_sigma) > _statics_gate(robot):
         # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
         plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
                  _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
@@ -483,17 +492,20 @@ def _statics_gate(robot: Robot) -> float:
     return _gate_value(max(1, statics_dof(robot)))
 
 
-def statics_conflict(robot: Robot, pose: gtsam.Pose3) -> float:
+def statics_conflict(robot: Robot, pose: gtsam.Pose3, sigmas=None) -> float:
     """Chi-square of the statics rows (equilibrium and tension penalty, unit noise) at a pose: above
     :func:`_statics_gate` (the 1 - STATICS_GATE_P quantile for 6 - n dof) the readings' solution is
-    not a static equilibrium within the declared model error."""
+    not a static equilibrium within the declared model error (``sigmas``: the rows' std per unit
+    weight, as :func:`solve_sample`'s ``statics_sigma``)."""
     M = pose.matrix()
-    from cablepose.solvers.kernels import available, statics_constants, statics_model_one
+    from cablepose.solvers.kernels import available, statics_constants, statics_constants_with, statics_model_one
 
     if available():
-        ok, e, _, _ = statics_model_one(robot, M[:3, :3], M[:3, 3], _statics_constants_cached(robot, statics_constants))
+        ok, e, _, _ = statics_model_one(robot, M[:3, :3], M[:3, 3],
+                                        statics_constants_with(_statics_constants_cached(robot, statics_constants),
+                                                               sigmas))
     else:
-        st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False)
+        st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False, sigmas=sigmas)
         ok, e = bool(st.valid[0]), st.residual[0]
     return float(e @ e) if ok else np.inf
 
@@ -556,7 +568,7 @@ def _measurement_jacobian(robot: Robot, pose: gtsam.Pose3) -> np.ndarray:
 
 
 def _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
-                  tension_rows=None) -> DKResult:
+                  tension_rows=None, statics_sigma=None) -> DKResult:
     """The GTSAM paths of :func:`solve_sample` (checks on z already done)."""
     cache = cache if cache is not None else PoseModelCache(robot)
     std_used = robot.channel_std[used]
@@ -600,7 +612,7 @@ def _solve_python(robot, z, initial, termination, used, cache, covariance, group
             cost += 0.5 * float(tb.residual[0] @ tb.residual[0])
         if statics:
             M = pose.matrix()
-            st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3])
+            st = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], sigmas=statics_sigma)
             if backtrack and k > 0 and n_half < 30 and not st.valid[0]:
                 n_half += 1
                 last_dxi = 0.5 * last_dxi
@@ -651,7 +663,7 @@ def _solve_python(robot, z, initial, termination, used, cache, covariance, group
                 values.insert(key, pose)
                 params = gtsam.GaussNewtonParams()
                 params.setMaxIterations(termination.max_iterations + 1)
-                graph = sample_graph(robot, z, key, cache, termination, grouping, loss, statics)
+                graph = sample_graph(robot, z, key, cache, termination, grouping, loss, statics, statics_sigma)
                 optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
                 optimizer.iterate()
                 new_pose = gtsam.Pose3(optimizer.values().atPose3(key))
@@ -823,6 +835,12 @@ def solve_trajectory(
                                            plausibility=plausibility, faults=None, engine=engine).xyz_rpy
         report = detect_channel_faults(robot, tt, Z, settings=faults, xyz_rpy=fault_poses)
         Z = report.apply(Z)
+    # statics_motion: each row's statics noise counts the inertial wrench of the motion its
+    # neighbours' readings show (after the fault detectors: bad readings are missing); a row whose
+    # neighbours show nothing usable gets no statics rows
+    ssig = statics_motion_sigmas(robot, 0.01 * np.arange(N) if t is None else t, Z) if statics and p.statics_motion \
+        else None
+    st_row = np.full(N, bool(statics)) if ssig is None else np.isfinite(ssig).all(axis=1)
     rows_t = [None] * N
     if p.tensions:
         # the left-out Newton-Euler wrench as the rows' model error, from the readings' own poses
@@ -881,8 +899,9 @@ def solve_trajectory(
                 guess = last_good
             if reseed:
                 guess = seed_for(i, last)
+            st_i, sig_i = bool(st_row[i]), None if ssig is None else ssig[i]
             res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                               loss=loss, engine=engine, statics=statics, tension_rows=rows_t[i])
+                               loss=loss, engine=engine, statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -891,17 +910,17 @@ def solve_trajectory(
                     forced[i] = True
                     res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine,
-                                       statics=statics, tension_rows=rows_t[i])
+                                       statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
             if gate is not None and res.status.has_pose:
                 res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
                              cache=cache, covariance=covariance,
-                             grouping=grouping, loss=loss, engine=engine, statics=statics,
-                             tension_rows=rows_t[i])
+                             grouping=grouping, loss=loss, engine=engine, statics=st_i,
+                             tension_rows=rows_t[i], statics_sigma=sig_i)
                 if rows_t[i] is not None and "inconsistent" in res.flags.split(";"):
                     # the readings and the tension rows disagree in a way no single channel
                     # explains (e.g. an AHRS yaw bias the tensions see): the row without them
                     res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
-                                            covariance, grouping, loss, engine, statics)
+                                            covariance, grouping, loss, engine, st_i, sig_i)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res
@@ -944,17 +963,46 @@ def solve_trajectory(
     if report is not None:
         _merge_report(traj, report)
     merge_flags(traj, slack_flags)
+    if statics:
+        attach_statics_sigma(traj, ssig, st_row)
     return traj
 
 
+#: the attribute of a DK / batch trajectory solved with statics rows: (N, 6) the std per unit
+#: weight each row's statics rows had (inf: none), for the honest std (:func:`statics_sigma_of`)
+_STATICS_SIGMA_ATTR = "_statics_sigma"
+
+
+def attach_statics_sigma(traj: DKTrajectory, sigmas, rows=None) -> DKTrajectory:
+    """Record on ``traj`` the statics rows' std per unit weight it was solved with (``sigmas``
+    (N, 6), None: the robot's everywhere; ``rows`` (N,) bool: the rows that had statics rows)."""
+    object.__setattr__(traj, _STATICS_SIGMA_ATTR, (sigmas, rows))
+    return traj
+
+
+def statics_sigma_of(traj, robot: Robot) -> np.ndarray | None:
+    """(N, 6) the statics rows' std per unit weight each row of ``traj`` was solved with (inf
+    where it had none), or None when ``traj`` carries no record (:func:`attach_statics_sigma`)."""
+    rec = getattr(traj, _STATICS_SIGMA_ATTR, None)
+    if rec is None:
+        return None
+    sig, rows = rec
+    N = len(traj.status)
+    out = np.broadcast_to(statics_sigmas(robot), (N, 6)).copy() if sig is None else np.array(sig, dtype=float)
+    if rows is not None:
+        out[~np.asarray(rows, dtype=bool)] = np.inf
+    return out
+
+
 def _without_tensions(robot, z, guess, termination, gate, gate_std, faults, cache, covariance, grouping, loss,
-                      engine, statics) -> DKResult:
+                      engine, statics, statics_sigma=None) -> DKResult:
     """The sample solved and gated without its tension rows, flagged ``tensions_conflict``."""
     res = solve_sample(robot, z, guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                       loss=loss, engine=engine, statics=statics)
+                       loss=loss, engine=engine, statics=statics, statics_sigma=statics_sigma)
     if res.status.has_pose:
         res = _gated(robot, z, res, termination, gate, std=gate_std, margin=faults.gate_margin, cache=cache,
-                     covariance=covariance, grouping=grouping, loss=loss, engine=engine, statics=statics)
+                     covariance=covariance, grouping=grouping, loss=loss, engine=engine, statics=statics,
+                     statics_sigma=statics_sigma)
     msg = "tension rows dropped: with them the readings were inconsistent"
     return replace(res, flags=add_flag(res.flags, "tensions_conflict"),
                    message=f"{res.message}; {msg}" if res.message else msg)

@@ -30,7 +30,7 @@ from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.solvers.batch import lsq_diagnostics
-from cablepose.solvers.dk import add_flag
+from cablepose.solvers.dk import add_flag, statics_sigma_of
 from cablepose.solvers.termination import Status, Termination, status_mask, std_too_large
 
 __all__ = ["MEDIAN_CHI2_1", "MIN_ROWS", "variance_factors", "inflated_covariance", "honest_std",
@@ -197,8 +197,10 @@ def mark_no_redundancy(traj):
     return replace(traj, flags=flags)
 
 
-def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray) -> np.ndarray:
-    """:func:`inflated_covariance` with the statics rows' information added (issue 21)."""
+def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray,
+                        sigmas=None) -> np.ndarray:
+    """:func:`inflated_covariance` with the statics rows' information added (issue 21; ``sigmas``
+    (N, 6): each row's statics std per unit weight, inf where the row had no statics rows)."""
     from cablepose.models.statics import statics_residual
 
     X = np.asarray(xyz_rpy, dtype=float)
@@ -207,8 +209,13 @@ def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
     if not fin.size:
         return cov
     J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
-    st = statics_residual(robot, rotation_from_rpy(X[fin, 3:]), X[fin, :3])
-    J = np.concatenate([J, np.where(st.valid[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)], axis=1)
+    sig = None if sigmas is None else np.asarray(sigmas, dtype=float)[fin]
+    has_st = np.ones(fin.size, dtype=bool) if sig is None else np.isfinite(sig).all(axis=1)
+    if sig is not None:
+        sig = np.where(has_st[:, None], sig, 1.0)
+    st = statics_residual(robot, rotation_from_rpy(X[fin, 3:]), X[fin, :3], sigmas=sig)
+    keep = st.valid & has_st
+    J = np.concatenate([J, np.where(keep[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)], axis=1)
     H = J.transpose(0, 2, 1) @ J
     good = np.linalg.matrix_rank(H) == 6
     if good.any():
@@ -225,7 +232,9 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     message says why), and rows with exactly 6 residuals flagged ``no_redundancy``.
     Rows without a covariance (``covariance=False`` runs) are left as they are. ``statics``: the
     trajectory was solved with the statics rows (issue 21), whose information the recomputed
-    covariances keep."""
+    covariances keep (each row's statics std as the solver recorded it,
+    :func:`cablepose.solvers.dk.statics_sigma_of`; the robot's when it recorded none)."""
+    st_sigma = statics_sigma_of(traj, robot) if statics else None
     diag = lsq_diagnostics(traj)  # a batch DK result's own leverages: no second model evaluation
     traj = mark_no_redundancy(traj)
     res = np.asarray(traj.residuals, dtype=float)
@@ -241,7 +250,8 @@ def honest_std(robot: Robot, traj, termination: Termination, factors: np.ndarray
     every = rows.size == len(has)
     jac = None if diag is None else (diag["jacobian"] if every else diag["jacobian"][rows])
     if statics:
-        new = _statics_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors)
+        new = _statics_covariance(robot, traj.xyz_rpy[rows], np.isfinite(res[rows]), factors,
+                                  None if st_sigma is None else st_sigma[rows])
     else:
         new = inflated_covariance(robot, traj.xyz_rpy if every else traj.xyz_rpy[rows],
                                   np.isfinite(res if every else res[rows]), factors, jacobian=jac)

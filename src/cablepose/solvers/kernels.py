@@ -1353,6 +1353,17 @@ def statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n:
             float(robot.mass_kg * np.linalg.norm(GRAVITY_MPS2)), float(tension_floor_n), float(s_pen))
 
 
+def statics_constants_with(constants: tuple, sigmas) -> tuple:
+    """:func:`statics_constants` with the equilibrium rows' std per unit weight ``sigmas`` (6,)
+    (a row's :func:`cablepose.models.statics.statics_motion_sigmas`) and the penalty's std its
+    force std times m |g|, as :func:`cablepose.models.statics.statics_residual` with ``sigmas``."""
+    if sigmas is None:
+        return constants
+    sig = np.asarray(sigmas, dtype=float)
+    rG, _, mg, floor, _ = constants
+    return (rG, np.ascontiguousarray(1.0 / sig), mg, floor, float(sig[0] * mg))
+
+
 def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray, constants=None):
     """(ok, e (6 + n,), J (6 + n, 6), tau (n,)) at one pose, compiled; equal to
     :func:`cablepose.models.statics.statics_residual` (the reference). ``constants``: the

@@ -69,7 +69,9 @@ class DKParams(Params):
     that re-seeds implausible solutions; ``loss``: robust loss per channel (``none``, ``huber``,
     ``cauchy``); ``faults`` (None: off): the log-wide fault detectors and the per-sample gate;
     ``engine``: ``gtsam`` or None (the compiled Gauss-Newton when numba is importable);
-    ``statics``: the statics rows in every sample (issue 21); ``tensions``: the measured
+    ``statics``: the statics rows in every sample (issue 21); ``statics_motion``: their noise also
+    counts each row's inertial wrench, from the motion its neighbours' readings show
+    (:func:`cablepose.models.statics.statics_motion_sigmas`; ``statics="auto"``); ``tensions``: the measured
     tensions' wrench-balance rows in every sample (issue 21; the tensions are data: the call's
     ``tensions=`` argument)."""
 
@@ -81,13 +83,14 @@ class DKParams(Params):
     faults: FaultSettings | None = field(default_factory=FaultSettings)
     engine: str | None = None
     statics: bool = False
+    statics_motion: bool = False
     tensions: bool = False
 
 
 @dataclass(frozen=True)
 class BatchParams(Params):
     """Batch DK (:func:`cablepose.solvers.batch.solve_batch`): :class:`DKParams`' ``sensors``,
-    ``covariance``, ``plausibility``, ``loss``, ``faults``, ``statics``, and
+    ``covariance``, ``plausibility``, ``loss``, ``faults``, ``statics``, ``statics_motion``, and
     ``guess_method`` / ``guess_stride`` (the rows' first guesses when none are given:
     ``decimated`` or ``imu``), ``workers`` (threads over row blocks; None: the cores, at most 4)
     and ``kernel`` (``numba``, ``numpy``, ``gtsam``; None: numba when importable)."""
@@ -102,4 +105,5 @@ class BatchParams(Params):
     faults: FaultSettings | None = field(default_factory=FaultSettings)
     kernel: str | None = None
     statics: bool = False
+    statics_motion: bool = False
     tensions: bool = False
