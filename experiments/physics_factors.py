@@ -51,6 +51,16 @@
     python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
         [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
     python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
+9. ``--statics-default``: the default options (``statics = "auto"``: statics rows whose noise counts
+   each row's inertial wrench from its neighbours' readings) against ``--no-statics`` on every
+   regime of ``--regimes`` (default: quasi-static Table 3 Gaussian and realistic, driven, swing at
+   100 Hz and 1 kHz with a 100 Hz AHRS), sets and modes, and auto on an estimator robot file off
+   by +2% mass and a 5 mm centre of mass. Per cell: mean position / rotation error over the rows
+   with a pose in both runs, the ratio auto / off, std coverage (solved rows within 3 std), the
+   solved share; then the quasi-static Table 3 log's RMS against the statics Cramer-Rao bound.
+
+    python experiments/physics_factors.py --statics-default [--work DIR] [--sets sl,si,sli,li]
+        [--modes dk,smooth] [--regimes "quasi-static gauss" ...] [--csv OUT.csv]
 """
 
 from __future__ import annotations
@@ -275,8 +285,9 @@ def statics_ratio(log: Path, robot, sets) -> None:
         full = ~o.rank_deficient
         pb = np.sqrt(np.mean(o.position_bound_m[full] ** 2))
         rb = np.sqrt(np.mean(o.orientation_bound_rad[full] ** 2))
-        for st in (False, True):
-            est = cablepose.estimate(log, robot=robot, mode="dk", sensors=s, statics=st, quiet=True, units="time=s")
+        for st in (False, True, "default"):
+            opts = {} if st == "default" else {"statics": st}
+            est = cablepose.estimate(log, robot=robot, mode="dk", sensors=s, quiet=True, units="time=s", **opts)
             E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
             has = np.isfinite(E).all(axis=1)
             if not has.any():
@@ -287,6 +298,60 @@ def statics_ratio(log: Path, robot, sets) -> None:
             print(f"{s:4s} statics={st!s:5s}: rows with a pose {has.mean():.3f}, RMS {100 * p:.3f} cm / "
                   f"{np.rad2deg(r):.3f} deg; statics bound {100 * pb:.3f} cm / {np.rad2deg(rb):.3f} deg "
                   f"({full.mean():.0%} of the poses full rank): ratio {p / pb:.2f}x / {r / rb:.2f}x", flush=True)
+#: the regimes of the --statics-default case
+DEFAULT_REGIMES = ("quasi-static gauss", "quasi-static realistic", "driven realistic", "swing realistic",
+                   "swing realistic 1kHz ahrs100")
+
+
+def _errors(est: pd.DataFrame, X: np.ndarray):
+    E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
+    ep, eo = ape(E, X)
+    has = np.isfinite(E).all(axis=1)
+    sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+    so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+    solved = est["solved"].to_numpy().astype(bool)
+    cover = ((ep <= 3 * sp) & (eo <= 3 * so))[solved].mean() if solved.any() else np.nan
+    return ep, eo, has, solved, cover
+
+
+def statics_default(work: Path, robot, perturbed, regimes, sets, modes) -> list[dict]:
+    """The default options (statics auto) against --no-statics per regime, mode and set (item 9)."""
+    out = []
+    print("| regime | mode | set | off cm / deg | auto cm / deg | auto / off | auto, +2% / 5 mm | its / off | "
+          "coverage off / auto / +2% | solved off / auto |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in regimes:
+        log = make_log(work, name, False)
+        X = pd.read_parquet(log)[GT].to_numpy()
+        for mode in modes:
+            for s in sets:
+                runs = {}
+                for label, r, opts in (("off", robot, {"statics": False}), ("auto", robot, {}),
+                                       ("perturbed", perturbed, {})):
+                    t0 = time.perf_counter()
+                    est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, units="time=s", **opts)
+                    runs[label] = (*_errors(est, X), time.perf_counter() - t0)
+                common = runs["off"][2] & runs["auto"][2] & runs["perturbed"][2]
+                row = dict(regime=name, mode=mode, sensors=s, rows=len(X), common=common.mean())
+                for label, v in runs.items():
+                    ep, eo = v[0][common], v[1][common]
+                    row.update({f"{label}_pos_cm": 100 * ep.mean() if common.any() else np.nan,
+                                f"{label}_rot_deg": np.rad2deg(eo.mean()) if common.any() else np.nan,
+                                f"{label}_cover": v[4], f"{label}_solved": v[3].mean(), f"{label}_s": v[5]})
+                for label in ("auto", "perturbed"):
+                    row[f"{label}_pos_ratio"] = row[f"{label}_pos_cm"] / row["off_pos_cm"]
+                    row[f"{label}_rot_ratio"] = row[f"{label}_rot_deg"] / row["off_rot_deg"]
+                out.append(row)
+                print(f"| {name} | {mode} | {s} | {row['off_pos_cm']:.3f} / {row['off_rot_deg']:.3f} | "
+                      f"{row['auto_pos_cm']:.3f} / {row['auto_rot_deg']:.3f} | "
+                      f"{row['auto_pos_ratio']:.3f} / {row['auto_rot_ratio']:.3f} | "
+                      f"{row['perturbed_pos_cm']:.3f} / {row['perturbed_rot_deg']:.3f} | "
+                      f"{row['perturbed_pos_ratio']:.3f} / {row['perturbed_rot_ratio']:.3f} | "
+                      f"{row['off_cover']:.3f} / {row['auto_cover']:.3f} / {row['perturbed_cover']:.3f} | "
+                      f"{row['off_solved']:.3f} / {row['auto_solved']:.3f} |", flush=True)
+    return out
+
+
 #: the regimes of the --tensions case (``REGIMES`` names) and the extra decimation of each log
 TENSION_REGIMES = {"quasi-static realistic": 1, "driven realistic": 2, "swing realistic": 2}
 #: the simulated load cells of the --tensions case (a robot file's [tensions] table)
@@ -452,6 +517,8 @@ def main(argv=None) -> None:
     ap.add_argument("--loadcell-hz", type=float, default=4.0,
                     help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
+    ap.add_argument("--statics-default", action="store_true",
+                    help="only the default options (statics auto) against --no-statics on every regime (item 9)")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
     a = ap.parse_args(argv)
@@ -478,6 +545,16 @@ def main(argv=None) -> None:
         return
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    if a.statics_default:
+        a.work.mkdir(parents=True, exist_ok=True)
+        regimes = DEFAULT_REGIMES if a.regimes == list(REGIMES) else a.regimes
+        sets = tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sl", "si", "sli", "li")
+        rows = statics_default(a.work, robot, perturbed, regimes, sets, tuple(a.modes.split(",")))
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        if "quasi-static gauss" in regimes:
+            statics_ratio(make_log(a.work, "quasi-static gauss", False), robot, ("sl", "si"))
+        return
     if a.dynamics is not None or a.smoother_statics is not None:
         if a.dynamics is not None:
             rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)

@@ -156,42 +156,48 @@ def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: in
 def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K):
     """Each channel's significant second derivative at every row, from its neighbours' readings.
 
-    For each channel of ``Z`` (N, m; NaN = not used) and each half-width of ``scales_s`` (at
-    least 2 log steps), a least-squares quadratic in time around the row gives the second
+    For each channel of ``Z`` (N, m; NaN = not used), on its own finite readings (a sparse AHRS
+    in a faster log: its own samples), and each half-width of ``scales_s`` (at least 2 of the
+    channel's steps), a least-squares quadratic in time around the reading gives the second
     derivative d2 and its std s from the channel's reading std (``robot.channel_std``). The
-    channel's acceleration at the row is the largest |d2| over the scales that exceeds k s (the
-    motion the readings show), and at least the smallest s (the motion they cannot rule out).
-    Angles (swivels, attitude) are unwrapped first. Returns (N, m), in the channel's unit / s^2
-    (NaN for an unused channel)."""
+    channel's acceleration there is the largest |d2| over the scales that exceeds k s (the motion
+    the readings show), and at least the smallest s (the motion they cannot rule out); rows
+    between readings take the nearer reading's value. Angles (swivels, attitude) are unwrapped
+    first. Returns (N, m), in the channel's unit / s^2 (NaN for a channel with fewer than 4
+    readings)."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
     out = np.full((N, m), np.nan)
-    if N < 3:
-        return out
-    dt = float(np.median(np.diff(t)))
-    if not dt > 0:
-        return out
     std = robot.channel_std
     n = robot.n_cables
     for j in range(m):
-        z = Z[:, j].copy()
-        fin = np.isfinite(z)
-        if fin.sum() < 4:
+        rows = np.flatnonzero(np.isfinite(Z[:, j]))
+        if rows.size < 4:
             continue
-        if j >= n:  # angles: unwrap the finite readings
-            z[fin] = np.unwrap(z[fin])
-        best = np.zeros(N)
-        floor = np.full(N, np.inf)
+        tj, z = t[rows], Z[rows, j]
+        if j >= n:  # angles: unwrap
+            z = np.unwrap(z)
+        dt = float(np.median(np.diff(tj)))
+        if not dt > 0:
+            continue
+        best = np.zeros(rows.size)
+        floor = np.full(rows.size, np.inf)
         for h in scales_s:
             half = max(2, int(round(h / dt)))
             stride = max(1, half // _MOTION_POINTS)
-            d2, s = _local_second_derivative(t, z, half, stride)
-            s = s * std[j]
-            sig = np.isfinite(d2) & (np.abs(d2) > k * s)
+            d2, sd = _local_second_derivative(tj, z, half, stride)
+            sd = sd * std[j]
+            sig = np.isfinite(d2) & (np.abs(d2) > k * sd)
             best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
-            floor = np.minimum(floor, s)
-        out[:, j] = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
+            floor = np.minimum(floor, sd)
+        val = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
+        if rows.size == N:
+            out[:, j] = val
+        else:  # the nearer reading's value
+            pos = np.clip(np.searchsorted(tj, t), 1, rows.size - 1)
+            near = np.where(np.abs(t - tj[pos - 1]) <= np.abs(tj[pos] - t), pos - 1, pos)
+            out[:, j] = val[near]
     return out
 
 

@@ -1,0 +1,204 @@
+"""``statics = "auto"`` (issue 21): the statics rows with each row's inertial wrench from the
+motion its neighbours' readings show (models.statics.statics_motion_sigmas), their per-row noise
+through the numpy model, the compiled kernel and the factor, and the option's values."""
+
+import argparse
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+
+from cablepose.config import Config
+from cablepose.errors import OptionError
+from cablepose.factors import StaticsFactor
+from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy
+from cablepose.models.statics import (
+    GRAVITY_MPS2,
+    channel_accelerations,
+    statics_motion_sigmas,
+    statics_residual,
+    statics_sigmas,
+)
+
+from conftest import numerical_jacobian, random_workspace_poses
+
+G = float(np.linalg.norm(GRAVITY_MPS2))
+
+
+def _log(robot, N=301, dt=0.01):
+    """A constant reading on every channel (a platform at rest), times t."""
+    t = dt * np.arange(N)
+    Z = np.tile(np.r_[np.full(robot.n_cables, 1.5), np.full(robot.n_cables, 0.2), 0.01, -0.02, 0.3], (N, 1))
+    return t, Z
+
+
+def test_at_rest_the_noise_is_the_declared_one(robot):
+    t, Z = _log(robot)
+    S = statics_motion_sigmas(robot, t, Z)
+    base = statics_sigmas(robot)
+    assert S.shape == (len(t), 6)
+    assert (S >= base * (1 - 1e-12)).all()
+    # what the readings cannot rule out (the 1 s fits' noise: the noisiest swivel, 0.62 deg, times
+    # its 1.5 m cable) adds 12 % to the force std away from the log's ends (one-sided fits there)
+    inner = slice(100, -100)
+    assert (S[inner, :3] <= 1.13 * base[:3]).all() and (S[inner, 3:5] <= 1.01 * base[3:5]).all()
+    # on a 2 s-step log (a slow raster) nothing
+    t2 = 2.0 * np.arange(len(t))
+    assert (statics_motion_sigmas(robot, t2, Z)[5:-5] <= 1.01 * base).all()
+
+
+def test_a_constant_acceleration_is_the_force_std(robot):
+    """A length read as l0 + a t^2 / 2 (a = 0.5 m/s^2 along that cable, exact quadratic): its
+    fitted second derivative is a, and the force rows' std is hypot(declared, a / |g|); the moment
+    rows add |r_G| a / |g| (no attitude channel: alpha from a over the smallest attachment radius)."""
+    t, Z = _log(robot)
+    n_att = 2 * robot.n_cables
+    Z[:, n_att:] = np.nan  # no attitude channels
+    a = 0.5
+    Z[:, 1] = 1.2 + 0.5 * a * t**2
+    acc = channel_accelerations(robot, t, Z)
+    np.testing.assert_allclose(acc[:, 1], a, rtol=1e-6)
+    assert np.isnan(acc[:, n_att:]).all()
+    S = statics_motion_sigmas(robot, t, Z)
+    base = statics_sigmas(robot)
+    np.testing.assert_allclose(S[:, 0], np.hypot(base[0], a / G), rtol=1e-6)
+    r_att = np.min(np.linalg.norm(robot.attachments_m, axis=1))
+    i_m = np.max(np.linalg.eigvalsh(robot.inertia_kg_m2)) / robot.mass_kg
+    moment = (np.linalg.norm(robot.center_of_mass_m) * a + i_m * a / r_att) / G
+    np.testing.assert_allclose(S[:, 3], np.hypot(base[3], moment), rtol=1e-6)
+
+
+def test_a_swing_seen_by_the_attitude_inflates_force_and_moment(robot):
+    """A 1 Hz roll oscillation of 2 deg (locked lengths: they show nothing): the force std follows
+    alpha times the cable length, the moment std I/m alpha; both far above the declared level at
+    the turning points, and back to it at rest."""
+    t, Z = _log(robot, N=601)
+    w = 2 * np.pi
+    amp = np.deg2rad(2.0)
+    Z[:300, 2 * robot.n_cables] = 0.01 + amp * np.sin(w * t[:300])
+    S = statics_motion_sigmas(robot, t, Z)
+    base = statics_sigmas(robot)
+    peak = np.argmin(np.abs(t - 0.25))  # sin at its maximum: |alpha| = amp w^2
+    alpha = amp * w**2
+    assert S[peak, 0] > 0.5 * alpha * 1.5 / G  # the lever is the lengths' 1.5 m
+    assert S[peak, 0] > 20 * base[0]
+    rest = statics_motion_sigmas(robot, *_log(robot, N=601))
+    # 1.5 s after the swing stopped (beyond the 1 s fits): as at rest
+    np.testing.assert_allclose(S[-150:-100], rest[-150:-100], rtol=1e-9)
+
+
+def test_a_sparse_attitude_is_fitted_on_its_own_readings(robot):
+    """1 kHz lengths and swivels, the AHRS at 100 Hz (NaN between): the attitude's fits use its
+    own readings, and every row gets the nearer reading's value."""
+    t, Z = _log(robot, N=3001, dt=0.001)
+    att = slice(2 * robot.n_cables, None)
+    roll = 0.01 + np.deg2rad(2.0) * np.sin(2 * np.pi * t)
+    Z[:, 2 * robot.n_cables] = roll
+    sparse = Z.copy()
+    sparse[np.arange(len(t)) % 10 != 0, att] = np.nan
+    a_sparse = channel_accelerations(robot, t, sparse)
+    a_full = channel_accelerations(robot, t[::10], Z[::10])
+    np.testing.assert_allclose(a_sparse[::10, att], a_full[:, att], rtol=1e-9)
+    assert np.isfinite(a_sparse[:, att]).all()
+
+
+def test_rows_without_usable_channels_have_no_statics(robot):
+    t, Z = _log(robot, N=20)
+    Z[:] = np.nan
+    assert np.isinf(statics_motion_sigmas(robot, t, Z)).all()
+
+
+def test_per_row_sigmas_scale_the_rows_and_keep_the_jacobian(robot):
+    rng = np.random.default_rng(3)
+    X = random_workspace_poses(rng, 5)
+    R = rotation_from_rpy(X[:, 3:])
+    base = statics_sigmas(robot)
+    ref = statics_residual(robot, R, X[:, :3])
+    same = statics_residual(robot, R, X[:, :3], sigmas=np.tile(base, (5, 1)))
+    np.testing.assert_allclose(same.residual, ref.residual, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(same.jacobian, ref.jacobian, rtol=1e-12, atol=1e-12)
+    # an isotropic factor k on every row's std: the weighted least squares is unchanged, the
+    # projected residual and the penalty divide by k
+    k = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    sc = statics_residual(robot, R, X[:, :3], sigmas=base[None] * k[:, None])
+    np.testing.assert_allclose(sc.residual, ref.residual / k[:, None], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sc.tensions_n, ref.tensions_n, rtol=1e-9)
+    sig = base * np.array([30.0, 30.0, 30.0, 5.0, 5.0, 2.0])
+    for x in X:
+        T = pose_from_xyz_rpy(x)
+
+        def f(P, sig=sig):
+            M = P.matrix()
+            return statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=False, sigmas=sig).residual[0]
+
+        M = T.matrix()
+        J = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], sigmas=sig).jacobian[0]
+        Jn = numerical_jacobian(f, T)
+        np.testing.assert_allclose(J, Jn, atol=1e-6 * max(1.0, np.abs(Jn).max()))
+
+
+def test_compiled_and_factor_with_sigmas_equal_numpy(robot):
+    from cablepose.solvers.kernels import available, statics_constants, statics_constants_with, statics_model_one
+
+    sig = statics_sigmas(robot) * np.array([12.0, 12.0, 12.0, 3.0, 3.0, 1.5])
+    x = np.array([-0.2, 0.3, 0.7, 0.05, -0.04, 0.3])
+    T = pose_from_xyz_rpy(x)
+    M = T.matrix()
+    ref = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], sigmas=sig)
+    f = StaticsFactor(3, robot, sigmas=sig)
+    values = gtsam.Values()
+    values.insert(3, T)
+    np.testing.assert_allclose(f.unwhitenedError(values), ref.residual[0], rtol=1e-12)
+    if available():
+        ok, e, J, tau = statics_model_one(robot, M[:3, :3], M[:3, 3],
+                                          statics_constants_with(statics_constants(robot), sig))
+        assert ok
+        np.testing.assert_allclose(e, ref.residual[0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(J, ref.jacobian[0], rtol=1e-8, atol=1e-8 * np.abs(ref.jacobian[0]).max())
+
+
+def test_statics_option_values():
+    assert Config().trust.statics == "auto"
+    assert Config.from_mapping({"statics": True}).trust.statics == "on"
+    assert Config.from_mapping({"statics": False}).trust.statics == "off"
+    assert Config.from_mapping({"statics": "off"}).trust.statics == "off"
+    with pytest.raises(OptionError, match="statics"):
+        Config.from_mapping({"statics": "sometimes"})
+
+
+def test_cli_statics_flags():
+    from cablepose.cli.estimate import add_trust_options
+
+    p = argparse.ArgumentParser()
+    add_trust_options(p)
+    assert p.parse_args([]).statics == "auto"
+    assert p.parse_args(["--statics"]).statics == "on"
+    assert p.parse_args(["--no-statics"]).statics == "off"
+
+
+def test_auto_setting_per_robot_and_mode(robot):
+    from cablepose.pipeline import statics_setting
+
+    cfg = Config()
+    assert statics_setting(cfg, robot) == (True, True)
+    assert statics_setting(dataclasses.replace(cfg, mode="window"), robot) == (False, False)
+    assert statics_setting(Config.from_mapping({"statics": True}), robot) == (True, False)
+    assert statics_setting(Config.from_mapping({"statics": False}), robot) == (False, False)
+
+
+def test_auto_is_off_on_a_fully_constrained_robot_and_in_window():
+    """auto never refuses: an 8-cable robot and mode window run without statics rows (``on``
+    still refuses both)."""
+    from cablepose.models.robot import default_robot_path, load_robot
+    from cablepose.pipeline import _check_physics, statics_setting
+
+    eight = load_robot(default_robot_path().with_name("cogiro_8cable.toml"))
+    assert statics_setting(Config(), eight) == (False, False)
+    _check_physics(eight, Config())
+    with pytest.raises(OptionError):
+        _check_physics(eight, Config.from_mapping({"statics": True}))
+    four = load_robot()
+    _check_physics(four, Config.from_mapping({"mode": "window"}))
+    with pytest.raises(OptionError, match="window"):
+        _check_physics(four, Config.from_mapping({"mode": "window", "statics": True}))
