@@ -173,28 +173,44 @@ def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     return out
 
 
-def speed(log: Path, repeats: int = 3) -> None:
-    """Per-row time of per-sample DK (solve_trajectory, default options) without and with statics,
-    medians of ``repeats`` runs in the same process after a warm-up (same-run baseline)."""
+def speed(log: Path, repeats: int = 3, sets=("sli", "sl")) -> None:
+    """Per-row time of per-sample DK without statics (``--no-statics``), with ``--statics`` (the
+    declared noise) and with the default (statics auto: the motion term from the neighbours'
+    readings), in one process after a warm-up, interleaved (same-run baseline): the solver alone
+    (``solve_trajectory``, medians of ``repeats``) and the whole pipeline
+    (``cablepose.estimate(..., mode="dk")``, wall and CPU seconds, medians)."""
     from cablepose.io.logs import read_log
     from cablepose.solvers.dk import solve_trajectory
     from cablepose.solvers.termination import set_b
 
     robot = load_robot()
-    lg = read_log(log, robot)
+    lg = read_log(log, robot, units="time=s")
     term = set_b(robot, 3.0)
-    for sens in ("sli", "sl"):
-        for st in (False, True):
-            solve_trajectory(robot, lg.measurements[:50], term, sensors=sens, statics=st)
-        ts = {False: [], True: []}
+    variants = {"off": {}, "on": {"statics": True}, "auto": {"statics": True, "statics_motion": True}}
+    for sens in sets:
+        for kw in variants.values():
+            solve_trajectory(robot, lg.measurements[:50], term, sensors=sens, t=lg.t[:50], **kw)
+        ts: dict = {k: [] for k in variants}
         for _ in range(repeats):
-            for st in (False, True):
+            for name, kw in variants.items():
                 t0 = time.perf_counter()
-                solve_trajectory(robot, lg.measurements, term, sensors=sens, statics=st, t=lg.t)
-                ts[st].append(time.perf_counter() - t0)
-        a, b = (np.median(ts[k]) for k in (False, True))
+                solve_trajectory(robot, lg.measurements, term, sensors=sens, t=lg.t, **kw)
+                ts[name].append(time.perf_counter() - t0)
+        med = {k: np.median(v) for k, v in ts.items()}
         n = len(lg.t)
-        print(f"speed {sens}: without {1e6 * a / n:.1f} us/row, with statics {1e6 * b / n:.1f} us/row, ratio {b / a:.2f}")
+        print(f"solver {sens}: off {1e6 * med['off'] / n:.1f} us/row, on {1e6 * med['on'] / n:.1f} "
+              f"({med['on'] / med['off']:.2f}x), auto {1e6 * med['auto'] / n:.1f} ({med['auto'] / med['off']:.2f}x)",
+              flush=True)
+        pipe = {"off": {"statics": False}, "auto": {}}
+        tp: dict = {k: [] for k in pipe}
+        for _ in range(repeats):
+            for name, kw in pipe.items():
+                w0, c0 = time.perf_counter(), time.process_time()
+                cablepose.estimate(log, robot=robot, mode="dk", sensors=sens, quiet=True, units="time=s", **kw)
+                tp[name].append((time.perf_counter() - w0, time.process_time() - c0))
+        (wa, ca), (wb, cb) = (np.median(np.array(tp[k]), axis=0) for k in ("off", "auto"))
+        print(f"pipeline {sens}: --no-statics {wa:.2f} s wall / {ca:.2f} s CPU, default (auto) {wb:.2f} / {cb:.2f}: "
+              f"{wb / wa:.2f}x wall, {cb / ca:.2f}x CPU", flush=True)
 
 
 def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
@@ -500,7 +516,7 @@ def main(argv=None) -> None:
     ap.add_argument("--csv", type=Path, default=None, help="write every run's figures here")
     ap.add_argument("--regimes", nargs="*", default=list(REGIMES), help="subset of the regimes")
     ap.add_argument("--no-bounds", action="store_true")
-    ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK with and without statics")
+    ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK without statics, with --statics and with the default (auto) on LOG")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
@@ -534,7 +550,7 @@ def main(argv=None) -> None:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
     if a.speed is not None:
-        speed(a.speed)
+        speed(a.speed, sets=tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sli", "sl"))
         return
     robot = load_robot()
     if a.statics_ratio is not None:

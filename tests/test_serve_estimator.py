@@ -60,7 +60,9 @@ def test_replay_equals_estimate_dk(robot, paper_log, tmp_path):
     """The whole command: `estimate --mode dk` on the log and the serve estimator fed row by row
     (options through the serve CLI's adapter) give the same poses and statuses."""
     out = tmp_path / "est.parquet"
-    assert main(["estimate", str(paper_log), "--mode", "dk", "--out", str(out), "--quiet"]) == 0
+    # serve has no statics rows (statics auto needs the rows after the current one): it equals
+    # the offline DK without them
+    assert main(["estimate", str(paper_log), "--mode", "dk", "--no-statics", "--out", str(out), "--quiet"]) == 0
     est = pd.read_parquet(out)
     log = read_log(paper_log, robot)
     # precondition: the log-wide detectors flag nothing here, so nothing non-causal is involved

@@ -112,7 +112,8 @@ def test_json_lines_replay_equals_estimate_dk(log_path, tmp_path):
     frame = pd.read_csv(log_path)
     plain = tmp_path / "no_tensions.csv"  # protocol version 1 carries no tensions (no slack rule)
     frame.drop(columns=[c for c in frame.columns if c.startswith("tau")]).to_csv(plain, index=False)
-    assert main(["estimate", str(plain), "--mode", "dk", "--out", str(est_path), "--quiet"]) == 0
+    # serve has no statics rows (statics auto needs later rows): it equals the DK without them
+    assert main(["estimate", str(plain), "--mode", "dk", "--no-statics", "--out", str(est_path), "--quiet"]) == 0
     est = pd.read_parquet(est_path)
     lines = []
     for i, row in enumerate(frame[["t", *CHANNELS]].itertuples(index=False)):

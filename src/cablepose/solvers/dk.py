@@ -921,6 +921,12 @@ def solve_trajectory(
                     # explains (e.g. an AHRS yaw bias the tensions see): the row without them
                     res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
                                             covariance, grouping, loss, engine, st_i, sig_i)
+                if st_i and "inconsistent" in res.flags.split(";"):
+                    # the readings and the statics rows disagree in a way no single channel
+                    # explains (e.g. an AHRS yaw bias against the equilibrium's tilt): the row
+                    # without them, when that is consistent
+                    res = _without_statics(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
+                                           covariance, grouping, loss, engine, rows_t[i], res)
             if forced[i] and res.status.has_pose:
                 res = _with_flag(res, "reseeded")
             results[i] = res
@@ -1006,6 +1012,23 @@ def _without_tensions(robot, z, guess, termination, gate, gate_std, faults, cach
     msg = "tension rows dropped: with them the readings were inconsistent"
     return replace(res, flags=add_flag(res.flags, "tensions_conflict"),
                    message=f"{res.message}; {msg}" if res.message else msg)
+
+
+def _without_statics(robot, z, guess, termination, gate, gate_std, faults, cache, covariance, grouping, loss,
+                     engine, tension_rows, res: DKResult) -> DKResult:
+    """The sample solved and gated without its statics rows, flagged ``statics_conflict``, when
+    that is consistent (else ``res``, the inconsistent solution with them)."""
+    alt = solve_sample(robot, z, guess, termination, cache=cache, covariance=covariance, grouping=grouping,
+                       loss=loss, engine=engine, statics=False, tension_rows=tension_rows)
+    if alt.status.has_pose:
+        alt = _gated(robot, z, alt, termination, gate, std=gate_std, margin=faults.gate_margin, cache=cache,
+                     covariance=covariance, grouping=grouping, loss=loss, engine=engine, statics=False,
+                     tension_rows=tension_rows)
+    if not alt.status.has_pose or "inconsistent" in alt.flags.split(";"):
+        return res
+    msg = "statics rows dropped: with them the readings were inconsistent"
+    return replace(alt, flags=add_flag(alt.flags, "statics_conflict"),
+                   message=f"{alt.message}; {msg}" if alt.message else msg)
 
 
 def measured_tensions(robot: Robot, t, tensions, N: int):
