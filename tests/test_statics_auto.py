@@ -185,6 +185,12 @@ def test_auto_setting_per_robot_and_mode(robot):
     assert statics_setting(dataclasses.replace(cfg, mode="window"), robot) == (False, False)
     assert statics_setting(Config.from_mapping({"statics": True}), robot) == (True, False)
     assert statics_setting(Config.from_mapping({"statics": False}), robot) == (False, False)
+    # auto: the sets with swivels only (measured: li lost on the swing with a centre-of-mass error)
+    assert statics_setting(Config.from_mapping({"sensors": "sl"}), robot) == (True, True)
+    assert statics_setting(Config.from_mapping({"sensors": "si"}), robot) == (True, True)
+    assert statics_setting(Config.from_mapping({"sensors": "li"}), robot) == (False, False)
+    assert statics_setting(Config.from_mapping({"sensors": "li", "statics": True}), robot) == (True, False)
+    assert statics_setting(Config.from_mapping({"tensions": True}), robot) == (False, False)
 
 
 def test_auto_is_off_on_a_fully_constrained_robot_and_in_window():

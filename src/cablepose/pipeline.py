@@ -166,9 +166,15 @@ def _smoother_max_std(config: Config) -> tuple[float, float]:
     return DEFAULT_MAX_STD if config.max_std_m_rad is None else config.max_std_m_rad
 
 
-#: ``statics = "auto"``: the sensor sets whose statics rows are on (the others: off). Measured
-#: (docs/physics.md, "statics = auto"): every set where it is no worse than off by more than 3%.
-AUTO_STATICS_SETS = None  # None: every set
+def auto_statics_set(sensors: str) -> bool:
+    """``statics = "auto"`` puts statics rows on the sets with swivel angles (sl, sli, si) and
+    leaves the others off. Measured (``experiments/physics_factors.py --statics-default``,
+    docs/physics.md): with swivels auto is no worse than off on any regime (sl 1.2-2.6x better,
+    si solvable, sli equal or better); with li (lengths and AHRS only) the swing with a 5 mm
+    centre-of-mass error got 10% / 24% worse in position / rotation, and at 1 kHz with a 100 Hz
+    AHRS 7% worse in position, with the rows between AHRS readings solved from lengths and
+    statics alone below the 3-std coverage of the rest."""
+    return "s" in sensors
 
 
 def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tuple[bool, bool]:
@@ -176,7 +182,7 @@ def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tu
     ``on``: (True, False), the declared model error only; ``off``: (False, False); ``auto``: on with
     the motion term (:func:`cablepose.models.statics.statics_motion_sigmas`) for an underactuated
     robot in dk, batch and smooth without measured tensions (their wrench balance is the same
-    equilibrium) on the sets of :data:`AUTO_STATICS_SETS`; else off (window: no statics rows)."""
+    equilibrium) on the sets :func:`auto_statics_set` admits; else off (window: no statics rows)."""
     v = config.trust.statics
     if v == "on":
         return True, False
@@ -184,8 +190,7 @@ def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tu
         return False, False
     mode = config.mode if mode is None else mode
     sens = sensors_for(robot, config.input.sensors)
-    if (robot.n_cables >= 6 or mode == "window" or config.trust.tensions
-            or (AUTO_STATICS_SETS is not None and sens not in AUTO_STATICS_SETS)):
+    if robot.n_cables >= 6 or mode == "window" or config.trust.tensions or not auto_statics_set(sens):
         return False, False
     return True, True
 
