@@ -34,14 +34,15 @@ def _log(robot, N=301, dt=0.01):
 
 
 def test_at_rest_the_noise_is_the_declared_one(robot):
-    t, Z = _log(robot)
+    t, Z = _log(robot, N=401)
     S = statics_motion_sigmas(robot, t, Z)
     base = statics_sigmas(robot)
     assert S.shape == (len(t), 6)
     assert (S >= base * (1 - 1e-12)).all()
     # what the readings cannot rule out (the 1 s fits' noise: the noisiest swivel, 0.62 deg, times
-    # its 1.5 m cable) adds 12 % to the force std away from the log's ends (one-sided fits there)
-    inner = slice(100, -100)
+    # its 1.5 m cable) adds 12 % to the force std away from the log's ends (one-sided fits there,
+    # and the 0.5 s envelope)
+    inner = slice(160, -160)
     assert (S[inner, :3] <= 1.13 * base[:3]).all() and (S[inner, 3:5] <= 1.01 * base[3:5]).all()
     # on a 2 s-step log (a slow raster) nothing
     t2 = 2.0 * np.arange(len(t))
@@ -101,6 +102,23 @@ def test_a_sparse_attitude_is_fitted_on_its_own_readings(robot):
     a_full = channel_accelerations(robot, t[::10], Z[::10])
     np.testing.assert_allclose(a_sparse[::10, att], a_full[:, att], rtol=1e-9)
     assert np.isfinite(a_sparse[:, att]).all()
+
+
+def test_the_envelope_spreads_a_pulse_over_half_a_second(robot):
+    """A 0.1 s acceleration burst on one length: rows within MOTION_ENVELOPE_S of it carry its
+    bound, rows 1.6 s away (beyond the 1 s fits and the envelope) the at-rest noise."""
+    from cablepose.models.statics import MOTION_ENVELOPE_S
+
+    t, Z = _log(robot, N=601)
+    burst = (t >= 2.95) & (t < 3.05)
+    Z[:, 0] += np.where(burst, 0.02 * np.sin(np.pi * (t - 2.95) / 0.1) ** 2, 0.0)
+    S = statics_motion_sigmas(robot, t, Z)
+    rest = statics_motion_sigmas(robot, *_log(robot, N=601))
+    near = np.abs(t - 3.0) <= MOTION_ENVELOPE_S
+    assert (S[near, 0] >= S[np.argmin(np.abs(t - 3.0)), 0] * (1 - 1e-12)).all()
+    assert S[near, 0].min() > 10 * rest[near, 0].max()
+    far = np.abs(t - 3.0) >= 1.6
+    np.testing.assert_allclose(S[far], rest[far], rtol=1e-9)
 
 
 def test_rows_without_usable_channels_have_no_statics(robot):

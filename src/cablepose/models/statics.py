@@ -123,6 +123,22 @@ MOTION_SCALES_S = (0.1, 0.3, 1.0)
 MOTION_K = 3.0
 #: Points per side of one fit at most (a longer window is subsampled evenly).
 _MOTION_POINTS = 12
+#: Half-width (s) of the motion envelope: a row's motion bound is the largest of the rows within
+#: it (an oscillation's acceleration passes through zero twice a period; its rows are not static)
+MOTION_ENVELOPE_S = 0.5
+
+
+def _running_max(a: np.ndarray, half: int) -> np.ndarray:
+    """max of a[i - half .. i + half] (clipped at the ends) for every i; O(N log half)."""
+    if half <= 0 or a.size < 2:
+        return a.copy()
+    L = 2 * half + 1
+    pad = np.concatenate([np.full(half, a[0]), a, np.full(half, a[-1])])
+    m, span = pad, 1
+    while 2 * span <= L:
+        m = np.maximum(m[:-span], m[span:])
+        span *= 2
+    return np.maximum(m[: a.size], m[L - span: L - span + a.size])
 
 
 def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int):
@@ -215,7 +231,9 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     the cable length (a swing on locked cables, which their lengths do not show); the angular
     acceleration |alpha| by the attitude angles' (rad/s^2), or without attitude channels by |a|
     over the smallest attachment radius. Each term enters in quadrature with the declared level (its largest channel: a bound,
-    not an estimate). Rows with no usable channel (fewer than 4 finite readings in every window)
+    not an estimate), after the envelope: the largest bound within +-``MOTION_ENVELOPE_S`` (a
+    swing's acceleration passes through zero twice a period; those rows are not static). Rows
+    with no usable channel (fewer than 4 finite readings in every window)
     get an infinite std (no statics there)."""
     Z = np.asarray(Z, dtype=float)
     N = Z.shape[0]
@@ -243,6 +261,12 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     Lc = float(Lmed) if np.isfinite(Lmed) else float(np.max(np.linalg.norm(robot.attachments_m, axis=1)))
     a_lin = np.fmax(np.where(has_lin, a_lin, np.nan), np.where(has_att, alpha * Lc, np.nan))
     a_lin = np.where(np.isfinite(a_lin), a_lin, 0.0)
+    # the envelope over +-MOTION_ENVELOPE_S
+    t = np.asarray(t, dtype=float)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    half = int(round(MOTION_ENVELOPE_S / dt)) if dt > 0 else 0
+    a_lin = _running_max(a_lin, half)
+    alpha = np.where(np.isfinite(alpha), _running_max(np.nan_to_num(alpha), half), alpha)
     usable = has_lin | has_att
     rG = float(np.linalg.norm(robot.center_of_mass_m))
     i_over_m = float(np.max(np.linalg.eigvalsh(robot.inertia_kg_m2))) / robot.mass_kg

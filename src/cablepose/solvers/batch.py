@@ -22,6 +22,7 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
+from cablepose.models.statics import statics_motion_sigmas
 from cablepose.solvers.dk import (
     DKTrajectory,
     add_flag,
@@ -308,7 +309,6 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     """``solve_batch(..., statics=True)`` (or ``tensions=True``): the batch solution, then each
     row re-solved with the statics rows (and the measured tensions' rows) from it (see
     :func:`solve_batch`)."""
-    from cablepose.models.statics import statics_motion_sigmas
     from cablepose.solvers.dk import DKResult, attach_statics_sigma, solve_sample
 
     Z = measurement_matrix_mask(robot, measurements, sensors)
