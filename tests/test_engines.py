@@ -58,14 +58,10 @@ def _same_table(a: pd.DataFrame, b: pd.DataFrame, rtol: float, what) -> None:
             # the whitened Jacobian's scale): compared in absolute terms
             np.testing.assert_allclose(x, y, rtol=0, atol=1e-8, err_msg=f"{what} {col}")
             continue
-        if col.startswith("r_"):
-            # residuals near 0 (3e-5 rad): with the statics rows (default auto) the smoother's
-            # physics solves add Gauss-Newton rounds whose rounding reaches 4e-13 there (1e-8
-            # relative, 1e-10 of the smallest channel sigma), so they are compared in absolute
-            # terms as well as relative ones
-            np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-12, equal_nan=True, err_msg=f"{what} {col}")
-            continue
-        np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-14, equal_nan=True, err_msg=f"{what} {col}")
+        # atol 1e-12: with the statics rows (default auto) the smoother's physics solves add
+        # Gauss-Newton rounds whose rounding reaches 4e-13 on values near 0 (residuals of 3e-5 rad,
+        # twists of 2.5e-4 rad/s: 1e-8 .. 3e-7 relative; 1e-10 of the smallest channel sigma)
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-12, equal_nan=True, err_msg=f"{what} {col}")
 
 
 @pytest.mark.parametrize("mode", ["dk", "batch", "smooth"])

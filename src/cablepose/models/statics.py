@@ -45,6 +45,7 @@ __all__ = [
     "statics_sigmas",
     "channel_accelerations",
     "statics_motion_sigmas",
+    "statics_rows_worth",
     "MOTION_SCALES_S",
     "MOTION_K",
     "StaticsResidual",
@@ -126,6 +127,20 @@ _MOTION_POINTS = 12
 #: Half-width (s) of the motion envelope: a row's motion bound is the largest of the rows within
 #: it (an oscillation's acceleration passes through zero twice a period; its rows are not static)
 MOTION_ENVELOPE_S = 0.5
+
+
+#: Per-sample solvers (dk, batch) leave out the statics rows of a row whose every std is more than
+#: this many times the declared one (a swinging stretch): they would add at most 1/100 of the
+#: declared rows' information, and cost a statics solve (:func:`statics_rows_worth`)
+MOTION_SKIP_RATIO = 10.0
+
+
+def statics_rows_worth(robot: Robot, sigmas) -> np.ndarray:
+    """(N,) bool: the rows of ``sigmas`` (N, 6) (:func:`statics_motion_sigmas`) whose statics rows
+    a per-sample solver keeps: finite, and some std within MOTION_SKIP_RATIO of the declared one."""
+    sig = np.asarray(sigmas, dtype=float).reshape(-1, 6)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(sig).all(axis=1) & (np.min(sig / statics_sigmas(robot), axis=1) <= MOTION_SKIP_RATIO)
 
 
 def _running_max(a: np.ndarray, half: int) -> np.ndarray:

@@ -22,7 +22,7 @@ from cablepose.models.lie import retract
 from cablepose.models.measurements import predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas
+from cablepose.models.statics import statics_motion_sigmas, statics_rows_worth
 from cablepose.solvers.dk import (
     DKTrajectory,
     add_flag,
@@ -331,7 +331,7 @@ def _statics_refine(robot: Robot, measurements, termination: Termination, initia
     Zu = np.where(used | ~has[:, None], Z, np.nan)
     ssig = statics_motion_sigmas(robot, 0.01 * np.arange(N) if kw.get("t") is None else kw["t"], Zu) \
         if statics and statics_motion else None
-    st_row = np.full(N, bool(statics)) if ssig is None else np.isfinite(ssig).all(axis=1)
+    st_row = np.full(N, bool(statics)) if ssig is None else statics_rows_worth(robot, ssig)
     for i in range(N):
         z = np.where(used[i], Z[i], np.nan) if has[i] else Z[i]
         start = base.xyz_rpy[i] if has[i] else (X0[i] if np.isfinite(X0[i]).all() else last)

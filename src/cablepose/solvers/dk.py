@@ -33,7 +33,13 @@ from cablepose.errors import OptionError
 from cablepose.models.measurements import PoseModelCache, predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, xyz_rpy_from_pose
-from cablepose.models.statics import slack_cables, statics_motion_sigmas, statics_residual, statics_sigmas
+from cablepose.models.statics import (
+    slack_cables,
+    statics_motion_sigmas,
+    statics_residual,
+    statics_rows_worth,
+    statics_sigmas,
+)
 from cablepose.models.tension_balance import inertial_wrench_cov_from_poses, tension_balance, tension_stream
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.plausibility import describe, plausibility_codes
@@ -837,10 +843,11 @@ def solve_trajectory(
         Z = report.apply(Z)
     # statics_motion: each row's statics noise counts the inertial wrench of the motion its
     # neighbours' readings show (after the fault detectors: bad readings are missing); a row whose
-    # neighbours show nothing usable gets no statics rows
+    # neighbours show nothing usable, or whose statics std is everywhere above MOTION_SKIP_RATIO
+    # times the declared one (a swing), gets no statics rows
     ssig = statics_motion_sigmas(robot, 0.01 * np.arange(N) if t is None else t, Z) if statics and p.statics_motion \
         else None
-    st_row = np.full(N, bool(statics)) if ssig is None else np.isfinite(ssig).all(axis=1)
+    st_row = np.full(N, bool(statics)) if ssig is None else statics_rows_worth(robot, ssig)
     rows_t = [None] * N
     if p.tensions:
         # the left-out Newton-Euler wrench as the rows' model error, from the readings' own poses
