@@ -211,11 +211,13 @@ def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, fac
     J = _whitened_jacobians(robot, X[fin], np.asarray(used, dtype=bool)[fin], robot.channel_std * factors)
     sig = None if sigmas is None else np.asarray(sigmas, dtype=float)[fin]
     has_st = np.ones(fin.size, dtype=bool) if sig is None else np.isfinite(sig).all(axis=1)
-    if sig is not None:
-        sig = np.where(has_st[:, None], sig, 1.0)
-    st = statics_residual(robot, rotation_from_rpy(X[fin, 3:]), X[fin, :3], sigmas=sig)
-    keep = st.valid & has_st
-    J = np.concatenate([J, np.where(keep[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)], axis=1)
+    Js = np.zeros((fin.size, 6, 6))
+    if has_st.any():  # only the rows that had statics rows
+        q = np.flatnonzero(has_st)
+        st = statics_residual(robot, rotation_from_rpy(X[fin[q], 3:]), X[fin[q], :3],
+                              sigmas=None if sig is None else sig[q])
+        Js[q] = np.where(st.valid[:, None, None], np.nan_to_num(st.jacobian[:, :6]), 0.0)
+    J = np.concatenate([J, Js], axis=1)
     H = J.transpose(0, 2, 1) @ J
     good = np.linalg.matrix_rank(H) == 6
     if good.any():
