@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from cablepose.errors import LogFormatError
+
 from cablepose.sim.statics import equilibrium_residual, gravity_wrench, solve_statics, wrench_matrix
 from cablepose.sim.trajectories import paper_setpoints, paper_trajectory, polyline, workspace_grid
 
@@ -105,8 +107,23 @@ def test_polyline_and_waypoints_csv(tmp_path):
     tr = waypoints_from_csv(p, speed_mps=0.02, rate_hz=5)
     assert len(tr) == 50 and tr.controlled[-1, 3] == pytest.approx(0.098)
     p.write_text("x,y\n0,0\n")
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(LogFormatError, match="missing"):
         waypoints_from_csv(p)
     p.write_text("x,y,z\n0,0,0.5\n0,abc,0.5\n")
-    with pytest.raises(ValueError, match="line 3, column 'y'"):
+    with pytest.raises(LogFormatError, match="line 3, column 'y'"):
         waypoints_from_csv(p)
+
+
+def test_cli_simulate_unknown_trajectory_is_a_usage_error(tmp_path, capsys):
+    """A --trajectory that is neither a named path nor a file is the user's error (exit 2, one line
+    naming the option and the choices), never an internal error (exit 4); so is a bad waypoint file."""
+    from cablepose.cli import main
+
+    out = str(tmp_path / "s.parquet")
+    assert main(["simulate", "--trajectory", "quasi-static", "--duration", "1", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "--trajectory 'quasi-static'" in err and "paper, workspace, swing" in err and "internal" not in err
+    bad = tmp_path / "w.csv"
+    bad.write_text("x,y\n0,0\n")
+    assert main(["simulate", "--trajectory", str(bad), "--out", out]) == 2
+    assert "missing" in capsys.readouterr().err

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 from cablepose.cli.common import ConfigError, finite_float, nonnegative_float, positive_float, positive_int
+from cablepose.errors import OptionError
 
 METHODS = ("LSODA", "DOP853", "Radau", "BDF", "RK45")
 #: the named paths of ``--trajectory`` (anything else is a waypoint CSV)
@@ -99,6 +101,9 @@ def cmd_simulate(args) -> int:
     from cablepose.io.atomic import check_output_path
 
     _validate(args)
+    if args.trajectory not in TRAJECTORIES and not Path(args.trajectory).is_file():
+        raise OptionError(f"--trajectory {args.trajectory!r}: neither a named path ({', '.join(TRAJECTORIES)}) "
+                          "nor a waypoint CSV file (x, y, z in m, optional yaw in rad)")
     check_output_path(args.out, inputs=[args.robot, args.trajectory if args.trajectory not in TRAJECTORIES
                                         else None, args.errors])
     if args.plot:

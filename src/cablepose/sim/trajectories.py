@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cablepose.errors import LogFormatError
 from cablepose.solvers.plausibility import workspace_box
 
 __all__ = ["Trajectory", "paper_setpoints", "polyline", "paper_trajectory", "waypoints_from_csv", "workspace_grid",
@@ -146,17 +147,17 @@ def read_waypoints(path) -> tuple[np.ndarray, np.ndarray | float]:
     try:
         df = pd.read_csv(path)
     except Exception as exc:
-        raise ValueError(f"{path}: cannot read waypoints: {exc}") from None
+        raise LogFormatError(f"{path}: cannot read waypoints: {exc}") from None
     missing = [c for c in ("x", "y", "z") if c not in df.columns]
     if missing:
-        raise ValueError(f"{path}: waypoint file needs columns x, y, z (m); missing {missing}")
+        raise LogFormatError(f"{path}: waypoint file needs columns x, y, z (m); missing {missing}")
     cols = ["x", "y", "z"] + (["yaw"] if "yaw" in df.columns else [])
     vals = df[cols].apply(pd.to_numeric, errors="coerce")
     bad = vals.isna().any(axis=1).to_numpy()
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         col = vals.columns[vals.iloc[row].isna().to_numpy()][0]
-        raise ValueError(f"{path}: line {row + 2}, column '{col}': not a number")
+        raise LogFormatError(f"{path}: line {row + 2}, column '{col}': not a number")
     W = vals[["x", "y", "z"]].to_numpy()
     yaw = vals["yaw"].to_numpy() if "yaw" in vals else 0.0
     return W, yaw
