@@ -772,7 +772,13 @@ def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs
                        # a solve that stopped at its iteration limit and reported something estimated
                        "limit_and_estimated": bool(est.any() and (not sc.converged or str(
                            sc.stop_reason).startswith("iteration limit"))),
-                       "z": {nm: float(v) for nm, v, e in zip(names, z, est) if e}, "calibration_cpu_s": cal_cpu}
+                       "z": {nm: float(v) for nm, v, e in zip(names, z, est) if e}, "calibration_cpu_s": cal_cpu,
+                       # per requested group: applied, held-out gain, its t over the held-out blocks, why
+                       "groups": {g.group: [bool(g.applied), float(g.heldout_gain),
+                                            float(sc.info.get("heldout_gain_t", {}).get(g.group, float("nan"))),
+                                            g.reason] for g in sc.groups},
+                       # chi-square of each group's final value against its prior (over its std)
+                       "prior_chi2": {g: float(v) for g, v in sc.info.get("prior_chi2", {}).items()}}
                 none = smoother_scores(robot, log, mode)
                 self_s = smoother_scores(robot, log, mode, cal) if est.any() else none
                 row["none"] = [none["pos_cm"], none["att_deg"]]
@@ -783,7 +789,9 @@ def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs
                     row["true"] = [tr["pos_cm"], tr["att_deg"]]
                 rows.append(row)
                 print(f"  {tag} seed {seed}: default {'on' if on else 'off'}; applied "
-                      f"{', '.join(sc.applied) or 'nothing'}; z " +
+                      f"{', '.join(sc.applied) or 'nothing'}; gain/t " +
+                      " ".join(f"{g} {v[1]:+.3g}/{v[2]:.2f}" for g, v in row["groups"].items()) + "; chi2 " +
+                      " ".join(f"{g} {v:.3g}" for g, v in row["prior_chi2"].items()) + "; z " +
                       " ".join(f"{k} {v:.2f}" for k, v in row["z"].items()) +
                       f"; {mode} none {none['pos_cm']:.3f} cm / {none['att_deg']:.3f} deg, self "
                       f"{self_s['pos_cm']:.3f} / {self_s['att_deg']:.3f}"
@@ -890,6 +898,8 @@ def main(argv=None) -> int:
                         "worst ratio (groups: --issue18-groups, default the default run's)")
     p.add_argument("--estimator-runs-true", type=int, default=10, metavar="K",
                    help="--regime-runs: the true-calibration smoother on the first K seeds (default 10)")
+    p.add_argument("--regime-json", default="calibration_regimes.json", metavar="NAME",
+                   help="--regime-runs: the JSON file (in --out-dir) the summaries are merged into")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out-dir", default=str(FIG_DIR))
@@ -909,7 +919,7 @@ def main(argv=None) -> int:
         names = regimes if args.regimes != "swing,driven,quasi_static" else list(REGIME_RUNS)
         result = regime_runs(robot, args.regime_runs, names, out, groups, args.estimator_runs_true,
                              first_seed=args.seed)
-        path = out / "calibration_regimes.json"
+        path = out / args.regime_json
         old = json.loads(path.read_text()) if path.exists() else {}
         old.update(result)
         path.write_text(json.dumps(old, indent=1))

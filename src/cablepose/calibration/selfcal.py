@@ -62,7 +62,14 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
-from cablepose.calibration.solver import initial_poses, solve_calibration, calibrate
+from cablepose.calibration.solver import (
+    _huber,
+    calibrate,
+    initial_poses,
+    reading_rates,
+    solve_calibration,
+    whitened_residuals,
+)
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -98,6 +105,14 @@ _HUBER_K = 3.0
 #: applied, the smoother was 7 % worse. The real 10 ms latency gains 0.015 per reading, a
 #: -0.6 deg mounting 0.003 (0.0033 at 1 kHz with the AHRS at 100 Hz).
 MIN_GAIN_PER_READING = 1e-3
+#: Smallest significance of a group's held-out gain: its mean over the held-out time blocks
+#: of both folds over the standard error of that mean (a t statistic, about 15 degrees of
+#: freedom with 16 blocks).
+MIN_GAIN_T = 2.5
+#: Largest chance (p-value) that an applied group's value is its prior plus its own std's
+#: scatter: a group whose chi-square against the prior (over the reported std, model error
+#: included) is below the 1 - p quantile is not applied.
+PRIOR_SIGNIFICANCE = 0.01
 #: Smallest std (s) an applied latency is reported with (:func:`model_error_floor`).
 LATENCY_MODEL_ERROR_S = 0.001
 #: Most rows of the refinements and held-out checks (the global delay search uses every row).
@@ -327,7 +342,7 @@ class _Scorer:
         self.R0[good] = rotation_from_rpy(X[good, 3:])
         self.p0[good] = X[good, :3]
 
-    def __call__(self, c: np.ndarray, rows: np.ndarray) -> tuple[float, int]:
+    def __call__(self, c: np.ndarray, rows: np.ndarray) -> tuple:
         use = rows & self.ok
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
         use = use & (np.isfinite(Zs).sum(axis=1) >= 7)
@@ -336,7 +351,14 @@ class _Scorer:
                                      np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 10, 1e-3)
         self.R0, self.p0 = np.where(use[:, None, None], R, self.R0), np.where(use[:, None], p, self.p0)
         count = int(np.isfinite(Zs[use]).sum())
-        return float(cost), count
+        # each row's share of the cost (the same robust whitened residuals at the solved poses),
+        # for the blocks' gains of the significance test
+        c_ = np.asarray(c, float)
+        Zn, shift, F = shift_delayed_streams(self.robot, self.t, self.Z, c_, noise=True)
+        rates = reading_rates(self.robot, self.t, R, p, c_, use, self.halfwidth_s)
+        e, mask, _, _, _ = whitened_residuals(self.robot, self.t, Zn, R, p, c_ - shift, use, rates, False, F)
+        row_cost = np.where(mask, _huber(e, _HUBER_K)[0], 0.0).sum(axis=1)
+        return float(cost), count, row_cost, mask.sum(axis=1)
 
 
 def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_delay_s,
@@ -545,6 +567,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     # every k-th of them
     keep = calibration_rows(robot, t, Zm, sensors, max_rows)
     info["samples_calibration"] = int(keep.size)
+    blk = np.floor((t - t[0]) / block).astype(np.int64)[keep]
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
     X0, ok0 = initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
     # each fold's refinements and held-out scores run on that fold's rows and a margin (the rate
@@ -557,13 +580,31 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
 
     scored: dict = {}
 
-    def score(c, g):
-        """Held-out cost (and readings) of calibration value c on fold g's rows (each value
-        scored once: the check below asks for the same calibration with every group)."""
+    def score_full(c, g):
         key = (g, np.asarray(c, dtype=float).tobytes())
         if key not in scored:
             scored[key] = scorers[g](c, fold[sub[g]] == g)
         return scored[key]
+
+    def score(c, g):
+        """Held-out cost (and readings) of calibration value c on fold g's rows (each value
+        scored once: the check below asks for the same calibration with every group)."""
+        return score_full(c, g)[:2]
+
+    def block_gains(c_without, c_with, g):
+        """The held-out gain of c_with over c_without in each time block of fold g (whitened
+        cost units, per block's readings as in the fold's total)."""
+        _, _, r0, k0 = score_full(c_without, g)
+        _, _, r1, k1 = score_full(c_with, g)
+        b = blk[sub[g]]
+        own = fold[sub[g]] == g
+        out = []
+        for j in np.unique(b[own]):
+            m = own & (b == j)
+            n0, n1 = float(k0[m].sum()), float(k1[m].sum())
+            if n0 >= 1 and n1 >= 1:
+                out.append((r0[m].sum() / n0 - r1[m].sum() / n1) * n0)
+        return out
 
     sl = group_slices(n)
     # joint refinement of the requested groups on each fold, from the staged start. A group the
@@ -690,11 +731,23 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     # held-out check, backwards through the stages (offsets first, the delays last): each group
     # of the kept set is set back to its prior and the other fold's cost compared
     kept = [g for g in order if not why[g]]
+    if "imu" in order and "i" in sensors and why["imu"]:
+        # the mounting is held at its prior because this log does not determine it: its prior
+        # error stays in every AHRS reading, and offsets fitted with those readings take it up
+        # (the quasi-static raster with a -0.6 deg mounting the log does not determine: the
+        # length offsets passed the held-out check at chi2 22 and the smoother came out 26 %
+        # worse). They are reported confounded with it and not applied
+        for g in ("swivels", "lengths", "scale"):
+            if g in kept:
+                why[g].append("confounded with the AHRS mounting, which this log does not determine (held at its "
+                              "prior, its error would be absorbed by this group)")
+                kept.remove(g)
     gains_of: dict[str, tuple] = {}
+    gain_t: dict[str, float] = {}
     for g in reversed(order):
         if g not in kept:
             continue
-        gains, counts = [], []
+        gains, counts, bg = [], [], []
         for f in (0, 1):
             other = 1 - f
             c_with = _with(prior.prior_value, raw[f], kept, n)
@@ -703,7 +756,12 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             c0, k0 = score(c_without, other)
             gains.append((c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1))
             counts.append(k0)
+            bg.extend(block_gains(c_without, c_with, other))
         gains_of[g] = (gains, counts)
+        bg_a = np.asarray(bg, dtype=float)
+        t_gain = (float(bg_a.mean() / (bg_a.std(ddof=1) / np.sqrt(bg_a.size))) if bg_a.size >= 3 and bg_a.std(ddof=1) > 0
+                  else float("nan"))
+        gain_t[g] = t_gain
         k = sl[g].stop - sl[g].start
         total = float(sum(gains))
         per_reading = total / max(sum(counts), 1)
@@ -713,6 +771,9 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         if min(gains) <= 0 or total <= k:
             why[g].append(f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; "
                           f"needs > 0 each and > {k} in total)")
+        elif not t_gain >= MIN_GAIN_T:
+            why[g].append(f"the held-out gain is not significant (t = {t_gain:.3g} over {bg_a.size} held-out "
+                          f"blocks, needs {MIN_GAIN_T:g})")
         elif per_reading < MIN_GAIN_PER_READING:
             why[g].append(f"too small an effect to tell from model error (held-out gain {per_reading:.2g} per "
                           f"reading, needs {MIN_GAIN_PER_READING:g})")
@@ -731,35 +792,64 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                                    "lowers the held-out cost in both folds", gain,
                                    (float(gains[0]), float(gains[1])),
                                    (raw[0][sl[g]].tolist(), raw[1][sl[g]].tolist())))
-    accepted = [g for g in order if g in kept]
-    current = [_with(prior.prior_value, raw[f], accepted, n) for f in (0, 1)]
-
     info["heldout_gain"] = {r.group: r.heldout_gain for r in reports}
-    info["applied_groups"] = list(accepted)
-    info["not_applied"] = {r.group: r.reason for r in reports if not r.applied}
-    if not accepted:
-        cal = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
-                          prior.prior_value.copy(), prior.prior_std.copy(),
-                          {**info, "stop_reason": "no group passed the held-out check"})
-        return SelfCalibration(cal, tuple(reports), "no group passed the held-out check", True,
-                               tuple(staged), info)
-    say(f"self-calibration: final joint solve of {', '.join(accepted)}")
-    start = 0.5 * (current[0] + current[1])
-    res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
-                    initial_xyz_rpy=np.where(ok0[:, None], warm(results), np.nan), method="lm",
-                    max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, joint_start=True)
-    cal = res.calibration
-    converged = bool(cal.info.get("converged", True))
-    est = cal.estimated.copy()
-    std = cal.std.copy()
-    spread = 0.5 * np.abs(current[0] - current[1])
-    std[est] = np.maximum(np.maximum(std[est], spread[est]), model_error_floor(robot)[est])
-    rep2 = []
-    for r in reports:
-        if r.applied and (not converged or not np.all(est[sl[r.group]])):
-            r = replace(r, applied=False, reason="the final joint solve " +
-                        ("did not converge" if not converged else "found it unobservable"))
-        rep2.append(r)
+    info["heldout_gain_t"] = dict(gain_t)
+    from scipy.special import chdtri  # scipy's import is deferred to the solve, as in startup.py
+
+    floor = model_error_floor(robot)
+    info["prior_chi2"] = {}
+    while True:
+        accepted = [r.group for r in reports if r.applied]
+        info["applied_groups"] = list(accepted)
+        info["not_applied"] = {r.group: r.reason for r in reports if not r.applied}
+        if not accepted:
+            cal = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                              prior.prior_value.copy(), prior.prior_std.copy(),
+                              {**info, "stop_reason": "no group passed the held-out check"})
+            return SelfCalibration(cal, tuple(reports), "no group passed the held-out check", True,
+                                   tuple(staged), info)
+        current = [_with(prior.prior_value, raw[f], accepted, n) for f in (0, 1)]
+        say(f"self-calibration: final joint solve of {', '.join(accepted)}")
+        start = 0.5 * (current[0] + current[1])
+        res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
+                        initial_xyz_rpy=np.where(ok0[:, None], warm(results), np.nan), method="lm",
+                        max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, joint_start=True)
+        cal = res.calibration
+        converged = bool(cal.info.get("converged", True))
+        est = cal.estimated.copy()
+        std = cal.std.copy()
+        # the std holds the white-noise std and what the two folds disagree on (model error
+        # that follows the motion of each fold's blocks: independent of the noise, so the two
+        # add), and is at least the model-error floor
+        spread = 0.5 * np.abs(current[0] - current[1])
+        std[est] = np.hypot(std[est], spread[est])
+        std_data = std.copy()  # what this log says (noise and fold disagreement), for the significance
+        std[est] = np.maximum(std[est], floor[est])
+        rep2, refused = [], False
+        for r in reports:
+            if r.applied and (not converged or not np.all(est[sl[r.group]])):
+                r = replace(r, applied=False, reason="the final joint solve " +
+                            ("did not converge" if not converged else "found it unobservable"))
+            elif r.applied:
+                # a value within its own std (the noise's and what the folds disagree on) of
+                # the prior is no evidence of a calibration: applied, it is as likely to hurt
+                # as to help
+                g = r.group
+                zz = (cal.value[sl[g]] - prior.prior_value[sl[g]]) / std_data[sl[g]]
+                chi2 = float(zz @ zz)
+                need = float(chdtri(zz.size, PRIOR_SIGNIFICANCE))
+                info["prior_chi2"][g] = chi2
+                if not chi2 >= need:
+                    r = replace(r, applied=False, reason=(
+                        f"not distinguishable from its prior: chi2 {chi2:.3g} of its {zz.size} parameter(s) "
+                        f"against the prior over their std (fold disagreement included), needs {need:.3g} "
+                        f"(p = {PRIOR_SIGNIFICANCE:g})"))
+                    refused = True
+            rep2.append(r)
+        if refused and any(r.applied for r in rep2):
+            reports = rep2  # solve again with the groups left
+            continue
+        break
     keep = np.zeros(est.size, bool)
     for r in rep2:
         if r.applied:
