@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cablepose.calibration.selfcal import delay_search, heldout_folds, stuck_swivels
+from cablepose.calibration.selfcal import _mounting, delay_search, heldout_folds, stuck_swivels
 from cablepose.calibration.solver import initial_poses
 from cablepose.calibration.params import default_prior
 from cablepose.models.robot import load_robot
-from cablepose.models.rotations import wrap_angle
+from cablepose.models.rotations import rotation_from_rpy, wrap_angle
 
 FIG_DIR = Path(__file__).resolve().parent / "figures"
 CAL = "--ahrs-latency-ms 10 --ahrs-mounting-deg -0.6 0.1 0.1"
@@ -87,8 +87,23 @@ def searches(robot, log, ref_att, label):
         out[part] = {"delay_ms": 1e3 * d, "lags_ms": (1e3 * lags).tolist(), "cost": cost.tolist()}
     err = wrap_angle(ref_att - log.ground_truth[:, 3:])
     ok = np.isfinite(err).all(axis=1)
-    sig = float(np.sqrt(np.mean(err[ok] ** 2)))  # per axis, rad
-    out["ref_rms_err_deg"] = float(np.rad2deg(sig))
+    e = err[ok]
+    # robust per-axis scale, pooled (the search's Huber cost sees this, not the outliers' rms)
+    sig = float(np.sqrt(np.mean((1.4826 * np.median(np.abs(e - np.median(e, axis=0)), axis=0)) ** 2)))
+    out["ref_rms_err_deg"] = float(np.rad2deg(np.sqrt(np.mean(e ** 2))))
+    out["ref_robust_err_deg"] = float(np.rad2deg(sig))
+    out["ref_bias_deg"] = [float(v) for v in np.rad2deg(np.median(e, axis=0))]
+    # the mounting each fold's staged stage would find (robust chordal mean of R_ref^T R_ahrs at the
+    # true delay), against the truth -0.6 0.1 0.1 deg plus the AHRS's constant offset
+    ia = np.isfinite(A).all(axis=1) & ok
+    tq = t - 0.010
+    ref = np.stack([np.interp(tq, t[ok], np.unwrap(ref_att[ok, k])) for k in range(3)], axis=1)
+    off = np.asarray(log.metadata["calibration_truth"].get("attitude_offsets_rad", [0.0] * 3))
+    true_m = np.deg2rad([-0.6, 0.1, 0.1]) + off
+    for part, rows in (("fold A", fold == 0), ("fold B", fold == 1)):
+        m = ia & rows & (tq >= t[0])
+        est = _mounting(rotation_from_rpy(ref[m]), rotation_from_rpy(A[m]))
+        out[part]["mounting_err_deg"] = [float(v) for v in np.rad2deg(est - true_m)]
     out["label"] = label
     return out
 
@@ -104,6 +119,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    from calibration import memoize_motion  # experiments/calibration.py: one integration per motion
+
+    memoize_motion()
     robot = load_robot()
     seeds = [int(s) for s in args.seeds.split(",")]
     result: dict = {}
@@ -121,17 +139,20 @@ def main(argv=None) -> int:
                                                 "DK, --errors none (elastic cables only)")}
             for r in runs.values():
                 # expected scatter of the delay from the reference's noise alone (per axis), one fold
-                r["sigma_d_fold_ms"] = float(1e3 * np.deg2rad(r["ref_rms_err_deg"])
+                r["sigma_d_fold_ms"] = float(1e3 * np.deg2rad(r["ref_robust_err_deg"])
                                              / (np.deg2rad(rms) / np.sqrt(3.0) * np.sqrt(n / 2.0)))
             key = f"{name}_{args.duration:g}s_seed{seed}"
             result[key] = {"rate_rms_deg_s": rms, "rate_power_below_0.5Hz": low, "ahrs_readings": n, **runs}
             print(f"\n{key}: attitude rate {rms:.1f} deg/s rms ({100 * low:.0f}% of its power below 0.5 Hz), "
                   f"{n} AHRS readings; true delay 10 ms")
             for k, r in runs.items():
-                print(f"  {k:16s} reference error {r['ref_rms_err_deg']:.2f} deg rms; delay fold A "
+                print(f"  {k:16s} reference error {r['ref_robust_err_deg']:.2f} deg (robust; rms "
+                      f"{r['ref_rms_err_deg']:.2f}, median {np.round(r['ref_bias_deg'], 2)}); delay fold A "
                       f"{r['fold A']['delay_ms']:.1f}, fold B {r['fold B']['delay_ms']:.1f}, all "
                       f"{r['all']['delay_ms']:.1f} ms; expected scatter per fold from the reference's noise "
-                      f"{r['sigma_d_fold_ms']:.1f} ms", flush=True)
+                      f"{r['sigma_d_fold_ms']:.1f} ms; mounting error fold A "
+                      f"{np.round(r['fold A']['mounting_err_deg'], 2)}, B {np.round(r['fold B']['mounting_err_deg'], 2)}"
+                      " deg", flush=True)
     (out_dir / "driven_delay.json").write_text(json.dumps(result, indent=1))
     plot(result, out_dir / "driven_delay_misfit.png")
     print(f"\nwrote {out_dir / 'driven_delay.json'} and {out_dir / 'driven_delay_misfit.png'}")

@@ -10,6 +10,7 @@ from cablepose.calibration.files import CalibrationFileError, read_calibration, 
 from cablepose.calibration.model import shift_delayed_streams
 from cablepose.calibration.params import default_prior, group_slices
 from cablepose.calibration.selfcal import (
+    MIN_GAIN_T,
     default_self_calibration,
     delay_search,
     heldout_folds,
@@ -219,6 +220,26 @@ def test_heldout_check_refuses_a_calibration_that_worsens_the_fit(robot):
         else:
             assert g.applied, res.lines()
             assert abs(np.rad2deg(res.calibration.value[group_slices(N_CAB)["swivels"]][0]) - 2.0) < 0.1
+
+
+def test_a_heldout_gain_from_one_stretch_of_the_log_is_not_significant(robot):
+    """A swivel error of 1 deg in the first two blocks only (one per fold), none elsewhere:
+    each fold's offset lowers the other fold's cost in total (both folds' gains > 0, far above
+    the group's 4 parameters), but from one block, against small losses in the others. The
+    gain's t over the held-out blocks is below the threshold, so it is refused; the error
+    made constant passes (test above)."""
+    t, X = fast_swing(4000)
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, np.zeros(3 * N_CAB + 5)), 9)
+    block = 2.5
+    b = np.floor((t - t[0]) / block).astype(int)
+    Z[b <= 1, N_CAB] += np.deg2rad(1.0)
+    res = self_calibrate(robot, t, Z, groups="swivels", block_s=block)
+    g = res.groups[0]
+    assert not g.applied, res.lines()
+    assert min(g.heldout_gain_folds) > 0 and sum(g.heldout_gain_folds) > 4
+    assert "not significant" in g.reason
+    assert res.info["heldout_gain_t"]["swivels"] < MIN_GAIN_T
+    np.testing.assert_array_equal(res.calibration.value, 0.0)
 
 
 def test_nothing_to_calibrate_applies_nothing(robot):
