@@ -579,23 +579,29 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     scorers = [_Scorer(robot, t[sub[g]], Zm[sub[g]], X0[sub[g]], ok0[sub[g]], rate_halfwidth_s) for g in (0, 1)]
 
     scored: dict = {}
+    scorers_of = {"all": scorers}
 
-    def score_full(c, g):
-        key = (g, np.asarray(c, dtype=float).tobytes())
+    def score_full(c, g, which="all"):
+        key = (g, which, np.asarray(c, dtype=float).tobytes())
+        if which not in scorers_of:  # the lengths and swivels alone (the AHRS left out)
+            Zsl = Zm.copy()
+            Zsl[:, robot.channel_slices()["i"]] = np.nan
+            scorers_of[which] = [_Scorer(robot, t[sub[h]], Zsl[sub[h]], X0[sub[h]], ok0[sub[h]], rate_halfwidth_s)
+                                 for h in (0, 1)]
         if key not in scored:
-            scored[key] = scorers[g](c, fold[sub[g]] == g)
+            scored[key] = scorers_of[which][g](c, fold[sub[g]] == g)
         return scored[key]
 
-    def score(c, g):
+    def score(c, g, which="all"):
         """Held-out cost (and readings) of calibration value c on fold g's rows (each value
         scored once: the check below asks for the same calibration with every group)."""
-        return score_full(c, g)[:2]
+        return score_full(c, g, which)[:2]
 
-    def block_gains(c_without, c_with, g):
+    def block_gains(c_without, c_with, g, which="all"):
         """The held-out gain of c_with over c_without in each time block of fold g (whitened
         cost units, per block's readings as in the fold's total)."""
-        _, _, r0, k0 = score_full(c_without, g)
-        _, _, r1, k1 = score_full(c_with, g)
+        _, _, r0, k0 = score_full(c_without, g, which)
+        _, _, r1, k1 = score_full(c_with, g, which)
         b = blk[sub[g]]
         own = fold[sub[g]] == g
         out = []
@@ -731,38 +737,49 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     # held-out check, backwards through the stages (offsets first, the delays last): each group
     # of the kept set is set back to its prior and the other fold's cost compared
     kept = [g for g in order if not why[g]]
-    if "imu" in order and "i" in sensors and why["imu"]:
-        # the mounting is held at its prior because this log does not determine it: its prior
-        # error stays in every AHRS reading, and offsets fitted with those readings take it up
-        # (the quasi-static raster with a -0.6 deg mounting the log does not determine: the
-        # length offsets passed the held-out check at chi2 22 and the smoother came out 26 %
-        # worse). They are reported confounded with it and not applied
-        for g in ("swivels", "lengths", "scale"):
-            if g in kept:
-                why[g].append("confounded with the AHRS mounting, which this log does not determine (held at its "
-                              "prior, its error would be absorbed by this group)")
-                kept.remove(g)
-    gains_of: dict[str, tuple] = {}
-    gain_t: dict[str, float] = {}
-    for g in reversed(order):
-        if g not in kept:
-            continue
+    # the mounting held at its prior because this log does not determine it: its prior error
+    # stays in every AHRS reading, and offsets fitted with those readings can take it up (the
+    # quasi-static raster with a -0.6 deg mounting the log does not determine: the length
+    # offsets passed the held-out check at chi2 22 and the smoother came out 26 % worse). The
+    # offsets must then also lower the held-out cost of the lengths and swivels alone
+    mount_held = "imu" in order and "i" in sensors and bool(why["imu"])
+
+    def heldout(g, which):
+        """Each fold's estimate of ``g`` (with the kept groups) scored on the other fold: the
+        two gains, the readings, and the gain's t over the held-out blocks."""
         gains, counts, bg = [], [], []
         for f in (0, 1):
             other = 1 - f
             c_with = _with(prior.prior_value, raw[f], kept, n)
             c_without = _with(prior.prior_value, raw[f], [h for h in kept if h != g], n)
-            c1, k1 = score(c_with, other)
-            c0, k0 = score(c_without, other)
+            c1, k1 = score(c_with, other, which)
+            c0, k0 = score(c_without, other, which)
             gains.append((c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1))
             counts.append(k0)
-            bg.extend(block_gains(c_without, c_with, other))
-        gains_of[g] = (gains, counts)
+            bg.extend(block_gains(c_without, c_with, other, which))
         bg_a = np.asarray(bg, dtype=float)
         t_gain = (float(bg_a.mean() / (bg_a.std(ddof=1) / np.sqrt(bg_a.size))) if bg_a.size >= 3 and bg_a.std(ddof=1) > 0
                   else float("nan"))
+        return gains, counts, t_gain, bg_a.size
+
+    gains_of: dict[str, tuple] = {}
+    gain_t: dict[str, float] = {}
+    for g in reversed(order):
+        if g not in kept:
+            continue
+        gains, counts, t_gain, nb = heldout(g, "all")
+        gains_of[g] = (gains, counts)
         gain_t[g] = t_gain
         k = sl[g].stop - sl[g].start
+        if mount_held and g in ("swivels", "lengths", "scale") and min(gains) > 0 and t_gain >= MIN_GAIN_T:
+            g_sl, _, t_sl, _ = heldout(g, "sl")
+            info.setdefault("heldout_gain_sl", {})[g] = [float(sum(g_sl)), t_sl]
+            if min(g_sl) <= 0 or sum(g_sl) <= k or not t_sl >= MIN_GAIN_T:
+                why[g].append(f"confounded with the AHRS mounting, which this log does not determine: held at its "
+                              f"prior, its error is what the group fits (without the AHRS, held-out gain folds "
+                              f"{g_sl[0]:+.3g}, {g_sl[1]:+.3g}, t = {t_sl:.3g})")
+                kept.remove(g)
+                continue
         total = float(sum(gains))
         per_reading = total / max(sum(counts), 1)
         va, vb = raw[0][sl[g]], raw[1][sl[g]]
@@ -772,7 +789,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             why[g].append(f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; "
                           f"needs > 0 each and > {k} in total)")
         elif not t_gain >= MIN_GAIN_T:
-            why[g].append(f"the held-out gain is not significant (t = {t_gain:.3g} over {bg_a.size} held-out "
+            why[g].append(f"the held-out gain is not significant (t = {t_gain:.3g} over {nb} held-out "
                           f"blocks, needs {MIN_GAIN_T:g})")
         elif per_reading < MIN_GAIN_PER_READING:
             why[g].append(f"too small an effect to tell from model error (held-out gain {per_reading:.2g} per "
