@@ -19,7 +19,7 @@ expected scatter from the reference's noise alone, sigma_d = sigma_ref / (rate_r
 (the curvature of the misfit in the delay is rate^2 per compared pair). It draws every
 search's misfit against the lag into ``driven_delay_misfit.png``.
 
-    python experiments/driven_delay.py --seeds 0,1,2 --duration 20
+    python experiments/driven_delay.py --seeds 0,1,2 --duration 20 --log-dir out/driven_delay
     python experiments/driven_delay.py --seeds 0 --duration 60     # a longer driven log
 """
 
@@ -115,7 +115,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--logs", default="driven,swing")
-    p.add_argument("--out-dir", default=str(FIG_DIR))
+    p.add_argument("--out-dir", default=str(FIG_DIR), help="the figure and the JSON (default experiments/figures)")
+    p.add_argument("--log-dir", default=None, help="the simulated logs (default: --out-dir)")
     args = p.parse_args(argv)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -127,8 +128,8 @@ def main(argv=None) -> int:
     result: dict = {}
     for name in [s.strip() for s in args.logs.split(",") if s.strip()]:
         for seed in seeds:
-            log = read_log(simulate(name, args.duration, "realistic", seed, out_dir), robot)
-            clean = read_log(simulate(name, args.duration, "none", seed, out_dir), robot)
+            log = read_log(simulate(name, args.duration, "realistic", seed, log_dir), robot)
+            clean = read_log(simulate(name, args.duration, "none", seed, log_dir), robot)
             truth = log.ground_truth[:, 3:]
             # the true attitude at the lengths' time; the AHRS reads it 10 ms late
             rms, low = rate_stats(log.t, truth)
