@@ -120,6 +120,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = Path(args.log_dir) if args.log_dir else out_dir
+    log_dir.mkdir(parents=True, exist_ok=True)
     from calibration import memoize_motion  # experiments/calibration.py: one integration per motion
 
     memoize_motion()
