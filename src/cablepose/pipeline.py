@@ -362,6 +362,8 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
         cal.info["self_calibration_run"] = ("by default: " + by_default) if by_default else "--self-calibrate"
         applied = cal.info.get("applied_groups") or []
         say(f"self-calibration applied {', '.join(applied) if applied else 'nothing'}")
+        for group, reason in (cal.info.get("not_applied") or {}).items():
+            say(f"self-calibration: {group} not applied: {reason}")
         if by_default and not applied:
             return log, cal  # nothing passed the held-out check: the log as it is, the run recorded
         if cc.calib_out:
