@@ -725,7 +725,7 @@ def memoize_motion() -> None:
 
 
 def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs: int, mode: str = "smooth",
-                first_seed: int = 0) -> dict:
+                first_seed: int = 0, json_path: Path | None = None) -> dict:
     """``runs`` seeds of each regime x {cal, clean} (:data:`REGIME_RUNS`): per run the
     smoothers' default decision (:func:`default_self_calibration`), the self-calibration with
     ``groups`` (asked for, also where the default is off), whether a solve that stopped at an
@@ -798,6 +798,10 @@ def regime_runs(robot, runs: int, regimes, out_dir: Path, groups, estimator_runs
                       + (f", true {row['true'][0]:.3f} / {row['true'][1]:.3f}" if "true" in row else "")
                       + f"; calibration {cal_cpu:.1f} s CPU", flush=True)
             out[tag] = summarize_regime(tag, base, rows, mode, time.process_time() - t_start)
+            if json_path is not None:  # merged after every regime: a stopped run keeps what it finished
+                old = json.loads(json_path.read_text()) if json_path.exists() else {}
+                old[tag] = out[tag]
+                json_path.write_text(json.dumps(old, indent=1))
     return out
 
 
@@ -917,12 +921,9 @@ def main(argv=None) -> int:
 
         groups = DEFAULT_RUN_GROUPS if args.issue18_groups in (None, "default-run") else args.issue18_groups
         names = regimes if args.regimes != "swing,driven,quasi_static" else list(REGIME_RUNS)
-        result = regime_runs(robot, args.regime_runs, names, out, groups, args.estimator_runs_true,
-                             first_seed=args.seed)
         path = out / args.regime_json
-        old = json.loads(path.read_text()) if path.exists() else {}
-        old.update(result)
-        path.write_text(json.dumps(old, indent=1))
+        regime_runs(robot, args.regime_runs, names, out, groups, args.estimator_runs_true, first_seed=args.seed,
+                    json_path=path)
         print(f"\nwrote {path}")
         return 0
     if args.issue18_runs:
