@@ -568,6 +568,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     keep = calibration_rows(robot, t, Zm, sensors, max_rows)
     info["samples_calibration"] = int(keep.size)
     blk = np.floor((t - t[0]) / block).astype(np.int64)[keep]
+    t_all, Z_all = t, Zm
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
     X0, ok0 = initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
     # each fold's refinements and held-out scores run on that fold's rows and a margin (the rate
@@ -842,6 +843,18 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         std[est] = np.hypot(std[est], spread[est])
         std_data = std.copy()  # what this log says (noise and fold disagreement), for the significance
         std[est] = np.maximum(std[est], floor[est])
+        if "imu" in accepted and X_sl is not None:
+            # an AHRS bias that drifts through the log (the realistic AHRS: 0.024 deg/min of yaw,
+            # 1.5 deg over the hour-long raster) moves the mounting in time, and the interleaved
+            # folds share it: the halves of the log do not. The mounting's std is at least the
+            # difference of the first and second half's estimates (on the raster the yaw was
+            # 1.8-4.2 of its std from the truth without it). Only the reported std: the
+            # chi-square against the prior above uses the noise and the folds
+            halves = _mounting_halves(robot, t_all, Z_all, X_sl, float(cal.value[sl["imu_delay"]][0]))
+            if halves is not None:
+                info["mounting_halves_spread_deg"] = [float(v) for v in np.rad2deg(halves)]
+                m = sl["imu"]
+                std[m] = np.where(est[m], np.maximum(std[m], halves), std[m])
         rep2, refused = [], False
         for r in reports:
             if r.applied and (not converged or not np.all(est[sl[r.group]])):
@@ -879,6 +892,30 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     info["fold_spread"] = {nm: float(s) for nm, s, k in zip(parameter_names(n), spread, keep) if k}
     out = Calibration(n, value, std, keep, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return SelfCalibration(out, tuple(rep2), res.stop_reason, converged, tuple(staged), info)
+
+
+def _mounting_halves(robot: Robot, t, Z, X_ref, delay_s: float):
+    """The difference (3,) rad of the AHRS mounting estimated on the first and on the second
+    half of the log (a bias drifting linearly by D through the log: the halves differ by D/2,
+    and one constant is D/2 from the bias at either end of the log) (robust chordal mean of R_ref^T R_ahrs, the reference attitude
+    ``X_ref`` (N, 6; NaN where not solved) at t - ``delay_s``); None with too few readings."""
+    ch = robot.channel_slices()
+    A = np.asarray(Z, dtype=float)[:, ch["i"]]
+    f = np.isfinite(X_ref).all(axis=1)
+    if f.sum() < 20:
+        return None
+    tq = t - delay_s
+    ia = np.flatnonzero(np.isfinite(A).all(axis=1) & (tq >= t[f][0]) & (tq <= t[f][-1]))
+    if ia.size < 20:
+        return None
+    ref = np.stack([np.interp(tq[ia], t[f], np.unwrap(X_ref[f, 3 + k])) for k in range(3)], axis=1)
+    mid = 0.5 * (t[0] + t[-1])
+    est = []
+    for part in (t[ia] < mid, t[ia] >= mid):
+        if part.sum() < 10:
+            return None
+        est.append(_mounting(rotation_from_rpy(ref[part]), rotation_from_rpy(A[ia[part]])))
+    return np.abs(est[0] - est[1])
 
 
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
