@@ -853,6 +853,7 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
             halves = _mounting_halves(robot, t_all, Z_all, X_sl, float(cal.value[sl["imu_delay"]][0]))
             if halves is not None:
                 info["mounting_halves_spread_deg"] = [float(v) for v in np.rad2deg(halves)]
+                info["mounting_std_data_deg"] = [float(v) for v in np.rad2deg(std_data[sl["imu"]])]
                 m = sl["imu"]
                 std[m] = np.where(est[m], np.maximum(std[m], halves), std[m])
         rep2, refused = [], False
