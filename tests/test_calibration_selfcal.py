@@ -242,6 +242,31 @@ def test_a_heldout_gain_from_one_stretch_of_the_log_is_not_significant(robot):
     np.testing.assert_array_equal(res.calibration.value, 0.0)
 
 
+def test_a_drifting_ahrs_bias_widens_the_mountings_std(robot):
+    """An AHRS yaw bias drifting by 2 deg through the log: the interleaved folds share it, the
+    halves of the log do not. The mounting's yaw std is at least what the halves disagree on,
+    so the bias at the start and at the end of the log are both within 3 std (with the
+    bias-level floor of 0.35 deg alone the end is not). Without the drift that term is small."""
+    t, X = fast_swing(4000)
+    sl = group_slices(N_CAB)
+    c = calib(imu=np.deg2rad([-0.6, 0.1, 0.1]))
+    Z = noisy(robot, miscalibrated_measurements(robot, t, X, c), 7)
+    for drift_deg in (0.0, 2.0):
+        Zd = Z.copy()
+        Zd[:, 2 * N_CAB + 2] += np.deg2rad(drift_deg) * (t - t[0]) / (t[-1] - t[0])
+        res = self_calibrate(robot, t, Zd, groups=("imu",))
+        assert res.applied == ("imu",), res.lines()
+        yaw, std = res.calibration.value[sl["imu"]][2], res.calibration.std[sl["imu"]][2]
+        halves_yaw = np.deg2rad(res.info["mounting_halves_spread_deg"][2])
+        assert std >= halves_yaw
+        for bias in (0.1, 0.1 + drift_deg):  # the truth at the start and at the end of the log
+            assert abs(yaw - np.deg2rad(bias)) <= 3.0 * std
+        if drift_deg == 0.0:
+            assert halves_yaw < np.deg2rad(0.1)
+        else:
+            assert 3.0 * 0.35 < np.rad2deg(abs(yaw - np.deg2rad(0.1 + drift_deg)))
+
+
 def test_nothing_to_calibrate_applies_nothing(robot):
     """Clean readings (white noise only): no group lowers the held-out cost enough."""
     t, X = fast_swing(3000)
