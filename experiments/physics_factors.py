@@ -24,7 +24,8 @@
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
    quasi-static log (2 runs DK and batch only).
 6. ``--dynamics-bound LOG``: the dynamics model at the simulator's TRUE states of the default
-   swing (its first ``--first`` rows, simulated again without errors: poses and body twists), its
+   swing (the whole log, or its first ``--first`` rows, simulated again without errors: poses and
+   body twists; the same rate, the same noise function and correlation time as the smoother's), its
    whitened residual against the declared noise (the 6 - n = 2 projected rows: a mean squared
    norm of 2 when the noise is right), and the linearized posterior std of the smoother's graph
    at the true states (WNOA prior with the q the smoother picks on LOG, LOG's channels of each
@@ -32,7 +33,7 @@
    in principle (a Cramer-Rao-style bound; the tension inequality is not in it), for the robot
    file's declared uncertainty and for an exact mass model.
 
-    python experiments/physics_factors.py --dynamics-bound swing.parquet --first 1500 --sets sl,li,sli
+    python experiments/physics_factors.py --dynamics-bound swing.parquet --sets sl,li,sli
 
 7. ``--statics-ratio LOG``: per-sample DK (default options) without and with ``statics`` on a
    quasi-static LOG, RMS error of the rows with a pose against the statics Cramer-Rao bound at
@@ -51,6 +52,8 @@
     python experiments/physics_factors.py --tensions [--work DIR] [--sets sli,li,sl] [--modes dk,smooth]
         [--loadcell-hz 4] [--regimes "swing realistic" ...] [--every-extra K] [--csv OUT.csv]
     python experiments/physics_factors.py --slack-table [--work DIR]   (the slack rule alone, full-rate swing)
+    python experiments/physics_factors.py --slack-detect [--work DIR] [--seeds 3]   (the detector, slack.py)
+    python experiments/physics_factors.py --slack-e2e [--work DIR]   (its flags in the estimate table, full rate)
 """
 
 from __future__ import annotations
@@ -222,7 +225,7 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
-def dynamics_bound(log: Path, robot, first: int, sets) -> None:
+def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
     from cablepose.io.logs import read_log
     from cablepose.models.dynamics import dynamics_residual_chain
     from cablepose.models.rotations import rotation_from_rpy
@@ -232,6 +235,7 @@ def dynamics_bound(log: Path, robot, first: int, sets) -> None:
     from cablepose.smoothing.smoother import smooth_trajectory
 
     lg = read_log(log, robot)
+    first = first or lg.t.size  # default: the whole log, as the estimator sees it
     t, Z = lg.t[:first], lg.measurements[:first]
     sim = simulate_swing(robot, float(t[-1] - t[0]), 1.0 / float(np.median(np.diff(t))))
     X, V = sim.truth[:first], sim.twist_body[:first]
@@ -293,12 +297,19 @@ TENSION_REGIMES = {"quasi-static realistic": 1, "driven realistic": 2, "swing re
 LOADCELL = {"std_n": 0.5, "delay_s": 0.005, "offsets_n": [0.4, -0.3, 0.2, -0.5]}
 
 
-def loadcell_robot(work: Path, filter_hz: float) -> Path:
-    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``)."""
+#: --undeclared-offsets: the load cells' offsets in the log, absent from the estimator's robot file
+UNDECLARED_OFFSETS_N = (3.0, -2.0, 1.5, -2.5)
+
+
+def loadcell_robot(work: Path, filter_hz: float, offsets_n=None) -> Path:
+    """The shipped robot file with a [tensions] table (``LOADCELL``, ``filter_hz``; ``offsets_n``
+    instead of LOADCELL's)."""
     from cablepose.models.robot import default_robot_path
 
-    path = work / f"robot_loadcell_{filter_hz:g}hz.toml"
-    offs = ", ".join(f"{v:g}" for v in LOADCELL["offsets_n"])
+    offsets_n = LOADCELL["offsets_n"] if offsets_n is None else offsets_n
+    tag = "" if offsets_n == LOADCELL["offsets_n"] else "_off" + "_".join(f"{v:g}" for v in offsets_n)
+    path = work / f"robot_loadcell_{filter_hz:g}hz{tag}.toml"
+    offs = ", ".join(f"{v:g}" for v in offsets_n)
     path.write_text(default_robot_path().read_text() + f"""
 [tensions]
 std_n = {LOADCELL['std_n']}
@@ -358,6 +369,12 @@ def tension_run(log: Path, robot, mode: str, sensors: str, tensions: bool) -> di
                slack_precision=slack[flagged].mean() if flagged.any() else np.nan,
                conflict_share=flags.str.contains("tensions_conflict").mean(),
                ok_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum()))
+    # solved rows without the imprecise flag (status ok: their std is within --max-std): the
+    # solved means above include imprecise rows whose std covers tens of degrees
+    conf = ok & ~flags.str.contains("imprecise").to_numpy()
+    out.update(confident_share=conf.mean(), confident_beyond_5=int(((ep > 0.05) | (eo > np.deg2rad(5)))[conf].sum()))
+    if conf.any():
+        out.update(conf_pos_mean_cm=100 * ep[conf].mean(), conf_rot_mean_deg=np.rad2deg(eo[conf].mean()))
     if ok.any():
         out.update(pos_mean_cm=100 * ep[ok].mean(), pos_max_cm=100 * ep[ok].max(),
                    rot_mean_deg=np.rad2deg(eo[ok].mean()), rot_max_deg=np.rad2deg(eo[ok].max()),
@@ -399,20 +416,118 @@ def slack_table(work: Path) -> list[str]:
     return lines
 
 
-def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1) -> list[dict]:
-    """The ``--tensions`` case (module docstring, item 6)."""
+#: the --slack-detect logs (``REGIMES`` names, read at their full rate) and their seeds' base
+SLACK_LOGS = {"swing 100 Hz": "swing realistic", "swing 1 kHz": "swing realistic 1kHz ahrs100",
+              "driven 100 Hz": "driven realistic", "quasi-static": "quasi-static realistic"}
+
+
+def slack_detect(work: Path, seeds: int = 3, logs=tuple(SLACK_LOGS)) -> list[str]:
+    """The slack rule (``cablepose.solvers.slack.detect_slack``) against the old one (the
+    compensated stream of ``tension_stream`` below ``slack_tension_n``), per log at its full rate,
+    unfiltered and 4 Hz load cells (``LOADCELL``), ``seeds`` load-cell noise draws (the motion is
+    the same). Truth: a true tension <= 0. Per row (any cable): recall, precision, precision
+    against "a true tension below slack_tension_n" (near slack), the share of the rows without a
+    slack cable that are flagged (false rate) and of the rows whose cables are all at or above
+    slack_tension_n (false rate, taut), and the share of rows whose readings are dropped."""
+    from cablepose.models.tension_balance import tension_stream
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+    from cablepose.solvers.slack import detect_slack
+
+    lines = ["| log | load cell | rule | recall | precision | precision (near slack) | false rate | false rate (taut) "
+             "| rows dropped |", "|---|---|---|---|---|---|---|---|---|"]
+    for label in logs:
+        name = SLACK_LOGS[label]
+        make_log(work, name, False)
+        d = pd.read_parquet(work / (name.replace(" ", "_") + ".raw.parquet"))
+        t = d["t"].to_numpy()
+        G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+        args = REGIMES[name][0]
+        seed0 = int(args[args.index("--seed") + 1])
+        for fc in (0.0, 4.0):
+            r = load_robot(loadcell_robot(work, fc))
+            thr = r.slack_tension_n
+            truth, near = (G <= 0).any(axis=1), (G < thr).any(axis=1)
+            acc: dict = {"old": [], "new": []}
+            for k in range(seeds):
+                raw = tension_readings(r, t, G, load_errors(r, "realistic"), seed0 + 100 * k)
+                old = (tension_stream(r, t, raw)[0] < thr).any(axis=1)
+                det = detect_slack(r, t, raw)
+                for rule, f, drop in (("old", old, old), ("new", det.suspected.any(axis=1), det.drop.any(axis=1))):
+                    acc[rule].append((f[truth].mean() if truth.any() else np.nan, truth[f].mean() if f.any() else np.nan,
+                                      near[f].mean() if f.any() else np.nan, f[~truth].mean(), f[~near].mean(),
+                                      drop.mean()))
+            for rule in ("old", "new"):
+                a = np.array(acc[rule])
+                cells = [f"{np.nanmin(a[:, j]):.3f}-{np.nanmax(a[:, j]):.3f}" for j in range(6)]
+                lines.append(f"| {label} ({len(d)} rows, {truth.mean():.2%} slack) | "
+                             f"{'unfiltered' if fc == 0 else f'{fc:g} Hz'} | {rule} | " + " | ".join(cells) + " |")
+                print(lines[-1], flush=True)
+    return lines
+
+
+def slack_e2e(work: Path) -> list[str]:
+    """The slack flags of the estimate table (``cablepose.estimate(..., mode="dk", sensors="sli",
+    slack=True)``) on the full-rate swing with load-cell readings: 100 Hz with an unfiltered and a
+    4 Hz cell, 1 kHz (AHRS 100 Hz) with a 4 Hz cell; recall / precision of the rows flagged
+    ``slack:``, status-ok rows (solved, not imprecise) beyond 5 cm / 5 deg, rows with dropped
+    readings, seconds."""
+    lines = []
+    for name, fc in (("swing realistic", 0.0), ("swing realistic", 4.0), ("swing realistic 1kHz ahrs100", 4.0)):
+        rfile = loadcell_robot(work, fc)
+        r = load_robot(rfile)
+        log = tension_log(work, name, rfile, 1)
+        d = pd.read_parquet(log)
+        if REGIMES[name][2]:  # tension_log keeps the regime's first rows: the whole run here
+            from cablepose.sim.errors import load_errors
+            from cablepose.sim.tensions import tension_readings
+
+            d = pd.read_parquet(work / (name.replace(" ", "_") + ".raw.parquet"))
+            G = d[[f"tau{i}" for i in range(1, 5)]].to_numpy()
+            args = REGIMES[name][0]
+            raw = tension_readings(r, d["t"].to_numpy(), G, load_errors(r, "realistic"),
+                                   int(args[args.index("--seed") + 1]))
+            d[[f"tau{i}" for i in range(1, 5)]] = raw
+            for i in range(4):
+                d[f"gt_tau{i + 1}"] = G[:, i]
+            log = work / (name.replace(" ", "_") + f".{rfile.stem}.full.parquet")
+            d.to_parquet(log)
+        truth = (d[[f"gt_tau{i}" for i in range(1, 5)]].to_numpy() <= 0).any(axis=1)
+        t0 = time.perf_counter()
+        est = cablepose.estimate(log, robot=r, mode="dk", sensors="sli", slack=True, quiet=True)
+        sec = time.perf_counter() - t0
+        fl = est["flags"].fillna("").astype(str)
+        f = fl.str.contains("slack:").to_numpy()
+        ep, eo = ape(est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy(), d[GT].to_numpy())
+        ok = est["solved"].fillna(False).astype(bool).to_numpy() & ~fl.str.contains("imprecise").to_numpy()
+        lines.append(f"{name}, {'unfiltered' if fc == 0 else f'{fc:g} Hz'} load cell: {len(d)} rows, slack rows flagged "
+                     f"{f[truth].mean():.3f}, precision {truth[f].mean():.3f}, status-ok rows beyond 5 cm / 5 deg "
+                     f"{int(((ep > 0.05) | (eo > np.deg2rad(5)))[ok].sum())}, rows with dropped readings "
+                     f"{fl.str.contains('slack:l').mean():.3f}, {sec:.0f} s")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_extra: int = 1,
+                   exact: bool = True, undeclared: bool = False) -> list[dict]:
+    """The ``--tensions`` case (module docstring, item 6). ``undeclared``: the log's load cells
+    have ``UNDECLARED_OFFSETS_N`` and the estimator's robot file declares none."""
     work.mkdir(parents=True, exist_ok=True)
-    rfile = loadcell_robot(work, filter_hz)
-    exact = load_robot(rfile)
-    perturbed = dataclasses.replace(exact, mass_kg=1.02 * exact.mass_kg,
-                                    center_of_mass_m=exact.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+    rfile = loadcell_robot(work, filter_hz, list(UNDECLARED_OFFSETS_N) if undeclared else None)
+    exact_robot = load_robot(rfile)
+    if undeclared:
+        exact_robot = dataclasses.replace(exact_robot, tension_offsets_n=None)
+    perturbed = dataclasses.replace(exact_robot, mass_kg=1.02 * exact_robot.mass_kg,
+                                    center_of_mass_m=exact_robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     rows = []
     for name in regimes:
         log = tension_log(work, name, rfile, TENSION_REGIMES.get(name, 1) * every_extra)
         for mode in modes:
             for s in sets:
-                for label, r, use in (("without", perturbed, False), ("tensions perturbed", perturbed, True),
-                                      ("tensions exact", exact, True)):
+                variants = [("without", perturbed, False), ("tensions perturbed", perturbed, True)]
+                if exact:
+                    variants.append(("tensions exact", exact_robot, True))
+                for label, r, use in variants:
                     res = tension_run(log, r, mode, s, use)
                     res.update(regime=name, mode=mode, sensors=s, physics=label, loadcell_hz=filter_hz)
                     rows.append(res)
@@ -422,6 +537,8 @@ def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_ext
                           f"cover {res.get('coverage_3std', np.nan):.3f}, ok>5 {res['ok_beyond_5']}, "
                           f"pose rows {res.get('pose_share', np.nan):.3f}: {res.get('pose_pos_mean_cm', np.nan):.3f} cm / "
                           f"{res.get('pose_rot_mean_deg', np.nan):.3f} deg, "
+                          f"status ok {res['confident_share']:.3f}: {res.get('conf_pos_mean_cm', np.nan):.3f} cm / "
+                          f"{res.get('conf_rot_mean_deg', np.nan):.3f} deg, >5 {res['confident_beyond_5']}, "
                           f"slack rows {res['slack_rows']} recall {res['slack_recall']:.3f} "
                           f"precision {res['slack_precision']:.3f}, conflict {res['conflict_share']:.3f}, "
                           f"{res['seconds']:.1f} s", flush=True)
@@ -452,9 +569,26 @@ def main(argv=None) -> None:
     ap.add_argument("--loadcell-hz", type=float, default=4.0,
                     help="with --tensions: the simulated load cells' first-order filter (Hz; 0: none)")
     ap.add_argument("--every-extra", type=int, default=1, help="with --tensions: keep every k-th row more")
+    ap.add_argument("--no-exact", action="store_true", help="with --tensions: skip the exact-mass-model runs")
+    ap.add_argument("--undeclared-offsets", action="store_true",
+                    help="with --tensions: load-cell offsets of a few N in the log, none declared to the estimator")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
+    ap.add_argument("--slack-detect", action="store_true",
+                    help="only the slack detector against the old rule: swing 100 Hz / 1 kHz, driven, quasi-static, "
+                         "unfiltered and 4 Hz load cells, --seeds noise draws")
+    ap.add_argument("--seeds", type=int, default=3, help="with --slack-detect: load-cell noise draws per log")
+    ap.add_argument("--slack-e2e", action="store_true",
+                    help="only the estimate table's slack flags (dk sli --slack) on the full-rate swing")
     a = ap.parse_args(argv)
+    if a.slack_e2e:
+        a.work.mkdir(parents=True, exist_ok=True)
+        slack_e2e(a.work)
+        return
+    if a.slack_detect:
+        a.work.mkdir(parents=True, exist_ok=True)
+        slack_detect(a.work, a.seeds)
+        return
     if a.slack_table:
         a.work.mkdir(parents=True, exist_ok=True)
         print("\n".join(slack_table(a.work)))
@@ -462,7 +596,7 @@ def main(argv=None) -> None:
     if a.tensions:
         regimes = [r for r in a.regimes if r in TENSION_REGIMES] if a.regimes != list(REGIMES) else list(TENSION_REGIMES)
         rows = tensions_bench(a.work, regimes, tuple(a.sets.split(",")), tuple(a.modes.split(",")), a.loadcell_hz,
-                              a.every_extra)
+                              a.every_extra, exact=not a.no_exact, undeclared=a.undeclared_offsets)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
@@ -474,7 +608,7 @@ def main(argv=None) -> None:
         statics_ratio(a.statics_ratio, robot, tuple(a.sets.split(",")))
         return
     if a.dynamics_bound is not None:
-        dynamics_bound(a.dynamics_bound, robot, a.first or 1500, tuple(a.sets.split(",")))
+        dynamics_bound(a.dynamics_bound, robot, a.first, tuple(a.sets.split(",")))
         return
     perturbed = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg,
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))

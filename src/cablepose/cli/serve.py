@@ -20,6 +20,7 @@ from cablepose.cli.common import (
     positive_float,
     positive_int,
 )
+from cablepose.serve.realtime import DEFAULT_PRIORITY
 
 DEFAULT_PORT = 5710  # the client's default too (cablepose.serve.client.DEFAULT_PORT)
 _DELAY_KEYS = ("lengths", "swivels", "attitude")
@@ -100,6 +101,19 @@ def _hold(text: str):
     return nonnegative_float(text)
 
 
+def _priority(text: str) -> int:
+    """``--realtime PRIO``: a SCHED_FIFO priority 1-99."""
+    import argparse
+
+    try:
+        prio = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a SCHED_FIFO priority 1-99, e.g. 80") from None
+    if not 1 <= prio <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a SCHED_FIFO priority 1-99, e.g. 80")
+    return prio
+
+
 def _cpus(text: str) -> set:
     """``0`` or ``0,1`` -> {0, 1} (CPU numbers for ``os.sched_setaffinity``)."""
     import argparse
@@ -134,6 +148,18 @@ def _realtime_setup(args) -> str:
     done.append(f"gc {args.gc}")
     if args.busy_poll:
         done.append("busy poll")
+    if args.realtime is not None:  # last: the warm-up and the collection ran under the normal scheduler
+        from cablepose.serve.realtime import apply, rt_throttle
+
+        applied, warnings = apply(args.realtime)
+        throttle = rt_throttle() if args.busy_poll and applied and applied[0].startswith("SCHED_FIFO") else None
+        if throttle is not None:  # measured: p99 41 ms (docs/serve.md, "Real time")
+            warnings.append(f"--busy-poll under SCHED_FIFO: the kernel stops a spinning real-time process for "
+                            f"{(throttle[1] - throttle[0]) / 1000:g} ms of every {throttle[1] / 1e6:g} s "
+                            f"(kernel.sched_rt_runtime_us {throttle[0]}); lift it (-1) or drop --busy-poll")
+        for w in warnings:
+            print(f"cablepose serve: warning: {w}", file=sys.stderr, flush=True)
+        done.extend(applied)
     return ", ".join(done)
 
 
@@ -247,6 +273,10 @@ def add_parser(sub) -> None:
                         "wake-up latency)")
     g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
                    help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
+    g.add_argument("--realtime", type=_priority, nargs="?", const=DEFAULT_PRIORITY, default=None, metavar="PRIO",
+                   help="after the warm-up, run under the real-time scheduler SCHED_FIFO at PRIO (1-99; without a "
+                        f"value {DEFAULT_PRIORITY}) with the memory locked (mlockall), as controllers run under PREEMPT_RT; needs "
+                        "root or CAP_SYS_NICE / CAP_IPC_LOCK, else a one-line warning and the normal scheduler")
     add_termination_options(e)
     add_trust_options(e)
     e.set_defaults(func=cmd_serve)

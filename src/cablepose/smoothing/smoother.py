@@ -84,6 +84,13 @@ PHYSICS_DECREMENT_TOL = 1.0
 #: statics rows on the quasi-static sli log stop at a predicted decrease of 8.7 on a cost of
 #: 10,286, whose spread is 143, while the full step raises the cost to 71,823)
 PHYSICS_DECREMENT_SPREAD = 0.1
+#: the solve without the physics that gives the dynamics solve its start ends at an accepted step
+#: that lowered the cost by at most this fraction of sqrt(2 cost) (one std of the chi-square): the
+#: dynamics rows then move the cost by far more (on the 49 s swing, sl: from 17,057 to 49,773 at
+#: the start of the dynamics solve), so a start converged below the data's spread buys nothing;
+#: measured on that swing (seed 4): sl 15 -> 10 iterations in all, the errors 0.452 / 1.390 ->
+#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py)
+DYNAMICS_START_SPREAD = 1.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
@@ -495,8 +502,8 @@ def smooth_trajectory(
     ``DynamicsFactor`` objects on the GTSAM path. ``statics``: the static equilibrium of every
     pose (:func:`cablepose.models.statics.statics_residual`; quasi-static logs only, an
     underactuated robot), vectorized the same way. ``tensions`` (N, n) N, measured (the log's
-    tau columns; issue 21): slack cables' length and swivel readings are dropped (flags
-    ``slack:<channel>``, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
+    tau columns; issue 21): slack cables flagged, and dropped where the slack is sustained
+    (:func:`cablepose.solvers.dk.apply_slack`, as :func:`cablepose.solvers.dk.solve_trajectory`); with the parameter
     ``tensions``, the measured tensions' wrench balance joins every pose, each row's 6 rows under a
     Cauchy loss at the 99.9% chi-square quantile (:mod:`cablepose.smoothing.tension_terms`; flag
     ``tensions_conflict`` where the final solution is beyond it).
@@ -557,7 +564,7 @@ def smooth_trajectory(
     term = init_termination or paper_setting("B-3sigma", robot)
     Zs = np.where(np.isinf(Z), np.nan, Z)
     T_meas, T_std = measured_tensions(robot, t, tensions, N)
-    Zs, slack_flags = apply_slack(robot, Zs, T_meas)
+    Zs, slack_flags = apply_slack(robot, Zs, tensions, t)
     if p.tensions and T_meas is None:
         raise ValueError("smooth_trajectory: tensions=True needs the measured tensions (tensions=...)")
     tension_terms = TensionTerms(robot, T_meas, T_std) if p.tensions else None
@@ -669,7 +676,8 @@ def smooth_trajectory(
                               extra)
         values, rep = gauss_newton(values, plain.linearize, plain.cost, plain.ordering,
                                    solve=plain.solve if use_chain else None, max_iterations=max_iterations,
-                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)")
+                                   rel_tol=rel_tol, step_tol=step_tol, progress=progress, desc="smooth (no physics)",
+                                   spread_tol=DYNAMICS_START_SPREAD if dynamics else 0.0)
         rep.bayes_net = None
         del plain
         plain_values = values
