@@ -75,19 +75,41 @@ def _std_ratio(ref, got):
 
 
 def test_defaults_stay_within_a_fraction_of_the_std(robot, swing):
-    """The served defaults (only the newest 8 states relinearized; the periodic q updates
-    after the first one on a worker thread, none before t = 7 s) differ from the window by
-    < 0.1 std (measured on a 12 s swing: max 0.034, p99 0.014 std): a tenth of the reported
-    std, far inside the pose's own uncertainty."""
+    """The served defaults: only the newest 8 states relinearized (with the first q update in
+    line: < 0.1 std from the window; measured on a 12 s swing: max 0.034, p99 0.014 std), and
+    the first q update (t = 2 s) computed on the worker thread and applied 0.05 s later
+    (``psd_first_delay_s``): the replies in between keep the start q, so they differ more, there
+    only (measured: 0.79 std at most, 124 rows, t = 2.016-2.139 s), at an error against the truth
+    within 5% of the window's over that half second (measured +3.6% / +0.3%)."""
+    from cablepose.models.rotations import rotation_angle_between
+
     n = 3000
     ref = _feed(SlidingWindow(robot, 0.2, sensors="sli"), swing.t[:n], swing.measurements[:n])
-    w = StreamWindow(robot, 0.2, sensors="sli")
+    w = StreamWindow(robot, 0.2, sensors="sli", psd_first_delay_s=None)
     got = _feed(w, swing.t[:n], swing.measurements[:n])
+    w.close()
     assert [x[2] for x in ref] == [x[2] for x in got]
     rp, rr = _std_ratio(ref, got)
     assert np.nanmax(rp) < 0.1 and np.nanmax(rr) < 0.1
     assert np.nanmax(rp) > 0.0  # the bound on relinearization does change something (the test can fail)
+    w = StreamWindow(robot, 0.2, sensors="sli", psd_wait=True)  # applied at 2.05 s, however slow the machine
+    got = _feed(w, swing.t[:n], swing.measurements[:n])
     w.close()
+    assert [x[2] for x in ref] == [x[2] for x in got]
+    assert [h[0] for h in w.psd_history] == [2.0]
+    rp, rr = _std_ratio(ref, got)
+    apart = np.flatnonzero((rp > 0.1) | (rr > 0.1))
+    assert apart.size > 0  # the delay is real
+    t_apart = swing.t[apart]
+    assert t_apart.min() > 2.0 and t_apart.max() < 2.0 + 0.05 + 0.2  # the delay, then the lag
+    assert np.nanmax(rp) < 1.0 and np.nanmax(rr) < 1.0
+    span = slice(1900, 2400)  # 1.9-2.4 s: the update, the delay, the lag
+    truth = swing.ground_truth[span]
+    Xa, Xb = (np.array([x[1] for x in o])[span] for o in (ref, got))
+    pos = [np.linalg.norm(X[:, :3] - truth[:, :3], axis=1).mean() for X in (Xa, Xb)]
+    rot = [rotation_angle_between(rotation_from_rpy(X[:, 3:]), rotation_from_rpy(truth[:, 3:])).mean()
+           for X in (Xa, Xb)]
+    assert pos[1] < 1.05 * pos[0] and rot[1] < 1.05 * rot[0]
 
 
 def _doctored(robot, log):
@@ -139,7 +161,7 @@ def test_q_on_the_worker_thread_equals_the_update_in_line(robot, swing):
     psd_delay_s later, equal to the same update computed at once and applied at the same
     sample; and not equal to applying it at once (the delay is real)."""
     n = 3000
-    kw = dict(sensors="sli", psd_update_s=0.5, relin_rows=0)
+    kw = dict(sensors="sli", psd_update_s=0.5, relin_rows=0, psd_wait=True)
     a = StreamWindow(robot, 0.2, psd_delay_s=0.1, psd_thread=True, **kw)
     b = StreamWindow(robot, 0.2, psd_delay_s=0.1, psd_thread=False, **kw)
     c = StreamWindow(robot, 0.2, psd_delay_s=None, **kw)
@@ -152,6 +174,33 @@ def test_q_on_the_worker_thread_equals_the_update_in_line(robot, swing):
     np.testing.assert_array_equal(np.array([h[1] for h in a.psd_history]), np.array([h[1] for h in b.psd_history]))
     _assert_same(ra, rb, atol=0.0)
     assert not np.allclose(np.array([x[1] for x in ra]), np.array([x[1] for x in rc]), rtol=0, atol=1e-12)
+
+
+def test_a_late_q_update_never_blocks_a_sample(robot, swing, monkeypatch):
+    """The serve default (psd_wait False): a q update not finished at its time is not waited
+    for; it applies at the first sample after it finished (counted in psd_late)."""
+    import threading
+
+    from cablepose.serve import window_stream as wsm
+
+    go = threading.Event()
+    q_new = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.1])
+
+    def slow(*args):
+        go.wait(60)
+        return q_new
+
+    monkeypatch.setattr(wsm, "_psd_job", slow)
+    w = StreamWindow(robot, 0.2, sensors="sli")
+    _feed(w, swing.t[:2300], swing.measurements[:2300])  # the first update was due at 2.05 s
+    assert w.psd_late == 1 and w.psd_waits == 0 and not w.psd_history
+    assert not np.array_equal(w.q, q_new)
+    go.set()
+    w._psd_job[1].result()
+    _feed(w, swing.t[2300:2400], swing.measurements[2300:2400])
+    w.close()
+    assert [h[0] for h in w.psd_history] == [2.0]
+    np.testing.assert_array_equal(w.q, q_new)
 
 
 def test_bad_options(robot):
@@ -222,3 +271,38 @@ def test_a_short_budget_gives_the_light_update_flagged(robot, swing):
     assert np.isfinite(np.array([x[4] for x in got])).all()
     rp, rr = _std_ratio(ref, got)
     assert np.nanmax(rp[200:]) < 1.0 and np.nanmax(rr[200:]) < 1.0
+
+
+def test_window_warm_up_leaves_nothing_to_compile(robot, swing):
+    """serve --mode window after its warm-up: no numba kernel on the packet path or the q
+    worker's (the window step, the chain kernels, batch DK, the evidence search) gets a new
+    compiled version over a stream past the first q update (a first-use compilation is tens of
+    milliseconds: a packet must never pay it), and that update is applied."""
+    import numba
+
+    import cablepose.smoothing.chain_kernels as CK
+    import cablepose.smoothing.psd as P
+    import cablepose.smoothing.window_chain as WC
+    import cablepose.solvers.kernels as K
+    import cablepose.solvers.leverage as L
+
+    mods = (window_step, CK, WC, K, L, P)
+
+    def versions():
+        return {f"{mod.__name__}.{k}": len(v.signatures) for mod in mods for k, v in vars(mod).items()
+                if isinstance(v, numba.core.registry.CPUDispatcher)}
+
+    est = _serve(robot, ["--mode", "window", "--lag", "0.2"])
+    est.warm_up()
+    before = versions()
+    n = 2300  # the first q update at 2 s, applied from 2.05 s
+    for i in range(n):
+        est.step(float(swing.t[i]), swing.measurements[i])
+    w = est.window
+    if w._psd_job is not None:
+        w._psd_job[1].result()
+        est.step(float(swing.t[n]), swing.measurements[n])
+    w.close()
+    assert [h[0] for h in w.psd_history] == [2.0]
+    assert w.compiled_updates >= n - 1
+    assert versions() == before

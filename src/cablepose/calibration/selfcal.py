@@ -62,7 +62,14 @@ from cablepose.calibration.params import (
     parameter_names,
     parse_groups,
 )
-from cablepose.calibration.solver import initial_poses, solve_calibration, calibrate
+from cablepose.calibration.solver import (
+    _huber,
+    calibrate,
+    initial_poses,
+    reading_rates,
+    solve_calibration,
+    whitened_residuals,
+)
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -98,6 +105,14 @@ _HUBER_K = 3.0
 #: applied, the smoother was 7 % worse. The real 10 ms latency gains 0.015 per reading, a
 #: -0.6 deg mounting 0.003 (0.0033 at 1 kHz with the AHRS at 100 Hz).
 MIN_GAIN_PER_READING = 1e-3
+#: Smallest significance of a group's held-out gain: its mean over the held-out time blocks
+#: of both folds over the standard error of that mean (a t statistic, about 15 degrees of
+#: freedom with 16 blocks).
+MIN_GAIN_T = 2.5
+#: Largest chance (p-value) that an applied group's value is its prior plus its own std's
+#: scatter: a group whose chi-square against the prior (over the reported std, model error
+#: included) is below the 1 - p quantile is not applied.
+PRIOR_SIGNIFICANCE = 0.01
 #: Smallest std (s) an applied latency is reported with (:func:`model_error_floor`).
 LATENCY_MODEL_ERROR_S = 0.001
 #: Most rows of the refinements and held-out checks (the global delay search uses every row).
@@ -327,7 +342,7 @@ class _Scorer:
         self.R0[good] = rotation_from_rpy(X[good, 3:])
         self.p0[good] = X[good, :3]
 
-    def __call__(self, c: np.ndarray, rows: np.ndarray) -> tuple[float, int]:
+    def __call__(self, c: np.ndarray, rows: np.ndarray) -> tuple:
         use = rows & self.ok
         Zs = shift_delayed_streams(self.robot, self.t, self.Z, c)[0]
         use = use & (np.isfinite(Zs).sum(axis=1) >= 7)
@@ -336,7 +351,14 @@ class _Scorer:
                                      np.zeros(0, dtype=int), self.pr, self.halfwidth_s, _HUBER_K, 10, 1e-3)
         self.R0, self.p0 = np.where(use[:, None, None], R, self.R0), np.where(use[:, None], p, self.p0)
         count = int(np.isfinite(Zs[use]).sum())
-        return float(cost), count
+        # each row's share of the cost (the same robust whitened residuals at the solved poses),
+        # for the blocks' gains of the significance test
+        c_ = np.asarray(c, float)
+        Zn, shift, F = shift_delayed_streams(self.robot, self.t, self.Z, c_, noise=True)
+        rates = reading_rates(self.robot, self.t, R, p, c_, use, self.halfwidth_s)
+        e, mask, _, _, _ = whitened_residuals(self.robot, self.t, Zn, R, p, c_ - shift, use, rates, False, F)
+        row_cost = np.where(mask, _huber(e, _HUBER_K)[0], 0.0).sum(axis=1)
+        return float(cost), count, row_cost, mask.sum(axis=1)
 
 
 def _stage(robot, t, Z, sensors, requested, prior, rows, X_sl, halfwidth_s, max_delay_s,
@@ -545,6 +567,8 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     # every k-th of them
     keep = calibration_rows(robot, t, Zm, sensors, max_rows)
     info["samples_calibration"] = int(keep.size)
+    blk = np.floor((t - t[0]) / block).astype(np.int64)[keep]
+    t_all, Z_all = t, Zm
     t, Zm, fold = t[keep], Zm[keep], fold[keep]
     X0, ok0 = initial_poses(robot, t, Zm, sensors, prior.prior_value, rate_halfwidth_s, _HUBER_K)
     # each fold's refinements and held-out scores run on that fold's rows and a margin (the rate
@@ -556,14 +580,38 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     scorers = [_Scorer(robot, t[sub[g]], Zm[sub[g]], X0[sub[g]], ok0[sub[g]], rate_halfwidth_s) for g in (0, 1)]
 
     scored: dict = {}
+    scorers_of = {"all": scorers}
 
-    def score(c, g):
+    def score_full(c, g, which="all"):
+        key = (g, which, np.asarray(c, dtype=float).tobytes())
+        if which not in scorers_of:  # the lengths and swivels alone (the AHRS left out)
+            Zsl = Zm.copy()
+            Zsl[:, robot.channel_slices()["i"]] = np.nan
+            scorers_of[which] = [_Scorer(robot, t[sub[h]], Zsl[sub[h]], X0[sub[h]], ok0[sub[h]], rate_halfwidth_s)
+                                 for h in (0, 1)]
+        if key not in scored:
+            scored[key] = scorers_of[which][g](c, fold[sub[g]] == g)
+        return scored[key]
+
+    def score(c, g, which="all"):
         """Held-out cost (and readings) of calibration value c on fold g's rows (each value
         scored once: the check below asks for the same calibration with every group)."""
-        key = (g, np.asarray(c, dtype=float).tobytes())
-        if key not in scored:
-            scored[key] = scorers[g](c, fold[sub[g]] == g)
-        return scored[key]
+        return score_full(c, g, which)[:2]
+
+    def block_gains(c_without, c_with, g, which="all"):
+        """The held-out gain of c_with over c_without in each time block of fold g (whitened
+        cost units, per block's readings as in the fold's total)."""
+        _, _, r0, k0 = score_full(c_without, g, which)
+        _, _, r1, k1 = score_full(c_with, g, which)
+        b = blk[sub[g]]
+        own = fold[sub[g]] == g
+        out = []
+        for j in np.unique(b[own]):
+            m = own & (b == j)
+            n0, n1 = float(k0[m].sum()), float(k1[m].sum())
+            if n0 >= 1 and n1 >= 1:
+                out.append((r0[m].sum() / n0 - r1[m].sum() / n1) * n0)
+        return out
 
     sl = group_slices(n)
     # joint refinement of the requested groups on each fold, from the staged start. A group the
@@ -690,21 +738,49 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     # held-out check, backwards through the stages (offsets first, the delays last): each group
     # of the kept set is set back to its prior and the other fold's cost compared
     kept = [g for g in order if not why[g]]
-    gains_of: dict[str, tuple] = {}
-    for g in reversed(order):
-        if g not in kept:
-            continue
-        gains, counts = [], []
+    # the mounting held at its prior because this log does not determine it: its prior error
+    # stays in every AHRS reading, and offsets fitted with those readings can take it up (the
+    # quasi-static raster with a -0.6 deg mounting the log does not determine: the length
+    # offsets passed the held-out check at chi2 22 and the smoother came out 26 % worse). The
+    # offsets must then also lower the held-out cost of the lengths and swivels alone
+    mount_held = "imu" in order and "i" in sensors and bool(why["imu"])
+
+    def heldout(g, which):
+        """Each fold's estimate of ``g`` (with the kept groups) scored on the other fold: the
+        two gains, the readings, and the gain's t over the held-out blocks."""
+        gains, counts, bg = [], [], []
         for f in (0, 1):
             other = 1 - f
             c_with = _with(prior.prior_value, raw[f], kept, n)
             c_without = _with(prior.prior_value, raw[f], [h for h in kept if h != g], n)
-            c1, k1 = score(c_with, other)
-            c0, k0 = score(c_without, other)
+            c1, k1 = score(c_with, other, which)
+            c0, k0 = score(c_without, other, which)
             gains.append((c0 / max(k0, 1) - c1 / max(k1, 1)) * max(k0, 1))
             counts.append(k0)
+            bg.extend(block_gains(c_without, c_with, other, which))
+        bg_a = np.asarray(bg, dtype=float)
+        t_gain = (float(bg_a.mean() / (bg_a.std(ddof=1) / np.sqrt(bg_a.size))) if bg_a.size >= 3 and bg_a.std(ddof=1) > 0
+                  else float("nan"))
+        return gains, counts, t_gain, bg_a.size
+
+    gains_of: dict[str, tuple] = {}
+    gain_t: dict[str, float] = {}
+    for g in reversed(order):
+        if g not in kept:
+            continue
+        gains, counts, t_gain, nb = heldout(g, "all")
         gains_of[g] = (gains, counts)
+        gain_t[g] = t_gain
         k = sl[g].stop - sl[g].start
+        if mount_held and g in ("swivels", "lengths", "scale") and min(gains) > 0 and t_gain >= MIN_GAIN_T:
+            g_sl, _, t_sl, _ = heldout(g, "sl")
+            info.setdefault("heldout_gain_sl", {})[g] = [float(sum(g_sl)), t_sl]
+            if min(g_sl) <= 0 or sum(g_sl) <= k or not t_sl >= MIN_GAIN_T:
+                why[g].append(f"confounded with the AHRS mounting, which this log does not determine: held at its "
+                              f"prior, its error is what the group fits (without the AHRS, held-out gain folds "
+                              f"{g_sl[0]:+.3g}, {g_sl[1]:+.3g}, t = {t_sl:.3g})")
+                kept.remove(g)
+                continue
         total = float(sum(gains))
         per_reading = total / max(sum(counts), 1)
         va, vb = raw[0][sl[g]], raw[1][sl[g]]
@@ -713,6 +789,9 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
         if min(gains) <= 0 or total <= k:
             why[g].append(f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; "
                           f"needs > 0 each and > {k} in total)")
+        elif not t_gain >= MIN_GAIN_T:
+            why[g].append(f"the held-out gain is not significant (t = {t_gain:.3g} over {nb} held-out "
+                          f"blocks, needs {MIN_GAIN_T:g})")
         elif per_reading < MIN_GAIN_PER_READING:
             why[g].append(f"too small an effect to tell from model error (held-out gain {per_reading:.2g} per "
                           f"reading, needs {MIN_GAIN_PER_READING:g})")
@@ -731,35 +810,77 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                                    "lowers the held-out cost in both folds", gain,
                                    (float(gains[0]), float(gains[1])),
                                    (raw[0][sl[g]].tolist(), raw[1][sl[g]].tolist())))
-    accepted = [g for g in order if g in kept]
-    current = [_with(prior.prior_value, raw[f], accepted, n) for f in (0, 1)]
-
     info["heldout_gain"] = {r.group: r.heldout_gain for r in reports}
-    info["applied_groups"] = list(accepted)
-    info["not_applied"] = {r.group: r.reason for r in reports if not r.applied}
-    if not accepted:
-        cal = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
-                          prior.prior_value.copy(), prior.prior_std.copy(),
-                          {**info, "stop_reason": "no group passed the held-out check"})
-        return SelfCalibration(cal, tuple(reports), "no group passed the held-out check", True,
-                               tuple(staged), info)
-    say(f"self-calibration: final joint solve of {', '.join(accepted)}")
-    start = 0.5 * (current[0] + current[1])
-    res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
-                    initial_xyz_rpy=np.where(ok0[:, None], warm(results), np.nan), method="lm",
-                    max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, joint_start=True)
-    cal = res.calibration
-    converged = bool(cal.info.get("converged", True))
-    est = cal.estimated.copy()
-    std = cal.std.copy()
-    spread = 0.5 * np.abs(current[0] - current[1])
-    std[est] = np.maximum(np.maximum(std[est], spread[est]), model_error_floor(robot)[est])
-    rep2 = []
-    for r in reports:
-        if r.applied and (not converged or not np.all(est[sl[r.group]])):
-            r = replace(r, applied=False, reason="the final joint solve " +
-                        ("did not converge" if not converged else "found it unobservable"))
-        rep2.append(r)
+    info["heldout_gain_t"] = dict(gain_t)
+    from scipy.special import chdtri  # scipy's import is deferred to the solve, as in startup.py
+
+    floor = model_error_floor(robot)
+    info["prior_chi2"] = {}
+    while True:
+        accepted = [r.group for r in reports if r.applied]
+        info["applied_groups"] = list(accepted)
+        info["not_applied"] = {r.group: r.reason for r in reports if not r.applied}
+        if not accepted:
+            cal = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                              prior.prior_value.copy(), prior.prior_std.copy(),
+                              {**info, "stop_reason": "no group passed the held-out check"})
+            return SelfCalibration(cal, tuple(reports), "no group passed the held-out check", True,
+                                   tuple(staged), info)
+        current = [_with(prior.prior_value, raw[f], accepted, n) for f in (0, 1)]
+        say(f"self-calibration: final joint solve of {', '.join(accepted)}")
+        start = 0.5 * (current[0] + current[1])
+        res = calibrate(robot, t, Zm, sensors=sensors, groups=tuple(accepted), prior=prior, initial_value=start,
+                        initial_xyz_rpy=np.where(ok0[:, None], warm(results), np.nan), method="lm",
+                        max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, joint_start=True)
+        cal = res.calibration
+        converged = bool(cal.info.get("converged", True))
+        est = cal.estimated.copy()
+        std = cal.std.copy()
+        # the std holds the white-noise std and what the two folds disagree on (model error
+        # that follows the motion of each fold's blocks: independent of the noise, so the two
+        # add), and is at least the model-error floor
+        spread = 0.5 * np.abs(current[0] - current[1])
+        std[est] = np.hypot(std[est], spread[est])
+        std_data = std.copy()  # what this log says (noise and fold disagreement), for the significance
+        std[est] = np.maximum(std[est], floor[est])
+        if "imu" in accepted and X_sl is not None:
+            # an AHRS bias that drifts through the log (the realistic AHRS: 0.024 deg/min of yaw,
+            # 1.5 deg over the hour-long raster) moves the mounting in time, and the interleaved
+            # folds share it: the halves of the log do not. The mounting's std is at least the
+            # difference of the first and second half's estimates (on the raster the yaw was
+            # 1.8-4.2 of its std from the truth without it). Only the reported std: the
+            # chi-square against the prior above uses the noise and the folds
+            halves = _mounting_halves(robot, t_all, Z_all, X_sl, float(cal.value[sl["imu_delay"]][0]))
+            if halves is not None:
+                info["mounting_halves_spread_deg"] = [float(v) for v in np.rad2deg(halves)]
+                info["mounting_std_data_deg"] = [float(v) for v in np.rad2deg(std_data[sl["imu"]])]
+                m = sl["imu"]
+                std[m] = np.where(est[m], np.maximum(std[m], halves), std[m])
+        rep2, refused = [], False
+        for r in reports:
+            if r.applied and (not converged or not np.all(est[sl[r.group]])):
+                r = replace(r, applied=False, reason="the final joint solve " +
+                            ("did not converge" if not converged else "found it unobservable"))
+            elif r.applied:
+                # a value within its own std (the noise's and what the folds disagree on) of
+                # the prior is no evidence of a calibration: applied, it is as likely to hurt
+                # as to help
+                g = r.group
+                zz = (cal.value[sl[g]] - prior.prior_value[sl[g]]) / std_data[sl[g]]
+                chi2 = float(zz @ zz)
+                need = float(chdtri(zz.size, PRIOR_SIGNIFICANCE))
+                info["prior_chi2"][g] = chi2
+                if not chi2 >= need:
+                    r = replace(r, applied=False, reason=(
+                        f"not distinguishable from its prior: chi2 {chi2:.3g} of its {zz.size} parameter(s) "
+                        f"against the prior over their std (fold disagreement included), needs {need:.3g} "
+                        f"(p = {PRIOR_SIGNIFICANCE:g})"))
+                    refused = True
+            rep2.append(r)
+        if refused and any(r.applied for r in rep2):
+            reports = rep2  # solve again with the groups left
+            continue
+        break
     keep = np.zeros(est.size, bool)
     for r in rep2:
         if r.applied:
@@ -772,6 +893,30 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     info["fold_spread"] = {nm: float(s) for nm, s, k in zip(parameter_names(n), spread, keep) if k}
     out = Calibration(n, value, std, keep, prior.prior_value.copy(), prior.prior_std.copy(), info)
     return SelfCalibration(out, tuple(rep2), res.stop_reason, converged, tuple(staged), info)
+
+
+def _mounting_halves(robot: Robot, t, Z, X_ref, delay_s: float):
+    """The difference (3,) rad of the AHRS mounting estimated on the first and on the second
+    half of the log (a bias drifting linearly by D through the log: the halves differ by D/2,
+    and one constant is D/2 from the bias at either end of the log) (robust chordal mean of R_ref^T R_ahrs, the reference attitude
+    ``X_ref`` (N, 6; NaN where not solved) at t - ``delay_s``); None with too few readings."""
+    ch = robot.channel_slices()
+    A = np.asarray(Z, dtype=float)[:, ch["i"]]
+    f = np.isfinite(X_ref).all(axis=1)
+    if f.sum() < 20:
+        return None
+    tq = t - delay_s
+    ia = np.flatnonzero(np.isfinite(A).all(axis=1) & (tq >= t[f][0]) & (tq <= t[f][-1]))
+    if ia.size < 20:
+        return None
+    ref = np.stack([np.interp(tq[ia], t[f], np.unwrap(X_ref[f, 3 + k])) for k in range(3)], axis=1)
+    mid = 0.5 * (t[0] + t[-1])
+    est = []
+    for part in (t[ia] < mid, t[ia] >= mid):
+        if part.sum() < 10:
+            return None
+        est.append(_mounting(rotation_from_rpy(ref[part]), rotation_from_rpy(A[ia[part]])))
+    return np.abs(est[0] - est[1])
 
 
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
