@@ -201,6 +201,10 @@ def test_auto_setting_per_robot_and_mode(robot):
     cfg = Config()
     assert statics_setting(cfg, robot) == (True, True)
     assert statics_setting(dataclasses.replace(cfg, mode="window"), robot) == (False, False)
+    # batch keeps its speed where lengths and swivels solve it; si needs statics to be solved at all
+    assert statics_setting(dataclasses.replace(cfg, mode="batch"), robot) == (False, False)
+    assert statics_setting(Config.from_mapping({"mode": "batch", "sensors": "si"}), robot) == (True, True)
+    assert statics_setting(Config.from_mapping({"mode": "batch", "statics": True}), robot) == (True, False)
     assert statics_setting(Config.from_mapping({"statics": True}), robot) == (True, False)
     assert statics_setting(Config.from_mapping({"statics": False}), robot) == (False, False)
     # auto: the sets with swivels only (measured: li lost on the swing with a centre-of-mass error)

@@ -182,7 +182,10 @@ def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tu
     ``on``: (True, False), the declared model error only; ``off``: (False, False); ``auto``: on with
     the motion term (:func:`cablepose.models.statics.statics_motion_sigmas`) for an underactuated
     robot in dk, batch and smooth without measured tensions (their wrench balance is the same
-    equilibrium) on the sets :func:`auto_statics_set` admits; else off (window: no statics rows)."""
+    equilibrium) on the sets :func:`auto_statics_set` admits; else off (window: no statics rows).
+    In batch, auto adds them only where the set needs them to be solved at all (si): batch is the
+    vectorized fast path, and its statics re-solve every row with the per-sample solver (measured
+    5-9x batch's time on sl and sli, docs/physics.md); ``on`` still asks for them."""
     v = config.trust.statics
     if v == "on":
         return True, False
@@ -191,6 +194,8 @@ def statics_setting(config: Config, robot: Robot, mode: str | None = None) -> tu
     mode = config.mode if mode is None else mode
     sens = sensors_for(robot, config.input.sensors)
     if robot.n_cables >= 6 or mode == "window" or config.trust.tensions or not auto_statics_set(sens):
+        return False, False
+    if mode == "batch" and "l" in sens:  # lengths and swivels solve batch rows without statics
         return False, False
     return True, True
 
