@@ -38,7 +38,8 @@ if numba is not None:
     _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
     @_jit_inline
-    def _skew(w, out):
+    def skew_into(w, out):
+        """out (3, 3) = [w]x, the skew-symmetric matrix of w (shared by the dynamics kernels)."""
         out[0, 0] = 0.0
         out[0, 1] = -w[2]
         out[0, 2] = w[1]
@@ -55,7 +56,7 @@ if numba is not None:
         th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
         th = np.sqrt(th2)
         W = np.empty((3, 3))
-        _skew(w, W)
+        skew_into(w, W)
         if th < 1e-2:  # series: the closed forms lose digits to cancellation below this
             a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
             b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
@@ -101,7 +102,7 @@ if numba is not None:
         th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
         th = np.sqrt(th2)
         W = np.empty((3, 3))
-        _skew(w, W)
+        skew_into(w, W)
         if th < 1e-2:
             c = 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0
         else:
@@ -115,8 +116,8 @@ if numba is not None:
         th = np.sqrt(th2)
         W = np.empty((3, 3))
         V = np.empty((3, 3))
-        _skew(w, W)
-        _skew(v, V)
+        skew_into(w, W)
+        skew_into(v, V)
         WV = W @ V
         VW = V @ W
         WVW = WV @ W
@@ -154,7 +155,7 @@ if numba is not None:
         th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
         th = np.sqrt(th2)
         W = np.empty((3, 3))
-        _skew(w, W)
+        skew_into(w, W)
         if th < 1e-2:
             c = 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0
         else:
@@ -173,7 +174,7 @@ if numba is not None:
         th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
         th = np.sqrt(th2)
         W = np.empty((3, 3))
-        _skew(w, W)
+        skew_into(w, W)
         if th < 1e-2:
             b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
             c = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
@@ -188,7 +189,7 @@ if numba is not None:
         """Ad(T) (6, 6) for the tangent [omega, v]: [[R, 0], [skew(p) R, R]]."""
         A = np.zeros((6, 6))
         P = np.empty((3, 3))
-        _skew(p, P)
+        skew_into(p, P)
         A[:3, :3] = R
         A[3:, 3:] = R
         A[3:, :3] = P @ R
@@ -200,8 +201,8 @@ if numba is not None:
         A = np.zeros((6, 6))
         W = np.empty((3, 3))
         V = np.empty((3, 3))
-        _skew(x[:3], W)
-        _skew(x[3:], V)
+        skew_into(x[:3], W)
+        skew_into(x[3:], V)
         A[:3, :3] = W
         A[3:, 3:] = W
         A[3:, :3] = V

@@ -46,6 +46,8 @@ def kernel_geometry(robot: Robot):
 
 
 if numba is not None:
+    from cablepose.smoothing.chain_kernels import skew_into  # the one compiled skew-matrix writer
+
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
@@ -54,18 +56,6 @@ if numba is not None:
         out[0] = a[1] * b[2] - a[2] * b[1]
         out[1] = a[2] * b[0] - a[0] * b[2]
         out[2] = a[0] * b[1] - a[1] * b[0]
-
-    @_jit_inline
-    def _skew(w, out):
-        out[0, 0] = 0.0
-        out[0, 1] = -w[2]
-        out[0, 2] = w[1]
-        out[1, 0] = w[2]
-        out[1, 1] = 0.0
-        out[1, 2] = -w[0]
-        out[2, 0] = -w[1]
-        out[2, 1] = w[0]
-        out[2, 2] = 0.0
 
     @_jit
     def _pose_geometry(R, p, A, Dp, X, Y, Zx, rad, jac, Wp, dWp, valid):
@@ -288,7 +278,7 @@ if numba is not None:
         dtq = np.empty((3, 6))
         df0 = np.empty((3, 6))
         df1 = np.empty((3, 6))
-        _skew(rG, sk_rG)
+        skew_into(rG, sk_rG)
         total = 0.0
         for k in range(M):
             w0 = Wtw[k]
@@ -446,10 +436,10 @@ if numba is not None:
                 fj = f0 if side == 0 else f1
                 Rr = RrG0 if side == 0 else RrG1
                 # dwh: rows 0-2 d f / d omega = R [aG]x / |g|; rows 3-5 [f]x R [rG]x + [RrG]x df + R [tq]x / mg
-                _skew(aG, sk_a)
-                _skew(fj, sk_f)
-                _skew(Rr, sk_r)
-                _skew(tq, sk_q)
+                skew_into(aG, sk_a)
+                skew_into(fj, sk_f)
+                skew_into(Rr, sk_r)
+                skew_into(tq, sk_q)
                 for r in range(6):
                     for c in range(6):
                         dwh[r, c] = 0.0
@@ -502,12 +492,12 @@ if numba is not None:
                         Jt[6 + i, off + c] = (mg / spen[i]) * Gr[i, c] if active[i] else 0.0
             # --- Jacobians w.r.t. the two twists (columns 6-11 and 18-23) ---------------------
             _cross(om, rG, tmp)
-            _skew(vv, sk_v)
-            _skew(om, sk_om)
-            _skew(tmp, sk_omrG)
-            _skew(Iom, sk_Iom)
-            _skew(RrG0, sk_r0)
-            _skew(RrG1, sk_r1)
+            skew_into(vv, sk_v)
+            skew_into(om, sk_om)
+            skew_into(tmp, sk_omrG)
+            skew_into(Iom, sk_Iom)
+            skew_into(RrG0, sk_r0)
+            skew_into(RrG1, sk_r1)
             for r in range(3):
                 for c in range(3):
                     s_ = 0.0
