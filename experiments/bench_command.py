@@ -1,69 +1,117 @@
-"""The whole ``cablepose estimate`` command, now against a baseline revision, interleaved.
+"""The whole ``cablepose estimate`` command, now against a baseline revision, paired and interleaved.
 
-    python experiments/bench_command.py --baseline-rev 71328b8 --modes dk,batch --samples 4000 --repeats 5
+    python experiments/bench_command.py --baseline-rev c3a2954 --modes window --samples 4000,20000 --repeats 5
+    python experiments/bench_command.py --baseline-rev c3a2954 --modes dk,smooth --args=--no-statics
 
 Each run is a fresh interpreter (``python -m cablepose estimate LOG --mode M --quiet --out OUT``, the
-console script's path: start-up, imports, reading, solving, statuses, writing, the process's end), on a warm numba cache (one untimed run of each
-package first). Runs alternate now / baseline, so a change of machine load hits both; the
-figure is the median of ``--repeats`` pairs and the median of the per-pair ratios. The tables
-of the two packages are compared on the columns they share (statuses, flags, poses).
+console script's path: start-up, imports, reading, solving, statuses, writing, the process's end), on a
+warm numba cache (one untimed run of each package first). Runs alternate now / baseline (now first in
+even pairs, the baseline first in odd ones), so a change of machine load hits both. Each figure is the
+speed-up of a pair (baseline seconds / now seconds: above 1 = faster now), reported as the median and
+the range over ``--repeats`` pairs, for the wall time and for the child's own CPU seconds
+(``os.wait4``; on a loaded machine they vary much less than the wall time, since waiting for a core
+does not count). The tables of the two packages are compared on the columns they share (statuses,
+poses).
+
+The log of each size is the simulated eq. 18 log of ``--errors`` (seed 1): ``realistic`` is the one
+``first_run.py`` writes, the others the ones ``bench_all.py`` writes; ``--log`` gives a file instead.
+``--args`` adds options to both commands (e.g. ``--args=--no-statics``; a baseline that does not know
+an option fails that mode).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import statistics
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_common import markdown_table, package_description, revision_env, run_child  # noqa: E402
-from first_run import make_log  # noqa: E402
+from bench_common import child_usage, markdown_table, package_description, revision_env  # noqa: E402
 
 CLI = [sys.executable, "-m", "cablepose"]  # the console script's path (the process ends as a user's does)
+
+
+def bench_log(samples: int, errors: str) -> Path:
+    """The cached simulated log of ``samples`` rows with ``errors`` (seed 1)."""
+    if errors == "realistic":
+        from first_run import make_log
+
+        return make_log(samples, Path(tempfile.gettempdir()) / f"first_run_{samples}.parquet")
+    from bench_all import make_log as bench_all_log
+
+    return bench_all_log(samples, errors, 1)
+
+
+def speedups(base: list[float], now: list[float]) -> list[float]:
+    """Per-pair speed-ups baseline / now (above 1: now is faster)."""
+    return [b / a for a, b in zip(now, base)]
+
+
+def summary(ratios: list[float]) -> tuple[str, str]:
+    """(median, "min-max") of the pair speed-ups."""
+    return f"{statistics.median(ratios):.3f}x", f"{min(ratios):.2f}-{max(ratios):.2f}"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline-rev", required=True)
     ap.add_argument("--modes", default="dk,batch")
-    ap.add_argument("--samples", type=int, default=4000)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--samples", default="4000", help="comma-separated log sizes (rows)")
+    ap.add_argument("--errors", default="realistic", help="the simulated log's error model (default realistic)")
+    ap.add_argument("--log", default=None, help="a log file to use instead of the simulated ones")
+    ap.add_argument("--args", default="", help="extra options for both commands, e.g. --args=--no-statics")
+    ap.add_argument("--repeats", type=int, default=5, help="timed pairs per mode and size (default 5)")
+    ap.add_argument("--out", default=None, help="markdown file for the table")
     args = ap.parse_args()
     import numpy as np
     import pandas as pd
 
-    log = make_log(args.samples, Path(tempfile.gettempdir()) / f"first_run_{args.samples}.parquet")
+    logs = ([(Path(args.log), None)] if args.log else
+            [(bench_log(int(n), args.errors), int(n)) for n in args.samples.split(",")])
+    extra = shlex.split(args.args)
     tmp = Path(tempfile.mkdtemp(prefix="bench_command_"))
     envs = {"now": dict(os.environ), "base": revision_env(args.baseline_rev)}
     print(package_description(), flush=True)
+    if os.environ.get("PYTHONDONTWRITEBYTECODE"):
+        print("note: PYTHONDONTWRITEBYTECODE is set: both packages compile their sources at every start", flush=True)
     rows = []
-    for mode in args.modes.split(","):
-        outs = {k: tmp / f"{mode}_{k}.parquet" for k in envs}
-        argv = {k: [*CLI, "estimate", str(log), "--mode", mode, "--quiet", "--out", str(outs[k])] for k in envs}
-        for k in envs:  # warm the numba caches, untimed
-            rc = run_child(argv[k], env=envs[k])[0]
-            if rc not in (0, 5):
-                raise SystemExit(f"{mode} {k}: exit {rc}")
-        sec: dict[str, list[float]] = {"now": [], "base": []}
-        for i in range(args.repeats):
-            for k in (("now", "base") if i % 2 == 0 else ("base", "now")):
-                sec[k].append(run_child(argv[k], env=envs[k])[3])
-        ratios = [a / b for a, b in zip(sec["now"], sec["base"])]
-        a, b = pd.read_parquet(outs["now"]), pd.read_parquet(outs["base"])
-        same_status = bool((a["status"].astype(str) == b["status"].astype(str)).all())
-        cols = ["x", "y", "z", "roll", "pitch", "yaw"]
-        dpose = float(np.nanmax(np.abs(a[cols].to_numpy() - b[cols].to_numpy()))) if len(a) == len(b) else np.nan
-        rows.append([mode, f"{statistics.median(sec['now']):.2f} s", f"{statistics.median(sec['base']):.2f} s",
-                     f"{statistics.median(ratios):.3f}", ", ".join(f"{r:.2f}" for r in ratios),
-                     "yes" if same_status else "no", f"{dpose:.1e}"])
-        print(" | ".join(rows[-1]), flush=True)
-    text = (f"`{' '.join(sys.argv)}` ({args.samples} rows, realistic errors)\n\n"
-            + markdown_table(["mode", "now", args.baseline_rev, "median ratio", "pair ratios", "same statuses",
-                              "max pose difference"], rows) + "\n")
+    for log, n in logs:
+        for mode in args.modes.split(","):
+            outs = {k: tmp / f"{mode}_{n}_{k}.parquet" for k in envs}
+            argv = {k: [*CLI, "estimate", str(log), "--mode", mode, "--quiet", "--out", str(outs[k]), *extra]
+                    for k in envs}
+            for k in envs:  # warm the numba caches, untimed
+                u = child_usage(argv[k], env=envs[k])
+                if u["rc"] not in (0, 5):
+                    raise SystemExit(f"{mode} {k}: exit {u['rc']}: {u['stderr'].strip()[-300:]}")
+            wall: dict[str, list[float]] = {"now": [], "base": []}
+            cpu: dict[str, list[float]] = {"now": [], "base": []}
+            for i in range(args.repeats):
+                for k in (("now", "base") if i % 2 == 0 else ("base", "now")):
+                    u = child_usage(argv[k], env=envs[k])
+                    wall[k].append(u["wall_s"])
+                    cpu[k].append(u["cpu_s"])
+            a, b = pd.read_parquet(outs["now"]), pd.read_parquet(outs["base"])
+            same_status = len(a) == len(b) and bool((a["status"].astype(str) == b["status"].astype(str)).all())
+            cols = ["x", "y", "z", "roll", "pitch", "yaw"]
+            dpose = float(np.nanmax(np.abs(a[cols].to_numpy() - b[cols].to_numpy()))) if len(a) == len(b) else np.nan
+            w, c = summary(speedups(wall["base"], wall["now"])), summary(speedups(cpu["base"], cpu["now"]))
+            rows.append([mode, str(n or log.name), f"{statistics.median(wall['now']):.2f} s",
+                         f"{statistics.median(wall['base']):.2f} s", *w,
+                         f"{statistics.median(cpu['now']):.2f} s", f"{statistics.median(cpu['base']):.2f} s", *c,
+                         "yes" if same_status else "no", f"{dpose:.1e}"])
+            print(" | ".join(rows[-1]), flush=True)
+    load = os.getloadavg()
+    text = (f"`python {' '.join(sys.argv)}` ({args.errors if not args.log else 'given'} log; {args.repeats} "
+            f"interleaved pairs; speed-up = baseline / now, above 1 = faster now; load average at the end "
+            f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f})\n\n"
+            + markdown_table(["mode", "rows", "wall now", f"wall {args.baseline_rev}", "wall speed-up (median)",
+                              "wall range", "CPU now", f"CPU {args.baseline_rev}", "CPU speed-up (median)",
+                              "CPU range", "same statuses", "max pose difference"], rows) + "\n")
     print(text)
     if args.out:
         Path(args.out).write_text(text)

@@ -6,7 +6,8 @@
   ``PYTHONPATH`` (the editable install's finder comes after ``sys.path``). The simulator's fault
   injection (``cablepose.sim.faults``) is overlaid from the working tree when the revision lacks it.
 - :func:`run_child`: run a command in a child process; wall time and the child's own peak RSS
-  (``os.wait4``, i.e. ``getrusage(RUSAGE_CHILDREN)`` restricted to that child).
+  (``os.wait4``, i.e. ``getrusage(RUSAGE_CHILDREN)`` restricted to that child);
+  :func:`child_usage` also gives the child's CPU seconds.
 - :func:`is_ok`: whether an estimate table's status string is a solution (``Status.ok``).
 """
 
@@ -101,6 +102,15 @@ def package_description() -> str:
 
 def run_child(cmd, env=None, timeout=None, cwd=None):
     """Run ``cmd``; returns (exit code or -signal, stdout, stderr, wall seconds, peak RSS MB of the child)."""
+    u = child_usage(cmd, env=env, timeout=timeout, cwd=cwd)
+    return u["rc"], u["stdout"], u["stderr"], u["wall_s"], u["peak_mb"]
+
+
+def child_usage(cmd, env=None, timeout=None, cwd=None) -> dict:
+    """Run ``cmd``; a dict: ``rc`` (exit code or -signal), ``stdout``, ``stderr``, ``wall_s``,
+    ``cpu_s`` (the child's own user + system CPU seconds, all its threads; ``os.wait4``) and
+    ``peak_mb`` (its peak RSS). On a loaded machine the CPU seconds vary much less than the wall
+    time (a run waiting for a core does not count), so paired comparisons report both."""
     import tempfile
 
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
@@ -120,8 +130,9 @@ def run_child(cmd, env=None, timeout=None, cwd=None):
         p.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
-        return (p.returncode, out.read().decode(errors="replace"), err.read().decode(errors="replace"), seconds,
-                ru.ru_maxrss / 1024.0)
+        return {"rc": p.returncode, "stdout": out.read().decode(errors="replace"),
+                "stderr": err.read().decode(errors="replace"), "wall_s": seconds,
+                "cpu_s": ru.ru_utime + ru.ru_stime, "peak_mb": ru.ru_maxrss / 1024.0}
 
 
 def is_ok(status: str) -> bool:
