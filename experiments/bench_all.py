@@ -13,7 +13,11 @@ figure is the median of ``--repeats`` runs (``--repeats-large`` for the largest 
 
 Baselines, measured in the same run:
 - the same mode on the package as committed at ``--baseline-rev`` (default: the first commit of
-  the day's main, ``affbdeb``), i.e. "today's" implementation;
+  the day's main, ``affbdeb``), i.e. "today's" implementation, its runs interleaved with the
+  working tree's (now first in even pairs, the baseline first in odd ones); besides the ratio of
+  the medians, the table gives each pair's speed-up (baseline / now) as a median and range, on
+  the wall seconds and on the child's CPU seconds of the timed call (on a loaded machine the CPU
+  seconds vary much less: a run waiting for a core does not count);
 - the vectorized model evaluation of every sample with Jacobians (``models.measurements.predict``),
   a floor that also shows how loaded the machine was.
 Also: DK's per-sample time distribution (mean, p99; by timing each ``solve_sample`` call),
@@ -64,9 +68,10 @@ def child(mode: str, log_path: str, sensors: str, out_json: str) -> None:
         from cablepose.models.rotations import rotation_from_rpy
 
         X = log.ground_truth
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=True)
         result["seconds"] = time.perf_counter() - t0
+        result["cpu_seconds"] = time.process_time() - c0
     else:
         import importlib
 
@@ -96,9 +101,10 @@ def child(mode: str, log_path: str, sensors: str, out_json: str) -> None:
                 return r
 
             dkmod.solve_sample = timed
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = run_estimate(robot, log, args, mode)
         result["seconds"] = time.perf_counter() - t0
+        result["cpu_seconds"] = time.process_time() - c0
         frame = out[0]
         result["ok"] = int(sum(is_ok(s) for s in frame["status"].astype(str)))
         if per:
@@ -146,25 +152,59 @@ def prefix_log(log: Path, rows: int) -> Path:
     return out
 
 
-def measure(mode, log, sensors, env, repeats, timeout):
-    runs = []
-    for _ in range(repeats):
-        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as fh:
-            jpath = fh.name
-        cmd = [sys.executable, __file__, "--child", mode, str(log), "--sensors", sensors, "--json", jpath]
-        rc, _, err, wall, rss = run_child(cmd, env=env, timeout=timeout)
-        if rc != 0:
-            Path(jpath).unlink(missing_ok=True)
-            last = err.strip().splitlines()[-1][:120] if err.strip() else ""
-            return {"failed": f"rc {rc}" + (" (SIGSEGV)" if rc == -11 else "") + (f": {last}" if last else "")}
-        r = json.loads(Path(jpath).read_text())
-        Path(jpath).unlink()
-        r["child_peak_mb"] = rss
-        runs.append(r)
+def measure_once(mode, log, sensors, env, timeout):
+    """One child run: its JSON figures and peak RSS, or ``{"failed": why}``."""
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as fh:
+        jpath = fh.name
+    cmd = [sys.executable, __file__, "--child", mode, str(log), "--sensors", sensors, "--json", jpath]
+    rc, _, err, wall, rss = run_child(cmd, env=env, timeout=timeout)
+    if rc != 0:
+        Path(jpath).unlink(missing_ok=True)
+        last = err.strip().splitlines()[-1][:120] if err.strip() else ""
+        return {"failed": f"rc {rc}" + (" (SIGSEGV)" if rc == -11 else "") + (f": {last}" if last else "")}
+    r = json.loads(Path(jpath).read_text())
+    Path(jpath).unlink()
+    r["child_peak_mb"] = rss
+    return r
+
+
+def summarize(runs):
+    """Medians of the runs' figures, their count and the spread of their seconds."""
+    failed = [r for r in runs if "failed" in r]
+    if failed:
+        return failed[0]
     out = {k: float(np.median([r[k] for r in runs])) for k in runs[0] if isinstance(runs[0][k], (int, float))}
     out["n"] = len(runs)
     out["spread"] = (min(r["seconds"] for r in runs), max(r["seconds"] for r in runs))
     return out
+
+
+def measure(mode, log, sensors, env, repeats, timeout):
+    runs = []
+    for _ in range(repeats):
+        runs.append(measure_once(mode, log, sensors, env, timeout))
+        if "failed" in runs[-1]:
+            break
+    return summarize(runs)
+
+
+def measure_paired(mode, log, sensors, env, base_env, repeats, timeout):
+    """(now, baseline, per-pair speed-ups) with the runs interleaved (now first in even pairs, the
+    baseline first in odd ones), so that a change of machine load hits both. The speed-ups are
+    baseline / now of each pair, on the wall seconds (``seconds``) and on the child's CPU seconds
+    (``cpu_seconds``: under load they vary much less)."""
+    cur, base = [], []
+    for i in range(repeats):
+        for which in ((cur, env), (base, base_env)) if i % 2 == 0 else ((base, base_env), (cur, env)):
+            which[0].append(measure_once(mode, log, sensors, which[1], timeout))
+        if any("failed" in r for r in cur + base):
+            break
+    pairs = {}
+    if not any("failed" in r for r in cur + base):
+        for key in ("seconds", "cpu_seconds"):
+            if all(key in r for r in cur + base):
+                pairs[key] = [b[key] / a[key] for a, b in zip(cur, base)]
+    return summarize(cur), summarize(base), pairs
 
 
 def help_time(env, repeats):
@@ -252,9 +292,11 @@ def main():
             n_run, mlog = size, log
             if mode in ("dk", "window") and args.per_sample_samples and args.per_sample_samples < size:
                 n_run, mlog = args.per_sample_samples, prefix_log(log, args.per_sample_samples)
-            cur = measure(mode, mlog, args.sensors, cur_env, reps, args.timeout)
-            base = measure(mode, mlog, args.sensors, base_env, reps, args.timeout) if base_env else None
-            rows.append((size, n_run, mode, cur, base, model))
+            if base_env:
+                cur, base, pairs = measure_paired(mode, mlog, args.sensors, cur_env, base_env, reps, args.timeout)
+            else:
+                cur, base, pairs = measure(mode, mlog, args.sensors, cur_env, reps, args.timeout), None, {}
+            rows.append((size, n_run, mode, cur, base, model, pairs))
             print(f"  {size} {mode}: {cur.get('seconds', cur.get('failed'))} s, baseline "
                   f"{None if base is None else base.get('seconds', base.get('failed'))}", flush=True)
 
@@ -269,9 +311,14 @@ def main():
         return t, f"{r['child_peak_mb']:.0f} MB"
 
     header = ["samples", "mode", "time (median)", "min-max", "peak RSS", "baseline time", "baseline peak RSS",
-              "speed-up vs baseline", "DK per sample mean / p99 ms (baseline)", "model eval (floor)"]
+              "speed-up vs baseline", "paired speed-ups wall: median (range)", "paired speed-ups CPU: median (range)",
+              "DK per sample mean / p99 ms (baseline)", "model eval (floor)"]
     table = []
-    for size, n_run, mode, cur, base, model in rows:
+
+    def paired(ratios):
+        return f"{np.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f})" if ratios else ""
+
+    for size, n_run, mode, cur, base, model, pairs in rows:
         ct, cm = cell(cur, n_run, True)
         bt, bm = cell(base, n_run, True)
         sp = ""
@@ -283,7 +330,8 @@ def main():
             if base and "per_sample_mean_ms" in base:
                 per += f" ({base['per_sample_mean_ms']:.3f} / {base['per_sample_p99_ms']:.3f})"
         spread = f"{cur['spread'][0]:.2f}-{cur['spread'][1]:.2f}" if "spread" in cur else ""
-        table.append([size if n_run == size else f"{n_run} (first rows of {size})", mode, ct, spread, cm, bt, bm, sp, per,
+        table.append([size if n_run == size else f"{n_run} (first rows of {size})", mode, ct, spread, cm, bt, bm, sp,
+                      paired(pairs.get("seconds")), paired(pairs.get("cpu_seconds")), per,
                       f"{model['seconds']:.3f} s" if "seconds" in model else model.get("failed", "")])
 
     extra = []
@@ -308,7 +356,9 @@ def main():
         f"Measured: {cur_desc}", "",
         f"eq. 18 log, `{args.errors}` errors, seed 1, sensors `{args.sensors}`, default options of each mode "
         f"(smoothers with marginals). Median of {repeats} runs ({repeats_large} for {max(sizes)} samples), each in a "
-        f"fresh process. Baseline: {base_desc}. Timings taken on a shared 2-core machine under load "
+        f"fresh process, the baseline's runs interleaved with these (paired speed-ups: baseline / now of each pair, "
+        f"above 1 = faster now; CPU: the child's CPU seconds of the timed call, which vary less under load). "
+        f"Baseline: {base_desc}. Timings taken on a shared 2-core machine under load "
         f"(other engineers' jobs running): rough. Total {time.perf_counter() - t_start:.0f} s.", "",
         f"Command: `python experiments/bench_all.py {' '.join(sys.argv[1:])}`", "",
         markdown_table(header, table), "", *extra, ""])

@@ -1,11 +1,11 @@
 """The whole ``cablepose estimate`` command, now against a baseline revision, paired and interleaved.
 
     python experiments/bench_command.py --baseline-rev c3a2954 --modes window --samples 4000,20000 --repeats 5
-    python experiments/bench_command.py --baseline-rev c3a2954 --modes dk,smooth --args=--no-statics
+    python experiments/bench_command.py --baseline-rev c3a2954 --modes dk,smooth --now-args=--no-statics
 
 Each run is a fresh interpreter (``python -m cablepose estimate LOG --mode M --quiet --out OUT``, the
 console script's path: start-up, imports, reading, solving, statuses, writing, the process's end), on a
-warm numba cache (one untimed run of each package first). Runs alternate now / baseline (now first in
+warm numba cache (one untimed run of each package and mode first). Runs alternate now / baseline (now first in
 even pairs, the baseline first in odd ones), so a change of machine load hits both. Each figure is the
 speed-up of a pair (baseline seconds / now seconds: above 1 = faster now), reported as the median and
 the range over ``--repeats`` pairs, for the wall time and for the child's own CPU seconds
@@ -15,8 +15,9 @@ poses).
 
 The log of each size is the simulated eq. 18 log of ``--errors`` (seed 1): ``realistic`` is the one
 ``first_run.py`` writes, the others the ones ``bench_all.py`` writes; ``--log`` gives a file instead.
-``--args`` adds options to both commands (e.g. ``--args=--no-statics``; a baseline that does not know
-an option fails that mode).
+``--args`` adds options to both commands (a baseline that does not know an option fails that mode),
+``--now-args`` to the working tree's only (e.g. ``--now-args=--no-statics`` against a baseline
+that has no statics rows).
 """
 
 from __future__ import annotations
@@ -63,7 +64,10 @@ def main() -> None:
     ap.add_argument("--samples", default="4000", help="comma-separated log sizes (rows)")
     ap.add_argument("--errors", default="realistic", help="the simulated log's error model (default realistic)")
     ap.add_argument("--log", default=None, help="a log file to use instead of the simulated ones")
-    ap.add_argument("--args", default="", help="extra options for both commands, e.g. --args=--no-statics")
+    ap.add_argument("--args", default="", help="extra options for both commands, e.g. --args=--lag=2")
+    ap.add_argument("--now-args", default="",
+                    help="extra options for the working tree's command only (an option the baseline does not have, "
+                         "e.g. --now-args=--no-statics against a baseline without statics rows)")
     ap.add_argument("--repeats", type=int, default=5, help="timed pairs per mode and size (default 5)")
     ap.add_argument("--out", default=None, help="markdown file for the table")
     args = ap.parse_args()
@@ -72,27 +76,31 @@ def main() -> None:
 
     logs = ([(Path(args.log), None)] if args.log else
             [(bench_log(int(n), args.errors), int(n)) for n in args.samples.split(",")])
-    extra = shlex.split(args.args)
+    extra = {"now": shlex.split(args.args) + shlex.split(args.now_args), "base": shlex.split(args.args)}
     tmp = Path(tempfile.mkdtemp(prefix="bench_command_"))
     envs = {"now": dict(os.environ), "base": revision_env(args.baseline_rev)}
     print(package_description(), flush=True)
     if os.environ.get("PYTHONDONTWRITEBYTECODE"):
         print("note: PYTHONDONTWRITEBYTECODE is set: both packages compile their sources at every start", flush=True)
     rows = []
+    warm: set[str] = set()
     for log, n in logs:
         for mode in args.modes.split(","):
             outs = {k: tmp / f"{mode}_{n}_{k}.parquet" for k in envs}
-            argv = {k: [*CLI, "estimate", str(log), "--mode", mode, "--quiet", "--out", str(outs[k]), *extra]
+            argv = {k: [*CLI, "estimate", str(log), "--mode", mode, "--quiet", "--out", str(outs[k]), *extra[k]]
                     for k in envs}
-            for k in envs:  # warm the numba caches, untimed
+            for k in envs if mode not in warm else ():  # warm the numba caches (once per mode), untimed
                 u = child_usage(argv[k], env=envs[k])
                 if u["rc"] not in (0, 5):
                     raise SystemExit(f"{mode} {k}: exit {u['rc']}: {u['stderr'].strip()[-300:]}")
+            warm.add(mode)
             wall: dict[str, list[float]] = {"now": [], "base": []}
             cpu: dict[str, list[float]] = {"now": [], "base": []}
             for i in range(args.repeats):
                 for k in (("now", "base") if i % 2 == 0 else ("base", "now")):
                     u = child_usage(argv[k], env=envs[k])
+                    if u["rc"] not in (0, 5):
+                        raise SystemExit(f"{mode} {k}: exit {u['rc']}: {u['stderr'].strip()[-300:]}")
                     wall[k].append(u["wall_s"])
                     cpu[k].append(u["cpu_s"])
             a, b = pd.read_parquet(outs["now"]), pd.read_parquet(outs["base"])
@@ -106,7 +114,7 @@ def main() -> None:
                          "yes" if same_status else "no", f"{dpose:.1e}"])
             print(" | ".join(rows[-1]), flush=True)
     load = os.getloadavg()
-    text = (f"`python {' '.join(sys.argv)}` ({args.errors if not args.log else 'given'} log; {args.repeats} "
+    text = (f"`python {shlex.join(sys.argv)}` ({args.errors if not args.log else 'given'} log; {args.repeats} "
             f"interleaved pairs; speed-up = baseline / now, above 1 = faster now; load average at the end "
             f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f})\n\n"
             + markdown_table(["mode", "rows", "wall now", f"wall {args.baseline_rev}", "wall speed-up (median)",
