@@ -239,3 +239,17 @@ def test_provenance_records_the_sectioned_config_and_solved_rows(logs, tmp_path)
     again = Config.from_mapping({k: v for k, v in meta["config"].items()})
     assert again.termination.k_sigma == 2.5
     json.dumps(meta)  # JSON-able
+
+
+def test_only_the_smoother_modes_load_the_calibration_package(logs):
+    """The default self-calibration is a rule of the smoothers (``smooth``, ``window``): a dk or
+    batch run without calibration options never imports :mod:`cablepose.calibration` (its import
+    was about 50 ms of every dk run), and a window run still asks the rule."""
+    import subprocess
+
+    code = ("import sys\nimport cablepose\n"
+            "for mode in ('dk', 'batch', 'window'):\n"
+            f"    cablepose.estimate({str(logs['gauss'])!r}, mode=mode, sensors='sli')\n"
+            "    print(mode, 'cablepose.calibration' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["dk", "False", "batch", "False", "window", "True"], out[-300:]

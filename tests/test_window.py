@@ -334,3 +334,20 @@ def test_a_motion_break_does_not_teach_the_window_its_q(robot):
     after = [q[3:].mean() for t, q, _ in r.psd if tj < t < tj + 10.0]
     assert before and after and "motion_break" in r.flags[n // 2]
     assert max(after) < 10.0 * before[-1]
+
+
+@pytest.mark.parametrize("engine", ["chain", "gtsam", "isam2"])
+def test_state_is_the_estimate_and_the_twist_of_a_row(robot, noisy, engine):
+    """``SlidingWindow.state(k)`` (what the offline window reads of every row as it leaves) is
+    exactly ``(estimate(k), twist(k))`` on every engine, for every sample still in the window."""
+    n = 120
+    t, Z = noisy.t[:n], noisy.measurements[:n]
+    w = SlidingWindow(robot, 0.5, initial=noisy.truth[0], engine=engine)
+    for i in range(n):
+        w.add(t[i], Z[i])
+    keys = np.flatnonzero(t > t[-1] - 0.4)  # inside the 0.5 s lag
+    assert keys.size >= 35
+    for k in keys:
+        x, v = w.state(k)
+        assert np.array_equal(x, w.estimate(k)) and np.array_equal(v, w.twist(k))
+        assert x.shape == (6,) and v.shape == (6,) and np.isfinite(v).all()

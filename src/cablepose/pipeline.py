@@ -48,6 +48,7 @@ from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_log_ranges, check_times, read_log, require_sensors
+from cablepose.models.calibration_groups import DEFAULT_SELF_CALIBRATION_MODES
 from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
 from cablepose.models.rotations import rotation_from_rpy
@@ -382,7 +383,8 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
     if cc.self_calibrate and cc.no_self_calibrate:
         raise OptionError("--self-calibrate and --no-self-calibrate: give one of them")
     by_default = ""
-    if not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate:
+    if (not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate
+            and config.mode in DEFAULT_SELF_CALIBRATION_MODES):  # the other modes: no import of the package
         from cablepose.calibration import default_self_calibration
 
         on, why = default_self_calibration(log.t, sensors_for(robot, config.input.sensors), config.mode,

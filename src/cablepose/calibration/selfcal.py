@@ -70,6 +70,7 @@ from cablepose.calibration.solver import (
     solve_calibration,
     whitened_residuals,
 )
+from cablepose.models.calibration_groups import DEFAULT_SELF_CALIBRATION_MODES
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -987,7 +988,7 @@ def default_self_calibration(t, sensors: str, mode: str, attitude_rpy=None) -> t
     and their cost is a small multiple of the calibration's.
     """
     t = np.asarray(t, dtype=float)
-    if mode not in ("smooth", "window"):
+    if mode not in DEFAULT_SELF_CALIBRATION_MODES:
         return False, f"mode {mode}: per-sample modes do not self-calibrate by default"
     if not ("i" in sensors and "l" in sensors and "s" in sensors):
         return False, f"sensors {sensors}: the default self-calibration needs the AHRS, lengths and swivels"

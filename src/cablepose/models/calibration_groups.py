@@ -9,11 +9,15 @@ from __future__ import annotations
 
 from cablepose.errors import OptionError
 
-__all__ = ["GROUPS", "GROUP_ALIASES", "group_slices", "parse_groups"]
+__all__ = ["GROUPS", "GROUP_ALIASES", "DEFAULT_SELF_CALIBRATION_MODES", "group_slices", "parse_groups"]
 
 GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
 #: names that stand for several groups
 GROUP_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"), "all": GROUPS}
+#: the estimation modes that may self-calibrate by default (the smoothers; the rule is
+#: :func:`cablepose.calibration.selfcal.default_self_calibration`). Here, below the calibration
+#: package, so that the pipeline of any other mode need not import it (about 50 ms of a dk run)
+DEFAULT_SELF_CALIBRATION_MODES = ("smooth", "window")
 
 
 def group_slices(n: int) -> dict[str, slice]:

@@ -279,6 +279,16 @@ class SlidingWindow:
             return self._smoother.twist(key)
         return np.asarray(self._smoother.calculateEstimateVector(twist_key(key)), dtype=float).reshape(6)
 
+    def state(self, key: int) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`estimate`, :meth:`twist`) of sample ``key``: on the fixed-lag schedule's engines
+        one retraction of its row gives both (the same values as the two calls, at half the cost:
+        the offline window asks for both of every row as it leaves)."""
+        if not (self._schedule and self.wnoa):
+            return self.estimate(key), self.twist(key)
+        eng = self._smoother
+        R, p, W = eng.estimates([eng.row(key)])
+        return np.concatenate([p[0], rpy_from_rotation(R[0])]), W[0]
+
     def covariance(self, key: int) -> np.ndarray:
         """Marginal covariance (6, 6) of sample ``key``'s pose (tangent [omega, v]): GTSAM's
         Bayes-tree marginal (iSAM2 engine; costs a pass from the root to the key's clique) or the
@@ -985,8 +995,7 @@ def _run_segment(robot: Robot, t, Z, lag_s: float, screened, *, prior, sensors, 
     def finalize(k):
         i = row_of_key[k]
         try:
-            X[i] = win.estimate(k)
-            V[i] = win.twist(k)
+            X[i], V[i] = win.state(k)
         except (RuntimeError, IndexError):  # already marginalized: keep its last estimate, no std
             message[i] = "; ".join(m for m in (message[i], "no marginal: left the window early") if m)
             return
