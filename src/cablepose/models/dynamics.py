@@ -39,6 +39,14 @@ Jacobians (its dependence on the state is weak: below 10% of the force std on th
 
 Jacobians w.r.t. the Pose3 tangent [omega, v] of T -> T Exp(xi) for the two poses and w.r.t. the
 plain 6-vectors of the twists. Everything is vectorized over a leading interval axis M.
+
+The centre of mass as an estimated variable: with ``com_offset_m`` = dr_G (platform frame) the
+model uses r_G + dr_G, and with ``com_jacobian`` also returns d e / d dr_G (M, 6 + n, 3): a_G
+moves by K dr_G with K = [alpha]x + [omega]x [omega]x, so d f_j = -R_j K dr_G / |g| and the
+moment (R_j r_G) x f_j by [R_j r_G]x d f_j - [f_j]x R_j dr_G (j the two poses, averaged), then
+projected like the twists' columns. A smoother that estimates dr_G once for the whole log (one
+unknown shared by every interval, :class:`cablepose.smoothing.physics.DynamicsTerms`) leaves the
+centre of mass's share out of the per-interval noise (``com_std_m`` = 0 in :func:`dynamics_sigmas`).
 """
 
 from __future__ import annotations
@@ -63,23 +71,24 @@ def _cross(a, b):
     return np.cross(a, b)
 
 
-def accelerations(robot: Robot, twist0, twist1, dt_s):
+def accelerations(robot: Robot, twist0, twist1, dt_s, center_of_mass_m=None):
     """Midpoint kinematics of M intervals: (omega (M, 3), alpha (M, 3), a_G body (M, 3),
-    tau_I = I alpha + omega x I omega (M, 3)) from the body twists [omega, v] at both ends."""
+    tau_I = I alpha + omega x I omega (M, 3)) from the body twists [omega, v] at both ends;
+    ``center_of_mass_m``: r_G (platform frame, default the robot file's)."""
     W0 = np.atleast_2d(np.asarray(twist0, dtype=float))
     W1 = np.atleast_2d(np.asarray(twist1, dtype=float))
     dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (W0.shape[0],))[:, None]
     om = 0.5 * (W0[:, :3] + W1[:, :3])
     v = 0.5 * (W0[:, 3:] + W1[:, 3:])
     al = (W1[:, :3] - W0[:, :3]) / dt
-    rG = robot.center_of_mass_m
+    rG = robot.center_of_mass_m if center_of_mass_m is None else np.asarray(center_of_mass_m, dtype=float)
     aG = (W1[:, 3:] - W0[:, 3:]) / dt + _cross(om, v) + _cross(al, rG[None]) + _cross(om, _cross(om, rG[None]))
     I = robot.inertia_kg_m2
     tq = al @ I.T + _cross(om, om @ I.T)
     return om, al, aG, tq
 
 
-def dynamics_sigmas(robot: Robot, omega, alpha, tau_inertial, f) -> np.ndarray:
+def dynamics_sigmas(robot: Robot, omega, alpha, tau_inertial, f, com_std_m: float | None = None) -> np.ndarray:
     """(M, 6) std of the Newton-Euler rows per unit weight (force unitless, moment in m).
 
     Force: hypot(``statics_force_std_n`` / (m |g|), c (|alpha| + |omega|^2) / |g|) with c the
@@ -87,10 +96,11 @@ def dynamics_sigmas(robot: Robot, omega, alpha, tau_inertial, f) -> np.ndarray:
     (m |g|))^2 + c^2 (|f|^2 - f_a^2) + s_I^2), with f the specific force per unit g (the
     covariance of (R dc) x f is c^2 (|f|^2 I - f f^T)) and s_I = sqrt((I_std (|alpha| +
     |omega|^2))^2 + (|tau_I| m_std / m)^2) / (m |g|) the inertial torque's. At rest this is
-    :func:`cablepose.models.statics.statics_sigmas`.
+    :func:`cablepose.models.statics.statics_sigmas`. ``com_std_m``: c (default the robot file's
+    ``center_of_mass_std_m``; 0 when the centre of mass is an estimated variable).
     """
     mg = robot.mass_kg * _G
-    c = robot.center_of_mass_std_m
+    c = robot.center_of_mass_std_m if com_std_m is None else float(com_std_m)
     om2 = np.sum(np.asarray(omega) ** 2, axis=-1)
     acc = np.linalg.norm(alpha, axis=-1) + om2
     fs = np.hypot(robot.statics_force_std_n / mg, c * acc / _G)
@@ -108,7 +118,8 @@ class DynamicsResidual:
     projected rows, then one negative-tension penalty per cable), ``jacobians`` (J_pose_k,
     J_twist_k, J_pose_k+1, J_twist_k+1), each (M, 6 + n, 6) (None unless asked), ``tensions_n``
     (M, n) the least-squares tensions, ``sigmas`` (M, 6) the noise used, ``penalty_std_n`` (M, n)
-    the std of each cable's tension deficit used, ``valid`` (M,)."""
+    the std of each cable's tension deficit used, ``valid`` (M,), ``com_jacobian`` (M, 6 + n, 3)
+    the rows' derivative w.r.t. the centre-of-mass offset (None unless asked)."""
 
     residual: np.ndarray
     jacobians: tuple | None
@@ -116,6 +127,7 @@ class DynamicsResidual:
     sigmas: np.ndarray
     valid: np.ndarray
     penalty_std_n: np.ndarray | None = None
+    com_jacobian: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,11 +153,11 @@ def _geometry(robot, R, p, jac) -> _Geometry:
     return _Geometry(kin.valid, W, _dW(kin, t, L, Ra) if jac else None)
 
 
-def _pose_parts(robot, R, aG, tq):
+def _pose_parts(robot, R, aG, tq, rG):
     """Per pose and interval: the specific force f (M, 3), R r_G (M, 3) and w_hat (M, 6)."""
     mg = robot.mass_kg * _G
     f = _E_G[None] - (R @ aG[..., None])[..., 0] / _G
-    RrG = R @ robot.center_of_mass_m
+    RrG = R @ rG
     wh = np.concatenate([f, _cross(RrG, f) - (R @ tq[..., None])[..., 0] / mg], axis=1)
     return f, RrG, wh
 
@@ -174,7 +186,8 @@ def dynamics_residual_chain(robot: Robot, R, p, twist, dt_s, jacobians: bool = T
 
 def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobians: bool = True,
                       tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
-                      sigmas=None, correlation_s: float = 0.0, _geometries=None) -> DynamicsResidual:
+                      sigmas=None, correlation_s: float = 0.0, com_offset_m=None, com_jacobian: bool = False,
+                      com_std_m: float | None = None, _geometries=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
     :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
@@ -188,7 +201,10 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
     interval shorter than it gets the noise (when not held) times sqrt(correlation_s / dt), so
     that a log sampled faster than 1 / correlation_s gets no more information per second from
     these rows (a wrong centre of mass or an unmodelled push is one error over many short
-    intervals, not independent ones). Invalid intervals carry NaN rows."""
+    intervals, not independent ones). ``com_offset_m`` (3,): dr_G added to the robot file's centre
+    of mass (platform frame); ``com_jacobian``: also d residual / d dr_G (``com_jacobian`` of the
+    result, needs ``jacobians``); ``com_std_m``: the centre-of-mass std in the noise (default the
+    file's; 0 when dr_G is estimated). Invalid intervals carry NaN rows."""
     R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
     R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
     p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
@@ -201,12 +217,13 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                          "equation once the tensions are eliminated (they are for underactuated robots)")
     dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (M,))
     mg = robot.mass_kg * _G
-    om, al, aG, tq = accelerations(robot, W0, W1, dt)
+    rG = robot.center_of_mass_m + (0.0 if com_offset_m is None else np.asarray(com_offset_m, dtype=float).reshape(3))
+    om, al, aG, tq = accelerations(robot, W0, W1, dt, rG)
     with np.errstate(invalid="ignore", divide="ignore"):
         g0, g1 = ((_geometry(robot, R0, p0, jacobians), _geometry(robot, R1, p1, jacobians)) if _geometries is None
                   else _geometries)
-        f0, RrG0, wh0 = _pose_parts(robot, R0, aG, tq)
-        f1, RrG1, wh1 = _pose_parts(robot, R1, aG, tq)
+        f0, RrG0, wh0 = _pose_parts(robot, R0, aG, tq, rG)
+        f1, RrG1, wh1 = _pose_parts(robot, R1, aG, tq, rG)
         Wm = 0.5 * (g0.W + g1.W)
         wh = 0.5 * (wh0 + wh1)
         held = None if sigmas is None else np.asarray(sigmas, dtype=float)
@@ -214,7 +231,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             held = np.broadcast_to(held, (M, 6 + n))
             sig, penalty_std_n = held[:, :6], held[:, 6:]
         else:
-            sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1)) if held is None else \
+            sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1), com_std_m) if held is None else \
                 np.broadcast_to(held, (M, 6))
             if held is None and correlation_s > 0:
                 sig = sig * np.sqrt(np.maximum(1.0, correlation_s / dt))[:, None]
@@ -264,7 +281,6 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             J[~ok] = np.nan
             return J
 
-        rG = robot.center_of_mass_m
         Jposes = []
         e0 = np.where(ok[:, None], e, 0.0)
         for R, geo, f, RrG in ((R0, g0, f0, RrG0), (R1, g1, f1, RrG1)):
@@ -298,7 +314,18 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             dwh[:, 3:] = 0.5 * (skew(RrG0) @ df0 + skew(RrG1) @ df1 - Rsum @ dtq / mg)
             de, dx = project(S[:, :, None] * dwh)
             Jtw.append(finish(de, dx))
-    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok, s_pen)
+        Jc = None
+        if com_jacobian:
+            # d a_G / d dr_G = K = [alpha]x + [omega]x [omega]x; f_j and the moment of each pose
+            K = skew(al) + skew(om) @ skew(om)
+            dwh = np.zeros((M, 6, 3))
+            for R, f, RrG in ((R0, f0, RrG0), (R1, f1, RrG1)):
+                df = -R @ K / _G
+                dwh[:, :3] += 0.5 * df
+                dwh[:, 3:] += 0.5 * (skew(RrG) @ df - skew(f) @ R)
+            de, dx = project(S[:, :, None] * dwh)
+            Jc = finish(de, dx)
+    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok, s_pen, Jc)
 
 
 def dynamics_rows(robot: Robot) -> int:

@@ -17,7 +17,11 @@ measurement factor is unary (paper eqs. 6-12 per sample). GTSAM's sequential eli
   marginal covariances come from the same factors by the backward recursion
   (:func:`cablepose.smoothing.chain_kernels.block_marginals`);
 - states are numpy arrays (:class:`ChainValues`) retracted exactly as GTSAM retracts ``Pose3``
-  (T Exp(xi)) and vectors.
+  (T Exp(xi)) and vectors;
+- a few global variables shared by many states (the dynamics factor's centre-of-mass offset,
+  ``ChainValues.c``) couple every state: their columns (:class:`GlobalBlocks`) are eliminated by
+  a Schur complement (the banded chain solved for the right-hand side and each global column,
+  then the small system), so the factorization stays block tridiagonal.
 
 The GTSAM path (``implementation="gtsam"`` in :func:`cablepose.smoothing.smoother.smooth_trajectory`)
 builds the same system as ``JacobianFactor``s and is the reference: tests hold the steps, the
@@ -26,7 +30,7 @@ costs and the marginals of the two equal.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -37,7 +41,7 @@ from cablepose.solvers.robust import LOSSES, RobustLoss, as_loss
 from cablepose.solvers.kernels import available, geometry_cached
 from cablepose.smoothing.motion import MotionPrior
 
-__all__ = ["ChainValues", "ChainSystem", "ChainProblem", "MIN_PIVOT", "measurement_information"]
+__all__ = ["ChainValues", "ChainSystem", "ChainProblem", "GlobalBlocks", "MIN_PIVOT", "measurement_information"]
 
 #: A Cholesky pivot below this fraction of its diagonal entry (in H, before elimination) means
 #: the linear system is indeterminate (a direction no factor constrains): the solve fails, as
@@ -49,11 +53,13 @@ MIN_PIVOT = 1e-13
 @dataclass(frozen=True, eq=False)
 class ChainValues:
     """States of a chain: poses (R (N, 3, 3), p (N, 3)) and body twists W (N, 6) ((N, 0)
-    without twists)."""
+    without twists); ``c`` (G,): global variables shared by every state (the centre-of-mass
+    offset of the dynamics factor; (0,) without)."""
 
     R: np.ndarray
     p: np.ndarray
     W: np.ndarray
+    c: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def from_matrices(cls, world_T_platform: np.ndarray, twists: np.ndarray | None = None) -> "ChainValues":
@@ -71,11 +77,22 @@ class ChainValues:
         M[:, 3, 3] = 1.0
         return M
 
+    def with_globals(self, c) -> "ChainValues":
+        """The same states with the global variables ``c``."""
+        return ChainValues(self.R, self.p, self.W, np.asarray(c, dtype=float).copy())
+
     def retract(self, delta: np.ndarray, alpha: float = 1.0) -> "ChainValues":
-        """States moved by alpha * delta (N, s): T Exp(alpha xi) and twist + alpha dtwist."""
-        W = self.W if self.W.shape[1] else np.zeros((self.R.shape[0], 6))
+        """States moved by alpha * delta (N, s): T Exp(alpha xi) and twist + alpha dtwist; a
+        delta of N + 1 rows carries the global variables' step in its last row's first G
+        entries (:meth:`ChainProblem.solve`)."""
+        N, G = self.R.shape[0], self.c.size
+        W = self.W if self.W.shape[1] else np.zeros((N, 6))
+        c = self.c
+        if delta.shape[0] == N + 1:
+            c = self.c + alpha * delta[N, :G]
+            delta = delta[:N]
         R, p, W2 = ck.retract(self.R, self.p, W, np.ascontiguousarray(delta), float(alpha))
-        return ChainValues(R, p, W2 if self.W.shape[1] else self.W)
+        return ChainValues(R, p, W2 if self.W.shape[1] else self.W, c)
 
 
 @dataclass(eq=False)
@@ -88,6 +105,17 @@ class ChainSystem:
     U: np.ndarray
     g: np.ndarray
     cost: float
+    #: the global variables' blocks (None without)
+    glob: "GlobalBlocks | None" = None
+
+    def rhs(self) -> np.ndarray:
+        """The right-hand side in the step's layout: g (N, s), and with global variables one more
+        row holding theirs (padded with zeros)."""
+        if self.glob is None:
+            return self.g
+        extra = np.zeros((1, self.g.shape[1]))
+        extra[0, :self.glob.g.size] = self.glob.g
+        return np.concatenate([self.g, extra])
 
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, g) as a dense matrix and vector (for tests on short chains)."""
@@ -99,6 +127,21 @@ class ChainSystem:
                 H[k * s:(k + 1) * s, (k + 1) * s:(k + 2) * s] = self.U[k]
                 H[(k + 1) * s:(k + 2) * s, k * s:(k + 1) * s] = self.U[k].T
         return H, self.g.ravel()
+
+
+@dataclass(eq=False)
+class GlobalBlocks:
+    """The global variables' part of the Gauss-Newton system: coupling blocks C (N, s, G) (H's
+    columns of the G variables against each state), their own block H (G, G) and right-hand
+    side g (G,)."""
+
+    C: np.ndarray
+    H: np.ndarray
+    g: np.ndarray
+
+    @classmethod
+    def zeros(cls, N: int, s: int, G: int) -> "GlobalBlocks":
+        return cls(np.zeros((N, s, G)), np.zeros((G, G)), np.zeros(G))
 
 
 @dataclass(eq=False)
@@ -158,6 +201,8 @@ class ChainProblem:
             raise ValueError("ChainProblem: a user factor couples states that are not consecutive")
         #: vectorized physics terms between consecutive states (``cablepose.smoothing.physics``)
         self.physics = physics
+        #: covariance of the global variables from the last solve that had them (G, G)
+        self.global_covariance = None
         self.set_measurements(Zg)
 
     # --- the interface the smoother drives ---------------------------------------------------
@@ -246,9 +291,15 @@ class ChainProblem:
         meas_cost = self._measurements(values, D, g)[3]
         if self.extra is not None:
             cost += self.extra.add_to_chain(self.extra.values_from_chain(values), D, U, g)
+        glob = None
         if self.physics is not None:
-            cost += self.physics.add_to_chain(values, D, U, g)
-        return ChainSystem(D, U, g, cost + float(meas_cost.sum()))
+            G = getattr(self.physics, "n_global", 0)
+            if G:
+                glob = GlobalBlocks.zeros(N, s, G)
+                cost += self.physics.add_to_chain(values, D, U, g, glob)
+            else:
+                cost += self.physics.add_to_chain(values, D, U, g)
+        return ChainSystem(D, U, g, cost + float(meas_cost.sum()), glob)
 
     def cost(self, values: ChainValues) -> float:
         c = self._prior_terms(values, None, None, None, False) + float(self._meas_outputs(values)[3].sum())
@@ -271,10 +322,33 @@ class ChainProblem:
         return ChainFactor(L, Mt, float(ratio))
 
     def solve(self, system: ChainSystem):
-        """(delta (N, s), factor) of one Gauss-Newton step; ``system`` is consumed."""
-        g = system.g
+        """(delta (N, s), factor) of one Gauss-Newton step; ``system`` is consumed. With global
+        variables (``system.glob``): the Schur complement of their G columns, the banded chain
+        solved for [g, C] (H Y = C, H y = g), then (H_gg - C^T Y) d_c = g_c - C^T y and the states'
+        step y - Y d_c; delta then has N + 1 rows, the last one holding d_c (padded)."""
+        g, glob = system.g, system.glob
         f = self.factorize(system, overwrite=True)
-        return ck.block_solve(f.L, f.Mt, g), f
+        d = ck.block_solve(f.L, f.Mt, g)
+        if glob is None:
+            return d, f
+        N, s = g.shape
+        G = glob.g.size
+        Y = np.stack([ck.block_solve(f.L, f.Mt, np.ascontiguousarray(glob.C[:, :, j])) for j in range(G)], axis=-1)
+        Cf, Yf = glob.C.reshape(N * s, G), Y.reshape(N * s, G)
+        Sg = glob.H - Cf.T @ Yf
+        Sg = 0.5 * (Sg + Sg.T)
+        try:
+            Lg = np.linalg.cholesky(Sg)
+        except np.linalg.LinAlgError:
+            raise RuntimeError("Indeterminate linear system: the global variables (centre-of-mass offset) are "
+                               "constrained by no factor") from None
+        rhs = glob.g - Cf.T @ d.reshape(N * s)
+        dc = np.linalg.solve(Lg.T, np.linalg.solve(Lg, rhs))
+        self.global_covariance = np.linalg.inv(Sg)
+        out = np.zeros((N + 1, s))
+        out[:N] = d - Y @ dc
+        out[N, :G] = dc
+        return out, f
 
     def marginals(self, values: ChainValues, factor: ChainFactor | None = None) -> np.ndarray:
         """(N, s, s) marginal covariances (tangent [omega, v] of the pose, then the twist) from

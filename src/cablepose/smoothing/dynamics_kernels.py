@@ -204,9 +204,41 @@ if numba is not None:
                 Gi[r, c] = Aw[r, n + c]
         return True
 
+    @_jit_inline
+    def _project(uu, Wt, n, ncol, rhs):
+        """rhs = Wt^T uu (n x ncol): a change uu (6 x ncol) of S w_hat seen by the tensions."""
+        for i in range(n):
+            for c in range(ncol):
+                s_ = 0.0
+                for r in range(6):
+                    s_ += Wt[r, i] * uu[r, c]
+                rhs[i, c] = s_
+
+    @_jit_inline
+    def _eliminate(uu, rhs, Wt, Gi, active, spen, mg, n, ncol, Gr, Jt, off):
+        """The tensions eliminated from a change uu (6 x ncol) of S w_hat: Gr = G^-1 rhs (the
+        least-squares tensions' change, up to sign and m |g|), into Jt's columns off..off+ncol the
+        projected rows uu - Wt Gr and the active penalty rows (m |g| / s_pen) Gr."""
+        for i in range(n):
+            for c in range(ncol):
+                s_ = 0.0
+                for j in range(n):
+                    s_ += Gi[i, j] * rhs[j, c]
+                Gr[i, c] = s_
+        for r in range(6):
+            for c in range(ncol):
+                s_ = uu[r, c]
+                for i in range(n):
+                    s_ -= Wt[r, i] * Gr[i, c]
+                Jt[r, off + c] = s_
+        for i in range(n):
+            for c in range(ncol):
+                Jt[6 + i, off + c] = (mg / spen[i]) * Gr[i, c] if active[i] else 0.0
+
     @_jit
     def dynamics_assemble(R, p, Wtw, dt, A, Dp, X, Y, Zx, rad, prm, correlation_s, tension_floor_n, held, use_held,
-                          jac, damping, D, U, g, res, tau_out, sig_out, pen_out, valid_out, store_J, J_out):
+                          jac, damping, D, U, g, res, tau_out, sig_out, pen_out, valid_out, store_J, J_out,
+                          com_jac, Cb, Hcc, gcc, Jc_out):
         """The dynamics rows of the N - 1 intervals of a chain of N states (R (N, 3, 3), p (N, 3),
         body twists Wtw (N, 6), dt (N - 1,)): residuals into res (M, 6 + n) (NaN on an invalid
         interval), least-squares tensions into tau_out (M, n), the noise used into sig_out (M, 6)
@@ -214,8 +246,11 @@ if numba is not None:
         tension-deficit std to use (else evaluated, with ``correlation_s``). With ``jac``: the
         Gauss-Newton blocks J^T J into D (N, 12, 12) (plus ``damping`` times their diagonal) and
         U (N - 1, 12, 12), -J^T r into g (N, 12); with ``store_J`` also the Jacobians into J_out
-        (M, 6 + n, 24): [pose k, twist k, pose k+1, twist k+1]. Returns 0.5 sum of the squared
-        rows of the valid intervals."""
+        (M, 6 + n, 24): [pose k, twist k, pose k+1, twist k+1]. With ``jac`` and ``com_jac``: the
+        rows' derivative w.r.t. the centre-of-mass offset (r_G in ``prm`` is the file's plus the
+        offset) enters as the coupling blocks J_k^T J_c into Cb (N, 12, 3), J_c^T J_c into Hcc
+        (3, 3) and -J_c^T r into gcc (3,) (with ``store_J`` J_c into Jc_out (M, 6 + n, 3)).
+        Returns 0.5 sum of the squared rows of the valid intervals."""
         N = R.shape[0]
         M = N - 1
         n = A.shape[0]
@@ -278,6 +313,10 @@ if numba is not None:
         dtq = np.empty((3, 6))
         df0 = np.empty((3, 6))
         df1 = np.empty((3, 6))
+        Kc = np.empty((3, 3))
+        uc = np.empty((6, 3))
+        Jcm = np.empty((nr, 3))
+        JcC = np.empty((3, nr))
         skew_into(rG, sk_rG)
         total = 0.0
         for k in range(M):
@@ -391,6 +430,10 @@ if numba is not None:
                     for r in range(nr):
                         for c in range(24):
                             J_out[k, r, c] = np.nan
+                    if com_jac:
+                        for r in range(nr):
+                            for c in range(3):
+                                Jc_out[k, r, c] = np.nan
                 continue
             if not use_held:
                 for i in range(n):
@@ -475,21 +518,7 @@ if numba is not None:
                         for r in range(6):
                             s_ += Wt[r, i] * uu[r, c] + 0.5 * Sv[r] * dWp[kk, r, i, c] * e[r]
                         rhs[i, c] = s_
-                for i in range(n):
-                    for c in range(6):
-                        s_ = 0.0
-                        for j in range(n):
-                            s_ += Gi[i, j] * rhs[j, c]
-                        Gr[i, c] = s_
-                for r in range(6):
-                    for c in range(6):
-                        s_ = uu[r, c]
-                        for i in range(n):
-                            s_ -= Wt[r, i] * Gr[i, c]
-                        Jt[r, off + c] = s_
-                for i in range(n):
-                    for c in range(6):
-                        Jt[6 + i, off + c] = (mg / spen[i]) * Gr[i, c] if active[i] else 0.0
+                _eliminate(uu, rhs, Wt, Gi, active, spen, mg, n, 6, Gr, Jt, off)
             # --- Jacobians w.r.t. the two twists (columns 6-11 and 18-23) ---------------------
             _cross(om, rG, tmp)
             skew_into(vv, sk_v)
@@ -536,27 +565,45 @@ if numba is not None:
                 for r in range(6):
                     for c in range(6):
                         uu[r, c] = Sv[r] * dwh[r, c]
-                for i in range(n):
-                    for c in range(6):
-                        s_ = 0.0
-                        for r in range(6):
-                            s_ += Wt[r, i] * uu[r, c]
-                        rhs[i, c] = s_
-                for i in range(n):
-                    for c in range(6):
-                        s_ = 0.0
-                        for j in range(n):
-                            s_ += Gi[i, j] * rhs[j, c]
-                        Gr[i, c] = s_
+                _project(uu, Wt, n, 6, rhs)
+                _eliminate(uu, rhs, Wt, Gi, active, spen, mg, n, 6, Gr, Jt, off)
+            if com_jac:
+                # --- Jacobian w.r.t. the centre-of-mass offset (models.dynamics docstring): K =
+                # [alpha]x + [omega]x [omega]x, d f_j = -R_j K / |g|, d m_j = [R_j r_G]x d f_j - [f_j]x R_j
+                skew_into(al, sk_a)
+                for r in range(3):
+                    for c in range(3):
+                        s_ = sk_a[r, c]
+                        for j in range(3):
+                            s_ += sk_om[r, j] * sk_om[j, c]
+                        Kc[r, c] = s_
                 for r in range(6):
-                    for c in range(6):
-                        s_ = uu[r, c]
-                        for i in range(n):
-                            s_ -= Wt[r, i] * Gr[i, c]
-                        Jt[r, off + c] = s_
-                for i in range(n):
-                    for c in range(6):
-                        Jt[6 + i, off + c] = (mg / spen[i]) * Gr[i, c] if active[i] else 0.0
+                    for c in range(3):
+                        uc[r, c] = 0.0
+                for side in range(2):
+                    kk = k + side
+                    fj = f0 if side == 0 else f1
+                    skew_into(RrG0 if side == 0 else RrG1, sk_r)
+                    skew_into(fj, sk_f)
+                    for r in range(3):
+                        for c in range(3):
+                            s_ = 0.0
+                            for j in range(3):
+                                s_ += R[kk, r, j] * Kc[j, c]
+                            m1[r, c] = -s_ / gn  # d f_j
+                    for r in range(3):
+                        for c in range(3):
+                            s_ = 0.0
+                            for j in range(3):
+                                s_ += sk_r[r, j] * m1[j, c] - sk_f[r, j] * R[kk, j, c]
+                            uc[r, c] += 0.5 * Sv[r] * m1[r, c]
+                            uc[3 + r, c] += 0.5 * Sv[3 + r] * s_
+                _project(uc, Wt, n, 3, rhs)
+                _eliminate(uc, rhs, Wt, Gi, active, spen, mg, n, 3, Gr, Jcm, 0)
+                if store_J:
+                    for r in range(nr):
+                        for c in range(3):
+                            Jc_out[k, r, c] = Jcm[r, c]
             if store_J:
                 for r in range(nr):
                     for c in range(24):
@@ -568,8 +615,31 @@ if numba is not None:
                 if r < 6 or active[r - 6]:
                     for c in range(24):
                         JcT[c, nu] = Jt[r, c]
+                    if com_jac:
+                        for c in range(3):
+                            JcC[c, nu] = Jcm[r, c]
                     rc[nu] = r_[r]
                     nu += 1
+            if com_jac:
+                for a_ in range(3):
+                    for b_ in range(3):
+                        s_ = 0.0
+                        for q_ in range(nu):
+                            s_ += JcC[a_, q_] * JcC[b_, q_]
+                        Hcc[a_, b_] += s_
+                    s_ = 0.0
+                    for q_ in range(nu):
+                        s_ += JcC[a_, q_] * rc[q_]
+                    gcc[a_] -= s_
+                for a_ in range(12):
+                    for b_ in range(3):
+                        sa = 0.0
+                        sb = 0.0
+                        for q_ in range(nu):
+                            sa += JcT[a_, q_] * JcC[b_, q_]
+                            sb += JcT[12 + a_, q_] * JcC[b_, q_]
+                        Cb[k, a_, b_] += sa
+                        Cb[k + 1, a_, b_] += sb
             for a_ in range(12):
                 for b_ in range(a_, 12):
                     saa = 0.0

@@ -286,7 +286,8 @@ def gauss_newton(
         while rep.iterations < max_iterations:
             rep.bayes_net = None  # free the previous linear system before building the next one
             gfg = linearize(values)
-            g_rhs = gfg.g.copy() if decrement_tol > 0 and solve is not None else None
+            g_rhs = (gfg.rhs() if hasattr(gfg, "rhs") else gfg.g).copy() if decrement_tol > 0 and solve is not None \
+                else None
             predicted = None
             try:
                 if solve is not None:

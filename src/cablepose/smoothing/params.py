@@ -34,7 +34,8 @@ class SmootherParams(Params):
     ``implementation`` (``vectorized``, ``gtsam``, ``reference``), ``max_std`` (m, rad: the std
     limits of a ``smoothed`` row), ``motion_loss`` (``none``, ``student``) and ``motion_dof``,
     ``systematic`` (the errors that do not average out in the std), ``motion_gate``, and the
-    physics factors ``dynamics`` (Newton-Euler between consecutive states) and ``statics`` (with
+    physics factors ``dynamics`` (Newton-Euler between consecutive states; ``dynamics_com``: its
+    centre-of-mass offset one estimated variable for the whole log) and ``statics`` (with
     ``statics_motion``: each pose's statics noise counts the inertial wrench of the motion its
     neighbours' readings show, :func:`cablepose.models.statics.statics_motion_sigmas`)."""
 
@@ -57,6 +58,7 @@ class SmootherParams(Params):
     systematic: bool = True
     motion_gate: bool = True
     dynamics: bool = False
+    dynamics_com: bool = True
     statics: bool = False
     statics_motion: bool = False
     tensions: bool = False

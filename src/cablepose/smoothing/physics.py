@@ -15,6 +15,16 @@ diagonal block). :class:`PhysicsTerms` is the smoother's set of them.
 
 An interval whose model is invalid at the current states (cable geometry) contributes nothing
 at that iteration.
+
+The centre of mass as one estimated variable (``DynamicsTerms(estimate_com=True)``): a wrong
+centre of mass is one bias shared by every interval, which counted as white noise per interval
+weighs more the longer the log. Estimated instead, dr_G (platform frame, prior N(0, the robot
+file's ``center_of_mass_std_m``)) is a 3-vector shared by every Newton-Euler residual, held in
+``ChainValues.c``; the per-interval noise then leaves the centre of mass's share out (mass,
+inertia and the declared model error stay). Its columns couple every state: they enter the chain
+system as coupling blocks (:class:`cablepose.smoothing.chain.GlobalBlocks`) that the chain solve
+eliminates by a Schur complement of its 3 columns (the banded factorization is kept). The statics
+rows keep the file's centre of mass with its std in their noise.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
 from cablepose.models.dynamics import DynamicsResidual, dynamics_residual_chain, dynamics_rows
 from cablepose.models.robot import Robot
 from cablepose.models.statics import statics_residual
+from cablepose.smoothing.chain import GlobalBlocks
 from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_parameters, kernel_geometry
 from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.solvers.kernels import resolve
@@ -46,7 +57,7 @@ class DynamicsTerms:
     """Newton-Euler terms of samples 0..N-1 taken at times ``t`` (WNOA states)."""
 
     def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0,
-                 kernel: str | None = None):
+                 kernel: str | None = None, estimate_com: bool = False):
         if robot.n_cables >= 6:
             raise ValueError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot = robot
@@ -78,6 +89,10 @@ class DynamicsTerms:
         #: the noise of the last linearization, held for the cost of the steps from it: (M, 6 + n),
         #: the wrench noise and each cable's tension-deficit std (``dynamics_residual``'s ``sigmas``)
         self.sigmas = None
+        #: the centre-of-mass offset dr_G is an estimated variable (3 global columns, prior
+        #: N(0, ``center_of_mass_std_m``)); none when the file declares an exact centre of mass
+        self.com_std_m = float(robot.center_of_mass_std_m)
+        self.n_global = 3 if estimate_com and self.com_std_m > 0 else 0
 
     def __len__(self) -> int:
         return max(self.N - 1, 0)
@@ -90,13 +105,27 @@ class DynamicsTerms:
         self.sigmas = None
         self.damping, self._costs = 0.0, 0
 
-    def residual(self, R, p, W, jacobians: bool):
+    def _com(self, values) -> np.ndarray | None:
+        """The centre-of-mass offset of ``values`` (None when it is not estimated)."""
+        if not self.n_global:
+            return None
+        c = getattr(values, "c", None)
+        return np.zeros(3) if c is None or len(c) != 3 else np.asarray(c, dtype=float)
+
+    def prior_cost(self, c) -> float:
+        """0.5 |dr_G|^2 / std^2: the offset's prior."""
+        return 0.0 if c is None else 0.5 * float(c @ c) / self.com_std_m**2
+
+    def residual(self, R, p, W, jacobians: bool, com=None):
         """The noise is evaluated at the first linearization after :meth:`refresh` and held: every
         cost and linearization of one Gauss-Newton solve then uses the same noise (its cost
-        decreases are comparable)."""
+        decreases are comparable). ``com``: the centre-of-mass offset (estimated)."""
+        est = com is not None
         res = dynamics_residual_chain(self.robot, R, p, W, self.dt, jacobians=jacobians, sigmas=self.sigmas,
                                       correlation_s=DYNAMICS_CORRELATION_S,
-                                      tension_floor_n=self.tension_floor_n if self.penalty else -np.inf)
+                                      tension_floor_n=self.tension_floor_n if self.penalty else -np.inf,
+                                      com_offset_m=com, com_jacobian=est and jacobians,
+                                      com_std_m=0.0 if est else None)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
             held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
@@ -104,11 +133,11 @@ class DynamicsTerms:
         return res
 
     def compiled(self, R, p, W, jacobians: bool, D=None, U=None, g=None, damping: float = 0.0,
-                 store_jacobians: bool = False):
+                 store_jacobians: bool = False, com=None, glob=None):
         """The compiled twin of :meth:`residual` (and, with ``jacobians``, of the blocks of
-        :meth:`add_to_chain`, added to D, U, g): (cost, DynamicsResidual); the noise held as
-        :meth:`residual` holds it. ``store_jacobians``: the DynamicsResidual's ``jacobians`` too
-        (for the tests)."""
+        :meth:`add_to_chain`, added to D, U, g, and with ``com`` to ``glob``): (cost,
+        DynamicsResidual); the noise held as :meth:`residual` holds it. ``store_jacobians``: the
+        DynamicsResidual's ``jacobians`` (and ``com_jacobian``) too (for the tests)."""
         N, M, n = self.N, self.N - 1, self.robot.n_cables
         R = np.ascontiguousarray(R, dtype=float)
         p = np.ascontiguousarray(p, dtype=float)
@@ -122,11 +151,21 @@ class DynamicsTerms:
         use_held = self.sigmas is not None
         held = self.sigmas if use_held else np.zeros((1, 6 + n))
         floor = self.tension_floor_n if self.penalty else -np.inf
-        cost = dynamics_assemble(R, p, W, self._dt, *self._geo, self._prm, DYNAMICS_CORRELATION_S, floor, held,
+        prm = self._prm
+        com_jac = com is not None and jacobians
+        if com is not None:  # r_G = the file's + the offset; no centre-of-mass share in the noise
+            prm = prm.copy()
+            prm[2:5] += com
+            prm[16] = 0.0
+        if com_jac and glob is None:
+            glob = GlobalBlocks.zeros(N, 12, 3)
+        Cb, Hcc, gcc = (glob.C, glob.H, glob.g) if com_jac else (np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
+        Jc = np.empty((M, 6 + n, 3) if store_jacobians and com_jac else (1, 1, 1))
+        cost = dynamics_assemble(R, p, W, self._dt, *self._geo, prm, DYNAMICS_CORRELATION_S, floor, held,
                                  use_held, jacobians, float(damping), D, U, g, res, tau, sig, pen, ok,
-                                 store_jacobians, J)
+                                 store_jacobians, J, com_jac, Cb, Hcc, gcc, Jc)
         jac = (J[..., :6], J[..., 6:12], J[..., 12:18], J[..., 18:]) if store_jacobians else None
-        out = DynamicsResidual(res, jac, tau, sig, ok, pen)
+        out = DynamicsResidual(res, jac, tau, sig, ok, pen, Jc if store_jacobians and com_jac else None)
         if self.sigmas is None and jacobians:
             held = np.concatenate([sig, pen], axis=1)
             self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
@@ -137,16 +176,18 @@ class DynamicsTerms:
         if self.N < 2:
             return 0.0
         self._costs += 1
+        com = self._com(values)
         if self.kernel == "numba":
-            return self.compiled(values.R, values.p, values.W, False)[0]
-        res = self.residual(values.R, values.p, values.W, False)
+            return self.compiled(values.R, values.p, values.W, False, com=com)[0] + self.prior_cost(com)
+        res = self.residual(values.R, values.p, values.W, False, com)
         r = np.where(res.valid[:, None], res.residual, 0.0)
-        return 0.5 * float(np.sum(r * r))
+        return 0.5 * float(np.sum(r * r)) + self.prior_cost(com)
 
-    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
+    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray, glob=None) -> float:
         """Add the Gauss-Newton blocks (J^T J into D and U, -J^T r into g; H delta = g) of every
-        interval at ``values`` (a :class:`cablepose.smoothing.chain.ChainValues` with twists);
-        returns their cost."""
+        interval at ``values`` (a :class:`cablepose.smoothing.chain.ChainValues` with twists),
+        and with the centre of mass estimated its columns and prior into ``glob`` (a
+        :class:`cablepose.smoothing.chain.GlobalBlocks`); returns their cost."""
         if self.N < 2:
             return 0.0
         if self._costs > 2:
@@ -154,11 +195,18 @@ class DynamicsTerms:
         elif self._costs:
             self.damping = 0.0 if self.damping < 2e-3 else self.damping / 4.0
         self._costs = 0
+        com = self._com(values)
+        if com is not None:
+            if glob is None:
+                raise ValueError("DynamicsTerms: the centre of mass is estimated: add_to_chain needs its GlobalBlocks")
+            info = 1.0 / self.com_std_m**2
+            glob.H[:3, :3] += info * np.eye(3)
+            glob.g[:3] -= info * com
         if self.kernel == "numba":
-            cost, res = self.compiled(values.R, values.p, values.W, True, D, U, g, self.damping)
+            cost, res = self.compiled(values.R, values.p, values.W, True, D, U, g, self.damping, com=com, glob=glob)
             self.invalid = int((~res.valid).sum())
-            return cost
-        res = self.residual(values.R, values.p, values.W, True)
+            return cost + self.prior_cost(com)
+        res = self.residual(values.R, values.p, values.W, True, com)
         ok = res.valid
         self.invalid = int((~ok).sum())
         r = np.where(ok[:, None], res.residual, 0.0)
@@ -177,7 +225,13 @@ class DynamicsTerms:
         U += AT @ B
         g[:-1] -= (AT @ r[..., None])[..., 0]
         g[1:] -= (BT @ r[..., None])[..., 0]
-        return 0.5 * float(np.sum(r * r))
+        if com is not None:
+            Jc = np.where(ok[:, None, None], res.com_jacobian, 0.0)  # (M, r, 3)
+            glob.C[:-1, :, :3] += AT @ Jc
+            glob.C[1:, :, :3] += BT @ Jc
+            glob.H[:3, :3] += np.einsum("mri,mrj->ij", Jc, Jc)
+            glob.g[:3] -= np.einsum("mri,mr->i", Jc, r)
+        return 0.5 * float(np.sum(r * r)) + self.prior_cost(com)
 
     def hold(self, R, p, W) -> None:
         """Evaluate and hold the noise at these states unless it is held (the GTSAM path's
@@ -265,6 +319,11 @@ class PhysicsTerms:
     def __len__(self) -> int:
         return len(self.terms)
 
+    @property
+    def n_global(self) -> int:
+        """Global variables the terms share (the centre-of-mass offset: 3; else 0)."""
+        return sum(getattr(t, "n_global", 0) for t in self.terms)
+
     def describe(self) -> str:
         return ", ".join(t.describe() for t in self.terms)
 
@@ -285,8 +344,9 @@ class PhysicsTerms:
     def cost(self, values) -> float:
         return sum(t.cost(values) for t in self.terms)
 
-    def add_to_chain(self, values, D, U, g) -> float:
-        return sum(t.add_to_chain(values, D, U, g) for t in self.terms)
+    def add_to_chain(self, values, D, U, g, glob=None) -> float:
+        return sum(t.add_to_chain(values, D, U, g, glob) if getattr(t, "n_global", 0) else
+                   t.add_to_chain(values, D, U, g) for t in self.terms)
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()

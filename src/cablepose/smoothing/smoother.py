@@ -126,6 +126,9 @@ class SmoothResult(TableMethods):
     psd: object | None = None  # the PsdEstimate when q was chosen from the data
     timings: dict = field(default_factory=dict)  # seconds: initial (DK, q), solve, marginals, total
     engine: str = ""  # what solved it: "compiled" (chain solver) or "gtsam", and the user factors
+    #: the physics' estimated variables (``dynamics`` with ``dynamics_com``): ``com_offset_m``
+    #: (3,) and ``com_offset_std_m`` (3,), platform frame, from the dynamics solve
+    physics: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> np.ndarray:
@@ -531,6 +534,7 @@ def smooth_trajectory(
     max_std, motion_loss, motion_dof = p.max_std, p.motion_loss, p.motion_dof
     systematic, motion_gate = p.systematic, p.motion_gate
     dynamics, statics = p.dynamics, p.statics
+    dynamics_com = p.dynamics_com and dynamics
     tic = time.perf_counter()
     timings = {}
     if implementation not in IMPLEMENTATIONS:
@@ -673,7 +677,10 @@ def smooth_trajectory(
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
-        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
+        # the centre-of-mass offset as one estimated variable: the compiled chain only (its
+        # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
+        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain)
+                                if dynamics else None,
                                 StaticsTerms(robot, N, statics_motion_sigmas(robot, t, Zg) if p.statics_motion
                                              else None) if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
@@ -697,6 +704,8 @@ def smooth_trajectory(
         plain_values = values
         if tension_terms is not None:  # the platform's motion as the tension rows' model error
             tension_terms.set_motion(t, values)
+        if use_chain and physics.n_global:  # the global variables start at their prior mean
+            values = values.with_globals(np.zeros(physics.n_global))
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -858,6 +867,16 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
+    physics_out = {}
+    if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
+        # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
+        # last linearization; at the prior's where the log cannot tell it)
+        com, com_std = np.asarray(values.c, dtype=float), np.sqrt(np.diag(prob.global_covariance))
+        physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
+                       "com_prior_std_m": float(robot.center_of_mass_std_m)}
+        physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
+            f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
+            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)")
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
@@ -878,4 +897,4 @@ def smooth_trajectory(
     timings["total"] = time.perf_counter() - tic
     engine = ("compiled" if use_chain else "gtsam") + (f" + {extra.describe()} (GTSAM-linearized)" if extra else "")
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
-                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine)
+                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine, physics_out)
