@@ -69,7 +69,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import re
 import subprocess
 import sys
 import time
@@ -79,6 +81,7 @@ import numpy as np
 import pandas as pd
 
 import cablepose
+from cablepose.api import estimate_result
 from cablepose.evaluation import ape
 from cablepose.models.observability import observability
 from cablepose.models.robot import load_robot
@@ -217,11 +220,14 @@ def speed(log: Path, repeats: int = 3, sets=("sli", "sl")) -> None:
 
 
 def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
-                   option: str = "dynamics", modes=("smooth",)) -> list[dict]:
+                   option: str = "dynamics", modes=("smooth",), fixed_com: bool = True) -> list[dict]:
     """A smoother without and with the physics ``option`` (``dynamics`` or ``statics``; and with
     it on the perturbed robot file) on one log: mean / max position and rotation error of the
     rows with a pose, the solved share, std coverage (rows with a pose whose error is within 3
-    std, position and rotation) and the seconds (same run: the ratio is the figure)."""
+    std, position and rotation) and the seconds (same run: the ratio is the figure). With
+    ``dynamics`` (and ``fixed_com``) also the dynamics with the centre of mass fixed at the file's
+    (the behaviour before it was an estimated variable), exact and perturbed; the ratio of every
+    arm to "without"."""
     d = pd.read_parquet(log)
     if first:
         d = d.iloc[:first].reset_index(drop=True)
@@ -229,11 +235,15 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
         d.to_parquet(log)
     X = d[GT].to_numpy()
     out = []
+    arms = [("without", robot, False, True), (option, robot, True, True), (f"{option} perturbed", perturbed, True, True)]
+    if option == "dynamics" and fixed_com:  # the centre of mass fixed at the file's (its std in the noise)
+        arms += [("dynamics fixed-com", robot, True, False), ("dynamics fixed-com perturbed", perturbed, True, False)]
     for mode, s in ((m, s) for m in modes for s in sets):
-        for label, r, dyn in (("without", robot, False), (option, robot, True),
-                              (f"{option} perturbed", perturbed, True)):
+        for label, r, dyn, com in arms:
             t0 = time.perf_counter()
-            est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            with _dynamics_com(com):
+                full = estimate_result(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            est = full.frame
             el = time.perf_counter() - t0
             E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
             ep, eo = ape(E, X)
@@ -244,11 +254,37 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
                        pos_mean_cm=100 * ep[has].mean(), pos_max_cm=100 * ep[has].max(),
                        rot_mean_deg=np.rad2deg(eo[has].mean()), rot_max_deg=np.rad2deg(eo[has].max()),
                        coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[has].mean())
+            com_est = re.search(r"centre-of-mass offset estimated: \[([^]]*)\] mm", full.note or "")
+            res["com_offset_mm"] = com_est.group(1) if com_est else ""
             out.append(res)
-            print(f"{mode:6s} {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
+            print(f"{mode:6s} {s:4s} {label:28s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
                   f"max {res['pos_max_cm']:.2f} / {res['rot_max_deg']:.2f}, cover {res['coverage_3std']:.3f}, "
-                  f"solved {res['solved']:.3f}, {el:.1f} s", flush=True)
+                  f"solved {res['solved']:.3f}, {el:.1f} s" + (f", dr_G [{res['com_offset_mm']}] mm" if res["com_offset_mm"]
+                                                               else ""), flush=True)
+    base = {(o["mode"], o["sensors"]): o for o in out if o["physics"] == "without"}
+    for o in out:
+        b = base[(o["mode"], o["sensors"])]
+        if o is not b:
+            print(f"ratio {o['mode']} {o['sensors']:4s} {o['physics']:28s} / without: position "
+                  f"{o['pos_mean_cm'] / b['pos_mean_cm']:.3f}x, rotation {o['rot_mean_deg'] / b['rot_mean_deg']:.3f}x "
+                  f"(gain {b['pos_mean_cm'] / o['pos_mean_cm']:.2f}x / {b['rot_mean_deg'] / o['rot_mean_deg']:.2f}x)",
+                  flush=True)
     return out
+
+
+@contextlib.contextmanager
+def _dynamics_com(on: bool):
+    """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
+    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    import cablepose.pipeline as pl
+
+    orig = pl.smoother_params
+    if not on:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    try:
+        yield
+    finally:
+        pl.smoother_params = orig
 
 
 def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:

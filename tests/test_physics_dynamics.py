@@ -337,12 +337,14 @@ def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing,
 def test_gtsam_path_equals_the_compiled_chain(robot, swing):
     """The DynamicsFactor graph (GTSAM's elimination) and the vectorized chain blocks give the
     same smoothed trajectory (to the stopping tolerance: 1 mm / 1 mrad against a std of about
-    1.5 mm / 5 mrad)."""
+    1.5 mm / 5 mrad). The GTSAM path keeps the file's centre of mass (no estimated offset), so
+    the chain is compared with ``dynamics_com=False``, the same model."""
     from cablepose.smoothing.smoother import smooth_trajectory
 
     n = 40
     Z = _noisy(robot, swing, 2)[:n]
-    a = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None)
+    a = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None,
+                          dynamics_com=False)
     b = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None,
                           implementation="gtsam")
     from cablepose.smoothing.smoother import PHYSICS_DECREMENT_TOL

@@ -187,7 +187,8 @@ def dynamics_residual_chain(robot: Robot, R, p, twist, dt_s, jacobians: bool = T
 def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobians: bool = True,
                       tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
                       sigmas=None, correlation_s: float = 0.0, com_offset_m=None, com_jacobian: bool = False,
-                      com_std_m: float | None = None, _geometries=None) -> DynamicsResidual:
+                      com_std_m: float | None = None, penalty_com_std_m: float | None = None,
+                      _geometries=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
     :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
@@ -204,7 +205,12 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
     intervals, not independent ones). ``com_offset_m`` (3,): dr_G added to the robot file's centre
     of mass (platform frame); ``com_jacobian``: also d residual / d dr_G (``com_jacobian`` of the
     result, needs ``jacobians``); ``com_std_m``: the centre-of-mass std in the noise (default the
-    file's; 0 when dr_G is estimated). Invalid intervals carry NaN rows."""
+    file's; 0 when dr_G is estimated); ``penalty_com_std_m``: the one the default tension-deficit
+    std counts (default ``com_std_m``; the smoother that estimates dr_G keeps the file's here: a
+    cable at the slack boundary is where the model is least sure, and a deficit counted in the
+    tighter noise let a few newtons of it on the simulator's quasi-static log, whose truth hangs
+    on a cable at -2.5 to 0 N for 60% of the rows, pull the offset 5 std off). Invalid intervals
+    carry NaN rows."""
     R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
     R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
     p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
@@ -252,7 +258,16 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         if penalty_std_n is None:
             # the deficit counted in the least-squares tension's own std (N; at rest the statics')
             Gi_diag = np.diagonal(Ginv, axis1=1, axis2=2)
-            s_pen = mg * np.maximum(np.sqrt(np.maximum(Gi_diag, 0.0)), sig[:, :1])
+            sig_p = sig
+            if penalty_com_std_m is not None and held is None and penalty_com_std_m != com_std_m:
+                sig_p = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1), penalty_com_std_m)
+                if correlation_s > 0:
+                    sig_p = sig_p * np.sqrt(np.maximum(1.0, correlation_s / dt))[:, None]
+                Wp_ = Wm / sig_p[:, :, None]
+                Gp = np.where(ok[:, None, None], Wp_.transpose(0, 2, 1) @ Wp_, np.eye(n))
+                with np.errstate(all="ignore"):
+                    Gi_diag = np.diagonal(np.linalg.inv(Gp), axis1=1, axis2=2)
+            s_pen = mg * np.maximum(np.sqrt(np.maximum(Gi_diag, 0.0)), sig_p[:, :1])
         else:
             s_pen = np.broadcast_to(np.asarray(penalty_std_n, dtype=float), (M, n)).copy()
         WtT = Wt.transpose(0, 2, 1)
@@ -264,7 +279,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         res = np.concatenate([e, np.where(active, deficit / s_pen, 0.0)], axis=1)
         res[~ok] = np.nan
         tau[~ok] = np.nan
-        if not jacobians:
+        if not jacobians and not com_jacobian:
             return DynamicsResidual(res, None, tau, sig, ok, s_pen)
         I3 = np.eye(3)
         Wtn = np.where(ok[:, None, None], Wt, 0.0)
@@ -281,39 +296,41 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
             J[~ok] = np.nan
             return J
 
-        Jposes = []
-        e0 = np.where(ok[:, None], e, 0.0)
-        for R, geo, f, RrG in ((R0, g0, f0, RrG0), (R1, g1, f1, RrG1)):
-            dWt = 0.5 * S[:, :, None, None] * geo.dW
-            dwh = np.zeros((M, 6, 6))
-            df = R @ skew(aG) / _G  # d f / d omega_pose (M, 3, 3)
-            dwh[:, :3, :3] = df
-            dwh[:, 3:, :3] = (skew(f) @ R @ skew(rG)[None] + skew(RrG) @ df + R @ skew(tq) / mg)
-            u = S[:, :, None] * (0.5 * dwh) + (x[:, None, None, :] @ dWt)[:, :, 0, :]
-            rhs = WtnT @ u + (dWt.transpose(0, 2, 3, 1) @ e0[:, None, :, None])[..., 0]
-            Gi = Ginv @ rhs
-            de = u - Wtn @ Gi
-            Jposes.append(finish(de, -Gi))
-        # twists: d a_G^b and d tau_I w.r.t. [omega_j, v_j] (j = k: sign -1, j = k+1: +1)
-        v = 0.5 * (W0[:, 3:] + W1[:, 3:])
-        Iner = robot.inertia_kg_m2
-        omrG = _cross(om, rG[None])
-        Rsum = R0 + R1
-        Jtw = []
-        for sgn in (-1.0, 1.0):
-            c = (sgn / dt)[:, None, None]
-            daG = np.zeros((M, 3, 6))
-            daG[:, :, :3] = -0.5 * skew(v) - c * skew(rG)[None] + 0.5 * (-skew(omrG) - skew(om) @ skew(rG)[None])
-            daG[:, :, 3:] = c * I3 + 0.5 * skew(om)
-            dtq = np.zeros((M, 3, 6))
-            dtq[:, :, :3] = c * Iner[None] + 0.5 * (-skew(om @ Iner.T) + skew(om) @ Iner[None])
-            dwh = np.zeros((M, 6, 6))
-            df0 = -R0 @ daG / _G
-            df1 = -R1 @ daG / _G
-            dwh[:, :3] = 0.5 * (df0 + df1)
-            dwh[:, 3:] = 0.5 * (skew(RrG0) @ df0 + skew(RrG1) @ df1 - Rsum @ dtq / mg)
-            de, dx = project(S[:, :, None] * dwh)
-            Jtw.append(finish(de, dx))
+        Jposes, Jtw = [None, None], [None, None]
+        if jacobians:  # the poses' and twists' columns
+            Jposes = []
+            e0 = np.where(ok[:, None], e, 0.0)
+            for R, geo, f, RrG in ((R0, g0, f0, RrG0), (R1, g1, f1, RrG1)):
+                dWt = 0.5 * S[:, :, None, None] * geo.dW
+                dwh = np.zeros((M, 6, 6))
+                df = R @ skew(aG) / _G  # d f / d omega_pose (M, 3, 3)
+                dwh[:, :3, :3] = df
+                dwh[:, 3:, :3] = (skew(f) @ R @ skew(rG)[None] + skew(RrG) @ df + R @ skew(tq) / mg)
+                u = S[:, :, None] * (0.5 * dwh) + (x[:, None, None, :] @ dWt)[:, :, 0, :]
+                rhs = WtnT @ u + (dWt.transpose(0, 2, 3, 1) @ e0[:, None, :, None])[..., 0]
+                Gi = Ginv @ rhs
+                de = u - Wtn @ Gi
+                Jposes.append(finish(de, -Gi))
+            # twists: d a_G^b and d tau_I w.r.t. [omega_j, v_j] (j = k: sign -1, j = k+1: +1)
+            v = 0.5 * (W0[:, 3:] + W1[:, 3:])
+            Iner = robot.inertia_kg_m2
+            omrG = _cross(om, rG[None])
+            Rsum = R0 + R1
+            Jtw = []
+            for sgn in (-1.0, 1.0):
+                c = (sgn / dt)[:, None, None]
+                daG = np.zeros((M, 3, 6))
+                daG[:, :, :3] = -0.5 * skew(v) - c * skew(rG)[None] + 0.5 * (-skew(omrG) - skew(om) @ skew(rG)[None])
+                daG[:, :, 3:] = c * I3 + 0.5 * skew(om)
+                dtq = np.zeros((M, 3, 6))
+                dtq[:, :, :3] = c * Iner[None] + 0.5 * (-skew(om @ Iner.T) + skew(om) @ Iner[None])
+                dwh = np.zeros((M, 6, 6))
+                df0 = -R0 @ daG / _G
+                df1 = -R1 @ daG / _G
+                dwh[:, :3] = 0.5 * (df0 + df1)
+                dwh[:, 3:] = 0.5 * (skew(RrG0) @ df0 + skew(RrG1) @ df1 - Rsum @ dtq / mg)
+                de, dx = project(S[:, :, None] * dwh)
+                Jtw.append(finish(de, dx))
         Jc = None
         if com_jacobian:
             # d a_G / d dr_G = K = [alpha]x + [omega]x [omega]x; f_j and the moment of each pose
@@ -325,7 +342,8 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                 dwh[:, 3:] += 0.5 * (skew(RrG) @ df - skew(f) @ R)
             de, dx = project(S[:, :, None] * dwh)
             Jc = finish(de, dx)
-    return DynamicsResidual(res, (Jposes[0], Jtw[0], Jposes[1], Jtw[1]), tau, sig, ok, s_pen, Jc)
+    jac = (Jposes[0], Jtw[0], Jposes[1], Jtw[1]) if jacobians else None
+    return DynamicsResidual(res, jac, tau, sig, ok, s_pen, Jc)
 
 
 def dynamics_rows(robot: Robot) -> int:

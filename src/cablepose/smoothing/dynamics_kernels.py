@@ -13,7 +13,7 @@ the same residuals, Jacobian blocks, noise and tensions.
 
 Layout of the robot's parameters (:func:`dynamics_parameters`): a float vector
 [m, |g|, r_G (3), I_G (9, row-major), force std N, moment std N m, centre-of-mass std m,
-inertia std kg m^2, mass std kg].
+inertia std kg m^2, mass std kg, the centre-of-mass std the tension-deficit std counts m].
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def dynamics_parameters(robot: Robot) -> np.ndarray:
                            np.asarray(robot.center_of_mass_m, dtype=float),
                            np.asarray(robot.inertia_kg_m2, dtype=float).ravel(),
                            [robot.statics_force_std_n, robot.statics_moment_std_nm, robot.center_of_mass_std_m,
-                            robot.inertia_std_kg_m2, robot.mass_std_kg]]).astype(float)
+                            robot.inertia_std_kg_m2, robot.mass_std_kg, robot.center_of_mass_std_m]]).astype(float)
 
 
 def kernel_geometry(robot: Robot):
@@ -314,6 +314,12 @@ if numba is not None:
         df0 = np.empty((3, 6))
         df1 = np.empty((3, 6))
         Kc = np.empty((3, 3))
+        sigp = np.empty(6)
+        Gp = np.empty((n, n))
+        Gpi = np.empty((n, n))
+        acc = 0.0
+        fm2 = 0.0
+        scale = 1.0
         uc = np.empty((6, 3))
         Jcm = np.empty((nr, 3))
         JcC = np.empty((3, nr))
@@ -436,8 +442,30 @@ if numba is not None:
                                 Jc_out[k, r, c] = np.nan
                 continue
             if not use_held:
-                for i in range(n):
-                    spen[i] = mg * max(np.sqrt(max(Gi[i, i], 0.0)), sig[0])
+                if prm[19] != c_std:
+                    # the tension-deficit std with the penalty's centre-of-mass std (models.dynamics)
+                    fs = np.hypot(f_std / mg, prm[19] * acc / gn) * scale
+                    for r in range(6):
+                        sigp[r] = fs if r < 3 else np.sqrt(
+                            (sig[r] / scale) ** 2 + prm[19] ** 2 * max(fm2 - (0.5 * (f0[r - 3] + f1[r - 3])) ** 2, 0.0)
+                        ) * scale
+                    for i in range(n):
+                        for j in range(n):
+                            s_ = 0.0
+                            for r in range(6):
+                                wr = 0.5 * (Wp[k, r, i] + Wp[k + 1, r, i]) / sigp[r]
+                                wc = 0.5 * (Wp[k, r, j] + Wp[k + 1, r, j]) / sigp[r]
+                                s_ += wr * wc
+                            Gp[i, j] = s_
+                    if _invert(Gp, Gpi, n):
+                        for i in range(n):
+                            spen[i] = mg * max(np.sqrt(max(Gpi[i, i], 0.0)), sigp[0])
+                    else:
+                        for i in range(n):
+                            spen[i] = mg * max(np.sqrt(max(Gi[i, i], 0.0)), sig[0])
+                else:
+                    for i in range(n):
+                        spen[i] = mg * max(np.sqrt(max(Gi[i, i], 0.0)), sig[0])
             # least-squares tensions and the projected residual
             for i in range(n):
                 s_ = 0.0

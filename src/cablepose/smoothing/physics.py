@@ -24,20 +24,22 @@ file's ``center_of_mass_std_m``)) is a 3-vector shared by every Newton-Euler res
 inertia and the declared model error stay). Its columns couple every state: they enter the chain
 system as coupling blocks (:class:`cablepose.smoothing.chain.GlobalBlocks`) that the chain solve
 eliminates by a Schur complement of its 3 columns (the banded factorization is kept). The statics
-rows keep the file's centre of mass with its std in their noise.
+rows of the same smoother (``StaticsTerms(share_com=True)``) use the same offset, their noise
+without its share too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import gtsam
 import numpy as np
 
 from cablepose.factors.physics_factors import DynamicsFactor, StaticsFactor
-from cablepose.models.dynamics import DynamicsResidual, dynamics_residual_chain, dynamics_rows
+from cablepose.models.dynamics import DynamicsResidual, dynamics_residual, dynamics_residual_chain, dynamics_rows
 from cablepose.models.robot import Robot
-from cablepose.models.statics import statics_residual
+from cablepose.models.statics import GRAVITY_MPS2, statics_residual, statics_sigmas
 from cablepose.smoothing.chain import GlobalBlocks
 from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_parameters, kernel_geometry
 from cablepose.smoothing.motion import pose_key, twist_key
@@ -125,7 +127,7 @@ class DynamicsTerms:
                                       correlation_s=DYNAMICS_CORRELATION_S,
                                       tension_floor_n=self.tension_floor_n if self.penalty else -np.inf,
                                       com_offset_m=com, com_jacobian=est and jacobians,
-                                      com_std_m=0.0 if est else None)
+                                      com_std_m=0.0 if est else None, penalty_com_std_m=self.com_std_m if est else None)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
             held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
@@ -259,7 +261,7 @@ class StaticsTerms:
     ``sigmas`` (N, 6): each pose's std per unit weight of the equilibrium rows (None: the robot's
     :func:`~cablepose.models.statics.statics_sigmas`; inf: no statics rows on that pose)."""
 
-    def __init__(self, robot: Robot, N: int, sigmas=None):
+    def __init__(self, robot: Robot, N: int, sigmas=None, share_com: bool = False):
         if robot.n_cables >= 6:
             raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot, self.N = robot, int(N)
@@ -271,6 +273,29 @@ class StaticsTerms:
             self.sigmas = np.where(self.on[:, None], sig, 1.0)
         self.invalid = 0
         self.penalty = True
+        #: ``share_com``: the rows use the dynamics factor's estimated centre-of-mass offset
+        #: (``ChainValues.c``; its prior is the dynamics terms'), and their Jacobian w.r.t. it
+        self.n_global = 3 if share_com else 0
+
+    def _robot(self, values) -> Robot:
+        c = getattr(values, "c", None)
+        if not self.n_global or c is None or len(c) != 3:
+            return self.robot
+        return dataclasses.replace(self.robot, center_of_mass_m=self.robot.center_of_mass_m + np.asarray(c, float))
+
+    def _com_jacobian(self, values, ok) -> np.ndarray:
+        """d rows / d dr_G (N, 6 + n, 3): the Newton-Euler rows at rest (zero twists, the same pose
+        at both ends) with the statics' noise and tension-deficit std held are the statics rows
+        (``tests/test_physics_dynamics.py::test_at_rest_it_is_the_statics_residual``)."""
+        n, mg = self.robot.n_cables, self.robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
+        sig = (np.broadcast_to(statics_sigmas(self.robot), (self.N, 6)) if self.sigmas is None else self.sigmas)
+        s_pen = (np.full((self.N, n), self.robot.statics_force_std_n) if self.sigmas is None
+                 else np.repeat(sig[:, :1] * mg, n, axis=1))
+        zero = np.zeros((self.N, 6))
+        d = dynamics_residual(self.robot, values.R, values.p, zero, values.R, values.p, zero, 1.0, jacobians=False,
+                              tension_floor_n=0.0 if self.penalty else -np.inf,
+                              sigmas=np.concatenate([sig, s_pen], axis=1), com_offset_m=values.c, com_jacobian=True)
+        return np.where((ok & d.valid)[:, None, None], d.com_jacobian, 0.0)
 
     def __len__(self) -> int:
         return self.N
@@ -285,13 +310,14 @@ class StaticsTerms:
         pass
 
     def cost(self, values) -> float:
-        res = statics_residual(self.robot, values.R, values.p, jacobians=False, sigmas=self.sigmas)
+        res = statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
         r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
 
-    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray) -> float:
-        """J^T J into each state's pose block, -J^T r into its gradient; returns the cost."""
-        res = statics_residual(self.robot, values.R, values.p, jacobians=True,
+    def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray, glob=None) -> float:
+        """J^T J into each state's pose block, -J^T r into its gradient (with the shared centre of
+        mass its columns into ``glob``); returns the cost."""
+        res = statics_residual(self._robot(values), values.R, values.p, jacobians=True,
                                tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
         ok = res.valid & self.on
         self.invalid = int((~res.valid & self.on).sum())
@@ -299,6 +325,11 @@ class StaticsTerms:
         J = np.where(ok[:, None, None], res.jacobian, 0.0)
         D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
         g[:, :6] -= np.einsum("nri,nr->ni", J, r)
+        if self.n_global and glob is not None and len(getattr(values, "c", ())) == 3:
+            Jc = self._com_jacobian(values, ok)
+            glob.C[:, :6, :3] += np.einsum("nri,nrj->nij", J, Jc)
+            glob.H[:3, :3] += np.einsum("nri,nrj->ij", Jc, Jc)
+            glob.g[:3] -= np.einsum("nri,nr->i", Jc, r)
         return 0.5 * float(np.sum(r * r))
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
@@ -321,8 +352,9 @@ class PhysicsTerms:
 
     @property
     def n_global(self) -> int:
-        """Global variables the terms share (the centre-of-mass offset: 3; else 0)."""
-        return sum(getattr(t, "n_global", 0) for t in self.terms)
+        """Global variables the terms share (the centre-of-mass offset: 3; else 0): one set for
+        all of them (the statics rows share the dynamics terms' offset)."""
+        return max((getattr(t, "n_global", 0) for t in self.terms), default=0)
 
     def describe(self) -> str:
         return ", ".join(t.describe() for t in self.terms)

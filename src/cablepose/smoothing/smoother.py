@@ -23,6 +23,7 @@ the value used is in ``SmoothResult.prior`` / ``psd``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ from scipy.stats import chi2
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas
+from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -679,10 +680,14 @@ def smooth_trajectory(
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
         # the centre-of-mass offset as one estimated variable: the compiled chain only (its
         # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
-        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain)
-                                if dynamics else None,
-                                StaticsTerms(robot, N, statics_motion_sigmas(robot, t, Zg) if p.statics_motion
-                                             else None) if statics else None, tension_terms])
+        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain) if dynamics \
+            else None
+        share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
+        srobot = dataclasses.replace(robot, center_of_mass_std_m=0.0) if share else robot  # noise without its share
+        ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
+                np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
+        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share) if statics else None,
+                                tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
