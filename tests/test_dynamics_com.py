@@ -230,3 +230,51 @@ def test_statics_rows_share_the_offset(robot, given):
     np.testing.assert_allclose(glob.C[:, :6], np.einsum("nri,nrj->nij", want.jacobian, Jc), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(glob.g, -np.einsum("nri,nr->i", Jc, want.residual), rtol=1e-9)
     assert PhysicsTerms([DynamicsTerms(robot, np.arange(N) * 0.01, estimate_com=True), st]).n_global == 3
+
+
+def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot):
+    """``cablepose estimate --mode smooth --dynamics``: the estimated offset and its std in the
+    Estimate, the solver's note and the output's provenance (``physics``); without --dynamics none."""
+    import pandas as pd
+
+    from cablepose.config import Config
+    from cablepose.io.provenance import read_provenance
+    from cablepose.pipeline import estimate_file
+    from cablepose.sim.dynamics import simulate_swing
+
+    from cablepose.api import estimate_options
+
+    sw = simulate_swing(robot, 1.5, 100.0)
+    Z = sw.clean + np.random.default_rng(2).normal(size=sw.clean.shape) * robot.channel_std
+    log = tmp_path / "swing.csv"
+    frame = pd.DataFrame(Z, columns=list(robot.channel_names))
+    frame.insert(0, "t", sw.t)
+    frame.to_csv(log, index=False)
+    out = tmp_path / "est.csv"
+    for dyn in (True, False):
+        config: Config = estimate_options(mode="smooth", sensors="sli", dynamics=dyn, quiet=True)
+        est, _ = estimate_file(log, str(out), config)
+        meta = read_provenance(out)
+        if dyn:
+            assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m"}
+            for k, v in est.physics.items():
+                np.testing.assert_allclose(meta["physics"][k], v, rtol=1e-12)
+            assert "centre-of-mass offset estimated" in est.note
+            assert np.all(np.array(est.physics["com_offset_std_m"]) <= robot.center_of_mass_std_m)
+        else:
+            assert est.physics == {} and "physics" not in meta
+
+
+def test_offset_is_not_estimated_without_a_measured_tilt(robot):
+    """sl (no AHRS): a horizontal offset is a tilt of the equilibrium, which the log cannot tell
+    apart, so the smoother keeps the file's centre of mass (no offset in the result), as with
+    ``dynamics_com=False``."""
+    from cablepose.sim.dynamics import simulate_swing
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    sw = simulate_swing(robot, 1.0, 100.0)
+    Z = sw.clean + np.random.default_rng(3).normal(size=sw.clean.shape) * robot.channel_std
+    a = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True)
+    b = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
+    assert a.physics == {} and "centre-of-mass offset" not in a.stop_reason
+    np.testing.assert_array_equal(a.xyz_rpy, b.xyz_rpy)

@@ -92,6 +92,9 @@ class Estimate:
     #: what solved the mode's graph (``compiled ...`` or ``gtsam ...``, with the reason when the
     #: requested engine could not run it)
     engine: str = ""
+    #: the physics' estimated variables (``--dynamics``: ``com_offset_m``, ``com_offset_std_m``,
+    #: ``com_prior_std_m``, platform frame; empty otherwise), also in the provenance's ``physics``
+    physics: dict = field(default_factory=dict)
 
     @property
     def rows(self) -> int:
@@ -529,7 +532,10 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
             src = "from the data (95% upper confidence bound of the likelihood)" if res.psd is not None else "given"
             note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
         ran = _ran(res.engine, "compiled", "compiled (numba chain solver)", "gtsam (GTSAM's elimination of the same graph)")
-        return result_frame(robot, log.t, res, mode), note, ran
+        frame = result_frame(robot, log.t, res, mode)
+        if res.physics:  # the physics' estimated variables (the dynamics' centre-of-mass offset)
+            frame.attrs["physics"] = dict(res.physics)
+        return frame, note, ran
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
@@ -749,6 +755,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
         t0 = time.perf_counter()
         frame, note, engine = _solve(robot, log, config, bar=not config.output.quiet, extra_factors=extra_factors)
         seconds = time.perf_counter() - t0
+        physics = dict(frame.attrs.pop("physics", None) or {})
     say(f"{config.mode}: solved in {seconds:.1f} s; final statuses, flags and findings")
     if cold is not None:
         from cablepose.firstrun import mark_warm
@@ -764,7 +771,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
                     warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings,
-                    engine=engine)
+                    engine=engine, physics=physics)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -788,6 +795,8 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
         meta["findings"] = list(est.findings)
         meta["engine"] = est.engine
+        if est.physics:
+            meta["physics"] = est.physics
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate
