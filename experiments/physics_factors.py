@@ -319,18 +319,42 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r in (("declared", robot), ("exact mass model", exact)):
+        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
+                              ("exact mass model", exact, False)):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
-                S = prob.marginals(ChainValues.from_matrices(M, V))
+                values = ChainValues.from_matrices(M, V)
+                if dyn and com:
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                else:
+                    S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:17s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
+
+
+def _marginals_with_globals(prob, values):
+    """(N, s, s) marginal covariances of the states when the system has global variables (the
+    centre-of-mass offset, one unknown of the whole log): the states' own marginals (H^-1)_kk plus
+    Y_k S^-1 Y_k^T, Y = H^-1 C, S = H_gg - C^T Y (the Schur complement)."""
+    from cablepose.smoothing import chain_kernels as ck
+
+    system = prob.linearize(values)
+    glob = system.glob
+    f = prob.factorize(system, overwrite=True)
+    N, s, G = glob.C.shape
+    Y = np.stack([ck.block_solve(f.L, f.Mt, np.ascontiguousarray(glob.C[:, :, j])) for j in range(G)], axis=-1)
+    Sg = glob.H - glob.C.reshape(N * s, G).T @ Y.reshape(N * s, G)
+    Sinv = np.linalg.inv(0.5 * (Sg + Sg.T))
+    print(f"  centre-of-mass offset: posterior std {np.round(1e3 * np.sqrt(np.diag(Sinv)), 3)} mm", flush=True)
+    S = f.L
+    ck.block_marginals_into(S, f.Mt, S)
+    return S + np.einsum("nia,ab,njb->nij", Y, Sinv, Y)
 
 
 def statics_ratio(log: Path, robot, sets) -> None:

@@ -256,7 +256,7 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         est, _ = estimate_file(log, str(out), config)
         meta = read_provenance(out)
         if dyn:
-            assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m"}
+            assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor"}
             for k, v in est.physics.items():
                 np.testing.assert_allclose(meta["physics"][k], v, rtol=1e-12)
             assert "centre-of-mass offset estimated" in est.note

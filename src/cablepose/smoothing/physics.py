@@ -235,6 +235,19 @@ class DynamicsTerms:
             glob.g[:3] -= np.einsum("mri,mr->i", Jc, r)
         return 0.5 * float(np.sum(r * r)) + self.prior_cost(com)
 
+    def variance_factor(self, values) -> float:
+        """The projected Newton-Euler rows' mean squared whitened residual per degree of freedom
+        (6 - n per interval) at ``values`` with the held noise: above 1 the model error is larger
+        than the declared noise (on the simulator's swing: cable elasticity, damping, the hand)."""
+        if self.N < 2:
+            return float("nan")
+        com = self._com(values)
+        res = (self.compiled(values.R, values.p, values.W, False, com=com)[1] if self.kernel == "numba"
+               else self.residual(values.R, values.p, values.W, False, com))
+        e = res.residual[res.valid, :6]
+        dof = (6 - self.robot.n_cables) * e.shape[0]
+        return float(np.sum(e * e) / dof) if dof else float("nan")
+
     def hold(self, R, p, W) -> None:
         """Evaluate and hold the noise at these states unless it is held (the GTSAM path's
         linearization: its factors read it)."""

@@ -881,9 +881,16 @@ def smooth_trajectory(
     if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
         # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
         # last linearization; at the prior's where the log cannot tell it)
-        com, com_std = np.asarray(values.c, dtype=float), np.sqrt(np.diag(prob.global_covariance))
+        # last linearization; at the prior's where the log cannot tell it), the std scaled by the
+        # dynamics rows' a-posteriori variance factor where they fit worse than their declared
+        # noise (an unmodelled force then moves the offset more than the declared noise says)
+        dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
+        vf = dyn.variance_factor(values)
+        com = np.asarray(values.c, dtype=float)
+        com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
+        com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
         physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
-                       "com_prior_std_m": float(robot.center_of_mass_std_m)}
+                       "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
             f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
             + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)")
