@@ -237,7 +237,8 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     out = []
     arms = [("without", robot, False, True), (option, robot, True, True), (f"{option} perturbed", perturbed, True, True)]
     if option == "dynamics" and fixed_com:  # the centre of mass fixed at the file's (its std in the noise)
-        arms += [("dynamics fixed-com", robot, True, False), ("dynamics fixed-com perturbed", perturbed, True, False)]
+        arms += [("dynamics fixed-com", robot, True, False), ("dynamics fixed-com perturbed", perturbed, True, False),
+                 ("without perturbed", perturbed, False, True)]  # the default statics rows use the file too
     for mode, s in ((m, s) for m in modes for s in sets):
         for label, r, dyn, com in arms:
             t0 = time.perf_counter()
