@@ -198,3 +198,50 @@ def test_noise_free_constant_twist_motion_is_recovered_exactly():
     assert rep.converged
     V = np.array([out.atVector(twist_key(k)) for k in range(21)])
     np.testing.assert_allclose(V, np.tile(w, (21, 1)), atol=1e-8)
+
+
+class _Scalar:
+    """One unknown for the toy Gauss-Newton problems below (``retract(delta, alpha)`` as ChainValues')."""
+
+    def __init__(self, x):
+        self.x = float(x)
+
+    def retract(self, delta, alpha=1.0):
+        return _Scalar(self.x + alpha * float(delta[0]))
+
+
+class _System:
+    def __init__(self, g):
+        self.g = np.array([g])
+
+
+def _overshooting(h_true, h_model, floor=10_000.0):
+    """cost floor + h_true x^2 / 2, linearized with curvature h_model: for h_true near 2 h_model
+    every full step overshoots the minimum and gains a small part of what its model predicts (as
+    one-sided penalty rows switching on and off between steps do)."""
+    cost = lambda v: floor + 0.5 * h_true * v.x ** 2  # noqa: E731
+    linearize = lambda v: _System(-h_true * v.x)  # noqa: E731
+    solve = lambda s: (s.g / h_model, None)  # noqa: E731
+    return cost, linearize, solve
+
+
+def test_spread_stop_waits_while_the_linear_model_predicts_a_large_decrease():
+    """``spread_tol``: an accepted step gaining at most spread_tol sqrt(2 cost) ends the solve;
+    with ``spread_predicted`` only if that step's model also predicted at most
+    spread_predicted sqrt(2 cost). Overshooting steps (each realizing a tenth of the predicted
+    decrease) stop the plain rule with an excess cost of several chi-square stds left; the guarded
+    rule goes on until the model itself expects less than two."""
+    cost, linearize, solve = _overshooting(1.9, 1.0)
+    spread = np.sqrt(2 * 10_000.0)
+    x0 = np.sqrt(2 * 1000.0 / 1.9)  # excess cost 1000
+    kw = dict(solve=solve, max_iterations=100, rel_tol=0.0, step_tol=0.0, decrement_tol=1.0, spread_tol=1.0)
+    plain, rep_plain = gauss_newton(_Scalar(x0), linearize, cost, **kw)
+    guarded, rep = gauss_newton(_Scalar(x0), linearize, cost, spread_predicted=2.0, **kw)
+    assert rep_plain.converged and rep.converged and "sqrt(2 cost)" in rep.stop_reason
+    assert cost(plain) - 10_000.0 > 2 * spread  # stopped by the small realized decrease alone
+    assert cost(guarded) - 10_000.0 < spread  # the model's prediction (1.9 x the excess) below 2 spreads
+    assert rep.iterations > rep_plain.iterations
+    # a model that is right: the first step reaches the minimum, the next one gains nothing and stops
+    cost, linearize, solve = _overshooting(1.0, 1.0)
+    exact, rep = gauss_newton(_Scalar(x0), linearize, cost, spread_predicted=2.0, **kw)
+    assert rep.converged and rep.iterations == 2 and abs(exact.x) < 1e-12

@@ -326,7 +326,7 @@ def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing,
     a = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl")
     assert "not converged" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
     for name, value in (("PHYSICS_ATTEMPTS", 1), ("PHYSICS_REL_TOL", 0.0), ("PHYSICS_DECREMENT_TOL", 0.0),
-                        ("PHYSICS_DECREMENT_SPREAD", 0.0)):
+                        ("PHYSICS_DECREMENT_SPREAD", 0.0), ("DYNAMICS_STOP_SPREAD", 0.0)):
         monkeypatch.setattr(sm, name, value)
     b = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True, max_iterations=3)
     assert "physics factor(s) not converged" in b.stop_reason

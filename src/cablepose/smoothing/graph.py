@@ -241,6 +241,7 @@ def gauss_newton(
     decrement_tol: float = 0.0,
     decrement_spread: float = 0.0,
     spread_tol: float = 0.0,
+    spread_predicted: float = 0.0,
 ) -> tuple[gtsam.Values, SolveReport]:
     """Gauss-Newton with step halving, driven from Python (GTSAM's optimizers would copy the
     Values for every Python callback, see GTSAM_NOTES).
@@ -270,6 +271,10 @@ def gauss_newton(
     ``spread_tol`` > 0: an accepted step that lowered the cost by at most ``spread_tol`` times
     the cost's statistical spread sqrt(2 cost) also ends the solve (converged): further
     decreases are below what the data can tell apart (e.g. 0.1: a tenth of the chi-square's std).
+    ``spread_predicted`` > 0 (with ``decrement_tol`` > 0): only if that step's linear model also
+    predicted a decrease of at most ``spread_predicted`` sqrt(2 cost) (a small decrease from a
+    step the model expected to gain much, e.g. one-sided penalty rows switching on and off, is
+    not convergence).
     """
     err = float(cost(values))
     rep = SolveReport(error_history=[err])
@@ -344,7 +349,9 @@ def gauss_newton(
             if rel < rel_tol:
                 rep.stop_reason, rep.converged = "converged (relative decrease < rel_tol)", True
                 break
-            if spread_tol > 0 and rep.error_history[-2] - err <= spread_tol * math.sqrt(2.0 * max(err, 0.0)):
+            if (spread_tol > 0 and rep.error_history[-2] - err <= spread_tol * math.sqrt(2.0 * max(err, 0.0))
+                    and (spread_predicted <= 0 or predicted is None
+                         or predicted <= spread_predicted * math.sqrt(2.0 * max(rep.error_history[-2], 0.0)))):
                 rep.stop_reason, rep.converged = (f"converged (decrease {rep.error_history[-2] - err:.3g} <= "
                                                   f"{spread_tol:g} sqrt(2 cost))"), True
                 break

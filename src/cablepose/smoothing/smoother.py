@@ -95,6 +95,17 @@ DYNAMICS_START_SPREAD = 1.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
+#: a solve with the dynamics factor also ends (converged) at an accepted step that lowered the
+#: cost by at most this many sqrt(2 cost) (one std of the chi-square) while its linear model
+#: predicted at most DYNAMICS_STOP_PREDICTED of them. After the first step the Newton-Euler
+#: solve only shrinks the negative-tension penalty rows, whose active set changes at every step
+#: (on a 12 s swing at 1 kHz, li: 9,553 -> 9,982 -> 10,309 active rows, the penalty 808 -> 496
+#: -> 245 of a cost of 25,000 whose spread is 224, the rest of the cost flat to 1), each step
+#: gaining about half of what its model predicted; the poses move by 0.02 mm rms per step and
+#: the error by 0.003 mm over the 5 steps 0.1 sqrt(2 cost) waited for
+#: (experiments/physics_speed.py --profile / --errors)
+DYNAMICS_STOP_SPREAD = 1.0
+DYNAMICS_STOP_PREDICTED = 2.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -715,7 +726,10 @@ def smooth_trajectory(
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
                                        decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
-                                       spread_tol=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
+                                       spread_tol=(0.0 if physics is None else DYNAMICS_STOP_SPREAD if dynamics
+                                                   else PHYSICS_DECREMENT_SPREAD),
+                                       spread_predicted=DYNAMICS_STOP_PREDICTED if physics is not None and dynamics
+                                       else 0.0,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
