@@ -30,7 +30,7 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from cablepose.models.measurements import predict, residuals
+from cablepose.models.measurements import predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.models.statics import statics_motion_sigmas
@@ -103,7 +103,11 @@ DYNAMICS_START_SPREAD = 1.0
 #: -> 245 of a cost of 25,000 whose spread is 224, the rest of the cost flat to 1), each step
 #: gaining about half of what its model predicted; the poses move by 0.02 mm rms per step and
 #: the error by 0.003 mm over the 5 steps 0.1 sqrt(2 cost) waited for
-#: (experiments/physics_speed.py --profile / --errors)
+#: (experiments/physics_speed.py --profile / --errors). Only where the log measures both the
+#: lengths and the attitude (li, sli: every pose direction determined by its own readings):
+#: without the attitude (sl) the same penalty steps pull the tilt along the readings' flat valley,
+#: 0.02-0.05 mm of mean error per step for 9 steps (12 s swing at 1 kHz, seed 3: 2.60 -> 2.49
+#: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
 #: ``implementation`` of :func:`smooth_trajectory`.
@@ -681,6 +685,8 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
+    # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
+    loose_stop = dynamics and all(np.isfinite(Zg[:, sensor_mask(robot, c)]).any() for c in ("l", "i"))
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
@@ -726,9 +732,9 @@ def smooth_trajectory(
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
                                        decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
-                                       spread_tol=(0.0 if physics is None else DYNAMICS_STOP_SPREAD if dynamics
+                                       spread_tol=(0.0 if physics is None else DYNAMICS_STOP_SPREAD if loose_stop
                                                    else PHYSICS_DECREMENT_SPREAD),
-                                       spread_predicted=DYNAMICS_STOP_PREDICTED if physics is not None and dynamics
+                                       spread_predicted=DYNAMICS_STOP_PREDICTED if physics is not None and loose_stop
                                        else 0.0,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
