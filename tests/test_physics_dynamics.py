@@ -469,3 +469,25 @@ def test_compiled_blocks_are_the_numerical_derivative(robot):
                 Wd[j, c] -= h
                 num[:, c] = (res(T, Wu)[k] - res(T, Wd)[k]) / (2 * h)
             np.testing.assert_allclose(base.jacobians[block + 1][k], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_dynamics_solve_with_lengths_and_attitude_stops_at_the_cost_spread(robot, swing, monkeypatch):
+    """li on the 3 s swing: the physics solve stops at an accepted step gaining at most one
+    sqrt(2 cost) whose model predicted at most two (DYNAMICS_STOP_SPREAD); with the sl rule
+    (a tenth of it) it takes more iterations for the same answer: the trajectories differ by less
+    than a twentieth of the error against the truth. sl, without the attitude, keeps that rule."""
+    from cablepose.evaluation import ape
+    import cablepose.smoothing.smoother as sm
+
+    Z = _noisy(robot, swing, 1)
+    a = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True)
+    assert "<= 1 sqrt(2 cost)" in a.stop_reason
+    assert "<= 1 sqrt(2 cost)" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_SPREAD", sm.PHYSICS_DECREMENT_SPREAD)
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_PREDICTED", 0.0)
+    b = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True)
+    assert "<= 1 sqrt(2 cost)" not in b.stop_reason
+    assert a.iterations[0] < b.iterations[0]
+    err = ape(b.xyz_rpy, swing.truth)
+    diff = ape(a.xyz_rpy, b.xyz_rpy)
+    assert diff[0].mean() < 0.05 * err[0].mean() and diff[1].mean() < 0.05 * err[1].mean()
