@@ -432,6 +432,14 @@ def latency_after_calibration(robot: Robot, cal) -> Robot:
     return _replace(robot, attitude_latency_std_s=float(cal.std[k]))
 
 
+def tensions_after_calibration(robot: Robot, cal) -> Robot:
+    """The robot whose load-cell offsets (the tension rows' and the slack rule's) are the applied
+    calibration's ``tensions`` group where it was estimated (issue 21), else the robot file's."""
+    from cablepose.calibration.tension_offsets import robot_with_calibrated_tensions
+
+    return robot_with_calibrated_tensions(robot, cal)
+
+
 def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool = False):
     """The one call of the self-calibration (``--self-calibrate``, or the smoothers' default
     run with ``default_run``): the calibration solved from the log, with ``--calibration``
@@ -447,8 +455,10 @@ def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool =
     # run's: the AHRS latency and mounting)
     groups = (parse_groups(cc.calib_groups) if cc.calib_groups else
               DEFAULT_RUN_GROUPS if default_run else SELF_CALIBRATION_GROUPS)
+    if not cc.calib_groups and _tensions(log, config) is not None:
+        groups = tuple(groups) + ("tensions",)  # the run uses the load cells: their offsets too (issue 21)
     res = self_calibrate(robot, log.t, log.measurements, sensors=sensors_for(robot, config.input.sensors), groups=groups,
-                         prior=prior)
+                         prior=prior, tensions_n=log.tensions_n)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
@@ -744,6 +754,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
         robot = latency_after_calibration(robot, cal)
+        robot = tensions_after_calibration(robot, cal)
         cold = _warm_up(robot, log, config)
         say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()

@@ -16,7 +16,10 @@ Layout (angles in degrees at this edge, as in robot files)::
 
 and the same for ``[swivel_offset]`` (deg), ``[imu_mounting]`` (deg, rotation vector of
 R_imu in the platform frame: the AHRS reports rpy(world_R_platform R_imu)), ``[imu_delay]`` (s),
-``[swivel_delay]`` (s) and ``[length_scale]`` (1; measured = (1 + value) model + offset).
+``[swivel_delay]`` (s) and ``[length_scale]`` (1; measured = (1 + value) model + offset), and,
+when the ``tensions`` group was asked, ``[tension_offset]`` (N, one per cable; load-cell reading =
+tension + value; issue 21), which ``estimate --calibration`` uses as the robot file's
+``[tensions] offsets_n`` when ``estimated``.
 """
 
 from __future__ import annotations
@@ -152,6 +155,11 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
                   f"prior = {_toml_value(calibration.prior_value[s] * conv)}",
                   f"prior_std = {_toml_value(calibration.prior_std[s] * conv)}",
                   f"estimated = {_toml_value([bool(x) for x in calibration.estimated[s]])}"]
+    to = info.get("tension_offsets")
+    if to:
+        lines += ["", f"[{TENSION_TABLE}]", 'unit = "N"'] + [
+            f"{k} = {_toml_value([float(v) for v in to[k]])}" for k in ("value", "std", "prior", "prior_std")]
+        lines.append(f"estimated = {_toml_value([bool(v) for v in to['estimated']])}")
     text = "\n".join(lines) + "\n"
     tomllib.loads(text)  # never write a file this module cannot read back
     parent = path.parent if str(path.parent) else Path(".")
@@ -167,6 +175,11 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
         raise
     return path
 
+
+#: the optional table of the ``tensions`` group (load-cell offsets, N)
+TENSION_TABLE = "tension_offset"
+#: largest load-cell offset magnitude (N) a file may hold
+TENSION_OFFSET_LIMIT_N = 1000.0
 
 #: Keys of the ``[calibration]`` head table (everything else is refused with a "did you mean")
 HEAD_KEYS = ("format", "version", "created_utc", "cablepose_version", "robot_name", "robot_file", "robot_sha256",
@@ -211,7 +224,7 @@ def read_calibration(path, robot: Robot) -> Calibration:
     if not isinstance(head, dict) or head.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: not a cablepose calibration file (missing [calibration] format = "
                                    f"{FORMAT!r})")
-    tables = ("calibration",) + tuple(tab for tab, _, _ in FILE_TABLES.values())
+    tables = ("calibration",) + tuple(tab for tab, _, _ in FILE_TABLES.values()) + (TENSION_TABLE,)
     _unknown(path, "top level", doc.keys(), tables)
     _unknown(path, "[calibration]", head.keys(), HEAD_KEYS)
     for key in ("observability_limit", "heldout_gain", "not_applied"):
@@ -258,9 +271,40 @@ def read_calibration(path, robot: Robot) -> Calibration:
             raise CalibrationFileError(f"{path}: [{table}].estimated: expected {size} true/false values, got {e!r}")
         est[s] = e
     info = {k: v for k, v in head.items() if k != "observability_limit"}
+    if TENSION_TABLE in doc:
+        info["tension_offsets"] = _read_tension_table(path, doc[TENSION_TABLE], n)
     info["source"] = str(path)
     info.setdefault("groups", [])
     if not isinstance(info["groups"], list):
         raise CalibrationFileError(f"{path}: [calibration].groups: expected a list of group names, "
                                    f"got {info['groups']!r}")
     return Calibration(n, out["value"], out["std"], est, out["prior"], out["prior_std"], info)
+
+
+def _read_tension_table(path, tab, n: int) -> dict:
+    """``[tension_offset]`` (N): validated like the other tables; as the info's ``tension_offsets``."""
+    where = f"[{TENSION_TABLE}]"
+    if not isinstance(tab, dict):
+        raise CalibrationFileError(f"{path}: {where}: expected a table, got {tab!r}")
+    _unknown(path, where, tab.keys(), TABLE_KEYS)
+    if tab.get("unit") != "N":
+        raise CalibrationFileError(f"{path}: {where}.unit: expected 'N', got {tab.get('unit')!r}")
+    out: dict = {}
+    for key in ("value", "std", "prior", "prior_std"):
+        v = tab.get(key)
+        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise CalibrationFileError(f"{path}: {where}.{key}: expected a list of {n} numbers, got {v!r}")
+        arr = np.asarray(v, dtype=float)
+        if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+            raise CalibrationFileError(f"{path}: {where}.{key}: expected {n} finite numbers, got {v!r}")
+        if key in ("std", "prior_std") and not np.all(arr > 0):
+            raise CalibrationFileError(f"{path}: {where}.{key}: standard deviations must be > 0, got {v!r}")
+        if np.any(np.abs(arr) > TENSION_OFFSET_LIMIT_N):
+            raise CalibrationFileError(f"{path}: {where}.{key}: {float(arr[np.argmax(np.abs(arr))]):g} N is out of "
+                                       f"range (at most {TENSION_OFFSET_LIMIT_N:g} N in magnitude)")
+        out[key] = arr.tolist()
+    e = tab.get("estimated")
+    if not isinstance(e, list) or len(e) != n or not all(isinstance(x, bool) for x in e):
+        raise CalibrationFileError(f"{path}: {where}.estimated: expected {n} true/false values, got {e!r}")
+    out["estimated"] = list(e)
+    return out

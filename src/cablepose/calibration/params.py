@@ -95,9 +95,10 @@ def parameter_groups(n: int) -> np.ndarray:
 
 
 def groups_for_sensors(groups, sensors: str) -> tuple[str, ...]:
-    """The groups that the sensor set can inform at all (e.g. no swivel offsets without ``s``)."""
+    """The groups of the calibration vector that the sensor set can inform at all (e.g. no swivel
+    offsets without ``s``; ``tensions``, outside the vector, is left out)."""
     need = {"lengths": "l", "swivels": "s", "imu": "i", "imu_delay": "i", "swivel_delay": "s", "scale": "l"}
-    return tuple(g for g in groups if need[g] in sensors)
+    return tuple(g for g in groups if g in need and need[g] in sensors)
 
 
 @dataclass(frozen=True, eq=False)

@@ -70,6 +70,8 @@ from cablepose.calibration.solver import (
     solve_calibration,
     whitened_residuals,
 )
+from cablepose.calibration.tension_offsets import calibrate_tension_offsets
+from cablepose.models.calibration_groups import vector_groups
 from cablepose.models.measurements import sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy, wrap_angle
@@ -484,7 +486,85 @@ def calibration_rows(robot: Robot, t, Z, sensors: str, max_rows: int) -> np.ndar
 def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, prior: Calibration | None = None,
                    progress=None, block_s: float | None = None, max_delay_s: float = 0.05,
                    max_iterations: int = 100, rate_halfwidth_s: float = 0.08,
-                   max_rows: int = MAX_ROWS) -> SelfCalibration:
+                   max_rows: int = MAX_ROWS, tensions_n=None) -> SelfCalibration:
+    """The validated, staged self-calibration of a log (:func:`_vector_self_calibrate`: the
+    groups of the calibration vector), then, when ``groups`` asks for ``tensions``, the load-cell
+    offsets from the log's raw tension readings ``tensions_n`` (N, n) (:func:`tension_group`).
+    Their outcome is one more :class:`GroupReport`; the result goes to the calibration's info
+    (``tension_offsets``: value, std, prior, prior_std, estimated; N)."""
+    asked = parse_groups(SELF_CALIBRATION_GROUPS if groups is None else groups)
+    vec = vector_groups(asked)
+    kw = dict(sensors=sensors, prior=prior, progress=progress, block_s=block_s, max_delay_s=max_delay_s,
+              max_iterations=max_iterations, rate_halfwidth_s=rate_halfwidth_s, max_rows=max_rows)
+    if "tensions" not in asked:
+        return _vector_self_calibrate(robot, t, Z, groups=vec, **kw)
+    n = robot.n_cables
+    t = np.asarray(t, dtype=float)
+    if vec:
+        res = _vector_self_calibrate(robot, t, Z, groups=vec, **kw)
+    else:
+        pr = default_prior(robot) if prior is None else prior
+        cal0 = Calibration(n, pr.prior_value.copy(), pr.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                           pr.prior_value.copy(), pr.prior_std.copy(),
+                           {"groups": [], "sensors": sensors, "source": "self-calibration", "samples_total": int(t.size),
+                            "applied_groups": [], "not_applied": {}, "heldout_gain": {}})
+        res = SelfCalibration(cal0, (), "no group of the calibration vector asked", True, (), cal0.info)
+    say = progress if callable(progress) else (lambda msg: None)
+    say("self-calibration: load-cell offsets (tensions)")
+    duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    block = float(block_s) if block_s else max(1.0, duration / 16.0)
+    tc = tension_group(robot, t, Z, sensors, res.calibration, tensions_n, block, rate_halfwidth_s)
+    rep = GroupReport("tensions", tc.applied, tc.reason, tc.heldout_gain, tc.heldout_gain_folds, tc.fold_values)
+    info = dict(res.calibration.info)
+    info["groups"] = list(info.get("groups") or []) + ["tensions"]
+    info["tension_offsets"] = {"value": tc.value().tolist(),
+                               "std": (tc.std_n if tc.applied else tc.prior_std_n).tolist(),
+                               "prior": tc.prior_n.tolist(), "prior_std": tc.prior_std_n.tolist(),
+                               "estimated": [bool(tc.applied)] * n}
+    info["tension_calibration"] = {"heldout_t": tc.heldout_t, "prior_chi2": tc.prior_chi2,
+                                   "pose_noise_scale": tc.pose_noise_scale, "rows": tc.rows,
+                                   "estimate_n": [float(v) for v in tc.offsets_n],
+                                   "estimate_std_n": [float(v) for v in tc.std_n], **tc.nuisance}
+    info["heldout_gain"] = {**(info.get("heldout_gain") or {}), "tensions": tc.heldout_gain}
+    if tc.applied:
+        info["applied_groups"] = list(info.get("applied_groups") or []) + ["tensions"]
+    else:
+        info["not_applied"] = {**(info.get("not_applied") or {}), "tensions": tc.reason}
+    cal = replace(res.calibration, info=info)
+    return SelfCalibration(cal, tuple(res.groups) + (rep,), res.stop_reason, res.converged, res.staged, info)
+
+
+#: the rows of the tensions group's poses: about this spacing (s) (every k-th row of a 1 kHz log,
+#: the AHRS's rows first)
+TENSION_ROW_SPACING_S = 0.01
+
+
+def tension_group(robot: Robot, t, Z, sensors: str, calibration: Calibration, tensions_n, block_s: float,
+                  rate_halfwidth_s: float = 0.08):
+    """The ``tensions`` group (:func:`cablepose.calibration.tension_offsets.calibrate_tension_offsets`)
+    at per-sample poses solved on the readings with ``calibration`` applied (rows about
+    :data:`TENSION_ROW_SPACING_S` apart). Returns its
+    :class:`~cablepose.calibration.tension_offsets.TensionCalibration`."""
+    n = robot.n_cables
+    t = np.asarray(t, dtype=float)
+    Zm = np.array(Z, dtype=float)
+    Zm[:, ~sensor_mask(robot, sensors)] = np.nan
+    if tensions_n is None:
+        return calibrate_tension_offsets(robot, t, None, np.full((t.size, 6), np.nan), Zm, block_s=block_s)
+    Zc = apply_calibration(robot, t, Zm, calibration)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    k = max(1, int(round(TENSION_ROW_SPACING_S / dt)))
+    att = np.isfinite(Zc[:, robot.channel_slices()["i"]]).all(axis=1) if "i" in sensors else np.ones(t.size, bool)
+    _, g = search_grid(att, t.size, int(np.ceil(t.size / k)))
+    X, ok = initial_poses(robot, t[g], Zc[g], sensors, np.zeros(3 * n + 5), rate_halfwidth_s, _HUBER_K)
+    X = np.where(ok[:, None], X, np.nan)
+    return calibrate_tension_offsets(robot, t[g], np.asarray(tensions_n, dtype=float)[g], X, Zc[g], block_s=block_s)
+
+
+def _vector_self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, prior: Calibration | None = None,
+                           progress=None, block_s: float | None = None, max_delay_s: float = 0.05,
+                           max_iterations: int = 100, rate_halfwidth_s: float = 0.08,
+                           max_rows: int = MAX_ROWS) -> SelfCalibration:
     """The validated, staged self-calibration of a log (module docstring): times ``t`` (N,),
     measurements ``Z`` (N, 2n+3) in channel order (not modified). ``groups``: requested groups
     (default :data:`SELF_CALIBRATION_GROUPS`); ``prior`` (default

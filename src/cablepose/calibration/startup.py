@@ -278,7 +278,7 @@ def startup_calibration(robot: Robot, t, measurements, start_xyz_rpy, *, sensors
         raise ValueError(f"measurements: expected shape ({t.size}, {robot.n_channels}) in channel order, got {Z.shape}")
     from cablepose.calibration.params import parse_groups
 
-    asked = tuple(parse_groups(groups))
+    asked = tuple(g for g in parse_groups(groups) if g != "tensions")  # no load-cell offsets from dwells
     not_estimated = {g: _WHY_NO_DELAY for g in asked if g in _DELAY_GROUPS}
     solve_groups = tuple(g for g in asked if g not in _DELAY_GROUPS)
     if not solve_groups:

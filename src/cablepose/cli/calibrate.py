@@ -74,7 +74,7 @@ def run_calibration(robot, log, args, out=None):
     else:
         res = self_calibrate(robot, log.t, log.measurements, sensors=args.sensors, groups=args.groups,
                              prior=prior, rate_halfwidth_s=args.rate_halfwidth,
-                             max_iterations=args.calib_max_iterations)
+                             max_iterations=args.calib_max_iterations, tensions_n=log.tensions_n)
         summary = f"applied: {', '.join(res.applied) or 'nothing'}"
     elapsed = time.perf_counter() - t0
     info = res.calibration.info
@@ -84,6 +84,11 @@ def run_calibration(robot, log, args, out=None):
         info["log_sha256"] = file_sha256(src)
     info["elapsed_s"] = elapsed
     print_calibration(res.calibration, out)
+    to = info.get("tension_offsets")
+    if to:
+        vals = ", ".join(f"{v:+.3g} +- {s:.2g}" for v, s in zip(to["value"], to["std"]))
+        print(f"  tension offsets (N)              {vals}    "
+              f"{'estimated' if all(to['estimated']) else 'not applied: kept at prior'}", file=out)
     if getattr(args, "startup", False):
         print_startup(res.calibration, out)
     if hasattr(res, "lines"):
@@ -143,7 +148,8 @@ def add_calibration_options(p) -> None:
     p.add_argument("--groups", default=_DEFAULT_GROUPS_ARG,
                    help=f"calibration groups to estimate, comma separated: {', '.join(_GROUPS)}; aliases time "
                         "(both delays), offsets (lengths, swivels), all (default lengths,swivels,imu,imu_delay: "
-                        "not the swivel latency, the swivels arrive with the lengths); each group is applied "
+                        "not the swivel latency, the swivels arrive with the lengths); tensions: the load-cell "
+                        "offsets of the log's tau columns (asked by name); each group is applied "
                         "only where it lowers the cost of held-out data")
     p.add_argument("--prior", default=None, metavar="CAL.toml",
                    help="prior values and std from a calibration file (default: the robot file's optional "

@@ -3,15 +3,23 @@ library only, so that the run configuration can check ``calib_groups`` without n
 
 Layout of the full vector c (P = 3n + 5 entries): length offsets (n, m), swivel offsets (n,
 rad), the AHRS mounting rotation vector (3, rad), the AHRS delay (s), the swivel delay (s), the
-winch scale errors (n)."""
+winch scale errors (n).
+
+``tensions`` (the load-cell offsets of the measured tensions, issue 21) is a group outside that
+vector: the kinematic model does not use the load cells, so it is solved after the others from
+the wrench balance at the calibrated poses (``cablepose.calibration.tension_offsets``) and kept
+in the calibration's info (``[tension_offset]`` of a calibration file). It is asked by name
+(``all`` stays the vector's groups)."""
 
 from __future__ import annotations
 
 from cablepose.errors import OptionError
 
-__all__ = ["GROUPS", "GROUP_ALIASES", "group_slices", "parse_groups"]
+__all__ = ["GROUPS", "GROUP_ALIASES", "TENSION_GROUPS", "group_slices", "parse_groups", "vector_groups"]
 
 GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
+#: groups outside the calibration vector (module docstring)
+TENSION_GROUPS = ("tensions",)
 #: names that stand for several groups
 GROUP_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"), "all": GROUPS}
 
@@ -39,9 +47,15 @@ def parse_groups(spec, what: str = "calibration groups") -> tuple[str, ...]:
             continue
         if it in GROUP_ALIASES:
             out.extend(GROUP_ALIASES[it])
-        elif it in GROUPS:
+        elif it in GROUPS or it in TENSION_GROUPS:
             out.append(it)
         else:
             head = f"{what}: " if what else ""
-            raise OptionError(f"{head}unknown group {it!r}; use {', '.join(GROUPS)} or {', '.join(GROUP_ALIASES)}")
-    return tuple(g for g in GROUPS if g in out)
+            raise OptionError(f"{head}unknown group {it!r}; use {', '.join(GROUPS + TENSION_GROUPS)} or "
+                              f"{', '.join(GROUP_ALIASES)}")
+    return tuple(g for g in GROUPS + TENSION_GROUPS if g in out)
+
+
+def vector_groups(groups) -> tuple[str, ...]:
+    """The groups of the calibration vector among ``groups`` (``tensions`` left out)."""
+    return tuple(g for g in groups if g in GROUPS)
