@@ -64,6 +64,18 @@
 
     python experiments/physics_factors.py --statics-default [--work DIR] [--sets sl,si,sli,li]
         [--modes dk,smooth] [--regimes "quasi-static gauss" ...] [--csv OUT.csv]
+10. ``--tension-calibration``: the ``tensions`` calibration group (load-cell offsets,
+   ``cablepose.calibration.selfcal.tension_group``) on 20 s ``realistic`` logs (quasi-static at 100
+   Hz, driven, swing at 100 Hz and at 1 kHz with a 100 Hz AHRS) and the quasi-static raster (1,000
+   samples over the eq. 18 path), each simulated for ``--seeds`` seeds with a 4 Hz load cell and its
+   readings drawn again per run (``--draws``) from the log's true tensions (gt_tau) with offsets of
+   1.5-3 N (random signs) that the estimator's robot file declares as zero, and with none. Per
+   regime: applied share, offsets within 3 std (coverage over the applied runs and over every
+   estimate), mean |error|, and (``--e2e``) per-sample DK sli with ``--tensions`` and the
+   calibrated offsets against without tensions, with the undeclared offsets and with the true ones.
+
+    python experiments/physics_factors.py --tension-calibration [--work DIR] [--seeds 5] [--draws 2]
+        [--regimes ...] [--e2e] [--csv OUT.csv]
 """
 
 from __future__ import annotations
@@ -626,6 +638,106 @@ def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_ext
     return rows
 
 
+#: --tension-calibration: regime -> simulate options (no seed), 20 s realistic logs and the raster
+TCAL_REGIMES = {
+    "quasi-static raster": "--samples 1000 --errors realistic",
+    "quasi-static 20 s": "--duration 20 --errors realistic",
+    "driven 100 Hz": "--dynamics --rate 100 --duration 20 --errors realistic",
+    "swing 100 Hz": "--trajectory swing --rate 100 --duration 20 --errors realistic",
+    "swing 1 kHz ahrs100": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic",
+}
+
+
+def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool) -> list[dict]:
+    """Item 10 of the module docstring."""
+    from cablepose.calibration.params import Calibration, default_prior
+    from cablepose.calibration.selfcal import tension_group
+    from cablepose.calibration.tension_offsets import robot_with_calibrated_tensions
+    from cablepose.cli import main as cli_main
+    from cablepose.io import read_log
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, 4.0, [0.0, 0.0, 0.0, 0.0])
+    robot = load_robot(rfile)
+    n = robot.n_cables
+    errs = load_errors(robot, "realistic")
+    rows = []
+    for name in regimes:
+        opts = TCAL_REGIMES[name].split()
+        cells = []
+        for seed in range(seeds):
+            log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
+            if not log_path.exists():
+                assert cli_main(["simulate", "--robot", str(rfile), *opts, "--seed", str(seed), "--quiet",
+                                 "--out", str(log_path)]) == 0
+            d = pd.read_parquet(log_path)
+            log = read_log(log_path, robot)
+            true_tau = d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
+            t = log.t
+            duration = float(t[-1] - t[0])
+            prior = default_prior(robot)
+            cal0 = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                               prior.prior_value.copy(), prior.prior_std.copy(), {})
+            for k in range(draws):
+                rng = np.random.default_rng([seed, k, 2121])
+                for variant in ("offsets", "none"):
+                    true_o = (rng.uniform(1.5, 3.0, n) * rng.choice([-1.0, 1.0], n) if variant == "offsets"
+                              else np.zeros(n))
+                    cell = dataclasses.replace(robot, tension_offsets_n=true_o)
+                    raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + (variant == "none"))
+                    t0 = time.perf_counter()
+                    tc = tension_group(robot, t, log.measurements, "sli", cal0, raw, max(1.0, duration / 16.0))
+                    sec = time.perf_counter() - t0
+                    err = tc.offsets_n - true_o
+                    row = dict(regime=name, seed=seed, draw=k, variant=variant, applied=tc.applied,
+                               within3=bool(np.all(np.abs(err) <= 3 * tc.std_n)) if np.isfinite(err).all() else False,
+                               err_abs_mean_n=float(np.nanmean(np.abs(err))), std_mean_n=float(np.nanmean(tc.std_n)),
+                               heldout_t=tc.heldout_t, kappa=tc.pose_noise_scale, rows_used=tc.rows, seconds=sec,
+                               reason=tc.reason, true=np.round(true_o, 2).tolist(),
+                               est=np.round(tc.offsets_n, 2).tolist(), std=np.round(tc.std_n, 2).tolist())
+                    if e2e and variant == "offsets" and k == 0 and seed == 0 and "1 kHz" not in name:
+                        tmp = work / "tcal_e2e.parquet"
+                        d2 = d.copy()
+                        d2[[f"tau{i + 1}" for i in range(n)]] = raw
+                        d2.to_parquet(tmp)
+                        calib = robot_with_calibrated_tensions(robot, _CalInfo(tc))
+                        for lab, r_, use in (("without", robot, False), ("undeclared", robot, True),
+                                             ("calibrated", calib, True),
+                                             ("true", dataclasses.replace(robot, tension_offsets_n=true_o), True)):
+                            res = tension_run(tmp, r_, "dk", "sli", use)
+                            row[f"e2e_{lab}_pos_cm"] = res.get("pose_pos_mean_cm", np.nan)
+                            row[f"e2e_{lab}_rot_deg"] = res.get("pose_rot_mean_deg", np.nan)
+                    cells.append(row)
+                    rows.append(row)
+                    print(f"{name:20s} seed {seed} draw {k} {variant:7s} applied {tc.applied!s:5s} "
+                          f"within3 {row['within3']!s:5s} |err| {row['err_abs_mean_n']:.2f} N std {row['std_mean_n']:.2f} "
+                          f"t {tc.heldout_t:.2f} kappa {tc.pose_noise_scale:.3g} rows {tc.rows} {sec:.1f} s "
+                          f"est {row['est']} true {row['true']}: {tc.reason[:90]}", flush=True)
+                    if "e2e_without_pos_cm" in row:
+                        print("   e2e dk sli " + ", ".join(f"{lab} {row[f'e2e_{lab}_pos_cm']:.3f} cm / "
+                                                         f"{row[f'e2e_{lab}_rot_deg']:.3f} deg"
+                                                         for lab in ("without", "undeclared", "calibrated", "true")),
+                              flush=True)
+        c = pd.DataFrame(cells)
+        for variant in ("offsets", "none"):
+            v = c[c.variant == variant]
+            ap_ = v[v.applied]
+            print(f"## {name} {variant}: runs {len(v)}, applied {int(v.applied.sum())}, within 3 std: applied "
+                  f"{ap_.within3.mean() if len(ap_) else float('nan'):.2f}, all estimates {v.within3.mean():.2f}; "
+                  f"|err| applied {ap_.err_abs_mean_n.mean() if len(ap_) else float('nan'):.2f} N, "
+                  f"std {v.std_mean_n.mean():.2f} N, {v.seconds.mean():.1f} s per run", flush=True)
+    return rows
+
+
+class _CalInfo:
+    """A calibration-like holder of one tensions group result (``info['tension_offsets']``)."""
+
+    def __init__(self, tc):
+        self.info = {"tension_offsets": {"value": tc.value().tolist(), "estimated": [bool(tc.applied)] * tc.prior_n.size}}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -663,7 +775,19 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=3, help="with --slack-detect: load-cell noise draws per log")
     ap.add_argument("--slack-e2e", action="store_true",
                     help="only the estimate table's slack flags (dk sli --slack) on the full-rate swing")
+    ap.add_argument("--tension-calibration", action="store_true",
+                    help="only the tensions calibration group on 20 s realistic logs and the raster (item 10)")
+    ap.add_argument("--draws", type=int, default=2, help="with --tension-calibration: load-cell draws per log")
+    ap.add_argument("--e2e", action="store_true",
+                    help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
     a = ap.parse_args(argv)
+    if a.tension_calibration:
+        regimes = list(TCAL_REGIMES) if a.regimes == list(REGIMES) else a.regimes
+        rows = tension_calibration(a.work, regimes, 5 if a.seeds == 3 and "--seeds" not in (argv or sys.argv) else
+                                   a.seeds, a.draws, a.e2e)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.slack_e2e:
         a.work.mkdir(parents=True, exist_ok=True)
         slack_e2e(a.work)
