@@ -1,5 +1,10 @@
-"""Load-cell offsets from quasi-static rows: the wrench balance pins them when the poses are known
-(issue 21, item 3; a standalone estimator, not yet a group of the calibration vector).
+"""Load-cell offsets from quasi-static rows: the wrench balance pins them (issue 21, item 3).
+
+Two estimators. :func:`calibrate_tension_offsets` is the ``tensions`` group of the
+self-calibration (``--calib-groups ...,tensions``, ``cablepose calibrate --groups ...,tensions``):
+it works at per-sample poses solved from the log's own readings, with their error counted
+(its docstring). :func:`estimate_tension_offsets`, below, is the earlier standalone estimator for
+poses known better than the balance's noise (motion capture); it refuses noisy poses.
 
 With the readings y_k = tau_k + o (``[tensions]`` convention: reading = tension + offset, the
 stream's delay and filter compensated by :func:`cablepose.models.tension_balance.tension_stream`
@@ -25,7 +30,7 @@ nuisance corrections (-0.28 kg, -3 / -4 mm); with no offsets the held-out figure
 `realistic` quasi-static and driven logs (their tilt is off by about 1 deg per row) the
 chi-square per row is 85-111: the offsets would absorb the tilt error (8.9 N found for 3 N), so
 they are refused (``CONSISTENT_CHI2``). It needs poses better than the readings' own (motion
-capture, or a joint solve with the tension rows, not built). Use quasi-static rows
+capture; :func:`calibrate_tension_offsets` counts their error instead). Use quasi-static rows
 (a platform at rest or slow: the balance has no inertial term) and poses known better than the
 tension balance's own noise (below).
 """
@@ -180,7 +185,7 @@ class TensionCalibration:
 
     ``offsets_n`` (n,) the estimate (reading = tension + offset), ``std_n`` its std (the
     least-squares std at the fitted noise level, with half the two folds' disagreement in
-    quadrature), ``prior_n`` / ``prior_std_n`` the prior, ``applied`` whether every rule passed
+    quadrature, at least one reading's std), ``prior_n`` / ``prior_std_n`` the prior, ``applied`` whether every rule passed
     and ``reason`` the one-line why; ``heldout_gain`` (whitened cost units, both folds) and its
     ``heldout_t`` over the held-out blocks, ``prior_chi2`` / ``prior_chi2_needed``, the pose
     noise scale ``pose_noise_scale`` (kappa), ``rows`` used, ``fold_values`` (A, B), and the
@@ -428,7 +433,8 @@ def calibrate_tension_offsets(robot: Robot, t, tensions_raw_n, xyz_rpy, measurem
     K = rows.size
     P = n + _NUISANCE
     if K < 3 * P:
-        return refuse(f"too few rows with a pose and every tension ({K}, needs {3 * P})", rows=K)
+        return refuse(f"too few quasi-static rows with a pose and every tension ({K}, needs {3 * P}; a row's "
+                      f"inertial force must be at most {QUASI_STATIC_SHARE:.0%} of the weight)", rows=K)
     pri = np.r_[np.zeros(n), 1.0 / _nuisance_prior(robot)]
     # kappa: the pose-noise scale at which the fitted mean chi-square per row is 6 (bisection in log kappa)
     def chi2_at(kap):
@@ -461,7 +467,8 @@ def calibrate_tension_offsets(robot: Robot, t, tensions_raw_n, xyz_rpy, measurem
     for f in (0, 1):
         tr, te = fold == f, fold != f
         if tr.sum() < 2 * P or not te.any():
-            return refuse(f"too few rows for two folds of {block:.3g} s blocks", x=x[:n], std=std, rows=K,
+            return refuse(f"too few quasi-static rows ({K}) for two folds of {block:.3g} s blocks (a row's inertial "
+                          f"force must be at most {QUASI_STATIC_SHARE:.0%} of the weight)", x=x[:n], std=std, rows=K,
                           pose_noise_scale=kappa)
         xf = _fit(b[tr], A[tr], pri)
         x0 = np.zeros(P)
@@ -496,6 +503,10 @@ def calibrate_tension_offsets(robot: Robot, t, tensions_raw_n, xyz_rpy, measurem
     elif not chi2 >= need:
         why = (f"not distinguishable from its prior: chi2 {chi2:.3g} of its {n} parameters against the prior over "
                f"their std (fold disagreement included), needs {need:.3g} (p = {PRIOR_SIGNIFICANCE:g})")
+    # the reported std is at least one reading's std (the self-calibration's model-error floor:
+    # model error of a reading's size does not average out; on the raster the |error| was 1.25x
+    # the least-squares std, 9 of 10 runs within 3 std); the significance above used the data's
+    std = np.maximum(std, tension_std(robot))
     names = ["mass_kg", "com_x_m", "com_y_m", "com_z_m", "attitude_bias_x_rad", "attitude_bias_y_rad",
              "attitude_bias_z_rad", "position_bias_x_m", "position_bias_y_m", "position_bias_z_m"]
     return TensionCalibration(

@@ -278,7 +278,8 @@ def _add_calibration_options(e) -> None:
     g.add_argument("--calib-groups", type=calibration_groups, default=None,
                    help="--self-calibrate: groups to estimate (as 'calibrate --groups'; default "
                         "lengths,swivels,imu,imu_delay: the swivel latency is left out, since with locked winches "
-                        "it is not separable from the AHRS latency)")
+                        "it is not separable from the AHRS latency; with --tensions or --slack also tensions, the "
+                        "load-cell offsets of the log's tau columns)")
     g.add_argument("--calib-out", default=None, metavar="CAL.toml",
                    help="--self-calibrate: also write the calibration to this file (never over an input)")
 
