@@ -64,7 +64,7 @@ def test_group_refuses_without_tensions_or_rows(raster):
     out = calibrate_tension_offsets(r, t, None, np.zeros((t.size, 6)), Z)
     assert not out.applied and "no measured tensions" in out.reason
     few = calibrate_tension_offsets(r, t[:10], tau[:10], np.zeros((10, 6)), Z[:10])
-    assert not few.applied and "too few rows" in few.reason
+    assert not few.applied and "too few quasi-static rows" in few.reason
 
 
 def test_group_names_and_the_vector():
