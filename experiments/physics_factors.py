@@ -75,7 +75,7 @@
    calibrated offsets against without tensions, with the undeclared offsets and with the true ones.
 
     python experiments/physics_factors.py --tension-calibration [--work DIR] [--seeds 5] [--draws 2]
-        [--regimes ...] [--e2e] [--csv OUT.csv]
+        [--regimes ...] [--e2e [--e2e-seeds K]] [--csv OUT.csv]
 """
 
 from __future__ import annotations
@@ -648,7 +648,7 @@ TCAL_REGIMES = {
 }
 
 
-def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool) -> list[dict]:
+def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool, e2e_seeds: int = 1) -> list[dict]:
     """Item 10 of the module docstring."""
     from cablepose.calibration.params import Calibration, default_prior
     from cablepose.calibration.selfcal import tension_group
@@ -697,7 +697,7 @@ def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool) 
                                heldout_t=tc.heldout_t, kappa=tc.pose_noise_scale, rows_used=tc.rows, seconds=sec,
                                reason=tc.reason, true=np.round(true_o, 2).tolist(),
                                est=np.round(tc.offsets_n, 2).tolist(), std=np.round(tc.std_n, 2).tolist())
-                    if e2e and variant == "offsets" and k == 0 and seed == 0 and "1 kHz" not in name:
+                    if e2e and variant == "offsets" and k == 0 and seed < e2e_seeds and "1 kHz" not in name:
                         tmp = work / "tcal_e2e.parquet"
                         d2 = d.copy()
                         d2[[f"tau{i + 1}" for i in range(n)]] = raw
@@ -780,11 +780,12 @@ def main(argv=None) -> None:
     ap.add_argument("--draws", type=int, default=2, help="with --tension-calibration: load-cell draws per log")
     ap.add_argument("--e2e", action="store_true",
                     help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
+    ap.add_argument("--e2e-seeds", type=int, default=1, help="with --e2e: on the first K seeds of each regime")
     a = ap.parse_args(argv)
     if a.tension_calibration:
         regimes = list(TCAL_REGIMES) if a.regimes == list(REGIMES) else a.regimes
         rows = tension_calibration(a.work, regimes, 5 if a.seeds == 3 and "--seeds" not in (argv or sys.argv) else
-                                   a.seeds, a.draws, a.e2e)
+                                   a.seeds, a.draws, a.e2e, a.e2e_seeds)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
