@@ -81,7 +81,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import re
 import subprocess
 import sys
 import time
@@ -91,6 +93,7 @@ import numpy as np
 import pandas as pd
 
 import cablepose
+from cablepose.api import estimate_result
 from cablepose.evaluation import ape
 from cablepose.models.observability import observability
 from cablepose.models.robot import load_robot
@@ -229,11 +232,14 @@ def speed(log: Path, repeats: int = 3, sets=("sli", "sl")) -> None:
 
 
 def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
-                   option: str = "dynamics", modes=("smooth",)) -> list[dict]:
+                   option: str = "dynamics", modes=("smooth",), fixed_com: bool = True) -> list[dict]:
     """A smoother without and with the physics ``option`` (``dynamics`` or ``statics``; and with
     it on the perturbed robot file) on one log: mean / max position and rotation error of the
     rows with a pose, the solved share, std coverage (rows with a pose whose error is within 3
-    std, position and rotation) and the seconds (same run: the ratio is the figure)."""
+    std, position and rotation) and the seconds (same run: the ratio is the figure). With
+    ``dynamics`` (and ``fixed_com``) also the dynamics with the centre of mass fixed at the file's
+    (the behaviour before it was an estimated variable), exact and perturbed; the ratio of every
+    arm to "without"."""
     d = pd.read_parquet(log)
     if first:
         d = d.iloc[:first].reset_index(drop=True)
@@ -241,11 +247,16 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
         d.to_parquet(log)
     X = d[GT].to_numpy()
     out = []
+    arms = [("without", robot, False, True), (option, robot, True, True), (f"{option} perturbed", perturbed, True, True)]
+    if option == "dynamics" and fixed_com:  # the centre of mass fixed at the file's (its std in the noise)
+        arms += [("dynamics fixed-com", robot, True, False), ("dynamics fixed-com perturbed", perturbed, True, False),
+                 ("without perturbed", perturbed, False, True)]  # the default statics rows use the file too
     for mode, s in ((m, s) for m in modes for s in sets):
-        for label, r, dyn in (("without", robot, False), (option, robot, True),
-                              (f"{option} perturbed", perturbed, True)):
+        for label, r, dyn, com in arms:
             t0 = time.perf_counter()
-            est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            with _dynamics_com(com):
+                full = estimate_result(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            est = full.frame
             el = time.perf_counter() - t0
             E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
             ep, eo = ape(E, X)
@@ -256,11 +267,37 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
                        pos_mean_cm=100 * ep[has].mean(), pos_max_cm=100 * ep[has].max(),
                        rot_mean_deg=np.rad2deg(eo[has].mean()), rot_max_deg=np.rad2deg(eo[has].max()),
                        coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[has].mean())
+            com_est = re.search(r"centre-of-mass offset estimated: \[([^]]*)\] mm", full.note or "")
+            res["com_offset_mm"] = com_est.group(1) if com_est else ""
             out.append(res)
-            print(f"{mode:6s} {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
+            print(f"{mode:6s} {s:4s} {label:28s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
                   f"max {res['pos_max_cm']:.2f} / {res['rot_max_deg']:.2f}, cover {res['coverage_3std']:.3f}, "
-                  f"solved {res['solved']:.3f}, {el:.1f} s", flush=True)
+                  f"solved {res['solved']:.3f}, {el:.1f} s" + (f", dr_G [{res['com_offset_mm']}] mm" if res["com_offset_mm"]
+                                                               else ""), flush=True)
+    base = {(o["mode"], o["sensors"]): o for o in out if o["physics"] == "without"}
+    for o in out:
+        b = base[(o["mode"], o["sensors"])]
+        if o is not b:
+            print(f"ratio {o['mode']} {o['sensors']:4s} {o['physics']:28s} / without: position "
+                  f"{o['pos_mean_cm'] / b['pos_mean_cm']:.3f}x, rotation {o['rot_mean_deg'] / b['rot_mean_deg']:.3f}x "
+                  f"(gain {b['pos_mean_cm'] / o['pos_mean_cm']:.2f}x / {b['rot_mean_deg'] / o['rot_mean_deg']:.2f}x)",
+                  flush=True)
     return out
+
+
+@contextlib.contextmanager
+def _dynamics_com(on: bool):
+    """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
+    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    import cablepose.pipeline as pl
+
+    orig = pl.smoother_params
+    if not on:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    try:
+        yield
+    finally:
+        pl.smoother_params = orig
 
 
 def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
@@ -295,18 +332,42 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r in (("declared", robot), ("exact mass model", exact)):
+        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
+                              ("exact mass model", exact, False)):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
-                S = prob.marginals(ChainValues.from_matrices(M, V))
+                values = ChainValues.from_matrices(M, V)
+                if dyn and com:
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                else:
+                    S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:17s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
+
+
+def _marginals_with_globals(prob, values):
+    """(N, s, s) marginal covariances of the states when the system has global variables (the
+    centre-of-mass offset, one unknown of the whole log): the states' own marginals (H^-1)_kk plus
+    Y_k S^-1 Y_k^T, Y = H^-1 C, S = H_gg - C^T Y (the Schur complement)."""
+    from cablepose.smoothing import chain_kernels as ck
+
+    system = prob.linearize(values)
+    glob = system.glob
+    f = prob.factorize(system, overwrite=True)
+    N, s, G = glob.C.shape
+    Y = np.stack([ck.block_solve(f.L, f.Mt, np.ascontiguousarray(glob.C[:, :, j])) for j in range(G)], axis=-1)
+    Sg = glob.H - glob.C.reshape(N * s, G).T @ Y.reshape(N * s, G)
+    Sinv = np.linalg.inv(0.5 * (Sg + Sg.T))
+    print(f"  centre-of-mass offset: posterior std {np.round(1e3 * np.sqrt(np.diag(Sinv)), 3)} mm", flush=True)
+    S = f.L
+    ck.block_marginals_into(S, f.Mt, S)
+    return S + np.einsum("nia,ab,njb->nij", Y, Sinv, Y)
 
 
 def statics_ratio(log: Path, robot, sets) -> None:
