@@ -23,6 +23,7 @@ the value used is in ``SmoothResult.prior`` / ``psd``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -30,10 +31,10 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from cablepose.models.measurements import predict, residuals
+from cablepose.models.measurements import predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas
+from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -95,6 +96,21 @@ DYNAMICS_START_SPREAD = 1.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
+#: a solve with the dynamics factor also ends (converged) at an accepted step that lowered the
+#: cost by at most this many sqrt(2 cost) (one std of the chi-square) while its linear model
+#: predicted at most DYNAMICS_STOP_PREDICTED of them. After the first step the Newton-Euler
+#: solve only shrinks the negative-tension penalty rows, whose active set changes at every step
+#: (on a 12 s swing at 1 kHz, li: 9,553 -> 9,982 -> 10,309 active rows, the penalty 808 -> 496
+#: -> 245 of a cost of 25,000 whose spread is 224, the rest of the cost flat to 1), each step
+#: gaining about half of what its model predicted; the poses move by 0.02 mm rms per step and
+#: the error by 0.003 mm over the 5 steps 0.1 sqrt(2 cost) waited for
+#: (experiments/physics_speed.py --profile / --errors). Only where the log measures both the
+#: lengths and the attitude (li, sli: every pose direction determined by its own readings):
+#: without the attitude (sl) the same penalty steps pull the tilt along the readings' flat valley,
+#: 0.02-0.05 mm of mean error per step for 9 steps (12 s swing at 1 kHz, seed 3: 2.60 -> 2.49
+#: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
+DYNAMICS_STOP_SPREAD = 1.0
+DYNAMICS_STOP_PREDICTED = 2.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -126,6 +142,9 @@ class SmoothResult(TableMethods):
     psd: object | None = None  # the PsdEstimate when q was chosen from the data
     timings: dict = field(default_factory=dict)  # seconds: initial (DK, q), solve, marginals, total
     engine: str = ""  # what solved it: "compiled" (chain solver) or "gtsam", and the user factors
+    #: the physics' estimated variables (``dynamics`` with ``dynamics_com``): ``com_offset_m``
+    #: (3,) and ``com_offset_std_m`` (3,), platform frame, from the dynamics solve
+    physics: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> np.ndarray:
@@ -555,6 +574,12 @@ def smooth_trajectory(
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    # the dynamics' centre-of-mass offset is estimated where the log measures the tilt (roll,
+    # pitch): a horizontal offset is the same as a tilt of the equilibrium, and without a measured
+    # tilt the estimate trades one for the other (measured: quasi-static sl 2.1x worse in position
+    # with it, the offset at its prior); without, the file's centre of mass, its std in the noise
+    tilt_measured = bool(np.isfinite(Z[:, 2 * robot.n_cables:2 * robot.n_cables + 2]).any())
+    dynamics_com = p.dynamics_com and dynamics and tilt_measured
     if N == 0:
         raise ValueError("measurements: the log has no rows")
     extra = UserFactors(extra_factors, N, prior.model == "wnoa") if extra_factors is not None else None
@@ -670,12 +695,21 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
+    # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
+    loose_stop = dynamics and all(np.isfinite(Zg[:, sensor_mask(robot, c)]).any() for c in ("l", "i"))
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
-        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
-                                StaticsTerms(robot, N, statics_motion_sigmas(robot, t, Zg) if p.statics_motion
-                                             else None) if statics else None, tension_terms])
+        # the centre-of-mass offset as one estimated variable: the compiled chain only (its
+        # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
+        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain) if dynamics \
+            else None
+        share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
+        srobot = dataclasses.replace(robot, center_of_mass_std_m=0.0) if share else robot  # noise without its share
+        ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
+                np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
+        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share) if statics else None,
+                                tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
@@ -697,6 +731,8 @@ def smooth_trajectory(
         plain_values = values
         if tension_terms is not None:  # the platform's motion as the tension rows' model error
             tension_terms.set_motion(t, values)
+        if use_chain and physics.n_global:  # the global variables start at their prior mean
+            values = values.with_globals(np.zeros(physics.n_global))
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -715,7 +751,10 @@ def smooth_trajectory(
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
                                        decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
-                                       spread_tol=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
+                                       spread_tol=(0.0 if physics is None else DYNAMICS_STOP_SPREAD if loose_stop
+                                                   else PHYSICS_DECREMENT_SPREAD),
+                                       spread_predicted=DYNAMICS_STOP_PREDICTED if physics is not None and loose_stop
+                                       else 0.0,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
@@ -858,6 +897,23 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
+    physics_out = {}
+    if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
+        # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
+        # last linearization; at the prior's where the log cannot tell it)
+        # last linearization; at the prior's where the log cannot tell it), the std scaled by the
+        # dynamics rows' a-posteriori variance factor where they fit worse than their declared
+        # noise (an unmodelled force then moves the offset more than the declared noise says)
+        dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
+        vf = dyn.variance_factor(values)
+        com = np.asarray(values.c, dtype=float)
+        com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
+        com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
+        physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
+                       "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf}
+        physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
+            f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
+            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)")
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
@@ -878,4 +934,4 @@ def smooth_trajectory(
     timings["total"] = time.perf_counter() - tic
     engine = ("compiled" if use_chain else "gtsam") + (f" + {extra.describe()} (GTSAM-linearized)" if extra else "")
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
-                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine)
+                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine, physics_out)
