@@ -176,44 +176,209 @@ def run(log: Path, robot, mode: str, sensors: str, statics: bool) -> dict:
     return out
 
 
-def speed(log: Path, repeats: int = 3, sets=("sli", "sl")) -> None:
-    """Per-row time of per-sample DK without statics (``--no-statics``), with ``--statics`` (the
-    declared noise) and with the default (statics auto: the motion term from the neighbours'
-    readings), in one process after a warm-up, interleaved (same-run baseline): the solver alone
-    (``solve_trajectory``, medians of ``repeats``) and the whole pipeline
-    (``cablepose.estimate(..., mode="dk")``, wall and CPU seconds, medians)."""
-    from cablepose.io.logs import read_log
-    from cablepose.solvers.dk import solve_trajectory
-    from cablepose.solvers.termination import set_b
+#: the pipeline stages ``--speed`` times (label, module, attribute): wall seconds of the outermost
+#: calls (a stage inside another is counted in both), and the number of calls
+SPEED_STAGES = (
+    ("dk solve (solve_trajectory)", "cablepose.solvers.dk", "solve_trajectory"),
+    ("  fault detectors", "cablepose.solvers.dk", "detect_channel_faults"),
+    ("  statics_motion_sigmas", "cablepose.solvers.dk", "statics_motion_sigmas"),
+    ("  per-row fault gate (with its re-solves)", "cablepose.solvers.dk", "_gated"),
+    ("  statics conflict test", "cablepose.solvers.dk", "statics_conflict"),
+    ("  inconsistent rows re-solved without statics", "cablepose.solvers.dk", "_without_statics"),
+    ("  statics-only check", "cablepose.solvers.dk", "_statics_only"),
+    ("honest std", "cablepose.pipeline", "_honest"),
+    ("writing the table", "cablepose.io.logs", "write_table"),
+)
 
-    robot = load_robot()
-    lg = read_log(log, robot, units="time=s")
-    term = set_b(robot, 3.0)
-    variants = {"off": {}, "on": {"statics": True}, "auto": {"statics": True, "statics_motion": True}}
-    for sens in sets:
-        for kw in variants.values():
-            solve_trajectory(robot, lg.measurements[:50], term, sensors=sens, t=lg.t[:50], **kw)
-        ts: dict = {k: [] for k in variants}
-        for _ in range(repeats):
-            for name, kw in variants.items():
-                t0 = time.perf_counter()
-                solve_trajectory(robot, lg.measurements, term, sensors=sens, t=lg.t, **kw)
-                ts[name].append(time.perf_counter() - t0)
-        med = {k: np.median(v) for k, v in ts.items()}
-        n = len(lg.t)
-        print(f"solver {sens}: off {1e6 * med['off'] / n:.1f} us/row, on {1e6 * med['on'] / n:.1f} "
-              f"({med['on'] / med['off']:.2f}x), auto {1e6 * med['auto'] / n:.1f} ({med['auto'] / med['off']:.2f}x)",
-              flush=True)
-        pipe = {"off": {"statics": False}, "auto": {}}
-        tp: dict = {k: [] for k in pipe}
-        for _ in range(repeats):
-            for name, kw in pipe.items():
-                w0, c0 = time.perf_counter(), time.process_time()
-                cablepose.estimate(log, robot=robot, mode="dk", sensors=sens, quiet=True, units="time=s", **kw)
-                tp[name].append((time.perf_counter() - w0, time.process_time() - c0))
-        (wa, ca), (wb, cb) = (np.median(np.array(tp[k]), axis=0) for k in ("off", "auto"))
-        print(f"pipeline {sens}: --no-statics {wa:.2f} s wall / {ca:.2f} s CPU, default (auto) {wb:.2f} / {cb:.2f}: "
-              f"{wb / wa:.2f}x wall, {cb / ca:.2f}x CPU", flush=True)
+
+class _StageClock:
+    """Wraps the :data:`SPEED_STAGES` (and the compiled per-sample solve, split into statics
+    solves, plain solves and the plain re-solves after a statics conflict) for one run; the
+    wrappers cost the same in both variants."""
+
+    def __init__(self):
+        import importlib
+
+        self.t: dict = {}
+        self.n: dict = {}
+        self._saved = []
+        self._depth: dict = {}
+        self._conflict = False
+        for label, mod, attr in SPEED_STAGES:
+            m = importlib.import_module(mod)
+            self._wrap(m, attr, label)
+        dk = importlib.import_module("cablepose.solvers.dk")
+        self._wrap_compiled(dk)
+        self._wrap_conflict(dk)
+
+    def _add(self, label, dt):
+        self.t[label] = self.t.get(label, 0.0) + dt
+        self.n[label] = self.n.get(label, 0) + 1
+
+    def _wrap(self, m, attr, label):
+        f = getattr(m, attr)
+        self._saved.append((m, attr, f))
+        if attr == "statics_conflict":
+            return  # wrapped by _wrap_conflict
+
+        def timed(*a, **k):
+            d = self._depth.get(label, 0)
+            self._depth[label] = d + 1
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                self._depth[label] = d
+                if d == 0:
+                    self._add(label, time.perf_counter() - t0)
+                elif label.startswith("dk solve"):
+                    self._add("  fault pass (plain DK of every row)", time.perf_counter() - t0)
+        setattr(m, attr, timed)
+
+    def _wrap_conflict(self, dk):
+        f = dk.statics_conflict
+        gate = dk._statics_gate
+
+        def timed(robot, *a, **k):
+            t0 = time.perf_counter()
+            v = f(robot, *a, **k)
+            self._add("  statics conflict test", time.perf_counter() - t0)
+            self._conflict = v > gate(robot)
+            return v
+        dk.statics_conflict = timed
+
+    def _wrap_compiled(self, dk):
+        f = dk._solve_compiled
+        self._saved.append((dk, "_solve_compiled", f))
+
+        def timed(robot, z, initial, termination, used, covariance, statics=False, statics_sigma=None):
+            label = ("  compiled solves with statics rows" if statics else
+                     "  re-solves after a statics conflict" if self._conflict else "  compiled plain solves")
+            self._conflict = False
+            t0 = time.perf_counter()
+            try:
+                return f(robot, z, initial, termination, used, covariance, statics, statics_sigma)
+            finally:
+                self._add(label, time.perf_counter() - t0)
+        dk._solve_compiled = timed
+        fs = getattr(dk, "_solve_compiled_statics", None)
+        if fs is None:  # an older revision: the statics solves go through _solve_compiled
+            return
+        self._saved.append((dk, "_solve_compiled_statics", fs))
+        gate = dk._statics_gate
+
+        def timed_st(robot, *a, **k):
+            t0 = time.perf_counter()
+            res, chi2 = fs(robot, *a, **k)
+            self._add("  compiled solves with statics rows", time.perf_counter() - t0)
+            self._conflict = bool(res.status.has_pose and chi2 > gate(robot))
+            return res, chi2
+        dk._solve_compiled_statics = timed_st
+
+    def restore(self):
+        for m, attr, f in reversed(self._saved):
+            setattr(m, attr, f)
+
+
+def _speed_run(log: Path, sens: str, statics: bool, out: Path, stages: bool):
+    from cablepose.cli import main as cli_main
+
+    argv = ["estimate", str(log), "--mode", "dk", "--sensors", sens, "--out", str(out), "--quiet"]
+    argv += [] if statics else ["--no-statics"]
+    clock = _StageClock() if stages else None
+    import contextlib
+    import io
+
+    t0 = time.perf_counter()
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            code = cli_main(argv)
+    finally:
+        wall = time.perf_counter() - t0
+        if clock is not None:
+            clock.restore()
+    if code not in (0, 1):
+        raise SystemExit(f"speed: estimate exited {code} on {log} ({sens})")
+    return wall, clock
+
+
+def _command_wall(log: Path, sens: str, statics: bool, out: Path) -> float:
+    cmd = [sys.executable, "-m", "cablepose", "estimate", str(log), "--mode", "dk", "--sensors", sens,
+           "--out", str(out), "--quiet"] + ([] if statics else ["--no-statics"])
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def _ratio_text(a, b) -> str:
+    r = np.asarray(b) / np.asarray(a)
+    return f"{np.median(r):.2f}x ({r.min():.2f}-{r.max():.2f})"
+
+
+def speed(logs, repeats: int = 3, sets=("sli", "sl"), command: bool = True, work: Path | None = None) -> list[str]:
+    """Per-sample DK (``estimate --mode dk``) with the default statics rows (auto) against
+    ``--no-statics`` on each of ``logs``, for ``sets``: paired and interleaved (the order
+    alternates between repeats), in one process after a warm-up run of each variant. Per pair:
+    the pipeline's wall time (the command's ``main`` in process: reading, solving, honest std,
+    final statuses, writing), the dk solver's (its ``solve_trajectory`` call) and each stage's
+    (:data:`SPEED_STAGES`); with ``command`` also the whole command as a fresh process
+    (interpreter start, imports and the compiled kernels' cache load included). Prints the
+    medians and ranges of the paired ratios auto / off and returns the markdown rows."""
+    import os
+    import tempfile
+
+    work = Path(tempfile.mkdtemp(prefix="cablepose_speed_")) if work is None else work
+    work.mkdir(parents=True, exist_ok=True)
+    table = ["| log | set | pipeline wall, off -> auto | pipeline ratio | solver ratio | command ratio |",
+             "|---|---|---|---|---|---|"]
+    for log in logs:
+        log = Path(log)
+        for sens in sets:
+            outs = {v: work / f"{log.stem}_{sens}_{v}.parquet" for v in ("off", "auto")}
+            for v in ("off", "auto"):  # warm-up: compiled kernels loaded, caches filled
+                _speed_run(log, sens, v == "auto", outs[v], stages=False)
+            wall = {"off": [], "auto": []}
+            solver = {"off": [], "auto": []}
+            cmd = {"off": [], "auto": []}
+            st = {"off": [], "auto": []}
+            for r in range(repeats):
+                order = ("off", "auto") if r % 2 == 0 else ("auto", "off")
+                for v in order:
+                    w, clock = _speed_run(log, sens, v == "auto", outs[v], stages=True)
+                    wall[v].append(w)
+                    solver[v].append(clock.t.get("dk solve (solve_trajectory)", np.nan))
+                    st[v].append((dict(clock.t), dict(clock.n)))
+                if command:
+                    for v in order:
+                        cmd[v].append(_command_wall(log, sens, v == "auto", outs[v]))
+            frame = pd.read_parquet(outs["auto"], columns=["flags"])["flags"].fillna("")
+            rows = len(frame)
+            conflict = int(frame.str.contains("statics_conflict").sum())
+            print(f"\n## {log.name} ({rows} rows), sensors {sens}: {repeats} pairs, load {os.getloadavg()[0]:.1f}")
+            print(f"pipeline wall: off {np.median(wall['off']):.2f} s, auto {np.median(wall['auto']):.2f} s: "
+                  f"{_ratio_text(wall['off'], wall['auto'])}")
+            print(f"dk solver:     off {np.median(solver['off']):.2f} s, auto {np.median(solver['auto']):.2f} s: "
+                  f"{_ratio_text(solver['off'], solver['auto'])}")
+            if command:
+                print(f"whole command: off {np.median(cmd['off']):.2f} s, auto {np.median(cmd['auto']):.2f} s: "
+                      f"{_ratio_text(cmd['off'], cmd['auto'])}")
+            print(f"rows flagged statics_conflict (re-solved without statics): {conflict}")
+            labels = [s[0] for s in SPEED_STAGES[:1]] + ["  fault pass (plain DK of every row)"] + \
+                [s[0] for s in SPEED_STAGES[1:]] + ["  compiled solves with statics rows", "  compiled plain solves",
+                                                      "  re-solves after a statics conflict"]
+            print(f"{'stage (median s, calls)':48s} {'off':>16s} {'auto':>16s}")
+            for lab in labels:
+                cells = []
+                for v in ("off", "auto"):
+                    ts = [s[0].get(lab, 0.0) for s in st[v]]
+                    ns = [s[1].get(lab, 0) for s in st[v]]
+                    cells.append(f"{np.median(ts):8.3f} {int(np.median(ns)):7d}")
+                print(f"{lab:48s} {cells[0]:>16s} {cells[1]:>16s}")
+            table.append(f"| {log.name} | {sens} | {np.median(wall['off']):.2f} -> {np.median(wall['auto']):.2f} s | "
+                         f"{_ratio_text(wall['off'], wall['auto'])} | {_ratio_text(solver['off'], solver['auto'])} | "
+                         + (f"{_ratio_text(cmd['off'], cmd['auto'])} |" if command else "- |"))
+    print("\n" + "\n".join(table), flush=True)
+    return table
 
 
 def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
@@ -633,7 +798,11 @@ def main(argv=None) -> None:
     ap.add_argument("--csv", type=Path, default=None, help="write every run's figures here")
     ap.add_argument("--regimes", nargs="*", default=list(REGIMES), help="subset of the regimes")
     ap.add_argument("--no-bounds", action="store_true")
-    ap.add_argument("--speed", type=Path, default=None, metavar="LOG", help="only time DK without statics, with --statics and with the default (auto) on LOG")
+    ap.add_argument("--speed", type=Path, nargs="+", default=None, metavar="LOG",
+                    help="only time estimate --mode dk with the default statics rows (auto) against --no-statics on "
+                         "each LOG: paired, interleaved, the pipeline's stages and the whole command")
+    ap.add_argument("--repeats", type=int, default=3, help="with --speed: pairs per log and set")
+    ap.add_argument("--no-command", action="store_true", help="with --speed: skip the whole-command (fresh process) runs")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
@@ -684,7 +853,8 @@ def main(argv=None) -> None:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
     if a.speed is not None:
-        speed(a.speed, sets=tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sli", "sl"))
+        speed(a.speed, a.repeats, sets=tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sli", "sl"),
+              command=not a.no_command)
         return
     robot = load_robot()
     if a.statics_ratio is not None:

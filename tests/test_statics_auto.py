@@ -230,3 +230,123 @@ def test_auto_is_off_on_a_fully_constrained_robot_and_in_window():
     _check_physics(four, Config.from_mapping({"mode": "window"}))
     with pytest.raises(OptionError, match="window"):
         _check_physics(four, Config.from_mapping({"mode": "window", "statics": True}))
+
+
+def _noisy_motion_log(robot, N=1500, dt=0.001, seed=3):
+    """Channels moving (a swing-like oscillation and a ramp) with reading noise, a sparse attitude
+    (every 10th row) and gaps: the motion fits' input on a 1 kHz log with a 100 Hz AHRS."""
+    rng = np.random.default_rng(seed)
+    t = dt * np.arange(N) + 1e-5 * rng.standard_normal(N)  # jittered stamps
+    t.sort()
+    n = robot.n_cables
+    Z = np.empty((N, robot.n_channels))
+    for i in range(n):
+        Z[:, i] = 1.5 + 0.05 * np.sin(2.0 * np.pi * (0.7 + 0.1 * i) * t) + 1e-4 * rng.standard_normal(N)
+        Z[:, n + i] = 0.2 + 0.1 * t**2 + 5e-3 * rng.standard_normal(N)
+    Z[:, 2 * n:] = np.array([0.01, -0.02, 3.1]) + 0.05 * np.sin(2.0 * np.pi * 1.3 * t)[:, None] \
+        + 1e-3 * rng.standard_normal((N, 3))
+    Z[:, 2 * n + 2] = np.mod(Z[:, 2 * n + 2] + 3 * t + np.pi, 2 * np.pi) - np.pi  # yaw wraps
+    Z[np.arange(N) % 10 != 0, 2 * n:] = np.nan  # the AHRS at a tenth of the rate
+    Z[200:260, 1] = np.nan  # a length dropout
+    Z[900:903, n + 2] = np.nan
+    return t, Z
+
+
+def test_compiled_motion_fits_equal_the_numpy_reference(robot):
+    """The compiled local quadratic fits (kernels.second_derivative_rows) give the numpy
+    reference's second derivatives, stds, accelerations and statics std to rounding, with gaps,
+    a sparse attitude, wrapped angles, jittered stamps and the log's ends (one-sided fits)."""
+    pytest.importorskip("numba")
+    import cablepose.solvers.kernels  # noqa: F401 - registers the compiled fits
+    from cablepose.models import statics as st
+
+    assert st.compiled_second_derivative is not None
+    t, Z = _noisy_motion_log(robot)
+    for half, stride in ((2, 1), (100, 8), (333, 27), (1000, 83)):
+        for z in (Z[:, 0], np.where(np.arange(len(t)) % 7 == 3, np.nan, Z[:, 0])):
+            a = st._local_second_derivative(t, z, half, stride)
+            b = st.compiled_second_derivative(t, z, half, stride, st._fit_scale(t, half, stride))
+            for x, y in zip(a, b):
+                assert np.array_equal(np.isfinite(x), np.isfinite(y))
+                fin = np.isfinite(x)
+                assert fin.any()
+                np.testing.assert_allclose(y[fin], x[fin], rtol=1e-9, atol=1e-12 * np.abs(x[fin]).max())
+    A = channel_accelerations(robot, t, Z, kernel="numpy")
+    B = channel_accelerations(robot, t, Z, kernel="numba")
+    assert np.array_equal(np.isnan(A), np.isnan(B))
+    np.testing.assert_allclose(B, A, rtol=1e-10)
+    S0 = statics_motion_sigmas(robot, t, Z, kernel="numpy")
+    S1 = statics_motion_sigmas(robot, t, Z)  # default: the compiled fits
+    np.testing.assert_allclose(S1, S0, rtol=1e-12)
+    assert (S0 > 1.5 * statics_sigmas(robot)).any()  # the log does move: the fits matter
+    with pytest.raises(ValueError, match="kernel"):
+        statics_motion_sigmas(robot, t, Z, kernel="fortran")
+
+
+def test_solve_statics_chi2_is_the_conflict_test(robot):
+    """The chi-square of the statics rows the compiled solve returns is statics_conflict's at its
+    solution (the same compiled model at the same pose), and a row the gate refuses is solved
+    again without statics rows and flagged, as before."""
+    pytest.importorskip("numba")
+    from cablepose.models.measurements import predict
+    from cablepose.solvers import dk
+    from cablepose.solvers.termination import set_b
+
+    term = set_b(robot, 3.0)
+    X = random_workspace_poses(np.random.default_rng(5), 12)
+    pred = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3])
+    sig = statics_sigmas(robot)
+    seen = 0
+    for i in range(len(X)):
+        z = np.array(pred.h[i])
+        used = np.isfinite(z)
+        start = pose_from_xyz_rpy(X[i] + np.r_[0.02, -0.01, 0.03, 0.01, 0.02, -0.02])
+        for s in (sig, 4.0 * sig):
+            res, chi2 = dk._solve_compiled_statics(robot, z, start, term, used, True, s)
+            if not res.status.has_pose:
+                continue
+            seen += 1
+            assert chi2 == pytest.approx(dk.statics_conflict(robot, res.world_T_platform, s), rel=1e-12, abs=1e-300)
+    assert seen >= 12
+    # a pose far from equilibrium (readings of a tilted platform): conflict, re-solved without
+    i = 0
+    tilted = X[i] + np.r_[0, 0, 0, 0.35, 0, 0]
+    z = np.array(predict(robot, rotation_from_rpy(tilted[None, 3:]), tilted[None, :3]).h[0])
+    res = dk.solve_sample(robot, z, pose_from_xyz_rpy(tilted), term, statics=True, statics_sigma=sig)
+    assert "statics_conflict" in res.flags.split(";")
+    assert np.abs(res.xyz_rpy[:3] - tilted[:3]).max() < 0.005 and np.abs(res.xyz_rpy[3:] - tilted[3:]).max() < 0.01
+
+
+def test_compiled_honest_std_with_statics_equals_numpy(robot):
+    """The honest std's covariance with the statics rows (leverage.statics_covariance_rows) is
+    the numpy reference's to rounding: rows with and without statics rows, per-row and declared
+    sigmas, missing channels, a row without a pose."""
+    pytest.importorskip("numba")
+    from cablepose.solvers.honest import _statics_covariance
+
+    X = random_workspace_poses(np.random.default_rng(8), 40)
+    X[7] = np.nan
+    m = robot.n_channels
+    used = np.ones((len(X), m), dtype=bool)
+    used[::3, 2 * robot.n_cables:] = False  # no attitude: the statics rows carry the tilt
+    used[1::5, :robot.n_cables] = False
+    factors = np.linspace(1.0, 1.6, m)
+    sig = np.tile(statics_sigmas(robot), (len(X), 1)) * np.linspace(1.0, 30.0, len(X))[:, None]
+    sig[::4] = np.inf  # rows solved without statics rows
+    for s in (sig, None):
+        ref = _statics_covariance(robot, X, used, factors, s, kernel="numpy")
+        got = _statics_covariance(robot, X, used, factors, s, kernel="numba")
+        if s is sig:
+            got_sig = got
+        assert np.array_equal(np.isnan(ref), np.isnan(got))
+        fin = np.isfinite(ref).all(axis=(1, 2))
+        assert fin.sum() >= 30
+        scale = np.abs(ref[fin]).max(axis=(1, 2))[:, None, None]
+        assert (np.abs(got[fin] - ref[fin]) <= 1e-10 * scale).all()
+    # the statics rows add information where the readings lack the attitude (without them some of
+    # those rows have no covariance at all: rank deficient)
+    plain = _statics_covariance(robot, X, used, factors, np.full_like(sig, np.inf), kernel="numba")
+    rows = np.flatnonzero(np.isfinite(sig).all(axis=1) & ~used[:, -1] & np.isfinite(X).all(axis=1))
+    with_st = np.trace(got_sig[rows], axis1=1, axis2=2)
+    without = np.trace(plain[rows], axis1=1, axis2=2)
+    assert rows.size and np.isfinite(with_st).all() and not (with_st >= without).any()

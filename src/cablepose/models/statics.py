@@ -26,6 +26,7 @@ Everything is vectorized over a leading sample axis N.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,16 +157,35 @@ def _running_max(a: np.ndarray, half: int) -> np.ndarray:
     return np.maximum(m[: a.size], m[L - span: L - span + a.size])
 
 
-def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int):
-    """(d2, s) (N,): the second derivative of z at every row from a least-squares quadratic over
-    rows i - half .. i + half (every ``stride``-th; finite ones), and its std per unit reading
-    noise (inf where fewer than 4 finite points or no spread)."""
-    N = t.shape[0]
+def _fit_offsets(N: int, half: int, stride: int):
+    """The rows of every row's fit (:func:`_local_second_derivative`): (idx (N, K) clipped to the
+    log, inside (N, K)) for the offsets -half, -half + stride, ... <= half."""
     offs = np.arange(-half, half + 1, stride)
     idx = np.arange(N)[:, None] + offs[None, :]
     inside = (idx >= 0) & (idx < N)
-    idx = np.clip(idx, 0, N - 1)
-    scale = max(float(np.median(np.abs(t[idx[:, -1]] - t[idx[:, 0]]))), 1e-9) if N > 1 else 1.0
+    return np.clip(idx, 0, N - 1), inside
+
+
+def _fit_scale(t: np.ndarray, half: int, stride: int) -> float:
+    """The time unit of the fits (:func:`_local_second_derivative`): the median span of a row's
+    window (clipped at the ends), at least 1e-9 s; 1 for a single row."""
+    N = t.shape[0]
+    if N <= 1:
+        return 1.0
+    last = -half + ((2 * half) // stride) * stride  # the largest offset
+    lo = t[np.clip(np.arange(N) - half, 0, N - 1)]
+    hi = t[np.clip(np.arange(N) + last, 0, N - 1)]
+    return max(float(np.median(np.abs(hi - lo))), 1e-9)
+
+
+def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int):
+    """(d2, s) (N,): the second derivative of z at every row from a least-squares quadratic over
+    rows i - half .. i + half (every ``stride``-th; finite ones), and its std per unit reading
+    noise (inf where fewer than 4 finite points or no spread). The numpy reference of the
+    compiled twin (:data:`compiled_second_derivative`)."""
+    N = t.shape[0]
+    idx, inside = _fit_offsets(N, half, stride)
+    scale = _fit_scale(t, half, stride)
     tau = (t[idx] - t[:, None]) / scale
     zz = z[idx]
     w = inside & np.isfinite(zz)
@@ -184,7 +204,28 @@ def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: in
     return d2, s
 
 
-def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K):
+#: ``(t (N,), z (N,), half, stride, scale) -> (d2 (N,), s (N,))``: the compiled twin of
+#: :func:`_local_second_derivative` (``scale``: :func:`_fit_scale`; the same fits, summed in
+#: another order and the 3 x 3 system solved by cofactors: equal to rounding), registered by
+#: :mod:`cablepose.solvers.kernels` when numba is importable; None: the numpy reference
+compiled_second_derivative: Callable | None = None
+
+
+def _second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int, kernel: str | None):
+    if kernel not in (None, "numba", "numpy"):
+        raise ValueError(f"kernel: expected 'numba', 'numpy' or None, got {kernel!r}")
+    if kernel == "numba" and compiled_second_derivative is None:
+        raise ValueError("kernel='numba' needs the numba package (pip install 'numba>=0.59') and the compiled "
+                         "kernels (import cablepose.solvers.kernels); use kernel='numpy'")
+    if kernel != "numpy" and compiled_second_derivative is not None:
+        tc = np.ascontiguousarray(t, dtype=float)
+        return compiled_second_derivative(tc, np.ascontiguousarray(z, dtype=float), int(half), int(stride),
+                                          _fit_scale(tc, half, stride))
+    return _local_second_derivative(t, z, half, stride)
+
+
+def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K,
+                          kernel: str | None = None):
     """Each channel's significant second derivative at every row, from its neighbours' readings.
 
     For each channel of ``Z`` (N, m; NaN = not used), on its own finite readings (a sparse AHRS
@@ -195,7 +236,8 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     the readings show), and at least the smallest s (the motion they cannot rule out); rows
     between readings take the nearer reading's value. Angles (swivels, attitude) are unwrapped
     first. Returns (N, m), in the channel's unit / s^2 (NaN for a channel with fewer than 4
-    readings)."""
+    readings). ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy
+    reference (equal to rounding); None: the compiled one when registered."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
@@ -217,7 +259,7 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
         for h in scales_s:
             half = max(2, int(round(h / dt)))
             stride = max(1, half // _MOTION_POINTS)
-            d2, sd = _local_second_derivative(tj, z, half, stride)
+            d2, sd = _second_derivative(tj, z, half, stride, kernel)
             sd = sd * std[j]
             sig = np.isfinite(d2) & (np.abs(d2) > k * sd)
             best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
@@ -232,7 +274,8 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     return out
 
 
-def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K) -> np.ndarray:
+def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K,
+                          kernel: str | None = None) -> np.ndarray:
     """(N, 6) std per unit weight of the statics rows at every row of a log (issue 21): the
     declared model error (:func:`statics_sigmas`) plus the platform's inertial wrench that a
     static equilibrium leaves out, from the motion the row's neighbours show
@@ -249,12 +292,12 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     not an estimate), after the envelope: the largest bound within +-``MOTION_ENVELOPE_S`` (a
     swing's acceleration passes through zero twice a period; those rows are not static). Rows
     with no usable channel (fewer than 4 finite readings in every window)
-    get an infinite std (no statics there)."""
+    get an infinite std (no statics there). ``kernel``: as :func:`channel_accelerations`."""
     Z = np.asarray(Z, dtype=float)
     N = Z.shape[0]
     n = robot.n_cables
     base = statics_sigmas(robot)
-    acc = channel_accelerations(robot, t, Z, scales_s, k)
+    acc = channel_accelerations(robot, t, Z, scales_s, k, kernel)
     g = float(np.linalg.norm(GRAVITY_MPS2))
     with np.errstate(invalid="ignore"):
         lengths = acc[:, :n]

@@ -244,18 +244,33 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
     global _sample_gauss_newton
     if _sample_gauss_newton is None:
         from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
+    if statics:
+        return _solve_compiled_statics(robot, z, initial, termination, used, covariance, statics_sigma)[0]
     pose = _as_pose(initial)
     M = pose.matrix()
-    if statics:
-        from cablepose.solvers.kernels import sample_gauss_newton_statics, statics_constants, statics_constants_with
+    out = _sample_gauss_newton(robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+    return _compiled_result(pose, out, used, termination, covariance)
 
-        code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gauss_newton_statics(
-            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
-            statics_constants_with(_statics_constants_cached(robot, statics_constants), statics_sigma),
-            statics_tol(robot, termination))
-    else:
-        code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
-            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+
+def _solve_compiled_statics(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
+                            covariance: bool, statics_sigma=None) -> tuple[DKResult, float]:
+    """:func:`_solve_compiled` with the statics rows, and their chi-square at the solution
+    (:func:`statics_conflict` there, from the same compiled call; NaN without a pose)."""
+    from cablepose.solvers.kernels import sample_gauss_newton_statics_chi2, statics_constants, statics_constants_with
+
+    pose = _as_pose(initial)
+    M = pose.matrix()
+    *out, chi2 = sample_gauss_newton_statics_chi2(
+        robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
+        statics_constants_with(_statics_constants_cached(robot, statics_constants), statics_sigma),
+        statics_tol(robot, termination))
+    return _compiled_result(pose, out, used, termination, covariance), float(chi2)
+
+
+def _compiled_result(pose, out, used: np.ndarray, termination: Termination, covariance: bool) -> DKResult:
+    """The DKResult of a compiled sample solve's 10 values (:func:`~cablepose.solvers.kernels.sample_gauss_newton`)
+    started from ``pose``."""
+    code, k, r, cost, grad_norm, step, cond, cov, R, p = out
     if code <= 4:
         status = STATUS_BY_CODE[code]
         pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else pose
@@ -458,14 +473,18 @@ def solve_sample(
             return replace(plain, flags=add_flag(plain.flags, "tensions_conflict"),
                            message=f"{plain.message}; {msg}" if plain.message else msg)
         return res
-    if compiled:
-        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics, statics_sigma)
+    chi2 = None  # the statics rows' chi-square at the solution, when the solve gave it
+    if compiled and statics:
+        res, chi2 = _solve_compiled_statics(robot, z, initial, termination, used, covariance, statics_sigma)
+    elif compiled:
+        res = _solve_compiled(robot, z, initial, termination, used, covariance)
     else:
         res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
                             statics_sigma=statics_sigma)
     if not statics:
         return res
-    if res.status.has_pose and statics_conflict(robot, res.world_T_platform, statics_sigma) > _statics_gate(robot):
+    if res.status.has_pose and (statics_conflict(robot, res.world_T_platform, statics_sigma)
+                                if chi2 is None or math.isnan(chi2) else chi2) > _statics_gate(robot):
         # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
         plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
                  _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,

@@ -198,12 +198,32 @@ def mark_no_redundancy(traj):
 
 
 def _statics_covariance(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, factors: np.ndarray,
-                        sigmas=None) -> np.ndarray:
+                        sigmas=None, kernel: str | None = None) -> np.ndarray:
     """:func:`inflated_covariance` with the statics rows' information added (issue 21; ``sigmas``
-    (N, 6): each row's statics std per unit weight, inf where the row had no statics rows)."""
+    (N, 6): each row's statics std per unit weight, inf where the row had no statics rows).
+    ``kernel``: as :func:`inflated_covariance` (the compiled pass,
+    :func:`cablepose.solvers.leverage.statics_covariance_rows`, hands the rows it cannot confirm
+    to the numpy code)."""
     from cablepose.models.statics import statics_residual
 
     X = np.asarray(xyz_rpy, dtype=float)
+    if kernel != "numpy":
+        from cablepose.solvers import leverage
+
+        if leverage.resolve(kernel) == "numba":
+            fin = np.flatnonzero(np.isfinite(X).all(axis=1))
+            cov = np.full((X.shape[0], 6, 6), np.nan)
+            if not fin.size:
+                return cov
+            u = np.asarray(used, dtype=bool)[fin]
+            sig = None if sigmas is None else np.asarray(sigmas, dtype=float)[fin]
+            c, code = leverage.statics_covariance_rows(robot, X[fin], u, 1.0 / (robot.channel_std * factors), sig)
+            cov[fin] = c
+            rest = code != 0
+            if rest.any():
+                cov[fin[rest]] = _statics_covariance(robot, X[fin[rest]], u[rest], factors,
+                                                     None if sig is None else sig[rest], kernel="numpy")
+            return cov
     cov = np.full((X.shape[0], 6, 6), np.nan)
     fin = np.flatnonzero(np.isfinite(X).all(axis=1))
     if not fin.size:

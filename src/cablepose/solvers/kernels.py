@@ -36,6 +36,7 @@ import weakref
 import numpy as np
 
 from cablepose.models.calibration import CompiledPrediction
+from cablepose.models import statics as _statics_model
 from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
@@ -183,6 +184,13 @@ if numba is not None:
         """The statics residual of :func:`cablepose.models.statics.statics_residual` at (R, p):
         e (6 + n,), Js (6 + n, 6), tau (n,) (N); returns False where the cable model is invalid
         or Wt^T Wt is not positive definite (e, Js NaN)."""
+        G = np.empty((A.shape[0], A.shape[0]))
+        return statics_model_gram(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, G)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def statics_model_gram(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, G):
+        """:func:`statics_model`, and G (n, n) = Wt^T Wt, the whitened wrench matrix's Gram matrix,
+        written where the cable model is valid."""
         n = A.shape[0]
         Wt = np.empty((6, n))
         dWt = np.empty((6, n, 6))
@@ -278,7 +286,6 @@ if numba is not None:
             u6[3, k] = -d1 * Sst[3]
             u6[4, k] = d0 * Sst[4]
         # G = Wt^T Wt, Cholesky G = C C^T
-        G = np.empty((n, n))
         for a in range(n):
             for b in range(a, n):
                 acc = 0.0
@@ -364,6 +371,52 @@ if numba is not None:
             for c in range(a + 1, n):
                 acc -= C[c, a] * b[c]
             b[a] = acc / C[a, a]
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def second_derivative_rows(t, z, half, stride, scale):
+        """The compiled twin of ``models.statics._local_second_derivative`` (the same local
+        quadratic fits, ``scale`` its ``_fit_scale``): every row's moments summed in one pass and
+        the 3 x 3 normal equations' last row of the inverse by cofactors; (d2 (N,), s (N,))."""
+        N = t.shape[0]
+        K = (2 * half) // stride + 1
+        d2 = np.empty(N)
+        s = np.empty(N)
+        sc2 = scale * scale
+        for i in range(N):
+            zi = z[i] if np.isfinite(z[i]) else 0.0
+            m0 = m1 = m2 = m3 = m4 = 0.0
+            b0 = b1 = b2 = 0.0
+            cnt = 0
+            for q in range(K):
+                j = i - half + q * stride
+                if j < 0 or j >= N or not np.isfinite(z[j]):
+                    continue
+                tau = (t[j] - t[i]) / scale
+                dz = z[j] - zi
+                t2 = tau * tau
+                m0 += 1.0
+                m1 += tau
+                m2 += t2
+                m3 += t2 * tau
+                m4 += t2 * t2
+                b0 += dz
+                b1 += dz * tau
+                b2 += dz * t2
+                cnt += 1
+            c00 = m2 * m4 - m3 * m3
+            c01 = m2 * m3 - m1 * m4
+            c02 = m1 * m3 - m2 * m2
+            det = m0 * c00 + m1 * c01 + m2 * c02
+            if cnt >= 4 and np.abs(det) > 1e-12 * max(m0, 1.0) ** 3:
+                i20 = c02 / det
+                i21 = (m1 * m2 - m0 * m3) / det
+                i22 = (m0 * m2 - m1 * m1) / det
+                d2[i] = 2.0 * (i20 * b0 + i21 * b1 + i22 * b2) / sc2
+                s[i] = 2.0 * np.sqrt(max(i22, 0.0)) / sc2
+            else:
+                d2[i] = np.nan
+                s[i] = np.inf
+        return d2, s
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def statics_one(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen):
@@ -1155,6 +1208,32 @@ if numba is not None:
                     R[a, b] = R2[a, b]
 
 
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sample_gn_chi2(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
+                       grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen,
+                       st_tol):
+        """:func:`sample_gn` with the statics rows, then the statics rows' chi-square e^T e at the
+        pose it returns (codes 0-4; :func:`statics_model` there, as ``statics_one``)."""
+        code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gn(
+            z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol, grad_tol,
+            max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, True, rG, Sst, mg, floor, s_pen, st_tol)
+        chi2 = np.nan
+        if code <= 4:
+            n = A.shape[0]
+            e = np.empty(6 + n)
+            Js = np.empty((6 + n, 6))
+            tau = np.empty(n)
+            if statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau):
+                chi2 = 0.0
+                for q in range(6 + n):
+                    chi2 += e[q] * e[q]
+            else:
+                chi2 = np.inf
+        return code, k, r, cost, grad_norm, step, cond, cov, R, p, chi2
+
+
 def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
     """(h (m,), J (m, 6), valid (m,)) at one pose, compiled; equal to
     ``predict(robot, R[None], p[None])`` (h, J[0], valid[0]) (eqs. 1-3, attitude)."""
@@ -1343,6 +1422,17 @@ def sample_gauss_newton_statics(robot: Robot, z: np.ndarray, termination, world_
                      *_geometry_cached(robot), True, *statics, float(statics_tol))
 
 
+def sample_gauss_newton_statics_chi2(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
+                                     world_p_platform: np.ndarray, statics: tuple, statics_tol: float):
+    """:func:`sample_gauss_newton_statics` and, where it stopped with a pose (codes 0-4), the
+    chi-square of the statics rows there (equilibrium and tension penalty, unit noise; inf where
+    they are undefined, NaN without a pose): ``dk.statics_conflict`` at the solution, from the same
+    compiled call. Returns the 10 values of :func:`sample_gauss_newton` and the chi-square."""
+    _compiled()
+    return sample_gn_chi2(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
+                          *_geometry_cached(robot), *statics, float(statics_tol))
+
+
 def statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):
     """(r_G, S, m |g|, floor, s_tau): the constant arguments of the compiled statics rows
     (:func:`cablepose.models.statics.statics_residual`)."""
@@ -1378,3 +1468,5 @@ if numba is not None:  # the models layer's single-pose cache evaluates with the
     PoseModelCache.compiled_model = staticmethod(pose_model)
     # and the calibration model's batches (cablepose.models.calibration.static_model)
     CompiledPrediction.rows = staticmethod(pose_model_rows)
+    # and the statics rows' motion fits (cablepose.models.statics.statics_motion_sigmas)
+    _statics_model.compiled_second_derivative = second_derivative_rows

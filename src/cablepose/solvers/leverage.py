@@ -12,6 +12,8 @@ all on the paper log); here it is one pass per row with the compiled model of
 * :func:`leverage_residual_rows` - the per-row part of
   :func:`cablepose.solvers.honest.variance_factors` (e_j^2 / (1 - h_jj)).
 * :func:`covariance_rows` - :func:`cablepose.solvers.honest.inflated_covariance`.
+* :func:`statics_covariance_rows` - the same with the statics rows (issue 21; the honest std of
+  a run with statics rows).
 * :func:`slip_scan_rows` - the window statistics of the slip detector
   (:func:`cablepose.solvers.faults._slip_scan`; no model, one pass without (N, m) temporaries).
 * :func:`pose_std_rows` - :func:`cablepose.solvers.uncertainty.pose_std_from_covariance`.
@@ -36,14 +38,14 @@ import numpy as np
 from cablepose.models.robot import Robot
 from cablepose.solvers.kernels import geometry_cached, numba, resolve
 
-__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "plausibility_rows", "slip_scan_rows", "pose_std_rows", "resolve"]
+__all__ = ["projection_rows", "leverage_residual_rows", "covariance_rows", "statics_covariance_rows", "plausibility_rows", "slip_scan_rows", "pose_std_rows", "resolve"]
 
 #: reference limits (see faults._residual_projection and numpy.linalg.matrix_rank for n = 6)
 COND_LIMIT = 1e12
 RANK_COND = 1.0 / (6.0 * np.finfo(float).eps)
 
 if numba is not None:
-    from cablepose.solvers.kernels import inverse, model
+    from cablepose.solvers.kernels import inverse, model, statics_model_gram
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     def _rotation(X, s, R):
@@ -248,6 +250,96 @@ if numba is not None:
                     Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
             _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s)
 
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _statics_covariances(X, used, w, has_st, Sst, s_pen, rank_cond, A, D, Xa, Ya, Za, rad, rG, mg, floor,
+                             cov_out, code):
+        """:func:`_covariances` with each row's 6 statics equilibrium rows (``has_st``; their
+        whitening Sst (N, 6) and penalty std s_pen (N,)) below the readings' rows. A row whose
+        statics rows the reference would not take as they are here (the cable model invalid, or
+        cond(Wt^T Wt) not certainly below 1e12: its Frobenius bound) is handed back (code 1)."""
+        N, m = used.shape
+        n = A.shape[0]
+        R = np.empty((3, 3))
+        p = np.empty(3)
+        h = np.empty(m)
+        J = np.empty((m, 6))
+        valid = np.empty(m, dtype=np.bool_)
+        Jw = np.empty((m + 6, 6))
+        H = np.empty((6, 6))
+        Hi = np.empty((6, 6))
+        W = np.empty((6, 12))
+        e = np.empty(6 + n)
+        Js = np.empty((6 + n, 6))
+        tau = np.empty(n)
+        G = np.empty((n, n))
+        C = np.empty((n, n))
+        for s in range(N):
+            _rotation(X, s, R)
+            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
+            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
+            for j in range(m):
+                for c in range(6):
+                    Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
+            for q in range(6):
+                for c in range(6):
+                    Jw[m + q, c] = 0.0
+            if has_st[s]:
+                if not statics_model_gram(R, p, A, D, Xa, Ya, Za, rad, rG, Sst[s], mg, floor, s_pen[s], e, Js, tau,
+                                          G) or not _gram_certain(G, C, 1e12):
+                    code[s] = 1
+                    continue
+                fin = True
+                for q in range(6):
+                    for c in range(6):
+                        Jw[m + q, c] = Js[q, c]
+                        if not np.isfinite(Js[q, c]):
+                            fin = False
+                if not fin:
+                    code[s] = 1
+                    continue
+            _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _gram_certain(G, C, limit):
+        """True when cond_2(G) < limit is certain: ||G||_F ||G^-1||_F (an upper bound of it, G^-1
+        from the Cholesky factor C C^T = G, workspace C) is below ``limit``."""
+        n = G.shape[0]
+        gf = 0.0
+        for a in range(n):
+            for b in range(n):
+                gf += G[a, b] * G[a, b]
+                C[a, b] = 0.0
+        for a in range(n):
+            acc = G[a, a]
+            for b in range(a):
+                acc -= C[a, b] * C[a, b]
+            if not acc > 0.0:
+                return False
+            C[a, a] = np.sqrt(acc)
+            for c in range(a + 1, n):
+                acc2 = G[c, a]
+                for b in range(a):
+                    acc2 -= C[c, b] * C[a, b]
+                C[c, a] = acc2 / C[a, a]
+        # G^-1 column by column (forward and back substitution of e_k), its Frobenius norm
+        gi = 0.0
+        y = np.empty(n)
+        for k in range(n):
+            for a in range(n):
+                acc = 1.0 if a == k else 0.0
+                for c in range(a):
+                    acc -= C[a, c] * y[c]
+                y[a] = acc / C[a, a]
+            for a in range(n - 1, -1, -1):
+                acc = y[a]
+                for c in range(a + 1, n):
+                    acc -= C[c, a] * y[c]
+                y[a] = acc / C[a, a]
+            for a in range(n):
+                gi += y[a] * y[a]
+        bound = np.sqrt(gf) * np.sqrt(gi)
+        return np.isfinite(bound) and bound < limit
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _plausibility(X, lo, hi, clearance, A, D, Xa, Ya, Za, rad, code):
@@ -460,6 +552,34 @@ def covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.n
         _covariances_jw(_c(jacobian), used, _c(1.0 / np.asarray(factors, dtype=float)), float(RANK_COND), cov, code)
         return cov, code
     _covariances(_c(xyz_rpy), used, _c(w), float(RANK_COND), *geometry_cached(robot), cov, code)
+    return cov, code
+
+
+def statics_covariance_rows(robot: Robot, xyz_rpy: np.ndarray, used: np.ndarray, w: np.ndarray, sigmas=None):
+    """(cov (N, 6, 6), code (N,)): ``honest._statics_covariance`` (the readings' whitened rows,
+    weights ``w`` (m,), and the statics equilibrium rows of the rows whose ``sigmas`` (N, 6), std
+    per unit weight, are finite; None: the robot's everywhere) at finite poses; code 1 where the
+    reference decides (full rank or the statics rows not certain here)."""
+    from cablepose.models.statics import statics_sigmas
+    from cablepose.solvers.kernels import statics_constants
+
+    used = _c(used, np.bool_)
+    N = used.shape[0]
+    rG, _, mg, floor, s_pen0 = statics_constants(robot)
+    if sigmas is None:
+        sig = np.broadcast_to(statics_sigmas(robot), (N, 6))
+        pen = np.full(N, float(s_pen0))
+    else:
+        sig = np.asarray(sigmas, dtype=float).reshape(N, 6)
+        pen = sig[:, 0] * mg
+    has = np.isfinite(sig).all(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Sst = _c(np.where(has[:, None], 1.0 / sig, 1.0))
+    pen = _c(np.where(has, pen, 1.0))
+    cov = np.full((N, 6, 6), np.nan)
+    code = np.zeros(N, dtype=np.int8)
+    _statics_covariances(_c(xyz_rpy), used, _c(w), _c(has, np.bool_), Sst, pen, float(RANK_COND),
+                         *geometry_cached(robot), rG, float(mg), float(floor), cov, code)
     return cov, code
 
 
