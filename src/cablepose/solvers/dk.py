@@ -256,15 +256,34 @@ def _solve_compiled_statics(robot: Robot, z: np.ndarray, initial, termination: T
                             covariance: bool, statics_sigma=None) -> tuple[DKResult, float]:
     """:func:`_solve_compiled` with the statics rows, and their chi-square at the solution
     (:func:`statics_conflict` there, from the same compiled call; NaN without a pose)."""
-    from cablepose.solvers.kernels import sample_gauss_newton_statics_chi2, statics_constants, statics_constants_with
+    from cablepose.solvers.kernels import sample_gauss_newton_statics_chi2, statics_constants_with
 
+    constants, st_tol, _ = _statics_args(robot, termination)
     pose = _as_pose(initial)
     M = pose.matrix()
     *out, chi2 = sample_gauss_newton_statics_chi2(
         robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
-        statics_constants_with(_statics_constants_cached(robot, statics_constants), statics_sigma),
-        statics_tol(robot, termination))
+        statics_constants_with(constants, statics_sigma), st_tol)
     return _compiled_result(pose, out, used, termination, covariance), float(chi2)
+
+
+_STATICS_ARGS: dict = {}
+
+
+def _statics_args(robot: Robot, termination: Termination) -> tuple:
+    """(the compiled statics rows' constants, :func:`statics_tol`, :func:`_statics_gate`) of
+    ``robot`` and ``termination``, built once per pair (keyed by identity: both are frozen)."""
+    key = (id(robot), id(termination))
+    hit = _STATICS_ARGS.get(key)
+    if hit is not None and hit[0] is robot and hit[1] is termination:
+        return hit[2]
+    from cablepose.solvers.kernels import statics_constants
+
+    val = (_statics_constants_cached(robot, statics_constants), statics_tol(robot, termination), _statics_gate(robot))
+    if len(_STATICS_ARGS) > 32:
+        _STATICS_ARGS.clear()
+    _STATICS_ARGS[key] = (robot, termination, val)
+    return val
 
 
 def _compiled_result(pose, out, used: np.ndarray, termination: Termination, covariance: bool) -> DKResult:
@@ -484,7 +503,7 @@ def solve_sample(
     if not statics:
         return res
     if res.status.has_pose and (statics_conflict(robot, res.world_T_platform, statics_sigma)
-                                if chi2 is None or math.isnan(chi2) else chi2) > _statics_gate(robot):
+                                if chi2 is None or math.isnan(chi2) else chi2) > _statics_args(robot, termination)[2]:
         # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
         plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
                  _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
@@ -492,7 +511,7 @@ def solve_sample(
         msg = "statics rows dropped: the readings disagree with the static equilibrium"
         return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
                        message=f"{plain.message}; {msg}" if plain.message else msg)
-    return _statics_only(robot, z, res, termination)
+    return _statics_only(robot, z, res, termination, used)
 
 
 #: False-alarm probability of the statics conflict gate (chi-square of the statics rows at the solution).
@@ -562,7 +581,8 @@ def tension_conflict(robot: Robot, pose: gtsam.Pose3, tension_rows: tuple) -> fl
     return float(tb.residual[0] @ tb.residual[0]) if tb.valid[0] else np.inf
 
 
-def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
+def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
+                  used: np.ndarray | None = None) -> DKResult:
     """A statics solution whose readings alone cannot determine the pose (fewer than 6, or a
     whitened Jacobian beyond ``max_condition``: e.g. sensors si) rests on the statics model in
     some direction, where its linearized std proved optimistic (quasi-static realistic log, sensors
@@ -570,9 +590,11 @@ def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termi
     (pose kept), flag ``statics_only``."""
     if not res.status.ok:
         return res
-    used = np.isfinite(z)
+    used = np.isfinite(z) if used is None else used
     n = robot.n_cables
-    if used.sum() >= 6 and used[:n].any() and (used[n:].any()):
+    n_len = int(np.count_nonzero(used[:n]))
+    n_other = int(np.count_nonzero(used[n:]))
+    if n_len + n_other >= 6 and n_len and n_other:
         return res  # lengths and other readings: not statics-only on the workspace (models.observability)
     J = _measurement_jacobian(robot, res.world_T_platform)[used] / robot.channel_std[used][:, None]
     cond = condition_number(J) if used.sum() >= 6 else np.inf
