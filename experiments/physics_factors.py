@@ -64,6 +64,17 @@
 
     python experiments/physics_factors.py --statics-default [--work DIR] [--sets sl,si,sli,li]
         [--modes dk,smooth] [--regimes "quasi-static gauss" ...] [--csv OUT.csv]
+10. ``--speed LOG [LOG ...]``: the cost of the default statics rows in per-sample DK:
+   ``estimate --mode dk`` with the default (auto) against ``--no-statics``, paired and
+   interleaved (the order alternates), after a warm-up run of each: the pipeline's wall time (the
+   command's ``main`` in this process), the dk solver's (its ``solve_trajectory``), each stage's
+   (``SPEED_STAGES``: motion bound, solves with and without statics rows, conflict re-solves,
+   fault gate, honest std, writing) and the whole command as a fresh process; medians and ranges
+   of the paired ratios. ``--rev REV`` times the package of a git revision instead (a baseline).
+
+    cablepose simulate --errors realistic --duration 20 --seed 1 --out qs100.parquet
+    cablepose simulate --errors realistic --duration 20 --rate 1000 --ahrs-rate 100 --seed 1 --out qs1k.parquet
+    python experiments/physics_factors.py --speed qs100.parquet qs1k.parquet --sets sli,sl --repeats 5
 """
 
 from __future__ import annotations
@@ -289,25 +300,31 @@ def _speed_run(log: Path, sens: str, statics: bool, out: Path, stages: bool):
     import contextlib
     import io
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             code = cli_main(argv)
     finally:
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         if clock is not None:
             clock.restore()
     if code not in (0, 1):
         raise SystemExit(f"speed: estimate exited {code} on {log} ({sens})")
-    return wall, clock
+    return wall, cpu, clock
 
 
-def _command_wall(log: Path, sens: str, statics: bool, out: Path) -> float:
+def _command_wall(log: Path, sens: str, statics: bool, out: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``cablepose estimate LOG --mode dk`` as a fresh process."""
+    import resource
+
     cmd = [sys.executable, "-m", "cablepose", "estimate", str(log), "--mode", "dk", "--sensors", sens,
            "--out", str(out), "--quiet"] + ([] if statics else ["--no-statics"])
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def _ratio_text(a, b) -> str:
@@ -329,8 +346,8 @@ def speed(logs, repeats: int = 3, sets=("sli", "sl"), command: bool = True, work
 
     work = Path(tempfile.mkdtemp(prefix="cablepose_speed_")) if work is None else work
     work.mkdir(parents=True, exist_ok=True)
-    table = ["| log | set | pipeline wall, off -> auto | pipeline ratio | solver ratio | command ratio |",
-             "|---|---|---|---|---|---|"]
+    table = ["| log | set | pipeline wall, off -> auto | pipeline wall ratio | pipeline CPU ratio | solver ratio | "
+             "command wall ratio | command CPU ratio |", "|---|---|---|---|---|---|---|---|"]
     for log in logs:
         log = Path(log)
         for sens in sets:
@@ -338,30 +355,38 @@ def speed(logs, repeats: int = 3, sets=("sli", "sl"), command: bool = True, work
             for v in ("off", "auto"):  # warm-up: compiled kernels loaded, caches filled
                 _speed_run(log, sens, v == "auto", outs[v], stages=False)
             wall = {"off": [], "auto": []}
+            cpu = {"off": [], "auto": []}
             solver = {"off": [], "auto": []}
             cmd = {"off": [], "auto": []}
+            cmd_cpu = {"off": [], "auto": []}
             st = {"off": [], "auto": []}
             for r in range(repeats):
                 order = ("off", "auto") if r % 2 == 0 else ("auto", "off")
                 for v in order:
-                    w, clock = _speed_run(log, sens, v == "auto", outs[v], stages=True)
+                    w, c, clock = _speed_run(log, sens, v == "auto", outs[v], stages=True)
                     wall[v].append(w)
+                    cpu[v].append(c)
                     solver[v].append(clock.t.get("dk solve (solve_trajectory)", np.nan))
                     st[v].append((dict(clock.t), dict(clock.n)))
                 if command:
                     for v in order:
-                        cmd[v].append(_command_wall(log, sens, v == "auto", outs[v]))
+                        w, c = _command_wall(log, sens, v == "auto", outs[v])
+                        cmd[v].append(w)
+                        cmd_cpu[v].append(c)
             frame = pd.read_parquet(outs["auto"], columns=["flags"])["flags"].fillna("")
             rows = len(frame)
             conflict = int(frame.str.contains("statics_conflict").sum())
-            print(f"\n## {log.name} ({rows} rows), sensors {sens}: {repeats} pairs, load {os.getloadavg()[0]:.1f}")
+            print(f"\n## {log.name} ({rows} rows), sensors {sens}: {repeats} pairs, load {os.getloadavg()[0]:.1f}",
+                  flush=True)
             print(f"pipeline wall: off {np.median(wall['off']):.2f} s, auto {np.median(wall['auto']):.2f} s: "
-                  f"{_ratio_text(wall['off'], wall['auto'])}")
+                  f"{_ratio_text(wall['off'], wall['auto'])}; CPU off {np.median(cpu['off']):.2f} s, auto "
+                  f"{np.median(cpu['auto']):.2f} s: {_ratio_text(cpu['off'], cpu['auto'])}")
             print(f"dk solver:     off {np.median(solver['off']):.2f} s, auto {np.median(solver['auto']):.2f} s: "
                   f"{_ratio_text(solver['off'], solver['auto'])}")
             if command:
                 print(f"whole command: off {np.median(cmd['off']):.2f} s, auto {np.median(cmd['auto']):.2f} s: "
-                      f"{_ratio_text(cmd['off'], cmd['auto'])}")
+                      f"{_ratio_text(cmd['off'], cmd['auto'])}; CPU off {np.median(cmd_cpu['off']):.2f} s, auto "
+                      f"{np.median(cmd_cpu['auto']):.2f} s: {_ratio_text(cmd_cpu['off'], cmd_cpu['auto'])}")
             print(f"rows flagged statics_conflict (re-solved without statics): {conflict}")
             labels = [s[0] for s in SPEED_STAGES[:1]] + ["  fault pass (plain DK of every row)"] + \
                 [s[0] for s in SPEED_STAGES[1:]] + ["  compiled solves with statics rows", "  compiled plain solves",
@@ -375,8 +400,10 @@ def speed(logs, repeats: int = 3, sets=("sli", "sl"), command: bool = True, work
                     cells.append(f"{np.median(ts):8.3f} {int(np.median(ns)):7d}")
                 print(f"{lab:48s} {cells[0]:>16s} {cells[1]:>16s}")
             table.append(f"| {log.name} | {sens} | {np.median(wall['off']):.2f} -> {np.median(wall['auto']):.2f} s | "
-                         f"{_ratio_text(wall['off'], wall['auto'])} | {_ratio_text(solver['off'], solver['auto'])} | "
-                         + (f"{_ratio_text(cmd['off'], cmd['auto'])} |" if command else "- |"))
+                         f"{_ratio_text(wall['off'], wall['auto'])} | {_ratio_text(cpu['off'], cpu['auto'])} | "
+                         f"{_ratio_text(solver['off'], solver['auto'])} | "
+                         + (f"{_ratio_text(cmd['off'], cmd['auto'])} | {_ratio_text(cmd_cpu['off'], cmd_cpu['auto'])} |"
+                            if command else "- | - |"))
     print("\n" + "\n".join(table), flush=True)
     return table
 
@@ -803,6 +830,8 @@ def main(argv=None) -> None:
                          "each LOG: paired, interleaved, the pipeline's stages and the whole command")
     ap.add_argument("--repeats", type=int, default=3, help="with --speed: pairs per log and set")
     ap.add_argument("--no-command", action="store_true", help="with --speed: skip the whole-command (fresh process) runs")
+    ap.add_argument("--rev", default=None, help="with --speed: time the package of this git revision instead "
+                                               "(exported, as bench_command.py's baseline)")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
@@ -853,6 +882,12 @@ def main(argv=None) -> None:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
     if a.speed is not None:
+        if a.rev is not None:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from bench_common import package_description, use_revision
+
+            use_revision(a.rev)  # re-executes this script on that revision's package
+            print(package_description(), flush=True)
         speed(a.speed, a.repeats, sets=tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sli", "sl"),
               command=not a.no_command)
         return

@@ -1413,21 +1413,13 @@ def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platfo
 _NO_STATICS = (np.zeros(3), np.ones(6), 1.0, 0.0, 1.0)  # unused placeholders of the right types
 
 
-def sample_gauss_newton_statics(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
-                                world_p_platform: np.ndarray, statics: tuple, statics_tol: float):
-    """:func:`sample_gauss_newton` with the statics rows (``statics``: :func:`statics_constants`;
-    ``statics_tol``: ITC 5's threshold on them, unit noise)."""
-    _compiled()
-    return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
-                     *_geometry_cached(robot), True, *statics, float(statics_tol))
-
-
 def sample_gauss_newton_statics_chi2(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
                                      world_p_platform: np.ndarray, statics: tuple, statics_tol: float):
-    """:func:`sample_gauss_newton_statics` and, where it stopped with a pose (codes 0-4), the
-    chi-square of the statics rows there (equilibrium and tension penalty, unit noise; inf where
-    they are undefined, NaN without a pose): ``dk.statics_conflict`` at the solution, from the same
-    compiled call. Returns the 10 values of :func:`sample_gauss_newton` and the chi-square."""
+    """:func:`sample_gauss_newton` with the statics rows (``statics``: :func:`statics_constants`,
+    or :func:`statics_constants_with` a row's sigmas; ``statics_tol``: ITC 5's threshold on them,
+    unit noise) and, where it stopped with a pose (codes 0-4), the chi-square of the statics rows
+    there (equilibrium and tension penalty, unit noise; inf where they are undefined, NaN without
+    a pose): ``dk.statics_conflict`` at the solution, from the same compiled call. Returns the 10 values of :func:`sample_gauss_newton` and the chi-square."""
     _compiled()
     return sample_gn_chi2(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
                           *_geometry_cached(robot), *statics, float(statics_tol))
