@@ -92,6 +92,9 @@ class Estimate:
     #: what solved the mode's graph (``compiled ...`` or ``gtsam ...``, with the reason when the
     #: requested engine could not run it)
     engine: str = ""
+    #: the physics' estimated variables (``--dynamics``: ``com_offset_m``, ``com_offset_std_m``,
+    #: ``com_prior_std_m``, platform frame; empty otherwise), also in the provenance's ``physics``
+    physics: dict = field(default_factory=dict)
 
     @property
     def rows(self) -> int:
@@ -432,6 +435,14 @@ def latency_after_calibration(robot: Robot, cal) -> Robot:
     return _replace(robot, attitude_latency_std_s=float(cal.std[k]))
 
 
+def tensions_after_calibration(robot: Robot, cal) -> Robot:
+    """The robot whose load-cell offsets (the tension rows' and the slack rule's) are the applied
+    calibration's ``tensions`` group where it was estimated (issue 21), else the robot file's."""
+    from cablepose.calibration.tension_offsets import robot_with_calibrated_tensions
+
+    return robot_with_calibrated_tensions(robot, cal)
+
+
 def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool = False):
     """The one call of the self-calibration (``--self-calibrate``, or the smoothers' default
     run with ``default_run``): the calibration solved from the log, with ``--calibration``
@@ -447,8 +458,10 @@ def self_calibration(robot: Robot, log: Log, config: Config, default_run: bool =
     # run's: the AHRS latency and mounting)
     groups = (parse_groups(cc.calib_groups) if cc.calib_groups else
               DEFAULT_RUN_GROUPS if default_run else SELF_CALIBRATION_GROUPS)
+    if not cc.calib_groups and _tensions(log, config) is not None:
+        groups = tuple(groups) + ("tensions",)  # the run uses the load cells: their offsets too (issue 21)
     res = self_calibrate(robot, log.t, log.measurements, sensors=sensors_for(robot, config.input.sensors), groups=groups,
-                         prior=prior)
+                         prior=prior, tensions_n=log.tensions_n)
     cal = res.calibration
     cal.info["log_file"] = str(log.source)
     cal.info["stop_reason"] = res.stop_reason
@@ -529,7 +542,10 @@ def _solve(robot: Robot, log: Log, config: Config, bar: bool, extra_factors=None
             src = "from the data (95% upper confidence bound of the likelihood)" if res.psd is not None else "given"
             note += f"; WNOA prior q_rot {q[:3].mean():.3g} rad^2/s^3, q_trans {q[3:].mean():.3g} m^2/s^3 ({src})"
         ran = _ran(res.engine, "compiled", "compiled (numba chain solver)", "gtsam (GTSAM's elimination of the same graph)")
-        return result_frame(robot, log.t, res, mode), note, ran
+        frame = result_frame(robot, log.t, res, mode)
+        if res.physics:  # the physics' estimated variables (the dynamics' centre-of-mass offset)
+            frame.attrs["physics"] = dict(res.physics)
+        return frame, note, ran
     if mode == "window":
         from cablepose.smoothing.window import run_window
 
@@ -744,11 +760,13 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     with compile_notice(say):
         log, cal = calibration_step(robot, log, config, progress=say)
         robot = latency_after_calibration(robot, cal)
+        robot = tensions_after_calibration(robot, cal)
         cold = _warm_up(robot, log, config)
         say(f"{config.mode}: solving {len(log)} rows")
         t0 = time.perf_counter()
         frame, note, engine = _solve(robot, log, config, bar=not config.output.quiet, extra_factors=extra_factors)
         seconds = time.perf_counter() - t0
+        physics = dict(frame.attrs.pop("physics", None) or {})
     say(f"{config.mode}: solved in {seconds:.1f} s; final statuses, flags and findings")
     if cold is not None:
         from cablepose.firstrun import mark_warm
@@ -764,7 +782,7 @@ def run(log: Log, robot: Robot, config: Config, *, progress: Progress | None = N
     findings = tuple(f.message() for f in table_findings(robot, log.measurements, frame))
     return Estimate(frame=frame, mode=config.mode, note=note, seconds=seconds, calibration=cal,
                     warnings=tuple(warnings), notes=tuple(getattr(log, "notes", ())), findings=findings,
-                    engine=engine)
+                    engine=engine, physics=physics)
 
 
 def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, plot: str | None = None,
@@ -788,6 +806,8 @@ def estimate_file(log_path, out_path: str | None, config: Config, *, argv=None, 
                                    elapsed_s=est.seconds, config_file=config.source, calibration=est.calibration)
         meta["findings"] = list(est.findings)
         meta["engine"] = est.engine
+        if est.physics:
+            meta["physics"] = est.physics
         write_table(est.frame, out_path, metadata=meta)
     if plot:
         from cablepose.plots import plot_estimate
