@@ -244,18 +244,52 @@ def _solve_compiled(robot: Robot, z: np.ndarray, initial, termination: Terminati
     global _sample_gauss_newton
     if _sample_gauss_newton is None:
         from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
+    if statics:
+        return _solve_compiled_statics(robot, z, initial, termination, used, covariance, statics_sigma)[0]
     pose = _as_pose(initial)
     M = pose.matrix()
-    if statics:
-        from cablepose.solvers.kernels import sample_gauss_newton_statics, statics_constants, statics_constants_with
+    out = _sample_gauss_newton(robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+    return _compiled_result(pose, out, used, termination, covariance)
 
-        code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gauss_newton_statics(
-            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
-            statics_constants_with(_statics_constants_cached(robot, statics_constants), statics_sigma),
-            statics_tol(robot, termination))
-    else:
-        code, k, r, cost, grad_norm, step, cond, cov, R, p = _sample_gauss_newton(
-            robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]))
+
+def _solve_compiled_statics(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
+                            covariance: bool, statics_sigma=None) -> tuple[DKResult, float]:
+    """:func:`_solve_compiled` with the statics rows, and their chi-square at the solution
+    (:func:`statics_conflict` there, from the same compiled call; NaN without a pose)."""
+    from cablepose.solvers.kernels import sample_gauss_newton_statics_chi2, statics_constants_with
+
+    constants, st_tol, _ = _statics_args(robot, termination)
+    pose = _as_pose(initial)
+    M = pose.matrix()
+    *out, chi2 = sample_gauss_newton_statics_chi2(
+        robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
+        statics_constants_with(constants, statics_sigma), st_tol)
+    return _compiled_result(pose, out, used, termination, covariance), float(chi2)
+
+
+_STATICS_ARGS: dict = {}
+
+
+def _statics_args(robot: Robot, termination: Termination) -> tuple:
+    """(the compiled statics rows' constants, :func:`statics_tol`, :func:`_statics_gate`) of
+    ``robot`` and ``termination``, built once per pair (keyed by identity: both are frozen)."""
+    key = (id(robot), id(termination))
+    hit = _STATICS_ARGS.get(key)
+    if hit is not None and hit[0] is robot and hit[1] is termination:
+        return hit[2]
+    from cablepose.solvers.kernels import statics_constants
+
+    val = (_statics_constants_cached(robot, statics_constants), statics_tol(robot, termination), _statics_gate(robot))
+    if len(_STATICS_ARGS) > 32:
+        _STATICS_ARGS.clear()
+    _STATICS_ARGS[key] = (robot, termination, val)
+    return val
+
+
+def _compiled_result(pose, out, used: np.ndarray, termination: Termination, covariance: bool) -> DKResult:
+    """The DKResult of a compiled sample solve's 10 values (:func:`~cablepose.solvers.kernels.sample_gauss_newton`)
+    started from ``pose``."""
+    code, k, r, cost, grad_norm, step, cond, cov, R, p = out
     if code <= 4:
         status = STATUS_BY_CODE[code]
         pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else pose
@@ -458,14 +492,18 @@ def solve_sample(
             return replace(plain, flags=add_flag(plain.flags, "tensions_conflict"),
                            message=f"{plain.message}; {msg}" if plain.message else msg)
         return res
-    if compiled:
-        res = _solve_compiled(robot, z, initial, termination, used, covariance, statics, statics_sigma)
+    chi2 = None  # the statics rows' chi-square at the solution, when the solve gave it
+    if compiled and statics:
+        res, chi2 = _solve_compiled_statics(robot, z, initial, termination, used, covariance, statics_sigma)
+    elif compiled:
+        res = _solve_compiled(robot, z, initial, termination, used, covariance)
     else:
         res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
                             statics_sigma=statics_sigma)
     if not statics:
         return res
-    if res.status.has_pose and statics_conflict(robot, res.world_T_platform, statics_sigma) > _statics_gate(robot):
+    if res.status.has_pose and (statics_conflict(robot, res.world_T_platform, statics_sigma)
+                                if chi2 is None or math.isnan(chi2) else chi2) > _statics_args(robot, termination)[2]:
         # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
         plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
                  _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
@@ -473,7 +511,7 @@ def solve_sample(
         msg = "statics rows dropped: the readings disagree with the static equilibrium"
         return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
                        message=f"{plain.message}; {msg}" if plain.message else msg)
-    return _statics_only(robot, z, res, termination)
+    return _statics_only(robot, z, res, termination, used)
 
 
 #: False-alarm probability of the statics conflict gate (chi-square of the statics rows at the solution).
@@ -543,7 +581,8 @@ def tension_conflict(robot: Robot, pose: gtsam.Pose3, tension_rows: tuple) -> fl
     return float(tb.residual[0] @ tb.residual[0]) if tb.valid[0] else np.inf
 
 
-def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination) -> DKResult:
+def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
+                  used: np.ndarray | None = None) -> DKResult:
     """A statics solution whose readings alone cannot determine the pose (fewer than 6, or a
     whitened Jacobian beyond ``max_condition``: e.g. sensors si) rests on the statics model in
     some direction, where its linearized std proved optimistic (quasi-static realistic log, sensors
@@ -551,9 +590,11 @@ def _statics_only(robot: Robot, z: np.ndarray, res: DKResult, termination: Termi
     (pose kept), flag ``statics_only``."""
     if not res.status.ok:
         return res
-    used = np.isfinite(z)
+    used = np.isfinite(z) if used is None else used
     n = robot.n_cables
-    if used.sum() >= 6 and used[:n].any() and (used[n:].any()):
+    n_len = int(np.count_nonzero(used[:n]))
+    n_other = int(np.count_nonzero(used[n:]))
+    if n_len + n_other >= 6 and n_len and n_other:
         return res  # lengths and other readings: not statics-only on the workspace (models.observability)
     J = _measurement_jacobian(robot, res.world_T_platform)[used] / robot.channel_std[used][:, None]
     cond = condition_number(J) if used.sum() >= 6 else np.inf
