@@ -13,8 +13,20 @@ Python path, the reply with its prediction, encode; on the lean lane of the usua
 slowest packets stage by stage (the wrappers add about 1 us per stage). ``--profile`` adds a
 cProfile table of the run.
 
+Every packet is also tagged with what it did (``--worst N``, default 50: the N slowest by wall and
+by CPU time, and the tags of every packet slower than 1 ms): ``python`` (the Python path ran:
+``gated`` a reading beyond the gate, ``reseed``, or another hand-back), ``gated`` (a reading
+beyond the gate, on whichever path), ``refresh`` (the running variance factors were refreshed),
+``gc<g>`` (a cyclic-GC collection of generation g inside it), ``ahrs`` (an attitude reading
+arrived) or ``held``, ``general`` (the packet left the lean lane), ``alloc+N`` (N more memory
+blocks held after it than before), ``logged`` (the server wrote to stderr), ``compile`` (a numba
+kernel got a new compiled version: counted after every packet slower than 1 ms) and
+``preempted`` (its wall time exceeds its CPU time by more than half: the machine's load, not
+our work).
+
     python experiments/profile_serve.py [--duration 5] [--serve-args="--hold-ms 11"] [--profile]
     python experiments/profile_serve.py --duration 10 --baseline-rev main --stages
+    python experiments/profile_serve.py --duration 60 --baseline-rev main --stages --worst 50
 """
 
 from __future__ import annotations
@@ -68,6 +80,47 @@ def instrument(server):
     return cur
 
 
+def compiled_versions() -> int:
+    """The number of compiled versions of every numba kernel of the serve path (a new one: a compile)."""
+    import numba
+
+    n = 0
+    for name in ("cablepose.solvers.kernels", "cablepose.solvers.leverage", "cablepose.solvers.serve_kernel",
+                 "cablepose.smoothing.chain_kernels"):
+        mod = sys.modules.get(name)
+        if mod is None:
+            continue
+        for v in vars(mod).values():
+            if isinstance(v, numba.core.registry.CPUDispatcher):
+                n += len(v.signatures)
+    return n
+
+
+def packet_tags(server, est, z, reply_flags: list, stage: dict | None, before: dict, gcs: list, extra: list) -> list:
+    """What one packet did (module docstring)."""
+    tags = []
+    fl = set(reply_flags)
+    if stage is not None and stage.get("python_path", 0) > 0:
+        tags.append("python")
+    if fl & {"dropped", "suspect"} or before["gate"] != est.counts["gate"]:
+        tags.append("gated")  # a reading beyond the gate (dropped, refused, or kept whole by the Python gate)
+    if "reseeded" in fl:
+        tags.append("reseed")
+    rows = getattr(est, "e2_rows", 0)
+    from cablepose.solvers.honest import MIN_ROWS
+
+    if rows != before["e2"] and (rows % est.s.factor_every == 0 or rows == MIN_ROWS):
+        tags.append("refresh")
+    tags += [f"gc{g}" for g in gcs]
+    n = est.robot.n_cables
+    tags.append("ahrs" if np.isfinite(z[2 * n:]).all() else "held" if "held" in fl else "no_ahrs")
+    if before["general"] != est.counts["general"]:
+        tags.append("general")
+    if before["errors"] != server.counters.internal_error:
+        tags.append("logged")
+    return tags + extra
+
+
 def simulate(path: Path, duration: float, errors: str, seed: int, trajectory: str) -> None:
     subprocess.run([PY, "-m", "cablepose", "simulate", "--trajectory", trajectory, "--rate", "1000", "--ahrs-rate",
                     "100", "--ahrs-latency-ms", "10", "--duration", str(duration), "--errors", errors, "--seed",
@@ -102,10 +155,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log", default=None)
     p.add_argument("--serve-args", default="", help="options of 'cablepose serve', e.g. \"--hold-ms 11\"")
-    p.add_argument("--gc", choices=["on", "freeze", "off"], default="on",
-                   help="cyclic GC during the timed loop: on, frozen (gc.freeze after the warm-up) or disabled")
+    p.add_argument("--gc", choices=["on", "freeze", "off"], default="freeze",
+                   help="cyclic GC during the timed loop: on, frozen (gc.freeze after the warm-up: serve's default) "
+                   "or disabled")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--stages", action="store_true", help="time every stage of every packet (see the docstring)")
+    p.add_argument("--worst", type=int, default=50, help="tag and list the N slowest packets (wall and CPU)")
     p.add_argument("--baseline-rev", default=None, help="also run the packets through the package at this git "
                    "revision (a child process, same log, same options) and print the ratios")
     p.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the baseline child's figures
@@ -158,11 +213,14 @@ def main(argv=None) -> int:
     pauses = []  # (generation, seconds) of every cyclic-GC collection inside the timed loop
     started = {}
 
+    in_packet: list = []  # the generations collected inside the current packet
+
     def on_gc(phase, info):
         if phase == "start":
             started["t"] = time.perf_counter()
         else:
             pauses.append((info["generation"], time.perf_counter() - started.get("t", time.perf_counter())))
+            in_packet.append(info["generation"])
 
     gc.callbacks.append(on_gc)
     cur = instrument(server) if a.stages else None
@@ -176,20 +234,64 @@ def main(argv=None) -> int:
     ns = np.empty(N, dtype=np.int64)
     cpu = np.empty(N, dtype=np.int64)  # this thread's CPU time: what the load cannot inflate (preemption)
     statuses = []
+    tags: list = []
     from cablepose.serve.protocol import decode_reply
 
+    est = server.est
+    est.counts = {"general": 0, "gate": 0}  # packets that left the lean lane (its None answer); Python gate steps
+    import cablepose.serve.estimator as est_mod
+
+    py_gate = est_mod.gate_removal
+
+    def counted_gate(*args, **kw):
+        est.counts["gate"] += 1
+        return py_gate(*args, **kw)
+
+    est_mod.gate_removal = counted_gate
+    lean = getattr(est, "_lean_step", None)
+    if lean is not None:
+        def counted_lean(*args, **kw):
+            r = lean(*args, **kw)
+            if r is None:
+                est.counts["general"] += 1
+            return r
+        est._lean_step = counted_lean
+    versions = compiled_versions()
+    getblocks = sys.getallocatedblocks
+    alloc = np.zeros(N, dtype=np.int64)  # memory blocks held after each packet minus before
     for i, pk in enumerate(packets):
         if cur is not None:
             for k in cur:
                 cur[k] = 0
+        in_packet.clear()
+        before = {"e2": getattr(est, "e2_rows", 0), "general": est.counts["general"], "gate": est.counts["gate"],
+                  "errors": server.counters.internal_error}
+        b0 = getblocks()
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         out = server.handle_packet(pk, time.perf_counter())
         ns[i] = time.perf_counter_ns() - t0
         cpu[i] = time.thread_time_ns() - c0
+        blocks = getblocks() - b0
         if cur is not None:
             stage_ns[i] = [cur[k] for k in STAGES]
-        statuses.append(decode_reply(out).status if out is not None else "dropped")
+        rep = decode_reply(out) if out is not None else None
+        statuses.append(rep.status if rep is not None else "dropped")
+        extra = []
+        if blocks > 0:
+            extra.append(f"alloc+{blocks}")
+        if ns[i] > 1_000_000:
+            v = compiled_versions()
+            if v != versions:
+                extra.append("compile")
+                versions = v
+        if ns[i] - cpu[i] > ns[i] / 2:
+            extra.append("preempted")
+        alloc[i] = blocks
+        # one string per packet (not GC-tracked: a list per packet would itself trigger collections)
+        tags.append(",".join(packet_tags(server, est, log.measurements[i], rep.flag_names() if rep is not None else [],
+                                         dict(zip(STAGES, stage_ns[i])) if cur is not None else None, before,
+                                         in_packet, extra)))
     if prof is not None:
         prof.disable()
     gc.callbacks.remove(on_gc)
@@ -198,7 +300,8 @@ def main(argv=None) -> int:
     fig = {"wall_p50_us": np.percentile(ns, 50) / 1e3, "wall_p99_us": np.percentile(ns, 99) / 1e3,
            "wall_max_us": ns.max() / 1e3, "cpu_p50_us": np.percentile(cpu, 50) / 1e3,
            "cpu_p99_us": np.percentile(cpu, 99) / 1e3, "cpu_max_us": cpu.max() / 1e3,
-           "base_cpu_p50_us": np.percentile(base_cpu, 50) / 1e3}
+           "base_cpu_p50_us": np.percentile(base_cpu, 50) / 1e3, "wall_over_1ms": int((ns > 1_000_000).sum()),
+           "cpu_over_1ms": int((cpu > 1_000_000).sum())}
     if a.json:
         import json
 
@@ -209,6 +312,7 @@ def main(argv=None) -> int:
     print(f"per packet (handle_packet), CPU:  {percentiles(cpu)}")
     print(f"baseline (decode + encode only), wall: {percentiles(base)}")
     print(f"baseline (decode + encode only), CPU:  {percentiles(base_cpu)}")
+    print(f"packets over 1 ms: wall {fig['wall_over_1ms']}, CPU {fig['cpu_over_1ms']} (of {N})")
     print(f"CPU ratio p50 {np.percentile(cpu, 50) / np.percentile(base_cpu, 50):.1f}x")
     print(f"wall ratio p50 {np.percentile(ns, 50) / np.percentile(base, 50):.1f}x, p99 "
           f"{np.percentile(ns, 99) / np.percentile(base, 99):.1f}x")
@@ -227,6 +331,9 @@ def main(argv=None) -> int:
         print(f"baseline revision {a.baseline_rev}, same packets, same options (run just before):")
         for k in ("cpu_p50_us", "cpu_p99_us", "cpu_max_us", "wall_p50_us", "wall_p99_us", "wall_max_us"):
             print(f"  {k:12s} {base_fig[k]:8.1f} -> {fig[k]:8.1f}  ({base_fig[k] / fig[k]:.2f}x faster)")
+        for k in ("wall_over_1ms", "cpu_over_1ms"):
+            if k in base_fig:
+                print(f"  {k:12s} {base_fig[k]:8d} -> {fig[k]:8d}  (packets)")
         print(f"  protocol floor (decode + encode) CPU p50 {base_fig['base_cpu_p50_us']:.1f} -> "
               f"{fig['base_cpu_p50_us']:.1f} us (the load's yardstick)")
     if cur is not None:
@@ -244,6 +351,22 @@ def main(argv=None) -> int:
             for k in np.argsort(key)[-20:][::-1]:
                 print(f"  #{k:<6d} " + " ".join(f"{v / 1e3:8.1f}" for v in stage_ns[k]) + f" {ns[k] / 1e3:8.1f} "
                       f"{cpu[k] / 1e3:8.1f} {statuses[k]}")
+    from collections import Counter
+
+    for what, key in (("wall", ns), ("CPU", cpu)):
+        slow = np.flatnonzero(key > 1_000_000)
+        kinds = Counter(t.split("+")[0] for k in slow for t in set(tags[k].split(",")))
+        print(f"packets over 1 ms by {what} time: {slow.size}; tags: "
+              + (", ".join(f"{t} {c}" for t, c in kinds.most_common()) or "-"))
+        print(f"the {a.worst} slowest packets by {what} time (us): wall, CPU, status, tags"
+              + (", stage times" if cur is not None else ""))
+        for k in np.argsort(key)[-a.worst:][::-1]:
+            st = (" " + " ".join(f"{n}={v / 1e3:.0f}" for n, v in zip(STAGES, stage_ns[k]) if v >= 20_000)
+                  if cur is not None else "")
+            print(f"  #{k:<6d} {ns[k] / 1e3:8.1f} {cpu[k] / 1e3:8.1f} {statuses[k]:>18s} {tags[k]}{st}")
+    print(f"memory blocks held after a packet minus before: total {int(alloc.sum())} over {N} packets "
+          f"(first half {int(alloc[: N // 2].sum())}, second half {int(alloc[N // 2:].sum())}), "
+          f"{int((alloc > 0).sum())} packets with more")
     if prof is not None:
         import pstats
 

@@ -309,3 +309,106 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
     assert {"dropped", "std_inflated", "held"} <= names  # "dropped": the gate's re-solves, on the Python path
     assert statuses.count("poorly_determined") >= 3  # gated spikes
     assert ("predicted" in names) == ("--no-compensation" not in argv)
+
+
+def test_sorted_ring_medians_equal_the_numpy_refresh():
+    """e2_push keeps each channel's sorted copy of the variance factors' ring in step (one shift per
+    row) and refreshes the factors from it: the same factors as StreamEstimator._update_factors'
+    np.median over the ring, at every refresh, through the ring's wrap-around, with NaN entries
+    (unused channels), ties and channels that never reach MIN_ROWS values."""
+    from cablepose.solvers.honest import MIN_ROWS
+    from cablepose.solvers.serve_kernel import _MEDIAN_CHI2_1, e2_push
+
+    rng = np.random.default_rng(5)
+    rows, m, every = 50, 5, 7
+    buf = np.full((rows, m), np.nan)
+    count = np.zeros(1, dtype=np.int64)
+    srt, n = np.empty((m, rows)), np.zeros(m, dtype=np.int64)
+    factors = np.ones(m)
+    refreshes = 0
+    for i in range(400):
+        row = rng.chisquare(1, m) * np.array([1.0, 4.0, 0.5, 9.0, 2.0])
+        row[rng.random(m) < 0.2] = np.nan
+        row[4] = np.nan if i % 9 else 3.0  # channel 4: too few values for a factor
+        if i % 11 == 0:
+            row[1] = 2.5  # ties
+        e2_push(row, buf, count, srt, n, factors, MIN_ROWS, every)
+        for j in range(m):  # the sorted copy is the ring's finite values
+            v = np.sort(buf[:, j][np.isfinite(buf[:, j])])
+            np.testing.assert_array_equal(srt[j, : n[j]], v)
+        if count[0] % every == 0 or count[0] == MIN_ROWS:
+            refreshes += 1
+            ref = np.ones(m)
+            for j in range(m):
+                v = buf[: min(count[0], rows), j]
+                v = v[np.isfinite(v)]
+                if v.size >= MIN_ROWS:
+                    ref[j] = np.sqrt(float(np.median(v)) / _MEDIAN_CHI2_1)
+            np.testing.assert_array_equal(factors, np.maximum(1.0, ref))
+    assert refreshes > 40 and factors[4] == 1.0 and factors[3] > 2.0
+
+
+def test_compiled_whitened_cost_equals_faults_bit_for_bit():
+    from cablepose.solvers.faults import whitened_cost as ref
+    from cablepose.solvers.serve_kernel import whitened_cost
+
+    rng = np.random.default_rng(1)
+    for m in (5, 8, 11, 15, 17, 27):
+        for _ in range(20):
+            r = rng.normal(size=m) * 10.0 ** rng.uniform(-6, 0, m)
+            r[rng.random(m) < 0.2] = np.nan
+            std = rng.uniform(1e-4, 1e-2, m)
+            assert whitened_cost(r, std) == ref(r, std)[0]
+
+
+def _gated_stream(robot, log):
+    """Readings with spikes beyond the gate of every kind: a length (dropped), a swivel and an
+    attitude angle, two at once, one just beyond the gate, and on the exactly-redundant rows."""
+    Z = log.measurements.copy()
+    std = robot.channel_std
+    Z[60::23, 2] += 0.03  # l3: dropped
+    Z[71::41, 5] += 40 * std[5]  # a swivel
+    Z[83::59, 9] += 30 * std[9]  # pitch
+    Z[97::67, [0, 6]] += [0.02, 25 * std[6]]  # two at once: dropped one after the other, or refused
+    Z[111::71, 1] += 4.2 * std[1]  # just beyond the gate: kept whole or dropped, as the rule says
+    return Z
+
+
+def test_compiled_gate_equals_the_python_gate(robot, paper_log):
+    """A reading beyond the fault gate is decided inside the compiled call (serve_kernel.gate_step):
+    the same poses, covariances, statuses, flags, used and dropped channels and iterations as the
+    old lane, which hands such a sample back to the Python path (StreamEstimator._gated), and the
+    same variance factors after the stream; the new lane hands no gated sample back."""
+    from cablepose.solvers.serve_kernel import IPAR
+
+    log = read_log(paper_log, robot)
+    Z = _gated_stream(robot, log)
+    s = _settings(robot, ["--hold-ms", "0", "--budget-ms", "10000"])  # a budget that never binds
+    new, old = StreamEstimator(robot, s), StreamEstimator(robot, s)
+    old._ipar[IPAR["gate_compiled"]] = 0
+    for est in (new, old):  # compiled before the stream: a first-use compilation must not eat the budget
+        est.warm_up()
+    calls = {"new": 0, "old": 0}
+    for est, key in ((new, "new"), (old, "old")):
+        inner = est._dk
+
+        def counted(*a, _inner=inner, _key=key):
+            calls[_key] += 1
+            return _inner(*a)
+
+        est._dk = counted
+    gated, kinds = 0, set()
+    for i in range(len(log.t)):
+        r1 = new.step(float(log.t[i]), Z[i], seq=i)
+        r2 = old.step(float(log.t[i]), Z[i], seq=i)
+        names = set(r2.flag_names())
+        gated += bool(names & {"dropped", "suspect"})
+        kinds |= names & {"dropped", "suspect"}
+        assert (r1.status, r1.flags, r1.used, r1.dropped, r1.iterations) == (
+            r2.status, r2.flags, r2.used, r2.dropped, r2.iterations), i
+        np.testing.assert_allclose(r1.xyz_rpy, r2.xyz_rpy, rtol=0, atol=1e-9, err_msg=f"row {i}")
+        np.testing.assert_allclose(r1.covariance, r2.covariance, rtol=1e-7, atol=1e-15, err_msg=f"row {i}")
+    assert gated >= 40 and kinds == {"dropped", "suspect"}
+    assert calls["old"] >= gated and calls["new"] <= calls["old"] - gated
+    np.testing.assert_array_equal(new.factors, old.factors)
+    assert new.e2_rows == old.e2_rows > 100

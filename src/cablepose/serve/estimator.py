@@ -47,7 +47,13 @@ from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask, make_reply
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
-from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates
+from cablepose.solvers.faults import (
+    GATE_CONSISTENCY_PROBABILITY,
+    GATE_SAME_POSE,
+    INCONSISTENT,
+    FaultSettings,
+    gate_candidates,
+)
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
@@ -220,7 +226,7 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = self._hold_streams = self._move_held = self._packet_in = None
+        self._move_attitude = self._hold_streams = self._move_held = self._packet_in = self._e2_push = None
         self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
@@ -232,9 +238,10 @@ class StreamEstimator:
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
-            from cablepose.solvers.serve_kernel import packet_in
+            from cablepose.solvers.serve_kernel import e2_push, packet_in
 
             self._packet_in = packet_in
+            self._e2_push = e2_push
         else:  # numpy twin
             def _rr(rpy, dphi, out):
                 from cablepose.models.lie import so3_exp
@@ -295,6 +302,8 @@ class StreamEstimator:
         par[P["gate"]] = self.gate if self.gate is not None else np.inf
         par[P["clearance"]] = plaus.exit_clearance_m if plaus is not None else 0.0
         par[P["rank_cond"]] = RANK_COND
+        par[P["gate_margin"]] = getattr(self.s.faults, "gate_margin", FaultSettings.gate_margin)
+        par[P["same_position_m"]], par[P["same_rotation_rad"]] = GATE_SAME_POSE
         ipar = np.zeros(len(I), dtype=np.int64)
         ipar[I["max_iterations"]], ipar[I["min_iterations"]] = term.max_iterations, term.min_iterations
         ipar[I["use_tol"]] = term.residual_tol is not None
@@ -302,6 +311,10 @@ class StreamEstimator:
         ipar[I["gate"]] = self.gate is not None
         ipar[I["std_inflation"]] = self.s.std_inflation
         ipar[I["min_rows"]], ipar[I["factor_every"]] = MIN_ROWS, self.s.factor_every
+        ipar[I["gate_compiled"]] = 1  # a reading beyond the gate is decided in the compiled call (0: the Python path)
+        from scipy.special import chdtri  # faults.gate_decide's calm threshold per degree of freedom
+
+        self._chi2 = np.array([chdtri(max(d, 1), GATE_CONSISTENCY_PROBABILITY) for d in range(m + 1)], dtype=float)
         is_angle = np.zeros(m, dtype=np.bool_)
         is_angle[self.robot.angle_channels] = True
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
@@ -331,6 +344,9 @@ class StreamEstimator:
         self._limit = np.full(self.m, -1.0 if self._auto_hold else float(self.s.hold_s or 0.0))
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
         self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
+        # each channel's finite e2 values, sorted (serve_kernel.e2_push keeps them in step with the ring)
+        self._e2_sorted = np.empty((self.m, self.s.factor_rows))
+        self._e2_n = np.zeros(self.m, dtype=np.int64)
         self.factors = np.ones(self.m)
         self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
         self._good_R, self._good_p = self._pose_arrays(self.first)
@@ -768,7 +784,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf  # k sigma of each reading
                else self._tol * (std / self._std_file))
-        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         it = int(out_i[6])
         if it:
             dt = time.perf_counter() - t0
@@ -815,7 +832,10 @@ class StreamEstimator:
         if res.status.has_pose and n_res > 6 and self.rows % self.s.factor_stride == 0:
             e2, code = leverage_residual_rows(self.robot, res.xyz_rpy[None], res.residuals[None],
                                               1.0 / self.robot.channel_std)
-            if not code[0]:
+            if not code[0] and self._e2_push is not None:  # the compiled step's own bookkeeping
+                self._e2_push(e2[0], self.e2, self._e2count, self._e2_sorted, self._e2_n, self.factors, MIN_ROWS,
+                              self.s.factor_every)
+            elif not code[0]:
                 self.e2[self.e2_rows % self.s.factor_rows] = e2[0]
                 self._e2count[0] += 1
                 if self.e2_rows % self.s.factor_every == 0 or self.e2_rows == MIN_ROWS:
@@ -999,7 +1019,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf
                else self._tol * (std / self._std_file))
-        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         hand_back, code, iterations, bits, _, _, it = out_i.tolist()
         if it:
             dt = time.perf_counter() - t0

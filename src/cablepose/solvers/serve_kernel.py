@@ -8,14 +8,20 @@ compiled pieces:
 1. the whole-sample Gauss-Newton (:func:`cablepose.solvers.kernels.sample_gn`, eq. 12 iterated,
    ITCs 1-5) and the ``poorly_determined`` rule of ``dk._accepted``;
 2. the plausibility check of an exactly determined sample (6 residuals);
-3. the per-sample fault gate's test (``dk._gated``): a sample with a reading beyond the gate
-   (more than 6 residuals) is handed back to the Python path, which re-solves without each
-   candidate channel and keeps the removal with the lowest whitened cost (rare on a healthy log);
+3. the per-sample fault gate (``StreamEstimator._gated``, itself ``dk._gated`` with a deadline):
+   while the largest |r / sigma| is beyond the gate, the candidates of
+   :func:`cablepose.solvers.faults.gate_candidates` (the compiled leave-one-out projection of
+   ``faults._residual_projection``), a re-solve without each from the sample's solution, and
+   :func:`cablepose.solvers.faults.gate_decide`'s rule (:func:`gate_step`: its compiled twin,
+   tested equal); with ``ipar["gate_compiled"]`` 0 such a sample is handed back to the Python
+   path instead (the old lane, kept as the reference);
 4. the plausibility check of the result;
 5. the honest std (``solvers.honest``): the no-redundancy flag, the running variance factors
    (e_j^2 / (1 - h_jj) of one row in ``stride``, a ring of ``factor_rows`` rows, the factors
-   sqrt(median / median(chi2_1)) refreshed every ``factor_every`` rows or at ``MIN_ROWS``), and
-   the covariance whitened by sigma f (:func:`cablepose.solvers.leverage._covariances`).
+   sqrt(median / median(chi2_1)) refreshed every ``factor_every`` rows or at ``MIN_ROWS``: each
+   channel's ring is also kept sorted, one shift per new row (:func:`e2_push`), so a refresh
+   reads its medians in O(1) instead of selecting over the ring), and the covariance whitened by
+   sigma f (:func:`cablepose.solvers.leverage._covariances`).
 
 Whatever needs more than this (fewer than 6 readings or an infinite one, a re-seed from an
 independent guess after an implausible solution, a covariance whose rank the 1-norm bracket cannot decide) is handed back to the
@@ -36,15 +42,16 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "gate_step", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
 PAR = {"residual_norm_tol": 0, "step_tol": 1, "grad_tol": 2, "max_condition": 3, "max_position_m": 4,
-       "max_position_std_m": 5, "max_rotation_std_rad": 6, "gate": 7, "clearance": 8, "rank_cond": 9}
+       "max_position_std_m": 5, "max_rotation_std_rad": 6, "gate": 7, "clearance": 8, "rank_cond": 9,
+       "gate_margin": 10, "same_position_m": 11, "same_rotation_rad": 12}
 #: int parameters (index in ``ipar``)
 IPAR = {"allowance": 0, "max_iterations": 1, "min_iterations": 2, "use_tol": 3, "plausibility": 4, "gate": 5,
-        "std_inflation": 6, "sample_e2": 7, "min_rows": 8, "factor_every": 9}
+        "std_inflation": 6, "sample_e2": 7, "min_rows": 8, "factor_every": 9, "gate_compiled": 10}
 #: outputs: ``out_f`` = [xyz_rpy (6), R (9), p (3), covariance (36), residuals (m)]
 OUT_F = {"xyz_rpy": 0, "R": 6, "p": 15, "cov": 18, "residuals": 54}
 #: ``out_i`` = [result (0 done, 1 hand back), status, iterations, flag bits, dropped bits, suspect channel (-1),
@@ -53,13 +60,15 @@ OUT_I = {"result": 0, "status": 1, "iterations": 2, "flags": 3, "dropped": 4, "s
 STATUS_POORLY = 20  # status: converged but poorly determined (the kernel's codes 1-12 otherwise)
 STATUS_BUDGET = 32  # status: the iteration allowance stopped the first solve (its last iterate)
 NEED_REFERENCE_COVARIANCE = 1 << 30  # flag: the inflated covariance needs the numpy reference
+INCONSISTENT = -2  # gate_step's choice: no single removal explains the sample (solvers.faults.INCONSISTENT)
+GATE_CANDIDATES = 3  # solvers.faults.GATE_CANDIDATES (tested equal)
 _MEDIAN_CHI2_1 = 0.454936423119572
 # reply flag bits (cablepose.serve.protocol.FLAG_BITS; tested equal)
 _DROPPED, _SUSPECT, _NO_REDUNDANCY, _BUDGET, _STD_INFLATED, _WARMING_UP = 1, 3, 4, 5, 11, 13
 
 if numba is not None:
     from cablepose.solvers.kernels import sample_gn
-    from cablepose.solvers.leverage import _covariances, _leverage_residuals, _plausibility
+    from cablepose.solvers.leverage import _covariances, _leverage_residuals, _plausibility, _projection, _rotation
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def rpy_into(R, out, o):
@@ -302,12 +311,286 @@ if numba is not None:
         return code[0] != 0
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
-    def dk_step(z, std, is_angle, tol, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf, e2count,
-                out_f, out_i):
+    def whitened_cost(r, std):
+        """sum of (r_j / std_j)^2 over the finite terms, summed as numpy sums an axis of at most 128
+        (its pairwise sum: 8 partial sums, then the rest in order), so that it equals
+        :func:`cablepose.solvers.faults.whitened_cost` bit for bit."""
+        m = r.shape[0]
+        a = np.empty(m)
+        for j in range(m):
+            e = r[j] / std[j]
+            a[j] = e * e if np.isfinite(e) else 0.0
+        if m < 8 or m > 128:
+            res = 0.0
+            for j in range(m):
+                res += a[j]
+            return res
+        p0, p1, p2, p3, p4, p5, p6, p7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+        n8 = m - m % 8
+        for i in range(8, n8, 8):
+            p0 += a[i]
+            p1 += a[i + 1]
+            p2 += a[i + 2]
+            p3 += a[i + 3]
+            p4 += a[i + 4]
+            p5 += a[i + 5]
+            p6 += a[i + 6]
+            p7 += a[i + 7]
+        res = ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))
+        for i in range(n8, m):
+            res += a[i]
+        return res
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def gate_step(z, std, is_angle, tol, par, ipar, A, D, X, Y, Zx, rad, R, p, cov, r, k, status, allow, used_it,
+                  chi2):
+        """The per-sample fault gate of ``StreamEstimator._gated`` on a solved sample (R, p, cov,
+        r, k iterations, status), in the compiled call: while the largest |r_j / std_j| is beyond
+        ``par["gate"]`` with more than 6 residuals, the candidates of
+        :func:`cablepose.solvers.faults.gate_candidates` (the largest leave-one-out drops
+        rw^2 / q of the compiled projection, ``leverage._projection``), a re-solve without each
+        from the sample's solution (the iteration allowance left caps it; a capped solve that
+        stops at the limit has no pose and sets the budget flag), and
+        :func:`cablepose.solvers.faults.gate_decide` (the margin, the same-pose test, the
+        chi-square calm test with ``chi2[dof]`` = chdtri(dof, GATE_CONSISTENCY_PROBABILITY)): a
+        chosen channel is dropped and the loop goes on; a sample no single removal explains is
+        ``poorly_determined`` with its suspect; an undistinguishable but calm one is kept whole.
+        A gate step the allowance cannot pay for (fewer than 2 K max(k, 3) iterations left for K
+        candidates) is skipped (flag budget). The sigma and ITC 5 threshold are the sample's
+        (``std``, ``tol``: a held reading's grown ones), as the first solve's.
+
+        Returns (hand_back, R, p, cov, r, k, status, used_it, flag bits, suspect channel): hand_back 1
+        where the projection cannot decide a candidate (the Python path then runs the sample)."""
+        m = z.shape[0]
+        K = GATE_CANDIDATES
+        zc = z.copy()
+        bits = 0
+        suspect = -1
+        max_iter = ipar[1]
+        margin = par[10]
+        Xp = np.empty((1, 6))
+        Zr = np.empty((1, m))
+        rw = np.empty((1, m))
+        q = np.empty((1, m))
+        pc = np.zeros(1, dtype=np.int8)
+        drop = np.empty(m)
+        cand = np.empty(K, dtype=np.int64)
+        costs = np.empty(K)
+        poses = np.empty((K, 6))
+        Rs = np.empty((K, 3, 3))
+        ps = np.empty((K, 3))
+        covs = np.empty((K, 6, 6))
+        rs = np.empty((K, m))
+        ks = np.zeros(K, dtype=np.int64)
+        sts = np.zeros(K, dtype=np.int64)
+        Ra = np.empty((3, 3))
+        Rb = np.empty((3, 3))
+        while True:
+            worst = -1.0
+            nfin = 0
+            for j in range(m):
+                e = np.abs(r[j]) / std[j]
+                if np.isfinite(e):
+                    nfin += 1
+                    if e > worst:
+                        worst = e
+            if nfin <= 6 or not worst > par[7]:
+                break
+            # faults.gate_candidates at the solution
+            Xp[0, 0], Xp[0, 1], Xp[0, 2] = p[0], p[1], p[2]
+            rpy_into(R, Xp[0], 3)
+            for j in range(m):
+                Zr[0, j] = zc[j]
+                rw[0, j] = np.nan
+                q[0, j] = np.nan
+            pc[0] = 0
+            _projection(Xp, Zr, std, is_angle, A, D, X, Y, Zx, rad, rw, q, pc)
+            if pc[0] == 2:  # undecided by the compiled projection: the numpy reference (the Python path)
+                return 1, R, p, cov, r, k, status, used_it, bits, suspect
+            for j in range(m):
+                drop[j] = rw[0, j] * rw[0, j] / q[0, j] if np.isfinite(rw[0, j]) and q[0, j] > 1e-3 else -np.inf
+            n_try = 0
+            for c in range(K):  # the largest drops, best first (ties: the lower channel, as a stable sort)
+                cand[c] = -1
+                bj = -1
+                bv = -np.inf
+                for j in range(m):
+                    if drop[j] > bv:
+                        taken = False
+                        for c2 in range(c):
+                            if cand[c2] == j:
+                                taken = True
+                        if not taken:
+                            bv = drop[j]
+                            bj = j
+                if bj >= 0:
+                    cand[c] = bj
+                    n_try += 1
+            if allow - used_it < 2 * n_try * max(k, 3):  # no time for the re-solves: skipped, flagged
+                bits |= 1 << _BUDGET
+                break
+            for c in range(K):
+                costs[c] = np.inf
+                for a in range(6):
+                    poses[c, a] = np.nan
+                j = cand[c]
+                if j < 0:
+                    continue
+                z2 = zc.copy()
+                z2[j] = np.nan
+                cap = min(allow - used_it, max_iter)
+                capped = cap < max_iter
+                code2, k2, r2, _, _, _, _, cov2, R2, p2 = _solve(z2, std, is_angle, tol, par, ipar, max(cap, 1),
+                                                                 R, p, A, D, X, Y, Zx, rad)
+                used_it += k2
+                st2 = _status(code2, cov2, par)
+                if capped and code2 == 5:
+                    bits |= 1 << _BUDGET
+                Rs[c] = R2
+                ps[c] = p2
+                covs[c] = cov2
+                rs[c] = r2
+                ks[c] = k2
+                sts[c] = st2
+                if _has_pose(st2):
+                    poses[c, 0], poses[c, 1], poses[c, 2] = p2[0], p2[1], p2[2]
+                    rpy_into(R2, poses[c], 3)
+                    costs[c] = whitened_cost(r2, std)
+            # faults.gate_decide for one sample
+            n_read = 0
+            for j in range(m):
+                if np.isfinite(zc[j]):
+                    n_read += 1
+            pick = 0
+            for c in range(1, K):
+                if costs[c] < costs[pick]:
+                    pick = c
+            c1 = costs[pick]
+            srt = np.sort(costs)
+            c2 = srt[1] if K > 1 else np.inf
+            solved = np.isfinite(c1)
+            if not solved:
+                pick = 0
+            enough = n_read >= 8
+            best = cand[pick] if enough else -1
+            ok = solved and enough and not (c2 - c1 < margin)
+            if solved and enough and not ok:  # rivals within the margin: kept when they give the same pose
+                ok = True
+                _rotation(poses, pick, Rb)
+                for c in range(K):
+                    if not (costs[c] - c1 < margin):
+                        continue
+                    dp = np.sqrt((poses[c, 0] - poses[pick, 0]) ** 2 + (poses[c, 1] - poses[pick, 1]) ** 2
+                                 + (poses[c, 2] - poses[pick, 2]) ** 2)
+                    _rotation(poses, c, Ra)
+                    tr = 0.0
+                    for a in range(3):
+                        for b in range(3):
+                            tr += Ra[a, b] * Rb[a, b]
+                    cc = min(1.0, max(-1.0, (tr - 1.0) / 2.0))
+                    dr = np.arccos(cc)
+                    if not (dp <= par[11] and dr <= par[12]):
+                        ok = False
+            choice = best if ok else INCONSISTENT
+            if not ok and whitened_cost(r, std) <= chi2[max(n_read - 6, 1)]:
+                choice = -1  # nothing distinguishable, and the sample within its noise: kept whole
+            if choice == -1:
+                break
+            if choice == INCONSISTENT:
+                status = STATUS_POORLY
+                if best >= 0:
+                    bits |= 1 << _SUSPECT
+                    suspect = best
+                break
+            bits |= 1 << _DROPPED
+            zc[choice] = np.nan
+            R, p, cov, r, k, status = Rs[pick].copy(), ps[pick].copy(), covs[pick].copy(), rs[pick].copy(), \
+                ks[pick], sts[pick]
+        return 0, R, p, cov, r, k, status, used_it, bits, suspect
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sorted_median(a, n):
+        """The median of the sorted a[:n] (np.median's: the mean of the two middle values when n is even)."""
+        h = n >> 1
+        if n & 1 == 0:
+            return (a[h - 1] + a[h]) / 2
+        return a[h]
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _lower(a, n, v):
+        """The first i in [0, n] with a[i] >= v (a[:n] sorted)."""
+        lo, hi = 0, n
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if a[mid] < v:
+                lo = mid + 1
+            else:
+                hi = mid
+        return lo
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sorted_replace(a, n, old, new):
+        """a[:n] sorted (finite values): ``old`` (NaN: none) taken out and ``new`` (NaN: none) put
+        in, keeping it sorted, with one shift of the entries between their places. Returns the new n."""
+        has_old = np.isfinite(old)
+        has_new = np.isfinite(new)
+        if has_old and has_new:
+            io = _lower(a, n, old)
+            ii = _lower(a, n, new)
+            if ii > io:  # new goes after old: a[io+1:ii] one to the left
+                for i in range(io, ii - 1):
+                    a[i] = a[i + 1]
+                a[ii - 1] = new
+            else:  # a[ii:io] one to the right
+                for i in range(io, ii, -1):
+                    a[i] = a[i - 1]
+                a[ii] = new
+            return n
+        if has_old:
+            io = _lower(a, n, old)
+            for i in range(io, n - 1):
+                a[i] = a[i + 1]
+            return n - 1
+        if has_new:
+            ii = _lower(a, n, new)
+            for i in range(n, ii, -1):
+                a[i] = a[i - 1]
+            a[ii] = new
+            return n + 1
+        return n
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def e2_push(row, e2buf, e2count, srt, nsrt, factors, min_rows, every):
+        """One sampled row ``row`` (m,) of e_j^2 / (1 - h_jj) (NaN: none) into the running variance
+        factors' ring ``e2buf`` (rows, m) at slot e2count % rows, its channels' sorted copies
+        ``srt`` (m, rows) / counts ``nsrt`` (m,) kept in step (:func:`sorted_replace`); every
+        ``every`` rows, and at ``min_rows``, the factors max(1, sqrt(median / median(chi2_1))) of
+        the channels with at least ``min_rows`` values (1 otherwise) are refreshed from the sorted
+        copies: the medians of ``StreamEstimator._update_factors`` without a selection pass."""
+        rows = e2buf.shape[0]
+        m = e2buf.shape[1]
+        slot = e2count[0] % rows
+        for j in range(m):
+            old = e2buf[slot, j]
+            e2buf[slot, j] = row[j]
+            nsrt[j] = sorted_replace(srt[j], nsrt[j], old, row[j])
+        e2count[0] += 1
+        if e2count[0] % every == 0 or e2count[0] == min_rows:
+            for j in range(m):
+                f = 1.0
+                if nsrt[j] >= min_rows:
+                    f = np.sqrt(sorted_median(srt[j], nsrt[j]) / _MEDIAN_CHI2_1)
+                factors[j] = max(1.0, f)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def dk_step(z, std, is_angle, tol, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf, e2count, srt,
+                nsrt, chi2, out_f, out_i):
         """One streamed sample (module docstring). ``z`` (m,) readings (NaN = none), ``std`` and
         ``tol`` (m,) the sigma and ITC 5 threshold of each reading, (R0, p0) the warm start;
-        ``factors`` (m,), ``e2buf`` (factor_rows, m) and ``e2count`` (1,) the running variance
-        factors' state (updated); results in ``out_f`` / ``out_i`` (:data:`OUT_F`, :data:`OUT_I`)."""
+        ``factors`` (m,), ``e2buf`` (factor_rows, m), ``e2count`` (1,), ``srt`` (m, factor_rows) and
+        ``nsrt`` (m,) the running variance factors' state (updated, :func:`e2_push`); ``chi2``
+        (m + 1,) the gate's calm thresholds per degree of freedom (:func:`gate_step`); results in
+        ``out_f`` / ``out_i`` (:data:`OUT_F`, :data:`OUT_I`)."""
         m = z.shape[0]
         allow = ipar[0]
         max_iter = ipar[1]
@@ -356,9 +639,19 @@ if numba is not None:
                     if e > best:
                         best = e
             if nfin > 6 and best > par[7]:
-                out_i[0] = 1  # a reading beyond the gate: the candidates' re-solves run in Python
-                out_i[6] = used_it
-                return
+                if not ipar[10]:
+                    out_i[0] = 1  # the old lane: the candidates' re-solves run in Python
+                    out_i[6] = used_it
+                    return
+                hb, R, p, cov, r, k, status, used_it, gbits, suspect = gate_step(
+                    z, std, is_angle, tol, par, ipar, A, D, X, Y, Zx, rad, R, p, cov, r, k, status, allow, used_it,
+                    chi2)
+                if hb:
+                    out_i[0] = 1
+                    out_i[6] = used_it
+                    return
+                out_i[3] |= gbits
+                out_i[5] = suspect
         if ipar[4] and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
             out_i[0] = 1
             out_i[6] = used_it
@@ -395,24 +688,7 @@ if numba is not None:
             lc = np.zeros(1, dtype=np.int8)
             _leverage_residuals(Xp, rr, w, A, D, X, Y, Zx, rad, e2, lc)
             if lc[0] == 0:
-                rows = e2buf.shape[0]
-                slot = e2count[0] % rows
-                for j in range(m):
-                    e2buf[slot, j] = e2[0, j]
-                e2count[0] += 1
-                if e2count[0] % ipar[9] == 0 or e2count[0] == min_rows:
-                    nb = min(e2count[0], rows)
-                    v = np.empty(nb)
-                    for j in range(m):
-                        q = 0
-                        for i in range(nb):
-                            if np.isfinite(e2buf[i, j]):
-                                v[q] = e2buf[i, j]
-                                q += 1
-                        f = 1.0
-                        if q >= min_rows:
-                            f = np.sqrt(np.median(v[:q]) / _MEDIAN_CHI2_1)
-                        factors[j] = max(1.0, f)
+                e2_push(e2[0], e2buf, e2count, srt, nsrt, factors, min_rows, ipar[9])
         if e2count[0] < min_rows:
             out_i[3] |= 1 << _WARMING_UP
         inflate = False
