@@ -18,11 +18,12 @@ by CPU time, and the tags of every packet slower than 1 ms): ``python`` (the Pyt
 ``gated`` a reading beyond the gate, ``reseed``, or another hand-back), ``gated`` (a reading
 beyond the gate, on whichever path), ``refresh`` (the running variance factors were refreshed),
 ``gc<g>`` (a cyclic-GC collection of generation g inside it), ``ahrs`` (an attitude reading
-arrived) or ``held``, ``general`` (the packet left the lean lane), ``alloc+N`` (N more memory
-blocks held after it than before), ``logged`` (the server wrote to stderr), ``compile`` (a numba
+arrived) or ``held``, ``general`` (the packet left the lean lane), ``logged`` (the server
+wrote to stderr), ``compile`` (a numba
 kernel got a new compiled version: counted after every packet slower than 1 ms) and
-``preempted`` (its wall time exceeds its CPU time by more than half: the machine's load, not
-our work).
+``after_budget`` (the packet before it was stopped by the time budget), ``preempted`` (its wall
+time exceeds its CPU time by more than half: the machine's load, not our work). The memory blocks held after each packet minus before are summed over the run (the
+timers' wrappers of ``--stages`` hold a few themselves).
 
     python experiments/profile_serve.py [--duration 5] [--serve-args="--hold-ms 11"] [--profile]
     python experiments/profile_serve.py --duration 10 --baseline-rev main --stages
@@ -277,9 +278,7 @@ def main(argv=None) -> int:
             stage_ns[i] = [cur[k] for k in STAGES]
         rep = decode_reply(out) if out is not None else None
         statuses.append(rep.status if rep is not None else "dropped")
-        extra = []
-        if blocks > 0:
-            extra.append(f"alloc+{blocks}")
+        extra = ["after_budget"] if i and statuses[i - 1] == "budget_exceeded" else []
         if ns[i] > 1_000_000:
             v = compiled_versions()
             if v != versions:

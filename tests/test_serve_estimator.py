@@ -179,3 +179,34 @@ def test_window_mode_streams_smoothed_poses(robot, swing_1k):
     assert (st[200:] == "smoothed").mean() > 0.9
     pos, ori = _errors(X[200:], log.ground_truth[200:n])
     assert pos < 1.0 and ori < 1.0
+
+
+def test_a_budget_stopped_sample_warm_starts_the_next(robot, paper_log):
+    """A sample the time budget stopped (its reply the last iterate, budget_exceeded) is no failed
+    row: the next sample starts from that iterate in the compiled call, with no re-seed on the
+    Python path (1-2 ms, the next packet's whole budget), and is solved."""
+    import time
+
+    log = read_log(paper_log, robot)
+    est = StreamEstimator(robot, _settings(robot, ["--budget-ms", "10000"]))
+    est.warm_up()
+    python = []
+    inner = est._dk
+    est._dk = lambda *a: python.append(1) or inner(*a)
+    late = time.perf_counter() - 20.0  # received 20 s ago: the deadline has passed, one iteration allowed
+    r0 = est.step(float(log.t[0]), log.measurements[0], t_received=late)
+    assert r0.status == "budget_exceeded" and np.isfinite(r0.xyz_rpy).all()
+    assert est.last.budget and not est.last.ok
+    r1 = est.step(float(log.t[1]), log.measurements[1])
+    assert not python and r1.status in ("itc5_residuals", "itc2_step", "itc3_gradient")
+    assert "reseeded" not in r1.flag_names()
+    # the Python path keeps the same rule (a budget-stopped DKResult warm-starts it)
+    est.reset()
+    est._kernel = None
+    r0 = est.step(float(log.t[0]), log.measurements[0], t_received=late)
+    assert r0.status == "budget_exceeded"
+    seeds = []
+    seed = est._seed
+    est._seed = lambda *a: seeds.append(1) or seed(*a)
+    r1 = est.step(float(log.t[1]), log.measurements[1])
+    assert not seeds and r1.status in ("itc5_residuals", "itc2_step", "itc3_gradient")

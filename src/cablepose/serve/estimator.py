@@ -83,6 +83,19 @@ def _flag_bits(flags: set) -> int:
         out |= 1 << FLAG_BITS[f]
     return out
 
+def _warm(last) -> bool:
+    """Whether the next sample starts from ``last``'s pose (else it is re-seeded from an
+    independent guess, as ``solve_trajectory`` does after a failed row): a solution, a poorly
+    determined one, or a solve the time budget stopped (its last iterate: the budget says nothing
+    against the pose, and a re-seed on the Python path costs 1-2 ms, the next packet's budget)."""
+    st = last.status
+    if st.ok or st is Status.POORLY_DETERMINED:
+        return True
+    if isinstance(last, _Last):
+        return last.budget
+    return last.world_T_platform is not None and "budget_exceeded" in (last.flags or "").split(";")
+
+
 #: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
 #: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
 MAX_AUTO_HOLD_S = 0.02
@@ -137,12 +150,13 @@ class ServeSettings:
 
 class _Last:
     """The last result as the next sample needs it: status, pose (R, p; None without one) and
-    xyz_rpy; ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
+    xyz_rpy; ``budget``: the time budget stopped its solve (R, p: its last iterate);
+    ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
 
-    __slots__ = ("status", "R", "p", "xyz_rpy", "_pose")
+    __slots__ = ("status", "R", "p", "xyz_rpy", "budget", "_pose")
 
-    def __init__(self, status: Status, R, p, xyz_rpy):
-        self.status, self.R, self.p, self.xyz_rpy, self._pose = status, R, p, xyz_rpy, None
+    def __init__(self, status: Status, R, p, xyz_rpy, budget: bool = False):
+        self.status, self.R, self.p, self.xyz_rpy, self.budget, self._pose = status, R, p, xyz_rpy, budget, None
 
     @property
     def ok(self) -> bool:
@@ -676,7 +690,10 @@ class StreamEstimator:
         :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the
         lowest whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single
         removal explains is not solved (``inconsistent``). A gate step whose re-solves the budget
-        cannot pay for is skipped (flag ``budget``)."""
+        cannot pay for is skipped (flag ``budget``). The compiled step runs its twin
+        (:func:`cablepose.solvers.serve_kernel.gate_step`, with the sample's sigmas: a held
+        reading's grown ones, where this uses the robot file's); this runs where it does not (no
+        numba, a robust loss, the window, a sample handed back)."""
         robot = self.robot
         std = robot.channel_std
         names = robot.channel_names
@@ -724,7 +741,7 @@ class StreamEstimator:
         last = self.last
         if last is None:
             reseed, guess = False, self.first
-        elif last.ok or last.status is Status.POORLY_DETERMINED:
+        elif _warm(last):
             reseed, guess = False, last.world_T_platform
         else:
             reseed, guess = True, self._last_good()
@@ -770,7 +787,7 @@ class StreamEstimator:
         last = self.last
         if plaus is None or last is None:
             R0, p0 = self._good_R, self._good_p
-        elif last.status.ok or last.status is Status.POORLY_DETERMINED:
+        elif _warm(last):
             if isinstance(last, _Last):
                 R0, p0 = last.R, last.p
             else:
@@ -812,7 +829,7 @@ class StreamEstimator:
         if has:
             buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
-            self.last = _Last(status, R, p, X)
+            self.last = _Last(status, R, p, X, budget)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
@@ -916,7 +933,9 @@ class StreamEstimator:
         in one call (:func:`cablepose.solvers.serve_kernel.packet_in`), flags as bits, no
         intermediate objects. None (nothing changed) for a packet the general path must take: a
         length out of range, or a stream partly present. A sample the compiled step hands back
-        (a re-seed, a reading beyond the gate) finishes on the Python path here."""
+        (a re-seed, fewer than 6 readings, a gate candidate its projection cannot decide)
+        finishes on the Python path here; a reading beyond the gate does not (the compiled gate,
+        :func:`cablepose.solvers.serve_kernel.gate_step`)."""
         zin = np.array(z, dtype=float)
         if self._off.size:
             zin[self._off] = np.nan
@@ -1003,15 +1022,13 @@ class StreamEstimator:
         last = self.last
         if self.s.plausibility is None or last is None:
             R0, p0 = self._good_R, self._good_p
-        else:
-            st = last.status
-            if st.ok or st is Status.POORLY_DETERMINED:
-                if isinstance(last, _Last):
-                    R0, p0 = last.R, last.p
-                else:
-                    R0, p0 = self._pose_arrays(last.world_T_platform)
+        elif _warm(last):
+            if isinstance(last, _Last):
+                R0, p0 = last.R, last.p
             else:
-                return None  # re-seed from an independent guess: the Python path
+                R0, p0 = self._pose_arrays(last.world_T_platform)
+        else:
+            return None  # re-seed from an independent guess: the Python path
         step, is_angle, par, ipar, box, geo = self._kernel
         out_f, out_i = self._out_f, self._out_i
         t0 = time.perf_counter()
@@ -1043,7 +1060,7 @@ class StreamEstimator:
         if budget or _HAS_POSE[status]:
             buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
-            self.last = _Last(status, R, p, X)
+            self.last = _Last(status, R, p, X, budget)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
