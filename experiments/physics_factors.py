@@ -64,12 +64,26 @@
 
     python experiments/physics_factors.py --statics-default [--work DIR] [--sets sl,si,sli,li]
         [--modes dk,smooth] [--regimes "quasi-static gauss" ...] [--csv OUT.csv]
+10. ``--tension-calibration``: the ``tensions`` calibration group (load-cell offsets,
+   ``cablepose.calibration.selfcal.tension_group``) on 20 s ``realistic`` logs (quasi-static at 100
+   Hz, driven, swing at 100 Hz and at 1 kHz with a 100 Hz AHRS) and the quasi-static raster (1,000
+   samples over the eq. 18 path), each simulated for ``--seeds`` seeds with a 4 Hz load cell and its
+   readings drawn again per run (``--draws``) from the log's true tensions (gt_tau) with offsets of
+   1.5-3 N (random signs) that the estimator's robot file declares as zero, and with none. Per
+   regime: applied share, offsets within 3 std (coverage over the applied runs and over every
+   estimate), mean |error|, and (``--e2e``) per-sample DK sli with ``--tensions`` and the
+   calibrated offsets against without tensions, with the undeclared offsets and with the true ones.
+
+    python experiments/physics_factors.py --tension-calibration [--work DIR] [--seeds 5] [--draws 2]
+        [--regimes ...] [--e2e [--e2e-seeds K]] [--csv OUT.csv]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import re
 import subprocess
 import sys
 import time
@@ -79,6 +93,7 @@ import numpy as np
 import pandas as pd
 
 import cablepose
+from cablepose.api import estimate_result
 from cablepose.evaluation import ape
 from cablepose.models.observability import observability
 from cablepose.models.robot import load_robot
@@ -217,11 +232,14 @@ def speed(log: Path, repeats: int = 3, sets=("sli", "sl")) -> None:
 
 
 def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first: int | None = None,
-                   option: str = "dynamics", modes=("smooth",)) -> list[dict]:
+                   option: str = "dynamics", modes=("smooth",), fixed_com: bool = True) -> list[dict]:
     """A smoother without and with the physics ``option`` (``dynamics`` or ``statics``; and with
     it on the perturbed robot file) on one log: mean / max position and rotation error of the
     rows with a pose, the solved share, std coverage (rows with a pose whose error is within 3
-    std, position and rotation) and the seconds (same run: the ratio is the figure)."""
+    std, position and rotation) and the seconds (same run: the ratio is the figure). With
+    ``dynamics`` (and ``fixed_com``) also the dynamics with the centre of mass fixed at the file's
+    (the behaviour before it was an estimated variable), exact and perturbed; the ratio of every
+    arm to "without"."""
     d = pd.read_parquet(log)
     if first:
         d = d.iloc[:first].reset_index(drop=True)
@@ -229,11 +247,16 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
         d.to_parquet(log)
     X = d[GT].to_numpy()
     out = []
+    arms = [("without", robot, False, True), (option, robot, True, True), (f"{option} perturbed", perturbed, True, True)]
+    if option == "dynamics" and fixed_com:  # the centre of mass fixed at the file's (its std in the noise)
+        arms += [("dynamics fixed-com", robot, True, False), ("dynamics fixed-com perturbed", perturbed, True, False),
+                 ("without perturbed", perturbed, False, True)]  # the default statics rows use the file too
     for mode, s in ((m, s) for m in modes for s in sets):
-        for label, r, dyn in (("without", robot, False), (option, robot, True),
-                              (f"{option} perturbed", perturbed, True)):
+        for label, r, dyn, com in arms:
             t0 = time.perf_counter()
-            est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            with _dynamics_com(com):
+                full = estimate_result(log, robot=r, mode=mode, sensors=s, quiet=True, **{option: dyn})
+            est = full.frame
             el = time.perf_counter() - t0
             E = est[["x", "y", "z", "roll", "pitch", "yaw"]].to_numpy()
             ep, eo = ape(E, X)
@@ -244,11 +267,37 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
                        pos_mean_cm=100 * ep[has].mean(), pos_max_cm=100 * ep[has].max(),
                        rot_mean_deg=np.rad2deg(eo[has].mean()), rot_max_deg=np.rad2deg(eo[has].max()),
                        coverage_3std=((ep <= 3 * sp) & (eo <= 3 * so))[has].mean())
+            com_est = re.search(r"centre-of-mass offset estimated: \[([^]]*)\] mm", full.note or "")
+            res["com_offset_mm"] = com_est.group(1) if com_est else ""
             out.append(res)
-            print(f"{mode:6s} {s:4s} {label:19s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
+            print(f"{mode:6s} {s:4s} {label:28s} mean {res['pos_mean_cm']:.3f} cm / {res['rot_mean_deg']:.3f} deg, "
                   f"max {res['pos_max_cm']:.2f} / {res['rot_max_deg']:.2f}, cover {res['coverage_3std']:.3f}, "
-                  f"solved {res['solved']:.3f}, {el:.1f} s", flush=True)
+                  f"solved {res['solved']:.3f}, {el:.1f} s" + (f", dr_G [{res['com_offset_mm']}] mm" if res["com_offset_mm"]
+                                                               else ""), flush=True)
+    base = {(o["mode"], o["sensors"]): o for o in out if o["physics"] == "without"}
+    for o in out:
+        b = base[(o["mode"], o["sensors"])]
+        if o is not b:
+            print(f"ratio {o['mode']} {o['sensors']:4s} {o['physics']:28s} / without: position "
+                  f"{o['pos_mean_cm'] / b['pos_mean_cm']:.3f}x, rotation {o['rot_mean_deg'] / b['rot_mean_deg']:.3f}x "
+                  f"(gain {b['pos_mean_cm'] / o['pos_mean_cm']:.2f}x / {b['rot_mean_deg'] / o['rot_mean_deg']:.2f}x)",
+                  flush=True)
     return out
+
+
+@contextlib.contextmanager
+def _dynamics_com(on: bool):
+    """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
+    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    import cablepose.pipeline as pl
+
+    orig = pl.smoother_params
+    if not on:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    try:
+        yield
+    finally:
+        pl.smoother_params = orig
 
 
 def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
@@ -283,18 +332,42 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r in (("declared", robot), ("exact mass model", exact)):
+        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
+                              ("exact mass model", exact, False)):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
-                S = prob.marginals(ChainValues.from_matrices(M, V))
+                values = ChainValues.from_matrices(M, V)
+                if dyn and com:
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                else:
+                    S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:17s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
+
+
+def _marginals_with_globals(prob, values):
+    """(N, s, s) marginal covariances of the states when the system has global variables (the
+    centre-of-mass offset, one unknown of the whole log): the states' own marginals (H^-1)_kk plus
+    Y_k S^-1 Y_k^T, Y = H^-1 C, S = H_gg - C^T Y (the Schur complement)."""
+    from cablepose.smoothing import chain_kernels as ck
+
+    system = prob.linearize(values)
+    glob = system.glob
+    f = prob.factorize(system, overwrite=True)
+    N, s, G = glob.C.shape
+    Y = np.stack([ck.block_solve(f.L, f.Mt, np.ascontiguousarray(glob.C[:, :, j])) for j in range(G)], axis=-1)
+    Sg = glob.H - glob.C.reshape(N * s, G).T @ Y.reshape(N * s, G)
+    Sinv = np.linalg.inv(0.5 * (Sg + Sg.T))
+    print(f"  centre-of-mass offset: posterior std {np.round(1e3 * np.sqrt(np.diag(Sinv)), 3)} mm", flush=True)
+    S = f.L
+    ck.block_marginals_into(S, f.Mt, S)
+    return S + np.einsum("nia,ab,njb->nij", Y, Sinv, Y)
 
 
 def statics_ratio(log: Path, robot, sets) -> None:
@@ -626,6 +699,106 @@ def tensions_bench(work: Path, regimes, sets, modes, filter_hz: float, every_ext
     return rows
 
 
+#: --tension-calibration: regime -> simulate options (no seed), 20 s realistic logs and the raster
+TCAL_REGIMES = {
+    "quasi-static raster": "--samples 1000 --errors realistic",
+    "quasi-static 20 s": "--duration 20 --errors realistic",
+    "driven 100 Hz": "--dynamics --rate 100 --duration 20 --errors realistic",
+    "swing 100 Hz": "--trajectory swing --rate 100 --duration 20 --errors realistic",
+    "swing 1 kHz ahrs100": "--trajectory swing --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic",
+}
+
+
+def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool, e2e_seeds: int = 1) -> list[dict]:
+    """Item 10 of the module docstring."""
+    from cablepose.calibration.params import Calibration, default_prior
+    from cablepose.calibration.selfcal import tension_group
+    from cablepose.calibration.tension_offsets import robot_with_calibrated_tensions
+    from cablepose.cli import main as cli_main
+    from cablepose.io import read_log
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, 4.0, [0.0, 0.0, 0.0, 0.0])
+    robot = load_robot(rfile)
+    n = robot.n_cables
+    errs = load_errors(robot, "realistic")
+    rows = []
+    for name in regimes:
+        opts = TCAL_REGIMES[name].split()
+        cells = []
+        for seed in range(seeds):
+            log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
+            if not log_path.exists():
+                assert cli_main(["simulate", "--robot", str(rfile), *opts, "--seed", str(seed), "--quiet",
+                                 "--out", str(log_path)]) == 0
+            d = pd.read_parquet(log_path)
+            log = read_log(log_path, robot)
+            true_tau = d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
+            t = log.t
+            duration = float(t[-1] - t[0])
+            prior = default_prior(robot)
+            cal0 = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                               prior.prior_value.copy(), prior.prior_std.copy(), {})
+            for k in range(draws):
+                rng = np.random.default_rng([seed, k, 2121])
+                for variant in ("offsets", "none"):
+                    true_o = (rng.uniform(1.5, 3.0, n) * rng.choice([-1.0, 1.0], n) if variant == "offsets"
+                              else np.zeros(n))
+                    cell = dataclasses.replace(robot, tension_offsets_n=true_o)
+                    raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + (variant == "none"))
+                    t0 = time.perf_counter()
+                    tc = tension_group(robot, t, log.measurements, "sli", cal0, raw, max(1.0, duration / 16.0))
+                    sec = time.perf_counter() - t0
+                    err = tc.offsets_n - true_o
+                    row = dict(regime=name, seed=seed, draw=k, variant=variant, applied=tc.applied,
+                               within3=bool(np.all(np.abs(err) <= 3 * tc.std_n)) if np.isfinite(err).all() else False,
+                               err_abs_mean_n=float(np.nanmean(np.abs(err))), std_mean_n=float(np.nanmean(tc.std_n)),
+                               heldout_t=tc.heldout_t, kappa=tc.pose_noise_scale, rows_used=tc.rows, seconds=sec,
+                               reason=tc.reason, true=np.round(true_o, 2).tolist(),
+                               est=np.round(tc.offsets_n, 2).tolist(), std=np.round(tc.std_n, 2).tolist())
+                    if e2e and variant == "offsets" and k == 0 and seed < e2e_seeds and "1 kHz" not in name:
+                        tmp = work / "tcal_e2e.parquet"
+                        d2 = d.copy()
+                        d2[[f"tau{i + 1}" for i in range(n)]] = raw
+                        d2.to_parquet(tmp)
+                        calib = robot_with_calibrated_tensions(robot, _CalInfo(tc))
+                        for lab, r_, use in (("without", robot, False), ("undeclared", robot, True),
+                                             ("calibrated", calib, True),
+                                             ("true", dataclasses.replace(robot, tension_offsets_n=true_o), True)):
+                            res = tension_run(tmp, r_, "dk", "sli", use)
+                            row[f"e2e_{lab}_pos_cm"] = res.get("pose_pos_mean_cm", np.nan)
+                            row[f"e2e_{lab}_rot_deg"] = res.get("pose_rot_mean_deg", np.nan)
+                    cells.append(row)
+                    rows.append(row)
+                    print(f"{name:20s} seed {seed} draw {k} {variant:7s} applied {tc.applied!s:5s} "
+                          f"within3 {row['within3']!s:5s} |err| {row['err_abs_mean_n']:.2f} N std {row['std_mean_n']:.2f} "
+                          f"t {tc.heldout_t:.2f} kappa {tc.pose_noise_scale:.3g} rows {tc.rows} {sec:.1f} s "
+                          f"est {row['est']} true {row['true']}: {tc.reason[:90]}", flush=True)
+                    if "e2e_without_pos_cm" in row:
+                        print("   e2e dk sli " + ", ".join(f"{lab} {row[f'e2e_{lab}_pos_cm']:.3f} cm / "
+                                                         f"{row[f'e2e_{lab}_rot_deg']:.3f} deg"
+                                                         for lab in ("without", "undeclared", "calibrated", "true")),
+                              flush=True)
+        c = pd.DataFrame(cells)
+        for variant in ("offsets", "none"):
+            v = c[c.variant == variant]
+            ap_ = v[v.applied]
+            print(f"## {name} {variant}: runs {len(v)}, applied {int(v.applied.sum())}, within 3 std: applied "
+                  f"{ap_.within3.mean() if len(ap_) else float('nan'):.2f}, all estimates {v.within3.mean():.2f}; "
+                  f"|err| applied {ap_.err_abs_mean_n.mean() if len(ap_) else float('nan'):.2f} N, "
+                  f"std {v.std_mean_n.mean():.2f} N, {v.seconds.mean():.1f} s per run", flush=True)
+    return rows
+
+
+class _CalInfo:
+    """A calibration-like holder of one tensions group result (``info['tension_offsets']``)."""
+
+    def __init__(self, tc):
+        self.info = {"tension_offsets": {"value": tc.value().tolist(), "estimated": [bool(tc.applied)] * tc.prior_n.size}}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every 4th row of each log, sets sli and sl, dk only")
@@ -663,7 +836,20 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=3, help="with --slack-detect: load-cell noise draws per log")
     ap.add_argument("--slack-e2e", action="store_true",
                     help="only the estimate table's slack flags (dk sli --slack) on the full-rate swing")
+    ap.add_argument("--tension-calibration", action="store_true",
+                    help="only the tensions calibration group on 20 s realistic logs and the raster (item 10)")
+    ap.add_argument("--draws", type=int, default=2, help="with --tension-calibration: load-cell draws per log")
+    ap.add_argument("--e2e", action="store_true",
+                    help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
+    ap.add_argument("--e2e-seeds", type=int, default=1, help="with --e2e: on the first K seeds of each regime")
     a = ap.parse_args(argv)
+    if a.tension_calibration:
+        regimes = list(TCAL_REGIMES) if a.regimes == list(REGIMES) else a.regimes
+        rows = tension_calibration(a.work, regimes, 5 if a.seeds == 3 and "--seeds" not in (argv or sys.argv) else
+                                   a.seeds, a.draws, a.e2e, a.e2e_seeds)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.slack_e2e:
         a.work.mkdir(parents=True, exist_ok=True)
         slack_e2e(a.work)

@@ -326,7 +326,7 @@ def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing,
     a = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl")
     assert "not converged" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
     for name, value in (("PHYSICS_ATTEMPTS", 1), ("PHYSICS_REL_TOL", 0.0), ("PHYSICS_DECREMENT_TOL", 0.0),
-                        ("PHYSICS_DECREMENT_SPREAD", 0.0)):
+                        ("PHYSICS_DECREMENT_SPREAD", 0.0), ("DYNAMICS_STOP_SPREAD", 0.0)):
         monkeypatch.setattr(sm, name, value)
     b = sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True, max_iterations=3)
     assert "physics factor(s) not converged" in b.stop_reason
@@ -337,12 +337,14 @@ def test_unconverged_physics_falls_back_to_the_smoother_without_it(robot, swing,
 def test_gtsam_path_equals_the_compiled_chain(robot, swing):
     """The DynamicsFactor graph (GTSAM's elimination) and the vectorized chain blocks give the
     same smoothed trajectory (to the stopping tolerance: 1 mm / 1 mrad against a std of about
-    1.5 mm / 5 mrad)."""
+    1.5 mm / 5 mrad). The GTSAM path keeps the file's centre of mass (no estimated offset), so
+    the chain is compared with ``dynamics_com=False``, the same model."""
     from cablepose.smoothing.smoother import smooth_trajectory
 
     n = 40
     Z = _noisy(robot, swing, 2)[:n]
-    a = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None)
+    a = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None,
+                          dynamics_com=False)
     b = smooth_trajectory(robot, swing.t[:n], Z, sensors="sli", dynamics=True, gate_probability=None,
                           implementation="gtsam")
     from cablepose.smoothing.smoother import PHYSICS_DECREMENT_TOL
@@ -469,3 +471,27 @@ def test_compiled_blocks_are_the_numerical_derivative(robot):
                 Wd[j, c] -= h
                 num[:, c] = (res(T, Wu)[k] - res(T, Wd)[k]) / (2 * h)
             np.testing.assert_allclose(base.jacobians[block + 1][k], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_dynamics_solve_with_lengths_and_attitude_stops_at_the_cost_spread(robot, swing, monkeypatch):
+    """li on the 3 s swing: the physics solve stops at an accepted step gaining at most one
+    sqrt(2 cost) whose model predicted at most two (DYNAMICS_STOP_SPREAD); with the sl rule
+    (a tenth of it) it takes more iterations for the same answer: the trajectories differ by less
+    than a twentieth of the error against the truth. sl, without the attitude, keeps that rule.
+    (The centre of mass fixed at the file's, ``dynamics_com=False``: with the offset estimated
+    both rules stop after 5 iterations on this 3 s log, the offset's own steps setting the count.)"""
+    from cablepose.evaluation import ape
+    import cablepose.smoothing.smoother as sm
+
+    Z = _noisy(robot, swing, 1)
+    a = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True, dynamics_com=False)
+    assert "<= 1 sqrt(2 cost)" in a.stop_reason
+    assert "<= 1 sqrt(2 cost)" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_SPREAD", sm.PHYSICS_DECREMENT_SPREAD)
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_PREDICTED", 0.0)
+    b = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True, dynamics_com=False)
+    assert "<= 1 sqrt(2 cost)" not in b.stop_reason
+    assert a.iterations[0] < b.iterations[0]
+    err = ape(b.xyz_rpy, swing.truth)
+    diff = ape(a.xyz_rpy, b.xyz_rpy)
+    assert diff[0].mean() < 0.05 * err[0].mean() and diff[1].mean() < 0.05 * err[1].mean()
