@@ -184,6 +184,13 @@ def test_smoother_estimates_a_wrong_files_centre_of_mass(robot):
         c, s = np.array(res.physics["com_offset_m"]), np.array(res.physics["com_offset_std_m"])
         assert (np.abs(c - truth)[:2] <= 3 * s[:2]).all(), (c, s)
         assert (s[:2] < 0.1 * robot.center_of_mass_std_m).all() and s[2] > 0.5 * robot.center_of_mass_std_m
+        assert res.physics["com_offset_role"] == "within_prior" and "beyond its prior" not in res.stop_reason
+    # the same 5 mm error in a file that claims its centre of mass to 0.5 mm: the offset leaves
+    # its prior, and the result says it takes up model error instead of reporting a measurement
+    tight = dataclasses.replace(wrong, center_of_mass_std_m=0.0005)
+    res = smooth_trajectory(tight, sw.t, Z, sensors="sli", dynamics=True)
+    assert res.physics["com_offset_prior_chi2"] > 11.345, res.physics
+    assert res.physics["com_offset_role"] == "absorbs_model_error" and "beyond its prior" in res.stop_reason
     fixed = smooth_trajectory(wrong, sw.t, Z, sensors="sli", dynamics=True, dynamics_com=False)
     assert fixed.physics == {} and "centre-of-mass" not in fixed.stop_reason
     est = smooth_trajectory(wrong, sw.t, Z, sensors="sli", dynamics=True)
@@ -256,9 +263,13 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         est, _ = estimate_file(log, str(out), config)
         meta = read_provenance(out)
         if dyn:
-            assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor"}
+            assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor",
+                                        "com_offset_prior_chi2", "com_offset_role"}
             for k, v in est.physics.items():
-                np.testing.assert_allclose(meta["physics"][k], v, rtol=1e-12)
+                if isinstance(v, str):
+                    assert meta["physics"][k] == v
+                else:
+                    np.testing.assert_allclose(meta["physics"][k], v, rtol=1e-12)
             assert "centre-of-mass offset estimated" in est.note
             assert np.all(np.array(est.physics["com_offset_std_m"]) <= robot.center_of_mass_std_m)
         else:

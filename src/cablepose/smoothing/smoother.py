@@ -111,6 +111,9 @@ DYNAMICS_START_SPREAD = 1.0
 #: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
+#: the estimated centre-of-mass offset against its prior N(0, file std): the chi-square (3 dof)
+#: beyond which the offset is reported as taking up model error (p = 0.01, scipy.stats.chi2.ppf)
+COM_PRIOR_CHI2_P01 = 11.345
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -900,7 +903,6 @@ def smooth_trajectory(
     physics_out = {}
     if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
         # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
-        # last linearization; at the prior's where the log cannot tell it)
         # last linearization; at the prior's where the log cannot tell it), the std scaled by the
         # dynamics rows' a-posteriori variance factor where they fit worse than their declared
         # noise (an unmodelled force then moves the offset more than the declared noise says)
@@ -909,11 +911,20 @@ def smooth_trajectory(
         com = np.asarray(values.c, dtype=float)
         com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
         com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
+        # an offset beyond its prior (chi-square, 3 dof, p = 0.01) is the dynamics model's missing
+        # force taken up by the offset, not a centre of mass: said so, never reported as measured
+        prior_chi2 = float(np.sum((com / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
+            else (0.0 if not np.any(com) else float("inf"))
+        beyond = not prior_chi2 <= COM_PRIOR_CHI2_P01
         physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
-                       "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf}
+                       "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf,
+                       "com_offset_prior_chi2": prior_chi2,
+                       "com_offset_role": "absorbs_model_error" if beyond else "within_prior"}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
             f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
-            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)")
+            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)"
+            + (f"; beyond its prior (chi-square {prior_chi2:.3g} > {COM_PRIOR_CHI2_P01:.3g}): it takes up"
+               " forces the dynamics model lacks, not a centre-of-mass measurement" if beyond else ""))
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
