@@ -47,7 +47,13 @@ from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
 from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask, make_reply
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
-from cablepose.solvers.faults import INCONSISTENT, FaultSettings, gate_candidates
+from cablepose.solvers.faults import (
+    GATE_CONSISTENCY_PROBABILITY,
+    GATE_SAME_POSE,
+    INCONSISTENT,
+    FaultSettings,
+    gate_candidates,
+)
 from cablepose.solvers.guess import guess_from_imu_and_lengths
 from cablepose.solvers.honest import MIN_ROWS, NO_REDUNDANCY, inflated_covariance
 from cablepose.solvers.leverage import covariance_rows, leverage_residual_rows
@@ -76,6 +82,19 @@ def _flag_bits(flags: set) -> int:
     for f in flags:
         out |= 1 << FLAG_BITS[f]
     return out
+
+def _warm(last) -> bool:
+    """Whether the next sample starts from ``last``'s pose (else it is re-seeded from an
+    independent guess, as ``solve_trajectory`` does after a failed row): a solution, a poorly
+    determined one, or a solve the time budget stopped (its last iterate: the budget says nothing
+    against the pose, and a re-seed on the Python path costs 1-2 ms, the next packet's budget)."""
+    st = last.status
+    if st.ok or st is Status.POORLY_DETERMINED:
+        return True
+    if isinstance(last, _Last):
+        return last.budget
+    return last.world_T_platform is not None and "budget_exceeded" in (last.flags or "").split(";")
+
 
 #: longest automatic hold (s): a stream slower than 1.5 / MAX_AUTO_HOLD_S = 75 Hz is not held (measured
 #: with experiments/serve_hold.py: a 10 Hz AHRS held 50 ms gave 0.4-1.1% of rows a 3-sigma-wrong pose)
@@ -131,12 +150,13 @@ class ServeSettings:
 
 class _Last:
     """The last result as the next sample needs it: status, pose (R, p; None without one) and
-    xyz_rpy; ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
+    xyz_rpy; ``budget``: the time budget stopped its solve (R, p: its last iterate);
+    ``world_T_platform`` (gtsam.Pose3) is built only when the Python path asks."""
 
-    __slots__ = ("status", "R", "p", "xyz_rpy", "_pose")
+    __slots__ = ("status", "R", "p", "xyz_rpy", "budget", "_pose")
 
-    def __init__(self, status: Status, R, p, xyz_rpy):
-        self.status, self.R, self.p, self.xyz_rpy, self._pose = status, R, p, xyz_rpy, None
+    def __init__(self, status: Status, R, p, xyz_rpy, budget: bool = False):
+        self.status, self.R, self.p, self.xyz_rpy, self.budget, self._pose = status, R, p, xyz_rpy, budget, None
 
     @property
     def ok(self) -> bool:
@@ -220,7 +240,7 @@ class StreamEstimator:
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
-        self._move_attitude = self._hold_streams = self._move_held = self._packet_in = None
+        self._move_attitude = self._hold_streams = self._move_held = self._packet_in = self._e2_push = None
         self._finite_bits = _finite_bits
         self._att_out, self._att_var = np.empty(3), np.empty(6)
         if available():
@@ -232,9 +252,10 @@ class StreamEstimator:
 
             self._rotate_rpy = _rr
             self._move_attitude = move_attitude
-            from cablepose.solvers.serve_kernel import packet_in
+            from cablepose.solvers.serve_kernel import e2_push, packet_in
 
             self._packet_in = packet_in
+            self._e2_push = e2_push
         else:  # numpy twin
             def _rr(rpy, dphi, out):
                 from cablepose.models.lie import so3_exp
@@ -295,6 +316,8 @@ class StreamEstimator:
         par[P["gate"]] = self.gate if self.gate is not None else np.inf
         par[P["clearance"]] = plaus.exit_clearance_m if plaus is not None else 0.0
         par[P["rank_cond"]] = RANK_COND
+        par[P["gate_margin"]] = getattr(self.s.faults, "gate_margin", FaultSettings.gate_margin)
+        par[P["same_position_m"]], par[P["same_rotation_rad"]] = GATE_SAME_POSE
         ipar = np.zeros(len(I), dtype=np.int64)
         ipar[I["max_iterations"]], ipar[I["min_iterations"]] = term.max_iterations, term.min_iterations
         ipar[I["use_tol"]] = term.residual_tol is not None
@@ -302,6 +325,10 @@ class StreamEstimator:
         ipar[I["gate"]] = self.gate is not None
         ipar[I["std_inflation"]] = self.s.std_inflation
         ipar[I["min_rows"]], ipar[I["factor_every"]] = MIN_ROWS, self.s.factor_every
+        ipar[I["gate_compiled"]] = 1  # a reading beyond the gate is decided in the compiled call (0: the Python path)
+        from scipy.special import chdtri  # faults.gate_decide's calm threshold per degree of freedom
+
+        self._chi2 = np.array([chdtri(max(d, 1), GATE_CONSISTENCY_PROBABILITY) for d in range(m + 1)], dtype=float)
         is_angle = np.zeros(m, dtype=np.bool_)
         is_angle[self.robot.angle_channels] = True
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
@@ -331,6 +358,9 @@ class StreamEstimator:
         self._limit = np.full(self.m, -1.0 if self._auto_hold else float(self.s.hold_s or 0.0))
         self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
         self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
+        # each channel's finite e2 values, sorted (serve_kernel.e2_push keeps them in step with the ring)
+        self._e2_sorted = np.empty((self.m, self.s.factor_rows))
+        self._e2_n = np.zeros(self.m, dtype=np.int64)
         self.factors = np.ones(self.m)
         self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
         self._good_R, self._good_p = self._pose_arrays(self.first)
@@ -660,7 +690,10 @@ class StreamEstimator:
         :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the
         lowest whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single
         removal explains is not solved (``inconsistent``). A gate step whose re-solves the budget
-        cannot pay for is skipped (flag ``budget``)."""
+        cannot pay for is skipped (flag ``budget``). The compiled step runs its twin
+        (:func:`cablepose.solvers.serve_kernel.gate_step`, with the sample's sigmas: a held
+        reading's grown ones, where this uses the robot file's); this runs where it does not (no
+        numba, a robust loss, the window, a sample handed back)."""
         robot = self.robot
         std = robot.channel_std
         names = robot.channel_names
@@ -708,7 +741,7 @@ class StreamEstimator:
         last = self.last
         if last is None:
             reseed, guess = False, self.first
-        elif last.ok or last.status is Status.POORLY_DETERMINED:
+        elif _warm(last):
             reseed, guess = False, last.world_T_platform
         else:
             reseed, guess = True, self._last_good()
@@ -754,7 +787,7 @@ class StreamEstimator:
         last = self.last
         if plaus is None or last is None:
             R0, p0 = self._good_R, self._good_p
-        elif last.status.ok or last.status is Status.POORLY_DETERMINED:
+        elif _warm(last):
             if isinstance(last, _Last):
                 R0, p0 = last.R, last.p
             else:
@@ -768,7 +801,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf  # k sigma of each reading
                else self._tol * (std / self._std_file))
-        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         it = int(out_i[6])
         if it:
             dt = time.perf_counter() - t0
@@ -795,7 +829,7 @@ class StreamEstimator:
         if has:
             buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
-            self.last = _Last(status, R, p, X)
+            self.last = _Last(status, R, p, X, budget)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
@@ -815,7 +849,10 @@ class StreamEstimator:
         if res.status.has_pose and n_res > 6 and self.rows % self.s.factor_stride == 0:
             e2, code = leverage_residual_rows(self.robot, res.xyz_rpy[None], res.residuals[None],
                                               1.0 / self.robot.channel_std)
-            if not code[0]:
+            if not code[0] and self._e2_push is not None:  # the compiled step's own bookkeeping
+                self._e2_push(e2[0], self.e2, self._e2count, self._e2_sorted, self._e2_n, self.factors, MIN_ROWS,
+                              self.s.factor_every)
+            elif not code[0]:
                 self.e2[self.e2_rows % self.s.factor_rows] = e2[0]
                 self._e2count[0] += 1
                 if self.e2_rows % self.s.factor_every == 0 or self.e2_rows == MIN_ROWS:
@@ -896,7 +933,9 @@ class StreamEstimator:
         in one call (:func:`cablepose.solvers.serve_kernel.packet_in`), flags as bits, no
         intermediate objects. None (nothing changed) for a packet the general path must take: a
         length out of range, or a stream partly present. A sample the compiled step hands back
-        (a re-seed, a reading beyond the gate) finishes on the Python path here."""
+        (a re-seed, fewer than 6 readings, a gate candidate its projection cannot decide)
+        finishes on the Python path here; a reading beyond the gate does not (the compiled gate,
+        :func:`cablepose.solvers.serve_kernel.gate_step`)."""
         zin = np.array(z, dtype=float)
         if self._off.size:
             zin[self._off] = np.nan
@@ -983,15 +1022,13 @@ class StreamEstimator:
         last = self.last
         if self.s.plausibility is None or last is None:
             R0, p0 = self._good_R, self._good_p
-        else:
-            st = last.status
-            if st.ok or st is Status.POORLY_DETERMINED:
-                if isinstance(last, _Last):
-                    R0, p0 = last.R, last.p
-                else:
-                    R0, p0 = self._pose_arrays(last.world_T_platform)
+        elif _warm(last):
+            if isinstance(last, _Last):
+                R0, p0 = last.R, last.p
             else:
-                return None  # re-seed from an independent guess: the Python path
+                R0, p0 = self._pose_arrays(last.world_T_platform)
+        else:
+            return None  # re-seed from an independent guess: the Python path
         step, is_angle, par, ipar, box, geo = self._kernel
         out_f, out_i = self._out_f, self._out_i
         t0 = time.perf_counter()
@@ -999,7 +1036,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf
                else self._tol * (std / self._std_file))
-        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count, out_f, out_i)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         hand_back, code, iterations, bits, _, _, it = out_i.tolist()
         if it:
             dt = time.perf_counter() - t0
@@ -1022,7 +1060,7 @@ class StreamEstimator:
         if budget or _HAS_POSE[status]:
             buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
-            self.last = _Last(status, R, p, X)
+            self.last = _Last(status, R, p, X, budget)
             if status.ok:
                 self._good_R, self._good_p = R, p
             self.history.add(t_ref, R, p)
