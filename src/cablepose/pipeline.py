@@ -48,6 +48,7 @@ from cablepose.firstrun import compile_notice
 from cablepose.io.atomic import check_output_path
 from cablepose.io.estimates import add_flags, result_frame
 from cablepose.io.logs import Log, check_log_ranges, check_times, read_log, require_sensors
+from cablepose.models.calibration_groups import DEFAULT_SELF_CALIBRATION_MODES
 from cablepose.models.measurements import robot_sensor_letters, sensor_mask
 from cablepose.models.robot import Robot, load_robot
 from cablepose.models.rotations import rotation_from_rpy
@@ -385,7 +386,8 @@ def calibration_step(robot: Robot, log: Log, config: Config, progress: Progress 
     if cc.self_calibrate and cc.no_self_calibrate:
         raise OptionError("--self-calibrate and --no-self-calibrate: give one of them")
     by_default = ""
-    if not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate:
+    if (not cc.calibration and not cc.self_calibrate and not cc.no_self_calibrate
+            and config.mode in DEFAULT_SELF_CALIBRATION_MODES):  # the other modes: no import of the package
         from cablepose.calibration import default_self_calibration
 
         on, why = default_self_calibration(log.t, sensors_for(robot, config.input.sensors), config.mode,
@@ -438,6 +440,8 @@ def latency_after_calibration(robot: Robot, cal) -> Robot:
 def tensions_after_calibration(robot: Robot, cal) -> Robot:
     """The robot whose load-cell offsets (the tension rows' and the slack rule's) are the applied
     calibration's ``tensions`` group where it was estimated (issue 21), else the robot file's."""
+    if cal is None:  # no calibration: the robot as it is, and no import of the calibration package
+        return robot
     from cablepose.calibration.tension_offsets import robot_with_calibrated_tensions
 
     return robot_with_calibrated_tensions(robot, cal)

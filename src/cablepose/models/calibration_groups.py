@@ -15,13 +15,18 @@ from __future__ import annotations
 
 from cablepose.errors import OptionError
 
-__all__ = ["GROUPS", "GROUP_ALIASES", "TENSION_GROUPS", "group_slices", "parse_groups", "vector_groups"]
+__all__ = ["GROUPS", "GROUP_ALIASES", "TENSION_GROUPS", "DEFAULT_SELF_CALIBRATION_MODES", "group_slices",
+           "parse_groups", "vector_groups"]
 
 GROUPS = ("lengths", "swivels", "imu", "imu_delay", "swivel_delay", "scale")
 #: groups outside the calibration vector (module docstring)
 TENSION_GROUPS = ("tensions",)
 #: names that stand for several groups
 GROUP_ALIASES = {"time": ("imu_delay", "swivel_delay"), "offsets": ("lengths", "swivels"), "all": GROUPS}
+#: the estimation modes that may self-calibrate by default (the smoothers; the rule is
+#: :func:`cablepose.calibration.selfcal.default_self_calibration`). Here, below the calibration
+#: package, so that the pipeline of any other mode need not import it (about 50 ms of a dk run)
+DEFAULT_SELF_CALIBRATION_MODES = ("smooth", "window")
 
 
 def group_slices(n: int) -> dict[str, slice]:
