@@ -125,13 +125,14 @@ def test_own_pose_variance_is_finite_for_sli_and_infinite_for_si(robot):
 
 
 def test_a_row_whose_readings_disagree_with_its_smoothed_pose_is_not_ok(robot):
-    from cablepose.smoothing.statuses import inconsistent_rows
+    from cablepose.smoothing.statuses import inconsistent_rows, inconsistent_whitened
 
     m = robot.n_channels
     r = np.tile(robot.channel_std, (3, 1)) * 0.5
     r[1, 0] = 30 * robot.channel_std[0]  # one length 30 sigma off (e.g. a prior smearing a jump)
     r[2, :] = np.nan
     assert list(inconsistent_rows(robot, r)) == [False, True, False]
+    assert (inconsistent_whitened(r / robot.channel_std) == inconsistent_rows(robot, r)).all()  # one rule
     status = np.array([Status.SMOOTHED] * 3, dtype=object)
     s, f, _, _ = requalify_rows(status, np.stack([_cov(0.001, 0.001)] * 3), np.array([""] * 3, dtype=object),
                                 np.array([""] * 3, dtype=object), robot=robot, residuals=r)

@@ -303,3 +303,36 @@ def test_smoother_gate_drops_a_spike_its_sl_row_is_too_little_redundant_to_see(r
     assert dropped == sorted(k for k, _ in spikes)  # and nothing else
     clean = smooth_trajectory(robot, sim.t, np.where(np.isfinite(Z), sim.measurements, np.nan))
     assert not any("dropped:" in f for f in clean.flags)
+
+
+def test_smoother_gate_and_consistency_check_agree_on_a_spike_the_stiction_widening_hides(robot):
+    """sigma3 with heavy tails (15% of its readings 4 std off: stiction at low tension) widens its
+    gate to about 1.4 x 4.9 std (faults.gate_scale). A 6.6 std spike on it is then inside the
+    widened gate, in the smoother and in its own row (6.8 std), but beyond the unwidened gate that
+    the final consistency check whitens by: it was kept and its row then refused
+    (``inconsistent``). The gate and the check now agree: the spike is dropped and its row is a
+    solution."""
+    from cablepose.solvers.faults import detect_channel_faults, own_normalized_residuals
+
+    n, k, c = 800, 400, 6
+    sim = _path(robot, 100.0, n, seed=2)
+    Z = sim.measurements.copy()
+    std = robot.channel_std[c]
+    rng = np.random.default_rng(0)
+    heavy = rng.random(n) < 0.15
+    Z[heavy, c] += rng.normal(0.0, 4.0 * std, int(heavy.sum()))
+    Z[k, c] += 6.6 * std
+    gate = 4.89  # sqrt(chi2.isf(1e-6, 1)): the smoother's gate unwidened
+    scale = detect_channel_faults(robot, sim.t, Z, xyz_rpy=sim.truth).gate_scale[c]
+    w = own_normalized_residuals(robot, Z, sim.truth)[k, c]
+    assert gate < w < gate * scale  # the premise: only the widening keeps the spike in its row
+    res = smooth_trajectory(robot, sim.t, Z)
+    flags = res.flags[k].split(";")
+    assert f"dropped:{robot.channel_names[c]}" in flags and "inconsistent" not in flags
+    assert res.status[k] is Status.SMOOTHED
+    # no row anywhere is refused while keeping a reading that spikes beyond the unwidened gate
+    refused = [i for i, f in enumerate(res.flags) if "inconsistent" in f.split(";")]
+    u = res.residuals / robot.channel_std[None, :]
+    for i in refused:
+        kept = np.isfinite(u[i]) & (np.abs(u[i]) > gate)
+        assert not (kept[c] and f"dropped:{robot.channel_names[c]}" not in res.flags[i])

@@ -50,6 +50,7 @@ from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
 from cablepose.smoothing.params import DEFAULT_GATE_PROBABILITY, SmootherParams
 from cablepose.smoothing.motion import MotionPrior, initial_twists, motion_factors, pose_key, twist_key
 from cablepose.smoothing.statuses import (
+    inconsistent_whitened,
     own_information,
     prior_growth,
     reach_covariance,
@@ -404,7 +405,7 @@ def _motion_d2(prob, values) -> np.ndarray:
     return prob.motion_d2(values)
 
 
-def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
+def _confirmed_by_own_row(robot, Zg, M, out, limit, lin, base=None) -> np.ndarray:
     """(N, m) the readings beyond the smoother's gate (``out``) that are a fault of their own: the
     reading's normalized residual against its own row's other readings alone
     (:func:`cablepose.solvers.faults.own_normalized_residuals`) is beyond the same ``limit`` (m,);
@@ -426,7 +427,22 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     stiction at low tension, set the smoothed roll 5-6 deg off with a 0.25 deg std, and the correct
     AHRS roll reading then looked 20 std wrong (0.21% of a healthy driven 1 kHz log's rows dropped
     it). Against its own row's readings (the cables see the roll to about 2 deg) it is 2.8 std,
-    and from one AHRS reading to the next its residual changes slowly."""
+    and from one AHRS reading to the next its residual changes slowly.
+
+    ``limit`` is the gate widened per channel for heavy tails (swivel stiction,
+    :func:`cablepose.solvers.faults.gate_scale`); ``base`` (scalar or (m,)) is the gate without
+    the widening, the std the smoother's final consistency check
+    (:func:`cablepose.smoothing.statuses.inconsistent_whitened`, flag ``inconsistent``) whitens
+    by. The two must agree: a reading beyond ``limit`` in the smoother whose own row puts it
+    beyond ``base`` but not beyond ``limit`` (a 2 deg sigma3 spike: 6.9 std off the smoothed pose,
+    6.2-6.5 std in its row against a widened 6.6) would be kept, and its row then refused by the
+    consistency check. So such a reading is dropped too when its row, with it, fails that check
+    and it is a spike, beyond ``base`` in its own row and against its channel's neighbours (the
+    jump above, at ``base``): the row is then solved without it (``dropped:<ch>``), as before the
+    widening. The gate's candidates include, in a row that check would refuse, the readings
+    beyond ``base`` (the smoother's caller). A healthy reading that disagrees slowly (driven logs:
+    a swivel held by stiction, the AHRS roll above) is kept as it was, and its row refused
+    (``inconsistent``) as before."""
     rows = np.flatnonzero(out.any(axis=1))
     X = np.concatenate([M[rows, :3, 3], rpy_from_rotation(M[rows, :3, :3])], axis=1)
     w, q = own_residuals(robot, Zg[rows], X)
@@ -443,18 +459,40 @@ def _confirmed_by_own_row(robot, Zg, M, out, limit, lin) -> np.ndarray:
     unjudged = np.zeros(out.shape, dtype=bool)
     unjudged[rows] = out[rows] & ~judged
     if unjudged.any():
-        for c in np.flatnonzero(unjudged.any(axis=0)):
-            have = np.flatnonzero(np.isfinite(U[:, c]))
-            at = np.searchsorted(have, np.flatnonzero(unjudged[:, c]))
-            prev = np.where(at > 0, U[have[np.maximum(at - 1, 0)], c], np.nan)
-            nxt = np.where(at + 1 < have.size, U[have[np.minimum(at + 1, have.size - 1)], c], np.nan)
-            nb = np.isfinite(prev).astype(int) + np.isfinite(nxt).astype(int)
-            ref = np.where(nb > 0, (np.nan_to_num(prev) + np.nan_to_num(nxt)) / np.maximum(nb, 1), np.nan)
-            i = have[at]
-            with np.errstate(invalid="ignore"):
-                jump = np.abs(U[i, c] - ref) > limit[c] * np.sqrt(1.0 + 1.0 / np.maximum(nb, 1))
-            keep[i, c] = rejects[i, c] | np.where(nb > 0, jump, True)  # a lone reading: the smoother's residual decides
+        jump, lone = _neighbour_jumps(U, unjudged, limit)
+        keep[unjudged] = rejects[unjudged] | jump[unjudged] | lone[unjudged]  # a lone reading: the smoother decides
+    if base is not None:
+        # the final consistency check's verdict on keeping it (see above): beyond the unwidened
+        # gate in its own row and against its channel's neighbours, in a row refused with it
+        b = np.broadcast_to(np.asarray(base, dtype=float), (m,))
+        spike = np.zeros(out.shape, dtype=bool)
+        with np.errstate(invalid="ignore"):
+            spike[rows] = out[rows] & ~keep[rows] & inconsistent_whitened(U[rows])[:, None] & (w > b[None, :])
+        if spike.any():
+            keep |= spike & _neighbour_jumps(U, spike, b)[0]
     return keep
+
+
+def _neighbour_jumps(U, cells, limit) -> tuple[np.ndarray, np.ndarray]:
+    """(jump, lone), each (N, m), at the readings ``cells`` (N, m) of the whitened residuals ``U``
+    (N, m; NaN: unused): ``jump`` where the reading's residual differs from the mean of the same
+    channel's previous and next used residuals by more than ``limit`` (m,) x sqrt(1 + 1 /
+    neighbours) (a spike; a slowly varying disagreement is none), ``lone`` where it has no
+    neighbour to compare with."""
+    jump = np.zeros(U.shape, dtype=bool)
+    lone = np.zeros(U.shape, dtype=bool)
+    for c in np.flatnonzero(cells.any(axis=0)):
+        have = np.flatnonzero(np.isfinite(U[:, c]))
+        at = np.searchsorted(have, np.flatnonzero(cells[:, c]))
+        prev = np.where(at > 0, U[have[np.maximum(at - 1, 0)], c], np.nan)
+        nxt = np.where(at + 1 < have.size, U[have[np.minimum(at + 1, have.size - 1)], c], np.nan)
+        nb = np.isfinite(prev).astype(int) + np.isfinite(nxt).astype(int)
+        ref = np.where(nb > 0, (np.nan_to_num(prev) + np.nan_to_num(nxt)) / np.maximum(nb, 1), np.nan)
+        i = have[at]
+        with np.errstate(invalid="ignore"):
+            jump[i, c] = np.abs(U[i, c] - ref) > limit[c] * np.sqrt(1.0 + 1.0 / np.maximum(nb, 1))
+        lone[i, c] = nb == 0
+    return jump, lone
 
 
 def smooth_trajectory(
@@ -759,10 +797,15 @@ def smooth_trajectory(
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
         out = np.zeros((N, m), dtype=bool)
+        au = np.abs(np.nan_to_num(lin.u))
+        # beyond the gate scaled as the DK gate; or, in a row the final consistency check would
+        # refuse as it stands (statuses.inconsistent_whitened), beyond the gate unscaled (that
+        # check's std): the confirmation decides whether the row is solved without it
+        refused = inconsistent_whitened(np.where(lin.used, lin.u, np.nan))
         out[lin.rows[:, None], lin.channels[None, :]] = lin.used & (
-            np.abs(np.nan_to_num(lin.u)) > gate * gate_scale[lin.channels][None, :])  # scaled as the DK gate
+            (au > gate * gate_scale[lin.channels][None, :]) | (refused[:, None] & (au > gate)))
         if out.any():
-            out &= _confirmed_by_own_row(robot, Zg, prob.poses(values), out, gate * gate_scale, lin)
+            out &= _confirmed_by_own_row(robot, Zg, prob.poses(values), out, gate * gate_scale, lin, gate)
         if not out.any():
             break
         frac = out.sum() / max(int(lin.used.sum()), 1)

@@ -15,7 +15,7 @@ import numpy as np
 from cablepose.solvers.termination import ACCURACY_POSITION_M, ACCURACY_ROTATION_RAD, STD_BOUND_K, Status
 from cablepose.solvers.termination import std_within_limits
 
-__all__ = ["DEFAULT_MAX_STD", "CONSISTENCY_PROBABILITY", "requalify_rows", "inconsistent_rows",
+__all__ = ["DEFAULT_MAX_STD", "CONSISTENCY_PROBABILITY", "requalify_rows", "inconsistent_rows", "inconsistent_whitened",
            "channel_mask_from_flags", "own_pose_variance", "own_information", "prior_growth", "within_reach",
            "self_determined", "reach_covariance"]
 
@@ -51,10 +51,18 @@ def inconsistent_rows(robot, residuals: np.ndarray, probability: float = CONSIST
     """(N,) True where a row's residuals r (N, m; NaN where not measured) are beyond the
     chi-square gate: sum (r_i / sigma_i)^2 > chi2.ppf(1 - probability, m_row), sigmas from the
     robot file (eq. 7's weights)."""
+    r = np.asarray(residuals, dtype=float)
+    return inconsistent_whitened(r / np.asarray(robot.channel_std)[None, :], probability)
+
+
+def inconsistent_whitened(u: np.ndarray, probability: float = CONSISTENCY_PROBABILITY) -> np.ndarray:
+    """(N,) the rule of :func:`inconsistent_rows` on whitened residuals u = r / sigma (N, m;
+    NaN where not measured): sum u_i^2 > chi2.ppf(1 - probability, m_row). The smoother's gate
+    (its own-row confirmation) asks the same question of a row before it keeps a reading, so a
+    reading it keeps is not the one that has its row refused here."""
     from scipy.stats import chi2
 
-    r = np.asarray(residuals, dtype=float)
-    w = r / np.asarray(robot.channel_std)[None, :]
+    w = np.asarray(u, dtype=float)
     fin = np.isfinite(w)
     dof = fin.sum(axis=1)
     stat = np.where(fin, w * w, 0.0).sum(axis=1)
