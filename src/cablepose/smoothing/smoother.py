@@ -30,7 +30,7 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from cablepose.models.measurements import predict, residuals
+from cablepose.models.measurements import predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.models.statics import statics_motion_sigmas
@@ -96,6 +96,21 @@ DYNAMICS_START_SPREAD = 1.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
+#: a solve with the dynamics factor also ends (converged) at an accepted step that lowered the
+#: cost by at most this many sqrt(2 cost) (one std of the chi-square) while its linear model
+#: predicted at most DYNAMICS_STOP_PREDICTED of them. After the first step the Newton-Euler
+#: solve only shrinks the negative-tension penalty rows, whose active set changes at every step
+#: (on a 12 s swing at 1 kHz, li: 9,553 -> 9,982 -> 10,309 active rows, the penalty 808 -> 496
+#: -> 245 of a cost of 25,000 whose spread is 224, the rest of the cost flat to 1), each step
+#: gaining about half of what its model predicted; the poses move by 0.02 mm rms per step and
+#: the error by 0.003 mm over the 5 steps 0.1 sqrt(2 cost) waited for
+#: (experiments/physics_speed.py --profile / --errors). Only where the log measures both the
+#: lengths and the attitude (li, sli: every pose direction determined by its own readings):
+#: without the attitude (sl) the same penalty steps pull the tilt along the readings' flat valley,
+#: 0.02-0.05 mm of mean error per step for 9 steps (12 s swing at 1 kHz, seed 3: 2.60 -> 2.49
+#: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
+DYNAMICS_STOP_SPREAD = 1.0
+DYNAMICS_STOP_PREDICTED = 2.0
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -708,6 +723,8 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
+    # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
+    loose_stop = dynamics and all(np.isfinite(Zg[:, sensor_mask(robot, c)]).any() for c in ("l", "i"))
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
@@ -753,7 +770,10 @@ def smooth_trajectory(
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
                                        decrement_tol=0.0 if physics is None else PHYSICS_DECREMENT_TOL,
                                        decrement_spread=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
-                                       spread_tol=0.0 if physics is None else PHYSICS_DECREMENT_SPREAD,
+                                       spread_tol=(0.0 if physics is None else DYNAMICS_STOP_SPREAD if loose_stop
+                                                   else PHYSICS_DECREMENT_SPREAD),
+                                       spread_predicted=DYNAMICS_STOP_PREDICTED if physics is not None and loose_stop
+                                       else 0.0,
                                        step_tol=step_tol, progress=progress,
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
