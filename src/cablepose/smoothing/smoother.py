@@ -23,6 +23,7 @@ the value used is in ``SmoothResult.prior`` / ``psd``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ from scipy.stats import chi2
 from cablepose.models.measurements import predict, residuals, sensor_mask
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas
+from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -142,6 +143,9 @@ class SmoothResult(TableMethods):
     psd: object | None = None  # the PsdEstimate when q was chosen from the data
     timings: dict = field(default_factory=dict)  # seconds: initial (DK, q), solve, marginals, total
     engine: str = ""  # what solved it: "compiled" (chain solver) or "gtsam", and the user factors
+    #: the physics' estimated variables (``dynamics`` with ``dynamics_com``): ``com_offset_m``
+    #: (3,) and ``com_offset_std_m`` (3,), platform frame, from the dynamics solve
+    physics: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> np.ndarray:
@@ -608,6 +612,12 @@ def smooth_trajectory(
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
+    # the dynamics' centre-of-mass offset is estimated where the log measures the tilt (roll,
+    # pitch): a horizontal offset is the same as a tilt of the equilibrium, and without a measured
+    # tilt the estimate trades one for the other (measured: quasi-static sl 2.1x worse in position
+    # with it, the offset at its prior); without, the file's centre of mass, its std in the noise
+    tilt_measured = bool(np.isfinite(Z[:, 2 * robot.n_cables:2 * robot.n_cables + 2]).any())
+    dynamics_com = p.dynamics_com and dynamics and tilt_measured
     if N == 0:
         raise ValueError("measurements: the log has no rows")
     extra = UserFactors(extra_factors, N, prior.model == "wnoa") if extra_factors is not None else None
@@ -728,9 +738,16 @@ def smooth_trajectory(
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
-        physics = PhysicsTerms([DynamicsTerms(robot, t, prior.min_dt_s) if dynamics else None,
-                                StaticsTerms(robot, N, statics_motion_sigmas(robot, t, Zg) if p.statics_motion
-                                             else None) if statics else None, tension_terms])
+        # the centre-of-mass offset as one estimated variable: the compiled chain only (its
+        # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
+        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain) if dynamics \
+            else None
+        share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
+        srobot = dataclasses.replace(robot, center_of_mass_std_m=0.0) if share else robot  # noise without its share
+        ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
+                np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
+        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share) if statics else None,
+                                tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
@@ -752,6 +769,8 @@ def smooth_trajectory(
         plain_values = values
         if tension_terms is not None:  # the platform's motion as the tension rows' model error
             tension_terms.set_motion(t, values)
+        if use_chain and physics.n_global:  # the global variables start at their prior mean
+            values = values.with_globals(np.zeros(physics.n_global))
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -921,6 +940,23 @@ def smooth_trajectory(
         message[i] = f"{message[i]}; {note}" if message[i] else note
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
+    physics_out = {}
+    if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
+        # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
+        # last linearization; at the prior's where the log cannot tell it)
+        # last linearization; at the prior's where the log cannot tell it), the std scaled by the
+        # dynamics rows' a-posteriori variance factor where they fit worse than their declared
+        # noise (an unmodelled force then moves the offset more than the declared noise says)
+        dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
+        vf = dyn.variance_factor(values)
+        com = np.asarray(values.c, dtype=float)
+        com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
+        com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
+        physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
+                       "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf}
+        physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
+            f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
+            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)")
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
             stop_reason = f"{stop_reason}; {note}"
@@ -941,4 +977,4 @@ def smooth_trajectory(
     timings["total"] = time.perf_counter() - tic
     engine = ("compiled" if use_chain else "gtsam") + (f" + {extra.describe()} (GTSAM-linearized)" if extra else "")
     return SmoothResult(X, status, np.full(N, total_it), cov, r, cost, message, stop_reason, history,
-                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine)
+                        twist, tcov, flags, dropped, used_prior, psd_est, timings, engine, physics_out)
