@@ -319,7 +319,7 @@ if numba is not None:
             for rr in range(6):
                 acc += Wt[rr, a] * sw[rr]
             x[a] = -acc
-        _chol_solve(C, x)
+        chol_solve(C, x)
         for rr in range(6):
             acc = sw[rr]
             for a in range(n):
@@ -339,7 +339,7 @@ if numba is not None:
                 for rr in range(6):
                     acc += Wt[rr, a] * u6[rr, k] + dWt[rr, a, k] * e[rr]
                 Yk[a] = acc
-            _chol_solve(C, Yk)
+            chol_solve(C, Yk)
             for rr in range(6):
                 acc = u6[rr, k]
                 for a in range(n):
@@ -358,7 +358,7 @@ if numba is not None:
         return True
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-    def _chol_solve(C, b):
+    def chol_solve(C, b):
         """b <- (C C^T)^-1 b in place (C lower triangular)."""
         n = C.shape[0]
         for a in range(n):

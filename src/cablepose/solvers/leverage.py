@@ -45,7 +45,7 @@ COND_LIMIT = 1e12
 RANK_COND = 1.0 / (6.0 * np.finfo(float).eps)
 
 if numba is not None:
-    from cablepose.solvers.kernels import inverse, model, statics_model_gram
+    from cablepose.solvers.kernels import chol_solve, inverse, model, statics_model_gram
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     def _rotation(X, s, R):
@@ -327,15 +327,8 @@ if numba is not None:
         y = np.empty(n)
         for k in range(n):
             for a in range(n):
-                acc = 1.0 if a == k else 0.0
-                for c in range(a):
-                    acc -= C[a, c] * y[c]
-                y[a] = acc / C[a, a]
-            for a in range(n - 1, -1, -1):
-                acc = y[a]
-                for c in range(a + 1, n):
-                    acc -= C[c, a] * y[c]
-                y[a] = acc / C[a, a]
+                y[a] = 1.0 if a == k else 0.0
+            chol_solve(C, y)
             for a in range(n):
                 gi += y[a] * y[a]
         bound = np.sqrt(gf) * np.sqrt(gi)
