@@ -76,19 +76,60 @@ def test_estimated_com_leaves_its_share_out_of_the_noise(robot):
     assert (b.sigmas <= a.sigmas).all() and (b.sigmas < 0.5 * a.sigmas).any()
 
 
-@pytest.mark.parametrize("floor", [0.0, 40.0])
-def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
+def test_pinned_components_noise_is_their_exact_linear_effect(robot):
+    """``com_pinned_std_m``: the w_hat columns of the offset (``_com_dwh``) are the numerical
+    derivative of w_hat w.r.t. r_G, and each row's variance grows by sum_a (c_a d w_hat / d r_G,a)^2:
+    a pinned z adds to the noise of the rows it moves (the moving intervals' force rows, the
+    moments of a tilted platform)."""
+    from cablepose.models.dynamics import _com_dwh, _pose_parts, accelerations
+
+    R0, p0, W0, R1, p1, W1 = _intervals(np.random.default_rng(8), 20)
+    dt = 0.01
+
+    def what(rG):
+        om, al, aG, tq = accelerations(robot, W0, W1, dt, rG)
+        f0, RrG0, wh0 = _pose_parts(robot, R0, aG, tq, rG)
+        f1, RrG1, wh1 = _pose_parts(robot, R1, aG, tq, rG)
+        return 0.5 * (wh0 + wh1), (R0, R1, f0, f1, RrG0, RrG1, al, om)
+
+    rG = robot.center_of_mass_m
+    d = _com_dwh(*what(rG)[1])
+    h = 1e-4
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        num = (what(rG + e)[0] - what(rG - e)[0]) / (2 * h)
+        np.testing.assert_allclose(d[:, :, j], num, rtol=1e-6, atol=1e-9)
+    pin = np.array([0.0, 0.0, robot.center_of_mass_std_m])
+    a = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False, com_std_m=0.0)
+    b = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False, com_std_m=0.0, com_pinned_std_m=pin)
+    iso = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False)
+    np.testing.assert_allclose(b.sigmas ** 2 - a.sigmas ** 2, (pin[2] * d[:, :, 2]) ** 2, rtol=1e-9, atol=1e-18)
+    assert (b.sigmas > a.sigmas * (1 + 1e-3)).any() and (b.sigmas >= a.sigmas).all()
+    # the isotropic 5 mm share is much wider in the moments (its horizontal part is a tilt)
+    assert np.median(iso.sigmas[:, 3:5] / b.sigmas[:, 3:5]) > 1.5
+
+
+@pytest.mark.parametrize("floor, axes", [(0.0, (0, 1, 2)), (40.0, (0, 1, 2)), (40.0, (0, 1))])
+def test_compiled_com_columns_equal_the_numpy_model(robot, floor, axes):
     """The compiled twin's dr_G Jacobian and its global blocks (coupling C, H_gg, g_c, with the
     offset's prior) equal the numpy path's, first with the noise evaluated, then held; the costs
-    too; and the compiled residual's numerical derivative w.r.t. dr_G is its Jacobian."""
+    too; and the compiled residual's numerical derivative w.r.t. dr_G is its Jacobian. With only
+    x and y estimated (the smoother's default), the global blocks are those two columns and the
+    noise counts the pinned z's share, the same in both."""
     values, t = _chain(robot, np.random.default_rng(5))
     N = len(t)
-    terms = {k: DynamicsTerms(robot, t, tension_floor_n=floor, kernel=k, estimate_com=True) for k in ("numba", "numpy")}
-    assert all(d.n_global == 3 for d in terms.values())
+    G = len(axes)
+    pinned = np.array([0.0 if a in axes else robot.center_of_mass_std_m for a in range(3)])
+    terms = {k: DynamicsTerms(robot, t, tension_floor_n=floor, kernel=k, estimate_com=True, com_axes=axes)
+             for k in ("numba", "numpy")}
+    assert all(d.n_global == G for d in terms.values())
+    values = values.with_globals(OFFSET[list(axes)])
+    off = np.where(pinned > 0, 0.0, OFFSET)
     ref = dynamics_residual_chain(robot, values.R, values.p, values.W, np.diff(t), correlation_s=DYNAMICS_CORRELATION_S,
-                                  tension_floor_n=floor, com_offset_m=OFFSET, com_jacobian=True, com_std_m=0.0,
-                                  penalty_com_std_m=robot.center_of_mass_std_m)
-    _, got = terms["numba"].compiled(values.R, values.p, values.W, True, store_jacobians=True, com=OFFSET)
+                                  tension_floor_n=floor, com_offset_m=off, com_jacobian=True, com_std_m=0.0,
+                                  penalty_com_std_m=robot.center_of_mass_std_m, com_pinned_std_m=pinned)
+    _, got = terms["numba"].compiled(values.R, values.p, values.W, True, store_jacobians=True, com=off)
     ok = ref.valid
     assert ok.all()
     if floor > 0:
@@ -105,7 +146,7 @@ def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
         out = {}
         for k, d in terms.items():
             D, U, g = np.zeros((N, 12, 12)), np.zeros((N - 1, 12, 12)), np.zeros((N, 12))
-            glob = GlobalBlocks.zeros(N, 12, 3)
+            glob = GlobalBlocks.zeros(N, 12, G)
             c = d.add_to_chain(values, D, U, g, glob)
             out[k] = (c, d.cost(values), D, U, g, glob.C, glob.H, glob.g)
         a, b = out["numba"], out["numpy"]
@@ -116,12 +157,12 @@ def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
     d = terms["numba"]
     h = 1e-3  # quadratic in dr_G: exact central differences (as above)
     num = np.empty((N - 1, got.residual.shape[1], 3))
-    base = d.compiled(values.R, values.p, values.W, True, store_jacobians=True, com=OFFSET)[1]
+    base = d.compiled(values.R, values.p, values.W, True, store_jacobians=True, com=off)[1]
     same = np.ones(base.residual.shape, dtype=bool)
     for j in range(3):
         e = np.zeros(3)
         e[j] = h
-        up, dn = (d.compiled(values.R, values.p, values.W, False, com=OFFSET + s * e)[1].residual for s in (1, -1))
+        up, dn = (d.compiled(values.R, values.p, values.W, False, com=off + s * e)[1].residual for s in (1, -1))
         num[:, :, j] = (up - dn) / (2 * h)
         same &= ((up > 0) == (base.residual > 0)) & ((dn > 0) == (base.residual > 0))
     same[:, :6] = True
@@ -264,7 +305,11 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         meta = read_provenance(out)
         if dyn:
             assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor",
-                                        "com_offset_prior_chi2", "com_offset_role"}
+                                        "com_offset_prior_chi2", "com_offset_role", "com_offset_axes"}
+            # x and y estimated; z at the file's value (offset 0, the prior's std)
+            assert est.physics["com_offset_axes"] == "xy"
+            assert est.physics["com_offset_m"][2] == 0.0
+            assert est.physics["com_offset_std_m"][2] == robot.center_of_mass_std_m
             for k, v in est.physics.items():
                 if isinstance(v, str):
                     assert meta["physics"][k] == v

@@ -162,6 +162,19 @@ def _pose_parts(robot, R, aG, tq, rG):
     return f, RrG, wh
 
 
+def _com_dwh(R0, R1, f0, f1, RrG0, RrG1, al, om):
+    """d w_hat / d dr_G (M, 6, 3) at a fixed wrench matrix: d a_G / d dr_G = K = [alpha]x +
+    [omega]x [omega]x, so d f_j = -R_j K / |g| and the moment (R_j r_G) x f_j moves by
+    [R_j r_G]x d f_j - [f_j]x R_j (j the two poses, averaged)."""
+    K = skew(al) + skew(om) @ skew(om)
+    dwh = np.zeros((R0.shape[0], 6, 3))
+    for R, f, RrG in ((R0, f0, RrG0), (R1, f1, RrG1)):
+        df = -R @ K / _G
+        dwh[:, :3] += 0.5 * df
+        dwh[:, 3:] += 0.5 * (skew(RrG) @ df - skew(f) @ R)
+    return dwh
+
+
 def _dW(kin, t, L, Ra):
     dv = kin.d_exit_point - kin.d_attachment
     dt = (dv - t[..., None] * (t[..., None, :] @ dv)) / L[..., None, None]
@@ -188,7 +201,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                       tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
                       sigmas=None, correlation_s: float = 0.0, com_offset_m=None, com_jacobian: bool = False,
                       com_std_m: float | None = None, penalty_com_std_m: float | None = None,
-                      _geometries=None) -> DynamicsResidual:
+                      com_pinned_std_m=None, _geometries=None) -> DynamicsResidual:
     """Newton-Euler residual between states k (R0, p0, twist0) and k+1 (R1, p1, twist1), dt_s
     apart (module docstring; M intervals). ``sigmas`` (M, 6): the noise to use (default
     :func:`dynamics_sigmas` at these states), or (M, 6 + n): that noise and then each cable's
@@ -209,8 +222,12 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
     std counts (default ``com_std_m``; the smoother that estimates dr_G keeps the file's here: a
     cable at the slack boundary is where the model is least sure, and a deficit counted in the
     tighter noise let a few newtons of it on the simulator's quasi-static log, whose truth hangs
-    on a cable at -2.5 to 0 N for 60% of the rows, pull the offset 5 std off). Invalid intervals
-    carry NaN rows."""
+    on a cable at -2.5 to 0 N for 60% of the rows, pull the offset 5 std off).
+    ``com_pinned_std_m`` (3,): with ``com_std_m`` = 0 and only some components of dr_G estimated
+    (x and y, the smoother's default), the std of the others (e.g. (0, 0, c)): each row's noise
+    (when not held) gets their exact linear effect, sum_a (c_a d w_hat_r / d dr_G,a)^2 (the
+    columns of ``com_jacobian`` before the tensions' elimination), not the isotropic bound of
+    :func:`dynamics_sigmas`. Invalid intervals carry NaN rows."""
     R0 = np.asarray(R0, dtype=float).reshape(-1, 3, 3)
     R1 = np.asarray(R1, dtype=float).reshape(-1, 3, 3)
     p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
@@ -239,6 +256,12 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
         else:
             sig = dynamics_sigmas(robot, om, al, tq, 0.5 * (f0 + f1), com_std_m) if held is None else \
                 np.broadcast_to(held, (M, 6))
+            if held is None and com_pinned_std_m is not None:
+                # the offset's components not estimated: their exact linear effect on each row
+                pin = np.asarray(com_pinned_std_m, dtype=float).reshape(3)
+                if np.any(pin > 0):
+                    dc = _com_dwh(R0, R1, f0, f1, RrG0, RrG1, al, om) * pin[None, None, :]
+                    sig = np.sqrt(sig * sig + np.sum(dc * dc, axis=2))
             if held is None and correlation_s > 0:
                 sig = sig * np.sqrt(np.maximum(1.0, correlation_s / dt))[:, None]
         S = 1.0 / sig
@@ -333,14 +356,7 @@ def dynamics_residual(robot: Robot, R0, p0, twist0, R1, p1, twist1, dt_s, jacobi
                 Jtw.append(finish(de, dx))
         Jc = None
         if com_jacobian:
-            # d a_G / d dr_G = K = [alpha]x + [omega]x [omega]x; f_j and the moment of each pose
-            K = skew(al) + skew(om) @ skew(om)
-            dwh = np.zeros((M, 6, 3))
-            for R, f, RrG in ((R0, f0, RrG0), (R1, f1, RrG1)):
-                df = -R @ K / _G
-                dwh[:, :3] += 0.5 * df
-                dwh[:, 3:] += 0.5 * (skew(RrG) @ df - skew(f) @ R)
-            de, dx = project(S[:, :, None] * dwh)
+            de, dx = project(S[:, :, None] * _com_dwh(R0, R1, f0, f1, RrG0, RrG1, al, om))
             Jc = finish(de, dx)
     jac = (Jposes[0], Jtw[0], Jposes[1], Jtw[1]) if jacobians else None
     return DynamicsResidual(res, jac, tau, sig, ok, s_pen, Jc)

@@ -32,12 +32,16 @@ MAX_CONDITION = 1e12
 
 
 def dynamics_parameters(robot: Robot) -> np.ndarray:
-    """The robot's inertial parameters and declared model errors as the kernel reads them."""
+    """The robot's inertial parameters and declared model errors as the kernel reads them: mass,
+    |g|, r_G (2:5), inertia (5:14), force, moment, centre-of-mass, inertia and mass std (14:19),
+    the penalty's centre-of-mass std (19), the pinned offset components' std (20:23, the
+    ``com_pinned_std_m`` of :func:`cablepose.models.dynamics.dynamics_residual`; 0 here)."""
     return np.concatenate([[robot.mass_kg, float(np.linalg.norm(GRAVITY_MPS2))],
                            np.asarray(robot.center_of_mass_m, dtype=float),
                            np.asarray(robot.inertia_kg_m2, dtype=float).ravel(),
                            [robot.statics_force_std_n, robot.statics_moment_std_nm, robot.center_of_mass_std_m,
-                            robot.inertia_std_kg_m2, robot.mass_std_kg, robot.center_of_mass_std_m]]).astype(float)
+                            robot.inertia_std_kg_m2, robot.mass_std_kg, robot.center_of_mass_std_m],
+                           np.zeros(3)]).astype(float)
 
 
 def kernel_geometry(robot: Robot):
@@ -215,6 +219,40 @@ if numba is not None:
                 rhs[i, c] = s_
 
     @_jit_inline
+    def _com_dwh(R, k, al, om, f0, f1, RrG0, RrG1, gn, Kc, m1, sk_a, sk_r, sk_f, out):
+        """d w_hat / d dr_G (6 x 3) of interval k into out (models.dynamics._com_dwh): K =
+        [alpha]x + [omega]x [omega]x, d f_j = -R_j K / |g|, d m_j = [R_j r_G]x d f_j - [f_j]x R_j,
+        the two poses averaged; Kc, m1, sk_a, sk_r, sk_f 3 x 3 scratch."""
+        skew_into(al, sk_a)
+        skew_into(om, sk_r)
+        for r in range(3):
+            for c in range(3):
+                s_ = sk_a[r, c]
+                for j in range(3):
+                    s_ += sk_r[r, j] * sk_r[j, c]
+                Kc[r, c] = s_
+        for r in range(6):
+            for c in range(3):
+                out[r, c] = 0.0
+        for side in range(2):
+            kk = k + side
+            skew_into(RrG0 if side == 0 else RrG1, sk_r)
+            skew_into(f0 if side == 0 else f1, sk_f)
+            for r in range(3):
+                for c in range(3):
+                    s_ = 0.0
+                    for j in range(3):
+                        s_ += R[kk, r, j] * Kc[j, c]
+                    m1[r, c] = -s_ / gn  # d f_j
+            for r in range(3):
+                for c in range(3):
+                    s_ = 0.0
+                    for j in range(3):
+                        s_ += sk_r[r, j] * m1[j, c] - sk_f[r, j] * R[kk, j, c]
+                    out[r, c] += 0.5 * m1[r, c]
+                    out[3 + r, c] += 0.5 * s_
+
+    @_jit_inline
     def _eliminate(uu, rhs, Wt, Gi, active, spen, mg, n, ncol, Gr, Jt, off):
         """The tensions eliminated from a change uu (6 x ncol) of S w_hat: Gr = G^-1 rhs (the
         least-squares tensions' change, up to sign and m |g|), into Jt's columns off..off+ncol the
@@ -315,6 +353,8 @@ if numba is not None:
         df1 = np.empty((3, 6))
         Kc = np.empty((3, 3))
         sigp = np.empty(6)
+        sigb = np.empty(6)
+        pinned = prm[20] > 0 or prm[21] > 0 or prm[22] > 0
         Gp = np.empty((n, n))
         Gpi = np.empty((n, n))
         acc = 0.0
@@ -392,9 +432,19 @@ if numba is not None:
                     scale = np.sqrt(max(1.0, correlation_s / dtk))
                 for r in range(3):
                     fm = 0.5 * (f0[r] + f1[r])
-                    sig[r] = fs * scale
-                    sig[3 + r] = np.sqrt((m_std / mg) ** 2 + c_std * c_std * max(fm2 - fm * fm, 0.0)
-                                         + sI * sI) * scale
+                    sigb[r] = fs
+                    sigb[3 + r] = np.sqrt((m_std / mg) ** 2 + c_std * c_std * max(fm2 - fm * fm, 0.0) + sI * sI)
+                if pinned:
+                    # the offset's components not estimated: their exact linear effect on each row
+                    _com_dwh(R, k, al, om, f0, f1, RrG0, RrG1, gn, Kc, m1, sk_a, sk_r, sk_f, uc)
+                    for r in range(6):
+                        v2 = sigb[r] * sigb[r]
+                        for c in range(3):
+                            v2 += (prm[20 + c] * uc[r, c]) ** 2
+                        sig[r] = np.sqrt(v2) * scale
+                else:
+                    for r in range(6):
+                        sig[r] = sigb[r] * scale
             ok = pv[k] and pv[k + 1]
             for r in range(6):
                 Sv[r] = 1.0 / sig[r]
@@ -403,13 +453,10 @@ if numba is not None:
                 if not np.isfinite(Sv[r] * wh[r]):
                     ok = False
             if ok:
+                _project(Wt, Wt, n, n, Gm)  # G = Wt^T Wt
                 for i in range(n):
                     for j in range(n):
-                        s_ = 0.0
-                        for r in range(6):
-                            s_ += Wt[r, i] * Wt[r, j]
-                        Gm[i, j] = s_
-                        if not np.isfinite(s_):
+                        if not np.isfinite(Gm[i, j]):
                             ok = False
             if ok:
                 ok = _invert(Gm, Gi, n)
@@ -447,7 +494,7 @@ if numba is not None:
                     fs = np.hypot(f_std / mg, prm[19] * acc / gn) * scale
                     for r in range(6):
                         sigp[r] = fs if r < 3 else np.sqrt(
-                            (sig[r] / scale) ** 2 + prm[19] ** 2 * max(fm2 - (0.5 * (f0[r - 3] + f1[r - 3])) ** 2, 0.0)
+                            sigb[r] ** 2 + prm[19] ** 2 * max(fm2 - (0.5 * (f0[r - 3] + f1[r - 3])) ** 2, 0.0)
                         ) * scale
                     for i in range(n):
                         for j in range(n):
@@ -596,36 +643,11 @@ if numba is not None:
                 _project(uu, Wt, n, 6, rhs)
                 _eliminate(uu, rhs, Wt, Gi, active, spen, mg, n, 6, Gr, Jt, off)
             if com_jac:
-                # --- Jacobian w.r.t. the centre-of-mass offset (models.dynamics docstring): K =
-                # [alpha]x + [omega]x [omega]x, d f_j = -R_j K / |g|, d m_j = [R_j r_G]x d f_j - [f_j]x R_j
-                skew_into(al, sk_a)
-                for r in range(3):
-                    for c in range(3):
-                        s_ = sk_a[r, c]
-                        for j in range(3):
-                            s_ += sk_om[r, j] * sk_om[j, c]
-                        Kc[r, c] = s_
+                # --- Jacobian w.r.t. the centre-of-mass offset (models.dynamics docstring)
+                _com_dwh(R, k, al, om, f0, f1, RrG0, RrG1, gn, Kc, m1, sk_a, sk_r, sk_f, uc)
                 for r in range(6):
                     for c in range(3):
-                        uc[r, c] = 0.0
-                for side in range(2):
-                    kk = k + side
-                    fj = f0 if side == 0 else f1
-                    skew_into(RrG0 if side == 0 else RrG1, sk_r)
-                    skew_into(fj, sk_f)
-                    for r in range(3):
-                        for c in range(3):
-                            s_ = 0.0
-                            for j in range(3):
-                                s_ += R[kk, r, j] * Kc[j, c]
-                            m1[r, c] = -s_ / gn  # d f_j
-                    for r in range(3):
-                        for c in range(3):
-                            s_ = 0.0
-                            for j in range(3):
-                                s_ += sk_r[r, j] * m1[j, c] - sk_f[r, j] * R[kk, j, c]
-                            uc[r, c] += 0.5 * Sv[r] * m1[r, c]
-                            uc[3 + r, c] += 0.5 * Sv[3 + r] * s_
+                        uc[r, c] *= Sv[r]
                 _project(uc, Wt, n, 3, rhs)
                 _eliminate(uc, rhs, Wt, Gi, active, spen, mg, n, 3, Gr, Jcm, 0)
                 if store_J:

@@ -45,7 +45,7 @@ from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_par
 from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.solvers.kernels import resolve
 
-__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S"]
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "COM_AXES", "com_offset"]
 
 #: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
 #: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
@@ -55,11 +55,26 @@ __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATIO
 DYNAMICS_CORRELATION_S = 0.01
 
 
+#: the components of the centre-of-mass offset the smoother estimates (platform x and y): z,
+#: the offset along the platform's axis, mostly takes up the forces the model lacks (12-18 mm on
+#: the simulator's swing with the right file) and moves the equilibrium only through the tilt
+#: (sin(tilt) times it); it stays at the file's value with its std in each row's noise
+COM_AXES = (0, 1)
+
+
+def com_offset(c, axes) -> np.ndarray:
+    """The offset (3,) whose components ``axes`` are ``c`` (the estimated ones) and the others 0."""
+    out = np.zeros(3)
+    if c is not None and len(c) == len(axes) and len(axes):
+        out[list(axes)] = np.asarray(c, dtype=float)
+    return out
+
+
 class DynamicsTerms:
     """Newton-Euler terms of samples 0..N-1 taken at times ``t`` (WNOA states)."""
 
     def __init__(self, robot: Robot, t, min_dt_s: float = 1e-6, tension_floor_n: float = 0.0,
-                 kernel: str | None = None, estimate_com: bool = False):
+                 kernel: str | None = None, estimate_com: bool = False, com_axes=(0, 1, 2)):
         if robot.n_cables >= 6:
             raise ValueError(f"dynamics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot = robot
@@ -91,10 +106,19 @@ class DynamicsTerms:
         #: the noise of the last linearization, held for the cost of the steps from it: (M, 6 + n),
         #: the wrench noise and each cable's tension-deficit std (``dynamics_residual``'s ``sigmas``)
         self.sigmas = None
-        #: the centre-of-mass offset dr_G is an estimated variable (3 global columns, prior
-        #: N(0, ``center_of_mass_std_m``)); none when the file declares an exact centre of mass
+        #: the centre-of-mass offset dr_G is an estimated variable: its components ``com_axes``
+        #: (platform frame, 0 1 2 = x y z) are global columns, prior N(0, ``center_of_mass_std_m``),
+        #: the others stay at the file's with their std in each row's noise (their exact linear
+        #: effect, ``dynamics_residual``'s ``com_pinned_std_m``); none when the file declares an
+        #: exact centre of mass
         self.com_std_m = float(robot.center_of_mass_std_m)
-        self.n_global = 3 if estimate_com and self.com_std_m > 0 else 0
+        axes = tuple(sorted({int(a) for a in com_axes}))
+        if not set(axes) <= {0, 1, 2}:
+            raise ValueError(f"com_axes: expected platform axes among 0, 1, 2, got {com_axes!r}")
+        self.com_axes = axes if estimate_com and self.com_std_m > 0 else ()
+        self.n_global = len(self.com_axes)
+        self.com_pinned_std_m = (np.array([0.0 if a in self.com_axes else self.com_std_m for a in range(3)])
+                                 if self.n_global else None)
 
     def __len__(self) -> int:
         return max(self.N - 1, 0)
@@ -108,14 +132,14 @@ class DynamicsTerms:
         self.damping, self._costs = 0.0, 0
 
     def _com(self, values) -> np.ndarray | None:
-        """The centre-of-mass offset of ``values`` (None when it is not estimated)."""
+        """The centre-of-mass offset (3,) of ``values`` (its estimated components from
+        ``values.c``, the others 0; None when it is not estimated)."""
         if not self.n_global:
             return None
-        c = getattr(values, "c", None)
-        return np.zeros(3) if c is None or len(c) != 3 else np.asarray(c, dtype=float)
+        return com_offset(getattr(values, "c", None), self.com_axes)
 
     def prior_cost(self, c) -> float:
-        """0.5 |dr_G|^2 / std^2: the offset's prior."""
+        """0.5 |dr_G|^2 / std^2: the offset's prior (its pinned components are 0)."""
         return 0.0 if c is None else 0.5 * float(c @ c) / self.com_std_m**2
 
     def residual(self, R, p, W, jacobians: bool, com=None):
@@ -127,7 +151,8 @@ class DynamicsTerms:
                                       correlation_s=DYNAMICS_CORRELATION_S,
                                       tension_floor_n=self.tension_floor_n if self.penalty else -np.inf,
                                       com_offset_m=com, com_jacobian=est and jacobians,
-                                      com_std_m=0.0 if est else None, penalty_com_std_m=self.com_std_m if est else None)
+                                      com_std_m=0.0 if est else None, penalty_com_std_m=self.com_std_m if est else None,
+                                      com_pinned_std_m=self.com_pinned_std_m if est else None)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
             held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
@@ -155,17 +180,25 @@ class DynamicsTerms:
         floor = self.tension_floor_n if self.penalty else -np.inf
         prm = self._prm
         com_jac = com is not None and jacobians
-        if com is not None:  # r_G = the file's + the offset; no centre-of-mass share in the noise
+        if com is not None:  # r_G = the file's + the offset; the pinned components' share in the noise
             prm = prm.copy()
             prm[2:5] += com
             prm[16] = 0.0
-        if com_jac and glob is None:
-            glob = GlobalBlocks.zeros(N, 12, 3)
-        Cb, Hcc, gcc = (glob.C, glob.H, glob.g) if com_jac else (np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
+            prm[20:23] = self.com_pinned_std_m
+        full = None  # the kernel's 3 offset columns, when fewer are estimated or none are wanted
+        if com_jac and (glob is None or self.n_global < 3):
+            full = GlobalBlocks.zeros(N, 12, 3)
+        src = full if full is not None else glob
+        Cb, Hcc, gcc = (src.C, src.H, src.g) if com_jac else (np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
         Jc = np.empty((M, 6 + n, 3) if store_jacobians and com_jac else (1, 1, 1))
         cost = dynamics_assemble(R, p, W, self._dt, *self._geo, prm, DYNAMICS_CORRELATION_S, floor, held,
                                  use_held, jacobians, float(damping), D, U, g, res, tau, sig, pen, ok,
                                  store_jacobians, J, com_jac, Cb, Hcc, gcc, Jc)
+        if full is not None and glob is not None:  # the estimated components' columns into glob
+            ax = list(self.com_axes)
+            glob.C[:, :, :len(ax)] += full.C[:, :, ax]
+            glob.H[:len(ax), :len(ax)] += full.H[np.ix_(ax, ax)]
+            glob.g[:len(ax)] += full.g[ax]
         jac = (J[..., :6], J[..., 6:12], J[..., 12:18], J[..., 18:]) if store_jacobians else None
         out = DynamicsResidual(res, jac, tau, sig, ok, pen, Jc if store_jacobians and com_jac else None)
         if self.sigmas is None and jacobians:
@@ -201,9 +234,9 @@ class DynamicsTerms:
         if com is not None:
             if glob is None:
                 raise ValueError("DynamicsTerms: the centre of mass is estimated: add_to_chain needs its GlobalBlocks")
-            info = 1.0 / self.com_std_m**2
-            glob.H[:3, :3] += info * np.eye(3)
-            glob.g[:3] -= info * com
+            info, G = 1.0 / self.com_std_m**2, self.n_global
+            glob.H[:G, :G] += info * np.eye(G)
+            glob.g[:G] -= info * com[list(self.com_axes)]
         if self.kernel == "numba":
             cost, res = self.compiled(values.R, values.p, values.W, True, D, U, g, self.damping, com=com, glob=glob)
             self.invalid = int((~res.valid).sum())
@@ -228,11 +261,12 @@ class DynamicsTerms:
         g[:-1] -= (AT @ r[..., None])[..., 0]
         g[1:] -= (BT @ r[..., None])[..., 0]
         if com is not None:
-            Jc = np.where(ok[:, None, None], res.com_jacobian, 0.0)  # (M, r, 3)
-            glob.C[:-1, :, :3] += AT @ Jc
-            glob.C[1:, :, :3] += BT @ Jc
-            glob.H[:3, :3] += np.einsum("mri,mrj->ij", Jc, Jc)
-            glob.g[:3] -= np.einsum("mri,mr->i", Jc, r)
+            Jc = np.where(ok[:, None, None], res.com_jacobian[:, :, list(self.com_axes)], 0.0)  # (M, r, G)
+            G = self.n_global
+            glob.C[:-1, :, :G] += AT @ Jc
+            glob.C[1:, :, :G] += BT @ Jc
+            glob.H[:G, :G] += np.einsum("mri,mrj->ij", Jc, Jc)
+            glob.g[:G] -= np.einsum("mri,mr->i", Jc, r)
         return 0.5 * float(np.sum(r * r)) + self.prior_cost(com)
 
     def variance_factor(self, values) -> float:
@@ -274,7 +308,7 @@ class StaticsTerms:
     ``sigmas`` (N, 6): each pose's std per unit weight of the equilibrium rows (None: the robot's
     :func:`~cablepose.models.statics.statics_sigmas`; inf: no statics rows on that pose)."""
 
-    def __init__(self, robot: Robot, N: int, sigmas=None, share_com: bool = False):
+    def __init__(self, robot: Robot, N: int, sigmas=None, share_com: bool = False, com_axes=(0, 1, 2)):
         if robot.n_cables >= 6:
             raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot, self.N = robot, int(N)
@@ -287,14 +321,20 @@ class StaticsTerms:
         self.invalid = 0
         self.penalty = True
         #: ``share_com``: the rows use the dynamics factor's estimated centre-of-mass offset
-        #: (``ChainValues.c``; its prior is the dynamics terms'), and their Jacobian w.r.t. it
-        self.n_global = 3 if share_com else 0
+        #: (its components ``com_axes`` in ``ChainValues.c``; its prior is the dynamics terms'),
+        #: and their Jacobian w.r.t. it
+        self.com_axes = tuple(sorted({int(a) for a in com_axes})) if share_com else ()
+        self.n_global = len(self.com_axes)
+
+    def _shares(self, values) -> bool:
+        c = getattr(values, "c", None)
+        return bool(self.n_global) and c is not None and len(c) == self.n_global
 
     def _robot(self, values) -> Robot:
-        c = getattr(values, "c", None)
-        if not self.n_global or c is None or len(c) != 3:
+        if not self._shares(values):
             return self.robot
-        return dataclasses.replace(self.robot, center_of_mass_m=self.robot.center_of_mass_m + np.asarray(c, float))
+        return dataclasses.replace(self.robot, center_of_mass_m=self.robot.center_of_mass_m
+                                   + com_offset(values.c, self.com_axes))
 
     def _com_jacobian(self, values, ok) -> np.ndarray:
         """d rows / d dr_G (N, 6 + n, 3): the Newton-Euler rows at rest (zero twists, the same pose
@@ -307,7 +347,8 @@ class StaticsTerms:
         zero = np.zeros((self.N, 6))
         d = dynamics_residual(self.robot, values.R, values.p, zero, values.R, values.p, zero, 1.0, jacobians=False,
                               tension_floor_n=0.0 if self.penalty else -np.inf,
-                              sigmas=np.concatenate([sig, s_pen], axis=1), com_offset_m=values.c, com_jacobian=True)
+                              sigmas=np.concatenate([sig, s_pen], axis=1),
+                              com_offset_m=com_offset(values.c, self.com_axes), com_jacobian=True)
         return np.where((ok & d.valid)[:, None, None], d.com_jacobian, 0.0)
 
     def __len__(self) -> int:
@@ -338,11 +379,12 @@ class StaticsTerms:
         J = np.where(ok[:, None, None], res.jacobian, 0.0)
         D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
         g[:, :6] -= np.einsum("nri,nr->ni", J, r)
-        if self.n_global and glob is not None and len(getattr(values, "c", ())) == 3:
-            Jc = self._com_jacobian(values, ok)
-            glob.C[:, :6, :3] += np.einsum("nri,nrj->nij", J, Jc)
-            glob.H[:3, :3] += np.einsum("nri,nrj->ij", Jc, Jc)
-            glob.g[:3] -= np.einsum("nri,nr->i", Jc, r)
+        if glob is not None and self._shares(values):
+            Jc = self._com_jacobian(values, ok)[:, :, list(self.com_axes)]
+            G = self.n_global
+            glob.C[:, :6, :G] += np.einsum("nri,nrj->nij", J, Jc)
+            glob.H[:G, :G] += np.einsum("nri,nrj->ij", Jc, Jc)
+            glob.g[:G] -= np.einsum("nri,nr->i", Jc, r)
         return 0.5 * float(np.sum(r * r))
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:

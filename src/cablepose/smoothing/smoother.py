@@ -112,9 +112,10 @@ DYNAMICS_START_SPREAD = 1.0
 #: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
-#: the estimated centre-of-mass offset against its prior N(0, file std): the chi-square (3 dof)
-#: beyond which the offset is reported as taking up model error (p = 0.01, scipy.stats.chi2.ppf)
-COM_PRIOR_CHI2_P01 = 11.345
+#: the estimated centre-of-mass offset against its prior N(0, file std): the probability of the
+#: chi-square (as many dof as components estimated) beyond which the offset is reported as taking
+#: up model error (p = 0.01: 9.21 for x and y, 11.345 for all three)
+COM_PRIOR_P = 0.01
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -621,6 +622,9 @@ def smooth_trajectory(
     # with it, the offset at its prior); without, the file's centre of mass, its std in the noise
     tilt_measured = bool(np.isfinite(Z[:, 2 * robot.n_cables:2 * robot.n_cables + 2]).any())
     dynamics_com = p.dynamics_com and dynamics and tilt_measured
+    if not (p.dynamics_com_axes and set(p.dynamics_com_axes) <= set("xyz")):
+        raise ValueError(f"dynamics_com_axes: expected platform axes among 'xyz', got {p.dynamics_com_axes!r}")
+    com_axes = tuple("xyz".index(a) for a in sorted(set(p.dynamics_com_axes)))
     if N == 0:
         raise ValueError("measurements: the log has no rows")
     extra = UserFactors(extra_factors, N, prior.model == "wnoa") if extra_factors is not None else None
@@ -743,14 +747,20 @@ def smooth_trajectory(
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
         # the centre-of-mass offset as one estimated variable: the compiled chain only (its
         # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
-        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain) if dynamics \
-            else None
+        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain,
+                                  com_axes=com_axes) if dynamics else None
         share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
-        srobot = dataclasses.replace(robot, center_of_mass_std_m=0.0) if share else robot  # noise without its share
+        # their noise without the estimated components' share; a pinned z moves the equilibrium's
+        # moment by dz (R e_z) x (-e_z), at most dz sin(tilt): the largest tilt of the start's poses
+        pinned_z = share and 2 not in dyn_terms.com_axes
+        tilt = float(np.arccos(np.clip(np.nanmin(R0[:, 2, 2]), -1.0, 1.0))) if pinned_z else 0.0
+        srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
+                                     ) if share else robot
         ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
                 np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
-        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share) if statics else None,
-                                tension_terms])
+        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share,
+                                                        com_axes=dyn_terms.com_axes if share else ())
+                                if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
@@ -951,22 +961,30 @@ def smooth_trajectory(
         # noise (an unmodelled force then moves the offset more than the declared noise says)
         dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
         vf = dyn.variance_factor(values)
-        com = np.asarray(values.c, dtype=float)
-        com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
-        com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
-        # an offset beyond its prior (chi-square, 3 dof, p = 0.01) is the dynamics model's missing
-        # force taken up by the offset, not a centre of mass: said so, never reported as measured
-        prior_chi2 = float(np.sum((com / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
-            else (0.0 if not np.any(com) else float("inf"))
-        beyond = not prior_chi2 <= COM_PRIOR_CHI2_P01
+        axes = list(dyn.com_axes)
+        est = np.asarray(values.c, dtype=float)
+        com = np.zeros(3)  # the components not estimated stay at the file's: offset 0, the prior's std
+        com[axes] = est
+        com_std = np.full(3, float(robot.center_of_mass_std_m))
+        est_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
+        com_std[axes] = np.minimum(est_std, robot.center_of_mass_std_m)  # never beyond the prior's
+        # an offset beyond its prior (chi-square, one dof per estimated component, p = 0.01) is
+        # the dynamics model's missing force taken up by the offset, not a centre of mass: said
+        # so, never reported as measured
+        prior_chi2 = float(np.sum((est / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
+            else (0.0 if not np.any(est) else float("inf"))
+        limit = float(chi2.isf(COM_PRIOR_P, len(axes)))
+        beyond = not prior_chi2 <= limit
         physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
+                       "com_offset_axes": "".join("xyz"[a] for a in axes),
                        "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf,
                        "com_offset_prior_chi2": prior_chi2,
                        "com_offset_role": "absorbs_model_error" if beyond else "within_prior"}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
-            f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
-            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)"
-            + (f"; beyond its prior (chi-square {prior_chi2:.3g} > {COM_PRIOR_CHI2_P01:.3g}): it takes up"
+            f"{1e3 * com[a]:.2f} +- {1e3 * com_std[a]:.2f}" if a in axes else "file's"
+            for a in range(3))
+            + f"] mm (platform frame x, y, z; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)"
+            + (f"; beyond its prior (chi-square {prior_chi2:.3g} > {limit:.3g}): it takes up"
                " forces the dynamics model lacks, not a centre-of-mass measurement" if beyond else ""))
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
