@@ -321,16 +321,26 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
             assert est.physics == {} and "physics" not in meta
 
 
-def test_offset_is_not_estimated_without_a_measured_tilt(robot):
-    """sl (no AHRS): a horizontal offset is a tilt of the equilibrium, which the log cannot tell
-    apart, so the smoother keeps the file's centre of mass (no offset in the result), as with
-    ``dynamics_com=False``."""
+def test_offset_is_estimated_without_a_measured_tilt_too(robot):
+    """sl (no AHRS), 8 s of the swing, the estimator's file off by (3, 4, 0) mm and +2% mass: the
+    smoother estimates the offset's x and y here too (the swing's motion separates them from the
+    tilt; on 3 s they did not yet): the file's error within 3 std, z at the file's value; the poses
+    no worse than with the
+    wrong file's centre of mass fixed (``dynamics_com=False``), which counts its error as white
+    noise per interval."""
+    from cablepose.evaluation import ape
     from cablepose.sim.dynamics import simulate_swing
     from cablepose.smoothing.smoother import smooth_trajectory
 
-    sw = simulate_swing(robot, 1.0, 100.0)
+    sw = simulate_swing(robot, 8.0, 100.0)
     Z = sw.clean + np.random.default_rng(3).normal(size=sw.clean.shape) * robot.channel_std
-    a = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True)
-    b = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
-    assert a.physics == {} and "centre-of-mass offset" not in a.stop_reason
-    np.testing.assert_array_equal(a.xyz_rpy, b.xyz_rpy)
+    err = np.array([0.003, 0.004, 0.0])
+    wrong = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg, center_of_mass_m=robot.center_of_mass_m + err)
+    a = smooth_trajectory(wrong, sw.t, Z, sensors="sl", dynamics=True)
+    assert "not converged" not in a.stop_reason and a.physics["com_offset_axes"] == "xy"
+    c, s = np.array(a.physics["com_offset_m"]), np.array(a.physics["com_offset_std_m"])
+    assert (np.abs(c + err)[:2] <= 3 * s[:2]).all() and (s[:2] < 0.5 * robot.center_of_mass_std_m).all(), (c, s)
+    assert c[2] == 0.0 and s[2] == robot.center_of_mass_std_m
+    b = smooth_trajectory(wrong, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
+    assert b.physics == {} and "centre-of-mass offset" not in b.stop_reason
+    assert ape(a.xyz_rpy, sw.truth)[0].mean() <= ape(b.xyz_rpy, sw.truth)[0].mean()

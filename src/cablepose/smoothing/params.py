@@ -35,8 +35,7 @@ class SmootherParams(Params):
     limits of a ``smoothed`` row), ``motion_loss`` (``none``, ``student``) and ``motion_dof``,
     ``systematic`` (the errors that do not average out in the std), ``motion_gate``, and the
     physics factors ``dynamics`` (Newton-Euler between consecutive states; ``dynamics_com``: its
-    centre-of-mass offset one estimated variable for the whole log, where the log measures the
-    tilt; ``dynamics_com_axes``: its platform-frame components estimated, e.g. ``"xy"``, the
+    centre-of-mass offset one estimated variable for the whole log; ``dynamics_com_axes``: its platform-frame components estimated, e.g. ``"xy"``, the
     others at the file's value with their std in the rows' noise) and ``statics`` (with
     ``statics_motion``: each pose's statics noise counts the inertial wrench of the motion its
     neighbours' readings show, :func:`cablepose.models.statics.statics_motion_sigmas`)."""

@@ -616,12 +616,13 @@ def smooth_trajectory(
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
-    # the dynamics' centre-of-mass offset is estimated where the log measures the tilt (roll,
-    # pitch): a horizontal offset is the same as a tilt of the equilibrium, and without a measured
-    # tilt the estimate trades one for the other (measured: quasi-static sl 2.1x worse in position
-    # with it, the offset at its prior); without, the file's centre of mass, its std in the noise
-    tilt_measured = bool(np.isfinite(Z[:, 2 * robot.n_cables:2 * robot.n_cables + 2]).any())
-    dynamics_com = p.dynamics_com and dynamics and tilt_measured
+    # the dynamics' centre-of-mass offset is estimated for every sensor set, in x and y (COM_AXES):
+    # a constant error of the file's centre of mass counted as white noise per interval is a
+    # confident wrong answer (quasi-static sl, Table 3 Gaussian errors, a file off by 5 mm: 10x
+    # worse than without the dynamics with it fixed, 1.04x estimated). Without a measured tilt (sl,
+    # si) a horizontal offset is a tilt of the equilibrium: the readings' tilt decides it, their
+    # systematic errors included (docs/physics.md)
+    dynamics_com = p.dynamics_com and dynamics
     if not (p.dynamics_com_axes and set(p.dynamics_com_axes) <= set("xyz")):
         raise ValueError(f"dynamics_com_axes: expected platform axes among 'xyz', got {p.dynamics_com_axes!r}")
     com_axes = tuple("xyz".index(a) for a in sorted(set(p.dynamics_com_axes)))
