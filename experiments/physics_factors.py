@@ -18,7 +18,7 @@
 
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
-    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
+    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl] [--com-axes xyz]
     python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (mode smooth)
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
@@ -477,15 +477,23 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+#: ``--com-axes``: the components of the dynamics' centre-of-mass offset the "dynamics" arms
+#: estimate (None: the smoother's default, x and y; "xyz": all three, the behaviour before)
+COM_AXES = None
+
+
 @contextlib.contextmanager
 def _dynamics_com(on: bool):
     """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
-    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    default; its components ``COM_AXES``) or fixed at the robot file's (its std in the
+    per-interval noise: the behaviour before)."""
     import cablepose.pipeline as pl
 
     orig = pl.smoother_params
     if not on:
         pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    elif COM_AXES:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com_axes=COM_AXES)
     try:
         yield
     finally:
@@ -1014,6 +1022,8 @@ def main(argv=None) -> None:
     ap.add_argument("--statics-ratio", type=Path, default=None, metavar="LOG",
                     help="only DK without / with statics on a quasi-static LOG against the statics bound")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
+    ap.add_argument("--com-axes", default=None,
+                    help="with --dynamics: the centre-of-mass offset's components estimated (default xy; xyz: before)")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     ap.add_argument("--tensions", action="store_true",
                     help="only the measured-tension case (item 6 of the module docstring)")
@@ -1097,6 +1107,8 @@ def main(argv=None) -> None:
             statics_ratio(make_log(a.work, "quasi-static gauss", False), robot, ("sl", "si"))
         return
     if a.dynamics is not None or a.smoother_statics is not None:
+        global COM_AXES
+        COM_AXES = a.com_axes
         if a.dynamics is not None:
             rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
         else:

@@ -28,6 +28,9 @@ and at 1 kHz with a 100 Hz AHRS)::
 
     python experiments/physics_speed.py --errors s1.parquet s2.parquet s3.parquet --sensors sl,li,sli
 
+``--com-axes xyz``: the runs with dynamics estimate all three components of the centre-of-mass
+offset (the behaviour before; default x and y), ``--fixed-com``: none (the file's centre of mass).
+
 ``--reference``: also with the dynamics terms' numpy reference model (``DynamicsTerms(kernel="numpy")``,
 the implementation before the compiled twin), its ratio and its largest difference from the compiled
 one's trajectory.
@@ -48,6 +51,11 @@ from cablepose.smoothing.smoother import smooth_trajectory
 from cablepose.smoothing.user_factors import UserFactors
 
 
+#: the smoother's options of the runs with dynamics (``--com-axes``: ``dynamics_com_axes``, the
+#: centre-of-mass offset's components estimated; ``--fixed-com``: ``dynamics_com=False``)
+DYNAMICS_OPTIONS: dict = {}
+
+
 def _kernel(name: str) -> None:
     """The dynamics terms' kernel for the runs that follow ("numba": the compiled twin, the
     default; "numpy": the reference model functions)."""
@@ -66,7 +74,8 @@ def whole(robot, t, Z, sets, repeats: int, reference: bool = False) -> None:
             for k in kinds:
                 _kernel("numba" if k == "plain" else k)
                 w0, c0 = time.perf_counter(), time.process_time()
-                r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=k != "plain")
+                r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=k != "plain",
+                                      **(DYNAMICS_OPTIONS if k != "plain" else {}))
                 times[k].append((time.perf_counter() - w0, time.process_time() - c0))
                 errs[k] = (r.xyz_rpy, r.stop_reason, int(r.iterations[0]))
         _kernel("numba")
@@ -139,7 +148,7 @@ def profile(robot, t, Z, sets) -> None:
         ck.wrap(ChainProblem, "solve", "banded solve")
         try:
             w0 = time.perf_counter()
-            r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=True)
+            r = smooth_trajectory(robot, t, Z, sensors=s, dynamics=True, **DYNAMICS_OPTIONS)
             whole_s = time.perf_counter() - w0
         finally:
             sm.gauss_newton = gn
@@ -171,7 +180,8 @@ def errors(robot, logs, sets) -> None:
             out, means = [], []
             for dyn in (False, True):
                 w0 = time.perf_counter()
-                r = smooth_trajectory(robot, lg.t, lg.measurements, sensors=s, dynamics=dyn)
+                r = smooth_trajectory(robot, lg.t, lg.measurements, sensors=s, dynamics=dyn,
+                                      **(DYNAMICS_OPTIONS if dyn else {}))
                 sec = time.perf_counter() - w0
                 has = np.isfinite(r.xyz_rpy).all(axis=1)
                 ep, eo = ape(r.xyz_rpy[has], X[has])
@@ -194,7 +204,14 @@ def main(argv=None) -> None:
     ap.add_argument("--profile", action="store_true", help="one run with dynamics per set, timed by parts")
     ap.add_argument("--reference", action="store_true",
                     help="with --whole: also with the dynamics terms' numpy reference kernel (same run)")
+    ap.add_argument("--com-axes", default=None,
+                    help="the dynamics' centre-of-mass offset components estimated (default xy; xyz: before)")
+    ap.add_argument("--fixed-com", action="store_true", help="the dynamics with the file's centre of mass, fixed")
     a = ap.parse_args(argv)
+    if a.com_axes:
+        DYNAMICS_OPTIONS["dynamics_com_axes"] = a.com_axes
+    if a.fixed_com:
+        DYNAMICS_OPTIONS["dynamics_com"] = False
     robot = load_robot()
     if a.errors:
         errors(robot, a.log, a.sensors.split(","))
