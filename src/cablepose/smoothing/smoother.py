@@ -92,8 +92,12 @@ PHYSICS_DECREMENT_SPREAD = 0.1
 #: dynamics rows then move the cost by far more (on the 49 s swing, sl: from 17,057 to 49,773 at
 #: the start of the dynamics solve), so a start converged below the data's spread buys nothing;
 #: measured on that swing (seed 4): sl 15 -> 10 iterations in all, the errors 0.452 / 1.390 ->
-#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py)
-DYNAMICS_START_SPREAD = 1.0
+#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py). Raised
+#: to 3: on a 12 s swing at 1 kHz (AHRS 100 Hz, seed 1) the start's 4th step lowered the cost by
+#: 2.4 sqrt(2 cost) and its 5th by nothing, the pose error the same to 0.0002 cm; with 3, sl takes
+#: 11 instead of 12 iterations in all, errors equal to 0.0001 mm; li and sli, the 100 Hz swing and
+#: seed 3 unchanged
+DYNAMICS_START_SPREAD = 3.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
