@@ -506,7 +506,7 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
     from cablepose.models.rotations import rotation_from_rpy
     from cablepose.sim.dynamics import simulate_swing
     from cablepose.smoothing.chain import ChainProblem, ChainValues
-    from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms
+    from cablepose.smoothing.physics import COM_AXES as SHIPPED, DynamicsTerms, PhysicsTerms
     from cablepose.smoothing.smoother import smooth_trajectory
 
     lg = read_log(log, robot)
@@ -532,21 +532,23 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
-                              ("exact mass model", exact, False)):
+        axes_shipped = "".join("xyz"[a] for a in SHIPPED)
+        for rname, r, com in (("declared", robot, ()), (f"declared, com {axes_shipped} estimated", robot, SHIPPED),
+                              ("declared, com xyz estimated", robot, (0, 1, 2)), ("exact mass model", exact, ())):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=bool(com), com_axes=com or (0, 1, 2))]) \
+                    if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
                 values = ChainValues.from_matrices(M, V)
                 if dyn and com:
-                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(len(com))))
                 else:
                     S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:27s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
 

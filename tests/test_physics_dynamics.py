@@ -477,7 +477,8 @@ def test_dynamics_solve_with_lengths_and_attitude_stops_at_the_cost_spread(robot
     """li on the 3 s swing: the physics solve stops at an accepted step gaining at most one
     sqrt(2 cost) whose model predicted at most two (DYNAMICS_STOP_SPREAD); with the sl rule
     (a tenth of it) it takes more iterations for the same answer: the trajectories differ by less
-    than a twentieth of the error against the truth. sl, without the attitude, keeps that rule.
+    than a twentieth of the error against the truth. sl (its centre-of-mass offset estimated too)
+    stops by the same rule.
     (The centre of mass fixed at the file's, ``dynamics_com=False``: with the offset estimated
     both rules stop after 5 iterations on this 3 s log, the offset's own steps setting the count.)"""
     from cablepose.evaluation import ape
@@ -486,7 +487,7 @@ def test_dynamics_solve_with_lengths_and_attitude_stops_at_the_cost_spread(robot
     Z = _noisy(robot, swing, 1)
     a = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True, dynamics_com=False)
     assert "<= 1 sqrt(2 cost)" in a.stop_reason
-    assert "<= 1 sqrt(2 cost)" not in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
+    assert "<= 1 sqrt(2 cost)" in sm.smooth_trajectory(robot, swing.t, Z, sensors="sl", dynamics=True).stop_reason
     monkeypatch.setattr(sm, "DYNAMICS_STOP_SPREAD", sm.PHYSICS_DECREMENT_SPREAD)
     monkeypatch.setattr(sm, "DYNAMICS_STOP_PREDICTED", 0.0)
     b = sm.smooth_trajectory(robot, swing.t, Z, sensors="li", dynamics=True, dynamics_com=False)

@@ -31,7 +31,7 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from cablepose.models.measurements import predict, residuals, sensor_mask
+from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
@@ -113,7 +113,12 @@ DYNAMICS_START_SPREAD = 3.0
 #: lengths and the attitude (li, sli: every pose direction determined by its own readings):
 #: without the attitude (sl) the same penalty steps pull the tilt along the readings' flat valley,
 #: 0.02-0.05 mm of mean error per step for 9 steps (12 s swing at 1 kHz, seed 3: 2.60 -> 2.49
-#: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
+#: mm), so sl kept PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there).
+#: With the centre-of-mass offset estimated for sl too, its 0.1 rule took 11-14 iterations in
+#: all (2.1-2.3x the plain smoother's time at 1 kHz, 5 iterations plain); this rule takes 9 and
+#: costs sl 0-0.5% of its mean position error on the swings at 100 Hz (seeds 1, 4) and 1 kHz
+#: (seeds 1, 4), 2.2% at 1 kHz seed 3 and 1.3% on a 30 s driven log; the quasi-static log the same
+#: (experiments/physics_speed.py --errors)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
 #: the estimated centre-of-mass offset against its prior N(0, file std): the probability of the
@@ -746,7 +751,8 @@ def smooth_trajectory(
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
     # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
-    loose_stop = dynamics and all(np.isfinite(Zg[:, sensor_mask(robot, c)]).any() for c in ("l", "i"))
+    # every sensor set (sl too since the centre-of-mass offset is estimated for it: DYNAMICS_STOP_SPREAD)
+    loose_stop = dynamics
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
