@@ -117,8 +117,9 @@ DYNAMICS_START_SPREAD = 3.0
 #: With the centre-of-mass offset estimated for sl too, its 0.1 rule took 11-14 iterations in
 #: all (2.1-2.3x the plain smoother's time at 1 kHz, 5 iterations plain); this rule takes 9 and
 #: costs sl 0-0.5% of its mean position error on the swings at 100 Hz (seeds 1, 4) and 1 kHz
-#: (seeds 1, 4), 2.2% at 1 kHz seed 3 and 1.3% on a 30 s driven log; the quasi-static log the same
-#: (experiments/physics_speed.py --errors)
+#: (seeds 1, 4), 2.2% at 1 kHz seed 3, 1.3% on a 30 s driven log and 18% on the first 3,000 rows
+#: of a 120 s one (sl 0.40x -> 0.47x the error without the dynamics); the quasi-static log the same
+#: (experiments/physics_speed.py --errors, physics_factors.py --dynamics)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
 #: the estimated centre-of-mass offset against its prior N(0, file std): the probability of the
