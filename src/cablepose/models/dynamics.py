@@ -46,7 +46,9 @@ moves by K dr_G with K = [alpha]x + [omega]x [omega]x, so d f_j = -R_j K dr_G / 
 moment (R_j r_G) x f_j by [R_j r_G]x d f_j - [f_j]x R_j dr_G (j the two poses, averaged), then
 projected like the twists' columns. A smoother that estimates dr_G once for the whole log (one
 unknown shared by every interval, :class:`cablepose.smoothing.physics.DynamicsTerms`) leaves the
-centre of mass's share out of the per-interval noise (``com_std_m`` = 0 in :func:`dynamics_sigmas`).
+centre of mass's share out of the per-interval noise (``com_std_m`` = 0 in :func:`dynamics_sigmas`);
+with only some components estimated (x and y, the smoother's default) the others' std enters each
+row's noise through their exact linear effect (``com_pinned_std_m`` of :func:`dynamics_residual`).
 """
 
 from __future__ import annotations

@@ -19,11 +19,12 @@ at that iteration.
 The centre of mass as one estimated variable (``DynamicsTerms(estimate_com=True)``): a wrong
 centre of mass is one bias shared by every interval, which counted as white noise per interval
 weighs more the longer the log. Estimated instead, dr_G (platform frame, prior N(0, the robot
-file's ``center_of_mass_std_m``)) is a 3-vector shared by every Newton-Euler residual, held in
-``ChainValues.c``; the per-interval noise then leaves the centre of mass's share out (mass,
-inertia and the declared model error stay). Its columns couple every state: they enter the chain
-system as coupling blocks (:class:`cablepose.smoothing.chain.GlobalBlocks`) that the chain solve
-eliminates by a Schur complement of its 3 columns (the banded factorization is kept). The statics
+file's ``center_of_mass_std_m``)) is shared by every Newton-Euler residual, its estimated
+components (``COM_AXES``: x and y; z stays at the file's value, its std in each row's noise) held
+in ``ChainValues.c``; the per-interval noise then leaves their share out (mass, inertia and the
+declared model error stay). Its columns couple every state: they enter the chain system as
+coupling blocks (:class:`cablepose.smoothing.chain.GlobalBlocks`) that the chain solve eliminates
+by a Schur complement of its columns (the banded factorization is kept). The statics
 rows of the same smoother (``StaticsTerms(share_com=True)``) use the same offset, their noise
 without its share too.
 """
