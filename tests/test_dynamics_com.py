@@ -344,3 +344,33 @@ def test_offset_is_estimated_without_a_measured_tilt_too(robot):
     b = smooth_trajectory(wrong, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
     assert b.physics == {} and "centre-of-mass offset" not in b.stop_reason
     assert ape(a.xyz_rpy, sw.truth)[0].mean() <= ape(b.xyz_rpy, sw.truth)[0].mean()
+
+
+def _quasi_static(robot, errors, seconds=10.0):
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    return simulate(robot, paper_trajectory(rate_hz=100.0, duration_s=seconds), load_errors(robot, shipped_errors(errors)),
+                    seed=2)
+
+
+def test_stiction_held_swivels_do_not_pull_the_offset(robot):
+    """Quasi-static sl with ``realistic`` errors: two cables stay below 30 N and their swivels are
+    held by stiction (one error correlated over the log). Counted as white noise they pulled the
+    offset and the tilt with it (sl 2.09x the smoother's error without the dynamics on 20 s);
+    their residuals' autocorrelation now widens them in the dynamics solve, and the dynamics is
+    no worse than without it. With Gaussian errors on the same path the same cables are white:
+    nothing is widened."""
+    from cablepose.evaluation import ape
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    sim = _quasi_static(robot, "realistic")
+    plain = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl")
+    dyn = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", dynamics=True)
+    assert "widened" in dyn.stop_reason and "stiction" in dyn.stop_reason, dyn.stop_reason
+    e_plain, e_dyn = ape(plain.xyz_rpy, sim.truth), ape(dyn.xyz_rpy, sim.truth)
+    assert e_dyn[0].mean() <= 1.03 * e_plain[0].mean() and e_dyn[1].mean() <= 1.03 * e_plain[1].mean()
+    gauss = _quasi_static(robot, "table3_gaussian")
+    g = smooth_trajectory(robot, gauss.t, gauss.measurements, sensors="sl", dynamics=True)
+    assert "widened" not in g.stop_reason, g.stop_reason

@@ -203,6 +203,9 @@ class ChainProblem:
         self.physics = physics
         #: covariance of the global variables from the last solve that had them (G, G)
         self.global_covariance = None
+        #: (N, m) multiplier of each reading's std (None: the robot file's std), e.g. the dynamics
+        #: solve's low-tension swivels (``smoother.DYNAMICS_STICTION_STD_SCALE``)
+        self.std_scale = None
         self.set_measurements(Zg)
 
     # --- the interface the smoother drives ---------------------------------------------------
@@ -213,7 +216,10 @@ class ChainProblem:
         self._last = None
         self.rows = np.flatnonzero(np.isfinite(Zg).any(axis=1)).astype(np.int64)
         self.Zrows = np.ascontiguousarray(Zg[self.rows], dtype=float)
-        self.sig = np.ascontiguousarray(np.broadcast_to(self.robot.channel_std, self.Zrows.shape), dtype=float)
+        sig = np.broadcast_to(self.robot.channel_std, self.Zrows.shape)
+        if self.std_scale is not None:
+            sig = sig * self.std_scale[self.rows]
+        self.sig = np.ascontiguousarray(sig, dtype=float)
 
     def poses(self, values: ChainValues) -> np.ndarray:
         return values.matrices()

@@ -34,7 +34,7 @@ from scipy.stats import chi2
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
+from cablepose.models.statics import gravity_wrench, statics_motion_sigmas, statics_sigmas, wrench_matrix
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -126,6 +126,15 @@ DYNAMICS_STOP_PREDICTED = 2.0
 #: chi-square (as many dof as components estimated) beyond which the offset is reported as taking
 #: up model error (p = 0.01: 9.21 for x and y, 11.345 for all three)
 COM_PRIOR_P = 0.01
+#: the dynamics solve (centre-of-mass offset estimated) widens the swivel readings of cables whose
+#: least-squares tension at the start solve's pose is below DYNAMICS_STICTION_TENSION_N by
+#: DYNAMICS_STICTION_STD_SCALE: pulley friction holds a low-tension swivel (SPEC section 10: its
+#: residuals 2-4x larger below 30 N; the simulator's play of +-1 deg), one error correlated over
+#: the whole stretch that the white-noise readings would pass to the offset (and the tilt with it)
+DYNAMICS_STICTION_TENSION_N = 30.0
+DYNAMICS_STICTION_STD_SCALE = 30.0
+DYNAMICS_STICTION_AUTOCORRELATION = 0.5
+DYNAMICS_STICTION_MIN_PAIRS = 50
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -413,6 +422,49 @@ class _Problem:
 
 def _join(a: str, b: str) -> str:
     return f"{a}; {b}" if a else b
+
+
+def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndarray:
+    """(N, m) bool: the swivel readings of cables whose least-squares tension (unweighted, the
+    robot file's mass) at the poses ``M`` (N, 4, 4) is below DYNAMICS_STICTION_TENSION_N."""
+    out = np.zeros(Zg.shape, dtype=bool)
+    n = robot.n_cables
+    if not np.isfinite(Zg[:, n:2 * n]).any():  # no swivel readings (li)
+        return out
+    R, p = M[:, :3, :3], M[:, :3, 3]
+    W, _ = wrench_matrix(robot, R, p)
+    wg = gravity_wrench(robot, R)
+    with np.errstate(invalid="ignore"):
+        G = W.transpose(0, 2, 1) @ W
+        ok = np.isfinite(G).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.where(np.isfinite(G), G, 0.0))) > 0)
+        tau = np.full((M.shape[0], n), np.inf)
+        tau[ok] = np.linalg.solve(G[ok], -np.einsum("nji,nj->ni", W[ok], wg[ok])[..., None])[..., 0]
+        out[:, n:2 * n] = (tau < DYNAMICS_STICTION_TENSION_N) & np.isfinite(Zg[:, n:2 * n])
+    return out
+
+
+def _held_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N, m) bool: the low-tension swivel readings (:func:`_low_tension_swivels`) of the cables
+    whose whitened residuals ``u`` (len(rows), m) at the start solve's poses are not white over
+    their low-tension stretches: lag-1 autocorrelation above DYNAMICS_STICTION_AUTOCORRELATION on
+    at least DYNAMICS_STICTION_MIN_PAIRS consecutive pairs (a swivel held by friction)."""
+    low = _low_tension_swivels(robot, M, Zg)
+    out = np.zeros_like(low)
+    n = robot.n_cables
+    for c in range(n, 2 * n):
+        if not low[:, c].any():
+            continue
+        v = np.full(Zg.shape[0], np.nan)
+        v[rows] = u[:, c]
+        v[~low[:, c]] = np.nan
+        a, b = v[:-1], v[1:]
+        ok = np.isfinite(a) & np.isfinite(b)
+        if ok.sum() < DYNAMICS_STICTION_MIN_PAIRS:
+            continue
+        den = float(np.sum(a[ok] ** 2))
+        if den > 0 and float(np.sum(a[ok] * b[ok])) / den > DYNAMICS_STICTION_AUTOCORRELATION:
+            out[:, c] = low[:, c]
+    return out
 
 
 def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0,
@@ -796,6 +848,14 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
+            held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
+                                    prob.linearize_meas(plain_values).u)
+            if held_sw.any():
+                prob.std_scale = np.where(held_sw, DYNAMICS_STICTION_STD_SCALE, 1.0)
+                prob.set_measurements(Zg)
+                physics_note = _join(physics_note, f"{int(held_sw.sum())} low-tension swivel reading(s) with "
+                                                   f"correlated residuals widened {DYNAMICS_STICTION_STD_SCALE:g}x "
+                                                   "in the dynamics solve (stiction)")
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
