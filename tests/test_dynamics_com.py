@@ -305,7 +305,8 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         meta = read_provenance(out)
         if dyn:
             assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor",
-                                        "com_offset_prior_chi2", "com_offset_role", "com_offset_axes"}
+                                        "com_offset_prior_chi2", "com_offset_role", "com_offset_axes",
+                                        "stiction_widened_swivels"}
             # x and y estimated; z at the file's value (offset 0, the prior's std)
             assert est.physics["com_offset_axes"] == "xy"
             assert est.physics["com_offset_m"][2] == 0.0
@@ -369,8 +370,9 @@ def test_stiction_held_swivels_do_not_pull_the_offset(robot):
     plain = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl")
     dyn = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", dynamics=True)
     assert "widened" in dyn.stop_reason and "stiction" in dyn.stop_reason, dyn.stop_reason
+    assert dyn.physics["stiction_widened_swivels"] == "sigma2,sigma4", dyn.physics
     e_plain, e_dyn = ape(plain.xyz_rpy, sim.truth), ape(dyn.xyz_rpy, sim.truth)
     assert e_dyn[0].mean() <= 1.03 * e_plain[0].mean() and e_dyn[1].mean() <= 1.03 * e_plain[1].mean()
     gauss = _quasi_static(robot, "table3_gaussian")
     g = smooth_trajectory(robot, gauss.t, gauss.measurements, sensors="sl", dynamics=True)
-    assert "widened" not in g.stop_reason, g.stop_reason
+    assert "widened" not in g.stop_reason and g.physics["stiction_widened_swivels"] == "", g.stop_reason

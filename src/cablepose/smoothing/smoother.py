@@ -803,6 +803,7 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
+    widened_swivels: list = []  # the swivels held by stiction, widened in the dynamics solve
     # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
     # every sensor set (sl too since the centre-of-mass offset is estimated for it: DYNAMICS_STOP_SPREAD)
     loose_stop = dynamics
@@ -850,6 +851,7 @@ def smooth_trajectory(
             values = values.with_globals(np.zeros(physics.n_global))
             held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
                                     prob.linearize_meas(plain_values).u)
+            widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
             if held_sw.any():
                 prob.std_scale = np.where(held_sw, DYNAMICS_STICTION_STD_SCALE, 1.0)
                 prob.set_measurements(Zg)
@@ -1051,7 +1053,8 @@ def smooth_trajectory(
                        "com_offset_axes": "".join("xyz"[a] for a in axes),
                        "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf,
                        "com_offset_prior_chi2": prior_chi2,
-                       "com_offset_role": "absorbs_model_error" if beyond else "within_prior"}
+                       "com_offset_role": "absorbs_model_error" if beyond else "within_prior",
+                       "stiction_widened_swivels": ",".join(widened_swivels)}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
             f"{1e3 * com[a]:.2f} +- {1e3 * com_std[a]:.2f}" if a in axes else "file's"
             for a in range(3))
