@@ -38,6 +38,10 @@ control instant.
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
     python experiments/bench_serve.py --duration 60 --runs echo,window
     python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
+    python experiments/bench_serve.py --duration 60 --runs echo,dk --baseline-rev main --pairs 2   # paired
+
+``--baseline-rev REV`` runs every selected run also with the package of git revision REV (server,
+client and echo alike), interleaved base / now ``--pairs`` times, rows named ``base:RUN``.
 """
 
 from __future__ import annotations
@@ -123,18 +127,19 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 
 
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
-        rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False):
+        rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False, env: dict | None = None):
     """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
     client (and the echo) under SCHED_FIFO at rt with the memory locked; ``cpus``: (server, client)
-    CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args)."""
+    CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args);
+    ``env``: the processes' environment (a baseline revision's package: server, client and echo)."""
     port = free_port()
     if echo:
         srv = subprocess.Popen([PY, "-c", ECHO, str(port), str(rt), str(cpus[0] if cpus else -1), "1" if busy else "0"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         srv.stdout.readline()
     else:
         srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "30",
-                                *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         line = srv.stderr.readline()
         while line.startswith("cablepose serve: warning"):
             print(f"{name}: {line.strip()}", file=sys.stderr, flush=True)
@@ -146,7 +151,7 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
            str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
-    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     for w in done.stderr.splitlines():
         if w.startswith("warning"):
             print(f"{name} client: {w}", file=sys.stderr, flush=True)
@@ -201,6 +206,10 @@ def main(argv=None) -> int:
     p.add_argument("--log", default=None, help="use this 1 kHz log instead of simulating one")
     p.add_argument("--runs", default="echo,dk,arrive,comp,window")
     p.add_argument("--out", default=None, help="also write the table as markdown")
+    p.add_argument("--baseline-rev", default=None, help="also run each selected run with the package as committed "
+                   "at this git revision (server, client and echo; e.g. main), interleaved with the working tree's: "
+                   "base, now, base, now, ... (--pairs), so that both see the same load")
+    p.add_argument("--pairs", type=int, default=1, help="with --baseline-rev: this many (base, now) pairs per run")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority of the real-time runs (fifo, rt, "
                    "rtbusy and their echoes; default 80)")
     a = p.parse_args(argv)
@@ -234,20 +243,29 @@ def main(argv=None) -> int:
                  ("rt", ["--realtime", P, "--cpu", "1"], None, False, a.rt_priority, (1, 0), False),
                  ("echo_rtbusy", [], None, True, a.rt_priority, (1, 0), True),
                  ("rtbusy", ["--realtime", P, "--cpu", "1", "--busy-poll"], None, False, a.rt_priority, (1, 0), False)]
+        base_env = None
+        if a.baseline_rev:
+            from bench_common import revision_env
+
+            base_env = revision_env(a.baseline_rev)
+        sides = [("", None)] if base_env is None else [("base:", base_env), ("", None)] * max(1, a.pairs)
         for name, args, off, echo, rt, cpus, busy in plan:
             if name.split("@")[0] not in runs:
                 continue
-            t0 = time.perf_counter()
-            rep, counters = run(log, work, name.replace("@", "_"), args, off, echo, rt, cpus, busy)
-            truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
-            rows.append(summary(name, rep, counters, truth))
-            print(f"{name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
+            for side, env in sides:
+                t0 = time.perf_counter()
+                rep, counters = run(log, work, (side + name).replace("@", "_").replace(":", "_"), args, off, echo, rt,
+                                    cpus, busy, env)
+                truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
+                rows.append(summary(side + name, rep, counters, truth))
+                print(f"{side + name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
     pd.set_option("display.width", 250)
     pd.set_option("display.max_columns", 30)
     pd.set_option("display.max_colwidth", 400)
     print(f"swing, {a.duration:g} s at 1 kHz, AHRS 100 Hz with 10 ms latency, errors {a.errors}, seed {a.seed}; "
-          f"load average at the end {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"load average at the end {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+          + (f"; base: = revision {a.baseline_rev}" if a.baseline_rev else ""))
     print(table.drop(columns=["counters"]).to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     for r in rows:
         print(f"{r['run']}: {r['counters']}")

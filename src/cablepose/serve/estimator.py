@@ -75,6 +75,7 @@ _MEDIAN_CHI2_1 = 0.454936423119572
 _HELD, _COMPENSATED, _PREDICTED = (1 << FLAG_BITS[k] for k in ("held", "compensated", "predicted"))
 _FLAG_NAMES = tuple((k, 1 << b) for k, b in FLAG_BITS.items())
 _HAS_POSE = {st: st.has_pose for st in Status}
+_WARM_STATUS = {st: st.ok or st is Status.POORLY_DETERMINED for st in Status}
 
 
 def _flag_bits(flags: set) -> int:
@@ -89,9 +90,9 @@ def _warm(last) -> bool:
     determined one, or a solve the time budget stopped (its last iterate: the budget says nothing
     against the pose, and a re-seed on the Python path costs 1-2 ms, the next packet's budget)."""
     st = last.status
-    if st.ok or st is Status.POORLY_DETERMINED:
+    if _WARM_STATUS[st]:
         return True
-    if isinstance(last, _Last):
+    if type(last) is _Last:
         return last.budget
     return last.world_T_platform is not None and "budget_exceeded" in (last.flags or "").split(";")
 
@@ -335,7 +336,6 @@ class StreamEstimator:
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
         self._out_f = np.empty(54 + m)
         self._tol_buf, self._std_buf = np.empty(m), np.empty(m)  # a packet's grown sigma and ITC 5 threshold
-        self._res_view = self._out_f[54:54 + m]  # the residuals (one view: one compiled version of finite_bits)
         self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
         self._ipar = ipar
         return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
@@ -837,7 +837,7 @@ class StreamEstimator:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
         name = "budget_exceeded" if budget else status.value
-        return _Out(name, X, cov, int(out_i[2]), flags, bits, None, self._finite_bits(self._res_view), 0, t_ref)
+        return _Out(name, X, cov, int(out_i[2]), flags, bits, None, int(out_i[7]), 0, t_ref)
 
     # ------------------------------------------------------------------ honest std
     def _honest(self, res: DKResult, flags: set) -> DKResult:
@@ -1038,7 +1038,7 @@ class StreamEstimator:
                else self._tol * (std / self._std_file))
         step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
              self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
-        hand_back, code, iterations, bits, _, _, it = out_i.tolist()
+        hand_back, code, iterations, bits, _, _, it, used_bits = out_i.tolist()
         if it:
             dt = time.perf_counter() - t0
             self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
@@ -1067,8 +1067,7 @@ class StreamEstimator:
         else:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
-        return ("budget_exceeded" if budget else status.value, X, cov, iterations, bits,
-                self._finite_bits(self._res_view))
+        return "budget_exceeded" if budget else status.value, X, cov, iterations, bits, used_bits
 
     def _out(self, res: DKResult, flags: set, t_ref: float) -> _Out:
         for tok in (res.flags or "").split(";"):

@@ -194,8 +194,9 @@ def encode_request(seq: int, t: float, values, valid=None, t_control: float = ma
                           int(flags)) + v.tobytes()
 
 
-def decode_request(data: bytes) -> Request:
-    """Parse a measurement packet; ProtocolError (one line, says what is wrong) when it is not one."""
+def decode_request(data) -> Request:
+    """Parse a measurement packet (any buffer: bytes, bytearray, memoryview); ProtocolError (one
+    line, says what is wrong) when it is not one."""
     if len(data) < REQUEST_HEADER:
         raise ProtocolError(f"packet of {len(data)} bytes, shorter than the {REQUEST_HEADER}-byte header")
     magic, version, m, seq, t, t_control, valid, flags = _REQ_HEAD.unpack_from(data)
@@ -211,21 +212,15 @@ def decode_request(data: bytes) -> Request:
         raise ProtocolError(f"seq {seq}: t is not finite")
     if valid >> m:
         raise ProtocolError(f"seq {seq}: validity bits set beyond channel {m}")
-    vals = np.array(_values_struct(m).unpack_from(data, REQUEST_HEADER))
+    # one copy out of the buffer (bytes, bytearray or a memoryview of the server's receive buffer)
+    vals = np.frombuffer(data, dtype=_F8, count=m, offset=REQUEST_HEADER).astype(float)
     if valid != (1 << m) - 1:
         vals[_invalid_channels(valid, m)] = np.nan
     return _make_request(seq, t, vals, t_control, flags)
 
 
-_VALUES: dict = {}
+_F8 = np.dtype("<f8")
 _INVALID: dict = {}
-
-
-def _values_struct(m: int) -> struct.Struct:
-    s = _VALUES.get(m)
-    if s is None:
-        s = _VALUES[m] = struct.Struct(f"<{m}d")
-    return s
 
 
 def _invalid_channels(valid: int, m: int) -> np.ndarray:

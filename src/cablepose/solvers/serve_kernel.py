@@ -42,7 +42,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "gate_step", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "gate_step", "worst_whitened", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -55,8 +55,9 @@ IPAR = {"allowance": 0, "max_iterations": 1, "min_iterations": 2, "use_tol": 3, 
 #: outputs: ``out_f`` = [xyz_rpy (6), R (9), p (3), covariance (36), residuals (m)]
 OUT_F = {"xyz_rpy": 0, "R": 6, "p": 15, "cov": 18, "residuals": 54}
 #: ``out_i`` = [result (0 done, 1 hand back), status, iterations, flag bits, dropped bits, suspect channel (-1),
-#: iterations of all the solves]
-OUT_I = {"result": 0, "status": 1, "iterations": 2, "flags": 3, "dropped": 4, "suspect": 5, "total_iterations": 6}
+#: iterations of all the solves, used bits (bit j: residual j finite, i.e. channel j entered the solve)]
+OUT_I = {"result": 0, "status": 1, "iterations": 2, "flags": 3, "dropped": 4, "suspect": 5, "total_iterations": 6,
+         "used": 7}
 STATUS_POORLY = 20  # status: converged but poorly determined (the kernel's codes 1-12 otherwise)
 STATUS_BUDGET = 32  # status: the iteration allowance stopped the first solve (its last iterate)
 NEED_REFERENCE_COVARIANCE = 1 << 30  # flag: the inflated covariance needs the numpy reference
@@ -341,6 +342,20 @@ if numba is not None:
             res += a[i]
         return res
 
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def worst_whitened(r, std):
+        """(the largest |r_j / std_j|, -1 without one; the number of finite terms): the gate's
+        test (``dk._gated``: the worst whitened residual beyond the gate, more than 6 of them)."""
+        worst = -1.0
+        nfin = 0
+        for j in range(r.shape[0]):
+            e = np.abs(r[j]) / std[j]
+            if np.isfinite(e):
+                nfin += 1
+                if e > worst:
+                    worst = e
+        return worst, nfin
+
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def gate_step(z, std, is_angle, tol, par, ipar, A, D, X, Y, Zx, rad, R, p, cov, r, k, status, allow, used_it,
                   chi2):
@@ -386,14 +401,7 @@ if numba is not None:
         Ra = np.empty((3, 3))
         Rb = np.empty((3, 3))
         while True:
-            worst = -1.0
-            nfin = 0
-            for j in range(m):
-                e = np.abs(r[j]) / std[j]
-                if np.isfinite(e):
-                    nfin += 1
-                    if e > worst:
-                        worst = e
+            worst, nfin = worst_whitened(r, std)
             if nfin <= 6 or not worst > par[7]:
                 break
             # faults.gate_candidates at the solution
@@ -625,6 +633,7 @@ if numba is not None:
             if ipar[6] and e2count[0] < ipar[8]:
                 out_i[3] |= 1 << _WARMING_UP
             _write(R, p, cov, r, out_f)
+            out_i[7] = finite_bits(r)
             return
         status = _status(code, cov, par)
         if ipar[4] and n_used == 6 and _has_pose(status) and _implausible(R, p, box, par, A, D, X, Y, Zx, rad):
@@ -632,14 +641,7 @@ if numba is not None:
             out_i[6] = used_it
             return
         if ipar[5] and _has_pose(status):  # the fault gate (dk._gated): its choice is the Python path's
-            best = -1.0
-            nfin = 0
-            for j in range(m):
-                e = np.abs(r[j]) / std[j]
-                if np.isfinite(e):
-                    nfin += 1
-                    if e > best:
-                        best = e
+            best, nfin = worst_whitened(r, std)
             if nfin > 6 and best > par[7]:
                 if not ipar[10]:
                     out_i[0] = 1  # the old lane: the candidates' re-solves run in Python
@@ -669,6 +671,7 @@ if numba is not None:
         if has and n_res == 6:
             out_i[3] |= 1 << _NO_REDUNDANCY
         _write(R, p, cov, r, out_f)
+        out_i[7] = finite_bits(r)
         if not has:
             for a in range(36):
                 out_f[18 + a] = np.nan
