@@ -6,7 +6,11 @@ every row, the AHRS at 100 Hz and 10 ms behind the encoders (``--errors`` table3
 default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and client process:
 
 - ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``, each stream's last
-  reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age);
+  reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age) with the
+  default scheduling (SCHED_FIFO 80 where permitted, no memory lock; the client under the normal
+  scheduler);
+- ``nort``: the same with ``--no-realtime`` (the normal scheduler; with ``--baseline-rev`` a
+  revision from before the SCHED_FIFO default runs its default there);
 - ``nohold``: DK with ``--hold-ms 0`` (a missing reading is missing, as in ``estimate``: 9 rows
   in 10 have no AHRS);
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
@@ -38,7 +42,7 @@ control instant.
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
     python experiments/bench_serve.py --duration 60 --runs echo,window
     python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
-    python experiments/bench_serve.py --duration 60 --runs echo,dk --baseline-rev main --pairs 2   # paired
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,nort --baseline-rev main --pairs 2   # paired
 
 ``--baseline-rev REV`` runs every selected run also with the package of git revision REV (server,
 client and echo alike), interleaved base / now ``--pairs`` times, rows named ``base:RUN``.
@@ -225,6 +229,7 @@ def main(argv=None) -> int:
         P = str(a.rt_priority)
         # (name, serve options, control offset ms, echo, client/echo SCHED_FIFO priority, (server, client) CPUs, echo spins)
         plan = [("echo", [], None, True, 0, None, False), ("dk", [], None, False, 0, None, False),
+                ("nort", ["--no-realtime"], None, False, 0, None, False),
                 ("nohold", ["--hold-ms", "0"], None, False, 0, None, False)]
         for off in (None, 10.0):
             tag = "" if off is None else "@t+10ms"
@@ -254,8 +259,10 @@ def main(argv=None) -> int:
                 continue
             for side, env in sides:
                 t0 = time.perf_counter()
-                rep, counters = run(log, work, (side + name).replace("@", "_").replace(":", "_"), args, off, echo, rt,
-                                    cpus, busy, env)
+                # a revision from before the default SCHED_FIFO has no --no-realtime: its default is that
+                side_args = [x for x in args if x != "--no-realtime"] if env is not None else args
+                rep, counters = run(log, work, (side + name).replace("@", "_").replace(":", "_"), side_args, off, echo,
+                                    rt, cpus, busy, env)
                 truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
                 rows.append(summary(side + name, rep, counters, truth))
                 print(f"{side + name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)

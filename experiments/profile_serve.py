@@ -179,7 +179,9 @@ def main(argv=None) -> int:
 
         out_json = Path(tempfile.mkdtemp()) / "base.json"
         cmd = [PY, __file__, "--log", a.log, "--serve-args", a.serve_args, "--gc", a.gc, "--trajectory",
-               a.trajectory, "--json", str(out_json)]
+               a.trajectory, "--json", str(out_json), "--worst", "0"]
+        if a.stages:  # the same timers on both sides: they cost a few us per stage (a pairing without them on the
+            cmd.append("--stages")  # baseline's side read as a 11-17% slower median)
         print(f"baseline: revision {a.baseline_rev} (child process)", flush=True)
         subprocess.run(cmd, check=True, env=revision_env(a.baseline_rev), stdout=subprocess.DEVNULL)
         base_fig = json.loads(out_json.read_text())
@@ -301,6 +303,13 @@ def main(argv=None) -> int:
            "cpu_p99_us": np.percentile(cpu, 99) / 1e3, "cpu_max_us": cpu.max() / 1e3,
            "base_cpu_p50_us": np.percentile(base_cpu, 50) / 1e3, "wall_over_1ms": int((ns > 1_000_000).sum()),
            "cpu_over_1ms": int((cpu > 1_000_000).sum())}
+    if cur is not None:  # each stage's median (us), for the baseline's side-by-side table
+        ki = STAGES.index("kernel")
+        st_ns = stage_ns.copy()
+        st_ns[:, STAGES.index("compiled_rest")] -= st_ns[:, ki]
+        st_ns[:, STAGES.index("rules")] = np.maximum(ns - st_ns.sum(axis=1), 0)
+        fig["stages_p50_us"] = {k: float(np.percentile(st_ns[:, j], 50)) / 1e3 for j, k in enumerate(STAGES)}
+        fig["stages_mean_us"] = {k: float(st_ns[:, j].mean()) / 1e3 for j, k in enumerate(STAGES)}
     if a.json:
         import json
 
@@ -335,6 +344,11 @@ def main(argv=None) -> int:
                 print(f"  {k:12s} {base_fig[k]:8d} -> {fig[k]:8d}  (packets)")
         print(f"  protocol floor (decode + encode) CPU p50 {base_fig['base_cpu_p50_us']:.1f} -> "
               f"{fig['base_cpu_p50_us']:.1f} us (the load's yardstick)")
+        if "stages_mean_us" in base_fig and "stages_mean_us" in fig:
+            print("  stage, mean us per packet (p50): baseline -> now (both sides timed by the same wrappers)")
+            for k in STAGES:
+                print(f"    {k:14s} {base_fig['stages_mean_us'][k]:7.1f} ({base_fig['stages_p50_us'][k]:6.1f}) -> "
+                      f"{fig['stages_mean_us'][k]:7.1f} ({fig['stages_p50_us'][k]:6.1f})")
     if cur is not None:
         ki = STAGES.index("kernel")
         stage_ns[:, STAGES.index("compiled_rest")] -= stage_ns[:, ki]  # the kernel runs inside _fast_dk

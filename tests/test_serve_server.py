@@ -225,3 +225,78 @@ def test_realtime_serve_answers_under_sched_fifo(log_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0 and all(got)
     assert "received 20, answered 20" in err
+
+
+def test_default_scheduling_takes_sched_fifo_where_permitted_and_reports_the_fallback(monkeypatch, capsys):
+    """No --realtime and no --no-realtime: SCHED_FIFO 80 without the memory lock where the system
+    permits it, with the watchdog; where it refuses, the normal scheduler said on the ready line
+    and no warning; --no-realtime and --busy-poll never try (the system calls are replaced here, so
+    this process's scheduling does not change)."""
+    import argparse
+
+    from cablepose.cli import build_parser
+    from cablepose.cli.serve import _realtime_setup
+    from cablepose.serve import realtime
+
+    parse = build_parser("serve").parse_args
+    a = parse(["serve"])
+    assert a.realtime is None and a.no_realtime is False
+    assert parse(["serve", "--no-realtime"]).no_realtime is True
+    with pytest.raises(SystemExit):  # one or the other
+        parse(["serve", "--realtime", "--no-realtime"])
+    capsys.readouterr()
+    calls = []
+    monkeypatch.setattr(realtime, "lock_memory", lambda: calls.append("mlockall"))
+    monkeypatch.setattr(realtime, "watchdog", lambda *a, **k: "watchdog 0.2 s")
+
+    def ns(**kw):
+        return argparse.Namespace(**{"cpu": None, "gc": "on", "busy_poll": False, "realtime": None,
+                                     "no_realtime": False, **kw})
+
+    def refuse(*_):
+        calls.append("sched_setscheduler")
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    desc = _realtime_setup(ns())
+    assert capsys.readouterr().err == ""  # the fallback is said on the ready line, not warned
+    assert "normal scheduler (SCHED_FIFO is not permitted" in desc and calls == ["sched_setscheduler"]
+    granted = []
+    monkeypatch.setattr(os, "sched_setscheduler", lambda pid, policy, param: granted.append(param.sched_priority))
+    desc = _realtime_setup(ns())
+    assert granted == [realtime.DEFAULT_PRIORITY] and "SCHED_FIFO 80 (default" in desc and "watchdog 0.2 s" in desc
+    assert "mlockall" not in calls and capsys.readouterr().err == ""  # no memory lock by default
+    granted.clear()
+    assert "normal scheduler (--no-realtime)" in _realtime_setup(ns(no_realtime=True))
+    assert "normal scheduler (--busy-poll" in _realtime_setup(ns(busy_poll=True))
+    assert granted == []  # neither tried
+
+
+WATCHDOG_CHILD = """
+import os, sys, time
+from cablepose.serve import realtime
+why = realtime.set_fifo(10)
+if why:
+    print("refused", why)
+    sys.exit(0)
+print(realtime.watchdog(0.05), flush=True)
+t0 = time.thread_time()
+while time.thread_time() - t0 < 0.5:  # half a second of CPU without sleeping
+    pass
+print("policy", os.sched_getscheduler(0) == os.SCHED_FIFO, flush=True)
+"""
+
+
+def test_watchdog_puts_a_runaway_real_time_process_back_under_the_normal_scheduler():
+    """Where SCHED_FIFO is permitted, a process that spins 0.5 s without sleeping is demoted by
+    the watchdog after 0.05 s (RLIMIT_RTTIME, SIGXCPU) and says so once; elsewhere set_fifo says
+    why not."""
+    done = subprocess.run([sys.executable, "-c", WATCHDOG_CHILD], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout.split()
+    if out[0] == "refused":
+        assert "SCHED_FIFO" in done.stdout
+        return
+    assert done.stdout.splitlines()[0] == "watchdog 0.05 s"
+    assert "policy False" in done.stdout  # back under the normal scheduler
+    assert done.stderr.count("without sleeping: back to the normal scheduler") == 1, done.stderr

@@ -148,11 +148,13 @@ def _realtime_setup(args) -> str:
     done.append(f"gc {args.gc}")
     if args.busy_poll:
         done.append("busy poll")
-    if args.realtime is not None:  # last: the warm-up and the collection ran under the normal scheduler
-        from cablepose.serve.realtime import apply, rt_throttle
+    # last: the warm-up and the collection ran under the normal scheduler
+    if args.realtime is not None:  # asked for: SCHED_FIFO and the memory locked, a warning for what is refused
+        from cablepose.serve.realtime import apply, rt_throttle, watchdog
 
         applied, warnings = apply(args.realtime)
-        throttle = rt_throttle() if args.busy_poll and applied and applied[0].startswith("SCHED_FIFO") else None
+        fifo = bool(applied) and applied[0].startswith("SCHED_FIFO")
+        throttle = rt_throttle() if args.busy_poll and fifo else None
         if throttle is not None:  # measured: p99 41 ms (docs/serve.md, "Real time")
             warnings.append(f"--busy-poll under SCHED_FIFO: the kernel stops a spinning real-time process for "
                             f"{(throttle[1] - throttle[0]) / 1000:g} ms of every {throttle[1] / 1e6:g} s "
@@ -160,6 +162,15 @@ def _realtime_setup(args) -> str:
         for w in warnings:
             print(f"cablepose serve: warning: {w}", file=sys.stderr, flush=True)
         done.extend(applied)
+        dog = watchdog() if fifo and not args.busy_poll else None  # a spinning loop never sleeps: no watchdog
+        if dog:
+            done.append(dog)
+    elif getattr(args, "no_realtime", False):
+        done.append("normal scheduler (--no-realtime)")
+    else:  # the default: SCHED_FIFO where permitted, reported on the ready line either way, never a warning
+        from cablepose.serve.realtime import DEFAULT_PRIORITY, apply_default
+
+        done.append(apply_default(DEFAULT_PRIORITY, busy_poll=args.busy_poll)[0])
     return ", ".join(done)
 
 
@@ -273,10 +284,17 @@ def add_parser(sub) -> None:
                         "wake-up latency)")
     g.add_argument("--cpu", type=_cpus, default=None, metavar="N[,N...]",
                    help="pin the process to these CPUs (os.sched_setaffinity), e.g. 1")
-    g.add_argument("--realtime", type=_priority, nargs="?", const=DEFAULT_PRIORITY, default=None, metavar="PRIO",
-                   help="after the warm-up, run under the real-time scheduler SCHED_FIFO at PRIO (1-99; without a "
-                        f"value {DEFAULT_PRIORITY}) with the memory locked (mlockall), as controllers run under PREEMPT_RT; needs "
-                        "root or CAP_SYS_NICE / CAP_IPC_LOCK, else a one-line warning and the normal scheduler")
+    rt = g.add_mutually_exclusive_group()
+    rt.add_argument("--realtime", type=_priority, nargs="?", const=DEFAULT_PRIORITY, default=None, metavar="PRIO",
+                    help="after the warm-up, run under the real-time scheduler SCHED_FIFO at PRIO (1-99; without a "
+                         f"value {DEFAULT_PRIORITY}) with the memory locked (mlockall), as controllers run under "
+                         "PREEMPT_RT; needs root or CAP_SYS_NICE / CAP_IPC_LOCK, else a one-line warning and the "
+                         f"normal scheduler. Default (neither option): SCHED_FIFO {DEFAULT_PRIORITY} without the "
+                         "memory lock where the system permits it, else the normal scheduler, said on the ready "
+                         "line; not with --busy-poll. Under SCHED_FIFO, 0.2 s of CPU without sleeping puts serve "
+                         "back under the normal scheduler (RLIMIT_RTTIME)")
+    rt.add_argument("--no-realtime", action="store_true",
+                    help="stay under the normal scheduler (no SCHED_FIFO attempt)")
     add_termination_options(e)
     add_trust_options(e)
     e.set_defaults(func=cmd_serve)

@@ -11,18 +11,32 @@ client and echo server, so that a comparison runs under the same scheduling).
 
 Each returns None when applied, else a one-line reason; :func:`apply` does both and never
 raises: a setting the system refuses is a warning, not a dead server.
+
+- :func:`watchdog`: the safety net real-time audio servers use (rtkit gives PipeWire and JACK
+  the same): ``RLIMIT_RTTIME``, so that a real-time process that runs ``limit_s`` of CPU
+  without sleeping gets ``SIGXCPU``, and a handler that takes it back to the normal scheduler
+  (and says so once on stderr) instead of letting a runaway loop own a core.
+
+``serve`` takes SCHED_FIFO by default where the system permits it (:func:`apply_default`: no
+memory lock, which would keep the whole ~0.8 GB mapping resident; the normal scheduler,
+reported on the ready line, where it is refused); ``--realtime [PRIO]`` asks for it explicitly,
+with the memory locked, and warns when refused; ``--no-realtime`` opts out.
 """
 
 from __future__ import annotations
 
 import os
 
-__all__ = ["DEFAULT_PRIORITY", "set_fifo", "lock_memory", "apply", "rt_throttle"]
+__all__ = ["DEFAULT_PRIORITY", "WATCHDOG_S", "set_fifo", "lock_memory", "apply", "apply_default", "watchdog",
+           "rt_throttle"]
 
 #: ``--realtime`` without a value: below the kernel's interrupt threads of PREEMPT_RT (50) is too
 #: low for a 1 kHz loop; 80 leaves 81-99 to the controller's own cycle and the watchdogs
 DEFAULT_PRIORITY = 80
 _MCL_CURRENT, _MCL_FUTURE = 1, 2  # Linux <sys/mman.h>
+#: real-time CPU time without sleeping before the watchdog demotes the process (s): 200 packets' worth of a
+#: 1 ms budget; rtkit's default for audio threads is the same order (200 ms)
+WATCHDOG_S = 0.2
 
 
 def set_fifo(priority: int) -> str | None:
@@ -88,3 +102,59 @@ def rt_throttle() -> tuple[int, int] | None:
     except (OSError, ValueError):
         return None
     return None if runtime < 0 or runtime >= period else (runtime, period)
+
+
+def apply_default(priority: int = DEFAULT_PRIORITY, busy_poll: bool = False) -> tuple[str, bool]:
+    """The default scheduling of ``serve`` (no ``--realtime``, no ``--no-realtime``): SCHED_FIFO at
+    ``priority`` where the system permits it, without locking memory and with the
+    :func:`watchdog`; else the normal scheduler. Never warns: returns (the description for the
+    ready line, whether SCHED_FIFO was taken). Not with ``busy_poll``: a real-time process that
+    never sleeps is stopped by the kernel's throttling (50 ms of every second by default) and
+    would be demoted by the watchdog."""
+    if busy_poll:
+        return "normal scheduler (--busy-poll: SCHED_FIFO only with --realtime)", False
+    why = set_fifo(priority)
+    if why:
+        return f"normal scheduler ({why}; --realtime to be warned, --no-realtime to skip the attempt)", False
+    dog = watchdog()
+    return f"SCHED_FIFO {priority} (default where permitted; --no-realtime: normal scheduler)" + (
+        f", {dog}" if dog else ""), True
+
+
+_demoted: list = []  # the watchdog's demotions (one entry each)
+
+
+def watchdog(limit_s: float = WATCHDOG_S, stream=None) -> str | None:
+    """``RLIMIT_RTTIME`` at ``limit_s`` (soft; the hard limit kept) and a ``SIGXCPU`` handler that
+    puts the process back under the normal scheduler and writes one line to ``stream`` (stderr).
+    Returns its description, or None where the system has no such limit or refuses it."""
+    import signal
+    import sys
+
+    try:
+        import resource
+
+        limit = getattr(resource, "RLIMIT_RTTIME", None)
+        if limit is None or not hasattr(signal, "SIGXCPU"):
+            return None
+        _, hard = resource.getrlimit(limit)
+        soft = int(limit_s * 1e6)
+        if hard != resource.RLIM_INFINITY:
+            soft = min(soft, hard)
+        resource.setrlimit(limit, (soft, hard))
+    except (ImportError, OSError, ValueError):
+        return None
+    out = stream
+
+    def demote(signum, frame):  # noqa: ARG001 - signal handler API
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+        _demoted.append(signum)
+        if len(_demoted) == 1:
+            print(f"cablepose serve: warning: ran {soft / 1e6:g} s of CPU under SCHED_FIFO without sleeping: back to "
+                  "the normal scheduler", file=out or sys.stderr, flush=True)
+
+    signal.signal(signal.SIGXCPU, demote)
+    return f"watchdog {soft / 1e6:g} s"
