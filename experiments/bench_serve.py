@@ -193,6 +193,12 @@ def summary(name: str, rep: pd.DataFrame, counters: str, truth: np.ndarray | Non
     if np.isfinite(sol).any():
         row.update(solve_p50_ms=1e3 * np.nanpercentile(sol, 50), solve_p99_ms=1e3 * np.nanpercentile(sol, 99),
                    solve_max_ms=1e3 * np.nanmax(sol))
+        # the round trips over 2 ms: did the server compute that long (its own receipt-to-reply time), or
+        # did the packet wait (in a socket, for a CPU: the round trip minus the server's time)?
+        slow = got & (rtt > 2e-3)
+        row.update(over_2ms=int(slow.sum()),
+                   over_2ms_solve_max_ms=1e3 * float(np.nanmax(sol[slow])) if slow.any() else np.nan,
+                   over_2ms_waited_min_ms=1e3 * float(np.nanmin(rtt[slow] - sol[slow])) if slow.any() else np.nan)
     if truth is not None:
         ok_status = rep["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step",
                                         "smoothed"]).mean()
