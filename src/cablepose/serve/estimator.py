@@ -238,7 +238,6 @@ class StreamEstimator:
         self.range = CausalRange(robot) if settings.faults is not None else None
         self.gate = None if settings.faults is None else settings.faults.gate
         self.history = PoseHistory(settings.history_s, settings.motion_model)
-        self._arena = None  # the compiled step's packed state arrays, by name (_compiled_step)
         self._kernel = self._compiled_step()
         from cablepose.solvers.kernels import available
 
@@ -335,24 +334,12 @@ class StreamEstimator:
         is_angle[self.robot.angle_channels] = True
         box = workspace_box(self.robot) if plaus is None or plaus.box is None else plaus.box
         self._tol = np.ascontiguousarray(term.residual_tol if term.residual_tol is not None else np.zeros(m), dtype=float)
+        self._out_f = np.empty(54 + m)
         self._tol_buf, self._std_buf = np.empty(m), np.empty(m)  # a packet's grown sigma and ITC 5 threshold
-        # the fixed arrays of dk_step in two arenas (serve_kernel.dk_step_packed: 9 arrays a call instead of 23);
-        # everything here reads and writes them through these views (reset() refills them in place)
-        nf, ni, layout, where = sk.pack_layout(self.robot.n_cables, m, self.s.factor_rows)
-        F, I = np.zeros(nf), np.zeros(ni, dtype=np.int64)
-        views = {}
-        for name, (arena, o, shape) in where.items():
-            a = F if arena == "F" else I
-            views[name] = a[o:o + int(np.prod(shape))].reshape(shape)
-        views["par"][:], views["ipar"][:], views["box"][:] = par, ipar, box
-        for name, g in zip(("A", "D", "X", "Y", "Zx", "rad"), geometry_cached(self.robot)):
-            views[name][:] = g
-        views["chi2"][:] = self._chi2
-        self._arena = views
-        self._packed = (F, I, layout)
-        self._chi2, self._out_f, self._out_i, self._ipar = views["chi2"], views["out_f"], views["out_i"], views["ipar"]
-        geo = tuple(views[k] for k in ("A", "D", "X", "Y", "Zx", "rad"))
-        return (sk.dk_step_packed, is_angle, views["par"], views["ipar"], views["box"], geo)
+        self._out_i = np.zeros(len(sk.OUT_I), dtype=np.int64)
+        self._ipar = ipar
+        return (sk.dk_step, is_angle, par, ipar, np.ascontiguousarray(box, dtype=float),
+                tuple(geometry_cached(self.robot)))
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -369,21 +356,12 @@ class StreamEstimator:
         # how long (s) each channel's last reading is used: hold_s, or (hold_s None) 1.5 times the
         # stream's mean gap when that is at most MAX_AUTO_HOLD_S (a slower stream is not held: -1)
         self._limit = np.full(self.m, -1.0 if self._auto_hold else float(self.s.hold_s or 0.0))
-        arena = self._arena
-        if arena is not None:  # the compiled step's arrays, refilled in place
-            self.e2, self._e2count, self._e2_sorted = arena["e2buf"], arena["e2count"], arena["srt"]
-            self._e2_n, self.factors = arena["nsrt"], arena["factors"]
-            self.e2.fill(np.nan)
-            self._e2count.fill(0)
-            self._e2_n.fill(0)
-            self.factors.fill(1.0)
-        else:
-            self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
-            self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
-            # each channel's finite e2 values, sorted (serve_kernel.e2_push keeps them in step with the ring)
-            self._e2_sorted = np.empty((self.m, self.s.factor_rows))
-            self._e2_n = np.zeros(self.m, dtype=np.int64)
-            self.factors = np.ones(self.m)
+        self.e2 = np.full((self.s.factor_rows, self.m), np.nan)
+        self._e2count = np.zeros(1, dtype=np.int64)  # rows in e2 so far (shared with the compiled step)
+        # each channel's finite e2 values, sorted (serve_kernel.e2_push keeps them in step with the ring)
+        self._e2_sorted = np.empty((self.m, self.s.factor_rows))
+        self._e2_n = np.zeros(self.m, dtype=np.int64)
+        self.factors = np.ones(self.m)
         self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
         self._good_R, self._good_p = self._pose_arrays(self.first)
         self.history.clear()
@@ -823,7 +801,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf  # k sigma of each reading
                else self._tol * (std / self._std_file))
-        step(z, std, tol, R0, p0, is_angle, *self._packed)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         it = int(out_i[6])
         if it:
             dt = time.perf_counter() - t0
@@ -1057,7 +1036,8 @@ class StreamEstimator:
         ipar[7] = self.rows % self.s.factor_stride == 0
         tol = (self._tol if std is self._std_file else self._tol_buf if std is self._std_buf
                else self._tol * (std / self._std_file))
-        step(z, std, tol, R0, p0, is_angle, *self._packed)
+        step(z, std, is_angle, tol, par, ipar, box, R0, p0, *geo, self.factors, self.e2, self._e2count,
+             self._e2_sorted, self._e2_n, self._chi2, out_f, out_i)
         hand_back, code, iterations, bits, _, _, it, used_bits = out_i.tolist()
         if it:
             dt = time.perf_counter() - t0

@@ -42,7 +42,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "dk_step_packed", "pack_layout", "PACKED_F", "PACKED_I", "gate_step", "worst_whitened", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "gate_step", "worst_whitened", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -732,21 +732,6 @@ if numba is not None:
             out_i[1] = STATUS_POORLY
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
-    def dk_step_packed(z, std, tol, R0, p0, is_angle, F, I, L):
-        """:func:`dk_step` with its fixed arrays packed in two arenas, ``F`` (float64) and ``I``
-        (int64), laid out by ``L`` (:func:`pack_layout`): a call passes 9 arrays instead of 23 (a
-        numba call costs about 0.2 us per array argument, 3 us of every packet here); the same
-        computation on views of the same values."""
-        n, m, rows = L[0], L[1], L[2]
-        f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10, f11, f12, f13 = L[3:17]
-        i0, i1, i2, i3, i4 = L[17:22]
-        dk_step(z, std, is_angle, tol, F[f0:f1], I[i0:i1], F[f1:f2].reshape((2, 3)), R0, p0,
-                F[f2:f3].reshape((n, 3)), F[f3:f4].reshape((n, 3)), F[f4:f5].reshape((n, 3)),
-                F[f5:f6].reshape((n, 3)), F[f6:f7].reshape((n, 3)), F[f7:f8], F[f8:f9],
-                F[f9:f10].reshape((rows, m)), I[i1:i2], F[f10:f11].reshape((m, rows)), I[i2:i3], F[f11:f12],
-                F[f12:f13], I[i3:i4])
-
-    @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _write(R, p, cov, r, out_f):
         for a in range(3):
             out_f[a] = p[a]
@@ -759,33 +744,3 @@ if numba is not None:
                 out_f[18 + 6 * a + b] = cov[a, b]
         for j in range(r.shape[0]):
             out_f[54 + j] = r[j]
-
-
-#: the float arena of :func:`dk_step_packed`, in order (sizes: :func:`pack_layout`)
-PACKED_F = ("par", "box", "A", "D", "X", "Y", "Zx", "rad", "factors", "e2buf", "srt", "chi2", "out_f")
-#: its int arena
-PACKED_I = ("ipar", "e2count", "nsrt", "out_i")
-
-
-def pack_layout(n: int, m: int, rows: int):
-    """(F size, I size, L, {name: (arena, start, shape)}) of :func:`dk_step_packed` for n cables,
-    m channels and ``rows`` rows of the variance factors' ring."""
-    fs = {"par": (len(PAR),), "box": (2, 3), "A": (n, 3), "D": (n, 3), "X": (n, 3), "Y": (n, 3), "Zx": (n, 3),
-          "rad": (n,), "factors": (m,), "e2buf": (rows, m), "srt": (m, rows), "chi2": (m + 1,), "out_f": (54 + m,)}
-    is_ = {"ipar": (len(IPAR),), "e2count": (1,), "nsrt": (m,), "out_i": (len(OUT_I),)}
-    where = {}
-    offs_f, o = [], 0
-    for k in PACKED_F:
-        offs_f.append(o)
-        where[k] = ("F", o, fs[k])
-        o += int(np.prod(fs[k]))
-    offs_f.append(o)
-    nf = o
-    offs_i, o = [], 0
-    for k in PACKED_I:
-        offs_i.append(o)
-        where[k] = ("I", o, is_[k])
-        o += int(np.prod(is_[k]))
-    offs_i.append(o)
-    L = np.array([n, m, rows, *offs_f, *offs_i], dtype=np.int64)
-    return nf, o, L, where
