@@ -198,120 +198,53 @@ def _bounded(start: float, duration_s: float | None, max_packets: int | None, co
     return not (max_packets is not None and counters.received >= max_packets)
 
 
-def _datagram_waiting(sock: socket.socket):
-    """A function telling, in one system call and without an exception, whether another datagram
-    is waiting on ``sock`` (``FIONREAD``: the size of the next one), or None where the system
-    has no such call."""
-    try:
-        import array
-        import fcntl
-        import termios
-
-        fd, req, size = sock.fileno(), termios.FIONREAD, array.array("i", [0])
-        fcntl.ioctl(fd, req, size, True)
-    except (ImportError, AttributeError, OSError):  # pragma: no cover - not Linux / BSD / macOS
-        return None
-
-    def waiting() -> bool:
-        fcntl.ioctl(fd, req, size, True)
-        return size[0] > 0
-
-    return waiting
-
-
-def _blocking_with_timeout(sock: socket.socket, poll_s: float) -> bool:
-    """The socket blocking in the kernel, its receive woken after ``poll_s`` at the latest
-    (``SO_RCVTIMEO``): a packet costs one system call to receive, none to wait for. False where
-    the option is refused (then the caller waits in ``select``)."""
-    import struct
-
-    try:
-        sec = int(poll_s)
-        sock.setblocking(True)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
-                        struct.pack("ll", sec, int(round((poll_s - sec) * 1e6))))
-    except (AttributeError, OSError, struct.error):  # pragma: no cover - a system without it
-        sock.setblocking(False)
-        return False
-    return True
-
-
 def serve_udp(server: Server, sock: socket.socket, *, stop: StopFlag | None = None, duration_s: float | None = None,
               max_packets: int | None = None, idle_timeout_s: float | None = None, poll_s: float = 0.1,
               busy_poll: bool = False) -> Counters:
     """Answer packets on a bound UDP socket until stopped (flag, duration, packet count or idle time).
-    ``busy_poll``: spin on the non-blocking socket instead of sleeping in the kernel (one core at
-    100%, no wake-up latency).
-
-    Per packet, the usual case (nothing else waiting) costs three system calls: the receive
-    (``recvfrom_into`` a preallocated buffer, blocking in the kernel with ``SO_RCVTIMEO``, so the
-    stop flag and the limits are looked at every ``poll_s`` when idle), the ``FIONREAD`` probe of
-    rule 4, and the send. When more datagrams wait, all of them (at most 256) are read and only
-    the newest well-formed one is estimated (rule 4)."""
+    ``busy_poll``: spin on the non-blocking socket instead of sleeping in ``select`` (one core at
+    100%, no wake-up latency)."""
     stop = stop or StopFlag()
-    dontwait = getattr(socket, "MSG_DONTWAIT", None)
-    in_kernel = not busy_poll and dontwait is not None and _blocking_with_timeout(sock, poll_s)
-    if not in_kernel:
-        sock.setblocking(False)
-    waiting = _datagram_waiting(sock) if in_kernel or busy_poll else None
-    drain_flags = dontwait if in_kernel else 0
-    buf = bytearray(65536)
-    view = memoryview(buf)
-    clock = time.perf_counter
-    counters = server.counters
-    handle, sendto, recv_into = server.handle_packet, sock.sendto, sock.recvfrom_into
-    start = last = clock()
+    sock.setblocking(False)
+    start = last = time.perf_counter()
     spins = 0
-    while not stop.stop and _bounded(start, duration_s, max_packets, counters):
-        if not in_kernel and not busy_poll:
+    while not stop.stop and _bounded(start, duration_s, max_packets, server.counters):
+        if busy_poll:
+            ready = True
+        else:
             try:
                 ready, _, _ = select.select([sock], [], [], poll_s)
             except InterruptedError:  # pragma: no cover - PEP 475 retries; a handler may have set stop
                 continue
-            if not ready:
-                if idle_timeout_s is not None and clock() - last >= idle_timeout_s:
-                    break
-                continue
-        try:
-            nbytes, addr = recv_into(buf)
-        except (BlockingIOError, InterruptedError):  # the receive timeout (idle), or nothing yet (busy poll)
-            if busy_poll:
-                spins += 1
-                if spins % 4096 or idle_timeout_s is None:
-                    continue
-            if idle_timeout_s is not None and clock() - last >= idle_timeout_s:
+        if not ready:
+            if idle_timeout_s is not None and time.perf_counter() - last >= idle_timeout_s:
                 break
             continue
-        except OSError:  # e.g. ICMP port unreachable from a client that left: not ours to die on
-            continue
-        t_recv = last = clock()
-        if waiting is not None and not waiting():  # the usual packet: nothing behind it
-            out = handle(view[:nbytes], t_recv)
-            if out is not None:
-                try:
-                    sendto(out, addr)
-                except OSError:
-                    pass
-            continue
-        batch = [(bytes(view[:nbytes]), addr, t_recv)]  # everything waiting now (at most 256)
+        batch = []  # everything waiting now (at most 256): the newest well-formed one is estimated
         while len(batch) < 256:
             try:
-                data, a2 = sock.recvfrom(65536, drain_flags)
+                data, addr = sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 break
-            except OSError:
+            except OSError:  # e.g. ICMP port unreachable from a client that left: not ours to die on
                 break
-            batch.append((data, a2, clock()))
+            batch.append((data, addr, time.perf_counter()))
+        if not batch:
+            if busy_poll:
+                spins += 1
+                if spins % 4096 == 0 and idle_timeout_s is not None and time.perf_counter() - last >= idle_timeout_s:
+                    break
+            continue
         last = batch[-1][2]
         newest = len(batch) - 1 if len(batch) == 1 else max((k for k, (d, _, _) in enumerate(batch) if _decodes(d)),
                                                             default=-1)
-        for k, (data, a2, t_recv) in enumerate(batch):
-            if max_packets is not None and counters.received >= max_packets:
+        for k, (data, addr, t_recv) in enumerate(batch):
+            if max_packets is not None and server.counters.received >= max_packets:
                 break
-            out = handle(data, t_recv, superseded=k < newest)
+            out = server.handle_packet(data, t_recv, superseded=k < newest)
             if out is not None:
                 try:
-                    sendto(out, a2)
+                    sock.sendto(out, addr)
                 except OSError:
                     pass
     return server.counters
