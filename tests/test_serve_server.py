@@ -270,6 +270,10 @@ def test_default_scheduling_takes_sched_fifo_where_permitted_and_reports_the_fal
     assert "normal scheduler (--no-realtime)" in _realtime_setup(ns(no_realtime=True))
     assert "normal scheduler (--busy-poll" in _realtime_setup(ns(busy_poll=True))
     assert granted == []  # neither tried
+    # started under SCHED_FIFO 90 already (chrt -f 90): kept, not lowered to 80
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_FIFO)
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(90))
+    assert "SCHED_FIFO 90 (set by the caller, kept)" in _realtime_setup(ns()) and granted == []
 
 
 WATCHDOG_CHILD = """

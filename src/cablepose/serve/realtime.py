@@ -111,6 +111,13 @@ def apply_default(priority: int = DEFAULT_PRIORITY, busy_poll: bool = False) -> 
     ready line, whether SCHED_FIFO was taken). Not with ``busy_poll``: a real-time process that
     never sleeps is stopped by the kernel's throttling (50 ms of every second by default) and
     would be demoted by the watchdog."""
+    try:  # started under a real-time policy already (chrt, a launcher): the caller's choice is kept
+        policy = os.sched_getscheduler(0)
+        if policy in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+            name = "SCHED_FIFO" if policy == os.SCHED_FIFO else "SCHED_RR"
+            return f"{name} {os.sched_getparam(0).sched_priority} (set by the caller, kept)", True
+    except (AttributeError, OSError):
+        pass
     if busy_poll:
         return "normal scheduler (--busy-poll: SCHED_FIFO only with --realtime)", False
     why = set_fifo(priority)
