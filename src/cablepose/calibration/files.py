@@ -19,7 +19,8 @@ R_imu in the platform frame: the AHRS reports rpy(world_R_platform R_imu)), ``[i
 ``[swivel_delay]`` (s) and ``[length_scale]`` (1; measured = (1 + value) model + offset), and,
 when the ``tensions`` group was asked, ``[tension_offset]`` (N, one per cable; load-cell reading =
 tension + value; issue 21), which ``estimate --calibration`` uses as the robot file's
-``[tensions] offsets_n`` when ``estimated``.
+``[tensions] offsets_n`` when ``estimated``, and ``[tension_delay]`` (s, one value: the tension
+stream's total delay, reading(t) = filtered tension(t - value)), used as ``[tensions] delay_s``.
 """
 
 from __future__ import annotations
@@ -160,6 +161,11 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
         lines += ["", f"[{TENSION_TABLE}]", 'unit = "N"'] + [
             f"{k} = {_toml_value([float(v) for v in to[k]])}" for k in ("value", "std", "prior", "prior_std")]
         lines.append(f"estimated = {_toml_value([bool(v) for v in to['estimated']])}")
+    td = info.get("tension_delay")
+    if td:
+        lines += ["", f"[{TENSION_DELAY_TABLE}]", 'unit = "s"'] + [
+            f"{k} = {_toml_value([float(v) for v in td[k]])}" for k in ("value", "std", "prior", "prior_std")]
+        lines.append(f"estimated = {_toml_value([bool(v) for v in td['estimated']])}")
     text = "\n".join(lines) + "\n"
     tomllib.loads(text)  # never write a file this module cannot read back
     parent = path.parent if str(path.parent) else Path(".")
@@ -180,6 +186,10 @@ def write_calibration(path, calibration: Calibration, robot: Robot, provenance: 
 TENSION_TABLE = "tension_offset"
 #: largest load-cell offset magnitude (N) a file may hold
 TENSION_OFFSET_LIMIT_N = 1000.0
+#: the optional table of the ``tensions`` group's delay (s; the tension stream's total delay:
+#: reading(t) = filtered tension(t - value)), and the largest magnitude a file may hold
+TENSION_DELAY_TABLE = "tension_delay"
+TENSION_DELAY_LIMIT_S = 1.0
 
 #: Keys of the ``[calibration]`` head table (everything else is refused with a "did you mean")
 HEAD_KEYS = ("format", "version", "created_utc", "cablepose_version", "robot_name", "robot_file", "robot_sha256",
@@ -224,7 +234,7 @@ def read_calibration(path, robot: Robot) -> Calibration:
     if not isinstance(head, dict) or head.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: not a cablepose calibration file (missing [calibration] format = "
                                    f"{FORMAT!r})")
-    tables = ("calibration",) + tuple(tab for tab, _, _ in FILE_TABLES.values()) + (TENSION_TABLE,)
+    tables = ("calibration",) + tuple(tab for tab, _, _ in FILE_TABLES.values()) + (TENSION_TABLE, TENSION_DELAY_TABLE)
     _unknown(path, "top level", doc.keys(), tables)
     _unknown(path, "[calibration]", head.keys(), HEAD_KEYS)
     for key in ("observability_limit", "heldout_gain", "not_applied"):
@@ -273,6 +283,9 @@ def read_calibration(path, robot: Robot) -> Calibration:
     info = {k: v for k, v in head.items() if k != "observability_limit"}
     if TENSION_TABLE in doc:
         info["tension_offsets"] = _read_tension_table(path, doc[TENSION_TABLE], n)
+    if TENSION_DELAY_TABLE in doc:
+        info["tension_delay"] = _read_tension_table(path, doc[TENSION_DELAY_TABLE], 1, TENSION_DELAY_TABLE, "s",
+                                                    TENSION_DELAY_LIMIT_S)
     info["source"] = str(path)
     info.setdefault("groups", [])
     if not isinstance(info["groups"], list):
@@ -281,14 +294,16 @@ def read_calibration(path, robot: Robot) -> Calibration:
     return Calibration(n, out["value"], out["std"], est, out["prior"], out["prior_std"], info)
 
 
-def _read_tension_table(path, tab, n: int) -> dict:
-    """``[tension_offset]`` (N): validated like the other tables; as the info's ``tension_offsets``."""
-    where = f"[{TENSION_TABLE}]"
+def _read_tension_table(path, tab, n: int, table: str = TENSION_TABLE, unit: str = "N",
+                        limit: float = TENSION_OFFSET_LIMIT_N) -> dict:
+    """``[tension_offset]`` (N, one per cable) or ``[tension_delay]`` (s, one value): validated like
+    the other tables; as the info's ``tension_offsets`` / ``tension_delay``."""
+    where = f"[{table}]"
     if not isinstance(tab, dict):
         raise CalibrationFileError(f"{path}: {where}: expected a table, got {tab!r}")
     _unknown(path, where, tab.keys(), TABLE_KEYS)
-    if tab.get("unit") != "N":
-        raise CalibrationFileError(f"{path}: {where}.unit: expected 'N', got {tab.get('unit')!r}")
+    if tab.get("unit") != unit:
+        raise CalibrationFileError(f"{path}: {where}.unit: expected {unit!r}, got {tab.get('unit')!r}")
     out: dict = {}
     for key in ("value", "std", "prior", "prior_std"):
         v = tab.get(key)
@@ -299,9 +314,9 @@ def _read_tension_table(path, tab, n: int) -> dict:
             raise CalibrationFileError(f"{path}: {where}.{key}: expected {n} finite numbers, got {v!r}")
         if key in ("std", "prior_std") and not np.all(arr > 0):
             raise CalibrationFileError(f"{path}: {where}.{key}: standard deviations must be > 0, got {v!r}")
-        if np.any(np.abs(arr) > TENSION_OFFSET_LIMIT_N):
-            raise CalibrationFileError(f"{path}: {where}.{key}: {float(arr[np.argmax(np.abs(arr))]):g} N is out of "
-                                       f"range (at most {TENSION_OFFSET_LIMIT_N:g} N in magnitude)")
+        if np.any(np.abs(arr) > limit):
+            raise CalibrationFileError(f"{path}: {where}.{key}: {float(arr[np.argmax(np.abs(arr))]):g} {unit} is out "
+                                       f"of range (at most {limit:g} {unit} in magnitude)")
         out[key] = arr.tolist()
     e = tab.get("estimated")
     if not isinstance(e, list) or len(e) != n or not all(isinstance(x, bool) for x in e):

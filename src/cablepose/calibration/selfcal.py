@@ -70,6 +70,8 @@ from cablepose.calibration.solver import (
     solve_calibration,
     whitened_residuals,
 )
+from cablepose.calibration.tension_delay import QUASI_STATIC_SPACING_S as _DELAY_SPACING_S
+from cablepose.calibration.tension_delay import calibrate_tension_delay
 from cablepose.calibration.tension_offsets import calibrate_tension_offsets
 from cablepose.models.calibration_groups import DEFAULT_SELF_CALIBRATION_MODES, vector_groups
 from cablepose.models.measurements import sensor_mask
@@ -510,13 +512,27 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
                             "applied_groups": [], "not_applied": {}, "heldout_gain": {}})
         res = SelfCalibration(cal0, (), "no group of the calibration vector asked", True, (), cal0.info)
     say = progress if callable(progress) else (lambda msg: None)
-    say("self-calibration: load-cell offsets (tensions)")
     duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
     block = float(block_s) if block_s else max(1.0, duration / 16.0)
-    tc = tension_group(robot, t, Z, sensors, res.calibration, tensions_n, block, rate_halfwidth_s)
+    say("self-calibration: load-cell delay (tensions)")
+    td = tension_delay_group(robot, t, Z, sensors, res.calibration, tensions_n, block)
+    rep_d = GroupReport("tension_delay", td.applied, td.reason, td.heldout_gain, td.heldout_gain_folds,
+                        ((td.fold_values[0],), (td.fold_values[1],)) if td.fold_values else ())
+    timed = replace(robot, tension_delay_s=td.value()) if td.applied else robot
+    say("self-calibration: load-cell offsets (tensions)")
+    tc = tension_group(timed, t, Z, sensors, res.calibration, tensions_n, block, rate_halfwidth_s)
     rep = GroupReport("tensions", tc.applied, tc.reason, tc.heldout_gain, tc.heldout_gain_folds, tc.fold_values)
     info = dict(res.calibration.info)
     info["groups"] = list(info.get("groups") or []) + ["tensions"]
+    info["tension_delay"] = {"value": [td.value()], "std": [td.std_s if td.applied else td.prior_std_s],
+                             "prior": [td.prior_s], "prior_std": [td.prior_std_s], "estimated": [bool(td.applied)]}
+    info["tension_delay_calibration"] = {"estimate_s": td.delay_s, "estimate_std_s": td.std_s,
+                                         "heldout_t": td.heldout_t, "prior_chi2": td.prior_chi2, "rows": td.rows}
+    info["heldout_gain"] = {**(info.get("heldout_gain") or {}), "tension_delay": td.heldout_gain}
+    if td.applied:
+        info["applied_groups"] = list(info.get("applied_groups") or []) + ["tension_delay"]
+    else:
+        info["not_applied"] = {**(info.get("not_applied") or {}), "tension_delay": td.reason}
     info["tension_offsets"] = {"value": tc.value().tolist(),
                                "std": (tc.std_n if tc.applied else tc.prior_std_n).tolist(),
                                "prior": tc.prior_n.tolist(), "prior_std": tc.prior_std_n.tolist(),
@@ -531,7 +547,26 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     else:
         info["not_applied"] = {**(info.get("not_applied") or {}), "tensions": tc.reason}
     cal = replace(res.calibration, info=info)
-    return SelfCalibration(cal, tuple(res.groups) + (rep,), res.stop_reason, res.converged, res.staged, info)
+    return SelfCalibration(cal, tuple(res.groups) + (rep_d, rep), res.stop_reason, res.converged, res.staged, info)
+
+
+def tension_delay_group(robot: Robot, t, Z, sensors: str, calibration: Calibration, tensions_n, block_s: float):
+    """The ``tensions`` group's delay (:func:`cablepose.calibration.tension_delay.calibrate_tension_delay`)
+    at the smoother's poses (mode smooth's defaults, no tension rows) on the readings with
+    ``calibration`` applied; quasi-static samples are refused before the smoother runs. Returns its
+    :class:`~cablepose.calibration.tension_delay.TensionDelayCalibration`."""
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    t = np.asarray(t, dtype=float)
+    nan_poses = np.full((t.size, 6), np.nan)
+    if tensions_n is None or t.size < 20 or float(np.median(np.diff(t))) > _DELAY_SPACING_S:
+        return calibrate_tension_delay(robot, t, tensions_n, nan_poses, block_s=block_s)
+    Zm = np.array(Z, dtype=float)
+    Zm[:, ~sensor_mask(robot, sensors)] = np.nan
+    Zc = apply_calibration(robot, t, Zm, calibration)
+    sm = smooth_trajectory(robot, t, Zc, sensors=sensors)
+    X = np.where(sm.ok[:, None], sm.xyz_rpy, np.nan)
+    return calibrate_tension_delay(robot, t, np.asarray(tensions_n, dtype=float), X, block_s=block_s)
 
 
 #: the rows of the tensions group's poses: about this spacing (s) (every k-th row of a 1 kHz log,

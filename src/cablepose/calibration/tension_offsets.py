@@ -518,14 +518,19 @@ def calibrate_tension_offsets(robot: Robot, t, tensions_raw_n, xyz_rpy, measurem
 
 
 def robot_with_calibrated_tensions(robot: Robot, calibration) -> Robot:
-    """The robot whose load-cell offsets (``[tensions] offsets_n``: the tension rows' and the
-    slack rule's) are the calibration's ``tensions`` group where it was estimated (a
-    self-calibration's info, or a calibration file's ``[tension_offset]``), else ``robot``."""
-    to = None if calibration is None else (getattr(calibration, "info", None) or {}).get("tension_offsets")
-    if not to or not to.get("estimated") or not all(to["estimated"]):
-        return robot
-    value = np.asarray(to["value"], dtype=float)
-    if value.shape != (robot.n_cables,):
-        return robot
-    value.setflags(write=False)
-    return dataclasses.replace(robot, tension_offsets_n=value)
+    """The robot whose load-cell offsets (``[tensions] offsets_n``) and tension-stream delay
+    (``[tensions] delay_s``), the tension rows' and the slack rule's, are the calibration's
+    ``tensions`` group where it was estimated (a self-calibration's info, or a calibration
+    file's ``[tension_offset]`` / ``[tension_delay]``), else the robot file's."""
+    info = {} if calibration is None else (getattr(calibration, "info", None) or {})
+    out = robot
+    to = info.get("tension_offsets")
+    if to and to.get("estimated") and all(to["estimated"]):
+        value = np.asarray(to["value"], dtype=float)
+        if value.shape == (robot.n_cables,):
+            value.setflags(write=False)
+            out = dataclasses.replace(out, tension_offsets_n=value)
+    td = info.get("tension_delay")
+    if td and td.get("estimated") and all(td["estimated"]) and len(td["value"]) == 1:
+        out = dataclasses.replace(out, tension_delay_s=float(td["value"][0]))
+    return out

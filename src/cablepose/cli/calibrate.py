@@ -89,6 +89,10 @@ def run_calibration(robot, log, args, out=None):
         vals = ", ".join(f"{v:+.3g} +- {s:.2g}" for v, s in zip(to["value"], to["std"]))
         print(f"  tension offsets (N)              {vals}    "
               f"{'estimated' if all(to['estimated']) else 'not applied: kept at prior'}", file=out)
+    td = info.get("tension_delay")
+    if td:
+        print(f"  tension stream delay (ms)        {1e3 * td['value'][0]:+.3g} +- {1e3 * td['std'][0]:.2g}    "
+              f"{'estimated' if all(td['estimated']) else 'not applied: kept at the declared delay'}", file=out)
     if getattr(args, "startup", False):
         print_startup(res.calibration, out)
     if hasattr(res, "lines"):
