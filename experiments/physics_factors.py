@@ -76,6 +76,17 @@
 
     python experiments/physics_factors.py --tension-calibration [--work DIR] [--seeds 5] [--draws 2]
         [--regimes ...] [--e2e [--e2e-seeds K]] [--csv OUT.csv]
+
+   With ``--delays`` (ms, e.g. ``0,10,30``) the group's delay part instead
+   (``cablepose.calibration.selfcal.tension_delay_group``: the Newton-Euler balance at the smoother's
+   poses): per log the smoother runs once (sli, the readings as they are), then the load-cell
+   readings are drawn (``--draws``) from gt_tau with each true delay and the 4 Hz filter, the
+   estimator's robot file declaring the filter and a delay of 0. Per regime and true delay: runs,
+   applied, within 3 std (applied runs), mean |error| and std (ms); the true delay 0 is the
+   nothing-to-calibrate case (applied should be 0 of N). Regimes also ``driven 1 kHz ahrs100``.
+
+    python experiments/physics_factors.py --tension-calibration --delays 0,10,30 [--work DIR]
+        [--seeds 2] [--draws 2] [--regimes ...] [--csv OUT.csv]
 11. ``--speed LOG [LOG ...]``: the cost of the default statics rows in per-sample DK:
    ``estimate --mode dk`` with the default (auto) against ``--no-statics``, paired and
    interleaved (the order alternates), after a warm-up run of each: the pipeline's wall time (the
@@ -901,6 +912,76 @@ TCAL_REGIMES = {
 }
 
 
+TCAL_DELAY_REGIMES = dict(TCAL_REGIMES)
+TCAL_DELAY_REGIMES["driven 1 kHz ahrs100"] = "--dynamics --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic"
+
+
+def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delays_ms) -> list[dict]:
+    """Item 10 of the module docstring, ``--delays``: the tensions group's delay."""
+    from cablepose.calibration.params import Calibration, default_prior
+    from cablepose.calibration.selfcal import tension_delay_group, tension_delay_poses
+    from cablepose.cli import main as cli_main
+    from cablepose.io import read_log
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, 4.0, [0.0, 0.0, 0.0, 0.0])
+    robot = dataclasses.replace(load_robot(rfile), tension_delay_s=0.0)
+    n = robot.n_cables
+    errs = load_errors(robot, "realistic")
+    rows = []
+    for name in regimes:
+        opts = TCAL_DELAY_REGIMES[name].split()
+        cells = []
+        for seed in range(seeds):
+            log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
+            if not log_path.exists():
+                assert cli_main(["simulate", "--robot", str(rfile), *opts, "--seed", str(seed), "--quiet",
+                                 "--out", str(log_path)]) == 0
+            d = pd.read_parquet(log_path)
+            log = read_log(log_path, robot)
+            true_tau = d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
+            t = log.t
+            block = max(1.0, float(t[-1] - t[0]) / 16.0)
+            prior = default_prior(robot)
+            cal0 = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                               prior.prior_value.copy(), prior.prior_std.copy(), {})
+            t0 = time.perf_counter()
+            quasi = t.size < 20 or float(np.median(np.diff(t))) > 0.05
+            X = None if quasi else tension_delay_poses(robot, t, log.measurements, "sli", cal0)
+            sm_sec = time.perf_counter() - t0
+            for dms in delays_ms:
+                cell = dataclasses.replace(robot, tension_delay_s=1e-3 * float(dms))
+                for k in range(draws):
+                    raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + int(dms))
+                    t0 = time.perf_counter()
+                    td = tension_delay_group(robot, t, log.measurements, "sli", cal0, raw, block, poses=X)
+                    sec = time.perf_counter() - t0
+                    err_ms = 1e3 * (td.delay_s - 1e-3 * float(dms))
+                    row = dict(regime=name, seed=seed, draw=k, true_ms=float(dms), applied=td.applied,
+                               est_ms=1e3 * td.delay_s, std_ms=1e3 * td.std_s, err_ms=err_ms,
+                               within3=bool(abs(err_ms) <= 3e3 * td.std_s) if np.isfinite(err_ms) else False,
+                               heldout_t=td.heldout_t, rows_used=td.rows, seconds=sec, smoother_seconds=sm_sec,
+                               reason=td.reason)
+                    cells.append(row)
+                    rows.append(row)
+                    print(f"{name:22s} seed {seed} draw {k} true {dms:>4} ms: est {row['est_ms']:7.2f} +- "
+                          f"{row['std_ms']:5.2f} ms applied {td.applied!s:5s} within3 {row['within3']!s:5s} "
+                          f"t {td.heldout_t:5.2f} rows {td.rows} {sec:.1f} s (smoother {sm_sec:.1f} s): "
+                          f"{td.reason[:80]}", flush=True)
+        c = pd.DataFrame(cells)
+        for dms in delays_ms:
+            v = c[c.true_ms == float(dms)]
+            ap_ = v[v.applied]
+            print(f"## {name}, true delay {dms} ms (declared 0, 4 Hz filter declared): runs {len(v)}, applied "
+                  f"{int(v.applied.sum())}, within 3 std (applied) "
+                  f"{ap_.within3.mean() if len(ap_) else float('nan'):.2f}, all estimates {v.within3.mean():.2f}; "
+                  f"|err| applied {ap_.err_ms.abs().mean() if len(ap_) else float('nan'):.2f} ms, std applied "
+                  f"{ap_.std_ms.mean() if len(ap_) else float('nan'):.2f} ms", flush=True)
+    return rows
+
+
 def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool, e2e_seeds: int = 1) -> list[dict]:
     """Item 10 of the module docstring."""
     from cablepose.calibration.params import Calibration, default_prior
@@ -1040,7 +1121,16 @@ def main(argv=None) -> None:
     ap.add_argument("--e2e", action="store_true",
                     help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
     ap.add_argument("--e2e-seeds", type=int, default=1, help="with --e2e: on the first K seeds of each regime")
+    ap.add_argument("--delays", default=None,
+                    help="with --tension-calibration: the delay part instead, these true delays (ms, comma-separated)")
     a = ap.parse_args(argv)
+    if a.tension_calibration and a.delays:
+        regimes = list(TCAL_DELAY_REGIMES) if a.regimes == list(REGIMES) else a.regimes
+        rows = tension_delay_calibration(a.work, regimes, a.seeds, a.draws,
+                                         [float(v) for v in a.delays.split(",") if v.strip()])
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.tension_calibration:
         regimes = list(TCAL_REGIMES) if a.regimes == list(REGIMES) else a.regimes
         rows = tension_calibration(a.work, regimes, 5 if a.seeds == 3 and "--seeds" not in (argv or sys.argv) else

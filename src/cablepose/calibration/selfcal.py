@@ -550,23 +550,30 @@ def self_calibrate(robot: Robot, t, Z, *, sensors: str = "sli", groups=None, pri
     return SelfCalibration(cal, tuple(res.groups) + (rep_d, rep), res.stop_reason, res.converged, res.staged, info)
 
 
-def tension_delay_group(robot: Robot, t, Z, sensors: str, calibration: Calibration, tensions_n, block_s: float):
+def tension_delay_group(robot: Robot, t, Z, sensors: str, calibration: Calibration, tensions_n, block_s: float,
+                        poses=None):
     """The ``tensions`` group's delay (:func:`cablepose.calibration.tension_delay.calibrate_tension_delay`)
-    at the smoother's poses (mode smooth's defaults, no tension rows) on the readings with
-    ``calibration`` applied; quasi-static samples are refused before the smoother runs. Returns its
-    :class:`~cablepose.calibration.tension_delay.TensionDelayCalibration`."""
-    from cablepose.smoothing.smoother import smooth_trajectory
-
+    at the smoother's poses (:func:`tension_delay_poses`; or ``poses`` (N, 6) given) on the readings
+    with ``calibration`` applied; quasi-static samples are refused before the smoother runs.
+    Returns its :class:`~cablepose.calibration.tension_delay.TensionDelayCalibration`."""
     t = np.asarray(t, dtype=float)
-    nan_poses = np.full((t.size, 6), np.nan)
     if tensions_n is None or t.size < 20 or float(np.median(np.diff(t))) > _DELAY_SPACING_S:
-        return calibrate_tension_delay(robot, t, tensions_n, nan_poses, block_s=block_s)
+        return calibrate_tension_delay(robot, t, tensions_n, np.full((t.size, 6), np.nan), block_s=block_s)
+    X = tension_delay_poses(robot, t, Z, sensors, calibration) if poses is None else poses
+    return calibrate_tension_delay(robot, t, np.asarray(tensions_n, dtype=float), X, block_s=block_s)
+
+
+def tension_delay_poses(robot: Robot, t, Z, sensors: str, calibration: Calibration) -> np.ndarray:
+    """(N, 6) the poses the tension delay is timed against: the smoother's (mode smooth's
+    defaults, no tension rows) on the readings ``Z`` of ``sensors`` with ``calibration``
+    applied; NaN where the smoother has no pose."""
+    from cablepose.smoothing.smoother import smooth_trajectory  # GTSAM: loaded only for this group
+
     Zm = np.array(Z, dtype=float)
     Zm[:, ~sensor_mask(robot, sensors)] = np.nan
-    Zc = apply_calibration(robot, t, Zm, calibration)
-    sm = smooth_trajectory(robot, t, Zc, sensors=sensors)
-    X = np.where(sm.ok[:, None], sm.xyz_rpy, np.nan)
-    return calibrate_tension_delay(robot, t, np.asarray(tensions_n, dtype=float), X, block_s=block_s)
+    Zc = apply_calibration(robot, np.asarray(t, dtype=float), Zm, calibration)
+    sm = smooth_trajectory(robot, np.asarray(t, dtype=float), Zc, sensors=sensors)
+    return np.where(sm.ok[:, None], sm.xyz_rpy, np.nan)
 
 
 #: the rows of the tensions group's poses: about this spacing (s) (every k-th row of a 1 kHz log,

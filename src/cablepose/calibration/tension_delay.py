@@ -69,9 +69,9 @@ MIN_GAIN_T = 2.5
 PRIOR_SIGNIFICANCE = 0.01
 #: rows farther apart than this (s) are quasi-static samples: no motion to time the stream by
 QUASI_STATIC_SPACING_S = 0.05
-#: rows with a reading below this share of the mean reading are left out (a slack or nearly
-#: slack cable: its straight-line direction does not hold)
-MIN_TENSION_SHARE = 0.2
+#: rows with a reading below this multiple of ``slack_tension_n`` are left out (the slack
+#: rule's suspected slack: the cable's straight-line direction may not hold)
+SLACK_MARGIN = 1.5
 #: the twists' central differences span +-this (s), and the accelerations' differences of the
 #: twists the same (so that a 100 Hz and a 1 kHz log see the same differentiator)
 TWIST_SPAN_S = 0.01
@@ -79,9 +79,13 @@ TWIST_SPAN_S = 0.01
 #: (zero phase: no delay of its own; it removes the twice-differentiated pose noise)
 WINDOW_S = 0.1
 #: the std's floor (s), used in the significance test too: the accelerations of the smoother's
-#: states carry a timing error of their own (measured on simulated 100 Hz swings with a known
-#: delay: the estimate 2.5 ms early with the smoother's poses, 0.1-0.2 ms with the true ones)
-DELAY_STD_FLOOR_S = 0.0015
+#: states carry a timing error of their own. Measured on simulated logs with a known delay
+#: (``experiments/physics_factors.py --tension-calibration --delays``): 2.3-2.7 ms early on 100 Hz
+#: swings (0.1-0.2 ms at the true poses), 2.7-4.3 ms early on driven 100 Hz logs, 1.6 ms late on
+#: 1 kHz swings; the least-squares and block-sandwich std are 0.1-0.5 ms
+DELAY_STD_FLOOR_S = 0.002
+#: the cost is evaluated on rows this far apart (s)
+ROW_STRIDE_S = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -294,11 +298,9 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
                       f"stream by")
     raw = np.array(tensions_raw_n, dtype=float)
     W, w, M, ok = newton_euler_rows(robot, t, xyz_rpy, twist_body)
-    # taut cables only: a reading below MIN_TENSION_SHARE of the mean (slack or nearly) leaves
-    # its straight-line direction
+    # taut cables only (a suspected slack cable may leave its straight-line direction)
     with np.errstate(invalid="ignore"):
-        mean_tau = float(np.nanmean(np.abs(raw)))
-        ok = ok & np.isfinite(raw).all(axis=1) & (np.nanmin(raw, axis=1) > MIN_TENSION_SHARE * mean_tau)
+        ok = ok & np.isfinite(raw).all(axis=1) & (np.nanmin(raw, axis=1) > SLACK_MARGIN * robot.slack_tension_n)
     window = max(1, int(round(WINDOW_S / dt)))
     prof = _Profile(robot, t, raw, W, w, M, ok, window)
     margin = max(float(grid.max()), -float(grid.min()), 0.0) + 0.5 * WINDOW_S + TWIST_SPAN_S
@@ -310,9 +312,13 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
     if rows.size < 100 or np.unique(blk).size < 6:
         return refuse(f"too few moving rows with taut cables ({rows.size} in {np.unique(blk).size} blocks of "
                       f"{block:.3g} s)", rows=int(rows.size))
-    # every candidate's rows: the ones the whole grid reaches
+    # every candidate's rows: the ones the whole grid reaches, every ROW_STRIDE_S (the windowed
+    # rows between carry nothing more)
     for d in grid:
         rows = rows[prof.rows_e(d)[1][rows]]
+    stride = max(1, int(round(ROW_STRIDE_S / dt)))
+    rows = rows[::stride]
+    per_window = max(1.0, window / stride)
     blk = np.floor((t[rows] - t[0]) / block).astype(np.int64)
     # the whitening: the residuals' covariance (6 x 6) at the best grid point, one refit
     k0, _ = _grid_min(prof, rows, grid)
@@ -344,12 +350,12 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
         c1 = (prof.residual(df, te, prof.fit(df, tr)) ** 2).sum(axis=1)
         c0 = (prof.residual(prior, te, prof.fit(prior, tr)) ** 2).sum(axis=1)
         # the rows are correlated over the window: count the cost per window
-        gains.append(0.5 * float((c0 - c1).sum()) / window)
+        gains.append(0.5 * float((c0 - c1).sum()) / per_window)
         folds_d.append(df)
         bte = blk[fold != f]
         for j in np.unique(bte):
             m = bte == j
-            bg.append(0.5 * float((c0[m] - c1[m]).sum()) / window)
+            bg.append(0.5 * float((c0[m] - c1[m]).sum()) / per_window)
     bg_a = np.asarray(bg)
     t_gain = (float(bg_a.mean() / (bg_a.std(ddof=1) / np.sqrt(bg_a.size)))
               if bg_a.size >= 3 and bg_a.std(ddof=1) > 0 else nan)
