@@ -914,14 +914,46 @@ TCAL_REGIMES = {
 
 TCAL_DELAY_REGIMES = dict(TCAL_REGIMES)
 TCAL_DELAY_REGIMES["driven 1 kHz ahrs100"] = "--dynamics --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic"
+#: a quasi-static log whose cables stay taut (the 20 s quasi-static log above has a cable below
+#: 5 N throughout): 20 s of the eq. 18 path at 100 Hz from t = 2550 s, built here (not a CLI regime)
+TCAL_DELAY_REGIMES["quasi-static taut 100 Hz"] = None
+QS_TAUT_START_S = 2550.0
+
+
+def _delay_log(work: Path, name: str, rfile: Path, robot, seed: int):
+    """(t, readings, true tensions) of one ``--delays`` regime's log (simulated once, kept in ``work``)."""
+    from cablepose.cli import main as cli_main
+    from cablepose.io import read_log
+
+    log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
+    n = robot.n_cables
+    if TCAL_DELAY_REGIMES[name] is None:
+        from cablepose.io.logs import log_frame
+        from cablepose.sim.errors import load_errors
+        from cablepose.sim.simulate import simulate
+        from cablepose.sim.trajectories import Trajectory, paper_trajectory
+
+        if not log_path.exists():
+            tr = paper_trajectory(rate_hz=100.0)
+            k0 = int(round(QS_TAUT_START_S * 100.0))
+            seg = slice(k0, k0 + 2001)
+            part = Trajectory(np.asarray(tr.t[seg], dtype=float) - float(tr.t[k0]), tr.controlled[seg], {})
+            sim = simulate(dataclasses.replace(robot, tension_std_n=None), part, load_errors(robot, "realistic"), seed=seed)
+            log_frame(robot, sim.t, sim.measurements, sim.tensions_n, sim.truth).to_parquet(log_path)
+        log = read_log(log_path, robot)
+        return log.t, log.measurements, log.tensions_n  # the true tensions (no load-cell model in it)
+    if not log_path.exists():
+        assert cli_main(["simulate", "--robot", str(rfile), *TCAL_DELAY_REGIMES[name].split(), "--seed", str(seed),
+                         "--quiet", "--out", str(log_path)]) == 0
+    d = pd.read_parquet(log_path)
+    log = read_log(log_path, robot)
+    return log.t, log.measurements, d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
 
 
 def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delays_ms) -> list[dict]:
     """Item 10 of the module docstring, ``--delays``: the tensions group's delay."""
     from cablepose.calibration.params import Calibration, default_prior
     from cablepose.calibration.selfcal import tension_delay_group, tension_delay_poses
-    from cablepose.cli import main as cli_main
-    from cablepose.io import read_log
     from cablepose.sim.errors import load_errors
     from cablepose.sim.tensions import tension_readings
 
@@ -932,31 +964,23 @@ def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delay
     errs = load_errors(robot, "realistic")
     rows = []
     for name in regimes:
-        opts = TCAL_DELAY_REGIMES[name].split()
         cells = []
         for seed in range(seeds):
-            log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
-            if not log_path.exists():
-                assert cli_main(["simulate", "--robot", str(rfile), *opts, "--seed", str(seed), "--quiet",
-                                 "--out", str(log_path)]) == 0
-            d = pd.read_parquet(log_path)
-            log = read_log(log_path, robot)
-            true_tau = d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
-            t = log.t
+            t, Z, true_tau = _delay_log(work, name, rfile, robot, seed)
             block = max(1.0, float(t[-1] - t[0]) / 16.0)
             prior = default_prior(robot)
             cal0 = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
                                prior.prior_value.copy(), prior.prior_std.copy(), {})
             t0 = time.perf_counter()
             quasi = t.size < 20 or float(np.median(np.diff(t))) > 0.05
-            X = None if quasi else tension_delay_poses(robot, t, log.measurements, "sli", cal0)
+            X = None if quasi else tension_delay_poses(robot, t, Z, "sli", cal0)
             sm_sec = time.perf_counter() - t0
             for dms in delays_ms:
                 cell = dataclasses.replace(robot, tension_delay_s=1e-3 * float(dms))
                 for k in range(draws):
                     raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + int(dms))
                     t0 = time.perf_counter()
-                    td = tension_delay_group(robot, t, log.measurements, "sli", cal0, raw, block, poses=X)
+                    td = tension_delay_group(robot, t, Z, "sli", cal0, raw, block, poses=X)
                     sec = time.perf_counter() - t0
                     err_ms = 1e3 * (td.delay_s - 1e-3 * float(dms))
                     row = dict(regime=name, seed=seed, draw=k, true_ms=float(dms), applied=td.applied,

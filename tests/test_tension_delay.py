@@ -91,6 +91,27 @@ def test_quasi_static_samples_refuse_the_delay(robot):
     assert not out.applied and "no measured tensions" in out.reason
 
 
+def test_quasi_static_motion_at_100_hz_refuses_the_delay(robot):
+    """20 s of the eq. 18 path at 100 Hz with taut cables (tension rates about 1 N/s) and a 30 ms
+    load-cell delay: the tensions hardly move, so the delay is not determined (the fit alone
+    preferred 145 ms there) and the declared one is kept."""
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory
+
+    r = dataclasses.replace(robot, tension_std_n=np.full(4, 0.5), tension_filter_hz=4.0)
+    tr = paper_trajectory(rate_hz=100.0)
+    seg = slice(255000, 257001)
+    part = Trajectory(np.asarray(tr.t[seg], dtype=float) - float(tr.t[seg][0]), tr.controlled[seg], {})
+    sim = simulate(dataclasses.replace(r, tension_std_n=None), part, load_errors(r, "realistic"), seed=1)
+    assert sim.tensions_n.min() > 10.0  # taut: the refusal is not the slack rows'
+    raw = tension_readings(dataclasses.replace(r, tension_delay_s=0.03), sim.t, sim.tensions_n,
+                           load_errors(r, "realistic"), seed=2)
+    res = self_calibrate(r, sim.t, sim.measurements, sensors="sli", groups="tensions", tensions_n=raw)
+    rep = {g.group: g for g in res.groups}["tension_delay"]
+    assert not rep.applied and "hardly move" in rep.reason, rep.reason
+    assert res.calibration.info["tension_delay"]["estimated"] == [False]
+
+
 def _cal_with_delay(robot, delay_s, estimated=True):
     n = robot.n_cables
     pr = default_prior(robot)

@@ -31,7 +31,15 @@ Estimate: the profile cost over the candidate delays ``DELAY_GRID_S`` (every 2.5
 Gauss-Newton on d with the numerical derivative of the profile residuals. Its std is the
 sandwich of the held-out blocks' scores (the residuals are correlated over the swing's period:
 the least-squares std counts each row as independent), at least the least-squares std, with half
-the two folds' disagreement in quadrature, and at least :data:`DELAY_STD_FLOOR_S`.
+the two folds' disagreement in quadrature, at least :data:`DELAY_STD_FLOOR_S`, and at least the
+timing resolution s mean|x'| / mean(x'^2) (s the compensated readings' std, x' the windowed
+tensions' rate over the rows used): the shift of d that a model error of one reading's std
+following the tension rate would cause. The model error does not average out (a drifting pose
+error, the cables' own dynamics): on a simulated quasi-static log with taut cables (tension rates
+of 1 N/s) the fit preferred 145 +- 0.3 ms for a true 0, with held-out t = 4-6, while the
+resolution is 540 ms (swings: 1.3 ms, driven logs: 7.6 ms); beyond the prior std
+(:data:`DELAY_PRIOR_STD_S`) the group is refused before the held-out check ("the tensions hardly
+move").
 
 The rules every calibration group uses here (:mod:`cablepose.calibration.selfcal`): the delay of
 one fold (interleaved time blocks) must lower the other fold's whitened cost (counted per window
@@ -95,7 +103,8 @@ class TensionDelayCalibration:
     ``prior_std_s`` the declared delay and its prior std, ``applied`` whether every rule passed,
     ``reason`` the one-line why; ``heldout_gain`` (whitened cost, both folds), its ``heldout_t``,
     ``prior_chi2`` / ``prior_chi2_needed``, ``rows`` used, ``fold_values``, ``ls_std_s`` (the
-    least-squares std), ``nuisance`` (per-cable offset and gain)."""
+    least-squares std), ``resolution_s`` (the timing resolution, module docstring), ``nuisance``
+    (the offsets, mass and centre-of-mass corrections)."""
 
     delay_s: float
     std_s: float
@@ -111,6 +120,7 @@ class TensionDelayCalibration:
     rows: int = 0
     fold_values: tuple = ()
     ls_std_s: float = float("nan")
+    resolution_s: float = float("nan")
     nuisance: dict = field(default_factory=dict)
 
     def value(self) -> float:
@@ -320,6 +330,16 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
     rows = rows[::stride]
     per_window = max(1.0, window / stride)
     blk = np.floor((t[rows] - t[0]) / block).astype(np.int64)
+    # the timing resolution: how far a model error of one reading's std that follows the tension
+    # rate would move the delay (quasi-static motion: the rate is small, the resolution coarse)
+    x0, s_x = tension_stream(replace(robot, tension_offsets_n=None), t, raw)
+    xw, _ = _window_mean(np.nan_to_num(x0), np.isfinite(x0).all(axis=1), window)
+    rate = np.gradient(xw, t, axis=0)[rows]
+    resolution = float(np.mean(s_x) * np.mean(np.abs(rate)) / max(float(np.mean(rate * rate)), 1e-300))
+    if not resolution <= DELAY_PRIOR_STD_S:
+        return refuse(f"the tensions hardly move ({np.sqrt(np.mean(rate * rate)):.3g} N/s RMS): a model error of one "
+                      f"reading's std would shift the delay by {resolution * 1e3:.3g} ms, beyond its prior std "
+                      f"{DELAY_PRIOR_STD_S * 1e3:g} ms", rows=int(rows.size))
     # the whitening: the residuals' covariance (6 x 6) at the best grid point, one refit
     k0, _ = _grid_min(prof, rows, grid)
     for _ in range(2):
@@ -360,14 +380,14 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
     t_gain = (float(bg_a.mean() / (bg_a.std(ddof=1) / np.sqrt(bg_a.size)))
               if bg_a.size >= 3 and bg_a.std(ddof=1) > 0 else nan)
     spread = 0.5 * abs(folds_d[0] - folds_d[1])
-    std = max(float(np.hypot(std, spread)), DELAY_STD_FLOOR_S)
+    std = max(float(np.hypot(std, spread)), DELAY_STD_FLOOR_S, resolution)
     chi2 = ((d - prior) / std) ** 2
     need = float(chdtri(1, PRIOR_SIGNIFICANCE))
     total = float(sum(gains))
     fold_std = std * np.sqrt(2.0)
     step = float(np.median(np.diff(grid))) if grid.size > 1 else 0.0
     why = ""
-    if not grid.min() + 0.5 * step <= d <= grid.max() - 0.5 * step:
+    if k0 in (0, grid.size - 1) or not grid.min() + 0.5 * step <= d <= grid.max() - 0.5 * step:
         why = f"at the edge of the searched delays ({grid.min() * 1e3:g} to {grid.max() * 1e3:g} ms): {d * 1e3:.3g} ms"
     elif min(gains) <= 0 or total <= 1.0:
         why = (f"does not lower the held-out cost enough (folds {gains[0]:+.3g}, {gains[1]:+.3g}; needs > 0 each and "
@@ -386,4 +406,4 @@ def calibrate_tension_delay(robot: Robot, t, tensions_raw_n, xyz_rpy, *, twist_b
                 f"chi2 {chi2:.3g} against the declared {prior * 1e3:.3g} ms"),
         heldout_gain=total, heldout_gain_folds=(gains[0], gains[1]), heldout_t=t_gain, prior_chi2=float(chi2),
         prior_chi2_needed=need, rows=int(rows.size), fold_values=(float(folds_d[0]), float(folds_d[1])),
-        ls_std_s=ls_std, nuisance=nuisance)
+        ls_std_s=ls_std, resolution_s=resolution, nuisance=nuisance)
