@@ -83,7 +83,9 @@
    readings are drawn (``--draws``) from gt_tau with each true delay and the 4 Hz filter, the
    estimator's robot file declaring the filter and a delay of 0. Per regime and true delay: runs,
    applied, within 3 std (applied runs), mean |error| and std (ms); the true delay 0 is the
-   nothing-to-calibrate case (applied should be 0 of N). Regimes also ``driven 1 kHz ahrs100``.
+   nothing-to-calibrate case (applied should be 0 of N). Regimes also ``driven 1 kHz ahrs100`` and
+   ``quasi-static taut 100 Hz`` (20 s of the eq. 18 path whose cables stay taut).
+   ``--declared-filter-hz 0``: the estimator does not know the 4 Hz filter.
 
     python experiments/physics_factors.py --tension-calibration --delays 0,10,30 [--work DIR]
         [--seeds 2] [--draws 2] [--regimes ...] [--csv OUT.csv]
@@ -950,8 +952,10 @@ def _delay_log(work: Path, name: str, rfile: Path, robot, seed: int):
     return log.t, log.measurements, d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
 
 
-def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delays_ms) -> list[dict]:
-    """Item 10 of the module docstring, ``--delays``: the tensions group's delay."""
+def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delays_ms,
+                              declared_filter_hz: float = 4.0) -> list[dict]:
+    """Item 10 of the module docstring, ``--delays``: the tensions group's delay (the load cells
+    have a 4 Hz filter; the estimator's robot file declares ``declared_filter_hz``)."""
     from cablepose.calibration.params import Calibration, default_prior
     from cablepose.calibration.selfcal import tension_delay_group, tension_delay_poses
     from cablepose.sim.errors import load_errors
@@ -959,7 +963,8 @@ def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delay
 
     work.mkdir(parents=True, exist_ok=True)
     rfile = loadcell_robot(work, 4.0, [0.0, 0.0, 0.0, 0.0])
-    robot = dataclasses.replace(load_robot(rfile), tension_delay_s=0.0)
+    truth_robot = dataclasses.replace(load_robot(rfile), tension_delay_s=0.0)
+    robot = dataclasses.replace(truth_robot, tension_filter_hz=float(declared_filter_hz))
     n = robot.n_cables
     errs = load_errors(robot, "realistic")
     rows = []
@@ -976,14 +981,15 @@ def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delay
             X = None if quasi else tension_delay_poses(robot, t, Z, "sli", cal0)
             sm_sec = time.perf_counter() - t0
             for dms in delays_ms:
-                cell = dataclasses.replace(robot, tension_delay_s=1e-3 * float(dms))
+                cell = dataclasses.replace(truth_robot, tension_delay_s=1e-3 * float(dms))
                 for k in range(draws):
                     raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + int(dms))
                     t0 = time.perf_counter()
                     td = tension_delay_group(robot, t, Z, "sli", cal0, raw, block, poses=X)
                     sec = time.perf_counter() - t0
                     err_ms = 1e3 * (td.delay_s - 1e-3 * float(dms))
-                    row = dict(regime=name, seed=seed, draw=k, true_ms=float(dms), applied=td.applied,
+                    row = dict(regime=name, seed=seed, draw=k, true_ms=float(dms), declared_filter_hz=declared_filter_hz,
+                               applied=td.applied,
                                est_ms=1e3 * td.delay_s, std_ms=1e3 * td.std_s, err_ms=err_ms,
                                within3=bool(abs(err_ms) <= 3e3 * td.std_s) if np.isfinite(err_ms) else False,
                                heldout_t=td.heldout_t, rows_used=td.rows, seconds=sec, smoother_seconds=sm_sec,
@@ -998,10 +1004,12 @@ def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delay
         for dms in delays_ms:
             v = c[c.true_ms == float(dms)]
             ap_ = v[v.applied]
-            print(f"## {name}, true delay {dms} ms (declared 0, 4 Hz filter declared): runs {len(v)}, applied "
+            print(f"## {name}, true delay {dms} ms (declared 0; 4 Hz filter, {declared_filter_hz:g} Hz declared): runs "
+                  f"{len(v)}, applied "
                   f"{int(v.applied.sum())}, within 3 std (applied) "
                   f"{ap_.within3.mean() if len(ap_) else float('nan'):.2f}, all estimates {v.within3.mean():.2f}; "
-                  f"|err| applied {ap_.err_ms.abs().mean() if len(ap_) else float('nan'):.2f} ms, std applied "
+                  f"|err| applied {ap_.err_ms.abs().mean() if len(ap_) else float('nan'):.2f} ms (max "
+                  f"{ap_.err_ms.abs().max() if len(ap_) else float('nan'):.2f}), std applied "
                   f"{ap_.std_ms.mean() if len(ap_) else float('nan'):.2f} ms", flush=True)
     return rows
 
@@ -1145,13 +1153,15 @@ def main(argv=None) -> None:
     ap.add_argument("--e2e", action="store_true",
                     help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
     ap.add_argument("--e2e-seeds", type=int, default=1, help="with --e2e: on the first K seeds of each regime")
+    ap.add_argument("--declared-filter-hz", type=float, default=4.0,
+                    help="with --delays: the estimator's declared load-cell filter (the cells have 4 Hz)")
     ap.add_argument("--delays", default=None,
                     help="with --tension-calibration: the delay part instead, these true delays (ms, comma-separated)")
     a = ap.parse_args(argv)
     if a.tension_calibration and a.delays:
         regimes = list(TCAL_DELAY_REGIMES) if a.regimes == list(REGIMES) else a.regimes
         rows = tension_delay_calibration(a.work, regimes, a.seeds, a.draws,
-                                         [float(v) for v in a.delays.split(",") if v.strip()])
+                                         [float(v) for v in a.delays.split(",") if v.strip()], a.declared_filter_hz)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
