@@ -48,7 +48,9 @@ blocks; the folds agree within 3 std; the estimate differs from the declared del
 (chi-square, 1 dof, p = :data:`PRIOR_SIGNIFICANCE`, prior std :data:`DELAY_PRIOR_STD_S`); an
 estimate at the grid's edge is refused. Quasi-static samples (rows farther apart than
 ``QUASI_STATIC_SPACING_S``) are refused before any fit: nothing moves between them. The filter's
-bandwidth stays the declared one (not estimated).
+bandwidth stays the declared one: the data do not determine it (the inverse filter amplifies the
+readings' noise, so with the delay free a higher bandwidth than the true 4 Hz fitted a simulated
+swing better), and an undeclared filter's lag goes into the delay (29-33 ms for 4 Hz).
 """
 
 from __future__ import annotations
