@@ -5,11 +5,13 @@ Layout of the full vector c (P = 3n + 5 entries): length offsets (n, m), swivel 
 rad), the AHRS mounting rotation vector (3, rad), the AHRS delay (s), the swivel delay (s), the
 winch scale errors (n).
 
-``tensions`` (the load-cell offsets of the measured tensions, issue 21) is a group outside that
-vector: the kinematic model does not use the load cells, so it is solved after the others from
-the wrench balance at the calibrated poses (``cablepose.calibration.tension_offsets``) and kept
-in the calibration's info (``[tension_offset]`` of a calibration file). It is asked by name
-(``all`` stays the vector's groups)."""
+``tensions`` (the load cells of the measured tensions, issue 21: their stream's delay and their
+offsets) is a group outside that vector: the kinematic model does not use the load cells, so it
+is solved after the others, the delay from the Newton-Euler balance at the smoother's poses
+(``cablepose.calibration.tension_delay``), the offsets from the wrench balance at the calibrated
+poses (``cablepose.calibration.tension_offsets``), and kept in the calibration's info
+(``[tension_delay]`` and ``[tension_offset]`` of a calibration file). It is asked by name (``all``
+stays the vector's groups)."""
 
 from __future__ import annotations
 
