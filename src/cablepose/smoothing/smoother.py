@@ -135,6 +135,10 @@ DYNAMICS_STICTION_TENSION_N = 30.0
 DYNAMICS_STICTION_STD_SCALE = 30.0
 DYNAMICS_STICTION_AUTOCORRELATION = 0.5
 DYNAMICS_STICTION_MIN_PAIRS = 50
+#: a converged dynamics solve that moved the centre-of-mass offset by more than this (squared,
+#: in its posterior covariance) is followed by one more solve from there: the loose stop
+#: (DYNAMICS_STOP_SPREAD) ended the first while the poses still followed the offset
+DYNAMICS_OFFSET_RESOLVE_CHI2 = 9.21
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -441,6 +445,18 @@ def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndar
         tau[ok] = np.linalg.solve(G[ok], -np.einsum("nji,nj->ni", W[ok], wg[ok])[..., None])[..., 0]
         out[:, n:2 * n] = (tau < DYNAMICS_STICTION_TENSION_N) & np.isfinite(Zg[:, n:2 * n])
     return out
+
+
+def _offset_moved(dc: np.ndarray, cov) -> bool:
+    """Whether a solve moved the centre-of-mass offset by more than DYNAMICS_OFFSET_RESOLVE_CHI2
+    in its posterior covariance ``cov``."""
+    if cov is None or dc.size != np.shape(cov)[0]:
+        return False
+    try:
+        d2 = float(dc @ np.linalg.solve(cov, dc))
+    except np.linalg.LinAlgError:
+        return False
+    return d2 > DYNAMICS_OFFSET_RESOLVE_CHI2
 
 
 def _held_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -871,6 +887,7 @@ def smooth_trajectory(
         for _attempt in range(1 if physics is None else PHYSICS_ATTEMPTS):
             if physics is not None:
                 physics.refresh()  # the physics noise at this solve's start, held through it
+            c_start = values.c.copy() if use_chain and physics is not None and physics.n_global else None
             values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
                                        solve=prob.solve if use_chain else None, max_iterations=max_iterations,
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
@@ -884,6 +901,9 @@ def smooth_trajectory(
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
             total_it += rep.iterations
+            if (rep.converged and c_start is not None and _attempt + 1 < PHYSICS_ATTEMPTS
+                    and _offset_moved(values.c - c_start, getattr(prob, "global_covariance", None))):
+                continue  # the offset moved far from where this solve started: one more from there
             if rep.converged or rep.failed:
                 break
         stops.append(rep.stop_reason)
