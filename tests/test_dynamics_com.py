@@ -376,3 +376,25 @@ def test_stiction_held_swivels_do_not_pull_the_offset(robot):
     gauss = _quasi_static(robot, "table3_gaussian")
     g = smooth_trajectory(robot, gauss.t, gauss.measurements, sensors="sl", dynamics=True)
     assert "widened" not in g.stop_reason and g.physics["stiction_widened_swivels"] == "", g.stop_reason
+
+
+def test_a_solve_that_moved_the_offset_far_is_followed_by_another(robot, monkeypatch):
+    """Quasi-static sl, Table 3 Gaussian errors, the file's centre of mass (3, 4, 0) mm off: the
+    dynamics solve moves the offset by many of its std, and the loose stop (DYNAMICS_STOP_SPREAD)
+    ended it while the poses still followed. One more solve from there brings the poses closer to
+    the solve without any stop rule than the single solve did."""
+    import cablepose.smoothing.smoother as sm
+
+    sim = _quasi_static(robot, "table3_gaussian")
+    wrong = dataclasses.replace(robot, center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+
+    def run():
+        return sm.smooth_trajectory(wrong, sim.t, sim.measurements, sensors="sl", dynamics=True).xyz_rpy[:, :3]
+
+    now = run()
+    monkeypatch.setattr(sm, "DYNAMICS_OFFSET_RESOLVE_CHI2", np.inf)
+    single = run()
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_SPREAD", 0.0)
+    full = run()
+    d_now, d_single = np.linalg.norm(now - full, axis=1).mean(), np.linalg.norm(single - full, axis=1).mean()
+    assert d_now < 0.85 * d_single, (d_now, d_single)  # 10 s log: 0.13 against 0.18 mm
