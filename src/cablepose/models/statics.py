@@ -47,6 +47,8 @@ __all__ = [
     "channel_accelerations",
     "statics_motion_sigmas",
     "statics_rows_worth",
+    "motion_segments",
+    "reading_spikes",
     "MOTION_SCALES_S",
     "MOTION_K",
     "StaticsResidual",
@@ -125,6 +127,17 @@ MOTION_SCALES_S = (0.1, 0.3, 1.0)
 MOTION_K = 3.0
 #: Points per side of one fit at most (a longer window is subsampled evenly).
 _MOTION_POINTS = 12
+#: A channel's readings farther apart than this many of its median steps (and than the shortest
+#: fit half-width) are a gap in it (a NaN run, a dead or rejected stretch, a logger gap): its fits
+#: never reach across one (a quadratic through readings seconds apart on both sides shows nothing
+#: of the motion in between), and rows inside it take no value from the readings at its edges
+MOTION_GAP_STEPS = 5.0
+#: A reading farther than this many of its channel's std from what its neighbours say (the median
+#: of its 5 nearest readings, and the cubic through its 4 neighbours: :func:`reading_spikes`) is
+#: an isolated spike, left out of the fits: a 10 cm length spike read as a 400 m/s^2 acceleration
+#: took the statics rows from 3 s of rows around it. White noise gets this far from the cubic
+#: (1.4 std of noise) with a probability below 1e-12.
+MOTION_OUTLIER_K = 10.0
 #: Half-width (s) of the motion envelope: a row's motion bound is the largest of the rows within
 #: it (an oscillation's acceleration passes through zero twice a period; its rows are not static)
 MOTION_ENVELOPE_S = 0.5
@@ -234,14 +247,22 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     derivative d2 and its std s from the channel's reading std (``robot.channel_std``). The
     channel's acceleration there is the largest |d2| over the scales that exceeds k s (the motion
     the readings show), and at least the smallest s (the motion they cannot rule out); rows
-    between readings take the nearer reading's value. Angles (swivels, attitude) are unwrapped
-    first. Returns (N, m), in the channel's unit / s^2 (NaN for a channel with fewer than 4
-    readings). ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy
+    between readings take the nearer reading's value. The fits never reach across a gap in the
+    channel's readings (:data:`MOTION_GAP_STEPS`), rows inside one get NaN (the channel shows
+    nothing there), and isolated spikes (:func:`reading_spikes`) are left out of the fits.
+    Angles (swivels, attitude) are unwrapped first. Returns (N, m), in the channel's unit / s^2
+    (NaN for a channel with fewer than 4 readings). ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy
     reference (equal to rounding); None: the compiled one when registered."""
+    return _channel_accelerations(robot, t, Z, scales_s, k, kernel)[0]
+
+
+def _channel_accelerations(robot: Robot, t, Z, scales_s, k: float, kernel: str | None):
+    """:func:`channel_accelerations` and (N, m) bool the readings it took for spikes."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
     out = np.full((N, m), np.nan)
+    spikes = np.zeros((N, m), dtype=bool)
     std = robot.channel_std
     n = robot.n_cables
     for j in range(m):
@@ -254,12 +275,19 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
         dt = float(np.median(np.diff(tj)))
         if not dt > 0:
             continue
+        gap = max(MOTION_GAP_STEPS * dt, float(np.min(scales_s)))
+        segs = motion_segments(tj, gap)
+        keep = ~reading_spikes(z, segs, MOTION_OUTLIER_K * std[j], tj)
+        if not keep.all():  # the spikes are missing readings (a lone spike is no gap)
+            spikes[rows[~keep], j] = True
+            rows, tj, z = rows[keep], tj[keep], z[keep]
+            segs = motion_segments(tj, gap)
         best = np.zeros(rows.size)
         floor = np.full(rows.size, np.inf)
         for h in scales_s:
             half = max(2, int(round(h / dt)))
             stride = max(1, half // _MOTION_POINTS)
-            d2, sd = _second_derivative(tj, z, half, stride, kernel)
+            d2, sd = _segment_second_derivative(tj, z, segs, half, stride, kernel)
             sd = sd * std[j]
             sig = np.isfinite(d2) & (np.abs(d2) > k * sd)
             best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
@@ -267,11 +295,65 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
         val = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
         if rows.size == N:
             out[:, j] = val
-        else:  # the nearer reading's value
+        elif rows.size > 1:  # the nearer reading's value, except inside a gap
             pos = np.clip(np.searchsorted(tj, t), 1, rows.size - 1)
             near = np.where(np.abs(t - tj[pos - 1]) <= np.abs(tj[pos] - t), pos - 1, pos)
-            out[:, j] = val[near]
+            out[:, j] = np.where(np.abs(t - tj[near]) <= 0.5 * gap, val[near], np.nan)
+    return out, spikes
+
+
+def motion_segments(t, gap_s: float) -> np.ndarray:
+    """(K + 1,) the bounds of the stretches of one channel's reading times ``t`` (increasing)
+    between spacings longer than ``gap_s``: stretch k is ``t[b[k]:b[k + 1]]``."""
+    t = np.asarray(t, dtype=float)
+    inner = np.flatnonzero(np.diff(t) > gap_s) + 1
+    return np.concatenate([[0], inner, [t.size]]).astype(int)
+
+
+def reading_spikes(z, bounds, limit, t=None) -> np.ndarray:
+    """(K,) bool: the isolated spikes among one channel's finite readings ``z`` (at times ``t``,
+    default evenly spaced), stretch by stretch (``bounds``, :func:`motion_segments`): a reading
+    farther than ``limit`` both from the median of itself and its 2 neighbours each side (a step,
+    a ramp, a second spike next to it move that median with the readings) and from the cubic
+    through those 4 neighbours at its time (a smooth turn: a 35 deg, 1 Hz swing sampled at 20 Hz
+    moves the median by 3.4 deg, the cubic by 0.1 deg). A stretch's 2 readings at either end
+    (no neighbours on one side) are not judged."""
+    z = np.asarray(z, dtype=float)
+    t = np.arange(z.size, dtype=float) if t is None else np.asarray(t, dtype=float)
+    out = np.zeros(z.size, dtype=bool)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a < 5:
+            continue
+        zz, tt = z[a:b], t[a:b]
+        med = np.median(np.lib.stride_tricks.sliding_window_view(zz, 5), axis=1)  # rows 2 .. K - 3
+        i = np.arange(2, b - a - 2)
+        far = np.abs(zz[i] - med) > limit
+        if not far.any():
+            continue
+        i = i[far]
+        nb = np.stack([i - 2, i - 1, i + 1, i + 2])  # (4, K'): the neighbours
+        fit = np.zeros(i.size)
+        for k in range(4):  # Lagrange's cubic through the 4 neighbours, at t_i
+            wk = np.ones(i.size)
+            for q in range(4):
+                if q != k:
+                    wk *= (tt[i] - tt[nb[q]]) / (tt[nb[k]] - tt[nb[q]])
+            fit += wk * zz[nb[k]]
+        out[a + i[np.abs(zz[i] - fit) > limit]] = True
     return out
+
+
+def _segment_second_derivative(t, z, bounds, half: int, stride: int, kernel: str | None):
+    """:func:`_second_derivative` on each stretch of ``bounds`` (:func:`motion_segments`) alone:
+    no fit reaches across a gap (NaN d2 and inf std on a stretch of fewer than 4 readings)."""
+    if bounds.size == 2:
+        return _second_derivative(t, z, half, stride, kernel)
+    d2 = np.full(t.size, np.nan)
+    s = np.full(t.size, np.inf)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a >= 4:
+            d2[a:b], s[a:b] = _second_derivative(t[a:b], z[a:b], half, stride, kernel)
+    return d2, s
 
 
 def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K,
@@ -291,18 +373,20 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     over the smallest attachment radius. Each term enters in quadrature with the declared level (its largest channel: a bound,
     not an estimate), after the envelope: the largest bound within +-``MOTION_ENVELOPE_S`` (a
     swing's acceleration passes through zero twice a period; those rows are not static). Rows
-    with no usable channel (fewer than 4 finite readings in every window)
-    get an infinite std (no statics there). ``kernel``: as :func:`channel_accelerations`."""
+    with no usable channel (fewer than 4 finite readings in every window, or inside a gap of every
+    channel's readings: a logger gap, where nothing shows the motion) get an infinite std (no
+    statics there). ``kernel``: as :func:`channel_accelerations`."""
     Z = np.asarray(Z, dtype=float)
     N = Z.shape[0]
     n = robot.n_cables
     base = statics_sigmas(robot)
-    acc = channel_accelerations(robot, t, Z, scales_s, k, kernel)
+    acc, spikes = _channel_accelerations(robot, t, Z, scales_s, k, kernel)
     g = float(np.linalg.norm(GRAVITY_MPS2))
     with np.errstate(invalid="ignore"):
         lengths = acc[:, :n]
-        # a swivel's lever: the cable length (its reading, else the median of the lengths read)
-        L = Z[:, :n]
+        # a swivel's lever: the cable length (its reading, else the median of the lengths read;
+        # a spike is no reading)
+        L = np.where(spikes[:, :n], np.nan, Z[:, :n])
         Lmed = np.nanmedian(np.where(np.isfinite(L), L, np.nan)) if np.isfinite(L).any() else 1.0
         lever = np.where(np.isfinite(L), L, Lmed if np.isfinite(Lmed) else 1.0)
         swivels = acc[:, n:2 * n] * lever

@@ -1,0 +1,114 @@
+"""The statics rows' motion fits at the edges of what a log shows (issue 19's fault matrix with
+``statics="auto"``): gaps in a channel's readings, rows inside a logger gap, isolated spikes
+(models.statics.channel_accelerations, statics_motion_sigmas, reading_spikes)."""
+
+import numpy as np
+
+from cablepose.models.statics import (
+    MOTION_OUTLIER_K,
+    channel_accelerations,
+    motion_segments,
+    reading_spikes,
+    statics_motion_sigmas,
+    statics_rows_worth,
+)
+
+
+def _log(robot, N=1201, dt=0.05, seed=5):
+    """A slow, noisy path at 20 Hz (the fault matrix's rate): lengths and swivels on ramps and a
+    slow turn, readings with the robot's declared noise, the attitude nearly constant."""
+    rng = np.random.default_rng(seed)
+    t = dt * np.arange(N)
+    n = robot.n_cables
+    Z = np.empty((N, robot.n_channels))
+    for i in range(n):
+        Z[:, i] = 1.5 + 0.002 * (i + 1) * t + 0.03 * np.sin(0.05 * t + i)
+        Z[:, n + i] = 0.2 + 0.01 * np.cos(0.04 * t + i)
+    Z[:, 2 * n:] = np.array([0.01, -0.02, 0.3])
+    return t, Z + robot.channel_std * rng.standard_normal(Z.shape)
+
+
+def test_rows_inside_a_logger_gap_have_no_statics_rows(robot):
+    """Every reading NaN for 20 s (the fault matrix's gap): nothing shows the motion there, so
+    those rows get no statics rows (infinite std). They took the std of the gap's edges: the
+    smoother's statics rows then set the tilt inside a 50 s gap, 3.74 -> 5.40 cm mean error."""
+    t, Z = _log(robot)
+    Z[400:800] = np.nan
+    S = statics_motion_sigmas(robot, t, Z)
+    assert np.isinf(S[403:797]).all()
+    assert np.isfinite(S[:400]).all() and np.isfinite(S[800:]).all()
+    assert not statics_rows_worth(robot, S[403:797]).any()
+
+
+def test_no_fit_reaches_across_a_gap_in_a_channel(robot):
+    """A length accelerating at 0.5 m/s^2 until a 5 s NaN run, then at rest: each side's fitted
+    second derivative is its own stretch's (as if the log were cut there); a fit reaching across
+    the run (readings 5 s apart, the path's turn in between unseen) mixed the two."""
+    t = 0.05 * np.arange(601)
+    Z = np.tile(np.r_[np.full(robot.n_cables, 1.5), np.full(robot.n_cables, 0.2), 0.01, -0.02, 0.3], (t.size, 1))
+    Z[:300, 1] = 1.2 + 0.25 * t[:300] ** 2
+    Z[300:400, 1] = np.nan
+    acc = channel_accelerations(robot, t, Z)
+    before = channel_accelerations(robot, t[:300], Z[:300])
+    after = channel_accelerations(robot, t[400:], Z[400:])
+    np.testing.assert_allclose(acc[:300, 1], before[:, 1], rtol=1e-12)
+    np.testing.assert_allclose(acc[400:, 1], after[:, 1], rtol=1e-12)
+    np.testing.assert_allclose(acc[:300, 1], 0.5, rtol=1e-6)
+    assert (acc[400:, 1] < 0.05).all()
+    assert np.isnan(acc[303:397, 1]).all()  # inside the run: the channel shows nothing
+    assert np.isfinite(acc[303:397, 0]).all()  # the other channels still do
+
+
+def test_an_isolated_spike_is_left_out_of_the_motion_fits(robot):
+    """A 10 cm spike on one length reading (the fault gate drops it later) is a missing reading
+    for the motion fits: every row's statics std is that of the log without that reading. Read as
+    a reading it was a 400 m/s^2 acceleration, and the rows within 1.5 s lost their statics rows
+    (per-sample DK's rows around the spike were then up to 1.9 mm worse)."""
+    t, Z = _log(robot)
+    spiked, missing = Z.copy(), Z.copy()
+    spiked[600, 0] += 0.10
+    missing[600, 0] = np.nan
+    S = statics_motion_sigmas(robot, t, spiked)
+    np.testing.assert_allclose(S, statics_motion_sigmas(robot, t, missing), rtol=1e-12)
+    # a 30 deg swivel spike and a 1 m spike likewise
+    for j, dz in ((robot.n_cables + 1, np.deg2rad(30.0)), (0, 1.0)):
+        spiked, missing = Z.copy(), Z.copy()
+        spiked[300, j] += dz
+        missing[300, j] = np.nan
+        np.testing.assert_allclose(statics_motion_sigmas(robot, t, spiked), statics_motion_sigmas(robot, t, missing),
+                                   rtol=1e-12)
+
+
+def test_healthy_readings_steps_and_turns_are_no_spikes(robot):
+    """Noise at the declared std, a 2 cm step (a slip), a fast smooth swing at 20 Hz (its start a
+    fast ramp at the stretch's first readings): no reading is taken for a spike; a spike 2
+    readings from the stretch's end is, one at its last reading is not judged."""
+    t, Z = _log(robot, N=4001)
+    std = robot.channel_std
+    for j in range(robot.n_channels):
+        assert not reading_spikes(Z[:, j], motion_segments(t, 1.0), MOTION_OUTLIER_K * std[j]).any()
+    step = np.where(t < 30.0, 1.5, 1.52) + std[2] * np.random.default_rng(1).standard_normal(t.size)
+    assert not reading_spikes(step, motion_segments(t, 1.0), MOTION_OUTLIER_K * std[2]).any()
+    swing = np.deg2rad(35.0) * np.sin(2 * np.pi * 1.0 * t[:200])  # 1 Hz, +-35 deg at 20 Hz
+    assert not reading_spikes(swing, motion_segments(t[:200], 1.0), MOTION_OUTLIER_K * std[4]).any()
+    z = Z[:50, 0].copy()
+    z[47] += 0.1
+    z[49] += 0.1
+    assert np.flatnonzero(reading_spikes(z, motion_segments(t[:50], 1.0), MOTION_OUTLIER_K * std[0])).tolist() == [47]
+
+
+def test_motion_segments_split_at_long_spacings_only(robot):
+    t = np.r_[0.0, 0.01, 0.02, 0.5, 0.51, 0.52, 0.53]
+    assert motion_segments(t, 0.1).tolist() == [0, 3, 7]
+    assert motion_segments(t, 1.0).tolist() == [0, 7]
+
+
+def test_a_bursty_attitude_stream_is_one_stretch(robot):
+    """AHRS readings in bursts of 3 every 30 ms on a 1 kHz log (SPEC section 10): its spacing
+    median is 1 ms, but 28 ms is shorter than the shortest fit half-width, so no gap."""
+    t = 0.001 * np.arange(3000)
+    Z = np.tile(np.r_[np.full(robot.n_cables, 1.5), np.full(robot.n_cables, 0.2), 0.01, -0.02, 0.3], (t.size, 1))
+    att = slice(2 * robot.n_cables, None)
+    Z[(np.arange(t.size) % 30) >= 3, att] = np.nan
+    acc = channel_accelerations(robot, t, Z)
+    assert np.isfinite(acc[:, att]).all()
