@@ -43,7 +43,8 @@ def test_rows_inside_a_logger_gap_have_no_statics_rows(robot):
 def test_no_fit_reaches_across_a_gap_in_a_channel(robot):
     """A length accelerating at 0.5 m/s^2 until a 5 s NaN run, then at rest: each side's fitted
     second derivative is its own stretch's (as if the log were cut there); a fit reaching across
-    the run (readings 5 s apart, the path's turn in between unseen) mixed the two."""
+    the run (readings 5 s apart, the path's turn in between unseen) mixed the two. Rows inside
+    the run take the larger of its edges' values."""
     t = 0.05 * np.arange(601)
     Z = np.tile(np.r_[np.full(robot.n_cables, 1.5), np.full(robot.n_cables, 0.2), 0.01, -0.02, 0.3], (t.size, 1))
     Z[:300, 1] = 1.2 + 0.25 * t[:300] ** 2
@@ -55,8 +56,9 @@ def test_no_fit_reaches_across_a_gap_in_a_channel(robot):
     np.testing.assert_allclose(acc[400:, 1], after[:, 1], rtol=1e-12)
     np.testing.assert_allclose(acc[:300, 1], 0.5, rtol=1e-6)
     assert (acc[400:, 1] < 0.05).all()
-    assert np.isnan(acc[303:397, 1]).all()  # inside the run: the channel shows nothing
-    assert np.isfinite(acc[303:397, 0]).all()  # the other channels still do
+    # inside the run the channel shows nothing: no less motion than at its edges
+    np.testing.assert_allclose(acc[303:397, 1], max(acc[299, 1], acc[400, 1]), rtol=1e-12)
+    assert np.isfinite(statics_motion_sigmas(robot, t, Z)).all()  # the other channels still show the motion
 
 
 def test_an_isolated_spike_is_left_out_of_the_motion_fits(robot):

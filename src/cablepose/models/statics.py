@@ -248,8 +248,9 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     channel's acceleration there is the largest |d2| over the scales that exceeds k s (the motion
     the readings show), and at least the smallest s (the motion they cannot rule out); rows
     between readings take the nearer reading's value. The fits never reach across a gap in the
-    channel's readings (:data:`MOTION_GAP_STEPS`), rows inside one get NaN (the channel shows
-    nothing there), and isolated spikes (:func:`reading_spikes`) are left out of the fits.
+    channel's readings (:data:`MOTION_GAP_STEPS`); rows inside one take the larger of its two
+    edges' values (the channel shows nothing there: no less motion than at its edges is
+    assumed), and isolated spikes (:func:`reading_spikes`) are left out of the fits.
     Angles (swivels, attitude) are unwrapped first. Returns (N, m), in the channel's unit / s^2
     (NaN for a channel with fewer than 4 readings). ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy
     reference (equal to rounding); None: the compiled one when registered."""
@@ -257,12 +258,15 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
 
 
 def _channel_accelerations(robot: Robot, t, Z, scales_s, k: float, kernel: str | None):
-    """:func:`channel_accelerations` and (N, m) bool the readings it took for spikes."""
+    """:func:`channel_accelerations`, (N, m) bool the readings it took for spikes, and (N, m) bool
+    the rows inside a gap of the channel's readings (or before its first, after its last one by
+    more than half a gap)."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
     out = np.full((N, m), np.nan)
     spikes = np.zeros((N, m), dtype=bool)
+    in_gap = np.zeros((N, m), dtype=bool)
     std = robot.channel_std
     n = robot.n_cables
     for j in range(m):
@@ -295,11 +299,14 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k: float, kernel: str |
         val = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
         if rows.size == N:
             out[:, j] = val
-        elif rows.size > 1:  # the nearer reading's value, except inside a gap
+        elif rows.size > 1:  # the nearer reading's value; inside a gap, the larger of its edges'
             pos = np.clip(np.searchsorted(tj, t), 1, rows.size - 1)
             near = np.where(np.abs(t - tj[pos - 1]) <= np.abs(tj[pos] - t), pos - 1, pos)
-            out[:, j] = np.where(np.abs(t - tj[near]) <= 0.5 * gap, val[near], np.nan)
-    return out, spikes
+            inside = np.abs(t - tj[near]) > 0.5 * gap
+            between = inside & (t > tj[0]) & (t < tj[-1])
+            out[:, j] = np.where(between, np.fmax(val[pos - 1], val[pos]), val[near])
+            in_gap[:, j] = inside
+    return out, spikes, in_gap
 
 
 def motion_segments(t, gap_s: float) -> np.ndarray:
@@ -380,7 +387,7 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     N = Z.shape[0]
     n = robot.n_cables
     base = statics_sigmas(robot)
-    acc, spikes = _channel_accelerations(robot, t, Z, scales_s, k, kernel)
+    acc, spikes, in_gap = _channel_accelerations(robot, t, Z, scales_s, k, kernel)
     g = float(np.linalg.norm(GRAVITY_MPS2))
     with np.errstate(invalid="ignore"):
         lengths = acc[:, :n]
@@ -409,7 +416,8 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     half = int(round(MOTION_ENVELOPE_S / dt)) if dt > 0 else 0
     a_lin = _running_max(a_lin, half)
     alpha = np.where(np.isfinite(alpha), _running_max(np.nan_to_num(alpha), half), alpha)
-    usable = has_lin | has_att
+    # a row inside a gap of every channel it has a value of (a logger gap): nothing shows the motion
+    usable = (has_lin | has_att) & (np.isfinite(acc) & ~in_gap).any(axis=1)
     rG = float(np.linalg.norm(robot.center_of_mass_m))
     i_over_m = float(np.max(np.linalg.eigvalsh(robot.inertia_kg_m2))) / robot.mass_kg
     f_in = a_lin / g
