@@ -114,3 +114,25 @@ def test_a_bursty_attitude_stream_is_one_stretch(robot):
     Z[(np.arange(t.size) % 30) >= 3, att] = np.nan
     acc = channel_accelerations(robot, t, Z)
     assert np.isfinite(acc[:, att]).all()
+
+
+def test_the_motion_priors_loosening_leaves_the_channel_gate_its_rounds(robot):
+    """A 25 cm jump (the motion prior is loosened over it, up to max_gate_rounds times) and a 10 cm
+    length spike far from it: the channel gate still runs and drops the spike (with one gate round
+    here: the loosening takes its own). When the loosening used the gate's rounds the spike stayed (fault matrix jump_25cm: a sigma3 spike's row refused
+    ``inconsistent`` with the statics rows on)."""
+    from cablepose.sim import faults as F
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    full = paper_trajectory(rate_hz=20.24)
+    n = 1200
+    tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
+    J = F.jump(robot, tr, load_errors(robot, "table3_gaussian"), 1, n // 2, offset_m=(0.0, 0.0, 0.25))
+    Z = J.measurements.copy()
+    Z[200, 1] += 0.10
+    s = smooth_trajectory(robot, J.t, Z, marginals=False, max_gate_rounds=1)  # one round: the loosening's
+    assert s.stop_reason.count("motion prior loosened") == 1
+    assert "dropped:l2" in s.flags[200]
+    assert s.status[200].ok

@@ -538,7 +538,8 @@ def smooth_trajectory(
     with failed rows interpolated. ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, as
     GTSAM's ``noiseModel.Robust``) or a :class:`~cablepose.solvers.robust.RobustLoss`.
     ``gate_probability``: chi-square gate of each channel's whitened residual after
-    convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds; when more
+    convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds (and as many
+    re-solves with the motion prior loosened, which do not count against them); when more
     than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
     prior or the noise model is at fault, not the channels) and ``stop_reason`` says so.
     ``implementation``: ``vectorized`` (the compiled chain solver of
@@ -778,7 +779,12 @@ def smooth_trajectory(
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
         total_it += rep.iterations
-    for rnd in range(max_gate_rounds + 1):
+    # the motion prior's loosening and the channel gate have a budget of max_gate_rounds re-solves
+    # each: on a log with a jump the loosening alone used all 3 rounds, the channel gate never ran
+    # and a reading beyond it stayed (fault matrix jump_25cm: a sigma3 spike the split-log runs
+    # drop had its row refused ``inconsistent``)
+    gate_rounds = loosened = 0
+    for rnd in range(2 * max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
         # with the physics: up to PHYSICS_ATTEMPTS solves, each from the last one's values with the
@@ -820,9 +826,9 @@ def smooth_trajectory(
             stops[-1] = rep.stop_reason
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
-        if gate is None or rnd == max_gate_rounds:
+        if gate is None or gate_rounds == max_gate_rounds:
             break
-        if motion_gate_d2 is not None and prob.wnoa and N > 1:
+        if motion_gate_d2 is not None and prob.wnoa and N > 1 and loosened < max_gate_rounds:
             # the motion prior's own gate: a WNOA factor whose whitened error is beyond the
             # chi-square(12) gate is an abrupt change of motion (a jump, a push) the prior cannot
             # follow; its q is scaled until it fits (d2 -> 12) and the log re-solved before any
@@ -836,6 +842,7 @@ def smooth_trajectory(
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
                                      implementation, weak_rows, motion_dof, extra, physics)
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
+                loosened += 1
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
         out = np.zeros((N, m), dtype=bool)
@@ -858,6 +865,7 @@ def smooth_trajectory(
             break
         dropped |= out
         Zg = np.where(out, np.nan, Zg)
+        gate_rounds += 1
         rep.bayes_net = None  # re-solving: free this solve's linear system first
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith(("gate", "motion prior")) else f"re-solve {i} after the gate: {s}"
