@@ -18,7 +18,7 @@
 
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
-    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
+    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl] [--com-axes xyz]
     python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (mode smooth)
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
@@ -490,15 +490,23 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+#: ``--com-axes``: the components of the dynamics' centre-of-mass offset the "dynamics" arms
+#: estimate (None: the smoother's default, x and y; "xyz": all three, the behaviour before)
+COM_AXES = None
+
+
 @contextlib.contextmanager
 def _dynamics_com(on: bool):
     """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
-    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    default; its components ``COM_AXES``) or fixed at the robot file's (its std in the
+    per-interval noise: the behaviour before)."""
     import cablepose.pipeline as pl
 
     orig = pl.smoother_params
     if not on:
         pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    elif COM_AXES:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com_axes=COM_AXES)
     try:
         yield
     finally:
@@ -511,7 +519,7 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
     from cablepose.models.rotations import rotation_from_rpy
     from cablepose.sim.dynamics import simulate_swing
     from cablepose.smoothing.chain import ChainProblem, ChainValues
-    from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms
+    from cablepose.smoothing.physics import COM_AXES as SHIPPED, DynamicsTerms, PhysicsTerms
     from cablepose.smoothing.smoother import smooth_trajectory
 
     lg = read_log(log, robot)
@@ -537,21 +545,23 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
-                              ("exact mass model", exact, False)):
+        axes_shipped = "".join("xyz"[a] for a in SHIPPED)
+        for rname, r, com in (("declared", robot, ()), (f"declared, com {axes_shipped} estimated", robot, SHIPPED),
+                              ("declared, com xyz estimated", robot, (0, 1, 2)), ("exact mass model", exact, ())):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=bool(com), com_axes=com or (0, 1, 2))]) \
+                    if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
                 values = ChainValues.from_matrices(M, V)
                 if dyn and com:
-                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(len(com))))
                 else:
                     S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:27s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
 
@@ -1127,6 +1137,8 @@ def main(argv=None) -> None:
     ap.add_argument("--statics-ratio", type=Path, default=None, metavar="LOG",
                     help="only DK without / with statics on a quasi-static LOG against the statics bound")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
+    ap.add_argument("--com-axes", default=None,
+                    help="with --dynamics: the centre-of-mass offset's components estimated (default xy; xyz: before)")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     ap.add_argument("--tensions", action="store_true",
                     help="only the measured-tension case (item 6 of the module docstring)")
@@ -1221,6 +1233,8 @@ def main(argv=None) -> None:
             statics_ratio(make_log(a.work, "quasi-static gauss", False), robot, ("sl", "si"))
         return
     if a.dynamics is not None or a.smoother_statics is not None:
+        global COM_AXES
+        COM_AXES = a.com_axes
         if a.dynamics is not None:
             rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
         else:

@@ -76,19 +76,60 @@ def test_estimated_com_leaves_its_share_out_of_the_noise(robot):
     assert (b.sigmas <= a.sigmas).all() and (b.sigmas < 0.5 * a.sigmas).any()
 
 
-@pytest.mark.parametrize("floor", [0.0, 40.0])
-def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
+def test_pinned_components_noise_is_their_exact_linear_effect(robot):
+    """``com_pinned_std_m``: the w_hat columns of the offset (``_com_dwh``) are the numerical
+    derivative of w_hat w.r.t. r_G, and each row's variance grows by sum_a (c_a d w_hat / d r_G,a)^2:
+    a pinned z adds to the noise of the rows it moves (the moving intervals' force rows, the
+    moments of a tilted platform)."""
+    from cablepose.models.dynamics import _com_dwh, _pose_parts, accelerations
+
+    R0, p0, W0, R1, p1, W1 = _intervals(np.random.default_rng(8), 20)
+    dt = 0.01
+
+    def what(rG):
+        om, al, aG, tq = accelerations(robot, W0, W1, dt, rG)
+        f0, RrG0, wh0 = _pose_parts(robot, R0, aG, tq, rG)
+        f1, RrG1, wh1 = _pose_parts(robot, R1, aG, tq, rG)
+        return 0.5 * (wh0 + wh1), (R0, R1, f0, f1, RrG0, RrG1, al, om)
+
+    rG = robot.center_of_mass_m
+    d = _com_dwh(*what(rG)[1])
+    h = 1e-4
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        num = (what(rG + e)[0] - what(rG - e)[0]) / (2 * h)
+        np.testing.assert_allclose(d[:, :, j], num, rtol=1e-6, atol=1e-9)
+    pin = np.array([0.0, 0.0, robot.center_of_mass_std_m])
+    a = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False, com_std_m=0.0)
+    b = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False, com_std_m=0.0, com_pinned_std_m=pin)
+    iso = dynamics_residual(robot, R0, p0, W0, R1, p1, W1, dt, jacobians=False)
+    np.testing.assert_allclose(b.sigmas ** 2 - a.sigmas ** 2, (pin[2] * d[:, :, 2]) ** 2, rtol=1e-9, atol=1e-18)
+    assert (b.sigmas > a.sigmas * (1 + 1e-3)).any() and (b.sigmas >= a.sigmas).all()
+    # the isotropic 5 mm share is much wider in the moments (its horizontal part is a tilt)
+    assert np.median(iso.sigmas[:, 3:5] / b.sigmas[:, 3:5]) > 1.5
+
+
+@pytest.mark.parametrize("floor, axes", [(0.0, (0, 1, 2)), (40.0, (0, 1, 2)), (40.0, (0, 1))])
+def test_compiled_com_columns_equal_the_numpy_model(robot, floor, axes):
     """The compiled twin's dr_G Jacobian and its global blocks (coupling C, H_gg, g_c, with the
     offset's prior) equal the numpy path's, first with the noise evaluated, then held; the costs
-    too; and the compiled residual's numerical derivative w.r.t. dr_G is its Jacobian."""
+    too; and the compiled residual's numerical derivative w.r.t. dr_G is its Jacobian. With only
+    x and y estimated (the smoother's default), the global blocks are those two columns and the
+    noise counts the pinned z's share, the same in both."""
     values, t = _chain(robot, np.random.default_rng(5))
     N = len(t)
-    terms = {k: DynamicsTerms(robot, t, tension_floor_n=floor, kernel=k, estimate_com=True) for k in ("numba", "numpy")}
-    assert all(d.n_global == 3 for d in terms.values())
+    G = len(axes)
+    pinned = np.array([0.0 if a in axes else robot.center_of_mass_std_m for a in range(3)])
+    terms = {k: DynamicsTerms(robot, t, tension_floor_n=floor, kernel=k, estimate_com=True, com_axes=axes)
+             for k in ("numba", "numpy")}
+    assert all(d.n_global == G for d in terms.values())
+    values = values.with_globals(OFFSET[list(axes)])
+    off = np.where(pinned > 0, 0.0, OFFSET)
     ref = dynamics_residual_chain(robot, values.R, values.p, values.W, np.diff(t), correlation_s=DYNAMICS_CORRELATION_S,
-                                  tension_floor_n=floor, com_offset_m=OFFSET, com_jacobian=True, com_std_m=0.0,
-                                  penalty_com_std_m=robot.center_of_mass_std_m)
-    _, got = terms["numba"].compiled(values.R, values.p, values.W, True, store_jacobians=True, com=OFFSET)
+                                  tension_floor_n=floor, com_offset_m=off, com_jacobian=True, com_std_m=0.0,
+                                  penalty_com_std_m=robot.center_of_mass_std_m, com_pinned_std_m=pinned)
+    _, got = terms["numba"].compiled(values.R, values.p, values.W, True, store_jacobians=True, com=off)
     ok = ref.valid
     assert ok.all()
     if floor > 0:
@@ -105,7 +146,7 @@ def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
         out = {}
         for k, d in terms.items():
             D, U, g = np.zeros((N, 12, 12)), np.zeros((N - 1, 12, 12)), np.zeros((N, 12))
-            glob = GlobalBlocks.zeros(N, 12, 3)
+            glob = GlobalBlocks.zeros(N, 12, G)
             c = d.add_to_chain(values, D, U, g, glob)
             out[k] = (c, d.cost(values), D, U, g, glob.C, glob.H, glob.g)
         a, b = out["numba"], out["numpy"]
@@ -116,12 +157,12 @@ def test_compiled_com_columns_equal_the_numpy_model(robot, floor):
     d = terms["numba"]
     h = 1e-3  # quadratic in dr_G: exact central differences (as above)
     num = np.empty((N - 1, got.residual.shape[1], 3))
-    base = d.compiled(values.R, values.p, values.W, True, store_jacobians=True, com=OFFSET)[1]
+    base = d.compiled(values.R, values.p, values.W, True, store_jacobians=True, com=off)[1]
     same = np.ones(base.residual.shape, dtype=bool)
     for j in range(3):
         e = np.zeros(3)
         e[j] = h
-        up, dn = (d.compiled(values.R, values.p, values.W, False, com=OFFSET + s * e)[1].residual for s in (1, -1))
+        up, dn = (d.compiled(values.R, values.p, values.W, False, com=off + s * e)[1].residual for s in (1, -1))
         num[:, :, j] = (up - dn) / (2 * h)
         same &= ((up > 0) == (base.residual > 0)) & ((dn > 0) == (base.residual > 0))
     same[:, :6] = True
@@ -264,7 +305,12 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         meta = read_provenance(out)
         if dyn:
             assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor",
-                                        "com_offset_prior_chi2", "com_offset_role"}
+                                        "com_offset_prior_chi2", "com_offset_role", "com_offset_axes",
+                                        "stiction_widened_swivels"}
+            # x and y estimated; z at the file's value (offset 0, the prior's std)
+            assert est.physics["com_offset_axes"] == "xy"
+            assert est.physics["com_offset_m"][2] == 0.0
+            assert est.physics["com_offset_std_m"][2] == robot.center_of_mass_std_m
             for k, v in est.physics.items():
                 if isinstance(v, str):
                     assert meta["physics"][k] == v
@@ -276,16 +322,79 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
             assert est.physics == {} and "physics" not in meta
 
 
-def test_offset_is_not_estimated_without_a_measured_tilt(robot):
-    """sl (no AHRS): a horizontal offset is a tilt of the equilibrium, which the log cannot tell
-    apart, so the smoother keeps the file's centre of mass (no offset in the result), as with
-    ``dynamics_com=False``."""
+def test_offset_is_estimated_without_a_measured_tilt_too(robot):
+    """sl (no AHRS), 8 s of the swing, the estimator's file off by (3, 4, 0) mm and +2% mass: the
+    smoother estimates the offset's x and y here too (the swing's motion separates them from the
+    tilt; on 3 s they did not yet): the file's error within 3 std, z at the file's value; the poses
+    no worse than with the
+    wrong file's centre of mass fixed (``dynamics_com=False``), which counts its error as white
+    noise per interval."""
+    from cablepose.evaluation import ape
     from cablepose.sim.dynamics import simulate_swing
     from cablepose.smoothing.smoother import smooth_trajectory
 
-    sw = simulate_swing(robot, 1.0, 100.0)
+    sw = simulate_swing(robot, 8.0, 100.0)
     Z = sw.clean + np.random.default_rng(3).normal(size=sw.clean.shape) * robot.channel_std
-    a = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True)
-    b = smooth_trajectory(robot, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
-    assert a.physics == {} and "centre-of-mass offset" not in a.stop_reason
-    np.testing.assert_array_equal(a.xyz_rpy, b.xyz_rpy)
+    err = np.array([0.003, 0.004, 0.0])
+    wrong = dataclasses.replace(robot, mass_kg=1.02 * robot.mass_kg, center_of_mass_m=robot.center_of_mass_m + err)
+    a = smooth_trajectory(wrong, sw.t, Z, sensors="sl", dynamics=True)
+    assert "not converged" not in a.stop_reason and a.physics["com_offset_axes"] == "xy"
+    c, s = np.array(a.physics["com_offset_m"]), np.array(a.physics["com_offset_std_m"])
+    assert (np.abs(c + err)[:2] <= 3 * s[:2]).all() and (s[:2] < 0.5 * robot.center_of_mass_std_m).all(), (c, s)
+    assert c[2] == 0.0 and s[2] == robot.center_of_mass_std_m
+    b = smooth_trajectory(wrong, sw.t, Z, sensors="sl", dynamics=True, dynamics_com=False)
+    assert b.physics == {} and "centre-of-mass offset" not in b.stop_reason
+    assert ape(a.xyz_rpy, sw.truth)[0].mean() <= ape(b.xyz_rpy, sw.truth)[0].mean()
+
+
+def _quasi_static(robot, errors, seconds=10.0):
+    from cablepose.sim.errors import load_errors, shipped_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import paper_trajectory
+
+    return simulate(robot, paper_trajectory(rate_hz=100.0, duration_s=seconds), load_errors(robot, shipped_errors(errors)),
+                    seed=2)
+
+
+def test_stiction_held_swivels_do_not_pull_the_offset(robot):
+    """Quasi-static sl with ``realistic`` errors: two cables stay below 30 N and their swivels are
+    held by stiction (one error correlated over the log). Counted as white noise they pulled the
+    offset and the tilt with it (sl 2.09x the smoother's error without the dynamics on 20 s);
+    their residuals' autocorrelation now widens them in the dynamics solve, and the dynamics is
+    no worse than without it. With Gaussian errors on the same path the same cables are white:
+    nothing is widened."""
+    from cablepose.evaluation import ape
+    from cablepose.smoothing.smoother import smooth_trajectory
+
+    sim = _quasi_static(robot, "realistic")
+    plain = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl")
+    dyn = smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", dynamics=True)
+    assert "widened" in dyn.stop_reason and "stiction" in dyn.stop_reason, dyn.stop_reason
+    assert dyn.physics["stiction_widened_swivels"] == "sigma2,sigma4", dyn.physics
+    e_plain, e_dyn = ape(plain.xyz_rpy, sim.truth), ape(dyn.xyz_rpy, sim.truth)
+    assert e_dyn[0].mean() <= 1.03 * e_plain[0].mean() and e_dyn[1].mean() <= 1.03 * e_plain[1].mean()
+    gauss = _quasi_static(robot, "table3_gaussian")
+    g = smooth_trajectory(robot, gauss.t, gauss.measurements, sensors="sl", dynamics=True)
+    assert "widened" not in g.stop_reason and g.physics["stiction_widened_swivels"] == "", g.stop_reason
+
+
+def test_a_solve_that_moved_the_offset_far_is_followed_by_another(robot, monkeypatch):
+    """Quasi-static sl, Table 3 Gaussian errors, the file's centre of mass (3, 4, 0) mm off: the
+    dynamics solve moves the offset by many of its std, and the loose stop (DYNAMICS_STOP_SPREAD)
+    ended it while the poses still followed. One more solve from there brings the poses closer to
+    the solve without any stop rule than the single solve did."""
+    import cablepose.smoothing.smoother as sm
+
+    sim = _quasi_static(robot, "table3_gaussian")
+    wrong = dataclasses.replace(robot, center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
+
+    def run():
+        return sm.smooth_trajectory(wrong, sim.t, sim.measurements, sensors="sl", dynamics=True).xyz_rpy[:, :3]
+
+    now = run()
+    monkeypatch.setattr(sm, "DYNAMICS_OFFSET_RESOLVE_CHI2", np.inf)
+    single = run()
+    monkeypatch.setattr(sm, "DYNAMICS_STOP_SPREAD", 0.0)
+    full = run()
+    d_now, d_single = np.linalg.norm(now - full, axis=1).mean(), np.linalg.norm(single - full, axis=1).mean()
+    assert d_now < 0.85 * d_single, (d_now, d_single)  # 10 s log: 0.13 against 0.18 mm
