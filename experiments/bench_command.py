@@ -17,7 +17,8 @@ The log of each size is the simulated eq. 18 log of ``--errors`` (seed 1): ``rea
 ``first_run.py`` writes, the others the ones ``bench_all.py`` writes; ``--log`` gives a file instead.
 ``--args`` adds options to both commands (a baseline that does not know an option fails that mode),
 ``--now-args`` to the working tree's only (e.g. ``--now-args=--no-statics`` against a baseline
-that has no statics rows).
+that has no statics rows). ``--baseline-dir DIR`` runs the baseline from a folder that holds its
+``cablepose`` package (e.g. an export's ``src``) instead of exporting ``--baseline-rev`` itself.
 """
 
 from __future__ import annotations
@@ -47,6 +48,15 @@ def bench_log(samples: int, errors: str) -> Path:
     return bench_all_log(samples, errors, 1)
 
 
+def baseline_dir_env(folder: Path) -> dict:
+    """Environment for a child process that imports the ``cablepose`` package in ``folder``."""
+    if not (folder / "cablepose" / "__init__.py").exists():
+        raise SystemExit(f"--baseline-dir {folder}: no cablepose/__init__.py there")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(folder.resolve()) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
 def speedups(base: list[float], now: list[float]) -> list[float]:
     """Per-pair speed-ups baseline / now (above 1: now is faster)."""
     return [b / a for a, b in zip(now, base)]
@@ -59,7 +69,10 @@ def summary(ratios: list[float]) -> tuple[str, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--baseline-rev", required=True)
+    ap.add_argument("--baseline-rev", required=True, help="the baseline's git revision (its name in the table)")
+    ap.add_argument("--baseline-dir", default=None,
+                    help="a folder holding the baseline's cablepose package (e.g. an exported tree's src/); "
+                         "default: export --baseline-rev")
     ap.add_argument("--modes", default="dk,batch")
     ap.add_argument("--samples", default="4000", help="comma-separated log sizes (rows)")
     ap.add_argument("--errors", default="realistic", help="the simulated log's error model (default realistic)")
@@ -78,7 +91,8 @@ def main() -> None:
             [(bench_log(int(n), args.errors), int(n)) for n in args.samples.split(",")])
     extra = {"now": shlex.split(args.args) + shlex.split(args.now_args), "base": shlex.split(args.args)}
     tmp = Path(tempfile.mkdtemp(prefix="bench_command_"))
-    envs = {"now": dict(os.environ), "base": revision_env(args.baseline_rev)}
+    envs = {"now": dict(os.environ), "base": revision_env(args.baseline_rev) if args.baseline_dir is None else
+            baseline_dir_env(Path(args.baseline_dir))}
     print(package_description(), flush=True)
     if os.environ.get("PYTHONDONTWRITEBYTECODE"):
         print("note: PYTHONDONTWRITEBYTECODE is set: both packages compile their sources at every start", flush=True)

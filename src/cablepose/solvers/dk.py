@@ -226,13 +226,24 @@ def _engine_default() -> str:
 def _engine(engine: str | None) -> str:
     if engine is None:
         return _engine_default()
+    if engine == "numba" and _NUMBA_RESOLVED:  # checked once (solve_sample asks every row)
+        return engine
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES} or None, got {engine!r}")
     if engine == "numba":
-        from cablepose.solvers.kernels import resolve
-
-        resolve("numba")  # says how to get numba when it is missing
+        _resolve_numba()
     return engine
+
+
+_NUMBA_RESOLVED = False
+
+
+def _resolve_numba() -> None:
+    global _NUMBA_RESOLVED
+    from cablepose.solvers.kernels import resolve
+
+    resolve("numba")  # says how to get numba when it is missing
+    _NUMBA_RESOLVED = True
 
 
 _sample_gauss_newton = None  # kernels.sample_gauss_newton, imported at the first compiled solve
@@ -265,6 +276,53 @@ def _solve_compiled_statics(robot: Robot, z: np.ndarray, initial, termination: T
         robot, z, termination, np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
         statics_constants_with(constants, statics_sigma), st_tol)
     return _compiled_result(pose, out, used, termination, covariance), float(chi2)
+
+
+def _solve_compiled_statics_gated(robot: Robot, z: np.ndarray, initial, termination: Termination, used: np.ndarray,
+                                  covariance: bool, statics_sigma=None) -> DKResult:
+    """The compiled statics path of :func:`solve_sample` in one kernel call
+    (:func:`~cablepose.solvers.kernels.sample_gauss_newton_statics_gated`): the solve with the
+    statics rows, their conflict gate at its solution (chi-square above :func:`_statics_gate`: the
+    solve without them from there, flagged ``statics_conflict``) and :func:`_statics_only`. The
+    same answers as :func:`_solve_compiled_statics`, :func:`statics_conflict` and
+    :func:`_solve_compiled` called in turn (tested equal)."""
+    run = _gated_run(robot, termination)
+    pose = _as_pose(initial)
+    M = pose.matrix()
+    use = statics_sigma is not None
+    *out, _chi2, conflict, k_st = run[0](z, *run[1], np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3]),
+                                         *run[2], use, np.ascontiguousarray(statics_sigma, dtype=float) if use
+                                         else run[4], *run[3])
+    if conflict:  # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
+        R, p = out[8], out[9]
+        start = gtsam.Pose3(gtsam.Rot3(R), p) if k_st else pose  # the statics solution the plain solve started from
+        plain = _compiled_result(start, out, used, termination, covariance)
+        msg = "statics rows dropped: the readings disagree with the static equilibrium"
+        return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
+                       message=f"{plain.message}; {msg}" if plain.message else msg)
+    return _statics_only(robot, z, _compiled_result(pose, out, used, termination, covariance), termination, used)
+
+
+_GATED_RUNS: dict = {}
+
+
+def _gated_run(robot: Robot, termination: Termination) -> tuple:
+    """(kernel, head, mid, tail, NaN sigmas) of :func:`_solve_compiled_statics_gated` for ``robot`` and
+    ``termination``, built once per pair (keyed by identity: both are frozen)."""
+    key = (id(robot), id(termination))
+    hit = _GATED_RUNS.get(key)
+    if hit is not None and hit[0] is robot and hit[1] is termination:
+        return hit[2]
+    from cablepose.solvers.kernels import NO_SIGMAS, sample_gn_statics_gated, statics_constants, statics_gated_args
+
+    constants, st_tol, gate = _statics_args(robot, termination)
+    head, mid, tail = statics_gated_args(robot, termination, st_tol, gate,
+                                         constants=_statics_constants_cached(robot, statics_constants))
+    val = (sample_gn_statics_gated, head, mid, tail, NO_SIGMAS)
+    if len(_GATED_RUNS) > 32:
+        _GATED_RUNS.clear()
+    _GATED_RUNS[key] = (robot, termination, val)
+    return val
 
 
 _STATICS_ARGS: dict = {}
@@ -492,22 +550,18 @@ def solve_sample(
             return replace(plain, flags=add_flag(plain.flags, "tensions_conflict"),
                            message=f"{plain.message}; {msg}" if plain.message else msg)
         return res
-    chi2 = None  # the statics rows' chi-square at the solution, when the solve gave it
-    if compiled and statics:
-        res, chi2 = _solve_compiled_statics(robot, z, initial, termination, used, covariance, statics_sigma)
-    elif compiled:
-        res = _solve_compiled(robot, z, initial, termination, used, covariance)
-    else:
-        res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
-                            statics_sigma=statics_sigma)
+    if compiled:
+        if statics:  # the solve and its conflict gate in one kernel call
+            return _solve_compiled_statics_gated(robot, z, initial, termination, used, covariance, statics_sigma)
+        return _solve_compiled(robot, z, initial, termination, used, covariance)
+    res = _solve_python(robot, z, initial, termination, used, cache, covariance, grouping, loss, statics,
+                        statics_sigma=statics_sigma)
     if not statics:
         return res
-    if res.status.has_pose and (statics_conflict(robot, res.world_T_platform, statics_sigma)
-                                if chi2 is None or math.isnan(chi2) else chi2) > _statics_args(robot, termination)[2]:
+    if res.status.has_pose and statics_conflict(robot, res.world_T_platform, statics_sigma) > _statics_gate(robot):
         # the readings disagree with the equilibrium (a moving platform, a wrong mass model): without statics
-        plain = (_solve_compiled(robot, z, res.world_T_platform, termination, used, covariance) if compiled else
-                 _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
-                               False))
+        plain = _solve_python(robot, z, res.world_T_platform, termination, used, cache, covariance, grouping, loss,
+                              False)
         msg = "statics rows dropped: the readings disagree with the static equilibrium"
         return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
                        message=f"{plain.message}; {msg}" if plain.message else msg)
@@ -1179,6 +1233,8 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
     z = np.array(z, dtype=float)
     while True:
         e = np.abs(res.residuals) / std  # the detection of faults.gate_order (NaN = unused)
+        if not np.fmax.reduce(e) > gate:  # no finite reading beyond the gate: the row stays whole
+            break
         fin = np.isfinite(e)
         if fin.sum() <= 6:
             break

@@ -40,7 +40,8 @@ from cablepose.models import statics as _statics_model
 from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
-__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS"]
+__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS",
+           "sample_gauss_newton_statics_gated", "statics_gated_args", "sample_gn_statics_gated", "NO_SIGMAS"]
 
 KERNELS = ("numba", "numpy")
 
@@ -293,25 +294,15 @@ if numba is not None:
                     acc += Wt[rr, a] * Wt[rr, b]
                 G[a, b] = acc
                 G[b, a] = acc
-        C = np.zeros((n, n))
+        C = np.empty((n, n))
         gmax = 0.0
         for a in range(n):
             gmax = max(gmax, G[a, a])
-        for a in range(n):
-            acc = G[a, a]
-            for b in range(a):
-                acc -= C[a, b] * C[a, b]
-            if not (acc > 1e-12 * gmax):
-                e[:] = np.nan
-                Js[:, :] = np.nan
-                tau[:] = np.nan
-                return False
-            C[a, a] = np.sqrt(acc)
-            for c in range(a + 1, n):
-                acc2 = G[c, a]
-                for b in range(a):
-                    acc2 -= C[c, b] * C[a, b]
-                C[c, a] = acc2 / C[a, a]
+        if not chol_factor(G, C, 1e-12 * gmax):
+            e[:] = np.nan
+            Js[:, :] = np.nan
+            tau[:] = np.nan
+            return False
         # x = -G^-1 Wt^T s_w
         x = np.empty(n)
         for a in range(n):
@@ -355,6 +346,28 @@ if numba is not None:
             ti = mg * x[a]
             tau[a] = ti
             e[6 + a] = (floor - ti) / s_pen if floor - ti > 0.0 else 0.0
+        return True
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def chol_factor(G, C, floor):
+        """The Cholesky factor of the symmetric G (n, n) into C: lower triangular, C C^T = G, its
+        upper triangle zero. False at the first pivot not above ``floor`` (C then incomplete)."""
+        n = G.shape[0]
+        for a in range(n):
+            for b in range(n):
+                C[a, b] = 0.0
+        for a in range(n):
+            acc = G[a, a]
+            for b in range(a):
+                acc -= C[a, b] * C[a, b]
+            if not (acc > floor):
+                return False
+            C[a, a] = np.sqrt(acc)
+            for c in range(a + 1, n):
+                acc2 = G[c, a]
+                for b in range(a):
+                    acc2 -= C[c, b] * C[a, b]
+                C[c, a] = acc2 / C[a, a]
         return True
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -972,6 +985,20 @@ if numba is not None:
         that raises the cost (or leaves the model's domain) is halved from the previous iterate
         (at most 30 times per step): the statics rows make the problem too curved for plain
         Gauss-Newton from some starts."""
+        code, k, r, cost, grad_norm, step, cond, cov, R, p, _ = _sample_gn(
+            z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol, grad_tol,
+            max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg, floor, s_pen,
+            st_tol)
+        return code, k, r, cost, grad_norm, step, cond, cov, R, p
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
+                   grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg,
+                   floor, s_pen, st_tol):
+        """:func:`sample_gn`'s 10 values and, with ``use_statics`` and a pose (codes 1-4), the statics
+        rows' chi-square e^T e at the returned iterate (the rows its last step was tested with: the
+        same call of :func:`statics_model` at the same pose, so the value a second evaluation there
+        would give); NaN otherwise."""
         m = z.shape[0]
         pi = np.pi
         w = 0
@@ -1033,7 +1060,7 @@ if numba is not None:
                 step = _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p)
                 continue
             if not geo_ok:
-                return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
+                return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p, np.nan
             finite = True
             for q in range(w):
                 j = idx[q]
@@ -1048,7 +1075,7 @@ if numba is not None:
                         n_half += 1
                         step = _halve(Rprev, pprev, dxi_prev, Wm, W2, dR, dp, pnew, R2, R, p)
                         continue
-                    return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p
+                    return 7, k, r, np.nan, np.nan, step, np.nan, cov, R, p, np.nan
                 for q in range(ns):
                     rw[w + q] = es[q]
                     for b in range(6):
@@ -1072,7 +1099,7 @@ if numba is not None:
                 gn2 += acc * acc
             grad_norm = np.sqrt(gn2)
             if not finite:
-                return 6, k, r, cost, grad_norm, step, np.nan, cov, R, p
+                return 6, k, r, cost, grad_norm, step, np.nan, cov, R, p, np.nan
             # Householder QR of [Jw | rw] (GTSAM eliminates one JacobianFactor the same way):
             # Rt (6, 6) upper triangular, d = (Q^T rw)[:6]
             for q in range(wt):
@@ -1141,7 +1168,7 @@ if numba is not None:
             else:
                 cond = smax / smin if smin > 0 else np.inf
             if not cond <= max_condition:
-                return 6, k, r, cost, grad_norm, step, cond, cov, R, p
+                return 6, k, r, cost, grad_norm, step, cond, cov, R, p, np.nan
             # ITCs (termination.stop_code)
             code = 5 if k >= max_iterations else 0
             if k >= min_iterations:
@@ -1177,7 +1204,12 @@ if numba is not None:
                             H[a, b] = acc
                             H[b, a] = acc
                     inverse(H, cov, GJ)
-                return code, k, r, cost, grad_norm, step, cond, cov, R, p
+                chi2 = np.nan
+                if use_statics and code <= 4:
+                    chi2 = 0.0
+                    for q in range(ns):
+                        chi2 += es[q] * es[q]
+                return code, k, r, cost, grad_norm, step, cond, cov, R, p, chi2
             # the Gauss-Newton step: Rt dxi = -d by back substitution (GTSAM's GaussianConditional)
             for a in range(5, -1, -1):
                 acc = -QA[a, 6]
@@ -1188,7 +1220,7 @@ if numba is not None:
             for a in range(6):
                 sq += dxi[a] * dxi[a]
             if not np.isfinite(sq):
-                return 12, k, r, cost, grad_norm, step, cond, cov, R, p
+                return 12, k, r, cost, grad_norm, step, cond, cov, R, p, np.nan
             # GTSAM's retract T Exp(dxi) (lie.retract)
             if use_statics:
                 for a in range(3):
@@ -1201,7 +1233,7 @@ if numba is not None:
             k += 1
             step = np.sqrt(sq)
             if not (ok and np.sqrt(pn) <= max_position_m):
-                return 10, k, r, cost, grad_norm, step, cond, cov, R2, pnew
+                return 10, k, r, cost, grad_norm, step, cond, cov, R2, pnew, np.nan
             for a in range(3):
                 p[a] = pnew[a]
                 for b in range(3):
@@ -1212,26 +1244,45 @@ if numba is not None:
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def sample_gn_chi2(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
-                       grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen,
-                       st_tol):
-        """:func:`sample_gn` with the statics rows, then the statics rows' chi-square e^T e at the
-        pose it returns (codes 0-4; :func:`statics_model` there, as ``statics_one``)."""
-        code, k, r, cost, grad_norm, step, cond, cov, R, p = sample_gn(
+                       grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, on, rG, Sst, mg, floor,
+                       s_pen, st_tol):
+        """:func:`sample_gn` with the statics rows (``on``: True, a runtime flag: a literal would
+        compile :func:`_sample_gn` once more), and the statics rows' chi-square e^T e at the pose it
+        returns (codes 1-4; NaN otherwise): :func:`statics_model` there, from the solve's own last
+        evaluation (:func:`_sample_gn`)."""
+        return _sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations,
+                          step_tol, grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, on, rG,
+                          Sst, mg, floor, s_pen, st_tol)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sample_gn_statics_gated(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations,
+                                step_tol, grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, on,
+                                rG, use_sig, sig, Sst0, mg, floor, s_pen0, st_tol, gate):
+        """The statics solve of ``dk.solve_sample`` with its conflict gate in one call: the solve
+        with the statics rows (their std per unit weight ``sig`` (6,) when finite, as
+        :func:`statics_constants_with`: S = 1 / sig, penalty std sig[0] m |g|; else the robot's
+        ``Sst0``, ``s_pen0``); where it has a pose (codes 1-4) and the statics rows' chi-square
+        there exceeds ``gate``, the solve without them from that pose. Returns the 10 values of
+        the solve that counts, the statics chi-square (NaN without a pose), whether the second
+        solve ran, and the statics solve's iterations (the plain solve's start is its pose when
+        they are > 0, else the caller's start). ``on``: True (a runtime flag, as :func:`sample_gn_chi2`'s)."""
+        Sst = Sst0
+        s_pen = s_pen0
+        if use_sig:
+            Sst = np.empty(6)
+            for q in range(6):
+                Sst[q] = 1.0 / sig[q]
+            s_pen = sig[0] * mg
+        code, k, r, cost, grad_norm, step, cond, cov, R, p, chi2 = _sample_gn(
             z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol, grad_tol,
-            max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, True, rG, Sst, mg, floor, s_pen, st_tol)
-        chi2 = np.nan
-        if code <= 4:
-            n = A.shape[0]
-            e = np.empty(6 + n)
-            Js = np.empty((6 + n, 6))
-            tau = np.empty(n)
-            if statics_model(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau):
-                chi2 = 0.0
-                for q in range(6 + n):
-                    chi2 += e[q] * e[q]
-            else:
-                chi2 = np.inf
-        return code, k, r, cost, grad_norm, step, cond, cov, R, p, chi2
+            max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, on, rG, Sst, mg, floor, s_pen, st_tol)
+        if code <= 4 and chi2 > gate:
+            c2, k2, r2, cost2, g2, step2, cond2, cov2, R2, p2, _ = _sample_gn(
+                z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
+                grad_tol, max_condition, max_position_m, R, p, A, D, X, Y, Zx, rad, not on, rG, Sst, mg, floor,
+                s_pen, st_tol)
+            return c2, k2, r2, cost2, g2, step2, cond2, cov2, R2, p2, chi2, True, k
+        return code, k, r, cost, grad_norm, step, cond, cov, R, p, chi2, False, k
 
 
 def pose_model(robot: Robot, world_R_platform: np.ndarray, world_p_platform: np.ndarray):
@@ -1410,7 +1461,16 @@ def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platfo
                      *_geometry_cached(robot), False, *_NO_STATICS, 0.0)
 
 
-_NO_STATICS = (np.zeros(3), np.ones(6), 1.0, 0.0, 1.0)  # unused placeholders of the right types
+def _no_statics() -> tuple:
+    """Unused placeholders of the statics arguments, of the types :func:`statics_constants` gives
+    (r_G read-only, as the robot's): the plain and the statics solves share one compiled
+    specialization of :func:`_sample_gn`."""
+    rG = np.zeros(3)
+    rG.setflags(write=False)
+    return rG, np.ones(6), 1.0, 0.0, 1.0
+
+
+_NO_STATICS = _no_statics()
 
 
 def sample_gauss_newton_statics_chi2(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
@@ -1422,7 +1482,38 @@ def sample_gauss_newton_statics_chi2(robot: Robot, z: np.ndarray, termination, w
     a pose): ``dk.statics_conflict`` at the solution, from the same compiled call. Returns the 10 values of :func:`sample_gauss_newton` and the chi-square."""
     _compiled()
     return sample_gn_chi2(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
-                          *_geometry_cached(robot), *statics, float(statics_tol))
+                          *_geometry_cached(robot), True, *statics, float(statics_tol))
+
+
+#: the ``sig`` argument of :func:`sample_gn_statics_gated` for a row without its own statics std
+NO_SIGMAS = np.full(6, np.nan)  # writable, as a row's own sigmas (one compiled specialization)
+
+
+def statics_gated_args(robot: Robot, termination, statics_tol: float, gate: float, constants=None) -> tuple:
+    """(head, mid, tail): the constant arguments of :func:`sample_gn_statics_gated` before the start
+    pose (R, p), between it and the row's (use_sig, sig), and after those, for ``robot``
+    (``constants``: its :func:`statics_constants`), ``termination``, ITC 5's ``statics_tol`` and the
+    conflict ``gate``; built once per run (:func:`sample_gauss_newton_statics_gated`)."""
+    rG, Sst0, mg, floor, s_pen0 = statics_constants(robot) if constants is None else constants
+    return (_prepared(robot, termination), (*geometry_cached(robot), True, rG),
+            (Sst0, float(mg), float(floor), float(s_pen0), float(statics_tol), float(gate)))
+
+
+def sample_gauss_newton_statics_gated(robot: Robot, z: np.ndarray, termination, world_R_platform: np.ndarray,
+                                      world_p_platform: np.ndarray, sigmas, statics_tol: float, gate: float,
+                                      args: tuple | None = None):
+    """The statics solve of one sample and its conflict gate in one compiled call
+    (:func:`sample_gn_statics_gated`): the 10 values of :func:`sample_gauss_newton` of the solve
+    that counts (with the statics rows, or, where their chi-square at that solution exceeds
+    ``gate``, without them from there), the statics chi-square (NaN without a pose), whether the
+    solve without them ran, and the statics solve's iterations. ``sigmas`` (6,): the row's
+    statics std per unit weight (None: the robot's). ``args``: :func:`statics_gated_args` of these
+    (robot, termination, statics_tol, gate) when the caller holds them."""
+    _compiled()
+    head, mid, tail = statics_gated_args(robot, termination, statics_tol, gate) if args is None else args
+    use = sigmas is not None
+    sig = np.ascontiguousarray(sigmas, dtype=float) if use else NO_SIGMAS
+    return sample_gn_statics_gated(z, *head, world_R_platform, world_p_platform, *mid, use, sig, *tail)
 
 
 def statics_constants(robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None):

@@ -45,7 +45,7 @@ COND_LIMIT = 1e12
 RANK_COND = 1.0 / (6.0 * np.finfo(float).eps)
 
 if numba is not None:
-    from cablepose.solvers.kernels import chol_solve, inverse, model, statics_model_gram
+    from cablepose.solvers.kernels import chol_factor, chol_solve, inverse, model, statics_model_gram
 
     @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     def _rotation(X, s, R):
@@ -242,13 +242,20 @@ if numba is not None:
         Hi = np.empty((6, 6))
         W = np.empty((6, 12))
         for s in range(N):
-            _rotation(X, s, R)
-            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
-            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
-            for j in range(m):
-                for c in range(6):
-                    Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
+            _whitened_row(X, s, used, w, A, D, Xa, Ya, Za, rad, R, p, h, J, valid, Jw)
             _row_covariance(Jw, H, Hi, W, rank_cond, cov_out, code, s)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def _whitened_row(X, s, used, w, A, D, Xa, Ya, Za, rad, R, p, h, J, valid, Jw):
+        """Row s's pose (R, p) from X[s], the model there (h, J, valid) and the readings' whitened
+        Jacobian rows Jw[:m] = J w (zero where a reading is unused)."""
+        m = used.shape[1]
+        _rotation(X, s, R)
+        p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
+        model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
+        for j in range(m):
+            for c in range(6):
+                Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
 
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -275,12 +282,7 @@ if numba is not None:
         G = np.empty((n, n))
         C = np.empty((n, n))
         for s in range(N):
-            _rotation(X, s, R)
-            p[0], p[1], p[2] = X[s, 0], X[s, 1], X[s, 2]
-            model(R, p, A, D, Xa, Ya, Za, rad, h, J, valid)
-            for j in range(m):
-                for c in range(6):
-                    Jw[j, c] = J[j, c] * w[j] if used[s, j] else 0.0
+            _whitened_row(X, s, used, w, A, D, Xa, Ya, Za, rad, R, p, h, J, valid, Jw)
             for q in range(6):
                 for c in range(6):
                     Jw[m + q, c] = 0.0
@@ -309,19 +311,8 @@ if numba is not None:
         for a in range(n):
             for b in range(n):
                 gf += G[a, b] * G[a, b]
-                C[a, b] = 0.0
-        for a in range(n):
-            acc = G[a, a]
-            for b in range(a):
-                acc -= C[a, b] * C[a, b]
-            if not acc > 0.0:
-                return False
-            C[a, a] = np.sqrt(acc)
-            for c in range(a + 1, n):
-                acc2 = G[c, a]
-                for b in range(a):
-                    acc2 -= C[c, b] * C[a, b]
-                C[c, a] = acc2 / C[a, a]
+        if not chol_factor(G, C, 0.0):
+            return False
         # G^-1 column by column (forward and back substitution of e_k), its Frobenius norm
         gi = 0.0
         y = np.empty(n)
