@@ -144,3 +144,28 @@ def test_trajectory_with_statics_rows_equals_the_reference_path(robot, monkeypat
     assert list(new.status) == list(ref.status)
     assert list(new.flags) == list(ref.flags)
     assert list(new.message) == list(ref.message)
+
+
+def test_compiled_statics_rows_equal_the_numpy_model(robot):
+    """The smoother's compiled statics rows (kernels.statics_residual_rows) are the numpy
+    statics_residual to rounding: declared and per-row sigmas, the penalty off, an invalid pose."""
+    pytest.importorskip("numba")
+    from cablepose.models.statics import statics_residual
+    from cablepose.solvers.kernels import statics_residual_rows
+
+    rng = np.random.default_rng(21)
+    X = random_workspace_poses(rng, 60)
+    X[5] = np.nan  # no pose: the cable model is invalid there
+    R, p = rotation_from_rpy(X[:, 3:]), X[:, :3]
+    sig = statics_sigmas(robot) * rng.uniform(1.0, 5.0, (len(X), 1))
+    for kw in ({}, {"sigmas": sig}, {"sigmas": sig, "tension_floor_n": -np.inf}, {"tension_floor_n": 2.0}):
+        ref = statics_residual(robot, R, p, **kw)
+        new = statics_residual_rows(robot, R, p, **kw)
+        np.testing.assert_array_equal(new.valid, ref.valid)
+        assert not new.valid[5] and new.valid.sum() >= 50
+        v = ref.valid
+        for f in ("residual", "jacobian", "tensions_n"):  # to rounding of the largest entry
+            a, b = getattr(new, f)[v], getattr(ref, f)[v]
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max(), err_msg=f)
+        assert np.isnan(new.residual[~v]).all() and np.isnan(new.jacobian[~v]).all()
+        assert statics_residual_rows(robot, R, p, jacobians=False, **kw).jacobian is None

@@ -43,7 +43,7 @@ from cablepose.models.statics import GRAVITY_MPS2, statics_residual, statics_sig
 from cablepose.smoothing.chain import GlobalBlocks
 from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_parameters, kernel_geometry
 from cablepose.smoothing.motion import pose_key, twist_key
-from cablepose.solvers.kernels import resolve
+from cablepose.solvers.kernels import available, resolve, statics_residual_rows
 
 __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S"]
 
@@ -269,6 +269,14 @@ class DynamicsTerms:
         return g
 
 
+def _statics_residual(robot: Robot, R, p, jacobians: bool, tension_floor_n: float = 0.0, sigmas=None):
+    """:func:`~cablepose.models.statics.statics_residual`, compiled when numba is importable
+    (:func:`~cablepose.solvers.kernels.statics_residual_rows`, equal to rounding)."""
+    if available():
+        return statics_residual_rows(robot, R, p, jacobians=jacobians, tension_floor_n=tension_floor_n, sigmas=sigmas)
+    return statics_residual(robot, R, p, jacobians=jacobians, tension_floor_n=tension_floor_n, sigmas=sigmas)
+
+
 class StaticsTerms:
     """The statics rows of every pose of samples 0..N-1 (quasi-static logs), vectorized.
     ``sigmas`` (N, 6): each pose's std per unit weight of the equilibrium rows (None: the robot's
@@ -323,15 +331,15 @@ class StaticsTerms:
         pass
 
     def cost(self, values) -> float:
-        res = statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
+        res = _statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
         r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
 
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray, glob=None) -> float:
         """J^T J into each state's pose block, -J^T r into its gradient (with the shared centre of
         mass its columns into ``glob``); returns the cost."""
-        res = statics_residual(self._robot(values), values.R, values.p, jacobians=True,
-                               tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
+        res = _statics_residual(self._robot(values), values.R, values.p, jacobians=True,
+                                tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
         ok = res.valid & self.on
         self.invalid = int((~res.valid & self.on).sum())
         r = np.where(ok[:, None], res.residual, 0.0)

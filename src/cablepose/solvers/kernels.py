@@ -41,7 +41,8 @@ from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
 __all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS",
-           "sample_gauss_newton_statics_gated", "statics_gated_args", "sample_gn_statics_gated", "NO_SIGMAS"]
+           "sample_gauss_newton_statics_gated", "statics_gated_args", "sample_gn_statics_gated", "NO_SIGMAS",
+           "statics_residual_rows"]
 
 KERNELS = ("numba", "numpy")
 
@@ -1545,6 +1546,47 @@ def statics_model_one(robot: Robot, world_R_platform: np.ndarray, world_p_platfo
     return statics_one(np.ascontiguousarray(world_R_platform, dtype=float),
                        np.ascontiguousarray(world_p_platform, dtype=float), *_geometry_cached(robot),
                        *(statics_constants(robot) if constants is None else constants))
+
+
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _statics_rows(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, valid):
+        """:func:`statics_model` at every pose of R (N, 3, 3), p (N, 3) with each row's whitening
+        Sst (N, 6) and penalty std s_pen (N,) into e (N, 6 + n), Js (N, 6 + n, 6), tau (N, n)."""
+        for k in range(R.shape[0]):
+            valid[k] = statics_model(R[k], p[k], A, D, X, Y, Zx, rad, rG, Sst[k], mg, floor, s_pen[k], e[k], Js[k],
+                                     tau[k])
+
+
+def statics_residual_rows(robot: Robot, world_R_platform, world_p_platform, jacobians: bool = True,
+                          tension_floor_n: float = 0.0, sigmas=None):
+    """:func:`cablepose.models.statics.statics_residual` (the reference) compiled: one pass per pose
+    of :func:`statics_model`, equal to rounding (a :class:`~cablepose.models.statics.StaticsResidual`;
+    ``sigmas`` (6,) or (N, 6) std per unit weight, None: the robot's). Its validity test is the
+    kernel's: the cable model valid and Wt^T Wt's Cholesky pivots above 1e-12 of its largest
+    diagonal (the reference: cond(Wt^T Wt) < 1e12 by SVD)."""
+    from cablepose.models.statics import GRAVITY_MPS2, StaticsResidual, statics_sigmas
+
+    _compiled()
+    R = np.ascontiguousarray(np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3))
+    p = np.ascontiguousarray(np.asarray(world_p_platform, dtype=float).reshape(-1, 3))
+    N, n = R.shape[0], robot.n_cables
+    mg = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
+    if sigmas is None:
+        Sst = np.ascontiguousarray(np.broadcast_to(1.0 / statics_sigmas(robot), (N, 6)))
+        s_pen = np.full(N, float(robot.statics_force_std_n))
+    else:
+        sig = np.broadcast_to(np.asarray(sigmas, dtype=float), (N, 6))
+        Sst = np.ascontiguousarray(1.0 / sig)
+        s_pen = np.ascontiguousarray(sig[:, 0] * mg)
+    e = np.empty((N, 6 + n))
+    Js = np.empty((N, 6 + n, 6))
+    tau = np.empty((N, n))
+    valid = np.empty(N, dtype=np.bool_)
+    _statics_rows(R, p, *geometry_cached(robot), np.ascontiguousarray(robot.center_of_mass_m, dtype=float), Sst,
+                  float(mg), float(tension_floor_n), s_pen, e, Js, tau, valid)
+    return StaticsResidual(e, Js if jacobians else None, tau, valid)
 
 
 if numba is not None:  # the models layer's single-pose cache evaluates with the compiled model from now on
