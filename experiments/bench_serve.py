@@ -6,7 +6,11 @@ every row, the AHRS at 100 Hz and 10 ms behind the encoders (``--errors`` table3
 default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and client process:
 
 - ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``, each stream's last
-  reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age);
+  reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age) with the
+  default scheduling (SCHED_FIFO 80 where permitted, no memory lock; the client under the normal
+  scheduler);
+- ``nort``: the same with ``--no-realtime`` (the normal scheduler; with ``--baseline-rev`` a
+  revision from before the SCHED_FIFO default runs its default there);
 - ``nohold``: DK with ``--hold-ms 0`` (a missing reading is missing, as in ``estimate``: 9 rows
   in 10 have no AHRS);
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
@@ -38,6 +42,10 @@ control instant.
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nohold,delay,gcon,busy,pinned
     python experiments/bench_serve.py --duration 60 --runs echo,window
     python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,nort --baseline-rev main --pairs 2   # paired
+
+``--baseline-rev REV`` runs every selected run also with the package of git revision REV (server,
+client and echo alike), interleaved base / now ``--pairs`` times, rows named ``base:RUN``.
 """
 
 from __future__ import annotations
@@ -123,18 +131,19 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 
 
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
-        rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False):
+        rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False, env: dict | None = None):
     """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
     client (and the echo) under SCHED_FIFO at rt with the memory locked; ``cpus``: (server, client)
-    CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args)."""
+    CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args);
+    ``env``: the processes' environment (a baseline revision's package: server, client and echo)."""
     port = free_port()
     if echo:
         srv = subprocess.Popen([PY, "-c", ECHO, str(port), str(rt), str(cpus[0] if cpus else -1), "1" if busy else "0"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         srv.stdout.readline()
     else:
         srv = subprocess.Popen([PY, "-m", "cablepose", "serve", "--port", str(port), "--idle-timeout", "30",
-                                *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                *serve_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         line = srv.stderr.readline()
         while line.startswith("cablepose serve: warning"):
             print(f"{name}: {line.strip()}", file=sys.stderr, flush=True)
@@ -146,7 +155,7 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
            str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
-    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     for w in done.stderr.splitlines():
         if w.startswith("warning"):
             print(f"{name} client: {w}", file=sys.stderr, flush=True)
@@ -184,6 +193,12 @@ def summary(name: str, rep: pd.DataFrame, counters: str, truth: np.ndarray | Non
     if np.isfinite(sol).any():
         row.update(solve_p50_ms=1e3 * np.nanpercentile(sol, 50), solve_p99_ms=1e3 * np.nanpercentile(sol, 99),
                    solve_max_ms=1e3 * np.nanmax(sol))
+        # the round trips over 2 ms: did the server compute that long (its own receipt-to-reply time), or
+        # did the packet wait (in a socket, for a CPU: the round trip minus the server's time)?
+        slow = got & (rtt > 2e-3)
+        row.update(over_2ms=int(slow.sum()),
+                   over_2ms_solve_max_ms=1e3 * float(np.nanmax(sol[slow])) if slow.any() else np.nan,
+                   over_2ms_waited_min_ms=1e3 * float(np.nanmin(rtt[slow] - sol[slow])) if slow.any() else np.nan)
     if truth is not None:
         ok_status = rep["status"].isin(["itc5_residuals", "itc4_residual_norm", "itc3_gradient", "itc2_step",
                                         "smoothed"]).mean()
@@ -201,6 +216,10 @@ def main(argv=None) -> int:
     p.add_argument("--log", default=None, help="use this 1 kHz log instead of simulating one")
     p.add_argument("--runs", default="echo,dk,arrive,comp,window")
     p.add_argument("--out", default=None, help="also write the table as markdown")
+    p.add_argument("--baseline-rev", default=None, help="also run each selected run with the package as committed "
+                   "at this git revision (server, client and echo; e.g. main), interleaved with the working tree's: "
+                   "base, now, base, now, ... (--pairs), so that both see the same load")
+    p.add_argument("--pairs", type=int, default=1, help="with --baseline-rev: this many (base, now) pairs per run")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority of the real-time runs (fifo, rt, "
                    "rtbusy and their echoes; default 80)")
     a = p.parse_args(argv)
@@ -216,6 +235,7 @@ def main(argv=None) -> int:
         P = str(a.rt_priority)
         # (name, serve options, control offset ms, echo, client/echo SCHED_FIFO priority, (server, client) CPUs, echo spins)
         plan = [("echo", [], None, True, 0, None, False), ("dk", [], None, False, 0, None, False),
+                ("nort", ["--no-realtime"], None, False, 0, None, False),
                 ("nohold", ["--hold-ms", "0"], None, False, 0, None, False)]
         for off in (None, 10.0):
             tag = "" if off is None else "@t+10ms"
@@ -234,20 +254,31 @@ def main(argv=None) -> int:
                  ("rt", ["--realtime", P, "--cpu", "1"], None, False, a.rt_priority, (1, 0), False),
                  ("echo_rtbusy", [], None, True, a.rt_priority, (1, 0), True),
                  ("rtbusy", ["--realtime", P, "--cpu", "1", "--busy-poll"], None, False, a.rt_priority, (1, 0), False)]
+        base_env = None
+        if a.baseline_rev:
+            from bench_common import revision_env
+
+            base_env = revision_env(a.baseline_rev)
+        sides = [("", None)] if base_env is None else [("base:", base_env), ("", None)] * max(1, a.pairs)
         for name, args, off, echo, rt, cpus, busy in plan:
             if name.split("@")[0] not in runs:
                 continue
-            t0 = time.perf_counter()
-            rep, counters = run(log, work, name.replace("@", "_"), args, off, echo, rt, cpus, busy)
-            truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
-            rows.append(summary(name, rep, counters, truth))
-            print(f"{name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
+            for side, env in sides:
+                t0 = time.perf_counter()
+                # a revision from before the default SCHED_FIFO has no --no-realtime: its default is that
+                side_args = [x for x in args if x != "--no-realtime"] if env is not None else args
+                rep, counters = run(log, work, (side + name).replace("@", "_").replace(":", "_"), side_args, off, echo,
+                                    rt, cpus, busy, env)
+                truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
+                rows.append(summary(side + name, rep, counters, truth))
+                print(f"{side + name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
     pd.set_option("display.width", 250)
     pd.set_option("display.max_columns", 30)
     pd.set_option("display.max_colwidth", 400)
     print(f"swing, {a.duration:g} s at 1 kHz, AHRS 100 Hz with 10 ms latency, errors {a.errors}, seed {a.seed}; "
-          f"load average at the end {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"load average at the end {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+          + (f"; base: = revision {a.baseline_rev}" if a.baseline_rev else ""))
     print(table.drop(columns=["counters"]).to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     for r in rows:
         print(f"{r['run']}: {r['counters']}")
