@@ -126,7 +126,22 @@ REGIMES = {
                                       "--errors", "realistic", "--seed", "7"], 1, 10000),
     "swing realistic 1kHz ahrs10": (["--trajectory", "swing", "--rate", "1000", "--ahrs-rate", "10",
                                      "--errors", "realistic", "--seed", "8"], 1, 10000),
+    # 20 s logs at 100 Hz and at 1 kHz with a sparse AHRS (the statics rows' motion bound at both rates)
+    "quasi-static 20s": (["--duration", "20", "--errors", "realistic", "--seed", "1"], 1, None),
+    "quasi-static 20s 1kHz ahrs100": (["--duration", "20", "--rate", "1000", "--ahrs-rate", "100",
+                                       "--errors", "realistic", "--seed", "1"], 1, None),
+    "quasi-static 20s 1kHz ahrs10": (["--duration", "20", "--rate", "1000", "--ahrs-rate", "10",
+                                      "--errors", "realistic", "--seed", "1"], 1, None),
+    "driven 20s": (["--dynamics", "--duration", "20", "--errors", "realistic", "--seed", "6"], 1, None),
+    "driven 20s 1kHz ahrs100": (["--dynamics", "--duration", "20", "--rate", "1000", "--ahrs-rate", "100",
+                                 "--errors", "realistic", "--seed", "6"], 1, None),
+    "swing 20s": (["--trajectory", "swing", "--duration", "20", "--errors", "realistic", "--seed", "4"], 1, None),
+    "swing 10s 1kHz ahrs100": (["--trajectory", "swing", "--duration", "10", "--rate", "1000", "--ahrs-rate", "100",
+                                "--errors", "realistic", "--seed", "7"], 1, None),
 }
+#: the --statics-default regimes at both rates (``--regimes rates``)
+RATE_REGIMES = ("quasi-static 20s", "quasi-static 20s 1kHz ahrs100", "quasi-static 20s 1kHz ahrs10", "driven 20s",
+                "driven 20s 1kHz ahrs100", "swing 20s", "swing 10s 1kHz ahrs100")
 
 
 def bounds_table(robot) -> list[str]:
@@ -599,41 +614,86 @@ def _errors(est: pd.DataFrame, X: np.ndarray):
     return ep, eo, has, solved, cover
 
 
-def statics_default(work: Path, robot, perturbed, regimes, sets, modes) -> list[dict]:
+def _pose_coverage(est: pd.DataFrame, X: np.ndarray) -> float:
+    """3-std coverage over every row with a pose and a finite std (solved or not: the smoother's
+    sl rows are all above ``--max-std``, so none is solved)."""
+    ep, eo, has, _, _ = _errors(est, X)
+    sp = np.sqrt((est[["std_x", "std_y", "std_z"]].to_numpy() ** 2).sum(axis=1))
+    so = np.sqrt((est[["std_roll", "std_pitch", "std_yaw"]].to_numpy() ** 2).sum(axis=1))
+    m = has & np.isfinite(sp) & np.isfinite(so)
+    return float(((ep <= 3 * sp) & (eo <= 3 * so))[m].mean()) if m.any() else np.nan
+
+
+def statics_rows_kept(log: Path, robot, sensors: str) -> tuple[int, float]:
+    """The rows of ``log`` whose statics std (``statics_motion_sigmas`` of its ``sensors``'
+    readings, before the fault detectors) is somewhere within ``MOTION_SKIP_RATIO`` of the declared
+    one: the rows per-sample DK gives statics rows under ``statics = "auto"`` (the smoother keeps
+    every row, these at nearly their declared weight). Returns (count, median of the rows' smallest
+    std / declared)."""
+    from cablepose.io.logs import read_log
+    from cablepose.models.statics import statics_motion_sigmas, statics_rows_worth, statics_sigmas
+    from cablepose.solvers.dk import measurement_matrix_mask
+
+    lg = read_log(log, robot, units="time=s")
+    Z = measurement_matrix_mask(robot, lg.measurements, sensors)
+    S = statics_motion_sigmas(robot, lg.t, Z)
+    with np.errstate(invalid="ignore"):
+        ratio = np.min(S / statics_sigmas(robot), axis=1)
+    return int(statics_rows_worth(robot, S).sum()), float(np.median(ratio))
+
+
+def statics_default(work: Path, robot, perturbed, regimes, sets, modes, perturbed_runs: bool = True) -> list[dict]:
     """The default options (statics auto) against --no-statics per regime, mode and set (item 9)."""
     out = []
-    print("| regime | mode | set | off cm / deg | auto cm / deg | auto / off | auto, +2% / 5 mm | its / off | "
-          "coverage off / auto / +2% | solved off / auto |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| regime | mode | set | statics rows (median std / declared) | off cm / deg | auto cm / deg | auto / off "
+          "| max off -> auto cm / deg | auto, +2% / 5 mm | its / off | coverage off / auto / +2% (rows with a pose: off "
+          "/ auto) | solved off / auto "
+          "| seconds off / auto |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in regimes:
         log = make_log(work, name, False)
         X = pd.read_parquet(log)[GT].to_numpy()
         for mode in modes:
             for s in sets:
+                kept, med = statics_rows_kept(log, robot, s)
                 runs = {}
-                for label, r, opts in (("off", robot, {"statics": False}), ("auto", robot, {}),
-                                       ("perturbed", perturbed, {})):
+                variants = [("off", robot, {"statics": False}), ("auto", robot, {})]
+                if perturbed_runs:
+                    variants.append(("perturbed", perturbed, {}))
+                for label, r, opts in variants:
                     t0 = time.perf_counter()
                     est = cablepose.estimate(log, robot=r, mode=mode, sensors=s, quiet=True, units="time=s", **opts)
-                    runs[label] = (*_errors(est, X), time.perf_counter() - t0)
+                    runs[label] = (*_errors(est, X), time.perf_counter() - t0, _pose_coverage(est, X))
+                if not perturbed_runs:  # not run: NaN figures
+                    none = np.full(len(X), np.nan)
+                    runs["perturbed"] = (none, none, runs["auto"][2], none, np.nan, np.nan, np.nan)
                 common = runs["off"][2] & runs["auto"][2] & runs["perturbed"][2]
-                row = dict(regime=name, mode=mode, sensors=s, rows=len(X), common=common.mean())
+                row = dict(regime=name, mode=mode, sensors=s, rows=len(X), common=common.mean(), statics_rows=kept,
+                           statics_std_ratio_median=med)
                 for label, v in runs.items():
                     ep, eo = v[0][common], v[1][common]
                     row.update({f"{label}_pos_cm": 100 * ep.mean() if common.any() else np.nan,
                                 f"{label}_rot_deg": np.rad2deg(eo.mean()) if common.any() else np.nan,
-                                f"{label}_cover": v[4], f"{label}_solved": v[3].mean(), f"{label}_s": v[5]})
+                                f"{label}_pos_max_cm": 100 * ep.max() if common.any() else np.nan,
+                                f"{label}_rot_max_deg": np.rad2deg(eo.max()) if common.any() else np.nan,
+                                f"{label}_cover": v[4], f"{label}_solved": np.mean(v[3]), f"{label}_s": v[5],
+                                f"{label}_cover_pose": v[6]})
                 for label in ("auto", "perturbed"):
                     row[f"{label}_pos_ratio"] = row[f"{label}_pos_cm"] / row["off_pos_cm"]
                     row[f"{label}_rot_ratio"] = row[f"{label}_rot_deg"] / row["off_rot_deg"]
                 out.append(row)
-                print(f"| {name} | {mode} | {s} | {row['off_pos_cm']:.3f} / {row['off_rot_deg']:.3f} | "
+                print(f"| {name} | {mode} | {s} | {kept} of {len(X)} ({med:.2f}) | "
+                      f"{row['off_pos_cm']:.3f} / {row['off_rot_deg']:.3f} | "
                       f"{row['auto_pos_cm']:.3f} / {row['auto_rot_deg']:.3f} | "
                       f"{row['auto_pos_ratio']:.3f} / {row['auto_rot_ratio']:.3f} | "
+                      f"{row['off_pos_max_cm']:.2f} / {row['off_rot_max_deg']:.2f} -> "
+                      f"{row['auto_pos_max_cm']:.2f} / {row['auto_rot_max_deg']:.2f} | "
                       f"{row['perturbed_pos_cm']:.3f} / {row['perturbed_rot_deg']:.3f} | "
                       f"{row['perturbed_pos_ratio']:.3f} / {row['perturbed_rot_ratio']:.3f} | "
-                      f"{row['off_cover']:.3f} / {row['auto_cover']:.3f} / {row['perturbed_cover']:.3f} | "
-                      f"{row['off_solved']:.3f} / {row['auto_solved']:.3f} |", flush=True)
+                      f"{row['off_cover']:.3f} / {row['auto_cover']:.3f} / {row['perturbed_cover']:.3f} "
+                      f"({row['off_cover_pose']:.3f} / {row['auto_cover_pose']:.3f}) | "
+                      f"{row['off_solved']:.3f} / {row['auto_solved']:.3f} | "
+                      f"{row['off_s']:.1f} / {row['auto_s']:.1f} |", flush=True)
     return out
 
 
@@ -1003,8 +1063,8 @@ def main(argv=None) -> None:
                          "each LOG: paired, interleaved, the pipeline's stages and the whole command")
     ap.add_argument("--repeats", type=int, default=3, help="with --speed: pairs per log and set")
     ap.add_argument("--no-command", action="store_true", help="with --speed: skip the whole-command (fresh process) runs")
-    ap.add_argument("--rev", default=None, help="with --speed: time the package of this git revision instead "
-                                               "(exported, as bench_command.py's baseline)")
+    ap.add_argument("--rev", default=None, help="with --speed or --statics-default: run the package of this git "
+                                               "revision instead (exported, as bench_command.py's baseline)")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
@@ -1025,7 +1085,10 @@ def main(argv=None) -> None:
     ap.add_argument("--undeclared-offsets", action="store_true",
                     help="with --tensions: load-cell offsets of a few N in the log, none declared to the estimator")
     ap.add_argument("--statics-default", action="store_true",
-                    help="only the default options (statics auto) against --no-statics on every regime (item 9)")
+                    help="only the default options (statics auto) against --no-statics on every regime (item 9); "
+                         "--regimes rates: the 20 s logs at 100 Hz and 1 kHz (RATE_REGIMES)")
+    ap.add_argument("--no-perturbed", action="store_true",
+                    help="with --statics-default: skip the runs on the +2%% / 5 mm robot file")
     ap.add_argument("--slack-table", action="store_true",
                     help="only the slack rule's recall / precision per threshold on the full-rate swing")
     ap.add_argument("--slack-detect", action="store_true",
@@ -1067,13 +1130,13 @@ def main(argv=None) -> None:
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
-    if a.speed is not None:
-        if a.rev is not None:
-            sys.path.insert(0, str(Path(__file__).resolve().parent))
-            from bench_common import package_description, use_revision
+    if a.rev is not None and (a.speed is not None or a.statics_default):
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_common import package_description, use_revision
 
-            use_revision(a.rev)  # re-executes this script on that revision's package
-            print(package_description(), flush=True)
+        use_revision(a.rev)  # re-executes this script on that revision's package
+        print(package_description(), flush=True)
+    if a.speed is not None:
         speed(a.speed, a.repeats, sets=tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sli", "sl"),
               command=not a.no_command)
         return
@@ -1088,9 +1151,11 @@ def main(argv=None) -> None:
                                     center_of_mass_m=robot.center_of_mass_m + np.array([0.003, 0.004, 0.0]))
     if a.statics_default:
         a.work.mkdir(parents=True, exist_ok=True)
-        regimes = DEFAULT_REGIMES if a.regimes == list(REGIMES) else a.regimes
+        regimes = DEFAULT_REGIMES if a.regimes == list(REGIMES) else RATE_REGIMES if a.regimes == ["rates"] \
+            else a.regimes
         sets = tuple(a.sets.split(",")) if a.sets != "sli,li,sl" else ("sl", "si", "sli", "li")
-        rows = statics_default(a.work, robot, perturbed, regimes, sets, tuple(a.modes.split(",")))
+        rows = statics_default(a.work, robot, perturbed, regimes, sets, tuple(a.modes.split(",")),
+                               perturbed_runs=not a.no_perturbed)
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         if "quasi-static gauss" in regimes:

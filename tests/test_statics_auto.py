@@ -21,7 +21,7 @@ from cablepose.models.statics import (
     statics_sigmas,
 )
 
-from conftest import numerical_jacobian, random_workspace_poses
+from conftest import noisy_readings, numerical_jacobian, random_workspace_poses
 
 G = float(np.linalg.norm(GRAVITY_MPS2))
 
@@ -274,7 +274,7 @@ def test_compiled_motion_fits_equal_the_numpy_reference(robot):
     A = channel_accelerations(robot, t, Z, kernel="numpy")
     B = channel_accelerations(robot, t, Z, kernel="numba")
     assert np.array_equal(np.isnan(A), np.isnan(B))
-    np.testing.assert_allclose(B, A, rtol=1e-10)
+    np.testing.assert_allclose(B, A, rtol=1e-12)
     S0 = statics_motion_sigmas(robot, t, Z, kernel="numpy")
     S1 = statics_motion_sigmas(robot, t, Z)  # default: the compiled fits
     np.testing.assert_allclose(S1, S0, rtol=1e-12)
@@ -350,3 +350,90 @@ def test_compiled_honest_std_with_statics_equals_numpy(robot):
     with_st = np.trace(got_sig[rows], axis1=1, axis2=2)
     without = np.trace(plain[rows], axis1=1, axis2=2)
     assert rows.size and np.isfinite(with_st).all() and not (with_st >= without).any()
+
+
+def _still_or_swinging(robot, rate_hz, seed, duration_s=20.0, swing=None, ahrs_hz=100.0):
+    """A platform at rest read with white noise of the declared sigmas at ``rate_hz`` (the AHRS
+    at ``ahrs_hz``: NaN between its readings); ``swing`` = (t0, t1, amplitude_deg, hz): every
+    swivel and the roll swing sinusoidally between t0 and t1 (a lateral acceleration of amplitude
+    deg2rad(amplitude) (2 pi hz)^2 times the 1.5 m cables)."""
+    t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
+    _, Z = _log(robot, N=len(t))
+    n = robot.n_cables
+    if swing is not None:
+        t0, t1, amp, hz = swing
+        on = (t >= t0) & (t < t1)
+        wave = np.where(on, np.deg2rad(amp) * np.sin(2 * np.pi * hz * (t - t0)), 0.0)
+        Z[:, n:2 * n] += wave[:, None]
+        Z[:, 2 * n] += wave
+    Z = noisy_readings(robot, Z, seed)
+    step = int(round(rate_hz / ahrs_hz))
+    Z[np.arange(len(t)) % step != 0, 2 * n:] = np.nan
+    return t, Z
+
+
+def test_fast_channels_are_fitted_on_their_10_ms_bin_means(robot):
+    """A 1 kHz channel's motion fits are those of the means of its readings over 10 ms bins (its
+    readings at 100 Hz): every reading gets its bin's value; a dropout leaves its bins empty (no
+    bin spans it) and a 100 Hz channel is not binned."""
+    from cablepose.models.statics import MOTION_STEP_S, _binned
+
+    t, Z = _still_or_swinging(robot, 1000.0, 11, duration_s=6.0, swing=(1.0, 4.0, 1.0, 1.5), ahrs_hz=100.0)
+    t = t[:-1]
+    Z = Z[:-1]
+    b = int(round(MOTION_STEP_S * 1000.0))
+    tb = t.reshape(-1, b).mean(axis=1)
+    Zb = Z[:, :2 * robot.n_cables].reshape(-1, b, 2 * robot.n_cables).mean(axis=1)
+    A = channel_accelerations(robot, t, Z)
+    Ab = channel_accelerations(robot, tb, np.c_[Zb, np.full((len(tb), 3), np.nan)])
+    for j in range(2 * robot.n_cables):
+        np.testing.assert_allclose(A[:, j], np.repeat(Ab[:, j], b), rtol=1e-9, atol=1e-12)
+    # the attitude (100 Hz) is fitted on its own readings, unbinned
+    att = 2 * robot.n_cables
+    np.testing.assert_allclose(A[::10, att], channel_accelerations(robot, t[::10], Z[::10])[:, att], rtol=1e-12)
+    # a 35 ms dropout: no bin holds readings from both sides
+    keep = (t < 2.0) | (t >= 2.035)
+    tg, which = t[keep], _binned(t[keep], Z[keep, 0])[2]
+    span = np.array([np.ptp(tg[which == k]) for k in range(which.max() + 1)])
+    assert span.max() < MOTION_STEP_S
+    tt, zz, w = _binned(t[::10], Z[::10, 0])
+    assert np.array_equal(tt, t[::10]) and np.array_equal(w, np.arange(len(tt)))
+
+
+@pytest.mark.parametrize("rate_hz, ahrs_hz", [(100.0, 100.0), (1000.0, 100.0), (1000.0, 10.0)])
+def test_a_still_platform_keeps_its_statics_rows_at_any_rate(robot, rate_hz, ahrs_hz):
+    """Noise alone is no motion: a platform at rest read with the declared white noise keeps
+    the statics rows on (nearly) every row, at 100 Hz and at 1 kHz with a 100 Hz or 10 Hz AHRS
+    (3-std tests on every fit marked 36-47% of such rows moving at 100 Hz and 89-99% at 1 kHz)."""
+    from cablepose.models.statics import statics_rows_worth
+    from cablepose.solvers.dk import measurement_matrix_mask
+
+    t, Z = _still_or_swinging(robot, rate_hz, 5, ahrs_hz=ahrs_hz)
+    for sens in ("sl", "sli"):
+        S = statics_motion_sigmas(robot, t, measurement_matrix_mask(robot, Z, sens))
+        kept = statics_rows_worth(robot, S)
+        assert kept.mean() >= 0.99, (sens, kept.mean())
+
+
+@pytest.mark.parametrize("amp_deg", [1.0, 5.0])
+def test_a_swing_is_inflated_at_100_hz_and_at_1_khz(robot, amp_deg):
+    """A 1.5 Hz swing of the swivels and the roll (1 deg: 2.3 m/s^2 sideways; 5 deg: 11.6 m/s^2)
+    from 5 s to 10 s of a still log, at 100 Hz and at 1 kHz (AHRS 100 Hz): at both rates every
+    swinging row's force std covers at least a third of the swing's acceleration, the big swing's
+    rows all skip the statics rows, and the still rows 1.6 s away keep them."""
+    from cablepose.models.statics import statics_rows_worth
+    from cablepose.solvers.dk import measurement_matrix_mask
+
+    hz = 1.5
+    a_swing = np.deg2rad(amp_deg) * (2 * np.pi * hz) ** 2 * 1.5
+    for rate in (100.0, 1000.0):
+        t, Z = _still_or_swinging(robot, rate, 9, duration_s=15.0, swing=(5.0, 10.0, amp_deg, hz))
+        swinging = (t >= 5.0) & (t < 10.0)
+        still = (t < 3.4) | (t >= 11.6)
+        for sens in ("sl", "sli"):
+            S = statics_motion_sigmas(robot, t, measurement_matrix_mask(robot, Z, sens))
+            k = statics_rows_worth(robot, S)
+            assert k[still].mean() >= 0.97, (rate, sens)
+            assert (S[swinging, 0] * G >= a_swing / 3).all(), (rate, sens)
+            if amp_deg >= 5.0:
+                assert not k[swinging].any(), (rate, sens)

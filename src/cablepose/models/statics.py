@@ -49,6 +49,7 @@ __all__ = [
     "statics_rows_worth",
     "MOTION_SCALES_S",
     "MOTION_K",
+    "MOTION_STEP_S",
     "StaticsResidual",
     "statics_residual",
     "statics_rows",
@@ -121,10 +122,22 @@ def statics_sigmas(robot: Robot) -> np.ndarray:
 #: accelerations, where the short fits' noise would hide them. On a log whose step is coarser, a
 #: scale's half-width is at least 2 steps.
 MOTION_SCALES_S = (0.1, 0.3, 1.0)
-#: A fitted second derivative counts as motion when it exceeds MOTION_K times its own noise std.
-MOTION_K = 3.0
+#: A fitted second derivative counts as motion when it exceeds MOTION_K times its own noise std
+#: (per scale of MOTION_SCALES_S). A row's motion bound is the largest over about 50 fits of the
+#: 0.1 s scale with independent noise (8-11 channels, 5 per channel in the 1.2 s of its envelope
+#: and fit), whose std is 10x the 0.3 s fits' (it goes as the half-width^-2.5): at 3 std noise
+#: alone marked 36-47% of the rows of quasi-static 100 Hz logs as moving at 1.5-9 m/s^2 (40-230x
+#: the declared force std), at 4 std none (6e-5 per fit). The longer scales keep 3 std: their
+#: noise is too small to make a row's statics std 10x the declared one, and they carry a driven
+#: log's slow accelerations.
+MOTION_K = (4.0, 3.0, 3.0)
 #: Points per side of one fit at most (a longer window is subsampled evenly).
 _MOTION_POINTS = 12
+#: The motion fits' time step (s): a channel read faster is fitted on the means of its readings
+#: over bins of about this width (an integer number of its steps; 10 readings at 1 kHz), so the
+#: same motion gives the same fits, the same noise and the same number of tests per second at
+#: any rate from 1 / MOTION_STEP_S up (:func:`_binned`)
+MOTION_STEP_S = 0.01
 #: Half-width (s) of the motion envelope: a row's motion bound is the largest of the rows within
 #: it (an oscillation's acceleration passes through zero twice a period; its rows are not static)
 MOTION_ENVELOPE_S = 0.5
@@ -211,6 +224,25 @@ def _local_second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: in
 compiled_second_derivative: Callable | None = None
 
 
+def _binned(t: np.ndarray, z: np.ndarray, step_s: float = MOTION_STEP_S):
+    """A channel's finite readings (t, z increasing in t) as the means over time bins of b of its
+    median steps, b = round(step_s / step) (identity when b < 2): (tb, zb, which (M,) the bin of
+    every reading). A bin holds the readings of [t0 + (k b - 1/2) dt, t0 + ((k + 1) b - 1/2) dt); a gap leaves its
+    bins empty (none is made). The motion fits read a bin's mean with the channel's reading std
+    (not divided by the square root of its count: a reading's error is not all white, and a log's
+    rate must not make its motion look better resolved than the same motion read at 1 / step_s)."""
+    M = t.shape[0]
+    dt = float(np.median(np.diff(t))) if M > 1 else 0.0
+    b = int(round(step_s / dt)) if dt > 0 else 1  # 10 at 1 kHz, 1 (no bins) at 100 Hz and slower
+    if b < 2:
+        return t, z, np.arange(M)
+    k = np.floor((t - t[0] + 0.5 * dt) / (b * dt)).astype(np.int64)  # edges half a step off the readings
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    counts = np.diff(np.r_[starts, M])
+    which = np.repeat(np.arange(starts.size), counts)
+    return np.add.reduceat(t, starts) / counts, np.add.reduceat(z, starts) / counts, which
+
+
 def _second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int, kernel: str | None):
     if kernel not in (None, "numba", "numpy"):
         raise ValueError(f"kernel: expected 'numba', 'numpy' or None, got {kernel!r}")
@@ -224,20 +256,23 @@ def _second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int, ker
     return _local_second_derivative(t, z, half, stride)
 
 
-def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K,
+def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION_K,
                           kernel: str | None = None):
     """Each channel's significant second derivative at every row, from its neighbours' readings.
 
     For each channel of ``Z`` (N, m; NaN = not used), on its own finite readings (a sparse AHRS
-    in a faster log: its own samples), and each half-width of ``scales_s`` (at least 2 of the
-    channel's steps), a least-squares quadratic in time around the reading gives the second
-    derivative d2 and its std s from the channel's reading std (``robot.channel_std``). The
-    channel's acceleration there is the largest |d2| over the scales that exceeds k s (the motion
-    the readings show), and at least the smallest s (the motion they cannot rule out); rows
-    between readings take the nearer reading's value. Angles (swivels, attitude) are unwrapped
-    first. Returns (N, m), in the channel's unit / s^2 (NaN for a channel with fewer than 4
-    readings). ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy
-    reference (equal to rounding); None: the compiled one when registered."""
+    in a faster log: its own samples; read faster than 1 / MOTION_STEP_S: the means of its readings
+    over bins of about MOTION_STEP_S, :func:`_binned`, so the fits, their noise and the number of
+    tests per second do not depend on the rate), and each half-width of ``scales_s`` (at least 2
+    of the channel's steps), a least-squares quadratic in time around the reading gives the
+    second derivative d2 and its std s from the channel's reading std (``robot.channel_std``).
+    The channel's acceleration there is the largest |d2| over the scales that exceeds k s (``k``:
+    one value or one per scale; the motion the readings show), and at least the smallest s (the
+    motion they cannot rule out); rows between readings take the nearer reading's (bin's) value.
+    Angles (swivels, attitude) are unwrapped first. Returns (N, m), in the channel's unit / s^2
+    (NaN for a channel with fewer than 4 readings or bins). ``kernel``: ``"numba"`` fits with the
+    compiled twin, ``"numpy"`` with the numpy reference (equal to rounding); None: the compiled
+    one when registered."""
     t = np.asarray(t, dtype=float)
     Z = np.asarray(Z, dtype=float)
     N, m = Z.shape
@@ -251,20 +286,24 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
         tj, z = t[rows], Z[rows, j]
         if j >= n:  # angles: unwrap
             z = np.unwrap(z)
-        dt = float(np.median(np.diff(tj)))
-        if not dt > 0:
+        if not float(np.median(np.diff(tj))) > 0:
             continue
-        best = np.zeros(rows.size)
-        floor = np.full(rows.size, np.inf)
-        for h in scales_s:
+        tb, zb, which = _binned(tj, z)
+        if tb.size < 4:
+            continue
+        dt = float(np.median(np.diff(tb)))
+        best = np.zeros(tb.size)
+        floor = np.full(tb.size, np.inf)
+        ks = np.broadcast_to(np.asarray(k, dtype=float), (len(scales_s),))
+        for h, kh in zip(scales_s, ks):
             half = max(2, int(round(h / dt)))
             stride = max(1, half // _MOTION_POINTS)
-            d2, sd = _second_derivative(tj, z, half, stride, kernel)
+            d2, sd = _second_derivative(tb, zb, half, stride, kernel)
             sd = sd * std[j]
-            sig = np.isfinite(d2) & (np.abs(d2) > k * sd)
+            sig = np.isfinite(d2) & (np.abs(d2) > kh * sd)
             best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
             floor = np.minimum(floor, sd)
-        val = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))
+        val = np.maximum(best, np.where(np.isfinite(floor), floor, np.nan))[which]
         if rows.size == N:
             out[:, j] = val
         else:  # the nearer reading's value
@@ -274,7 +313,7 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float
     return out
 
 
-def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k: float = MOTION_K,
+def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION_K,
                           kernel: str | None = None) -> np.ndarray:
     """(N, 6) std per unit weight of the statics rows at every row of a log (issue 21): the
     declared model error (:func:`statics_sigmas`) plus the platform's inertial wrench that a
