@@ -87,6 +87,14 @@
     cablepose simulate --errors realistic --duration 20 --seed 1 --out qs100.parquet
     cablepose simulate --errors realistic --duration 20 --rate 1000 --ahrs-rate 100 --seed 1 --out qs1k.parquet
     python experiments/physics_factors.py --speed qs100.parquet qs1k.parquet --sets sli,sl --repeats 5
+12. ``--statics-motion LOG [LOG ...]``: the statics rows' motion bound (``statics_motion_sigmas``)
+   against the true inertial wrench of simulated logs: rows kept, median std / declared, and the
+   kept rows whose true inertial force or moment is beyond 3 times their std. ``--statics-default
+   --regimes rates`` runs item 9 on 20 s realistic logs at 100 Hz and at 1 kHz (AHRS 100 Hz and
+   10 Hz): quasi-static, driven and swing (``RATE_REGIMES``), with the statics rows kept per cell.
+
+    python experiments/physics_factors.py --statics-motion qs100.parquet qs1k.parquet --sets sl,sli,si
+    python experiments/physics_factors.py --statics-default --regimes rates --sets sl,sli,si --no-perturbed
 """
 
 from __future__ import annotations
@@ -642,6 +650,60 @@ def statics_rows_kept(log: Path, robot, sensors: str) -> tuple[int, float]:
     return int(statics_rows_worth(robot, S).sum()), float(np.median(ratio))
 
 
+def true_inertial_per_weight(robot, t: np.ndarray, xyz_rpy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(force (N,), moment (N,)) per unit weight of the inertial wrench at a simulated log's true
+    poses, the bound ``statics_motion_sigmas`` estimates: |a_G| / |g| and (|r_G| |a_G| + I_max / m
+    |alpha|) / |g|, from finite differences of the centre of mass and of the body rate."""
+    from cablepose.models.lie import so3_log
+    from cablepose.models.rotations import rotation_from_rpy
+    from cablepose.models.statics import GRAVITY_MPS2
+
+    g = float(np.linalg.norm(GRAVITY_MPS2))
+    R = rotation_from_rpy(xyz_rpy[:, 3:])
+    pG = xyz_rpy[:, :3] + R @ robot.center_of_mass_m
+    a = np.gradient(np.gradient(pG, t, axis=0), t, axis=0)
+    w = so3_log(np.einsum("nji,njk->nik", R[:-1], R[1:])) / np.diff(t)[:, None]  # body rate per interval
+    w = np.vstack([w, w[-1:]])
+    alpha = np.gradient(w, t, axis=0)
+    i_over_m = float(np.max(np.linalg.eigvalsh(robot.inertia_kg_m2))) / robot.mass_kg
+    an = np.linalg.norm(a, axis=1)
+    return an / g, (float(np.linalg.norm(robot.center_of_mass_m)) * an + i_over_m * np.linalg.norm(alpha, axis=1)) / g
+
+
+def statics_motion_check(logs, robot, sets) -> list[dict]:
+    """The statics rows' motion bound against the truth of simulated logs (``--statics-motion``):
+    per log and set, the rows per-sample DK keeps (``statics_rows_worth``), the median of the rows'
+    smallest std / declared, the share of rows whose true inertial wrench is beyond 3x the declared
+    std ("moving"), and the kept rows whose true inertial force or moment exceeds 3 times the std
+    their statics rows carry (``under 3 std``: a statics row more confident than the motion allows)."""
+    from cablepose.io.logs import read_log
+    from cablepose.models.statics import statics_motion_sigmas, statics_rows_worth, statics_sigmas
+    from cablepose.solvers.dk import measurement_matrix_mask
+
+    base = statics_sigmas(robot)
+    out = []
+    print("| log | set | rows | kept | median std / declared | moving | kept and moving | kept, under 3 std (force / moment) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for log in logs:
+        lg = read_log(log, robot, units="time=s")
+        f_in, m_in = true_inertial_per_weight(robot, lg.t, lg.ground_truth)
+        moving = np.maximum(f_in / base[0], m_in / base[3]) > 3
+        for sens in sets:
+            S = statics_motion_sigmas(robot, lg.t, measurement_matrix_mask(robot, lg.measurements, sens))
+            kept = statics_rows_worth(robot, S)
+            with np.errstate(invalid="ignore"):
+                med = float(np.median(np.min(S / base, axis=1)))
+            uf = int((kept & (np.hypot(base[0], f_in) > 3 * S[:, 0])).sum())
+            um = int((kept & (np.hypot(base[3], m_in) > 3 * S[:, 3])).sum())
+            row = dict(log=Path(log).name, sensors=sens, rows=len(kept), kept=int(kept.sum()), median_ratio=med,
+                       moving=float(moving.mean()), kept_moving=float((kept & moving).mean()), under_force=uf,
+                       under_moment=um)
+            out.append(row)
+            print(f"| {row['log']} | {sens} | {row['rows']} | {row['kept']} | {med:.2f} | {row['moving']:.3f} | "
+                  f"{row['kept_moving']:.3f} | {uf} / {um} |", flush=True)
+    return out
+
+
 def statics_default(work: Path, robot, perturbed, regimes, sets, modes, perturbed_runs: bool = True) -> list[dict]:
     """The default options (statics auto) against --no-statics per regime, mode and set (item 9)."""
     out = []
@@ -1063,8 +1125,8 @@ def main(argv=None) -> None:
                          "each LOG: paired, interleaved, the pipeline's stages and the whole command")
     ap.add_argument("--repeats", type=int, default=3, help="with --speed: pairs per log and set")
     ap.add_argument("--no-command", action="store_true", help="with --speed: skip the whole-command (fresh process) runs")
-    ap.add_argument("--rev", default=None, help="with --speed or --statics-default: run the package of this git "
-                                               "revision instead (exported, as bench_command.py's baseline)")
+    ap.add_argument("--rev", default=None, help="with --speed, --statics-default or --statics-motion: run the package "
+                                               "of this git revision instead (exported, as bench_command.py's baseline)")
     ap.add_argument("--dynamics", type=Path, default=None, metavar="LOG",
                     help="only the smoother without / with the dynamics factor on LOG (a simulated log with gt_ columns)")
     ap.add_argument("--smoother-statics", type=Path, default=None, metavar="LOG",
@@ -1087,6 +1149,8 @@ def main(argv=None) -> None:
     ap.add_argument("--statics-default", action="store_true",
                     help="only the default options (statics auto) against --no-statics on every regime (item 9); "
                          "--regimes rates: the 20 s logs at 100 Hz and 1 kHz (RATE_REGIMES)")
+    ap.add_argument("--statics-motion", type=Path, nargs="+", default=None, metavar="LOG",
+                    help="only the statics rows' motion bound against the truth of simulated LOGs (gt_ columns)")
     ap.add_argument("--no-perturbed", action="store_true",
                     help="with --statics-default: skip the runs on the +2%% / 5 mm robot file")
     ap.add_argument("--slack-table", action="store_true",
@@ -1130,7 +1194,7 @@ def main(argv=None) -> None:
         if a.csv:
             pd.DataFrame(rows).to_csv(a.csv, index=False)
         return
-    if a.rev is not None and (a.speed is not None or a.statics_default):
+    if a.rev is not None and (a.speed is not None or a.statics_default or a.statics_motion is not None):
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from bench_common import package_description, use_revision
 
@@ -1141,6 +1205,12 @@ def main(argv=None) -> None:
               command=not a.no_command)
         return
     robot = load_robot()
+    if a.statics_motion is not None:
+        rows = statics_motion_check(a.statics_motion, robot, tuple(a.sets.split(",")) if a.sets != "sli,li,sl"
+                                    else ("sl", "sli", "si"))
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.statics_ratio is not None:
         statics_ratio(a.statics_ratio, robot, tuple(a.sets.split(",")))
         return
