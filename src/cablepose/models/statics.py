@@ -226,11 +226,12 @@ compiled_second_derivative: Callable | None = None
 
 def _binned(t: np.ndarray, z: np.ndarray, step_s: float = MOTION_STEP_S):
     """A channel's finite readings (t, z increasing in t) as the means over time bins of b of its
-    median steps, b = round(step_s / step) (identity when b < 2): (tb, zb, which (M,) the bin of
-    every reading). A bin holds the readings of [t0 + (k b - 1/2) dt, t0 + ((k + 1) b - 1/2) dt); a gap leaves its
-    bins empty (none is made). The motion fits read a bin's mean with the channel's reading std
-    (not divided by the square root of its count: a reading's error is not all white, and a log's
-    rate must not make its motion look better resolved than the same motion read at 1 / step_s)."""
+    median steps dt, b = round(step_s / dt) (identity when b < 2): (tb, zb, which (M,) the bin of
+    every reading). Bin k holds the readings of [t0 + (k b - 1/2) dt, t0 + ((k + 1) b - 1/2) dt);
+    a gap leaves its bins empty (none is made). The motion fits read a bin's mean with the
+    channel's reading std (not divided by the square root of its count: a reading's error is not
+    all white, and a log's rate must not make its motion look better resolved than the same
+    motion read at 1 / step_s)."""
     M = t.shape[0]
     dt = float(np.median(np.diff(t))) if M > 1 else 0.0
     b = int(round(step_s / dt)) if dt > 0 else 1  # 10 at 1 kHz, 1 (no bins) at 100 Hz and slower
