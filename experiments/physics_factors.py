@@ -18,7 +18,7 @@
 
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
-    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl]
+    python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl] [--com-axes xyz]
     python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (mode smooth)
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a
@@ -76,6 +76,19 @@
 
     python experiments/physics_factors.py --tension-calibration [--work DIR] [--seeds 5] [--draws 2]
         [--regimes ...] [--e2e [--e2e-seeds K]] [--csv OUT.csv]
+
+   With ``--delays`` (ms, e.g. ``0,10,30``) the group's delay part instead
+   (``cablepose.calibration.selfcal.tension_delay_group``: the Newton-Euler balance at the smoother's
+   poses): per log the smoother runs once (sli, the readings as they are), then the load-cell
+   readings are drawn (``--draws``) from gt_tau with each true delay and the 4 Hz filter, the
+   estimator's robot file declaring the filter and a delay of 0. Per regime and true delay: runs,
+   applied, within 3 std (applied runs), mean |error| and std (ms); the true delay 0 is the
+   nothing-to-calibrate case (applied should be 0 of N). Regimes also ``driven 1 kHz ahrs100`` and
+   ``quasi-static taut 100 Hz`` (20 s of the eq. 18 path whose cables stay taut).
+   ``--declared-filter-hz 0``: the estimator does not know the 4 Hz filter.
+
+    python experiments/physics_factors.py --tension-calibration --delays 0,10,30 [--work DIR]
+        [--seeds 2] [--draws 2] [--regimes ...] [--csv OUT.csv]
 11. ``--speed LOG [LOG ...]``: the cost of the default statics rows in per-sample DK:
    ``estimate --mode dk`` with the default (auto) against ``--no-statics``, paired and
    interleaved (the order alternates), after a warm-up run of each: the pipeline's wall time (the
@@ -500,15 +513,23 @@ def dynamics_bench(log: Path, robot, perturbed, sets=("sli", "li", "sl"), first:
     return out
 
 
+#: ``--com-axes``: the components of the dynamics' centre-of-mass offset the "dynamics" arms
+#: estimate (None: the smoother's default, x and y; "xyz": all three, the behaviour before)
+COM_AXES = None
+
+
 @contextlib.contextmanager
 def _dynamics_com(on: bool):
     """The pipeline's smoother with the dynamics' centre-of-mass offset estimated (``on``, the
-    default) or fixed at the robot file's (its std in the per-interval noise: the behaviour before)."""
+    default; its components ``COM_AXES``) or fixed at the robot file's (its std in the
+    per-interval noise: the behaviour before)."""
     import cablepose.pipeline as pl
 
     orig = pl.smoother_params
     if not on:
         pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com=False)
+    elif COM_AXES:
+        pl.smoother_params = lambda config, robot: dataclasses.replace(orig(config, robot), dynamics_com_axes=COM_AXES)
     try:
         yield
     finally:
@@ -521,7 +542,7 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
     from cablepose.models.rotations import rotation_from_rpy
     from cablepose.sim.dynamics import simulate_swing
     from cablepose.smoothing.chain import ChainProblem, ChainValues
-    from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms
+    from cablepose.smoothing.physics import COM_AXES as SHIPPED, DynamicsTerms, PhysicsTerms
     from cablepose.smoothing.smoother import smooth_trajectory
 
     lg = read_log(log, robot)
@@ -547,21 +568,23 @@ def dynamics_bound(log: Path, robot, first: int | None, sets) -> None:
             kind = "l" if name.startswith("l") else "s" if name.startswith("sigma") else "i"
             if kind not in s:
                 Zg[:, j] = np.nan
-        for rname, r, com in (("declared", robot, False), ("declared, com estimated", robot, True),
-                              ("exact mass model", exact, False)):
+        axes_shipped = "".join("xyz"[a] for a in SHIPPED)
+        for rname, r, com in (("declared", robot, ()), (f"declared, com {axes_shipped} estimated", robot, SHIPPED),
+                              ("declared, com xyz estimated", robot, (0, 1, 2)), ("exact mass model", exact, ())):
             out = {}
             for dyn in (False, True):
-                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=com)]) if dyn else None
+                phys = PhysicsTerms([DynamicsTerms(r, t, estimate_com=bool(com), com_axes=com or (0, 1, 2))]) \
+                    if dyn else None
                 prob = ChainProblem(r, t, Zg, prior, None, "none", ([0], M[:1], 10.0), 10.0, physics=phys)
                 values = ChainValues.from_matrices(M, V)
                 if dyn and com:
-                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(3)))
+                    S = _marginals_with_globals(prob, values.with_globals(np.zeros(len(com))))
                 else:
                     S = prob.marginals(values)
                 po = np.sqrt(np.trace(S[:, 3:6, 3:6], axis1=1, axis2=2))
                 ro = np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2))
                 out[dyn] = (100 * np.sqrt(np.mean(po ** 2)), np.rad2deg(np.sqrt(np.mean(ro ** 2))))
-            print(f"bound {s:4s} {rname:23s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
+            print(f"bound {s:4s} {rname:27s}: RMS sqrt(trace) without {out[False][0]:.3f} cm / {out[False][1]:.3f} deg, "
                   f"with dynamics {out[True][0]:.3f} / {out[True][1]:.3f}: "
                   f"{out[False][0] / out[True][0]:.2f}x / {out[False][1] / out[True][1]:.2f}x", flush=True)
 
@@ -1023,6 +1046,106 @@ TCAL_REGIMES = {
 }
 
 
+TCAL_DELAY_REGIMES = dict(TCAL_REGIMES)
+TCAL_DELAY_REGIMES["driven 1 kHz ahrs100"] = "--dynamics --rate 1000 --duration 20 --ahrs-rate 100 --errors realistic"
+#: a quasi-static log whose cables stay taut (the 20 s quasi-static log above has a cable below
+#: 5 N throughout): 20 s of the eq. 18 path at 100 Hz from t = 2550 s, built here (not a CLI regime)
+TCAL_DELAY_REGIMES["quasi-static taut 100 Hz"] = None
+QS_TAUT_START_S = 2550.0
+
+
+def _delay_log(work: Path, name: str, rfile: Path, robot, seed: int):
+    """(t, readings, true tensions) of one ``--delays`` regime's log (simulated once, kept in ``work``)."""
+    from cablepose.cli import main as cli_main
+    from cablepose.io import read_log
+
+    log_path = work / f"tcal_{name.replace(' ', '_')}_{seed}.parquet"
+    n = robot.n_cables
+    if TCAL_DELAY_REGIMES[name] is None:
+        from cablepose.io.logs import log_frame
+        from cablepose.sim.errors import load_errors
+        from cablepose.sim.simulate import simulate
+        from cablepose.sim.trajectories import Trajectory, paper_trajectory
+
+        if not log_path.exists():
+            tr = paper_trajectory(rate_hz=100.0)
+            k0 = int(round(QS_TAUT_START_S * 100.0))
+            seg = slice(k0, k0 + 2001)
+            part = Trajectory(np.asarray(tr.t[seg], dtype=float) - float(tr.t[k0]), tr.controlled[seg], {})
+            sim = simulate(dataclasses.replace(robot, tension_std_n=None), part, load_errors(robot, "realistic"), seed=seed)
+            log_frame(robot, sim.t, sim.measurements, sim.tensions_n, sim.truth).to_parquet(log_path)
+        log = read_log(log_path, robot)
+        return log.t, log.measurements, log.tensions_n  # the true tensions (no load-cell model in it)
+    if not log_path.exists():
+        assert cli_main(["simulate", "--robot", str(rfile), *TCAL_DELAY_REGIMES[name].split(), "--seed", str(seed),
+                         "--quiet", "--out", str(log_path)]) == 0
+    d = pd.read_parquet(log_path)
+    log = read_log(log_path, robot)
+    return log.t, log.measurements, d[[f"gt_tau{i + 1}" for i in range(n)]].to_numpy()
+
+
+def tension_delay_calibration(work: Path, regimes, seeds: int, draws: int, delays_ms,
+                              declared_filter_hz: float = 4.0) -> list[dict]:
+    """Item 10 of the module docstring, ``--delays``: the tensions group's delay (the load cells
+    have a 4 Hz filter; the estimator's robot file declares ``declared_filter_hz``)."""
+    from cablepose.calibration.params import Calibration, default_prior
+    from cablepose.calibration.selfcal import tension_delay_group, tension_delay_poses
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.tensions import tension_readings
+
+    work.mkdir(parents=True, exist_ok=True)
+    rfile = loadcell_robot(work, 4.0, [0.0, 0.0, 0.0, 0.0])
+    truth_robot = dataclasses.replace(load_robot(rfile), tension_delay_s=0.0)
+    robot = dataclasses.replace(truth_robot, tension_filter_hz=float(declared_filter_hz))
+    n = robot.n_cables
+    errs = load_errors(robot, "realistic")
+    rows = []
+    for name in regimes:
+        cells = []
+        for seed in range(seeds):
+            t, Z, true_tau = _delay_log(work, name, rfile, robot, seed)
+            block = max(1.0, float(t[-1] - t[0]) / 16.0)
+            prior = default_prior(robot)
+            cal0 = Calibration(n, prior.prior_value.copy(), prior.prior_std.copy(), np.zeros(3 * n + 5, bool),
+                               prior.prior_value.copy(), prior.prior_std.copy(), {})
+            t0 = time.perf_counter()
+            quasi = t.size < 20 or float(np.median(np.diff(t))) > 0.05
+            X = None if quasi else tension_delay_poses(robot, t, Z, "sli", cal0)
+            sm_sec = time.perf_counter() - t0
+            for dms in delays_ms:
+                cell = dataclasses.replace(truth_robot, tension_delay_s=1e-3 * float(dms))
+                for k in range(draws):
+                    raw = tension_readings(cell, t, true_tau, errs, seed=1000 * seed + 10 * k + int(dms))
+                    t0 = time.perf_counter()
+                    td = tension_delay_group(robot, t, Z, "sli", cal0, raw, block, poses=X)
+                    sec = time.perf_counter() - t0
+                    err_ms = 1e3 * (td.delay_s - 1e-3 * float(dms))
+                    row = dict(regime=name, seed=seed, draw=k, true_ms=float(dms), declared_filter_hz=declared_filter_hz,
+                               applied=td.applied,
+                               est_ms=1e3 * td.delay_s, std_ms=1e3 * td.std_s, err_ms=err_ms,
+                               within3=bool(abs(err_ms) <= 3e3 * td.std_s) if np.isfinite(err_ms) else False,
+                               heldout_t=td.heldout_t, rows_used=td.rows, seconds=sec, smoother_seconds=sm_sec,
+                               reason=td.reason)
+                    cells.append(row)
+                    rows.append(row)
+                    print(f"{name:22s} seed {seed} draw {k} true {dms:>4} ms: est {row['est_ms']:7.2f} +- "
+                          f"{row['std_ms']:5.2f} ms applied {td.applied!s:5s} within3 {row['within3']!s:5s} "
+                          f"t {td.heldout_t:5.2f} rows {td.rows} {sec:.1f} s (smoother {sm_sec:.1f} s): "
+                          f"{td.reason[:80]}", flush=True)
+        c = pd.DataFrame(cells)
+        for dms in delays_ms:
+            v = c[c.true_ms == float(dms)]
+            ap_ = v[v.applied]
+            print(f"## {name}, true delay {dms} ms (declared 0; 4 Hz filter, {declared_filter_hz:g} Hz declared): runs "
+                  f"{len(v)}, applied "
+                  f"{int(v.applied.sum())}, within 3 std (applied) "
+                  f"{ap_.within3.mean() if len(ap_) else float('nan'):.2f}, all estimates {v.within3.mean():.2f}; "
+                  f"|err| applied {ap_.err_ms.abs().mean() if len(ap_) else float('nan'):.2f} ms (max "
+                  f"{ap_.err_ms.abs().max() if len(ap_) else float('nan'):.2f}), std applied "
+                  f"{ap_.std_ms.mean() if len(ap_) else float('nan'):.2f} ms", flush=True)
+    return rows
+
+
 def tension_calibration(work: Path, regimes, seeds: int, draws: int, e2e: bool, e2e_seeds: int = 1) -> list[dict]:
     """Item 10 of the module docstring."""
     from cablepose.calibration.params import Calibration, default_prior
@@ -1136,6 +1259,8 @@ def main(argv=None) -> None:
     ap.add_argument("--statics-ratio", type=Path, default=None, metavar="LOG",
                     help="only DK without / with statics on a quasi-static LOG against the statics bound")
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
+    ap.add_argument("--com-axes", default=None,
+                    help="with --dynamics: the centre-of-mass offset's components estimated (default xy; xyz: before)")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     ap.add_argument("--tensions", action="store_true",
                     help="only the measured-tension case (item 6 of the module docstring)")
@@ -1167,7 +1292,18 @@ def main(argv=None) -> None:
     ap.add_argument("--e2e", action="store_true",
                     help="with --tension-calibration: also dk sli --tensions with the calibrated offsets")
     ap.add_argument("--e2e-seeds", type=int, default=1, help="with --e2e: on the first K seeds of each regime")
+    ap.add_argument("--declared-filter-hz", type=float, default=4.0,
+                    help="with --delays: the estimator's declared load-cell filter (the cells have 4 Hz)")
+    ap.add_argument("--delays", default=None,
+                    help="with --tension-calibration: the delay part instead, these true delays (ms, comma-separated)")
     a = ap.parse_args(argv)
+    if a.tension_calibration and a.delays:
+        regimes = list(TCAL_DELAY_REGIMES) if a.regimes == list(REGIMES) else a.regimes
+        rows = tension_delay_calibration(a.work, regimes, a.seeds, a.draws,
+                                         [float(v) for v in a.delays.split(",") if v.strip()], a.declared_filter_hz)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.tension_calibration:
         regimes = list(TCAL_REGIMES) if a.regimes == list(REGIMES) else a.regimes
         rows = tension_calibration(a.work, regimes, 5 if a.seeds == 3 and "--seeds" not in (argv or sys.argv) else
@@ -1232,6 +1368,8 @@ def main(argv=None) -> None:
             statics_ratio(make_log(a.work, "quasi-static gauss", False), robot, ("sl", "si"))
         return
     if a.dynamics is not None or a.smoother_statics is not None:
+        global COM_AXES
+        COM_AXES = a.com_axes
         if a.dynamics is not None:
             rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
         else:

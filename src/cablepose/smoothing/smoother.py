@@ -31,10 +31,10 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from cablepose.models.measurements import predict, residuals, sensor_mask
+from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import statics_motion_sigmas, statics_sigmas
+from cablepose.models.statics import gravity_wrench, statics_motion_sigmas, statics_sigmas, wrench_matrix
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -92,8 +92,12 @@ PHYSICS_DECREMENT_SPREAD = 0.1
 #: dynamics rows then move the cost by far more (on the 49 s swing, sl: from 17,057 to 49,773 at
 #: the start of the dynamics solve), so a start converged below the data's spread buys nothing;
 #: measured on that swing (seed 4): sl 15 -> 10 iterations in all, the errors 0.452 / 1.390 ->
-#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py)
-DYNAMICS_START_SPREAD = 1.0
+#: 0.450 / 1.382 cm / deg, li and sli unchanged to 0.001 (experiments/physics_speed.py). Raised
+#: to 3: on a 12 s swing at 1 kHz (AHRS 100 Hz, seed 1) the start's 4th step lowered the cost by
+#: 2.4 sqrt(2 cost) and its 5th by nothing, the pose error the same to 0.0002 cm; with 3, sl takes
+#: 11 instead of 12 iterations in all, errors equal to 0.0001 mm; li and sli, the 100 Hz swing and
+#: seed 3 unchanged
+DYNAMICS_START_SPREAD = 3.0
 #: (also: an accepted step of a physics solve that lowered the cost by at most this fraction of
 #: sqrt(2 cost) ends it: measured on 15 s of the swing, sl, the solve then stops after 6-7 of the
 #: 12 iterations rel_tol needs, with the same errors to 0.01 mm / 0.01 deg)
@@ -109,12 +113,32 @@ DYNAMICS_START_SPREAD = 1.0
 #: lengths and the attitude (li, sli: every pose direction determined by its own readings):
 #: without the attitude (sl) the same penalty steps pull the tilt along the readings' flat valley,
 #: 0.02-0.05 mm of mean error per step for 9 steps (12 s swing at 1 kHz, seed 3: 2.60 -> 2.49
-#: mm), so sl keeps PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there)
+#: mm), so sl kept PHYSICS_DECREMENT_SPREAD (stopping at 1 sqrt(2 cost) cost it 1.4% there).
+#: With the centre-of-mass offset estimated for sl too, its 0.1 rule took 11-14 iterations in
+#: all (2.1-2.3x the plain smoother's time at 1 kHz, 5 iterations plain); this rule takes 9 and
+#: costs sl 0-0.5% of its mean position error on the swings at 100 Hz (seeds 1, 4) and 1 kHz
+#: (seeds 1, 4), 2.2% at 1 kHz seed 3, 1.3% on a 30 s driven log and 18% on the first 3,000 rows
+#: of a 120 s one (sl 0.40x -> 0.47x the error without the dynamics); the quasi-static log the same
+#: (experiments/physics_speed.py --errors, physics_factors.py --dynamics)
 DYNAMICS_STOP_SPREAD = 1.0
 DYNAMICS_STOP_PREDICTED = 2.0
-#: the estimated centre-of-mass offset against its prior N(0, file std): the chi-square (3 dof)
-#: beyond which the offset is reported as taking up model error (p = 0.01, scipy.stats.chi2.ppf)
-COM_PRIOR_CHI2_P01 = 11.345
+#: the estimated centre-of-mass offset against its prior N(0, file std): the probability of the
+#: chi-square (as many dof as components estimated) beyond which the offset is reported as taking
+#: up model error (p = 0.01: 9.21 for x and y, 11.345 for all three)
+COM_PRIOR_P = 0.01
+#: the dynamics solve (centre-of-mass offset estimated) widens the swivel readings of cables whose
+#: least-squares tension at the start solve's pose is below DYNAMICS_STICTION_TENSION_N by
+#: DYNAMICS_STICTION_STD_SCALE: pulley friction holds a low-tension swivel (SPEC section 10: its
+#: residuals 2-4x larger below 30 N; the simulator's play of +-1 deg), one error correlated over
+#: the whole stretch that the white-noise readings would pass to the offset (and the tilt with it)
+DYNAMICS_STICTION_TENSION_N = 30.0
+DYNAMICS_STICTION_STD_SCALE = 30.0
+DYNAMICS_STICTION_AUTOCORRELATION = 0.5
+DYNAMICS_STICTION_MIN_PAIRS = 50
+#: a converged dynamics solve that moved the centre-of-mass offset by more than this (squared,
+#: in its posterior covariance) is followed by one more solve from there: the loose stop
+#: (DYNAMICS_STOP_SPREAD) ended the first while the poses still followed the offset
+DYNAMICS_OFFSET_RESOLVE_CHI2 = 9.21
 #: ``implementation`` of :func:`smooth_trajectory`.
 IMPLEMENTATIONS = ("vectorized", "gtsam", "reference")
 #: Column names of ``SmoothResult.twist``: body-frame angular (rad/s) and linear (m/s) velocity.
@@ -404,6 +428,61 @@ def _join(a: str, b: str) -> str:
     return f"{a}; {b}" if a else b
 
 
+def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndarray:
+    """(N, m) bool: the swivel readings of cables whose least-squares tension (unweighted, the
+    robot file's mass) at the poses ``M`` (N, 4, 4) is below DYNAMICS_STICTION_TENSION_N."""
+    out = np.zeros(Zg.shape, dtype=bool)
+    n = robot.n_cables
+    if not np.isfinite(Zg[:, n:2 * n]).any():  # no swivel readings (li)
+        return out
+    R, p = M[:, :3, :3], M[:, :3, 3]
+    W, _ = wrench_matrix(robot, R, p)
+    wg = gravity_wrench(robot, R)
+    with np.errstate(invalid="ignore"):
+        G = W.transpose(0, 2, 1) @ W
+        ok = np.isfinite(G).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.where(np.isfinite(G), G, 0.0))) > 0)
+        tau = np.full((M.shape[0], n), np.inf)
+        tau[ok] = np.linalg.solve(G[ok], -np.einsum("nji,nj->ni", W[ok], wg[ok])[..., None])[..., 0]
+        out[:, n:2 * n] = (tau < DYNAMICS_STICTION_TENSION_N) & np.isfinite(Zg[:, n:2 * n])
+    return out
+
+
+def _offset_moved(dc: np.ndarray, cov) -> bool:
+    """Whether a solve moved the centre-of-mass offset by more than DYNAMICS_OFFSET_RESOLVE_CHI2
+    in its posterior covariance ``cov``."""
+    if cov is None or dc.size != np.shape(cov)[0]:
+        return False
+    try:
+        d2 = float(dc @ np.linalg.solve(cov, dc))
+    except np.linalg.LinAlgError:
+        return False
+    return d2 > DYNAMICS_OFFSET_RESOLVE_CHI2
+
+
+def _held_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N, m) bool: the low-tension swivel readings (:func:`_low_tension_swivels`) of the cables
+    whose whitened residuals ``u`` (len(rows), m) at the start solve's poses are not white over
+    their low-tension stretches: lag-1 autocorrelation above DYNAMICS_STICTION_AUTOCORRELATION on
+    at least DYNAMICS_STICTION_MIN_PAIRS consecutive pairs (a swivel held by friction)."""
+    low = _low_tension_swivels(robot, M, Zg)
+    out = np.zeros_like(low)
+    n = robot.n_cables
+    for c in range(n, 2 * n):
+        if not low[:, c].any():
+            continue
+        v = np.full(Zg.shape[0], np.nan)
+        v[rows] = u[:, c]
+        v[~low[:, c]] = np.nan
+        a, b = v[:-1], v[1:]
+        ok = np.isfinite(a) & np.isfinite(b)
+        if ok.sum() < DYNAMICS_STICTION_MIN_PAIRS:
+            continue
+        den = float(np.sum(a[ok] ** 2))
+        if den > 0 and float(np.sum(a[ok] * b[ok])) / den > DYNAMICS_STICTION_AUTOCORRELATION:
+            out[:, c] = low[:, c]
+    return out
+
+
 def _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, loss, implementation, weak_rows, motion_dof=0.0,
                   extra=None, physics=None):
     """The chain solver's problem, or the GTSAM graph (``gtsam`` / ``reference``)."""
@@ -538,7 +617,8 @@ def smooth_trajectory(
     with failed rows interpolated. ``loss``: ``none``, ``huber``, ``cauchy`` (per channel, as
     GTSAM's ``noiseModel.Robust``) or a :class:`~cablepose.solvers.robust.RobustLoss`.
     ``gate_probability``: chi-square gate of each channel's whitened residual after
-    convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds; when more
+    convergence (None: no gate); at most ``max_gate_rounds`` drop-and-re-solve rounds (and as many
+    re-solves with the motion prior loosened, which do not count against them); when more
     than ``max_gate_fraction`` of the readings are beyond the gate nothing is dropped (the
     prior or the noise model is at fault, not the channels) and ``stop_reason`` says so.
     ``implementation``: ``vectorized`` (the compiled chain solver of
@@ -615,12 +695,16 @@ def smooth_trajectory(
     t = np.asarray(t, dtype=float)
     Z = measurement_matrix_mask(robot, measurements, sensors)
     N, m = Z.shape
-    # the dynamics' centre-of-mass offset is estimated where the log measures the tilt (roll,
-    # pitch): a horizontal offset is the same as a tilt of the equilibrium, and without a measured
-    # tilt the estimate trades one for the other (measured: quasi-static sl 2.1x worse in position
-    # with it, the offset at its prior); without, the file's centre of mass, its std in the noise
-    tilt_measured = bool(np.isfinite(Z[:, 2 * robot.n_cables:2 * robot.n_cables + 2]).any())
-    dynamics_com = p.dynamics_com and dynamics and tilt_measured
+    # the dynamics' centre-of-mass offset is estimated for every sensor set, in x and y (COM_AXES):
+    # a constant error of the file's centre of mass counted as white noise per interval is a
+    # confident wrong answer (quasi-static sl, Table 3 Gaussian errors, a file off by 5 mm: 10x
+    # worse than without the dynamics with it fixed, 1.04x estimated). Without a measured tilt (sl,
+    # si) a horizontal offset is a tilt of the equilibrium: the readings' tilt decides it, their
+    # systematic errors included (docs/physics.md)
+    dynamics_com = p.dynamics_com and dynamics
+    if not (p.dynamics_com_axes and set(p.dynamics_com_axes) <= set("xyz")):
+        raise ValueError(f"dynamics_com_axes: expected platform axes among 'xyz', got {p.dynamics_com_axes!r}")
+    com_axes = tuple("xyz".index(a) for a in sorted(set(p.dynamics_com_axes)))
     if N == 0:
         raise ValueError("measurements: the log has no rows")
     extra = UserFactors(extra_factors, N, prior.model == "wnoa") if extra_factors is not None else None
@@ -736,21 +820,29 @@ def smooth_trajectory(
                                        f"{speeds[0]:.3g} rad/s) over {len(long_gaps)} gap(s) of >= {MIN_GAP_S:g} s "
                                        f"({total:.3g} s in all)")
     physics, physics_note = None, ""
+    widened_swivels: list = []  # the swivels held by stiction, widened in the dynamics solve
     # the dynamics solve's statistical stop (DYNAMICS_STOP_SPREAD): lengths and attitude measured
-    loose_stop = dynamics and all(np.isfinite(Zg[:, sensor_mask(robot, c)]).any() for c in ("l", "i"))
+    # every sensor set (sl too since the centre-of-mass offset is estimated for it: DYNAMICS_STOP_SPREAD)
+    loose_stop = dynamics
     if dynamics or statics or tension_terms is not None:
         if dynamics and prior.model != "wnoa":
             raise ValueError("dynamics: the Newton-Euler factor needs the WNOA prior's twist states")
         # the centre-of-mass offset as one estimated variable: the compiled chain only (its
         # Schur-complement solve); the GTSAM path keeps the file's centre of mass, its std in the noise
-        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain) if dynamics \
-            else None
+        dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain,
+                                  com_axes=com_axes) if dynamics else None
         share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
-        srobot = dataclasses.replace(robot, center_of_mass_std_m=0.0) if share else robot  # noise without its share
+        # their noise without the estimated components' share; a pinned z moves the equilibrium's
+        # moment by dz (R e_z) x (-e_z), at most dz sin(tilt): the largest tilt of the start's poses
+        pinned_z = share and 2 not in dyn_terms.com_axes
+        tilt = float(np.arccos(np.clip(np.nanmin(R0[:, 2, 2]), -1.0, 1.0))) if pinned_z else 0.0
+        srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
+                                     ) if share else robot
         ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
                 np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
-        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share) if statics else None,
-                                tension_terms])
+        physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share,
+                                                        com_axes=dyn_terms.com_axes if share else ())
+                                if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
@@ -774,11 +866,25 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
+            held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
+                                    prob.linearize_meas(plain_values).u)
+            widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
+            if held_sw.any():
+                prob.std_scale = np.where(held_sw, DYNAMICS_STICTION_STD_SCALE, 1.0)
+                prob.set_measurements(Zg)
+                physics_note = _join(physics_note, f"{int(held_sw.sum())} low-tension swivel reading(s) with "
+                                                   f"correlated residuals widened {DYNAMICS_STICTION_STD_SCALE:g}x "
+                                                   "in the dynamics solve (stiction)")
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
         total_it += rep.iterations
-    for rnd in range(max_gate_rounds + 1):
+    # the motion prior's loosening and the channel gate have a budget of max_gate_rounds re-solves
+    # each: on a log with a jump the loosening alone used all 3 rounds, the channel gate never ran
+    # and a reading beyond it stayed (fault matrix jump_25cm: a sigma3 spike the split-log runs
+    # drop had its row refused ``inconsistent``)
+    gate_rounds = loosened = 0
+    for rnd in range(2 * max_gate_rounds + 1):
         if rnd:
             prob.set_measurements(Zg)
         # with the physics: up to PHYSICS_ATTEMPTS solves, each from the last one's values with the
@@ -787,6 +893,7 @@ def smooth_trajectory(
         for _attempt in range(1 if physics is None else PHYSICS_ATTEMPTS):
             if physics is not None:
                 physics.refresh()  # the physics noise at this solve's start, held through it
+            c_start = values.c.copy() if use_chain and physics is not None and physics.n_global else None
             values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
                                        solve=prob.solve if use_chain else None, max_iterations=max_iterations,
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
@@ -800,6 +907,9 @@ def smooth_trajectory(
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
             total_it += rep.iterations
+            if (rep.converged and c_start is not None and _attempt + 1 < PHYSICS_ATTEMPTS
+                    and _offset_moved(values.c - c_start, getattr(prob, "global_covariance", None))):
+                continue  # the offset moved far from where this solve started: one more from there
             if rep.converged or rep.failed:
                 break
         stops.append(rep.stop_reason)
@@ -820,9 +930,9 @@ def smooth_trajectory(
             stops[-1] = rep.stop_reason
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, history, used_prior, psd_est, timings, tic)
-        if gate is None or rnd == max_gate_rounds:
+        if gate is None or gate_rounds == max_gate_rounds:
             break
-        if motion_gate_d2 is not None and prob.wnoa and N > 1:
+        if motion_gate_d2 is not None and prob.wnoa and N > 1 and loosened < max_gate_rounds:
             # the motion prior's own gate: a WNOA factor whose whitened error is beyond the
             # chi-square(12) gate is an abrupt change of motion (a jump, a push) the prior cannot
             # follow; its q is scaled until it fits (d2 -> 12) and the log re-solved before any
@@ -836,6 +946,7 @@ def smooth_trajectory(
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
                                      implementation, weak_rows, motion_dof, extra, physics)
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
+                loosened += 1
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
         out = np.zeros((N, m), dtype=bool)
@@ -858,6 +969,7 @@ def smooth_trajectory(
             break
         dropped |= out
         Zg = np.where(out, np.nan, Zg)
+        gate_rounds += 1
         rep.bayes_net = None  # re-solving: free this solve's linear system first
     stop_reason = stops[0] if len(stops) == 1 else "; ".join(
         [stops[0]] + [s if s.startswith(("gate", "motion prior")) else f"re-solve {i} after the gate: {s}"
@@ -951,22 +1063,31 @@ def smooth_trajectory(
         # noise (an unmodelled force then moves the offset more than the declared noise says)
         dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
         vf = dyn.variance_factor(values)
-        com = np.asarray(values.c, dtype=float)
-        com_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
-        com_std = np.minimum(com_std, robot.center_of_mass_std_m)  # never beyond the prior's
-        # an offset beyond its prior (chi-square, 3 dof, p = 0.01) is the dynamics model's missing
-        # force taken up by the offset, not a centre of mass: said so, never reported as measured
-        prior_chi2 = float(np.sum((com / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
-            else (0.0 if not np.any(com) else float("inf"))
-        beyond = not prior_chi2 <= COM_PRIOR_CHI2_P01
+        axes = list(dyn.com_axes)
+        est = np.asarray(values.c, dtype=float)
+        com = np.zeros(3)  # the components not estimated stay at the file's: offset 0, the prior's std
+        com[axes] = est
+        com_std = np.full(3, float(robot.center_of_mass_std_m))
+        est_std = np.sqrt(np.diag(prob.global_covariance)) * np.sqrt(max(1.0, vf if np.isfinite(vf) else 1.0))
+        com_std[axes] = np.minimum(est_std, robot.center_of_mass_std_m)  # never beyond the prior's
+        # an offset beyond its prior (chi-square, one dof per estimated component, p = 0.01) is
+        # the dynamics model's missing force taken up by the offset, not a centre of mass: said
+        # so, never reported as measured
+        prior_chi2 = float(np.sum((est / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
+            else (0.0 if not np.any(est) else float("inf"))
+        limit = float(chi2.isf(COM_PRIOR_P, len(axes)))
+        beyond = not prior_chi2 <= limit
         physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
+                       "com_offset_axes": "".join("xyz"[a] for a in axes),
                        "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf,
                        "com_offset_prior_chi2": prior_chi2,
-                       "com_offset_role": "absorbs_model_error" if beyond else "within_prior"}
+                       "com_offset_role": "absorbs_model_error" if beyond else "within_prior",
+                       "stiction_widened_swivels": ",".join(widened_swivels)}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
-            f"{1e3 * c:.2f} +- {1e3 * s:.2f}" for c, s in zip(com, com_std))
-            + f"] mm (platform frame; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)"
-            + (f"; beyond its prior (chi-square {prior_chi2:.3g} > {COM_PRIOR_CHI2_P01:.3g}): it takes up"
+            f"{1e3 * com[a]:.2f} +- {1e3 * com_std[a]:.2f}" if a in axes else "file's"
+            for a in range(3))
+            + f"] mm (platform frame x, y, z; prior std {1e3 * robot.center_of_mass_std_m:.3g} mm)"
+            + (f"; beyond its prior (chi-square {prior_chi2:.3g} > {limit:.3g}): it takes up"
                " forces the dynamics model lacks, not a centre-of-mass measurement" if beyond else ""))
     for note in (psd_note, fault_note, motion_note, engine_note, physics_note):
         if note:
