@@ -65,6 +65,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.models.statics import GRAVITY_MPS2, wrench_matrix
 from cablepose.models.tension_balance import tension_stream
+from cablepose.solvers.slack import SUSPECT_FACTOR
 
 __all__ = ["TensionDelayCalibration", "calibrate_tension_delay", "newton_euler_rows", "pose_twists",
            "DELAY_GRID_S", "DELAY_PRIOR_STD_S", "DELAY_STD_FLOOR_S", "MIN_GAIN_T", "PRIOR_SIGNIFICANCE"]
@@ -81,7 +82,7 @@ PRIOR_SIGNIFICANCE = 0.01
 QUASI_STATIC_SPACING_S = 0.05
 #: rows with a reading below this multiple of ``slack_tension_n`` are left out (the slack
 #: rule's suspected slack: the cable's straight-line direction may not hold)
-SLACK_MARGIN = 1.5
+SLACK_MARGIN = SUSPECT_FACTOR
 #: the twists' central differences span +-this (s), and the accelerations' differences of the
 #: twists the same (so that a 100 Hz and a 1 kHz log see the same differentiator)
 TWIST_SPAN_S = 0.01
