@@ -910,3 +910,47 @@ if numba is not None:
                     m = 0.5 * (out[k, i, j] + out[k, j, i])
                     out[k, i, j] = m
                     out[k, j, i] = m
+
+    from cablepose.solvers.kernels import statics_model_into as _statics_model_into
+    from cablepose.solvers.kernels import statics_scratch as _statics_scratch
+
+    @_jit
+    def statics_assemble(R, p, A, D_, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, on, jac, D, g, valid_out):
+        """The statics rows (:func:`cablepose.solvers.kernels.statics_model`, unit noise; each row's
+        whitening Sst (N, 6) and penalty std s_pen (N,)) of the poses (R, p) where ``on`` (N,):
+        returns their cost 1/2 |e|^2 summed over the poses whose rows are valid (``valid_out``
+        (N,); True where not ``on``), and with ``jac`` adds J^T J into the pose block D[k, :6, :6]
+        and -J^T e into g[k, :6] (:meth:`cablepose.smoothing.physics.StaticsTerms.add_to_chain`);
+        without ``jac`` the Jacobians are not evaluated (D, g untouched)."""
+        N, n = R.shape[0], A.shape[0]
+        e = np.empty(6 + n)
+        Js = np.empty((6 + n, 6))
+        tau = np.empty(n)
+        G = np.empty((n, n))
+        Wt, dWt, M, da, C, x, Yk, sw, u6 = _statics_scratch(n)
+        cost = 0.0
+        for k in range(N):
+            valid_out[k] = True
+            if not on[k]:
+                continue
+            ok = _statics_model_into(R[k], p[k], A, D_, X, Y, Zx, rad, rG, Sst[k], mg, floor, s_pen[k], e, Js, tau,
+                                     G, jac, Wt, dWt, M, da, C, x, Yk, sw, u6)
+            valid_out[k] = ok
+            if not ok:
+                continue
+            for r in range(6 + n):
+                cost += 0.5 * (e[r] * e[r])
+            if not jac:
+                continue
+            Dk, gk = D[k], g[k]
+            for i in range(6):
+                acc = 0.0
+                for r in range(6 + n):
+                    acc += Js[r, i] * e[r]
+                gk[i] -= acc
+                for j in range(6):
+                    acc = 0.0
+                    for r in range(6 + n):
+                        acc += Js[r, i] * Js[r, j]
+                    Dk[i, j] += acc
+        return cost

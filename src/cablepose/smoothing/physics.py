@@ -42,9 +42,10 @@ from cablepose.models.dynamics import DynamicsResidual, dynamics_residual, dynam
 from cablepose.models.robot import Robot
 from cablepose.models.statics import GRAVITY_MPS2, statics_residual, statics_sigmas
 from cablepose.smoothing.chain import GlobalBlocks
+from cablepose.smoothing import chain_kernels
 from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_parameters, kernel_geometry
 from cablepose.smoothing.motion import pose_key, twist_key
-from cablepose.solvers.kernels import available, resolve, statics_residual_rows
+from cablepose.solvers.kernels import available, geometry_cached, resolve, statics_residual_rows
 
 __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "COM_AXES", "com_offset"]
 
@@ -334,6 +335,7 @@ class StaticsTerms:
         #: and their Jacobian w.r.t. it
         self.com_axes = tuple(sorted({int(a) for a in com_axes})) if share_com else ()
         self.n_global = len(self.com_axes)
+        self._whitening = None  # the compiled rows' constant arguments (built at their first use)
 
     def _shares(self, values) -> bool:
         c = getattr(values, "c", None)
@@ -372,7 +374,32 @@ class StaticsTerms:
     def hold(self, R, p, W) -> None:
         pass
 
+    def _compiled_rows(self, values, floor: float, jac: bool, D=None, g=None) -> float:
+        """The rows' cost in one compiled pass (:func:`cablepose.smoothing.chain_kernels.statics_assemble`:
+        the poses without statics rows skipped, no Jacobians for the cost, J^T J and -J^T r added
+        in place), equal to :func:`_statics_residual`'s rows to rounding; counts ``invalid``."""
+        if self._whitening is None:  # per unit weight: 1 / std, and the penalty's std (N)
+            mg = self.robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))
+            sig = (np.broadcast_to(statics_sigmas(self.robot), (self.N, 6)) if self.sigmas is None else self.sigmas)
+            s_pen = (np.full(self.N, float(self.robot.statics_force_std_n)) if self.sigmas is None
+                     else sig[:, 0] * mg)
+            self._whitening = (np.ascontiguousarray(1.0 / sig), np.ascontiguousarray(s_pen, dtype=float), float(mg),
+                               np.ascontiguousarray(self.on, dtype=np.bool_))
+        Sst, s_pen, mg, on = self._whitening
+        valid = np.empty(self.N, dtype=np.bool_)
+        if not jac:
+            D, g = np.zeros((1, 1, 1)), np.zeros((1, 1))
+        rG = np.ascontiguousarray(self._robot(values).center_of_mass_m, dtype=float)
+        cost = chain_kernels.statics_assemble(np.ascontiguousarray(values.R), np.ascontiguousarray(values.p),
+                                              *geometry_cached(self.robot), rG, Sst, mg, float(floor), s_pen, on, jac,
+                                              D, g, valid)
+        if jac:
+            self.invalid = int((~valid).sum())
+        return float(cost)
+
     def cost(self, values) -> float:
+        if available():
+            return self._compiled_rows(values, 0.0, False)
         res = _statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
         r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
         return 0.5 * float(np.sum(r * r))
@@ -380,6 +407,9 @@ class StaticsTerms:
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray, glob=None) -> float:
         """J^T J into each state's pose block, -J^T r into its gradient (with the shared centre of
         mass its columns into ``glob``); returns the cost."""
+        shared = glob is not None and self._shares(values)
+        if available() and not shared:
+            return self._compiled_rows(values, 0.0 if self.penalty else -np.inf, True, D, g)
         res = _statics_residual(self._robot(values), values.R, values.p, jacobians=True,
                                 tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
         ok = res.valid & self.on
@@ -388,7 +418,7 @@ class StaticsTerms:
         J = np.where(ok[:, None, None], res.jacobian, 0.0)
         D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
         g[:, :6] -= np.einsum("nri,nr->ni", J, r)
-        if glob is not None and self._shares(values):
+        if shared:
             Jc = self._com_jacobian(values, ok)[:, :, list(self.com_axes)]
             G = self.n_global
             glob.C[:, :6, :G] += np.einsum("nri,nrj->nij", J, Jc)

@@ -193,11 +193,23 @@ if numba is not None:
     def statics_model_gram(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, G):
         """:func:`statics_model`, and G (n, n) = Wt^T Wt, the whitened wrench matrix's Gram matrix,
         written where the cable model is valid."""
+        Wt, dWt, M, da, C, x, Yk, sw, u6 = statics_scratch(A.shape[0])
+        return statics_model_into(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, G, True,
+                                  Wt, dWt, M, da, C, x, Yk, sw, u6)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def statics_scratch(n):
+        """The work arrays of :func:`statics_model_into` for n cables (allocated once per pass of
+        many poses)."""
+        return (np.empty((6, n)), np.empty((6, n, 6)), np.empty((3, 3)), np.empty((3, 6)), np.empty((n, n)),
+                np.empty(n), np.empty(n), np.empty(6), np.empty((6, 6)))
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    def statics_model_into(R, p, A, D, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, e, Js, tau, G, jac,
+                           Wt, dWt, M, da, C, x, Yk, sw, u6):
+        """:func:`statics_model_gram` on the work arrays of :func:`statics_scratch`; without
+        ``jac`` only e and tau (Js untouched; the same operations for them, so the same values)."""
         n = A.shape[0]
-        Wt = np.empty((6, n))
-        dWt = np.empty((6, n, 6))
-        M = np.empty((3, 3))
-        da = np.empty((3, 6))
         for i in range(n):
             a0 = p[0] + R[0, 0] * A[i, 0] + R[0, 1] * A[i, 1] + R[0, 2] * A[i, 2]
             a1 = p[1] + R[1, 0] * A[i, 0] + R[1, 1] * A[i, 1] + R[1, 2] * A[i, 2]
@@ -232,6 +244,8 @@ if numba is not None:
             Wt[3, i] = Ra1 * t2 - Ra2 * t1
             Wt[4, i] = Ra2 * t0 - Ra0 * t2
             Wt[5, i] = Ra0 * t1 - Ra1 * t0
+            if not jac:
+                continue
             # db/da = k_u w dsigma/da^T + (dk_u/dq u + dk_z/dq z) dq/da^T; M = db/da - I
             ru2 = ru * ru
             dk_u = -4.0 * r * q / ((1.0 + q * q) * (1.0 + q * q))
@@ -269,17 +283,21 @@ if numba is not None:
         for rr in range(6):
             for i in range(n):
                 Wt[rr, i] *= Sst[rr]
-                for k in range(6):
-                    dWt[rr, i, k] *= Sst[rr]
+                if jac:
+                    for k in range(6):
+                        dWt[rr, i, k] *= Sst[rr]
         # s_w = S [-e_z; (R r_G) x (-e_z)] and its Jacobian (rotation columns only)
         g0 = R[0, 0] * rG[0] + R[0, 1] * rG[1] + R[0, 2] * rG[2]
         g1 = R[1, 0] * rG[0] + R[1, 1] * rG[1] + R[1, 2] * rG[2]
-        sw = np.zeros(6)
+        for rr in range(6):
+            sw[rr] = 0.0
         sw[2] = -Sst[2]
         sw[3] = -g1 * Sst[3]
         sw[4] = g0 * Sst[4]
-        u6 = np.zeros((6, 6))
-        for k in range(3):
+        for rr in range(6):
+            for k in range(6):
+                u6[rr, k] = 0.0
+        for k in range(3 if jac else 0):
             ex0 = (0.0 if k == 0 else (rG[2] if k == 1 else -rG[1]))
             ex1 = (-rG[2] if k == 0 else (0.0 if k == 1 else rG[0]))
             ex2 = (rG[1] if k == 0 else (-rG[0] if k == 1 else 0.0))
@@ -295,7 +313,6 @@ if numba is not None:
                     acc += Wt[rr, a] * Wt[rr, b]
                 G[a, b] = acc
                 G[b, a] = acc
-        C = np.empty((n, n))
         gmax = 0.0
         for a in range(n):
             gmax = max(gmax, G[a, a])
@@ -305,7 +322,6 @@ if numba is not None:
             tau[:] = np.nan
             return False
         # x = -G^-1 Wt^T s_w
-        x = np.empty(n)
         for a in range(n):
             acc = 0.0
             for rr in range(6):
@@ -318,14 +334,13 @@ if numba is not None:
                 acc += Wt[rr, a] * x[a]
             e[rr] = acc
         # u = ds_w + dWt x; Y = G^-1 (Wt^T u + dWt^T e); de = u - Wt Y; dx = -Y
-        for rr in range(6):
+        for rr in range(6 if jac else 0):
             for k in range(6):
                 acc = u6[rr, k]
                 for a in range(n):
                     acc += dWt[rr, a, k] * x[a]
                 u6[rr, k] = acc
-        Yk = np.empty(n)
-        for k in range(6):
+        for k in range(6 if jac else 0):
             for a in range(n):
                 acc = 0.0
                 for rr in range(6):
