@@ -1,9 +1,9 @@
 """Where the default whole-trajectory smoother spends its time, now and at a baseline revision.
 
-    python experiments/profile_smoother.py LOG [LOG ...] --baseline-dir BASE [--top 25] [--sort tottime]
+    python experiments/profile_smoother.py LOG [LOG ...] --baseline-dir BASE [--baseline-dir BASE2] [--top 25]
 
 For each log and each package (the working tree; with ``--baseline-dir`` also the package in that
-folder, e.g. an export's ``src``) a fresh interpreter runs ``cablepose.estimate_result(LOG,
+folder, e.g. an export's ``src``; named base, base2, ... in the order given) a fresh interpreter runs ``cablepose.estimate_result(LOG,
 mode="smooth")`` once untimed (numba compile, caches) and then once under cProfile, and prints the
 run's seconds, the smoother's own stage timers (``SmoothResult.timings``: initial (batch DK,
 faults, q), solve, marginals, total) and the functions with the most time (cumulative and own).
@@ -67,17 +67,18 @@ def run(log: str, env: dict, top: int, sort: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("logs", nargs="+")
-    ap.add_argument("--baseline-dir", default=None, help="a folder holding the baseline's cablepose package")
+    ap.add_argument("--baseline-dir", action="append", default=[],
+                    help="a folder holding a baseline's cablepose package (repeat for more than one)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--sort", default="tottime", help="pstats key of the second listing (default tottime)")
     ap.add_argument("--no-listing", action="store_true", help="only the seconds and the stage timers")
     args = ap.parse_args()
     envs = {"now": dict(os.environ)}
-    if args.baseline_dir:
+    for i, folder in enumerate(args.baseline_dir):
         env = dict(os.environ)
-        env["PYTHONPATH"] = str(Path(args.baseline_dir).resolve()) + (
+        env["PYTHONPATH"] = str(Path(folder).resolve()) + (
             os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        envs["base"] = env
+        envs["base" if i == 0 else f"base{i + 1}"] = env
     for log in args.logs:
         for name, env in envs.items():
             r = run(log, env, args.top, args.sort)

@@ -815,34 +815,49 @@ if numba is not None:
         N, s = D.shape[0], D.shape[1]
         worst = np.inf
         diag0 = np.empty(s)
+        T = np.empty((s, s))
         for k in range(N):
             for i in range(s):
                 diag0[i] = D[k, i, i]
             if k > 0:
                 Mt = U[k - 1]  # (s, s): rows = columns of M_{k-1}
-                # D_k -= M_{k-1} M_{k-1}^T = Mt^T Mt
+                # D_k -= M_{k-1} M_{k-1}^T = Mt^T Mt: every entry's sum over a in the order a = 0, 1,
+                # ... from 0 (the rows of Mt outermost: contiguous inner loops over the columns)
                 for i in range(s):
-                    for j in range(i + 1):
-                        acc = 0.0
-                        for a in range(s):
-                            acc += Mt[a, i] * Mt[a, j]
-                        D[k, i, j] -= acc
-                        if j != i:
-                            D[k, j, i] -= acc
+                    for j in range(s):
+                        T[i, j] = 0.0
+                for a in range(s):
+                    Ma = Mt[a]
+                    for i in range(s):
+                        mai = Ma[i]
+                        Ti = T[i]
+                        for j in range(s):  # the whole square: T[j, i] is T[i, j] to the bit
+                            Ti[j] += mai * Ma[j]
+                Dk = D[k]
+                for i in range(s):
+                    Di, Ti = Dk[i], T[i]
+                    for j in range(s):
+                        Di[j] -= Ti[j]
             ratio = _chol(D[k], s, diag0)
             if ratio < worst:
                 worst = ratio
             if not (ratio > min_pivot):
                 return k, ratio
             if k < N - 1:
-                # M_k^T = L_k^-1 U_k: solve L_k X = U_k column-wise == (U_k^T L_k^-T)^T
+                # M_k^T = L_k^-1 U_k: solve L_k X = U_k (forward substitution, every entry's
+                # subtractions in the order a = 0, 1, ...; the columns innermost: contiguous)
                 Uk = U[k]
-                for c in range(s):
-                    for i in range(s):
-                        acc = Uk[i, c]
-                        for a in range(i):
-                            acc -= D[k, i, a] * Uk[a, c]
-                        Uk[i, c] = acc / D[k, i, i]
+                Lk = D[k]
+                for i in range(s):
+                    Ui = Uk[i]
+                    for a in range(i):
+                        lia = Lk[i, a]
+                        Ua = Uk[a]
+                        for c in range(s):
+                            Ui[c] -= lia * Ua[c]
+                    lii = Lk[i, i]
+                    for c in range(s):
+                        Ui[c] = Ui[c] / lii
         return -1, worst
 
     @_jit
