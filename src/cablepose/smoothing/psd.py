@@ -788,9 +788,10 @@ def estimate_wnoa_psd(
             floor = np.log([win.q_floor[list(axes)].max() for axes in groups])[:, None]
             logq = np.maximum(logq, floor)  # the evidence is flat below the floor: the floor is the answer
         if upper and confidence is not None:
-            from scipy.stats import chi2 as _chi2
+            from scipy.special import gammaincinv  # chi2.ppf(p, 1) = 2 gammaincinv(1 / 2, p) (no scipy.stats import)
 
-            logq = _upper_bound(win, groups, block, nb, logq, log_grid[-1], float(_chi2.ppf(2 * confidence - 1, 1)))
+            logq = _upper_bound(win, groups, block, nb, logq, log_grid[-1],
+                                float(2.0 * gammaincinv(0.5, 2 * confidence - 1)))
         q = np.empty((win.C, nb))
         for g, axes in enumerate(groups):
             q[list(axes)] = np.exp(logq[g])

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi2.isf(p, dof) = chdtri(dof, p); scipy.stats' import costs ~0.5 s
 
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
@@ -803,7 +803,7 @@ def smooth_trajectory(
                 values.insert(twist_key(k), V0[k])
 
     dropped = np.zeros((N, m), dtype=bool)
-    gate = None if gate_probability is None else float(np.sqrt(chi2.isf(gate_probability, 1)))
+    gate = None if gate_probability is None else float(np.sqrt(chdtri(1, gate_probability)))
     history: list = []
     total_it = 0
     stops = []
@@ -848,7 +848,7 @@ def smooth_trajectory(
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
-                      else float(chi2.isf(gate_probability, 12)))
+                      else float(chdtri(12, gate_probability)))
     if physics is not None:
         # the twists of the starting values are finite differences of per-sample poses: their
         # accelerations are noise, far from any Newton-Euler balance. The smoother without the
@@ -1075,7 +1075,7 @@ def smooth_trajectory(
         # so, never reported as measured
         prior_chi2 = float(np.sum((est / robot.center_of_mass_std_m) ** 2)) if robot.center_of_mass_std_m > 0 \
             else (0.0 if not np.any(est) else float("inf"))
-        limit = float(chi2.isf(COM_PRIOR_P, len(axes)))
+        limit = float(chdtri(len(axes), COM_PRIOR_P))
         beyond = not prior_chi2 <= limit
         physics_out = {"com_offset_m": com.tolist(), "com_offset_std_m": com_std.tolist(),
                        "com_offset_axes": "".join("xyz"[a] for a in axes),

@@ -60,13 +60,13 @@ def inconsistent_whitened(u: np.ndarray, probability: float = CONSISTENCY_PROBAB
     NaN where not measured): sum u_i^2 > chi2.ppf(1 - probability, m_row). The smoother's gate
     (its own-row confirmation) asks the same question of a row before it keeps a reading, so a
     reading it keeps is not the one that has its row refused here."""
-    from scipy.stats import chi2
+    from scipy.special import gammaincinv  # chi2.ppf(p, dof) = 2 gammaincinv(dof / 2, p), without scipy.stats' import
 
     w = np.asarray(u, dtype=float)
     fin = np.isfinite(w)
     dof = fin.sum(axis=1)
     stat = np.where(fin, w * w, 0.0).sum(axis=1)
-    limit = chi2.ppf(1.0 - probability, np.maximum(dof, 1))
+    limit = 2.0 * gammaincinv(np.maximum(dof, 1) / 2.0, 1.0 - probability)
     return (dof > 0) & (stat > limit)
 
 
