@@ -1261,6 +1261,8 @@ def main(argv=None) -> None:
     ap.add_argument("--first", type=int, default=None, help="with --dynamics: the first rows of LOG only")
     ap.add_argument("--com-axes", default=None,
                     help="with --dynamics: the centre-of-mass offset's components estimated (default xy; xyz: before)")
+    ap.add_argument("--no-fixed", action="store_true",
+                    help="with --dynamics: skip the arms with the centre of mass fixed at the file's (half the runs)")
     ap.add_argument("--sets", default="sli,li,sl", help="with --dynamics: sensor sets (comma-separated)")
     ap.add_argument("--tensions", action="store_true",
                     help="only the measured-tension case (item 6 of the module docstring)")
@@ -1371,7 +1373,8 @@ def main(argv=None) -> None:
         global COM_AXES
         COM_AXES = a.com_axes
         if a.dynamics is not None:
-            rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first)
+            rows = dynamics_bench(a.dynamics, robot, perturbed, tuple(a.sets.split(",")), a.first,
+                                  fixed_com=not a.no_fixed)
         else:
             rows = dynamics_bench(a.smoother_statics, robot, perturbed, tuple(a.sets.split(",")), a.first,
                                   option="statics", modes=("smooth",))

@@ -46,7 +46,8 @@ from cablepose.smoothing.dynamics_kernels import dynamics_assemble, dynamics_par
 from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.solvers.kernels import available, resolve, statics_residual_rows
 
-__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "COM_AXES", "com_offset"]
+__all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "DYNAMICS_PENALTY_STRETCH_S",
+           "COM_AXES", "com_offset", "penalty_stretch_scale"]
 
 #: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
 #: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
@@ -54,6 +55,43 @@ __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATIO
 #: 1 ms interval the same error made the dynamics 22% worse than none in position; 100 Hz logs
 #: (dt = 10 ms) are unchanged.
 DYNAMICS_CORRELATION_S = 0.01
+
+#: a cable's negative-tension penalty that is active over a contiguous stretch of intervals longer
+#: than this (s) counts, over that stretch, as this long a stretch's information (its deficit std
+#: times sqrt(duration / DYNAMICS_PENALTY_STRETCH_S), :func:`penalty_stretch_scale`, held with the
+#: noise through a solve): a least-squares tension that stays below zero for seconds is one bias
+#: (the model near the cable's slack boundary, a wrong mass or centre of mass), not independent
+#: evidence per interval. Measured at the dynamics solution: on the simulator's swing (100 Hz, sl
+#: and li) the penalty is active on 11-21% of the intervals in runs of median 2 and at most 15
+#: intervals (0.15 s), each a fraction of its std; on the quasi-static path (Table 3 Gaussian
+#: errors, li), whose exact equilibrium holds cable 4 at -2.5 to 0 N on 61% of the rows, in one run
+#: of 968 intervals, which counted as white pulled li's yaw off (rotation 1.11x the smoother's
+#: without the dynamics, right file or not).
+DYNAMICS_PENALTY_STRETCH_S = 0.5
+
+
+def penalty_stretch_scale(tensions_n, dt_s, tension_floor_n: float = 0.0,
+                          stretch_s: float | None = None) -> np.ndarray:
+    """(M, n) factor >= 1 on each interval's tension-deficit std: sqrt(duration / ``stretch_s``)
+    on the intervals of a contiguous run of a cable's least-squares tension ``tensions_n`` (M, n)
+    below ``tension_floor_n`` whose duration (sum of ``dt_s`` (M,)) exceeds ``stretch_s``
+    (default DYNAMICS_PENALTY_STRETCH_S; inf: none); 1 elsewhere (NaN tensions end a run)."""
+    stretch_s = DYNAMICS_PENALTY_STRETCH_S if stretch_s is None else float(stretch_s)
+    tau = np.asarray(tensions_n, dtype=float)
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (tau.shape[0],))
+    out = np.ones(tau.shape)
+    if not np.isfinite(stretch_s) or tau.size == 0:
+        return out
+    with np.errstate(invalid="ignore"):
+        active = tau < tension_floor_n
+    t_end = np.concatenate([[0.0], np.cumsum(dt)])
+    for i in range(tau.shape[1]):
+        edges = np.diff(np.concatenate([[0], active[:, i].astype(np.int8), [0]]))
+        start, end = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        duration = t_end[end] - t_end[start]
+        for a, b, d in zip(start[duration > stretch_s], end[duration > stretch_s], duration[duration > stretch_s]):
+            out[a:b, i] = np.sqrt(d / stretch_s)
+    return out
 
 
 #: the components of the centre-of-mass offset the smoother estimates (platform x and y): z,
@@ -124,6 +162,23 @@ class DynamicsTerms:
     def __len__(self) -> int:
         return max(self.N - 1, 0)
 
+    def _hold_noise(self, res: DynamicsResidual) -> None:
+        """Hold the wrench noise (M, 6) and each cable's tension-deficit std (M, n) of ``res``, the
+        latter times :func:`penalty_stretch_scale` of its least-squares tensions."""
+        pen = res.penalty_std_n * penalty_stretch_scale(res.tensions_n, self.dt, self.tension_floor_n)
+        held = np.concatenate([res.sigmas, pen], axis=1)
+        self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
+
+    def _ensure_held(self, R, p, W, com) -> None:
+        """Evaluate and hold the noise at these states (a residual pass) unless it is held: the
+        first linearization of a solve then uses the held noise like every later cost."""
+        if self.sigmas is not None or self.N < 2:
+            return
+        if self.kernel == "numba":
+            self._hold_noise(self.compiled(R, p, W, False, com=com)[1])
+        else:
+            self._hold_noise(self.residual(R, p, W, False, com))
+
     def describe(self) -> str:
         return f"dynamics factor on {len(self)} interval(s)"
 
@@ -156,8 +211,7 @@ class DynamicsTerms:
                                       com_pinned_std_m=self.com_pinned_std_m if est else None)
         if self.sigmas is None and jacobians:
             # the wrench noise (M, 6) and each cable's tension-deficit std (M, n), held together
-            held = np.concatenate([res.sigmas, res.penalty_std_n], axis=1)
-            self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
+            self._hold_noise(res)
         return res
 
     def compiled(self, R, p, W, jacobians: bool, D=None, U=None, g=None, damping: float = 0.0,
@@ -203,8 +257,7 @@ class DynamicsTerms:
         jac = (J[..., :6], J[..., 6:12], J[..., 12:18], J[..., 18:]) if store_jacobians else None
         out = DynamicsResidual(res, jac, tau, sig, ok, pen, Jc if store_jacobians and com_jac else None)
         if self.sigmas is None and jacobians:
-            held = np.concatenate([sig, pen], axis=1)
-            self.sigmas = np.where(np.isfinite(held), held, np.nanmedian(held, axis=0))
+            self._hold_noise(out)
         return float(cost), out
 
     def cost(self, values) -> float:
@@ -213,6 +266,7 @@ class DynamicsTerms:
             return 0.0
         self._costs += 1
         com = self._com(values)
+        self._ensure_held(values.R, values.p, values.W, com)
         if self.kernel == "numba":
             return self.compiled(values.R, values.p, values.W, False, com=com)[0] + self.prior_cost(com)
         res = self.residual(values.R, values.p, values.W, False, com)
@@ -238,6 +292,7 @@ class DynamicsTerms:
             info, G = 1.0 / self.com_std_m**2, self.n_global
             glob.H[:G, :G] += info * np.eye(G)
             glob.g[:G] -= info * com[list(self.com_axes)]
+        self._ensure_held(values.R, values.p, values.W, com)
         if self.kernel == "numba":
             cost, res = self.compiled(values.R, values.p, values.W, True, D, U, g, self.damping, com=com, glob=glob)
             self.invalid = int((~res.valid).sum())
@@ -286,8 +341,7 @@ class DynamicsTerms:
     def hold(self, R, p, W) -> None:
         """Evaluate and hold the noise at these states unless it is held (the GTSAM path's
         linearization: its factors read it)."""
-        if self.sigmas is None and self.N > 1:
-            self.residual(R, p, W, True)
+        self._ensure_held(R, p, W, None)
 
     def _held(self, k: int):
         return None if self.sigmas is None else self.sigmas[k:k + 1]
