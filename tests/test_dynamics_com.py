@@ -306,13 +306,14 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
         if dyn:
             assert set(est.physics) == {"com_offset_m", "com_offset_std_m", "com_prior_std_m", "dynamics_variance_factor",
                                         "com_offset_prior_chi2", "com_offset_role", "com_offset_axes",
-                                        "stiction_widened_swivels"}
+                                        "stiction_widened_swivels", "stiction_rule"}
+            assert est.physics["stiction_rule"]["stiction_tension_n"] == 30.0
             # x and y estimated; z at the file's value (offset 0, the prior's std)
             assert est.physics["com_offset_axes"] == "xy"
             assert est.physics["com_offset_m"][2] == 0.0
             assert est.physics["com_offset_std_m"][2] == robot.center_of_mass_std_m
             for k, v in est.physics.items():
-                if isinstance(v, str):
+                if isinstance(v, (str, dict)):
                     assert meta["physics"][k] == v
                 else:
                     np.testing.assert_allclose(meta["physics"][k], v, rtol=1e-12)

@@ -43,6 +43,14 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+#: The ``[dynamics]`` keys of the swivel-stiction rule of the smoothers' dynamics solve and their
+#: defaults (SPEC section 10: swivel residuals 2-4x larger below about 30 N; white residuals give a
+#: lag-1 autocorrelation of 0 +- 1 / sqrt(pairs); measured on the quasi-static path: 0.87 / 0.81
+#: with ``realistic`` errors, 0.005 / -0.006 with Gaussian ones; docs/physics.md)
+STICTION_DEFAULTS = {"stiction_tension_n": 30.0, "stiction_autocorrelation": 0.5, "stiction_min_pairs": 50,
+                     "stiction_std_scale": 30.0}
+
+
 @dataclass(frozen=True, eq=False)
 class Robot:
     """An n-cable robot with swivel pulleys (paper section 2, Tables 1-3).
@@ -116,6 +124,15 @@ class Robot:
     tension_filter_hz: float = 0.0
     tension_delay_s: float = 0.0
     tension_offsets_n: np.ndarray | None = None
+    #: Swivels held by pulley friction, for the smoothers' dynamics solve (``[dynamics]``
+    #: ``stiction_*`` keys, defaults :data:`STICTION_DEFAULTS`): a cable whose least-squares
+    #: tension is below ``stiction_tension_n`` (N) and whose swivel residuals there have a lag-1
+    #: autocorrelation above ``stiction_autocorrelation`` on at least ``stiction_min_pairs``
+    #: consecutive pairs has those readings' std times ``stiction_std_scale`` (1: never widened)
+    stiction_tension_n: float = STICTION_DEFAULTS["stiction_tension_n"]
+    stiction_autocorrelation: float = STICTION_DEFAULTS["stiction_autocorrelation"]
+    stiction_min_pairs: int = STICTION_DEFAULTS["stiction_min_pairs"]
+    stiction_std_scale: float = STICTION_DEFAULTS["stiction_std_scale"]
 
     @property
     def n_cables(self) -> int:
@@ -217,12 +234,36 @@ KNOWN_KEYS = {
     "cables": ("model", "entry_point_m", "pulley_x", "pulley_y", "pulley_z", "radius_m", "attachment_m"),
     "sensors": ("length_std_m", "swivel_std_deg", "roll_std_deg", "pitch_std_deg", "yaw_std_deg",
                 "attitude_bias_std_deg", "attitude_latency_std_ms"),
-    "dynamics": ("axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s"),
+    "dynamics": ("axial_stiffness_n", "axial_damping_n_s", "linear_damping_n_s_per_m", "angular_damping_n_m_s",
+                 "stiction_tension_n", "stiction_autocorrelation", "stiction_min_pairs", "stiction_std_scale"),
     "tensions": ("std_n", "filter_hz", "delay_s", "offsets_n"),
 }
 
 #: 1-sigma of a load-cell reading (N) when the robot file has no ``[tensions] std_n``.
 DEFAULT_TENSION_STD_N = 1.0
+
+
+def _stiction_keys(dyn: dict, where: str) -> dict:
+    """The ``[dynamics]`` ``stiction_*`` keys present in ``dyn``, checked (each error names its key)."""
+    out = {}
+    for key in STICTION_DEFAULTS:
+        if key not in dyn:
+            continue
+        v = dyn[key]
+        if key == "stiction_min_pairs":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+                raise RobotFileError(f"{where}.{key}: expected a whole number of pairs >= 2, got {v!r}")
+            out[key] = int(v)
+            continue
+        v = _scalar(f"{where}.{key}", v)
+        if key == "stiction_tension_n" and v < 0:
+            raise RobotFileError(f"{where}.{key}: a tension in N, must be >= 0, got {v}")
+        if key == "stiction_autocorrelation" and not 0.0 <= v <= 1.0:
+            raise RobotFileError(f"{where}.{key}: a lag-1 autocorrelation from 0 to 1, got {v}")
+        if key == "stiction_std_scale" and v < 1.0:
+            raise RobotFileError(f"{where}.{key}: a std factor >= 1 (1: never widened), got {v}")
+        out[key] = v
+    return out
 
 
 def unknown_key_message(key: str, known) -> str:
@@ -450,6 +491,7 @@ def robot_from_dict(doc: dict, source: str = "<memory>") -> Robot:
             if v < 0:
                 raise RobotFileError(f"{dw}.{key}: must be >= 0, got {v}")
             dyn_fields[key] = v
+    dyn_fields.update(_stiction_keys(dyn, dw))
 
     ten_fields = _tension_table(doc, source, n)
 

@@ -204,7 +204,7 @@ class ChainProblem:
         #: covariance of the global variables from the last solve that had them (G, G)
         self.global_covariance = None
         #: (N, m) multiplier of each reading's std (None: the robot file's std), e.g. the dynamics
-        #: solve's low-tension swivels (``smoother.DYNAMICS_STICTION_STD_SCALE``)
+        #: solve's low-tension swivels (the robot file's ``stiction_std_scale``)
         self.std_scale = None
         self.set_measurements(Zg)
 

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from cablepose.models.measurements import predict, residuals
-from cablepose.models.robot import Robot
+from cablepose.models.robot import STICTION_DEFAULTS, Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
 from cablepose.models.statics import gravity_wrench, statics_motion_sigmas, statics_sigmas, wrench_matrix
 from cablepose.smoothing.graph import (
@@ -127,14 +127,13 @@ DYNAMICS_STOP_PREDICTED = 2.0
 #: up model error (p = 0.01: 9.21 for x and y, 11.345 for all three)
 COM_PRIOR_P = 0.01
 #: the dynamics solve (centre-of-mass offset estimated) widens the swivel readings of cables whose
-#: least-squares tension at the start solve's pose is below DYNAMICS_STICTION_TENSION_N by
-#: DYNAMICS_STICTION_STD_SCALE: pulley friction holds a low-tension swivel (SPEC section 10: its
-#: residuals 2-4x larger below 30 N; the simulator's play of +-1 deg), one error correlated over
-#: the whole stretch that the white-noise readings would pass to the offset (and the tilt with it)
-DYNAMICS_STICTION_TENSION_N = 30.0
-DYNAMICS_STICTION_STD_SCALE = 30.0
-DYNAMICS_STICTION_AUTOCORRELATION = 0.5
-DYNAMICS_STICTION_MIN_PAIRS = 50
+#: least-squares tension at the start solve's pose is below the robot file's
+#: ``stiction_tension_n`` (default 30 N) by its ``stiction_std_scale`` (30x) where their residuals
+#: are not white (lag-1 autocorrelation above ``stiction_autocorrelation``, 0.5, on at least
+#: ``stiction_min_pairs``, 50, pairs; ``[dynamics]`` keys, :data:`cablepose.models.robot.STICTION_DEFAULTS`):
+#: pulley friction holds a low-tension swivel (SPEC section 10: its residuals 2-4x larger below 30
+#: N; the simulator's play of +-1 deg), one error correlated over the whole stretch that the
+#: white-noise readings would pass to the offset (and the tilt with it)
 #: a converged dynamics solve that moved the centre-of-mass offset by more than this (squared,
 #: in its posterior covariance) is followed by one more solve from there: the loose stop
 #: (DYNAMICS_STOP_SPREAD) ended the first while the poses still followed the offset
@@ -430,7 +429,7 @@ def _join(a: str, b: str) -> str:
 
 def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndarray:
     """(N, m) bool: the swivel readings of cables whose least-squares tension (unweighted, the
-    robot file's mass) at the poses ``M`` (N, 4, 4) is below DYNAMICS_STICTION_TENSION_N."""
+    robot file's mass) at the poses ``M`` (N, 4, 4) is below the file's ``stiction_tension_n``."""
     out = np.zeros(Zg.shape, dtype=bool)
     n = robot.n_cables
     if not np.isfinite(Zg[:, n:2 * n]).any():  # no swivel readings (li)
@@ -443,7 +442,7 @@ def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndar
         ok = np.isfinite(G).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.where(np.isfinite(G), G, 0.0))) > 0)
         tau = np.full((M.shape[0], n), np.inf)
         tau[ok] = np.linalg.solve(G[ok], -np.einsum("nji,nj->ni", W[ok], wg[ok])[..., None])[..., 0]
-        out[:, n:2 * n] = (tau < DYNAMICS_STICTION_TENSION_N) & np.isfinite(Zg[:, n:2 * n])
+        out[:, n:2 * n] = (tau < robot.stiction_tension_n) & np.isfinite(Zg[:, n:2 * n])
     return out
 
 
@@ -462,8 +461,8 @@ def _offset_moved(dc: np.ndarray, cov) -> bool:
 def _held_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(N, m) bool: the low-tension swivel readings (:func:`_low_tension_swivels`) of the cables
     whose whitened residuals ``u`` (len(rows), m) at the start solve's poses are not white over
-    their low-tension stretches: lag-1 autocorrelation above DYNAMICS_STICTION_AUTOCORRELATION on
-    at least DYNAMICS_STICTION_MIN_PAIRS consecutive pairs (a swivel held by friction)."""
+    their low-tension stretches: lag-1 autocorrelation above the file's ``stiction_autocorrelation``
+    on at least its ``stiction_min_pairs`` consecutive pairs (a swivel held by friction)."""
     low = _low_tension_swivels(robot, M, Zg)
     out = np.zeros_like(low)
     n = robot.n_cables
@@ -475,10 +474,10 @@ def _held_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray, rows: np.ndarray,
         v[~low[:, c]] = np.nan
         a, b = v[:-1], v[1:]
         ok = np.isfinite(a) & np.isfinite(b)
-        if ok.sum() < DYNAMICS_STICTION_MIN_PAIRS:
+        if ok.sum() < robot.stiction_min_pairs:
             continue
         den = float(np.sum(a[ok] ** 2))
-        if den > 0 and float(np.sum(a[ok] * b[ok])) / den > DYNAMICS_STICTION_AUTOCORRELATION:
+        if den > 0 and float(np.sum(a[ok] * b[ok])) / den > robot.stiction_autocorrelation:
             out[:, c] = low[:, c]
     return out
 
@@ -866,14 +865,15 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
-            held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
-                                    prob.linearize_meas(plain_values).u)
+            held_sw = (_held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
+                                     prob.linearize_meas(plain_values).u) if robot.stiction_std_scale > 1.0
+                       else np.zeros(Zg.shape, dtype=bool))
             widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
             if held_sw.any():
-                prob.std_scale = np.where(held_sw, DYNAMICS_STICTION_STD_SCALE, 1.0)
+                prob.std_scale = np.where(held_sw, robot.stiction_std_scale, 1.0)
                 prob.set_measurements(Zg)
                 physics_note = _join(physics_note, f"{int(held_sw.sum())} low-tension swivel reading(s) with "
-                                                   f"correlated residuals widened {DYNAMICS_STICTION_STD_SCALE:g}x "
+                                                   f"correlated residuals widened {robot.stiction_std_scale:g}x "
                                                    "in the dynamics solve (stiction)")
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
@@ -1082,7 +1082,9 @@ def smooth_trajectory(
                        "com_prior_std_m": float(robot.center_of_mass_std_m), "dynamics_variance_factor": vf,
                        "com_offset_prior_chi2": prior_chi2,
                        "com_offset_role": "absorbs_model_error" if beyond else "within_prior",
-                       "stiction_widened_swivels": ",".join(widened_swivels)}
+                       "stiction_widened_swivels": ",".join(widened_swivels),
+                       # the robot file's stiction rule (its [dynamics] stiction_* keys) that ran
+                       "stiction_rule": {k: getattr(robot, k) for k in STICTION_DEFAULTS}}
         physics_note = _join(physics_note, "centre-of-mass offset estimated: [" + ", ".join(
             f"{1e3 * com[a]:.2f} +- {1e3 * com_std[a]:.2f}" if a in axes else "file's"
             for a in range(3))
