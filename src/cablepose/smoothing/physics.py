@@ -47,7 +47,7 @@ from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.solvers.kernels import available, resolve, statics_residual_rows
 
 __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "DYNAMICS_PENALTY_STRETCH_S",
-           "COM_AXES", "com_offset", "penalty_stretch_scale"]
+           "COM_AXES", "com_offset", "penalty_stretch_scale", "statics_correlation_scale"]
 
 #: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
 #: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
@@ -55,6 +55,24 @@ __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATIO
 #: 1 ms interval the same error made the dynamics 22% worse than none in position; 100 Hz logs
 #: (dt = 10 ms) are unchanged.
 DYNAMICS_CORRELATION_S = 0.01
+
+
+def statics_correlation_scale(t) -> np.ndarray:
+    """(N,) factor >= 1 on the statics rows' noise of a smoother with the dynamics factor: sqrt(
+    DYNAMICS_CORRELATION_S / dt_k), dt_k the mean of sample k's two intervals, where that is above
+    1. The statics rows are the Newton-Euler rows at rest, with the same model error: on a log
+    faster than 1 / DYNAMICS_CORRELATION_S they share its information per correlation time like
+    the Newton-Euler rows (100 Hz logs unchanged). Counted per sample, on the quasi-static path at
+    1 kHz (``realistic`` errors, AHRS at 100 Hz) the 20,001 statics rows outweighed the rest and
+    sl with the dynamics was 1.06x the smoother's error without it (0.66x shared)."""
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        return np.ones(t.size)
+    dt = np.diff(t)
+    dtk = np.concatenate([dt[:1], 0.5 * (dt[1:] + dt[:-1]), dt[-1:]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.maximum(1.0, DYNAMICS_CORRELATION_S / np.maximum(dtk, 1e-12)))
+
 
 #: a cable's negative-tension penalty that is active over a contiguous stretch of intervals longer
 #: than this (s) counts, over that stretch, as this long a stretch's information (its deficit std

@@ -44,7 +44,7 @@ from cablepose.smoothing.graph import (
 )
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
-from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms
+from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms, statics_correlation_scale
 from cablepose.smoothing.tension_terms import TensionTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
@@ -838,7 +838,9 @@ def smooth_trajectory(
         srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
                                      ) if share else robot
         ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
-                np.tile(statics_sigmas(srobot), (N, 1)) if share else None)
+                np.tile(statics_sigmas(srobot), (N, 1)) if share or (dynamics and statics) else None)
+        if dynamics and statics:  # the equilibrium's model error shares the Newton-Euler rows' correlation time
+            ssig = ssig * statics_correlation_scale(t)[:, None]
         physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share,
                                                         com_axes=dyn_terms.com_axes if share else ())
                                 if statics else None, tension_terms])
