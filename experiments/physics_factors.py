@@ -19,6 +19,7 @@
     python experiments/physics_factors.py [--quick] [--work DIR] [--csv OUT.csv]
     cablepose simulate --trajectory swing --errors realistic --seed 4 --out swing.parquet
     python experiments/physics_factors.py --dynamics swing.parquet [--first ROWS] [--sets sli,li,sl] [--com-axes xyz]
+        [--no-fixed]   (without the arms whose centre of mass is fixed at the file's: half the runs)
     python experiments/physics_factors.py --smoother-statics quasi_static.parquet   (mode smooth)
 
 5. ``--smoother-statics LOG``: mode smooth without and with ``statics`` on a

@@ -71,21 +71,23 @@ def test_a_cable_below_zero_for_seconds_does_not_pull_the_attitude(robot, monkey
 def test_statics_rows_at_1khz_do_not_outweigh_the_rest(robot, monkeypatch):
     """Quasi-static path at 1 kHz (``realistic`` errors), sl (no AHRS): with the statics rows
     counted per sample in the dynamics smoother, the dynamics was worse than the smoother without
-    it (1.04-1.06x on 20 s); sharing the Newton-Euler rows' correlation time it is better."""
+    it (1.04-1.06x on 20 s; on these 8 s 4.7 cm / 15 deg against 0.8 mm); sharing the Newton-Euler
+    rows' correlation time it is better (0.64 mm)."""
     import cablepose.smoothing.smoother as sm
     from cablepose.evaluation import ape
 
     sim = _quasi_static(robot, "realistic", SECONDS_1K, rate_hz=1000.0)
 
     def err(**kw):
-        e = ape(sm.smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", **kw).xyz_rpy, sim.truth)
+        # the default statics rows of sl (statics "auto": with each row's motion in its noise)
+        e = ape(sm.smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", statics=True, statics_motion=True,
+                                     **kw).xyz_rpy, sim.truth)
         return e[0].mean(), e[1].mean()
 
     plain = err()
     shared = err(dynamics=True)
     monkeypatch.setattr(sm, "statics_correlation_scale", lambda t: np.ones(len(t)))
     per_sample = err(dynamics=True)
-    print(plain, shared, per_sample)
     assert shared[0] <= 1.03 * plain[0] and shared[1] <= 1.03 * plain[1]
     assert per_sample[0] > shared[0] * 1.03
 
