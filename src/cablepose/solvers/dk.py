@@ -855,6 +855,17 @@ def add_flag(flags: str, token: str) -> str:
 #: Rows per plausibility check in :func:`solve_trajectory` (one vectorized call per block).
 PLAUSIBILITY_BLOCK = 256
 
+#: The fault gate's re-solves of a row with statics rows start from the row's own start (its warm
+#: start, the pose the first solve started from), not from the solution the suspect reading pulled:
+#: set B stops a re-solve at the first iterate whose residuals are inside their thresholds (ITC 5),
+#: and from a pulled pose the statics rows' gradient is still 1e3-5e3 there (issue 19's fault
+#: matrix, spikes_sigma2 row 218: the pulled pose 1.52 cm off, the re-solve one step later 0.89
+#: cm with cost 6.3, its converged minimum 0.36 cm with cost 2.0; from the row's start 0.44 cm with
+#: cost 3.3, the same solve as a row whose reading is missing). Rows without statics rows keep the
+#: solution as the start: their re-solves land at the minimum in one step (0.36 cm there), and the
+#: vectorized batch gate and serve's compiled gate, which start there too, stay equal to them.
+GATE_FROM_ROW_START = True
+
 
 def solve_trajectory(
     robot: Robot,
@@ -1011,11 +1022,13 @@ def solve_trajectory(
                 if code:
                     reseed = True
                     forced[i] = True
-                    res = solve_sample(robot, Z[i], seed_for(i, last), termination, cache=cache,
+                    guess = seed_for(i, last)
+                    res = solve_sample(robot, Z[i], guess, termination, cache=cache,
                                        covariance=covariance, grouping=grouping, loss=loss, engine=engine,
                                        statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
             if gate is not None and res.status.has_pose:
                 res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                             start=guess if st_i and GATE_FROM_ROW_START else None,
                              cache=cache, covariance=covariance,
                              grouping=grouping, loss=loss, engine=engine, statics=st_i,
                              tension_rows=rows_t[i], statics_sigma=sig_i)
@@ -1109,7 +1122,8 @@ def _without_tensions(robot, z, guess, termination, gate, gate_std, faults, cach
     res = solve_sample(robot, z, guess, termination, cache=cache, covariance=covariance, grouping=grouping,
                        loss=loss, engine=engine, statics=statics, statics_sigma=statics_sigma)
     if res.status.has_pose:
-        res = _gated(robot, z, res, termination, gate, std=gate_std, margin=faults.gate_margin, cache=cache,
+        res = _gated(robot, z, res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                     start=guess if statics and GATE_FROM_ROW_START else None, cache=cache,
                      covariance=covariance, grouping=grouping, loss=loss, engine=engine, statics=statics,
                      statics_sigma=statics_sigma)
     msg = "tension rows dropped: with them the readings were inconsistent"
@@ -1193,14 +1207,16 @@ def _merge_report(traj: DKTrajectory, report) -> None:
 
 
 def gate_removal(robot: Robot, z: np.ndarray, res: DKResult, margin: float, solve,
-                 candidates: np.ndarray | None = None) -> tuple[int, int, tuple | None]:
+                 candidates: np.ndarray | None = None, start=None) -> tuple[int, int, tuple | None]:
     """One step of the per-sample gate: re-solve ``z`` without each of
     :func:`~cablepose.solvers.faults.gate_candidates` (``candidates``: already computed, (1, K)),
-    each by ``solve(z_without, start_pose) -> DKResult`` from ``res``'s pose, and decide by
-    :func:`~cablepose.solvers.faults.gate_decide`. Returns (choice, best, picked): ``choice`` the
-    channel to drop, -1 (keep the row whole) or ``INCONSISTENT``; ``best`` the channel whose
-    removal fits best (-1: none); ``picked`` (readings, result) of the chosen removal, or None."""
+    each by ``solve(z_without, start_pose) -> DKResult`` from ``start`` (None: ``res``'s pose), and
+    decide by :func:`~cablepose.solvers.faults.gate_decide`. Returns (choice, best, picked):
+    ``choice`` the channel to drop, -1 (keep the row whole) or ``INCONSISTENT``; ``best`` the
+    channel whose removal fits best (-1: none); ``picked`` (readings, result) of the chosen
+    removal, or None."""
     cand = gate_candidates(robot, z[None], res.xyz_rpy[None]) if candidates is None else candidates
+    start = res.world_T_platform if start is None else start
     costs = np.full(cand.shape, np.inf)
     tried: list = []
     for k, j in enumerate(cand[0]):
@@ -1209,7 +1225,7 @@ def gate_removal(robot: Robot, z: np.ndarray, res: DKResult, margin: float, solv
             continue
         z2 = z.copy()
         z2[j] = np.nan
-        new = solve(z2, res.world_T_platform)
+        new = solve(z2, start)
         tried.append((z2, new))
         if new.status.has_pose:
             costs[0, k] = whitened_cost(new.residuals, robot.channel_std)[0]
@@ -1220,13 +1236,18 @@ def gate_removal(robot: Robot, z: np.ndarray, res: DKResult, margin: float, solv
 
 
 def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination, gate: float, std=None,
-           margin: float = FaultSettings.gate_margin, **kw) -> DKResult:
+           margin: float = FaultSettings.gate_margin, start=None, **kw) -> DKResult:
     """Per-sample fault gate (the scalar twin of :func:`cablepose.solvers.batch._gate_rows`):
     while the largest |r / std| is beyond ``gate``, re-solve without each of
     :func:`~cablepose.solvers.faults.gate_candidates` and keep the removal that leaves the lowest
     whitened cost (:func:`~cablepose.solvers.faults.gate_decide`); a sample no single removal
     explains is not solved (``poorly_determined``, flags ``inconsistent`` and ``suspect:<ch>``).
-    ``std``: what the residuals are divided by for the detection, default the robot's."""
+    ``std``: what the residuals are divided by for the detection, default the robot's.
+
+    ``start``: the pose every re-solve starts from; None: ``res``'s, the solution the suspect
+    reading pulled (batch's vectorized gate and serve's compiled one do the same: tested equal).
+    :func:`solve_trajectory` passes the row's own start (its warm start) where the row has
+    statics rows (:data:`GATE_FROM_ROW_START`)."""
     std = robot.channel_std if std is None else std
     names = robot.channel_names
     dropped = []
@@ -1242,7 +1263,8 @@ def _gated(robot: Robot, z: np.ndarray, res: DKResult, termination: Termination,
         if not e[worst] > gate:
             break
         choice, best, picked = gate_removal(robot, z, res, margin,
-                                            lambda z2, start: solve_sample(robot, z2, start, termination, **kw))
+                                            lambda z2, s0: solve_sample(robot, z2, s0, termination, **kw),
+                                            start=start)
         if choice == -1:  # no removal distinguishable, and the row as a whole within its noise
             break
         if choice == INCONSISTENT:
