@@ -130,7 +130,12 @@ COM_PRIOR_P = 0.01
 #: least-squares tension at the start solve's pose is below DYNAMICS_STICTION_TENSION_N by
 #: DYNAMICS_STICTION_STD_SCALE: pulley friction holds a low-tension swivel (SPEC section 10: its
 #: residuals 2-4x larger below 30 N; the simulator's play of +-1 deg), one error correlated over
-#: the whole stretch that the white-noise readings would pass to the offset (and the tilt with it)
+#: the whole stretch that the white-noise readings would pass to the offset (and the tilt with it).
+#: The statics rows (``statics``, default ``auto`` on the sets with swivels) get the same rule: they
+#: tie the tilt to the position, so a held swivel's tilt error became a position error (fault
+#: matrix log, eq. 18 path at 20 Hz, sli realistic: 0.0629 cm without the statics rows, 0.0631
+#: with them, 0.0277 with them and the held swivels widened; without stiction in the simulation
+#: 0.0276 / 0.0265 cm). The channel gate still judges a widened reading by the file's std.
 DYNAMICS_STICTION_TENSION_N = 30.0
 DYNAMICS_STICTION_STD_SCALE = 30.0
 DYNAMICS_STICTION_AUTOCORRELATION = 0.5
@@ -866,6 +871,7 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
+        if use_chain and (physics.n_global or statics):
             held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
                                     prob.linearize_meas(plain_values).u)
             widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
@@ -874,7 +880,7 @@ def smooth_trajectory(
                 prob.set_measurements(Zg)
                 physics_note = _join(physics_note, f"{int(held_sw.sum())} low-tension swivel reading(s) with "
                                                    f"correlated residuals widened {DYNAMICS_STICTION_STD_SCALE:g}x "
-                                                   "in the dynamics solve (stiction)")
+                                                   f"in the {'dynamics' if dynamics else 'statics'} solve (stiction)")
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -943,12 +949,19 @@ def smooth_trajectory(
                 motion_scale[bad] *= d2[bad] / 12.0
                 broken |= bad
                 rep.bayes_net = None
+                scale = getattr(prob, "std_scale", None)
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
                                      implementation, weak_rows, motion_dof, extra, physics)
+                if scale is not None:  # the physics solve's widened readings stay widened
+                    prob.std_scale = scale
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
                 loosened += 1
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
+        if getattr(prob, "std_scale", None) is not None:
+            # the gate judges every reading against the robot file's std, as the final consistency
+            # check does: a reading widened in the physics solve (stiction) is as much a spike
+            lin = dataclasses.replace(lin, u=lin.u * prob.std_scale[lin.rows][:, lin.channels])
         out = np.zeros((N, m), dtype=bool)
         au = np.abs(np.nan_to_num(lin.u))
         # beyond the gate scaled as the DK gate; or, in a row the final consistency check would
