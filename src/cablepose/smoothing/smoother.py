@@ -34,7 +34,8 @@ from scipy.stats import chi2
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import gravity_wrench, statics_motion_sigmas, statics_sigmas, wrench_matrix
+from cablepose.models.statics import (gravity_wrench, statics_motion_sigmas, statics_rows_worth, statics_sigmas,
+                                      wrench_matrix)
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -874,6 +875,10 @@ def smooth_trajectory(
         if use_chain and (physics.n_global or statics):
             held_sw = _held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
                                     prob.linearize_meas(plain_values).u)
+            if not dynamics and ssig is not None:
+                # the statics rows alone: only where they are kept (a moving row's statics rows
+                # are too wide to stand in for the swivel's tilt information)
+                held_sw &= statics_rows_worth(robot, ssig)[:, None]
             widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
             if held_sw.any():
                 prob.std_scale = np.where(held_sw, DYNAMICS_STICTION_STD_SCALE, 1.0)
