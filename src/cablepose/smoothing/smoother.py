@@ -34,7 +34,8 @@ from scipy.special import chdtri  # chi2.isf(p, dof) = chdtri(dof, p); scipy.sta
 from cablepose.models.measurements import predict, residuals
 from cablepose.models.robot import STICTION_DEFAULTS, Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, wrap_angle
-from cablepose.models.statics import gravity_wrench, statics_motion_sigmas, statics_sigmas, wrench_matrix
+from cablepose.models.statics import (gravity_wrench, statics_motion_sigmas, statics_rows_worth, statics_sigmas,
+                                      wrench_matrix)
 from cablepose.smoothing.graph import (
     add_measurement_factors,
     gauss_newton,
@@ -133,7 +134,13 @@ COM_PRIOR_P = 0.01
 #: ``stiction_min_pairs``, 50, pairs; ``[dynamics]`` keys, :data:`cablepose.models.robot.STICTION_DEFAULTS`):
 #: pulley friction holds a low-tension swivel (SPEC section 10: its residuals 2-4x larger below 30
 #: N; the simulator's play of +-1 deg), one error correlated over the whole stretch that the
-#: white-noise readings would pass to the offset (and the tilt with it)
+#: white-noise readings would pass to the offset (and the tilt with it).
+#: The statics rows (``statics``, default ``auto`` on the sets with swivels) get the same rule, on
+#: the rows whose statics rows are kept: they tie the tilt to the position, so a held swivel's
+#: tilt error became a position error (fault matrix log, eq. 18 path at 20 Hz, sli realistic:
+#: 0.0629 cm without the statics rows, 0.0631 with them, 0.0277 with them and the held swivels
+#: widened; without stiction in the simulation 0.0276 / 0.0265 cm). The channel gate still judges
+#: a widened reading by the file's std.
 #: a converged dynamics solve that moved the centre-of-mass offset by more than this (squared,
 #: in its posterior covariance) is followed by one more solve from there: the loose stop
 #: (DYNAMICS_STOP_SPREAD) ended the first while the poses still followed the offset
@@ -867,16 +874,21 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
+        if use_chain and (physics.n_global or statics):
             held_sw = (_held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
                                      prob.linearize_meas(plain_values).u) if robot.stiction_std_scale > 1.0
                        else np.zeros(Zg.shape, dtype=bool))
+            if not dynamics and ssig is not None:
+                # the statics rows alone: only where they are kept (a moving row's statics rows
+                # are too wide to stand in for the swivel's tilt information)
+                held_sw &= statics_rows_worth(robot, ssig)[:, None]
             widened_swivels = [robot.channel_names[c] for c in np.flatnonzero(held_sw.any(axis=0))]
             if held_sw.any():
                 prob.std_scale = np.where(held_sw, robot.stiction_std_scale, 1.0)
                 prob.set_measurements(Zg)
                 physics_note = _join(physics_note, f"{int(held_sw.sum())} low-tension swivel reading(s) with "
                                                    f"correlated residuals widened {robot.stiction_std_scale:g}x "
-                                                   "in the dynamics solve (stiction)")
+                                                   f"in the {'dynamics' if dynamics else 'statics'} solve (stiction)")
         if rep.failed:
             return _failed_result(robot, t, Zs, message, rep.stop_reason, rep.error_history, used_prior, psd_est,
                                   timings, tic)
@@ -945,12 +957,19 @@ def smooth_trajectory(
                 motion_scale[bad] *= d2[bad] / 12.0
                 broken |= bad
                 rep.bayes_net = None
+                scale = getattr(prob, "std_scale", None)
                 prob = _make_problem(use_chain, robot, t, Zg, prior, q_int * motion_scale[:, None], X0, L,
                                      implementation, weak_rows, motion_dof, extra, physics)
+                if scale is not None:  # the physics solve's widened readings stay widened
+                    prob.std_scale = scale
                 stops.append(f"motion prior loosened at {int(bad.sum())} interval(s) beyond its gate")
                 loosened += 1
                 continue
         lin = prob.linearize_meas(values, jacobians=False)
+        if getattr(prob, "std_scale", None) is not None:
+            # the gate judges every reading against the robot file's std, as the final consistency
+            # check does: a reading widened in the physics solve (stiction) is as much a spike
+            lin = dataclasses.replace(lin, u=lin.u * prob.std_scale[lin.rows][:, lin.channels])
         out = np.zeros((N, m), dtype=bool)
         au = np.abs(np.nan_to_num(lin.u))
         # beyond the gate scaled as the DK gate; or, in a row the final consistency check would
