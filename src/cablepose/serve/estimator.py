@@ -268,6 +268,18 @@ class StreamEstimator:
         self.lean = (self._kernel is not None and self._packet_in is not None and self._cal is None and self._timed
                      and settings.mode == "dk")
         self._bits = np.zeros(1, dtype=np.int64)
+        # the fused lane (_fused_step: one compiled call per usual packet), its parameters and result buffers
+        self._lean_packet = None
+        if self.lean:
+            from cablepose.solvers.serve_kernel import lean_packet
+
+            self._lean_packet = lean_packet
+            self._zin = np.empty(m)
+            self._spar = np.array([settings.max_rate, settings.psd[0], self._latency_prior_s, MAX_AUTO_HOLD_S,
+                                   self.history.history_s, self.history.refit_s])
+            self._sipar = np.array([self.range is not None, self._auto_hold, self._hold_on, settings.compensate, 1],
+                                   dtype=np.int64)
+            self._res_f, self._res_i = np.zeros(1), np.zeros(4, dtype=np.int64)
         self._range_lo = self.range.lo if self.range is not None else np.empty(0)
         self._range_hi = self.range.hi if self.range is not None else np.empty(0)
         self.reset()
@@ -936,6 +948,8 @@ class StreamEstimator:
         (a re-seed, fewer than 6 readings, a gate candidate its projection cannot decide)
         finishes on the Python path here; a reading beyond the gate does not (the compiled gate,
         :func:`cablepose.solvers.serve_kernel.gate_step`)."""
+        if self._lean_packet is not None:
+            return self._fused_step(t, z, t_control, t_recv, seq)
         zin = np.array(z, dtype=float)
         if self._off.size:
             zin[self._off] = np.nan
@@ -946,7 +960,12 @@ class StreamEstimator:
                                  bits_in)
         if n_live < 0:
             return None
-        read_bits = int(bits_in[0])
+        return self._lean_rest(t, zin, n_live, int(bits_in[0]), t_control, t_recv, seq)
+
+    def _lean_rest(self, t: float, zin: np.ndarray, n_live: int, read_bits: int, t_control: float, t_recv: float,
+                   seq: int) -> Reply:
+        """:meth:`_lean_step` after the packet's bookkeeping (:func:`~cablepose.solvers.serve_kernel.packet_in`:
+        ``zin`` with its held readings, the live streams in ``_live_td`` / ``_live_held``)."""
         deadline = t_recv + self.s.budget_s
         flags = 0
         std = self._std_file
@@ -1016,6 +1035,74 @@ class StreamEstimator:
         return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
                           used_bits, read_bits & ~used_bits, X, cov, self.m)
 
+    def _fused_step(self, t: float, z, t_control: float, t_recv: float, seq: int) -> Reply | None:
+        """:meth:`_lean_step` in one compiled call (:func:`cablepose.solvers.serve_kernel.lean_packet`:
+        the bookkeeping, the attitude's move, the step and the pose history), the same state,
+        rules and results; what it hands back continues on :meth:`_lean_rest` (lengths or
+        swivels late, the numpy motion fit) or the Python path (a re-seed, a hand-back)."""
+        last = self.last
+        warm = True
+        if self.s.plausibility is None or last is None:
+            R0, p0 = self._good_R, self._good_p
+        elif _warm(last):
+            if type(last) is _Last:
+                R0, p0 = last.R, last.p
+            else:
+                R0, p0 = self._pose_arrays(last.world_T_platform)
+        else:  # re-seed from an independent guess: the Python path, after the readings
+            R0, p0 = self._good_R, self._good_p
+            warm = False
+        deadline = t_recv + self.s.budget_s
+        step, is_angle, par, ipar, box, geo = self._kernel
+        out_i, res_i = self._out_i, self._res_i
+        self._sipar[4] = warm
+        t0 = time.perf_counter()
+        ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
+        ipar[7] = self.rows % self.s.factor_stride == 0
+        h = self.history
+        self._lean_packet(t, z, self._off, self._zin, self._range_lo, self._range_hi, self._bounds, self.held,
+                          self.held_t, self.held_arrival, self._gap, self._limit, self.delay, self._live_td,
+                          self._live_held, self._bits, self._spar, self._sipar, self._std_file, self._std_buf,
+                          self._tol, self._tol_buf, self._att_out, self._att_var, h._t, h._R, h._p, h.hist, h.fit_t0,
+                          h.fit_coef, h.fit_xtx, h.fit_s2, h.fit_R0, h.fit_p0, is_angle, par, ipar, box, R0, p0,
+                          *geo, self.factors, self.e2, self._e2count, self._e2_sorted, self._e2_n, self._chi2,
+                          self._out_f, out_i, self._res_f, res_i)
+        code, flags, use_buf, read_bits = res_i.tolist()
+        if code < 0:
+            return None
+        if code == 1:
+            n_live = sum(td == td for td in self._live_td.tolist())
+            return self._lean_rest(t, self._zin.copy(), n_live, read_bits, t_control, t_recv, seq)
+        t_ref = float(self._res_f[0])
+        hand_back, kcode, iterations, bits, _, _, it, used_bits = out_i.tolist()
+        if it:
+            dt = time.perf_counter() - t0
+            self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
+        if code == 2:  # the Python path (as _lean_rest)
+            fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
+            r = self._dk(self._zin.copy(), deadline, fs)
+            r = self._honest(r, fs)
+            out = self._out(r, fs, t_ref)
+            if out.used_bits < 0:
+                out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
+            out.dropped_bits = read_bits & ~out.used_bits
+            self.rows += 1
+            return self._reply(out, t, t_control, t_recv, seq)
+        name, X, cov, iterations, kbits, used_bits = self._lean_result(kcode, iterations, bits, used_bits, t_ref,
+                                                                       False)
+        self.rows += 1
+        target = t if not math.isfinite(t_control) else float(t_control)
+        horizon = target - t_ref
+        flags |= kbits
+        if abs(horizon) > 1e-12:
+            if self.s.compensate and all(map(math.isfinite, X.tolist())):
+                X, cov = self._predict(X, cov, t_ref, target)
+                flags |= _PREDICTED
+        else:
+            horizon = 0.0
+        return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
+                          used_bits, read_bits & ~used_bits, X, cov, self.m)
+
     def _lean_dk(self, z, deadline, t_ref: float, std: np.ndarray):
         """:meth:`_fast_dk` for :meth:`_lean_step`: (status name, xyz_rpy, covariance, iterations,
         flag bits, used bits), or None when the sample needs the Python path."""
@@ -1044,6 +1131,12 @@ class StreamEstimator:
             self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
         if hand_back:
             return None
+        return self._lean_result(code, iterations, bits, used_bits, t_ref, True)
+
+    def _lean_result(self, code: int, iterations: int, bits: int, used_bits: int, t_ref: float, add: bool):
+        """The compiled step's result (``_out_f``) as :meth:`_lean_dk` returns it, the state
+        (``last``, the last good pose, the pose history: ``add``) updated."""
+        out_f = self._out_f
         status = _KERNEL_STATUS[code]
         if bits & NEED_REFERENCE_COVARIANCE:
             bits &= ~NEED_REFERENCE_COVARIANCE
@@ -1063,7 +1156,8 @@ class StreamEstimator:
             self.last = _Last(status, R, p, X, budget)
             if status.ok:
                 self._good_R, self._good_p = R, p
-            self.history.add(t_ref, R, p)
+            if add:
+                self.history.add(t_ref, R, p)
         else:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()

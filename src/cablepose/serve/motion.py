@@ -74,7 +74,12 @@ class MotionFit:
 class PoseHistory:
     """The last solved poses (t, R, p) of the stream and their fit (:class:`MotionFit`), refitted
     when it is ``refit_s`` old (a fit is a polynomial in time: an older one extrapolates further).
-    The poses live in preallocated arrays (no allocation per pose)."""
+    The poses live in preallocated arrays (no allocation per pose), and so does the state: ``hist``
+    = [a, b, fit state, fit version, min_poses, max_poses] (the poses are rows a..b-1; fit state 0:
+    none, 1: fitted, 2: too few poses) and the fit itself (``fit_t0``, ``fit_coef``, ``fit_xtx``,
+    ``fit_s2``, ``fit_R0``, ``fit_p0``), so that the serve estimator's one compiled call per packet
+    (:func:`cablepose.solvers.serve_kernel.lean_packet`: its twins :func:`history_add` and
+    :func:`history_fit`) reads and updates the same history as these methods."""
 
     def __init__(self, history_s: float = 0.06, model: str = "cv", max_poses: int = 256, min_poses: int = 4,
                  refit_s: float = 0.005):
@@ -91,48 +96,68 @@ class PoseHistory:
         self._t = np.empty(cap)
         self._R = np.empty((cap, 3, 3))
         self._p = np.empty((cap, 3))
-        self._a = self._b = 0  # the poses are rows a..b-1
-        self._fit: MotionFit | None = None
+        self.hist = np.array([0, 0, 0, 0, self.min_poses, self.max_poses], dtype=np.int64)
+        self.fit_t0 = np.full(1, np.nan)
+        d = self.degree + 1
+        self.fit_coef, self.fit_xtx, self.fit_s2 = np.zeros((d, 6)), np.zeros((d, d)), np.zeros(6)
+        self.fit_R0, self.fit_p0 = np.eye(3), np.zeros(3)
+        self._fit: MotionFit | None = None  # the MotionFit of fit version self._fit_version
+        self._fit_version = -1
 
     def clear(self) -> None:
-        self._a = self._b = 0
-        self._fit = None
+        self.hist[0] = self.hist[1] = self.hist[2] = 0
+        self.hist[3] += 1
 
     def add(self, t: float, R: np.ndarray, p: np.ndarray) -> None:
-        if self._b == self._t.size:  # shift the newest max_poses - 1 rows to the front
+        h = self.hist
+        a, b = int(h[0]), int(h[1])
+        if b == self._t.size:  # shift the newest max_poses - 1 rows to the front
             k = self.max_poses - 1
-            a = self._b - k
-            self._t[:k], self._R[:k], self._p[:k] = self._t[a:self._b], self._R[a:self._b], self._p[a:self._b]
-            self._a, self._b = max(0, self._a - a), k
-        b = self._b
+            s = b - k
+            self._t[:k], self._R[:k], self._p[:k] = self._t[s:b], self._R[s:b], self._p[s:b]
+            a, b = max(0, a - s), k
         self._t[b] = t
         self._R[b] = R
         self._p[b] = p
-        self._b = b + 1
-        self._a = max(self._a, self._b - self.max_poses)
-        while self._a < self._b and self._t[self._a] < t - self.history_s:
-            self._a += 1
-        if self._fit is not None and not (self._fit.ok and t - self._fit.t0 < self.refit_s):
-            self._fit = None
+        b += 1
+        a = max(a, b - self.max_poses)
+        while a < b and self._t[a] < t - self.history_s:
+            a += 1
+        h[0], h[1] = a, b
+        if h[2] != 0 and not (h[2] == 1 and t - self.fit_t0[0] < self.refit_s):
+            h[2] = 0
 
     def __len__(self) -> int:
-        return self._b - self._a
+        return int(self.hist[1] - self.hist[0])
 
     def fit(self) -> MotionFit:
-        if self._fit is not None:
-            return self._fit
-        a, b = self._a, self._b
+        h = self.hist
+        if h[2] == 0:
+            self._refit()
+        if self._fit is None or self._fit_version != h[3]:
+            C = np.copy  # the fit's own arrays (C-ordered: the compiled attitude move takes them)
+            t0, R0, p0 = float(self.fit_t0[0]), C(self.fit_R0), C(self.fit_p0)
+            self._fit = (MotionFit(t0, R0, p0, C(self.fit_coef), C(self.fit_xtx), C(self.fit_s2), self.degree)
+                         if h[2] == 1 else MotionFit(t0, R0, p0))
+            self._fit_version = int(h[3])
+        return self._fit
+
+    def _refit(self) -> None:
+        h = self.hist
+        a, b = int(h[0]), int(h[1])
         if b - a < self.min_poses:
-            last = (self._t[b - 1], self._R[b - 1].copy(), self._p[b - 1].copy()) if b > a else \
-                (np.nan, np.eye(3), np.zeros(3))
-            self._fit = MotionFit(*last)
-            return self._fit
+            if b > a:
+                self.fit_t0[0], self.fit_R0[:], self.fit_p0[:] = self._t[b - 1], self._R[b - 1], self._p[b - 1]
+            else:
+                self.fit_t0[0], self.fit_R0[:], self.fit_p0[:] = np.nan, np.eye(3), 0.0
+            h[2], h[3] = 2, h[3] + 1
+            return
         t0, R0, p0 = float(self._t[b - 1]), self._R[b - 1].copy(), self._p[b - 1].copy()
+        self.fit_t0[0], self.fit_R0[:], self.fit_p0[:] = t0, R0, p0
         if self.degree == 1 and _fit_cv is not None:  # one compiled pass (the numpy lines below: the reference)
-            coef, xtx_inv, s2 = np.empty((2, 6)), np.empty((2, 2)), np.empty(6)
-            if _fit_cv(self._t, self._R, self._p, a, b, coef, xtx_inv, s2):
-                self._fit = MotionFit(t0, R0, p0, coef, xtx_inv, s2, self.degree)
-                return self._fit
+            if _fit_cv(self._t, self._R, self._p, a, b, self.fit_coef, self.fit_xtx, self.fit_s2):
+                h[2], h[3] = 1, h[3] + 1
+                return
         ts = self._t[a:b] - t0
         Y = np.concatenate([so3_log(self._R[a:b] @ R0.T), self._p[a:b] - p0], axis=1)  # (K, 6)
         X = np.vander(ts, self.degree + 1, increasing=True)
@@ -140,7 +165,5 @@ class PoseHistory:
         coef = xtx_inv @ X.T @ Y
         res = Y - X @ coef
         dof = max(1, ts.size - self.degree - 1)
-        s2 = (res * res).sum(axis=0) / dof
-        C = np.ascontiguousarray  # the compiled attitude move takes C-ordered arrays (one compiled version)
-        self._fit = MotionFit(t0, R0, p0, C(coef), C(xtx_inv), C(s2), self.degree)
-        return self._fit
+        self.fit_coef[:], self.fit_xtx[:], self.fit_s2[:] = coef, xtx_inv, (res * res).sum(axis=0) / dof
+        h[2], h[3] = 1, h[3] + 1

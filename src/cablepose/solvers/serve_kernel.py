@@ -42,7 +42,7 @@ import numpy as np
 
 from cablepose.solvers.kernels import numba
 
-__all__ = ["dk_step", "gate_step", "worst_whitened", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
+__all__ = ["dk_step", "gate_step", "worst_whitened", "e2_push", "sorted_median", "rotate_rpy", "move_attitude", "fit_cv", "hold_streams", "finite_bits", "out_of_range", "move_held_attitude", "packet_in", "lean_packet", "history_add", "history_fit", "PAR", "IPAR", "OUT_F", "OUT_I", "STATUS_POORLY", "STATUS_BUDGET", "NEED_REFERENCE_COVARIANCE",
            "rpy_into"]
 
 #: float parameters (index in ``par``)
@@ -66,6 +66,7 @@ GATE_CANDIDATES = 3  # solvers.faults.GATE_CANDIDATES (tested equal)
 _MEDIAN_CHI2_1 = 0.454936423119572
 # reply flag bits (cablepose.serve.protocol.FLAG_BITS; tested equal)
 _DROPPED, _SUSPECT, _NO_REDUNDANCY, _BUDGET, _STD_INFLATED, _WARMING_UP = 1, 3, 4, 5, 11, 13
+_COMPENSATED, _HELD = 6, 8
 
 if numba is not None:
     from cablepose.solvers.kernels import sample_gn
@@ -744,3 +745,170 @@ if numba is not None:
                 out_f[18 + 6 * a + b] = cov[a, b]
         for j in range(r.shape[0]):
             out_f[54 + j] = r[j]
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def history_add(t, R, p, T, Rs, ps, hist, fit_t0, history_s, refit_s):
+        """serve.motion.PoseHistory.add on its arrays (``hist`` = [a, b, fit state, fit version,
+        min_poses, max_poses]; the same rows, the same window, the same fit invalidation)."""
+        max_poses = hist[5]
+        a, b = hist[0], hist[1]
+        if b == T.shape[0]:  # the newest max_poses - 1 rows to the front
+            k = max_poses - 1
+            s = b - k
+            for i in range(k):
+                T[i] = T[s + i]
+                for u in range(3):
+                    ps[i, u] = ps[s + i, u]
+                    for v in range(3):
+                        Rs[i, u, v] = Rs[s + i, u, v]
+            a, b = max(0, a - s), k
+        T[b] = t
+        for u in range(3):
+            ps[b, u] = p[u]
+            for v in range(3):
+                Rs[b, u, v] = R[u, v]
+        b += 1
+        a = max(a, b - max_poses)
+        while a < b and T[a] < t - history_s:
+            a += 1
+        hist[0], hist[1] = a, b
+        if hist[2] != 0 and not (hist[2] == 1 and t - fit_t0[0] < refit_s):
+            hist[2] = 0
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def history_fit(T, Rs, ps, hist, fit_t0, coef, xtx, s2, fR0, fp0):
+        """serve.motion.PoseHistory.fit on its arrays: the fit state (1 fitted, 2 too few poses),
+        refitted (:func:`fit_cv`) when none is kept; -1 (nothing written) where fit_cv cannot fit
+        (the numpy fit, PoseHistory._refit, decides)."""
+        if hist[2] != 0:
+            return hist[2]
+        a, b = hist[0], hist[1]
+        if b - a < hist[4]:
+            if b > a:
+                fit_t0[0] = T[b - 1]
+                for u in range(3):
+                    fp0[u] = ps[b - 1, u]
+                    for v in range(3):
+                        fR0[u, v] = Rs[b - 1, u, v]
+            else:
+                fit_t0[0] = np.nan
+                for u in range(3):
+                    fp0[u] = 0.0
+                    for v in range(3):
+                        fR0[u, v] = 1.0 if u == v else 0.0
+            hist[2] = 2
+            hist[3] += 1
+            return 2
+        if not fit_cv(T, Rs, ps, a, b, coef, xtx, s2):
+            return -1
+        fit_t0[0] = T[b - 1]
+        for u in range(3):
+            fp0[u] = ps[b - 1, u]
+            for v in range(3):
+                fR0[u, v] = Rs[b - 1, u, v]
+        hist[2] = 1
+        hist[3] += 1
+        return 1
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def lean_packet(t, z, off, zin, lo, hi, bounds, held, held_t, held_arrival, gap, limit, delay, live_td, live_held,
+                    bits, spar, sipar, std_file, std_buf, tol_file, tol_buf, att_out, att_var, T, Rs, ps, hist, fit_t0,
+                    coef, xtx, s2, fR0, fp0, is_angle, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf,
+                    e2count, srt, nsrt, chi2, out_f, out_i, res_f, res_i):
+        """The usual packet of ``StreamEstimator._lean_step`` in one compiled call: the readings
+        (z into ``zin`` with the sensor set's ``off`` channels blanked, :func:`packet_in`, the
+        solve time t_ref, a late held or delayed attitude moved by the motion fit
+        (:func:`history_fit`, :func:`move_held_attitude`)), the step (:func:`dk_step` from
+        (R0, p0)) and the pose history (:func:`history_add` of the pose, or of the budget's last
+        iterate). ``spar`` = [max_rate, q_rot, latency prior s, max auto hold s, history_s,
+        refit_s], ``sipar`` = [range check, auto hold, hold on, compensate, warm start]. Writes
+        ``res_f`` = [t_ref] and ``res_i`` = [code, flag bits, the grown sigma used (std_buf),
+        read bits]; code -1: nothing changed (the general step); 1: the packet's bookkeeping
+        done, its readings for the Python rules (:meth:`_lean_rest`: lengths or swivels late, or
+        the numpy motion fit); 2: the readings done (``zin``, t_ref, flags), the step for the
+        Python path (no warm start, or handed back by dk_step); 0: done (out_f, out_i as dk_step's)."""
+        m = z.shape[0]
+        for j in range(m):
+            zin[j] = z[j]
+        for q in range(off.shape[0]):
+            zin[off[q]] = np.nan
+        res_i[2] = 0
+        n_live = packet_in(t, zin, sipar[0] != 0, lo, hi, bounds, held, held_t, held_arrival, gap, limit, delay,
+                           sipar[1] != 0, sipar[2] != 0, spar[3], live_td, live_held, bits)
+        if n_live < 0:
+            res_i[0] = -1
+            return
+        res_i[3] = bits[0]
+        flags = 0
+        t_ref = t
+        use_buf = False
+        res_f[0] = t
+        res_i[1] = 0
+        if n_live:
+            k_n = live_td.shape[0]
+            t_ref = -np.inf
+            late = 0
+            for k in range(k_n):
+                td = live_td[k]
+                if td == td:
+                    if td > t_ref:
+                        t_ref = td
+                    if live_held[k]:
+                        flags |= 1 << _HELD
+            for k in range(k_n):
+                td = live_td[k]
+                if td == td and td < t_ref - 1e-12:
+                    late += 1
+            res_f[0] = t_ref
+            res_i[1] = flags
+            if late and sipar[3]:
+                att = k_n - 1
+                st = history_fit(T, Rs, ps, hist, fit_t0, coef, xtx, s2, fR0, fp0)
+                if st < 0:
+                    res_i[0] = 1
+                    return
+                rate = np.inf
+                if st == 1:
+                    rate = np.sqrt(coef[1, 0] * coef[1, 0] + coef[1, 1] * coef[1, 1] + coef[1, 2] * coef[1, 2])
+                ta = live_td[att]
+                if st != 1 or rate > spar[0]:
+                    for k in range(k_n):
+                        if live_td[k] == live_td[k] and live_held[k]:
+                            for j in range(bounds[k, 0], bounds[k, 1]):
+                                zin[j] = np.nan
+                    flags &= ~(1 << _HELD)
+                elif late == 1 and ta == ta and ta < t_ref - 1e-12:
+                    h = live_held[att] != 0
+                    lat_var = (rate * spar[2]) ** 2 if h else 0.0
+                    use_buf = move_held_attitude(zin, bounds[att, 0], bounds[att, 1], coef, xtx, s2, ta - fit_t0[0],
+                                                 t_ref - fit_t0[0], h, t_ref - ta, spar[1], lat_var, True, std_file,
+                                                 std_buf, tol_file, tol_buf, att_out, att_var)
+                    flags |= 1 << _COMPENSATED
+                else:
+                    res_i[0] = 1
+                    return
+        res_i[1] = flags
+        res_i[2] = use_buf
+        if not sipar[4]:
+            res_i[0] = 2
+            out_i[6] = 0
+            return
+        if use_buf:
+            dk_step(zin, std_buf, is_angle, tol_buf, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf,
+                    e2count, srt, nsrt, chi2, out_f, out_i)
+        else:
+            dk_step(zin, std_file, is_angle, tol_file, par, ipar, box, R0, p0, A, D, X, Y, Zx, rad, factors, e2buf,
+                    e2count, srt, nsrt, chi2, out_f, out_i)
+        if out_i[0]:
+            res_i[0] = 2
+            return
+        code = out_i[1]
+        if code == STATUS_BUDGET or _has_pose(code):
+            Rn = np.empty((3, 3))
+            pn = np.empty(3)
+            for u in range(3):
+                pn[u] = out_f[15 + u]
+                for v in range(3):
+                    Rn[u, v] = out_f[6 + 3 * u + v]
+            history_add(t_ref, Rn, pn, T, Rs, ps, hist, fit_t0, spar[4], spar[5])
+        res_i[0] = 0
