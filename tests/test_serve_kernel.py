@@ -15,7 +15,7 @@ import pytest
 from cablepose.cli import main
 from cablepose.io.logs import read_log
 from cablepose.serve.estimator import StreamEstimator
-from cablepose.serve.protocol import FLAG_BITS
+from cablepose.serve.protocol import FLAG_BITS, encode_reply
 
 
 @pytest.fixture(scope="module")
@@ -292,7 +292,7 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
 
     lean._lean_step = counted
     fields = ("seq", "status", "t_pose", "horizon_s", "iterations", "flags", "used", "dropped", "n_channels")
-    names, statuses = set(), []
+    names, statuses, payloads = set(), [], 0
     for i in range(len(log.t)):
         tc = float(log.t[i]) + 0.01 if i % 3 == 0 else math.nan
         r1, r2 = lean.step(float(log.t[i]), Z[i], t_control=tc, seq=i), ref.step(float(log.t[i]), Z[i], t_control=tc,
@@ -300,6 +300,10 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
         assert [getattr(r1, f) for f in fields] == [getattr(r2, f) for f in fields], i
         np.testing.assert_array_equal(r1.xyz_rpy, r2.xyz_rpy, err_msg=f"row {i}")
         np.testing.assert_array_equal(r1.covariance, r2.covariance, err_msg=f"row {i}")
+        # the wire: the fused lane's reply carries its payload (with_payload), the general one is gathered
+        w1, w2 = encode_reply(r1), encode_reply(r2)
+        assert w1[:32] + w1[40:] == w2[:32] + w2[40:], i  # (bytes 32-40: the solve time)
+        payloads += "_payload" in r1.__dict__
         names |= set(r1.flag_names())
         statuses.append(r1.status)
     for name in ("held", "held_t", "held_arrival", "_gap", "_limit", "factors", "e2"):
@@ -309,6 +313,8 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
     assert {"dropped", "std_inflated", "held"} <= names  # "dropped": the gate's re-solves, on the Python path
     assert statuses.count("poorly_determined") >= 3  # gated spikes
     assert ("predicted" in names) == ("--no-compensation" not in argv)
+    if not any("swivels" in a for a in argv):  # (late swivels: the general rules, _lean_rest)
+        assert payloads >= 0.5 * len(log.t)  # the fused lane (lean_packet) answered most packets
 
 
 def test_sorted_ring_medians_equal_the_numpy_refresh():

@@ -45,7 +45,7 @@ from cablepose.models.robot import Robot
 from cablepose.models.rotations import pose_from_xyz_rpy, rotation_from_rpy, rpy_from_rotation, xyz_rpy_from_pose
 from cablepose.serve.causal_faults import CausalRange
 from cablepose.serve.motion import PoseHistory
-from cablepose.serve.protocol import FLAG_BITS, Reply, bits_from_mask, make_reply
+from cablepose.serve.protocol import PAYLOAD_FROM_OUT, FLAG_BITS, Reply, bits_from_mask, make_reply, with_payload
 from cablepose.solvers.dk import DKResult, add_flag, apply_slack, gate_removal, solve_sample
 from cablepose.solvers.faults import (
     GATE_CONSISTENCY_PROBABILITY,
@@ -66,6 +66,7 @@ __all__ = ["ServeSettings", "StreamEstimator", "MODES"]
 MODES = ("dk", "window")
 _NAN6 = np.full(6, np.nan)
 _NAN66 = np.full((6, 6), np.nan)
+_NAN27 = [math.nan] * 27  # a reply's payload without a pose
 
 
 def _finite_bits(x: np.ndarray) -> int:
@@ -1098,10 +1099,12 @@ class StreamEstimator:
             if self.s.compensate and all(map(math.isfinite, X.tolist())):
                 X, cov = self._predict(X, cov, t_ref, target)
                 flags |= _PREDICTED
-        else:
-            horizon = 0.0
-        return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
-                          used_bits, read_bits & ~used_bits, X, cov, self.m)
+            return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations,
+                              flags, used_bits, read_bits & ~used_bits, X, cov, self.m)
+        # no prediction: the reply's payload straight from the step's output (X, cov: its copy)
+        return with_payload(make_reply(int(seq), name, target, 0.0, time.perf_counter() - t_recv, iterations, flags,
+                                       used_bits, read_bits & ~used_bits, X, cov, self.m),
+                            _NAN27 if self._buf is None else self._buf[PAYLOAD_FROM_OUT].tolist())
 
     def _lean_dk(self, z, deadline, t_ref: float, std: np.ndarray):
         """:meth:`_fast_dk` for :meth:`_lean_step`: (status name, xyz_rpy, covariance, iterations,
@@ -1151,7 +1154,7 @@ class StreamEstimator:
                     status = Status.POORLY_DETERMINED
         budget = code == STATUS_BUDGET
         if budget or _HAS_POSE[status]:
-            buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
+            buf = self._buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
             self.last = _Last(status, R, p, X, budget)
             if status.ok:
@@ -1161,6 +1164,7 @@ class StreamEstimator:
         else:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
+            self._buf = None
         return "budget_exceeded" if budget else status.value, X, cov, iterations, bits, used_bits
 
     def _out(self, res: DKResult, flags: set, t_ref: float) -> _Out:

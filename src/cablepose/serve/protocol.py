@@ -52,7 +52,8 @@ __all__ = [
     "VERSION", "REQUEST_MAGIC", "REPLY_MAGIC", "REQUEST_HEADER", "REPLY_SIZE", "MAX_CHANNELS",
     "STATUS_CODES", "STATUS_NAMES", "FLAG_BITS", "REQ_RESET", "Request", "Reply", "ProtocolError",
     "encode_request", "decode_request", "encode_reply", "decode_reply", "request_size",
-    "request_from_json", "reply_to_json", "mask_from_bits", "bits_from_mask", "make_reply",
+    "request_from_json", "reply_to_json", "mask_from_bits", "bits_from_mask", "make_reply", "with_flags",
+    "with_payload", "PAYLOAD_FROM_OUT",
 ]
 
 VERSION = 1
@@ -250,11 +251,33 @@ def _full(upper) -> np.ndarray:
     return np.asarray(upper, dtype=float)[_LOWER_FROM_UPPER].reshape(6, 6)
 
 
+#: the reply's 27 payload numbers (pose, covariance's upper triangle) in a vector that holds the pose at 0..5
+#: and the 6x6 covariance (row by row) at 18..53: the serve kernel's output (solvers.serve_kernel.OUT_F)
+PAYLOAD_FROM_OUT = np.r_[np.arange(6), 18 + _UPPER]
+
+
+def with_payload(r: Reply, payload: list) -> Reply:
+    """``r`` carrying its 27 payload numbers (``payload``: the pose, then the covariance's upper
+    triangle, as :func:`encode_reply` writes them), so that the encoder does not gather them again."""
+    r.__dict__["_payload"] = payload
+    return r
+
+
+def with_flags(r: Reply, flags: int) -> Reply:
+    """A copy of ``r`` with other flags (its payload kept)."""
+    out = object.__new__(Reply)
+    out.__dict__.update(r.__dict__)
+    out.__dict__["flags"] = flags
+    return out
+
+
 def encode_reply(r: Reply) -> bytes:
+    payload = r.__dict__.get("_payload")
+    if payload is None:
+        payload = np.asarray(r.xyz_rpy, dtype=float).reshape(6).tolist() + _upper(r.covariance).tolist()
     return _REPLY.pack(REPLY_MAGIC, VERSION, STATUS_CODES[r.status], int(r.n_channels), int(r.seq), float(r.t_pose),
                        float(r.horizon_s), float(r.solve_s), min(int(r.iterations), 65535), 0, int(r.flags),
-                       int(r.used), int(r.dropped), *np.asarray(r.xyz_rpy, dtype=float).reshape(6).tolist(),
-                       *_upper(r.covariance).tolist())
+                       int(r.used), int(r.dropped), *payload)
 
 
 def decode_reply(data: bytes) -> Reply:

@@ -44,11 +44,13 @@ from cablepose.serve.protocol import (
     encode_reply,
     reply_to_json,
     request_from_json,
+    with_flags,
 )
 
 __all__ = ["Counters", "Server", "serve_udp", "serve_lines", "StopFlag"]
 
 _NAN6 = np.full(6, np.nan)
+_DUPLICATE, _LATE, _BUDGET = (1 << FLAG_BITS[k] for k in ("duplicate", "late", "budget"))
 _NAN66 = np.full((6, 6), np.nan)
 
 
@@ -125,7 +127,7 @@ class Server:
         if self.last_reply is not None and req.seq == self.last_reply.seq:
             c.duplicate += 1
             r = self.last_reply
-            return Reply(**{**r.__dict__, "flags": r.flags | 1 << FLAG_BITS["duplicate"]})
+            return with_flags(r, r.flags | _DUPLICATE)
         if req.seq in self.seen_set:
             c.duplicate += 1
             return None
@@ -153,10 +155,10 @@ class Server:
         c.estimated += 1
         if late:
             c.late += 1
-            reply = Reply(**{**reply.__dict__, "flags": reply.flags | 1 << FLAG_BITS["late"]})
+            reply = with_flags(reply, reply.flags | _LATE)
         if reply.status == "budget_exceeded":
             c.budget_exceeded += 1
-        if reply.flags >> FLAG_BITS["budget"] & 1:
+        if reply.flags & _BUDGET:
             c.budget_flagged += 1
         self.last_seq, self.last_t, self.last_reply = req.seq, req.t, reply
         self._remember(req.seq)
