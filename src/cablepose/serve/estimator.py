@@ -77,6 +77,8 @@ _HELD, _COMPENSATED, _PREDICTED = (1 << FLAG_BITS[k] for k in ("held", "compensa
 _FLAG_NAMES = tuple((k, 1 << b) for k, b in FLAG_BITS.items())
 _HAS_POSE = {st: st.has_pose for st in Status}
 _WARM_STATUS = {st: st.ok or st is Status.POORLY_DETERMINED for st in Status}
+_OK = {st: st.ok for st in Status}
+_VALUE = {st: st.value for st in Status}
 
 
 def _flag_bits(flags: set) -> int:
@@ -378,6 +380,16 @@ class StreamEstimator:
         self._last_R = self._last_p = None  # the last result's pose (the compiled step's warm start)
         self._good_R, self._good_p = self._pose_arrays(self.first)
         self.history.clear()
+        if self._lean_packet is not None and self._kernel is not None:  # the fused call's arguments (around R0, p0)
+            h = self.history
+            step, is_angle, par, ipar, box, geo = self._kernel
+            self._fused_a = (self._off, self._zin, self._range_lo, self._range_hi, self._bounds, self.held,
+                             self.held_t, self.held_arrival, self._gap, self._limit, self.delay, self._live_td,
+                             self._live_held, self._bits, self._spar, self._sipar, self._std_file, self._std_buf,
+                             self._tol, self._tol_buf, self._att_out, self._att_var, h._t, h._R, h._p, h.hist,
+                             h.fit_t0, h.fit_coef, h.fit_xtx, h.fit_s2, h.fit_R0, h.fit_p0, is_angle, par, ipar, box)
+            self._fused_b = (*geo, self.factors, self.e2, self._e2count, self._e2_sorted, self._e2_n, self._chi2,
+                             self._out_f, self._out_i, self._res_f, self._res_i)
         if getattr(self, "window", None) is not None:
             self.window.close()
         self.window = None
@@ -1060,14 +1072,7 @@ class StreamEstimator:
         t0 = time.perf_counter()
         ipar[0] = min(int((deadline - t0) / self.iter_cost), 1 << 30)
         ipar[7] = self.rows % self.s.factor_stride == 0
-        h = self.history
-        self._lean_packet(t, z, self._off, self._zin, self._range_lo, self._range_hi, self._bounds, self.held,
-                          self.held_t, self.held_arrival, self._gap, self._limit, self.delay, self._live_td,
-                          self._live_held, self._bits, self._spar, self._sipar, self._std_file, self._std_buf,
-                          self._tol, self._tol_buf, self._att_out, self._att_var, h._t, h._R, h._p, h.hist, h.fit_t0,
-                          h.fit_coef, h.fit_xtx, h.fit_s2, h.fit_R0, h.fit_p0, is_angle, par, ipar, box, R0, p0,
-                          *geo, self.factors, self.e2, self._e2count, self._e2_sorted, self._e2_n, self._chi2,
-                          self._out_f, out_i, self._res_f, res_i)
+        self._lean_packet(t, z, *self._fused_a, R0, p0, *self._fused_b)
         code, flags, use_buf, read_bits = res_i.tolist()
         if code < 0:
             return None
@@ -1157,7 +1162,7 @@ class StreamEstimator:
             buf = self._buf = out_f[:54].copy()  # one copy; X, R, p and the covariance are views of it
             X, R, p, cov = buf[:6], buf[6:15].reshape(3, 3), buf[15:18], buf[18:54].reshape(6, 6)
             self.last = _Last(status, R, p, X, budget)
-            if status.ok:
+            if _OK[status]:
                 self._good_R, self._good_p = R, p
             if add:
                 self.history.add(t_ref, R, p)
@@ -1165,7 +1170,7 @@ class StreamEstimator:
             self.last = _Last(status, None, None, _NAN6)
             X, cov = _NAN6.copy(), _NAN66.copy()
             self._buf = None
-        return "budget_exceeded" if budget else status.value, X, cov, iterations, bits, used_bits
+        return "budget_exceeded" if budget else _VALUE[status], X, cov, iterations, bits, used_bits
 
     def _out(self, res: DKResult, flags: set, t_ref: float) -> _Out:
         for tok in (res.flags or "").split(";"):
