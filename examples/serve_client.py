@@ -74,7 +74,9 @@ def replay(client: ServeClient, t: np.ndarray, Z: np.ndarray, rate_hz: float | N
         S[ok] = pose_std_from_covariance(X[ok], C[ok])
         for k, col in zip(("std_x", "std_y", "std_z", "std_roll", "std_pitch", "std_yaw"), S.T):
             rec[k] = col
-    return pd.DataFrame({"t": t, "status": status, "flags": flags, **rec})
+    # sent_at: the send time on this host's monotonic clock (time.perf_counter), for matching the replies with
+    # what the machine did meanwhile (experiments/bench_serve.py: steal time, run-queue waits)
+    return pd.DataFrame({"t": t, "status": status, "flags": flags, **rec, "sent_at": sent_at})
 
 
 def main(argv=None) -> int:

@@ -44,6 +44,15 @@ control instant.
     python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nort --baseline-rev main --pairs 2   # paired
 
+What the machine did meanwhile (sampled every 5 ms in this process, :class:`Sampler`): ``steal_ms`` /
+``steal_pct`` the hypervisor's steal time over the replay (/proc/stat, all CPUs; in 10 ms clock ticks),
+``srv_wait_ms`` / ``cli_wait_ms`` the time server and client waited runnable for a CPU (/proc/PID/schedstat:
+other processes took it), ``runnable_max`` / ``runnable_mean`` the runnable tasks (procs_running, the sampler
+included); and for the round trips over 2 ms, how many had steal in their sampling window
+(``over_2ms_with_steal`` / ``over_2ms_without_steal``), how many had server or client waiting over 0.5 ms
+runnable in it (``over_2ms_runqueue_wait``), and neither (``over_2ms_neither``); beside them the share of all
+sampling windows with steal (``intervals_with_steal_pct``: what chance alone would give).
+
 ``--baseline-rev REV`` runs every selected run also with the package of git revision REV (server,
 client and echo alike), interleaved base / now ``--pairs`` times, rows named ``base:RUN``.
 """
@@ -130,6 +139,112 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
 
+class Sampler:
+    """What the machine did during a run, sampled every ``period_s`` in a thread of this (idle)
+    process on the clients' clock (time.perf_counter, the host's monotonic clock): the hypervisor's
+    steal time (/proc/stat, each CPU's steal column, in clock ticks of 1 / SC_CLK_TCK s), the
+    number of runnable tasks (/proc/stat procs_running, this sampler included) and the time the
+    server and the client waited runnable for a CPU (/proc/PID/schedstat, ns: other processes'
+    activity, or a higher priority, took their CPU)."""
+
+    def __init__(self, period_s: float = 0.005):
+        import threading
+
+        self.period_s = period_s
+        self.pids: list[int] = []
+        self.rows: list[tuple] = []  # (t, steal ticks of each CPU..., procs_running, wait ns of each pid...)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self.tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+
+    @staticmethod
+    def _stat():
+        steal, running = [], 0
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith("cpu") and line[3].isdigit():
+                    steal.append(int(line.split()[8]))
+                elif line.startswith("procs_running"):
+                    running = int(line.split()[1])
+        return steal, running
+
+    def _waits(self):
+        out = []
+        for pid in self.pids:
+            try:
+                with open(f"/proc/{pid}/schedstat") as f:
+                    out.append(int(f.read().split()[1]))
+            except (OSError, IndexError, ValueError):
+                out.append(-1)
+        return out
+
+    def _sample(self):
+        steal, running = self._stat()
+        self.rows.append((time.perf_counter(), *steal, running, *self._waits()))
+
+    def _loop(self):
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    def start(self, pids: list[int]):
+        self.pids = list(pids)
+        self._sample()
+        self._thread.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+        return self
+
+    def figures(self, rep: pd.DataFrame) -> dict:
+        """Steal time over the run and, for the round trips over 2 ms, what their windows held."""
+        a = np.array([r for r in self.rows if -1 not in r[-len(self.pids):]] if self.pids else self.rows, dtype=float)
+        if len(a) < 3:
+            return {}
+        ncpu = (a.shape[1] - 2 - len(self.pids))
+        sent = rep["sent_at"].to_numpy() if "sent_at" in rep else None
+        if sent is not None and np.isfinite(sent).any():  # the replay only (not the processes' start-up)
+            t0, t1 = np.nanmin(sent), np.nanmax(sent) + 0.01
+            keep = np.flatnonzero((a[:, 0] >= t0) & (a[:, 0] <= t1))
+            if keep.size >= 3:
+                a = a[max(keep[0] - 1, 0): keep[-1] + 2]
+        T = a[:, 0]
+        steal = a[:, 1:1 + ncpu].sum(axis=1)
+        waits = a[:, 2 + ncpu:]
+        wall = T[-1] - T[0]
+        out = {"steal_ms": 1e3 * self.tick_s * (steal[-1] - steal[0]),
+               "steal_pct": 100 * self.tick_s * (steal[-1] - steal[0]) / (wall * ncpu),
+               "srv_wait_ms": 1e-6 * (waits[-1, 0] - waits[0, 0]) if waits.shape[1] else np.nan,
+               "cli_wait_ms": 1e-6 * (waits[-1, 1] - waits[0, 1]) if waits.shape[1] > 1 else np.nan}
+        rtt = rep["rtt_s"].to_numpy()
+        if sent is None:
+            return out
+        # every sampling interval (T[k], T[k+1]]: steal ticks, the server's and client's waits, runnable tasks
+        d_steal = np.diff(steal)
+        d_wait = np.diff(waits, axis=0) if waits.shape[1] else np.zeros((len(T) - 1, 0))
+        running = a[1:, 1 + ncpu]
+        with_steal = 0
+        with_wait = 0
+        neither = 0
+        slow = np.flatnonzero(np.isfinite(rtt) & (rtt > 2e-3))
+        for i in slow:
+            k0 = max(int(np.searchsorted(T, sent[i], side="right")) - 1, 0)
+            k1 = min(int(np.searchsorted(T, sent[i] + rtt[i], side="left")), len(T) - 1)
+            seg = slice(k0, max(k1, k0 + 1))
+            st = d_steal[seg].sum() > 0
+            wt = d_wait[seg].sum() > 0.5e6 if d_wait.shape[1] else False  # over 0.5 ms waited runnable
+            with_steal += bool(st)
+            with_wait += bool(wt)
+            neither += not (st or wt)
+        out.update(over_2ms_with_steal=with_steal, over_2ms_without_steal=len(slow) - with_steal,
+                   over_2ms_runqueue_wait=with_wait, over_2ms_neither=neither,
+                   intervals_with_steal_pct=100 * float((d_steal > 0).mean()),
+                   runnable_max=int(running.max()), runnable_mean=float(running.mean()))
+        return out
+
+
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
         rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False, env: dict | None = None):
     """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
@@ -155,13 +270,19 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
            str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
-    done = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
-    for w in done.stderr.splitlines():
+    cli = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    sampler = Sampler().start([srv.pid, cli.pid])
+    cli_out, cli_err = cli.communicate()
+    sampler.stop()
+    if cli.returncode:
+        raise RuntimeError(f"{name}: client failed ({cli.returncode}): {cli_err}")
+    for w in cli_err.splitlines():
         if w.startswith("warning"):
             print(f"{name} client: {w}", file=sys.stderr, flush=True)
     _, err = srv.communicate(timeout=60)
     counters = err.strip().splitlines()[-1] if err.strip() else ""
-    return pd.read_parquet(out), counters
+    rep = pd.read_parquet(out)
+    return rep, counters, sampler.figures(rep)
 
 
 def truth_at(frame: pd.DataFrame, tq: np.ndarray) -> np.ndarray:
@@ -267,10 +388,14 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 # a revision from before the default SCHED_FIFO has no --no-realtime: its default is that
                 side_args = [x for x in args if x != "--no-realtime"] if env is not None else args
-                rep, counters = run(log, work, (side + name).replace("@", "_").replace(":", "_"), side_args, off, echo,
-                                    rt, cpus, busy, env)
+                rep, counters, machine = run(log, work, (side + name).replace("@", "_").replace(":", "_"), side_args,
+                                             off, echo, rt, cpus, busy, env)
                 truth = None if echo else truth_at(frame, t + (0.0 if off is None else off / 1000.0))
-                rows.append(summary(side + name, rep, counters, truth))
+                row = summary(side + name, rep, counters, truth)
+                counters_text = row.pop("counters")
+                row.update(machine)
+                row["counters"] = counters_text
+                rows.append(row)
                 print(f"{side + name}: {time.perf_counter() - t0:.0f} s: {rows[-1]}", file=sys.stderr, flush=True)
     table = pd.DataFrame(rows)
     pd.set_option("display.width", 250)
