@@ -28,6 +28,7 @@ timers' wrappers of ``--stages`` hold a few themselves).
     python experiments/profile_serve.py [--duration 5] [--serve-args="--hold-ms 11"] [--profile]
     python experiments/profile_serve.py --duration 10 --baseline-rev main --stages
     python experiments/profile_serve.py --duration 60 --baseline-rev main --stages --worst 50
+    python experiments/profile_serve.py --duration 20 --lanes      # fused lane against the previous one, paired
 """
 
 from __future__ import annotations
@@ -142,6 +143,40 @@ def build(serve_args: list[str]):
     return robot, Server(est, late_s=args.late_ms / 1000.0)
 
 
+def lanes(fused, previous, packets, a) -> int:
+    """--lanes: the same packets through both servers alternately (module docstring)."""
+    previous.est._lean_packet = None  # the lean lane as it was: packet_in, move_held_attitude, dk_step from Python
+    if getattr(fused.est, "_lean_packet", None) is None:
+        print("this revision has no fused lane (serve_kernel.lean_packet)")
+        return 1
+    gc.collect()
+    gc.freeze()
+    N = len(packets)
+    cpu = {"fused": np.empty(N, dtype=np.int64), "previous": np.empty(N, dtype=np.int64)}
+    wall = {"fused": np.empty(N, dtype=np.int64), "previous": np.empty(N, dtype=np.int64)}
+    same = 0
+    for i, pk in enumerate(packets):
+        order = (("fused", fused), ("previous", previous)) if i % 2 else (("previous", previous), ("fused", fused))
+        outs = []
+        for name, srv in order:
+            c0 = time.thread_time_ns()
+            t0 = time.perf_counter_ns()
+            outs.append(srv.handle_packet(pk, time.perf_counter()))
+            wall[name][i] = time.perf_counter_ns() - t0
+            cpu[name][i] = time.thread_time_ns() - c0
+        same += outs[0] is not None and outs[1] is not None and outs[0][:32] + outs[0][40:] == outs[1][:32] + outs[1][40:]
+    skip = min(500, N // 10)  # the first packets: caches, the variance factors' warm-up
+    print(f"{a.trajectory}, {N} packets at 1 kHz (AHRS 100 Hz, 10 ms late), serve {a.serve_args or '(defaults)'}; "
+          f"each packet through both lanes, alternately; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} "
+          f"cores; replies equal byte for byte (but the solve time): {same} of {N}")
+    print("per packet (handle_packet), us: previous lane -> fused lane (ratio)")
+    for what, d in (("CPU", cpu), ("wall", wall)):
+        for q in (50, 90, 99, 99.9):
+            b, f = np.percentile(d["previous"][skip:], q) / 1e3, np.percentile(d["fused"][skip:], q) / 1e3
+            print(f"  {what:4s} p{q:<5g} {b:8.1f} -> {f:8.1f}  ({b / f:.2f}x, {100 * (1 - f / b):+.0f}%)")
+    return 0
+
+
 def percentiles(ns: np.ndarray) -> str:
     us = ns / 1e3
     return (f"p50 {np.percentile(us, 50):.1f} us, p99 {np.percentile(us, 99):.1f} us, "
@@ -164,6 +199,10 @@ def main(argv=None) -> int:
     p.add_argument("--worst", type=int, default=50, help="tag and list the N slowest packets (wall and CPU)")
     p.add_argument("--baseline-rev", default=None, help="also run the packets through the package at this git "
                    "revision (a child process, same log, same options) and print the ratios")
+    p.add_argument("--lanes", action="store_true", help="pair the fused lane (one compiled call per usual packet, "
+                   "serve_kernel.lean_packet) against the previous lean lane (its compiled pieces called one by one "
+                   "from Python) in this process, packet by packet alternately (each packet through both, the order "
+                   "swapped every packet): both see the same load")
     p.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the baseline child's figures
     a = p.parse_args(argv)
     if a.baseline_rev and not a.log:
@@ -196,6 +235,8 @@ def main(argv=None) -> int:
         log = read_log(log_path, robot)
     packets = [encode_request(i + 1, float(t), z) for i, (t, z) in enumerate(zip(log.t, log.measurements))]
     N = len(packets)
+    if a.lanes:
+        return lanes(server, build(shlex.split(a.serve_args))[1], packets, a)
     # baseline: the protocol alone
     r0 = server._no_pose(0, "superseded", 0.0, time.perf_counter())
     base = np.empty(N, dtype=np.int64)
