@@ -146,6 +146,7 @@ def build(serve_args: list[str]):
 def lanes(fused, previous, packets, a) -> int:
     """--lanes: the same packets through both servers alternately (module docstring)."""
     previous.est._lean_packet = None  # the lean lane as it was: packet_in, move_held_attitude, dk_step from Python
+    previous.est.warm_up()  # its kernels (the fused lane's warm-up did not call them)
     if getattr(fused.est, "_lean_packet", None) is None:
         print("this revision has no fused lane (serve_kernel.lean_packet)")
         return 1
@@ -154,26 +155,23 @@ def lanes(fused, previous, packets, a) -> int:
     N = len(packets)
     cpu = {"fused": np.empty(N, dtype=np.int64), "previous": np.empty(N, dtype=np.int64)}
     wall = {"fused": np.empty(N, dtype=np.int64), "previous": np.empty(N, dtype=np.int64)}
-    same = 0
     for i, pk in enumerate(packets):
         order = (("fused", fused), ("previous", previous)) if i % 2 else (("previous", previous), ("fused", fused))
-        outs = []
         for name, srv in order:
             c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
-            outs.append(srv.handle_packet(pk, time.perf_counter()))
+            srv.handle_packet(pk, time.perf_counter())
             wall[name][i] = time.perf_counter_ns() - t0
             cpu[name][i] = time.thread_time_ns() - c0
-        same += outs[0] is not None and outs[1] is not None and outs[0][:32] + outs[0][40:] == outs[1][:32] + outs[1][40:]
     skip = min(500, N // 10)  # the first packets: caches, the variance factors' warm-up
     print(f"{a.trajectory}, {N} packets at 1 kHz (AHRS 100 Hz, 10 ms late), serve {a.serve_args or '(defaults)'}; "
           f"each packet through both lanes, alternately; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} "
-          f"cores; replies equal byte for byte (but the solve time): {same} of {N}")
+          f"cores (the replies' equality: tests/test_serve_kernel.py, with a budget no packet reaches)")
     print("per packet (handle_packet), us: previous lane -> fused lane (ratio)")
     for what, d in (("CPU", cpu), ("wall", wall)):
         for q in (50, 90, 99, 99.9):
             b, f = np.percentile(d["previous"][skip:], q) / 1e3, np.percentile(d["fused"][skip:], q) / 1e3
-            print(f"  {what:4s} p{q:<5g} {b:8.1f} -> {f:8.1f}  ({b / f:.2f}x, {100 * (1 - f / b):+.0f}%)")
+            print(f"  {what:4s} p{q:<5g} {b:8.1f} -> {f:8.1f}  ({b / f:.2f}x faster, {100 * (f / b - 1):+.0f}%)")
     return 0
 
 

@@ -975,9 +975,29 @@ if numba is not None:
         return np.sqrt(sq)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _cond_upper_bound(QA):
+        """||U||_F ||U^-1||_F >= s_max / s_min of the upper triangle U of QA[:6, :6] (the whitened
+        Jacobian's R factor): U^-1 by back substitution; inf or NaN where U is singular or not finite."""
+        fu = 0.0
+        fi = 0.0
+        x = np.empty(6)
+        for c in range(6):
+            for a in range(c + 1):
+                fu += QA[a, c] * QA[a, c]
+            x[c] = 1.0 / QA[c, c]
+            fi += x[c] * x[c]
+            for i in range(c - 1, -1, -1):
+                acc = 0.0
+                for j in range(i + 1, c + 1):
+                    acc += QA[i, j] * x[j]
+                x[i] = -acc / QA[i, i]
+                fi += x[i] * x[i]
+        return np.sqrt(fu) * np.sqrt(fi)
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
     def sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
                   grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg,
-                  floor, s_pen, st_tol):
+                  floor, s_pen, st_tol, cond_bound=False):
         """One sample's Gauss-Newton exactly as the per-sample loop of ``dk.solve_sample``
         (grouping "jacobian", no robust loss): returns (code, k, r, cost, grad_norm, step_norm,
         condition, covariance, R, p); codes as :data:`SAMPLE_CODES`. ``use_statics``: the statics rows
@@ -985,17 +1005,20 @@ if numba is not None:
         covariance); ITC 5 also needs every statics row within ``st_tol`` (unit noise), and a step
         that raises the cost (or leaves the model's domain) is halved from the previous iterate
         (at most 30 times per step): the statics rows make the problem too curved for plain
-        Gauss-Newton from some starts."""
+        Gauss-Newton from some starts. ``cond_bound``: the rank check decides from an upper bound of
+        the condition number where it can (:func:`_cond_upper_bound`; the same decisions, and the
+        returned condition is then that bound: for callers that only need the decision, the serve
+        kernel)."""
         code, k, r, cost, grad_norm, step, cond, cov, R, p, _ = _sample_gn(
             z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol, grad_tol,
             max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg, floor, s_pen,
-            st_tol)
+            st_tol, cond_bound)
         return code, k, r, cost, grad_norm, step, cond, cov, R, p
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _sample_gn(z, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations, step_tol,
                    grad_tol, max_condition, max_position_m, R0, p0, A, D, X, Y, Zx, rad, use_statics, rG, Sst, mg,
-                   floor, s_pen, st_tol):
+                   floor, s_pen, st_tol, cond_bound=False):
         """:func:`sample_gn`'s 10 values and, with ``use_statics`` and a pose (codes 1-4), the statics
         rows' chi-square e^T e at the returned iterate (the rows its last step was tested with: the
         same call of :func:`statics_model` at the same pose, so the value a second evaluation there
@@ -1128,46 +1151,50 @@ if numba is not None:
                     QA[q, c] = 0.0
             # rank check (uncertainty.condition_number): s_max / s_min of the whitened Jacobian,
             # the singular values of Rt by one-sided Jacobi rotations
-            for a in range(6):
+            # (cond_bound: first the upper bound ||Rt||_F ||Rt^-1||_F, the SVD only where it exceeds half the
+            # limit: the same decision, from a few dozen flops instead of the rotations; cond is then the bound)
+            cond = _cond_upper_bound(QA) if cond_bound else np.inf
+            if not (cond <= 0.5 * max_condition):
+                for a in range(6):
+                    for b in range(6):
+                        B[a, b] = QA[a, b] if b >= a else 0.0
+                for _sweep in range(60):
+                    rotated = False
+                    for a in range(5):
+                        for b in range(a + 1, 6):
+                            al = 0.0
+                            be = 0.0
+                            ga = 0.0
+                            for q in range(6):
+                                al += B[q, a] * B[q, a]
+                                be += B[q, b] * B[q, b]
+                                ga += B[q, a] * B[q, b]
+                            if np.abs(ga) <= 2.220446049250313e-16 * np.sqrt(al * be):
+                                continue
+                            rotated = True
+                            zeta = (be - al) / (2.0 * ga)
+                            t = (1.0 if zeta >= 0 else -1.0) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                            cs = 1.0 / np.sqrt(1.0 + t * t)
+                            sn = cs * t
+                            for q in range(6):
+                                x0 = B[q, a]
+                                B[q, a] = cs * x0 - sn * B[q, b]
+                                B[q, b] = sn * x0 + cs * B[q, b]
+                    if not rotated:
+                        break
+                smax = 0.0
+                smin = np.inf
                 for b in range(6):
-                    B[a, b] = QA[a, b] if b >= a else 0.0
-            for _sweep in range(60):
-                rotated = False
-                for a in range(5):
-                    for b in range(a + 1, 6):
-                        al = 0.0
-                        be = 0.0
-                        ga = 0.0
-                        for q in range(6):
-                            al += B[q, a] * B[q, a]
-                            be += B[q, b] * B[q, b]
-                            ga += B[q, a] * B[q, b]
-                        if np.abs(ga) <= 2.220446049250313e-16 * np.sqrt(al * be):
-                            continue
-                        rotated = True
-                        zeta = (be - al) / (2.0 * ga)
-                        t = (1.0 if zeta >= 0 else -1.0) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
-                        cs = 1.0 / np.sqrt(1.0 + t * t)
-                        sn = cs * t
-                        for q in range(6):
-                            x0 = B[q, a]
-                            B[q, a] = cs * x0 - sn * B[q, b]
-                            B[q, b] = sn * x0 + cs * B[q, b]
-                if not rotated:
-                    break
-            smax = 0.0
-            smin = np.inf
-            for b in range(6):
-                acc = 0.0
-                for q in range(6):
-                    acc += B[q, b] * B[q, b]
-                sv = np.sqrt(acc)
-                smax = max(smax, sv)
-                smin = min(smin, sv)
-            if not (np.isfinite(smax) and np.isfinite(smin)):
-                cond = np.nan
-            else:
-                cond = smax / smin if smin > 0 else np.inf
+                    acc = 0.0
+                    for q in range(6):
+                        acc += B[q, b] * B[q, b]
+                    sv = np.sqrt(acc)
+                    smax = max(smax, sv)
+                    smin = min(smin, sv)
+                if not (np.isfinite(smax) and np.isfinite(smin)):
+                    cond = np.nan
+                else:
+                    cond = smax / smin if smin > 0 else np.inf
             if not cond <= max_condition:
                 return 6, k, r, cost, grad_norm, step, cond, cov, R, p, np.nan
             # ITCs (termination.stop_code)

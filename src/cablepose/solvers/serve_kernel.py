@@ -286,8 +286,9 @@ if numba is not None:
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _solve(z, std, is_angle, tol, par, ipar, max_it, R0, p0, A, D, X, Y, Zx, rad):
+        # the rank check from the condition number's bound where it suffices (the condition itself is not used here)
         return sample_gn(z, std, is_angle, tol, ipar[3] != 0, par[0], max_it, ipar[2], par[1], par[2], par[3],
-                         par[4], R0, p0, A, D, X, Y, Zx, rad, False, np.zeros(3), np.ones(6), 1.0, 0.0, 1.0, 0.0)
+                         par[4], R0, p0, A, D, X, Y, Zx, rad, False, np.zeros(3), np.ones(6), 1.0, 0.0, 1.0, 0.0, True)
 
     @numba.njit(cache=True, nogil=True, error_model="numpy")
     def _status(code, cov, par):
