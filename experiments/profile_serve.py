@@ -70,11 +70,13 @@ def instrument(server):
     srv.decode_request = wrap("decode", srv.decode_request)
     srv.encode_reply = wrap("encode", srv.encode_reply)
     # the general step's stages, and the lean lane's (StreamEstimator._lean_step: its compiled packet start and held
-    # attitude move count as readings, _lean_dk as the compiled path, the prediction as the reply; its glue as rules)
+    # attitude move count as readings, _lean_dk as the compiled path, the prediction as the reply; its glue as rules);
+    # the fused lane's (_fused_step): its one compiled call (lean_packet) as the kernel, the rest of it as compiled_rest
     for name, attr in (("corrected", "_corrected"), ("readings", "_readings"), ("compiled_rest", "_fast_dk"),
                        ("python_path", "_dk"), ("python_path", "_honest"), ("python_path", "_out"),
                        ("reply", "_reply"), ("readings", "_packet_in"), ("readings", "_move_held"),
-                       ("compiled_rest", "_lean_dk"), ("reply", "_predict")):
+                       ("compiled_rest", "_lean_dk"), ("reply", "_predict"), ("compiled_rest", "_fused_step"),
+                       ("kernel", "_lean_packet")):
         if hasattr(est, attr):
             setattr(est, attr, wrap(name, getattr(est, attr)))
     if getattr(est, "_kernel", None) is not None:

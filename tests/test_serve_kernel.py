@@ -418,3 +418,49 @@ def test_compiled_gate_equals_the_python_gate(robot, paper_log):
     assert calls["old"] >= gated and calls["new"] <= calls["old"] - gated
     np.testing.assert_array_equal(new.factors, old.factors)
     assert new.e2_rows == old.e2_rows > 100
+
+
+def test_condition_bound_gives_the_rank_check_s_decisions(robot, paper_log):
+    """kernels._cond_upper_bound bounds the condition number from above, and sample_gn with
+    cond_bound (the serve kernel's solves) returns what it returns without, on every sample of a
+    log, with the rank check's limit far below, at and beyond the samples' condition numbers."""
+    from cablepose.solvers.kernels import _cond_upper_bound, geometry_cached, sample_gn
+
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        QA = np.zeros((11, 7))
+        QA[:6, :6] = np.triu(rng.normal(size=(6, 6)) * np.exp(rng.uniform(-6, 6, size=6)))
+        assert _cond_upper_bound(QA) >= np.linalg.cond(QA[:6, :6]) * (1 - 1e-9)
+    QA = np.zeros((11, 7))
+    QA[:6, :6] = np.triu(np.ones((6, 6)))
+    QA[3, 3] = 0.0
+    assert not _cond_upper_bound(QA) <= 1e300  # singular: no bound, the SVD decides
+    log = read_log(paper_log, robot)
+    geo = tuple(geometry_cached(robot))
+    std = np.ascontiguousarray(robot.channel_std, dtype=float)
+    is_angle = np.zeros(robot.n_channels, dtype=np.bool_)
+    is_angle[robot.angle_channels] = True
+    tol = 3.0 * std
+    rows = range(0, len(log.t), 97)
+
+    def both(i, max_cond):
+        z = np.ascontiguousarray(log.measurements[i], dtype=float)
+        R0, p0 = np.eye(3), np.array([0.0, 0.0, 0.5])
+        out = [sample_gn(z, std, is_angle, tol, True, 0.0, 50, 1, 1e-10, 1e-10, max_cond, 10.0, R0, p0, *geo, False,
+                         np.zeros(3), np.ones(6), 1.0, 0.0, 1.0, 0.0, flag) for flag in (False, True)]
+        (c0, k0, r0, _, _, _, cond0, cov0, Ra, pa), (c1, k1, r1, _, _, _, cond1, cov1, Rb, pb) = out
+        assert (c0, k0) == (c1, k1), (i, max_cond)
+        for a, b in ((r0, r1), (cov0, cov1), (Ra, Rb), (pa, pb)):
+            np.testing.assert_array_equal(a, b)
+        assert not cond1 < cond0 * (1 - 1e-9)  # the bound, or the condition itself
+        return c0, cond0, cond1
+
+    conds, bounds = np.array([both(i, 1e6)[1:] for i in rows]).T  # the samples' condition numbers (the SVD's)
+    assert np.isfinite(conds).all() and (bounds > conds).mean() > 0.9  # the bound decided (no SVD) on most
+    for limit in (0.5 * conds.min(), np.median(conds), 1.5 * np.median(conds), 2.0 * conds.max()):
+        codes = [both(i, limit)[0] for i in rows]
+        n6 = codes.count(6)  # rank deficient: the limit below the sample's condition at some iterate
+        if limit < conds.min():
+            assert n6 == len(codes)
+        elif limit > conds.max():
+            assert n6 < len(codes)
