@@ -33,6 +33,11 @@ cost of one iteration): the first solve may use at most that many iterations, a 
 what is left, and a gate step is skipped (flag ``budget``) when fewer than 2 max(k, 3) are left,
 the Python path's rule with its clock replaced by the count.
 
+:func:`lean_packet` wraps the usual packet around it in the same call (the packet's bookkeeping,
+the held attitude's move by the motion fit, the pose history: ``StreamEstimator._fused_step``).
+The solves' rank check decides from the condition number's upper bound where it suffices
+(``kernels.sample_gn``'s ``cond_bound``: the same decisions, the Jacobi SVD only near the limit).
+
 Import lazily (numba).
 """
 
