@@ -245,6 +245,9 @@ class Sampler:
         return out
 
 
+SAMPLE_S = 0.005  # the machine sampler's period (--sample-ms; 0: off)
+
+
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
         rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False, env: dict | None = None):
     """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
@@ -271,9 +274,10 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
     cli = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    sampler = Sampler().start([srv.pid, cli.pid])
+    sampler = Sampler(SAMPLE_S).start([srv.pid, cli.pid]) if SAMPLE_S > 0 else None
     cli_out, cli_err = cli.communicate()
-    sampler.stop()
+    if sampler is not None:
+        sampler.stop()
     if cli.returncode:
         raise RuntimeError(f"{name}: client failed ({cli.returncode}): {cli_err}")
     for w in cli_err.splitlines():
@@ -282,7 +286,7 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
     _, err = srv.communicate(timeout=60)
     counters = err.strip().splitlines()[-1] if err.strip() else ""
     rep = pd.read_parquet(out)
-    return rep, counters, sampler.figures(rep)
+    return rep, counters, sampler.figures(rep) if sampler is not None else {}
 
 
 def truth_at(frame: pd.DataFrame, tq: np.ndarray) -> np.ndarray:
@@ -343,7 +347,11 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=1, help="with --baseline-rev: this many (base, now) pairs per run")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority of the real-time runs (fifo, rt, "
                    "rtbusy and their echoes; default 80)")
+    p.add_argument("--sample-ms", type=float, default=5.0, help="period of the machine sampler (steal "
+                   "time, run-queue waits; a thread of this process reading /proc, about 0.1 ms of CPU per sample; "
+                   "0: off)")
     a = p.parse_args(argv)
+    globals()["SAMPLE_S"] = a.sample_ms / 1e3
     runs = a.runs.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
