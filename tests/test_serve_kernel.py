@@ -201,6 +201,40 @@ def test_compiled_motion_fit_equals_the_numpy_fit(monkeypatch):
     assert len(hist[0]) == 61 and fits[0].t0 == fits[1].t0
 
 
+def test_compiled_pose_history_equals_its_python_methods():
+    """serve_kernel.history_add / history_fit (the fused lane's) leave PoseHistory's arrays as its
+    Python add / fit do, through the buffer's shifts, the window's trimming and the refits."""
+    from cablepose.models.lie import so3_exp
+    from cablepose.serve import motion
+    from cablepose.solvers.serve_kernel import history_add, history_fit
+
+    rng = np.random.default_rng(8)
+    py, nb = motion.PoseHistory(0.06), motion.PoseHistory(0.06)
+    R = np.eye(3)
+    states = set()
+    for k in range(700):  # more than the buffer holds (512 rows): shifts
+        R = so3_exp(rng.normal(scale=0.01, size=(1, 3)))[0] @ R
+        p = np.array([0.001 * k, np.sin(0.01 * k), 0.5]) + rng.normal(scale=1e-4, size=3)
+        t = 0.001 * k + (0.05 if k > 300 else 0.0)  # a gap: the window trims to one pose, then refills
+        py.add(t, R, p)
+        history_add(t, R, p, nb._t, nb._R, nb._p, nb.hist, nb.fit_t0, nb.history_s, nb.refit_s)
+        if k % 3 == 0:
+            f = py.fit()
+            st = history_fit(nb._t, nb._R, nb._p, nb.hist, nb.fit_t0, nb.fit_coef, nb.fit_xtx, nb.fit_s2, nb.fit_R0,
+                             nb.fit_p0)
+            states.add(int(st))
+            g = nb.fit()
+            assert f.ok == g.ok == (st == 1) and (f.t0 == g.t0 or not f.ok)
+            if f.ok:
+                for name in ("coef", "xtx_inv", "s2", "R0", "p0"):
+                    np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+        np.testing.assert_array_equal(py.hist[:3], nb.hist[:3])
+        a, b = py.hist[:2]
+        for name in ("_t", "_R", "_p"):
+            np.testing.assert_array_equal(getattr(py, name)[a:b], getattr(nb, name)[a:b])
+    assert states == {1, 2}  # fitted, and too few poses after the gap
+
+
 def test_compiled_hold_bookkeeping_equals_its_numpy_twin(robot, tmp_path):
     """serve_kernel.hold_streams (the per-stream hold bookkeeping in one compiled call) and its
     numpy twin (StreamEstimator._stream_bookkeeping, used without numba) give the same replies on a
