@@ -15,7 +15,7 @@ import pytest
 from cablepose.cli import main
 from cablepose.io.logs import read_log
 from cablepose.serve.estimator import StreamEstimator
-from cablepose.serve.protocol import FLAG_BITS
+from cablepose.serve.protocol import FLAG_BITS, encode_reply
 
 
 @pytest.fixture(scope="module")
@@ -201,6 +201,40 @@ def test_compiled_motion_fit_equals_the_numpy_fit(monkeypatch):
     assert len(hist[0]) == 61 and fits[0].t0 == fits[1].t0
 
 
+def test_compiled_pose_history_equals_its_python_methods():
+    """serve_kernel.history_add / history_fit (the fused lane's) leave PoseHistory's arrays as its
+    Python add / fit do, through the buffer's shifts, the window's trimming and the refits."""
+    from cablepose.models.lie import so3_exp
+    from cablepose.serve import motion
+    from cablepose.solvers.serve_kernel import history_add, history_fit
+
+    rng = np.random.default_rng(8)
+    py, nb = motion.PoseHistory(0.06), motion.PoseHistory(0.06)
+    R = np.eye(3)
+    states = set()
+    for k in range(700):  # more than the buffer holds (512 rows): shifts
+        R = so3_exp(rng.normal(scale=0.01, size=(1, 3)))[0] @ R
+        p = np.array([0.001 * k, np.sin(0.01 * k), 0.5]) + rng.normal(scale=1e-4, size=3)
+        t = 0.001 * k + (0.05 if k > 300 else 0.0)  # a gap: the window trims to one pose, then refills
+        py.add(t, R, p)
+        history_add(t, R, p, nb._t, nb._R, nb._p, nb.hist, nb.fit_t0, nb.history_s, nb.refit_s)
+        if k % 3 == 0:
+            f = py.fit()
+            st = history_fit(nb._t, nb._R, nb._p, nb.hist, nb.fit_t0, nb.fit_coef, nb.fit_xtx, nb.fit_s2, nb.fit_R0,
+                             nb.fit_p0)
+            states.add(int(st))
+            g = nb.fit()
+            assert f.ok == g.ok == (st == 1) and (f.t0 == g.t0 or not f.ok)
+            if f.ok:
+                for name in ("coef", "xtx_inv", "s2", "R0", "p0"):
+                    np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+        np.testing.assert_array_equal(py.hist[:3], nb.hist[:3])
+        a, b = py.hist[:2]
+        for name in ("_t", "_R", "_p"):
+            np.testing.assert_array_equal(getattr(py, name)[a:b], getattr(nb, name)[a:b])
+    assert states == {1, 2}  # fitted, and too few poses after the gap
+
+
 def test_compiled_hold_bookkeeping_equals_its_numpy_twin(robot, tmp_path):
     """serve_kernel.hold_streams (the per-stream hold bookkeeping in one compiled call) and its
     numpy twin (StreamEstimator._stream_bookkeeping, used without numba) give the same replies on a
@@ -292,7 +326,7 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
 
     lean._lean_step = counted
     fields = ("seq", "status", "t_pose", "horizon_s", "iterations", "flags", "used", "dropped", "n_channels")
-    names, statuses = set(), []
+    names, statuses, payloads = set(), [], 0
     for i in range(len(log.t)):
         tc = float(log.t[i]) + 0.01 if i % 3 == 0 else math.nan
         r1, r2 = lean.step(float(log.t[i]), Z[i], t_control=tc, seq=i), ref.step(float(log.t[i]), Z[i], t_control=tc,
@@ -300,6 +334,10 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
         assert [getattr(r1, f) for f in fields] == [getattr(r2, f) for f in fields], i
         np.testing.assert_array_equal(r1.xyz_rpy, r2.xyz_rpy, err_msg=f"row {i}")
         np.testing.assert_array_equal(r1.covariance, r2.covariance, err_msg=f"row {i}")
+        # the wire: the fused lane's reply carries its payload (with_payload), the general one is gathered
+        w1, w2 = encode_reply(r1), encode_reply(r2)
+        assert w1[:32] + w1[40:] == w2[:32] + w2[40:], i  # (bytes 32-40: the solve time)
+        payloads += "_payload" in r1.__dict__
         names |= set(r1.flag_names())
         statuses.append(r1.status)
     for name in ("held", "held_t", "held_arrival", "_gap", "_limit", "factors", "e2"):
@@ -309,6 +347,8 @@ def test_lean_lane_equals_the_general_step(robot, tmp_path, argv):
     assert {"dropped", "std_inflated", "held"} <= names  # "dropped": the gate's re-solves, on the Python path
     assert statuses.count("poorly_determined") >= 3  # gated spikes
     assert ("predicted" in names) == ("--no-compensation" not in argv)
+    if not any("swivels" in a for a in argv):  # (late swivels: the general rules, _lean_rest)
+        assert payloads >= 0.5 * len(log.t)  # the fused lane (lean_packet) answered most packets
 
 
 def test_sorted_ring_medians_equal_the_numpy_refresh():
@@ -412,3 +452,49 @@ def test_compiled_gate_equals_the_python_gate(robot, paper_log):
     assert calls["old"] >= gated and calls["new"] <= calls["old"] - gated
     np.testing.assert_array_equal(new.factors, old.factors)
     assert new.e2_rows == old.e2_rows > 100
+
+
+def test_condition_bound_gives_the_rank_check_s_decisions(robot, paper_log):
+    """kernels._cond_upper_bound bounds the condition number from above, and sample_gn with
+    cond_bound (the serve kernel's solves) returns what it returns without, on every sample of a
+    log, with the rank check's limit far below, at and beyond the samples' condition numbers."""
+    from cablepose.solvers.kernels import _cond_upper_bound, geometry_cached, sample_gn
+
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        QA = np.zeros((11, 7))
+        QA[:6, :6] = np.triu(rng.normal(size=(6, 6)) * np.exp(rng.uniform(-6, 6, size=6)))
+        assert _cond_upper_bound(QA) >= np.linalg.cond(QA[:6, :6]) * (1 - 1e-9)
+    QA = np.zeros((11, 7))
+    QA[:6, :6] = np.triu(np.ones((6, 6)))
+    QA[3, 3] = 0.0
+    assert not _cond_upper_bound(QA) <= 1e300  # singular: no bound, the SVD decides
+    log = read_log(paper_log, robot)
+    geo = tuple(geometry_cached(robot))
+    std = np.ascontiguousarray(robot.channel_std, dtype=float)
+    is_angle = np.zeros(robot.n_channels, dtype=np.bool_)
+    is_angle[robot.angle_channels] = True
+    tol = 3.0 * std
+    rows = range(0, len(log.t), 97)
+
+    def both(i, max_cond):
+        z = np.ascontiguousarray(log.measurements[i], dtype=float)
+        R0, p0 = np.eye(3), np.array([0.0, 0.0, 0.5])
+        out = [sample_gn(z, std, is_angle, tol, True, 0.0, 50, 1, 1e-10, 1e-10, max_cond, 10.0, R0, p0, *geo, False,
+                         np.zeros(3), np.ones(6), 1.0, 0.0, 1.0, 0.0, flag) for flag in (False, True)]
+        (c0, k0, r0, _, _, _, cond0, cov0, Ra, pa), (c1, k1, r1, _, _, _, cond1, cov1, Rb, pb) = out
+        assert (c0, k0) == (c1, k1), (i, max_cond)
+        for a, b in ((r0, r1), (cov0, cov1), (Ra, Rb), (pa, pb)):
+            np.testing.assert_array_equal(a, b)
+        assert not cond1 < cond0 * (1 - 1e-9)  # the bound, or the condition itself
+        return c0, cond0, cond1
+
+    conds, bounds = np.array([both(i, 1e6)[1:] for i in rows]).T  # the samples' condition numbers (the SVD's)
+    assert np.isfinite(conds).all() and (bounds > conds).mean() > 0.9  # the bound decided (no SVD) on most
+    for limit in (0.5 * conds.min(), np.median(conds), 1.5 * np.median(conds), 2.0 * conds.max()):
+        codes = [both(i, limit)[0] for i in rows]
+        n6 = codes.count(6)  # rank deficient: the limit below the sample's condition at some iterate
+        if limit < conds.min():
+            assert n6 == len(codes)
+        elif limit > conds.max():
+            assert n6 < len(codes)
