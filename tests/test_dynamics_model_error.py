@@ -72,7 +72,10 @@ def test_statics_rows_at_1khz_do_not_outweigh_the_rest(robot, monkeypatch):
     """Quasi-static path at 1 kHz (``realistic`` errors), sl (no AHRS): with the statics rows
     counted per sample in the dynamics smoother, the dynamics was worse than the smoother without
     it (1.04-1.06x on 20 s; on these 8 s 4.7 cm / 15 deg against 0.8 mm); sharing the Newton-Euler
-    rows' correlation time it is better (0.64 mm)."""
+    rows' correlation time it is better (0.64 mm) than the smoother without physics (statics
+    rows off). Against the default smoother, whose statics rows widen the swivels held by
+    stiction (fixed file centre of mass), the dynamics smoother (estimated offset) is worse on this
+    log with the right file (0.36 mm): docs/physics.md."""
     import cablepose.smoothing.smoother as sm
     from cablepose.evaluation import ape
 
@@ -84,7 +87,9 @@ def test_statics_rows_at_1khz_do_not_outweigh_the_rest(robot, monkeypatch):
                                      **kw).xyz_rpy, sim.truth)
         return e[0].mean(), e[1].mean()
 
-    plain = err()
+    nophys = ape(sm.smooth_trajectory(robot, sim.t, sim.measurements, sensors="sl", statics=False).xyz_rpy,
+                 sim.truth)
+    plain = nophys[0].mean(), nophys[1].mean()
     shared = err(dynamics=True)
     monkeypatch.setattr(sm, "statics_correlation_scale", lambda t: np.ones(len(t)))
     per_sample = err(dynamics=True)

@@ -56,7 +56,9 @@ def _same_table(a: pd.DataFrame, b: pd.DataFrame, rtol: float, what) -> None:
         if col == "grad_norm":
             # the gradient at convergence is round-off of the normal equations (|g| ~ 1e-9 of
             # the whitened Jacobian's scale): compared in absolute terms
-            np.testing.assert_allclose(x, y, rtol=0, atol=1e-8, err_msg=f"{what} {col}")
+            # (a row the termination stopped short of convergence, e.g. ITC 5 one step after the
+            # fault gate's re-solve, keeps a large gradient: relative there)
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-8, err_msg=f"{what} {col}")
             continue
         # atol 1e-12: with the statics rows (default auto) the smoother's physics solves add
         # Gauss-Newton rounds whose rounding reaches 4e-13 on values near 0 (residuals of 3e-5 rad,

@@ -323,6 +323,9 @@ class _Problem:
             if i:
                 self.motion.add(gtsam.PriorFactorPose3(pose_key(int(i)), pose_from_xyz_rpy(X0[i]), weak))
         self.extra = extra if extra is not None and len(extra) else None
+        #: (N, m) multiplier of each reading's std (None: the robot file's std), as the chain's
+        #: ``ChainProblem.std_scale`` (the physics solve's low-tension swivels)
+        self.std_scale = None
         k = np.arange(N)
         self.state_keys = np.stack([pose_key(k), twist_key(k)], axis=1) if self.wnoa else pose_key(k)[:, None]
         # chain order (sequential elimination, the chain's Bayes net); a user factor between states
@@ -371,8 +374,9 @@ class _Problem:
         if hit is not None and hit[0] is values and hit[2] is self.Zg and (hit[1].A is not None or not jacobians):
             return hit[1]
         M = self.poses(values)
+        std = None if self.std_scale is None else self.robot.channel_std * self.std_scale[self.rows]
         lin = linearize_measurements(self.robot, M[self.rows], self.Zg[self.rows], loss=self.loss,
-                                     rows=self.rows, jacobians=jacobians)
+                                     rows=self.rows, jacobians=jacobians, std=std)
         self._last = (values, lin, self.Zg)  # the next linearization is usually at these values
         return lin
 
@@ -874,8 +878,8 @@ def smooth_trajectory(
             tension_terms.set_motion(t, values)
         if use_chain and physics.n_global:  # the global variables start at their prior mean
             values = values.with_globals(np.zeros(physics.n_global))
-        if use_chain and (physics.n_global or statics):
-            held_sw = (_held_swivels(robot, plain_values.matrices(), Zg, prob.rows,
+        if (use_chain and physics.n_global) or statics:
+            held_sw = (_held_swivels(robot, prob.poses(plain_values), Zg, prob.rows,
                                      prob.linearize_meas(plain_values).u) if robot.stiction_std_scale > 1.0
                        else np.zeros(Zg.shape, dtype=bool))
             if not dynamics and ssig is not None:
