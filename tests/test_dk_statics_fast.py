@@ -138,6 +138,7 @@ def test_trajectory_with_statics_rows_equals_the_reference_path(robot, monkeypat
               t=sim.t)
     new = dk.solve_trajectory(robot, Z, term, **kw)
     monkeypatch.setattr(dk, "_solve_compiled_statics_gated", _reference)
+    monkeypatch.setattr(dk, "FAST_ROWS", False)  # every row through solve_sample, which calls the reference
     ref = dk.solve_trajectory(robot, Z, term, **kw)
     for f in ("xyz_rpy", "iterations", "cost", "covariance", "residuals"):
         np.testing.assert_array_equal(getattr(new, f), getattr(ref, f), err_msg=f)

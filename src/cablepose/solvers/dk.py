@@ -367,6 +367,95 @@ def _compiled_result(pose, out, used: np.ndarray, termination: Termination, cova
                    f"indeterminate linear system (condition number {cond:.3g})")
 
 
+def _compiled_result_from(initial, out, used: np.ndarray, termination: Termination, covariance: bool) -> DKResult:
+    """:func:`_compiled_result` of a solve started from ``initial`` (a gtsam.Pose3 or a 6-vector),
+    the start pose built only where the result needs it (no iteration: the pose is the start)."""
+    code, k = out[0], out[1]
+    if code <= 4:
+        R, p = out[8], out[9]
+        pose = gtsam.Pose3(gtsam.Rot3(R), p) if k else _as_pose(initial)
+        return _accepted(STATUS_BY_CODE[code], k, pose, out[2], out[3], out[4], out[5], out[7], out[6], used,
+                         termination, covariance)
+    return _compiled_result(None, out, used, termination, covariance)
+
+
+def _start_arrays(initial) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), p (3,)) C-contiguous of a start pose (gtsam.Pose3 or [x, y, z, roll, pitch, yaw]),
+    the values :func:`_as_pose`'s pose gives the compiled kernels."""
+    M = (initial if isinstance(initial, gtsam.Pose3) else _as_pose(initial)).matrix()
+    return np.ascontiguousarray(M[:3, :3]), np.ascontiguousarray(M[:3, 3])
+
+
+class _CompiledRows:
+    """The compiled per-row solve of :func:`solve_trajectory`: row ``i`` of ``Z`` solved as
+    ``solve_sample(robot, Z[i], initial, termination, covariance=covariance, engine="numba",
+    statics=..., statics_sigma=...)`` solves it (grouping ``"jacobian"``, no robust loss, no
+    tension rows), with the per-row checks (infinite readings, too few residuals, the statics
+    rows' statics-only test) taken for all rows at once and the kernels' constant arguments built
+    once: the same results (``tests/test_dk_fast_rows.py`` holds them equal to solve_sample's,
+    field by field), without solve_sample's per-call argument handling."""
+
+    def __init__(self, robot: Robot, Z: np.ndarray, termination: Termination, covariance: bool,
+                 statics: bool, statics_sigma: np.ndarray | None):
+        from cablepose.solvers.kernels import sample_gauss_newton_args
+
+        global _sample_gauss_newton
+        if _sample_gauss_newton is None:
+            from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
+        self.robot, self.Z, self.termination, self.covariance = robot, Z, termination, covariance
+        m, n = robot.n_channels, robot.n_cables
+        self.m = m
+        self.used = np.isfinite(Z)
+        self.n_used = self.used.sum(axis=1)
+        self.has_inf = np.isinf(Z).any(axis=1)
+        n_len, n_other = self.used[:, :n].sum(axis=1), self.used[:, n:].sum(axis=1)
+        # _statics_only returns its input unchanged on rows with lengths and other readings
+        self.maybe_statics_only = ~((n_len + n_other >= 6) & (n_len > 0) & (n_other > 0))
+        self.need_statics = 6 - statics_dof(robot)
+        thr = termination.residual_tol
+        self.thr_bad = thr is not None and thr.shape != (m,)
+        self.plain = sample_gauss_newton_args(robot, termination)
+        self.gated = None
+        self.sigmas = None
+        if statics:
+            kern, head, mid, tail, no_sig = _gated_run(robot, termination)
+            self.gated = (kern, tuple(head), tuple(mid), tuple(tail), no_sig)
+            if statics_sigma is not None:
+                self.sigmas = np.ascontiguousarray(statics_sigma, dtype=float)
+
+    def solve(self, i: int, initial, statics: bool) -> DKResult:
+        """Row ``i`` from ``initial`` (gtsam.Pose3 or 6-vector), with the statics rows when ``statics``."""
+        z, used, n_used, m = self.Z[i], self.used[i], int(self.n_used[i]), self.m
+        if n_used < m and self.has_inf[i]:
+            bad = self.robot.channel_names[int(np.flatnonzero(np.isinf(z))[0])]
+            return _failed(Status.NONFINITE_MEASUREMENT, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
+                           f"{bad} is infinite")
+        need = self.need_statics if statics else 6
+        if n_used < need:
+            return _failed(Status.TOO_FEW_MEASUREMENTS, 0, np.full(m, np.nan), np.nan, np.nan, np.inf, np.nan, used,
+                           f"{n_used} residuals, need at least {need}")
+        if self.thr_bad:
+            thr = self.termination.residual_tol
+            raise ValueError(f"termination {self.termination.name}: residual_tol has {thr.size} entries, the robot "
+                             f"has {m} channels")
+        R0, p0 = _start_arrays(initial)
+        term, cov = self.termination, self.covariance
+        if not statics:
+            kern, head, tail = self.plain
+            return _compiled_result_from(initial, kern(z, *head, R0, p0, *tail), used, term, cov)
+        kern, head, mid, tail, no_sig = self.gated
+        sig = no_sig if self.sigmas is None else self.sigmas[i]
+        *out, _chi2, conflict, k_st = kern(z, *head, R0, p0, *mid, self.sigmas is not None, sig, *tail)
+        if conflict:  # as _solve_compiled_statics_gated
+            start = gtsam.Pose3(gtsam.Rot3(out[8]), out[9]) if k_st else initial
+            plain = _compiled_result_from(start, out, used, term, cov)
+            msg = "statics rows dropped: the readings disagree with the static equilibrium"
+            return replace(plain, flags=add_flag(plain.flags, "statics_conflict"),
+                           message=f"{plain.message}; {msg}" if plain.message else msg)
+        res = _compiled_result_from(initial, out, used, term, cov)
+        return _statics_only(self.robot, z, res, term, used) if self.maybe_statics_only[i] else res
+
+
 _STATICS_CONSTANTS: dict = {}
 
 
@@ -866,6 +955,12 @@ PLAUSIBILITY_BLOCK = 256
 #: vectorized batch gate and serve's compiled gate, which start there too, stay equal to them.
 GATE_FROM_ROW_START = True
 
+#: :func:`solve_trajectory` solves the compiled rows (engine numba, grouping ``"jacobian"``, no
+#: robust loss, no tension rows) through :class:`_CompiledRows` (the per-row checks for all rows at
+#: once, the kernels' arguments built once); False: each through :func:`solve_sample` (the
+#: reference; the same results, tested equal)
+FAST_ROWS = True
+
 
 def solve_trajectory(
     robot: Robot,
@@ -986,6 +1081,16 @@ def solve_trajectory(
         g, ok = guess_from_imu_and_lengths(robot, Z[i : i + 1], fallback_rpy=fb)
         return g[0] if ok[0] else first_vec
 
+    fast = (_CompiledRows(robot, Z, termination, covariance, bool(statics), ssig)
+            if FAST_ROWS and N and engine == "numba" and grouping == "jacobian" and not loss.active else None)
+
+    def solve_row(i: int, guess, st_i: bool, sig_i) -> DKResult:
+        if fast is not None and rows_t[i] is None:
+            return fast.solve(i, guess, st_i)
+        return solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
+                            loss=loss, engine=engine, statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
+
+    gstd = robot.channel_std if gate_std is None else gate_std
     gc_was_enabled = gc.isenabled()
     gc.disable()  # no collector pauses inside the loop (nothing here makes reference cycles)
     try:
@@ -1014,8 +1119,7 @@ def solve_trajectory(
             if reseed:
                 guess = seed_for(i, last)
             st_i, sig_i = bool(st_row[i]), None if ssig is None else ssig[i]
-            res = solve_sample(robot, Z[i], guess, termination, cache=cache, covariance=covariance, grouping=grouping,
-                               loss=loss, engine=engine, statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
+            res = solve_row(i, guess, st_i, sig_i)
             if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
                 # exactly determined: the mirror branch fits as well; check now, re-seed if needed
                 code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
@@ -1023,21 +1127,20 @@ def solve_trajectory(
                     reseed = True
                     forced[i] = True
                     guess = seed_for(i, last)
-                    res = solve_sample(robot, Z[i], guess, termination, cache=cache,
-                                       covariance=covariance, grouping=grouping, loss=loss, engine=engine,
-                                       statics=st_i, tension_rows=rows_t[i], statics_sigma=sig_i)
+                    res = solve_row(i, guess, st_i, sig_i)
             if gate is not None and res.status.has_pose:
-                res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
-                             start=guess if st_i and GATE_FROM_ROW_START else None,
-                             cache=cache, covariance=covariance,
-                             grouping=grouping, loss=loss, engine=engine, statics=st_i,
-                             tension_rows=rows_t[i], statics_sigma=sig_i)
-                if rows_t[i] is not None and "inconsistent" in res.flags.split(";"):
+                if np.fmax.reduce(np.abs(res.residuals) / gstd) > gate:  # _gated's own first test: else res
+                    res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                                 start=guess if st_i and GATE_FROM_ROW_START else None,
+                                 cache=cache, covariance=covariance,
+                                 grouping=grouping, loss=loss, engine=engine, statics=st_i,
+                                 tension_rows=rows_t[i], statics_sigma=sig_i)
+                if rows_t[i] is not None and res.flags and "inconsistent" in res.flags.split(";"):
                     # the readings and the tension rows disagree in a way no single channel
                     # explains (e.g. an AHRS yaw bias the tensions see): the row without them
                     res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
                                             covariance, grouping, loss, engine, st_i, sig_i)
-                if st_i and "inconsistent" in res.flags.split(";"):
+                if st_i and res.flags and "inconsistent" in res.flags.split(";"):
                     # the readings and the statics rows disagree in a way no single channel
                     # explains (e.g. an AHRS yaw bias against the equilibrium's tilt): the row
                     # without them, when that is consistent

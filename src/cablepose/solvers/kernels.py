@@ -40,7 +40,8 @@ from cablepose.models import statics as _statics_model
 from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
-__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton", "SAMPLE_CODES", "KERNELS",
+__all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton",
+           "sample_gauss_newton_args", "SAMPLE_CODES", "KERNELS",
            "sample_gauss_newton_statics_gated", "statics_gated_args", "sample_gn_statics_gated", "NO_SIGMAS",
            "statics_residual_rows"]
 
@@ -1502,6 +1503,14 @@ def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platfo
     _compiled()
     return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
                      *_geometry_cached(robot), False, *_NO_STATICS, 0.0)
+
+
+def sample_gauss_newton_args(robot: Robot, termination) -> tuple:
+    """(kernel, head, tail): :func:`sample_gauss_newton` as ``kernel(z, *head, R, p, *tail)``, the
+    constant arguments before and after the start pose built once (a per-row loop calls the
+    kernel without the wrapper's look-ups: ``dk.solve_trajectory``)."""
+    _compiled()
+    return sample_gn, _prepared(robot, termination), (*_geometry_cached(robot), False, *_NO_STATICS, 0.0)
 
 
 def _no_statics() -> tuple:
