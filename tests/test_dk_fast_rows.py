@@ -56,20 +56,27 @@ def test_fast_rows_equal_solve_sample(robot, monkeypatch, case):
         "plain_no_checks": dict(faults=None, plausibility=None),
         "no_covariance_li": dict(sensors="li", covariance=False, faults=None, plausibility=PlausibilityCheck()),
     }[case]
-    calls = {"fast": 0}
-    orig = dk._CompiledRows.solve
+    calls = {"fast": 0, "run": 0}
+    orig_solve, orig_run = dk._CompiledRows.solve, dk._CompiledRows.run
 
     def counted(self, *a):
         calls["fast"] += 1
-        return orig(self, *a)
+        return orig_solve(self, *a)
+
+    def counted_run(self, i0, *a):
+        j = orig_run(self, i0, *a)
+        calls["run"] += j - i0
+        return j
 
     monkeypatch.setattr(dk._CompiledRows, "solve", counted)
+    monkeypatch.setattr(dk._CompiledRows, "run", counted_run)
     new = dk.solve_trajectory(robot, Z, term, t=t, **kw)
-    assert calls["fast"] >= len(Z)  # the fast path ran (every row at least once)
+    assert calls["fast"] + calls["run"] >= len(Z)  # the fast paths gave every row (some more than once)
+    assert calls["run"] > len(Z) // 2 and calls["fast"] > 0  # both: the compiled runs and the single rows
     monkeypatch.setattr(dk, "FAST_ROWS", False)
-    calls["fast"] = 0
+    calls["fast"] = calls["run"] = 0
     ref = dk.solve_trajectory(robot, Z, term, t=t, **kw)
-    assert calls["fast"] == 0
+    assert calls["fast"] + calls["run"] == 0
     _same(new, ref)
     statuses = {s.value for s in ref.status}
     assert {"nonfinite_measurement", "too_few_measurements"} <= statuses or case == "no_covariance_li"
@@ -87,6 +94,7 @@ def test_fast_rows_diverge_test_can_fail(robot, monkeypatch):
     term = set_b(robot, 3.0)
     orig = dk._start_arrays
     monkeypatch.setattr(dk, "_start_arrays", lambda initial: tuple(a + 1e-9 for a in orig(initial)))
+    # (the compiled runs and the single rows both take their start from _start_arrays)
     new = dk.solve_trajectory(robot, Z, term, t=t, faults=None)
     monkeypatch.setattr(dk, "FAST_ROWS", False)
     ref = dk.solve_trajectory(robot, Z, term, t=t, faults=None)

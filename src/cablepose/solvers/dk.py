@@ -396,7 +396,7 @@ class _CompiledRows:
     field by field), without solve_sample's per-call argument handling."""
 
     def __init__(self, robot: Robot, Z: np.ndarray, termination: Termination, covariance: bool,
-                 statics: bool, statics_sigma: np.ndarray | None):
+                 statics: bool, statics_sigma: np.ndarray | None, warm_poorly: bool = True):
         from cablepose.solvers.kernels import sample_gauss_newton_args
 
         global _sample_gauss_newton
@@ -405,6 +405,7 @@ class _CompiledRows:
         self.robot, self.Z, self.termination, self.covariance = robot, Z, termination, covariance
         m, n = robot.n_channels, robot.n_cables
         self.m = m
+        self.warm_poorly = warm_poorly  # a poorly determined row's pose starts the next row (plausibility on)
         self.used = np.isfinite(Z)
         self.n_used = self.used.sum(axis=1)
         self.has_inf = np.isinf(Z).any(axis=1)
@@ -422,6 +423,67 @@ class _CompiledRows:
             self.gated = (kern, tuple(head), tuple(mid), tuple(tail), no_sig)
             if statics_sigma is not None:
                 self.sigmas = np.ascontiguousarray(statics_sigma, dtype=float)
+
+    def prepare_runs(self, st_row: np.ndarray, rows_t: list, plausibility, gate, gate_std) -> None:
+        """Set up :meth:`run` for :func:`solve_trajectory`'s loop: ``go`` (N,) the rows a run may
+        solve (no infinite reading, enough residuals, not exactly six with the plausibility check
+        on, no statics-only test, no tension rows), the statics rows per row, the gate."""
+        from cablepose.solvers.kernels import NO_SIGMAS, sample_gn_run, statics_constants
+
+        robot, term = self.robot, self.termination
+        N, m = self.Z.shape
+        st = np.ascontiguousarray(st_row, dtype=np.bool_)
+        need = np.where(st, self.need_statics, 6)
+        go = ~((self.n_used < m) & self.has_inf) & (self.n_used >= need) & ~(st & self.maybe_statics_only)
+        if plausibility is not None:
+            go &= self.n_used != 6
+        go &= np.fromiter((r is None for r in rows_t), dtype=bool, count=N)
+        if self.thr_bad:
+            go[:] = False
+        self.go, self.st = np.ascontiguousarray(go), st
+        kern, head, tail = self.plain
+        constants, st_tol, st_gate = _statics_args(robot, term)
+        rG, Sst0, mg, floor, s_pen0 = _statics_constants_cached(robot, statics_constants)
+        use_sig = self.sigmas is not None
+        sig = self.sigmas if use_sig else NO_SIGMAS[None]
+        use_gate = gate is not None
+        gstd = np.ascontiguousarray(robot.channel_std if gate_std is None else gate_std, dtype=float)
+        # head: (std, is_angle, tol, use_tol, rnt, max_it, min_it, step_tol, grad_tol, max_cond, max_pos);
+        # tail: (A, D, X, Y, Zx, rad, False, rG0, Sst, mg, floor, s_pen, st_tol) of the plain solve
+        self.run_args = (sample_gn_run, (st, use_sig, sig), (
+            bool(self.warm_poorly), use_gate, gstd, float(gate) if use_gate else 0.0,
+            float(term.max_position_std_m), float(term.max_rotation_std_rad), *head, *tail[:6],
+            tail[6], *tail[7:], True, rG, Sst0, float(mg), float(floor), float(s_pen0), float(st_tol),
+            float(st_gate)))
+
+    def run(self, i0: int, i1: int, initial, forced: np.ndarray, results: list) -> int:
+        """Rows ``i0``.. (at most to ``i1``) solved in one compiled call
+        (:func:`~cablepose.solvers.kernels.sample_gn_run`), the first from ``initial``, each next
+        one from the last one's solution, their :class:`DKResult` into ``results``, as the per-row
+        loop of :func:`solve_trajectory` would give them; returns the first row not solved (the
+        loop's own rules take it: a failure, the gate, a re-seed, a row :meth:`prepare_runs` left
+        out)."""
+        kern, (st, use_sig, sig), rest = self.run_args
+        L = i1 - i0
+        m = self.m
+        code, k = np.empty(L, dtype=np.int64), np.empty(L, dtype=np.int64)
+        r, cost, grad = np.empty((L, m)), np.empty(L), np.empty(L)
+        step, cond, cov = np.empty(L), np.empty(L), np.empty((L, 6, 6))
+        R, p, conf = np.empty((L, 3, 3)), np.empty((L, 3)), np.empty(L, dtype=np.bool_)
+        R0, p0 = _start_arrays(initial)
+        j = kern(self.Z, self.go, forced, st, use_sig, sig, i0, i1, R0, p0, *rest,
+                 code, k, r, cost, grad, step, cond, cov, R, p, conf)
+        term, covariance, used = self.termination, self.covariance, self.used
+        msg = "statics rows dropped: the readings disagree with the static equilibrium"
+        codes, ks, costs, grads, steps, conds = (a[: j - i0].tolist() for a in (code, k, cost, grad, step, cond))
+        for q in range(j - i0):
+            res = _accepted(STATUS_BY_CODE[codes[q]], ks[q], gtsam.Pose3(gtsam.Rot3(R[q]), p[q]), r[q], costs[q],
+                            grads[q], steps[q], cov[q], conds[q], used[i0 + q], term, covariance)
+            if conf[q]:
+                res = replace(res, flags=add_flag(res.flags, "statics_conflict"),
+                              message=f"{res.message}; {msg}" if res.message else msg)
+            results[i0 + q] = res
+        return j
 
     def solve(self, i: int, initial, statics: bool) -> DKResult:
         """Row ``i`` from ``initial`` (gtsam.Pose3 or 6-vector), with the statics rows when ``statics``."""
@@ -1081,8 +1143,10 @@ def solve_trajectory(
         g, ok = guess_from_imu_and_lengths(robot, Z[i : i + 1], fallback_rpy=fb)
         return g[0] if ok[0] else first_vec
 
-    fast = (_CompiledRows(robot, Z, termination, covariance, bool(statics), ssig)
+    fast = (_CompiledRows(robot, Z, termination, covariance, bool(statics), ssig, plausibility is not None)
             if FAST_ROWS and N and engine == "numba" and grouping == "jacobian" and not loss.active else None)
+    if fast is not None:
+        fast.prepare_runs(st_row, rows_t, plausibility, gate, gate_std)
 
     def solve_row(i: int, guess, st_i: bool, sig_i) -> DKResult:
         if fast is not None and rows_t[i] is None:
@@ -1118,41 +1182,53 @@ def solve_trajectory(
                 guess = last_good
             if reseed:
                 guess = seed_for(i, last)
-            st_i, sig_i = bool(st_row[i]), None if ssig is None else ssig[i]
-            res = solve_row(i, guess, st_i, sig_i)
-            if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
-                # exactly determined: the mirror branch fits as well; check now, re-seed if needed
-                code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
-                if code:
-                    reseed = True
-                    forced[i] = True
-                    guess = seed_for(i, last)
-                    res = solve_row(i, guess, st_i, sig_i)
-            if gate is not None and res.status.has_pose:
-                if np.fmax.reduce(np.abs(res.residuals) / gstd) > gate:  # _gated's own first test: else res
-                    res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
-                                 start=guess if st_i and GATE_FROM_ROW_START else None,
-                                 cache=cache, covariance=covariance,
-                                 grouping=grouping, loss=loss, engine=engine, statics=st_i,
-                                 tension_rows=rows_t[i], statics_sigma=sig_i)
-                if rows_t[i] is not None and res.flags and "inconsistent" in res.flags.split(";"):
-                    # the readings and the tension rows disagree in a way no single channel
-                    # explains (e.g. an AHRS yaw bias the tensions see): the row without them
-                    res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
-                                            covariance, grouping, loss, engine, st_i, sig_i)
-                if st_i and res.flags and "inconsistent" in res.flags.split(";"):
-                    # the readings and the statics rows disagree in a way no single channel
-                    # explains (e.g. an AHRS yaw bias against the equilibrium's tilt): the row
-                    # without them, when that is consistent
-                    res = _without_statics(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
-                                           covariance, grouping, loss, engine, rows_t[i], res)
-            if forced[i] and res.status.has_pose:
-                res = _with_flag(res, "reseeded")
-            results[i] = res
-            reseeded[i] = reseed
-            if res.ok:
-                last_good = res.world_T_platform
-            i += 1
+            ran = False
+            if fast is not None and not reseed:  # a run of rows in one compiled call, up to the next block check
+                j = fast.run(i, N if plausibility is None else min(N, block_start + PLAUSIBILITY_BLOCK), guess,
+                             forced, results)
+                if j > i:
+                    reseeded[i:j] = False
+                    for q in range(j - 1, i - 1, -1):
+                        if results[q].ok:
+                            last_good = results[q].world_T_platform
+                            break
+                    i, ran = j, True
+            if not ran:
+                st_i, sig_i = bool(st_row[i]), None if ssig is None else ssig[i]
+                res = solve_row(i, guess, st_i, sig_i)
+                if plausibility is not None and not reseed and n_used[i] == 6 and res.status.has_pose:
+                    # exactly determined: the mirror branch fits as well; check now, re-seed if needed
+                    code = int(plausibility_codes(robot, res.xyz_rpy[None], check=plausibility)[0])
+                    if code:
+                        reseed = True
+                        forced[i] = True
+                        guess = seed_for(i, last)
+                        res = solve_row(i, guess, st_i, sig_i)
+                if gate is not None and res.status.has_pose:
+                    if np.fmax.reduce(np.abs(res.residuals) / gstd) > gate:  # _gated's own first test: else res
+                        res = _gated(robot, Z[i], res, termination, gate, std=gate_std, margin=faults.gate_margin,
+                                     start=guess if st_i and GATE_FROM_ROW_START else None,
+                                     cache=cache, covariance=covariance,
+                                     grouping=grouping, loss=loss, engine=engine, statics=st_i,
+                                     tension_rows=rows_t[i], statics_sigma=sig_i)
+                    if rows_t[i] is not None and res.flags and "inconsistent" in res.flags.split(";"):
+                        # the readings and the tension rows disagree in a way no single channel
+                        # explains (e.g. an AHRS yaw bias the tensions see): the row without them
+                        res = _without_tensions(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
+                                                covariance, grouping, loss, engine, st_i, sig_i)
+                    if st_i and res.flags and "inconsistent" in res.flags.split(";"):
+                        # the readings and the statics rows disagree in a way no single channel
+                        # explains (e.g. an AHRS yaw bias against the equilibrium's tilt): the row
+                        # without them, when that is consistent
+                        res = _without_statics(robot, Z[i], guess, termination, gate, gate_std, faults, cache,
+                                               covariance, grouping, loss, engine, rows_t[i], res)
+                if forced[i] and res.status.has_pose:
+                    res = _with_flag(res, "reseeded")
+                results[i] = res
+                reseeded[i] = reseed
+                if res.ok:
+                    last_good = res.world_T_platform
+                i += 1
             if bar is not None and i > done_max:
                 bar.update(i - done_max)
                 done_max = i

@@ -41,7 +41,7 @@ from cablepose.models.measurements import PoseModelCache
 from cablepose.models.robot import Robot
 
 __all__ = ["available", "resolve", "geometry_cached", "pose_model", "gauss_newton_rows", "allocate_rows", "sample_gauss_newton",
-           "sample_gauss_newton_args", "SAMPLE_CODES", "KERNELS",
+           "sample_gauss_newton_args", "sample_gn_run", "SAMPLE_CODES", "KERNELS",
            "sample_gauss_newton_statics_gated", "statics_gated_args", "sample_gn_statics_gated", "NO_SIGMAS",
            "statics_residual_rows"]
 
@@ -1503,6 +1503,81 @@ def sample_gauss_newton(robot: Robot, z: np.ndarray, termination, world_R_platfo
     _compiled()
     return sample_gn(z, *_prepared(robot, termination), world_R_platform, world_p_platform,
                      *_geometry_cached(robot), False, *_NO_STATICS, 0.0)
+
+
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def sample_gn_run(Z, go, forced, st, use_sig, sig, i0, i1, R0, p0, warm_poorly, use_gate, gstd, gate,
+                      max_pos_std, max_rot_std, std, is_angle, tol, use_tol, residual_norm_tol, max_iterations,
+                      min_iterations, step_tol, grad_tol, max_condition, max_position_m, A, D, X, Y, Zx, rad,
+                      plain_on, rG0, Sst_ns, mg_ns, floor_ns, spen_ns, sttol_ns, st_on, rG, Sst0, mg, floor, s_pen0,
+                      st_tol, st_gate, code_o, k_o, r_o, cost_o, grad_o, step_o, cond_o, cov_o, R_o, p_o, conf_o):
+        """Rows i0..i1-1 of Z solved in turn, each from the last one's pose, by :func:`sample_gn`
+        (``st[i]`` False: as :func:`sample_gauss_newton`) or :func:`sample_gn_statics_gated`
+        (True, the row's statics std ``sig[i]`` where ``use_sig``), as ``dk.solve_trajectory``'s
+        per-row loop solves them (``dk._CompiledRows.run``). Row i - i0's results go to the
+        outputs. Returns the first row not solved here: a row with ``go`` False or ``forced``, a
+        row whose solve has no pose (codes above 4), whose largest whitened residual
+        |r| / ``gstd`` is beyond ``gate`` (``use_gate``), or whose covariance diagonal is negative
+        (the caller solves those with its own rules). A solution is the next row's start when it
+        is within the std limits (``max_pos_std``, ``max_rot_std``: ``ok``), or when
+        ``warm_poorly`` also beyond them (``poorly_determined``)."""
+        R = R0.copy()
+        p = p0.copy()
+        m = Z.shape[1]
+        for i in range(i0, i1):
+            if not go[i] or forced[i]:
+                return i
+            if st[i]:
+                code, k, r, cost, grad_norm, step, cond, cov, Rn, pn, _chi2, conflict, _k_st = \
+                    sample_gn_statics_gated(Z[i], std, is_angle, tol, use_tol, residual_norm_tol, max_iterations,
+                                            min_iterations, step_tol, grad_tol, max_condition, max_position_m, R, p,
+                                            A, D, X, Y, Zx, rad, st_on, rG, use_sig, sig[i if use_sig else 0], Sst0,
+                                            mg, floor, s_pen0, st_tol, st_gate)
+            else:
+                code, k, r, cost, grad_norm, step, cond, cov, Rn, pn = \
+                    sample_gn(Z[i], std, is_angle, tol, use_tol, residual_norm_tol, max_iterations, min_iterations,
+                              step_tol, grad_tol, max_condition, max_position_m, R, p, A, D, X, Y, Zx, rad,
+                              plain_on, rG0, Sst_ns, mg_ns, floor_ns, spen_ns, sttol_ns)
+                conflict = False
+            if code > 4:
+                return i
+            if use_gate:
+                worst = -1.0
+                for j in range(m):
+                    e = abs(r[j]) / gstd[j]
+                    if e > worst:  # NaN (unused) never wins, as np.fmax.reduce
+                        worst = e
+                if worst > gate:
+                    return i
+            dpos = cov[3, 3] + cov[4, 4] + cov[5, 5]
+            drot = cov[0, 0] + cov[1, 1] + cov[2, 2]
+            if dpos < 0.0 or drot < 0.0:
+                return i
+            q = i - i0
+            code_o[q] = code
+            k_o[q] = k
+            for j in range(m):
+                r_o[q, j] = r[j]
+            cost_o[q] = cost
+            grad_o[q] = grad_norm
+            step_o[q] = step
+            cond_o[q] = cond
+            for a in range(6):
+                for b in range(6):
+                    cov_o[q, a, b] = cov[a, b]
+            for a in range(3):
+                p_o[q, a] = pn[a]
+                for b in range(3):
+                    R_o[q, a, b] = Rn[a, b]
+            conf_o[q] = conflict
+            if warm_poorly or (np.sqrt(dpos) <= max_pos_std and np.sqrt(drot) <= max_rot_std):
+                for a in range(3):
+                    p[a] = pn[a]
+                    for b in range(3):
+                        R[a, b] = Rn[a, b]
+        return i1
 
 
 def sample_gauss_newton_args(robot: Robot, termination) -> tuple:
