@@ -402,6 +402,7 @@ class _CompiledRows:
         global _sample_gauss_newton
         if _sample_gauss_newton is None:
             from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
+        Z = np.ascontiguousarray(Z, dtype=float)  # one compiled layout (the rows' values unchanged)
         self.robot, self.Z, self.termination, self.covariance = robot, Z, termination, covariance
         m, n = robot.n_channels, robot.n_cables
         self.m = m
