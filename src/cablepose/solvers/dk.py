@@ -46,6 +46,7 @@ from cablepose.solvers.slack import SUSTAINED_S, detect_slack
 from cablepose.solvers.faults import (
     INCONSISTENT,
     FaultSettings,
+    chi2_isf,
     detect_channel_faults,
     gate_candidates,
     gate_decide,
@@ -733,9 +734,7 @@ TENSION_GATE = 22.45774448
 
 @functools.lru_cache(maxsize=8)
 def _gate_value(dof: int) -> float:
-    from scipy.special import chdtri  # chi2.isf(p, dof); scipy.stats' import alone costs about 0.5 s
-
-    return float(chdtri(dof, STATICS_GATE_P))
+    return float(chi2_isf(dof, STATICS_GATE_P))  # chi2.isf(p, dof), without importing scipy where it can
 
 
 def _statics_gate(robot: Robot) -> float:
@@ -1185,7 +1184,8 @@ def solve_trajectory(
                 guess = seed_for(i, last)
             ran = False
             if fast is not None and not reseed:  # a run of rows in one compiled call, up to the next block check
-                j = fast.run(i, N if plausibility is None else min(N, block_start + PLAUSIBILITY_BLOCK), guess,
+                # (without the check, blocks of as many rows: the progress bar moves)
+                j = fast.run(i, min(N, (i if plausibility is None else block_start) + PLAUSIBILITY_BLOCK), guess,
                              forced, results)
                 if j > i:
                     reseeded[i:j] = False

@@ -575,13 +575,51 @@ def gate_decide(candidates: np.ndarray, costs: np.ndarray, n_readings: np.ndarra
             same = (dp <= GATE_SAME_POSE[0]) & (dr <= GATE_SAME_POSE[1])
             ok[amb] = np.all(same | ~close[amb], axis=1)
     choice = np.where(ok, best, INCONSISTENT)
-    if full_cost is not None and (~ok).any():  # (scipy's quantile only when a row needs it: its import is slow)
-        from scipy.special import chdtri  # the chi-square quantile of an upper-tail probability (chi2.isf)
-
+    if full_cost is not None and (~ok).any():  # (the quantile only when a row needs it)
         dof = np.maximum(np.asarray(n_readings) - 6, 1)
-        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chdtri(dof, GATE_CONSISTENCY_PROBABILITY))
+        calm = ~ok & (np.asarray(full_cost, dtype=float) <= chi2_isf(dof, GATE_CONSISTENCY_PROBABILITY))
         choice = np.where(calm, -1, choice)
     return choice, np.where(ok, pick, -1), best
+
+
+#: scipy.special.chdtri(dof, p) (the chi-square quantile of the upper-tail probability p, chi2.isf)
+#: for dof 1..40 at the gates' probabilities, scipy's values to the bit (tests/test_chi2_table.py):
+#: the dk path's gates then never import scipy.special (0.2-0.3 s of a run)
+_CHI2_ISF = {
+    1e-6: np.array([
+    23.928126976934827, 27.631021115928547, 30.664849706213598, 33.37684158171984, 35.888186879672865,
+    38.25833637720969, 40.521831234179864, 42.700913926544274, 44.81093787068782, 46.863046846784385,
+    48.86564276320364, 50.825252138874454, 52.747068114203024, 54.63530553003881, 56.49344249977338,
+    58.3243900143889, 60.13061423598011, 61.914226716255804, 63.677052285677995, 65.42068103504783,
+    67.14650873247304, 68.85576868072236, 70.54955713688595, 72.22885382014432, 73.8945386228681,
+    75.54740535230464, 77.18817312479231, 78.81749588585303, 80.43597042049245, 82.04414313704284,
+    83.64251584700447, 85.23155071709897, 86.81167453426316, 88.3832823968413, 89.94674092377383,
+    91.50239105668832, 93.05055051639779, 94.59151596460697, 96.12556491301818, 97.65295741506304,
+    ]),
+    1e-3: np.array([
+    10.827566170662733, 13.815510557964274, 16.26623619623813, 18.466826952903173, 20.515005652432876,
+    22.457744484825323, 24.321886347856854, 26.124481558376143, 27.877164871256575, 29.58829844507442,
+    31.26413362023999, 32.90949040736021, 34.52817897487089, 36.12327368039814, 37.69729821835383,
+    39.25235479076848, 40.79021670690253, 42.31239633167997, 43.82019596451753, 45.31474661812587,
+    46.7970380415613, 48.26794229083519, 49.72823246643151, 51.17859777737739, 52.61965577617283,
+    54.051962388576655, 55.47602020574521, 56.892285393353625, 58.30117348979492, 59.703064304429944,
+    61.09830608105814, 62.487219057088495, 63.87009852234495, 65.24721746094242, 66.61882884370104,
+    67.98516762602424, 69.3464524962412, 70.70288741150503, 72.0546629519878, 73.40195751899103,
+    ]),
+}
+
+
+def chi2_isf(dof, p: float):
+    """``scipy.special.chdtri(dof, p)`` (``dof`` an int or an int array): from the table of the
+    gates' probabilities where it holds them, else from scipy."""
+    table = _CHI2_ISF.get(p)
+    d = np.asarray(dof)
+    if table is not None and d.dtype.kind in "iu" and d.size and 1 <= d.min() and d.max() <= table.size:
+        out = table[d - 1]
+        return out if d.ndim else np.float64(out)
+    from scipy.special import chdtri
+
+    return chdtri(dof, p)
 
 
 def whitened_cost(residuals: np.ndarray, std: np.ndarray) -> np.ndarray:
