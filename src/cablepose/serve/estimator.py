@@ -1025,28 +1025,45 @@ class StreamEstimator:
                     flags = _flag_bits(fs)
         res = self._lean_dk(zin, deadline, t_ref, std)
         if res is None:  # the Python path (as step)
-            fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
-            r = self._dk(zin, deadline, fs)
-            r = self._honest(r, fs)
-            out = self._out(r, fs, t_ref)
-            if out.used_bits < 0:
-                out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
-            out.dropped_bits = read_bits & ~out.used_bits
-            self.rows += 1
-            return self._reply(out, t, t_control, t_recv, seq)
+            return self._python_reply(zin, deadline, flags, t_ref, read_bits, t, t_control, t_recv, seq)
         name, X, cov, iterations, kbits, used_bits = res
+        return self._lean_reply(name, X, cov, iterations, flags | kbits, used_bits, read_bits, t, t_control, t_ref,
+                                t_recv, seq, False)
+
+    def _python_reply(self, zin: np.ndarray, deadline: float, flags: int, t_ref: float, read_bits: int, t: float,
+                      t_control: float, t_recv: float, seq: int) -> Reply:
+        """The lean lanes' sample on the Python path (as :meth:`step`): the DK, honest std, the
+        trust checks and the reply, with the packet's flag bits and read readings."""
+        fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
+        r = self._dk(zin, deadline, fs)
+        r = self._honest(r, fs)
+        out = self._out(r, fs, t_ref)
+        if out.used_bits < 0:
+            out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
+        out.dropped_bits = read_bits & ~out.used_bits
+        self.rows += 1
+        return self._reply(out, t, t_control, t_recv, seq)
+
+    def _lean_reply(self, name: str, X, cov, iterations: int, flags: int, used_bits: int, read_bits: int, t: float,
+                    t_control: float, t_ref: float, t_recv: float, seq: int, from_out: bool) -> Reply:
+        """The reply of a compiled step's result (both lean lanes): the target instant (the
+        packet's t or its control instant), the horizon from ``t_ref``, the prediction to the
+        target and its flag. ``from_out``: without a prediction, the reply's payload is taken
+        straight from the step's output buffer (the same bytes, not gathered again)."""
         self.rows += 1
         target = t if not math.isfinite(t_control) else float(t_control)
         horizon = target - t_ref
-        flags |= kbits
         if abs(horizon) > 1e-12:
             if self.s.compensate and all(map(math.isfinite, X.tolist())):
                 X, cov = self._predict(X, cov, t_ref, target)
                 flags |= _PREDICTED
         else:
             horizon = 0.0
-        return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
-                          used_bits, read_bits & ~used_bits, X, cov, self.m)
+        reply = make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations, flags,
+                           used_bits, read_bits & ~used_bits, X, cov, self.m)
+        if from_out and horizon == 0.0:  # no prediction: the payload is the step's output (X, cov: its copy)
+            return with_payload(reply, _NAN27 if self._buf is None else self._buf[PAYLOAD_FROM_OUT].tolist())
+        return reply
 
     def _fused_step(self, t: float, z, t_control: float, t_recv: float, seq: int) -> Reply | None:
         """:meth:`_lean_step` in one compiled call (:func:`cablepose.solvers.serve_kernel.lean_packet`:
@@ -1085,31 +1102,11 @@ class StreamEstimator:
             dt = time.perf_counter() - t0
             self.iter_cost = 0.95 * self.iter_cost + 0.05 * min(max(dt / it, 1e-7), 10 * ITER_COST_S)
         if code == 2:  # the Python path (as _lean_rest)
-            fs = {nm for nm, bit in _FLAG_NAMES if flags & bit}
-            r = self._dk(self._zin.copy(), deadline, fs)
-            r = self._honest(r, fs)
-            out = self._out(r, fs, t_ref)
-            if out.used_bits < 0:
-                out.used_bits = bits_from_mask(out.used) if out.used is not None else 0
-            out.dropped_bits = read_bits & ~out.used_bits
-            self.rows += 1
-            return self._reply(out, t, t_control, t_recv, seq)
+            return self._python_reply(self._zin.copy(), deadline, flags, t_ref, read_bits, t, t_control, t_recv, seq)
         name, X, cov, iterations, kbits, used_bits = self._lean_result(kcode, iterations, bits, used_bits, t_ref,
                                                                        False)
-        self.rows += 1
-        target = t if not math.isfinite(t_control) else float(t_control)
-        horizon = target - t_ref
-        flags |= kbits
-        if abs(horizon) > 1e-12:
-            if self.s.compensate and all(map(math.isfinite, X.tolist())):
-                X, cov = self._predict(X, cov, t_ref, target)
-                flags |= _PREDICTED
-            return make_reply(int(seq), name, target, float(horizon), time.perf_counter() - t_recv, iterations,
-                              flags, used_bits, read_bits & ~used_bits, X, cov, self.m)
-        # no prediction: the reply's payload straight from the step's output (X, cov: its copy)
-        return with_payload(make_reply(int(seq), name, target, 0.0, time.perf_counter() - t_recv, iterations, flags,
-                                       used_bits, read_bits & ~used_bits, X, cov, self.m),
-                            _NAN27 if self._buf is None else self._buf[PAYLOAD_FROM_OUT].tolist())
+        return self._lean_reply(name, X, cov, iterations, flags | kbits, used_bits, read_bits, t, t_control, t_ref,
+                                t_recv, seq, True)
 
     def _lean_dk(self, z, deadline, t_ref: float, std: np.ndarray):
         """:meth:`_fast_dk` for :meth:`_lean_step`: (status name, xyz_rpy, covariance, iterations,
