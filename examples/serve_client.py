@@ -1,12 +1,17 @@
 """Example client of ``cablepose serve``: send a log at its own rate over UDP, record the replies.
 
     cablepose serve --port 5710 &
-    python examples/serve_client.py LOG.parquet --out replies.csv [--port 5710] [--rate 1000]
+    python examples/serve_client.py LOG.parquet --out replies.csv [--port 5710] [--rate 1000] [--no-realtime]
 
 Each row of the log becomes one measurement packet (channels l1..ln, sigma1..sigman, roll,
 pitch, yaw in SI; an empty cell is a missing reading), sent on the log's own clock (or at
 ``--rate`` Hz). The client waits for each reply until the next row is due; a reply that has not
 come by then is counted lost. The replies are written with the round-trip time measured here.
+
+Scheduling, as a 1 kHz controller on Linux runs (and with serve's own options): SCHED_FIFO 80 by
+default where the system permits it (root, CAP_SYS_NICE or an rtprio limit), else a one-line
+notice and the normal scheduler; ``--realtime [PRIO]`` asks for it with the memory locked and
+warns when refused; ``--no-realtime`` stays under the normal scheduler (docs/serve.md).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from cablepose.serve.client import DEFAULT_PORT, ServeClient
+from cablepose.serve.realtime import DEFAULT_PRIORITY, client_setup, normal_scheduler
 from cablepose.solvers.uncertainty import pose_std_from_covariance
 
 
@@ -66,6 +72,7 @@ def replay(client: ServeClient, t: np.ndarray, Z: np.ndarray, rate_hz: float | N
             X[j], C[j] = r.xyz_rpy, r.covariance
             if j == i:
                 break
+    normal_scheduler()  # the loop is over: the tables (a compiled kernel's first call) under the normal scheduler
     for k, col in zip(("x", "y", "z", "roll", "pitch", "yaw"), X.T):
         rec[k] = col
     ok = np.isfinite(X).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
@@ -89,20 +96,27 @@ def main(argv=None) -> int:
     p.add_argument("--rows", type=int, default=None, help="send only the first ROWS rows")
     p.add_argument("--control-offset-ms", type=float, default=None,
                    help="ask for the pose at t + this (the control instant; default: at t)")
+    rt = p.add_mutually_exclusive_group()
+    rt.add_argument("--realtime", type=int, nargs="?", const=DEFAULT_PRIORITY, default=None, metavar="PRIO",
+                    help=f"run under SCHED_FIFO at PRIO (1-99; without a value {DEFAULT_PRIORITY}) with the memory "
+                         f"locked, a warning when refused (default: SCHED_FIFO {DEFAULT_PRIORITY} without the memory "
+                         "lock where permitted, else a one-line notice and the normal scheduler)")
+    rt.add_argument("--no-realtime", action="store_true", help="stay under the normal scheduler (no SCHED_FIFO attempt)")
     a = p.parse_args(argv)
     frame = pd.read_parquet(a.log) if a.log.endswith(".parquet") else pd.read_csv(a.log)
     if a.rows:
         frame = frame.iloc[: a.rows]
     Z = frame[channel_columns(frame)].to_numpy(dtype=float)
     t = frame["t"].to_numpy(dtype=float)
+    sched = client_setup(a.realtime, a.no_realtime, who="serve_client")  # after the reading: the replay only
     with ServeClient(a.host, a.port) as c:
         out = replay(c, t, Z, a.rate, None if a.control_offset_ms is None else a.control_offset_ms / 1000.0)
     (out.to_parquet if a.out.endswith(".parquet") else lambda f: out.to_csv(f, index=False))(a.out)
     rtt = out["rtt_s"].to_numpy()
     got = np.isfinite(rtt)
     print(f"{len(out)} packets, {int((~got).sum())} lost; round trip p50 {1e3 * np.nanpercentile(rtt, 50):.3f} ms, "
-          f"p99 {1e3 * np.nanpercentile(rtt, 99):.3f} ms, max {1e3 * np.nanmax(rtt):.3f} ms" if got.any()
-          else f"{len(out)} packets, all lost")
+          f"p99 {1e3 * np.nanpercentile(rtt, 99):.3f} ms, max {1e3 * np.nanmax(rtt):.3f} ms ({sched})" if got.any()
+          else f"{len(out)} packets, all lost ({sched})")
     return 0
 
 

@@ -7,10 +7,11 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 
 - ``dk``: the default estimator (per-sample DK, as ``estimate --mode dk``, each stream's last
   reading held for 1.5 of its periods, ``--hold-ms auto``, its sigma grown with its age) with the
-  default scheduling (SCHED_FIFO 80 where permitted, no memory lock; the client under the normal
-  scheduler);
-- ``nort``: the same with ``--no-realtime`` (the normal scheduler; with ``--baseline-rev`` a
-  revision from before the SCHED_FIFO default runs its default there);
+  default scheduling of server and client alike (SCHED_FIFO 80 where permitted, no memory lock:
+  a 1 kHz controller runs as a real-time task, and the example client does by default);
+- ``dk_normal``: the same with the client under the normal scheduler (its ``--no-realtime``);
+- ``nort``: server and client with ``--no-realtime`` (the normal scheduler; with ``--baseline-rev``
+  a revision from before the SCHED_FIFO default runs its default there);
 - ``nohold``: DK with ``--hold-ms 0`` (a missing reading is missing, as in ``estimate``: 9 rows
   in 10 have no AHRS);
 - ``arrive``: DK holding the last AHRS reading for 11 ms and using it as it arrives;
@@ -24,13 +25,16 @@ default; ``realistic`` for SPEC section 10). Runs, each with a fresh server and 
 - ``gcon``: DK with the cyclic GC left on (``--gc on``; the default freezes it after the warm-up);
 - ``busy``: DK with ``--busy-poll``; ``pinned``: DK with ``--busy-poll --cpu 1`` and the client
   pinned to CPU 0 (the two processes never share a core);
-- real time (``--rt-priority``, default 80): ``fifo``: DK with ``--realtime`` and the client under
-  the same SCHED_FIFO priority with its memory locked; ``rt``: the same, server on CPU 1 and
-  client on CPU 0; ``rtbusy``: ``rt`` with ``--busy-poll``.
+- real time (``--rt-priority``, default 80): ``fifo``: DK with ``--realtime`` and the client with
+  ``--realtime`` at the same priority (both with the memory locked); ``rt``: the same, server on
+  CPU 1 and client on CPU 0; ``rtbusy``: ``rt`` with ``--busy-poll``.
 
 Every scheduling has its echo, run the same way (the same CPUs and priority, the echo spinning
-where serve does): ``echo_busy``, ``echo_pinned``, ``echo_fifo``, ``echo_rt``, ``echo_rtbusy``, so
-that each DK run is read beside the transport's floor under the same scheduling.
+where serve does): ``echo`` (the default scheduling, as ``dk``), ``echo_normal`` (both under the
+normal scheduler, as ``nort``), ``echo_busy``, ``echo_pinned``, ``echo_fifo``, ``echo_rt``,
+``echo_rtbusy``, so that each DK run is read beside the transport's floor under the same
+scheduling. Unless a run says otherwise the client runs with its defaults (SCHED_FIFO where
+permitted).
 
 ``arrive`` and ``comp`` run at two control instants: the encoders' time t and t + 10 ms. Same-run
 baseline: the round trip of a bare UDP echo server in Python (the transport's floor). Figures:
@@ -43,6 +47,7 @@ control instant.
     python experiments/bench_serve.py --duration 60 --runs echo,window
     python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_rt,rt     # as root: the real-time pair
     python experiments/bench_serve.py --duration 60 --runs echo,dk,nort --baseline-rev main --pairs 2   # paired
+    python experiments/bench_serve.py --duration 60 --runs echo,dk,echo_normal,dk_normal,nort,window  # the clients
 
 What the machine did meanwhile (sampled every 5 ms in this process, :class:`Sampler`): ``steal_ms`` /
 ``steal_pct`` the hypervisor's steal time over the replay (/proc/stat, all CPUs; in 10 ms clock ticks),
@@ -90,6 +95,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+#: the echo server; prio: > 0 serve's --realtime PRIO (SCHED_FIFO, memory locked), 0 serve's default
+#: (SCHED_FIFO where permitted, no lock), -1 the normal scheduler (--no-realtime)
 ECHO = """
 import os, socket, sys, time
 port, prio, cpu, busy = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
@@ -102,6 +109,9 @@ if prio > 0:  # the scheduling of serve --realtime (same module)
     from cablepose.serve.realtime import apply
     for w in apply(prio)[1]:
         print("warning:", w, file=sys.stderr, flush=True)
+elif prio == 0 and not busy:  # serve's default scheduling
+    from cablepose.serve.realtime import apply_default
+    apply_default()
 print("listening", flush=True)
 if busy:
     s.setblocking(False)
@@ -123,18 +133,21 @@ else:
         pass
 """
 
-#: the client process under a given scheduling: CPU pinning and (prio > 0) the same real-time
-#: settings as the server's --realtime, then the example client itself
+#: the client process: CPU pinning, then the example client itself, which schedules itself (prio as
+#: ECHO's: the example's --realtime PRIO, its default, its --no-realtime). A baseline revision from
+#: before the clients' scheduling gets the working tree's client_setup (the example is the working tree's)
 CLIENT = """
-import os, runpy, sys
-prio, cpu = int(sys.argv[1]), int(sys.argv[2])
+import importlib.util, os, runpy, sys
+prio, cpu, now_rt = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 if cpu >= 0:
     os.sched_setaffinity(0, {cpu})
-if prio > 0:
-    from cablepose.serve.realtime import apply
-    for w in apply(prio)[1]:
-        print("warning:", w, file=sys.stderr, flush=True)
-sys.argv = sys.argv[3:]
+import cablepose.serve.realtime as rt
+if not hasattr(rt, "client_setup"):
+    spec = importlib.util.spec_from_file_location("_realtime_now", now_rt)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rt.client_setup, rt.normal_scheduler = mod.client_setup, mod.normal_scheduler
+sys.argv = sys.argv[4:] + (["--realtime", str(prio)] if prio > 0 else ["--no-realtime"] if prio < 0 else [])
 runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
@@ -250,8 +263,9 @@ SAMPLE_S = 0.005  # the machine sampler's period (--sample-ms; 0: off)
 
 def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: float | None, echo: bool = False,
         rt: int = 0, cpus: tuple[int, int] | None = None, busy: bool = False, env: dict | None = None):
-    """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt`` > 0: the
-    client (and the echo) under SCHED_FIFO at rt with the memory locked; ``cpus``: (server, client)
+    """One run: a fresh server (the echo, or serve with ``serve_args``) and client. ``rt``: the
+    client's (and the echo's) scheduling: > 0 SCHED_FIFO at rt with the memory locked (--realtime
+    rt), 0 their defaults (SCHED_FIFO 80 where permitted), -1 the normal scheduler; ``cpus``: (server, client)
     CPUs to pin to; ``busy``: the echo spins on its socket (serve: --busy-poll in serve_args);
     ``env``: the processes' environment (a baseline revision's package: server, client and echo)."""
     port = free_port()
@@ -269,7 +283,9 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
         if "listening" not in line:
             raise RuntimeError(f"{name}: server did not start: {line}{srv.stderr.read()}")
     out = workdir / f"{name}.parquet"
-    cmd = [PY, "-c", CLIENT, str(rt), str(cpus[1] if cpus else -1), str(REPO / "examples" / "serve_client.py"),
+    cmd = [PY, "-c", CLIENT, str(rt), str(cpus[1] if cpus else -1), str(REPO / "src" / "cablepose" / "serve" /
+                                                                         "realtime.py"),
+           str(REPO / "examples" / "serve_client.py"),
            str(log), "--out", str(out), "--port", str(port)]
     if offset_ms is not None:
         cmd += ["--control-offset-ms", str(offset_ms)]
@@ -281,7 +297,7 @@ def run(log: Path, workdir: Path, name: str, serve_args: list[str], offset_ms: f
     if cli.returncode:
         raise RuntimeError(f"{name}: client failed ({cli.returncode}): {cli_err}")
     for w in cli_err.splitlines():
-        if w.startswith("warning"):
+        if w.startswith("warning") or w.startswith("serve_client: "):
             print(f"{name} client: {w}", file=sys.stderr, flush=True)
     _, err = srv.communicate(timeout=60)
     counters = err.strip().splitlines()[-1] if err.strip() else ""
@@ -362,9 +378,12 @@ def main(argv=None) -> int:
         t = frame["t"].to_numpy()
         rows = []
         P = str(a.rt_priority)
-        # (name, serve options, control offset ms, echo, client/echo SCHED_FIFO priority, (server, client) CPUs, echo spins)
+        # (name, serve options, control offset ms, echo, client/echo scheduling (run()'s rt), (server, client) CPUs,
+        # echo spins)
         plan = [("echo", [], None, True, 0, None, False), ("dk", [], None, False, 0, None, False),
-                ("nort", ["--no-realtime"], None, False, 0, None, False),
+                ("echo_normal", [], None, True, -1, None, False),
+                ("dk_normal", [], None, False, -1, None, False),
+                ("nort", ["--no-realtime"], None, False, -1, None, False),
                 ("nohold", ["--hold-ms", "0"], None, False, 0, None, False)]
         for off in (None, 10.0):
             tag = "" if off is None else "@t+10ms"

@@ -304,3 +304,129 @@ def test_watchdog_puts_a_runaway_real_time_process_back_under_the_normal_schedul
     assert done.stdout.splitlines()[0] == "watchdog 0.05 s"
     assert "policy False" in done.stdout  # back under the normal scheduler
     assert done.stderr.count("without sleeping: back to the normal scheduler") == 1, done.stderr
+
+
+def _fifo_permitted() -> bool:
+    """Whether a child process here may take SCHED_FIFO 80 (this process's scheduling is not touched)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
+#: CAP_SYS_NICE dropped for the child (root keeps SCHED_FIFO otherwise): the refused case, where setpriv exists
+_NO_NICE = ["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice"]
+
+
+def test_client_setup_default_fifo_or_one_notice_and_the_opt_outs(monkeypatch):
+    """The shipped clients' scheduling (cablepose.serve.realtime.client_setup): by default SCHED_FIFO
+    80 without the memory lock, with the watchdog, and no output; refused, one notice line and the
+    normal scheduler; --no-realtime never tries; --realtime PRIO locks the memory and warns for
+    each refusal; a real-time policy the caller set is kept (the system calls are replaced here, so
+    this process's scheduling does not change)."""
+    import io
+
+    from cablepose.serve import realtime
+
+    calls = []
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_OTHER)
+    monkeypatch.setattr(realtime, "watchdog", lambda *a, **k: calls.append("watchdog") or "watchdog 0.2 s")
+    monkeypatch.setattr(realtime, "lock_memory", lambda: calls.append("mlockall"))
+    monkeypatch.setattr(realtime, "set_fifo", lambda prio: calls.append(prio))
+    err = io.StringIO()
+    desc = realtime.client_setup(stream=err, who="serve_client")
+    assert desc == "SCHED_FIFO 80 (default where permitted), watchdog 0.2 s" and err.getvalue() == ""
+    assert calls == [80, "watchdog"]  # no memory lock by default
+    calls.clear()
+    assert realtime.client_setup(None, True, stream=err) == "normal scheduler (--no-realtime)" and calls == []
+    assert realtime.client_setup(42, stream=err) == "SCHED_FIFO 42, memory locked, watchdog 0.2 s" and calls == [42, "mlockall",
+                                                                                                  "watchdog"]
+    assert err.getvalue() == ""
+    calls.clear()
+    refused = "SCHED_FIFO is not permitted (needs root, CAP_SYS_NICE or an rtprio limit)"
+    monkeypatch.setattr(realtime, "set_fifo", lambda prio: calls.append(prio) or refused)
+    assert realtime.client_setup(stream=err, who="serve_client") == "normal scheduler" and calls == [80]
+    lines = err.getvalue().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("serve_client: notice: SCHED_FIFO is not permitted")
+    assert "normal scheduler" in lines[0] and "--no-realtime" in lines[0]
+    err = io.StringIO()
+    monkeypatch.setattr(realtime, "lock_memory", lambda: "mlockall refused: Operation not permitted")
+    assert realtime.client_setup(42, stream=err, who="c") == "normal scheduler"
+    lines = err.getvalue().splitlines()
+    assert len(lines) == 2 and all(x.startswith("c: warning: --realtime") for x in lines), lines
+    calls.clear()
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_FIFO)
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(90))
+    assert realtime.client_setup(stream=err) == "SCHED_FIFO 90 (set by the caller, kept)" and calls == []
+
+
+def _silent_port():
+    """A bound UDP socket that never answers (the clients' scheduling does not need replies)."""
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s, s.getsockname()[1]
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no system C compiler (cc)")
+def test_c_client_takes_sched_fifo_by_default_and_says_which(log_path, tmp_path):
+    """The C example: SCHED_FIFO 80 by default where permitted (its summary line says so, nothing on
+    stderr), else one notice line and the normal scheduler; --no-realtime stays there silently;
+    with CAP_SYS_NICE dropped (setpriv, where it exists) the default falls back with one notice
+    and the replay still runs."""
+    exe = tmp_path / "serve_client"
+    cc = subprocess.run(["cc", "-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", f"-I{ROOT / 'include'}",
+                         str(ROOT / "examples" / "serve_client.c"), "-o", str(exe), "-lm"], capture_output=True, text=True)
+    assert cc.returncode == 0, cc.stderr
+    small = tmp_path / "small.csv"
+    pd.read_csv(log_path).iloc[:10].to_csv(small, index=False)
+    sock, port = _silent_port()
+    try:
+        def client(*opts, prefix=()):
+            return subprocess.run([*prefix, str(exe), *opts, str(small), str(tmp_path / "r.csv"), str(port), "4"],
+                                  capture_output=True, text=True, timeout=60)
+
+        run = client()
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.startswith("10 packets sent, 10 replies lost (")
+        if _fifo_permitted():
+            assert "(SCHED_FIFO 80 (default where permitted)" in run.stdout and run.stderr == "", run
+        else:
+            assert run.stderr.count("\n") == 1 and run.stderr.startswith("serve_client: notice: SCHED_FIFO is not")
+            assert "(normal scheduler)" in run.stdout
+        run = client("--no-realtime")
+        assert run.returncode == 0 and "(normal scheduler (--no-realtime))" in run.stdout and run.stderr == ""
+        run = client("--realtime", "0")
+        assert run.returncode == 2 and "priority 1-99" in run.stderr
+        if shutil.which("setpriv") and subprocess.run([*_NO_NICE, "true"]).returncode == 0:
+            run = client(prefix=_NO_NICE)
+            assert run.returncode == 0 and "10 replies lost (normal scheduler)" in run.stdout, run
+            assert run.stderr.count("\n") == 1 and "notice: SCHED_FIFO is not permitted" in run.stderr, run.stderr
+    finally:
+        sock.close()
+
+
+def test_python_example_client_takes_sched_fifo_by_default_and_says_which(log_path, tmp_path):
+    """examples/serve_client.py: the same default as the C example (its summary line names the
+    scheduling); with CAP_SYS_NICE dropped (setpriv), one notice line and the normal scheduler."""
+    small = tmp_path / "small.csv"
+    pd.read_csv(log_path).iloc[:10].to_csv(small, index=False)
+    sock, port = _silent_port()
+    example = str(ROOT / "examples" / "serve_client.py")
+    try:
+        def client(*opts, prefix=()):
+            return subprocess.run([*prefix, sys.executable, example, str(small), "--out", str(tmp_path / "r.csv"),
+                                   "--port", str(port), *opts], capture_output=True, text=True, timeout=120)
+
+        if shutil.which("setpriv") and subprocess.run([*_NO_NICE, "true"]).returncode == 0:
+            run = client(prefix=_NO_NICE)
+            assert run.returncode == 0 and "10 packets, all lost (normal scheduler)" in run.stdout, run
+            notes = [x for x in run.stderr.splitlines() if x.startswith("serve_client: ")]
+            assert len(notes) == 1 and notes[0].startswith("serve_client: notice: SCHED_FIFO is not permitted"), notes
+        run = client()
+        assert run.returncode == 0, run.stderr
+        want = "(SCHED_FIFO 80 (default where permitted)" if _fifo_permitted() else "(normal scheduler)"
+        assert want in run.stdout, run
+        run = client("--no-realtime")
+        assert run.returncode == 0 and "all lost (normal scheduler (--no-realtime))" in run.stdout, run
+    finally:
+        sock.close()

@@ -21,6 +21,12 @@ raises: a setting the system refuses is a warning, not a dead server.
 memory lock, which would keep the whole ~0.8 GB mapping resident; the normal scheduler,
 reported on the ready line, where it is refused); ``--realtime [PRIO]`` asks for it explicitly,
 with the memory locked, and warns when refused; ``--no-realtime`` opts out.
+
+The shipped clients (examples/serve_client.py, the benchmark's client; examples/serve_client.c
+does the same in C) schedule themselves as a 1 kHz controller runs, with the same options
+(:func:`client_setup`): SCHED_FIFO at ``DEFAULT_PRIORITY`` by default where permitted, a one-line
+notice and the normal scheduler where refused, ``--realtime [PRIO]`` (with the memory locked),
+``--no-realtime``.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from __future__ import annotations
 import os
 
 __all__ = ["DEFAULT_PRIORITY", "WATCHDOG_S", "set_fifo", "lock_memory", "apply", "apply_default", "watchdog",
-           "rt_throttle"]
+           "rt_throttle", "client_setup", "normal_scheduler"]
 
 #: ``--realtime`` without a value: below the kernel's interrupt threads of PREEMPT_RT (50) is too
 #: low for a 1 kHz loop; 80 leaves 81-99 to the controller's own cycle and the watchdogs
@@ -111,13 +117,9 @@ def apply_default(priority: int = DEFAULT_PRIORITY, busy_poll: bool = False) -> 
     ready line, whether SCHED_FIFO was taken). Not with ``busy_poll``: a real-time process that
     never sleeps is stopped by the kernel's throttling (50 ms of every second by default) and
     would be demoted by the watchdog."""
-    try:  # started under a real-time policy already (chrt, a launcher): the caller's choice is kept
-        policy = os.sched_getscheduler(0)
-        if policy in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
-            name = "SCHED_FIFO" if policy == os.SCHED_FIFO else "SCHED_RR"
-            return f"{name} {os.sched_getparam(0).sched_priority} (set by the caller, kept)", True
-    except (AttributeError, OSError):
-        pass
+    kept = _caller_policy()  # started under a real-time policy already (chrt, a launcher): the caller's choice
+    if kept:
+        return f"{kept} (set by the caller, kept)", True
     if busy_poll:
         return "normal scheduler (--busy-poll: SCHED_FIFO only with --realtime)", False
     why = set_fifo(priority)
@@ -131,9 +133,10 @@ def apply_default(priority: int = DEFAULT_PRIORITY, busy_poll: bool = False) -> 
 _demoted: list = []  # the watchdog's demotions (one entry each)
 
 
-def watchdog(limit_s: float = WATCHDOG_S, stream=None) -> str | None:
+def watchdog(limit_s: float = WATCHDOG_S, stream=None, who: str = "cablepose serve") -> str | None:
     """``RLIMIT_RTTIME`` at ``limit_s`` (soft; the hard limit kept) and a ``SIGXCPU`` handler that
-    puts the process back under the normal scheduler and writes one line to ``stream`` (stderr).
+    puts the process back under the normal scheduler and writes one line to ``stream`` (stderr),
+    starting with ``who``.
     Returns its description, or None where the system has no such limit or refuses it."""
     import signal
     import sys
@@ -160,8 +163,66 @@ def watchdog(limit_s: float = WATCHDOG_S, stream=None) -> str | None:
             pass
         _demoted.append(signum)
         if len(_demoted) == 1:
-            print(f"cablepose serve: warning: ran {soft / 1e6:g} s of CPU under SCHED_FIFO without sleeping: back to "
+            print(f"{who}: warning: ran {soft / 1e6:g} s of CPU under SCHED_FIFO without sleeping: back to "
                   "the normal scheduler", file=out or sys.stderr, flush=True)
 
     signal.signal(signal.SIGXCPU, demote)
     return f"watchdog {soft / 1e6:g} s"
+
+
+def _caller_policy() -> str | None:
+    """'SCHED_FIFO PRIO' / 'SCHED_RR PRIO' when this process was started under a real-time policy, else None."""
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+            name = "SCHED_FIFO" if policy == os.SCHED_FIFO else "SCHED_RR"
+            return f"{name} {os.sched_getparam(0).sched_priority}"
+    except (AttributeError, OSError):
+        pass
+    return None
+
+
+def client_setup(realtime: int | None = None, no_realtime: bool = False, who: str = "client",
+                 stream=None) -> str:
+    """The scheduling of a shipped client of ``serve``, with serve's options: a 1 kHz controller
+    on Linux runs as a real-time task, so by default (neither option) SCHED_FIFO at
+    :data:`DEFAULT_PRIORITY` where the system permits it, without the memory lock and with the
+    :func:`watchdog`; where it is refused, one notice line on ``stream`` (stderr) and the normal
+    scheduler. ``realtime`` = PRIO (``--realtime [PRIO]``): SCHED_FIFO at PRIO with the memory
+    locked, a warning line for each refusal. ``no_realtime``: the normal scheduler, no attempt.
+    A real-time policy the process was started under (chrt) is kept. Never raises; returns the
+    description (e.g. for the client's summary line)."""
+    import sys
+
+    out = stream or sys.stderr
+    if no_realtime:
+        return "normal scheduler (--no-realtime)"
+    if realtime is None:
+        kept = _caller_policy()
+        if kept:
+            return f"{kept} (set by the caller, kept)"
+        why = set_fifo(DEFAULT_PRIORITY)
+        if why:
+            print(f"{who}: notice: {why}; running under the normal scheduler (--no-realtime to skip the attempt)",
+                  file=out, flush=True)
+            return "normal scheduler"
+        dog = watchdog(stream=out, who=who)
+        return f"SCHED_FIFO {DEFAULT_PRIORITY} (default where permitted)" + (f", {dog}" if dog else "")
+    done, warn = apply(int(realtime))
+    for w in warn:
+        print(f"{who}: warning: {w}", file=out, flush=True)
+    if done and done[0].startswith("SCHED_FIFO"):
+        dog = watchdog(stream=out, who=who)
+        if dog:
+            done.append(dog)
+    return ", ".join(done) if done else "normal scheduler"
+
+
+def normal_scheduler() -> None:
+    """Back under the normal scheduler (SCHED_OTHER), e.g. a client after its real-time loop, before
+    it writes its results (work the watchdog would otherwise count); nothing where already there."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
