@@ -56,7 +56,10 @@ other processes took it), ``runnable_max`` / ``runnable_mean`` the runnable task
 included); and for the round trips over 2 ms, how many had steal in their sampling window
 (``over_2ms_with_steal`` / ``over_2ms_without_steal``), how many had server or client waiting over 0.5 ms
 runnable in it (``over_2ms_runqueue_wait``), and neither (``over_2ms_neither``); beside them the share of all
-sampling windows with steal (``intervals_with_steal_pct``: what chance alone would give).
+sampling windows with steal (``intervals_with_steal_pct``: what chance alone would give). Page faults
+(/proc/PID/stat, minor + major): ``srv_faults`` / ``cli_faults`` over the replay, the round trips over 2 ms
+with a fault of server or client in their window (``over_2ms_page_fault``) beside the share of all windows
+with one (``intervals_with_fault_pct``).
 
 ``--baseline-rev REV`` runs every selected run also with the package of git revision REV (server,
 client and echo alike), interleaved base / now ``--pairs`` times, rows named ``base:RUN``.
@@ -166,6 +169,7 @@ class Sampler:
         self.period_s = period_s
         self.pids: list[int] = []
         self.rows: list[tuple] = []  # (t, steal ticks of each CPU..., procs_running, wait ns of each pid...)
+        self.faults: list[list[int]] = []  # page faults of each pid so far, at each row's time
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self.tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
@@ -191,8 +195,21 @@ class Sampler:
                 out.append(-1)
         return out
 
+    def _faults(self):
+        """The page faults (minor + major) of each pid so far (/proc/PID/stat fields 10 and 12)."""
+        out = []
+        for pid in self.pids:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    rest = f.read().rsplit(")", 1)[1].split()
+                out.append(int(rest[7]) + int(rest[9]))
+            except (OSError, IndexError, ValueError):
+                out.append(-1)
+        return out
+
     def _sample(self):
         steal, running = self._stat()
+        self.faults.append(self._faults())
         self.rows.append((time.perf_counter(), *steal, running, *self._waits()))
 
     def _loop(self):
@@ -213,7 +230,9 @@ class Sampler:
 
     def figures(self, rep: pd.DataFrame) -> dict:
         """Steal time over the run and, for the round trips over 2 ms, what their windows held."""
-        a = np.array([r for r in self.rows if -1 not in r[-len(self.pids):]] if self.pids else self.rows, dtype=float)
+        good = [k for k, r in enumerate(self.rows) if not self.pids or -1 not in (*r[-len(self.pids):], *self.faults[k])]
+        a = np.array([self.rows[k] for k in good], dtype=float)
+        flt = np.array([self.faults[k] for k in good], dtype=float).reshape(len(good), len(self.pids))
         if len(a) < 3:
             return {}
         ncpu = (a.shape[1] - 2 - len(self.pids))
@@ -223,6 +242,7 @@ class Sampler:
             keep = np.flatnonzero((a[:, 0] >= t0) & (a[:, 0] <= t1))
             if keep.size >= 3:
                 a = a[max(keep[0] - 1, 0): keep[-1] + 2]
+                flt = flt[max(keep[0] - 1, 0): keep[-1] + 2]
         T = a[:, 0]
         steal = a[:, 1:1 + ncpu].sum(axis=1)
         waits = a[:, 2 + ncpu:]
@@ -230,7 +250,9 @@ class Sampler:
         out = {"steal_ms": 1e3 * self.tick_s * (steal[-1] - steal[0]),
                "steal_pct": 100 * self.tick_s * (steal[-1] - steal[0]) / (wall * ncpu),
                "srv_wait_ms": 1e-6 * (waits[-1, 0] - waits[0, 0]) if waits.shape[1] else np.nan,
-               "cli_wait_ms": 1e-6 * (waits[-1, 1] - waits[0, 1]) if waits.shape[1] > 1 else np.nan}
+               "cli_wait_ms": 1e-6 * (waits[-1, 1] - waits[0, 1]) if waits.shape[1] > 1 else np.nan,
+               "srv_faults": int(flt[-1, 0] - flt[0, 0]) if flt.shape[1] else -1,
+               "cli_faults": int(flt[-1, 1] - flt[0, 1]) if flt.shape[1] > 1 else -1}
         rtt = rep["rtt_s"].to_numpy()
         if sent is None:
             return out
@@ -238,8 +260,10 @@ class Sampler:
         d_steal = np.diff(steal)
         d_wait = np.diff(waits, axis=0) if waits.shape[1] else np.zeros((len(T) - 1, 0))
         running = a[1:, 1 + ncpu]
+        d_flt = np.diff(flt, axis=0) if flt.shape[1] else np.zeros((len(T) - 1, 0))
         with_steal = 0
         with_wait = 0
+        with_fault = 0
         neither = 0
         slow = np.flatnonzero(np.isfinite(rtt) & (rtt > 2e-3))
         for i in slow:
@@ -250,9 +274,11 @@ class Sampler:
             wt = d_wait[seg].sum() > 0.5e6 if d_wait.shape[1] else False  # over 0.5 ms waited runnable
             with_steal += bool(st)
             with_wait += bool(wt)
+            with_fault += bool(d_flt[seg].sum() > 0) if d_flt.shape[1] else False
             neither += not (st or wt)
         out.update(over_2ms_with_steal=with_steal, over_2ms_without_steal=len(slow) - with_steal,
-                   over_2ms_runqueue_wait=with_wait, over_2ms_neither=neither,
+                   over_2ms_runqueue_wait=with_wait, over_2ms_neither=neither, over_2ms_page_fault=with_fault,
+                   intervals_with_fault_pct=100 * float((d_flt.sum(axis=1) > 0).mean()) if d_flt.shape[1] else np.nan,
                    intervals_with_steal_pct=100 * float((d_steal > 0).mean()),
                    runnable_max=int(running.max()), runnable_mean=float(running.mean()))
         return out

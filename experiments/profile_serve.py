@@ -22,13 +22,17 @@ arrived) or ``held``, ``general`` (the packet left the lean lane), ``logged`` (t
 wrote to stderr), ``compile`` (a numba
 kernel got a new compiled version: counted after every packet slower than 1 ms) and
 ``after_budget`` (the packet before it was stopped by the time budget), ``preempted`` (its wall
-time exceeds its CPU time by more than half: the machine's load, not our work). The memory blocks held after each packet minus before are summed over the run (the
+time exceeds its CPU time by more than half: the machine's load, not our work), ``fault<n>`` (n
+page faults of this thread inside it, minor + major, ``getrusage(RUSAGE_THREAD)``; read outside
+the timed window). ``--mlock`` locks the process's memory first (``mlockall``, as ``serve
+--realtime``), to compare the faults and their cost with and without. The memory blocks held after each packet minus before are summed over the run (the
 timers' wrappers of ``--stages`` hold a few themselves).
 
     python experiments/profile_serve.py [--duration 5] [--serve-args="--hold-ms 11"] [--profile]
     python experiments/profile_serve.py --duration 10 --baseline-rev main --stages
     python experiments/profile_serve.py --duration 60 --baseline-rev main --stages --worst 50
     python experiments/profile_serve.py --duration 20 --lanes      # fused lane against the previous one, paired
+    python experiments/profile_serve.py --duration 15 [--mlock]    # the page faults per packet (tag fault<n>)
 """
 
 from __future__ import annotations
@@ -203,6 +207,8 @@ def main(argv=None) -> int:
                    "serve_kernel.lean_packet) against the previous lean lane (its compiled pieces called one by one "
                    "from Python) in this process, packet by packet alternately (each packet through both, the order "
                    "swapped every packet): both see the same load")
+    p.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall) before the timed "
+                   "loop, as serve --realtime does")
     p.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the baseline child's figures
     a = p.parse_args(argv)
     if a.baseline_rev and not a.log:
@@ -267,6 +273,20 @@ def main(argv=None) -> int:
             in_packet.append(info["generation"])
 
     gc.callbacks.append(on_gc)
+    if a.mlock:
+        from cablepose.serve.realtime import lock_memory
+
+        why = lock_memory()
+        print(f"--mlock: {why or 'memory locked'}", flush=True)
+    import resource
+
+    who = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+
+    def faults() -> int:
+        u = resource.getrusage(who)
+        return u.ru_minflt + u.ru_majflt
+
+    n_faults = np.zeros(N, dtype=np.int64)  # this thread's page faults inside each packet
     cur = instrument(server) if a.stages else None
     stage_ns = np.zeros((N, len(STAGES)), dtype=np.int64)
     prof = None
@@ -310,6 +330,7 @@ def main(argv=None) -> int:
         in_packet.clear()
         before = {"e2": getattr(est, "e2_rows", 0), "general": est.counts["general"], "gate": est.counts["gate"],
                   "errors": server.counters.internal_error}
+        f0 = faults()
         b0 = getblocks()
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
@@ -317,6 +338,7 @@ def main(argv=None) -> int:
         ns[i] = time.perf_counter_ns() - t0
         cpu[i] = time.thread_time_ns() - c0
         blocks = getblocks() - b0
+        n_faults[i] = faults() - f0
         if cur is not None:
             stage_ns[i] = [cur[k] for k in STAGES]
         rep = decode_reply(out) if out is not None else None
@@ -329,6 +351,8 @@ def main(argv=None) -> int:
                 versions = v
         if ns[i] - cpu[i] > ns[i] / 2:
             extra.append("preempted")
+        if n_faults[i]:
+            extra.append(f"fault{int(n_faults[i])}")
         alloc[i] = blocks
         # one string per packet (not GC-tracked: a list per packet would itself trigger collections)
         tags.append(",".join(packet_tags(server, est, log.measurements[i], rep.flag_names() if rep is not None else [],
@@ -376,6 +400,13 @@ def main(argv=None) -> int:
                   f"total {1e3 * sum(d):.1f} ms")
     if not pauses:
         print("cyclic GC: no collection inside the timed loop")
+    hit = n_faults > 0
+    print(f"page faults inside the timed loop: {int(n_faults.sum())} in {int(hit.sum())} packets"
+          + (f"; their CPU p50 / max {np.percentile(cpu[hit], 50) / 1e3:.1f} / {cpu[hit].max() / 1e3:.1f} us, "
+             f"the others' {np.percentile(cpu[~hit], 50) / 1e3:.1f} / {cpu[~hit].max() / 1e3:.1f} us; packets over "
+             f"1 ms CPU with a fault {int((hit & (cpu > 1_000_000)).sum())}, the 100 slowest by CPU with one "
+             f"{int(hit[np.argsort(cpu)[-100:]].sum())}" if hit.any() else ""))
+    fig["faults"] = int(n_faults.sum())
     if base_fig is not None:
         print(f"baseline revision {a.baseline_rev}, same packets, same options (run just before):")
         for k in ("cpu_p50_us", "cpu_p99_us", "cpu_max_us", "wall_p50_us", "wall_p99_us", "wall_max_us"):

@@ -6,6 +6,11 @@
 
 :meth:`ServeClient.send` and :meth:`ServeClient.receive` split the two for a loop that must not
 block (a controller sends at its own rate and takes whatever replies have arrived).
+
+The class leaves the process's scheduling alone; a 1 kHz controller takes the real-time scheduler
+as the shipped examples do, with one call before its loop:
+:func:`cablepose.serve.realtime.client_setup` (SCHED_FIFO 80 where permitted, else a one-line
+notice; docs/serve.md, "The clients' scheduling").
 """
 
 from __future__ import annotations
