@@ -403,7 +403,7 @@ class _CompiledRows:
         global _sample_gauss_newton
         if _sample_gauss_newton is None:
             from cablepose.solvers.kernels import sample_gauss_newton as _sample_gauss_newton
-        Z = np.ascontiguousarray(Z, dtype=float)  # one compiled layout (the rows' values unchanged)
+        Z = np.array(Z, dtype=float, order="C")  # a writable C copy: one compiled specialization (values unchanged)
         self.robot, self.Z, self.termination, self.covariance = robot, Z, termination, covariance
         m, n = robot.n_channels, robot.n_cables
         self.m = m
@@ -424,7 +424,7 @@ class _CompiledRows:
             kern, head, mid, tail, no_sig = _gated_run(robot, termination)
             self.gated = (kern, tuple(head), tuple(mid), tuple(tail), no_sig)
             if statics_sigma is not None:
-                self.sigmas = np.ascontiguousarray(statics_sigma, dtype=float)
+                self.sigmas = np.array(statics_sigma, dtype=float, order="C")
 
     def prepare_runs(self, st_row: np.ndarray, rows_t: list, plausibility, gate, gate_std) -> None:
         """Set up :meth:`run` for :func:`solve_trajectory`'s loop: ``go`` (N,) the rows a run may
@@ -434,7 +434,9 @@ class _CompiledRows:
 
         robot, term = self.robot, self.termination
         N, m = self.Z.shape
-        st = np.ascontiguousarray(st_row, dtype=np.bool_)
+        # every array argument a writable C-contiguous copy: one compiled specialization for every
+        # pass (a read-only robot array would compile the kernel once more)
+        st = np.array(st_row, dtype=np.bool_, order="C")
         need = np.where(st, self.need_statics, 6)
         go = ~((self.n_used < m) & self.has_inf) & (self.n_used >= need) & ~(st & self.maybe_statics_only)
         if plausibility is not None:
@@ -449,7 +451,7 @@ class _CompiledRows:
         use_sig = self.sigmas is not None
         sig = self.sigmas if use_sig else NO_SIGMAS[None]
         use_gate = gate is not None
-        gstd = np.ascontiguousarray(robot.channel_std if gate_std is None else gate_std, dtype=float)
+        gstd = np.array(robot.channel_std if gate_std is None else gate_std, dtype=float, order="C")
         # head: (std, is_angle, tol, use_tol, rnt, max_it, min_it, step_tol, grad_tol, max_cond, max_pos);
         # tail: (A, D, X, Y, Zx, rad, False, rG0, Sst, mg, floor, s_pen, st_tol) of the plain solve
         self.run_args = (sample_gn_run, (st, use_sig, sig), (
