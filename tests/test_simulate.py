@@ -21,8 +21,18 @@ def test_error_free_readings_equal_the_models(robot, short_path):
     sim = simulate(robot, short_path, load_errors(robot, "none"), seed=0)
     X = sim.truth
     h = predict(robot, rotation_from_rpy(X[:, 3:]), X[:, :3], jacobians=False).h
-    np.testing.assert_array_equal(sim.measurements, h)
+    # a slack cable's encoder reads its paid-out length, longer than its straight line at the
+    # pose (the raster's corners, where the commanded equilibrium would need a cable to push)
+    n = robot.n_cables
+    slack = sim.statics.slack_cables
+    assert slack.any() and sim.metadata["slack_samples"] == int(slack.any(axis=1).sum())
+    expect = h.copy()
+    expect[:, :n] = np.where(slack, sim.statics.paid_out_m, h[:, :n])
+    np.testing.assert_array_equal(sim.measurements, expect)
+    excess = (sim.measurements[:, :n] - h[:, :n])[slack]
+    assert (excess > 0).all() and excess.max() < 1e-3
     assert np.abs(equilibrium_residual(robot, X, sim.tensions_n)).max() < 1e-9
+    assert (sim.tensions_n >= 0).all() and (sim.tensions_n[slack] == 0).all()
     assert sim.metadata["statics_not_converged"] == 0
 
 

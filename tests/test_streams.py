@@ -133,6 +133,9 @@ def test_quasi_static_latency(robot):
     np.testing.assert_allclose(late.measurements[3:, :n], plain.clean[:-3, :n], atol=1e-9)
     np.testing.assert_array_equal(late.measurements[:, n:], plain.clean[:, n:])
     h = predict(robot, rotation_from_rpy(plain.truth[:, 3:]), plain.truth[:, :3], jacobians=False).h
+    slack = plain.statics.slack_cables  # the raster's first corner: cable 4 slack, its paid-out length read
+    assert slack[:, 3].any()
+    h[:, :n] = np.where(slack, plain.statics.paid_out_m, h[:, :n])
     np.testing.assert_array_equal(plain.measurements, h)
     mount = (0.01, -0.02, 0.03)
     mounted = simulate(robot, tr, None, streams=StreamConfig(ahrs_mounting_rpy_rad=mount))

@@ -16,7 +16,7 @@ from cablepose.models.measurements import measurable_channels, predict
 from cablepose.models.robot import Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.sim.errors import ErrorConfig, apply_errors
-from cablepose.sim.statics import StaticsResult, solve_statics
+from cablepose.sim.statics import StaticsResult, settle_slack, solve_statics
 from cablepose.sim.streams import STREAMS, StreamConfig, apply_rates, stream_readings
 from cablepose.sim.trajectories import Trajectory, robot_controlled
 from cablepose.sim.tensions import tension_readings, tension_stream_metadata
@@ -110,12 +110,16 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | None, seed: int = 0,
-            streams: StreamConfig | None = None, pose_fn=None) -> tuple[np.ndarray, np.ndarray, dict]:
+            streams: StreamConfig | None = None, pose_fn=None, slack_lengths_m=None,
+            slack_lengths_fn=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The sensor pipeline shared by the quasi-static and the dynamic simulators.
 
     clean = h(truth) at the row times (eq. 4); the streams' error-free readings (latency,
     AHRS mounting: ``cablepose.sim.streams``; ``pose_fn`` gives the true pose at any time);
     the error models; then each stream's rate (NaN on the rows it does not report).
+    ``slack_lengths_m`` (N, n): the paid-out length a length encoder reads where it differs
+    from eq. 3 at the pose (a slack cable; NaN elsewhere), in ``clean`` too;
+    ``slack_lengths_fn``: the same at any times, for a delayed length stream.
     Returns (clean (N, m), measurements (N, m), metadata): the stream settings and the
     simulated truth of every calibration parameter (offsets, mounting, latencies).
     """
@@ -126,13 +130,17 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
     if ok.any():
         pred = predict(robot, rotation_from_rpy(X[ok, 3:]), X[ok, :3], jacobians=False)
         clean[ok] = np.where(pred.valid.all(axis=1)[:, None], pred.h, np.nan)
+    if slack_lengths_m is not None:
+        lsl = robot.channel_slices()["l"]
+        paid = np.asarray(slack_lengths_m, dtype=float)
+        clean[:, lsl] = np.where(np.isfinite(paid), paid, clean[:, lsl])
     if streams.is_identity:
         readings = clean
     else:
         if pose_fn is None:
             raise ValueError("streams with latency or an AHRS mounting rotation need pose_fn (the pose at any time)")
         readings = stream_readings(robot, t, streams, pose_fn, clean_at_t=clean,
-                                   pose_at_t=(rotation_from_rpy(X[:, 3:]), X[:, :3]))
+                                   pose_at_t=(rotation_from_rpy(X[:, 3:]), X[:, :3]), lengths_fn=slack_lengths_fn)
     truth: dict = {}
     Z = apply_errors(robot, errors, t, readings, tensions_n, seed, truth=truth)
     Z = apply_rates(robot, t, Z, streams)
@@ -158,9 +166,22 @@ def measure(robot: Robot, t, truth_xyz_rpy, tensions_n, errors: ErrorConfig | No
     return clean, Z, {"streams": streams.metadata(), "calibration_truth": calib}
 
 
+def _slack_lengths(st: StaticsResult) -> np.ndarray:
+    """(N, n) the paid-out length of each slack cable (NaN for a taut one or an unsettled sample)."""
+    N, n = st.tensions_n.shape
+    if st.slack_cables is None or st.paid_out_m is None:
+        return np.full((N, n), np.nan)
+    return np.where(st.slack_cables & st.converged[:, None], st.paid_out_m, np.nan)
+
+
 def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, seed: int = 0,
              path_spacing_m: float = 0.005, streams: StreamConfig | None = None) -> Simulation:
     """Solve the statics along ``trajectory``, evaluate the models and add the errors.
+
+    Where the commanded pose's equilibrium needs a cable to push, that cable hangs slack
+    (:func:`cablepose.sim.statics.settle_slack`): the truth is the pose the taut cables hold at
+    the paid-out lengths, the slack cable's tension is 0, its length reading is its paid-out
+    length (longer than its straight line at the pose) and its swivel follows the straight line.
 
     Samples whose statics did not converge (or whose geometry is invalid) carry NaN readings
     and are counted in the metadata; the run goes on. ``streams``: per-stream rates,
@@ -168,23 +189,43 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
     controlled coordinates interpolated at t - d).
     """
     C_robot = robot_controlled(robot, trajectory.controlled)
-    st = solve_statics(robot, C_robot, path_spacing_m=path_spacing_m)
+    st = settle_slack(robot, solve_statics(robot, C_robot, path_spacing_m=path_spacing_m))
     X = st.xyz_rpy
     Xv = np.where(st.converged[:, None], X, np.nan)
     t_path = np.asarray(trajectory.t, dtype=float)
+    solved: dict = {}
+
+    def statics_at(times):
+        """(inside mask, settled statics at the controlled coordinates interpolated at ``times``)."""
+        times = np.asarray(times, dtype=float)
+        key = times.tobytes()
+        if key not in solved:
+            inside = (times >= t_path[0]) & (times <= t_path[-1])
+            s2 = None
+            if inside.any():
+                C = np.stack([np.interp(times[inside], t_path, C_robot[:, k])
+                              for k in range(C_robot.shape[1])], axis=1)
+                s2 = settle_slack(robot, solve_statics(robot, C, path_spacing_m=path_spacing_m))
+            solved.clear()  # one time grid per stream latency: keep the last only
+            solved[key] = (inside, s2)
+        return solved[key]
 
     def pose_fn(times):
-        times = np.asarray(times, dtype=float)
-        inside = (times >= t_path[0]) & (times <= t_path[-1])
-        out = np.full((times.size, 6), np.nan)
-        if inside.any():
-            C = np.stack([np.interp(times[inside], t_path, C_robot[:, k])
-                          for k in range(C_robot.shape[1])], axis=1)
-            s2 = solve_statics(robot, C, path_spacing_m=path_spacing_m)
+        inside, s2 = statics_at(times)
+        out = np.full((inside.size, 6), np.nan)
+        if s2 is not None:
             out[inside] = np.where(s2.converged[:, None], s2.xyz_rpy, np.nan)
         return rotation_from_rpy(out[:, 3:]), out[:, :3]
 
-    clean, Z, smeta = measure(robot, t_path, Xv, st.tensions_n, errors, seed, streams, pose_fn)
+    def lengths_fn(times):
+        inside, s2 = statics_at(times)
+        out = np.full((inside.size, robot.n_cables), np.nan)
+        if s2 is not None:
+            out[inside] = _slack_lengths(s2)
+        return out
+
+    clean, Z, smeta = measure(robot, t_path, Xv, st.tensions_n, errors, seed, streams, pose_fn,
+                              slack_lengths_m=_slack_lengths(st), slack_lengths_fn=lengths_fn)
     in_bounds = ((st.tensions_n >= robot.tension_min_n) & (st.tensions_n <= robot.tension_max_n)).all(axis=1)
     meta = {
         **robot_metadata(robot),

@@ -7,6 +7,15 @@ controlled coordinates (x, y, z, yaw for the 4-cable prototype), the remaining 6
 coordinates and the n tensions solve these 6 equations: damped Newton, vectorized over
 samples, with continuation along a path for samples the default start does not reach.
 Non-convergence and slack (negative) tensions are reported, never hidden.
+
+Where that equilibrium needs a negative tension (a cable would have to push),
+:func:`settle_slack` finds the pose the real robot takes: the winches pay out the lengths of the
+commanded equilibrium, the pushing cable goes slack (zero tension, its straight line shorter
+than its paid-out length) and the platform hangs on the others, in the equilibrium of
+    sum_(i taut) tau_i w_i(zeta) + w_g(zeta) = 0,   l_i(zeta) = l_i(zeta*)  (i taut),
+6 + k equations in the 6 pose coordinates and the k taut tensions (an active set: a taut cable
+whose tension goes negative goes slack too; a slack cable whose line would exceed its length
+is taut again).
 The wrench matrix, gravity wrench and least-squares tensions are
 :mod:`cablepose.models.statics`' (re-exported here).
 """
@@ -17,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cablepose.models.kinematics import cable_kinematics
 from cablepose.models.robot import CONTROLLABLE, Robot
 from cablepose.models.rotations import rotation_from_rpy
 from cablepose.models.tensions import distribute_tensions
@@ -39,6 +49,7 @@ __all__ = [
     "StaticsResult",
     "solve_statics",
     "tensions_at",
+    "settle_slack",
 ]
 
 def _rp(xyz_rpy):
@@ -63,10 +74,18 @@ class StaticsResult:
     converged: np.ndarray  # (N,) residual <= tol within the iteration limit
     iterations: np.ndarray  # (N,)
     valid_geometry: np.ndarray  # (N,)
+    #: (N, n) True where a cable hangs slack (:func:`settle_slack`; None: not settled)
+    slack_cables: np.ndarray | None = None
+    #: (N, n) the cable lengths the winches paid out (eq. 3 at the commanded equilibrium; a slack
+    #: cable's exceeds its straight line at the pose; None: not settled)
+    paid_out_m: np.ndarray | None = None
 
     @property
     def slack(self) -> np.ndarray:
-        """Samples with a negative tension (a cable cannot push)."""
+        """Samples with a slack cable: after :func:`settle_slack`, a cable hanging slack; before,
+        a negative tension (a cable cannot push)."""
+        if self.slack_cables is not None:
+            return self.slack_cables.any(axis=1)
         return (self.tensions_n < 0).any(axis=1)
 
     def in_workspace(self, robot: Robot) -> np.ndarray:
@@ -241,3 +260,124 @@ def solve_statics(
         iters[bad] += i2
         conv = valid & (norm <= tol)
     return StaticsResult(q, tau, norm, conv, iters, valid)
+
+
+def _lengths(robot: Robot, q: np.ndarray) -> np.ndarray:
+    R, p = _rp(q)
+    return cable_kinematics(robot, R, p, jacobians=False).length_m
+
+
+def _hang(robot, q, tau, taut, paid, scale, tol, max_iter, fd_step=1e-7):
+    """Newton on the equilibrium of the cables ``taut`` (bool (n,)) at their paid-out lengths
+    ``paid`` (N, n): unknowns the 6 pose coordinates and the taut tensions. Returns (q, tau,
+    converged)."""
+    ti = np.flatnonzero(taut)
+    k = ti.size
+    N = q.shape[0]
+
+    def F(qq, tt, pl):
+        R, p = _rp(qq)
+        W, valid = wrench_matrix(robot, R, p)
+        eq = np.einsum("nij,nj->ni", W[:, :, ti], tt) + gravity_wrench(robot, R)
+        dl = _lengths(robot, qq)[:, ti] - pl
+        return np.concatenate([eq, scale * dl], axis=1), valid
+
+    q, t, paid = q.copy(), tau[:, ti].copy(), paid[:, ti]
+    f, valid = F(q, t, paid)
+    norm = np.linalg.norm(f, axis=1)
+    for _ in range(max_iter):
+        act = np.flatnonzero(valid & np.isfinite(norm) & (norm > tol))
+        if act.size == 0:
+            break
+        qa, ta, fa, pa = q[act], t[act], f[act], paid[act]
+        J = np.empty((act.size, 6 + k, 6 + k))
+        for j in range(6):
+            qp = qa.copy()
+            qp[:, j] += fd_step
+            J[:, :, j] = (F(qp, ta, pa)[0] - fa) / fd_step
+        for j in range(k):
+            tp = ta.copy()
+            tp[:, j] += 1.0
+            J[:, :, 6 + j] = F(qa, tp, pa)[0] - fa  # linear in the tensions
+        try:
+            du = np.linalg.solve(J, -fa[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            du = np.stack([np.linalg.lstsq(Ji, -fi, rcond=None)[0] for Ji, fi in zip(J, fa)])
+        alpha = np.minimum(1.0, 0.05 / np.maximum(np.abs(du[:, 3:6]).max(axis=1), 1e-300))
+        pending = np.arange(act.size)
+        for _half in range(12):  # backtracking until ||F|| decreases
+            if pending.size == 0:
+                break
+            cq = qa[pending] + alpha[pending, None] * du[pending, :6]
+            ct = ta[pending] + alpha[pending, None] * du[pending, 6:]
+            cf, cv = F(cq, ct, pa[pending])
+            cn = np.linalg.norm(cf, axis=1)
+            ok = (cv & (cn < (1 - 1e-4 * alpha[pending]) * norm[act[pending]])) | (_half == 11)
+            rows = act[pending[ok]]
+            q[rows], t[rows], f[rows], valid[rows], norm[rows] = cq[ok], ct[ok], cf[ok], cv[ok], cn[ok]
+            pending = pending[~ok]
+            alpha[pending] *= 0.5
+    out = np.zeros((N, tau.shape[1]))
+    out[:, ti] = t
+    return q, out, valid & (norm <= tol)
+
+
+def settle_slack(robot: Robot, result: StaticsResult, *, tol: float = 1e-9, max_iterations: int = 30,
+                 max_rounds: int | None = None) -> StaticsResult:
+    """The poses the robot holds when the winches pay out the lengths of ``result``'s
+    equilibria (``solve_statics``) and a cable that would have to push goes slack (module
+    docstring). Samples without a negative tension are returned unchanged. The result's tensions
+    are >= 0 (a slack cable's exactly 0), its poses equilibria of the taut cables at their
+    paid-out lengths (``residual``: the norm of the equilibrium and of the length equations,
+    N and N per m g of length), ``slack_cables`` marks the slack cables and ``paid_out_m`` holds
+    every cable's paid-out length. A sample whose active set does not settle within
+    ``max_rounds`` (default n) or whose Newton does not converge is not converged."""
+    q0 = np.array(result.xyz_rpy, dtype=float)
+    tau = np.array(result.tensions_n, dtype=float)
+    N, n = tau.shape
+    base = result.converged & result.valid_geometry
+    paid = np.full((N, n), np.nan)
+    if base.any():
+        paid[base] = _lengths(robot, q0[base])
+    slack = np.zeros((N, n), dtype=bool)
+    slack[base] = tau[base] < 0
+    q, conv, resid, iters = q0.copy(), result.converged.copy(), np.array(result.residual, float), result.iterations
+    todo = np.flatnonzero(slack.any(axis=1))
+    scale = robot.mass_kg * float(np.linalg.norm(GRAVITY_MPS2))  # N per m of length
+    rounds = n if max_rounds is None else int(max_rounds)
+    for _round in range(rounds + 1):
+        if todo.size == 0:
+            break
+        patterns, which = np.unique(slack[todo], axis=0, return_inverse=True)
+        which = np.asarray(which).reshape(-1)
+        again = []
+        for g, pat in enumerate(patterns):
+            rows = todo[which == g]
+            taut = ~pat
+            if not taut.any():  # nothing holds the platform
+                conv[rows] = False
+                continue
+            qs, ts, ok = _hang(robot, q0[rows], np.where(slack[rows], 0.0, tau[rows]), taut, paid[rows], scale,
+                               tol, max_iterations)
+            q[rows], tau[rows], conv[rows] = qs, ts, ok
+            # active set: a taut cable pushing goes slack; a slack cable whose line would be
+            # longer than its paid-out length is taut
+            line = _lengths(robot, qs)
+            push = taut[None, :] & (ts < -tol)
+            stretched = pat[None, :] & (line > paid[rows] + 1e-12)
+            change = ok & (push | stretched).any(axis=1)
+            slack[rows[change]] = (slack[rows[change]] | push[change]) & ~stretched[change]
+            again.append(rows[change])
+        todo = np.concatenate(again) if again else np.array([], dtype=int)
+    conv[todo] = False  # the active set did not settle
+    settled = np.flatnonzero(slack.any(axis=1) & conv)
+    if settled.size:
+        R, p = _rp(q[settled])
+        W, _ = wrench_matrix(robot, R, p)
+        eq = np.einsum("nij,nj->ni", W, tau[settled]) + gravity_wrench(robot, R)
+        taut = ~slack[settled]
+        dl = np.where(taut, _lengths(robot, q[settled]) - paid[settled], 0.0)
+        resid = resid.copy()
+        resid[settled] = np.linalg.norm(np.concatenate([eq, scale * dl], axis=1), axis=1)
+    tau[slack] = 0.0
+    return StaticsResult(q, tau, resid, conv, iters, result.valid_geometry, slack_cables=slack, paid_out_m=paid)

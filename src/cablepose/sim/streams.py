@@ -107,13 +107,16 @@ def report_rows(t, rate_hz: float | None) -> np.ndarray:
 
 
 def stream_readings(robot: Robot, t, config: StreamConfig, pose_fn: PoseFunction,
-                    clean_at_t: np.ndarray | None = None, pose_at_t=None) -> np.ndarray:
+                    clean_at_t: np.ndarray | None = None, pose_at_t=None, lengths_fn=None) -> np.ndarray:
     """Error-free readings (N, m) of every stream at the row times ``t``: each stream's
     channels from the true pose at t - latency (``pose_fn``), the attitude through the AHRS
     mounting. Every row is filled (rates are applied later by :func:`apply_rates`, after the
     error models). ``clean_at_t``: the model values at ``t`` if already known (reused for
     streams with zero latency when there is no mounting rotation); ``pose_at_t``: the true
-    (world_R_platform, world_p_platform) at ``t`` if already known (used for zero latency)."""
+    (world_R_platform, world_p_platform) at ``t`` if already known (used for zero latency);
+    ``lengths_fn``: times -> (N, n) the lengths the encoders read where they differ from the
+    model at the pose (a slack cable's paid-out length; NaN elsewhere), for a delayed length
+    stream (``clean_at_t`` already holds them at ``t``)."""
     t = np.asarray(t, dtype=float)
     out = np.full((t.size, robot.n_channels), np.nan)
     cache: dict[float, np.ndarray] = {}
@@ -141,6 +144,9 @@ def stream_readings(robot: Robot, t, config: StreamConfig, pose_fn: PoseFunction
                     h[ok] = predict(robot, R[ok], p[ok], jacobians=False).h
                 cache[d] = h
             out[:, sl] = cache[d][:, sl]
+            if name == "lengths" and lengths_fn is not None:
+                paid = np.asarray(lengths_fn(t - d), dtype=float)
+                out[:, sl] = np.where(np.isfinite(paid), paid, out[:, sl])
         else:
             R, _ = pose(d)
             ok = np.isfinite(R).all(axis=(1, 2))
