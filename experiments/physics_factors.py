@@ -728,6 +728,35 @@ def statics_motion_check(logs, robot, sets) -> list[dict]:
     return out
 
 
+def truth_statics(logs, robot) -> list[dict]:
+    """The estimators' statics model (``models.statics.tensions_at``) at the truth of simulated
+    quasi-static LOGs (``--truth-statics``): per cable the least-squares tension's range and the
+    share of rows below 0, the largest wrench it leaves unbalanced (N, N m), and the largest
+    difference to the log's true tensions (``gt_tau``, else ``tau``). A truth that is an
+    equilibrium of the robot the estimators model has no negative tension and no residual."""
+    from cablepose.models.statics import tensions_at
+
+    rows = []
+    for log in logs:
+        d = pd.read_parquet(log) if str(log).endswith(".parquet") else pd.read_csv(log)
+        X = d[GT].to_numpy()
+        ok = np.isfinite(X).all(axis=1)
+        tau, resid = tensions_at(robot, X[ok])
+        n = tau.shape[1]
+        cols = [f"gt_tau{i + 1}" for i in range(n)]
+        cols = cols if all(c in d for c in cols) else [f"tau{i + 1}" for i in range(n)]
+        logged = d[cols].to_numpy()[ok] if all(c in d for c in cols) else np.full_like(tau, np.nan)
+        row = {"log": Path(log).name, "rows": int(ok.sum()),
+               "resid_force_n": float(np.abs(resid[:, :3]).max()), "resid_moment_nm": float(np.abs(resid[:, 3:]).max()),
+               "vs_log_n": float(np.nanmax(np.abs(tau - logged))) if np.isfinite(logged).any() else float("nan")}
+        for i in range(n):
+            row[f"tau{i + 1}_n"] = f"{tau[:, i].min():.3f} .. {tau[:, i].max():.3f}"
+            row[f"tau{i + 1}_below0"] = float((tau[:, i] < -1e-6).mean())
+        rows.append(row)
+        print(" ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
+    return rows
+
+
 def statics_default(work: Path, robot, perturbed, regimes, sets, modes, perturbed_runs: bool = True) -> list[dict]:
     """The default options (statics auto) against --no-statics per regime, mode and set (item 9)."""
     out = []
@@ -1279,6 +1308,9 @@ def main(argv=None) -> None:
                          "--regimes rates: the 20 s logs at 100 Hz and 1 kHz (RATE_REGIMES)")
     ap.add_argument("--statics-motion", type=Path, nargs="+", default=None, metavar="LOG",
                     help="only the statics rows' motion bound against the truth of simulated LOGs (gt_ columns)")
+    ap.add_argument("--truth-statics", type=Path, nargs="+", default=None, metavar="LOG",
+                    help="only the estimators' statics model at the truth of simulated LOGs: least-squares tensions "
+                         "(range, share below 0), the wrench left unbalanced, the difference to the log's tensions")
     ap.add_argument("--no-perturbed", action="store_true",
                     help="with --statics-default: skip the runs on the +2%% / 5 mm robot file")
     ap.add_argument("--slack-table", action="store_true",
@@ -1344,6 +1376,11 @@ def main(argv=None) -> None:
               command=not a.no_command)
         return
     robot = load_robot()
+    if a.truth_statics is not None:
+        rows = truth_statics(a.truth_statics, robot)
+        if a.csv:
+            pd.DataFrame(rows).to_csv(a.csv, index=False)
+        return
     if a.statics_motion is not None:
         rows = statics_motion_check(a.statics_motion, robot, tuple(a.sets.split(",")) if a.sets != "sli,li,sl"
                                     else ("sl", "sli", "si"))
