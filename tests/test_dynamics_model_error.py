@@ -41,25 +41,26 @@ def test_statics_correlation_scale():
     assert statics_correlation_scale(np.array([0.0])).tolist() == [1.0]
 
 
-def _quasi_static(robot, errors, seconds=10.0, rate_hz=100.0):
+def _quasi_static(robot, errors, seconds=10.0, rate_hz=100.0, slack=True):
     from cablepose.sim.errors import load_errors, shipped_errors
     from cablepose.sim.simulate import simulate
     from cablepose.sim.trajectories import paper_trajectory
 
     return simulate(robot, paper_trajectory(rate_hz=rate_hz, duration_s=seconds),
-                    load_errors(robot, shipped_errors(errors)), seed=2)
+                    load_errors(robot, shipped_errors(errors)), seed=2, slack=slack)
 
 
 def test_a_cable_below_zero_for_seconds_does_not_pull_the_attitude(robot, monkeypatch):
-    """Quasi-static path, Table 3 Gaussian errors, li: the simulator's exact equilibrium holds cable
-    4 at -2.5 to 0 N on most rows. Its penalty counted per interval pulled the yaw off (rotation
+    """Quasi-static path, Table 3 Gaussian errors, li, with the commanded equilibrium as the truth
+    (``slack=False``): cable 4 pushes up to 2.5 N on most rows, a force the estimators' model lacks
+    (the simulator's default lets that cable hang slack). Its penalty counted per interval pulled the yaw off (rotation
     1.11x the smoother's without the dynamics on 20 s); counted as one stretch the dynamics is no
     worse than without it (rotation 0.81x; 1.11x with the rule off)."""
     import cablepose.smoothing.physics as ph
     from cablepose.evaluation import ape
     from cablepose.smoothing.smoother import smooth_trajectory
 
-    sim = _quasi_static(robot, "table3_gaussian", 20.0)
+    sim = _quasi_static(robot, "table3_gaussian", 20.0, slack=False)
     plain = ape(smooth_trajectory(robot, sim.t, sim.measurements, sensors="li").xyz_rpy, sim.truth)
     dyn = ape(smooth_trajectory(robot, sim.t, sim.measurements, sensors="li", dynamics=True).xyz_rpy, sim.truth)
     monkeypatch.setattr(ph, "DYNAMICS_PENALTY_STRETCH_S", np.inf)

@@ -24,10 +24,12 @@ POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
 @pytest.fixture(scope="module")
 def logs(robot, tmp_path_factory):
     """The fault matrix's log (eq. 18 path at the paper's 20.24 Hz, realistic errors, seed 1), first
-    400 rows: clean, with a 30 deg spike on sigma2 at ROW, and with that reading missing."""
+    400 rows: clean, with a 30 deg spike on sigma2 at ROW, and with that reading missing. The truth
+    is the commanded equilibrium (``slack=False``: cable 4 pushing up to 2.5 N on these rows), the
+    log ROW was found on; the simulator's default lets that cable hang slack since."""
     full = paper_trajectory(rate_hz=73891 / 3650.0)
     traj = Trajectory(full.t[:400], full.controlled[:400], full.description)
-    sim = simulate(robot, traj, load_errors(robot, "realistic"), seed=1)
+    sim = simulate(robot, traj, load_errors(robot, "realistic"), seed=1, slack=False)
     j = robot.channel_names.index("sigma2")
     d = tmp_path_factory.mktemp("gate_restart")
     paths = {}

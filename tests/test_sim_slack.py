@@ -62,3 +62,16 @@ def test_quasi_static_truth_is_an_equilibrium_of_the_estimators_model(robot):
     assert sim.metadata["slack_samples"] > 0.5 * len(sim)
     assert tau.min() > -1e-7 and np.abs(resid).max() < 1e-8
     np.testing.assert_allclose(tau, sim.tensions_n, atol=1e-7)
+
+
+def test_slack_false_keeps_the_commanded_equilibrium(robot):
+    """``simulate(..., slack=False)``: the commanded equilibrium as the truth, pushing cable and
+    all (a force the estimators' model lacks, for tests of that model error)."""
+    from cablepose.sim.simulate import simulate
+
+    tr = paper_trajectory(rate_hz=2.0, duration_s=20.0)
+    settled, pushing = simulate(robot, tr, None), simulate(robot, tr, None, slack=False)
+    st = solve_statics(robot, robot_controlled(robot, tr.controlled), path_spacing_m=0.005)
+    np.testing.assert_array_equal(pushing.truth, st.xyz_rpy)
+    assert pushing.tensions_n[:, 3].min() < -1.0 and pushing.metadata["slack_samples"] == settled.metadata["slack_samples"]
+    assert settled.tensions_n.min() >= 0 and np.abs(settled.truth - pushing.truth).max() > 1e-4

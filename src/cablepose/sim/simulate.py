@@ -175,13 +175,16 @@ def _slack_lengths(st: StaticsResult) -> np.ndarray:
 
 
 def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, seed: int = 0,
-             path_spacing_m: float = 0.005, streams: StreamConfig | None = None) -> Simulation:
+             path_spacing_m: float = 0.005, streams: StreamConfig | None = None, *, slack: bool = True) -> Simulation:
     """Solve the statics along ``trajectory``, evaluate the models and add the errors.
 
     Where the commanded pose's equilibrium needs a cable to push, that cable hangs slack
     (:func:`cablepose.sim.statics.settle_slack`): the truth is the pose the taut cables hold at
     the paid-out lengths, the slack cable's tension is 0, its length reading is its paid-out
     length (longer than its straight line at the pose) and its swivel follows the straight line.
+    ``slack=False``: the commanded equilibrium instead, pushing cable and all (the simulator
+    before; a truth the estimators' statics cannot balance with tensions >= 0, i.e. a force their
+    model lacks, for tests of that model error).
 
     Samples whose statics did not converge (or whose geometry is invalid) carry NaN readings
     and are counted in the metadata; the run goes on. ``streams``: per-stream rates,
@@ -189,7 +192,8 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
     controlled coordinates interpolated at t - d).
     """
     C_robot = robot_controlled(robot, trajectory.controlled)
-    st = settle_slack(robot, solve_statics(robot, C_robot, path_spacing_m=path_spacing_m))
+    settle = settle_slack if slack else (lambda _robot, result: result)
+    st = settle(robot, solve_statics(robot, C_robot, path_spacing_m=path_spacing_m))
     X = st.xyz_rpy
     Xv = np.where(st.converged[:, None], X, np.nan)
     t_path = np.asarray(trajectory.t, dtype=float)
@@ -205,7 +209,7 @@ def simulate(robot: Robot, trajectory: Trajectory, errors: ErrorConfig | None, s
             if inside.any():
                 C = np.stack([np.interp(times[inside], t_path, C_robot[:, k])
                               for k in range(C_robot.shape[1])], axis=1)
-                s2 = settle_slack(robot, solve_statics(robot, C, path_spacing_m=path_spacing_m))
+                s2 = settle(robot, solve_statics(robot, C, path_spacing_m=path_spacing_m))
             solved.clear()  # one time grid per stream latency: keep the last only
             solved[key] = (inside, s2)
         return solved[key]
