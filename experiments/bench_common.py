@@ -84,6 +84,18 @@ def use_revision(rev: str | None) -> None:
     os.execve(sys.executable, argv, env)
 
 
+def simulate_truth(simulate, *args, legacy_truth: bool = False, **kwargs):
+    """``simulate(*args, **kwargs)``; ``legacy_truth``: the commanded equilibrium as the truth,
+    pushing cables and all (``simulate(slack=False)``), which is what a package from before the
+    slack-cable simulator simulates anyway. Use it to compare a revision's estimators with the
+    working tree's on the same logs (``--rev`` runs the revision's simulator too)."""
+    import inspect
+
+    if legacy_truth and "slack" in inspect.signature(simulate).parameters:
+        kwargs["slack"] = False
+    return simulate(*args, **kwargs)
+
+
 def package_description() -> str:
     import cablepose
 

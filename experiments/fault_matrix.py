@@ -69,7 +69,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_common import is_ok, markdown_table, package_description, run_child, use_revision  # noqa: E402
+from bench_common import (is_ok, markdown_table, package_description, run_child, simulate_truth,  # noqa: E402
+                          use_revision)
 
 MODES = ("dk", "batch", "window", "smooth")
 PAPER_RATE_HZ = 73891 / 3650.0
@@ -294,6 +295,9 @@ def main():
     ap.add_argument("--readme-window-samples", type=int, default=20000,
                     help="rows of the README log for the window mode (slowest; default 20000)")
     ap.add_argument("--rev", default=None, help="run the package as committed at this git revision")
+    ap.add_argument("--legacy-truth", action="store_true",
+                    help="simulate the commanded equilibrium as the truth, pushing cables and all (the simulator "
+                         "before slack cables), so that a revision from before it is compared on the same logs")
     args = ap.parse_args()
     use_revision(args.rev)
 
@@ -311,7 +315,7 @@ def main():
     full = (paper_trajectory(rate_hz=args.rate) if args.robot is None else
             workspace_raster(robot, rate_hz=args.rate, speed_mps=0.01, duration_s=(args.samples + 1) / args.rate))
     traj = Trajectory(full.t[:args.samples], full.controlled[:args.samples], full.description)
-    sim = simulate(robot, traj, errors, seed=args.seed)
+    sim = simulate_truth(simulate, robot, traj, errors, seed=args.seed, legacy_truth=args.legacy_truth)
     print(package_description())
     print(f"simulated {len(sim)} samples of {robot.name} at {args.rate:.2f} Hz, {args.errors} errors, seed "
           f"{args.seed}", flush=True)
@@ -400,6 +404,15 @@ def main():
     print(f"wrote {args.out}")
 
 
+def _has_truth_option() -> bool:
+    """Whether the package's simulator has the slack-cable truth (and ``simulate --truth``)."""
+    import inspect
+
+    from cablepose.sim.simulate import simulate
+
+    return "slack" in inspect.signature(simulate).parameters
+
+
 def run_readme(args, run, tdir):
     """The README's realistic log (its first rows), every sensor set and mode, via the CLI."""
     from cablepose.io.logs import read_log, write_log
@@ -410,7 +423,8 @@ def run_readme(args, run, tdir):
     full = tdir / "readme_full.parquet"
     rc, _, err, sec, _ = run_child([sys.executable, "-c", "import sys; from cablepose.cli import main; "
                                     "sys.exit(main(sys.argv[1:]))", "simulate", "--trajectory", "paper", "--rate",
-                                    "100", "--errors", "realistic", "--seed", "1", "--out", str(full)])
+                                    "100", "--errors", "realistic", "--seed", "1", "--out", str(full)]
+                                   + (["--truth", "commanded"] if args.legacy_truth and _has_truth_option() else []))
     if rc != 0:
         return [("simulate", "-", {"outcome": f"simulate failed: {err.strip()[-200:]}"})]
     import json

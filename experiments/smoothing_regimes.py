@@ -36,21 +36,22 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_common import is_ok, markdown_table, package_description, use_revision  # noqa: E402
+from bench_common import is_ok, markdown_table, package_description, simulate_truth, use_revision  # noqa: E402
 from fault_matrix import _cli, _errors, fmt  # noqa: E402
 
 MODES = ("dk", "batch", "window", "smooth")
 REGIMES = ("quasi_static", "driven", "swing")
 
 
-def quasi_static(robot, duration_s, rate_hz, errors, seed, paths="paper"):
+def quasi_static(robot, duration_s, rate_hz, errors, seed, paths="paper", legacy_truth=False):
     from cablepose.sim.simulate import simulate
     from cablepose.sim.trajectories import Trajectory, paper_trajectory, workspace_raster
 
     full = (paper_trajectory(rate_hz=rate_hz) if paths == "paper" else
             workspace_raster(robot, rate_hz=rate_hz, speed_mps=0.01, duration_s=duration_s))
     n = int(round(duration_s * rate_hz))
-    return simulate(robot, Trajectory(full.t[:n], full.controlled[:n], full.description), errors, seed=seed)
+    return simulate_truth(simulate, robot, Trajectory(full.t[:n], full.controlled[:n], full.description), errors,
+                          seed=seed, legacy_truth=legacy_truth)
 
 
 def dynamic(robot, regime, duration_s, rate_hz, errors, seed, paths="paper"):
@@ -111,6 +112,9 @@ def main():
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--regimes", default=",".join(REGIMES))
     ap.add_argument("--rev", default=None, help="run the package as committed at this git revision")
+    ap.add_argument("--legacy-truth", action="store_true",
+                    help="quasi-static: the commanded equilibrium as the truth, pushing cables and all (the simulator "
+                         "before slack cables), to compare a revision from before it on the same logs")
     ap.add_argument("--robot", default=None, help="robot TOML file (default the prototype); another robot runs "
                     "the regimes' paths scaled into its workspace (simulate_regime(..., paths='workspace'))")
     args = ap.parse_args()
@@ -133,7 +137,8 @@ def main():
     rows, notes = [], []
     for regime in args.regimes.split(","):
         if regime == "quasi_static":
-            sim, why = quasi_static(robot, args.duration, args.rate, errors, args.seed, paths), ""
+            sim, why = quasi_static(robot, args.duration, args.rate, errors, args.seed, paths,
+                                     legacy_truth=args.legacy_truth), ""
         else:
             sim, why = dynamic(robot, regime, args.duration, args.rate, errors, args.seed, paths)
         if sim is None:

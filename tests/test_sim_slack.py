@@ -75,3 +75,22 @@ def test_slack_false_keeps_the_commanded_equilibrium(robot):
     np.testing.assert_array_equal(pushing.truth, st.xyz_rpy)
     assert pushing.tensions_n[:, 3].min() < -1.0 and pushing.metadata["slack_samples"] == settled.metadata["slack_samples"]
     assert settled.tensions_n.min() >= 0 and np.abs(settled.truth - pushing.truth).max() > 1e-4
+
+
+def test_cli_truth_option_selects_the_commanded_equilibrium(tmp_path):
+    """``cablepose simulate --truth commanded`` writes the commanded equilibrium (pushing cable and
+    all) and the default the settled pose: they differ where cable 4 would push."""
+    import pandas as pd
+
+    from cablepose.cli import main
+
+    out = {}
+    for truth in ("settled", "commanded"):
+        path = tmp_path / f"{truth}.csv"
+        assert main(["simulate", "--trajectory", "paper", "--rate", "5", "--duration", "20", "--errors", "none",
+                     "--truth", truth, "--quiet", "--out", str(path)]) == 0
+        out[truth] = pd.read_csv(path)
+    cols = [c for c in out["settled"].columns if c.startswith("gt_")]
+    assert cols
+    diff = (out["settled"][cols] - out["commanded"][cols]).abs().to_numpy()
+    assert diff.max() > 1e-4 and (diff.max(axis=1) == 0).any()

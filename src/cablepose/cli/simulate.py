@@ -192,7 +192,8 @@ def _run(args, robot, errors, streams):
                               progress=not args.quiet, **dyn_kw)
     else:
         tr = _trajectory_quasi_static(args, robot)
-        sim = simulate(robot, tr, errors, seed=args.seed, streams=streams)
+        sim = simulate(robot, tr, errors, seed=args.seed, streams=streams,
+                       slack=getattr(args, "truth", "settled") == "settled")
     return sim
 
 
@@ -269,6 +270,10 @@ def add_parser(sub) -> None:
     s.add_argument("--out", required=True, help="log to write (.csv or .parquet)")
     s.add_argument("--plot", default=None, help="PNG: 3D path, orientation, tensions and the measured channels")
     s.add_argument("--quiet", action="store_true", help="print nothing (no summary, no progress bar)")
+    s.add_argument("--truth", choices=("settled", "commanded"), default="settled",
+                   help="quasi-static truth: 'settled' (default) lets a cable that would have to push hang slack; "
+                        "'commanded' keeps the commanded equilibrium, pushing cable and all (the simulator before "
+                        "slack cables, to reproduce its logs)")
 
     s.add_argument("--startup-poses", type=positive_int, default=None, metavar="K",
                    help="a start-up session instead of a trajectory: K static poses (8 or 27 in the lab's "
