@@ -340,3 +340,45 @@ def test_a_long_log_is_decimated_not_cut_so_a_burst_of_motion_is_not_missed():
     assert seen.samples_used <= 4096
     cut = estimate_wnoa_psd(t, X, cov, max_gap_s=0.055, **kw)  # no thinning possible: windows are skipped
     assert cut.q_at(300.0)[3] < 10 * cut.q_at(100.0)[3]
+
+
+def test_a_jump_is_left_out_of_q_and_not_smoothed_across():
+    """The platform jumps 25 cm between two rows (a knock): the evidence explained the step as
+    motion, q_trans 1e5x too large on the whole log and on the segment holding it (fault matrix
+    jump_25cm: the smoother 1.33x worse than on the log cut at the jump). The jump is found
+    (the step test at the log's own q), the chains restart there, each side gets the q it gets
+    on its own, and the motion factor across the jump gets the loosest q."""
+    rng = np.random.default_rng(31)
+    t = np.arange(8000) * 0.05  # 20 Hz, the fault matrix's rate
+    X, cov = _poses(rng, t, 1e-6, 1e-8)
+    jumped = X.copy()
+    jumped[4000:, 2] += 0.25
+    old = estimate_wnoa_psd(t, jumped, cov, jump_chi2=None)
+    assert old.q_trans > 1e4 * 1e-8 and old.jumps_s == ()  # the failure
+    est = estimate_wnoa_psd(t, jumped, cov)
+    assert est.jumps_s == ((t[3999], t[4000]),)
+    assert "1 jump(s)" in est.describe()
+    halves = [estimate_wnoa_psd(t[s], X[s], cov[s]) for s in (slice(0, 4000), slice(4000, None))]
+    q = est.q_intervals(t)
+    for h in halves:  # each side's q as the side alone gets it
+        rows = (t[:-1] >= h.segments[0].t_start_s) & (t[1:] <= h.segments[-1].t_end_s)
+        np.testing.assert_allclose(q[rows], h.q_intervals(t[(t >= h.segments[0].t_start_s)
+                                                            & (t <= h.segments[-1].t_end_s)]), rtol=1e-12)
+    np.testing.assert_array_equal(q[3999], np.full(6, est.bounds[1]))
+    # the whole-log value (the chains restarted at the jump, not cut) is no longer the jump's
+    assert est.q_trans < 1e-2 * old.q_trans
+
+
+def test_healthy_motion_has_no_jump():
+    """No jump on smooth motion of any speed (the WNOA paths of the other tests, quasi-static to
+    fast), nor on DK rows with heavy-tailed errors: q is the same with the step test off."""
+    t = np.arange(6000) * 0.01
+    for q_rot, q_trans, spikes in [(1e-6, 1e-8, False), (1e-2, 1e-4, True), (1.0, 0.1, True), (1.0, 0.1, False)]:
+        rng = np.random.default_rng(23)
+        X, cov = _poses(rng, t, q_rot, q_trans)
+        if spikes:
+            bad = rng.random(t.size) < 0.03
+            X[bad, :3] += rng.normal(size=(int(bad.sum()), 3)) * 20e-3
+        est = estimate_wnoa_psd(t, X, cov)
+        assert est.jumps_s == ()
+        np.testing.assert_array_equal(est.q_intervals(t), estimate_wnoa_psd(t, X, cov, jump_chi2=None).q_intervals(t))

@@ -136,3 +136,20 @@ def test_the_motion_priors_loosening_leaves_the_channel_gate_its_rounds(robot):
     assert s.stop_reason.count("motion prior loosened") == 1
     assert "dropped:l2" in s.flags[200]
     assert s.status[200].ok
+
+
+def test_no_fit_reaches_across_a_jump(robot):
+    """The platform jumps (a 25 cm step of every length at row 300): with the jump's time as a
+    cut (the smoother passes the WNOA estimate's jumps), each side's second derivatives are its
+    own stretch's, as if the log were cut there; without it the fits around the step read it as
+    tens of m/s^2 and the statics rows of the rows within a second of it were dropped (fault
+    matrix jump_25cm smooth: 4.4 mm after the jump against 0.7 mm on the log cut in two)."""
+    t, Z = _log(robot)
+    Z[300:, :robot.n_cables] += 0.25
+    S = statics_motion_sigmas(robot, t, Z, cuts_s=[t[300]])
+    acc = channel_accelerations(robot, t, Z)
+    assert acc[290:310, 0].max() > 10.0  # the failure: the step read as motion
+    for sl in (slice(0, 300), slice(300, None)):
+        np.testing.assert_allclose(S[sl], statics_motion_sigmas(robot, t[sl], Z[sl]), rtol=1e-12)
+    np.testing.assert_array_equal(motion_segments(t, 1.0, [t[300]]), [0, 300, t.size])
+    np.testing.assert_array_equal(motion_segments(t, 1.0, [t[0], t[-1] + 1]), [0, t.size])

@@ -293,7 +293,7 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION
     return _channel_accelerations(robot, t, Z, scales_s, k, kernel)[0]
 
 
-def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None):
+def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None, cuts_s=()):
     """:func:`channel_accelerations`, (N, m) bool the readings it took for spikes, and (N, m) bool
     the rows inside a gap of the channel's readings (or before its first, after its last one by
     more than half a gap)."""
@@ -316,7 +316,7 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None):
         if not dt > 0:
             continue
         gap = max(MOTION_GAP_STEPS * dt, float(np.min(scales_s)))
-        segs = motion_segments(tj, gap)
+        segs = motion_segments(tj, gap, cuts_s)
         keep = ~reading_spikes(z, segs, MOTION_OUTLIER_K * std[j], tj)
         if not keep.all():  # the spikes are missing readings (a lone spike is no gap)
             spikes[rows[~keep], j] = True
@@ -324,7 +324,7 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None):
         tb, zb, which = _binned(tj, z)  # the readings' 10 ms bin means (a faster channel), else themselves
         if tb.size < 4:
             continue
-        segs = motion_segments(tb, gap)
+        segs = motion_segments(tb, gap, cuts_s)
         dtb = float(np.median(np.diff(tb)))
         best = np.zeros(tb.size)
         floor = np.full(tb.size, np.inf)
@@ -350,11 +350,15 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None):
     return out, spikes, in_gap
 
 
-def motion_segments(t, gap_s: float) -> np.ndarray:
+def motion_segments(t, gap_s: float, cuts_s=()) -> np.ndarray:
     """(K + 1,) the bounds of the stretches of one channel's reading times ``t`` (increasing)
-    between spacings longer than ``gap_s``: stretch k is ``t[b[k]:b[k + 1]]``."""
+    between spacings longer than ``gap_s`` and at the times ``cuts_s`` (a stretch starts at the
+    first reading at or after each): stretch k is ``t[b[k]:b[k + 1]]``."""
     t = np.asarray(t, dtype=float)
     inner = np.flatnonzero(np.diff(t) > gap_s) + 1
+    if len(cuts_s):
+        inner = np.union1d(inner, np.searchsorted(t, np.asarray(cuts_s, dtype=float)))
+        inner = inner[(inner > 0) & (inner < t.size)]
     return np.concatenate([[0], inner, [t.size]]).astype(int)
 
 
@@ -405,7 +409,7 @@ def _segment_second_derivative(t, z, bounds, half: int, stride: int, kernel: str
 
 
 def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION_K,
-                          kernel: str | None = None) -> np.ndarray:
+                          kernel: str | None = None, cuts_s=()) -> np.ndarray:
     """(N, 6) std per unit weight of the statics rows at every row of a log (issue 21): the
     declared model error (:func:`statics_sigmas`) plus the platform's inertial wrench that a
     static equilibrium leaves out, from the motion the row's neighbours show
@@ -423,12 +427,14 @@ def statics_motion_sigmas(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION
     swing's acceleration passes through zero twice a period; those rows are not static). Rows
     with no usable channel (fewer than 4 finite readings in every window, or inside a gap of every
     channel's readings: a logger gap, where nothing shows the motion) get an infinite std (no
-    statics there). ``kernel``: as :func:`channel_accelerations`."""
+    statics there). ``kernel``: as :func:`channel_accelerations`. ``cuts_s``: times (s) where
+    the platform jumped (e.g. ``PsdEstimate.jumps_s``' second times): no fit reaches across one,
+    as across a gap (the log cut in two there)."""
     Z = np.asarray(Z, dtype=float)
     N = Z.shape[0]
     n = robot.n_cables
     base = statics_sigmas(robot)
-    acc, spikes, in_gap = _channel_accelerations(robot, t, Z, scales_s, k, kernel)
+    acc, spikes, in_gap = _channel_accelerations(robot, t, Z, scales_s, k, kernel, cuts_s)
     g = float(np.linalg.norm(GRAVITY_MPS2))
     with np.errstate(invalid="ignore"):
         lengths = acc[:, :n]

@@ -63,6 +63,7 @@ SEGMENT_MODES = ("auto", "single")
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
 _RESTART = 1e8  # process-noise inflation of a link across a long gap
+JUMP_CHI2 = 2e2  # a step statistic (_step_chi2) beyond this at the log's own q is a jump
 RHO_MIN = 1e-10  # smallest q dt^3 / (12 r) evaluated (the numerical floor of q, see _Windows)
 
 
@@ -89,6 +90,9 @@ class PsdEstimate:
     mode: str
     groups: tuple[tuple[int, ...], ...] = field(default=ISOTROPIC)
     bounds: tuple[float, float] = (1e-10, 1e4)
+    #: (t before, t after) (s) of each jump left out of the estimate (``jump_chi2``): the rows
+    #: on either side of the transition whose step the motion cannot explain
+    jumps_s: tuple[tuple[float, float], ...] = ()
 
     @property
     def q_rot(self) -> float:
@@ -106,9 +110,14 @@ class PsdEstimate:
         return np.stack([s.q for s in self.segments])[idx]
 
     def q_intervals(self, t_s) -> np.ndarray:
-        """q (N-1, 6) for the motion factor between samples k and k+1 (the segment of sample k)."""
+        """q (N-1, 6) for the motion factor between samples k and k+1 (the segment of sample k);
+        across a jump (``jumps_s``) the search's upper bound: the motion on the two sides is
+        not tied together (as in the log cut in two at the jump)."""
         t = np.asarray(t_s, dtype=float)
-        return self.q_at(t[:-1])
+        q = self.q_at(t[:-1])
+        for t0, t1 in self.jumps_s:
+            q[(t[:-1] >= t0) & (t[1:] <= t1)] = self.bounds[1]
+        return q
 
     def describe(self) -> str:
         def fmt(q):
@@ -116,6 +125,9 @@ class PsdEstimate:
 
         head = (f"WNOA prior PSD by maximum likelihood over {self.samples_used} DK samples ({self.mode}): "
                 f"whole log {fmt(self.q)}")
+        if self.jumps_s:
+            head += (f"; {len(self.jumps_s)} jump(s) left out and not smoothed across (t "
+                     + ", ".join(f"{b:.2f}" for _, b in self.jumps_s) + " s)")
         if len(self.segments) == 1:
             flag = " (at a search bound)" if self.segments[0].at_bound else ""
             return head + flag
@@ -628,12 +640,107 @@ def _upper_bound(win: _Windows, groups, block: np.ndarray, nb: int, logq: np.nda
     return np.where(top, log_hi, lo)
 
 
-def _student_weights(t, y, r, q, groups, nu, weights):
+def _blocks(n: int, breaks) -> np.ndarray:
+    """Block id (n,) of each sample: a new block after every True of ``breaks`` (n-1,)."""
+    if breaks is None or n < 2:
+        return np.zeros(n, dtype=int)
+    return np.concatenate([[0], np.cumsum(np.asarray(breaks, dtype=int))])
+
+
+#: rows on each side of a transition fitted by :func:`_step_chi2`
+JUMP_ROWS = 8
+
+
+def _step_chi2(t, y, r, q, groups, rows: int = JUMP_ROWS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step tests at every transition k -> k+1, each (G, N-1): :func:`_step_chi2_on` with the
+    nearest ``rows // 2`` rows on each side (near: it places a step), with the next ``rows // 2``
+    (far), and the chi2 of the difference of their two steps (agree). A jump shows in near and
+    far alike (agree small); a spike (one row far off its covariance) only in the one whose
+    rows hold it (agree as large as that one)."""
+    h = max(2, rows // 2)
+    near, dn, vn = _step_chi2_on(t, y, r, q, groups, 0, h)
+    far, df, vf = _step_chi2_on(t, y, r, q, groups, h, 2 * h)
+    with np.errstate(invalid="ignore"):
+        z2 = np.where(np.isfinite(vn + vf), (dn - df) ** 2 / (vn + vf), 0.0)
+    agree = np.stack([z2[:, list(axes)].sum(axis=1) for axes in groups])
+    return near, far, agree
+
+
+def _step_chi2_on(t, y, r, q, groups, j0: int, j1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step test at every transition k -> k+1 (G, N-1): a constant-velocity line is fitted
+    by weighted least squares (weights 1 / r) to the rows k - j (j0 <= j < j1) before and k + 1 +
+    j after, both lines are extrapolated to the transition's midpoint, and their difference d
+    is whitened per axis by the two fits' variances plus the motion the WNOA prior with PSD q
+    (C,) allows over each side's span T (q T^3 / 3); the group's chi2 is the sum over its axes
+    (about chi2 with one dof per axis on healthy motion), 0 where a side has fewer than 2
+    readings; with the steps d (N-1, C) and their variances (N-1, C; inf there)."""
+    n, C = y.shape
+    out = np.zeros((len(groups), max(n - 1, 0)))
+    if n < 4:
+        return out, np.zeros((max(n - 1, 0), C)), np.full((max(n - 1, 0), C), np.inf)
+    valid = np.isfinite(y) & np.isfinite(r) & (r > 0)
+    w = np.where(valid, 1.0 / np.where(valid, r, 1.0), 0.0)
+    yv = np.where(valid, y, 0.0)
+    k = np.arange(n - 1)
+    tm = 0.5 * (t[:-1] + t[1:])
+    sides = []
+    for side in (-1, 1):
+        S0, S1, S2, Y0, Y1 = (np.zeros((n - 1, C)) for _ in range(5))
+        span = np.zeros(n - 1)
+        for j in range(j0, j1):
+            i = k - j if side < 0 else k + 1 + j
+            inside = (i >= 0) & (i < n)
+            ii = np.clip(i, 0, n - 1)
+            u = np.where(inside, t[ii] - tm, 0.0)
+            wi = np.where(inside[:, None], w[ii], 0.0)
+            S0 += wi
+            S1 += wi * u[:, None]
+            S2 += wi * (u * u)[:, None]
+            Y0 += wi * yv[ii]
+            Y1 += wi * (u[:, None] * yv[ii])
+            span = np.maximum(span, np.where(inside, np.abs(u), 0.0))
+        det = S0 * S2 - S1 * S1
+        good = (det > 1e-12 * np.maximum(S0 * S2, 1e-300)) & (S0 > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            level = np.where(good, (S2 * Y0 - S1 * Y1) / np.where(good, det, 1.0), 0.0)
+            var = np.where(good, S2 / np.where(good, det, 1.0), np.inf)
+        sides.append((level, var + np.asarray(q, dtype=float)[None, :] * (span**3 / 3.0)[:, None], good))
+    (yl, vl, gl), (yr, vr, gr) = sides
+    good = gl & gr
+    with np.errstate(invalid="ignore"):
+        z2 = np.where(good, (yl - yr) ** 2 / (vl + vr), 0.0)
+    for g, axes in enumerate(groups):
+        out[g] = z2[:, list(axes)].sum(axis=1)
+    return out, np.where(good, yl - yr, 0.0), np.where(good, vl + vr, np.inf)
+
+
+def _jump_transitions(near: np.ndarray, far: np.ndarray, agree: np.ndarray, limit: float,
+                      rows: int = JUMP_ROWS) -> np.ndarray:
+    """The transitions (indices) of the jumps from the step tests of :func:`_step_chi2` (each
+    (G, N-1)): where near and far both exceed ``limit`` in a group and agree on the step (their
+    difference's chi2 below a quarter of either). Runs of such transitions less than ``rows``
+    apart are one jump (the fits next to a jump see it too), placed at the largest near test
+    within the run and ``rows // 2`` transitions around it."""
+    if not near.size:
+        return np.zeros(0, dtype=int)
+    both = np.minimum(near, far)
+    hit = np.flatnonzero(((both > limit) & (agree < 0.25 * both)).any(axis=0))
+    if not hit.size:
+        return hit
+    loc = near.max(axis=0)
+    h = max(2, rows // 2)
+    out = []
+    for run in np.split(hit, np.flatnonzero(np.diff(hit) >= rows) + 1):
+        a, b = max(0, int(run[0]) - h), min(loc.size, int(run[-1]) + h + 1)
+        out.append(a + int(np.argmax(loc[a:b])))
+    return np.asarray(out, dtype=int)
+
+def _student_weights(t, y, r, q, groups, nu, weights, breaks=None):
     """Row weights (N, C) in (0, 1] of Student-t measurement errors (nu dof) given the linear
     posterior mean at PSD q (C,) and the current weights (variances r / weights):
     (nu + d) / (nu + chi2) per group of d axes, chi2 the squared residual of the row in that
     group whitened by r; rows without a reading keep 1."""
-    ch = _Chains(np.diff(t), y.T, (r / weights).T, np.zeros(t.size, dtype=int))
+    ch = _Chains(np.diff(t), y.T, (r / weights).T, _blocks(t.size, breaks))
     _, mean = ch.neg2_loglik_steps(np.repeat(np.asarray(q, dtype=float)[:, None], max(t.size - 1, 0), axis=1),
                                    want_mean=True)
     w = np.ones_like(r)
@@ -667,6 +774,7 @@ def estimate_wnoa_psd(
     robust: float | None = 4.0,
     robust_iterations: int = 3,
     confidence: float | None = 0.95,
+    jump_chi2: float | None = JUMP_CHI2,
 ) -> PsdEstimate:
     """Choose the WNOA PSD q from a log's DK outputs by type-II maximum likelihood.
 
@@ -798,25 +906,65 @@ def estimate_wnoa_psd(
         ll = float(-0.5 * win.neg2(q[:, block]).sum())
         return logq, q, ll
 
-    logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
-    weights = np.ones_like(r)
-    if robust is not None:
-        # Student-t measurement errors as a scale mixture of Gaussians (EM / IRLS): each row's
-        # variance per group is divided by its weight (nu + d) / (nu + chi2), chi2 the row's
-        # squared residual to the linear posterior mean at the current q, whitened by the DK
-        # covariance; weights are capped at 1, so the robot file's sigmas are never tightened
-        for _ in range(int(robust_iterations)):
-            w_new = _student_weights(tk, y, r, q1[:, 0], groups, float(robust), weights)
-            if np.allclose(w_new, weights, rtol=0.0, atol=1e-3):
-                break
-            weights = w_new
-            win, tg = evidence_table(r / weights)
-            logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+    jumps = np.zeros(0, dtype=int)
+    for attempt in range(2):
+        if attempt:
+            win, tg = evidence_table(r)
+        logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+        weights = np.ones_like(r)
+        if robust is not None:
+            # Student-t measurement errors as a scale mixture of Gaussians (EM / IRLS): each row's
+            # variance per group is divided by its weight (nu + d) / (nu + chi2), chi2 the row's
+            # squared residual to the linear posterior mean at the current q, whitened by the DK
+            # covariance; weights are capped at 1, so the robot file's sigmas are never tightened
+            for _ in range(int(robust_iterations)):
+                w_new = _student_weights(tk, y, r, q1[:, 0], groups, float(robust), weights, breaks)
+                if np.allclose(w_new, weights, rtol=0.0, atol=1e-3):
+                    break
+                weights = w_new
+                win, tg = evidence_table(r / weights)
+                logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1)
+        if attempt or jump_chi2 is None:
+            break
+        # a jump (a knock, a re-homed encoder): a transition the whole log's own q, the loosest
+        # single value its motion needs, still cannot explain is not motion to learn from; the
+        # chains restart there as at a long gap and q is estimated again without it
+        jumps = _jump_transitions(*_step_chi2(tk, y, r, q1[:, 0], groups), float(jump_chi2))
+        jumps = jumps[~breaks[jumps]]
+        if not jumps.size:
+            break
+        breaks = breaks.copy()
+        breaks[jumps] = True
+    jumps_s = tuple((float(tk[j]), float(tk[j + 1])) for j in jumps)
     if confidence is not None:
         logq1, q1, ll1 = fit(np.zeros(win.W, dtype=int), 1, upper=True, logq=logq1)
     single = (segment(0, win.W, logq1[:, 0], q1[:, 0]),)
+    if jumps_s and segments == "auto":
+        # each piece between jumps estimated on its own, as the log cut at the jumps would be:
+        # a segment holding a jump's neighbourhood otherwise keeps a q the other side needs
+        edges = [-np.inf] + [b for _, b in jumps_s] + [np.inf]
+        segs, lls, n_used = [], 0.0, 0
+        opts = dict(measurement_std=measurement_std, segments=segments, window_s=window_s,
+                    min_segment_s=min_segment_s, per_axis=per_axis, bounds=bounds, penalty=penalty,
+                    chain_samples=chain_samples, max_samples=max_samples, max_gap_s=max_gap_s, robust=robust,
+                    robust_iterations=robust_iterations, confidence=confidence, jump_chi2=None)
+        for a_s, b_s in zip(edges[:-1], edges[1:]):
+            piece = (t >= a_s) & (t < b_s)
+            try:
+                e = estimate_wnoa_psd(t[piece], X[piece], None if C is None else C[piece], **opts)
+            except ValueError:  # fewer than 3 usable rows: the whole log's q there
+                inside = (tk >= a_s) & (tk < b_s)
+                if inside.any():
+                    segs.append(PsdSegment(float(tk[inside][0]), float(tk[inside][-1]), q1[:, 0], int(inside.sum()),
+                                           single[0].at_bound))
+                continue
+            segs.extend(e.segments)
+            lls += e.segmented_log_likelihood
+            n_used += e.samples_used
+        return PsdEstimate(q1[:, 0], ll1, tuple(segs), lls, used,
+                           f"auto: {len(segs)} segments between {len(jumps_s)} jump(s)", groups, (lo, hi), jumps_s)
     if segments == "single" or tk[-1] - tk[0] < 2 * min_segment_s:
-        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi))
+        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "single q", groups, (lo, hi), jumps_s)
 
     # 2) change points: exact partition of cells of window_s minimizing
     #    sum_segments min_q (-2 log L) + penalty per segment (dynamic programme over the grid table)
@@ -848,14 +996,14 @@ def estimate_wnoa_psd(
     while len(cuts) > 2 and c_end[-1] - c_start[cuts[-2]] < min_segment_s:
         del cuts[-2]
     if len(cuts) == 2:
-        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "auto: one segment", groups, (lo, hi))
+        return PsdEstimate(q1[:, 0], ll1, single, ll1, used, "auto: one segment", groups, (lo, hi), jumps_s)
     # 3) refine every segment's q (vectorized golden section over (group, segment))
     block = np.searchsorted(np.array(cuts[1:-1]), cell, side="right")
     nb = len(cuts) - 1
     logq, q, lls = fit(block, nb, upper=True)
     wb = np.concatenate([[0], np.flatnonzero(np.diff(block)) + 1, [win.W]])
     segs = tuple(segment(wb[b], wb[b + 1], logq[:, b], q[:, b]) for b in range(nb))
-    return PsdEstimate(q1[:, 0], ll1, segs, lls, used, f"auto: {nb} segments", groups, (lo, hi))
+    return PsdEstimate(q1[:, 0], ll1, segs, lls, used, f"auto: {nb} segments", groups, (lo, hi), jumps_s)
 
 
 # --- long gaps: the learned q is not trusted to be stiffer than the kinematic reach ------------

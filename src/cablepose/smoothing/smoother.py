@@ -848,7 +848,8 @@ def smooth_trajectory(
         tilt = float(np.arccos(np.clip(np.nanmin(R0[:, 2, 2]), -1.0, 1.0))) if pinned_z else 0.0
         srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
                                      ) if share else robot
-        ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
+        cuts = [b for _, b in psd_est.jumps_s] if psd_est is not None else ()  # no motion fit across a jump
+        ssig = (statics_motion_sigmas(srobot, t, Zg, cuts_s=cuts) if p.statics_motion else
                 np.tile(statics_sigmas(srobot), (N, 1)) if share or (dynamics and statics) else None)
         if dynamics and statics:  # the equilibrium's model error shares the Newton-Euler rows' correlation time
             ssig = ssig * statics_correlation_scale(t)[:, None]
