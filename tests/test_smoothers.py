@@ -233,10 +233,11 @@ def test_given_psd_is_used_and_recorded(robot, clean):
 
 
 def test_a_jump_breaks_the_motion_prior_instead_of_smearing_over_its_neighbours(robot):
-    """A 25 cm platform jump: the WNOA factor across it is beyond the motion prior's own
-    chi-square gate, so it is loosened (flag motion_break) before any channel is judged; the
-    rows around the jump keep their readings and their accuracy (before: 1.56 cm off on ok
-    rows, 15 rows to recover before the jump)."""
+    """A 25 cm platform jump: the q estimate finds it and gives the WNOA factor across it the
+    loosest q (flag motion_break; with a given q the factor is beyond the motion prior's own
+    chi-square gate and loosened before any channel is judged); the rows around the jump keep
+    their readings and their accuracy (before: 1.56 cm off on ok rows, 15 rows to recover
+    before the jump)."""
     from cablepose.sim import faults as F
 
     full = paper_trajectory(rate_hz=20.24)
@@ -244,15 +245,22 @@ def test_a_jump_breaks_the_motion_prior_instead_of_smearing_over_its_neighbours(
     tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
     err = load_errors(robot, "table3_gaussian")
     J = F.jump(robot, tr, err, 1, n // 2, offset_m=(0.0, 0.0, 0.25))
-    s = smooth_trajectory(robot, J.t, J.measurements, marginals=True)
-    assert "motion prior loosened" in s.stop_reason
-    assert "motion_break" in s.flags[n // 2] and "motion_break" in s.flags[n // 2 - 1]
-    e = np.linalg.norm(s.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
-    ok = np.array([x.ok for x in s.status])
-    near = np.arange(n // 2 - 20, n // 2 + 20)
-    assert ok[near].mean() >= 0.9
-    assert np.nanmax(np.where(ok[near], e[near], np.nan)) < 0.01
-    assert sum("dropped" in f for f in s.flags[near]) <= 2
+    from cablepose.smoothing.motion import MotionPrior
+
+    for prior in (None, MotionPrior(psd=(1e-3,) * 6)):
+        s = smooth_trajectory(robot, J.t, J.measurements, marginals=True,
+                              **({} if prior is None else {"prior": prior}))
+        if prior is None:
+            assert s.psd.jumps_s == ((J.t[n // 2 - 1], J.t[n // 2]),)
+        else:
+            assert "motion prior loosened" in s.stop_reason
+        assert "motion_break" in s.flags[n // 2] and "motion_break" in s.flags[n // 2 - 1]
+        e = np.linalg.norm(s.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
+        ok = np.array([x.ok for x in s.status])
+        near = np.arange(n // 2 - 20, n // 2 + 20)
+        assert ok[near].mean() >= 0.9
+        assert np.nanmax(np.where(ok[near], e[near], np.nan)) < 0.01
+        assert sum("dropped" in f for f in s.flags[near]) <= 2
 
 
 def test_smoother_gate_keeps_a_sparse_ahrs_against_time_correlated_swivel_errors(robot):

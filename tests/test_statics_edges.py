@@ -42,9 +42,10 @@ def test_rows_inside_a_logger_gap_have_no_statics_rows(robot):
 
 def test_no_fit_reaches_across_a_gap_in_a_channel(robot):
     """A length accelerating at 0.5 m/s^2 until a 5 s NaN run, then at rest: each side's fitted
-    second derivative is its own stretch's (as if the log were cut there); a fit reaching across
-    the run (readings 5 s apart, the path's turn in between unseen) mixed the two. Rows inside
-    the run take the larger of its edges' values."""
+    second derivative is its own stretch's; a fit reaching across the run (readings 5 s apart,
+    the path's turn in between unseen) mixed the two. Away from the run's edges the values are
+    those of the log cut there; next to them, those of the nearest whole window (below). Rows
+    inside the run take the larger of its edges' values."""
     t = 0.05 * np.arange(601)
     Z = np.tile(np.r_[np.full(robot.n_cables, 1.5), np.full(robot.n_cables, 0.2), 0.01, -0.02, 0.3], (t.size, 1))
     Z[:300, 1] = 1.2 + 0.25 * t[:300] ** 2
@@ -52,8 +53,10 @@ def test_no_fit_reaches_across_a_gap_in_a_channel(robot):
     acc = channel_accelerations(robot, t, Z)
     before = channel_accelerations(robot, t[:300], Z[:300])
     after = channel_accelerations(robot, t[400:], Z[400:])
-    np.testing.assert_allclose(acc[:300, 1], before[:, 1], rtol=1e-12)
-    np.testing.assert_allclose(acc[400:, 1], after[:, 1], rtol=1e-12)
+    edge = int(round(1.0 / 0.05))  # the widest fit's half-width in rows
+    np.testing.assert_allclose(acc[:300 - edge, 1], before[:-edge, 1], rtol=1e-12)
+    np.testing.assert_allclose(acc[400 + edge:, 1], after[edge:, 1], rtol=1e-12)
+    np.testing.assert_allclose(acc[300 - edge:300, 1], 0.5, rtol=1e-6)
     np.testing.assert_allclose(acc[:300, 1], 0.5, rtol=1e-6)
     assert (acc[400:, 1] < 0.05).all()
     # inside the run the channel shows nothing: no less motion than at its edges
@@ -124,32 +127,69 @@ def test_the_motion_priors_loosening_leaves_the_channel_gate_its_rounds(robot):
     from cablepose.sim import faults as F
     from cablepose.sim.errors import load_errors
     from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.motion import MotionPrior
     from cablepose.smoothing.smoother import smooth_trajectory
 
+    J_q = [1e-3] * 6  # a loose q, given: the motion gate loosens the jump's intervals
     full = paper_trajectory(rate_hz=20.24)
     n = 1200
     tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
     J = F.jump(robot, tr, load_errors(robot, "table3_gaussian"), 1, n // 2, offset_m=(0.0, 0.0, 0.25))
     Z = J.measurements.copy()
     Z[200, 1] += 0.10
-    s = smooth_trajectory(robot, J.t, Z, marginals=False, max_gate_rounds=1)  # one round: the loosening's
+    # q given (not estimated: the estimate finds the jump and sets its interval loose itself)
+    prior = MotionPrior(psd=tuple(J_q))
+    s = smooth_trajectory(robot, J.t, Z, marginals=False, max_gate_rounds=1, prior=prior)  # one round: the loosening's
     assert s.stop_reason.count("motion prior loosened") == 1
     assert "dropped:l2" in s.flags[200]
     assert s.status[200].ok
+    # q estimated: the jump is left out of it and not smoothed across, no loosening is needed
+    e = smooth_trajectory(robot, J.t, Z, marginals=False, max_gate_rounds=1)
+    assert "1 jump(s)" in e.psd.describe() and e.psd.jumps_s[0][1] == J.t[n // 2]
+    assert e.stop_reason.count("motion prior loosened") == 0
+    assert "dropped:l2" in e.flags[200]
+    assert e.status[200].ok
 
 
 def test_no_fit_reaches_across_a_jump(robot):
     """The platform jumps (a 25 cm step of every length at row 300): with the jump's time as a
     cut (the smoother passes the WNOA estimate's jumps), each side's second derivatives are its
     own stretch's, as if the log were cut there; without it the fits around the step read it as
-    tens of m/s^2 and the statics rows of the rows within a second of it were dropped (fault
-    matrix jump_25cm smooth: 4.4 mm after the jump against 0.7 mm on the log cut in two)."""
+    tens of m/s^2 and the statics rows within a second of it were dropped (fault matrix
+    jump_25cm smooth: 4.4 mm after the jump against 0.7 mm on the log cut in two)."""
     t, Z = _log(robot)
-    Z[300:, :robot.n_cables] += 0.25
-    S = statics_motion_sigmas(robot, t, Z, cuts_s=[t[300]])
-    acc = channel_accelerations(robot, t, Z)
-    assert acc[290:310, 0].max() > 10.0  # the failure: the step read as motion
+    n = robot.n_cables
+    Z[300:, :n] += 0.25
+    cut = [t[300]]
+    acc = channel_accelerations(robot, t, Z, cuts_s=cut)
     for sl in (slice(0, 300), slice(300, None)):
-        np.testing.assert_allclose(S[sl], statics_motion_sigmas(robot, t[sl], Z[sl]), rtol=1e-12)
-    np.testing.assert_array_equal(motion_segments(t, 1.0, [t[300]]), [0, 300, t.size])
+        np.testing.assert_allclose(acc[sl], channel_accelerations(robot, t[sl], Z[sl]), rtol=1e-12)
+    assert channel_accelerations(robot, t, Z)[290:310, :n].max() > 10.0  # the failure: the step read as motion
+    S, S0 = statics_motion_sigmas(robot, t, Z, cuts_s=cut), statics_motion_sigmas(robot, t, Z)
+    near = slice(280, 320)
+    assert statics_rows_worth(robot, S[near]).all() and not statics_rows_worth(robot, S0[290:310]).any()
+    assert (S[near] <= 2.0 * S[np.r_[0:280, 320:t.size]].max(axis=0)).all()  # as on the rest of the log
+    np.testing.assert_array_equal(motion_segments(t, 1.0, cut), [0, 300, t.size])
     np.testing.assert_array_equal(motion_segments(t, 1.0, [t[0], t[-1] + 1]), [0, t.size])
+
+
+def test_rows_next_to_a_short_nan_run_keep_their_std(robot):
+    """A channel's 2.5 s NaN run (the fault matrix's nan_runs): the rows next to it keep the
+    statics std they have on the log without the run, where the fits' windows moved off the run
+    keep their length (a window cut at the run has fewer readings and a larger std: 177 rows the
+    run did not touch got another std, dk's untouched ratio 1.000 -> 1.001). The log's own ends
+    keep their one-sided windows."""
+    t, Z = _log(robot)
+    clean = statics_motion_sigmas(robot, t, Z)
+    Zr = Z.copy()
+    Zr[500:550, 2] = np.nan
+    S = statics_motion_sigmas(robot, t, Zr)
+    A, A0 = channel_accelerations(robot, t, Zr), channel_accelerations(robot, t, Z)
+    near = np.r_[470:500, 550:580]
+    np.testing.assert_allclose(S[near], clean[near], rtol=1e-12)
+    # the run's channel next to the run: the nearest whole window's fit (its std the clean one's)
+    np.testing.assert_allclose(A[480:500, 2], A[479, 2], rtol=1e-12)
+    assert np.isclose(A[near, 2], A0[near, 2], rtol=1e-12).mean() > 0.9  # mostly the floor, the clean one
+    # a cut (a jump) is a log's end: one-sided windows there, as on the log cut in two
+    cut = channel_accelerations(robot, t, Z, cuts_s=[t[500]])
+    np.testing.assert_allclose(cut[:500], channel_accelerations(robot, t[:500], Z[:500]), rtol=1e-12)

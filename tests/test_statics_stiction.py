@@ -51,10 +51,15 @@ def test_statics_rows_do_not_pass_a_held_swivel_to_the_position(robot, paper_log
     assert (np.abs(on.xyz_rpy[:, :3] - sim.truth[:, :3]) <= 3.0 * std).all(axis=1).mean() > 0.99
 
 
-def test_widened_swivels_stay_widened_after_the_motion_prior_is_loosened(robot, paper_log):
+def test_widened_swivels_stay_widened_after_the_motion_prior_is_loosened(robot, paper_log, monkeypatch):
     """A 25 cm jump (the fault matrix's jump_25cm) loosens the motion prior at the jump, which
     builds the smoother's problem again: the widened readings lost their widening there, and the
-    statics rows' gain was gone on that log (0.0702 cm without them, 0.0705 with them)."""
+    statics rows' gain was gone on that log (0.0702 cm without them, 0.0705 with them). The q
+    estimate's step test is off here (it finds this jump and gives its interval the loosest q
+    itself, so no loosening is needed): a jump it does not see."""
+    import cablepose.smoothing.psd as psd
+
+    monkeypatch.setattr(psd, "_jump_transitions", lambda *a, **k: np.zeros(0, dtype=int))
     traj, errors, _ = paper_log
     fault = jump(robot, traj, errors, 1, ROWS // 2, offset_m=(0.0, 0.0, 0.25))
     off = _smooth(robot, fault.t, fault.measurements, False)

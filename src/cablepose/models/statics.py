@@ -271,7 +271,7 @@ def _second_derivative(t: np.ndarray, z: np.ndarray, half: int, stride: int, ker
 
 
 def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION_K,
-                          kernel: str | None = None):
+                          kernel: str | None = None, cuts_s=()):
     """Each channel's significant second derivative at every row, from its neighbours' readings.
 
     For each channel of ``Z`` (N, m; NaN = not used), on its own finite readings (a sparse AHRS
@@ -289,8 +289,9 @@ def channel_accelerations(robot: Robot, t, Z, scales_s=MOTION_SCALES_S, k=MOTION
     out of the fits (and of the bins). Angles (swivels, attitude) are unwrapped first. Returns
     (N, m), in the channel's unit / s^2 (NaN for a channel with fewer than 4 readings or bins).
     ``kernel``: ``"numba"`` fits with the compiled twin, ``"numpy"`` with the numpy reference
-    (equal to rounding); None: the compiled one when registered."""
-    return _channel_accelerations(robot, t, Z, scales_s, k, kernel)[0]
+    (equal to rounding); None: the compiled one when registered. ``cuts_s``: times no fit reaches
+    across (a jump, :func:`statics_motion_sigmas`)."""
+    return _channel_accelerations(robot, t, Z, scales_s, k, kernel, cuts_s)[0]
 
 
 def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None, cuts_s=()):
@@ -325,6 +326,7 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None, 
         if tb.size < 4:
             continue
         segs = motion_segments(tb, gap, cuts_s)
+        gap_edges = motion_segments(tb, gap)[1:-1]  # the stretches' edges at a gap (not at a cut)
         dtb = float(np.median(np.diff(tb)))
         best = np.zeros(tb.size)
         floor = np.full(tb.size, np.inf)
@@ -332,7 +334,7 @@ def _channel_accelerations(robot: Robot, t, Z, scales_s, k, kernel: str | None, 
         for h, kh in zip(scales_s, ks):
             half = max(2, int(round(h / dtb)))
             stride = max(1, half // _MOTION_POINTS)
-            d2, sd = _segment_second_derivative(tb, zb, segs, half, stride, kernel)
+            d2, sd = _segment_second_derivative(tb, zb, segs, half, stride, kernel, gap_edges)
             sd = sd * std[j]
             sig = np.isfinite(d2) & (np.abs(d2) > kh * sd)
             best = np.where(sig, np.maximum(best, np.abs(np.nan_to_num(d2))), best)
@@ -395,16 +397,31 @@ def reading_spikes(z, bounds, limit, t=None) -> np.ndarray:
     return out
 
 
-def _segment_second_derivative(t, z, bounds, half: int, stride: int, kernel: str | None):
+def _segment_second_derivative(t, z, bounds, half: int, stride: int, kernel: str | None, full_at=()):
     """:func:`_second_derivative` on each stretch of ``bounds`` (:func:`motion_segments`) alone:
-    no fit reaches across a gap (NaN d2 and inf std on a stretch of fewer than 4 readings)."""
+    no fit reaches across a gap (NaN d2 and inf std on a stretch of fewer than 4 readings).
+    Next to a stretch edge in ``full_at`` (a gap in the channel's readings, not the log's ends
+    nor a cut) the rows whose window the edge truncates take the fit of the nearest row with a
+    whole window inside the stretch (the same quadratic over a window of the same length moved
+    off the edge; its second derivative is one coefficient, its std that of the whole window):
+    a truncated window's fewer readings raised its std, so rows next to a short NaN run got
+    another statics std than on the log without the run (fault matrix nan_runs dk: 177 rows
+    the run did not touch)."""
     if bounds.size == 2:
         return _second_derivative(t, z, half, stride, kernel)
     d2 = np.full(t.size, np.nan)
     s = np.full(t.size, np.inf)
+    last = -half + ((2 * half) // stride) * stride  # the window's largest offset
+    full = set(int(e) for e in full_at)
     for a, b in zip(bounds[:-1], bounds[1:]):
         if b - a >= 4:
             d2[a:b], s[a:b] = _second_derivative(t[a:b], z[a:b], half, stride, kernel)
+            first_full, last_full = a + half, b - 1 - last
+            if first_full <= last_full:
+                if a in full:
+                    d2[a:first_full], s[a:first_full] = d2[first_full], s[first_full]
+                if b in full:
+                    d2[last_full + 1:b], s[last_full + 1:b] = d2[last_full], s[last_full]
     return d2, s
 
 

@@ -860,6 +860,8 @@ def smooth_trajectory(
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
+    for t0, t1 in psd_est.jumps_s if psd_est is not None else ():  # and the q estimate's jumps (loose q)
+        broken[(t[:-1] >= t0) & (t[1:] <= t1)] = True
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
                       else float(chdtri(12, gate_probability)))
     if physics is not None:

@@ -804,8 +804,9 @@ def psd_from_evidence(robot: Robot, tt, Z, X0, after, min_psd: float, q_now, ala
         # moved q by up to 7e-4 relative
         X, C = converged_dk(robot, Z, np.round(X0, 9))
         # Gaussian evidence: the Student-t reweighting (robust) would cost ~0.4 ms per sample here
+        # (jumps: the motion gate's loosened intervals above restart the chains; no step test here)
         est = estimate_wnoa_psd(tt, X, C, segments="single", chain_samples=min(64, tt.size), robust=None,
-                                max_gap_s=_PSD_MAX_GAP_S)
+                                max_gap_s=_PSD_MAX_GAP_S, jump_chi2=None)
     except ValueError:  # too few solved samples
         return None
     q = np.maximum(est.q, min_psd)
