@@ -382,3 +382,26 @@ def test_healthy_motion_has_no_jump():
         est = estimate_wnoa_psd(t, X, cov)
         assert est.jumps_s == ()
         np.testing.assert_array_equal(est.q_intervals(t), estimate_wnoa_psd(t, X, cov, jump_chi2=None).q_intervals(t))
+
+
+def test_rows_that_lost_a_usual_channel_weigh_less_in_q(robot):
+    """converged_dk(incomplete_scale=): a row without a reading of a channel most rows read (a
+    dead or stuck stretch, a NaN run) gets its covariance scaled; a sparse channel (read on fewer
+    than USUAL_CHANNEL_SHARE of the rows) does not count."""
+    from cablepose.sim.errors import load_errors
+    from cablepose.sim.simulate import simulate
+    from cablepose.sim.trajectories import Trajectory, paper_trajectory
+    from cablepose.smoothing.psd import INCOMPLETE_COV_SCALE, converged_dk
+
+    full = paper_trajectory(rate_hz=20.24)
+    sim = simulate(robot, Trajectory(full.t[:120], full.controlled[:120], full.description),
+                   load_errors(robot, "table3_gaussian"), seed=3)
+    Z = sim.measurements.copy()
+    Z[10:20, 0] = np.nan  # l1 dead on 10 rows
+    Z[::2, -1] = np.nan  # yaw read on every other row only: sparse
+    X0, C0 = converged_dk(robot, Z, sim.truth)
+    X, C = converged_dk(robot, Z, sim.truth, incomplete_scale=INCOMPLETE_COV_SCALE)
+    np.testing.assert_array_equal(X, X0)
+    np.testing.assert_allclose(C[10:20], INCOMPLETE_COV_SCALE * C0[10:20], rtol=1e-12)
+    rest = np.r_[0:10, 20:120]
+    np.testing.assert_array_equal(C[rest], C0[rest])

@@ -140,7 +140,13 @@ class PsdEstimate:
 
 
 # --- the DK outputs the estimate needs: independent rows ---------------------------------------
-def converged_dk(robot, measurements, xyz_rpy, termination=None):
+#: ``converged_dk(incomplete_scale=)`` as the smoother calls it, and the share of the rows a
+#: channel must be read on to count as one the log reads
+INCOMPLETE_COV_SCALE = 100.0
+USUAL_CHANNEL_SHARE = 0.8
+
+
+def converged_dk(robot, measurements, xyz_rpy, termination=None, incomplete_scale: float = 1.0):
     """DK outputs (N, 6) and covariances (N, 6, 6) fit for :func:`estimate_wnoa_psd`: every row
     with a finite pose in ``xyz_rpy`` solved again from it to convergence (paper setting ``A``,
     T_r = 1e-8, unless ``termination`` is given; batch DK, no fault gate); the other rows NaN.
@@ -151,7 +157,17 @@ def converged_dk(robot, measurements, xyz_rpy, termination=None):
     over tens of rows (lag-10 autocorrelation ~0.5 on the eq. 18 path at 100 Hz, ~0 once
     converged), and the evidence explains that slow wander as motion, choosing q 10^4-10^5 times
     too large. Started from the early-stopped solutions, convergence costs ~2 Gauss-Newton
-    iterations per row (sensors sli; ~6 with sl)."""
+    iterations per row (sensors sli; ~6 with sl).
+
+    ``incomplete_scale``: the covariance of a row without a reading of a channel that at least
+    :data:`USUAL_CHANNEL_SHARE` of the rows read (a NaN run, a dead or stuck stretch fault
+    detection rejected) is multiplied by it: such a row's DK error is that of fewer channels,
+    whose correlated errors (stiction, bias) the covariance from the sensor sigmas does not hold,
+    and the evidence read them as motion (fault matrix: a 25 s dead or stuck l1 raised its
+    segment's q_trans 2.0e-9 -> 8.0e-9 / 5.3e-9 and the smoother's untouched rows to 1.064 /
+    1.041x the clean run's; with the clean run's q 0.997 / 0.996x). Left out instead (NaN), the
+    chains restarted at every such stretch: 1.11x, and 1.45x on the slipped-cable log. A sparse
+    channel (a 10 Hz AHRS in a faster log) or one rejected on half the log is not one of them."""
     from cablepose.solvers.batch import solve_batch
     from cablepose.solvers.termination import paper_setting
 
@@ -168,6 +184,10 @@ def converged_dk(robot, measurements, xyz_rpy, termination=None):
         ok = np.asarray(sub.ok, dtype=bool)
         out[rows[ok]] = np.asarray(sub.xyz_rpy)[ok]
         cov[rows[ok]] = np.asarray(sub.covariance)[ok]
+    if incomplete_scale != 1.0 and Z.ndim == 2 and Z.shape[0]:
+        fin = np.isfinite(Z)
+        short = ~fin[:, fin.mean(axis=0) >= USUAL_CHANNEL_SHARE].all(axis=1)
+        cov[short] *= incomplete_scale
     return out, cov
 
 

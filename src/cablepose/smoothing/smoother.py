@@ -261,10 +261,10 @@ def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
         return None, None
     if prior.has_psd:
         return np.broadcast_to(prior.q, (max(t.size - 1, 0), 6)), None
-    from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
+    from cablepose.smoothing.psd import INCOMPLETE_COV_SCALE, converged_dk, estimate_wnoa_psd
 
     try:  # DK to convergence first: early-stopped rows have correlated errors that inflate q
-        est = estimate_wnoa_psd(t, *converged_dk(robot, Zs, dk.xyz_rpy))
+        est = estimate_wnoa_psd(t, *converged_dk(robot, Zs, dk.xyz_rpy, incomplete_scale=INCOMPLETE_COV_SCALE))
     except ValueError:  # too few DK solutions to tell: a loose prior (wide std, honest)
         return np.broadcast_to(FALLBACK_PSD, (max(t.size - 1, 0), 6)), None
     return np.ascontiguousarray(est.q_intervals(t)), est
