@@ -261,10 +261,10 @@ def _choose_psd(robot, t, Zs, dk, prior: MotionPrior):
         return None, None
     if prior.has_psd:
         return np.broadcast_to(prior.q, (max(t.size - 1, 0), 6)), None
-    from cablepose.smoothing.psd import converged_dk, estimate_wnoa_psd
+    from cablepose.smoothing.psd import INCOMPLETE_COV_SCALE, converged_dk, estimate_wnoa_psd
 
     try:  # DK to convergence first: early-stopped rows have correlated errors that inflate q
-        est = estimate_wnoa_psd(t, *converged_dk(robot, Zs, dk.xyz_rpy))
+        est = estimate_wnoa_psd(t, *converged_dk(robot, Zs, dk.xyz_rpy, incomplete_scale=INCOMPLETE_COV_SCALE))
     except ValueError:  # too few DK solutions to tell: a loose prior (wide std, honest)
         return np.broadcast_to(FALLBACK_PSD, (max(t.size - 1, 0), 6)), None
     return np.ascontiguousarray(est.q_intervals(t)), est
@@ -848,7 +848,8 @@ def smooth_trajectory(
         tilt = float(np.arccos(np.clip(np.nanmin(R0[:, 2, 2]), -1.0, 1.0))) if pinned_z else 0.0
         srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
                                      ) if share else robot
-        ssig = (statics_motion_sigmas(srobot, t, Zg) if p.statics_motion else
+        cuts = [b for _, b in psd_est.jumps_s] if psd_est is not None else ()  # no motion fit across a jump
+        ssig = (statics_motion_sigmas(srobot, t, Zg, cuts_s=cuts) if p.statics_motion else
                 np.tile(statics_sigmas(srobot), (N, 1)) if share or (dynamics and statics) else None)
         if dynamics and statics:  # the equilibrium's model error shares the Newton-Euler rows' correlation time
             ssig = ssig * statics_correlation_scale(t)[:, None]
@@ -859,6 +860,8 @@ def smooth_trajectory(
                          physics)
     motion_scale = np.ones(max(N - 1, 0))
     broken = np.zeros(max(N - 1, 0), dtype=bool)  # intervals the motion gate loosened
+    for t0, t1 in psd_est.jumps_s if psd_est is not None else ():  # and the q estimate's jumps (loose q)
+        broken[(t[:-1] >= t0) & (t[1:] <= t1)] = True
     motion_gate_d2 = (None if gate_probability is None or prior.model != "wnoa" or motion_dof > 0 or not motion_gate
                       else float(chdtri(12, gate_probability)))
     if physics is not None:
