@@ -18,6 +18,7 @@ Follows the CustomFactor contract (GTSAM_NOTES): the callback uses ``this``, ass
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import gtsam
@@ -32,16 +33,25 @@ from .measurement_factors import InvalidGeometryError
 __all__ = ["StaticsFactor", "DynamicsFactor"]
 
 
-def _statics_error(robot: Robot, floor: float, s_pen, sigmas, this: gtsam.CustomFactor, values: gtsam.Values, H):
-    pose = values.atPose3(this.keys()[0])
+def _statics_error(robot: Robot, floor: float, s_pen, sigmas, com_axes, this: gtsam.CustomFactor,
+                   values: gtsam.Values, H):
+    keys = this.keys()
+    pose = values.atPose3(keys[0])
     M = pose.matrix()
+    if com_axes:  # the shared centre-of-mass offset (platform frame), its components com_axes
+        offset = np.zeros(3)
+        offset[list(com_axes)] = values.atVector(keys[1])
+        robot = dataclasses.replace(robot, center_of_mass_m=robot.center_of_mass_m + offset)
     res = statics_residual(robot, M[None, :3, :3], M[None, :3, 3], jacobians=H is not None,
-                           tension_floor_n=floor, penalty_std_n=s_pen, sigmas=sigmas)
+                           tension_floor_n=floor, penalty_std_n=s_pen, sigmas=sigmas,
+                           com_jacobian=bool(com_axes) and H is not None)
     if not res.valid[0]:
         raise InvalidGeometryError(f"statics undefined at pose {pose.translation()} (cable model invalid "
                                    "or the cable directions are degenerate)")
     if H is not None:
         H[0] = np.ascontiguousarray(res.jacobian[0])
+        if com_axes:
+            H[1] = np.ascontiguousarray(res.com_jacobian[0][:, list(com_axes)])
     return res.residual[0].copy()
 
 
@@ -52,16 +62,20 @@ class StaticsFactor(gtsam.CustomFactor):
     deficit counted as one std (default the force std). ``sigmas``: (6,) std per unit weight of
     the equilibrium rows at this sample (default the robot's
     :func:`~cablepose.models.statics.statics_sigmas`; ``statics="auto"`` passes the row's
-    :func:`~cablepose.models.statics.statics_motion_sigmas`).
+    :func:`~cablepose.models.statics.statics_motion_sigmas`). ``com_key``: a Vector variable
+    holding an offset of the robot file's centre of mass (platform frame) along ``com_axes``,
+    shared by the statics rows of a whole log (a smoother's; the factor's second key).
     """
 
     def __init__(self, key: int, robot: Robot, tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
-                 sigmas=None):
+                 sigmas=None, com_key: int | None = None, com_axes=(0, 1)):
         self.robot = robot
         self.sigmas = None if sigmas is None else np.asarray(sigmas, dtype=float).reshape(6)
         noise = gtsam.noiseModel.Unit.Create(statics_rows(robot))
-        super().__init__(noise, [key], functools.partial(_statics_error, robot, float(tension_floor_n), penalty_std_n,
-                                                         self.sigmas))
+        axes = tuple(int(a) for a in com_axes) if com_key is not None else ()
+        super().__init__(noise, [key] if com_key is None else [key, com_key],
+                         functools.partial(_statics_error, robot, float(tension_floor_n), penalty_std_n,
+                                           self.sigmas, axes))
 
     def tensions_n(self, values: gtsam.Values) -> np.ndarray:
         """The weighted least-squares tensions (n,) at the factor's pose in ``values``."""

@@ -481,6 +481,8 @@ class StaticsResidual:
     jacobian: np.ndarray | None
     tensions_n: np.ndarray
     valid: np.ndarray
+    #: (N, 6 + n, 3) w.r.t. the centre of mass r_G in the platform frame (``com_jacobian=True``)
+    com_jacobian: np.ndarray | None = None
 
 
 
@@ -509,13 +511,15 @@ def wrench_matrix_jacobian(kin, t: np.ndarray, L: np.ndarray, Ra: np.ndarray) ->
 
 def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians: bool = True,
                      tension_floor_n: float = 0.0, penalty_std_n: float | None = None,
-                     sigmas=None) -> StaticsResidual:
+                     sigmas=None, com_jacobian: bool = False) -> StaticsResidual:
     """Equilibrium residual e = (I - Pi) S w_hat and negative-tension penalty at N poses (module
     docstring; SPEC section 6). ``penalty_std_n``: the tension deficit counted as one std
     (default the force std: the robot's ``statics_force_std_n``, or ``sigmas``' force entry
     times m |g|). ``sigmas``: (6,) or (N, 6) std per unit weight of the 6 equilibrium rows
     (default :func:`statics_sigmas`; e.g. :func:`statics_motion_sigmas`' per-row values).
-    Invalid poses carry NaN rows."""
+    ``com_jacobian``: also d residual / d r_G (platform frame; r_G enters only the moment of the
+    gravity wrench, ds_w / d r_G = S [0; R_j x (-e_z)]: the equilibrium rows (I - Pi) ds_w, an
+    active penalty row (m |g| / s_pen) (G^-1 Wt^T ds_w)_a). Invalid poses carry NaN rows."""
     R = np.asarray(world_R_platform, dtype=float).reshape(-1, 3, 3)
     p = np.asarray(world_p_platform, dtype=float).reshape(-1, 3)
     N, n = R.shape[0], robot.n_cables
@@ -549,8 +553,16 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         res = np.concatenate([e, np.where(active, deficit / s_pen[:, None], 0.0)], axis=1)
         res[~ok] = np.nan
         tau[~ok] = np.nan
+        Jc = None
+        if com_jacobian:
+            dswc = np.zeros((N, 6, 3))
+            dswc[:, 3:] = S[:, 3:, None] * np.cross(R, -_E_Z[None, :, None], axis=1)  # column j: R e_j x (-e_z)
+            y = np.linalg.solve(Gs, np.einsum("nrj,nrk->njk", Wt, dswc))  # (N, n, 3)
+            Jc = np.concatenate([dswc - np.einsum("nrj,njk->nrk", Wt, y),
+                                 np.where(active[..., None], (mg / s_pen)[:, None, None] * y, 0.0)], axis=1)
+            Jc[~ok] = np.nan
         if not jacobians:
-            return StaticsResidual(res, None, tau, ok)
+            return StaticsResidual(res, None, tau, ok, Jc)
         dW = wrench_matrix_jacobian(kin, t, L, Ra).transpose(0, 2, 1, 3)  # (N, 6, n, 6)
         dWt = S[:, :, None, None] * dW
         drG = np.zeros((N, 3, 6))
@@ -567,7 +579,7 @@ def statics_residual(robot: Robot, world_R_platform, world_p_platform, jacobians
         Jp = np.where(active[..., None], -(mg / s_pen)[:, None, None] * dx, 0.0)
         J = np.concatenate([de, Jp], axis=1)
         J[~ok] = np.nan
-    return StaticsResidual(res, J, tau, ok)
+    return StaticsResidual(res, J, tau, ok, Jc)
 
 
 def statics_rows(robot: Robot) -> int:

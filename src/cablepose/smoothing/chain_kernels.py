@@ -928,6 +928,7 @@ if numba is not None:
 
     from cablepose.solvers.kernels import statics_model_into as _statics_model_into
     from cablepose.solvers.kernels import statics_scratch as _statics_scratch
+    from cablepose.solvers.kernels import chol_solve
 
     @_jit
     def statics_assemble(R, p, A, D_, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, on, jac, D, g, valid_out):
@@ -968,4 +969,80 @@ if numba is not None:
                     for r in range(6 + n):
                         acc += Js[r, i] * Js[r, j]
                     Dk[i, j] += acc
+        return cost
+
+    @_jit
+    def statics_assemble_com(R, p, A, D_, X, Y, Zx, rad, rG, Sst, mg, floor, s_pen, on, axes, D, g, Cg, Hg, gg,
+                             valid_out):
+        """:func:`statics_assemble` with ``jac`` and a shared centre-of-mass offset: its estimated
+        platform-frame components ``axes`` (G,) are global columns. The rows' derivative w.r.t. r_G
+        enters only through the moment of the gravity wrench, s_w[3:5] = S (-(R r_G)_y, (R r_G)_x):
+        de / d r_G_j = (I - Wt G^-1 Wt^T) ds_w / d r_G_j on the equilibrium rows and (m |g| / s_pen)
+        (G^-1 Wt^T ds_w)_a on an active penalty row (its tension m |g| x_a, x = -G^-1 Wt^T s_w).
+        Adds J^T Jc into the coupling blocks Cg[k, :6, :G], Jc^T Jc into Hg (G, G) and -Jc^T e into
+        gg (G,); returns the cost (:meth:`cablepose.smoothing.physics.StaticsTerms.add_to_chain`)."""
+        N, n, G = R.shape[0], A.shape[0], axes.shape[0]
+        e = np.empty(6 + n)
+        Js = np.empty((6 + n, 6))
+        Jc = np.empty((6 + n, G))
+        tau = np.empty(n)
+        Gm = np.empty((n, n))
+        y = np.empty(n)
+        ds = np.zeros(6)
+        Wt, dWt, M, da, C, x, Yk, sw, u6 = _statics_scratch(n)
+        cost = 0.0
+        for k in range(N):
+            valid_out[k] = True
+            if not on[k]:
+                continue
+            ok = _statics_model_into(R[k], p[k], A, D_, X, Y, Zx, rad, rG, Sst[k], mg, floor, s_pen[k], e, Js, tau,
+                                     Gm, True, Wt, dWt, M, da, C, x, Yk, sw, u6)
+            valid_out[k] = ok
+            if not ok:
+                continue
+            for r in range(6 + n):
+                cost += 0.5 * (e[r] * e[r])
+            Dk, gk = D[k], g[k]
+            for i in range(6):
+                acc = 0.0
+                for r in range(6 + n):
+                    acc += Js[r, i] * e[r]
+                gk[i] -= acc
+                for j in range(6):
+                    acc = 0.0
+                    for r in range(6 + n):
+                        acc += Js[r, i] * Js[r, j]
+                    Dk[i, j] += acc
+            # the offset's columns (Wt, C, x: the whitened wrench matrix, G's Cholesky factor and the
+            # tensions per unit weight left in the scratch by the call above)
+            for c in range(G):
+                jx = axes[c]
+                ds[3] = -R[k, 1, jx] * Sst[k, 3]
+                ds[4] = R[k, 0, jx] * Sst[k, 4]
+                for a in range(n):
+                    y[a] = Wt[3, a] * ds[3] + Wt[4, a] * ds[4]
+                chol_solve(C, y)
+                for rr in range(6):
+                    acc = ds[rr]
+                    for a in range(n):
+                        acc -= Wt[rr, a] * y[a]
+                    Jc[rr, c] = acc
+                for a in range(n):
+                    Jc[6 + a, c] = (mg / s_pen[k]) * y[a] if floor - mg * x[a] > 0.0 else 0.0
+            for i in range(6):
+                for c in range(G):
+                    acc = 0.0
+                    for r in range(6 + n):
+                        acc += Js[r, i] * Jc[r, c]
+                    Cg[k, i, c] += acc
+            for c in range(G):
+                acc = 0.0
+                for r in range(6 + n):
+                    acc += Jc[r, c] * e[r]
+                gg[c] -= acc
+                for c2 in range(G):
+                    acc = 0.0
+                    for r in range(6 + n):
+                        acc += Jc[r, c] * Jc[r, c2]
+                    Hg[c, c2] += acc
         return cost

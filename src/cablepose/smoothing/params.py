@@ -38,7 +38,9 @@ class SmootherParams(Params):
     centre-of-mass offset one estimated variable for the whole log; ``dynamics_com_axes``: its platform-frame components estimated, e.g. ``"xy"``, the
     others at the file's value with their std in the rows' noise) and ``statics`` (with
     ``statics_motion``: each pose's statics noise counts the inertial wrench of the motion its
-    neighbours' readings show, :func:`cablepose.models.statics.statics_motion_sigmas`)."""
+    neighbours' readings show, :func:`cablepose.models.statics.statics_motion_sigmas`; ``statics_com``:
+    without ``dynamics``, the statics rows share one estimated centre-of-mass offset of the whole
+    log, its components ``dynamics_com_axes``, prior N(0, the file's ``center_of_mass_std_m``))."""
 
     prior: MotionPrior = field(default_factory=MotionPrior)
     sensors: str | None = None
@@ -63,6 +65,7 @@ class SmootherParams(Params):
     dynamics_com_axes: str = "xy"
     statics: bool = False
     statics_motion: bool = False
+    statics_com: bool = True
     tensions: bool = False
 
 

@@ -48,7 +48,7 @@ from cablepose.smoothing.motion import pose_key, twist_key
 from cablepose.solvers.kernels import available, geometry_cached, resolve, statics_residual_rows
 
 __all__ = ["DynamicsTerms", "StaticsTerms", "PhysicsTerms", "DYNAMICS_CORRELATION_S", "DYNAMICS_PENALTY_STRETCH_S",
-           "COM_AXES", "com_offset", "penalty_stretch_scale", "statics_correlation_scale"]
+           "COM_AXES", "COM_KEY", "com_offset", "penalty_stretch_scale", "statics_correlation_scale"]
 
 #: correlation time of the Newton-Euler rows' model error (s): intervals shorter than it share
 #: its information (``dynamics_residual``'s ``correlation_s``). Measured on a 12 s swing at 1 kHz
@@ -112,6 +112,10 @@ def penalty_stretch_scale(tensions_n, dt_s, tension_floor_n: float = 0.0,
             out[a:b, i] = np.sqrt(d / stretch_s)
     return out
 
+
+#: the GTSAM key of the statics rows' shared centre-of-mass offset (a Vector of its estimated
+#: components) on the GTSAM engine; the compiled chain holds it in ``ChainValues.c``
+COM_KEY = gtsam.symbol("c", 0)
 
 #: the components of the centre-of-mass offset the smoother estimates (platform x and y): z,
 #: the offset along the platform's axis, mostly takes up the forces the model lacks (12-18 mm on
@@ -390,7 +394,8 @@ class StaticsTerms:
     ``sigmas`` (N, 6): each pose's std per unit weight of the equilibrium rows (None: the robot's
     :func:`~cablepose.models.statics.statics_sigmas`; inf: no statics rows on that pose)."""
 
-    def __init__(self, robot: Robot, N: int, sigmas=None, share_com: bool = False, com_axes=(0, 1, 2)):
+    def __init__(self, robot: Robot, N: int, sigmas=None, share_com: bool = False, com_axes=(0, 1, 2),
+                 own_prior: bool = False):
         if robot.n_cables >= 6:
             raise ValueError(f"statics: a robot with {robot.n_cables} >= 6 cables balances any wrench")
         self.robot, self.N = robot, int(N)
@@ -407,6 +412,10 @@ class StaticsTerms:
         #: and their Jacobian w.r.t. it
         self.com_axes = tuple(sorted({int(a) for a in com_axes})) if share_com else ()
         self.n_global = len(self.com_axes)
+        #: ``own_prior``: the offset is the statics rows' own (a smoother without the dynamics
+        #: factor): its prior N(0, the file's ``center_of_mass_std_m``) is theirs to add
+        self.com_std_m = float(robot.center_of_mass_std_m)
+        self.own_prior = bool(own_prior) and self.n_global > 0 and self.com_std_m > 0
         self._whitening = None  # the compiled rows' constant arguments (built at their first use)
 
     def _shares(self, values) -> bool:
@@ -446,7 +455,20 @@ class StaticsTerms:
     def hold(self, R, p, W) -> None:
         pass
 
-    def _compiled_rows(self, values, floor: float, jac: bool, D=None, g=None) -> float:
+    def prior_cost(self, values) -> float:
+        """0.5 |dr_G|^2 / std^2 when the offset's prior is these rows' own, else 0."""
+        if not (self.own_prior and self._shares(values)):
+            return 0.0
+        c = np.asarray(values.c, dtype=float)
+        return 0.5 * float(c @ c) / self.com_std_m**2
+
+    def _add_prior(self, values, glob) -> None:
+        if self.own_prior and self._shares(values):
+            info = 1.0 / self.com_std_m**2
+            glob.H[:self.n_global, :self.n_global] += info * np.eye(self.n_global)
+            glob.g[:self.n_global] -= info * np.asarray(values.c, dtype=float)
+
+    def _compiled_rows(self, values, floor: float, jac: bool, D=None, g=None, glob=None) -> float:
         """The rows' cost in one compiled pass (:func:`cablepose.smoothing.chain_kernels.statics_assemble`:
         the poses without statics rows skipped, no Jacobians for the cost, J^T J and -J^T r added
         in place), equal to :func:`_statics_residual`'s rows to rounding; counts ``invalid``."""
@@ -462,6 +484,18 @@ class StaticsTerms:
         if not jac:
             D, g = np.zeros((1, 1, 1)), np.zeros((1, 1))
         rG = np.ascontiguousarray(self._robot(values).center_of_mass_m, dtype=float)
+        if glob is not None:  # the shared offset's columns too
+            G = self.n_global
+            Cg = np.zeros((self.N, 6, G))
+            Hg, gg = np.zeros((G, G)), np.zeros(G)
+            cost = chain_kernels.statics_assemble_com(
+                np.ascontiguousarray(values.R), np.ascontiguousarray(values.p), *geometry_cached(self.robot), rG, Sst,
+                mg, float(floor), s_pen, on, np.asarray(self.com_axes, dtype=np.int64), D, g, Cg, Hg, gg, valid)
+            glob.C[:, :6, :G] += Cg
+            glob.H[:G, :G] += Hg
+            glob.g[:G] += gg
+            self.invalid = int((~valid).sum())
+            return float(cost)
         cost = chain_kernels.statics_assemble(np.ascontiguousarray(values.R), np.ascontiguousarray(values.p),
                                               *geometry_cached(self.robot), rG, Sst, mg, float(floor), s_pen, on, jac,
                                               D, g, valid)
@@ -471,17 +505,20 @@ class StaticsTerms:
 
     def cost(self, values) -> float:
         if available():
-            return self._compiled_rows(values, 0.0, False)
+            return self._compiled_rows(values, 0.0, False) + self.prior_cost(values)
         res = _statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
         r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
-        return 0.5 * float(np.sum(r * r))
+        return 0.5 * float(np.sum(r * r)) + self.prior_cost(values)
 
     def add_to_chain(self, values, D: np.ndarray, U: np.ndarray, g: np.ndarray, glob=None) -> float:
         """J^T J into each state's pose block, -J^T r into its gradient (with the shared centre of
         mass its columns into ``glob``); returns the cost."""
         shared = glob is not None and self._shares(values)
-        if available() and not shared:
-            return self._compiled_rows(values, 0.0 if self.penalty else -np.inf, True, D, g)
+        if shared:
+            self._add_prior(values, glob)
+        if available():
+            return (self._compiled_rows(values, 0.0 if self.penalty else -np.inf, True, D, g, glob if shared else None)
+                    + self.prior_cost(values))
         res = _statics_residual(self._robot(values), values.R, values.p, jacobians=True,
                                 tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
         ok = res.valid & self.on
@@ -496,13 +533,20 @@ class StaticsTerms:
             glob.C[:, :6, :G] += np.einsum("nri,nrj->nij", J, Jc)
             glob.H[:G, :G] += np.einsum("nri,nrj->ij", Jc, Jc)
             glob.g[:G] -= np.einsum("nri,nr->i", Jc, r)
-        return 0.5 * float(np.sum(r * r))
+        return 0.5 * float(np.sum(r * r)) + self.prior_cost(values)
 
     def factors(self, held: bool = False) -> gtsam.NonlinearFactorGraph:
+        """One :class:`StaticsFactor` per pose with statics rows; with the offset the rows' own,
+        each also on the offset's key (:data:`COM_KEY`), and its prior."""
         g = gtsam.NonlinearFactorGraph()
+        own = self.own_prior
         for k in np.flatnonzero(self.on):
             g.add(StaticsFactor(pose_key(int(k)), self.robot,
-                                sigmas=None if self.sigmas is None else self.sigmas[k]))
+                                sigmas=None if self.sigmas is None else self.sigmas[k],
+                                com_key=COM_KEY if own else None, com_axes=self.com_axes))
+        if own:
+            g.add(gtsam.PriorFactorVector(COM_KEY, np.zeros(self.n_global),
+                                          gtsam.noiseModel.Isotropic.Sigma(self.n_global, self.com_std_m)))
         return g
 
 

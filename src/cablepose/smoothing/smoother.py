@@ -45,7 +45,7 @@ from cablepose.smoothing.graph import (
 )
 from cablepose.smoothing.chain import ChainProblem, ChainValues
 from cablepose.smoothing.marginals import bayes_net_chain_covariances
-from cablepose.smoothing.physics import DynamicsTerms, PhysicsTerms, StaticsTerms, statics_correlation_scale
+from cablepose.smoothing.physics import COM_KEY, DynamicsTerms, PhysicsTerms, StaticsTerms, statics_correlation_scale
 from cablepose.smoothing.tension_terms import TensionTerms
 from cablepose.smoothing.user_factors import UserFactors
 from cablepose.smoothing.psd import MIN_GAP_S, loosen_long_gaps, peak_speeds
@@ -331,11 +331,25 @@ class _Problem:
         # chain order (sequential elimination, the chain's Bayes net); a user factor between states
         # further apart: GTSAM's COLAMD and multifrontal elimination (no ordering)
         self.ordering = None
+        #: the statics rows' shared centre-of-mass offset (its Vector key, eliminated last)
+        self.n_global = 0 if physics is None else int(getattr(physics, "n_global", 0))
+        self.global_covariance = None
         if self.extra is None or self.extra.chain:
             self.ordering = gtsam.Ordering()
             for key in self.state_keys.ravel():
                 self.ordering.push_back(int(key))
+            self.state_ordering = self.ordering
+            if self.n_global:
+                self.state_ordering = gtsam.Ordering(self.ordering)
+                self.ordering.push_back(COM_KEY)
         self.set_measurements(Zg)
+
+    def keep_global_covariance(self, bayes_net) -> None:
+        """The offset's covariance from a Bayes net eliminated in ``ordering`` (the offset last:
+        its conditional is its marginal), as the chain's Schur complement keeps it."""
+        if self.n_global and bayes_net is not None:
+            R = np.asarray(bayes_net.at(bayes_net.size() - 1).R())
+            self.global_covariance = np.linalg.inv(R.T @ R)
 
     def _build_wnoa(self, t, prior, q_int) -> None:
         dt = np.maximum(np.diff(t), prior.min_dt_s)
@@ -430,7 +444,8 @@ class _Problem:
                 kv = gtsam.KeyVector([int(x) for x in keys[k]])
                 out[k] = mg.jointMarginalCovariance(kv).fullMatrix()
             return out
-        bn = self.linearize(values).eliminateSequential(self.ordering) if bayes_net is None else bayes_net
+        order = self.ordering if self.physics is not None else self.state_ordering
+        bn = self.linearize(values).eliminateSequential(order) if bayes_net is None else bayes_net
         return bayes_net_chain_covariances(bn, self.state_keys)
 
 
@@ -455,6 +470,13 @@ def _low_tension_swivels(robot: Robot, M: np.ndarray, Zg: np.ndarray) -> np.ndar
         tau[ok] = np.linalg.solve(G[ok], -np.einsum("nji,nj->ni", W[ok], wg[ok])[..., None])[..., 0]
         out[:, n:2 * n] = (tau < robot.stiction_tension_n) & np.isfinite(Zg[:, n:2 * n])
     return out
+
+
+def _globals(values) -> np.ndarray:
+    """The global variables' values (the centre-of-mass offset) of either engine's values."""
+    if isinstance(values, gtsam.Values):
+        return np.array(values.atVector(COM_KEY), dtype=float)
+    return np.array(values.c, dtype=float)
 
 
 def _offset_moved(dc: np.ndarray, cov) -> bool:
@@ -842,9 +864,16 @@ def smooth_trajectory(
         dyn_terms = DynamicsTerms(robot, t, prior.min_dt_s, estimate_com=dynamics_com and use_chain,
                                   com_axes=com_axes) if dynamics else None
         share = dyn_terms is not None and dyn_terms.n_global > 0  # the statics rows share the offset
+        # without the dynamics the statics rows estimate the offset themselves (x and y, the file's
+        # std its prior): a constant error of the file's centre of mass counted as white noise per
+        # row does not average out over the log (quasi-static sl, Table 3 Gaussian errors, a file off
+        # by 1 std: 0.38 cm against 0.061 without the statics rows, the std covering 2% of the rows)
+        own = (statics and not dynamics and p.statics_com and robot.center_of_mass_std_m > 0
+               and bool(com_axes))
+        share = share or own
         # their noise without the estimated components' share; a pinned z moves the equilibrium's
         # moment by dz (R e_z) x (-e_z), at most dz sin(tilt): the largest tilt of the start's poses
-        pinned_z = share and 2 not in dyn_terms.com_axes
+        pinned_z = share and 2 not in com_axes
         tilt = float(np.arccos(np.clip(np.nanmin(R0[:, 2, 2]), -1.0, 1.0))) if pinned_z else 0.0
         srobot = dataclasses.replace(robot, center_of_mass_std_m=robot.center_of_mass_std_m * np.sin(min(tilt, 0.5 * np.pi))
                                      ) if share else robot
@@ -853,7 +882,9 @@ def smooth_trajectory(
         if dynamics and statics:  # the equilibrium's model error shares the Newton-Euler rows' correlation time
             ssig = ssig * statics_correlation_scale(t)[:, None]
         physics = PhysicsTerms([dyn_terms, StaticsTerms(robot, N, ssig, share_com=share,
-                                                        com_axes=dyn_terms.com_axes if share else ())
+                                                        com_axes=(dyn_terms.com_axes if dyn_terms is not None
+                                                                  else com_axes) if share else (),
+                                                        own_prior=own)
                                 if statics else None, tension_terms])
     prob = _make_problem(use_chain, robot, t, Zg, prior, q_int, X0, L, implementation, weak_rows, motion_dof, extra,
                          physics)
@@ -876,8 +907,11 @@ def smooth_trajectory(
         plain_values = values
         if tension_terms is not None:  # the platform's motion as the tension rows' model error
             tension_terms.set_motion(t, values)
-        if use_chain and physics.n_global:  # the global variables start at their prior mean
-            values = values.with_globals(np.zeros(physics.n_global))
+        if physics.n_global:  # the global variables start at their prior mean
+            if use_chain:
+                values = values.with_globals(np.zeros(physics.n_global))
+            else:
+                values.insert(COM_KEY, np.zeros(physics.n_global))
         if (use_chain and physics.n_global) or statics:
             held_sw = (_held_swivels(robot, prob.poses(plain_values), Zg, prob.rows,
                                      prob.linearize_meas(plain_values).u) if robot.stiction_std_scale > 1.0
@@ -911,7 +945,7 @@ def smooth_trajectory(
         for _attempt in range(1 if physics is None else PHYSICS_ATTEMPTS):
             if physics is not None:
                 physics.refresh()  # the physics noise at this solve's start, held through it
-            c_start = values.c.copy() if use_chain and physics is not None and physics.n_global else None
+            c_start = _globals(values) if physics is not None and physics.n_global else None
             values, rep = gauss_newton(values, prob.linearize, prob.cost, prob.ordering,
                                        solve=prob.solve if use_chain else None, max_iterations=max_iterations,
                                        rel_tol=rel_tol if physics is None else max(rel_tol, PHYSICS_REL_TOL),
@@ -925,8 +959,10 @@ def smooth_trajectory(
                                        desc="smooth" if rnd == 0 else f"smooth (re-solve {rnd})")
             history.extend(rep.error_history)
             total_it += rep.iterations
+            if not use_chain and c_start is not None:
+                prob.keep_global_covariance(rep.bayes_net)
             if (rep.converged and c_start is not None and _attempt + 1 < PHYSICS_ATTEMPTS
-                    and _offset_moved(values.c - c_start, getattr(prob, "global_covariance", None))):
+                    and _offset_moved(_globals(values) - c_start, getattr(prob, "global_covariance", None))):
                 continue  # the offset moved far from where this solve started: one more from there
             if rep.converged or rep.failed:
                 break
@@ -1081,15 +1117,19 @@ def smooth_trajectory(
     for i in np.flatnonzero(~has):
         message[i] = message[i] or "no measurement: pose from the motion prior"
     physics_out = {}
-    if physics is not None and use_chain and physics.n_global and getattr(prob, "global_covariance", None) is not None:
+    if physics is not None and physics.n_global and getattr(prob, "global_covariance", None) is not None:
         # the centre-of-mass offset, one variable of the whole log (its std: the dynamics solve's
         # last linearization; at the prior's where the log cannot tell it), the std scaled by the
         # dynamics rows' a-posteriori variance factor where they fit worse than their declared
         # noise (an unmodelled force then moves the offset more than the declared noise says)
-        dyn = next(t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms))
-        vf = dyn.variance_factor(values)
+        dyn = next((t_ for t_ in physics.terms if isinstance(t_, DynamicsTerms)), None)
+        if dyn is None:  # the statics rows' own offset (no dynamics factor)
+            dyn = next(t_ for t_ in physics.terms if isinstance(t_, StaticsTerms))
+            vf = float("nan")
+        else:
+            vf = dyn.variance_factor(values)
         axes = list(dyn.com_axes)
-        est = np.asarray(values.c, dtype=float)
+        est = _globals(values)
         com = np.zeros(3)  # the components not estimated stay at the file's: offset 0, the prior's std
         com[axes] = est
         com_std = np.full(3, float(robot.center_of_mass_std_m))
