@@ -25,21 +25,42 @@ def _reference_statics_cost(self, values):
     """StaticsTerms.cost before the compiled pass: every row's residual, then numpy's sum."""
     res = physics._statics_residual(self._robot(values), values.R, values.p, jacobians=False, sigmas=self.sigmas)
     r = np.where((res.valid & self.on)[:, None], res.residual, 0.0)
-    return 0.5 * float(np.sum(r * r))
+    return 0.5 * float(np.sum(r * r)) + _reference_prior_cost(self, values)
+
+
+def _reference_prior_cost(self, values):
+    c = getattr(values, "c", None)
+    if not (self.own_prior and c is not None and len(c)):
+        return 0.0
+    return 0.5 * float(np.sum(np.asarray(c) ** 2)) / self.robot.center_of_mass_std_m**2
 
 
 def _reference_statics_add(self, values, D, U, g, glob=None):
-    """StaticsTerms.add_to_chain before the compiled pass (no shared centre of mass): the rows'
-    Jacobians as an array, J^T J and J^T r by einsum."""
-    res = physics._statics_residual(self._robot(values), values.R, values.p, jacobians=True,
-                                    tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
+    """StaticsTerms.add_to_chain before the compiled pass: the rows' Jacobians as an array, J^T J
+    and J^T r by einsum; with the shared centre-of-mass offset its columns from the numpy model's
+    ``com_jacobian`` and its prior (``own_prior``)."""
+    from cablepose.models.statics import statics_residual
+
+    shared = glob is not None and self._shares(values)
+    res = statics_residual(self._robot(values), values.R, values.p, jacobians=True,
+                           tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas,
+                           com_jacobian=shared)
     ok = res.valid & self.on
     self.invalid = int((~res.valid & self.on).sum())
     r = np.where(ok[:, None], res.residual, 0.0)
     J = np.where(ok[:, None, None], res.jacobian, 0.0)
     D[:, :6, :6] += np.einsum("nri,nrj->nij", J, J)
     g[:, :6] -= np.einsum("nri,nr->ni", J, r)
-    return 0.5 * float(np.sum(r * r))
+    if shared:
+        G = self.n_global
+        Jc = np.where(ok[:, None, None], res.com_jacobian[:, :, list(self.com_axes)], 0.0)
+        glob.C[:, :6, :G] += np.einsum("nri,nrj->nij", J, Jc)
+        glob.H[:G, :G] += np.einsum("nri,nrj->ij", Jc, Jc)
+        glob.g[:G] -= np.einsum("nri,nr->i", Jc, r)
+        if self.own_prior:
+            glob.H[:G, :G] += np.eye(G) / self.robot.center_of_mass_std_m**2
+            glob.g[:G] -= np.asarray(values.c) / self.robot.center_of_mass_std_m**2
+    return 0.5 * float(np.sum(r * r)) + _reference_prior_cost(self, values)
 
 
 def _reference_block_cholesky(D, U, min_pivot):
@@ -207,8 +228,14 @@ def test_default_smooth_equals_the_reference_paths(robot, tmp_path, monkeypatch)
         calls = []
         orig = physics._statics_residual
         m.setattr(physics, "_statics_residual", lambda *a, **k: calls.append(1) or orig(*a, **k))
+        calls_com = []
+        ref_add = _reference_statics_add
+        m.setattr(physics.StaticsTerms, "add_to_chain",
+                  lambda self, values, D, U, g, glob=None: (calls_com.append(1) if glob is not None else None)
+                  or ref_add(self, values, D, U, g, glob))
         ref = cablepose.estimate(log, mode="smooth")
     assert calls  # the statics rows ran (on the reference path)
+    assert calls_com  # with the shared centre-of-mass offset
     assert len(fast) == len(ref) == 241
     num = [c for c in fast.columns if fast[c].dtype.kind == "f"]
     pd.testing.assert_frame_equal(fast.drop(columns=num), ref.drop(columns=num))

@@ -868,8 +868,11 @@ def smooth_trajectory(
         # std its prior): a constant error of the file's centre of mass counted as white noise per
         # row does not average out over the log (quasi-static sl, Table 3 Gaussian errors, a file off
         # by 1 std: 0.38 cm against 0.061 without the statics rows, the std covering 2% of the rows)
+        # Not without lengths (si): the statics rows alone set the position along the platform's
+        # x there (``statics_only``), an offset of the same direction is then free to wander
+        # (quasi-static realistic si with the right file: 13.7 mm, 13.8 cm against 0.84 counted white)
         own = (statics and not dynamics and p.statics_com and robot.center_of_mass_std_m > 0
-               and bool(com_axes))
+               and bool(com_axes) and bool(np.isfinite(Zg[:, :robot.n_cables]).any()))
         share = share or own
         # their noise without the estimated components' share; a pinned z moves the equilibrium's
         # moment by dz (R e_z) x (-e_z), at most dz sin(tilt): the largest tilt of the start's poses
