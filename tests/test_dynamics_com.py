@@ -282,7 +282,8 @@ def test_statics_rows_share_the_offset(robot, given):
 
 def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot):
     """``cablepose estimate --mode smooth --dynamics``: the estimated offset and its std in the
-    Estimate, the solver's note and the output's provenance (``physics``); without --dynamics none."""
+    Estimate, the solver's note and the output's provenance (``physics``); without --dynamics the
+    default statics rows' own offset."""
     import pandas as pd
 
     from cablepose.config import Config
@@ -320,7 +321,13 @@ def test_estimate_reports_the_offset_in_its_note_and_provenance(tmp_path, robot)
             assert "centre-of-mass offset estimated" in est.note
             assert np.all(np.array(est.physics["com_offset_std_m"]) <= robot.center_of_mass_std_m)
         else:
-            assert est.physics == {} and "physics" not in meta
+            # without --dynamics the default statics rows estimate their own offset (issue 21:
+            # a wrong centre of mass in the file is one bias), reported the same way
+            assert est.physics["com_offset_axes"] == "xy"
+            assert np.isnan(est.physics["dynamics_variance_factor"])
+            assert meta["physics"]["com_offset_role"] == est.physics["com_offset_role"]
+            np.testing.assert_allclose(meta["physics"]["com_offset_m"], est.physics["com_offset_m"], rtol=1e-12)
+            assert "centre-of-mass offset estimated" in est.note
 
 
 def test_offset_is_estimated_without_a_measured_tilt_too(robot):

@@ -42,9 +42,13 @@ def _reference_statics_add(self, values, D, U, g, glob=None):
     from cablepose.models.statics import statics_residual
 
     shared = glob is not None and self._shares(values)
-    res = statics_residual(self._robot(values), values.R, values.p, jacobians=True,
-                           tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas,
-                           com_jacobian=shared)
+    if shared:  # the numpy model (the compiled rows have no offset Jacobian)
+        res = statics_residual(self._robot(values), values.R, values.p, jacobians=True,
+                               tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas,
+                               com_jacobian=True)
+    else:
+        res = physics._statics_residual(self._robot(values), values.R, values.p, jacobians=True,
+                                        tension_floor_n=0.0 if self.penalty else -np.inf, sigmas=self.sigmas)
     ok = res.valid & self.on
     self.invalid = int((~res.valid & self.on).sum())
     r = np.where(ok[:, None], res.residual, 0.0)
