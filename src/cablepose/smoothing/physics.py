@@ -26,7 +26,11 @@ declared model error stay). Its columns couple every state: they enter the chain
 coupling blocks (:class:`cablepose.smoothing.chain.GlobalBlocks`) that the chain solve eliminates
 by a Schur complement of its columns (the banded factorization is kept). The statics
 rows of the same smoother (``StaticsTerms(share_com=True)``) use the same offset, their noise
-without its share too.
+without its share too. Without the dynamics factor the statics rows own it
+(``StaticsTerms(share_com=True, own_prior=True)``: its prior is theirs; the compiled pass
+:func:`cablepose.smoothing.chain_kernels.statics_assemble_com` adds its columns, the GTSAM engine
+puts it on :data:`COM_KEY`): a wrong centre of mass in the robot file is one bias of every row,
+which counted as white noise per row the smoother averaged into a confident wrong answer.
 """
 
 from __future__ import annotations
