@@ -136,3 +136,22 @@ def test_a_wrong_centre_of_mass_is_no_confident_wrong_answer(robot):
     std = np.asarray(auto.physics["com_offset_std_m"])
     assert np.all(np.abs(com[:2] - [-0.003, -0.004]) <= 4 * std[:2] + 1e-4), (com, std)
     assert "centre-of-mass offset estimated" in auto.stop_reason
+
+
+def test_forward_and_backward_passes_are_block_solve():
+    """The Schur complement's passes: the forward pass over [g, C] and the backward pass give
+    block_solve's values bit for bit, column by column."""
+    from cablepose.smoothing import chain_kernels as ck
+
+    rng = np.random.default_rng(2)
+    N, s = 30, 12
+    A = rng.standard_normal((N, s, s))
+    D = A @ A.transpose(0, 2, 1) + 20 * np.eye(s)
+    U = 0.3 * rng.standard_normal((N - 1, s, s))
+    L, Mt = D.copy(), U.copy()
+    assert ck.block_cholesky(L, Mt, 1e-12)[0] < 0
+    B = rng.standard_normal((N, s, 3))
+    Y = ck.block_forward_multi(L, Mt, B)
+    for c in range(3):
+        x = ck.block_backward(L, Mt, np.ascontiguousarray(Y[:, :, c]))
+        assert np.array_equal(x, ck.block_solve(L, Mt, np.ascontiguousarray(B[:, :, c])))

@@ -329,30 +329,34 @@ class ChainProblem:
 
     def solve(self, system: ChainSystem):
         """(delta (N, s), factor) of one Gauss-Newton step; ``system`` is consumed. With global
-        variables (``system.glob``): the Schur complement of their G columns, the banded chain
-        solved for [g, C] (H Y = C, H y = g), then (H_gg - C^T Y) d_c = g_c - C^T y and the states'
-        step y - Y d_c; delta then has N + 1 rows, the last one holding d_c (padded)."""
+        variables (``system.glob``): the Schur complement of their G columns (H_gg - C^T H^-1 C)
+        d_c = g_c - C^T H^-1 g, from one forward pass of the banded factors over [g, C], and the
+        states' step H^-1 (g - C d_c) from one backward pass; delta then has N + 1 rows, the last
+        one holding d_c (padded)."""
         g, glob = system.g, system.glob
         f = self.factorize(system, overwrite=True)
-        d = ck.block_solve(f.L, f.Mt, g)
         if glob is None:
-            return d, f
+            return ck.block_solve(f.L, f.Mt, g), f
         N, s = g.shape
         G = glob.g.size
-        Y = np.stack([ck.block_solve(f.L, f.Mt, np.ascontiguousarray(glob.C[:, :, j])) for j in range(G)], axis=-1)
-        Cf, Yf = glob.C.reshape(N * s, G), Y.reshape(N * s, G)
-        Sg = glob.H - Cf.T @ Yf
+        # H = L L^T: with W = L^-1 C and w = L^-1 g (one forward pass over the factors for [g, C]),
+        # the Schur complement is H_gg - W^T W, its right-hand side g_c - W^T w, and the states' step
+        # L^-T (w - W d_c) (one backward pass)
+        F = ck.block_forward_multi(f.L, f.Mt, np.ascontiguousarray(np.concatenate([g[:, :, None], glob.C], axis=2)))
+        Wf = F[:, :, 1:].reshape(N * s, G)
+        w = F[:, :, 0]
+        Sg = glob.H - Wf.T @ Wf
         Sg = 0.5 * (Sg + Sg.T)
         try:
             Lg = np.linalg.cholesky(Sg)
         except np.linalg.LinAlgError:
             raise RuntimeError("Indeterminate linear system: the global variables (centre-of-mass offset) are "
                                "constrained by no factor") from None
-        rhs = glob.g - Cf.T @ d.reshape(N * s)
+        rhs = glob.g - Wf.T @ w.reshape(N * s)
         dc = np.linalg.solve(Lg.T, np.linalg.solve(Lg, rhs))
         self.global_covariance = np.linalg.inv(Sg)
         out = np.zeros((N + 1, s))
-        out[:N] = d - Y @ dc
+        out[:N] = ck.block_backward(f.L, f.Mt, np.ascontiguousarray(w - F[:, :, 1:] @ dc))
         out[N, :G] = dc
         return out, f
 

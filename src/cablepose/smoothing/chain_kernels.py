@@ -893,6 +893,47 @@ if numba is not None:
         return x
 
     @_jit
+    def block_forward_multi(L, Mt, B):
+        """Y (N, s, K) with L Y = B (N, s, K): the forward half of :func:`block_solve` on K
+        right-hand sides in one pass over the factors (each column's operations in its order)."""
+        N, s, K = B.shape[0], B.shape[1], B.shape[2]
+        y = B.copy()
+        for k in range(N):
+            if k > 0:
+                for i in range(s):
+                    for c in range(K):
+                        acc = 0.0
+                        for a in range(s):
+                            acc += Mt[k - 1, a, i] * y[k - 1, a, c]
+                        y[k, i, c] -= acc
+            for i in range(s):
+                for c in range(K):
+                    acc = y[k, i, c]
+                    for a in range(i):
+                        acc -= L[k, i, a] * y[k, a, c]
+                    y[k, i, c] = acc / L[k, i, i]
+        return y
+
+    @_jit
+    def block_backward(L, Mt, y):
+        """x (N, s) with L^T x = y: the backward half of :func:`block_solve` (its operations)."""
+        N, s = L.shape[0], L.shape[1]
+        x = y.copy()
+        for k in range(N - 1, -1, -1):
+            if k < N - 1:
+                for i in range(s):
+                    acc = 0.0
+                    for a in range(s):
+                        acc += Mt[k, i, a] * x[k + 1, a]
+                    x[k, i] -= acc
+            for i in range(s - 1, -1, -1):
+                acc = x[k, i]
+                for a in range(i + 1, s):
+                    acc -= L[k, a, i] * x[k, a]
+                x[k, i] = acc / L[k, i, i]
+        return x
+
+    @_jit
     def block_marginals(L, Mt):
         """Diagonal blocks (N, s, s) of H^-1 from the block Cholesky factors: Sigma_N-1 = P_N-1,
         Sigma_k = P_k + G_k Sigma_k+1 G_k^T with P_k = L_k^-T L_k^-1 and G_k = -L_k^-T M_k^T."""
