@@ -31,7 +31,7 @@ def test_the_probe_example_runs_and_shows_its_gain():
     got = _errors(out.getvalue())
     stated = _errors(_blocks("text")[-1])
     assert set(got) == set(stated) == {"without", "with"}
-    assert got["with"] < 0.7 * got["without"]  # the gain the page describes (1.6x)
+    assert got["with"] < 0.7 * got["without"]  # the gain the page describes (2.8x)
     for k in got:  # the page's figures are what the example prints (the simulation is seeded)
         assert got[k] == pytest.approx(stated[k], rel=0.05), (k, got[k], stated[k])
 
