@@ -222,18 +222,29 @@ def test_robust_motion_loss_is_gaussian_up_to_the_mean_error_and_downweights_bey
     assert np.allclose(U4, U0 * w[:, None, None], rtol=1e-12, atol=1e-9 * np.abs(U0).max())
 
 
-def test_student_motion_loss_keeps_a_jump_sharp(robot):
+def test_student_motion_loss_keeps_a_jump_sharp(robot, monkeypatch):
+    """The student motion loss keeps a 25 cm jump sharp where the Gaussian prior smears it. The q
+    estimate's own jump test (smoothing.psd) cuts the chain at such a jump by default, which keeps
+    it sharp with either loss; it is turned off here so that the loss alone is tested."""
+    from cablepose.smoothing import psd
+
     full = paper_trajectory(rate_hz=20.24)
     n = 1200
     tr = Trajectory(full.t[:n], full.controlled[:n], full.description)
     err = load_errors(robot, "table3_gaussian")
     J = faults.jump(robot, tr, err, 1, n // 2, offset_m=(0.0, 0.0, 0.25))
-    out = {}
-    for ml in ("none", "student"):
+
+    def jump_error(ml):
         s = sm.smooth_trajectory(robot, J.t, J.measurements, loss="huber", motion_loss=ml)
         e = np.linalg.norm(s.xyz_rpy[:, :3] - J.truth[:, :3], axis=1)
-        out[ml] = np.nanmax(e[n // 2 - 20:n // 2 + 20])
+        return np.nanmax(e[n // 2 - 20:n // 2 + 20])
+
+    cut = jump_error("none")  # the default: the jump test cuts the chain there
+    with monkeypatch.context() as m:
+        m.setattr(psd, "_jump_transitions", lambda *a, **k: np.zeros(0, dtype=int))
+        out = {ml: jump_error(ml) for ml in ("none", "student")}
     assert out["student"] < 0.5 * out["none"]
+    assert cut < 0.5 * out["none"]
     with pytest.raises(ValueError, match="motion_loss"):
         sm.smooth_trajectory(robot, J.t[:50], J.measurements[:50], motion_loss="cauchy")
 
