@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import io
+import json
 import os
 import subprocess
 import sys
@@ -94,6 +95,28 @@ def simulate_truth(simulate, *args, legacy_truth: bool = False, **kwargs):
     if legacy_truth and "slack" in inspect.signature(simulate).parameters:
         kwargs["slack"] = False
     return simulate(*args, **kwargs)
+
+
+def profile_child(child_code: str, log: str, env: dict, top: int, sort: str) -> dict:
+    """Run a profiling child (``python -c child_code LOG TOP SORT``, which prints one line
+    ``JSON{...}``) in ``env``; returns that dict (the profile scripts' shared runner)."""
+    p = subprocess.run([sys.executable, "-c", child_code, log, str(top), sort], env=env, capture_output=True,
+                       text=True)
+    if p.returncode:
+        raise SystemExit(p.stderr[-2000:])
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("JSON"))
+    return json.loads(line[4:])
+
+
+def baseline_envs(folders) -> dict:
+    """{"now": this environment, "base": the first folder's package first on PYTHONPATH, "base2": ...}."""
+    envs = {"now": dict(os.environ)}
+    for i, folder in enumerate(folders):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(Path(folder).resolve()) + (
+            os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        envs["base" if i == 0 else f"base{i + 1}"] = env
+    return envs
 
 
 def package_description() -> str:

@@ -15,11 +15,12 @@ beside each other, not with a run of ``bench_command.py``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import baseline_envs, profile_child  # noqa: E402
 
 CHILD = r"""
 import cProfile, io, json, pstats, sys, time
@@ -68,13 +69,6 @@ print("JSON" + json.dumps(out))
 """
 
 
-def run(log: str, env: dict, top: int, sort: str) -> dict:
-    p = subprocess.run([sys.executable, "-c", CHILD, log, str(top), sort], env=env, capture_output=True, text=True)
-    if p.returncode:
-        raise SystemExit(p.stderr[-2000:])
-    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("JSON"))
-    return json.loads(line[4:])
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -85,15 +79,10 @@ def main() -> None:
     ap.add_argument("--sort", default="tottime", help="pstats key of the second listing (default tottime)")
     ap.add_argument("--no-listing", action="store_true", help="only the seconds and the stage timers")
     args = ap.parse_args()
-    envs = {"now": dict(os.environ)}
-    for i, folder in enumerate(args.baseline_dir):
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(Path(folder).resolve()) + (
-            os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        envs["base" if i == 0 else f"base{i + 1}"] = env
+    envs = baseline_envs(args.baseline_dir)
     for log in args.logs:
         for name, env in envs.items():
-            r = run(log, env, args.top, args.sort)
+            r = profile_child(CHILD, log, env, args.top, args.sort)
             st = ", ".join(f"{k} {v:.3f} s" for k, v in r["stages"].items())
             print(f"## {Path(log).name} {name}: {r['plain_s']:.3f} s unprofiled (CPU {r['plain_cpu_s']:.3f} s); "
                   f"stages (CPU): {st}", flush=True)
